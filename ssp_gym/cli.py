@@ -1,0 +1,54 @@
+"""The ``ssp-gym`` command line.
+
+Each subpackage that offers commands has a ``_cli`` module with a ``register(subparsers)``
+function adding its subcommands; every subcommand stores its handler as ``func``. Modules are
+imported only when the command line is built, so ``ssp-gym --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+#: Subpackages whose ``_cli.register`` adds subcommands, in the order they appear in ``--help``.
+_COMMAND_MODULES: tuple[str, ...] = (
+    "ssp_gym.envs._cli",
+    "ssp_gym.dynamics._cli",
+    "ssp_gym.policies._cli",
+    "ssp_gym.benchmark_cli",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the full ``ssp-gym`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="ssp-gym",
+        description="Safe learning on simulated da Vinci PSM tasks (SSP).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in _COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:
+                raise
+            continue
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``ssp-gym`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 2
+    result = args.func(args)
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
