@@ -1,0 +1,315 @@
+"""Scripted-expert demonstrations in the Minari format (the Farama offline-RL standard).
+
+Where datasets live: Minari keeps them under ``$MINARI_DATASETS_PATH`` or, when that is unset,
+``~/.minari/datasets``. Every function here takes ``root=``: when given, it is used instead
+(the variable is set only for the duration of the call and restored afterwards), so a test or a
+one-off collection never touches the user's store. The command line's ``--root`` does the same.
+
+Observations are kept as Minari records them: goal dicts (``observation``, ``achieved_goal``,
+``desired_goal``) are stored as a Dict space and come back from ``EpisodeData.observations`` as a
+dict of arrays of ``T + 1`` rows. :func:`load_episodes` turns them into
+:class:`~ssp_gym.data.episodes.Episode` (the flat ``"observation"`` entry and the full action).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ssp_gym.data.episodes import (
+    Episode,
+    Transitions,
+    episodes_to_transitions,
+    validate_episodes,
+)
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+    from minari import MinariDataset
+
+__all__ = [
+    "collect_demonstrations",
+    "default_dataset_id",
+    "load_episodes",
+    "load_transitions",
+    "dataset_root",
+]
+
+#: Steps per demonstration (the paper: 100 demonstrations of 100 steps).
+DEFAULT_EPISODE_STEPS = 100
+
+
+@contextlib.contextmanager
+def dataset_root(root: str | os.PathLike[str] | None) -> Iterator[None]:
+    """Point Minari at ``root`` (``MINARI_DATASETS_PATH``) inside the block; no-op for ``None``."""
+    if root is None:
+        yield
+        return
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = os.fspath(os.path.abspath(root))
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def default_dataset_id(env_id: str, nogo: Any = None) -> str:
+    """``ssp/<task>[-<zone>]/expert-v0``, e.g. ``ssp/NeedleReach-sphere/expert-v0``."""
+    task = env_id.split("/")[-1]
+    task = re.sub(r"-v\d+$", "", task)
+    if isinstance(nogo, str):
+        task = f"{task}-{nogo}"
+    elif nogo is not None:
+        task = f"{task}-customzone"
+    task = re.sub(r"[^-_\w]", "_", task)
+    return f"ssp/{task}/expert-v0"
+
+
+def _oracle(env: gym.Env) -> Callable[[Any], np.ndarray]:
+    unwrapped = env.unwrapped
+    oracle = getattr(unwrapped, "oracle_action", None)
+    if oracle is None:
+        raise ValueError(
+            f"{type(unwrapped).__name__} has no oracle_action(obs): pass policy= explicitly"
+        )
+    return oracle
+
+
+def collect_demonstrations(
+    env: str | gym.Env,
+    num_episodes: int = 100,
+    *,
+    max_steps: int = DEFAULT_EPISODE_STEPS,
+    seed: int = 0,
+    dataset_id: str | None = None,
+    nogo: Any = None,
+    env_kwargs: dict[str, Any] | None = None,
+    policy: Callable[[Any], np.ndarray] | None = None,
+    root: str | os.PathLike[str] | None = None,
+    overwrite: bool = False,
+    record_infos: bool = True,
+    progress: bool = True,
+    author: str = "ssp-gym",
+) -> MinariDataset:
+    """Roll out the scripted expert and write a Minari dataset.
+
+    Args:
+        env: a registered id (made with ``gym.make(env, nogo=nogo, **env_kwargs)``) or an env.
+        num_episodes: demonstrations to record.
+        max_steps: steps per episode (an episode also ends when the env terminates/truncates).
+        seed: episode ``i`` is reset with ``seed + i``.
+        dataset_id: Minari id (default :func:`default_dataset_id`).
+        nogo: the env's no-go zone option (only when ``env`` is an id).
+        env_kwargs: more ``gym.make`` keywords (only when ``env`` is an id).
+        policy: ``obs -> action``; default ``env.unwrapped.oracle_action``.
+        root: dataset directory instead of ``MINARI_DATASETS_PATH`` / ``~/.minari/datasets``.
+        overwrite: replace an existing dataset of the same id (else ``ValueError``).
+        record_infos: also store the numeric step-info entries present at every step
+            (``is_success``, ``collision``, ``cost``, ``safe_margin``...): ``T`` rows,
+            ``infos[k][t]`` from step ``t`` (no reset row).
+        progress: show a tqdm bar.
+        author: recorded in the dataset metadata.
+
+    Returns:
+        The new ``minari.MinariDataset``.
+    """
+    import gymnasium as gym
+    import minari
+    from tqdm.auto import tqdm
+
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    if isinstance(env, str):
+        import ssp_gym  # noqa: F401  (registers the SSP ids)
+
+        kwargs = dict(env_kwargs or {})
+        if nogo is not None:
+            kwargs["nogo"] = nogo
+        env_id = env
+        env = gym.make(env, **kwargs)
+    else:
+        env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+    ds_id = dataset_id or default_dataset_id(env_id, nogo)
+    act = policy if policy is not None else _oracle(env)
+    # Each episode is recorded by stepping the env directly and handed to
+    # ``minari.create_dataset_from_buffers``: ``minari.DataCollector`` would need jax.
+
+    with dataset_root(root):
+        existing = minari.list_local_datasets()
+        if ds_id in existing:
+            if not overwrite:
+                raise ValueError(
+                    f"dataset {ds_id!r} already exists in {_root_desc()}; pass overwrite=True "
+                    "(--overwrite) or another dataset id"
+                )
+            minari.delete_dataset(ds_id)
+        buffers = []
+        bar = tqdm(range(num_episodes), desc=f"collect {env_id}", disable=not progress,
+                   unit="episode")
+        for i in bar:
+            buffers.append(_record_episode(env, act, i, seed + i, max_steps, record_infos))
+        bar.close()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # minari nags about optional metadata
+            dataset = minari.create_dataset_from_buffers(
+                dataset_id=ds_id,
+                buffer=buffers,
+                env=env,
+                algorithm_name="scripted-expert (env.unwrapped.oracle_action)",
+                author=author,
+                code_permalink="https://github.com/ssp-gym/ssp-gym",
+                description=(
+                    f"{num_episodes} scripted-expert demonstrations of {env_id} "
+                    f"(nogo={nogo!r}), up to {max_steps} steps each, reset seeds "
+                    f"{seed}..{seed + num_episodes - 1}."
+                ),
+            )
+    return dataset
+
+
+def _stack(values: list[Any]) -> Any:
+    if isinstance(values[0], dict):
+        return {k: _stack([v[k] for v in values]) for k in values[0]}
+    return np.stack([np.asarray(v) for v in values])
+
+
+def _numeric_infos(infos: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """Entries present in every step info with one numeric shape (others are dropped)."""
+    out: dict[str, np.ndarray] = {}
+    for key in infos[0]:
+        try:
+            vals = [np.asarray(info[key]) for info in infos]
+        except KeyError:
+            continue
+        if all(v.dtype.kind in "biuf" and v.shape == vals[0].shape and v.ndim <= 1
+               for v in vals):
+            out[key] = np.stack(vals)
+    return out
+
+
+def _record_episode(
+    env: gym.Env,
+    policy: Callable[[Any], np.ndarray],
+    episode_id: int,
+    seed: int,
+    max_steps: int,
+    record_infos: bool,
+) -> Any:
+    """One episode as a ``minari`` ``EpisodeBuffer`` (no jax: the arrays are stacked here)."""
+    from gymnasium import spaces
+    from minari.data_collector import EpisodeBuffer
+
+    space = env.action_space
+    obs, _ = env.reset(seed=seed)
+    observations, actions, rewards, terms, truncs, infos = [obs], [], [], [], [], []
+    for _ in range(max_steps):
+        action = np.asarray(policy(obs), dtype=np.float64)
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"the expert returned a non-finite action {action} in episode "
+                             f"{episode_id}")
+        if isinstance(space, spaces.Box):
+            # Store the action the env actually applies (clipped to its box, in its dtype).
+            action = np.clip(action, space.low, space.high).astype(space.dtype)
+        obs, reward, terminated, truncated, info = env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        rewards.append(float(reward))
+        terms.append(bool(terminated))
+        infos.append(info)
+        done = bool(terminated or truncated)
+        truncs.append(bool(truncated) or (not done and len(actions) == max_steps))
+        if done:
+            break
+    return EpisodeBuffer(
+        id=episode_id,
+        seed=seed,
+        observations=_stack(observations),
+        actions=np.stack(actions),
+        rewards=rewards,
+        terminations=terms,
+        truncations=truncs,
+        infos=_numeric_infos(infos) if record_infos else {},
+    )
+
+
+def _root_desc() -> str:
+    return os.environ.get("MINARI_DATASETS_PATH", os.path.expanduser("~/.minari/datasets"))
+
+
+def _flat_observations(obs: Any, episode_id: int, key: str) -> np.ndarray:
+    if isinstance(obs, dict):
+        if key not in obs:
+            raise ValueError(
+                f"episode {episode_id}: dict observations have keys {sorted(obs)}, no {key!r}"
+            )
+        obs = obs[key]
+    arr = np.asarray(obs, dtype=np.float64)
+    if arr.ndim == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2:
+        raise ValueError(
+            f"episode {episode_id}: observations must be flat vectors, got {arr.shape}"
+        )
+    return arr
+
+
+def load_episodes(
+    dataset: str | MinariDataset,
+    *,
+    root: str | os.PathLike[str] | None = None,
+    observation_key: str = "observation",
+) -> list[Episode]:
+    """Read a Minari dataset (an id or a loaded ``MinariDataset``) as :class:`Episode` s."""
+    import minari
+
+    with dataset_root(root):
+        if isinstance(dataset, str):
+            try:
+                ds = minari.load_dataset(dataset)
+            except FileNotFoundError as exc:
+                raise ValueError(
+                    f"no Minari dataset {dataset!r} in {_root_desc()}: run `ssp-gym collect` "
+                    "first or pass the right --root"
+                ) from exc
+        else:
+            ds = dataset
+        episodes = [
+            Episode(
+                observations=_flat_observations(ep.observations, int(ep.id), observation_key),
+                actions=np.asarray(ep.actions, dtype=np.float64).reshape(len(ep), -1),
+                episode_id=int(ep.id),
+            )
+            for ep in ds.iterate_episodes()
+        ]
+    validate_episodes(episodes)
+    return episodes
+
+
+def load_transitions(
+    dataset: str | MinariDataset | Sequence[Episode],
+    state_indices: Sequence[int] | None = None,
+    action_indices: Sequence[int] | None = None,
+    *,
+    root: str | os.PathLike[str] | None = None,
+) -> Transitions:
+    """States, actions, next states and episode ids of a dataset as flat arrays.
+
+    ``state_indices``/``action_indices`` pick entries of the flat observation/action (all when
+    ``None``; a model's are ``model.state_indices`` and ``model.action_indices``).
+    """
+    if isinstance(dataset, Sequence) and not isinstance(dataset, str):
+        episodes = list(dataset)
+    else:
+        episodes = load_episodes(dataset, root=root)
+    return episodes_to_transitions(episodes, state_indices, action_indices)

@@ -1,0 +1,250 @@
+"""Training the control-affine Neural ODE on demonstrations (the paper's "Model Parameters").
+
+Defaults are the paper's: batches of ``B = 20`` segments of ``h = 10`` steps, multi-step RK4
+rollouts at ``control_dt = 0.1`` s where each predicted state seeds the next step, L1 loss
+``1/(B h) sum_j sum_t ||s_hat_t - s_t||_1`` (wrapped on angles), RMSprop with lr ``1e-3``,
+200 epochs.
+
+**Epoch.** Every epoch cuts each training episode into *disjoint* ``h``-step segments starting
+at a random offset in ``[0, h)`` (a fresh offset per episode and epoch), shuffles them and makes
+one optimiser step per batch of ``B``. So one epoch visits every training transition once (bar
+the at most ``h - 1`` steps before the offset and after the last full segment); with 90 training
+episodes of 100 steps that is 810-900 segments, 41-45 optimiser steps. Overlapping segments (one
+per start step) would make an epoch ``h`` times longer without new data.
+
+**Loss weights.** The paper sums raw L1 errors over state dimensions. Positions (metres) and
+angles (radians) differ by orders of magnitude, so by default (``loss_weighting="normalized"``)
+each dimension's error is divided by its typical one-step change ``deriv_scale * control_dt``;
+``"paper"`` gives the raw L1 exactly. The reported losses are in the chosen weighting.
+
+**Held-out split.** Whole episodes (``val_fraction``, at least one when there are two or more)
+are held out: they give the validation loss per epoch, the error bounds
+(:func:`~ssp_gym.dynamics.uncertainty.quantify_uncertainty`) and, with ``keep_best``, the epoch
+whose weights are kept.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ssp_gym.data.episodes import Episode, make_segments, validate_episodes
+from ssp_gym.dynamics.angles import state_difference
+from ssp_gym.dynamics.model import ControlAffineODE
+from ssp_gym.dynamics.uncertainty import ErrorBounds, quantify_uncertainty
+
+__all__ = ["TrainConfig", "TrainingHistory", "TrainingResult", "train_dynamics"]
+
+
+@dataclass
+class TrainConfig:
+    """Hyper-parameters of :func:`train_dynamics` (defaults: the paper's)."""
+
+    epochs: int = 200
+    horizon: int = 10
+    batch_size: int = 20
+    lr: float = 1e-3
+    val_fraction: float = 0.1
+    seed: int = 0
+    loss_weighting: str = "normalized"
+    keep_best: bool = True
+    num_threads: int | None = 1
+    bound_margin: float = 1.0
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` on a nonsensical setting."""
+        if self.epochs < 1:
+            raise ValueError(f"epochs must be >= 1, got {self.epochs}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch size must be >= 1, got {self.batch_size}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"lr must be positive, got {self.lr}")
+        if not (0.0 <= self.val_fraction < 1.0):
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.loss_weighting not in ("normalized", "paper"):
+            raise ValueError(
+                f"loss_weighting must be 'normalized' or 'paper', got {self.loss_weighting!r}"
+            )
+
+
+@dataclass
+class TrainingHistory:
+    """Per-epoch losses (``val_loss`` entries are ``nan`` without a held-out split)."""
+
+    train_loss: list[float] = field(default_factory=list)
+    val_loss: list[float] = field(default_factory=list)
+    best_epoch: int = -1
+    seconds: float = 0.0
+    optimizer_steps: int = 0
+
+
+@dataclass
+class TrainingResult:
+    """What :func:`train_dynamics` returns."""
+
+    model: ControlAffineODE
+    history: TrainingHistory
+    bounds: ErrorBounds | None
+    train_episode_ids: list[int]
+    val_episode_ids: list[int]
+
+
+def split_episodes(
+    episodes: Sequence[Episode], val_fraction: float, seed: int
+) -> tuple[list[Episode], list[Episode]]:
+    """Hold out ``round(val_fraction * E)`` whole episodes (>= 1 if ``E >= 2`` and > 0)."""
+    E = len(episodes)
+    n_val = 0
+    if val_fraction > 0 and E >= 2:
+        n_val = min(E - 1, max(1, round(val_fraction * E)))
+    perm = np.random.default_rng(seed).permutation(E)
+    val = sorted(perm[:n_val].tolist())
+    train = sorted(perm[n_val:].tolist())
+    return [episodes[i] for i in train], [episodes[i] for i in val]
+
+
+def _finite_differences(model: ControlAffineODE, episodes: Sequence[Episode]) -> np.ndarray:
+    si = list(model.state_indices)
+    parts = [
+        state_difference(ep.observations[1:, si], ep.observations[:-1, si], model.angle_dims)
+        / model.control_dt
+        for ep in episodes
+    ]
+    return np.concatenate(parts)
+
+
+def train_dynamics(
+    episodes: Sequence[Episode],
+    model: ControlAffineODE | None = None,
+    config: TrainConfig | None = None,
+    progress: bool = True,
+) -> TrainingResult:
+    """Fit ``model`` (default: a new full-pose :class:`ControlAffineODE`) to ``episodes``.
+
+    Args:
+        episodes: demonstrations (flat observations and full actions; the model selects).
+        model: an untrained or pre-trained model; its normalisation is (re)set from the
+            training episodes.
+        config: hyper-parameters (see :class:`TrainConfig`).
+        progress: show a tqdm bar with the current train/val loss.
+
+    Returns:
+        A :class:`TrainingResult`; the model is in eval mode, carries ``bounds`` measured on the
+        held-out episodes (``None`` without them) and ``info`` with the config and losses.
+    """
+    cfg = config or TrainConfig()
+    cfg.validate()
+    d_obs, d_act = validate_episodes(episodes)
+    model = model if model is not None else ControlAffineODE()
+    if max(model.state_indices) >= d_obs or max(model.action_indices) >= d_act:
+        raise ValueError(
+            f"the model reads observation entries {list(model.state_indices)} and action entries"
+            f" {list(model.action_indices)}, but the data has {d_obs}-D observations and "
+            f"{d_act}-D actions: choose indices that fit (e.g. --position-only)"
+        )
+    model.obs_dim, model.action_dim = d_obs, d_act
+    prev_threads = torch.get_num_threads()
+    if cfg.num_threads is not None:
+        torch.set_num_threads(cfg.num_threads)
+    try:
+        return _train(list(episodes), model, cfg, progress)
+    finally:
+        torch.set_num_threads(prev_threads)
+
+
+def _train(
+    episodes: list[Episode], model: ControlAffineODE, cfg: TrainConfig, progress: bool
+) -> TrainingResult:
+    from tqdm.auto import tqdm
+
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
+    si, ai = model.state_indices, model.action_indices
+    states = np.concatenate([ep.observations[:, list(si)] for ep in train_eps])
+    model.set_normalization(states, _finite_differences(model, train_eps))
+    if cfg.loss_weighting == "normalized":
+        weights = 1.0 / (model.deriv_scale.detach().clone() * model.control_dt)
+    else:
+        weights = torch.ones(model.n_state, dtype=torch.float64)
+
+    def loss_fn(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        err = model.difference(pred, target).abs() * weights
+        return err.sum(dim=-1).mean()
+
+    val_s = val_a = None
+    if val_eps:
+        vs, va = make_segments(val_eps, cfg.horizon, si, ai, offsets=0)
+        val_s, val_a = torch.from_numpy(vs), torch.from_numpy(va)
+
+    opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
+    history = TrainingHistory()
+    best_val, best_state = math.inf, None
+    t_start = time.perf_counter()
+    bar = tqdm(range(cfg.epochs), desc="train-dynamics", disable=not progress, unit="epoch")
+    for epoch in bar:
+        model.train()
+        offsets = rng.integers(0, cfg.horizon, size=len(train_eps))
+        seg_s, seg_a = make_segments(train_eps, cfg.horizon, si, ai, offsets=offsets)
+        order = rng.permutation(seg_s.shape[0])
+        S, A = torch.from_numpy(seg_s[order]), torch.from_numpy(seg_a[order])
+        total, count = 0.0, 0
+        for start in range(0, S.shape[0], cfg.batch_size):
+            sb, ab = S[start : start + cfg.batch_size], A[start : start + cfg.batch_size]
+            pred = model.rollout(sb[:, 0], ab)
+            loss = loss_fn(pred, sb[:, 1:])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            history.optimizer_steps += 1
+            total += loss.item() * sb.shape[0]
+            count += sb.shape[0]
+        train_loss = total / count
+        if not math.isfinite(train_loss):
+            raise ValueError(
+                f"training diverged at epoch {epoch} (loss {train_loss}): lower --lr or check "
+                "the data for outliers"
+            )
+        history.train_loss.append(train_loss)
+        val_loss = math.nan
+        if val_s is not None:
+            model.eval()
+            with torch.no_grad():
+                val_loss = float(loss_fn(model.rollout(val_s[:, 0], val_a), val_s[:, 1:]))
+            if val_loss < best_val:
+                best_val, history.best_epoch = val_loss, epoch
+                if cfg.keep_best:
+                    best_state = copy.deepcopy(model.state_dict())
+        history.val_loss.append(val_loss)
+        bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}")
+    bar.close()
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    history.seconds = time.perf_counter() - t_start
+    model.eval()
+    bounds = quantify_uncertainty(model, val_eps, cfg.bound_margin) if val_eps else None
+    model.bounds = bounds
+    model.info = {
+        "train_config": {k: v for k, v in cfg.__dict__.items()},
+        "train_episodes": len(train_eps),
+        "val_episodes": len(val_eps),
+        "final_train_loss": history.train_loss[-1],
+        "final_val_loss": history.val_loss[-1],
+        "best_epoch": history.best_epoch,
+        "train_seconds": history.seconds,
+    }
+    return TrainingResult(
+        model=model,
+        history=history,
+        bounds=bounds,
+        train_episode_ids=[ep.episode_id for ep in train_eps],
+        val_episode_ids=[ep.episode_id for ep in val_eps],
+    )
