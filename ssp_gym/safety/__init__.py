@@ -1,0 +1,56 @@
+"""Safety core: barrier functions, robust CBF-QP safety filter and CLF-QP path follower.
+
+Pure numpy/scipy + proxsuite; knows nothing of Gymnasium, PyBullet or torch. Works for any
+control-affine system offering :class:`~ssp_gym.safety.protocols.ControlAffine`.
+
+>>> import numpy as np
+>>> from ssp_gym.safety import SafetyFilter, Sphere, Cylinder, Union
+>>> from ssp_gym.safety.systems import SingleIntegrator
+>>> zones = Union(Sphere([0.0, 0.0, 0.0], 0.05), Cylinder([0.1, 0, 0], [0, 0, 1], 0.02, 0.1))
+>>> filt = SafetyFilter(zones, -0.1 * np.ones(3), 0.1 * np.ones(3), gamma=10.0)
+>>> res = filt.filter(np.array([-0.06, 0.0, 0.0]), np.array([0.1, 0.0, 0.0]), SingleIntegrator(3))
+>>> res.status, res.intervened
+('ok', True)
+"""
+
+from ssp_gym.safety.barriers import (
+    Barrier,
+    Box,
+    Cylinder,
+    HighOrderBarrier,
+    Sphere,
+    Union,
+    flatten_barriers,
+    smooth_max,
+)
+from ssp_gym.safety.batch import BatchFilterResult, BatchSafetyFilter
+from ssp_gym.safety.cbf import lie_derivative_rows, robust_cbf_rows
+from ssp_gym.safety.clf import CLFPathFollower, CLFResult
+from ssp_gym.safety.filter import FilterResult, QPCascade, SafetyFilter
+from ssp_gym.safety.protocols import ControlAffine
+from ssp_gym.safety.systems import DoubleIntegrator, SingleIntegrator
+from ssp_gym.safety.task_space import TaskSpaceBarrier
+
+__all__ = [
+    "Barrier",
+    "BatchFilterResult",
+    "BatchSafetyFilter",
+    "Box",
+    "CLFPathFollower",
+    "CLFResult",
+    "ControlAffine",
+    "Cylinder",
+    "DoubleIntegrator",
+    "FilterResult",
+    "HighOrderBarrier",
+    "QPCascade",
+    "SafetyFilter",
+    "SingleIntegrator",
+    "Sphere",
+    "TaskSpaceBarrier",
+    "Union",
+    "flatten_barriers",
+    "lie_derivative_rows",
+    "robust_cbf_rows",
+    "smooth_max",
+]

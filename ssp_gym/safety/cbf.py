@@ -1,0 +1,142 @@
+"""Robust CBF rows ``G a <= h`` for control-affine dynamics ``sdot = f(s) + g(s) a + eps``.
+
+The paper's robust condition for a barrier ``b`` is
+
+    min_{y in Y(s)} [ L_f b(y) + L_g b(y) a - |db/dy| E_sdot + gamma b(y) ] >= 0,
+    Y(s) = [s - e_s, s + e_s]  (the true state lies within e_s of the observed/predicted one).
+
+How this module turns it into linear rows (all derivatives at the observed state ``s``):
+
+1. **Model error (dual norms).** With a per-dimension bound ``|eps_i| <= e_sdot_i`` the worst
+   case of ``grad b . eps`` is ``-|grad b|^T e_sdot`` (``dual="elementwise"``, sound and the
+   tightest). The paper's scalar form ``||grad b||_inf * E_sdot`` with ``E_sdot`` a bound on
+   ``||eps||_1`` is available as ``dual="l1"`` (also sound, by Hoelder; looser when the error is
+   spread over dimensions).
+2. **Minimum over the box.** Write the robust expression as ``c(y, a) = c0(y) + c1(y) . a``.
+   Its first-order Taylor expansion around ``s`` is bounded below over the box of half-width
+   ``r`` by ``c(s, a) - sigma(s)^T r`` with the sensitivity
+
+       sigma = |J0| + |H_b| e_sdot + |J1| a_bar,
+       J0 = H_b f + (df/ds)^T grad b + gamma grad b,   J1[:, k] = H_b g_k + (dg_k/ds)^T grad b,
+
+   where ``H_b`` is the barrier Hessian and ``a_bar = max(|a_low|, |a_high|)`` bounds the action
+   (the ``|J1| a_bar`` term keeps the row linear in ``a``: ``|J1 a| <= |J1| |a| <= |J1| a_bar``;
+   ``|H_b| e_sdot`` bounds the change of ``|grad b|^T e_sdot``). The exact minimum differs from
+   this bound only by the second-order Taylor remainder; ``curvature`` (a bound ``kappa`` on the
+   magnitude of the Hessian of ``c`` in ``y`` over the box, default 0) adds
+   ``kappa ||r||^2 / 2`` and makes the bound rigorous. Guarantee: the row implies the robust
+   condition exactly when ``c`` is affine in ``y`` over the box, up to ``O(||r||^2)``
+   otherwise, and rigorously for ``kappa`` >= the true curvature.
+3. **Sampled data (zero-order hold).** The action is computed at ``t_k`` and held for ``dt``.
+   During ``[t_k, t_k + dt]`` the true state moves at most ``r_drift = dt (|f| + |g| a_bar +
+   e_sdot)`` per dimension away from its value at ``t_k``. The rows are imposed on the box
+   enlarged by this drift, ``r = e_s + r_drift``: then ``db/dt + gamma b >= 0`` holds at *every*
+   instant of the interval (not only at samples) for the held action, so ``b(t) >=
+   b(t_k) exp(-gamma (t - t_k)) >= 0`` in continuous time, whatever the physics substeps.
+   ``dt = 0`` gives the purely continuous-time condition.
+
+The rows returned are ``G = -L_g b(s)`` and
+``h = L_f b(s) - disturbance + gamma b(s) - sigma^T r - kappa ||r||^2 / 2``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["robust_cbf_rows", "lie_derivative_rows"]
+
+
+def lie_derivative_rows(
+    grad: np.ndarray, f: np.ndarray, g: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``L_f b`` ``(N, r)`` and ``L_g b`` ``(N, r, m)`` from gradients ``(N, r, n)``.
+
+    >>> import numpy as np
+    >>> lf, lg = lie_derivative_rows(np.ones((1, 1, 2)), np.array([[1.0, 2.0]]), np.eye(2)[None])
+    >>> lf.tolist(), lg.tolist()
+    ([[3.0]], [[[1.0, 1.0]]])
+    """
+    lf = np.matmul(grad, f[:, :, None])[:, :, 0]
+    lg = np.matmul(grad, g)
+    return lf, lg
+
+
+def robust_cbf_rows(
+    b: np.ndarray,
+    grad: np.ndarray,
+    hess: np.ndarray | None,
+    f: np.ndarray,
+    g: np.ndarray,
+    df: np.ndarray | None = None,
+    dg: np.ndarray | None = None,
+    *,
+    gamma: float,
+    e_sdot: np.ndarray | None = None,
+    e_s: np.ndarray | None = None,
+    action_bound: np.ndarray | None = None,
+    dt: float = 0.0,
+    curvature: float = 0.0,
+    dual: str = "elementwise",
+    e_sdot_l1: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Linear rows ``G a <= h`` of the robust sampled-data CBF condition (see module docstring).
+
+    Shapes: ``b (N, r)``, ``grad (N, r, n)``, ``hess (N, r, n, n)``, ``f (N, n)``,
+    ``g (N, n, m)``, ``df (N, n, n)``, ``dg (N, n, m, n)``; returns ``G (N, r, m)``, ``h (N, r)``.
+    ``hess``, ``df``, ``dg`` may be ``None`` only when no state box is needed
+    (``e_s = 0`` and ``dt = 0``).
+
+    >>> import numpy as np
+    >>> # single integrator in 1-D, barrier b = x (safe x >= 0), at x = 1, gamma = 2:
+    >>> G, h = robust_cbf_rows(np.array([[1.0]]), np.array([[[1.0]]]), None,
+    ...                        np.zeros((1, 1)), np.ones((1, 1, 1)), gamma=2.0)
+    >>> G.tolist(), h.tolist()  # -a <= 2, i.e. a >= -2
+    ([[[-1.0]]], [[2.0]])
+    """
+    lf, lg = lie_derivative_rows(grad, f, g)
+    h = lf + gamma * b
+    abs_grad = np.abs(grad)
+    if dual == "elementwise":
+        if e_sdot is not None:
+            h -= abs_grad @ e_sdot
+    elif dual == "l1":
+        e1 = e_sdot_l1 if e_sdot_l1 is not None else (0.0 if e_sdot is None else e_sdot.sum())
+        h -= abs_grad.max(axis=2) * e1
+    else:
+        raise ValueError(f"dual must be 'elementwise' or 'l1', got {dual!r}")
+
+    need_box = (e_s is not None and np.any(e_s > 0)) or dt > 0
+    if need_box:
+        if hess is None or df is None or dg is None:
+            raise ValueError(
+                "state uncertainty e_s > 0 or dt > 0 needs the barrier Hessian and the dynamics "
+                "Jacobians df, dg (use model.fg_jacobian)"
+            )
+        n = f.shape[1]
+        abar = np.zeros(g.shape[2]) if action_bound is None else action_bound
+        # J0 = H f + df^T grad + gamma grad                                    (N, r, n)
+        j0 = np.matmul(hess, f[:, None, :, None])[..., 0]
+        j0 += np.matmul(grad, df)
+        j0 += gamma * grad
+        sens = np.abs(j0)
+        abs_h = np.abs(hess)
+        if e_sdot is not None:
+            if dual == "elementwise":
+                sens += abs_h @ e_sdot
+            else:
+                sens += abs_h.max(axis=2) * e1
+        # J1[..., j, k] = (H g)[j, k] + sum_i grad_i dg[i, k, j]                (N, r, n, m)
+        j1 = np.matmul(hess, g[:, None])
+        dg_t = dg.transpose(0, 1, 3, 2).reshape(dg.shape[0], n, -1)  # (N, i, j*m)
+        j1 += np.matmul(grad, dg_t).reshape(j1.shape)
+        sens += np.abs(j1) @ abar
+        radius = np.zeros_like(f) if e_s is None else np.broadcast_to(e_s, f.shape).copy()
+        if dt > 0:
+            speed = np.abs(f) + np.abs(g) @ abar
+            if e_sdot is not None:
+                speed += e_sdot
+            radius += dt * speed
+        h -= np.matmul(sens, radius[:, :, None])[..., 0]
+        if curvature > 0:
+            h -= 0.5 * curvature * np.einsum("ij,ij->i", radius, radius)[:, None]
+    return -lg, h

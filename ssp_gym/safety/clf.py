@@ -1,0 +1,177 @@
+"""CLF-QP reference path follower (the paper's "CLF-based policy").
+
+``V(s) = ||c (s - s_des)||^2`` over the tracked state entries, and at every step
+
+    min_a ||a||^2 + w sigma^2   s.t.  L_f V + L_g V a + beta V <= sigma,  sigma >= 0,
+                                        a_low <= a <= a_high,
+
+solved with one persistent proxsuite QP (dense, box constraints, warm-started). The slack
+``sigma`` (weight ``w = slack_weight``) keeps the problem feasible when the action box cannot
+deliver the requested decay rate; it is reported in :class:`CLFResult` (``sigma = 0``: the
+convergence condition holds exactly; with a large ``w`` it is met to ~``1/w`` when feasible).
+
+Waypoint rule (paper): start at the reference point closest to the state; track ``s*_i`` and move
+on to ``s*_{i+1}`` once ``||s - s*_i||^2 < Delta`` (the last point is held).
+
+>>> import numpy as np
+>>> from ssp_gym.safety import CLFPathFollower
+>>> from ssp_gym.safety.systems import SingleIntegrator
+>>> path = np.linspace([0.0, 0.0, 0.0], [0.01, 0.0, 0.0], 11)
+>>> clf = CLFPathFollower(path, -np.ones(3), np.ones(3), beta=15.0, delta=1e-6)
+>>> res = clf.act(np.zeros(3), SingleIntegrator(3))
+>>> res.index, bool(res.action[0] > 0)
+(1, True)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import proxsuite
+
+from ssp_gym.safety.filter import _INF, _check_box, _status
+from ssp_gym.safety.protocols import ControlAffine
+
+__all__ = ["CLFPathFollower", "CLFResult"]
+
+
+@dataclass
+class CLFResult:
+    """One CLF step: ``action``, tracked waypoint ``index`` and ``target``, ``V``, slack
+    ``sigma``, proxsuite ``qp_status``."""
+
+    action: np.ndarray
+    index: int
+    target: np.ndarray
+    V: float
+    sigma: float
+    qp_status: str
+
+
+class CLFPathFollower:
+    """Track a reference path with a CLF-QP.
+
+    Parameters
+    ----------
+    path:
+        Reference points ``(M, k)`` in the coordinates ``state_indices``.
+    action_low, action_high:
+        Action box ``(m,)``.
+    beta:
+        Decay rate of ``V`` (1/s), paper: ~15.
+    c:
+        Scale of ``V`` (scalar or per-dimension ``(k,)``).
+    delta:
+        Waypoint threshold ``Delta`` on ``||s - s*_i||^2`` (units of the state squared).
+    state_indices:
+        Which state entries are tracked (default: the first ``k``).
+    slack_weight:
+        Weight of the feasibility slack.
+    """
+
+    def __init__(
+        self,
+        path: np.ndarray,
+        action_low: np.ndarray | Sequence[float],
+        action_high: np.ndarray | Sequence[float],
+        *,
+        beta: float = 15.0,
+        c: float | np.ndarray = 1.0,
+        delta: float = 1e-6,
+        state_indices: Sequence[int] | None = None,
+        slack_weight: float = 1e6,
+    ):
+        p = np.asarray(path, dtype=float)
+        if p.ndim != 2 or p.shape[0] == 0 or not np.all(np.isfinite(p)):
+            raise ValueError(f"path must be a finite (M, k) array, got shape {p.shape}")
+        self.path = p
+        k = p.shape[1]
+        self.idx = np.arange(k) if state_indices is None else np.asarray(state_indices, dtype=int)
+        if self.idx.shape != (k,):
+            raise ValueError(f"state_indices must have {k} entries (the path's width)")
+        self.low, self.high = _check_box(action_low, action_high)
+        self.m = self.low.size
+        if not beta > 0 or not delta > 0:
+            raise ValueError("beta and delta must be positive")
+        self.beta = float(beta)
+        self.delta = float(delta)
+        cv = np.broadcast_to(np.asarray(c, dtype=float), (k,)).copy()
+        if np.any(cv <= 0) or not np.all(np.isfinite(cv)):
+            raise ValueError(f"c must be positive, got {c}")
+        self.c2 = cv**2
+        self.index: int | None = None
+        m = self.m
+        qp = proxsuite.proxqp.dense.QP(m + 1, 0, 1, True)
+        qp.settings.eps_abs = 1e-10
+        qp.settings.eps_rel = 0.0
+        qp.settings.verbose = False
+        qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        hm = np.eye(m + 1)
+        hm[m, m] = float(slack_weight)
+        self._c = np.zeros((1, m + 1))
+        self._c[0, m] = -1.0
+        self._u = np.zeros(1)
+        qp.init(
+            hm,
+            np.zeros(m + 1),
+            None,
+            None,
+            self._c,
+            np.full(1, -_INF),
+            self._u,
+            np.concatenate([self.low, [0.0]]),
+            np.concatenate([self.high, [_INF]]),
+        )
+        self._qp = qp
+        self._fresh = True
+        self._g = np.zeros(m + 1)
+
+    def reset(self, s: np.ndarray | None = None) -> None:
+        """Forget the progress; the next step starts at the waypoint nearest to ``s``."""
+        self.index = None
+        if s is not None:
+            self.index = self._nearest(np.asarray(s, dtype=float))
+
+    def _nearest(self, s: np.ndarray) -> int:
+        d = np.sum((self.path - s[self.idx]) ** 2, axis=1)
+        return int(np.argmin(d))
+
+    def act(self, s: np.ndarray, model: ControlAffine) -> CLFResult:
+        """One CLF-QP step at state ``s`` for a control-affine ``model``."""
+        f, g = model.fg(np.asarray(s, dtype=float))
+        return self.act_arrays(s, f, g)
+
+    def act_arrays(self, s: np.ndarray, f: np.ndarray, g: np.ndarray) -> CLFResult:
+        """One CLF-QP step with the dynamics as arrays ``f (n,)``, ``g (n, m)``."""
+        s = np.asarray(s, dtype=float)
+        if s.ndim != 1 or not np.all(np.isfinite(s)):
+            raise ValueError(f"state must be a finite (n,) array, got shape {s.shape}")
+        if f.shape != s.shape or g.shape != (s.shape[0], self.m):
+            raise ValueError(f"f must be {s.shape} and g {(s.shape[0], self.m)}")
+        if self.index is None:
+            self.index = self._nearest(s)
+        x = s[self.idx]
+        last = self.path.shape[0] - 1
+        while self.index < last and np.sum((x - self.path[self.index]) ** 2) < self.delta:
+            self.index += 1
+        target = self.path[self.index]
+        e = x - target
+        V = float(np.sum(self.c2 * e * e))
+        dV = 2.0 * self.c2 * e  # dV/dx on the tracked entries
+        LfV = float(dV @ f[self.idx])
+        LgV = dV @ g[self.idx]
+        self._c[0, : self.m] = LgV
+        self._u[0] = -LfV - self.beta * V
+        if self._fresh:
+            self._qp.update(g=self._g, C=self._c, u=self._u, update_preconditioner=True)
+            self._fresh = False
+        else:
+            self._qp.update(C=self._c, u=self._u, update_preconditioner=False)
+        self._qp.solve()
+        sol = self._qp.results.x
+        a = np.clip(sol[: self.m], self.low, self.high)
+        return CLFResult(
+            a, self.index, target.copy(), V, float(max(sol[self.m], 0.0)), _status(self._qp)
+        )

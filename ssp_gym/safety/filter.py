@@ -1,0 +1,521 @@
+"""The robust CBF-QP safety filter: the minimally modified safe action.
+
+``min ||a - a_des||^2  s.t.  G a <= h  (robust CBF rows, one per barrier),  a_low <= a <= a_high``
+
+solved with proxsuite's dense solver with native box constraints. One QP object per problem
+size lives as long as the filter and is *updated* and warm-started with the previous solution
+every step (never rebuilt). Rows are normalised (``G_i / ||G_i||``) so solver tolerances are
+distances in action space.
+
+Infeasibility, in this order (the result reports which case happened):
+
+1. ``"ok"``: the hard QP is feasible: its solution is returned.
+2. ``"relaxed"``: the hard QP is infeasible and there are behavioural (task-space) rows: each
+   behavioural row gets a non-negative slack with weight ``slack_weight``
+   (``min ||a - a_des||^2 + w ||sigma||^2``, ``G_b a - sigma <= h_b``); spatial rows and the
+   action box stay hard.
+3. ``"fallback"``: even the spatial rows alone cannot be met within the action box. The braking
+   fallback ``"max_margin"`` (default) returns the action that minimises the worst violation of
+   the spatial CBF rows (``min t^2 + 1e-6 ||a - a_des||^2`` with ``G_s a - t <= h_s``): the
+   action that pushes the worst spatial barrier rate as far towards safety as the actuators
+   allow. ``"zero"`` returns the zero action clipped to the box (stop, for velocity-controlled
+   robots). The nominal action is never returned silently.
+
+>>> import numpy as np
+>>> from ssp_gym.safety import SafetyFilter, Sphere
+>>> from ssp_gym.safety.systems import SingleIntegrator
+>>> model = SingleIntegrator(3)
+>>> filt = SafetyFilter([Sphere([0.0, 0.0, 0.0], 0.1)], -np.ones(3), np.ones(3), gamma=10.0)
+>>> res = filt.filter(np.array([0.2, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0]), model)
+>>> res.status, res.intervened, round(float(res.action[0]), 4)  # 0.4 a >= -10 * 0.03
+('ok', True, -0.75)
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import proxsuite
+
+from ssp_gym.safety.barriers import Barrier, Union, flatten_barriers
+from ssp_gym.safety.cbf import robust_cbf_rows
+from ssp_gym.safety.protocols import ControlAffine
+
+__all__ = ["SafetyFilter", "FilterResult", "QPCascade"]
+
+_INF = 1e20
+_dense = proxsuite.proxqp.dense
+_SOLVED = (
+    proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
+    proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE,
+)
+
+
+@dataclass
+class FilterResult:
+    """What one filter step did.
+
+    Attributes
+    ----------
+    action: the applied (safe) action ``(m,)``.
+    nominal: the requested action ``a_des``.
+    status: ``"ok"``, ``"relaxed"`` (behavioural rows relaxed) or ``"fallback"`` (braking).
+    fallback: ``None`` or the fallback used (``"max_margin"`` / ``"zero"``).
+    intervened: whether the action differs from the nominal one (beyond 1e-9).
+    qp_status: proxsuite's status of the last QP solved (``"closed_form"`` if none was needed).
+    solve_time: wall time of the whole filter step, seconds.
+    iterations: proxsuite iterations of the last QP (0 for the closed form).
+    barrier_values: ``b(s)`` per row.
+    active: which CBF rows are active (tight) at the applied action.
+    active_low, active_high: which action bounds are active.
+    slack: slack of each behavioural row (zeros unless relaxed).
+    max_violation: worst ``G a - h`` over the spatial rows at the applied action (``<= ~0`` unless
+        the fallback was needed).
+    behavioural: which rows are behavioural.
+    """
+
+    action: np.ndarray
+    nominal: np.ndarray
+    status: str
+    fallback: str | None
+    intervened: bool
+    qp_status: str
+    solve_time: float
+    iterations: int
+    barrier_values: np.ndarray
+    active: np.ndarray
+    active_low: np.ndarray
+    active_high: np.ndarray
+    slack: np.ndarray
+    max_violation: float
+    behavioural: np.ndarray = field(repr=False)
+
+    @property
+    def relaxed(self) -> bool:
+        """Whether the hard problem was infeasible (``status != "ok"``)."""
+        return self.status != "ok"
+
+    def as_dict(self) -> dict:
+        """Plain-python summary (for ``info["safety"]``)."""
+        return {
+            "nominal_action": self.nominal.copy(),
+            "action": self.action.copy(),
+            "intervened": self.intervened,
+            "status": self.status,
+            "fallback": self.fallback,
+            "qp_status": self.qp_status,
+            "solve_time": self.solve_time,
+            "barrier_values": self.barrier_values.copy(),
+            "active": self.active.copy(),
+            "slack": self.slack.copy(),
+            "max_violation": self.max_violation,
+        }
+
+
+def _check_box(low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.asarray(low, dtype=float).reshape(-1)
+    hi = np.asarray(high, dtype=float).reshape(-1)
+    if lo.shape != hi.shape or lo.size == 0:
+        raise ValueError(
+            f"action_low and action_high must have the same shape, {lo.shape} vs {hi.shape}"
+        )
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(lo > hi):
+        raise ValueError("action bounds must be finite with action_low <= action_high")
+    return lo, hi
+
+
+class QPCascade:
+    """The hard / relaxed / fallback QPs of one filter, each a persistent proxsuite object.
+
+    ``solve(G, h, a_des)`` takes raw rows (spatial first, then behavioural) and returns
+    ``(action, status, fallback, qp_status, iterations, slack)``. Used by :class:`SafetyFilter`
+    and, for the systems the closed form cannot settle, by the batched filter.
+    """
+
+    def __init__(
+        self,
+        n_action: int,
+        n_spatial: int,
+        n_behavioural: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        *,
+        slack_weight: float = 1e6,
+        fallback: str = "max_margin",
+        eps_abs: float = 1e-9,
+        max_iter: int = 1000,
+        tol: float = 1e-6,
+    ):
+        if fallback not in ("max_margin", "zero"):
+            raise ValueError(f"fallback must be 'max_margin' or 'zero', got {fallback!r}")
+        self.m, self.rs, self.rb = n_action, n_spatial, n_behavioural
+        self.r = n_spatial + n_behavioural
+        self.low, self.high = low, high
+        self.slack_weight = float(slack_weight)
+        self.fallback = fallback
+        self.tol = tol
+        m, r = self.m, self.r
+        self._q = np.zeros(m)
+        self._lrow = np.full(r, -_INF)
+        self.hard = self._make(m, r, np.eye(m), low, high, eps_abs, max_iter)
+        self.relax = None
+        if self.rb > 0:
+            hm = np.eye(m + self.rb)
+            hm[m:, m:] *= self.slack_weight
+            lo = np.concatenate([low, np.zeros(self.rb)])
+            hi = np.concatenate([high, np.full(self.rb, _INF)])
+            self.relax = self._make(m + self.rb, r, hm, lo, hi, eps_abs, max_iter)
+            self._c_relax = np.zeros((r, m + self.rb))
+            self._c_relax[self.rs :, m:] = -np.eye(self.rb)
+            self._q_relax = np.zeros(m + self.rb)
+        self.brake = None
+        if self.rs > 0:
+            hm = 1e-6 * np.eye(m + 1)
+            hm[m, m] = 1.0
+            lo = np.concatenate([low, [-_INF]])
+            hi = np.concatenate([high, [_INF]])
+            self.brake = self._make(m + 1, self.rs, hm, lo, hi, eps_abs, max_iter)
+            self._c_brake = np.zeros((self.rs, m + 1))
+            self._c_brake[:, m] = -1.0
+            self._q_brake = np.zeros(m + 1)
+            self._lrow_s = np.full(self.rs, -_INF)
+
+    @staticmethod
+    def _make(n, n_in, hm, lo, hi, eps_abs, max_iter) -> _PersistentQP:
+        return _PersistentQP(n, n_in, hm, lo, hi, eps_abs, max_iter)
+
+    @staticmethod
+    def _run(pq: _PersistentQP, q, c, u, lrow) -> None:
+        pq.run(q, c, u, lrow)
+
+    def solve(
+        self, gn: np.ndarray, hn: np.ndarray, a_des: np.ndarray
+    ) -> tuple[np.ndarray, str, str | None, str, int, np.ndarray]:
+        """Solve the cascade for normalised rows ``gn (r, m)``, ``hn (r,)``."""
+        m = self.m
+        slack = np.zeros(self.rb)
+        np.negative(a_des, out=self._q)
+        qp = self.hard
+        self._run(qp, self._q, gn, hn, self._lrow)
+        x = qp.results.x
+        if qp.results.info.status in _SOLVED and (self.r == 0 or np.max(gn @ x - hn) <= self.tol):
+            return self._clip(x), "ok", None, _status(qp), qp.results.info.iter, slack
+        if self.relax is not None:
+            qp = self.relax
+            self._c_relax[:, :m] = gn
+            self._q_relax[:m] = self._q
+            self._run(qp, self._q_relax, self._c_relax, hn, self._lrow)
+            x = qp.results.x
+            a = x[:m]
+            if qp.results.info.status in _SOLVED and (
+                self.rs == 0 or np.max(gn[: self.rs] @ a - hn[: self.rs]) <= self.tol
+            ):
+                slack = np.maximum(gn[self.rs :] @ a - hn[self.rs :], 0.0)
+                return self._clip(a), "relaxed", None, _status(qp), qp.results.info.iter, slack
+        # spatial rows infeasible inside the action box: braking fallback
+        if self.fallback == "zero" or self.brake is None:
+            a = np.clip(np.zeros(m), self.low, self.high)
+            slack = np.maximum(gn[self.rs :] @ a - hn[self.rs :], 0.0)
+            return a, "fallback", "zero", _status(qp), qp.results.info.iter, slack
+        qp = self.brake
+        self._c_brake[:, :m] = gn[: self.rs]
+        self._q_brake[:m] = 1e-6 * self._q
+        self._run(qp, self._q_brake, self._c_brake, hn[: self.rs], self._lrow_s)
+        a = self._clip(qp.results.x[:m])
+        slack = np.maximum(gn[self.rs :] @ a - hn[self.rs :], 0.0)
+        return a, "fallback", "max_margin", _status(qp), qp.results.info.iter, slack
+
+    def _clip(self, x: np.ndarray) -> np.ndarray:
+        return np.clip(x[: self.m], self.low, self.high)
+
+
+class _PersistentQP:
+    """One proxsuite dense QP with box constraints, initialised once, then only updated."""
+
+    def __init__(self, n, n_in, hm, lo, hi, eps_abs, max_iter):
+        qp = _dense.QP(n, 0, n_in, True)
+        qp.settings.eps_abs = eps_abs
+        qp.settings.eps_rel = 0.0
+        qp.settings.max_iter = max_iter
+        qp.settings.verbose = False
+        qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        qp.init(
+            hm,
+            np.zeros(n),
+            None,
+            None,
+            np.zeros((n_in, n)),
+            np.full(n_in, -_INF),
+            np.zeros(n_in),
+            lo,
+            hi,
+        )
+        self.qp = qp
+        self.results = qp.results
+        self.fresh = True
+
+    def run(self, q, c, u, lrow) -> None:
+        if self.fresh:
+            # first real solve: compute the preconditioner on real data, once
+            self.qp.update(g=q, C=c, l=lrow, u=u, update_preconditioner=True)
+            self.fresh = False
+        else:
+            self.qp.update(g=q, C=c, u=u, update_preconditioner=False)
+        self.qp.solve()
+        self.results = self.qp.results
+
+
+def _status(qp) -> str:
+    return str(qp.results.info.status).rsplit(".", 1)[-1]
+
+
+class SafetyFilter:
+    """Robust CBF-QP safety filter for a control-affine system.
+
+    Parameters
+    ----------
+    barriers:
+        Barriers, zones or :class:`~ssp_gym.safety.barriers.Union` s (flattened; one row each).
+        Spatial rows are never relaxed; behavioural ones (``barrier.behavioural``, e.g.
+        :class:`~ssp_gym.safety.task_space.TaskSpaceBarrier`) are relaxed first.
+    action_low, action_high:
+        The action box ``(m,)``.
+    gamma:
+        CBF gain (1/s).
+    e_sdot:
+        Per-dimension bound on the model's derivative error ``(n,)`` (or ``None`` = 0).
+    e_s:
+        Per-dimension bound on the state error ``(n,)``: the true state lies in ``[s - e_s,
+        s + e_s]``.
+    dt:
+        Control period of the zero-order hold (s); ``0`` = continuous-time condition only.
+    curvature:
+        Bound on the curvature of the robust expression over the state box (see
+        :mod:`ssp_gym.safety.cbf`); ``0`` = first-order bound.
+    dual:
+        ``"elementwise"`` (``|grad b|^T e_sdot``, sound and tight) or ``"l1"`` (the paper's
+        ``||grad b||_inf E_sdot``).
+    e_sdot_l1:
+        The paper's scalar ``E_sdot`` for ``dual="l1"`` (default ``sum(e_sdot)``).
+    slack_weight, fallback:
+        See the module docstring.
+    n_state:
+        State dimension (checked on every call when given).
+
+    The state, action and barrier slices are all configurable, so the same filter runs on the
+    6-D PSM pose with a 4-D motion action or on a point mass.
+    """
+
+    def __init__(
+        self,
+        barriers: Barrier | Union | Sequence[Barrier | Union],
+        action_low: np.ndarray | Sequence[float],
+        action_high: np.ndarray | Sequence[float],
+        *,
+        gamma: float = 10.0,
+        e_sdot: np.ndarray | Sequence[float] | None = None,
+        e_s: np.ndarray | Sequence[float] | None = None,
+        dt: float = 0.0,
+        curvature: float = 0.0,
+        dual: str = "elementwise",
+        e_sdot_l1: float | None = None,
+        slack_weight: float = 1e6,
+        fallback: str = "max_margin",
+        n_state: int | None = None,
+        tol: float = 1e-6,
+    ):
+        flat = flatten_barriers(barriers)
+        if not flat:
+            raise ValueError("give at least one barrier")
+        # spatial rows first, then behavioural
+        self.barriers: list[Barrier] = [b for b in flat if not b.behavioural] + [
+            b for b in flat if b.behavioural
+        ]
+        self.n_spatial = sum(not b.behavioural for b in self.barriers)
+        self.n_behavioural = len(self.barriers) - self.n_spatial
+        self.behavioural = np.array([b.behavioural for b in self.barriers])
+        self.low, self.high = _check_box(action_low, action_high)
+        self.m = self.low.size
+        self.action_bound = np.maximum(np.abs(self.low), np.abs(self.high))
+        g = float(gamma)
+        if not np.isfinite(g) or g <= 0:
+            raise ValueError(f"gamma must be positive, got {gamma}")
+        self.gamma = g
+        if dual not in ("elementwise", "l1"):
+            raise ValueError(f"dual must be 'elementwise' or 'l1', got {dual!r}")
+        self.dual = dual
+        self.e_sdot_l1 = e_sdot_l1
+        self.dt = float(dt)
+        self.curvature = float(curvature)
+        if self.dt < 0 or self.curvature < 0:
+            raise ValueError("dt and curvature must be >= 0")
+        self.n_state = n_state
+        self.e_sdot = self._bound("e_sdot", e_sdot)
+        self.e_s = self._bound("e_s", e_s)
+        self.needs_jacobian = self.dt > 0 or (self.e_s is not None and bool(np.any(self.e_s > 0)))
+        self.tol = tol
+        self.cascade = QPCascade(
+            self.m,
+            self.n_spatial,
+            self.n_behavioural,
+            self.low,
+            self.high,
+            slack_weight=slack_weight,
+            fallback=fallback,
+            tol=tol,
+        )
+        self._slack_weight = slack_weight
+        self._fallback = fallback
+        max_idx = max(max(b.state_indices) for b in self.barriers)
+        if n_state is not None and n_state <= max_idx:
+            raise ValueError(f"n_state={n_state} but a barrier reads state index {max_idx}")
+
+    def _bound(self, name: str, value) -> np.ndarray | None:
+        if value is None:
+            return None
+        arr = np.asarray(value, dtype=float).reshape(-1)
+        if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+            raise ValueError(f"{name} must be finite and non-negative, got {arr}")
+        if self.n_state is not None and arr.size != self.n_state:
+            raise ValueError(f"{name} must have n_state={self.n_state} entries, got {arr.size}")
+        return arr
+
+    # ------------------------------------------------------------------------------------------
+    def rows(
+        self,
+        s: np.ndarray,
+        f: np.ndarray,
+        g: np.ndarray,
+        df: np.ndarray | None = None,
+        dg: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Raw rows ``G (N, r, m)``, ``h (N, r)`` and barrier values ``(N, r)`` for a batch."""
+        n_sys, n = s.shape
+        r = len(self.barriers)
+        b = np.empty((n_sys, r))
+        grad = np.empty((n_sys, r, n))
+        hess = np.empty((n_sys, r, n, n)) if self.needs_jacobian else None
+        for i, bar in enumerate(self.barriers):
+            if hess is not None:
+                b[:, i], grad[:, i], hess[:, i] = bar.evaluate(s)
+            else:
+                b[:, i] = bar.local_value_gradient(s[:, bar._idx])[0]
+                grad[:, i] = bar.gradient(s)
+        gm, h = robust_cbf_rows(
+            b,
+            grad,
+            hess,
+            f,
+            g,
+            df,
+            dg,
+            gamma=self.gamma,
+            e_sdot=self.e_sdot,
+            e_s=self.e_s,
+            action_bound=self.action_bound,
+            dt=self.dt,
+            curvature=self.curvature,
+            dual=self.dual,
+            e_sdot_l1=self.e_sdot_l1,
+        )
+        return gm, h, b
+
+    def _check(self, s, a_des, f, g, df, dg, batch: bool):
+        s = np.asarray(s, dtype=float)
+        a_des = np.asarray(a_des, dtype=float)
+        f = np.asarray(f, dtype=float)
+        g = np.asarray(g, dtype=float)
+        nd = 2 if batch else 1
+        if s.ndim != nd:
+            raise ValueError(f"state must be {'(N, n)' if batch else '(n,)'}, got {s.shape}")
+        n = s.shape[-1]
+        if self.n_state is not None and n != self.n_state:
+            raise ValueError(f"state has {n} entries, the filter expects n_state={self.n_state}")
+        lead = s.shape[:-1]
+        if a_des.shape != lead + (self.m,):
+            raise ValueError(f"a_des must have shape {lead + (self.m,)}, got {a_des.shape}")
+        if f.shape != lead + (n,) or g.shape != lead + (n, self.m):
+            raise ValueError(
+                f"f must be {lead + (n,)} and g {lead + (n, self.m)}, got {f.shape} and {g.shape}"
+            )
+        if self.needs_jacobian:
+            if df is None or dg is None:
+                raise ValueError("this filter needs df and dg (e_s > 0 or dt > 0)")
+            df = np.asarray(df, dtype=float)
+            dg = np.asarray(dg, dtype=float)
+            if df.shape != lead + (n, n) or dg.shape != lead + (n, self.m, n):
+                raise ValueError(
+                    f"df must be {lead + (n, n)} and dg {lead + (n, self.m, n)}, "
+                    f"got {df.shape} and {dg.shape}"
+                )
+        for name, arr in (("state", s), ("a_des", a_des), ("f", f), ("g", g)):
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{name} contains NaN or inf")
+        if (self.e_s is not None and self.e_s.size != n) or (
+            self.e_sdot is not None and self.e_sdot.size != n
+        ):
+            raise ValueError(f"e_s and e_sdot must have {n} entries (the state dimension)")
+        return s, a_des, f, g, df, dg
+
+    def filter_arrays(
+        self,
+        s: np.ndarray,
+        a_des: np.ndarray,
+        f: np.ndarray,
+        g: np.ndarray,
+        df: np.ndarray | None = None,
+        dg: np.ndarray | None = None,
+    ) -> FilterResult:
+        """Filter one action given the dynamics as arrays ``f (n,)``, ``g (n, m)``,
+        ``df (n, n)``, ``dg (n, m, n)`` at the observed state ``s (n,)``."""
+        t0 = time.perf_counter()
+        s, a_des, f, g, df, dg = self._check(s, a_des, f, g, df, dg, batch=False)
+        gm, h, b = self.rows(
+            s[None],
+            f[None],
+            g[None],
+            None if df is None else df[None],
+            None if dg is None else dg[None],
+        )
+        return self._solve_one(gm[0], h[0], b[0], a_des, t0)
+
+    def filter(self, s: np.ndarray, a_des: np.ndarray, model: ControlAffine) -> FilterResult:
+        """Filter one action for a :class:`~ssp_gym.safety.protocols.ControlAffine` model."""
+        if self.needs_jacobian:
+            f, g, df, dg = model.fg_jacobian(np.asarray(s, dtype=float))
+            return self.filter_arrays(s, a_des, f, g, df, dg)
+        f, g = model.fg(np.asarray(s, dtype=float))
+        return self.filter_arrays(s, a_des, f, g)
+
+    def _solve_one(self, gm, h, b, a_des, t0) -> FilterResult:
+        norm = np.sqrt(np.einsum("ij,ij->i", gm, gm))
+        np.maximum(norm, 1e-9, out=norm)
+        gn = gm / norm[:, None]
+        hn = h / norm
+        a, status, fb, qps, it, slack = self.cascade.solve(gn, hn, a_des)
+        return self._result(a, a_des, status, fb, qps, it, slack, b, gn, hn, t0)
+
+    def _result(self, a, a_des, status, fb, qps, it, slack, b, gn, hn, t0) -> FilterResult:
+        resid = gn @ a - hn
+        rs = self.n_spatial
+        viol = float(resid[:rs].max()) if rs else 0.0
+        return FilterResult(
+            action=a,
+            nominal=a_des,
+            status=status,
+            fallback=fb,
+            intervened=bool(np.max(np.abs(a - a_des)) > 1e-9),
+            qp_status=qps,
+            solve_time=time.perf_counter() - t0,
+            iterations=int(it),
+            barrier_values=b,
+            active=resid >= -1e-7,
+            active_low=a <= self.low + 1e-9,
+            active_high=a >= self.high - 1e-9,
+            slack=slack,
+            max_violation=viol,
+            behavioural=self.behavioural,
+        )

@@ -1,0 +1,86 @@
+"""Exactly known control-affine systems: public examples of the
+:class:`~ssp_gym.safety.protocols.ControlAffine` protocol (and the test beds of the filters).
+
+Both accept one state ``(n,)`` or a batch ``(N, n)`` in :meth:`fg` and :meth:`fg_jacobian`.
+
+>>> import numpy as np
+>>> from ssp_gym.safety.protocols import ControlAffine
+>>> isinstance(SingleIntegrator(3), ControlAffine), isinstance(DoubleIntegrator(3), ControlAffine)
+(True, True)
+>>> f, g = DoubleIntegrator(1).fg(np.array([0.0, 2.0]))
+>>> f.tolist(), g.tolist()
+([2.0, 0.0], [[0.0], [1.0]])
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["SingleIntegrator", "DoubleIntegrator"]
+
+
+class _Linear:
+    """``sdot = A s + B a`` with constant ``A``, ``B``."""
+
+    def __init__(self, a_mat: np.ndarray, b_mat: np.ndarray):
+        self.A = a_mat
+        self.B = b_mat
+        self.n_state, self.n_action = b_mat.shape
+
+    def _state(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=float)
+        if s.shape[-1] != self.n_state or s.ndim not in (1, 2):
+            raise ValueError(
+                f"state must be ({self.n_state},) or (N, {self.n_state}), got {s.shape}"
+            )
+        return s
+
+    def fg(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``f(s) = A s`` and ``g(s) = B``."""
+        s = self._state(s)
+        g = self.B if s.ndim == 1 else np.broadcast_to(self.B, s.shape[:1] + self.B.shape)
+        return s @ self.A.T, g.copy()
+
+    def fg_jacobian(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``f, g, df/ds = A, dg/ds = 0``."""
+        f, g = self.fg(s)
+        lead = np.asarray(s).shape[:-1]
+        df = np.broadcast_to(self.A, lead + self.A.shape).copy()
+        dg = np.zeros(lead + (self.n_state, self.n_action, self.n_state))
+        return f, g, df, dg
+
+    def step(self, s: np.ndarray, a: np.ndarray, dt: float, disturbance: np.ndarray | None = None):
+        """Exact zero-order-hold step of ``sdot = A s + B a + d`` (held ``a`` and ``d``)."""
+        u = np.asarray(a) @ self.B.T
+        if disturbance is not None:
+            u = u + disturbance
+        return s @ self._phi(dt).T + u @ self._gam(dt).T
+
+    def _phi(self, dt: float) -> np.ndarray:
+        # A is nilpotent of order 2 for both integrators: exp(A dt) = I + A dt
+        return np.eye(self.n_state) + self.A * dt
+
+    def _gam(self, dt: float) -> np.ndarray:
+        return np.eye(self.n_state) * dt + self.A * (0.5 * dt * dt)
+
+
+class SingleIntegrator(_Linear):
+    """``pdot = a`` in ``dim`` dimensions (state = position, action = velocity)."""
+
+    def __init__(self, dim: int = 3):
+        if dim < 1:
+            raise ValueError(f"dim must be >= 1, got {dim}")
+        super().__init__(np.zeros((dim, dim)), np.eye(dim))
+
+
+class DoubleIntegrator(_Linear):
+    """``pdot = v, vdot = a`` (state ``[p, v]`` of size ``2 dim``, action = acceleration)."""
+
+    def __init__(self, dim: int = 3):
+        if dim < 1:
+            raise ValueError(f"dim must be >= 1, got {dim}")
+        a_mat = np.zeros((2 * dim, 2 * dim))
+        a_mat[:dim, dim:] = np.eye(dim)
+        b_mat = np.zeros((2 * dim, dim))
+        b_mat[dim:] = np.eye(dim)
+        super().__init__(a_mat, b_mat)

@@ -1,0 +1,103 @@
+"""The behavioural (task-space) barrier: stay near the demonstrations.
+
+``b_T(s) = d^2 - ||W (s - s_min)||^2`` with ``s_min`` the demonstration state nearest to ``s``
+under the scaling ``W`` (position and angle entries have different units, so ``W`` makes them
+comparable; the paper's "scaled units" with ``d = 0.5``). The nearest neighbour comes from a
+:class:`scipy.spatial.cKDTree` over the scaled demonstrations, built once.
+
+Smoothness: ``b_T`` is continuous everywhere and smooth inside each Voronoi cell of the
+(scaled) demonstrations; it is only piecewise smooth across cell borders. The gradient and
+Hessian returned treat ``s_min`` as fixed (``-2 W^T W (s - s_min)`` and ``-2 W^T W``), which is
+the exact derivative inside a cell. Where the nearest neighbour switches, the value is continuous
+and can only *increase* relative to the old cell's quadratic (the new neighbour is nearer), so the
+per-cell CBF condition stays conservative across switches.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ssp_gym.safety.barriers import Barrier
+
+__all__ = ["TaskSpaceBarrier"]
+
+
+class TaskSpaceBarrier(Barrier):
+    """``b_T(s) = d^2 - ||W (s - s_min)||^2`` over the demonstration states.
+
+    Parameters
+    ----------
+    states:
+        Demonstration states ``(M, k)`` in the coordinates selected by ``state_indices``.
+    radius:
+        ``d``, in the scaled units (``W s``).
+    scale:
+        ``W``: a per-dimension vector ``(k,)`` (diagonal scaling) or a matrix ``(k, k)``.
+        Default: identity.
+    state_indices:
+        Which state entries the barrier reads (default: the first ``k``).
+
+    >>> import numpy as np
+    >>> demos = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    >>> bt = TaskSpaceBarrier(demos, radius=0.5)
+    >>> float(bt.value(np.array([0.9, 0.1, 0.0])))  # 0.25 - (0.01 + 0.01)
+    0.23
+    """
+
+    def __init__(
+        self,
+        states: np.ndarray,
+        radius: float,
+        scale: np.ndarray | Sequence[float] | None = None,
+        state_indices: Sequence[int] | None = None,
+    ):
+        demos = np.asarray(states, dtype=float)
+        if demos.ndim != 2 or demos.shape[0] == 0:
+            raise ValueError(f"states must have shape (M, k) with M >= 1, got {demos.shape}")
+        if not np.all(np.isfinite(demos)):
+            raise ValueError("states contain NaN or inf")
+        k = demos.shape[1]
+        idx = tuple(range(k)) if state_indices is None else tuple(state_indices)
+        if len(idx) != k:
+            raise ValueError(f"states have {k} columns but state_indices has {len(idx)} entries")
+        super().__init__(idx, behavioural=True)
+        d = float(radius)
+        if not np.isfinite(d) or d <= 0:
+            raise ValueError(f"radius must be positive, got {radius}")
+        self.radius = d
+        if scale is None:
+            w = np.eye(k)
+        else:
+            w = np.asarray(scale, dtype=float)
+            if w.ndim == 1:
+                if w.shape[0] != k:
+                    raise ValueError(f"scale must have {k} entries, got {w.shape[0]}")
+                w = np.diag(w)
+            elif w.shape != (k, k):
+                raise ValueError(f"scale must be ({k},) or ({k}, {k}), got {w.shape}")
+        if not np.all(np.isfinite(w)) or abs(np.linalg.det(w)) < 1e-300:
+            raise ValueError("scale must be finite and invertible")
+        self.scale = w
+        self._wtw2 = 2.0 * w.T @ w
+        self.states = demos
+        self._tree = cKDTree(demos @ w.T)
+
+    def nearest(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Scaled distance ``(N,)`` and nearest demonstration state ``(N, k)`` for ``x (N, k)``."""
+        dist, j = self._tree.query(x @ self.scale.T)
+        return dist, self.states[j]
+
+    def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dist, near = self.nearest(x)
+        return self.radius**2 - dist**2, -(x - near) @ self._wtw2
+
+    def local_hessian(self, x: np.ndarray) -> np.ndarray:
+        k = x.shape[1]
+        return np.broadcast_to(-self._wtw2, (x.shape[0], k, k)).copy()
+
+    def local_all(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        v, g = self.local_value_gradient(x)
+        return v, g, self.local_hessian(x)
