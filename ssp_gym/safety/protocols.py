@@ -27,7 +27,9 @@ class ControlAffine(Protocol):
         """Return ``f(s)`` and ``g(s)``."""
         ...
 
-    def fg_jacobian(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def fg_jacobian(
+        self, s: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Return ``f, g, df/ds, dg/ds`` for one state.
 
         ``df/ds`` has shape ``(n, n)`` (``[i, j] = d f_i / d s_j``) and ``dg/ds`` shape
