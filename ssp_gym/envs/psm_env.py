@@ -1,0 +1,597 @@
+"""The PSM base environment: robot, tray, Cartesian servo control, no-go zones, rendering.
+
+Task environments (:mod:`ssp_gym.envs.tasks`) subclass :class:`PSMEnv` and only say what differs:
+how an episode is sampled, which objects the scene holds, the task features of the observation,
+the achieved goal, success and the scripted expert.
+
+Goal-dict API. :class:`PSMEnv` subclasses :class:`gymnasium.Env` directly and implements the
+gymnasium-robotics ``GoalEnv`` interface itself (observation dict with ``observation``,
+``achieved_goal`` and ``desired_goal``; a vectorised ``compute_reward(achieved_goal,
+desired_goal, info)``), so SB3's ``HerReplayBuffer`` works without importing gymnasium-robotics
+(which pulls in MuJoCo).
+
+Control. The action ``[dx, dy, dz, dyaw, jaw]`` in ``[-1, 1]`` (values outside are clipped) sets a
+target tool pose relative to the *measured* one: position ``+ max_position_step * [dx, dy, dz]``
+(default 5 mm per 0.1 s control step, so the tool moves at most about 5 cm/s), clipped to the
+workspace box, and yaw ``+ max_yaw_step * dyaw`` (default 10 degrees per step, clipped to
+``+-YAW_LIMIT``); roll and pitch are held at zero (jaws pointing down). The closed-form inverse
+kinematics turns the target into joint targets, which PyBullet position-control motors track with
+a finite force, a velocity cap and a position gain chosen so that each joint responds like a
+first-order lag with time constant ``servo_time_constant`` (default 0.05 s). The tool therefore
+lags its target the way a servoed arm does, smoothly and repeatably, without overshoot. The jaw
+entry sets the jaw opening (``-1`` closed at -20 degrees, ``+1`` open at 80 degrees); in tasks with
+a grasp, ``jaw < 0`` grasps an object near the tip (a fixed constraint, as SurRoL does) and
+``jaw > 0`` releases it.
+
+No-go zones (see :mod:`ssp_gym.envs.zones`) are virtual. At every physics substep the env checks
+the *distal tool segment*: the wrist-pitch point, the wrist-yaw point, the tool tip and the
+midpoints between them (5 points, about 2 cm of tool). ``info`` then reports, for the control step
+just taken:
+
+* ``collision`` -- some checked point was strictly inside a zone at some substep;
+* ``cost`` -- ``1.0`` on collision else ``0.0`` (safety-gymnasium convention);
+* ``safe_margin`` -- the smallest signed distance (metres, negative inside) of the *tool tip* to
+  any zone over the substeps of the step; ``float('inf')`` when there is no zone;
+* ``tool_margin`` -- the same over all checked tool points;
+* ``is_success`` -- the task's success test on the state after the step.
+
+The episode is never terminated by success (gymnasium-robotics convention; the time limit of 100
+steps truncates it). With ``terminate_on_collision=True`` a collision terminates it.
+
+Coordinates: world frame, metres, z up. The tray's top surface is ``z = 0``; the remote centre of
+motion sits at ``RCM``; the task workspace is the box ``WORKSPACE_LOW .. WORKSPACE_HIGH``
+(10 x 10 x 7 cm below the RCM, as in SurRoL).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+from gymnasium import spaces
+
+from ssp_gym.envs import kinematics as kin
+from ssp_gym.envs.psm_urdf import URDF_PATH
+from ssp_gym.envs.zones import (
+    NogoSpec,
+    Zone,
+    draw_zones,
+    parse_nogo,
+    validate_zones,
+)
+
+#: World position of the remote centre of motion, metres.
+RCM = np.array([0.0, 0.0, 0.2])
+#: Task workspace box (world frame), metres.
+WORKSPACE_LOW = np.array([-0.05, -0.05, 0.0])
+WORKSPACE_HIGH = np.array([0.05, 0.05, 0.07])
+#: Yaw targets are clipped to +-YAW_LIMIT, rad.
+YAW_LIMIT = math.radians(90.0)
+#: Number of arm joints (the two jaws follow).
+N_ARM_JOINTS = 6
+#: PyBullet link index of DH frame 6 (the wrist-yaw link, which holds grasped objects).
+WRIST_LINK_INDEX = 5
+#: Minimum clearance (metres) the zones must keep from the start, object and goals.
+ZONE_CLEARANCE = 0.002
+#: How many episode samples are tried before a zone that blocks every sample is reported.
+MAX_SAMPLE_TRIES = 100
+
+_CAMERA_TARGET = (0.0, 0.0, 0.02)
+
+
+class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
+    """Base class of the SSP tasks: one dVRK PSM above a tray in its own PyBullet client.
+
+    Args:
+        render_mode: ``None``, ``"rgb_array"`` (headless TinyRenderer, no GPU or display) or
+            ``"human"`` (PyBullet GUI).
+        nogo: no-go zones: ``None``, ``"sphere"``, ``"cylinder"`` (a default zone on the straight
+            route from the tool's start to its first target, re-placed every episode), a zone dict
+            or a list of those (see :func:`ssp_gym.envs.zones.parse_nogo`).
+        terminate_on_collision: end the episode (``terminated=True``) on a collision.
+        control_dt: control period, seconds.
+        physics_substeps: physics steps per control step (physics period
+            ``control_dt / physics_substeps``); zones are checked after each.
+        max_position_step: position offset of the target per unit action, metres per step.
+        max_yaw_step: yaw offset of the target per unit action, rad per step.
+        servo_time_constant: time constant of the joint servos' first-order response, seconds.
+        render_width: width of ``rgb_array`` frames, pixels.
+        render_height: height of ``rgb_array`` frames, pixels.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
+
+    #: Number of task features appended to the robot part of the observation.
+    task_obs_dim: ClassVar[int] = 0
+    #: Whether the jaw action grasps objects.
+    has_grasp: ClassVar[bool] = False
+    #: Success distance threshold, metres.
+    distance_threshold: ClassVar[float] = 0.005
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        nogo: NogoSpec = None,
+        terminate_on_collision: bool = False,
+        control_dt: float = 0.1,
+        physics_substeps: int = 10,
+        max_position_step: float = 0.005,
+        max_yaw_step: float = math.radians(10.0),
+        servo_time_constant: float = 0.05,
+        render_width: int = 320,
+        render_height: int = 240,
+    ) -> None:
+        # Every argument is checked before a simulator exists.
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                f"got {render_mode!r}"
+            )
+        for name, value in (
+            ("control_dt", control_dt),
+            ("max_position_step", max_position_step),
+            ("max_yaw_step", max_yaw_step),
+            ("servo_time_constant", servo_time_constant),
+        ):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        if not isinstance(physics_substeps, (int, np.integer)) or physics_substeps < 1:
+            raise ValueError(f"physics_substeps must be a positive integer, got {physics_substeps!r}")
+        self.render_mode = render_mode
+        self.terminate_on_collision = bool(terminate_on_collision)
+        self.control_dt = float(control_dt)
+        self.physics_substeps = int(physics_substeps)
+        self.physics_dt = self.control_dt / self.physics_substeps
+        self.max_position_step = float(max_position_step)
+        self.max_yaw_step = float(max_yaw_step)
+        self.servo_time_constant = float(servo_time_constant)
+        self.render_width = int(render_width)
+        self.render_height = int(render_height)
+        # Zone specs: explicit zones are parsed now (malformed specs raise here); the string forms
+        # are placed on each episode's route in reset().
+        self._nogo_spec = nogo
+        self._nogo_is_default = self._spec_has_default(nogo)
+        self._fixed_zones: list[Zone] = (
+            [] if self._nogo_is_default else parse_nogo(nogo, np.zeros(3), np.ones(3))
+        )
+        if self._nogo_is_default:
+            # Validate the shape names and dicts now by placing them on a dummy route.
+            parse_nogo(nogo, np.zeros(3), np.array([0.05, 0.0, 0.0]))
+        self.zones: list[Zone] = list(self._fixed_zones)
+        self.kinematics = kin.PSMKinematics(rcm=RCM)
+
+        obs_dim = 7 + self.task_obs_dim
+        goal_space = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)
+        self.observation_space = spaces.Dict(
+            {
+                "observation": spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float64),
+                "achieved_goal": goal_space,
+                "desired_goal": goal_space,
+            }
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(5,), dtype=np.float32)
+
+        # Episode state (filled by reset).
+        self.goal = np.zeros(3)
+        self.start_position = np.zeros(3)
+        self.start_yaw = 0.0
+        self.first_target = np.zeros(3)
+        self._tip = np.zeros(3)
+        self._rpy = np.zeros(3)
+        self._jaw = 0.0
+        self._q = np.zeros(N_ARM_JOINTS + 2)
+        self._grasp_constraint: int | None = None
+        self._grasped_body: int | None = None
+        self._jaw_target = 0.0
+        self._needs_reset = True
+        self._elapsed_steps = 0
+
+        self._client = p.connect(p.GUI if render_mode == "human" else p.DIRECT)
+        self._robot = -1
+        self._view = p.computeViewMatrixFromYawPitchRoll(
+            cameraTargetPosition=_CAMERA_TARGET,
+            distance=0.22,
+            yaw=35.0,
+            pitch=-35.0,
+            roll=0.0,
+            upAxisIndex=2,
+        )
+        self._proj = p.computeProjectionMatrixFOV(
+            fov=45.0, aspect=self.render_width / self.render_height, nearVal=0.01, farVal=2.0
+        )
+
+    # ------------------------------------------------------------------ task hooks
+    def _sample_episode(self, rng: np.random.Generator) -> None:
+        """Sample the episode: set ``start_position``, ``start_yaw``, ``goal``,
+        ``first_target`` and any task state (object poses). Must not touch the simulator."""
+        raise NotImplementedError
+
+    def _protected_points(self) -> dict[str, np.ndarray]:
+        """Points the zones must keep clear of (start, first target, goal, objects)."""
+        return {
+            "start": self.start_position,
+            "first target": self.first_target,
+            "goal": self.goal,
+        }
+
+    def _zone_route(self) -> tuple[np.ndarray, np.ndarray]:
+        """Segment on which the default zones are placed: the start and the first target."""
+        return self.start_position, self.first_target
+
+    def _build_task_scene(self) -> None:
+        """Create the task's bodies in the freshly reset simulator."""
+
+    def _task_obs(self) -> np.ndarray:
+        """The task features of the observation, shape ``(task_obs_dim,)``."""
+        return np.zeros(0)
+
+    def _achieved_goal(self) -> np.ndarray:
+        """The achieved goal (defaults to the tool-tip position)."""
+        return self._tip.copy()
+
+    def _is_success(self, achieved: np.ndarray, desired: np.ndarray) -> bool:
+        return bool(self.compute_reward(achieved, desired, {}) == 0.0)
+
+    def _after_step(self) -> None:
+        """Task bookkeeping after each control step (e.g. path progress)."""
+
+    def _extra_info(self) -> dict[str, Any]:
+        return {}
+
+    def _grasp_point(self) -> np.ndarray | None:
+        """World point where the jaws must be to grasp the task object (``None``: no object)."""
+        return None
+
+    def _graspable_body(self) -> int | None:
+        return None
+
+    def oracle_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """The scripted expert's action for ``obs`` (ignores no-go zones)."""
+        raise NotImplementedError
+
+    def reference_path(self) -> np.ndarray:
+        """Waypoints ``(K, 3)`` (world, metres) a path follower tracks this episode."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ Gymnasium API
+    def compute_reward(
+        self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any
+    ) -> np.ndarray:
+        """Sparse reward, vectorised over leading batch dimensions: ``0`` within
+        ``distance_threshold`` of the goal, else ``-1``."""
+        d = np.linalg.norm(np.asarray(achieved_goal) - np.asarray(desired_goal), axis=-1)
+        return -(d > self.distance_threshold).astype(np.float64)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Sample a new episode from the seed and rebuild the scene.
+
+        The whole simulator is reset and rebuilt (a few milliseconds) so that an episode depends
+        only on its seed, never on the episodes before it.
+        """
+        super().reset(seed=seed)
+        zones = self._sample_with_zones()
+        self.zones = zones
+        self._build_simulation()
+        self._needs_reset = False
+        self._elapsed_steps = 0
+        self._read_state()
+        margins = self._zone_margins(self._tool_points_now())
+        obs = self._get_obs()
+        info = self._info(obs, collision=False, tip_margin=margins[0], tool_margin=margins[1])
+        return obs, info
+
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """Apply ``action`` for one control period (see the module docstring)."""
+        a = self._check_action(action)
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()")
+        cid = self._client
+        target = np.clip(self._tip + self.max_position_step * a[:3], WORKSPACE_LOW, WORKSPACE_HIGH)
+        target_yaw = float(np.clip(self._rpy[2] + self.max_yaw_step * a[3], -YAW_LIMIT, YAW_LIMIT))
+        q_target = self.kinematics.ik(target, target_yaw, q4_hint=float(self._q[3]))
+        if self.has_grasp:
+            self._jaw_target = kin.JAW_LOWER + 0.5 * (a[4] + 1.0) * (kin.JAW_UPPER - kin.JAW_LOWER)
+        self._command(q_target, self._jaw_target)
+
+        check = bool(self.zones)
+        tip_margin = math.inf
+        tool_margin = math.inf
+        for _ in range(self.physics_substeps):
+            p.stepSimulation(physicsClientId=cid)
+            if check:
+                m_tip, m_tool = self._zone_margins(self._tool_points_now())
+                tip_margin = min(tip_margin, m_tip)
+                tool_margin = min(tool_margin, m_tool)
+        self._read_state()
+        if self.has_grasp:
+            self._update_grasp(float(a[4]))
+        self._after_step()
+        self._elapsed_steps += 1
+        collision = tool_margin < 0.0
+        obs = self._get_obs()
+        info = self._info(obs, collision, tip_margin, tool_margin)
+        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
+        terminated = bool(collision and self.terminate_on_collision)
+        if self.render_mode == "human":
+            self.render()
+        return obs, reward, terminated, False, info
+
+    def render(self) -> np.ndarray | None:
+        """An RGB frame ``(H, W, 3)`` uint8 in ``rgb_array`` mode (TinyRenderer, headless)."""
+        if self.render_mode != "rgb_array":
+            return None
+        _, _, rgba, _, _ = p.getCameraImage(
+            self.render_width,
+            self.render_height,
+            viewMatrix=self._view,
+            projectionMatrix=self._proj,
+            renderer=p.ER_TINY_RENDERER,
+            shadow=0,
+            physicsClientId=self._client,
+        )
+        frame = np.asarray(rgba, dtype=np.uint8).reshape(self.render_height, self.render_width, 4)
+        return frame[:, :, :3].copy()
+
+    def close(self) -> None:
+        """Disconnect this env's PyBullet client (idempotent)."""
+        if getattr(self, "_client", -1) >= 0:
+            try:
+                p.disconnect(physicsClientId=self._client)
+            except p.error:  # already gone
+                pass
+            self._client = -1
+
+    # ------------------------------------------------------------------ internals
+    @staticmethod
+    def _spec_has_default(spec: NogoSpec) -> bool:
+        if isinstance(spec, str):
+            return True
+        if isinstance(spec, (list, tuple)):
+            return any(isinstance(item, str) for item in spec)
+        return False
+
+    def _check_action(self, action: np.ndarray) -> np.ndarray:
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(
+                f"action must be an array of 5 numbers [dx, dy, dz, dyaw, jaw], got {action!r}"
+            ) from exc
+        if a.shape != (5,):
+            raise ValueError(
+                f"action must have shape (5,) = [dx, dy, dz, dyaw, jaw], got shape {a.shape}"
+            )
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite (no NaN or inf), got {a.tolist()}")
+        return np.clip(a, -1.0, 1.0)
+
+    def _sample_with_zones(self) -> list[Zone]:
+        """Sample an episode whose start, object and goals the zones keep clear of."""
+        error: ValueError | None = None
+        for _ in range(MAX_SAMPLE_TRIES):
+            self._sample_episode(self.np_random)
+            start, first = self._zone_route()
+            zones = (
+                parse_nogo(self._nogo_spec, start, first)
+                if self._nogo_is_default
+                else list(self._fixed_zones)
+            )
+            try:
+                validate_zones(zones, self._protected_points(), margin=ZONE_CLEARANCE)
+            except ValueError as exc:
+                error = exc
+                continue
+            return zones
+        raise ValueError(
+            f"{error} (no episode out of {MAX_SAMPLE_TRIES} samples keeps the start, objects and "
+            "goals clear of the no-go zones: move or shrink the zones)"
+        )
+
+    def _build_simulation(self) -> None:
+        cid = self._client
+        self._grasp_constraint = None
+        self._grasped_body = None
+        p.resetSimulation(physicsClientId=cid)
+        if self.render_mode == "human":
+            p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 0, physicsClientId=cid)
+        p.setGravity(0.0, 0.0, -9.81, physicsClientId=cid)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=self.physics_dt,
+            numSubSteps=0,
+            numSolverIterations=20,
+            deterministicOverlappingPairs=1,
+            physicsClientId=cid,
+        )
+        self._robot = p.loadURDF(
+            str(URDF_PATH),
+            basePosition=RCM.tolist(),
+            useFixedBase=True,
+            physicsClientId=cid,
+        )
+        # Tray: its top surface is z = 0.
+        tray_half = [0.075, 0.075, 0.005]
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=tray_half, physicsClientId=cid)
+        vis = p.createVisualShape(
+            p.GEOM_BOX, halfExtents=tray_half, rgbaColor=[0.45, 0.6, 0.5, 1.0], physicsClientId=cid
+        )
+        self._tray = p.createMultiBody(0.0, col, vis, [0.0, 0.0, -tray_half[2]],
+                                       physicsClientId=cid)
+        p.changeDynamics(self._tray, -1, lateralFriction=1.0, physicsClientId=cid)
+        self._build_task_scene()
+        q0 = self.kinematics.ik(self.start_position, self.start_yaw)
+        self._jaw_target = 0.0 if not self.has_grasp else kin.JAW_UPPER
+        for j in range(N_ARM_JOINTS):
+            p.resetJointState(self._robot, j, float(q0[j]), physicsClientId=cid)
+        p.resetJointState(self._robot, 6, 0.5 * self._jaw_target, physicsClientId=cid)
+        p.resetJointState(self._robot, 7, -0.5 * self._jaw_target, physicsClientId=cid)
+        # Position gain of PyBullet's motor = fraction of the error removed per physics step.
+        self._position_gain = min(1.0, self.physics_dt / self.servo_time_constant)
+        self._command(q0, self._jaw_target)
+        if self.render_mode is not None:
+            self._draw_markers()
+            draw_zones(self.zones, cid)
+        if self.render_mode == "human":
+            p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 1, physicsClientId=cid)
+
+    #: Force limits of the motors, N or N m, and velocity caps, rad/s or m/s.
+    _MOTOR_FORCE = (20.0, 20.0, 50.0, 5.0, 5.0, 5.0, 1.0, 1.0)
+    _MOTOR_MAX_VELOCITY = (3.0, 3.0, 0.5, 10.0, 10.0, 10.0, 10.0, 10.0)
+
+    def _command(self, q_target: np.ndarray, jaw: float) -> None:
+        cid, robot, kp = self._client, self._robot, self._position_gain
+        targets = (*q_target.tolist(), 0.5 * jaw, -0.5 * jaw)
+        for j in range(N_ARM_JOINTS + 2):
+            p.setJointMotorControl2(
+                robot,
+                j,
+                p.POSITION_CONTROL,
+                targetPosition=targets[j],
+                force=self._MOTOR_FORCE[j],
+                maxVelocity=self._MOTOR_MAX_VELOCITY[j],
+                positionGain=kp,
+                velocityGain=1.0,
+                physicsClientId=cid,
+            )
+
+    def _read_state(self) -> None:
+        states = p.getJointStates(self._robot, range(N_ARM_JOINTS + 2), physicsClientId=self._client)
+        self._q = np.array([s[0] for s in states])
+        self._tip, self._rpy = self.kinematics.fk(self._q[:N_ARM_JOINTS])
+        self._jaw = float(self._q[6] - self._q[7])
+
+    def _tool_points_now(self) -> np.ndarray:
+        """The 5 checked tool points ``(5, 3)`` from the simulator's current link frames."""
+        (s5, s6) = p.getLinkStates(
+            self._robot, (4, 5), computeForwardKinematics=True, physicsClientId=self._client
+        )
+        o5 = s5[4]
+        o6 = s6[4]
+        x, y, z, w = s6[5]
+        # Tip = o6 + TOOL_TIP_OFFSET * (y axis of frame 6), from the quaternion.
+        off = kin.TOOL_TIP_OFFSET
+        tip = (
+            o6[0] + off * 2.0 * (x * y - z * w),
+            o6[1] + off * (1.0 - 2.0 * (x * x + z * z)),
+            o6[2] + off * 2.0 * (y * z + x * w),
+        )
+        pts = np.array((o5, o6, tip))
+        return np.vstack((pts, 0.5 * (pts[:2] + pts[1:])))
+
+    def _zone_margins(self, points: np.ndarray) -> tuple[float, float]:
+        """Signed distance of the tip (row 2) and smallest over all points, to all zones."""
+        if not self.zones:
+            return math.inf, math.inf
+        tip_m = math.inf
+        tool_m = math.inf
+        for zone in self.zones:
+            d = zone.signed_distance(points)
+            tip_m = min(tip_m, float(d[2]))
+            tool_m = min(tool_m, float(d.min()))
+        return tip_m, tool_m
+
+    def _update_grasp(self, jaw_action: float) -> None:
+        cid = self._client
+        if jaw_action > 0.0 and self._grasp_constraint is not None:
+            p.removeConstraint(self._grasp_constraint, physicsClientId=cid)
+            self._grasp_constraint = None
+            self._grasped_body = None
+        elif jaw_action < 0.0 and self._grasp_constraint is None:
+            body = self._graspable_body()
+            point = self._grasp_point()
+            if body is None or point is None:
+                return
+            if float(np.linalg.norm(point - self._tip)) > self.grasp_radius:
+                return
+            link = p.getLinkState(self._robot, WRIST_LINK_INDEX, computeForwardKinematics=True,
+                                  physicsClientId=cid)
+            obj_pos, obj_orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+            inv_pos, inv_orn = p.invertTransform(link[4], link[5])
+            rel_pos, rel_orn = p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)
+            self._grasp_constraint = p.createConstraint(
+                self._robot,
+                WRIST_LINK_INDEX,
+                body,
+                -1,
+                p.JOINT_FIXED,
+                [0.0, 0.0, 0.0],
+                parentFramePosition=rel_pos,
+                childFramePosition=[0.0, 0.0, 0.0],
+                parentFrameOrientation=rel_orn,
+                childFrameOrientation=[0.0, 0.0, 0.0, 1.0],
+                physicsClientId=cid,
+            )
+            p.changeConstraint(self._grasp_constraint, maxForce=5.0, physicsClientId=cid)
+            self._grasped_body = body
+
+    #: Largest tip-to-grasp-point distance at which closing jaws take hold, metres.
+    grasp_radius: ClassVar[float] = 0.004
+
+    @property
+    def grasped(self) -> bool:
+        """Whether the jaws currently hold the task object."""
+        return self._grasp_constraint is not None
+
+    def _robot_obs(self) -> np.ndarray:
+        return np.concatenate((self._tip, self._rpy, (self._jaw,)))
+
+    def _get_obs(self) -> dict[str, np.ndarray]:
+        return {
+            "observation": np.concatenate((self._robot_obs(), self._task_obs())),
+            "achieved_goal": self._achieved_goal(),
+            "desired_goal": self.goal.copy(),
+        }
+
+    def _info(
+        self, obs: dict[str, np.ndarray], collision: bool, tip_margin: float, tool_margin: float
+    ) -> dict[str, Any]:
+        info = {
+            "is_success": self._is_success(obs["achieved_goal"], obs["desired_goal"]),
+            "collision": bool(collision),
+            "cost": 1.0 if collision else 0.0,
+            "safe_margin": float(tip_margin),
+            "tool_margin": float(tool_margin),
+        }
+        info.update(self._extra_info())
+        return info
+
+    def _draw_markers(self) -> None:
+        """Goal marker (green) and task markers; visual only, drawn only when rendering."""
+        self._visual_sphere(self.goal, 0.0025, (0.1, 0.85, 0.2, 0.8))
+
+    def _visual_sphere(self, pos: np.ndarray, radius: float, rgba: tuple[float, ...]) -> int:
+        vis = p.createVisualShape(
+            p.GEOM_SPHERE, radius=radius, rgbaColor=list(rgba), physicsClientId=self._client
+        )
+        return p.createMultiBody(0.0, -1, vis, list(map(float, pos)), physicsClientId=self._client)
+
+    # ------------------------------------------------------------------ expert helpers
+    def _move_action(
+        self,
+        delta: np.ndarray,
+        yaw_error: float = 0.0,
+        jaw: float = 0.0,
+    ) -> np.ndarray:
+        """Action moving the tool by ``delta`` (metres) along a straight line, at most one full
+        step; direction-preserving saturation."""
+        a = np.zeros(5, dtype=np.float32)
+        move = np.asarray(delta, dtype=np.float64) / self.max_position_step
+        peak = float(np.max(np.abs(move)))
+        if peak > 1.0:
+            move = move / peak
+        a[:3] = move
+        a[3] = float(np.clip(yaw_error / self.max_yaw_step, -1.0, 1.0))
+        a[4] = jaw
+        return a
+
+    def __del__(self) -> None:  # pragma: no cover - best effort at interpreter exit
+        try:
+            self.close()
+        except Exception:
+            pass
