@@ -316,7 +316,9 @@ class Cylinder(Barrier):
         Centre point on the axis, axis direction (normalised here; must be non-zero), radius and
         full length, in metres.
     smoothing:
-        Width ``w`` of the smooth max band (metres). Default ``0.1 * min(radius, length / 2)``.
+        Width ``w`` of the smooth max band (metres). Default ``min(radius, length / 2)``:
+        a wide band keeps the curvature (and so the robust margin) small, and the quartic
+        smooth max costs at most ``0.043 w`` of conservatism, only near the rim.
     eps:
         Smoothing of the norm/abs near zero (metres). Default ``1e-3 * min(radius, length/2)``.
     method:
@@ -355,7 +357,7 @@ class Cylinder(Barrier):
         self.radius = _positive("radius", radius)
         self.length = _positive("length", length)
         scale = min(self.radius, 0.5 * self.length)
-        self.smoothing = _positive("smoothing", 0.1 * scale if smoothing is None else smoothing)
+        self.smoothing = _positive("smoothing", scale if smoothing is None else smoothing)
         self.eps = _positive("eps", 1e-3 * scale if eps is None else eps)
         if method not in ("quartic", "logsumexp"):
             raise ValueError(f"method must be 'quartic' or 'logsumexp', got {method!r}")
@@ -445,7 +447,7 @@ class Box(Barrier):
         if np.any(self.half_sizes <= 0):
             raise ValueError(f"half_sizes must be positive, got {self.half_sizes}")
         scale = float(self.half_sizes.min())
-        self.smoothing = _positive("smoothing", 0.1 * scale if smoothing is None else smoothing)
+        self.smoothing = _positive("smoothing", scale if smoothing is None else smoothing)
         self.eps = _positive("eps", 1e-3 * scale if eps is None else eps)
         if method not in ("quartic", "logsumexp"):
             raise ValueError(f"method must be 'quartic' or 'logsumexp', got {method!r}")
