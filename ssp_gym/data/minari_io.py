@@ -97,6 +97,7 @@ def collect_demonstrations(
     root: str | os.PathLike[str] | None = None,
     overwrite: bool = False,
     record_infos: bool = True,
+    action_noise: float = 0.0,
     progress: bool = True,
     author: str = "ssp-gym",
 ) -> MinariDataset:
@@ -116,6 +117,9 @@ def collect_demonstrations(
         record_infos: also store the numeric step-info entries present at every step
             (``is_success``, ``collision``, ``cost``, ``safe_margin``...): ``T`` rows,
             ``infos[k][t]`` from step ``t`` (no reset row).
+        action_noise: std of Gaussian noise added to the expert's action before clipping
+            (0: pure expert). A little noise makes ``g`` identifiable from the data: a
+            deterministic expert ties the action to the state, so ``f`` and ``g a`` blur.
         progress: show a tqdm bar.
         author: recorded in the dataset metadata.
 
@@ -130,6 +134,8 @@ def collect_demonstrations(
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    if not action_noise >= 0.0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     if isinstance(env, str):
         import ssp_gym  # noqa: F401  (registers the SSP ids)
 
@@ -141,7 +147,14 @@ def collect_demonstrations(
     else:
         env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
     ds_id = dataset_id or default_dataset_id(env_id, nogo)
-    act = policy if policy is not None else _oracle(env)
+    expert = policy if policy is not None else _oracle(env)
+    noise_rng = np.random.default_rng(seed)
+
+    def act(obs: Any) -> np.ndarray:
+        a = np.asarray(expert(obs), dtype=np.float64)
+        if action_noise > 0:
+            a = a + noise_rng.normal(0.0, action_noise, a.shape)
+        return a
     # Each episode is recorded by stepping the env directly and handed to
     # ``minari.create_dataset_from_buffers``: ``minari.DataCollector`` would need jax.
 
@@ -171,7 +184,8 @@ def collect_demonstrations(
                 code_permalink="https://github.com/ssp-gym/ssp-gym",
                 description=(
                     f"{num_episodes} scripted-expert demonstrations of {env_id} "
-                    f"(nogo={nogo!r}), up to {max_steps} steps each, reset seeds "
+                    f"(nogo={nogo!r}, action noise std {action_noise}), up to {max_steps} "
+                    "steps each, reset seeds "
                     f"{seed}..{seed + num_episodes - 1}."
                 ),
             )
