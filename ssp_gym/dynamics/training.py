@@ -44,7 +44,21 @@ __all__ = ["TrainConfig", "TrainingHistory", "TrainingResult", "train_dynamics"]
 
 @dataclass
 class TrainConfig:
-    """Hyper-parameters of :func:`train_dynamics` (defaults: the paper's)."""
+    """Hyper-parameters of :func:`train_dynamics` (defaults: the paper's).
+
+    Attributes:
+        epochs: passes over the training episodes (see the module doc for what one pass is).
+        horizon: rollout length ``h`` of each segment.
+        batch_size: segments per optimiser step ``B``.
+        lr: RMSprop learning rate.
+        val_fraction: share of whole episodes held out (validation loss, error bounds).
+        seed: seeds the split, the segment offsets, the shuffles and the initial weights.
+        loss_weighting: ``"normalized"`` (per-dimension scaling, default) or ``"paper"``.
+        keep_best: keep the weights of the epoch with the lowest validation loss.
+        num_threads: torch threads while training (1 is fastest for this small net on CPU:
+            the work is dominated by per-op overhead, not arithmetic); ``None`` leaves torch's.
+        bound_margin: factor (>= 1) applied to the measured maxima stored as the bounds.
+    """
 
     epochs: int = 200
     horizon: int = 10
