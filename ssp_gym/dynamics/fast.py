@@ -32,6 +32,7 @@ from ssp_gym.dynamics.angles import state_difference
 
 if TYPE_CHECKING:
     from ssp_gym.dynamics.model import ControlAffineODE
+    from ssp_gym.dynamics.uncertainty import ErrorBounds
 
 __all__ = ["FastControlAffine"]
 
@@ -51,6 +52,7 @@ class FastControlAffine:
         control_dt, substeps: the RK4 integration of :meth:`step`.
         angle_dims: state dimensions that are angles.
         state_indices, action_indices: the model's selection of env entries (for glue code).
+        bounds: the model's :class:`~ssp_gym.dynamics.uncertainty.ErrorBounds` (or ``None``).
     """
 
     def __init__(
@@ -66,6 +68,7 @@ class FastControlAffine:
         angle_dims: Sequence[int] = (),
         state_indices: Sequence[int] | None = None,
         action_indices: Sequence[int] | None = None,
+        bounds: ErrorBounds | None = None,
     ) -> None:
         if len(weights) != len(biases) or len(weights) < 2:
             raise ValueError("need matching weights/biases for >= 2 layers (>= 1 hidden)")
@@ -96,6 +99,7 @@ class FastControlAffine:
         self.angle_dims = tuple(int(i) for i in angle_dims)
         self.state_indices = None if state_indices is None else tuple(state_indices)
         self.action_indices = None if action_indices is None else tuple(action_indices)
+        self.bounds = bounds
         # Preallocated single-state buffers, one set per hidden layer.
         self._h = [np.empty(w.shape[0]) for w in self._W[:-1]]
         self._phi = [np.empty(w.shape[0]) for w in self._W[:-1]]
@@ -122,6 +126,7 @@ class FastControlAffine:
             angle_dims=model.angle_dims,
             state_indices=model.state_indices,
             action_indices=model.action_indices,
+            bounds=model.bounds,
         )
 
     # ------------------------------------------------------------------ internals
