@@ -256,6 +256,11 @@ class BatchSafetyFilter:
                 qp = self._batch.init_qp_in_place(m, 0, r + m)
                 qp.settings.eps_abs = 1e-9
                 qp.settings.eps_rel = 0.0
+                # without the duality-gap test proxsuite may stop at a point with a small residual
+                # but wrong complementarity (errors up to 1e-3 measured against the closed form)
+                qp.settings.check_duality_gap = True
+                qp.settings.eps_duality_gap_abs = 1e-9
+                qp.settings.eps_duality_gap_rel = 0.0
                 qp.settings.verbose = False
                 qp.settings.max_iter = 1000
                 qp.settings.initial_guess = (

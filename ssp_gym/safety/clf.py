@@ -106,6 +106,11 @@ class CLFPathFollower:
         qp = proxsuite.proxqp.dense.QP(m + 1, 0, 1, True)
         qp.settings.eps_abs = 1e-10
         qp.settings.eps_rel = 0.0
+        # without the duality-gap test proxsuite may stop at a point with a small residual
+        # but wrong complementarity (errors up to 1e-3 measured against the closed form)
+        qp.settings.check_duality_gap = True
+        qp.settings.eps_duality_gap_abs = 1e-9
+        qp.settings.eps_duality_gap_rel = 0.0
         qp.settings.verbose = False
         qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         hm = np.eye(m + 1)

@@ -48,6 +48,8 @@ __all__ = ["SafetyFilter", "FilterResult", "QPCascade"]
 
 _INF = 1e20
 _dense = proxsuite.proxqp.dense
+_WARM = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+_COLD = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
 _SOLVED = (
     proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
     proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE,
@@ -175,8 +177,10 @@ class QPCascade:
         if self.rs > 0:
             hm = 1e-6 * np.eye(m + 1)
             hm[m, m] = 1.0
-            lo = np.concatenate([low, [-_INF]])
-            hi = np.concatenate([high, [_INF]])
+            # t >= 0: the fallback only runs when the spatial rows are infeasible (t* > 0);
+            # finite bounds keep proxsuite's infeasibility test away from a free variable
+            lo = np.concatenate([low, [0.0]])
+            hi = np.concatenate([high, [1e6]])
             self.brake = self._make(m + 1, self.rs, hm, lo, hi, eps_abs, max_iter)
             self._c_brake = np.zeros((self.rs, m + 1))
             self._c_brake[:, m] = -1.0
@@ -239,6 +243,11 @@ class _PersistentQP:
         qp = _dense.QP(n, 0, n_in, True)
         qp.settings.eps_abs = eps_abs
         qp.settings.eps_rel = 0.0
+        # without the duality-gap test proxsuite may stop at a point with a small residual
+        # but wrong complementarity (errors up to 1e-3 measured against the closed form)
+        qp.settings.check_duality_gap = True
+        qp.settings.eps_duality_gap_abs = 1e-9
+        qp.settings.eps_duality_gap_rel = 0.0
         qp.settings.max_iter = max_iter
         qp.settings.verbose = False
         qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
@@ -256,16 +265,27 @@ class _PersistentQP:
         self.qp = qp
         self.results = qp.results
         self.fresh = True
+        self.ok = True
+        self.hm, self.lo, self.hi = hm, lo, hi
 
     def run(self, q, c, u, lrow) -> None:
-        if self.fresh:
-            # first real solve: compute the preconditioner on real data, once
-            self.qp.update(g=q, C=c, l=lrow, u=u, update_preconditioner=True)
-            self.fresh = False
-        else:
+        if not (self.fresh or not self.ok):
             self.qp.update(g=q, C=c, u=u, update_preconditioner=False)
+            self.qp.solve()  # warm start from the previous solution
+            self.results = self.qp.results
+            self.ok = self.results.info.status in _SOLVED
+            if self.ok:
+                return
+        # first real solve, a failed warm start (proxsuite can report a false infeasibility
+        # from a stale warm start), or a previous failure (its huge multipliers would poison
+        # the warm start): set the problem up from scratch and solve cold
+        self.qp.settings.initial_guess = _COLD
+        self.qp.init(self.hm, q, None, None, c, lrow, u, self.lo, self.hi)
+        self.fresh = False
         self.qp.solve()
+        self.qp.settings.initial_guess = _WARM
         self.results = self.qp.results
+        self.ok = self.results.info.status in _SOLVED
 
 
 def _status(qp) -> str:

@@ -1,0 +1,222 @@
+"""The CBF-QP: row satisfaction, closed-form agreement, infeasibility cascade, batching."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ssp_gym.safety import (
+    Barrier,
+    BatchSafetyFilter,
+    Cylinder,
+    SafetyFilter,
+    SingleIntegrator,
+    Sphere,
+    TaskSpaceBarrier,
+    robust_cbf_rows,
+)
+
+seeds = st.integers(0, 2**31 - 1)
+
+
+class Linear(Barrier):
+    """``b(s) = c + w . s``: a half-space, so ``G = -w g`` and ``h = w.f + gamma b`` exactly."""
+
+    def __init__(self, w, c, behavioural=False):
+        super().__init__(tuple(range(len(w))), behavioural=behavioural)
+        self.w = np.asarray(w, float)
+        self.c = float(c)
+
+    def local_value_gradient(self, x):
+        return self.c + x @ self.w, np.broadcast_to(self.w, x.shape).copy()
+
+
+def random_problem(rng, n=6, m=4, rows=3):
+    f = rng.normal(size=n)
+    g = rng.normal(size=(n, m))
+    df = rng.normal(size=(n, n)) * 0.1
+    dg = rng.normal(size=(n, m, n)) * 0.1
+    s = rng.uniform(-0.2, 0.2, n)
+    bars = [Sphere(rng.uniform(-0.5, 0.5, 3), rng.uniform(0.05, 0.3)) for _ in range(rows - 1)]
+    bars.append(Cylinder(rng.uniform(-0.5, 0.5, 3), rng.normal(size=3), 0.1, 0.2))
+    return s, f, g, df, dg, bars
+
+
+@settings(max_examples=60, deadline=None)
+@given(seeds)
+def test_solution_satisfies_every_row(seed):
+    rng = np.random.default_rng(seed)
+    s, f, g, df, dg, bars = random_problem(rng)
+    filt = SafetyFilter(
+        bars,
+        -np.ones(4),
+        np.ones(4),
+        gamma=10.0,
+        e_sdot=0.01 * np.ones(6),
+        e_s=0.001 * np.ones(6),
+        dt=0.01,
+    )
+    for _ in range(5):  # the same QP object, warm-started
+        a_des = rng.uniform(-2, 2, 4)
+        res = filt.filter_arrays(s, a_des, f, g, df, dg)
+        gm, h, _ = filt.rows(s[None], f[None], g[None], df[None], dg[None])
+        resid = gm[0] @ res.action - h[0]
+        scale = np.maximum(np.linalg.norm(gm[0], axis=1), 1.0)
+        if res.status == "ok":
+            assert np.all(resid <= 1e-6 * scale), resid
+            assert res.max_violation <= 1e-6
+        else:
+            assert res.intervened or res.status == "fallback"
+        assert np.all(res.action >= -1 - 1e-12) and np.all(res.action <= 1 + 1e-12)
+        assert res.solve_time > 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(seeds)
+def test_single_active_row_equals_closed_form_projection(seed):
+    rng = np.random.default_rng(seed)
+    w = rng.normal(size=3)
+    bar = Linear(w, c=rng.uniform(-0.1, 0.1))
+    model = SingleIntegrator(3)
+    filt = SafetyFilter([bar], -100 * np.ones(3), 100 * np.ones(3), gamma=5.0)
+    s = rng.normal(size=3)
+    a_des = rng.normal(size=3)
+    res = filt.filter(s, a_des, model)
+    # row: -w . a <= gamma b(s)  ->  projection onto the half-space
+    G, h = -w, 5.0 * float(bar.value(s))
+    expected = a_des - max(0.0, G @ a_des - h) / (G @ G) * G
+    assert np.allclose(res.action, expected, atol=1e-7)
+    assert res.status == "ok"
+    assert bool(res.active[0]) == bool(G @ a_des > h)
+    assert res.intervened == bool(G @ a_des > h + 1e-9)
+
+
+def test_behavioural_rows_are_relaxed_first():
+    model = SingleIntegrator(2)
+    spatial = Linear([1.0, 0.0], c=0.0)  # safe x >= 0 ; at x=0: a_x >= 0
+    # behavioural barrier that demands a_x <= -1 (incompatible with the spatial one)
+    behav = Linear([-1.0, 0.0], c=-1.0 / 5.0, behavioural=True)
+    filt = SafetyFilter([behav, spatial], -2 * np.ones(2), 2 * np.ones(2), gamma=5.0)
+    res = filt.filter(np.zeros(2), np.array([-1.5, 0.3]), model)
+    assert res.status == "relaxed" and res.relaxed
+    assert res.fallback is None
+    assert res.action[0] >= -1e-7  # the spatial row held
+    assert res.slack[0] > 0.5
+    assert not res.behavioural[0] and res.behavioural[1]  # spatial rows are ordered first
+    assert res.as_dict()["status"] == "relaxed"
+
+
+def test_spatial_infeasible_uses_documented_fallback():
+    model = SingleIntegrator(2)
+    # two spatial rows that cannot both hold: a_x >= 1 and a_x <= -1
+    r1 = Linear([1.0, 0.0], c=-1.0 / 5.0)
+    r2 = Linear([-1.0, 0.0], c=-1.0 / 5.0)
+    for fb in ("max_margin", "zero"):
+        filt = SafetyFilter([r1, r2], -2 * np.ones(2), 2 * np.ones(2), gamma=5.0, fallback=fb)
+        a_des = np.array([1.7, 0.4])
+        res = filt.filter(np.zeros(2), a_des, model)
+        assert res.status == "fallback" and res.fallback == fb
+        assert res.max_violation > 0
+        assert not np.allclose(res.action, a_des)
+        if fb == "max_margin":  # minimises the worst violation: a_x = 0
+            assert abs(res.action[0]) < 1e-4
+        else:
+            assert np.allclose(res.action, 0.0)
+    # box too small for the one row: a_x >= 3 with |a| <= 2 -> fallback pushes as far as it can
+    filt = SafetyFilter(
+        [Linear([1.0, 0.0], c=-3.0 / 5.0)], -2 * np.ones(2), 2 * np.ones(2), gamma=5.0
+    )
+    res = filt.filter(np.zeros(2), np.array([-1.0, 0.0]), model)
+    assert res.status == "fallback" and np.isclose(res.action[0], 2.0, atol=1e-5)
+    # and the filter recovers on the next, feasible step (warm start does not stick)
+    res = filt.filter(np.array([1.0, 0.0]), np.array([-1.0, 0.0]), model)
+    assert res.status == "ok"
+
+
+def test_dual_norm_forms():
+    rng = np.random.default_rng(3)
+    b = rng.uniform(0, 1, (4, 2))
+    grad = rng.normal(size=(4, 2, 5))
+    f = rng.normal(size=(4, 5))
+    g = rng.normal(size=(4, 5, 3))
+    e = rng.uniform(0, 0.1, 5)
+    G1, h1 = robust_cbf_rows(b, grad, None, f, g, gamma=2.0, e_sdot=e)
+    G2, h2 = robust_cbf_rows(b, grad, None, f, g, gamma=2.0, e_sdot=e, dual="l1")
+    G0, h0 = robust_cbf_rows(b, grad, None, f, g, gamma=2.0)
+    assert np.allclose(G1, G2) and np.allclose(G0, G1)
+    assert np.allclose(h0 - h1, np.abs(grad) @ e)  # sound elementwise term
+    assert np.allclose(h0 - h2, np.abs(grad).max(axis=2) * e.sum())  # paper's ||.||_inf E
+    assert np.all(h2 <= h1 + 1e-12)  # the L1 form is the looser one
+
+
+def test_state_box_and_drift_tighten_rows():
+    model = SingleIntegrator(3)
+    sph = Sphere([0, 0, 0], 0.1)
+    s = np.array([0.2, 0.0, 0.0])
+    base = SafetyFilter([sph], -np.ones(3), np.ones(3))
+    robust = SafetyFilter([sph], -np.ones(3), np.ones(3), e_s=0.01 * np.ones(3), dt=0.05)
+    f, g, df, dg = model.fg_jacobian(s)
+    _, h0, _ = base.rows(s[None], f[None], g[None])
+    _, h1, _ = robust.rows(s[None], f[None], g[None], df[None], dg[None])
+    assert h1[0, 0] < h0[0, 0]
+    with pytest.raises(ValueError, match="df"):
+        robust.filter_arrays(s, np.zeros(3), f, g)
+
+
+@pytest.mark.parametrize("backend", ["closed_form", "proxsuite_parallel"])
+def test_batched_equals_single(backend):
+    rng = np.random.default_rng(5)
+    demos = rng.uniform(-0.3, 0.3, (200, 6))
+    n_sys = 64
+    bars = [
+        Sphere([0.05, 0.0, 0.0], 0.08),
+        Cylinder([-0.05, 0.05, 0.0], [0, 0, 1], 0.05, 0.2),
+        TaskSpaceBarrier(demos, 0.3),
+    ]
+    kw = dict(gamma=10.0, e_sdot=0.01 * np.ones(6), e_s=1e-3 * np.ones(6), dt=0.02)
+    single = SafetyFilter(bars, -np.ones(4), np.ones(4), **kw)
+    batch = BatchSafetyFilter(SafetyFilter(bars, -np.ones(4), np.ones(4), **kw), n_sys, backend)
+    for _ in range(3):
+        s = rng.uniform(-0.2, 0.2, (n_sys, 6))
+        f = rng.normal(size=(n_sys, 6)) * 0.1
+        g = rng.normal(size=(n_sys, 6, 4)) * 0.2
+        df = rng.normal(size=(n_sys, 6, 6)) * 0.01
+        dg = rng.normal(size=(n_sys, 6, 4, 6)) * 0.01
+        a_des = rng.uniform(-1.5, 1.5, (n_sys, 4))
+        res = batch.filter_arrays(s, a_des, f, g, df, dg)
+        for i in range(n_sys):
+            one = single.filter_arrays(s[i], a_des[i], f[i], g[i], df[i], dg[i])
+            assert one.status == res.status[i]
+            assert np.allclose(one.action, res.actions[i], atol=1e-6), (i, res.method[i])
+            assert np.allclose(one.barrier_values, res.barrier_values[i])
+        assert set(res.status) >= {"ok"}
+
+
+def test_bad_inputs_raise():
+    sph = Sphere([0, 0, 0], 0.1)
+    with pytest.raises(ValueError, match="gamma"):
+        SafetyFilter([sph], -np.ones(3), np.ones(3), gamma=0.0)
+    with pytest.raises(ValueError, match="action"):
+        SafetyFilter([sph], -np.ones(3), np.ones(2))
+    with pytest.raises(ValueError, match="action"):
+        SafetyFilter([sph], np.ones(3), -np.ones(3))
+    with pytest.raises(ValueError, match="e_s"):
+        SafetyFilter([sph], -np.ones(3), np.ones(3), e_s=[-1.0, 0, 0])
+    with pytest.raises(ValueError, match="barrier"):
+        SafetyFilter([], -np.ones(3), np.ones(3))
+    with pytest.raises(ValueError, match="n_state"):
+        SafetyFilter([sph], -np.ones(3), np.ones(3), n_state=2)
+    filt = SafetyFilter([sph], -np.ones(3), np.ones(3), n_state=3)
+    model = SingleIntegrator(3)
+    with pytest.raises(ValueError, match="a_des"):
+        filt.filter(np.ones(3), np.ones(2), model)
+    with pytest.raises(ValueError, match="NaN"):
+        filt.filter(np.array([np.nan, 0, 0]), np.ones(3), model)
+    with pytest.raises(ValueError, match="f must"):
+        filt.filter_arrays(np.ones(3), np.ones(3), np.zeros(3), np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="systems"):
+        BatchSafetyFilter(filt, 0)
+    with pytest.raises(ValueError, match="expected 2"):
+        BatchSafetyFilter(filt, 2).filter(np.ones((3, 3)), np.ones((3, 3)), model)
