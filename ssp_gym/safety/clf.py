@@ -2,13 +2,15 @@
 
 ``V(s) = ||c (s - s_des)||^2`` over the tracked state entries, and at every step
 
-    min_a ||a||^2 + w sigma^2   s.t.  L_f V + L_g V a + beta V <= sigma,  sigma >= 0,
-                                        a_low <= a <= a_high,
+    min_a ||a||^2 + sigma^2 + rho sigma   s.t.  (L_f V + L_g V a + beta V) / ||L_g V|| <= sigma,
+                                                 sigma >= 0,  a_low <= a <= a_high,
 
 solved with one persistent proxsuite QP (dense, box constraints, warm-started). The slack
-``sigma`` (weight ``w = slack_weight``) keeps the problem feasible when the action box cannot
-deliver the requested decay rate; it is reported in :class:`CLFResult` (``sigma = 0``: the
-convergence condition holds exactly; with a large ``w`` it is met to ~``1/w`` when feasible).
+``sigma`` keeps the problem feasible when the action box cannot deliver the requested decay
+rate; it is reported in :class:`CLFResult`. The linear term makes it an *exact* penalty: the
+row is normalised, so its multiplier is at most the largest action norm in the box, and with
+``rho = slack_weight`` above that (checked in the constructor) ``sigma = 0`` whenever the
+condition can be met: the min-norm CLF action is then exactly the paper's.
 
 Waypoint rule (paper): start at the reference point closest to the state; track ``s*_i`` and move
 on to ``s*_{i+1}`` once ``||s - s*_i||^2 < Delta`` (the last point is held).
@@ -29,9 +31,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import proxsuite
 
-from ssp_gym.safety.filter import _INF, _check_box, _status
+from ssp_gym.safety.filter import _INF, _check_box, _PersistentQP, _status
 from ssp_gym.safety.protocols import ControlAffine
 
 __all__ = ["CLFPathFollower", "CLFResult"]
@@ -68,7 +69,9 @@ class CLFPathFollower:
     state_indices:
         Which state entries are tracked (default: the first ``k``).
     slack_weight:
-        Weight of the feasibility slack.
+        ``rho``, the exact-penalty weight of the feasibility slack (must exceed
+        ``2 * ||max(|a_low|, |a_high|)||``; much larger values, ~1e4, upset proxsuite's
+        scaling and infeasibility test).
     """
 
     def __init__(
@@ -81,7 +84,7 @@ class CLFPathFollower:
         c: float | np.ndarray = 1.0,
         delta: float = 1e-6,
         state_indices: Sequence[int] | None = None,
-        slack_weight: float = 1e6,
+        slack_weight: float = 100.0,
     ):
         p = np.asarray(path, dtype=float)
         if p.ndim != 2 or p.shape[0] == 0 or not np.all(np.isfinite(p)):
@@ -103,35 +106,26 @@ class CLFPathFollower:
         self.c2 = cv**2
         self.index: int | None = None
         m = self.m
-        qp = proxsuite.proxqp.dense.QP(m + 1, 0, 1, True)
-        qp.settings.eps_abs = 1e-10
-        qp.settings.eps_rel = 0.0
-        # without the duality-gap test proxsuite may stop at a point with a small residual
-        # but wrong complementarity (errors up to 1e-3 measured against the closed form)
-        qp.settings.check_duality_gap = True
-        qp.settings.eps_duality_gap_abs = 1e-9
-        qp.settings.eps_duality_gap_rel = 0.0
-        qp.settings.verbose = False
-        qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-        hm = np.eye(m + 1)
-        hm[m, m] = float(slack_weight)
+        a_bar = np.maximum(np.abs(self.low), np.abs(self.high))
+        if not slack_weight > 2.0 * np.linalg.norm(a_bar):
+            raise ValueError(
+                f"slack_weight must exceed 2 * max action norm = {2 * np.linalg.norm(a_bar)}"
+            )
         self._c = np.zeros((1, m + 1))
         self._c[0, m] = -1.0
         self._u = np.zeros(1)
-        qp.init(
-            hm,
-            np.zeros(m + 1),
-            None,
-            None,
-            self._c,
-            np.full(1, -_INF),
-            self._u,
+        self._l = np.full(1, -_INF)
+        self._qp = _PersistentQP(
+            m + 1,
+            1,
+            2.0 * np.eye(m + 1),  # proxsuite minimises x^T H x / 2 + g^T x
             np.concatenate([self.low, [0.0]]),
-            np.concatenate([self.high, [_INF]]),
+            np.concatenate([self.high, [1e6]]),
+            1e-10,
+            1000,
         )
-        self._qp = qp
-        self._fresh = True
         self._g = np.zeros(m + 1)
+        self._g[m] = float(slack_weight)
 
     def reset(self, s: np.ndarray | None = None) -> None:
         """Forget the progress; the next step starts at the waypoint nearest to ``s``."""
@@ -167,14 +161,10 @@ class CLFPathFollower:
         dV = 2.0 * self.c2 * e  # dV/dx on the tracked entries
         LfV = float(dV @ f[self.idx])
         LgV = dV @ g[self.idx]
-        self._c[0, : self.m] = LgV
-        self._u[0] = -LfV - self.beta * V
-        if self._fresh:
-            self._qp.update(g=self._g, C=self._c, u=self._u, update_preconditioner=True)
-            self._fresh = False
-        else:
-            self._qp.update(C=self._c, u=self._u, update_preconditioner=False)
-        self._qp.solve()
+        nrm = max(float(np.linalg.norm(LgV)), 1e-12)
+        self._c[0, : self.m] = LgV / nrm
+        self._u[0] = (-LfV - self.beta * V) / nrm
+        self._qp.run(self._g, self._c, self._u, self._l)
         sol = self._qp.results.x
         a = np.clip(sol[: self.m], self.low, self.high)
         return CLFResult(

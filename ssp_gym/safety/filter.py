@@ -11,9 +11,11 @@ Infeasibility, in this order (the result reports which case happened):
 
 1. ``"ok"``: the hard QP is feasible: its solution is returned.
 2. ``"relaxed"``: the hard QP is infeasible and there are behavioural (task-space) rows: each
-   behavioural row gets a non-negative slack with weight ``slack_weight``
-   (``min ||a - a_des||^2 + w ||sigma||^2``, ``G_b a - sigma <= h_b``); spatial rows and the
-   action box stay hard.
+   behavioural row gets a non-negative slack ``sigma`` with an exact (L1) penalty
+   (``min ||a - a_des||^2 / 2 + ||sigma||^2 / 2 + w sum(sigma)``, ``G_b a - sigma <= h_b``,
+   ``w = slack_weight``, rows normalised so their multipliers are of the order of the action
+   size); spatial rows and the action box stay hard. (A large *quadratic* weight instead,
+   ~1e6, upsets proxsuite's scaling and infeasibility test.)
 3. ``"fallback"``: even the spatial rows alone cannot be met within the action box. The braking
    fallback ``"max_margin"`` (default) returns the action that minimises the worst violation of
    the spatial CBF rows (``min t^2 + 1e-6 ||a - a_des||^2`` with ``G_s a - t <= h_s``): the
@@ -145,7 +147,7 @@ class QPCascade:
         low: np.ndarray,
         high: np.ndarray,
         *,
-        slack_weight: float = 1e6,
+        slack_weight: float = 100.0,
         fallback: str = "max_margin",
         eps_abs: float = 1e-9,
         max_iter: int = 1000,
@@ -166,13 +168,13 @@ class QPCascade:
         self.relax = None
         if self.rb > 0:
             hm = np.eye(m + self.rb)
-            hm[m:, m:] *= self.slack_weight
             lo = np.concatenate([low, np.zeros(self.rb)])
-            hi = np.concatenate([high, np.full(self.rb, _INF)])
+            hi = np.concatenate([high, np.full(self.rb, 1e6)])
             self.relax = self._make(m + self.rb, r, hm, lo, hi, eps_abs, max_iter)
             self._c_relax = np.zeros((r, m + self.rb))
             self._c_relax[self.rs :, m:] = -np.eye(self.rb)
             self._q_relax = np.zeros(m + self.rb)
+            self._q_relax[m:] = self.slack_weight
         self.brake = None
         if self.rs > 0:
             hm = 1e-6 * np.eye(m + 1)
@@ -342,7 +344,7 @@ class SafetyFilter:
         curvature: float = 0.0,
         dual: str = "elementwise",
         e_sdot_l1: float | None = None,
-        slack_weight: float = 1e6,
+        slack_weight: float = 100.0,
         fallback: str = "max_margin",
         n_state: int | None = None,
         tol: float = 1e-6,

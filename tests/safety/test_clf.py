@@ -1,0 +1,83 @@
+"""The CLF-QP path follower tracks straight, circular and triangular paths on a point mass."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ssp_gym.safety import CLFPathFollower, SingleIntegrator
+
+
+def make_path(kind: str, n: int = 200) -> np.ndarray:
+    t = np.linspace(0.0, 1.0, n)
+    if kind == "straight":
+        return np.stack([0.1 * t, 0.05 * t, 0.02 * t], axis=1)
+    if kind == "circular":
+        ang = 2 * np.pi * t
+        return np.stack([0.05 * np.cos(ang), 0.05 * np.sin(ang), 0.01 * t], axis=1)
+    corners = np.array([[0.0, 0.0, 0.0], [0.08, 0.0, 0.0], [0.04, 0.07, 0.0], [0.0, 0.0, 0.0]])
+    seg = np.minimum((t * 3).astype(int), 2)
+    u = (t * 3 - seg)[:, None]
+    return corners[seg] * (1 - u) + corners[seg + 1] * u
+
+
+def distance_to_polyline(p: np.ndarray, path: np.ndarray) -> np.ndarray:
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    t = np.clip(np.einsum("kj,nkj->nk", ab, p[:, None] - a) / np.einsum("kj,kj->k", ab, ab), 0, 1)
+    closest = a + t[..., None] * ab
+    return np.min(np.linalg.norm(p[:, None] - closest, axis=2), axis=1)
+
+
+@pytest.mark.parametrize("kind", ["straight", "circular", "triangular"])
+def test_clf_tracks_paths(kind):
+    path = make_path(kind)
+    model = SingleIntegrator(3)
+    vmax = 0.05
+    clf = CLFPathFollower(path, -vmax * np.ones(3), vmax * np.ones(3), beta=15.0, delta=(5e-4) ** 2)
+    dt, sub = 0.02, 5
+    p = path[0].copy()
+    clf.reset(p)
+    trace = []
+    for _ in range(8000):
+        res = clf.act(p, model)
+        assert res.qp_status == "PROXQP_SOLVED"
+        for _ in range(sub):
+            p = model.step(p, res.action, dt / sub)
+            trace.append(p.copy())
+        if res.index == len(path) - 1 and np.linalg.norm(p - path[-1]) < 1e-4:
+            break
+    assert res.index == len(path) - 1, "did not reach the end of the path"
+    dev = distance_to_polyline(np.array(trace), path)
+    assert dev.mean() < 1e-3, dev.mean()
+
+
+def test_clf_condition_holds_and_slack_reports_saturation():
+    model = SingleIntegrator(2)
+    clf = CLFPathFollower(np.array([[1.0, 0.0]]), -np.ones(2), np.ones(2), beta=2.0)
+    s = np.array([0.9, 0.0])
+    res = clf.act(s, model)
+    # exact min-norm solution of 2 e . a <= -beta |e|^2: a = -beta e / 2
+    assert np.allclose(res.action, [0.1, 0.0], atol=1e-6)
+    assert res.sigma < 1e-6
+    far = clf.act(np.array([-9.0, 0.0]), model)  # needs |a| = 10 > 1: slack takes the rest
+    assert np.isclose(far.action[0], 1.0) and far.sigma > 0
+
+
+def test_clf_waypoint_rule_advances():
+    path = np.array([[0.0], [1.0], [2.0]])
+    clf = CLFPathFollower(path, -np.ones(1), np.ones(1), beta=1.0, delta=0.01)
+    model = SingleIntegrator(1)
+    assert clf.act(np.array([0.0]), model).index == 1  # at s*_0 already: move on
+    assert clf.act(np.array([0.5]), model).index == 1
+    assert clf.act(np.array([0.95]), model).index == 2
+    assert clf.act(np.array([5.0]), model).index == 2  # the last point is held
+
+
+def test_clf_bad_inputs():
+    with pytest.raises(ValueError):
+        CLFPathFollower(np.zeros((0, 3)), -np.ones(3), np.ones(3))
+    with pytest.raises(ValueError):
+        CLFPathFollower(np.zeros((3, 3)), -np.ones(3), np.ones(3), beta=-1.0)
+    with pytest.raises(ValueError):
+        CLFPathFollower(np.zeros((3, 3)), -np.ones(3), np.ones(3), c=0.0)
