@@ -1,0 +1,143 @@
+"""Online uncertainty monitoring of the dynamics model from real transitions."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import RecordConstructorArgs
+
+__all__ = ["UncertaintyMonitorWrapper"]
+
+
+class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
+    """Measure the model's derivative and one-step errors on every real transition.
+
+    For each step ``(s_t, a_t, s_{t+1})`` (``a_t`` is the action the env really applied: the
+    filtered one when a safety layer sits outside this wrapper, read from ``info["safety"]``)
+    it computes, per state dimension,
+
+    * the derivative error ``|(s_{t+1} - s_t) / dt - (f(s_t) + g(s_t) a_t)|`` (angles wrapped),
+    * the one-step error ``|s_{t+1} - RK4(s_t, a_t)|``,
+
+    and writes ``info["uncertainty"]`` with these errors, their running maxima (this episode and
+    since construction), the calibrated bounds of the model and ``exceeded`` (this step's error
+    is above a calibrated bound in some dimension).
+
+    Inside a :class:`~ssp_gym.wrappers.SafetyFilterWrapper` stack (``feed_filter=True``) the
+    filter uses ``max(calibrated, inflation * running max)`` per dimension: when the model
+    turns out worse than calibrated, the robust margins grow and the safe set contracts.
+
+    Args:
+        env: the env (an SSP env or any env the model fits).
+        dynamics: a :class:`~ssp_gym.dynamics.ControlAffineODE` (default: the env's shipped
+            model) or a checkpoint path.
+        inflation: factor on the observed running maxima before they are fed to the filter.
+        feed_filter: whether a safety layer in the same stack uses the monitored bounds.
+        state_fn: observation -> model state (default: the model's selection).
+        action_indices: env action entries of the model action (default: the model's).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        dynamics: Any = None,
+        inflation: float = 1.0,
+        feed_filter: bool = True,
+        *,
+        state_fn: Any = None,
+        action_indices: Any = None,
+    ) -> None:
+        RecordConstructorArgs.__init__(
+            self, dynamics=dynamics if dynamics is None or isinstance(dynamics, str) else None,
+            inflation=inflation, feed_filter=feed_filter,
+        )
+        super().__init__(env)
+        if not (np.isfinite(inflation) and inflation > 0):
+            raise ValueError(f"inflation must be a positive factor, got {inflation}")
+        from ssp_gym.wrappers.layer import _resolve_model
+
+        model = _resolve_model(env, dynamics)
+        if hasattr(model, "check_compatible"):
+            model.check_compatible(env)
+        self.model = model
+        self.fast = model.numpy() if hasattr(model, "numpy") else model
+        self.state_fn = state_fn or model.select_state
+        idx = action_indices if action_indices is not None else model.action_indices
+        self.action_indices = np.asarray(idx, dtype=int)
+        self.dt = float(getattr(model, "control_dt", getattr(env.unwrapped, "control_dt", 0.1)))
+        bounds = getattr(model, "bounds", None)
+        n = self.fast.n_state
+        self.calibrated_e_sdot = (
+            np.asarray(bounds.e_sdot, dtype=np.float64) if bounds is not None else None
+        )
+        self.calibrated_e_s = np.asarray(bounds.e_s, dtype=np.float64) if bounds else None
+        self.inflation = float(inflation)
+        self.feed_filter = bool(feed_filter)
+        self.max_e_sdot = np.zeros(n)
+        self.max_e_s = np.zeros(n)
+        self.episode_max_e_sdot = np.zeros(n)
+        self.episode_max_e_s = np.zeros(n)
+        self.exceed_count = 0
+        self._s: np.ndarray | None = None
+
+    def filter_bounds(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Bounds for a safety filter: ``max(calibrated, inflation * running max)``."""
+        if not self.feed_filter:
+            return self.calibrated_e_sdot, self.calibrated_e_s
+        e_sdot = self.inflation * self.max_e_sdot
+        e_s = self.inflation * self.max_e_s
+        if self.calibrated_e_sdot is not None:
+            e_sdot = np.maximum(e_sdot, self.calibrated_e_sdot)
+        if self.calibrated_e_s is not None:
+            e_s = np.maximum(e_s, self.calibrated_e_s)
+        return e_sdot, e_s
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._s = np.asarray(self.state_fn(obs), dtype=np.float64)
+        self.episode_max_e_sdot[:] = 0.0
+        self.episode_max_e_s[:] = 0.0
+        return obs, info
+
+    def step(self, action: Any):
+        if self._s is None:
+            raise RuntimeError("call reset() before step()")
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        applied = info.get("safety", {}).get("action", action)
+        a = np.asarray(applied, dtype=np.float64)[self.action_indices]
+        s0 = self._s
+        s1 = np.asarray(self.state_fn(obs), dtype=np.float64)
+        fast = self.fast
+        fd = fast.difference(s1, s0) / self.dt
+        e_sdot = np.abs(fd - fast.derivative(s0, a))
+        e_s = np.abs(fast.difference(s1, fast.step(s0, a)))
+        np.maximum(self.max_e_sdot, e_sdot, out=self.max_e_sdot)
+        np.maximum(self.max_e_s, e_s, out=self.max_e_s)
+        np.maximum(self.episode_max_e_sdot, e_sdot, out=self.episode_max_e_sdot)
+        np.maximum(self.episode_max_e_s, e_s, out=self.episode_max_e_s)
+        exceeded = False
+        if self.calibrated_e_sdot is not None:
+            exceeded = bool(np.any(e_sdot > self.calibrated_e_sdot) or np.any(
+                e_s > self.calibrated_e_s))
+        self.exceed_count += int(exceeded)
+        e_sdot_f, e_s_f = self.filter_bounds()
+        info["uncertainty"] = {
+            "e_sdot": e_sdot,
+            "e_s": e_s,
+            "E_sdot": float(e_sdot.sum()),
+            "E_s": float(e_s.sum()),
+            "episode_max_e_sdot": self.episode_max_e_sdot.copy(),
+            "episode_max_e_s": self.episode_max_e_s.copy(),
+            "max_e_sdot": self.max_e_sdot.copy(),
+            "max_e_s": self.max_e_s.copy(),
+            "calibrated_e_sdot": self.calibrated_e_sdot,
+            "calibrated_e_s": self.calibrated_e_s,
+            "filter_e_sdot": e_sdot_f,
+            "filter_e_s": e_s_f,
+            "exceeded": exceeded,
+            "exceed_count": self.exceed_count,
+        }
+        self._s = s1
+        return obs, reward, terminated, truncated, info

@@ -1,0 +1,82 @@
+"""From the environment's exact no-go zones to the safety filter's barrier functions.
+
+The environment counts a collision when any of its checked tool points (the distal tool segment,
+see :mod:`ssp_gym.envs.psm_env`) enters a zone. The filter's state is the tool-tip pose, so each
+checked point ``p_k = tip + o_k`` gets its own barrier on the tip position: the zone shifted by
+``-o_k``. The PSM holds roll and pitch, so the offsets ``o_k`` are vertical up to a horizontal
+part of at most ``rho_k`` that turns with the yaw; each shifted zone is therefore also inflated by
+``rho_k`` (a sphere's radius, a cylinder's radius and half-length), which contains every yaw.
+A further ``margin`` (metres) inflates every zone as a guard band.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from ssp_gym.envs.zones import CylinderZone, SphereZone, Zone
+from ssp_gym.safety import Barrier, Cylinder, Sphere
+
+__all__ = ["zone_barriers", "tool_point_offsets"]
+
+
+def tool_point_offsets(env: object) -> np.ndarray:
+    """Offsets ``(K, 3)`` of the env's checked tool points from the tool tip.
+
+    Uses ``env.unwrapped.tool_point_offsets()`` when the env has it; otherwise only the tip
+    (a single zero offset).
+    """
+    base = getattr(env, "unwrapped", env)
+    fn = getattr(base, "tool_point_offsets", None)
+    if fn is not None:
+        off = np.asarray(fn(), dtype=np.float64)
+    elif hasattr(base, "_tool_points_now") and hasattr(base, "_tip"):
+        off = np.asarray(base._tool_points_now(), dtype=np.float64) - base._tip
+    else:
+        return np.zeros((1, 3))
+    if off.ndim != 2 or off.shape[1] != 3:
+        raise ValueError(f"tool_point_offsets() must return (K, 3), got {off.shape}")
+    return off
+
+
+def zone_barriers(
+    zones: Sequence[Zone],
+    offsets: np.ndarray | None = None,
+    margin: float = 0.0,
+    state_indices: Sequence[int] = (0, 1, 2),
+) -> list[Barrier]:
+    """Barriers on the tip position keeping every checked tool point out of every zone.
+
+    Args:
+        zones: the env's zones (:class:`~ssp_gym.envs.zones.SphereZone` /
+            :class:`~ssp_gym.envs.zones.CylinderZone`).
+        offsets: ``(K, 3)`` tool points relative to the tip (default: the tip only).
+        margin: guard band in metres added to every zone.
+        state_indices: where the tip position sits in the filter's state.
+    """
+    if margin < 0 or not np.isfinite(margin):
+        raise ValueError(f"margin must be a non-negative number of metres, got {margin}")
+    off = np.zeros((1, 3)) if offsets is None else np.asarray(offsets, dtype=np.float64)
+    vertical = off[:, 2]
+    rho = np.hypot(off[:, 0], off[:, 1])
+    out: list[Barrier] = []
+    for zone in zones:
+        for dz, r in zip(vertical, rho):
+            grow = float(r) + margin
+            center = zone.center - np.array([0.0, 0.0, float(dz)])
+            if isinstance(zone, SphereZone):
+                out.append(Sphere(center, zone.radius + grow, state_indices=state_indices))
+            elif isinstance(zone, CylinderZone):
+                out.append(
+                    Cylinder(
+                        center,
+                        zone.axis,
+                        zone.radius + grow,
+                        zone.length + 2.0 * grow,
+                        state_indices=state_indices,
+                    )
+                )
+            else:  # pragma: no cover - zones.py only makes the two kinds
+                raise ValueError(f"unsupported zone {zone!r}")
+    return out

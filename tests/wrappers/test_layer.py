@@ -1,0 +1,183 @@
+"""The safety wrappers on a point-mass env that is not an SSP env (exact, known dynamics)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from ssp_gym.safety import Sphere, TaskSpaceBarrier
+from ssp_gym.safety.filter import SafetyFilter
+from ssp_gym.safety.systems import SingleIntegrator
+from ssp_gym.wrappers import SafetyFilterWrapper, TaskSpaceWrapper
+
+CENTER = np.array([0.5, 0.0, 0.0])
+RADIUS = 0.2
+
+
+class PointMass3D(gym.Env):
+    """``xdot = a`` in 3-D, action held for ``dt`` and integrated in 20 substeps; the info reports
+    a collision with a sphere at any substep (ground truth)."""
+
+    def __init__(self, start=(0.0, 0.0, 0.0), substeps: int = 20):
+        self.observation_space = gym.spaces.Box(-10, 10, (3,), np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float64)
+        self.control_dt = 0.1
+        self.substeps = substeps
+        self.start = np.asarray(start, dtype=np.float64)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = self.start + self.np_random.uniform(-0.05, 0.05, 3)
+        return self.x.copy(), {}
+
+    def step(self, action):
+        a = np.clip(action, -1, 1)
+        collision = False
+        h = self.control_dt / self.substeps
+        for _ in range(self.substeps):
+            self.x = self.x + h * a
+            collision |= bool(np.linalg.norm(self.x - CENTER) < RADIUS)
+        return self.x.copy(), 0.0, False, False, {"collision": collision}
+
+
+def make(**kw) -> SafetyFilterWrapper:
+    return SafetyFilterWrapper(
+        PointMass3D(),
+        dynamics=SingleIntegrator(3),
+        barriers=[Sphere(CENTER, RADIUS)],
+        state_fn=lambda obs: obs,
+        action_indices=[0, 1, 2],
+        **kw,
+    )
+
+
+def test_point_mass_never_enters_zone() -> None:
+    env = make()
+    for seed in range(20):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(30):
+            to_goal = np.array([1.0, 0.0, 0.0]) - obs  # straight through the sphere
+            obs, _, _, _, info = env.step(np.clip(to_goal * 5, -1, 1))
+            assert not info["collision"]
+        assert obs[0] < CENTER[0]  # it was really held back, not teleported past
+    stats_env = make()
+    stats_env.reset(seed=0)
+    info = {}
+    for _ in range(10):
+        *_, info = stats_env.step(np.array([1.0, 0.0, 0.0]))
+    assert info["safety"]["intervened"]
+    assert info["safety"]["min_spatial_barrier"] >= 0
+
+
+def test_unfiltered_point_mass_collides() -> None:
+    env = PointMass3D()
+    env.reset(seed=0)
+    hits = [env.step(np.array([1.0, 0.0, 0.0]))[4]["collision"] for _ in range(10)]
+    assert any(hits)
+
+
+def test_far_zone_no_intervention() -> None:
+    env = SafetyFilterWrapper(
+        PointMass3D(), dynamics=SingleIntegrator(3), barriers=[Sphere([5.0, 5.0, 5.0], 0.1)],
+        state_fn=lambda o: o, action_indices=[0, 1, 2],
+    )
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = rng.uniform(-1, 1, 3)
+        _, _, _, _, info = env.step(a)
+        np.testing.assert_allclose(info["safety"]["action"], a, atol=1e-9)
+        assert not info["safety"]["intervened"]
+
+
+def test_joint_qp_equals_single_qp_in_both_orders() -> None:
+    demos = np.stack([np.linspace(0, 1, 50), np.zeros(50), np.zeros(50)], axis=1)
+    kw = dict(dynamics=SingleIntegrator(3), state_fn=lambda o: o, action_indices=[0, 1, 2])
+    spatial = [Sphere(CENTER, RADIUS)]
+
+    def stack(order: str):
+        base = PointMass3D()
+        if order == "spatial_inside":
+            inner = SafetyFilterWrapper(base, barriers=spatial, **kw)
+            return TaskSpaceWrapper(inner, demonstrations=demos, radius=0.5, scale=[1, 1, 1], **kw)
+        inner = TaskSpaceWrapper(base, demonstrations=demos, radius=0.5, scale=[1, 1, 1], **kw)
+        return SafetyFilterWrapper(inner, barriers=spatial, **kw)
+
+    a_env, b_env = stack("spatial_inside"), stack("task_inside")
+    reference = SafetyFilter(
+        spatial + [TaskSpaceBarrier(demos, 0.5, scale=[1, 1, 1])],
+        -np.ones(3), np.ones(3), gamma=10.0, dt=0.1, n_state=3,
+    )
+    model = SingleIntegrator(3)
+    rng = np.random.default_rng(1)
+    oa, _ = a_env.reset(seed=3)
+    ob, _ = b_env.reset(seed=3)
+    assert len(a_env.safety_filter.barriers) == 2
+    for _ in range(15):
+        a = np.clip(np.array([1.0, 0.6, -0.3]) + 0.2 * rng.standard_normal(3), -1, 1)
+        expect = reference.filter(oa, a, model).action
+        oa, _, _, _, ia = a_env.step(a)
+        ob, _, _, _, ib = b_env.step(a)
+        np.testing.assert_allclose(ia["safety"]["action"], expect, atol=1e-6)
+        np.testing.assert_allclose(ib["safety"]["action"], expect, atol=1e-6)
+        np.testing.assert_allclose(oa, ob, atol=1e-9)
+        assert "safety" in ia and len(ia["safety"]["barrier_values"]) == 2
+
+
+@pytest.mark.parametrize("bad", [np.array([np.nan, 0, 0]), np.zeros(2), np.zeros((3, 1))])
+def test_bad_actions_raise(bad) -> None:
+    env = make()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(bad)
+
+
+def test_bad_action_brake_mode_is_flagged() -> None:
+    env = make(invalid_action="brake")
+    obs, _ = env.reset(seed=0)
+    obs2, _, _, _, info = env.step(np.array([np.nan, 0.0, 0.0]))
+    assert info["safety"]["fallback"] == "invalid_action"
+    np.testing.assert_allclose(info["safety"]["action"], 0.0)
+    np.testing.assert_allclose(obs2, obs)
+
+
+def test_start_inside_zone() -> None:
+    inside = SafetyFilterWrapper(
+        PointMass3D(start=CENTER), dynamics=SingleIntegrator(3), barriers=[Sphere(CENTER, RADIUS)],
+        state_fn=lambda o: o, action_indices=[0, 1, 2],
+    )
+    with pytest.raises(ValueError, match="starts inside a no-go zone"):
+        inside.reset(seed=0)
+
+
+def test_nothing_to_enforce() -> None:
+    with pytest.raises(ValueError, match="nothing to enforce|needs something to enforce"):
+        SafetyFilterWrapper(PointMass3D(), dynamics=SingleIntegrator(3),
+                            state_fn=lambda o: o, action_indices=[0, 1, 2])
+
+
+def test_bad_model_selection() -> None:
+    env = SafetyFilterWrapper(
+        PointMass3D(), dynamics=SingleIntegrator(3), barriers=[Sphere(CENTER, RADIUS)],
+        state_fn=lambda o: o, action_indices=[0, 1],
+    )
+    with pytest.raises(ValueError, match="action_indices"):
+        env.reset(seed=0)
+
+
+def test_episode_statistics() -> None:
+    env = SafetyFilterWrapper(
+        gym.wrappers.TimeLimit(PointMass3D(), max_episode_steps=12),
+        dynamics=SingleIntegrator(3), barriers=[Sphere(CENTER, RADIUS)],
+        state_fn=lambda o: o, action_indices=[0, 1, 2],
+    )
+    env.reset(seed=0)
+    info = {}
+    for _ in range(12):
+        *_, info = env.step(np.array([1.0, 0.0, 0.0]))
+    ep = info["safety_episode"]
+    assert ep["steps"] == 12 and ep["collisions"] == 0
+    assert 0 < ep["interventions"] <= 12
+    assert ep["max_correction"] >= ep["mean_correction"] > 0
+    assert ep["min_barrier"] >= 0
