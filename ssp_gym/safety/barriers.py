@@ -37,6 +37,7 @@ its own smooth barrier, unlike a min over zones, which is not differentiable whe
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Sequence
 
@@ -121,6 +122,15 @@ class Barrier(ABC):
         """Value, gradient and Hessian on the sliced coordinates in one call."""
         v, g = self.local_value_gradient(x)
         return v, g, self.local_hessian(x)
+
+    def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """Value, gradient ``(k,)`` and Hessian ``(k, k)`` at one sliced point ``x (k,)``.
+
+        The single-step filter's hot path; built-in barriers override it with a version that
+        makes few numpy calls. The default goes through :meth:`local_all`.
+        """
+        v, g, h = self.local_all(x[None])
+        return float(v[0]), g[0], h[0]
 
     # --- public API on full states -------------------------------------------------------------
     def _slice(self, s: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -283,6 +293,8 @@ class Sphere(Barrier):
         super().__init__(state_indices)
         self.center = _vector("center", center, len(self.state_indices))
         self.radius = _positive("radius", radius)
+        self._hess = 2.0 * np.eye(len(self.state_indices))
+        self._hess.setflags(write=False)
 
     def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         w = x - self.center
@@ -295,6 +307,10 @@ class Sphere(Barrier):
     def local_all(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         v, g = self.local_value_gradient(x)
         return v, g, self.local_hessian(x)
+
+    def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        w = x - self.center
+        return float(w @ w) - self.radius**2, 2.0 * w, self._hess
 
     def __repr__(self) -> str:
         return f"Sphere(center={self.center.tolist()}, radius={self.radius})"
@@ -364,6 +380,7 @@ class Cylinder(Barrier):
         self.method = method
         self._proj = np.eye(3) - np.outer(self.axis, self.axis)
         self._vv = np.outer(self.axis, self.axis)
+        self._axis_t = tuple(float(v) for v in self.axis)
 
     def components(self, x: np.ndarray) -> tuple[np.ndarray, ...]:
         """Radial and axial barriers with gradients and Hessians, on ``(N, 3)`` positions."""
@@ -401,6 +418,55 @@ class Cylinder(Barrier):
 
     def local_hessian(self, x: np.ndarray) -> np.ndarray:
         return self.local_all(x)[2]
+
+    def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        # the same mathematics as components() + _combine(), in Python floats for one point
+        v0, v1, v2 = self._axis_t
+        w0, w1, w2 = (x - self.center).tolist()
+        z = w0 * v0 + w1 * v1 + w2 * v2
+        p0, p1, p2 = w0 - z * v0, w1 - z * v1, w2 - z * v2
+        rho2 = p0 * p0 + p1 * p1 + p2 * p2
+        eps = self.eps
+        if rho2 < eps * eps:
+            nr = 1.5 * rho2 / eps - 0.5 * rho2 * rho2 / eps**3
+            c1 = 3.0 / eps - 2.0 * rho2 / eps**3
+            c2 = -4.0 / eps**3
+        else:
+            rho = math.sqrt(rho2)
+            nr, c1, c2 = rho, 1.0 / rho, -1.0 / (rho * rho2)
+        az = abs(z)
+        if az < eps:
+            nz = 1.5 * z * z / eps - 0.5 * z**4 / eps**3
+            dz = 3.0 * z / eps - 2.0 * z**3 / eps**3
+            ddz = 3.0 / eps - 6.0 * z * z / eps**3
+        else:
+            nz, dz, ddz = az, math.copysign(1.0, z), 0.0
+        a = nr - self.radius
+        b = nz - 0.5 * self.length
+        wd = self.smoothing
+        if self.method == "quartic":
+            d = a - b
+            if abs(d) < wd:
+                q = 0.75 * d * d / wd - d**4 / (4 * wd**3)
+                q1 = 1.5 * d / wd - d**3 / wd**3
+                cc = 1.5 / wd - 3.0 * d * d / wd**3
+            else:
+                q, q1, cc = 0.5 * abs(d), math.copysign(0.5, d), 0.0
+            val, ma, mb = 0.5 * (a + b) + q, 0.5 + q1, 0.5 - q1
+        else:
+            mx = max(a, b)
+            ea, eb = math.exp((a - mx) / wd), math.exp((b - mx) / wd)
+            val = mx + wd * math.log(ea + eb) - wd * math.log(2.0)
+            ma, mb = ea / (ea + eb), eb / (ea + eb)
+            cc = ma * mb / wd
+        p = np.array((p0, p1, p2))
+        gr = c1 * p
+        gz = dz * self.axis
+        dg = gr - gz
+        hess = (ma * c1) * self._proj + (ma * c2) * np.outer(p, p)
+        hess += (mb * ddz) * self._vv
+        hess += cc * np.outer(dg, dg)
+        return val, ma * gr + mb * gz, hess
 
     def exact_outside(self, s: np.ndarray) -> np.ndarray:
         """The exact (non-smooth) test: ``True`` where the point is outside or on the surface."""

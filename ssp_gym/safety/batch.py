@@ -197,7 +197,7 @@ class BatchSafetyFilter:
         low, high, tol = self.low, self.high, self.tol
         a0 = np.clip(a_des, low, high)
         viol0 = np.matmul(gn, a0[:, :, None])[..., 0] - hn  # (N, r)
-        done = np.all(viol0 <= tol, axis=1)
+        done = np.all(viol0 <= 0.0, axis=1)  # as the single filter's pre-check
         out[done] = a0[done]
         rest = np.flatnonzero(~done)
         if rest.size == 0:

@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["robust_cbf_rows", "lie_derivative_rows"]
+__all__ = ["robust_cbf_rows", "robust_cbf_rows_single", "lie_derivative_rows"]
 
 
 def lie_derivative_rows(
@@ -140,3 +140,77 @@ def robust_cbf_rows(
         if curvature > 0:
             h -= 0.5 * curvature * np.einsum("ij,ij->i", radius, radius)[:, None]
     return -lg, h
+
+
+def robust_cbf_rows_single(
+    b: np.ndarray,
+    grad: np.ndarray,
+    hess: np.ndarray | None,
+    f: np.ndarray,
+    g: np.ndarray,
+    df: np.ndarray | None = None,
+    dg: np.ndarray | None = None,
+    *,
+    gamma: float,
+    e_sdot: np.ndarray | None = None,
+    e_s: np.ndarray | None = None,
+    action_bound: np.ndarray | None = None,
+    dt: float = 0.0,
+    curvature: float = 0.0,
+    dual: str = "elementwise",
+    e_sdot_l1: float | None = None,
+    need_box: bool | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`robust_cbf_rows` for one system (no leading ``N`` axis), with fewer numpy calls.
+
+    Shapes: ``b (r,)``, ``grad (r, n)``, ``hess (r, n, n)``, ``f (n,)``, ``g (n, m)``,
+    ``df (n, n)``, ``dg (n, m, n)``; returns ``G (r, m)``, ``h (r,)``. Same mathematics, same
+    result (a test checks it); this is the hot path of the single-step filter. ``need_box``
+    (whether ``e_s > 0`` or ``dt > 0``) may be passed precomputed.
+    """
+    n, m = g.shape
+    fg = np.empty((n, 1 + m))  # [f | g]: one matmul gives L_f b and L_g b, another H f and H g
+    fg[:, 0] = f
+    fg[:, 1:] = g
+    lie = grad @ fg
+    h = lie[:, 0] + gamma * b
+    abs_grad = np.abs(grad)
+    e1 = 0.0
+    if dual == "elementwise":
+        if e_sdot is not None:
+            h -= abs_grad @ e_sdot
+    elif dual == "l1":
+        e1 = e_sdot_l1 if e_sdot_l1 is not None else (0.0 if e_sdot is None else e_sdot.sum())
+        h -= abs_grad.max(axis=1) * e1
+    else:
+        raise ValueError(f"dual must be 'elementwise' or 'l1', got {dual!r}")
+    if need_box is None:
+        need_box = (e_s is not None and bool(np.any(e_s > 0))) or dt > 0
+    if need_box:
+        if hess is None or df is None or dg is None:
+            raise ValueError(
+                "state uncertainty e_s > 0 or dt > 0 needs the barrier Hessian and the dynamics "
+                "Jacobians df, dg (use model.fg_jacobian)"
+            )
+        weights = np.ones(1 + m)  # [1, a_bar]: |J0| + |J1| a_bar in one product
+        if action_bound is not None:
+            weights[1:] = action_bound
+        else:
+            weights[1:] = 0.0
+        jac = hess @ fg  # (r, n, 1 + m): [H f | H g]
+        jac[:, :, 0] += grad @ df + gamma * grad
+        # sum_i grad_i dg[i, k, j] without copying dg: (r, m, n) viewed as (r, n, m)
+        jac[:, :, 1:] += (grad @ dg.reshape(n, m * n)).reshape(-1, m, n).transpose(0, 2, 1)
+        sens = np.abs(jac) @ weights
+        if e_sdot is not None:
+            sens += (np.abs(hess) @ e_sdot) if dual == "elementwise" else np.abs(hess).max(1) * e1
+        radius = np.zeros(n) if e_s is None else e_s.copy()
+        if dt > 0:
+            speed = np.abs(fg) @ weights  # |f| + |g| a_bar
+            if e_sdot is not None:
+                speed += e_sdot
+            radius += dt * speed
+        h -= sens @ radius
+        if curvature > 0:
+            h -= 0.5 * curvature * float(radius @ radius)
+    return -lie[:, 1:], h

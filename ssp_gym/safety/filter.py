@@ -35,6 +35,7 @@ Infeasibility, in this order (the result reports which case happened):
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -43,7 +44,7 @@ import numpy as np
 import proxsuite
 
 from ssp_gym.safety.barriers import Barrier, Union, flatten_barriers
-from ssp_gym.safety.cbf import robust_cbf_rows
+from ssp_gym.safety.cbf import robust_cbf_rows, robust_cbf_rows_single
 from ssp_gym.safety.protocols import ControlAffine
 
 __all__ = ["SafetyFilter", "FilterResult", "QPCascade"]
@@ -68,34 +69,59 @@ class FilterResult:
     nominal: the requested action ``a_des``.
     status: ``"ok"``, ``"relaxed"`` (behavioural rows relaxed) or ``"fallback"`` (braking).
     fallback: ``None`` or the fallback used (``"max_margin"`` / ``"zero"``).
-    intervened: whether the action differs from the nominal one (beyond 1e-9).
-    qp_status: proxsuite's status of the last QP solved (``"closed_form"`` if none was needed).
+    qp_status: proxsuite's status of the last QP solved (``"closed_form"`` when the box-clipped
+        nominal action already met every row, so no solver call was needed).
     solve_time: wall time of the whole filter step, seconds.
     iterations: proxsuite iterations of the last QP (0 for the closed form).
-    barrier_values: ``b(s)`` per row.
-    active: which CBF rows are active (tight) at the applied action.
-    active_low, active_high: which action bounds are active.
+    barrier_values: ``b(s)`` per row (spatial rows first, then behavioural).
     slack: slack of each behavioural row (zeros unless relaxed).
-    max_violation: worst ``G a - h`` over the spatial rows at the applied action (``<= ~0`` unless
-        the fallback was needed).
     behavioural: which rows are behavioural.
+    residual: ``G_i a - h_i`` per row at the applied action, rows normalised (``<= 0`` holds).
+
+    Derived (computed on access, to keep the hot path short): ``intervened``, ``active``,
+    ``active_low``, ``active_high``, ``max_violation`` (worst spatial residual: ``<= ~0`` unless
+    the fallback was needed), ``relaxed``.
     """
 
     action: np.ndarray
     nominal: np.ndarray
     status: str
     fallback: str | None
-    intervened: bool
     qp_status: str
     solve_time: float
     iterations: int
     barrier_values: np.ndarray
-    active: np.ndarray
-    active_low: np.ndarray
-    active_high: np.ndarray
     slack: np.ndarray
-    max_violation: float
     behavioural: np.ndarray = field(repr=False)
+    residual: np.ndarray = field(repr=False)
+    action_low: np.ndarray = field(repr=False)
+    action_high: np.ndarray = field(repr=False)
+
+    @property
+    def intervened(self) -> bool:
+        """Whether the applied action differs from the nominal one (beyond 1e-9)."""
+        return bool(np.abs(self.action - self.nominal).max() > 1e-9)
+
+    @property
+    def active(self) -> np.ndarray:
+        """Which CBF rows are tight at the applied action."""
+        return self.residual >= -1e-7
+
+    @property
+    def active_low(self) -> np.ndarray:
+        """Which lower action bounds are active."""
+        return self.action <= self.action_low + 1e-9
+
+    @property
+    def active_high(self) -> np.ndarray:
+        """Which upper action bounds are active."""
+        return self.action >= self.action_high - 1e-9
+
+    @property
+    def max_violation(self) -> float:
+        """Worst normalised residual over the spatial rows (0 if there are none)."""
+        spatial = self.residual[~self.behavioural]
+        return float(spatial.max()) if spatial.size else 0.0
 
     @property
     def relaxed(self) -> bool:
@@ -203,6 +229,11 @@ class QPCascade:
         """Solve the cascade for normalised rows ``gn (r, m)``, ``hn (r,)``."""
         m = self.m
         slack = np.zeros(self.rb)
+        # the box projection of the nominal action, if it meets every row, *is* the optimum
+        # (all rows inactive, KKT holds): no solver call needed
+        a0 = np.clip(a_des, self.low, self.high)
+        if self.r == 0 or (gn @ a0 - hn).max() <= 0.0:
+            return a0, "ok", None, "closed_form", 0, slack
         np.negative(a_des, out=self._q)
         qp = self.hard
         self._run(qp, self._q, gn, hn, self._lrow)
@@ -290,8 +321,15 @@ class _PersistentQP:
         self.ok = self.results.info.status in _SOLVED
 
 
+_STATUS_NAMES: dict = {}
+
+
 def _status(qp) -> str:
-    return str(qp.results.info.status).rsplit(".", 1)[-1]
+    st = qp.results.info.status
+    name = _STATUS_NAMES.get(st)
+    if name is None:
+        name = _STATUS_NAMES[st] = str(st).rsplit(".", 1)[-1]
+    return name
 
 
 class SafetyFilter:
@@ -391,6 +429,15 @@ class SafetyFilter:
         )
         self._slack_weight = slack_weight
         self._fallback = fallback
+        self._bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._slots = []
+        for bar in self.barriers:
+            idx = np.asarray(bar.state_indices)
+            if np.all(np.diff(idx) == 1):
+                sl = slice(int(idx[0]), int(idx[-1]) + 1)
+                self._slots.append((bar, sl, (sl, sl)))
+            else:
+                self._slots.append((bar, idx, np.ix_(idx, idx)))
         max_idx = max(max(b.state_indices) for b in self.barriers)
         if n_state is not None and n_state <= max_idx:
             raise ValueError(f"n_state={n_state} but a barrier reads state index {max_idx}")
@@ -473,9 +520,16 @@ class SafetyFilter:
                     f"df must be {lead + (n, n)} and dg {lead + (n, self.m, n)}, "
                     f"got {df.shape} and {dg.shape}"
                 )
-        for name, arr in (("state", s), ("a_des", a_des), ("f", f), ("g", g)):
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"{name} contains NaN or inf")
+        # one reduction per array (NaN/inf propagate through the sum); the detailed test only
+        # runs to name the culprit (or to clear a finite overflow)
+        total = float(s.sum()) + float(a_des.sum()) + float(f.sum()) + float(g.sum())
+        if self.needs_jacobian:
+            total += float(df.sum()) + float(dg.sum())
+        if not math.isfinite(total):
+            arrays = (("state", s), ("a_des", a_des), ("f", f), ("g", g), ("df", df), ("dg", dg))
+            for name, arr in arrays:
+                if arr is not None and not np.all(np.isfinite(np.asarray(arr, dtype=float))):
+                    raise ValueError(f"{name} contains NaN or inf")
         if (self.e_s is not None and self.e_s.size != n) or (
             self.e_sdot is not None and self.e_sdot.size != n
         ):
@@ -492,17 +546,47 @@ class SafetyFilter:
         dg: np.ndarray | None = None,
     ) -> FilterResult:
         """Filter one action given the dynamics as arrays ``f (n,)``, ``g (n, m)``,
-        ``df (n, n)``, ``dg (n, m, n)`` at the observed state ``s (n,)``."""
+        ``df (n, n)``, ``dg (n, m, n)`` at the observed state ``s (n,)``.
+
+        This is the hot path: barriers are evaluated point-wise into preallocated buffers and
+        the rows built by :func:`~ssp_gym.safety.cbf.robust_cbf_rows_single`.
+        """
         t0 = time.perf_counter()
         s, a_des, f, g, df, dg = self._check(s, a_des, f, g, df, dg, batch=False)
-        gm, h, b = self.rows(
-            s[None],
-            f[None],
-            g[None],
-            None if df is None else df[None],
-            None if dg is None else dg[None],
+        b, grad, hess = self._buffers(s.shape[0])
+        for i, (bar, sl, ix) in enumerate(self._slots):
+            v, gl, hl = bar.point_all(s[sl])
+            b[i] = v
+            grad[i, sl] = gl
+            hess[i][ix] = hl
+        gm, h = robust_cbf_rows_single(
+            b,
+            grad,
+            hess,
+            f,
+            g,
+            df,
+            dg,
+            gamma=self.gamma,
+            e_sdot=self.e_sdot,
+            e_s=self.e_s,
+            action_bound=self.action_bound,
+            dt=self.dt,
+            curvature=self.curvature,
+            dual=self.dual,
+            e_sdot_l1=self.e_sdot_l1,
+            need_box=self.needs_jacobian,
         )
-        return self._solve_one(gm[0], h[0], b[0], a_des, t0)
+        return self._solve_one(gm, h, b.copy(), a_des, t0)
+
+    def _buffers(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-state-size buffers; entries outside each barrier's slice stay zero."""
+        buf = self._bufs.get(n)
+        if buf is None:
+            r = len(self.barriers)
+            buf = (np.zeros(r), np.zeros((r, n)), np.zeros((r, n, n)))
+            self._bufs[n] = buf
+        return buf
 
     def filter(self, s: np.ndarray, a_des: np.ndarray, model: ControlAffine) -> FilterResult:
         """Filter one action for a :class:`~ssp_gym.safety.protocols.ControlAffine` model."""
@@ -521,23 +605,18 @@ class SafetyFilter:
         return self._result(a, a_des, status, fb, qps, it, slack, b, gn, hn, t0)
 
     def _result(self, a, a_des, status, fb, qps, it, slack, b, gn, hn, t0) -> FilterResult:
-        resid = gn @ a - hn
-        rs = self.n_spatial
-        viol = float(resid[:rs].max()) if rs else 0.0
         return FilterResult(
             action=a,
             nominal=a_des,
             status=status,
             fallback=fb,
-            intervened=bool(np.max(np.abs(a - a_des)) > 1e-9),
             qp_status=qps,
             solve_time=time.perf_counter() - t0,
-            iterations=int(it),
+            iterations=it,
             barrier_values=b,
-            active=resid >= -1e-7,
-            active_low=a <= self.low + 1e-9,
-            active_high=a >= self.high - 1e-9,
             slack=slack,
-            max_violation=viol,
             behavioural=self.behavioural,
+            residual=gn @ a - hn,
+            action_low=self.low,
+            action_high=self.high,
         )

@@ -82,6 +82,8 @@ class TaskSpaceBarrier(Barrier):
             raise ValueError("scale must be finite and invertible")
         self.scale = w
         self._wtw2 = 2.0 * w.T @ w
+        self._neg_wtw2 = -self._wtw2
+        self._neg_wtw2.setflags(write=False)
         self.states = demos
         self._tree = cKDTree(demos @ w.T)
 
@@ -93,6 +95,10 @@ class TaskSpaceBarrier(Barrier):
     def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         dist, near = self.nearest(x)
         return self.radius**2 - dist**2, -(x - near) @ self._wtw2
+
+    def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        dist, j = self._tree.query(self.scale @ x)
+        return self.radius**2 - dist * dist, (self.states[j] - x) @ self._wtw2, self._neg_wtw2
 
     def local_hessian(self, x: np.ndarray) -> np.ndarray:
         k = x.shape[1]

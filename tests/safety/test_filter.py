@@ -220,3 +220,33 @@ def test_bad_inputs_raise():
         BatchSafetyFilter(filt, 0)
     with pytest.raises(ValueError, match="expected 2"):
         BatchSafetyFilter(filt, 2).filter(np.ones((3, 3)), np.ones((3, 3)), model)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seeds, st.sampled_from(["elementwise", "l1"]), st.floats(0.0, 5.0))
+def test_single_row_builder_equals_batched(seed, dual, curvature):
+    from ssp_gym.safety.cbf import robust_cbf_rows_single
+
+    rng = np.random.default_rng(seed)
+    r, n, m = 3, 6, 4
+    args = (
+        rng.normal(size=(1, r)),
+        rng.normal(size=(1, r, n)),
+        rng.normal(size=(1, r, n, n)),
+        rng.normal(size=(1, n)),
+        rng.normal(size=(1, n, m)),
+        rng.normal(size=(1, n, n)),
+        rng.normal(size=(1, n, m, n)),
+    )
+    kw = dict(
+        gamma=7.0,
+        e_sdot=rng.uniform(0, 0.1, n),
+        e_s=rng.uniform(0, 0.01, n),
+        action_bound=rng.uniform(0.5, 2, m),
+        dt=0.02,
+        curvature=curvature,
+        dual=dual,
+    )
+    G, h = robust_cbf_rows(*args, **kw)
+    G1, h1 = robust_cbf_rows_single(*(x[0] for x in args), **kw)
+    assert np.allclose(G[0], G1) and np.allclose(h[0], h1)

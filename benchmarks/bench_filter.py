@@ -1,0 +1,130 @@
+"""Speed of the robust CBF-QP safety filter (one step, and batched for a vector env).
+
+Setting: 6-D pose state, 4-D motion action, three barriers (a sphere and a cylinder no-go zone,
+and the task-space barrier over 10,000 demonstration states), robust rows with per-dimension
+``e_sdot`` and ``e_s`` and the zero-order-hold drift over ``dt``, dynamics given as arrays
+``f, g, df/ds, dg/ds`` (as the Neural ODE's numpy route returns them). States are safe; half of
+them sit within 3 mm of the sphere with the nominal action heading straight into it, so a good
+share of the steps has an active constraint. The timings of the steps where proxsuite ran and of
+those the clipped nominal action settled are printed separately.
+
+Run: ``python benchmarks/bench_filter.py [--steps 5000] [--batch 64]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from ssp_gym.safety import BatchSafetyFilter, Cylinder, SafetyFilter, Sphere, TaskSpaceBarrier
+
+
+def make_filter(rng: np.random.Generator) -> SafetyFilter:
+    demos = np.concatenate(
+        [rng.uniform(-0.1, 0.1, (10_000, 3)), rng.uniform(-0.5, 0.5, (10_000, 3))], axis=1
+    )
+    barriers = [
+        Sphere([0.03, 0.0, 0.0], 0.02),
+        Cylinder([-0.03, 0.02, 0.0], [0.0, 0.0, 1.0], 0.015, 0.06),
+        TaskSpaceBarrier(demos, radius=0.5, scale=[10.0, 10.0, 10.0, 1.0, 1.0, 1.0]),
+    ]
+    return SafetyFilter(
+        barriers,
+        -np.ones(4),
+        np.ones(4),
+        gamma=10.0,
+        e_sdot=np.full(6, 1e-3),
+        e_s=np.full(6, 2e-4),
+        dt=0.01,
+        n_state=6,
+    )
+
+
+def problems(rng: np.random.Generator, n: int, zones=None):
+    s = np.concatenate([rng.uniform(-0.06, 0.06, (n, 3)), rng.uniform(-0.3, 0.3, (n, 3))], 1)
+    if zones is not None:  # a deployed filter runs at safe states: redraw those inside a zone
+        inside = np.any([z.value(s) < 0 for z in zones], axis=0)
+        while inside.any():
+            k = int(inside.sum())
+            s[inside, :3] = rng.uniform(-0.06, 0.06, (k, 3))
+            inside = np.any([z.value(s) < 0 for z in zones], axis=0)
+    f = rng.normal(0, 1e-3, (n, 6))
+    g = np.zeros((n, 6, 4))
+    g[:, [0, 1, 2, 5], [0, 1, 2, 3]] = 0.02  # dx, dy, dz, dyaw
+    g += rng.normal(0, 1e-3, g.shape)
+    df = rng.normal(0, 1e-3, (n, 6, 6))
+    dg = rng.normal(0, 1e-4, (n, 6, 4, 6))
+    a_des = rng.uniform(-1, 1, (n, 4))
+    if zones is not None:
+        # half of the systems sit within 3 mm of the sphere and head straight into it
+        half = rng.random(n) < 0.5
+        k = int(half.sum())
+        sph = zones[0]
+        d = rng.normal(size=(k, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        s[half, :3] = sph.center + (sph.radius + rng.uniform(1e-4, 3e-3, (k, 1))) * d
+        a_des[half, :3] = -d
+    return s, a_des, f, g, df, dg
+
+
+def stats(times: np.ndarray) -> str:
+    return f"median {np.median(times) * 1e6:8.1f} us   p99 {np.percentile(times, 99) * 1e6:8.1f} us"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=5000)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+
+    filt = make_filter(rng)
+    zones = filt.barriers[: filt.n_spatial]
+    s, a_des, f, g, df, dg = problems(rng, args.steps, zones)
+    for i in range(200):  # warm-up
+        filt.filter_arrays(s[i], a_des[i], f[i], g[i], df[i], dg[i])
+    times = np.empty(args.steps)
+    solver = np.zeros(args.steps, dtype=bool)
+    inter = 0
+    status: dict[str, int] = {}
+    for i in range(args.steps):
+        t0 = time.perf_counter()
+        res = filt.filter_arrays(s[i], a_des[i], f[i], g[i], df[i], dg[i])
+        times[i] = time.perf_counter() - t0
+        solver[i] = res.qp_status != "closed_form"
+        inter += res.intervened
+        status[res.status] = status.get(res.status, 0) + 1
+    print(f"single step  (3 barriers, 4-D action, robust rows, arrays): {stats(times)}")
+    print(
+        f"  steps where proxsuite ran ({solver.mean():.0%}): {stats(times[solver])}\n"
+        f"  steps settled by the clipped nominal ({1 - solver.mean():.0%}): "
+        f"{stats(times[~solver])}\n"
+        f"  intervened on {inter / args.steps:.0%} of steps, status {status}"
+    )
+
+    n = args.batch
+    reps = max(50, args.steps // n)
+    for backend in ("closed_form", "proxsuite_parallel"):
+        batch = BatchSafetyFilter(make_filter(np.random.default_rng(args.seed)), n, backend)
+        data = [problems(rng, n, zones) for _ in range(reps)]
+        for d in data[:10]:
+            batch.filter_arrays(*d)
+        bt = np.empty(reps)
+        methods: dict[str, int] = {}
+        for k, d in enumerate(data):
+            t0 = time.perf_counter()
+            res = batch.filter_arrays(*d)
+            bt[k] = time.perf_counter() - t0
+            for m in res.method:
+                methods[m] = methods.get(m, 0) + 1
+        print(
+            f"batched {n:3d} [{backend:18s}]: {stats(bt)}   "
+            f"throughput {n / np.median(bt):10,.0f} systems/s   solved by {methods}"
+        )
+
+
+if __name__ == "__main__":
+    main()
