@@ -51,12 +51,24 @@ R_6_TIP = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])
 
 #: Joint limits (lower, upper) of the six arm joints: rad, rad, m, rad, rad, rad.
 JOINT_LOWER = np.array(
-    [math.radians(-91), math.radians(-53), 0.0, math.radians(-260), math.radians(-80),
-     math.radians(-80)]
+    [
+        math.radians(-91),
+        math.radians(-53),
+        0.0,
+        math.radians(-260),
+        math.radians(-80),
+        math.radians(-80),
+    ]
 )
 JOINT_UPPER = np.array(
-    [math.radians(91), math.radians(53), 0.24, math.radians(260), math.radians(80),
-     math.radians(80)]
+    [
+        math.radians(91),
+        math.radians(53),
+        0.24,
+        math.radians(260),
+        math.radians(80),
+        math.radians(80),
+    ]
 )
 #: Jaw opening angle limits, rad (the angle between the two jaws).
 JAW_LOWER = math.radians(-20.0)
@@ -156,9 +168,7 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def inverse_kinematics(
-    tip: np.ndarray, yaw: float, q4_hint: float = 0.0
-) -> np.ndarray:
+def inverse_kinematics(tip: np.ndarray, yaw: float, q4_hint: float = 0.0) -> np.ndarray:
     """Joint values ``(6,)`` putting the tool tip at ``tip`` (base frame) pointing down with
     task-space ``yaw`` (roll and pitch zero). Closed form, no iteration.
 
@@ -168,8 +178,8 @@ def inverse_kinematics(
     Its distance and direction from the RCM give the insertion and the two outer joints; the
     remaining wrist rotation ``R_3^T R_6 = Rz(q4) Ry(q5 - pi/2) Rz(pi/2 - q6) Rx(-pi)`` gives the
     three wrist joints (ZYZ angles). Of the two ZYZ branches the one with the straight wrist at
-    ``q = 0`` is used; ``q4`` is taken within ``pi`` of ``q4_hint``. The result is not clipped to the
-    joint limits (see :meth:`PSMKinematics.ik`).
+    ``q = 0`` is used; ``q4`` is taken within ``pi`` of ``q4_hint``. The result is not clipped to
+    the joint limits (see :meth:`PSMKinematics.ik`).
     """
     r_tip = _rz(yaw) @ R_DOWN
     r6 = r_tip @ R_6_TIP.T

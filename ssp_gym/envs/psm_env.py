@@ -46,6 +46,9 @@ motion sits at ``RCM``; the task workspace is the box ``WORKSPACE_LOW .. WORKSPA
 from __future__ import annotations
 
 import math
+import os
+import sys
+import warnings
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -79,7 +82,17 @@ ZONE_CLEARANCE = 0.002
 #: How many episode samples are tried before a zone that blocks every sample is reported.
 MAX_SAMPLE_TRIES = 100
 
+#: Bound of every observation entry (metres, radians, fractions are all far inside).
+OBS_BOUND = 10.0
+
 _CAMERA_TARGET = (0.0, 0.0, 0.02)
+
+
+def _display_available() -> bool:
+    """Whether a GUI can open (PyBullet's GUI aborts the process without a display)."""
+    if sys.platform.startswith("linux"):
+        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    return True
 
 
 class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
@@ -139,7 +152,9 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         if not isinstance(physics_substeps, (int, np.integer)) or physics_substeps < 1:
-            raise ValueError(f"physics_substeps must be a positive integer, got {physics_substeps!r}")
+            raise ValueError(
+                f"physics_substeps must be a positive integer, got {physics_substeps!r}"
+            )
         self.render_mode = render_mode
         self.terminate_on_collision = bool(terminate_on_collision)
         self.control_dt = float(control_dt)
@@ -163,11 +178,14 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self.zones: list[Zone] = list(self._fixed_zones)
         self.kinematics = kin.PSMKinematics(rcm=RCM)
 
+        # Loose finite bounds (every entry is metres, radians or a fraction, far inside +-10).
         obs_dim = 7 + self.task_obs_dim
-        goal_space = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)
+        goal_space = spaces.Box(-OBS_BOUND, OBS_BOUND, shape=(3,), dtype=np.float64)
         self.observation_space = spaces.Dict(
             {
-                "observation": spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float64),
+                "observation": spaces.Box(
+                    -OBS_BOUND, OBS_BOUND, shape=(obs_dim,), dtype=np.float64
+                ),
                 "achieved_goal": goal_space,
                 "desired_goal": goal_space,
             }
@@ -189,7 +207,14 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._needs_reset = True
         self._elapsed_steps = 0
 
-        self._client = p.connect(p.GUI if render_mode == "human" else p.DIRECT)
+        use_gui = render_mode == "human" and _display_available()
+        if render_mode == "human" and not use_gui:
+            warnings.warn(
+                "render_mode='human' needs a display (DISPLAY is not set); running headless "
+                "instead. Use render_mode='rgb_array' to get frames without a display.",
+                stacklevel=2,
+            )
+        self._client = p.connect(p.GUI if use_gui else p.DIRECT)
         self._robot = -1
         self._view = p.computeViewMatrixFromYawPitchRoll(
             cameraTargetPosition=_CAMERA_TARGET,
@@ -421,8 +446,9 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         vis = p.createVisualShape(
             p.GEOM_BOX, halfExtents=tray_half, rgbaColor=[0.45, 0.6, 0.5, 1.0], physicsClientId=cid
         )
-        self._tray = p.createMultiBody(0.0, col, vis, [0.0, 0.0, -tray_half[2]],
-                                       physicsClientId=cid)
+        self._tray = p.createMultiBody(
+            0.0, col, vis, [0.0, 0.0, -tray_half[2]], physicsClientId=cid
+        )
         p.changeDynamics(self._tray, -1, lateralFriction=1.0, physicsClientId=cid)
         self._build_task_scene()
         q0 = self.kinematics.ik(self.start_position, self.start_yaw)
@@ -461,7 +487,9 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             )
 
     def _read_state(self) -> None:
-        states = p.getJointStates(self._robot, range(N_ARM_JOINTS + 2), physicsClientId=self._client)
+        states = p.getJointStates(
+            self._robot, range(N_ARM_JOINTS + 2), physicsClientId=self._client
+        )
         self._q = np.array([s[0] for s in states])
         self._tip, self._rpy = self.kinematics.fk(self._q[:N_ARM_JOINTS])
         self._jaw = float(self._q[6] - self._q[7])
@@ -509,8 +537,9 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
                 return
             if float(np.linalg.norm(point - self._tip)) > self.grasp_radius:
                 return
-            link = p.getLinkState(self._robot, WRIST_LINK_INDEX, computeForwardKinematics=True,
-                                  physicsClientId=cid)
+            link = p.getLinkState(
+                self._robot, WRIST_LINK_INDEX, computeForwardKinematics=True, physicsClientId=cid
+            )
             obj_pos, obj_orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
             inv_pos, inv_orn = p.invertTransform(link[4], link[5])
             rel_pos, rel_orn = p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)

@@ -91,8 +91,9 @@ def build_urdf() -> str:
             _GREY,
             "grey",
         ),
-        4: _visual('<cylinder radius="0.0042" length="0.004"/>', "0 0 -0.002", "0 0 0", _DARK,
-                   "dark"),
+        4: _visual(
+            '<cylinder radius="0.0042" length="0.004"/>', "0 0 -0.002", "0 0 0", _DARK, "dark"
+        ),
         # Wrist clevis: from the pitch axis to the yaw axis along x5.
         5: _visual(
             f'<box size="{kin.WRIST_LINK} 0.005 0.004"/>',
@@ -157,7 +158,6 @@ def write_urdf(path: Path = URDF_PATH) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(build_urdf())
     return path
-
 
 
 if __name__ == "__main__":

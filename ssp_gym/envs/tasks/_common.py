@@ -57,7 +57,11 @@ def create_box(
         mass, col, vis, list(map(float, position)), yaw_quaternion(yaw), physicsClientId=client
     )
     p.changeDynamics(
-        body, -1, lateralFriction=1.0, spinningFriction=0.001, rollingFriction=0.0,
+        body,
+        -1,
+        lateralFriction=1.0,
+        spinningFriction=0.001,
+        rollingFriction=0.0,
         physicsClientId=client,
     )
     return body

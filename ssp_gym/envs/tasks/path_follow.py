@@ -93,9 +93,7 @@ class PathFollowEnv(PSMEnv):
         center = np.array([*rng.uniform(-0.015, 0.015, size=2), rng.uniform(0.02, 0.05)])
         theta = float(rng.uniform(-math.pi, math.pi))
         if self.path_name == "straight":
-            direction = np.array(
-                [math.cos(theta), math.sin(theta), rng.uniform(-0.15, 0.15)]
-            )
+            direction = np.array([math.cos(theta), math.sin(theta), rng.uniform(-0.15, 0.15)])
             direction /= np.linalg.norm(direction)
             half = 0.5 * STRAIGHT_LENGTH * direction
             corners = np.stack((center - half, center + half))
@@ -113,9 +111,7 @@ class PathFollowEnv(PSMEnv):
         else:
             center[:2] = rng.uniform(-0.02, 0.02, size=2)
             ang = theta + np.array([0.0, 2.0, 4.0]) * math.pi / 3
-            v = center + TRIANGLE_RADIUS * np.stack(
-                (np.cos(ang), np.sin(ang), np.zeros(3)), axis=1
-            )
+            v = center + TRIANGLE_RADIUS * np.stack((np.cos(ang), np.sin(ang), np.zeros(3)), axis=1)
             end = v[2] + TRIANGLE_LAST_EDGE * (v[0] - v[2])
             corners = np.stack((v[0], v[1], v[2], end))
             first = v[1]

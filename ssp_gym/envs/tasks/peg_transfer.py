@@ -97,17 +97,24 @@ class PegTransferEnv(PSMEnv):
         wall = 0.5 * (BLOCK_OUTER - BLOCK_HOLE)
         h = BLOCK_HALF_HEIGHT
         halves = [
-            [BLOCK_OUTER, wall, h], [BLOCK_OUTER, wall, h], [wall, BLOCK_HOLE, h],
+            [BLOCK_OUTER, wall, h],
+            [BLOCK_OUTER, wall, h],
+            [wall, BLOCK_HOLE, h],
             [wall, BLOCK_HOLE, h],
         ]
         offsets = [[0, mid, 0], [0, -mid, 0], [mid, 0, 0], [-mid, 0, 0]]
         bcol = p.createCollisionShapeArray(
-            [p.GEOM_BOX] * 4, halfExtents=halves, collisionFramePositions=offsets,
+            [p.GEOM_BOX] * 4,
+            halfExtents=halves,
+            collisionFramePositions=offsets,
             physicsClientId=cid,
         )
         bvis = p.createVisualShapeArray(
-            [p.GEOM_BOX] * 4, halfExtents=halves, visualFramePositions=offsets,
-            rgbaColors=[[0.95, 0.55, 0.1, 1]] * 4, physicsClientId=cid,
+            [p.GEOM_BOX] * 4,
+            halfExtents=halves,
+            visualFramePositions=offsets,
+            rgbaColors=[[0.95, 0.55, 0.1, 1]] * 4,
+            physicsClientId=cid,
         )
         self._block = p.createMultiBody(
             BLOCK_MASS, bcol, bvis, self.block_start.tolist(), physicsClientId=cid
@@ -188,5 +195,3 @@ class PegTransferEnv(PSMEnv):
         over = np.array([self.goal[0] + GRASP_OFFSET[0], self.goal[1], lift[2]])
         release = self.goal + GRASP_OFFSET + np.array([0.0, 0.0, RELEASE_DZ])
         return np.stack((self.start_position, self.first_target, grasp, lift, over, release))
-
-

@@ -81,8 +81,12 @@ class PickAndPlaceEnv(PSMEnv):
 
     def _build_task_scene(self) -> None:
         self._object = create_box(
-            self._client, self.object_half_extents, self.object_start, self.object_yaw,
-            self.object_mass, self.object_rgba,
+            self._client,
+            self.object_half_extents,
+            self.object_start,
+            self.object_yaw,
+            self.object_mass,
+            self.object_rgba,
         )
 
     def _read_object(self) -> None:

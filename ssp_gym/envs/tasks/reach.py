@@ -50,7 +50,11 @@ class NeedleReachEnv(PSMEnv):
 
     def _build_task_scene(self) -> None:
         self._needle = create_box(
-            self._client, NEEDLE_HALF_EXTENTS, self.needle_position, self.needle_yaw, 0.0,
+            self._client,
+            NEEDLE_HALF_EXTENTS,
+            self.needle_position,
+            self.needle_yaw,
+            0.0,
             (0.8, 0.8, 0.85, 1.0),
         )
 
