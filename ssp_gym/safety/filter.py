@@ -273,7 +273,8 @@ class _PersistentQP:
     """One proxsuite dense QP with box constraints, initialised once, then only updated."""
 
     def __init__(self, n, n_in, hm, lo, hi, eps_abs, max_iter):
-        qp = _dense.QP(n, 0, n_in, True)
+        # H is diagonal in every QP of the cascade (and the CLF): proxsuite can exploit it
+        qp = _dense.QP(n, 0, n_in, True, _dense.HessianType.Diagonal)
         qp.settings.eps_abs = eps_abs
         qp.settings.eps_rel = 0.0
         # without the duality-gap test proxsuite may stop at a point with a small residual
@@ -520,21 +521,25 @@ class SafetyFilter:
                     f"df must be {lead + (n, n)} and dg {lead + (n, self.m, n)}, "
                     f"got {df.shape} and {dg.shape}"
                 )
-        # one reduction per array (NaN/inf propagate through the sum); the detailed test only
-        # runs to name the culprit (or to clear a finite overflow)
-        total = float(s.sum()) + float(a_des.sum()) + float(f.sum()) + float(g.sum())
-        if self.needs_jacobian:
-            total += float(df.sum()) + float(dg.sum())
-        if not math.isfinite(total):
-            arrays = (("state", s), ("a_des", a_des), ("f", f), ("g", g), ("df", df), ("dg", dg))
-            for name, arr in arrays:
-                if arr is not None and not np.all(np.isfinite(np.asarray(arr, dtype=float))):
-                    raise ValueError(f"{name} contains NaN or inf")
+        if batch:
+            self._check_finite(s, a_des, f, g, df, dg)
+        # single step (hot path): check s and a_des here; f, g, df, dg reach every row, whose
+        # finiteness is checked once after they are built
+        elif not math.isfinite(float(s.sum()) + float(a_des.sum())):
+            self._check_finite(s, a_des, f, g, df, dg)
         if (self.e_s is not None and self.e_s.size != n) or (
             self.e_sdot is not None and self.e_sdot.size != n
         ):
             raise ValueError(f"e_s and e_sdot must have {n} entries (the state dimension)")
         return s, a_des, f, g, df, dg
+
+    @staticmethod
+    def _check_finite(s, a_des, f, g, df, dg) -> None:
+        """Name the first input with NaN or inf (a one-reduction-per-array test)."""
+        arrays = (("state", s), ("a_des", a_des), ("f", f), ("g", g), ("df", df), ("dg", dg))
+        for name, arr in arrays:
+            if arr is not None and not np.all(np.isfinite(np.asarray(arr, dtype=float))):
+                raise ValueError(f"{name} contains NaN or inf")
 
     def filter_arrays(
         self,
@@ -577,6 +582,9 @@ class SafetyFilter:
             e_sdot_l1=self.e_sdot_l1,
             need_box=self.needs_jacobian,
         )
+        if not math.isfinite(float(gm.sum()) + float(h.sum())):
+            self._check_finite(s, a_des, f, g, df, dg)
+            raise ValueError("the CBF rows are not finite (barrier values or derivatives overflow)")
         return self._solve_one(gm, h, b.copy(), a_des, t0)
 
     def _buffers(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -250,3 +250,15 @@ def test_single_row_builder_equals_batched(seed, dual, curvature):
     G, h = robust_cbf_rows(*args, **kw)
     G1, h1 = robust_cbf_rows_single(*(x[0] for x in args), **kw)
     assert np.allclose(G[0], G1) and np.allclose(h[0], h1)
+
+
+@pytest.mark.parametrize("which", ["f", "g", "df", "dg"])
+def test_nan_dynamics_raise(which):
+    model = SingleIntegrator(3)
+    filt = SafetyFilter([Sphere([0, 0, 0], 0.1)], -np.ones(3), np.ones(3), e_s=1e-3 * np.ones(3))
+    s = np.array([0.3, 0.0, 0.0])
+    arrays = dict(zip(["f", "g", "df", "dg"], model.fg_jacobian(s)))
+    arrays[which] = arrays[which].copy()
+    arrays[which].flat[0] = np.nan
+    with pytest.raises(ValueError, match=f"{which} contains NaN"):
+        filt.filter_arrays(s, np.zeros(3), **arrays)
