@@ -85,7 +85,7 @@ MAX_SAMPLE_TRIES = 100
 #: Bound of every observation entry (metres, radians, fractions are all far inside).
 OBS_BOUND = 10.0
 
-_CAMERA_TARGET = (0.0, 0.0, 0.02)
+_CAMERA_TARGET = (0.0, 0.0, 0.03)
 
 
 def _display_available() -> bool:
@@ -216,10 +216,11 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             )
         self._client = p.connect(p.GUI if use_gui else p.DIRECT)
         self._robot = -1
+        self._zone_bodies = []
         self._view = p.computeViewMatrixFromYawPitchRoll(
             cameraTargetPosition=_CAMERA_TARGET,
-            distance=0.22,
-            yaw=35.0,
+            distance=0.16,
+            yaw=50.0,
             pitch=-35.0,
             roll=0.0,
             upAxisIndex=2,
@@ -349,9 +350,32 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         return obs, reward, terminated, False, info
 
     def render(self) -> np.ndarray | None:
-        """An RGB frame ``(H, W, 3)`` uint8 in ``rgb_array`` mode (TinyRenderer, headless)."""
+        """An RGB frame ``(H, W, 3)`` uint8 in ``rgb_array`` mode (TinyRenderer, headless).
+
+        TinyRenderer draws no transparency, so zones are made translucent by blending a frame
+        with them and one without them (the zone bodies moved out of view for the second).
+        """
         if self.render_mode != "rgb_array":
             return None
+        frame = self._camera_frame()
+        if self._zone_bodies:
+            cid = self._client
+            poses = [
+                p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in self._zone_bodies
+            ]
+            for b in self._zone_bodies:
+                p.resetBasePositionAndOrientation(
+                    b, [0, 0, 50.0], [0, 0, 0, 1], physicsClientId=cid
+                )
+            behind = self._camera_frame()
+            for b, (pos, orn) in zip(self._zone_bodies, poses, strict=True):
+                p.resetBasePositionAndOrientation(b, pos, orn, physicsClientId=cid)
+            mask = np.any(frame != behind, axis=2, keepdims=True)
+            blend = (0.55 * frame + 0.45 * behind).astype(np.uint8)
+            frame = np.where(mask, blend, frame)
+        return frame
+
+    def _camera_frame(self) -> np.ndarray:
         _, _, rgba, _, _ = p.getCameraImage(
             self.render_width,
             self.render_height,
@@ -423,6 +447,7 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         cid = self._client
         self._grasp_constraint = None
         self._grasped_body = None
+        self._zone_bodies: list[int] = []
         p.resetSimulation(physicsClientId=cid)
         if self.render_mode == "human":
             p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 0, physicsClientId=cid)
@@ -462,7 +487,7 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._command(q0, self._jaw_target)
         if self.render_mode is not None:
             self._draw_markers()
-            draw_zones(self.zones, cid)
+            self._zone_bodies = draw_zones(self.zones, cid)
         if self.render_mode == "human":
             p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 1, physicsClientId=cid)
 
