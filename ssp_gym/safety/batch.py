@@ -46,6 +46,19 @@ from ssp_gym.safety.protocols import ControlAffine
 __all__ = ["BatchSafetyFilter", "BatchFilterResult"]
 
 
+def _batched(fun, s: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``fun`` on a batch of states; models whose ``fg_jacobian`` only takes one state (the
+    protocol's minimum) are called state by state and the results stacked."""
+    try:
+        out = fun(s)
+        if all(np.shape(o)[:1] == (s.shape[0],) and np.ndim(o) >= 2 for o in out):
+            return tuple(np.asarray(o, dtype=float) for o in out)
+    except (ValueError, IndexError):
+        pass
+    per_state = [fun(x) for x in s]
+    return tuple(np.stack(parts) for parts in zip(*per_state))
+
+
 @dataclass
 class BatchFilterResult:
     """Per-system results of one batched step (arrays over the first axis ``N``).
@@ -128,11 +141,11 @@ class BatchSafetyFilter:
     def filter(self, s: np.ndarray, a_des: np.ndarray, model: ControlAffine) -> BatchFilterResult:
         """Filter ``a_des (N, m)`` at states ``s (N, n)``; ``model`` must accept batches."""
         s = np.asarray(s, dtype=float)
+        if s.ndim != 2:
+            raise ValueError(f"states must have shape (N, n), got {s.shape}")
         if self.single.needs_jacobian:
-            f, g, df, dg = model.fg_jacobian(s)
-            return self.filter_arrays(s, a_des, f, g, df, dg)
-        f, g = model.fg(s)
-        return self.filter_arrays(s, a_des, f, g)
+            return self.filter_arrays(s, a_des, *_batched(model.fg_jacobian, s))
+        return self.filter_arrays(s, a_des, *_batched(model.fg, s))
 
     def filter_arrays(
         self,

@@ -262,3 +262,23 @@ def test_nan_dynamics_raise(which):
     arrays[which].flat[0] = np.nan
     with pytest.raises(ValueError, match=f"{which} contains NaN"):
         filt.filter_arrays(s, np.zeros(3), **arrays)
+
+
+def test_batch_accepts_single_state_jacobian_models():
+    class OneAtATime(SingleIntegrator):
+        def fg_jacobian(self, s):
+            if np.ndim(s) != 1:
+                raise ValueError("one state only")
+            return super().fg_jacobian(s)
+
+    model = OneAtATime(3)
+    kw = dict(e_s=1e-3 * np.ones(3), dt=0.01)
+    single = SafetyFilter([Sphere([0, 0, 0], 0.1)], -np.ones(3), np.ones(3), **kw)
+    batch = BatchSafetyFilter(
+        SafetyFilter([Sphere([0, 0, 0], 0.1)], -np.ones(3), np.ones(3), **kw), 3
+    )
+    s = np.array([[0.15, 0, 0], [0, 0.2, 0], [0, 0, 0.5]])
+    a = -np.eye(3)
+    res = batch.filter(s, a, model)
+    for i in range(3):
+        assert np.allclose(res.actions[i], single.filter(s[i], a[i], model).action, atol=1e-7)
