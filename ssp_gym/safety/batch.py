@@ -207,7 +207,7 @@ class BatchSafetyFilter:
         self, gn: np.ndarray, hn: np.ndarray, a_des: np.ndarray, out: np.ndarray
     ) -> np.ndarray:
         """Fill ``out`` where the optimum has at most one active row; return that mask."""
-        low, high, tol = self.low, self.high, self.tol
+        low, high = self.low, self.high
         a0 = np.clip(a_des, low, high)
         viol0 = np.matmul(gn, a0[:, :, None])[..., 0] - hn  # (N, r)
         done = np.all(viol0 <= 0.0, axis=1)  # as the single filter's pre-check
@@ -241,7 +241,8 @@ class BatchSafetyFilter:
         mu = np.where(k == 0, mu_b, mu_a + np.clip(frac, 0.0, 1.0) * (mu_b - mu_a))
         cand = np.clip(A - mu[..., None] * G, low, high)  # (K, r, m)
         cviol = np.einsum("kim,kjm->kij", cand, G) - H[:, None, :]  # (K, cand, row)
-        ok = reach & np.all(cviol <= tol, axis=2)
+        # exact arithmetic gives cviol <= 0 for the tight row; 1e-9 only absorbs rounding
+        ok = reach & np.all(cviol <= 1e-9, axis=2)
         cost = np.where(ok, np.sum((cand - A) ** 2, axis=2), np.inf)
         best = np.argmin(cost, axis=1)
         found = np.isfinite(cost[np.arange(rest.size), best])

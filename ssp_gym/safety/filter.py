@@ -4,8 +4,20 @@
 
 solved with proxsuite's dense solver with native box constraints. One QP object per problem
 size lives as long as the filter and is *updated* and warm-started with the previous solution
-every step (never rebuilt). Rows are normalised (``G_i / ||G_i||``) so solver tolerances are
-distances in action space.
+every step; it is set up again (cold) only after a failed solve, whose multipliers would poison
+the next warm start. Rows are normalised (``G_i / ||G_i||``) so solver tolerances are distances
+in action space. proxsuite runs with its duality-gap test on: without it, it was measured to stop
+at points up to 1e-3 away from the optimum. When the box-clipped nominal action already meets
+every row it *is* the optimum (KKT with all rows inactive), and the solver is not called
+(``qp_status == "closed_form"``).
+
+The rows (see :mod:`ssp_gym.safety.cbf`) are the robust, sampled-data CBF condition: they hold
+for every state in ``[s - e_s, s + e_s]`` enlarged by the drift over one held control period
+``dt``, for every model error ``|eps| <= e_sdot``. For the paper's scalar bounds, pass
+``e_s = np.full(n, E_s)`` (the L1 ball of radius ``E_s`` lies inside that box) and either
+``e_sdot = np.full(n, E_sdot)`` or ``dual="l1", e_sdot_l1=E_sdot``. For systems of relative
+degree two (a double integrator) wrap position barriers in
+:class:`~ssp_gym.safety.barriers.HighOrderBarrier`.
 
 Infeasibility, in this order (the result reports which case happened):
 
@@ -472,8 +484,10 @@ class SafetyFilter:
             if hess is not None:
                 b[:, i], grad[:, i], hess[:, i] = bar.evaluate(s)
             else:
-                b[:, i] = bar.local_value_gradient(s[:, bar._idx])[0]
-                grad[:, i] = bar.gradient(s)
+                v, gl = bar.local_value_gradient(s[:, bar._idx])
+                b[:, i] = v
+                grad[:, i] = 0.0
+                grad[:, i, bar._idx] = gl
         gm, h = robust_cbf_rows(
             b,
             grad,
