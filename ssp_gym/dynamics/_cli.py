@@ -181,8 +181,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     with dataset_root(args.root):
         try:
             ds = minari.load_dataset(args.dataset)
-        except FileNotFoundError as exc:
-            print(f"error: {exc}", file=sys.stderr)
+        except FileNotFoundError:
+            from ssp_gym.data.minari_io import _root_desc
+
+            print(f"error: no Minari dataset {args.dataset!r} in {_root_desc()}: run "
+                  "`ssp-gym collect --env ID` first or pass the right --root", file=sys.stderr)
             return 2
         env_id = ds.env_spec.id if ds.env_spec is not None else None
         episodes = load_episodes(ds)

@@ -64,6 +64,20 @@ class ErrorBounds:
     margin: float = 1.0
     finite_difference: str = "forward"
 
+    def scaled(self, factor: float) -> ErrorBounds:
+        """The bounds inflated by ``factor >= 1`` (e.g. to cover the tail that fresh data shows)."""
+        if factor < 1.0:
+            raise ValueError(f"factor must be >= 1, got {factor}")
+        return ErrorBounds(
+            e_sdot=self.e_sdot * factor,
+            e_s=self.e_s * factor,
+            E_sdot=self.E_sdot * factor,
+            E_s=self.E_s * factor,
+            num_transitions=self.num_transitions,
+            margin=self.margin * factor,
+            finite_difference=self.finite_difference,
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """A JSON-able dict (floats round-trip exactly through ``json``)."""
         return {

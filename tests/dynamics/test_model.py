@@ -7,6 +7,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ssp_gym.dynamics import ControlAffineODE, FastControlAffine, state_difference, wrap_angle
 from ssp_gym.safety.protocols import ControlAffine
@@ -173,3 +175,28 @@ def test_bad_construction_and_inputs_raise_value_errors():
         model.set_normalization(np.full((3, 6), np.nan), np.zeros((3, 6)))
     with pytest.raises(ValueError, match="shape"):
         model.transition_errors(np.zeros((2, 5)), np.zeros((2, 4)), np.zeros((2, 6)))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    n=st.integers(1, 6),
+    m=st.integers(1, 4),
+    width=st.integers(1, 40),
+    seed=st.integers(0, 2**16),
+)
+def test_fast_route_matches_torch_for_any_shape(n, m, width, seed):
+    torch.manual_seed(seed)
+    model = ControlAffineODE(state_indices=range(n), action_indices=range(m), angle_dims=(),
+                             hidden=(width,))
+    rng = np.random.default_rng(seed)
+    model.set_normalization(rng.normal(0, 1, (20, n)), rng.normal(0, 1, (20, n)))
+    s = rng.normal(0, 2, n)
+    f, g, df, dg = model.numpy().fg_jacobian(s)
+    st_ = torch.from_numpy(s)
+    f_t, g_t = model.fg(st_)
+    np.testing.assert_allclose(f, f_t.detach().numpy(), atol=1e-9, rtol=0)
+    np.testing.assert_allclose(g, g_t.detach().numpy(), atol=1e-9, rtol=0)
+    jf = torch.autograd.functional.jacobian(lambda x: model.fg(x)[0], st_).numpy()
+    jg = torch.autograd.functional.jacobian(lambda x: model.fg(x)[1], st_).numpy()
+    np.testing.assert_allclose(df, jf, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(dg, jg, atol=1e-9, rtol=0)

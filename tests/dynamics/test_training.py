@@ -86,6 +86,9 @@ def test_bounds_hold_on_held_out_transitions(trained):
     # a margin inflates the bounds
     wide = quantify_uncertainty(model, val, margin=2.0)
     np.testing.assert_allclose(wide.e_s, 2 * b.e_s)
+    np.testing.assert_allclose(b.scaled(2.0).e_sdot, wide.e_sdot)
+    with pytest.raises(ValueError, match=">= 1"):
+        b.scaled(0.5)
 
 
 def test_one_step_errors_are_small_compared_to_the_motion(trained):
