@@ -14,6 +14,7 @@ Run: ``python benchmarks/bench_filter.py [--steps 5000] [--batch 64]``
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -80,6 +81,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
+    load = os.getloadavg()[0]
+    print(f"{os.cpu_count()} CPUs, load average {load:.2f} (timings are wall clock; other")
+    print("processes on the machine inflate them)")
 
     filt = make_filter(rng)
     zones = filt.barriers[: filt.n_spatial]

@@ -463,9 +463,9 @@ class Cylinder(Barrier):
         gr = c1 * p
         gz = dz * self.axis
         dg = gr - gz
-        hess = (ma * c1) * self._proj + (ma * c2) * np.outer(p, p)
+        hess = (ma * c1) * self._proj + (ma * c2) * (p[:, None] * p)  # np.outer is slower
         hess += (mb * ddz) * self._vv
-        hess += cc * np.outer(dg, dg)
+        hess += cc * (dg[:, None] * dg)
         return val, ma * gr + mb * gz, hess
 
     def exact_outside(self, s: np.ndarray) -> np.ndarray:

@@ -243,14 +243,14 @@ class QPCascade:
         slack = np.zeros(self.rb)
         # the box projection of the nominal action, if it meets every row, *is* the optimum
         # (all rows inactive, KKT holds): no solver call needed
-        a0 = np.clip(a_des, self.low, self.high)
+        a0 = np.minimum(np.maximum(a_des, self.low), self.high)  # np.clip is slower here
         if self.r == 0 or (gn @ a0 - hn).max() <= 0.0:
             return a0, "ok", None, "closed_form", 0, slack
         np.negative(a_des, out=self._q)
         qp = self.hard
         self._run(qp, self._q, gn, hn, self._lrow)
         x = qp.results.x
-        if qp.results.info.status in _SOLVED and (self.r == 0 or np.max(gn @ x - hn) <= self.tol):
+        if qp.results.info.status in _SOLVED and (self.r == 0 or (gn @ x - hn).max() <= self.tol):
             return self._clip(x), "ok", None, _status(qp), qp.results.info.iter, slack
         if self.relax is not None:
             qp = self.relax
@@ -260,7 +260,7 @@ class QPCascade:
             x = qp.results.x
             a = x[:m]
             if qp.results.info.status in _SOLVED and (
-                self.rs == 0 or np.max(gn[: self.rs] @ a - hn[: self.rs]) <= self.tol
+                self.rs == 0 or (gn[: self.rs] @ a - hn[: self.rs]).max() <= self.tol
             ):
                 slack = np.maximum(gn[self.rs :] @ a - hn[self.rs :], 0.0)
                 return self._clip(a), "relaxed", None, _status(qp), qp.results.info.iter, slack
@@ -278,7 +278,7 @@ class QPCascade:
         return a, "fallback", "max_margin", _status(qp), qp.results.info.iter, slack
 
     def _clip(self, x: np.ndarray) -> np.ndarray:
-        return np.clip(x[: self.m], self.low, self.high)
+        return np.minimum(np.maximum(x[: self.m], self.low), self.high)
 
 
 class _PersistentQP:
@@ -619,7 +619,7 @@ class SafetyFilter:
         return self.filter_arrays(s, a_des, f, g)
 
     def _solve_one(self, gm, h, b, a_des, t0) -> FilterResult:
-        norm = np.sqrt(np.einsum("ij,ij->i", gm, gm))
+        norm = np.sqrt((gm * gm).sum(1))
         np.maximum(norm, 1e-9, out=norm)
         gn = gm / norm[:, None]
         hn = h / norm
