@@ -300,6 +300,9 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         only on its seed, never on the episodes before it.
         """
         super().reset(seed=seed)
+        # Until the new episode is built, step() refuses to run (a failed reset leaves no
+        # half-made episode behind); sampling and zone checks happen before the simulator changes.
+        self._needs_reset = True
         zones = self._sample_with_zones()
         self.zones = zones
         self._build_simulation()
