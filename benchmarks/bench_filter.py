@@ -22,7 +22,7 @@ import numpy as np
 from ssp_gym.safety import BatchSafetyFilter, Cylinder, SafetyFilter, Sphere, TaskSpaceBarrier
 
 
-def make_filter(rng: np.random.Generator) -> SafetyFilter:
+def make_filter(rng: np.random.Generator, solver: str = "proxsuite") -> SafetyFilter:
     demos = np.concatenate(
         [rng.uniform(-0.1, 0.1, (10_000, 3)), rng.uniform(-0.5, 0.5, (10_000, 3))], axis=1
     )
@@ -40,6 +40,7 @@ def make_filter(rng: np.random.Generator) -> SafetyFilter:
         e_s=np.full(6, 2e-4),
         dt=0.01,
         n_state=6,
+        solver=solver,
     )
 
 
@@ -85,29 +86,32 @@ def main() -> None:
     print(f"{os.cpu_count()} CPUs, load average {load:.2f} (timings are wall clock; other")
     print("processes on the machine inflate them)")
 
-    filt = make_filter(rng)
-    zones = filt.barriers[: filt.n_spatial]
+    zones = make_filter(np.random.default_rng(args.seed)).barriers[:2]
     s, a_des, f, g, df, dg = problems(rng, args.steps, zones)
-    for i in range(200):  # warm-up
-        filt.filter_arrays(s[i], a_des[i], f[i], g[i], df[i], dg[i])
-    times = np.empty(args.steps)
-    solver = np.zeros(args.steps, dtype=bool)
-    inter = 0
-    status: dict[str, int] = {}
-    for i in range(args.steps):
-        t0 = time.perf_counter()
-        res = filt.filter_arrays(s[i], a_des[i], f[i], g[i], df[i], dg[i])
-        times[i] = time.perf_counter() - t0
-        solver[i] = res.qp_status != "closed_form"
-        inter += res.intervened
-        status[res.status] = status.get(res.status, 0) + 1
-    print(f"single step  (3 barriers, 4-D action, robust rows, arrays): {stats(times)}")
-    print(
-        f"  steps where proxsuite ran ({solver.mean():.0%}): {stats(times[solver])}\n"
-        f"  steps settled by the clipped nominal ({1 - solver.mean():.0%}): "
-        f"{stats(times[~solver])}\n"
-        f"  intervened on {inter / args.steps:.0%} of steps, status {status}"
-    )
+    for solver in ("proxsuite", "auto"):
+        filt = make_filter(np.random.default_rng(args.seed), solver)
+        for i in range(200):  # warm-up
+            filt.filter_arrays(s[i], a_des[i], f[i], g[i], df[i], dg[i])
+        times = np.empty(args.steps)
+        solved = np.zeros(args.steps, dtype=bool)
+        inter = 0
+        status: dict[str, int] = {}
+        for i in range(args.steps):
+            t0 = time.perf_counter()
+            res = filt.filter_arrays(s[i], a_des[i], f[i], g[i], df[i], dg[i])
+            times[i] = time.perf_counter() - t0
+            solved[i] = res.qp_status != "closed_form"
+            inter += res.intervened
+            status[res.status] = status.get(res.status, 0) + 1
+        print(f"single step, solver={solver!r} (3 barriers, 4-D action, robust rows, arrays):")
+        print(f"  all steps: {stats(times)}")
+        if solved.any():
+            print(f"  steps where proxsuite ran ({solved.mean():.0%}): {stats(times[solved])}")
+        if (~solved).any():
+            print(
+                f"  steps settled in closed form ({1 - solved.mean():.0%}): {stats(times[~solved])}"
+            )
+        print(f"  intervened on {inter / args.steps:.0%} of steps, status {status}")
 
     n = args.batch
     reps = max(50, args.steps // n)

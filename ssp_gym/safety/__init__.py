@@ -26,7 +26,7 @@ from ssp_gym.safety.barriers import (
 from ssp_gym.safety.batch import BatchFilterResult, BatchSafetyFilter
 from ssp_gym.safety.cbf import lie_derivative_rows, robust_cbf_rows
 from ssp_gym.safety.clf import CLFPathFollower, CLFResult
-from ssp_gym.safety.filter import FilterResult, QPCascade, SafetyFilter
+from ssp_gym.safety.filter import FilterResult, QPCascade, SafetyFilter, single_row_solution
 from ssp_gym.safety.protocols import ControlAffine
 from ssp_gym.safety.systems import DoubleIntegrator, SingleIntegrator
 from ssp_gym.safety.task_space import TaskSpaceBarrier
@@ -52,5 +52,6 @@ __all__ = [
     "flatten_barriers",
     "lie_derivative_rows",
     "robust_cbf_rows",
+    "single_row_solution",
     "smooth_max",
 ]

@@ -59,7 +59,7 @@ from ssp_gym.safety.barriers import Barrier, Union, flatten_barriers
 from ssp_gym.safety.cbf import robust_cbf_rows, robust_cbf_rows_single
 from ssp_gym.safety.protocols import ControlAffine
 
-__all__ = ["SafetyFilter", "FilterResult", "QPCascade"]
+__all__ = ["SafetyFilter", "FilterResult", "QPCascade", "single_row_solution"]
 
 _INF = 1e20
 _dense = proxsuite.proxqp.dense
@@ -169,6 +169,46 @@ def _check_box(low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return lo, hi
 
 
+def single_row_solution(
+    gn: np.ndarray,
+    hn: np.ndarray,
+    a_des: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    viol0: np.ndarray,
+) -> np.ndarray | None:
+    """The QP's exact optimum when it has a single active row, else ``None``.
+
+    For each row ``i`` violated by the clipped nominal action, the optimum of ``min ||a -
+    a_des||^2`` s.t. row ``i`` and the box is ``a(mu) = clip(a_des - mu G_i)`` with ``mu >= 0``
+    the root of the non-increasing, piecewise-linear ``G_i . a(mu) = h_i`` (exact, from its
+    breakpoints). If that point meets every other row it is the optimum of the full QP (optimal
+    for a relaxation and feasible). The batched filter vectorises the same construction.
+    """
+    m = a_des.shape[0]
+    for i in np.flatnonzero(viol0 > 0.0):
+        gi = gn[i]
+        nz = gi != 0.0
+        bps = np.empty(2 * m)
+        bps[:m] = np.divide(a_des - low, gi, out=np.zeros(m), where=nz)
+        bps[m:] = np.divide(a_des - high, gi, out=np.zeros(m), where=nz)
+        bps = np.sort(bps[bps > 0.0])
+        pts = np.minimum(np.maximum(a_des - bps[:, None] * gi, low), high)
+        phi = pts @ gi
+        below = phi <= hn[i]
+        if bps.size == 0 or not below[-1]:
+            continue  # row i alone cannot be met inside the box
+        k = int(np.argmax(below))
+        mu_a, ph_a = (0.0, viol0[i] + hn[i]) if k == 0 else (bps[k - 1], phi[k - 1])
+        den = ph_a - phi[k]
+        frac = (ph_a - hn[i]) / den if den > 1e-15 else 0.0
+        mu = mu_a + min(max(frac, 0.0), 1.0) * (bps[k] - mu_a)
+        cand = np.minimum(np.maximum(a_des - mu * gi, low), high)
+        if (gn @ cand - hn).max() <= 1e-9:
+            return cand
+    return None
+
+
 class QPCascade:
     """The hard / relaxed / fallback QPs of one filter, each a persistent proxsuite object.
 
@@ -190,9 +230,13 @@ class QPCascade:
         eps_abs: float = 1e-9,
         max_iter: int = 1000,
         tol: float = 1e-6,
+        solver: str = "proxsuite",
     ):
         if fallback not in ("max_margin", "zero"):
             raise ValueError(f"fallback must be 'max_margin' or 'zero', got {fallback!r}")
+        if solver not in ("proxsuite", "auto"):
+            raise ValueError(f"solver must be 'proxsuite' or 'auto', got {solver!r}")
+        self.solver = solver
         self.m, self.rs, self.rb = n_action, n_spatial, n_behavioural
         self.r = n_spatial + n_behavioural
         self.low, self.high = low, high
@@ -244,8 +288,15 @@ class QPCascade:
         # the box projection of the nominal action, if it meets every row, *is* the optimum
         # (all rows inactive, KKT holds): no solver call needed
         a0 = np.minimum(np.maximum(a_des, self.low), self.high)  # np.clip is slower here
-        if self.r == 0 or (gn @ a0 - hn).max() <= 0.0:
+        if self.r == 0:
             return a0, "ok", None, "closed_form", 0, slack
+        viol0 = gn @ a0 - hn
+        if viol0.max() <= 0.0:
+            return a0, "ok", None, "closed_form", 0, slack
+        if self.solver == "auto":
+            a1 = single_row_solution(gn, hn, a_des, self.low, self.high, viol0)
+            if a1 is not None:
+                return a1, "ok", None, "closed_form", 0, slack
         np.negative(a_des, out=self._q)
         qp = self.hard
         self._run(qp, self._q, gn, hn, self._lrow)
@@ -377,6 +428,14 @@ class SafetyFilter:
         See the module docstring.
     n_state:
         State dimension (checked on every call when given).
+    tol:
+        Feasibility tolerance on the normalised rows when accepting a solver's answer.
+    solver:
+        ``"proxsuite"`` (default): every step whose clipped nominal action violates a row is
+        solved by the persistent proxsuite QP. ``"auto"``: first try the exact single-active-row
+        solution (:func:`single_row_solution`, the batched filter's closed form), and call
+        proxsuite only when two or more rows are active or the problem is infeasible; faster
+        (see ``benchmarks/bench_filter.py``) and exact.
 
     The state, action and barrier slices are all configurable, so the same filter runs on the
     6-D PSM pose with a 4-D motion action or on a point mass.
@@ -399,6 +458,7 @@ class SafetyFilter:
         fallback: str = "max_margin",
         n_state: int | None = None,
         tol: float = 1e-6,
+        solver: str = "proxsuite",
     ):
         flat = flatten_barriers(barriers)
         if not flat:
@@ -439,7 +499,9 @@ class SafetyFilter:
             slack_weight=slack_weight,
             fallback=fallback,
             tol=tol,
+            solver=solver,
         )
+        self.solver = solver
         self._slack_weight = slack_weight
         self._fallback = fallback
         self._bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}

@@ -282,3 +282,19 @@ def test_batch_accepts_single_state_jacobian_models():
     res = batch.filter(s, a, model)
     for i in range(3):
         assert np.allclose(res.actions[i], single.filter(s[i], a[i], model).action, atol=1e-7)
+
+
+@settings(max_examples=50, deadline=None)
+@given(seeds)
+def test_auto_solver_equals_proxsuite(seed):
+    rng = np.random.default_rng(seed)
+    s, f, g, df, dg, bars = random_problem(rng)
+    kw = dict(gamma=10.0, e_sdot=0.01 * np.ones(6), e_s=0.001 * np.ones(6), dt=0.01)
+    exact = SafetyFilter(bars, -np.ones(4), np.ones(4), solver="proxsuite", **kw)
+    auto = SafetyFilter(bars, -np.ones(4), np.ones(4), solver="auto", **kw)
+    for _ in range(5):
+        a_des = rng.uniform(-2, 2, 4)
+        r1 = exact.filter_arrays(s, a_des, f, g, df, dg)
+        r2 = auto.filter_arrays(s, a_des, f, g, df, dg)
+        assert r1.status == r2.status
+        assert np.allclose(r1.action, r2.action, atol=1e-6)
