@@ -185,24 +185,31 @@ def single_row_solution(
     breakpoints). If that point meets every other row it is the optimum of the full QP (optimal
     for a relaxation and feasible). The batched filter vectorises the same construction.
     """
-    m = a_des.shape[0]
-    for i in np.flatnonzero(viol0 > 0.0):
+    nz = gn != 0.0
+    ginv = np.divide(1.0, gn, out=np.zeros_like(gn), where=nz)
+    offsets = np.concatenate((a_des - low, a_des - high))  # a_des - bound, both bounds
+    for i, v in enumerate(viol0.tolist()):
+        if v <= 0.0:
+            continue
         gi = gn[i]
-        nz = gi != 0.0
-        bps = np.empty(2 * m)
-        bps[:m] = np.divide(a_des - low, gi, out=np.zeros(m), where=nz)
-        bps[m:] = np.divide(a_des - high, gi, out=np.zeros(m), where=nz)
-        bps = np.sort(bps[bps > 0.0])
+        hi_ = float(hn[i])
+        bps = offsets * np.concatenate((ginv[i], ginv[i]))
+        bps = bps[bps > 0.0]
+        if bps.size == 0:
+            continue
+        bps.sort()
         pts = np.minimum(np.maximum(a_des - bps[:, None] * gi, low), high)
         phi = pts @ gi
-        below = phi <= hn[i]
-        if bps.size == 0 or not below[-1]:
+        if phi[-1] > hi_:
             continue  # row i alone cannot be met inside the box
-        k = int(np.argmax(below))
-        mu_a, ph_a = (0.0, viol0[i] + hn[i]) if k == 0 else (bps[k - 1], phi[k - 1])
-        den = ph_a - phi[k]
-        frac = (ph_a - hn[i]) / den if den > 1e-15 else 0.0
-        mu = mu_a + min(max(frac, 0.0), 1.0) * (bps[k] - mu_a)
+        k = int((phi <= hi_).argmax())
+        if k == 0:
+            mu_a, ph_a = 0.0, v + hi_
+        else:
+            mu_a, ph_a = float(bps[k - 1]), float(phi[k - 1])
+        den = ph_a - float(phi[k])
+        frac = (ph_a - hi_) / den if den > 1e-15 else 0.0
+        mu = mu_a + min(max(frac, 0.0), 1.0) * (float(bps[k]) - mu_a)
         cand = np.minimum(np.maximum(a_des - mu * gi, low), high)
         if (gn @ cand - hn).max() <= 1e-9:
             return cand
