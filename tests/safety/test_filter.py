@@ -298,3 +298,26 @@ def test_auto_solver_equals_proxsuite(seed):
         r2 = auto.filter_arrays(s, a_des, f, g, df, dg)
         assert r1.status == r2.status
         assert np.allclose(r1.action, r2.action, atol=1e-6)
+
+
+def test_non_contiguous_state_indices_single_equals_batch():
+    rng = np.random.default_rng(11)
+    bars = [
+        Sphere([0.0, 0.0, 0.0], 0.1, state_indices=(0, 2, 4)),
+        Cylinder([0.2, 0, 0], [0, 1, 0], 0.05, 0.1),
+    ]
+    kw = dict(gamma=5.0, e_sdot=0.01 * np.ones(5), e_s=1e-3 * np.ones(5), dt=0.01)
+    single = SafetyFilter(bars, -np.ones(2), np.ones(2), **kw)
+    batch = BatchSafetyFilter(SafetyFilter(bars, -np.ones(2), np.ones(2), **kw), 20)
+    s = rng.uniform(-0.3, 0.3, (20, 5))
+    f = rng.normal(size=(20, 5)) * 0.1
+    g = rng.normal(size=(20, 5, 2))
+    df = rng.normal(size=(20, 5, 5)) * 0.01
+    dg = rng.normal(size=(20, 5, 2, 5)) * 0.01
+    a = rng.uniform(-1, 1, (20, 2))
+    res = batch.filter_arrays(s, a, f, g, df, dg)
+    gm, h, b = single.rows(s, f, g, df, dg)
+    for i in range(20):
+        one = single.filter_arrays(s[i], a[i], f[i], g[i], df[i], dg[i])
+        assert np.allclose(one.barrier_values, b[i])
+        assert np.allclose(one.action, res.actions[i], atol=1e-6)
