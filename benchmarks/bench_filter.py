@@ -113,6 +113,29 @@ def main() -> None:
             )
         print(f"  intervened on {inter / args.steps:.0%} of steps, status {status}")
 
+    # a rollout: consecutive states (a circle 1 mm outside the sphere, slowly turning angles);
+    # the task-space barrier then mostly reuses its cached nearest demonstration
+    t = np.linspace(0.0, 1.0, args.steps)
+    roll = np.zeros((args.steps, 6))
+    roll[:, 0] = 0.03 + 0.021 * np.cos(2 * np.pi * t)
+    roll[:, 1] = 0.021 * np.sin(2 * np.pi * t)
+    roll[:, 3:] = 0.1 * np.sin(t[:, None] * np.arange(1, 4))
+    toward = np.zeros((args.steps, 4))
+    toward[:, :3] = (zones[0].center - roll[:, :3]) / 0.021  # head into the sphere
+    for solver in ("proxsuite", "auto"):
+        filt = make_filter(np.random.default_rng(args.seed), solver)
+        times = np.empty(args.steps)
+        inter = 0
+        for i in range(args.steps):
+            t0 = time.perf_counter()
+            res = filt.filter_arrays(roll[i], toward[i], f[i], g[i], df[i], dg[i])
+            times[i] = time.perf_counter() - t0
+            inter += res.intervened
+        print(
+            f"rollout step, solver={solver!r} (intervened on {inter / args.steps:.0%}): "
+            f"{stats(times[100:])}"
+        )
+
     n = args.batch
     reps = max(50, args.steps // n)
     for backend in ("closed_form", "proxsuite_parallel"):

@@ -15,6 +15,7 @@ per-cell CBF condition stays conservative across switches.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -85,7 +86,9 @@ class TaskSpaceBarrier(Barrier):
         self._neg_wtw2 = -self._wtw2
         self._neg_wtw2.setflags(write=False)
         self.states = demos
-        self._tree = cKDTree(demos @ w.T)
+        self._scaled = demos @ w.T
+        self._tree = cKDTree(self._scaled)
+        self._last: tuple[np.ndarray, int, float, float] | None = None
 
     def nearest(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Scaled distance ``(N,)`` and nearest demonstration state ``(N, k)`` for ``x (N, k)``."""
@@ -97,8 +100,25 @@ class TaskSpaceBarrier(Barrier):
         return self.radius**2 - dist**2, -(x - near) @ self._wtw2
 
     def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        dist, j = self._tree.query(self.scale @ x)
-        return self.radius**2 - dist * dist, (self.states[j] - x) @ self._wtw2, self._neg_wtw2
+        # Consecutive control steps move little, so the previous nearest neighbour is reused
+        # when the triangle inequality proves it is still the nearest: the query point moved by
+        # delta (scaled), the old nearest/second-nearest distances were d1 < d2, so the old
+        # nearest is within d1 + delta and every other point at least d2 - delta away.
+        y = self.scale @ x
+        c = self._last
+        if c is not None:
+            yp, j, d1, d2 = c
+            dy = y - yp
+            if 2.0 * math.sqrt(float(dy @ dy)) < d2 - d1:
+                e = self._scaled[j] - y
+                dist2 = float(e @ e)
+                return self.radius**2 - dist2, (self.states[j] - x) @ self._wtw2, self._neg_wtw2
+        if self._scaled.shape[0] == 1:
+            j, d1, d2 = 0, float(np.linalg.norm(self._scaled[0] - y)), math.inf
+        else:
+            (d1, d2), (j, _) = self._tree.query(y, k=2)
+        self._last = (y, int(j), float(d1), float(d2))
+        return self.radius**2 - d1 * d1, (self.states[j] - x) @ self._wtw2, self._neg_wtw2
 
     def local_hessian(self, x: np.ndarray) -> np.ndarray:
         k = x.shape[1]

@@ -198,3 +198,17 @@ def test_bad_states_raise():
         sph.value(np.array([0.0, np.nan, 0.0]))
     with pytest.raises(ValueError, match="shape"):
         sph.value(np.zeros((2, 3, 3)))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seeds, st.floats(1e-4, 0.05))
+def test_task_space_cached_neighbour_is_exact(seed, step):
+    rng = np.random.default_rng(seed)
+    demos = rng.uniform(-0.3, 0.3, (300, 6))
+    bt = TaskSpaceBarrier(demos, 0.5, scale=[1, 1, 1, 0.2, 0.2, 0.2])
+    x = rng.uniform(-0.3, 0.3, 6)
+    for _ in range(200):  # a random walk: many steps reuse the cached neighbour
+        x = x + rng.normal(0, step, 6)
+        v, g, h = bt.point_all(x)
+        v2, g2, h2 = (a[0] for a in bt.local_all(x[None]))
+        assert np.isclose(v, v2, atol=1e-12) and np.allclose(g, g2) and np.allclose(h, h2)
