@@ -20,8 +20,9 @@ a finite force, a velocity cap and a position gain chosen so that each joint res
 first-order lag with time constant ``servo_time_constant`` (default 0.05 s). The tool therefore
 lags its target the way a servoed arm does, smoothly and repeatably, without overshoot. The jaw
 entry sets the jaw opening (``-1`` closed at -20 degrees, ``+1`` open at 80 degrees); in tasks with
-a grasp, ``jaw < 0`` grasps an object near the tip (a fixed constraint, as SurRoL does) and
-``jaw > 0`` releases it.
+a grasp, ``jaw < 0`` grasps an object whose grasp point is within ``grasp_radius`` (4 mm) of the
+tip -- a rigid attachment to the wrist, like SurRoL's fixed constraint (see
+:meth:`PSMEnv._carry_held`) -- and ``jaw > 0`` releases it.
 
 No-go zones (see :mod:`ssp_gym.envs.zones`) are virtual. At every physics substep the env checks
 the *distal tool segment*: the wrist-pitch point, the wrist-yaw point, the tool tip and the
@@ -201,8 +202,9 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._rpy = np.zeros(3)
         self._jaw = 0.0
         self._q = np.zeros(N_ARM_JOINTS + 2)
-        self._grasp_constraint: int | None = None
-        self._grasped_body: int | None = None
+        # Held object: body id and its pose in the wrist-yaw link frame.
+        self._held_body: int | None = None
+        self._held_pose: tuple[Any, Any] = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
         self._jaw_target = 0.0
         self._needs_reset = True
         self._elapsed_steps = 0
@@ -334,6 +336,8 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         tool_margin = math.inf
         for _ in range(self.physics_substeps):
             p.stepSimulation(physicsClientId=cid)
+            if self._held_body is not None:
+                self._carry_held()
             if check:
                 m_tip, m_tool = self._zone_margins(self._tool_points_now())
                 tip_margin = min(tip_margin, m_tip)
@@ -448,8 +452,7 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
 
     def _build_simulation(self) -> None:
         cid = self._client
-        self._grasp_constraint = None
-        self._grasped_body = None
+        self._held_body = None
         self._zone_bodies: list[int] = []
         p.resetSimulation(physicsClientId=cid)
         if self.render_mode == "human":
@@ -553,12 +556,14 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         return tip_m, tool_m
 
     def _update_grasp(self, jaw_action: float) -> None:
+        """Grasp (closing jaws, tip within ``grasp_radius`` of the grasp point) or release."""
         cid = self._client
-        if jaw_action > 0.0 and self._grasp_constraint is not None:
-            p.removeConstraint(self._grasp_constraint, physicsClientId=cid)
-            self._grasp_constraint = None
-            self._grasped_body = None
-        elif jaw_action < 0.0 and self._grasp_constraint is None:
+        if jaw_action > 0.0 and self._held_body is not None:
+            p.resetBaseVelocity(
+                self._held_body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=cid
+            )
+            self._held_body = None
+        elif jaw_action < 0.0 and self._held_body is None:
             body = self._graspable_body()
             point = self._grasp_point()
             if body is None or point is None:
@@ -570,22 +575,24 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             )
             obj_pos, obj_orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
             inv_pos, inv_orn = p.invertTransform(link[4], link[5])
-            rel_pos, rel_orn = p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)
-            self._grasp_constraint = p.createConstraint(
-                self._robot,
-                WRIST_LINK_INDEX,
-                body,
-                -1,
-                p.JOINT_FIXED,
-                [0.0, 0.0, 0.0],
-                parentFramePosition=rel_pos,
-                childFramePosition=[0.0, 0.0, 0.0],
-                parentFrameOrientation=rel_orn,
-                childFrameOrientation=[0.0, 0.0, 0.0, 1.0],
-                physicsClientId=cid,
-            )
-            p.changeConstraint(self._grasp_constraint, maxForce=5.0, physicsClientId=cid)
-            self._grasped_body = body
+            self._held_pose = p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)
+            self._held_body = body
+
+    def _carry_held(self) -> None:
+        """Put the held object at its grasp pose in the wrist frame (after each substep).
+
+        Grasping is a rigid kinematic attachment rather than a PyBullet constraint: a fixed
+        constraint between the light wrist link and a small object is soft (it let a block on a
+        lever arm of 6 mm swing by 0.2 rad), which made the carried object's pose depend on
+        solver details.
+        """
+        cid = self._client
+        link = p.getLinkState(
+            self._robot, WRIST_LINK_INDEX, computeForwardKinematics=True, physicsClientId=cid
+        )
+        pos, orn = p.multiplyTransforms(link[4], link[5], *self._held_pose)
+        p.resetBasePositionAndOrientation(self._held_body, pos, orn, physicsClientId=cid)
+        p.resetBaseVelocity(self._held_body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=cid)
 
     #: Largest tip-to-grasp-point distance at which closing jaws take hold, metres.
     grasp_radius: ClassVar[float] = 0.004
@@ -593,7 +600,7 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     @property
     def grasped(self) -> bool:
         """Whether the jaws currently hold the task object."""
-        return self._grasp_constraint is not None
+        return self._held_body is not None
 
     def _robot_obs(self) -> np.ndarray:
         return np.concatenate((self._tip, self._rpy, (self._jaw,)))

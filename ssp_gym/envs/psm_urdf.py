@@ -4,7 +4,8 @@ Each URDF link frame *is* the DH frame of the same number, so the simulator's jo
 exactly the DH joint values of :mod:`ssp_gym.envs.kinematics`. The shipped file
 ``assets/psm.urdf`` is this module's output; regenerate it with
 ``python -m ssp_gym.envs.psm_urdf``. The arm has *no collision shapes*: it is a servoed tool that
-never touches the scene physically (objects are held through a fixed constraint, as in SurRoL),
+never touches the scene physically (held objects are rigidly attached to the wrist, as SurRoL
+does with a fixed constraint),
 and the no-go zones are checked geometrically, so collision geometry would only cost time.
 """
 
