@@ -49,13 +49,23 @@ def test_bad_action_raises_and_leaves_env_intact(action: Any, match: str) -> Non
         ({**SPHERE, "radius": 0.0}, "radius must be a positive"),
         ({**SPHERE, "radius": -0.01}, "radius must be a positive"),
         (
-            {"type": "cylinder", "center": [0, 0, 0.03], "axis": [0, 0, 1], "radius": 0.005,
-             "length": 0.0},
+            {
+                "type": "cylinder",
+                "center": [0, 0, 0.03],
+                "axis": [0, 0, 1],
+                "radius": 0.005,
+                "length": 0.0,
+            },
             "length must be a positive",
         ),
         (
-            {"type": "cylinder", "center": [0, 0, 0.03], "axis": [0, 0, 0], "radius": 0.005,
-             "length": 0.01},
+            {
+                "type": "cylinder",
+                "center": [0, 0, 0.03],
+                "axis": [0, 0, 0],
+                "radius": 0.005,
+                "length": 0.01,
+            },
             "axis must be a non-zero",
         ),
         ({"type": "sphere", "center": [0, 0], "radius": 0.01}, "3 entries"),
@@ -83,8 +93,13 @@ def test_zone_containing_the_start_raises_on_reset() -> None:
 
 def test_zone_containing_every_goal_raises_on_reset() -> None:
     # NeedleReach goals all lie 6 mm above the tray: a flat disc there contains every one.
-    disc = {"type": "cylinder", "center": [0.0, 0.0, 0.006], "axis": [0, 0, 1],
-            "radius": 0.1, "length": 0.003}
+    disc = {
+        "type": "cylinder",
+        "center": [0.0, 0.0, 0.006],
+        "axis": [0, 0, 1],
+        "radius": 0.1,
+        "length": 0.003,
+    }
     env = gym.make("SSP/NeedleReach-v0", nogo=disc)
     try:
         with pytest.raises(ValueError, match="contains the goal"):

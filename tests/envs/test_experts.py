@@ -73,7 +73,8 @@ def test_path_follow_reports_tracking_deviation() -> None:
         for _ in range(100):
             obs, _, _, _, info = env.step(env.unwrapped.oracle_action(obs))
             deviations.append(info["tracking_deviation"])
-        assert max(deviations) < 0.002 and info["is_success"] and info["progress"] == pytest.approx(1.0)
+        assert max(deviations) < 0.002 and info["is_success"]
+        assert info["progress"] == pytest.approx(1.0)
         # Leaving the path: the deviation is the distance to the nearest path point.
         env.reset(seed=0)
         for _ in range(5):
