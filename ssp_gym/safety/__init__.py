@@ -3,6 +3,20 @@
 Pure numpy/scipy + proxsuite; knows nothing of Gymnasium, PyBullet or torch. Works for any
 control-affine system offering :class:`~ssp_gym.safety.protocols.ControlAffine`.
 
+Modules, read in this order:
+
+* :mod:`~ssp_gym.safety.barriers`: :class:`Barrier` (subclass it for your own), :class:`Sphere`,
+  :class:`Cylinder`, :class:`Box` (smooth under-approximations: ``value >= 0`` implies outside),
+  :class:`Union` (one QP row per zone), :class:`HighOrderBarrier` (relative degree two).
+* :mod:`~ssp_gym.safety.task_space`: :class:`TaskSpaceBarrier` ``d^2 - ||W (s - s_min)||^2``.
+* :mod:`~ssp_gym.safety.cbf`: the robust, sampled-data CBF rows and how the minimum over the
+  uncertainty box and the held action are bounded.
+* :mod:`~ssp_gym.safety.filter`: :class:`SafetyFilter` (one persistent proxsuite QP, relaxation
+  and braking order) and its :class:`FilterResult`.
+* :mod:`~ssp_gym.safety.batch`: :class:`BatchSafetyFilter` for N systems in one call.
+* :mod:`~ssp_gym.safety.clf`: :class:`CLFPathFollower`, the CLF-QP path follower.
+* :mod:`~ssp_gym.safety.systems`: exact point-mass models (single and double integrator).
+
 >>> import numpy as np
 >>> from ssp_gym.safety import SafetyFilter, Sphere, Cylinder, Union
 >>> from ssp_gym.safety.systems import SingleIntegrator
