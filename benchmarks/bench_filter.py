@@ -6,7 +6,10 @@ and the task-space barrier over 10,000 demonstration states), robust rows with p
 ``f, g, df/ds, dg/ds`` (as the Neural ODE's numpy route returns them). States are safe; half of
 them sit within 3 mm of the sphere with the nominal action heading straight into it, so a good
 share of the steps has an active constraint. The timings of the steps where proxsuite ran and of
-those the clipped nominal action settled are printed separately.
+those settled in closed form are printed separately, for both single-step solvers
+(``solver="proxsuite"``, the default, and ``solver="auto"``). A rollout (consecutive states
+1 mm outside the sphere, every step filtered) follows, then the batched filter for ``--batch``
+systems with both batched backends.
 
 Run: ``python benchmarks/bench_filter.py [--steps 5000] [--batch 64]``
 """
