@@ -525,6 +525,31 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._tip, self._rpy = self.kinematics.fk(self._q[:N_ARM_JOINTS])
         self._jaw = float(self._q[6] - self._q[7])
 
+    def tool_points(self) -> np.ndarray:
+        """World positions ``(5, 3)`` of the checked tool points now, in this order: wrist-pitch
+        point, wrist-yaw point, tool tip, midpoint pitch-yaw, midpoint yaw-tip."""
+        return self._tool_points_now()
+
+    def tool_point_offsets(self) -> np.ndarray:
+        """The checked tool points relative to the tool tip ``(5, 3)``, now.
+
+        With roll and pitch held, the wrist-yaw point is always ``TOOL_TIP_OFFSET`` (10.2 mm)
+        straight above the tip; the wrist-pitch point is ``WRIST_LINK`` (9.1 mm) further, towards
+        the shaft, so its horizontal part (at most ``WRIST_LINK * sin(shaft tilt)``, about 5 mm in
+        this workspace) turns with the yaw and with the shaft's tilt.
+        """
+        return self._tool_points_now() - self._tip
+
+    @property
+    def workspace_low(self) -> np.ndarray:
+        """Lower corner of the box the position target is clipped to, metres."""
+        return WORKSPACE_LOW.copy()
+
+    @property
+    def workspace_high(self) -> np.ndarray:
+        """Upper corner of the box the position target is clipped to, metres."""
+        return WORKSPACE_HIGH.copy()
+
     def _tool_points_now(self) -> np.ndarray:
         """The 5 checked tool points ``(5, 3)`` from the simulator's current link frames."""
         (s5, s6) = p.getLinkStates(

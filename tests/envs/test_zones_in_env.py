@@ -201,3 +201,21 @@ def test_zone_list_margin_is_the_minimum() -> None:
         assert info["safe_margin"] == pytest.approx(expected, abs=1e-6)
     finally:
         env.close()
+
+
+def test_public_tool_points_and_workspace() -> None:
+    env = gym.make("SSP/NeedlePick-v0")
+    try:
+        obs, _ = env.reset(seed=0)
+        for _ in range(5):
+            obs, *_ = env.step(np.array([1.0, -1.0, -0.5, 0.7, 0.0], dtype=np.float32))
+        u = env.unwrapped
+        off = u.tool_point_offsets()
+        assert off.shape == (5, 3)
+        np.testing.assert_allclose(off[2], 0.0, atol=1e-9)  # the tip itself
+        np.testing.assert_allclose(off[1], [0.0, 0.0, TOOL_TIP_OFFSET], atol=2e-4)
+        assert np.linalg.norm(off[0] - off[1]) == pytest.approx(0.0091, abs=1e-6)
+        np.testing.assert_allclose(u.tool_points(), off + obs["observation"][:3], atol=1e-9)
+        np.testing.assert_allclose(u.workspace_high - u.workspace_low, [0.1, 0.1, 0.07])
+    finally:
+        env.close()
