@@ -212,10 +212,10 @@ def test_public_tool_points_and_workspace() -> None:
         u = env.unwrapped
         off = u.tool_point_offsets()
         assert off.shape == (5, 3)
-        np.testing.assert_allclose(off[2], 0.0, atol=1e-9)  # the tip itself
+        np.testing.assert_allclose(off[2], 0.0, atol=1e-7)  # the tip itself (float32 inside)
         np.testing.assert_allclose(off[1], [0.0, 0.0, TOOL_TIP_OFFSET], atol=2e-4)
         assert np.linalg.norm(off[0] - off[1]) == pytest.approx(0.0091, abs=1e-6)
-        np.testing.assert_allclose(u.tool_points(), off + obs["observation"][:3], atol=1e-9)
+        np.testing.assert_allclose(u.tool_points(), off + obs["observation"][:3], atol=1e-7)
         np.testing.assert_allclose(u.workspace_high - u.workspace_low, [0.1, 0.1, 0.07])
     finally:
         env.close()
