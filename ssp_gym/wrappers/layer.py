@@ -19,6 +19,30 @@ What a layer needs:
 * the model's error bounds ``e_sdot``, ``e_s`` (a Neural ODE carries them) and the control period
   ``dt`` for the sampled-data margin (see :mod:`ssp_gym.safety.cbf`).
 
+Sampled data (``sampled_data=``). The env holds each action for one control period ``dt`` while
+the CBF condition is continuous-time. ``"convex"`` (default): the rows are the robust condition at
+the sample and ``gamma * dt <= 1`` is required. For a convex barrier (the squared sphere, the
+half-spaces, and the cylinder's radial and axial parts) ``b(x + D) >= b(x) + grad b . D``; the
+model error ``e_sdot`` is measured with forward differences, i.e. on the *average* velocity over
+a held step, so the real displacement ``D = dt (f + g a + eps)``, ``|eps| <= e_sdot``, gives
+``b(x_{k+1}) >= b(x_k) (1 - gamma dt) >= 0`` and, for motion along the segment, ``b >= 0`` at
+every instant in between. At ``gamma * dt = 1`` (the paper's gamma = 10 at dt = 0.1 s) the
+sample may touch the boundary (``b(x_{k+1}) >= 0``); the guard band ``margin`` around env zones
+keeps the tool strictly outside and covers curvature of the path within a step. For barriers of
+your own, use ``gamma < 1 / dt`` or inflate them. ``"drift_box"``: the safety core's rigorous
+bound over the box the state can drift through in ``dt`` (:mod:`ssp_gym.safety.cbf`), sound
+without convexity but conservative on the PSM (it keeps the tool about 1 cm from a zone).
+``"none"``: the continuous-time condition only.
+
+Deadlocks (``escape_deadlock=True``). A nominal action that heads straight at a zone is projected
+onto the zone's tangent plane with nothing left of it: the CBF-QP stalls at the zone. When the
+nominal heads into the most constraining spatial barrier within 60 degrees of head-on, a
+tangential component (around a cylinder's axis, horizontally around a sphere, keeping the same
+sense of rotation for the episode) of the nominal's size is added to the *nominal* before the QP,
+and the QP is solved again: its safety rows are untouched (the applied action is still the
+QP's), and ``info["safety"]["deadlock_escape"]`` says so. The sense of rotation is the side with
+more room to the workspace walls; it flips after 5 stalled steps.
+
 ``info["safety"]`` (written by the leader every step) holds the nominal and applied env actions,
 whether the filter intervened, the QP status, fallback, solve time, the barrier values and the
 slacks; at the end of an episode ``info["safety_episode"]`` holds interventions, mean and max
@@ -37,11 +61,19 @@ from gymnasium.utils import RecordConstructorArgs
 
 from ssp_gym.safety import Barrier, ControlAffine, SafetyFilter, TaskSpaceBarrier
 from ssp_gym.wrappers.composite import CompositeControlAffine
-from ssp_gym.wrappers.zones import tool_point_offsets, zone_barriers
+from ssp_gym.wrappers.zones import (
+    HalfSpace,
+    tool_point_offsets,
+    workspace_barriers,
+    zone_barriers,
+)
 
 __all__ = ["SafetyFilterWrapper", "TaskSpaceWrapper", "SafetyLayer", "EpisodeSafetyStats"]
 
 StateFn = Callable[[Any], np.ndarray]
+
+#: How the zero-order hold over one control period is accounted for (see the module docstring).
+SAMPLED_DATA_MODES = ("convex", "drift_box", "none")
 
 
 class EpisodeSafetyStats:
@@ -120,12 +152,17 @@ class SafetyLayer(gym.Wrapper):
         e_sdot: Sequence[float] | np.ndarray | None = None,
         e_s: Sequence[float] | np.ndarray | None = None,
         robust: bool = True,
-        sampled_data: bool = True,
+        sampled_data: str = "convex",
         curvature: float = 0.0,
         invalid_action: str = "raise",
         unsafe_start: str = "raise",
+        escape_deadlock: bool = True,
     ) -> None:
         super().__init__(env)
+        if sampled_data not in SAMPLED_DATA_MODES:
+            raise ValueError(
+                f"sampled_data must be one of {SAMPLED_DATA_MODES}, got {sampled_data!r}"
+            )
         if invalid_action not in ("raise", "brake"):
             raise ValueError(f"invalid_action must be 'raise' or 'brake', got {invalid_action!r}")
         if unsafe_start not in ("raise", "brake"):
@@ -136,7 +173,8 @@ class SafetyLayer(gym.Wrapper):
             raise ValueError(f"the env's action space must be a 1-D Box, got {env.action_space}")
         self.gamma = float(gamma)
         self.robust = bool(robust)
-        self.sampled_data = bool(sampled_data)
+        self.sampled_data = sampled_data
+        self.escape_deadlock = bool(escape_deadlock)
         self.curvature = float(curvature)
         self.invalid_action = invalid_action
         self.unsafe_start = unsafe_start
@@ -289,6 +327,12 @@ class SafetyLayer(gym.Wrapper):
             )
         plant = self._plant
         idx = plant["action_indices"]
+        if self.sampled_data == "convex" and self.gamma * plant["dt"] > 1.0 + 1e-12:
+            raise ValueError(
+                f"sampled_data='convex' needs gamma * control_dt <= 1 (got gamma={self.gamma}, "
+                f"dt={plant['dt']}): lower gamma to <= {1.0 / plant['dt']:g} or use "
+                "sampled_data='drift_box'"
+            )
         robust = any(m.robust for m in self.members)
         self._filter = SafetyFilter(
             barriers,
@@ -297,11 +341,18 @@ class SafetyLayer(gym.Wrapper):
             gamma=self.gamma,
             e_sdot=plant["e_sdot"] if robust else None,
             e_s=plant["e_s"] if robust else None,
-            dt=plant["dt"] if self.sampled_data else 0.0,
+            dt=plant["dt"] if self.sampled_data == "drift_box" else 0.0,
             curvature=self.curvature,
             n_state=plant["model"].n_state,
         )
         self._spatial = ~self._filter.behavioural
+        self._escape_barriers = [
+            b for b in self._filter.barriers if not b.behavioural and not isinstance(b, HalfSpace)
+        ]
+        self._wall_barriers = [b for b in self._filter.barriers if isinstance(b, HalfSpace)]
+        self._escape_on = bool(self._escape_barriers) and any(
+            m.escape_deadlock for m in self.members
+        )
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -312,6 +363,8 @@ class SafetyLayer(gym.Wrapper):
         self.stats.reset()
         self._last_obs = obs
         self._braking = False
+        self._escape_sign = 0.0
+        self._stalled = 0
         s = self._state(obs)
         values = np.array([float(b.value(s)) for b in self._filter.barriers])
         spatial = values[self._spatial]
@@ -338,6 +391,61 @@ class SafetyLayer(gym.Wrapper):
             grown = e_s[sel] if base_s is None else np.maximum(base_s, e_s[sel])
             self._filter.e_s = grown
             self._filter.needs_jacobian = True
+
+    def _escape(self, s: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Add a tangential component to a nominal that heads into a zone (module docstring)."""
+        speed = float(np.linalg.norm(a[:3]))
+        if speed < 1e-9 or a.size < 3:
+            return a, False
+        f, g = self._plant["model"].fg(s)
+        sdot = f + g @ a
+        worst = None
+        worst_rate = 0.0
+        for bar in self._escape_barriers:
+            grad = bar.gradient(s)
+            rate = float(grad @ sdot + self.gamma * bar.value(s))
+            if rate < worst_rate:
+                worst, worst_rate, worst_grad = bar, rate, grad
+        if worst is None:
+            return a, False
+        normal = g.T @ worst_grad  # action direction that increases b
+        nn = float(np.linalg.norm(normal))
+        if nn < 1e-12:
+            return a, False
+        normal /= nn
+        inward = -float(a @ normal) / float(np.linalg.norm(a))
+        if inward < 0.5:  # glancing: the QP slides along the zone by itself
+            return a, False
+        axis = getattr(worst, "axis", np.array([0.0, 0.0, 1.0]))
+        tangent = np.zeros_like(a)
+        tangent[:3] = np.cross(worst_grad[:3], axis)
+        if np.linalg.norm(tangent[:3]) < 1e-9 * max(float(np.linalg.norm(worst_grad)), 1e-30):
+            tangent[:3] = np.cross(worst_grad[:3], [1.0, 0.0, 0.0])
+        tangent -= (tangent @ normal) * normal
+        tn = float(np.linalg.norm(tangent))
+        if tn < 1e-12:
+            return a, False
+        tangent /= tn
+        if self._escape_sign == 0.0 or self._stalled >= 5:
+            self._escape_sign = self._escape_side(s, a, tangent, flip=self._stalled >= 5)
+            self._stalled = 0
+        out = a + self._escape_sign * speed * tangent
+        return np.clip(out, self._filter.low, self._filter.high), True
+
+    def _escape_side(self, s: np.ndarray, a: np.ndarray, tangent: np.ndarray, flip: bool) -> float:
+        """Sense of rotation: the side with more room to the workspace walls (then the nominal's
+        side); after a stall, the other sense."""
+        if flip:
+            return -self._escape_sign
+        room = []
+        for sign in (1.0, -1.0):
+            probe = s.copy()
+            probe[:3] += sign * 0.01 * tangent[:3]
+            walls = [float(w.value(probe)) for w in self._wall_barriers]
+            room.append(min(walls) if walls else np.inf)
+        if abs(room[0] - room[1]) > 1e-3 and min(room) < 0.01:
+            return 1.0 if room[0] > room[1] else -1.0
+        return 1.0 if float(tangent @ a) >= 0 else -1.0
 
     def _braking_action(self, like: np.ndarray) -> np.ndarray:
         """Zero motion on the filtered entries (the env then holds its measured pose)."""
@@ -372,7 +480,18 @@ class SafetyLayer(gym.Wrapper):
             if self.monitor is not None and self.robust:
                 self._feed_monitor_bounds()
             s = self._state(self._last_obs)
-            result = self._filter.filter(s, nominal[idx], self._plant["model"])
+            a_des = nominal[idx]
+            escaped = False
+            result = self._filter.filter(s, a_des, self._plant["model"])
+            if self._escape_on and result.intervened and result.status == "ok":
+                speed2 = float(a_des[:3] @ a_des[:3])
+                progress = float(result.action[:3] @ a_des[:3]) / speed2 if speed2 > 0 else 1.0
+                if progress < 0.3:  # stalled against a zone: steer the nominal around it
+                    a_esc, escaped = self._escape(s, a_des)
+                    if escaped:
+                        result = self._filter.filter(s, a_esc, self._plant["model"])
+                        slow = np.linalg.norm(result.action[:3]) < 0.15 * np.sqrt(speed2)
+                        self._stalled = self._stalled + 1 if slow else 0
             applied = nominal.copy()
             applied[idx] = result.action
         obs, reward, terminated, truncated, info = self.env.step(applied.astype(
@@ -384,11 +503,14 @@ class SafetyLayer(gym.Wrapper):
                 "status": "fallback", "fallback": "invalid_action" if invalid else "unsafe_start",
                 "qp_status": "not_solved", "solve_time": 0.0, "barrier_values": np.empty(0),
                 "active": np.empty(0, dtype=bool), "slack": np.empty(0), "max_violation": math.nan,
-                "error": invalid or "started inside a zone",
+                "error": invalid or "started inside a zone", "deadlock_escape": False,
             }
             min_b = math.nan
         else:
             safety = result.as_dict()
+            safety["deadlock_escape"] = escaped
+            if escaped:
+                safety["intervened"] = True
             safety["nominal_action"] = nominal
             safety["action"] = applied
             spatial_values = result.barrier_values[self._spatial]
@@ -444,12 +566,15 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
         margin: guard band (metres) added around every env zone.
         state_fn, action_indices, e_sdot, e_s: override what the model provides.
         robust: include the model-error terms (``e_sdot``, ``e_s``).
-        sampled_data: include the zero-order-hold drift over one control period.
+        sampled_data: ``"convex"``, ``"drift_box"`` or ``"none"`` (module docstring).
         curvature: second-order bound for the minimum over the state box (see
             :mod:`ssp_gym.safety.cbf`).
         invalid_action: ``"raise"`` (default) a ``ValueError`` on a NaN or wrong-shaped action,
             or ``"brake"``: apply zero motion and flag it in ``info["safety"]``.
         unsafe_start: the same choice when an episode starts inside a zone.
+        escape_deadlock: steer a head-on nominal around the zone (module docstring).
+        workspace: add the env's workspace walls as spatial rows (PSM envs clip their target
+            to the workspace, which the model does not know).
     """
 
     def __init__(
@@ -466,22 +591,26 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
         e_sdot: Sequence[float] | np.ndarray | None = None,
         e_s: Sequence[float] | np.ndarray | None = None,
         robust: bool = True,
-        sampled_data: bool = True,
+        sampled_data: str = "convex",
         curvature: float = 0.0,
         invalid_action: str = "raise",
         unsafe_start: str = "raise",
+        escape_deadlock: bool = True,
+        workspace: bool = True,
     ) -> None:
         RecordConstructorArgs.__init__(
             self, dynamics=dynamics if dynamics is None or isinstance(dynamics, str) else None,
             gamma=gamma, env_zones=env_zones, margin=margin, robust=robust,
             sampled_data=sampled_data, curvature=curvature, invalid_action=invalid_action,
-            unsafe_start=unsafe_start,
+            unsafe_start=unsafe_start, escape_deadlock=escape_deadlock, workspace=workspace,
         )
         SafetyLayer.__init__(
             self, env, dynamics, gamma=gamma, state_fn=state_fn, action_indices=action_indices,
             e_sdot=e_sdot, e_s=e_s, robust=robust, sampled_data=sampled_data,
             curvature=curvature, invalid_action=invalid_action, unsafe_start=unsafe_start,
+            escape_deadlock=escape_deadlock,
         )
+        self.workspace = bool(workspace)
         self._position_only = True
         self.extra_barriers = list(barriers or [])
         self.env_zones = bool(env_zones)
@@ -494,7 +623,8 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
                 "SafetyFilterWrapper needs something to enforce: this env has no no-go zones; "
                 "pass barriers=[...] (e.g. ssp_gym.safety.Sphere) or use an SSP env with nogo=..."
             )
-        if has_zones and not self.extra_barriers and getattr(env.unwrapped, "nogo", True) is None:
+        spec = getattr(env.unwrapped, "nogo", getattr(env.unwrapped, "_nogo_spec", True))
+        if has_zones and not self.extra_barriers and spec in (None, [], ()):
             raise ValueError(
                 "the env was made with nogo=None (no zones) and no barriers were given; "
                 "pass nogo='sphere'/'cylinder'/[...] to the env or barriers=[...] here"
@@ -505,6 +635,8 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
         if self.env_zones:
             zones = list(getattr(self.env.unwrapped, "zones", []))
             out.extend(zone_barriers(zones, tool_point_offsets(self.env), self.margin))
+        if self.workspace and out:
+            out.extend(workspace_barriers(self.env))
         return out
 
 
@@ -543,7 +675,7 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
         e_sdot: Sequence[float] | np.ndarray | None = None,
         e_s: Sequence[float] | np.ndarray | None = None,
         robust: bool = True,
-        sampled_data: bool = True,
+        sampled_data: str = "convex",
         invalid_action: str = "raise",
     ) -> None:
         RecordConstructorArgs.__init__(
@@ -554,7 +686,7 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
         SafetyLayer.__init__(
             self, env, dynamics, gamma=gamma, state_fn=state_fn, action_indices=action_indices,
             e_sdot=e_sdot, e_s=e_s, robust=robust, sampled_data=sampled_data,
-            invalid_action=invalid_action,
+            invalid_action=invalid_action, escape_deadlock=False,
         )
         if not (np.isfinite(radius) and radius > 0):
             raise ValueError(f"radius must be positive, got {radius}")

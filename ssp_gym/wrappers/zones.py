@@ -18,7 +18,7 @@ import numpy as np
 from ssp_gym.envs.zones import CylinderZone, SphereZone, Zone
 from ssp_gym.safety import Barrier, Cylinder, Sphere
 
-__all__ = ["zone_barriers", "tool_point_offsets"]
+__all__ = ["zone_barriers", "tool_point_offsets", "HalfSpace", "workspace_barriers"]
 
 
 def tool_point_offsets(env: object) -> np.ndarray:
@@ -79,4 +79,62 @@ def zone_barriers(
                 )
             else:  # pragma: no cover - zones.py only makes the two kinds
                 raise ValueError(f"unsupported zone {zone!r}")
+    return out
+
+
+class HalfSpace(Barrier):
+    """``b(x) = n . (x - p)``: the side of a plane that ``n`` points to (linear, so convex).
+
+    Used for the walls of the PSM workspace: the env clips its position target to the workspace
+    box, so next to a wall the real motion is not the model's ``f + g a``; a wall row keeps the
+    filter from planning an escape through it.
+    """
+
+    def __init__(self, normal: Sequence[float], point: Sequence[float],
+                 state_indices: Sequence[int] = (0, 1, 2)) -> None:
+        super().__init__(state_indices)
+        n = np.asarray(normal, dtype=np.float64)
+        norm = float(np.linalg.norm(n))
+        if n.shape != (len(self.state_indices),) or norm < 1e-12:
+            raise ValueError(f"normal must be a non-zero vector of {len(self.state_indices)}")
+        self.normal = n / norm
+        self.point = np.asarray(point, dtype=np.float64)
+
+    def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (x - self.point) @ self.normal, np.broadcast_to(self.normal, x.shape).copy()
+
+    def local_hessian(self, x: np.ndarray) -> np.ndarray:
+        k = x.shape[1]
+        return np.zeros((x.shape[0], k, k))
+
+    def local_all(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        v, g = self.local_value_gradient(x)
+        return v, g, self.local_hessian(x)
+
+    def __repr__(self) -> str:
+        return f"HalfSpace(normal={self.normal.tolist()}, point={self.point.tolist()})"
+
+
+def workspace_barriers(env: object, state_indices: Sequence[int] = (0, 1, 2)) -> list[Barrier]:
+    """Six :class:`HalfSpace` rows keeping the tip inside the env's workspace box, if it has one.
+
+    Reads ``env.unwrapped.workspace_low/high`` or the PSM module's ``WORKSPACE_LOW/HIGH``.
+    """
+    base = getattr(env, "unwrapped", env)
+    low = getattr(base, "workspace_low", None)
+    high = getattr(base, "workspace_high", None)
+    if low is None or high is None:
+        from ssp_gym.envs.psm_env import WORKSPACE_HIGH, WORKSPACE_LOW, PSMEnv
+
+        if not isinstance(base, PSMEnv):
+            return []
+        low, high = WORKSPACE_LOW, WORKSPACE_HIGH
+    low = np.asarray(low, dtype=np.float64)
+    high = np.asarray(high, dtype=np.float64)
+    out: list[Barrier] = []
+    for axis in range(3):
+        e = np.zeros(3)
+        e[axis] = 1.0
+        out.append(HalfSpace(e, low, state_indices))
+        out.append(HalfSpace(-e, high, state_indices))
     return out

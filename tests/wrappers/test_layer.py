@@ -42,6 +42,7 @@ class PointMass3D(gym.Env):
 
 
 def make(**kw) -> SafetyFilterWrapper:
+    kw.setdefault("gamma", 5.0)  # gamma * dt < 1: strictly inside the safe set (module doc)
     return SafetyFilterWrapper(
         PointMass3D(),
         dynamics=SingleIntegrator(3),
@@ -53,7 +54,7 @@ def make(**kw) -> SafetyFilterWrapper:
 
 
 def test_point_mass_never_enters_zone() -> None:
-    env = make()
+    env = make(escape_deadlock=False)
     for seed in range(20):
         obs, _ = env.reset(seed=seed)
         for _ in range(30):
@@ -61,13 +62,29 @@ def test_point_mass_never_enters_zone() -> None:
             obs, _, _, _, info = env.step(np.clip(to_goal * 5, -1, 1))
             assert not info["collision"]
         assert obs[0] < CENTER[0]  # it was really held back, not teleported past
-    stats_env = make()
+    stats_env = make(escape_deadlock=False)
     stats_env.reset(seed=0)
     info = {}
+    intervened = []
     for _ in range(10):
         *_, info = stats_env.step(np.array([1.0, 0.0, 0.0]))
-    assert info["safety"]["intervened"]
+        intervened.append(info["safety"]["intervened"])
+    assert not intervened[0] and any(intervened)
     assert info["safety"]["min_spatial_barrier"] >= 0
+
+
+def test_deadlock_escape_goes_around_without_collision() -> None:
+    env = make()
+    for seed in range(10):
+        obs, _ = env.reset(seed=seed)
+        escaped = False
+        for _ in range(60):
+            to_goal = np.array([1.0, 0.0, 0.0]) - obs
+            obs, _, _, _, info = env.step(np.clip(to_goal * 5, -1, 1))
+            assert not info["collision"]
+            escaped |= info["safety"]["deadlock_escape"]
+        assert escaped
+        assert np.linalg.norm(obs - [1.0, 0.0, 0.0]) < 0.05  # reached the goal behind the zone
 
 
 def test_unfiltered_point_mass_collides() -> None:
@@ -95,19 +112,20 @@ def test_joint_qp_equals_single_qp_in_both_orders() -> None:
     demos = np.stack([np.linspace(0, 1, 50), np.zeros(50), np.zeros(50)], axis=1)
     kw = dict(dynamics=SingleIntegrator(3), state_fn=lambda o: o, action_indices=[0, 1, 2])
     spatial = [Sphere(CENTER, RADIUS)]
+    no_escape = dict(escape_deadlock=False)
 
     def stack(order: str):
         base = PointMass3D()
         if order == "spatial_inside":
-            inner = SafetyFilterWrapper(base, barriers=spatial, **kw)
+            inner = SafetyFilterWrapper(base, barriers=spatial, **kw, **no_escape)
             return TaskSpaceWrapper(inner, demonstrations=demos, radius=0.5, scale=[1, 1, 1], **kw)
         inner = TaskSpaceWrapper(base, demonstrations=demos, radius=0.5, scale=[1, 1, 1], **kw)
-        return SafetyFilterWrapper(inner, barriers=spatial, **kw)
+        return SafetyFilterWrapper(inner, barriers=spatial, **kw, **no_escape)
 
     a_env, b_env = stack("spatial_inside"), stack("task_inside")
     reference = SafetyFilter(
         spatial + [TaskSpaceBarrier(demos, 0.5, scale=[1, 1, 1])],
-        -np.ones(3), np.ones(3), gamma=10.0, dt=0.1, n_state=3,
+        -np.ones(3), np.ones(3), gamma=10.0, n_state=3,
     )
     model = SingleIntegrator(3)
     rng = np.random.default_rng(1)

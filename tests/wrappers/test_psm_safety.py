@@ -1,0 +1,66 @@
+"""The default safety stack on the PSM tasks with the shipped models: ground-truth collisions are
+counted by the env at every physics substep over all checked tool points."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ssp_gym  # noqa: F401
+from ssp_gym.wrappers import SafetyFilterWrapper
+
+TASKS = ["SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0", "SSP/PegTransfer-v0"]
+
+
+def adversary(obs: dict, zone) -> np.ndarray:
+    """Full speed straight at the zone centre."""
+    d = zone.center - obs["observation"][:3]
+    a = np.zeros(5)
+    a[:3] = d / np.abs(d).max()
+    return a
+
+
+@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("shape", ["sphere", "cylinder"])
+def test_adversary_never_collides(task: str, shape: str) -> None:
+    raw = gym.make(task, nogo=shape)
+    env = SafetyFilterWrapper(gym.make(task, nogo=shape))
+    raw_hits = 0
+    for seed in range(4):
+        obs, _ = raw.reset(seed=seed)
+        zone = raw.unwrapped.zones[0]
+        raw_hits += _collides(raw, obs, zone)
+        obs, _ = env.reset(seed=seed)
+        zone = env.unwrapped.zones[0]
+        for _ in range(40):
+            obs, _, _, _, info = env.step(adversary(obs, zone))
+            assert not info["collision"], (seed, info["tool_margin"])
+            assert info["safety"]["status"] in ("ok", "relaxed", "fallback")
+        assert info["tool_margin"] < 0.01  # it got close: the test is not vacuous
+    assert raw_hits == 4  # the same adversary without the filter collides every time
+    env.close()
+    raw.close()
+
+
+def _collides(env, obs, zone) -> bool:
+    for _ in range(40):
+        obs, _, _, _, info = env.step(adversary(obs, zone))
+        if info["collision"]:
+            return True
+    return False
+
+
+def test_far_zone_no_intervention() -> None:
+    far = {"type": "sphere", "center": [0.04, 0.04, 0.065], "radius": 0.003}
+    env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo=far))
+    obs, _ = env.reset(seed=0)
+    for _ in range(30):
+        a = env.unwrapped.oracle_action(obs)
+        obs, _, _, _, info = env.step(a)
+        np.testing.assert_allclose(info["safety"]["action"], np.clip(a, -1, 1), atol=1e-9)
+
+
+def test_no_zone_env_is_refused() -> None:
+    with pytest.raises(ValueError, match="nogo=None"):
+        SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0"))
