@@ -104,7 +104,11 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             ``"human"`` (PyBullet GUI).
         nogo: no-go zones: ``None``, ``"sphere"``, ``"cylinder"`` (a default zone on the straight
             route from the tool's start to its first target, re-placed every episode), a zone dict
-            or a list of those (see :func:`ssp_gym.envs.zones.parse_nogo`).
+            or a list of those (see :func:`ssp_gym.envs.zones.parse_nogo`). Malformed specs raise
+            :class:`ValueError` here, before a simulator exists. An episode sample whose start,
+            object, first target or goal a zone contains (or comes within ``ZONE_CLEARANCE``
+            of) is redrawn from the same generator; after ``MAX_SAMPLE_TRIES`` failures
+            :meth:`reset` raises :class:`ValueError`.
         terminate_on_collision: end the episode (``terminated=True``) on a collision.
         control_dt: control period, seconds.
         physics_substeps: physics steps per control step (physics period
@@ -299,7 +303,7 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         """Sample a new episode from the seed and rebuild the scene.
 
         The whole simulator is reset and rebuilt (a few milliseconds) so that an episode depends
-        only on its seed, never on the episodes before it.
+        only on its seed, never on the episodes before it. ``options`` is not used.
         """
         super().reset(seed=seed)
         # Until the new episode is built, step() refuses to run (a failed reset leaves no

@@ -139,9 +139,6 @@ class PickAndPlaceEnv(PSMEnv):
         """The expert's route: ``[start, approach, grasp point, goal]``."""
         return np.stack((self.start_position, self.first_target, self.object_start, self.goal))
 
-    def _draw_markers(self) -> None:
-        super()._draw_markers()
-
 
 class NeedlePickEnv(PickAndPlaceEnv):
     """Grasp a needle (a thin bar, 2 cm long) lying on the tray and carry it to a goal point in
