@@ -1,0 +1,15 @@
+"""SurRoL-style da Vinci PSM environments in PyBullet.
+
+Modules, read in this order:
+
+* :mod:`ssp_gym.envs.kinematics` -- the PSM's modified-DH kinematics and closed-form IK (numpy);
+* :mod:`ssp_gym.envs.psm_urdf` -- the URDF generated from those parameters (``assets/psm.urdf``);
+* :mod:`ssp_gym.envs.zones` -- no-go zone geometry, ``nogo=`` parsing, validation, drawing;
+* :mod:`ssp_gym.envs.psm_env` -- :class:`~ssp_gym.envs.psm_env.PSMEnv`, the base environment
+  (Cartesian servo control, zone checks at every physics substep, goal-dict API, rendering);
+* :mod:`ssp_gym.envs.tasks` -- the five registered tasks;
+* :mod:`ssp_gym.envs.registration` -- the Gymnasium ids (run by ``import ssp_gym``).
+
+This package ``__init__`` imports nothing, so ``import ssp_gym`` stays light: PyBullet loads when
+an environment is made.
+"""
