@@ -9,12 +9,12 @@ import gymnasium as gym
 import numpy as np
 import pybullet as p
 import pytest
+from env_helpers import VARIANTS, run_expert, variant_id
 from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs.registration import ENV_IDS
-from tests.envs.conftest import VARIANTS, run_expert, variant_id
 
 
 @pytest.mark.parametrize("nogo", [None, "sphere", "cylinder"])

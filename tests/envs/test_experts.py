@@ -7,8 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-
-from tests.envs.conftest import VARIANTS, run_expert, variant_id
+from env_helpers import VARIANTS, run_expert, variant_id
 
 #: Episodes per check (the issue's 100-episode figures come from the benchmark script).
 N_SUCCESS = 20

@@ -7,10 +7,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from env_helpers import VARIANTS, variant_id
 
 from ssp_gym.envs.kinematics import TOOL_TIP_OFFSET
 from ssp_gym.envs.zones import CylinderZone, SphereZone
-from tests.envs.conftest import VARIANTS, variant_id
 
 ZERO = np.zeros(5, dtype=np.float32)
 

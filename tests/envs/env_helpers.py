@@ -1,4 +1,5 @@
-"""Shared helpers of the environment tests."""
+"""Shared helpers of the environment tests (imported as a top-level module: pytest puts this
+folder on sys.path)."""
 
 from __future__ import annotations
 
