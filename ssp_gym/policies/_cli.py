@@ -1,0 +1,122 @@
+"""``ssp-gym train`` and ``ssp-gym evaluate`` (policies)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+__all__ = ["register"]
+
+_TRAIN_ALGOS = ("dex", "dp", "bc", "sac", "ddpg", "td3", "clf")
+
+
+def _nogo(text: str | None) -> Any:
+    """``sphere``/``cylinder``/``none`` or a JSON dict/list for ``--nogo``."""
+    if text is None or text.lower() == "none":
+        return None
+    if text.strip().startswith(("{", "[")):
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise argparse.ArgumentTypeError(f"--nogo: invalid JSON {text!r}: {exc}") from exc
+    if text not in ("sphere", "cylinder"):
+        raise argparse.ArgumentTypeError(
+            f"--nogo must be none, sphere, cylinder or a JSON zone dict/list, got {text!r}"
+        )
+    return text
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _non_negative(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _add_env_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env", required=True, help="SSP env id, e.g. SSP/NeedleReach-v0")
+    p.add_argument("--nogo", type=_nogo, default=None,
+                   help="no-go zones: none, sphere, cylinder or a JSON dict/list")
+    p.add_argument("--safety", action="store_true",
+                   help="run under SafetyFilterWrapper (needs --nogo)")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``train`` and ``evaluate`` to the ``ssp-gym`` parser."""
+    p = subparsers.add_parser(
+        "train", help="train a policy (DEX, diffusion, BC, SAC, DDPG, TD3; CLF is written)",
+        description="Train a policy on an SSP task; writes OUT/policy.pt, checkpoints, "
+        "TensorBoard logs (OUT/tb), evaluations.json and summary.json.",
+    )
+    p.add_argument("--algo", required=True, choices=_TRAIN_ALGOS)
+    _add_env_args(p)
+    p.add_argument("--steps", type=_positive, default=100_000,
+                   help="env steps (RL) or gradient steps (bc, dp); default 100000")
+    p.add_argument("--demos", type=_positive, default=100,
+                   help="expert demonstrations to use (collected when missing); default 100")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="output directory (default runs/<algo>-<task>)")
+    p.add_argument("--eval-every", type=_non_negative, default=10_000,
+                   help="evaluate every N steps (0: never)")
+    p.add_argument("--eval-episodes", type=_non_negative, default=10)
+    p.add_argument("--final-episodes", type=_non_negative, default=20,
+                   help="episodes of the final evaluation (0: skip)")
+    p.add_argument("--checkpoint-every", type=_non_negative, default=50_000)
+    p.add_argument("--demo-root", default=None, help="Minari dataset root")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_train)
+
+    e = subparsers.add_parser(
+        "evaluate", help="evaluate a trained policy (success, collisions, margins)",
+        description="Roll out a policy file and print success with and without violation, "
+        "the collision rate and the minimum safe margins.",
+    )
+    e.add_argument("--policy", required=True, help="policy file (OUT/policy.pt)")
+    e.add_argument("--algo", default=None, choices=_TRAIN_ALGOS,
+                   help="expected algorithm (checked against the file)")
+    _add_env_args(e)
+    e.add_argument("--episodes", type=_positive, default=20)
+    e.add_argument("--seed", type=int, default=10_000, help="reset seed of the first episode")
+    e.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    e.set_defaults(func=_evaluate)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from ssp_gym.policies.training import train_policy
+
+    out = args.out or f"runs/{args.algo}-{args.env.split('/')[-1]}"
+    res = train_policy(
+        args.algo, args.env, nogo=args.nogo, safety=args.safety, steps=args.steps,
+        demos=args.demos, seed=args.seed, out=out, eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes, checkpoint_every=args.checkpoint_every,
+        final_episodes=args.final_episodes, demo_root=args.demo_root,
+        progress=not args.no_progress,
+    )
+    print(f"wrote {res.out / 'policy.pt'} ({res.wall_seconds:.1f} s, "
+          f"{res.seconds_per_10k_steps:.1f} s per 10k steps)")
+    if res.final:
+        print(f"final success {res.final['success']:.3f}, success w/o violation "
+              f"{res.final['success_no_violation']:.3f}, collision rate "
+              f"{res.final['collision_rate']:.3f}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from ssp_gym.policies.evaluation import evaluate_policy, load_policy, make_env
+
+    policy = load_policy(args.policy, args.algo)
+    env = make_env(args.env, args.nogo, args.safety)
+    try:
+        res = evaluate_policy(policy, env, args.episodes, seed=args.seed)
+    finally:
+        env.close()
+    print(json.dumps(res.as_dict()) if args.json else res.summary())
+    return 0

@@ -1,0 +1,187 @@
+"""The one policy interface of :mod:`ssp_gym.policies` and its safe file format.
+
+Every policy (DEX, the SB3 baselines, behaviour cloning, the diffusion policy, the CLF follower)
+answers ``predict(obs, state=None, episode_start=None, deterministic=True) -> (action, state)``
+exactly as stable-baselines3 does: ``obs`` is one goal dict (arrays of shape ``(d,)``) or a batch
+(arrays of shape ``(N, d)``) and the action comes back unbatched or batched to match.
+
+File format (:func:`write_policy_file` / :func:`read_policy_file`): one ``torch.save`` file holding
+only a JSON string and a flat ``str -> Tensor`` dict, read back with
+``torch.load(weights_only=True)``, so loading never unpickles code. The JSON carries the format
+name, its version, the algorithm and everything needed to rebuild the networks.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "FILE_FORMAT",
+    "FILE_VERSION",
+    "OBS_KEYS",
+    "Policy",
+    "batch_obs",
+    "flat_state",
+    "read_policy_file",
+    "write_policy_file",
+]
+
+#: Name written into every policy file (checked on load).
+FILE_FORMAT = "ssp-gym-policy"
+#: Version of the file layout.
+FILE_VERSION = 1
+#: The goal-dict entries a policy's state is made of, in this order (``achieved_goal`` is part of
+#: ``observation`` in every SSP task, and HER relabels ``desired_goal``).
+OBS_KEYS: tuple[str, ...] = ("observation", "desired_goal")
+
+
+def batch_obs(obs: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], bool]:
+    """Goal dict -> (dict of float64 arrays ``(N, d)``, whether the input was a single obs)."""
+    if not isinstance(obs, Mapping):
+        raise ValueError(
+            f"obs must be a goal dict with keys {OBS_KEYS}, got {type(obs).__name__}"
+        )
+    missing = [k for k in OBS_KEYS if k not in obs]
+    if missing:
+        raise ValueError(f"obs is missing {missing}; it must be a goal dict with keys {OBS_KEYS}")
+    out: dict[str, np.ndarray] = {}
+    single = None
+    for key, value in obs.items():
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.ndim not in (1, 2):
+            raise ValueError(f"obs[{key!r}] must have shape (d,) or (N, d), got {arr.shape}")
+        is_single = arr.ndim == 1
+        if single is None:
+            single = is_single
+        elif single != is_single:
+            raise ValueError("obs entries mix single (d,) and batched (N, d) arrays")
+        out[key] = arr[None] if is_single else arr
+    return out, bool(single)
+
+
+def flat_state(obs: Mapping[str, np.ndarray]) -> np.ndarray:
+    """``[observation, desired_goal]`` of a batched goal dict, ``(N, d_obs + d_goal)``."""
+    return np.concatenate([np.asarray(obs[k], dtype=np.float64) for k in OBS_KEYS], axis=-1)
+
+
+class Policy(ABC):
+    """Base class of the non-SB3 policies: SB3-style ``predict`` plus safe ``save``/``load``.
+
+    Subclasses implement :meth:`_act` (batched states -> batched actions), :meth:`_metadata`,
+    :meth:`_tensors` and :meth:`_from_file`.
+    """
+
+    #: Name of the algorithm in the file (``"bc"``, ``"dp"``, ``"clf"``...).
+    algo: str = ""
+
+    def predict(
+        self,
+        observation: Mapping[str, Any],
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """The action for ``observation`` (SB3's signature; ``state`` is passed through)."""
+        obs, single = batch_obs(observation)
+        if episode_start is not None:
+            self._episode_start(np.atleast_1d(np.asarray(episode_start, dtype=bool)))
+        actions = np.asarray(self._act(obs, deterministic), dtype=np.float32)
+        actions = np.clip(actions, -1.0, 1.0)
+        return (actions[0] if single else actions), state
+
+    def _episode_start(self, starts: np.ndarray) -> None:
+        """Hook called with SB3's ``episode_start`` flags (stateless policies ignore it)."""
+        return None
+
+    @abstractmethod
+    def _act(self, obs: dict[str, np.ndarray], deterministic: bool) -> np.ndarray:
+        """Batched goal dict ``(N, .)`` -> actions ``(N, 5)``."""
+
+    @abstractmethod
+    def _metadata(self) -> dict[str, Any]:
+        """JSON-serialisable constructor arguments."""
+
+    def _tensors(self) -> dict[str, Any]:
+        """Tensors to store (``str -> torch.Tensor``)."""
+        return {}
+
+    @classmethod
+    @abstractmethod
+    def _from_file(cls, meta: dict[str, Any], tensors: dict[str, Any]) -> Policy:
+        """Rebuild from :meth:`_metadata` and :meth:`_tensors`."""
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the policy to ``path`` (safe format, see the module docstring)."""
+        return write_policy_file(path, self.algo, self._metadata(), self._tensors())
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> Policy:
+        """Read a policy written by :meth:`save`; ``ValueError`` on a wrong or broken file."""
+        meta, tensors = read_policy_file(path, expected_algo=cls.algo or None)
+        try:
+            return cls._from_file(meta, tensors)
+        except (KeyError, TypeError, RuntimeError) as exc:
+            raise ValueError(f"{path}: the {cls.algo} policy file is inconsistent: {exc}") from exc
+
+
+def write_policy_file(
+    path: str | os.PathLike[str], algo: str, meta: dict[str, Any], tensors: dict[str, Any]
+) -> Path:
+    """``torch.save`` of ``{"meta": json, "tensors": {...}}`` (parents are created)."""
+    import torch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = {"format": FILE_FORMAT, "version": FILE_VERSION, "algo": algo, **meta}
+    payload = {
+        "meta": json.dumps(header),
+        "tensors": {k: v.detach().cpu().clone() for k, v in tensors.items()},
+    }
+    torch.save(payload, path)
+    return path
+
+
+def read_policy_file(
+    path: str | os.PathLike[str], expected_algo: str | None = None
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Metadata and tensors of a policy file, checked; ``ValueError`` says what is wrong."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no policy file at {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types on corrupted files
+        raise ValueError(
+            f"{path} is not a readable ssp-gym policy file ({type(exc).__name__}: {exc})"
+        ) from exc
+    if not isinstance(payload, dict) or "meta" not in payload or "tensors" not in payload:
+        raise ValueError(f"{path} is not an ssp-gym policy file (no meta/tensors entries)")
+    try:
+        meta = json.loads(payload["meta"])
+    except (TypeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: corrupted metadata ({exc})") from exc
+    if not isinstance(meta, dict) or meta.get("format") != FILE_FORMAT:
+        raise ValueError(f"{path} is not an ssp-gym policy file (format {meta!r:.60})")
+    if meta.get("version") != FILE_VERSION:
+        raise ValueError(
+            f"{path} has policy file version {meta.get('version')}, this ssp-gym reads "
+            f"{FILE_VERSION}"
+        )
+    if expected_algo is not None and meta.get("algo") != expected_algo:
+        raise ValueError(
+            f"{path} holds a {meta.get('algo')!r} policy, not {expected_algo!r}: pass the "
+            "matching --algo"
+        )
+    tensors = payload["tensors"]
+    if not isinstance(tensors, dict):
+        raise ValueError(f"{path}: corrupted tensor table")
+    return meta, tensors

@@ -1,0 +1,155 @@
+"""Behaviour cloning: an MLP regressing the expert's action on the normalised state.
+
+>>> import numpy as np
+>>> from ssp_gym.policies import BCPolicy
+>>> pol = BCPolicy(obs_dim=13, goal_dim=3, mean=np.zeros(16), std=np.ones(16), seed=0)
+>>> obs = {"observation": np.zeros(13), "desired_goal": np.zeros(3)}
+>>> pol.predict(obs)[0].shape
+(5,)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ssp_gym.policies.base import Policy, flat_state
+from ssp_gym.policies.demos import Demonstrations
+from ssp_gym.policies.networks import Normalizer, mlp
+
+__all__ = ["BCConfig", "BCPolicy", "train_bc"]
+
+
+class BCPolicy(Policy):
+    """``a = tanh(MLP(normalise([observation, desired_goal])))``.
+
+    Args:
+        obs_dim, goal_dim: sizes of ``observation`` and ``desired_goal``.
+        mean, std: normalisation statistics of the concatenated state.
+        action_dim: action size (5 in every SSP task).
+        hidden: hidden layer widths.
+        seed: initialisation seed.
+    """
+
+    algo = "bc"
+
+    def __init__(
+        self,
+        obs_dim: int,
+        goal_dim: int,
+        mean: np.ndarray | Sequence[float],
+        std: np.ndarray | Sequence[float],
+        action_dim: int = 5,
+        hidden: Sequence[int] = (256, 256),
+        seed: int = 0,
+    ) -> None:
+        if obs_dim < 1 or goal_dim < 0 or action_dim < 1:
+            raise ValueError("obs_dim and action_dim must be >= 1, goal_dim >= 0")
+        self.obs_dim, self.goal_dim, self.action_dim = int(obs_dim), int(goal_dim), int(action_dim)
+        self.hidden = tuple(int(h) for h in hidden)
+        torch.manual_seed(seed)
+        self.norm = Normalizer(mean, std)
+        if self.norm.mean.shape[0] != obs_dim + goal_dim:
+            raise ValueError(f"mean/std must have {obs_dim + goal_dim} entries")
+        self.net = mlp([obs_dim + goal_dim, *self.hidden, action_dim])
+        self.seed = int(seed)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Flat states ``(N, d)`` -> actions ``(N, m)`` in ``[-1, 1]``."""
+        return torch.tanh(self.net(self.norm(x)))
+
+    def parameters(self) -> Any:
+        """Trainable parameters."""
+        return self.net.parameters()
+
+    def _check_dims(self, x: np.ndarray) -> None:
+        if x.shape[1] != self.obs_dim + self.goal_dim:
+            raise ValueError(
+                f"this policy takes observation+goal of {self.obs_dim}+{self.goal_dim} entries, "
+                f"got {x.shape[1]}: was it trained on another task?"
+            )
+
+    def _act(self, obs: dict[str, np.ndarray], deterministic: bool) -> np.ndarray:
+        x = flat_state(obs)
+        self._check_dims(x)
+        with torch.no_grad():
+            return self.forward(torch.as_tensor(x, dtype=torch.float32)).numpy()
+
+    def _metadata(self) -> dict[str, Any]:
+        return {"obs_dim": self.obs_dim, "goal_dim": self.goal_dim,
+                "action_dim": self.action_dim, "hidden": list(self.hidden), "seed": self.seed}
+
+    def _tensors(self) -> dict[str, Any]:
+        out = {f"net.{k}": v for k, v in self.net.state_dict().items()}
+        out.update({f"norm.{k}": v for k, v in self.norm.state_dict().items()})
+        return out
+
+    @classmethod
+    def _from_file(cls, meta: dict[str, Any], tensors: dict[str, Any]) -> BCPolicy:
+        pol = cls(meta["obs_dim"], meta["goal_dim"], tensors["norm.mean"].numpy(),
+                  tensors["norm.std"].numpy(), meta["action_dim"], meta["hidden"], meta["seed"])
+        pol.net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
+        return pol
+
+
+@dataclass
+class BCConfig:
+    """Behaviour-cloning training settings.
+
+    Attributes:
+        epochs: passes over the demonstration pairs.
+        batch_size: pairs per gradient step.
+        lr: Adam learning rate.
+        hidden: hidden layer widths.
+        seed: seed of the initialisation and the shuffling.
+    """
+
+    epochs: int = 50
+    batch_size: int = 256
+    lr: float = 1e-3
+    hidden: tuple[int, ...] = (256, 256)
+    seed: int = 0
+
+
+def train_bc(
+    demos: Demonstrations,
+    config: BCConfig | None = None,
+    *,
+    callback: Callable[[int, float, Any], None] | None = None,
+) -> tuple[BCPolicy, list[float]]:
+    """Fit a :class:`BCPolicy` by MSE regression; returns it and the mean loss of each epoch.
+
+    ``callback(epoch, loss, policy)`` is called after every epoch (progress, evaluation).
+    """
+    cfg = config or BCConfig()
+    if cfg.epochs < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
+        raise ValueError("epochs and batch_size must be >= 1 and lr > 0")
+    obs, actions = demos.pairs()
+    mean, std = demos.obs_stats()
+    pol = BCPolicy(obs["observation"].shape[1], obs["desired_goal"].shape[1], mean, std,
+                   actions.shape[1], cfg.hidden, cfg.seed)
+    x = torch.as_tensor(flat_state(obs), dtype=torch.float32)
+    y = torch.as_tensor(actions, dtype=torch.float32)
+    opt = torch.optim.Adam(pol.parameters(), lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    losses = []
+    for epoch in range(cfg.epochs):
+        perm = torch.randperm(x.shape[0], generator=gen)
+        total, count = 0.0, 0
+        for i in range(0, x.shape[0], cfg.batch_size):
+            idx = perm[i : i + cfg.batch_size]
+            loss = nn.functional.mse_loss(pol.forward(x[idx]), y[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += loss.item() * idx.numel()
+            count += idx.numel()
+        losses.append(total / count)
+        if callback is not None:
+            callback(epoch, losses[-1], pol)
+    return pol, losses

@@ -1,0 +1,147 @@
+"""The CLF path follower (the paper's "CLF-based policy") as a policy object.
+
+It tracks ``env.unwrapped.reference_path()`` with :class:`ssp_gym.safety.CLFPathFollower`, the
+CLF-QP of the safety core, on a learned control-affine model (by default the shipped
+``pretrained(env_id, position_only=True)``; ``position_only=False`` uses the full-pose model, whose
+path is tracked on its position entries). The reference path is read again whenever a new episode
+starts (``episode_start`` or a changed path).
+
+Grasping tasks (``env.unwrapped.has_grasp``): the path ``start -> approach -> grasp point -> goal``
+is followed in two phases: up to the grasp point while the object is not held, then from the grasp
+point to the goal. The jaw (and, there, the yaw) entries are the scripted expert's
+(``oracle_action``), so the grasp happens with the expert's timing.
+
+>>> import gymnasium as gym, ssp_gym
+>>> from ssp_gym.policies import CLFPolicy
+>>> env = gym.make("SSP/NeedleReach-v0")
+>>> pol = CLFPolicy(env)
+>>> obs, _ = env.reset(seed=0)
+>>> pol.predict(obs)[0].shape
+(5,)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from ssp_gym.policies.base import Policy
+from ssp_gym.safety import CLFPathFollower
+
+__all__ = ["CLFPolicy"]
+
+#: Index of the grasp point in a grasping task's reference path.
+_GRASP_WAYPOINT = 2
+
+
+class CLFPolicy(Policy):
+    """CLF-QP path follower bound to an env.
+
+    Args:
+        env: the env whose ``reference_path()`` is tracked (``None``: call :meth:`bind` later).
+        env_id: which shipped dynamics model to use (default ``env.spec.id``).
+        position_only: use the position-only model (the paper's ``xdot = f(x) + g(x) u``).
+        beta: CLF decay rate (1/s), paper ~15.
+        delta: waypoint switching threshold on ``||x - x*_i||^2`` (m^2).
+        c: scale of ``V``.
+    """
+
+    algo = "clf"
+
+    def __init__(
+        self,
+        env: gym.Env | None = None,
+        env_id: str | None = None,
+        *,
+        position_only: bool = True,
+        beta: float = 15.0,
+        delta: float = 1e-6,
+        c: float = 1.0,
+    ) -> None:
+        if not (beta > 0 and delta > 0 and c > 0):
+            raise ValueError("beta, delta and c must be positive")
+        self.env_id = env_id
+        self.position_only = bool(position_only)
+        self.beta, self.delta, self.c = float(beta), float(delta), float(c)
+        self.env: gym.Env | None = None
+        self._model: Any = None
+        self._path: np.ndarray | None = None
+        self._followers: list[CLFPathFollower] = []
+        self._phase = 0
+        if env is not None:
+            self.bind(env)
+
+    def bind(self, env: gym.Env) -> CLFPolicy:
+        """Track ``env``'s reference path from now on (loads the dynamics model)."""
+        from ssp_gym.dynamics import pretrained
+
+        unwrapped = env.unwrapped
+        if not hasattr(unwrapped, "reference_path"):
+            raise ValueError(f"{type(unwrapped).__name__} has no reference_path(): not an SSP env")
+        env_id = self.env_id or (env.spec.id if env.spec is not None else None)
+        if env_id is None:
+            raise ValueError("the env has no spec id: pass env_id= to choose the dynamics model")
+        self.env_id = env_id
+        model = pretrained(env_id, position_only=self.position_only).numpy()
+        idx = model.state_indices or tuple(range(model.n_state))
+        try:
+            self._pos = [idx.index(i) for i in (0, 1, 2)]
+        except ValueError as exc:
+            raise ValueError(f"the dynamics model of {env_id} does not include the tip "
+                             "position (observation entries 0, 1, 2)") from exc
+        self._state_idx = np.asarray(idx, dtype=int)
+        self._action_idx = np.asarray(model.action_indices or range(model.n_action), dtype=int)
+        self._model = model
+        self.env = env
+        self._path = None
+        return self
+
+    def _new_episode(self, path: np.ndarray) -> None:
+        self._path = path.copy()
+        grasp = bool(getattr(self.env.unwrapped, "has_grasp", False)) and len(path) > 3
+        legs = [path[: _GRASP_WAYPOINT + 1], path[_GRASP_WAYPOINT:]] if grasp else [path]
+        m = self._model.n_action
+        self._followers = [
+            CLFPathFollower(leg, -np.ones(m), np.ones(m), beta=self.beta, c=self.c,
+                            delta=self.delta, state_indices=self._pos)
+            for leg in legs
+        ]
+        self._phase = 0
+
+    def _episode_start(self, starts: np.ndarray) -> None:
+        if bool(np.any(starts)):
+            self._path = None
+
+    def _act(self, obs: dict[str, np.ndarray], deterministic: bool) -> np.ndarray:
+        if self.env is None:
+            raise ValueError("this CLF policy is not bound to an env: call policy.bind(env)")
+        if obs["observation"].shape[0] != 1:
+            raise ValueError("the CLF follower acts on one observation at a time, not a batch")
+        path = np.asarray(self.env.unwrapped.reference_path(), dtype=np.float64)
+        if self._path is None or path.shape != self._path.shape or not np.allclose(
+            path, self._path
+        ):
+            self._new_episode(path)
+        o = {k: v[0] for k, v in obs.items()}
+        grasp = len(self._followers) > 1
+        if grasp and self._phase == 0 and o["observation"][-1] > 0.5:  # grasped flag
+            self._phase = 1
+        s = o["observation"][self._state_idx]
+        res = self._followers[self._phase].act(s, self._model)
+        action = np.zeros(5)
+        action[self._action_idx] = res.action
+        if grasp:
+            expert = np.asarray(self.env.unwrapped.oracle_action(o), dtype=np.float64)
+            action[3:5] = expert[3:5]
+        return action[None]
+
+    def _metadata(self) -> dict[str, Any]:
+        return {"env_id": self.env_id, "position_only": self.position_only, "beta": self.beta,
+                "delta": self.delta, "c": self.c}
+
+    @classmethod
+    def _from_file(cls, meta: dict[str, Any], tensors: dict[str, Any]) -> CLFPolicy:
+        return cls(None, meta["env_id"], position_only=meta["position_only"], beta=meta["beta"],
+                   delta=meta["delta"], c=meta["c"])

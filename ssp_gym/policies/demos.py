@@ -1,0 +1,124 @@
+"""Scripted-expert demonstrations as goal dicts, the training data of DEX, BC and the DP.
+
+:func:`demonstrations` reads a Minari dataset written by
+:func:`ssp_gym.data.collect_demonstrations` (collecting it first when it is missing) and keeps the
+whole goal dict of every step, which HER and the goal-conditioned policies need.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ssp_gym.policies.base import OBS_KEYS, flat_state
+
+__all__ = ["DemoEpisode", "Demonstrations", "demonstrations"]
+
+_DICT_KEYS = ("observation", "achieved_goal", "desired_goal")
+
+
+@dataclass(frozen=True)
+class DemoEpisode:
+    """One demonstration: ``obs[key]`` has ``T + 1`` rows, ``actions`` ``T`` rows."""
+
+    obs: dict[str, np.ndarray]
+    actions: np.ndarray
+
+
+@dataclass(frozen=True)
+class Demonstrations:
+    """A list of :class:`DemoEpisode` with flat views for regression.
+
+    Attributes:
+        episodes: the demonstrations.
+    """
+
+    episodes: list[DemoEpisode]
+
+    def __post_init__(self) -> None:
+        if not self.episodes:
+            raise ValueError("need at least one demonstration episode")
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def subset(self, n: int) -> Demonstrations:
+        """The first ``n`` episodes."""
+        if not 1 <= n <= len(self.episodes):
+            raise ValueError(f"asked for {n} demonstrations, have {len(self.episodes)}")
+        return Demonstrations(self.episodes[:n])
+
+    def pairs(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """All ``(obs_t, a_t)`` pairs: a goal dict of ``(N, d)`` arrays and actions ``(N, m)``."""
+        obs = {k: np.concatenate([e.obs[k][:-1] for e in self.episodes]) for k in _DICT_KEYS}
+        actions = np.concatenate([e.actions for e in self.episodes])
+        return obs, actions
+
+    def states(self) -> np.ndarray:
+        """Flat ``[observation, desired_goal]`` of every pair, ``(N, d)``."""
+        return flat_state(self.pairs()[0])
+
+    def obs_stats(self, keys: tuple[str, ...] = OBS_KEYS) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std (floored at 1e-3 of the largest std, and at 1e-6) of ``keys`` over
+        every recorded observation (final ones included)."""
+        flat = np.concatenate(
+            [np.concatenate([e.obs[k] for k in keys], axis=-1) for e in self.episodes]
+        )
+        mean = flat.mean(axis=0)
+        std = flat.std(axis=0)
+        floor = max(1e-3 * float(std.max()), 1e-6)
+        return mean, np.maximum(std, floor)
+
+
+def demonstrations(
+    env_id: str,
+    num_episodes: int = 100,
+    *,
+    nogo: Any = None,
+    root: str | os.PathLike[str] | None = None,
+    dataset_id: str | None = None,
+    seed: int = 0,
+    progress: bool = False,
+) -> Demonstrations:
+    """``num_episodes`` expert demonstrations of ``env_id`` from Minari.
+
+    Reads ``dataset_id`` (default :func:`ssp_gym.data.default_dataset_id`) from ``root`` (default:
+    Minari's own store); when it does not exist it is collected first with the scripted expert
+    (reset seeds ``seed, seed + 1, ...``).
+
+    Raises:
+        ValueError: the stored dataset has fewer than ``num_episodes`` episodes.
+    """
+    import minari
+
+    from ssp_gym.data import collect_demonstrations, dataset_root, default_dataset_id
+    from ssp_gym.data.minari_io import load_episodes
+
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    ds_id = dataset_id or default_dataset_id(env_id, nogo)
+    with dataset_root(root):
+        have = ds_id in minari.list_local_datasets()
+    if not have:
+        collect_demonstrations(
+            env_id, num_episodes, seed=seed, dataset_id=ds_id, nogo=nogo, root=root,
+            progress=progress,
+        )
+    per_key = {k: load_episodes(ds_id, root=root, observation_key=k) for k in _DICT_KEYS}
+    n_have = len(per_key["observation"])
+    if n_have < num_episodes:
+        raise ValueError(
+            f"dataset {ds_id!r} has {n_have} episodes, {num_episodes} were asked for: ask for "
+            "fewer (--demos) or recollect it (`ssp-gym collect --overwrite`)"
+        )
+    episodes = [
+        DemoEpisode(
+            obs={k: per_key[k][i].observations for k in _DICT_KEYS},
+            actions=per_key["observation"][i].actions,
+        )
+        for i in range(num_episodes)
+    ]
+    return Demonstrations(episodes)

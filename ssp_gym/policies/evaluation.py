@@ -1,0 +1,152 @@
+"""Roll a policy out and report the paper's metrics; load any policy file by its algorithm.
+
+Metrics (:class:`EvalResult`), over ``episodes`` rollouts of the full time limit:
+
+* ``success``: the episode ends in success (``info["is_success"]`` of the last step, SurRoL's
+  convention); ``success_no_violation``: success and no collision in the episode;
+* ``collision_rate``: fraction of episodes with at least one collision (any physics substep);
+* ``min_safe_margin`` / ``min_tool_margin``: the smallest ``info["safe_margin"]`` (tool tip) and
+  ``info["tool_margin"]`` (every checked tool point) seen (``inf`` without zones);
+* ``ms_per_step``: mean wall time of one ``predict`` (the policy alone, no env or filter).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from ssp_gym.policies.base import Policy, read_policy_file
+
+__all__ = ["ALGOS", "EvalResult", "evaluate_policy", "load_policy", "make_env"]
+
+#: Every algorithm of :mod:`ssp_gym.policies`.
+ALGOS = ("dex", "dp", "bc", "clf", "sac", "ddpg", "td3")
+
+
+@dataclass
+class EvalResult:
+    """Aggregated rollout metrics (see the module docstring)."""
+
+    episodes: int
+    success: float
+    success_no_violation: float
+    collision_rate: float
+    min_safe_margin: float
+    min_tool_margin: float
+    ms_per_step: float
+    interventions: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain dict (JSON-friendly)."""
+        return asdict(self)
+
+    def summary(self) -> str:
+        """One readable line per metric."""
+        return "\n".join([
+            f"episodes              {self.episodes}",
+            f"success               {self.success:.3f}",
+            f"success w/o violation {self.success_no_violation:.3f}",
+            f"collision rate        {self.collision_rate:.3f}",
+            f"min safe margin (m)   {self.min_safe_margin:.5f}",
+            f"min tool margin (m)   {self.min_tool_margin:.5f}",
+            f"policy ms/step        {self.ms_per_step:.3f}",
+            f"filter interventions  {self.interventions:.3f} per step",
+        ])
+
+
+def make_env(env_id: str, nogo: Any = None, safety: bool = False, **kwargs: Any) -> gym.Env:
+    """``gym.make(env_id, nogo=nogo)``, under ``SafetyFilterWrapper`` when ``safety``."""
+    import ssp_gym  # noqa: F401  (registers the ids)
+
+    if env_id not in gym.registry:
+        ssp_ids = sorted(k for k in gym.registry if k.startswith("SSP/"))
+        raise ValueError(f"unknown env id {env_id!r}; SSP ids: {ssp_ids}")
+    env = gym.make(env_id, nogo=nogo, **kwargs)
+    if safety:
+        from ssp_gym.wrappers import SafetyFilterWrapper
+
+        if nogo is None:
+            raise ValueError("--safety needs no-go zones to enforce: pass --nogo sphere|cylinder")
+        env = SafetyFilterWrapper(env)
+    return env
+
+
+def evaluate_policy(
+    policy: Any, env: gym.Env, episodes: int = 20, *, seed: int = 10_000,
+    deterministic: bool = True,
+) -> EvalResult:
+    """Run ``episodes`` rollouts (reset seeds ``seed, seed + 1, ...``) and aggregate.
+
+    ``policy`` is anything with SB3's ``predict``; one with ``bind(env)`` (the CLF follower) is
+    bound to ``env`` first.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if hasattr(policy, "bind") and getattr(policy, "env", None) is not env:
+        policy.bind(env)
+    succ = succ_safe = collided = 0
+    min_tip = min_tool = math.inf
+    t_pred, n_pred, interventions = 0.0, 0, 0
+    for ep in range(episodes):
+        obs, info = env.reset(seed=seed + ep)
+        start = True
+        hit = False
+        done = False
+        while not done:
+            t0 = time.perf_counter()
+            action, _ = policy.predict(obs, episode_start=np.array([start]),
+                                       deterministic=deterministic)
+            t_pred += time.perf_counter() - t0
+            n_pred += 1
+            start = False
+            obs, _, terminated, truncated, info = env.step(action)
+            done = bool(terminated or truncated)
+            hit = hit or bool(info.get("collision", False))
+            min_tip = min(min_tip, float(info.get("safe_margin", math.inf)))
+            min_tool = min(min_tool, float(info.get("tool_margin", math.inf)))
+            safety = info.get("safety")
+            if isinstance(safety, dict) and safety.get("intervened"):
+                interventions += 1
+        ok = bool(info.get("is_success", False))
+        succ += ok
+        succ_safe += ok and not hit
+        collided += hit
+    return EvalResult(
+        episodes=episodes,
+        success=succ / episodes,
+        success_no_violation=succ_safe / episodes,
+        collision_rate=collided / episodes,
+        min_safe_margin=min_tip,
+        min_tool_margin=min_tool,
+        ms_per_step=1e3 * t_pred / max(n_pred, 1),
+        interventions=interventions / max(n_pred, 1),
+    )
+
+
+def load_policy(path: str | os.PathLike[str], algo: str | None = None) -> Policy:
+    """Load any policy file; ``algo`` (when given) must be the stored algorithm.
+
+    Raises:
+        ValueError: not a policy file, corrupted, or holding another algorithm.
+    """
+    from ssp_gym.policies.bc import BCPolicy
+    from ssp_gym.policies.clf_policy import CLFPolicy
+    from ssp_gym.policies.diffusion import DiffusionPolicy
+    from ssp_gym.policies.sb3 import SB3_ALGOS, SB3Policy
+
+    if algo is not None and algo not in ALGOS:
+        raise ValueError(f"unknown algorithm {algo!r}; choose one of {ALGOS}")
+    meta, _ = read_policy_file(path, expected_algo=algo)
+    stored = meta.get("algo")
+    if stored in SB3_ALGOS:
+        return SB3Policy.load(path, stored)
+    classes: dict[str, type[Policy]] = {"bc": BCPolicy, "dp": DiffusionPolicy, "clf": CLFPolicy}
+    if stored not in classes:
+        raise ValueError(f"{path} holds an unknown algorithm {stored!r}")
+    return classes[stored].load(path)

@@ -1,0 +1,224 @@
+"""One training entry point for every policy, with progress bar, TensorBoard, periodic
+evaluation and checkpoints (what ``ssp-gym train`` runs).
+
+Output directory layout (``out``)::
+
+    policy.pt              the final policy (safe file, load with ``load_policy``)
+    checkpoints/step_N.pt  the policy every ``checkpoint_every`` steps
+    tb/                    TensorBoard logs (train losses, eval/success, ...)
+    evaluations.json       the periodic evaluations
+    summary.json           settings, wall time, wall time per 10k steps, final evaluation
+
+``steps`` counts environment steps for the RL algorithms (DEX and the SB3 baselines) and gradient
+steps for the imitation learners (BC, DP; rounded up to whole epochs). The CLF follower has
+nothing to train: it is written and evaluated.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ssp_gym.policies.evaluation import ALGOS, evaluate_policy, make_env
+
+__all__ = ["TrainResult", "train_policy"]
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train_policy` produced."""
+
+    policy: Any
+    out: Path
+    wall_seconds: float
+    seconds_per_10k_steps: float  # training only (periodic evaluations excluded)
+    evaluations: list[dict[str, Any]] = field(default_factory=list)
+    final: dict[str, Any] = field(default_factory=dict)
+
+
+def _wrap(policy_or_model: Any, algo: str) -> Any:
+    from ssp_gym.policies.sb3 import SB3_ALGOS, SB3Policy
+
+    return SB3Policy.from_model(policy_or_model, algo) if algo in SB3_ALGOS else policy_or_model
+
+
+def train_policy(
+    algo: str,
+    env_id: str,
+    *,
+    nogo: Any = None,
+    safety: bool = False,
+    steps: int = 100_000,
+    demos: int = 100,
+    seed: int = 0,
+    out: str | os.PathLike[str] = "runs/policy",
+    eval_every: int = 10_000,
+    eval_episodes: int = 10,
+    checkpoint_every: int = 50_000,
+    final_episodes: int = 20,
+    demo_root: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+    algo_kwargs: dict[str, Any] | None = None,
+) -> TrainResult:
+    """Train ``algo`` on ``env_id`` and write the output directory (see the module docstring).
+
+    Args:
+        algo: one of :data:`ssp_gym.policies.evaluation.ALGOS`.
+        env_id: an SSP env id.
+        nogo: the env's no-go zone option.
+        safety: train (and evaluate) under :class:`ssp_gym.wrappers.SafetyFilterWrapper`.
+        steps: env steps (RL) or gradient steps (BC, DP).
+        demos: demonstrations to use (DEX expert, BC/DP data, normalisation statistics).
+        seed: seed of everything.
+        out: output directory.
+        eval_every, eval_episodes: periodic evaluation (0 disables it).
+        checkpoint_every: checkpoint period in steps (0 disables it).
+        final_episodes: episodes of the final evaluation (0 skips it).
+        demo_root: Minari dataset root (default Minari's store).
+        progress: show a tqdm bar.
+        algo_kwargs: more constructor/config arguments of the algorithm.
+    """
+    algo = algo.lower()
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algorithm {algo!r}; choose one of {ALGOS}")
+    if steps < 1 or demos < 1:
+        raise ValueError(f"steps and demos must be >= 1, got {steps} and {demos}")
+    if min(eval_every, eval_episodes, checkpoint_every, final_episodes) < 0:
+        raise ValueError("eval_every, eval_episodes, checkpoint_every and final_episodes >= 0")
+    out = Path(out)
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    eval_env = make_env(env_id, nogo, safety)
+    evaluations: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    eval_seconds = [0.0]
+
+    def evaluate(policy: Any, step: int, writer: Any) -> None:
+        t_eval = time.perf_counter()
+        res = evaluate_policy(policy, eval_env, eval_episodes, seed=50_000 + seed * 1000)
+        row = {"step": step, "wall_s": time.perf_counter() - t0, **res.as_dict()}
+        evaluations.append(row)
+        writer(step, res)
+        eval_seconds[0] += time.perf_counter() - t_eval
+
+    if algo in ("bc", "dp", "clf"):
+        policy = _train_offline(algo, env_id, nogo, steps, demos, seed, out, eval_every,
+                                eval_episodes, checkpoint_every, demo_root, progress,
+                                algo_kwargs or {}, evaluate, eval_env)
+    else:
+        policy = _train_rl(algo, env_id, nogo, safety, steps, demos, seed, out, eval_every,
+                           eval_episodes, checkpoint_every, demo_root, progress,
+                           algo_kwargs or {}, evaluate)
+    wall = time.perf_counter() - t0
+    train_wall = wall - eval_seconds[0]  # periodic evaluations are not training time
+    policy.save(out / "policy.pt")
+    final: dict[str, Any] = {}
+    if final_episodes > 0:
+        final = evaluate_policy(policy, eval_env, final_episodes, seed=10_000).as_dict()
+    eval_env.close()
+    per_10k = train_wall / steps * 10_000 if algo != "clf" else 0.0
+    summary = {
+        "algo": algo, "env_id": env_id, "nogo": nogo, "safety": safety, "steps": steps,
+        "demos": demos, "seed": seed, "wall_seconds": wall, "eval_seconds": eval_seconds[0],
+        "seconds_per_10k_steps": per_10k,
+        "final_evaluation": final, "algo_kwargs": algo_kwargs or {},
+    }
+    (out / "evaluations.json").write_text(json.dumps(evaluations, indent=1))
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    return TrainResult(policy, out, wall, per_10k, evaluations, final)
+
+
+def _train_offline(
+    algo: str, env_id: str, nogo: Any, steps: int, n_demos: int, seed: int, out: Path,
+    eval_every: int, eval_episodes: int, checkpoint_every: int, demo_root: Any,
+    progress: bool, kwargs: dict[str, Any], evaluate: Any, eval_env: Any,
+) -> Any:
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm.auto import tqdm
+
+    from ssp_gym.policies.bc import BCConfig, train_bc
+    from ssp_gym.policies.clf_policy import CLFPolicy
+    from ssp_gym.policies.demos import demonstrations
+    from ssp_gym.policies.diffusion import DiffusionConfig, train_diffusion
+
+    if algo == "clf":
+        return CLFPolicy(eval_env, **kwargs)
+    data = demonstrations(env_id, n_demos, nogo=nogo, root=demo_root, progress=progress)
+    n_pairs = sum(e.actions.shape[0] for e in data.episodes)
+    cfg: Any = (BCConfig if algo == "bc" else DiffusionConfig)(seed=seed, **kwargs)
+    steps_per_epoch = math.ceil(n_pairs / cfg.batch_size)
+    cfg.epochs = max(1, math.ceil(steps / steps_per_epoch))
+    tb = SummaryWriter(str(out / "tb"))
+    bar = tqdm(total=cfg.epochs * steps_per_epoch, desc=f"train {algo}", disable=not progress,
+               unit="step")
+    state = {"next_eval": eval_every, "next_ckpt": checkpoint_every}
+
+    def log_eval(step: int, res: Any) -> None:
+        tb.add_scalar("eval/success", res.success, step)
+        tb.add_scalar("eval/collision_rate", res.collision_rate, step)
+
+    def callback(epoch: int, loss: float, policy: Any) -> None:
+        step = (epoch + 1) * steps_per_epoch
+        bar.update(steps_per_epoch)
+        bar.set_postfix(loss=f"{loss:.4g}")
+        tb.add_scalar("train/loss", loss, step)
+        if eval_every and eval_episodes and step >= state["next_eval"]:
+            state["next_eval"] += eval_every
+            evaluate(policy, step, log_eval)
+        if checkpoint_every and step >= state["next_ckpt"]:
+            state["next_ckpt"] += checkpoint_every
+            policy.save(out / "checkpoints" / f"step_{step}.pt")
+
+    trainer = train_bc if algo == "bc" else train_diffusion
+    policy, _ = trainer(data, cfg, callback=callback)
+    bar.close()
+    tb.close()
+    return policy
+
+
+def _train_rl(
+    algo: str, env_id: str, nogo: Any, safety: bool, steps: int, n_demos: int, seed: int,
+    out: Path, eval_every: int, eval_episodes: int, checkpoint_every: int, demo_root: Any,
+    progress: bool, kwargs: dict[str, Any], evaluate: Any,
+) -> Any:
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm.auto import tqdm
+
+    from ssp_gym.policies.demos import demonstrations
+    from ssp_gym.policies.sb3 import SB3Policy, make_sb3
+
+    data = demonstrations(env_id, n_demos, nogo=nogo, root=demo_root, progress=progress)
+    env = make_env(env_id, nogo, safety)
+    model = make_sb3(algo, env, data, seed=seed, tensorboard_log=str(out / "tb"), **kwargs)
+
+    class _Callback(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.bar = tqdm(total=steps, desc=f"train {algo}", disable=not progress,
+                            unit="step")
+
+        def _on_step(self) -> bool:
+            n = self.num_timesteps
+            self.bar.update(1)
+            if eval_every and eval_episodes and n % eval_every == 0:
+                def log(step: int, res: Any) -> None:
+                    self.logger.record("eval/success", res.success)
+                    self.logger.record("eval/collision_rate", res.collision_rate)
+                    self.logger.dump(step)
+                    self.bar.set_postfix(success=f"{res.success:.2f}")
+
+                evaluate(SB3Policy.from_model(self.model, algo), n, log)
+            if checkpoint_every and n % checkpoint_every == 0:
+                SB3Policy.from_model(self.model, algo).save(out / "checkpoints" / f"step_{n}.pt")
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    model.learn(total_timesteps=steps, callback=_Callback(), tb_log_name=algo)
+    env.close()
+    return SB3Policy.from_model(model, algo)
