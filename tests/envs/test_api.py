@@ -219,3 +219,22 @@ def test_jaw_range_and_grasp() -> None:
         assert obs["observation"][14] == 0.0  # closing far from the needle grasps nothing
     finally:
         env.close()
+
+
+def test_sb3_her_replay_buffer_trains_on_the_goal_dict() -> None:
+    from stable_baselines3 import SAC, HerReplayBuffer
+
+    env = gym.make("SSP/NeedleReach-v0", nogo="sphere")
+    model = SAC(
+        "MultiInputPolicy",
+        env,
+        replay_buffer_class=HerReplayBuffer,
+        replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future"},
+        learning_starts=100,
+        batch_size=16,
+        seed=0,
+        policy_kwargs={"net_arch": [16, 16]},
+    )
+    model.learn(120)  # HER relabels through the batched compute_reward
+    assert model.replay_buffer.size() == 120
+    env.close()
