@@ -1,0 +1,33 @@
+"""``ssp-gym demo`` and ``ssp-gym render-docs``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from ssp_gym.cli import main
+from ssp_gym.envs._cli import DOC_IMAGES
+
+
+def test_demo_prints_counts_and_writes_png(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "scene.png"
+    assert main(["demo", "--out", str(out), "--seed", "0"]) == 0
+    text = capsys.readouterr().out
+    assert "success:    True" in text
+    assert "collisions:" in text and "of 100 control steps" in text
+    # The expert ignores the default cylinder, so it collides.
+    collisions = int(text.split("collisions:")[1].split()[0])
+    assert collisions > 0
+    with Image.open(out) as img:
+        assert img.size == (320, 240)
+
+
+def test_render_docs_writes_one_small_png_per_task(tmp_path: Path) -> None:
+    assert main(["render-docs", "--out-dir", str(tmp_path)]) == 0
+    for name in DOC_IMAGES.values():
+        path = tmp_path / name
+        assert path.stat().st_size < 50_000
+        with Image.open(path) as img:
+            assert img.size == (320, 240)
