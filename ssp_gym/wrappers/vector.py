@@ -17,11 +17,16 @@ Two ways to filter a vector env:
   with two or more active rows). Its actions equal the per-sub-env wrapper's (tested to 1e-6).
 
 The sub-envs' zones differ per episode (the default zone is placed on each episode's route), so
-:class:`VectorSafetyFilter` reads every sub-env's zones and checked tool points with
-``vec_env.get_attr`` / ``vec_env.call`` and rebuilds that sub-env's barriers whenever it is
-reset. Barriers are held per system by :class:`PerSystemBarrier` (row ``i`` of a batch evaluated
-with sub-env ``i``'s zone), so one :class:`~ssp_gym.safety.SafetyFilter` configuration serves the
-whole batch; sub-envs with fewer zones than the others get always-satisfied padding rows.
+:class:`VectorSafetyFilter` reads every sub-env's zones, checked tool points and workspace with
+``vec_env.get_attr`` / ``vec_env.call`` whenever that sub-env is reset, and rebuilds its
+barriers. It does not re-derive them: each sub-env has a *shadow*
+:class:`~ssp_gym.wrappers.SafetyFilterWrapper` built on a small stand-in env holding that
+sub-env's copied attributes, and the batched filter takes the barriers and the configuration
+(gain, bounds, sampled-data mode...) of the filter the shadow builds at reset. The batched QP is
+therefore the per-sub-env wrapper's QP, whatever options the wrapper gets. Barriers are held per
+system by :class:`PerSystemBarrier` (row ``i`` of a batch evaluated with sub-env ``i``'s
+barrier), so one :class:`~ssp_gym.safety.SafetyFilter` configuration serves the whole batch;
+sub-envs with fewer rows than the others get always-satisfied padding rows.
 
 Autoreset modes (``gymnasium.vector.AutoresetMode``):
 
@@ -44,9 +49,11 @@ Autoreset modes (``gymnasium.vector.AutoresetMode``):
 ((2, 5), ['ok', 'ok'])
 >>> envs.close()
 
-Not supported here: an :class:`~ssp_gym.wrappers.UncertaintyMonitorWrapper` feeding the batched
-filter, and the behavioural (task-space) barrier; use the per-sub-env stack inside
-``make_vec`` for those.
+Not done by the batched filter (use the per-sub-env stack inside ``make_vec`` for these): what
+:class:`~ssp_gym.wrappers.SafetyFilterWrapper` does around its QP at step time (an
+:class:`~ssp_gym.wrappers.UncertaintyMonitorWrapper` feeding grown bounds, a nominal-steering
+heuristic such as a deadlock escape, when the wrapper has one: pass ``escape_deadlock=False``
+to compare), and the behavioural (task-space) barrier.
 """
 
 from __future__ import annotations
@@ -58,10 +65,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
+from gymnasium.vector.utils import iterate
 
-from ssp_gym.safety import Barrier, BatchSafetyFilter, ControlAffine, SafetyFilter
-from ssp_gym.wrappers.layer import EpisodeSafetyStats
-from ssp_gym.wrappers.zones import zone_barriers
+from ssp_gym.safety import Barrier, BatchSafetyFilter, SafetyFilter
+from ssp_gym.wrappers.layer import EpisodeSafetyStats, SafetyFilterWrapper
 
 __all__ = ["VectorSafetyFilter", "PerSystemBarrier", "InactiveBarrier"]
 
@@ -150,8 +157,8 @@ class PerSystemBarrier(Barrier):
 
 
 def _resolve_model(vec_env: VectorEnv, dynamics: Any) -> Any:
-    """``None`` -> the sub-envs' shipped position-only model (as ``SafetyFilterWrapper``'s
-    default for spatial barriers); a path -> a loaded checkpoint; anything else as it is."""
+    """``None`` -> the sub-envs' shipped position-only model (``SafetyFilterWrapper``'s default
+    for spatial barriers); a path -> a loaded checkpoint; anything else as it is."""
     if dynamics is None:
         spec = vec_env.get_attr("spec")[0]
         env_id = getattr(spec, "id", None)
@@ -170,82 +177,89 @@ def _resolve_model(vec_env: VectorEnv, dynamics: Any) -> Any:
     return dynamics
 
 
+class _SubEnvView(gym.Env):
+    """What a :class:`~ssp_gym.wrappers.SafetyFilterWrapper` reads from an env (id, spaces,
+    zones, checked tool points, workspace, control period, the first observation), copied from
+    one sub-env of a vector env. It never steps."""
+
+    def __init__(self, spec: Any, observation_space: gym.Space, action_space: gym.Space,
+                 control_dt: float | None) -> None:
+        self.spec = spec
+        self.observation_space = observation_space
+        self.action_space = action_space
+        if control_dt is not None:
+            self.control_dt = control_dt
+        self.zones: list[Any] = []
+        self._offsets = np.zeros((1, 3))
+        self._obs: Any = None
+
+    def tool_point_offsets(self) -> np.ndarray:
+        return self._offsets
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        return self._obs, {}
+
+    def step(self, action: Any):  # pragma: no cover - the shadow wrapper never steps
+        raise RuntimeError("a sub-env view does not step")
+
+
 class VectorSafetyFilter(VectorWrapper):
     """Filter the actions of every sub-env with one batched robust CBF-QP call per step.
 
-    The same filter as :class:`~ssp_gym.wrappers.SafetyFilterWrapper` (spatial barriers: the
-    sub-envs' own no-go zones, the shipped position-only model and its bounds, the jaw passed
-    through), solved for all sub-envs at once by :class:`~ssp_gym.safety.BatchSafetyFilter`.
-    See the module docstring for the autoreset modes.
+    The QP of :class:`~ssp_gym.wrappers.SafetyFilterWrapper` (by default: the sub-envs' own
+    no-go zones, the shipped position-only model and its bounds, the jaw passed through), solved
+    for all sub-envs at once by :class:`~ssp_gym.safety.BatchSafetyFilter`. See the module
+    docstring for how barriers follow each sub-env's episode and for the autoreset modes.
 
     ``info["safety"]`` holds arrays over the sub-envs: ``nominal_action`` and ``action``
     ``(N, act_dim)``, ``intervened`` ``(N,)``, ``status`` (``"ok"``, ``"relaxed"``,
-    ``"fallback"`` or ``"autoreset"``), ``fallback``, ``method``, ``barrier_values`` ``(N, r)``
-    (padding rows are ``nan``), ``min_spatial_barrier`` ``(N,)`` and ``solve_time`` (the one
-    batched call, seconds, the same for every sub-env), with the ``_safety`` mask of vector
-    infos. At the end of a sub-env's episode ``info["safety_episode"]`` holds its statistics
-    (as :class:`~ssp_gym.wrappers.EpisodeSafetyStats`), masked by ``info["_safety_episode"]``.
+    ``"fallback"``, or ``"autoreset"`` where the vector env ignored the action to reset that
+    sub-env), ``fallback``, ``method`` (``"closed_form"``/``"proxsuite"``),
+    ``barrier_values`` ``(N, r)`` (``nan`` on padding rows), ``min_spatial_barrier`` ``(N,)`` and
+    ``solve_time`` (of the one batched call, seconds, repeated per sub-env), with the
+    ``_safety`` mask of vector infos. When a sub-env's episode ends, ``info["safety_episode"]``
+    holds its statistics (:class:`~ssp_gym.wrappers.EpisodeSafetyStats` keys), masked by
+    ``info["_safety_episode"]``.
 
     Args:
-        env: a vector env of unfiltered sub-envs (e.g. from ``gym.make_vec``).
+        env: a vector env of *unfiltered* sub-envs (e.g. from ``gym.make_vec``).
         dynamics: a :class:`~ssp_gym.dynamics.ControlAffineODE`, a checkpoint path, or a
-            :class:`~ssp_gym.safety.ControlAffine` that accepts batches (then ``state_fn`` and
-            ``action_indices`` are needed). Default: the sub-envs' shipped position-only model.
-        barriers: extra barriers on the model state, the same for every sub-env.
-        gamma: CBF gain (1/s).
-        env_zones: use each sub-env's no-go zones as barriers.
-        margin: guard band (metres) around every zone.
-        state_fn: batched observation -> states ``(N, n)`` (default: the model's selection).
-        action_indices, e_sdot, e_s, robust, sampled_data, curvature: as for
-            :class:`~ssp_gym.wrappers.SafetyFilterWrapper`.
-        backend: :class:`~ssp_gym.safety.BatchSafetyFilter` backend.
-        invalid_action: ``"raise"`` a ``ValueError`` for a NaN or wrong-shaped action row, or
-            ``"brake"``: zero motion for that sub-env, flagged (``fallback == "invalid_action"``).
-        unsafe_start: the same choice when a sub-env's episode starts inside a zone.
+            :class:`~ssp_gym.safety.ControlAffine` (then ``state_fn`` and ``action_indices``).
+            Default: the sub-envs' shipped position-only model.
+        backend: the :class:`~ssp_gym.safety.BatchSafetyFilter` backend.
+        state_fn: one sub-env observation -> model state (default: the model's selection,
+            applied to the whole batch at once).
+        action_indices: env action entries of the model's action (default: the model's).
+        invalid_action: ``"raise"`` a ``ValueError`` on a NaN or wrong-shaped action, or
+            ``"brake"``: zero motion for that sub-env, flagged (``fallback ==
+            "invalid_action"``).
+        **filter_kwargs: everything else :class:`~ssp_gym.wrappers.SafetyFilterWrapper` takes
+            (``barriers``, ``gamma``, ``margin``, ``robust``, ``unsafe_start``, ...), applied to
+            every sub-env.
     """
 
     def __init__(
         self,
         env: VectorEnv,
         dynamics: Any = None,
-        barriers: Sequence[Barrier] | None = None,
-        gamma: float = 10.0,
         *,
-        env_zones: bool = True,
-        margin: float = 0.001,
+        backend: str = "closed_form",
         state_fn: StateFn | None = None,
         action_indices: Sequence[int] | None = None,
-        e_sdot: Sequence[float] | np.ndarray | None = None,
-        e_s: Sequence[float] | np.ndarray | None = None,
-        robust: bool = True,
-        sampled_data: bool = True,
-        curvature: float = 0.0,
-        backend: str = "closed_form",
         invalid_action: str = "raise",
-        unsafe_start: str = "raise",
+        **filter_kwargs: Any,
     ) -> None:
         super().__init__(env)
         if invalid_action not in ("raise", "brake"):
             raise ValueError(f"invalid_action must be 'raise' or 'brake', got {invalid_action!r}")
-        if unsafe_start not in ("raise", "brake"):
-            raise ValueError(f"unsafe_start must be 'raise' or 'brake', got {unsafe_start!r}")
-        if not (np.isfinite(gamma) and gamma > 0):
-            raise ValueError(f"gamma must be a positive number (1/s), got {gamma}")
-        if margin < 0 or not np.isfinite(margin):
-            raise ValueError(f"margin must be >= 0 metres, got {margin}")
+        if backend not in ("closed_form", "proxsuite_parallel"):
+            raise ValueError(
+                f"backend must be 'closed_form' or 'proxsuite_parallel', got {backend!r}")
         space = env.single_action_space
         if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
             raise ValueError(f"the sub-envs' action space must be a 1-D Box, got {space}")
-        self.gamma = float(gamma)
-        self.env_zones = bool(env_zones)
-        self.margin = float(margin)
-        self.extra_barriers = list(barriers or [])
-        self.robust = bool(robust)
-        self.sampled_data = bool(sampled_data)
-        self.curvature = float(curvature)
         self.backend = backend
         self.invalid_action = invalid_action
-        self.unsafe_start = unsafe_start
         self.autoreset_mode = AutoresetMode(
             env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         )
@@ -253,48 +267,36 @@ class VectorSafetyFilter(VectorWrapper):
         self._low = space.low.astype(np.float64)
         self._high = space.high.astype(np.float64)
         self._act_shape = space.shape
-
         model = _resolve_model(env, dynamics)
-        if hasattr(model, "check_compatible"):
-            # the sub-envs share spaces and id: check against one of them through its spec
-            self._check_model(model)
-        fast = model.numpy() if hasattr(model, "numpy") and hasattr(model, "save") else model
-        if not isinstance(fast, ControlAffine):
-            raise ValueError(
-                f"dynamics must be a ControlAffineODE or offer fg()/fg_jacobian() "
-                f"(ssp_gym.safety.ControlAffine), got {type(model).__name__}"
-            )
-        bounds = getattr(model, "bounds", None)
-        if bounds is not None:
-            e_sdot = bounds.e_sdot if e_sdot is None else e_sdot
-            e_s = bounds.e_s if e_s is None else e_s
-        self.model = fast
-        self.state_fn: StateFn = state_fn or getattr(model, "select_state", None)
+        self.model_source = model
+        self.model = model.numpy() if hasattr(model, "numpy") and hasattr(model, "save") else model
+        self._batch_state = state_fn is None and hasattr(model, "select_state")
+        self.state_fn: StateFn | None = state_fn or getattr(model, "select_state", None)
         if self.state_fn is None:
             raise ValueError("give state_fn=<observation -> state> for a model that has no "
                              "select_state()")
         idx = action_indices if action_indices is not None else getattr(
-            fast, "action_indices", None)
+            self.model, "action_indices", None)
         if idx is None:
             raise ValueError("give action_indices=<env action entries the model's action is>")
         self.action_indices = np.asarray(idx, dtype=int)
-        if self.action_indices.size != fast.n_action or np.any(self.action_indices < 0) or (
-            np.any(self.action_indices >= space.shape[0])
-        ):
-            raise ValueError(
-                f"action_indices {self.action_indices.tolist()} must pick {fast.n_action} "
-                f"entries of the sub-envs' {space.shape[0]}-D action"
-            )
-        self.e_sdot = None if e_sdot is None else np.asarray(e_sdot, dtype=np.float64)
-        self.e_s = None if e_s is None else np.asarray(e_s, dtype=np.float64)
-        dt = getattr(fast, "control_dt", None)
-        if dt is None:
-            dt = float(env.get_attr("control_dt")[0])
-        self.dt = float(dt)
-        if not self.extra_barriers and not self.env_zones:
-            raise ValueError("VectorSafetyFilter needs something to enforce: give barriers=[...] "
-                             "or keep env_zones=True")
 
+        spec = env.get_attr("spec")[0]
+        try:
+            dt = float(env.get_attr("control_dt")[0])
+        except Exception:  # noqa: BLE001 - the sub-envs have no control_dt
+            dt = None
+        self._views = [
+            _SubEnvView(spec, env.single_observation_space, space, dt) for _ in range(n)
+        ]
+        self._workspace = self._fetch_workspace()
+        self._shadows = [
+            SafetyFilterWrapper(
+                view, dynamics=model, state_fn=state_fn, action_indices=action_indices,
+                invalid_action=invalid_action, **filter_kwargs,
+            )
+            for view in self._views
+        ]
         self._rows: list[PerSystemBarrier] = []
         self._counts = np.zeros(n, dtype=int)
         self._batch: BatchSafetyFilter | None = None
@@ -304,14 +306,17 @@ class VectorSafetyFilter(VectorWrapper):
         self._braking = np.zeros(n, dtype=bool)
         self._stats = [EpisodeSafetyStats() for _ in range(n)]
 
-    # ------------------------------------------------------------------ model and barriers
-    def _check_model(self, model: Any) -> None:
-        """``model.check_compatible`` on a stand-in with the sub-envs' id and spaces."""
-        stand_in = gym.Env()
-        stand_in.spec = self.env.get_attr("spec")[0]
-        stand_in.observation_space = self.env.single_observation_space
-        stand_in.action_space = self.env.single_action_space
-        model.check_compatible(stand_in)
+    # ------------------------------------------------------------------ sub-env attributes
+    def _fetch_workspace(self) -> tuple[Any, Any] | None:
+        try:
+            low = self.env.get_attr("workspace_low")
+            high = self.env.get_attr("workspace_high")
+        except Exception:  # noqa: BLE001 - the sub-envs have no workspace box
+            return None
+        for view, lo, hi in zip(self._views, low, high):
+            view.workspace_low = np.asarray(lo, dtype=np.float64)
+            view.workspace_high = np.asarray(hi, dtype=np.float64)
+        return low, high
 
     def _offsets(self) -> list[np.ndarray]:
         """Every sub-env's checked tool points relative to its tip, as
@@ -326,117 +331,88 @@ class VectorSafetyFilter(VectorWrapper):
                 elif route == "_tool_points_now":
                     pts = self.env.call("_tool_points_now")
                     tips = self.env.get_attr("_tip")
-                    out = [np.asarray(p, dtype=np.float64) - np.asarray(t) for p, t in
-                           zip(pts, tips)]
+                    out = [np.asarray(p, dtype=np.float64) - np.asarray(t, dtype=np.float64)
+                           for p, t in zip(pts, tips)]
                 else:
                     out = [np.zeros((1, 3)) for _ in range(n)]
-            except Exception:  # noqa: BLE001 - the attribute does not exist in the sub-envs
+            except Exception:  # noqa: BLE001 - the sub-envs have no such attribute
                 continue
             self._offsets_route = route
             return out
         raise RuntimeError("unreachable")  # pragma: no cover
 
+    def _single_obs(self, obs: Any) -> list[Any]:
+        return list(iterate(self.env.observation_space, obs))
+
+    # ------------------------------------------------------------------ barriers per episode
     def _refresh(self, which: np.ndarray) -> None:
         """Rebuild the barriers of the sub-envs in ``which`` from their current episode."""
         if not np.any(which):
             return
         n = self.num_envs
-        per_env: list[list[Barrier]] = [[] for _ in range(n)]
-        if self.env_zones:
-            zones = self.env.get_attr("zones")
-            offsets = self._offsets()
-            for i in np.flatnonzero(which):
-                per_env[i] = zone_barriers(list(zones[i]), offsets[i], self.margin)
+        zones = self.env.get_attr("zones")
+        offsets = self._offsets()
+        singles = self._single_obs(self._obs)
+        per_env: dict[int, list[Barrier]] = {}
         for i in np.flatnonzero(which):
-            per_env[i] = list(self.extra_barriers) + per_env[i]
-            if not per_env[i]:
-                raise ValueError(
-                    f"sub-env {i} has no no-go zones and no barriers were given: nothing to "
-                    "enforce (make the envs with nogo='sphere'/'cylinder'/... or pass barriers)"
-                )
-            if any(b.behavioural for b in per_env[i]):
-                raise ValueError("VectorSafetyFilter filters spatial barriers only")
+            view = self._views[i]
+            view.zones = list(zones[i])
+            view._offsets = offsets[i]
+            view._obs = singles[i]
+            _, info = self._shadows[i].reset()  # builds the wrapper's filter for this episode
+            self._braking[i] = "safety_warning" in info  # unsafe_start="brake" and inside
+            per_env[int(i)] = list(self._shadows[i].safety_filter.barriers)
         counts = self._counts.copy()
-        counts[which] = [len(per_env[i]) for i in np.flatnonzero(which)]
+        for i, bars in per_env.items():
+            counts[i] = len(bars)
         width = int(counts.max())
-        pad = InactiveBarrier((0, 1, 2))
-        if self._batch is None or width != len(self._rows) or any(
-            per_env[i][k].state_indices != self._rows[k].state_indices
-            for i in np.flatnonzero(which) for k in range(min(counts[i], len(self._rows)))
-        ):
-            # new layout: rebuild every row (the other sub-envs keep their current barriers)
+        if self._batch is None or width != len(self._rows):
             old = self._rows
             rows = []
             for k in range(width):
-                members: list[Barrier] = []
+                members: list[Barrier | None] = []
                 for i in range(n):
-                    if which[i]:
-                        src = per_env[i]
-                        members.append(src[k] if k < len(src) else pad)
+                    if i in per_env:
+                        members.append(per_env[i][k] if k < counts[i] else None)
                     elif k < len(old) and k < self._counts[i]:
                         members.append(old[k].members[i])
                     else:
-                        members.append(pad)
-                if any(m is not pad for m in members):
-                    idx = next(m for m in members if m is not pad).state_indices
-                    members = [InactiveBarrier(idx) if m is pad else m for m in members]
-                rows.append(PerSystemBarrier(members))
+                        members.append(None)
+                first = next(m for m in members if m is not None)
+                rows.append(PerSystemBarrier(
+                    [InactiveBarrier(first.state_indices) if m is None else m for m in members]
+                ))
             self._rows = rows
-            single = SafetyFilter(
-                rows,
-                self._low[self.action_indices],
-                self._high[self.action_indices],
-                gamma=self.gamma,
-                e_sdot=self.e_sdot if self.robust else None,
-                e_s=self.e_s if self.robust else None,
-                dt=self.dt if self.sampled_data else 0.0,
-                curvature=self.curvature,
-                n_state=self.model.n_state,
-            )
-            self._batch = BatchSafetyFilter(single, n, backend=self.backend)
+            self._batch = BatchSafetyFilter(self._configured(rows), n, backend=self.backend)
         else:
             for k, row in enumerate(self._rows):
-                for i in np.flatnonzero(which):
-                    src = per_env[i]
-                    row.set(int(i), src[k] if k < len(src) else InactiveBarrier(
-                        row.state_indices))
+                for i, bars in per_env.items():
+                    row.set(i, bars[k] if k < counts[i] else InactiveBarrier(row.state_indices))
+            self._batch.single = self._configured(self._rows)
         self._counts = counts
-        self._check_start(which)
 
-    def _check_start(self, which: np.ndarray) -> None:
-        s = self._states(self._obs)
-        for i in np.flatnonzero(which):
-            self._braking[i] = False
-            values = [float(r.members[i].value(s[i])) for r in self._rows[: self._counts[i]]]
-            if values and min(values) < 0:
-                msg = (f"sub-env {i}'s episode starts inside a no-go zone (barrier value "
-                       f"{min(values):.3g} < 0 at state {np.round(s[i], 4).tolist()})")
-                if self.unsafe_start == "raise":
-                    raise ValueError(msg)
-                self._braking[i] = True
+    def _configured(self, rows: list[PerSystemBarrier]) -> SafetyFilter:
+        """A :class:`SafetyFilter` over ``rows`` configured as the shadow wrappers' filters."""
+        ref = self._shadows[0].safety_filter
+        return SafetyFilter(
+            rows, ref.low, ref.high, gamma=ref.gamma, e_sdot=ref.e_sdot, e_s=ref.e_s,
+            dt=ref.dt, curvature=ref.curvature, dual=ref.dual, e_sdot_l1=ref.e_sdot_l1,
+            slack_weight=ref._slack_weight, fallback=ref._fallback, n_state=ref.n_state,
+            tol=ref.tol,
+        )
 
     def _states(self, obs: Any) -> np.ndarray:
-        s = np.asarray(self.state_fn(obs), dtype=np.float64)
+        if self._batch_state:
+            s = np.asarray(self.state_fn(obs), dtype=np.float64)
+        else:
+            s = np.stack([np.asarray(self.state_fn(o), dtype=np.float64)
+                          for o in self._single_obs(obs)])
         if s.shape != (self.num_envs, self.model.n_state):
             raise ValueError(
-                f"state_fn returned shape {s.shape}; expected ({self.num_envs}, "
-                f"{self.model.n_state}) for the batched observation"
+                f"the states have shape {s.shape}; expected ({self.num_envs}, "
+                f"{self.model.n_state})"
             )
         return s
-
-    # ------------------------------------------------------------------ vector env API
-    def reset(
-        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Any, dict[str, Any]]:
-        obs, info = self.env.reset(seed=seed, options=options)
-        self._obs = obs
-        mask = None if options is None else options.get("reset_mask")
-        which = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, bool)
-        self._pending[which] = False
-        for i in np.flatnonzero(which):
-            self._stats[i].reset()
-        self._refresh(which)
-        return obs, info
 
     @property
     def safety_filter(self) -> BatchSafetyFilter:
@@ -445,6 +421,35 @@ class VectorSafetyFilter(VectorWrapper):
             raise RuntimeError("call reset() first: the filter is built per episode")
         return self._batch
 
+    # ------------------------------------------------------------------ vector env API
+    def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+        """Call a method of every sub-env (forwarded to the wrapped vector env)."""
+        return self.env.call(name, *args, **kwargs)
+
+    def get_attr(self, name: str) -> tuple[Any, ...]:
+        """An attribute of every sub-env (forwarded to the wrapped vector env)."""
+        return self.env.get_attr(name)
+
+    def set_attr(self, name: str, values: Any) -> None:
+        """Set an attribute of every sub-env (forwarded to the wrapped vector env)."""
+        self.env.set_attr(name, values)
+
+    def reset(
+        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        # read the mask first: the vector env pops it from the options
+        mask = None if options is None else options.get("reset_mask")
+        if mask is not None:
+            mask = np.array(mask, dtype=bool)
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._obs = obs
+        which = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, bool)
+        self._pending[which] = False
+        for i in np.flatnonzero(which):
+            self._stats[i].reset()
+        self._refresh(which)
+        return obs, info
+
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         if self._batch is None:
             raise RuntimeError("call reset() before step()")
@@ -452,22 +457,19 @@ class VectorSafetyFilter(VectorWrapper):
         a = np.asarray(actions, dtype=np.float64)
         want = (n,) + self._act_shape
         if a.shape != want:
-            if self.invalid_action == "raise" or a.size != int(np.prod(want)):
-                raise ValueError(f"actions must have shape {want}, got {a.shape} (the safety "
-                                 "filter never passes such an action)")
-            a = a.reshape(want)
+            raise ValueError(f"actions must have shape {want}, got {a.shape} (the safety "
+                             "filter never passes such an action)")
         bad = ~np.all(np.isfinite(a), axis=1)
         if np.any(bad) and self.invalid_action == "raise":
-            raise ValueError(f"actions of sub-envs {np.flatnonzero(bad).tolist()} contain NaN "
-                             "or inf (the safety filter never passes such an action)")
+            raise ValueError(f"the actions of sub-envs {np.flatnonzero(bad).tolist()} contain "
+                             "NaN or inf (the safety filter never passes such an action)")
         idx = self.action_indices
         nominal = np.clip(np.where(bad[:, None], 0.0, a), self._low, self._high)
-        s = self._states(self._obs)
-        res = self._batch.filter(s, nominal[:, idx], self.model)
+        res = self._batch.filter(self._states(self._obs), nominal[:, idx], self.model)
         applied = nominal.copy()
         applied[:, idx] = res.actions
-        status = res.status.astype(object)
-        fallback = np.array(res.fallback, dtype=object)
+        status = np.array(res.status, dtype=object)
+        fallback = np.array(res.fallback + [None], dtype=object)[:n]
         brake = bad | self._braking
         if np.any(brake):
             applied[np.ix_(brake, idx)] = np.clip(0.0, self._low[idx], self._high[idx])
@@ -482,11 +484,9 @@ class VectorSafetyFilter(VectorWrapper):
         self._obs = obs
 
         real = np.arange(len(self._rows))[None, :] < self._counts[:, None]  # not padding
-        values = np.where(real, res.barrier_values, np.nan)
         min_b = np.where(real, res.barrier_values, np.inf).min(axis=1)
         min_b = np.where(brake, np.nan, min_b)
-        intervened = (np.max(np.abs(applied - nominal), axis=1) > 1e-9) | brake
-        intervened &= ~skipped
+        intervened = ((np.max(np.abs(applied - nominal), axis=1) > 1e-9) | brake) & ~skipped
         info["safety"] = {
             "nominal_action": nominal,
             "action": applied,
@@ -495,38 +495,35 @@ class VectorSafetyFilter(VectorWrapper):
             "fallback": fallback,
             "method": res.method,
             "solve_time": np.full(n, res.solve_time),
-            "barrier_values": values,
+            "barrier_values": np.where(real, res.barrier_values, np.nan),
             "min_spatial_barrier": min_b,
         }
         info["_safety"] = np.ones(n, dtype=bool)
         done = np.logical_or(terminated, truncated)
-        collision = info.get("collision", np.zeros(n, dtype=bool))
-        ended = np.zeros(n, dtype=bool)
-        episode: list[dict[str, float | int] | None] = [None] * n
-        for i in range(n):
-            if skipped[i]:
-                continue
+        collision = np.asarray(info.get("collision", np.zeros(n, dtype=bool)), dtype=bool)
+        episodes: dict[int, dict[str, float | int]] = {}
+        for i in np.flatnonzero(~skipped):
             corr = float(np.linalg.norm(applied[i] - nominal[i]))
             self._stats[i].update(
-                corr, bool(intervened[i]), float(min_b[i]) if np.isfinite(min_b[i]) else math.inf,
+                corr, bool(intervened[i]), float(min_b[i]) if not np.isnan(min_b[i]) else math.inf,
                 bool(collision[i]), str(status[i]),
             )
             if done[i]:
-                episode[i] = self._stats[i].as_dict()
-                ended[i] = True
-        if np.any(ended):
-            keys = next(e for e in episode if e is not None).keys()
+                episodes[int(i)] = self._stats[i].as_dict()
+        if episodes:
+            keys = next(iter(episodes.values())).keys()
             info["safety_episode"] = {
-                k: np.array([e[k] if e is not None else 0 for e in episode]) for k in keys
+                k: np.array([episodes[i][k] if i in episodes else 0 for i in range(n)])
+                for k in keys
             }
-            info["_safety_episode"] = ended
+            info["_safety_episode"] = np.isin(np.arange(n), list(episodes))
 
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
-            # sub-envs reset in this step (their action was ignored) start a new episode
+            # the sub-envs reset in this step (their action was ignored) start a new episode
             for i in np.flatnonzero(skipped):
                 self._stats[i].reset()
             self._refresh(skipped)
-            self._pending = done.copy()
+            self._pending = done & ~skipped
         elif self.autoreset_mode == AutoresetMode.SAME_STEP:
             for i in np.flatnonzero(done):
                 self._stats[i].reset()

@@ -1,0 +1,253 @@
+"""The safety wrappers inside ``gym.make_vec`` and the batched :class:`VectorSafetyFilter`."""
+
+from __future__ import annotations
+
+import inspect
+from functools import partial
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ssp_gym  # noqa: F401  (registers the envs)
+from ssp_gym.safety import Sphere
+from ssp_gym.wrappers import SafetyFilterWrapper
+from ssp_gym.wrappers.vector import InactiveBarrier, PerSystemBarrier, VectorSafetyFilter
+
+N = 3
+EPISODE = 12  # short episodes so a test sees several autoresets
+
+# The batched filter solves the wrapper's QP; step-time heuristics of the wrapper that change the
+# nominal (the deadlock escape, where the wrapper has it) are per-env only, so compare without.
+_PLAIN = (
+    {"escape_deadlock": False}
+    if "escape_deadlock" in inspect.signature(SafetyFilterWrapper.__init__).parameters
+    else {}
+)
+
+
+def _per_env(mode: str, nogo="sphere", n: int = N) -> gym.vector.VectorEnv:
+    return gym.make_vec(
+        "SSP/NeedleReach-v0", num_envs=n, vectorization_mode="sync",
+        vector_kwargs={"autoreset_mode": mode},
+        wrappers=[partial(SafetyFilterWrapper, **_PLAIN)], nogo=nogo,
+        max_episode_steps=EPISODE,
+    )
+
+
+def _bare(mode: str, nogo="sphere", n: int = N, vectorization: str = "sync"):
+    return gym.make_vec(
+        "SSP/NeedleReach-v0", num_envs=n, vectorization_mode=vectorization,
+        vector_kwargs={"autoreset_mode": mode}, nogo=nogo, max_episode_steps=EPISODE,
+    )
+
+
+def _at_zone(envs: gym.vector.VectorEnv, obs) -> np.ndarray:
+    """Full speed straight at each sub-env's first zone centre (the filter must intervene)."""
+    zones = envs.get_attr("zones")
+    act = np.zeros((envs.num_envs, 5))
+    for i, z in enumerate(zones):
+        d = z[0].center - obs["observation"][i, :3]
+        act[i, :3] = d / (np.abs(d).max() + 1e-12)
+    return act
+
+
+def _applied_per_env(info: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Applied actions of the per-env wrappers and which sub-envs stepped (vector infos)."""
+    applied = np.full((n, 5), np.nan)
+    stepped = np.zeros(n, dtype=bool)
+    if "safety" in info:
+        m = info["_safety"]
+        applied[m] = info["safety"]["action"][m]
+        stepped |= m
+    if "final_info" in info:  # SAME_STEP: the last step's info of a finished episode
+        m = info["_final_info"]
+        applied[m] = info["final_info"]["safety"]["action"][m]
+        stepped |= m
+    return applied, stepped
+
+
+@pytest.mark.parametrize("vectorization", ["sync", "async"])
+def test_wrappers_inside_make_vec(vectorization):
+    envs = gym.make_vec(
+        "SSP/NeedleReach-v0", num_envs=2, vectorization_mode=vectorization,
+        wrappers=[SafetyFilterWrapper], nogo="sphere", max_episode_steps=4,
+    )
+    try:
+        obs, _ = envs.reset(seed=0)
+        seen_episode = False
+        for _ in range(6):
+            obs, _, term, trunc, info = envs.step(_at_zone(envs, obs))
+            if "safety" in info:
+                assert info["safety"]["action"].shape == (2, 5)
+                assert not np.any(info["collision"])
+            seen_episode |= "safety_episode" in info
+        assert seen_episode
+    finally:
+        envs.close()
+
+
+@pytest.mark.parametrize("vectorization", ["sync", "async"])
+def test_safe_variant_in_make_vec(vectorization):
+    envs = gym.make_vec("SSP/SafeNeedleReach-v0", num_envs=2, vectorization_mode=vectorization,
+                        nogo="cylinder")
+    try:
+        envs.reset(seed=0)
+        _, _, _, _, info = envs.step(np.zeros((2, 5)))
+        assert info["_safety"].all() and info["safety"]["action"].shape == (2, 5)
+    finally:
+        envs.close()
+
+
+@pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
+def test_batched_filter_equals_per_env_wrapper(mode):
+    ref = _per_env(mode)
+    envs = VectorSafetyFilter(_bare(mode), **_PLAIN)
+    assert envs.autoreset_mode.value == mode
+    try:
+        obs_r, _ = ref.reset(seed=3)
+        obs, _ = envs.reset(seed=3)
+        worst, interventions, skipped, episodes = 0.0, 0, 0, 0
+        for _ in range(3 * EPISODE + 2):
+            act = _at_zone(envs, obs)
+            obs_r, _, _, _, info_r = ref.step(act)
+            obs, _, _, _, info = envs.step(act)
+            safety = info["safety"]
+            live = safety["status"] != "autoreset"
+            applied_r, stepped = _applied_per_env(info_r, N)
+            np.testing.assert_array_equal(stepped, live)
+            if live.any():
+                worst = max(worst, float(np.abs(applied_r[live] - safety["action"][live]).max()))
+            interventions += int(safety["intervened"].sum())
+            skipped += int((~live).sum())
+            assert not np.any(info["collision"][live])
+            if "safety_episode" in info:
+                ended = info["_safety_episode"]
+                episodes += int(ended.sum())
+                ep_r = (info_r["final_info"] if mode == "SameStep" else info_r)["safety_episode"]
+                np.testing.assert_array_equal(
+                    info["safety_episode"]["interventions"][ended], ep_r["interventions"][ended]
+                )
+        assert worst < 1e-6, worst
+        assert interventions > 20  # the test drives at the zone: the filter must act
+        assert episodes >= 2 * N
+        # NEXT_STEP: the step after each of the first two episodes only resets (13-step cycles)
+        assert skipped == (2 * N if mode == "NextStep" else 0)
+    finally:
+        ref.close()
+        envs.close()
+
+
+def test_batched_filter_async_equals_sync():
+    sync = VectorSafetyFilter(_bare("NextStep", nogo="cylinder", n=2))
+    asyn = VectorSafetyFilter(_bare("NextStep", nogo="cylinder", n=2, vectorization="async"))
+    try:
+        obs_s, _ = sync.reset(seed=5)
+        obs_a, _ = asyn.reset(seed=5)
+        for _ in range(EPISODE + 3):
+            act = _at_zone(sync, obs_s)
+            obs_s, _, _, _, info_s = sync.step(act)
+            obs_a, _, _, _, info_a = asyn.step(act)
+            np.testing.assert_allclose(info_a["safety"]["action"], info_s["safety"]["action"],
+                                       atol=1e-9)
+    finally:
+        sync.close()
+        asyn.close()
+
+
+def test_sub_envs_with_different_zone_counts_are_padded():
+    two = [{"type": "sphere", "center": [0.0, 0.0, 0.02], "radius": 0.008},
+           {"type": "sphere", "center": [0.02, 0.0, 0.02], "radius": 0.006}]
+    nogos = ["sphere", two]
+
+    def make(nogo):
+        return gym.make("SSP/NeedleReach-v0", nogo=nogo, max_episode_steps=EPISODE)
+
+    # reference: one wrapped env per sub-env, stepped by hand (a vector env cannot stack the
+    # per-env infos, whose barrier arrays differ in length)
+    ref = [SafetyFilterWrapper(make(nogo), **_PLAIN) for nogo in nogos]
+    envs = VectorSafetyFilter(
+        gym.vector.SyncVectorEnv([partial(make, nogo) for nogo in nogos]), **_PLAIN
+    )
+    try:
+        for i, env in enumerate(ref):
+            env.reset(seed=i)  # SyncVectorEnv.reset(seed=0) seeds sub-env i with i
+        envs.reset(seed=0)
+        counts = [len(e.safety_filter.barriers) for e in ref]
+        assert counts[0] < counts[1]
+        act = np.tile([0.3, 0.0, -0.5, 0.0, 0.0], (2, 1))
+        for _ in range(8):
+            applied = [env.step(act[i])[-1]["safety"]["action"] for i, env in enumerate(ref)]
+            _, _, _, _, info = envs.step(act)
+            np.testing.assert_allclose(info["safety"]["action"], applied, atol=1e-6)
+        values = info["safety"]["barrier_values"]
+        assert np.isnan(values[0, counts[0]:]).all() and np.isfinite(values[1]).all()
+    finally:
+        for env in ref:
+            env.close()
+        envs.close()
+
+
+def test_disabled_autoreset_rebuilds_on_reset_mask():
+    envs = VectorSafetyFilter(_bare("Disabled", n=2))
+    try:
+        envs.reset(seed=1)
+        old = [[r.members[i] for r in envs._rows] for i in range(2)]
+        for _ in range(EPISODE):
+            _, _, term, trunc, info = envs.step(np.zeros((2, 5)))
+        assert np.all(term | trunc) and info["_safety_episode"].all()
+        envs.reset(options={"reset_mask": np.array([True, False])})
+        new = [[r.members[i] for r in envs._rows] for i in range(2)]
+        assert all(a is not b for a, b in zip(old[0], new[0]))  # rebuilt
+        assert all(a is b for a, b in zip(old[1], new[1]))  # untouched
+        envs.reset(options={"reset_mask": np.array([False, True])})
+        _, _, _, _, info = envs.step(np.zeros((2, 5)))
+        assert info["safety"]["status"].tolist() == ["ok", "ok"]
+    finally:
+        envs.close()
+
+
+def test_bad_actions():
+    envs = VectorSafetyFilter(_bare("NextStep", n=2))
+    braking = VectorSafetyFilter(_bare("NextStep", n=2), invalid_action="brake")
+    try:
+        envs.reset(seed=0)
+        braking.reset(seed=0)
+        nan = np.zeros((2, 5))
+        nan[1, 0] = np.nan
+        with pytest.raises(ValueError, match="NaN"):
+            envs.step(nan)
+        with pytest.raises(ValueError, match="shape"):
+            envs.step(np.zeros((3, 5)))
+        _, _, _, _, info = braking.step(nan)
+        assert info["safety"]["fallback"].tolist() == [None, "invalid_action"]
+        assert info["safety"]["intervened"].tolist() == [False, True]
+        np.testing.assert_array_equal(info["safety"]["action"][1, :4], 0.0)
+    finally:
+        envs.close()
+        braking.close()
+
+
+def test_step_before_reset_and_nothing_to_enforce():
+    bare = _bare("NextStep", nogo=None, n=2)
+    try:
+        envs = VectorSafetyFilter(bare)
+        with pytest.raises(RuntimeError, match="reset"):
+            envs.step(np.zeros((2, 5)))
+        with pytest.raises(ValueError, match="nothing to enforce"):
+            envs.reset(seed=0)
+    finally:
+        bare.close()
+
+
+def test_per_system_barrier_rows():
+    bar = PerSystemBarrier([Sphere([0, 0, 0], 0.1), InactiveBarrier((0, 1, 2))])
+    s = np.array([[0.2, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    v, g, h = bar.evaluate(s)
+    np.testing.assert_allclose(v, [0.03, 1.0])
+    np.testing.assert_allclose(g, [[0.4, 0, 0], [0, 0, 0]])
+    np.testing.assert_allclose(h[1], 0.0)
+    with pytest.raises(ValueError, match="batch"):
+        bar.evaluate(s[:1])
+    with pytest.raises(ValueError, match="state"):
+        bar.set(0, Sphere([0, 0], 0.1, state_indices=(0, 1)))
