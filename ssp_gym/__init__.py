@@ -11,4 +11,8 @@ __version__ = "0.1.0"
 
 register_envs()
 
+from ssp_gym.wrappers.registration import register_safe_envs  # noqa: E402
+
+register_safe_envs()
+
 __all__ = ["__version__", "register_envs"]
