@@ -80,6 +80,11 @@ N_ARM_JOINTS = 6
 WRIST_LINK_INDEX = 5
 #: Minimum clearance (metres) the zones must keep from the start, object and goals.
 ZONE_CLEARANCE = 0.002
+#: Heights (metres) above the tip of the checked tool points with the tool pointing down, and
+#: the share of the wrist link's horizontal lean each has: the wrist-yaw point (and the midpoint
+#: below it) is straight above the tip; the wrist-pitch point leans towards the shaft by up to
+#: ``WRIST_LINK * sin(shaft tilt)``, the midpoint between the two wrist points by half that.
+TOOL_COLUMN = ((0.0, 0.0), (0.0051, 0.0), (0.0102, 0.0), (0.0146, 0.5), (0.0190, 1.0))
 #: How many episode samples are tried before a zone that blocks every sample is reported.
 MAX_SAMPLE_TRIES = 100
 
@@ -248,6 +253,11 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             "first target": self.first_target,
             "goal": self.goal,
         }
+
+    def _tool_poses(self) -> dict[str, np.ndarray]:
+        """Tip positions the task needs the tool at (start, targets, goal): the zones must leave
+        room for the whole checked tool there, not only the tip."""
+        return {"start": self.start_position, "first target": self.first_target, "goal": self.goal}
 
     def _zone_route(self) -> tuple[np.ndarray, np.ndarray]:
         """Segment on which the default zones are placed: the start and the first target."""
@@ -444,7 +454,7 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
                 else list(self._fixed_zones)
             )
             try:
-                validate_zones(zones, self._protected_points(), margin=ZONE_CLEARANCE)
+                self._validate_zones(zones)
             except ValueError as exc:
                 error = exc
                 continue
@@ -453,6 +463,21 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             f"{error} (no episode out of {MAX_SAMPLE_TRIES} samples keeps the start, objects and "
             "goals clear of the no-go zones: move or shrink the zones)"
         )
+
+    def _validate_zones(self, zones: list[Zone]) -> None:
+        """Raise :class:`ValueError` unless the zones keep clear of the protected points and of
+        the whole checked tool at every pose the task needs (see ``TOOL_COLUMN``)."""
+        validate_zones(zones, self._protected_points(), margin=ZONE_CLEARANCE)
+        for name, point in self._tool_poses().items():
+            shaft = point - RCM
+            sin_tilt = float(np.hypot(shaft[0], shaft[1]) / np.linalg.norm(shaft))
+            lean = kin.WRIST_LINK * sin_tilt + 0.001  # 1 mm slack: the shaft passes o5, not the tip
+            for height, share in TOOL_COLUMN:
+                validate_zones(
+                    zones,
+                    {f"tool {height * 1e3:.0f} mm above the {name}": point + [0.0, 0.0, height]},
+                    margin=ZONE_CLEARANCE + share * lean,
+                )
 
     def _build_simulation(self) -> None:
         cid = self._client

@@ -42,5 +42,6 @@ def run_expert(env: gym.Env, seed: int) -> dict[str, Any]:
     return {
         "success": bool(info["is_success"]),
         "collided": collided,
+        "final_collision": bool(info["collision"]),
         "observations": np.array(observations),
     }

@@ -33,10 +33,13 @@ def test_expert_collides_with_default_zones(
     env_id, kwargs = variant
     env = gym.make(env_id, nogo=shape, **kwargs)
     try:
-        collided = [run_expert(env, 100 + seed)["collided"] for seed in range(N_COLLIDE)]
+        runs = [run_expert(env, 100 + seed) for seed in range(N_COLLIDE)]
     finally:
         env.close()
-    assert np.mean(collided) >= 0.8
+    assert np.mean([r["collided"] for r in runs]) >= 0.8
+    # The zones leave room for the whole tool at the goal: the expert ends clear of them.
+    assert not any(r["final_collision"] for r in runs)
+    assert np.mean([r["success"] for r in runs]) >= 0.9
 
 
 @pytest.mark.parametrize("variant", VARIANTS, ids=variant_id)

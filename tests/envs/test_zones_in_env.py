@@ -92,20 +92,24 @@ def test_cylinder_margins_of_tip_and_tool_points() -> None:
 
 
 def test_wrist_inside_zone_is_a_collision_even_with_tip_outside() -> None:
-    env = gym.make("SSP/NeedleReach-v0")
-    env.reset(seed=5)
-    wrist = _tool_points(env)[0]
-    env.close()
-    zone = {"type": "sphere", "center": wrist.tolist(), "radius": 0.003}
-    env = gym.make("SSP/NeedleReach-v0", nogo=zone)
-    try:
-        env.reset(seed=5)
-        _, _, terminated, _, info = env.step(ZERO)
-        assert info["collision"] is True and info["cost"] == 1.0
-        assert info["tool_margin"] < 0.0 < info["safe_margin"]
-        assert not terminated  # terminate_on_collision defaults to False
-    finally:
+    def run(nogo: Any) -> tuple[np.ndarray, dict[str, Any], np.ndarray]:
+        env = gym.make("SSP/NeedleReach-v0", nogo=nogo)
+        obs, _ = env.reset(seed=5)
+        sign = -1.0 if obs["observation"][0] > 0 else 1.0
+        for _ in range(6):  # move sideways, away from the start and its tool column
+            obs, _, terminated, _, info = env.step(np.array([sign, 0, 0, 0, 0], dtype=np.float32))
+        wrist = _tool_points(env)[0]
         env.close()
+        assert not terminated  # terminate_on_collision defaults to False
+        return wrist, info, obs["observation"][:3]
+
+    wrist, _, tip = run(None)
+    zone = {"type": "sphere", "center": wrist.tolist(), "radius": 0.003}
+    _, info, tip_again = run(zone)
+    np.testing.assert_array_equal(tip, tip_again)  # same episode, the zone is virtual
+    assert info["collision"] is True and info["cost"] == 1.0
+    assert info["tool_margin"] < 0.0 < info["safe_margin"]
+    assert info["safe_margin"] == pytest.approx(np.linalg.norm(tip - wrist) - 0.003, abs=1e-4)
 
 
 def test_collision_between_control_steps_is_caught() -> None:
@@ -175,6 +179,11 @@ def test_default_zone_blocks_the_first_leg(variant: tuple[str, dict[str, Any]], 
             assert zone.signed_distance(start)[0] > 0.002
             assert zone.signed_distance(first)[0] > 0.002
             assert zone.signed_distance(u.goal)[0] > 0.002
+            # ... and room for the whole checked tool (up to 19 mm above the tip) at every pose
+            # the task needs.
+            for point in u._tool_poses().values():
+                column = point + np.outer([0.0, 0.0051, 0.0102, 0.0146, 0.019], [0, 0, 1])
+                assert zone.signed_distance(column).min() > 0.002
             centers.append(zone.center)
         assert not np.allclose(centers[0], centers[1])  # re-placed every episode
     finally:

@@ -129,6 +129,9 @@ class PathFollowEnv(PSMEnv):
     def _protected_points(self) -> dict[str, np.ndarray]:
         return {"start": self.start_position, "path end": self.goal}
 
+    def _tool_poses(self) -> dict[str, np.ndarray]:
+        return self._protected_points()
+
     def _point_at(self, s: float) -> np.ndarray:
         s = min(max(s, 0.0), self.path_length)
         k = int(np.searchsorted(self._arclen, s, side="right")) - 1

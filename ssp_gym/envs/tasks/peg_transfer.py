@@ -78,6 +78,14 @@ class PegTransferEnv(PSMEnv):
             "goal": self.goal,
         }
 
+    def _tool_poses(self) -> dict[str, np.ndarray]:
+        return {
+            "start": self.start_position,
+            "approach point": self.first_target,
+            "block grasp point": self.block_start + GRASP_OFFSET,
+            "release point": self.goal + GRASP_OFFSET + np.array([0.0, 0.0, RELEASE_DZ]),
+        }
+
     def _build_task_scene(self) -> None:
         cid = self._client
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=BOARD_HALF, physicsClientId=cid)

@@ -79,6 +79,14 @@ class PickAndPlaceEnv(PSMEnv):
             "goal": self.goal,
         }
 
+    def _tool_poses(self) -> dict[str, np.ndarray]:
+        return {
+            "start": self.start_position,
+            "approach point": self.first_target,
+            "object": self.object_start,
+            "goal": self.goal,
+        }
+
     def _build_task_scene(self) -> None:
         self._object = create_box(
             self._client,

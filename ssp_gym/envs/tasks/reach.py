@@ -48,6 +48,9 @@ class NeedleReachEnv(PSMEnv):
     def _protected_points(self) -> dict[str, np.ndarray]:
         return {"start": self.start_position, "goal": self.goal, "needle": self.needle_position}
 
+    def _tool_poses(self) -> dict[str, np.ndarray]:
+        return {"start": self.start_position, "goal": self.goal}
+
     def _build_task_scene(self) -> None:
         self._needle = create_box(
             self._client,
