@@ -110,10 +110,11 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         nogo: no-go zones: ``None``, ``"sphere"``, ``"cylinder"`` (a default zone on the straight
             route from the tool's start to its first target, re-placed every episode), a zone dict
             or a list of those (see :func:`ssp_gym.envs.zones.parse_nogo`). Malformed specs raise
-            :class:`ValueError` here, before a simulator exists. An episode sample whose start,
-            object, first target or goal a zone contains (or comes within ``ZONE_CLEARANCE``
-            of) is redrawn from the same generator; after ``MAX_SAMPLE_TRIES`` failures
-            :meth:`reset` raises :class:`ValueError`.
+            :class:`ValueError` here, before a simulator exists. An episode sample is redrawn
+            from the same generator when a zone contains, or comes within ``ZONE_CLEARANCE``
+            of, its start, object, first target or goal, or of the checked tool above any pose
+            the task needs (``TOOL_COLUMN``: a task must stay solvable without a collision);
+            after ``MAX_SAMPLE_TRIES`` failures :meth:`reset` raises :class:`ValueError`.
         terminate_on_collision: end the episode (``terminated=True``) on a collision.
         control_dt: control period, seconds.
         physics_substeps: physics steps per control step (physics period
