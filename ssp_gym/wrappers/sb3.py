@@ -1,0 +1,217 @@
+"""Training stable-baselines3 agents under the safety filter.
+
+The filtered env is an ordinary Gymnasium env, so SAC, TD3 and DDPG (with or without
+``HerReplayBuffer``) train on it unchanged. Two pieces make that training well-founded and
+visible:
+
+* :class:`SafeHerReplayBuffer`: a ``HerReplayBuffer`` that chooses which action a transition
+  stores: the one the filter *applied* (default) or the policy's own *nominal* one
+  (``store=``). HER relabelling is untouched: it rewrites goals and rewards, never actions.
+* :class:`SafetyLoggerCallback`: logs interventions, corrections, the minimum margin to the
+  zones and collisions to SB3's logger (TensorBoard, CSV, stdout).
+
+>>> import gymnasium as gym, ssp_gym
+>>> from stable_baselines3 import SAC
+>>> from ssp_gym.wrappers import SafetyFilterWrapper
+>>> from ssp_gym.wrappers.sb3 import SafeHerReplayBuffer, SafetyLoggerCallback
+>>> env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere"))
+>>> model = SAC("MultiInputPolicy", env, learning_starts=100, buffer_size=1000, batch_size=32,
+...             policy_kwargs={"net_arch": [16, 16]}, replay_buffer_class=SafeHerReplayBuffer,
+...             replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future",
+...                                   "store": "applied"})
+>>> model = model.learn(110, callback=SafetyLoggerCallback())
+>>> model.replay_buffer.store
+'applied'
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.her import HerReplayBuffer
+
+__all__ = ["SafeHerReplayBuffer", "SafetyLoggerCallback", "STORE_MODES"]
+
+#: What :class:`SafeHerReplayBuffer` stores as a transition's action.
+STORE_MODES = ("applied", "nominal")
+
+
+class SafeHerReplayBuffer(HerReplayBuffer):
+    """``HerReplayBuffer`` that stores the filter's applied action (or the policy's own).
+
+    Every transition that reaches :meth:`add` comes from a filtered step, whose
+    ``info["safety"]`` holds the ``nominal_action`` (what the policy asked for, clipped to the
+    action box) and the applied ``action`` (what the env executed). SB3 hands the buffer the
+    policy's action in the policy's ``[-1, 1]`` scale; with ``store="applied"`` it is replaced by
+    the applied action, rescaled from the env's action box to that scale.
+
+    Which one, and why:
+
+    * ``"applied"`` (default): the applied action is what *produced* the transition ``(s, a,
+      s')``. Off-policy critics (SAC, TD3, DDPG) learn ``Q(s, a)`` from the transitions they
+      store, so storing the action that was really executed keeps every stored transition true
+      to the env's dynamics: the critic learns the real consequence of the executed action, and
+      the actor is trained on a correct critic. This is the off-policy-correct choice.
+    * ``"nominal"``: stores the policy's own action with the outcome of the filtered one. The
+      transition is then not what that action would have done (near a zone the filter changed
+      it), so the critic learns "asking for ``a`` here leads to ``s'``": a model of the
+      *filtered* system, in which the filter silently fixes unsafe requests. The policy never
+      learns to avoid the zones by itself and relies on the filter at deployment; use it to
+      study that effect, or when the filter will always be there and only its outcome matters.
+
+    HER relabelling only rewrites goals and rewards of stored transitions, so it works the same
+    with either choice.
+
+    The applied action is read in the action space of the outermost safety wrapper; keep
+    action-rescaling wrappers *inside* the filter (as the agent's action space must then be the
+    filter's), or the rescaling here would be of the wrong box.
+
+    Args:
+        *args: as for ``HerReplayBuffer`` (SB3 passes them).
+        store: ``"applied"`` or ``"nominal"``.
+        **kwargs: as for ``HerReplayBuffer`` (``n_sampled_goal``, ``goal_selection_strategy``,
+            ``copy_info_dict``, ...).
+
+    Raises:
+        KeyError: in :meth:`add`, with ``store="applied"``, if a step's info has no
+            ``"safety"`` entry (the env is not filtered): the buffer never guesses the action.
+    """
+
+    def __init__(self, *args: Any, store: str = "applied", **kwargs: Any) -> None:
+        if store not in STORE_MODES:
+            raise ValueError(f"store must be one of {STORE_MODES}, got {store!r}")
+        super().__init__(*args, **kwargs)
+        if not isinstance(self.action_space, spaces.Box):
+            raise ValueError(f"SafeHerReplayBuffer needs a Box action space, got "
+                             f"{self.action_space}")
+        self.store = store
+        self._low = self.action_space.low.astype(np.float64)
+        self._high = self.action_space.high.astype(np.float64)
+        #: how many stored transitions had an applied action different from the nominal one
+        self.n_corrected = 0
+
+    def to_policy_scale(self, env_action: np.ndarray) -> np.ndarray:
+        """An env action (in the action box) in SB3's ``[-1, 1]`` policy scale."""
+        a = np.asarray(env_action, dtype=np.float64)
+        return 2.0 * (a - self._low) / (self._high - self._low) - 1.0
+
+    def add(  # type: ignore[override]
+        self,
+        obs: dict[str, np.ndarray],
+        next_obs: dict[str, np.ndarray],
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        for info in infos:
+            safety = info.get("safety")
+            if safety is not None and bool(safety.get("intervened", False)):
+                self.n_corrected += 1
+        if self.store == "applied":
+            action = np.array(action, dtype=np.float64, copy=True).reshape(
+                (self.n_envs, -1))
+            for i, info in enumerate(infos):
+                safety = info.get("safety")
+                if safety is None:
+                    raise KeyError(
+                        "SafeHerReplayBuffer(store='applied') needs info['safety'] from a "
+                        "safety filter wrapper on every step; wrap the env in "
+                        "SafetyFilterWrapper or use store='nominal'"
+                    )
+                action[i] = self.to_policy_scale(safety["action"])
+        super().add(obs, next_obs, action, reward, done, infos)
+
+
+class SafetyLoggerCallback(BaseCallback):
+    """Log what the safety filter does during SB3 training.
+
+    Keys (under ``prefix``, default ``"safety"``), written whenever SB3 dumps its logs:
+
+    * ``intervention_rate``, ``mean_correction`` (``||applied - nominal||``), ``solve_time_ms``:
+      means over the steps since the last dump;
+    * ``max_correction``, ``min_safe_margin`` (``info["safe_margin"]``, metres, negative
+      inside a zone), ``min_barrier`` (the filter's smallest spatial barrier value): extremes
+      since the last dump;
+    * ``collisions``, ``interventions``: totals since the start of training;
+    * ``ep_interventions``, ``ep_mean_correction``, ``ep_max_correction``, ``ep_min_barrier``,
+      ``ep_collisions``: means over the episodes that ended since the last dump (from
+      ``info["safety_episode"]``).
+
+    Steps without ``info["safety"]`` (an unfiltered env) are skipped.
+
+    Args:
+        prefix: the logger key prefix.
+        dump_on_end: dump the logger once more when training ends, so the last values are
+            written even if SB3's own log interval did not come round.
+        verbose: SB3 verbosity.
+    """
+
+    def __init__(self, prefix: str = "safety", dump_on_end: bool = True, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        self.prefix = prefix
+        self.dump_on_end = dump_on_end
+        self.total_interventions = 0
+        self.total_collisions = 0
+        self._reset_window()
+
+    def _key(self, name: str) -> str:
+        return f"{self.prefix}/{name}"
+
+    def _reset_window(self) -> None:
+        self._max_correction = 0.0
+        self._min_margin = math.inf
+        self._min_barrier = math.inf
+
+    def _on_step(self) -> bool:
+        # SB3's logger clears its values at each dump: then a new window starts
+        if self._key("max_correction") not in self.logger.name_to_value:
+            self._reset_window()
+        infos = self.locals.get("infos") or []
+        seen = False
+        for info in infos:
+            safety = info.get("safety")
+            if safety is None:
+                continue
+            seen = True
+            applied = np.asarray(safety["action"], dtype=np.float64)
+            nominal = np.asarray(safety["nominal_action"], dtype=np.float64)
+            correction = float(np.linalg.norm(applied - nominal))
+            intervened = bool(safety.get("intervened", correction > 1e-9))
+            self.total_interventions += int(intervened)
+            self.total_collisions += int(bool(info.get("collision", False)))
+            self._max_correction = max(self._max_correction, correction)
+            margin = info.get("safe_margin")
+            if margin is not None and np.isfinite(margin):
+                self._min_margin = min(self._min_margin, float(margin))
+            min_b = safety.get("min_spatial_barrier")
+            if min_b is not None and np.isfinite(min_b):
+                self._min_barrier = min(self._min_barrier, float(min_b))
+            self.logger.record_mean(self._key("intervention_rate"), float(intervened))
+            self.logger.record_mean(self._key("mean_correction"), correction)
+            self.logger.record_mean(self._key("solve_time_ms"),
+                                    1e3 * float(safety.get("solve_time", 0.0)))
+            episode = info.get("safety_episode")
+            if episode is not None:
+                for name in ("interventions", "mean_correction", "max_correction",
+                             "min_barrier", "collisions"):
+                    value = float(episode.get(name, math.nan))
+                    if np.isfinite(value):
+                        self.logger.record_mean(self._key(f"ep_{name}"), value)
+        if seen:
+            self.logger.record(self._key("max_correction"), self._max_correction)
+            if np.isfinite(self._min_margin):
+                self.logger.record(self._key("min_safe_margin"), self._min_margin)
+            if np.isfinite(self._min_barrier):
+                self.logger.record(self._key("min_barrier"), self._min_barrier)
+            self.logger.record(self._key("interventions"), self.total_interventions)
+            self.logger.record(self._key("collisions"), self.total_collisions)
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.dump_on_end and self._key("max_correction") in self.logger.name_to_value:
+            self.logger.dump(self.num_timesteps)
