@@ -367,13 +367,12 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         info = self._info(obs, collision, tip_margin, tool_margin)
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
         terminated = bool(collision and self.terminate_on_collision)
-        if self.render_mode == "human":
-            self.render()
         return obs, reward, terminated, False, info
 
     def render(self) -> np.ndarray | None:
         """An RGB frame ``(H, W, 3)`` uint8 in ``rgb_array`` mode (TinyRenderer, headless).
 
+        In ``"human"`` mode the PyBullet GUI shows the simulation live and this returns ``None``.
         TinyRenderer draws no transparency, so zones are made translucent by blending a frame
         with them and one without them (the zone bodies moved out of view for the second).
         """
@@ -525,6 +524,13 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             self._draw_markers()
             self._zone_bodies = draw_zones(self.zones, cid)
         if self.render_mode == "human":
+            p.resetDebugVisualizerCamera(
+                cameraDistance=0.16,
+                cameraYaw=50.0,
+                cameraPitch=-35.0,
+                cameraTargetPosition=_CAMERA_TARGET,
+                physicsClientId=cid,
+            )
             p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 1, physicsClientId=cid)
 
     #: Force limits of the motors, N or N m, and velocity caps, rad/s or m/s.
