@@ -1,0 +1,139 @@
+"""Cost of the safety layer per env step: filter latency and filtered/unfiltered step time.
+
+For each task (the four PSM tasks and PathFollow) and default zone shape, the scripted expert
+runs ``--episodes`` seeded episodes twice: on the bare env and under
+``SafetyFilterWrapper`` (default options: the shipped position-only model, the env's zones).
+Per filtered step it records
+
+* ``solve``: ``info["safety"]["solve_time"]`` (the filter's own timer: rows and QP);
+* ``overhead``: wall time of the wrapper's ``step`` minus the wall time of the env's ``step``
+  inside it (measured by a timing wrapper just inside the filter): everything the layer adds,
+  state read-out, model evaluation, rows, QP, info;
+
+and, on both runs, the wall time of ``env.step`` as the agent sees it. ``ratio`` is the mean
+filtered step time over the mean unfiltered step time (issue 5 targets: median filter latency
+under 0.5 ms, ratio under 1.5). Resets are not timed. The filtered and the bare run follow
+different trajectories where the filter intervenes; ``interv`` is the share of filtered steps
+where it did, ``succ`` the success rate (filtered / bare) and ``coll`` the collision steps
+(filtered / bare).
+
+Run: ``python benchmarks/bench_wrappers.py [--episodes 3] [--nogo sphere cylinder]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import ssp_gym  # noqa: F401  (registers the ids)
+from ssp_gym.wrappers import SafetyFilterWrapper
+
+TASKS = ["SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0",
+         "SSP/PegTransfer-v0", "SSP/PathFollow-v0"]
+
+
+class _StepTimer(gym.Wrapper):
+    """Records the wall time of the wrapped env's ``step`` (placed just inside the filter)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.last = 0.0
+
+    def step(self, action: Any):
+        t0 = time.perf_counter()
+        out = self.env.step(action)
+        self.last = time.perf_counter() - t0
+        return out
+
+
+@dataclass
+class Run:
+    """Per-step timings (seconds) and outcomes of one configuration."""
+
+    step: list[float] = field(default_factory=list)
+    solve: list[float] = field(default_factory=list)
+    overhead: list[float] = field(default_factory=list)
+    interventions: int = 0
+    successes: int = 0
+    collisions: int = 0
+    episodes: int = 0
+
+
+def run(env_id: str, nogo: str, episodes: int, filtered: bool) -> Run:
+    """The expert for ``episodes`` seeded episodes, with or without the filter."""
+    base = gym.make(env_id, nogo=nogo)
+    timer = _StepTimer(base)
+    env: gym.Env = SafetyFilterWrapper(timer) if filtered else base
+    out = Run()
+    try:
+        for ep in range(episodes):
+            obs, _ = env.reset(seed=ep)
+            done = False
+            success = False
+            while not done:
+                action = env.unwrapped.oracle_action(obs)
+                t0 = time.perf_counter()
+                obs, _, terminated, truncated, info = env.step(action)
+                wall = time.perf_counter() - t0
+                out.step.append(wall)
+                if filtered:
+                    out.solve.append(float(info["safety"]["solve_time"]))
+                    out.overhead.append(wall - timer.last)
+                    out.interventions += int(bool(info["safety"]["intervened"]))
+                out.collisions += int(bool(info.get("collision", False)))
+                success = success or bool(info.get("is_success", False))
+                done = terminated or truncated
+            out.successes += int(success)
+            out.episodes += 1
+    finally:
+        env.close()
+    return out
+
+
+def _ms(values: list[float], q: float) -> float:
+    return 1e3 * float(np.percentile(values, q))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=3, help="seeded episodes per case")
+    parser.add_argument("--nogo", nargs="+", default=["sphere", "cylinder"],
+                        choices=["sphere", "cylinder"], help="default zone shapes")
+    parser.add_argument("--tasks", nargs="+", default=TASKS, help="env ids")
+    args = parser.parse_args()
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; "
+          f"{args.episodes} expert episodes per case; times in ms")
+    head = (f"{'task':22s} {'zone':8s} {'solve med':>9s} {'p99':>6s} {'overhd med':>10s} "
+            f"{'p99':>6s} {'step bare':>9s} {'step filt':>9s} {'ratio':>6s} {'interv':>6s} "
+            f"{'succ f/b':>8s} {'coll f/b':>8s}")
+    print(head)
+    print("-" * len(head))
+    worst_ratio, worst_median = 0.0, 0.0
+    for env_id in args.tasks:
+        for nogo in args.nogo:
+            bare = run(env_id, nogo, args.episodes, filtered=False)
+            filt = run(env_id, nogo, args.episodes, filtered=True)
+            ratio = float(np.mean(filt.step) / np.mean(bare.step))
+            worst_ratio = max(worst_ratio, ratio)
+            worst_median = max(worst_median, _ms(filt.overhead, 50))
+            name = env_id.removeprefix("SSP/").removesuffix("-v0")
+            print(
+                f"{name:22s} {nogo:8s} {_ms(filt.solve, 50):9.3f} {_ms(filt.solve, 99):6.3f} "
+                f"{_ms(filt.overhead, 50):10.3f} {_ms(filt.overhead, 99):6.3f} "
+                f"{1e3 * np.mean(bare.step):9.3f} {1e3 * np.mean(filt.step):9.3f} "
+                f"{ratio:6.2f} {filt.interventions / len(filt.step):6.1%} "
+                f"{filt.successes:>3d}/{bare.successes:<3d}  "
+                f"{filt.collisions:>3d}/{bare.collisions:<3d}"
+            )
+    print(f"\nworst median overhead {worst_median:.3f} ms (target < 0.5), "
+          f"worst step-time ratio {worst_ratio:.2f} (target < 1.5)")
+
+
+if __name__ == "__main__":
+    main()
