@@ -526,6 +526,10 @@ class SafetyLayer(gym.Wrapper):
             info["safety_episode"] = self.stats.as_dict()
         return obs, reward, terminated, truncated, info
 
+    def compute_reward(self, achieved_goal: Any, desired_goal: Any, info: Any) -> Any:
+        """The wrapped goal env's vectorised ``compute_reward`` (so HER works on the stack)."""
+        return self.env.get_wrapper_attr("compute_reward")(achieved_goal, desired_goal, info)
+
     # ------------------------------------------------------------------ introspection
     @property
     def safety_filter(self) -> SafetyFilter:

@@ -82,6 +82,10 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         self.exceed_count = 0
         self._s: np.ndarray | None = None
 
+    def compute_reward(self, achieved_goal: Any, desired_goal: Any, info: Any) -> Any:
+        """The wrapped goal env's vectorised ``compute_reward`` (so HER works on the stack)."""
+        return self.env.get_wrapper_attr("compute_reward")(achieved_goal, desired_goal, info)
+
     def filter_bounds(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         """Bounds for a safety filter: ``max(calibrated, inflation * running max)``."""
         if not self.feed_filter:
