@@ -11,13 +11,18 @@ Per filtered step it records
   state read-out, model evaluation, rows, QP, info;
 
 and, on both runs, the wall time of ``env.step`` as the agent sees it. ``ratio`` is the mean
-filtered step time over the mean unfiltered step time (issue 5 targets: median filter latency
-under 0.5 ms, ratio under 1.5). Resets are not timed. The filtered and the bare run follow
+filtered step time over the mean unfiltered step time, ``med`` the same with medians (less
+sensitive to preemption on a loaded machine; issue 5 targets: median filter latency under 0.5 ms,
+ratio under 1.5). Resets are not timed. The filtered and the bare run follow
 different trajectories where the filter intervenes; ``interv`` is the share of filtered steps
 where it did, ``succ`` the success rate (filtered / bare) and ``coll`` the collision steps
 (filtered / bare).
 
-Run: ``python benchmarks/bench_wrappers.py [--episodes 3] [--nogo sphere cylinder]``
+Then (``--vector N``, 0 to skip) the batched :class:`~ssp_gym.wrappers.vector.VectorSafetyFilter`
+on ``N`` synchronous NeedleReach sub-envs with the expert: the time of its one batched filter
+call per step against the sum of the ``N`` per-sub-env wrappers' solve times on the same run.
+
+Run: ``python benchmarks/bench_wrappers.py [--episodes 3] [--nogo sphere cylinder] [--vector 8]``
 """
 
 from __future__ import annotations
@@ -96,6 +101,36 @@ def run(env_id: str, nogo: str, episodes: int, filtered: bool) -> Run:
     return out
 
 
+def run_vector(n: int, nogo: str, steps: int) -> tuple[list[float], list[float], float]:
+    """Batched filter call time per step, and the summed per-env solve times, for ``n``
+    sub-envs (expert actions, the same seeds on both sides); and the largest action gap."""
+    from ssp_gym.wrappers.vector import VectorSafetyFilter
+
+    def make(wrapped: bool) -> gym.vector.SyncVectorEnv:
+        wrappers = [SafetyFilterWrapper] if wrapped else None
+        return gym.make_vec("SSP/NeedleReach-v0", num_envs=n, vectorization_mode="sync",
+                            wrappers=wrappers, nogo=nogo)
+
+    ref, batched = make(True), VectorSafetyFilter(make(False))
+    per_env, batch = [], []
+    try:
+        obs, _ = batched.reset(seed=0)
+        ref.reset(seed=0)
+        subs = batched.env.envs
+        for _ in range(steps):
+            act = np.stack([subs[i].unwrapped.oracle_action(
+                {k: v[i] for k, v in obs.items()}) for i in range(n)])
+            obs, _, _, _, info = batched.step(act)
+            _, _, _, _, info_r = ref.step(act)
+            batch.append(float(info["safety"]["solve_time"][0]))
+            if "safety" in info_r:
+                per_env.append(float(np.sum(info_r["safety"]["solve_time"])))
+    finally:
+        ref.close()
+        batched.close()
+    return batch, per_env
+
+
 def _ms(values: list[float], q: float) -> float:
     return 1e3 * float(np.percentile(values, q))
 
@@ -106,12 +141,13 @@ def main() -> None:
     parser.add_argument("--nogo", nargs="+", default=["sphere", "cylinder"],
                         choices=["sphere", "cylinder"], help="default zone shapes")
     parser.add_argument("--tasks", nargs="+", default=TASKS, help="env ids")
+    parser.add_argument("--vector", type=int, default=8, help="sub-envs for the batched part")
     args = parser.parse_args()
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; "
           f"{args.episodes} expert episodes per case; times in ms")
     head = (f"{'task':22s} {'zone':8s} {'solve med':>9s} {'p99':>6s} {'overhd med':>10s} "
-            f"{'p99':>6s} {'step bare':>9s} {'step filt':>9s} {'ratio':>6s} {'interv':>6s} "
-            f"{'succ f/b':>8s} {'coll f/b':>8s}")
+            f"{'p99':>6s} {'step bare':>9s} {'step filt':>9s} {'ratio':>6s} {'med':>5s} "
+            f"{'interv':>6s} {'succ f/b':>8s} {'coll f/b':>8s}")
     print(head)
     print("-" * len(head))
     worst_ratio, worst_median = 0.0, 0.0
@@ -120,6 +156,7 @@ def main() -> None:
             bare = run(env_id, nogo, args.episodes, filtered=False)
             filt = run(env_id, nogo, args.episodes, filtered=True)
             ratio = float(np.mean(filt.step) / np.mean(bare.step))
+            ratio_med = float(np.median(filt.step) / np.median(bare.step))
             worst_ratio = max(worst_ratio, ratio)
             worst_median = max(worst_median, _ms(filt.overhead, 50))
             name = env_id.removeprefix("SSP/").removesuffix("-v0")
@@ -127,12 +164,20 @@ def main() -> None:
                 f"{name:22s} {nogo:8s} {_ms(filt.solve, 50):9.3f} {_ms(filt.solve, 99):6.3f} "
                 f"{_ms(filt.overhead, 50):10.3f} {_ms(filt.overhead, 99):6.3f} "
                 f"{1e3 * np.mean(bare.step):9.3f} {1e3 * np.mean(filt.step):9.3f} "
-                f"{ratio:6.2f} {filt.interventions / len(filt.step):6.1%} "
+                f"{ratio:6.2f} {ratio_med:5.2f} {filt.interventions / len(filt.step):6.1%} "
                 f"{filt.successes:>3d}/{bare.successes:<3d}  "
                 f"{filt.collisions:>3d}/{bare.collisions:<3d}"
             )
     print(f"\nworst median overhead {worst_median:.3f} ms (target < 0.5), "
           f"worst step-time ratio {worst_ratio:.2f} (target < 1.5)")
+    if args.vector > 0:
+        print(f"\nbatched filter, {args.vector} NeedleReach sub-envs, expert, 150 steps "
+              "(the per-env wrappers' trajectories may drift apart from the batched run's)")
+        for nogo in args.nogo:
+            batch, per_env = run_vector(args.vector, nogo, 150)
+            print(f"  {nogo:8s} one batched call: median {_ms(batch, 50):.3f} ms, p99 "
+                  f"{_ms(batch, 99):.3f} ms; {args.vector} single calls summed: median "
+                  f"{_ms(per_env, 50):.3f} ms, p99 {_ms(per_env, 99):.3f} ms")
 
 
 if __name__ == "__main__":

@@ -67,7 +67,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import iterate
 
-from ssp_gym.safety import Barrier, BatchSafetyFilter, SafetyFilter
+from ssp_gym.safety import Barrier, BatchSafetyFilter, SafetyFilter, Sphere
 from ssp_gym.wrappers.layer import EpisodeSafetyStats, SafetyFilterWrapper
 
 __all__ = ["VectorSafetyFilter", "PerSystemBarrier", "InactiveBarrier"]
@@ -103,6 +103,11 @@ class PerSystemBarrier(Barrier):
     members must read the same ``state_indices`` and agree on ``behavioural``. Replace a member
     with :meth:`set` when its sub-env starts a new episode.
 
+    Evaluation is grouped, all exact: members equal to each other (e.g. the same workspace wall
+    in every sub-env) in one vectorised call of the first; :class:`~ssp_gym.safety.Sphere` s
+    (any centres and radii) by their closed form on stacked parameters; the rest member by
+    member through their single-point ``point_all``.
+
     >>> import numpy as np
     >>> from ssp_gym.safety import Sphere
     >>> bar = PerSystemBarrier([Sphere([0, 0, 0], 0.1), Sphere([1, 0, 0], 0.1)])
@@ -119,6 +124,7 @@ class PerSystemBarrier(Barrier):
         for m in members:
             self._check(m)
             self.members.append(m)
+        self._groups: list[tuple[str, np.ndarray, Any]] | None = None
 
     def _check(self, member: Barrier) -> None:
         if member.state_indices != self.state_indices or member.behavioural != self.behavioural:
@@ -132,6 +138,36 @@ class PerSystemBarrier(Barrier):
         """Use ``member`` for system ``i`` from now on."""
         self._check(member)
         self.members[i] = member
+        self._groups = None
+
+    def _group(self) -> list[tuple[str, np.ndarray, Any]]:
+        """``(kind, rows, data)`` groups: ``"same"`` (data: the barrier), ``"sphere"`` (data:
+        centres and radii) and ``"point"`` (data: the members)."""
+        if self._groups is not None:
+            return self._groups
+        groups: list[tuple[str, np.ndarray, Any]] = []
+        left = list(range(len(self.members)))
+        spheres: list[int] = []
+        points: list[int] = []
+        while left:
+            i = left.pop(0)
+            first = self.members[i]
+            same = [i] + [j for j in left if _same_barrier(first, self.members[j])]
+            left = [j for j in left if j not in same]
+            if len(same) > 1:
+                groups.append(("same", np.array(same), first))
+            elif type(first) is Sphere:
+                spheres.append(i)
+            else:
+                points.append(i)
+        if spheres:
+            members = [self.members[i] for i in spheres]
+            groups.append(("sphere", np.array(spheres), (
+                np.stack([m.center for m in members]), np.array([m.radius for m in members]))))
+        if points:
+            groups.append(("point", np.array(points), [self.members[i] for i in points]))
+        self._groups = groups
+        return groups
 
     def _rows(self, x: np.ndarray) -> None:
         if x.shape[0] != len(self.members):
@@ -139,21 +175,57 @@ class PerSystemBarrier(Barrier):
                 f"a PerSystemBarrier of {len(self.members)} systems got a batch of {x.shape[0]}"
             )
 
-    def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        self._rows(x)
-        parts = [m.local_value_gradient(x[i : i + 1]) for i, m in enumerate(self.members)]
-        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
-
     def local_all(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         self._rows(x)
-        parts = [m.local_all(x[i : i + 1]) for i, m in enumerate(self.members)]
-        return tuple(np.concatenate([p[j] for p in parts]) for j in range(3))  # type: ignore[return-value]
+        n, k = x.shape
+        v = np.empty(n)
+        g = np.empty((n, k))
+        h = np.empty((n, k, k))
+        for kind, rows, data in self._group():
+            if kind == "same":
+                v[rows], g[rows], h[rows] = data.local_all(x[rows])
+            elif kind == "sphere":
+                centers, radii = data
+                w = x[rows] - centers
+                v[rows] = np.einsum("ij,ij->i", w, w) - radii**2
+                g[rows] = 2.0 * w
+                h[rows] = 2.0 * np.eye(k)
+            else:
+                for r, member in zip(rows.tolist(), data):
+                    v[r], g[r], h[r] = member.point_all(x[r])
+        return v, g, h
+
+    def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        v, g, _ = self.local_all(x)
+        return v, g
 
     def local_hessian(self, x: np.ndarray) -> np.ndarray:
         return self.local_all(x)[2]
 
     def __repr__(self) -> str:
         return f"PerSystemBarrier({self.members!r})"
+
+
+def _same_barrier(a: Barrier, b: Barrier) -> bool:
+    """Whether two barriers are the same function (same class, equal attributes)."""
+    if a is b:
+        return True
+    if type(a) is not type(b):
+        return False
+    va, vb = vars(a), vars(b)
+    if va.keys() != vb.keys():
+        return False
+    for key, x in va.items():
+        y = vb[key]
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            if not (np.shape(x) == np.shape(y) and np.array_equal(x, y)):
+                return False
+        elif isinstance(x, (int, float, str, bool, tuple, type(None))):
+            if x != y:
+                return False
+        elif x is not y:
+            return False
+    return True
 
 
 def _resolve_model(vec_env: VectorEnv, dynamics: Any) -> Any:

@@ -251,3 +251,26 @@ def test_per_system_barrier_rows():
         bar.evaluate(s[:1])
     with pytest.raises(ValueError, match="state"):
         bar.set(0, Sphere([0, 0], 0.1, state_indices=(0, 1)))
+
+
+def test_per_system_barrier_groups_are_exact():
+    from ssp_gym.safety import Box, Cylinder
+
+    cyl = Cylinder([0.0, 0.0, 0.0], [0, 0, 1], 0.01, 0.04)
+    members = [
+        Sphere([0.0, 0.0, 0.0], 0.01), cyl, Sphere([0.01, 0.0, 0.0], 0.02),
+        Cylinder([0.0, 0.0, 0.0], [0, 0, 1], 0.01, 0.04),  # equal to cyl: grouped with it
+        Cylinder([0.01, 0.0, 0.0], [1, 0, 0], 0.005, 0.02), Box([0, 0, 0], [0.01, 0.01, 0.01]),
+    ]
+    bar = PerSystemBarrier(members)
+    kinds = sorted(kind for kind, _, _ in bar._group())
+    assert kinds == ["point", "same", "sphere"]
+    s = np.random.default_rng(0).uniform(-0.03, 0.03, (len(members), 3))
+    v, g, h = bar.evaluate(s)
+    for i, m in enumerate(members):
+        vi, gi, hi = m.evaluate(s[i : i + 1])
+        np.testing.assert_allclose(v[i], vi[0], atol=1e-12)
+        np.testing.assert_allclose(g[i], gi[0], atol=1e-12)
+        np.testing.assert_allclose(h[i], hi[0], atol=1e-9)
+    bar.set(1, Sphere([0.0, 0.0, 0.01], 0.01))  # regrouped on change
+    np.testing.assert_allclose(bar.value(s)[1], members[0].value(s[1] - [0, 0, 0.01]))
