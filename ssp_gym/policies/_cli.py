@@ -72,6 +72,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint-every", type=_non_negative, default=50_000)
     p.add_argument("--demo-root", default=None, help="Minari dataset root")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--threads", type=_non_negative, default=1,
+                   help="torch CPU threads (default 1, fastest for these small nets; 0: torch's "
+                   "default)")
     p.set_defaults(func=_train)
 
     e = subparsers.add_parser(
@@ -98,7 +101,7 @@ def _train(args: argparse.Namespace) -> int:
         demos=args.demos, seed=args.seed, out=out, eval_every=args.eval_every,
         eval_episodes=args.eval_episodes, checkpoint_every=args.checkpoint_every,
         final_episodes=args.final_episodes, demo_root=args.demo_root,
-        progress=not args.no_progress,
+        progress=not args.no_progress, threads=args.threads or None,
     )
     print(f"wrote {res.out / 'policy.pt'} ({res.wall_seconds:.1f} s, "
           f"{res.seconds_per_10k_steps:.1f} s per 10k steps)")
@@ -110,8 +113,11 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    import torch
+
     from ssp_gym.policies.evaluation import evaluate_policy, load_policy, make_env
 
+    torch.set_num_threads(1)  # one rollout of small nets: extra threads only add overhead
     policy = load_policy(args.policy, args.algo)
     env = make_env(args.env, args.nogo, args.safety)
     try:

@@ -266,7 +266,7 @@ class DEX(TD3):
             self.critic.optimizer.zero_grad()
             critic_loss.backward()
             self.critic.optimizer.step()
-            critic_losses.append(float(critic_loss))
+            critic_losses.append(critic_loss.item())
 
             pi = self.actor(data.observations)
             expert = self._expert_actions(data.observations)
@@ -276,8 +276,8 @@ class DEX(TD3):
             self.actor.optimizer.zero_grad()
             actor_loss.backward()
             self.actor.optimizer.step()
-            actor_losses.append(float(actor_loss))
-            distances.append(float(distance.mean()))
+            actor_losses.append(actor_loss.item())
+            distances.append(distance.mean().item())
 
             polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
             polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)

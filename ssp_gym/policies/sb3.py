@@ -103,7 +103,9 @@ def _space_from_json(d: Mapping[str, Any]) -> spaces.Space:
     if d["type"] == "Dict":
         return spaces.Dict({k: _space_from_json(v) for k, v in d["spaces"].items()})
     if d["type"] == "Box":
-        return spaces.Box(np.asarray(d["low"]), np.asarray(d["high"]), dtype=np.dtype(d["dtype"]))
+        dtype = np.dtype(d["dtype"])
+        return spaces.Box(np.asarray(d["low"], dtype=dtype), np.asarray(d["high"], dtype=dtype),
+                          dtype=dtype)
     raise ValueError(f"unknown space type {d['type']!r}")
 
 

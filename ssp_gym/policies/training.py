@@ -64,6 +64,7 @@ def train_policy(
     demo_root: str | os.PathLike[str] | None = None,
     progress: bool = True,
     algo_kwargs: dict[str, Any] | None = None,
+    threads: int | None = 1,
 ) -> TrainResult:
     """Train ``algo`` on ``env_id`` and write the output directory (see the module docstring).
 
@@ -82,6 +83,9 @@ def train_policy(
         demo_root: Minari dataset root (default Minari's store).
         progress: show a tqdm bar.
         algo_kwargs: more constructor/config arguments of the algorithm.
+        threads: torch CPU threads (``torch.set_num_threads``; ``None`` leaves torch's
+            default). One thread is the fastest for these small MLPs and does not fight other
+            processes for cores.
     """
     algo = algo.lower()
     if algo not in ALGOS:
@@ -90,6 +94,12 @@ def train_policy(
         raise ValueError(f"steps and demos must be >= 1, got {steps} and {demos}")
     if min(eval_every, eval_episodes, checkpoint_every, final_episodes) < 0:
         raise ValueError("eval_every, eval_episodes, checkpoint_every and final_episodes >= 0")
+    if threads is not None:
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1 or None, got {threads}")
+        import torch
+
+        torch.set_num_threads(int(threads))
     out = Path(out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     eval_env = make_env(env_id, nogo, safety)
@@ -102,6 +112,7 @@ def train_policy(
         res = evaluate_policy(policy, eval_env, eval_episodes, seed=50_000 + seed * 1000)
         row = {"step": step, "wall_s": time.perf_counter() - t0, **res.as_dict()}
         evaluations.append(row)
+        (out / "evaluations.json").write_text(json.dumps(evaluations, indent=1))  # as it goes
         writer(step, res)
         eval_seconds[0] += time.perf_counter() - t_eval
 
