@@ -64,3 +64,20 @@ def test_far_zone_no_intervention() -> None:
 def test_no_zone_env_is_refused() -> None:
     with pytest.raises(ValueError, match="nogo=None"):
         SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0"))
+
+
+@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("shape", ["sphere", "cylinder"])
+def test_expert_still_succeeds_under_the_filter(task: str, shape: str) -> None:
+    env = SafetyFilterWrapper(gym.make(task, nogo=shape))
+    successes = 0
+    n = 5
+    for seed in range(100, 100 + n):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(100):
+            obs, _, _, _, info = env.step(env.unwrapped.oracle_action(obs))
+            assert not info["collision"]
+        successes += bool(info["is_success"])
+        assert info["safety_episode"]["collisions"] == 0
+    assert successes / n >= 0.8
+    env.close()
