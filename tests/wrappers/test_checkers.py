@@ -23,14 +23,6 @@ def frozen_clock(monkeypatch):
     monkeypatch.setattr(filter_module, "time", types.SimpleNamespace(perf_counter=lambda: 0.0))
 
 
-class _ForwardComputeReward(gym.Wrapper):
-    """Expose the task's ``compute_reward`` on the outermost wrapper (SB3's checker calls it
-    there; gymnasium 1.x wrappers do not forward attributes)."""
-
-    def compute_reward(self, achieved_goal, desired_goal, info):
-        return self.env.get_wrapper_attr("compute_reward")(achieved_goal, desired_goal, info)
-
-
 def _wrapped() -> gym.Env:
     return SafetyFilterWrapper(gym.make("SSP/NeedlePick-v0", nogo="cylinder"))
 
@@ -74,25 +66,14 @@ def test_solve_time_is_the_only_nondeterministic_info():
         env.close()
 
 
-def test_sb3_check_env(frozen_clock):
-    env = _ForwardComputeReward(_wrapped())
+@pytest.mark.parametrize("make", [_wrapped, lambda: gym.make("SSP/SafeNeedlePick-v0",
+                                                                nogo="cylinder")])
+def test_sb3_check_env(frozen_clock, make):
+    env = make()
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            sb3_check_env(env)
+            sb3_check_env(env)  # a goal env: it also calls env.compute_reward on the wrapper
         assert not _no_warnings_but_known(caught)
-    finally:
-        env.close()
-
-
-@pytest.mark.xfail(
-    not hasattr(SafetyFilterWrapper, "compute_reward"), strict=True,
-    reason="SB3's checker calls env.compute_reward on the outermost wrapper; the safety "
-           "wrappers do not forward it yet (see test_sb3_check_env for the rest)",
-)
-def test_sb3_check_env_on_the_bare_wrapper(frozen_clock):
-    env = _wrapped()
-    try:
-        sb3_check_env(env)
     finally:
         env.close()
