@@ -288,6 +288,8 @@ class SafetyLayer(gym.Wrapper):
         if self.monitor is not None:
             mine = getattr(fast, "state_indices", None)
             theirs = list(getattr(self.monitor.fast, "state_indices", None) or [])
+            if mine is None and not theirs and self.monitor.fast.n_state == fast.n_state:
+                mine = theirs = list(range(fast.n_state))  # same state coordinates
             if mine is None or not set(mine) <= set(theirs):
                 raise ValueError(
                     "the UncertaintyMonitorWrapper's model does not cover the filter's state "

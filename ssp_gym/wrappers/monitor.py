@@ -37,6 +37,7 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         feed_filter: whether a safety layer in the same stack uses the monitored bounds.
         state_fn: observation -> model state (default: the model's selection).
         action_indices: env action entries of the model action (default: the model's).
+        e_sdot, e_s: calibrated bounds for a model that carries none (default: zero).
     """
 
     def __init__(
@@ -48,6 +49,8 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         *,
         state_fn: Any = None,
         action_indices: Any = None,
+        e_sdot: Any = None,
+        e_s: Any = None,
     ) -> None:
         RecordConstructorArgs.__init__(
             self, dynamics=dynamics if dynamics is None or isinstance(dynamics, str) else None,
@@ -62,17 +65,24 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         if hasattr(model, "check_compatible"):
             model.check_compatible(env)
         self.model = model
-        self.fast = model.numpy() if hasattr(model, "numpy") else model
-        self.state_fn = state_fn or model.select_state
-        idx = action_indices if action_indices is not None else model.action_indices
+        self.fast = model.numpy() if hasattr(model, "numpy") and hasattr(model, "save") else model
+        self.state_fn = state_fn or getattr(model, "select_state", None)
+        idx = action_indices if action_indices is not None else getattr(
+            model, "action_indices", None)
+        if self.state_fn is None or idx is None:
+            raise ValueError("give state_fn= and action_indices= for a model that does not "
+                             "carry its state/action selection")
         self.action_indices = np.asarray(idx, dtype=int)
         self.dt = float(getattr(model, "control_dt", getattr(env.unwrapped, "control_dt", 0.1)))
         bounds = getattr(model, "bounds", None)
         n = self.fast.n_state
-        self.calibrated_e_sdot = (
-            np.asarray(bounds.e_sdot, dtype=np.float64) if bounds is not None else None
-        )
-        self.calibrated_e_s = np.asarray(bounds.e_s, dtype=np.float64) if bounds else None
+        if e_sdot is None and bounds is not None:
+            e_sdot = bounds.e_sdot
+        if e_s is None and bounds is not None:
+            e_s = bounds.e_s
+        #: The calibrated bounds (``None``: the model has none; then nothing is "exceeded").
+        self.calibrated_e_sdot = None if e_sdot is None else np.asarray(e_sdot, dtype=np.float64)
+        self.calibrated_e_s = None if e_s is None else np.asarray(e_s, dtype=np.float64)
         self.inflation = float(inflation)
         self.feed_filter = bool(feed_filter)
         self.max_e_sdot = np.zeros(n)
@@ -81,6 +91,28 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         self.episode_max_e_s = np.zeros(n)
         self.exceed_count = 0
         self._s: np.ndarray | None = None
+
+    # Model helpers: a FastControlAffine has them; any other ControlAffine gets these defaults.
+    def _derivative(self, s: np.ndarray, a: np.ndarray) -> np.ndarray:
+        if hasattr(self.fast, "derivative"):
+            return self.fast.derivative(s, a)
+        f, g = self.fast.fg(s)
+        return f + g @ a
+
+    def _difference(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        if hasattr(self.fast, "difference"):
+            return self.fast.difference(x, y)
+        return x - y
+
+    def _step(self, s: np.ndarray, a: np.ndarray) -> np.ndarray:
+        if hasattr(self.fast, "difference") and hasattr(self.fast, "step"):
+            return self.fast.step(s, a)
+        h = self.dt
+        k1 = self._derivative(s, a)
+        k2 = self._derivative(s + 0.5 * h * k1, a)
+        k3 = self._derivative(s + 0.5 * h * k2, a)
+        k4 = self._derivative(s + h * k3, a)
+        return s + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
     def compute_reward(self, achieved_goal: Any, desired_goal: Any, info: Any) -> Any:
         """The wrapped goal env's vectorised ``compute_reward`` (so HER works on the stack)."""
@@ -113,18 +145,18 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         a = np.asarray(applied, dtype=np.float64)[self.action_indices]
         s0 = self._s
         s1 = np.asarray(self.state_fn(obs), dtype=np.float64)
-        fast = self.fast
-        fd = fast.difference(s1, s0) / self.dt
-        e_sdot = np.abs(fd - fast.derivative(s0, a))
-        e_s = np.abs(fast.difference(s1, fast.step(s0, a)))
+        fd = self._difference(s1, s0) / self.dt
+        e_sdot = np.abs(fd - self._derivative(s0, a))
+        e_s = np.abs(self._difference(s1, self._step(s0, a)))
         np.maximum(self.max_e_sdot, e_sdot, out=self.max_e_sdot)
         np.maximum(self.max_e_s, e_s, out=self.max_e_s)
         np.maximum(self.episode_max_e_sdot, e_sdot, out=self.episode_max_e_sdot)
         np.maximum(self.episode_max_e_s, e_s, out=self.episode_max_e_s)
         exceeded = False
         if self.calibrated_e_sdot is not None:
-            exceeded = bool(np.any(e_sdot > self.calibrated_e_sdot) or np.any(
-                e_s > self.calibrated_e_s))
+            exceeded = bool(np.any(e_sdot > self.calibrated_e_sdot))
+        if self.calibrated_e_s is not None:
+            exceeded = exceeded or bool(np.any(e_s > self.calibrated_e_s))
         self.exceed_count += int(exceeded)
         e_sdot_f, e_s_f = self.filter_bounds()
         info["uncertainty"] = {
