@@ -11,7 +11,7 @@ import pytest
 
 import ssp_gym  # noqa: F401  (registers the envs)
 from ssp_gym.safety import Sphere
-from ssp_gym.wrappers import SafetyFilterWrapper
+from ssp_gym.wrappers import SafetyFilterWrapper, UncertaintyMonitorWrapper
 from ssp_gym.wrappers.vector import InactiveBarrier, PerSystemBarrier, VectorSafetyFilter
 
 N = 3
@@ -83,6 +83,22 @@ def test_wrappers_inside_make_vec(vectorization):
                 assert not np.any(info["collision"])
             seen_episode |= "safety_episode" in info
         assert seen_episode
+    finally:
+        envs.close()
+
+
+@pytest.mark.parametrize("vectorization", ["sync", "async"])
+def test_monitored_stack_inside_make_vec(vectorization):
+    envs = gym.make_vec(
+        "SSP/NeedlePick-v0", num_envs=2, vectorization_mode=vectorization,
+        wrappers=[UncertaintyMonitorWrapper, SafetyFilterWrapper], nogo="cylinder",
+    )
+    try:
+        envs.reset(seed=0)
+        for _ in range(3):
+            _, _, _, _, info = envs.step(np.zeros((2, 5)))
+        assert info["_uncertainty"].all() and info["uncertainty"]["E_sdot"].shape == (2,)
+        assert info["_safety"].all()
     finally:
         envs.close()
 
