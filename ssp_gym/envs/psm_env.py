@@ -601,8 +601,16 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             o6[1] + off * (1.0 - 2.0 * (x * x + z * z)),
             o6[2] + off * 2.0 * (y * z + x * w),
         )
-        pts = np.array((o5, o6, tip))
-        return np.vstack((pts, 0.5 * (pts[:2] + pts[1:])))
+        # One list -> array conversion (this runs at every physics substep when zones exist).
+        return np.array(
+            (
+                o5,
+                o6,
+                tip,
+                (0.5 * (o5[0] + o6[0]), 0.5 * (o5[1] + o6[1]), 0.5 * (o5[2] + o6[2])),
+                (0.5 * (o6[0] + tip[0]), 0.5 * (o6[1] + tip[1]), 0.5 * (o6[2] + tip[2])),
+            )
+        )
 
     def _zone_margins(self, points: np.ndarray) -> tuple[float, float]:
         """Signed distance of the tip (row 2) and smallest over all points, to all zones."""
