@@ -167,3 +167,15 @@ def test_policy_scale_of_an_asymmetric_box():
     np.testing.assert_allclose(buffer.to_policy_scale(np.array([0.0, 1.0, 2.0, 0.5, 1.5])),
                                [-1.0, 0.0, 1.0, -0.5, 0.5])
     vec.close()
+
+
+def test_plain_her_buffer_trains_on_the_filtered_env_unchanged():
+    from stable_baselines3 import HerReplayBuffer
+
+    model = SAC(
+        "MultiInputPolicy", _filtered(max_episode_steps=50), learning_starts=100,
+        buffer_size=300, batch_size=32, seed=3, policy_kwargs=_small(),
+        replay_buffer_class=HerReplayBuffer, replay_buffer_kwargs=HER,
+    )
+    model.learn(150, callback=SafetyLoggerCallback())
+    assert model.num_timesteps == 150
