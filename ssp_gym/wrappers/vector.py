@@ -52,12 +52,14 @@ Autoreset modes (``gymnasium.vector.AutoresetMode``):
 Not done by the batched filter (use the per-sub-env stack inside ``make_vec`` for these): what
 :class:`~ssp_gym.wrappers.SafetyFilterWrapper` does around its QP at step time (an
 :class:`~ssp_gym.wrappers.UncertaintyMonitorWrapper` feeding grown bounds, a nominal-steering
-heuristic such as a deadlock escape, when the wrapper has one: pass ``escape_deadlock=False``
-to compare), and the behavioural (task-space) barrier.
+heuristic such as the deadlock escape: off here, ``escape_deadlock=True`` is refused; compare
+with per-sub-env wrappers made with ``escape_deadlock=False``), and the behavioural (task-space)
+barrier.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -362,6 +364,14 @@ class VectorSafetyFilter(VectorWrapper):
             _SubEnvView(spec, env.single_observation_space, space, dt) for _ in range(n)
         ]
         self._workspace = self._fetch_workspace()
+        if "escape_deadlock" in inspect.signature(SafetyFilterWrapper.__init__).parameters:
+            # a step-time heuristic of the per-env wrapper that the batched QP does not run:
+            # off here (so the shadows describe what is done), refused if asked for
+            if filter_kwargs.setdefault("escape_deadlock", False):
+                raise ValueError(
+                    "escape_deadlock=True is not supported by the batched filter; put "
+                    "SafetyFilterWrapper inside gym.make_vec(..., wrappers=[...]) for it"
+                )
         self._shadows = [
             SafetyFilterWrapper(
                 view, dynamics=model, state_fn=state_fn, action_indices=action_indices,

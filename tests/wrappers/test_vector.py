@@ -118,7 +118,7 @@ def test_safe_variant_in_make_vec(vectorization):
 @pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
 def test_batched_filter_equals_per_env_wrapper(mode):
     ref = _per_env(mode)
-    envs = VectorSafetyFilter(_bare(mode), **_PLAIN)
+    envs = VectorSafetyFilter(_bare(mode))  # the batched filter never runs the escape
     assert envs.autoreset_mode.value == mode
     try:
         obs_r, _ = ref.reset(seed=3)
@@ -221,6 +221,16 @@ def test_disabled_autoreset_rebuilds_on_reset_mask():
         assert info["safety"]["status"].tolist() == ["ok", "ok"]
     finally:
         envs.close()
+
+
+@pytest.mark.skipif(not _PLAIN, reason="the wrapper has no deadlock escape")
+def test_deadlock_escape_is_refused():
+    bare = _bare("NextStep", n=2)
+    try:
+        with pytest.raises(ValueError, match="escape_deadlock"):
+            VectorSafetyFilter(bare, escape_deadlock=True)
+    finally:
+        bare.close()
 
 
 def test_bad_actions():
