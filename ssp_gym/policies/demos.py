@@ -18,6 +18,8 @@ from ssp_gym.policies.base import OBS_KEYS, flat_state
 __all__ = ["DemoEpisode", "Demonstrations", "demonstrations"]
 
 _DICT_KEYS = ("observation", "achieved_goal", "desired_goal")
+#: Floor of the normalisation std: 1 mm / 1 mrad (SSP observations are metres and radians).
+MIN_STD = 1e-3
 
 
 @dataclass(frozen=True)
@@ -61,16 +63,21 @@ class Demonstrations:
         """Flat ``[observation, desired_goal]`` of every pair, ``(N, d)``."""
         return flat_state(self.pairs()[0])
 
-    def obs_stats(self, keys: tuple[str, ...] = OBS_KEYS) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and std (floored at 1e-3 of the largest std, and at 1e-6) of ``keys`` over
-        every recorded observation (final ones included)."""
+    def obs_stats(
+        self, keys: tuple[str, ...] = OBS_KEYS, min_std: float = MIN_STD
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std of ``keys`` over every recorded observation (final ones included).
+
+        The std is floored at ``min_std``: entries that barely vary in the demonstrations (the
+        roll and pitch, the closed jaw, a goal height) would otherwise be divided by ~1e-5 and
+        their numerical jitter would dominate the normalised state.
+        """
+        if not min_std > 0:
+            raise ValueError(f"min_std must be > 0, got {min_std}")
         flat = np.concatenate(
             [np.concatenate([e.obs[k] for k in keys], axis=-1) for e in self.episodes]
         )
-        mean = flat.mean(axis=0)
-        std = flat.std(axis=0)
-        floor = max(1e-3 * float(std.max()), 1e-6)
-        return mean, np.maximum(std, floor)
+        return flat.mean(axis=0), np.maximum(flat.std(axis=0), min_std)
 
 
 def demonstrations(

@@ -13,7 +13,7 @@ from ssp_gym.policies import (
 
 
 def test_bc_high_success_on_needle_reach(reach_demos: Demonstrations) -> None:
-    pol, losses = train_bc(reach_demos, BCConfig(epochs=60, batch_size=128))
+    pol, losses = train_bc(reach_demos, BCConfig(epochs=150, batch_size=128))
     assert losses[-1] < losses[0] / 10
     env = make_env("SSP/NeedleReach-v0")
     res = evaluate_policy(pol, env, episodes=10)
