@@ -238,3 +238,26 @@ def test_sb3_her_replay_buffer_trains_on_the_goal_dict() -> None:
     model.learn(120)  # HER relabels through the batched compute_reward
     assert model.replay_buffer.size() == 120
     env.close()
+
+
+def test_human_mode_without_display_falls_back_headless(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.warns(UserWarning, match="needs a display"):
+        env = gym.make("SSP/NeedleReach-v0", render_mode="human")
+    try:
+        obs, _ = env.reset(seed=0)
+        obs, *_ = env.step(env.unwrapped.oracle_action(obs))
+        assert env.render() is None
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("substeps", [5, 20])
+def test_other_physics_substeps_keep_the_servo_and_the_expert(substeps: int) -> None:
+    env = gym.make("SSP/PathFollow-v0", path="circular", physics_substeps=substeps)
+    try:
+        assert env.unwrapped.physics_dt == pytest.approx(0.1 / substeps)
+        assert run_expert(env, seed=0)["success"]
+    finally:
+        env.close()
