@@ -10,13 +10,16 @@ Per filtered step it records
   inside it (measured by a timing wrapper just inside the filter): everything the layer adds,
   state read-out, model evaluation, rows, QP, info;
 
-and, on both runs, the wall time of ``env.step`` as the agent sees it. ``ratio`` is the mean
+and, on both runs, the wall time of ``env.step`` as the agent sees it (``env in filt``: the
+env's own step inside the filter, which differs from the bare run's where the filtered
+trajectory differs, e.g. sliding along a zone). ``ratio`` is the mean
 filtered step time over the mean unfiltered step time, ``med`` the same with medians (less
 sensitive to preemption on a loaded machine; issue 5 targets: median filter latency under 0.5 ms,
 ratio under 1.5). Resets are not timed. The filtered and the bare run follow
 different trajectories where the filter intervenes; ``interv`` is the share of filtered steps
-where it did, ``succ`` the success rate (filtered / bare) and ``coll`` the collision steps
-(filtered / bare).
+where it did, ``qp`` where proxsuite ran (not the closed form), ``esc`` where the wrapper's
+deadlock escape steered the nominal (if it has one), ``succ`` the success rate (filtered /
+bare) and ``coll`` the collision steps (filtered / bare).
 
 Then (``--vector N``, 0 to skip) the batched :class:`~ssp_gym.wrappers.vector.VectorSafetyFilter`
 on ``N`` synchronous NeedleReach sub-envs with the expert: the time of its one batched filter
@@ -64,7 +67,10 @@ class Run:
     step: list[float] = field(default_factory=list)
     solve: list[float] = field(default_factory=list)
     overhead: list[float] = field(default_factory=list)
+    inner: list[float] = field(default_factory=list)
     interventions: int = 0
+    qp_solves: int = 0
+    escapes: int = 0
     successes: int = 0
     collisions: int = 0
     episodes: int = 0
@@ -90,7 +96,10 @@ def run(env_id: str, nogo: str, episodes: int, filtered: bool) -> Run:
                 if filtered:
                     out.solve.append(float(info["safety"]["solve_time"]))
                     out.overhead.append(wall - timer.last)
+                    out.inner.append(timer.last)
                     out.interventions += int(bool(info["safety"]["intervened"]))
+                    out.qp_solves += int(info["safety"].get("qp_status") != "closed_form")
+                    out.escapes += int(bool(info["safety"].get("deadlock_escape", False)))
                 out.collisions += int(bool(info.get("collision", False)))
                 success = success or bool(info.get("is_success", False))
                 done = terminated or truncated
@@ -145,9 +154,10 @@ def main() -> None:
     args = parser.parse_args()
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; "
           f"{args.episodes} expert episodes per case; times in ms")
-    head = (f"{'task':22s} {'zone':8s} {'solve med':>9s} {'p99':>6s} {'overhd med':>10s} "
-            f"{'p99':>6s} {'step bare':>9s} {'step filt':>9s} {'ratio':>6s} {'med':>5s} "
-            f"{'interv':>6s} {'succ f/b':>8s} {'coll f/b':>8s}")
+    head = (f"{'task':14s} {'zone':8s} {'solve med':>9s} {'p99':>6s} {'overhd med':>10s} "
+            f"{'p99':>6s} {'mean':>6s} {'step bare':>9s} {'env in filt':>11s} {'step filt':>9s} "
+            f"{'ratio':>6s} {'med':>5s} {'interv':>6s} {'qp':>5s} {'esc':>5s} {'succ f/b':>8s} "
+            f"{'coll f/b':>8s}")
     print(head)
     print("-" * len(head))
     worst_ratio, worst_median = 0.0, 0.0
@@ -161,10 +171,13 @@ def main() -> None:
             worst_median = max(worst_median, _ms(filt.overhead, 50))
             name = env_id.removeprefix("SSP/").removesuffix("-v0")
             print(
-                f"{name:22s} {nogo:8s} {_ms(filt.solve, 50):9.3f} {_ms(filt.solve, 99):6.3f} "
+                f"{name:14s} {nogo:8s} {_ms(filt.solve, 50):9.3f} {_ms(filt.solve, 99):6.3f} "
                 f"{_ms(filt.overhead, 50):10.3f} {_ms(filt.overhead, 99):6.3f} "
-                f"{1e3 * np.mean(bare.step):9.3f} {1e3 * np.mean(filt.step):9.3f} "
+                f"{1e3 * np.mean(filt.overhead):6.3f} "
+                f"{1e3 * np.mean(bare.step):9.3f} {1e3 * np.mean(filt.inner):11.3f} "
+                f"{1e3 * np.mean(filt.step):9.3f} "
                 f"{ratio:6.2f} {ratio_med:5.2f} {filt.interventions / len(filt.step):6.1%} "
+                f"{filt.qp_solves / len(filt.step):5.1%} {filt.escapes / len(filt.step):5.1%} "
                 f"{filt.successes:>3d}/{bare.successes:<3d}  "
                 f"{filt.collisions:>3d}/{bare.collisions:<3d}"
             )
