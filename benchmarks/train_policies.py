@@ -76,7 +76,7 @@ def main() -> None:
     out = Path(args.out)
     results = []
     print(f"{'algo':5} {'env':22} {'steps':>7} {'success':>8} {'no-viol':>8} {'target':>6} "
-          f"{'train s':>8} {'s/10k':>7}")
+          f"{'wall s':>8} {'s/10k':>7}")
     for algo, env_id, target in targets:
         t0 = time.perf_counter()
         res = train_policy(
@@ -89,7 +89,7 @@ def main() -> None:
             "algo": algo, "env_id": env_id, "steps": steps[algo], "target": target,
             "success": res.final["success"],
             "success_no_violation": res.final["success_no_violation"],
-            "train_seconds": res.wall_seconds,
+            "wall_seconds": res.wall_seconds,
             "seconds_per_10k_steps": res.seconds_per_10k_steps,
             "total_seconds": time.perf_counter() - t0,
             "evaluations": [{"step": e["step"], "success": e["success"]}

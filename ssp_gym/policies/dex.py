@@ -13,7 +13,8 @@ space (a ``scipy`` ``cKDTree``):
     pi_e(s) = sum_i exp(-||s - s_i||) a_i / sum_i exp(-||s - s_i||).
 
 The expert is evaluated on the (HER-relabelled) states of each minibatch. The replay buffer is
-prefilled with the demonstrations themselves (``prefill_demos``).
+prefilled with the demonstrations themselves (``prefill_demos``). Under a safety filter the
+buffer keeps the applied (filtered) action (:class:`AppliedActionMixin`).
 """
 
 from __future__ import annotations
@@ -35,7 +36,27 @@ from ssp_gym.policies.base import OBS_KEYS, flat_state
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import NormalizedGoalExtractor
 
-__all__ = ["DEX", "DemoExpert", "prefill_her_buffer"]
+__all__ = ["DEX", "AppliedActionMixin", "DemoExpert", "prefill_her_buffer"]
+
+
+class AppliedActionMixin:
+    """Store the action the env really applied (``info["safety"]["action"]`` of a
+    :class:`~ssp_gym.wrappers.SafetyFilterWrapper`) instead of the agent's nominal one, so that
+    each replayed transition ``(s, a, s')`` is one the dynamics produced. Without a filter
+    nothing changes. Mix in before the SB3 off-policy class.
+    """
+
+    def _store_transition(self, replay_buffer: Any, buffer_action: np.ndarray, new_obs: Any,
+                          reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]
+                          ) -> None:
+        for i, info in enumerate(infos):
+            safety = info.get("safety")
+            if isinstance(safety, dict) and "action" in safety:
+                buffer_action = buffer_action.copy()
+                buffer_action[i] = np.clip(np.asarray(safety["action"]).reshape(-1), -1.0, 1.0)
+        super()._store_transition(  # type: ignore[misc]
+            replay_buffer, buffer_action, new_obs, reward, dones, infos
+        )
 
 
 class DemoExpert:
@@ -132,7 +153,7 @@ def prefill_her_buffer(buffer: HerReplayBuffer, demos: Demonstrations, env: Any)
     return added
 
 
-class DEX(TD3):
+class DEX(AppliedActionMixin, TD3):
     """Demonstration-guided DDPG with HER (see the module docstring); an SB3 off-policy
     algorithm (``learn``, ``predict``, callbacks and TensorBoard as for SB3's ``DDPG``).
 

@@ -60,7 +60,7 @@ def make_sb3(
     from stable_baselines3.common.noise import NormalActionNoise
     from stable_baselines3.her import HerReplayBuffer
 
-    from ssp_gym.policies.dex import DEX
+    from ssp_gym.policies.dex import DEX, AppliedActionMixin
 
     algo = algo.lower()
     if algo not in SB3_ALGOS:
@@ -86,7 +86,9 @@ def make_sb3(
     if algo != "sac":
         common["action_noise"] = NormalActionNoise(np.zeros(m), 0.1 * np.ones(m))
     common.update(overrides)
-    cls = {"sac": SAC, "ddpg": DDPG, "td3": TD3}[algo]
+    base = {"sac": SAC, "ddpg": DDPG, "td3": TD3}[algo]
+    # Under a safety filter the buffer keeps the applied action (see AppliedActionMixin).
+    cls = type(base.__name__, (AppliedActionMixin, base), {"__module__": __name__})
     return cls("MultiInputPolicy", env, **common)
 
 
