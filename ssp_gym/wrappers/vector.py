@@ -356,14 +356,12 @@ class VectorSafetyFilter(VectorWrapper):
         self.action_indices = np.asarray(idx, dtype=int)
 
         spec = env.get_attr("spec")[0]
-        try:
-            dt = float(env.get_attr("control_dt")[0])
-        except Exception:  # noqa: BLE001 - the sub-envs have no control_dt
-            dt = None
+        dt = float(env.get_attr("control_dt")[0]) if self._has("control_dt") else None
         self._views = [
             _SubEnvView(spec, env.single_observation_space, space, dt) for _ in range(n)
         ]
         self._workspace = self._fetch_workspace()
+        self._zoned = self._has("zones")
         if "escape_deadlock" in inspect.signature(SafetyFilterWrapper.__init__).parameters:
             # a step-time heuristic of the per-env wrapper that the batched QP does not run:
             # off here (so the shadows describe what is done), refused if asked for
@@ -389,12 +387,16 @@ class VectorSafetyFilter(VectorWrapper):
         self._stats = [EpisodeSafetyStats() for _ in range(n)]
 
     # ------------------------------------------------------------------ sub-env attributes
+    def _has(self, name: str) -> bool:
+        """Whether every sub-env (or a wrapper of it) has ``name``. Asked, never tried: an
+        exception in an ``AsyncVectorEnv`` worker ends that worker."""
+        return all(self.env.call("has_wrapper_attr", name))
+
     def _fetch_workspace(self) -> tuple[Any, Any] | None:
-        try:
-            low = self.env.get_attr("workspace_low")
-            high = self.env.get_attr("workspace_high")
-        except Exception:  # noqa: BLE001 - the sub-envs have no workspace box
+        if not (self._has("workspace_low") and self._has("workspace_high")):
             return None
+        low = self.env.get_attr("workspace_low")
+        high = self.env.get_attr("workspace_high")
         for view, lo, hi in zip(self._views, low, high):
             view.workspace_low = np.asarray(lo, dtype=np.float64)
             view.workspace_high = np.asarray(hi, dtype=np.float64)
@@ -404,24 +406,21 @@ class VectorSafetyFilter(VectorWrapper):
         """Every sub-env's checked tool points relative to its tip, as
         :func:`~ssp_gym.wrappers.zones.tool_point_offsets` computes them inside one env."""
         n = self.num_envs
-        routes = [self._offsets_route] if self._offsets_route else [
-            "tool_point_offsets", "_tool_points_now", "tip_only"]
-        for route in routes:
-            try:
-                if route == "tool_point_offsets":
-                    out = [np.asarray(o, dtype=np.float64) for o in self.env.call(route)]
-                elif route == "_tool_points_now":
-                    pts = self.env.call("_tool_points_now")
-                    tips = self.env.get_attr("_tip")
-                    out = [np.asarray(p, dtype=np.float64) - np.asarray(t, dtype=np.float64)
-                           for p, t in zip(pts, tips)]
-                else:
-                    out = [np.zeros((1, 3)) for _ in range(n)]
-            except Exception:  # noqa: BLE001 - the sub-envs have no such attribute
-                continue
-            self._offsets_route = route
-            return out
-        raise RuntimeError("unreachable")  # pragma: no cover
+        if self._offsets_route is None:
+            if self._has("tool_point_offsets"):
+                self._offsets_route = "tool_point_offsets"
+            elif self._has("_tool_points_now") and self._has("_tip"):
+                self._offsets_route = "_tool_points_now"
+            else:
+                self._offsets_route = "tip_only"
+        if self._offsets_route == "tool_point_offsets":
+            return [np.asarray(o, dtype=np.float64) for o in self.env.call("tool_point_offsets")]
+        if self._offsets_route == "_tool_points_now":
+            pts = self.env.call("_tool_points_now")
+            tips = self.env.get_attr("_tip")
+            return [np.asarray(p, dtype=np.float64) - np.asarray(t, dtype=np.float64)
+                    for p, t in zip(pts, tips)]
+        return [np.zeros((1, 3)) for _ in range(n)]
 
     def _single_obs(self, obs: Any) -> list[Any]:
         return list(iterate(self.env.observation_space, obs))
@@ -432,7 +431,8 @@ class VectorSafetyFilter(VectorWrapper):
         if not np.any(which):
             return
         n = self.num_envs
-        zones = self.env.get_attr("zones")
+        # sub-envs without zones (not SSP envs) rely on the barriers given
+        zones = self.env.get_attr("zones") if self._zoned else [[] for _ in range(n)]
         offsets = self._offsets()
         singles = self._single_obs(self._obs)
         per_env: dict[int, list[Barrier]] = {}

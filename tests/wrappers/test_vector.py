@@ -266,6 +266,55 @@ def test_step_before_reset_and_nothing_to_enforce():
         bare.close()
 
 
+class PointMass3D(gym.Env):
+    """``xdot = a`` in 3-D (not an SSP env: no zones attribute, no spec); a collision is any
+    of 20 substeps inside the sphere."""
+
+    center = np.array([0.5, 0.0, 0.0])
+    radius = 0.2
+
+    def __init__(self) -> None:
+        self.observation_space = gym.spaces.Box(-10, 10, (3,), np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float64)
+        self.control_dt = 0.1
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = self.np_random.uniform(-0.05, 0.05, 3)
+        return self.x.copy(), {}
+
+    def step(self, action):
+        a = np.clip(action, -1, 1)
+        collision = False
+        for _ in range(20):
+            self.x = self.x + self.control_dt / 20 * a
+            collision |= bool(np.linalg.norm(self.x - self.center) < self.radius)
+        return self.x.copy(), 0.0, False, False, {"collision": collision}
+
+
+def test_batched_filter_on_an_env_that_is_not_ours_async():
+    from ssp_gym.safety.systems import SingleIntegrator
+
+    kw = dict(dynamics=SingleIntegrator(3), barriers=[Sphere(PointMass3D.center,
+                                                             PointMass3D.radius)],
+              state_fn=lambda o: np.asarray(o), action_indices=[0, 1, 2], gamma=5.0, **_PLAIN)
+    ref = [SafetyFilterWrapper(PointMass3D(), **kw) for _ in range(2)]
+    envs = VectorSafetyFilter(gym.vector.AsyncVectorEnv([PointMass3D, PointMass3D]), **kw)
+    try:
+        obs, _ = envs.reset(seed=0)
+        for i, env in enumerate(ref):
+            env.reset(seed=i)
+        act = np.tile([1.0, 0.0, 0.0], (2, 1))  # straight at the sphere
+        for _ in range(30):
+            obs, _, _, _, info = envs.step(act)
+            applied = [env.step(act[i])[-1]["safety"]["action"] for i, env in enumerate(ref)]
+            np.testing.assert_allclose(info["safety"]["action"], applied, atol=1e-6)
+            assert not np.any(info["collision"])
+        assert np.all(np.linalg.norm(obs - PointMass3D.center, axis=1) >= PointMass3D.radius)
+    finally:
+        envs.close()
+
+
 def test_per_system_barrier_rows():
     bar = PerSystemBarrier([Sphere([0, 0, 0], 0.1), InactiveBarrier((0, 1, 2))])
     s = np.array([[0.2, 0.0, 0.0], [0.0, 0.0, 0.0]])
