@@ -12,6 +12,11 @@ Output directory layout (``out``)::
 ``steps`` counts environment steps for the RL algorithms (DEX and the SB3 baselines) and gradient
 steps for the imitation learners (BC, DP; rounded up to whole epochs). The CLF follower has
 nothing to train: it is written and evaluated.
+
+``safety=True`` wraps the env in :class:`~ssp_gym.wrappers.SafetyFilterWrapper`: the RL agents
+then collect their experience through the filter (their buffers keep the applied action), and
+every evaluation runs filtered. BC and DP learn offline from the expert's demonstrations, so for
+them the filter only acts in the evaluations.
 """
 
 from __future__ import annotations
