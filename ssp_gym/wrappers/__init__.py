@@ -3,26 +3,49 @@
 * :class:`SafetyFilterWrapper`: robust CBF-QP over the spatial barriers (the env's no-go zones).
 * :class:`TaskSpaceWrapper`: the behavioural barrier around the demonstrations.
 * :class:`UncertaintyMonitorWrapper`: online model-error measurement, feeding the filter.
+* :class:`VectorSafetyFilter`: all sub-envs of a vector env in one batched filter call.
+* :class:`SafeHerReplayBuffer`, :class:`SafetyLoggerCallback`: training SB3 agents under the filter.
+* :func:`make_safe_env`: the entry point of the registered ``SSP/Safe*-v0`` variants.
 
 Stack them in any order: the outermost safety layer solves one joint QP (see
-:mod:`ssp_gym.wrappers.layer`).
+:mod:`ssp_gym.wrappers.layer`). Names are imported on first use, so ``import ssp_gym`` (which
+registers the safe variants) does not load proxsuite, scipy or SB3.
 """
 
-from ssp_gym.wrappers.layer import (
-    EpisodeSafetyStats,
-    SafetyFilterWrapper,
-    SafetyLayer,
-    TaskSpaceWrapper,
-)
-from ssp_gym.wrappers.monitor import UncertaintyMonitorWrapper
-from ssp_gym.wrappers.zones import tool_point_offsets, zone_barriers
+from __future__ import annotations
 
-__all__ = [
-    "EpisodeSafetyStats",
-    "SafetyFilterWrapper",
-    "SafetyLayer",
-    "TaskSpaceWrapper",
-    "UncertaintyMonitorWrapper",
-    "tool_point_offsets",
-    "zone_barriers",
-]
+import importlib
+from typing import Any
+
+_EXPORTS: dict[str, str] = {
+    "EpisodeSafetyStats": "ssp_gym.wrappers.layer",
+    "SafetyFilterWrapper": "ssp_gym.wrappers.layer",
+    "SafetyLayer": "ssp_gym.wrappers.layer",
+    "TaskSpaceWrapper": "ssp_gym.wrappers.layer",
+    "UncertaintyMonitorWrapper": "ssp_gym.wrappers.monitor",
+    "CompositeControlAffine": "ssp_gym.wrappers.composite",
+    "HalfSpace": "ssp_gym.wrappers.zones",
+    "tool_point_offsets": "ssp_gym.wrappers.zones",
+    "workspace_barriers": "ssp_gym.wrappers.zones",
+    "zone_barriers": "ssp_gym.wrappers.zones",
+    "VectorSafetyFilter": "ssp_gym.wrappers.vector",
+    "SafeHerReplayBuffer": "ssp_gym.wrappers.sb3",
+    "SafetyLoggerCallback": "ssp_gym.wrappers.sb3",
+    "make_safe_env": "ssp_gym.wrappers.registration",
+    "register_safe_envs": "ssp_gym.wrappers.registration",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'ssp_gym.wrappers' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -157,6 +157,7 @@ class SafetyLayer(gym.Wrapper):
         invalid_action: str = "raise",
         unsafe_start: str = "raise",
         escape_deadlock: bool = True,
+        solver: str = "auto",
     ) -> None:
         super().__init__(env)
         if sampled_data not in SAMPLED_DATA_MODES:
@@ -175,6 +176,7 @@ class SafetyLayer(gym.Wrapper):
         self.robust = bool(robust)
         self.sampled_data = sampled_data
         self.escape_deadlock = bool(escape_deadlock)
+        self.solver = solver
         self.curvature = float(curvature)
         self.invalid_action = invalid_action
         self.unsafe_start = unsafe_start
@@ -346,6 +348,7 @@ class SafetyLayer(gym.Wrapper):
             dt=plant["dt"] if self.sampled_data == "drift_box" else 0.0,
             curvature=self.curvature,
             n_state=plant["model"].n_state,
+            solver=self.solver,
         )
         self._spatial = ~self._filter.behavioural
         self._escape_barriers = [
@@ -581,6 +584,9 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
         escape_deadlock: steer a head-on nominal around the zone (module docstring).
         workspace: add the env's workspace walls as spatial rows (PSM envs clip their target
             to the workspace, which the model does not know).
+        solver: ``"auto"`` (default: the exact closed form when the nominal already satisfies
+            all rows or one row is active, proxsuite otherwise) or ``"proxsuite"`` (always the
+            QP solver); see :class:`~ssp_gym.safety.SafetyFilter`.
     """
 
     def __init__(
@@ -603,18 +609,20 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
         unsafe_start: str = "raise",
         escape_deadlock: bool = True,
         workspace: bool = True,
+        solver: str = "auto",
     ) -> None:
         RecordConstructorArgs.__init__(
             self, dynamics=dynamics if dynamics is None or isinstance(dynamics, str) else None,
             gamma=gamma, env_zones=env_zones, margin=margin, robust=robust,
             sampled_data=sampled_data, curvature=curvature, invalid_action=invalid_action,
             unsafe_start=unsafe_start, escape_deadlock=escape_deadlock, workspace=workspace,
+            solver=solver,
         )
         SafetyLayer.__init__(
             self, env, dynamics, gamma=gamma, state_fn=state_fn, action_indices=action_indices,
             e_sdot=e_sdot, e_s=e_s, robust=robust, sampled_data=sampled_data,
             curvature=curvature, invalid_action=invalid_action, unsafe_start=unsafe_start,
-            escape_deadlock=escape_deadlock,
+            escape_deadlock=escape_deadlock, solver=solver,
         )
         self.workspace = bool(workspace)
         self._position_only = True
