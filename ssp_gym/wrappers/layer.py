@@ -36,12 +36,13 @@ without convexity but conservative on the PSM (it keeps the tool about 1 cm from
 
 Deadlocks (``escape_deadlock=True``). A nominal action that heads straight at a zone is projected
 onto the zone's tangent plane with nothing left of it: the CBF-QP stalls at the zone. When the
-nominal heads into the most constraining spatial barrier within 60 degrees of head-on, a
-tangential component (around a cylinder's axis, horizontally around a sphere, keeping the same
-sense of rotation for the episode) of the nominal's size is added to the *nominal* before the QP,
-and the QP is solved again: its safety rows are untouched (the applied action is still the
-QP's), and ``info["safety"]["deadlock_escape"]`` says so. The sense of rotation is the side with
-more room to the workspace walls; it flips after 5 stalled steps.
+QP's action keeps less than 30 % of the nominal's progress and the nominal heads into the most
+constraining spatial barrier within 60 degrees of head-on, a tangential component (around a
+cylinder's axis, horizontally around a sphere) of the nominal's size is added to the *nominal*
+and the QP is solved again; this goes on while the QP keeps intervening, so a nominal that keeps
+heading back into the zone does not chatter. The QP's safety rows are untouched (the applied
+action is still the QP's), and ``info["safety"]["deadlock_escape"]`` says so. The sense of
+rotation is the side with more room to the workspace walls; it flips after 5 stalled steps.
 
 ``info["safety"]`` (written by the leader every step) holds the nominal and applied env actions,
 whether the filter intervened, the QP status, fallback, solve time, the barrier values and the
@@ -370,6 +371,7 @@ class SafetyLayer(gym.Wrapper):
         self._braking = False
         self._escape_sign = 0.0
         self._stalled = 0
+        self._escaping = False
         s = self._state(obs)
         values = np.array([float(b.value(s)) for b in self._filter.barriers])
         spatial = values[self._spatial]
@@ -491,12 +493,16 @@ class SafetyLayer(gym.Wrapper):
             if self._escape_on and result.intervened and result.status == "ok":
                 speed2 = float(a_des[:3] @ a_des[:3])
                 progress = float(result.action[:3] @ a_des[:3]) / speed2 if speed2 > 0 else 1.0
-                if progress < 0.3:  # stalled against a zone: steer the nominal around it
+                # Stalled against a zone (or already going round it): steer the nominal around.
+                if progress < 0.3 or self._escaping:
                     a_esc, escaped = self._escape(s, a_des)
+                    self._escaping = escaped
                     if escaped:
                         result = self._filter.filter(s, a_esc, self._plant["model"])
                         slow = np.linalg.norm(result.action[:3]) < 0.15 * np.sqrt(speed2)
                         self._stalled = self._stalled + 1 if slow else 0
+            elif self._escape_on:
+                self._escaping = False
             applied = nominal.copy()
             applied[idx] = result.action
         obs, reward, terminated, truncated, info = self.env.step(applied.astype(

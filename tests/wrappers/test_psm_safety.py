@@ -66,7 +66,7 @@ def test_no_zone_env_is_refused() -> None:
         SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0"))
 
 
-@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("task", TASKS + ["SSP/PathFollow-v0"])
 @pytest.mark.parametrize("shape", ["sphere", "cylinder"])
 def test_expert_still_succeeds_under_the_filter(task: str, shape: str) -> None:
     env = SafetyFilterWrapper(gym.make(task, nogo=shape))
