@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 #: Subpackages whose ``_cli.register`` adds subcommands, in the order they appear in ``--help``.
 _COMMAND_MODULES: tuple[str, ...] = (
+    "ssp_gym.demo_cli",
     "ssp_gym.envs._cli",
     "ssp_gym.dynamics._cli",
     "ssp_gym.policies._cli",

@@ -1,4 +1,5 @@
-"""``ssp-gym demo`` and ``ssp-gym render-docs``: the environment package's commands."""
+"""``ssp-gym render-docs``: the environment package's command (``demo`` is in
+:mod:`ssp_gym.demo_cli`, since it also runs the safety layer)."""
 
 from __future__ import annotations
 
@@ -19,20 +20,7 @@ DOC_IMAGES: dict[str, str] = {
 
 
 def register(subparsers: Any) -> None:
-    """Add the ``demo`` and ``render-docs`` subcommands to the ``ssp-gym`` parser."""
-    demo = subparsers.add_parser(
-        "demo",
-        help="run one NeedlePick episode with a cylinder no-go zone and save a picture",
-        description=(
-            "Run one SSP/NeedlePick-v0 episode with the default cylinder no-go zone, driven by "
-            "the scripted expert (which ignores the zone), print whether it succeeded and how "
-            "many control steps collided, and write a PNG of the scene."
-        ),
-    )
-    demo.add_argument("--out", type=Path, default=Path("ssp_demo.png"), help="PNG path to write")
-    demo.add_argument("--seed", type=int, default=0, help="episode seed")
-    demo.set_defaults(func=demo_command)
-
+    """Add the ``render-docs`` subcommand to the ``ssp-gym`` parser."""
     docs = subparsers.add_parser(
         "render-docs",
         help="write one small PNG per task for the README",
@@ -76,27 +64,6 @@ def _expert_episode(env: Any, seed: int, snapshot_step: int | None = None) -> di
         "min_margin": info["safe_margin"],
         "frame": frame,
     }
-
-
-def demo_command(args: argparse.Namespace) -> int:
-    """Handler of ``ssp-gym demo``."""
-    import gymnasium as gym
-
-    import ssp_gym  # noqa: F401  (registers the ids)
-
-    env = gym.make("SSP/NeedlePick-v0", nogo="cylinder", render_mode="rgb_array")
-    try:
-        result = _expert_episode(env, args.seed, snapshot_step=25)
-        zone = env.unwrapped.zones[0]
-    finally:
-        env.close()
-    _save_png(result["frame"], args.out)
-    print(f"SSP/NeedlePick-v0, nogo='cylinder', seed {args.seed}, scripted expert")
-    print(f"  zone:       {zone!r}")
-    print(f"  success:    {result['success']}")
-    print(f"  collisions: {result['collisions']} of {result['steps']} control steps")
-    print(f"  picture:    {args.out}")
-    return 0
 
 
 def render_docs_command(args: argparse.Namespace) -> int:

@@ -1,4 +1,4 @@
-"""``ssp-gym demo`` and ``ssp-gym render-docs``."""
+"""``ssp-gym demo`` (bare vs filtered expert) and ``ssp-gym render-docs``."""
 
 from __future__ import annotations
 
@@ -15,13 +15,16 @@ def test_demo_prints_counts_and_writes_png(tmp_path: Path, capsys: pytest.Captur
     out = tmp_path / "scene.png"
     assert main(["demo", "--out", str(out), "--seed", "0"]) == 0
     text = capsys.readouterr().out
-    assert "success:    True" in text
-    assert "collisions:" in text and "of 100 control steps" in text
-    # The expert ignores the default cylinder, so it collides.
-    collisions = int(text.split("collisions:")[1].split()[0])
-    assert collisions > 0
+    bare = next(line for line in text.splitlines() if "without the safety layer" in line)
+    safe = next(line for line in text.splitlines() if "with SafetyFilterWrapper" in line)
+
+    def colliding(line: str) -> int:
+        return int(line.split("colliding steps=")[1].split()[0])
+
+    assert colliding(bare) > 0  # the expert ignores the default cylinder
+    assert colliding(safe) == 0 and "success=True" in safe
     with Image.open(out) as img:
-        assert img.size == (320, 240)
+        assert img.size[0] > 600 and img.size[1] > 300
 
 
 def test_render_docs_writes_one_small_png_per_task(tmp_path: Path) -> None:
