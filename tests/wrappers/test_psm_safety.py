@@ -81,3 +81,25 @@ def test_expert_still_succeeds_under_the_filter(task: str, shape: str) -> None:
         assert info["safety_episode"]["collisions"] == 0
     assert successes / n >= 0.8
     env.close()
+
+
+def test_mismatched_model_is_refused() -> None:
+    from ssp_gym.dynamics import ControlAffineODE, pretrained
+
+    env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere"),
+                              dynamics=pretrained("SSP/PegTransfer-v0", position_only=True))
+    with pytest.raises(ValueError, match="trained on 'SSP/PegTransfer-v0'"):
+        env.reset(seed=0)
+    wide = ControlAffineODE(state_indices=(0, 1, 2), action_indices=(0, 1, 2, 7))
+    env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere"), dynamics=wide)
+    with pytest.raises(ValueError, match="action"):
+        env.reset(seed=0)
+
+
+def test_nan_action_on_psm() -> None:
+    env = SafetyFilterWrapper(gym.make("SSP/NeedlePick-v0", nogo="cylinder"))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([np.nan, 0, 0, 0, 0]))
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(4))
