@@ -118,12 +118,10 @@ class EpisodeSafetyStats:
         }
 
 
-def _resolve_model(env: gym.Env, dynamics: Any, position_only: bool = False) -> Any:
-    """``None`` -> the env id's shipped model (full pose, or position only); a path -> a
+def load_model(dynamics: Any, env_id: str | None, position_only: bool = False) -> Any:
+    """``None`` -> the shipped model of ``env_id`` (full pose, or position only); a path -> a
     loaded checkpoint; anything else is returned as it is."""
     if dynamics is None:
-        spec = getattr(env, "spec", None) or getattr(env.unwrapped, "spec", None)
-        env_id = getattr(spec, "id", None)
         if env_id is None:
             raise ValueError(
                 "no dynamics model given and the env has no registered id to find a shipped "
@@ -137,6 +135,12 @@ def _resolve_model(env: gym.Env, dynamics: Any, position_only: bool = False) -> 
 
         return ControlAffineODE.load(dynamics)
     return dynamics
+
+
+def _resolve_model(env: gym.Env, dynamics: Any, position_only: bool = False) -> Any:
+    """:func:`load_model` for the id of ``env``."""
+    spec = getattr(env, "spec", None) or getattr(env.unwrapped, "spec", None)
+    return load_model(dynamics, getattr(spec, "id", None), position_only)
 
 
 class SafetyLayer(gym.Wrapper):

@@ -70,7 +70,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import iterate
 
 from ssp_gym.safety import Barrier, BatchSafetyFilter, SafetyFilter, Sphere
-from ssp_gym.wrappers.layer import EpisodeSafetyStats, SafetyFilterWrapper
+from ssp_gym.wrappers.layer import EpisodeSafetyStats, SafetyFilterWrapper, load_model
 
 __all__ = ["VectorSafetyFilter", "PerSystemBarrier", "InactiveBarrier"]
 
@@ -231,24 +231,10 @@ def _same_barrier(a: Barrier, b: Barrier) -> bool:
 
 
 def _resolve_model(vec_env: VectorEnv, dynamics: Any) -> Any:
-    """``None`` -> the sub-envs' shipped position-only model (``SafetyFilterWrapper``'s default
-    for spatial barriers); a path -> a loaded checkpoint; anything else as it is."""
-    if dynamics is None:
-        spec = vec_env.get_attr("spec")[0]
-        env_id = getattr(spec, "id", None)
-        if env_id is None:
-            raise ValueError(
-                "no dynamics model given and the sub-envs have no registered id to find a "
-                "shipped model for; pass dynamics=<ControlAffineODE or ControlAffine model>"
-            )
-        from ssp_gym.dynamics import pretrained
-
-        return pretrained(env_id, position_only=True)
-    if isinstance(dynamics, str):
-        from ssp_gym.dynamics import ControlAffineODE
-
-        return ControlAffineODE.load(dynamics)
-    return dynamics
+    """The sub-envs' shipped position-only model (``SafetyFilterWrapper``'s default for spatial
+    barriers) unless ``dynamics`` is given (see :func:`~ssp_gym.wrappers.layer.load_model`)."""
+    env_id = getattr(vec_env.get_attr("spec")[0], "id", None) if dynamics is None else None
+    return load_model(dynamics, env_id, position_only=True)
 
 
 class _SubEnvView(gym.Env):
