@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 from ssp_gym.policies import train_policy
+from ssp_gym.policies.training import DEFAULT_STEPS
 
 #: (algorithm, env id, target success) of the issue.
 TARGETS: list[tuple[str, str, float]] = [
@@ -36,8 +37,6 @@ TARGETS: list[tuple[str, str, float]] = [
     ("dex", "SSP/NeedleReach-v0", 0.9),
     ("dex", "SSP/NeedlePick-v0", 0.9),
 ]
-#: Default training budget per algorithm: env steps (DEX) or gradient steps (BC, DP).
-DEFAULT_STEPS = {"clf": 1, "bc": 4000, "dp": 8000, "dex": 100_000}
 
 
 def _parse_steps(items: list[str]) -> dict[str, int]:

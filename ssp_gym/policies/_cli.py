@@ -58,8 +58,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--algo", required=True, choices=_TRAIN_ALGOS)
     _add_env_args(p)
-    p.add_argument("--steps", type=_positive, default=100_000,
-                   help="env steps (RL) or gradient steps (bc, dp); default 100000")
+    p.add_argument("--steps", type=_positive, default=None,
+                   help="env steps (RL, default 100000) or gradient steps (bc: 4000, dp: 20000)")
     p.add_argument("--demos", type=_positive, default=100,
                    help="expert demonstrations to use (collected when missing); default 100")
     p.add_argument("--seed", type=int, default=0)

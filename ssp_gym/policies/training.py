@@ -31,7 +31,13 @@ from typing import Any
 
 from ssp_gym.policies.evaluation import ALGOS, evaluate_policy, make_env
 
-__all__ = ["TrainResult", "train_policy"]
+__all__ = ["DEFAULT_STEPS", "TrainResult", "train_policy"]
+
+#: Default budget per algorithm: env steps (RL) or gradient steps (BC, DP).
+DEFAULT_STEPS: dict[str, int] = {
+    "dex": 100_000, "sac": 100_000, "ddpg": 100_000, "td3": 100_000,
+    "bc": 4_000, "dp": 20_000, "clf": 1,
+}
 
 
 @dataclass
@@ -58,7 +64,7 @@ def train_policy(
     *,
     nogo: Any = None,
     safety: bool = False,
-    steps: int = 100_000,
+    steps: int | None = None,
     demos: int = 100,
     seed: int = 0,
     out: str | os.PathLike[str] = "runs/policy",
@@ -78,7 +84,7 @@ def train_policy(
         env_id: an SSP env id.
         nogo: the env's no-go zone option.
         safety: train (and evaluate) under :class:`ssp_gym.wrappers.SafetyFilterWrapper`.
-        steps: env steps (RL) or gradient steps (BC, DP).
+        steps: env steps (RL) or gradient steps (BC, DP); default :data:`DEFAULT_STEPS`.
         demos: demonstrations to use (DEX expert, BC/DP data, normalisation statistics).
         seed: seed of everything.
         out: output directory.
@@ -95,6 +101,8 @@ def train_policy(
     algo = algo.lower()
     if algo not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; choose one of {ALGOS}")
+    if steps is None:
+        steps = DEFAULT_STEPS[algo]
     if steps < 1 or demos < 1:
         raise ValueError(f"steps and demos must be >= 1, got {steps} and {demos}")
     if min(eval_every, eval_episodes, checkpoint_every, final_episodes) < 0:
