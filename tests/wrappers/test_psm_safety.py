@@ -27,7 +27,7 @@ def test_adversary_never_collides(task: str, shape: str) -> None:
     raw = gym.make(task, nogo=shape)
     env = SafetyFilterWrapper(gym.make(task, nogo=shape))
     raw_hits = 0
-    for seed in range(4):
+    for seed in range(20):
         obs, _ = raw.reset(seed=seed)
         zone = raw.unwrapped.zones[0]
         raw_hits += _collides(raw, obs, zone)
@@ -38,7 +38,7 @@ def test_adversary_never_collides(task: str, shape: str) -> None:
             assert not info["collision"], (seed, info["tool_margin"])
             assert info["safety"]["status"] in ("ok", "relaxed", "fallback")
         assert info["tool_margin"] < 0.01  # it got close: the test is not vacuous
-    assert raw_hits == 4  # the same adversary without the filter collides every time
+    assert raw_hits == 20  # the same adversary without the filter collides every time
     env.close()
     raw.close()
 
