@@ -12,32 +12,35 @@ Every policy has ``predict(obs, state=None, episode_start=None, deterministic=Tr
 ``ssp-gym train`` / ``ssp-gym evaluate`` run.
 """
 
-from ssp_gym.policies.base import Policy
-from ssp_gym.policies.bc import BCConfig, BCPolicy, train_bc
-from ssp_gym.policies.clf_policy import CLFPolicy
-from ssp_gym.policies.demos import DemoEpisode, Demonstrations, demonstrations
-from ssp_gym.policies.dex import DEX, DemoExpert, prefill_her_buffer
-from ssp_gym.policies.diffusion import (
-    DiffusionConfig,
-    DiffusionPolicy,
-    cosine_schedule,
-    train_diffusion,
-)
-from ssp_gym.policies.evaluation import (
-    ALGOS,
-    EvalResult,
-    evaluate_policy,
-    load_policy,
-    make_env,
-)
-from ssp_gym.policies.sb3 import SB3_ALGOS, SB3Policy, make_sb3
-from ssp_gym.policies.training import TrainResult, train_policy
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+#: Public name -> defining submodule. Imported on first use (PEP 562), so that the command
+#: line (``ssp_gym.policies._cli``) loads stable-baselines3 only when a command needs it.
+_EXPORTS: dict[str, str] = {
+    "Policy": "base",
+    "BCConfig": "bc", "BCPolicy": "bc", "train_bc": "bc",
+    "CLFPolicy": "clf_policy",
+    "DemoEpisode": "demos", "Demonstrations": "demos", "demonstrations": "demos",
+    "DEX": "dex", "AppliedActionMixin": "dex", "DemoExpert": "dex",
+    "prefill_her_buffer": "dex",
+    "DiffusionConfig": "diffusion", "DiffusionPolicy": "diffusion",
+    "cosine_schedule": "diffusion", "train_diffusion": "diffusion",
+    "ALGOS": "evaluation", "EvalResult": "evaluation", "evaluate_policy": "evaluation",
+    "load_policy": "evaluation", "make_env": "evaluation",
+    "SB3_ALGOS": "sb3", "SB3Policy": "sb3", "make_sb3": "sb3",
+    "DEFAULT_STEPS": "training", "TrainResult": "training", "train_policy": "training",
+}
 
 __all__ = [
     "ALGOS",
+    "AppliedActionMixin",
     "BCConfig",
     "BCPolicy",
     "CLFPolicy",
+    "DEFAULT_STEPS",
     "DEX",
     "DemoEpisode",
     "DemoExpert",
@@ -60,3 +63,38 @@ __all__ = [
     "train_diffusion",
     "train_policy",
 ]
+
+if TYPE_CHECKING:
+    from ssp_gym.policies.base import Policy
+    from ssp_gym.policies.bc import BCConfig, BCPolicy, train_bc
+    from ssp_gym.policies.clf_policy import CLFPolicy
+    from ssp_gym.policies.demos import DemoEpisode, Demonstrations, demonstrations
+    from ssp_gym.policies.dex import DEX, AppliedActionMixin, DemoExpert, prefill_her_buffer
+    from ssp_gym.policies.diffusion import (
+        DiffusionConfig,
+        DiffusionPolicy,
+        cosine_schedule,
+        train_diffusion,
+    )
+    from ssp_gym.policies.evaluation import (
+        ALGOS,
+        EvalResult,
+        evaluate_policy,
+        load_policy,
+        make_env,
+    )
+    from ssp_gym.policies.sb3 import SB3_ALGOS, SB3Policy, make_sb3
+    from ssp_gym.policies.training import DEFAULT_STEPS, TrainResult, train_policy
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'ssp_gym.policies' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"ssp_gym.policies.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
