@@ -99,6 +99,9 @@ class HalfSpace(Barrier):
             raise ValueError(f"normal must be a non-zero vector of {len(self.state_indices)}")
         self.normal = n / norm
         self.point = np.asarray(point, dtype=np.float64)
+        self._offset = float(self.normal @ self.point)
+        self._zero_hess = np.zeros((n.size, n.size))
+        self._zero_hess.setflags(write=False)
 
     def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return (x - self.point) @ self.normal, np.broadcast_to(self.normal, x.shape).copy()
@@ -110,6 +113,10 @@ class HalfSpace(Barrier):
     def local_all(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         v, g = self.local_value_gradient(x)
         return v, g, self.local_hessian(x)
+
+    def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        # the filter's single-step hot path: one dot product, shared gradient and Hessian
+        return float(self.normal @ x) - self._offset, self.normal, self._zero_hess
 
     def __repr__(self) -> str:
         return f"HalfSpace(normal={self.normal.tolist()}, point={self.point.tolist()})"

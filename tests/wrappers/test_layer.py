@@ -199,3 +199,16 @@ def test_episode_statistics() -> None:
     assert 0 < ep["interventions"] <= 12
     assert ep["max_correction"] >= ep["mean_correction"] > 0
     assert ep["min_barrier"] >= 0
+
+
+def test_halfspace_fast_path_matches_generic() -> None:
+    from ssp_gym.wrappers.zones import HalfSpace
+
+    wall = HalfSpace([0.0, 0.0, 2.0], [0.0, 0.0, 0.01])
+    rng = np.random.default_rng(0)
+    for x in rng.uniform(-0.1, 0.1, (20, 3)):
+        v, g, h = wall.point_all(x)
+        v2, g2, h2 = wall.local_all(x[None])
+        assert v == pytest.approx(x[2] - 0.01, abs=1e-15) and v == pytest.approx(v2[0])
+        np.testing.assert_allclose(g, g2[0])
+        np.testing.assert_allclose(h, h2[0])
