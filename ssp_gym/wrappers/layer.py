@@ -502,7 +502,9 @@ class SafetyLayer(gym.Wrapper):
                     a_esc, escaped = self._escape(s, a_des)
                     self._escaping = escaped
                     if escaped:
+                        first_time = result.solve_time
                         result = self._filter.filter(s, a_esc, self._plant["model"])
+                        result.solve_time += first_time  # both QPs of this step
                         slow = np.linalg.norm(result.action[:3]) < 0.15 * np.sqrt(speed2)
                         self._stalled = self._stalled + 1 if slow else 0
             elif self._escape_on:
