@@ -113,9 +113,9 @@ def train_policy(
         import torch
 
         torch.set_num_threads(int(threads))
+    eval_env = make_env(env_id, nogo, safety)  # bad ids and options fail before any output
     out = Path(out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-    eval_env = make_env(env_id, nogo, safety)
     evaluations: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     eval_seconds = [0.0]

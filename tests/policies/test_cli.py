@@ -54,10 +54,14 @@ def test_tiny_rl_train_under_safety(demo_root: Path, tmp_path: Path) -> None:
     assert rc == 0
 
 
-def test_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_arguments(tmp_path: Path) -> None:
     with pytest.raises(SystemExit):
         main(["train", "--algo", "ppo", "--env", "SSP/NeedleReach-v0"])
     with pytest.raises(SystemExit):
         main(["train", "--algo", "bc", "--env", "SSP/NeedleReach-v0", "--nogo", "cube"])
     with pytest.raises(ValueError, match="unknown env id"):
-        main(["train", "--algo", "clf", "--env", "SSP/Nope-v0", "--out", "/tmp/x"])
+        main(["train", "--algo", "clf", "--env", "SSP/Nope-v0", "--out", str(tmp_path / "x")])
+    assert not (tmp_path / "x").exists()
+    with pytest.raises(ValueError, match="--nogo"):
+        main(["train", "--algo", "clf", "--env", "SSP/NeedleReach-v0", "--safety", "--out",
+              str(tmp_path / "y")])
