@@ -49,3 +49,19 @@ def test_dex_runs_with_finite_critic_loss(reach_demos: Demonstrations) -> None:
     obs, _ = env.reset(seed=0)
     action, _ = model.predict(obs, deterministic=True)
     assert action.shape == (5,) and np.all(np.abs(action) <= 1.0)
+
+
+def test_expert_equals_brute_force_on_random_data() -> None:
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(200, 6)) * [1.0, 2.0, 0.5, 1.0, 3.0, 1.0]
+    actions = rng.uniform(-1, 1, size=(200, 5))
+    expert = DemoExpert(states, actions, k=5)
+    queries = rng.normal(size=(50, 6))
+    z = (states - expert.mean) / expert.std
+    zq = (queries - expert.mean) / expert.std
+    dist = np.linalg.norm(zq[:, None, :] - z[None, :, :], axis=2)
+    nearest = np.argsort(dist, axis=1)[:, :5]
+    d = np.take_along_axis(dist, nearest, axis=1)
+    w = np.exp(-d) / np.exp(-d).sum(axis=1, keepdims=True)
+    brute = np.einsum("bk,bkm->bm", w, actions[nearest])
+    np.testing.assert_allclose(expert(queries), brute, rtol=1e-10, atol=1e-12)
