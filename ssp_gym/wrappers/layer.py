@@ -22,17 +22,21 @@ What a layer needs:
 Sampled data (``sampled_data=``). The env holds each action for one control period ``dt`` while
 the CBF condition is continuous-time. ``"convex"`` (default): the rows are the robust condition at
 the sample and ``gamma * dt <= 1`` is required. For a convex barrier (the squared sphere, the
-half-spaces, and the cylinder's radial and axial parts) ``b(x + D) >= b(x) + grad b . D``; the
-model error ``e_sdot`` is measured with forward differences, i.e. on the *average* velocity over
-a held step, so the real displacement ``D = dt (f + g a + eps)``, ``|eps| <= e_sdot``, gives
-``b(x_{k+1}) >= b(x_k) (1 - gamma dt) >= 0`` and, for motion along the segment, ``b >= 0`` at
-every instant in between. At ``gamma * dt = 1`` (the paper's gamma = 10 at dt = 0.1 s) the
-sample may touch the boundary (``b(x_{k+1}) >= 0``); the guard band ``margin`` around env zones
-keeps the tool strictly outside and covers curvature of the path within a step. For barriers of
-your own, use ``gamma < 1 / dt`` or inflate them. ``"drift_box"``: the safety core's rigorous
-bound over the box the state can drift through in ``dt`` (:mod:`ssp_gym.safety.cbf`), sound
-without convexity but conservative on the PSM (it keeps the tool about 1 cm from a zone).
-``"none"``: the continuous-time condition only.
+half-spaces) ``b(x + D) >= b(x) + grad b . D``; the model error ``e_sdot`` is measured with
+forward differences, i.e. on the *average* velocity over a held step, so the real displacement
+``D = dt (f + g a + eps)``, ``|eps| <= e_sdot``, gives ``b(x_{k+1}) >= b(x_k) (1 - gamma dt) >=
+0`` and, for motion along the segment, ``b >= 0`` at every instant in between. At ``gamma * dt =
+1`` (the paper's gamma = 10 at dt = 0.1 s) the sample may touch the boundary. The cylinder's
+barrier is the max of two convex parts, but its smooth under-approximation is not convex inside
+the rim band; there the linearisation over one 5 mm step over-estimates ``b`` by at most 1.3 mm
+(measured on random points and steps for radii 4 to 20 mm), i.e. a predicted-safe step can end
+up to 0.7 mm inside the *smoothed* barrier. The guard band ``margin`` (default 1 mm) around env
+zones covers this and the curvature of the path within a step, so the tool stays strictly outside
+the true zone; keep ``margin >= 1 mm`` with cylinders. For barriers of your own, use ``gamma < 1 /
+dt`` or inflate them. ``"drift_box"``: the safety core's rigorous bound over the box the state can
+drift through in ``dt`` (:mod:`ssp_gym.safety.cbf`), sound without convexity but conservative on
+the PSM (it keeps the tool about 1 cm from a zone). ``"none"``: the continuous-time condition
+only.
 
 Deadlocks (``escape_deadlock=True``). A nominal action that heads straight at a zone is projected
 onto the zone's tangent plane with nothing left of it: the CBF-QP stalls at the zone. When the
