@@ -43,17 +43,24 @@ class AppliedActionMixin:
     """Store the action the env really applied (``info["safety"]["action"]`` of a
     :class:`~ssp_gym.wrappers.SafetyFilterWrapper`) instead of the agent's nominal one, so that
     each replayed transition ``(s, a, s')`` is one the dynamics produced. Without a filter
-    nothing changes. Mix in before the SB3 off-policy class.
+    nothing changes. Mix in before the SB3 off-policy class. The algorithm-level counterpart
+    of :class:`ssp_gym.wrappers.SafeHerReplayBuffer` (same conversion,
+    :func:`ssp_gym.wrappers.sb3.to_policy_scale`), for algorithms such as :class:`DEX` that
+    manage their own buffer.
     """
 
     def _store_transition(self, replay_buffer: Any, buffer_action: np.ndarray, new_obs: Any,
                           reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]
                           ) -> None:
+        from ssp_gym.wrappers.sb3 import to_policy_scale
+
+        space = self.action_space  # type: ignore[attr-defined]
         for i, info in enumerate(infos):
             safety = info.get("safety")
             if isinstance(safety, dict) and "action" in safety:
                 buffer_action = buffer_action.copy()
-                buffer_action[i] = np.clip(np.asarray(safety["action"]).reshape(-1), -1.0, 1.0)
+                applied = np.asarray(safety["action"], dtype=np.float64).reshape(-1)
+                buffer_action[i] = to_policy_scale(applied, space.low, space.high)
         super()._store_transition(  # type: ignore[misc]
             replay_buffer, buffer_action, new_obs, reward, dones, infos
         )

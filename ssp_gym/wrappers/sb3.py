@@ -40,6 +40,12 @@ __all__ = ["SafeHerReplayBuffer", "SafetyLoggerCallback", "STORE_MODES"]
 STORE_MODES = ("applied", "nominal")
 
 
+def to_policy_scale(env_action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """An env action in the box ``[low, high]`` in SB3's ``[-1, 1]`` policy scale."""
+    a = np.asarray(env_action, dtype=np.float64)
+    return 2.0 * (a - low) / (high - low) - 1.0
+
+
 class SafeHerReplayBuffer(HerReplayBuffer):
     """``HerReplayBuffer`` that stores the filter's applied action (or the policy's own).
 
@@ -96,8 +102,7 @@ class SafeHerReplayBuffer(HerReplayBuffer):
 
     def to_policy_scale(self, env_action: np.ndarray) -> np.ndarray:
         """An env action (in the action box) in SB3's ``[-1, 1]`` policy scale."""
-        a = np.asarray(env_action, dtype=np.float64)
-        return 2.0 * (a - self._low) / (self._high - self._low) - 1.0
+        return to_policy_scale(env_action, self._low, self._high)
 
     def add(  # type: ignore[override]
         self,
