@@ -18,7 +18,6 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "ssp_gym.envs._cli",
     "ssp_gym.dynamics._cli",
     "ssp_gym.policies._cli",
-    "ssp_gym.benchmark_cli",
 )
 
 
@@ -30,13 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-            continue
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 
