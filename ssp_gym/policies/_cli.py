@@ -52,7 +52,8 @@ def _add_env_args(p: argparse.ArgumentParser) -> None:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``train`` and ``evaluate`` to the ``ssp-gym`` parser."""
     p = subparsers.add_parser(
-        "train", help="train a policy (DEX, diffusion, BC, SAC, DDPG, TD3; CLF is written)",
+        "train",
+        help="train a policy (DEX, diffusion, BC, SAC, DDPG, TD3; CLF needs no training)",
         description="Train a policy on an SSP task; writes OUT/policy.pt, checkpoints, "
         "TensorBoard logs (OUT/tb), evaluations.json and summary.json.",
     )
