@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 #: Subpackages whose ``_cli.register`` adds subcommands, in the order they appear in ``--help``.
 _COMMAND_MODULES: tuple[str, ...] = (
@@ -19,6 +21,23 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "ssp_gym.dynamics._cli",
     "ssp_gym.policies._cli",
 )
+
+
+def nogo_arg(text: str | None) -> Any:
+    """``--nogo`` values: ``none``, ``sphere``, ``cylinder`` or a JSON zone dict / list (the
+    ``nogo=`` argument of the environments, see :mod:`ssp_gym.envs.zones`)."""
+    if text is None or text.lower() == "none":
+        return None
+    if text.strip().startswith(("{", "[")):
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise argparse.ArgumentTypeError(f"--nogo: invalid JSON {text!r}: {exc}") from exc
+    if text not in ("sphere", "cylinder"):
+        raise argparse.ArgumentTypeError(
+            f"--nogo must be none, sphere, cylinder or a JSON zone dict/list, got {text!r}"
+        )
+    return text
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ssp_gym.cli import nogo_arg
+
 ALL_TASKS: tuple[str, ...] = (
     "SSP/NeedleReach-v0",
     "SSP/NeedlePick-v0",
@@ -39,18 +41,6 @@ def _int_list(text: str) -> list[int]:
         ) from exc
 
 
-def _nogo(text: str | None) -> Any:
-    """``sphere``/``cylinder``/``none`` or a JSON dict/list for ``--nogo``."""
-    if text is None or text.lower() == "none":
-        return None
-    if text.strip().startswith(("{", "[")):
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise argparse.ArgumentTypeError(f"--nogo: invalid JSON {text!r}: {exc}") from exc
-    return text
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the dynamics subcommands to the ``ssp-gym`` parser."""
     p = subparsers.add_parser(
@@ -61,7 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--env", required=True, help="environment id, e.g. SSP/NeedleReach-v0")
     p.add_argument("--episodes", type=int, default=100, help="episodes to record (default 100)")
     p.add_argument("--steps", type=int, default=100, help="steps per episode (default 100)")
-    p.add_argument("--nogo", type=_nogo, default=None,
+    p.add_argument("--nogo", type=nogo_arg, default=None,
                    help="no-go zone: sphere, cylinder, none, or a JSON dict/list")
     p.add_argument("--seed", type=int, default=0, help="episode i is reset with seed+i")
     p.add_argument("--dataset-id", default=None,

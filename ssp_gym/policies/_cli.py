@@ -4,27 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
+
+from ssp_gym.cli import nogo_arg
 
 __all__ = ["register"]
 
 _TRAIN_ALGOS = ("dex", "dp", "bc", "sac", "ddpg", "td3", "clf")
-
-
-def _nogo(text: str | None) -> Any:
-    """``sphere``/``cylinder``/``none`` or a JSON dict/list for ``--nogo``."""
-    if text is None or text.lower() == "none":
-        return None
-    if text.strip().startswith(("{", "[")):
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise argparse.ArgumentTypeError(f"--nogo: invalid JSON {text!r}: {exc}") from exc
-    if text not in ("sphere", "cylinder"):
-        raise argparse.ArgumentTypeError(
-            f"--nogo must be none, sphere, cylinder or a JSON zone dict/list, got {text!r}"
-        )
-    return text
 
 
 def _positive(text: str) -> int:
@@ -43,7 +28,7 @@ def _non_negative(text: str) -> int:
 
 def _add_env_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env", required=True, help="SSP env id, e.g. SSP/NeedleReach-v0")
-    p.add_argument("--nogo", type=_nogo, default=None,
+    p.add_argument("--nogo", type=nogo_arg, default=None,
                    help="no-go zones: none, sphere, cylinder or a JSON dict/list")
     p.add_argument("--safety", action="store_true",
                    help="run under SafetyFilterWrapper (needs --nogo)")

@@ -34,3 +34,15 @@ def test_render_docs_writes_one_small_png_per_task(tmp_path: Path) -> None:
         assert path.stat().st_size < 50_000
         with Image.open(path) as img:
             assert img.size == (320, 240)
+
+
+def test_nogo_argument_forms() -> None:
+    import argparse
+
+    from ssp_gym.cli import nogo_arg
+
+    assert nogo_arg("none") is None and nogo_arg("sphere") == "sphere"
+    assert nogo_arg('{"type": "sphere", "center": [0, 0, 0], "radius": 0.01}')["radius"] == 0.01
+    for bad in ("cube", "{not json"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            nogo_arg(bad)
