@@ -381,6 +381,7 @@ class Cylinder(Barrier):
         self._proj = np.eye(3) - np.outer(self.axis, self.axis)
         self._vv = np.outer(self.axis, self.axis)
         self._axis_t = tuple(float(v) for v in self.axis)
+        self._center_t = tuple(float(v) for v in self.center)
 
     def components(self, x: np.ndarray) -> tuple[np.ndarray, ...]:
         """Radial and axial barriers with gradients and Hessians, on ``(N, 3)`` positions."""
@@ -421,8 +422,11 @@ class Cylinder(Barrier):
 
     def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         # the same mathematics as components() + _combine(), in Python floats for one point
+        # (two small arrays are made at the end: numpy calls dominate at this size)
         v0, v1, v2 = self._axis_t
-        w0, w1, w2 = (x - self.center).tolist()
+        c0, c1_, c2_ = self._center_t
+        x0, x1, x2 = x.tolist()
+        w0, w1, w2 = x0 - c0, x1 - c1_, x2 - c2_
         z = w0 * v0 + w1 * v1 + w2 * v2
         p0, p1, p2 = w0 - z * v0, w1 - z * v1, w2 - z * v2
         rho2 = p0 * p0 + p1 * p1 + p2 * p2
@@ -459,14 +463,22 @@ class Cylinder(Barrier):
             val = mx + wd * math.log(ea + eb) - wd * math.log(2.0)
             ma, mb = ea / (ea + eb), eb / (ea + eb)
             cc = ma * mb / wd
-        p = np.array((p0, p1, p2))
-        gr = c1 * p
-        gz = dz * self.axis
-        dg = gr - gz
-        hess = (ma * c1) * self._proj + (ma * c2) * (p[:, None] * p)  # np.outer is slower
-        hess += (mb * ddz) * self._vv
-        hess += cc * (dg[:, None] * dg)
-        return val, ma * gr + mb * gz, hess
+        # gradient ma * gr + mb * gz with gr = c1 p, gz = dz v; dg = gr - gz
+        gr0, gr1, gr2 = c1 * p0, c1 * p1, c1 * p2
+        gz0, gz1, gz2 = dz * v0, dz * v1, dz * v2
+        d0, d1, d2 = gr0 - gz0, gr1 - gz1, gr2 - gz2
+        # Hessian ma (c1 (I - v v^T) + c2 p p^T) + mb ddz v v^T + cc dg dg^T, entry by entry
+        k1, k2, k3 = ma * c1, ma * c2, mb * ddz
+        kv = k3 - k1  # the v v^T coefficient: -ma c1 (from I - v v^T) + mb ddz
+        h00 = k1 + k2 * p0 * p0 + kv * v0 * v0 + cc * d0 * d0
+        h11 = k1 + k2 * p1 * p1 + kv * v1 * v1 + cc * d1 * d1
+        h22 = k1 + k2 * p2 * p2 + kv * v2 * v2 + cc * d2 * d2
+        h01 = k2 * p0 * p1 + kv * v0 * v1 + cc * d0 * d1
+        h02 = k2 * p0 * p2 + kv * v0 * v2 + cc * d0 * d2
+        h12 = k2 * p1 * p2 + kv * v1 * v2 + cc * d1 * d2
+        grad = np.array((ma * gr0 + mb * gz0, ma * gr1 + mb * gz1, ma * gr2 + mb * gz2))
+        hess = np.array(((h00, h01, h02), (h01, h11, h12), (h02, h12, h22)))
+        return val, grad, hess
 
     def exact_outside(self, s: np.ndarray) -> np.ndarray:
         """The exact (non-smooth) test: ``True`` where the point is outside or on the surface."""

@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["robust_cbf_rows", "robust_cbf_rows_single", "lie_derivative_rows"]
+__all__ = ["robust_cbf_rows", "robust_cbf_rows_single", "SingleRowBuilder", "lie_derivative_rows"]
 
 
 def lie_derivative_rows(
@@ -165,52 +165,125 @@ def robust_cbf_rows_single(
 
     Shapes: ``b (r,)``, ``grad (r, n)``, ``hess (r, n, n)``, ``f (n,)``, ``g (n, m)``,
     ``df (n, n)``, ``dg (n, m, n)``; returns ``G (r, m)``, ``h (r,)``. Same mathematics, same
-    result (a test checks it); this is the hot path of the single-step filter. ``need_box``
-    (whether ``e_s > 0`` or ``dt > 0``) may be passed precomputed.
+    result (a test checks it). ``need_box`` (whether ``e_s > 0`` or ``dt > 0``) may be passed
+    precomputed. The single-step filter keeps a :class:`SingleRowBuilder` instead, which
+    computes the per-filter constants once.
     """
     n, m = g.shape
-    fg = np.empty((n, 1 + m))  # [f | g]: one matmul gives L_f b and L_g b, another H f and H g
-    fg[:, 0] = f
-    fg[:, 1:] = g
-    lie = grad @ fg
-    h = lie[:, 0] + gamma * b
-    abs_grad = np.abs(grad)
-    e1 = 0.0
-    if dual == "elementwise":
-        if e_sdot is not None:
-            h -= abs_grad @ e_sdot
-    elif dual == "l1":
-        e1 = e_sdot_l1 if e_sdot_l1 is not None else (0.0 if e_sdot is None else e_sdot.sum())
-        h -= abs_grad.max(axis=1) * e1
-    else:
-        raise ValueError(f"dual must be 'elementwise' or 'l1', got {dual!r}")
-    if need_box is None:
-        need_box = (e_s is not None and bool(np.any(e_s > 0))) or dt > 0
-    if need_box:
-        if hess is None or df is None or dg is None:
-            raise ValueError(
-                "state uncertainty e_s > 0 or dt > 0 needs the barrier Hessian and the dynamics "
-                "Jacobians df, dg (use model.fg_jacobian)"
+    builder = SingleRowBuilder(
+        n,
+        m,
+        gamma=gamma,
+        e_sdot=e_sdot,
+        e_s=e_s,
+        action_bound=action_bound,
+        dt=dt,
+        curvature=curvature,
+        dual=dual,
+        e_sdot_l1=e_sdot_l1,
+        need_box=need_box,
+    )
+    return builder(b, grad, hess, f, g, df, dg)
+
+
+class SingleRowBuilder:
+    """The rows of :func:`robust_cbf_rows_single` with the per-filter constants precomputed.
+
+    Built once for a state size ``n``, action size ``m`` and the filter's settings; calling it
+    with ``b, grad, hess, f, g, df, dg`` (shapes as in :func:`robust_cbf_rows_single`) returns
+    ``G (r, m)`` and ``h (r,)``. The constants (the ``[1, a_bar]`` weights of
+    ``|J0| + |J1| a_bar``, ``gamma I`` folded into ``df``, ``e_s + dt e_sdot`` and ``dt [1,
+    a_bar]`` of the drift radius ``r = e_s + dt (|f| + |g| a_bar + e_sdot)``) are what would
+    otherwise be rebuilt every step; the mathematics is that of :func:`robust_cbf_rows` (a test
+    compares them). Settings are frozen: build a new one when ``e_sdot``, ``e_s`` etc. change.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        m: int,
+        *,
+        gamma: float,
+        e_sdot: np.ndarray | None = None,
+        e_s: np.ndarray | None = None,
+        action_bound: np.ndarray | None = None,
+        dt: float = 0.0,
+        curvature: float = 0.0,
+        dual: str = "elementwise",
+        e_sdot_l1: float | None = None,
+        need_box: bool | None = None,
+    ) -> None:
+        if dual not in ("elementwise", "l1"):
+            raise ValueError(f"dual must be 'elementwise' or 'l1', got {dual!r}")
+        self.n, self.m = n, m
+        self.gamma = float(gamma)
+        self.dual = dual
+        self.e_sdot = None if e_sdot is None else np.asarray(e_sdot, dtype=float)
+        self.e1 = 0.0
+        if dual == "l1":
+            self.e1 = float(
+                e_sdot_l1 if e_sdot_l1 is not None else (0.0 if e_sdot is None else e_sdot.sum())
             )
-        weights = np.ones(1 + m)  # [1, a_bar]: |J0| + |J1| a_bar in one product
+        if need_box is None:
+            need_box = (e_s is not None and bool(np.any(np.asarray(e_s) > 0))) or dt > 0
+        self.need_box = bool(need_box)
+        self.curvature = float(curvature)
+        weights = np.zeros(1 + m)  # [1, a_bar]: |J0| + |J1| a_bar in one product
+        weights[0] = 1.0
         if action_bound is not None:
             weights[1:] = action_bound
-        else:
-            weights[1:] = 0.0
-        jac = hess @ fg  # (r, n, 1 + m): [H f | H g]
-        jac[:, :, 0] += grad @ df + gamma * grad
-        # sum_i grad_i dg[i, k, j] without copying dg: (r, m, n) viewed as (r, n, m)
-        jac[:, :, 1:] += (grad @ dg.reshape(n, m * n)).reshape(-1, m, n).transpose(0, 2, 1)
-        sens = np.abs(jac) @ weights
-        if e_sdot is not None:
-            sens += (np.abs(hess) @ e_sdot) if dual == "elementwise" else np.abs(hess).max(1) * e1
-        radius = np.zeros(n) if e_s is None else e_s.copy()
-        if dt > 0:
-            speed = np.abs(fg) @ weights  # |f| + |g| a_bar
+        self._weights = weights
+        self._gamma_eye = self.gamma * np.eye(n)
+        self.dt = float(dt)
+        radius = np.zeros(n) if e_s is None else np.broadcast_to(e_s, (n,)).astype(float)
+        if self.dt > 0 and self.e_sdot is not None:
+            radius = radius + self.dt * self.e_sdot
+        self._radius0 = radius  # e_s + dt e_sdot; the drift adds dt (|f| + |g| a_bar)
+        self._dt_weights = self.dt * weights
+        self._fg = np.empty((n, 1 + m))
+
+    def __call__(
+        self,
+        b: np.ndarray,
+        grad: np.ndarray,
+        hess: np.ndarray | None,
+        f: np.ndarray,
+        g: np.ndarray,
+        df: np.ndarray | None = None,
+        dg: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        n, m = self.n, self.m
+        fg = self._fg  # [f | g]: one matmul gives L_f b and L_g b, another H f and H g
+        fg[:, 0] = f
+        fg[:, 1:] = g
+        lie = grad @ fg
+        h = self.gamma * b
+        h += lie[:, 0]
+        e_sdot = self.e_sdot
+        elementwise = self.dual == "elementwise"
+        if e_sdot is not None or not elementwise:
+            abs_grad = np.abs(grad)
+            h -= (abs_grad @ e_sdot) if elementwise else abs_grad.max(axis=1) * self.e1
+        if self.need_box:
+            if hess is None or df is None or dg is None:
+                raise ValueError(
+                    "state uncertainty e_s > 0 or dt > 0 needs the barrier Hessian and the "
+                    "dynamics Jacobians df, dg (use model.fg_jacobian)"
+                )
+            jac = hess @ fg  # (r, n, 1 + m): [H f | H g]
+            jac[:, :, 0] += grad @ (df + self._gamma_eye)  # + df^T grad + gamma grad
+            # sum_i grad_i dg[i, k, j] without copying dg: (r, m, n) viewed as (r, n, m)
+            jac[:, :, 1:] += (grad @ dg.reshape(n, m * n)).reshape(-1, m, n).transpose(0, 2, 1)
+            sens = np.abs(jac) @ self._weights
             if e_sdot is not None:
-                speed += e_sdot
-            radius += dt * speed
-        h -= sens @ radius
-        if curvature > 0:
-            h -= 0.5 * curvature * float(radius @ radius)
-    return -lie[:, 1:], h
+                abs_h = np.abs(hess)
+                sens += (abs_h @ e_sdot) if elementwise else abs_h.max(1) * self.e1
+            if self.dt > 0:
+                radius = np.abs(fg) @ self._dt_weights  # dt (|f| + |g| a_bar)
+                radius += self._radius0
+            else:
+                radius = self._radius0
+            h -= sens @ radius
+            if self.curvature > 0:
+                h -= 0.5 * self.curvature * float(radius @ radius)
+        return -lie[:, 1:], h

@@ -56,7 +56,7 @@ import numpy as np
 import proxsuite
 
 from ssp_gym.safety.barriers import Barrier, Union, flatten_barriers
-from ssp_gym.safety.cbf import robust_cbf_rows, robust_cbf_rows_single
+from ssp_gym.safety.cbf import SingleRowBuilder, robust_cbf_rows
 from ssp_gym.safety.protocols import ControlAffine
 
 __all__ = ["SafetyFilter", "FilterResult", "QPCascade", "single_row_solution"]
@@ -182,37 +182,64 @@ def single_row_solution(
     For each row ``i`` violated by the clipped nominal action, the optimum of ``min ||a -
     a_des||^2`` s.t. row ``i`` and the box is ``a(mu) = clip(a_des - mu G_i)`` with ``mu >= 0``
     the root of the non-increasing, piecewise-linear ``G_i . a(mu) = h_i`` (exact, from its
-    breakpoints). If that point meets every other row it is the optimum of the full QP (optimal
-    for a relaxation and feasible). The batched filter vectorises the same construction.
+    breakpoints). If that point meets every other row (to 1e-9) it is the optimum of the full
+    QP (optimal for a relaxation and feasible). The batched filter vectorises the same
+    construction; here it runs in Python floats (the action has a handful of entries, so numpy
+    calls would dominate).
     """
-    nz = gn != 0.0
-    ginv = np.divide(1.0, gn, out=np.zeros_like(gn), where=nz)
-    offsets = np.concatenate((a_des - low, a_des - high))  # a_des - bound, both bounds
+    ad, lo, hi = a_des.tolist(), low.tolist(), high.tolist()
+    hl = None
     for i, v in enumerate(viol0.tolist()):
-        if v <= 0.0:
+        if not v > 0.0:
             continue
-        gi = gn[i]
-        hi_ = float(hn[i])
-        bps = offsets * np.concatenate((ginv[i], ginv[i]))
-        bps = bps[bps > 0.0]
-        if bps.size == 0:
-            continue
-        bps.sort()
-        pts = np.minimum(np.maximum(a_des - bps[:, None] * gi, low), high)
-        phi = pts @ gi
-        if phi[-1] > hi_:
+        if hl is None:
+            hl = hn.tolist()
+        mu = _row_root(gn[i].tolist(), hl[i], ad, lo, hi)
+        if mu is None:
             continue  # row i alone cannot be met inside the box
-        k = int((phi <= hi_).argmax())
-        if k == 0:
-            mu_a, ph_a = 0.0, v + hi_
-        else:
-            mu_a, ph_a = float(bps[k - 1]), float(phi[k - 1])
-        den = ph_a - float(phi[k])
-        frac = (ph_a - hi_) / den if den > 1e-15 else 0.0
-        mu = mu_a + min(max(frac, 0.0), 1.0) * (float(bps[k]) - mu_a)
-        cand = np.minimum(np.maximum(a_des - mu * gi, low), high)
+        cand = np.minimum(np.maximum(a_des - mu * gn[i], low), high)
         if (gn @ cand - hn).max() <= 1e-9:
             return cand
+    return None
+
+
+def _row_root(
+    gi: list[float], h: float, ad: list[float], lo: list[float], hi: list[float]
+) -> float | None:
+    """The smallest ``mu >= 0`` with ``phi(mu) = gi . clip(ad - mu gi, lo, hi) <= h``.
+
+    ``phi`` is non-increasing and piecewise linear: coordinate ``j`` moves freely (slope
+    ``-gi_j^2``) between the ``mu`` where it leaves one bound and the ``mu`` where it reaches the
+    other. Walks those breakpoints in order; ``None`` when ``phi`` stays above ``h``.
+    """
+    phi = 0.0
+    slope = 0.0
+    events: list[tuple[float, float]] = []
+    for gj, aj, lj, uj in zip(gi, ad, lo, hi):
+        phi += gj * min(max(aj, lj), uj)
+        if gj == 0.0:
+            continue
+        t_lo = (aj - lj) / gj  # where a_j(mu) = lj
+        t_hi = (aj - uj) / gj  # where a_j(mu) = uj
+        enter, leave = (t_hi, t_lo) if gj > 0.0 else (t_lo, t_hi)
+        if leave <= 0.0:
+            continue  # at the far bound for every mu >= 0
+        g2 = gj * gj
+        if enter <= 0.0:
+            slope -= g2
+        else:
+            events.append((enter, -g2))
+        events.append((leave, g2))
+    if phi <= h:
+        return 0.0
+    events.sort()
+    mu = 0.0
+    for t, ds in events:
+        nxt = phi + slope * (t - mu)
+        if nxt <= h:
+            return mu + (phi - h) / -slope  # slope < 0 here: phi fell from above h to <= h
+        phi, mu = nxt, t
+        slope += ds
     return None
 
 
@@ -287,17 +314,28 @@ class QPCascade:
         pq.run(q, c, u, lrow)
 
     def solve(
-        self, gn: np.ndarray, hn: np.ndarray, a_des: np.ndarray
+        self,
+        gn: np.ndarray,
+        hn: np.ndarray,
+        a_des: np.ndarray,
+        a0: np.ndarray | None = None,
+        viol0: np.ndarray | None = None,
     ) -> tuple[np.ndarray, str, str | None, str, int, np.ndarray]:
-        """Solve the cascade for normalised rows ``gn (r, m)``, ``hn (r,)``."""
+        """Solve the cascade for normalised rows ``gn (r, m)``, ``hn (r,)``.
+
+        ``a0`` (the box-clipped ``a_des``) and ``viol0`` (``gn @ a0 - hn``) may be passed when
+        the caller has computed them already.
+        """
         m = self.m
         slack = np.zeros(self.rb)
         # the box projection of the nominal action, if it meets every row, *is* the optimum
         # (all rows inactive, KKT holds): no solver call needed
-        a0 = np.minimum(np.maximum(a_des, self.low), self.high)  # np.clip is slower here
+        if a0 is None:
+            a0 = np.minimum(np.maximum(a_des, self.low), self.high)  # np.clip is slower here
         if self.r == 0:
             return a0, "ok", None, "closed_form", 0, slack
-        viol0 = gn @ a0 - hn
+        if viol0 is None:
+            viol0 = gn @ a0 - hn
         if viol0.max() <= 0.0:
             return a0, "ok", None, "closed_form", 0, slack
         if self.solver == "auto":
@@ -403,6 +441,38 @@ def _status(qp) -> str:
     return name
 
 
+class _RowSetting:
+    """A :class:`SafetyFilter` setting the CBF rows depend on.
+
+    The filter keeps a :class:`~ssp_gym.safety.cbf.SingleRowBuilder` with the constants derived
+    from these settings; assigning a new value (``filt.e_sdot = ...``) drops it so the next
+    step rebuilds it. An array assigned equal to the current one keeps it.
+    """
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.attr = "_" + name
+
+    def __get__(self, obj: object, objtype: type | None = None):
+        if obj is None:
+            return self
+        return obj.__dict__[self.attr]
+
+    def __set__(self, obj: object, value) -> None:
+        old = obj.__dict__.get(self.attr, _UNSET)
+        obj.__dict__[self.attr] = value
+        same = (
+            isinstance(old, np.ndarray)
+            and isinstance(value, np.ndarray)
+            and old.shape == value.shape
+            and bool(np.array_equal(old, value))
+        ) or (old is value and not isinstance(value, np.ndarray))
+        if not same:
+            obj.__dict__["_row_builders"] = {}
+
+
+_UNSET = object()
+
+
 class SafetyFilter:
     """Robust CBF-QP safety filter for a control-affine system.
 
@@ -447,6 +517,16 @@ class SafetyFilter:
     The state, action and barrier slices are all configurable, so the same filter runs on the
     6-D PSM pose with a 4-D motion action or on a point mass.
     """
+
+    gamma = _RowSetting()
+    e_sdot = _RowSetting()
+    e_s = _RowSetting()
+    dt = _RowSetting()
+    curvature = _RowSetting()
+    dual = _RowSetting()
+    e_sdot_l1 = _RowSetting()
+    needs_jacobian = _RowSetting()
+    action_bound = _RowSetting()
 
     def __init__(
         self,
@@ -512,6 +592,7 @@ class SafetyFilter:
         self._slack_weight = slack_weight
         self._fallback = fallback
         self._bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._row_builders: dict[int, SingleRowBuilder] = {}
         self._slots = []
         for bar in self.barriers:
             idx = np.asarray(bar.state_indices)
@@ -637,24 +718,41 @@ class SafetyFilter:
         ``df (n, n)``, ``dg (n, m, n)`` at the observed state ``s (n,)``.
 
         This is the hot path: barriers are evaluated point-wise into preallocated buffers and
-        the rows built by :func:`~ssp_gym.safety.cbf.robust_cbf_rows_single`.
+        the rows built by a cached :class:`~ssp_gym.safety.cbf.SingleRowBuilder` (the
+        mathematics of :func:`~ssp_gym.safety.cbf.robust_cbf_rows_single`).
         """
         t0 = time.perf_counter()
         s, a_des, f, g, df, dg = self._check(s, a_des, f, g, df, dg, batch=False)
-        b, grad, hess = self._buffers(s.shape[0])
+        n = s.shape[0]
+        b, grad, hess = self._buffers(n)
         for i, (bar, sl, ix) in enumerate(self._slots):
             v, gl, hl = bar.point_all(s[sl])
             b[i] = v
             grad[i, sl] = gl
             hess[i][ix] = hl
-        gm, h = robust_cbf_rows_single(
-            b,
-            grad,
-            hess,
-            f,
-            g,
-            df,
-            dg,
+        builder = self._row_builders.get(n)
+        if builder is None:
+            builder = self._row_builder(n)
+        gm, h = builder(b, grad, hess, f, g, df, dg)
+        norm = np.sqrt(np.einsum("ij,ij->i", gm, gm))
+        np.maximum(norm, 1e-9, out=norm)
+        gn = gm / norm[:, None]
+        hn = h / norm
+        a0 = np.minimum(np.maximum(a_des, self.low), self.high)  # np.clip is slower here
+        viol0 = gn @ a0 - hn
+        # f, g, df, dg reach every row: one finiteness test of the rows covers them (a NaN or
+        # inf anywhere in G or h makes some entry of viol0 NaN or inf)
+        if not math.isfinite(sum(viol0.tolist())):
+            self._check_finite(s, a_des, f, g, df, dg)
+            raise ValueError("the CBF rows are not finite (barrier values or derivatives overflow)")
+        a, status, fb, qps, it, slack = self.cascade.solve(gn, hn, a_des, a0, viol0)
+        return self._result(a, a_des, status, fb, qps, it, slack, b.copy(), gn, hn, t0)
+
+    def _row_builder(self, n: int) -> SingleRowBuilder:
+        """The row builder for state size ``n`` with the current settings (cached)."""
+        builder = SingleRowBuilder(
+            n,
+            self.m,
             gamma=self.gamma,
             e_sdot=self.e_sdot,
             e_s=self.e_s,
@@ -665,10 +763,8 @@ class SafetyFilter:
             e_sdot_l1=self.e_sdot_l1,
             need_box=self.needs_jacobian,
         )
-        if not math.isfinite(float(gm.sum()) + float(h.sum())):
-            self._check_finite(s, a_des, f, g, df, dg)
-            raise ValueError("the CBF rows are not finite (barrier values or derivatives overflow)")
-        return self._solve_one(gm, h, b.copy(), a_des, t0)
+        self._row_builders[n] = builder
+        return builder
 
     def _buffers(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per-state-size buffers; entries outside each barrier's slice stay zero."""
@@ -686,14 +782,6 @@ class SafetyFilter:
             return self.filter_arrays(s, a_des, f, g, df, dg)
         f, g = model.fg(np.asarray(s, dtype=float))
         return self.filter_arrays(s, a_des, f, g)
-
-    def _solve_one(self, gm, h, b, a_des, t0) -> FilterResult:
-        norm = np.sqrt((gm * gm).sum(1))
-        np.maximum(norm, 1e-9, out=norm)
-        gn = gm / norm[:, None]
-        hn = h / norm
-        a, status, fb, qps, it, slack = self.cascade.solve(gn, hn, a_des)
-        return self._result(a, a_des, status, fb, qps, it, slack, b, gn, hn, t0)
 
     def _result(self, a, a_des, status, fb, qps, it, slack, b, gn, hn, t0) -> FilterResult:
         return FilterResult(

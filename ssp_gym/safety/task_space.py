@@ -89,6 +89,10 @@ class TaskSpaceBarrier(Barrier):
         self._scaled = demos @ w.T
         self._tree = cKDTree(self._scaled)
         self._last: tuple[np.ndarray, int, float, float] | None = None
+        # a diagonal W (the usual case) scales and weights element-wise: cheaper than products
+        diag = np.diag(w)
+        self._diag = diag.copy() if np.array_equal(w, np.diag(diag)) else None
+        self._diag_wtw2 = None if self._diag is None else 2.0 * self._diag**2
 
     def nearest(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Scaled distance ``(N,)`` and nearest demonstration state ``(N, k)`` for ``x (N, k)``."""
@@ -103,22 +107,33 @@ class TaskSpaceBarrier(Barrier):
         # Consecutive control steps move little, so the previous nearest neighbour is reused
         # when the triangle inequality proves it is still the nearest: the query point moved by
         # delta (scaled), the old nearest/second-nearest distances were d1 < d2, so the old
-        # nearest is within d1 + delta and every other point at least d2 - delta away.
-        y = self.scale @ x
+        # nearest is within d1 + delta and every other point at least d2 - delta away
+        # (2 delta < d2 - d1, tested squared: 4 delta^2 < (d2 - d1)^2 with d2 > d1).
+        diag = self._diag
+        y = diag * x if diag is not None else self.scale @ x
         c = self._last
         if c is not None:
             yp, j, d1, d2 = c
             dy = y - yp
-            if 2.0 * math.sqrt(float(dy @ dy)) < d2 - d1:
+            gap = d2 - d1
+            if gap > 0.0 and 4.0 * float(dy @ dy) < gap * gap:
                 e = self._scaled[j] - y
-                dist2 = float(e @ e)
-                return self.radius**2 - dist2, (self.states[j] - x) @ self._wtw2, self._neg_wtw2
+                val = self.radius**2 - float(e @ e)
+                return val, self._grad_at(j, x), self._neg_wtw2
         if self._scaled.shape[0] == 1:
             j, d1, d2 = 0, float(np.linalg.norm(self._scaled[0] - y)), math.inf
         else:
-            (d1, d2), (j, _) = self._tree.query(y, k=2)
-        self._last = (y, int(j), float(d1), float(d2))
-        return self.radius**2 - d1 * d1, (self.states[j] - x) @ self._wtw2, self._neg_wtw2
+            dist, jj = self._tree.query(y, k=2)
+            d1, d2 = dist.tolist()
+            j = int(jj[0])
+        self._last = (y, j, d1, d2)
+        return self.radius**2 - d1 * d1, self._grad_at(j, x), self._neg_wtw2
+
+    def _grad_at(self, j: int, x: np.ndarray) -> np.ndarray:
+        """``-2 W^T W (x - s_j)`` for demonstration ``j``."""
+        if self._diag_wtw2 is not None:
+            return (self.states[j] - x) * self._diag_wtw2
+        return (self.states[j] - x) @ self._wtw2
 
     def local_hessian(self, x: np.ndarray) -> np.ndarray:
         k = x.shape[1]

@@ -212,3 +212,36 @@ def test_task_space_cached_neighbour_is_exact(seed, step):
         v, g, h = bt.point_all(x)
         v2, g2, h2 = (a[0] for a in bt.local_all(x[None]))
         assert np.isclose(v, v2, atol=1e-12) and np.allclose(g, g2) and np.allclose(h, h2)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seeds)
+def test_point_all_equals_batched_derivatives(seed):
+    """The single-point hot path of every built-in barrier equals its batched value, gradient
+    and Hessian, also on the cylinder's axis tube, mid-plane and smooth-max band, and for a
+    task-space barrier with a full (non-diagonal) scale matrix."""
+    rng = np.random.default_rng(seed)
+    demos = rng.uniform(-0.3, 0.3, (50, 6))
+    w = np.eye(6) + 0.1 * rng.normal(size=(6, 6))
+    bars = barriers_for(rng) + [TaskSpaceBarrier(demos, 0.5, scale=w)]
+    for bar in bars:
+        k = len(bar.state_indices)
+        for _ in range(20):
+            x = rng.uniform(-0.3, 0.3, k)
+            if isinstance(bar, Cylinder):  # near the axis, the mid-plane or the rim
+                pick = rng.integers(4)
+                w0 = rng.normal(size=3) * rng.choice([1e-7, 1e-5, 1e-3, 0.05])
+                if pick == 0:
+                    x = bar.center + rng.uniform(-0.2, 0.2) * bar.axis + w0
+                elif pick == 1:
+                    x = bar.center + w0
+                elif pick == 2:
+                    radial = np.cross(bar.axis, rng.normal(size=3))
+                    radial /= np.linalg.norm(radial)
+                    x = bar.center + bar.radius * radial + 0.5 * bar.length * bar.axis + w0
+            v, g, h = bar.point_all(x)
+            v2, g2, h2 = (a[0] for a in bar.local_all(x[None]))
+            scale = max(1.0, float(np.abs(h2).max()))
+            assert np.isclose(v, v2, rtol=1e-10, atol=1e-12)
+            assert np.allclose(g, g2, rtol=1e-9, atol=1e-10)
+            assert np.allclose(h, h2, rtol=1e-9, atol=1e-10 * scale)

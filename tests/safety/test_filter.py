@@ -321,3 +321,54 @@ def test_non_contiguous_state_indices_single_equals_batch():
         one = single.filter_arrays(s[i], a[i], f[i], g[i], df[i], dg[i])
         assert np.allclose(one.barrier_values, b[i])
         assert np.allclose(one.action, res.actions[i], atol=1e-6)
+
+
+def test_assigned_settings_reach_the_cached_row_builder():
+    """The single-step filter caches its row constants; assigning a setting (as the wrappers'
+    uncertainty monitor does with e_sdot / e_s) must take effect on the next step."""
+    rng = np.random.default_rng(3)
+    s, f, g, df, dg, bars = random_problem(rng)
+    a_des = rng.uniform(-1, 1, 4)
+    filt = SafetyFilter(bars, -np.ones(4), np.ones(4), gamma=10.0)
+    before = filt.filter_arrays(s, a_des, f, g, df, dg)
+    changes = dict(
+        e_sdot=0.05 * np.ones(6), e_s=0.002 * np.ones(6), gamma=3.0, dt=0.02, curvature=2.0
+    )
+    for name, value in changes.items():
+        setattr(filt, name, value)
+        if name in ("e_s", "dt"):
+            filt.needs_jacobian = True
+        kw = {k: getattr(filt, k) for k in changes}
+        fresh = SafetyFilter(bars, -np.ones(4), np.ones(4), **kw)
+        r1 = filt.filter_arrays(s, a_des, f, g, df, dg)
+        r2 = fresh.filter_arrays(s, a_des, f, g, df, dg)
+        # (proxsuite's warm start differs between the two, hence the tolerance)
+        assert np.allclose(r1.residual, r2.residual, atol=1e-7), name
+        assert np.allclose(r1.action, r2.action, atol=1e-7), name
+        assert not np.allclose(r1.residual, before.residual, atol=1e-6), name
+        before = r1
+
+
+@settings(max_examples=200, deadline=None)
+@given(seeds)
+def test_single_row_root_equals_brute_force(seed):
+    """The breakpoint walk of the single-row closed form against a dense search of mu."""
+    from ssp_gym.safety.filter import _row_root
+
+    rng = np.random.default_rng(seed)
+    m = int(rng.integers(1, 6))
+    gi = rng.normal(size=m) * (rng.random(m) > 0.2)
+    low = -rng.uniform(0.1, 2, m)
+    high = rng.uniform(0.1, 2, m)
+    a_des = rng.uniform(-3, 3, m)
+    h = float(gi @ np.clip(a_des, low, high)) - rng.uniform(0, 3)
+    mu = _row_root(gi.tolist(), h, a_des.tolist(), low.tolist(), high.tolist())
+    phi_end = float(gi @ np.clip(a_des - 1e6 * gi, low, high))
+    if mu is None:
+        assert phi_end > h - 1e-12  # unreachable inside the box
+        return
+    phi = float(gi @ np.clip(a_des - mu * gi, low, high))
+    assert mu >= 0 and abs(phi - h) < 1e-9
+    # smallest such mu: phi is still above h a little before it
+    if mu > 1e-9:
+        assert float(gi @ np.clip(a_des - (mu - 1e-7) * gi, low, high)) > h - 1e-12
