@@ -1,0 +1,150 @@
+"""The path-following experiment (ssp_gym.benchmark.paths) on small settings."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from ssp_gym.benchmark.paths import (
+    ABLATION_PNG,
+    JSON_NAME,
+    MD_NAME,
+    TRAJECTORY_PNG,
+    DetourCLFPolicy,
+    PathExperimentConfig,
+    load_result,
+    render_markdown,
+    run_path_experiment,
+)
+from ssp_gym.policies import CLFPolicy
+
+SMALL = dict(paths=["straight", "circular"], episodes=2, betas=[10, 15], gammas=[5, 10],
+             ablation_episodes=1)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
+    out = tmp_path_factory.mktemp("paths")
+    result = run_path_experiment(PathExperimentConfig(**SMALL), out, progress=False)
+    return result, out
+
+
+def _stats(row: dict[str, Any]) -> list[float]:
+    keys = ("mean_deviation_m", "clf_phase_dev_m", "total_dev_m")
+    return [row[k]["mean"] for k in keys if row[k]["mean"] is not None]
+
+
+def test_writes_every_output(small_run: tuple[dict[str, Any], Path]) -> None:
+    result, out = small_run
+    for name in (JSON_NAME, MD_NAME, TRAJECTORY_PNG, ABLATION_PNG):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    for png in (TRAJECTORY_PNG, ABLATION_PNG):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    on_disk = json.loads((out / JSON_NAME).read_text())  # strict JSON: no NaN / inf
+    assert on_disk == result
+    assert set(on_disk["tracking"]) == {"straight", "circular"}
+    assert [r["beta"] for r in on_disk["ablation"]["beta"]] == [10, 15]
+    assert [r["gamma"] for r in on_disk["ablation"]["gamma"]] == [5, 10]
+    # every episode is kept, with its seed
+    eps = on_disk["tracking"]["straight"]["clf_cbf"]["episodes_detail"]
+    assert [e["seed"] for e in eps] == [0, 1]
+    # the markdown can be regenerated from the JSON alone
+    assert render_markdown(load_result(out)) == (out / MD_NAME).read_text()
+    md = (out / MD_NAME).read_text()
+    assert "Len. (m)" in md and "(mm)" in md and "| Straight |" in md and "| Circular |" in md
+    traj = on_disk["trajectory"]
+    assert traj["path"] == "circular"
+    n = len(traj["clf_cbf"]["safe_margin"])
+    assert len(traj["clf_cbf"]["tip"]) == n + 1 and len(traj["clf_cbf"]["intervened"]) == n
+    # the figure's zone and path are those of the episode drawn: the tip starts at the path
+    assert np.linalg.norm(np.subtract(traj["clf_cbf"]["tip"][0], traj["reference"][0])) < 0.003
+
+
+def test_numbers_are_sane(small_run: tuple[dict[str, Any], Path]) -> None:
+    result, _ = small_run
+    rows = [r for t in result["tracking"].values() for r in (t["clf_only"], t["clf_cbf"])]
+    rows += result["ablation"]["beta"] + result["ablation"]["gamma"]
+    for row in rows:
+        for v in _stats(row):
+            assert math.isfinite(v) and v >= 0.0
+        for rate in ("success_rate", "collision_rate", "cbf_step_fraction", "progress"):
+            assert 0.0 <= row[rate] <= 1.0
+    for path, t in result["tracking"].items():
+        assert t["path_length_m"] > 0.05, path
+        clf, cbf = t["clf_only"], t["clf_cbf"]
+        assert clf["cbf_step_fraction"] == 0.0  # no filter, no CBF phase
+        # CLF only tracks the path to well under a few millimetres
+        assert clf["mean_deviation_m"]["mean"] < 2e-3, path
+        # the filter keeps the tool out of the zone at gamma = 10 and is active near it
+        assert cbf["collision_rate"] == 0.0 and cbf["collision_steps"] == 0, path
+        assert cbf["min_safe_margin_m"] > 0.0
+        assert 0.0 < cbf["cbf_step_fraction"] < 0.5
+        assert cbf["cbf_phase_dev_m"]["mean"] > 0.0
+    straight = result["tracking"]["straight"]
+    assert straight["clf_only"]["success_rate"] == 1.0
+    # the detour nominal goes round the zone and still reaches the end of the straight path
+    assert straight["clf_cbf"]["success_rate"] == 1.0
+    g10 = next(r for r in result["ablation"]["gamma"] if r["gamma"] == 10)
+    assert g10["collision_rate"] == 0.0
+    g5 = next(r for r in result["ablation"]["gamma"] if r["gamma"] == 5)
+    # lower gamma, larger margin
+    assert g5["cbf_phase_dev_m"]["mean"] > g10["cbf_phase_dev_m"]["mean"]
+
+
+def test_detour_policy_is_the_plain_clf_without_zones() -> None:
+    env = gym.make("SSP/PathFollow-v0", path="triangular")
+    plain, detour = CLFPolicy(env), DetourCLFPolicy(env)
+    obs, _ = env.reset(seed=3)
+    for _ in range(30):
+        a, _ = plain.predict(obs)
+        b, _ = detour.predict(obs)
+        np.testing.assert_allclose(a, b, atol=1e-12)
+        assert not detour.detouring
+        obs, *_ = env.step(a)
+    env.close()
+
+
+@pytest.mark.parametrize(
+    "table, match",
+    [
+        ({"episode": 3}, "unknown"),
+        ({"paths": ["zigzag"]}, "paths"),
+        ({"paths": []}, "empty"),
+        ({"paths": "straight"}, "list"),
+        ({"episodes": 0}, "episodes"),
+        ({"episodes": 2.5}, "integer"),
+        ({"gamma": -1.0}, "gamma"),
+        ({"gamma": 20.0}, "convex"),
+        ({"betas": [5, "x"]}, "betas"),
+        ({"gammas": [5, 5]}, "duplicates"),
+        ({"nogo": "cube"}, "nogo"),
+        ({"ablation_path": "loop"}, "ablation_path"),
+        ({"sampled_data": "exact"}, "sampled_data"),
+        ({"ablation_sampled_data": "convex"}, "gamma"),
+        ({"figure_path": "triangular", "paths": ["straight"]}, "figure_path"),
+        ({"detour": "yes"}, "detour"),
+        ({"seed": True}, "seed"),
+    ],
+)
+def test_bad_config_raises(table: dict[str, Any], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        PathExperimentConfig(**table)
+
+
+def test_config_from_toml_table() -> None:
+    import tomllib
+
+    table = tomllib.loads(
+        'paths = ["straight", "circular"]\nepisodes = 3\nbetas = [5, 10]\ngamma = 8\n'
+    )
+    cfg = PathExperimentConfig(**table)
+    assert cfg.paths == ("straight", "circular") and cfg.betas == (5.0, 10.0)
+    assert cfg.gamma == 8.0 and cfg.episodes == 3
+    assert PathExperimentConfig(**cfg.to_dict()) == cfg
+    assert PathExperimentConfig().paths == ("straight", "circular", "triangular")
