@@ -45,6 +45,7 @@ import numpy as np
 
 __all__ = [
     "Barrier",
+    "StackedBarriers",
     "Sphere",
     "Cylinder",
     "Box",
@@ -72,6 +73,23 @@ def _positive(name: str, value: float) -> float:
     if not np.isfinite(v) or v <= 0.0:
         raise ValueError(f"{name} must be a positive finite number, got {value}")
     return v
+
+
+class StackedBarriers:
+    """Several barriers of one kind on the same state slice, evaluated in one numpy pass.
+
+    What :meth:`Barrier.stack` returns; the single-step filter evaluates the rows of those
+    barriers with it instead of one :meth:`Barrier.point_all` call each (same mathematics).
+    ``hessian`` ``(q, k, k)`` is constant; so is ``gradient`` ``(q, k)`` when it is not ``None``
+    (then :meth:`values_gradients` returns ``None`` for the gradients).
+    """
+
+    hessian: np.ndarray
+    gradient: np.ndarray | None = None
+
+    def values_gradients(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Values ``(q,)`` and gradients ``(q, k)`` (or ``None`` if constant) at ``x (k,)``."""
+        raise NotImplementedError
 
 
 class Barrier(ABC):
@@ -131,6 +149,12 @@ class Barrier(ABC):
         """
         v, g, h = self.local_all(x[None])
         return float(v[0]), g[0], h[0]
+
+    @classmethod
+    def stack(cls, barriers: Sequence[Barrier]) -> StackedBarriers | None:
+        """``barriers`` (instances of this class on the same ``state_indices``) as one
+        :class:`StackedBarriers`, or ``None``: the default, they are evaluated one by one."""
+        return None
 
     # --- public API on full states -------------------------------------------------------------
     def _slice(self, s: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -312,8 +336,29 @@ class Sphere(Barrier):
         w = x - self.center
         return float(w @ w) - self.radius**2, 2.0 * w, self._hess
 
+    @classmethod
+    def stack(cls, barriers: Sequence[Barrier]) -> StackedBarriers | None:
+        # only plain spheres: a subclass may have changed the mathematics
+        if not barriers or any(type(b) is not Sphere for b in barriers):
+            return None
+        return _StackedSpheres(barriers)  # type: ignore[arg-type]
+
     def __repr__(self) -> str:
         return f"Sphere(center={self.center.tolist()}, radius={self.radius})"
+
+
+class _StackedSpheres(StackedBarriers):
+    """``||x - c_i||^2 - r_i^2`` for several spheres at once (gradients ``2 (x - c_i)``)."""
+
+    def __init__(self, spheres: Sequence[Sphere]) -> None:
+        self.centers = np.array([s.center for s in spheres])
+        self.r2 = np.array([s.radius**2 for s in spheres])
+        k = self.centers.shape[1]
+        self.hessian = np.broadcast_to(2.0 * np.eye(k), (len(spheres), k, k)).copy()
+
+    def values_gradients(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        w = x - self.centers
+        return np.einsum("ij,ij->i", w, w) - self.r2, 2.0 * w
 
 
 class Cylinder(Barrier):

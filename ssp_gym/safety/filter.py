@@ -441,6 +441,16 @@ def _status(qp) -> str:
     return name
 
 
+def _state_slice(state_indices: Sequence[int]) -> tuple[slice | np.ndarray, tuple]:
+    """A barrier's state entries as a slice when contiguous (faster indexing), and the index of
+    its Hessian block."""
+    idx = np.asarray(state_indices)
+    if np.all(np.diff(idx) == 1):
+        sl = slice(int(idx[0]), int(idx[-1]) + 1)
+        return sl, (sl, sl)
+    return idx, np.ix_(idx, idx)
+
+
 class _RowSetting:
     """A :class:`SafetyFilter` setting the CBF rows depend on.
 
@@ -468,6 +478,7 @@ class _RowSetting:
         ) or (old is value and not isinstance(value, np.ndarray))
         if not same:
             obj.__dict__["_row_builders"] = {}
+            obj.__dict__["_last_rows"] = None  # rows for refilter() were built with the old value
 
 
 _UNSET = object()
@@ -593,14 +604,32 @@ class SafetyFilter:
         self._fallback = fallback
         self._bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._row_builders: dict[int, SingleRowBuilder] = {}
+        # How the single-step hot path evaluates the barriers: groups of barriers of one class
+        # on one state slice that Barrier.stack() can evaluate together (spheres, half-spaces),
+        # one point_all() call for each of the others ("slots").
         self._slots = []
-        for bar in self.barriers:
-            idx = np.asarray(bar.state_indices)
-            if np.all(np.diff(idx) == 1):
-                sl = slice(int(idx[0]), int(idx[-1]) + 1)
-                self._slots.append((bar, sl, (sl, sl)))
+        self._groups = []
+        by_kind: dict[tuple, list[int]] = {}
+        for i, bar in enumerate(self.barriers):
+            by_kind.setdefault((type(bar), bar.state_indices), []).append(i)
+        grouped: set[int] = set()
+        for (kind, state_idx), rows in by_kind.items():
+            stacked = kind.stack([self.barriers[i] for i in rows]) if len(rows) > 1 else None
+            if stacked is None:
+                continue
+            grouped.update(rows)
+            sl, _ = _state_slice(state_idx)
+            r = np.asarray(rows)
+            rsl = slice(rows[0], rows[-1] + 1) if np.all(np.diff(r) == 1) else r
+            sidx = np.asarray(state_idx)
+            if isinstance(rsl, slice) and isinstance(sl, slice):
+                gix, hix = (rsl, sl), (rsl, sl, sl)
             else:
-                self._slots.append((bar, idx, np.ix_(idx, idx)))
+                gix, hix = np.ix_(r, sidx), np.ix_(r, sidx, sidx)
+            self._groups.append((stacked, sl, rsl, gix, hix))
+        for i, bar in enumerate(self.barriers):
+            if i not in grouped:
+                self._slots.append((i, bar) + _state_slice(bar.state_indices))
         max_idx = max(max(b.state_indices) for b in self.barriers)
         if n_state is not None and n_state <= max_idx:
             raise ValueError(f"n_state={n_state} but a barrier reads state index {max_idx}")
@@ -725,7 +754,12 @@ class SafetyFilter:
         s, a_des, f, g, df, dg = self._check(s, a_des, f, g, df, dg, batch=False)
         n = s.shape[0]
         b, grad, hess = self._buffers(n)
-        for i, (bar, sl, ix) in enumerate(self._slots):
+        for stacked, sl, rows, gix, _ in self._groups:
+            v, gl = stacked.values_gradients(s[sl])
+            b[rows] = v
+            if gl is not None:  # else constant, written once into the buffer
+                grad[gix] = gl
+        for i, bar, sl, ix in self._slots:
             v, gl, hl = bar.point_all(s[sl])
             b[i] = v
             grad[i, sl] = gl
@@ -745,8 +779,37 @@ class SafetyFilter:
         if not math.isfinite(sum(viol0.tolist())):
             self._check_finite(s, a_des, f, g, df, dg)
             raise ValueError("the CBF rows are not finite (barrier values or derivatives overflow)")
+        b = b.copy()
+        self._last_rows = (gn, hn, b)
         a, status, fb, qps, it, slack = self.cascade.solve(gn, hn, a_des, a0, viol0)
-        return self._result(a, a_des, status, fb, qps, it, slack, b.copy(), gn, hn, t0)
+        return self._result(a, a_des, status, fb, qps, it, slack, b, gn, hn, t0)
+
+    def refilter(self, a_des: np.ndarray) -> FilterResult:
+        """Filter another nominal action at the state and dynamics of the last
+        :meth:`filter_arrays` (or :meth:`filter`) call.
+
+        The CBF rows do not depend on the nominal action, so they are reused and only the QP is
+        solved again: the result is that of ``filter_arrays`` with the last call's state and
+        dynamics and this ``a_des``. Raises ``RuntimeError`` when there was no such call or a
+        setting (``e_sdot``, ``gamma``, ...) was assigned since.
+        """
+        t0 = time.perf_counter()
+        last = self.__dict__.get("_last_rows")
+        if last is None:
+            raise RuntimeError(
+                "refilter() needs a previous filter_arrays()/filter() call with the current "
+                "settings"
+            )
+        a_des = np.asarray(a_des, dtype=float)
+        if a_des.shape != (self.m,):
+            raise ValueError(f"a_des must have shape {(self.m,)}, got {a_des.shape}")
+        if not np.all(np.isfinite(a_des)):
+            raise ValueError("a_des contains NaN or inf")
+        gn, hn, b = last
+        a0 = np.minimum(np.maximum(a_des, self.low), self.high)
+        viol0 = gn @ a0 - hn
+        a, status, fb, qps, it, slack = self.cascade.solve(gn, hn, a_des, a0, viol0)
+        return self._result(a, a_des, status, fb, qps, it, slack, b, gn, hn, t0)
 
     def _row_builder(self, n: int) -> SingleRowBuilder:
         """The row builder for state size ``n`` with the current settings (cached)."""
@@ -772,6 +835,10 @@ class SafetyFilter:
         if buf is None:
             r = len(self.barriers)
             buf = (np.zeros(r), np.zeros((r, n)), np.zeros((r, n, n)))
+            for stacked, _, _, gix, hix in self._groups:  # their constant derivatives
+                buf[2][hix] = stacked.hessian
+                if stacked.gradient is not None:
+                    buf[1][gix] = stacked.gradient
             self._bufs[n] = buf
         return buf
 

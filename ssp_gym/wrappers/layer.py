@@ -81,6 +81,22 @@ StateFn = Callable[[Any], np.ndarray]
 SAMPLED_DATA_MODES = ("convex", "drift_box", "none")
 
 
+_VERTICAL = np.array([0.0, 0.0, 1.0])
+_X_AXIS = np.array([1.0, 0.0, 0.0])
+
+
+def _norm(v: np.ndarray) -> float:
+    """Euclidean norm of a 1-D array (what ``np.linalg.norm`` computes, with less overhead)."""
+    return math.sqrt(float(v @ v))
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, with less overhead."""
+    u0, u1, u2 = u.tolist()
+    v0, v1, v2 = v.tolist()
+    return np.array((u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0))
+
+
 class EpisodeSafetyStats:
     """Running per-episode statistics of a safety layer (reset with :meth:`reset`)."""
 
@@ -218,6 +234,8 @@ class SafetyLayer(gym.Wrapper):
         self.stats = EpisodeSafetyStats()
         self._act_low = env.action_space.low.astype(np.float64)
         self._act_high = env.action_space.high.astype(np.float64)
+        self._act_shape = env.action_space.shape
+        self._act_dtype = env.action_space.dtype
 
     # ------------------------------------------------------------------ what a layer contributes
     def _layer_barriers(self, obs: Any) -> list[Barrier]:
@@ -360,10 +378,13 @@ class SafetyLayer(gym.Wrapper):
             solver=self.solver,
         )
         self._spatial = ~self._filter.behavioural
+        self._all_spatial = bool(self._spatial.all())
         self._escape_barriers = [
             b for b in self._filter.barriers if not b.behavioural and not isinstance(b, HalfSpace)
         ]
         self._wall_barriers = [b for b in self._filter.barriers if isinstance(b, HalfSpace)]
+        self._escape_slots = [(b, list(b.state_indices)) for b in self._escape_barriers]
+        self._wall_slots = [(b, list(b.state_indices)) for b in self._wall_barriers]
         self._escape_on = bool(self._escape_barriers) and any(
             m.escape_deadlock for m in self.members
         )
@@ -407,37 +428,41 @@ class SafetyLayer(gym.Wrapper):
             self._filter.e_s = grown
             self._filter.needs_jacobian = True
 
-    def _escape(self, s: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, bool]:
-        """Add a tangential component to a nominal that heads into a zone (module docstring)."""
-        speed = float(np.linalg.norm(a[:3]))
+    def _escape(
+        self, s: np.ndarray, a: np.ndarray, f: np.ndarray, g: np.ndarray
+    ) -> tuple[np.ndarray, bool]:
+        """Add a tangential component to a nominal that heads into a zone (module docstring);
+        ``f``, ``g``: the model at ``s`` (as the filter used them)."""
+        speed = math.sqrt(float(a[:3] @ a[:3]))
         if speed < 1e-9 or a.size < 3:
             return a, False
-        f, g = self._plant["model"].fg(s)
         sdot = f + g @ a
         worst = None
         worst_rate = 0.0
-        for bar in self._escape_barriers:
-            grad = bar.gradient(s)
-            rate = float(grad @ sdot + self.gamma * bar.value(s))
+        for bar, sl in self._escape_slots:
+            value, local_grad, _ = bar.point_all(s[sl])
+            rate = float(local_grad @ sdot[sl]) + self.gamma * value
             if rate < worst_rate:
-                worst, worst_rate, worst_grad = bar, rate, grad
+                worst, worst_rate, worst_local, worst_sl = bar, rate, local_grad, sl
         if worst is None:
             return a, False
+        worst_grad = np.zeros_like(s)  # the barrier's gradient on the full state
+        worst_grad[worst_sl] = worst_local
         normal = g.T @ worst_grad  # action direction that increases b
-        nn = float(np.linalg.norm(normal))
+        nn = _norm(normal)
         if nn < 1e-12:
             return a, False
         normal /= nn
-        inward = -float(a @ normal) / float(np.linalg.norm(a))
+        inward = -float(a @ normal) / _norm(a)
         if inward < 0.5:  # glancing: the QP slides along the zone by itself
             return a, False
-        axis = getattr(worst, "axis", np.array([0.0, 0.0, 1.0]))
+        axis = getattr(worst, "axis", _VERTICAL)
         tangent = np.zeros_like(a)
-        tangent[:3] = np.cross(worst_grad[:3], axis)
-        if np.linalg.norm(tangent[:3]) < 1e-9 * max(float(np.linalg.norm(worst_grad)), 1e-30):
-            tangent[:3] = np.cross(worst_grad[:3], [1.0, 0.0, 0.0])
+        tangent[:3] = _cross(worst_grad[:3], axis)
+        if _norm(tangent[:3]) < 1e-9 * max(_norm(worst_grad), 1e-30):
+            tangent[:3] = _cross(worst_grad[:3], _X_AXIS)
         tangent -= (tangent @ normal) * normal
-        tn = float(np.linalg.norm(tangent))
+        tn = _norm(tangent)
         if tn < 1e-12:
             return a, False
         tangent /= tn
@@ -445,7 +470,7 @@ class SafetyLayer(gym.Wrapper):
             self._escape_sign = self._escape_side(s, a, tangent, flip=self._stalled >= 5)
             self._stalled = 0
         out = a + self._escape_sign * speed * tangent
-        return np.clip(out, self._filter.low, self._filter.high), True
+        return np.minimum(np.maximum(out, self._filter.low), self._filter.high), True
 
     def _escape_side(self, s: np.ndarray, a: np.ndarray, tangent: np.ndarray, flip: bool) -> float:
         """Sense of rotation: the side with more room to the workspace walls (then the nominal's
@@ -456,7 +481,7 @@ class SafetyLayer(gym.Wrapper):
         for sign in (1.0, -1.0):
             probe = s.copy()
             probe[:3] += sign * 0.01 * tangent[:3]
-            walls = [float(w.value(probe)) for w in self._wall_barriers]
+            walls = [w.point_all(probe[sl])[0] for w, sl in self._wall_slots]
             room.append(min(walls) if walls else np.inf)
         if abs(room[0] - room[1]) > 1e-3 and min(room) < 0.01:
             return 1.0 if room[0] > room[1] else -1.0
@@ -475,15 +500,16 @@ class SafetyLayer(gym.Wrapper):
         if self._filter is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(action, dtype=np.float64)
-        shape = self.env.action_space.shape
+        shape = self._act_shape
         invalid = None
         if a.shape != shape:
             invalid = f"action must have shape {shape}, got {a.shape}"
-        elif not np.all(np.isfinite(a)):
+        elif not math.isfinite(float(a.sum())) and not np.all(np.isfinite(a)):
             invalid = f"action contains NaN or inf: {a.tolist()}"
         if invalid is not None and self.invalid_action == "raise":
             raise ValueError(invalid + " (the safety filter never passes such an action)")
         idx = self._plant["action_indices"]
+        escaped = False
         if invalid is not None or self._braking:
             nominal = np.zeros(shape) if invalid is not None else np.clip(
                 a, self._act_low, self._act_high
@@ -491,32 +517,41 @@ class SafetyLayer(gym.Wrapper):
             applied = self._braking_action(nominal)
             result = None
         else:
-            nominal = np.clip(a, self._act_low, self._act_high)
+            nominal = np.minimum(np.maximum(a, self._act_low), self._act_high)  # = np.clip
             if self.monitor is not None and self.robust:
                 self._feed_monitor_bounds()
             s = self._state(self._last_obs)
             a_des = nominal[idx]
-            escaped = False
-            result = self._filter.filter(s, a_des, self._plant["model"])
-            if self._escape_on and result.intervened and result.status == "ok":
+            filt = self._filter
+            model = self._plant["model"]
+            # the dynamics are evaluated here (not in filt.filter) so that the deadlock escape
+            # can reuse f and g, and its second QP the rows (filt.refilter)
+            if filt.needs_jacobian:
+                f, g, df, dg = model.fg_jacobian(s)
+            else:
+                (f, g), df, dg = model.fg(s), None, None
+            result = filt.filter_arrays(s, a_des, f, g, df, dg)
+            intervened = result.intervened
+            if self._escape_on and intervened and result.status == "ok":
                 speed2 = float(a_des[:3] @ a_des[:3])
                 progress = float(result.action[:3] @ a_des[:3]) / speed2 if speed2 > 0 else 1.0
                 # Stalled against a zone (or already going round it): steer the nominal around.
                 if progress < 0.3 or self._escaping:
-                    a_esc, escaped = self._escape(s, a_des)
+                    a_esc, escaped = self._escape(s, a_des, f, g)
                     self._escaping = escaped
                     if escaped:
                         first_time = result.solve_time
-                        result = self._filter.filter(s, a_esc, self._plant["model"])
+                        result = filt.refilter(a_esc)  # same state: same rows, new nominal
                         result.solve_time += first_time  # both QPs of this step
-                        slow = np.linalg.norm(result.action[:3]) < 0.15 * np.sqrt(speed2)
+                        act3 = result.action[:3]
+                        slow = math.sqrt(float(act3 @ act3)) < 0.15 * math.sqrt(speed2)
                         self._stalled = self._stalled + 1 if slow else 0
+                        intervened = True
             elif self._escape_on:
                 self._escaping = False
             applied = nominal.copy()
             applied[idx] = result.action
-        obs, reward, terminated, truncated, info = self.env.step(applied.astype(
-            self.env.action_space.dtype))
+        obs, reward, terminated, truncated, info = self.env.step(applied.astype(self._act_dtype))
         self._last_obs = obs
         if result is None:
             safety = {
@@ -528,17 +563,28 @@ class SafetyLayer(gym.Wrapper):
             }
             min_b = math.nan
         else:
-            safety = result.as_dict()
-            safety["deadlock_escape"] = escaped
-            if escaped:
-                safety["intervened"] = True
-            safety["nominal_action"] = nominal
-            safety["action"] = applied
-            spatial_values = result.barrier_values[self._spatial]
+            # FilterResult.as_dict() without its copies: every array here is fresh this step
+            values = result.barrier_values
+            safety = {
+                "nominal_action": nominal,
+                "action": applied,
+                "intervened": intervened,
+                "status": result.status,
+                "fallback": result.fallback,
+                "qp_status": result.qp_status,
+                "solve_time": result.solve_time,
+                "barrier_values": values,
+                "active": result.residual >= -1e-7,
+                "slack": result.slack,
+                "max_violation": result.max_violation,
+                "deadlock_escape": escaped,
+            }
+            spatial_values = values if self._all_spatial else values[self._spatial]
             min_b = float(spatial_values.min()) if spatial_values.size else math.inf
         safety["min_spatial_barrier"] = min_b
         info["safety"] = safety
-        correction = float(np.linalg.norm(applied - nominal))
+        diff = applied - nominal
+        correction = math.sqrt(float(diff @ diff))
         self.stats.update(
             correction, bool(safety["intervened"]), min_b if not math.isnan(min_b) else math.inf,
             bool(info.get("collision", False)), safety["status"],

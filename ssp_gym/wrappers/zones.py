@@ -17,6 +17,7 @@ import numpy as np
 
 from ssp_gym.envs.zones import CylinderZone, SphereZone, Zone
 from ssp_gym.safety import Barrier, Cylinder, Sphere
+from ssp_gym.safety.barriers import StackedBarriers
 
 __all__ = ["zone_barriers", "tool_point_offsets", "HalfSpace", "workspace_barriers"]
 
@@ -118,8 +119,28 @@ class HalfSpace(Barrier):
         # the filter's single-step hot path: one dot product, shared gradient and Hessian
         return float(self.normal @ x) - self._offset, self.normal, self._zero_hess
 
+    @classmethod
+    def stack(cls, barriers: Sequence[Barrier]) -> StackedBarriers | None:
+        # only plain half-spaces: a subclass may have changed the mathematics
+        if not barriers or any(type(b) is not HalfSpace for b in barriers):
+            return None
+        return _StackedHalfSpaces(barriers)  # type: ignore[arg-type]
+
     def __repr__(self) -> str:
         return f"HalfSpace(normal={self.normal.tolist()}, point={self.point.tolist()})"
+
+
+class _StackedHalfSpaces(StackedBarriers):
+    """``n_i . x - n_i . p_i`` for several half-spaces at once (constant gradients ``n_i``)."""
+
+    def __init__(self, planes: Sequence[HalfSpace]) -> None:
+        self.gradient = np.array([h.normal for h in planes])
+        self.offsets = np.array([h._offset for h in planes])
+        q, k = self.gradient.shape
+        self.hessian = np.zeros((q, k, k))
+
+    def values_gradients(self, x: np.ndarray) -> tuple[np.ndarray, None]:
+        return self.gradient @ x - self.offsets, None
 
 
 def workspace_barriers(env: object, state_indices: Sequence[int] = (0, 1, 2)) -> list[Barrier]:

@@ -372,3 +372,77 @@ def test_single_row_root_equals_brute_force(seed):
     # smallest such mu: phi is still above h a little before it
     if mu > 1e-9:
         assert float(gi @ np.clip(a_des - (mu - 1e-7) * gi, low, high)) > h - 1e-12
+
+
+class SubSphere(Sphere):
+    """A Sphere subclass with other mathematics: must not be stacked with plain spheres."""
+
+    def local_value_gradient(self, x):
+        v, g = super().local_value_gradient(x)
+        return 2.0 * v, 2.0 * g
+
+    def local_hessian(self, x):
+        return 2.0 * super().local_hessian(x)
+
+    def point_all(self, x):
+        v, g, h = super().point_all(x)
+        return 2.0 * v, 2.0 * g, 2.0 * h
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "interleaved"])
+def test_stacked_barrier_rows_equal_batched_rows(layout):
+    """Spheres on one state slice are evaluated together (Barrier.stack); the single-step rows
+    must equal the batched path's (one barrier at a time), in every row layout, also with
+    non-contiguous state indices and a subclass that must not be stacked."""
+    rng = np.random.default_rng(8)
+    n, m = 6, 3
+    spheres = [Sphere(rng.uniform(-0.3, 0.3, 3), rng.uniform(0.02, 0.1)) for _ in range(3)]
+    odd = [Sphere(rng.uniform(-0.3, 0.3, 3), 0.05, state_indices=(0, 2, 4)) for _ in range(2)]
+    cyl = Cylinder([0.1, 0.0, 0.0], [0, 1, 1], 0.05, 0.1)
+    sub = SubSphere([0.0, 0.1, 0.0], 0.05)
+    if layout == "contiguous":
+        bars = spheres + odd + [cyl, sub]
+    else:
+        bars = [spheres[0], cyl, odd[0], spheres[1], sub, odd[1], spheres[2]]
+    kw = dict(gamma=8.0, e_sdot=0.01 * np.ones(n), e_s=1e-3 * np.ones(n), dt=0.01)
+    single = SafetyFilter(bars, -np.ones(m), np.ones(m), **kw)
+    assert len(single._groups) == 2  # the plain spheres on (0, 1, 2) and on (0, 2, 4)
+    k = 30
+    s = rng.uniform(-0.3, 0.3, (k, n))
+    f = rng.normal(size=(k, n)) * 0.1
+    g = rng.normal(size=(k, n, m))
+    df = rng.normal(size=(k, n, n)) * 0.01
+    dg = rng.normal(size=(k, n, m, n)) * 0.01
+    a = rng.uniform(-1, 1, (k, m))
+    gm, h, b = single.rows(s, f, g, df, dg)
+    norm = np.maximum(np.linalg.norm(gm, axis=2), 1e-9)
+    for i in range(k):
+        one = single.filter_arrays(s[i], a[i], f[i], g[i], df[i], dg[i])
+        assert np.allclose(one.barrier_values, b[i], rtol=1e-12, atol=1e-15)
+        resid = np.einsum("rj,j->r", gm[i] / norm[i][:, None], one.action) - h[i] / norm[i]
+        assert np.allclose(one.residual, resid, atol=1e-9)
+
+
+def test_refilter_reuses_the_rows():
+    rng = np.random.default_rng(4)
+    s, f, g, df, dg, bars = random_problem(rng)
+    kw = dict(gamma=10.0, e_sdot=0.01 * np.ones(6), e_s=0.001 * np.ones(6), solver="auto")
+    filt = SafetyFilter(bars, -np.ones(4), np.ones(4), **kw)
+    with pytest.raises(RuntimeError, match="previous"):
+        filt.refilter(np.zeros(4))
+    filt.filter_arrays(s, rng.uniform(-1, 1, 4), f, g, df, dg)
+    for _ in range(5):
+        a_des = rng.uniform(-2, 2, 4)
+        again = filt.refilter(a_des)
+        fresh = SafetyFilter(bars, -np.ones(4), np.ones(4), **kw).filter_arrays(
+            s, a_des, f, g, df, dg
+        )
+        assert again.status == fresh.status
+        assert np.allclose(again.action, fresh.action, atol=1e-7)
+        assert np.allclose(again.residual, fresh.residual, atol=1e-7)
+        assert np.array_equal(again.barrier_values, fresh.barrier_values)
+    with pytest.raises(ValueError, match="shape"):
+        filt.refilter(np.zeros(3))
+    filt.gamma = 5.0  # rows built with the old gamma must not be reused
+    with pytest.raises(RuntimeError, match="previous"):
+        filt.refilter(np.zeros(4))

@@ -212,3 +212,34 @@ def test_halfspace_fast_path_matches_generic() -> None:
         assert v == pytest.approx(x[2] - 0.01, abs=1e-15) and v == pytest.approx(v2[0])
         np.testing.assert_allclose(g, g2[0])
         np.testing.assert_allclose(h, h2[0])
+
+
+def test_stacked_halfspaces_and_spheres_equal_batched_rows() -> None:
+    """The filter evaluates the workspace walls and the shifted zone spheres of an SSP env in
+    two stacked passes (Barrier.stack); its rows must equal the one-barrier-at-a-time path."""
+    from ssp_gym.wrappers.zones import HalfSpace, workspace_barriers
+
+    class Env:
+        workspace_low = np.array([-0.1, -0.1, -0.05])
+        workspace_high = np.array([0.1, 0.1, 0.15])
+
+    rng = np.random.default_rng(2)
+    walls = workspace_barriers(Env())
+    spheres = [Sphere(rng.uniform(-0.05, 0.05, 3), 0.02 + 0.002 * k) for k in range(5)]
+    extra = HalfSpace(rng.normal(size=3), [0.0, 0.0, 0.0])
+    bars = spheres + walls + [extra]
+    filt = SafetyFilter(bars, -np.ones(3), np.ones(3), gamma=10.0, e_sdot=1e-3 * np.ones(3),
+                        e_s=1e-4 * np.ones(3))
+    assert len(filt._groups) == 2 and not filt._slots
+    model = SingleIntegrator(3)
+    for _ in range(50):
+        s = rng.uniform(-0.09, 0.09, 3)
+        a_des = rng.uniform(-1, 1, 3)
+        one = filt.filter(s, a_des, model)
+        f, g, df, dg = model.fg_jacobian(s[None])
+        gm, h, b = filt.rows(s[None], f, g, df, dg)
+        norm = np.maximum(np.linalg.norm(gm[0], axis=1), 1e-9)
+        np.testing.assert_allclose(one.barrier_values, b[0], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(
+            one.residual, (gm[0] / norm[:, None]) @ one.action - h[0] / norm, atol=1e-9
+        )
