@@ -576,6 +576,48 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         """
         return self._tool_points_now() - self._tip
 
+    def tool_point_geometry(self, pad: float = 0.001) -> dict[str, Any]:
+        """How the checked tool points hang off the tip, for a safety filter whose state is the
+        tip position: point ``k`` lies within ``radius[k]`` of
+
+            ``phi_k(tip) = tip + base[k] + lever[k] * (e_z + v(tip) / |v(tip)|) / 2``,
+            ``v(tip) = pivot - tip``,
+
+        for **every** tip position in the workspace box (grown by ``pad`` metres) and every yaw,
+        with roll and pitch held. Keys: ``base (K, 3)``, ``lever (K,)``, ``radius (K,)`` (metres)
+        and ``pivot (3,)``, in the order of :meth:`tool_points`.
+
+        Why: the wrist-yaw point sits ``T = TOOL_TIP_OFFSET`` straight above the tip, so
+        ``v = RCM - wrist-yaw point`` is the shaft's direction (``pivot = RCM - T e_z``). The
+        wrist-pitch point is ``W = WRIST_LINK`` further along a unit vector ``u``: ``v`` projected
+        onto the plane normal to the (horizontal) yaw axis (see
+        :func:`ssp_gym.envs.kinematics.inverse_kinematics`). With ``alpha`` the tilt of ``v``
+        and ``t`` that of ``u``: ``u . e_z = cos t`` and ``u . v/|v| = cos(alpha) / cos(t)``, so
+        ``|u - (e_z + v/|v|)/2|^2 = 1 + (1 + cos alpha)/2 - (cos t + cos(alpha)/cos t)``, at
+        most ``1 + (1 + cos alpha)/2 - 2 sqrt(cos alpha)`` over ``t`` and growing with
+        ``alpha``; the largest ``alpha`` over the workspace (a top corner of the box) gives the
+        radius (``W`` times it, about 2.5 mm; the midpoint gets half). The other points are
+        exact (radius 0). The yaw alone turns the wrist-pitch point by up to ``W sin alpha``
+        (about 4.6 mm), which is why offsets read at one pose (:meth:`tool_point_offsets`) do not
+        bound it.
+        """
+        if not (pad >= 0 and math.isfinite(pad)):
+            raise ValueError(f"pad must be a non-negative number of metres, got {pad}")
+        low, high = WORKSPACE_LOW - pad, WORKSPACE_HIGH + pad
+        t_off, w = kin.TOOL_TIP_OFFSET, kin.WRIST_LINK
+        dx = max(abs(RCM[0] - low[0]), abs(RCM[0] - high[0]))
+        dy = max(abs(RCM[1] - low[1]), abs(RCM[1] - high[1]))
+        dz = RCM[2] - high[2] - t_off  # the wrist-yaw point is highest above the top face
+        if dz <= 0:
+            raise ValueError("the workspace reaches the RCM: no tilt bound")
+        cos_a = math.cos(math.atan2(math.hypot(dx, dy), dz))
+        spread = math.sqrt(max(1.0 + 0.5 * (1.0 + cos_a) - 2.0 * math.sqrt(cos_a), 0.0))
+        up = np.array([0.0, 0.0, t_off])
+        base = np.stack([up, up, np.zeros(3), up, 0.5 * up])
+        lever = np.array([w, 0.0, 0.0, 0.5 * w, 0.0])
+        return {"base": base, "lever": lever, "radius": lever * spread,
+                "pivot": RCM - up}
+
     @property
     def workspace_low(self) -> np.ndarray:
         """Lower corner of the box the position target is clipped to, metres."""

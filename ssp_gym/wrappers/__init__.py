@@ -25,6 +25,8 @@ _EXPORTS: dict[str, str] = {
     "UncertaintyMonitorWrapper": "ssp_gym.wrappers.monitor",
     "CompositeControlAffine": "ssp_gym.wrappers.composite",
     "HalfSpace": "ssp_gym.wrappers.zones",
+    "ShaftPointBarrier": "ssp_gym.wrappers.tool_points",
+    "tool_point_barriers": "ssp_gym.wrappers.tool_points",
     "tool_point_offsets": "ssp_gym.wrappers.zones",
     "workspace_barriers": "ssp_gym.wrappers.zones",
     "zone_barriers": "ssp_gym.wrappers.zones",

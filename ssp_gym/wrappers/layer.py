@@ -66,12 +66,8 @@ from gymnasium.utils import RecordConstructorArgs
 
 from ssp_gym.safety import Barrier, ControlAffine, SafetyFilter, TaskSpaceBarrier
 from ssp_gym.wrappers.composite import CompositeControlAffine
-from ssp_gym.wrappers.zones import (
-    HalfSpace,
-    tool_point_offsets,
-    workspace_barriers,
-    zone_barriers,
-)
+from ssp_gym.wrappers.tool_points import tool_point_barriers
+from ssp_gym.wrappers.zones import HalfSpace, workspace_barriers
 
 __all__ = ["SafetyFilterWrapper", "TaskSpaceWrapper", "SafetyLayer", "EpisodeSafetyStats"]
 
@@ -710,7 +706,7 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
         out = list(self.extra_barriers)
         if self.env_zones:
             zones = list(getattr(self.env.unwrapped, "zones", []))
-            out.extend(zone_barriers(zones, tool_point_offsets(self.env), self.margin))
+            out.extend(tool_point_barriers(self.env, zones, self.margin))
         if self.workspace and out:
             out.extend(workspace_barriers(self.env))
         return out

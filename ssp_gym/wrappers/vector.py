@@ -251,10 +251,18 @@ class _SubEnvView(gym.Env):
             self.control_dt = control_dt
         self.zones: list[Any] = []
         self._offsets = np.zeros((1, 3))
+        self._geometry: dict[str, Any] | None = None
         self._obs: Any = None
 
     def tool_point_offsets(self) -> np.ndarray:
         return self._offsets
+
+    def __getattr__(self, name: str) -> Any:
+        # tool_point_geometry exists only when the sub-env has it (tool_points.py asks for it)
+        if name == "tool_point_geometry" and self.__dict__.get("_geometry") is not None:
+            geometry = self.__dict__["_geometry"]
+            return lambda: geometry
+        raise AttributeError(name)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         return self._obs, {}
@@ -367,6 +375,7 @@ class VectorSafetyFilter(VectorWrapper):
         self._counts = np.zeros(n, dtype=int)
         self._batch: BatchSafetyFilter | None = None
         self._offsets_route: str | None = None
+        self._tool_geometry: list[dict[str, Any]] | None = None
         self._obs: Any = None
         self._pending = np.zeros(n, dtype=bool)  # NEXT_STEP: reset instead of stepped next
         self._braking = np.zeros(n, dtype=bool)
@@ -420,12 +429,16 @@ class VectorSafetyFilter(VectorWrapper):
         # sub-envs without zones (not SSP envs) rely on the barriers given
         zones = self.env.get_attr("zones") if self._zoned else [[] for _ in range(n)]
         offsets = self._offsets()
+        if self._tool_geometry is None and self._has("tool_point_geometry"):
+            # constant per env (the workspace and the arm's geometry): fetched once
+            self._tool_geometry = list(self.env.call("tool_point_geometry"))
         singles = self._single_obs(self._obs)
         per_env: dict[int, list[Barrier]] = {}
         for i in np.flatnonzero(which):
             view = self._views[i]
             view.zones = list(zones[i])
             view._offsets = offsets[i]
+            view._geometry = None if self._tool_geometry is None else self._tool_geometry[i]
             view._obs = singles[i]
             _, info = self._shadows[i].reset()  # builds the wrapper's filter for this episode
             self._braking[i] = "safety_warning" in info  # unsafe_start="brake" and inside

@@ -3,10 +3,11 @@
 The environment counts a collision when any of its checked tool points (the distal tool segment,
 see :mod:`ssp_gym.envs.psm_env`) enters a zone. The filter's state is the tool-tip pose, so each
 checked point ``p_k = tip + o_k`` gets its own barrier on the tip position: the zone shifted by
-``-o_k``. The PSM holds roll and pitch, so the offsets ``o_k`` are vertical up to a horizontal
-part of at most ``rho_k`` that turns with the yaw; each shifted zone is therefore also inflated by
-``rho_k`` (a sphere's radius, a cylinder's radius and half-length), which contains every yaw.
-A further ``margin`` (metres) inflates every zone as a guard band.
+``-o_k`` (:func:`zone_barriers`). That is exact for points at fixed offsets from the tip. Points
+that the yaw turns by a horizontal part of at most ``rho_k`` get the zone also grown by ``rho_k``
+(a sphere's radius, a cylinder's radius and half-length), which contains every yaw. The points
+above the PSM's wrist also turn with the shaft's tilt; :mod:`ssp_gym.wrappers.tool_points` maps
+them exactly. A further ``margin`` (metres) inflates every zone as a guard band.
 """
 
 from __future__ import annotations
@@ -46,26 +47,36 @@ def zone_barriers(
     offsets: np.ndarray | None = None,
     margin: float = 0.0,
     state_indices: Sequence[int] = (0, 1, 2),
+    radii: np.ndarray | None = None,
 ) -> list[Barrier]:
     """Barriers on the tip position keeping every checked tool point out of every zone.
 
     Args:
         zones: the env's zones (:class:`~ssp_gym.envs.zones.SphereZone` /
             :class:`~ssp_gym.envs.zones.CylinderZone`).
-        offsets: ``(K, 3)`` tool points relative to the tip (default: the tip only).
+        offsets: ``(K, 3)`` tool points relative to the tip (default: the tip only); with
+            ``radii``, the centres of balls holding them.
         margin: guard band in metres added to every zone.
         state_indices: where the tip position sits in the filter's state.
+        radii: ``(K,)`` radii of those balls. Default: the offsets' horizontal parts, each
+            offset's vertical part being the centre (offsets that only the yaw turns).
     """
     if margin < 0 or not np.isfinite(margin):
         raise ValueError(f"margin must be a non-negative number of metres, got {margin}")
     off = np.zeros((1, 3)) if offsets is None else np.asarray(offsets, dtype=np.float64)
-    vertical = off[:, 2]
-    rho = np.hypot(off[:, 0], off[:, 1])
+    if radii is None:
+        shift = np.zeros_like(off)
+        shift[:, 2] = off[:, 2]
+        rho = np.hypot(off[:, 0], off[:, 1])
+    else:
+        shift, rho = off, np.asarray(radii, dtype=np.float64)
+        if rho.shape != (off.shape[0],) or not np.all(rho >= 0):
+            raise ValueError(f"radii must be {off.shape[0]} non-negative numbers, got {rho}")
     out: list[Barrier] = []
     for zone in zones:
-        for dz, r in zip(vertical, rho):
+        for c, r in zip(shift, rho):
             grow = float(r) + margin
-            center = zone.center - np.array([0.0, 0.0, float(dz)])
+            center = zone.center - c
             if isinstance(zone, SphereZone):
                 out.append(Sphere(center, zone.radius + grow, state_indices=state_indices))
             elif isinstance(zone, CylinderZone):

@@ -1,0 +1,168 @@
+"""Barriers for tool points that the shaft's tilt and the yaw move relative to the tip.
+
+The filter's state is the tip position ``p``; the env counts a collision when any checked tool
+point enters a zone. Points at fixed offsets from the tip (the wrist-yaw point, the tip, the
+midpoint between them) get shifted copies of the zone (:func:`~ssp_gym.wrappers.zones.
+zone_barriers`). The points above the wrist (the wrist-pitch point and the midpoint towards it)
+turn with the shaft, which passes through the remote centre of motion, and with the yaw. The env
+describes them (:meth:`ssp_gym.envs.psm_env.PSMEnv.tool_point_geometry`): point ``k`` lies within
+``r_k`` of
+
+    ``phi_k(p) = p + base_k + lever_k (e_z + v / |v|) / 2``,  ``v = pivot - p``,
+
+for every pose in the workspace. :class:`ShaftPointBarrier` is ``b_k(p) = B(phi_k(p))`` with
+``B`` the zone's barrier grown by ``r_k`` (and the guard band): ``b_k >= 0`` puts the ball, so
+the point, outside the zone. Its gradient and Hessian carry the Jacobian of ``phi_k`` (exact).
+
+The sampled-data argument of the layer (``sampled_data="convex"``) needs ``b(p + D) >= b(p) +
+grad b . D`` over one step; ``phi_k`` is not affine, but its second derivative is at most
+``lever_k / |v|^2`` (below 0.8 /m here), so over a 5 mm step ``phi_k`` leaves its linearisation
+by less than 0.01 mm -- far inside the 1 mm guard band.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ssp_gym.envs.zones import CylinderZone, SphereZone, Zone
+from ssp_gym.safety import Barrier, Cylinder, Sphere
+from ssp_gym.wrappers.zones import tool_point_offsets, zone_barriers
+
+__all__ = ["ShaftPointBarrier", "tool_point_barriers"]
+
+_EZ = np.array([0.0, 0.0, 1.0])
+_I3 = np.eye(3)
+
+
+class ShaftPointBarrier(Barrier):
+    """``b(p) = inner(p + base + lever (e_z + v/|v|) / 2)``, ``v = pivot - p`` (module docstring).
+
+    Args:
+        inner: a barrier on 3-D world positions (its own ``state_indices`` are not used: it is
+            evaluated on the mapped point directly).
+        base: constant offset ``(3,)`` of the point from the tip, metres.
+        lever: length along the shaft direction's bisector, metres (``>= 0``).
+        pivot: ``(3,)``, the point the shaft direction ``v`` aims at.
+        state_indices: where the tip position sits in the filter's state.
+    """
+
+    def __init__(self, inner: Barrier, base: Sequence[float], lever: float,
+                 pivot: Sequence[float], state_indices: Sequence[int] = (0, 1, 2)) -> None:
+        super().__init__(state_indices)
+        if len(self.state_indices) != 3 or len(inner.state_indices) != 3:
+            raise ValueError("a shaft point barrier maps 3-D tip positions to 3-D points")
+        if not (np.isfinite(lever) and lever >= 0):
+            raise ValueError(f"lever must be a non-negative length, got {lever}")
+        self.inner = inner
+        self.base = np.asarray(base, dtype=np.float64).reshape(3)
+        self.lever = float(lever)
+        self.pivot = np.asarray(pivot, dtype=np.float64).reshape(3)
+        self._k = 0.5 * self.lever
+        axis = getattr(inner, "axis", None)
+        if axis is not None:  # the deadlock escape turns around a cylinder's axis
+            self.axis = axis
+
+    def _map(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        v = self.pivot - x
+        nv = np.sqrt(np.einsum("ij,ij->i", v, v))
+        if np.any(nv < 1e-9):
+            raise ValueError("tip position at the shaft's pivot: the tool geometry is undefined")
+        vh = v / nv[:, None]
+        return x + self.base + self._k * (_EZ + vh), vh, nv
+
+    def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        phi, vh, nv = self._map(x)
+        val, g = self.inner.local_value_gradient(phi)
+        gv = np.einsum("ij,ij->i", g, vh)
+        # J = I - k (I - vh vh^T) / |v| is symmetric, so J^T g = g - k (g - (g.vh) vh) / |v|
+        return val, g - (self._k / nv)[:, None] * (g - gv[:, None] * vh)
+
+    def local_all(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        phi, vh, nv = self._map(x)
+        val, g, h = self.inner.local_all(phi)
+        gv = np.einsum("ij,ij->i", g, vh)
+        outer = vh[:, :, None] * vh[:, None, :]
+        jac = _I3 - (self._k / nv)[:, None, None] * (_I3 - outer)
+        grad = np.einsum("nij,nj->ni", jac, g)
+        # sum_i g_i d2 phi_i / dp_j dp_k, with d2 vh_i / dv_j dv_k
+        #   = (3 vh_i vh_j vh_k - d_ij vh_k - d_ik vh_j - d_jk vh_i) / |v|^2 (dv/dp = -I twice)
+        second = (3.0 * gv[:, None, None] * outer - g[:, :, None] * vh[:, None, :]
+                  - vh[:, :, None] * g[:, None, :] - gv[:, None, None] * _I3)
+        hess = jac @ h @ jac + (self._k / nv**2)[:, None, None] * second
+        return val, grad, hess
+
+    def local_hessian(self, x: np.ndarray) -> np.ndarray:
+        return self.local_all(x)[2]
+
+    def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        # the single-step filter's hot path: the formulas of local_all on one point, no einsum
+        v = self.pivot - x
+        nv = float(np.sqrt(v @ v))
+        if nv < 1e-9:
+            raise ValueError("tip position at the shaft's pivot: the tool geometry is undefined")
+        vh = v / nv
+        val, g, h = self.inner.point_all(x + self.base + self._k * (_EZ + vh))
+        gv = float(g @ vh)
+        c = self._k / nv
+        outer = np.outer(vh, vh)
+        jac = _I3 - c * (_I3 - outer)
+        gvh = np.outer(g, vh)
+        second = (3.0 * gv) * outer - gvh - gvh.T - gv * _I3
+        return float(val), g - c * (g - gv * vh), jac @ h @ jac + (c / nv) * second
+
+    def __repr__(self) -> str:
+        return (f"ShaftPointBarrier({self.inner!r}, base={self.base.tolist()}, "
+                f"lever={self.lever}, pivot={self.pivot.tolist()})")
+
+
+def _grown(zone: Zone, grow: float, center: np.ndarray | None = None) -> Barrier:
+    c = zone.center if center is None else center
+    if isinstance(zone, SphereZone):
+        return Sphere(c, zone.radius + grow)
+    if isinstance(zone, CylinderZone):
+        return Cylinder(c, zone.axis, zone.radius + grow, zone.length + 2.0 * grow)
+    raise ValueError(f"unsupported zone {zone!r}")  # pragma: no cover - only the two kinds
+
+
+def tool_point_barriers(env: object, zones: Sequence[Zone], margin: float = 0.0,
+                        state_indices: Sequence[int] = (0, 1, 2)) -> list[Barrier]:
+    """Barriers on the tip position keeping every checked tool point of ``env`` out of every
+    zone, over the env's whole workspace and every yaw.
+
+    With ``env.unwrapped.tool_point_geometry()`` (the SSP envs): shifted zones for the points
+    at fixed offsets and :class:`ShaftPointBarrier` for the others. Without it: the offsets of
+    the current pose (:func:`~ssp_gym.wrappers.zones.tool_point_offsets`), shifted vertically and
+    grown by their horizontal part (points that only the yaw turns).
+    """
+    if margin < 0 or not np.isfinite(margin):
+        raise ValueError(f"margin must be a non-negative number of metres, got {margin}")
+    base_env = getattr(env, "unwrapped", env)
+    fn = getattr(base_env, "tool_point_geometry", None)
+    if fn is None:
+        return zone_barriers(zones, tool_point_offsets(env), margin, state_indices)
+    geo: dict[str, Any] = fn()
+    base = np.asarray(geo["base"], dtype=np.float64)
+    lever = np.asarray(geo["lever"], dtype=np.float64)
+    radius = np.asarray(geo["radius"], dtype=np.float64)
+    pivot = np.asarray(geo["pivot"], dtype=np.float64)
+    k = base.shape[0]
+    if base.shape != (k, 3) or lever.shape != (k,) or radius.shape != (k,) or pivot.shape != (3,):
+        raise ValueError("tool_point_geometry() must give base (K, 3), lever (K,), radius (K,) "
+                         f"and pivot (3,), got {base.shape}, {lever.shape}, {radius.shape}, "
+                         f"{pivot.shape}")
+    if not (np.all(lever >= 0) and np.all(radius >= 0)):
+        raise ValueError("tool_point_geometry(): lever and radius must be non-negative")
+    out: list[Barrier] = []
+    for zone in zones:
+        for b, lv, r in zip(base, lever, radius):
+            grow = float(r) + margin
+            if lv == 0.0:
+                out.extend(zone_barriers([zone], b[None], margin + float(r), state_indices,
+                                         radii=np.zeros(1)))
+            else:
+                out.append(ShaftPointBarrier(_grown(zone, grow), b, float(lv), pivot,
+                                             state_indices))
+    return out

@@ -1,0 +1,110 @@
+"""The tool points above the wrist move with the shaft's tilt and the yaw: their barriers must
+hold over the whole workspace (ground truth: the env's collision check at physics substeps)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ssp_gym  # noqa: F401
+from ssp_gym.envs import kinematics as kin
+from ssp_gym.envs.psm_env import RCM, WORKSPACE_HIGH, WORKSPACE_LOW
+from ssp_gym.envs.zones import CylinderZone, SphereZone
+from ssp_gym.policies import CLFPolicy
+from ssp_gym.safety import Cylinder, Sphere
+from ssp_gym.wrappers import SafetyFilterWrapper, ShaftPointBarrier, tool_point_barriers
+
+
+@pytest.fixture(scope="module")
+def geometry():
+    env = gym.make("SSP/PegTransfer-v0")
+    geo = env.unwrapped.tool_point_geometry(pad=0.0)
+    env.close()
+    return geo
+
+
+def test_geometry_balls_hold_every_tool_point(geometry) -> None:
+    rng = np.random.default_rng(0)
+    worst = np.full(5, -np.inf)
+    for _ in range(5000):
+        tip = rng.uniform(WORKSPACE_LOW, WORKSPACE_HIGH)
+        q = kin.inverse_kinematics(tip - RCM, rng.uniform(-np.pi, np.pi))
+        o5, o6, t = kin.tool_points_base(q) + RCM
+        pts = np.array([o5, o6, t, 0.5 * (o5 + o6), 0.5 * (o6 + t)])
+        v = geometry["pivot"] - tip
+        phi = tip + geometry["base"] + geometry["lever"][:, None] * (
+            np.array([0.0, 0.0, 1.0]) + v / np.linalg.norm(v)) / 2
+        worst = np.maximum(worst, np.linalg.norm(pts - phi, axis=1) - geometry["radius"])
+    assert np.all(worst <= 1e-12), worst
+    assert worst[0] > -0.2e-3  # and the bound is tight (within 0.2 mm) for the wrist-pitch point
+    # a single pose's offsets do not bound the wrist-pitch point: the yaw alone moves it mm
+    assert geometry["radius"][0] > 2e-3
+
+
+@pytest.mark.parametrize("inner", [Sphere([0.01, -0.02, 0.03], 0.012),
+                                   Cylinder([0.0, 0.01, 0.02], [0.2, -0.3, 0.93], 0.01, 0.05)])
+def test_shaft_barrier_derivatives(inner) -> None:
+    bar = ShaftPointBarrier(inner, [0.0, 0.0, 0.0102], 0.0091, [0.0, 0.0, 0.19])
+    rng = np.random.default_rng(1)
+    x = rng.uniform(WORKSPACE_LOW, WORKSPACE_HIGH, size=(40, 3))
+    v, g, h = bar.local_all(x)
+    v2, g2 = bar.local_value_gradient(x)
+    np.testing.assert_allclose(v, v2)
+    np.testing.assert_allclose(g, g2, atol=1e-12)
+    eps = 1e-6
+    for j in range(3):
+        dx = np.zeros(3)
+        dx[j] = eps
+        vp, gp = bar.local_value_gradient(x + dx)
+        vm, gm = bar.local_value_gradient(x - dx)
+        np.testing.assert_allclose((vp - vm) / (2 * eps), g[:, j], rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose((gp - gm) / (2 * eps), h[:, :, j], rtol=1e-4, atol=1e-6)
+    for i in range(5):
+        pv, pg, ph = bar.point_all(x[i])
+        assert pv == pytest.approx(v[i])
+        np.testing.assert_allclose(pg, g[i], atol=1e-12)
+        np.testing.assert_allclose(ph, h[i], atol=1e-9)
+    assert bar.value(x[0]) == pytest.approx(inner.value(
+        x[0] + bar.base + bar._k * (np.array([0, 0, 1.0]) + (bar.pivot - x[0]) / np.linalg.norm(
+            bar.pivot - x[0]))))
+
+
+def test_tool_point_barriers_cover_the_true_points(geometry) -> None:
+    """Wherever the barrier of a point is >= 0, the true point is outside the zone."""
+    env = gym.make("SSP/PegTransfer-v0")
+    zones = [SphereZone(np.array([0.0, 0.0, 0.03]), 0.012),
+             CylinderZone(np.array([0.01, 0.0, 0.03]), np.array([0.0, 0.3, 1.0]), 0.01, 0.04)]
+    bars = tool_point_barriers(env, zones, margin=0.0)
+    env.close()
+    assert len(bars) == 10 and sum(isinstance(b, ShaftPointBarrier) for b in bars) == 4
+    rng = np.random.default_rng(2)
+    checked = 0
+    for _ in range(3000):
+        tip = rng.uniform(WORKSPACE_LOW, WORKSPACE_HIGH)
+        q = kin.inverse_kinematics(tip - RCM, rng.uniform(-np.pi, np.pi))
+        o5, o6, t = kin.tool_points_base(q) + RCM
+        pts = np.array([o5, o6, t, 0.5 * (o5 + o6), 0.5 * (o6 + t)])
+        for z, zone in enumerate(zones):
+            for k in range(5):
+                if bars[5 * z + k].value(tip) >= 0:
+                    checked += 1
+                    assert zone.signed_distance(pts[k][None])[0] >= -1e-12
+    assert checked > 10_000
+
+
+def test_clf_under_the_filter_never_collides() -> None:
+    """The case that found the bug (PegTransfer, cylinder, reset seed 10002: the wrist-pitch point
+    entered the zone while offsets read at the start pose said it was 1 mm out), and more."""
+    for task, shape, seeds in [("SSP/PegTransfer-v0", "cylinder", range(10000, 10006)),
+                               ("SSP/NeedlePick-v0", "cylinder", range(10000, 10003)),
+                               ("SSP/GauzeRetrieve-v0", "sphere", range(10000, 10003))]:
+        env = SafetyFilterWrapper(gym.make(task, nogo=shape))
+        policy = CLFPolicy(env)
+        for seed in seeds:
+            obs, _ = env.reset(seed=seed)
+            for t in range(100):
+                action, _ = policy.predict(obs, episode_start=np.array([t == 0]))
+                obs, _, _, _, info = env.step(action)
+                assert not info["collision"], (task, shape, seed, t, info["tool_margin"])
+        env.close()
