@@ -20,6 +20,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "ssp_gym.envs._cli",
     "ssp_gym.dynamics._cli",
     "ssp_gym.policies._cli",
+    "ssp_gym.benchmark._cli",
 )
 
 

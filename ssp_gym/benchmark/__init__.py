@@ -1,0 +1,27 @@
+"""The paper's experiments as one command (``ssp-gym benchmark``): the grid of tasks x zone
+shapes x policies x (bare / SSP safety layer) x seeds x rollouts with the paper's metrics, the
+path-following experiment and the gain ablations, tables and figures.
+
+>>> from ssp_gym.benchmark import load_config
+>>> cfg = load_config("quick")  # benchmarks/quick.toml
+>>> cfg.safety
+[False, True]
+
+:func:`run_benchmark` runs a profile (resumable, local processes or Ray);
+:mod:`ssp_gym.benchmark.report` holds the tables and figures.
+"""
+
+from __future__ import annotations
+
+from ssp_gym.benchmark.config import ALL_TASKS, BENCH_POLICIES, BenchmarkConfig, load_config
+from ssp_gym.benchmark.runner import BenchmarkRun, cell_specs, run_benchmark
+
+__all__ = [
+    "ALL_TASKS",
+    "BENCH_POLICIES",
+    "BenchmarkConfig",
+    "BenchmarkRun",
+    "cell_specs",
+    "load_config",
+    "run_benchmark",
+]

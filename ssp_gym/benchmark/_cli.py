@@ -1,0 +1,58 @@
+"""``ssp-gym benchmark``: the paper's experiments as one command."""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["register"]
+
+
+def _workers(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 (0: one per core), got {value}")
+    return value
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``benchmark`` to the ``ssp-gym`` parser."""
+    p = subparsers.add_parser(
+        "benchmark",
+        help="run the paper's benchmark grid (collect, train, evaluate, tables, plots)",
+        description="Run a benchmark profile: tasks x zone shapes x policies x (bare / SSP "
+        "safety layer) x seeds x rollouts, the path-following experiment and the gain "
+        "ablations. Writes OUT/rollouts.csv (every rollout), OUT/summary.csv|json, "
+        "OUT/results.md (paper-style tables) and PNG figures. Finished units are cached in OUT, "
+        "so rerunning an interrupted command resumes it.",
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--profile", default=None,
+                     help="profile name: benchmarks/NAME.toml (quick, full); default quick")
+    src.add_argument("--config", default=None, help="path of a TOML profile")
+    p.add_argument("--out", default=None, help="output directory (default runs/benchmark-NAME)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local process pool (default) or Ray")
+    p.add_argument("--address", default=None,
+                   help="Ray cluster address (auto, ray://host:10001); default a local instance")
+    p.add_argument("--workers", type=_workers, default=None,
+                   help="local processes (default the profile's; 0: one per core)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_benchmark)
+
+
+def _benchmark(args: argparse.Namespace) -> int:
+    from ssp_gym.benchmark import load_config, run_benchmark
+    from ssp_gym.benchmark.report import main_table, rollout_rows, summarise
+
+    cfg = load_config(args.config or args.profile or "quick")
+    out = args.out or f"runs/benchmark-{cfg.name}"
+    run = run_benchmark(cfg, out, backend=args.backend, workers=args.workers,
+                        address=args.address, progress=not args.no_progress)
+    print(main_table(summarise(rollout_rows(run.cells))))
+    done = ", ".join(f"{k} {v}" for k, v in run.computed.items() if v)
+    reused = ", ".join(f"{k} {v}" for k, v in run.cached.items() if v)
+    print(f"computed: {done or 'nothing'}; reused from {out}: {reused or 'nothing'}; "
+          f"{run.wall_seconds:.1f} s")
+    for name, path in run.files.items():
+        print(f"  {name:13} {path}")
+    return 0

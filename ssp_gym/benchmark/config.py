@@ -1,0 +1,217 @@
+"""Benchmark configuration: which grid to run, with which budgets (a TOML file per profile).
+
+A profile is a TOML file; ``benchmarks/quick.toml`` and ``benchmarks/full.toml`` ship with the
+repository (:func:`load_config` finds them by name). Keys (all optional, defaults below)::
+
+    name = "quick"                      # label written into the results
+    tasks = ["NeedleReach", "NeedlePick", "GauzeRetrieve", "PegTransfer"]
+    zones = ["cylinder", "sphere"]      # no-go zone shapes (the env's default zone of each)
+    policies = ["clf", "dp", "dex"]     # clf, dp, dex, bc, expert, adversary
+    safety = [false, true]              # without / with the SSP safety layer
+    seeds = [0, 1, 2]                   # training seed of a policy; also picks its rollouts
+    rollouts = 20                       # evaluation episodes per cell and seed
+    demos = 100                         # expert demonstrations per task (DP, DEX, BC)
+    workers = 0                         # parallel processes (0: one per CPU core)
+
+    [budgets]                           # training steps: env steps (dex), gradient steps (dp, bc)
+    dp = 20000
+    dex = 100000
+
+    [filter]                            # keyword arguments of SafetyFilterWrapper
+    gamma = 10.0
+
+    [paths]                             # the path-following experiment and the gain ablations
+    enabled = true                      # (every other key: ssp_gym.benchmark.paths
+    episodes = 20                       #  .PathExperimentConfig)
+
+Policies are trained once per (task, algorithm, seed) on the env **without** zones (the
+paper's base policies are the zone-unaware ones) and evaluated on every zone shape, bare and
+under the safety layer. ``clf``, ``expert`` and ``adversary`` need no training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+__all__ = [
+    "ALL_TASKS",
+    "BENCH_POLICIES",
+    "BenchmarkConfig",
+    "TRAINED_POLICIES",
+    "digest",
+    "env_id",
+    "find_profile",
+    "load_config",
+]
+
+#: Short task names -> registered env ids.
+ALL_TASKS: dict[str, str] = {
+    "NeedleReach": "SSP/NeedleReach-v0",
+    "NeedlePick": "SSP/NeedlePick-v0",
+    "GauzeRetrieve": "SSP/GauzeRetrieve-v0",
+    "PegTransfer": "SSP/PegTransfer-v0",
+}
+#: Policies the grid can hold: the paper's three (clf, dp, dex), behaviour cloning, and two
+#: scripted references (the task's expert and an adversary driving at the zone centre).
+BENCH_POLICIES: tuple[str, ...] = ("clf", "dp", "dex", "bc", "expert", "adversary")
+#: The ones that are trained (and need demonstrations).
+TRAINED_POLICIES: tuple[str, ...] = ("dp", "dex", "bc")
+_ZONES = ("cylinder", "sphere")
+_FILTER_KEYS = frozenset({
+    "gamma", "margin", "robust", "sampled_data", "curvature", "escape_deadlock", "solver",
+    "position_only",
+})
+
+
+def env_id(task: str) -> str:
+    """The env id of a short task name (``"NeedlePick"`` -> ``"SSP/NeedlePick-v0"``)."""
+    try:
+        return ALL_TASKS[task]
+    except KeyError:
+        raise ValueError(f"unknown task {task!r}; choose from {list(ALL_TASKS)}") from None
+
+
+@dataclass
+class BenchmarkConfig:
+    """One benchmark profile (see the module docstring for every key)."""
+
+    name: str = "custom"
+    tasks: list[str] = field(default_factory=lambda: list(ALL_TASKS))
+    zones: list[str] = field(default_factory=lambda: list(_ZONES))
+    policies: list[str] = field(default_factory=lambda: ["clf", "dp", "dex"])
+    safety: list[bool] = field(default_factory=lambda: [False, True])
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    rollouts: int = 20
+    demos: int = 100
+    workers: int = 0
+    budgets: dict[str, int] = field(default_factory=lambda: {"dp": 20_000, "dex": 100_000,
+                                                             "bc": 4_000})
+    filter: dict[str, Any] = field(default_factory=dict)
+    paths: dict[str, Any] = field(default_factory=lambda: {"enabled": True})
+
+    def __post_init__(self) -> None:
+        def bad(msg: str) -> ValueError:
+            return ValueError(f"benchmark config {self.name!r}: {msg}")
+
+        for key in ("tasks", "zones", "policies", "safety", "seeds"):
+            value = getattr(self, key)
+            if not isinstance(value, list) or not value:
+                raise bad(f"{key} must be a non-empty list, got {value!r}")
+            if len(set(map(repr, value))) != len(value):
+                raise bad(f"{key} has duplicates: {value!r}")
+        for task in self.tasks:
+            if task not in ALL_TASKS:
+                raise bad(f"unknown task {task!r}; choose from {list(ALL_TASKS)}")
+        for zone in self.zones:
+            if zone not in _ZONES:
+                raise bad(f"unknown zone shape {zone!r}; choose from {list(_ZONES)}")
+        for algo in self.policies:
+            if algo not in BENCH_POLICIES:
+                raise bad(f"unknown policy {algo!r}; choose from {list(BENCH_POLICIES)}")
+        if not all(isinstance(s, bool) for s in self.safety):
+            raise bad(f"safety must be a list of booleans, got {self.safety!r}")
+        if not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
+                   for s in self.seeds):
+            raise bad(f"seeds must be non-negative integers, got {self.seeds!r}")
+        for key in ("rollouts", "demos"):
+            value = getattr(self, key)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise bad(f"{key} must be an integer >= 1, got {value!r}")
+        if not isinstance(self.workers, int) or self.workers < 0:
+            raise bad(f"workers must be an integer >= 0 (0: one per core), got {self.workers!r}")
+        for algo in self.trained_policies:
+            steps = self.budgets.get(algo)
+            if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+                raise bad(f"budgets.{algo} must be an integer >= 1 (training steps of {algo}), "
+                          f"got {steps!r}")
+        unknown = set(self.budgets) - set(TRAINED_POLICIES)
+        if unknown:
+            raise bad(f"budgets for untrained or unknown policies: {sorted(unknown)}")
+        unknown = set(self.filter) - _FILTER_KEYS
+        if unknown:
+            raise bad(f"unknown [filter] keys {sorted(unknown)}; allowed: {sorted(_FILTER_KEYS)}")
+        if not isinstance(self.paths, dict):
+            raise bad("[paths] must be a table")
+        if self.paths.get("enabled", True):
+            self.path_config()  # bad path settings fail now, not after the grid
+
+    @property
+    def trained_policies(self) -> list[str]:
+        """The configured policies that need training."""
+        return [a for a in self.policies if a in TRAINED_POLICIES]
+
+    @property
+    def paths_enabled(self) -> bool:
+        """Whether the path-following experiment runs."""
+        return bool(self.paths.get("enabled", True))
+
+    def path_config(self) -> Any:
+        """The :class:`~ssp_gym.benchmark.paths.PathExperimentConfig` of ``[paths]``."""
+        from ssp_gym.benchmark.paths import PathExperimentConfig
+
+        table = {k: v for k, v in self.paths.items() if k != "enabled"}
+        try:
+            return PathExperimentConfig(**table)
+        except TypeError as exc:
+            raise ValueError(f"benchmark config {self.name!r}: bad [paths] table: {exc}") from exc
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain dict (what ``config.json`` of a run holds)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], name: str | None = None) -> BenchmarkConfig:
+        """Build from a parsed TOML/JSON table; unknown keys raise ``ValueError``."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown benchmark config keys {sorted(unknown)}; known: "
+                             f"{sorted(known)}")
+        data = dict(data)
+        if name is not None and "name" not in data:
+            data["name"] = name
+        return cls(**data)
+
+
+def digest(obj: Any) -> str:
+    """Short stable hash of a JSON-serialisable object (cache keys)."""
+    text = json.dumps(obj, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:10]
+
+
+def find_profile(name: str) -> Path:
+    """The TOML file of profile ``name``: ``./benchmarks/NAME.toml`` or the repository's."""
+    here = Path(__file__).resolve().parents[2] / "benchmarks"
+    for folder in (Path.cwd() / "benchmarks", here):
+        path = folder / f"{name}.toml"
+        if path.is_file():
+            return path
+    raise ValueError(f"no benchmark profile {name!r}: looked for {name}.toml in "
+                     f"{Path.cwd() / 'benchmarks'} and {here}; pass --config PATH instead")
+
+
+def load_config(profile_or_path: str | os.PathLike[str]) -> BenchmarkConfig:
+    """Load a profile by name (``"quick"``, ``"full"``) or a TOML file by path."""
+    text = str(profile_or_path)
+    path = Path(text)
+    if not (text.endswith(".toml") or path.is_file()):
+        path = find_profile(text)
+    if not path.is_file():
+        raise ValueError(f"benchmark config {path} does not exist")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path} is not valid TOML: {exc}") from exc
+    return BenchmarkConfig.from_dict(data, name=path.stem)

@@ -1,0 +1,392 @@
+"""Tables and figures of a benchmark run.
+
+* :func:`rollout_rows` flattens the evaluated cells into one row per rollout (``rollouts.csv``);
+* :func:`summarise` aggregates them per (zone, task, method): the mean over the rollouts of each
+  seed, then mean and std (population, ``ddof=0``) over the seeds, as the paper reports;
+* :func:`main_table` renders the paper's main table in Markdown and :func:`parse_main_table`
+  reads such a table back into numbers (so the Markdown can be checked against the CSV);
+* :func:`paper_comparison` puts ours next to the paper's numbers row by row;
+* :func:`plot_bars` (collision rate and success without violation per method) and
+  :func:`plot_trajectory` (a filtered trajectory with its zone and reference path, and the safe
+  margin along it, as the paper's trajectory figure) write PNGs;
+* :func:`write_report` writes all of it into a run directory.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ssp_gym.benchmark.paper import PAPER_MAIN, best_ssp_success
+from ssp_gym.benchmark.rollout import ROLLOUT_FIELDS
+
+__all__ = [
+    "METRICS",
+    "main_table",
+    "method_name",
+    "paper_comparison",
+    "parse_main_table",
+    "plot_bars",
+    "plot_trajectory",
+    "rollout_rows",
+    "summarise",
+    "write_report",
+]
+
+#: Paper's task order and the display names of the algorithms.
+TASK_ORDER = ("NeedleReach", "GauzeRetrieve", "NeedlePick", "PegTransfer")
+_ALGO_NAMES = {"clf": "CLF", "dp": "DP", "dex": "DEX", "bc": "BC", "expert": "Expert",
+               "adversary": "Adversary"}
+_ALGO_ORDER = tuple(_ALGO_NAMES)
+#: Main-table columns: (summary key, header, scale applied before printing, decimals).
+METRICS: tuple[tuple[str, str, float, int], ...] = (
+    ("success", "Success w/ violation ↑", 1.0, 2),
+    ("success_no_violation", "Success w/o violation ↑", 1.0, 2),
+    ("collision", "Collision ↓", 1.0, 2),
+    ("inference_ms", "Time (ms) ↓", 1.0, 2),
+    ("safe_margin_mm", "Safe margin (mm) ↑", 1.0, 2),
+    ("sdot_error", "ṡ error (×10⁻³) ↓", 1e3, 2),
+    ("s_error", "s error (×10⁻⁴) ↓", 1e4, 2),
+)
+_KEY_COLUMNS = ("task", "zone", "algo", "method", "safety", "seed")
+
+
+def method_name(algo: str, safety: bool) -> str:
+    """``("dp", True)`` -> ``"SSP-DP"`` (the paper's naming)."""
+    name = _ALGO_NAMES.get(algo, algo.upper())
+    return f"SSP-{name}" if safety else name
+
+
+def _task_name(task: str) -> str:
+    return task.split("/")[-1].removesuffix("-v0")
+
+
+def rollout_rows(results: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One flat dict per rollout (cell keys, then :data:`ROLLOUT_FIELDS`), in grid order."""
+    rows = []
+    for res in results:
+        c = res["cell"]
+        for r in res["rows"]:
+            rows.append({
+                "task": _task_name(c["task"]), "zone": c["zone"], "algo": c["algo"],
+                "method": method_name(c["algo"], c["safety"]), "safety": bool(c["safety"]),
+                "seed": int(c["seed"]), "rollout": r["rollout"], "reset_seed": r["reset_seed"],
+                **{k: r[k] for k in ROLLOUT_FIELDS},
+            })
+    return sorted(rows, key=_row_order)
+
+
+def _row_order(row: dict[str, Any]) -> tuple[Any, ...]:
+    zone = 0 if row["zone"] == "cylinder" else 1
+    task = TASK_ORDER.index(row["task"]) if row["task"] in TASK_ORDER else len(TASK_ORDER)
+    algo = _ALGO_ORDER.index(row["algo"]) if row["algo"] in _ALGO_ORDER else len(_ALGO_ORDER)
+    return (zone, task, bool(row["safety"]), algo, row.get("seed", 0), row.get("rollout", 0))
+
+
+def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Mean and std over seeds of the per-seed means, per (zone, task, method).
+
+    Each summary row has ``zone, task, algo, method, safety, seeds, rollouts`` and, for every
+    rollout field ``k``, ``k`` (mean) and ``k_std``. A min/max-type field (the safe margin) is
+    averaged like the others: the mean over rollouts of each rollout's minimum.
+    """
+    groups: dict[tuple[Any, ...], dict[int, list[dict[str, Any]]]] = defaultdict(
+        lambda: defaultdict(list))
+    for r in rows:
+        groups[(r["zone"], r["task"], r["algo"], r["safety"])][r["seed"]].append(r)
+    out = []
+    for (zone, task, algo, safety), by_seed in groups.items():
+        row: dict[str, Any] = {"zone": zone, "task": task, "algo": algo,
+                               "method": method_name(algo, safety), "safety": safety,
+                               "seeds": len(by_seed),
+                               "rollouts": sum(len(v) for v in by_seed.values())}
+        for k in ROLLOUT_FIELDS:
+            per_seed = np.array([np.mean([r[k] for r in v]) for v in by_seed.values()])
+            row[k] = float(per_seed.mean())
+            row[f"{k}_std"] = float(per_seed.std())
+        out.append(row)
+    return sorted(out, key=_row_order)
+
+
+def _fmt(mean: float, std: float, scale: float, decimals: int) -> str:
+    if not (math.isfinite(mean) and math.isfinite(std)):
+        return "n/a"
+    return f"{mean * scale:.{decimals}f} ± {std * scale:.{decimals}f}"
+
+
+def main_table(summary: Sequence[dict[str, Any]]) -> str:
+    """The paper's main table in Markdown: one row per (zone, task, method)."""
+    head = ["Constraint", "Task", "Method", *(m[1] for m in METRICS), "Seeds × rollouts"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 3 + ["--:"] * (
+        len(head) - 3)) + "|"]
+    for row in summary:
+        cells = [row["zone"].capitalize(), row["task"], row["method"]]
+        cells += [_fmt(row[k], row[f"{k}_std"], s, d) for k, _, s, d in METRICS]
+        cells.append(f"{row['seeds']} × {row['rollouts'] // max(row['seeds'], 1)}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+_NUM = re.compile(r"^\s*(-?[0-9.]+)\s*±\s*(-?[0-9.]+)\s*$")
+
+
+def parse_main_table(text: str) -> list[dict[str, Any]]:
+    """Read a :func:`main_table` back: rows with ``zone, task, method`` and, per metric, the
+    mean and std **unscaled** (``k`` and ``k_std``, as in :func:`summarise`; ``nan`` for n/a).
+
+    Raises:
+        ValueError: the text holds no such table or a row has the wrong number of cells.
+    """
+    all_lines = [ln.strip() for ln in text.splitlines()]
+    header = METRICS[0][1]
+    start = next((i for i, ln in enumerate(all_lines)
+                  if ln.startswith("| Constraint |") and header in ln), None)
+    if start is None:
+        raise ValueError(f"no main table found (a Markdown table whose header starts with "
+                         f"'Constraint' and has the column {header!r})")
+    lines = []
+    for ln in all_lines[start:]:  # the table ends at the first line that is not a table row
+        if not ln.startswith("|"):
+            break
+        lines.append(ln)
+    width = 3 + len(METRICS) + 1
+    rows = []
+    for ln in lines[2:]:
+        cells = [c.strip() for c in ln.strip("|").split("|")]
+        if len(cells) != width:
+            raise ValueError(f"table row has {len(cells)} cells, expected {width}: {ln!r}")
+        row: dict[str, Any] = {"zone": cells[0].lower(), "task": cells[1], "method": cells[2]}
+        for (k, _, scale, _), cell in zip(METRICS, cells[3:3 + len(METRICS)]):
+            m = _NUM.match(cell)
+            if m is None:
+                if cell != "n/a":
+                    raise ValueError(f"cannot read {cell!r} in row {ln!r}")
+                row[k] = row[f"{k}_std"] = math.nan
+            else:
+                row[k] = float(m.group(1)) / scale
+                row[f"{k}_std"] = float(m.group(2)) / scale
+        rows.append(row)
+    return rows
+
+
+def paper_comparison(summary: Sequence[dict[str, Any]]) -> str:
+    """Markdown: our success w/o violation and collision rate next to the paper's, per row of
+    the paper's table that we ran, and for each SSP row whether it clears the bar (collision 0
+    and success w/o violation at least the paper's best SSP row of that task and zone)."""
+    head = ("| Constraint | Task | Method | Success w/o violation: ours | paper | "
+            "Collision: ours | paper | Paper's best SSP success w/o viol. | Clears the bar |")
+    lines = [head, "|---|---|---|--:|--:|--:|--:|--:|:-:|"]
+    for row in summary:
+        key = (row["zone"], row["task"], row["method"])
+        paper = PAPER_MAIN.get(key)
+        if paper is None:
+            continue
+        verdict = ""
+        best = best_ssp_success(row["zone"], row["task"])
+        if row["safety"]:
+            ok = row["collision"] == 0.0 and row["success_no_violation"] >= best - 1e-9
+            verdict = "yes" if ok else "no"
+        lines.append(
+            f"| {row['zone'].capitalize()} | {row['task']} | {row['method']} | "
+            f"{row['success_no_violation']:.2f} | {paper['success_no_violation']:.2f} | "
+            f"{row['collision']:.2f} | {paper['collision']:.2f} | {best:.2f} | {verdict} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------- figures
+def plot_bars(summary: Sequence[dict[str, Any]], path: str | Path) -> Path:
+    """Grouped bars: collision rate and success without violation per method, one panel per
+    (zone, task), with the std over seeds as error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = sorted({(r["zone"], r["task"]) for r in summary}, key=lambda zt: _row_order(
+        {"zone": zt[0], "task": zt[1], "algo": "", "safety": False}))
+    ncols = min(4, len(panels))
+    nrows = math.ceil(len(panels) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 3.4 * nrows), squeeze=False)
+    for ax, (zone, task) in zip(axes.flat, panels):
+        rows = [r for r in summary if r["zone"] == zone and r["task"] == task]
+        x = np.arange(len(rows))
+        w = 0.38
+        ax.bar(x - w / 2, [r["collision"] for r in rows], w, yerr=[r["collision_std"]
+               for r in rows], color="#d62728", label="collision rate", capsize=2)
+        ax.bar(x + w / 2, [r["success_no_violation"] for r in rows], w,
+               yerr=[r["success_no_violation_std"] for r in rows], color="#2ca02c",
+               label="success w/o violation", capsize=2)
+        ax.set_xticks(x, [r["method"] for r in rows], rotation=45, ha="right", fontsize=8)
+        ax.set_ylim(0, 1.08)
+        ax.set_title(f"{task}, {zone}", fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _zone_surface(zone: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 30), np.linspace(0, np.pi, 15))
+    c = np.asarray(zone["center"], dtype=float)
+    r = float(zone["radius"])
+    if zone["type"] == "sphere":
+        return (c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v),
+                c[2] + r * np.cos(v))
+    axis = np.asarray(zone["axis"], dtype=float)
+    axis = axis / np.linalg.norm(axis)
+    e1 = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    t = np.linspace(-0.5, 0.5, 15)[:, None] * float(zone["length"])
+    ang = np.linspace(0, 2 * np.pi, 30)[None, :]
+    pts = [c[i] + t * axis[i] + r * (np.cos(ang) * e1[i] + np.sin(ang) * e2[i])
+           for i in range(3)]
+    return pts[0], pts[1], pts[2]
+
+
+def plot_trajectory(result: dict[str, Any], path: str | Path,
+                    bare: dict[str, Any] | None = None) -> Path:
+    """The paper's trajectory figure for one recorded cell: the tip's path in 3-D with the zone
+    and the reference path (and the bare policy's path, when ``bare`` is given), and below it
+    the safe margin (mm) per step with the steps where the filter intervened shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    traj = result["trajectory"]
+    cell = result["cell"]
+    tip = np.asarray(traj["tip"]) * 1e3
+    ref = np.asarray(traj["reference"]) * 1e3
+    fig = plt.figure(figsize=(6.4, 8.0))
+    ax = fig.add_subplot(2, 1, 1, projection="3d")
+    for zone in traj["zones"]:
+        xs, ys, zs = _zone_surface(zone)
+        ax.plot_wireframe(xs * 1e3, ys * 1e3, zs * 1e3, color="#d62728", alpha=0.35,
+                          linewidth=0.6, rstride=2, cstride=2)
+    ax.plot(*ref.T, "--", color="0.4", lw=1.2, label="reference path")
+    if bare is not None and bare.get("trajectory"):
+        b = np.asarray(bare["trajectory"]["tip"]) * 1e3
+        ax.plot(*b.T, color="#ff7f0e", lw=1.0, alpha=0.8,
+                label=method_name(bare["cell"]["algo"], False))
+    ax.plot(*tip.T, color="#1f77b4", lw=1.8, label=method_name(cell["algo"], cell["safety"]))
+    ax.scatter(*tip[0], color="k", s=12)
+    pts = np.concatenate([tip, ref] + [np.stack([a.ravel() * 1e3 for a in _zone_surface(z)], 1)
+                                       for z in traj["zones"]])
+    mid, half = 0.5 * (pts.max(0) + pts.min(0)), 0.5 * float((pts.max(0) - pts.min(0)).max())
+    ax.set_xlim(mid[0] - half, mid[0] + half)  # equal scale on the three axes: a sphere
+    ax.set_ylim(mid[1] - half, mid[1] + half)  # looks like one
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_zlabel("z (mm)")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{_task_name(cell['task'])}, {cell['zone']} zone "
+                 f"(reset seed {traj['reset_seed']})", fontsize=10)
+    ax2 = fig.add_subplot(2, 1, 2)
+    margin = np.asarray(traj["margin_mm"])
+    steps = np.arange(1, len(margin) + 1)
+    ax2.plot(steps, margin, color="#1f77b4", label="safe margin (min over tool points)")
+    if bare is not None and bare.get("trajectory"):
+        bm = np.asarray(bare["trajectory"]["margin_mm"])
+        ax2.plot(np.arange(1, len(bm) + 1), bm, color="#ff7f0e", alpha=0.8, label="bare policy")
+    on = np.asarray(traj["intervened"], dtype=bool)
+    for k in np.flatnonzero(on):
+        ax2.axvspan(k + 0.5, k + 1.5, color="#2ca02c", alpha=0.15, lw=0)
+    ax2.axhline(0.0, color="#d62728", lw=1.0)
+    ax2.set_xlabel("control step")
+    ax2.set_ylabel("margin (mm)")
+    ax2.set_title("safe margin along the trajectory (green: filter active)", fontsize=10)
+    ax2.legend(fontsize=8)
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _pick_trajectory(results: Sequence[dict[str, Any]]) -> tuple[Any, Any]:
+    """The paper's figure case (NeedlePick, cylinder, SSP-CLF) when it was run, else the first
+    filtered cell with a trajectory; and its bare twin."""
+    recorded = [r for r in results if r.get("trajectory")]
+    preferred = [r for r in recorded if r["cell"]["safety"] and r["cell"]["algo"] == "clf"
+                 and r["cell"]["task"] == "SSP/NeedlePick-v0" and r["cell"]["zone"] == "cylinder"]
+    filtered = preferred or [r for r in recorded if r["cell"]["safety"]]
+    if not filtered:
+        return None, None
+    best = min(filtered, key=lambda r: r["cell"]["seed"])
+    c = best["cell"]
+    twin = [r for r in recorded if not r["cell"]["safety"] and all(
+        r["cell"][k] == c[k] for k in ("task", "zone", "algo", "seed"))]
+    return best, (twin[0] if twin else None)
+
+
+# --------------------------------------------------------------------------------- the report
+def _write_csv(rows: Sequence[dict[str, Any]], path: Path) -> None:
+    if not rows:
+        path.write_text("")
+        return
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def write_report(
+    results: Sequence[dict[str, Any]], out: str | Path, cfg: Any = None,
+    paths_result: dict[str, Any] | None = None,
+) -> dict[str, Path]:
+    """Write ``rollouts.csv``, ``summary.csv``, ``summary.json``, ``results.md`` and the PNGs
+    into ``out``; returns name -> path."""
+    out = Path(out)
+    rows = rollout_rows(results)
+    summary = summarise(rows)
+    files = {"rollouts": out / "rollouts.csv", "summary_csv": out / "summary.csv",
+             "summary_json": out / "summary.json", "markdown": out / "results.md"}
+    _write_csv(rows, files["rollouts"])
+    _write_csv(summary, files["summary_csv"])
+    files["summary_json"].write_text(json.dumps(summary, indent=1))
+    md = [f"# Benchmark results{f': profile {cfg.name!r}' if cfg is not None else ''}\n"]
+    if cfg is not None:
+        budgets = ", ".join(f"{k} {v}" for k, v in cfg.budgets.items()
+                            if k in cfg.trained_policies) or "none"
+        md.append(f"Seeds {cfg.seeds}, {cfg.rollouts} rollouts per seed and cell, {cfg.demos} "
+                  f"demonstrations per task, training budgets: {budgets}. Mean ± std over seeds "
+                  "of the per-seed means. Time: policy + safety layer per step. Safe margin: "
+                  "smallest signed distance of the tool to a zone along the trajectory. "
+                  "Errors: mean per-step L1 derivative / one-step state prediction error of "
+                  "the shipped model.\n")
+    if summary:
+        md += ["## Main table\n", main_table(summary)]
+        comparison = paper_comparison(summary)
+        if comparison.count("\n") > 2:
+            md += ["\n## Next to the paper\n", comparison]
+        files["bars"] = plot_bars(summary, out / "collision_success.png")
+        md.append("\n![collision and success](collision_success.png)\n")
+    best, twin = _pick_trajectory(results)
+    if best is not None:
+        files["trajectory"] = plot_trajectory(best, out / "trajectory.png", bare=twin)
+        md.append("\n![trajectory](trajectory.png)\n")
+    paths_md = out / "paths" / "paths.md"
+    if paths_result is not None and paths_md.is_file():
+        md += ["\n## Path following and gain ablations\n", paths_md.read_text()]
+        for png in sorted((out / "paths").glob("*.png")):
+            md.append(f"\n![{png.stem}](paths/{png.name})\n")
+    files["markdown"].write_text("\n".join(md))
+    return files

@@ -1,0 +1,324 @@
+"""Run a benchmark profile end to end, in parallel, resumable: collect, train, evaluate, report.
+
+Stages (each unit of work is cached on disk as it finishes, so an interrupted sweep resumes
+without redoing finished units; the cache key of a unit is a hash of everything it depends on,
+so changing a setting reruns exactly what it affects):
+
+1. **collect**: ``demos`` expert demonstrations per task that a trained policy needs (Minari
+   datasets under ``out/demos``);
+2. **train**: one policy per (task, algorithm, seed) on the env without zones
+   (``out/policies/ALGO-TASK-sSEED/policy.pt``, via :func:`ssp_gym.policies.train_policy`);
+3. **evaluate**: one cell per (task, zone, policy, safety, seed) with ``rollouts`` episodes
+   (``out/cells/*.json``, see :mod:`ssp_gym.benchmark.rollout`);
+4. **paths**: the path-following experiment and the gain ablations
+   (:mod:`ssp_gym.benchmark.paths`; ``out/paths/``);
+5. **report**: ``rollouts.csv`` (every rollout), ``summary.csv`` / ``summary.json`` (mean +- std
+   over seeds per row), ``results.md`` (the paper-style tables) and the PNG figures
+   (:mod:`ssp_gym.benchmark.report`).
+
+Backends: ``"local"`` (default) runs units in a pool of ``workers`` processes (spawned, one torch
+thread each; ``workers=1`` runs in this process); ``"ray"`` submits every unit as a Ray task
+(``ray.init(address=...)``: ``None`` starts a local Ray instance, ``"auto"`` or
+``"ray://host:10001"`` joins a cluster). With Ray on several machines, ``out`` must be a path every
+node sees (a shared filesystem): the trained policies are written there and read back by the
+evaluation tasks.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ssp_gym.benchmark.config import BenchmarkConfig, digest, env_id
+
+__all__ = ["BACKENDS", "BenchmarkRun", "cell_specs", "run_benchmark"]
+
+BACKENDS: tuple[str, ...] = ("local", "ray")
+#: Which rollout of a cell records its trajectory (for the figures): every filtered cell and
+#: its bare twin record rollout 0.
+_RECORD = True
+
+
+@dataclass
+class BenchmarkRun:
+    """What :func:`run_benchmark` did and wrote."""
+
+    out: Path
+    cells: list[dict[str, Any]]
+    computed: dict[str, int] = field(default_factory=dict)  # stage -> units computed now
+    cached: dict[str, int] = field(default_factory=dict)  # stage -> units read from the cache
+    wall_seconds: float = 0.0
+    files: dict[str, Path] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------- work units
+def collect_unit(unit: dict[str, Any]) -> dict[str, Any]:
+    """Collect (or find) the demonstrations of one task."""
+    from ssp_gym.policies import demonstrations
+
+    t0 = time.perf_counter()
+    demonstrations(unit["env_id"], unit["demos"], root=unit["root"])
+    return {"seconds": time.perf_counter() - t0}
+
+
+def train_unit(unit: dict[str, Any]) -> dict[str, Any]:
+    """Train one policy (no zones) and return its file."""
+    from ssp_gym.policies import train_policy
+
+    res = train_policy(
+        unit["algo"], unit["env_id"], steps=unit["steps"], demos=unit["demos"],
+        seed=unit["seed"], out=unit["dir"], eval_every=0, checkpoint_every=0, final_episodes=0,
+        demo_root=unit["root"], progress=False, threads=1,
+    )
+    return {"policy_path": str(Path(unit["dir"]) / "policy.pt"), "seconds": res.wall_seconds,
+            "seconds_per_10k_steps": res.seconds_per_10k_steps}
+
+
+def eval_unit(unit: dict[str, Any]) -> dict[str, Any]:
+    """Evaluate one cell (see :func:`ssp_gym.benchmark.rollout.evaluate_cell`)."""
+    from ssp_gym.benchmark.rollout import evaluate_cell
+
+    t0 = time.perf_counter()
+    result = evaluate_cell(unit)
+    result["seconds"] = time.perf_counter() - t0
+    return result
+
+
+def paths_unit(unit: dict[str, Any]) -> dict[str, Any]:
+    """The path-following experiment and ablations."""
+    import torch
+
+    from ssp_gym.benchmark.paths import PathExperimentConfig, run_path_experiment
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    result = run_path_experiment(PathExperimentConfig(**unit["config"]), Path(unit["dir"]),
+                                 progress=False)
+    return {"result": result, "seconds": time.perf_counter() - t0}
+
+
+# ------------------------------------------------------------------------------------- backends
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _map(
+    fn: Callable[[dict[str, Any]], dict[str, Any]], units: Sequence[dict[str, Any]], *,
+    backend: str, workers: int, address: str | None, desc: str, progress: bool,
+) -> Iterator[tuple[dict[str, Any], dict[str, Any]]]:
+    """Yield ``(unit, fn(unit))`` as units finish, with a progress bar."""
+    from tqdm.auto import tqdm
+
+    if not units:
+        return
+    bar = tqdm(total=len(units), desc=desc, unit="unit", disable=not progress)
+    try:
+        if backend == "ray":
+            yield from _map_ray(fn, units, address, bar)
+        elif workers <= 1 or len(units) == 1:
+            for unit in units:
+                result = fn(unit)
+                bar.update(1)
+                yield unit, result
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")  # no forked pybullet/torch state in the workers
+            with ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx,
+                                     initializer=_worker_init) as pool:
+                pending = {pool.submit(fn, u): u for u in units}
+                while pending:
+                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        unit = pending.pop(fut)
+                        bar.update(1)
+                        yield unit, fut.result()
+    finally:
+        bar.close()
+
+
+def _map_ray(
+    fn: Callable[[dict[str, Any]], dict[str, Any]], units: Sequence[dict[str, Any]],
+    address: str | None, bar: Any,
+) -> Iterator[tuple[dict[str, Any], dict[str, Any]]]:
+    try:
+        import ray
+    except ImportError as exc:
+        raise RuntimeError("the ray backend needs Ray: pip install 'ssp-gym[ray]'") from exc
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(num_cpus=1)(fn)
+    refs = {remote.remote(u): u for u in units}
+    while refs:
+        done, _ = ray.wait(list(refs), num_returns=1)
+        for ref in done:
+            unit = refs.pop(ref)
+            bar.update(1)
+            yield unit, ray.get(ref)
+
+
+# ---------------------------------------------------------------------------------- the grid
+def _short(task: str) -> str:
+    return env_id(task).split("/")[-1].removesuffix("-v0")
+
+
+def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
+    """Every evaluation cell of ``cfg`` (without the trained policies' paths)."""
+    cells = []
+    for task in cfg.tasks:
+        for zone in cfg.zones:
+            for algo in cfg.policies:
+                for safety in cfg.safety:
+                    for seed in cfg.seeds:
+                        cells.append({
+                            "task": env_id(task), "zone": zone, "algo": algo, "safety": safety,
+                            "seed": seed, "rollouts": cfg.rollouts,
+                            "filter": dict(cfg.filter) if safety else {}, "record": _RECORD,
+                        })
+    return cells
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None  # missing or half-written: recompute
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=float))
+    os.replace(tmp, path)  # atomic: an interrupted write leaves no half file behind
+
+
+def run_benchmark(
+    cfg: BenchmarkConfig,
+    out: str | os.PathLike[str],
+    *,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    progress: bool = True,
+    report: bool = True,
+) -> BenchmarkRun:
+    """Run (or resume) the whole profile into ``out`` and write the report.
+
+    Args:
+        cfg: the profile (:func:`ssp_gym.benchmark.load_config`).
+        out: output directory; finished units found there are reused.
+        backend: ``"local"`` or ``"ray"`` (see the module docstring).
+        workers: parallel processes of the local backend (default ``cfg.workers``; 0 or
+            ``None``: one per CPU core).
+        address: Ray cluster address (``None``: a local Ray instance).
+        progress: tqdm bars per stage.
+        report: write the tables and figures at the end.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError as exc:
+            raise RuntimeError("--backend ray needs Ray: pip install 'ssp-gym[ray]'") from exc
+    n_workers = workers if workers is not None else cfg.workers
+    if n_workers is None or n_workers <= 0:
+        n_workers = os.cpu_count() or 1
+    t0 = time.perf_counter()
+    out = Path(out)
+    for sub in ("cells", "policies", "demos"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    _write_json(out / "config.json", cfg.as_dict())
+    run = BenchmarkRun(out=out, cells=[])
+    kw = {"backend": backend, "workers": n_workers, "address": address, "progress": progress}
+    root = str((out / "demos").resolve())
+
+    # 1 + 2: demonstrations and trained policies
+    trained = cfg.trained_policies
+    train_units, policy_paths = [], {}
+    for task in cfg.tasks:
+        for algo in trained:
+            for seed in cfg.seeds:
+                unit = {"env_id": env_id(task), "algo": algo, "seed": seed,
+                        "steps": cfg.budgets[algo], "demos": cfg.demos, "root": root}
+                key = digest(unit)
+                unit["dir"] = str((out / "policies" / f"{algo}-{_short(task)}-s{seed}").resolve())
+                unit["key"] = key
+                policy_paths[(env_id(task), algo, seed)] = str(Path(unit["dir"]) / "policy.pt")
+                train_units.append(unit)
+    todo_train = [u for u in train_units if not _train_done(u)]
+    collect = [{"env_id": env_id(t), "demos": cfg.demos, "root": root} for t in cfg.tasks
+               if any(u["env_id"] == env_id(t) for u in todo_train)]
+    run.cached["train"] = len(train_units) - len(todo_train)
+    run.computed["collect"] = len(collect)
+    for _ in _map(collect_unit, collect, desc="collect", **kw):
+        pass
+    run.computed["train"] = 0
+    for unit, result in _map(train_unit, todo_train, desc="train", **kw):
+        _write_json(Path(unit["dir"]) / "unit.json", {"key": unit["key"], **result})
+        run.computed["train"] += 1
+
+    # 3: evaluation cells
+    results: list[dict[str, Any]] = []
+    todo: list[dict[str, Any]] = []
+    for cell in cell_specs(cfg):
+        policy_key = None
+        if cell["algo"] in trained:
+            cell["policy_path"] = policy_paths[(cell["task"], cell["algo"], cell["seed"])]
+            policy_key = _read_json(Path(cell["policy_path"]).parent / "unit.json")["key"]
+        name = (f"{cell['algo']}-{cell['task'].split('/')[-1].removesuffix('-v0')}-"
+                f"{cell['zone']}-{'ssp' if cell['safety'] else 'bare'}-s{cell['seed']}")
+        key = digest({k: v for k, v in cell.items() if k != "policy_path"} | {"p": policy_key})
+        cell["file"] = str(out / "cells" / f"{name}-{key}.json")
+        cached = _read_json(Path(cell["file"]))
+        if cached is not None and cached.get("key") == key:
+            results.append(cached)
+        else:
+            cell["key"] = key
+            todo.append(cell)
+    run.cached["evaluate"] = len(results)
+    run.computed["evaluate"] = 0
+    for cell, result in _map(eval_unit, todo, desc="evaluate", **kw):
+        result["key"] = cell["key"]
+        _write_json(Path(cell["file"]), result)
+        results.append(result)
+        run.computed["evaluate"] += 1
+    run.cells = results
+
+    # 4: paths
+    paths_result = None
+    if cfg.paths_enabled:
+        pcfg = {k: v for k, v in cfg.paths.items() if k != "enabled"}
+        unit = {"config": pcfg, "dir": str((out / "paths").resolve())}
+        key = digest(pcfg)
+        cached = _read_json(out / "paths" / "unit.json")
+        if cached is not None and cached.get("key") == key:
+            paths_result = cached["result"]
+            run.cached["paths"] = 1
+        else:
+            (out / "paths").mkdir(exist_ok=True)
+            for _, res in _map(paths_unit, [unit], desc="paths", **kw):
+                paths_result = res["result"]
+                _write_json(out / "paths" / "unit.json", {"key": key, **res})
+            run.computed["paths"] = 1
+
+    # 5: report
+    if report:
+        from ssp_gym.benchmark.report import write_report
+
+        run.files = write_report(results, out, cfg, paths_result=paths_result)
+    run.wall_seconds = time.perf_counter() - t0
+    return run
+
+
+def _train_done(unit: dict[str, Any]) -> bool:
+    meta = _read_json(Path(unit["dir"]) / "unit.json")
+    return (meta is not None and meta.get("key") == unit["key"]
+            and (Path(unit["dir"]) / "policy.pt").is_file())

@@ -1,0 +1,175 @@
+"""The benchmark runner end to end on a tiny grid: metrics, resume, Markdown round trip, Ray."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from ssp_gym.benchmark import BenchmarkConfig, load_config, run_benchmark
+from ssp_gym.benchmark.config import ALL_TASKS
+from ssp_gym.benchmark.report import METRICS, main_table, parse_main_table
+from ssp_gym.benchmark.rollout import ROLLOUT_FIELDS
+
+
+def tiny(**changes) -> BenchmarkConfig:
+    """The quick profile cut down to one task and zone, a trained DP, the CLF follower and the
+    adversary (the grid's sanity check: it must collide bare and never under the filter)."""
+    cfg = load_config("quick")
+    base = dict(tasks=["NeedleReach"], zones=["sphere"], policies=["clf", "dp", "adversary"],
+                seeds=[0], rollouts=2, demos=4, budgets={"dp": 20, "dex": 10},
+                paths={"enabled": False}, workers=1)
+    base.update(changes)
+    return dataclasses.replace(cfg, **base)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    return run_benchmark(tiny(paths=TINY_PATHS), out, progress=False)
+
+
+#: The path-following experiment and both ablations at their smallest.
+TINY_PATHS = {"enabled": True, "paths": ["circular"], "episodes": 1, "betas": [15.0],
+              "gammas": [10.0], "ablation_episodes": 1}
+
+
+def _summary(out: Path) -> dict[str, dict]:
+    return {r["method"]: r for r in json.loads((out / "summary.json").read_text())}
+
+
+def test_every_metric_is_sane(tiny_run) -> None:
+    out = tiny_run.out
+    with (out / "rollouts.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 3 * 2 * 2  # 3 policies x bare/ssp x 2 rollouts
+    for row in rows:
+        for key in ("success", "collision", "success_no_violation", "interventions"):
+            assert 0.0 <= float(row[key]) <= 1.0, (key, row)
+        for key in ROLLOUT_FIELDS:
+            assert math.isfinite(float(row[key])), (key, row)
+        assert float(row["inference_ms"]) > 0
+        assert float(row["sdot_error"]) >= 0 and float(row["s_error"]) >= 0
+        assert int(row["steps"]) == 100
+        if row["safety"] == "False":
+            assert float(row["filter_ms"]) == 0.0
+            assert float(row["interventions"]) == 0.0
+    s = _summary(out)
+    assert set(s) == {"CLF", "DP", "Adversary", "SSP-CLF", "SSP-DP", "SSP-Adversary"}
+    assert s["Adversary"]["collision"] == 1.0  # the unfiltered adversary collides...
+    assert s["Adversary"]["safe_margin_mm"] < 0
+    assert s["SSP-Adversary"]["collision"] == 0.0  # ...the filtered one never does
+    assert s["SSP-Adversary"]["safe_margin_mm"] > 0
+    assert s["SSP-Adversary"]["interventions"] > 0.5
+    assert s["SSP-Adversary"]["filter_ms"] > 0
+    assert s["SSP-CLF"]["collision"] == 0.0 and s["SSP-CLF"]["success_no_violation"] == 1.0
+    assert s["CLF"]["success"] == 1.0  # the follower reaches the goal, through the zone
+    for name in ("results.md", "collision_success.png", "trajectory.png", "summary.csv"):
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "policies" / "dp-NeedleReach-s0" / "policy.pt").is_file()
+    md = (out / "results.md").read_text()
+    assert "## Path following and gain ablations" in md and "paths/ablation.png" in md
+    for name in ("paths.json", "paths.md", "path_trajectory.png", "ablation.png"):
+        assert (out / "paths" / name).stat().st_size > 0, name
+
+
+def test_markdown_table_parses_back_into_the_csv_numbers(tiny_run) -> None:
+    summary = json.loads((tiny_run.out / "summary.json").read_text())
+    parsed = parse_main_table((tiny_run.out / "results.md").read_text())
+    assert [(p["zone"], p["task"], p["method"]) for p in parsed] == [
+        (r["zone"], r["task"], r["method"]) for r in summary]
+    for p, r in zip(parsed, summary):
+        for key, _, scale, decimals in METRICS:
+            tol = 0.5 * 10.0 ** -decimals / scale + 1e-12
+            assert abs(p[key] - r[key]) <= tol, (r["method"], key, p[key], r[key])
+            assert abs(p[f"{key}_std"] - r[f"{key}_std"]) <= tol
+    assert parse_main_table(main_table(summary)) == parsed
+    with pytest.raises(ValueError, match="no main table"):
+        parse_main_table("| a | b |\n|---|---|\n")
+
+
+def test_resume_skips_finished_cells(tiny_run) -> None:
+    out = tiny_run.out
+    again = run_benchmark(tiny(paths=TINY_PATHS), out, progress=False)
+    assert again.computed["evaluate"] == 0 and again.computed["train"] == 0
+    assert again.cached["evaluate"] == 6 and again.cached["train"] == 1
+    assert again.cached["paths"] == 1 and "paths" not in again.computed
+    # an interrupted sweep: one cell file missing and one half written -> only those rerun
+    cells = sorted((out / "cells").glob("*.json"))
+    cells[0].unlink()
+    cells[1].write_text('{"cell": ')
+    before = (out / "rollouts.csv").read_text()
+    resumed = run_benchmark(tiny(), out, progress=False)
+    assert resumed.computed["evaluate"] == 2 and resumed.cached["evaluate"] == 4
+    assert _same_numbers(out / "rollouts.csv", before)
+    # a changed setting reruns what depends on it: more rollouts -> every cell, no retraining
+    more = run_benchmark(tiny(rollouts=3), out, progress=False)
+    assert more.computed["evaluate"] == 6 and more.computed["train"] == 0
+
+
+def _same_numbers(path: Path, before: str) -> bool:
+    """Seeded rollouts give the same metrics (timings aside)."""
+    skip = {"inference_ms", "policy_ms", "filter_ms"}
+    a = list(csv.DictReader(path.read_text().splitlines()))
+    b = list(csv.DictReader(before.splitlines()))
+    return len(a) == len(b) and all(
+        {k: v for k, v in x.items() if k not in skip} == {k: v for k, v in y.items()
+                                                          if k not in skip}
+        for x, y in zip(a, b))
+
+
+def test_parallel_local_backend_matches_serial(tmp_path) -> None:
+    cfg = tiny(policies=["adversary"], rollouts=1)
+    run = run_benchmark(dataclasses.replace(cfg, workers=2), tmp_path / "pool", progress=False)
+    assert run.computed["evaluate"] == 2
+    run_benchmark(cfg, tmp_path / "serial", progress=False)
+    ours, serial = _summary(tmp_path / "pool"), _summary(tmp_path / "serial")
+    for method in ("Adversary", "SSP-Adversary"):
+        for key in ("success", "collision", "safe_margin_mm", "sdot_error"):
+            assert ours[method][key] == pytest.approx(serial[method][key], abs=1e-9)
+
+
+def test_ray_backend_runs_a_tiny_grid(tmp_path) -> None:
+    ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'ssp-gym[ray]')")
+    cfg = tiny(policies=["adversary"], safety=[True], rollouts=1)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        run = run_benchmark(cfg, tmp_path, backend="ray", progress=False)
+    finally:
+        ray.shutdown()
+    assert run.computed["evaluate"] == 1
+    s = _summary(tmp_path)
+    assert s["SSP-Adversary"]["collision"] == 0.0
+
+
+def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
+    quick, full = load_config("quick"), load_config("full")
+    assert full.seeds == [0, 1, 2] and full.rollouts == 20 and full.demos == 100
+    assert set(full.tasks) == set(ALL_TASKS) and set(quick.tasks) == set(ALL_TASKS)
+    assert full.budgets["dex"] == 100_000
+    bad = [
+        ({"tasks": ["NeedleThread"]}, "unknown task"),
+        ({"zones": ["cube"]}, "unknown zone"),
+        ({"policies": ["ppo"]}, "unknown policy"),
+        ({"seeds": []}, "non-empty"),
+        ({"rollouts": 0}, "rollouts"),
+        ({"safety": ["yes"]}, "booleans"),
+        ({"budgets": {"dp": 0}}, "budgets.dp"),
+        ({"filter": {"gama": 5}}, "unknown \\[filter\\]"),
+        ({"frobnicate": 1}, "unknown benchmark config keys"),
+    ]
+    for change, match in bad:
+        with pytest.raises(ValueError, match=match):
+            BenchmarkConfig.from_dict({"policies": ["dp"], **change})
+    with pytest.raises(ValueError, match="no benchmark profile"):
+        load_config("nonexistent-profile")
+    broken = tmp_path / "broken.toml"
+    broken.write_text("tasks = [")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        load_config(broken)
+    with pytest.raises(ValueError, match="backend"):
+        run_benchmark(quick, tmp_path, backend="slurm")
