@@ -241,6 +241,18 @@ class SingleRowBuilder:
         self._radius0 = radius  # e_s + dt e_sdot; the drift adds dt (|f| + |g| a_bar)
         self._dt_weights = self.dt * weights
         self._fg = np.empty((n, 1 + m))
+        # the fused path (elementwise dual with e_sdot, state box): [hess | grad] stacked as
+        # hg (r, n + 1, n) so one product gives [H f | H g] and [L_f b | L_g b], and
+        # D (n, n + 1, 1 + m), D[i, j] = [df_ij + gamma delta_ij | dg[i, :, j]], D[:, n] = 0,
+        # one product the (df, dg) terms of J0 and J1
+        self.fused = self.need_box and dual == "elementwise" and self.e_sdot is not None
+        self._d = np.zeros((n, n + 1, 1 + m))
+        self._d_f = self._d[:, :n, 0]
+        self._d_g = self._d[:, :n, 1:]
+        self._d_flat = self._d.reshape(n, (n + 1) * (1 + m))
+        self._rad = np.zeros(n + 1)  # [radius, 0]: the 0 drops the unused row n of J
+        self._rad[:n] = radius
+        self._rad_n = self._rad[:n]
 
     def __call__(
         self,
@@ -251,7 +263,15 @@ class SingleRowBuilder:
         g: np.ndarray,
         df: np.ndarray | None = None,
         dg: np.ndarray | None = None,
+        hg: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
+        """``G (r, m)``, ``h (r,)``. ``hg`` (optional): ``hess`` and ``grad`` stacked as
+        ``(r, n + 1, n)`` (``hg[:, :n] = hess``, ``hg[:, n] = grad``), as the filter's buffers
+        hold them; saves a copy."""
+        if self.fused and hess is not None and df is not None and dg is not None:
+            if hg is None:
+                hg = np.concatenate((hess, grad[:, None, :]), axis=1)
+            return self._fused(b, hg, f, g, df, dg)
         n, m = self.n, self.m
         fg = self._fg  # [f | g]: one matmul gives L_f b and L_g b, another H f and H g
         fg[:, 0] = f
@@ -287,3 +307,36 @@ class SingleRowBuilder:
             if self.curvature > 0:
                 h -= 0.5 * self.curvature * float(radius @ radius)
         return -lie[:, 1:], h
+
+    def _fused(
+        self,
+        b: np.ndarray,
+        hg: np.ndarray,
+        f: np.ndarray,
+        g: np.ndarray,
+        df: np.ndarray,
+        dg: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The rows with ``hg = [hess | grad]`` (see ``__init__``): fewer numpy calls."""
+        n = self.n
+        fg = self._fg
+        fg[:, 0] = f
+        fg[:, 1:] = g
+        jac = hg @ fg  # (r, n + 1, 1 + m): rows :n [H f | H g], row n [L_f b | L_g b]
+        np.add(df, self._gamma_eye, out=self._d_f)
+        self._d_g[...] = dg.transpose(0, 2, 1)
+        # + [df^T grad + gamma grad | sum_i grad_i dg[i, k, :]] on rows :n (row n gets 0)
+        jac += (hg[:, n] @ self._d_flat).reshape(jac.shape)
+        sens = np.abs(jac) @ self._weights  # |J0| + |J1| a_bar (row n unused)
+        err = np.abs(hg) @ self.e_sdot  # |H| e_sdot, and |grad b|^T e_sdot in column n
+        sens += err
+        rad = self._rad
+        if self.dt > 0:
+            np.add(np.abs(fg) @ self._dt_weights, self._radius0, out=self._rad_n)
+        h = self.gamma * b
+        h += jac[:, n, 0]
+        h -= err[:, n]
+        h -= sens @ rad  # rad[n] = 0
+        if self.curvature > 0:
+            h -= 0.5 * self.curvature * float(rad @ rad)
+        return -jac[:, n, 1:], h

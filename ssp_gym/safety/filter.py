@@ -459,13 +459,11 @@ class _RowSetting:
     step rebuilds it. An array assigned equal to the current one keeps it.
     """
 
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.attr = "_" + name
+    # Only __set__: reads find the value in the instance __dict__ under the same name (a data
+    # descriptor without __get__ does not shadow it), so they cost a plain attribute lookup.
 
-    def __get__(self, obj: object, objtype: type | None = None):
-        if obj is None:
-            return self
-        return obj.__dict__[self.attr]
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.attr = name
 
     def __set__(self, obj: object, value) -> None:
         old = obj.__dict__.get(self.attr, _UNSET)
@@ -602,8 +600,9 @@ class SafetyFilter:
         self.solver = solver
         self._slack_weight = slack_weight
         self._fallback = fallback
-        self._bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
         self._row_builders: dict[int, SingleRowBuilder] = {}
+        self._shapes: dict[int, tuple[tuple[int, ...], ...]] = {}
         # How the single-step hot path evaluates the barriers: groups of barriers of one class
         # on one state slice that Barrier.stack() can evaluate together (spheres, half-spaces),
         # one point_all() call for each of the others ("slots").
@@ -687,6 +686,8 @@ class SafetyFilter:
         return gm, h, b
 
     def _check(self, s, a_des, f, g, df, dg, batch: bool):
+        if not batch:
+            return self._check_one(s, a_des, f, g, df, dg)
         s = np.asarray(s, dtype=float)
         a_des = np.asarray(a_des, dtype=float)
         f = np.asarray(f, dtype=float)
@@ -714,16 +715,54 @@ class SafetyFilter:
                     f"df must be {lead + (n, n)} and dg {lead + (n, self.m, n)}, "
                     f"got {df.shape} and {dg.shape}"
                 )
-        if batch:
-            self._check_finite(s, a_des, f, g, df, dg)
-        # single step (hot path): check s and a_des here; f, g, df, dg reach every row, whose
-        # finiteness is checked once after they are built
-        elif not math.isfinite(float(s.sum()) + float(a_des.sum())):
-            self._check_finite(s, a_des, f, g, df, dg)
+        self._check_finite(s, a_des, f, g, df, dg)
+        self._check_bound_sizes(n)
+        return s, a_des, f, g, df, dg
+
+    def _check_bound_sizes(self, n: int) -> None:
         if (self.e_s is not None and self.e_s.size != n) or (
             self.e_sdot is not None and self.e_sdot.size != n
         ):
             raise ValueError(f"e_s and e_sdot must have {n} entries (the state dimension)")
+
+    def _check_one(self, s, a_des, f, g, df, dg):
+        """:meth:`_check` for one system (the hot path): the expected shapes are cached per state
+        size, and the sizes of ``e_s`` / ``e_sdot`` are checked when the row builder for that
+        size is made (:meth:`_row_builder`)."""
+        s = np.asarray(s, dtype=float)
+        a_des = np.asarray(a_des, dtype=float)
+        f = np.asarray(f, dtype=float)
+        g = np.asarray(g, dtype=float)
+        if s.ndim != 1:
+            raise ValueError(f"state must be (n,), got {s.shape}")
+        n = s.shape[0]
+        shapes = self._shapes.get(n)
+        if shapes is None:
+            if self.n_state is not None and n != self.n_state:
+                raise ValueError(
+                    f"state has {n} entries, the filter expects n_state={self.n_state}"
+                )
+            m = self.m
+            shapes = self._shapes[n] = ((m,), (n,), (n, m), (n, n), (n, m, n))
+        if a_des.shape != shapes[0]:
+            raise ValueError(f"a_des must have shape {shapes[0]}, got {a_des.shape}")
+        if f.shape != shapes[1] or g.shape != shapes[2]:
+            raise ValueError(
+                f"f must be {shapes[1]} and g {shapes[2]}, got {f.shape} and {g.shape}"
+            )
+        if self.needs_jacobian:
+            if df is None or dg is None:
+                raise ValueError("this filter needs df and dg (e_s > 0 or dt > 0)")
+            df = np.asarray(df, dtype=float)
+            dg = np.asarray(dg, dtype=float)
+            if df.shape != shapes[3] or dg.shape != shapes[4]:
+                raise ValueError(
+                    f"df must be {shapes[3]} and dg {shapes[4]}, got {df.shape} and {dg.shape}"
+                )
+        # check s and a_des here; f, g, df, dg reach every row, whose finiteness is checked
+        # once after they are built
+        if not math.isfinite(float(s.sum()) + float(a_des.sum())):
+            self._check_finite(s, a_des, f, g, df, dg)
         return s, a_des, f, g, df, dg
 
     @staticmethod
@@ -753,7 +792,7 @@ class SafetyFilter:
         t0 = time.perf_counter()
         s, a_des, f, g, df, dg = self._check(s, a_des, f, g, df, dg, batch=False)
         n = s.shape[0]
-        b, grad, hess = self._buffers(n)
+        b, grad, hess, hg = self._buffers(n)
         for stacked, sl, rows, gix, _ in self._groups:
             v, gl = stacked.values_gradients(s[sl])
             b[rows] = v
@@ -767,22 +806,32 @@ class SafetyFilter:
         builder = self._row_builders.get(n)
         if builder is None:
             builder = self._row_builder(n)
-        gm, h = builder(b, grad, hess, f, g, df, dg)
+        gm, h = builder(b, grad, hess, f, g, df, dg, hg)
+        # rows are normalised, G_i / ||G_i||; the violation of the clipped nominal is computed
+        # on the raw rows and scaled (the same numbers, fewer operations)
         norm = np.sqrt(np.einsum("ij,ij->i", gm, gm))
         np.maximum(norm, 1e-9, out=norm)
-        gn = gm / norm[:, None]
-        hn = h / norm
         a0 = np.minimum(np.maximum(a_des, self.low), self.high)  # np.clip is slower here
-        viol0 = gn @ a0 - hn
+        viol0 = gm @ a0
+        viol0 -= h
+        viol0 /= norm
         # f, g, df, dg reach every row: one finiteness test of the rows covers them (a NaN or
         # inf anywhere in G or h makes some entry of viol0 NaN or inf)
-        if not math.isfinite(sum(viol0.tolist())):
+        viol = viol0.tolist()
+        if not math.isfinite(sum(viol)):
             self._check_finite(s, a_des, f, g, df, dg)
             raise ValueError("the CBF rows are not finite (barrier values or derivatives overflow)")
         b = b.copy()
-        self._last_rows = (gn, hn, b)
+        self._last_rows = (gm, h, norm, b)
+        if max(viol) <= 0.0:
+            # the clipped nominal meets every row: it is the optimum (QPCascade.solve's first
+            # case), and its residual is viol0
+            slack = np.zeros(self.n_behavioural)
+            return self._result(a0, a_des, "ok", None, "closed_form", 0, slack, b, viol0, t0)
+        gn = gm / norm[:, None]
+        hn = h / norm
         a, status, fb, qps, it, slack = self.cascade.solve(gn, hn, a_des, a0, viol0)
-        return self._result(a, a_des, status, fb, qps, it, slack, b, gn, hn, t0)
+        return self._result(a, a_des, status, fb, qps, it, slack, b, gn @ a - hn, t0)
 
     def refilter(self, a_des: np.ndarray) -> FilterResult:
         """Filter another nominal action at the state and dynamics of the last
@@ -805,14 +854,17 @@ class SafetyFilter:
             raise ValueError(f"a_des must have shape {(self.m,)}, got {a_des.shape}")
         if not np.all(np.isfinite(a_des)):
             raise ValueError("a_des contains NaN or inf")
-        gn, hn, b = last
+        gm, h, norm, b = last
+        gn = gm / norm[:, None]
+        hn = h / norm
         a0 = np.minimum(np.maximum(a_des, self.low), self.high)
         viol0 = gn @ a0 - hn
         a, status, fb, qps, it, slack = self.cascade.solve(gn, hn, a_des, a0, viol0)
-        return self._result(a, a_des, status, fb, qps, it, slack, b, gn, hn, t0)
+        return self._result(a, a_des, status, fb, qps, it, slack, b, gn @ a - hn, t0)
 
     def _row_builder(self, n: int) -> SingleRowBuilder:
         """The row builder for state size ``n`` with the current settings (cached)."""
+        self._check_bound_sizes(n)
         builder = SingleRowBuilder(
             n,
             self.m,
@@ -829,12 +881,14 @@ class SafetyFilter:
         self._row_builders[n] = builder
         return builder
 
-    def _buffers(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per-state-size buffers; entries outside each barrier's slice stay zero."""
+    def _buffers(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per-state-size buffers ``b, grad, hess`` and ``hg``, the array ``grad`` and ``hess``
+        are views of; entries outside each barrier's slice stay zero."""
         buf = self._bufs.get(n)
         if buf is None:
             r = len(self.barriers)
-            buf = (np.zeros(r), np.zeros((r, n)), np.zeros((r, n, n)))
+            hg = np.zeros((r, n + 1, n))  # [hess | grad], as SingleRowBuilder takes them
+            buf = (np.zeros(r), hg[:, n], hg[:, :n], hg)
             for stacked, _, _, gix, hix in self._groups:  # their constant derivatives
                 buf[2][hix] = stacked.hessian
                 if stacked.gradient is not None:
@@ -850,7 +904,7 @@ class SafetyFilter:
         f, g = model.fg(np.asarray(s, dtype=float))
         return self.filter_arrays(s, a_des, f, g)
 
-    def _result(self, a, a_des, status, fb, qps, it, slack, b, gn, hn, t0) -> FilterResult:
+    def _result(self, a, a_des, status, fb, qps, it, slack, b, residual, t0) -> FilterResult:
         return FilterResult(
             action=a,
             nominal=a_des,
@@ -862,7 +916,7 @@ class SafetyFilter:
             barrier_values=b,
             slack=slack,
             behavioural=self.behavioural,
-            residual=gn @ a - hn,
+            residual=residual,
             action_low=self.low,
             action_high=self.high,
         )
