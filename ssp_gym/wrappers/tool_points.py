@@ -22,6 +22,7 @@ by less than 0.01 mm -- far inside the 1 mm guard band.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -61,6 +62,8 @@ class ShaftPointBarrier(Barrier):
         self.lever = float(lever)
         self.pivot = np.asarray(pivot, dtype=np.float64).reshape(3)
         self._k = 0.5 * self.lever
+        self._pivot_t = tuple(self.pivot.tolist())
+        self._base_t = tuple(self.base.tolist())
         axis = getattr(inner, "axis", None)
         if axis is not None:  # the deadlock escape turns around a cylinder's axis
             self.axis = axis
@@ -98,20 +101,50 @@ class ShaftPointBarrier(Barrier):
         return self.local_all(x)[2]
 
     def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        # the single-step filter's hot path: the formulas of local_all on one point, no einsum
-        v = self.pivot - x
-        nv = float(np.sqrt(v @ v))
+        # the single-step filter's hot path: the formulas of local_all on one point, in Python
+        # floats (numpy calls dominate at this size). With u = v / |v|, c = k / |v| and the
+        # inner barrier's g, H at phi: J = (1 - c) I + c u u^T, so with w = H u, s = u.H u,
+        # J H J = (1 - c)^2 H + c (1 - c) (u w^T + w u^T) + c^2 s u u^T.
+        x0, x1, x2 = x.tolist()
+        p0, p1, p2 = self._pivot_t
+        v0, v1, v2 = p0 - x0, p1 - x1, p2 - x2
+        nv = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
         if nv < 1e-9:
             raise ValueError("tip position at the shaft's pivot: the tool geometry is undefined")
-        vh = v / nv
-        val, g, h = self.inner.point_all(x + self.base + self._k * (_EZ + vh))
-        gv = float(g @ vh)
-        c = self._k / nv
-        outer = np.outer(vh, vh)
-        jac = _I3 - c * (_I3 - outer)
-        gvh = np.outer(g, vh)
-        second = (3.0 * gv) * outer - gvh - gvh.T - gv * _I3
-        return float(val), g - c * (g - gv * vh), jac @ h @ jac + (c / nv) * second
+        u0, u1, u2 = v0 / nv, v1 / nv, v2 / nv
+        k = self._k
+        b0, b1, b2 = self._base_t
+        phi = np.array((x0 + b0 + k * u0, x1 + b1 + k * u1, x2 + b2 + k * (1.0 + u2)))
+        val, g, h = self.inner.point_all(phi)
+        g0, g1, g2 = g.tolist()
+        (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = h.tolist()
+        gv = g0 * u0 + g1 * u1 + g2 * u2
+        c = k / nv
+        grad = np.array((g0 - c * (g0 - gv * u0), g1 - c * (g1 - gv * u1), g2 - c * (g2 - gv * u2)))
+        w0 = h00 * u0 + h01 * u1 + h02 * u2
+        w1 = h10 * u0 + h11 * u1 + h12 * u2
+        w2 = h20 * u0 + h21 * u1 + h22 * u2
+        s = u0 * w0 + u1 * w1 + u2 * w2
+        a, bb, cs = (1.0 - c) ** 2, c * (1.0 - c), c * c * s
+        # (c / |v|) (3 gv u u^T - g u^T - u g^T - gv I): the second derivative of phi
+        q = c / nv
+        q3 = 3.0 * q * gv
+
+        def entry(hij, ui, uj, wi, wj, gi, gj, diag):
+            return (a * hij + bb * (ui * wj + wi * uj) + cs * ui * uj
+                    + q3 * ui * uj - q * (gi * uj + ui * gj) - (q * gv if diag else 0.0))
+
+        e00 = entry(h00, u0, u0, w0, w0, g0, g0, True)
+        e11 = entry(h11, u1, u1, w1, w1, g1, g1, True)
+        e22 = entry(h22, u2, u2, w2, w2, g2, g2, True)
+        e01 = entry(h01, u0, u1, w0, w1, g0, g1, False)
+        e02 = entry(h02, u0, u2, w0, w2, g0, g2, False)
+        e12 = entry(h12, u1, u2, w1, w2, g1, g2, False)
+        e10 = entry(h10, u1, u0, w1, w0, g1, g0, False)
+        e20 = entry(h20, u2, u0, w2, w0, g2, g0, False)
+        e21 = entry(h21, u2, u1, w2, w1, g2, g1, False)
+        hess = np.array(((e00, e01, e02), (e10, e11, e12), (e20, e21, e22)))
+        return float(val), grad, hess
 
     def __repr__(self) -> str:
         return (f"ShaftPointBarrier({self.inner!r}, base={self.base.tolist()}, "

@@ -108,3 +108,19 @@ def test_clf_under_the_filter_never_collides() -> None:
                 obs, _, _, _, info = env.step(action)
                 assert not info["collision"], (task, shape, seed, t, info["tool_margin"])
         env.close()
+
+
+@pytest.mark.parametrize("inner", [Sphere([0.01, -0.02, 0.03], 0.012),
+                                   Cylinder([0.0, 0.01, 0.02], [0.2, -0.3, 0.93], 0.01, 0.05)])
+def test_shaft_barrier_point_all_equals_batched(inner) -> None:
+    """The single-point hot path (Python floats) equals the batched derivatives everywhere in
+    the workspace, also with a horizontal base offset."""
+    bar = ShaftPointBarrier(inner, [0.001, -0.002, 0.0102], 0.0091, [0.0, 0.0, 0.19])
+    rng = np.random.default_rng(7)
+    x = rng.uniform(WORKSPACE_LOW, WORKSPACE_HIGH, size=(300, 3))
+    v, g, h = bar.local_all(x)
+    for i in range(len(x)):
+        pv, pg, ph = bar.point_all(x[i])
+        assert pv == pytest.approx(v[i], rel=1e-12, abs=1e-15)
+        np.testing.assert_allclose(pg, g[i], rtol=1e-10, atol=1e-13)
+        np.testing.assert_allclose(ph, h[i], rtol=1e-9, atol=1e-9 * max(1.0, np.abs(h[i]).max()))
