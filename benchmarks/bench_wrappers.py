@@ -2,7 +2,9 @@
 
 For each task (the four PSM tasks and PathFollow) and default zone shape, the scripted expert
 runs ``--episodes`` seeded episodes twice: on the bare env and under
-``SafetyFilterWrapper`` (default options: the shipped position-only model, the env's zones).
+``SafetyFilterWrapper`` (default options: the shipped position-only model, the env's zones),
+alternating bare and filtered episode by episode so that a change of machine load during the
+measurement affects both runs alike.
 Per filtered step it records
 
 * ``solve``: ``info["safety"]["solve_time"]`` (the filter's own timer: rows and QP);
@@ -76,38 +78,61 @@ class Run:
     episodes: int = 0
 
 
+def _episode(env: gym.Env, seed: int, out: Run, timer: _StepTimer | None) -> None:
+    """One seeded expert episode, its steps timed into ``out`` (``timer``: the filtered run's
+    timing wrapper just inside the filter, ``None`` for the bare env)."""
+    obs, _ = env.reset(seed=seed)
+    done = False
+    success = False
+    while not done:
+        action = env.unwrapped.oracle_action(obs)
+        t0 = time.perf_counter()
+        obs, _, terminated, truncated, info = env.step(action)
+        wall = time.perf_counter() - t0
+        out.step.append(wall)
+        if timer is not None:
+            out.solve.append(float(info["safety"]["solve_time"]))
+            out.overhead.append(wall - timer.last)
+            out.inner.append(timer.last)
+            out.interventions += int(bool(info["safety"]["intervened"]))
+            out.qp_solves += int(info["safety"].get("qp_status") != "closed_form")
+            out.escapes += int(bool(info["safety"].get("deadlock_escape", False)))
+        out.collisions += int(bool(info.get("collision", False)))
+        success = success or bool(info.get("is_success", False))
+        done = terminated or truncated
+    out.successes += int(success)
+    out.episodes += 1
+
+
 def run(env_id: str, nogo: str, episodes: int, filtered: bool) -> Run:
     """The expert for ``episodes`` seeded episodes, with or without the filter."""
     base = gym.make(env_id, nogo=nogo)
-    timer = _StepTimer(base)
-    env: gym.Env = SafetyFilterWrapper(timer) if filtered else base
+    timer = _StepTimer(base) if filtered else None
+    env: gym.Env = SafetyFilterWrapper(timer) if timer is not None else base
     out = Run()
     try:
         for ep in range(episodes):
-            obs, _ = env.reset(seed=ep)
-            done = False
-            success = False
-            while not done:
-                action = env.unwrapped.oracle_action(obs)
-                t0 = time.perf_counter()
-                obs, _, terminated, truncated, info = env.step(action)
-                wall = time.perf_counter() - t0
-                out.step.append(wall)
-                if filtered:
-                    out.solve.append(float(info["safety"]["solve_time"]))
-                    out.overhead.append(wall - timer.last)
-                    out.inner.append(timer.last)
-                    out.interventions += int(bool(info["safety"]["intervened"]))
-                    out.qp_solves += int(info["safety"].get("qp_status") != "closed_form")
-                    out.escapes += int(bool(info["safety"].get("deadlock_escape", False)))
-                out.collisions += int(bool(info.get("collision", False)))
-                success = success or bool(info.get("is_success", False))
-                done = terminated or truncated
-            out.successes += int(success)
-            out.episodes += 1
+            _episode(env, ep, out, timer)
     finally:
         env.close()
     return out
+
+
+def run_pair(env_id: str, nogo: str, episodes: int) -> tuple[Run, Run]:
+    """:func:`run` bare and filtered, alternating episode by episode (bare first), so that a
+    change of machine load during the measurement affects both runs alike."""
+    bare_env = gym.make(env_id, nogo=nogo)
+    timer = _StepTimer(gym.make(env_id, nogo=nogo))
+    filt_env = SafetyFilterWrapper(timer)
+    bare, filt = Run(), Run()
+    try:
+        for ep in range(episodes):
+            _episode(bare_env, ep, bare, None)
+            _episode(filt_env, ep, filt, timer)
+    finally:
+        bare_env.close()
+        filt_env.close()
+    return bare, filt
 
 
 def run_vector(n: int, nogo: str, steps: int) -> tuple[list[float], list[float], float]:
@@ -163,8 +188,7 @@ def main() -> None:
     worst_ratio, worst_median = 0.0, 0.0
     for env_id in args.tasks:
         for nogo in args.nogo:
-            bare = run(env_id, nogo, args.episodes, filtered=False)
-            filt = run(env_id, nogo, args.episodes, filtered=True)
+            bare, filt = run_pair(env_id, nogo, args.episodes)
             ratio = float(np.mean(filt.step) / np.mean(bare.step))
             ratio_med = float(np.median(filt.step) / np.median(bare.step))
             worst_ratio = max(worst_ratio, ratio)
