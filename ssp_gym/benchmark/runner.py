@@ -1,8 +1,9 @@
 """Run a benchmark profile end to end, in parallel, resumable: collect, train, evaluate, report.
 
 Stages (each unit of work is cached on disk as it finishes, so an interrupted sweep resumes
-without redoing finished units; the cache key of a unit is a hash of everything it depends on,
-so changing a setting reruns exactly what it affects):
+without redoing finished units; the cache key of a unit is a hash of its settings and of the
+package version, so changing a setting reruns exactly what it affects; after changing the code
+itself without a new version, use a fresh ``out``):
 
 1. **collect**: ``demos`` expert demonstrations per task that a trained policy needs (Minari
    datasets under ``out/demos``);
@@ -35,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ssp_gym import __version__
 from ssp_gym.benchmark.config import BenchmarkConfig, digest, env_id
 
 __all__ = ["BACKENDS", "BenchmarkRun", "cell_specs", "run_benchmark"]
@@ -247,8 +249,9 @@ def run_benchmark(
         for algo in trained:
             for seed in cfg.seeds:
                 unit = {"env_id": env_id(task), "algo": algo, "seed": seed,
-                        "steps": cfg.budgets[algo], "demos": cfg.demos, "root": root}
-                key = digest(unit)
+                        "steps": cfg.budgets[algo], "demos": cfg.demos, "root": root,
+                        "version": __version__}
+                key = digest({k: v for k, v in unit.items() if k != "root"})  # movable out
                 unit["dir"] = str((out / "policies" / f"{algo}-{_short(task)}-s{seed}").resolve())
                 unit["key"] = key
                 policy_paths[(env_id(task), algo, seed)] = str(Path(unit["dir"]) / "policy.pt")
@@ -275,7 +278,8 @@ def run_benchmark(
             policy_key = _read_json(Path(cell["policy_path"]).parent / "unit.json")["key"]
         name = (f"{cell['algo']}-{cell['task'].split('/')[-1].removesuffix('-v0')}-"
                 f"{cell['zone']}-{'ssp' if cell['safety'] else 'bare'}-s{cell['seed']}")
-        key = digest({k: v for k, v in cell.items() if k != "policy_path"} | {"p": policy_key})
+        key = digest({k: v for k, v in cell.items() if k != "policy_path"}
+                     | {"p": policy_key, "version": __version__})
         cell["file"] = str(out / "cells" / f"{name}-{key}.json")
         cached = _read_json(Path(cell["file"]))
         if cached is not None and cached.get("key") == key:
@@ -297,7 +301,7 @@ def run_benchmark(
     if cfg.paths_enabled:
         pcfg = {k: v for k, v in cfg.paths.items() if k != "enabled"}
         unit = {"config": pcfg, "dir": str((out / "paths").resolve())}
-        key = digest(pcfg)
+        key = digest(pcfg | {"version": __version__})
         cached = _read_json(out / "paths" / "unit.json")
         if cached is not None and cached.get("key") == key:
             paths_result = cached["result"]
