@@ -173,3 +173,21 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
         load_config(broken)
     with pytest.raises(ValueError, match="backend"):
         run_benchmark(quick, tmp_path, backend="slurm")
+
+
+def test_command_line_runs_a_profile(tmp_path, capsys) -> None:
+    from ssp_gym.cli import main
+
+    profile = tmp_path / "mini.toml"
+    profile.write_text('tasks = ["NeedlePick"]\nzones = ["cylinder"]\npolicies = ["adversary"]\n'
+                       'safety = [true]\nseeds = [3]\nrollouts = 1\nworkers = 1\n'
+                       '[paths]\nenabled = false\n')
+    assert main(["benchmark", "--config", str(profile), "--out", str(tmp_path / "out"),
+                 "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    table = parse_main_table(printed)
+    assert [(r["task"], r["method"]) for r in table] == [("NeedlePick", "SSP-Adversary")]
+    assert table[0]["collision"] == 0.0
+    assert "computed: evaluate 1" in printed
+    with pytest.raises(SystemExit):
+        main(["benchmark", "--profile", "quick", "--config", str(profile)])  # one or the other
