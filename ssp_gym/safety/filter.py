@@ -822,7 +822,7 @@ class SafetyFilter:
             self._check_finite(s, a_des, f, g, df, dg)
             raise ValueError("the CBF rows are not finite (barrier values or derivatives overflow)")
         b = b.copy()
-        self._last_rows = (gm, h, norm, b)
+        self._last_rows = (gm, h, norm, b, n)
         if max(viol) <= 0.0:
             # the clipped nominal meets every row: it is the optimum (QPCascade.solve's first
             # case), and its residual is viol0
@@ -854,13 +854,27 @@ class SafetyFilter:
             raise ValueError(f"a_des must have shape {(self.m,)}, got {a_des.shape}")
         if not np.all(np.isfinite(a_des)):
             raise ValueError("a_des contains NaN or inf")
-        gm, h, norm, b = last
+        gm, h, norm, b, _ = last
         gn = gm / norm[:, None]
         hn = h / norm
         a0 = np.minimum(np.maximum(a_des, self.low), self.high)
         viol0 = gn @ a0 - hn
         a, status, fb, qps, it, slack = self.cascade.solve(gn, hn, a_des, a0, viol0)
         return self._result(a, a_des, status, fb, qps, it, slack, b, gn @ a - hn, t0)
+
+    def last_gradients(self) -> np.ndarray:
+        """``grad b`` ``(r, n)`` of every row (in the order of :attr:`barriers`) at the state of
+        the last :meth:`filter_arrays` (or :meth:`filter`) call, as its rows used them (a copy).
+
+        Raises ``RuntimeError`` under the same conditions as :meth:`refilter`.
+        """
+        last = self.__dict__.get("_last_rows")
+        if last is None:
+            raise RuntimeError(
+                "last_gradients() needs a previous filter_arrays()/filter() call with the current "
+                "settings"
+            )
+        return self._bufs[last[4]][1].copy()
 
     def _row_builder(self, n: int) -> SingleRowBuilder:
         """The row builder for state size ``n`` with the current settings (cached)."""

@@ -375,11 +375,12 @@ class SafetyLayer(gym.Wrapper):
         )
         self._spatial = ~self._filter.behavioural
         self._all_spatial = bool(self._spatial.all())
-        self._escape_barriers = [
-            b for b in self._filter.barriers if not b.behavioural and not isinstance(b, HalfSpace)
-        ]
+        self._escape_rows = np.array([
+            i for i, b in enumerate(self._filter.barriers)
+            if not b.behavioural and not isinstance(b, HalfSpace)
+        ], dtype=int)
+        self._escape_barriers = [self._filter.barriers[i] for i in self._escape_rows]
         self._wall_barriers = [b for b in self._filter.barriers if isinstance(b, HalfSpace)]
-        self._escape_slots = [(b, list(b.state_indices)) for b in self._escape_barriers]
         self._wall_slots = [(b, list(b.state_indices)) for b in self._wall_barriers]
         self._escape_on = bool(self._escape_barriers) and any(
             m.escape_deadlock for m in self.members
@@ -425,25 +426,24 @@ class SafetyLayer(gym.Wrapper):
             self._filter.needs_jacobian = True
 
     def _escape(
-        self, s: np.ndarray, a: np.ndarray, f: np.ndarray, g: np.ndarray
+        self, s: np.ndarray, a: np.ndarray, f: np.ndarray, g: np.ndarray, values: np.ndarray
     ) -> tuple[np.ndarray, bool]:
         """Add a tangential component to a nominal that heads into a zone (module docstring);
-        ``f``, ``g``: the model at ``s`` (as the filter used them)."""
+        ``f``, ``g``: the model at ``s`` and ``values`` the barrier values, as the filter's step
+        at ``s`` used them (its gradients are read back with ``last_gradients``)."""
         speed = math.sqrt(float(a[:3] @ a[:3]))
         if speed < 1e-9 or a.size < 3:
             return a, False
         sdot = f + g @ a
-        worst = None
-        worst_rate = 0.0
-        for bar, sl in self._escape_slots:
-            value, local_grad, _ = bar.point_all(s[sl])
-            rate = float(local_grad @ sdot[sl]) + self.gamma * value
-            if rate < worst_rate:
-                worst, worst_rate, worst_local, worst_sl = bar, rate, local_grad, sl
-        if worst is None:
+        rows = self._escape_rows
+        grads = self._filter.last_gradients()[rows]
+        rates = grads @ sdot
+        rates += self.gamma * values[rows]
+        k = int(rates.argmin())  # the first of the most negative rates, as a loop would pick
+        if not rates[k] < 0.0:
             return a, False
-        worst_grad = np.zeros_like(s)  # the barrier's gradient on the full state
-        worst_grad[worst_sl] = worst_local
+        worst = self._escape_barriers[k]
+        worst_grad = grads[k]  # the barrier's gradient on the full state
         normal = g.T @ worst_grad  # action direction that increases b
         nn = _norm(normal)
         if nn < 1e-12:
@@ -533,7 +533,7 @@ class SafetyLayer(gym.Wrapper):
                 progress = float(result.action[:3] @ a_des[:3]) / speed2 if speed2 > 0 else 1.0
                 # Stalled against a zone (or already going round it): steer the nominal around.
                 if progress < 0.3 or self._escaping:
-                    a_esc, escaped = self._escape(s, a_des, f, g)
+                    a_esc, escaped = self._escape(s, a_des, f, g, result.barrier_values)
                     self._escaping = escaped
                     if escaped:
                         first_time = result.solve_time

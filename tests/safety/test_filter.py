@@ -443,6 +443,11 @@ def test_refilter_reuses_the_rows():
         assert np.array_equal(again.barrier_values, fresh.barrier_values)
     with pytest.raises(ValueError, match="shape"):
         filt.refilter(np.zeros(3))
+    grads = filt.last_gradients()  # the rows' gradients at s, full state, in barrier order
+    for bar, gr in zip(filt.barriers, grads):
+        assert np.allclose(gr, bar.gradient(s), rtol=1e-12, atol=1e-14)
     filt.gamma = 5.0  # rows built with the old gamma must not be reused
     with pytest.raises(RuntimeError, match="previous"):
         filt.refilter(np.zeros(4))
+    with pytest.raises(RuntimeError, match="previous"):
+        filt.last_gradients()
