@@ -12,6 +12,9 @@ Adding your own barrier: subclass :class:`Barrier` and implement
 :meth:`Barrier.local_value_gradient` on the sliced coordinates ``x`` of shape ``(N, k)``.
 The Hessian (used by the robust rows) defaults to central finite differences of your gradient;
 override :meth:`Barrier.local_hessian` (or :meth:`Barrier.local_all`) if you have it analytically.
+The single-step filter calls :meth:`Barrier.point_all` once per barrier and step; several
+barriers of one class can instead be evaluated together by returning a
+:class:`StackedBarriers` from the class method :meth:`Barrier.stack` (as :class:`Sphere` does).
 
 >>> import numpy as np
 >>> from ssp_gym.safety import Barrier

@@ -194,10 +194,11 @@ def single_row_solution(
             continue
         if hl is None:
             hl = hn.tolist()
-        mu = _row_root(gn[i].tolist(), hl[i], ad, lo, hi)
+        gi = gn[i].tolist()
+        mu = _row_root(gi, hl[i], ad, lo, hi)
         if mu is None:
             continue  # row i alone cannot be met inside the box
-        cand = np.minimum(np.maximum(a_des - mu * gn[i], low), high)
+        cand = np.array([min(max(aj - mu * gj, lj), uj) for gj, aj, lj, uj in zip(gi, ad, lo, hi)])
         if (gn @ cand - hn).max() <= 1e-9:
             return cand
     return None
@@ -525,6 +526,14 @@ class SafetyFilter:
 
     The state, action and barrier slices are all configurable, so the same filter runs on the
     6-D PSM pose with a 4-D motion action or on a point mass.
+
+    The single-step hot path (:meth:`filter_arrays`) keeps the constants of the rows in a
+    :class:`~ssp_gym.safety.cbf.SingleRowBuilder` and evaluates barriers that
+    :meth:`~ssp_gym.safety.barriers.Barrier.stack` can group (spheres, half-spaces on one state
+    slice) in one pass. The settings ``gamma``, ``e_sdot``, ``e_s``, ``dt``, ``curvature``,
+    ``dual``, ``e_sdot_l1``, ``action_bound`` and ``needs_jacobian`` may be reassigned between
+    steps (the cached constants are then rebuilt); assign new arrays rather than changing them
+    in place.
     """
 
     gamma = _RowSetting()
