@@ -43,8 +43,10 @@ onto the zone's tangent plane with nothing left of it: the CBF-QP stalls at the 
 QP's action keeps less than 30 % of the nominal's progress and the nominal heads into the most
 constraining spatial barrier within 60 degrees of head-on, a tangential component (around a
 cylinder's axis, horizontally around a sphere) of the nominal's size is added to the *nominal*
-and the QP is solved again; this goes on while the QP keeps intervening, so a nominal that keeps
-heading back into the zone does not chatter. The QP's safety rows are untouched (the applied
+and the QP is solved again; this goes on while the QP keeps intervening and the nominal still
+heads into that barrier (within 84 degrees of head-on: a hysteresis, so that a nominal that turns
+back and forth near 60 degrees does not switch the escape on and off every step), so a nominal
+that keeps heading back into the zone does not chatter. The QP's safety rows are untouched (the applied
 action is still the QP's), and ``info["safety"]["deadlock_escape"]`` says so. The sense of
 rotation is the side with more room to the workspace walls; it flips after 5 stalled steps.
 
@@ -450,7 +452,7 @@ class SafetyLayer(gym.Wrapper):
             return a, False
         normal /= nn
         inward = -float(a @ normal) / _norm(a)
-        if inward < 0.5:  # glancing: the QP slides along the zone by itself
+        if inward < (0.1 if self._escaping else 0.5):  # glancing: the QP slides along by itself
             return a, False
         axis = getattr(worst, "axis", _VERTICAL)
         tangent = np.zeros_like(a)
