@@ -4,14 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from ssp_gym.policies._cli import _non_negative
+
 __all__ = ["register"]
-
-
-def _workers(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0 (0: one per core), got {value}")
-    return value
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -34,7 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="local process pool (default) or Ray")
     p.add_argument("--address", default=None,
                    help="Ray cluster address (auto, ray://host:10001); default a local instance")
-    p.add_argument("--workers", type=_workers, default=None,
+    p.add_argument("--workers", type=_non_negative, default=None,
                    help="local processes (default the profile's; 0: one per core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_benchmark)
