@@ -529,7 +529,8 @@ class SafetyLayer(gym.Wrapper):
             else:
                 (f, g), df, dg = model.fg(s), None, None
             result = filt.filter_arrays(s, a_des, f, g, df, dg)
-            intervened = result.intervened
+            change = (result.action - a_des).tolist()  # what the filter changed
+            intervened = max(map(abs, change)) > 1e-9  # = result.intervened
             if self._escape_on and intervened and result.status == "ok":
                 speed2 = float(a_des[:3] @ a_des[:3])
                 progress = float(result.action[:3] @ a_des[:3]) / speed2 if speed2 > 0 else 1.0
@@ -545,6 +546,7 @@ class SafetyLayer(gym.Wrapper):
                         slow = math.sqrt(float(act3 @ act3)) < 0.15 * math.sqrt(speed2)
                         self._stalled = self._stalled + 1 if slow else 0
                         intervened = True
+                        change = (result.action - a_des).tolist()
             elif self._escape_on:
                 self._escaping = False
             applied = nominal.copy()
@@ -560,6 +562,8 @@ class SafetyLayer(gym.Wrapper):
                 "error": invalid or "started inside a zone", "deadlock_escape": False,
             }
             min_b = math.nan
+            diff = applied - nominal
+            correction = math.sqrt(float(diff @ diff))
         else:
             # FilterResult.as_dict() without its copies: every array here is fresh this step
             values = result.barrier_values
@@ -574,15 +578,17 @@ class SafetyLayer(gym.Wrapper):
                 "barrier_values": values,
                 "active": result.residual >= -1e-7,
                 "slack": result.slack,
-                "max_violation": result.max_violation,
+                "max_violation": (
+                    float(result.residual.max()) if self._all_spatial else result.max_violation
+                ),
                 "deadlock_escape": escaped,
             }
             spatial_values = values if self._all_spatial else values[self._spatial]
             min_b = float(spatial_values.min()) if spatial_values.size else math.inf
+            # ||applied - nominal||: they differ only in the filtered entries
+            correction = math.sqrt(sum(c * c for c in change))
         safety["min_spatial_barrier"] = min_b
         info["safety"] = safety
-        diff = applied - nominal
-        correction = math.sqrt(float(diff @ diff))
         self.stats.update(
             correction, bool(safety["intervened"]), min_b if not math.isnan(min_b) else math.inf,
             bool(info.get("collision", False)), safety["status"],
