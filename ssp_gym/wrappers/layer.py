@@ -46,7 +46,8 @@ cylinder's axis, horizontally around a sphere) of the nominal's size is added to
 and the QP is solved again; this goes on while the QP keeps intervening and the nominal still
 heads into that barrier (within 84 degrees of head-on: a hysteresis, so that a nominal that turns
 back and forth near 60 degrees does not switch the escape on and off every step), so a nominal
-that keeps heading back into the zone does not chatter. The QP's safety rows are untouched (the applied
+that keeps heading back into the zone does not chatter. The QP's safety rows are untouched (the
+second QP reuses the first one's rows, :meth:`~ssp_gym.safety.SafetyFilter.refilter`; the applied
 action is still the QP's), and ``info["safety"]["deadlock_escape"]`` says so. The sense of
 rotation is the side with more room to the workspace walls; it flips after 5 stalled steps.
 
