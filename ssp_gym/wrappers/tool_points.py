@@ -126,23 +126,21 @@ class ShaftPointBarrier(Barrier):
         w2 = h20 * u0 + h21 * u1 + h22 * u2
         s = u0 * w0 + u1 * w1 + u2 * w2
         a, bb, cs = (1.0 - c) ** 2, c * (1.0 - c), c * c * s
-        # (c / |v|) (3 gv u u^T - g u^T - u g^T - gv I): the second derivative of phi
+        # (c / |v|) (3 gv u u^T - g u^T - u g^T - gv I): the second derivative of phi; with
+        # t = (c^2 s + 3 gv c / |v|) the u u^T coefficient, entry (i, j) of the Hessian is
+        # a h_ij + bb (u_i w_j + w_i u_j) + t u_i u_j - q (g_i u_j + u_i g_j) - q gv delta_ij
         q = c / nv
-        q3 = 3.0 * q * gv
-
-        def entry(hij, ui, uj, wi, wj, gi, gj, diag):
-            return (a * hij + bb * (ui * wj + wi * uj) + cs * ui * uj
-                    + q3 * ui * uj - q * (gi * uj + ui * gj) - (q * gv if diag else 0.0))
-
-        e00 = entry(h00, u0, u0, w0, w0, g0, g0, True)
-        e11 = entry(h11, u1, u1, w1, w1, g1, g1, True)
-        e22 = entry(h22, u2, u2, w2, w2, g2, g2, True)
-        e01 = entry(h01, u0, u1, w0, w1, g0, g1, False)
-        e02 = entry(h02, u0, u2, w0, w2, g0, g2, False)
-        e12 = entry(h12, u1, u2, w1, w2, g1, g2, False)
-        e10 = entry(h10, u1, u0, w1, w0, g1, g0, False)
-        e20 = entry(h20, u2, u0, w2, w0, g2, g0, False)
-        e21 = entry(h21, u2, u1, w2, w1, g2, g1, False)
+        t = cs + 3.0 * q * gv
+        qg = q * gv
+        e00 = a * h00 + 2.0 * (bb * u0 * w0 - q * g0 * u0) + t * u0 * u0 - qg
+        e11 = a * h11 + 2.0 * (bb * u1 * w1 - q * g1 * u1) + t * u1 * u1 - qg
+        e22 = a * h22 + 2.0 * (bb * u2 * w2 - q * g2 * u2) + t * u2 * u2 - qg
+        e01 = a * h01 + bb * (u0 * w1 + w0 * u1) + t * u0 * u1 - q * (g0 * u1 + u0 * g1)
+        e10 = a * h10 + bb * (u1 * w0 + w1 * u0) + t * u1 * u0 - q * (g1 * u0 + u1 * g0)
+        e02 = a * h02 + bb * (u0 * w2 + w0 * u2) + t * u0 * u2 - q * (g0 * u2 + u0 * g2)
+        e20 = a * h20 + bb * (u2 * w0 + w2 * u0) + t * u2 * u0 - q * (g2 * u0 + u2 * g0)
+        e12 = a * h12 + bb * (u1 * w2 + w1 * u2) + t * u1 * u2 - q * (g1 * u2 + u1 * g2)
+        e21 = a * h21 + bb * (u2 * w1 + w2 * u1) + t * u2 * u1 - q * (g2 * u1 + u2 * g1)
         hess = np.array(((e00, e01, e02), (e10, e11, e12), (e20, e21, e22)))
         return float(val), grad, hess
 
