@@ -300,6 +300,9 @@ def _combine(
 # ---------------------------------------------------------------------------------------------
 
 
+_HESS_2I = ((2.0, 0.0, 0.0), (0.0, 2.0, 0.0), (0.0, 0.0, 2.0))
+
+
 class Sphere(Barrier):
     """Outside a sphere: ``b(x) = ||x - c||^2 - r^2`` (the paper's form).
 
@@ -322,6 +325,7 @@ class Sphere(Barrier):
         self.radius = _positive("radius", radius)
         self._hess = 2.0 * np.eye(len(self.state_indices))
         self._hess.setflags(write=False)
+        self._center_t = tuple(self.center.tolist())
 
     def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         w = x - self.center
@@ -338,6 +342,13 @@ class Sphere(Barrier):
     def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         w = x - self.center
         return float(w @ w) - self.radius**2, 2.0 * w, self._hess
+
+    def _point_floats3(self, x0: float, x1: float, x2: float) -> tuple[float, tuple, tuple]:
+        """:meth:`point_all` of a 3-D sphere at a point given as three floats, in floats."""
+        c0, c1, c2 = self._center_t
+        w0, w1, w2 = x0 - c0, x1 - c1, x2 - c2
+        val = (w0 * w0 + w1 * w1 + w2 * w2) - self.radius**2
+        return val, (2.0 * w0, 2.0 * w1, 2.0 * w2), _HESS_2I
 
     @classmethod
     def stack(cls, barriers: Sequence[Barrier]) -> StackedBarriers | None:
@@ -469,11 +480,15 @@ class Cylinder(Barrier):
         return self.local_all(x)[2]
 
     def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        # the same mathematics as components() + _combine(), in Python floats for one point
         # (two small arrays are made at the end: numpy calls dominate at this size)
+        val, g, h = self._point_floats3(*x.tolist())
+        return val, np.array(g), np.array(h)
+
+    def _point_floats3(self, x0: float, x1: float, x2: float) -> tuple[float, tuple, tuple]:
+        """Value, gradient and Hessian (nested tuples) at one point given as three floats."""
+        # the same mathematics as components() + _combine(), in Python floats for one point
         v0, v1, v2 = self._axis_t
         c0, c1_, c2_ = self._center_t
-        x0, x1, x2 = x.tolist()
         w0, w1, w2 = x0 - c0, x1 - c1_, x2 - c2_
         z = w0 * v0 + w1 * v1 + w2 * v2
         p0, p1, p2 = w0 - z * v0, w1 - z * v1, w2 - z * v2
@@ -524,8 +539,8 @@ class Cylinder(Barrier):
         h01 = k2 * p0 * p1 + kv * v0 * v1 + cc * d0 * d1
         h02 = k2 * p0 * p2 + kv * v0 * v2 + cc * d0 * d2
         h12 = k2 * p1 * p2 + kv * v1 * v2 + cc * d1 * d2
-        grad = np.array((ma * gr0 + mb * gz0, ma * gr1 + mb * gz1, ma * gr2 + mb * gz2))
-        hess = np.array(((h00, h01, h02), (h01, h11, h12), (h02, h12, h22)))
+        grad = (ma * gr0 + mb * gz0, ma * gr1 + mb * gz1, ma * gr2 + mb * gz2)
+        hess = ((h00, h01, h02), (h01, h11, h12), (h02, h12, h22))
         return val, grad, hess
 
     def exact_outside(self, s: np.ndarray) -> np.ndarray:

@@ -62,6 +62,11 @@ class ShaftPointBarrier(Barrier):
         self.lever = float(lever)
         self.pivot = np.asarray(pivot, dtype=np.float64).reshape(3)
         self._k = 0.5 * self.lever
+        # the built-in zones' float path (only for the exact classes: a subclass may differ)
+        self._inner_floats = (
+            inner._point_floats3 if type(inner) in (Sphere, Cylinder) and len(
+                inner.state_indices) == 3 else None
+        )
         self._pivot_t = tuple(self.pivot.tolist())
         self._base_t = tuple(self.base.tolist())
         axis = getattr(inner, "axis", None)
@@ -114,10 +119,14 @@ class ShaftPointBarrier(Barrier):
         u0, u1, u2 = v0 / nv, v1 / nv, v2 / nv
         k = self._k
         b0, b1, b2 = self._base_t
-        phi = np.array((x0 + b0 + k * u0, x1 + b1 + k * u1, x2 + b2 + k * (1.0 + u2)))
-        val, g, h = self.inner.point_all(phi)
-        g0, g1, g2 = g.tolist()
-        (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = h.tolist()
+        phi0, phi1, phi2 = x0 + b0 + k * u0, x1 + b1 + k * u1, x2 + b2 + k * (1.0 + u2)
+        if self._inner_floats is not None:  # Sphere / Cylinder: no arrays in between
+            val, (g0, g1, g2), h = self._inner_floats(phi0, phi1, phi2)
+        else:
+            val, g, h = self.inner.point_all(np.array((phi0, phi1, phi2)))
+            g0, g1, g2 = g.tolist()
+            h = h.tolist()
+        (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = h
         gv = g0 * u0 + g1 * u1 + g2 * u2
         c = k / nv
         grad = np.array((g0 - c * (g0 - gv * u0), g1 - c * (g1 - gv * u1), g2 - c * (g2 - gv * u2)))
