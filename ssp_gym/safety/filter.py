@@ -799,6 +799,7 @@ class SafetyFilter:
         mathematics of :func:`~ssp_gym.safety.cbf.robust_cbf_rows_single`).
         """
         t0 = time.perf_counter()
+        self._last_rows = None  # until this call's rows exist (refilter after a failed call)
         s, a_des, f, g, df, dg = self._check(s, a_des, f, g, df, dg, batch=False)
         n = s.shape[0]
         b, grad, hess, hg = self._buffers(n)

@@ -443,6 +443,11 @@ def test_refilter_reuses_the_rows():
         assert np.array_equal(again.barrier_values, fresh.barrier_values)
     with pytest.raises(ValueError, match="shape"):
         filt.refilter(np.zeros(3))
+    with pytest.raises(ValueError, match="NaN"):  # a failed call leaves no rows to reuse
+        filt.filter_arrays(s, np.full(4, np.nan), f, g, df, dg)
+    with pytest.raises(RuntimeError, match="previous"):
+        filt.refilter(np.zeros(4))
+    filt.filter_arrays(s, rng.uniform(-1, 1, 4), f, g, df, dg)
     grads = filt.last_gradients()  # the rows' gradients at s, full state, in barrier order
     for bar, gr in zip(filt.barriers, grads):
         assert np.allclose(gr, bar.gradient(s), rtol=1e-12, atol=1e-14)
