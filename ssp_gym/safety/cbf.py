@@ -218,7 +218,7 @@ class SingleRowBuilder:
         self.n, self.m = n, m
         self.gamma = float(gamma)
         self.dual = dual
-        self.e_sdot = None if e_sdot is None else np.asarray(e_sdot, dtype=float)
+        self.e_sdot = None if e_sdot is None else np.array(e_sdot, dtype=float)  # frozen
         self.e1 = 0.0
         if dual == "l1":
             self.e1 = float(
