@@ -800,6 +800,7 @@ class SafetyFilter:
         """
         t0 = time.perf_counter()
         self._last_rows = None  # until this call's rows exist (refilter after a failed call)
+        self._last_normalised = None  # their normalised form, once computed
         s, a_des, f, g, df, dg = self._check(s, a_des, f, g, df, dg, batch=False)
         n = s.shape[0]
         b, grad, hess, hg = self._buffers(n)
@@ -840,6 +841,7 @@ class SafetyFilter:
             return self._result(a0, a_des, "ok", None, "closed_form", 0, slack, b, viol0, t0)
         gn = gm / norm[:, None]
         hn = h / norm
+        self._last_normalised = (gn, hn)
         a, status, fb, qps, it, slack = self.cascade.solve(gn, hn, a_des, a0, viol0)
         return self._result(a, a_des, status, fb, qps, it, slack, b, gn @ a - hn, t0)
 
@@ -865,8 +867,12 @@ class SafetyFilter:
         if not np.all(np.isfinite(a_des)):
             raise ValueError("a_des contains NaN or inf")
         gm, h, norm, b, _ = last
-        gn = gm / norm[:, None]
-        hn = h / norm
+        normalised = self._last_normalised
+        if normalised is None:
+            gn = gm / norm[:, None]
+            hn = h / norm
+            self._last_normalised = normalised = (gn, hn)
+        gn, hn = normalised
         a0 = np.minimum(np.maximum(a_des, self.low), self.high)
         viol0 = gn @ a0 - hn
         a, status, fb, qps, it, slack = self.cascade.solve(gn, hn, a_des, a0, viol0)
