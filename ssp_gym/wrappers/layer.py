@@ -49,7 +49,8 @@ back and forth near 60 degrees does not switch the escape on and off every step)
 that keeps heading back into the zone does not chatter. The QP's safety rows are untouched (the
 second QP reuses the first one's rows, :meth:`~ssp_gym.safety.SafetyFilter.refilter`; the applied
 action is still the QP's), and ``info["safety"]["deadlock_escape"]`` says so. The sense of
-rotation is the side with more room to the workspace walls; it flips after 5 stalled steps.
+rotation is the side with more room to the workspace walls 3 cm along the tangent; it flips after
+5 stalled steps.
 
 ``info["safety"]`` (written by the leader every step) holds the nominal and applied env actions,
 whether the filter intervened, the QP status, fallback, solve time, the barrier values and the
@@ -79,7 +80,10 @@ StateFn = Callable[[Any], np.ndarray]
 #: How the zero-order hold over one control period is accounted for (see the module docstring).
 SAMPLED_DATA_MODES = ("convex", "drift_box", "none")
 
-
+#: How far along the escape tangent the walls are probed to pick the side (metres). About a
+#: zone's radius: a 1 cm probe chose the wall side of a sphere touching a wall and pinned the tool
+#: between zone and wall for the rest of the episode.
+_SIDE_PROBE = 0.03
 _VERTICAL = np.array([0.0, 0.0, 1.0])
 _X_AXIS = np.array([1.0, 0.0, 0.0])
 
@@ -472,14 +476,15 @@ class SafetyLayer(gym.Wrapper):
         return np.minimum(np.maximum(out, self._filter.low), self._filter.high), True
 
     def _escape_side(self, s: np.ndarray, a: np.ndarray, tangent: np.ndarray, flip: bool) -> float:
-        """Sense of rotation: the side with more room to the workspace walls (then the nominal's
-        side); after a stall, the other sense."""
+        """Sense of rotation: the side with more room to the workspace walls, probed
+        ``_SIDE_PROBE`` along the tangent (then the nominal's side); after a stall, the other
+        sense."""
         if flip:
             return -self._escape_sign
         room = []
         for sign in (1.0, -1.0):
             probe = s.copy()
-            probe[:3] += sign * 0.01 * tangent[:3]
+            probe[:3] += sign * _SIDE_PROBE * tangent[:3]
             walls = [w.point_all(probe[sl])[0] for w, sl in self._wall_slots]
             room.append(min(walls) if walls else np.inf)
         if abs(room[0] - room[1]) > 1e-3 and min(room) < 0.01:
