@@ -171,7 +171,10 @@ def _ms(values: list[float], q: float) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=3, help="seeded episodes per case")
+    parser.add_argument("--episodes", type=int, default=6,
+                        help="seeded episodes per case (default 6; with 3 the ratio is noisy: "
+                        "one row of an idle 3-episode run reached 1.57 where 6-episode runs "
+                        "stayed under 1.35)")
     parser.add_argument("--nogo", nargs="+", default=["sphere", "cylinder"],
                         choices=["sphere", "cylinder"], help="default zone shapes")
     parser.add_argument("--tasks", nargs="+", default=TASKS, help="env ids")

@@ -97,7 +97,38 @@ def main() -> None:
                 f"in {best['success_no_violation']:.2f} (paper's best SSP row "
                 f"{paper:.2f}): {verdict} the bar."
             )
-    lines += ["", "![collision and success](figures/collision_success.png)", ""]
+    lines += [
+        "",
+        "## Reading these numbers",
+        "",
+        "* **Safety.** The SSP rows are the policies' own actions through `SafetyFilterWrapper` "
+        "with its defaults; the collision rates above are ground truth from the simulator, not "
+        "the filter's own estimate. The bare rows collide almost always because every default "
+        "zone sits on the straight route from the start to the first target, which the CLF "
+        "follower, the diffusion policy and DEX all take.",
+        "* **Budgets.** DEX ran for "
+        f"{cfg.budgets.get('dex', 'n/a')} env steps per task and seed, a tenth of the paper's "
+        "(`benchmarks/full.toml` has the paper's 100k; DEX took 221 to 493 s per 10k steps here, "
+        "so that is 12 runs of 40 to 80 minutes). At this budget DEX solves NeedleReach but "
+        "not the grasping tasks, and the "
+        "diffusion policy (trained on 100 scripted demonstrations, zone-unaware) solves "
+        "NeedleReach and NeedlePick but not GauzeRetrieve or PegTransfer, so those SSP-DP / "
+        "SSP-DEX rows cannot reach the bar whatever the filter does.",
+        "* **Where SSP-CLF fails** it is stalled, not unsafe: the filter keeps the tool out of "
+        "the zone and the deadlock escape does not always find the way round (a tilted cylinder "
+        "reaching the tray floor, a waypoint next to the zone after a grasp), or the CLF "
+        "follower stops short of the goal near the tray floor where the learned model has "
+        "little control authority.",
+        "* **Units.** Safe margin: millimetres of signed distance (the paper reports its barrier "
+        "value in its own scaling, so the two margin columns are not comparable). Time: "
+        "milliseconds per step for the policy plus the whole safety layer on one CPU core; "
+        "the paper reports 1.6 to 10 ms. Errors: the shipped full-pose model on the real "
+        "transitions; they are large where a policy's actions leave the demonstrations' "
+        "range (DP and DEX on the grasping tasks).",
+        "",
+        "![collision and success](figures/collision_success.png)",
+        "",
+    ]
     body = (run / "results.md").read_text().split("\n", 1)[1]  # drop the run's own title
     body = body.replace("](collision_success.png)", "](figures/collision_success.png)")
     body = body.replace("](trajectory.png)", "](figures/trajectory.png)")
