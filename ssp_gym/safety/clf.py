@@ -165,8 +165,41 @@ class CLFPathFollower:
         self._c[0, : self.m] = LgV / nrm
         self._u[0] = (-LfV - self.beta * V) / nrm
         self._qp.run(self._g, self._c, self._u, self._l)
-        sol = self._qp.results.x
-        a = np.clip(sol[: self.m], self.low, self.high)
-        return CLFResult(
-            a, self.index, target.copy(), V, float(max(sol[self.m], 0.0)), _status(self._qp)
-        )
+        if self._qp.ok:
+            sol = self._qp.results.x
+            a = np.clip(sol[: self.m], self.low, self.high)
+            return CLFResult(
+                a, self.index, target.copy(), V, float(max(sol[self.m], 0.0)), _status(self._qp)
+            )
+        # proxsuite can report this always-feasible problem (the slack is unbounded enough)
+        # infeasible, even solved cold; its x is then meaningless (a zero action that stalls the
+        # follower). Solve it exactly through its one-dimensional dual instead.
+        a, sigma = self._dual_solution(self._c[0, : self.m], float(self._u[0]))
+        return CLFResult(a, self.index, target.copy(), V, sigma, "dual_bisection")
+
+    def _dual_solution(self, n: np.ndarray, u: float) -> tuple[np.ndarray, float]:
+        """Exact solution of ``min |a|^2 + sigma^2 + rho sigma`` s.t. ``n.a - sigma <= u``,
+        ``sigma >= 0``, the action box: for the multiplier ``lam >= 0`` the minimiser is
+        ``a = clip(-lam n / 2)``, ``sigma = max(0, (lam - rho) / 2)``, and the row's value
+        ``n.a - sigma`` falls monotonically in ``lam``; bisection finds where it meets ``u``."""
+        rho = float(self._g[self.m])
+
+        def primal(lam: float) -> tuple[np.ndarray, float]:
+            return np.clip(-0.5 * lam * n, self.low, self.high), max(0.0, 0.5 * (lam - rho))
+
+        def row(lam: float) -> float:
+            a, sig = primal(lam)
+            return float(n @ a) - sig
+
+        if row(0.0) <= u:  # the zero action already meets the condition
+            return primal(0.0)
+        lo, hi = 0.0, 1.0
+        while row(hi) > u:
+            hi *= 2.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if row(mid) > u:
+                lo = mid
+            else:
+                hi = mid
+        return primal(hi)

@@ -81,3 +81,28 @@ def test_clf_bad_inputs():
         CLFPathFollower(np.zeros((3, 3)), -np.ones(3), np.ones(3), beta=-1.0)
     with pytest.raises(ValueError):
         CLFPathFollower(np.zeros((3, 3)), -np.ones(3), np.ones(3), c=0.0)
+
+
+def test_clf_dual_solution_matches_the_qp():
+    """The exact fallback used when proxsuite misreports the (always feasible) CLF-QP as
+    infeasible gives the QP's own solution wherever proxsuite does solve it."""
+    rng = np.random.default_rng(3)
+    path = np.zeros((2, 3))
+    clf = CLFPathFollower(path, -np.ones(3), np.ones(3), beta=15.0, delta=1e-6)
+    checked = 0
+    for _ in range(200):
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        u = float(rng.uniform(-3.0, 1.0))
+        clf._c[0, :3] = n
+        clf._u[0] = u
+        clf._qp.run(clf._g, clf._c, clf._u, clf._l)
+        if not clf._qp.ok:
+            continue
+        a_qp, sig_qp = clf._qp.results.x[:3], clf._qp.results.x[3]
+        a, sig = clf._dual_solution(n, u)
+        np.testing.assert_allclose(a, a_qp, atol=1e-6)
+        assert sig == pytest.approx(max(sig_qp, 0.0), abs=1e-6)
+        assert n @ a - sig <= u + 1e-9  # the row holds
+        checked += 1
+    assert checked > 150

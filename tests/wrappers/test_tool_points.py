@@ -124,3 +124,18 @@ def test_shaft_barrier_point_all_equals_batched(inner) -> None:
         assert pv == pytest.approx(v[i], rel=1e-12, abs=1e-15)
         np.testing.assert_allclose(pg, g[i], rtol=1e-10, atol=1e-13)
         np.testing.assert_allclose(ph, h[i], rtol=1e-9, atol=1e-9 * max(1.0, np.abs(h[i]).max()))
+
+
+def test_clf_follower_under_the_filter_reaches_the_goal() -> None:
+    """NeedleReach, cylinder, reset seed 10002: proxsuite once reported the CLF-QP infeasible
+    near the tray floor and the follower stopped 9 mm short (zero action); its exact dual
+    fallback now carries it to the goal."""
+    env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="cylinder"))
+    policy = CLFPolicy(env)
+    obs, _ = env.reset(seed=10002)
+    for t in range(100):
+        action, _ = policy.predict(obs, episode_start=np.array([t == 0]))
+        obs, _, _, _, info = env.step(action)
+        assert not info["collision"]
+    assert info["is_success"]
+    env.close()
