@@ -49,6 +49,7 @@ __all__ = [
     "ALL_TASKS",
     "BENCH_POLICIES",
     "BenchmarkConfig",
+    "FILTER_KEYS",
     "TRAINED_POLICIES",
     "digest",
     "env_id",
@@ -69,9 +70,11 @@ BENCH_POLICIES: tuple[str, ...] = ("clf", "dp", "dex", "bc", "expert", "adversar
 #: The ones that are trained (and need demonstrations).
 TRAINED_POLICIES: tuple[str, ...] = ("dp", "dex", "bc")
 _ZONES = ("cylinder", "sphere")
-_FILTER_KEYS = frozenset({
-    "gamma", "margin", "robust", "sampled_data", "curvature", "escape_deadlock", "solver",
-    "position_only",
+#: The ``SafetyFilterWrapper`` keywords a TOML ``[filter]`` table may set (the rest take
+#: objects: a model, barriers, functions). Checked against the wrapper's signature in the tests.
+FILTER_KEYS = frozenset({
+    "gamma", "env_zones", "margin", "e_sdot", "e_s", "robust", "sampled_data", "curvature",
+    "invalid_action", "unsafe_start", "escape_deadlock", "workspace", "solver",
 })
 
 
@@ -139,9 +142,9 @@ class BenchmarkConfig:
         unknown = set(self.budgets) - set(TRAINED_POLICIES)
         if unknown:
             raise bad(f"budgets for untrained or unknown policies: {sorted(unknown)}")
-        unknown = set(self.filter) - _FILTER_KEYS
+        unknown = set(self.filter) - FILTER_KEYS
         if unknown:
-            raise bad(f"unknown [filter] keys {sorted(unknown)}; allowed: {sorted(_FILTER_KEYS)}")
+            raise bad(f"unknown [filter] keys {sorted(unknown)}; allowed: {sorted(FILTER_KEYS)}")
         if not isinstance(self.paths, dict):
             raise bad("[paths] must be a table")
         if self.paths.get("enabled", True):

@@ -268,6 +268,8 @@ def plot_trajectory(result: dict[str, Any], path: str | Path,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from ssp_gym.benchmark.paths import _shade_runs  # the path figure's shading of CBF steps
+
     traj = result["trajectory"]
     cell = result["cell"]
     tip = np.asarray(traj["tip"]) * 1e3
@@ -305,13 +307,11 @@ def plot_trajectory(result: dict[str, Any], path: str | Path,
     if bare is not None and bare.get("trajectory"):
         bm = np.asarray(bare["trajectory"]["margin_mm"])
         ax2.plot(np.arange(1, len(bm) + 1), bm, color="#ff7f0e", alpha=0.8, label="bare policy")
-    on = np.asarray(traj["intervened"], dtype=bool)
-    for k in np.flatnonzero(on):
-        ax2.axvspan(k + 0.5, k + 1.5, color="#2ca02c", alpha=0.15, lw=0)
+    _shade_runs(ax2, [bool(x) for x in traj["intervened"]])
     ax2.axhline(0.0, color="#d62728", lw=1.0)
     ax2.set_xlabel("control step")
     ax2.set_ylabel("margin (mm)")
-    ax2.set_title("safe margin along the trajectory (green: filter active)", fontsize=10)
+    ax2.set_title("safe margin along the trajectory (shaded: filter active)", fontsize=10)
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
     fig.tight_layout()

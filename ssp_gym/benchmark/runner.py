@@ -42,9 +42,6 @@ from ssp_gym.benchmark.config import BenchmarkConfig, digest, env_id
 __all__ = ["BACKENDS", "BenchmarkRun", "cell_specs", "run_benchmark"]
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
-#: Which rollout of a cell records its trajectory (for the figures): every filtered cell and
-#: its bare twin record rollout 0.
-_RECORD = True
 
 
 @dataclass
@@ -183,7 +180,8 @@ def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
                         cells.append({
                             "task": env_id(task), "zone": zone, "algo": algo, "safety": safety,
                             "seed": seed, "rollouts": cfg.rollouts,
-                            "filter": dict(cfg.filter) if safety else {}, "record": _RECORD,
+                            "filter": dict(cfg.filter) if safety else {},
+                            "record": True,  # rollout 0's trajectory, for the figures
                         })
     return cells
 

@@ -172,7 +172,8 @@ def tool_point_barriers(env: object, zones: Sequence[Zone], margin: float = 0.0,
     """Barriers on the tip position keeping every checked tool point of ``env`` out of every
     zone, over the env's whole workspace and every yaw.
 
-    With ``env.unwrapped.tool_point_geometry()`` (the SSP envs): shifted zones for the points
+    With ``env.unwrapped.tool_point_geometry()`` (the SSP envs; ``None`` counts as absent):
+    shifted zones for the points
     at fixed offsets and :class:`ShaftPointBarrier` for the others. Without it: the offsets of
     the current pose (:func:`~ssp_gym.wrappers.zones.tool_point_offsets`), shifted vertically and
     grown by their horizontal part (points that only the yaw turns).
@@ -181,9 +182,9 @@ def tool_point_barriers(env: object, zones: Sequence[Zone], margin: float = 0.0,
         raise ValueError(f"margin must be a non-negative number of metres, got {margin}")
     base_env = getattr(env, "unwrapped", env)
     fn = getattr(base_env, "tool_point_geometry", None)
-    if fn is None:
+    geo: dict[str, Any] | None = fn() if fn is not None else None
+    if geo is None:  # no method, or a stand-in that has no geometry to give
         return zone_barriers(zones, tool_point_offsets(env), margin, state_indices)
-    geo: dict[str, Any] = fn()
     base = np.asarray(geo["base"], dtype=np.float64)
     lever = np.asarray(geo["lever"], dtype=np.float64)
     radius = np.asarray(geo["radius"], dtype=np.float64)

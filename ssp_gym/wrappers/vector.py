@@ -257,12 +257,9 @@ class _SubEnvView(gym.Env):
     def tool_point_offsets(self) -> np.ndarray:
         return self._offsets
 
-    def __getattr__(self, name: str) -> Any:
-        # tool_point_geometry exists only when the sub-env has it (tool_points.py asks for it)
-        if name == "tool_point_geometry" and self.__dict__.get("_geometry") is not None:
-            geometry = self.__dict__["_geometry"]
-            return lambda: geometry
-        raise AttributeError(name)
+    def tool_point_geometry(self) -> dict[str, Any] | None:
+        # the sub-env's geometry, or None when it has none (tool_point_barriers then falls back)
+        return self._geometry
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         return self._obs, {}

@@ -151,6 +151,13 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
     assert full.seeds == [0, 1, 2] and full.rollouts == 20 and full.demos == 100
     assert set(full.tasks) == set(ALL_TASKS) and set(quick.tasks) == set(ALL_TASKS)
     assert full.budgets["dex"] == 100_000
+    import inspect
+
+    from ssp_gym.benchmark.config import FILTER_KEYS
+    from ssp_gym.wrappers import SafetyFilterWrapper
+
+    # every [filter] key the config accepts is a real keyword of the wrapper
+    assert FILTER_KEYS <= set(inspect.signature(SafetyFilterWrapper.__init__).parameters)
     bad = [
         ({"tasks": ["NeedleThread"]}, "unknown task"),
         ({"zones": ["cube"]}, "unknown zone"),
