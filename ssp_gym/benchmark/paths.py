@@ -268,7 +268,8 @@ class DetourCLFPolicy(CLFPolicy):
             self._blocked = np.zeros(len(path), dtype=bool)
         m = self._model.n_action
         self._detour = CLFPathFollower(path[:1].copy(), -np.ones(m), np.ones(m), beta=self.beta,
-                                       c=self.c, delta=self.delta, state_indices=self._pos)
+                                       c=self.c, delta=self.delta, state_indices=self._pos,
+                                       saturation=self.saturation)
         self.detouring = False
 
     def _act(self, obs: dict[str, np.ndarray], deterministic: bool) -> np.ndarray:

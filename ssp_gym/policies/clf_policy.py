@@ -46,6 +46,16 @@ class CLFPolicy(Policy):
         beta: CLF decay rate (1/s), paper ~15.
         delta: waypoint switching threshold on ``||x - x*_i||^2`` (m^2).
         c: scale of ``V``.
+        via_radius: grasping tasks only: the follower moves on from a via point (the point
+            above the object, the lift point, the point above the goal) once the tip is within
+            this distance (m) of it; the grasp point and the goal are held, as every path's last
+            point. A via point can sit next to a no-go zone (the env keeps the task poses 2 mm
+            clear), closer than the safety filter's robust margin lets the tool come, and with
+            the 1 mm ``delta`` the follower then waits there for the rest of the episode
+            (measured with ``saturation="clip"``: 7 of the 8 PegTransfer SSP-CLF failures in 120
+            benchmark episodes).
+        saturation: how the action box enters the CLF step, ``"clip"`` (the paper's) or
+            ``"qp"`` (see :mod:`ssp_gym.safety.clf`).
     """
 
     algo = "clf"
@@ -59,12 +69,22 @@ class CLFPolicy(Policy):
         beta: float = 15.0,
         delta: float = 1e-6,
         c: float = 1.0,
+        via_radius: float = 0.004,
+        saturation: str = "clip",
     ) -> None:
         if not (beta > 0 and delta > 0 and c > 0):
             raise ValueError("beta, delta and c must be positive")
         self.env_id = env_id
         self.position_only = bool(position_only)
+        if not via_radius >= 0:
+            raise ValueError(f"via_radius must be >= 0, got {via_radius}")
         self.beta, self.delta, self.c = float(beta), float(delta), float(c)
+        self.via_radius = float(via_radius)
+        from ssp_gym.safety.clf import SATURATION_MODES
+
+        if saturation not in SATURATION_MODES:
+            raise ValueError(f"saturation must be one of {SATURATION_MODES}, got {saturation!r}")
+        self.saturation = saturation
         self.env: gym.Env | None = None
         self._model: Any = None
         self._path: np.ndarray | None = None
@@ -103,9 +123,10 @@ class CLFPolicy(Policy):
         grasp = bool(getattr(self.env.unwrapped, "has_grasp", False)) and len(path) > 3
         legs = [path[: _GRASP_WAYPOINT + 1], path[_GRASP_WAYPOINT:]] if grasp else [path]
         m = self._model.n_action
+        delta = max(self.delta, self.via_radius**2) if grasp else self.delta
         self._followers = [
             CLFPathFollower(leg, -np.ones(m), np.ones(m), beta=self.beta, c=self.c,
-                            delta=self.delta, state_indices=self._pos)
+                            delta=delta, state_indices=self._pos, saturation=self.saturation)
             for leg in legs
         ]
         self._phase = 0
@@ -139,9 +160,13 @@ class CLFPolicy(Policy):
 
     def _metadata(self) -> dict[str, Any]:
         return {"env_id": self.env_id, "position_only": self.position_only, "beta": self.beta,
-                "delta": self.delta, "c": self.c}
+                "delta": self.delta, "c": self.c, "via_radius": self.via_radius,
+                "saturation": self.saturation}
 
     @classmethod
     def _from_file(cls, meta: dict[str, Any], tensors: dict[str, Any]) -> CLFPolicy:
+        # files written before via_radius / saturation existed followed via points to delta
+        # with the box inside the QP
         return cls(None, meta["env_id"], position_only=meta["position_only"], beta=meta["beta"],
-                   delta=meta["delta"], c=meta["c"])
+                   delta=meta["delta"], c=meta["c"], via_radius=meta.get("via_radius", 0.0),
+                   saturation=meta.get("saturation", "qp"))

@@ -1,16 +1,31 @@
 """CLF-QP reference path follower (the paper's "CLF-based policy").
 
-``V(s) = ||c (s - s_des)||^2`` over the tracked state entries, and at every step
+``V(s) = ||c (s - s_des)||^2`` over the tracked state entries. The paper's step is
 
-    min_a ||a||^2 + sigma^2 + rho sigma   s.t.  (L_f V + L_g V a + beta V) / ||L_g V|| <= sigma,
-                                                 sigma >= 0,  a_low <= a <= a_high,
+    min_a ||a||^2   s.t.   L_f V + L_g V a + beta V <= 0,
 
-solved with one persistent proxsuite QP (dense, box constraints, warm-started). The slack
-``sigma`` keeps the problem feasible when the action box cannot deliver the requested decay
-rate; it is reported in :class:`CLFResult`. The linear term makes it an *exact* penalty: the
-row is normalised, so its multiplier is at most the largest action norm in the box, and with
-``rho = slack_weight`` above that (checked in the constructor) ``sigma = 0`` whenever the
-condition can be met: the min-norm CLF action is then exactly the paper's.
+one linear row and no action box. How the box ``a_low <= a <= a_high`` enters is ``saturation``:
+
+* ``"clip"`` (default, the paper's): the row's min-norm solution in closed form,
+  ``a = min(u, 0) n`` with ``n = L_g V / ||L_g V||`` and ``u = -(L_f V + beta V) / ||L_g V||``,
+  clipped to the box (what the env does to any action). Far from the waypoint the action is the
+  unboxed one clipped per entry, so an entry whose error is small stays small: the follower heads
+  for the waypoint and settles on it smoothly. ``sigma`` reports how much of the requested decay
+  the clipped action misses.
+* ``"qp"``: the box inside the QP, with a feasibility slack,
+
+      min_a ||a||^2 + sigma^2 + rho sigma  s.t. (L_f V + L_g V a + beta V) / ||L_g V|| <= sigma,
+                                               sigma >= 0,  a_low <= a <= a_high,
+
+  solved with one persistent proxsuite QP (dense, box constraints, warm-started). The linear
+  term makes it an *exact* penalty: the row is normalised, so its multiplier is at most the
+  largest action norm in the box, and with ``rho = slack_weight`` above that (checked in the
+  constructor) ``sigma = 0`` whenever the condition can be met, and the action is then the
+  paper's min-norm one. When the box cannot deliver the rate the exact penalty maximises the
+  decrease instead: every entry saturates to a box corner, and near a waypoint the action flips
+  between corners (bang-bang). Measured on the benchmark's SSP-CLF cells (480 episodes, see
+  ``benchmarks/RESULTS.md``), those flips held the filtered tool at a zone in 13 episodes that
+  ``"clip"`` finishes.
 
 Waypoint rule (paper): start at the reference point closest to the state; track ``s*_i`` and move
 on to ``s*_{i+1}`` once ``||s - s*_i||^2 < Delta`` (the last point is held).
@@ -35,7 +50,10 @@ import numpy as np
 from ssp_gym.safety.filter import _INF, _check_box, _PersistentQP, _status
 from ssp_gym.safety.protocols import ControlAffine
 
-__all__ = ["CLFPathFollower", "CLFResult"]
+__all__ = ["CLFPathFollower", "CLFResult", "SATURATION_MODES"]
+
+#: How the action box enters the CLF step (see the module docstring).
+SATURATION_MODES = ("clip", "qp")
 
 
 @dataclass
@@ -69,9 +87,12 @@ class CLFPathFollower:
     state_indices:
         Which state entries are tracked (default: the first ``k``).
     slack_weight:
-        ``rho``, the exact-penalty weight of the feasibility slack (must exceed
-        ``2 * ||max(|a_low|, |a_high|)||``; much larger values, ~1e4, upset proxsuite's
+        ``rho``, the exact-penalty weight of the feasibility slack of ``saturation="qp"`` (must
+        exceed ``2 * ||max(|a_low|, |a_high|)||``; much larger values, ~1e4, upset proxsuite's
         scaling and infeasibility test).
+    saturation:
+        ``"clip"`` (the paper's unboxed min-norm action, clipped to the box) or ``"qp"`` (the
+        box inside the QP); see the module docstring.
     """
 
     def __init__(
@@ -85,6 +106,7 @@ class CLFPathFollower:
         delta: float = 1e-6,
         state_indices: Sequence[int] | None = None,
         slack_weight: float = 100.0,
+        saturation: str = "clip",
     ):
         p = np.asarray(path, dtype=float)
         if p.ndim != 2 or p.shape[0] == 0 or not np.all(np.isfinite(p)):
@@ -100,6 +122,11 @@ class CLFPathFollower:
             raise ValueError("beta and delta must be positive")
         self.beta = float(beta)
         self.delta = float(delta)
+        if saturation not in SATURATION_MODES:
+            raise ValueError(
+                f"saturation must be one of {SATURATION_MODES}, got {saturation!r}"
+            )
+        self.saturation = saturation
         cv = np.broadcast_to(np.asarray(c, dtype=float), (k,)).copy()
         if np.any(cv <= 0) or not np.all(np.isfinite(cv)):
             raise ValueError(f"c must be positive, got {c}")
@@ -162,8 +189,16 @@ class CLFPathFollower:
         LfV = float(dV @ f[self.idx])
         LgV = dV @ g[self.idx]
         nrm = max(float(np.linalg.norm(LgV)), 1e-12)
-        self._c[0, : self.m] = LgV / nrm
-        self._u[0] = (-LfV - self.beta * V) / nrm
+        n = LgV / nrm
+        u = (-LfV - self.beta * V) / nrm
+        if self.saturation == "clip":
+            # the paper's problem has one row and no box: its solution is min(u, 0) n in closed
+            # form; the box then clips it (what the env does to any action)
+            a = np.clip(min(u, 0.0) * n, self.low, self.high)
+            sigma = max(float(n @ a) - u, 0.0)
+            return CLFResult(a, self.index, target.copy(), V, sigma, "closed_form")
+        self._c[0, : self.m] = n
+        self._u[0] = u
         self._qp.run(self._g, self._c, self._u, self._l)
         if self._qp.ok:
             sol = self._qp.results.x

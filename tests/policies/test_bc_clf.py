@@ -27,3 +27,50 @@ def test_clf_follower_on_needle_reach() -> None:
     env.close()
     assert res.success == 1.0, res
     assert res.collision_rate == 0.0
+
+
+def _filtered_clf_episode(task: str, zone: str, seed: int, **clf_kwargs) -> tuple[bool, int]:
+    """One SSP-CLF episode of the benchmark: (success, steps with a collision at a substep)."""
+    import gymnasium as gym
+    import numpy as np
+
+    from ssp_gym.wrappers import SafetyFilterWrapper
+
+    env = SafetyFilterWrapper(gym.make(f"SSP/{task}-v0", nogo=zone), gamma=10.0)
+    pol = CLFPolicy(env, **clf_kwargs)
+    obs, _ = env.reset(seed=seed)
+    collisions, success = 0, False
+    for t in range(100):
+        action, _ = pol.predict(obs, episode_start=np.array([t == 0]))
+        obs, _, terminated, truncated, info = env.step(action)
+        collisions += bool(info["collision"])
+        success = bool(info["is_success"])
+        if success or terminated or truncated:
+            break
+    env.close()
+    return success, collisions
+
+
+def test_clf_saturation_clip_gets_round_the_zone() -> None:
+    """Benchmark episode GauzeRetrieve / sphere / reset seed 12019: with the box inside the
+    CLF-QP the nominal flips between box corners in front of the sphere and the filtered tool
+    never gets round it; the paper's clipped min-norm action gets round and finishes."""
+    assert _filtered_clf_episode("GauzeRetrieve", "sphere", 12019, saturation="qp") == (False, 0)
+    assert _filtered_clf_episode("GauzeRetrieve", "sphere", 12019) == (True, 0)
+
+
+def test_clf_via_radius_passes_a_via_point_next_to_the_zone() -> None:
+    """Benchmark episode PegTransfer / sphere / reset seed 10010: the point above the goal peg
+    is closer to the zone than the safety filter lets the tool come; with a 1 mm threshold the
+    follower waits 3 mm from it for the rest of the episode, with ``via_radius`` it goes on."""
+    assert _filtered_clf_episode("PegTransfer", "sphere", 10010, via_radius=0.0) == (False, 0)
+    assert _filtered_clf_episode("PegTransfer", "sphere", 10010) == (True, 0)
+
+
+def test_clf_bad_arguments() -> None:
+    import pytest
+
+    with pytest.raises(ValueError, match="via_radius"):
+        CLFPolicy(via_radius=-1.0)
+    with pytest.raises(ValueError, match="saturation"):
+        CLFPolicy(saturation="box")
