@@ -13,6 +13,7 @@ summary.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import platform
 import shutil
@@ -34,6 +35,31 @@ def _cells(run: Path) -> list[dict]:
     if not cells:
         raise SystemExit(f"{run}/cells holds no finished cells: run ssp-gym benchmark first")
     return cells
+
+
+def _clf_failures(rollouts: Path) -> str:
+    """The bullet on the SSP-CLF episodes that did not succeed without violation."""
+    with rollouts.open(newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["method"] == "SSP-CLF"]
+    failed = [r for r in rows if float(r["success_no_violation"]) < 1.0]
+    text = (
+        "* **The CLF follower** is the paper's: the min-norm action of the CLF condition, "
+        "clipped to the action box (`CLFPolicy(saturation=\"clip\")`); on the grasping tasks it "
+        "moves on from a via point (above the object, the lift point, above the goal) within "
+        "4 mm (`via_radius`), since the env keeps those poses only 2 mm clear of a zone, closer "
+        "than the filter's robust margin lets the tool come. SSP-CLF episodes without success "
+        f"without violation: {len(failed)} of {len(rows)}"
+    )
+    if not failed:
+        return text + "."
+    collided = sum(float(r["collision"]) > 0 for r in failed)
+    listed = ", ".join(
+        f"{r['task']} / {r['zone']} / reset seed {r['reset_seed']}" for r in failed
+    )
+    timed_out = ("ran out of time with the tool held outside the zone by the filter")
+    if collided == 0:
+        return text + f" ({listed}); none collided: each {timed_out}."
+    return text + f" ({listed}); {collided} collided, the others {timed_out}."
 
 
 def main() -> None:
@@ -114,11 +140,7 @@ def main() -> None:
         "diffusion policy (trained on 100 scripted demonstrations, zone-unaware) solves "
         "NeedleReach and NeedlePick but not GauzeRetrieve or PegTransfer, so those SSP-DP / "
         "SSP-DEX rows cannot reach the bar whatever the filter does.",
-        "* **Where SSP-CLF fails** it is stalled, not unsafe: the filter keeps the tool out of "
-        "the zone and the deadlock escape does not always find the way round (a tilted cylinder "
-        "reaching the tray floor, a waypoint next to the zone after a grasp), or the CLF "
-        "follower stops short of the goal near the tray floor where the learned model has "
-        "little control authority.",
+        _clf_failures(run / "rollouts.csv"),
         "* **Units.** Safe margin: millimetres of signed distance (the paper reports its barrier "
         "value in its own scaling, so the two margin columns are not comparable). Time: "
         "milliseconds per step for the policy plus the whole safety layer on one CPU core; "
