@@ -40,10 +40,11 @@ rest of the episode (measured: about 90 of 100 steps in the CBF phase, progress 
 the straight path). With ``detour=True`` (default) the nominal is :class:`DetourCLFPolicy`: the
 same CLF-QP, but while its current waypoint is blocked by a zone its target is the point
 ``NOMINAL_LOOKAHEAD`` (6 mm, the env's look-ahead) beyond the tool's progress along the path, at
-most ``DETOUR_REACH`` (5 mm) from the tool (so the CLF-QP stays feasible in the action box instead
-of saturating to a corner); the filter's deadlock escape then carries the tool round the zone and
-the plain CLF takes over again behind it. Without zones it is exactly :class:`CLFPolicy`. The
-zone knowledge only moves the nominal's target: safety still comes from the filter alone.
+most ``DETOUR_REACH`` (5 mm) from the tool (so the CLF action stays inside the action box, pointing
+at the target, instead of being clipped entry by entry); the filter's deadlock escape then carries
+the tool round the zone and the plain CLF takes over again behind it. Without zones it is exactly
+:class:`CLFPolicy`. The zone knowledge only moves the nominal's target: safety still comes from the
+filter alone.
 
 Outputs of :func:`run_path_experiment` (in ``out``): ``paths.json`` (every number, per episode
 too, and the trajectory of the figure), ``paths.md`` (:func:`render_markdown` of that dict),
