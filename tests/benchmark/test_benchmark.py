@@ -92,6 +92,28 @@ def test_markdown_table_parses_back_into_the_csv_numbers(tiny_run) -> None:
         parse_main_table("| a | b |\n|---|---|\n")
 
 
+def test_write_results_reports_the_bar_from_the_run(tiny_run, tmp_path) -> None:
+    """``benchmarks/write_results.py`` (what regenerates RESULTS.md) reads the bar and the
+    SSP-CLF failures from the run's own files."""
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "write_results.py"
+    out = tmp_path / "RESULTS.md"
+    subprocess.run([sys.executable, str(script), str(tiny_run.out), "--out", str(out)],
+                   check=True, capture_output=True)
+    text = out.read_text()
+    summary = json.loads((tiny_run.out / "summary.json").read_text())
+    ssp = [r for r in summary if r["safety"]]
+    collided = sum(r["collision"] > 0 for r in ssp)
+    assert f"SSP rows with a collision: **{collided} of {len(ssp)}**" in text
+    with (tiny_run.out / "rollouts.csv").open(newline="") as fh:
+        clf = [r for r in csv.DictReader(fh) if r["method"] == "SSP-CLF"]
+    failed = sum(float(r["success_no_violation"]) < 1 for r in clf)
+    assert f"without violation: {failed} of {len(clf)}" in text
+    assert "## Main table" in text and (tmp_path / "figures" / "collision_success.png").is_file()
+
+
 def test_resume_skips_finished_cells(tiny_run) -> None:
     out = tiny_run.out
     again = run_benchmark(tiny(paths=TINY_PATHS), out, progress=False)
