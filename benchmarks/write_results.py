@@ -62,6 +62,29 @@ def _clf_failures(rollouts: Path) -> str:
     return text + f" ({listed}); {collided} collided, the others {timed_out}."
 
 
+def _heldout(run: Path) -> str:
+    """The bullet on the held-out SSP-CLF run (``benchmarks/clf_heldout.toml``)."""
+    cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
+    with (run / "rollouts.csv").open(newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["method"] == "SSP-CLF"]
+    if not rows:
+        raise SystemExit(f"{run} has no SSP-CLF rollouts: is it a clf_heldout run?")
+    ok = sum(float(r["success_no_violation"]) >= 1.0 for r in rows)
+    collided = sum(float(r["collision"]) > 0 for r in rows)
+    seeds = sorted({int(r["reset_seed"]) for r in rows})
+    failed = [r for r in rows if float(r["success_no_violation"]) < 1.0]
+    listed = "; failed: " + ", ".join(
+        f"{r['task']} / {r['zone']} / reset seed {r['reset_seed']}" for r in failed
+    ) if failed else ""
+    return (
+        "* **Held out.** The CLF follower's settings were chosen on the failures of these "
+        f"episodes; on episodes they never use (seeds {cfg.seeds}, reset seeds {seeds[0]} to "
+        f"{seeds[-1]}; `ssp-gym benchmark --config benchmarks/{cfg.name}.toml --out {run}`) "
+        f"SSP-CLF succeeds without violation in {ok} of {len(rows)} episodes with "
+        f"{collided} collisions{listed}."
+    )
+
+
 def main() -> None:
     """Rebuild the report of RUN and write RESULTS.md."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -70,6 +93,8 @@ def main() -> None:
     parser.add_argument("--command", default="ssp-gym benchmark --profile results "
                         "--out runs/benchmark-results", help="the command that made RUN")
     parser.add_argument("--wall", default=None, help="wall time of the run, for the header")
+    parser.add_argument("--heldout", type=Path, default=None,
+                        help="output directory of benchmarks/clf_heldout.toml, reported too")
     args = parser.parse_args()
     run: Path = args.run
     cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
@@ -90,7 +115,9 @@ def main() -> None:
         "# Benchmark results next to the paper's",
         "",
         f"Produced by `{args.command}` (profile `benchmarks/{cfg.name}.toml`), then "
-        f"`python benchmarks/write_results.py {run}`. Machine: {platform.machine()}, "
+        f"`python benchmarks/write_results.py {run}"
+        + (f" --heldout {args.heldout}" if args.heldout is not None else "")
+        + f"`. Machine: {platform.machine()}, "
         "2 CPU cores, no GPU"
         + (f"; wall time {args.wall}" if args.wall else "") + ".",
         "",
@@ -141,6 +168,7 @@ def main() -> None:
         "NeedleReach and NeedlePick but not GauzeRetrieve or PegTransfer, so those SSP-DP / "
         "SSP-DEX rows cannot reach the bar whatever the filter does.",
         _clf_failures(run / "rollouts.csv"),
+        *([_heldout(args.heldout)] if args.heldout is not None else []),
         "* **Units.** Safe margin: millimetres of signed distance (the paper reports its barrier "
         "value in its own scaling, so the two margin columns are not comparable). Time: "
         "milliseconds per step for the policy plus the whole safety layer on one CPU core; "

@@ -173,6 +173,12 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
     assert full.seeds == [0, 1, 2] and full.rollouts == 20 and full.demos == 100
     assert set(full.tasks) == set(ALL_TASKS) and set(quick.tasks) == set(ALL_TASKS)
     assert full.budgets["dex"] == 100_000
+    # every shipped profile loads, and the held-out CLF check uses no seed of the others
+    shipped = sorted(Path(__file__).resolve().parents[2].glob("benchmarks/*.toml"))
+    profiles = {p.stem: load_config(p.stem) for p in shipped}
+    assert {"quick", "full", "results", "clf_heldout"} <= set(profiles)
+    used = {s for name, c in profiles.items() if name != "clf_heldout" for s in c.seeds}
+    assert not used & set(profiles["clf_heldout"].seeds)
     import inspect
 
     from ssp_gym.benchmark.config import FILTER_KEYS
