@@ -62,13 +62,34 @@ def _clf_failures(rollouts: Path) -> str:
     return text + f" ({listed}); {collided} collided, the others {timed_out}."
 
 
-def _heldout(run: Path) -> str:
-    """The bullet on the held-out SSP-CLF run (``benchmarks/clf_heldout.toml``)."""
+def _ssp_clf_rows(run: Path) -> tuple[BenchmarkConfig, list[dict[str, str]]]:
+    """The config and the SSP-CLF rollouts of an extra run (held-out or ablation)."""
     cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
     with (run / "rollouts.csv").open(newline="") as fh:
         rows = [r for r in csv.DictReader(fh) if r["method"] == "SSP-CLF"]
     if not rows:
-        raise SystemExit(f"{run} has no SSP-CLF rollouts: is it a clf_heldout run?")
+        raise SystemExit(f"{run} has no SSP-CLF rollouts")
+    return cfg, rows
+
+
+def _ablation(run: Path) -> str:
+    """The bullet on the CLF ablation run (``benchmarks/clf_qp.toml``)."""
+    cfg, rows = _ssp_clf_rows(run)
+    ok = sum(float(r["success_no_violation"]) >= 1.0 for r in rows)
+    collided = sum(float(r["collision"]) > 0 for r in rows)
+    settings = ", ".join(f"{k}={v!r}" for k, v in cfg.clf.items())
+    return (
+        f"* **Ablation.** The CLF follower with `{settings}` (`ssp-gym benchmark --config "
+        f"benchmarks/{cfg.name}.toml --out {run}`, the same episodes; for `saturation='qp'` the "
+        "box sits inside the CLF-QP and its exact penalty saturates the action to box corners): "
+        f"SSP-CLF succeeds without violation in {ok} of {len(rows)} episodes with {collided} "
+        f"collisions; the other {len(rows) - ok - collided} ran out of time."
+    )
+
+
+def _heldout(run: Path) -> str:
+    """The bullet on the held-out SSP-CLF run (``benchmarks/clf_heldout.toml``)."""
+    cfg, rows = _ssp_clf_rows(run)
     ok = sum(float(r["success_no_violation"]) >= 1.0 for r in rows)
     collided = sum(float(r["collision"]) > 0 for r in rows)
     seeds = sorted({int(r["reset_seed"]) for r in rows})
@@ -95,6 +116,8 @@ def main() -> None:
     parser.add_argument("--wall", default=None, help="wall time of the run, for the header")
     parser.add_argument("--heldout", type=Path, default=None,
                         help="output directory of benchmarks/clf_heldout.toml, reported too")
+    parser.add_argument("--ablation", type=Path, default=None,
+                        help="output directory of benchmarks/clf_qp.toml, reported too")
     args = parser.parse_args()
     run: Path = args.run
     cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
@@ -116,6 +139,7 @@ def main() -> None:
         "",
         f"Produced by `{args.command}` (profile `benchmarks/{cfg.name}.toml`), then "
         f"`python benchmarks/write_results.py {run}"
+        + (f" --ablation {args.ablation}" if args.ablation is not None else "")
         + (f" --heldout {args.heldout}" if args.heldout is not None else "")
         + f"`. Machine: {platform.machine()}, "
         "2 CPU cores, no GPU"
@@ -168,6 +192,7 @@ def main() -> None:
         "NeedleReach and NeedlePick but not GauzeRetrieve or PegTransfer, so those SSP-DP / "
         "SSP-DEX rows cannot reach the bar whatever the filter does.",
         _clf_failures(run / "rollouts.csv"),
+        *([_ablation(args.ablation)] if args.ablation is not None else []),
         *([_heldout(args.heldout)] if args.heldout is not None else []),
         "* **Units.** Safe margin: millimetres of signed distance (the paper reports its barrier "
         "value in its own scaling, so the two margin columns are not comparable). Time: "

@@ -20,6 +20,9 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     [filter]                            # keyword arguments of SafetyFilterWrapper
     gamma = 10.0
 
+    [clf]                               # keyword arguments of the CLF follower (CLFPolicy):
+    saturation = "clip"                 # beta, delta, c, via_radius, saturation, position_only
+
     [paths]                             # the path-following experiment and the gain ablations
     enabled = true                      # (every other key: ssp_gym.benchmark.paths
     episodes = 20                       #  .PathExperimentConfig)
@@ -49,6 +52,7 @@ __all__ = [
     "ALL_TASKS",
     "BENCH_POLICIES",
     "BenchmarkConfig",
+    "CLF_KEYS",
     "FILTER_KEYS",
     "TRAINED_POLICIES",
     "digest",
@@ -78,6 +82,11 @@ FILTER_KEYS = frozenset({
 })
 
 
+#: The :class:`~ssp_gym.policies.CLFPolicy` keywords a TOML ``[clf]`` table may set. Checked
+#: against its signature in the tests.
+CLF_KEYS = frozenset({"beta", "delta", "c", "via_radius", "saturation", "position_only"})
+
+
 def env_id(task: str) -> str:
     """The env id of a short task name (``"NeedlePick"`` -> ``"SSP/NeedlePick-v0"``)."""
     try:
@@ -102,6 +111,7 @@ class BenchmarkConfig:
     budgets: dict[str, int] = field(default_factory=lambda: {"dp": 20_000, "dex": 100_000,
                                                              "bc": 4_000})
     filter: dict[str, Any] = field(default_factory=dict)
+    clf: dict[str, Any] = field(default_factory=dict)
     paths: dict[str, Any] = field(default_factory=lambda: {"enabled": True})
 
     def __post_init__(self) -> None:
@@ -145,6 +155,18 @@ class BenchmarkConfig:
         unknown = set(self.filter) - FILTER_KEYS
         if unknown:
             raise bad(f"unknown [filter] keys {sorted(unknown)}; allowed: {sorted(FILTER_KEYS)}")
+        if not isinstance(self.clf, dict):
+            raise bad("[clf] must be a table")
+        unknown = set(self.clf) - CLF_KEYS
+        if unknown:
+            raise bad(f"unknown [clf] keys {sorted(unknown)}; allowed: {sorted(CLF_KEYS)}")
+        if self.clf:
+            from ssp_gym.policies import CLFPolicy
+
+            try:
+                CLFPolicy(None, **self.clf)  # bad values fail now, not in a worker
+            except (TypeError, ValueError) as exc:
+                raise bad(f"bad [clf] table: {exc}") from exc
         if not isinstance(self.paths, dict):
             raise bad("[paths] must be a table")
         if self.paths.get("enabled", True):

@@ -60,8 +60,9 @@ class _StepClock(gym.Wrapper):
         return out
 
 
-def load_bench_policy(algo: str, path: str | None) -> Any:
-    """The policy object of a cell: scripted ones are built, trained ones loaded from ``path``."""
+def load_bench_policy(algo: str, path: str | None, clf: dict[str, Any] | None = None) -> Any:
+    """The policy object of a cell: scripted ones are built (the CLF follower with the keywords
+    ``clf``), trained ones loaded from ``path``."""
     from ssp_gym.benchmark.scripted import AdversaryPolicy, ExpertPolicy
 
     if algo == "expert":
@@ -71,7 +72,7 @@ def load_bench_policy(algo: str, path: str | None) -> Any:
     if algo == "clf":
         from ssp_gym.policies import CLFPolicy
 
-        return CLFPolicy()
+        return CLFPolicy(**(clf or {}))
     if path is None:
         raise ValueError(f"policy {algo!r} needs a trained policy file")
     from ssp_gym.policies import load_policy
@@ -88,8 +89,9 @@ def evaluate_cell(cell: dict[str, Any]) -> dict[str, Any]:
     """Roll out one cell and return ``{"cell": cell, "rows": [...], "trajectory": {...}}``.
 
     ``cell`` holds ``task`` (env id), ``zone``, ``algo``, ``safety``, ``seed``, ``rollouts``,
-    ``policy_path`` (trained policies), ``filter`` (``SafetyFilterWrapper`` keywords) and
-    ``record`` (store rollout 0's trajectory: tip positions, tool margins, interventions).
+    ``policy_path`` (trained policies), ``filter`` (``SafetyFilterWrapper`` keywords), ``clf``
+    (optional: ``CLFPolicy`` keywords) and ``record`` (store rollout 0's trajectory: tip
+    positions, tool margins, interventions).
     """
     import torch
 
@@ -97,7 +99,7 @@ def evaluate_cell(cell: dict[str, Any]) -> dict[str, Any]:
     from ssp_gym.wrappers import SafetyFilterWrapper, UncertaintyMonitorWrapper
 
     torch.set_num_threads(1)
-    policy = load_bench_policy(cell["algo"], cell.get("policy_path"))
+    policy = load_bench_policy(cell["algo"], cell.get("policy_path"), cell.get("clf"))
     base = gym.make(cell["task"], nogo=cell["zone"])
     inner = _StepClock(base)
     env: gym.Env = inner

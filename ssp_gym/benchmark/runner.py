@@ -177,12 +177,15 @@ def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
             for algo in cfg.policies:
                 for safety in cfg.safety:
                     for seed in cfg.seeds:
-                        cells.append({
+                        cell = {
                             "task": env_id(task), "zone": zone, "algo": algo, "safety": safety,
                             "seed": seed, "rollouts": cfg.rollouts,
                             "filter": dict(cfg.filter) if safety else {},
                             "record": True,  # rollout 0's trajectory, for the figures
-                        })
+                        }
+                        if algo == "clf" and cfg.clf:  # (absent otherwise: same cache keys)
+                            cell["clf"] = dict(cfg.clf)
+                        cells.append(cell)
     return cells
 
 

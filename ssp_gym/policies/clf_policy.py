@@ -52,8 +52,8 @@ class CLFPolicy(Policy):
             point. A via point can sit next to a no-go zone (the env keeps the task poses 2 mm
             clear), closer than the safety filter's robust margin lets the tool come, and with
             the 1 mm ``delta`` the follower then waits there for the rest of the episode
-            (measured with ``saturation="clip"``: 7 of the 8 PegTransfer SSP-CLF failures in 120
-            benchmark episodes).
+            (measured on the benchmark's 120 PegTransfer SSP-CLF episodes: 8 fail with
+            ``via_radius=0``, 1 with the default; a ``[clf]`` table in a benchmark config sets it).
         saturation: how the action box enters the CLF step, ``"clip"`` (the paper's) or
             ``"qp"`` (see :mod:`ssp_gym.safety.clf`).
     """

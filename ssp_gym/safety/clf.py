@@ -23,9 +23,10 @@ one linear row and no action box. How the box ``a_low <= a <= a_high`` enters is
   constructor) ``sigma = 0`` whenever the condition can be met, and the action is then the
   paper's min-norm one. When the box cannot deliver the rate the exact penalty maximises the
   decrease instead: every entry saturates to a box corner, and near a waypoint the action flips
-  between corners (bang-bang). Measured on the benchmark's SSP-CLF cells (480 episodes, see
-  ``benchmarks/RESULTS.md``), those flips held the filtered tool at a zone in 13 episodes that
-  ``"clip"`` finishes.
+  between corners (bang-bang). Under a safety filter those flips can hold the tool at a zone: on
+  the benchmark's 480 SSP-CLF episodes the follower finishes 459 with ``"qp"`` and no via radius
+  (``benchmarks/clf_qp.toml``), 479 with ``"clip"`` and the 4 mm via radius
+  (``benchmarks/RESULTS.md``).
 
 Waypoint rule (paper): start at the reference point closest to the state; track ``s*_i`` and move
 on to ``s*_{i+1}`` once ``||s - s*_i||^2 < Delta`` (the last point is held).

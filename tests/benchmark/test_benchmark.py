@@ -176,16 +176,18 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
     # every shipped profile loads, and the held-out CLF check uses no seed of the others
     shipped = sorted(Path(__file__).resolve().parents[2].glob("benchmarks/*.toml"))
     profiles = {p.stem: load_config(p.stem) for p in shipped}
-    assert {"quick", "full", "results", "clf_heldout"} <= set(profiles)
+    assert {"quick", "full", "results", "clf_heldout", "clf_qp"} <= set(profiles)
     used = {s for name, c in profiles.items() if name != "clf_heldout" for s in c.seeds}
     assert not used & set(profiles["clf_heldout"].seeds)
     import inspect
 
-    from ssp_gym.benchmark.config import FILTER_KEYS
+    from ssp_gym.benchmark.config import CLF_KEYS, FILTER_KEYS
+    from ssp_gym.policies import CLFPolicy
     from ssp_gym.wrappers import SafetyFilterWrapper
 
-    # every [filter] key the config accepts is a real keyword of the wrapper
+    # every [filter] / [clf] key the config accepts is a real keyword of the wrapper / follower
     assert FILTER_KEYS <= set(inspect.signature(SafetyFilterWrapper.__init__).parameters)
+    assert CLF_KEYS <= set(inspect.signature(CLFPolicy.__init__).parameters)
     bad = [
         ({"tasks": ["NeedleThread"]}, "unknown task"),
         ({"zones": ["cube"]}, "unknown zone"),
@@ -195,6 +197,9 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
         ({"safety": ["yes"]}, "booleans"),
         ({"budgets": {"dp": 0}}, "budgets.dp"),
         ({"filter": {"gama": 5}}, "unknown \\[filter\\]"),
+        ({"clf": {"gain": 5}}, "unknown \\[clf\\]"),
+        ({"clf": {"saturation": "box"}}, "bad \\[clf\\] table: saturation"),
+        ({"clf": {"via_radius": -1.0}}, "bad \\[clf\\] table: via_radius"),
         ({"frobnicate": 1}, "unknown benchmark config keys"),
     ]
     for change, match in bad:
@@ -208,6 +213,22 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
         load_config(broken)
     with pytest.raises(ValueError, match="backend"):
         run_benchmark(quick, tmp_path, backend="slurm")
+
+
+def test_clf_table_reaches_the_follower_and_only_its_cells() -> None:
+    """``[clf]`` keywords build the cells' CLF follower; without the table the cells (and so
+    their cache keys) are what they were before the table existed."""
+    from ssp_gym.benchmark.rollout import load_bench_policy
+    from ssp_gym.benchmark.runner import cell_specs
+
+    cfg = tiny(policies=["clf", "expert"], clf={"saturation": "qp", "via_radius": 0.001})
+    cells = cell_specs(cfg)
+    assert all(("clf" in c) == (c["algo"] == "clf") for c in cells)
+    clf_cell = next(c for c in cells if c["algo"] == "clf")
+    pol = load_bench_policy("clf", None, clf_cell["clf"])
+    assert pol.saturation == "qp" and pol.via_radius == 0.001
+    assert load_bench_policy("clf", None).saturation == "clip"
+    assert not any("clf" in c for c in cell_specs(tiny(policies=["clf"])))
 
 
 def test_command_line_runs_a_profile(tmp_path, capsys) -> None:
