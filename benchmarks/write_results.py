@@ -46,8 +46,9 @@ def _clf_failures(rollouts: Path) -> str:
         "* **The CLF follower** is the paper's: the min-norm action of the CLF condition, "
         "clipped to the action box (`CLFPolicy(saturation=\"clip\")`); on the grasping tasks it "
         "moves on from a via point (above the object, the lift point, above the goal) within "
-        "4 mm (`via_radius`), since the env keeps those poses only 2 mm clear of a zone, closer "
-        "than the filter's robust margin lets the tool come. SSP-CLF episodes without success "
+        "4 mm (`via_radius`), and from one it came within 12 mm of but no closer for 10 steps "
+        "(`via_patience`): the env keeps those poses only 2 mm clear of a zone, closer than the "
+        "filter's robust margin lets the tool come. SSP-CLF episodes without success "
         f"without violation: {len(failed)} of {len(rows)}"
     )
     if not failed:
@@ -99,7 +100,8 @@ def _heldout(run: Path) -> str:
     ) if failed else ""
     return (
         "* **Held out.** The CLF follower's settings were chosen on the failures of these "
-        f"episodes; on episodes they never use (seeds {cfg.seeds}, reset seeds {seeds[0]} to "
+        "episodes (and `via_patience` on one of seeds 5-7); on episodes no tuning looked at "
+        f"(seeds {cfg.seeds}, reset seeds {seeds[0]} to "
         f"{seeds[-1]}; `ssp-gym benchmark --config benchmarks/{cfg.name}.toml --out {run}`) "
         f"SSP-CLF succeeds without violation in {ok} of {len(rows)} episodes with "
         f"{collided} collisions{listed}."

@@ -21,7 +21,8 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     gamma = 10.0
 
     [clf]                               # keyword arguments of the CLF follower (CLFPolicy):
-    saturation = "clip"                 # beta, delta, c, via_radius, saturation, position_only
+    saturation = "clip"                 # beta, delta, c, via_radius, via_patience, saturation,
+                                        # position_only
 
     [paths]                             # the path-following experiment and the gain ablations
     enabled = true                      # (every other key: ssp_gym.benchmark.paths
@@ -84,7 +85,8 @@ FILTER_KEYS = frozenset({
 
 #: The :class:`~ssp_gym.policies.CLFPolicy` keywords a TOML ``[clf]`` table may set. Checked
 #: against its signature in the tests.
-CLF_KEYS = frozenset({"beta", "delta", "c", "via_radius", "saturation", "position_only"})
+CLF_KEYS = frozenset({"beta", "delta", "c", "via_radius", "via_patience", "saturation",
+                      "position_only"})
 
 
 def env_id(task: str) -> str:

@@ -22,6 +22,7 @@ point to the goal. The jaw (and, there, the yaw) entries are the scripted expert
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -34,6 +35,8 @@ __all__ = ["CLFPolicy"]
 
 #: Index of the grasp point in a grasping task's reference path.
 _GRASP_WAYPOINT = 2
+#: How much closer (m) to a via point counts as progress towards it (``via_patience``).
+_VIA_PROGRESS = 5e-4
 
 
 class CLFPolicy(Policy):
@@ -53,7 +56,11 @@ class CLFPolicy(Policy):
             clear), closer than the safety filter's robust margin lets the tool come, and with
             the 1 mm ``delta`` the follower then waits there for the rest of the episode
             (measured on the benchmark's 120 PegTransfer SSP-CLF episodes: 8 fail with
-            ``via_radius=0``, 1 with the default; a ``[clf]`` table in a benchmark config sets it).
+            ``via_radius=0``, 1 with 4 mm; a ``[clf]`` table in a benchmark config sets it).
+        via_patience: grasping tasks only: a via point the tip came within ``3 via_radius`` of
+            but no closer (by 0.5 mm) for this many steps is passed too: the filter holds the
+            tool off it (``0``: never). Measured: the one PegTransfer failure left with 4 mm
+            (reset seed 11011; the tool gets no nearer than 8.6 mm) succeeds with 10.
         saturation: how the action box enters the CLF step, ``"clip"`` (the paper's) or
             ``"qp"`` (see :mod:`ssp_gym.safety.clf`).
     """
@@ -70,6 +77,7 @@ class CLFPolicy(Policy):
         delta: float = 1e-6,
         c: float = 1.0,
         via_radius: float = 0.004,
+        via_patience: int = 10,
         saturation: str = "clip",
     ) -> None:
         if not (beta > 0 and delta > 0 and c > 0):
@@ -78,6 +86,9 @@ class CLFPolicy(Policy):
         self.position_only = bool(position_only)
         if not via_radius >= 0:
             raise ValueError(f"via_radius must be >= 0, got {via_radius}")
+        if isinstance(via_patience, bool) or not isinstance(via_patience, int) or via_patience < 0:
+            raise ValueError(f"via_patience must be an integer >= 0, got {via_patience!r}")
+        self.via_patience = via_patience
         self.beta, self.delta, self.c = float(beta), float(delta), float(c)
         self.via_radius = float(via_radius)
         from ssp_gym.safety.clf import SATURATION_MODES
@@ -90,6 +101,7 @@ class CLFPolicy(Policy):
         self._path: np.ndarray | None = None
         self._followers: list[CLFPathFollower] = []
         self._phase = 0
+        self._via_best: tuple[tuple[int, int] | None, float, int] = (None, math.inf, 0)
         if env is not None:
             self.bind(env)
 
@@ -130,6 +142,7 @@ class CLFPolicy(Policy):
             for leg in legs
         ]
         self._phase = 0
+        self._via_best = (None, math.inf, 0)
 
     def _episode_start(self, starts: np.ndarray) -> None:
         if bool(np.any(starts)):
@@ -150,7 +163,10 @@ class CLFPolicy(Policy):
         if grasp and self._phase == 0 and o["observation"][-1] > 0.5:  # grasped flag
             self._phase = 1
         s = o["observation"][self._state_idx]
-        res = self._followers[self._phase].act(s, self._model)
+        follower = self._followers[self._phase]
+        if grasp and self.via_patience > 0:
+            self._pass_stalled_via_point(follower, s[self._pos])
+        res = follower.act(s, self._model)
         action = np.zeros(5)
         action[self._action_idx] = res.action
         if grasp:
@@ -158,15 +174,34 @@ class CLFPolicy(Policy):
             action[3:5] = expert[3:5]
         return action[None]
 
+    def _pass_stalled_via_point(self, follower: CLFPathFollower, x: np.ndarray) -> None:
+        """Move ``follower`` on from its via point if the tip came within ``3 via_radius`` of it
+        but has got no closer (by 0.5 mm) for ``via_patience`` steps."""
+        k = follower.index
+        if k is None or k >= len(follower.path) - 1:  # not started, or the held last point
+            self._via_best = (None, math.inf, 0)
+            return
+        key = (self._phase, k)
+        dist = float(np.linalg.norm(x - follower.path[k]))
+        seen, best, since = self._via_best
+        if seen != key or dist < best - _VIA_PROGRESS:
+            self._via_best = (key, dist, 0)
+        elif since + 1 >= self.via_patience and best < 3.0 * self.via_radius:
+            follower.index = k + 1
+            self._via_best = (None, math.inf, 0)
+        else:
+            self._via_best = (key, best, since + 1)
+
     def _metadata(self) -> dict[str, Any]:
         return {"env_id": self.env_id, "position_only": self.position_only, "beta": self.beta,
                 "delta": self.delta, "c": self.c, "via_radius": self.via_radius,
-                "saturation": self.saturation}
+                "via_patience": self.via_patience, "saturation": self.saturation}
 
     @classmethod
     def _from_file(cls, meta: dict[str, Any], tensors: dict[str, Any]) -> CLFPolicy:
-        # files written before via_radius / saturation existed followed via points to delta
-        # with the box inside the QP
+        # files written before via_radius / via_patience / saturation existed followed via
+        # points to delta with the box inside the QP
         return cls(None, meta["env_id"], position_only=meta["position_only"], beta=meta["beta"],
                    delta=meta["delta"], c=meta["c"], via_radius=meta.get("via_radius", 0.0),
+                   via_patience=meta.get("via_patience", 0),
                    saturation=meta.get("saturation", "qp"))

@@ -25,7 +25,7 @@ one linear row and no action box. How the box ``a_low <= a <= a_high`` enters is
   decrease instead: every entry saturates to a box corner, and near a waypoint the action flips
   between corners (bang-bang). Under a safety filter those flips can hold the tool at a zone: on
   the benchmark's 480 SSP-CLF episodes the follower finishes 459 with ``"qp"`` and no via radius
-  (``benchmarks/clf_qp.toml``), 479 with ``"clip"`` and the 4 mm via radius
+  (``benchmarks/clf_qp.toml``), all 480 with ``"clip"`` and ``CLFPolicy``'s via-point rules
   (``benchmarks/RESULTS.md``).
 
 Waypoint rule (paper): start at the reference point closest to the state; track ``s*_i`` and move

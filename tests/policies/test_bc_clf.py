@@ -67,6 +67,14 @@ def test_clf_via_radius_passes_a_via_point_next_to_the_zone() -> None:
     assert _filtered_clf_episode("PegTransfer", "sphere", 10010) == (True, 0)
 
 
+def test_clf_via_patience_passes_a_via_point_the_filter_holds_off() -> None:
+    """Benchmark episode PegTransfer / sphere / reset seed 11011: the point above the goal peg
+    is so near the sphere that the filtered tool gets no closer than 8.6 mm, beyond the 4 mm
+    via radius; after 10 steps without getting closer the follower moves on and finishes."""
+    assert _filtered_clf_episode("PegTransfer", "sphere", 11011, via_patience=0) == (False, 0)
+    assert _filtered_clf_episode("PegTransfer", "sphere", 11011) == (True, 0)
+
+
 def test_clf_bad_arguments() -> None:
     import pytest
 
@@ -74,3 +82,6 @@ def test_clf_bad_arguments() -> None:
         CLFPolicy(via_radius=-1.0)
     with pytest.raises(ValueError, match="saturation"):
         CLFPolicy(saturation="box")
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="via_patience"):
+            CLFPolicy(via_patience=bad)

@@ -77,11 +77,11 @@ def test_sb3_policies_roundtrip(algo: str, reach_demos: Demonstrations, tmp_path
 
 def test_clf_roundtrip(tmp_path: Path) -> None:
     env = gym.make(ENV_ID)
-    pol = CLFPolicy(env, beta=12.0, via_radius=0.003, saturation="qp")
+    pol = CLFPolicy(env, beta=12.0, via_radius=0.003, via_patience=4, saturation="qp")
     path = pol.save(tmp_path / "clf.pt")
     loaded = load_policy(path, "clf")
     assert isinstance(loaded, CLFPolicy) and loaded.beta == 12.0
-    assert loaded.via_radius == 0.003 and loaded.saturation == "qp"
+    assert loaded.via_radius == 0.003 and loaded.saturation == "qp" and loaded.via_patience == 4
     with pytest.raises(ValueError, match="bind"):
         loaded.predict(env.reset(seed=0)[0])
     loaded.bind(env)
