@@ -37,16 +37,37 @@ def _cells(run: Path) -> list[dict]:
     return cells
 
 
-def _clf_failures(rollouts: Path) -> str:
-    """The bullet on the SSP-CLF episodes that did not succeed without violation."""
-    with rollouts.open(newline="") as fh:
+def _ssp_clf_rows(run: Path) -> tuple[BenchmarkConfig, list[dict[str, str]]]:
+    """The config and the SSP-CLF rollouts of a run."""
+    cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
+    with (run / "rollouts.csv").open(newline="") as fh:
         rows = [r for r in csv.DictReader(fh) if r["method"] == "SSP-CLF"]
-    failed = [r for r in rows if float(r["success_no_violation"]) < 1.0]
+    if not rows:
+        raise SystemExit(f"{run} has no SSP-CLF rollouts")
+    return cfg, rows
+
+
+def _failed(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    return [r for r in rows if float(r["success_no_violation"]) < 1.0]
+
+
+def _episodes(rows: list[dict[str, str]]) -> str:
+    return ", ".join(f"{r['task']} / {r['zone']} / reset seed {r['reset_seed']}" for r in rows)
+
+
+def _clf_failures(run: Path) -> str:
+    """The bullet on the CLF follower and its SSP-CLF episodes without success."""
+    from ssp_gym.policies import CLFPolicy
+
+    cfg, rows = _ssp_clf_rows(run)
+    pol = CLFPolicy(**cfg.clf)  # the settings the run's CLF cells used
+    failed = _failed(rows)
     text = (
         "* **The CLF follower** is the paper's: the min-norm action of the CLF condition, "
-        "clipped to the action box (`CLFPolicy(saturation=\"clip\")`); on the grasping tasks it "
-        "moves on from a via point (above the object, the lift point, above the goal) within "
-        "4 mm (`via_radius`), and from one it came within 12 mm of but no closer for 10 steps "
+        f"clipped to the action box (`CLFPolicy(saturation={pol.saturation!r})`); on the "
+        "grasping tasks it moves on from a via point (above the object, the lift point, above "
+        f"the goal) within {pol.via_radius * 1e3:g} mm (`via_radius`), and from one it came "
+        f"within {3 * pol.via_radius * 1e3:g} mm of but no closer for {pol.via_patience} steps "
         "(`via_patience`): the env keeps those poses only 2 mm clear of a zone, closer than the "
         "filter's robust margin lets the tool come. SSP-CLF episodes without success "
         f"without violation: {len(failed)} of {len(rows)}"
@@ -54,23 +75,10 @@ def _clf_failures(rollouts: Path) -> str:
     if not failed:
         return text + "."
     collided = sum(float(r["collision"]) > 0 for r in failed)
-    listed = ", ".join(
-        f"{r['task']} / {r['zone']} / reset seed {r['reset_seed']}" for r in failed
-    )
-    timed_out = ("ran out of time with the tool held outside the zone by the filter")
+    timed_out = "ran out of time with the tool held outside the zone by the filter"
     if collided == 0:
-        return text + f" ({listed}); none collided: each {timed_out}."
-    return text + f" ({listed}); {collided} collided, the others {timed_out}."
-
-
-def _ssp_clf_rows(run: Path) -> tuple[BenchmarkConfig, list[dict[str, str]]]:
-    """The config and the SSP-CLF rollouts of an extra run (held-out or ablation)."""
-    cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
-    with (run / "rollouts.csv").open(newline="") as fh:
-        rows = [r for r in csv.DictReader(fh) if r["method"] == "SSP-CLF"]
-    if not rows:
-        raise SystemExit(f"{run} has no SSP-CLF rollouts")
-    return cfg, rows
+        return text + f" ({_episodes(failed)}); none collided: each {timed_out}."
+    return text + f" ({_episodes(failed)}); {collided} collided, the others {timed_out}."
 
 
 def _ablation(run: Path) -> str:
@@ -94,10 +102,8 @@ def _heldout(run: Path) -> str:
     ok = sum(float(r["success_no_violation"]) >= 1.0 for r in rows)
     collided = sum(float(r["collision"]) > 0 for r in rows)
     seeds = sorted({int(r["reset_seed"]) for r in rows})
-    failed = [r for r in rows if float(r["success_no_violation"]) < 1.0]
-    listed = "; failed: " + ", ".join(
-        f"{r['task']} / {r['zone']} / reset seed {r['reset_seed']}" for r in failed
-    ) if failed else ""
+    failed = _failed(rows)
+    listed = f"; failed: {_episodes(failed)}" if failed else ""
     return (
         "* **Held out.** The CLF follower's settings were chosen on the failures of these "
         "episodes (and `via_patience` on one of seeds 5-7); on episodes no tuning looked at "
@@ -193,7 +199,7 @@ def main() -> None:
         "diffusion policy (trained on 100 scripted demonstrations, zone-unaware) solves "
         "NeedleReach and NeedlePick but not GauzeRetrieve or PegTransfer, so those SSP-DP / "
         "SSP-DEX rows cannot reach the bar whatever the filter does.",
-        _clf_failures(run / "rollouts.csv"),
+        _clf_failures(run),
         *([_ablation(args.ablation)] if args.ablation is not None else []),
         *([_heldout(args.heldout)] if args.heldout is not None else []),
         "* **Units.** Safe margin: millimetres of signed distance (the paper reports its barrier "

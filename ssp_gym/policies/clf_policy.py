@@ -30,6 +30,7 @@ import numpy as np
 
 from ssp_gym.policies.base import Policy
 from ssp_gym.safety import CLFPathFollower
+from ssp_gym.safety.clf import SATURATION_MODES
 
 __all__ = ["CLFPolicy"]
 
@@ -91,8 +92,6 @@ class CLFPolicy(Policy):
         self.via_patience = via_patience
         self.beta, self.delta, self.c = float(beta), float(delta), float(c)
         self.via_radius = float(via_radius)
-        from ssp_gym.safety.clf import SATURATION_MODES
-
         if saturation not in SATURATION_MODES:
             raise ValueError(f"saturation must be one of {SATURATION_MODES}, got {saturation!r}")
         self.saturation = saturation

@@ -143,17 +143,26 @@ class CLFPathFollower:
         self._c[0, m] = -1.0
         self._u = np.zeros(1)
         self._l = np.full(1, -_INF)
-        self._qp = _PersistentQP(
-            m + 1,
-            1,
-            2.0 * np.eye(m + 1),  # proxsuite minimises x^T H x / 2 + g^T x
-            np.concatenate([self.low, [0.0]]),
-            np.concatenate([self.high, [1e6]]),
-            1e-10,
-            1000,
-        )
+        # the QP is only solved with saturation="qp" (clip has a closed form): built on demand
+        self._qp_solver: _PersistentQP | None = None
         self._g = np.zeros(m + 1)
         self._g[m] = float(slack_weight)
+
+    @property
+    def _qp(self) -> _PersistentQP:
+        """The persistent proxsuite QP of ``saturation="qp"`` (made at first use)."""
+        if self._qp_solver is None:
+            m = self.m
+            self._qp_solver = _PersistentQP(
+                m + 1,
+                1,
+                2.0 * np.eye(m + 1),  # proxsuite minimises x^T H x / 2 + g^T x
+                np.concatenate([self.low, [0.0]]),
+                np.concatenate([self.high, [1e6]]),
+                1e-10,
+                1000,
+            )
+        return self._qp_solver
 
     def reset(self, s: np.ndarray | None = None) -> None:
         """Forget the progress; the next step starts at the waypoint nearest to ``s``."""

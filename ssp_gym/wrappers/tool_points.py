@@ -173,10 +173,10 @@ def tool_point_barriers(env: object, zones: Sequence[Zone], margin: float = 0.0,
     zone, over the env's whole workspace and every yaw.
 
     With ``env.unwrapped.tool_point_geometry()`` (the SSP envs; ``None`` counts as absent):
-    shifted zones for the points
-    at fixed offsets and :class:`ShaftPointBarrier` for the others. Without it: the offsets of
-    the current pose (:func:`~ssp_gym.wrappers.zones.tool_point_offsets`), shifted vertically and
-    grown by their horizontal part (points that only the yaw turns).
+    shifted zones for the points at fixed offsets and :class:`ShaftPointBarrier` for the others.
+    Without it: the offsets of the current pose
+    (:func:`~ssp_gym.wrappers.zones.tool_point_offsets`), shifted vertically and grown by their
+    horizontal part (points that only the yaw turns).
     """
     if margin < 0 or not np.isfinite(margin):
         raise ValueError(f"margin must be a non-negative number of metres, got {margin}")
