@@ -9,6 +9,8 @@ itself without a new version, use a fresh ``out``):
    datasets under ``out/demos``);
 2. **train**: one policy per (task, algorithm, seed) on the env without zones
    (``out/policies/ALGO-TASK-sSEED/policy.pt``, via :func:`ssp_gym.policies.train_policy`);
+   an RL training that is cut off keeps its state in ``resume.pt`` there (every
+   :data:`RESUME_EVERY` env steps) and continues from it on the next run;
 3. **evaluate**: one cell per (task, zone, policy, safety, seed) with ``rollouts`` episodes
    (``out/cells/*.json``, see :mod:`ssp_gym.benchmark.rollout`);
 4. **paths**: the path-following experiment and the gain ablations
@@ -39,9 +41,12 @@ from typing import Any
 from ssp_gym import __version__
 from ssp_gym.benchmark.config import BenchmarkConfig, digest, env_id
 
-__all__ = ["BACKENDS", "BenchmarkRun", "cell_specs", "run_benchmark"]
+__all__ = ["BACKENDS", "RESUME_EVERY", "BenchmarkRun", "cell_specs", "run_benchmark"]
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
+#: Env steps between saved training states of an RL unit (a cut-off DEX training loses at most
+#: this many steps plus an episode: about 3 minutes on one core).
+RESUME_EVERY = 5_000
 
 
 @dataclass
@@ -73,7 +78,8 @@ def train_unit(unit: dict[str, Any]) -> dict[str, Any]:
     res = train_policy(
         unit["algo"], unit["env_id"], steps=unit["steps"], demos=unit["demos"],
         seed=unit["seed"], out=unit["dir"], eval_every=0, checkpoint_every=0, final_episodes=0,
-        demo_root=unit["root"], progress=False, threads=1,
+        demo_root=unit["root"], progress=False, threads=1, resume_every=RESUME_EVERY,
+        resume="auto",
     )
     return {"policy_path": str(Path(unit["dir"]) / "policy.pt"), "seconds": res.wall_seconds,
             "seconds_per_10k_steps": res.seconds_per_10k_steps}

@@ -40,7 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "train",
         help="train a policy (DEX, diffusion, BC, SAC, DDPG, TD3; CLF needs no training)",
         description="Train a policy on an SSP task; writes OUT/policy.pt, checkpoints, "
-        "TensorBoard logs (OUT/tb), evaluations.json and summary.json.",
+        "TensorBoard logs (OUT/tb), evaluations.json and summary.json. An RL training that "
+        "was cut off continues from OUT/resume.pt when started again with the same settings.",
     )
     p.add_argument("--algo", required=True, choices=_TRAIN_ALGOS)
     _add_env_args(p)
@@ -56,6 +57,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--final-episodes", type=_non_negative, default=20,
                    help="episodes of the final evaluation (0: skip)")
     p.add_argument("--checkpoint-every", type=_non_negative, default=50_000)
+    p.add_argument("--resume-every", type=_non_negative, default=10_000,
+                   help="RL: save the training state (OUT/resume.pt) every N env steps, so a "
+                   "run that is cut off continues when started again (0: never)")
+    p.add_argument("--no-resume", action="store_true",
+                   help="RL: ignore (and delete) OUT/resume.pt and start afresh")
     p.add_argument("--demo-root", default=None, help="Minari dataset root")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--threads", type=_non_negative, default=1,
@@ -88,6 +94,7 @@ def _train(args: argparse.Namespace) -> int:
         eval_episodes=args.eval_episodes, checkpoint_every=args.checkpoint_every,
         final_episodes=args.final_episodes, demo_root=args.demo_root,
         progress=not args.no_progress, threads=args.threads or None,
+        resume_every=args.resume_every, resume=not args.no_resume,
     )
     print(f"wrote {res.out / 'policy.pt'} ({res.wall_seconds:.1f} s, "
           f"{res.seconds_per_10k_steps:.1f} s per 10k steps)")

@@ -5,6 +5,9 @@ Output directory layout (``out``)::
 
     policy.pt              the final policy (safe file, load with ``load_policy``)
     checkpoints/step_N.pt  the policy every ``checkpoint_every`` steps
+    resume.pt              RL only, while training: the whole training state, written at the
+                           first episode end after every ``resume_every`` steps and deleted
+                           when the training completes (:mod:`ssp_gym.policies.resume`)
     tb/                    TensorBoard logs (train losses, eval/success, ...)
     evaluations.json       the periodic evaluations
     summary.json           settings, wall time, wall time per 10k steps, final evaluation
@@ -12,6 +15,11 @@ Output directory layout (``out``)::
 ``steps`` counts environment steps for the RL algorithms (DEX and the SB3 baselines) and gradient
 steps for the imitation learners (BC, DP; rounded up to whole epochs). The CLF follower has
 nothing to train: it is written and evaluated.
+
+An RL training that was cut off resumes from ``resume.pt`` when it is started again with the
+same settings and output directory (``resume=True``, the default): it loses at most the steps
+since the last saved state (see :mod:`ssp_gym.policies.resume` for what is and is not
+identical to an uninterrupted run). BC and DP train in minutes and always start afresh.
 
 ``safety=True`` wraps the env in :class:`~ssp_gym.wrappers.SafetyFilterWrapper`: the RL agents
 then collect their experience through the filter (their buffers keep the applied action), and
@@ -30,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from ssp_gym.policies.evaluation import ALGOS, evaluate_policy, make_env
+from ssp_gym.policies.resume import RESUME_FILE
 
 __all__ = ["DEFAULT_STEPS", "TrainResult", "train_policy"]
 
@@ -76,6 +85,8 @@ def train_policy(
     progress: bool = True,
     algo_kwargs: dict[str, Any] | None = None,
     threads: int | None = 1,
+    resume_every: int = 10_000,
+    resume: bool | str = True,
 ) -> TrainResult:
     """Train ``algo`` on ``env_id`` and write the output directory (see the module docstring).
 
@@ -97,6 +108,12 @@ def train_policy(
         threads: torch CPU threads (``torch.set_num_threads``; ``None`` leaves torch's
             default). One thread is the fastest for these small MLPs and does not fight other
             processes for cores.
+        resume_every: RL only: save the training state (``out/resume.pt``) at the first episode
+            end after every ``resume_every`` env steps (0 disables it).
+        resume: RL only: what to do with an ``out/resume.pt`` left by an interrupted run.
+            ``True``: continue from it, raising :class:`~ssp_gym.policies.resume.ResumeStateError`
+            if it is unreadable or was written with other settings; ``"auto"``: continue from it
+            when it fits, otherwise warn and start afresh; ``False``: start afresh.
     """
     algo = algo.lower()
     if algo not in ALGOS:
@@ -105,8 +122,13 @@ def train_policy(
         steps = DEFAULT_STEPS[algo]
     if steps < 1 or demos < 1:
         raise ValueError(f"steps and demos must be >= 1, got {steps} and {demos}")
-    if min(eval_every, eval_episodes, checkpoint_every, final_episodes) < 0:
-        raise ValueError("eval_every, eval_episodes, checkpoint_every and final_episodes >= 0")
+    if min(eval_every, eval_episodes, checkpoint_every, final_episodes, resume_every) < 0:
+        raise ValueError(
+            "eval_every, eval_episodes, checkpoint_every, final_episodes and resume_every must "
+            "be >= 0"
+        )
+    if resume not in (True, False, "auto"):
+        raise ValueError(f"resume must be True, False or 'auto', got {resume!r}")
     if threads is not None:
         if threads < 1:
             raise ValueError(f"threads must be >= 1 or None, got {threads}")
@@ -117,6 +139,7 @@ def train_policy(
     out = Path(out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     evaluations: list[dict[str, Any]] = []
+    resumed: dict[str, Any] = {}  # filled by _train_rl when it continues a saved state
     t0 = time.perf_counter()
     eval_seconds = [0.0]
 
@@ -134,12 +157,18 @@ def train_policy(
                                 eval_episodes, checkpoint_every, demo_root, progress,
                                 algo_kwargs or {}, evaluate, eval_env)
     else:
+        settings = {"algo": algo, "env_id": env_id, "nogo": nogo, "safety": safety,
+                    "steps": steps, "demos": demos, "seed": seed,
+                    "algo_kwargs": algo_kwargs or {}}
         policy = _train_rl(algo, env_id, nogo, safety, steps, demos, seed, out, eval_every,
                            eval_episodes, checkpoint_every, demo_root, progress,
-                           algo_kwargs or {}, evaluate)
-    wall = time.perf_counter() - t0
+                           algo_kwargs or {}, evaluate, resume_every, resume, settings,
+                           evaluations, resumed, lambda: time.perf_counter() - t0
+                           - eval_seconds[0])
+    wall = time.perf_counter() - t0 + resumed.get("train_seconds", 0.0)
     train_wall = wall - eval_seconds[0]  # periodic evaluations are not training time
     policy.save(out / "policy.pt")
+    (out / RESUME_FILE).unlink(missing_ok=True)  # the run is complete
     final: dict[str, Any] = {}
     if final_episodes > 0:
         final = evaluate_policy(policy, eval_env, final_episodes, seed=10_000).as_dict()
@@ -150,6 +179,7 @@ def train_policy(
         "demos": demos, "seed": seed, "wall_seconds": wall, "eval_seconds": eval_seconds[0],
         "seconds_per_10k_steps": per_10k,
         "final_evaluation": final, "algo_kwargs": algo_kwargs or {},
+        "resumed_at_step": resumed.get("num_timesteps"),
     }
     (out / "evaluations.json").write_text(json.dumps(evaluations, indent=1))
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
@@ -207,26 +237,70 @@ def _train_offline(
 def _train_rl(
     algo: str, env_id: str, nogo: Any, safety: bool, steps: int, n_demos: int, seed: int,
     out: Path, eval_every: int, eval_episodes: int, checkpoint_every: int, demo_root: Any,
-    progress: bool, kwargs: dict[str, Any], evaluate: Any,
+    progress: bool, kwargs: dict[str, Any], evaluate: Any, resume_every: int,
+    resume: bool | str, settings: dict[str, Any], evaluations: list[dict[str, Any]],
+    resumed: dict[str, Any], train_seconds: Any,
 ) -> Any:
+    import warnings
+
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm.auto import tqdm
 
     from ssp_gym.policies.demos import demonstrations
+    from ssp_gym.policies.resume import (
+        ResumeStateError,
+        load_training_state,
+        resume_seed,
+        save_training_state,
+    )
     from ssp_gym.policies.sb3 import SB3Policy, make_sb3
 
     data = demonstrations(env_id, n_demos, nogo=nogo, root=demo_root, progress=progress)
     env = make_env(env_id, nogo, safety)
     model = make_sb3(algo, env, data, seed=seed, tensorboard_log=str(out / "tb"), **kwargs)
+    state_file = out / RESUME_FILE
+    if state_file.is_file() and resume:
+        try:
+            resumed.update(load_training_state(model, state_file, settings=settings))
+        except ResumeStateError as exc:
+            if resume is True:
+                raise
+            warnings.warn(f"starting afresh: {exc}", RuntimeWarning, stacklevel=3)
+            # the half-restored model is discarded with the file
+            model = make_sb3(algo, env, data, seed=seed, tensorboard_log=str(out / "tb"),
+                             **kwargs)
+            state_file.unlink()
+    elif state_file.is_file():
+        state_file.unlink()  # resume=False: an old state must not be picked up later
+    done = int(resumed.get("num_timesteps", 0))
+    base_seconds = float(resumed.get("train_seconds", 0.0))
+    if done:
+        model.env.seed(resume_seed(seed, done))
+        old = json.loads((out / "evaluations.json").read_text()) if (
+            out / "evaluations.json").is_file() else []
+        evaluations.extend(row for row in old if row.get("step", 0) <= done)
 
     class _Callback(BaseCallback):
         def __init__(self) -> None:
             super().__init__()
-            self.bar = tqdm(total=steps, desc=f"train {algo}", disable=not progress,
-                            unit="step")
+            self.bar = tqdm(total=steps, initial=done, desc=f"train {algo}",
+                            disable=not progress, unit="step")
+            self.next_save = (done // resume_every + 1) * resume_every if resume_every else 0
+            self.episode_ended = False
+
+        def _on_rollout_start(self) -> None:
+            # Between rollouts the last transition is stored and trained on, and the env has
+            # started its next episode: a clean point to save at, if that episode is new.
+            n = self.num_timesteps
+            if (resume_every and self.episode_ended and n > done and n >= self.next_save
+                    and n < steps):
+                save_training_state(self.model, state_file, settings=settings,
+                                    train_seconds=base_seconds + train_seconds())
+                self.next_save = (n // resume_every + 1) * resume_every
 
         def _on_step(self) -> bool:
             n = self.num_timesteps
+            self.episode_ended = bool(self.locals["dones"][-1])
             self.bar.update(1)
             if eval_every and eval_episodes and n % eval_every == 0:
                 def log(step: int, res: Any) -> None:
@@ -243,6 +317,7 @@ def _train_rl(
         def _on_training_end(self) -> None:
             self.bar.close()
 
-    model.learn(total_timesteps=steps, callback=_Callback(), tb_log_name=algo)
+    model.learn(total_timesteps=steps - done, callback=_Callback(), tb_log_name=algo,
+                reset_num_timesteps=not done)
     env.close()
     return SB3Policy.from_model(model, algo)

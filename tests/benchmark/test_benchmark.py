@@ -133,6 +133,36 @@ def test_resume_skips_finished_cells(tiny_run) -> None:
     assert more.computed["evaluate"] == 6 and more.computed["train"] == 0
 
 
+class _Cut(Exception):
+    """Stands in for a session that ends right after a DEX unit saved its state."""
+
+
+def test_cut_off_dex_unit_continues_from_its_state(tmp_path, monkeypatch) -> None:
+    from ssp_gym.benchmark import runner
+    from ssp_gym.policies import resume
+
+    cfg = tiny(policies=["dex"], safety=[True], rollouts=1, budgets={"dp": 20, "dex": 250})
+    monkeypatch.setattr(runner, "RESUME_EVERY", 100)
+    original = resume.save_training_state
+    saved = []
+
+    def save_then_cut(model, path, **kw):
+        original(model, path, **kw)
+        saved.append(model.num_timesteps)
+        raise _Cut
+
+    monkeypatch.setattr(resume, "save_training_state", save_then_cut)
+    with pytest.raises(_Cut):
+        run_benchmark(cfg, tmp_path, progress=False)
+    unit = tmp_path / "policies" / "dex-NeedleReach-s0"
+    assert (unit / "resume.pt").is_file() and not (unit / "policy.pt").exists()
+    monkeypatch.setattr(resume, "save_training_state", original)
+    run = run_benchmark(cfg, tmp_path, progress=False)
+    assert run.computed["train"] == 1 and run.computed["evaluate"] == 1
+    assert json.loads((unit / "summary.json").read_text())["resumed_at_step"] == saved[0]
+    assert 100 <= saved[0] < 250 and not (unit / "resume.pt").exists()
+
+
 def _same_numbers(path: Path, before: str) -> bool:
     """Seeded rollouts give the same metrics (timings aside)."""
     skip = {"inference_ms", "policy_ms", "filter_ms"}
