@@ -14,13 +14,14 @@ path-following experiment and the gain ablations, tables and figures.
 from __future__ import annotations
 
 from ssp_gym.benchmark.config import ALL_TASKS, BENCH_POLICIES, BenchmarkConfig, load_config
-from ssp_gym.benchmark.runner import BenchmarkRun, cell_specs, run_benchmark
+from ssp_gym.benchmark.runner import BenchmarkRun, benchmark_status, cell_specs, run_benchmark
 
 __all__ = [
     "ALL_TASKS",
     "BENCH_POLICIES",
     "BenchmarkConfig",
     "BenchmarkRun",
+    "benchmark_status",
     "cell_specs",
     "load_config",
     "run_benchmark",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from ssp_gym.policies._cli import _non_negative
 
@@ -32,6 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=_non_negative, default=None,
                    help="local processes (default the profile's; 0: one per core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--status", action="store_true",
+                   help="run nothing: print what OUT holds of the profile (trainings done or "
+                   "at which step, cells done and to do)")
     p.set_defaults(func=_benchmark)
 
 
@@ -41,6 +45,8 @@ def _benchmark(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config or args.profile or "quick")
     out = args.out or f"runs/benchmark-{cfg.name}"
+    if args.status:
+        return _status(cfg, out)
     run = run_benchmark(cfg, out, backend=args.backend, workers=args.workers,
                         address=args.address, progress=not args.no_progress)
     print(main_table(summarise(rollout_rows(run.cells))))
@@ -50,4 +56,22 @@ def _benchmark(args: argparse.Namespace) -> int:
           f"{run.wall_seconds:.1f} s")
     for name, path in run.files.items():
         print(f"  {name:13} {path}")
+    return 0
+
+
+def _status(cfg: Any, out: str) -> int:
+    from ssp_gym.benchmark import benchmark_status
+
+    st = benchmark_status(cfg, out)
+    print(f"{cfg.name} in {out}")
+    done = sum(r["state"] == "done" for r in st["train"])
+    print(f"trainings: {done} of {len(st['train'])} done")
+    for r in st["train"]:
+        if r["state"] != "done":
+            print(f"  {r['unit']:24} {r['state']:20} step {r['step']} of {r['steps']}")
+    c = st["cells"]
+    print(f"cells: {c['done']} done, {c['todo']} to evaluate, {c['waiting']} waiting for a "
+          "policy")
+    if st["paths"] is not None:
+        print(f"path experiment: {'done' if st['paths'] else 'to do'}")
     return 0

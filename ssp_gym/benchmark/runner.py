@@ -41,7 +41,8 @@ from typing import Any
 from ssp_gym import __version__
 from ssp_gym.benchmark.config import BenchmarkConfig, digest, env_id
 
-__all__ = ["BACKENDS", "RESUME_EVERY", "BenchmarkRun", "cell_specs", "run_benchmark"]
+__all__ = ["BACKENDS", "RESUME_EVERY", "BenchmarkRun", "benchmark_status", "cell_specs",
+           "run_benchmark"]
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
 #: Env steps between saved training states of an RL unit (a cut-off DEX training loses at most
@@ -251,18 +252,7 @@ def run_benchmark(
 
     # 1 + 2: demonstrations and trained policies
     trained = cfg.trained_policies
-    train_units, policy_paths = [], {}
-    for task in cfg.tasks:
-        for algo in trained:
-            for seed in cfg.seeds:
-                unit = {"env_id": env_id(task), "algo": algo, "seed": seed,
-                        "steps": cfg.budgets[algo], "demos": cfg.demos, "root": root,
-                        "version": __version__}
-                key = digest({k: v for k, v in unit.items() if k != "root"})  # movable out
-                unit["dir"] = str((out / "policies" / f"{algo}-{_short(task)}-s{seed}").resolve())
-                unit["key"] = key
-                policy_paths[(env_id(task), algo, seed)] = str(Path(unit["dir"]) / "policy.pt")
-                train_units.append(unit)
+    train_units, policy_paths = _train_units(cfg, out)
     todo_train = [u for u in train_units if not _train_done(u)]
     collect = [{"env_id": env_id(t), "demos": cfg.demos, "root": root} for t in cfg.tasks
                if any(u["env_id"] == env_id(t) for u in todo_train)]
@@ -279,15 +269,8 @@ def run_benchmark(
     results: list[dict[str, Any]] = []
     todo: list[dict[str, Any]] = []
     for cell in cell_specs(cfg):
-        policy_key = None
-        if cell["algo"] in trained:
-            cell["policy_path"] = policy_paths[(cell["task"], cell["algo"], cell["seed"])]
-            policy_key = _read_json(Path(cell["policy_path"]).parent / "unit.json")["key"]
-        name = (f"{cell['algo']}-{cell['task'].split('/')[-1].removesuffix('-v0')}-"
-                f"{cell['zone']}-{'ssp' if cell['safety'] else 'bare'}-s{cell['seed']}")
-        key = digest({k: v for k, v in cell.items() if k != "policy_path"}
-                     | {"p": policy_key, "version": __version__})
-        cell["file"] = str(out / "cells" / f"{name}-{key}.json")
+        key = _cell_key(cell, out, trained, policy_paths)
+        assert key is not None  # every policy is trained by now
         cached = _read_json(Path(cell["file"]))
         if cached is not None and cached.get("key") == key:
             results.append(cached)
@@ -308,7 +291,7 @@ def run_benchmark(
     if cfg.paths_enabled:
         pcfg = {k: v for k, v in cfg.paths.items() if k != "enabled"}
         unit = {"config": pcfg, "dir": str((out / "paths").resolve())}
-        key = digest(pcfg | {"version": __version__})
+        key = _paths_key(cfg)
         cached = _read_json(out / "paths" / "unit.json")
         if cached is not None and cached.get("key") == key:
             paths_result = cached["result"]
@@ -327,6 +310,90 @@ def run_benchmark(
         run.files = write_report(results, out, cfg, paths_result=paths_result)
     run.wall_seconds = time.perf_counter() - t0
     return run
+
+
+def _train_units(cfg: BenchmarkConfig, out: Path
+                 ) -> tuple[list[dict[str, Any]], dict[tuple[str, str, int], str]]:
+    """The training units of ``cfg`` in ``out``, and each policy's file by (task, algo, seed)."""
+    root = str((out / "demos").resolve())
+    units, policy_paths = [], {}
+    for task in cfg.tasks:
+        for algo in cfg.trained_policies:
+            for seed in cfg.seeds:
+                unit = {"env_id": env_id(task), "algo": algo, "seed": seed,
+                        "steps": cfg.budgets[algo], "demos": cfg.demos, "root": root,
+                        "version": __version__}
+                key = digest({k: v for k, v in unit.items() if k != "root"})  # movable out
+                unit["dir"] = str((out / "policies" / f"{algo}-{_short(task)}-s{seed}").resolve())
+                unit["key"] = key
+                policy_paths[(env_id(task), algo, seed)] = str(Path(unit["dir"]) / "policy.pt")
+                units.append(unit)
+    return units, policy_paths
+
+
+def _cell_key(cell: dict[str, Any], out: Path, trained: Sequence[str],
+              policy_paths: dict[tuple[str, str, int], str]) -> str | None:
+    """Set ``cell["file"]`` (and its policy's path) and return its cache key; ``None`` while
+    the cell's policy is not trained (its key depends on the policy's)."""
+    policy_key = None
+    if cell["algo"] in trained:
+        cell["policy_path"] = policy_paths[(cell["task"], cell["algo"], cell["seed"])]
+        meta = _read_json(Path(cell["policy_path"]).parent / "unit.json")
+        if meta is None:
+            return None
+        policy_key = meta["key"]
+    name = (f"{cell['algo']}-{cell['task'].split('/')[-1].removesuffix('-v0')}-"
+            f"{cell['zone']}-{'ssp' if cell['safety'] else 'bare'}-s{cell['seed']}")
+    key = digest({k: v for k, v in cell.items() if k != "policy_path"}
+                 | {"p": policy_key, "version": __version__})
+    cell["file"] = str(out / "cells" / f"{name}-{key}.json")
+    return key
+
+
+def _paths_key(cfg: BenchmarkConfig) -> str:
+    return digest({k: v for k, v in cfg.paths.items() if k != "enabled"}
+                  | {"version": __version__})
+
+
+def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str]) -> dict[str, Any]:
+    """What a run of ``cfg`` into ``out`` has finished, without running anything.
+
+    Returns ``{"train": [...], "cells": {...}, "paths": ...}``: per training unit its name,
+    ``state`` (``"done"``, ``"running or cut off"`` with the step of its saved state, or ``"not
+    started"``) and ``step`` / ``steps``; the evaluation cells done, to do, and waiting for a
+    policy; whether the path experiment is done (``None`` when the profile has none).
+    """
+    from ssp_gym.policies.resume import RESUME_FILE, ResumeStateError, read_progress
+
+    out = Path(out)
+    units, policy_paths = _train_units(cfg, out)
+    train = []
+    for unit in units:
+        row = {"unit": Path(unit["dir"]).name, "steps": unit["steps"], "step": 0,
+               "state": "not started"}
+        state_file = Path(unit["dir"]) / RESUME_FILE
+        if _train_done(unit):
+            row.update(state="done", step=unit["steps"])
+        elif state_file.is_file():
+            try:
+                row.update(state="running or cut off", step=read_progress(state_file)[
+                    "num_timesteps"])
+            except ResumeStateError:
+                row["state"] = "unreadable state (will start afresh)"
+        train.append(row)
+    cells = {"done": 0, "todo": 0, "waiting": 0}
+    for cell in cell_specs(cfg):
+        key = _cell_key(cell, out, cfg.trained_policies, policy_paths)
+        if key is None:
+            cells["waiting"] += 1
+        else:
+            cached = _read_json(Path(cell["file"]))
+            cells["done" if cached is not None and cached.get("key") == key else "todo"] += 1
+    paths = None
+    if cfg.paths_enabled:
+        cached = _read_json(out / "paths" / "unit.json")
+        paths = cached is not None and cached.get("key") == _paths_key(cfg)
+    return {"train": train, "cells": cells, "paths": paths}
 
 
 def _train_done(unit: dict[str, Any]) -> bool:

@@ -32,8 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["RESUME_FILE", "ResumeStateError", "load_training_state", "read_settings",
-           "resume_seed", "save_training_state"]
+__all__ = ["RESUME_FILE", "ResumeStateError", "load_training_state", "read_progress",
+           "read_settings", "resume_seed", "save_training_state"]
 
 #: Name of the training-state file inside a training's output directory.
 RESUME_FILE = "resume.pt"
@@ -161,6 +161,14 @@ def _read(path: Path) -> dict[str, Any]:
 def read_settings(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The settings a training-state file was written with (raises if it is unreadable)."""
     return json.loads(_read(Path(path))["settings"])
+
+
+def read_progress(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """``{"num_timesteps", "train_seconds", "settings"}`` of a training-state file."""
+    state = _read(Path(path))
+    return {"num_timesteps": int(state["num_timesteps"]),
+            "train_seconds": float(state["train_seconds"]),
+            "settings": json.loads(state["settings"])}
 
 
 def load_training_state(model: Any, path: str | os.PathLike[str], *,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from ssp_gym.benchmark import BenchmarkConfig, load_config, run_benchmark
+from ssp_gym.benchmark import BenchmarkConfig, benchmark_status, load_config, run_benchmark
 from ssp_gym.benchmark.config import ALL_TASKS
 from ssp_gym.benchmark.report import METRICS, main_table, parse_main_table
 from ssp_gym.benchmark.rollout import ROLLOUT_FIELDS
@@ -156,11 +156,18 @@ def test_cut_off_dex_unit_continues_from_its_state(tmp_path, monkeypatch) -> Non
         run_benchmark(cfg, tmp_path, progress=False)
     unit = tmp_path / "policies" / "dex-NeedleReach-s0"
     assert (unit / "resume.pt").is_file() and not (unit / "policy.pt").exists()
+    status = benchmark_status(cfg, tmp_path)
+    assert status["train"] == [{"unit": "dex-NeedleReach-s0", "steps": 250, "step": saved[0],
+                                "state": "running or cut off"}]
+    assert status["cells"] == {"done": 0, "todo": 0, "waiting": 1} and status["paths"] is None
     monkeypatch.setattr(resume, "save_training_state", original)
     run = run_benchmark(cfg, tmp_path, progress=False)
     assert run.computed["train"] == 1 and run.computed["evaluate"] == 1
     assert json.loads((unit / "summary.json").read_text())["resumed_at_step"] == saved[0]
     assert 100 <= saved[0] < 250 and not (unit / "resume.pt").exists()
+    status = benchmark_status(cfg, tmp_path)
+    assert status["train"][0]["state"] == "done"
+    assert status["cells"] == {"done": 1, "todo": 0, "waiting": 0}
 
 
 def _same_numbers(path: Path, before: str) -> bool:
@@ -275,5 +282,12 @@ def test_command_line_runs_a_profile(tmp_path, capsys) -> None:
     assert [(r["task"], r["method"]) for r in table] == [("NeedlePick", "SSP-Adversary")]
     assert table[0]["collision"] == 0.0
     assert "computed: evaluate 1" in printed
+    assert main(["benchmark", "--config", str(profile), "--out", str(tmp_path / "out"),
+                 "--status"]) == 0
+    assert "cells: 1 done, 0 to evaluate, 0 waiting" in capsys.readouterr().out
+    assert main(["benchmark", "--config", str(profile), "--out", str(tmp_path / "new"),
+                 "--status"]) == 0
+    assert "cells: 0 done, 1 to evaluate" in capsys.readouterr().out
+    assert not (tmp_path / "new").exists()  # --status runs and writes nothing
     with pytest.raises(SystemExit):
         main(["benchmark", "--profile", "quick", "--config", str(profile)])  # one or the other

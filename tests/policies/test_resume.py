@@ -20,6 +20,7 @@ from ssp_gym.policies.resume import (
     RESUME_FILE,
     ResumeStateError,
     load_training_state,
+    read_progress,
     read_settings,
     resume_seed,
     save_training_state,
@@ -87,6 +88,8 @@ def test_state_file_is_safe_to_load(reach_demos: Demonstrations, tmp_path: Path)
     path = save_training_state(a, tmp_path / RESUME_FILE, settings=SETTINGS, train_seconds=0.0)
     torch.load(path, weights_only=True)  # no pickled objects inside
     assert read_settings(path) == SETTINGS
+    assert read_progress(path) == {"num_timesteps": 60, "train_seconds": 0.0,
+                                   "settings": SETTINGS}
     assert not path.with_name(RESUME_FILE + ".tmp").exists()
 
 
