@@ -10,7 +10,9 @@ Output directory layout (``out``)::
                            when the training completes (:mod:`ssp_gym.policies.resume`)
     tb/                    TensorBoard logs (train losses, eval/success, ...)
     evaluations.json       the periodic evaluations
-    summary.json           settings, wall time, wall time per 10k steps, final evaluation
+    summary.json           settings, wall time, wall time per 10k steps, final evaluation; a
+                           resumed run counts the training time of its earlier segments (up to
+                           the saved state) and names the step it resumed at
 
 ``steps`` counts environment steps for the RL algorithms (DEX and the SB3 baselines) and gradient
 steps for the imitation learners (BC, DP; rounded up to whole epochs). The CLF follower has
@@ -168,7 +170,6 @@ def train_policy(
     wall = time.perf_counter() - t0 + resumed.get("train_seconds", 0.0)
     train_wall = wall - eval_seconds[0]  # periodic evaluations are not training time
     policy.save(out / "policy.pt")
-    (out / RESUME_FILE).unlink(missing_ok=True)  # the run is complete
     final: dict[str, Any] = {}
     if final_episodes > 0:
         final = evaluate_policy(policy, eval_env, final_episodes, seed=10_000).as_dict()
@@ -183,6 +184,7 @@ def train_policy(
     }
     (out / "evaluations.json").write_text(json.dumps(evaluations, indent=1))
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    (out / RESUME_FILE).unlink(missing_ok=True)  # the run is complete and written
     return TrainResult(policy, out, wall, per_10k, evaluations, final)
 
 
