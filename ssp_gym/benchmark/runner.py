@@ -251,8 +251,8 @@ def run_benchmark(
     root = str((out / "demos").resolve())
 
     # 1 + 2: demonstrations and trained policies
-    trained = cfg.trained_policies
-    train_units, policy_paths = _train_units(cfg, out)
+    units = _train_units(cfg, out)
+    train_units = list(units.values())
     todo_train = [u for u in train_units if not _train_done(u)]
     collect = [{"env_id": env_id(t), "demos": cfg.demos, "root": root} for t in cfg.tasks
                if any(u["env_id"] == env_id(t) for u in todo_train)]
@@ -269,8 +269,7 @@ def run_benchmark(
     results: list[dict[str, Any]] = []
     todo: list[dict[str, Any]] = []
     for cell in cell_specs(cfg):
-        key = _cell_key(cell, out, trained, policy_paths)
-        assert key is not None  # every policy is trained by now
+        key = _cell_key(cell, out, units)  # every policy is trained by now
         cached = _read_json(Path(cell["file"]))
         if cached is not None and cached.get("key") == key:
             results.append(cached)
@@ -289,9 +288,9 @@ def run_benchmark(
     # 4: paths
     paths_result = None
     if cfg.paths_enabled:
-        pcfg = {k: v for k, v in cfg.paths.items() if k != "enabled"}
+        pcfg = _paths_config(cfg)
         unit = {"config": pcfg, "dir": str((out / "paths").resolve())}
-        key = _paths_key(cfg)
+        key = digest(pcfg | {"version": __version__})
         cached = _read_json(out / "paths" / "unit.json")
         if cached is not None and cached.get("key") == key:
             paths_result = cached["result"]
@@ -312,11 +311,10 @@ def run_benchmark(
     return run
 
 
-def _train_units(cfg: BenchmarkConfig, out: Path
-                 ) -> tuple[list[dict[str, Any]], dict[tuple[str, str, int], str]]:
-    """The training units of ``cfg`` in ``out``, and each policy's file by (task, algo, seed)."""
+def _train_units(cfg: BenchmarkConfig, out: Path) -> dict[tuple[str, str, int], dict[str, Any]]:
+    """The training units of ``cfg`` in ``out`` by (task id, algo, seed)."""
     root = str((out / "demos").resolve())
-    units, policy_paths = [], {}
+    units = {}
     for task in cfg.tasks:
         for algo in cfg.trained_policies:
             for seed in cfg.seeds:
@@ -326,33 +324,27 @@ def _train_units(cfg: BenchmarkConfig, out: Path
                 key = digest({k: v for k, v in unit.items() if k != "root"})  # movable out
                 unit["dir"] = str((out / "policies" / f"{algo}-{_short(task)}-s{seed}").resolve())
                 unit["key"] = key
-                policy_paths[(env_id(task), algo, seed)] = str(Path(unit["dir"]) / "policy.pt")
-                units.append(unit)
-    return units, policy_paths
+                units[(env_id(task), algo, seed)] = unit
+    return units
 
 
-def _cell_key(cell: dict[str, Any], out: Path, trained: Sequence[str],
-              policy_paths: dict[tuple[str, str, int], str]) -> str | None:
-    """Set ``cell["file"]`` (and its policy's path) and return its cache key; ``None`` while
-    the cell's policy is not trained (its key depends on the policy's)."""
-    policy_key = None
-    if cell["algo"] in trained:
-        cell["policy_path"] = policy_paths[(cell["task"], cell["algo"], cell["seed"])]
-        meta = _read_json(Path(cell["policy_path"]).parent / "unit.json")
-        if meta is None:
-            return None
-        policy_key = meta["key"]
+def _cell_key(cell: dict[str, Any], out: Path,
+              units: dict[tuple[str, str, int], dict[str, Any]]) -> str:
+    """Set ``cell["file"]`` (and, for a trained policy, ``cell["policy_path"]``) and return the
+    cell's cache key, which includes its policy's training key."""
+    unit = units.get((cell["task"], cell["algo"], cell["seed"]))
+    if unit is not None:
+        cell["policy_path"] = str(Path(unit["dir"]) / "policy.pt")
     name = (f"{cell['algo']}-{cell['task'].split('/')[-1].removesuffix('-v0')}-"
             f"{cell['zone']}-{'ssp' if cell['safety'] else 'bare'}-s{cell['seed']}")
     key = digest({k: v for k, v in cell.items() if k != "policy_path"}
-                 | {"p": policy_key, "version": __version__})
+                 | {"p": unit["key"] if unit else None, "version": __version__})
     cell["file"] = str(out / "cells" / f"{name}-{key}.json")
     return key
 
 
-def _paths_key(cfg: BenchmarkConfig) -> str:
-    return digest({k: v for k, v in cfg.paths.items() if k != "enabled"}
-                  | {"version": __version__})
+def _paths_config(cfg: BenchmarkConfig) -> dict[str, Any]:
+    return {k: v for k, v in cfg.paths.items() if k != "enabled"}
 
 
 def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str]) -> dict[str, Any]:
@@ -366,9 +358,9 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str]) -> dict[
     from ssp_gym.policies.resume import RESUME_FILE, ResumeStateError, read_progress
 
     out = Path(out)
-    units, policy_paths = _train_units(cfg, out)
+    units = _train_units(cfg, out)
     train = []
-    for unit in units:
+    for unit in units.values():
         row = {"unit": Path(unit["dir"]).name, "steps": unit["steps"], "step": 0,
                "state": "not started"}
         state_file = Path(unit["dir"]) / RESUME_FILE
@@ -381,10 +373,12 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str]) -> dict[
             except ResumeStateError:
                 row["state"] = "unreadable state (will start afresh)"
         train.append(row)
+    trained = {k for k, u in units.items() if _train_done(u)}
     cells = {"done": 0, "todo": 0, "waiting": 0}
     for cell in cell_specs(cfg):
-        key = _cell_key(cell, out, cfg.trained_policies, policy_paths)
-        if key is None:
+        key = _cell_key(cell, out, units)
+        if cell["algo"] in cfg.trained_policies and (
+                cell["task"], cell["algo"], cell["seed"]) not in trained:
             cells["waiting"] += 1
         else:
             cached = _read_json(Path(cell["file"]))
@@ -392,7 +386,8 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str]) -> dict[
     paths = None
     if cfg.paths_enabled:
         cached = _read_json(out / "paths" / "unit.json")
-        paths = cached is not None and cached.get("key") == _paths_key(cfg)
+        paths = cached is not None and cached.get("key") == digest(
+            _paths_config(cfg) | {"version": __version__})
     return {"train": train, "cells": cells, "paths": paths}
 
 

@@ -37,7 +37,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from ssp_gym.policies.evaluation import ALGOS, evaluate_policy, make_env
 from ssp_gym.policies.resume import RESUME_FILE
@@ -88,7 +88,7 @@ def train_policy(
     algo_kwargs: dict[str, Any] | None = None,
     threads: int | None = 1,
     resume_every: int = 10_000,
-    resume: bool | str = True,
+    resume: bool | Literal["auto"] = True,
 ) -> TrainResult:
     """Train ``algo`` on ``env_id`` and write the output directory (see the module docstring).
 
@@ -240,7 +240,7 @@ def _train_rl(
     algo: str, env_id: str, nogo: Any, safety: bool, steps: int, n_demos: int, seed: int,
     out: Path, eval_every: int, eval_episodes: int, checkpoint_every: int, demo_root: Any,
     progress: bool, kwargs: dict[str, Any], evaluate: Any, resume_every: int,
-    resume: bool | str, settings: dict[str, Any], evaluations: list[dict[str, Any]],
+    resume: bool | Literal["auto"], settings: dict[str, Any], evaluations: list[dict[str, Any]],
     resumed: dict[str, Any], train_seconds: Any,
 ) -> Any:
     import warnings

@@ -33,13 +33,9 @@ SETTINGS = {"algo": "dex", "seed": 0}
 
 
 def _model(demos: Demonstrations, algo: str = "dex", seed: int = 0) -> Any:
-    env = make_env(ENV, None, False)
-    kwargs: dict[str, Any] = {"net_arch": (32, 32), "batch_size": 16}
-    if algo == "dex":
-        kwargs["learning_starts"] = 50
-    else:
-        kwargs["learning_starts"] = 100
-    return make_sb3(algo, env, demos.subset(3), seed=seed, **kwargs)
+    return make_sb3(algo, make_env(ENV, None, False), demos.subset(3), seed=seed,
+                    net_arch=(32, 32), batch_size=16,
+                    learning_starts=100)  # HER needs one finished episode to sample
 
 
 @pytest.mark.parametrize("algo", ["dex", "sac"])
