@@ -80,6 +80,50 @@ def _clf_failures(run: Path) -> str:
         return text + f" ({_episodes(failed)}); none collided: each {timed_out}."
     return text + f" ({_episodes(failed)}); {collided} collided, the others {timed_out}."
 
+_NAMES = {"dex": "DEX", "dp": "the diffusion policy", "bc": "BC"}
+_UNITS = {"dex": "env steps", "dp": "gradient steps", "bc": "gradient steps"}
+
+
+def _budgets(run: Path, cfg: BenchmarkConfig, summary: list[dict]) -> str:
+    """The bullet on the trained policies: their budget against the paper's, the wall time of a
+    training unit, how often each succeeds on its own, and which SSP rows that rules out."""
+    paper = BenchmarkConfig().budgets  # the defaults are the paper's budgets
+    parts = []
+    for algo in cfg.trained_policies:
+        if algo not in cfg.budgets:
+            continue
+        steps, ref = cfg.budgets[algo], paper.get(algo)
+        share = ("the paper's budget" if steps == ref
+                 else f"{steps / ref:.2g} of the paper's {ref}" if ref else "")
+        secs = sorted(json.loads(u.read_text())["seconds"]
+                      for u in (run / "policies").glob(f"{algo}-*/unit.json"))
+        took = (f"; a training took {secs[0] / 60:.0f} to {secs[-1] / 60:.0f} min here"
+                if secs else "")
+        bare = {(r["task"], r["zone"]): r["success"] for r in summary
+                if r["algo"] == algo and not r["safety"]}
+        rates = ", ".join(
+            f"{task} {min(v for (t, _), v in bare.items() if t == task):.2f}"
+            + (f"-{max(v for (t, _), v in bare.items() if t == task):.2f}"
+               if len({v for (t, _), v in bare.items() if t == task}) > 1 else "")
+            for task in cfg.tasks if any(t == task for t, _ in bare))
+        parts.append(f"{_NAMES.get(algo, algo)} trained for {steps} {_UNITS.get(algo, 'steps')} "
+                     f"per task and seed ({share}{took}); on its own it succeeds (with or "
+                     f"without violation, over the zone shapes) in {rates}")
+    short: dict[str, dict[str, list[str]]] = {}
+    for r in summary:
+        if (r["algo"] in cfg.trained_policies and not r["safety"]
+                and r["success"] < best_ssp_success(r["zone"], r["task"]) - 1e-9):
+            short.setdefault(r["algo"], {}).setdefault(r["task"], []).append(r["zone"])
+    text = "* **Budgets.** " + "; ".join(x[0].upper() + x[1:] for x in parts) + "."
+    if short:
+        text += (" Where a policy alone succeeds less often than the paper's best SSP row, its "
+                 "SSP row is not expected to reach the bar (the filter keeps the tool out of "
+                 "the zone; it does not solve the task): " + "; ".join(
+                     f"SSP-{algo.upper()} on " + ", ".join(
+                         f"{task} ({', '.join(zones)})" for task, zones in tasks.items())
+                     for algo, tasks in short.items()) + ".")
+    return text
+
 
 def _ablation(run: Path) -> str:
     """The bullet on the CLF ablation run (``benchmarks/clf_qp.toml``)."""
@@ -191,14 +235,7 @@ def main() -> None:
         "the filter's own estimate. The bare rows collide almost always because every default "
         "zone sits on the straight route from the start to the first target, which the CLF "
         "follower, the diffusion policy and DEX all take.",
-        "* **Budgets.** DEX ran for "
-        f"{cfg.budgets.get('dex', 'n/a')} env steps per task and seed, a tenth of the paper's "
-        "(`benchmarks/full.toml` has the paper's 100k; DEX took 221 to 493 s per 10k steps here, "
-        "so that is 12 runs of 40 to 80 minutes). At this budget DEX solves NeedleReach but "
-        "not the grasping tasks, and the "
-        "diffusion policy (trained on 100 scripted demonstrations, zone-unaware) solves "
-        "NeedleReach and NeedlePick but not GauzeRetrieve or PegTransfer, so those SSP-DP / "
-        "SSP-DEX rows cannot reach the bar whatever the filter does.",
+        _budgets(run, cfg, summary),
         _clf_failures(run),
         *([_ablation(args.ablation)] if args.ablation is not None else []),
         *([_heldout(args.heldout)] if args.heldout is not None else []),
@@ -207,7 +244,7 @@ def main() -> None:
         "milliseconds per step for the policy plus the whole safety layer on one CPU core; "
         "the paper reports 1.6 to 10 ms. Errors: the shipped full-pose model on the real "
         "transitions; they are large where a policy's actions leave the demonstrations' "
-        "range (DP and DEX on the grasping tasks).",
+        "range.",
         "",
         "![collision and success](figures/collision_success.png)",
         "",

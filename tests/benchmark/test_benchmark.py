@@ -112,6 +112,11 @@ def test_write_results_reports_the_bar_from_the_run(tiny_run, tmp_path) -> None:
     failed = sum(float(r["success_no_violation"]) < 1 for r in clf)
     assert f"without violation: {failed} of {len(clf)}" in text
     assert "## Main table" in text and (tmp_path / "figures" / "collision_success.png").is_file()
+    # the budgets bullet: the run's own budget against the paper's, and the bare DP's success
+    dp = next(r for r in summary if r["algo"] == "dp" and not r["safety"])
+    assert ("The diffusion policy trained for 20 gradient steps per task and seed (0.001 of "
+            "the paper's 20000; a training took") in text
+    assert f"NeedleReach {dp['success']:.2f}" in text
 
 
 def test_resume_skips_finished_cells(tiny_run) -> None:
