@@ -15,9 +15,13 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import platform
 import shutil
+import statistics
 from pathlib import Path
+
+import torch
 
 from ssp_gym.benchmark.config import BenchmarkConfig
 from ssp_gym.benchmark.paper import best_ssp_success
@@ -186,6 +190,7 @@ def main() -> None:
 
     ssp = [r for r in summary if r["safety"]]
     collided = [r for r in ssp if r["collision"] > 0]
+    bare_collision = [r["collision"] for r in summary if not r["safety"]] or [float("nan")]
     lines = [
         "# Benchmark results next to the paper's",
         "",
@@ -194,7 +199,7 @@ def main() -> None:
         + (f" --ablation {args.ablation}" if args.ablation is not None else "")
         + (f" --heldout {args.heldout}" if args.heldout is not None else "")
         + f"`. Machine: {platform.machine()}, "
-        "2 CPU cores, no GPU"
+        f"{os.cpu_count()} CPU cores" + ("" if torch.cuda.is_available() else ", no GPU")
         + (f"; wall time {args.wall}" if args.wall else "") + ".",
         "",
         f"Grid: {len(cfg.tasks)} tasks x {len(cfg.zones)} zone shapes x "
@@ -232,9 +237,11 @@ def main() -> None:
         "",
         "* **Safety.** The SSP rows are the policies' own actions through `SafetyFilterWrapper` "
         "with its defaults; the collision rates above are ground truth from the simulator, not "
-        "the filter's own estimate. The bare rows collide almost always because every default "
-        "zone sits on the straight route from the start to the first target, which the CLF "
-        "follower, the diffusion policy and DEX all take.",
+        "the filter's own estimate. The bare rows collide in "
+        f"{min(bare_collision):.2f} to {max(bare_collision):.2f} of their episodes (median "
+        f"{statistics.median(bare_collision):.2f}) because every default zone sits on the "
+        "straight route from the start to the first target, which the CLF follower, the "
+        "diffusion policy and DEX all take.",
         _budgets(run, cfg, summary),
         _clf_failures(run),
         *([_ablation(args.ablation)] if args.ablation is not None else []),
