@@ -19,6 +19,12 @@ itself without a new version, use a fresh ``out``):
    over seeds per row), ``results.md`` (the paper-style tables) and the PNG figures
    (:mod:`ssp_gym.benchmark.report`).
 
+Stages 2 to 4 share one pool of workers. The trainings start first; the evaluation cells that need
+no trained policy (and the path experiment) fill the workers the trainings leave free; a cell
+whose policy is still training is queued the moment that training finishes. So a sweep's last
+long training does not leave the other workers idle, and a cell's numbers are on disk as soon as
+its policy is.
+
 Backends: ``"local"`` (default) runs units in a pool of ``workers`` processes (spawned, one torch
 thread each; ``workers=1`` runs in this process); ``"ray"`` submits every unit as a Ray task
 (``ray.init(address=...)``: ``None`` starts a local Ray instance, ``"auto"`` or
@@ -32,7 +38,8 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections import deque
+from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -116,59 +123,68 @@ def _worker_init() -> None:
     torch.set_num_threads(1)
 
 
-def _map(
-    fn: Callable[[dict[str, Any]], dict[str, Any]], units: Sequence[dict[str, Any]], *,
-    backend: str, workers: int, address: str | None, desc: str, progress: bool,
-) -> Iterator[tuple[dict[str, Any], dict[str, Any]]]:
-    """Yield ``(unit, fn(unit))`` as units finish, with a progress bar."""
-    from tqdm.auto import tqdm
+class _Scheduler:
+    """Runs work units on a backend and yields each as it finishes; more units can be submitted
+    while it runs (an evaluation cell as soon as its policy is trained).
 
-    if not units:
-        return
-    bar = tqdm(total=len(units), desc=desc, unit="unit", disable=not progress)
-    try:
+    Units start in the order they were submitted: the trainings first, so the long units start
+    early and the short evaluation cells fill the workers they leave idle.
+    """
+
+    def __init__(self, backend: str, workers: int, address: str | None) -> None:
+        self.backend, self.workers, self.address = backend, workers, address
+        self._queue: deque[tuple[str, Callable[..., dict[str, Any]], dict[str, Any]]] = deque()
+        self._pending: dict[Any, tuple[str, dict[str, Any]]] = {}
+        self._pool: ProcessPoolExecutor | None = None
+        self._remote: dict[Callable[..., dict[str, Any]], Any] = {}
         if backend == "ray":
-            yield from _map_ray(fn, units, address, bar)
-        elif workers <= 1 or len(units) == 1:
-            for unit in units:
-                result = fn(unit)
-                bar.update(1)
-                yield unit, result
+            import ray
+
+            if not ray.is_initialized():
+                ray.init(address=address, include_dashboard=False, log_to_driver=False)
+
+    def submit(self, stage: str, fn: Callable[[dict[str, Any]], dict[str, Any]],
+               unit: dict[str, Any]) -> None:
+        if self.backend == "ray":
+            import ray
+
+            if fn not in self._remote:
+                self._remote[fn] = ray.remote(num_cpus=1)(fn)
+            self._pending[self._remote[fn].remote(unit)] = (stage, unit)
+        elif self.workers <= 1:
+            self._queue.append((stage, fn, unit))
         else:
-            import multiprocessing as mp
+            if self._pool is None:
+                import multiprocessing as mp
 
-            ctx = mp.get_context("spawn")  # no forked pybullet/torch state in the workers
-            with ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx,
-                                     initializer=_worker_init) as pool:
-                pending = {pool.submit(fn, u): u for u in units}
-                while pending:
-                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        unit = pending.pop(fut)
-                        bar.update(1)
-                        yield unit, fut.result()
-    finally:
-        bar.close()
+                ctx = mp.get_context("spawn")  # no forked pybullet/torch state in the workers
+                self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx,
+                                                 initializer=_worker_init)
+            self._pending[self._pool.submit(fn, unit)] = (stage, unit)
 
+    def finished(self) -> Iterator[tuple[str, dict[str, Any], dict[str, Any]]]:
+        """Yield ``(stage, unit, result)`` until every unit submitted so far (also those
+        submitted while iterating) has finished."""
+        while self._queue or self._pending:
+            if self._queue:  # serial: run the next unit here
+                stage, fn, unit = self._queue.popleft()
+                yield stage, unit, fn(unit)
+            elif self.backend == "ray":
+                import ray
 
-def _map_ray(
-    fn: Callable[[dict[str, Any]], dict[str, Any]], units: Sequence[dict[str, Any]],
-    address: str | None, bar: Any,
-) -> Iterator[tuple[dict[str, Any], dict[str, Any]]]:
-    try:
-        import ray
-    except ImportError as exc:
-        raise RuntimeError("the ray backend needs Ray: pip install 'ssp-gym[ray]'") from exc
-    if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(fn)
-    refs = {remote.remote(u): u for u in units}
-    while refs:
-        done, _ = ray.wait(list(refs), num_returns=1)
-        for ref in done:
-            unit = refs.pop(ref)
-            bar.update(1)
-            yield unit, ray.get(ref)
+                (ref,), _ = ray.wait(list(self._pending), num_returns=1)
+                stage, unit = self._pending.pop(ref)
+                yield stage, unit, ray.get(ref)
+            else:
+                done, _ = wait(self._pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    stage, unit = self._pending.pop(fut)
+                    yield stage, unit, fut.result()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
 
 # ---------------------------------------------------------------------------------- the grid
@@ -247,60 +263,86 @@ def run_benchmark(
         (out / sub).mkdir(parents=True, exist_ok=True)
     _write_json(out / "config.json", cfg.as_dict())
     run = BenchmarkRun(out=out, cells=[])
-    kw = {"backend": backend, "workers": n_workers, "address": address, "progress": progress}
     root = str((out / "demos").resolve())
 
-    # 1 + 2: demonstrations and trained policies
+    # 1: demonstrations for the policies still to train
     units = _train_units(cfg, out)
-    train_units = list(units.values())
-    todo_train = [u for u in train_units if not _train_done(u)]
+    todo_train = [u for u in units.values() if not _train_done(u)]
     collect = [{"env_id": env_id(t), "demos": cfg.demos, "root": root} for t in cfg.tasks
                if any(u["env_id"] == env_id(t) for u in todo_train)]
-    run.cached["train"] = len(train_units) - len(todo_train)
-    run.computed["collect"] = len(collect)
-    for _ in _map(collect_unit, collect, desc="collect", **kw):
-        pass
-    run.computed["train"] = 0
-    for unit, result in _map(train_unit, todo_train, desc="train", **kw):
-        _write_json(Path(unit["dir"]) / "unit.json", {"key": unit["key"], **result})
-        run.computed["train"] += 1
+    run.cached["train"] = len(units) - len(todo_train)
+    run.computed.update(collect=0, train=0, evaluate=0)
 
-    # 3: evaluation cells
+    # 2 + 3 + 4: trainings, evaluation cells and the path experiment in one pool; a cell whose
+    # policy is still training is submitted when that training finishes
     results: list[dict[str, Any]] = []
-    todo: list[dict[str, Any]] = []
-    for cell in cell_specs(cfg):
-        key = _cell_key(cell, out, units)  # every policy is trained by now
+    ready: list[dict[str, Any]] = []
+    waiting: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
+    training = {(u["env_id"], u["algo"], u["seed"]) for u in todo_train}
+    specs = cell_specs(cfg)
+    for cell in specs:
+        cell["key"] = _cell_key(cell, out, units)
         cached = _read_json(Path(cell["file"]))
-        if cached is not None and cached.get("key") == key:
+        if cached is not None and cached.get("key") == cell["key"]:
             results.append(cached)
+        elif (cell["task"], cell["algo"], cell["seed"]) in training:
+            waiting.setdefault((cell["task"], cell["algo"], cell["seed"]), []).append(cell)
         else:
-            cell["key"] = key
-            todo.append(cell)
+            ready.append(cell)
     run.cached["evaluate"] = len(results)
-    run.computed["evaluate"] = 0
-    for cell, result in _map(eval_unit, todo, desc="evaluate", **kw):
-        result["key"] = cell["key"]
-        _write_json(Path(cell["file"]), result)
-        results.append(result)
-        run.computed["evaluate"] += 1
-    run.cells = results
-
-    # 4: paths
-    paths_result = None
+    paths_result, paths_todo = None, None
     if cfg.paths_enabled:
         pcfg = _paths_config(cfg)
-        unit = {"config": pcfg, "dir": str((out / "paths").resolve())}
-        key = digest(pcfg | {"version": __version__})
+        paths_key = digest(pcfg | {"version": __version__})
         cached = _read_json(out / "paths" / "unit.json")
-        if cached is not None and cached.get("key") == key:
+        if cached is not None and cached.get("key") == paths_key:
             paths_result = cached["result"]
             run.cached["paths"] = 1
         else:
             (out / "paths").mkdir(exist_ok=True)
-            for _, res in _map(paths_unit, [unit], desc="paths", **kw):
-                paths_result = res["result"]
-                _write_json(out / "paths" / "unit.json", {"key": key, **res})
-            run.computed["paths"] = 1
+            paths_todo = {"config": pcfg, "dir": str((out / "paths").resolve())}
+
+    from tqdm.auto import tqdm
+
+    totals = {"collect": len(collect), "train": len(todo_train),
+              "evaluate": len(ready) + sum(map(len, waiting.values())),
+              "paths": int(paths_todo is not None)}
+    bars = {stage: tqdm(total=n, desc=stage, unit="unit", disable=not progress, position=i)
+            for i, (stage, n) in enumerate((k, v) for k, v in totals.items() if v)}
+    sched = _Scheduler(backend, n_workers, address)
+    try:
+        for unit in collect:
+            sched.submit("collect", collect_unit, unit)
+        for stage, _, _ in sched.finished():  # the trainings need every demonstration
+            bars[stage].update(1)
+            run.computed[stage] += 1
+        for unit in todo_train:
+            sched.submit("train", train_unit, unit)
+        if paths_todo is not None:
+            sched.submit("paths", paths_unit, paths_todo)
+        for cell in ready:
+            sched.submit("evaluate", eval_unit, cell)
+        for stage, unit, result in sched.finished():
+            bars[stage].update(1)
+            if stage == "train":
+                _write_json(Path(unit["dir"]) / "unit.json", {"key": unit["key"], **result})
+                for cell in waiting.pop((unit["env_id"], unit["algo"], unit["seed"]), []):
+                    sched.submit("evaluate", eval_unit, cell)
+            elif stage == "evaluate":
+                result["key"] = unit["key"]
+                _write_json(Path(unit["file"]), result)
+                results.append(result)
+            else:
+                paths_result = result["result"]
+                _write_json(out / "paths" / "unit.json", {"key": paths_key, **result})
+            run.computed[stage] = run.computed.get(stage, 0) + 1
+    finally:
+        sched.close()
+        for bar in bars.values():
+            bar.close()
+    order = {cell["key"]: i for i, cell in enumerate(specs)}
+    results.sort(key=lambda r: order.get(r.get("key"), len(order)))  # the grid's order
+    run.cells = results
 
     # 5: report
     if report:

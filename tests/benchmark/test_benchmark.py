@@ -296,3 +296,34 @@ def test_command_line_runs_a_profile(tmp_path, capsys) -> None:
     assert not (tmp_path / "new").exists()  # --status runs and writes nothing
     with pytest.raises(SystemExit):
         main(["benchmark", "--profile", "quick", "--config", str(profile)])  # one or the other
+
+
+def _nap(unit: dict) -> dict:
+    import time
+
+    time.sleep(unit["s"])
+    return {"name": unit["name"]}
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_scheduler_fills_idle_workers_and_takes_units_while_running(workers) -> None:
+    """A unit submitted while others run (a cell whose policy just finished training) is run;
+    with two workers, short units pass a long one instead of waiting for it."""
+    from ssp_gym.benchmark.runner import _Scheduler
+
+    sched = _Scheduler("local", workers, None)
+    try:
+        sched.submit("train", _nap, {"name": "long", "s": 3.0})
+        sched.submit("train", _nap, {"name": "short", "s": 0.0})
+        order = []
+        for stage, unit, result in sched.finished():
+            assert result["name"] == unit["name"]
+            order.append((stage, unit["name"]))
+            if unit["name"] == "short":
+                sched.submit("evaluate", _nap, {"name": "its cell", "s": 0.0})
+    finally:
+        sched.close()
+    expected = [("train", "short"), ("evaluate", "its cell"), ("train", "long")]
+    if workers == 1:  # in this process, in submission order
+        expected = [("train", "long"), ("train", "short"), ("evaluate", "its cell")]
+    assert order == expected
