@@ -9,6 +9,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+import ssp_gym  # noqa: F401  (registers the SSP/ envs, also when this file runs alone)
+
 SPHERE = {"type": "sphere", "center": [0.0, 0.0, 0.03], "radius": 0.005}
 
 
@@ -122,7 +124,8 @@ def test_unknown_path_name() -> None:
         ({"render_mode": "video"}, "render_mode"),
     ],
 )
-def test_bad_constructor_arguments(kwargs: dict[str, Any], match: str) -> None:
+@pytest.mark.filterwarnings("ignore:.*render_mode='video'.*:UserWarning")  # gymnasium's own,
+def test_bad_constructor_arguments(kwargs: dict[str, Any], match: str) -> None:  # before ours
     with pytest.raises(ValueError, match=match):
         gym.make("SSP/NeedleReach-v0", **kwargs)
 
