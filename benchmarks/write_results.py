@@ -26,18 +26,18 @@ import torch
 from ssp_gym.benchmark.config import BenchmarkConfig
 from ssp_gym.benchmark.paper import best_ssp_success
 from ssp_gym.benchmark.report import write_report
+from ssp_gym.benchmark.runner import cached_cells
 
 HERE = Path(__file__).resolve().parent
 
 
-def _cells(run: Path) -> list[dict]:
-    cells = []
-    for path in sorted((run / "cells").glob("*.json")):
-        data = json.loads(path.read_text())
-        if "rows" in data:
-            cells.append(data)
-    if not cells:
-        raise SystemExit(f"{run}/cells holds no finished cells: run ssp-gym benchmark first")
+def _cells(run: Path, cfg: BenchmarkConfig) -> list[dict]:
+    """The run's finished cells: only files whose key matches its config (a cell another profile
+    left in the directory is not read); every cell of the grid must be there."""
+    cells, missing = cached_cells(cfg, run)
+    if missing:
+        raise SystemExit(f"{run} lacks {len(missing)} of {len(cells) + len(missing)} cells (e.g. "
+                         f"{missing[0]}): finish the run with ssp-gym benchmark first")
     return cells
 
 
@@ -179,7 +179,7 @@ def main() -> None:
     cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
     paths_unit = run / "paths" / "unit.json"
     paths_result = json.loads(paths_unit.read_text())["result"] if paths_unit.is_file() else None
-    files = write_report(_cells(run), run, cfg, paths_result=paths_result)
+    files = write_report(_cells(run, cfg), run, cfg, paths_result=paths_result)
     summary = json.loads(files["summary_json"].read_text())
     figures = args.out.parent / "figures"
     figures.mkdir(parents=True, exist_ok=True)

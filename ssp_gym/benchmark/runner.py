@@ -48,8 +48,8 @@ from typing import Any
 from ssp_gym import __version__
 from ssp_gym.benchmark.config import BenchmarkConfig, digest, env_id
 
-__all__ = ["BACKENDS", "RESUME_EVERY", "BenchmarkRun", "benchmark_status", "cell_specs",
-           "run_benchmark"]
+__all__ = ["BACKENDS", "RESUME_EVERY", "BenchmarkRun", "benchmark_status", "cached_cells",
+           "cell_specs", "run_benchmark"]
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
 #: Env steps between saved training states of an RL unit (a cut-off DEX training loses at most
@@ -387,6 +387,24 @@ def _cell_key(cell: dict[str, Any], out: Path,
 
 def _paths_config(cfg: BenchmarkConfig) -> dict[str, Any]:
     return {k: v for k, v in cfg.paths.items() if k != "enabled"}
+
+
+def cached_cells(cfg: BenchmarkConfig,
+                 out: str | os.PathLike[str]) -> tuple[list[dict[str, Any]], list[str]]:
+    """The finished cells of a run of ``cfg`` in ``out``, in the grid's order, and the names of
+    the cells it lacks. Only files whose key matches ``cfg`` (and its trained policies) count:
+    a cell file another profile left in the same directory is never read."""
+    out = Path(out)
+    units = _train_units(cfg, out)
+    found, missing = [], []
+    for cell in cell_specs(cfg):
+        key = _cell_key(cell, out, units)
+        cached = _read_json(Path(cell["file"]))
+        if cached is not None and cached.get("key") == key:
+            found.append(cached)
+        else:
+            missing.append(Path(cell["file"]).name)
+    return found, missing
 
 
 def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str]) -> dict[str, Any]:

@@ -100,10 +100,20 @@ def test_write_results_reports_the_bar_from_the_run(tiny_run, tmp_path) -> None:
 
     script = Path(__file__).resolve().parents[2] / "benchmarks" / "write_results.py"
     out = tmp_path / "RESULTS.md"
-    subprocess.run([sys.executable, str(script), str(tiny_run.out), "--out", str(out)],
-                   check=True, capture_output=True)
+    summary = json.loads((tiny_run.out / "summary.json").read_text())  # the runner's
+    # a cell file another profile left in the directory (another key) is not read
+    ssp_cell = next(p for p in (tiny_run.out / "cells").glob("*-ssp-*.json"))
+    foreign = json.loads(ssp_cell.read_text())
+    foreign["key"] = "another-profile"
+    foreign["rows"] = [dict(r, collision=1.0) for r in foreign["rows"]]
+    foreign_file = ssp_cell.with_name(ssp_cell.name.rsplit("-", 1)[0] + "-0000000000.json")
+    foreign_file.write_text(json.dumps(foreign))
+    try:
+        subprocess.run([sys.executable, str(script), str(tiny_run.out), "--out", str(out)],
+                       check=True, capture_output=True)
+    finally:
+        foreign_file.unlink()
     text = out.read_text()
-    summary = json.loads((tiny_run.out / "summary.json").read_text())
     ssp = [r for r in summary if r["safety"]]
     collided = sum(r["collision"] > 0 for r in ssp)
     assert f"SSP rows with a collision: **{collided} of {len(ssp)}**" in text
@@ -117,6 +127,21 @@ def test_write_results_reports_the_bar_from_the_run(tiny_run, tmp_path) -> None:
     assert ("The diffusion policy trained for 20 gradient steps per task and seed (0.001 of "
             "the paper's 20000; a training took") in text
     assert f"NeedleReach {dp['success']:.2f}" in text
+
+
+def test_write_results_refuses_an_unfinished_run(tiny_run, tmp_path) -> None:
+    import shutil
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run.out, run)
+    next((run / "cells").glob("*.json")).unlink()
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "write_results.py"
+    done = subprocess.run([sys.executable, str(script), str(run), "--out",
+                           str(tmp_path / "R.md")], capture_output=True, text=True)
+    assert done.returncode != 0 and "lacks 1 of 6 cells" in done.stderr
+    assert not (tmp_path / "R.md").exists()
 
 
 def test_resume_skips_finished_cells(tiny_run) -> None:
