@@ -84,6 +84,7 @@ def _clf_failures(run: Path) -> str:
         return text + f" ({_episodes(failed)}); none collided: each {timed_out}."
     return text + f" ({_episodes(failed)}); {collided} collided, the others {timed_out}."
 
+
 _NAMES = {"dex": "DEX", "dp": "the diffusion policy", "bc": "BC"}
 _UNITS = {"dex": "env steps", "dp": "gradient steps", "bc": "gradient steps"}
 
