@@ -132,7 +132,7 @@ class _Scheduler:
     """
 
     def __init__(self, backend: str, workers: int, address: str | None) -> None:
-        self.backend, self.workers, self.address = backend, workers, address
+        self.backend, self.workers = backend, workers
         self._queue: deque[tuple[str, Callable[..., dict[str, Any]], dict[str, Any]]] = deque()
         self._pending: dict[Any, tuple[str, dict[str, Any]]] = {}
         self._pool: ProcessPoolExecutor | None = None
@@ -279,11 +279,9 @@ def run_benchmark(
     ready: list[dict[str, Any]] = []
     waiting: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
     training = {(u["env_id"], u["algo"], u["seed"]) for u in todo_train}
-    specs = cell_specs(cfg)
-    for cell in specs:
-        cell["key"] = _cell_key(cell, out, units)
-        cached = _read_json(Path(cell["file"]))
-        if cached is not None and cached.get("key") == cell["key"]:
+    grid = _grid(cfg, out, units)
+    for cell, cached in grid:
+        if cached is not None:
             results.append(cached)
         elif (cell["task"], cell["algo"], cell["seed"]) in training:
             waiting.setdefault((cell["task"], cell["algo"], cell["seed"]), []).append(cell)
@@ -293,7 +291,7 @@ def run_benchmark(
     paths_result, paths_todo = None, None
     if cfg.paths_enabled:
         pcfg = _paths_config(cfg)
-        paths_key = digest(pcfg | {"version": __version__})
+        paths_key = _paths_key(cfg)
         cached = _read_json(out / "paths" / "unit.json")
         if cached is not None and cached.get("key") == paths_key:
             paths_result = cached["result"]
@@ -340,8 +338,8 @@ def run_benchmark(
         sched.close()
         for bar in bars.values():
             bar.close()
-    order = {cell["key"]: i for i, cell in enumerate(specs)}
-    results.sort(key=lambda r: order.get(r.get("key"), len(order)))  # the grid's order
+    order = {cell["key"]: i for i, (cell, _) in enumerate(grid)}
+    results.sort(key=lambda r: order[r["key"]])  # the grid's order
     run.cells = results
 
     # 5: report
@@ -389,22 +387,32 @@ def _paths_config(cfg: BenchmarkConfig) -> dict[str, Any]:
     return {k: v for k, v in cfg.paths.items() if k != "enabled"}
 
 
+def _paths_key(cfg: BenchmarkConfig) -> str:
+    return digest(_paths_config(cfg) | {"version": __version__})
+
+
+def _grid(cfg: BenchmarkConfig, out: Path, units: dict[tuple[str, str, int], dict[str, Any]]
+          ) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
+    """Every cell of ``cfg`` (its ``key`` and ``file`` set) with its cached result, or ``None``
+    where ``out`` holds none under that key (a file another profile left there is not read)."""
+    grid = []
+    for cell in cell_specs(cfg):
+        cell["key"] = _cell_key(cell, out, units)
+        cached = _read_json(Path(cell["file"]))
+        grid.append((cell, cached if cached is not None and cached.get("key") == cell["key"]
+                     else None))
+    return grid
+
+
 def cached_cells(cfg: BenchmarkConfig,
                  out: str | os.PathLike[str]) -> tuple[list[dict[str, Any]], list[str]]:
     """The finished cells of a run of ``cfg`` in ``out``, in the grid's order, and the names of
     the cells it lacks. Only files whose key matches ``cfg`` (and its trained policies) count:
     a cell file another profile left in the same directory is never read."""
     out = Path(out)
-    units = _train_units(cfg, out)
-    found, missing = [], []
-    for cell in cell_specs(cfg):
-        key = _cell_key(cell, out, units)
-        cached = _read_json(Path(cell["file"]))
-        if cached is not None and cached.get("key") == key:
-            found.append(cached)
-        else:
-            missing.append(Path(cell["file"]).name)
-    return found, missing
+    grid = _grid(cfg, out, _train_units(cfg, out))
+    return ([cached for _, cached in grid if cached is not None],
+            [Path(cell["file"]).name for cell, cached in grid if cached is None])
 
 
 def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str]) -> dict[str, Any]:
@@ -435,19 +443,18 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str]) -> dict[
         train.append(row)
     trained = {k for k, u in units.items() if _train_done(u)}
     cells = {"done": 0, "todo": 0, "waiting": 0}
-    for cell in cell_specs(cfg):
-        key = _cell_key(cell, out, units)
-        if cell["algo"] in cfg.trained_policies and (
+    for cell, cached in _grid(cfg, out, units):
+        if cached is not None:
+            cells["done"] += 1
+        elif cell["algo"] in cfg.trained_policies and (
                 cell["task"], cell["algo"], cell["seed"]) not in trained:
             cells["waiting"] += 1
         else:
-            cached = _read_json(Path(cell["file"]))
-            cells["done" if cached is not None and cached.get("key") == key else "todo"] += 1
+            cells["todo"] += 1
     paths = None
     if cfg.paths_enabled:
         cached = _read_json(out / "paths" / "unit.json")
-        paths = cached is not None and cached.get("key") == digest(
-            _paths_config(cfg) | {"version": __version__})
+        paths = cached is not None and cached.get("key") == _paths_key(cfg)
     return {"train": train, "cells": cells, "paths": paths}
 
 
