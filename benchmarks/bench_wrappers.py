@@ -36,6 +36,7 @@ import argparse
 import os
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 import gymnasium as gym
@@ -108,7 +109,7 @@ def run(env_id: str, nogo: str, episodes: int, filtered: bool) -> Run:
     """The expert for ``episodes`` seeded episodes, with or without the filter."""
     base = gym.make(env_id, nogo=nogo)
     timer = _StepTimer(base) if filtered else None
-    env: gym.Env = SafetyFilterWrapper(timer) if timer is not None else base
+    env: gym.Env = SafetyFilterWrapper(timer, record_timing=True) if timer is not None else base
     out = Run()
     try:
         for ep in range(episodes):
@@ -123,7 +124,7 @@ def run_pair(env_id: str, nogo: str, episodes: int) -> tuple[Run, Run]:
     change of machine load during the measurement affects both runs alike."""
     bare_env = gym.make(env_id, nogo=nogo)
     timer = _StepTimer(gym.make(env_id, nogo=nogo))
-    filt_env = SafetyFilterWrapper(timer)
+    filt_env = SafetyFilterWrapper(timer, record_timing=True)
     bare, filt = Run(), Run()
     try:
         for ep in range(episodes):
@@ -141,11 +142,11 @@ def run_vector(n: int, nogo: str, steps: int) -> tuple[list[float], list[float],
     from ssp_gym.wrappers.vector import VectorSafetyFilter
 
     def make(wrapped: bool) -> gym.vector.SyncVectorEnv:
-        wrappers = [SafetyFilterWrapper] if wrapped else None
+        wrappers = [partial(SafetyFilterWrapper, record_timing=True)] if wrapped else None
         return gym.make_vec("SSP/NeedleReach-v0", num_envs=n, vectorization_mode="sync",
                             wrappers=wrappers, nogo=nogo)
 
-    ref, batched = make(True), VectorSafetyFilter(make(False))
+    ref, batched = make(True), VectorSafetyFilter(make(False), record_timing=True)
     per_env, batch = [], []
     try:
         obs, _ = batched.reset(seed=0)

@@ -292,23 +292,26 @@ class ControlAffineODE(nn.Module):
         ``"observation"`` entry) and the action are 1-D boxes wide enough for the selections,
         and their exact widths when the model recorded them.
         """
+        spec = getattr(env, "spec", None)
+        self.check_spaces(getattr(spec, "id", None), env.observation_space, env.action_space)
+
+    def check_spaces(self, env_id: str | None, observation_space: Any, action_space: Any) -> None:
+        """:meth:`check_compatible` on an env's id and (single, not batched) spaces."""
         from gymnasium import spaces
 
-        spec = getattr(env, "spec", None)
-        env_id = getattr(spec, "id", None)
         if self.env_id is not None and env_id is not None and env_id != self.env_id:
             raise ValueError(
                 f"this dynamics model was trained on {self.env_id!r} but the env is {env_id!r}; "
                 f"load the model made for {env_id!r} (ssp_gym.dynamics.pretrained({env_id!r}))"
             )
-        obs_space = env.observation_space
+        obs_space = observation_space
         if isinstance(obs_space, spaces.Dict):
             if "observation" not in obs_space.spaces:
                 raise ValueError("goal-dict observation space has no 'observation' entry")
             obs_space = obs_space["observation"]
         for what, space, idx, width in (
             ("observation", obs_space, self.state_indices, self.obs_dim),
-            ("action", env.action_space, self.action_indices, self.action_dim),
+            ("action", action_space, self.action_indices, self.action_dim),
         ):
             if not isinstance(space, spaces.Box) or len(space.shape) != 1:
                 raise ValueError(f"the env's {what} space must be a 1-D Box, got {space}")

@@ -178,15 +178,8 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self.render_height = int(render_height)
         # Zone specs: explicit zones are parsed now (malformed specs raise here); the string forms
         # are placed on each episode's route in reset().
-        self._nogo_spec = nogo
-        self._nogo_is_default = self._spec_has_default(nogo)
-        self._fixed_zones: list[Zone] = (
-            [] if self._nogo_is_default else parse_nogo(nogo, np.zeros(3), np.ones(3))
-        )
-        if self._nogo_is_default:
-            # Validate the shape names and dicts now by placing them on a dummy route.
-            parse_nogo(nogo, np.zeros(3), np.array([0.05, 0.0, 0.0]))
-        self.zones: list[Zone] = list(self._fixed_zones)
+        self._nogo_spec, self._nogo_is_default, self._fixed_zones = self._parse_nogo(nogo)
+        self.zones = list(self._fixed_zones)
         self.kinematics = kin.PSMKinematics(rcm=RCM)
 
         # Loose finite bounds (every entry is metres, radians or a fraction, far inside +-10).
@@ -419,6 +412,18 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             self._client = -1
 
     # ------------------------------------------------------------------ internals
+    _zones_version: int = 0
+
+    @classmethod
+    def _parse_nogo(cls, nogo: NogoSpec) -> tuple[NogoSpec, bool, list[Zone]]:
+        """``(spec, has default shapes, explicit zones)``; malformed specs raise ValueError."""
+        is_default = cls._spec_has_default(nogo)
+        if is_default:
+            # validate the shape names and dicts now by placing them on a dummy route
+            parse_nogo(nogo, np.zeros(3), np.array([0.05, 0.0, 0.0]))
+            return nogo, True, []
+        return nogo, False, parse_nogo(nogo, np.zeros(3), np.ones(3))
+
     @staticmethod
     def _spec_has_default(spec: NogoSpec) -> bool:
         if isinstance(spec, str):
@@ -617,6 +622,61 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         lever = np.array([w, 0.0, 0.0, 0.5 * w, 0.0])
         return {"base": base, "lever": lever, "radius": lever * spread,
                 "pivot": RCM - up}
+
+    # ------------------------------------------------------------------ safety-layer contract
+    # (ssp_gym.safety.protocols.SafetyEnv: what a safety layer may read from this env)
+    @property
+    def zones(self) -> list[Zone]:
+        """The no-go zones of the current episode (change them with :meth:`set_nogo`)."""
+        return self._zones
+
+    @zones.setter
+    def zones(self, zones: list[Zone]) -> None:
+        self._zones = zones
+        self._zones_version += 1
+
+    @property
+    def zones_version(self) -> int:
+        """Increases whenever :attr:`zones` changes (every reset, every :meth:`set_nogo`)."""
+        return self._zones_version
+
+    def zone_specs(self) -> list[dict[str, Any]]:
+        """The current zones as ``nogo=`` dicts (JSON-able, SI units)."""
+        return [zone.to_dict() for zone in self._zones]
+
+    def set_nogo(self, spec: NogoSpec) -> None:
+        """Change the no-go zones, between or during episodes.
+
+        ``spec`` takes the forms of the ``nogo=`` argument and is validated the same way
+        (a malformed spec raises :class:`ValueError` and changes nothing). Later resets place
+        zones from it as they would from ``nogo=spec``. During an episode the zones change at
+        once: explicit zones as given, the default shapes placed on this episode's route. The
+        clearance rules of a reset (start, objects and goals kept clear) are *not* applied
+        then: a zone may move onto the tool, which is what a safety layer must then handle.
+        """
+        parsed = self._parse_nogo(spec)
+        self._nogo_spec, self._nogo_is_default, self._fixed_zones = parsed
+        if self._needs_reset:
+            return
+        start, first = self._zone_route()
+        self.zones = (
+            parse_nogo(spec, start, first) if self._nogo_is_default else list(self._fixed_zones)
+        )
+        if self.render_mode is not None:
+            for body in self._zone_bodies:
+                p.removeBody(body, physicsClientId=self._client)
+            self._zone_bodies = draw_zones(self.zones, self._client)
+
+    def plant_config(self) -> dict[str, float | int]:
+        """The settings a dynamics model of this env depends on (recorded in every fitted model
+        and compared by the safety filter)."""
+        return {
+            "control_dt": self.control_dt,
+            "physics_substeps": self.physics_substeps,
+            "max_position_step": self.max_position_step,
+            "max_yaw_step": self.max_yaw_step,
+            "servo_time_constant": self.servo_time_constant,
+        }
 
     @property
     def workspace_low(self) -> np.ndarray:

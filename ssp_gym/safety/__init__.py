@@ -5,15 +5,20 @@ control-affine system offering :class:`~ssp_gym.safety.protocols.ControlAffine`.
 
 Modules, read in this order:
 
-* :mod:`~ssp_gym.safety.barriers`: :class:`Barrier` (subclass it for your own), :class:`Sphere`,
-  :class:`Cylinder`, :class:`Box` (smooth under-approximations: ``value >= 0`` implies outside),
-  :class:`Union` (one QP row per zone), :class:`HighOrderBarrier` (relative degree two).
+* :mod:`~ssp_gym.safety.protocols`: what the safety core asks of a model
+  (:class:`ControlAffine`) and of an environment (:class:`SafetyEnv`).
+* :mod:`~ssp_gym.safety.barriers`: :class:`Barrier` (subclass it for your own), :class:`Union`
+  (one QP row per zone), :class:`HighOrderBarrier` (relative degree two).
+* :mod:`~ssp_gym.safety.shapes`: :class:`Sphere`, :class:`Cylinder`, :class:`Box` (smooth
+  under-approximations: ``value >= 0`` implies outside) and :class:`HalfSpace`.
 * :mod:`~ssp_gym.safety.task_space`: :class:`TaskSpaceBarrier` ``d^2 - ||W (s - s_min)||^2``.
 * :mod:`~ssp_gym.safety.cbf`: the robust, sampled-data CBF rows and how the minimum over the
   uncertainty box and the held action are bounded.
-* :mod:`~ssp_gym.safety.filter`: :class:`SafetyFilter` (one persistent proxsuite QP, relaxation
-  and braking order) and its :class:`FilterResult`.
-* :mod:`~ssp_gym.safety.batch`: :class:`BatchSafetyFilter` for N systems in one call.
+* :mod:`~ssp_gym.safety.qp`: the proxsuite plumbing (persistent warm-started QPs, the
+  relaxation and braking cascade, the exact single-row solution).
+* :mod:`~ssp_gym.safety.filter`: :class:`SafetyFilter` and its :class:`FilterResult`.
+* :mod:`~ssp_gym.safety.batch`: :class:`BatchSafetyFilter` for N systems in one call, with
+  :class:`PerSystemBarrier` rows (:mod:`~ssp_gym.safety.per_system`).
 * :mod:`~ssp_gym.safety.clf`: :class:`CLFPathFollower`, the CLF-QP path follower.
 * :mod:`~ssp_gym.safety.systems`: exact point-mass models (single and double integrator).
 
@@ -29,19 +34,19 @@ Modules, read in this order:
 
 from ssp_gym.safety.barriers import (
     Barrier,
-    Box,
-    Cylinder,
     HighOrderBarrier,
-    Sphere,
+    InactiveBarrier,
     Union,
     flatten_barriers,
-    smooth_max,
 )
 from ssp_gym.safety.batch import BatchFilterResult, BatchSafetyFilter
 from ssp_gym.safety.cbf import lie_derivative_rows, robust_cbf_rows
 from ssp_gym.safety.clf import CLFPathFollower, CLFResult
-from ssp_gym.safety.filter import FilterResult, QPCascade, SafetyFilter, single_row_solution
-from ssp_gym.safety.protocols import ControlAffine
+from ssp_gym.safety.filter import FilterResult, SafetyFilter
+from ssp_gym.safety.per_system import PerSystemBarrier
+from ssp_gym.safety.protocols import ControlAffine, SafetyEnv
+from ssp_gym.safety.qp import QPCascade, single_row_solution
+from ssp_gym.safety.shapes import Box, Cylinder, HalfSpace, Sphere, smooth_max
 from ssp_gym.safety.systems import DoubleIntegrator, SingleIntegrator
 from ssp_gym.safety.task_space import TaskSpaceBarrier
 
@@ -56,8 +61,12 @@ __all__ = [
     "Cylinder",
     "DoubleIntegrator",
     "FilterResult",
+    "HalfSpace",
     "HighOrderBarrier",
+    "InactiveBarrier",
+    "PerSystemBarrier",
     "QPCascade",
+    "SafetyEnv",
     "SafetyFilter",
     "SingleIntegrator",
     "Sphere",

@@ -45,8 +45,9 @@ from dataclasses import dataclass
 import numpy as np
 import proxsuite
 
-from ssp_gym.safety.filter import _INF, _SOLVED, QPCascade, SafetyFilter
+from ssp_gym.safety.filter import SafetyFilter
 from ssp_gym.safety.protocols import ControlAffine
+from ssp_gym.safety.qp import INF, SOLVED, QPCascade, configure_settings
 
 __all__ = ["BatchSafetyFilter", "BatchFilterResult"]
 
@@ -69,7 +70,8 @@ class BatchFilterResult:
     """Per-system results of one batched step (arrays over the first axis ``N``).
 
     ``status[i]`` is ``"ok"``, ``"relaxed"`` or ``"fallback"``; ``fallback[i]`` ``None`` or the
-    fallback used; ``method[i]`` ``"closed_form"`` or ``"proxsuite"``; the other fields as in
+    fallback used; ``qp_status[i]`` proxsuite's status of its last QP (``"closed_form"`` when
+    none was solved); ``method[i]`` ``"closed_form"`` or ``"proxsuite"``; the other fields as in
     :class:`~ssp_gym.safety.filter.FilterResult`. ``solve_time`` is the whole call, seconds.
     """
 
@@ -77,6 +79,7 @@ class BatchFilterResult:
     nominal: np.ndarray
     status: np.ndarray
     fallback: list[str | None]
+    qp_status: list[str]
     method: np.ndarray
     intervened: np.ndarray
     solve_time: float
@@ -128,18 +131,8 @@ class BatchSafetyFilter:
     def _cascade(self, i: int) -> QPCascade:
         c = self._cascades.get(i)
         if c is None:
-            s = self.single
-            c = QPCascade(
-                s.m,
-                s.n_spatial,
-                s.n_behavioural,
-                s.low,
-                s.high,
-                slack_weight=s._slack_weight,
-                fallback=s._fallback,
-                tol=s.tol,
-            )
-            self._cascades[i] = c
+            # the closed form has run already: the remaining systems go to the solver
+            c = self._cascades[i] = self.single.make_cascade(solver="proxsuite")
         return c
 
     # ------------------------------------------------------------------------------------------
@@ -163,7 +156,7 @@ class BatchSafetyFilter:
     ) -> BatchFilterResult:
         """Batched :meth:`SafetyFilter.filter_arrays` (every array gets a leading ``N`` axis)."""
         t0 = time.perf_counter()
-        s, a_des, f, g, df, dg = self.single._check(s, a_des, f, g, df, dg, batch=True)
+        s, a_des, f, g, df, dg = self.single.check_inputs(s, a_des, f, g, df, dg, batch=True)
         if s.shape[0] != self.n:
             raise ValueError(f"expected {self.n} systems, got {s.shape[0]}")
         gm, h, b = self.single.rows(s, f, g, df, dg)
@@ -176,6 +169,7 @@ class BatchSafetyFilter:
         status = np.full(n, "ok", dtype=object)
         method = np.full(n, "closed_form", dtype=object)
         fallback: list[str | None] = [None] * n
+        qp_status = ["closed_form"] * n
         slack = np.zeros((n, self.single.n_behavioural))
         if self.backend == "closed_form":
             done = self._closed_form(gn, hn, a_des, actions)
@@ -183,11 +177,13 @@ class BatchSafetyFilter:
         else:
             todo = self._parallel(gn, hn, a_des, actions)
             method[:] = "proxsuite"
+            qp_status = ["PROXQP_SOLVED"] * n  # the batch's statuses were checked in _parallel
         for i in todo:
-            a, st, fb, _, _, sl = self._cascade(int(i)).solve(gn[i], hn[i], a_des[i])
+            a, st, fb, qps, _, sl = self._cascade(int(i)).solve(gn[i], hn[i], a_des[i])
             actions[i] = a
             status[i] = st
             fallback[i] = fb
+            qp_status[i] = qps
             slack[i] = sl
             method[i] = "proxsuite"
         resid = np.matmul(gn, actions[:, :, None])[..., 0] - hn
@@ -198,6 +194,7 @@ class BatchSafetyFilter:
             nominal=a_des,
             status=status,
             fallback=fallback,
+            qp_status=qp_status,
             method=method,
             intervened=np.max(np.abs(actions - a_des), axis=1) > 1e-9,
             solve_time=time.perf_counter() - t0,
@@ -266,25 +263,13 @@ class BatchSafetyFilter:
             self._batch = dense.BatchQP()
             self._c = np.zeros((self.n, r + m, m))
             self._c[:, r:, :] = np.eye(m)
-            self._l = np.full((self.n, r + m), -_INF)
+            self._l = np.full((self.n, r + m), -INF)
             self._l[:, r:] = self.low
             self._u = np.empty((self.n, r + m))
             self._u[:, r:] = self.high
             self._fresh = True
             for _ in range(self.n):
-                qp = self._batch.init_qp_in_place(m, 0, r + m)
-                qp.settings.eps_abs = 1e-9
-                qp.settings.eps_rel = 0.0
-                # without the duality-gap test proxsuite may stop at a point with a small residual
-                # but wrong complementarity (errors up to 1e-3 measured against the closed form)
-                qp.settings.check_duality_gap = True
-                qp.settings.eps_duality_gap_abs = 1e-9
-                qp.settings.eps_duality_gap_rel = 0.0
-                qp.settings.verbose = False
-                qp.settings.max_iter = 1000
-                qp.settings.initial_guess = (
-                    proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-                )
+                configure_settings(self._batch.init_qp_in_place(m, 0, r + m).settings)
         self._c[:, :r, :] = gn
         self._u[:, :r] = hn
         eye = np.eye(m)
@@ -303,7 +288,7 @@ class BatchSafetyFilter:
         for i in range(self.n):
             res = self._batch.get(i).results
             x = res.x
-            if res.info.status in _SOLVED and np.max(gn[i] @ x - hn[i]) <= self.tol:
+            if res.info.status in SOLVED and np.max(gn[i] @ x - hn[i]) <= self.tol:
                 out[i] = np.clip(x, self.low, self.high)
             else:
                 bad.append(i)

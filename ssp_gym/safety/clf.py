@@ -48,11 +48,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ssp_gym.safety.filter import _INF, _check_box, _PersistentQP, _status
 from ssp_gym.safety.protocols import ControlAffine
+from ssp_gym.safety.qp import INF, MAX_ITER, SLACK_CAP, PersistentQP, check_box, status_name
 
 __all__ = ["CLFPathFollower", "CLFResult", "SATURATION_MODES"]
 
+#: Absolute tolerance of the CLF-QP (``saturation="qp"``); its row is normalised.
+CLF_EPS_ABS = 1e-10
 #: How the action box enters the CLF step (see the module docstring).
 SATURATION_MODES = ("clip", "qp")
 
@@ -117,7 +119,7 @@ class CLFPathFollower:
         self.idx = np.arange(k) if state_indices is None else np.asarray(state_indices, dtype=int)
         if self.idx.shape != (k,):
             raise ValueError(f"state_indices must have {k} entries (the path's width)")
-        self.low, self.high = _check_box(action_low, action_high)
+        self.low, self.high = check_box(action_low, action_high)
         self.m = self.low.size
         if not beta > 0 or not delta > 0:
             raise ValueError("beta and delta must be positive")
@@ -142,25 +144,25 @@ class CLFPathFollower:
         self._c = np.zeros((1, m + 1))
         self._c[0, m] = -1.0
         self._u = np.zeros(1)
-        self._l = np.full(1, -_INF)
+        self._l = np.full(1, -INF)
         # the QP is only solved with saturation="qp" (clip has a closed form): built on demand
-        self._qp_solver: _PersistentQP | None = None
+        self._qp_solver: PersistentQP | None = None
         self._g = np.zeros(m + 1)
         self._g[m] = float(slack_weight)
 
     @property
-    def _qp(self) -> _PersistentQP:
+    def _qp(self) -> PersistentQP:
         """The persistent proxsuite QP of ``saturation="qp"`` (made at first use)."""
         if self._qp_solver is None:
             m = self.m
-            self._qp_solver = _PersistentQP(
+            self._qp_solver = PersistentQP(
                 m + 1,
                 1,
                 2.0 * np.eye(m + 1),  # proxsuite minimises x^T H x / 2 + g^T x
                 np.concatenate([self.low, [0.0]]),
-                np.concatenate([self.high, [1e6]]),
-                1e-10,
-                1000,
+                np.concatenate([self.high, [SLACK_CAP]]),
+                CLF_EPS_ABS,
+                MAX_ITER,
             )
         return self._qp_solver
 
@@ -214,7 +216,7 @@ class CLFPathFollower:
             sol = self._qp.results.x
             a = np.clip(sol[: self.m], self.low, self.high)
             return CLFResult(
-                a, self.index, target.copy(), V, float(max(sol[self.m], 0.0)), _status(self._qp)
+                a, self.index, target.copy(), V, float(max(sol[self.m], 0.0)), status_name(self._qp)
             )
         # proxsuite can report this always-feasible problem (the slack is unbounded enough)
         # infeasible, even solved cold; its x is then meaningless (a zero action that stalls the

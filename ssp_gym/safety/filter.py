@@ -53,22 +53,23 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-import proxsuite
 
 from ssp_gym.safety.barriers import Barrier, Union, flatten_barriers
 from ssp_gym.safety.cbf import SingleRowBuilder, robust_cbf_rows
 from ssp_gym.safety.protocols import ControlAffine
-
-__all__ = ["SafetyFilter", "FilterResult", "QPCascade", "single_row_solution"]
-
-_INF = 1e20
-_dense = proxsuite.proxqp.dense
-_WARM = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-_COLD = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
-_SOLVED = (
-    proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
-    proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE,
+from ssp_gym.safety.qp import (
+    DEFAULT_SLACK_WEIGHT,
+    FEASIBILITY_TOL,
+    QPCascade,
+    check_box,
 )
+
+__all__ = ["SafetyFilter", "FilterResult"]
+
+#: A row counts as active (tight) at the applied action when its normalised residual is above
+#: ``-ACTIVE_TOL``; an action differs from the nominal beyond ``CHANGE_TOL``.
+ACTIVE_TOL = 1e-7
+CHANGE_TOL = 1e-9
 
 
 @dataclass
@@ -112,22 +113,22 @@ class FilterResult:
     @property
     def intervened(self) -> bool:
         """Whether the applied action differs from the nominal one (beyond 1e-9)."""
-        return bool(np.abs(self.action - self.nominal).max() > 1e-9)
+        return bool(np.abs(self.action - self.nominal).max() > CHANGE_TOL)
 
     @property
     def active(self) -> np.ndarray:
         """Which CBF rows are tight at the applied action."""
-        return self.residual >= -1e-7
+        return self.residual >= -ACTIVE_TOL
 
     @property
     def active_low(self) -> np.ndarray:
         """Which lower action bounds are active."""
-        return self.action <= self.action_low + 1e-9
+        return self.action <= self.action_low + CHANGE_TOL
 
     @property
     def active_high(self) -> np.ndarray:
         """Which upper action bounds are active."""
-        return self.action >= self.action_high - 1e-9
+        return self.action >= self.action_high - CHANGE_TOL
 
     @property
     def max_violation(self) -> float:
@@ -155,291 +156,6 @@ class FilterResult:
             "slack": self.slack.copy(),
             "max_violation": self.max_violation,
         }
-
-
-def _check_box(low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    lo = np.asarray(low, dtype=float).reshape(-1)
-    hi = np.asarray(high, dtype=float).reshape(-1)
-    if lo.shape != hi.shape or lo.size == 0:
-        raise ValueError(
-            f"action_low and action_high must have the same shape, {lo.shape} vs {hi.shape}"
-        )
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(lo > hi):
-        raise ValueError("action bounds must be finite with action_low <= action_high")
-    return lo, hi
-
-
-def single_row_solution(
-    gn: np.ndarray,
-    hn: np.ndarray,
-    a_des: np.ndarray,
-    low: np.ndarray,
-    high: np.ndarray,
-    viol0: np.ndarray,
-) -> np.ndarray | None:
-    """The QP's exact optimum when it has a single active row, else ``None``.
-
-    For each row ``i`` violated by the clipped nominal action, the optimum of ``min ||a -
-    a_des||^2`` s.t. row ``i`` and the box is ``a(mu) = clip(a_des - mu G_i)`` with ``mu >= 0``
-    the root of the non-increasing, piecewise-linear ``G_i . a(mu) = h_i`` (exact, from its
-    breakpoints). If that point meets every other row (to 1e-9) it is the optimum of the full
-    QP (optimal for a relaxation and feasible). The batched filter vectorises the same
-    construction; here it runs in Python floats (the action has a handful of entries, so numpy
-    calls would dominate).
-    """
-    ad, lo, hi = a_des.tolist(), low.tolist(), high.tolist()
-    hl = None
-    for i, v in enumerate(viol0.tolist()):
-        if not v > 0.0:
-            continue
-        if hl is None:
-            hl = hn.tolist()
-        gi = gn[i].tolist()
-        mu = _row_root(gi, hl[i], ad, lo, hi)
-        if mu is None:
-            continue  # row i alone cannot be met inside the box
-        cand = np.array([min(max(aj - mu * gj, lj), uj) for gj, aj, lj, uj in zip(gi, ad, lo, hi)])
-        if (gn @ cand - hn).max() <= 1e-9:
-            return cand
-    return None
-
-
-def _row_root(
-    gi: list[float], h: float, ad: list[float], lo: list[float], hi: list[float]
-) -> float | None:
-    """The smallest ``mu >= 0`` with ``phi(mu) = gi . clip(ad - mu gi, lo, hi) <= h``.
-
-    ``phi`` is non-increasing and piecewise linear: coordinate ``j`` moves freely (slope
-    ``-gi_j^2``) between the ``mu`` where it leaves one bound and the ``mu`` where it reaches the
-    other. Walks those breakpoints in order; ``None`` when ``phi`` stays above ``h``.
-    """
-    phi = 0.0
-    slope = 0.0
-    events: list[tuple[float, float]] = []
-    for gj, aj, lj, uj in zip(gi, ad, lo, hi):
-        phi += gj * min(max(aj, lj), uj)
-        if gj == 0.0:
-            continue
-        t_lo = (aj - lj) / gj  # where a_j(mu) = lj
-        t_hi = (aj - uj) / gj  # where a_j(mu) = uj
-        enter, leave = (t_hi, t_lo) if gj > 0.0 else (t_lo, t_hi)
-        if leave <= 0.0:
-            continue  # at the far bound for every mu >= 0
-        g2 = gj * gj
-        if enter <= 0.0:
-            slope -= g2
-        else:
-            events.append((enter, -g2))
-        events.append((leave, g2))
-    if phi <= h:
-        return 0.0
-    events.sort()
-    mu = 0.0
-    for t, ds in events:
-        nxt = phi + slope * (t - mu)
-        if nxt <= h:
-            return mu + (phi - h) / -slope  # slope < 0 here: phi fell from above h to <= h
-        phi, mu = nxt, t
-        slope += ds
-    return None
-
-
-class QPCascade:
-    """The hard / relaxed / fallback QPs of one filter, each a persistent proxsuite object.
-
-    ``solve(G, h, a_des)`` takes raw rows (spatial first, then behavioural) and returns
-    ``(action, status, fallback, qp_status, iterations, slack)``. Used by :class:`SafetyFilter`
-    and, for the systems the closed form cannot settle, by the batched filter.
-    """
-
-    def __init__(
-        self,
-        n_action: int,
-        n_spatial: int,
-        n_behavioural: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        *,
-        slack_weight: float = 100.0,
-        fallback: str = "max_margin",
-        eps_abs: float = 1e-9,
-        max_iter: int = 1000,
-        tol: float = 1e-6,
-        solver: str = "proxsuite",
-    ):
-        if fallback not in ("max_margin", "zero"):
-            raise ValueError(f"fallback must be 'max_margin' or 'zero', got {fallback!r}")
-        if solver not in ("proxsuite", "auto"):
-            raise ValueError(f"solver must be 'proxsuite' or 'auto', got {solver!r}")
-        self.solver = solver
-        self.m, self.rs, self.rb = n_action, n_spatial, n_behavioural
-        self.r = n_spatial + n_behavioural
-        self.low, self.high = low, high
-        self.slack_weight = float(slack_weight)
-        self.fallback = fallback
-        self.tol = tol
-        m, r = self.m, self.r
-        self._q = np.zeros(m)
-        self._lrow = np.full(r, -_INF)
-        self.hard = self._make(m, r, np.eye(m), low, high, eps_abs, max_iter)
-        self.relax = None
-        if self.rb > 0:
-            hm = np.eye(m + self.rb)
-            lo = np.concatenate([low, np.zeros(self.rb)])
-            hi = np.concatenate([high, np.full(self.rb, 1e6)])
-            self.relax = self._make(m + self.rb, r, hm, lo, hi, eps_abs, max_iter)
-            self._c_relax = np.zeros((r, m + self.rb))
-            self._c_relax[self.rs :, m:] = -np.eye(self.rb)
-            self._q_relax = np.zeros(m + self.rb)
-            self._q_relax[m:] = self.slack_weight
-        self.brake = None
-        if self.rs > 0:
-            hm = 1e-6 * np.eye(m + 1)
-            hm[m, m] = 1.0
-            # t >= 0: the fallback only runs when the spatial rows are infeasible (t* > 0);
-            # finite bounds keep proxsuite's infeasibility test away from a free variable
-            lo = np.concatenate([low, [0.0]])
-            hi = np.concatenate([high, [1e6]])
-            self.brake = self._make(m + 1, self.rs, hm, lo, hi, eps_abs, max_iter)
-            self._c_brake = np.zeros((self.rs, m + 1))
-            self._c_brake[:, m] = -1.0
-            self._q_brake = np.zeros(m + 1)
-            self._lrow_s = np.full(self.rs, -_INF)
-
-    @staticmethod
-    def _make(n, n_in, hm, lo, hi, eps_abs, max_iter) -> _PersistentQP:
-        return _PersistentQP(n, n_in, hm, lo, hi, eps_abs, max_iter)
-
-    @staticmethod
-    def _run(pq: _PersistentQP, q, c, u, lrow) -> None:
-        pq.run(q, c, u, lrow)
-
-    def solve(
-        self,
-        gn: np.ndarray,
-        hn: np.ndarray,
-        a_des: np.ndarray,
-        a0: np.ndarray | None = None,
-        viol0: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, str, str | None, str, int, np.ndarray]:
-        """Solve the cascade for normalised rows ``gn (r, m)``, ``hn (r,)``.
-
-        ``a0`` (the box-clipped ``a_des``) and ``viol0`` (``gn @ a0 - hn``) may be passed when
-        the caller has computed them already.
-        """
-        m = self.m
-        slack = np.zeros(self.rb)
-        # the box projection of the nominal action, if it meets every row, *is* the optimum
-        # (all rows inactive, KKT holds): no solver call needed
-        if a0 is None:
-            a0 = np.minimum(np.maximum(a_des, self.low), self.high)  # np.clip is slower here
-        if self.r == 0:
-            return a0, "ok", None, "closed_form", 0, slack
-        if viol0 is None:
-            viol0 = gn @ a0 - hn
-        if viol0.max() <= 0.0:
-            return a0, "ok", None, "closed_form", 0, slack
-        if self.solver == "auto":
-            a1 = single_row_solution(gn, hn, a_des, self.low, self.high, viol0)
-            if a1 is not None:
-                return a1, "ok", None, "closed_form", 0, slack
-        np.negative(a_des, out=self._q)
-        qp = self.hard
-        self._run(qp, self._q, gn, hn, self._lrow)
-        x = qp.results.x
-        if qp.results.info.status in _SOLVED and (self.r == 0 or (gn @ x - hn).max() <= self.tol):
-            return self._clip(x), "ok", None, _status(qp), qp.results.info.iter, slack
-        if self.relax is not None:
-            qp = self.relax
-            self._c_relax[:, :m] = gn
-            self._q_relax[:m] = self._q
-            self._run(qp, self._q_relax, self._c_relax, hn, self._lrow)
-            x = qp.results.x
-            a = x[:m]
-            if qp.results.info.status in _SOLVED and (
-                self.rs == 0 or (gn[: self.rs] @ a - hn[: self.rs]).max() <= self.tol
-            ):
-                slack = np.maximum(gn[self.rs :] @ a - hn[self.rs :], 0.0)
-                return self._clip(a), "relaxed", None, _status(qp), qp.results.info.iter, slack
-        # spatial rows infeasible inside the action box: braking fallback
-        if self.fallback == "zero" or self.brake is None:
-            a = np.clip(np.zeros(m), self.low, self.high)
-            slack = np.maximum(gn[self.rs :] @ a - hn[self.rs :], 0.0)
-            return a, "fallback", "zero", _status(qp), qp.results.info.iter, slack
-        qp = self.brake
-        self._c_brake[:, :m] = gn[: self.rs]
-        self._q_brake[:m] = 1e-6 * self._q
-        self._run(qp, self._q_brake, self._c_brake, hn[: self.rs], self._lrow_s)
-        a = self._clip(qp.results.x[:m])
-        slack = np.maximum(gn[self.rs :] @ a - hn[self.rs :], 0.0)
-        return a, "fallback", "max_margin", _status(qp), qp.results.info.iter, slack
-
-    def _clip(self, x: np.ndarray) -> np.ndarray:
-        return np.minimum(np.maximum(x[: self.m], self.low), self.high)
-
-
-class _PersistentQP:
-    """One proxsuite dense QP with box constraints, initialised once, then only updated."""
-
-    def __init__(self, n, n_in, hm, lo, hi, eps_abs, max_iter):
-        # H is diagonal in every QP of the cascade (and the CLF): proxsuite can exploit it
-        qp = _dense.QP(n, 0, n_in, True, _dense.HessianType.Diagonal)
-        qp.settings.eps_abs = eps_abs
-        qp.settings.eps_rel = 0.0
-        # without the duality-gap test proxsuite may stop at a point with a small residual
-        # but wrong complementarity (errors up to 1e-3 measured against the closed form)
-        qp.settings.check_duality_gap = True
-        qp.settings.eps_duality_gap_abs = 1e-9
-        qp.settings.eps_duality_gap_rel = 0.0
-        qp.settings.max_iter = max_iter
-        qp.settings.verbose = False
-        qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-        qp.init(
-            hm,
-            np.zeros(n),
-            None,
-            None,
-            np.zeros((n_in, n)),
-            np.full(n_in, -_INF),
-            np.zeros(n_in),
-            lo,
-            hi,
-        )
-        self.qp = qp
-        self.results = qp.results
-        self.fresh = True
-        self.ok = True
-        self.hm, self.lo, self.hi = hm, lo, hi
-
-    def run(self, q, c, u, lrow) -> None:
-        if not (self.fresh or not self.ok):
-            self.qp.update(g=q, C=c, u=u, update_preconditioner=False)
-            self.qp.solve()  # warm start from the previous solution
-            self.results = self.qp.results
-            self.ok = self.results.info.status in _SOLVED
-            if self.ok:
-                return
-        # first real solve, a failed warm start (proxsuite can report a false infeasibility
-        # from a stale warm start), or a previous failure (its huge multipliers would poison
-        # the warm start): set the problem up from scratch and solve cold
-        self.qp.settings.initial_guess = _COLD
-        self.qp.init(self.hm, q, None, None, c, lrow, u, self.lo, self.hi)
-        self.fresh = False
-        self.qp.solve()
-        self.qp.settings.initial_guess = _WARM
-        self.results = self.qp.results
-        self.ok = self.results.info.status in _SOLVED
-
-
-_STATUS_NAMES: dict = {}
-
-
-def _status(qp) -> str:
-    st = qp.results.info.status
-    name = _STATUS_NAMES.get(st)
-    if name is None:
-        name = _STATUS_NAMES[st] = str(st).rsplit(".", 1)[-1]
-    return name
 
 
 def _state_slice(state_indices: Sequence[int]) -> tuple[slice | np.ndarray, tuple]:
@@ -559,10 +275,10 @@ class SafetyFilter:
         curvature: float = 0.0,
         dual: str = "elementwise",
         e_sdot_l1: float | None = None,
-        slack_weight: float = 100.0,
+        slack_weight: float = DEFAULT_SLACK_WEIGHT,
         fallback: str = "max_margin",
         n_state: int | None = None,
-        tol: float = 1e-6,
+        tol: float = FEASIBILITY_TOL,
         solver: str = "proxsuite",
     ):
         flat = flatten_barriers(barriers)
@@ -575,7 +291,7 @@ class SafetyFilter:
         self.n_spatial = sum(not b.behavioural for b in self.barriers)
         self.n_behavioural = len(self.barriers) - self.n_spatial
         self.behavioural = np.array([b.behavioural for b in self.barriers])
-        self.low, self.high = _check_box(action_low, action_high)
+        self.low, self.high = check_box(action_low, action_high)
         self.m = self.low.size
         self.action_bound = np.maximum(np.abs(self.low), np.abs(self.high))
         g = float(gamma)
@@ -595,21 +311,12 @@ class SafetyFilter:
         self.e_s = self._bound("e_s", e_s)
         self.needs_jacobian = self.dt > 0 or (self.e_s is not None and bool(np.any(self.e_s > 0)))
         self.tol = tol
-        self.cascade = QPCascade(
-            self.m,
-            self.n_spatial,
-            self.n_behavioural,
-            self.low,
-            self.high,
-            slack_weight=slack_weight,
-            fallback=fallback,
-            tol=tol,
-            solver=solver,
-        )
+        self.slack_weight = float(slack_weight)
+        self.fallback = fallback
         self.solver = solver
-        self._slack_weight = slack_weight
-        self._fallback = fallback
+        self.cascade = self.make_cascade()
         self._bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._eval_key: bytes | None = None  # the state the buffers were evaluated at
         self._row_builders: dict[int, SingleRowBuilder] = {}
         self._shapes: dict[int, tuple[tuple[int, ...], ...]] = {}
         # How the single-step hot path evaluates the barriers: groups of barriers of one class
@@ -641,6 +348,21 @@ class SafetyFilter:
         max_idx = max(max(b.state_indices) for b in self.barriers)
         if n_state is not None and n_state <= max_idx:
             raise ValueError(f"n_state={n_state} but a barrier reads state index {max_idx}")
+
+    def make_cascade(self, solver: str | None = None) -> QPCascade:
+        """A new :class:`~ssp_gym.safety.qp.QPCascade` for this filter's rows and settings
+        (each system of a batch keeps its own, warm-started)."""
+        return QPCascade(
+            self.m,
+            self.n_spatial,
+            self.n_behavioural,
+            self.low,
+            self.high,
+            slack_weight=self.slack_weight,
+            fallback=self.fallback,
+            tol=self.tol,
+            solver=self.solver if solver is None else solver,
+        )
 
     def _bound(self, name: str, value) -> np.ndarray | None:
         if value is None:
@@ -694,7 +416,9 @@ class SafetyFilter:
         )
         return gm, h, b
 
-    def _check(self, s, a_des, f, g, df, dg, batch: bool):
+    def check_inputs(self, s, a_des, f, g, df, dg, batch: bool):
+        """The inputs as float arrays, their shapes and finiteness checked (``ValueError``
+        naming the first bad one); ``batch``: every array has a leading ``N`` axis."""
         if not batch:
             return self._check_one(s, a_des, f, g, df, dg)
         s = np.asarray(s, dtype=float)
@@ -735,9 +459,9 @@ class SafetyFilter:
             raise ValueError(f"e_s and e_sdot must have {n} entries (the state dimension)")
 
     def _check_one(self, s, a_des, f, g, df, dg):
-        """:meth:`_check` for one system (the hot path): the expected shapes are cached per state
-        size, and the sizes of ``e_s`` / ``e_sdot`` are checked when the row builder for that
-        size is made (:meth:`_row_builder`)."""
+        """:meth:`check_inputs` for one system (the hot path): the expected shapes are cached
+        per state size, and the sizes of ``e_s`` / ``e_sdot`` are checked when the row builder
+        for that size is made (:meth:`_row_builder`)."""
         s = np.asarray(s, dtype=float)
         a_des = np.asarray(a_des, dtype=float)
         f = np.asarray(f, dtype=float)
@@ -801,19 +525,12 @@ class SafetyFilter:
         t0 = time.perf_counter()
         self._last_rows = None  # until this call's rows exist (refilter after a failed call)
         self._last_normalised = None  # their normalised form, once computed
-        s, a_des, f, g, df, dg = self._check(s, a_des, f, g, df, dg, batch=False)
+        s, a_des, f, g, df, dg = self.check_inputs(s, a_des, f, g, df, dg, batch=False)
         n = s.shape[0]
-        b, grad, hess, hg = self._buffers(n)
-        for stacked, sl, rows, gix, _ in self._groups:
-            v, gl = stacked.values_gradients(s[sl])
-            b[rows] = v
-            if gl is not None:  # else constant, written once into the buffer
-                grad[gix] = gl
-        for i, bar, sl, ix in self._slots:
-            v, gl, hl = bar.point_all(s[sl])
-            b[i] = v
-            grad[i, sl] = gl
-            hess[i][ix] = hl
+        key = s.tobytes()
+        if key != self._eval_key:
+            self._evaluate(s, key)
+        b, grad, hess, hg = self._bufs[n]
         builder = self._row_builders.get(n)
         if builder is None:
             builder = self._row_builder(n)
@@ -833,7 +550,7 @@ class SafetyFilter:
             self._check_finite(s, a_des, f, g, df, dg)
             raise ValueError("the CBF rows are not finite (barrier values or derivatives overflow)")
         b = b.copy()
-        self._last_rows = (gm, h, norm, b, n)
+        self._last_rows = (gm, h, norm, b, n, key)
         if max(viol) <= 0.0:
             # the clipped nominal meets every row: it is the optimum (QPCascade.solve's first
             # case), and its residual is viol0
@@ -866,7 +583,7 @@ class SafetyFilter:
             raise ValueError(f"a_des must have shape {(self.m,)}, got {a_des.shape}")
         if not np.all(np.isfinite(a_des)):
             raise ValueError("a_des contains NaN or inf")
-        gm, h, norm, b, _ = last
+        gm, h, norm, b, _, _ = last
         normalised = self._last_normalised
         if normalised is None:
             gn = gm / norm[:, None]
@@ -890,7 +607,42 @@ class SafetyFilter:
                 "last_gradients() needs a previous filter_arrays()/filter() call with the current "
                 "settings"
             )
+        key = last[5]
+        if key != self._eval_key:  # the buffers hold a later barrier_values() state
+            self._evaluate(np.frombuffer(key), key)
         return self._bufs[last[4]][1].copy()
+
+    def _evaluate(self, s: np.ndarray, key: bytes) -> None:
+        """Every barrier's value, gradient and Hessian at ``s`` into the buffers."""
+        b, grad, hess, _ = self._buffers(s.shape[0])
+        for stacked, sl, rows, gix, _ in self._groups:
+            v, gl = stacked.values_gradients(s[sl])
+            b[rows] = v
+            if gl is not None:  # else constant, written once into the buffer
+                grad[gix] = gl
+        for i, bar, sl, ix in self._slots:
+            v, gl, hl = bar.point_all(s[sl])
+            b[i] = v
+            grad[i, sl] = gl
+            hess[i][ix] = hl
+        self._eval_key = key
+
+    def barrier_values(self, s: np.ndarray) -> np.ndarray:
+        """``b(s)`` of every row (in the order of :attr:`barriers`) at one state ``s (n,)``.
+
+        Evaluated as :meth:`filter_arrays` evaluates them; a following :meth:`filter_arrays`
+        call at the same state reuses this evaluation (a filter that checks the measured state
+        after a step and then filters from it evaluates the barriers once).
+        """
+        s = np.asarray(s, dtype=float)
+        if s.ndim != 1 or (self.n_state is not None and s.shape[0] != self.n_state):
+            raise ValueError(f"state must be ({self.n_state},), got {s.shape}")
+        if not math.isfinite(float(s.sum())):
+            raise ValueError("state contains NaN or inf")
+        key = s.tobytes()
+        if key != self._eval_key:
+            self._evaluate(s, key)
+        return self._bufs[s.shape[0]][0].copy()
 
     def _row_builder(self, n: int) -> SingleRowBuilder:
         """The row builder for state size ``n`` with the current settings (cached)."""

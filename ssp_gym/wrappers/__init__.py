@@ -18,16 +18,20 @@ import importlib
 from typing import Any
 
 _EXPORTS: dict[str, str] = {
-    "EpisodeSafetyStats": "ssp_gym.wrappers.layer",
+    "EpisodeSafetyStats": "ssp_gym.wrappers.stats",
+    "SafetyInfo": "ssp_gym.wrappers.stats",
+    "SAFETY_INFO_KEYS": "ssp_gym.wrappers.stats",
+    "Plant": "ssp_gym.wrappers.plant",
+    "resolve_plant": "ssp_gym.wrappers.plant",
+    "spatial_barriers": "ssp_gym.wrappers.zones",
     "SafetyFilterWrapper": "ssp_gym.wrappers.layer",
     "SafetyLayer": "ssp_gym.wrappers.layer",
     "TaskSpaceWrapper": "ssp_gym.wrappers.layer",
     "UncertaintyMonitorWrapper": "ssp_gym.wrappers.monitor",
     "CompositeControlAffine": "ssp_gym.wrappers.composite",
-    "HalfSpace": "ssp_gym.wrappers.zones",
+    "HalfSpace": "ssp_gym.safety.shapes",
     "ShaftPointBarrier": "ssp_gym.wrappers.tool_points",
     "tool_point_barriers": "ssp_gym.wrappers.tool_points",
-    "tool_point_offsets": "ssp_gym.wrappers.zones",
     "workspace_barriers": "ssp_gym.wrappers.zones",
     "zone_barriers": "ssp_gym.wrappers.zones",
     "VectorSafetyFilter": "ssp_gym.wrappers.vector",

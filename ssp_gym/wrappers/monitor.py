@@ -59,21 +59,20 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         super().__init__(env)
         if not (np.isfinite(inflation) and inflation > 0):
             raise ValueError(f"inflation must be a positive factor, got {inflation}")
-        from ssp_gym.wrappers.layer import _resolve_model
+        from ssp_gym.wrappers.layer import env_control_dt, env_id_of
+        from ssp_gym.wrappers.plant import resolve_plant
 
-        model = _resolve_model(env, dynamics)
-        if hasattr(model, "check_compatible"):
-            model.check_compatible(env)
+        self.plant = resolve_plant(
+            env_id=env_id_of(env), observation_space=env.observation_space,
+            action_space=env.action_space, control_dt=env_control_dt(env), kind="full",
+            dynamics=dynamics, state_fn=state_fn, action_indices=action_indices,
+        )
+        model = self.plant.source
         self.model = model
-        self.fast = model.numpy() if hasattr(model, "numpy") and hasattr(model, "save") else model
-        self.state_fn = state_fn or getattr(model, "select_state", None)
-        idx = action_indices if action_indices is not None else getattr(
-            model, "action_indices", None)
-        if self.state_fn is None or idx is None:
-            raise ValueError("give state_fn= and action_indices= for a model that does not "
-                             "carry its state/action selection")
-        self.action_indices = np.asarray(idx, dtype=int)
-        self.dt = float(getattr(model, "control_dt", getattr(env.unwrapped, "control_dt", 0.1)))
+        self.fast = self.plant.model
+        self.state_fn = self.plant.state_fn
+        self.action_indices = self.plant.action_indices
+        self.dt = self.plant.dt if self.plant.dt > 0 else 0.1
         bounds = getattr(model, "bounds", None)
         n = self.fast.n_state
         if e_sdot is None and bounds is not None:

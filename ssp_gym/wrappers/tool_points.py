@@ -23,14 +23,14 @@ by less than 0.01 mm -- far inside the 1 mm guard band.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from ssp_gym.envs.zones import CylinderZone, SphereZone, Zone
 from ssp_gym.safety import Barrier, Cylinder, Sphere
-from ssp_gym.wrappers.zones import tool_point_offsets, zone_barriers
+from ssp_gym.wrappers.zones import zone_barriers
 
 __all__ = ["ShaftPointBarrier", "tool_point_barriers"]
 
@@ -64,7 +64,7 @@ class ShaftPointBarrier(Barrier):
         self._k = 0.5 * self.lever
         # the built-in zones' float path (only for the exact classes: a subclass may differ)
         self._inner_floats = (
-            inner._point_floats3 if type(inner) in (Sphere, Cylinder) and len(
+            inner.point_floats3 if type(inner) in (Sphere, Cylinder) and len(
                 inner.state_indices) == 3 else None
         )
         self._pivot_t = tuple(self.pivot.tolist())
@@ -167,28 +167,28 @@ def _grown(zone: Zone, grow: float, center: np.ndarray | None = None) -> Barrier
     raise ValueError(f"unsupported zone {zone!r}")  # pragma: no cover - only the two kinds
 
 
-def tool_point_barriers(env: object, zones: Sequence[Zone], margin: float = 0.0,
+def tool_point_barriers(zones: Sequence[Zone], geometry: Mapping[str, Any] | None = None,
+                        offsets: np.ndarray | None = None, margin: float = 0.0,
                         state_indices: Sequence[int] = (0, 1, 2)) -> list[Barrier]:
-    """Barriers on the tip position keeping every checked tool point of ``env`` out of every
-    zone, over the env's whole workspace and every yaw.
+    """Barriers on the tip position keeping every checked tool point out of every zone.
 
-    With ``env.unwrapped.tool_point_geometry()`` (the SSP envs; ``None`` counts as absent):
-    shifted zones for the points at fixed offsets and :class:`ShaftPointBarrier` for the others.
-    Without it: the offsets of the current pose
-    (:func:`~ssp_gym.wrappers.zones.tool_point_offsets`), shifted vertically and grown by their
-    horizontal part (points that only the yaw turns).
+    With ``geometry`` (an env's ``tool_point_geometry()``, see
+    :class:`ssp_gym.safety.SafetyEnv`): shifted zones for the points at fixed offsets and
+    :class:`ShaftPointBarrier` for the others, valid over the whole workspace and every yaw.
+    Without it: the ``offsets`` ``(K, 3)`` of the current pose (default: the tip only), shifted
+    vertically and grown by their horizontal part (points that only the yaw turns).
     """
     if margin < 0 or not np.isfinite(margin):
         raise ValueError(f"margin must be a non-negative number of metres, got {margin}")
-    base_env = getattr(env, "unwrapped", env)
-    fn = getattr(base_env, "tool_point_geometry", None)
-    geo: dict[str, Any] | None = fn() if fn is not None else None
-    if geo is None:  # no method, or a stand-in that has no geometry to give
-        return zone_barriers(zones, tool_point_offsets(env), margin, state_indices)
-    base = np.asarray(geo["base"], dtype=np.float64)
-    lever = np.asarray(geo["lever"], dtype=np.float64)
-    radius = np.asarray(geo["radius"], dtype=np.float64)
-    pivot = np.asarray(geo["pivot"], dtype=np.float64)
+    if geometry is None:
+        off = None if offsets is None else np.asarray(offsets, dtype=np.float64)
+        if off is not None and (off.ndim != 2 or off.shape[1] != 3):
+            raise ValueError(f"tool point offsets must be (K, 3), got {off.shape}")
+        return zone_barriers(zones, off, margin, state_indices)
+    base = np.asarray(geometry["base"], dtype=np.float64)
+    lever = np.asarray(geometry["lever"], dtype=np.float64)
+    radius = np.asarray(geometry["radius"], dtype=np.float64)
+    pivot = np.asarray(geometry["pivot"], dtype=np.float64)
     k = base.shape[0]
     if base.shape != (k, 3) or lever.shape != (k,) or radius.shape != (k,) or pivot.shape != (3,):
         raise ValueError("tool_point_geometry() must give base (K, 3), lever (K,), radius (K,) "

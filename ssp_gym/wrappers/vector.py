@@ -16,17 +16,15 @@ Two ways to filter a vector env:
   vectorised row build, the vectorised exact closed form, proxsuite only for the rare systems
   with two or more active rows). Its actions equal the per-sub-env wrapper's (tested to 1e-6).
 
-The sub-envs' zones differ per episode (the default zone is placed on each episode's route), so
-:class:`VectorSafetyFilter` reads every sub-env's zones, checked tool points and workspace with
-``vec_env.get_attr`` / ``vec_env.call`` whenever that sub-env is reset, and rebuilds its
-barriers. It does not re-derive them: each sub-env has a *shadow*
-:class:`~ssp_gym.wrappers.SafetyFilterWrapper` built on a small stand-in env holding that
-sub-env's copied attributes, and the batched filter takes the barriers and the configuration
-(gain, bounds, sampled-data mode...) of the filter the shadow builds at reset. The batched QP is
-therefore the per-sub-env wrapper's QP, whatever options the wrapper gets. Barriers are held per
-system by :class:`PerSystemBarrier` (row ``i`` of a batch evaluated with sub-env ``i``'s
-barrier), so one :class:`~ssp_gym.safety.SafetyFilter` configuration serves the whole batch;
-sub-envs with fewer rows than the others get always-satisfied padding rows.
+The batched problem is built from each sub-env's contract (:class:`ssp_gym.safety.SafetyEnv`,
+read with ``vec_env.get_attr`` / ``vec_env.call``) by the same functions the per-env wrapper
+uses (:func:`~ssp_gym.wrappers.plant.resolve_plant`, :func:`~ssp_gym.wrappers.zones.
+spatial_barriers`, :func:`~ssp_gym.wrappers.layer.build_safety_filter`). Barriers are held per
+system by :class:`~ssp_gym.safety.PerSystemBarrier` (row ``i`` of a batch evaluated with
+sub-env ``i``'s barrier), so one :class:`~ssp_gym.safety.SafetyFilter` configuration serves the
+whole batch; sub-envs with fewer rows than the others get always-satisfied padding rows. Before
+every step the sub-envs' ``zones_version`` are read, and the barriers of a sub-env whose zones
+changed (a reset, ``set_nogo``) are rebuilt.
 
 Autoreset modes (``gymnasium.vector.AutoresetMode``):
 
@@ -49,19 +47,18 @@ Autoreset modes (``gymnasium.vector.AutoresetMode``):
 ((2, 5), ['ok', 'ok'])
 >>> envs.close()
 
-Not done by the batched filter (use the per-sub-env stack inside ``make_vec`` for these): what
-:class:`~ssp_gym.wrappers.SafetyFilterWrapper` does around its QP at step time (an
-:class:`~ssp_gym.wrappers.UncertaintyMonitorWrapper` feeding grown bounds, a nominal-steering
-heuristic such as the deadlock escape: off here, ``escape_deadlock=True`` is refused; compare
-with per-sub-env wrappers made with ``escape_deadlock=False``), and the behavioural (task-space)
-barrier.
+Not done by the batched filter (use the per-sub-env stack inside ``make_vec`` for these): the
+step-time heuristics of :class:`~ssp_gym.wrappers.SafetyFilterWrapper` (an
+:class:`~ssp_gym.wrappers.UncertaintyMonitorWrapper` feeding grown bounds; the deadlock escape,
+refused here: compare with per-sub-env wrappers made with ``escape_deadlock=False``), and the
+behavioural (task-space) barrier.
 """
 
 from __future__ import annotations
 
-import inspect
 import math
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -69,220 +66,36 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import iterate
 
-from ssp_gym.safety import Barrier, BatchSafetyFilter, SafetyFilter, Sphere
-from ssp_gym.wrappers.layer import EpisodeSafetyStats, SafetyFilterWrapper, load_model
+from ssp_gym.safety import Barrier, BatchSafetyFilter, InactiveBarrier, PerSystemBarrier
+from ssp_gym.wrappers.layer import (
+    CHANGE_TOL,
+    ON_BAD_INPUT,
+    SAMPLED_DATA_MODES,
+    build_safety_filter,
+)
+from ssp_gym.wrappers.plant import StateFn, resolve_plant
+from ssp_gym.wrappers.stats import EpisodeSafetyStats
+from ssp_gym.wrappers.zones import spatial_barriers
 
-__all__ = ["VectorSafetyFilter", "PerSystemBarrier", "InactiveBarrier"]
+__all__ = ["VectorSafetyFilter"]
 
-StateFn = Callable[[Any], np.ndarray]
-
-
-class InactiveBarrier(Barrier):
-    """A barrier that is always satisfied (``b = 1``, zero derivatives): a padding row.
-
-    Its CBF row is ``0 . a <= gamma``, which every action meets, so it never changes the QP.
-    """
-
-    def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return np.ones(x.shape[0]), np.zeros_like(x)
-
-    def local_hessian(self, x: np.ndarray) -> np.ndarray:
-        k = x.shape[1]
-        return np.zeros((x.shape[0], k, k))
-
-    def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        k = x.shape[0]
-        return 1.0, np.zeros(k), np.zeros((k, k))
-
-    def __repr__(self) -> str:
-        return "InactiveBarrier()"
-
-
-class PerSystemBarrier(Barrier):
-    """One barrier row of a batch whose parameters differ per system.
-
-    Evaluated on a batch ``(N, n)``, row ``i`` uses ``members[i]`` (sub-env ``i``'s zone). All
-    members must read the same ``state_indices`` and agree on ``behavioural``. Replace a member
-    with :meth:`set` when its sub-env starts a new episode.
-
-    Evaluation is grouped, all exact: members equal to each other (e.g. the same workspace wall
-    in every sub-env) in one vectorised call of the first; :class:`~ssp_gym.safety.Sphere` s
-    (any centres and radii) by their closed form on stacked parameters; the rest member by
-    member through their single-point ``point_all``.
-
-    >>> import numpy as np
-    >>> from ssp_gym.safety import Sphere
-    >>> bar = PerSystemBarrier([Sphere([0, 0, 0], 0.1), Sphere([1, 0, 0], 0.1)])
-    >>> bar.value(np.array([[0.2, 0, 0], [1.2, 0, 0]])).round(6).tolist()
-    [0.03, 0.03]
-    """
-
-    def __init__(self, members: Sequence[Barrier]) -> None:
-        members = list(members)
-        if not members:
-            raise ValueError("PerSystemBarrier needs one barrier per system")
-        super().__init__(members[0].state_indices, behavioural=members[0].behavioural)
-        self.members: list[Barrier] = []
-        for m in members:
-            self._check(m)
-            self.members.append(m)
-        self._groups: list[tuple[str, np.ndarray, Any]] | None = None
-
-    def _check(self, member: Barrier) -> None:
-        if member.state_indices != self.state_indices or member.behavioural != self.behavioural:
-            raise ValueError(
-                f"every member must read state {self.state_indices} and have behavioural="
-                f"{self.behavioural}; got {member!r} ({member.state_indices}, "
-                f"{member.behavioural})"
-            )
-
-    def set(self, i: int, member: Barrier) -> None:
-        """Use ``member`` for system ``i`` from now on."""
-        self._check(member)
-        self.members[i] = member
-        self._groups = None
-
-    def _group(self) -> list[tuple[str, np.ndarray, Any]]:
-        """``(kind, rows, data)`` groups: ``"same"`` (data: the barrier), ``"sphere"`` (data:
-        centres and radii) and ``"point"`` (data: the members)."""
-        if self._groups is not None:
-            return self._groups
-        groups: list[tuple[str, np.ndarray, Any]] = []
-        left = list(range(len(self.members)))
-        spheres: list[int] = []
-        points: list[int] = []
-        while left:
-            i = left.pop(0)
-            first = self.members[i]
-            same = [i] + [j for j in left if _same_barrier(first, self.members[j])]
-            left = [j for j in left if j not in same]
-            if len(same) > 1:
-                groups.append(("same", np.array(same), first))
-            elif type(first) is Sphere:
-                spheres.append(i)
-            else:
-                points.append(i)
-        if spheres:
-            members = [self.members[i] for i in spheres]
-            groups.append(("sphere", np.array(spheres), (
-                np.stack([m.center for m in members]), np.array([m.radius for m in members]))))
-        if points:
-            groups.append(("point", np.array(points), [self.members[i] for i in points]))
-        self._groups = groups
-        return groups
-
-    def _rows(self, x: np.ndarray) -> None:
-        if x.shape[0] != len(self.members):
-            raise ValueError(
-                f"a PerSystemBarrier of {len(self.members)} systems got a batch of {x.shape[0]}"
-            )
-
-    def local_all(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        self._rows(x)
-        n, k = x.shape
-        v = np.empty(n)
-        g = np.empty((n, k))
-        h = np.empty((n, k, k))
-        for kind, rows, data in self._group():
-            if kind == "same":
-                v[rows], g[rows], h[rows] = data.local_all(x[rows])
-            elif kind == "sphere":
-                centers, radii = data
-                w = x[rows] - centers
-                v[rows] = np.einsum("ij,ij->i", w, w) - radii**2
-                g[rows] = 2.0 * w
-                h[rows] = 2.0 * np.eye(k)
-            else:
-                for r, member in zip(rows.tolist(), data):
-                    v[r], g[r], h[r] = member.point_all(x[r])
-        return v, g, h
-
-    def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        v, g, _ = self.local_all(x)
-        return v, g
-
-    def local_hessian(self, x: np.ndarray) -> np.ndarray:
-        return self.local_all(x)[2]
-
-    def __repr__(self) -> str:
-        return f"PerSystemBarrier({self.members!r})"
-
-
-def _same_barrier(a: Barrier, b: Barrier) -> bool:
-    """Whether two barriers are the same function (same class, equal attributes)."""
-    if a is b:
-        return True
-    if type(a) is not type(b):
-        return False
-    va, vb = vars(a), vars(b)
-    if va.keys() != vb.keys():
-        return False
-    for key, x in va.items():
-        y = vb[key]
-        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
-            if not (np.shape(x) == np.shape(y) and np.array_equal(x, y)):
-                return False
-        elif isinstance(x, (int, float, str, bool, tuple, type(None))):
-            if x != y:
-                return False
-        elif x is not y:
-            return False
-    return True
-
-
-def _resolve_model(vec_env: VectorEnv, dynamics: Any) -> Any:
-    """The sub-envs' shipped position-only model (``SafetyFilterWrapper``'s default for spatial
-    barriers) unless ``dynamics`` is given (see :func:`~ssp_gym.wrappers.layer.load_model`)."""
-    env_id = getattr(vec_env.get_attr("spec")[0], "id", None) if dynamics is None else None
-    return load_model(dynamics, env_id, position_only=True)
-
-
-class _SubEnvView(gym.Env):
-    """What a :class:`~ssp_gym.wrappers.SafetyFilterWrapper` reads from an env (id, spaces,
-    zones, checked tool points, workspace, control period, the first observation), copied from
-    one sub-env of a vector env. It never steps."""
-
-    def __init__(self, spec: Any, observation_space: gym.Space, action_space: gym.Space,
-                 control_dt: float | None) -> None:
-        self.spec = spec
-        self.observation_space = observation_space
-        self.action_space = action_space
-        if control_dt is not None:
-            self.control_dt = control_dt
-        self.zones: list[Any] = []
-        self._offsets = np.zeros((1, 3))
-        self._geometry: dict[str, Any] | None = None
-        self._obs: Any = None
-
-    def tool_point_offsets(self) -> np.ndarray:
-        return self._offsets
-
-    def tool_point_geometry(self) -> dict[str, Any] | None:
-        # the sub-env's geometry, or None when it has none (tool_point_barriers then falls back)
-        return self._geometry
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        return self._obs, {}
-
-    def step(self, action: Any):  # pragma: no cover - the shadow wrapper never steps
-        raise RuntimeError("a sub-env view does not step")
+#: The names of :class:`ssp_gym.safety.SafetyEnv` a sub-env must have for its zones to be used.
+_CONTRACT = ("zones_version", "zone_specs", "tool_point_offsets", "tool_point_geometry",
+             "workspace_low", "workspace_high", "control_dt")
 
 
 class VectorSafetyFilter(VectorWrapper):
     """Filter the actions of every sub-env with one batched robust CBF-QP call per step.
 
     The QP of :class:`~ssp_gym.wrappers.SafetyFilterWrapper` (by default: the sub-envs' own
-    no-go zones, the shipped position-only model and its bounds, the jaw passed through), solved
-    for all sub-envs at once by :class:`~ssp_gym.safety.BatchSafetyFilter`. See the module
-    docstring for how barriers follow each sub-env's episode and for the autoreset modes.
+    no-go zones and walls, the shipped position-only model and its bounds, the jaw passed
+    through), solved for all sub-envs at once by :class:`~ssp_gym.safety.BatchSafetyFilter`.
+    See the module docstring for how barriers follow each sub-env and for the autoreset modes.
 
-    ``info["safety"]`` holds arrays over the sub-envs: ``nominal_action`` and ``action``
-    ``(N, act_dim)``, ``intervened`` ``(N,)``, ``status`` (``"ok"``, ``"relaxed"``,
-    ``"fallback"``, or ``"autoreset"`` where the vector env ignored the action to reset that
-    sub-env), ``fallback``, ``method`` (``"closed_form"``/``"proxsuite"``),
-    ``barrier_values`` ``(N, r)`` (``nan`` on padding rows), ``min_spatial_barrier`` ``(N,)`` and
-    ``solve_time`` (of the one batched call, seconds, repeated per sub-env), with the
-    ``_safety`` mask of vector infos. When a sub-env's episode ends, ``info["safety_episode"]``
+    ``info["safety"]`` holds the keys of :class:`~ssp_gym.wrappers.stats.SafetyInfo` as arrays
+    over the sub-envs (``nan`` on padding rows of ``barrier_values``), with the ``_safety`` mask
+    of vector infos; ``status`` may also be ``"autoreset"`` where the vector env ignored the
+    action to reset that sub-env. When a sub-env's episode ends, ``info["safety_episode"]``
     holds its statistics (:class:`~ssp_gym.wrappers.EpisodeSafetyStats` keys), masked by
     ``info["_safety_episode"]``.
 
@@ -294,37 +107,74 @@ class VectorSafetyFilter(VectorWrapper):
         backend: the :class:`~ssp_gym.safety.BatchSafetyFilter` backend.
         state_fn: one sub-env observation -> model state (default: the model's selection,
             applied to the whole batch at once).
-        action_indices: env action entries of the model's action (default: the model's).
         invalid_action: ``"raise"`` a ``ValueError`` on a NaN or wrong-shaped action, or
             ``"brake"``: zero motion for that sub-env, flagged (``fallback ==
             "invalid_action"``).
-        **filter_kwargs: everything else :class:`~ssp_gym.wrappers.SafetyFilterWrapper` takes
-            (``barriers``, ``gamma``, ``margin``, ``robust``, ``unsafe_start``, ...), applied to
-            every sub-env.
+        barriers, gamma, env_zones, margin, action_indices, e_sdot, e_s, robust, sampled_data,
+        curvature, unsafe_start, workspace, solver, record_timing: as for
+        :class:`~ssp_gym.wrappers.SafetyFilterWrapper`, for every sub-env.
+        escape_deadlock: only ``False`` (the batched filter has no deadlock escape).
     """
 
     def __init__(
         self,
         env: VectorEnv,
         dynamics: Any = None,
+        barriers: Sequence[Barrier] | None = None,
+        gamma: float = 10.0,
         *,
         backend: str = "closed_form",
+        env_zones: bool = True,
+        margin: float = 0.001,
         state_fn: StateFn | None = None,
         action_indices: Sequence[int] | None = None,
+        e_sdot: Sequence[float] | np.ndarray | None = None,
+        e_s: Sequence[float] | np.ndarray | None = None,
+        robust: bool = True,
+        sampled_data: str = "convex",
+        curvature: float = 0.0,
         invalid_action: str = "raise",
-        **filter_kwargs: Any,
+        unsafe_start: str = "raise",
+        escape_deadlock: bool = False,
+        workspace: bool = True,
+        solver: str = "auto",
+        record_timing: bool = False,
     ) -> None:
         super().__init__(env)
-        if invalid_action not in ("raise", "brake"):
-            raise ValueError(f"invalid_action must be 'raise' or 'brake', got {invalid_action!r}")
+        for name, value in (("invalid_action", invalid_action), ("unsafe_start", unsafe_start)):
+            if value not in ON_BAD_INPUT:
+                raise ValueError(f"{name} must be one of {ON_BAD_INPUT}, got {value!r}")
         if backend not in ("closed_form", "proxsuite_parallel"):
             raise ValueError(
                 f"backend must be 'closed_form' or 'proxsuite_parallel', got {backend!r}")
+        if sampled_data not in SAMPLED_DATA_MODES:
+            raise ValueError(
+                f"sampled_data must be one of {SAMPLED_DATA_MODES}, got {sampled_data!r}")
+        if escape_deadlock:
+            raise ValueError(
+                "escape_deadlock=True is not supported by the batched filter; put "
+                "SafetyFilterWrapper inside gym.make_vec(..., wrappers=[...]) for it"
+            )
+        if not (isinstance(gamma, (int, float)) and np.isfinite(gamma) and gamma > 0):
+            raise ValueError(f"gamma must be a positive number (1/s), got {gamma!r}")
+        if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin must be a non-negative number of metres, got {margin!r}")
         space = env.single_action_space
         if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
             raise ValueError(f"the sub-envs' action space must be a 1-D Box, got {space}")
         self.backend = backend
         self.invalid_action = invalid_action
+        self.unsafe_start = unsafe_start
+        self.gamma = float(gamma)
+        self.margin = float(margin)
+        self.env_zones = bool(env_zones)
+        self.workspace = bool(workspace)
+        self.robust = bool(robust)
+        self.sampled_data = sampled_data
+        self.curvature = float(curvature)
+        self.solver = solver
+        self.record_timing = bool(record_timing)
+        self.extra_barriers = list(barriers or [])
         self.autoreset_mode = AutoresetMode(
             env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         )
@@ -332,50 +182,39 @@ class VectorSafetyFilter(VectorWrapper):
         self._low = space.low.astype(np.float64)
         self._high = space.high.astype(np.float64)
         self._act_shape = space.shape
-        model = _resolve_model(env, dynamics)
-        self.model_source = model
-        self.model = model.numpy() if hasattr(model, "numpy") and hasattr(model, "save") else model
-        self._batch_state = state_fn is None and hasattr(model, "select_state")
-        self.state_fn: StateFn | None = state_fn or getattr(model, "select_state", None)
-        if self.state_fn is None:
-            raise ValueError("give state_fn=<observation -> state> for a model that has no "
-                             "select_state()")
-        idx = action_indices if action_indices is not None else getattr(
-            self.model, "action_indices", None)
-        if idx is None:
-            raise ValueError("give action_indices=<env action entries the model's action is>")
-        self.action_indices = np.asarray(idx, dtype=int)
-
+        #: Whether the sub-envs implement :class:`ssp_gym.safety.SafetyEnv`.
+        self.has_contract = all(self._has(name) for name in _CONTRACT)
+        if not self.extra_barriers and not self.has_contract:
+            raise ValueError(
+                "VectorSafetyFilter needs something to enforce: the sub-envs publish no zones or "
+                "workspace (ssp_gym.safety.SafetyEnv); pass barriers=[...]"
+            )
         spec = env.get_attr("spec")[0]
         dt = float(env.get_attr("control_dt")[0]) if self._has("control_dt") else None
-        self._views = [
-            _SubEnvView(spec, env.single_observation_space, space, dt) for _ in range(n)
-        ]
-        self._workspace = self._fetch_workspace()
-        self._zoned = self._has("zones")
-        if "escape_deadlock" in inspect.signature(SafetyFilterWrapper.__init__).parameters:
-            # a step-time heuristic of the per-env wrapper that the batched QP does not run:
-            # off here (so the shadows describe what is done), refused if asked for
-            if filter_kwargs.setdefault("escape_deadlock", False):
-                raise ValueError(
-                    "escape_deadlock=True is not supported by the batched filter; put "
-                    "SafetyFilterWrapper inside gym.make_vec(..., wrappers=[...]) for it"
-                )
-        self._shadows = [
-            SafetyFilterWrapper(
-                view, dynamics=model, state_fn=state_fn, action_indices=action_indices,
-                invalid_action=invalid_action, **filter_kwargs,
-            )
-            for view in self._views
-        ]
-        self._rows: list[PerSystemBarrier] = []
+        self.plant = resolve_plant(
+            env_id=getattr(spec, "id", None), observation_space=env.single_observation_space,
+            action_space=space, control_dt=dt, kind="position", dynamics=dynamics,
+            state_fn=state_fn, action_indices=action_indices, e_sdot=e_sdot, e_s=e_s,
+        )
+        self.model = self.plant.model
+        self.action_indices = self.plant.action_indices
+        self._geometry: list[Any] | None = None
+        self._workspace: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n
+        if self.has_contract:
+            # constant per sub-env (the arm's geometry and the workspace): read once
+            self._geometry = list(env.call("tool_point_geometry"))
+            if self.workspace:
+                lows, highs = env.get_attr("workspace_low"), env.get_attr("workspace_high")
+                self._workspace = [None if lo is None else (np.asarray(lo), np.asarray(hi))
+                                   for lo, hi in zip(lows, highs)]
+        self._versions = np.full(n, -1)
+        self._per_env: list[list[Barrier]] = [[] for _ in range(n)]
         self._counts = np.zeros(n, dtype=int)
         self._batch: BatchSafetyFilter | None = None
-        self._offsets_route: str | None = None
-        self._tool_geometry: list[dict[str, Any]] | None = None
         self._obs: Any = None
         self._pending = np.zeros(n, dtype=bool)  # NEXT_STEP: reset instead of stepped next
         self._braking = np.zeros(n, dtype=bool)
+        self._warned = np.zeros(n, dtype=bool)
         self._stats = [EpisodeSafetyStats() for _ in range(n)]
 
     # ------------------------------------------------------------------ sub-env attributes
@@ -384,111 +223,106 @@ class VectorSafetyFilter(VectorWrapper):
         exception in an ``AsyncVectorEnv`` worker ends that worker."""
         return all(self.env.call("has_wrapper_attr", name))
 
-    def _fetch_workspace(self) -> tuple[Any, Any] | None:
-        if not (self._has("workspace_low") and self._has("workspace_high")):
-            return None
-        low = self.env.get_attr("workspace_low")
-        high = self.env.get_attr("workspace_high")
-        for view, lo, hi in zip(self._views, low, high):
-            view.workspace_low = np.asarray(lo, dtype=np.float64)
-            view.workspace_high = np.asarray(hi, dtype=np.float64)
-        return low, high
-
-    def _offsets(self) -> list[np.ndarray]:
-        """Every sub-env's checked tool points relative to its tip, as
-        :func:`~ssp_gym.wrappers.zones.tool_point_offsets` computes them inside one env."""
-        n = self.num_envs
-        if self._offsets_route is None:
-            if self._has("tool_point_offsets"):
-                self._offsets_route = "tool_point_offsets"
-            elif self._has("_tool_points_now") and self._has("_tip"):
-                self._offsets_route = "_tool_points_now"
-            else:
-                self._offsets_route = "tip_only"
-        if self._offsets_route == "tool_point_offsets":
-            return [np.asarray(o, dtype=np.float64) for o in self.env.call("tool_point_offsets")]
-        if self._offsets_route == "_tool_points_now":
-            pts = self.env.call("_tool_points_now")
-            tips = self.env.get_attr("_tip")
-            return [np.asarray(p, dtype=np.float64) - np.asarray(t, dtype=np.float64)
-                    for p, t in zip(pts, tips)]
-        return [np.zeros((1, 3)) for _ in range(n)]
-
     def _single_obs(self, obs: Any) -> list[Any]:
         return list(iterate(self.env.observation_space, obs))
 
     # ------------------------------------------------------------------ barriers per episode
-    def _refresh(self, which: np.ndarray) -> None:
-        """Rebuild the barriers of the sub-envs in ``which`` from their current episode."""
+    def _sub_env_barriers(self, which: np.ndarray) -> dict[int, list[Barrier]]:
+        """The barriers of the sub-envs in ``which`` for their current zones."""
+        idx = np.flatnonzero(which)
+        if not self.has_contract:
+            return {int(i): list(self.extra_barriers) for i in idx}
+        specs = self.env.call("zone_specs") if self.env_zones else [[]] * self.num_envs
+        offsets = None
+        if self._geometry is None or any(g is None for g in self._geometry):
+            offsets = self.env.call("tool_point_offsets")
+        out: dict[int, list[Barrier]] = {}
+        for i in idx:
+            geometry = self._geometry[i]
+            out[int(i)] = spatial_barriers(
+                specs[i], geometry=geometry,
+                offsets=None if geometry is not None else np.asarray(offsets[i]),
+                workspace=self._workspace[i], margin=self.margin, extra=self.extra_barriers,
+            )
+        return out
+
+    def _refresh(self, which: np.ndarray, versions: np.ndarray | None = None) -> None:
+        """Rebuild the barrier rows of the sub-envs in ``which`` from their current zones."""
         if not np.any(which):
             return
-        n = self.num_envs
-        # sub-envs without zones (not SSP envs) rely on the barriers given
-        zones = self.env.get_attr("zones") if self._zoned else [[] for _ in range(n)]
-        offsets = self._offsets()
-        if self._tool_geometry is None and self._has("tool_point_geometry"):
-            # constant per env (the workspace and the arm's geometry): fetched once
-            self._tool_geometry = list(self.env.call("tool_point_geometry"))
-        singles = self._single_obs(self._obs)
-        per_env: dict[int, list[Barrier]] = {}
-        for i in np.flatnonzero(which):
-            view = self._views[i]
-            view.zones = list(zones[i])
-            view._offsets = offsets[i]
-            view._geometry = None if self._tool_geometry is None else self._tool_geometry[i]
-            view._obs = singles[i]
-            _, info = self._shadows[i].reset()  # builds the wrapper's filter for this episode
-            self._braking[i] = "safety_warning" in info  # unsafe_start="brake" and inside
-            per_env[int(i)] = list(self._shadows[i].safety_filter.barriers)
-        counts = self._counts.copy()
-        for i, bars in per_env.items():
-            counts[i] = len(bars)
+        if versions is None and self.has_contract:
+            versions = np.asarray(self.env.get_attr("zones_version"))
+        if versions is not None:
+            self._versions[which] = versions[which]
+        for i, bars in self._sub_env_barriers(which).items():
+            self._per_env[i] = bars
+        counts = np.array([len(b) for b in self._per_env])
+        if not counts.max():
+            raise ValueError("the safety layer has nothing to enforce: no sub-env has a zone, "
+                             "a workspace or a barrier")
         width = int(counts.max())
-        if self._batch is None or width != len(self._rows):
-            old = self._rows
+        if self._batch is None or width != len(self._batch.single.barriers):
             rows = []
             for k in range(width):
-                members: list[Barrier | None] = []
-                for i in range(n):
-                    if i in per_env:
-                        members.append(per_env[i][k] if k < counts[i] else None)
-                    elif k < len(old) and k < self._counts[i]:
-                        members.append(old[k].members[i])
-                    else:
-                        members.append(None)
+                members = [b[k] if k < len(b) else None for b in self._per_env]
                 first = next(m for m in members if m is not None)
                 rows.append(PerSystemBarrier(
                     [InactiveBarrier(first.state_indices) if m is None else m for m in members]
                 ))
-            self._rows = rows
-            self._batch = BatchSafetyFilter(self._configured(rows), n, backend=self.backend)
+            single = build_safety_filter(
+                rows, self.plant, self._low, self._high, gamma=self.gamma, robust=self.robust,
+                sampled_data=self.sampled_data, curvature=self.curvature, solver=self.solver)
+            self._batch = BatchSafetyFilter(single, self.num_envs, backend=self.backend)
         else:
-            for k, row in enumerate(self._rows):
-                for i, bars in per_env.items():
-                    row.set(i, bars[k] if k < counts[i] else InactiveBarrier(row.state_indices))
-            self._batch.single = self._configured(self._rows)
+            for k, row in enumerate(self._batch.single.barriers):
+                for i in np.flatnonzero(which):
+                    bars = self._per_env[i]
+                    row.set(int(i), bars[k] if k < len(bars) else InactiveBarrier(
+                        row.state_indices))
+            # a new configuration over the same rows: their per-system members changed
+            self._batch.single = build_safety_filter(
+                self._batch.single.barriers, self.plant, self._low, self._high,
+                gamma=self.gamma, robust=self.robust, sampled_data=self.sampled_data,
+                curvature=self.curvature, solver=self.solver)
         self._counts = counts
 
-    def _configured(self, rows: list[PerSystemBarrier]) -> SafetyFilter:
-        """A :class:`SafetyFilter` over ``rows`` configured as the shadow wrappers' filters."""
-        ref = self._shadows[0].safety_filter
-        return SafetyFilter(
-            rows, ref.low, ref.high, gamma=ref.gamma, e_sdot=ref.e_sdot, e_s=ref.e_s,
-            dt=ref.dt, curvature=ref.curvature, dual=ref.dual, e_sdot_l1=ref.e_sdot_l1,
-            slack_weight=ref._slack_weight, fallback=ref._fallback, n_state=ref.n_state,
-            tol=ref.tol,
-        )
+    def _start_episodes(self, which: np.ndarray) -> None:
+        """New episodes in ``which``: fresh statistics, barriers, and the unsafe-start check."""
+        if not np.any(which):
+            return
+        for i in np.flatnonzero(which):
+            self._stats[i].reset()
+        self._warned[which] = False
+        self._refresh(which)
+        values = self._spatial_values(self._states(self._obs))
+        inside = which & (values.min(axis=1) < 0)
+        self._braking[which] = False
+        if np.any(inside):
+            msg = (f"sub-envs {np.flatnonzero(inside).tolist()} start inside a no-go zone or its "
+                   "guard band; move the zone or the start")
+            if self.unsafe_start == "raise":
+                raise ValueError(msg)
+            self._braking[inside] = True
+
+    def _spatial_values(self, states: np.ndarray) -> np.ndarray:
+        """``(N, r)`` every spatial row's value per sub-env (``inf`` on padding rows)."""
+        single = self._batch.single
+        cols = [np.asarray(row.value(states)) for row, behav in
+                zip(single.barriers, single.behavioural) if not behav]
+        values = np.stack(cols, axis=1) if cols else np.full((self.num_envs, 1), np.inf)
+        real = np.arange(values.shape[1])[None, :] < self._counts[:, None]
+        return np.where(real, values, np.inf)
 
     def _states(self, obs: Any) -> np.ndarray:
-        if self._batch_state:
-            s = np.asarray(self.state_fn(obs), dtype=np.float64)
+        plant = self.plant
+        if plant.batch_state:
+            s = np.asarray(plant.state_fn(obs), dtype=np.float64)
         else:
-            s = np.stack([np.asarray(self.state_fn(o), dtype=np.float64)
+            s = np.stack([np.asarray(plant.state_fn(o), dtype=np.float64)
                           for o in self._single_obs(obs)])
-        if s.shape != (self.num_envs, self.model.n_state):
+        if s.shape != (self.num_envs, plant.n_state):
             raise ValueError(
-                f"the states have shape {s.shape}; expected ({self.num_envs}, "
-                f"{self.model.n_state})"
+                f"the states have shape {s.shape}; expected ({self.num_envs}, {plant.n_state})"
             )
         return s
 
@@ -517,21 +351,19 @@ class VectorSafetyFilter(VectorWrapper):
     ) -> tuple[Any, dict[str, Any]]:
         # read the mask first: the vector env pops it from the options
         mask = None if options is None else options.get("reset_mask")
-        if mask is not None:
-            mask = np.array(mask, dtype=bool)
         obs, info = self.env.reset(seed=seed, options=options)
         self._obs = obs
-        which = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, bool)
+        which = np.ones(self.num_envs, dtype=bool) if mask is None else np.array(mask, bool)
         self._pending[which] = False
-        for i in np.flatnonzero(which):
-            self._stats[i].reset()
-        self._refresh(which)
+        self._start_episodes(which)
         return obs, info
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         if self._batch is None:
             raise RuntimeError("call reset() before step()")
         n = self.num_envs
+        if np.iscomplexobj(actions):
+            raise TypeError("actions must be real, got a complex array")
         a = np.asarray(actions, dtype=np.float64)
         want = (n,) + self._act_shape
         if a.shape != want:
@@ -541,6 +373,11 @@ class VectorSafetyFilter(VectorWrapper):
         if np.any(bad) and self.invalid_action == "raise":
             raise ValueError(f"the actions of sub-envs {np.flatnonzero(bad).tolist()} contain "
                              "NaN or inf (the safety filter never passes such an action)")
+        if self.has_contract:  # zones changed since the rows were built (set_nogo)
+            versions = np.asarray(self.env.get_attr("zones_version"))
+            changed = (versions != self._versions) & ~self._pending
+            if np.any(changed):
+                self._refresh(changed, versions)
         idx = self.action_indices
         nominal = np.clip(np.where(bad[:, None], 0.0, a), self._low, self._high)
         res = self._batch.filter(self._states(self._obs), nominal[:, idx], self.model)
@@ -548,44 +385,71 @@ class VectorSafetyFilter(VectorWrapper):
         applied[:, idx] = res.actions
         status = np.array(res.status, dtype=object)
         fallback = np.array(res.fallback + [None], dtype=object)[:n]
+        qp_status = np.array(res.qp_status, dtype=object)
         brake = bad | self._braking
         if np.any(brake):
             applied[np.ix_(brake, idx)] = np.clip(0.0, self._low[idx], self._high[idx])
             status[brake] = "fallback"
             fallback[brake] = np.where(bad[brake], "invalid_action", "unsafe_start")
+            qp_status[brake] = "not_solved"
         skipped = self._pending.copy()
         status[skipped] = "autoreset"
         applied[skipped] = nominal[skipped]
+        solve_time = res.solve_time
 
         obs, reward, terminated, truncated, info = self.env.step(
             applied.astype(self.single_action_space.dtype))
         self._obs = obs
 
-        real = np.arange(len(self._rows))[None, :] < self._counts[:, None]  # not padding
-        min_b = np.where(real, res.barrier_values, np.inf).min(axis=1)
+        real = np.arange(len(self._batch.single.barriers))[None, :] < self._counts[:, None]
+        spatial = real & ~self._batch.single.behavioural[None, :]
+        min_b = np.where(spatial, res.barrier_values, np.inf).min(axis=1)
         min_b = np.where(brake, np.nan, min_b)
-        intervened = ((np.max(np.abs(applied - nominal), axis=1) > 1e-9) | brake) & ~skipped
-        info["safety"] = {
+        intervened = ((np.max(np.abs(applied - nominal), axis=1) > CHANGE_TOL) | brake) & ~skipped
+        collision = np.asarray(info.get("collision", np.zeros(n, dtype=bool)), dtype=bool)
+        after = self._spatial_values(self._states(obs)).min(axis=1)
+        done = np.logical_or(terminated, truncated)
+        # a sub-env reset inside this step (SAME_STEP) shows the new episode: not this step's
+        fresh = done if self.autoreset_mode == AutoresetMode.SAME_STEP else np.zeros(n, bool)
+        after = np.where(fresh, np.nan, after)
+        violated = ((after < 0.0) | collision) & ~skipped
+        status[violated] = "violated"
+        for i in np.flatnonzero(violated & ~self._warned):
+            self._warned[i] = True
+            warnings.warn(
+                f"safety filter: sub-env {i}'s measured state is inside a no-go zone or its guard "
+                "band, or it collided; the model or its error bounds do not hold for this env "
+                "(info['safety']['status'] == 'violated'; warned once per episode)",
+                RuntimeWarning, stacklevel=2)
+        e_sdot, e_s = self._batch.single.e_sdot, self._batch.single.e_s
+        safety: dict[str, Any] = {
             "nominal_action": nominal,
             "action": applied,
             "intervened": intervened,
             "status": status,
             "fallback": fallback,
+            "qp_status": qp_status,
             "method": res.method,
-            "solve_time": np.full(n, res.solve_time),
             "barrier_values": np.where(real, res.barrier_values, np.nan),
             "min_spatial_barrier": min_b,
+            "next_min_spatial_barrier": after,
+            "active": res.active & real,
+            "slack": res.slack,
+            "max_violation": np.where(brake, np.nan, res.max_violation),
+            "deadlock_escape": np.zeros(n, dtype=bool),
+            "e_sdot": None if e_sdot is None else np.tile(e_sdot, (n, 1)),
+            "e_s": None if e_s is None else np.tile(e_s, (n, 1)),
+            "bounds_inflated": np.zeros(n, dtype=bool),
         }
+        if self.record_timing:
+            safety["solve_time"] = np.full(n, solve_time)
+        info["safety"] = safety
         info["_safety"] = np.ones(n, dtype=bool)
-        done = np.logical_or(terminated, truncated)
-        collision = np.asarray(info.get("collision", np.zeros(n, dtype=bool)), dtype=bool)
         episodes: dict[int, dict[str, float | int]] = {}
         for i in np.flatnonzero(~skipped):
             corr = float(np.linalg.norm(applied[i] - nominal[i]))
-            self._stats[i].update(
-                corr, bool(intervened[i]), float(min_b[i]) if not np.isnan(min_b[i]) else math.inf,
-                bool(collision[i]), str(status[i]),
-            )
+            self._stats[i].update(corr, bool(intervened[i]), float(min_b[i]),
+                                  bool(collision[i]), str(status[i]), solve_time)
             if done[i]:
                 episodes[int(i)] = self._stats[i].as_dict()
         if episodes:
@@ -598,12 +462,8 @@ class VectorSafetyFilter(VectorWrapper):
 
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
             # the sub-envs reset in this step (their action was ignored) start a new episode
-            for i in np.flatnonzero(skipped):
-                self._stats[i].reset()
-            self._refresh(skipped)
+            self._start_episodes(skipped)
             self._pending = done & ~skipped
         elif self.autoreset_mode == AutoresetMode.SAME_STEP:
-            for i in np.flatnonzero(done):
-                self._stats[i].reset()
-            self._refresh(done)
+            self._start_episodes(done)
         return obs, reward, terminated, truncated, info

@@ -12,34 +12,15 @@ them exactly. A further ``margin`` (metres) inflates every zone as a guard band.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
-from ssp_gym.envs.zones import CylinderZone, SphereZone, Zone
-from ssp_gym.safety import Barrier, Cylinder, Sphere
-from ssp_gym.safety.barriers import StackedBarriers
+from ssp_gym.envs.zones import CylinderZone, SphereZone, Zone, zone_from_dict
+from ssp_gym.safety import Barrier, Cylinder, HalfSpace, Sphere
 
-__all__ = ["zone_barriers", "tool_point_offsets", "HalfSpace", "workspace_barriers"]
-
-
-def tool_point_offsets(env: object) -> np.ndarray:
-    """Offsets ``(K, 3)`` of the env's checked tool points from the tool tip.
-
-    Uses ``env.unwrapped.tool_point_offsets()`` when the env has it; otherwise only the tip
-    (a single zero offset).
-    """
-    base = getattr(env, "unwrapped", env)
-    fn = getattr(base, "tool_point_offsets", None)
-    if fn is not None:
-        off = np.asarray(fn(), dtype=np.float64)
-    elif hasattr(base, "_tool_points_now") and hasattr(base, "_tip"):
-        off = np.asarray(base._tool_points_now(), dtype=np.float64) - base._tip
-    else:
-        return np.zeros((1, 3))
-    if off.ndim != 2 or off.shape[1] != 3:
-        raise ValueError(f"tool_point_offsets() must return (K, 3), got {off.shape}")
-    return off
+__all__ = ["as_zones", "spatial_barriers", "workspace_barriers", "zone_barriers", "HalfSpace"]
 
 
 def zone_barriers(
@@ -94,86 +75,50 @@ def zone_barriers(
     return out
 
 
-class HalfSpace(Barrier):
-    """``b(x) = n . (x - p)``: the side of a plane that ``n`` points to (linear, so convex).
-
-    Used for the walls of the PSM workspace: the env clips its position target to the workspace
-    box, so next to a wall the real motion is not the model's ``f + g a``; a wall row keeps the
-    filter from planning an escape through it.
-    """
-
-    def __init__(self, normal: Sequence[float], point: Sequence[float],
-                 state_indices: Sequence[int] = (0, 1, 2)) -> None:
-        super().__init__(state_indices)
-        n = np.asarray(normal, dtype=np.float64)
-        norm = float(np.linalg.norm(n))
-        if n.shape != (len(self.state_indices),) or norm < 1e-12:
-            raise ValueError(f"normal must be a non-zero vector of {len(self.state_indices)}")
-        self.normal = n / norm
-        self.point = np.asarray(point, dtype=np.float64)
-        self._offset = float(self.normal @ self.point)
-        self._zero_hess = np.zeros((n.size, n.size))
-        self._zero_hess.setflags(write=False)
-
-    def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return (x - self.point) @ self.normal, np.broadcast_to(self.normal, x.shape).copy()
-
-    def local_hessian(self, x: np.ndarray) -> np.ndarray:
-        k = x.shape[1]
-        return np.zeros((x.shape[0], k, k))
-
-    def local_all(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        v, g = self.local_value_gradient(x)
-        return v, g, self.local_hessian(x)
-
-    def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        # the filter's single-step hot path: one dot product, shared gradient and Hessian
-        return float(self.normal @ x) - self._offset, self.normal, self._zero_hess
-
-    @classmethod
-    def stack(cls, barriers: Sequence[Barrier]) -> StackedBarriers | None:
-        # only plain half-spaces: a subclass may have changed the mathematics
-        if not barriers or any(type(b) is not HalfSpace for b in barriers):
-            return None
-        return _StackedHalfSpaces(barriers)  # type: ignore[arg-type]
-
-    def __repr__(self) -> str:
-        return f"HalfSpace(normal={self.normal.tolist()}, point={self.point.tolist()})"
+def as_zones(zones: Sequence[Zone | Mapping[str, Any]]) -> list[Zone]:
+    """Zones from zone objects or ``nogo=`` dicts (as an env's ``zone_specs()`` gives them),
+    validated as ``nogo=`` is."""
+    return [z if isinstance(z, (SphereZone, CylinderZone)) else zone_from_dict(z) for z in zones]
 
 
-class _StackedHalfSpaces(StackedBarriers):
-    """``n_i . x - n_i . p_i`` for several half-spaces at once (constant gradients ``n_i``)."""
-
-    def __init__(self, planes: Sequence[HalfSpace]) -> None:
-        self.gradient = np.array([h.normal for h in planes])
-        self.offsets = np.array([h._offset for h in planes])
-        q, k = self.gradient.shape
-        self.hessian = np.zeros((q, k, k))
-
-    def values_gradients(self, x: np.ndarray) -> tuple[np.ndarray, None]:
-        return self.gradient @ x - self.offsets, None
-
-
-def workspace_barriers(env: object, state_indices: Sequence[int] = (0, 1, 2)) -> list[Barrier]:
-    """Six :class:`HalfSpace` rows keeping the tip inside the env's workspace box, if it has one.
-
-    Reads ``env.unwrapped.workspace_low/high`` or the PSM module's ``WORKSPACE_LOW/HIGH``.
-    """
-    base = getattr(env, "unwrapped", env)
-    low = getattr(base, "workspace_low", None)
-    high = getattr(base, "workspace_high", None)
-    if low is None or high is None:
-        from ssp_gym.envs.psm_env import WORKSPACE_HIGH, WORKSPACE_LOW, PSMEnv
-
-        if not isinstance(base, PSMEnv):
-            return []
-        low, high = WORKSPACE_LOW, WORKSPACE_HIGH
-    low = np.asarray(low, dtype=np.float64)
-    high = np.asarray(high, dtype=np.float64)
+def workspace_barriers(
+    low: Sequence[float] | np.ndarray, high: Sequence[float] | np.ndarray,
+    state_indices: Sequence[int] = (0, 1, 2),
+) -> list[Barrier]:
+    """Six :class:`~ssp_gym.safety.HalfSpace` rows keeping the tip inside the box
+    ``low <= x <= high`` (metres)."""
+    lo = np.asarray(low, dtype=np.float64).reshape(-1)
+    hi = np.asarray(high, dtype=np.float64).reshape(-1)
+    if lo.shape != (3,) or hi.shape != (3,) or not np.all(lo < hi):
+        raise ValueError(f"the workspace must be two (3,) corners with low < high, got {lo}, {hi}")
     out: list[Barrier] = []
     for axis in range(3):
         e = np.zeros(3)
         e[axis] = 1.0
-        out.append(HalfSpace(e, low, state_indices))
-        out.append(HalfSpace(-e, high, state_indices))
+        out.append(HalfSpace(e, lo, state_indices))
+        out.append(HalfSpace(-e, hi, state_indices))
+    return out
+
+
+def spatial_barriers(
+    zones: Sequence[Zone | Mapping[str, Any]],
+    *,
+    geometry: Mapping[str, Any] | None = None,
+    offsets: np.ndarray | None = None,
+    workspace: tuple[np.ndarray, np.ndarray] | None = None,
+    margin: float = 0.0,
+    extra: Sequence[Barrier] = (),
+    state_indices: Sequence[int] = (0, 1, 2),
+) -> list[Barrier]:
+    """Every spatial row of a filter: ``extra``, the zones for every checked tool point
+    (:func:`~ssp_gym.wrappers.tool_points.tool_point_barriers` with the env's ``geometry``, or
+    its ``offsets`` at the current pose, or the tip alone), then the workspace walls."""
+    from ssp_gym.wrappers.tool_points import tool_point_barriers
+
+    out = list(extra)
+    if zones:
+        out.extend(tool_point_barriers(as_zones(zones), geometry=geometry, offsets=offsets,
+                                       margin=margin, state_indices=state_indices))
+    if workspace is not None:
+        out.extend(workspace_barriers(workspace[0], workspace[1], state_indices))
     return out

@@ -353,7 +353,7 @@ def test_assigned_settings_reach_the_cached_row_builder():
 @given(seeds)
 def test_single_row_root_equals_brute_force(seed):
     """The breakpoint walk of the single-row closed form against a dense search of mu."""
-    from ssp_gym.safety.filter import _row_root
+    from ssp_gym.safety.qp import row_root
 
     rng = np.random.default_rng(seed)
     m = int(rng.integers(1, 6))
@@ -362,7 +362,7 @@ def test_single_row_root_equals_brute_force(seed):
     high = rng.uniform(0.1, 2, m)
     a_des = rng.uniform(-3, 3, m)
     h = float(gi @ np.clip(a_des, low, high)) - rng.uniform(0, 3)
-    mu = _row_root(gi.tolist(), h, a_des.tolist(), low.tolist(), high.tolist())
+    mu = row_root(gi.tolist(), h, a_des.tolist(), low.tolist(), high.tolist())
     phi_end = float(gi @ np.clip(a_des - 1e6 * gi, low, high))
     if mu is None:
         assert phi_end > h - 1e-12  # unreachable inside the box

@@ -202,7 +202,7 @@ def test_episode_statistics() -> None:
 
 
 def test_halfspace_fast_path_matches_generic() -> None:
-    from ssp_gym.wrappers.zones import HalfSpace
+    from ssp_gym.safety import HalfSpace
 
     wall = HalfSpace([0.0, 0.0, 2.0], [0.0, 0.0, 0.01])
     rng = np.random.default_rng(0)
@@ -217,14 +217,11 @@ def test_halfspace_fast_path_matches_generic() -> None:
 def test_stacked_halfspaces_and_spheres_equal_batched_rows() -> None:
     """The filter evaluates the workspace walls and the shifted zone spheres of an SSP env in
     two stacked passes (Barrier.stack); its rows must equal the one-barrier-at-a-time path."""
-    from ssp_gym.wrappers.zones import HalfSpace, workspace_barriers
-
-    class Env:
-        workspace_low = np.array([-0.1, -0.1, -0.05])
-        workspace_high = np.array([0.1, 0.1, 0.15])
+    from ssp_gym.safety import HalfSpace
+    from ssp_gym.wrappers.zones import workspace_barriers
 
     rng = np.random.default_rng(2)
-    walls = workspace_barriers(Env())
+    walls = workspace_barriers([-0.1, -0.1, -0.05], [0.1, 0.1, 0.15])
     spheres = [Sphere(rng.uniform(-0.05, 0.05, 3), 0.02 + 0.002 * k) for k in range(5)]
     extra = HalfSpace(rng.normal(size=3), [0.0, 0.0, 0.0])
     bars = spheres + walls + [extra]

@@ -61,9 +61,26 @@ def test_far_zone_no_intervention() -> None:
         np.testing.assert_allclose(info["safety"]["action"], np.clip(a, -1, 1), atol=1e-9)
 
 
-def test_no_zone_env_is_refused() -> None:
-    with pytest.raises(ValueError, match="nogo=None"):
-        SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0"))
+def test_zone_free_env_filters_walls_and_follows_set_nogo() -> None:
+    """Without zones the filter keeps the tool in the workspace; a zone added during the
+    episode with set_nogo is enforced from the next step on."""
+    env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0"))
+    obs, _ = env.reset(seed=0)
+    assert len(env.safety_filter.barriers) == 6  # the walls
+    for _ in range(20):
+        obs, _, _, _, info = env.step(np.array([0.0, 0.0, -1.0, 0.0, 0.0]))
+    assert info["safety"]["status"] == "ok" and info["safety"]["intervened"]
+    assert obs["observation"][2] >= -1e-4
+    tip = obs["observation"][:3]
+    zone = {"type": "sphere", "center": (tip + [0.02, 0.0, 0.0]).tolist(), "radius": 0.006}
+    env.unwrapped.set_nogo(zone)
+    hits = 0
+    for _ in range(40):
+        obs, _, _, _, info = env.step(np.array([1.0, 0.0, 0.0, 0.0, 0.0]))
+        hits += info["collision"]
+        assert info["safety"]["status"] != "ok" or not info["collision"]
+    assert hits == 0 and len(env.safety_filter.barriers) > 6
+    assert info["safety"]["intervened"]
 
 
 @pytest.mark.parametrize("task", TASKS + ["SSP/PathFollow-v0"])

@@ -98,8 +98,18 @@ def test_bad_keywords():
         gym.make("SSP/SafeNeedleReach-v0", nogo="sphere", safety_kwargs={"gama": 1.0})
     with pytest.raises(ValueError, match="unknown task"):
         make_safe_env("SSP/NoSuchTask-v0")
-    with pytest.raises(ValueError, match="nogo"):  # nothing to enforce
-        gym.make("SSP/SafeNeedleReach-v0", nogo=None)
+    with pytest.raises(ValueError, match="margin"):
+        gym.make("SSP/SafeNeedleReach-v0", nogo="sphere", safety_kwargs={"margin": -1.0})
+
+
+def test_safe_ids_work_without_zones():
+    """``SSP/Safe*`` without ``nogo=``: the workspace walls are filtered."""
+    env = gym.make("SSP/SafeNeedlePick-v0")
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(env.action_space.sample())
+    assert info["safety"]["status"] == "ok"
+    assert len(info["safety"]["barrier_values"]) == 6
+    env.close()
 
 
 @pytest.mark.parametrize("how", ["manual", "registered"])

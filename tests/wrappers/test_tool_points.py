@@ -75,7 +75,7 @@ def test_tool_point_barriers_cover_the_true_points(geometry) -> None:
     env = gym.make("SSP/PegTransfer-v0")
     zones = [SphereZone(np.array([0.0, 0.0, 0.03]), 0.012),
              CylinderZone(np.array([0.01, 0.0, 0.03]), np.array([0.0, 0.3, 1.0]), 0.01, 0.04)]
-    bars = tool_point_barriers(env, zones, margin=0.0)
+    bars = tool_point_barriers(zones, env.unwrapped.tool_point_geometry(), margin=0.0)
     env.close()
     assert len(bars) == 10 and sum(isinstance(b, ShaftPointBarrier) for b in bars) == 4
     rng = np.random.default_rng(2)

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 import ssp_gym  # noqa: F401  (registers the envs)
-from ssp_gym.safety import Sphere
+from ssp_gym.safety import InactiveBarrier, PerSystemBarrier, Sphere
 from ssp_gym.wrappers import SafetyFilterWrapper, UncertaintyMonitorWrapper
-from ssp_gym.wrappers.vector import InactiveBarrier, PerSystemBarrier, VectorSafetyFilter
+from ssp_gym.wrappers.vector import VectorSafetyFilter
 
 N = 3
 EPISODE = 12  # short episodes so a test sees several autoresets
@@ -208,12 +208,12 @@ def test_disabled_autoreset_rebuilds_on_reset_mask():
     envs = VectorSafetyFilter(_bare("Disabled", n=2))
     try:
         envs.reset(seed=1)
-        old = [[r.members[i] for r in envs._rows] for i in range(2)]
+        old = [[r.members[i] for r in envs.safety_filter.single.barriers] for i in range(2)]
         for _ in range(EPISODE):
             _, _, term, trunc, info = envs.step(np.zeros((2, 5)))
         assert np.all(term | trunc) and info["_safety_episode"].all()
         envs.reset(options={"reset_mask": np.array([True, False])})
-        new = [[r.members[i] for r in envs._rows] for i in range(2)]
+        new = [[r.members[i] for r in envs.safety_filter.single.barriers] for i in range(2)]
         assert all(a is not b for a, b in zip(old[0], new[0]))  # rebuilt
         assert all(a is b for a, b in zip(old[1], new[1]))  # untouched
         envs.reset(options={"reset_mask": np.array([False, True])})
@@ -254,16 +254,29 @@ def test_bad_actions():
         braking.close()
 
 
-def test_step_before_reset_and_nothing_to_enforce():
+def test_step_before_reset_and_zone_free_sub_envs():
+    """Without zones the sub-envs' workspace walls are filtered; an env that publishes nothing
+    and gets no barriers is refused."""
     bare = _bare("NextStep", nogo=None, n=2)
     try:
         envs = VectorSafetyFilter(bare)
         with pytest.raises(RuntimeError, match="reset"):
             envs.step(np.zeros((2, 5)))
-        with pytest.raises(ValueError, match="nothing to enforce"):
-            envs.reset(seed=0)
+        envs.reset(seed=0)
+        assert len(envs.safety_filter.single.barriers) == 6  # the six walls
+        down = np.tile([0.0, 0.0, -1.0, 0.0, 0.0], (2, 1))
+        intervened = np.zeros(2, dtype=bool)
+        for _ in range(30):
+            obs, *_, info = envs.step(down)
+            assert np.all(obs["observation"][:, 2] >= -1e-4)  # held above the box's floor
+            intervened |= info["safety"]["intervened"]
+        assert intervened.all()
     finally:
         bare.close()
+    with pytest.raises(ValueError, match="something to enforce"):
+        VectorSafetyFilter(gym.vector.SyncVectorEnv([PointMass3D]),
+                           dynamics=__import__("ssp_gym.safety.systems").safety.systems
+                           .SingleIntegrator(3), state_fn=lambda o: o, action_indices=[0, 1, 2])
 
 
 class PointMass3D(gym.Env):

@@ -1,0 +1,128 @@
+"""What a safety filter reports: the ``info["safety"]`` schema and the episode statistics.
+
+Both filters (:class:`~ssp_gym.wrappers.SafetyFilterWrapper` per env and
+:class:`~ssp_gym.wrappers.VectorSafetyFilter` over a vector env) write the same keys
+(:data:`SAFETY_INFO_KEYS`, documented in :class:`SafetyInfo`); the vector filter's values are
+arrays over its sub-envs (with the ``_safety`` mask of vector infos).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, TypedDict
+
+import numpy as np
+
+__all__ = ["EpisodeSafetyStats", "SafetyInfo", "SAFETY_INFO_KEYS", "STATUSES"]
+
+#: The values of ``info["safety"]["status"]``.
+STATUSES = ("ok", "relaxed", "fallback", "violated", "autoreset")
+
+
+class SafetyInfo(TypedDict, total=False):
+    """``info["safety"]`` of one filtered step (per sub-env arrays in the vector filter).
+
+    * ``nominal_action``, ``action``: what the agent asked for (clipped to the action box) and
+      what the env applied (full env action vectors).
+    * ``intervened``: whether the two differ.
+    * ``status``: ``"ok"`` (the hard QP was solved), ``"relaxed"`` (behavioural rows relaxed),
+      ``"fallback"`` (braking: the spatial rows could not be met, or an invalid action or an
+      unsafe start was braked), ``"violated"`` (after the step the measured state is inside a
+      zone or its guard band -- some spatial barrier is negative -- or the env reported a
+      collision; whatever the QP did), and in the vector filter ``"autoreset"`` (the vector env
+      reset that sub-env instead of stepping it). A colliding step never reads ``"ok"``.
+    * ``qp_status``: ``"closed_form"`` (no solver call was needed), proxsuite's status of the
+      last QP solved, or ``"not_solved"``; ``method``: ``"closed_form"`` or ``"proxsuite"``.
+    * ``fallback``: ``None``, ``"max_margin"``, ``"zero"``, ``"invalid_action"`` or
+      ``"unsafe_start"``.
+    * ``barrier_values``: every row's ``b(s)`` at the state the QP used (spatial rows first);
+      ``min_spatial_barrier``: their minimum over the spatial rows; ``next_min_spatial_barrier``:
+      the same at the measured state after the step (what ``"violated"`` tests).
+    * ``active``: which rows are tight; ``slack``: the behavioural rows' slacks;
+      ``max_violation``: the worst normalised spatial residual (``<= ~0`` unless braking).
+    * ``deadlock_escape``: whether the nominal was steered around a zone.
+    * ``e_sdot``, ``e_s``: the error bounds the robust rows used this step;
+      ``bounds_inflated``: whether they are above the model's calibrated ones.
+    * ``solve_time`` (seconds; only with ``record_timing=True``, since wall-clock time would make
+      the info non-deterministic for ``gymnasium.utils.env_checker.check_env``).
+    """
+
+    nominal_action: np.ndarray
+    action: np.ndarray
+    intervened: Any
+    status: Any
+    fallback: Any
+    qp_status: Any
+    method: Any
+    barrier_values: np.ndarray
+    min_spatial_barrier: Any
+    next_min_spatial_barrier: Any
+    active: np.ndarray
+    slack: np.ndarray
+    max_violation: Any
+    deadlock_escape: Any
+    e_sdot: np.ndarray | None
+    e_s: np.ndarray | None
+    bounds_inflated: Any
+    solve_time: Any
+
+
+#: Every key of ``info["safety"]`` but the optional ``solve_time``.
+SAFETY_INFO_KEYS: tuple[str, ...] = tuple(
+    k for k in SafetyInfo.__annotations__ if k != "solve_time"
+)
+
+
+class EpisodeSafetyStats:
+    """Running per-episode statistics of a safety filter (reset with :meth:`reset`).
+
+    ``as_dict()`` is what ``info["safety_episode"]`` holds at the end of an episode.
+    """
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new episode."""
+        self.steps = 0
+        self.interventions = 0
+        self.correction_sum = 0.0
+        self.correction_max = 0.0
+        self.min_barrier = math.inf
+        self.collisions = 0
+        self.fallbacks = 0
+        self.relaxations = 0
+        self.violations = 0
+        self.solve_time_sum = 0.0
+
+    def update(self, correction: float, intervened: bool, min_barrier: float,
+               collision: bool, status: str, solve_time: float = 0.0) -> None:
+        """Count one step (``min_barrier``: the smallest spatial barrier value it saw)."""
+        self.steps += 1
+        self.interventions += int(intervened)
+        self.correction_sum += correction
+        self.correction_max = max(self.correction_max, correction)
+        if not math.isnan(min_barrier):
+            self.min_barrier = min(self.min_barrier, min_barrier)
+        self.collisions += int(collision)
+        self.fallbacks += int(status == "fallback")
+        self.relaxations += int(status == "relaxed")
+        self.violations += int(status == "violated")
+        self.solve_time_sum += solve_time
+
+    def as_dict(self) -> dict[str, float | int]:
+        """The episode's statistics as plain numbers."""
+        steps = max(self.steps, 1)
+        return {
+            "steps": self.steps,
+            "interventions": self.interventions,
+            "intervention_rate": self.interventions / steps,
+            "mean_correction": self.correction_sum / steps,
+            "max_correction": self.correction_max,
+            "min_barrier": self.min_barrier,
+            "collisions": self.collisions,
+            "relaxations": self.relaxations,
+            "fallbacks": self.fallbacks,
+            "violations": self.violations,
+            "mean_solve_time": self.solve_time_sum / steps,
+        }
