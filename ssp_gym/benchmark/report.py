@@ -268,7 +268,7 @@ def plot_trajectory(result: dict[str, Any], path: str | Path,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ssp_gym.benchmark.paths import _shade_runs  # the path figure's shading of CBF steps
+    from ssp_gym.benchmark.paths_report import shade_runs
 
     traj = result["trajectory"]
     cell = result["cell"]
@@ -307,7 +307,7 @@ def plot_trajectory(result: dict[str, Any], path: str | Path,
     if bare is not None and bare.get("trajectory"):
         bm = np.asarray(bare["trajectory"]["margin_mm"])
         ax2.plot(np.arange(1, len(bm) + 1), bm, color="#ff7f0e", alpha=0.8, label="bare policy")
-    _shade_runs(ax2, [bool(x) for x in traj["intervened"]])
+    shade_runs(ax2, [bool(x) for x in traj["intervened"]])
     ax2.axhline(0.0, color="#d62728", lw=1.0)
     ax2.set_xlabel("control step")
     ax2.set_ylabel("margin (mm)")
