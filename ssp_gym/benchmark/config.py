@@ -186,7 +186,7 @@ class BenchmarkConfig:
 
     def path_config(self) -> Any:
         """The :class:`~ssp_gym.benchmark.paths.PathExperimentConfig` of ``[paths]``."""
-        from ssp_gym.benchmark.paths import PathExperimentConfig
+        from ssp_gym.benchmark.paths_config import PathExperimentConfig
 
         table = {k: v for k, v in self.paths.items() if k != "enabled"}
         try:

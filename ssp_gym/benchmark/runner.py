@@ -53,7 +53,7 @@ __all__ = ["BACKENDS", "RESUME_EVERY", "BenchmarkRun", "benchmark_status", "cach
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
 #: Env steps between saved training states of an RL unit (a cut-off DEX training loses at most
-#: this many steps plus an episode: about 3 minutes on one core).
+#: this many steps plus an episode).
 RESUME_EVERY = 5_000
 
 

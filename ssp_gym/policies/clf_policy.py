@@ -47,21 +47,18 @@ class CLFPolicy(Policy):
         env: the env whose ``reference_path()`` is tracked (``None``: call :meth:`bind` later).
         env_id: which shipped dynamics model to use (default ``env.spec.id``).
         position_only: use the position-only model (the paper's ``xdot = f(x) + g(x) u``).
-        beta: CLF decay rate (1/s), paper ~15.
+        beta: CLF decay rate (1/s); the paper uses 15.
         delta: waypoint switching threshold on ``||x - x*_i||^2`` (m^2).
         c: scale of ``V``.
         via_radius: grasping tasks only: the follower moves on from a via point (the point
             above the object, the lift point, the point above the goal) once the tip is within
             this distance (m) of it; the grasp point and the goal are held, as every path's last
             point. A via point can sit next to a no-go zone (the env keeps the task poses 2 mm
-            clear), closer than the safety filter's robust margin lets the tool come, and with
-            the 1 mm ``delta`` the follower then waits there for the rest of the episode
-            (measured on the benchmark's 120 PegTransfer SSP-CLF episodes: 8 fail with
-            ``via_radius=0``, 1 with 4 mm; a ``[clf]`` table in a benchmark config sets it).
+            clear), closer than the safety filter's robust margin lets the tool come; with only
+            the 1 mm ``delta`` the follower would wait there for the rest of the episode.
         via_patience: grasping tasks only: a via point the tip came within ``3 via_radius`` of
-            but no closer (by 0.5 mm) for this many steps is passed too: the filter holds the
-            tool off it (``0``: never). Measured: the one PegTransfer failure left with 4 mm
-            (reset seed 11011; the tool gets no nearer than 8.6 mm) succeeds with 10.
+            but no closer (by 0.5 mm) for this many steps is passed too, since the filter is
+            holding the tool off it (``0``: never).
         saturation: how the action box enters the CLF step, ``"clip"`` (the paper's) or
             ``"qp"`` (see :mod:`ssp_gym.safety.clf`).
     """

@@ -21,6 +21,7 @@ from ssp_gym.benchmark.paths import (
     load_result,
     render_markdown,
     run_path_experiment,
+    shade_runs,
 )
 from ssp_gym.policies import CLFPolicy
 
@@ -148,3 +149,54 @@ def test_config_from_toml_table() -> None:
     assert cfg.gamma == 8.0 and cfg.episodes == 3
     assert PathExperimentConfig(**cfg.to_dict()) == cfg
     assert PathExperimentConfig().paths == ("straight", "circular", "triangular")
+
+
+def test_detour_policy_aims_past_a_blocked_waypoint() -> None:
+    from ssp_gym.wrappers import SafetyFilterWrapper
+
+    env = SafetyFilterWrapper(gym.make("SSP/PathFollow-v0", path="straight", nogo="sphere"))
+    pol = DetourCLFPolicy(env)
+    obs, _ = env.reset(seed=0)
+    detoured = False
+    for _ in range(60):
+        a, _ = pol.predict(obs)
+        assert np.all(np.abs(a) <= 1.0 + 1e-9)
+        detoured |= pol.detouring
+        obs, _, terminated, truncated, info = env.step(a)
+        assert not info["collision"]
+        if terminated or truncated:
+            break
+    env.close()
+    assert detoured  # the sphere sits on the straight path: its waypoints there are blocked
+
+
+def test_shade_runs_spans_each_run_once() -> None:
+    class Axes:
+        def __init__(self) -> None:
+            self.spans: list[tuple[float, float, str | None]] = []
+
+        def axvspan(self, lo: float, hi: float, **kw: Any) -> None:
+            self.spans.append((lo, hi, kw.get("label")))
+
+    ax = Axes()
+    shade_runs(ax, [False, True, True, False, True])
+    assert ax.spans == [(1.5, 3.5, "CBF active"), (4.5, 5.5, None)]
+    ax = Axes()
+    shade_runs(ax, [True], first_step=10)
+    assert ax.spans == [(9.5, 10.5, "CBF active")]
+    ax = Axes()
+    shade_runs(ax, [False, False])
+    assert ax.spans == []
+
+
+def test_paths_is_the_entry_point_of_its_submodules() -> None:
+    from ssp_gym.benchmark import paths, paths_config, paths_report, paths_runs
+    from ssp_gym.policies import detour_clf
+
+    for name in paths.__all__:
+        assert hasattr(paths, name), name
+    assert paths.PathExperimentConfig is paths_config.PathExperimentConfig
+    assert paths.run_path_experiment is paths_runs.run_path_experiment
+    assert paths.render_markdown is paths_report.render_markdown
+    assert paths.DetourCLFPolicy is detour_clf.DetourCLFPolicy
+    assert issubclass(paths.DetourCLFPolicy, CLFPolicy)
