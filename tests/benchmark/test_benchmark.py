@@ -42,6 +42,7 @@ def _summary(out: Path) -> dict[str, dict]:
     return {r["method"]: r for r in json.loads((out / "summary.json").read_text())}
 
 
+@pytest.mark.slow
 def test_every_metric_is_sane(tiny_run) -> None:
     out = tiny_run.out
     with (out / "rollouts.csv").open() as fh:
@@ -77,6 +78,7 @@ def test_every_metric_is_sane(tiny_run) -> None:
         assert (out / "paths" / name).stat().st_size > 0, name
 
 
+@pytest.mark.slow
 def test_markdown_table_parses_back_into_the_csv_numbers(tiny_run) -> None:
     summary = json.loads((tiny_run.out / "summary.json").read_text())
     parsed = parse_main_table((tiny_run.out / "results.md").read_text())
@@ -92,6 +94,7 @@ def test_markdown_table_parses_back_into_the_csv_numbers(tiny_run) -> None:
         parse_main_table("| a | b |\n|---|---|\n")
 
 
+@pytest.mark.slow
 def test_write_results_reports_the_bar_from_the_run(tiny_run, tmp_path) -> None:
     """``benchmarks/write_results.py`` (what regenerates RESULTS.md) reads the bar and the
     SSP-CLF failures from the run's own files."""
@@ -129,6 +132,7 @@ def test_write_results_reports_the_bar_from_the_run(tiny_run, tmp_path) -> None:
     assert f"NeedleReach {dp['success']:.2f}" in text
 
 
+@pytest.mark.slow
 def test_write_results_refuses_an_unfinished_run(tiny_run, tmp_path) -> None:
     import shutil
     import subprocess
@@ -144,6 +148,7 @@ def test_write_results_refuses_an_unfinished_run(tiny_run, tmp_path) -> None:
     assert not (tmp_path / "R.md").exists()
 
 
+@pytest.mark.slow
 def test_resume_skips_finished_cells(tiny_run) -> None:
     out = tiny_run.out
     again = run_benchmark(tiny(paths=TINY_PATHS), out, progress=False)
@@ -167,6 +172,7 @@ class _Cut(Exception):
     """Stands in for a session that ends right after a DEX unit saved its state."""
 
 
+@pytest.mark.slow
 def test_cut_off_dex_unit_continues_from_its_state(tmp_path, monkeypatch) -> None:
     from ssp_gym.benchmark import runner
     from ssp_gym.policies import resume
@@ -211,6 +217,7 @@ def _same_numbers(path: Path, before: str) -> bool:
         for x, y in zip(a, b))
 
 
+@pytest.mark.slow
 def test_parallel_local_backend_matches_serial(tmp_path) -> None:
     cfg = tiny(policies=["adversary"], rollouts=1)
     run = run_benchmark(dataclasses.replace(cfg, workers=2), tmp_path / "pool", progress=False)
@@ -222,6 +229,7 @@ def test_parallel_local_backend_matches_serial(tmp_path) -> None:
             assert ours[method][key] == pytest.approx(serial[method][key], abs=1e-9)
 
 
+@pytest.mark.slow
 def test_ray_backend_runs_a_tiny_grid(tmp_path) -> None:
     ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'ssp-gym[ray]')")
     cfg = tiny(policies=["adversary"], safety=[True], rollouts=1)
@@ -330,6 +338,7 @@ def _nap(unit: dict) -> dict:
     return {"name": unit["name"]}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_scheduler_fills_idle_workers_and_takes_units_while_running(workers) -> None:
     """A unit submitted while others run (a cell whose policy just finished training) is run;

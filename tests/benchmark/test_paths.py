@@ -41,6 +41,7 @@ def _stats(row: dict[str, Any]) -> list[float]:
     return [row[k]["mean"] for k in keys if row[k]["mean"] is not None]
 
 
+@pytest.mark.slow
 def test_writes_every_output(small_run: tuple[dict[str, Any], Path]) -> None:
     result, out = small_run
     for name in (JSON_NAME, MD_NAME, TRAJECTORY_PNG, ABLATION_PNG):
@@ -67,6 +68,7 @@ def test_writes_every_output(small_run: tuple[dict[str, Any], Path]) -> None:
     assert np.linalg.norm(np.subtract(traj["clf_cbf"]["tip"][0], traj["reference"][0])) < 0.003
 
 
+@pytest.mark.slow
 def test_numbers_are_sane(small_run: tuple[dict[str, Any], Path]) -> None:
     result, _ = small_run
     rows = [r for t in result["tracking"].values() for r in (t["clf_only"], t["clf_cbf"])]
