@@ -30,7 +30,7 @@ def _make_env(path: str, nogo: str, max_steps: int, gamma: float | None,
     if gamma is not None:
         from ssp_gym.wrappers import SafetyFilterWrapper
 
-        env = SafetyFilterWrapper(env, gamma=gamma, sampled_data=sampled_data)
+        env = SafetyFilterWrapper(env, gamma=gamma, sampled_data=sampled_data, record_timing=True)
     return env
 
 

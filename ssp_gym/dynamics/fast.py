@@ -23,12 +23,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.special import erf
 
 from ssp_gym.dynamics.angles import state_difference
+from ssp_gym.dynamics.compat import check_spaces
 
 if TYPE_CHECKING:
     from ssp_gym.dynamics.model import ControlAffineODE
@@ -69,6 +70,10 @@ class FastControlAffine:
         state_indices: Sequence[int] | None = None,
         action_indices: Sequence[int] | None = None,
         bounds: ErrorBounds | None = None,
+        env_id: str | None = None,
+        plant: dict[str, Any] | None = None,
+        obs_dim: int | None = None,
+        action_dim: int | None = None,
     ) -> None:
         if len(weights) != len(biases) or len(weights) < 2:
             raise ValueError("need matching weights/biases for >= 2 layers (>= 1 hidden)")
@@ -100,6 +105,12 @@ class FastControlAffine:
         self.state_indices = None if state_indices is None else tuple(state_indices)
         self.action_indices = None if action_indices is None else tuple(action_indices)
         self.bounds = bounds
+        #: The task and plant the model was fitted on, and the env widths it was trained on
+        #: (``None``: not recorded), as the torch model has them.
+        self.env_id = env_id
+        self.plant = plant
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
         # Preallocated single-state buffers, one set per hidden layer.
         self._h = [np.empty(w.shape[0]) for w in self._W[:-1]]
         self._phi = [np.empty(w.shape[0]) for w in self._W[:-1]]
@@ -127,7 +138,20 @@ class FastControlAffine:
             state_indices=model.state_indices,
             action_indices=model.action_indices,
             bounds=model.bounds,
+            env_id=model.env_id,
+            plant=model.plant,
+            obs_dim=model.obs_dim,
+            action_dim=model.action_dim,
         )
+
+    def check_spaces(self, env_id: str | None, observation_space: Any, action_space: Any) -> None:
+        """Raise ``ValueError`` unless the env's spaces fit the model's selections (the task and
+        plant are compared by the safety filter, :func:`ssp_gym.dynamics.compat.plant_mismatch`).
+        """
+        if self.state_indices is None or self.action_indices is None:
+            return
+        check_spaces(self.state_indices, self.action_indices, self.obs_dim, self.action_dim,
+                     observation_space, action_space)
 
     # ------------------------------------------------------------------ internals
     def _state(self, s: np.ndarray) -> np.ndarray:

@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from ssp_gym.dynamics.angles import state_difference, state_difference_torch
+from ssp_gym.dynamics.compat import check_spaces
 from ssp_gym.dynamics.fast import FastControlAffine
 from ssp_gym.dynamics.uncertainty import ErrorBounds
 
@@ -121,6 +122,8 @@ class ControlAffineODE(nn.Module):
         self.obs_dim = None if obs_dim is None else int(obs_dim)
         self.action_dim = None if action_dim is None else int(action_dim)
         self.bounds: ErrorBounds | None = None
+        #: The env's ``plant_config()`` the model was fitted on (``None``: not recorded).
+        self.plant: dict[str, Any] | None = None
         #: Free-form JSON-able notes saved with the checkpoint (training config, coverage...).
         self.info: dict[str, Any] = {}
 
@@ -290,41 +293,22 @@ class ControlAffineODE(nn.Module):
 
         Checks the env id (when both are known), that the observation (or its
         ``"observation"`` entry) and the action are 1-D boxes wide enough for the selections,
-        and their exact widths when the model recorded them.
+        and their exact widths when the model recorded them. (The safety filter compares the
+        task and the plant itself: :func:`ssp_gym.dynamics.compat.plant_mismatch`.)
         """
-        spec = getattr(env, "spec", None)
-        self.check_spaces(getattr(spec, "id", None), env.observation_space, env.action_space)
-
-    def check_spaces(self, env_id: str | None, observation_space: Any, action_space: Any) -> None:
-        """:meth:`check_compatible` on an env's id and (single, not batched) spaces."""
-        from gymnasium import spaces
-
+        env_id = getattr(getattr(env, "spec", None), "id", None)
         if self.env_id is not None and env_id is not None and env_id != self.env_id:
             raise ValueError(
                 f"this dynamics model was trained on {self.env_id!r} but the env is {env_id!r}; "
                 f"load the model made for {env_id!r} (ssp_gym.dynamics.pretrained({env_id!r}))"
             )
-        obs_space = observation_space
-        if isinstance(obs_space, spaces.Dict):
-            if "observation" not in obs_space.spaces:
-                raise ValueError("goal-dict observation space has no 'observation' entry")
-            obs_space = obs_space["observation"]
-        for what, space, idx, width in (
-            ("observation", obs_space, self.state_indices, self.obs_dim),
-            ("action", action_space, self.action_indices, self.action_dim),
-        ):
-            if not isinstance(space, spaces.Box) or len(space.shape) != 1:
-                raise ValueError(f"the env's {what} space must be a 1-D Box, got {space}")
-            if max(idx) >= space.shape[0]:
-                raise ValueError(
-                    f"the model reads {what} entries {list(idx)} but the env's {what} has only "
-                    f"{space.shape[0]} entries"
-                )
-            if width is not None and space.shape[0] != width:
-                raise ValueError(
-                    f"the model was trained on a {width}-D {what} but the env's is "
-                    f"{space.shape[0]}-D"
-                )
+        self.check_spaces(env_id, env.observation_space, env.action_space)
+
+    def check_spaces(self, env_id: str | None, observation_space: Any, action_space: Any) -> None:
+        """Raise ``ValueError`` unless the env's (single, not batched) spaces fit the model's
+        selections and recorded widths."""
+        check_spaces(self.state_indices, self.action_indices, self.obs_dim, self.action_dim,
+                     observation_space, action_space)
 
     # ------------------------------------------------------------------ checkpoints
     def metadata(self) -> dict[str, Any]:
@@ -343,6 +327,7 @@ class ControlAffineODE(nn.Module):
             "obs_dim": self.obs_dim,
             "action_dim": self.action_dim,
             "bounds": None if self.bounds is None else self.bounds.to_dict(),
+            "plant": self.plant,
             "info": self.info,
         }
 
@@ -429,6 +414,10 @@ class ControlAffineODE(nn.Module):
         model.load_state_dict({k: t.to(torch.float64) for k, t in tensors.items()})
         if meta.get("bounds") is not None:
             model.bounds = ErrorBounds.from_dict(meta["bounds"])
+        plant = meta.get("plant")
+        if plant is not None and not isinstance(plant, dict):
+            raise ValueError(f"{source!r}: checkpoint 'plant' must be a dict, got {plant!r}")
+        model.plant = plant
         model.info = dict(meta.get("info") or {})
         model.eval()
         return model

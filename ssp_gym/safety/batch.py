@@ -20,10 +20,9 @@ Two backends solve the same QPs (``min ||a - a_des||^2, G a <= h, box``) for all
   since ``BatchQP`` builds QPs without native box constraints), updated per system and solved with
   ``solve_in_parallel``; infeasible systems then go through the cascade.
 
-Measured with ``benchmarks/bench_filter.py`` (64 systems, 3 barriers, 4-D action, robust rows,
-2-core machine shared with other jobs): ``closed_form`` 1.0-1.5 ms per call (44,000-62,000
-systems/s), ``proxsuite_parallel`` 2.8-4.4 ms (14,500-22,700 systems/s): the per-system Python
-``update`` loop and thread start-up cost more than the closed form, hence the default.
+The closed form is the default because the per-system Python ``update`` loop and thread start-up
+of ``proxsuite_parallel`` cost more than it saves (``benchmarks/bench_filter.py`` measures both;
+README, "Measured").
 
 >>> import numpy as np
 >>> from ssp_gym.safety import BatchSafetyFilter, SafetyFilter, Sphere

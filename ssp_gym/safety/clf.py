@@ -23,10 +23,8 @@ one linear row and no action box. How the box ``a_low <= a <= a_high`` enters is
   constructor) ``sigma = 0`` whenever the condition can be met, and the action is then the
   paper's min-norm one. When the box cannot deliver the rate the exact penalty maximises the
   decrease instead: every entry saturates to a box corner, and near a waypoint the action flips
-  between corners (bang-bang). Under a safety filter those flips can hold the tool at a zone: on
-  the benchmark's 480 SSP-CLF episodes the follower finishes 459 with ``"qp"`` and no via radius
-  (``benchmarks/clf_qp.toml``), all 480 with ``"clip"`` and ``CLFPolicy``'s via-point rules
-  (``benchmarks/RESULTS.md``).
+  between corners (bang-bang). Under a safety filter those flips can hold the tool at a zone
+  (the ablation ``benchmarks/clf_qp.toml`` in ``benchmarks/RESULTS.md`` compares the two).
 
 Waypoint rule (paper): start at the reference point closest to the state; track ``s*_i`` and move
 on to ``s*_{i+1}`` once ``||s - s*_i||^2 < Delta`` (the last point is held).

@@ -6,10 +6,10 @@ solved with proxsuite's dense solver with native box constraints. One QP object 
 size lives as long as the filter and is *updated* and warm-started with the previous solution
 every step; it is set up again (cold) only after a failed solve, whose multipliers would poison
 the next warm start. Rows are normalised (``G_i / ||G_i||``) so solver tolerances are distances
-in action space. proxsuite runs with its duality-gap test on: without it, it was measured to stop
-at points up to 1e-3 away from the optimum. When the box-clipped nominal action already meets
-every row it *is* the optimum (KKT with all rows inactive), and the solver is not called
-(``qp_status == "closed_form"``).
+in action space. proxsuite runs with its duality-gap test on (without it, it can stop at points
+away from the optimum: :func:`ssp_gym.safety.qp.configure_settings`). When the box-clipped
+nominal action already meets every row it *is* the optimum (KKT with all rows inactive), and
+the solver is not called (``qp_status == "closed_form"``).
 
 The rows (see :mod:`ssp_gym.safety.cbf`) are the robust, sampled-data CBF condition: they hold
 for every state in ``[s - e_s, s + e_s]`` enlarged by the drift over one held control period

@@ -54,6 +54,7 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from ssp_gym.safety import Barrier, SafetyEnv, SafetyFilter, TaskSpaceBarrier
+from ssp_gym.wrappers.adapt import BoundAdapter
 from ssp_gym.wrappers.escape import DeadlockEscape
 from ssp_gym.wrappers.plant import Plant, StateFn, resolve_plant
 from ssp_gym.wrappers.stats import EpisodeSafetyStats, SafetyInfo
@@ -143,6 +144,8 @@ class SafetyLayer(gym.Wrapper):
         escape_deadlock: bool = True,
         solver: str = "auto",
         record_timing: bool = False,
+        adapt_bounds: bool = True,
+        allow_model_mismatch: bool = False,
     ) -> None:
         super().__init__(env)
         if sampled_data not in SAMPLED_DATA_MODES:
@@ -167,6 +170,8 @@ class SafetyLayer(gym.Wrapper):
         self.invalid_action = invalid_action
         self.unsafe_start = unsafe_start
         self.record_timing = bool(record_timing)
+        self.adapt_bounds = bool(adapt_bounds)
+        self.allow_model_mismatch = bool(allow_model_mismatch)
         #: What this layer was told about the model (the leader takes the first given of each).
         self.plant_args: dict[str, Any] = dict(
             dynamics=dynamics, state_fn=state_fn, action_indices=action_indices,
@@ -192,6 +197,9 @@ class SafetyLayer(gym.Wrapper):
                 self.monitor = inner
             inner = inner.env
         self.plant: Plant | None = None
+        #: The leader's bound adaptation (``None``: off), made with the plant.
+        self.adapter: BoundAdapter | None = None
+        self._transition: tuple[np.ndarray, np.ndarray] | None = None
         self._filter: SafetyFilter | None = None
         self._zones_version: int | None = None
         self._monitor_map: np.ndarray | None = None
@@ -199,6 +207,7 @@ class SafetyLayer(gym.Wrapper):
         self._braking = False
         self._warned = False
         self._inflated = False
+        self._bounds_dirty = False
         self.escape = DeadlockEscape()
         self.stats = EpisodeSafetyStats()
         self._act_low = env.action_space.low.astype(np.float64)
@@ -226,16 +235,30 @@ class SafetyLayer(gym.Wrapper):
                 if choice[key] is None and value is not None:
                     choice[key] = value
         kinds = {m.model_kind for m in self.members}
+        allow = any(m.allow_model_mismatch for m in self.members)
         plant = resolve_plant(
             env_id=env_id_of(self.env),
             observation_space=self.env.observation_space,
             action_space=self.env.action_space,
             control_dt=env_control_dt(self.env),
             kind="joint" if len(kinds) > 1 else next(iter(kinds)),
+            env_plant=self.contract.plant_config() if self.contract is not None else None,
+            allow_model_mismatch=allow,
             **choice,
         )
+        if plant.mismatch:
+            warnings.warn(
+                "safety filter: the dynamics model was not fitted on this env ("
+                + "; ".join(plant.mismatch) + "); allow_model_mismatch=True: filtering with "
+                "adaptive error bounds", RuntimeWarning, stacklevel=4)
         if self.monitor is not None:
             self._monitor_map = self._map_to_monitor(plant)
+        adapt = any(m.adapt_bounds for m in self.members) or bool(plant.mismatch)
+        robust = any(m.robust for m in self.members)
+        self.adapter = None
+        if adapt and robust and plant.dt > 0:
+            self.adapter = BoundAdapter(plant.e_sdot, plant.e_s, plant.dt, plant.n_state,
+                                        getattr(plant.model, "difference", None))
         return plant
 
     def _map_to_monitor(self, plant: Plant) -> np.ndarray:
@@ -274,6 +297,8 @@ class SafetyLayer(gym.Wrapper):
         self._spatial = ~filt.behavioural
         self._all_spatial = bool(self._spatial.all())
         self.escape.bind(filt, any(m.escape_deadlock for m in self.members))
+        # a new filter starts from the calibrated bounds: re-apply any inflation before its QP
+        self._bounds_dirty = self._inflated or (self.adapter is not None and self.adapter.inflated)
 
     def _min_spatial(self, values: np.ndarray) -> float:
         spatial = values if self._all_spatial else values[self._spatial]
@@ -303,22 +328,34 @@ class SafetyLayer(gym.Wrapper):
             info["safety_warning"] = msg
         return obs, info
 
-    def _feed_monitor_bounds(self) -> None:
-        """Grow the filter's bounds to what the monitor has observed (never shrink them)."""
-        e_sdot, e_s = self.monitor.filter_bounds()
-        sel = self._monitor_map
-        base_sdot, base_s = self.plant.e_sdot, self.plant.e_s
+    def _update_bounds(self) -> None:
+        """The bounds of the next QP: the calibrated ones, grown to what the monitor observed
+        (never shrunk) and to the bound adaptation's (module :mod:`ssp_gym.wrappers.adapt`)."""
+        e_sdot, e_s = self.plant.e_sdot, self.plant.e_s
         inflated = False
-        if e_sdot is not None:
-            grown = e_sdot[sel] if base_sdot is None else np.maximum(base_sdot, e_sdot[sel])
-            inflated |= base_sdot is None or bool(np.any(grown > base_sdot))
-            self._filter.e_sdot = grown
-        if e_s is not None:
-            grown = e_s[sel] if base_s is None else np.maximum(base_s, e_s[sel])
-            inflated |= base_s is None or bool(np.any(grown > base_s))
-            self._filter.e_s = grown
-            self._filter.needs_jacobian = True
+        if self.monitor is not None:
+            m_sdot, m_s = self.monitor.filter_bounds()
+            sel = self._monitor_map
+            if m_sdot is not None:
+                grown = m_sdot[sel] if e_sdot is None else np.maximum(e_sdot, m_sdot[sel])
+                inflated |= e_sdot is None or bool(np.any(grown > e_sdot))
+                e_sdot = grown
+            if m_s is not None:
+                grown = m_s[sel] if e_s is None else np.maximum(e_s, m_s[sel])
+                inflated |= e_s is None or bool(np.any(grown > e_s))
+                e_s = grown
+        adapter = self.adapter
+        if adapter is not None and adapter.inflated:
+            e_sdot = adapter.e_sdot if e_sdot is None else np.maximum(e_sdot, adapter.e_sdot)
+            e_s = adapter.e_s if e_s is None else np.maximum(e_s, adapter.e_s)
+            inflated = True
+        filt = self._filter
+        filt.e_sdot = e_sdot
+        filt.e_s = e_s
+        if e_s is not None and np.any(e_s > 0):
+            filt.needs_jacobian = True
         self._inflated = inflated
+        self._bounds_dirty = False
 
     def _braking_action(self, like: np.ndarray) -> np.ndarray:
         """Zero motion on the filtered entries (the env then holds its measured pose)."""
@@ -354,6 +391,7 @@ class SafetyLayer(gym.Wrapper):
             applied = self._braking_action(nominal)
             safety = self._braked_info(nominal, applied, invalid)
             solve_time = 0.0
+            self._transition = None
         else:
             nominal = np.minimum(np.maximum(a, self._act_low), self._act_high)  # = np.clip
             applied, safety, solve_time = self._filtered(nominal)
@@ -378,8 +416,8 @@ class SafetyLayer(gym.Wrapper):
         filter's own time (rows and QPs, seconds)."""
         plant = self.plant
         idx = plant.action_indices
-        if self.monitor is not None and self.robust:
-            self._feed_monitor_bounds()
+        if self.robust and (self._bounds_dirty or self.monitor is not None):
+            self._update_bounds()
         s = plant.state(self._last_obs)
         a_des = nominal[idx]
         filt = self._filter
@@ -396,6 +434,8 @@ class SafetyLayer(gym.Wrapper):
             result, intervened = escaped, True
         applied = nominal.copy()
         applied[idx] = result.action
+        if self.adapter is not None:
+            self._transition = (s, f + g @ result.action)
         values = result.barrier_values
         residual = result.residual
         e_sdot, e_s = filt.e_sdot, filt.e_s
@@ -445,7 +485,10 @@ class SafetyLayer(gym.Wrapper):
             s = self.plant.state(obs)
             after = self._min_spatial(self._filter.barrier_values(s))
         except ValueError:  # a measured state the barriers cannot be evaluated at
-            after = -math.inf
+            s, after = None, -math.inf
+        transition, self._transition = self._transition, None
+        if transition is not None and s is not None:
+            self._bounds_dirty |= self.adapter.observe(transition[0], transition[1], s)
         safety["next_min_spatial_barrier"] = after
         if after < 0.0 or bool(info.get("collision", False)):
             safety["status"] = "violated"
@@ -520,6 +563,11 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
         record_timing: add the filter's own wall time (rows and QPs) to
             ``info["safety"]["solve_time"]`` (off by default: the info then depends only on the
             seed; the episode statistics always have its mean).
+        adapt_bounds: grow the error bounds where the observed residuals exceed them
+            (:mod:`ssp_gym.wrappers.adapt`).
+        allow_model_mismatch: accept a model fitted on another task or plant (the env's
+            ``plant_config()``): warn once and force ``adapt_bounds`` on. Default: refuse it with
+            a ``ValueError`` naming the differences.
     """
 
     def __init__(
@@ -544,19 +592,23 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
         workspace: bool = True,
         solver: str = "auto",
         record_timing: bool = False,
+        adapt_bounds: bool = True,
+        allow_model_mismatch: bool = False,
     ) -> None:
         RecordConstructorArgs.__init__(
             self, dynamics=dynamics if dynamics is None or isinstance(dynamics, str) else None,
             gamma=gamma, env_zones=env_zones, margin=margin, robust=robust,
             sampled_data=sampled_data, curvature=curvature, invalid_action=invalid_action,
             unsafe_start=unsafe_start, escape_deadlock=escape_deadlock, workspace=workspace,
-            solver=solver, record_timing=record_timing,
+            solver=solver, record_timing=record_timing, adapt_bounds=adapt_bounds,
+            allow_model_mismatch=allow_model_mismatch,
         )
         SafetyLayer.__init__(
             self, env, dynamics, gamma=gamma, state_fn=state_fn, action_indices=action_indices,
             e_sdot=e_sdot, e_s=e_s, robust=robust, sampled_data=sampled_data,
             curvature=curvature, invalid_action=invalid_action, unsafe_start=unsafe_start,
             escape_deadlock=escape_deadlock, solver=solver, record_timing=record_timing,
+            adapt_bounds=adapt_bounds, allow_model_mismatch=allow_model_mismatch,
         )
         if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0):
             raise ValueError(f"margin must be a non-negative number of metres, got {margin!r}")
@@ -610,7 +662,8 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
         scale: ``W`` per state dimension. Default: 1/(0.01 m) for positions and 1/(0.1 rad)
             for angles on the 6-D pose, so ``d = 0.5`` means about 5 mm or 0.05 rad.
         dynamics, gamma, state_fn, action_indices, e_sdot, e_s, robust, sampled_data,
-        invalid_action, record_timing: as for :class:`SafetyFilterWrapper`.
+        invalid_action, record_timing, adapt_bounds, allow_model_mismatch: as for
+            :class:`SafetyFilterWrapper`.
     """
 
     model_kind = "full"
@@ -632,16 +685,20 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
         sampled_data: str = "convex",
         invalid_action: str = "raise",
         record_timing: bool = False,
+        adapt_bounds: bool = True,
+        allow_model_mismatch: bool = False,
     ) -> None:
         RecordConstructorArgs.__init__(
             self, demonstrations=demonstrations if isinstance(demonstrations, str) else None,
             radius=radius, gamma=gamma, robust=robust, sampled_data=sampled_data,
             invalid_action=invalid_action, record_timing=record_timing,
+            adapt_bounds=adapt_bounds, allow_model_mismatch=allow_model_mismatch,
         )
         SafetyLayer.__init__(
             self, env, dynamics, gamma=gamma, state_fn=state_fn, action_indices=action_indices,
             e_sdot=e_sdot, e_s=e_s, robust=robust, sampled_data=sampled_data,
             invalid_action=invalid_action, escape_deadlock=False, record_timing=record_timing,
+            adapt_bounds=adapt_bounds, allow_model_mismatch=allow_model_mismatch,
         )
         if not (np.isfinite(radius) and radius > 0):
             raise ValueError(f"radius must be positive, got {radius}")

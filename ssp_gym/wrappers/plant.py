@@ -49,6 +49,8 @@ class Plant:
         action_indices: the env action entries the model's action is (the rest pass through).
         e_sdot, e_s: the model's error bounds per state dimension (``None``: none known).
         dt: the control period the model integrates over (seconds).
+        mismatch: how the task/plant the model was fitted on differs from the env's (empty:
+            they match, or the model records none and is a hand-written one).
     """
 
     model: ControlAffine
@@ -59,6 +61,7 @@ class Plant:
     e_sdot: np.ndarray | None
     e_s: np.ndarray | None
     dt: float
+    mismatch: tuple[str, ...] = ()
 
     @property
     def n_state(self) -> int:
@@ -113,6 +116,22 @@ def _check(model: Any, env_id: str | None, observation_space: gym.Space,
         check(env_id, observation_space, action_space)
 
 
+def _mismatch(models: Sequence[Any], env_id: str | None,
+              env_plant: dict[str, Any] | None) -> list[str]:
+    """What differs between the task/plant the models record and the env's (models that carry
+    no records at all, e.g. a hand-written ``ControlAffine``, are the user's to vouch for)."""
+    from ssp_gym.dynamics.compat import plant_mismatch
+
+    out: list[str] = []
+    for model in models:
+        if not (hasattr(model, "plant") and hasattr(model, "env_id")):
+            continue
+        for line in plant_mismatch(model.env_id, model.plant, env_id, env_plant):
+            if line not in out:
+                out.append(line)
+    return out
+
+
 def resolve_plant(
     *,
     env_id: str | None,
@@ -125,6 +144,8 @@ def resolve_plant(
     action_indices: Sequence[int] | np.ndarray | None = None,
     e_sdot: Sequence[float] | np.ndarray | None = None,
     e_s: Sequence[float] | np.ndarray | None = None,
+    env_plant: dict[str, Any] | None = None,
+    allow_model_mismatch: bool = False,
 ) -> Plant:
     """The :class:`Plant` for an env (its id, single observation/action spaces and control
     period) and the user's arguments (module docstring).
@@ -135,10 +156,14 @@ def resolve_plant(
         control_dt: the env's control period, used when the model carries none.
         kind: which shipped model to use when ``dynamics`` is ``None`` (:data:`MODEL_KINDS`).
         dynamics, state_fn, action_indices, e_sdot, e_s: as the wrappers take them.
+        env_plant: the env's ``plant_config()`` (``None``: not known, not checked).
+        allow_model_mismatch: accept a model fitted on another task or plant (the differences
+            are then in :attr:`Plant.mismatch`, for the caller to warn about and adapt to).
 
     Raises:
-        ValueError: a model that does not fit the env, or missing ``state_fn`` /
-            ``action_indices`` for a model that carries none.
+        ValueError: a model that does not fit the env's spaces; one fitted on another task or
+            plant (naming every difference) unless ``allow_model_mismatch``; missing
+            ``state_fn`` / ``action_indices`` for a model that carries none.
     """
     if kind not in MODEL_KINDS:
         raise ValueError(f"kind must be one of {MODEL_KINDS}, got {kind!r}")
@@ -146,17 +171,33 @@ def resolve_plant(
         raise ValueError(f"the env's action space must be a 1-D Box, got {action_space}")
     if dynamics is not None or kind != "joint":
         source = load_model(dynamics, env_id, position_only=kind == "position")
-        _check(source, env_id, observation_space, action_space)
+        models = [source]
+    else:
+        source = load_model(None, env_id, position_only=False)
+        models = [source, load_model(None, env_id, position_only=True)]
+    mismatch = _mismatch(models, env_id, env_plant)
+    for m in models:
+        try:
+            _check(m, env_id, observation_space, action_space)
+        except ValueError as exc:  # cannot work at all; say what else differs, too
+            raise ValueError(
+                f"{exc}" + (f" (and the model was fitted on another env: {'; '.join(mismatch)})"
+                            if mismatch else "")
+            ) from None
+    if mismatch and not allow_model_mismatch:
+        raise ValueError(
+            "the dynamics model was not fitted on this env: " + "; ".join(mismatch)
+            + ". Use the model made for this env (ssp_gym.dynamics.pretrained, or "
+            "`ssp-gym train-dynamics` on its data), or pass allow_model_mismatch=True to filter "
+            "anyway with adaptive bounds"
+        )
+    if len(models) == 1:
         fast = _fast(source)
         b_sdot, b_s = _bounds(source)
     else:
         from ssp_gym.wrappers.composite import CompositeControlAffine
 
-        source = load_model(None, env_id, position_only=False)
-        position = load_model(None, env_id, position_only=True)
-        for m in (source, position):
-            _check(m, env_id, observation_space, action_space)
-        fast = CompositeControlAffine(source.numpy(), position.numpy())
+        fast = CompositeControlAffine(models[0].numpy(), models[1].numpy())
         b_sdot, b_s = fast.bounds_arrays()
     if not isinstance(fast, ControlAffine):
         raise ValueError(
@@ -198,6 +239,7 @@ def resolve_plant(
         e_sdot=None if e_sdot is None else _bound("e_sdot", e_sdot, fast.n_state),
         e_s=None if e_s is None else _bound("e_s", e_s, fast.n_state),
         dt=float(dt),
+        mismatch=tuple(mismatch),
     )
 
 

@@ -67,6 +67,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import iterate
 
 from ssp_gym.safety import Barrier, BatchSafetyFilter, InactiveBarrier, PerSystemBarrier
+from ssp_gym.wrappers.adapt import BoundAdapter
 from ssp_gym.wrappers.layer import (
     CHANGE_TOL,
     ON_BAD_INPUT,
@@ -111,8 +112,10 @@ class VectorSafetyFilter(VectorWrapper):
             ``"brake"``: zero motion for that sub-env, flagged (``fallback ==
             "invalid_action"``).
         barriers, gamma, env_zones, margin, action_indices, e_sdot, e_s, robust, sampled_data,
-        curvature, unsafe_start, workspace, solver, record_timing: as for
+        curvature, unsafe_start, workspace, solver, record_timing, allow_model_mismatch: as for
         :class:`~ssp_gym.wrappers.SafetyFilterWrapper`, for every sub-env.
+        adapt_bounds: bound adaptation (:mod:`ssp_gym.wrappers.adapt`) on the worst residual
+            over the sub-envs (one set of bounds serves the batch).
         escape_deadlock: only ``False`` (the batched filter has no deadlock escape).
     """
 
@@ -139,6 +142,8 @@ class VectorSafetyFilter(VectorWrapper):
         workspace: bool = True,
         solver: str = "auto",
         record_timing: bool = False,
+        adapt_bounds: bool = True,
+        allow_model_mismatch: bool = False,
     ) -> None:
         super().__init__(env)
         for name, value in (("invalid_action", invalid_action), ("unsafe_start", unsafe_start)):
@@ -191,11 +196,27 @@ class VectorSafetyFilter(VectorWrapper):
             )
         spec = env.get_attr("spec")[0]
         dt = float(env.get_attr("control_dt")[0]) if self._has("control_dt") else None
+        plants = env.call("plant_config") if self._has("plant_config") else [None]
+        if any(p != plants[0] for p in plants):
+            raise ValueError("the sub-envs have different plant_config(): one model cannot fit "
+                             f"them all ({plants})")
         self.plant = resolve_plant(
             env_id=getattr(spec, "id", None), observation_space=env.single_observation_space,
             action_space=space, control_dt=dt, kind="position", dynamics=dynamics,
             state_fn=state_fn, action_indices=action_indices, e_sdot=e_sdot, e_s=e_s,
+            env_plant=plants[0], allow_model_mismatch=allow_model_mismatch,
         )
+        if self.plant.mismatch:
+            warnings.warn(
+                "safety filter: the dynamics model was not fitted on these envs ("
+                + "; ".join(self.plant.mismatch) + "); allow_model_mismatch=True: filtering "
+                "with adaptive error bounds", RuntimeWarning, stacklevel=2)
+        #: The bound adaptation, shared by the sub-envs (their worst residual per dimension:
+        #: the batched QP has one set of bounds); ``None``: off.
+        self.adapter: BoundAdapter | None = None
+        if (adapt_bounds or self.plant.mismatch) and self.robust and self.plant.dt > 0:
+            self.adapter = BoundAdapter(self.plant.e_sdot, self.plant.e_s, self.plant.dt,
+                                        self.plant.n_state)
         self.model = self.plant.model
         self.action_indices = self.plant.action_indices
         self._geometry: list[Any] | None = None
@@ -380,7 +401,14 @@ class VectorSafetyFilter(VectorWrapper):
                 self._refresh(changed, versions)
         idx = self.action_indices
         nominal = np.clip(np.where(bad[:, None], 0.0, a), self._low, self._high)
-        res = self._batch.filter(self._states(self._obs), nominal[:, idx], self.model)
+        single = self._batch.single
+        adapter = self.adapter
+        if adapter is not None and self.robust:
+            single.e_sdot, single.e_s = adapter.e_sdot, adapter.e_s
+            if np.any(adapter.e_s > 0):
+                single.needs_jacobian = True
+        states = self._states(self._obs)
+        res = self._batch.filter(states, nominal[:, idx], self.model)
         applied = nominal.copy()
         applied[:, idx] = res.actions
         status = np.array(res.status, dtype=object)
@@ -407,12 +435,18 @@ class VectorSafetyFilter(VectorWrapper):
         min_b = np.where(brake, np.nan, min_b)
         intervened = ((np.max(np.abs(applied - nominal), axis=1) > CHANGE_TOL) | brake) & ~skipped
         collision = np.asarray(info.get("collision", np.zeros(n, dtype=bool)), dtype=bool)
-        after = self._spatial_values(self._states(obs)).min(axis=1)
+        next_states = self._states(obs)
+        after = self._spatial_values(next_states).min(axis=1)
         done = np.logical_or(terminated, truncated)
         # a sub-env reset inside this step (SAME_STEP) shows the new episode: not this step's
         fresh = done if self.autoreset_mode == AutoresetMode.SAME_STEP else np.zeros(n, bool)
         after = np.where(fresh, np.nan, after)
         violated = ((after < 0.0) | collision) & ~skipped
+        stepped = ~(skipped | brake | fresh)
+        if adapter is not None and np.any(stepped):
+            f, g = self.model.fg(states[stepped])
+            sdot = f + np.matmul(g, res.actions[stepped][:, :, None])[..., 0]
+            adapter.observe(states[stepped], sdot, next_states[stepped])
         status[violated] = "violated"
         for i in np.flatnonzero(violated & ~self._warned):
             self._warned[i] = True
@@ -439,7 +473,7 @@ class VectorSafetyFilter(VectorWrapper):
             "deadlock_escape": np.zeros(n, dtype=bool),
             "e_sdot": None if e_sdot is None else np.tile(e_sdot, (n, 1)),
             "e_s": None if e_s is None else np.tile(e_s, (n, 1)),
-            "bounds_inflated": np.zeros(n, dtype=bool),
+            "bounds_inflated": np.full(n, adapter is not None and adapter.inflated),
         }
         if self.record_timing:
             safety["solve_time"] = np.full(n, solve_time)

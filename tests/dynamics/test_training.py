@@ -38,6 +38,7 @@ def trained():
     return episodes, result
 
 
+@pytest.mark.slow
 def test_loss_falls(trained):
     _, result = trained
     h = result.history
@@ -49,6 +50,7 @@ def test_loss_falls(trained):
     assert 80 * 25 <= h.optimizer_steps <= 80 * 27
 
 
+@pytest.mark.slow
 def test_recovers_f_and_g_in_distribution(trained):
     episodes, result = trained
     train_ids = set(result.train_episode_ids)
@@ -61,6 +63,7 @@ def test_recovers_f_and_g_in_distribution(trained):
     assert rel_g < 0.06, rel_g
 
 
+@pytest.mark.slow
 def test_split_is_by_episode(trained):
     episodes, result = trained
     assert len(result.val_episode_ids) == 6
@@ -68,6 +71,7 @@ def test_split_is_by_episode(trained):
     assert sorted(result.val_episode_ids + result.train_episode_ids) == list(range(60))
 
 
+@pytest.mark.slow
 def test_bounds_hold_on_held_out_transitions(trained):
     episodes, result = trained
     model, b = result.model, result.bounds
@@ -91,6 +95,7 @@ def test_bounds_hold_on_held_out_transitions(trained):
         b.scaled(0.5)
 
 
+@pytest.mark.slow
 def test_one_step_errors_are_small_compared_to_the_motion(trained):
     episodes, result = trained
     motion = np.abs(np.diff(episodes[0].observations[:, :2], axis=0)).mean()

@@ -221,6 +221,7 @@ def test_jaw_range_and_grasp() -> None:
         env.close()
 
 
+@pytest.mark.slow
 def test_sb3_her_replay_buffer_trains_on_the_goal_dict() -> None:
     from stable_baselines3 import SAC, HerReplayBuffer
 

@@ -14,6 +14,7 @@ N_SUCCESS = 20
 N_COLLIDE = 10
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", VARIANTS, ids=variant_id)
 def test_expert_succeeds_without_zones(variant: tuple[str, dict[str, Any]]) -> None:
     env_id, kwargs = variant
@@ -25,6 +26,7 @@ def test_expert_succeeds_without_zones(variant: tuple[str, dict[str, Any]]) -> N
     assert np.mean(successes) >= 0.95
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape", ["sphere", "cylinder"])
 @pytest.mark.parametrize("variant", VARIANTS, ids=variant_id)
 def test_expert_collides_with_default_zones(

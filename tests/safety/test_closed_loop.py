@@ -78,6 +78,7 @@ def perturbations(rng, zl, s, noise, double):
     return obs, d
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("noise", ["uniform", "adversarial"])
 @pytest.mark.parametrize("case", ["sphere", "cylinder", "overlap"])
 def test_single_integrator_never_enters(case, noise):
@@ -112,6 +113,7 @@ def test_single_integrator_never_enters(case, noise):
     assert n_fallback <= 1e-3 * N_STARTS * 80, n_fallback
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("noise", ["uniform", "adversarial"])
 @pytest.mark.parametrize("case", ["sphere", "cylinder", "overlap"])
 def test_double_integrator_never_enters(case, noise):

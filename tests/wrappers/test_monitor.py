@@ -55,7 +55,8 @@ def test_wrong_model_is_flagged_and_the_filter_contracts() -> None:
     kw = dict(dynamics=SingleIntegrator(3), state_fn=lambda o: o, action_indices=[0, 1, 2])
     monitor = UncertaintyMonitorWrapper(FastPointMass(1.6), e_sdot=[0.0] * 3, e_s=[0.0] * 3, **kw)
     env = SafetyFilterWrapper(monitor, barriers=[Sphere(CENTER, RADIUS)], gamma=5.0,
-                              escape_deadlock=False, e_sdot=[0.0] * 3, e_s=[0.0] * 3, **kw)
+                              escape_deadlock=False, e_sdot=[0.0] * 3, e_s=[0.0] * 3,
+                              adapt_bounds=False, **kw)  # the monitor's bounds alone
     for seed in range(5):
         obs, _ = env.reset(seed=seed)
         for _ in range(40):

@@ -21,6 +21,7 @@ def adversary(obs: dict, zone) -> np.ndarray:
     return a
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
 @pytest.mark.parametrize("shape", ["sphere", "cylinder"])
 def test_adversary_never_collides(task: str, shape: str) -> None:
@@ -83,6 +84,7 @@ def test_zone_free_env_filters_walls_and_follows_set_nogo() -> None:
     assert info["safety"]["intervened"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS + ["SSP/PathFollow-v0"])
 @pytest.mark.parametrize("shape", ["sphere", "cylinder"])
 def test_expert_still_succeeds_under_the_filter(task: str, shape: str) -> None:
@@ -105,7 +107,7 @@ def test_mismatched_model_is_refused() -> None:
 
     env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere"),
                               dynamics=pretrained("SSP/PegTransfer-v0", position_only=True))
-    with pytest.raises(ValueError, match="trained on 'SSP/PegTransfer-v0'"):
+    with pytest.raises(ValueError, match="model 'SSP/PegTransfer-v0'"):
         env.reset(seed=0)
     wide = ControlAffineODE(state_indices=(0, 1, 2), action_indices=(0, 1, 2, 7))
     env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere"), dynamics=wide)

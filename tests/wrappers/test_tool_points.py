@@ -70,6 +70,7 @@ def test_shaft_barrier_derivatives(inner) -> None:
             bar.pivot - x[0]))))
 
 
+@pytest.mark.slow
 def test_tool_point_barriers_cover_the_true_points(geometry) -> None:
     """Wherever the barrier of a point is >= 0, the true point is outside the zone."""
     env = gym.make("SSP/PegTransfer-v0")
@@ -93,6 +94,7 @@ def test_tool_point_barriers_cover_the_true_points(geometry) -> None:
     assert checked > 10_000
 
 
+@pytest.mark.slow
 def test_clf_under_the_filter_never_collides() -> None:
     """The case that found the bug (PegTransfer, cylinder, reset seed 10002: the wrist-pitch point
     entered the zone while offsets read at the start pose said it was 1 mm out), and more."""

@@ -24,6 +24,8 @@ _PLAIN = (
     if "escape_deadlock" in inspect.signature(SafetyFilterWrapper.__init__).parameters
     else {}
 )
+# ... and the bound adaptation (per env there, over the batch here: the bounds differ)
+_PLAIN["adapt_bounds"] = False
 
 
 def _per_env(mode: str, nogo="sphere", n: int = N) -> gym.vector.VectorEnv:
@@ -118,7 +120,8 @@ def test_safe_variant_in_make_vec(vectorization):
 @pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
 def test_batched_filter_equals_per_env_wrapper(mode):
     ref = _per_env(mode)
-    envs = VectorSafetyFilter(_bare(mode))  # the batched filter never runs the escape
+    # the batched filter never runs the escape; bounds fixed on both sides
+    envs = VectorSafetyFilter(_bare(mode), adapt_bounds=False)
     assert envs.autoreset_mode.value == mode
     try:
         obs_r, _ = ref.reset(seed=3)

@@ -1,0 +1,90 @@
+"""Bound adaptation: grow the model-error bounds when the real transitions leave them.
+
+The robust CBF rows hold for model errors within the calibrated bounds ``e_sdot``, ``e_s``
+(:mod:`ssp_gym.dynamics.uncertainty`). When the world differs from what the model was fitted on
+(a faster or slower actuator, a delayed action, a different servo), the errors grow and the
+guarantee's assumption fails. :class:`BoundAdapter` checks that assumption on every step: from
+the measured transition ``(s_t, a_t, s_{t+1})`` and the model evaluated at ``s_t`` (the filter
+has ``f``, ``g`` already) it computes the observed derivative residual, per dimension,
+
+    ``r_t = |(s_{t+1} - s_t) / dt - (f(s_t) + g(s_t) a_t)|``   (forward difference, as calibrated)
+
+and keeps the last :data:`WINDOW` of them. The bounds the next QP uses are
+
+    ``e_sdot = max(e_sdot_cal, INFLATION * max_window r)``,
+    ``e_s = max(e_s_cal, INFLATION * dt * max_window r)``
+
+(``dt r`` is the residual of one held step; the factor covers the growth from one step to the
+next). They are the calibrated bounds while the residuals stay inside them, grow on the step
+after one does not, and decay back once the window has passed without excess. The adaptation
+reacts one step late: a fault is detected on the step that shows it, and the robust margin it
+adds protects the steps after (the guard band covers the step itself for moderate faults).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["BoundAdapter", "INFLATION", "WINDOW"]
+
+#: How many recent steps the observed residuals are taken over (2 s at the PSM's 0.1 s).
+WINDOW = 20
+#: Factor on the observed residuals before they become bounds.
+INFLATION = 1.5
+
+
+class BoundAdapter:
+    """Windowed residual monitor inside a safety filter (module docstring).
+
+    Args:
+        e_sdot, e_s: the calibrated bounds ``(n,)`` (``None``: zero).
+        dt: the control period (seconds).
+        n_state: the model's state dimension.
+        difference: ``(x, y) -> x - y`` on states (wraps angles); default plain subtraction.
+        window, inflation: see :data:`WINDOW`, :data:`INFLATION`.
+    """
+
+    def __init__(self, e_sdot: np.ndarray | None, e_s: np.ndarray | None, dt: float,
+                 n_state: int, difference=None, window: int = WINDOW,
+                 inflation: float = INFLATION) -> None:
+        if not dt > 0:
+            raise ValueError(f"bound adaptation needs a positive control period, got dt={dt}")
+        if window < 1 or not inflation >= 1.0:
+            raise ValueError(f"window must be >= 1 and inflation >= 1, got {window}, {inflation}")
+        self.n = int(n_state)
+        self.cal_sdot = np.zeros(self.n) if e_sdot is None else np.asarray(e_sdot, np.float64)
+        self.cal_s = np.zeros(self.n) if e_s is None else np.asarray(e_s, np.float64)
+        self.dt = float(dt)
+        self.inflation = float(inflation)
+        self.difference = difference
+        self._window = np.zeros((int(window), self.n))
+        self._k = 0
+        self.e_sdot = self.cal_sdot
+        self.e_s = self.cal_s
+        #: Whether the current bounds are above the calibrated ones.
+        self.inflated = False
+        #: Steps whose residual exceeded the calibrated ``e_sdot`` in some dimension.
+        self.exceedances = 0
+
+    def observe(self, s0: np.ndarray, sdot_model: np.ndarray, s1: np.ndarray) -> bool:
+        """Record one transition (``sdot_model = f(s0) + g(s0) a0``; arrays ``(n,)`` or
+        ``(N, n)`` for a batch, whose worst residual per dimension is kept). Returns whether the
+        bounds changed."""
+        diff = self.difference(s1, s0) if self.difference is not None else s1 - s0
+        r = np.abs(diff / self.dt - sdot_model)
+        if r.ndim == 2:
+            r = r.max(axis=0)
+        self._window[self._k] = r
+        self._k = (self._k + 1) % self._window.shape[0]
+        self.exceedances += int(bool(np.any(r > self.cal_sdot)))
+        peak = self._window.max(axis=0) * self.inflation
+        over = peak > self.cal_sdot
+        if not over.any():
+            changed = self.inflated
+            if changed:
+                self.e_sdot, self.e_s, self.inflated = self.cal_sdot, self.cal_s, False
+            return changed
+        self.e_sdot = np.maximum(self.cal_sdot, peak)
+        self.e_s = np.maximum(self.cal_s, self.dt * peak)
+        self.inflated = True
+        return True

@@ -1,0 +1,174 @@
+"""The filter checks its assumptions: plant and task of the model, adaptive bounds, zones that
+change, "violated" instead of "ok" when unsafe, and the remaining bad inputs."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ssp_gym  # noqa: F401
+from ssp_gym.dynamics import pretrained
+from ssp_gym.safety import Sphere
+from ssp_gym.safety.systems import SingleIntegrator
+from ssp_gym.wrappers import SafetyFilterWrapper, VectorSafetyFilter
+from ssp_gym.wrappers.stats import SAFETY_INFO_KEYS
+
+CENTER = np.array([0.5, 0.0, 0.0])
+RADIUS = 0.2
+
+
+class GainPointMass(gym.Env):
+    """``xdot = gain * a`` (20 substeps per 0.1 s step; collisions checked at each)."""
+
+    def __init__(self, gain: float):
+        self.observation_space = gym.spaces.Box(-10, 10, (3,), np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float64)
+        self.control_dt = 0.1
+        self.gain = gain
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = self.np_random.uniform(-0.05, 0.05, 3)
+        return self.x.copy(), {}
+
+    def step(self, action):
+        hit = False
+        for _ in range(20):
+            self.x = self.x + self.control_dt / 20 * self.gain * np.clip(action, -1, 1)
+            hit |= bool(np.linalg.norm(self.x - CENTER) < RADIUS)
+        return self.x.copy(), 0.0, False, False, {"collision": hit}
+
+
+def _point_filter(gain: float, **kw) -> SafetyFilterWrapper:
+    return SafetyFilterWrapper(
+        GainPointMass(gain), dynamics=SingleIntegrator(3), barriers=[Sphere(CENTER, RADIUS)],
+        state_fn=lambda o: o, action_indices=[0, 1, 2], gamma=9.0, escape_deadlock=False,
+        e_sdot=[0.01] * 3, e_s=[0.0] * 3, **kw)
+
+
+def _run_at_zone(env: SafetyFilterWrapper, seeds=range(4), steps=40) -> tuple[int, int, list]:
+    """Full speed at the sphere; (colliding steps, colliding steps reported "ok", infos)."""
+    hits = ok_hits = 0
+    infos = []
+    for seed in seeds:
+        env.reset(seed=seed)
+        for _ in range(steps):
+            *_, info = env.step(np.array([1.0, 0.0, 0.0]))
+            infos.append(info["safety"])
+            hits += info["collision"]
+            ok_hits += info["collision"] and info["safety"]["status"] == "ok"
+    return hits, ok_hits, infos
+
+
+def test_adaptation_turns_a_faster_plant_into_zero_collisions() -> None:
+    """The plant moves 1.8x faster than the model; with the bounds fixed the filter collides
+    (and says "violated", never "ok"); adapting them (the default) it does not."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        hits, ok_hits, _ = _run_at_zone(_point_filter(1.8, adapt_bounds=False))
+    assert hits > 0 and ok_hits == 0
+    env = _point_filter(1.8)
+    hits, ok_hits, infos = _run_at_zone(env)
+    assert hits == 0
+    assert any(i["bounds_inflated"] for i in infos)
+    assert infos[-1]["e_sdot"][0] > 0.01  # grown above the calibrated bound
+    assert env.adapter is not None and env.adapter.exceedances > 0
+
+
+def test_nominal_plant_keeps_the_calibrated_bounds() -> None:
+    env = _point_filter(1.0)
+    _, _, infos = _run_at_zone(env, seeds=[0], steps=30)
+    assert not any(i["bounds_inflated"] for i in infos)
+    np.testing.assert_allclose(infos[-1]["e_sdot"], 0.01)
+
+
+def test_changed_plant_is_refused_or_allowed_with_adaptation() -> None:
+    with pytest.raises(ValueError, match=r"max_position_step: model 0.005, env 0.01"):
+        SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere",
+                                     max_position_step=0.01)).reset(seed=0)
+    env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere",
+                                       max_position_step=0.01), adapt_bounds=False,
+                              allow_model_mismatch=True)
+    with pytest.warns(RuntimeWarning, match="not fitted on this env"):
+        env.reset(seed=0)
+    assert env.adapter is not None  # forced on
+    env.close()
+
+
+@pytest.mark.parametrize("form", ["object", "numpy", "no_task_recorded"])
+def test_another_tasks_model_is_refused_in_every_form(form: str) -> None:
+    model = pretrained("SSP/NeedlePick-v0", position_only=True)
+    if form == "numpy":
+        model = model.numpy()
+    elif form == "no_task_recorded":
+        model.env_id = None
+    env = gym.make("SSP/NeedleReach-v0", nogo="sphere")
+    with pytest.raises(ValueError, match="task"):
+        SafetyFilterWrapper(env, dynamics=model).reset(seed=0)
+    env.close()
+
+
+def test_zone_moved_onto_the_tool_is_reported_not_ok() -> None:
+    env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere"))
+    obs, _ = env.reset(seed=3)
+    tip = obs["observation"][:3]
+    env.unwrapped.set_nogo({"type": "sphere", "center": tip.tolist(), "radius": 0.004})
+    with pytest.warns(RuntimeWarning, match="inside a no-go zone"):
+        *_, info = env.step(np.zeros(5))
+    assert info["collision"] and info["safety"]["status"] == "violated"
+    assert info["safety"]["next_min_spatial_barrier"] < 0
+    env.unwrapped.set_nogo("sphere")  # back to a zone away from the tool
+    *_, info = env.step(np.zeros(5))
+    assert info["safety"]["status"] in ("ok", "fallback", "violated")
+    env.close()
+
+
+def test_zone_moved_mid_episode_is_followed_on_the_next_step() -> None:
+    env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere"))
+    obs, _ = env.reset(seed=0)
+    before = env.safety_filter
+    zone = env.unwrapped.zones[0].to_dict()
+    zone["center"] = (np.asarray(zone["center"]) + [0.005, 0.0, 0.0]).tolist()
+    env.unwrapped.set_nogo(zone)
+    env.step(np.zeros(5))
+    assert env.safety_filter is not before
+    centers = [b.center for b in env.safety_filter.barriers if hasattr(b, "center")]
+    assert any(np.allclose(c[:2], zone["center"][:2]) for c in centers)
+    env.close()
+
+
+def test_vector_filter_follows_set_nogo_and_reports_the_same_keys() -> None:
+    envs = VectorSafetyFilter(gym.make_vec("SSP/NeedleReach-v0", num_envs=2,
+                                           vectorization_mode="sync", nogo="sphere"))
+    single = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere"))
+    try:
+        obs, _ = envs.reset(seed=0)
+        single.reset(seed=0)
+        *_, info = envs.step(np.zeros((2, 5)))
+        *_, info1 = single.step(np.zeros(5))
+        assert set(info["safety"]) == set(info1["safety"]) == set(SAFETY_INFO_KEYS)
+        tip = obs["observation"][1, :3]
+        envs.call("set_nogo", {"type": "sphere", "center": tip.tolist(), "radius": 0.004})
+        with pytest.warns(RuntimeWarning, match="inside a no-go zone"):
+            *_, info = envs.step(np.zeros((2, 5)))
+        assert info["safety"]["status"][1] == "violated"
+    finally:
+        envs.close()
+        single.close()
+
+
+def test_remaining_bad_inputs_are_refused() -> None:
+    env = gym.make("SSP/NeedleReach-v0", nogo="sphere")
+    for kw, match in [({"action_indices": [0, 0, 1]}, "repeats"),
+                      ({"curvature": float("nan")}, "curvature"),
+                      ({"e_sdot": [0.1, 0.1]}, "e_sdot must have 3"),
+                      ({"e_s": [0.1, -0.1, 0.1]}, "non-negative")]:
+        with pytest.raises(ValueError, match=match):
+            SafetyFilterWrapper(env, **kw).reset(seed=0)
+    with pytest.raises(ValueError, match="entries"):  # a 6-D model on a 3-D point mass env
+        SafetyFilterWrapper(GainPointMass(1.0), dynamics=pretrained("SSP/NeedleReach-v0"),
+                            barriers=[Sphere(CENTER, RADIUS)]).reset(seed=0)
+    env.close()
