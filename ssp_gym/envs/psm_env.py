@@ -346,17 +346,25 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             self._jaw_target = kin.JAW_LOWER + 0.5 * (a[4] + 1.0) * (kin.JAW_UPPER - kin.JAW_LOWER)
         self._command(q_target, self._jaw_target)
 
+        # The zone check needs the tool points of every substep; they are gathered as raw link
+        # frames (one getLinkStates call per substep, shared with carrying a held object) and
+        # turned into points and distances once per control step.
         check = bool(self.zones)
-        tip_margin = math.inf
-        tool_margin = math.inf
+        held = self._held_body is not None
+        robot = self._robot
+        frames: list[tuple[float, ...]] = []
         for _ in range(self.physics_substeps):
             p.stepSimulation(physicsClientId=cid)
-            if self._held_body is not None:
-                self._carry_held()
             if check:
-                m_tip, m_tool = self._zone_margins(self._tool_points_now())
-                tip_margin = min(tip_margin, m_tip)
-                tool_margin = min(tool_margin, m_tool)
+                s5, s6 = p.getLinkStates(robot, (4, 5), computeForwardKinematics=True,
+                                         physicsClientId=cid)
+                frames.append((*s5[4], *s6[4], *s6[5]))
+                if held:
+                    self._carry_held(s6)
+            elif held:
+                self._carry_held()
+        tip_margin, tool_margin = (self._zone_margins_frames(frames) if check
+                                   else (math.inf, math.inf))
         self._read_state()
         if self.has_grasp:
             self._update_grasp(float(a[4]))
@@ -654,6 +662,34 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             )
         )
 
+    @staticmethod
+    def _points_from_frames(frames: np.ndarray) -> np.ndarray:
+        """The 5 checked tool points ``(n, 5, 3)`` of ``n`` link-frame rows ``(n, 10)``: the
+        origins of links 4 and 5 and link 5's quaternion ``(x, y, z, w)``; the same arithmetic,
+        in the same order, as :meth:`_tool_points_now`."""
+        o5 = frames[:, 0:3]
+        o6 = frames[:, 3:6]
+        x, y, z, w = frames[:, 6], frames[:, 7], frames[:, 8], frames[:, 9]
+        off = kin.TOOL_TIP_OFFSET
+        tip = np.empty_like(o6)
+        tip[:, 0] = o6[:, 0] + off * 2.0 * (x * y - z * w)
+        tip[:, 1] = o6[:, 1] + off * (1.0 - 2.0 * (x * x + z * z))
+        tip[:, 2] = o6[:, 2] + off * 2.0 * (y * z + x * w)
+        return np.stack((o5, o6, tip, 0.5 * (o5 + o6), 0.5 * (o6 + tip)), axis=1)
+
+    def _zone_margins_frames(self, frames: list[tuple[float, ...]]) -> tuple[float, float]:
+        """Smallest tip and tool margins over the substeps whose link frames are ``frames``
+        (as :meth:`_zone_margins` of each substep's points, minimised over the substeps), with
+        one distance evaluation per zone for all substeps."""
+        points = self._points_from_frames(np.array(frames)).reshape(-1, 3)
+        tip_m = math.inf
+        tool_m = math.inf
+        for zone in self.zones:
+            d = zone.signed_distance(points)
+            tip_m = min(tip_m, float(d[2::5].min()))
+            tool_m = min(tool_m, float(d.min()))
+        return tip_m, tool_m
+
     def _zone_margins(self, points: np.ndarray) -> tuple[float, float]:
         """Signed distance of the tip (row 2) and smallest over all points, to all zones."""
         if not self.zones:
@@ -689,8 +725,9 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             self._held_pose = p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)
             self._held_body = body
 
-    def _carry_held(self) -> None:
-        """Put the held object at its grasp pose in the wrist frame (after each substep).
+    def _carry_held(self, link: Any = None) -> None:
+        """Put the held object at its grasp pose in the wrist frame (after each substep);
+        ``link``: the wrist link's state of this substep when already read.
 
         Grasping is a rigid kinematic attachment rather than a PyBullet constraint: a fixed
         constraint between the light wrist link and a small object is soft (it let a block on a
@@ -698,9 +735,10 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         solver details.
         """
         cid = self._client
-        link = p.getLinkState(
-            self._robot, WRIST_LINK_INDEX, computeForwardKinematics=True, physicsClientId=cid
-        )
+        if link is None:
+            link = p.getLinkState(
+                self._robot, WRIST_LINK_INDEX, computeForwardKinematics=True, physicsClientId=cid
+            )
         pos, orn = p.multiplyTransforms(link[4], link[5], *self._held_pose)
         p.resetBasePositionAndOrientation(self._held_body, pos, orn, physicsClientId=cid)
         p.resetBaseVelocity(self._held_body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=cid)
