@@ -12,13 +12,26 @@ space (a ``scipy`` ``cKDTree``):
 
     pi_e(s) = sum_i exp(-||s - s_i||) a_i / sum_i exp(-||s - s_i||).
 
-The expert is evaluated on the (HER-relabelled) states of each minibatch. The replay buffer is
+The expert is evaluated on the (HER-relabelled) states of each minibatch. Where its neighbours
+come from is ``expert_neighbours``:
+
+- ``"minibatch"`` (default, as the original med-air/DEX does): from a minibatch of demonstration
+  transitions sampled (and HER-relabelled, strategy "future") for every update, the same size as
+  the replay minibatch; ``pi_e(s')`` uses the demonstrations' next states and next actions.
+  Exact brute-force distances over ``batch x batch`` pairs: a fraction of a millisecond.
+- ``"all"``: from every demonstration state (a KD-tree, :class:`DemoExpert`), a smoother
+  expert at tens of milliseconds per minibatch.
+
+The schedule is the original's: after each collected episode (``episode_steps``, 100 steps per
+env), ``updates_per_episode`` gradient updates (40) per collected episode, i.e. 0.4 updates per
+env step; ``train_freq`` and ``gradient_steps`` override it (SB3's meaning). The replay buffer is
 prefilled with the demonstrations themselves (``prefill_demos``). Under a safety filter the
 buffer keeps the applied (filtered) action (:class:`AppliedActionMixin`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -28,7 +41,8 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from scipy.spatial import cKDTree
 from stable_baselines3 import TD3
-from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.noise import NormalActionNoise, VectorizedActionNoise
+from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.her import HerReplayBuffer
 
@@ -36,7 +50,8 @@ from ssp_gym.policies.base import OBS_KEYS, flat_state
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import NormalizedGoalExtractor
 
-__all__ = ["DEX", "AppliedActionMixin", "DemoExpert", "prefill_her_buffer"]
+__all__ = ["DEX", "AppliedActionMixin", "DemoBatchSampler", "DemoExpert", "knn_regression",
+           "prefill_her_buffer"]
 
 
 class AppliedActionMixin:
@@ -131,33 +146,140 @@ class DemoExpert:
         return out[0] if single else out
 
 
+def knn_regression(queries: torch.Tensor, states: torch.Tensor, actions: torch.Tensor,
+                   k: int) -> torch.Tensor:
+    """DEX's kernel regression ``(B, m)`` of ``actions (M, m)`` over the ``k`` states of
+    ``states (M, d)`` nearest to each of ``queries (B, d)`` (exact brute-force distances),
+    weighted ``exp(-d_i) / sum_j exp(-d_j)``. A leading batch dimension on all three
+    (``(b, B, d)``, ``(b, M, d)``, ``(b, M, m)``) does ``b`` independent regressions at once."""
+    k = min(int(k), states.shape[-2])
+    dist = torch.cdist(queries, states)
+    near, idx = dist.topk(k, dim=-1, largest=False)
+    w = torch.softmax(-near, dim=-1)
+    if queries.ndim == 2:
+        return torch.bmm(w.unsqueeze(1), actions[idx]).squeeze(1)
+    rows = torch.arange(actions.shape[0]).view(-1, 1, 1)
+    return torch.einsum("bqk,bqkm->bqm", w, actions[rows, idx])
+
+
+class DemoBatchSampler:
+    """Minibatches of demonstration transitions for DEX's in-minibatch expert.
+
+    Every call draws transitions uniformly over all demonstration steps (from numpy's global
+    generator, as SB3's buffers do, so a resumed run restores it) and relabels their goal with
+    probability ``1 - 1 / (1 + n_sampled_goal)`` with the achieved goal of a later step of the
+    same demonstration (HER "future", as the original samples its demonstration buffer). States
+    are ``[observation, desired_goal]`` standardised with ``mean``/``std`` and clipped to
+    ``+-clip``, exactly as :class:`~ssp_gym.policies.networks.NormalizedGoalExtractor` feeds
+    the networks.
+
+    Args:
+        demos: the demonstrations.
+        mean, std: the state normalisation ``(d,)``.
+        n_sampled_goal: HER goals per transition (4).
+        clip: clip of the standardised entries.
+    """
+
+    def __init__(self, demos: Demonstrations, mean: np.ndarray, std: np.ndarray,
+                 n_sampled_goal: int = 4, clip: float = 5.0) -> None:
+        if n_sampled_goal < 0:
+            raise ValueError(f"n_sampled_goal must be >= 0, got {n_sampled_goal}")
+        obs, ag, actions, next_actions, ep_end, step = [], [], [], [], [], []
+        start = 0
+        for ep in demos.episodes:
+            T = ep.actions.shape[0]
+            obs.append(ep.obs["observation"])  # T + 1 rows, flattened below with offsets
+            ag.append(ep.obs["achieved_goal"])
+            actions.append(ep.actions)
+            next_actions.append(np.concatenate([ep.actions[1:], ep.actions[-1:]]))
+            ep_end.append(np.full(T, start + T))  # index of the episode's final row
+            step.append(start + np.arange(T))
+            start += T + 1
+        d_obs = demos.episodes[0].obs["observation"].shape[1]
+        mean = np.asarray(mean, dtype=np.float64)
+        std = np.asarray(std, dtype=np.float64)
+        z_obs = np.clip((np.concatenate(obs) - mean[:d_obs]) / std[:d_obs], -clip, clip)
+        self._z_obs = torch.as_tensor(z_obs, dtype=torch.float32)
+        self._goal_rows = np.concatenate(ag).astype(np.float64)
+        self._goal_mean, self._goal_std = mean[d_obs:], std[d_obs:]
+        self._clip = float(clip)
+        self._desired = np.concatenate([e.obs["desired_goal"] for e in demos.episodes])
+        self._row = np.concatenate(step)  # row of each transition's state
+        self._end = np.concatenate(ep_end)
+        self._actions = torch.as_tensor(np.clip(np.concatenate(actions), -1, 1),
+                                        dtype=torch.float32)
+        self._next_actions = torch.as_tensor(np.clip(np.concatenate(next_actions), -1, 1),
+                                             dtype=torch.float32)
+        self.her_ratio = 1.0 - 1.0 / (1.0 + n_sampled_goal)
+        self.size = int(self._row.shape[0])
+
+    def sample(self, batch_size: int) -> tuple[torch.Tensor, ...]:
+        """``(states, actions, next_states, next_actions)`` of ``batch_size`` transitions."""
+        i = np.random.randint(0, self.size, size=batch_size)
+        row = self._row[i]
+        goal = self._desired[row].astype(np.float64)
+        her = np.random.uniform(size=batch_size) < self.her_ratio
+        if her.any():
+            # a later achieved goal of the same demonstration: rows row+1 .. end
+            lo, hi = row[her] + 1, self._end[i[her]] + 1
+            goal[her] = self._goal_rows[np.random.randint(lo, hi)]
+        z_goal = torch.as_tensor(
+            np.clip((goal - self._goal_mean) / self._goal_std, -self._clip, self._clip),
+            dtype=torch.float32)
+        rows = torch.as_tensor(row)
+        states = torch.cat([self._z_obs[rows], z_goal], dim=1)
+        next_states = torch.cat([self._z_obs[rows + 1], z_goal], dim=1)
+        return states, self._actions[i], next_states, self._next_actions[i]
+
+
 def prefill_her_buffer(buffer: HerReplayBuffer, demos: Demonstrations, env: Any) -> int:
-    """Add every demonstration step to a HER buffer (one env); returns the steps added.
+    """Add every demonstration step to a HER buffer; returns the steps added.
 
     Rewards are recomputed with ``env.compute_reward``; each demonstration ends as a time-limit
-    truncation (bootstrapped, as the env's own episodes are).
+    truncation (bootstrapped, as the env's own episodes are). A buffer of ``n`` envs takes the
+    demonstrations ``n`` at a time, one per env column, grouped by length; a group left short
+    is filled up with the first demonstrations of that length (so a few are stored twice).
     """
-    if buffer.n_envs != 1:
-        raise ValueError("prefilling needs a replay buffer of one env")
-    added = 0
+    n = buffer.n_envs
+    by_length: dict[int, list[Any]] = {}
     for ep in demos.episodes:
-        T = ep.actions.shape[0]
-        rewards = np.asarray(
-            env.env_method("compute_reward", ep.obs["achieved_goal"][1:],
-                           ep.obs["desired_goal"][1:], None, indices=[0])[0]
-        )
-        for t in range(T):
-            last = t == T - 1
-            buffer.add(
-                {k: v[t][None] for k, v in ep.obs.items()},
-                {k: v[t + 1][None] for k, v in ep.obs.items()},
-                np.clip(ep.actions[t][None], -1.0, 1.0),
-                np.array([rewards[t]]),
-                np.array([last]),
-                [{"TimeLimit.truncated": True} if last else {}],
-            )
-            added += 1
+        by_length.setdefault(int(ep.actions.shape[0]), []).append(ep)
+    added = 0
+    for T, eps in by_length.items():
+        for g in range(0, len(eps), n):
+            group = [eps[(g + j) % len(eps)] for j in range(n)]
+            rewards = [np.asarray(env.env_method(
+                "compute_reward", ep.obs["achieved_goal"][1:], ep.obs["desired_goal"][1:],
+                None, indices=[0])[0]) for ep in group]
+            for t in range(T):
+                last = t == T - 1
+                buffer.add(
+                    {k: np.stack([ep.obs[k][t] for ep in group]) for k in group[0].obs},
+                    {k: np.stack([ep.obs[k][t + 1] for ep in group]) for k in group[0].obs},
+                    np.clip(np.stack([ep.actions[t] for ep in group]), -1.0, 1.0),
+                    np.array([r[t] for r in rewards]),
+                    np.full(n, last),
+                    [{"TimeLimit.truncated": True} if last else {} for _ in range(n)],
+                )
+                added += n
     return added
+
+
+def _fused_adam_kwargs() -> dict[str, Any]:
+    """``{"fused": True}`` where this torch has a fused CPU Adam, else ``{"foreach": True}``."""
+    try:
+        torch.optim.Adam([torch.zeros(1, requires_grad=True)], fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return {"foreach": True}
+    return {"fused": True}
+
+
+def _episode_steps(env: Any) -> int:
+    spec = getattr(env, "spec", None)
+    if spec is None and hasattr(env, "get_attr"):
+        spec = env.get_attr("spec", [0])[0]
+    steps = getattr(spec, "max_episode_steps", None)
+    return int(steps) if steps else 100
 
 
 class DEX(AppliedActionMixin, TD3):
@@ -165,22 +287,28 @@ class DEX(AppliedActionMixin, TD3):
     algorithm (``learn``, ``predict``, callbacks and TensorBoard as for SB3's ``DDPG``).
 
     Args:
-        env: a goal-dict env (an SSP task) or a ``VecEnv`` of one.
+        env: a goal-dict env (an SSP task) or a ``VecEnv`` of them.
         demos: the demonstrations (expert regression and buffer prefill).
         aux_weight: ``lambda``, weight of the distance to the expert (DEX: 5).
         k: neighbours of the expert (5).
+        expert_neighbours: ``"minibatch"`` (the original's: among a demonstration minibatch
+            sampled per update) or ``"all"`` (among every demonstration state).
         prefill_demos: put the demonstrations into the replay buffer before learning.
         learning_rate: actor and critic learning rate (1e-3).
         buffer_size: replay capacity (1e5).
         learning_starts: env steps before the first update.
-        batch_size: minibatch (128).
+        batch_size: minibatch (128), of replay and of demonstration transitions.
         tau: Polyak rate (0.005).
         gamma: discount (0.99).
         action_noise_std: std of the Gaussian exploration noise (0.1).
         n_sampled_goal: HER goals per transition (4, strategy "future").
         net_arch: hidden widths of actor and critic (three 256-unit layers).
-        train_freq, gradient_steps: as in SB3.
-        policy_kwargs: more policy arguments (merged over the defaults).
+        updates_per_episode: gradient updates per collected episode (the original: 40).
+        episode_steps: steps of an episode (default: the env's time limit, else 100).
+        train_freq, gradient_steps: as in SB3; default (``None`` for both): the episode
+            schedule above.
+        policy_kwargs: more policy arguments (merged over the defaults; the optimiser is a
+            fused Adam where torch has one on the CPU).
         tensorboard_log, verbose, seed, device: as in SB3.
     """
 
@@ -191,6 +319,7 @@ class DEX(AppliedActionMixin, TD3):
         *,
         aux_weight: float = 5.0,
         k: int = 5,
+        expert_neighbours: str = "minibatch",
         prefill_demos: bool = True,
         learning_rate: float = 1e-3,
         buffer_size: int = 100_000,
@@ -201,8 +330,10 @@ class DEX(AppliedActionMixin, TD3):
         action_noise_std: float = 0.1,
         n_sampled_goal: int = 4,
         net_arch: Sequence[int] = (256, 256, 256),
-        train_freq: int = 1,
-        gradient_steps: int = 1,
+        updates_per_episode: float = 40.0,
+        episode_steps: int | None = None,
+        train_freq: int | None = None,
+        gradient_steps: int | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -213,15 +344,41 @@ class DEX(AppliedActionMixin, TD3):
             raise ValueError(f"aux_weight must be >= 0, got {aux_weight}")
         if not action_noise_std >= 0:
             raise ValueError(f"action_noise_std must be >= 0, got {action_noise_std}")
+        if expert_neighbours not in ("minibatch", "all"):
+            raise ValueError(
+                f"expert_neighbours must be 'minibatch' or 'all', got {expert_neighbours!r}")
+        if not updates_per_episode > 0:
+            raise ValueError(f"updates_per_episode must be > 0, got {updates_per_episode}")
+        if episode_steps is not None and episode_steps < 1:
+            raise ValueError(f"episode_steps must be >= 1, got {episode_steps}")
+        n_envs = int(getattr(env, "num_envs", 1))
+        ep_steps = int(episode_steps) if episode_steps is not None else _episode_steps(env)
+        # The original's schedule (train_freq/gradient_steps None): collect one episode per env
+        # (episode_steps steps), then updates_per_episode updates per collected episode; the
+        # last round is cut at the budget (collect_rollouts) and train() turns the collected
+        # transitions into updates (gradient_steps=-1: SB3 passes their number).
+        self._rounds = train_freq is None and gradient_steps is None
+        if train_freq is None:
+            train_freq = ep_steps
+        if gradient_steps is None:
+            gradient_steps = -1 if self._rounds else max(
+                1, round(updates_per_episode * n_envs * train_freq / ep_steps))
+        self._updates_per_transition = float(updates_per_episode) / ep_steps
+        self._update_carry = 0.0
+        self.updates_per_episode = float(updates_per_episode)
+        self.expert_neighbours = expert_neighbours
         self.aux_weight = float(aux_weight)
+        self.k = int(k)
         self.expert = DemoExpert.from_demonstrations(demos, k=k)
         self.demos = demos
         mean, std = demos.obs_stats()
+        self.demo_sampler = DemoBatchSampler(demos, mean, std, n_sampled_goal)
         kwargs: dict[str, Any] = {
             "net_arch": list(net_arch),
             "n_critics": 1,
             "features_extractor_class": NormalizedGoalExtractor,
             "features_extractor_kwargs": {"mean": mean.tolist(), "std": std.tolist()},
+            "optimizer_kwargs": _fused_adam_kwargs(),
         }
         kwargs.update(policy_kwargs or {})
         super().__init__(
@@ -258,7 +415,9 @@ class DEX(AppliedActionMixin, TD3):
                 f"demonstration actions have {self.expert.actions.shape[1]} entries, the env "
                 f"{m}: are they from another task?"
             )
-        self.action_noise = NormalActionNoise(np.zeros(m), action_noise_std * np.ones(m))
+        self.action_noise = NormalActionNoise(np.zeros(m), action_noise_std * np.ones(m),
+                                              ) if n_envs == 1 else VectorizedActionNoise(
+            NormalActionNoise(np.zeros(m), action_noise_std * np.ones(m)), n_envs)
         self.last_critic_loss = float("nan")
         self.last_actor_loss = float("nan")
         if prefill_demos:
@@ -269,56 +428,102 @@ class DEX(AppliedActionMixin, TD3):
                                 for k in OBS_KEYS], axis=1)
         return torch.as_tensor(self.expert(state), dtype=torch.float32, device=self.device)
 
+    def _expert_pair(self, data: Any, f: torch.Tensor, f_next: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``pi_e`` at the minibatch's states and next states."""
+        if self.expert_neighbours == "all":
+            return (self._expert_actions(data.observations),
+                    self._expert_actions(data.next_observations))
+        z, a, z_next, a_next = self.demo_sampler.sample(f.shape[0])
+        out = knn_regression(torch.stack((f, f_next)), torch.stack((z, z_next)),
+                             torch.stack((a, a_next)), self.k)
+        return out[0], out[1]
+
+    def collect_rollouts(self, env: Any, callback: Any, train_freq: TrainFreq,
+                         replay_buffer: Any, action_noise: Any = None,
+                         learning_starts: int = 0, log_interval: int | None = None) -> Any:
+        """SB3's rollout; under the episode schedule the round is cut at the ``learn`` budget,
+        so that a budget that is not a whole number of episodes is not overshot."""
+        if self._rounds and train_freq.unit == TrainFrequencyUnit.STEP:
+            left = max(1, math.ceil((self._total_timesteps - self.num_timesteps) / env.num_envs))
+            train_freq = TrainFreq(min(int(train_freq.frequency), left), train_freq.unit)
+        return super().collect_rollouts(env, callback, train_freq, replay_buffer, action_noise,
+                                        learning_starts, log_interval)
+
     def train(self, gradient_steps: int, batch_size: int = 128) -> None:
-        """DDPG updates with the expert-distance term in the target and the actor loss."""
+        """DDPG updates with the expert-distance term in the target and the actor loss.
+
+        Under the episode schedule ``gradient_steps`` is the number of transitions just
+        collected; it runs ``updates_per_episode / episode_steps`` updates per transition
+        (fractions carried over to the next round).
+
+        The (fixed, non-learnt) normalised features of each minibatch are computed once and fed
+        to the actor, the critic and their targets, and to the expert's neighbour search; the
+        actor loss back-propagates into the actor's parameters only.
+        """
+        if self._rounds:
+            due = self._update_carry + gradient_steps * self._updates_per_transition
+            gradient_steps = int(due + 1e-9)
+            self._update_carry = due - gradient_steps
+        if gradient_steps <= 0:
+            return
         self.policy.set_training_mode(True)
-        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
-        actor_losses, critic_losses, distances = [], [], []
+        actor, critic = self.actor, self.critic
+        self._update_learning_rate([actor.optimizer, critic.optimizer])
+        extract = actor.features_extractor
+        mu, mu_target = actor.mu, self.actor_target.mu
+        q_nets, q_targets = critic.q_networks, self.critic_target.q_networks
+        actor_params = list(actor.parameters())
+        aux, gamma = self.aux_weight, self.gamma
         dim = float(self.action_space.shape[0])
+        critic_losses, actor_losses, distances = [], [], []
         for _ in range(gradient_steps):
             self._n_updates += 1
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             with torch.no_grad():
-                next_actions = self.actor_target(data.next_observations).clamp(-1, 1)
-                next_q = torch.cat(self.critic_target(data.next_observations, next_actions), 1)
-                next_q, _ = torch.min(next_q, dim=1, keepdim=True)
-                expert_next = self._expert_actions(data.next_observations)
+                f = extract(data.observations)
+                f_next = extract(data.next_observations)
+                expert, expert_next = self._expert_pair(data, f, f_next)
+                next_actions = mu_target(f_next).clamp(-1, 1)
+                next_in = torch.cat([f_next, next_actions], dim=1)
+                next_q = torch.cat([q(next_in) for q in q_targets], dim=1).min(
+                    dim=1, keepdim=True).values
                 aux_next = -((next_actions - expert_next) ** 2).sum(1, keepdim=True) / dim
-                target = data.rewards + (1 - data.dones) * self.gamma * (
-                    next_q + self.aux_weight * aux_next
-                )
-                target = target.clamp(max=0.0)  # rewards and the distance term are <= 0
-            current = self.critic(data.observations, data.actions)
-            critic_loss = sum(F.mse_loss(q, target) for q in current)
+                target = (data.rewards + (1 - data.dones) * gamma * (next_q + aux * aux_next)
+                          ).clamp(max=0.0)  # rewards and the distance term are <= 0
+            q_in = torch.cat([f, data.actions], dim=1)
+            critic_loss = sum(F.mse_loss(q(q_in), target) for q in q_nets)
             assert isinstance(critic_loss, torch.Tensor)
-            self.critic.optimizer.zero_grad()
+            critic.optimizer.zero_grad(set_to_none=True)
             critic_loss.backward()
-            self.critic.optimizer.step()
-            critic_losses.append(critic_loss.item())
+            critic.optimizer.step()
 
-            pi = self.actor(data.observations)
-            expert = self._expert_actions(data.observations)
+            pi = mu(f)
             distance = ((pi - expert) ** 2).sum(1) / dim
-            q_pi = self.critic.q1_forward(data.observations, pi).squeeze(1)
-            actor_loss = (-q_pi + self.aux_weight * distance).mean()
-            self.actor.optimizer.zero_grad()
-            actor_loss.backward()
-            self.actor.optimizer.step()
-            actor_losses.append(actor_loss.item())
-            distances.append(distance.mean().item())
+            q_pi = q_nets[0](torch.cat([f, pi], dim=1)).squeeze(1)
+            actor_loss = (-q_pi + aux * distance).mean()
+            actor.optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward(inputs=actor_params)
+            actor.optimizer.step()
+            critic_losses.append(critic_loss.detach())
+            actor_losses.append(actor_loss.detach())
+            distances.append(distance.detach().mean())
 
-            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-            polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+            polyak_update(critic.parameters(), self.critic_target.parameters(), self.tau)
+            polyak_update(actor_params, self.actor_target.parameters(), self.tau)
             polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
             polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
 
-        self.last_critic_loss = float(np.mean(critic_losses))
-        self.last_actor_loss = float(np.mean(actor_losses))
+        if not critic_losses:
+            return
+        self.last_critic_loss = float(torch.stack(critic_losses).mean())
+        self.last_actor_loss = float(torch.stack(actor_losses).mean())
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/actor_loss", self.last_actor_loss)
         self.logger.record("train/critic_loss", self.last_critic_loss)
-        self.logger.record("train/expert_distance", float(np.mean(distances)))
+        self.logger.record("train/expert_distance", float(torch.stack(distances).mean()))
 
     def _excluded_save_params(self) -> list[str]:
-        # The expert (a KD-tree) and the demonstrations are rebuilt from data, never pickled.
-        return [*super()._excluded_save_params(), "expert", "demos"]
+        # The expert (a KD-tree), the demonstration sampler and the demonstrations are rebuilt
+        # from data, never pickled.
+        return [*super()._excluded_save_params(), "expert", "demo_sampler", "demos"]

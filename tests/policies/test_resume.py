@@ -42,7 +42,7 @@ def _model(demos: Demonstrations, algo: str = "dex", seed: int = 0) -> Any:
 def test_state_round_trip_is_exact(reach_demos: Demonstrations, tmp_path: Path,
                                    algo: str) -> None:
     a = _model(reach_demos, algo)
-    a.learn(250)
+    a.learn(250)  # stops at the budget, not at the end of the training round
     path = save_training_state(a, tmp_path / RESUME_FILE, settings=SETTINGS,
                                train_seconds=12.5)
     draws_a = (np.random.rand(4), torch.rand(4), random.random())

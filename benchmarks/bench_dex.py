@@ -1,0 +1,139 @@
+"""DEX training time against the env's own speed, side by side in one run.
+
+Usage::
+
+    python benchmarks/bench_dex.py [--env SSP/NeedleReach-v0] [--steps 5000] [--demos 100]
+                                   [--repeats 3] [--n-envs 1] [--compare REV]
+
+Each repeat measures, in fresh processes on one torch thread, one after the other:
+
+- ``scripted``: ``--steps`` env steps of the scripted expert (``oracle_action``), resets
+  included;
+- ``dex``: ``ssp_gym.policies.train_policy("dex", ...)`` for ``--steps`` env steps from an
+  empty demonstration store and output directory, so the collection of the ``--demos``
+  demonstrations is included (no periodic or final evaluation, no checkpoints).
+
+It prints both times (best/median over the repeats) and their ratio ``dex / scripted`` (the
+issue's target: at most 8 for 5k steps). ``--compare REV`` runs the ``dex`` measurement also
+with the code of git revision ``REV`` (exported with ``git archive``), alternating old and new
+repeat by repeat, and prints the speed-up old/new.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def scripted_seconds(env_id: str, steps: int) -> float:
+    """Seconds of ``steps`` scripted-expert env steps (resets included)."""
+    import gymnasium as gym
+
+    import ssp_gym  # noqa: F401
+
+    env = gym.make(env_id)
+    try:
+        t0 = time.perf_counter()
+        obs, _ = env.reset(seed=0)
+        episode = 0
+        for _ in range(steps):
+            obs, _, terminated, truncated, _ = env.step(env.unwrapped.oracle_action(obs))
+            if terminated or truncated:
+                episode += 1
+                obs, _ = env.reset(seed=episode)
+        return time.perf_counter() - t0
+    finally:
+        env.close()
+
+
+def dex_seconds(env_id: str, steps: int, demos: int, n_envs: int) -> float:
+    """Seconds of a DEX training of ``steps`` env steps, demonstration collection included."""
+    import inspect
+
+    from ssp_gym.policies import train_policy
+
+    extra: dict[str, Any] = {}
+    if n_envs != 1:
+        if "n_envs" not in inspect.signature(train_policy).parameters:
+            raise SystemExit("this revision's train_policy has no n_envs")
+        extra["n_envs"] = n_envs
+    with tempfile.TemporaryDirectory(prefix="bench-dex-") as tmp:
+        t0 = time.perf_counter()
+        train_policy("dex", env_id, steps=steps, demos=demos, seed=0, out=Path(tmp) / "out",
+                     eval_every=0, checkpoint_every=0, final_episodes=0,
+                     demo_root=Path(tmp) / "demos", progress=False, threads=1,
+                     resume_every=0, **extra)
+        return time.perf_counter() - t0
+
+
+def _run(code_root: Path, what: str, args: argparse.Namespace) -> float:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", what, "--env", args.env,
+           "--steps", str(args.steps), "--demos", str(args.demos), "--n-envs", str(args.n_envs)]
+    env = {**os.environ, "PYTHONPATH": str(code_root), "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise SystemExit(f"{what} with {code_root} failed:\n{res.stderr[-3000:]}")
+    return float(json.loads(res.stdout.strip().splitlines()[-1]))
+
+
+def _fmt(xs: list[float]) -> str:
+    return f"{min(xs):8.1f} / {statistics.median(xs):<8.1f}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="SSP/NeedleReach-v0")
+    parser.add_argument("--steps", type=int, default=5000)
+    parser.add_argument("--demos", type=int, default=100)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--n-envs", type=int, default=1)
+    parser.add_argument("--compare", metavar="REV", default=None)
+    parser.add_argument("--worker", choices=["scripted", "dex"], help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if min(args.steps, args.demos, args.repeats, args.n_envs) < 1:
+        raise SystemExit("--steps, --demos, --repeats and --n-envs must be >= 1")
+    if args.worker == "scripted":
+        print(json.dumps(scripted_seconds(args.env, args.steps)))
+        return
+    if args.worker == "dex":
+        print(json.dumps(dex_seconds(args.env, args.steps, args.demos, args.n_envs)))
+        return
+    times: dict[str, list[float]] = {"scripted": [], "dex": [], "dex_old": []}
+    with tempfile.TemporaryDirectory(prefix="bench-dex-code-") as tmp:
+        rev = None
+        if args.compare:
+            rev = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", args.compare],
+                                 capture_output=True, text=True, check=True).stdout.strip()
+            archive = subprocess.run(["git", "-C", str(REPO), "archive", rev, "ssp_gym"],
+                                     capture_output=True, check=True).stdout
+            subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        for _ in range(args.repeats):
+            times["scripted"].append(_run(REPO, "scripted", args))
+            times["dex"].append(_run(REPO, "dex", args))
+            if rev:
+                times["dex_old"].append(_run(Path(tmp), "dex", args))
+    print(f"{args.env}, {args.steps} env steps, {args.demos} demonstrations, n_envs "
+          f"{args.n_envs}, {args.repeats} repeats; seconds best / median")
+    print(f"scripted expert steps  {_fmt(times['scripted'])}")
+    print(f"DEX (demos included)   {_fmt(times['dex'])}")
+    ratio_best = min(times["dex"]) / min(times["scripted"])
+    ratio_med = statistics.median(times["dex"]) / statistics.median(times["scripted"])
+    print(f"ratio DEX / scripted   {ratio_best:8.1f} / {ratio_med:<8.1f} (target <= 8)")
+    if rev:
+        print(f"DEX at {rev:13s} {_fmt(times['dex_old'])}")
+        print(f"speed-up old / new     {min(times['dex_old']) / min(times['dex']):8.2f} / "
+              f"{statistics.median(times['dex_old']) / statistics.median(times['dex']):<8.2f}")
+
+
+if __name__ == "__main__":
+    main()
