@@ -64,6 +64,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="RL: ignore (and delete) OUT/resume.pt and start afresh")
     p.add_argument("--demo-root", default=None, help="Minari dataset root")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--n-envs", type=_positive, default=1,
+                   help="off-policy RL (dex, sac, ddpg, td3): envs collecting side by side "
+                   "(SB3 VecEnv; default 1)")
+    p.add_argument("--vec-env", choices=("subproc", "dummy"), default="subproc",
+                   help="with --n-envs > 1: one process per env (subproc, default) or all in "
+                   "this process (dummy)")
     p.add_argument("--threads", type=_non_negative, default=1,
                    help="torch CPU threads (default 1, fastest for these small nets; 0: torch's "
                    "default)")
@@ -95,6 +101,7 @@ def _train(args: argparse.Namespace) -> int:
         final_episodes=args.final_episodes, demo_root=args.demo_root,
         progress=not args.no_progress, threads=args.threads or None,
         resume_every=args.resume_every, resume=not args.no_resume,
+        **({"n_envs": args.n_envs, "vec_env": args.vec_env} if args.n_envs > 1 else {}),
     )
     print(f"wrote {res.out / 'policy.pt'} ({res.wall_seconds:.1f} s, "
           f"{res.seconds_per_10k_steps:.1f} s per 10k steps)")

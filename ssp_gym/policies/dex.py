@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from scipy.spatial import cKDTree
 from stable_baselines3 import TD3
-from stable_baselines3.common.noise import NormalActionNoise, VectorizedActionNoise
+from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.her import HerReplayBuffer
@@ -415,9 +415,8 @@ class DEX(AppliedActionMixin, TD3):
                 f"demonstration actions have {self.expert.actions.shape[1]} entries, the env "
                 f"{m}: are they from another task?"
             )
-        self.action_noise = NormalActionNoise(np.zeros(m), action_noise_std * np.ones(m),
-                                              ) if n_envs == 1 else VectorizedActionNoise(
-            NormalActionNoise(np.zeros(m), action_noise_std * np.ones(m)), n_envs)
+        # (SB3 vectorises it over several envs when learning starts)
+        self.action_noise = NormalActionNoise(np.zeros(m), action_noise_std * np.ones(m))
         self.last_critic_loss = float("nan")
         self.last_actor_loss = float("nan")
         if prefill_demos:

@@ -54,7 +54,9 @@ def make_sb3(
     """A ready-to-``learn`` SB3 algorithm: ``"dex"``, ``"sac"``, ``"ddpg"`` or ``"td3"``.
 
     ``demos`` give DEX its expert and prefilled buffer; the baselines only take their
-    observation statistics from them. ``overrides`` go to the algorithm's constructor.
+    observation statistics from them. ``env`` may be a ``VecEnv`` of several envs (the
+    baselines then do one update per collected transition, as with one env). ``overrides``
+    go to the algorithm's constructor.
     """
     from stable_baselines3 import DDPG, SAC, TD3
     from stable_baselines3.common.noise import NormalActionNoise
@@ -85,6 +87,9 @@ def make_sb3(
     }
     if algo != "sac":
         common["action_noise"] = NormalActionNoise(np.zeros(m), 0.1 * np.ones(m))
+    n_envs = int(getattr(env, "num_envs", 1))
+    if n_envs > 1:
+        common["gradient_steps"] = n_envs  # one update per transition, as with one env
     common.update(overrides)
     base = {"sac": SAC, "ddpg": DDPG, "td3": TD3}[algo]
     # Under a safety filter the buffer keeps the applied action (see AppliedActionMixin).

@@ -89,6 +89,8 @@ def train_policy(
     threads: int | None = 1,
     resume_every: int = 10_000,
     resume: bool | Literal["auto"] = True,
+    n_envs: int = 1,
+    vec_env: Literal["subproc", "dummy"] = "subproc",
 ) -> TrainResult:
     """Train ``algo`` on ``env_id`` and write the output directory (see the module docstring).
 
@@ -116,6 +118,11 @@ def train_policy(
             ``True``: continue from it, raising :class:`~ssp_gym.policies.resume.ResumeStateError`
             if it is unreadable or was written with other settings; ``"auto"``: continue from it
             when it fits, otherwise warn and start afresh; ``False``: start afresh.
+        n_envs: off-policy RL only: envs collecting experience side by side (an SB3 ``VecEnv``;
+            the HER buffer keeps one column per env). DEX keeps its updates per collected
+            episode, the SB3 baselines their updates per transition.
+        vec_env: with ``n_envs > 1``: ``"subproc"`` (one process per env, the envs step in
+            parallel) or ``"dummy"`` (all in this process, one after the other).
     """
     algo = algo.lower()
     if algo not in ALGOS:
@@ -131,6 +138,12 @@ def train_policy(
         )
     if resume not in (True, False, "auto"):
         raise ValueError(f"resume must be True, False or 'auto', got {resume!r}")
+    if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
+        raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+    if vec_env not in ("subproc", "dummy"):
+        raise ValueError(f"vec_env must be 'subproc' or 'dummy', got {vec_env!r}")
+    if n_envs > 1 and algo not in ("dex", "sac", "ddpg", "td3"):
+        raise ValueError(f"n_envs > 1 is for the off-policy RL algorithms, not {algo!r}")
     if threads is not None:
         if threads < 1:
             raise ValueError(f"threads must be >= 1 or None, got {threads}")
@@ -162,7 +175,10 @@ def train_policy(
         settings = {"algo": algo, "env_id": env_id, "nogo": nogo, "safety": safety,
                     "steps": steps, "demos": demos, "seed": seed,
                     "algo_kwargs": algo_kwargs or {}}
-        policy = _train_rl(algo, env_id, nogo, safety, steps, demos, seed, out, eval_every,
+        if n_envs > 1:  # absent for one env, so that older saved states still match
+            settings["n_envs"] = n_envs
+        policy = _train_rl(algo, env_id, nogo, safety, n_envs, vec_env, steps, demos, seed, out,
+                           eval_every,
                            eval_episodes, checkpoint_every, demo_root, progress,
                            algo_kwargs or {}, evaluate, resume_every, resume, settings,
                            evaluations, resumed, lambda: time.perf_counter() - t0
@@ -236,8 +252,16 @@ def _train_offline(
     return policy
 
 
+def _monitored_env(env_id: str, nogo: Any, safety: bool) -> Any:
+    """One training env under SB3's ``Monitor`` (picklable for ``SubprocVecEnv``)."""
+    from stable_baselines3.common.monitor import Monitor
+
+    return Monitor(make_env(env_id, nogo, safety))
+
+
 def _train_rl(
-    algo: str, env_id: str, nogo: Any, safety: bool, steps: int, n_demos: int, seed: int,
+    algo: str, env_id: str, nogo: Any, safety: bool, n_envs: int, vec_env: str, steps: int,
+    n_demos: int, seed: int,
     out: Path, eval_every: int, eval_episodes: int, checkpoint_every: int, demo_root: Any,
     progress: bool, kwargs: dict[str, Any], evaluate: Any, resume_every: int,
     resume: bool | Literal["auto"], settings: dict[str, Any], evaluations: list[dict[str, Any]],
@@ -258,7 +282,15 @@ def _train_rl(
     from ssp_gym.policies.sb3 import SB3Policy, make_sb3
 
     data = demonstrations(env_id, n_demos, nogo=nogo, root=demo_root, progress=progress)
-    env = make_env(env_id, nogo, safety)
+    if n_envs == 1:
+        env = make_env(env_id, nogo, safety)
+    else:
+        from functools import partial
+
+        from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+        factory = partial(_monitored_env, env_id, nogo, safety)
+        env = (SubprocVecEnv if vec_env == "subproc" else DummyVecEnv)([factory] * n_envs)
     model = make_sb3(algo, env, data, seed=seed, tensorboard_log=str(out / "tb"), **kwargs)
     state_file = out / RESUME_FILE
     if state_file.is_file() and resume:
@@ -289,6 +321,7 @@ def _train_rl(
                             disable=not progress, unit="step")
             self.next_save = (done // resume_every + 1) * resume_every if resume_every else 0
             self.episode_ended = False
+            self.n_envs = n_envs
 
         def _on_rollout_start(self) -> None:
             # Between rollouts the last transition is stored and trained on, and the env has
@@ -302,9 +335,14 @@ def _train_rl(
 
         def _on_step(self) -> bool:
             n = self.num_timesteps
-            self.episode_ended = bool(self.locals["dones"][-1])
-            self.bar.update(1)
-            if eval_every and eval_episodes and n % eval_every == 0:
+            # several envs: a save point needs every env at an episode end
+            self.episode_ended = bool(self.locals["dones"].all())
+            self.bar.update(self.n_envs)
+
+            def crossed(period: int) -> bool:  # n passed a multiple of period on this step
+                return n // period > (n - self.n_envs) // period
+
+            if eval_every and eval_episodes and crossed(eval_every):
                 def log(step: int, res: Any) -> None:
                     self.logger.record("eval/success", res.success)
                     self.logger.record("eval/collision_rate", res.collision_rate)
@@ -312,7 +350,7 @@ def _train_rl(
                     self.bar.set_postfix(success=f"{res.success:.2f}")
 
                 evaluate(SB3Policy.from_model(self.model, algo), n, log)
-            if checkpoint_every and n % checkpoint_every == 0:
+            if checkpoint_every and crossed(checkpoint_every):
                 SB3Policy.from_model(self.model, algo).save(out / "checkpoints" / f"step_{n}.pt")
             return True
 

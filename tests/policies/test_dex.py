@@ -1,15 +1,19 @@
-"""DEX: the expert regression by hand, and a short run with a finite critic loss."""
+"""DEX: the expert regression by hand, the in-minibatch expert and its demonstration sampler, the
+episode schedule, several envs, and a short run with a finite critic loss."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 import ssp_gym  # noqa: F401
 from ssp_gym.policies import DEX, DemoExpert, Demonstrations
+from ssp_gym.policies.dex import DemoBatchSampler, knn_regression
 
 
 def test_expert_matches_hand_computation() -> None:
@@ -65,3 +69,103 @@ def test_expert_equals_brute_force_on_random_data() -> None:
     w = np.exp(-d) / np.exp(-d).sum(axis=1, keepdims=True)
     brute = np.einsum("bk,bkm->bm", w, actions[nearest])
     np.testing.assert_allclose(expert(queries), brute, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_episode_schedule_counts_updates(reach_demos: Demonstrations) -> None:
+    # 40 updates per collected 100-step episode; the last round is cut at the budget.
+    env = gym.make("SSP/NeedleReach-v0")
+    model = DEX(env, reach_demos.subset(2), seed=0, learning_starts=50, batch_size=16,
+                net_arch=(16, 16))
+    model.learn(250)
+    assert model.num_timesteps == 250
+    assert model._n_updates == 40 + 40 + 20
+    other = DEX(env, reach_demos.subset(2), seed=0, learning_starts=50, batch_size=16,
+                net_arch=(16, 16), updates_per_episode=10)
+    other.learn(200)
+    assert other._n_updates == 20
+    with pytest.raises(ValueError, match="updates_per_episode"):
+        DEX(env, reach_demos.subset(2), updates_per_episode=0)
+    with pytest.raises(ValueError, match="expert_neighbours"):
+        DEX(env, reach_demos.subset(2), expert_neighbours="some")
+
+
+def test_knn_regression_matches_the_expert() -> None:
+    rng = np.random.default_rng(1)
+    states = rng.normal(size=(40, 4))
+    actions = rng.uniform(-1, 1, size=(40, 3))
+    queries = rng.normal(size=(7, 4))
+    expert = DemoExpert(states, actions, k=5, mean=np.zeros(4), std=np.ones(4))
+    t = [torch.as_tensor(x, dtype=torch.float64) for x in (queries, states, actions)]
+    got = knn_regression(*t, k=5).numpy()
+    np.testing.assert_allclose(got, expert(queries), rtol=1e-9, atol=1e-12)
+    batched = knn_regression(*(torch.stack((x, x.flip(0))) for x in t), k=5).numpy()
+    np.testing.assert_allclose(batched[0], got, rtol=1e-12)
+
+
+def test_demo_sampler_relabels_within_the_demonstration() -> None:
+    from ssp_gym.policies.demos import DemoEpisode
+
+    T = 6
+    episodes = []
+    for ep in range(2):  # observation = (ep, t), achieved goal = 10 + t, desired goal = -1
+        t = np.arange(T + 1, dtype=np.float64)
+        episodes.append(DemoEpisode(
+            obs={"observation": np.stack([np.full(T + 1, ep), t], axis=1),
+                 "achieved_goal": np.repeat((10.0 + t)[:, None], 3, axis=1),
+                 "desired_goal": np.full((T + 1, 3), -1.0)},
+            actions=np.stack([np.full(T, 0.1 * ep), 0.1 * np.arange(T)], axis=1)))
+    demos = Demonstrations(episodes)
+    sampler = DemoBatchSampler(demos, np.zeros(5), np.ones(5), n_sampled_goal=4, clip=1e9)
+    np.random.seed(0)
+    s, a, s_next, a_next = (x.double().numpy() for x in sampler.sample(2000))
+    ep, t, goal = s[:, 0].astype(int), s[:, 1].astype(int), s[:, 2]
+    np.testing.assert_array_equal(s_next[:, 0], ep)  # the next state: same demonstration,
+    np.testing.assert_array_equal(s_next[:, 1], t + 1)  # the next step, same goal
+    np.testing.assert_array_equal(s_next[:, 2:], s[:, 2:])
+    np.testing.assert_allclose(a[:, 0], 0.1 * ep)
+    np.testing.assert_allclose(a[:, 1], 0.1 * t)
+    np.testing.assert_allclose(a_next[:, 1], 0.1 * np.minimum(t + 1, T - 1))
+    relabelled = goal != -1.0
+    # HER "future": an achieved goal of a later step of the same demonstration
+    assert np.all(goal[relabelled] - 10.0 >= t[relabelled] + 1)
+    assert np.all(goal[relabelled] - 10.0 <= T)
+    assert 0.75 < relabelled.mean() < 0.85  # 1 - 1 / (1 + 4)
+    assert t.min() == 0 and t.max() == T - 1
+
+
+@pytest.mark.slow
+def test_dex_with_two_envs(reach_demos: Demonstrations) -> None:
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    env = DummyVecEnv([lambda: gym.make("SSP/NeedleReach-v0")] * 2)
+    model = DEX(env, reach_demos.subset(3), seed=0, learning_starts=50, batch_size=16,
+                net_arch=(16, 16))
+    # three demonstrations over two env columns: the last column is filled up again
+    assert model.replay_buffer.n_envs == 2 and model.replay_buffer.pos == 200
+    model.learn(400)
+    assert model.num_timesteps == 400
+    assert model._n_updates == 2 * 80  # 40 per collected episode, two episodes a round
+    assert math.isfinite(model.last_critic_loss)
+
+
+def test_train_policy_with_two_envs(demo_root: Path, tmp_path: Path) -> None:
+    from ssp_gym.policies import train_policy
+
+    res = train_policy("dex", "SSP/NeedleReach-v0", steps=200, demos=2, out=tmp_path / "o",
+                       eval_every=0, checkpoint_every=100, final_episodes=0,
+                       demo_root=demo_root, progress=False, n_envs=2, vec_env="dummy",
+                       algo_kwargs={"net_arch": (16, 16), "batch_size": 16,
+                                    "learning_starts": 50})
+    assert (tmp_path / "o" / "policy.pt").is_file()
+    assert (tmp_path / "o" / "checkpoints" / "step_100.pt").is_file()  # crossed, not hit
+    assert res.seconds_per_10k_steps > 0
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="n_envs"):
+            train_policy("dex", "SSP/NeedleReach-v0", steps=10, out=tmp_path / "x",
+                         n_envs=bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="off-policy"):
+        train_policy("bc", "SSP/NeedleReach-v0", steps=10, out=tmp_path / "x", n_envs=2)
+    with pytest.raises(ValueError, match="vec_env"):
+        train_policy("dex", "SSP/NeedleReach-v0", steps=10, out=tmp_path / "x", n_envs=2,
+                     vec_env="threads")  # type: ignore[arg-type]
