@@ -11,7 +11,16 @@ those settled in closed form are printed separately, for both single-step solver
 1 mm outside the sphere, every step filtered) follows, then the batched filter for ``--batch``
 systems with both batched backends.
 
-Run: ``python benchmarks/bench_filter.py [--steps 5000] [--batch 64]``
+The filter **as deployed** follows (``--deployed-envs``, 0 skips it): the scripted expert on
+``SSP/NeedleReach-v0`` with a sphere zone, stepped through
+:class:`~ssp_gym.wrappers.SafetyFilterWrapper` over one real env and through
+:class:`~ssp_gym.wrappers.VectorSafetyFilter` over a synchronous vector env of real sub-envs
+(the dynamics model call, the barriers built from the sub-envs' zones and the QP included),
+each against the same env unfiltered, in alternating blocks of steps; it prints the time per
+control step (median over blocks), the filter's share of it, and the filter's own
+``info["safety"]["solve_time"]``.
+
+Run: ``python benchmarks/bench_filter.py [--steps 5000] [--batch 64] [--deployed-envs 8]``
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from typing import Any
 
 import numpy as np
 
@@ -78,16 +88,86 @@ def stats(times: np.ndarray) -> str:
     return f"median {np.median(times) * 1e6:8.1f} us   p99 {np.percentile(times, 99) * 1e6:8.1f} us"
 
 
+def _expert_actions(vec: Any, obs: dict[str, np.ndarray]) -> np.ndarray:
+    """The scripted expert's action of every sub-env of a synchronous vector env."""
+    return np.stack([e.unwrapped.oracle_action({k: v[i] for k, v in obs.items()})
+                     for i, e in enumerate(vec.envs)])
+
+
+def deployed(n_envs: int, blocks: int, block_steps: int, seed: int) -> None:
+    """Time the filter wrappers over real envs against the same envs unfiltered."""
+    import gymnasium as gym
+
+    import ssp_gym  # noqa: F401
+    from ssp_gym.wrappers import SafetyFilterWrapper, VectorSafetyFilter
+
+    env_id, nogo = "SSP/NeedleReach-v0", "sphere"
+
+    def single_pair() -> tuple[Any, Any]:
+        return gym.make(env_id, nogo=nogo), SafetyFilterWrapper(gym.make(env_id, nogo=nogo))
+
+    def vector_pair() -> tuple[Any, Any]:
+        def make() -> Any:
+            return gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="sync", nogo=nogo)
+        return make(), VectorSafetyFilter(make())
+
+    for label, (bare, filtered), vector in (
+        ("SafetyFilterWrapper, 1 env", single_pair(), False),
+        (f"VectorSafetyFilter, {n_envs} sub-envs", vector_pair(), True),
+    ):
+        obs = {"bare": bare.reset(seed=seed)[0], "filtered": filtered.reset(seed=seed)[0]}
+        per_step: dict[str, list[float]] = {"bare": [], "filtered": []}
+        solve: list[float] = []
+        intervened = 0
+        for _ in range(blocks):
+            for name, env in (("bare", bare), ("filtered", filtered)):
+                t_block = 0.0
+                for _ in range(block_steps):
+                    o = obs[name]
+                    a = (_expert_actions(env.unwrapped, o) if vector
+                         else env.unwrapped.oracle_action(o))
+                    t0 = time.perf_counter()
+                    o, _, term, trunc, info = env.step(a)
+                    t_block += time.perf_counter() - t0
+                    if name == "filtered":
+                        st = np.atleast_1d(info["safety"]["solve_time"])
+                        solve.append(float(st[0]))
+                        intervened += int(np.sum(info["safety"]["intervened"]))
+                    if not vector and (term or trunc):
+                        o, _ = env.reset()
+                    obs[name] = o
+                per_step[name].append(t_block / block_steps)
+        b, f_ = np.median(per_step["bare"]), np.median(per_step["filtered"])
+        n_sys = n_envs if vector else 1
+        print(f"deployed, {label} ({blocks} x {block_steps} steps, NeedleReach, sphere): "
+              f"{b * 1e3:7.2f} ms/step bare, {f_ * 1e3:7.2f} ms/step filtered, filter "
+              f"{(f_ - b) * 1e6 / n_sys:8.1f} us per env step ({(f_ - b) / f_:.0%} of the "
+              f"filtered step); solve_time median {np.median(solve) * 1e6:8.1f} us per call; "
+              f"intervened on {intervened / (blocks * block_steps * n_sys):.0%}")
+        bare.close()
+        filtered.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=5000)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--deployed-envs", type=int, default=8,
+                    help="sub-envs of the deployed vector filter (0: skip the deployed part)")
+    ap.add_argument("--deployed-blocks", type=int, default=6)
+    ap.add_argument("--deployed-block-steps", type=int, default=100)
+    ap.add_argument("--only-deployed", action="store_true", help="run only the deployed part")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     load = os.getloadavg()[0]
     print(f"{os.cpu_count()} CPUs, load average {load:.2f} (timings are wall clock; other")
     print("processes on the machine inflate them)")
+    if args.only_deployed:
+        if args.deployed_envs > 0:
+            deployed(args.deployed_envs, args.deployed_blocks, args.deployed_block_steps,
+                     args.seed)
+        return
 
     zones = make_filter(np.random.default_rng(args.seed)).barriers[:2]
     s, a_des, f, g, df, dg = problems(rng, args.steps, zones)
@@ -158,6 +238,8 @@ def main() -> None:
             f"batched {n:3d} [{backend:18s}]: {stats(bt)}   "
             f"throughput {n / np.median(bt):10,.0f} systems/s   solved by {methods}"
         )
+    if args.deployed_envs > 0:
+        deployed(args.deployed_envs, args.deployed_blocks, args.deployed_block_steps, args.seed)
 
 
 if __name__ == "__main__":
