@@ -369,7 +369,9 @@ class DEX(AppliedActionMixin, TD3):
         self.expert_neighbours = expert_neighbours
         self.aux_weight = float(aux_weight)
         self.k = int(k)
-        self.expert = DemoExpert.from_demonstrations(demos, k=k)
+        # the KD-tree over every demonstration state only serves expert_neighbours="all"
+        self.expert = (DemoExpert.from_demonstrations(demos, k=k)
+                       if expert_neighbours == "all" else None)
         self.demos = demos
         mean, std = demos.obs_stats()
         self.demo_sampler = DemoBatchSampler(demos, mean, std, n_sampled_goal)
@@ -410,9 +412,10 @@ class DEX(AppliedActionMixin, TD3):
         if not isinstance(self.observation_space, spaces.Dict):
             raise ValueError("DEX needs a goal-dict env (observation, achieved/desired goal)")
         m = self.action_space.shape[0]
-        if self.expert.actions.shape[1] != m:
+        demo_dim = demos.episodes[0].actions.shape[1]
+        if demo_dim != m:
             raise ValueError(
-                f"demonstration actions have {self.expert.actions.shape[1]} entries, the env "
+                f"demonstration actions have {demo_dim} entries, the env "
                 f"{m}: are they from another task?"
             )
         # (SB3 vectorises it over several envs when learning starts)
@@ -422,9 +425,28 @@ class DEX(AppliedActionMixin, TD3):
         if prefill_demos:
             prefill_her_buffer(self.replay_buffer, demos, self.env)
 
+    def _sample_action(self, learning_starts: int, action_noise: Any = None,
+                       n_envs: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """SB3's exploration action (policy output plus noise, clipped), with the actor called
+        directly on the normalised ``[observation, desired_goal]`` instead of through
+        ``predict`` and its per-call preprocessing (the same numbers)."""
+        extractor = self.actor.features_extractor
+        if (self.num_timesteps < learning_starts or self._last_obs is None
+                or not isinstance(extractor, NormalizedGoalExtractor)):
+            return super()._sample_action(learning_starts, action_noise, n_envs)
+        obs = self._last_obs
+        x = np.concatenate([np.asarray(obs[k]).reshape(n_envs, -1) for k in OBS_KEYS], axis=1)
+        with torch.no_grad():
+            scaled = self.actor.mu(extractor.norm(
+                torch.as_tensor(x, dtype=torch.float32, device=self.device))).cpu().numpy()
+        if action_noise is not None:
+            scaled = np.clip(scaled + action_noise(), -1, 1)
+        return self.policy.unscale_action(scaled), scaled
+
     def _expert_actions(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         state = np.concatenate([obs[k].cpu().numpy().reshape(obs[k].shape[0], -1)
                                 for k in OBS_KEYS], axis=1)
+        assert self.expert is not None
         return torch.as_tensor(self.expert(state), dtype=torch.float32, device=self.device)
 
     def _expert_pair(self, data: Any, f: torch.Tensor, f_next: torch.Tensor

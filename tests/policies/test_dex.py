@@ -169,3 +169,26 @@ def test_train_policy_with_two_envs(demo_root: Path, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="vec_env"):
         train_policy("dex", "SSP/NeedleReach-v0", steps=10, out=tmp_path / "x", n_envs=2,
                      vec_env="threads")  # type: ignore[arg-type]
+
+
+def test_exploration_action_equals_sb3s(reach_demos: Demonstrations) -> None:
+    from stable_baselines3 import TD3
+
+    model = DEX(gym.make("SSP/NeedleReach-v0"), reach_demos.subset(2), seed=0,
+                learning_starts=0, net_arch=(16, 16))
+    model._last_obs = model.env.reset()
+    model.num_timesteps = 10
+    lean = model._sample_action(0, None, 1)
+    sb3 = TD3._sample_action(model, 0, None, 1)
+    np.testing.assert_allclose(lean[0], sb3[0], atol=1e-6)
+    np.testing.assert_allclose(lean[1], sb3[1], atol=1e-6)
+    assert lean[0].shape == (1, 5)
+
+
+def test_dex_with_the_expert_over_every_demonstration(reach_demos: Demonstrations) -> None:
+    env = gym.make("SSP/NeedleReach-v0")
+    model = DEX(env, reach_demos.subset(2), seed=0, learning_starts=50, batch_size=16,
+                net_arch=(16, 16), expert_neighbours="all")
+    assert isinstance(model.expert, DemoExpert)
+    model.learn(200)
+    assert model._n_updates == 80 and math.isfinite(model.last_actor_loss)
