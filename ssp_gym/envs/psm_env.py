@@ -4,11 +4,12 @@ Task environments (:mod:`ssp_gym.envs.tasks`) subclass :class:`PSMEnv` and only 
 how an episode is sampled, which objects the scene holds, the task features of the observation,
 the achieved goal, success and the scripted expert.
 
-Goal-dict API. :class:`PSMEnv` subclasses :class:`gymnasium.Env` directly and implements the
-gymnasium-robotics ``GoalEnv`` interface itself (observation dict with ``observation``,
-``achieved_goal`` and ``desired_goal``; a vectorised ``compute_reward(achieved_goal,
-desired_goal, info)``), so SB3's ``HerReplayBuffer`` works without importing gymnasium-robotics
-(which pulls in MuJoCo).
+Goal-dict API. :class:`PSMEnv` is a :class:`gymnasium_robotics.core.GoalEnv` (observation dict
+with ``observation``, ``achieved_goal`` and ``desired_goal``; vectorised ``compute_reward``,
+``compute_terminated`` and ``compute_truncated`` over ``(achieved_goal, desired_goal, info)``
+that agree with :meth:`PSMEnv.step`), so SB3's ``HerReplayBuffer`` and any code that checks for
+a ``GoalEnv`` work unchanged. Importing gymnasium-robotics registers its own (MuJoCo) envs and
+imports MuJoCo's Python bindings, but no MuJoCo simulation is ever built here.
 
 Control. The action ``[dx, dy, dz, dyaw, jaw]`` in ``[-1, 1]`` (values outside are clipped) sets a
 target tool pose relative to the *measured* one: position ``+ max_position_step * [dx, dy, dz]``
@@ -46,16 +47,22 @@ motion sits at ``RCM``; the task workspace is the box ``WORKSPACE_LOW .. WORKSPA
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import os
 import sys
 import warnings
 from typing import Any, ClassVar
 
-import gymnasium as gym
 import numpy as np
 import pybullet as p
 from gymnasium import spaces
+
+# gymnasium-robotics prints a version notice about its Adroit envs to stderr when imported;
+# it concerns none of the SSP envs, so it is kept off the user's terminal.
+with contextlib.redirect_stderr(io.StringIO()):
+    from gymnasium_robotics.core import GoalEnv
 
 from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs.psm_urdf import URDF_PATH
@@ -90,8 +97,23 @@ MAX_SAMPLE_TRIES = 100
 
 #: Bound of every observation entry (metres, radians, fractions are all far inside).
 OBS_BOUND = 10.0
+#: Largest accepted ``render_width`` / ``render_height``, pixels: PyBullet's TinyRenderer
+#: allocates the frame buffers without checks and aborts the process on absurd sizes.
+MAX_RENDER_SIZE = 4096
 
 _CAMERA_TARGET = (0.0, 0.0, 0.03)
+
+
+def _info_flags(info: Any, key: str, batch: tuple[int, ...]) -> np.ndarray:
+    """``info[key]`` as a bool array of shape ``batch``: ``info`` is one info dict (a scalar or
+    an array under ``key``) or a sequence / array of info dicts, one per batch entry."""
+    if isinstance(info, dict):
+        return np.broadcast_to(np.asarray(info.get(key, False), dtype=bool), batch).copy()
+    flags = np.array([bool(i.get(key, False)) for i in np.ravel(np.asarray(info, dtype=object))],
+                     dtype=bool)
+    if flags.size != int(np.prod(batch)):
+        raise ValueError(f"info holds {flags.size} info dicts for a batch of shape {batch}")
+    return flags.reshape(batch)
 
 
 def _display_available() -> bool:
@@ -101,7 +123,7 @@ def _display_available() -> bool:
     return True
 
 
-class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
+class PSMEnv(GoalEnv):
     """Base class of the SSP tasks: one dVRK PSM above a tray in its own PyBullet client.
 
     Args:
@@ -166,6 +188,15 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             raise ValueError(
                 f"physics_substeps must be a positive integer, got {physics_substeps!r}"
             )
+        if not isinstance(terminate_on_collision, (bool, np.bool_)):
+            raise TypeError(
+                f"terminate_on_collision must be a bool, got {terminate_on_collision!r}"
+            )
+        for name, size in (("render_width", render_width), ("render_height", render_height)):
+            if isinstance(size, (bool, np.bool_)) or not isinstance(size, (int, np.integer)):
+                raise TypeError(f"{name} must be an integer number of pixels, got {size!r}")
+            if not 1 <= size <= MAX_RENDER_SIZE:
+                raise ValueError(f"{name} must be in [1, {MAX_RENDER_SIZE}] pixels, got {size}")
         self.render_mode = render_mode
         self.terminate_on_collision = bool(terminate_on_collision)
         self.control_dt = float(control_dt)
@@ -308,6 +339,33 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         d = np.linalg.norm(np.asarray(achieved_goal) - np.asarray(desired_goal), axis=-1)
         return -(d > self.distance_threshold).astype(np.float64)
 
+    def compute_terminated(
+        self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any
+    ) -> np.ndarray:
+        """Termination as :meth:`step` decides it, vectorised over leading batch dimensions.
+
+        Success never terminates (gymnasium-robotics convention); a collision does when the env
+        was made with ``terminate_on_collision=True``. The collision flag is read from
+        ``info["collision"]``: ``info`` is one step's info dict (a bool per batch entry may
+        also be given as an array under that key) or a sequence / array of info dicts, one per
+        batch entry, as SB3's ``HerReplayBuffer`` passes them. Returns a bool array of the
+        batch shape (0-d for one goal pair).
+        """
+        batch = np.shape(achieved_goal)[:-1]
+        if not self.terminate_on_collision:
+            return np.zeros(batch, dtype=bool)
+        return _info_flags(info, "collision", batch)
+
+    def compute_truncated(
+        self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any
+    ) -> np.ndarray:
+        """Truncation by the env itself, vectorised: always ``False``.
+
+        The episode length is the registered ``TimeLimit`` (100 steps), which truncates from
+        outside; no goal pair truncates an episode. Returns a bool array of the batch shape.
+        """
+        return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
+
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -428,6 +486,8 @@ class PSMEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         return False
 
     def _check_action(self, action: np.ndarray) -> np.ndarray:
+        if np.iscomplexobj(action):  # float64 conversion would silently drop the imaginary part
+            raise ValueError(f"action must be real numbers, got a complex array {action!r}")
         try:
             a = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError) as exc:
