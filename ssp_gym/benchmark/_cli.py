@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ssp_gym.policies._cli import _non_negative
+from ssp_gym.cli_args import non_negative_int
 
 __all__ = ["register"]
 
@@ -30,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="local process pool (default) or Ray")
     p.add_argument("--address", default=None,
                    help="Ray cluster address (auto, ray://host:10001); default a local instance")
-    p.add_argument("--workers", type=_non_negative, default=None,
+    p.add_argument("--workers", type=non_negative_int, default=None,
                    help="local processes (default the profile's; 0: one per core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--status", action="store_true",

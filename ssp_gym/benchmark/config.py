@@ -54,8 +54,11 @@ __all__ = [
     "BENCH_POLICIES",
     "BenchmarkConfig",
     "CLF_KEYS",
+    "CONFIG_SCHEMA",
     "FILTER_KEYS",
+    "FILTER_SCHEMA",
     "TRAINED_POLICIES",
+    "check_config_table",
     "digest",
     "env_id",
     "find_profile",
@@ -75,12 +78,122 @@ BENCH_POLICIES: tuple[str, ...] = ("clf", "dp", "dex", "bc", "expert", "adversar
 #: The ones that are trained (and need demonstrations).
 TRAINED_POLICIES: tuple[str, ...] = ("dp", "dex", "bc")
 _ZONES = ("cylinder", "sphere")
-#: The ``SafetyFilterWrapper`` keywords a TOML ``[filter]`` table may set (the rest take
-#: objects: a model, barriers, functions). Checked against the wrapper's signature in the tests.
-FILTER_KEYS = frozenset({
-    "gamma", "env_zones", "margin", "e_sdot", "e_s", "robust", "sampled_data", "curvature",
-    "invalid_action", "unsafe_start", "escape_deadlock", "workspace", "solver",
-})
+
+
+# ---------------------------------------------------------------- the typed schema of a profile
+# Each checker returns ``None`` for a good value, else what the value must be. The file is
+# checked key by key against these before any config object exists, so a wrong type (``budgets
+# = 5``, ``workers = true``, ``gamma = "ten"``) is reported with the file and key, at load time
+# rather than inside a worker hours later.
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and v == v and abs(v) < 1e300
+
+
+def _int_at_least(low: int) -> Any:
+    return lambda v: None if _is_int(v) and v >= low else f"an integer >= {low}"
+
+
+def _positive_number(v: Any) -> str | None:
+    return None if _is_number(v) and v > 0 else "a positive number"
+
+
+def _non_negative_number(v: Any) -> str | None:
+    return None if _is_number(v) and v >= 0 else "a number >= 0"
+
+
+def _bool(v: Any) -> str | None:
+    return None if isinstance(v, bool) else "true or false"
+
+
+def _string(v: Any) -> str | None:
+    return None if isinstance(v, str) else "a string"
+
+
+def _table(v: Any) -> str | None:
+    return None if isinstance(v, dict) else "a table ([section] or {...})"
+
+
+def _list_of(check: Any, what: str) -> Any:
+    return lambda v: (None if isinstance(v, list) and all(check(x) is None for x in v)
+                      else f"a list of {what}")
+
+
+def _bounds(v: Any) -> str | None:
+    ok = _non_negative_number(v) is None or (
+        isinstance(v, list) and v and all(_non_negative_number(x) is None for x in v))
+    return None if ok else "a number >= 0 or a list of them"
+
+
+#: Type and range of every top-level key.
+CONFIG_SCHEMA: dict[str, Any] = {
+    "name": _string,
+    "tasks": _list_of(_string, "task names"),
+    "zones": _list_of(_string, "zone shapes"),
+    "policies": _list_of(_string, "policy names"),
+    "safety": _list_of(_bool, "booleans"),
+    "seeds": _list_of(_int_at_least(0), "integers >= 0"),
+    "rollouts": _int_at_least(1),
+    "demos": _int_at_least(1),
+    "workers": _int_at_least(0),
+    "budgets": _table,
+    "filter": _table,
+    "clf": _table,
+    "paths": _table,
+}
+#: Type and range of every ``[filter]`` key: the ``SafetyFilterWrapper`` keywords a TOML table
+#: may set (the rest take objects: a model, barriers, functions). The names are checked against
+#: the wrapper's signature in the tests; the string options' values are checked by the wrapper.
+FILTER_SCHEMA: dict[str, Any] = {
+    "gamma": _positive_number,
+    "margin": _non_negative_number,
+    "curvature": _non_negative_number,
+    "e_sdot": _bounds,
+    "e_s": _bounds,
+    "env_zones": _bool,
+    "robust": _bool,
+    "escape_deadlock": _bool,
+    "workspace": _bool,
+    "sampled_data": _string,
+    "invalid_action": _string,
+    "unsafe_start": _string,
+    "solver": _string,
+}
+FILTER_KEYS = frozenset(FILTER_SCHEMA)
+
+
+def check_config_table(data: Any, source: str = "benchmark config") -> None:
+    """Raise :class:`ValueError` naming ``source`` (the file) and the key for the first entry of
+    a parsed profile whose type or range is wrong (see :data:`CONFIG_SCHEMA`,
+    :data:`FILTER_SCHEMA`); unknown keys are reported too."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{source}: a benchmark config must be a table, got {data!r}")
+    unknown = set(data) - set(CONFIG_SCHEMA)
+    if unknown:
+        raise ValueError(f"{source}: unknown benchmark config keys {sorted(unknown)}; known: "
+                         f"{sorted(CONFIG_SCHEMA)}")
+    for key, value in data.items():
+        need = CONFIG_SCHEMA[key](value)
+        if need is not None:
+            raise ValueError(f"{source}: {key} must be {need}, got {value!r}")
+    for algo, steps in data.get("budgets", {}).items():
+        if not _is_int(steps) or steps < 1:
+            raise ValueError(f"{source}: budgets.{algo} must be an integer >= 1 (training "
+                             f"steps of {algo}), got {steps!r}")
+    table = data.get("filter", {})
+    unknown = set(table) - FILTER_KEYS
+    if unknown:
+        raise ValueError(f"{source}: unknown [filter] keys {sorted(unknown)}; allowed: "
+                         f"{sorted(FILTER_KEYS)}")
+    for key, value in table.items():
+        need = FILTER_SCHEMA[key](value)
+        if need is not None:
+            raise ValueError(f"{source}: [filter] {key} must be {need}, got {value!r}")
 
 
 #: The :class:`~ssp_gym.policies.CLFPolicy` keywords a TOML ``[clf]`` table may set. Checked
@@ -120,6 +233,9 @@ class BenchmarkConfig:
         def bad(msg: str) -> ValueError:
             return ValueError(f"benchmark config {self.name!r}: {msg}")
 
+        check_config_table({key: getattr(self, key) for key in CONFIG_SCHEMA},
+                           f"benchmark config {self.name!r}")
+
         for key in ("tasks", "zones", "policies", "safety", "seeds"):
             value = getattr(self, key)
             if not isinstance(value, list) or not value:
@@ -144,8 +260,11 @@ class BenchmarkConfig:
             value = getattr(self, key)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise bad(f"{key} must be an integer >= 1, got {value!r}")
-        if not isinstance(self.workers, int) or self.workers < 0:
+        if not _is_int(self.workers) or self.workers < 0:
             raise bad(f"workers must be an integer >= 0 (0: one per core), got {self.workers!r}")
+        for key in ("budgets", "filter"):
+            if not isinstance(getattr(self, key), dict):
+                raise bad(f"[{key}] must be a table, got {getattr(self, key)!r}")
         for algo in self.trained_policies:
             steps = self.budgets.get(algo)
             if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
@@ -201,11 +320,7 @@ class BenchmarkConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any], name: str | None = None) -> BenchmarkConfig:
         """Build from a parsed TOML/JSON table; unknown keys raise ``ValueError``."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown benchmark config keys {sorted(unknown)}; known: "
-                             f"{sorted(known)}")
+        check_config_table(data, f"benchmark config {name!r}" if name else "benchmark config")
         data = dict(data)
         if name is not None and "name" not in data:
             data["name"] = name
@@ -241,4 +356,8 @@ def load_config(profile_or_path: str | os.PathLike[str]) -> BenchmarkConfig:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path} is not valid TOML: {exc}") from exc
-    return BenchmarkConfig.from_dict(data, name=path.stem)
+    check_config_table(data, str(path))  # names the file and the key
+    try:
+        return BenchmarkConfig.from_dict(data, name=path.stem)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from exc

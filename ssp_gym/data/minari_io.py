@@ -14,10 +14,13 @@ dict of arrays of ``T + 1`` rows. :func:`load_episodes` turns them into
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
+import shutil
 import warnings
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -34,7 +37,9 @@ if TYPE_CHECKING:
     from minari import MinariDataset
 
 __all__ = [
+    "check_dataset_id",
     "collect_demonstrations",
+    "datasets_dir",
     "default_dataset_id",
     "load_episodes",
     "load_transitions",
@@ -127,8 +132,6 @@ def collect_demonstrations(
         The new ``minari.MinariDataset``.
     """
     import gymnasium as gym
-    import minari
-    from tqdm.auto import tqdm
 
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -136,6 +139,8 @@ def collect_demonstrations(
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     if not action_noise >= 0.0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    if dataset_id is not None:
+        check_dataset_id(dataset_id)  # before an env is made or anything is written
     if isinstance(env, str):
         import ssp_gym  # noqa: F401  (registers the SSP ids)
 
@@ -144,9 +149,29 @@ def collect_demonstrations(
             kwargs["nogo"] = nogo
         env_id = env
         env = gym.make(env, **kwargs)
+        owned = True
     else:
         env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+        owned = False
+    try:
+        return _collect(env, env_id, num_episodes, max_steps, seed, dataset_id, nogo, policy,
+                        root, overwrite, record_infos, action_noise, progress, author)
+    finally:
+        if owned:
+            env.close()
+
+
+def _collect(
+    env: gym.Env, env_id: str, num_episodes: int, max_steps: int, seed: int,
+    dataset_id: str | None, nogo: Any, policy: Callable[[Any], np.ndarray] | None,
+    root: str | os.PathLike[str] | None, overwrite: bool, record_infos: bool,
+    action_noise: float, progress: bool, author: str,
+) -> MinariDataset:
+    import minari
+    from tqdm.auto import tqdm
+
     ds_id = dataset_id or default_dataset_id(env_id, nogo)
+    check_dataset_id(ds_id)
     expert = policy if policy is not None else _oracle(env)
     noise_rng = np.random.default_rng(seed)
 
@@ -159,21 +184,22 @@ def collect_demonstrations(
     # ``minari.create_dataset_from_buffers``: ``minari.DataCollector`` would need jax.
 
     with dataset_root(root):
-        existing = minari.list_local_datasets()
-        if ds_id in existing:
+        target = Path(datasets_dir()) / ds_id
+        if target.exists():
             if not overwrite:
                 raise ValueError(
-                    f"dataset {ds_id!r} already exists in {_root_desc()}; pass overwrite=True "
+                    f"dataset {ds_id!r} already exists in {datasets_dir()}; pass overwrite=True "
                     "(--overwrite) or another dataset id"
                 )
-            minari.delete_dataset(ds_id)
         buffers = []
         bar = tqdm(range(num_episodes), desc=f"collect {env_id}", disable=not progress,
                    unit="episode")
         for i in bar:
             buffers.append(_record_episode(env, act, i, seed + i, max_steps, record_infos))
         bar.close()
-        with warnings.catch_warnings():
+        if target.exists():  # overwrite: replaced only once the new episodes are recorded
+            shutil.rmtree(target)
+        with _removed_on_failure(target), warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # minari nags about optional metadata
             dataset = minari.create_dataset_from_buffers(
                 dataset_id=ds_id,
@@ -257,8 +283,41 @@ def _record_episode(
     )
 
 
-def _root_desc() -> str:
+def datasets_dir() -> str:
+    """The folder Minari reads and writes datasets in now: ``$MINARI_DATASETS_PATH``, else
+    ``~/.minari/datasets`` (inside :func:`dataset_root` the ``root`` given there)."""
     return os.environ.get("MINARI_DATASETS_PATH", os.path.expanduser("~/.minari/datasets"))
+
+
+def check_dataset_id(dataset_id: str) -> None:
+    """Raise :class:`ValueError` unless ``dataset_id`` is a full Minari id,
+    ``[namespace/]name-vN``, with the version (Minari accepts a missing one when creating,
+    then fails half-way and leaves a folder that breaks ``minari.list_local_datasets``)."""
+    from minari.dataset.minari_dataset import DATASET_ID_RE
+
+    match = DATASET_ID_RE.fullmatch(dataset_id) if isinstance(dataset_id, str) else None
+    if match is None or match.group("version") is None:
+        raise ValueError(
+            f"dataset_id must look like [namespace/]name-vN (e.g. ssp/NeedleReach/expert-v0), "
+            f"got {dataset_id!r}"
+        )
+
+
+@contextlib.contextmanager
+def _removed_on_failure(path: Path) -> Iterator[None]:
+    """Delete what the block created of ``path`` (its first missing ancestor and everything
+    below) if the block raises, so a failed collection leaves no half-written dataset."""
+    created = None
+    for candidate in (*reversed(path.parents), path):
+        if not candidate.exists():
+            created = candidate
+            break
+    try:
+        yield
+    except BaseException:
+        if created is not None and created.exists():
+            shutil.rmtree(created, ignore_errors=True)
+        raise
 
 
 def _flat_observations(obs: Any, episode_id: int, key: str) -> np.ndarray:
@@ -289,23 +348,40 @@ def load_episodes(
 
     with dataset_root(root):
         if isinstance(dataset, str):
+            data_dir = Path(datasets_dir()) / dataset / "data"
             try:
                 ds = minari.load_dataset(dataset)
             except FileNotFoundError as exc:
                 raise ValueError(
-                    f"no Minari dataset {dataset!r} in {_root_desc()}: run `ssp-gym collect` "
+                    f"no Minari dataset {dataset!r} in {datasets_dir()}: run `ssp-gym collect` "
                     "first or pass the right --root"
+                ) from exc
+            except (json.JSONDecodeError, KeyError, TypeError) as exc:
+                raise ValueError(
+                    f"{data_dir / 'metadata.json'}: the metadata of Minari dataset {dataset!r} "
+                    f"is not valid ({type(exc).__name__}: {exc}); delete the dataset and "
+                    "collect it again"
                 ) from exc
         else:
             ds = dataset
-        episodes = [
-            Episode(
-                observations=_flat_observations(ep.observations, int(ep.id), observation_key),
-                actions=np.asarray(ep.actions, dtype=np.float64).reshape(len(ep), -1),
-                episode_id=int(ep.id),
-            )
-            for ep in ds.iterate_episodes()
-        ]
+            data_dir = Path(getattr(ds.spec, "data_path", "<dataset>"))
+        ds_name = dataset if isinstance(dataset, str) else ds.spec.dataset_id
+        try:
+            episodes = [
+                Episode(
+                    observations=_flat_observations(ep.observations, int(ep.id),
+                                                    observation_key),
+                    actions=np.asarray(ep.actions, dtype=np.float64).reshape(len(ep), -1),
+                    episode_id=int(ep.id),
+                )
+                for ep in ds.iterate_episodes()
+            ]
+        except (OSError, KeyError) as exc:
+            name = getattr(exc, "filename", None) or data_dir / "main_data.hdf5"
+            raise ValueError(
+                f"{name}: the episode data of Minari dataset {ds_name!r} cannot be "
+                f"read (truncated or corrupt file? {type(exc).__name__}: {exc})"
+            ) from exc
     validate_episodes(episodes)
     return episodes
 

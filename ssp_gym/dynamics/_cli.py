@@ -15,13 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-from ssp_gym.cli import nogo_arg
+from ssp_gym.cli_args import int_list, nogo_arg, positive_int
 
 ALL_TASKS: tuple[str, ...] = (
     "SSP/NeedleReach-v0",
@@ -32,15 +31,6 @@ ALL_TASKS: tuple[str, ...] = (
 )
 
 
-def _int_list(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.replace(" ", "").split(",") if x != ""]
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated integers, got {text!r}"
-        ) from exc
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the dynamics subcommands to the ``ssp-gym`` parser."""
     p = subparsers.add_parser(
@@ -49,8 +39,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Roll out env.unwrapped.oracle_action and write a Minari dataset.",
     )
     p.add_argument("--env", required=True, help="environment id, e.g. SSP/NeedleReach-v0")
-    p.add_argument("--episodes", type=int, default=100, help="episodes to record (default 100)")
-    p.add_argument("--steps", type=int, default=100, help="steps per episode (default 100)")
+    p.add_argument("--episodes", type=positive_int, default=100,
+                   help="episodes to record (default 100)")
+    p.add_argument("--steps", type=positive_int, default=100,
+                   help="steps per episode (default 100)")
     p.add_argument("--nogo", type=nogo_arg, default=None,
                    help="no-go zone: sphere, cylinder, none, or a JSON dict/list")
     p.add_argument("--seed", type=int, default=0, help="episode i is reset with seed+i")
@@ -78,24 +70,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="checkpoint path (.pt)")
     p.add_argument("--position-only", action="store_true",
                    help="model xdot = f(x) + g(x) u on obs[0:3], action[0:3]")
-    p.add_argument("--state-indices", type=_int_list, default=None,
+    p.add_argument("--state-indices", type=int_list, default=None,
                    help="observation entries forming the state (default 0,1,2,3,4,5)")
-    p.add_argument("--action-indices", type=_int_list, default=None,
+    p.add_argument("--action-indices", type=int_list, default=None,
                    help="action entries modelled (default 0,1,2,3)")
-    p.add_argument("--angle-dims", type=_int_list, default=None,
+    p.add_argument("--angle-dims", type=int_list, default=None,
                    help="state positions that are angles (default: those from obs[3:6])")
-    p.add_argument("--hidden", type=_int_list, default=[64], help="hidden widths (default 64)")
+    p.add_argument("--hidden", type=int_list, default=[64], help="hidden widths (default 64)")
     p.add_argument("--control-dt", type=float, default=0.1, help="seconds per step (0.1)")
-    p.add_argument("--substeps", type=int, default=1, help="RK4 steps per control step (1)")
-    p.add_argument("--epochs", type=int, default=200)
-    p.add_argument("--horizon", type=int, default=10)
-    p.add_argument("--batch", type=int, default=20)
+    p.add_argument("--substeps", type=positive_int, default=1,
+                   help="RK4 steps per control step (1)")
+    p.add_argument("--epochs", type=positive_int, default=200)
+    p.add_argument("--horizon", type=positive_int, default=10)
+    p.add_argument("--batch", type=positive_int, default=20)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--loss-weighting", choices=("normalized", "paper"), default="normalized",
                    help="per-dimension error scaling (default normalized; paper = raw L1)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
     p.add_argument("--coverage-dataset", default=None,
                    help="a second dataset of fresh episodes to report bound coverage on")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -111,18 +104,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), help="env ids (default all)")
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--fresh-episodes", type=int, default=20,
+    p.add_argument("--episodes", type=positive_int, default=100)
+    p.add_argument("--fresh-episodes", type=positive_int, default=20,
                    help="extra episodes (other seeds) for the coverage check")
-    p.add_argument("--steps", type=int, default=100)
-    p.add_argument("--epochs", type=int, default=200)
+    p.add_argument("--steps", type=positive_int, default=100)
+    p.add_argument("--epochs", type=positive_int, default=200)
     p.add_argument("--action-noise", type=float, default=0.1,
                    help="expert action noise for identifiable g (default 0.1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--root", default=None, help="keep the datasets here (default: temporary)")
     p.add_argument("--out-dir", default=None,
                    help="output folder (default: the package's ssp_gym/dynamics/pretrained)")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=positive_int, default=1)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd_make_pretrained)
 
@@ -172,11 +165,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         try:
             ds = minari.load_dataset(args.dataset)
         except FileNotFoundError:
-            from ssp_gym.data.minari_io import _root_desc
+            from ssp_gym.data.minari_io import datasets_dir
 
-            print(f"error: no Minari dataset {args.dataset!r} in {_root_desc()}: run "
-                  "`ssp-gym collect --env ID` first or pass the right --root", file=sys.stderr)
-            return 2
+            raise FileNotFoundError(
+                f"no Minari dataset {args.dataset!r} in {datasets_dir()}: run "
+                "`ssp-gym collect --env ID` first or pass the right --root"
+            ) from None
         env_id = ds.env_spec.id if ds.env_spec is not None else None
         episodes = load_episodes(ds)
     kwargs: dict[str, Any] = {

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ssp_gym.checkpoint_shapes import check_shapes_first
 from ssp_gym.dynamics.angles import state_difference, state_difference_torch
 from ssp_gym.dynamics.fast import FastControlAffine
 from ssp_gym.dynamics.uncertainty import ErrorBounds
@@ -392,43 +393,56 @@ class ControlAffineODE(nn.Module):
             raise ValueError(f"{source!r}: checkpoint metadata lacks {missing}")
         if meta.get("activation", "gelu") != "gelu":
             raise ValueError(f"{source!r}: unsupported activation {meta['activation']!r}")
-        model = cls(
-            state_indices=meta["state_indices"],
-            action_indices=meta["action_indices"],
-            angle_dims=meta["angle_dims"],
-            hidden=meta["hidden"],
-            control_dt=meta["control_dt"],
-            substeps=meta["substeps"],
-            env_id=meta.get("env_id"),
-            obs_dim=meta.get("obs_dim"),
-            action_dim=meta.get("action_dim"),
-        )
         tensors = payload.get("tensors")
         if not isinstance(tensors, dict):
             raise ValueError(f"{source!r}: checkpoint has no tensors")
-        expected = model.state_dict()
-        missing_t = sorted(set(expected) - set(tensors))
-        extra_t = sorted(set(tensors) - set(expected))
-        if missing_t or extra_t:
-            raise ValueError(
-                f"{source!r}: checkpoint tensors do not match the architecture in its metadata "
-                f"(missing {missing_t}, unexpected {extra_t})"
+
+        def build() -> ControlAffineODE:
+            model = cls(
+                state_indices=meta["state_indices"],
+                action_indices=meta["action_indices"],
+                angle_dims=meta["angle_dims"],
+                hidden=meta["hidden"],
+                control_dt=meta["control_dt"],
+                substeps=meta["substeps"],
+                env_id=meta.get("env_id"),
+                obs_dim=meta.get("obs_dim"),
+                action_dim=meta.get("action_dim"),
             )
-        for k, v in expected.items():
-            t = tensors[k]
-            if not isinstance(t, torch.Tensor) or t.shape != v.shape:
-                raise ValueError(
-                    f"{source!r}: tensor {k!r} has shape "
-                    f"{getattr(t, 'shape', None)}, expected {tuple(v.shape)}"
-                )
-            if not torch.all(torch.isfinite(t)):
-                raise ValueError(f"{source!r}: tensor {k!r} contains NaN or inf")
+            _check_tensor_shapes(model, tensors, source)
+            return model
+
+        # the declared layers are compared with the tensors before they are allocated
+        model = check_shapes_first(build, str(source))
+        if not all(torch.all(torch.isfinite(t)) for t in tensors.values()):
+            bad = next(k for k, t in tensors.items() if not torch.all(torch.isfinite(t)))
+            raise ValueError(f"{source!r}: tensor {bad!r} contains NaN or inf")
         model.load_state_dict({k: t.to(torch.float64) for k, t in tensors.items()})
         if meta.get("bounds") is not None:
             model.bounds = ErrorBounds.from_dict(meta["bounds"])
         model.info = dict(meta.get("info") or {})
         model.eval()
         return model
+
+
+def _check_tensor_shapes(model: nn.Module, tensors: dict[str, Any], source: Any) -> None:
+    """``ValueError`` unless ``tensors`` has exactly ``model``'s entries, each a tensor of the
+    right shape (``model`` may live on the ``meta`` device: only shapes are read)."""
+    expected = model.state_dict()
+    missing_t = sorted(set(expected) - set(tensors))
+    extra_t = sorted(set(tensors) - set(expected))
+    if missing_t or extra_t:
+        raise ValueError(
+            f"{source!r}: checkpoint tensors do not match the architecture in its metadata "
+            f"(missing {missing_t}, unexpected {extra_t})"
+        )
+    for k, v in expected.items():
+        t = tensors[k]
+        if not isinstance(t, torch.Tensor) or t.shape != v.shape:
+            raise ValueError(
+                f"{source!r}: tensor {k!r} has shape "
+                f"{getattr(t, 'shape', None)}, expected {tuple(v.shape)}"
+            )
 
 
 def _index_tuple(indices: Sequence[int], name: str) -> tuple[int, ...]:

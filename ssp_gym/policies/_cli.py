@@ -3,27 +3,16 @@
 from __future__ import annotations
 
 import argparse
-import json
 
-from ssp_gym.cli import nogo_arg
+from ssp_gym.cli_args import json_dumps, nogo_arg, non_negative_int, positive_int
 
 __all__ = ["register"]
 
 _TRAIN_ALGOS = ("dex", "dp", "bc", "sac", "ddpg", "td3", "clf")
 
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _non_negative(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
+# the shared argument types (ssp_gym.cli_args) under this module's short names
+_positive = positive_int
+_non_negative = non_negative_int
 
 
 def _add_env_args(p: argparse.ArgumentParser) -> None:
@@ -80,7 +69,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _add_env_args(e)
     e.add_argument("--episodes", type=_positive, default=20)
     e.add_argument("--seed", type=int, default=10_000, help="reset seed of the first episode")
-    e.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    e.add_argument("--json", action="store_true",
+                   help="print JSON instead of a table (strict JSON: an infinite margin, i.e. "
+                   "no zone, is null)")
     e.set_defaults(func=_evaluate)
 
 
@@ -117,5 +108,5 @@ def _evaluate(args: argparse.Namespace) -> int:
         res = evaluate_policy(policy, env, args.episodes, seed=args.seed)
     finally:
         env.close()
-    print(json.dumps(res.as_dict()) if args.json else res.summary())
+    print(json_dumps(res.as_dict()) if args.json else res.summary())
     return 0

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym.checkpoint_shapes import check_shapes_first
+
 __all__ = [
     "FILE_FORMAT",
     "FILE_VERSION",
@@ -126,7 +128,8 @@ class Policy(ABC):
         """Read a policy written by :meth:`save`; ``ValueError`` on a wrong or broken file."""
         meta, tensors = read_policy_file(path, expected_algo=cls.algo or None)
         try:
-            return cls._from_file(meta, tensors)
+            # declared layer sizes are checked against the tensors before they are allocated
+            return check_shapes_first(lambda: cls._from_file(meta, tensors), path)
         except (KeyError, TypeError, RuntimeError) as exc:
             raise ValueError(f"{path}: the {cls.algo} policy file is inconsistent: {exc}") from exc
 

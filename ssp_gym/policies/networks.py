@@ -39,12 +39,13 @@ class Normalizer(nn.Module):
 
     def __init__(self, mean: np.ndarray | Sequence[float], std: np.ndarray | Sequence[float]):
         super().__init__()
-        mean_t = torch.as_tensor(np.asarray(mean, dtype=np.float32))
-        std_t = torch.as_tensor(np.asarray(std, dtype=np.float32))
-        if mean_t.ndim != 1 or mean_t.shape != std_t.shape or not torch.all(std_t > 0):
+        mean_a = np.asarray(mean, dtype=np.float32)
+        std_a = np.asarray(std, dtype=np.float32)
+        # checked in numpy, so that the module can also be built on torch's "meta" device
+        if mean_a.ndim != 1 or mean_a.shape != std_a.shape or not np.all(std_a > 0):
             raise ValueError("mean and std must be 1-D of one length, std > 0")
-        self.register_buffer("mean", mean_t)
-        self.register_buffer("std", std_t)
+        self.register_buffer("mean", torch.as_tensor(mean_a))
+        self.register_buffer("std", torch.as_tensor(std_a))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.clamp((x - self.mean) / self.std, -CLIP, CLIP)

@@ -201,6 +201,35 @@ class SB3Policy(Policy):
         policy.set_training_mode(False)
         return cls(algo, policy, meta["net_arch"], meta["n_critics"])
 
+    @staticmethod
+    def _check_declared_layers(meta: dict[str, Any], tensors: dict[str, Any]) -> None:
+        """``ValueError`` unless the file's ``net_arch`` and ``n_critics`` are those of its
+        tensors (SB3 moves a policy between devices while building it, so it cannot be
+        dry-run on the ``meta`` device; this reads the layer widths off the tensors instead,
+        before anything is built)."""
+        arch = [int(w) for w in meta["net_arch"]]
+        actor = "actor.latent_pi." if meta["algo"] == "sac" else "actor.mu."
+
+        def widths(prefix: str) -> list[int]:
+            found = sorted(
+                (int(k[len(prefix):].split(".")[0]), int(t.shape[0]))
+                for k, t in tensors.items()
+                if k.startswith(prefix) and k.endswith(".weight") and hasattr(t, "shape")
+            )
+            return [w for _, w in found]
+
+        if widths(actor)[: len(arch)] != arch:
+            raise ValueError(f"net_arch {arch} declared, but the actor's tensors have layers "
+                             f"{widths(actor)}")
+        critics = {k.split(".")[1] for k in tensors if k.startswith("critic.qf")}
+        if len(critics) != int(meta["n_critics"]):
+            raise ValueError(f"n_critics {meta['n_critics']} declared, but the tensors hold "
+                             f"{len(critics)} critics")
+        for qf in critics:
+            if widths(f"critic.{qf}.")[: len(arch)] != arch:
+                raise ValueError(f"net_arch {arch} declared, but critic {qf} has layers "
+                                 f"{widths(f'critic.{qf}.')}")
+
     @classmethod
     def load(cls, path: str | os.PathLike[str], algo: str | None = None) -> SB3Policy:
         """Read an SB3 policy file; ``algo`` (when given) must match the stored one."""
@@ -208,6 +237,11 @@ class SB3Policy(Policy):
         if meta.get("algo") not in SB3_ALGOS:
             raise ValueError(f"{path} holds a {meta.get('algo')!r} policy, not an SB3 one")
         try:
+            # declared layer sizes are checked against the tensors before they are allocated
+            try:
+                cls._check_declared_layers(meta, tensors)
+            except ValueError as exc:
+                raise ValueError(f"{path}: {exc}") from exc
             return cls._from_file(meta, tensors)
         except (KeyError, TypeError, RuntimeError, StopIteration) as exc:
             raise ValueError(f"{path}: the SB3 policy file is inconsistent: {exc}") from exc

@@ -54,14 +54,17 @@ def test_tiny_rl_train_under_safety(demo_root: Path, tmp_path: Path) -> None:
     assert rc == 0
 
 
-def test_bad_arguments(tmp_path: Path) -> None:
+def test_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
-        main(["train", "--algo", "ppo", "--env", "SSP/NeedleReach-v0"])
+        main(["train", "--algo", "a2c", "--env", "SSP/NeedleReach-v0"])
     with pytest.raises(SystemExit):
         main(["train", "--algo", "bc", "--env", "SSP/NeedleReach-v0", "--nogo", "cube"])
-    with pytest.raises(ValueError, match="unknown env id"):
-        main(["train", "--algo", "clf", "--env", "SSP/Nope-v0", "--out", str(tmp_path / "x")])
+    capsys.readouterr()
+    # user errors while running: one line on stderr, exit status 2 (ssp_gym.cli)
+    assert main(["train", "--algo", "clf", "--env", "SSP/Nope-v0", "--out",
+                 str(tmp_path / "x")]) == 2
+    assert "unknown env id" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
-    with pytest.raises(ValueError, match="--nogo"):
-        main(["train", "--algo", "clf", "--env", "SSP/NeedleReach-v0", "--safety", "--out",
-              str(tmp_path / "y")])
+    assert main(["train", "--algo", "clf", "--env", "SSP/NeedleReach-v0", "--safety", "--out",
+                 str(tmp_path / "y")]) == 2
+    assert "--nogo" in capsys.readouterr().err

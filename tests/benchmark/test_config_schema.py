@@ -1,0 +1,55 @@
+"""A benchmark TOML file is checked key by key, with the file and the key in the message."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from ssp_gym.benchmark import BenchmarkConfig, load_config
+from ssp_gym.benchmark.config import FILTER_KEYS, FILTER_SCHEMA, check_config_table
+
+
+@pytest.mark.parametrize(("toml", "match"), [
+    ("budgets = 5", r"budgets must be a table"),
+    ("workers = true", r"workers must be an integer >= 0, got True"),
+    ("rollouts = 2.5", r"rollouts must be an integer >= 1"),
+    ("seeds = [0, \"a\"]", r"seeds must be a list of integers >= 0"),
+    ("safety = \"yes\"", r"safety must be a list of booleans"),
+    ("tasks = \"NeedleReach\"", r"tasks must be a list of task names"),
+    ("[filter]\ngamma = \"ten\"", r"\[filter\] gamma must be a positive number, got 'ten'"),
+    ("[filter]\ngamma = 0", r"\[filter\] gamma must be a positive number"),
+    ("[filter]\nmargin = -1.0", r"\[filter\] margin must be a number >= 0, got -1.0"),
+    ("[filter]\nrobust = 1", r"\[filter\] robust must be true or false"),
+    ("[filter]\ne_sdot = [0.1, -0.1]", r"\[filter\] e_sdot must be a number >= 0 or a list"),
+    ("[filter]\nsolver = 3", r"\[filter\] solver must be a string"),
+    ("[budgets]\ndp = \"many\"", r"budgets.dp must be an integer >= 1"),
+    ("clf = 3", r"clf must be a table"),
+])
+def test_bad_key_names_the_file_and_the_key(tmp_path: Path, toml: str, match: str) -> None:
+    path = tmp_path / "profile.toml"
+    path.write_text(toml + "\n")
+    with pytest.raises(ValueError, match=match) as exc:
+        load_config(path)
+    assert str(exc.value).startswith(f"{path}: ")
+
+
+def test_good_filter_table_passes_and_reaches_the_config(tmp_path: Path) -> None:
+    path = tmp_path / "ok.toml"
+    path.write_text('policies = ["clf"]\n[filter]\ngamma = 12\nmargin = 0.002\n'
+                    'e_sdot = [0.01, 0.01, 0.01]\nrobust = true\nsampled_data = "convex"\n')
+    cfg = load_config(path)
+    assert cfg.filter["gamma"] == 12 and cfg.filter["e_sdot"] == [0.01, 0.01, 0.01]
+
+
+def test_every_filter_key_has_a_type() -> None:
+    assert set(FILTER_SCHEMA) == FILTER_KEYS
+
+
+def test_direct_construction_is_checked_too() -> None:
+    with pytest.raises(ValueError, match="workers must be an integer"):
+        BenchmarkConfig(workers=True)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"\[filter\] margin"):
+        BenchmarkConfig(filter={"margin": -1.0})
+    with pytest.raises(ValueError, match="a benchmark config must be a table"):
+        check_config_table([1, 2], "x.toml")

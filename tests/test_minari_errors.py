@@ -1,0 +1,84 @@
+"""Broken Minari datasets give a ValueError naming the file; a failed collection leaves nothing
+behind, so Minari's own listing keeps working."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from ssp_gym.data import collect_demonstrations, dataset_root, load_episodes
+
+DS = "tests/reach-v0"
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("minari")
+    collect_demonstrations("SSP/NeedleReach-v0", 2, max_steps=3, dataset_id=DS, root=root,
+                           progress=False)
+    return root
+
+
+def _copy(root: Path, name: str) -> Path:
+    dst = root / "tests" / name
+    shutil.copytree(root / DS, dst)
+    return dst / "data"
+
+
+def test_garbage_metadata_names_the_file(root: Path) -> None:
+    data = _copy(root, "garbage-v0")
+    (data / "metadata.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"garbage-v0/data/metadata\.json: the metadata"):
+        load_episodes("tests/garbage-v0", root=root)
+
+
+def test_truncated_hdf5_names_the_file(root: Path) -> None:
+    data = _copy(root, "truncated-v0")
+    h5 = data / "main_data.hdf5"
+    h5.write_bytes(h5.read_bytes()[: h5.stat().st_size // 3])
+    with pytest.raises(ValueError, match=r"truncated-v0/data/main_data\.hdf5: .*cannot be read"):
+        load_episodes("tests/truncated-v0", root=root)
+
+
+def test_good_dataset_still_loads(root: Path) -> None:
+    episodes = load_episodes(DS, root=root)
+    assert len(episodes) == 2 and episodes[0].actions.shape == (3, 5)
+
+
+def test_dataset_id_is_checked_before_anything_is_made(tmp_path: Path) -> None:
+    for bad in ("bad_id", "ns/name", "x/ok-v0", ""):
+        with pytest.raises(ValueError, match="dataset_id must look like"):
+            collect_demonstrations("SSP/NeedleReach-v0", 1, max_steps=2, dataset_id=bad,
+                                   root=tmp_path, progress=False)
+    assert not any(tmp_path.iterdir())
+
+
+def test_failure_while_writing_removes_the_half_written_dataset(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import minari
+
+    def broken_writer(dataset_id: str, **_: object) -> None:
+        # what minari does before it fails half-way: the folders exist, the data does not
+        (tmp_path / dataset_id / "data").mkdir(parents=True)
+        raise OSError("disk full")
+
+    monkeypatch.setattr(minari, "create_dataset_from_buffers", broken_writer)
+    with pytest.raises(OSError, match="disk full"):
+        collect_demonstrations("SSP/NeedleReach-v0", 1, max_steps=2, dataset_id="new/ns/x-v0",
+                               root=tmp_path, progress=False)
+    assert not (tmp_path / "new").exists()
+    monkeypatch.undo()
+    with dataset_root(tmp_path):
+        assert minari.list_local_datasets() == {}
+
+
+def test_overwrite_keeps_the_old_dataset_until_the_new_episodes_exist(root: Path) -> None:
+    def failing_expert(obs: object) -> None:
+        raise RuntimeError("expert crashed")
+
+    with pytest.raises(RuntimeError, match="expert crashed"):
+        collect_demonstrations("SSP/NeedleReach-v0", 1, max_steps=2, dataset_id=DS, root=root,
+                               overwrite=True, policy=failing_expert, progress=False)
+    assert len(load_episodes(DS, root=root)) == 2
