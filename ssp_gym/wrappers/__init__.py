@@ -32,6 +32,8 @@ _EXPORTS: dict[str, str] = {
     "zone_barriers": "ssp_gym.wrappers.zones",
     "VectorSafetyFilter": "ssp_gym.wrappers.vector",
     "SafeHerReplayBuffer": "ssp_gym.wrappers.sb3",
+    "SafeReplayBuffer": "ssp_gym.wrappers.sb3",
+    "SB3VecEnv": "ssp_gym.wrappers.sb3_vec",
     "SafetyLoggerCallback": "ssp_gym.wrappers.sb3",
     "make_safe_env": "ssp_gym.wrappers.registration",
     "register_safe_envs": "ssp_gym.wrappers.registration",

@@ -1,14 +1,32 @@
 """Training stable-baselines3 agents under the safety filter.
 
-The filtered env is an ordinary Gymnasium env, so SAC, TD3 and DDPG (with or without
-``HerReplayBuffer``) train on it unchanged. Two pieces make that training well-founded and
+The filtered env is an ordinary Gymnasium env, so SAC, TD3, DDPG (with or without
+``HerReplayBuffer``) and PPO train on it unchanged; a filtered *vector* env
+(:class:`~ssp_gym.wrappers.VectorSafetyFilter`) reaches SB3 through
+:class:`~ssp_gym.wrappers.sb3_vec.SB3VecEnv`. Three pieces make that training well-founded and
 visible:
 
-* :class:`SafeHerReplayBuffer`: a ``HerReplayBuffer`` that chooses which action a transition
-  stores: the one the filter *applied* (default) or the policy's own *nominal* one
-  (``store=``). HER relabelling is untouched: it rewrites goals and rewards, never actions.
+* :class:`SafeReplayBuffer` (SAC, TD3, DDPG) and :class:`SafeHerReplayBuffer` (the same with
+  HER): replay buffers that store the action the filter *applied* (default) or the policy's
+  own *nominal* one (``store=``). HER relabelling is untouched: it rewrites goals and rewards,
+  never actions.
 * :class:`SafetyLoggerCallback`: logs interventions, corrections, the minimum margin to the
   zones and collisions to SB3's logger (TensorBoard, CSV, stdout).
+
+Why the applied action is the default. An off-policy critic learns ``Q(s, a)`` from stored
+transitions ``(s, a, s')``. The transition was produced by the *applied* action; storing it
+keeps every transition true to the env's dynamics, so the critic learns the real consequence of
+what was executed (the off-policy-correct choice). Storing the nominal action instead pairs the
+policy's request with the outcome of the filtered one: the critic then models the filtered
+system, where the filter silently fixes unsafe requests, and the policy never learns to avoid
+the zones itself (``store="nominal"`` keeps that available, to study it). SB3's plain
+``ReplayBuffer`` / ``HerReplayBuffer`` store the nominal action.
+
+What PPO does instead. PPO is on-policy: its loss uses the probability of the stored action
+under the policy that sampled it. That has to be the *nominal* sample (the applied action may
+have almost no probability under the policy), so PPO's rollout buffer keeps the nominal action
+and PPO treats the filter as part of the environment: it learns the policy whose requests,
+once filtered, do well. Nothing needs changing for PPO.
 
 >>> import gymnasium as gym, ssp_gym
 >>> from stable_baselines3 import SAC
@@ -17,8 +35,7 @@ visible:
 >>> env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere"))
 >>> model = SAC("MultiInputPolicy", env, learning_starts=100, buffer_size=1000, batch_size=32,
 ...             policy_kwargs={"net_arch": [16, 16]}, replay_buffer_class=SafeHerReplayBuffer,
-...             replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future",
-...                                   "store": "applied"})
+...             replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future"})
 >>> model = model.learn(110, callback=SafetyLoggerCallback())
 >>> model.replay_buffer.store
 'applied'
@@ -31,12 +48,20 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.her import HerReplayBuffer
 
-__all__ = ["SafeHerReplayBuffer", "SafetyLoggerCallback", "STORE_MODES"]
+__all__ = [
+    "STORE_MODES",
+    "SafeDictReplayBuffer",
+    "SafeHerReplayBuffer",
+    "SafeReplayBuffer",
+    "SafetyLoggerCallback",
+]
 
-#: What :class:`SafeHerReplayBuffer` stores as a transition's action.
+#: What :class:`SafeReplayBuffer` and :class:`SafeHerReplayBuffer` store as a transition's
+#: action.
 STORE_MODES = ("applied", "nominal")
 
 
@@ -46,29 +71,127 @@ def to_policy_scale(env_action: np.ndarray, low: np.ndarray, high: np.ndarray) -
     return 2.0 * (a - low) / (high - low) - 1.0
 
 
-class SafeHerReplayBuffer(HerReplayBuffer):
-    """``HerReplayBuffer`` that stores the filter's applied action (or the policy's own).
+class _StoreAppliedAction:
+    """The shared part of :class:`SafeReplayBuffer` and :class:`SafeHerReplayBuffer`: before
+    SB3's ``add``, replace each env's action by ``info["safety"]["action"]`` (in the policy's
+    ``[-1, 1]`` scale) when ``store == "applied"``, and count the corrected transitions."""
+
+    store: str
+    n_corrected: int
+    n_envs: int
+    action_space: spaces.Space
+
+    def _setup_store(self, store: str) -> None:
+        if not isinstance(self.action_space, spaces.Box):
+            raise ValueError(f"{type(self).__name__} needs a Box action space, got "
+                             f"{self.action_space}")
+        self.store = store
+        self._low = self.action_space.low.astype(np.float64)
+        self._high = self.action_space.high.astype(np.float64)
+        #: how many stored transitions had an applied action different from the nominal one
+        self.n_corrected = 0
+
+    def to_policy_scale(self, env_action: np.ndarray) -> np.ndarray:
+        """An env action (in the action box) in SB3's ``[-1, 1]`` policy scale."""
+        return to_policy_scale(env_action, self._low, self._high)
+
+    def _stored_action(self, action: np.ndarray, infos: list[dict[str, Any]]) -> np.ndarray:
+        for info in infos:
+            safety = info.get("safety")
+            if safety is not None and bool(safety.get("intervened", False)):
+                self.n_corrected += 1
+        if self.store != "applied":
+            return action
+        action = np.array(action, dtype=np.float64, copy=True).reshape((self.n_envs, -1))
+        for i, info in enumerate(infos):
+            safety = info.get("safety")
+            if safety is None:
+                raise KeyError(
+                    f"{type(self).__name__}(store='applied') needs info['safety'] from a "
+                    "safety filter on every step; wrap the env in SafetyFilterWrapper (or "
+                    "the vector env in VectorSafetyFilter) or use store='nominal'"
+                )
+            action[i] = self.to_policy_scale(safety["action"])
+        return action
+
+
+def _check_store(store: str) -> None:
+    if store not in STORE_MODES:
+        raise ValueError(f"store must be one of {STORE_MODES}, got {store!r}")
+
+
+class SafeReplayBuffer(_StoreAppliedAction, ReplayBuffer):
+    """SB3 ``ReplayBuffer`` (SAC, TD3, DDPG without HER) that stores the filter's applied action.
 
     Every transition that reaches :meth:`add` comes from a filtered step, whose
-    ``info["safety"]`` holds the ``nominal_action`` (what the policy asked for, clipped to the
-    action box) and the applied ``action`` (what the env executed). SB3 hands the buffer the
-    policy's action in the policy's ``[-1, 1]`` scale; with ``store="applied"`` it is replaced by
-    the applied action, rescaled from the env's action box to that scale.
+    ``info["safety"]`` holds the ``nominal_action`` (what the policy asked for) and the applied
+    ``action`` (what the env executed). SB3 hands the buffer the policy's action in its
+    ``[-1, 1]`` scale; with ``store="applied"`` (default) it is replaced by the applied action,
+    rescaled from the env's action box to that scale. See the module docstring for why the
+    applied action is the default; ``store="nominal"`` keeps SB3's behaviour.
 
-    Which one, and why:
+    Works with a single filtered env and with
+    :class:`~ssp_gym.wrappers.sb3_vec.SB3VecEnv` over a
+    :class:`~ssp_gym.wrappers.VectorSafetyFilter` (one info dict per sub-env). With a
+    ``Dict`` observation space (every SSP env) it builds a :class:`SafeDictReplayBuffer`, as
+    SB3 picks ``DictReplayBuffer`` over ``ReplayBuffer`` itself.
 
-    * ``"applied"`` (default): the applied action is what *produced* the transition ``(s, a,
-      s')``. Off-policy critics (SAC, TD3, DDPG) learn ``Q(s, a)`` from the transitions they
-      store, so storing the action that was really executed keeps every stored transition true
-      to the env's dynamics: the critic learns the real consequence of the executed action, and
-      the actor is trained on a correct critic. This is the off-policy-correct choice.
-    * ``"nominal"``: stores the policy's own action with the outcome of the filtered one. The
-      transition is then not what that action would have done (near a zone the filter changed
-      it), so the critic learns "asking for ``a`` here leads to ``s'``": a model of the
-      *filtered* system, in which the filter silently fixes unsafe requests. The policy never
-      learns to avoid the zones by itself and relies on the filter at deployment; use it to
-      study that effect, or when the filter will always be there and only its outcome matters.
+    >>> import gymnasium as gym, ssp_gym
+    >>> from stable_baselines3 import TD3
+    >>> from ssp_gym.wrappers import SafeReplayBuffer, SafetyFilterWrapper
+    >>> env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere"))
+    >>> model = TD3("MultiInputPolicy", env, learning_starts=50, buffer_size=500,
+    ...             policy_kwargs={"net_arch": [16]}, replay_buffer_class=SafeReplayBuffer)
+    >>> model = model.learn(60)
+    >>> model.replay_buffer.store
+    'applied'
 
+    Args:
+        *args: as for ``ReplayBuffer`` (SB3 passes them).
+        store: ``"applied"`` or ``"nominal"``.
+        **kwargs: as for ``ReplayBuffer`` (``optimize_memory_usage``,
+            ``handle_timeout_termination``, ...).
+
+    Raises:
+        KeyError: in :meth:`add`, with ``store="applied"``, if a step's info has no
+            ``"safety"`` entry (the env is not filtered): the buffer never guesses the action.
+    """
+
+    def __new__(cls, buffer_size: int = 0, observation_space: Any = None, *args: Any,
+                **kwargs: Any) -> SafeReplayBuffer:
+        if cls is SafeReplayBuffer and isinstance(observation_space, spaces.Dict):
+            cls = SafeDictReplayBuffer
+        return super().__new__(cls)
+
+    def __init__(self, *args: Any, store: str = "applied", **kwargs: Any) -> None:
+        _check_store(store)
+        super().__init__(*args, **kwargs)
+        self._setup_store(store)
+
+    def add(  # type: ignore[override]
+        self,
+        obs: Any,
+        next_obs: Any,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """Store one transition per env, with the action chosen by ``store``."""
+        super().add(obs, next_obs, self._stored_action(action, infos), reward, done, infos)
+
+
+class SafeDictReplayBuffer(SafeReplayBuffer, DictReplayBuffer):
+    """:class:`SafeReplayBuffer` for ``Dict`` observation spaces (SB3's ``DictReplayBuffer``);
+    ``SafeReplayBuffer(...)`` returns one by itself when the observations are a ``Dict``."""
+
+
+class SafeHerReplayBuffer(_StoreAppliedAction, HerReplayBuffer):
+    """``HerReplayBuffer`` that stores the filter's applied action (or the policy's own).
+
+    As :class:`SafeReplayBuffer`, for goal-conditioned training with hindsight relabelling:
+    ``store="applied"`` (default) replaces the policy's action by ``info["safety"]["action"]``
+    (rescaled to SB3's ``[-1, 1]`` policy scale), ``store="nominal"`` keeps SB3's behaviour.
     HER relabelling only rewrites goals and rewards of stored transitions, so it works the same
     with either choice.
 
@@ -88,21 +211,9 @@ class SafeHerReplayBuffer(HerReplayBuffer):
     """
 
     def __init__(self, *args: Any, store: str = "applied", **kwargs: Any) -> None:
-        if store not in STORE_MODES:
-            raise ValueError(f"store must be one of {STORE_MODES}, got {store!r}")
+        _check_store(store)
         super().__init__(*args, **kwargs)
-        if not isinstance(self.action_space, spaces.Box):
-            raise ValueError(f"SafeHerReplayBuffer needs a Box action space, got "
-                             f"{self.action_space}")
-        self.store = store
-        self._low = self.action_space.low.astype(np.float64)
-        self._high = self.action_space.high.astype(np.float64)
-        #: how many stored transitions had an applied action different from the nominal one
-        self.n_corrected = 0
-
-    def to_policy_scale(self, env_action: np.ndarray) -> np.ndarray:
-        """An env action (in the action box) in SB3's ``[-1, 1]`` policy scale."""
-        return to_policy_scale(env_action, self._low, self._high)
+        self._setup_store(store)
 
     def add(  # type: ignore[override]
         self,
@@ -113,23 +224,8 @@ class SafeHerReplayBuffer(HerReplayBuffer):
         done: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
-        for info in infos:
-            safety = info.get("safety")
-            if safety is not None and bool(safety.get("intervened", False)):
-                self.n_corrected += 1
-        if self.store == "applied":
-            action = np.array(action, dtype=np.float64, copy=True).reshape(
-                (self.n_envs, -1))
-            for i, info in enumerate(infos):
-                safety = info.get("safety")
-                if safety is None:
-                    raise KeyError(
-                        "SafeHerReplayBuffer(store='applied') needs info['safety'] from a "
-                        "safety filter wrapper on every step; wrap the env in "
-                        "SafetyFilterWrapper or use store='nominal'"
-                    )
-                action[i] = self.to_policy_scale(safety["action"])
-        super().add(obs, next_obs, action, reward, done, infos)
+        """Store one transition per env, with the action chosen by ``store``."""
+        super().add(obs, next_obs, self._stored_action(action, infos), reward, done, infos)
 
 
 class SafetyLoggerCallback(BaseCallback):
