@@ -48,12 +48,15 @@ class SSPArgumentParser(argparse.ArgumentParser):
     buries the message, so the usage is left to ``--help`` (named in the line).
     """
 
+    #: subcommand name -> its parser (filled by :func:`build_parser`)
+    commands: dict[str, argparse.ArgumentParser]
+
     def error(self, message: str) -> NoReturn:
         """Print the one-line error and exit with :data:`EXIT_USAGE`."""
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> SSPArgumentParser:
     """Return the full ``ssp-gym`` argument parser."""
     parser = SSPArgumentParser(
         prog="ssp-gym",
@@ -65,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    parser.commands = dict(sub.choices)
     return parser
 
 
@@ -82,7 +86,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     debug = "--debug" in argv
     argv = [a for a in argv if a != "--debug"]
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # reported by the subcommand's parser, so the line names the command
+        command = parser.commands.get(getattr(args, "command", None) or "", parser)
+        command.error(f"unrecognized arguments: {' '.join(extra)}")
     if getattr(args, "func", None) is None:
         parser.print_help()
         return EXIT_USAGE

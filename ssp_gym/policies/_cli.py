@@ -8,7 +8,9 @@ from ssp_gym.cli_args import json_dumps, nogo_arg, non_negative_int, positive_in
 
 __all__ = ["register"]
 
-_TRAIN_ALGOS = ("dex", "dp", "bc", "sac", "ddpg", "td3", "clf")
+_TRAIN_ALGOS = ("dex", "dp", "bc", "sac", "ddpg", "td3", "clf", "ppo")
+#: Algorithms whose policy file ``--sb3-zip`` / ``export`` turn into an SB3 model zip.
+_SB3_ZIP_ALGOS = ("sac", "ddpg", "td3", "dex", "ppo")
 
 # the shared argument types (ssp_gym.cli_args) under this module's short names
 _positive = positive_int
@@ -56,7 +58,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=_non_negative, default=1,
                    help="torch CPU threads (default 1, fastest for these small nets; 0: torch's "
                    "default)")
+    p.add_argument("--n-envs", type=_positive, default=1,
+                   help="ppo: sub-envs stepped together (batched filter with --safety); "
+                   "default 1")
+    p.add_argument("--sb3-zip", action="store_true",
+                   help="SB3 algorithms: also write OUT/model.zip, which SB3's own SAC.load / "
+                   "TD3.load / DDPG.load / PPO.load read (dex: TD3.load)")
     p.set_defaults(func=_train)
+
+    x = subparsers.add_parser(
+        "export", help="write an SB3 policy file as an SB3 model zip (SAC.load, PPO.load, ...)",
+        description="Turn an SB3 policy file (sac, td3, ddpg, dex, ppo) into a zip that SB3's "
+        "own <Algo>.load reads (networks and default settings, no replay buffer). The zip is "
+        "cloudpickled as every SB3 zip; the policy file stays the safe format.",
+    )
+    x.add_argument("--policy", required=True, help="policy file (OUT/policy.pt)")
+    x.add_argument("--out", required=True, help="zip to write (e.g. OUT/model.zip)")
+    x.set_defaults(func=_export)
 
     e = subparsers.add_parser(
         "evaluate", help="evaluate a trained policy (success, collisions, margins)",
@@ -78,6 +96,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _train(args: argparse.Namespace) -> int:
     from ssp_gym.policies.training import train_policy
 
+    if args.sb3_zip and args.algo not in _SB3_ZIP_ALGOS:  # refused before any training
+        raise ValueError(f"--sb3-zip needs an SB3 algorithm {_SB3_ZIP_ALGOS}, not "
+                         f"{args.algo!r}")
     out = args.out or f"runs/{args.algo}-{args.env.split('/')[-1]}"
     res = train_policy(
         args.algo, args.env, nogo=args.nogo, safety=args.safety, steps=args.steps,
@@ -85,10 +106,14 @@ def _train(args: argparse.Namespace) -> int:
         eval_episodes=args.eval_episodes, checkpoint_every=args.checkpoint_every,
         final_episodes=args.final_episodes, demo_root=args.demo_root,
         progress=not args.no_progress, threads=args.threads or None,
-        resume_every=args.resume_every, resume=not args.no_resume,
+        resume_every=args.resume_every, resume=not args.no_resume, n_envs=args.n_envs,
     )
     print(f"wrote {res.out / 'policy.pt'} ({res.wall_seconds:.1f} s, "
           f"{res.seconds_per_10k_steps:.1f} s per 10k steps)")
+    if args.sb3_zip:
+        from ssp_gym.policies.sb3 import export_sb3_zip
+
+        print(f"wrote {export_sb3_zip(res.out / 'policy.pt', res.out / 'model.zip')}")
     if res.final:
         print(f"final success {res.final['success']:.3f}, success w/o violation "
               f"{res.final['success_no_violation']:.3f}, collision rate "
@@ -109,4 +134,11 @@ def _evaluate(args: argparse.Namespace) -> int:
     finally:
         env.close()
     print(json_dumps(res.as_dict()) if args.json else res.summary())
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from ssp_gym.policies.sb3 import export_sb3_zip
+
+    print(f"wrote {export_sb3_zip(args.policy, args.out)}")
     return 0

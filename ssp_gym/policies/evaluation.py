@@ -26,7 +26,7 @@ from ssp_gym.policies.base import Policy, read_policy_file
 __all__ = ["ALGOS", "EvalResult", "evaluate_policy", "load_policy", "make_env"]
 
 #: Every algorithm of :mod:`ssp_gym.policies`.
-ALGOS = ("dex", "dp", "bc", "clf", "sac", "ddpg", "td3")
+ALGOS = ("dex", "dp", "bc", "clf", "sac", "ddpg", "td3", "ppo")
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""SB3 baselines (SAC, DDPG, TD3 with HER) and the safe file format of every SB3 policy.
+"""SB3 baselines (SAC, DDPG, TD3 with HER; PPO) and the safe file format of every SB3 policy.
 
 :func:`make_sb3` builds an algorithm with the settings the paper's comparison implies (DEX's
 shared ones: three 256-unit layers, learning rate 1e-3, gamma 0.99, tau 0.005, batch 128, buffer
@@ -10,6 +10,12 @@ package's policy file (``torch.load(weights_only=True)`` of the policy ``state_d
 metadata; the spaces are rebuilt from JSON). SB3's own ``model.save`` zip also works for
 resuming training: its tensors are read with ``weights_only=True`` too, but its ``data`` entry
 (spaces, schedules, classes) is cloudpickled, so the policy file is what evaluation loads.
+:func:`export_sb3_zip` turns a policy file into such a zip (``ssp-gym export``, ``ssp-gym
+train --sb3-zip``), for users who load models with SB3's own ``SAC.load`` / ``PPO.load``.
+
+PPO (``"ppo"``) trains on-policy from a vector env of ``n_envs`` sub-envs (see
+:mod:`ssp_gym.policies.ppo`); it uses SB3's ``MultiInputPolicy`` with the same standardised
+goal-dict features.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
@@ -26,10 +33,14 @@ from ssp_gym.policies.base import Policy, read_policy_file, write_policy_file
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import NormalizedGoalExtractor
 
-__all__ = ["SB3_ALGOS", "SB3Policy", "make_sb3"]
+__all__ = ["SB3_ALGOS", "SB3Policy", "export_sb3_zip", "make_sb3"]
 
 #: Algorithms built on SB3 (``dex`` is :class:`ssp_gym.policies.DEX`).
-SB3_ALGOS = ("dex", "sac", "ddpg", "td3")
+SB3_ALGOS = ("dex", "sac", "ddpg", "td3", "ppo")
+#: PPO's settings in :func:`make_sb3` (SB3's defaults, with rollouts sized for 100-step
+#: episodes over a few sub-envs).
+PPO_DEFAULTS: dict[str, Any] = {"learning_rate": 3e-4, "n_steps": 256, "batch_size": 256,
+                                "n_epochs": 10, "gamma": 0.99, "gae_lambda": 0.95}
 
 
 def _policy_kwargs(demos: Demonstrations, net_arch: list[int]) -> dict[str, Any]:
@@ -65,6 +76,14 @@ def make_sb3(
     algo = algo.lower()
     if algo not in SB3_ALGOS:
         raise ValueError(f"unknown SB3 algorithm {algo!r}; choose one of {SB3_ALGOS}")
+    if algo == "ppo":
+        from stable_baselines3 import PPO
+
+        settings: dict[str, Any] = {**PPO_DEFAULTS, "seed": seed, "device": "cpu",
+                                    "tensorboard_log": tensorboard_log,
+                                    "policy_kwargs": _policy_kwargs(demos, list(net_arch))}
+        settings.update(overrides)
+        return PPO("MultiInputPolicy", env, **settings)
     if algo == "dex":
         return DEX(env, demos, seed=seed, tensorboard_log=tensorboard_log, net_arch=net_arch,
                    **overrides)
@@ -112,6 +131,10 @@ def _space_from_json(d: Mapping[str, Any]) -> spaces.Space:
 
 
 def _policy_class(algo: str) -> type:
+    if algo == "ppo":
+        from stable_baselines3.common.policies import MultiInputActorCriticPolicy
+
+        return MultiInputActorCriticPolicy
     if algo == "sac":
         from stable_baselines3.sac.policies import MultiInputPolicy as SACMulti
 
@@ -165,7 +188,8 @@ class SB3Policy(Policy):
         return self.sb3_policy.predict(obs, deterministic=deterministic)[0]
 
     def _metadata(self) -> dict[str, Any]:
-        ext = self.sb3_policy.actor.features_extractor
+        owner = self.sb3_policy if self.algo == "ppo" else self.sb3_policy.actor
+        ext = owner.features_extractor
         return {
             "observation_space": _space_to_json(self.sb3_policy.observation_space),
             "action_space": _space_to_json(self.sb3_policy.action_space),
@@ -194,7 +218,7 @@ class SB3Policy(Policy):
             "features_extractor_kwargs": {"mean": tensors[mean_key].tolist(),
                                           "std": tensors[std_key].tolist()},
         }
-        if algo != "sac" or meta["n_critics"] != 2:
+        if algo != "ppo" and (algo != "sac" or meta["n_critics"] != 2):
             kwargs["n_critics"] = meta["n_critics"]
         policy = _policy_class(algo)(obs_space, act_space, lambda _: 0.0, **kwargs)
         policy.load_state_dict(tensors)
@@ -208,7 +232,8 @@ class SB3Policy(Policy):
         dry-run on the ``meta`` device; this reads the layer widths off the tensors instead,
         before anything is built)."""
         arch = [int(w) for w in meta["net_arch"]]
-        actor = "actor.latent_pi." if meta["algo"] == "sac" else "actor.mu."
+        actor = {"sac": "actor.latent_pi.", "ppo": "mlp_extractor.policy_net."}.get(
+            meta["algo"], "actor.mu.")
 
         def widths(prefix: str) -> list[int]:
             found = sorted(
@@ -221,6 +246,11 @@ class SB3Policy(Policy):
         if widths(actor)[: len(arch)] != arch:
             raise ValueError(f"net_arch {arch} declared, but the actor's tensors have layers "
                              f"{widths(actor)}")
+        if meta["algo"] == "ppo":
+            if widths("mlp_extractor.value_net.") != arch:
+                raise ValueError(f"net_arch {arch} declared, but the value net has layers "
+                                 f"{widths('mlp_extractor.value_net.')}")
+            return
         critics = {k.split(".")[1] for k in tensors if k.startswith("critic.qf")}
         if len(critics) != int(meta["n_critics"]):
             raise ValueError(f"n_critics {meta['n_critics']} declared, but the tensors hold "
@@ -245,3 +275,59 @@ class SB3Policy(Policy):
             return cls._from_file(meta, tensors)
         except (KeyError, TypeError, RuntimeError, StopIteration) as exc:
             raise ValueError(f"{path}: the SB3 policy file is inconsistent: {exc}") from exc
+
+
+class _SpacesOnlyEnv(gym.Env):
+    """An env with the policy's spaces only: what an SB3 algorithm needs to be constructed
+    around a trained policy for saving (it is never stepped)."""
+
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space) -> None:
+        self.observation_space = observation_space
+        self.action_space = action_space
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
+        raise RuntimeError("this env only carries spaces; make the real env to run the model")
+
+    def step(self, action: Any) -> Any:
+        raise RuntimeError("this env only carries spaces; make the real env to run the model")
+
+
+def export_sb3_zip(policy_file: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:
+    """Write the SB3 policy in ``policy_file`` as an SB3 model zip that SB3 itself loads.
+
+    ``sac`` / ``td3`` / ``ddpg`` / ``ppo`` files load with ``SAC.load`` / ``TD3.load`` /
+    ``DDPG.load`` / ``PPO.load``; a ``dex`` file (DDPG-like, one critic) with ``TD3.load``.
+    The zip holds the trained networks and the algorithm's default training settings (no
+    replay buffer, no HER settings): load it to predict or to fine-tune with your own
+    settings (``SAC.load(path, env=env, ...)``). Observations keep being standardised inside
+    the policy (:class:`~ssp_gym.policies.networks.NormalizedGoalExtractor`, importable
+    from ssp-gym, which SB3 needs to rebuild it). The zip's ``data`` entry is cloudpickled, as
+    every SB3 zip: load only files you trust; the policy file stays the safe format.
+
+    Returns:
+        the path written (``out``, ``.zip`` added by SB3 if missing).
+    """
+    from stable_baselines3 import DDPG, PPO, SAC, TD3
+
+    policy = SB3Policy.load(policy_file)
+    sb3 = policy.sb3_policy
+    ext = (sb3 if policy.algo == "ppo" else sb3.actor).features_extractor
+    kwargs: dict[str, Any] = {
+        "net_arch": list(policy.net_arch),
+        "features_extractor_class": NormalizedGoalExtractor,
+        "features_extractor_kwargs": {"mean": ext.norm.mean.tolist(),
+                                      "std": ext.norm.std.tolist()},
+    }
+    env = _SpacesOnlyEnv(sb3.observation_space, sb3.action_space)
+    cls = {"sac": SAC, "td3": TD3, "ddpg": DDPG, "dex": TD3, "ppo": PPO}[policy.algo]
+    settings: dict[str, Any] = {"device": "cpu", "policy_kwargs": kwargs}
+    if policy.algo != "ppo":
+        settings.update(buffer_size=1, learning_starts=0)
+        if policy.algo != "sac" or policy.n_critics != 2:
+            kwargs["n_critics"] = policy.n_critics
+    model = cls("MultiInputPolicy", env, **settings)
+    model.policy.load_state_dict(sb3.state_dict())
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(out)
+    return out if out.suffix == ".zip" else out.with_name(out.name + ".zip")

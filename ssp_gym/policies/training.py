@@ -47,7 +47,7 @@ __all__ = ["DEFAULT_STEPS", "TrainResult", "train_policy"]
 #: Default budget per algorithm: env steps (RL) or gradient steps (BC, DP).
 DEFAULT_STEPS: dict[str, int] = {
     "dex": 100_000, "sac": 100_000, "ddpg": 100_000, "td3": 100_000,
-    "bc": 4_000, "dp": 20_000, "clf": 1,
+    "bc": 4_000, "dp": 20_000, "clf": 1, "ppo": 100_000,
 }
 
 
@@ -89,6 +89,7 @@ def train_policy(
     threads: int | None = 1,
     resume_every: int = 10_000,
     resume: bool | Literal["auto"] = True,
+    n_envs: int = 1,
 ) -> TrainResult:
     """Train ``algo`` on ``env_id`` and write the output directory (see the module docstring).
 
@@ -116,6 +117,8 @@ def train_policy(
             ``True``: continue from it, raising :class:`~ssp_gym.policies.resume.ResumeStateError`
             if it is unreadable or was written with other settings; ``"auto"``: continue from it
             when it fits, otherwise warn and start afresh; ``False``: start afresh.
+        n_envs: PPO only: sub-envs stepped together (:mod:`ssp_gym.policies.ppo`); PPO
+            runs always start afresh.
     """
     algo = algo.lower()
     if algo not in ALGOS:
@@ -129,6 +132,8 @@ def train_policy(
             "eval_every, eval_episodes, checkpoint_every, final_episodes and resume_every must "
             "be >= 0"
         )
+    if not isinstance(n_envs, int) or n_envs < 1 or (n_envs > 1 and algo != "ppo"):
+        raise ValueError(f"n_envs must be 1, or >= 1 for ppo; got {n_envs!r} for {algo}")
     if resume not in (True, False, "auto"):
         raise ValueError(f"resume must be True, False or 'auto', got {resume!r}")
     if threads is not None:
@@ -158,6 +163,15 @@ def train_policy(
         policy = _train_offline(algo, env_id, nogo, steps, demos, seed, out, eval_every,
                                 eval_episodes, checkpoint_every, demo_root, progress,
                                 algo_kwargs or {}, evaluate, eval_env)
+    elif algo == "ppo":
+        from ssp_gym.policies.demos import demonstrations
+        from ssp_gym.policies.ppo import train_ppo
+
+        data = demonstrations(env_id, demos, nogo=nogo, root=demo_root, progress=progress)
+        policy = train_ppo(env_id, nogo, safety, steps, n_envs, seed, out, data,
+                           eval_every=eval_every, eval_episodes=eval_episodes,
+                           checkpoint_every=checkpoint_every, evaluate=evaluate,
+                           progress=progress, algo_kwargs=algo_kwargs)
     else:
         settings = {"algo": algo, "env_id": env_id, "nogo": nogo, "safety": safety,
                     "steps": steps, "demos": demos, "seed": seed,

@@ -168,27 +168,37 @@ class SB3VecEnv(VecEnv):
     def _indices(self, indices: VecEnvIndices) -> list[int]:
         return list(self._get_indices(indices))
 
+    def _vector_method(self, name: str) -> Any:
+        """``venv.<name>`` (``get_attr``, ``set_attr``, ``call``) from the outermost vector
+        wrapper that has it: not every ``VectorWrapper`` forwards them (Gymnasium's
+        ``RecordEpisodeStatistics`` does not), and they act on the sub-envs anyway."""
+        v: Any = self.venv
+        while not hasattr(v, name) and hasattr(v, "env"):
+            v = v.env
+        return getattr(v, name)
+
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         """Attribute ``attr_name`` of the asked sub-envs (``VectorEnv.get_attr``)."""
-        values = self.venv.get_attr(attr_name)
+        values = self._vector_method("get_attr")(attr_name)
         return [values[i] for i in self._indices(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         """Set ``attr_name`` to ``value`` on the asked sub-envs (the others keep theirs)."""
         chosen = self._indices(indices)
+        set_attr = self._vector_method("set_attr")
         if len(chosen) == self.num_envs:
-            self.venv.set_attr(attr_name, value)
+            set_attr(attr_name, value)
             return
-        values = list(self.venv.get_attr(attr_name))
+        values = list(self._vector_method("get_attr")(attr_name))
         for i in chosen:
             values[i] = value
-        self.venv.set_attr(attr_name, values)
+        set_attr(attr_name, values)
 
     def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
                    **method_kwargs: Any) -> list[Any]:
         """Call ``method_name`` on the sub-envs (``VectorEnv.call``, which runs on all of
         them) and return the results of the asked ones."""
-        results = self.venv.call(method_name, *method_args, **method_kwargs)
+        results = self._vector_method("call")(method_name, *method_args, **method_kwargs)
         return [results[i] for i in self._indices(indices)]
 
     def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
