@@ -94,7 +94,7 @@ def test_bad_files(reach_demos: Demonstrations, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="not 'dp'"):
         load_policy(good, "dp")
     with pytest.raises(ValueError, match="unknown algorithm"):
-        load_policy(good, "ppo")
+        load_policy(good, "a2c")
     with pytest.raises(ValueError, match="no policy file"):
         load_policy(tmp_path / "missing.pt")
     garbage = tmp_path / "garbage.pt"
