@@ -1,5 +1,5 @@
 """``ssp-gym demo``: the scripted expert on NeedlePick with a cylinder zone, without and with the
-safety layer, and a picture of both runs."""
+safety layer, a picture of both runs and (``--video``) a side-by-side video."""
 
 from __future__ import annotations
 
@@ -8,6 +8,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ssp_gym.cli_args import positive_int
+
+#: Camera size (pixels) of the video panels.
+VIDEO_WIDTH, VIDEO_HEIGHT = 256, 192
 
 
 def register(subparsers: Any) -> None:
@@ -26,6 +31,12 @@ def register(subparsers: Any) -> None:
     demo.add_argument("--seed", type=int, default=0, help="episode seed")
     demo.add_argument("--env", default="SSP/NeedlePick-v0", help="task id")
     demo.add_argument("--nogo", default="cylinder", help="'sphere' or 'cylinder'")
+    demo.add_argument("--video", type=Path, default=None,
+                      help="also write a video (.gif, or .mp4 with the [video] extra): both "
+                      "episodes side by side with the zone, the reference path, the safe margin "
+                      "and a top-down map")
+    demo.add_argument("--frame-every", type=positive_int, default=1,
+                      help="video: one frame every N control steps (default 1; 2 halves a GIF)")
     demo.set_defaults(func=demo_command)
 
 
@@ -119,6 +130,11 @@ def demo_command(args: argparse.Namespace) -> int:
     """Handler of ``ssp-gym demo``."""
     import gymnasium as gym
 
+    if args.video is not None:
+        from ssp_gym.video import VIDEO_SUFFIXES
+
+        if args.video.suffix.lower() not in VIDEO_SUFFIXES:  # refused before any episode
+            raise ValueError(f"--video must end in .gif or .mp4, got {args.video}")
     import ssp_gym  # noqa: F401  (registers the ids)
     from ssp_gym.wrappers import SafetyFilterWrapper
 
@@ -142,4 +158,29 @@ def demo_command(args: argparse.Namespace) -> int:
     _picture(results["bare"], results["safe"], args.out,
              f"{args.env} with a {args.nogo} no-go zone (seed {args.seed})")
     print(f"  picture: {args.out}")
+    if args.video is not None:
+        path = _video(args, SafetyFilterWrapper)
+        print(f"  video: {path} ({path.stat().st_size // 1024} KiB)")
     return 0
+
+
+def _video(args: argparse.Namespace, wrapper: Any) -> Path:
+    """Record both episodes with frames and write the side-by-side video."""
+    import gymnasium as gym
+
+    from ssp_gym.video import compose_frames, record_episode, write_video
+
+    runs = {}
+    for name in ("bare", "safe"):
+        env = gym.make(args.env, nogo=args.nogo, render_mode="rgb_array",
+                       render_width=VIDEO_WIDTH, render_height=VIDEO_HEIGHT)
+        if name == "safe":
+            env = wrapper(env)
+        try:
+            runs[name] = record_episode(env, args.seed, frame_every=args.frame_every)
+        finally:
+            env.close()
+    title = (f"{args.env}, {args.nogo} zone, seed {args.seed}: scripted expert (ignores the "
+             "zone), bare vs SafetyFilterWrapper")
+    frames = compose_frames(runs["bare"], runs["safe"], title)
+    return write_video(frames, args.video, fps=10.0 / args.frame_every)
