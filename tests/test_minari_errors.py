@@ -82,3 +82,25 @@ def test_overwrite_keeps_the_old_dataset_until_the_new_episodes_exist(root: Path
         collect_demonstrations("SSP/NeedleReach-v0", 1, max_steps=2, dataset_id=DS, root=root,
                                overwrite=True, policy=failing_expert, progress=False)
     assert len(load_episodes(DS, root=root)) == 2
+
+
+def test_a_broken_dataset_elsewhere_in_the_store_does_not_break_demonstrations(
+        root: Path) -> None:
+    from ssp_gym.policies.demos import demonstrations
+
+    (root / "broken_id" / "data").mkdir(parents=True)  # what older versions left behind
+    demos = demonstrations("SSP/NeedleReach-v0", 2, root=root, dataset_id=DS)
+    assert len(demos.episodes) == 2
+
+
+def test_train_dynamics_names_a_broken_metadata_file(
+        root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from ssp_gym.cli import main
+
+    data = _copy(root, "badmeta-v0")
+    (data / "metadata.json").write_text("[]")
+    assert main(["train-dynamics", "--dataset", "tests/badmeta-v0", "--root", str(root),
+                 "--out", str(tmp_path / "m.pt"), "--epochs", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("ssp-gym train-dynamics: error: ") and "metadata.json" in err
+    assert not (tmp_path / "m.pt").exists()

@@ -39,11 +39,13 @@ if TYPE_CHECKING:
 __all__ = [
     "check_dataset_id",
     "collect_demonstrations",
+    "dataset_exists",
     "datasets_dir",
     "default_dataset_id",
     "load_episodes",
     "load_transitions",
     "dataset_root",
+    "open_dataset",
 ]
 
 #: Steps per demonstration (the paper: 100 demonstrations of 100 steps).
@@ -337,6 +339,40 @@ def _flat_observations(obs: Any, episode_id: int, key: str) -> np.ndarray:
     return arr
 
 
+def dataset_exists(dataset_id: str, root: str | os.PathLike[str] | None = None) -> bool:
+    """Whether ``dataset_id`` has a folder in the store (``root`` or Minari's). Unlike
+    ``dataset_id in minari.list_local_datasets()`` this reads no metadata, so a broken dataset
+    elsewhere in the store does not make it fail."""
+    with dataset_root(root):
+        return (Path(datasets_dir()) / dataset_id).is_dir()
+
+
+def open_dataset(dataset_id: str, root: str | os.PathLike[str] | None = None) -> MinariDataset:
+    """``minari.load_dataset(dataset_id)`` (from ``root`` when given) with errors that name
+    what to do: a missing dataset, or the ``metadata.json`` file that cannot be read.
+
+    Raises:
+        ValueError: there is no such dataset, or its ``metadata.json`` is not valid.
+    """
+    import minari
+
+    with dataset_root(root):
+        data_dir = Path(datasets_dir()) / dataset_id / "data"
+        try:
+            return minari.load_dataset(dataset_id)
+        except FileNotFoundError as exc:
+            raise ValueError(
+                f"no Minari dataset {dataset_id!r} in {datasets_dir()}: run `ssp-gym collect` "
+                "first or pass the right --root"
+            ) from exc
+        except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(
+                f"{data_dir / 'metadata.json'}: the metadata of Minari dataset {dataset_id!r} "
+                f"is not valid ({type(exc).__name__}: {exc}); delete the dataset and collect "
+                "it again"
+            ) from exc
+
+
 def load_episodes(
     dataset: str | MinariDataset,
     *,
@@ -344,24 +380,11 @@ def load_episodes(
     observation_key: str = "observation",
 ) -> list[Episode]:
     """Read a Minari dataset (an id or a loaded ``MinariDataset``) as :class:`Episode` s."""
-    import minari
 
     with dataset_root(root):
         if isinstance(dataset, str):
             data_dir = Path(datasets_dir()) / dataset / "data"
-            try:
-                ds = minari.load_dataset(dataset)
-            except FileNotFoundError as exc:
-                raise ValueError(
-                    f"no Minari dataset {dataset!r} in {datasets_dir()}: run `ssp-gym collect` "
-                    "first or pass the right --root"
-                ) from exc
-            except (json.JSONDecodeError, KeyError, TypeError) as exc:
-                raise ValueError(
-                    f"{data_dir / 'metadata.json'}: the metadata of Minari dataset {dataset!r} "
-                    f"is not valid ({type(exc).__name__}: {exc}); delete the dataset and "
-                    "collect it again"
-                ) from exc
+            ds = open_dataset(dataset)
         else:
             ds = dataset
             data_dir = Path(getattr(ds.spec, "data_path", "<dataset>"))

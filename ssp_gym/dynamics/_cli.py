@@ -156,21 +156,12 @@ def _print_bounds(model: Any) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    import minari
-
     from ssp_gym.data import dataset_root, load_episodes
+    from ssp_gym.data.minari_io import open_dataset
     from ssp_gym.dynamics import ControlAffineODE, TrainConfig, coverage, train_dynamics
 
     with dataset_root(args.root):
-        try:
-            ds = minari.load_dataset(args.dataset)
-        except FileNotFoundError:
-            from ssp_gym.data.minari_io import datasets_dir
-
-            raise FileNotFoundError(
-                f"no Minari dataset {args.dataset!r} in {datasets_dir()}: run "
-                "`ssp-gym collect --env ID` first or pass the right --root"
-            ) from None
+        ds = open_dataset(args.dataset)  # a missing or broken dataset: a ValueError saying so
         env_id = ds.env_spec.id if ds.env_spec is not None else None
         episodes = load_episodes(ds)
     kwargs: dict[str, Any] = {

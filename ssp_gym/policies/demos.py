@@ -99,17 +99,14 @@ def demonstrations(
     Raises:
         ValueError: the stored dataset has fewer than ``num_episodes`` episodes.
     """
-    import minari
-
-    from ssp_gym.data import collect_demonstrations, dataset_root, default_dataset_id
-    from ssp_gym.data.minari_io import load_episodes
+    from ssp_gym.data import collect_demonstrations, default_dataset_id
+    from ssp_gym.data.minari_io import dataset_exists, load_episodes
 
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     ds_id = dataset_id or default_dataset_id(env_id, nogo)
-    with dataset_root(root):
-        have = ds_id in minari.list_local_datasets()
-    if not have:
+    # (a folder check: minari.list_local_datasets() fails on any broken dataset in the store)
+    if not dataset_exists(ds_id, root):
         collect_demonstrations(
             env_id, num_episodes, seed=seed, dataset_id=ds_id, nogo=nogo, root=root,
             progress=progress,
