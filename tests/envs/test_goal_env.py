@@ -31,6 +31,19 @@ def test_every_bare_id_is_a_goal_env_and_passes_check_env(env_id: str) -> None:
         env.close()
 
 
+@pytest.mark.parametrize("env_id", BARE_IDS)
+def test_every_bare_id_passes_sb3_env_checker(env_id: str) -> None:
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym.make(env_id)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # SB3 warns about anything it finds dubious
+            sb3_check_env(env.unwrapped)  # also checks compute_reward against step's reward
+    finally:
+        env.close()
+
+
 def _rollout(env: gym.Env, steps: int, seed: int = 0) -> list[tuple[Any, ...]]:
     obs, _ = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
