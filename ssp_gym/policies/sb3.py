@@ -62,7 +62,8 @@ def make_sb3(
     net_arch: tuple[int, ...] = (256, 256, 256),
     **overrides: Any,
 ) -> Any:
-    """A ready-to-``learn`` SB3 algorithm: ``"dex"``, ``"sac"``, ``"ddpg"`` or ``"td3"``.
+    """A ready-to-``learn`` SB3 algorithm: ``"dex"``, ``"sac"``, ``"ddpg"``, ``"td3"`` or
+    ``"ppo"`` (:data:`PPO_DEFAULTS`; ``env`` may be an SB3 ``VecEnv`` of several sub-envs).
 
     ``demos`` give DEX its expert and prefilled buffer; the baselines only take their
     observation statistics from them. ``overrides`` go to the algorithm's constructor.
@@ -148,7 +149,7 @@ class SB3Policy(Policy):
     """The actor of a trained SB3 algorithm behind the common interface.
 
     Args:
-        algo: ``"dex"``, ``"sac"``, ``"ddpg"`` or ``"td3"``.
+        algo: ``"dex"``, ``"sac"``, ``"ddpg"``, ``"td3"`` or ``"ppo"``.
         sb3_policy: the algorithm's ``model.policy``.
         net_arch, n_critics: how it was built (stored for :meth:`load`).
     """
