@@ -95,3 +95,20 @@ def test_demo_writes_the_side_by_side_gif(tmp_path: Path,
     assert f"video: {gif}" in capsys.readouterr().out
     with Image.open(gif) as im:
         assert im.size == (2 * 256 + 192, 192 + TITLE_HEIGHT) and im.n_frames >= 2
+
+
+def test_record_video_works_with_the_video_extra(tmp_path: Path) -> None:
+    pytest.importorskip("moviepy")
+    import gymnasium as gym
+    from gymnasium.wrappers import RecordVideo
+
+    import ssp_gym  # noqa: F401  (registers the envs)
+
+    env = RecordVideo(gym.make("SSP/NeedleReach-v0", render_mode="rgb_array", render_width=64,
+                               render_height=48), str(tmp_path), episode_trigger=lambda _: True,
+                      disable_logger=True)
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(env.action_space.sample())
+    env.close()
+    assert [p.suffix for p in tmp_path.iterdir()] == [".mp4"]
