@@ -47,7 +47,7 @@ __all__ = ["DEFAULT_STEPS", "TrainResult", "train_policy"]
 #: Default budget per algorithm: env steps (RL) or gradient steps (BC, DP).
 DEFAULT_STEPS: dict[str, int] = {
     "dex": 100_000, "sac": 100_000, "ddpg": 100_000, "td3": 100_000,
-    "bc": 4_000, "dp": 20_000, "clf": 1,
+    "bc": 4_000, "dp": 20_000, "clf": 1, "ppo": 100_000,
 }
 
 
@@ -118,11 +118,12 @@ def train_policy(
             ``True``: continue from it, raising :class:`~ssp_gym.policies.resume.ResumeStateError`
             if it is unreadable or was written with other settings; ``"auto"``: continue from it
             when it fits, otherwise warn and start afresh; ``False``: start afresh.
-        n_envs: off-policy RL only: envs collecting experience side by side (an SB3 ``VecEnv``;
-            the HER buffer keeps one column per env). DEX keeps its updates per collected
-            episode, the SB3 baselines their updates per transition.
-        vec_env: with ``n_envs > 1``: ``"subproc"`` (one process per env, the envs step in
-            parallel) or ``"dummy"`` (all in this process, one after the other).
+        n_envs: envs collecting experience side by side. Off-policy RL: an SB3 ``VecEnv``
+            (the HER buffer keeps one column per env); DEX keeps its updates per collected
+            episode, the SB3 baselines their updates per transition. PPO: sub-envs stepped
+            together (:mod:`ssp_gym.policies.ppo`); PPO runs always start afresh.
+        vec_env: off-policy RL with ``n_envs > 1``: ``"subproc"`` (one process per env, the
+            envs step in parallel) or ``"dummy"`` (all in this process, one after the other).
     """
     algo = algo.lower()
     if algo not in ALGOS:
@@ -142,8 +143,8 @@ def train_policy(
         raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
     if vec_env not in ("subproc", "dummy"):
         raise ValueError(f"vec_env must be 'subproc' or 'dummy', got {vec_env!r}")
-    if n_envs > 1 and algo not in ("dex", "sac", "ddpg", "td3"):
-        raise ValueError(f"n_envs > 1 is for the off-policy RL algorithms, not {algo!r}")
+    if n_envs > 1 and algo not in ("dex", "sac", "ddpg", "td3", "ppo"):
+        raise ValueError(f"n_envs > 1 is for the RL algorithms, not {algo!r}")
     if threads is not None:
         if threads < 1:
             raise ValueError(f"threads must be >= 1 or None, got {threads}")
@@ -171,6 +172,15 @@ def train_policy(
         policy = _train_offline(algo, env_id, nogo, steps, demos, seed, out, eval_every,
                                 eval_episodes, checkpoint_every, demo_root, progress,
                                 algo_kwargs or {}, evaluate, eval_env)
+    elif algo == "ppo":
+        from ssp_gym.policies.demos import demonstrations
+        from ssp_gym.policies.ppo import train_ppo
+
+        data = demonstrations(env_id, demos, nogo=nogo, root=demo_root, progress=progress)
+        policy = train_ppo(env_id, nogo, safety, steps, n_envs, seed, out, data,
+                           eval_every=eval_every, eval_episodes=eval_episodes,
+                           checkpoint_every=checkpoint_every, evaluate=evaluate,
+                           progress=progress, algo_kwargs=algo_kwargs)
     else:
         settings = {"algo": algo, "env_id": env_id, "nogo": nogo, "safety": safety,
                     "steps": steps, "demos": demos, "seed": seed,
