@@ -26,6 +26,57 @@ def _non_negative(text: str) -> int:
     return value
 
 
+def _dims(text: str) -> tuple[int, ...]:
+    try:
+        dims = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        dims = ()
+    if not dims or min(dims) < 1:
+        raise argparse.ArgumentTypeError(f"must be positive integers separated by commas, got "
+                                         f"{text!r}")
+    return dims
+
+
+#: ``ssp-gym train`` options of the diffusion policy -> DiffusionConfig field.
+_DP_OPTIONS = {"n_obs": "n_obs", "horizon": "horizon", "n_action": "n_action",
+               "denoiser": "denoiser", "down_dims": "down_dims",
+               "inference_steps": "inference_steps", "eta": "eta", "dp_batch_size": "batch_size",
+               "dp_lr": "lr"}
+
+
+def _add_dp_args(p: argparse.ArgumentParser) -> None:
+    dp = p.add_argument_group("diffusion policy (--algo dp only; defaults: Chi et al.'s horizons)")
+    dp.add_argument("--n-obs", type=_positive, default=None,
+                    help="observation horizon: states the policy is conditioned on (default 2)")
+    dp.add_argument("--horizon", type=_positive, default=None,
+                    help="prediction horizon: actions sampled at once (default 16)")
+    dp.add_argument("--n-action", type=_positive, default=None,
+                    help="action horizon: actions executed before sampling again (default 8)")
+    dp.add_argument("--denoiser", choices=("unet", "mlp"), default=None,
+                    help="denoiser network: 1-D conv U-Net with FiLM (default) or MLP")
+    dp.add_argument("--down-dims", type=_dims, default=None,
+                    help="U-Net channels per level (default 16,32)")
+    dp.add_argument("--inference-steps", type=_positive, default=None,
+                    help="denoising steps per sample (default 10; 100 with --eta 1 is DDPM)")
+    dp.add_argument("--eta", type=float, default=None,
+                    help="DDIM stochasticity in [0, 1] (default 0)")
+    dp.add_argument("--dp-batch-size", type=_positive, default=None,
+                    help="samples per gradient step (default 64)")
+    dp.add_argument("--dp-lr", type=float, default=None,
+                    help="peak AdamW learning rate (default 1e-3)")
+
+
+def _dp_kwargs(args: argparse.Namespace) -> dict:
+    """The DiffusionConfig overrides given on the command line (refused for other algos)."""
+    given = {field: getattr(args, opt) for opt, field in _DP_OPTIONS.items()
+             if getattr(args, opt, None) is not None}
+    if given and args.algo != "dp":
+        flags = ", ".join("--" + opt.replace("_", "-") for opt in _DP_OPTIONS
+                          if getattr(args, opt, None) is not None)
+        raise SystemExit(f"ssp-gym train: {flags} only apply to --algo dp")
+    return given
+
+
 def _add_env_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env", required=True, help="SSP env id, e.g. SSP/NeedleReach-v0")
     p.add_argument("--nogo", type=nogo_arg, default=None,
@@ -67,6 +118,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=_non_negative, default=1,
                    help="torch CPU threads (default 1, fastest for these small nets; 0: torch's "
                    "default)")
+    _add_dp_args(p)
     p.set_defaults(func=_train)
 
     e = subparsers.add_parser(
@@ -95,6 +147,7 @@ def _train(args: argparse.Namespace) -> int:
         final_episodes=args.final_episodes, demo_root=args.demo_root,
         progress=not args.no_progress, threads=args.threads or None,
         resume_every=args.resume_every, resume=not args.no_resume,
+        algo_kwargs=_dp_kwargs(args) or None,
     )
     print(f"wrote {res.out / 'policy.pt'} ({res.wall_seconds:.1f} s, "
           f"{res.seconds_per_10k_steps:.1f} s per 10k steps)")

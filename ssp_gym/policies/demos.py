@@ -79,6 +79,46 @@ class Demonstrations:
         )
         return flat.mean(axis=0), np.maximum(flat.std(axis=0), min_std)
 
+    def obs_range(self, keys: tuple[str, ...] = OBS_KEYS) -> tuple[np.ndarray, np.ndarray]:
+        """Per-entry minimum and maximum of ``keys`` over every recorded observation (final ones
+        included): the statistics of a min-max normaliser
+        (:class:`~ssp_gym.policies.networks.RangeNormalizer`)."""
+        flat = np.concatenate(
+            [np.concatenate([e.obs[k] for k in keys], axis=-1) for e in self.episodes]
+        )
+        return flat.min(axis=0), flat.max(axis=0)
+
+    def action_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-entry minimum and maximum of the demonstrated actions."""
+        actions = np.concatenate([e.actions for e in self.episodes])
+        return actions.min(axis=0), actions.max(axis=0)
+
+    def sequences(self, n_obs: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+        """Observation histories and action sequences around every demonstrated step.
+
+        For each step ``t`` of each episode (``T`` steps): the flat states
+        ``[observation, desired_goal]`` at ``t - n_obs + 1 .. t`` and the actions at
+        ``t - n_obs + 1 .. t - n_obs + horizon``. Indices before the start repeat the first entry
+        (as a policy pads its history at an episode's start) and actions after the end repeat the
+        last one, so every step the policy acts at is a training sample (Chi et al.'s sequence
+        sampler with its edge padding).
+
+        Returns:
+            ``(N, n_obs, d)`` states and ``(N, horizon, m)`` actions, ``N`` the number of steps.
+        """
+        if n_obs < 1 or horizon < 1:
+            raise ValueError(f"n_obs and horizon must be >= 1, got {n_obs} and {horizon}")
+        obs_out, act_out = [], []
+        for e in self.episodes:
+            steps = e.actions.shape[0]
+            states = flat_state({k: e.obs[k] for k in OBS_KEYS})
+            t = np.arange(steps)[:, None]
+            obs_idx = np.clip(t + np.arange(n_obs)[None] - (n_obs - 1), 0, steps - 1)
+            act_idx = np.clip(t + np.arange(horizon)[None] - (n_obs - 1), 0, steps - 1)
+            obs_out.append(states[obs_idx])
+            act_out.append(e.actions[act_idx])
+        return np.concatenate(obs_out), np.concatenate(act_out)
+
 
 def demonstrations(
     env_id: str,

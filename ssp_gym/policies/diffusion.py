@@ -1,46 +1,94 @@
-"""Diffusion policy: a DDPM over the action conditioned on the state (Chi et al. 2023, the
-paper's "Diffusion-based Imitation Learning"), with a small MLP denoiser.
+"""Diffusion policy (Chi et al., RSS 2023, the low-dimensional variant; the paper's
+"Diffusion-based Imitation Learning"): a DDPM over action sequences conditioned on the recent
+observations, executed with a receding horizon.
 
-Noise schedule: the squared-cosine schedule of Nichol & Dhariwal (2021) over ``K`` training
+**Horizons.** From the last ``n_obs`` states ``s_{t-n_obs+1..t}`` (flat
+``[observation, desired_goal]``) the policy samples ``horizon`` actions
+``a_{t-n_obs+1..t-n_obs+horizon}``, executes the ``n_action`` of them that start at ``t`` and
+then samples again (Chi et al.: 2, 16, 8). Each sub-env of a batched call has its own state
+history and action queue; ``predict(..., episode_start=flags)`` (SB3's argument) empties the
+queue of every sub-env whose flag is set and fills its history with its first observation, as
+the training windows are padded (:meth:`~ssp_gym.policies.demos.Demonstrations.sequences`). A
+call with another batch size than the last one starts every sub-env afresh.
+
+**Normalisation.** States and actions are min-max mapped to ``[-1, 1]`` with the
+demonstrations' ranges; entries that are constant in the data (below
+:data:`~ssp_gym.policies.networks.MIN_RANGE`) are only centred, never scaled
+(:class:`~ssp_gym.policies.networks.RangeNormalizer`). A constant action entry (the yaw of a
+task whose expert never turns the tool) is emitted at its demonstrated value: the only variation
+the sampler could add there is its own error, which would accumulate into a turned tool.
+
+**Diffusion.** The squared-cosine schedule of Nichol & Dhariwal (2021) over ``K`` training
 steps, ``alpha_bar(k) = cos^2(((k / K) + s) / (1 + s) * pi / 2) / cos^2(s / (1 + s) * pi / 2)``
-with ``s = 0.008`` and ``mu_k = 1 - alpha_bar(k) / alpha_bar(k - 1)`` clipped to ``0.999`` (the
-paper's ``q(a^k | a^{k-1}) = N(sqrt(1 - mu_k) a^{k-1}, mu_k I)``). The denoiser ``g(a^k, k, s)``
-predicts the added noise; training minimises ``||eps - g(a^k, k, s)||^2``.
+with ``s = 0.008`` and ``beta_k = 1 - alpha_bar(k) / alpha_bar(k - 1)`` clipped to ``0.999``. The
+denoiser ``eps(a^k, k, s)`` predicts the added noise; training minimises
+``||eps - eps(sqrt(ab_k) a + sqrt(1 - ab_k) eps, k, s)||^2`` over the whole sequence. Sampling
+with ``inference_steps`` steps walks an evenly spaced subsequence of the ``K`` steps with the
+DDIM update (Song et al. 2021): from ``a^k`` to the next step ``j < k`` (``ab = alpha_bar``)
 
-Sampling with ``inference_steps`` steps walks an evenly spaced subsequence of the ``K`` steps with
-the DDIM update (Song et al. 2021): from ``a^k``,
-
-    a0 = clip((a^k - sqrt(1 - ab_k) g) / sqrt(ab_k), -1, 1)
+    a0 = clip((a^k - sqrt(1 - ab_k) eps) / sqrt(ab_k), -1, 1)
     sigma = eta * sqrt((1 - ab_j) / (1 - ab_k)) * sqrt(1 - ab_k / ab_j)
-    a^j = sqrt(ab_j) a0 + sqrt(1 - ab_j - sigma^2) g + sigma z
+    a^j = sqrt(ab_j) a0 + sqrt(1 - ab_j - sigma^2) eps + sigma z.
 
-for the next step ``j < k`` (``ab = alpha_bar``). With ``inference_steps == K`` and ``eta = 1``
-this is exactly the DDPM ancestral step ``alpha_1 (a^k - alpha_2 g) + N(0, alpha_3)`` of the
-paper; ``eta = 0`` is deterministic given the initial noise. Every random draw comes from a
-``torch.Generator`` seeded with ``seed``; ``predict(deterministic=True)`` reseeds it at every call,
-so one observation always gives one action.
+``eta = 0`` is DDIM; ``inference_steps == K`` with ``eta = 1`` is exactly DDPM's ancestral
+sampler (Chi et al.'s low-dimensional setting, 100 network calls per sample).
+
+**Noise.** Every draw (the initial ``a^K`` and the ``z``) comes from one ``torch.Generator``
+owned by the policy and seeded with ``seed`` when the policy is built or loaded (and by
+:meth:`DiffusionPolicy.reseed`): consecutive calls get fresh noise, and the same sequence of
+calls on a freshly loaded policy gives the same actions. ``deterministic`` does not freeze the
+noise: a sampler fed the same noise at every call can lock onto one mode of a multimodal action
+and repeat it while the state does not change (a grasp that never lifts).
+
+**Denoiser.** :class:`~ssp_gym.policies.unet1d.ConditionalUnet1D` (default) or
+:class:`~ssp_gym.policies.unet1d.MLPDenoiser`, conditioned on the flattened normalised history.
+
+**Training** (:func:`train_diffusion`): AdamW (betas 0.95/0.999, weight decay 1e-6, Chi et
+al.'s), a linear warm-up then cosine decay of the learning rate, and an exponential moving
+average of the weights with Chi et al.'s warm-up ``decay = min(1 - (1 + step) ** -0.75,
+0.9999)``. The EMA weights are the policy's: they are evaluated, checkpointed and saved. The
+peak learning rate defaults to 1e-3, not Chi et al.'s 1e-4: their 1e-4 is set for networks
+~700 times larger trained for thousands of epochs, while this policy gets the paper's 20k
+gradient steps; with 1e-4 the small U-Net is still far from converged at that budget (README
+"Measured" has the comparison).
+
+The schedule and the DDIM/DDPM steps are written here (a dozen lines) rather than taken from the
+``diffusers`` library: that package would add a heavy dependency for two formulas, its
+schedulers work on per-call step lists and tensors that add overhead to every CPU sample, and
+this way the noise stays under the policy's own generator.
 """
 
 from __future__ import annotations
 
+import copy
 import math
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from ssp_gym.policies.base import Policy, flat_state
+from ssp_gym.policies.base import Policy, flat_state, read_policy_file
 from ssp_gym.policies.demos import Demonstrations
-from ssp_gym.policies.networks import Normalizer, mlp
+from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
+from ssp_gym.policies.unet1d import ConditionalUnet1D, MLPDenoiser
 
-__all__ = ["DiffusionConfig", "DiffusionPolicy", "cosine_schedule", "train_diffusion"]
+__all__ = ["DENOISERS", "DP_FORMAT", "DiffusionConfig", "DiffusionPolicy", "cosine_schedule",
+           "train_diffusion"]
+
+#: Denoiser networks :class:`DiffusionPolicy` can use.
+DENOISERS = ("unet", "mlp")
+#: Version of the DP's own file content (action chunks, min-max statistics, U-Net or MLP).
+#: Files without it hold the earlier single-step design and cannot be loaded.
+DP_FORMAT = 2
 
 
 def cosine_schedule(num_steps: int, s: float = 0.008, max_beta: float = 0.999) -> torch.Tensor:
-    """The squared-cosine ``mu_k`` (DDPM's ``beta_k``), ``k = 1..K`` as a ``(K,)`` tensor."""
+    """The squared-cosine ``beta_k``, ``k = 1..K`` as a ``(K,)`` tensor."""
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
 
@@ -52,26 +100,25 @@ def cosine_schedule(num_steps: int, s: float = 0.008, max_beta: float = 0.999) -
     return torch.tensor(betas, dtype=torch.float32)
 
 
-def _timestep_embedding(k: torch.Tensor, dim: int) -> torch.Tensor:
-    """Sinusoidal embedding ``(N, dim)`` of integer steps ``(N,)``."""
-    half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / half)
-    args = k.float()[:, None] * freqs[None]
-    return torch.cat([torch.sin(args), torch.cos(args)], dim=1)
-
-
 class DiffusionPolicy(Policy):
-    """DDPM action sampler conditioned on ``[observation, desired_goal]`` (see the module doc).
+    """Receding-horizon DDPM/DDIM action-sequence sampler (see the module docstring).
 
     Args:
         obs_dim, goal_dim: sizes of ``observation`` and ``desired_goal``.
-        mean, std: normalisation statistics of the concatenated state.
-        action_dim: action size.
-        hidden: denoiser hidden widths.
-        num_train_steps: ``K``, diffusion steps of the schedule.
-        inference_steps: denoising steps at inference (``1..K``).
-        eta: DDIM stochasticity (0 deterministic, 1 DDPM-like).
-        embed_dim: size of the step embedding.
+        obs_low, obs_high: range of the flat state ``[observation, desired_goal]`` in the data.
+        action_low, action_high: range of the actions in the data.
+        n_obs: observation horizon (states the policy is conditioned on).
+        horizon: prediction horizon (actions sampled at once).
+        n_action: action horizon (actions executed before sampling again);
+            ``n_obs - 1 + n_action <= horizon``.
+        denoiser: ``"unet"`` (:class:`~ssp_gym.policies.unet1d.ConditionalUnet1D`) or ``"mlp"``.
+        down_dims, kernel_size, n_groups: U-Net channels per level, temporal kernel, GroupNorm
+            groups.
+        hidden: MLP-denoiser hidden widths.
+        step_embed_dim: size of the diffusion-step embedding.
+        num_train_steps: ``K``, steps of the noise schedule.
+        inference_steps: denoising steps per sample (``1..K``).
+        eta: DDIM stochasticity (0: DDIM; 1 with ``inference_steps == K``: DDPM).
         seed: seed of the initialisation and of the sampling generator.
     """
 
@@ -81,36 +128,77 @@ class DiffusionPolicy(Policy):
         self,
         obs_dim: int,
         goal_dim: int,
-        mean: np.ndarray | Sequence[float],
-        std: np.ndarray | Sequence[float],
-        action_dim: int = 5,
+        obs_low: np.ndarray | Sequence[float],
+        obs_high: np.ndarray | Sequence[float],
+        action_low: np.ndarray | Sequence[float],
+        action_high: np.ndarray | Sequence[float],
+        *,
+        n_obs: int = 2,
+        horizon: int = 16,
+        n_action: int = 8,
+        denoiser: str = "unet",
+        down_dims: Sequence[int] = (16, 32),
+        kernel_size: int = 5,
+        n_groups: int = 8,
         hidden: Sequence[int] = (256, 256),
+        step_embed_dim: int = 32,
         num_train_steps: int = 100,
         inference_steps: int = 10,
         eta: float = 0.0,
-        embed_dim: int = 32,
         seed: int = 0,
     ) -> None:
-        if obs_dim < 1 or goal_dim < 0 or action_dim < 1 or embed_dim < 2 or embed_dim % 2:
-            raise ValueError("obs_dim, action_dim >= 1, goal_dim >= 0, embed_dim even >= 2")
+        if obs_dim < 1 or goal_dim < 0:
+            raise ValueError(f"obs_dim must be >= 1 and goal_dim >= 0, got {obs_dim}, {goal_dim}")
+        if n_obs < 1 or n_action < 1 or horizon < n_obs - 1 + n_action:
+            raise ValueError(
+                f"need n_obs >= 1, n_action >= 1 and horizon >= n_obs - 1 + n_action, got "
+                f"n_obs={n_obs}, horizon={horizon}, n_action={n_action}"
+            )
+        if denoiser not in DENOISERS:
+            raise ValueError(f"denoiser must be one of {DENOISERS}, got {denoiser!r}")
+        if num_train_steps < 1:
+            raise ValueError(f"num_train_steps must be >= 1, got {num_train_steps}")
         if not 0.0 <= eta <= 1.0:
             raise ValueError(f"eta must be in [0, 1], got {eta}")
-        self.obs_dim, self.goal_dim, self.action_dim = int(obs_dim), int(goal_dim), int(action_dim)
+        if denoiser == "unet" and horizon % (2 ** (len(down_dims) - 1)):
+            raise ValueError(
+                f"the U-Net halves the horizon {len(down_dims) - 1} times: horizon {horizon} "
+                f"must be divisible by {2 ** (len(down_dims) - 1)} (or use fewer down_dims)"
+            )
+        self.obs_dim, self.goal_dim = int(obs_dim), int(goal_dim)
+        self.obs_norm = RangeNormalizer(obs_low, obs_high, MIN_RANGE)
+        self.act_norm = RangeNormalizer(action_low, action_high, MIN_RANGE)
+        if self.obs_norm.low.shape[0] != self.obs_dim + self.goal_dim:
+            raise ValueError(f"obs_low/obs_high must have {self.obs_dim + self.goal_dim} "
+                             f"entries (observation + goal), got {self.obs_norm.low.shape[0]}")
+        self.action_dim = int(self.act_norm.low.shape[0])
+        self.n_obs, self.horizon, self.n_action = int(n_obs), int(horizon), int(n_action)
+        self.denoiser = denoiser
+        self.down_dims = tuple(int(d) for d in down_dims)
+        self.kernel_size, self.n_groups = int(kernel_size), int(n_groups)
         self.hidden = tuple(int(h) for h in hidden)
+        self.step_embed_dim = int(step_embed_dim)
         self.num_train_steps = int(num_train_steps)
-        self.embed_dim = int(embed_dim)
         self.eta = float(eta)
         self.seed = int(seed)
         self.betas = cosine_schedule(self.num_train_steps)
         self.alpha_bar = torch.cumprod(1.0 - self.betas, dim=0)
         self.inference_steps = self._check_inference_steps(inference_steps)
-        torch.manual_seed(seed)
-        self.norm = Normalizer(mean, std)
-        if self.norm.mean.shape[0] != obs_dim + goal_dim:
-            raise ValueError(f"mean/std must have {obs_dim + goal_dim} entries")
-        self.net = mlp([action_dim + embed_dim + obs_dim + goal_dim, *self.hidden, action_dim],
-                       activation=nn.Mish)
-        self.generator = torch.Generator().manual_seed(self.seed)
+        torch.manual_seed(self.seed)
+        self.net = self.make_denoiser()
+        self.net.eval()
+        self.generator = torch.Generator()
+        self.reseed()
+
+    # ------------------------------------------------------------------ construction helpers
+    def make_denoiser(self) -> nn.Module:
+        """A new, randomly initialised denoiser of this policy's architecture."""
+        cond_dim = self.n_obs * (self.obs_dim + self.goal_dim)
+        if self.denoiser == "mlp":
+            return MLPDenoiser(self.action_dim, self.horizon, cond_dim, self.hidden,
+                               self.step_embed_dim)
+        return ConditionalUnet1D(self.action_dim, cond_dim, self.down_dims, self.kernel_size,
+                                 self.n_groups, self.step_embed_dim)
 
     def _check_inference_steps(self, n: int) -> int:
         if not 1 <= int(n) <= self.num_train_steps:
@@ -121,46 +209,81 @@ class DiffusionPolicy(Policy):
         return int(n)
 
     def set_inference_steps(self, n: int) -> None:
-        """Change the number of denoising steps used by :meth:`predict`."""
+        """Change the number of denoising steps per sample."""
         self.inference_steps = self._check_inference_steps(n)
 
     def parameters(self) -> Any:
-        """Trainable parameters."""
+        """Parameters of the (EMA) denoiser the policy samples with."""
         return self.net.parameters()
 
-    def noise_prediction(self, a_k: torch.Tensor, k: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """``g(a^k, k, s)`` for noisy actions ``(N, m)``, steps ``(N,)`` (0-based), states."""
-        inp = torch.cat([a_k, _timestep_embedding(k, self.embed_dim), self.norm(x)], dim=1)
-        return self.net(inp)
+    def reseed(self, seed: int | None = None) -> None:
+        """Restart the sampling generator from ``seed`` (default: the policy's) and every queue."""
+        self.generator.manual_seed(self.seed if seed is None else int(seed))
+        self.reset()
 
-    def loss(self, x: torch.Tensor, a0: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-        """The denoising loss on a batch of states ``x`` and clean actions ``a0``."""
+    def reset(self, indices: Sequence[int] | np.ndarray | None = None) -> None:
+        """Empty the action queue and history of the sub-envs ``indices`` (all when ``None``)."""
+        if indices is None:
+            self._history: np.ndarray | None = None  # (N, n_obs, d) flat states
+            self._queue: np.ndarray | None = None  # (N, n_action, m) actions to execute
+            self._left = np.zeros(0, dtype=int)  # actions left in each queue
+            self._fresh = np.zeros(0, dtype=bool)  # the history must be refilled
+            self._pending_starts: np.ndarray | None = None
+            return
+        idx = np.asarray(indices, dtype=int)
+        if self._history is not None:
+            self._left[idx] = 0
+            self._fresh[idx] = True
+
+    # ------------------------------------------------------------------------- the diffusion
+    def loss(
+        self, obs_seq: torch.Tensor, act_seq: torch.Tensor, generator: torch.Generator,
+        net: nn.Module | None = None,
+    ) -> torch.Tensor:
+        """Denoising loss on raw state histories ``(B, n_obs, d)`` and action sequences
+        ``(B, horizon, m)``; ``net`` (default the policy's) is the denoiser being trained."""
+        net = self.net if net is None else net
+        cond = self.obs_norm(obs_seq).flatten(1)
+        a0 = self.act_norm(act_seq)
         n = a0.shape[0]
         k = torch.randint(0, self.num_train_steps, (n,), generator=generator)
         eps = torch.randn(a0.shape, generator=generator)
-        ab = self.alpha_bar[k][:, None]
+        ab = self.alpha_bar[k][:, None, None]
         a_k = ab.sqrt() * a0 + (1 - ab).sqrt() * eps
-        return nn.functional.mse_loss(self.noise_prediction(a_k, k, x), eps)
+        return nn.functional.mse_loss(net(a_k, k, cond), eps)
+
+    def _step_list(self) -> list[int]:
+        steps = np.linspace(self.num_train_steps - 1, 0, self.inference_steps).round()
+        return list(dict.fromkeys(int(s) for s in steps))  # strictly decreasing, unique
 
     @torch.no_grad()
-    def sample(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Actions ``(N, m)`` for states ``(N, d)`` (see the module docstring)."""
-        gen = generator if generator is not None else self.generator
-        n = x.shape[0]
-        steps = np.linspace(self.num_train_steps - 1, 0, self.inference_steps).round().astype(int)
-        steps = list(dict.fromkeys(int(s) for s in steps))  # strictly decreasing, unique
-        a = torch.randn((n, self.action_dim), generator=gen)
+    def sample(self, obs_seq: torch.Tensor, generator: torch.Generator | None = None
+               ) -> torch.Tensor:
+        """Action sequences ``(B, horizon, m)`` (raw units) for state histories
+        ``(B, n_obs, d)``, drawing noise from ``generator`` (default the policy's)."""
+        gen = self.generator if generator is None else generator
+        n = obs_seq.shape[0]
+        cond = self.obs_norm(obs_seq).flatten(1)
+        steps = self._step_list()
+        ab_all = self.alpha_bar.tolist()
+        a = torch.randn((n, self.horizon, self.action_dim), generator=gen)
         for i, k in enumerate(steps):
-            ab = self.alpha_bar[k]
-            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.tensor(1.0)
-            eps = self.noise_prediction(a, torch.full((n,), k, dtype=torch.long), x)
-            a0 = ((a - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1.0, 1.0)
-            sigma = self.eta * ((1 - ab_prev) / (1 - ab) * (1 - ab / ab_prev)).clamp(min=0).sqrt()
-            dir_coef = (1 - ab_prev - sigma**2).clamp(min=0).sqrt()
-            a = ab_prev.sqrt() * a0 + dir_coef * eps
-            if i + 1 < len(steps) and float(sigma) > 0:
+            ab = ab_all[k]
+            ab_prev = ab_all[steps[i + 1]] if i + 1 < len(steps) else 1.0
+            eps = self.net(a, torch.full((n,), k, dtype=torch.long), cond)
+            a0 = ((a - math.sqrt(1 - ab) * eps) / math.sqrt(ab)).clamp(-1.0, 1.0)
+            sigma = self.eta * math.sqrt(max((1 - ab_prev) / (1 - ab) * (1 - ab / ab_prev), 0.0))
+            a = math.sqrt(ab_prev) * a0 + math.sqrt(max(1 - ab_prev - sigma**2, 0.0)) * eps
+            if sigma > 0 and i + 1 < len(steps):
                 a = a + sigma * torch.randn(a.shape, generator=gen)
-        return a.clamp(-1.0, 1.0)
+        actions = self.act_norm.inverse(a.clamp(-1.0, 1.0))
+        held = self.act_norm.constant
+        actions[..., held] = self.act_norm.centre[held]
+        return actions
+
+    # ----------------------------------------------------------------- receding-horizon acting
+    def _episode_start(self, starts: np.ndarray) -> None:
+        self._pending_starts = starts
 
     def _act(self, obs: dict[str, np.ndarray], deterministic: bool) -> np.ndarray:
         x = flat_state(obs)
@@ -169,57 +292,135 @@ class DiffusionPolicy(Policy):
                 f"this policy takes observation+goal of {self.obs_dim}+{self.goal_dim} entries, "
                 f"got {x.shape[1]}: was it trained on another task?"
             )
-        gen = torch.Generator().manual_seed(self.seed) if deterministic else self.generator
-        return self.sample(torch.as_tensor(x, dtype=torch.float32), gen).numpy()
+        n = x.shape[0]
+        starts, self._pending_starts = self._pending_starts, None
+        if starts is not None and starts.shape != (n,):
+            raise ValueError(f"episode_start must have one flag per observation ({n}), got "
+                             f"shape {starts.shape}")
+        if self._history is None or self._history.shape[0] != n:
+            self._history = np.repeat(x[:, None], self.n_obs, axis=1)
+            self._queue = np.zeros((n, self.n_action, self.action_dim))
+            self._left = np.zeros(n, dtype=int)
+            self._fresh = np.zeros(n, dtype=bool)
+        else:
+            self._history = np.roll(self._history, -1, axis=1)
+            self._history[:, -1] = x
+        assert self._queue is not None
+        restart = self._fresh if starts is None else (self._fresh | starts)
+        if restart.any():
+            self._history[restart] = x[restart, None]
+            self._left[restart] = 0
+            self._fresh[:] = False
+        need = self._left == 0
+        if need.any():
+            hist = torch.as_tensor(self._history[need], dtype=torch.float32)
+            chunk = self.sample(hist).numpy()
+            self._queue[need] = chunk[:, self.n_obs - 1 : self.n_obs - 1 + self.n_action]
+            self._left[need] = self.n_action
+        out = self._queue[np.arange(n), self.n_action - self._left]
+        self._left -= 1
+        return out
 
+    # ------------------------------------------------------------------------------ the file
     def _metadata(self) -> dict[str, Any]:
         return {
-            "obs_dim": self.obs_dim, "goal_dim": self.goal_dim, "action_dim": self.action_dim,
-            "hidden": list(self.hidden), "num_train_steps": self.num_train_steps,
-            "inference_steps": self.inference_steps, "eta": self.eta,
-            "embed_dim": self.embed_dim, "seed": self.seed,
+            "dp_format": DP_FORMAT, "obs_dim": self.obs_dim, "goal_dim": self.goal_dim,
+            "n_obs": self.n_obs, "horizon": self.horizon, "n_action": self.n_action,
+            "denoiser": self.denoiser, "down_dims": list(self.down_dims),
+            "kernel_size": self.kernel_size, "n_groups": self.n_groups,
+            "hidden": list(self.hidden), "step_embed_dim": self.step_embed_dim,
+            "num_train_steps": self.num_train_steps, "inference_steps": self.inference_steps,
+            "eta": self.eta, "seed": self.seed, "min_range": self.obs_norm.min_range,
         }
 
     def _tensors(self) -> dict[str, Any]:
         out = {f"net.{k}": v for k, v in self.net.state_dict().items()}
-        out.update({f"norm.{k}": v for k, v in self.norm.state_dict().items()})
+        out.update({f"obs_norm.{k}": v for k, v in self.obs_norm.state_dict().items()})
+        out.update({f"act_norm.{k}": v for k, v in self.act_norm.state_dict().items()})
         return out
 
     @classmethod
     def _from_file(cls, meta: dict[str, Any], tensors: dict[str, Any]) -> DiffusionPolicy:
         pol = cls(
-            meta["obs_dim"], meta["goal_dim"], tensors["norm.mean"].numpy(),
-            tensors["norm.std"].numpy(), meta["action_dim"], meta["hidden"],
-            meta["num_train_steps"], meta["inference_steps"], meta["eta"], meta["embed_dim"],
-            meta["seed"],
+            meta["obs_dim"], meta["goal_dim"], tensors["obs_norm.low"].numpy(),
+            tensors["obs_norm.high"].numpy(), tensors["act_norm.low"].numpy(),
+            tensors["act_norm.high"].numpy(), n_obs=meta["n_obs"], horizon=meta["horizon"],
+            n_action=meta["n_action"], denoiser=meta["denoiser"], down_dims=meta["down_dims"],
+            kernel_size=meta["kernel_size"], n_groups=meta["n_groups"], hidden=meta["hidden"],
+            step_embed_dim=meta["step_embed_dim"], num_train_steps=meta["num_train_steps"],
+            inference_steps=meta["inference_steps"], eta=meta["eta"], seed=meta["seed"],
         )
         pol.net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
         return pol
 
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> DiffusionPolicy:
+        """Read a policy written by :meth:`save`; ``ValueError`` on a wrong or broken file, and
+        on a file of the earlier single-step design (it must be retrained)."""
+        meta, tensors = read_policy_file(path, expected_algo=cls.algo)
+        if meta.get("dp_format") != DP_FORMAT:
+            raise ValueError(
+                f"{Path(path)} holds a diffusion policy of an earlier ssp-gym design (one action "
+                f"per call, an MLP on mean/std-normalised states; dp_format "
+                f"{meta.get('dp_format')}, this ssp-gym reads {DP_FORMAT}): its weights do not "
+                "fit the current policy, retrain it (`ssp-gym train --algo dp ...`)"
+            )
+        try:
+            return cls._from_file(meta, tensors)
+        except (KeyError, TypeError, RuntimeError) as exc:
+            raise ValueError(f"{path}: the dp policy file is inconsistent: {exc}") from exc
+
 
 @dataclass
 class DiffusionConfig:
-    """Diffusion-policy training settings.
+    """Diffusion-policy training settings (the architecture ones as in :class:`DiffusionPolicy`).
 
     Attributes:
-        epochs: passes over the demonstration pairs.
-        batch_size: pairs per gradient step.
-        lr: AdamW learning rate.
-        hidden: denoiser hidden widths.
+        epochs: passes over the demonstrated steps (one sample per step and episode).
+        batch_size: samples per gradient step.
+        lr: peak AdamW learning rate.
+        weight_decay: AdamW weight decay.
+        warmup_steps: gradient steps of the linear learning-rate warm-up (then cosine decay to 0).
+        ema_power, ema_max_decay: EMA warm-up ``decay = min(1 - (1 + step) ** -power, max)``.
+        n_obs, horizon, n_action: observation, prediction and action horizons.
+        denoiser: ``"unet"`` or ``"mlp"``.
+        down_dims, kernel_size, n_groups: U-Net settings.
+        hidden: MLP-denoiser widths.
+        step_embed_dim: diffusion-step embedding size.
         num_train_steps: ``K`` of the noise schedule.
-        inference_steps: denoising steps at inference.
+        inference_steps: denoising steps per sample.
         eta: DDIM stochasticity at inference.
-        seed: seed of initialisation, batches, noise and sampling.
+        seed: seed of initialisation, batches, training noise and the sampling generator.
     """
 
-    epochs: int = 100
-    batch_size: int = 256
+    epochs: int = 128
+    batch_size: int = 64
     lr: float = 1e-3
+    weight_decay: float = 1e-6
+    warmup_steps: int = 500
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    n_obs: int = 2
+    horizon: int = 16
+    n_action: int = 8
+    denoiser: str = "unet"
+    down_dims: tuple[int, ...] = (16, 32)
+    kernel_size: int = 5
+    n_groups: int = 8
     hidden: tuple[int, ...] = (256, 256)
+    step_embed_dim: int = 32
     num_train_steps: int = 100
     inference_steps: int = 10
     eta: float = 0.0
     seed: int = 0
+
+
+def _lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay to 0 at ``total``."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
 
 
 def train_diffusion(
@@ -228,37 +429,65 @@ def train_diffusion(
     *,
     callback: Callable[[int, float, Any], None] | None = None,
 ) -> tuple[DiffusionPolicy, list[float]]:
-    """Fit a :class:`DiffusionPolicy` on the demonstration pairs; returns it and the mean loss
-    of each epoch (``callback(epoch, loss, policy)`` after each)."""
+    """Fit a :class:`DiffusionPolicy` on the demonstrations (see the module docstring).
+
+    Returns the policy (EMA weights, sampling generator at its seed) and the mean loss of each
+    epoch; ``callback(epoch, loss, policy)`` runs after each epoch (the policy then holds the
+    EMA weights so far).
+    """
     cfg = config or DiffusionConfig()
     if cfg.epochs < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
-        raise ValueError("epochs and batch_size must be >= 1 and lr > 0")
-    obs, actions = demos.pairs()
-    mean, std = demos.obs_stats()
+        raise ValueError(f"epochs and batch_size must be >= 1 and lr > 0, got {cfg.epochs}, "
+                         f"{cfg.batch_size}, {cfg.lr}")
+    if cfg.warmup_steps < 0 or cfg.weight_decay < 0 or not 0 <= cfg.ema_max_decay < 1:
+        raise ValueError("warmup_steps and weight_decay must be >= 0, ema_max_decay in [0, 1)")
+    if not cfg.ema_power > 0:
+        raise ValueError(f"ema_power must be > 0, got {cfg.ema_power}")
+    first = demos.episodes[0].obs
+    obs_low, obs_high = demos.obs_range()
+    act_low, act_high = demos.action_range()
     pol = DiffusionPolicy(
-        obs["observation"].shape[1], obs["desired_goal"].shape[1], mean, std, actions.shape[1],
-        cfg.hidden, cfg.num_train_steps, cfg.inference_steps, cfg.eta, seed=cfg.seed,
+        first["observation"].shape[1], first["desired_goal"].shape[1], obs_low, obs_high,
+        act_low, act_high, n_obs=cfg.n_obs, horizon=cfg.horizon, n_action=cfg.n_action,
+        denoiser=cfg.denoiser, down_dims=cfg.down_dims, kernel_size=cfg.kernel_size,
+        n_groups=cfg.n_groups, hidden=cfg.hidden, step_embed_dim=cfg.step_embed_dim,
+        num_train_steps=cfg.num_train_steps, inference_steps=cfg.inference_steps, eta=cfg.eta,
+        seed=cfg.seed,
     )
-    x = torch.as_tensor(flat_state(obs), dtype=torch.float32)
-    y = torch.as_tensor(np.clip(actions, -1.0, 1.0), dtype=torch.float32)
-    opt = torch.optim.AdamW(pol.parameters(), lr=cfg.lr, weight_decay=1e-6)
-    total_steps = cfg.epochs * math.ceil(x.shape[0] / cfg.batch_size)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_steps)
+    obs_np, act_np = demos.sequences(cfg.n_obs, cfg.horizon)
+    obs_seq = torch.as_tensor(obs_np, dtype=torch.float32)
+    act_seq = torch.as_tensor(np.clip(act_np, -1.0, 1.0), dtype=torch.float32)
+    model = copy.deepcopy(pol.net).train()
+    ema_params = list(pol.net.parameters())
+    model_params = list(model.parameters())
+    opt = torch.optim.AdamW(model_params, lr=cfg.lr, betas=(0.95, 0.999),
+                            weight_decay=cfg.weight_decay)
+    n = obs_seq.shape[0]
+    total_steps = cfg.epochs * math.ceil(n / cfg.batch_size)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: _lr_factor(s, cfg.warmup_steps, total_steps))
     gen = torch.Generator().manual_seed(cfg.seed)
+    step = 0
     losses = []
     for epoch in range(cfg.epochs):
-        perm = torch.randperm(x.shape[0], generator=gen)
+        perm = torch.randperm(n, generator=gen)
         total, count = 0.0, 0
-        for i in range(0, x.shape[0], cfg.batch_size):
+        for i in range(0, n, cfg.batch_size):
             idx = perm[i : i + cfg.batch_size]
-            loss = pol.loss(x[idx], y[idx], gen)
+            loss = pol.loss(obs_seq[idx], act_seq[idx], gen, net=model)
             opt.zero_grad()
             loss.backward()
             opt.step()
             sched.step()
+            step += 1
+            decay = min(1.0 - (1.0 + step) ** -cfg.ema_power, cfg.ema_max_decay)
+            with torch.no_grad():
+                for p_ema, p in zip(ema_params, model_params):
+                    p_ema.lerp_(p, 1.0 - decay)
             total += loss.item() * idx.numel()
             count += idx.numel()
         losses.append(total / count)
         if callback is not None:
             callback(epoch, losses[-1], pol)
+    pol.reseed()
     return pol, losses

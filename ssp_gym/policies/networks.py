@@ -1,7 +1,9 @@
 """Small torch building blocks shared by the policies: MLPs and fixed observation normalisation.
 
 The SSP observations are in metres and radians (entries of ~1e-2), so every network sees them
-standardised with statistics of the demonstrations, clipped to ``+-CLIP`` as DEX's normaliser does.
+rescaled with statistics of the demonstrations: standardised and clipped to ``+-CLIP`` as DEX's
+normaliser does (:class:`Normalizer`), or min-max mapped to ``[-1, 1]`` as the diffusion policy
+of Chi et al. does (:class:`RangeNormalizer`).
 """
 
 from __future__ import annotations
@@ -16,10 +18,13 @@ from torch import nn
 
 from ssp_gym.policies.base import OBS_KEYS
 
-__all__ = ["CLIP", "NormalizedGoalExtractor", "Normalizer", "mlp"]
+__all__ = ["CLIP", "MIN_RANGE", "NormalizedGoalExtractor", "Normalizer", "RangeNormalizer", "mlp"]
 
 #: Normalised inputs are clipped to this many standard deviations.
 CLIP = 5.0
+#: Entries whose range in the data is below this (1 mm / 1 mrad / 1e-3 of an action) are constant
+#: for :class:`RangeNormalizer`: their numerical jitter must not be blown up to ``[-1, 1]``.
+MIN_RANGE = 1e-3
 
 
 def mlp(sizes: Sequence[int], activation: type[nn.Module] = nn.ReLU) -> nn.Sequential:
@@ -48,6 +53,53 @@ class Normalizer(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.clamp((x - self.mean) / self.std, -CLIP, CLIP)
+
+
+class RangeNormalizer(nn.Module):
+    """Min-max map of ``[low, high]`` onto ``[-1, 1]`` per entry, and back.
+
+    An entry with ``high - low < min_range`` is constant in the data: it is only shifted so that
+    its midpoint maps to 0, never scaled. Scaling it by ``2 / (high - low)`` would turn jitter of
+    ~1e-5 (the yaw of a task that never turns the tool) into inputs of order one and make any
+    small departure at test time look enormous (Chi et al.'s ``range_eps`` rule). Nothing is
+    clipped: a state outside the demonstrated range maps outside ``[-1, 1]``.
+
+    Args:
+        low, high: per-entry data minimum and maximum (saved as buffers).
+        min_range: the constant-entry threshold.
+    """
+
+    def __init__(
+        self, low: np.ndarray | Sequence[float], high: np.ndarray | Sequence[float],
+        min_range: float = MIN_RANGE,
+    ) -> None:
+        super().__init__()
+        low_t = torch.as_tensor(np.asarray(low, dtype=np.float32))
+        high_t = torch.as_tensor(np.asarray(high, dtype=np.float32))
+        if low_t.ndim != 1 or low_t.shape != high_t.shape:
+            raise ValueError(f"low and high must be 1-D of one length, got shapes "
+                             f"{tuple(low_t.shape)} and {tuple(high_t.shape)}")
+        if not torch.all(high_t >= low_t) or not torch.all(torch.isfinite(low_t + high_t)):
+            raise ValueError("low and high must be finite with high >= low")
+        if not min_range > 0:
+            raise ValueError(f"min_range must be > 0, got {min_range}")
+        self.min_range = float(min_range)
+        self.register_buffer("low", low_t)
+        self.register_buffer("high", high_t)
+        constant = (high_t - low_t) < self.min_range
+        scale = torch.where(constant, torch.ones_like(low_t), 2.0 / (high_t - low_t).clamp(
+            min=self.min_range))
+        self.register_buffer("constant", constant, persistent=False)
+        self.register_buffer("scale", scale, persistent=False)
+        self.register_buffer("centre", (low_t + high_t) / 2, persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` (last axis the entries) mapped to ``[-1, 1]``."""
+        return (x - self.centre) * self.scale
+
+    def inverse(self, y: torch.Tensor) -> torch.Tensor:
+        """The inverse map."""
+        return y / self.scale + self.centre
 
 
 class NormalizedGoalExtractor(BaseFeaturesExtractor):

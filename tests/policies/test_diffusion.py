@@ -1,21 +1,66 @@
-"""Diffusion policy: schedule, overfitting a tiny dataset, seeded sampling."""
+"""Diffusion policy: schedule, data windows, normalisation, learning, receding-horizon queues,
+seeded fresh noise, files (new and old design) and bad input."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from ssp_gym.policies import DemoEpisode, Demonstrations, DiffusionConfig, train_diffusion
+from ssp_gym.policies import (
+    DemoEpisode,
+    Demonstrations,
+    DiffusionConfig,
+    load_policy,
+    train_diffusion,
+)
+from ssp_gym.policies.base import write_policy_file
 from ssp_gym.policies.diffusion import DiffusionPolicy, cosine_schedule
+from ssp_gym.policies.networks import RangeNormalizer
+from ssp_gym.policies.unet1d import ConditionalUnet1D, MLPDenoiser
+
+OBS_DIM, GOAL_DIM, ACT_DIM = 2, 2, 5
+STEP = 0.1  # toy dynamics: x <- x + STEP * a[:2]
 
 
-def _tiny_demos(n: int = 16, seed: int = 0) -> Demonstrations:
+def _toy_expert(x: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Move towards the goal at full speed per axis; entries 2..4 are always 0."""
+    a = np.zeros(ACT_DIM)
+    a[:2] = np.clip((g - x) / STEP, -1.0, 1.0)
+    return a
+
+
+def _toy_demos(episodes: int = 16, steps: int = 12, seed: int = 0) -> Demonstrations:
     rng = np.random.default_rng(seed)
-    obs = {"observation": rng.normal(size=(n + 1, 4)), "achieved_goal": rng.normal(size=(n + 1, 3)),
-           "desired_goal": rng.normal(size=(n + 1, 3))}
-    actions = np.tanh(obs["observation"][:-1, :2] @ rng.normal(size=(2, 5)))
-    return Demonstrations([DemoEpisode(obs, actions)])
+    out = []
+    for _ in range(episodes):
+        x, g = rng.uniform(-0.5, 0.5, 2), rng.uniform(-0.5, 0.5, 2)
+        xs, acts = [x.copy()], []
+        for _ in range(steps):
+            a = _toy_expert(x, g)
+            x = x + STEP * a[:2]
+            xs.append(x.copy())
+            acts.append(a)
+        xs_arr = np.array(xs)
+        obs = {"observation": xs_arr, "achieved_goal": xs_arr,
+               "desired_goal": np.repeat(g[None], steps + 1, axis=0)}
+        out.append(DemoEpisode(obs, np.array(acts)))
+    return Demonstrations(out)
+
+
+def _policy(**kwargs: object) -> DiffusionPolicy:
+    """An untrained policy on the toy ranges."""
+    args: dict[str, object] = dict(down_dims=(8, 16), n_groups=4, step_embed_dim=8,
+                                   inference_steps=3)
+    args.update(kwargs)
+    return DiffusionPolicy(OBS_DIM, GOAL_DIM, -np.ones(4), np.ones(4), -np.ones(5), np.ones(5),
+                           **args)
+
+
+def _obs(x: np.ndarray, g: np.ndarray) -> dict[str, np.ndarray]:
+    return {"observation": x, "achieved_goal": x, "desired_goal": g}
 
 
 def test_cosine_schedule() -> None:
@@ -26,33 +71,218 @@ def test_cosine_schedule() -> None:
     assert alpha_bar[0] > 0.99 and alpha_bar[-1] < 1e-3
 
 
-def test_overfits_tiny_dataset() -> None:
-    demos = _tiny_demos()
-    cfg = DiffusionConfig(epochs=1500, batch_size=16, lr=2e-3, hidden=(128, 128),
-                          num_train_steps=20, inference_steps=20)
+def test_sequences_pad_at_both_ends() -> None:
+    steps = 5
+    obs = {k: np.arange(steps + 1, dtype=float)[:, None] * np.ones((1, 2))
+           for k in ("observation", "achieved_goal", "desired_goal")}
+    actions = np.arange(steps, dtype=float)[:, None] * np.ones((1, 3))
+    o, a = Demonstrations([DemoEpisode(obs, actions)]).sequences(n_obs=2, horizon=4)
+    assert o.shape == (steps, 2, 4) and a.shape == (steps, 4, 3)
+    np.testing.assert_array_equal(o[:, :, 0], [[0, 0], [0, 1], [1, 2], [2, 3], [3, 4]])
+    # actions t-1 .. t+2, clamped to the episode
+    np.testing.assert_array_equal(a[:, :, 0], [[0, 0, 1, 2], [0, 1, 2, 3], [1, 2, 3, 4],
+                                               [2, 3, 4, 4], [3, 4, 4, 4]])
+
+
+def test_range_normalizer_leaves_constant_entries_unscaled() -> None:
+    norm = RangeNormalizer([0.0, -2.0, 0.3], [1.0, 2.0, 0.3 + 1e-5])
+    x = torch.tensor([[0.0, -2.0, 0.3], [1.0, 2.0, 0.31]])
+    y = norm(x)
+    np.testing.assert_allclose(y[:, :2].numpy(), [[-1, -1], [1, 1]], atol=1e-6)
+    # the near-constant yaw-like entry: centred, scale 1 (a 0.01 departure stays 0.01)
+    np.testing.assert_allclose(y[:, 2].numpy(), [-5e-6, 0.01 - 5e-6], atol=1e-6)
+    np.testing.assert_allclose(norm.inverse(y).numpy(), x.numpy(), atol=1e-6)
+    with pytest.raises(ValueError, match="high >= low"):
+        RangeNormalizer([1.0], [0.0])
+    with pytest.raises(ValueError, match="1-D"):
+        RangeNormalizer([0.0, 1.0], [1.0])
+
+
+@pytest.mark.parametrize("denoiser", ["unet", "mlp"])
+def test_denoisers_keep_the_sequence_shape(denoiser: str) -> None:
+    net = (ConditionalUnet1D(5, 7, (8, 16), n_groups=4) if denoiser == "unet"
+           else MLPDenoiser(5, 16, 7, (32,)))
+    out = net(torch.randn(3, 16, 5), torch.tensor([0, 5, 99]), torch.randn(3, 7))
+    assert out.shape == (3, 16, 5)
+
+
+@pytest.mark.slow
+def test_learns_and_solves_a_toy_task() -> None:
+    demos = _toy_demos()
+    cfg = DiffusionConfig(epochs=400, batch_size=32, lr=3e-3, warmup_steps=20, denoiser="mlp",
+                          hidden=(128, 128), step_embed_dim=16, horizon=8, n_action=4,
+                          inference_steps=8)
     pol, losses = train_diffusion(demos, cfg)
-    first = np.mean(losses[:10])
-    last = np.mean(losses[-50:])
-    assert last < first / 10, (first, last)
-    # The sampled actions land near the demonstrated ones.
-    obs, actions = demos.pairs()
-    pred, _ = pol.predict(obs)
-    assert np.mean(np.abs(pred - actions)) < 0.2
+    assert np.mean(losses[-10:]) < np.mean(losses[:3]) / 5, (losses[:3], losses[-10:])
+    # closed loop from new starts: the point reaches its goal
+    rng = np.random.default_rng(123)
+    errors = []
+    for _ in range(6):
+        x, g = rng.uniform(-0.4, 0.4, 2), rng.uniform(-0.4, 0.4, 2)
+        for t in range(14):
+            a, _ = pol.predict(_obs(x, g), episode_start=np.array([t == 0]))
+            assert np.all(a[2:] == 0.0)  # constant in the data: emitted exactly
+            x = x + STEP * a[:2]
+        errors.append(np.abs(x - g).max())
+    assert max(errors) < 0.05, errors
 
 
-def test_seeded_sampling_and_steps() -> None:
-    demos = _tiny_demos()
-    pol, _ = train_diffusion(demos, DiffusionConfig(epochs=2, batch_size=8, eta=1.0))
-    obs, _ = demos.pairs()
-    a1, _ = pol.predict(obs, deterministic=True)
-    a2, _ = pol.predict(obs, deterministic=True)
-    np.testing.assert_array_equal(a1, a2)
-    b1, _ = pol.predict(obs, deterministic=False)
-    b2, _ = pol.predict(obs, deterministic=False)
-    assert not np.array_equal(b1, b2)
-    pol.set_inference_steps(3)
-    assert pol.predict(obs)[0].shape == a1.shape
+@pytest.mark.slow
+def test_unet_loss_drops() -> None:
+    cfg = DiffusionConfig(epochs=40, batch_size=32, lr=3e-3, warmup_steps=20,
+                          down_dims=(16, 32), n_groups=4, step_embed_dim=16, horizon=8,
+                          n_action=4)
+    _, losses = train_diffusion(_toy_demos(), cfg)
+    assert np.mean(losses[-5:]) < np.mean(losses[:2]) / 1.6, (losses[:2], losses[-5:])
+
+
+class _FakeSampler:
+    """Stands in for ``DiffusionPolicy.sample``: chunk ``c`` holds ``0.1 c + 0.01 t``."""
+
+    def __init__(self, pol: DiffusionPolicy) -> None:
+        self.pol, self.calls, self.histories = pol, 0, []
+
+    def __call__(self, obs_seq: torch.Tensor, generator: object = None) -> torch.Tensor:
+        self.histories.append(obs_seq.numpy().copy())
+        n = obs_seq.shape[0]
+        out = torch.zeros(n, self.pol.horizon, self.pol.action_dim)
+        for i in range(n):
+            out[i] = 0.1 * (self.calls + 1) + 0.01 * torch.arange(self.pol.horizon)[:, None]
+            self.calls += 1
+        return out
+
+
+def test_receding_horizon_queue_and_episode_start() -> None:
+    pol = _policy()  # n_obs 2, horizon 16, n_action 8
+    fake = _FakeSampler(pol)
+    pol.sample = fake  # type: ignore[method-assign]
+    g = np.zeros(2)
+    acts = []
+    for t in range(10):
+        a, _ = pol.predict(_obs(np.full(2, t / 10), g), episode_start=np.array([t == 0]))
+        acts.append(a[0])
+    # chunk 1 (values 0.1 + 0.01 t) executes its entries 1..8, then chunk 2 starts
+    np.testing.assert_allclose(acts[:8], 0.1 + 0.01 * np.arange(1, 9), atol=1e-6)
+    np.testing.assert_allclose(acts[8:], 0.2 + 0.01 * np.arange(1, 3), atol=1e-6)
+    assert fake.calls == 2
+    # the first history is the first state twice; the second holds states 7 and 8
+    np.testing.assert_allclose(fake.histories[0][0, :, 0], [0.0, 0.0])
+    np.testing.assert_allclose(fake.histories[1][0, :, 0], [0.7, 0.8])
+    # an episode start empties the queue and refills the history
+    a, _ = pol.predict(_obs(np.full(2, 0.5), g), episode_start=np.array([True]))
+    assert fake.calls == 3
+    np.testing.assert_allclose(a[0], 0.3 + 0.01, atol=1e-6)
+    np.testing.assert_allclose(fake.histories[2][0, :, 0], [0.5, 0.5])
+
+
+def test_one_queue_per_sub_env() -> None:
+    pol = _policy(n_action=4)
+    fake = _FakeSampler(pol)
+    pol.sample = fake  # type: ignore[method-assign]
+    batch = _obs(np.zeros((3, 2)), np.zeros((3, 2)))
+    pol.predict(batch, episode_start=np.ones(3, bool))
+    assert fake.calls == 3 and fake.histories[-1].shape[0] == 3
+    pol.predict(batch, episode_start=np.array([False, True, False]))
+    assert fake.calls == 4 and fake.histories[-1].shape[0] == 1  # only sub-env 1 resampled
+    a, _ = pol.predict(batch, episode_start=np.zeros(3, bool))
+    # sub-envs 0 and 2 are at their third action, sub-env 1 at its second
+    np.testing.assert_allclose(a[:, 0], [0.1 + 0.03, 0.4 + 0.02, 0.3 + 0.03], atol=1e-6)
+    pol.reset([2])
+    pol.predict(batch)
+    assert fake.calls == 5
+    with pytest.raises(ValueError, match="episode_start"):
+        pol.predict(batch, episode_start=np.array([True, False]))
+
+
+def test_fresh_noise_and_determinism_given_the_seed() -> None:
+    obs = _obs(np.array([0.1, -0.2]), np.array([0.3, 0.0]))
+
+    def run(pol: DiffusionPolicy) -> np.ndarray:
+        return np.array([pol.predict(obs, episode_start=np.array([True]), deterministic=True)[0]
+                         for _ in range(4)])
+
+    a = run(_policy(n_action=1, seed=3))
+    # the same observation and flags, yet fresh noise at every call (never frozen)
+    assert all(not np.array_equal(a[i], a[i + 1]) for i in range(3))
+    np.testing.assert_array_equal(a, run(_policy(n_action=1, seed=3)))  # reproducible
+    assert not np.array_equal(a, run(_policy(n_action=1, seed=4)))
+    pol = _policy(n_action=1, seed=3)
+    first = run(pol)
+    pol.reseed()
+    np.testing.assert_array_equal(first, run(pol))
+
+
+@pytest.mark.parametrize("denoiser", ["unet", "mlp"])
+def test_save_load_roundtrip(denoiser: str, tmp_path: Path) -> None:
+    pol, _ = train_diffusion(_toy_demos(episodes=2), DiffusionConfig(
+        epochs=1, denoiser=denoiser, down_dims=(8, 16), n_groups=4, hidden=(16,),
+        step_embed_dim=8, n_obs=3, horizon=8, n_action=3, inference_steps=4, seed=5))
+    path = pol.save(tmp_path / "dp.pt")
+    loaded = load_policy(path, "dp")
+    assert isinstance(loaded, DiffusionPolicy)
+    assert (loaded.denoiser, loaded.n_obs, loaded.horizon, loaded.n_action) == (denoiser, 3, 8, 3)
+    obs = _obs(np.zeros((2, 2)), np.ones((2, 2)) * 0.1)
+    for t in range(5):
+        start = np.full(2, t == 0)
+        np.testing.assert_array_equal(pol.predict(obs, episode_start=start)[0],
+                                      loaded.predict(obs, episode_start=start)[0])
+
+
+def test_old_design_file_is_refused(tmp_path: Path) -> None:
+    old_meta = {"obs_dim": 2, "goal_dim": 2, "action_dim": 5, "hidden": [32, 32],
+                "num_train_steps": 100, "inference_steps": 10, "eta": 0.0, "embed_dim": 32,
+                "seed": 0}
+    path = write_policy_file(tmp_path / "old.pt", "dp", old_meta,
+                             {"norm.mean": torch.zeros(4), "norm.std": torch.ones(4)})
+    with pytest.raises(ValueError, match="earlier ssp-gym design.*retrain"):
+        load_policy(path)
+    with pytest.raises(ValueError, match="retrain"):
+        DiffusionPolicy.load(path)
+
+
+def test_bad_input() -> None:
+    with pytest.raises(ValueError, match="horizon >= n_obs - 1 \\+ n_action"):
+        _policy(n_obs=2, horizon=8, n_action=8)
+    with pytest.raises(ValueError, match="n_obs"):
+        _policy(n_obs=0)
+    with pytest.raises(ValueError, match="denoiser"):
+        _policy(denoiser="transformer")
+    with pytest.raises(ValueError, match="divisible"):
+        _policy(horizon=10, n_action=4, down_dims=(8, 16, 32))
+    with pytest.raises(ValueError, match="inference_steps"):
+        _policy(num_train_steps=10, inference_steps=11)
+    with pytest.raises(ValueError, match="eta"):
+        _policy(eta=1.5)
+    with pytest.raises(ValueError, match="obs_low"):
+        DiffusionPolicy(3, 2, np.zeros(4), np.ones(4), np.zeros(5), np.ones(5))
+    with pytest.raises(ValueError, match="n_groups"):
+        ConditionalUnet1D(5, 4, (8, 12), n_groups=8)
+    with pytest.raises(ValueError, match="kernel_size"):
+        ConditionalUnet1D(5, 4, (8,), kernel_size=4, n_groups=4)
+    pol = _policy()
+    with pytest.raises(ValueError, match="another task"):
+        pol.predict(_obs(np.zeros(3), np.zeros(2)))
     with pytest.raises(ValueError, match="inference_steps"):
         pol.set_inference_steps(0)
-    with pytest.raises(ValueError, match="inference_steps"):
-        DiffusionPolicy(4, 3, np.zeros(7), np.ones(7), num_train_steps=10, inference_steps=11)
+    with pytest.raises(ValueError, match="epochs"):
+        train_diffusion(_toy_demos(episodes=1), DiffusionConfig(epochs=0))
+    with pytest.raises(ValueError, match="n_obs and horizon"):
+        _toy_demos(episodes=1).sequences(0, 4)
+
+
+def test_cli_options(demo_root: Path, tmp_path: Path) -> None:
+    from ssp_gym.cli import main
+
+    with pytest.raises(SystemExit, match="only apply to --algo dp"):
+        main(["train", "--algo", "bc", "--env", "SSP/NeedleReach-v0", "--horizon", "8"])
+    out = tmp_path / "dp"
+    rc = main(["train", "--algo", "dp", "--env", "SSP/NeedleReach-v0", "--steps", "2",
+               "--demos", "1", "--out", str(out), "--eval-every", "0", "--final-episodes", "0",
+               "--checkpoint-every", "0", "--demo-root", str(demo_root), "--no-progress",
+               "--denoiser", "mlp", "--n-obs", "1", "--horizon", "6", "--n-action", "3",
+               "--inference-steps", "4", "--dp-batch-size", "128"])
+    assert rc == 0
+    pol = load_policy(out / "policy.pt", "dp")
+    assert isinstance(pol, DiffusionPolicy)
+    assert (pol.denoiser, pol.n_obs, pol.horizon, pol.n_action, pol.inference_steps) == (
+        "mlp", 1, 6, 3, 4)

@@ -49,8 +49,8 @@ def test_imitation_policies_roundtrip(algo: str, reach_demos: Demonstrations,
     if algo == "bc":
         pol, _ = train_bc(demos, BCConfig(epochs=1, hidden=(32, 32)))
     else:
-        pol, _ = train_diffusion(demos, DiffusionConfig(epochs=1, hidden=(32, 32),
-                                                        inference_steps=5))
+        pol, _ = train_diffusion(demos, DiffusionConfig(epochs=1, down_dims=(8, 16),
+                                                        n_groups=4, inference_steps=5))
     path = pol.save(tmp_path / f"{algo}.pt")
     loaded = load_policy(path, algo)
     assert type(loaded) is type(pol)
