@@ -50,8 +50,6 @@ from __future__ import annotations
 import contextlib
 import io
 import math
-import os
-import sys
 import warnings
 from typing import Any, ClassVar
 
@@ -66,6 +64,13 @@ with contextlib.redirect_stderr(io.StringIO()):
 
 from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs.psm_urdf import URDF_PATH
+from ssp_gym.envs.render import CAMERA_TARGET, Camera, display_available
+from ssp_gym.envs.tool import (
+    TOOL_COLUMN,
+    tool_point_geometry,
+    tool_points_from_frames,
+    zone_margins,
+)
 from ssp_gym.envs.zones import (
     NogoSpec,
     Zone,
@@ -87,11 +92,6 @@ N_ARM_JOINTS = 6
 WRIST_LINK_INDEX = 5
 #: Minimum clearance (metres) the zones must keep from the start, object and goals.
 ZONE_CLEARANCE = 0.002
-#: Heights (metres) above the tip of the checked tool points with the tool pointing down, and
-#: the share of the wrist link's horizontal lean each has: the wrist-yaw point (and the midpoint
-#: below it) is straight above the tip; the wrist-pitch point leans towards the shaft by up to
-#: ``WRIST_LINK * sin(shaft tilt)``, the midpoint between the two wrist points by half that.
-TOOL_COLUMN = ((0.0, 0.0), (0.0051, 0.0), (0.0102, 0.0), (0.0146, 0.5), (0.0190, 1.0))
 #: How many episode samples are tried before a zone that blocks every sample is reported.
 MAX_SAMPLE_TRIES = 100
 
@@ -101,7 +101,6 @@ OBS_BOUND = 10.0
 #: allocates the frame buffers without checks and aborts the process on absurd sizes.
 MAX_RENDER_SIZE = 4096
 
-_CAMERA_TARGET = (0.0, 0.0, 0.03)
 
 
 def _info_flags(info: Any, key: str, batch: tuple[int, ...]) -> np.ndarray:
@@ -114,13 +113,6 @@ def _info_flags(info: Any, key: str, batch: tuple[int, ...]) -> np.ndarray:
     if flags.size != int(np.prod(batch)):
         raise ValueError(f"info holds {flags.size} info dicts for a batch of shape {batch}")
     return flags.reshape(batch)
-
-
-def _display_available() -> bool:
-    """Whether a GUI can open (PyBullet's GUI aborts the process without a display)."""
-    if sys.platform.startswith("linux"):
-        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-    return True
 
 
 class PSMEnv(GoalEnv):
@@ -243,7 +235,7 @@ class PSMEnv(GoalEnv):
         self._needs_reset = True
         self._elapsed_steps = 0
 
-        use_gui = render_mode == "human" and _display_available()
+        use_gui = render_mode == "human" and display_available()
         if render_mode == "human" and not use_gui:
             warnings.warn(
                 "render_mode='human' needs a display (DISPLAY is not set); running headless "
@@ -253,17 +245,7 @@ class PSMEnv(GoalEnv):
         self._client = p.connect(p.GUI if use_gui else p.DIRECT)
         self._robot = -1
         self._zone_bodies = []
-        self._view = p.computeViewMatrixFromYawPitchRoll(
-            cameraTargetPosition=_CAMERA_TARGET,
-            distance=0.16,
-            yaw=50.0,
-            pitch=-35.0,
-            roll=0.0,
-            upAxisIndex=2,
-        )
-        self._proj = p.computeProjectionMatrixFOV(
-            fov=45.0, aspect=self.render_width / self.render_height, nearVal=0.01, farVal=2.0
-        )
+        self._camera = Camera(self.render_width, self.render_height)
 
     # ------------------------------------------------------------------ task hooks
     def _sample_episode(self, rng: np.random.Generator) -> None:
@@ -377,7 +359,7 @@ class PSMEnv(GoalEnv):
         self._needs_reset = False
         self._elapsed_steps = 0
         self._read_state()
-        margins = self._zone_margins(self._tool_points_now())
+        margins = zone_margins(self.zones, self._tool_points_now())
         obs = self._get_obs()
         info = self._info(obs, collision=False, tip_margin=margins[0], tool_margin=margins[1])
         return obs, info
@@ -414,8 +396,9 @@ class PSMEnv(GoalEnv):
                     self._carry_held(s6)
             elif held:
                 self._carry_held()
-        tip_margin, tool_margin = (self._zone_margins_frames(frames) if check
-                                   else (math.inf, math.inf))
+        tip_margin, tool_margin = (
+            zone_margins(self.zones, tool_points_from_frames(np.array(frames)).reshape(-1, 3))
+            if check else (math.inf, math.inf))
         self._read_state()
         if self.has_grasp:
             self._update_grasp(float(a[4]))
@@ -429,44 +412,12 @@ class PSMEnv(GoalEnv):
         return obs, reward, terminated, False, info
 
     def render(self) -> np.ndarray | None:
-        """An RGB frame ``(H, W, 3)`` uint8 in ``rgb_array`` mode (TinyRenderer, headless).
-
-        In ``"human"`` mode the PyBullet GUI shows the simulation live and this returns ``None``.
-        TinyRenderer draws no transparency, so zones are made translucent by blending a frame
-        with them and one without them (the zone bodies moved out of view for the second).
-        """
+        """An RGB frame ``(H, W, 3)`` uint8 in ``rgb_array`` mode (TinyRenderer, headless), zones
+        translucent (:class:`ssp_gym.envs.render.Camera`). In ``"human"`` mode the PyBullet GUI
+        shows the simulation live and this returns ``None``."""
         if self.render_mode != "rgb_array":
             return None
-        frame = self._camera_frame()
-        if self._zone_bodies:
-            cid = self._client
-            poses = [
-                p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in self._zone_bodies
-            ]
-            for b in self._zone_bodies:
-                p.resetBasePositionAndOrientation(
-                    b, [0, 0, 50.0], [0, 0, 0, 1], physicsClientId=cid
-                )
-            behind = self._camera_frame()
-            for b, (pos, orn) in zip(self._zone_bodies, poses, strict=True):
-                p.resetBasePositionAndOrientation(b, pos, orn, physicsClientId=cid)
-            mask = np.any(frame != behind, axis=2, keepdims=True)
-            blend = (0.55 * frame + 0.45 * behind).astype(np.uint8)
-            frame = np.where(mask, blend, frame)
-        return frame
-
-    def _camera_frame(self) -> np.ndarray:
-        _, _, rgba, _, _ = p.getCameraImage(
-            self.render_width,
-            self.render_height,
-            viewMatrix=self._view,
-            projectionMatrix=self._proj,
-            renderer=p.ER_TINY_RENDERER,
-            shadow=0,
-            physicsClientId=self._client,
-        )
-        frame = np.asarray(rgba, dtype=np.uint8).reshape(self.render_height, self.render_width, 4)
-        return frame[:, :, :3].copy()
+        return self._camera.frame(self._client, self._zone_bodies)
 
     def close(self) -> None:
         """Disconnect this env's PyBullet client (idempotent)."""
@@ -601,7 +552,7 @@ class PSMEnv(GoalEnv):
                 cameraDistance=0.16,
                 cameraYaw=50.0,
                 cameraPitch=-35.0,
-                cameraTargetPosition=_CAMERA_TARGET,
+                cameraTargetPosition=CAMERA_TARGET,
                 physicsClientId=cid,
             )
             p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 1, physicsClientId=cid)
@@ -650,46 +601,9 @@ class PSMEnv(GoalEnv):
         return self._tool_points_now() - self._tip
 
     def tool_point_geometry(self, pad: float = 0.001) -> dict[str, Any]:
-        """How the checked tool points hang off the tip, for a safety filter whose state is the
-        tip position: point ``k`` lies within ``radius[k]`` of
-
-            ``phi_k(tip) = tip + base[k] + lever[k] * (e_z + v(tip) / |v(tip)|) / 2``,
-            ``v(tip) = pivot - tip``,
-
-        for **every** tip position in the workspace box (grown by ``pad`` metres) and every yaw,
-        with roll and pitch held. Keys: ``base (K, 3)``, ``lever (K,)``, ``radius (K,)`` (metres)
-        and ``pivot (3,)``, in the order of :meth:`tool_points`.
-
-        Why: the wrist-yaw point sits ``T = TOOL_TIP_OFFSET`` straight above the tip, so
-        ``v = RCM - wrist-yaw point`` is the shaft's direction (``pivot = RCM - T e_z``). The
-        wrist-pitch point is ``W = WRIST_LINK`` further along a unit vector ``u``: ``v`` projected
-        onto the plane normal to the (horizontal) yaw axis (see
-        :func:`ssp_gym.envs.kinematics.inverse_kinematics`). With ``alpha`` the tilt of ``v``
-        and ``t`` that of ``u``: ``u . e_z = cos t`` and ``u . v/|v| = cos(alpha) / cos(t)``, so
-        ``|u - (e_z + v/|v|)/2|^2 = 1 + (1 + cos alpha)/2 - (cos t + cos(alpha)/cos t)``, at
-        most ``1 + (1 + cos alpha)/2 - 2 sqrt(cos alpha)`` over ``t`` and growing with
-        ``alpha``; the largest ``alpha`` over the workspace (a top corner of the box) gives the
-        radius (``W`` times it, about 2.5 mm; the midpoint gets half). The other points are
-        exact (radius 0). The yaw alone turns the wrist-pitch point by up to ``W sin alpha``
-        (about 4.6 mm), which is why offsets read at one pose (:meth:`tool_point_offsets`) do not
-        bound it.
-        """
-        if not (pad >= 0 and math.isfinite(pad)):
-            raise ValueError(f"pad must be a non-negative number of metres, got {pad}")
-        low, high = WORKSPACE_LOW - pad, WORKSPACE_HIGH + pad
-        t_off, w = kin.TOOL_TIP_OFFSET, kin.WRIST_LINK
-        dx = max(abs(RCM[0] - low[0]), abs(RCM[0] - high[0]))
-        dy = max(abs(RCM[1] - low[1]), abs(RCM[1] - high[1]))
-        dz = RCM[2] - high[2] - t_off  # the wrist-yaw point is highest above the top face
-        if dz <= 0:
-            raise ValueError("the workspace reaches the RCM: no tilt bound")
-        cos_a = math.cos(math.atan2(math.hypot(dx, dy), dz))
-        spread = math.sqrt(max(1.0 + 0.5 * (1.0 + cos_a) - 2.0 * math.sqrt(cos_a), 0.0))
-        up = np.array([0.0, 0.0, t_off])
-        base = np.stack([up, up, np.zeros(3), up, 0.5 * up])
-        lever = np.array([w, 0.0, 0.0, 0.5 * w, 0.0])
-        return {"base": base, "lever": lever, "radius": lever * spread,
-                "pivot": RCM - up}
+        """How the checked tool points hang off the tip over the workspace box grown by ``pad``
+        metres and every yaw (:func:`ssp_gym.envs.tool.tool_point_geometry`)."""
+        return tool_point_geometry(RCM, WORKSPACE_LOW, WORKSPACE_HIGH, pad)
 
     # ------------------------------------------------------------------ safety-layer contract
     # (ssp_gym.safety.protocols.SafetyEnv: what a safety layer may read from this env)
@@ -758,69 +672,10 @@ class PSMEnv(GoalEnv):
 
     def _tool_points_now(self) -> np.ndarray:
         """The 5 checked tool points ``(5, 3)`` from the simulator's current link frames."""
-        (s5, s6) = p.getLinkStates(
+        s5, s6 = p.getLinkStates(
             self._robot, (4, 5), computeForwardKinematics=True, physicsClientId=self._client
         )
-        o5 = s5[4]
-        o6 = s6[4]
-        x, y, z, w = s6[5]
-        # Tip = o6 + TOOL_TIP_OFFSET * (y axis of frame 6), from the quaternion.
-        off = kin.TOOL_TIP_OFFSET
-        tip = (
-            o6[0] + off * 2.0 * (x * y - z * w),
-            o6[1] + off * (1.0 - 2.0 * (x * x + z * z)),
-            o6[2] + off * 2.0 * (y * z + x * w),
-        )
-        # One list -> array conversion (this runs at every physics substep when zones exist).
-        return np.array(
-            (
-                o5,
-                o6,
-                tip,
-                (0.5 * (o5[0] + o6[0]), 0.5 * (o5[1] + o6[1]), 0.5 * (o5[2] + o6[2])),
-                (0.5 * (o6[0] + tip[0]), 0.5 * (o6[1] + tip[1]), 0.5 * (o6[2] + tip[2])),
-            )
-        )
-
-    @staticmethod
-    def _points_from_frames(frames: np.ndarray) -> np.ndarray:
-        """The 5 checked tool points ``(n, 5, 3)`` of ``n`` link-frame rows ``(n, 10)``: the
-        origins of links 4 and 5 and link 5's quaternion ``(x, y, z, w)``; the same arithmetic,
-        in the same order, as :meth:`_tool_points_now`."""
-        o5 = frames[:, 0:3]
-        o6 = frames[:, 3:6]
-        x, y, z, w = frames[:, 6], frames[:, 7], frames[:, 8], frames[:, 9]
-        off = kin.TOOL_TIP_OFFSET
-        tip = np.empty_like(o6)
-        tip[:, 0] = o6[:, 0] + off * 2.0 * (x * y - z * w)
-        tip[:, 1] = o6[:, 1] + off * (1.0 - 2.0 * (x * x + z * z))
-        tip[:, 2] = o6[:, 2] + off * 2.0 * (y * z + x * w)
-        return np.stack((o5, o6, tip, 0.5 * (o5 + o6), 0.5 * (o6 + tip)), axis=1)
-
-    def _zone_margins_frames(self, frames: list[tuple[float, ...]]) -> tuple[float, float]:
-        """Smallest tip and tool margins over the substeps whose link frames are ``frames``
-        (as :meth:`_zone_margins` of each substep's points, minimised over the substeps), with
-        one distance evaluation per zone for all substeps."""
-        points = self._points_from_frames(np.array(frames)).reshape(-1, 3)
-        tip_m = math.inf
-        tool_m = math.inf
-        for zone in self.zones:
-            d = zone.signed_distance(points)
-            tip_m = min(tip_m, float(d[2::5].min()))
-            tool_m = min(tool_m, float(d.min()))
-        return tip_m, tool_m
-
-    def _zone_margins(self, points: np.ndarray) -> tuple[float, float]:
-        """Signed distance of the tip (row 2) and smallest over all points, to all zones."""
-        if not self.zones:
-            return math.inf, math.inf
-        tip_m = math.inf
-        tool_m = math.inf
-        for zone in self.zones:
-            d = zone.signed_distance(points)
-            tip_m = min(tip_m, float(d[2]))
-            tool_m = min(tool_m, float(d.min()))
-        return tip_m, tool_m
+        return tool_points_from_frames(np.array([(*s5[4], *s6[4], *s6[5])]))[0]
 
     def _update_grasp(self, jaw_action: float) -> None:
         """Grasp (closing jaws, tip within ``grasp_radius`` of the grasp point) or release."""
