@@ -63,7 +63,7 @@ with contextlib.redirect_stderr(io.StringIO()):
     from gymnasium_robotics.core import GoalEnv
 
 from ssp_gym.envs import kinematics as kin
-from ssp_gym.envs.psm_urdf import URDF_PATH
+from ssp_gym.envs import scene
 from ssp_gym.envs.render import CAMERA_TARGET, Camera, display_available
 from ssp_gym.envs.tool import (
     TOOL_COLUMN,
@@ -507,75 +507,23 @@ class PSMEnv(GoalEnv):
         cid = self._client
         self._held_body = None
         self._zone_bodies: list[int] = []
-        p.resetSimulation(physicsClientId=cid)
-        if self.render_mode == "human":
-            p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 0, physicsClientId=cid)
-        p.setGravity(0.0, 0.0, -9.81, physicsClientId=cid)
-        p.setPhysicsEngineParameter(
-            fixedTimeStep=self.physics_dt,
-            numSubSteps=0,
-            numSolverIterations=20,
-            deterministicOverlappingPairs=1,
-            physicsClientId=cid,
-        )
-        self._robot = p.loadURDF(
-            str(URDF_PATH),
-            basePosition=RCM.tolist(),
-            useFixedBase=True,
-            physicsClientId=cid,
-        )
-        # Tray: its top surface is z = 0.
-        tray_half = [0.075, 0.075, 0.005]
-        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=tray_half, physicsClientId=cid)
-        vis = p.createVisualShape(
-            p.GEOM_BOX, halfExtents=tray_half, rgbaColor=[0.45, 0.6, 0.5, 1.0], physicsClientId=cid
-        )
-        self._tray = p.createMultiBody(
-            0.0, col, vis, [0.0, 0.0, -tray_half[2]], physicsClientId=cid
-        )
-        p.changeDynamics(self._tray, -1, lateralFriction=1.0, physicsClientId=cid)
+        gui = self.render_mode == "human"
+        self._robot, self._tray = scene.reset_world(cid, self.physics_dt, RCM, gui)
         self._build_task_scene()
         q0 = self.kinematics.ik(self.start_position, self.start_yaw)
         self._jaw_target = 0.0 if not self.has_grasp else kin.JAW_UPPER
-        for j in range(N_ARM_JOINTS):
-            p.resetJointState(self._robot, j, float(q0[j]), physicsClientId=cid)
-        p.resetJointState(self._robot, 6, 0.5 * self._jaw_target, physicsClientId=cid)
-        p.resetJointState(self._robot, 7, -0.5 * self._jaw_target, physicsClientId=cid)
+        scene.place_arm(cid, self._robot, q0, self._jaw_target)
         # Position gain of PyBullet's motor = fraction of the error removed per physics step.
         self._position_gain = min(1.0, self.physics_dt / self.servo_time_constant)
         self._command(q0, self._jaw_target)
         if self.render_mode is not None:
             self._draw_markers()
             self._zone_bodies = draw_zones(self.zones, cid)
-        if self.render_mode == "human":
-            p.resetDebugVisualizerCamera(
-                cameraDistance=0.16,
-                cameraYaw=50.0,
-                cameraPitch=-35.0,
-                cameraTargetPosition=CAMERA_TARGET,
-                physicsClientId=cid,
-            )
-            p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 1, physicsClientId=cid)
-
-    #: Force limits of the motors, N or N m, and velocity caps, rad/s or m/s.
-    _MOTOR_FORCE = (20.0, 20.0, 50.0, 5.0, 5.0, 5.0, 1.0, 1.0)
-    _MOTOR_MAX_VELOCITY = (3.0, 3.0, 0.5, 10.0, 10.0, 10.0, 10.0, 10.0)
+        if gui:
+            scene.show(cid, CAMERA_TARGET)
 
     def _command(self, q_target: np.ndarray, jaw: float) -> None:
-        cid, robot, kp = self._client, self._robot, self._position_gain
-        targets = (*q_target.tolist(), 0.5 * jaw, -0.5 * jaw)
-        for j in range(N_ARM_JOINTS + 2):
-            p.setJointMotorControl2(
-                robot,
-                j,
-                p.POSITION_CONTROL,
-                targetPosition=targets[j],
-                force=self._MOTOR_FORCE[j],
-                maxVelocity=self._MOTOR_MAX_VELOCITY[j],
-                positionGain=kp,
-                velocityGain=1.0,
-                physicsClientId=cid,
-            )
+        scene.command_arm(self._client, self._robot, q_target, jaw, self._position_gain)
 
     def _read_state(self) -> None:
         states = p.getJointStates(

@@ -26,7 +26,7 @@ _EXPORTS: dict[str, str] = {
     "spatial_barriers": "ssp_gym.wrappers.zones",
     "SafetyFilterWrapper": "ssp_gym.wrappers.layer",
     "SafetyLayer": "ssp_gym.wrappers.layer",
-    "TaskSpaceWrapper": "ssp_gym.wrappers.layer",
+    "TaskSpaceWrapper": "ssp_gym.wrappers.task_space",
     "UncertaintyMonitorWrapper": "ssp_gym.wrappers.monitor",
     "CompositeControlAffine": "ssp_gym.wrappers.composite",
     "HalfSpace": "ssp_gym.safety.shapes",

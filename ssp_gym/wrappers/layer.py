@@ -1,9 +1,10 @@
 """The safety layer as Gymnasium wrappers: one robust CBF-QP per step for the whole stack.
 
 :class:`SafetyFilterWrapper` (spatial barriers: the env's no-go zones and walls, or barriers you
-give) and :class:`TaskSpaceWrapper` (the behavioural barrier around the demonstrations) are both
-*safety layers*. Each works alone. Stacked, in either order and with other wrappers between
-them, the outermost layer becomes the *leader* of the group when it is constructed: it collects
+give) and :class:`~ssp_gym.wrappers.task_space.TaskSpaceWrapper` (the behavioural barrier around
+the demonstrations) are both *safety layers*. Each works alone. Stacked, in either order and with
+other wrappers between them, the outermost layer becomes the *leader* of the group when it is
+constructed: it collects
 the barriers of every layer inside it and solves **one** QP with all of them (the paper's joint
 optimisation: behavioural rows can be relaxed while spatial ones stay hard), and the inner layers
 pass actions through. An :class:`~ssp_gym.wrappers.monitor.UncertaintyMonitorWrapper` anywhere
@@ -53,14 +54,14 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
-from ssp_gym.safety import Barrier, SafetyEnv, SafetyFilter, TaskSpaceBarrier
+from ssp_gym.safety import Barrier, SafetyEnv, SafetyFilter
 from ssp_gym.wrappers.adapt import BoundAdapter
 from ssp_gym.wrappers.escape import DeadlockEscape
 from ssp_gym.wrappers.plant import Plant, StateFn, resolve_plant
 from ssp_gym.wrappers.stats import EpisodeSafetyStats, SafetyInfo
 from ssp_gym.wrappers.zones import spatial_barriers
 
-__all__ = ["SafetyFilterWrapper", "TaskSpaceWrapper", "SafetyLayer", "EpisodeSafetyStats",
+__all__ = ["SafetyFilterWrapper", "SafetyLayer", "EpisodeSafetyStats",
            "SAMPLED_DATA_MODES", "build_safety_filter", "env_contract", "env_control_dt",
            "env_id_of"]
 
@@ -642,104 +643,3 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
             else contract.tool_point_offsets(),
             workspace=workspace, margin=self.margin, extra=self.extra_barriers,
         )
-
-
-class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
-    """Keep the agent near the demonstration states (the behavioural barrier).
-
-    ``b_T(s) = d^2 - ||W (s - s_min)||^2`` with ``s_min`` the nearest demonstration state (see
-    :class:`~ssp_gym.safety.TaskSpaceBarrier`). Alone it filters with this barrier only; stacked
-    with :class:`SafetyFilterWrapper` (either order) both are solved in one QP, the behavioural
-    rows relaxed before any spatial row when the QP is infeasible.
-
-    Args:
-        env: the env to filter.
-        demonstrations: demonstration states ``(M, n)`` in the model's state coordinates, or
-            anything with an ``observations`` array per episode (a list of
-            :class:`ssp_gym.data.Episode` s), or a Minari dataset id; states are read with
-            the model's ``state_fn``.
-        radius: ``d`` in scaled units (the paper: 0.5).
-        scale: ``W`` per state dimension. Default: 1/(0.01 m) for positions and 1/(0.1 rad)
-            for angles on the 6-D pose, so ``d = 0.5`` means about 5 mm or 0.05 rad.
-        dynamics, gamma, state_fn, action_indices, e_sdot, e_s, robust, sampled_data,
-        invalid_action, record_timing, adapt_bounds, allow_model_mismatch: as for
-            :class:`SafetyFilterWrapper`.
-    """
-
-    model_kind = "full"
-
-    def __init__(
-        self,
-        env: gym.Env,
-        demonstrations: Any,
-        radius: float = 0.5,
-        scale: Sequence[float] | np.ndarray | None = None,
-        dynamics: Any = None,
-        gamma: float = 10.0,
-        *,
-        state_fn: StateFn | None = None,
-        action_indices: Sequence[int] | None = None,
-        e_sdot: Sequence[float] | np.ndarray | None = None,
-        e_s: Sequence[float] | np.ndarray | None = None,
-        robust: bool = True,
-        sampled_data: str = "convex",
-        invalid_action: str = "raise",
-        record_timing: bool = False,
-        adapt_bounds: bool = True,
-        allow_model_mismatch: bool = False,
-    ) -> None:
-        RecordConstructorArgs.__init__(
-            self, demonstrations=demonstrations if isinstance(demonstrations, str) else None,
-            radius=radius, gamma=gamma, robust=robust, sampled_data=sampled_data,
-            invalid_action=invalid_action, record_timing=record_timing,
-            adapt_bounds=adapt_bounds, allow_model_mismatch=allow_model_mismatch,
-        )
-        SafetyLayer.__init__(
-            self, env, dynamics, gamma=gamma, state_fn=state_fn, action_indices=action_indices,
-            e_sdot=e_sdot, e_s=e_s, robust=robust, sampled_data=sampled_data,
-            invalid_action=invalid_action, escape_deadlock=False, record_timing=record_timing,
-            adapt_bounds=adapt_bounds, allow_model_mismatch=allow_model_mismatch,
-        )
-        if not (np.isfinite(radius) and radius > 0):
-            raise ValueError(f"radius must be positive, got {radius}")
-        self.radius = float(radius)
-        self.demonstrations = demonstrations
-        self.scale = None if scale is None else np.asarray(scale, dtype=np.float64)
-        self._barrier: TaskSpaceBarrier | None = None
-
-    def _demo_states(self, state_fn: StateFn) -> np.ndarray:
-        demos = self.demonstrations
-        if isinstance(demos, str):
-            from ssp_gym.data import load_episodes
-
-            demos = load_episodes(demos)
-        if isinstance(demos, np.ndarray):
-            states = np.asarray(demos, dtype=np.float64)
-        else:
-            chunks = []
-            for ep in demos:
-                obs = getattr(ep, "observations", ep)
-                chunks.append(np.asarray(state_fn(obs), dtype=np.float64))
-            if not chunks:
-                raise ValueError("demonstrations is empty: give at least one episode or state")
-            states = np.concatenate(chunks, axis=0)
-        if states.ndim != 2 or states.shape[0] == 0:
-            raise ValueError(f"demonstration states must be (M, n) with M >= 1, got {states.shape}")
-        return states
-
-    def layer_barriers(self, plant: Plant) -> list[Barrier]:
-        if self._barrier is None:
-            states = self._demo_states(plant.state_fn)
-            n = plant.n_state
-            if states.shape[1] != n:
-                raise ValueError(
-                    f"demonstration states have {states.shape[1]} entries but the model state "
-                    f"has {n}"
-                )
-            scale = self.scale
-            if scale is None:
-                scale = np.where(np.arange(n) < 3, 100.0, 10.0)
-            self._barrier = TaskSpaceBarrier(
-                states, self.radius, scale=scale, state_indices=tuple(range(n))
-            )
-        return [self._barrier]
