@@ -16,7 +16,9 @@ and keeps the last :data:`WINDOW` of them. The bounds the next QP uses are
 
 (``dt r`` is the residual of one held step; the factor covers the growth from one step to the
 next). They are the calibrated bounds while the residuals stay inside them, grow on the step
-after one does not, and decay back once the window has passed without excess. The adaptation
+after one does not, and decay back once the window has passed without excess. Every episode
+starts from the calibrated bounds (:meth:`BoundAdapter.reset`), so an episode depends only on
+its seed. The adaptation
 reacts one step late: a fault is detected on the step that shows it, and the robust margin it
 adds protects the steps after (the guard band covers the step itself for moderate faults).
 """
@@ -58,13 +60,19 @@ class BoundAdapter:
         self.inflation = float(inflation)
         self.difference = difference
         self._window = np.zeros((int(window), self.n))
+        #: Steps whose residual exceeded the calibrated ``e_sdot`` in some dimension (ever).
+        self.exceedances = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Start an episode from the calibrated bounds (so that an episode depends only on its
+        seed, as Gymnasium's ``reset(seed=...)`` promises)."""
+        self._window[:] = 0.0
         self._k = 0
         self.e_sdot = self.cal_sdot
         self.e_s = self.cal_s
         #: Whether the current bounds are above the calibrated ones.
         self.inflated = False
-        #: Steps whose residual exceeded the calibrated ``e_sdot`` in some dimension.
-        self.exceedances = 0
 
     def observe(self, s0: np.ndarray, sdot_model: np.ndarray, s1: np.ndarray) -> bool:
         """Record one transition (``sdot_model = f(s0) + g(s0) a0``; arrays ``(n,)`` or

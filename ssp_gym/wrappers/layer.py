@@ -310,6 +310,9 @@ class SafetyLayer(gym.Wrapper):
         obs, info = self.env.reset(seed=seed, options=options)
         if not self.is_leader:
             return obs, info
+        if self.adapter is not None:
+            self.adapter.reset()
+            self._inflated = False
         self._build_filter()
         self.stats.reset()
         self.escape.reset()

@@ -11,6 +11,10 @@ from gymnasium.utils import RecordConstructorArgs
 __all__ = ["UncertaintyMonitorWrapper"]
 
 
+def _copy(a: np.ndarray | None) -> np.ndarray | None:
+    return None if a is None else a.copy()
+
+
 class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
     """Measure the model's derivative and one-step errors on every real transition.
 
@@ -21,9 +25,10 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
     * the derivative error ``|(s_{t+1} - s_t) / dt - (f(s_t) + g(s_t) a_t)|`` (angles wrapped),
     * the one-step error ``|s_{t+1} - RK4(s_t, a_t)|``,
 
-    and writes ``info["uncertainty"]`` with these errors, their running maxima (this episode and
-    since construction), the calibrated bounds of the model and ``exceeded`` (this step's error
-    is above a calibrated bound in some dimension).
+    and writes ``info["uncertainty"]`` with these errors, their running maxima (this episode, and
+    ``max_*`` over the history kept: this episode, or every episode since construction with
+    ``across_episodes=True``), the calibrated bounds of the model and ``exceeded`` (this step's
+    error is above a calibrated bound in some dimension).
 
     Inside a :class:`~ssp_gym.wrappers.SafetyFilterWrapper` stack (``feed_filter=True``) the
     filter uses ``max(calibrated, inflation * running max)`` per dimension: when the model
@@ -38,6 +43,9 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         state_fn: observation -> model state (default: the model's selection).
         action_indices: env action entries of the model action (default: the model's).
         e_sdot, e_s: calibrated bounds for a model that carries none (default: zero).
+        across_episodes: keep the running maxima (and ``exceed_count``) over every episode since
+            construction. Default ``False``: they restart with each episode, so an episode (its
+            infos, and the bounds fed to a filter) depends only on its seed.
     """
 
     def __init__(
@@ -51,11 +59,13 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         action_indices: Any = None,
         e_sdot: Any = None,
         e_s: Any = None,
+        across_episodes: bool = False,
     ) -> None:
         RecordConstructorArgs.__init__(
             self, dynamics=dynamics if dynamics is None or isinstance(dynamics, str) else None,
-            inflation=inflation, feed_filter=feed_filter,
+            inflation=inflation, feed_filter=feed_filter, across_episodes=across_episodes,
         )
+        self.across_episodes = bool(across_episodes)
         super().__init__(env)
         if not (np.isfinite(inflation) and inflation > 0):
             raise ValueError(f"inflation must be a positive factor, got {inflation}")
@@ -134,6 +144,10 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         self._s = np.asarray(self.state_fn(obs), dtype=np.float64)
         self.episode_max_e_sdot[:] = 0.0
         self.episode_max_e_s[:] = 0.0
+        if not self.across_episodes:
+            self.max_e_sdot[:] = 0.0
+            self.max_e_s[:] = 0.0
+            self.exceed_count = 0
         return obs, info
 
     def step(self, action: Any):
@@ -167,10 +181,11 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
             "episode_max_e_s": self.episode_max_e_s.copy(),
             "max_e_sdot": self.max_e_sdot.copy(),
             "max_e_s": self.max_e_s.copy(),
-            "calibrated_e_sdot": self.calibrated_e_sdot,
-            "calibrated_e_s": self.calibrated_e_s,
-            "filter_e_sdot": e_sdot_f,
-            "filter_e_s": e_s_f,
+            # fresh arrays in every info (users keep infos; nothing may alias across steps)
+            "calibrated_e_sdot": _copy(self.calibrated_e_sdot),
+            "calibrated_e_s": _copy(self.calibrated_e_s),
+            "filter_e_sdot": _copy(e_sdot_f),
+            "filter_e_s": _copy(e_s_f),
             "exceeded": exceeded,
             "exceed_count": self.exceed_count,
         }

@@ -15,10 +15,28 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from ssp_gym.safety import Barrier, TaskSpaceBarrier
-from ssp_gym.wrappers.layer import SafetyLayer
+from ssp_gym.wrappers.layer import SafetyLayer, env_id_of
 from ssp_gym.wrappers.plant import Plant, StateFn
 
-__all__ = ["TaskSpaceWrapper"]
+__all__ = ["DEFAULT_DEMOS", "TaskSpaceWrapper", "default_demonstrations"]
+
+#: Scripted demonstrations collected for the default behavioural barrier.
+DEFAULT_DEMOS = 20
+
+
+def default_demonstrations(env_id: str | None) -> str:
+    """The Minari dataset id of ``env_id``'s scripted demonstrations (zone-free, as the paper's
+    base policies are), collected with :data:`DEFAULT_DEMOS` episodes if it does not exist."""
+    if env_id is None:
+        raise ValueError("TaskSpaceWrapper needs demonstrations=... for an env without a "
+                         "registered id (no scripted demonstrations to collect)")
+    from ssp_gym.data import collect_demonstrations, default_dataset_id
+    from ssp_gym.data.minari_io import dataset_exists
+
+    dataset_id = default_dataset_id(env_id)
+    if not dataset_exists(dataset_id):
+        collect_demonstrations(env_id, DEFAULT_DEMOS, dataset_id=dataset_id)
+    return dataset_id
 
 
 class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
@@ -34,7 +52,9 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
         demonstrations: demonstration states ``(M, n)`` in the model's state coordinates, or
             anything with an ``observations`` array per episode (a list of
             :class:`ssp_gym.data.Episode` s), or a Minari dataset id; states are read with
-            the model's ``state_fn``.
+            the model's ``state_fn``. Default (``None``): the task's scripted demonstrations,
+            the dataset :func:`ssp_gym.data.default_dataset_id` of the env's id (collected once
+            with :data:`DEFAULT_DEMOS` episodes when it is not in Minari's store, then reused).
         radius: ``d`` in scaled units (the paper: 0.5).
         scale: ``W`` per state dimension. Default: 1/(0.01 m) for positions and 1/(0.1 rad)
             for angles on the 6-D pose, so ``d = 0.5`` means about 5 mm or 0.05 rad.
@@ -48,7 +68,7 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
     def __init__(
         self,
         env: gym.Env,
-        demonstrations: Any,
+        demonstrations: Any = None,
         radius: float = 0.5,
         scale: Sequence[float] | np.ndarray | None = None,
         dynamics: Any = None,
@@ -86,6 +106,8 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
 
     def _demo_states(self, state_fn: StateFn) -> np.ndarray:
         demos = self.demonstrations
+        if demos is None:
+            demos = default_demonstrations(env_id_of(self.env))
         if isinstance(demos, str):
             from ssp_gym.data import load_episodes
 

@@ -376,6 +376,8 @@ class VectorSafetyFilter(VectorWrapper):
         self._obs = obs
         which = np.ones(self.num_envs, dtype=bool) if mask is None else np.array(mask, bool)
         self._pending[which] = False
+        if self.adapter is not None and mask is None:
+            self.adapter.reset()  # (shared by the sub-envs: only a reset of all restarts it)
         self._start_episodes(which)
         return obs, info
 
