@@ -104,11 +104,12 @@ def test_record_video_works_with_the_video_extra(tmp_path: Path) -> None:
 
     import ssp_gym  # noqa: F401  (registers the envs)
 
-    env = RecordVideo(gym.make("SSP/NeedleReach-v0", render_mode="rgb_array", render_width=64,
-                               render_height=48), str(tmp_path), episode_trigger=lambda _: True,
+    base = gym.make("SSP/NeedleReach-v0", render_mode="rgb_array", render_width=64,
+                    render_height=48)
+    env = RecordVideo(base, str(tmp_path / "videos"), episode_trigger=lambda _: True,
                       disable_logger=True)
     env.reset(seed=0)
     for _ in range(5):
         env.step(env.action_space.sample())
     env.close()
-    assert [p.suffix for p in tmp_path.iterdir()] == [".mp4"]
+    assert [p.suffix for p in (tmp_path / "videos").iterdir()] == [".mp4"]
