@@ -29,7 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``train`` and ``evaluate`` to the ``ssp-gym`` parser."""
     p = subparsers.add_parser(
         "train",
-        help="train a policy (DEX, diffusion, BC, SAC, DDPG, TD3; CLF needs no training)",
+        help="train a policy (DEX, diffusion, BC, SAC, DDPG, TD3, PPO; CLF needs no training)",
         description="Train a policy on an SSP task; writes OUT/policy.pt, checkpoints, "
         "TensorBoard logs (OUT/tb), evaluations.json and summary.json. An RL training that "
         "was cut off continues from OUT/resume.pt when started again with the same settings.",
