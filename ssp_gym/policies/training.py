@@ -144,7 +144,7 @@ def train_policy(
     if vec_env not in ("subproc", "dummy"):
         raise ValueError(f"vec_env must be 'subproc' or 'dummy', got {vec_env!r}")
     if n_envs > 1 and algo not in ("dex", "sac", "ddpg", "td3", "ppo"):
-        raise ValueError(f"n_envs > 1 is for the RL algorithms, not {algo!r}")
+        raise ValueError(f"n_envs > 1 is for the off-policy RL algorithms and ppo, not {algo!r}")
     if threads is not None:
         if threads < 1:
             raise ValueError(f"threads must be >= 1 or None, got {threads}")

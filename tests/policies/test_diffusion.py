@@ -270,11 +270,11 @@ def test_bad_input() -> None:
         _toy_demos(episodes=1).sequences(0, 4)
 
 
-def test_cli_options(demo_root: Path, tmp_path: Path) -> None:
+def test_cli_options(demo_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from ssp_gym.cli import main
 
-    with pytest.raises(SystemExit, match="only apply to --algo dp"):
-        main(["train", "--algo", "bc", "--env", "SSP/NeedleReach-v0", "--horizon", "8"])
+    assert main(["train", "--algo", "bc", "--env", "SSP/NeedleReach-v0", "--horizon", "8"]) == 2
+    assert "only apply to --algo dp" in capsys.readouterr().err
     out = tmp_path / "dp"
     rc = main(["train", "--algo", "dp", "--env", "SSP/NeedleReach-v0", "--steps", "2",
                "--demos", "1", "--out", str(out), "--eval-every", "0", "--final-episodes", "0",
