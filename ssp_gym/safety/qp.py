@@ -263,6 +263,12 @@ class QPCascade:
         x = qp.results.x
         if qp.results.info.status in SOLVED and (self.r == 0 or (gn @ x - hn).max() <= self.tol):
             return self._clip(x), "ok", None, status_name(qp), qp.results.info.iter, slack
+        if self.solver != "auto":
+            # proxsuite can report a feasible problem infeasible (even solved cold); before
+            # relaxing anything, the exact single-active-row solution settles the common case
+            a1 = single_row_solution(gn, hn, a_des, self.low, self.high, viol0)
+            if a1 is not None:
+                return a1, "ok", None, "closed_form", 0, slack
         if self.relax is not None:
             qp = self.relax
             self._c_relax[:, :m] = gn

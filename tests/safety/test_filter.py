@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from ssp_gym.safety import (
@@ -286,6 +286,7 @@ def test_batch_accepts_single_state_jacobian_models():
 
 @settings(max_examples=50, deadline=None)
 @given(seeds)
+@example(165944)  # proxsuite called this feasible problem infeasible: the cascade must not brake
 def test_auto_solver_equals_proxsuite(seed):
     rng = np.random.default_rng(seed)
     s, f, g, df, dg, bars = random_problem(rng)
