@@ -163,6 +163,8 @@ FILTER_SCHEMA: dict[str, Any] = {
     "invalid_action": _string,
     "unsafe_start": _string,
     "solver": _string,
+    "adapt_bounds": _bool,
+    "allow_model_mismatch": _bool,
 }
 FILTER_KEYS = frozenset(FILTER_SCHEMA)
 
