@@ -8,6 +8,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from point_mass import CENTER, RADIUS, GainPointMass
 
 import ssp_gym  # noqa: F401
 from ssp_gym.dynamics import pretrained
@@ -15,31 +16,6 @@ from ssp_gym.safety import Sphere
 from ssp_gym.safety.systems import SingleIntegrator
 from ssp_gym.wrappers import SafetyFilterWrapper, VectorSafetyFilter
 from ssp_gym.wrappers.stats import SAFETY_INFO_KEYS
-
-CENTER = np.array([0.5, 0.0, 0.0])
-RADIUS = 0.2
-
-
-class GainPointMass(gym.Env):
-    """``xdot = gain * a`` (20 substeps per 0.1 s step; collisions checked at each)."""
-
-    def __init__(self, gain: float):
-        self.observation_space = gym.spaces.Box(-10, 10, (3,), np.float64)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float64)
-        self.control_dt = 0.1
-        self.gain = gain
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.x = self.np_random.uniform(-0.05, 0.05, 3)
-        return self.x.copy(), {}
-
-    def step(self, action):
-        hit = False
-        for _ in range(20):
-            self.x = self.x + self.control_dt / 20 * self.gain * np.clip(action, -1, 1)
-            hit |= bool(np.linalg.norm(self.x - CENTER) < RADIUS)
-        return self.x.copy(), 0.0, False, False, {"collision": hit}
 
 
 def _point_filter(gain: float, **kw) -> SafetyFilterWrapper:

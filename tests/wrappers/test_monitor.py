@@ -4,41 +4,17 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+from point_mass import CENTER, RADIUS, GainPointMass
 
 import ssp_gym  # noqa: F401
 from ssp_gym.safety import Sphere
 from ssp_gym.safety.systems import SingleIntegrator
 from ssp_gym.wrappers import SafetyFilterWrapper, UncertaintyMonitorWrapper
 
-CENTER = np.array([0.5, 0.0, 0.0])
-RADIUS = 0.2
-
-
-class FastPointMass(gym.Env):
-    """``xdot = gain * a`` with 20 substeps per control step; collisions at every substep."""
-
-    def __init__(self, gain: float):
-        self.observation_space = gym.spaces.Box(-10, 10, (3,), np.float64)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float64)
-        self.control_dt = 0.1
-        self.gain = gain
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.x = self.np_random.uniform(-0.05, 0.05, 3)
-        return self.x.copy(), {}
-
-    def step(self, action):
-        hit = False
-        for _ in range(20):
-            self.x = self.x + self.control_dt / 20 * self.gain * np.clip(action, -1, 1)
-            hit |= bool(np.linalg.norm(self.x - CENTER) < RADIUS)
-        return self.x.copy(), 0.0, False, False, {"collision": hit}
-
 
 def test_exact_model_has_zero_error() -> None:
     env = UncertaintyMonitorWrapper(
-        FastPointMass(1.0), dynamics=SingleIntegrator(3), state_fn=lambda o: o,
+        GainPointMass(1.0), dynamics=SingleIntegrator(3), state_fn=lambda o: o,
         action_indices=[0, 1, 2], e_sdot=[1e-9] * 3, e_s=[1e-9] * 3,
     )
     env.reset(seed=0)
@@ -53,7 +29,7 @@ def test_wrong_model_is_flagged_and_the_filter_contracts() -> None:
     """The env moves 1.6x faster than the model says; inside the stack the monitor inflates the
     bounds, the filter keeps a wider berth, and nothing collides."""
     kw = dict(dynamics=SingleIntegrator(3), state_fn=lambda o: o, action_indices=[0, 1, 2])
-    monitor = UncertaintyMonitorWrapper(FastPointMass(1.6), e_sdot=[0.0] * 3, e_s=[0.0] * 3, **kw)
+    monitor = UncertaintyMonitorWrapper(GainPointMass(1.6), e_sdot=[0.0] * 3, e_s=[0.0] * 3, **kw)
     env = SafetyFilterWrapper(monitor, barriers=[Sphere(CENTER, RADIUS)], gamma=5.0,
                               escape_deadlock=False, e_sdot=[0.0] * 3, e_s=[0.0] * 3,
                               adapt_bounds=False, **kw)  # the monitor's bounds alone
