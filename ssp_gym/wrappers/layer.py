@@ -205,6 +205,7 @@ class SafetyLayer(gym.Wrapper):
         self._zones_version: int | None = None
         self._monitor_map: np.ndarray | None = None
         self._last_obs: Any = None
+        self._last_state: np.ndarray | None = None  # the model state of _last_obs
         self._braking = False
         self._warned = False
         self._inflated = False
@@ -319,7 +320,7 @@ class SafetyLayer(gym.Wrapper):
         self._last_obs = obs
         self._braking = False
         self._warned = False
-        s = self.plant.state(obs)
+        s = self._last_state = self.plant.state(obs)
         values = self._filter.barrier_values(s)
         if self._min_spatial(values) < 0:
             worst = self._filter.barriers[int(np.argmin(np.where(self._spatial, values, np.inf)))]
@@ -422,7 +423,7 @@ class SafetyLayer(gym.Wrapper):
         idx = plant.action_indices
         if self.robust and (self._bounds_dirty or self.monitor is not None):
             self._update_bounds()
-        s = plant.state(self._last_obs)
+        s = self._last_state if self._last_state is not None else plant.state(self._last_obs)
         a_des = nominal[idx]
         filt = self._filter
         # the dynamics are evaluated here (not in filt.filter) so that the deadlock escape can
@@ -486,10 +487,10 @@ class SafetyLayer(gym.Wrapper):
     def _check_outcome(self, obs: Any, info: dict[str, Any], safety: SafetyInfo) -> None:
         """``status = "violated"`` when the measured state is unsafe or the env collided."""
         try:
-            s = self.plant.state(obs)
+            s = self._last_state = self.plant.state(obs)
             after = self._min_spatial(self._filter.barrier_values(s))
         except ValueError:  # a measured state the barriers cannot be evaluated at
-            s, after = None, -math.inf
+            s, after, self._last_state = None, -math.inf, None
         transition, self._transition = self._transition, None
         if transition is not None and s is not None:
             self._bounds_dirty |= self.adapter.observe(transition[0], transition[1], s)
