@@ -104,12 +104,13 @@ def deployed(n_envs: int, blocks: int, block_steps: int, seed: int) -> None:
     env_id, nogo = "SSP/NeedleReach-v0", "sphere"
 
     def single_pair() -> tuple[Any, Any]:
-        return gym.make(env_id, nogo=nogo), SafetyFilterWrapper(gym.make(env_id, nogo=nogo))
+        return gym.make(env_id, nogo=nogo), SafetyFilterWrapper(gym.make(env_id, nogo=nogo),
+                                                                  record_timing=True)
 
     def vector_pair() -> tuple[Any, Any]:
         def make() -> Any:
             return gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="sync", nogo=nogo)
-        return make(), VectorSafetyFilter(make())
+        return make(), VectorSafetyFilter(make(), record_timing=True)
 
     for label, (bare, filtered), vector in (
         ("SafetyFilterWrapper, 1 env", single_pair(), False),
