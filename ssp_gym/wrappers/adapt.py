@@ -9,14 +9,16 @@ has ``f``, ``g`` already) it computes the observed derivative residual, per dime
 
     ``r_t = |(s_{t+1} - s_t) / dt - (f(s_t) + g(s_t) a_t)|``   (forward difference, as calibrated)
 
-and keeps the last :data:`WINDOW` of them. The bounds the next QP uses are
+and keeps the last :data:`WINDOW` of them. In every dimension where a residual of the window
+exceeds the calibrated bound, the bounds the next QP uses are
 
     ``e_sdot = max(e_sdot_cal, INFLATION * max_window r)``,
-    ``e_s = max(e_s_cal, INFLATION * dt * max_window r)``
+    ``e_s = max(e_s_cal, dt * e_sdot)``
 
 (``dt r`` is the residual of one held step; the factor covers the growth from one step to the
-next). They are the calibrated bounds while the residuals stay inside them, grow on the step
-after one does not, and decay back once the window has passed without excess. Every episode
+next); elsewhere they stay calibrated. They are the calibrated bounds while the residuals stay
+inside them, grow on the step after one does not, and decay back once the window has passed
+without excess. Every episode
 starts from the calibrated bounds (:meth:`BoundAdapter.reset`), so an episode depends only on
 its seed. The adaptation
 reacts one step late: a fault is detected on the step that shows it, and the robust margin it
@@ -57,6 +59,7 @@ class BoundAdapter:
         self.cal_sdot = np.zeros(self.n) if e_sdot is None else np.asarray(e_sdot, np.float64)
         self.cal_s = np.zeros(self.n) if e_s is None else np.asarray(e_s, np.float64)
         self.dt = float(dt)
+        self._inv_dt = 1.0 / self.dt
         self.inflation = float(inflation)
         self.difference = difference
         self._window = np.zeros((int(window), self.n))
@@ -79,20 +82,24 @@ class BoundAdapter:
         ``(N, n)`` for a batch, whose worst residual per dimension is kept). Returns whether the
         bounds changed."""
         diff = self.difference(s1, s0) if self.difference is not None else s1 - s0
-        r = np.abs(diff / self.dt - sdot_model)
+        r = np.abs(diff * self._inv_dt - sdot_model)
         if r.ndim == 2:
             r = r.max(axis=0)
-        self._window[self._k] = r
-        self._k = (self._k + 1) % self._window.shape[0]
-        self.exceedances += int(bool(np.any(r > self.cal_sdot)))
-        peak = self._window.max(axis=0) * self.inflation
-        over = peak > self.cal_sdot
+        window = self._window
+        window[self._k] = r
+        self._k = (self._k + 1) % window.shape[0]
+        exceeded = r > self.cal_sdot
+        if exceeded.any():
+            self.exceedances += 1
+        elif not self.inflated:
+            return False  # nothing in the window exceeds the calibrated bound
+        peak = window.max(axis=0)
+        over = peak > self.cal_sdot  # the dimensions whose bound a recent residual exceeded
         if not over.any():
-            changed = self.inflated
-            if changed:
-                self.e_sdot, self.e_s, self.inflated = self.cal_sdot, self.cal_s, False
-            return changed
-        self.e_sdot = np.maximum(self.cal_sdot, peak)
-        self.e_s = np.maximum(self.cal_s, self.dt * peak)
+            self.e_sdot, self.e_s, self.inflated = self.cal_sdot, self.cal_s, False
+            return True
+        grown = np.where(over, np.maximum(self.cal_sdot, self.inflation * peak), self.cal_sdot)
+        self.e_sdot = grown
+        self.e_s = np.where(over, np.maximum(self.cal_s, self.dt * grown), self.cal_s)
         self.inflated = True
         return True
