@@ -644,6 +644,19 @@ class SafetyFilter:
             self._evaluate(s, key)
         return self._bufs[s.shape[0]][0].copy()
 
+    def min_spatial_value(self, s: np.ndarray) -> float:
+        """The smallest spatial row's ``b(s)`` (``inf`` without spatial rows) at one state ``s``
+        of the filter's state size: what a wrapper checks after every step. Shares
+        :meth:`barrier_values`' evaluation (and its reuse by the next :meth:`filter_arrays`)."""
+        key = s.tobytes()
+        if key != self._eval_key:
+            if not math.isfinite(float(s.sum())):
+                raise ValueError("state contains NaN or inf")
+            self._evaluate(s, key)
+        if not self.n_spatial:
+            return math.inf
+        return float(self._bufs[s.shape[0]][0][: self.n_spatial].min())
+
     def _row_builder(self, n: int) -> SingleRowBuilder:
         """The row builder for state size ``n`` with the current settings (cached)."""
         self._check_bound_sizes(n)

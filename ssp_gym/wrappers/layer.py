@@ -381,7 +381,8 @@ class SafetyLayer(gym.Wrapper):
             return self.env.step(action)
         if self._filter is None:
             raise RuntimeError("call reset() before step()")
-        if np.iscomplexobj(action):
+        if not (type(action) is np.ndarray and action.dtype.kind == "f") and np.iscomplexobj(
+                action):
             raise TypeError(f"action must be real, got a complex array {action!r}")
         a = np.asarray(action, dtype=np.float64)
         invalid = self._invalid(a)
@@ -488,7 +489,7 @@ class SafetyLayer(gym.Wrapper):
         """``status = "violated"`` when the measured state is unsafe or the env collided."""
         try:
             s = self._last_state = self.plant.state(obs)
-            after = self._min_spatial(self._filter.barrier_values(s))
+            after = self._filter.min_spatial_value(s)
         except ValueError:  # a measured state the barriers cannot be evaluated at
             s, after, self._last_state = None, -math.inf, None
         transition, self._transition = self._transition, None
