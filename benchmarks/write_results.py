@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 
 from ssp_gym.benchmark.config import BenchmarkConfig
-from ssp_gym.benchmark.paper import best_ssp_success
+from ssp_gym.benchmark.paper import PAPER_MAIN, best_ssp_success, impossible_cells
 from ssp_gym.benchmark.report import write_report
 from ssp_gym.benchmark.runner import cached_cells
 
@@ -232,6 +232,13 @@ def main() -> None:
                 f"in {best['success_no_violation']:.2f} (paper's best SSP row "
                 f"{paper:.2f}): {verdict} the bar."
             )
+    lines.append(
+        "* The paper's table has impossible cells, a success without violation above the "
+        "success with or without it: " + ", ".join(
+            f"{m} {t} {z} ({PAPER_MAIN[(z, t, m)]['success_no_violation']:.2f} > "
+            f"{PAPER_MAIN[(z, t, m)]['success']:.2f})" for z, t, m in impossible_cells())
+        + ". The bar takes each paper row at its feasible value, `min(w/, w/o)`."
+    )
     lines += [
         "",
         "## Reading these numbers",

@@ -5,11 +5,17 @@ violation, collision rate, inference time (ms) and safe margin (x 1e-3), per
 (zone, task, method). The paper's safe margin is the smallest barrier value ``b(x)`` in its own
 scaling, not a distance, so it is not comparable with our margin in millimetres; it is kept for
 completeness only.
+
+Some of the paper's cells are impossible: a success *without* violation above the success *with
+or without* violation (:func:`impossible_cells`). Where a bar is taken from the paper
+(:func:`best_ssp_success`) it uses the feasible value of a row, ``min(success,
+success_no_violation)``.
 """
 
 from __future__ import annotations
 
-__all__ = ["PAPER_MAIN", "best_ssp_success"]
+__all__ = ["PAPER_MAIN", "best_ssp_success", "feasible_success_no_violation",
+           "impossible_cells"]
 
 _TABLE = """
 cylinder NeedleReach   CLF      1.00 0.08 0.92 3.33 -15.5
@@ -77,7 +83,19 @@ def _parse() -> dict[tuple[str, str, str], dict[str, float]]:
 PAPER_MAIN: dict[tuple[str, str, str], dict[str, float]] = _parse()
 
 
+def feasible_success_no_violation(row: dict[str, float]) -> float:
+    """A paper row's success without violation, capped at its success with or without violation
+    (an episode that succeeds without violation also succeeds)."""
+    return min(row["success"], row["success_no_violation"])
+
+
+def impossible_cells() -> list[tuple[str, str, str]]:
+    """The ``(zone, task, method)`` rows whose success without violation exceeds their success."""
+    return [key for key, v in PAPER_MAIN.items() if v["success_no_violation"] > v["success"]]
+
+
 def best_ssp_success(zone: str, task: str) -> float:
-    """The paper's best success rate without violation over its SSP rows of (zone, task)."""
-    return max(v["success_no_violation"] for (z, t, m), v in PAPER_MAIN.items()
+    """The paper's best feasible success rate without violation over its SSP rows of
+    (zone, task) (:func:`feasible_success_no_violation`)."""
+    return max(feasible_success_no_violation(v) for (z, t, m), v in PAPER_MAIN.items()
                if z == zone and t == task and m.startswith("SSP-"))

@@ -56,6 +56,8 @@ METRICS: tuple[tuple[str, str, float, int], ...] = (
     ("sdot_error", "ṡ error (×10⁻³) ↓", 1e3, 2),
     ("s_error", "s error (×10⁻⁴) ↓", 1e4, 2),
 )
+#: The error columns are the paper's: maxima over an episode's steps (means: ``*_mean`` in
+#: ``summary.csv`` / ``rollouts.csv``).
 _KEY_COLUMNS = ("task", "zone", "algo", "method", "safety", "seed")
 
 

@@ -13,7 +13,8 @@ Every rollout gives one row of the paper's metrics (:data:`ROLLOUT_FIELDS`):
   unit that means the same for spheres and cylinders; ``tip_margin_mm`` the tool tip's;
 * ``sdot_error`` / ``s_error``: the dynamics model's derivative and one-step state prediction
   errors on the real transitions, ``E = ||.||_1`` over the state (the paper's uncertainty
-  metrics), averaged over the steps of the episode (measured by
+  metrics), their maximum over the steps of the episode as the paper defines them, and
+  ``sdot_error_mean`` / ``s_error_mean`` their mean over the steps (measured by
   :class:`~ssp_gym.wrappers.UncertaintyMonitorWrapper` with the env's shipped full-pose model,
   on the action really applied);
 * ``interventions``: fraction of steps where the filter changed the action.
@@ -36,7 +37,8 @@ __all__ = ["ROLLOUT_FIELDS", "evaluate_cell", "load_bench_policy", "reset_seed"]
 #: Per-rollout numbers (columns of ``rollouts.csv`` after the cell keys).
 ROLLOUT_FIELDS: tuple[str, ...] = (
     "success", "collision", "success_no_violation", "inference_ms", "policy_ms", "filter_ms",
-    "safe_margin_mm", "tip_margin_mm", "sdot_error", "s_error", "interventions",
+    "safe_margin_mm", "tip_margin_mm", "sdot_error", "s_error", "sdot_error_mean",
+    "s_error_mean", "interventions",
     "colliding_steps", "steps",
 )
 
@@ -137,6 +139,7 @@ def _rollout(
     steps = hits = interventions = 0
     min_tool = min_tip = math.inf
     e_sdot = e_s = 0.0
+    max_sdot = max_s = 0.0
     start = True
     done = False
     info: dict[str, Any] = {}
@@ -159,6 +162,8 @@ def _rollout(
         unc = info["uncertainty"]
         e_sdot += unc["E_sdot"]
         e_s += unc["E_s"]
+        max_sdot = max(max_sdot, unc["E_sdot"])
+        max_s = max(max_s, unc["E_s"])
         if record:
             trajectory["tip"].append(obs["observation"][:3].tolist())
             trajectory["margin_mm"].append(1e3 * tool)
@@ -177,8 +182,10 @@ def _rollout(
         "filter_ms": 1e3 * filter_s / steps,
         "safe_margin_mm": 1e3 * min_tool,
         "tip_margin_mm": 1e3 * min_tip,
-        "sdot_error": e_sdot / steps,
-        "s_error": e_s / steps,
+        "sdot_error": max_sdot,
+        "s_error": max_s,
+        "sdot_error_mean": e_sdot / steps,
+        "s_error_mean": e_s / steps,
         "interventions": interventions / steps,
         "colliding_steps": hits,
         "steps": steps,

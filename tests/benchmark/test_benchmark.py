@@ -54,7 +54,8 @@ def test_every_metric_is_sane(tiny_run) -> None:
         for key in ROLLOUT_FIELDS:
             assert math.isfinite(float(row[key])), (key, row)
         assert float(row["inference_ms"]) > 0
-        assert float(row["sdot_error"]) >= 0 and float(row["s_error"]) >= 0
+        assert float(row["sdot_error"]) >= float(row["sdot_error_mean"]) >= 0  # max >= mean
+        assert float(row["s_error"]) >= float(row["s_error_mean"]) >= 0
         assert int(row["steps"]) == 100
         if row["safety"] == "False":
             assert float(row["filter_ms"]) == 0.0
