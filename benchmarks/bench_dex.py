@@ -3,7 +3,8 @@
 Usage::
 
     python benchmarks/bench_dex.py [--env SSP/NeedleReach-v0] [--steps 5000] [--demos 100]
-                                   [--repeats 3] [--n-envs 1] [--compare REV]
+                                   [--repeats 3] [--n-envs 1 [2 ...]] [--vec-env subproc]
+                                   [--compare REV]
 
 Each repeat measures, in fresh processes on one torch thread, one after the other:
 
@@ -14,9 +15,11 @@ Each repeat measures, in fresh processes on one torch thread, one after the othe
   demonstrations is included (no periodic or final evaluation, no checkpoints).
 
 It prints both times (best/median over the repeats) and their ratio ``dex / scripted`` (the
-issue's target: at most 8 for 5k steps). ``--compare REV`` runs the ``dex`` measurement also
-with the code of git revision ``REV`` (exported with ``git archive``), alternating old and new
-repeat by repeat, and prints the speed-up old/new.
+issue's target: at most 8 for 5k steps). Several ``--n-envs`` values are measured one after the
+other in each repeat (``--vec-env``: SB3's ``SubprocVecEnv`` or ``DummyVecEnv``).
+``--compare REV`` runs the ``dex`` measurement (one env) also with the code of git revision
+``REV`` (exported with ``git archive``), alternating old and new repeat by repeat, and prints
+the speed-up old/new.
 """
 
 from __future__ import annotations
@@ -56,7 +59,7 @@ def scripted_seconds(env_id: str, steps: int) -> float:
         env.close()
 
 
-def dex_seconds(env_id: str, steps: int, demos: int, n_envs: int) -> float:
+def dex_seconds(env_id: str, steps: int, demos: int, n_envs: int, vec_env: str) -> float:
     """Seconds of a DEX training of ``steps`` env steps, demonstration collection included."""
     import inspect
 
@@ -67,6 +70,7 @@ def dex_seconds(env_id: str, steps: int, demos: int, n_envs: int) -> float:
         if "n_envs" not in inspect.signature(train_policy).parameters:
             raise SystemExit("this revision's train_policy has no n_envs")
         extra["n_envs"] = n_envs
+        extra["vec_env"] = vec_env
     with tempfile.TemporaryDirectory(prefix="bench-dex-") as tmp:
         t0 = time.perf_counter()
         train_policy("dex", env_id, steps=steps, demos=demos, seed=0, out=Path(tmp) / "out",
@@ -76,9 +80,10 @@ def dex_seconds(env_id: str, steps: int, demos: int, n_envs: int) -> float:
         return time.perf_counter() - t0
 
 
-def _run(code_root: Path, what: str, args: argparse.Namespace) -> float:
+def _run(code_root: Path, what: str, args: argparse.Namespace, n_envs: int = 1) -> float:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", what, "--env", args.env,
-           "--steps", str(args.steps), "--demos", str(args.demos), "--n-envs", str(args.n_envs)]
+           "--steps", str(args.steps), "--demos", str(args.demos), "--n-envs", str(n_envs),
+           "--vec-env", args.vec_env]
     env = {**os.environ, "PYTHONPATH": str(code_root), "OMP_NUM_THREADS": "1"}
     res = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if res.returncode != 0:
@@ -96,19 +101,22 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--demos", type=int, default=100)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--n-envs", type=int, default=1)
+    parser.add_argument("--n-envs", type=int, nargs="+", default=[1])
+    parser.add_argument("--vec-env", choices=["subproc", "dummy"], default="subproc")
     parser.add_argument("--compare", metavar="REV", default=None)
     parser.add_argument("--worker", choices=["scripted", "dex"], help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if min(args.steps, args.demos, args.repeats, args.n_envs) < 1:
+    if min(args.steps, args.demos, args.repeats, *args.n_envs) < 1:
         raise SystemExit("--steps, --demos, --repeats and --n-envs must be >= 1")
     if args.worker == "scripted":
         print(json.dumps(scripted_seconds(args.env, args.steps)))
         return
     if args.worker == "dex":
-        print(json.dumps(dex_seconds(args.env, args.steps, args.demos, args.n_envs)))
+        print(json.dumps(dex_seconds(args.env, args.steps, args.demos, args.n_envs[0],
+                                     args.vec_env)))
         return
-    times: dict[str, list[float]] = {"scripted": [], "dex": [], "dex_old": []}
+    times: dict[str, list[float]] = {"scripted": [], "dex_old": []}
+    times.update({f"dex{n}": [] for n in args.n_envs})
     with tempfile.TemporaryDirectory(prefix="bench-dex-code-") as tmp:
         rev = None
         if args.compare:
@@ -119,20 +127,24 @@ def main() -> None:
             subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
         for _ in range(args.repeats):
             times["scripted"].append(_run(REPO, "scripted", args))
-            times["dex"].append(_run(REPO, "dex", args))
+            for n in args.n_envs:
+                times[f"dex{n}"].append(_run(REPO, "dex", args, n))
             if rev:
-                times["dex_old"].append(_run(Path(tmp), "dex", args))
-    print(f"{args.env}, {args.steps} env steps, {args.demos} demonstrations, n_envs "
-          f"{args.n_envs}, {args.repeats} repeats; seconds best / median")
-    print(f"scripted expert steps  {_fmt(times['scripted'])}")
-    print(f"DEX (demos included)   {_fmt(times['dex'])}")
-    ratio_best = min(times["dex"]) / min(times["scripted"])
-    ratio_med = statistics.median(times["dex"]) / statistics.median(times["scripted"])
-    print(f"ratio DEX / scripted   {ratio_best:8.1f} / {ratio_med:<8.1f} (target <= 8)")
+                times["dex_old"].append(_run(Path(tmp), "dex", args))  # one env
+    print(f"{args.env}, {args.steps} env steps, {args.demos} demonstrations, "
+          f"{args.repeats} repeats ({args.vec_env} VecEnv for n_envs > 1); seconds best / median")
+    print(f"scripted expert steps      {_fmt(times['scripted'])}")
+    for n in args.n_envs:
+        dex = times[f"dex{n}"]
+        ratio_best = min(dex) / min(times["scripted"])
+        ratio_med = statistics.median(dex) / statistics.median(times["scripted"])
+        print(f"DEX, n_envs {n:<2d} (demos in) {_fmt(dex)} ratio to scripted {ratio_best:5.1f} / "
+              f"{ratio_med:<5.1f} (target <= 8)")
     if rev:
-        print(f"DEX at {rev:13s} {_fmt(times['dex_old'])}")
-        print(f"speed-up old / new     {min(times['dex_old']) / min(times['dex']):8.2f} / "
-              f"{statistics.median(times['dex_old']) / statistics.median(times['dex']):<8.2f}")
+        new = times[f"dex{args.n_envs[0]}"]
+        print(f"DEX at {rev:19s} {_fmt(times['dex_old'])}")
+        print(f"speed-up old / new         {min(times['dex_old']) / min(new):8.2f} / "
+              f"{statistics.median(times['dex_old']) / statistics.median(new):<8.2f}")
 
 
 if __name__ == "__main__":
