@@ -15,8 +15,12 @@ Each repeat measures, in fresh processes on one torch thread, one after the othe
   demonstrations is included (no periodic or final evaluation, no checkpoints).
 
 It prints both times (best/median over the repeats) and their ratio ``dex / scripted`` (the
-issue's target: at most 8 for 5k steps). Several ``--n-envs`` values are measured one after the
-other in each repeat (``--vec-env``: SB3's ``SubprocVecEnv`` or ``DummyVecEnv``).
+issue's target: at most 8 for 5k steps), by the wall clock and by CPU time (on cores shared with
+other jobs the wall clock also counts the waits for a core). The CPU time is the measuring
+process's own plus its reaped children's; ``SubprocVecEnv`` workers are started by
+multiprocessing's forkserver and are not in it, so compare ``--n-envs`` by the wall clock.
+Several ``--n-envs`` values are measured one after the other in each repeat (``--vec-env``:
+SB3's ``SubprocVecEnv`` or ``DummyVecEnv``).
 ``--compare REV`` runs the ``dex`` measurement (one env) also with the code of git revision
 ``REV`` (exported with ``git archive``), alternating old and new repeat by repeat, and prints
 the speed-up old/new.
@@ -27,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -38,15 +43,21 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 
 
-def scripted_seconds(env_id: str, steps: int) -> float:
-    """Seconds of ``steps`` scripted-expert env steps (resets included)."""
+def _cpu() -> float:
+    own = time.process_time()
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own + kids.ru_utime + kids.ru_stime
+
+
+def scripted_seconds(env_id: str, steps: int) -> tuple[float, float]:
+    """Wall and CPU seconds of ``steps`` scripted-expert env steps (resets included)."""
     import gymnasium as gym
 
     import ssp_gym  # noqa: F401
 
     env = gym.make(env_id)
     try:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu()
         obs, _ = env.reset(seed=0)
         episode = 0
         for _ in range(steps):
@@ -54,13 +65,15 @@ def scripted_seconds(env_id: str, steps: int) -> float:
             if terminated or truncated:
                 episode += 1
                 obs, _ = env.reset(seed=episode)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, _cpu() - c0
     finally:
         env.close()
 
 
-def dex_seconds(env_id: str, steps: int, demos: int, n_envs: int, vec_env: str) -> float:
-    """Seconds of a DEX training of ``steps`` env steps, demonstration collection included."""
+def dex_seconds(env_id: str, steps: int, demos: int, n_envs: int, vec_env: str
+                ) -> tuple[float, float]:
+    """Wall and CPU seconds of a DEX training of ``steps`` env steps, demonstration collection
+    included."""
     import inspect
 
     from ssp_gym.policies import train_policy
@@ -72,15 +85,16 @@ def dex_seconds(env_id: str, steps: int, demos: int, n_envs: int, vec_env: str) 
         extra["n_envs"] = n_envs
         extra["vec_env"] = vec_env
     with tempfile.TemporaryDirectory(prefix="bench-dex-") as tmp:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu()
         train_policy("dex", env_id, steps=steps, demos=demos, seed=0, out=Path(tmp) / "out",
                      eval_every=0, checkpoint_every=0, final_episodes=0,
                      demo_root=Path(tmp) / "demos", progress=False, threads=1,
                      resume_every=0, **extra)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, _cpu() - c0
 
 
-def _run(code_root: Path, what: str, args: argparse.Namespace, n_envs: int = 1) -> float:
+def _run(code_root: Path, what: str, args: argparse.Namespace, n_envs: int = 1
+         ) -> tuple[float, float]:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", what, "--env", args.env,
            "--steps", str(args.steps), "--demos", str(args.demos), "--n-envs", str(n_envs),
            "--vec-env", args.vec_env]
@@ -88,11 +102,16 @@ def _run(code_root: Path, what: str, args: argparse.Namespace, n_envs: int = 1) 
     res = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if res.returncode != 0:
         raise SystemExit(f"{what} with {code_root} failed:\n{res.stderr[-3000:]}")
-    return float(json.loads(res.stdout.strip().splitlines()[-1]))
+    wall, cpu = json.loads(res.stdout.strip().splitlines()[-1])
+    return float(wall), float(cpu)
 
 
 def _fmt(xs: list[float]) -> str:
-    return f"{min(xs):8.1f} / {statistics.median(xs):<8.1f}"
+    return f"{min(xs):7.1f} / {statistics.median(xs):<7.1f}"
+
+
+def _ratio(a: list[float], b: list[float]) -> str:
+    return f"{min(a) / min(b):5.2f} / {statistics.median(a) / statistics.median(b):<5.2f}"
 
 
 def main() -> None:
@@ -115,7 +134,7 @@ def main() -> None:
         print(json.dumps(dex_seconds(args.env, args.steps, args.demos, args.n_envs[0],
                                      args.vec_env)))
         return
-    times: dict[str, list[float]] = {"scripted": [], "dex_old": []}
+    times: dict[str, list[tuple[float, float]]] = {"scripted": [], "dex_old": []}
     times.update({f"dex{n}": [] for n in args.n_envs})
     with tempfile.TemporaryDirectory(prefix="bench-dex-code-") as tmp:
         rev = None
@@ -132,19 +151,26 @@ def main() -> None:
             if rev:
                 times["dex_old"].append(_run(Path(tmp), "dex", args))  # one env
     print(f"{args.env}, {args.steps} env steps, {args.demos} demonstrations, "
-          f"{args.repeats} repeats ({args.vec_env} VecEnv for n_envs > 1); seconds best / median")
-    print(f"scripted expert steps      {_fmt(times['scripted'])}")
+          f"{args.repeats} repeats ({args.vec_env} VecEnv for n_envs > 1); seconds best / median,"
+          " wall clock | CPU time")
+
+    def row(label: str, key: str, ref: str | None = None) -> None:
+        wall = [t[0] for t in times[key]]
+        cpu = [t[1] for t in times[key]]
+        line = f"{label:28s} {_fmt(wall)} | {_fmt(cpu)}"
+        if ref:
+            rw = [t[0] for t in times[ref]]
+            rc = [t[1] for t in times[ref]]
+            line += f"   ratio to {ref}: {_ratio(wall, rw)} | {_ratio(cpu, rc)}"
+        print(line)
+
+    row("scripted expert steps", "scripted")
     for n in args.n_envs:
-        dex = times[f"dex{n}"]
-        ratio_best = min(dex) / min(times["scripted"])
-        ratio_med = statistics.median(dex) / statistics.median(times["scripted"])
-        print(f"DEX, n_envs {n:<2d} (demos in) {_fmt(dex)} ratio to scripted {ratio_best:5.1f} / "
-              f"{ratio_med:<5.1f} (target <= 8)")
+        row(f"DEX, n_envs {n} (demos incl.)", f"dex{n}", "scripted")
     if rev:
-        new = times[f"dex{args.n_envs[0]}"]
-        print(f"DEX at {rev:19s} {_fmt(times['dex_old'])}")
-        print(f"speed-up old / new         {min(times['dex_old']) / min(new):8.2f} / "
-              f"{statistics.median(times['dex_old']) / statistics.median(new):<8.2f}")
+        times["new"] = times[f"dex{args.n_envs[0]}"]
+        row(f"DEX at {rev}", "dex_old", "new")
+    print("(target: DEX / scripted <= 8)")
 
 
 if __name__ == "__main__":

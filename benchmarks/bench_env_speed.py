@@ -4,12 +4,15 @@ Usage::
 
     python benchmarks/bench_env_speed.py [--steps 2000] [--repeats 3] [--nogo none|sphere|cylinder]
                                          [--tasks NeedleReach PegTransfer ...] [--compare REV]
+                                         [--clock wall|cpu]
 
 Each case runs ``--steps`` control steps of the scripted expert in one process on one core
 (PyBullet DIRECT is single-threaded), resetting episodes as they end. The time spent in
 ``step`` and in ``reset`` is accumulated separately, so every case reports steps/s **without
 resets** (step time only) and **with resets** (step and reset time); each over ``--repeats``
-repeats, as the best (``max``, from the shortest time) and the median.
+repeats, as the best (``max``, from the shortest time) and the median. ``--clock cpu`` times
+with the process's CPU time instead of the wall clock: on cores shared with other jobs the
+wall clock also counts the time the process waited for a core, the CPU time does not.
 
 ``--compare REV`` measures the same cases with the code of git revision ``REV`` (exported with
 ``git archive`` into a temporary directory) and with the working tree, alternating old and new
@@ -35,14 +38,16 @@ TARGETS = {"SSP/NeedleReach-v0": 500.0, "SSP/PathFollow-v0": 500.0, "SSP/PegTran
 REPO = Path(__file__).resolve().parents[1]
 
 
-def time_case(env_id: str, steps: int, nogo: str | None, **kwargs: Any) -> tuple[float, float]:
-    """Seconds spent in ``step`` and in ``reset`` over ``steps`` expert control steps."""
+def time_case(env_id: str, steps: int, nogo: str | None, clock: str = "wall",
+              **kwargs: Any) -> tuple[float, float]:
+    """Seconds spent in ``step`` and in ``reset`` over ``steps`` expert control steps
+    (``clock``: ``"wall"`` or ``"cpu"``, this process's CPU time)."""
     import gymnasium as gym
 
     import ssp_gym  # noqa: F401  (registers the ids)
 
     env = gym.make(env_id, nogo=nogo, **kwargs)
-    clock = time.perf_counter
+    now = time.perf_counter if clock == "wall" else time.process_time
     try:
         obs, _ = env.reset(seed=0)
         expert = env.unwrapped.oracle_action
@@ -50,14 +55,14 @@ def time_case(env_id: str, steps: int, nogo: str | None, **kwargs: Any) -> tuple
         t_step = t_reset = 0.0
         for _ in range(steps):
             action = expert(obs)
-            t0 = clock()
+            t0 = now()
             obs, _, terminated, truncated, _ = env.step(action)
-            t_step += clock() - t0
+            t_step += now() - t0
             if terminated or truncated:
                 episode += 1
-                t0 = clock()
+                t0 = now()
                 obs, _ = env.reset(seed=episode)
-                t_reset += clock() - t0
+                t_reset += now() - t0
         return t_step, t_reset
     finally:
         env.close()
@@ -81,14 +86,15 @@ def cases(tasks: list[str] | None) -> list[tuple[str, str, dict[str, Any]]]:
     return out
 
 
-def measure_once(steps: int, nogo: str | None, tasks: list[str] | None) -> dict[str, list[float]]:
+def measure_once(steps: int, nogo: str | None, tasks: list[str] | None,
+                 clock: str = "wall") -> dict[str, list[float]]:
     """``{label: [step seconds, reset seconds]}`` of one repeat over every case."""
-    return {label: list(time_case(env_id, steps, nogo, **kw))
+    return {label: list(time_case(env_id, steps, nogo, clock, **kw))
             for env_id, label, kw in cases(tasks)}
 
 
 def _worker(args: argparse.Namespace) -> None:
-    print(json.dumps(measure_once(args.steps, _nogo(args.nogo), args.tasks)))
+    print(json.dumps(measure_once(args.steps, _nogo(args.nogo), args.tasks, args.clock)))
 
 
 def _nogo(text: str) -> str | None:
@@ -104,7 +110,7 @@ def _rates(steps: int, runs: list[list[float]]) -> dict[str, float]:
 
 def _run_side(code_root: Path, args: argparse.Namespace) -> dict[str, list[float]]:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--steps",
-           str(args.steps), "--nogo", args.nogo]
+           str(args.steps), "--nogo", args.nogo, "--clock", args.clock]
     if args.tasks:
         cmd += ["--tasks", *args.tasks]
     env = {**os.environ, "PYTHONPATH": str(code_root), "OMP_NUM_THREADS": "1"}
@@ -127,6 +133,8 @@ def main() -> None:
                         help="substrings of the env ids to run (default: all)")
     parser.add_argument("--compare", metavar="REV", default=None,
                         help="also measure git revision REV, alternating, and print the ratios")
+    parser.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                        help="time with the wall clock or with the process's CPU time")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.steps < 1 or args.repeats < 1:
@@ -135,12 +143,12 @@ def main() -> None:
         _worker(args)
         return
     nogo = _nogo(args.nogo)
-    head = (f"(nogo={nogo}, {args.steps} steps x {args.repeats} repeats; steps/s best/median, "
-            "without | with resets)")
+    head = (f"(nogo={nogo}, {args.steps} steps x {args.repeats} repeats, {args.clock} clock; "
+            "steps/s best/median, without | with resets)")
     if args.compare is None:
         runs: dict[str, list[list[float]]] = {}
         for _ in range(args.repeats):
-            for label, tr in measure_once(args.steps, nogo, args.tasks).items():
+            for label, tr in measure_once(args.steps, nogo, args.tasks, args.clock).items():
                 runs.setdefault(label, []).append(tr)
         print(f"{'task':34s} {'no resets':>15s} {'with resets':>15s} {'target':>7s}  {head}")
         for env_id, label, _ in cases(args.tasks):
