@@ -18,7 +18,8 @@ The filter **as deployed** follows (``--deployed-envs``, 0 skips it): the script
 (the dynamics model call, the barriers built from the sub-envs' zones and the QP included),
 each against the same env unfiltered, in alternating blocks of steps; it prints the time per
 control step (median over blocks), the filter's share of it, and the filter's own
-``info["safety"]["solve_time"]``.
+``info["safety"]["solve_time"]``; ``--deployed-clock cpu`` times the steps with the process's
+CPU time (on shared cores the wall clock also counts the waits for a core).
 
 Run: ``python benchmarks/bench_filter.py [--steps 5000] [--batch 64] [--deployed-envs 8]``
 """
@@ -94,7 +95,8 @@ def _expert_actions(vec: Any, obs: dict[str, np.ndarray]) -> np.ndarray:
                      for i, e in enumerate(vec.envs)])
 
 
-def deployed(n_envs: int, blocks: int, block_steps: int, seed: int) -> None:
+def deployed(n_envs: int, blocks: int, block_steps: int, seed: int, clock: str = "wall"
+             ) -> None:
     """Time the filter wrappers over real envs against the same envs unfiltered."""
     import gymnasium as gym
 
@@ -102,6 +104,7 @@ def deployed(n_envs: int, blocks: int, block_steps: int, seed: int) -> None:
     from ssp_gym.wrappers import SafetyFilterWrapper, VectorSafetyFilter
 
     env_id, nogo = "SSP/NeedleReach-v0", "sphere"
+    now = time.perf_counter if clock == "wall" else time.process_time
 
     def single_pair() -> tuple[Any, Any]:
         return gym.make(env_id, nogo=nogo), SafetyFilterWrapper(gym.make(env_id, nogo=nogo))
@@ -126,9 +129,9 @@ def deployed(n_envs: int, blocks: int, block_steps: int, seed: int) -> None:
                     o = obs[name]
                     a = (_expert_actions(env.unwrapped, o) if vector
                          else env.unwrapped.oracle_action(o))
-                    t0 = time.perf_counter()
+                    t0 = now()
                     o, _, term, trunc, info = env.step(a)
-                    t_block += time.perf_counter() - t0
+                    t_block += now() - t0
                     if name == "filtered":
                         st = np.atleast_1d(info["safety"]["solve_time"])
                         solve.append(float(st[0]))
@@ -139,7 +142,8 @@ def deployed(n_envs: int, blocks: int, block_steps: int, seed: int) -> None:
                 per_step[name].append(t_block / block_steps)
         b, f_ = np.median(per_step["bare"]), np.median(per_step["filtered"])
         n_sys = n_envs if vector else 1
-        print(f"deployed, {label} ({blocks} x {block_steps} steps, NeedleReach, sphere): "
+        print(f"deployed, {label} ({blocks} x {block_steps} steps, NeedleReach, sphere, "
+              f"{clock} clock): "
               f"{b * 1e3:7.2f} ms/step bare, {f_ * 1e3:7.2f} ms/step filtered, filter "
               f"{(f_ - b) * 1e6 / n_sys:8.1f} us per env step ({(f_ - b) / f_:.0%} of the "
               f"filtered step); solve_time median {np.median(solve) * 1e6:8.1f} us per call; "
@@ -158,6 +162,7 @@ def main() -> None:
     ap.add_argument("--deployed-blocks", type=int, default=6)
     ap.add_argument("--deployed-block-steps", type=int, default=100)
     ap.add_argument("--only-deployed", action="store_true", help="run only the deployed part")
+    ap.add_argument("--deployed-clock", choices=["wall", "cpu"], default="wall")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     load = os.getloadavg()[0]
@@ -166,7 +171,7 @@ def main() -> None:
     if args.only_deployed:
         if args.deployed_envs > 0:
             deployed(args.deployed_envs, args.deployed_blocks, args.deployed_block_steps,
-                     args.seed)
+                     args.seed, args.deployed_clock)
         return
 
     zones = make_filter(np.random.default_rng(args.seed)).barriers[:2]
@@ -239,7 +244,8 @@ def main() -> None:
             f"throughput {n / np.median(bt):10,.0f} systems/s   solved by {methods}"
         )
     if args.deployed_envs > 0:
-        deployed(args.deployed_envs, args.deployed_blocks, args.deployed_block_steps, args.seed)
+        deployed(args.deployed_envs, args.deployed_blocks, args.deployed_block_steps, args.seed,
+                 args.deployed_clock)
 
 
 if __name__ == "__main__":
