@@ -18,9 +18,10 @@ come from is ``expert_neighbours``:
 - ``"minibatch"`` (default, as the original med-air/DEX does): from a minibatch of demonstration
   transitions sampled (and HER-relabelled, strategy "future") for every update, the same size as
   the replay minibatch; ``pi_e(s')`` uses the demonstrations' next states and next actions.
-  Exact brute-force distances over ``batch x batch`` pairs: a fraction of a millisecond.
-- ``"all"``: from every demonstration state (a KD-tree, :class:`DemoExpert`), a smoother
-  expert at tens of milliseconds per minibatch.
+  Exact brute-force distances over ``batch x batch`` pairs, cheap next to the networks.
+- ``"all"``: from every demonstration state (a KD-tree, :class:`DemoExpert`): a smoother
+  expert, but each query searches the whole demonstration set, which costs more than the
+  update itself.
 
 The schedule is the original's: after each collected episode (``episode_steps``, 100 steps per
 env), ``updates_per_episode`` gradient updates (40) per collected episode, i.e. 0.4 updates per
