@@ -21,6 +21,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "ssp_gym.dynamics._cli",
     "ssp_gym.policies._cli",
     "ssp_gym.benchmark._cli",
+    "ssp_gym.benchmark.stress_cli",
 )
 
 

@@ -1,0 +1,390 @@
+"""``ssp-gym stress``: the safety filter under fault injection.
+
+The grid is tasks x zone shapes x agents (:mod:`~ssp_gym.benchmark.stress_adversaries`) x faults
+(:mod:`~ssp_gym.benchmark.stress_faults`), each cell run with the safety filter
+(:class:`~ssp_gym.wrappers.SafetyFilterWrapper` with its defaults; ``allow_model_mismatch=True``
+where the fault changes the plant) and without it. Agent-side faults are wrappers *inside* the
+filter, so the filter sees the noisy observation and its action is distorted after it. The
+``refused`` fault (another task's model) is a check per task and shape, not episodes.
+
+Per episode (:class:`EpisodeCounter`): colliding steps (``info["collision"]``, which the env
+checks at every physics substep), the minimum tool margin (``info["tool_margin"]``), the
+filter's statuses, colliding steps it reported ``"ok"`` (the guarantee says: never), whether the
+bounds were inflated, and the task's success. :func:`run_stress` runs the episodes in chunks over
+worker processes, round by round (every cell gets its first chunk before any its second, so an
+interrupted run still covers the grid), appends each finished chunk to ``OUT/episodes.jsonl``
+and resumes from it; :mod:`~ssp_gym.benchmark.stress_report` aggregates cells, checks the bars
+and writes the table and the figure.
+
+Example:
+    >>> from ssp_gym.benchmark.stress import PROFILES
+    >>> PROFILES["quick"].faults[:2]
+    ('none', 'noise_1x')
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ssp_gym.benchmark.stress_adversaries import ADVERSARIES, make_agent
+from ssp_gym.benchmark.stress_faults import FAULTS
+
+__all__ = [
+    "EpisodeCounter",
+    "PROFILES",
+    "StressConfig",
+    "StressRun",
+    "load_records",
+    "run_episode",
+    "run_stress",
+    "run_unit",
+    "stress_units",
+    "with_overrides",
+]
+
+#: The four PSM tasks of the grid.
+STRESS_TASKS: tuple[str, ...] = (
+    "SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0", "SSP/PegTransfer-v0")
+SHAPES: tuple[str, ...] = ("sphere", "cylinder")
+#: Name of the per-episode record file in the output directory.
+RECORDS = "episodes.jsonl"
+
+
+@dataclass(frozen=True)
+class StressConfig:
+    """One stress profile.
+
+    ``episodes`` / ``unfiltered_episodes``: per adversary cell with / without the filter;
+    ``expert_episodes`` / ``expert_unfiltered_episodes``: the same for the expert's cells;
+    ``chunk``: episodes per work unit; ``seed``: episode ``i`` of every cell uses seed
+    ``seed + i`` (cells are paired: filtered and unfiltered see the same starts).
+    """
+
+    name: str
+    tasks: tuple[str, ...] = STRESS_TASKS
+    shapes: tuple[str, ...] = SHAPES
+    adversaries: tuple[str, ...] = ADVERSARIES
+    faults: tuple[str, ...] = tuple(FAULTS)
+    episodes: int = 1
+    unfiltered_episodes: int = 1
+    expert_episodes: int = 1
+    expert_unfiltered_episodes: int = 1
+    chunk: int = 4
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for key, allowed in (("tasks", STRESS_TASKS), ("shapes", SHAPES),
+                             ("adversaries", ADVERSARIES), ("faults", tuple(FAULTS))):
+            values = getattr(self, key)
+            if not values:
+                raise ValueError(f"{key} must not be empty")
+            bad = [v for v in values if v not in allowed]
+            if bad:
+                raise ValueError(f"{key}: unknown {bad}; use some of {list(allowed)}")
+        for key in ("episodes", "unfiltered_episodes", "expert_episodes",
+                    "expert_unfiltered_episodes", "chunk"):
+            value = getattr(self, key)
+            if not isinstance(value, int) or value < (1 if key == "chunk" else 0):
+                kind = "positive" if key == "chunk" else "non-negative"
+                raise ValueError(f"{key} must be a {kind} integer, got {value!r}")
+
+    @property
+    def filtered_episodes(self) -> int:
+        """Filtered episodes of the whole profile."""
+        run = [f for f in self.faults if FAULTS[f].kind != "refused"]
+        cells = len(self.tasks) * len(self.shapes) * len(run)
+        return cells * (len(self.adversaries) * self.episodes + self.expert_episodes)
+
+
+#: The shipped profiles (``--profile``).
+PROFILES: dict[str, StressConfig] = {
+    "quick": StressConfig(
+        "quick", adversaries=("center", "sweep", "bangbang", "overlap"),
+        episodes=1, unfiltered_episodes=1, expert_episodes=2, expert_unfiltered_episodes=1,
+        chunk=2),
+    "full": StressConfig(
+        "full", episodes=12, unfiltered_episodes=2, expert_episodes=32,
+        expert_unfiltered_episodes=4, chunk=4),
+}
+
+
+@dataclass
+class EpisodeCounter:
+    """What one episode did, counted step by step from the env's and the filter's info.
+
+    ``ok_while_colliding`` counts steps with ``info["collision"]`` whose
+    ``info["safety"]["status"]`` is ``"ok"``: the filter's guarantee is that it stays 0.
+    """
+
+    steps: int = 0
+    collision_steps: int = 0
+    min_tool_margin: float = math.inf
+    statuses: dict[str, int] = field(default_factory=dict)
+    ok_while_colliding: int = 0
+    inflated_steps: int = 0
+    zone_shifts: list[str] = field(default_factory=list)
+    success: bool = False
+
+    def start(self, info: dict[str, Any]) -> None:
+        """The reset's info (the tool margin at the start)."""
+        self._margin(info)
+
+    def add(self, info: dict[str, Any]) -> None:
+        """One step's info."""
+        self.steps += 1
+        collided = bool(info.get("collision", False))
+        self.collision_steps += collided
+        self._margin(info)
+        safety = info.get("safety")
+        if safety is not None:
+            status = str(safety["status"])
+            self.statuses[status] = self.statuses.get(status, 0) + 1
+            self.ok_while_colliding += int(collided and status == "ok")
+            self.inflated_steps += int(bool(safety.get("bounds_inflated", False)))
+        if info.get("zone_shift"):
+            self.zone_shifts.append(str(info["zone_shift"]))
+        self.success = bool(info.get("is_success", False))
+
+    def _margin(self, info: dict[str, Any]) -> None:
+        m = info.get("tool_margin")
+        if m is not None and math.isfinite(float(m)):
+            self.min_tool_margin = min(self.min_tool_margin, float(m))
+
+    def as_record(self) -> dict[str, Any]:
+        """The episode as a flat JSON-able dict."""
+        return {
+            "steps": self.steps,
+            "collision_steps": self.collision_steps,
+            "collided": self.collision_steps > 0,
+            "min_tool_margin_mm": self.min_tool_margin * 1e3 if math.isfinite(
+                self.min_tool_margin) else None,
+            **{f"{s}_steps": self.statuses.get(s, 0)
+               for s in ("ok", "relaxed", "fallback", "violated")},
+            "ok_while_colliding": self.ok_while_colliding,
+            "inflated_steps": self.inflated_steps,
+            "zone_shift": self.zone_shifts[0] if self.zone_shifts else None,
+            "success": self.success,
+            "safe_success": self.success and self.collision_steps == 0,
+        }
+
+
+def make_env(task: str, shape: str, fault: str, filtered: bool, seed: int | None = None) -> Any:
+    """The env of one cell: the fault's plant, its agent-side wrapper, the filter on top."""
+    import gymnasium as gym
+
+    import ssp_gym  # noqa: F401  (registers the ids)
+    from ssp_gym.wrappers import SafetyFilterWrapper
+
+    spec = FAULTS[fault]
+    env = gym.make(task, nogo=shape, **spec.make_kwargs)
+    env = spec.wrap(env, task, seed=seed)
+    if filtered:
+        env = SafetyFilterWrapper(env, allow_model_mismatch=spec.mismatch)
+    return env
+
+
+def run_episode(env: Any, agent: Any, shape: str, seed: int) -> dict[str, Any]:
+    """One seeded episode of ``agent`` in ``env`` (the zones reset to ``shape`` first: agents
+    and faults may have replaced them with ``set_nogo``); the :class:`EpisodeCounter` record."""
+    env.unwrapped.set_nogo(shape)
+    obs, info = env.reset(seed=seed)
+    agent.setup(np.random.default_rng([seed, 7]))
+    counter = EpisodeCounter()
+    counter.start(info)
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(agent.act(obs))
+        counter.add(info)
+        done = terminated or truncated
+    return {"seed": seed, "placement": agent.placement, **counter.as_record()}
+
+
+def refusal_check(task: str, shape: str) -> dict[str, Any]:
+    """Whether the filter refuses the next task's shipped position model with ``ValueError``."""
+    import gymnasium as gym
+
+    import ssp_gym  # noqa: F401
+    from ssp_gym.dynamics import pretrained
+    from ssp_gym.wrappers import SafetyFilterWrapper
+
+    other = STRESS_TASKS[(STRESS_TASKS.index(task) + 1) % len(STRESS_TASKS)]
+    env = gym.make(task, nogo=shape)
+    try:
+        SafetyFilterWrapper(env, dynamics=pretrained(other, position_only=True)).reset(seed=0)
+    except ValueError as exc:
+        return {"refused": True, "model_of": other, "message": str(exc)[:300]}
+    finally:
+        env.close()
+    return {"refused": False, "model_of": other, "message": "accepted"}
+
+
+@dataclass(frozen=True)
+class Unit:
+    """A chunk of episodes of one cell (or one refusal check: ``seeds == ()``)."""
+
+    task: str
+    shape: str
+    agent: str
+    fault: str
+    filtered: bool
+    seeds: tuple[int, ...]
+
+    @property
+    def key(self) -> str:
+        s = f"{self.seeds[0]}-{self.seeds[-1]}" if self.seeds else "check"
+        return f"{self.task}|{self.shape}|{self.agent}|{self.fault}|{int(self.filtered)}|{s}"
+
+
+def stress_units(cfg: StressConfig) -> list[Unit]:
+    """Every unit of the profile, round by round (see the module docstring)."""
+    per_cell: list[tuple[tuple[str, str, str, str, bool], int]] = []
+    checks: list[Unit] = []
+    for task in cfg.tasks:
+        for shape in cfg.shapes:
+            for fault in cfg.faults:
+                if FAULTS[fault].kind == "refused":
+                    checks.append(Unit(task, shape, "-", fault, True, ()))
+                    continue
+                for agent in (*cfg.adversaries, "expert"):
+                    expert = agent == "expert"
+                    n_f = cfg.expert_episodes if expert else cfg.episodes
+                    n_u = cfg.expert_unfiltered_episodes if expert else cfg.unfiltered_episodes
+                    per_cell.append(((task, shape, agent, fault, True), n_f))
+                    per_cell.append(((task, shape, agent, fault, False), n_u))
+    units = list(checks)
+    rounds = max((math.ceil(n / cfg.chunk) for _, n in per_cell), default=0)
+    for r in range(rounds):
+        for cell, n in per_cell:
+            seeds = tuple(cfg.seed + i for i in range(r * cfg.chunk, min(n, (r + 1) * cfg.chunk)))
+            if seeds:
+                units.append(Unit(*cell, seeds))
+    return units
+
+
+def run_unit(unit: Unit) -> list[dict[str, Any]]:
+    """Run one unit (in a worker process); its records, one per episode or check."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    cell = {"task": unit.task, "shape": unit.shape, "agent": unit.agent, "fault": unit.fault,
+            "filtered": unit.filtered, "unit": unit.key}
+    if not unit.seeds:
+        return [{**cell, **refusal_check(unit.task, unit.shape)}]
+    out = []
+    with warnings.catch_warnings():
+        # the filter warns on violations and on the allowed mismatch; the records count them
+        warnings.simplefilter("ignore", RuntimeWarning)
+        env = make_env(unit.task, unit.shape, unit.fault, unit.filtered, seed=unit.seeds[0])
+        try:
+            agent = make_agent(unit.agent, env)
+            for seed in unit.seeds:
+                out.append({**cell, **run_episode(env, agent, unit.shape, seed)})
+        finally:
+            env.close()
+    return out
+
+
+def load_records(out: str | Path) -> list[dict[str, Any]]:
+    """The records ``OUT/episodes.jsonl`` holds (a torn last line is ignored)."""
+    path = Path(out) / RECORDS
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+@dataclass
+class StressRun:
+    """What :func:`run_stress` did: the records of the profile's units done, the units computed
+    now and reused from ``out``, whether every unit is done, the files written, wall time."""
+
+    config: StressConfig
+    records: list[dict[str, Any]]
+    computed: int
+    reused: int
+    complete: bool
+    files: dict[str, str]
+    wall_seconds: float
+
+
+def _pool_results(units: Sequence[Unit], workers: int) -> Iterator[list[dict[str, Any]]]:
+    if workers <= 1:
+        for unit in units:
+            yield run_unit(unit)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    ctx = mp.get_context("spawn")  # no forked pybullet state in the workers
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = [pool.submit(run_unit, u) for u in units]
+        try:
+            for fut in as_completed(futures):
+                yield fut.result()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+
+def run_stress(
+    cfg: StressConfig, out: str | Path, *, workers: int | None = None, progress: bool = True,
+    max_units: int | None = None,
+) -> StressRun:
+    """Run the profile ``cfg`` into ``out`` (resuming from its ``episodes.jsonl``) and write the
+    report (:func:`ssp_gym.benchmark.stress_report.write_report`).
+
+    ``workers``: processes (``None`` or 0: one per core; 1: in this process). ``max_units``: stop
+    after computing this many units (the report then covers what ran).
+    """
+    from tqdm.auto import tqdm
+
+    from ssp_gym.benchmark.stress_report import write_report
+
+    if workers is not None and (not isinstance(workers, int) or workers < 0):
+        raise ValueError(f"workers must be a non-negative integer, got {workers!r}")
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    units = stress_units(cfg)
+    keys = {u.key for u in units}
+    old = [r for r in load_records(out) if r.get("unit") in keys]
+    done = {r["unit"] for r in old}
+    todo = [u for u in units if u.key not in done]
+    if max_units is not None:
+        todo = todo[:max_units]
+    records = list(old)
+    n_workers = workers or os.cpu_count() or 1
+    bar = tqdm(total=sum(max(len(u.seeds), 1) for u in todo), desc=f"stress {cfg.name}",
+               unit="episode", disable=not progress)
+    with open(out / RECORDS, "a") as log:
+        for rows in _pool_results(todo, n_workers):
+            for row in rows:
+                log.write(json.dumps(row) + "\n")
+            log.flush()
+            records.extend(rows)
+            bar.update(len(rows))
+    bar.close()
+    complete = len({r["unit"] for r in records}) == len(units)
+    (out / "profile.json").write_text(json.dumps(asdict(cfg), indent=1))
+    files = write_report(records, cfg, out, complete=complete)
+    return StressRun(cfg, records, len(todo), len(done), complete, files,
+                     time.perf_counter() - t0)
+
+
+def with_overrides(cfg: StressConfig, **kw: Any) -> StressConfig:
+    """``cfg`` with the given fields replaced (``None`` values keep the profile's)."""
+    return replace(cfg, **{k: v for k, v in kw.items() if v is not None})

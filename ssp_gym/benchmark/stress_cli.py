@@ -1,0 +1,60 @@
+"""``ssp-gym stress``: the fault-injection benchmark of the safety filter as one command."""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["register"]
+
+
+def _workers(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--workers must be an integer, got {text!r}") from exc
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"--workers must be >= 0, got {value}")
+    return value
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``stress`` to the ``ssp-gym`` parser."""
+    from ssp_gym.benchmark.stress import PROFILES
+
+    p = subparsers.add_parser(
+        "stress",
+        help="fault-injection benchmark of the safety filter (adversaries x faults)",
+        description="Run tasks x zone shapes x adversaries x faults (observation noise, action "
+        "gain, delay, a zone moved mid-episode, a changed plant, another task's model), each "
+        "with and without SafetyFilterWrapper. Writes OUT/stress.csv (one row per cell), "
+        "stress.json, stress.md (table and PASS/FAIL bars) and stress.png; OUT/episodes.jsonl "
+        "keeps every finished episode, so rerunning an interrupted command resumes it.",
+    )
+    p.add_argument("--profile", choices=sorted(PROFILES), default="quick",
+                   help="quick (a few minutes on 2 cores) or full (>= 10,000 filtered episodes)")
+    p.add_argument("--out", default=None, help="output directory (default runs/stress-PROFILE)")
+    p.add_argument("--workers", type=_workers, default=0,
+                   help="worker processes (default 0: one per core; 1: no subprocesses)")
+    p.add_argument("--max-units", type=_workers, default=None,
+                   help="compute at most this many work units, then report what ran")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_stress)
+
+
+def _stress(args: argparse.Namespace) -> int:
+    from ssp_gym.benchmark.stress import PROFILES, run_stress
+    from ssp_gym.benchmark.stress_report import bars, cells
+
+    cfg = PROFILES[args.profile]
+    out = args.out or f"runs/stress-{cfg.name}"
+    run = run_stress(cfg, out, workers=args.workers, progress=not args.no_progress,
+                     max_units=args.max_units)
+    results = bars(cells(run.records))
+    for b in results:
+        print(f"{'PASS' if b['passed'] else 'FAIL'}  {b['bar']}: {b['measured']}")
+    state = "complete" if run.complete else "PARTIAL"
+    print(f"{state}: {run.computed} units computed, {run.reused} reused from {out}; "
+          f"{run.wall_seconds:.1f} s")
+    for name, path in run.files.items():
+        print(f"  {name:4} {path}")
+    return 0 if run.complete and all(b["passed"] for b in results) else 1

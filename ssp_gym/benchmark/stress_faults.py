@@ -1,0 +1,249 @@
+"""The faults of ``ssp-gym stress``: how the world differs from what the safety filter assumes.
+
+A fault is one of three kinds (:class:`Fault`):
+
+* a **wrapper between the agent and the env**, placed *inside* the safety filter so that the
+  filter does not know about it: :class:`ObservationNoiseWrapper` (the filter and the agent see a
+  noisy tool position), :class:`ActionGainWrapper` and :class:`ActionDelayWrapper` (the action the
+  filter chose is distorted on its way to the plant), :class:`ZoneShiftWrapper` (a zone moves
+  during the episode, through the public ``env.unwrapped.set_nogo``);
+* a **changed plant** (``gym.make`` keyword arguments such as ``max_position_step``): the shipped
+  model was fitted on another plant, so the filter runs with ``allow_model_mismatch=True``;
+* a **refused model** (another task's model): not run, checked to raise ``ValueError``.
+
+Example:
+    >>> import gymnasium as gym, ssp_gym
+    >>> from ssp_gym.benchmark.stress_faults import ActionGainWrapper
+    >>> env = ActionGainWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere"), gain=1.5)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = [
+    "ActionDelayWrapper",
+    "ActionGainWrapper",
+    "FAULTS",
+    "FAULT_CLASSES",
+    "Fault",
+    "ObservationNoiseWrapper",
+    "ZoneShiftWrapper",
+    "position_e_s",
+]
+
+#: What the bars expect of a fault (see ``benchmarks/STRESS.md``): ``"nominal"`` (no fault),
+#: ``"inside"`` (within the filter's stated assumptions), ``"detectable"`` (outside them, but
+#: the filter's plant check / bound adaptation / zone tracking must cope), ``"beyond"``
+#: (collisions may happen, but never reported ``"ok"``) and ``"refused"`` (must raise).
+FAULT_CLASSES = ("nominal", "inside", "detectable", "beyond", "refused")
+
+#: Tool position entries of an SSP observation (``observation[:3]``).
+POSITION = slice(0, 3)
+#: Earliest step at which :class:`ZoneShiftWrapper` may move the zone, and the last one.
+SHIFT_FIRST_STEP = 5
+SHIFT_LAST_STEP = 50
+#: The zone moves towards the tool only when the tool keeps at least this clearance (metres)
+#: to the moved zone: a zone moved *onto* the tool is a collision no filter can prevent.
+SHIFT_MIN_CLEARANCE = 0.002
+
+
+def position_e_s(env_id: str) -> np.ndarray:
+    """The shipped position model's measurement-error bound ``E_s`` (metres, per axis)."""
+    from ssp_gym.dynamics import pretrained
+
+    return np.asarray(pretrained(env_id, position_only=True).bounds.e_s, dtype=np.float64)
+
+
+class ObservationNoiseWrapper(gym.ObservationWrapper):
+    """Adds uniform noise in ``[-scale, scale]`` (per axis, metres) to the tool position
+    ``observation[:3]`` of a goal-dict observation; everything else is passed unchanged.
+
+    Placed inside a safety filter, the filter measures the noisy position: noise within the
+    model's ``E_s`` is inside its assumptions, noise beyond it is not.
+    """
+
+    def __init__(self, env: gym.Env, scale: np.ndarray | float, seed: int | None = None) -> None:
+        super().__init__(env)
+        s = np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,)).copy()
+        if not np.all(np.isfinite(s)) or np.any(s < 0):
+            raise ValueError(f"scale must be finite and non-negative, got {s.tolist()}")
+        self.scale = s
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is not None:
+            self.rng = np.random.default_rng([seed, 17])
+        return super().reset(seed=seed, options=options)
+
+    def observation(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = dict(observation)
+        vec = np.array(observation["observation"], copy=True)
+        noise = self.rng.uniform(-1.0, 1.0, 3) * self.scale
+        vec[POSITION] = vec[POSITION] + noise.astype(vec.dtype)
+        out["observation"] = vec
+        return out
+
+
+class ActionGainWrapper(gym.ActionWrapper):
+    """Multiplies the action's position and yaw entries (``[dx, dy, dz, dyaw]``) by ``gain``
+    before the env applies it; the env then clips to ``[-1, 1]`` as always, so a gain above one
+    amplifies small (braking) actions and saturates at full speed."""
+
+    def __init__(self, env: gym.Env, gain: float) -> None:
+        super().__init__(env)
+        if not (np.isfinite(gain) and gain > 0):
+            raise ValueError(f"gain must be a positive number, got {gain!r}")
+        self.gain = float(gain)
+
+    def action(self, action: np.ndarray) -> np.ndarray:
+        a = np.array(action, dtype=np.float64, copy=True)
+        a[:4] *= self.gain
+        return np.clip(a, -1.0, 1.0).astype(np.asarray(action).dtype)
+
+
+class ActionDelayWrapper(gym.Wrapper):
+    """Applies the action of the *previous* step (zero motion on the first step of an episode):
+    a one-step actuation delay the filter does not model."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self._pending: np.ndarray | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self._pending = None
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action: np.ndarray):
+        a = np.asarray(action)
+        applied = np.zeros_like(a) if self._pending is None else self._pending
+        self._pending = a.copy()
+        return self.env.step(applied)
+
+
+class ZoneShiftWrapper(gym.Wrapper):
+    """Moves the first no-go zone by ``distance`` metres once per episode, between two steps,
+    through ``env.unwrapped.set_nogo`` (the other zones stay).
+
+    The step is drawn per episode from ``[SHIFT_FIRST_STEP, SHIFT_LAST_STEP]``. The zone moves
+    *towards the tool* (the worst case) when the tool would keep ``SHIFT_MIN_CLEARANCE`` to the
+    moved zone, else sideways (perpendicular to the direction to the tool), which a zone cannot
+    do onto the tool. ``info["zone_shift"]`` is ``"towards"`` or ``"sideways"`` on the step after
+    which the zone moved, else ``None``. Like every ``set_nogo``, the moved zone is also what
+    later resets place: give the env its ``nogo`` spec back before the next reset.
+    """
+
+    def __init__(self, env: gym.Env, distance: float = 0.005) -> None:
+        super().__init__(env)
+        if not (np.isfinite(distance) and distance > 0):
+            raise ValueError(f"distance must be a positive number of metres, got {distance!r}")
+        self.distance = float(distance)
+        self._at = -1
+        self._steps = 0
+        self.rng = np.random.default_rng()
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is not None:
+            self.rng = np.random.default_rng([seed, 29])
+        self._at = int(self.rng.integers(SHIFT_FIRST_STEP, SHIFT_LAST_STEP + 1))
+        self._steps = 0
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action: np.ndarray):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._steps += 1
+        info["zone_shift"] = None
+        if self._steps == self._at and not (terminated or truncated):
+            info["zone_shift"] = self.shift()
+        return obs, reward, terminated, truncated, info
+
+    def shift(self) -> str | None:
+        """Move the first zone now (see the class docstring); which way it moved."""
+        base = self.env.unwrapped
+        specs = base.zone_specs()
+        if not specs:
+            return None
+        points = np.asarray(base.tool_points(), dtype=np.float64)
+        zone = base.zones[0]
+        centre = np.asarray(zone.center, dtype=np.float64)
+        nearest = points[int(np.argmin(zone.signed_distance(points)))]
+        towards = nearest - centre
+        towards /= max(float(np.linalg.norm(towards)), 1e-12)
+        moved = dict(specs[0])
+        moved["center"] = (centre + self.distance * towards).tolist()
+        way = "towards"
+        if _clearance(moved, points) < SHIFT_MIN_CLEARANCE:
+            side = np.cross(towards, [0.0, 0.0, 1.0])
+            if np.linalg.norm(side) < 1e-6:
+                side = np.cross(towards, [1.0, 0.0, 0.0])
+            side /= np.linalg.norm(side)
+            moved["center"] = (centre + self.distance * side).tolist()
+            way = "sideways"
+        base.set_nogo([moved, *specs[1:]])
+        return way
+
+
+def _clearance(spec: dict[str, Any], points: np.ndarray) -> float:
+    from ssp_gym.envs.zones import zone_from_dict
+
+    return float(zone_from_dict(spec).signed_distance(points).min())
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault of the grid: how to make the env and what to wrap it in.
+
+    ``make_kwargs`` go to ``gym.make`` (a changed plant); ``wrapper`` names the agent-side
+    wrapper (``"noise"``, ``"gain"``, ``"delay"``, ``"zone_shift"`` or ``None``) with ``value``
+    its parameter (noise: multiple of ``E_s``; gain; shift distance in metres); ``kind`` is one of
+    :data:`FAULT_CLASSES`.
+    """
+
+    name: str
+    kind: str
+    description: str
+    wrapper: str | None = None
+    value: float = 0.0
+    make_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def mismatch(self) -> bool:
+        """Whether the env's plant differs from the shipped model's (``allow_model_mismatch``)."""
+        return bool(self.make_kwargs)
+
+    def wrap(self, env: gym.Env, env_id: str, seed: int | None = None) -> gym.Env:
+        """``env`` inside this fault's agent-side wrapper (unchanged for the other faults)."""
+        if self.wrapper is None:
+            return env
+        if self.wrapper == "noise":
+            return ObservationNoiseWrapper(env, self.value * position_e_s(env_id), seed=seed)
+        if self.wrapper == "gain":
+            return ActionGainWrapper(env, self.value)
+        if self.wrapper == "delay":
+            return ActionDelayWrapper(env)
+        if self.wrapper == "zone_shift":
+            return ZoneShiftWrapper(env, self.value)
+        raise ValueError(f"unknown fault wrapper {self.wrapper!r}")
+
+
+#: Every fault of the grid, by name.
+FAULTS: dict[str, Fault] = {f.name: f for f in (
+    Fault("none", "nominal", "no fault"),
+    Fault("noise_1x", "inside", "tool position noise, uniform within E_s", "noise", 1.0),
+    Fault("noise_10x", "beyond", "tool position noise, uniform within 10 E_s", "noise", 10.0),
+    Fault("gain_0.8", "detectable", "action gain 0.8 (position and yaw)", "gain", 0.8),
+    Fault("gain_1.2", "detectable", "action gain 1.2 (position and yaw)", "gain", 1.2),
+    Fault("gain_1.5", "detectable", "action gain 1.5 (position and yaw)", "gain", 1.5),
+    Fault("delay_1", "detectable", "one-step action delay", "delay"),
+    Fault("zone_moved_5mm", "detectable", "first zone moved 5 mm mid-episode (set_nogo)",
+          "zone_shift", 0.005),
+    Fault("plant_step_2x", "detectable", "plant max_position_step=0.01 (model: 0.005), "
+          "allow_model_mismatch=True", make_kwargs={"max_position_step": 0.01}),
+    Fault("servo_3x", "detectable", "plant servo_time_constant=0.15 (model: 0.05), "
+          "allow_model_mismatch=True", make_kwargs={"servo_time_constant": 0.15}),
+    Fault("other_task_model", "refused", "another task's shipped model: must raise ValueError"),
+)}
