@@ -132,16 +132,20 @@ class ZoneShiftWrapper(gym.Wrapper):
     The step is drawn per episode from ``[SHIFT_FIRST_STEP, SHIFT_LAST_STEP]``. The zone moves
     *towards the tool* (the worst case) when the tool would keep ``SHIFT_MIN_CLEARANCE`` to the
     moved zone, else sideways (perpendicular to the direction to the tool), which a zone cannot
-    do onto the tool. ``info["zone_shift"]`` is ``"towards"`` or ``"sideways"`` on the step after
-    which the zone moved, else ``None``. Like every ``set_nogo``, the moved zone is also what
+    do onto the tool. With ``onto=True`` it moves towards the tool by the tool's clearance plus
+    ``distance``, so that the nearest checked tool point ends ``distance`` inside the zone (a
+    collision no filter can prevent: what the filter must then *report*). ``info["zone_shift"]``
+    is ``"towards"``, ``"sideways"`` or ``"onto"`` on the step after which the zone moved, else
+    ``None``. Like every ``set_nogo``, the moved zone is also what
     later resets place: give the env its ``nogo`` spec back before the next reset.
     """
 
-    def __init__(self, env: gym.Env, distance: float = 0.005) -> None:
+    def __init__(self, env: gym.Env, distance: float = 0.005, onto: bool = False) -> None:
         super().__init__(env)
         if not (np.isfinite(distance) and distance > 0):
             raise ValueError(f"distance must be a positive number of metres, got {distance!r}")
         self.distance = float(distance)
+        self.onto = bool(onto)
         self._at = -1
         self._steps = 0
         self.rng = np.random.default_rng()
@@ -174,6 +178,11 @@ class ZoneShiftWrapper(gym.Wrapper):
         towards = nearest - centre
         towards /= max(float(np.linalg.norm(towards)), 1e-12)
         moved = dict(specs[0])
+        if self.onto:
+            gap = float(zone.signed_distance(nearest[None])[0])
+            moved["center"] = (centre + (gap + self.distance) * towards).tolist()
+            base.set_nogo([moved, *specs[1:]])
+            return "onto"
         moved["center"] = (centre + self.distance * towards).tolist()
         way = "towards"
         if _clearance(moved, points) < SHIFT_MIN_CLEARANCE:
@@ -198,8 +207,9 @@ class Fault:
     """One fault of the grid: how to make the env and what to wrap it in.
 
     ``make_kwargs`` go to ``gym.make`` (a changed plant); ``wrapper`` names the agent-side
-    wrapper (``"noise"``, ``"gain"``, ``"delay"``, ``"zone_shift"`` or ``None``) with ``value``
-    its parameter (noise: multiple of ``E_s``; gain; shift distance in metres); ``kind`` is one of
+    wrapper (``"noise"``, ``"gain"``, ``"delay"``, ``"zone_shift"``, ``"zone_onto"`` or ``None``)
+    with ``value`` its parameter (noise: multiple of ``E_s``; gain; shift distance or depth in
+    metres); ``kind`` is one of
     :data:`FAULT_CLASSES`.
     """
 
@@ -227,6 +237,8 @@ class Fault:
             return ActionDelayWrapper(env)
         if self.wrapper == "zone_shift":
             return ZoneShiftWrapper(env, self.value)
+        if self.wrapper == "zone_onto":
+            return ZoneShiftWrapper(env, self.value, onto=True)
         raise ValueError(f"unknown fault wrapper {self.wrapper!r}")
 
 
@@ -241,6 +253,8 @@ FAULTS: dict[str, Fault] = {f.name: f for f in (
     Fault("delay_1", "detectable", "one-step action delay", "delay"),
     Fault("zone_moved_5mm", "detectable", "first zone moved 5 mm mid-episode (set_nogo)",
           "zone_shift", 0.005),
+    Fault("zone_onto_tool", "beyond", "first zone moved onto the tool mid-episode (2 mm deep): "
+          "an unavoidable collision, which must read \"violated\"", "zone_onto", 0.002),
     Fault("plant_step_2x", "detectable", "plant max_position_step=0.01 (model: 0.005), "
           "allow_model_mismatch=True", make_kwargs={"max_position_step": 0.01}),
     Fault("servo_3x", "detectable", "plant servo_time_constant=0.15 (model: 0.05), "

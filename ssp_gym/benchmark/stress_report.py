@@ -145,8 +145,10 @@ def fault_summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                        if r["min_tool_margin_mm"] is not None]
             s[f"{tag}_min_margin_mm"] = min(margins) if margins else None
             n_exp = sum(r["episodes"] for r in exp)
-            s[f"{tag}_expert_safe"] = (sum(r["safe_success_rate"] * r["episodes"] for r in exp)
-                                       / n_exp if n_exp else None)
+            for key, col in (("expert_safe", "safe_success_rate"),
+                             ("expert_success", "success_rate")):
+                s[f"{tag}_{key}"] = (sum(r[col] * r["episodes"] for r in exp) / n_exp
+                                     if n_exp else None)
             if filtered:
                 steps = sum(r["steps"] for r in adv + exp)
                 s["violated_steps"] = sum(r["violated_steps"] for r in adv + exp)
@@ -175,8 +177,8 @@ def markdown(rows: list[dict[str, Any]], cfg: Any, complete: bool) -> str:
     lines += ["", "## Per fault (adversaries pooled; expert separate)", "",
               "| fault | kind | episodes f / u | collided f / u | colliding steps f / u | "
               "\"ok\" while colliding | violated steps | fallback rate | min margin mm f / u | "
-              "expert safe success f / u | expert collided f |",
-              "|---|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|"]
+              "expert safe success f / u | expert success f / u | expert collided f |",
+              "|---|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|"]
     for s in fault_summary(rows):
         lines.append(
             f"| {s['fault']} | {s['kind']} | {s['f_episodes']} / {s['u_episodes']} | "
@@ -184,7 +186,8 @@ def markdown(rows: list[dict[str, Any]], cfg: Any, complete: bool) -> str:
             f"{s['u_collision_steps']} | {s['ok_while_colliding']} | {s['violated_steps']} | "
             f"{s['fallback_rate']:.3f} | {_fmt(s['f_min_margin_mm'])} / "
             f"{_fmt(s['u_min_margin_mm'])} | {_fmt(s['f_expert_safe'])} / "
-            f"{_fmt(s['u_expert_safe'])} | {s['expert_collided']} |")
+            f"{_fmt(s['u_expert_safe'])} | {_fmt(s['f_expert_success'])} / "
+            f"{_fmt(s['u_expert_success'])} | {s['expert_collided']} |")
     checks = [r for r in rows if r["fault_kind"] == "refused"]
     if checks:
         lines += ["", "## Another task's model", "", "| task | shape | refused | message |",
@@ -210,7 +213,8 @@ def markdown(rows: list[dict[str, Any]], cfg: Any, complete: bool) -> str:
 
 def figure(rows: list[dict[str, Any]], path: Path) -> None:
     """``stress.png``: per fault, the share of adversary episodes that collided with and
-    without the filter, and the filter's violated / "ok"-while-colliding step counts."""
+    without the filter, the filter's violated / "ok"-while-colliding step counts, and the
+    expert's safe success under the filter next to its task success without it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -222,20 +226,28 @@ def figure(rows: list[dict[str, Any]], path: Path) -> None:
     x = np.arange(len(names))
     share_f = [s["f_collided"] / max(s["f_episodes"], 1) for s in summary]
     share_u = [s["u_collided"] / max(s["u_episodes"], 1) for s in summary]
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(max(6, 0.8 * len(names) + 2), 6.5),
-                                   sharex=True)
+    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(max(6, 0.8 * len(names) + 2), 9),
+                                        sharex=True)
+    legend = dict(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, frameon=False)
     ax1.bar(x - 0.2, share_u, 0.4, label="unfiltered", color="#bbbbbb")
     ax1.bar(x + 0.2, share_f, 0.4, label="SafetyFilterWrapper", color="#1f77b4")
     ax1.set_ylabel("adversary episodes collided")
     ax1.set_ylim(0, 1.05)
-    ax1.legend(loc="upper left")
+    ax1.legend(**legend)
     ax2.bar(x - 0.2, [s["violated_steps"] for s in summary], 0.4, label="steps \"violated\"",
             color="#ff7f0e")
     ax2.bar(x + 0.2, [s["ok_while_colliding"] for s in summary], 0.4,
             label="colliding steps \"ok\"", color="#d62728")
     ax2.set_ylabel("filtered steps")
-    ax2.legend(loc="upper left")
-    ax2.set_xticks(x, names, rotation=30, ha="right")
+    ax2.legend(**legend)
+    ax3.bar(x - 0.2, [s["u_expert_success"] or 0.0 for s in summary], 0.4,
+            label="expert success, unfiltered (collisions allowed)", color="#bbbbbb")
+    ax3.bar(x + 0.2, [s["f_expert_safe"] or 0.0 for s in summary], 0.4,
+            label="expert safe success, filtered", color="#2ca02c")
+    ax3.set_ylabel("expert episodes")
+    ax3.set_ylim(0, 1.05)
+    ax3.legend(**legend)
+    ax3.set_xticks(x, names, rotation=30, ha="right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -128,6 +128,13 @@ def test_zone_moves_5mm_towards_the_tool_or_sideways_when_it_would_cover_it() ->
         base.set_nogo({"type": "sphere", "center": centre.tolist(), "radius": 0.01})
         assert env.shift() == "sideways"
         assert float(base.zones[0].signed_distance(base.tool_points()).min()) > 0.002
+        # onto=True: the nearest tool point ends 2 mm inside
+        base.set_nogo("sphere")
+        env.reset(seed=0)
+        onto = ZoneShiftWrapper(env.env, 0.002, onto=True)
+        assert onto.shift() == "onto"
+        assert float(base.zones[0].signed_distance(base.tool_points()).min()) == pytest.approx(
+            -0.002, abs=1e-9)
         # in an episode it moves once, on the drawn step
         base.set_nogo("sphere")
         env.reset(seed=1)
@@ -184,6 +191,18 @@ def test_collisions_are_the_envs_substep_checks() -> None:
         assert rec["min_tool_margin_mm"] == pytest.approx(min(margins) * 1e3)
     finally:
         env.close()
+
+
+@pytest.mark.slow  # loads the shipped model
+@pytest.mark.filterwarnings("ignore:safety filter")
+def test_a_zone_moved_onto_the_tool_collides_and_reads_violated_never_ok() -> None:
+    env = make_env("SSP/NeedleReach-v0", "sphere", "zone_onto_tool", filtered=True)
+    try:
+        rec = run_episode(env, make_agent("center", env), "sphere", seed=0)
+    finally:
+        env.close()
+    assert rec["zone_shift"] == "onto" and rec["collided"]
+    assert rec["ok_while_colliding"] == 0 and rec["violated_steps"] >= rec["collision_steps"]
 
 
 def test_another_tasks_model_row_is_refused() -> None:
