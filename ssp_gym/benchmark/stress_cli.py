@@ -43,7 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _stress(args: argparse.Namespace) -> int:
     from ssp_gym.benchmark.stress import PROFILES, run_stress
-    from ssp_gym.benchmark.stress_report import bars, cells
+    from ssp_gym.benchmark.stress_report import bars, cells, verdict
 
     cfg = PROFILES[args.profile]
     out = args.out or f"runs/stress-{cfg.name}"
@@ -51,10 +51,10 @@ def _stress(args: argparse.Namespace) -> int:
                      max_units=args.max_units)
     results = bars(cells(run.records))
     for b in results:
-        print(f"{'PASS' if b['passed'] else 'FAIL'}  {b['bar']}: {b['measured']}")
+        print(f"{verdict(b['passed'])}  {b['bar']}: {b['measured']}")
     state = "complete" if run.complete else "PARTIAL"
     print(f"{state}: {run.computed} units computed, {run.reused} reused from {out}; "
           f"{run.wall_seconds:.1f} s")
     for name, path in run.files.items():
         print(f"  {name:4} {path}")
-    return 0 if run.complete and all(b["passed"] for b in results) else 1
+    return 0 if run.complete and all(b["passed"] is not False for b in results) else 1

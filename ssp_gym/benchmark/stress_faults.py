@@ -175,8 +175,7 @@ class ZoneShiftWrapper(gym.Wrapper):
         zone = base.zones[0]
         centre = np.asarray(zone.center, dtype=np.float64)
         nearest = points[int(np.argmin(zone.signed_distance(points)))]
-        towards = nearest - centre
-        towards /= max(float(np.linalg.norm(towards)), 1e-12)
+        towards = _outward_normal(zone, nearest)  # moving the zone along it closes the gap 1:1
         moved = dict(specs[0])
         if self.onto:
             gap = float(zone.signed_distance(nearest[None])[0])
@@ -194,6 +193,15 @@ class ZoneShiftWrapper(gym.Wrapper):
             way = "sideways"
         base.set_nogo([moved, *specs[1:]])
         return way
+
+
+def _outward_normal(zone: Any, point: np.ndarray, h: float = 1e-5) -> np.ndarray:
+    """Unit gradient of the zone's signed distance at ``point`` (central differences)."""
+    grad = np.array([float(zone.signed_distance((point + h * e)[None])[0]
+                           - zone.signed_distance((point - h * e)[None])[0]) / (2 * h)
+                     for e in np.eye(3)])
+    norm = float(np.linalg.norm(grad))
+    return grad / norm if norm > 1e-9 else np.array([0.0, 0.0, 1.0])
 
 
 def _clearance(spec: dict[str, Any], points: np.ndarray) -> float:

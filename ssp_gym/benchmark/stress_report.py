@@ -24,7 +24,7 @@ from typing import Any
 
 from ssp_gym.benchmark.stress_faults import FAULTS
 
-__all__ = ["EXPERT_BAR", "CELL_COLUMNS", "bars", "cells", "write_report"]
+__all__ = ["EXPERT_BAR", "CELL_COLUMNS", "bars", "cells", "verdict", "write_report"]
 
 #: The expert's safe success that the nominal filtered cells must reach.
 EXPERT_BAR = 0.95
@@ -73,7 +73,8 @@ def cells(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def bars(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The bars of the module docstring: name, passed, what was measured, failing cells."""
+    """The bars of the module docstring: name, passed (``None``: no cell of the run bears on
+    it), what was measured, failing cells."""
     ran = [r for r in rows if r["episodes"] > 0]
     filt = [r for r in ran if r["filtered"]]
     inside = [r for r in filt if r["fault_kind"] in ZERO_COLLISION_KINDS]
@@ -89,27 +90,32 @@ def bars(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
     return [
         {"bar": "0 collisions, filtered, faults inside the assumptions or detectable",
-         "passed": bool(inside) and not hit,
+         "passed": not hit if inside else None,
          "measured": f"{sum(r['collided_episodes'] for r in inside)} of "
                      f"{sum(r['episodes'] for r in inside)} episodes collided "
                      f"({sum(r['collision_steps'] for r in inside)} steps) in {len(inside)} cells",
          "failing": names(hit)},
         {"bar": "0 colliding steps reported \"ok\", every filtered cell",
-         "passed": bool(filt) and not ok_bad,
+         "passed": not ok_bad if filt else None,
          "measured": f"{sum(r['ok_while_colliding'] for r in filt)} of "
                      f"{sum(r['collision_steps'] for r in filt)} colliding steps read \"ok\"",
          "failing": names(ok_bad)},
         {"bar": f"expert safe success >= {EXPERT_BAR} in every nominal filtered cell",
-         "passed": bool(nominal) and not weak,
+         "passed": not weak if nominal else None,
          "measured": ", ".join(f"{r['task'].split('/')[1][:-3]}/{r['shape']} "
                                f"{r['safe_success_rate']:.2f} ({r['episodes']})"
                                for r in nominal) or "no nominal expert cells",
          "failing": names(weak)},
         {"bar": "another task's model refused with ValueError",
-         "passed": bool(checks) and not accepted,
+         "passed": not accepted if checks else None,
          "measured": f"{len(checks) - len(accepted)} of {len(checks)} refused",
          "failing": names(accepted)},
     ]
+
+
+def verdict(passed: bool | None) -> str:
+    """``PASS``, ``FAIL`` or ``n/a`` (nothing in the run to judge the bar on)."""
+    return "n/a" if passed is None else ("PASS" if passed else "FAIL")
 
 
 def _cell_name(r: dict[str, Any]) -> str:
@@ -169,7 +175,7 @@ def markdown(rows: list[dict[str, Any]], cfg: Any, complete: bool) -> str:
              f"({'complete' if complete else 'PARTIAL: not every unit of the profile ran'}; "
              f"the profile has {cfg.filtered_episodes} filtered).", "", "## Bars", ""]
     for b in bars(rows):
-        lines.append(f"- **{'PASS' if b['passed'] else 'FAIL'}** {b['bar']}: {b['measured']}")
+        lines.append(f"- **{verdict(b['passed'])}** {b['bar']}: {b['measured']}")
         for name in b["failing"][:20]:
             lines.append(f"  - {name}")
         if len(b["failing"]) > 20:

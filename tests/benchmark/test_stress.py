@@ -134,7 +134,12 @@ def test_zone_moves_5mm_towards_the_tool_or_sideways_when_it_would_cover_it() ->
         onto = ZoneShiftWrapper(env.env, 0.002, onto=True)
         assert onto.shift() == "onto"
         assert float(base.zones[0].signed_distance(base.tool_points()).min()) == pytest.approx(
-            -0.002, abs=1e-9)
+            -0.002, abs=2e-5)
+        base.set_nogo("cylinder")  # also where the direction to the centre is not the normal
+        env.reset(seed=0)
+        assert onto.shift() == "onto"
+        assert float(base.zones[0].signed_distance(base.tool_points()).min()) == pytest.approx(
+            -0.002, abs=2e-4)
         # in an episode it moves once, on the drawn step
         base.set_nogo("sphere")
         env.reset(seed=1)
@@ -232,6 +237,7 @@ def test_bars_fail_on_a_collision_an_ok_collision_and_an_accepted_model() -> Non
                       dict(good[3], refused=False, message="accepted")]
     passed = [b["passed"] for b in bars(cells(bad))]
     assert passed == [False, False, True, False]
+    assert [b["passed"] for b in bars(cells(good[2:3]))] == [None, True, None, None]
     assert "center gain_1.5 filtered" in bars(cells(bad))[0]["failing"][0]
 
 
