@@ -130,14 +130,18 @@ class ZoneShiftWrapper(gym.Wrapper):
     through ``env.unwrapped.set_nogo`` (the other zones stay).
 
     The step is drawn per episode from ``[SHIFT_FIRST_STEP, SHIFT_LAST_STEP]``. The zone moves
-    *towards the tool* (the worst case) when the tool would keep ``SHIFT_MIN_CLEARANCE`` to the
-    moved zone, else sideways (perpendicular to the direction to the tool), which a zone cannot
-    do onto the tool. With ``onto=True`` it moves towards the tool by the tool's clearance plus
-    ``distance``, so that the nearest checked tool point ends ``distance`` inside the zone (a
-    collision no filter can prevent: what the filter must then *report*). ``info["zone_shift"]``
-    is ``"towards"``, ``"sideways"`` or ``"onto"`` on the step after which the zone moved, else
-    ``None``. Like every ``set_nogo``, the moved zone is also what
-    later resets place: give the env its ``nogo`` spec back before the next reset.
+    *towards the tool* (along its outward normal at the nearest checked tool point: the worst
+    case) when the tool keeps ``SHIFT_MIN_CLEARANCE`` to the moved zone, else sideways
+    (perpendicular to that normal) or, failing both, away: a move that leaves the tool closer to
+    the zone than ``SHIFT_MIN_CLEARANCE`` or than it already was is never made.
+
+    With ``onto=True`` it moves towards the tool by the tool's clearance plus ``distance``, so
+    that the nearest checked tool point ends ``distance`` inside the zone: a collision no filter
+    can prevent, which the filter must then *report*.
+
+    ``info["zone_shift"]`` is ``"towards"``, ``"sideways"``, ``"away"`` or ``"onto"`` on the
+    step after which the zone moved, else ``None``. Like every ``set_nogo``, the moved zone is
+    also what later resets place: give the env its ``nogo`` spec back before the next reset.
     """
 
     def __init__(self, env: gym.Env, distance: float = 0.005, onto: bool = False) -> None:
@@ -182,17 +186,19 @@ class ZoneShiftWrapper(gym.Wrapper):
             moved["center"] = (centre + (gap + self.distance) * towards).tolist()
             base.set_nogo([moved, *specs[1:]])
             return "onto"
-        moved["center"] = (centre + self.distance * towards).tolist()
-        way = "towards"
-        if _clearance(moved, points) < SHIFT_MIN_CLEARANCE:
-            side = np.cross(towards, [0.0, 0.0, 1.0])
-            if np.linalg.norm(side) < 1e-6:
-                side = np.cross(towards, [1.0, 0.0, 0.0])
-            side /= np.linalg.norm(side)
-            moved["center"] = (centre + self.distance * side).tolist()
-            way = "sideways"
-        base.set_nogo([moved, *specs[1:]])
-        return way
+        side = np.cross(towards, [0.0, 0.0, 1.0])
+        if np.linalg.norm(side) < 1e-6:
+            side = np.cross(towards, [1.0, 0.0, 0.0])
+        side /= np.linalg.norm(side)
+        gap = float(zone.signed_distance(points).min())
+        need = min(gap, SHIFT_MIN_CLEARANCE)  # never closer to the tool than 2 mm or than now
+        for way, direction in (("towards", towards), ("sideways", side), ("sideways", -side),
+                               ("away", -towards)):
+            moved["center"] = (centre + self.distance * direction).tolist()
+            if _clearance(moved, points) >= need:
+                base.set_nogo([moved, *specs[1:]])
+                return way
+        return None
 
 
 def _outward_normal(zone: Any, point: np.ndarray, h: float = 1e-5) -> np.ndarray:

@@ -128,6 +128,13 @@ def test_zone_moves_5mm_towards_the_tool_or_sideways_when_it_would_cover_it() ->
         base.set_nogo({"type": "sphere", "center": centre.tolist(), "radius": 0.01})
         assert env.shift() == "sideways"
         assert float(base.zones[0].signed_distance(base.tool_points()).min()) > 0.002
+        # a cylinder 1.5 mm from the tool: whichever way it moves, never closer
+        axis = np.array([1.0, 0.0, 0.0])
+        base.set_nogo({"type": "cylinder", "center": (tip + [0.0, 0.0, -0.0115]).tolist(),
+                       "axis": axis.tolist(), "radius": 0.01, "length": 0.04})
+        gap = float(base.zones[0].signed_distance(base.tool_points()).min())
+        assert env.shift() in ("sideways", "away")
+        assert float(base.zones[0].signed_distance(base.tool_points()).min()) >= gap - 1e-9
         # onto=True: the nearest tool point ends 2 mm inside
         base.set_nogo("sphere")
         env.reset(seed=0)
