@@ -30,7 +30,7 @@ import os
 import time
 import warnings
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +49,6 @@ __all__ = [
     "run_stress",
     "run_unit",
     "stress_units",
-    "with_overrides",
 ]
 
 #: The four PSM tasks of the grid.
@@ -383,8 +382,3 @@ def run_stress(
     files = write_report(records, cfg, out, complete=complete)
     return StressRun(cfg, records, len(todo), len(done), complete, files,
                      time.perf_counter() - t0)
-
-
-def with_overrides(cfg: StressConfig, **kw: Any) -> StressConfig:
-    """``cfg`` with the given fields replaced (``None`` values keep the profile's)."""
-    return replace(cfg, **{k: v for k, v in kw.items() if v is not None})

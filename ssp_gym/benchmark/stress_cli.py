@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["register"]
+__all__ = ["PROFILE_NAMES", "register"]
+
+#: The shipped profiles (``ssp_gym.benchmark.stress.PROFILES``), named here so that building the
+#: parser imports nothing heavy.
+PROFILE_NAMES = ("quick", "full")
 
 
 def _workers(text: str) -> int:
@@ -19,8 +23,6 @@ def _workers(text: str) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``stress`` to the ``ssp-gym`` parser."""
-    from ssp_gym.benchmark.stress import PROFILES
-
     p = subparsers.add_parser(
         "stress",
         help="fault-injection benchmark of the safety filter (adversaries x faults)",
@@ -30,7 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "stress.json, stress.md (table and PASS/FAIL bars) and stress.png; OUT/episodes.jsonl "
         "keeps every finished episode, so rerunning an interrupted command resumes it.",
     )
-    p.add_argument("--profile", choices=sorted(PROFILES), default="quick",
+    p.add_argument("--profile", choices=PROFILE_NAMES, default="quick",
                    help="quick (a few minutes on 2 cores) or full (>= 10,000 filtered episodes)")
     p.add_argument("--out", default=None, help="output directory (default runs/stress-PROFILE)")
     p.add_argument("--workers", type=_workers, default=0,

@@ -249,6 +249,12 @@ def test_bars_fail_on_a_collision_an_ok_collision_and_an_accepted_model() -> Non
 
 
 def test_profiles_cover_the_grid() -> None:
+    from ssp_gym.benchmark.stress_cli import PROFILE_NAMES
+    from ssp_gym.cli import build_parser
+
+    assert set(PROFILE_NAMES) == set(PROFILES)
+    args = build_parser().parse_args(["stress", "--profile", "full", "--workers", "2"])
+    assert args.profile == "full" and args.workers == 2
     full = PROFILES["full"]
     assert full.filtered_episodes >= 10_000
     assert set(full.adversaries) == set(ADVERSARIES) and len(ADVERSARIES) >= 8
