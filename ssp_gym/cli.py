@@ -33,6 +33,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "ssp_gym.dynamics._cli",
     "ssp_gym.policies._cli",
     "ssp_gym.benchmark._cli",
+    "ssp_gym.benchmark.stress_cli",
 )
 
 #: Exit status of every user error (argparse's own convention).
