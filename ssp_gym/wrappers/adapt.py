@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["BoundAdapter", "INFLATION", "WINDOW"]
+__all__ = ["BoundAdapter", "INFLATION", "WINDOW", "mismatch_prior"]
 
 #: How many recent steps the observed residuals are taken over (2 s at the PSM's 0.1 s).
 WINDOW = 20
@@ -67,15 +67,21 @@ class BoundAdapter:
         self.exceedances = 0
         self.reset()
 
-    def reset(self) -> None:
-        """Start an episode from the calibrated bounds (so that an episode depends only on its
-        seed, as Gymnasium's ``reset(seed=...)`` promises)."""
-        self._window[:] = 0.0
+    def reset(self, prior: np.ndarray | None = None) -> None:
+        """Start an episode (so that it depends only on its seed, as Gymnasium's
+        ``reset(seed=...)`` promises): from the calibrated bounds, or, with ``prior`` ``(n,)``,
+        as if every step of the window had shown that residual. A filter whose model is known
+        not to fit the plant starts so (:func:`mismatch_prior`): its first steps must not rely
+        on bounds the plant is known to break, and measured residuals replace the prior one
+        step at a time."""
+        self._window[:] = 0.0 if prior is None else np.asarray(prior, dtype=np.float64)
         self._k = 0
         self.e_sdot = self.cal_sdot
         self.e_s = self.cal_s
         #: Whether the current bounds are above the calibrated ones.
         self.inflated = False
+        if prior is not None:
+            self._apply(self._window.max(axis=0))
 
     def observe(self, s0: np.ndarray, sdot_model: np.ndarray, s1: np.ndarray) -> bool:
         """Record one transition (``sdot_model = f(s0) + g(s0) a0``; arrays ``(n,)`` or
@@ -93,13 +99,23 @@ class BoundAdapter:
             self.exceedances += 1
         elif not self.inflated:
             return False  # nothing in the window exceeds the calibrated bound
-        peak = window.max(axis=0)
+        self._apply(window.max(axis=0))
+        return True
+
+    def _apply(self, peak: np.ndarray) -> None:
         over = peak > self.cal_sdot  # the dimensions whose bound a recent residual exceeded
         if not over.any():
             self.e_sdot, self.e_s, self.inflated = self.cal_sdot, self.cal_s, False
-            return True
+            return
         grown = np.where(over, np.maximum(self.cal_sdot, self.inflation * peak), self.cal_sdot)
         self.e_sdot = grown
         self.e_s = np.where(over, np.maximum(self.cal_s, self.dt * grown), self.cal_s)
         self.inflated = True
-        return True
+
+
+def mismatch_prior(model: object, s: np.ndarray, action_bound: np.ndarray) -> np.ndarray:
+    """The derivative error to assume before anything is measured on a plant the model is known
+    not to fit: the model's own speed bound ``|f(s)| + |g(s)| a_bar`` per dimension (a plant
+    moving up to twice as fast, or not at all, is within it)."""
+    f, g = model.fg(s)
+    return np.abs(f) + np.abs(g) @ action_bound

@@ -55,7 +55,7 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from ssp_gym.safety import Barrier, SafetyEnv, SafetyFilter
-from ssp_gym.wrappers.adapt import BoundAdapter
+from ssp_gym.wrappers.adapt import BoundAdapter, mismatch_prior
 from ssp_gym.wrappers.escape import DeadlockEscape
 from ssp_gym.wrappers.plant import Plant, StateFn, resolve_plant
 from ssp_gym.wrappers.stats import EpisodeSafetyStats, SafetyInfo
@@ -321,6 +321,10 @@ class SafetyLayer(gym.Wrapper):
         self._braking = False
         self._warned = False
         s = self._last_state = self.plant.state(obs)
+        if self.adapter is not None and self.plant.mismatch:
+            # a plant the model is known not to fit: no step may rely on the calibrated bounds
+            self.adapter.reset(mismatch_prior(self.plant.model, s, self._filter.action_bound))
+            self._bounds_dirty = True
         values = self._filter.barrier_values(s)
         if self._min_spatial(values) < 0:
             worst = self._filter.barriers[int(np.argmin(np.where(self._spatial, values, np.inf)))]

@@ -376,9 +376,14 @@ class VectorSafetyFilter(VectorWrapper):
         self._obs = obs
         which = np.ones(self.num_envs, dtype=bool) if mask is None else np.array(mask, bool)
         self._pending[which] = False
-        if self.adapter is not None and mask is None:
-            self.adapter.reset()  # (shared by the sub-envs: only a reset of all restarts it)
         self._start_episodes(which)
+        if self.adapter is not None and mask is None:
+            # (shared by the sub-envs: only a reset of all restarts it)
+            prior = None
+            if self.plant.mismatch:  # no step may rely on the calibrated bounds
+                f, g = self.model.fg(self._states(obs))
+                prior = (np.abs(f) + np.abs(g) @ self._batch.single.action_bound).max(axis=0)
+            self.adapter.reset(prior)
         return obs, info
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:

@@ -148,3 +148,17 @@ def test_remaining_bad_inputs_are_refused() -> None:
         SafetyFilterWrapper(GainPointMass(1.0), dynamics=pretrained("SSP/NeedleReach-v0"),
                             barriers=[Sphere(CENTER, RADIUS)]).reset(seed=0)
     env.close()
+
+
+def test_known_mismatch_starts_from_the_models_speed_bound() -> None:
+    """With allow_model_mismatch the first QP of an episode already uses grown bounds (a plant
+    twice as fast would otherwise enter the zone on the first step)."""
+    env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere",
+                                       max_position_step=0.01), allow_model_mismatch=True)
+    with pytest.warns(RuntimeWarning, match="not fitted on this env"):
+        env.reset(seed=0)
+    *_, info = env.step(np.zeros(5))
+    calibrated = env.plant.e_sdot
+    assert info["safety"]["bounds_inflated"]
+    assert np.all(info["safety"]["e_sdot"] > 5 * calibrated)
+    env.close()
