@@ -62,8 +62,8 @@ def dataset_root(root: str | os.PathLike[str] | None) -> Iterator[None]:
             os.environ["MINARI_DATASETS_PATH"] = old
 
 
-def default_dataset_id(env_id: str, nogo: Any = None) -> str:
-    """``ssp/<task>[-<zone>]/expert-v0``, e.g. ``ssp/NeedleReach-sphere/expert-v0``."""
+def default_dataset_id(env_id: str, nogo: Any = None, behaviour: str = "expert") -> str:
+    """``ssp/<task>[-<zone>]/<behaviour>-v0``, e.g. ``ssp/NeedleReach-sphere/expert-v0``."""
     task = env_id.split("/")[-1]
     task = re.sub(r"-v\d+$", "", task)
     if isinstance(nogo, str):
@@ -71,7 +71,7 @@ def default_dataset_id(env_id: str, nogo: Any = None) -> str:
     elif nogo is not None:
         task = f"{task}-customzone"
     task = re.sub(r"[^-_\w]", "_", task)
-    return f"ssp/{task}/expert-v0"
+    return f"ssp/{task}/{behaviour}-v0"
 
 
 def _oracle(env: gym.Env) -> Callable[[Any], np.ndarray]:
@@ -98,6 +98,8 @@ def collect_demonstrations(
     overwrite: bool = False,
     record_infos: bool = True,
     action_noise: float = 0.0,
+    behaviour: str | None = None,
+    behaviour_noise: float = 0.3,
     progress: bool = True,
     author: str = "ssp-gym",
 ) -> MinariDataset:
@@ -120,6 +122,10 @@ def collect_demonstrations(
         action_noise: std of Gaussian noise added to the expert's action before clipping
             (0: pure expert). A little noise makes ``g`` identifiable from the data: a
             deterministic expert ties the action to the state, so ``f`` and ``g a`` blur.
+        behaviour: collect with a seeded behaviour of :mod:`ssp_gym.data.behaviours`
+            (``"expert"``, ``"noisy-expert"``, ``"random"``, ``"mixed"``) instead of ``policy``;
+            it also names the default dataset id. ``None``: ``policy`` or the plain expert.
+        behaviour_noise: the noise std of the ``"noisy-expert"`` (and ``"mixed"``) behaviour.
         progress: show a tqdm bar.
         author: recorded in the dataset metadata.
 
@@ -146,8 +152,15 @@ def collect_demonstrations(
         env = gym.make(env, **kwargs)
     else:
         env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
-    ds_id = dataset_id or default_dataset_id(env_id, nogo)
+    if behaviour is not None:
+        from ssp_gym.data.behaviours import make_behaviour
+
+        if policy is not None:
+            raise ValueError("pass either policy= or behaviour=, not both")
+        policy = make_behaviour(env, behaviour, noise=behaviour_noise, seed=seed)
+    ds_id = dataset_id or default_dataset_id(env_id, nogo, behaviour or "expert")
     expert = policy if policy is not None else _oracle(env)
+    begin_episode = getattr(expert, "begin_episode", None)
     noise_rng = np.random.default_rng(seed)
 
     def act(obs: Any) -> np.ndarray:
@@ -171,6 +184,8 @@ def collect_demonstrations(
         bar = tqdm(range(num_episodes), desc=f"collect {env_id}", disable=not progress,
                    unit="episode")
         for i in bar:
+            if begin_episode is not None:
+                begin_episode(i)
             buffers.append(_record_episode(env, act, i, seed + i, max_steps, record_infos))
         bar.close()
         with warnings.catch_warnings():
@@ -179,11 +194,13 @@ def collect_demonstrations(
                 dataset_id=ds_id,
                 buffer=buffers,
                 env=env,
-                algorithm_name="scripted-expert (env.unwrapped.oracle_action)",
+                algorithm_name=(f"behaviour {behaviour!r} (ssp_gym.data.behaviours, noise "
+                                f"{behaviour_noise})" if behaviour is not None else
+                                "scripted-expert (env.unwrapped.oracle_action)"),
                 author=author,
                 code_permalink="https://github.com/ssp-gym/ssp-gym",
                 description=(
-                    f"{num_episodes} scripted-expert demonstrations of {env_id} "
+                    f"{num_episodes} {behaviour or 'scripted-expert'} episodes of {env_id} "
                     f"(nogo={nogo!r}, action noise std {action_noise}), up to {max_steps} "
                     "steps each, reset seeds "
                     f"{seed}..{seed + num_episodes - 1}."

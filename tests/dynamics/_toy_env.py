@@ -60,6 +60,10 @@ class ToyReachEnv(gym.Env):
         dist = float(np.linalg.norm(self._pose[:3] - self._goal))
         return self._obs(), -dist, False, False, {"is_success": dist < 0.005}
 
+    def plant_config(self) -> dict[str, float]:
+        """The settings a dynamics model of this env depends on (as the PSM envs report)."""
+        return {"control_dt": self.control_dt, "gain": 0.1, "lag": 0.7}
+
     def oracle_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         delta = obs["desired_goal"] - obs["achieved_goal"]
         a = np.zeros(5)

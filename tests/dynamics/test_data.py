@@ -7,7 +7,7 @@ import os
 import minari
 import numpy as np
 import pytest
-from _toy_env import register_toy
+from _toy_env import ToyReachEnv, register_toy
 
 from ssp_gym.cli import main
 from ssp_gym.data import (
@@ -71,16 +71,40 @@ def test_cli_collect_then_train(env_id, tmp_path, capsys):
     root = str(tmp_path / "data")
     assert main(["collect", "--env", env_id, "--episodes", "4", "--steps", "40", "--root", root,
                  "--no-progress", "--action-noise", "0.2"]) == 0
+    assert main(["collect", "--env", env_id, "--episodes", "6", "--steps", "40", "--root", root,
+                 "--no-progress", "--behaviour", "mixed", "--seed", "1000"]) == 0
     out = tmp_path / "toy.pt"
     assert main(["train-dynamics", "--dataset", "ssp/ToyReach/expert-v0", "--root", root,
                  "--out", str(out), "--epochs", "2", "--val-fraction", "0.25",
-                 "--no-progress"]) == 0
+                 "--calibration-dataset", "ssp/ToyReach/mixed-v0", "--no-progress"]) == 0
     text = capsys.readouterr().out
-    assert "E_sdot" in text and "E_s " in text
+    assert "E_sdot" in text and "E_s " in text and "split conformal at level 0.995" in text
     model = ControlAffineODE.load(out)
     assert model.env_id == env_id and model.obs_dim == 10 and model.action_dim == 5
-    assert model.bounds is not None and model.bounds.num_transitions == 40
+    # the plant the data came from is recorded (the env re-made from the dataset's spec)
+    assert model.plant == ToyReachEnv().plant_config()
+    b = model.bounds
+    assert b.method == "conformal" and b.level == 0.995 and b.n_cal == b.num_transitions == 240
     pos = tmp_path / "toy-pos.pt"
     assert main(["train-dynamics", "--dataset", "ssp/ToyReach/expert-v0", "--root", root,
-                 "--out", str(pos), "--epochs", "1", "--position-only", "--no-progress"]) == 0
-    assert ControlAffineODE.load(pos).state_indices == (0, 1, 2)
+                 "--out", str(pos), "--epochs", "1", "--position-only", "--no-progress",
+                 "--bound-method", "max"]) == 0
+    loaded = ControlAffineODE.load(pos)
+    assert loaded.state_indices == (0, 1, 2) and loaded.bounds.method == "max"
+    assert loaded.bounds.num_transitions == 40 and loaded.plant is not None
+
+
+def test_collect_with_a_behaviour_names_the_dataset(env_id, tmp_path):
+    ds = collect_demonstrations(env_id, 3, max_steps=20, root=tmp_path, progress=False,
+                                behaviour="random", seed=4)
+    assert ds.id == "ssp/ToyReach/random-v0" == default_dataset_id(env_id, None, "random")
+    again = collect_demonstrations(env_id, 3, max_steps=20, root=tmp_path, progress=False,
+                                   behaviour="random", seed=4, dataset_id="ssp/ToyReach/r2-v0")
+    a, b = load_episodes(ds), load_episodes(again)
+    for x, y in zip(a, b):  # seeded: the same actions again
+        np.testing.assert_array_equal(x.actions, y.actions)
+    assert not np.allclose(a[0].actions, a[1].actions)
+    with pytest.raises(ValueError, match="not both"):
+        collect_demonstrations(env_id, 1, max_steps=5, root=tmp_path, progress=False,
+                               behaviour="random", policy=lambda obs: np.zeros(5),
+                               overwrite=True)

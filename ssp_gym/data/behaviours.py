@@ -1,0 +1,146 @@
+"""Behaviour policies for data collection: where the dynamics data (and its bounds) come from.
+
+A dynamics model's error bounds are only as good as the states and actions they were measured
+on. The scripted expert visits a narrow tube of states with smooth actions; the policies the
+safety layer guards (learned policies, adversaries) go elsewhere. So the calibration set of the
+error bounds (:func:`ssp_gym.dynamics.calibrate_bounds`) mixes behaviours:
+
+* ``"expert"``: the task's scripted expert, ``env.unwrapped.oracle_action(obs)``.
+* ``"noisy-expert"``: the expert's action plus Gaussian noise of std ``noise`` on every entry,
+  clipped to the action box: the expert's route, with the off-route actions a learned imitation
+  makes.
+* ``"random"``: actions drawn uniformly from the action box, independently at every step:
+  fast direction changes and every action the plant accepts. With ``inside_workspace=True``
+  (the default) on an env that exposes its workspace (the SSP tasks: ``workspace_low``,
+  ``workspace_high``, ``max_position_step``, ``max_yaw_step``), an action entry whose
+  position or yaw target would leave the box the env clips targets to is mirrored (its sign
+  flipped), so the tool wanders inside the workspace instead of pressing against its walls.
+  A push against a wall is a saturation of the plant (the tool moves less than commanded),
+  which a control-affine model cannot represent: it is kept out of the calibration set and
+  measured apart (``inside_workspace=False``).
+* ``"mixed"``: episode ``i`` uses ``("expert", "noisy-expert", "random")[i % 3]``, so a
+  dataset of ``3k`` episodes holds ``k`` of each.
+
+Every behaviour is seeded per episode (:meth:`BehaviourPolicy.begin_episode` takes the episode's
+index): the same ``seed`` and episode index give the same actions whatever was collected before.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+__all__ = ["BEHAVIOURS", "BehaviourPolicy", "make_behaviour"]
+
+#: The behaviour names :func:`make_behaviour` accepts.
+BEHAVIOURS: tuple[str, ...] = ("expert", "noisy-expert", "random", "mixed")
+_MIXED_CYCLE: tuple[str, ...] = ("expert", "noisy-expert", "random")
+
+
+class BehaviourPolicy:
+    """A seeded behaviour acting in one env: ``policy(obs) -> action`` (see the module doc).
+
+    Args:
+        env: the env it acts in (needs a ``Box`` action space; the expert-based behaviours also
+            ``env.unwrapped.oracle_action``).
+        behaviour: one of :data:`BEHAVIOURS`.
+        noise: std of the Gaussian noise of ``"noisy-expert"`` (in action units; the box is
+            ``[-1, 1]`` on the SSP tasks). Must be > 0 for ``"noisy-expert"`` and ``"mixed"``.
+        seed: seeds the noise and the random actions (with the episode index).
+        inside_workspace: mirror random action entries that would push the target out of the
+            env's workspace (see the module doc; no effect on envs that do not expose one).
+
+    Call :meth:`begin_episode` before each episode (the collectors do); without it the policy
+    acts as in episode 0.
+    """
+
+    def __init__(self, env: Any, behaviour: str = "expert", *, noise: float = 0.3,
+                 seed: int = 0, inside_workspace: bool = True) -> None:
+        from gymnasium import spaces
+
+        if behaviour not in BEHAVIOURS:
+            raise ValueError(f"behaviour must be one of {BEHAVIOURS}, got {behaviour!r}")
+        if not (isinstance(noise, (int, float)) and np.isfinite(noise) and noise >= 0):
+            raise ValueError(f"noise must be a finite number >= 0, got {noise!r}")
+        if behaviour in ("noisy-expert", "mixed") and noise == 0:
+            raise ValueError(f"noise must be > 0 for behaviour {behaviour!r} (0 is the expert)")
+        space = env.action_space
+        if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+            raise ValueError(f"behaviours need a 1-D Box action space, got {space}")
+        if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
+            raise ValueError("behaviours need a bounded action box (random actions are uniform)")
+        self.oracle = getattr(env.unwrapped, "oracle_action", None)
+        if behaviour != "random" and self.oracle is None:
+            raise ValueError(
+                f"behaviour {behaviour!r} needs env.unwrapped.oracle_action; "
+                f"{type(env.unwrapped).__name__} has none (use behaviour='random')"
+            )
+        self.behaviour = behaviour
+        self.noise = float(noise)
+        self.seed = int(seed)
+        self.low = np.asarray(space.low, dtype=np.float64)
+        self.high = np.asarray(space.high, dtype=np.float64)
+        self._workspace = _workspace(env.unwrapped) if inside_workspace else None
+        self.begin_episode(0)
+
+    def kind_of_episode(self, index: int) -> str:
+        """The behaviour episode ``index`` uses (``"mixed"`` cycles through the other three)."""
+        if self.behaviour == "mixed":
+            return _MIXED_CYCLE[index % len(_MIXED_CYCLE)]
+        return self.behaviour
+
+    def begin_episode(self, index: int) -> None:
+        """Start episode ``index``: pick its behaviour and reseed with ``(seed, index)``."""
+        if int(index) < 0:
+            raise ValueError(f"episode index must be >= 0, got {index}")
+        self.index = int(index)
+        self.kind = self.kind_of_episode(self.index)
+        self._rng = np.random.default_rng([self.seed, self.index])
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        """The action for ``obs`` (clipped to the action box)."""
+        if self.kind == "random":
+            a = self._rng.uniform(self.low, self.high)
+            if self._workspace is not None:
+                a = self._mirror(obs, a)
+            return a
+        a = np.asarray(self.oracle(obs), dtype=np.float64)
+        if self.kind == "noisy-expert":
+            a = a + self._rng.normal(0.0, self.noise, a.shape)
+        return np.clip(a, self.low, self.high)
+
+
+    def _mirror(self, obs: Any, a: np.ndarray) -> np.ndarray:
+        """Flip the sign of position/yaw entries whose target would leave the workspace."""
+        low, high, step, yaw_limit, yaw_step = self._workspace
+        flat = obs["observation"] if isinstance(obs, dict) else obs
+        flat = np.asarray(flat, dtype=np.float64)
+        pos, yaw = flat[:3], float(flat[5])
+        a = a.copy()
+        for i in range(3):
+            if not low[i] <= pos[i] + step * a[i] <= high[i]:
+                a[i] = -a[i]
+        if not -yaw_limit <= yaw + yaw_step * a[3] <= yaw_limit:
+            a[3] = -a[3]
+        return a
+
+
+def _workspace(unwrapped: Any) -> tuple[np.ndarray, np.ndarray, float, float, float] | None:
+    """``(low, high, max_position_step, yaw_limit, max_yaw_step)`` of an SSP env, else None."""
+    names = ("workspace_low", "workspace_high", "max_position_step", "max_yaw_step")
+    if not all(hasattr(unwrapped, n) for n in names):
+        return None
+    from ssp_gym.envs.psm_env import YAW_LIMIT
+
+    return (np.asarray(unwrapped.workspace_low, dtype=np.float64),
+            np.asarray(unwrapped.workspace_high, dtype=np.float64),
+            float(unwrapped.max_position_step), float(YAW_LIMIT),
+            float(unwrapped.max_yaw_step))
+
+
+def make_behaviour(env: Any, behaviour: str = "expert", *, noise: float = 0.3,
+                   seed: int = 0, inside_workspace: bool = True) -> BehaviourPolicy:
+    """A :class:`BehaviourPolicy` for ``env`` (same arguments)."""
+    return BehaviourPolicy(env, behaviour, noise=noise, seed=seed,
+                           inside_workspace=inside_workspace)
