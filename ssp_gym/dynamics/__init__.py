@@ -5,7 +5,8 @@
 * :class:`FastControlAffine`: the same weights in numpy for the safety filter's hot path
   (implements :class:`ssp_gym.safety.protocols.ControlAffine`); ``model.numpy()`` builds it.
 * :func:`train_dynamics` / :class:`TrainConfig`: the paper's multi-step L1 training.
-* :func:`quantify_uncertainty`, :func:`coverage`, :class:`ErrorBounds`: ``E_sdot`` and ``E_s``.
+* :func:`calibrate_bounds` (split conformal, stated coverage), :func:`quantify_uncertainty`
+  (maxima), :func:`coverage`, :class:`ErrorBounds`: ``E_sdot`` and ``E_s``.
 * :func:`pretrained`: the shipped models, one full-pose and one position-only per task.
 
 Example:
@@ -13,7 +14,8 @@ Example:
     >>> from ssp_gym.dynamics.synthetic import generate_synthetic_episodes
     >>> eps = generate_synthetic_episodes(num_episodes=4, steps=20)
     >>> model = ControlAffineODE(state_indices=(0, 1, 2), action_indices=(0, 1, 2))
-    >>> result = train_dynamics(eps, model, TrainConfig(epochs=1), progress=False)
+    >>> result = train_dynamics(eps, model, TrainConfig(epochs=1, bound_method="max"),
+    ...                         progress=False)
     >>> f, g = result.model.numpy().fg(eps[0].observations[0])
     >>> f.shape, g.shape
     ((3,), (3, 3))
@@ -37,6 +39,8 @@ from ssp_gym.dynamics.training import (
 from ssp_gym.dynamics.uncertainty import (
     Coverage,
     ErrorBounds,
+    calibrate_bounds,
+    conformal_quantile,
     coverage,
     prediction_errors,
     quantify_uncertainty,
@@ -52,6 +56,8 @@ __all__ = [
     "TrainConfig",
     "TrainingHistory",
     "TrainingResult",
+    "calibrate_bounds",
+    "conformal_quantile",
     "coverage",
     "prediction_errors",
     "pretrained",

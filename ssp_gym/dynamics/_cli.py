@@ -14,14 +14,13 @@ Typical use::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 from ssp_gym.cli import nogo_arg
+from ssp_gym.data.behaviours import BEHAVIOURS
 
 ALL_TASKS: tuple[str, ...] = (
     "SSP/NeedleReach-v0",
@@ -45,8 +44,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the dynamics subcommands to the ``ssp-gym`` parser."""
     p = subparsers.add_parser(
         "collect",
-        help="roll out the scripted expert and write a Minari dataset",
-        description="Roll out env.unwrapped.oracle_action and write a Minari dataset.",
+        help="roll out the scripted expert (or a behaviour policy) and write a Minari dataset",
+        description=("Roll out env.unwrapped.oracle_action (or --behaviour) and write a "
+                     "Minari dataset."),
     )
     p.add_argument("--env", required=True, help="environment id, e.g. SSP/NeedleReach-v0")
     p.add_argument("--episodes", type=int, default=100, help="episodes to record (default 100)")
@@ -59,6 +59,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--root", default=None, help="dataset directory (default: Minari's)")
     p.add_argument("--action-noise", type=float, default=0.0,
                    help="std of Gaussian noise on the expert action (default 0)")
+    p.add_argument("--behaviour", choices=BEHAVIOURS, default=None,
+                   help="collect with a seeded behaviour policy (ssp_gym.data.behaviours): "
+                        "expert, noisy-expert, random, or mixed (episodes cycle through the "
+                        "three); default: the plain expert")
+    p.add_argument("--behaviour-noise", type=float, default=0.3,
+                   help="noise std of the noisy-expert behaviour (default 0.3)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_collect)
@@ -96,6 +102,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--loss-weighting", choices=("normalized", "paper"), default="normalized",
                    help="per-dimension error scaling (default normalized; paper = raw L1)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--calibration-dataset", nargs="+", default=None,
+                   help="dataset(s) of other episodes (e.g. `collect --behaviour mixed`) to "
+                        "calibrate the error bounds on (default: the held-out episodes)")
+    p.add_argument("--coverage-level", type=float, default=0.995,
+                   help="stated per-dimension coverage of the conformal bounds (0.995)")
+    p.add_argument("--bound-method", choices=("conformal", "max"), default="conformal",
+                   help="split conformal at --coverage-level (default) or the plain maxima")
     p.add_argument("--coverage-dataset", default=None,
                    help="a second dataset of fresh episodes to report bound coverage on")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -103,21 +116,33 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "make-pretrained",
-        help="collect demos and train the shipped full-pose and position-only models",
+        help="collect data, train and calibrate the shipped full-pose and position-only models",
         description=(
-            "For every task: collect scripted-expert demos (in a temporary directory unless "
-            "--root), train a full-pose and a position-only model, measure bound coverage on "
-            "fresh episodes and write <Task>-v0.pt, <Task>-v0-position.pt and summary.json."
+            "For every task: collect scripted-expert demos plus noisy-expert and random-action "
+            "episodes (in a temporary directory unless --root), train a full-pose and a "
+            "position-only model, calibrate split-conformal error bounds per behaviour "
+            "(expert, noisy expert, random) on episodes never trained on, measure their "
+            "per-dimension coverage on fresh episodes (expert, noisy expert, random, random "
+            "against the walls, adversary) and write <Task>-v0.pt, <Task>-v0-position.pt and "
+            "summary.json."
         ),
     )
     p.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), help="env ids (default all)")
-    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--episodes", type=int, default=100, help="expert demos to train on (100)")
+    p.add_argument("--train-extra", type=int, default=25,
+                   help="noisy-expert and random episodes (each) added to the training data")
+    p.add_argument("--calibration-episodes", type=int, default=20,
+                   help="calibration episodes per behaviour (expert, noisy expert, random)")
     p.add_argument("--fresh-episodes", type=int, default=20,
-                   help="extra episodes (other seeds) for the coverage check")
+                   help="episodes per source (other seeds) for the coverage check")
+    p.add_argument("--coverage-level", type=float, default=0.995,
+                   help="stated per-dimension coverage of the bounds (0.995)")
+    p.add_argument("--behaviour-noise", type=float, default=0.3,
+                   help="noise std of the noisy-expert behaviour (0.3)")
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--epochs", type=int, default=200)
     p.add_argument("--action-noise", type=float, default=0.1,
-                   help="expert action noise for identifiable g (default 0.1)")
+                   help="expert action noise of the demos, for identifiable g (default 0.1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--root", default=None, help="keep the datasets here (default: temporary)")
     p.add_argument("--out-dir", default=None,
@@ -141,6 +166,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         root=args.root,
         overwrite=args.overwrite,
         action_noise=args.action_noise,
+        behaviour=args.behaviour,
+        behaviour_noise=args.behaviour_noise,
         progress=not args.no_progress,
     )
     print(f"wrote Minari dataset {ds.id!r}: {ds.total_episodes} episodes, {ds.total_steps} "
@@ -158,8 +185,16 @@ def _print_bounds(model: Any) -> None:
         print("no held-out episodes: no error bounds (use --val-fraction > 0)")
         return
     print(f"E_sdot (L1) {b.E_sdot:.4g}   per dim {_format_vec(b.e_sdot)}")
-    print(f"E_s    (L1) {b.E_s:.4g}   per dim {_format_vec(b.e_s)}   "
-          f"({b.num_transitions} held-out transitions)")
+    how = (f"split conformal at level {b.level} on {b.n_cal}" if b.method == "conformal"
+           else f"maxima over {b.num_transitions}")
+    print(f"E_s    (L1) {b.E_s:.4g}   per dim {_format_vec(b.e_s)}   ({how} transitions)")
+
+
+def _dataset_env(ds: Any) -> Any:
+    """The env a Minari dataset was recorded in, made from its stored spec and kwargs."""
+    import ssp_gym  # noqa: F401  (registers the SSP ids)
+
+    return ds.recover_environment()
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -179,6 +214,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
             return 2
         env_id = ds.env_spec.id if ds.env_spec is not None else None
         episodes = load_episodes(ds)
+        env = _dataset_env(ds) if ds.env_spec is not None else None
+    calibration = None
+    if args.calibration_dataset:
+        calibration = [ep for name in args.calibration_dataset
+                       for ep in load_episodes(name, root=args.root)]
     kwargs: dict[str, Any] = {
         "hidden": args.hidden,
         "control_dt": args.control_dt,
@@ -196,9 +236,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(
         epochs=args.epochs, horizon=args.horizon, batch_size=args.batch, lr=args.lr,
         val_fraction=args.val_fraction, seed=args.seed, loss_weighting=args.loss_weighting,
-        num_threads=args.threads,
+        num_threads=args.threads, bound_method=args.bound_method,
+        coverage_level=args.coverage_level,
     )
-    result = train_dynamics(episodes, model, cfg, progress=not args.no_progress)
+    try:
+        result = train_dynamics(episodes, model, cfg, progress=not args.no_progress,
+                                calibration=calibration, env=env)
+    finally:
+        if env is not None:
+            env.close()
     h = result.history
     print(f"trained {args.epochs} epochs ({h.optimizer_steps} optimiser steps) in "
           f"{h.seconds:.1f} s: train loss {h.train_loss[-1]:.4g}, val loss "
@@ -209,8 +255,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         cov = coverage(result.model, fresh)
         result.model.info["coverage_fresh"] = cov.to_dict()
         print(f"coverage on {cov.num_transitions} fresh transitions: per-dim sdot "
-              f"{cov.sdot_per_dim:.3f}, s {cov.s_per_dim:.3f}; L1 sdot {cov.sdot_l1:.3f}, "
-              f"s {cov.s_l1:.3f}")
+              f"{_format_vec(cov.sdot_dims)}, s {_format_vec(cov.s_dims)}; L1 sdot "
+              f"{cov.sdot_l1:.3f}, s {cov.s_l1:.3f}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     result.model.save(args.out)
     print(f"saved {args.out}")
@@ -218,65 +264,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_make_pretrained(args: argparse.Namespace) -> int:
-    from ssp_gym.data import collect_demonstrations, load_episodes
-    from ssp_gym.dynamics import ControlAffineODE, TrainConfig, coverage, train_dynamics
-    from ssp_gym.dynamics.pretrained_models import PRETRAINED_DIR, pretrained_path
+    from ssp_gym.dynamics.make_pretrained import make_pretrained
+    from ssp_gym.dynamics.pretrained_models import PRETRAINED_DIR
 
-    out_dir = Path(args.out_dir) if args.out_dir else PRETRAINED_DIR
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = None
-    root = args.root
-    if root is None:
-        tmp = tempfile.TemporaryDirectory(prefix="ssp-gym-demos-")
-        root = tmp.name
-    summary: dict[str, Any] = {}
-    summary_path = out_dir / "summary.json"
-    if summary_path.is_file():
-        summary = json.loads(summary_path.read_text())
-    try:
-        for env_id in args.tasks:
-            t0 = time.perf_counter()
-            common = dict(max_steps=args.steps, root=root, overwrite=True,
-                          action_noise=args.action_noise, progress=not args.no_progress)
-            task = env_id.split("/")[-1].removesuffix("-v0")
-            train_ds = collect_demonstrations(env_id, args.episodes, seed=args.seed,
-                                              dataset_id=f"ssp/{task}/pretrain-v0", **common)
-            fresh_ds = collect_demonstrations(env_id, args.fresh_episodes,
-                                              seed=args.seed + 100_000,
-                                              dataset_id=f"ssp/{task}/fresh-v0", **common)
-            t_collect = time.perf_counter() - t0
-            episodes, fresh = load_episodes(train_ds), load_episodes(fresh_ds)
-            for position_only in (False, True):
-                model = (ControlAffineODE.position_only(env_id=env_id) if position_only
-                         else ControlAffineODE(env_id=env_id))
-                cfg = TrainConfig(epochs=args.epochs, seed=args.seed, num_threads=args.threads)
-                result = train_dynamics(episodes, model, cfg, progress=not args.no_progress)
-                cov = coverage(result.model, fresh)
-                result.model.info["coverage_fresh"] = cov.to_dict()
-                result.model.info["data"] = {
-                    "episodes": args.episodes, "steps": args.steps,
-                    "action_noise": args.action_noise, "seed": args.seed,
-                    "fresh_episodes": args.fresh_episodes,
-                }
-                path = out_dir / pretrained_path(env_id, position_only).name
-                result.model.save(path)
-                key = f"{env_id}{' (position)' if position_only else ''}"
-                summary[key] = {
-                    "file": path.name,
-                    "bytes": path.stat().st_size,
-                    "collect_seconds": round(t_collect, 1),
-                    "train_seconds": round(result.history.seconds, 1),
-                    "val_loss": result.history.val_loss[-1],
-                    "bounds": result.model.bounds.to_dict() if result.model.bounds else None,
-                    "coverage_fresh": cov.to_dict(),
-                }
-                print(f"{key}: {path.name} ({path.stat().st_size} B), trained in "
-                      f"{result.history.seconds:.0f} s")
-                _print_bounds(result.model)
-                print(f"  coverage on fresh episodes: per-dim sdot {cov.sdot_per_dim:.3f}, "
-                      f"s {cov.s_per_dim:.3f}; L1 sdot {cov.sdot_l1:.3f}, s {cov.s_l1:.3f}")
-                summary_path.write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
+    make_pretrained(
+        args.tasks, Path(args.out_dir) if args.out_dir else PRETRAINED_DIR,
+        episodes=args.episodes, steps=args.steps, epochs=args.epochs,
+        action_noise=args.action_noise, train_extra=args.train_extra,
+        calibration_episodes=args.calibration_episodes, fresh_episodes=args.fresh_episodes,
+        behaviour_noise=args.behaviour_noise, level=args.coverage_level, seed=args.seed,
+        root=args.root, threads=args.threads, progress=not args.no_progress,
+    )
     return 0

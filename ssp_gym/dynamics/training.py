@@ -18,9 +18,18 @@ each dimension's error is divided by its typical one-step change ``deriv_scale *
 ``"paper"`` gives the raw L1 exactly. The reported losses are in the chosen weighting.
 
 **Held-out split.** Whole episodes (``val_fraction``, at least one when there are two or more)
-are held out: they give the validation loss per epoch, the error bounds
-(:func:`~ssp_gym.dynamics.uncertainty.quantify_uncertainty`) and, with ``keep_best``, the epoch
-whose weights are kept.
+are held out: they give the validation loss per epoch and, with ``keep_best``, the epoch whose
+weights are kept.
+
+**Error bounds.** With ``calibration=`` episodes (never trained on, ideally a mix of behaviours:
+:mod:`ssp_gym.data.behaviours`) the bounds are calibrated on them; without, on the held-out
+episodes (which also chose the kept epoch, a mild reuse). ``bound_method="conformal"`` (default)
+is split conformal prediction at ``coverage_level``
+(:func:`~ssp_gym.dynamics.uncertainty.calibrate_bounds`, stated coverage; needs enough
+transitions, checked before training starts); ``"max"`` the plain maxima.
+
+**Plant record.** With ``env=`` (the env the data came from) the model records its task id and
+``env.unwrapped.plant_config()``, which the safety filter compares with the env it guards.
 """
 
 from __future__ import annotations
@@ -28,8 +37,9 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -37,9 +47,16 @@ import torch
 from ssp_gym.data.episodes import Episode, make_segments, validate_episodes
 from ssp_gym.dynamics.angles import state_difference
 from ssp_gym.dynamics.model import ControlAffineODE
-from ssp_gym.dynamics.uncertainty import ErrorBounds, quantify_uncertainty
+from ssp_gym.dynamics.uncertainty import (
+    BOUND_METHODS,
+    DEFAULT_COVERAGE_LEVEL,
+    ErrorBounds,
+    calibrate_bounds,
+    min_calibration_size,
+    quantify_uncertainty,
+)
 
-__all__ = ["TrainConfig", "TrainingHistory", "TrainingResult", "train_dynamics"]
+__all__ = ["TrainConfig", "TrainingHistory", "TrainingResult", "record_plant", "train_dynamics"]
 
 
 @dataclass
@@ -57,7 +74,9 @@ class TrainConfig:
         keep_best: keep the weights of the epoch with the lowest validation loss.
         num_threads: torch threads while training (1 is fastest for this small net on CPU:
             the work is dominated by per-op overhead, not arithmetic); ``None`` leaves torch's.
-        bound_margin: factor (>= 1) applied to the measured maxima stored as the bounds.
+        bound_margin: factor (>= 1) applied to the bounds stored.
+        bound_method: ``"conformal"`` (split conformal at ``coverage_level``) or ``"max"``.
+        coverage_level: the stated per-dimension coverage of conformal bounds, in ``(0, 1)``.
     """
 
     epochs: int = 200
@@ -70,6 +89,8 @@ class TrainConfig:
     keep_best: bool = True
     num_threads: int | None = 1
     bound_margin: float = 1.0
+    bound_method: str = "conformal"
+    coverage_level: float = DEFAULT_COVERAGE_LEVEL
 
     def validate(self) -> None:
         """Raise ``ValueError`` on a nonsensical setting."""
@@ -87,6 +108,14 @@ class TrainConfig:
             raise ValueError(
                 f"loss_weighting must be 'normalized' or 'paper', got {self.loss_weighting!r}"
             )
+        if self.bound_method not in BOUND_METHODS:
+            raise ValueError(
+                f"bound_method must be one of {BOUND_METHODS}, got {self.bound_method!r}"
+            )
+        if not (0.0 < self.coverage_level < 1.0):
+            raise ValueError(f"coverage_level must be in (0, 1), got {self.coverage_level}")
+        if not self.bound_margin >= 1.0:
+            raise ValueError(f"bound_margin must be >= 1, got {self.bound_margin}")
 
 
 @dataclass
@@ -135,11 +164,32 @@ def _finite_differences(model: ControlAffineODE, episodes: Sequence[Episode]) ->
     return np.concatenate(parts)
 
 
+def record_plant(model: ControlAffineODE, env: Any) -> None:
+    """Write ``env``'s task id and ``env.unwrapped.plant_config()`` into ``model``.
+
+    ``env`` is a ``gym.Env`` (the one the training data came from). An env without a
+    ``plant_config`` (not an SSP env) leaves ``model.plant`` as it is; its id is recorded when
+    the env has a spec.
+    """
+    env_id = getattr(getattr(env, "spec", None), "id", None)
+    if env_id is not None:
+        model.env_id = env_id
+    plant_config = getattr(getattr(env, "unwrapped", env), "plant_config", None)
+    if callable(plant_config):
+        plant = plant_config()
+        if not isinstance(plant, dict):
+            raise TypeError(f"env.unwrapped.plant_config() must return a dict, got {plant!r}")
+        model.plant = dict(plant)
+
+
 def train_dynamics(
     episodes: Sequence[Episode],
     model: ControlAffineODE | None = None,
     config: TrainConfig | None = None,
     progress: bool = True,
+    *,
+    calibration: Sequence[Episode] | Mapping[str, Sequence[Episode]] | None = None,
+    env: Any = None,
 ) -> TrainingResult:
     """Fit ``model`` (default: a new full-pose :class:`ControlAffineODE`) to ``episodes``.
 
@@ -149,14 +199,39 @@ def train_dynamics(
             training episodes.
         config: hyper-parameters (see :class:`TrainConfig`).
         progress: show a tqdm bar with the current train/val loss.
+        calibration: episodes the bounds are calibrated on (never trained on; they must not
+            overlap ``episodes``), or ``{source: episodes}`` to calibrate each source on its
+            own and keep the maxima (see
+            :func:`~ssp_gym.dynamics.uncertainty.calibrate_bounds`). ``None``: the held-out
+            split of ``episodes``.
+        env: the ``gym.Env`` the data came from: its id and ``plant_config()`` are recorded in
+            the model (:func:`record_plant`) and its spaces checked against the model's.
 
     Returns:
-        A :class:`TrainingResult`; the model is in eval mode, carries ``bounds`` measured on the
-        held-out episodes (``None`` without them) and ``info`` with the config and losses.
+        A :class:`TrainingResult`; the model is in eval mode, carries ``bounds`` (see the module
+        doc; ``None`` without calibration or held-out episodes) and ``info`` with the config and
+        losses.
+
+    Raises:
+        ValueError: bad data or config, or too few calibration transitions for a conformal
+            bound at ``config.coverage_level`` (raised before training).
     """
     cfg = config or TrainConfig()
     cfg.validate()
     d_obs, d_act = validate_episodes(episodes)
+    groups: dict[str, list[Episode]] | None = None
+    if calibration is not None:
+        groups = ({str(k): list(v) for k, v in calibration.items()}
+                  if isinstance(calibration, Mapping) else {"all": list(calibration)})
+        if not groups or not all(groups.values()):
+            raise ValueError("calibration is empty: pass calibration episodes or None")
+        for name, group in groups.items():
+            c_obs, c_act = validate_episodes(group)
+            if (c_obs, c_act) != (d_obs, d_act):
+                raise ValueError(
+                    f"calibration episodes ({name}) have {c_obs}-D observations and {c_act}-D "
+                    f"actions, the training episodes {d_obs}-D and {d_act}-D"
+                )
     model = model if model is not None else ControlAffineODE()
     if max(model.state_indices) >= d_obs or max(model.action_indices) >= d_act:
         raise ValueError(
@@ -165,17 +240,43 @@ def train_dynamics(
             f"{d_act}-D actions: choose indices that fit (e.g. --position-only)"
         )
     model.obs_dim, model.action_dim = d_obs, d_act
+    if env is not None:
+        model.check_spaces(None, env.observation_space, env.action_space)
+        record_plant(model, env)
+    if cfg.bound_method == "conformal":
+        _, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
+        need = min_calibration_size(cfg.coverage_level)
+        for name, cal in (groups or {"held-out": val_eps}).items():
+            n_cal = sum(ep.actions.shape[0] for ep in cal)
+            if cal and n_cal < need:
+                raise ValueError(
+                    f"{n_cal} {name} transitions are too few for conformal bounds at level "
+                    f"{cfg.coverage_level}: need {need} (pass more calibration episodes, raise "
+                    "val_fraction, lower coverage_level, or use bound_method='max')"
+                )
     prev_threads = torch.get_num_threads()
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     try:
-        return _train(list(episodes), model, cfg, progress)
+        return _train(list(episodes), model, cfg, progress, groups)
     finally:
         torch.set_num_threads(prev_threads)
 
 
+def _bounds(model: ControlAffineODE, groups: dict[str, list[Episode]], cfg: TrainConfig
+            ) -> ErrorBounds | None:
+    if not any(groups.values()):
+        return None
+    if cfg.bound_method == "max":
+        pooled = [ep for group in groups.values() for ep in group]
+        return quantify_uncertainty(model, pooled, cfg.bound_margin)
+    bounds = calibrate_bounds(model, groups, cfg.coverage_level)
+    return bounds.scaled(cfg.bound_margin) if cfg.bound_margin != 1.0 else bounds
+
+
 def _train(
-    episodes: list[Episode], model: ControlAffineODE, cfg: TrainConfig, progress: bool
+    episodes: list[Episode], model: ControlAffineODE, cfg: TrainConfig, progress: bool,
+    groups: dict[str, list[Episode]] | None,
 ) -> TrainingResult:
     from tqdm.auto import tqdm
 
@@ -244,12 +345,14 @@ def _train(
         model.load_state_dict(best_state)
     history.seconds = time.perf_counter() - t_start
     model.eval()
-    bounds = quantify_uncertainty(model, val_eps, cfg.bound_margin) if val_eps else None
+    bounds = _bounds(model, groups if groups is not None else {"held-out": val_eps}, cfg)
     model.bounds = bounds
     model.info = {
         "train_config": {k: v for k, v in cfg.__dict__.items()},
         "train_episodes": len(train_eps),
         "val_episodes": len(val_eps),
+        "calibration_episodes": (None if groups is None
+                                 else {k: len(v) for k, v in groups.items()}),
         "final_train_loss": history.train_loss[-1],
         "final_val_loss": history.val_loss[-1],
         "best_epoch": history.best_epoch,

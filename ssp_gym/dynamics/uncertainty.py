@@ -13,16 +13,44 @@ For a transition ``(s_t, a_t, s_{t+1})`` recorded with the action held over ``[t
 * **State error.** ``s_{t+1} - s_hat_{t+1}`` with ``s_hat_{t+1}`` the model's RK4 integration
   over ``control_dt`` from the true ``s_t`` (angles wrapped).
 
-:class:`ErrorBounds` stores both as **per-dimension** maxima of the absolute error (``e_sdot``,
+:class:`ErrorBounds` stores both as **per-dimension** bounds on the absolute error (``e_sdot``,
 ``e_s``: the sound inputs for a robust barrier term ``|grad b|^T e``) and as the paper's
-**scalar** L1 forms ``E_sdot = max_t ||.||_1``, ``E_s = max_t ||.||_1``. Note that
-``max_t ||err_t||_1 <= sum_i e_i``: the per-dimension vector is never looser than the scalar
-used as ``|grad b|_inf * E``.
+**scalar** L1 forms ``E_sdot`` and ``E_s`` (bounds on ``||err_t||_1``, used as
+``|grad b|_inf * E``).
+
+**Calibration (``method="conformal"``, :func:`calibrate_bounds`).** Split conformal prediction
+on a calibration set of ``n_cal`` transitions that played no part in fitting the model: for each
+state dimension ``i`` the score of a transition is ``|err_i|``, and the bound ``e_i`` is the
+``k``-th smallest score with ``k = ceil((n_cal + 1) * level)`` (the scalar ``E`` likewise, with
+the L1 norm of the error as score). If the calibration transitions and a new transition are
+*exchangeable* (e.g. drawn i.i.d. from the same distribution of states and actions), then
+``P(|err_i| <= e_i) >= level`` for the new transition, for every ``i`` separately, whatever the
+model and the error distribution (finite-sample, distribution-free; and ``<= level + 1/(n_cal+1)``
+when the scores have no ties). It needs ``n_cal >= level / (1 - level)`` (199 at 0.995).
+
+What it does **not** guarantee:
+
+* coverage of *all* dimensions at once (each ``e_i`` holds marginally; all six hold together with
+  probability ``>= 1 - n (1 - level)`` by the union bound), nor of every step of an episode;
+* anything conditional on the state: the level is an average over the calibration distribution,
+  and some regions (the workspace walls, fast reversals) may be covered less often;
+* anything for transitions from *another* distribution: a policy that goes where the calibration
+  data never went, a different plant (``plant_config``), delays, noise. The calibration set is
+  therefore a mix of behaviours (:mod:`ssp_gym.data.behaviours`: expert, noisy expert, random
+  actions) meant to cover where guarded policies go, empirical coverage is reported per source
+  on fresh data, and the safety filter inflates the bounds online when residuals exceed them.
+  Transitions of one episode are correlated, not independent, so the statement is about a
+  transition drawn from the calibration mix, and the empirical coverage is the check.
+
+``method="max"`` (:func:`quantify_uncertainty`) is the plain maximum over held-out transitions
+(times ``margin``): no stated coverage; kept for small data sets and old checkpoints, whose
+bounds load as ``"max"``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -36,24 +64,88 @@ if TYPE_CHECKING:
 __all__ = [
     "ErrorBounds",
     "Coverage",
+    "BOUND_METHODS",
+    "DEFAULT_COVERAGE_LEVEL",
+    "calibrate_bounds",
+    "conformal_quantile",
+    "conformal_rank",
+    "min_calibration_size",
     "prediction_errors",
     "quantify_uncertainty",
     "coverage",
 ]
 
+#: How :class:`ErrorBounds` were obtained.
+BOUND_METHODS: tuple[str, ...] = ("max", "conformal")
+#: The default stated coverage of calibrated bounds.
+DEFAULT_COVERAGE_LEVEL = 0.995
+
+
+def _check_level(level: float) -> float:
+    if isinstance(level, bool) or not isinstance(level, (int, float)) or not 0.0 < level < 1.0:
+        raise ValueError(f"level must be a number in (0, 1), got {level!r}")
+    return float(level)
+
+
+def conformal_rank(n_cal: int, level: float) -> int:
+    """``k = ceil((n_cal + 1) * level)``: the rank (1-based) of the split-conformal quantile.
+
+    A tiny tolerance keeps ``(n + 1) * level`` that is an integer in exact arithmetic (e.g.
+    ``999 * 0.9``) from rounding up one rank through floating-point error.
+    """
+    level = _check_level(level)
+    if int(n_cal) < 1:
+        raise ValueError(f"n_cal must be >= 1, got {n_cal}")
+    return int(math.ceil((int(n_cal) + 1) * level - 1e-9))
+
+
+def min_calibration_size(level: float) -> int:
+    """The smallest ``n_cal`` for which the conformal bound at ``level`` is finite (``k <= n``)."""
+    level = _check_level(level)
+    n = max(1, int(math.floor(level / (1.0 - level))) - 1)
+    while conformal_rank(n, level) > n:
+        n += 1
+    return n
+
+
+def conformal_quantile(scores: np.ndarray, level: float) -> np.ndarray:
+    """The split-conformal bound of ``scores`` ``(n_cal,)`` or ``(n_cal, d)`` (per column).
+
+    Returns the ``ceil((n_cal + 1) * level)``-th smallest score (see the module doc for what
+    this guarantees). ``ValueError`` when ``n_cal`` is too small for ``level`` (the bound would be
+    infinite: :func:`min_calibration_size`), or the scores are not finite.
+    """
+    a = np.asarray(scores, dtype=np.float64)
+    if a.ndim not in (1, 2) or a.shape[0] == 0:
+        raise ValueError(f"scores must be (n_cal,) or (n_cal, d) with n_cal >= 1, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("scores contain NaN or inf")
+    n = a.shape[0]
+    k = conformal_rank(n, level)
+    if k > n:
+        raise ValueError(
+            f"{n} calibration transitions are too few for a conformal bound at level {level}: "
+            f"need at least {min_calibration_size(level)} (or lower the level)"
+        )
+    return np.partition(a, k - 1, axis=0)[k - 1]
+
 
 @dataclass(frozen=True)
 class ErrorBounds:
-    """Worst-case model errors measured on held-out transitions.
+    """Bounds on the model errors, measured on transitions the model was not fitted on.
 
     Attributes:
-        e_sdot: ``(n,)`` max over transitions of ``|sdot*_i - sdot_hat_i|`` per state dimension.
-        e_s: ``(n,)`` max over transitions of ``|s_{t+1,i} - s_hat_{t+1,i}|`` per dimension.
-        E_sdot: the paper's scalar ``max_t ||sdot*_t - sdot_hat_t||_1``.
-        E_s: the paper's scalar ``max_t ||s_{t+1} - s_hat_{t+1}||_1``.
-        num_transitions: how many transitions the maxima are taken over.
-        margin: the factor the raw maxima were multiplied by (1.0: the plain maxima).
+        e_sdot: ``(n,)`` bound on ``|sdot*_i - sdot_hat_i|`` per state dimension.
+        e_s: ``(n,)`` bound on ``|s_{t+1,i} - s_hat_{t+1,i}|`` per dimension.
+        E_sdot: the paper's scalar bound on ``||sdot*_t - sdot_hat_t||_1``.
+        E_s: the paper's scalar bound on ``||s_{t+1} - s_hat_{t+1}||_1``.
+        num_transitions: how many transitions the bounds were computed from.
+        margin: the factor the raw bounds were multiplied by (1.0: none).
         finite_difference: how ``sdot*`` was computed (always ``"forward"``, see module doc).
+        method: ``"conformal"`` (split conformal at ``level``: see the module doc) or ``"max"``
+            (the maxima, no stated coverage).
+        level: the stated per-dimension coverage of a conformal bound (``None`` for ``"max"``).
+        n_cal: calibration transitions of a conformal bound (``None`` for ``"max"``).
     """
 
     e_sdot: np.ndarray
@@ -63,6 +155,17 @@ class ErrorBounds:
     num_transitions: int
     margin: float = 1.0
     finite_difference: str = "forward"
+    method: str = "max"
+    level: float | None = None
+    n_cal: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.method not in BOUND_METHODS:
+            raise ValueError(f"method must be one of {BOUND_METHODS}, got {self.method!r}")
+        if self.method == "conformal" and (self.level is None or self.n_cal is None):
+            raise ValueError("conformal bounds need their level and n_cal")
+        if self.level is not None:
+            _check_level(self.level)
 
     def scaled(self, factor: float) -> ErrorBounds:
         """The bounds inflated by ``factor >= 1`` (e.g. to cover the tail that fresh data shows)."""
@@ -76,6 +179,9 @@ class ErrorBounds:
             num_transitions=self.num_transitions,
             margin=self.margin * factor,
             finite_difference=self.finite_difference,
+            method=self.method,
+            level=self.level,
+            n_cal=self.n_cal,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -88,11 +194,16 @@ class ErrorBounds:
             "num_transitions": int(self.num_transitions),
             "margin": float(self.margin),
             "finite_difference": self.finite_difference,
+            "method": self.method,
+            "level": None if self.level is None else float(self.level),
+            "n_cal": None if self.n_cal is None else int(self.n_cal),
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ErrorBounds:
-        """Inverse of :meth:`to_dict`."""
+        """Inverse of :meth:`to_dict` (dicts written before ``method``/``level``/``n_cal``
+        existed load as ``method="max"``)."""
+        level, n_cal = d.get("level"), d.get("n_cal")
         return cls(
             e_sdot=np.asarray(d["e_sdot"], dtype=np.float64),
             e_s=np.asarray(d["e_s"], dtype=np.float64),
@@ -101,6 +212,9 @@ class ErrorBounds:
             num_transitions=int(d["num_transitions"]),
             margin=float(d.get("margin", 1.0)),
             finite_difference=str(d.get("finite_difference", "forward")),
+            method=str(d.get("method", "max")),
+            level=None if level is None else float(level),
+            n_cal=None if n_cal is None else int(n_cal),
         )
 
 
@@ -108,8 +222,10 @@ class ErrorBounds:
 class Coverage:
     """Fraction of (fresh) transitions whose errors lie inside given :class:`ErrorBounds`.
 
-    ``*_per_dim``: every dimension inside its ``e`` entry; ``*_l1``: the L1 norm inside the
-    scalar ``E``. ``max_ratio_*``: the largest ``|err_i| / e_i`` seen (> 1 means a violation).
+    ``*_per_dim``: every dimension inside its ``e`` entry at once; ``*_l1``: the L1 norm inside
+    the scalar ``E``; ``*_dims``: per dimension, the fraction with ``|err_i| <= e_i`` (what a
+    conformal ``level`` is a statement about; ``min_*_dim`` is the worst of them).
+    ``max_ratio_*``: the largest ``|err_i| / e_i`` seen (> 1 means a violation).
     """
 
     sdot_per_dim: float
@@ -119,10 +235,27 @@ class Coverage:
     max_ratio_sdot: float
     max_ratio_s: float
     num_transitions: int
+    sdot_dims: tuple[float, ...] = ()
+    s_dims: tuple[float, ...] = ()
 
-    def to_dict(self) -> dict[str, float]:
+    @property
+    def min_sdot_dim(self) -> float:
+        """The worst per-dimension coverage of ``e_sdot``."""
+        return min(self.sdot_dims) if self.sdot_dims else float("nan")
+
+    @property
+    def min_s_dim(self) -> float:
+        """The worst per-dimension coverage of ``e_s``."""
+        return min(self.s_dims) if self.s_dims else float("nan")
+
+    def to_dict(self) -> dict[str, Any]:
         """A JSON-able dict."""
-        return {k: float(v) for k, v in self.__dict__.items()}
+        out: dict[str, Any] = {}
+        for k, v in self.__dict__.items():
+            out[k] = [float(x) for x in v] if isinstance(v, tuple) else float(v)
+        out["min_sdot_dim"] = float(self.min_sdot_dim)
+        out["min_s_dim"] = float(self.min_s_dim)
+        return out
 
 
 def _as_transitions(model: ControlAffineODE, data: Sequence[Episode] | Transitions) -> Transitions:
@@ -150,10 +283,62 @@ def prediction_errors(
     return model.transition_errors(tr.states, tr.actions, tr.next_states)
 
 
+CalibrationData = Sequence[Episode] | Transitions | Mapping[str, Sequence[Episode] | Transitions]
+
+
+def calibrate_bounds(
+    model: ControlAffineODE,
+    data: CalibrationData,
+    level: float = DEFAULT_COVERAGE_LEVEL,
+) -> ErrorBounds:
+    """Split-conformal :class:`ErrorBounds` at ``level`` on calibration ``data``.
+
+    ``data`` must not have been used to fit ``model`` (see the module doc for the guarantee
+    and its limits); it should cover the states and actions the guarded policies visit.
+
+    ``data`` may be a mapping ``{source: episodes}`` (e.g. one entry per behaviour of
+    :mod:`ssp_gym.data.behaviours`): each source is then calibrated on its own and the bounds
+    are the element-wise maxima over the sources ("group-conditional" split conformal), so the
+    coverage statement holds for a fresh transition of *each* source separately, not only for
+    the pooled mix (where a rare hard source could be covered less often). Every source needs
+    :func:`min_calibration_size` transitions.
+    """
+    level = _check_level(level)
+    groups = dict(data) if isinstance(data, Mapping) else {"all": data}
+    if not groups:
+        raise ValueError("calibration data is empty")
+    parts = []
+    for name, group in groups.items():
+        err_sdot, err_s = prediction_errors(model, group)
+        a_sd, a_s = np.abs(err_sdot), np.abs(err_s)
+        try:
+            parts.append((
+                conformal_quantile(a_sd, level),
+                conformal_quantile(a_s, level),
+                float(conformal_quantile(a_sd.sum(axis=1), level)),
+                float(conformal_quantile(a_s.sum(axis=1), level)),
+                int(a_s.shape[0]),
+            ))
+        except ValueError as exc:
+            raise ValueError(f"calibration source {name!r}: {exc}") from exc
+    n_cal = sum(p[4] for p in parts)
+    return ErrorBounds(
+        e_sdot=np.max([p[0] for p in parts], axis=0),
+        e_s=np.max([p[1] for p in parts], axis=0),
+        E_sdot=max(p[2] for p in parts),
+        E_s=max(p[3] for p in parts),
+        num_transitions=n_cal,
+        method="conformal",
+        level=level,
+        n_cal=n_cal,
+    )
+
+
 def quantify_uncertainty(
     model: ControlAffineODE, data: Sequence[Episode] | Transitions, margin: float = 1.0
 ) -> ErrorBounds:
-    """Measure :class:`ErrorBounds` on held-out ``data`` (maxima times ``margin`` >= 1)."""
+    """The maxima of the errors on held-out ``data`` times ``margin`` >= 1 (``method="max"``,
+    no stated coverage; :func:`calibrate_bounds` gives one)."""
     if margin < 1.0:
         raise ValueError(f"margin must be >= 1 (it inflates the measured maxima), got {margin}")
     err_sdot, err_s = prediction_errors(model, data)
@@ -190,4 +375,6 @@ def coverage(
         max_ratio_sdot=float(np.max(a_sd / np.maximum(b.e_sdot, tiny))),
         max_ratio_s=float(np.max(a_s / np.maximum(b.e_s, tiny))),
         num_transitions=int(a_s.shape[0]),
+        sdot_dims=tuple(float(x) for x in np.mean(a_sd <= b.e_sdot, axis=0)),
+        s_dims=tuple(float(x) for x in np.mean(a_s <= b.e_s, axis=0)),
     )

@@ -75,22 +75,29 @@ def test_split_is_by_episode(trained):
 def test_bounds_hold_on_held_out_transitions(trained):
     episodes, result = trained
     model, b = result.model, result.bounds
-    assert b is model.bounds and b.num_transitions == 600
+    assert b is model.bounds and b.num_transitions == b.n_cal == 600
+    assert b.method == "conformal" and b.level == 0.995
     val = [ep for ep in episodes if ep.episode_id in set(result.val_episode_ids)]
     cov = coverage(model, val)
-    assert cov.sdot_per_dim == cov.s_per_dim == cov.sdot_l1 == cov.s_l1 == 1.0
-    assert cov.max_ratio_s <= 1.0 + 1e-12
-    # the scalar L1 forms never exceed the sum of the per-dimension maxima
-    assert b.E_sdot <= b.e_sdot.sum() + 1e-12 and b.E_s <= b.e_s.sum() + 1e-12
-    # fresh episodes of the same system: the measured maxima cover almost all of them
+    # the ceil(601 * 0.995) = 598-th smallest of 600 scores: at least 598 of them inside
+    assert min(cov.sdot_dims + cov.s_dims) >= 598 / 600 and cov.s_l1 >= 598 / 600
+    # fresh episodes of the same system: close to the stated level
     fresh = generate_synthetic_episodes(10, 100, seed=123)
     cov_fresh = coverage(model, fresh)
-    assert cov_fresh.s_per_dim >= 0.95 and cov_fresh.sdot_per_dim >= 0.95
-    assert cov_fresh.s_l1 >= 0.97 and cov_fresh.sdot_l1 >= 0.97
+    assert cov_fresh.min_s_dim >= 0.98 and cov_fresh.min_sdot_dim >= 0.98
+    # the plain maxima cover the held-out set entirely
+    mx = quantify_uncertainty(model, val)
+    assert mx.method == "max" and mx.level is None
+    cov_max = coverage(model, val, mx)
+    assert cov_max.sdot_per_dim == cov_max.s_per_dim == cov_max.sdot_l1 == cov_max.s_l1 == 1.0
+    assert cov_max.max_ratio_s <= 1.0 + 1e-12
+    assert np.all(mx.e_s >= b.e_s) and np.all(mx.e_sdot >= b.e_sdot)
+    # the scalar L1 maxima never exceed the sum of the per-dimension maxima
+    assert mx.E_sdot <= mx.e_sdot.sum() + 1e-12 and mx.E_s <= mx.e_s.sum() + 1e-12
     # a margin inflates the bounds
     wide = quantify_uncertainty(model, val, margin=2.0)
-    np.testing.assert_allclose(wide.e_s, 2 * b.e_s)
-    np.testing.assert_allclose(b.scaled(2.0).e_sdot, wide.e_sdot)
+    np.testing.assert_allclose(wide.e_s, 2 * mx.e_s)
+    np.testing.assert_allclose(mx.scaled(2.0).e_sdot, wide.e_sdot)
     with pytest.raises(ValueError, match=">= 1"):
         b.scaled(0.5)
 
@@ -105,8 +112,10 @@ def test_one_step_errors_are_small_compared_to_the_motion(trained):
 def test_position_only_variant_trains():
     episodes = generate_synthetic_episodes(6, 40, seed=2)
     model = ControlAffineODE.position_only(state_indices=(0, 1), action_indices=(0, 1))
-    result = train_dynamics(episodes, model, TrainConfig(epochs=3), progress=False)
+    result = train_dynamics(episodes, model, TrainConfig(epochs=3, bound_method="max"),
+                            progress=False)
     assert result.model.n_state == 2 and result.bounds.e_sdot.shape == (2,)
+    assert result.bounds.method == "max"
 
 
 def test_split_rules():
@@ -132,7 +141,7 @@ def test_bad_data_is_refused_with_a_clear_message():
     with pytest.raises(ValueError, match="do not fit|fit"):
         train_dynamics(eps, ControlAffineODE(), TrainConfig(epochs=1), progress=False)
     with pytest.raises(ValueError, match="horizon"):
-        train_dynamics(eps, _synthetic_model(), TrainConfig(epochs=1, horizon=50),
-                       progress=False)
+        train_dynamics(eps, _synthetic_model(),
+                       TrainConfig(epochs=1, horizon=50, bound_method="max"), progress=False)
     with pytest.raises(ValueError, match="lr"):
         train_dynamics(eps, _synthetic_model(), TrainConfig(lr=-1.0), progress=False)

@@ -1,0 +1,200 @@
+"""Regenerating the shipped dynamics models (``ssp-gym make-pretrained``).
+
+For every task, with disjoint reset seeds for every data set:
+
+1. **Training data**: scripted-expert demonstrations with a little action noise (identifiable
+   ``g``), plus ``train_extra`` episodes each of the noisy-expert and the random behaviour
+   (:mod:`ssp_gym.data.behaviours`), so the model is also fitted where learned policies and
+   adversaries go (off the expert's route, fast reversals).
+2. **Calibration data**: ``calibration_episodes`` episodes each of the expert, the noisy expert
+   and random actions, never trained on. The bounds are split-conformal at ``level`` per source
+   and the maxima over the sources are kept
+   (:func:`~ssp_gym.dynamics.uncertainty.calibrate_bounds`), so the stated coverage holds for
+   each of the three behaviours, not only for their mix.
+3. **Fresh data** (other seeds again) from the sources a safety layer meets: the expert, the
+   noisy expert, random actions, random actions pressing against the workspace walls (outside
+   the bounds' domain: see :mod:`ssp_gym.data.behaviours`), and the adversary of the benchmark
+   (full speed at the centre of a spherical zone,
+   :class:`ssp_gym.benchmark.scripted.AdversaryPolicy`). The per-dimension empirical coverage of
+   each is written to the checkpoint's ``info`` and to ``summary.json``.
+
+Learned policies (DEX, diffusion policy) are not rolled out here: training them is far more
+expensive than the models themselves. ``summary.json`` lists them under ``coverage_missing``.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["FRESH_SOURCES", "make_pretrained"]
+
+#: The fresh-data sources whose coverage is reported.
+FRESH_SOURCES: tuple[str, ...] = ("expert", "noisy-expert", "random", "random-walls",
+                                  "adversary")
+#: Sources of the issue's list that are not rolled out, with the reason (in summary.json).
+MISSING_SOURCES: dict[str, str] = {
+    "dex": "not measured: needs a trained DEX policy per task (ssp-gym train --algo dex)",
+    "diffusion-policy": "not measured: needs a trained diffusion policy per task "
+                        "(ssp-gym train --algo dp)",
+}
+_CALIBRATION_SOURCES: tuple[str, ...] = ("expert", "noisy-expert", "random")
+
+
+def _collect(env_id: str, behaviour: str, n: int, seed: int, ds_id: str, common: dict[str, Any],
+             noise: float) -> Any:
+    import gymnasium as gym
+
+    from ssp_gym.data import collect_demonstrations
+    from ssp_gym.data.behaviours import make_behaviour
+
+    if behaviour == "adversary":
+        from ssp_gym.benchmark.scripted import AdversaryPolicy
+
+        env = gym.make(env_id, nogo="sphere")
+        adversary = AdversaryPolicy(env)
+        try:
+            return collect_demonstrations(env, n, seed=seed, dataset_id=ds_id,
+                                          policy=lambda obs: adversary.predict(obs)[0], **common)
+        finally:
+            env.close()
+    if behaviour == "random-walls":
+        env = gym.make(env_id)
+        policy = make_behaviour(env, "random", seed=seed, inside_workspace=False)
+        try:
+            return collect_demonstrations(env, n, seed=seed, dataset_id=ds_id, policy=policy,
+                                          **common)
+        finally:
+            env.close()
+    return collect_demonstrations(env_id, n, seed=seed, dataset_id=ds_id, behaviour=behaviour,
+                                  behaviour_noise=noise, **common)
+
+
+def make_pretrained(
+    tasks: Sequence[str],
+    out_dir: str | Path,
+    *,
+    episodes: int = 100,
+    steps: int = 100,
+    epochs: int = 200,
+    action_noise: float = 0.1,
+    train_extra: int = 25,
+    calibration_episodes: int = 20,
+    fresh_episodes: int = 20,
+    behaviour_noise: float = 0.3,
+    level: float = 0.995,
+    seed: int = 0,
+    root: str | None = None,
+    threads: int | None = 1,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Train, calibrate and check the full-pose and position-only model of every task.
+
+    Writes ``<Task>-v0.pt``, ``<Task>-v0-position.pt`` and ``summary.json`` (updated per model
+    as it finishes) into ``out_dir`` and returns the summary. See the module doc for the data.
+    Datasets go to ``root`` (default: a temporary directory, removed afterwards).
+    """
+    from ssp_gym.data import load_episodes
+    from ssp_gym.dynamics.model import ControlAffineODE
+    from ssp_gym.dynamics.pretrained_models import pretrained_path
+    from ssp_gym.dynamics.training import TrainConfig, train_dynamics
+    from ssp_gym.dynamics.uncertainty import coverage, min_calibration_size
+
+    for name, value in (("episodes", episodes), ("steps", steps), ("epochs", epochs),
+                        ("calibration_episodes", calibration_episodes),
+                        ("fresh_episodes", fresh_episodes)):
+        if value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    if train_extra < 0:
+        raise ValueError(f"train_extra must be >= 0, got {train_extra}")
+    if calibration_episodes * steps < min_calibration_size(level):
+        raise ValueError(
+            f"calibration_episodes * steps = {calibration_episodes * steps} transitions per "
+            f"source are too few for level {level}: need {min_calibration_size(level)}"
+        )
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = None
+    if root is None:
+        tmp = tempfile.TemporaryDirectory(prefix="ssp-gym-demos-")
+        root = tmp.name
+    summary_path = out / "summary.json"
+    summary: dict[str, Any] = (json.loads(summary_path.read_text()) if summary_path.is_file()
+                               else {})
+    common = dict(max_steps=steps, root=root, overwrite=True, progress=progress)
+    try:
+        for env_id in tasks:
+            t0 = time.perf_counter()
+            task = env_id.split("/")[-1].removesuffix("-v0")
+
+            def ds(kind: str, n: int, offset: int, task: str = task, env_id: str = env_id,
+                   noise: float = 0.0) -> list[Any]:
+                d = _collect(env_id, kind, n, seed + offset, f"ssp/{task}/mp-{kind}-{offset}-v0",
+                             {**common, "action_noise": noise}, behaviour_noise)
+                return load_episodes(d)
+
+            demos_ds = _collect(env_id, "expert", episodes, seed, f"ssp/{task}/mp-demos-v0",
+                                {**common, "action_noise": action_noise}, behaviour_noise)
+            train_eps = load_episodes(demos_ds)
+            if train_extra:
+                for kind, offset in (("noisy-expert", 20_000), ("random", 30_000)):
+                    extra = ds(kind, train_extra, offset)
+                    base = len(train_eps)
+                    train_eps += [type(e)(e.observations, e.actions, base + i)
+                                  for i, e in enumerate(extra)]
+            calibration = {kind: ds(kind, calibration_episodes, 50_000 + 1_000 * k)
+                           for k, kind in enumerate(_CALIBRATION_SOURCES)}
+            fresh = {kind: ds(kind, fresh_episodes, 100_000 + 10_000 * k)
+                     for k, kind in enumerate(FRESH_SOURCES)}
+            t_collect = time.perf_counter() - t0
+            env = demos_ds.recover_environment()
+            try:
+                for position_only in (False, True):
+                    model = (ControlAffineODE.position_only(env_id=env_id) if position_only
+                             else ControlAffineODE(env_id=env_id))
+                    cfg = TrainConfig(epochs=epochs, seed=seed, num_threads=threads,
+                                      coverage_level=level)
+                    result = train_dynamics(train_eps, model, cfg, progress=progress,
+                                            calibration=calibration, env=env)
+                    m = result.model
+                    cov = {k: coverage(m, v).to_dict() for k, v in fresh.items()}
+                    data_info = {
+                        "demos": episodes, "steps": steps, "action_noise": action_noise,
+                        "train_extra_per_behaviour": train_extra, "seed": seed,
+                        "behaviour_noise": behaviour_noise,
+                        "calibration_episodes_per_source": calibration_episodes,
+                        "fresh_episodes_per_source": fresh_episodes,
+                    }
+                    m.info["coverage_fresh"] = cov
+                    m.info["data"] = data_info
+                    path = out / pretrained_path(env_id, position_only).name
+                    m.save(path)
+                    key = f"{env_id}{' (position)' if position_only else ''}"
+                    summary[key] = {
+                        "file": path.name,
+                        "bytes": path.stat().st_size,
+                        "collect_seconds": round(t_collect, 1),
+                        "train_seconds": round(result.history.seconds, 1),
+                        "val_loss": result.history.val_loss[-1],
+                        "plant": m.plant,
+                        "data": data_info,
+                        "bounds": m.bounds.to_dict() if m.bounds else None,
+                        "coverage_fresh": cov,
+                        "coverage_missing": dict(MISSING_SOURCES),
+                    }
+                    worst = ", ".join(f"{k} {min(c['min_sdot_dim'], c['min_s_dim']):.4f}"
+                                      for k, c in cov.items())
+                    log(f"{key}: {path.name} ({path.stat().st_size} B), trained in "
+                        f"{result.history.seconds:.0f} s; worst per-dim coverage: {worst}")
+                    summary_path.write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+            finally:
+                env.close()
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    return summary

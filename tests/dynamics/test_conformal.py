@@ -1,0 +1,143 @@
+"""Split-conformal error bounds: the quantile rule, its coverage, ErrorBounds' records."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ssp_gym.data import Episode, Transitions
+from ssp_gym.dynamics import (
+    ControlAffineODE,
+    ErrorBounds,
+    TrainConfig,
+    calibrate_bounds,
+    conformal_quantile,
+    coverage,
+    train_dynamics,
+)
+from ssp_gym.dynamics.synthetic import generate_synthetic_episodes
+from ssp_gym.dynamics.uncertainty import conformal_rank, min_calibration_size
+
+
+def test_quantile_is_the_ceil_n_plus_1_level_th_smallest():
+    rng = np.random.default_rng(0)
+    scores = rng.permutation(np.arange(1.0, 200.0))  # 1..199 shuffled
+    assert conformal_rank(199, 0.995) == 199
+    assert conformal_quantile(scores, 0.995) == 199.0
+    assert conformal_quantile(scores, 0.9) == 180.0  # ceil(200 * 0.9) = 180
+    assert conformal_quantile(scores, 0.5) == 100.0
+    # exact ranks where (n + 1) * level is an integer up to rounding (999 * 0.9 = 899.1 -> 900)
+    assert conformal_rank(9, 0.9) == 9 and conformal_rank(999, 0.9) == 900
+    # per column of a 2-D array
+    two = np.stack([scores, 10 * scores[::-1]], axis=1)
+    np.testing.assert_array_equal(conformal_quantile(two, 0.9), [180.0, 1800.0])
+
+
+def test_too_few_calibration_points_are_refused():
+    assert min_calibration_size(0.995) == 199 and min_calibration_size(0.9) == 9
+    conformal_quantile(np.ones(199), 0.995)
+    with pytest.raises(ValueError, match="need at least 199"):
+        conformal_quantile(np.ones(198), 0.995)
+    with pytest.raises(ValueError, match="level"):
+        conformal_quantile(np.ones(10), 1.0)
+    with pytest.raises(ValueError, match="NaN"):
+        conformal_quantile(np.array([1.0, np.nan]), 0.5)
+
+
+def test_marginal_coverage_on_iid_scores_is_at_the_level():
+    # the guarantee is about the average over calibration draws: E[coverage] = k / (n + 1)
+    rng = np.random.default_rng(1)
+    n, level, reps = 199, 0.9, 400
+    covs = []
+    for _ in range(reps):
+        q = conformal_quantile(rng.exponential(size=n), level)
+        covs.append(np.mean(rng.exponential(size=2000) <= q))
+    assert abs(np.mean(covs) - 0.9) < 0.005
+
+
+def _iid_transitions(n: int, seed: int) -> Transitions:
+    """Transitions of sdot = A a + noise with i.i.d. states and actions (exchangeable)."""
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(-1, 1, (n, 3))
+    a = rng.uniform(-1, 1, (n, 2))
+    sdot = np.stack([a[:, 0], a[:, 1], a[:, 0] - a[:, 1]], axis=1)
+    s1 = s + 0.1 * (sdot + rng.standard_t(3, size=(n, 3)) * [0.01, 0.02, 0.05])
+    return Transitions(s, a, s1, np.zeros(n, dtype=np.int64))
+
+
+def test_calibrated_bounds_cover_fresh_iid_transitions_at_the_level():
+    torch.manual_seed(0)
+    model = ControlAffineODE(state_indices=(0, 1, 2), action_indices=(0, 1), angle_dims=())
+    b = calibrate_bounds(model, _iid_transitions(1999, seed=2), level=0.995)
+    assert b.method == "conformal" and b.level == 0.995 and b.n_cal == 1999
+    cov = coverage(model, _iid_transitions(20_000, seed=3), b)
+    for c in cov.sdot_dims + cov.s_dims:
+        assert 0.989 <= c <= 0.999, cov
+    assert 0.989 <= cov.sdot_l1 <= 0.999 and 0.989 <= cov.s_l1 <= 0.999
+    assert cov.min_sdot_dim == min(cov.sdot_dims)
+
+
+@pytest.mark.slow
+def test_train_dynamics_calibrates_on_the_calibration_episodes():
+    episodes = generate_synthetic_episodes(8, 30, seed=0)
+    cal = generate_synthetic_episodes(5, 50, seed=1)
+    model = ControlAffineODE(state_indices=(0, 1, 2), action_indices=(0, 1, 2), angle_dims=(2,))
+    result = train_dynamics(episodes, model, TrainConfig(epochs=2), progress=False,
+                            calibration=cal)
+    b = result.bounds
+    assert b.method == "conformal" and b.n_cal == 250 and b.level == 0.995
+    ref = calibrate_bounds(result.model, cal, 0.995)
+    np.testing.assert_array_equal(b.e_sdot, ref.e_sdot)
+    assert result.model.info["calibration_episodes"] == {"all": 5}
+    # per source: each calibrated on its own, the bounds are the maxima over the sources
+    cal2 = generate_synthetic_episodes(4, 50, seed=7)
+    by_source = calibrate_bounds(result.model, {"a": cal, "b": cal2}, 0.995)
+    np.testing.assert_array_equal(
+        by_source.e_s,
+        np.maximum(ref.e_s, calibrate_bounds(result.model, cal2, 0.995).e_s))
+    assert by_source.n_cal == 450
+    with pytest.raises(ValueError, match="source 'b'"):
+        calibrate_bounds(result.model, {"a": cal, "b": cal2[:1]}, 0.995)
+    # too few held-out transitions for the level: refused before any training
+    with pytest.raises(ValueError, match="too few for conformal bounds"):
+        train_dynamics(episodes, model, TrainConfig(epochs=1), progress=False)
+    bad = [Episode(np.zeros((11, 4)), np.zeros((10, 3)))]
+    with pytest.raises(ValueError, match=r"calibration episodes \(all\) have"):
+        train_dynamics(episodes, model, TrainConfig(epochs=1), progress=False, calibration=bad)
+    with pytest.raises(ValueError, match="bound_method"):
+        TrainConfig(bound_method="quantile").validate()
+
+
+def test_error_bounds_json_round_trip_with_and_without_the_calibration_fields():
+    b = ErrorBounds(e_sdot=np.array([0.1, 0.2]), e_s=np.array([0.01, 0.03]), E_sdot=0.25,
+                    E_s=0.035, num_transitions=400, method="conformal", level=0.995, n_cal=400)
+    d = json.loads(json.dumps(b.to_dict()))
+    back = ErrorBounds.from_dict(d)
+    assert back.method == "conformal" and back.level == 0.995 and back.n_cal == 400
+    np.testing.assert_array_equal(back.e_s, b.e_s)
+    assert back.scaled(2.0).level == 0.995 and back.scaled(2.0).margin == 2.0
+    # a dict written before the fields existed loads as the plain maxima
+    for key in ("method", "level", "n_cal"):
+        d.pop(key)
+    old = ErrorBounds.from_dict(d)
+    assert old.method == "max" and old.level is None and old.n_cal is None
+    assert old.E_sdot == 0.25
+    with pytest.raises(ValueError, match="level and n_cal"):
+        ErrorBounds(e_sdot=b.e_sdot, e_s=b.e_s, E_sdot=1.0, E_s=1.0, num_transitions=1,
+                    method="conformal")
+    with pytest.raises(ValueError, match="method"):
+        ErrorBounds(e_sdot=b.e_sdot, e_s=b.e_s, E_sdot=1.0, E_s=1.0, num_transitions=1,
+                    method="guess")
+
+
+def test_conformal_bounds_survive_a_checkpoint(tmp_path):
+    model = ControlAffineODE(state_indices=(0, 1, 2), action_indices=(0, 1), angle_dims=())
+    model.bounds = calibrate_bounds(model, _iid_transitions(300, seed=4), 0.99)
+    model.plant = {"control_dt": 0.1, "gain": 0.5}
+    model.save(tmp_path / "m.pt")
+    loaded = ControlAffineODE.load(tmp_path / "m.pt")
+    assert loaded.bounds.method == "conformal" and loaded.bounds.n_cal == 300
+    assert loaded.bounds.level == 0.99 and loaded.plant == model.plant
