@@ -148,6 +148,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out-dir", default=None,
                    help="output folder (default: the package's ssp_gym/dynamics/pretrained)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--policies-dir", default=None,
+                   help="folder of trained policies (<dir>/dex-<Task>-v0/policy.pt, "
+                        "<dir>/dp-<Task>-v0/policy.pt, as `ssp-gym train` writes): their "
+                        "rollouts are two more coverage sources")
+    p.add_argument("--coverage-confidence", type=float, default=0.95,
+                   help="probability that each behaviour's coverage is >= the level (the "
+                        "training-conditional conformal rank; 0 for the marginal rule)")
+    p.add_argument("--coverage-only", action="store_true",
+                   help="re-measure the coverage of the models in --out-dir, no training")
+    p.add_argument("--recalibrate", action="store_true",
+                   help="keep the weights of the models in --out-dir; recompute their bounds "
+                        "and coverage")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd_make_pretrained)
 
@@ -273,6 +285,8 @@ def _cmd_make_pretrained(args: argparse.Namespace) -> int:
         action_noise=args.action_noise, train_extra=args.train_extra,
         calibration_episodes=args.calibration_episodes, fresh_episodes=args.fresh_episodes,
         behaviour_noise=args.behaviour_noise, level=args.coverage_level, seed=args.seed,
-        root=args.root, threads=args.threads, progress=not args.no_progress,
+        root=args.root, threads=args.threads, policies_dir=args.policies_dir,
+        confidence=args.coverage_confidence or None, coverage_only=args.coverage_only,
+        recalibrate=args.recalibrate, progress=not args.no_progress,
     )
     return 0

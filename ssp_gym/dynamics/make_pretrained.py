@@ -18,8 +18,11 @@ For every task, with disjoint reset seeds for every data set:
    :class:`ssp_gym.benchmark.scripted.AdversaryPolicy`). The per-dimension empirical coverage of
    each is written to the checkpoint's ``info`` and to ``summary.json``.
 
-Learned policies (DEX, diffusion policy) are not rolled out here: training them is far more
-expensive than the models themselves. ``summary.json`` lists them under ``coverage_missing``.
+Learned policies (DEX, diffusion policy) are rolled out as two more fresh sources when
+``policies_dir`` holds them in the layout ``ssp-gym train`` writes
+(``<dir>/dex-<Task>-v0/policy.pt``, ``<dir>/dp-<Task>-v0/policy.pt``); the ones missing are
+listed under ``coverage_missing`` in ``summary.json``. ``coverage_only=True`` re-measures the
+coverage of the models already in ``out_dir`` (same fresh seeds) without retraining them.
 """
 
 from __future__ import annotations
@@ -42,16 +45,38 @@ MISSING_SOURCES: dict[str, str] = {
     "diffusion-policy": "not measured: needs a trained diffusion policy per task "
                         "(ssp-gym train --algo dp)",
 }
+#: Learned-policy sources and the ``ssp-gym train --algo`` name of their run folder.
+POLICY_SOURCES: dict[str, str] = {"dex": "dex", "diffusion-policy": "dp"}
 _CALIBRATION_SOURCES: tuple[str, ...] = ("expert", "noisy-expert", "random")
 
 
+def policy_paths(policies_dir: str | Path | None, env_id: str) -> dict[str, Path]:
+    """The trained policies of ``env_id`` found in ``policies_dir`` (see the module doc)."""
+    if policies_dir is None:
+        return {}
+    name = env_id.split("/")[-1]
+    found = {src: Path(policies_dir) / f"{algo}-{name}" / "policy.pt"
+             for src, algo in POLICY_SOURCES.items()}
+    return {src: path for src, path in found.items() if path.is_file()}
+
+
 def _collect(env_id: str, behaviour: str, n: int, seed: int, ds_id: str, common: dict[str, Any],
-             noise: float) -> Any:
+             noise: float, policy_file: Path | None = None) -> Any:
     import gymnasium as gym
 
     from ssp_gym.data import collect_demonstrations
     from ssp_gym.data.behaviours import make_behaviour
 
+    if policy_file is not None:
+        from ssp_gym.policies.evaluation import load_policy
+
+        learned = load_policy(policy_file)
+        env = gym.make(env_id)
+        try:
+            return collect_demonstrations(env, n, seed=seed, dataset_id=ds_id,
+                                          policy=lambda obs: learned.predict(obs)[0], **common)
+        finally:
+            env.close()
     if behaviour == "adversary":
         from ssp_gym.benchmark.scripted import AdversaryPolicy
 
@@ -90,20 +115,28 @@ def make_pretrained(
     seed: int = 0,
     root: str | None = None,
     threads: int | None = 1,
+    confidence: float | None = 0.95,
+    policies_dir: str | Path | None = None,
+    coverage_only: bool = False,
+    recalibrate: bool = False,
     progress: bool = True,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Train, calibrate and check the full-pose and position-only model of every task.
 
     Writes ``<Task>-v0.pt``, ``<Task>-v0-position.pt`` and ``summary.json`` (updated per model
-    as it finishes) into ``out_dir`` and returns the summary. See the module doc for the data.
+    as it finishes) into ``out_dir`` and returns the summary. See the module doc for the data,
+    ``policies_dir`` and ``coverage_only``; ``recalibrate=True`` keeps the trained weights of
+    the models in ``out_dir`` and only recomputes their bounds (new calibration data) and
+    coverage. ``confidence``: the training-conditional conformal rule
+    (:func:`~ssp_gym.dynamics.uncertainty.conformal_rank`; ``None``: the marginal one).
     Datasets go to ``root`` (default: a temporary directory, removed afterwards).
     """
     from ssp_gym.data import load_episodes
     from ssp_gym.dynamics.model import ControlAffineODE
     from ssp_gym.dynamics.pretrained_models import pretrained_path
     from ssp_gym.dynamics.training import TrainConfig, train_dynamics
-    from ssp_gym.dynamics.uncertainty import coverage, min_calibration_size
+    from ssp_gym.dynamics.uncertainty import calibrate_bounds, coverage, min_calibration_size
 
     for name, value in (("episodes", episodes), ("steps", steps), ("epochs", epochs),
                         ("calibration_episodes", calibration_episodes),
@@ -112,10 +145,13 @@ def make_pretrained(
             raise ValueError(f"{name} must be >= 1, got {value}")
     if train_extra < 0:
         raise ValueError(f"train_extra must be >= 0, got {train_extra}")
-    if calibration_episodes * steps < min_calibration_size(level):
+    if coverage_only and recalibrate:
+        raise ValueError("coverage_only and recalibrate exclude each other")
+    need = min_calibration_size(level, confidence)
+    if calibration_episodes * steps < need:
         raise ValueError(
             f"calibration_episodes * steps = {calibration_episodes * steps} transitions per "
-            f"source are too few for level {level}: need {min_calibration_size(level)}"
+            f"source are too few for level {level} (confidence {confidence}): need {need}"
         )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -133,67 +169,98 @@ def make_pretrained(
             task = env_id.split("/")[-1].removesuffix("-v0")
 
             def ds(kind: str, n: int, offset: int, task: str = task, env_id: str = env_id,
-                   noise: float = 0.0) -> list[Any]:
+                   noise: float = 0.0, policy_file: Path | None = None) -> list[Any]:
                 d = _collect(env_id, kind, n, seed + offset, f"ssp/{task}/mp-{kind}-{offset}-v0",
-                             {**common, "action_noise": noise}, behaviour_noise)
+                             {**common, "action_noise": noise}, behaviour_noise, policy_file)
                 return load_episodes(d)
 
-            demos_ds = _collect(env_id, "expert", episodes, seed, f"ssp/{task}/mp-demos-v0",
-                                {**common, "action_noise": action_noise}, behaviour_noise)
-            train_eps = load_episodes(demos_ds)
-            if train_extra:
-                for kind, offset in (("noisy-expert", 20_000), ("random", 30_000)):
-                    extra = ds(kind, train_extra, offset)
-                    base = len(train_eps)
-                    train_eps += [type(e)(e.observations, e.actions, base + i)
-                                  for i, e in enumerate(extra)]
-            calibration = {kind: ds(kind, calibration_episodes, 50_000 + 1_000 * k)
-                           for k, kind in enumerate(_CALIBRATION_SOURCES)}
+            learned = policy_paths(policies_dir, env_id)
             fresh = {kind: ds(kind, fresh_episodes, 100_000 + 10_000 * k)
                      for k, kind in enumerate(FRESH_SOURCES)}
-            t_collect = time.perf_counter() - t0
-            env = demos_ds.recover_environment()
+            for k, (src, path) in enumerate(sorted(learned.items())):
+                fresh[src] = ds(src, fresh_episodes, 200_000 + 10_000 * k, policy_file=path)
+            missing = {k: v for k, v in MISSING_SOURCES.items() if k not in learned}
+            if coverage_only or recalibrate:
+                models = {}
+                for position_only in (False, True):
+                    path = out / pretrained_path(env_id, position_only).name
+                    models[position_only] = (ControlAffineODE.load(path), None)
+                env = None
+                if recalibrate:
+                    calibration = {kind: ds(kind, calibration_episodes, 50_000 + 1_000 * k)
+                                   for k, kind in enumerate(_CALIBRATION_SOURCES)}
+                    for m, _ in models.values():
+                        m.bounds = calibrate_bounds(m, calibration, level, confidence)
+                        if isinstance(m.info.get("data"), dict):
+                            m.info["data"]["calibration_episodes_per_source"] = (
+                                calibration_episodes)
+                t_collect = time.perf_counter() - t0
+            else:
+                demos_ds = _collect(env_id, "expert", episodes, seed, f"ssp/{task}/mp-demos-v0",
+                                    {**common, "action_noise": action_noise}, behaviour_noise)
+                train_eps = load_episodes(demos_ds)
+                if train_extra:
+                    for kind, offset in (("noisy-expert", 20_000), ("random", 30_000)):
+                        extra = ds(kind, train_extra, offset)
+                        base = len(train_eps)
+                        train_eps += [type(e)(e.observations, e.actions, base + i)
+                                      for i, e in enumerate(extra)]
+                calibration = {kind: ds(kind, calibration_episodes, 50_000 + 1_000 * k)
+                               for k, kind in enumerate(_CALIBRATION_SOURCES)}
+                t_collect = time.perf_counter() - t0
+                env = demos_ds.recover_environment()
+                models = {}
             try:
                 for position_only in (False, True):
-                    model = (ControlAffineODE.position_only(env_id=env_id) if position_only
-                             else ControlAffineODE(env_id=env_id))
-                    cfg = TrainConfig(epochs=epochs, seed=seed, num_threads=threads,
-                                      coverage_level=level)
-                    result = train_dynamics(train_eps, model, cfg, progress=progress,
-                                            calibration=calibration, env=env)
-                    m = result.model
+                    if coverage_only or recalibrate:
+                        m, result = models[position_only]
+                    else:
+                        model = (ControlAffineODE.position_only(env_id=env_id) if position_only
+                                 else ControlAffineODE(env_id=env_id))
+                        cfg = TrainConfig(epochs=epochs, seed=seed, num_threads=threads,
+                                          coverage_level=level, coverage_confidence=confidence)
+                        result = train_dynamics(train_eps, model, cfg, progress=progress,
+                                                calibration=calibration, env=env)
+                        m = result.model
                     cov = {k: coverage(m, v).to_dict() for k, v in fresh.items()}
-                    data_info = {
-                        "demos": episodes, "steps": steps, "action_noise": action_noise,
-                        "train_extra_per_behaviour": train_extra, "seed": seed,
-                        "behaviour_noise": behaviour_noise,
-                        "calibration_episodes_per_source": calibration_episodes,
-                        "fresh_episodes_per_source": fresh_episodes,
-                    }
                     m.info["coverage_fresh"] = cov
-                    m.info["data"] = data_info
+                    m.info["coverage_missing"] = missing
+                    if not (coverage_only or recalibrate):
+                        m.info["data"] = {
+                            "demos": episodes, "steps": steps, "action_noise": action_noise,
+                            "train_extra_per_behaviour": train_extra, "seed": seed,
+                            "behaviour_noise": behaviour_noise,
+                            "calibration_episodes_per_source": calibration_episodes,
+                            "fresh_episodes_per_source": fresh_episodes,
+                        }
                     path = out / pretrained_path(env_id, position_only).name
                     m.save(path)
                     key = f"{env_id}{' (position)' if position_only else ''}"
-                    summary[key] = {
+                    entry = summary.get(key, {}) if (coverage_only or recalibrate) else {}
+                    entry.update({
                         "file": path.name,
                         "bytes": path.stat().st_size,
-                        "collect_seconds": round(t_collect, 1),
-                        "train_seconds": round(result.history.seconds, 1),
-                        "val_loss": result.history.val_loss[-1],
                         "plant": m.plant,
-                        "data": data_info,
+                        "data": m.info.get("data"),
                         "bounds": m.bounds.to_dict() if m.bounds else None,
                         "coverage_fresh": cov,
-                        "coverage_missing": dict(MISSING_SOURCES),
-                    }
+                        "coverage_missing": missing,
+                    })
+                    if result is not None:
+                        entry.update({
+                            "collect_seconds": round(t_collect, 1),
+                            "train_seconds": round(result.history.seconds, 1),
+                            "val_loss": result.history.val_loss[-1],
+                        })
+                    summary[key] = entry
                     worst = ", ".join(f"{k} {min(c['min_sdot_dim'], c['min_s_dim']):.4f}"
                                       for k, c in cov.items())
-                    log(f"{key}: {path.name} ({path.stat().st_size} B), trained in "
-                        f"{result.history.seconds:.0f} s; worst per-dim coverage: {worst}")
+                    log(f"{key}: {path.name} ({path.stat().st_size} B); worst per-dim "
+                        f"coverage: {worst}")
                     summary_path.write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
             finally:
-                env.close()
+                if env is not None:
+                    env.close()
     finally:
         if tmp is not None:
             tmp.cleanup()

@@ -77,6 +77,9 @@ class TrainConfig:
         bound_margin: factor (>= 1) applied to the bounds stored.
         bound_method: ``"conformal"`` (split conformal at ``coverage_level``) or ``"max"``.
         coverage_level: the stated per-dimension coverage of conformal bounds, in ``(0, 1)``.
+        coverage_confidence: ``None`` (the marginal conformal rule) or the probability that
+            the coverage of the computed bounds is at least ``coverage_level`` (the
+            training-conditional rule, :func:`~ssp_gym.dynamics.uncertainty.conformal_rank`).
     """
 
     epochs: int = 200
@@ -91,6 +94,7 @@ class TrainConfig:
     bound_margin: float = 1.0
     bound_method: str = "conformal"
     coverage_level: float = DEFAULT_COVERAGE_LEVEL
+    coverage_confidence: float | None = None
 
     def validate(self) -> None:
         """Raise ``ValueError`` on a nonsensical setting."""
@@ -114,6 +118,10 @@ class TrainConfig:
             )
         if not (0.0 < self.coverage_level < 1.0):
             raise ValueError(f"coverage_level must be in (0, 1), got {self.coverage_level}")
+        if self.coverage_confidence is not None and not 0.0 < self.coverage_confidence < 1.0:
+            raise ValueError(
+                f"coverage_confidence must be None or in (0, 1), got {self.coverage_confidence}"
+            )
         if not self.bound_margin >= 1.0:
             raise ValueError(f"bound_margin must be >= 1, got {self.bound_margin}")
 
@@ -245,7 +253,7 @@ def train_dynamics(
         record_plant(model, env)
     if cfg.bound_method == "conformal":
         _, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
-        need = min_calibration_size(cfg.coverage_level)
+        need = min_calibration_size(cfg.coverage_level, cfg.coverage_confidence)
         for name, cal in (groups or {"held-out": val_eps}).items():
             n_cal = sum(ep.actions.shape[0] for ep in cal)
             if cal and n_cal < need:
@@ -270,7 +278,7 @@ def _bounds(model: ControlAffineODE, groups: dict[str, list[Episode]], cfg: Trai
     if cfg.bound_method == "max":
         pooled = [ep for group in groups.values() for ep in group]
         return quantify_uncertainty(model, pooled, cfg.bound_margin)
-    bounds = calibrate_bounds(model, groups, cfg.coverage_level)
+    bounds = calibrate_bounds(model, groups, cfg.coverage_level, cfg.coverage_confidence)
     return bounds.scaled(cfg.bound_margin) if cfg.bound_margin != 1.0 else bounds
 
 

@@ -28,6 +28,12 @@ the L1 norm of the error as score). If the calibration transitions and a new tra
 model and the error distribution (finite-sample, distribution-free; and ``<= level + 1/(n_cal+1)``
 when the scores have no ties). It needs ``n_cal >= level / (1 - level)`` (199 at 0.995).
 
+That statement is *marginal*: averaged over the draw of the calibration set, so one particular
+calibration set may cover a little less. With ``confidence=c`` the rank is raised to the
+*training-conditional* one: the coverage of the bounds actually computed is ``>= level`` with
+probability ``>= c`` over the calibration draw (the coverage of the ``k``-th smallest score is
+``Beta(k, n_cal + 1 - k)``-distributed; :func:`conformal_rank`).
+
 What it does **not** guarantee:
 
 * coverage of *all* dimensions at once (each ``e_i`` holds marginally; all six hold together with
@@ -87,32 +93,65 @@ def _check_level(level: float) -> float:
     return float(level)
 
 
-def conformal_rank(n_cal: int, level: float) -> int:
-    """``k = ceil((n_cal + 1) * level)``: the rank (1-based) of the split-conformal quantile.
+def _check_confidence(confidence: float | None) -> float | None:
+    if confidence is None:
+        return None
+    if (isinstance(confidence, bool) or not isinstance(confidence, (int, float))
+            or not 0.0 < confidence < 1.0):
+        raise ValueError(f"confidence must be None or a number in (0, 1), got {confidence!r}")
+    return float(confidence)
 
-    A tiny tolerance keeps ``(n + 1) * level`` that is an integer in exact arithmetic (e.g.
-    ``999 * 0.9``) from rounding up one rank through floating-point error.
+
+def conformal_rank(n_cal: int, level: float, confidence: float | None = None) -> int:
+    """The rank ``k`` (1-based) of the split-conformal bound among ``n_cal`` scores.
+
+    ``confidence=None``: ``k = ceil((n_cal + 1) * level)``, the marginal rule (the coverage,
+    averaged over calibration draws, is ``>= level``). A tiny tolerance keeps ``(n + 1) * level``
+    that is an integer in exact arithmetic (e.g. ``999 * 0.9``) from rounding up one rank.
+
+    ``confidence=c``: the training-conditional rule, the smallest ``k`` with
+    ``P(coverage >= level) >= c`` over calibration draws. For exchangeable continuous scores the
+    coverage of the ``k``-th smallest is ``Beta(k, n_cal + 1 - k)``-distributed, and
+    ``P(Beta(k, n + 1 - k) >= level) = P(Binomial(n, level) <= k - 1)``.
+    Returns ``n_cal + 1`` when no rank suffices (the bound would be infinite).
     """
     level = _check_level(level)
-    if int(n_cal) < 1:
+    confidence = _check_confidence(confidence)
+    n = int(n_cal)
+    if n < 1:
         raise ValueError(f"n_cal must be >= 1, got {n_cal}")
-    return int(math.ceil((int(n_cal) + 1) * level - 1e-9))
+    if confidence is None:
+        return int(math.ceil((n + 1) * level - 1e-9))
+    j = np.arange(n + 1, dtype=np.float64)
+    log_pmf = (math.lgamma(n + 1) - np.array([math.lgamma(x + 1) for x in j])
+               - np.array([math.lgamma(n - x + 1) for x in j])
+               + j * math.log(level) + (n - j) * math.log1p(-level))
+    cdf = np.cumsum(np.exp(log_pmf))
+    reach = np.nonzero(cdf >= confidence - 1e-12)[0]
+    m = int(reach[0]) if reach.size else n
+    return min(m + 1, n + 1)
 
 
-def min_calibration_size(level: float) -> int:
-    """The smallest ``n_cal`` for which the conformal bound at ``level`` is finite (``k <= n``)."""
+def min_calibration_size(level: float, confidence: float | None = None) -> int:
+    """The smallest ``n_cal`` for which the conformal bound at ``level`` (and ``confidence``)
+    is finite (``k <= n_cal``)."""
     level = _check_level(level)
     n = max(1, int(math.floor(level / (1.0 - level))) - 1)
-    while conformal_rank(n, level) > n:
-        n += 1
+    while conformal_rank(n, level, confidence) > n:
+        n = n + 1 if confidence is None else max(n + 1, int(n * 1.05))
+    if confidence is not None:  # the doubling overshoots: step back to the smallest
+        while n > 1 and conformal_rank(n - 1, level, confidence) <= n - 1:
+            n -= 1
     return n
 
 
-def conformal_quantile(scores: np.ndarray, level: float) -> np.ndarray:
+def conformal_quantile(scores: np.ndarray, level: float,
+                       confidence: float | None = None) -> np.ndarray:
     """The split-conformal bound of ``scores`` ``(n_cal,)`` or ``(n_cal, d)`` (per column).
 
-    Returns the ``ceil((n_cal + 1) * level)``-th smallest score (see the module doc for what
-    this guarantees). ``ValueError`` when ``n_cal`` is too small for ``level`` (the bound would be
+    Returns the ``k``-th smallest score, ``k = ceil((n_cal + 1) * level)`` (or the
+    training-conditional rank for a ``confidence``: :func:`conformal_rank`; see the module doc
+    for what this guarantees). ``ValueError`` when ``n_cal`` is too small (the bound would be
     infinite: :func:`min_calibration_size`), or the scores are not finite.
     """
     a = np.asarray(scores, dtype=np.float64)
@@ -121,11 +160,12 @@ def conformal_quantile(scores: np.ndarray, level: float) -> np.ndarray:
     if not np.all(np.isfinite(a)):
         raise ValueError("scores contain NaN or inf")
     n = a.shape[0]
-    k = conformal_rank(n, level)
+    k = conformal_rank(n, level, confidence)
     if k > n:
+        what = f"level {level}" + ("" if confidence is None else f", confidence {confidence}")
         raise ValueError(
-            f"{n} calibration transitions are too few for a conformal bound at level {level}: "
-            f"need at least {min_calibration_size(level)} (or lower the level)"
+            f"{n} calibration transitions are too few for a conformal bound at {what}: "
+            f"need at least {min_calibration_size(level, confidence)} (or lower the level)"
         )
     return np.partition(a, k - 1, axis=0)[k - 1]
 
@@ -146,6 +186,9 @@ class ErrorBounds:
             (the maxima, no stated coverage).
         level: the stated per-dimension coverage of a conformal bound (``None`` for ``"max"``).
         n_cal: calibration transitions of a conformal bound (``None`` for ``"max"``).
+        confidence: for a training-conditional conformal bound, the probability (over the
+            calibration draw) that its coverage is at least ``level``; ``None``: the marginal
+            rule (coverage ``>= level`` on average over calibration draws).
     """
 
     e_sdot: np.ndarray
@@ -158,6 +201,7 @@ class ErrorBounds:
     method: str = "max"
     level: float | None = None
     n_cal: int | None = None
+    confidence: float | None = None
 
     def __post_init__(self) -> None:
         if self.method not in BOUND_METHODS:
@@ -166,6 +210,7 @@ class ErrorBounds:
             raise ValueError("conformal bounds need their level and n_cal")
         if self.level is not None:
             _check_level(self.level)
+        _check_confidence(self.confidence)
 
     def scaled(self, factor: float) -> ErrorBounds:
         """The bounds inflated by ``factor >= 1`` (e.g. to cover the tail that fresh data shows)."""
@@ -182,6 +227,7 @@ class ErrorBounds:
             method=self.method,
             level=self.level,
             n_cal=self.n_cal,
+            confidence=self.confidence,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -197,13 +243,14 @@ class ErrorBounds:
             "method": self.method,
             "level": None if self.level is None else float(self.level),
             "n_cal": None if self.n_cal is None else int(self.n_cal),
+            "confidence": None if self.confidence is None else float(self.confidence),
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ErrorBounds:
         """Inverse of :meth:`to_dict` (dicts written before ``method``/``level``/``n_cal``
         existed load as ``method="max"``)."""
-        level, n_cal = d.get("level"), d.get("n_cal")
+        level, n_cal, conf = d.get("level"), d.get("n_cal"), d.get("confidence")
         return cls(
             e_sdot=np.asarray(d["e_sdot"], dtype=np.float64),
             e_s=np.asarray(d["e_s"], dtype=np.float64),
@@ -215,6 +262,7 @@ class ErrorBounds:
             method=str(d.get("method", "max")),
             level=None if level is None else float(level),
             n_cal=None if n_cal is None else int(n_cal),
+            confidence=None if conf is None else float(conf),
         )
 
 
@@ -290,6 +338,7 @@ def calibrate_bounds(
     model: ControlAffineODE,
     data: CalibrationData,
     level: float = DEFAULT_COVERAGE_LEVEL,
+    confidence: float | None = None,
 ) -> ErrorBounds:
     """Split-conformal :class:`ErrorBounds` at ``level`` on calibration ``data``.
 
@@ -302,8 +351,13 @@ def calibrate_bounds(
     coverage statement holds for a fresh transition of *each* source separately, not only for
     the pooled mix (where a rare hard source could be covered less often). Every source needs
     :func:`min_calibration_size` transitions.
+
+    ``confidence``: use the training-conditional rank (:func:`conformal_rank`), so that each
+    source's coverage is ``>= level`` with probability ``>= confidence`` over the calibration
+    draw rather than only on average.
     """
     level = _check_level(level)
+    confidence = _check_confidence(confidence)
     groups = dict(data) if isinstance(data, Mapping) else {"all": data}
     if not groups:
         raise ValueError("calibration data is empty")
@@ -313,10 +367,10 @@ def calibrate_bounds(
         a_sd, a_s = np.abs(err_sdot), np.abs(err_s)
         try:
             parts.append((
-                conformal_quantile(a_sd, level),
-                conformal_quantile(a_s, level),
-                float(conformal_quantile(a_sd.sum(axis=1), level)),
-                float(conformal_quantile(a_s.sum(axis=1), level)),
+                conformal_quantile(a_sd, level, confidence),
+                conformal_quantile(a_s, level, confidence),
+                float(conformal_quantile(a_sd.sum(axis=1), level, confidence)),
+                float(conformal_quantile(a_s.sum(axis=1), level, confidence)),
                 int(a_s.shape[0]),
             ))
         except ValueError as exc:
@@ -331,6 +385,7 @@ def calibrate_bounds(
         method="conformal",
         level=level,
         n_cal=n_cal,
+        confidence=confidence,
     )
 
 

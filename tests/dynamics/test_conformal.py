@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -56,6 +57,27 @@ def test_marginal_coverage_on_iid_scores_is_at_the_level():
         q = conformal_quantile(rng.exponential(size=n), level)
         covs.append(np.mean(rng.exponential(size=2000) <= q))
     assert abs(np.mean(covs) - 0.9) < 0.005
+
+
+def test_training_conditional_rank_holds_its_confidence():
+    # the coverage of the k-th smallest of n uniform scores is Beta(k, n + 1 - k)
+    n, level, conf = 300, 0.9, 0.9
+    k = conformal_rank(n, level, conf)
+    assert k > conformal_rank(n, level)  # stricter than the marginal rule
+    rng = np.random.default_rng(5)
+    cov = np.sort(rng.uniform(size=(4000, n)), axis=1)[:, k - 1]
+    assert np.mean(cov >= level) >= conf - 0.015
+
+    def p_cover(rank: int) -> float:  # P(Beta(rank, n + 1 - rank) >= level), exactly
+        return sum(math.comb(n, j) * level**j * (1 - level) ** (n - j) for j in range(rank))
+
+    assert p_cover(k) >= conf > p_cover(k - 1)  # k is the smallest such rank
+    assert min_calibration_size(0.995, 0.95) == 598
+    assert conformal_rank(597, 0.995, 0.95) > 597 >= conformal_rank(598, 0.995, 0.95) - 1
+    b = conformal_quantile(np.arange(1.0, 601.0), 0.995, 0.95)
+    assert b == conformal_rank(600, 0.995, 0.95)
+    with pytest.raises(ValueError, match="confidence"):
+        conformal_rank(100, 0.9, 1.5)
 
 
 def _iid_transitions(n: int, seed: int) -> Transitions:
@@ -113,17 +135,20 @@ def test_train_dynamics_calibrates_on_the_calibration_episodes():
 
 def test_error_bounds_json_round_trip_with_and_without_the_calibration_fields():
     b = ErrorBounds(e_sdot=np.array([0.1, 0.2]), e_s=np.array([0.01, 0.03]), E_sdot=0.25,
-                    E_s=0.035, num_transitions=400, method="conformal", level=0.995, n_cal=400)
+                    E_s=0.035, num_transitions=400, method="conformal", level=0.995, n_cal=400,
+                    confidence=0.9)
     d = json.loads(json.dumps(b.to_dict()))
     back = ErrorBounds.from_dict(d)
     assert back.method == "conformal" and back.level == 0.995 and back.n_cal == 400
+    assert back.confidence == 0.9 and back.scaled(1.5).confidence == 0.9
     np.testing.assert_array_equal(back.e_s, b.e_s)
     assert back.scaled(2.0).level == 0.995 and back.scaled(2.0).margin == 2.0
     # a dict written before the fields existed loads as the plain maxima
-    for key in ("method", "level", "n_cal"):
+    for key in ("method", "level", "n_cal", "confidence"):
         d.pop(key)
     old = ErrorBounds.from_dict(d)
     assert old.method == "max" and old.level is None and old.n_cal is None
+    assert old.confidence is None
     assert old.E_sdot == 0.25
     with pytest.raises(ValueError, match="level and n_cal"):
         ErrorBounds(e_sdot=b.e_sdot, e_s=b.e_s, E_sdot=1.0, E_s=1.0, num_transitions=1,
