@@ -8,7 +8,8 @@ error bounds (:func:`ssp_gym.dynamics.calibrate_bounds`) mixes behaviours:
 * ``"expert"``: the task's scripted expert, ``env.unwrapped.oracle_action(obs)``.
 * ``"noisy-expert"``: the expert's action plus Gaussian noise of std ``noise`` on every entry,
   clipped to the action box: the expert's route, with the off-route actions a learned imitation
-  makes.
+  makes. With ``inside_workspace=True`` (see below) a noisy entry that would push the target
+  out of the workspace is shortened so the target lands on the wall.
 * ``"random"``: actions drawn uniformly from the action box, independently at every step:
   fast direction changes and every action the plant accepts. With ``inside_workspace=True``
   (the default) on an env that exposes its workspace (the SSP tasks: ``workspace_low``,
@@ -17,7 +18,8 @@ error bounds (:func:`ssp_gym.dynamics.calibrate_bounds`) mixes behaviours:
   flipped), so the tool wanders inside the workspace instead of pressing against its walls.
   A push against a wall is a saturation of the plant (the tool moves less than commanded),
   which a control-affine model cannot represent: it is kept out of the calibration set and
-  measured apart (``inside_workspace=False``).
+  measured apart (``inside_workspace=False``). The safety filter's wall rows keep a filtered
+  policy's targets inside the workspace too, so this is the domain the bounds are used in.
 * ``"mixed"``: episode ``i`` uses ``("expert", "noisy-expert", "random")[i % 3]``, so a
   dataset of ``3k`` episodes holds ``k`` of each.
 
@@ -107,22 +109,36 @@ class BehaviourPolicy:
             return a
         a = np.asarray(self.oracle(obs), dtype=np.float64)
         if self.kind == "noisy-expert":
-            a = a + self._rng.normal(0.0, self.noise, a.shape)
+            a = np.clip(a + self._rng.normal(0.0, self.noise, a.shape), self.low, self.high)
+            if self._workspace is not None:
+                a = self._shorten(obs, a)
         return np.clip(a, self.low, self.high)
 
 
-    def _mirror(self, obs: Any, a: np.ndarray) -> np.ndarray:
-        """Flip the sign of position/yaw entries whose target would leave the workspace."""
+    def _limits(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per entry 0..3: the current value, the step per unit action, and the box."""
         low, high, step, yaw_limit, yaw_step = self._workspace
         flat = obs["observation"] if isinstance(obs, dict) else obs
         flat = np.asarray(flat, dtype=np.float64)
-        pos, yaw = flat[:3], float(flat[5])
+        now = np.array([flat[0], flat[1], flat[2], flat[5]])
+        return (now, np.array([step, step, step, yaw_step]),
+                np.append(low, -yaw_limit), np.append(high, yaw_limit))
+
+    def _mirror(self, obs: Any, a: np.ndarray) -> np.ndarray:
+        """Flip the sign of position/yaw entries whose target would leave the workspace."""
+        now, step, lo, hi = self._limits(obs)
         a = a.copy()
-        for i in range(3):
-            if not low[i] <= pos[i] + step * a[i] <= high[i]:
-                a[i] = -a[i]
-        if not -yaw_limit <= yaw + yaw_step * a[3] <= yaw_limit:
-            a[3] = -a[3]
+        target = now + step * a[:4]
+        out = (target < lo) | (target > hi)
+        a[:4] = np.where(out, -a[:4], a[:4])
+        return a
+
+    def _shorten(self, obs: Any, a: np.ndarray) -> np.ndarray:
+        """Shorten position/yaw entries so their target stays inside the workspace."""
+        now, step, lo, hi = self._limits(obs)
+        a = a.copy()
+        target = np.clip(now + step * a[:4], lo, hi)
+        a[:4] = np.where(np.isclose(target, now + step * a[:4]), a[:4], (target - now) / step)
         return a
 
 

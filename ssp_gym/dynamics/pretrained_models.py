@@ -1,8 +1,11 @@
 """Shipped pretrained dynamics models (``ssp_gym/dynamics/pretrained/*.pt``).
 
-Made by ``ssp-gym make-pretrained`` (see :mod:`ssp_gym.dynamics._cli`): for every task it collects
-scripted-expert demonstrations, trains a full-pose and a position-only model with the paper's
-settings and writes ``<Task>-v0.pt`` and ``<Task>-v0-position.pt`` here.
+Made by ``ssp-gym make-pretrained`` (see :mod:`ssp_gym.dynamics.make_pretrained`): for every
+task it collects scripted-expert demonstrations plus noisy-expert and random-action episodes,
+trains a full-pose and a position-only model with the paper's settings, calibrates
+split-conformal error bounds per behaviour on episodes never trained on, records the plant
+(``plant_config()``) and writes ``<Task>-v0.pt``, ``<Task>-v0-position.pt`` and
+``summary.json`` (bounds and per-source coverage on fresh episodes) here.
 """
 
 from __future__ import annotations

@@ -78,3 +78,35 @@ def test_bad_arguments_are_refused():
         make_behaviour(env, "random", noise=-1.0)
     with pytest.raises(ValueError, match="index"):
         make_behaviour(env, "random").begin_episode(-1)
+
+
+class _WalledToy(ToyReachEnv):
+    """The toy env with the workspace attributes the SSP tasks expose."""
+
+    workspace_low = np.array([-0.06, -0.06, -0.06])
+    workspace_high = np.array([0.06, 0.06, 0.06])
+    max_position_step = 0.01
+    max_yaw_step = 0.05
+
+
+@pytest.mark.parametrize("behaviour", ["random", "noisy-expert"])
+def test_targets_stay_inside_the_workspace(behaviour):
+    env = _WalledToy()
+    u = env.unwrapped
+
+    def outside(policy) -> int:
+        n = 0
+        for ep in range(3):
+            policy.begin_episode(ep)
+            obs, _ = env.reset(seed=ep)
+            for _ in range(60):
+                a = policy(obs)
+                target = obs["observation"][:3] + u.max_position_step * a[:3]
+                n += bool(np.any((target < u.workspace_low - 1e-12)
+                                 | (target > u.workspace_high + 1e-12)))
+                obs, *_ = env.step(a)
+        return n
+
+    assert outside(make_behaviour(env, behaviour, noise=0.5, seed=1)) == 0
+    assert outside(make_behaviour(env, behaviour, noise=0.5, seed=1,
+                                  inside_workspace=False)) > 0
