@@ -37,8 +37,12 @@ def test_shipped_models_load_and_fit_their_env(env_id, position_only):
     assert model.bounds is not None and np.all(model.bounds.e_s > 0)
     assert path.stat().st_size < 100_000
     assert path.parent == PRETRAINED_DIR
+    b = model.bounds
+    assert b.method == "conformal" and b.level == 0.995 and b.n_cal >= 3 * 199
+    assert set(model.info["coverage_fresh"]) >= {"expert", "noisy-expert", "random", "adversary"}
     env = _make(env_id)
     model.check_compatible(env)
+    assert model.plant == env.unwrapped.plant_config()
     obs, _ = env.reset(seed=0)
     s = model.select_state(obs)
     f, g, df, dg = model.numpy().fg_jacobian(s)
