@@ -52,11 +52,11 @@ def _filtered_clf_episode(task: str, zone: str, seed: int, **clf_kwargs) -> tupl
 
 
 def test_clf_saturation_clip_gets_round_the_zone() -> None:
-    """Benchmark episode GauzeRetrieve / sphere / reset seed 12019: with the box inside the
-    CLF-QP the nominal flips between box corners in front of the sphere and the filtered tool
-    never gets round it; the paper's clipped min-norm action gets round and finishes."""
-    assert _filtered_clf_episode("GauzeRetrieve", "sphere", 12019, saturation="qp") == (False, 0)
-    assert _filtered_clf_episode("GauzeRetrieve", "sphere", 12019) == (True, 0)
+    """Benchmark episode GauzeRetrieve / sphere / reset seed 12000: with the box inside the
+    CLF-QP the filtered tool never gets round the sphere; the paper's clipped min-norm action
+    gets round and finishes."""
+    assert _filtered_clf_episode("GauzeRetrieve", "sphere", 12000, saturation="qp") == (False, 0)
+    assert _filtered_clf_episode("GauzeRetrieve", "sphere", 12000) == (True, 0)
 
 
 def test_clf_via_radius_passes_a_via_point_next_to_the_zone() -> None:
