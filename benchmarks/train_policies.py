@@ -4,8 +4,9 @@ Targets:
 
 * DEX: success >= 0.9 on ``SSP/NeedleReach-v0`` and ``SSP/NeedlePick-v0`` within 100k env steps
   (the paper: 1.00 and 0.94);
-* the diffusion policy (DP), behaviour cloning (BC) and the CLF follower: >= 0.9 on
-  ``SSP/NeedleReach-v0``.
+* behaviour cloning (BC) and the CLF follower: >= 0.9 on ``SSP/NeedleReach-v0``;
+* the diffusion policy (DP): >= 0.9 on each of ``SSP/NeedleReach-v0``, ``SSP/NeedlePick-v0``,
+  ``SSP/GauzeRetrieve-v0`` and ``SSP/PegTransfer-v0`` within the paper's 20k gradient steps.
 
 Every run goes through :func:`ssp_gym.policies.train_policy` (the same code as ``ssp-gym train``)
 and writes its output directory under ``--out``; the script prints one row per run (success,
@@ -34,6 +35,9 @@ TARGETS: list[tuple[str, str, float]] = [
     ("clf", "SSP/NeedleReach-v0", 0.9),
     ("bc", "SSP/NeedleReach-v0", 0.9),
     ("dp", "SSP/NeedleReach-v0", 0.9),
+    ("dp", "SSP/NeedlePick-v0", 0.9),
+    ("dp", "SSP/GauzeRetrieve-v0", 0.9),
+    ("dp", "SSP/PegTransfer-v0", 0.9),
     ("dex", "SSP/NeedleReach-v0", 0.9),
     ("dex", "SSP/NeedlePick-v0", 0.9),
 ]

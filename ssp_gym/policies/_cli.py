@@ -39,7 +39,7 @@ def _dims(text: str) -> tuple[int, ...]:
 
 #: ``ssp-gym train`` options of the diffusion policy -> DiffusionConfig field.
 _DP_OPTIONS = {"n_obs": "n_obs", "horizon": "horizon", "n_action": "n_action",
-               "denoiser": "denoiser", "down_dims": "down_dims",
+               "denoiser": "denoiser", "down_dims": "down_dims", "cond_hidden": "cond_hidden",
                "inference_steps": "inference_steps", "eta": "eta", "dp_batch_size": "batch_size",
                "dp_lr": "lr"}
 
@@ -56,6 +56,9 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     help="denoiser network: 1-D conv U-Net with FiLM (default) or MLP")
     dp.add_argument("--down-dims", type=_dims, default=None,
                     help="U-Net channels per level (default 16,32)")
+    dp.add_argument("--cond-hidden", type=_dims, default=None,
+                    help="U-Net: widths of an MLP encoding the observations before FiLM, e.g. "
+                    "128,128 (default: none)")
     dp.add_argument("--inference-steps", type=_positive, default=None,
                     help="denoising steps per sample (default 10; 100 with --eta 1 is DDPM)")
     dp.add_argument("--eta", type=float, default=None,

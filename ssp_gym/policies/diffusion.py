@@ -114,6 +114,8 @@ class DiffusionPolicy(Policy):
         denoiser: ``"unet"`` (:class:`~ssp_gym.policies.unet1d.ConditionalUnet1D`) or ``"mlp"``.
         down_dims, kernel_size, n_groups: U-Net channels per level, temporal kernel, GroupNorm
             groups.
+        cond_hidden: U-Net only: widths of an MLP encoding the observation history before FiLM
+            (empty: the normalised history itself, as Chi et al.).
         hidden: MLP-denoiser hidden widths.
         step_embed_dim: size of the diffusion-step embedding.
         num_train_steps: ``K``, steps of the noise schedule.
@@ -140,6 +142,7 @@ class DiffusionPolicy(Policy):
         down_dims: Sequence[int] = (16, 32),
         kernel_size: int = 5,
         n_groups: int = 8,
+        cond_hidden: Sequence[int] = (),
         hidden: Sequence[int] = (256, 256),
         step_embed_dim: int = 32,
         num_train_steps: int = 100,
@@ -176,6 +179,7 @@ class DiffusionPolicy(Policy):
         self.denoiser = denoiser
         self.down_dims = tuple(int(d) for d in down_dims)
         self.kernel_size, self.n_groups = int(kernel_size), int(n_groups)
+        self.cond_hidden = tuple(int(h) for h in cond_hidden)
         self.hidden = tuple(int(h) for h in hidden)
         self.step_embed_dim = int(step_embed_dim)
         self.num_train_steps = int(num_train_steps)
@@ -198,7 +202,7 @@ class DiffusionPolicy(Policy):
             return MLPDenoiser(self.action_dim, self.horizon, cond_dim, self.hidden,
                                self.step_embed_dim)
         return ConditionalUnet1D(self.action_dim, cond_dim, self.down_dims, self.kernel_size,
-                                 self.n_groups, self.step_embed_dim)
+                                 self.n_groups, self.step_embed_dim, self.cond_hidden)
 
     def _check_inference_steps(self, n: int) -> int:
         if not 1 <= int(n) <= self.num_train_steps:
@@ -328,7 +332,8 @@ class DiffusionPolicy(Policy):
             "n_obs": self.n_obs, "horizon": self.horizon, "n_action": self.n_action,
             "denoiser": self.denoiser, "down_dims": list(self.down_dims),
             "kernel_size": self.kernel_size, "n_groups": self.n_groups,
-            "hidden": list(self.hidden), "step_embed_dim": self.step_embed_dim,
+            "cond_hidden": list(self.cond_hidden), "hidden": list(self.hidden),
+            "step_embed_dim": self.step_embed_dim,
             "num_train_steps": self.num_train_steps, "inference_steps": self.inference_steps,
             "eta": self.eta, "seed": self.seed, "min_range": self.obs_norm.min_range,
         }
@@ -346,7 +351,8 @@ class DiffusionPolicy(Policy):
             tensors["obs_norm.high"].numpy(), tensors["act_norm.low"].numpy(),
             tensors["act_norm.high"].numpy(), n_obs=meta["n_obs"], horizon=meta["horizon"],
             n_action=meta["n_action"], denoiser=meta["denoiser"], down_dims=meta["down_dims"],
-            kernel_size=meta["kernel_size"], n_groups=meta["n_groups"], hidden=meta["hidden"],
+            kernel_size=meta["kernel_size"], n_groups=meta["n_groups"],
+            cond_hidden=meta.get("cond_hidden", ()), hidden=meta["hidden"],
             step_embed_dim=meta["step_embed_dim"], num_train_steps=meta["num_train_steps"],
             inference_steps=meta["inference_steps"], eta=meta["eta"], seed=meta["seed"],
         )
@@ -384,7 +390,7 @@ class DiffusionConfig:
         ema_power, ema_max_decay: EMA warm-up ``decay = min(1 - (1 + step) ** -power, max)``.
         n_obs, horizon, n_action: observation, prediction and action horizons.
         denoiser: ``"unet"`` or ``"mlp"``.
-        down_dims, kernel_size, n_groups: U-Net settings.
+        down_dims, kernel_size, n_groups, cond_hidden: U-Net settings.
         hidden: MLP-denoiser widths.
         step_embed_dim: diffusion-step embedding size.
         num_train_steps: ``K`` of the noise schedule.
@@ -407,6 +413,7 @@ class DiffusionConfig:
     down_dims: tuple[int, ...] = (16, 32)
     kernel_size: int = 5
     n_groups: int = 8
+    cond_hidden: tuple[int, ...] = ()
     hidden: tuple[int, ...] = (256, 256)
     step_embed_dim: int = 32
     num_train_steps: int = 100
@@ -450,7 +457,8 @@ def train_diffusion(
         first["observation"].shape[1], first["desired_goal"].shape[1], obs_low, obs_high,
         act_low, act_high, n_obs=cfg.n_obs, horizon=cfg.horizon, n_action=cfg.n_action,
         denoiser=cfg.denoiser, down_dims=cfg.down_dims, kernel_size=cfg.kernel_size,
-        n_groups=cfg.n_groups, hidden=cfg.hidden, step_embed_dim=cfg.step_embed_dim,
+        n_groups=cfg.n_groups, cond_hidden=cfg.cond_hidden, hidden=cfg.hidden,
+        step_embed_dim=cfg.step_embed_dim,
         num_train_steps=cfg.num_train_steps, inference_steps=cfg.inference_steps, eta=cfg.eta,
         seed=cfg.seed,
     )

@@ -87,6 +87,9 @@ class ConditionalUnet1D(nn.Module):
         kernel_size: odd temporal kernel of the convolutions.
         n_groups: GroupNorm groups (must divide every entry of ``down_dims``).
         step_embed_dim: size of the diffusion-step embedding (even).
+        cond_hidden: hidden widths of an MLP (Mish between layers and after the last) that
+            encodes the condition before FiLM; empty: the condition is used as it is (Chi et
+            al.'s low-dimensional setting).
     """
 
     def __init__(
@@ -97,6 +100,7 @@ class ConditionalUnet1D(nn.Module):
         kernel_size: int = 5,
         n_groups: int = 8,
         step_embed_dim: int = 32,
+        cond_hidden: Sequence[int] = (),
     ) -> None:
         super().__init__()
         dims = [int(d) for d in down_dims]
@@ -109,9 +113,16 @@ class ConditionalUnet1D(nn.Module):
             raise ValueError(f"kernel_size must be odd and >= 1, got {kernel_size}")
         if n_groups < 1 or any(d % n_groups for d in dims):
             raise ValueError(f"n_groups ({n_groups}) must divide every down_dims entry {dims}")
+        if any(int(h) < 1 for h in cond_hidden):
+            raise ValueError(f"cond_hidden must be positive widths, got {list(cond_hidden)}")
         self.levels = len(dims)
         self.step_encoder = _step_encoder(int(step_embed_dim))
-        cdim = int(step_embed_dim) + int(cond_dim)
+        widths = [int(cond_dim), *(int(h) for h in cond_hidden)]
+        layers: list[nn.Module] = []
+        for w_in, w_out in zip(widths[:-1], widths[1:]):
+            layers += [nn.Linear(w_in, w_out), nn.Mish()]
+        self.cond_encoder = nn.Sequential(*layers)  # empty: identity
+        cdim = int(step_embed_dim) + widths[-1]
 
         def block(c_in: int, c_out: int) -> _ResidualBlock:
             return _ResidualBlock(c_in, c_out, cdim, kernel_size, n_groups)
@@ -141,7 +152,7 @@ class ConditionalUnet1D(nn.Module):
                 f"the U-Net halves the horizon {self.levels - 1} times: the horizon must be "
                 f"divisible by {2 ** (self.levels - 1)}, got {sample.shape[1]}"
             )
-        g = torch.cat([self.step_encoder(k), cond], dim=1)
+        g = torch.cat([self.step_encoder(k), self.cond_encoder(cond)], dim=1)
         x = sample.transpose(1, 2)
         skips = []
         for res1, res2, downsample in self.down:

@@ -216,11 +216,13 @@ def test_fresh_noise_and_determinism_given_the_seed() -> None:
 def test_save_load_roundtrip(denoiser: str, tmp_path: Path) -> None:
     pol, _ = train_diffusion(_toy_demos(episodes=2), DiffusionConfig(
         epochs=1, denoiser=denoiser, down_dims=(8, 16), n_groups=4, hidden=(16,),
+        cond_hidden=(12,),
         step_embed_dim=8, n_obs=3, horizon=8, n_action=3, inference_steps=4, seed=5))
     path = pol.save(tmp_path / "dp.pt")
     loaded = load_policy(path, "dp")
     assert isinstance(loaded, DiffusionPolicy)
     assert (loaded.denoiser, loaded.n_obs, loaded.horizon, loaded.n_action) == (denoiser, 3, 8, 3)
+    assert loaded.cond_hidden == (12,)
     obs = _obs(np.zeros((2, 2)), np.ones((2, 2)) * 0.1)
     for t in range(5):
         start = np.full(2, t == 0)
@@ -257,6 +259,8 @@ def test_bad_input() -> None:
         DiffusionPolicy(3, 2, np.zeros(4), np.ones(4), np.zeros(5), np.ones(5))
     with pytest.raises(ValueError, match="n_groups"):
         ConditionalUnet1D(5, 4, (8, 12), n_groups=8)
+    with pytest.raises(ValueError, match="cond_hidden"):
+        ConditionalUnet1D(5, 4, (8,), n_groups=4, cond_hidden=(0,))
     with pytest.raises(ValueError, match="kernel_size"):
         ConditionalUnet1D(5, 4, (8,), kernel_size=4, n_groups=4)
     pol = _policy()
@@ -280,9 +284,10 @@ def test_cli_options(demo_root: Path, tmp_path: Path) -> None:
                "--demos", "1", "--out", str(out), "--eval-every", "0", "--final-episodes", "0",
                "--checkpoint-every", "0", "--demo-root", str(demo_root), "--no-progress",
                "--denoiser", "mlp", "--n-obs", "1", "--horizon", "6", "--n-action", "3",
-               "--inference-steps", "4", "--dp-batch-size", "128"])
+               "--inference-steps", "4", "--dp-batch-size", "128", "--cond-hidden", "8,8"])
     assert rc == 0
     pol = load_policy(out / "policy.pt", "dp")
     assert isinstance(pol, DiffusionPolicy)
     assert (pol.denoiser, pol.n_obs, pol.horizon, pol.n_action, pol.inference_steps) == (
         "mlp", 1, 6, 3, 4)
+    assert pol.cond_hidden == (8, 8)

@@ -1,0 +1,85 @@
+"""Cost of the diffusion policy on one CPU thread: sampling per env step (amortised over the
+action horizon) and one training step, against the issue's targets (2 ms per step, 20k training
+steps in 5 min, i.e. 15 ms per step).
+
+Sampling: a trained policy file rolls out ``--episodes`` episodes of its task; every ``predict``
+is timed and each episode gives the mean cost per step (a sample every ``n_action`` steps, a
+queue pop in between). Training: ``--train-steps`` gradient steps of
+:func:`ssp_gym.policies.train_diffusion` with the default settings on the task's
+demonstrations, timed as a whole. On shared cores the minimum over episodes and repeats is the
+least disturbed number; every figure is an upper bound of the idle cost::
+
+    taskset -c 0 python benchmarks/bench_diffusion.py --policy runs/dp/policy.pt \\
+        --env SSP/PegTransfer-v0 --demo-root runs/dp/minari
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import ssp_gym  # noqa: F401  (registers the ids)
+from ssp_gym.policies import DiffusionConfig, demonstrations, load_policy, train_diffusion
+
+
+def sampling_ms(policy_path: str, env_id: str, episodes: int) -> list[float]:
+    """Mean ``predict`` milliseconds per env step of each episode."""
+    policy = load_policy(policy_path, "dp")
+    env = gym.make(env_id)
+    out = []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=10_000 + ep)
+        spent, steps, done = 0.0, 0, False
+        while not done:
+            t0 = time.perf_counter()
+            action, _ = policy.predict(obs, episode_start=np.array([steps == 0]))
+            spent += time.perf_counter() - t0
+            steps += 1
+            obs, _, terminated, truncated, _ = env.step(action)
+            done = bool(terminated or truncated)
+        out.append(1e3 * spent / steps)
+    env.close()
+    return out
+
+
+def training_ms(env_id: str, demo_root: str | None, steps: int, repeats: int) -> list[float]:
+    """Milliseconds per gradient step of ``repeats`` short default trainings."""
+    demos = demonstrations(env_id, 100, root=demo_root)
+    n = sum(e.actions.shape[0] for e in demos.episodes)
+    cfg = DiffusionConfig()
+    per_epoch = math.ceil(n / cfg.batch_size)
+    cfg.epochs = max(1, math.ceil(steps / per_epoch))
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        train_diffusion(demos, cfg)
+        out.append(1e3 * (time.perf_counter() - t0) / (cfg.epochs * per_epoch))
+    return out
+
+
+def main() -> None:
+    """Print the sampling and training costs."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--policy", required=True, help="a trained dp policy file")
+    parser.add_argument("--env", required=True, help="its task, e.g. SSP/PegTransfer-v0")
+    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--train-steps", type=int, default=500)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--demo-root", default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    sample = sampling_ms(args.policy, args.env, args.episodes)
+    print(f"sampling: ms per env step, per episode {np.round(sample, 3).tolist()}; "
+          f"min {min(sample):.3f}, median {np.median(sample):.3f} (target 2)", flush=True)
+    train = training_ms(args.env, args.demo_root, args.train_steps, args.repeats)
+    print(f"training: ms per gradient step {np.round(train, 2).tolist()}; min {min(train):.2f} "
+          f"-> 20k steps in {min(train) * 20:.0f} s (target 15 ms, 300 s)")
+
+
+if __name__ == "__main__":
+    main()
