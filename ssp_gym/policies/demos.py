@@ -15,11 +15,13 @@ import numpy as np
 
 from ssp_gym.policies.base import OBS_KEYS, flat_state
 
-__all__ = ["DemoEpisode", "Demonstrations", "demonstrations"]
+__all__ = ["DemoEpisode", "Demonstrations", "demonstrations", "motion_end"]
 
 _DICT_KEYS = ("observation", "achieved_goal", "desired_goal")
 #: Floor of the normalisation std: 1 mm / 1 mrad (SSP observations are metres and radians).
 MIN_STD = 1e-3
+#: An action entry within this of the final action counts as holding still (:func:`motion_end`).
+IDLE_TOLERANCE = 1e-3
 
 
 @dataclass(frozen=True)
@@ -93,10 +95,13 @@ class Demonstrations:
         actions = np.concatenate([e.actions for e in self.episodes])
         return actions.min(axis=0), actions.max(axis=0)
 
-    def sequences(self, n_obs: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    def sequences(
+        self, n_obs: int, horizon: int, idle_tail: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Observation histories and action sequences around every demonstrated step.
 
-        For each step ``t`` of each episode (``T`` steps): the flat states
+        For each step ``t`` of each episode (``T`` steps; with ``idle_tail``, only the steps up
+        to ``idle_tail`` after the expert's last move, see :meth:`motion_end`): the flat states
         ``[observation, desired_goal]`` at ``t - n_obs + 1 .. t`` and the actions at
         ``t - n_obs + 1 .. t - n_obs + horizon``. Indices before the start repeat the first entry
         (as a policy pads its history at an episode's start) and actions after the end repeat the
@@ -108,16 +113,28 @@ class Demonstrations:
         """
         if n_obs < 1 or horizon < 1:
             raise ValueError(f"n_obs and horizon must be >= 1, got {n_obs} and {horizon}")
+        if idle_tail is not None and idle_tail < 0:
+            raise ValueError(f"idle_tail must be >= 0 or None, got {idle_tail}")
         obs_out, act_out = [], []
         for e in self.episodes:
             steps = e.actions.shape[0]
             states = flat_state({k: e.obs[k] for k in OBS_KEYS})
-            t = np.arange(steps)[:, None]
+            kept = steps if idle_tail is None else min(steps, motion_end(e.actions) + idle_tail)
+            t = np.arange(max(kept, 1))[:, None]
             obs_idx = np.clip(t + np.arange(n_obs)[None] - (n_obs - 1), 0, steps - 1)
             act_idx = np.clip(t + np.arange(horizon)[None] - (n_obs - 1), 0, steps - 1)
             obs_out.append(states[obs_idx])
             act_out.append(e.actions[act_idx])
         return np.concatenate(obs_out), np.concatenate(act_out)
+
+
+def motion_end(actions: np.ndarray, tolerance: float = IDLE_TOLERANCE) -> int:
+    """Number of steps until the expert's last move: after it, every action stays within
+    ``tolerance`` (per entry) of the episode's final action (an expert holding still at the
+    goal, jaws closed). The scripted experts reach their goal in a third of an episode and then
+    hold still; trimming that idle tail keeps it from outweighing the motion in the data."""
+    moving = np.nonzero(np.abs(actions - actions[-1]).max(axis=1) > tolerance)[0]
+    return int(moving[-1]) + 1 if moving.size else 0
 
 
 def demonstrations(

@@ -78,7 +78,7 @@ from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
 from ssp_gym.policies.unet1d import ConditionalUnet1D, MLPDenoiser
 
 __all__ = ["DENOISERS", "DP_FORMAT", "DiffusionConfig", "DiffusionPolicy", "cosine_schedule",
-           "train_diffusion"]
+           "train_diffusion", "training_windows"]
 
 #: Denoiser networks :class:`DiffusionPolicy` can use.
 DENOISERS = ("unet", "mlp")
@@ -396,6 +396,9 @@ class DiffusionConfig:
         num_train_steps: ``K`` of the noise schedule.
         inference_steps: denoising steps per sample.
         eta: DDIM stochasticity at inference.
+        idle_tail: train on the steps up to this many after the expert's last move in each
+            demonstration (:meth:`~ssp_gym.policies.demos.Demonstrations.sequences`); ``None``:
+            every step, the idle tail included.
         seed: seed of initialisation, batches, training noise and the sampling generator.
     """
 
@@ -419,7 +422,16 @@ class DiffusionConfig:
     num_train_steps: int = 100
     inference_steps: int = 10
     eta: float = 0.0
+    idle_tail: int | None = 16
     seed: int = 0
+
+
+def training_windows(
+    demos: Demonstrations, config: DiffusionConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """The training samples of ``config``: state histories ``(N, n_obs, d)`` and action
+    sequences ``(N, horizon, m)`` (one per kept demonstrated step)."""
+    return demos.sequences(config.n_obs, config.horizon, config.idle_tail)
 
 
 def _lr_factor(step: int, warmup: int, total: int) -> float:
@@ -462,7 +474,7 @@ def train_diffusion(
         num_train_steps=cfg.num_train_steps, inference_steps=cfg.inference_steps, eta=cfg.eta,
         seed=cfg.seed,
     )
-    obs_np, act_np = demos.sequences(cfg.n_obs, cfg.horizon)
+    obs_np, act_np = training_windows(demos, cfg)
     obs_seq = torch.as_tensor(obs_np, dtype=torch.float32)
     act_seq = torch.as_tensor(np.clip(act_np, -1.0, 1.0), dtype=torch.float32)
     model = copy.deepcopy(pol.net).train()

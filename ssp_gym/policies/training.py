@@ -199,13 +199,15 @@ def _train_offline(
     from ssp_gym.policies.bc import BCConfig, train_bc
     from ssp_gym.policies.clf_policy import CLFPolicy
     from ssp_gym.policies.demos import demonstrations
-    from ssp_gym.policies.diffusion import DiffusionConfig, train_diffusion
+    from ssp_gym.policies.diffusion import DiffusionConfig, train_diffusion, training_windows
 
     if algo == "clf":
         return CLFPolicy(eval_env, **kwargs)
     data = demonstrations(env_id, n_demos, nogo=nogo, root=demo_root, progress=progress)
     n_pairs = sum(e.actions.shape[0] for e in data.episodes)
     cfg: Any = (BCConfig if algo == "bc" else DiffusionConfig)(seed=seed, **kwargs)
+    if algo == "dp":  # one sample per kept step (the idle tails are trimmed)
+        n_pairs = training_windows(data, cfg)[1].shape[0]
     steps_per_epoch = math.ceil(n_pairs / cfg.batch_size)
     cfg.epochs = max(1, math.ceil(steps / steps_per_epoch))
     tb = SummaryWriter(str(out / "tb"))

@@ -17,6 +17,7 @@ from ssp_gym.policies import (
     train_diffusion,
 )
 from ssp_gym.policies.base import write_policy_file
+from ssp_gym.policies.demos import motion_end
 from ssp_gym.policies.diffusion import DiffusionPolicy, cosine_schedule
 from ssp_gym.policies.networks import RangeNormalizer
 from ssp_gym.policies.unet1d import ConditionalUnet1D, MLPDenoiser
@@ -82,6 +83,20 @@ def test_sequences_pad_at_both_ends() -> None:
     # actions t-1 .. t+2, clamped to the episode
     np.testing.assert_array_equal(a[:, :, 0], [[0, 0, 1, 2], [0, 1, 2, 3], [1, 2, 3, 4],
                                                [2, 3, 4, 4], [3, 4, 4, 4]])
+
+
+def test_sequences_trim_the_idle_tail() -> None:
+    steps = 10
+    obs = {k: np.zeros((steps + 1, 2)) for k in ("observation", "achieved_goal", "desired_goal")}
+    actions = np.zeros((steps, 3))
+    actions[:4, 0] = 1.0  # moves for 4 steps, then holds still
+    demos = Demonstrations([DemoEpisode(obs, actions)])
+    assert motion_end(actions) == 4 and motion_end(np.zeros((5, 3))) == 0
+    assert demos.sequences(2, 4, idle_tail=3)[1].shape == (7, 4, 3)
+    assert demos.sequences(2, 4, idle_tail=30)[1].shape == (10, 4, 3)
+    assert demos.sequences(2, 4)[1].shape == (10, 4, 3)
+    with pytest.raises(ValueError, match="idle_tail"):
+        demos.sequences(2, 4, idle_tail=-1)
 
 
 def test_range_normalizer_leaves_constant_entries_unscaled() -> None:
