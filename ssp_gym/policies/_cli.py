@@ -40,7 +40,8 @@ def _dims(text: str) -> tuple[int, ...]:
 #: ``ssp-gym train`` options of the diffusion policy -> DiffusionConfig field.
 _DP_OPTIONS = {"n_obs": "n_obs", "horizon": "horizon", "n_action": "n_action",
                "denoiser": "denoiser", "down_dims": "down_dims", "cond_hidden": "cond_hidden",
-               "inference_steps": "inference_steps", "eta": "eta", "dp_batch_size": "batch_size",
+               "inference_steps": "inference_steps", "eta": "eta", "idle_tail": "idle_tail",
+               "dp_batch_size": "batch_size",
                "dp_lr": "lr"}
 
 
@@ -63,6 +64,9 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     help="denoising steps per sample (default 10; 100 with --eta 1 is DDPM)")
     dp.add_argument("--eta", type=float, default=None,
                     help="DDIM stochasticity in [0, 1] (default 0)")
+    dp.add_argument("--idle-tail", type=_non_negative, default=None,
+                    help="train on the steps up to N after the expert's last move in each "
+                    "demonstration (default 16; a large N keeps every step)")
     dp.add_argument("--dp-batch-size", type=_positive, default=None,
                     help="samples per gradient step (default 64)")
     dp.add_argument("--dp-lr", type=float, default=None,

@@ -43,10 +43,14 @@ and repeat it while the state does not change (a grasp that never lifts).
 **Denoiser.** :class:`~ssp_gym.policies.unet1d.ConditionalUnet1D` (default) or
 :class:`~ssp_gym.policies.unet1d.MLPDenoiser`, conditioned on the flattened normalised history.
 
-**Training** (:func:`train_diffusion`): AdamW (betas 0.95/0.999, weight decay 1e-6, Chi et
-al.'s), a linear warm-up then cosine decay of the learning rate, and an exponential moving
-average of the weights with Chi et al.'s warm-up ``decay = min(1 - (1 + step) ** -0.75,
-0.9999)``. The EMA weights are the policy's: they are evaluated, checkpointed and saved. The
+**Training** (:func:`train_diffusion`): one sample per demonstrated step up to ``idle_tail``
+steps after the expert's last move (the scripted experts reach the goal in about a third of an
+episode and then hold still; left in, those identical "stay" windows dominate the data and the
+rare last millimetres of the approach are underfitted), AdamW (betas 0.95/0.999, weight decay
+1e-6, Chi et al.'s), a linear warm-up then cosine decay of the learning rate, and an
+exponential moving average of the weights with Chi et al.'s warm-up
+``decay = min(1 - (1 + step) ** -0.75, 0.9999)``. The EMA weights are the policy's: they are
+evaluated, checkpointed and saved. The
 peak learning rate defaults to 1e-3, not Chi et al.'s 1e-4: their 1e-4 is set for networks
 ~700 times larger trained for thousands of epochs, while this policy gets the paper's 20k
 gradient steps; with 1e-4 the small U-Net is still far from converged at that budget (README

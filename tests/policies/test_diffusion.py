@@ -299,7 +299,8 @@ def test_cli_options(demo_root: Path, tmp_path: Path) -> None:
                "--demos", "1", "--out", str(out), "--eval-every", "0", "--final-episodes", "0",
                "--checkpoint-every", "0", "--demo-root", str(demo_root), "--no-progress",
                "--denoiser", "mlp", "--n-obs", "1", "--horizon", "6", "--n-action", "3",
-               "--inference-steps", "4", "--dp-batch-size", "128", "--cond-hidden", "8,8"])
+               "--inference-steps", "4", "--dp-batch-size", "128", "--cond-hidden", "8,8",
+               "--idle-tail", "5"])
     assert rc == 0
     pol = load_policy(out / "policy.pt", "dp")
     assert isinstance(pol, DiffusionPolicy)
