@@ -289,7 +289,7 @@ def test_bad_input() -> None:
         _toy_demos(episodes=1).sequences(0, 4)
 
 
-def test_cli_options(demo_root: Path, tmp_path: Path) -> None:
+def test_cli_options(tmp_path: Path) -> None:
     from ssp_gym.cli import main
 
     with pytest.raises(SystemExit, match="only apply to --algo dp"):
@@ -297,7 +297,7 @@ def test_cli_options(demo_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "dp"
     rc = main(["train", "--algo", "dp", "--env", "SSP/NeedleReach-v0", "--steps", "2",
                "--demos", "1", "--out", str(out), "--eval-every", "0", "--final-episodes", "0",
-               "--checkpoint-every", "0", "--demo-root", str(demo_root), "--no-progress",
+               "--checkpoint-every", "0", "--demo-root", str(tmp_path / "minari"), "--no-progress",
                "--denoiser", "mlp", "--n-obs", "1", "--horizon", "6", "--n-action", "3",
                "--inference-steps", "4", "--dp-batch-size", "128", "--cond-hidden", "8,8",
                "--idle-tail", "5"])
