@@ -107,6 +107,11 @@ def cosine_schedule(num_steps: int, s: float = 0.008, max_beta: float = 0.999) -
 class DiffusionPolicy(Policy):
     """Receding-horizon DDPM/DDIM action-sequence sampler (see the module docstring).
 
+    ``predict(obs, episode_start=flags)`` pops the next action of each sub-env's queue and
+    samples a new sequence for the sub-envs whose queue is empty; ``deterministic`` is accepted
+    for SB3's signature and changes nothing (the noise is fresh either way, see "Noise").
+    :meth:`reset` empties queues by hand, :meth:`reseed` restarts the noise.
+
     Args:
         obs_dim, goal_dim: sizes of ``observation`` and ``desired_goal``.
         obs_low, obs_high: range of the flat state ``[observation, desired_goal]`` in the data.
@@ -386,7 +391,8 @@ class DiffusionConfig:
     """Diffusion-policy training settings (the architecture ones as in :class:`DiffusionPolicy`).
 
     Attributes:
-        epochs: passes over the demonstrated steps (one sample per step and episode).
+        epochs: passes over the training samples (:func:`training_windows`; ``ssp-gym train``
+            sets it from ``--steps``).
         batch_size: samples per gradient step.
         lr: peak AdamW learning rate.
         weight_decay: AdamW weight decay.
