@@ -41,8 +41,7 @@ def _dims(text: str) -> tuple[int, ...]:
 _DP_OPTIONS = {"n_obs": "n_obs", "horizon": "horizon", "n_action": "n_action",
                "denoiser": "denoiser", "down_dims": "down_dims", "cond_hidden": "cond_hidden",
                "inference_steps": "inference_steps", "eta": "eta", "idle_tail": "idle_tail",
-               "dp_batch_size": "batch_size",
-               "dp_lr": "lr"}
+               "dp_batch_size": "batch_size", "dp_lr": "lr"}
 
 
 def _add_dp_args(p: argparse.ArgumentParser) -> None:
@@ -73,7 +72,7 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     help="peak AdamW learning rate (default 1e-3)")
 
 
-def _dp_kwargs(args: argparse.Namespace) -> dict:
+def _dp_kwargs(args: argparse.Namespace) -> dict[str, object]:
     """The DiffusionConfig overrides given on the command line (refused for other algos)."""
     given = {field: getattr(args, opt) for opt, field in _DP_OPTIONS.items()
              if getattr(args, opt, None) is not None}
