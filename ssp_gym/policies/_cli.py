@@ -30,9 +30,9 @@ def _dims(text: str) -> tuple[int, ...]:
 
 #: ``ssp-gym train`` options of the diffusion policy -> DiffusionConfig field.
 _DP_OPTIONS = {"n_obs": "n_obs", "horizon": "horizon", "n_action": "n_action",
-               "denoiser": "denoiser", "down_dims": "down_dims",
-               "inference_steps": "inference_steps", "eta": "eta", "dp_batch_size": "batch_size",
-               "dp_lr": "lr"}
+               "denoiser": "denoiser", "down_dims": "down_dims", "cond_hidden": "cond_hidden",
+               "inference_steps": "inference_steps", "eta": "eta", "idle_tail": "idle_tail",
+               "dp_batch_size": "batch_size", "dp_lr": "lr"}
 
 
 def _add_dp_args(p: argparse.ArgumentParser) -> None:
@@ -47,17 +47,23 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     help="denoiser network: 1-D conv U-Net with FiLM (default) or MLP")
     dp.add_argument("--down-dims", type=_dims, default=None,
                     help="U-Net channels per level (default 16,32)")
+    dp.add_argument("--cond-hidden", type=_dims, default=None,
+                    help="U-Net: widths of an MLP encoding the observations before FiLM, e.g. "
+                    "128,128 (default: none)")
     dp.add_argument("--inference-steps", type=_positive, default=None,
                     help="denoising steps per sample (default 10; 100 with --eta 1 is DDPM)")
     dp.add_argument("--eta", type=float, default=None,
                     help="DDIM stochasticity in [0, 1] (default 0)")
+    dp.add_argument("--idle-tail", type=_non_negative, default=None,
+                    help="train on the steps up to N after the expert's last move in each "
+                    "demonstration (default 16; a large N keeps every step)")
     dp.add_argument("--dp-batch-size", type=_positive, default=None,
                     help="samples per gradient step (default 64)")
     dp.add_argument("--dp-lr", type=float, default=None,
                     help="peak AdamW learning rate (default 1e-3)")
 
 
-def _dp_kwargs(args: argparse.Namespace) -> dict:
+def _dp_kwargs(args: argparse.Namespace) -> dict[str, object]:
     """The DiffusionConfig overrides given on the command line (refused for other algos)."""
     given = {field: getattr(args, opt) for opt, field in _DP_OPTIONS.items()
              if getattr(args, opt, None) is not None}

@@ -43,10 +43,14 @@ and repeat it while the state does not change (a grasp that never lifts).
 **Denoiser.** :class:`~ssp_gym.policies.unet1d.ConditionalUnet1D` (default) or
 :class:`~ssp_gym.policies.unet1d.MLPDenoiser`, conditioned on the flattened normalised history.
 
-**Training** (:func:`train_diffusion`): AdamW (betas 0.95/0.999, weight decay 1e-6, Chi et
-al.'s), a linear warm-up then cosine decay of the learning rate, and an exponential moving
-average of the weights with Chi et al.'s warm-up ``decay = min(1 - (1 + step) ** -0.75,
-0.9999)``. The EMA weights are the policy's: they are evaluated, checkpointed and saved. The
+**Training** (:func:`train_diffusion`): one sample per demonstrated step up to ``idle_tail``
+steps after the expert's last move (the scripted experts reach the goal in about a third of an
+episode and then hold still; left in, those identical "stay" windows dominate the data and the
+rare last millimetres of the approach are underfitted), AdamW (betas 0.95/0.999, weight decay
+1e-6, Chi et al.'s), a linear warm-up then cosine decay of the learning rate, and an
+exponential moving average of the weights with Chi et al.'s warm-up
+``decay = min(1 - (1 + step) ** -0.75, 0.9999)``. The EMA weights are the policy's: they are
+evaluated, checkpointed and saved. The
 peak learning rate defaults to 1e-3, not Chi et al.'s 1e-4: their 1e-4 is set for networks
 ~700 times larger trained for thousands of epochs, while this policy gets the paper's 20k
 gradient steps; with 1e-4 the small U-Net is still far from converged at that budget (README
@@ -78,7 +82,7 @@ from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
 from ssp_gym.policies.unet1d import ConditionalUnet1D, MLPDenoiser
 
 __all__ = ["DENOISERS", "DP_FORMAT", "DiffusionConfig", "DiffusionPolicy", "cosine_schedule",
-           "train_diffusion"]
+           "train_diffusion", "training_windows"]
 
 #: Denoiser networks :class:`DiffusionPolicy` can use.
 DENOISERS = ("unet", "mlp")
@@ -103,6 +107,11 @@ def cosine_schedule(num_steps: int, s: float = 0.008, max_beta: float = 0.999) -
 class DiffusionPolicy(Policy):
     """Receding-horizon DDPM/DDIM action-sequence sampler (see the module docstring).
 
+    ``predict(obs, episode_start=flags)`` pops the next action of each sub-env's queue and
+    samples a new sequence for the sub-envs whose queue is empty; ``deterministic`` is accepted
+    for SB3's signature and changes nothing (the noise is fresh either way, see "Noise").
+    :meth:`reset` empties queues by hand, :meth:`reseed` restarts the noise.
+
     Args:
         obs_dim, goal_dim: sizes of ``observation`` and ``desired_goal``.
         obs_low, obs_high: range of the flat state ``[observation, desired_goal]`` in the data.
@@ -114,6 +123,8 @@ class DiffusionPolicy(Policy):
         denoiser: ``"unet"`` (:class:`~ssp_gym.policies.unet1d.ConditionalUnet1D`) or ``"mlp"``.
         down_dims, kernel_size, n_groups: U-Net channels per level, temporal kernel, GroupNorm
             groups.
+        cond_hidden: U-Net only: widths of an MLP encoding the observation history before FiLM
+            (empty: the normalised history itself, as Chi et al.).
         hidden: MLP-denoiser hidden widths.
         step_embed_dim: size of the diffusion-step embedding.
         num_train_steps: ``K``, steps of the noise schedule.
@@ -140,6 +151,7 @@ class DiffusionPolicy(Policy):
         down_dims: Sequence[int] = (16, 32),
         kernel_size: int = 5,
         n_groups: int = 8,
+        cond_hidden: Sequence[int] = (),
         hidden: Sequence[int] = (256, 256),
         step_embed_dim: int = 32,
         num_train_steps: int = 100,
@@ -176,6 +188,7 @@ class DiffusionPolicy(Policy):
         self.denoiser = denoiser
         self.down_dims = tuple(int(d) for d in down_dims)
         self.kernel_size, self.n_groups = int(kernel_size), int(n_groups)
+        self.cond_hidden = tuple(int(h) for h in cond_hidden)
         self.hidden = tuple(int(h) for h in hidden)
         self.step_embed_dim = int(step_embed_dim)
         self.num_train_steps = int(num_train_steps)
@@ -198,7 +211,7 @@ class DiffusionPolicy(Policy):
             return MLPDenoiser(self.action_dim, self.horizon, cond_dim, self.hidden,
                                self.step_embed_dim)
         return ConditionalUnet1D(self.action_dim, cond_dim, self.down_dims, self.kernel_size,
-                                 self.n_groups, self.step_embed_dim)
+                                 self.n_groups, self.step_embed_dim, self.cond_hidden)
 
     def _check_inference_steps(self, n: int) -> int:
         if not 1 <= int(n) <= self.num_train_steps:
@@ -328,7 +341,8 @@ class DiffusionPolicy(Policy):
             "n_obs": self.n_obs, "horizon": self.horizon, "n_action": self.n_action,
             "denoiser": self.denoiser, "down_dims": list(self.down_dims),
             "kernel_size": self.kernel_size, "n_groups": self.n_groups,
-            "hidden": list(self.hidden), "step_embed_dim": self.step_embed_dim,
+            "cond_hidden": list(self.cond_hidden), "hidden": list(self.hidden),
+            "step_embed_dim": self.step_embed_dim,
             "num_train_steps": self.num_train_steps, "inference_steps": self.inference_steps,
             "eta": self.eta, "seed": self.seed, "min_range": self.obs_norm.min_range,
         }
@@ -346,7 +360,8 @@ class DiffusionPolicy(Policy):
             tensors["obs_norm.high"].numpy(), tensors["act_norm.low"].numpy(),
             tensors["act_norm.high"].numpy(), n_obs=meta["n_obs"], horizon=meta["horizon"],
             n_action=meta["n_action"], denoiser=meta["denoiser"], down_dims=meta["down_dims"],
-            kernel_size=meta["kernel_size"], n_groups=meta["n_groups"], hidden=meta["hidden"],
+            kernel_size=meta["kernel_size"], n_groups=meta["n_groups"],
+            cond_hidden=meta.get("cond_hidden", ()), hidden=meta["hidden"],
             step_embed_dim=meta["step_embed_dim"], num_train_steps=meta["num_train_steps"],
             inference_steps=meta["inference_steps"], eta=meta["eta"], seed=meta["seed"],
         )
@@ -376,7 +391,8 @@ class DiffusionConfig:
     """Diffusion-policy training settings (the architecture ones as in :class:`DiffusionPolicy`).
 
     Attributes:
-        epochs: passes over the demonstrated steps (one sample per step and episode).
+        epochs: passes over the training samples (:func:`training_windows`; ``ssp-gym train``
+            sets it from ``--steps``).
         batch_size: samples per gradient step.
         lr: peak AdamW learning rate.
         weight_decay: AdamW weight decay.
@@ -384,12 +400,15 @@ class DiffusionConfig:
         ema_power, ema_max_decay: EMA warm-up ``decay = min(1 - (1 + step) ** -power, max)``.
         n_obs, horizon, n_action: observation, prediction and action horizons.
         denoiser: ``"unet"`` or ``"mlp"``.
-        down_dims, kernel_size, n_groups: U-Net settings.
+        down_dims, kernel_size, n_groups, cond_hidden: U-Net settings.
         hidden: MLP-denoiser widths.
         step_embed_dim: diffusion-step embedding size.
         num_train_steps: ``K`` of the noise schedule.
         inference_steps: denoising steps per sample.
         eta: DDIM stochasticity at inference.
+        idle_tail: train on the steps up to this many after the expert's last move in each
+            demonstration (:meth:`~ssp_gym.policies.demos.Demonstrations.sequences`); ``None``:
+            every step, the idle tail included.
         seed: seed of initialisation, batches, training noise and the sampling generator.
     """
 
@@ -407,12 +426,22 @@ class DiffusionConfig:
     down_dims: tuple[int, ...] = (16, 32)
     kernel_size: int = 5
     n_groups: int = 8
+    cond_hidden: tuple[int, ...] = ()
     hidden: tuple[int, ...] = (256, 256)
     step_embed_dim: int = 32
     num_train_steps: int = 100
     inference_steps: int = 10
     eta: float = 0.0
+    idle_tail: int | None = 16
     seed: int = 0
+
+
+def training_windows(
+    demos: Demonstrations, config: DiffusionConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """The training samples of ``config``: state histories ``(N, n_obs, d)`` and action
+    sequences ``(N, horizon, m)`` (one per kept demonstrated step)."""
+    return demos.sequences(config.n_obs, config.horizon, config.idle_tail)
 
 
 def _lr_factor(step: int, warmup: int, total: int) -> float:
@@ -450,11 +479,12 @@ def train_diffusion(
         first["observation"].shape[1], first["desired_goal"].shape[1], obs_low, obs_high,
         act_low, act_high, n_obs=cfg.n_obs, horizon=cfg.horizon, n_action=cfg.n_action,
         denoiser=cfg.denoiser, down_dims=cfg.down_dims, kernel_size=cfg.kernel_size,
-        n_groups=cfg.n_groups, hidden=cfg.hidden, step_embed_dim=cfg.step_embed_dim,
+        n_groups=cfg.n_groups, cond_hidden=cfg.cond_hidden, hidden=cfg.hidden,
+        step_embed_dim=cfg.step_embed_dim,
         num_train_steps=cfg.num_train_steps, inference_steps=cfg.inference_steps, eta=cfg.eta,
         seed=cfg.seed,
     )
-    obs_np, act_np = demos.sequences(cfg.n_obs, cfg.horizon)
+    obs_np, act_np = training_windows(demos, cfg)
     obs_seq = torch.as_tensor(obs_np, dtype=torch.float32)
     act_seq = torch.as_tensor(np.clip(act_np, -1.0, 1.0), dtype=torch.float32)
     model = copy.deepcopy(pol.net).train()

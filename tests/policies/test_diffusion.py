@@ -17,6 +17,7 @@ from ssp_gym.policies import (
     train_diffusion,
 )
 from ssp_gym.policies.base import write_policy_file
+from ssp_gym.policies.demos import motion_end
 from ssp_gym.policies.diffusion import DiffusionPolicy, cosine_schedule
 from ssp_gym.policies.networks import RangeNormalizer
 from ssp_gym.policies.unet1d import ConditionalUnet1D, MLPDenoiser
@@ -82,6 +83,20 @@ def test_sequences_pad_at_both_ends() -> None:
     # actions t-1 .. t+2, clamped to the episode
     np.testing.assert_array_equal(a[:, :, 0], [[0, 0, 1, 2], [0, 1, 2, 3], [1, 2, 3, 4],
                                                [2, 3, 4, 4], [3, 4, 4, 4]])
+
+
+def test_sequences_trim_the_idle_tail() -> None:
+    steps = 10
+    obs = {k: np.zeros((steps + 1, 2)) for k in ("observation", "achieved_goal", "desired_goal")}
+    actions = np.zeros((steps, 3))
+    actions[:4, 0] = 1.0  # moves for 4 steps, then holds still
+    demos = Demonstrations([DemoEpisode(obs, actions)])
+    assert motion_end(actions) == 4 and motion_end(np.zeros((5, 3))) == 0
+    assert demos.sequences(2, 4, idle_tail=3)[1].shape == (7, 4, 3)
+    assert demos.sequences(2, 4, idle_tail=30)[1].shape == (10, 4, 3)
+    assert demos.sequences(2, 4)[1].shape == (10, 4, 3)
+    with pytest.raises(ValueError, match="idle_tail"):
+        demos.sequences(2, 4, idle_tail=-1)
 
 
 def test_range_normalizer_leaves_constant_entries_unscaled() -> None:
@@ -216,11 +231,13 @@ def test_fresh_noise_and_determinism_given_the_seed() -> None:
 def test_save_load_roundtrip(denoiser: str, tmp_path: Path) -> None:
     pol, _ = train_diffusion(_toy_demos(episodes=2), DiffusionConfig(
         epochs=1, denoiser=denoiser, down_dims=(8, 16), n_groups=4, hidden=(16,),
+        cond_hidden=(12,),
         step_embed_dim=8, n_obs=3, horizon=8, n_action=3, inference_steps=4, seed=5))
     path = pol.save(tmp_path / "dp.pt")
     loaded = load_policy(path, "dp")
     assert isinstance(loaded, DiffusionPolicy)
     assert (loaded.denoiser, loaded.n_obs, loaded.horizon, loaded.n_action) == (denoiser, 3, 8, 3)
+    assert loaded.cond_hidden == (12,)
     obs = _obs(np.zeros((2, 2)), np.ones((2, 2)) * 0.1)
     for t in range(5):
         start = np.full(2, t == 0)
@@ -257,6 +274,8 @@ def test_bad_input() -> None:
         DiffusionPolicy(3, 2, np.zeros(4), np.ones(4), np.zeros(5), np.ones(5))
     with pytest.raises(ValueError, match="n_groups"):
         ConditionalUnet1D(5, 4, (8, 12), n_groups=8)
+    with pytest.raises(ValueError, match="cond_hidden"):
+        ConditionalUnet1D(5, 4, (8,), n_groups=4, cond_hidden=(0,))
     with pytest.raises(ValueError, match="kernel_size"):
         ConditionalUnet1D(5, 4, (8,), kernel_size=4, n_groups=4)
     pol = _policy()
@@ -270,7 +289,7 @@ def test_bad_input() -> None:
         _toy_demos(episodes=1).sequences(0, 4)
 
 
-def test_cli_options(demo_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_cli_options(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from ssp_gym.cli import main
 
     assert main(["train", "--algo", "bc", "--env", "SSP/NeedleReach-v0", "--horizon", "8"]) == 2
@@ -278,11 +297,13 @@ def test_cli_options(demo_root: Path, tmp_path: Path, capsys: pytest.CaptureFixt
     out = tmp_path / "dp"
     rc = main(["train", "--algo", "dp", "--env", "SSP/NeedleReach-v0", "--steps", "2",
                "--demos", "1", "--out", str(out), "--eval-every", "0", "--final-episodes", "0",
-               "--checkpoint-every", "0", "--demo-root", str(demo_root), "--no-progress",
+               "--checkpoint-every", "0", "--demo-root", str(tmp_path / "minari"), "--no-progress",
                "--denoiser", "mlp", "--n-obs", "1", "--horizon", "6", "--n-action", "3",
-               "--inference-steps", "4", "--dp-batch-size", "128"])
+               "--inference-steps", "4", "--dp-batch-size", "128", "--cond-hidden", "8,8",
+               "--idle-tail", "5"])
     assert rc == 0
     pol = load_policy(out / "policy.pt", "dp")
     assert isinstance(pol, DiffusionPolicy)
     assert (pol.denoiser, pol.n_obs, pol.horizon, pol.n_action, pol.inference_steps) == (
         "mlp", 1, 6, 3, 4)
+    assert pol.cond_hidden == (8, 8)
