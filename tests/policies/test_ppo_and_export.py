@@ -107,10 +107,10 @@ def test_bad_combinations_are_refused_before_training(
     assert main(["train", "--algo", "bc", "--env", "SSP/NeedleReach-v0", "--sb3-zip",
                  "--out", str(tmp_path / "bc")]) == 2
     assert "--sb3-zip needs an SB3 algorithm" in capsys.readouterr().err
-    assert main(["train", "--algo", "sac", "--env", "SSP/NeedleReach-v0", "--n-envs", "2",
-                 "--out", str(tmp_path / "sac")]) == 2
+    assert main(["train", "--algo", "bc", "--env", "SSP/NeedleReach-v0", "--n-envs", "2",
+                 "--out", str(tmp_path / "bc2")]) == 2  # offline: one env (RL takes several)
     assert "n_envs" in capsys.readouterr().err
-    assert not (tmp_path / "bc").exists() and not (tmp_path / "sac").exists()
+    assert not (tmp_path / "bc").exists() and not (tmp_path / "bc2").exists()
     assert main(["export", "--policy", str(tmp_path / "none.pt"), "--out",
                  str(tmp_path / "m.zip")]) == 2
     assert "no policy file" in capsys.readouterr().err
