@@ -51,8 +51,11 @@ def test_dynamics_checkpoint_declaring_huge_layers_is_refused_without_allocating
 @pytest.mark.parametrize("kind", ["bc", "dp"])
 def test_policy_file_declaring_huge_layers_is_refused_without_allocating(
         tmp_path: Path, kind: str) -> None:
-    args = (13, 3, np.zeros(16), np.ones(16), 5, [16, 16])
-    pol = BCPolicy(*args, 0) if kind == "bc" else DiffusionPolicy(*args)
+    if kind == "bc":
+        pol = BCPolicy(13, 3, np.zeros(16), np.ones(16), 5, [16, 16], 0)
+    else:  # the MLP denoiser: its widths are the metadata's "hidden"
+        pol = DiffusionPolicy(13, 3, np.zeros(16), np.ones(16), -np.ones(5), np.ones(5),
+                              denoiser="mlp", hidden=[16, 16])
     good = pol.save(tmp_path / "good.pt")
     evil = _rewrite_meta(good, tmp_path / "evil.pt", "meta", {"hidden": HUGE})
     before = _max_rss_mb()

@@ -76,6 +76,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ssp_gym.checkpoint_shapes import check_shapes_first
 from ssp_gym.policies.base import Policy, flat_state, read_policy_file
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
@@ -381,7 +382,8 @@ class DiffusionPolicy(Policy):
                 "fit the current policy, retrain it (`ssp-gym train --algo dp ...`)"
             )
         try:
-            return cls._from_file(meta, tensors)
+            # declared layer sizes are checked against the tensors before they are allocated
+            return check_shapes_first(lambda: cls._from_file(meta, tensors), path)
         except (KeyError, TypeError, RuntimeError) as exc:
             raise ValueError(f"{path}: the dp policy file is inconsistent: {exc}") from exc
 

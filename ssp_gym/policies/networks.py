@@ -75,16 +75,19 @@ class RangeNormalizer(nn.Module):
         min_range: float = MIN_RANGE,
     ) -> None:
         super().__init__()
-        low_t = torch.as_tensor(np.asarray(low, dtype=np.float32))
-        high_t = torch.as_tensor(np.asarray(high, dtype=np.float32))
-        if low_t.ndim != 1 or low_t.shape != high_t.shape:
+        # checked in numpy, so the module can also be built on torch's meta device (the
+        # architecture check of a checkpoint before anything is allocated)
+        lo = np.asarray(low, dtype=np.float32)
+        hi = np.asarray(high, dtype=np.float32)
+        if lo.ndim != 1 or lo.shape != hi.shape:
             raise ValueError(f"low and high must be 1-D of one length, got shapes "
-                             f"{tuple(low_t.shape)} and {tuple(high_t.shape)}")
-        if not torch.all(high_t >= low_t) or not torch.all(torch.isfinite(low_t + high_t)):
+                             f"{lo.shape} and {hi.shape}")
+        if not np.all(hi >= lo) or not np.all(np.isfinite(lo + hi)):
             raise ValueError("low and high must be finite with high >= low")
         if not min_range > 0:
             raise ValueError(f"min_range must be > 0, got {min_range}")
         self.min_range = float(min_range)
+        low_t, high_t = torch.as_tensor(lo), torch.as_tensor(hi)
         self.register_buffer("low", low_t)
         self.register_buffer("high", high_t)
         constant = (high_t - low_t) < self.min_range
