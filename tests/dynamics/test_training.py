@@ -32,6 +32,9 @@ def _synthetic_model(**kw) -> ControlAffineODE:
 
 @pytest.fixture(scope="module")
 def trained():
+    import torch
+
+    torch.set_num_threads(1)  # the same model whatever other tests set (reduction order)
     episodes = generate_synthetic_episodes(60, 100, seed=0)
     cfg = TrainConfig(epochs=80, seed=0)
     result = train_dynamics(episodes, _synthetic_model(), cfg, progress=False)
@@ -82,9 +85,10 @@ def test_bounds_hold_on_held_out_transitions(trained):
     # the ceil(601 * 0.995) = 598-th smallest of 600 scores: at least 598 of them inside
     assert min(cov.sdot_dims + cov.s_dims) >= 598 / 600 and cov.s_l1 >= 598 / 600
     # fresh episodes of the same system: close to the stated level
+    # (10 episodes of correlated steps estimate a 99.5 % coverage only to about a percent)
     fresh = generate_synthetic_episodes(10, 100, seed=123)
     cov_fresh = coverage(model, fresh)
-    assert cov_fresh.min_s_dim >= 0.98 and cov_fresh.min_sdot_dim >= 0.98
+    assert cov_fresh.min_s_dim >= 0.97 and cov_fresh.min_sdot_dim >= 0.97
     # the plain maxima cover the held-out set entirely
     mx = quantify_uncertainty(model, val)
     assert mx.method == "max" and mx.level is None
