@@ -32,7 +32,7 @@ def _dims(text: str) -> tuple[int, ...]:
 _DP_OPTIONS = {"n_obs": "n_obs", "horizon": "horizon", "n_action": "n_action",
                "denoiser": "denoiser", "down_dims": "down_dims", "cond_hidden": "cond_hidden",
                "inference_steps": "inference_steps", "eta": "eta", "idle_tail": "idle_tail",
-               "dp_batch_size": "batch_size", "dp_lr": "lr"}
+               "dp_batch_size": "batch_size", "dp_lr": "lr", "goal_relative": "goal_relative"}
 
 
 def _add_dp_args(p: argparse.ArgumentParser) -> None:
@@ -61,6 +61,9 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     help="samples per gradient step (default 64)")
     dp.add_argument("--dp-lr", type=float, default=None,
                     help="peak AdamW learning rate (default 1e-3)")
+    dp.add_argument("--goal-relative", action=argparse.BooleanOptionalAction, default=None,
+                    help="condition on desired_goal - achieved_goal as well as the observation "
+                    "and goal")
 
 
 def _dp_kwargs(args: argparse.Namespace) -> dict[str, object]:

@@ -31,6 +31,7 @@ __all__ = [
     "Policy",
     "batch_obs",
     "flat_state",
+    "goal_relative_state",
     "read_policy_file",
     "write_policy_file",
 ]
@@ -71,6 +72,26 @@ def batch_obs(obs: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], bool]:
 def flat_state(obs: Mapping[str, np.ndarray]) -> np.ndarray:
     """``[observation, desired_goal]`` of a batched goal dict, ``(N, d_obs + d_goal)``."""
     return np.concatenate([np.asarray(obs[k], dtype=np.float64) for k in OBS_KEYS], axis=-1)
+
+
+def goal_relative_state(obs: Mapping[str, np.ndarray]) -> np.ndarray:
+    """``[observation, desired_goal, desired_goal - achieved_goal]`` of a batched goal dict.
+
+    The last block is what a goal-reaching action depends on. A network given only the absolute
+    positions must form that difference itself, to a millimetre, from two inputs that each span
+    the workspace; given the difference it reads the remaining error directly (used by the
+    diffusion policy's ``goal_relative`` option).
+    """
+    if "achieved_goal" not in obs:
+        raise ValueError(
+            "a goal-relative policy needs obs['achieved_goal'] (the full goal dict of the env)"
+        )
+    achieved = np.asarray(obs["achieved_goal"], dtype=np.float64)
+    desired = np.asarray(obs["desired_goal"], dtype=np.float64)
+    if achieved.shape != desired.shape:
+        raise ValueError(f"obs['achieved_goal'] has shape {achieved.shape}, obs['desired_goal'] "
+                         f"{desired.shape}: they must match")
+    return np.concatenate((flat_state(obs), desired - achieved), axis=-1)
 
 
 class Policy(ABC):

@@ -8,6 +8,7 @@ whole goal dict of every step, which HER and the goal-conditioned policies need.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,6 +19,8 @@ from ssp_gym.policies.base import OBS_KEYS, flat_state
 __all__ = ["DemoEpisode", "Demonstrations", "demonstrations", "motion_end"]
 
 _DICT_KEYS = ("observation", "achieved_goal", "desired_goal")
+#: A map from a batched goal dict to flat policy states ``(N, d)``.
+StateFn = Callable[[Mapping[str, np.ndarray]], np.ndarray]
 #: Floor of the normalisation std: 1 mm / 1 mrad (SSP observations are metres and radians).
 MIN_STD = 1e-3
 #: An action entry within this of the final action counts as holding still (:func:`motion_end`).
@@ -81,13 +84,18 @@ class Demonstrations:
         )
         return flat.mean(axis=0), np.maximum(flat.std(axis=0), min_std)
 
-    def obs_range(self, keys: tuple[str, ...] = OBS_KEYS) -> tuple[np.ndarray, np.ndarray]:
-        """Per-entry minimum and maximum of ``keys`` over every recorded observation (final ones
-        included): the statistics of a min-max normaliser
+    def obs_range(
+        self, keys: tuple[str, ...] = OBS_KEYS, state_fn: StateFn | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per-entry minimum and maximum of ``keys`` (or of ``state_fn(goal dict)``) over every
+        recorded observation (final ones included): the statistics of a min-max normaliser
         (:class:`~ssp_gym.policies.networks.RangeNormalizer`)."""
-        flat = np.concatenate(
-            [np.concatenate([e.obs[k] for k in keys], axis=-1) for e in self.episodes]
-        )
+        if state_fn is None:
+            flat = np.concatenate(
+                [np.concatenate([e.obs[k] for k in keys], axis=-1) for e in self.episodes]
+            )
+        else:
+            flat = np.concatenate([state_fn(e.obs) for e in self.episodes])
         return flat.min(axis=0), flat.max(axis=0)
 
     def action_range(self) -> tuple[np.ndarray, np.ndarray]:
@@ -96,13 +104,14 @@ class Demonstrations:
         return actions.min(axis=0), actions.max(axis=0)
 
     def sequences(
-        self, n_obs: int, horizon: int, idle_tail: int | None = None
+        self, n_obs: int, horizon: int, idle_tail: int | None = None,
+        state_fn: StateFn = flat_state,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Observation histories and action sequences around every demonstrated step.
 
         For each step ``t`` of each episode (``T`` steps; with ``idle_tail``, only the steps up
-        to ``idle_tail`` after the expert's last move, see :meth:`motion_end`): the flat states
-        ``[observation, desired_goal]`` at ``t - n_obs + 1 .. t`` and the actions at
+        to ``idle_tail`` after the expert's last move, see :meth:`motion_end`): the states
+        ``state_fn(goal dict)`` (default the flat ``[observation, desired_goal]``) at ``t - n_obs + 1 .. t`` and the actions at
         ``t - n_obs + 1 .. t - n_obs + horizon``. Indices before the start repeat the first entry
         (as a policy pads its history at an episode's start) and actions after the end repeat the
         last one, so every step the policy acts at is a training sample (Chi et al.'s sequence
@@ -118,7 +127,7 @@ class Demonstrations:
         obs_out, act_out = [], []
         for e in self.episodes:
             steps = e.actions.shape[0]
-            states = flat_state({k: e.obs[k] for k in OBS_KEYS})
+            states = state_fn(e.obs)
             kept = steps if idle_tail is None else min(steps, motion_end(e.actions) + idle_tail)
             t = np.arange(max(kept, 1))[:, None]
             obs_idx = np.clip(t + np.arange(n_obs)[None] - (n_obs - 1), 0, steps - 1)

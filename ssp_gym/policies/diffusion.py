@@ -77,7 +77,7 @@ import torch
 from torch import nn
 
 from ssp_gym.checkpoint_shapes import check_shapes_first
-from ssp_gym.policies.base import Policy, flat_state, read_policy_file
+from ssp_gym.policies.base import Policy, flat_state, goal_relative_state, read_policy_file
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
 from ssp_gym.policies.unet1d import ConditionalUnet1D, MLPDenoiser
@@ -115,7 +115,7 @@ class DiffusionPolicy(Policy):
 
     Args:
         obs_dim, goal_dim: sizes of ``observation`` and ``desired_goal``.
-        obs_low, obs_high: range of the flat state ``[observation, desired_goal]`` in the data.
+        obs_low, obs_high: range of the policy's state in the data (:meth:`state`).
         action_low, action_high: range of the actions in the data.
         n_obs: observation horizon (states the policy is conditioned on).
         horizon: prediction horizon (actions sampled at once).
@@ -132,6 +132,9 @@ class DiffusionPolicy(Policy):
         inference_steps: denoising steps per sample (``1..K``).
         eta: DDIM stochasticity (0: DDIM; 1 with ``inference_steps == K``: DDPM).
         seed: seed of the initialisation and of the sampling generator.
+        goal_relative: condition on ``[observation, desired_goal, desired_goal -
+            achieved_goal]`` (:func:`~ssp_gym.policies.base.goal_relative_state`) instead of
+            ``[observation, desired_goal]``.
     """
 
     algo = "dp"
@@ -159,6 +162,7 @@ class DiffusionPolicy(Policy):
         inference_steps: int = 10,
         eta: float = 0.0,
         seed: int = 0,
+        goal_relative: bool = False,
     ) -> None:
         if obs_dim < 1 or goal_dim < 0:
             raise ValueError(f"obs_dim must be >= 1 and goal_dim >= 0, got {obs_dim}, {goal_dim}")
@@ -179,11 +183,13 @@ class DiffusionPolicy(Policy):
                 f"must be divisible by {2 ** (len(down_dims) - 1)} (or use fewer down_dims)"
             )
         self.obs_dim, self.goal_dim = int(obs_dim), int(goal_dim)
+        self.goal_relative = bool(goal_relative)
+        self.state_dim = self.obs_dim + self.goal_dim * (2 if self.goal_relative else 1)
         self.obs_norm = RangeNormalizer(obs_low, obs_high, MIN_RANGE)
         self.act_norm = RangeNormalizer(action_low, action_high, MIN_RANGE)
-        if self.obs_norm.low.shape[0] != self.obs_dim + self.goal_dim:
-            raise ValueError(f"obs_low/obs_high must have {self.obs_dim + self.goal_dim} "
-                             f"entries (observation + goal), got {self.obs_norm.low.shape[0]}")
+        if self.obs_norm.low.shape[0] != self.state_dim:
+            raise ValueError(f"obs_low/obs_high must have {self.state_dim} entries (the "
+                             f"policy's state), got {self.obs_norm.low.shape[0]}")
         self.action_dim = int(self.act_norm.low.shape[0])
         self.n_obs, self.horizon, self.n_action = int(n_obs), int(horizon), int(n_action)
         self.denoiser = denoiser
@@ -207,12 +213,16 @@ class DiffusionPolicy(Policy):
     # ------------------------------------------------------------------ construction helpers
     def make_denoiser(self) -> nn.Module:
         """A new, randomly initialised denoiser of this policy's architecture."""
-        cond_dim = self.n_obs * (self.obs_dim + self.goal_dim)
+        cond_dim = self.n_obs * self.state_dim
         if self.denoiser == "mlp":
             return MLPDenoiser(self.action_dim, self.horizon, cond_dim, self.hidden,
                                self.step_embed_dim)
         return ConditionalUnet1D(self.action_dim, cond_dim, self.down_dims, self.kernel_size,
                                  self.n_groups, self.step_embed_dim, self.cond_hidden)
+
+    def state(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """The flat states ``(N, state_dim)`` this policy conditions on, of a batched goal dict."""
+        return goal_relative_state(obs) if self.goal_relative else flat_state(obs)
 
     def _check_inference_steps(self, n: int) -> int:
         if not 1 <= int(n) <= self.num_train_steps:
@@ -300,8 +310,8 @@ class DiffusionPolicy(Policy):
         self._pending_starts = starts
 
     def _act(self, obs: dict[str, np.ndarray], deterministic: bool) -> np.ndarray:
-        x = flat_state(obs)
-        if x.shape[1] != self.obs_dim + self.goal_dim:
+        x = self.state(obs)
+        if x.shape[1] != self.state_dim:
             raise ValueError(
                 f"this policy takes observation+goal of {self.obs_dim}+{self.goal_dim} entries, "
                 f"got {x.shape[1]}: was it trained on another task?"
@@ -346,6 +356,7 @@ class DiffusionPolicy(Policy):
             "step_embed_dim": self.step_embed_dim,
             "num_train_steps": self.num_train_steps, "inference_steps": self.inference_steps,
             "eta": self.eta, "seed": self.seed, "min_range": self.obs_norm.min_range,
+            "goal_relative": self.goal_relative,
         }
 
     def _tensors(self) -> dict[str, Any]:
@@ -365,6 +376,7 @@ class DiffusionPolicy(Policy):
             cond_hidden=meta.get("cond_hidden", ()), hidden=meta["hidden"],
             step_embed_dim=meta["step_embed_dim"], num_train_steps=meta["num_train_steps"],
             inference_steps=meta["inference_steps"], eta=meta["eta"], seed=meta["seed"],
+            goal_relative=bool(meta.get("goal_relative", False)),
         )
         pol.net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
         return pol
@@ -412,6 +424,7 @@ class DiffusionConfig:
             demonstration (:meth:`~ssp_gym.policies.demos.Demonstrations.sequences`); ``None``:
             every step, the idle tail included.
         seed: seed of initialisation, batches, training noise and the sampling generator.
+        goal_relative: condition on the goal error too (:class:`DiffusionPolicy`).
     """
 
     epochs: int = 128
@@ -436,6 +449,7 @@ class DiffusionConfig:
     eta: float = 0.0
     idle_tail: int | None = 16
     seed: int = 0
+    goal_relative: bool = False
 
 
 def training_windows(
@@ -443,7 +457,8 @@ def training_windows(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The training samples of ``config``: state histories ``(N, n_obs, d)`` and action
     sequences ``(N, horizon, m)`` (one per kept demonstrated step)."""
-    return demos.sequences(config.n_obs, config.horizon, config.idle_tail)
+    state_fn = goal_relative_state if config.goal_relative else flat_state
+    return demos.sequences(config.n_obs, config.horizon, config.idle_tail, state_fn)
 
 
 def _lr_factor(step: int, warmup: int, total: int) -> float:
@@ -475,7 +490,8 @@ def train_diffusion(
     if not cfg.ema_power > 0:
         raise ValueError(f"ema_power must be > 0, got {cfg.ema_power}")
     first = demos.episodes[0].obs
-    obs_low, obs_high = demos.obs_range()
+    obs_low, obs_high = demos.obs_range(
+        state_fn=goal_relative_state if cfg.goal_relative else flat_state)
     act_low, act_high = demos.action_range()
     pol = DiffusionPolicy(
         first["observation"].shape[1], first["desired_goal"].shape[1], obs_low, obs_high,
@@ -484,7 +500,7 @@ def train_diffusion(
         n_groups=cfg.n_groups, cond_hidden=cfg.cond_hidden, hidden=cfg.hidden,
         step_embed_dim=cfg.step_embed_dim,
         num_train_steps=cfg.num_train_steps, inference_steps=cfg.inference_steps, eta=cfg.eta,
-        seed=cfg.seed,
+        seed=cfg.seed, goal_relative=cfg.goal_relative,
     )
     obs_np, act_np = training_windows(demos, cfg)
     obs_seq = torch.as_tensor(obs_np, dtype=torch.float32)
