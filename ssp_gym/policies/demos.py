@@ -111,11 +111,11 @@ class Demonstrations:
 
         For each step ``t`` of each episode (``T`` steps; with ``idle_tail``, only the steps up
         to ``idle_tail`` after the expert's last move, see :meth:`motion_end`): the states
-        ``state_fn(goal dict)`` (default the flat ``[observation, desired_goal]``) at ``t - n_obs + 1 .. t`` and the actions at
-        ``t - n_obs + 1 .. t - n_obs + horizon``. Indices before the start repeat the first entry
-        (as a policy pads its history at an episode's start) and actions after the end repeat the
-        last one, so every step the policy acts at is a training sample (Chi et al.'s sequence
-        sampler with its edge padding).
+        ``state_fn(goal dict)`` (default the flat ``[observation, desired_goal]``) at
+        ``t - n_obs + 1 .. t`` and the actions at ``t - n_obs + 1 .. t - n_obs + horizon``.
+        Indices before the start repeat the first entry (as a policy pads its history at an
+        episode's start) and actions after the end repeat the last one, so every step the policy
+        acts at is a training sample (Chi et al.'s sequence sampler with its edge padding).
 
         Returns:
             ``(N, n_obs, d)`` states and ``(N, horizon, m)`` actions, ``N`` the number of steps.
