@@ -245,6 +245,29 @@ def test_save_load_roundtrip(denoiser: str, tmp_path: Path) -> None:
                                       loaded.predict(obs, episode_start=start)[0])
 
 
+def test_goal_relative_state_roundtrip_and_errors(tmp_path: Path) -> None:
+    from ssp_gym.policies.base import goal_relative_state
+
+    x, g = np.array([[0.1, 0.2]]), np.array([[0.4, -0.1]])
+    np.testing.assert_allclose(goal_relative_state(_obs(x, g)), [[0.1, 0.2, 0.4, -0.1, 0.3, -0.3]])
+    demos = _toy_demos(episodes=2)
+    cfg = DiffusionConfig(epochs=1, down_dims=(8, 16), n_groups=4, step_embed_dim=8, horizon=8,
+                          n_action=3, inference_steps=3, goal_relative=True)
+    pol, _ = train_diffusion(demos, cfg)
+    assert pol.goal_relative and pol.state_dim == OBS_DIM + 2 * GOAL_DIM
+    assert pol.obs_norm.low.shape == (6,)
+    loaded = load_policy(pol.save(tmp_path / "gr.pt"), "dp")
+    assert isinstance(loaded, DiffusionPolicy) and loaded.goal_relative
+    np.testing.assert_array_equal(pol.predict(_obs(x[0], g[0]), episode_start=np.array([True]))[0],
+                                  loaded.predict(_obs(x[0], g[0]),
+                                                 episode_start=np.array([True]))[0])
+    with pytest.raises(ValueError, match="achieved_goal"):
+        pol.predict({"observation": x[0], "desired_goal": g[0]})
+    with pytest.raises(ValueError, match="6 entries"):
+        DiffusionPolicy(OBS_DIM, GOAL_DIM, -np.ones(4), np.ones(4), -np.ones(5), np.ones(5),
+                        goal_relative=True)
+
+
 def test_old_design_file_is_refused(tmp_path: Path) -> None:
     old_meta = {"obs_dim": 2, "goal_dim": 2, "action_dim": 5, "hidden": [32, 32],
                 "num_train_steps": 100, "inference_steps": 10, "eta": 0.0, "embed_dim": 32,
