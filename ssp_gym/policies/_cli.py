@@ -32,7 +32,8 @@ def _dims(text: str) -> tuple[int, ...]:
 _DP_OPTIONS = {"n_obs": "n_obs", "horizon": "horizon", "n_action": "n_action",
                "denoiser": "denoiser", "down_dims": "down_dims", "cond_hidden": "cond_hidden",
                "inference_steps": "inference_steps", "eta": "eta", "idle_tail": "idle_tail",
-               "dp_batch_size": "batch_size", "dp_lr": "lr", "goal_relative": "goal_relative"}
+               "dp_batch_size": "batch_size", "dp_lr": "lr", "goal_relative": "goal_relative",
+               "activation": "activation"}
 
 
 def _add_dp_args(p: argparse.ArgumentParser) -> None:
@@ -64,6 +65,8 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
     dp.add_argument("--goal-relative", action=argparse.BooleanOptionalAction, default=None,
                     help="condition on desired_goal - achieved_goal as well as the observation "
                     "and goal")
+    dp.add_argument("--activation", choices=("mish", "silu"), default=None,
+                    help="U-Net activation (default mish, Chi et al.'s; silu is cheaper on CPU)")
 
 
 def _dp_kwargs(args: argparse.Namespace) -> dict[str, object]:

@@ -80,7 +80,7 @@ from ssp_gym.checkpoint_shapes import check_shapes_first
 from ssp_gym.policies.base import Policy, flat_state, goal_relative_state, read_policy_file
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
-from ssp_gym.policies.unet1d import ConditionalUnet1D, MLPDenoiser
+from ssp_gym.policies.unet1d import ACTIVATIONS, ConditionalUnet1D, MLPDenoiser
 
 __all__ = ["DENOISERS", "DP_FORMAT", "DiffusionConfig", "DiffusionPolicy", "cosine_schedule",
            "train_diffusion", "training_windows"]
@@ -135,6 +135,8 @@ class DiffusionPolicy(Policy):
         goal_relative: condition on ``[observation, desired_goal, desired_goal -
             achieved_goal]`` (:func:`~ssp_gym.policies.base.goal_relative_state`) instead of
             ``[observation, desired_goal]``.
+        activation: U-Net activation, ``"mish"`` or ``"silu"``
+            (:data:`~ssp_gym.policies.unet1d.ACTIVATIONS`).
     """
 
     algo = "dp"
@@ -163,6 +165,7 @@ class DiffusionPolicy(Policy):
         eta: float = 0.0,
         seed: int = 0,
         goal_relative: bool = False,
+        activation: str = "mish",
     ) -> None:
         if obs_dim < 1 or goal_dim < 0:
             raise ValueError(f"obs_dim must be >= 1 and goal_dim >= 0, got {obs_dim}, {goal_dim}")
@@ -184,6 +187,10 @@ class DiffusionPolicy(Policy):
             )
         self.obs_dim, self.goal_dim = int(obs_dim), int(goal_dim)
         self.goal_relative = bool(goal_relative)
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got "
+                             f"{activation!r}")
+        self.activation = activation
         self.state_dim = self.obs_dim + self.goal_dim * (2 if self.goal_relative else 1)
         self.obs_norm = RangeNormalizer(obs_low, obs_high, MIN_RANGE)
         self.act_norm = RangeNormalizer(action_low, action_high, MIN_RANGE)
@@ -218,7 +225,8 @@ class DiffusionPolicy(Policy):
             return MLPDenoiser(self.action_dim, self.horizon, cond_dim, self.hidden,
                                self.step_embed_dim)
         return ConditionalUnet1D(self.action_dim, cond_dim, self.down_dims, self.kernel_size,
-                                 self.n_groups, self.step_embed_dim, self.cond_hidden)
+                                 self.n_groups, self.step_embed_dim, self.cond_hidden,
+                                 self.activation)
 
     def state(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """The flat states ``(N, state_dim)`` this policy conditions on, of a batched goal dict."""
@@ -356,7 +364,7 @@ class DiffusionPolicy(Policy):
             "step_embed_dim": self.step_embed_dim,
             "num_train_steps": self.num_train_steps, "inference_steps": self.inference_steps,
             "eta": self.eta, "seed": self.seed, "min_range": self.obs_norm.min_range,
-            "goal_relative": self.goal_relative,
+            "goal_relative": self.goal_relative, "activation": self.activation,
         }
 
     def _tensors(self) -> dict[str, Any]:
@@ -377,6 +385,7 @@ class DiffusionPolicy(Policy):
             step_embed_dim=meta["step_embed_dim"], num_train_steps=meta["num_train_steps"],
             inference_steps=meta["inference_steps"], eta=meta["eta"], seed=meta["seed"],
             goal_relative=bool(meta.get("goal_relative", False)),
+            activation=str(meta.get("activation", "mish")),
         )
         pol.net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
         return pol
@@ -425,6 +434,7 @@ class DiffusionConfig:
             every step, the idle tail included.
         seed: seed of initialisation, batches, training noise and the sampling generator.
         goal_relative: condition on the goal error too (:class:`DiffusionPolicy`).
+        activation: U-Net activation (:class:`DiffusionPolicy`).
     """
 
     epochs: int = 128
@@ -450,6 +460,7 @@ class DiffusionConfig:
     idle_tail: int | None = 16
     seed: int = 0
     goal_relative: bool = False
+    activation: str = "mish"
 
 
 def training_windows(
@@ -500,7 +511,7 @@ def train_diffusion(
         n_groups=cfg.n_groups, cond_hidden=cfg.cond_hidden, hidden=cfg.hidden,
         step_embed_dim=cfg.step_embed_dim,
         num_train_steps=cfg.num_train_steps, inference_steps=cfg.inference_steps, eta=cfg.eta,
-        seed=cfg.seed, goal_relative=cfg.goal_relative,
+        seed=cfg.seed, goal_relative=cfg.goal_relative, activation=cfg.activation,
     )
     obs_np, act_np = training_windows(demos, cfg)
     obs_seq = torch.as_tensor(obs_np, dtype=torch.float32)
@@ -508,8 +519,9 @@ def train_diffusion(
     model = copy.deepcopy(pol.net).train()
     ema_params = list(pol.net.parameters())
     model_params = list(model.parameters())
+    # fused: one kernel for the whole update instead of a dozen small ops per parameter
     opt = torch.optim.AdamW(model_params, lr=cfg.lr, betas=(0.95, 0.999),
-                            weight_decay=cfg.weight_decay)
+                            weight_decay=cfg.weight_decay, fused=True)
     n = obs_seq.shape[0]
     total_steps = cfg.epochs * math.ceil(n / cfg.batch_size)
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -529,9 +541,8 @@ def train_diffusion(
             sched.step()
             step += 1
             decay = min(1.0 - (1.0 + step) ** -cfg.ema_power, cfg.ema_max_decay)
-            with torch.no_grad():
-                for p_ema, p in zip(ema_params, model_params):
-                    p_ema.lerp_(p, 1.0 - decay)
+            with torch.no_grad():  # one foreach call, not a Python loop over the parameters
+                torch._foreach_lerp_(ema_params, model_params, 1.0 - decay)
             total += loss.item() * idx.numel()
             count += idx.numel()
         losses.append(total / count)

@@ -4,16 +4,16 @@ Both map a noisy action sequence ``(B, H, m)``, the diffusion step ``(B,)`` and 
 vector ``(B, c)`` (the flattened, normalised observation history) to the predicted noise
 ``(B, H, m)``.
 
-:class:`ConditionalUnet1D` follows the denoiser of Chi et al. (RSS 2023, "Diffusion Policy",
-the CNN variant): the action sequence is a 1-D signal over time with ``m`` channels; a U-Net of
-residual blocks (two ``Conv1d -> GroupNorm -> Mish`` layers each) halves the time axis at every
-level but the last and doubles it back on the way up, with skip connections. The diffusion step
-goes through a sinusoidal embedding and a small MLP, is concatenated with the observation
-features, and this global condition modulates the first layer of every residual block by FiLM
-(a per-channel scale and bias, Perez et al. 2018). The reference network is sized for a GPU
+:class:`ConditionalUnet1D` follows the denoiser of Chi et al. (RSS 2023, "Diffusion Policy", the
+CNN variant): the action sequence is a 1-D signal over time with ``m`` channels; a U-Net of
+residual blocks (two ``Conv1d -> GroupNorm -> Mish`` layers each; SiLU as an option) halves the
+time axis at every level but the last and doubles it back on the way up, with skip connections. The
+diffusion step goes through a sinusoidal embedding and a small MLP, is concatenated with the
+observation features, and this global condition modulates the first layer of every residual block
+by FiLM (a per-channel scale and bias, Perez et al. 2018). The reference network is sized for a GPU
 (channels 256/512/1024, ~65M parameters); the default widths here are much smaller, so that
-training and sampling stay within a CPU budget on the low-dimensional SSP tasks, and all the
-sizes are arguments.
+training and sampling stay within a CPU budget on the low-dimensional SSP tasks, and all the sizes
+are arguments.
 
 :class:`MLPDenoiser` flattens the sequence and concatenates step embedding and condition: the
 simpler baseline, kept for comparison.
@@ -27,7 +27,18 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["ConditionalUnet1D", "MLPDenoiser", "SinusoidalPosEmb"]
+__all__ = ["ACTIVATIONS", "ConditionalUnet1D", "MLPDenoiser", "SinusoidalPosEmb"]
+
+#: Activations the U-Net can use. Mish is Chi et al.'s; SiLU (``x * sigmoid(x)``) has the same
+#: smooth, non-monotone shape and costs about a fifth of Mish on small CPU tensors (PyTorch's
+#: CPU Mish is not vectorised), which is a sizeable share of a training step here.
+ACTIVATIONS: dict[str, type[nn.Module]] = {"mish": nn.Mish, "silu": nn.SiLU}
+
+
+def _activation(name: str) -> nn.Module:
+    if name not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {name!r}")
+    return ACTIVATIONS[name]()
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -46,27 +57,29 @@ class SinusoidalPosEmb(nn.Module):
         return torch.cat([torch.sin(args), torch.cos(args)], dim=1)
 
 
-def _step_encoder(dim: int) -> nn.Sequential:
-    return nn.Sequential(SinusoidalPosEmb(dim), nn.Linear(dim, 4 * dim), nn.Mish(),
+def _step_encoder(dim: int, act: str = "mish") -> nn.Sequential:
+    return nn.Sequential(SinusoidalPosEmb(dim), nn.Linear(dim, 4 * dim), _activation(act),
                          nn.Linear(4 * dim, dim))
 
 
 class _Conv1dBlock(nn.Sequential):
-    """``Conv1d -> GroupNorm -> Mish`` keeping the length (odd kernel, same padding)."""
+    """``Conv1d -> GroupNorm -> activation`` keeping the length (odd kernel, same padding)."""
 
-    def __init__(self, c_in: int, c_out: int, kernel: int, groups: int) -> None:
+    def __init__(self, c_in: int, c_out: int, kernel: int, groups: int, act: str = "mish"
+                 ) -> None:
         super().__init__(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2),
-                         nn.GroupNorm(groups, c_out), nn.Mish())
+                         nn.GroupNorm(groups, c_out), _activation(act))
 
 
 class _ResidualBlock(nn.Module):
     """Two conv blocks with FiLM on the first one's output, plus a (1x1 conv) residual."""
 
-    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel: int, groups: int) -> None:
+    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel: int, groups: int,
+                 act: str = "mish") -> None:
         super().__init__()
-        self.block1 = _Conv1dBlock(c_in, c_out, kernel, groups)
-        self.block2 = _Conv1dBlock(c_out, c_out, kernel, groups)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.block1 = _Conv1dBlock(c_in, c_out, kernel, groups, act)
+        self.block2 = _Conv1dBlock(c_out, c_out, kernel, groups, act)
+        self.film = nn.Sequential(_activation(act), nn.Linear(cond_dim, 2 * c_out))
         self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -87,9 +100,10 @@ class ConditionalUnet1D(nn.Module):
         kernel_size: odd temporal kernel of the convolutions.
         n_groups: GroupNorm groups (must divide every entry of ``down_dims``).
         step_embed_dim: size of the diffusion-step embedding (even).
-        cond_hidden: hidden widths of an MLP (Mish between layers and after the last) that
-            encodes the condition before FiLM; empty: the condition is used as it is (Chi et
-            al.'s low-dimensional setting).
+        cond_hidden: hidden widths of an MLP (the activation between layers and after the
+            last) that encodes the condition before FiLM; empty: the condition is used as it is
+            (Chi et al.'s low-dimensional setting).
+        activation: ``"mish"`` (Chi et al.) or ``"silu"`` (:data:`ACTIVATIONS`).
     """
 
     def __init__(
@@ -101,8 +115,10 @@ class ConditionalUnet1D(nn.Module):
         n_groups: int = 8,
         step_embed_dim: int = 32,
         cond_hidden: Sequence[int] = (),
+        activation: str = "mish",
     ) -> None:
         super().__init__()
+        _activation(activation)  # validate before building anything
         dims = [int(d) for d in down_dims]
         if action_dim < 1 or cond_dim < 0:
             raise ValueError(f"action_dim must be >= 1 and cond_dim >= 0, got {action_dim}, "
@@ -116,16 +132,16 @@ class ConditionalUnet1D(nn.Module):
         if any(int(h) < 1 for h in cond_hidden):
             raise ValueError(f"cond_hidden must be positive widths, got {list(cond_hidden)}")
         self.levels = len(dims)
-        self.step_encoder = _step_encoder(int(step_embed_dim))
+        self.step_encoder = _step_encoder(int(step_embed_dim), activation)
         widths = [int(cond_dim), *(int(h) for h in cond_hidden)]
         layers: list[nn.Module] = []
         for w_in, w_out in zip(widths[:-1], widths[1:]):
-            layers += [nn.Linear(w_in, w_out), nn.Mish()]
+            layers += [nn.Linear(w_in, w_out), _activation(activation)]
         self.cond_encoder = nn.Sequential(*layers)  # empty: identity
         cdim = int(step_embed_dim) + widths[-1]
 
         def block(c_in: int, c_out: int) -> _ResidualBlock:
-            return _ResidualBlock(c_in, c_out, cdim, kernel_size, n_groups)
+            return _ResidualBlock(c_in, c_out, cdim, kernel_size, n_groups, activation)
 
         chans = [int(action_dim), *dims]
         self.down = nn.ModuleList()
@@ -142,7 +158,8 @@ class ConditionalUnet1D(nn.Module):
                 block(2 * c_in, c_out), block(c_out, c_out),
                 nn.ConvTranspose1d(c_out, c_out, 4, stride=2, padding=1),
             ]))
-        self.final = nn.Sequential(_Conv1dBlock(dims[0], dims[0], kernel_size, n_groups),
+        self.final = nn.Sequential(_Conv1dBlock(dims[0], dims[0], kernel_size, n_groups,
+                                                activation),
                                    nn.Conv1d(dims[0], int(action_dim), 1))
 
     def forward(self, sample: torch.Tensor, k: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:

@@ -268,6 +268,16 @@ def test_goal_relative_state_roundtrip_and_errors(tmp_path: Path) -> None:
                         goal_relative=True)
 
 
+def test_silu_activation_roundtrip(tmp_path: Path) -> None:
+    pol = _policy(activation="silu")
+    assert any(isinstance(m, torch.nn.SiLU) for m in pol.net.modules())
+    assert not any(isinstance(m, torch.nn.Mish) for m in pol.net.modules())
+    loaded = load_policy(pol.save(tmp_path / "silu.pt"), "dp")
+    assert isinstance(loaded, DiffusionPolicy) and loaded.activation == "silu"
+    with pytest.raises(ValueError, match="activation"):
+        _policy(activation="relu6")
+
+
 def test_old_design_file_is_refused(tmp_path: Path) -> None:
     old_meta = {"obs_dim": 2, "goal_dim": 2, "action_dim": 5, "hidden": [32, 32],
                 "num_train_steps": 100, "inference_steps": 10, "eta": 0.0, "embed_dim": 32,
