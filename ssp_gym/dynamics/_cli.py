@@ -9,6 +9,11 @@ Typical use::
     ssp-gym train-dynamics --dataset ssp/NeedleReach/expert-v0 --out reach.pt
     ssp-gym train-dynamics --dataset ssp/NeedleReach/expert-v0 --out reach-pos.pt --position-only
     ssp-gym make-pretrained                                          # every task, both models
+    ssp-gym make-pretrained --policies                 # the shipped DEX / DP / BC policies
+
+``make-pretrained --policies`` is :func:`ssp_gym.policies.make_pretrained.make_pretrained_policies`
+(and ``--import-run`` its :func:`~ssp_gym.policies.make_pretrained.import_run`); it is
+registered here because one subcommand makes both kinds of shipped files.
 """
 
 from __future__ import annotations
@@ -120,7 +125,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "summary.json."
         ),
     )
-    p.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), help="env ids (default all)")
+    p.add_argument("--tasks", nargs="+", default=None,
+                   help="env ids (default: every task); with --policies also bare task names "
+                   "(default NeedleReach NeedlePick GauzeRetrieve PegTransfer)")
     p.add_argument("--episodes", type=positive_int, default=100,
                    help="expert demos to train on (100)")
     p.add_argument("--train-extra", type=int, default=25,
@@ -140,7 +147,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--root", default=None, help="keep the datasets here (default: temporary)")
     p.add_argument("--out-dir", default=None,
-                   help="output folder (default: the package's ssp_gym/dynamics/pretrained)")
+                   help="output folder (default: the package's ssp_gym/dynamics/pretrained; "
+                   "with --policies ssp_gym/policies/pretrained, or $SSP_GYM_PRETRAINED_DIR)")
     p.add_argument("--threads", type=positive_int, default=1)
     p.add_argument("--policies-dir", default=None,
                    help="folder of trained policies (<dir>/dex-<Task>-v0/policy.pt, "
@@ -155,7 +163,55 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="keep the weights of the models in --out-dir; recompute their bounds "
                         "and coverage")
     p.add_argument("--no-progress", action="store_true")
+    _add_policy_args(p)
+    _DYNAMICS_ONLY.update({dest: p.get_default(dest) for dest in _DYNAMICS_ONLY})
     p.set_defaults(func=_cmd_make_pretrained)
+
+
+#: ``make-pretrained`` options of the dynamics models only -> their defaults (filled by
+#: :func:`register`); giving one with ``--policies`` is an error.
+_DYNAMICS_ONLY: dict[str, Any] = dict.fromkeys(
+    ("episodes", "train_extra", "calibration_episodes", "fresh_episodes", "coverage_level",
+     "behaviour_noise", "steps", "epochs", "action_noise", "policies_dir",
+     "coverage_confidence", "coverage_only", "recalibrate"))
+#: ``make-pretrained`` options of ``--policies`` only (default ``None`` / ``False``).
+_POLICY_ONLY: tuple[str, ...] = ("algos", "steps_dex", "steps_dp", "steps_bc", "demos",
+                                 "runs_dir", "eval_episodes", "force", "import_run", "algo",
+                                 "task")
+
+
+def _add_policy_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group(
+        "pretrained policies (--policies)",
+        "Train DEX, the diffusion policy and BC per task at the paper's budgets with `ssp-gym "
+        "train`, store float16 copies as <algo>-<Task>.pt, evaluate each on 20 held-out "
+        "episodes (bare; DEX and DP also under the safety filter with each default zone) and "
+        "record everything in summary.json. Pairs already made are skipped (--force remakes "
+        "them). --root keeps the demonstrations, --seed seeds the trainings.")
+    g.add_argument("--policies", action="store_true",
+                   help="make the shipped policies instead of the dynamics models")
+    g.add_argument("--algos", nargs="+", choices=("dex", "dp", "bc"), default=None,
+                   help="algorithms (default dex dp bc)")
+    g.add_argument("--steps-dex", type=positive_int, default=None,
+                   help="DEX env steps (default 100000)")
+    g.add_argument("--steps-dp", type=positive_int, default=None,
+                   help="diffusion-policy gradient steps (default 20000)")
+    g.add_argument("--steps-bc", type=positive_int, default=None,
+                   help="BC gradient steps (default 4000)")
+    g.add_argument("--demos", type=positive_int, default=None,
+                   help="expert demonstrations per task (default 100)")
+    g.add_argument("--runs-dir", default=None,
+                   help="where the training output dirs go (default runs/pretrained)")
+    g.add_argument("--eval-episodes", type=positive_int, default=None,
+                   help="held-out evaluation episodes per setting (default 20)")
+    g.add_argument("--force", action="store_true", help="remake pairs that exist already")
+    g.add_argument("--import-run", default=None, metavar="DIR",
+                   help="instead of training: compact, evaluate and record the policy.pt of "
+                   "this `ssp-gym train` output dir (needs --algo and --task)")
+    g.add_argument("--algo", choices=("dex", "dp", "bc"), default=None,
+                   help="with --import-run: the run's algorithm")
+    g.add_argument("--task", default=None,
+                   help="with --import-run: the run's task (env id or bare name)")
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
@@ -265,8 +321,13 @@ def _cmd_make_pretrained(args: argparse.Namespace) -> int:
     from ssp_gym.dynamics.make_pretrained import make_pretrained
     from ssp_gym.dynamics.pretrained_models import PRETRAINED_DIR
 
+    if args.policies:
+        return _cmd_make_pretrained_policies(args)
+    given = [dest for dest in _POLICY_ONLY if getattr(args, dest) not in (None, False)]
+    if given:
+        raise ValueError(f"{_flags(given)} only apply with --policies")
     make_pretrained(
-        args.tasks, Path(args.out_dir) if args.out_dir else PRETRAINED_DIR,
+        args.tasks or list(ALL_TASKS), Path(args.out_dir) if args.out_dir else PRETRAINED_DIR,
         episodes=args.episodes, steps=args.steps, epochs=args.epochs,
         action_noise=args.action_noise, train_extra=args.train_extra,
         calibration_episodes=args.calibration_episodes, fresh_episodes=args.fresh_episodes,
@@ -274,5 +335,47 @@ def _cmd_make_pretrained(args: argparse.Namespace) -> int:
         root=args.root, threads=args.threads, policies_dir=args.policies_dir,
         confidence=args.coverage_confidence or None, coverage_only=args.coverage_only,
         recalibrate=args.recalibrate, progress=not args.no_progress,
+    )
+    return 0
+
+
+def _flags(dests: list[str]) -> str:
+    return ", ".join("--" + d.replace("_", "-") for d in dests)
+
+
+def _cmd_make_pretrained_policies(args: argparse.Namespace) -> int:
+    from ssp_gym.policies.make_pretrained import (
+        EVAL_EPISODES,
+        import_run,
+        make_pretrained_policies,
+    )
+    from ssp_gym.policies.pretrained import PRETRAINED_ALGOS, PRETRAINED_TASKS
+
+    given = [d for d, default in _DYNAMICS_ONLY.items() if getattr(args, d) != default]
+    if given:
+        raise ValueError(f"{_flags(given)} only apply to the dynamics models, not --policies")
+    episodes = args.eval_episodes or EVAL_EPISODES
+    if args.import_run is not None:
+        if args.algo is None or args.task is None:
+            raise ValueError("--import-run needs --algo and --task (the run's algorithm and "
+                             "task)")
+        extra = [d for d in ("algos", "tasks", "steps_dex", "steps_dp", "steps_bc", "demos",
+                             "runs_dir", "force") if getattr(args, d) not in (None, False)]
+        if extra:
+            raise ValueError(f"{_flags(extra)} do not apply to --import-run (the run is "
+                             "already trained)")
+        import_run(args.import_run, args.algo, args.task, out_dir=args.out_dir,
+                   episodes=episodes)
+        return 0
+    if args.algo is not None or args.task is not None:
+        raise ValueError("--algo and --task go with --import-run; to train, use --algos and "
+                         "--tasks")
+    steps = {a: getattr(args, f"steps_{a}") for a in ("dex", "dp", "bc")
+             if getattr(args, f"steps_{a}") is not None}
+    make_pretrained_policies(
+        args.algos or list(PRETRAINED_ALGOS), args.tasks or list(PRETRAINED_TASKS),
+        args.out_dir, steps=steps, seed=args.seed, demos=args.demos or 100,
+        runs_dir=args.runs_dir or "runs/pretrained", episodes=episodes, force=args.force,
+        demo_root=args.root, threads=args.threads, progress=not args.no_progress,
     )
     return 0

@@ -4,7 +4,9 @@
 * :class:`DiffusionPolicy` (DDPM over actions) and :class:`BCPolicy` (behaviour cloning),
   trained on Minari demonstrations (:func:`demonstrations`);
 * :class:`CLFPolicy`, the CLF-QP path follower on the learned dynamics;
-* :func:`make_sb3`: SAC/DDPG/TD3 + HER baselines, :class:`SB3Policy` around any SB3 actor.
+* :func:`make_sb3`: SAC/DDPG/TD3 + HER baselines, :class:`SB3Policy` around any SB3 actor;
+* :func:`load_pretrained`: the shipped DEX / diffusion / BC policies of each task
+  (:func:`available_pretrained` lists them; :mod:`ssp_gym.policies.make_pretrained` makes them).
 
 Every policy has ``predict(obs, state=None, episode_start=None, deterministic=True) ->
 (action, state)`` and ``save(path)``; :func:`load_policy` reads any of them back (safe format,
@@ -31,6 +33,8 @@ _EXPORTS: dict[str, str] = {
     "ALGOS": "evaluation", "EvalResult": "evaluation", "evaluate_policy": "evaluation",
     "load_policy": "evaluation", "make_env": "evaluation",
     "SB3_ALGOS": "sb3", "SB3Policy": "sb3", "make_sb3": "sb3",
+    "available_pretrained": "pretrained", "load_pretrained": "pretrained",
+    "save_compact": "pretrained",
     "DEFAULT_STEPS": "training", "TrainResult": "training", "train_policy": "training",
 }
 
@@ -52,13 +56,16 @@ __all__ = [
     "SB3Policy",
     "SB3_ALGOS",
     "TrainResult",
+    "available_pretrained",
     "cosine_schedule",
     "demonstrations",
     "evaluate_policy",
     "load_policy",
+    "load_pretrained",
     "make_env",
     "make_sb3",
     "prefill_her_buffer",
+    "save_compact",
     "train_bc",
     "train_diffusion",
     "train_policy",
@@ -83,6 +90,7 @@ if TYPE_CHECKING:
         load_policy,
         make_env,
     )
+    from ssp_gym.policies.pretrained import available_pretrained, load_pretrained, save_compact
     from ssp_gym.policies.sb3 import SB3_ALGOS, SB3Policy, make_sb3
     from ssp_gym.policies.training import DEFAULT_STEPS, TrainResult, train_policy
 

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import json
+import shlex
+from collections.abc import Mapping
+from typing import Any
 
 from ssp_gym.cli_args import json_dumps, nogo_arg, non_negative_int, positive_int
 
-__all__ = ["register"]
+__all__ = ["register", "train_command"]
 
 _TRAIN_ALGOS = ("dex", "dp", "bc", "sac", "ddpg", "td3", "clf", "ppo")
 #: Algorithms whose policy file ``--sb3-zip`` / ``export`` turn into an SB3 model zip.
@@ -77,6 +81,46 @@ def _dp_kwargs(args: argparse.Namespace) -> dict[str, object]:
     return given
 
 
+def train_command(summary: Mapping[str, Any]) -> str:
+    """The ``ssp-gym train`` command line of the run whose ``summary.json`` is ``summary``.
+
+    Rebuilt from the settings the summary records (algorithm, env, zones, safety, budget,
+    demonstrations, seed and the diffusion-policy options), i.e. everything that decides the
+    trained policy; output, logging and resume options are left out.
+
+    Raises:
+        ValueError: the summary lacks the algorithm or env, or records constructor arguments
+            (``algo_kwargs``) that no ``ssp-gym train`` option sets (a run made from Python).
+    """
+    try:
+        parts = ["ssp-gym", "train", "--algo", str(summary["algo"]), "--env",
+                 str(summary["env_id"])]
+    except KeyError as exc:
+        raise ValueError(f"a training summary.json must record {exc}") from None
+    if summary.get("nogo") is not None:
+        nogo = summary["nogo"]
+        parts += ["--nogo", nogo if isinstance(nogo, str) else json.dumps(nogo)]
+    if summary.get("safety"):
+        parts.append("--safety")
+    for key in ("steps", "demos", "seed"):
+        if summary.get(key) is not None:
+            parts += [f"--{key}", str(summary[key])]
+    option_of = {field: opt for opt, field in _DP_OPTIONS.items()}
+    extra = summary.get("algo_kwargs") or {}
+    if str(summary["algo"]) != "dp" and extra or set(extra) - set(option_of):
+        raise ValueError(f"the run's algo_kwargs {sorted(extra)} have no ssp-gym train option "
+                         f"(only the dp options {sorted(_DP_OPTIONS)} do)")
+    for field_name, value in sorted(extra.items()):
+        flag = "--" + option_of[field_name].replace("_", "-")
+        if isinstance(value, bool):
+            parts.append(flag if value else "--no-" + flag[2:])
+        elif isinstance(value, (list, tuple)):
+            parts += [flag, ",".join(str(v) for v in value)]
+        else:
+            parts += [flag, str(value)]
+    return shlex.join(parts)
+
+
 def _add_env_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env", required=True, help="SSP env id, e.g. SSP/NeedleReach-v0")
     p.add_argument("--nogo", type=nogo_arg, default=None,
@@ -142,10 +186,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     e = subparsers.add_parser(
         "evaluate", help="evaluate a trained policy (success, collisions, margins)",
-        description="Roll out a policy file and print success with and without violation, "
-        "the collision rate and the minimum safe margins.",
+        description="Roll out a policy file (--policy) or a shipped pretrained policy "
+        "(--pretrained) and print success with and without violation, the collision rate and "
+        "the minimum safe margins.",
     )
-    e.add_argument("--policy", required=True, help="policy file (OUT/policy.pt)")
+    which = e.add_mutually_exclusive_group(required=True)
+    which.add_argument("--policy", default=None, help="policy file (OUT/policy.pt)")
+    which.add_argument("--pretrained", default=None, metavar="ALGO",
+                       help="a shipped pretrained policy of the --env task instead: dex, dp or "
+                       "bc (read from $SSP_GYM_PRETRAINED_DIR when set)")
     e.add_argument("--algo", default=None, choices=_TRAIN_ALGOS,
                    help="expected algorithm (checked against the file)")
     _add_env_args(e)
@@ -192,7 +241,15 @@ def _evaluate(args: argparse.Namespace) -> int:
     from ssp_gym.policies.evaluation import evaluate_policy, load_policy, make_env
 
     torch.set_num_threads(1)  # one rollout of small nets: extra threads only add overhead
-    policy = load_policy(args.policy, args.algo)
+    if args.pretrained is not None:
+        from ssp_gym.policies.pretrained import load_pretrained
+
+        if args.algo is not None and args.algo != args.pretrained.lower():
+            raise ValueError(f"--algo {args.algo} contradicts --pretrained {args.pretrained}; "
+                             "--pretrained names the algorithm already")
+        policy = load_pretrained(args.pretrained, args.env)
+    else:
+        policy = load_policy(args.policy, args.algo)
     env = make_env(args.env, args.nogo, args.safety)
     try:
         res = evaluate_policy(policy, env, args.episodes, seed=args.seed)

@@ -9,6 +9,13 @@ File format (:func:`write_policy_file` / :func:`read_policy_file`): one ``torch.
 only a JSON string and a flat ``str -> Tensor`` dict, read back with
 ``torch.load(weights_only=True)``, so loading never unpickles code. The JSON carries the format
 name, its version, the algorithm and everything needed to rebuild the networks.
+
+Compact files (``write_policy_file(..., half_precision=True)``, :func:`compact_policy_file`): the
+large float tensors (the weight matrices, :data:`COMPACT_MIN_ELEMENTS` entries or more) are
+stored as float16, which halves the file; the header's ``"compact"`` entry names them with their
+original dtype and :func:`read_policy_file` casts them back, so every loader sees the same dtypes
+as from a full file. Small tensors (biases, normalisation statistics such as an observation mean
+in metres, whose float16 rounding would shift every normalised input) stay in full precision.
 """
 
 from __future__ import annotations
@@ -25,11 +32,13 @@ import numpy as np
 from ssp_gym.checkpoint_shapes import check_shapes_first
 
 __all__ = [
+    "COMPACT_MIN_ELEMENTS",
     "FILE_FORMAT",
     "FILE_VERSION",
     "OBS_KEYS",
     "Policy",
     "batch_obs",
+    "compact_policy_file",
     "flat_state",
     "goal_relative_state",
     "read_policy_file",
@@ -43,6 +52,10 @@ FILE_VERSION = 1
 #: The goal-dict entries a policy's state is made of, in this order (``achieved_goal`` is part of
 #: ``observation`` in every SSP task, and HER relabels ``desired_goal``).
 OBS_KEYS: tuple[str, ...] = ("observation", "desired_goal")
+#: A compact file stores float tensors with at least this many entries as float16.
+COMPACT_MIN_ELEMENTS = 256
+#: The largest finite float16 value: a tensor reaching it is kept in full precision.
+_FLOAT16_MAX = 65504.0
 
 
 def batch_obs(obs: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], bool]:
@@ -156,20 +169,52 @@ class Policy(ABC):
 
 
 def write_policy_file(
-    path: str | os.PathLike[str], algo: str, meta: dict[str, Any], tensors: dict[str, Any]
+    path: str | os.PathLike[str], algo: str, meta: dict[str, Any], tensors: dict[str, Any],
+    *, half_precision: bool = False,
 ) -> Path:
-    """``torch.save`` of ``{"meta": json, "tensors": {...}}`` (parents are created)."""
+    """``torch.save`` of ``{"meta": json, "tensors": {...}}`` (parents are created).
+
+    ``half_precision=True`` writes a compact file (see the module docstring): float32/float64
+    tensors of :data:`COMPACT_MIN_ELEMENTS` entries or more whose values fit float16 are stored
+    as float16 and read back in their original dtype. The file is written next to ``path`` and
+    renamed into place, so an interrupted write never leaves a truncated policy file.
+    """
     import torch
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    stored: dict[str, Any] = {}
+    compact: dict[str, str] = {}
+    for key, value in tensors.items():
+        value = value.detach().cpu().clone()
+        if (half_precision and value.dtype in (torch.float32, torch.float64)
+                and value.numel() >= COMPACT_MIN_ELEMENTS and bool(torch.isfinite(value).all())
+                and float(value.abs().max()) < _FLOAT16_MAX):
+            compact[key] = str(value.dtype).removeprefix("torch.")
+            value = value.to(torch.float16)
+        stored[key] = value
     header = {"format": FILE_FORMAT, "version": FILE_VERSION, "algo": algo, **meta}
-    payload = {
-        "meta": json.dumps(header),
-        "tensors": {k: v.detach().cpu().clone() for k, v in tensors.items()},
-    }
-    torch.save(payload, path)
+    header.pop("compact", None)  # the tensors of this file are listed afresh
+    if compact:
+        header["compact"] = {"dtype": "float16", "tensors": compact}
+    partial = path.with_name(path.name + ".partial")
+    torch.save({"meta": json.dumps(header), "tensors": stored}, partial)
+    os.replace(partial, path)
     return path
+
+
+def compact_policy_file(
+    src: str | os.PathLike[str], dst: str | os.PathLike[str]
+) -> Path:
+    """Write a compact copy of the policy file ``src`` to ``dst`` (same policy, float16 weights).
+
+    ``src`` may itself be compact (its tensors are then stored unchanged). ``dst`` may be
+    ``src``. Raises ``ValueError`` as :func:`read_policy_file` does.
+    """
+    meta, tensors = read_policy_file(src)
+    algo = meta["algo"]
+    rest = {k: v for k, v in meta.items() if k not in ("format", "version", "algo", "compact")}
+    return write_policy_file(dst, algo, rest, tensors, half_precision=True)
 
 
 def read_policy_file(
@@ -208,4 +253,25 @@ def read_policy_file(
     tensors = payload["tensors"]
     if not isinstance(tensors, dict):
         raise ValueError(f"{path}: corrupted tensor table")
+    if "compact" in meta:
+        tensors = _restore_compact(path, meta["compact"], tensors)
     return meta, tensors
+
+
+def _restore_compact(path: Path, compact: Any, tensors: dict[str, Any]) -> dict[str, Any]:
+    """The tensors of a compact file in their original dtypes (``ValueError`` if the header's
+    list does not fit the tensors)."""
+    import torch
+
+    names = compact.get("tensors") if isinstance(compact, dict) else None
+    if not isinstance(names, dict) or compact.get("dtype") != "float16":
+        raise ValueError(f"{path}: corrupted compact-storage header {compact!r:.80}")
+    out = dict(tensors)
+    for key, dtype in names.items():
+        value = out.get(key)
+        if (not isinstance(value, torch.Tensor) or value.dtype != torch.float16
+                or dtype not in ("float32", "float64")):
+            raise ValueError(f"{path}: the compact-storage header lists {key!r} as a float16 "
+                             f"copy of a {dtype!r} tensor, which the file does not hold")
+        out[key] = value.to(getattr(torch, dtype))
+    return out

@@ -1,0 +1,295 @@
+"""Making the shipped pretrained policies (``ssp-gym make-pretrained --policies``).
+
+For every task and algorithm (:data:`~ssp_gym.policies.pretrained.PRETRAINED_TASKS` x
+:data:`~ssp_gym.policies.pretrained.PRETRAINED_ALGOS`):
+
+1. **Train** with the entry point of ``ssp-gym train`` (:func:`~ssp_gym.policies.train_policy`)
+   at the paper's budget (:data:`PAPER_STEPS`) into ``<runs_dir>/<algo>-<Task>/``, on one torch
+   thread with the given seed, so the run is deterministic given its seed. A DEX training that
+   is cut off continues from its saved state when the command is started again.
+2. **Compact** the trained ``policy.pt`` into ``<out_dir>/<algo>-<Task>.pt`` (float16 weights,
+   :func:`~ssp_gym.policies.base.compact_policy_file`).
+3. **Evaluate** the compact file on :data:`EVAL_EPISODES` held-out episodes (reset seeds from
+   :data:`EVAL_SEED`, those of ``ssp-gym evaluate``; the demonstrations use seeds from 0): bare
+   (no zone), and for DEX and the diffusion policy under
+   :class:`~ssp_gym.wrappers.SafetyFilterWrapper` with each default zone
+   (:data:`SAFETY_ZONES`). The full-precision policy is evaluated bare as well
+   (``"bare-float32"``), so what float16 storage costs in success is on record.
+4. **Record** the pair in ``<out_dir>/summary.json`` (written after every pair): the command
+   that remakes it, the ``ssp-gym train`` command and settings of the run, the budget, the
+   seed, the file sizes (compact and full) and the evaluations.
+
+The command is resumable: a pair whose file and summary entry exist is skipped unless
+``force``. :func:`import_run` performs steps 2-4 for a run that ``ssp-gym train`` already made.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from ssp_gym.policies.pretrained import (
+    PRETRAINED_ALGOS,
+    PRETRAINED_TASKS,
+    SUMMARY_FILE,
+    env_id_of,
+    load_pretrained,
+    pretrained_root,
+    task_name,
+)
+
+__all__ = [
+    "EVAL_EPISODES",
+    "EVAL_SEED",
+    "PAPER_STEPS",
+    "SAFETY_ALGOS",
+    "SAFETY_ZONES",
+    "evaluate_pretrained",
+    "import_run",
+    "make_pretrained_policies",
+]
+
+#: The paper's budgets: env steps (DEX) or gradient steps (DP, BC).
+PAPER_STEPS: dict[str, int] = {"dex": 100_000, "dp": 20_000, "bc": 4_000}
+#: Held-out evaluation episodes per setting and the reset seed of the first one.
+EVAL_EPISODES = 20
+EVAL_SEED = 10_000
+#: The default zone shapes the filtered evaluations use, and the algorithms evaluated so.
+SAFETY_ZONES: tuple[str, ...] = ("cylinder", "sphere")
+SAFETY_ALGOS: tuple[str, ...] = ("dex", "dp")
+
+
+def evaluate_pretrained(
+    policy: Any, algo: str, env_id: str, *, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED,
+) -> dict[str, dict[str, Any]]:
+    """``{"bare": ..., "ssp-cylinder": ..., "ssp-sphere": ...}``: the
+    :class:`~ssp_gym.policies.EvalResult` dicts of ``policy`` without zones and, for
+    :data:`SAFETY_ALGOS`, under the safety filter with each of :data:`SAFETY_ZONES`."""
+    from ssp_gym.policies.evaluation import evaluate_policy, make_env
+
+    settings: list[tuple[str, Any, bool]] = [("bare", None, False)]
+    if algo in SAFETY_ALGOS:
+        settings += [(f"ssp-{zone}", zone, True) for zone in SAFETY_ZONES]
+    out: dict[str, dict[str, Any]] = {}
+    for name, nogo, safety in settings:
+        env = make_env(env_id, nogo, safety)
+        try:
+            out[name] = evaluate_policy(policy, env, episodes, seed=seed).as_dict()
+        finally:
+            env.close()
+    return out
+
+
+def _read_summary(out_dir: Path) -> dict[str, Any]:
+    path = out_dir / SUMMARY_FILE
+    if not path.is_file():
+        return {"policies": {}}
+    try:
+        summary = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} is not valid JSON ({exc}); repair or delete it") from exc
+    if not isinstance(summary, dict) or not isinstance(summary.get("policies"), dict):
+        raise ValueError(f"{path} is not a pretrained-policies summary (no 'policies' table)")
+    return summary
+
+
+def _write_summary(out_dir: Path, summary: dict[str, Any]) -> None:
+    from ssp_gym.cli_args import json_safe
+
+    path = out_dir / SUMMARY_FILE
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(json.dumps(json_safe(summary), indent=1, sort_keys=True) + "\n")
+    partial.replace(path)
+
+
+def import_run(
+    run_dir: str | Path,
+    algo: str,
+    task: str,
+    *,
+    out_dir: str | Path | None = None,
+    episodes: int = EVAL_EPISODES,
+    seed: int = EVAL_SEED,
+    command: str | None = None,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Compact, evaluate and record the ``policy.pt`` of an ``ssp-gym train`` output dir.
+
+    Args:
+        run_dir: the training's output directory (``policy.pt`` and ``summary.json``).
+        algo, task: the pair it becomes (``task``: env id or bare name); the run's
+            ``summary.json`` must name the same algorithm and task.
+        out_dir: the pretrained folder (default :func:`~ssp_gym.policies.pretrained.
+            pretrained_root`).
+        episodes, seed: the held-out evaluation (see the module docstring).
+        command: the command recorded as making this entry (default: the
+            ``ssp-gym make-pretrained --import-run`` one).
+
+    Returns:
+        The summary entry written under ``"<algo>-<Task>"``.
+
+    Raises:
+        ValueError: no ``policy.pt`` or ``summary.json`` in ``run_dir``, or a run of another
+            algorithm or task.
+    """
+    from ssp_gym.policies._cli import train_command
+    from ssp_gym.policies.base import compact_policy_file
+    from ssp_gym.policies.evaluation import evaluate_policy, load_policy, make_env
+
+    algo = algo.lower()
+    task = task_name(task)
+    env_id = env_id_of(task)
+    run = Path(run_dir)
+    source, run_summary_path = run / "policy.pt", run / "summary.json"
+    for path in (source, run_summary_path):
+        if not path.is_file():
+            raise ValueError(f"run_dir {run} has no {path.name}: pass the output directory of "
+                             "an `ssp-gym train` run")
+    run_summary = json.loads(run_summary_path.read_text())
+    if run_summary.get("algo") != algo or run_summary.get("env_id") != env_id:
+        raise ValueError(f"{run} is a {run_summary.get('algo')!r} run on "
+                         f"{run_summary.get('env_id')!r}, not {algo!r} on {env_id!r}")
+    out = pretrained_root(out_dir)
+    dst = out / f"{algo}-{task}.pt"
+    t0 = time.perf_counter()
+    full_policy = load_policy(source, algo)
+    compact_policy_file(source, dst)
+    policy = load_pretrained(algo, env_id, root=out)
+    evaluation = evaluate_pretrained(policy, algo, env_id, episodes=episodes, seed=seed)
+    env = make_env(env_id)
+    try:
+        evaluation["bare-float32"] = evaluate_policy(full_policy, env, episodes,
+                                                     seed=seed).as_dict()
+    finally:
+        env.close()
+    try:
+        train_cmd: str | None = train_command(run_summary)
+    except ValueError:
+        train_cmd = None  # made from Python with options the command line lacks: see settings
+    settings_keys = ("algo", "env_id", "nogo", "safety", "steps", "demos", "seed", "algo_kwargs",
+                     "wall_seconds", "seconds_per_10k_steps", "resumed_at_step")
+    entry = {
+        "algo": algo,
+        "env_id": env_id,
+        "file": dst.name,
+        "bytes": dst.stat().st_size,
+        "bytes_float32": source.stat().st_size,
+        "steps": run_summary.get("steps"),
+        "seed": run_summary.get("seed"),
+        "command": command or shlex.join(["ssp-gym", "make-pretrained", "--policies",
+                                          "--import-run", str(run), "--algo", algo,
+                                          "--task", task]),
+        "train_command": train_cmd,
+        "train_settings": {k: run_summary.get(k) for k in settings_keys},
+        "eval_episodes": episodes,
+        "eval_seed": seed,
+        "evaluation": evaluation,
+        "eval_seconds": round(time.perf_counter() - t0, 1),
+    }
+    summary = _read_summary(out)
+    summary["policies"][f"{algo}-{task}"] = entry
+    _write_summary(out, summary)
+    log(f"{algo}-{task}: {dst.name} ({entry['bytes']} B, float32 {entry['bytes_float32']} B); "
+        + "; ".join(f"{k} success {v['success']:.2f}, collisions {v['collision_rate']:.2f}"
+                    for k, v in evaluation.items()))
+    return entry
+
+
+def _finished_run(run: Path, algo: str, task: str, steps: int, seed: int, demos: int) -> bool:
+    """Whether ``run`` holds a completed training of exactly these settings (a command cut off
+    after the training, while evaluating, does not train again)."""
+    from ssp_gym.policies.resume import RESUME_FILE
+
+    path = run / "summary.json"
+    if not (run / "policy.pt").is_file() or not path.is_file() or (run / RESUME_FILE).exists():
+        return False
+    try:
+        done = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return False
+    want = {"algo": algo, "env_id": env_id_of(task), "steps": steps, "seed": seed,
+            "demos": demos, "nogo": None, "safety": False, "algo_kwargs": {}}
+    return isinstance(done, dict) and all(done.get(k) == v for k, v in want.items())
+
+
+def make_pretrained_policies(
+    algos: Sequence[str] = PRETRAINED_ALGOS,
+    tasks: Sequence[str] = PRETRAINED_TASKS,
+    out_dir: str | Path | None = None,
+    *,
+    steps: dict[str, int] | None = None,
+    seed: int = 0,
+    demos: int = 100,
+    runs_dir: str | Path = "runs/pretrained",
+    episodes: int = EVAL_EPISODES,
+    force: bool = False,
+    demo_root: str | Path | None = None,
+    threads: int = 1,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Train, compact, evaluate and record every (algorithm, task) pair (module docstring).
+
+    Args:
+        algos: algorithms among :data:`PAPER_STEPS`.
+        tasks: env ids or bare task names.
+        out_dir: the pretrained folder (default :func:`~ssp_gym.policies.pretrained.
+            pretrained_root`: the package's, or ``$SSP_GYM_PRETRAINED_DIR``).
+        steps: budget per algorithm, overriding :data:`PAPER_STEPS`.
+        seed: the training seed of every pair.
+        demos: expert demonstrations per task (DEX's expert data, BC / DP training data).
+        runs_dir: where the ``ssp-gym train`` output directories go.
+        episodes: held-out evaluation episodes per setting.
+        force: retrain the pairs that already have a file and a summary entry.
+        demo_root: Minari dataset root (default Minari's store).
+        threads: torch CPU threads of the trainings.
+        progress: show the trainings' progress bars.
+        log: receives one line per pair.
+
+    Returns:
+        The summary (as written to ``<out_dir>/summary.json``).
+    """
+    from ssp_gym.policies.training import train_policy
+
+    algos = [a.lower() for a in algos]
+    bad = [a for a in algos if a not in PAPER_STEPS]
+    if bad or not algos:
+        raise ValueError(f"algos must be among {sorted(PAPER_STEPS)}, got {list(algos)}")
+    budgets = {**PAPER_STEPS, **(steps or {})}
+    if set(budgets) != set(PAPER_STEPS) or min(budgets.values()) < 1:
+        raise ValueError(f"steps must map algorithms of {sorted(PAPER_STEPS)} to budgets >= 1, "
+                         f"got {steps!r}")
+    if episodes < 1 or demos < 1:
+        raise ValueError(f"episodes and demos must be >= 1, got {episodes} and {demos}")
+    names = [task_name(t) for t in tasks]
+    if not names:
+        raise ValueError("tasks must name at least one task")
+    out = pretrained_root(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for task in names:
+        for algo in algos:
+            key = f"{algo}-{task}"
+            if (not force and (out / f"{key}.pt").is_file()
+                    and key in _read_summary(out)["policies"]):
+                log(f"{key}: kept (file and summary entry exist; --force remakes it)")
+                continue
+            run = Path(runs_dir) / key
+            if force or not _finished_run(run, algo, task, budgets[algo], seed, demos):
+                train_policy(algo, env_id_of(task), steps=budgets[algo], demos=demos, seed=seed,
+                             out=run, eval_every=0, checkpoint_every=0, final_episodes=0,
+                             demo_root=demo_root, progress=progress, threads=threads,
+                             resume=False if force else "auto")
+            else:
+                log(f"{key}: reusing the finished training in {run}")
+            command = ["ssp-gym", "make-pretrained", "--policies", "--algos", algo, "--tasks",
+                       task, f"--steps-{algo}", str(budgets[algo]), "--seed", str(seed),
+                       "--demos", str(demos), "--eval-episodes", str(episodes)]
+            if out_dir is not None:
+                command += ["--out-dir", str(out)]
+            import_run(run, algo, task, out_dir=out, episodes=episodes,
+                       command=shlex.join(command), log=log)
+    return _read_summary(out)

@@ -1,0 +1,329 @@
+"""Pretrained policies: compact files, ``load_pretrained``, ``make-pretrained --policies`` and
+``evaluate --pretrained``, on tiny policies trained here (and the shipped ones when present)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ssp_gym  # noqa: F401
+from ssp_gym.cli import main
+from ssp_gym.policies import (
+    Demonstrations,
+    available_pretrained,
+    evaluate_policy,
+    load_policy,
+    load_pretrained,
+    save_compact,
+    train_policy,
+)
+from ssp_gym.policies.base import (
+    COMPACT_MIN_ELEMENTS,
+    compact_policy_file,
+    read_policy_file,
+    write_policy_file,
+)
+from ssp_gym.policies.make_pretrained import EVAL_SEED, import_run
+from ssp_gym.policies.pretrained import ENV_VAR, PRETRAINED_DIR, task_name
+
+ENV_ID = "SSP/NeedleReach-v0"
+#: Tiny trainings: a few gradient / env steps each (what is tested is the plumbing).
+TINY = {"bc": (20, None), "dp": (10, {"down_dims": [8, 16], "inference_steps": 3}),
+        "dex": (120, None)}
+
+
+@pytest.fixture(scope="session")
+def tiny_runs(tmp_path_factory: pytest.TempPathFactory, demo_root: Path,
+              reach_demos: Demonstrations) -> dict[str, Path]:
+    """``ssp-gym train`` output dirs of a tiny BC, DP and DEX on NeedleReach (2 demos)."""
+    del reach_demos  # the 10-episode dataset must exist before a 2-demo training reads it
+    base = tmp_path_factory.mktemp("runs")
+    runs = {}
+    for algo, (steps, kwargs) in TINY.items():
+        res = train_policy(algo, ENV_ID, steps=steps, demos=2, out=base / algo, eval_every=0,
+                           checkpoint_every=0, final_episodes=0, demo_root=demo_root,
+                           progress=False, algo_kwargs=kwargs)
+        runs[algo] = res.out
+    return runs
+
+
+@pytest.fixture(scope="session")
+def tiny_root(tmp_path_factory: pytest.TempPathFactory, tiny_runs: dict[str, Path]) -> Path:
+    """A pretrained folder holding the three tiny runs, imported with one evaluation episode."""
+    root = tmp_path_factory.mktemp("pretrained")
+    for algo, run in tiny_runs.items():
+        import_run(run, algo, ENV_ID, out_dir=root, episodes=1, log=lambda _: None)
+    return root
+
+
+def _observations(n: int = 6) -> list[dict[str, np.ndarray]]:
+    env = gym.make(ENV_ID)
+    out = []
+    obs, _ = env.reset(seed=5)
+    for _ in range(n):
+        out.append(obs)
+        obs, *_ = env.step(env.action_space.sample())
+    env.close()
+    return out
+
+
+# ------------------------------------------------------------------------- compact storage
+@pytest.mark.parametrize("algo", ["bc", "dex", "dp"])
+def test_compact_round_trip(algo: str, tiny_runs: dict[str, Path], tmp_path: Path) -> None:
+    full = tiny_runs[algo] / "policy.pt"
+    policy = load_policy(full, algo)
+    compact = save_compact(policy, tmp_path / f"{algo}.pt")
+    ratio = compact.stat().st_size / full.stat().st_size
+    assert 0.4 < ratio < 0.65, ratio  # float16 weights: about half the file
+    raw = torch.load(compact, weights_only=True)
+    halves = [k for k, v in raw["tensors"].items() if v.dtype == torch.float16]
+    assert halves and all(raw["tensors"][k].numel() >= COMPACT_MIN_ELEMENTS for k in halves)
+    assert set(halves) == set(json.loads(raw["meta"])["compact"]["tensors"])
+    _, tensors = read_policy_file(compact)  # read back in the original dtypes
+    _, originals = read_policy_file(full)
+    assert {k: v.dtype for k, v in tensors.items()} == {k: v.dtype for k, v in originals.items()}
+    small = [k for k, v in originals.items() if v.is_floating_point() and k not in halves]
+    assert small and all(torch.equal(tensors[k], originals[k]) for k in small)
+    loaded = load_policy(compact, algo)
+    for obs in _observations():
+        a = policy.predict(obs, episode_start=np.array([True]))[0]
+        b = loaded.predict(obs, episode_start=np.array([True]))[0]
+        assert np.abs(a - b).max() < 5e-3  # float16 rounding: about 1e-4 here
+    # compacting again is lossless: the float16 values are stored unchanged
+    again = compact_policy_file(compact, tmp_path / "again.pt")
+    _, twice = read_policy_file(again)
+    assert all(torch.equal(twice[k], tensors[k]) for k in tensors)
+
+
+def test_compact_keeps_out_of_range_tensors(tmp_path: Path) -> None:
+    big = torch.full((COMPACT_MIN_ELEMENTS,), 1e5)
+    path = write_policy_file(tmp_path / "x.pt", "bc", {}, {"big": big,
+                                                           "w": torch.ones(COMPACT_MIN_ELEMENTS)},
+                             half_precision=True)
+    raw = torch.load(path, weights_only=True)
+    assert raw["tensors"]["big"].dtype == torch.float32  # 1e5 does not fit float16
+    assert raw["tensors"]["w"].dtype == torch.float16
+    assert not path.with_name("x.pt.partial").exists()
+
+
+def test_corrupted_compact_header(tiny_runs: dict[str, Path], tmp_path: Path) -> None:
+    compact = compact_policy_file(tiny_runs["bc"] / "policy.pt", tmp_path / "bc.pt")
+    raw = torch.load(compact, weights_only=True)
+    meta = json.loads(raw["meta"])
+    meta["compact"]["tensors"]["net.missing"] = "float32"
+    torch.save({"meta": json.dumps(meta), "tensors": raw["tensors"]}, compact)
+    with pytest.raises(ValueError, match="compact-storage header lists 'net.missing'"):
+        read_policy_file(compact)
+
+
+# ------------------------------------------------------------------ import and summary.json
+def test_import_run_writes_files_and_summary(tiny_root: Path, tiny_runs: dict[str, Path]) -> None:
+    summary = json.loads((tiny_root / "summary.json").read_text())
+    entries = summary["policies"]
+    assert set(entries) == {"bc-NeedleReach", "dp-NeedleReach", "dex-NeedleReach"}
+    bc = entries["bc-NeedleReach"]
+    assert bc["train_command"] == ("ssp-gym train --algo bc --env SSP/NeedleReach-v0 "
+                                   "--steps 20 --demos 2 --seed 0")
+    assert entries["dp-NeedleReach"]["train_command"].endswith(
+        "--seed 0 --down-dims 8,16 --inference-steps 3")
+    assert bc["command"].startswith("ssp-gym make-pretrained --policies --import-run ")
+    for key, entry in entries.items():
+        algo = key.split("-")[0]
+        assert (tiny_root / entry["file"]).stat().st_size == entry["bytes"]
+        assert entry["bytes"] < 0.65 * entry["bytes_float32"]
+        assert entry["bytes_float32"] == (tiny_runs[algo] / "policy.pt").stat().st_size
+        assert entry["steps"] == TINY[algo][0] and entry["seed"] == 0
+        assert entry["eval_episodes"] == 1 and entry["eval_seed"] == EVAL_SEED
+        zones = {"ssp-cylinder", "ssp-sphere"} if algo in ("dex", "dp") else set()
+        assert set(entry["evaluation"]) == {"bare", "bare-float32"} | zones
+        for setting, res in entry["evaluation"].items():
+            assert res["episodes"] == 1
+            if setting.startswith("ssp-"):
+                assert res["min_safe_margin"] is not None  # a zone was there
+            else:
+                assert res["min_safe_margin"] is None  # no zone: inf, written as null
+
+
+def test_import_run_refuses_mismatched_runs(tiny_runs: dict[str, Path], tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="is a 'bc' run on 'SSP/NeedleReach-v0', not 'dp'"):
+        import_run(tiny_runs["bc"], "dp", "NeedleReach", out_dir=tmp_path, episodes=1)
+    with pytest.raises(ValueError, match="not 'bc' on 'SSP/NeedlePick-v0'"):
+        import_run(tiny_runs["bc"], "bc", "NeedlePick", out_dir=tmp_path, episodes=1)
+    with pytest.raises(ValueError, match="has no policy.pt"):
+        import_run(tmp_path, "bc", "NeedleReach", out_dir=tmp_path, episodes=1)
+
+
+# --------------------------------------------------------------------------- load_pretrained
+def test_available_and_load(tiny_root: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (tiny_root / "notes.pt").write_bytes(b"")  # not <algo>-<Task>.pt: ignored
+    want = [("bc", ENV_ID), ("dex", ENV_ID), ("dp", ENV_ID)]
+    assert available_pretrained(tiny_root) == want
+    obs = _observations(1)[0]
+    for algo, env_id in want:
+        for name in (env_id, "NeedleReach", "NeedleReach-v0"):
+            policy = load_pretrained(algo.upper() if name == "NeedleReach" else algo, name,
+                                     root=tiny_root)
+            action, _ = policy.predict(obs)
+            assert action.shape == (5,) and np.all(np.abs(action) <= 1.0)
+    monkeypatch.setenv(ENV_VAR, str(tiny_root))
+    assert available_pretrained() == want
+    assert load_pretrained("bc", ENV_ID).predict(obs)[0].shape == (5,)
+    monkeypatch.setenv(ENV_VAR, str(tiny_root / "nowhere"))
+    assert available_pretrained() == []
+
+
+def test_unknown_pair_lists_the_available_ones(tiny_root: Path) -> None:
+    with pytest.raises(ValueError) as exc:
+        load_pretrained("bc", "SSP/PegTransfer-v0", root=tiny_root)
+    text = str(exc.value)
+    assert "no pretrained 'bc' policy for 'PegTransfer'" in text
+    assert "bc NeedleReach, dex NeedleReach, dp NeedleReach" in text
+    assert "ssp-gym make-pretrained --policies --algos bc --tasks PegTransfer" in text
+    with pytest.raises(ValueError, match="available .* pairs: none"):
+        load_pretrained("dex", ENV_ID, root=tiny_root / "empty")
+    with pytest.raises(ValueError, match="not an SSP task"):
+        load_pretrained("dex", "SSP/NoSuchTask-v0", root=tiny_root)
+    with pytest.raises(ValueError, match="algo must be"):
+        load_pretrained("", ENV_ID, root=tiny_root)
+    assert task_name("SSP/GauzeRetrieve-v0") == task_name("GauzeRetrieve") == "GauzeRetrieve"
+
+
+def _copy_root(tiny_root: Path, tmp_path: Path) -> Path:
+    root = tmp_path / "pretrained"
+    shutil.copytree(tiny_root, root)
+    return root
+
+
+def test_broken_files_say_how_to_regenerate(tiny_root: Path, tmp_path: Path) -> None:
+    root = _copy_root(tiny_root, tmp_path)
+    redo = f"ssp-gym make-pretrained --policies --algos {{}} --tasks NeedleReach --out-dir {root}"
+    (root / "bc-NeedleReach.pt").write_bytes(b"\x00 not a policy file" * 20)
+    with pytest.raises(ValueError, match="not a readable") as exc:
+        load_pretrained("bc", ENV_ID, root=root)
+    assert redo.format("bc") in str(exc.value)
+    # a diffusion policy of another design (its dp_format)
+    meta, tensors = read_policy_file(root / "dp-NeedleReach.pt")
+    meta["dp_format"] = -1
+    rest = {k: v for k, v in meta.items() if k not in ("format", "version", "algo")}
+    write_policy_file(root / "dp-NeedleReach.pt", "dp", rest, tensors)
+    with pytest.raises(ValueError, match="earlier ssp-gym design") as exc:
+        load_pretrained("dp", ENV_ID, root=root)
+    assert redo.format("dp") in str(exc.value)
+    # tensors that do not fit the declared layers
+    meta, tensors = read_policy_file(root / "dex-NeedleReach.pt")
+    key = next(k for k in tensors if k.startswith("actor.mu.0.weight"))
+    tensors[key] = tensors[key][:-1]
+    rest = {k: v for k, v in meta.items() if k not in ("format", "version", "algo")}
+    write_policy_file(root / "dex-NeedleReach.pt", "dex", rest, tensors)
+    with pytest.raises(ValueError, match="does not load with this ssp-gym") as exc:
+        load_pretrained("dex", ENV_ID, root=root)
+    assert redo.format("dex") in str(exc.value)
+
+
+def test_a_file_for_other_observations_is_refused(tiny_root: Path, tmp_path: Path) -> None:
+    root = _copy_root(tiny_root, tmp_path)
+    shutil.copy(root / "bc-NeedleReach.pt", root / "bc-PegTransfer.pt")
+    with pytest.raises(ValueError, match="the task changed since the file was made") as exc:
+        load_pretrained("bc", "PegTransfer", root=root)
+    assert "--algos bc --tasks PegTransfer" in str(exc.value)
+    shutil.copy(root / "dp-NeedleReach.pt", root / "bc-NeedleReach.pt")
+    with pytest.raises(ValueError, match="holds a 'dp' policy, not 'bc'"):
+        load_pretrained("bc", ENV_ID, root=root)
+
+
+# -------------------------------------------------------------------------- command lines
+def test_evaluate_pretrained_cli(tiny_root: Path, monkeypatch: pytest.MonkeyPatch,
+                                 capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv(ENV_VAR, str(tiny_root))
+    rc = main(["evaluate", "--pretrained", "dex", "--env", ENV_ID, "--nogo", "cylinder",
+               "--safety", "--episodes", "1", "--json"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["episodes"] == 1 and res["min_safe_margin"] is not None
+    # the same numbers as evaluating the file itself
+    from ssp_gym.policies import make_env
+
+    env = make_env(ENV_ID, "cylinder", True)
+    direct = evaluate_policy(load_policy(tiny_root / "dex-NeedleReach.pt"), env, 1,
+                             seed=10_000).as_dict()
+    env.close()
+    assert res["success"] == direct["success"]
+    assert res["min_safe_margin"] == pytest.approx(direct["min_safe_margin"])
+    assert main(["evaluate", "--pretrained", "dp", "--algo", "dex", "--env", ENV_ID]) == 2
+    assert "contradicts --pretrained" in capsys.readouterr().err
+    assert main(["evaluate", "--pretrained", "bc", "--env", "SSP/PegTransfer-v0"]) == 2
+    assert "bc NeedleReach" in capsys.readouterr().err
+    for argv in (["--policy", "x.pt", "--pretrained", "bc"], []):
+        with pytest.raises(SystemExit) as exc:
+            main(["evaluate", "--env", ENV_ID, *argv])
+        assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "not allowed with argument" in err and "one of the arguments" in err
+
+
+def test_make_pretrained_policies_cli(demo_root: Path, tiny_runs: dict[str, Path],
+                                      tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, runs = tmp_path / "out", tmp_path / "runs"
+    argv = ["make-pretrained", "--policies", "--algos", "bc", "--tasks", "NeedleReach",
+            "--steps-bc", "10", "--demos", "2", "--eval-episodes", "1", "--out-dir", str(out),
+            "--runs-dir", str(runs), "--root", str(demo_root), "--no-progress"]
+    assert main(argv) == 0
+    entry = json.loads((out / "summary.json").read_text())["policies"]["bc-NeedleReach"]
+    assert entry["steps"] == 10 and (runs / "bc-NeedleReach" / "policy.pt").is_file()
+    assert entry["command"] == (
+        "ssp-gym make-pretrained --policies --algos bc --tasks NeedleReach --steps-bc 10 "
+        f"--seed 0 --demos 2 --eval-episodes 1 --out-dir {out}")
+    assert load_pretrained("bc", "NeedleReach", root=out).predict(_observations(1)[0])[0].shape \
+        == (5,)
+    stamp = (out / "bc-NeedleReach.pt").stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(argv) == 0  # resumable: a pair already made is kept
+    assert "kept" in capsys.readouterr().out
+    assert (out / "bc-NeedleReach.pt").stat().st_mtime_ns == stamp
+    # --import-run records a run trained elsewhere next to it
+    assert main(["make-pretrained", "--policies", "--import-run", str(tiny_runs["dex"]),
+                 "--algo", "dex", "--task", ENV_ID, "--eval-episodes", "1", "--out-dir",
+                 str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())["policies"]
+    assert set(summary) == {"bc-NeedleReach", "dex-NeedleReach"}
+    assert summary["dex-NeedleReach"]["train_command"].startswith("ssp-gym train --algo dex")
+    assert available_pretrained(out) == [("bc", ENV_ID), ("dex", ENV_ID)]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--policies", "--epochs", "3"], "--epochs only apply to the dynamics models"),
+    (["--algos", "bc"], "--algos only apply with --policies"),
+    (["--policies", "--import-run", "x"], "--import-run needs --algo and --task"),
+    (["--policies", "--import-run", "x", "--algo", "bc", "--task", "NeedleReach", "--force"],
+     "--force do not apply to --import-run"),
+    (["--policies", "--algo", "bc"], "--algo and --task go with --import-run"),
+    (["--policies", "--tasks", "Nope"], "not an SSP task"),
+])
+def test_make_pretrained_policies_bad_arguments(argv: list[str], message: str, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["make-pretrained", *argv, "--out-dir", str(tmp_path)]) == 2
+    assert message in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------- the shipped policies
+_SHIPPED = available_pretrained(PRETRAINED_DIR)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _SHIPPED, reason="no policies shipped in ssp_gym/policies/pretrained "
+                    "(ssp-gym make-pretrained --policies makes them)")
+@pytest.mark.parametrize("algo, env_id", _SHIPPED or [("none", "none")])
+def test_shipped_policy_succeeds(algo: str, env_id: str) -> None:
+    policy = load_pretrained(algo, env_id, root=PRETRAINED_DIR)
+    env = gym.make(env_id)
+    try:
+        res = evaluate_policy(policy, env, 3, seed=EVAL_SEED)
+    finally:
+        env.close()
+    assert res.success >= 2 / 3, f"{algo} on {env_id}: success {res.success:.2f} on 3 episodes"
