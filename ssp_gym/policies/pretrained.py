@@ -74,7 +74,9 @@ def pretrained_root(root: str | os.PathLike[str] | None = None) -> Path:
 
 def task_name(env_id: str) -> str:
     """The bare task of an env id: ``"SSP/NeedlePick-v0"``, ``"NeedlePick-v0"`` and
-    ``"NeedlePick"`` all give ``"NeedlePick"``.
+    ``"NeedlePick"`` all give ``"NeedlePick"``. A registered safe variant
+    (``"SSP/SafeNeedlePick-v0"``, the task under the safety filter) gives its task too: the
+    policies act on the same observations.
 
     Raises:
         ValueError: not a registered SSP task.
@@ -88,6 +90,9 @@ def task_name(env_id: str) -> str:
                          f"{env_id!r}")
     name = env_id.removeprefix("SSP/")
     name = name.rsplit("-v", 1)[0] if "-v" in name else name
+    if name.startswith("Safe") and env_id_of(name) in gym.registry and \
+            env_id_of(name[4:]) in gym.registry:
+        name = name[4:]
     if env_id_of(name) not in gym.registry:
         tasks = sorted(k.removeprefix("SSP/").rsplit("-v", 1)[0] for k in gym.registry
                        if k.startswith("SSP/"))

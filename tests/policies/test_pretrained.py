@@ -192,6 +192,7 @@ def test_unknown_pair_lists_the_available_ones(tiny_root: Path) -> None:
     with pytest.raises(ValueError, match="algo must be"):
         load_pretrained("", ENV_ID, root=tiny_root)
     assert task_name("SSP/GauzeRetrieve-v0") == task_name("GauzeRetrieve") == "GauzeRetrieve"
+    assert task_name("SSP/SafeGauzeRetrieve-v0") == "GauzeRetrieve"  # the filtered variant
 
 
 def _copy_root(tiny_root: Path, tmp_path: Path) -> Path:
@@ -286,6 +287,22 @@ def test_make_pretrained_policies_cli(demo_root: Path, tiny_runs: dict[str, Path
     assert main(argv) == 0  # resumable: a pair already made is kept
     assert "kept" in capsys.readouterr().out
     assert (out / "bc-NeedleReach.pt").stat().st_mtime_ns == stamp
+    # another folder, same runs: the finished training is compacted again, not retrained
+    run_stamp = (runs / "bc-NeedleReach" / "policy.pt").stat().st_mtime_ns
+    other = ["--out-dir" if a == str(out) else a for a in argv]
+    other[other.index("--out-dir") + 1] = str(tmp_path / "other")
+    assert main(other) == 0
+    assert "reusing the finished training" in capsys.readouterr().out
+    assert (runs / "bc-NeedleReach" / "policy.pt").stat().st_mtime_ns == run_stamp
+    assert (tmp_path / "other" / "bc-NeedleReach.pt").read_bytes() == \
+        (out / "bc-NeedleReach.pt").read_bytes()
+    # --force trains again (deterministically: the same weights)
+    assert main([*argv, "--force"]) == 0
+    assert (runs / "bc-NeedleReach" / "policy.pt").stat().st_mtime_ns != run_stamp
+    assert "kept" not in capsys.readouterr().out
+    _, before = read_policy_file(tmp_path / "other" / "bc-NeedleReach.pt")
+    _, after = read_policy_file(out / "bc-NeedleReach.pt")
+    assert all(torch.equal(before[k], after[k]) for k in before)
     # --import-run records a run trained elsewhere next to it
     assert main(["make-pretrained", "--policies", "--import-run", str(tiny_runs["dex"]),
                  "--algo", "dex", "--task", ENV_ID, "--eval-episodes", "1", "--out-dir",
@@ -294,6 +311,20 @@ def test_make_pretrained_policies_cli(demo_root: Path, tiny_runs: dict[str, Path
     assert set(summary) == {"bc-NeedleReach", "dex-NeedleReach"}
     assert summary["dex-NeedleReach"]["train_command"].startswith("ssp-gym train --algo dex")
     assert available_pretrained(out) == [("bc", ENV_ID), ("dex", ENV_ID)]
+
+
+def test_make_pretrained_without_policies_still_makes_dynamics_models(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import ssp_gym.dynamics.make_pretrained as dynamics
+
+    calls = []
+    monkeypatch.setattr(dynamics, "make_pretrained",
+                        lambda tasks, out_dir, **kw: calls.append((tasks, out_dir, kw)))
+    assert main(["make-pretrained", "--out-dir", str(tmp_path), "--epochs", "3"]) == 0
+    tasks, out_dir, kw = calls[0]
+    assert tasks == ["SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0",
+                     "SSP/PegTransfer-v0", "SSP/PathFollow-v0"]
+    assert out_dir == tmp_path and kw["epochs"] == 3
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -327,3 +358,15 @@ def test_shipped_policy_succeeds(algo: str, env_id: str) -> None:
     finally:
         env.close()
     assert res.success >= 2 / 3, f"{algo} on {env_id}: success {res.success:.2f} on 3 episodes"
+
+
+def test_readme_example_runs(tiny_root: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    readme = (Path(__file__).parents[2] / "README.md").read_text()
+    section = readme[readme.index("### Pretrained policies"):]
+    code = section[section.index("```python") + len("```python"):]
+    code = code[: code.index("```")]
+    assert "load_pretrained(\"dex\", \"SSP/NeedlePick-v0\")" in code
+    monkeypatch.setenv(ENV_VAR, str(tiny_root))  # the tiny DEX, on the task it was trained on
+    namespace: dict[str, object] = {}
+    exec(code.replace("NeedlePick", "NeedleReach").replace("range(100)", "range(5)"), namespace)
+    assert "safety" in namespace["info"]
