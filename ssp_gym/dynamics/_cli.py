@@ -360,7 +360,8 @@ def _cmd_make_pretrained_policies(args: argparse.Namespace) -> int:
             raise ValueError("--import-run needs --algo and --task (the run's algorithm and "
                              "task)")
         extra = [d for d in ("algos", "tasks", "steps_dex", "steps_dp", "steps_bc", "demos",
-                             "runs_dir", "force") if getattr(args, d) not in (None, False)]
+                             "runs_dir", "force", "root") if getattr(args, d) not in (None, False)]
+        extra += ["seed"] if args.seed != 0 else []  # the training seed: recorded from the run
         if extra:
             raise ValueError(f"{_flags(extra)} do not apply to --import-run (the run is "
                              "already trained)")

@@ -333,6 +333,8 @@ def test_make_pretrained_without_policies_still_makes_dynamics_models(
     (["--policies", "--import-run", "x"], "--import-run needs --algo and --task"),
     (["--policies", "--import-run", "x", "--algo", "bc", "--task", "NeedleReach", "--force"],
      "--force do not apply to --import-run"),
+    (["--policies", "--import-run", "x", "--algo", "bc", "--task", "NeedleReach", "--seed", "3"],
+     "--seed do not apply to --import-run"),
     (["--policies", "--algo", "bc"], "--algo and --task go with --import-run"),
     (["--policies", "--tasks", "Nope"], "not an SSP task"),
 ])
