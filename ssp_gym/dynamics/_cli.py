@@ -114,7 +114,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "make-pretrained",
-        help="collect data, train and calibrate the shipped full-pose and position-only models",
+        help="collect data, train and calibrate the shipped full-pose and position-only models "
+        "(--policies: train, evaluate and record the shipped DEX / DP / BC policies)",
         description=(
             "For every task: collect scripted-expert demos plus noisy-expert and random-action "
             "episodes (in a temporary directory unless --root), train a full-pose and a "
@@ -122,7 +123,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "(expert, noisy expert, random) on episodes never trained on, measure their "
             "per-dimension coverage on fresh episodes (expert, noisy expert, random, random "
             "against the walls, adversary) and write <Task>-v0.pt, <Task>-v0-position.pt and "
-            "summary.json."
+            "summary.json. With --policies: the shipped pretrained policies instead (see that "
+            "group below)."
         ),
     )
     p.add_argument("--tasks", nargs="+", default=None,
