@@ -21,7 +21,8 @@ For every task and algorithm (:data:`~ssp_gym.policies.pretrained.PRETRAINED_TAS
 
 The command is resumable: a pair whose file and summary entry exist is skipped unless
 ``force``, and a pair whose training finished in ``runs_dir`` with the same settings (the
-command was cut off while evaluating) is not trained again. :func:`import_run` performs steps 2-4 for a run that ``ssp-gym train`` already made.
+command was cut off while evaluating) is not trained again. :func:`import_run` performs steps
+2-4 for a run that ``ssp-gym train`` already made.
 """
 
 from __future__ import annotations
