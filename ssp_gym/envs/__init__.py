@@ -5,6 +5,7 @@ Modules, read in this order:
 * :mod:`ssp_gym.envs.kinematics` -- the PSM's modified-DH kinematics and closed-form IK (numpy);
 * :mod:`ssp_gym.envs.psm_urdf` -- the URDF generated from those parameters (``assets/psm.urdf``);
 * :mod:`ssp_gym.envs.zones` -- no-go zone geometry, ``nogo=`` parsing, validation, drawing;
+* :mod:`ssp_gym.envs.plan` -- a task's reference plan (waypoints, yaw targets, gripper events);
 * :mod:`ssp_gym.envs.psm_env` -- :class:`~ssp_gym.envs.psm_env.PSMEnv`, the base environment
   (Cartesian servo control, zone checks at every physics substep, goal-dict API, rendering);
 * :mod:`ssp_gym.envs.tasks` -- the five registered tasks;

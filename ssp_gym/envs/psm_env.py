@@ -64,6 +64,7 @@ with contextlib.redirect_stderr(io.StringIO()):
 
 from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs import scene
+from ssp_gym.envs.plan import ReferencePlan
 from ssp_gym.envs.render import CAMERA_TARGET, Camera, display_available
 from ssp_gym.envs.tool import (
     TOOL_COLUMN,
@@ -304,6 +305,14 @@ class PSMEnv(GoalEnv):
     def reference_path(self) -> np.ndarray:
         """Waypoints ``(K, 3)`` (world, metres) a path follower tracks this episode."""
         raise NotImplementedError
+
+    def reference_plan(self) -> ReferencePlan:
+        """The :class:`~ssp_gym.envs.plan.ReferencePlan` of this episode: ``reference_path()``,
+        the yaw to hold on the way (here the start yaw, ``observation[5]`` at reset, throughout)
+        and the gripper events (here none). It reads what ``reference_path()`` reads and the
+        start yaw; tasks with a grasp or a yaw target override it and say what they read."""
+        path = self.reference_path()
+        return ReferencePlan(path, np.full(len(path), float(self.start_yaw)))
 
     # ------------------------------------------------------------------ Gymnasium API
     def compute_reward(

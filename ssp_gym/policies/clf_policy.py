@@ -1,15 +1,20 @@
 """The CLF path follower (the paper's "CLF-based policy") as a policy object.
 
-It tracks ``env.unwrapped.reference_path()`` with :class:`ssp_gym.safety.CLFPathFollower`, the
-CLF-QP of the safety core, on a learned control-affine model (by default the shipped
+It executes the task's reference plan (``env.unwrapped.reference_plan()``, a
+:class:`~ssp_gym.envs.plan.ReferencePlan`: the waypoints of ``reference_path()``, a yaw target per
+waypoint and the gripper events) and nothing else of the task: it never calls the scripted
+expert (``oracle_action``). The position entries come from :class:`ssp_gym.safety.CLFPathFollower`,
+the CLF-QP of the safety core, on a learned control-affine model (by default the shipped
 ``pretrained(env_id, position_only=True)``; ``position_only=False`` uses the full-pose model, whose
-path is tracked on its position entries). The reference path is read again whenever a new episode
-starts (``episode_start`` or a changed path).
+path is tracked on its position entries). The plan is read again whenever a new episode starts
+(``episode_start`` or a changed plan).
 
-Grasping tasks (``env.unwrapped.has_grasp``): the path ``start -> approach -> grasp point -> goal``
-is followed in two phases: up to the grasp point while the object is not held, then from the grasp
-point to the goal. The jaw (and, there, the yaw) entries are the scripted expert's
-(``oracle_action``), so the grasp happens with the expert's timing.
+Gripper events cut the route into legs (``ReferencePlan.legs``), one CLF follower each. A leg's
+last waypoint is held until its event has fired (the tip within the event's ``within`` of it and,
+to close, the yaw on target) and taken effect (the observation's grasp flag reads held after a
+close, not held after an open); then the next leg starts. The jaw entry is the last fired
+event's (``0`` in a task without events); the yaw entry turns the tool towards the yaw target of
+the waypoint being tracked at up to one full yaw step (``env.unwrapped.max_yaw_step``) per step.
 
 >>> import gymnasium as gym, ssp_gym
 >>> from ssp_gym.policies import CLFPolicy
@@ -28,37 +33,36 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from ssp_gym.envs.plan import GripperEvent, ReferencePlan
 from ssp_gym.policies.base import Policy
 from ssp_gym.safety import CLFPathFollower
 from ssp_gym.safety.clf import SATURATION_MODES
 
 __all__ = ["CLFPolicy"]
 
-#: Index of the grasp point in a grasping task's reference path.
-_GRASP_WAYPOINT = 2
 #: How much closer (m) to a via point counts as progress towards it (``via_patience``).
 _VIA_PROGRESS = 5e-4
 
 
 class CLFPolicy(Policy):
-    """CLF-QP path follower bound to an env.
+    """CLF-QP follower of an env's reference plan.
 
     Args:
-        env: the env whose ``reference_path()`` is tracked (``None``: call :meth:`bind` later).
+        env: the env whose ``reference_plan()`` is executed (``None``: call :meth:`bind` later).
         env_id: which shipped dynamics model to use (default ``env.spec.id``).
         position_only: use the position-only model (the paper's ``xdot = f(x) + g(x) u``).
         beta: CLF decay rate (1/s); the paper uses 15.
         delta: waypoint switching threshold on ``||x - x*_i||^2`` (m^2).
         c: scale of ``V``.
-        via_radius: grasping tasks only: the follower moves on from a via point (the point
-            above the object, the lift point, the point above the goal) once the tip is within
-            this distance (m) of it; the grasp point and the goal are held, as every path's last
-            point. A via point can sit next to a no-go zone (the env keeps the task poses 2 mm
-            clear), closer than the safety filter's robust margin lets the tool come; with only
-            the 1 mm ``delta`` the follower would wait there for the rest of the episode.
-        via_patience: grasping tasks only: a via point the tip came within ``3 via_radius`` of
-            but no closer (by 0.5 mm) for this many steps is passed too, since the filter is
-            holding the tool off it (``0``: never).
+        via_radius: tasks with gripper events only: the follower moves on from a via point
+            (above the object, the lift point, above the goal) once the tip is within this
+            distance (m) of it; a leg's last point (an event's waypoint, the goal) is held. A
+            via point can sit next to a no-go zone (the env keeps the task poses 2 mm clear),
+            closer than the safety filter's robust margin lets the tool come; with only the
+            1 mm ``delta`` the follower would wait there for the rest of the episode.
+        via_patience: tasks with gripper events only: a via point the tip came within
+            ``3 via_radius`` of but no closer (by 0.5 mm) for this many steps is passed too,
+            since the filter is holding the tool off it (``0``: never).
         saturation: how the action box enters the CLF step, ``"clip"`` (the paper's) or
             ``"qp"`` (see :mod:`ssp_gym.safety.clf`).
     """
@@ -94,20 +98,23 @@ class CLFPolicy(Policy):
         self.saturation = saturation
         self.env: gym.Env | None = None
         self._model: Any = None
-        self._path: np.ndarray | None = None
+        self._plan: ReferencePlan | None = None
+        self._legs: list[tuple[int, int]] = []
         self._followers: list[CLFPathFollower] = []
         self._phase = 0
+        self._jaw = 0.0
+        self._fired = False
         self._via_best: tuple[tuple[int, int] | None, float, int] = (None, math.inf, 0)
         if env is not None:
             self.bind(env)
 
     def bind(self, env: gym.Env) -> CLFPolicy:
-        """Track ``env``'s reference path from now on (loads the dynamics model)."""
+        """Execute ``env``'s reference plan from now on (loads the dynamics model)."""
         from ssp_gym.dynamics import pretrained
 
         unwrapped = env.unwrapped
-        if not hasattr(unwrapped, "reference_path"):
-            raise ValueError(f"{type(unwrapped).__name__} has no reference_path(): not an SSP env")
+        if not hasattr(unwrapped, "reference_plan"):
+            raise ValueError(f"{type(unwrapped).__name__} has no reference_plan(): not an SSP env")
         env_id = self.env_id or (env.spec.id if env.spec is not None else None)
         if env_id is None:
             raise ValueError("the env has no spec id: pass env_id= to choose the dynamics model")
@@ -121,54 +128,98 @@ class CLFPolicy(Policy):
                              "position (observation entries 0, 1, 2)") from exc
         self._state_idx = np.asarray(idx, dtype=int)
         self._action_idx = np.asarray(model.action_indices or range(model.n_action), dtype=int)
+        self._max_yaw_step = float(unwrapped.max_yaw_step)
         self._model = model
         self.env = env
-        self._path = None
+        self._plan = None
         return self
 
-    def _new_episode(self, path: np.ndarray) -> None:
-        self._path = path.copy()
-        grasp = bool(getattr(self.env.unwrapped, "has_grasp", False)) and len(path) > 3
-        legs = [path[: _GRASP_WAYPOINT + 1], path[_GRASP_WAYPOINT:]] if grasp else [path]
+    @property
+    def plan(self) -> ReferencePlan | None:
+        """The plan of the current episode (``None`` before its first step)."""
+        return self._plan
+
+    @property
+    def _path(self) -> np.ndarray | None:
+        return None if self._plan is None else self._plan.waypoints
+
+    def _new_episode(self, plan: ReferencePlan) -> None:
+        self._plan = plan
+        self._legs = plan.legs()
         m = self._model.n_action
-        delta = max(self.delta, self.via_radius**2) if grasp else self.delta
+        delta = max(self.delta, self.via_radius**2) if plan.events else self.delta
         self._followers = [
-            CLFPathFollower(leg, -np.ones(m), np.ones(m), beta=self.beta, c=self.c,
-                            delta=delta, state_indices=self._pos, saturation=self.saturation)
-            for leg in legs
+            CLFPathFollower(plan.waypoints[a : b + 1], -np.ones(m), np.ones(m), beta=self.beta,
+                            c=self.c, delta=delta, state_indices=self._pos,
+                            saturation=self.saturation)
+            for a, b in self._legs
         ]
         self._phase = 0
+        first = plan.event_at(0)
+        self._jaw = 0.0 if first is None else first.jaw
+        self._fired = False
         self._via_best = (None, math.inf, 0)
+
+    def _sync_plan(self) -> ReferencePlan:
+        """The env's current plan; a changed one starts a new episode of the follower."""
+        if self.env is None:
+            raise ValueError("this CLF policy is not bound to an env: call policy.bind(env)")
+        plan = self.env.unwrapped.reference_plan()
+        if not plan.same_route(self._plan):
+            self._new_episode(plan)
+        return plan
 
     def _episode_start(self, starts: np.ndarray) -> None:
         if bool(np.any(starts)):
-            self._path = None
+            self._plan = None
+
+    def _leg_event(self) -> GripperEvent | None:
+        """The event at the end of the current leg (``None``: the last leg has none)."""
+        assert self._plan is not None
+        return self._plan.event_at(self._legs[self._phase][1])
+
+    def _took_effect(self, event: GripperEvent, o: np.ndarray) -> bool:
+        assert self._plan is not None and self._plan.grasp_flag is not None
+        held = bool(o[self._plan.grasp_flag] > 0.5)
+        return held if event.kind == "close" else not held
 
     def _act(self, obs: dict[str, np.ndarray], deterministic: bool) -> np.ndarray:
         if self.env is None:
             raise ValueError("this CLF policy is not bound to an env: call policy.bind(env)")
         if obs["observation"].shape[0] != 1:
             raise ValueError("the CLF follower acts on one observation at a time, not a batch")
-        path = np.asarray(self.env.unwrapped.reference_path(), dtype=np.float64)
-        if self._path is None or path.shape != self._path.shape or not np.allclose(
-            path, self._path
-        ):
-            self._new_episode(path)
-        o = {k: v[0] for k, v in obs.items()}
-        grasp = len(self._followers) > 1
-        if grasp and self._phase == 0 and o["observation"][-1] > 0.5:  # grasped flag
-            self._phase = 1
-        s = o["observation"][self._state_idx]
+        plan = self._sync_plan()
+        o = np.asarray(obs["observation"][0], dtype=np.float64)
+        event = self._leg_event()
+        if (self._fired and event is not None and self._phase < len(self._legs) - 1
+                and self._took_effect(event, o)):
+            self._phase += 1
+            self._fired = False
+            event = self._leg_event()
+        s = o[self._state_idx]
+        x = s[self._pos]
         follower = self._followers[self._phase]
-        if grasp and self.via_patience > 0:
-            self._pass_stalled_via_point(follower, s[self._pos])
+        if plan.events and self.via_patience > 0:
+            self._pass_stalled_via_point(follower, x)
         res = follower.act(s, self._model)
         action = np.zeros(5)
         action[self._action_idx] = res.action
-        if grasp:
-            expert = np.asarray(self.env.unwrapped.oracle_action(o), dtype=np.float64)
-            action[3:5] = expert[3:5]
+        first, last = self._legs[self._phase]
+        yaw_target = float(plan.yaw[first + res.index])
+        yaw_error = yaw_target - float(o[5])
+        if event is not None and not self._fired:
+            near = float(np.linalg.norm(x - plan.waypoints[last])) <= event.within
+            aligned = event.kind == "open" or abs(yaw_error) <= event.yaw_within
+            if near and aligned:
+                self._jaw = event.jaw
+                self._fired = True
+        action[3] = self._yaw_command(yaw_target, float(o[5]))
+        action[4] = self._jaw
         return action[None]
+
+    def _yaw_command(self, target: float, yaw: float) -> float:
+        """The yaw action entry turning from ``yaw`` to ``target`` (at most one full step)."""
+        return float(np.clip((target - yaw) / self._max_yaw_step, -1.0, 1.0))
 
     def _pass_stalled_via_point(self, follower: CLFPathFollower, x: np.ndarray) -> None:
         """Move ``follower`` on from its via point if the tip came within ``3 via_radius`` of it

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ssp_gym.envs.plan import ReferencePlan
 from ssp_gym.envs.tasks.path_follow import LOOKAHEAD
 from ssp_gym.policies.clf_policy import CLFPolicy
 from ssp_gym.safety import CLFPathFollower
@@ -48,8 +49,9 @@ class DetourCLFPolicy(CLFPolicy):
     :class:`~ssp_gym.policies.CLFPolicy`.
     """
 
-    def _new_episode(self, path: np.ndarray) -> None:
-        super()._new_episode(path)
+    def _new_episode(self, plan: ReferencePlan) -> None:
+        super()._new_episode(plan)
+        path = plan.waypoints
         seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
         self._arclen = np.concatenate(([0.0], np.cumsum(seg)))
         zones = list(getattr(self.env.unwrapped, "zones", None) or [])
@@ -65,16 +67,10 @@ class DetourCLFPolicy(CLFPolicy):
         self.detouring = False
 
     def _act(self, obs: dict[str, np.ndarray], deterministic: bool) -> np.ndarray:
-        if self.env is None:
-            raise ValueError("this CLF policy is not bound to an env: call policy.bind(env)")
-        path = np.asarray(self.env.unwrapped.reference_path(), dtype=np.float64)
-        if self._path is None or path.shape != self._path.shape or not np.allclose(
-            path, self._path
-        ):
-            self._new_episode(path)
+        path = self._sync_plan().waypoints
         follower = self._followers[0]
         self.detouring = False
-        if follower.index is not None and self._blocked[follower.index]:
+        if self._phase == 0 and follower.index is not None and self._blocked[follower.index]:
             progress = float(obs["observation"][0, -2]) * float(self._arclen[-1])
             k = int(np.searchsorted(self._arclen, progress + NOMINAL_LOOKAHEAD))
             follower.index = max(follower.index, min(k, len(path) - 1))
@@ -88,6 +84,9 @@ class DetourCLFPolicy(CLFPolicy):
                 res = self._detour.act(s, self._model)
                 action = np.zeros(5)
                 action[self._action_idx] = res.action
+                yaw = float(obs["observation"][0, 5])
+                action[3] = self._yaw_command(float(self.plan.yaw[follower.index]), yaw)
+                action[4] = self._jaw
                 self.detouring = True
                 return action[None]
         return super()._act(obs, deterministic)

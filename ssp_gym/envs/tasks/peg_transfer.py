@@ -7,6 +7,7 @@ from typing import Any, ClassVar
 import numpy as np
 import pybullet as p
 
+from ssp_gym.envs.plan import GripperEvent, ReferencePlan
 from ssp_gym.envs.psm_env import PSMEnv
 from ssp_gym.envs.tasks._common import MIN_ROUTE_LENGTH, sample_start
 
@@ -32,6 +33,15 @@ CARRY_Z = PEG_TOP + BLOCK_HALF_HEIGHT + 0.0055
 APPROACH_Z = CARRY_Z + GRASP_OFFSET[2]
 #: The block is released this far above its resting height, metres.
 RELEASE_DZ = 0.0015
+#: A follower closes the jaws within this distance of the grasp point (the expert's), metres.
+CLOSE_DISTANCE = 0.0015
+#: A follower opens the jaws within this distance of the release point, metres (the expert
+#: lets go within 0.8 mm horizontally and 1 mm vertically).
+RELEASE_WITHIN = 0.001
+#: Index of the grasp point in the reference path / plan.
+GRASP_WAYPOINT = 2
+#: Observation entry of the grasped flag.
+GRASPED_ENTRY = 13
 #: Success tolerances: horizontal and vertical, metres.
 SUCCESS_XY = 0.005
 SUCCESS_Z = 0.004
@@ -203,3 +213,19 @@ class PegTransferEnv(PSMEnv):
         over = np.array([self.goal[0] + GRASP_OFFSET[0], self.goal[1], lift[2]])
         release = self.goal + GRASP_OFFSET + np.array([0.0, 0.0, RELEASE_DZ])
         return np.stack((self.start_position, self.first_target, grasp, lift, over, release))
+
+    def reference_plan(self) -> ReferencePlan:
+        """The expert's tip route with its gripper events: open at the start, close at the
+        block's grasp point (waypoint 2, within ``CLOSE_DISTANCE``), open at the release point
+        (the last waypoint, within ``RELEASE_WITHIN``); yaw 0 throughout, as the expert's.
+
+        Reads only what the first observation shows: the tool start (``observation[0:3]``),
+        the block's grasp point at reset (``observation[0:3] + observation[10:13]``) and the
+        goal (``desired_goal``, the block centre on the target peg), plus the board's fixed
+        geometry (``GRASP_OFFSET``, ``CARRY_Z``, ``RELEASE_DZ``).
+        """
+        path = self.reference_path()
+        events = (GripperEvent(0, "open"),
+                  GripperEvent(GRASP_WAYPOINT, "close", CLOSE_DISTANCE),
+                  GripperEvent(len(path) - 1, "open", RELEASE_WITHIN))
+        return ReferencePlan(path, np.zeros(len(path)), events, grasp_flag=GRASPED_ENTRY)

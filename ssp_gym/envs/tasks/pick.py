@@ -9,6 +9,7 @@ from typing import ClassVar
 import numpy as np
 import pybullet as p
 
+from ssp_gym.envs.plan import GripperEvent, ReferencePlan
 from ssp_gym.envs.psm_env import PSMEnv
 from ssp_gym.envs.tasks._common import (
     AIR_GOAL_HIGH,
@@ -26,6 +27,10 @@ APPROACH_HEIGHT = 0.015
 CLOSE_DISTANCE = 0.0015
 #: Horizontal error above which the expert returns to the approach point, metres.
 ALIGN_XY = 0.003
+#: Index of the grasp point in the reference path / plan.
+GRASP_WAYPOINT = 2
+#: Observation entry of the grasped flag.
+GRASPED_ENTRY = 14
 
 
 class PickAndPlaceEnv(PSMEnv):
@@ -146,6 +151,20 @@ class PickAndPlaceEnv(PSMEnv):
     def reference_path(self) -> np.ndarray:
         """The expert's route: ``[start, approach, grasp point, goal]``."""
         return np.stack((self.start_position, self.first_target, self.object_start, self.goal))
+
+    def reference_plan(self) -> ReferencePlan:
+        """The expert's route with its gripper events: open at the start, close at the grasp
+        point (waypoint 2, within ``CLOSE_DISTANCE``), carry to the goal; the yaw target is the
+        object's folded yaw throughout (the expert turns to it before the grasp and keeps it).
+
+        Reads only what the first observation shows: the tool start (``observation[0:3]``),
+        the object's position and yaw at reset (``observation[7:10]``, ``observation[13]``) and
+        the goal (``desired_goal``), plus the task's fixed ``APPROACH_HEIGHT``.
+        """
+        yaw = fold_half_turn(self.object_yaw)
+        events = (GripperEvent(0, "open"), GripperEvent(GRASP_WAYPOINT, "close", CLOSE_DISTANCE))
+        return ReferencePlan(self.reference_path(), np.full(4, yaw), events,
+                             grasp_flag=GRASPED_ENTRY)
 
 
 class NeedlePickEnv(PickAndPlaceEnv):
