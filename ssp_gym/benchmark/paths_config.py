@@ -84,8 +84,7 @@ class PathExperimentConfig:
         sampled_data: the filter's ``sampled_data`` in the tracking table (wrapper default).
         ablation_sampled_data: the filter's ``sampled_data`` in the gamma ablation, for every
             gamma (``"none"``: the continuous-time condition; ``"convex"`` refuses gamma > 10).
-        max_steps: steps per episode (the env's own time limit is 100; at the CLF's pace the
-            longer circular and triangular paths need more to be completed).
+        max_steps: steps per episode (the env's own time limit is 100).
         detour: the nominal under the filter is
             :class:`~ssp_gym.policies.detour_clf.DetourCLFPolicy` (else the plain
             :class:`~ssp_gym.policies.CLFPolicy`, which stalls at the zone).

@@ -54,12 +54,17 @@ class CLFPolicy(Policy):
         beta: CLF decay rate (1/s); the paper uses 15.
         delta: waypoint switching threshold on ``||x - x*_i||^2`` (m^2).
         c: scale of ``V``.
-        via_radius: tasks with gripper events only: the follower moves on from a via point
-            (above the object, the lift point, above the goal) once the tip is within this
-            distance (m) of it; a leg's last point (an event's waypoint, the goal) is held. A
-            via point can sit next to a no-go zone (the env keeps the task poses 2 mm clear),
-            closer than the safety filter's robust margin lets the tool come; with only the
-            1 mm ``delta`` the follower would wait there for the rest of the episode.
+        via_radius: the follower moves on from an intermediate waypoint of a leg once the tip
+            is within this distance (m) of it; a leg's last point (an event's waypoint, the
+            goal) is held. On a dense path (``SSP/PathFollow-v0``'s, one waypoint per
+            millimetre) it is the follower's look-ahead: with only the 1 mm ``delta`` the
+            target is never more than about 2 mm ahead, the CLF's speed ``beta |e| / 2`` is
+            then about 1 cm/s and the tip advances one waypoint (1 mm) per control step, so a
+            circular path (14.4 cm) takes 140 steps, more than an episode's 100. In grasping
+            tasks a via point (above the object, the lift point, above the goal) can sit next
+            to a no-go zone (the env keeps the task poses 2 mm clear), closer than the safety
+            filter's robust margin lets the tool come; with only ``delta`` the follower would
+            wait there for the rest of the episode.
         via_patience: tasks with gripper events only: a via point the tip came within
             ``3 via_radius`` of but no closer (by 0.5 mm) for this many steps is passed too,
             since the filter is holding the tool off it (``0``: never).
@@ -147,7 +152,7 @@ class CLFPolicy(Policy):
         self._plan = plan
         self._legs = plan.legs()
         m = self._model.n_action
-        delta = max(self.delta, self.via_radius**2) if plan.events else self.delta
+        delta = max(self.delta, self.via_radius**2)
         self._followers = [
             CLFPathFollower(plan.waypoints[a : b + 1], -np.ones(m), np.ones(m), beta=self.beta,
                             c=self.c, delta=delta, state_indices=self._pos,

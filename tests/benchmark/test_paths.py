@@ -202,3 +202,52 @@ def test_paths_is_the_entry_point_of_its_submodules() -> None:
     assert paths.render_markdown is paths_report.render_markdown
     assert paths.DetourCLFPolicy is detour_clf.DetourCLFPolicy
     assert issubclass(paths.DetourCLFPolicy, CLFPolicy)
+
+
+#: The circular path (14.4 cm) must be done in well under the env's 100-step limit.
+CIRCLE_STEPS = 70
+
+
+def _steps_to_finish(env: gym.Env, pol: CLFPolicy, seed: int) -> tuple[int | None, int]:
+    """(first step with success or None, steps with a collision) of one episode."""
+    obs, _ = env.reset(seed=seed)
+    collisions = 0
+    for t in range(CIRCLE_STEPS):
+        action, _ = pol.predict(obs, episode_start=np.array([t == 0]))
+        obs, _, terminated, truncated, info = env.step(action)
+        collisions += bool(info["collision"])
+        if info["is_success"]:
+            return t + 1, collisions
+        if terminated or truncated:
+            break
+    return None, collisions
+
+
+@pytest.mark.parametrize("nogo", [None, "sphere", "cylinder"])
+def test_clf_follower_completes_the_circular_path(nogo: str | None) -> None:
+    """Bare, the plain follower finishes the circle; under the filter with the env's default
+    zone on the circle, the experiment's nominal (the detour follower) does, without a
+    collision at any physics substep."""
+    from ssp_gym.wrappers import SafetyFilterWrapper
+
+    env = gym.make("SSP/PathFollow-v0", path="circular", nogo=nogo)
+    if nogo is None:
+        pol: CLFPolicy = CLFPolicy(env)
+    else:
+        env = SafetyFilterWrapper(env)
+        pol = DetourCLFPolicy(env)
+    for seed in (0, 1):
+        done_at, collisions = _steps_to_finish(env, pol, seed)
+        assert done_at is not None, (nogo, seed)
+        assert collisions == 0
+    env.close()
+
+
+def test_clf_follower_looks_ahead_on_dense_paths() -> None:
+    """With only the 1 mm switching threshold the follower advances one 1 mm waypoint per
+    step and does not finish the circle in the episode; the via radius is its look-ahead."""
+    env = gym.make("SSP/PathFollow-v0", path="circular")
+    slow, _ = _steps_to_finish(env, CLFPolicy(env, via_radius=0.0), 0)
+    fast, _ = _steps_to_finish(env, CLFPolicy(env), 0)
+    env.close()
+    assert slow is None and fast is not None
