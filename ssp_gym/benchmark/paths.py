@@ -21,11 +21,16 @@ Two parts, as in the paper's section "Experiment with Toy Examples":
 
 (b) **Gain ablations** on ``ablation_path``: the CLF gain ``beta`` (CLF only, average tracking
     deviation) and the CBF gain ``gamma`` (CLF + CBF, average safe margin = the mean CBF-phase
-    deviation). For *every* gamma the filter uses ``sampled_data="none"`` (the paper's
-    continuous-time CBF condition): the default ``"convex"`` sampled-data condition needs ``gamma
-    * control_dt <= 1``, i.e. ``gamma <= 10`` at the env's 0.1 s control period, and would refuse
-    the larger gains. Without the sampled-data margin, large gammas let the tool enter the zone
-    between samples; the collisions are reported per gamma, not hidden.
+    deviation), each next to the paper's value (:data:`PAPER_BETA_DEVIATION_M`,
+    :data:`PAPER_GAMMA_MARGIN_M`). The default ``"convex"`` sampled-data condition needs
+    ``gamma * control_dt <= 1``, i.e. ``gamma <= 10`` at the env's 0.1 s control period; the
+    continuous-time condition alone (``"none"``) accepts larger gains but then lets the tool into
+    the zone between samples. So for *every* gamma the ablation enforces the discrete-time
+    condition ``b(x_{k+1}) >= exp(-gamma dt) b(x_k)`` that the paper's continuous-time one
+    implies over a held control period (``ablation_sampled_data="zoh"``,
+    :func:`~ssp_gym.benchmark.paths_config.filter_gain`): the wrapper's default convex rows at
+    the gain ``(1 - exp(-gamma dt)) / dt``. The collisions are counted per gamma at the physics
+    substeps, as everywhere.
 
 Statistics. Phase means are pooled over the steps of all episodes (an episode with more CBF
 steps weighs more); the ``std`` next to them is the standard deviation of the per-episode means
@@ -52,18 +57,24 @@ and the trajectory of the figure), ``paths.md`` (:func:`render_markdown`),
 from __future__ import annotations
 
 from ssp_gym.benchmark.paths_config import (
+    ABLATION_SAMPLED_DATA_MODES,
     CONTROL_DT,
     ENV_ID,
     NOGO_SHAPES,
     SAMPLED_DATA_MODES,
     SEED_STRIDE,
     PathExperimentConfig,
+    filter_gain,
 )
 from ssp_gym.benchmark.paths_report import (
     ABLATION_PNG,
     JSON_NAME,
     MARGIN_CLIP_MM,
     MD_NAME,
+    PAPER_BETA,
+    PAPER_BETA_DEVIATION_M,
+    PAPER_GAMMA,
+    PAPER_GAMMA_MARGIN_M,
     TRAJECTORY_PNG,
     load_result,
     plot_ablation,
@@ -82,6 +93,7 @@ from ssp_gym.policies.detour_clf import (
 
 __all__ = [
     "ABLATION_PNG",
+    "ABLATION_SAMPLED_DATA_MODES",
     "BLOCKED_CLEARANCE",
     "CONTROL_DT",
     "DETOUR_REACH",
@@ -91,11 +103,16 @@ __all__ = [
     "MD_NAME",
     "NOGO_SHAPES",
     "NOMINAL_LOOKAHEAD",
+    "PAPER_BETA",
+    "PAPER_BETA_DEVIATION_M",
+    "PAPER_GAMMA",
+    "PAPER_GAMMA_MARGIN_M",
     "SAMPLED_DATA_MODES",
     "SEED_STRIDE",
     "TRAJECTORY_PNG",
     "DetourCLFPolicy",
     "PathExperimentConfig",
+    "filter_gain",
     "load_result",
     "plot_ablation",
     "plot_trajectory",

@@ -10,12 +10,14 @@ from typing import Any
 from ssp_gym.envs.tasks.path_follow import PATH_NAMES
 
 __all__ = [
+    "ABLATION_SAMPLED_DATA_MODES",
     "CONTROL_DT",
     "ENV_ID",
     "NOGO_SHAPES",
     "SAMPLED_DATA_MODES",
     "SEED_STRIDE",
     "PathExperimentConfig",
+    "filter_gain",
 ]
 
 #: The env of the experiment.
@@ -26,8 +28,28 @@ CONTROL_DT = 0.1
 NOGO_SHAPES = ("sphere", "cylinder")
 #: ``sampled_data`` modes of :class:`~ssp_gym.wrappers.SafetyFilterWrapper`.
 SAMPLED_DATA_MODES = ("convex", "drift_box", "none")
+#: What the gamma ablation may use: the wrapper's modes, and ``"zoh"`` (see :func:`filter_gain`).
+ABLATION_SAMPLED_DATA_MODES = ("zoh", *SAMPLED_DATA_MODES)
 #: Episode ``i`` uses the reset seed ``seed * SEED_STRIDE + i``.
 SEED_STRIDE = 1000
+
+
+def filter_gain(gamma: float, sampled_data: str, dt: float = CONTROL_DT) -> tuple[float, str]:
+    """The ``(gamma, sampled_data)`` a :class:`~ssp_gym.wrappers.SafetyFilterWrapper` gets for
+    the CBF gain ``gamma`` (1/s) of the experiment under ``sampled_data``.
+
+    The wrapper's modes pass through. ``"zoh"`` enforces, for every ``gamma``, the
+    discrete-time condition that the continuous-time one ``db/dt >= -gamma b`` implies over a
+    control period ``dt`` in which the action is held: ``b(x_{k+1}) >= exp(-gamma dt) b(x_k)``.
+    The wrapper's default ``"convex"`` rows give ``b(x_{k+1}) >= (1 - gamma' dt) b(x_k)`` for a
+    gain ``gamma' <= 1 / dt``, so the condition is those rows at ``gamma' = (1 - exp(-gamma
+    dt)) / dt``, which is below ``1 / dt`` for every ``gamma``: no gain is refused, and a larger
+    ``gamma`` still lets the tool nearer the zone, but never into it between two samples (the
+    continuous-time condition alone, ``"none"``, does not prevent that once ``gamma dt > 1``).
+    """
+    if sampled_data == "zoh":
+        return (1.0 - math.exp(-gamma * dt)) / dt, "convex"
+    return gamma, sampled_data
 
 
 def _positive_number(value: Any, name: str) -> float:
@@ -82,8 +104,12 @@ class PathExperimentConfig:
         ablation_episodes: episodes per gain of the ablations.
         ablation_path: path of the ablations.
         sampled_data: the filter's ``sampled_data`` in the tracking table (wrapper default).
-        ablation_sampled_data: the filter's ``sampled_data`` in the gamma ablation, for every
-            gamma (``"none"``: the continuous-time condition; ``"convex"`` refuses gamma > 10).
+        ablation_sampled_data: how the gamma ablation accounts for the held action, for every
+            gamma: ``"zoh"`` (default: the discrete-time condition the paper's continuous one
+            implies over a control period, through the wrapper's default ``"convex"`` rows;
+            see :func:`filter_gain`) or a wrapper mode (``"convex"`` refuses gamma > 10;
+            ``"none"``, the continuous-time condition alone, lets the tool into the zone
+            between samples at large gammas).
         max_steps: steps per episode (the env's own time limit is 100).
         detour: the nominal under the filter is
             :class:`~ssp_gym.policies.detour_clf.DetourCLFPolicy` (else the plain
@@ -107,7 +133,7 @@ class PathExperimentConfig:
     ablation_episodes: int = 10
     ablation_path: str = "straight"
     sampled_data: str = "convex"
-    ablation_sampled_data: str = "none"
+    ablation_sampled_data: str = "zoh"
     max_steps: int = 100
     detour: bool = True
     figure_path: str = "circular"
@@ -146,7 +172,7 @@ class PathExperimentConfig:
         self.ablation_path = _choice(self.ablation_path, "ablation_path", PATH_NAMES)
         self.sampled_data = _choice(self.sampled_data, "sampled_data", SAMPLED_DATA_MODES)
         self.ablation_sampled_data = _choice(self.ablation_sampled_data,
-                                             "ablation_sampled_data", SAMPLED_DATA_MODES)
+                                             "ablation_sampled_data", ABLATION_SAMPLED_DATA_MODES)
         self.max_steps = _count(self.max_steps, "max_steps", 1)
         if not isinstance(self.detour, bool):
             raise ValueError(f"detour must be true or false, got {self.detour!r}")
@@ -160,7 +186,7 @@ class PathExperimentConfig:
                              f"at 0.1 s), got gamma={self.gamma:g}")
         if self.ablation_sampled_data == "convex" and max(self.gammas) * dt > 1.0 + 1e-12:
             raise ValueError("ablation_sampled_data='convex' needs every gamma <= 10; use "
-                             "'none' (the continuous-time condition)")
+                             "'zoh' (the discrete-time condition for every gamma)")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON/TOML-friendly dict (sequences as lists)."""

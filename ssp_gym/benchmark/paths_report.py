@@ -21,6 +21,10 @@ __all__ = [
     "JSON_NAME",
     "MARGIN_CLIP_MM",
     "MD_NAME",
+    "PAPER_BETA",
+    "PAPER_BETA_DEVIATION_M",
+    "PAPER_GAMMA",
+    "PAPER_GAMMA_MARGIN_M",
     "TRAJECTORY_PNG",
     "load_result",
     "plot_ablation",
@@ -35,6 +39,17 @@ MARGIN_CLIP_MM = 10.0
 #: Output file names.
 JSON_NAME, MD_NAME = "paths.json", "paths.md"
 TRAJECTORY_PNG, ABLATION_PNG = "path_trajectory.png", "ablation.png"
+#: The paper's gain ablations (its table "Ablation Studies", straight path), in its units
+#: (metres): average tracking deviation per CLF gain beta, average safe margin per CBF gain
+#: gamma. Its safe margin is its barrier value, whose scale is not ours (its straight path is
+#: 0.35 m long).
+PAPER_BETA_DEVIATION_M = {5.0: 2.75e-4, 10.0: 1.36e-4, 15.0: 9.39e-5, 20.0: 1.26e-4,
+                          25.0: 1.34e-4}
+PAPER_GAMMA_MARGIN_M = {5.0: 9.94e-2, 10.0: 7.89e-2, 15.0: 7.35e-2, 20.0: 5.85e-2,
+                        25.0: 4.83e-2}
+#: The gains the paper picks: beta with the smallest tracking deviation, gamma its trade-off
+#: between margin and safety (bold in its table).
+PAPER_BETA, PAPER_GAMMA = 15.0, 10.0
 
 
 def write_outputs(result: dict[str, Any], out: Path | str) -> None:
@@ -78,6 +93,46 @@ def _sig(x: float, digits: int) -> str:
 
 def _rate(x: float | None) -> str:
     return "–" if x is None else f"{x:.2f}"
+
+
+def _paper(table: dict[float, float], gain: float) -> str:
+    value = table.get(float(gain))
+    return "–" if value is None else f"{value:.2e}"
+
+
+def _gain_summary(abl: dict[str, Any]) -> list[str]:
+    """Sentences putting the ablations' gains next to the paper's."""
+    lines = []
+    betas = [b for b in abl["beta"] if b["mean_deviation_m"]["mean"] is not None]
+    if betas:
+        best = min(betas, key=lambda b: b["mean_deviation_m"]["mean"])
+        lines.append(f"Smallest average tracking deviation at beta = {best['beta']:g} "
+                     f"({_mm(best['mean_deviation_m'])} mm); the paper's: beta = "
+                     f"{PAPER_BETA:g} ({_paper(PAPER_BETA_DEVIATION_M, PAPER_BETA)} m).")
+    gammas = sorted((g for g in abl["gamma"] if g["cbf_phase_dev_m"]["mean"] is not None),
+                    key=lambda g: g["gamma"])
+    if gammas:
+        lo, hi = gammas[0], gammas[-1]
+        hits = sum(round(g["collision_rate"] * g["episodes"]) for g in abl["gamma"])
+        runs = sum(g["episodes"] for g in abl["gamma"])
+        lines.append(
+            f"Average safe margin from {_mm(lo['cbf_phase_dev_m'])} mm at gamma = "
+            f"{lo['gamma']:g} to {_mm(hi['cbf_phase_dev_m'])} mm at gamma = {hi['gamma']:g} "
+            f"(the paper's: {_paper(PAPER_GAMMA_MARGIN_M, lo['gamma'])} to "
+            f"{_paper(PAPER_GAMMA_MARGIN_M, hi['gamma'])} m); episodes with a collision: "
+            f"{hits} of {runs}. The paper picks gamma = {PAPER_GAMMA:g}, as the tracking "
+            "table here does.")
+    return lines
+
+
+def _sampled_data_note(mode: str) -> str:
+    if mode == "zoh":
+        return ("For every gamma the filter enforces the discrete-time condition b(x_{k+1}) >= "
+                "exp(-gamma dt) b(x_k) that the paper's continuous-time one implies over a "
+                "held control period: the wrapper's default 'convex' rows at the filter gain "
+                "(1 - exp(-gamma dt)) / dt, below 1 / dt = 10 for every gamma.")
+    return (f"The filter uses `sampled_data={mode!r}` for every gamma (the default 'convex' "
+            "condition needs gamma * dt <= 1, i.e. gamma <= 10).")
 
 
 def render_markdown(result: dict[str, Any]) -> str:
@@ -126,28 +181,32 @@ def render_markdown(result: dict[str, Any]) -> str:
         "",
         f"CLF gain beta: CLF only, average tracking deviation. CBF gain gamma: CLF + CBF "
         f"(beta = {cfg['beta']:g}), average safe margin = mean tip-to-zone distance on the CBF "
-        f"steps; the filter uses `sampled_data={abl['sampled_data']!r}` for every gamma "
-        "(the default 'convex' condition needs gamma * dt <= 1, i.e. gamma <= 10). Collision "
-        "rate: episodes with the tool inside the zone at some substep (collision steps in "
-        "brackets).",
+        f"steps. {_sampled_data_note(abl['sampled_data'])} Collision rate: episodes with the "
+        "tool inside the zone at some physics substep (collision steps in brackets). Paper: "
+        "its table \"Ablation Studies\" (straight path, metres; its safe margin is its "
+        "barrier value, not in our scale).",
         "",
-        "| Beta | Avg. tracking dev. (mm) | Success | Gamma | Avg. safe margin (mm) | "
-        "Min. margin (mm) | CBF steps | Success | Collision rate (steps) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| Beta | Avg. tracking dev. (mm) | Paper (m) | Success | Gamma | Filter gain | "
+        "Avg. safe margin (mm) | Paper (m) | Min. margin (mm) | CBF steps | Success | "
+        "Collision rate (steps) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for i in range(max(len(abl["beta"]), len(abl["gamma"]))):
-        left = ["", "", ""]
+        left = ["", "", "", ""]
         if i < len(abl["beta"]):
             b = abl["beta"][i]
-            left = [f"{b['beta']:g}", _mm(b["mean_deviation_m"], True), _rate(b["success_rate"])]
-        right = ["", "", "", "", "", ""]
+            left = [f"{b['beta']:g}", _mm(b["mean_deviation_m"], True),
+                    _paper(PAPER_BETA_DEVIATION_M, b["beta"]), _rate(b["success_rate"])]
+        right = ["", "", "", "", "", "", "", ""]
         if i < len(abl["gamma"]):
             g = abl["gamma"][i]
-            right = [f"{g['gamma']:g}", _mm(g["cbf_phase_dev_m"], True),
+            right = [f"{g['gamma']:g}", f"{g.get('filter_gamma', g['gamma']):.3g}",
+                     _mm(g["cbf_phase_dev_m"], True), _paper(PAPER_GAMMA_MARGIN_M, g["gamma"]),
                      _mm(g["min_safe_margin_m"]), f"{100 * g['cbf_step_fraction']:.0f} %",
                      _rate(g["success_rate"]),
                      f"{_rate(g['collision_rate'])} ({g['collision_steps']})"]
         lines.append("| " + " | ".join(left + right) + " |")
+    lines += ["", *_gain_summary(abl)]
     if "wall_time_s" in meta:
         lines += ["", f"Wall time: {meta['wall_time_s']:.1f} s for {meta['episodes_run']} "
                       "episodes."]

@@ -14,7 +14,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ssp_gym.benchmark.paths_config import CONTROL_DT, ENV_ID, SEED_STRIDE, PathExperimentConfig
+from ssp_gym.benchmark.paths_config import (
+    CONTROL_DT,
+    ENV_ID,
+    SEED_STRIDE,
+    PathExperimentConfig,
+    filter_gain,
+)
 from ssp_gym.benchmark.paths_report import write_outputs
 from ssp_gym.policies.clf_policy import CLFPolicy
 from ssp_gym.policies.detour_clf import DetourCLFPolicy
@@ -30,7 +36,8 @@ def _make_env(path: str, nogo: str, max_steps: int, gamma: float | None,
     if gamma is not None:
         from ssp_gym.wrappers import SafetyFilterWrapper
 
-        env = SafetyFilterWrapper(env, gamma=gamma, sampled_data=sampled_data, record_timing=True)
+        applied, mode = filter_gain(gamma, sampled_data, float(env.unwrapped.control_dt))
+        env = SafetyFilterWrapper(env, gamma=applied, sampled_data=mode, record_timing=True)
     return env
 
 
@@ -213,7 +220,9 @@ def run_path_experiment(cfg: PathExperimentConfig, out: Path | str,
         for gamma in cfg.gammas:
             row = _run_condition(cfg.ablation_path, cfg, cfg.ablation_episodes, beta=cfg.beta,
                                  gamma=gamma, sampled_data=cfg.ablation_sampled_data, bar=bar)
-            gammas.append({"gamma": gamma, **row})
+            applied, mode = filter_gain(gamma, cfg.ablation_sampled_data, CONTROL_DT)
+            gammas.append({"gamma": gamma, "filter_gamma": applied, "filter_sampled_data": mode,
+                           **row})
     wall = time.perf_counter() - t0
     result = _json_safe({
         "config": cfg.to_dict(),

@@ -13,11 +13,15 @@ import pytest
 
 from ssp_gym.benchmark.paths import (
     ABLATION_PNG,
+    CONTROL_DT,
     JSON_NAME,
     MD_NAME,
+    PAPER_BETA,
+    PAPER_GAMMA,
     TRAJECTORY_PNG,
     DetourCLFPolicy,
     PathExperimentConfig,
+    filter_gain,
     load_result,
     render_markdown,
     run_path_experiment,
@@ -129,6 +133,8 @@ def test_detour_policy_is_the_plain_clf_without_zones() -> None:
         ({"nogo": "cube"}, "nogo"),
         ({"ablation_path": "loop"}, "ablation_path"),
         ({"sampled_data": "exact"}, "sampled_data"),
+        ({"sampled_data": "zoh"}, "sampled_data"),
+        ({"ablation_sampled_data": "exact"}, "ablation_sampled_data"),
         ({"ablation_sampled_data": "convex"}, "gamma"),
         ({"figure_path": "triangular", "paths": ["straight"]}, "figure_path"),
         ({"detour": "yes"}, "detour"),
@@ -251,3 +257,36 @@ def test_clf_follower_looks_ahead_on_dense_paths() -> None:
     fast, _ = _steps_to_finish(env, CLFPolicy(env), 0)
     env.close()
     assert slow is None and fast is not None
+
+
+def test_zoh_gain_is_the_discrete_time_condition_for_every_gamma() -> None:
+    for gamma in (5.0, 10.0, 25.0, 100.0):
+        applied, mode = filter_gain(gamma, "zoh")
+        assert mode == "convex"  # the wrapper's default rows
+        assert 0.0 < applied * CONTROL_DT < 1.0  # never refused by the convex condition
+        # (1 - gamma' dt) is the decay the continuous condition allows over one held period
+        assert math.isclose(1.0 - applied * CONTROL_DT, math.exp(-gamma * CONTROL_DT))
+    assert filter_gain(25.0, "none") == (25.0, "none")
+    gains = [filter_gain(g, "zoh")[0] for g in (5.0, 10.0, 15.0, 20.0, 25.0)]
+    assert gains == sorted(gains)  # a larger gamma still lets the tool nearer
+
+
+@pytest.mark.slow
+def test_gamma_25_never_collides_in_the_ablation(tmp_path: Path) -> None:
+    """The ablation's largest gain, with its default sampled-data handling: no episode puts the
+    tool into the zone at any physics substep (the continuous-time condition alone did)."""
+    cfg = PathExperimentConfig(paths=["straight"], figure_path="straight", episodes=1,
+                               betas=[15], gammas=[25], ablation_episodes=3)
+    assert cfg.ablation_sampled_data == "zoh"
+    result = run_path_experiment(cfg, tmp_path, progress=False)
+    row = result["ablation"]["gamma"][0]
+    assert row["gamma"] == 25 and row["filter_gamma"] < 1.0 / CONTROL_DT
+    assert row["episodes"] == 3
+    assert row["collision_steps"] == 0 and row["collision_rate"] == 0.0
+    assert all(not e["collision"] for e in row["episodes_detail"])
+    assert row["min_safe_margin_m"] > 0.0
+    assert row["success_rate"] > 0.0
+    md = (tmp_path / MD_NAME).read_text()
+    # the gains are reported next to the paper's
+    assert f"the paper's: beta = {PAPER_BETA:g}" in md and f"picks gamma = {PAPER_GAMMA:g}" in md
+    assert "| 25 | 9.18 |" in md and "| 4.83e-02 |" in md  # gamma, filter gain, paper margin
