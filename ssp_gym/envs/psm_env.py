@@ -233,6 +233,7 @@ class PSMEnv(GoalEnv):
         self._held_body: int | None = None
         self._held_pose: tuple[Any, Any] = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
         self._jaw_target = 0.0
+        self._plan: ReferencePlan | None = None
         self._needs_reset = True
         self._elapsed_steps = 0
 
@@ -307,10 +308,17 @@ class PSMEnv(GoalEnv):
         raise NotImplementedError
 
     def reference_plan(self) -> ReferencePlan:
-        """The :class:`~ssp_gym.envs.plan.ReferencePlan` of this episode: ``reference_path()``,
-        the yaw to hold on the way (here the start yaw, ``observation[5]`` at reset, throughout)
-        and the gripper events (here none). It reads what ``reference_path()`` reads and the
-        start yaw; tasks with a grasp or a yaw target override it and say what they read."""
+        """The :class:`~ssp_gym.envs.plan.ReferencePlan` of this episode (built once per
+        episode by :meth:`_make_reference_plan`; the same object until the next reset)."""
+        if self._plan is None:
+            self._plan = self._make_reference_plan()
+        return self._plan
+
+    def _make_reference_plan(self) -> ReferencePlan:
+        """The plan: ``reference_path()``, the yaw to hold on the way (here the start yaw,
+        ``observation[5]`` at reset, throughout) and the gripper events (here none). It reads
+        what ``reference_path()`` reads and the start yaw; tasks with a grasp or a yaw target
+        override it and say what they read."""
         path = self.reference_path()
         return ReferencePlan(path, np.full(len(path), float(self.start_yaw)))
 
@@ -362,6 +370,7 @@ class PSMEnv(GoalEnv):
         # Until the new episode is built, step() refuses to run (a failed reset leaves no
         # half-made episode behind); sampling and zone checks happen before the simulator changes.
         self._needs_reset = True
+        self._plan = None
         zones = self._sample_with_zones()
         self.zones = zones
         self._build_simulation()

@@ -170,8 +170,11 @@ class CLFPolicy(Policy):
         if self.env is None:
             raise ValueError("this CLF policy is not bound to an env: call policy.bind(env)")
         plan = self.env.unwrapped.reference_plan()
-        if not plan.same_route(self._plan):
-            self._new_episode(plan)
+        if plan is not self._plan:
+            if plan.same_route(self._plan):
+                self._plan = plan  # the same episode again: keep the follower's progress
+            else:
+                self._new_episode(plan)
         return plan
 
     def _episode_start(self, starts: np.ndarray) -> None:

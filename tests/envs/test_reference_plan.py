@@ -107,3 +107,17 @@ def test_bad_events_raise(kwargs: dict, error: type, match: str) -> None:
     args.update(kwargs)
     with pytest.raises(error, match=match):
         GripperEvent(**args)
+
+
+def test_plan_is_built_once_per_episode_and_read_only() -> None:
+    env = gym.make("SSP/NeedlePick-v0")
+    obs, _ = env.reset(seed=0)
+    plan = env.unwrapped.reference_plan()
+    env.step(np.zeros(5))
+    assert env.unwrapped.reference_plan() is plan  # followers may compare by identity
+    with pytest.raises(ValueError):
+        plan.waypoints[0, 0] = 1.0  # shared: nobody may change it
+    env.reset(seed=1)
+    other = env.unwrapped.reference_plan()
+    assert other is not plan and not other.same_route(plan)
+    env.close()

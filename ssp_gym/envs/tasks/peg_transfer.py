@@ -214,7 +214,7 @@ class PegTransferEnv(PSMEnv):
         release = self.goal + GRASP_OFFSET + np.array([0.0, 0.0, RELEASE_DZ])
         return np.stack((self.start_position, self.first_target, grasp, lift, over, release))
 
-    def reference_plan(self) -> ReferencePlan:
+    def _make_reference_plan(self) -> ReferencePlan:
         """The expert's tip route with its gripper events: open at the start, close at the
         block's grasp point (waypoint 2, within ``CLOSE_DISTANCE``), open at the release point
         (the last waypoint, within ``RELEASE_WITHIN``); yaw 0 throughout, as the expert's.

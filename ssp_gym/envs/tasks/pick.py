@@ -152,7 +152,7 @@ class PickAndPlaceEnv(PSMEnv):
         """The expert's route: ``[start, approach, grasp point, goal]``."""
         return np.stack((self.start_position, self.first_target, self.object_start, self.goal))
 
-    def reference_plan(self) -> ReferencePlan:
+    def _make_reference_plan(self) -> ReferencePlan:
         """The expert's route with its gripper events: open at the start, close at the grasp
         point (waypoint 2, within ``CLOSE_DISTANCE``), carry to the goal; the yaw target is the
         object's folded yaw throughout (the expert turns to it before the grasp and keeps it).
