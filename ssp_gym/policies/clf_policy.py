@@ -144,10 +144,6 @@ class CLFPolicy(Policy):
         """The plan of the current episode (``None`` before its first step)."""
         return self._plan
 
-    @property
-    def _path(self) -> np.ndarray | None:
-        return None if self._plan is None else self._plan.waypoints
-
     def _new_episode(self, plan: ReferencePlan) -> None:
         self._plan = plan
         self._legs = plan.legs()
