@@ -68,7 +68,7 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     help="peak AdamW learning rate (default 1e-3)")
     dp.add_argument("--goal-relative", action=argparse.BooleanOptionalAction, default=None,
                     help="condition on desired_goal - achieved_goal as well as the observation "
-                    "and goal")
+                    "and goal (default: on)")
     dp.add_argument("--activation", choices=("mish", "silu"), default=None,
                     help="U-Net activation (default mish, Chi et al.'s; silu is cheaper on CPU)")
 

@@ -11,6 +11,14 @@ queue of every sub-env whose flag is set and fills its history with its first ob
 the training windows are padded (:meth:`~ssp_gym.policies.demos.Demonstrations.sequences`). A
 call with another batch size than the last one starts every sub-env afresh.
 
+**State.** With ``goal_relative`` (the training default) the policy's state is
+``[observation, desired_goal, desired_goal - achieved_goal]``
+(:func:`~ssp_gym.policies.base.goal_relative_state`), not Chi et al.'s plain observation: their
+tasks have fixed goals, here every episode samples one, and the last millimetres of a placement
+depend on the difference of two absolute positions that each span the workspace. Given that
+difference the small denoiser reads the remaining error directly instead of having to form it to
+a millimetre from two inputs of ``[-1, 1]`` (README "Measured" compares both).
+
 **Normalisation.** States and actions are min-max mapped to ``[-1, 1]`` with the
 demonstrations' ranges; entries that are constant in the data (below
 :data:`~ssp_gym.policies.networks.MIN_RANGE`) are only centred, never scaled
@@ -459,7 +467,7 @@ class DiffusionConfig:
     eta: float = 0.0
     idle_tail: int | None = 16
     seed: int = 0
-    goal_relative: bool = False
+    goal_relative: bool = True
     activation: str = "mish"
 
 
