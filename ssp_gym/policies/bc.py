@@ -20,7 +20,7 @@ from torch import nn
 
 from ssp_gym.policies.base import Policy, flat_state
 from ssp_gym.policies.demos import Demonstrations
-from ssp_gym.policies.networks import Normalizer, mlp
+from ssp_gym.policies.networks import MIN_RANGE, Normalizer, mlp
 
 __all__ = ["BCConfig", "BCPolicy", "train_bc"]
 
@@ -28,12 +28,19 @@ __all__ = ["BCConfig", "BCPolicy", "train_bc"]
 class BCPolicy(Policy):
     """``a = tanh(MLP(normalise([observation, desired_goal])))``.
 
+    Action entries that never vary in the demonstrations (the yaw of a task whose expert never
+    turns the tool) are emitted at their demonstrated value (``held``): a regressed output there
+    can only be the network's own error, which accumulates into a turned tool and then a state
+    far outside the data (the yaw is normalised by a floored std).
+
     Args:
         obs_dim, goal_dim: sizes of ``observation`` and ``desired_goal``.
         mean, std: normalisation statistics of the concatenated state.
         action_dim: action size (5 in every SSP task).
         hidden: hidden layer widths.
         seed: initialisation seed.
+        held: per action entry the value to emit always, NaN for the entries the network
+            predicts (default: none held).
     """
 
     algo = "bc"
@@ -47,6 +54,7 @@ class BCPolicy(Policy):
         action_dim: int = 5,
         hidden: Sequence[int] = (256, 256),
         seed: int = 0,
+        held: np.ndarray | Sequence[float] | None = None,
     ) -> None:
         if obs_dim < 1 or goal_dim < 0 or action_dim < 1:
             raise ValueError("obs_dim and action_dim must be >= 1, goal_dim >= 0")
@@ -58,10 +66,21 @@ class BCPolicy(Policy):
             raise ValueError(f"mean/std must have {obs_dim + goal_dim} entries")
         self.net = mlp([obs_dim + goal_dim, *self.hidden, action_dim])
         self.seed = int(seed)
+        hold = np.full(action_dim, np.nan) if held is None else np.asarray(held, dtype=float)
+        if hold.shape != (action_dim,):
+            raise ValueError(f"held must have {action_dim} entries (NaN: not held), got shape "
+                             f"{hold.shape}")
+        if np.any(np.abs(hold[~np.isnan(hold)]) > 1):
+            raise ValueError(f"held values must be actions in [-1, 1], got {hold}")
+        self.held = torch.as_tensor(hold, dtype=torch.float32)
+        self._held_mask = ~torch.isnan(self.held)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Flat states ``(N, d)`` -> actions ``(N, m)`` in ``[-1, 1]``."""
-        return torch.tanh(self.net(self.norm(x)))
+        """Flat states ``(N, d)`` -> actions ``(N, m)`` in ``[-1, 1]`` (held entries fixed)."""
+        out = torch.tanh(self.net(self.norm(x)))
+        if bool(self._held_mask.any()):
+            out = torch.where(self._held_mask, self.held, out)
+        return out
 
     def parameters(self) -> Any:
         """Trainable parameters."""
@@ -87,12 +106,15 @@ class BCPolicy(Policy):
     def _tensors(self) -> dict[str, Any]:
         out = {f"net.{k}": v for k, v in self.net.state_dict().items()}
         out.update({f"norm.{k}": v for k, v in self.norm.state_dict().items()})
+        out["held"] = self.held.clone()
         return out
 
     @classmethod
     def _from_file(cls, meta: dict[str, Any], tensors: dict[str, Any]) -> BCPolicy:
+        held = tensors["held"].double().numpy() if "held" in tensors else None
         pol = cls(meta["obs_dim"], meta["goal_dim"], tensors["norm.mean"].numpy(),
-                  tensors["norm.std"].numpy(), meta["action_dim"], meta["hidden"], meta["seed"])
+                  tensors["norm.std"].numpy(), meta["action_dim"], meta["hidden"], meta["seed"],
+                  held)
         pol.net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
         return pol
 
@@ -131,8 +153,10 @@ def train_bc(
         raise ValueError("epochs and batch_size must be >= 1 and lr > 0")
     obs, actions = demos.pairs()
     mean, std = demos.obs_stats()
+    low, high = demos.action_range()
+    held = np.where(high - low < MIN_RANGE, (low + high) / 2, np.nan)
     pol = BCPolicy(obs["observation"].shape[1], obs["desired_goal"].shape[1], mean, std,
-                   actions.shape[1], cfg.hidden, cfg.seed)
+                   actions.shape[1], cfg.hidden, cfg.seed, np.clip(held, -1.0, 1.0))
     x = torch.as_tensor(flat_state(obs), dtype=torch.float32)
     y = torch.as_tensor(actions, dtype=torch.float32)
     opt = torch.optim.Adam(pol.parameters(), lr=cfg.lr)

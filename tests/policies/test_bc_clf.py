@@ -2,11 +2,19 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import numpy as np
+import pytest
+
 from ssp_gym.policies import (
     BCConfig,
+    BCPolicy,
     CLFPolicy,
+    DemoEpisode,
     Demonstrations,
     evaluate_policy,
+    load_policy,
     make_env,
     train_bc,
 )
@@ -85,3 +93,24 @@ def test_clf_bad_arguments() -> None:
     for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="via_patience"):
             CLFPolicy(via_patience=bad)
+
+
+def test_bc_holds_the_action_entries_constant_in_the_data(tmp_path: Path) -> None:
+    """A never-varying demonstrated action entry (a yaw the expert never turns) is emitted at
+    its value, not regressed, and the hold survives save/load."""
+    rng = np.random.default_rng(0)
+    episodes = []
+    for _ in range(4):
+        x = rng.uniform(-0.5, 0.5, (11, 3))
+        acts = np.concatenate([np.tanh(x[:-1, :2]), np.full((10, 1), 0.25)], axis=1)
+        episodes.append(DemoEpisode({"observation": x, "achieved_goal": x,
+                                     "desired_goal": np.zeros((11, 3))}, acts))
+    pol, _ = train_bc(Demonstrations(episodes), BCConfig(epochs=2, hidden=(8,)))
+    obs = {"observation": rng.uniform(-3, 3, (6, 3)), "desired_goal": np.zeros((6, 3))}
+    a = pol.predict(obs)[0]
+    np.testing.assert_array_equal(a[:, 2], np.float32(0.25))
+    assert np.ptp(a[:, 0]) > 0  # the varying entries are predicted
+    loaded = load_policy(pol.save(tmp_path / "bc.pt"), "bc")
+    np.testing.assert_array_equal(loaded.predict(obs)[0], a)
+    with pytest.raises(ValueError, match="held"):
+        BCPolicy(3, 3, np.zeros(6), np.ones(6), 3, (8,), 0, held=[0.0, 2.0, np.nan])
