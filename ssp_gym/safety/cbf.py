@@ -37,13 +37,24 @@ How this module turns it into linear rows (all derivatives at the observed state
 
 The rows returned are ``G = -L_g b(s)`` and
 ``h = L_f b(s) - disturbance + gamma b(s) - sigma^T r - kappa ||r||^2 / 2``.
+
+4. **Actuator gain (optional).** If the plant applies ``k g(s) a`` for an unknown scalar gain
+   ``k`` in ``[1, k_max]`` (an actuator stronger than the model; a weaker one is covered by the
+   error bounds), the condition must hold at every ``k``: ``k G a <= h``. It is affine in ``k``,
+   so its two end points suffice, and since ``G`` and ``k G`` point the same way their
+   intersection is one row with the same ``G``: ``G a <= h / k_max`` where ``h >= 0`` (the
+   stronger gain moves the tool further towards the zone), ``G a <= h`` where ``h < 0`` (there
+   the model's gain is the binding end: reaching safety takes the most action with it)
+   (:func:`gain_robust_h`). ``a = 0`` stays feasible wherever it was. The box terms that bound
+   the control part (``|J1| a_bar``, the drift ``|g| a_bar``) take ``k_max a_bar``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["robust_cbf_rows", "robust_cbf_rows_single", "SingleRowBuilder", "lie_derivative_rows"]
+__all__ = ["robust_cbf_rows", "robust_cbf_rows_single", "SingleRowBuilder", "gain_robust_h",
+           "lie_derivative_rows"]
 
 
 def lie_derivative_rows(
@@ -59,6 +70,20 @@ def lie_derivative_rows(
     lf = np.matmul(grad, f[:, :, None])[:, :, 0]
     lg = np.matmul(grad, g)
     return lf, lg
+
+
+def gain_robust_h(h: np.ndarray, gain_max: float) -> np.ndarray:
+    """The right-hand sides ``h`` of rows ``G a <= h`` made to hold for every actuator gain
+    ``k`` in ``[1, gain_max]`` on the control term (module docstring, point 4): ``h / gain_max``
+    where ``h >= 0``, ``h`` elsewhere. Returns a new array.
+
+    >>> import numpy as np
+    >>> gain_robust_h(np.array([3.0, -1.0]), 1.5).tolist()
+    [2.0, -1.0]
+    """
+    if not gain_max >= 1.0:
+        raise ValueError(f"gain_max must be >= 1, got {gain_max!r}")
+    return np.where(h > 0.0, h * (1.0 / gain_max), h)
 
 
 def robust_cbf_rows(

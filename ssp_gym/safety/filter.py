@@ -55,7 +55,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ssp_gym.safety.barriers import Barrier, Union, flatten_barriers
-from ssp_gym.safety.cbf import SingleRowBuilder, robust_cbf_rows
+from ssp_gym.safety.cbf import SingleRowBuilder, gain_robust_h, robust_cbf_rows
 from ssp_gym.safety.protocols import ControlAffine
 from ssp_gym.safety.qp import (
     DEFAULT_SLACK_WEIGHT,
@@ -229,6 +229,10 @@ class SafetyFilter:
         The paper's scalar ``E_sdot`` for ``dual="l1"`` (default ``sum(e_sdot)``).
     slack_weight, fallback:
         See the module docstring.
+    gain_max:
+        Largest actuator gain on the control term the rows must tolerate (the plant applies
+        ``k g a`` for some ``k`` in ``[1, gain_max]``; :func:`~ssp_gym.safety.cbf.gain_robust_h`);
+        ``1`` (default) = the model's gain.
     n_state:
         State dimension (checked on every call when given).
     tol:
@@ -247,7 +251,8 @@ class SafetyFilter:
     :class:`~ssp_gym.safety.cbf.SingleRowBuilder` and evaluates barriers that
     :meth:`~ssp_gym.safety.barriers.Barrier.stack` can group (spheres, half-spaces on one state
     slice) in one pass. The settings ``gamma``, ``e_sdot``, ``e_s``, ``dt``, ``curvature``,
-    ``dual``, ``e_sdot_l1``, ``action_bound`` and ``needs_jacobian`` may be reassigned between
+    ``dual``, ``e_sdot_l1``, ``action_bound``, ``gain_max`` and ``needs_jacobian`` may be
+    reassigned between
     steps (the cached constants are then rebuilt); assign new arrays rather than changing them
     in place.
     """
@@ -261,6 +266,7 @@ class SafetyFilter:
     e_sdot_l1 = _RowSetting()
     needs_jacobian = _RowSetting()
     action_bound = _RowSetting()
+    gain_max = _RowSetting()
 
     def __init__(
         self,
@@ -277,6 +283,7 @@ class SafetyFilter:
         e_sdot_l1: float | None = None,
         slack_weight: float = DEFAULT_SLACK_WEIGHT,
         fallback: str = "max_margin",
+        gain_max: float = 1.0,
         n_state: int | None = None,
         tol: float = FEASIBILITY_TOL,
         solver: str = "proxsuite",
@@ -304,6 +311,9 @@ class SafetyFilter:
         self.e_sdot_l1 = e_sdot_l1
         self.dt = float(dt)
         self.curvature = float(curvature)
+        if not (math.isfinite(gain_max) and gain_max >= 1.0):
+            raise ValueError(f"gain_max must be a finite number >= 1, got {gain_max!r}")
+        self.gain_max = float(gain_max)
         if self.dt < 0 or self.curvature < 0:
             raise ValueError("dt and curvature must be >= 0")
         self.n_state = n_state
@@ -408,12 +418,14 @@ class SafetyFilter:
             gamma=self.gamma,
             e_sdot=self.e_sdot,
             e_s=self.e_s,
-            action_bound=self.action_bound,
+            action_bound=self._control_bound(),
             dt=self.dt,
             curvature=self.curvature,
             dual=self.dual,
             e_sdot_l1=self.e_sdot_l1,
         )
+        if self.gain_max != 1.0:
+            h = gain_robust_h(h, self.gain_max)
         return gm, h, b
 
     def check_inputs(self, s, a_des, f, g, df, dg, batch: bool):
@@ -535,6 +547,8 @@ class SafetyFilter:
         if builder is None:
             builder = self._row_builder(n)
         gm, h = builder(b, grad, hess, f, g, df, dg, hg)
+        if self.gain_max != 1.0:
+            h = gain_robust_h(h, self.gain_max)
         # rows are normalised, G_i / ||G_i||; the violation of the clipped nominal is computed
         # on the raw rows and scaled (the same numbers, fewer operations)
         norm = np.sqrt(np.einsum("ij,ij->i", gm, gm))
@@ -666,7 +680,7 @@ class SafetyFilter:
             gamma=self.gamma,
             e_sdot=self.e_sdot,
             e_s=self.e_s,
-            action_bound=self.action_bound,
+            action_bound=self._control_bound(),
             dt=self.dt,
             curvature=self.curvature,
             dual=self.dual,
@@ -675,6 +689,13 @@ class SafetyFilter:
         )
         self._row_builders[n] = builder
         return builder
+
+    def _control_bound(self) -> np.ndarray:
+        """``a_bar`` as the rows' box terms use it: scaled by ``gain_max`` (the control term
+        of a plant with gain ``k`` reaches ``k g a_bar``)."""
+        if self.gain_max == 1.0:
+            return self.action_bound
+        return self.action_bound * self.gain_max
 
     def _buffers(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Per-state-size buffers ``b, grad, hess`` and ``hg``, the array ``grad`` and ``hess``

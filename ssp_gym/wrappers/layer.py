@@ -200,7 +200,7 @@ class SafetyLayer(gym.Wrapper):
         self.plant: Plant | None = None
         #: The leader's bound adaptation (``None``: off), made with the plant.
         self.adapter: BoundAdapter | None = None
-        self._transition: tuple[np.ndarray, np.ndarray] | None = None
+        self._transition: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._filter: SafetyFilter | None = None
         self._zones_version: int | None = None
         self._monitor_map: np.ndarray | None = None
@@ -354,11 +354,15 @@ class SafetyLayer(gym.Wrapper):
                 inflated |= e_s is None or bool(np.any(grown > e_s))
                 e_s = grown
         adapter = self.adapter
+        gain = 1.0
         if adapter is not None and adapter.inflated:
             e_sdot = adapter.e_sdot if e_sdot is None else np.maximum(e_sdot, adapter.e_sdot)
             e_s = adapter.e_s if e_s is None else np.maximum(e_s, adapter.e_s)
+            gain = adapter.gain
             inflated = True
         filt = self._filter
+        if filt.gain_max != gain:
+            filt.gain_max = gain
         filt.e_sdot = e_sdot
         filt.e_s = e_s
         if e_s is not None and np.any(e_s > 0):
@@ -445,7 +449,8 @@ class SafetyLayer(gym.Wrapper):
         applied = nominal.copy()
         applied[idx] = result.action
         if self.adapter is not None:
-            self._transition = (s, f + g @ result.action)
+            control = g @ result.action
+            self._transition = (s, f + control, control)
         values = result.barrier_values
         residual = result.residual
         e_sdot, e_s = filt.e_sdot, filt.e_s
@@ -469,6 +474,7 @@ class SafetyLayer(gym.Wrapper):
             "e_sdot": None if e_sdot is None else e_sdot.copy(),
             "e_s": None if e_s is None else e_s.copy(),
             "bounds_inflated": self._inflated,
+            "gain_max": filt.gain_max,
         }
         return applied, safety, result.solve_time
 
@@ -487,6 +493,7 @@ class SafetyLayer(gym.Wrapper):
             "e_sdot": None if filt.e_sdot is None else filt.e_sdot.copy(),
             "e_s": None if filt.e_s is None else filt.e_s.copy(),
             "bounds_inflated": self._inflated,
+            "gain_max": filt.gain_max,
         }
 
     def _check_outcome(self, obs: Any, info: dict[str, Any], safety: SafetyInfo) -> None:
@@ -498,7 +505,8 @@ class SafetyLayer(gym.Wrapper):
             s, after, self._last_state = None, -math.inf, None
         transition, self._transition = self._transition, None
         if transition is not None and s is not None:
-            self._bounds_dirty |= self.adapter.observe(transition[0], transition[1], s)
+            self._bounds_dirty |= self.adapter.observe(transition[0], transition[1], s,
+                                                       transition[2])
         safety["next_min_spatial_barrier"] = after
         if after < 0.0 or bool(info.get("collision", False)):
             safety["status"] = "violated"

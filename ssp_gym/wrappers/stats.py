@@ -42,7 +42,9 @@ class SafetyInfo(TypedDict, total=False):
       ``max_violation``: the worst normalised spatial residual (``<= ~0`` unless braking).
     * ``deadlock_escape``: whether the nominal was steered around a zone.
     * ``e_sdot``, ``e_s``: the error bounds the robust rows used this step;
-      ``bounds_inflated``: whether they are above the model's calibrated ones.
+      ``bounds_inflated``: whether they are above the model's calibrated ones; ``gain_max``:
+      the largest actuator gain the rows tolerated (``1.0``: the model's; above it after the
+      bound adaptation read a residual as a gain, :mod:`ssp_gym.wrappers.adapt`).
     * ``solve_time`` (seconds; only with ``record_timing=True``, since wall-clock time would make
       the info non-deterministic for ``gymnasium.utils.env_checker.check_env``).
     """
@@ -64,6 +66,7 @@ class SafetyInfo(TypedDict, total=False):
     e_sdot: np.ndarray | None
     e_s: np.ndarray | None
     bounds_inflated: Any
+    gain_max: Any
     solve_time: Any
 
 

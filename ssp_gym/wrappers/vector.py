@@ -414,6 +414,8 @@ class VectorSafetyFilter(VectorWrapper):
             single.e_sdot, single.e_s = adapter.e_sdot, adapter.e_s
             if np.any(adapter.e_s > 0):
                 single.needs_jacobian = True
+            if single.gain_max != adapter.gain:
+                single.gain_max = adapter.gain
         states = self._states(self._obs)
         res = self._batch.filter(states, nominal[:, idx], self.model)
         applied = nominal.copy()
@@ -452,8 +454,8 @@ class VectorSafetyFilter(VectorWrapper):
         stepped = ~(skipped | brake | fresh)
         if adapter is not None and np.any(stepped):
             f, g = self.model.fg(states[stepped])
-            sdot = f + np.matmul(g, res.actions[stepped][:, :, None])[..., 0]
-            adapter.observe(states[stepped], sdot, next_states[stepped])
+            control = np.matmul(g, res.actions[stepped][:, :, None])[..., 0]
+            adapter.observe(states[stepped], f + control, next_states[stepped], control)
         status[violated] = "violated"
         for i in np.flatnonzero(violated & ~self._warned):
             self._warned[i] = True
@@ -481,6 +483,7 @@ class VectorSafetyFilter(VectorWrapper):
             "e_sdot": None if e_sdot is None else np.tile(e_sdot, (n, 1)),
             "e_s": None if e_s is None else np.tile(e_s, (n, 1)),
             "bounds_inflated": np.full(n, adapter is not None and adapter.inflated),
+            "gain_max": np.full(n, single.gain_max),
         }
         if self.record_timing:
             safety["solve_time"] = np.full(n, solve_time)

@@ -1,0 +1,78 @@
+"""An actuator gain the model does not know: hidden while the commands saturate, read from the
+unsaturated axes' residuals and assumed on every axis (``ssp_gym.wrappers.adapt``)."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ssp_gym  # noqa: F401
+from ssp_gym.benchmark.stress_faults import ActionGainWrapper
+from ssp_gym.safety import SafetyFilter, Sphere
+from ssp_gym.safety.cbf import gain_robust_h
+from ssp_gym.safety.systems import SingleIntegrator
+from ssp_gym.wrappers import SafetyFilterWrapper
+from ssp_gym.wrappers.adapt import BoundAdapter
+
+
+def test_gain_robust_rows_hold_for_every_gain_in_the_interval() -> None:
+    """Approaching a sphere, the allowed speed is the model's divided by the gain bound; moving
+    away (a negative right-hand side) keeps the model's row."""
+    model = SingleIntegrator(3)
+    box = np.ones(3)
+    for gain in (1.0, 1.5, 2.0):
+        filt = SafetyFilter([Sphere(np.zeros(3), 0.1)], -box, box, gamma=10.0, gain_max=gain)
+        res = filt.filter(np.array([0.2, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0]), model)
+        # b = x^2 - r^2 = 0.03, db/dx = 0.4: -0.4 k a <= 10 * 0.03 for every k in [1, gain]
+        assert res.action[0] == pytest.approx(-0.75 / gain)
+        for k in np.linspace(1.0, gain, 5):
+            assert 0.4 * k * res.action[0] + 10.0 * 0.03 >= -1e-9
+    assert gain_robust_h(np.array([3.0, 0.0, -1.0]), 1.5).tolist() == [2.0, 0.0, -1.0]
+    with pytest.raises(ValueError, match="gain_max"):
+        SafetyFilter([Sphere(np.zeros(3), 0.1)], -box, box, gain_max=0.5)
+
+
+def test_adapter_reads_a_stronger_actuator_as_a_gain_and_not_an_attenuation() -> None:
+    """A commanded 1 m/s that moves 1.5 m/s shows a gain of at least 1.5 (the calibrated error
+    added); a weaker actuator, a residual within the bounds or a tiny command show none."""
+    cal = np.full(2, 0.01)
+    adapter = BoundAdapter(cal, cal, dt=0.1, n_state=2)
+    c = np.array([1.0, 0.0])
+    adapter.observe(np.zeros(2), c, np.array([0.15, 0.0]), c)
+    assert adapter.gain == pytest.approx(1.51)
+    assert adapter.inflated
+    for s1 in ([0.05, 0.0], [0.1005, 0.0]):  # weaker; within the calibrated bound
+        adapter.reset()
+        adapter.observe(np.zeros(2), c, np.array(s1), c)
+        assert adapter.gain == 1.0
+    adapter.reset()
+    small = np.array([0.015, 0.0])  # below GAIN_MIN_CONTROL calibrated bounds
+    adapter.observe(np.zeros(2), small, 0.1 * 1.5 * small + 0.0, small)
+    assert adapter.gain == 1.0
+    adapter.reset()
+    assert adapter.gain == 1.0 and not adapter.inflated
+
+
+@pytest.mark.slow
+def test_gain_hidden_by_saturation_does_not_collide() -> None:
+    """NeedleReach with the default cylinder, reset seed 2, the scripted expert, actions x 1.5:
+    at full speed the env clips 1.5 a to the box on y and z, so only the unsaturated x axis
+    shows the gain before the filter's first braking step; that step must not cross the zone
+    (collisions counted at every physics substep by the env)."""
+    env = SafetyFilterWrapper(
+        ActionGainWrapper(gym.make("SSP/NeedleReach-v0", nogo="cylinder"), gain=1.5))
+    obs, _ = env.reset(seed=2)
+    collisions = gains = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for _ in range(8):  # the approach and the braking steps
+            obs, _, terminated, truncated, info = env.step(env.unwrapped.oracle_action(obs))
+            collisions += bool(info["collision"])
+            gains += env.safety_filter.gain_max > 1.0
+            assert info["safety"]["status"] != "violated"
+    assert collisions == 0
+    assert gains > 0  # the gain was read from the residuals (the case this test is about)
+    env.close()
