@@ -127,8 +127,9 @@ class BoundAdapter:
         ``(N, n)`` for a batch, whose worst residual per dimension is kept). ``control``: the
         model's control term ``g(s0) a0`` of the same shape, to read the residual as an
         actuator gain too (module docstring). Returns whether the bounds changed."""
-        diff = self.difference(s1, s0) if self.difference is not None else s1 - s0
-        signed = diff * self._inv_dt - sdot_model
+        signed = self.difference(s1, s0) if self.difference is not None else s1 - s0
+        signed *= self._inv_dt  # a new array: in place
+        signed -= sdot_model
         r_all = np.abs(signed)
         r = r_all.max(axis=0) if r_all.ndim == 2 else r_all
         window = self._window
@@ -136,8 +137,7 @@ class BoundAdapter:
         window[k] = r
         self._gains[k] = 1.0
         self._k = (k + 1) % window.shape[0]
-        exceeded = r > self.cal_sdot
-        if exceeded.any():
+        if (r > self.cal_sdot).any():
             self.exceedances += 1
             if control is not None:
                 self._gains[k] = self._gain_seen(signed, r_all, control)

@@ -75,6 +75,15 @@ ACTIVE_TOL = 1e-7
 CHANGE_TOL = 1e-9
 
 
+def _as_slice(indices: np.ndarray) -> slice | np.ndarray:
+    """``indices`` as a slice when they are consecutive (cheaper to index with), else as
+    they are."""
+    idx = np.asarray(indices)
+    if idx.size and np.all(np.diff(idx) == 1):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
 def env_contract(env: gym.Env) -> SafetyEnv | None:
     """``env.unwrapped`` when it implements :class:`ssp_gym.safety.SafetyEnv`, else ``None``."""
     base = env.unwrapped
@@ -210,6 +219,7 @@ class SafetyLayer(gym.Wrapper):
         self._warned = False
         self._inflated = False
         self._bounds_dirty = False
+        self._act_sel: slice | np.ndarray = np.zeros(0, dtype=int)  # the plant's action entries
         self.escape = DeadlockEscape()
         self.stats = EpisodeSafetyStats()
         self._act_low = env.action_space.low.astype(np.float64)
@@ -259,8 +269,12 @@ class SafetyLayer(gym.Wrapper):
         robust = any(m.robust for m in self.members)
         self.adapter = None
         if adapt and robust and plant.dt > 0:
+            difference = getattr(plant.model, "difference", None)
+            if len(getattr(plant.model, "angle_dims", (None,))) == 0:
+                difference = None  # no angle to wrap: plain subtraction, the same numbers
             self.adapter = BoundAdapter(plant.e_sdot, plant.e_s, plant.dt, plant.n_state,
-                                        getattr(plant.model, "difference", None))
+                                        difference)
+        self._act_sel = _as_slice(plant.action_indices)
         return plant
 
     def _map_to_monitor(self, plant: Plant) -> np.ndarray:
@@ -393,7 +407,9 @@ class SafetyLayer(gym.Wrapper):
                 action):
             raise TypeError(f"action must be real, got a complex array {action!r}")
         a = np.asarray(action, dtype=np.float64)
-        invalid = self._invalid(a)
+        # the common case in two cheap tests (a finite sum has no NaN or inf: _invalid's test)
+        ok = a.shape == self._act_shape and math.isfinite(float(a.sum()))
+        invalid = None if ok else self._invalid(a)
         if invalid is not None and self.invalid_action == "raise":
             raise ValueError(invalid + " (the safety filter never passes such an action)")
         contract = self.contract
@@ -411,15 +427,14 @@ class SafetyLayer(gym.Wrapper):
             applied, safety, solve_time = self._filtered(nominal)
         obs, reward, terminated, truncated, info = self.env.step(applied.astype(self._act_dtype))
         self._last_obs = obs
-        self._check_outcome(obs, info, safety)
+        collision = self._check_outcome(obs, info, safety)
         if self.record_timing:
             safety["solve_time"] = solve_time
         info["safety"] = safety
         diff = applied - nominal
         self.stats.update(
             math.sqrt(float(diff @ diff)), bool(safety["intervened"]),
-            safety["min_spatial_barrier"], bool(info.get("collision", False)), safety["status"],
-            solve_time,
+            safety["min_spatial_barrier"], collision, safety["status"], solve_time,
         )
         if terminated or truncated:
             info["safety_episode"] = self.stats.as_dict()
@@ -429,7 +444,7 @@ class SafetyLayer(gym.Wrapper):
         """The QP (and the deadlock escape) on ``nominal``: the applied action, the info and the
         filter's own time (rows and QPs, seconds)."""
         plant = self.plant
-        idx = plant.action_indices
+        idx = self._act_sel
         if self.robust and (self._bounds_dirty or self.monitor is not None):
             self._update_bounds()
         s = self._last_state if self._last_state is not None else plant.state(self._last_obs)
@@ -496,8 +511,15 @@ class SafetyLayer(gym.Wrapper):
             "gain_max": filt.gain_max,
         }
 
-    def _check_outcome(self, obs: Any, info: dict[str, Any], safety: SafetyInfo) -> None:
-        """``status = "violated"`` when the measured state is unsafe or the env collided."""
+    def _check_outcome(self, obs: Any, info: dict[str, Any], safety: SafetyInfo) -> bool:
+        """``status = "violated"`` when the measured state is unsafe or the env collided;
+        returns whether the env reported a collision. The barriers evaluated here, at the
+        measured state, are the ones the next QP uses (:meth:`SafetyFilter.min_spatial_value`
+        keeps them): zones that changed during the step (a wrapper inside calling ``set_nogo``)
+        are rebuilt first, so the check and the next QP both see the current ones."""
+        contract = self.contract
+        if contract is not None and contract.zones_version != self._zones_version:
+            self._build_filter()
         try:
             s = self._last_state = self.plant.state(obs)
             after = self._filter.min_spatial_value(s)
@@ -508,19 +530,20 @@ class SafetyLayer(gym.Wrapper):
             self._bounds_dirty |= self.adapter.observe(transition[0], transition[1], s,
                                                        transition[2])
         safety["next_min_spatial_barrier"] = after
-        if after < 0.0 or bool(info.get("collision", False)):
+        collision = bool(info.get("collision", False))
+        if after < 0.0 or collision:
             safety["status"] = "violated"
             if not self._warned:
                 self._warned = True
                 warnings.warn(
                     "safety filter: the measured state is inside a no-go zone or its guard band "
-                    f"(smallest spatial barrier {after:.3g}, env collision="
-                    f"{bool(info.get('collision', False))}); the model or its error bounds do not "
-                    "hold for this env (info['safety']['status'] == 'violated'; warned once per "
-                    "episode)",
+                    f"(smallest spatial barrier {after:.3g}, env collision={collision}); the "
+                    "model or its error bounds do not hold for this env "
+                    "(info['safety']['status'] == 'violated'; warned once per episode)",
                     RuntimeWarning,
                     stacklevel=3,
                 )
+        return collision
 
     def compute_reward(self, achieved_goal: Any, desired_goal: Any, info: Any) -> Any:
         """The wrapped goal env's vectorised ``compute_reward`` (so HER works on the stack)."""

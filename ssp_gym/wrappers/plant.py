@@ -206,6 +206,8 @@ def resolve_plant(
         )
     own_select = getattr(source, "select_state", None)
     reader = state_fn or own_select
+    if state_fn is None and own_select is not None:
+        reader = _consecutive_reader(own_select, getattr(source, "state_indices", None))
     if reader is None:
         raise ValueError("give state_fn=<observation -> state> for a model that has no "
                          "select_state()")
@@ -241,6 +243,33 @@ def resolve_plant(
         dt=float(dt),
         mismatch=tuple(mismatch),
     )
+
+
+class _SliceReader:
+    """A model's ``select_state`` for consecutive ``state_indices``, read as a slice of the
+    goal dict's ``observation`` (the same values, without building an index list per call);
+    anything else goes to ``select_state`` itself."""
+
+    def __init__(self, select: StateFn, start: int, stop: int) -> None:
+        self.select = select
+        self.slice = slice(start, stop)
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        if type(obs) is dict:
+            vec = obs["observation"]
+            if type(vec) is np.ndarray:
+                return vec[..., self.slice].astype(np.float64)  # a copy, as the index was
+        return self.select(obs)
+
+
+def _consecutive_reader(select: StateFn, indices: Any) -> StateFn:
+    """:class:`_SliceReader` when ``indices`` are consecutive, else ``select``."""
+    if indices is None:
+        return select
+    idx = np.asarray(indices)
+    if idx.ndim != 1 or idx.size == 0 or np.any(np.diff(idx) != 1) or idx[0] < 0:
+        return select
+    return _SliceReader(select, int(idx[0]), int(idx[-1]) + 1)
 
 
 def _bound(name: str, value: Any, n: int) -> np.ndarray:

@@ -24,7 +24,10 @@ system by :class:`~ssp_gym.safety.PerSystemBarrier` (row ``i`` of a batch evalua
 sub-env ``i``'s barrier), so one :class:`~ssp_gym.safety.SafetyFilter` configuration serves the
 whole batch; sub-envs with fewer rows than the others get always-satisfied padding rows. Before
 every step the sub-envs' ``zones_version`` are read, and the barriers of a sub-env whose zones
-changed (a reset, ``set_nogo``) are rebuilt.
+changed (a reset, ``set_nogo``) are rebuilt. (In a ``SyncVectorEnv`` the filter keeps, per
+sub-env, the object ``get_attr`` finds the attribute on and reads it there: the same value,
+without walking the wrapper chain of every sub-env every step; in other vector envs, e.g. the
+worker processes of ``AsyncVectorEnv``, it asks ``get_attr``.)
 
 Autoreset modes (``gymnasium.vector.AutoresetMode``):
 
@@ -63,7 +66,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
+from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import iterate
 
 from ssp_gym.safety import Barrier, BatchSafetyFilter, InactiveBarrier, PerSystemBarrier
@@ -83,6 +86,14 @@ __all__ = ["VectorSafetyFilter"]
 #: The names of :class:`ssp_gym.safety.SafetyEnv` a sub-env must have for its zones to be used.
 _CONTRACT = ("zones_version", "zone_specs", "tool_point_offsets", "tool_point_geometry",
              "workspace_low", "workspace_high", "control_dt")
+
+
+def _attr_owner(env: gym.Env, name: str) -> Any:
+    """The wrapper (or the base env) that ``env.get_wrapper_attr(name)`` reads ``name`` from:
+    the outermost one that has it."""
+    while not hasattr(env, name):
+        env = env.env  # an env without it anywhere raises AttributeError, as get_wrapper_attr
+    return env
 
 
 class VectorSafetyFilter(VectorWrapper):
@@ -229,6 +240,12 @@ class VectorSafetyFilter(VectorWrapper):
                 self._workspace = [None if lo is None else (np.asarray(lo), np.asarray(hi))
                                    for lo, hi in zip(lows, highs)]
         self._versions = np.full(n, -1)
+        #: Per in-process sub-env, the object its ``zones_version`` lives on (``None``: ask
+        #: ``get_attr`` every step).
+        self._version_owners: list[Any] | None = None
+        base = env.unwrapped
+        if self.has_contract and isinstance(base, SyncVectorEnv):
+            self._version_owners = [_attr_owner(sub, "zones_version") for sub in base.envs]
         self._per_env: list[list[Barrier]] = [[] for _ in range(n)]
         self._counts = np.zeros(n, dtype=int)
         self._batch: BatchSafetyFilter | None = None
@@ -243,6 +260,14 @@ class VectorSafetyFilter(VectorWrapper):
         """Whether every sub-env (or a wrapper of it) has ``name``. Asked, never tried: an
         exception in an ``AsyncVectorEnv`` worker ends that worker."""
         return all(self.env.call("has_wrapper_attr", name))
+
+    def _zone_versions(self) -> np.ndarray:
+        """Every sub-env's current ``zones_version`` (module docstring: read where it lives in
+        a ``SyncVectorEnv``, through ``get_attr`` otherwise)."""
+        owners = self._version_owners
+        if owners is None:
+            return np.asarray(self.env.get_attr("zones_version"))
+        return np.array([o.zones_version for o in owners])
 
     def _single_obs(self, obs: Any) -> list[Any]:
         return list(iterate(self.env.observation_space, obs))
@@ -272,7 +297,7 @@ class VectorSafetyFilter(VectorWrapper):
         if not np.any(which):
             return
         if versions is None and self.has_contract:
-            versions = np.asarray(self.env.get_attr("zones_version"))
+            versions = self._zone_versions()
         if versions is not None:
             self._versions[which] = versions[which]
         for i, bars in self._sub_env_barriers(which).items():
@@ -402,7 +427,7 @@ class VectorSafetyFilter(VectorWrapper):
             raise ValueError(f"the actions of sub-envs {np.flatnonzero(bad).tolist()} contain "
                              "NaN or inf (the safety filter never passes such an action)")
         if self.has_contract:  # zones changed since the rows were built (set_nogo)
-            versions = np.asarray(self.env.get_attr("zones_version"))
+            versions = self._zone_versions()
             changed = (versions != self._versions) & ~self._pending
             if np.any(changed):
                 self._refresh(changed, versions)
