@@ -105,6 +105,11 @@ class Barrier(ABC):
     """
 
     behavioural: bool = False
+    #: Set (on the class itself: it is not inherited) by a barrier on three state entries whose
+    #: ``point_floats3(x0, x1, x2)`` returns exactly :meth:`point_all`'s numbers as a float, a
+    #: 3-tuple and nested 3-tuples; the single-step filter then evaluates it without small
+    #: arrays. A subclass that changes ``point_all`` does not claim it by accident.
+    point_floats3_exact: bool = False
 
     def __init__(self, state_indices: Sequence[int] = (0, 1, 2), behavioural: bool = False):
         idx = np.asarray(state_indices, dtype=int)

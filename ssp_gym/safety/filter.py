@@ -70,6 +70,9 @@ __all__ = ["SafetyFilter", "FilterResult"]
 #: ``-ACTIVE_TOL``; an action differs from the nominal beyond ``CHANGE_TOL``.
 ACTIVE_TOL = 1e-7
 CHANGE_TOL = 1e-9
+#: Barriers with exact float evaluations (``Barrier.point_floats3_exact``) on one state slice
+#: are evaluated together from this many on; fewer go one by one through ``point_all``.
+_FLOAT_GROUP_MIN = 3
 
 
 @dataclass
@@ -352,9 +355,28 @@ class SafetyFilter:
             else:
                 gix, hix = np.ix_(r, sidx), np.ix_(r, sidx, sidx)
             self._groups.append((stacked, sl, rsl, gix, hix))
+        floats: dict[int, list[tuple[int, object]]] = {}  # first state index -> (row, fn)
         for i, bar in enumerate(self.barriers):
-            if i not in grouped:
-                self._slots.append((i, bar) + _state_slice(bar.state_indices))
+            if i in grouped:
+                continue
+            sl, ix = _state_slice(bar.state_indices)
+            if type(bar).__dict__.get("point_floats3_exact", False) and isinstance(
+                    sl, slice) and sl.stop - sl.start == 3:
+                floats.setdefault(sl.start, []).append((i, bar.point_floats3))
+            else:
+                self._slots.append((i, bar, sl, ix))
+        # barriers evaluated in Python floats, per state slice: rows, first index, functions
+        # (one list-to-buffer write per slice pays from about three barriers on)
+        self._float_slots = []
+        for j, items in floats.items():
+            if len(items) >= _FLOAT_GROUP_MIN:
+                self._float_slots.append(
+                    (np.array([i for i, _ in items]), j, [fn for _, fn in items]))
+            else:
+                for i, _ in items:
+                    self._slots.append((i, self.barriers[i]) + _state_slice(
+                        self.barriers[i].state_indices))
+        self._slots.sort(key=lambda slot: slot[0])
         max_idx = max(max(b.state_indices) for b in self.barriers)
         if n_state is not None and n_state <= max_idx:
             raise ValueError(f"n_state={n_state} but a barrier reads state index {max_idx}")
@@ -639,6 +661,14 @@ class SafetyFilter:
             b[i] = v
             grad[i, sl] = gl
             hess[i][ix] = hl
+        if self._float_slots:
+            x = s.tolist()
+            for rows, j, fns in self._float_slots:
+                x0, x1, x2 = x[j : j + 3]
+                out = [fn(x0, x1, x2) for fn in fns]
+                b[rows] = [o[0] for o in out]
+                grad[rows, j : j + 3] = [o[1] for o in out]
+                hess[rows, j : j + 3, j : j + 3] = [o[2] for o in out]
         self._eval_key = key
 
     def barrier_values(self, s: np.ndarray) -> np.ndarray:

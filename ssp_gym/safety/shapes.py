@@ -292,6 +292,8 @@ class Cylinder(Barrier):
     def local_hessian(self, x: np.ndarray) -> np.ndarray:
         return self.local_all(x)[2]
 
+    point_floats3_exact = True  # point_all is point_floats3 made into arrays
+
     def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         # (two small arrays are made at the end: numpy calls dominate at this size)
         val, g, h = self.point_floats3(*x.tolist())

@@ -105,12 +105,18 @@ class ShaftPointBarrier(Barrier):
     def local_hessian(self, x: np.ndarray) -> np.ndarray:
         return self.local_all(x)[2]
 
+    point_floats3_exact = True  # point_all is point_floats3 made into arrays
+
     def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        val, g, h = self.point_floats3(*x.tolist())
+        return val, np.array(g), np.array(h)
+
+    def point_floats3(self, x0: float, x1: float, x2: float) -> tuple[float, tuple, tuple]:
+        """Value, gradient and Hessian (nested tuples) at the tip position ``(x0, x1, x2)``."""
         # the single-step filter's hot path: the formulas of local_all on one point, in Python
         # floats (numpy calls dominate at this size). With u = v / |v|, c = k / |v| and the
         # inner barrier's g, H at phi: J = (1 - c) I + c u u^T, so with w = H u, s = u.H u,
         # J H J = (1 - c)^2 H + c (1 - c) (u w^T + w u^T) + c^2 s u u^T.
-        x0, x1, x2 = x.tolist()
         p0, p1, p2 = self._pivot_t
         v0, v1, v2 = p0 - x0, p1 - x1, p2 - x2
         nv = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
@@ -129,7 +135,7 @@ class ShaftPointBarrier(Barrier):
         (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = h
         gv = g0 * u0 + g1 * u1 + g2 * u2
         c = k / nv
-        grad = np.array((g0 - c * (g0 - gv * u0), g1 - c * (g1 - gv * u1), g2 - c * (g2 - gv * u2)))
+        grad = (g0 - c * (g0 - gv * u0), g1 - c * (g1 - gv * u1), g2 - c * (g2 - gv * u2))
         w0 = h00 * u0 + h01 * u1 + h02 * u2
         w1 = h10 * u0 + h11 * u1 + h12 * u2
         w2 = h20 * u0 + h21 * u1 + h22 * u2
@@ -150,7 +156,7 @@ class ShaftPointBarrier(Barrier):
         e20 = a * h20 + bb * (u2 * w0 + w2 * u0) + t * u2 * u0 - q * (g2 * u0 + u2 * g0)
         e12 = a * h12 + bb * (u1 * w2 + w1 * u2) + t * u1 * u2 - q * (g1 * u2 + u1 * g2)
         e21 = a * h21 + bb * (u2 * w1 + w2 * u1) + t * u2 * u1 - q * (g2 * u1 + u2 * g1)
-        hess = np.array(((e00, e01, e02), (e10, e11, e12), (e20, e21, e22)))
+        hess = ((e00, e01, e02), (e10, e11, e12), (e20, e21, e22))
         return float(val), grad, hess
 
     def __repr__(self) -> str:

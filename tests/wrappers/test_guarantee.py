@@ -116,6 +116,38 @@ def test_zone_moved_mid_episode_is_followed_on_the_next_step() -> None:
     env.close()
 
 
+class _ZoneOntoToolInsideStep(gym.Wrapper):
+    """After the first step, moves the zone onto the measured tool tip (``set_nogo`` from
+    inside the filter's step: the env's own collision check of that step saw the old zone)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.fired = False
+
+    def step(self, action):
+        out = self.env.step(action)
+        if not self.fired:
+            self.fired = True
+            tip = out[0]["observation"][:3]
+            self.env.unwrapped.set_nogo({"type": "sphere", "center": tip.tolist(),
+                                         "radius": 0.004})
+        return out
+
+
+def test_zone_changed_during_the_step_is_checked_at_once() -> None:
+    env = SafetyFilterWrapper(_ZoneOntoToolInsideStep(
+        gym.make("SSP/NeedleReach-v0", nogo="sphere")))
+    env.reset(seed=3)
+    before = env.safety_filter
+    with pytest.warns(RuntimeWarning, match="inside a no-go zone"):
+        *_, info = env.step(np.zeros(5))
+    assert not info["collision"]  # the env checked the zone it had during the step
+    assert info["safety"]["status"] == "violated"
+    assert info["safety"]["next_min_spatial_barrier"] < 0
+    assert env.safety_filter is not before  # the next QP uses the new zone
+    env.close()
+
+
 def test_vector_filter_follows_set_nogo_and_reports_the_same_keys() -> None:
     envs = VectorSafetyFilter(gym.make_vec("SSP/NeedleReach-v0", num_envs=2,
                                            vectorization_mode="sync", nogo="sphere"))
