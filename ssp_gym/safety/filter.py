@@ -528,7 +528,7 @@ class SafetyFilter:
                 )
         # check s and a_des here; f, g, df, dg reach every row, whose finiteness is checked
         # once after they are built
-        if not math.isfinite(float(s.sum()) + float(a_des.sum())):
+        if not math.isfinite(sum(s.tolist()) + sum(a_des.tolist())):  # cheaper than numpy's
             self._check_finite(s, a_des, f, g, df, dg)
         return s, a_des, f, g, df, dg
 

@@ -318,7 +318,9 @@ class SafetyLayer(gym.Wrapper):
 
     def _min_spatial(self, values: np.ndarray) -> float:
         spatial = values if self._all_spatial else values[self._spatial]
-        return float(spatial.min()) if spatial.size else math.inf
+        # a Python min over the few rows is cheaper than numpy's reduction (same value: the
+        # QP's barrier values are finite, its rows are checked)
+        return min(spatial.tolist()) if spatial.size else math.inf
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -408,7 +410,7 @@ class SafetyLayer(gym.Wrapper):
             raise TypeError(f"action must be real, got a complex array {action!r}")
         a = np.asarray(action, dtype=np.float64)
         # the common case in two cheap tests (a finite sum has no NaN or inf: _invalid's test)
-        ok = a.shape == self._act_shape and math.isfinite(float(a.sum()))
+        ok = a.shape == self._act_shape and math.isfinite(sum(a.tolist()))
         invalid = None if ok else self._invalid(a)
         if invalid is not None and self.invalid_action == "raise":
             raise ValueError(invalid + " (the safety filter never passes such an action)")
@@ -483,7 +485,7 @@ class SafetyLayer(gym.Wrapper):
             "active": residual >= -ACTIVE_TOL,
             "slack": result.slack,
             "max_violation": (
-                float(residual.max()) if self._all_spatial else result.max_violation
+                max(residual.tolist()) if self._all_spatial else result.max_violation
             ),
             "deadlock_escape": escaped is not None,
             "e_sdot": None if e_sdot is None else e_sdot.copy(),
