@@ -50,12 +50,13 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from ssp_gym.safety.barriers import Barrier, Union, flatten_barriers
 from ssp_gym.safety.cbf import SingleRowBuilder, gain_robust_h, robust_cbf_rows
+from ssp_gym.safety.filter_result import FilterResult
+from ssp_gym.safety.point_eval import PointEvaluator
 from ssp_gym.safety.protocols import ControlAffine
 from ssp_gym.safety.qp import (
     DEFAULT_SLACK_WEIGHT,
@@ -65,111 +66,6 @@ from ssp_gym.safety.qp import (
 )
 
 __all__ = ["SafetyFilter", "FilterResult"]
-
-#: A row counts as active (tight) at the applied action when its normalised residual is above
-#: ``-ACTIVE_TOL``; an action differs from the nominal beyond ``CHANGE_TOL``.
-ACTIVE_TOL = 1e-7
-CHANGE_TOL = 1e-9
-#: Barriers with exact float evaluations (``Barrier.point_floats3_exact``) on one state slice
-#: are evaluated together from this many on; fewer go one by one through ``point_all``.
-_FLOAT_GROUP_MIN = 3
-
-
-@dataclass
-class FilterResult:
-    """What one filter step did.
-
-    Attributes
-    ----------
-    action: the applied (safe) action ``(m,)``.
-    nominal: the requested action ``a_des``.
-    status: ``"ok"``, ``"relaxed"`` (behavioural rows relaxed) or ``"fallback"`` (braking).
-    fallback: ``None`` or the fallback used (``"max_margin"`` / ``"zero"``).
-    qp_status: proxsuite's status of the last QP solved (``"closed_form"`` when the box-clipped
-        nominal action already met every row, so no solver call was needed).
-    solve_time: wall time of the whole filter step, seconds.
-    iterations: proxsuite iterations of the last QP (0 for the closed form).
-    barrier_values: ``b(s)`` per row (spatial rows first, then behavioural).
-    slack: slack of each behavioural row (zeros unless relaxed).
-    behavioural: which rows are behavioural.
-    residual: ``G_i a - h_i`` per row at the applied action, rows normalised (``<= 0`` holds).
-
-    Derived (computed on access, to keep the hot path short): ``intervened``, ``active``,
-    ``active_low``, ``active_high``, ``max_violation`` (worst spatial residual: ``<= ~0`` unless
-    the fallback was needed), ``relaxed``.
-    """
-
-    action: np.ndarray
-    nominal: np.ndarray
-    status: str
-    fallback: str | None
-    qp_status: str
-    solve_time: float
-    iterations: int
-    barrier_values: np.ndarray
-    slack: np.ndarray
-    behavioural: np.ndarray = field(repr=False)
-    residual: np.ndarray = field(repr=False)
-    action_low: np.ndarray = field(repr=False)
-    action_high: np.ndarray = field(repr=False)
-
-    @property
-    def intervened(self) -> bool:
-        """Whether the applied action differs from the nominal one (beyond 1e-9)."""
-        return bool(np.abs(self.action - self.nominal).max() > CHANGE_TOL)
-
-    @property
-    def active(self) -> np.ndarray:
-        """Which CBF rows are tight at the applied action."""
-        return self.residual >= -ACTIVE_TOL
-
-    @property
-    def active_low(self) -> np.ndarray:
-        """Which lower action bounds are active."""
-        return self.action <= self.action_low + CHANGE_TOL
-
-    @property
-    def active_high(self) -> np.ndarray:
-        """Which upper action bounds are active."""
-        return self.action >= self.action_high - CHANGE_TOL
-
-    @property
-    def max_violation(self) -> float:
-        """Worst normalised residual over the spatial rows (0 if there are none)."""
-        spatial = self.residual[~self.behavioural]
-        return float(spatial.max()) if spatial.size else 0.0
-
-    @property
-    def relaxed(self) -> bool:
-        """Whether the hard problem was infeasible (``status != "ok"``)."""
-        return self.status != "ok"
-
-    def as_dict(self) -> dict:
-        """Plain-python summary (for ``info["safety"]``)."""
-        return {
-            "nominal_action": self.nominal.copy(),
-            "action": self.action.copy(),
-            "intervened": self.intervened,
-            "status": self.status,
-            "fallback": self.fallback,
-            "qp_status": self.qp_status,
-            "solve_time": self.solve_time,
-            "barrier_values": self.barrier_values.copy(),
-            "active": self.active.copy(),
-            "slack": self.slack.copy(),
-            "max_violation": self.max_violation,
-        }
-
-
-def _state_slice(state_indices: Sequence[int]) -> tuple[slice | np.ndarray, tuple]:
-    """A barrier's state entries as a slice when contiguous (faster indexing), and the index of
-    its Hessian block."""
-    idx = np.asarray(state_indices)
-    if np.all(np.diff(idx) == 1):
-        sl = slice(int(idx[0]), int(idx[-1]) + 1)
-        return sl, (sl, sl)
-    return idx, np.ix_(idx, idx)
-
 
 class _RowSetting:
     """A :class:`SafetyFilter` setting the CBF rows depend on.
@@ -251,9 +147,10 @@ class SafetyFilter:
     6-D PSM pose with a 4-D motion action or on a point mass.
 
     The single-step hot path (:meth:`filter_arrays`) keeps the constants of the rows in a
-    :class:`~ssp_gym.safety.cbf.SingleRowBuilder` and evaluates barriers that
-    :meth:`~ssp_gym.safety.barriers.Barrier.stack` can group (spheres, half-spaces on one state
-    slice) in one pass. The settings ``gamma``, ``e_sdot``, ``e_s``, ``dt``, ``curvature``,
+    :class:`~ssp_gym.safety.cbf.SingleRowBuilder` and evaluates the barriers once per state
+    with a :class:`~ssp_gym.safety.point_eval.PointEvaluator` (grouped where
+    :meth:`~ssp_gym.safety.barriers.Barrier.stack` can, in Python floats where a barrier's
+    ``point_floats3`` is exact). The settings ``gamma``, ``e_sdot``, ``e_s``, ``dt``, ``curvature``,
     ``dual``, ``e_sdot_l1``, ``action_bound``, ``gain_max`` and ``needs_jacobian`` may be
     reassigned between
     steps (the cached constants are then rebuilt); assign new arrays rather than changing them
@@ -328,55 +225,10 @@ class SafetyFilter:
         self.fallback = fallback
         self.solver = solver
         self.cascade = self.make_cascade()
-        self._bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
-        self._eval_key: bytes | None = None  # the state the buffers were evaluated at
+        #: How the single-step hot path evaluates the barriers at one state (reused buffers).
+        self.point_evaluator = PointEvaluator(self.barriers)
         self._row_builders: dict[int, SingleRowBuilder] = {}
         self._shapes: dict[int, tuple[tuple[int, ...], ...]] = {}
-        # How the single-step hot path evaluates the barriers: groups of barriers of one class
-        # on one state slice that Barrier.stack() can evaluate together (spheres, half-spaces),
-        # one point_all() call for each of the others ("slots").
-        self._slots = []
-        self._groups = []
-        by_kind: dict[tuple, list[int]] = {}
-        for i, bar in enumerate(self.barriers):
-            by_kind.setdefault((type(bar), bar.state_indices), []).append(i)
-        grouped: set[int] = set()
-        for (kind, state_idx), rows in by_kind.items():
-            stacked = kind.stack([self.barriers[i] for i in rows]) if len(rows) > 1 else None
-            if stacked is None:
-                continue
-            grouped.update(rows)
-            sl, _ = _state_slice(state_idx)
-            r = np.asarray(rows)
-            rsl = slice(rows[0], rows[-1] + 1) if np.all(np.diff(r) == 1) else r
-            sidx = np.asarray(state_idx)
-            if isinstance(rsl, slice) and isinstance(sl, slice):
-                gix, hix = (rsl, sl), (rsl, sl, sl)
-            else:
-                gix, hix = np.ix_(r, sidx), np.ix_(r, sidx, sidx)
-            self._groups.append((stacked, sl, rsl, gix, hix))
-        floats: dict[int, list[tuple[int, object]]] = {}  # first state index -> (row, fn)
-        for i, bar in enumerate(self.barriers):
-            if i in grouped:
-                continue
-            sl, ix = _state_slice(bar.state_indices)
-            if type(bar).__dict__.get("point_floats3_exact", False) and isinstance(
-                    sl, slice) and sl.stop - sl.start == 3:
-                floats.setdefault(sl.start, []).append((i, bar.point_floats3))
-            else:
-                self._slots.append((i, bar, sl, ix))
-        # barriers evaluated in Python floats, per state slice: rows, first index, functions
-        # (one list-to-buffer write per slice pays from about three barriers on)
-        self._float_slots = []
-        for j, items in floats.items():
-            if len(items) >= _FLOAT_GROUP_MIN:
-                self._float_slots.append(
-                    (np.array([i for i, _ in items]), j, [fn for _, fn in items]))
-            else:
-                for i, _ in items:
-                    self._slots.append((i, self.barriers[i]) + _state_slice(
-                        self.barriers[i].state_indices))
-        self._slots.sort(key=lambda slot: slot[0])
         max_idx = max(max(b.state_indices) for b in self.barriers)
         if n_state is not None and n_state <= max_idx:
             raise ValueError(f"n_state={n_state} but a barrier reads state index {max_idx}")
@@ -562,9 +414,10 @@ class SafetyFilter:
         s, a_des, f, g, df, dg = self.check_inputs(s, a_des, f, g, df, dg, batch=False)
         n = s.shape[0]
         key = s.tobytes()
-        if key != self._eval_key:
-            self._evaluate(s, key)
-        b, grad, hess, hg = self._bufs[n]
+        points = self.point_evaluator
+        if key != points.key:
+            points.evaluate(s, key)
+        b, grad, hess, hg = points.buffers(n)
         builder = self._row_builders.get(n)
         if builder is None:
             builder = self._row_builder(n)
@@ -644,32 +497,10 @@ class SafetyFilter:
                 "settings"
             )
         key = last[5]
-        if key != self._eval_key:  # the buffers hold a later barrier_values() state
-            self._evaluate(np.frombuffer(key), key)
-        return self._bufs[last[4]][1].copy()
-
-    def _evaluate(self, s: np.ndarray, key: bytes) -> None:
-        """Every barrier's value, gradient and Hessian at ``s`` into the buffers."""
-        b, grad, hess, _ = self._buffers(s.shape[0])
-        for stacked, sl, rows, gix, _ in self._groups:
-            v, gl = stacked.values_gradients(s[sl])
-            b[rows] = v
-            if gl is not None:  # else constant, written once into the buffer
-                grad[gix] = gl
-        for i, bar, sl, ix in self._slots:
-            v, gl, hl = bar.point_all(s[sl])
-            b[i] = v
-            grad[i, sl] = gl
-            hess[i][ix] = hl
-        if self._float_slots:
-            x = s.tolist()
-            for rows, j, fns in self._float_slots:
-                x0, x1, x2 = x[j : j + 3]
-                out = [fn(x0, x1, x2) for fn in fns]
-                b[rows] = [o[0] for o in out]
-                grad[rows, j : j + 3] = [o[1] for o in out]
-                hess[rows, j : j + 3, j : j + 3] = [o[2] for o in out]
-        self._eval_key = key
+        points = self.point_evaluator
+        if key != points.key:  # the buffers hold a later barrier_values() state
+            points.evaluate(np.frombuffer(key), key)
+        return points.buffers(last[4])[1].copy()
 
     def barrier_values(self, s: np.ndarray) -> np.ndarray:
         """``b(s)`` of every row (in the order of :attr:`barriers`) at one state ``s (n,)``.
@@ -684,22 +515,24 @@ class SafetyFilter:
         if not math.isfinite(float(s.sum())):
             raise ValueError("state contains NaN or inf")
         key = s.tobytes()
-        if key != self._eval_key:
-            self._evaluate(s, key)
-        return self._bufs[s.shape[0]][0].copy()
+        points = self.point_evaluator
+        if key != points.key:
+            points.evaluate(s, key)
+        return points.buffers(s.shape[0])[0].copy()
 
     def min_spatial_value(self, s: np.ndarray) -> float:
         """The smallest spatial row's ``b(s)`` (``inf`` without spatial rows) at one state ``s``
         of the filter's state size: what a wrapper checks after every step. Shares
         :meth:`barrier_values`' evaluation (and its reuse by the next :meth:`filter_arrays`)."""
         key = s.tobytes()
-        if key != self._eval_key:
+        points = self.point_evaluator
+        if key != points.key:
             if not math.isfinite(float(s.sum())):
                 raise ValueError("state contains NaN or inf")
-            self._evaluate(s, key)
+            points.evaluate(s, key)
         if not self.n_spatial:
             return math.inf
-        return float(self._bufs[s.shape[0]][0][: self.n_spatial].min())
+        return float(points.buffers(s.shape[0])[0][: self.n_spatial].min())
 
     def _row_builder(self, n: int) -> SingleRowBuilder:
         """The row builder for state size ``n`` with the current settings (cached)."""
@@ -726,21 +559,6 @@ class SafetyFilter:
         if self.gain_max == 1.0:
             return self.action_bound
         return self.action_bound * self.gain_max
-
-    def _buffers(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Per-state-size buffers ``b, grad, hess`` and ``hg``, the array ``grad`` and ``hess``
-        are views of; entries outside each barrier's slice stay zero."""
-        buf = self._bufs.get(n)
-        if buf is None:
-            r = len(self.barriers)
-            hg = np.zeros((r, n + 1, n))  # [hess | grad], as SingleRowBuilder takes them
-            buf = (np.zeros(r), hg[:, n], hg[:, :n], hg)
-            for stacked, _, _, gix, hix in self._groups:  # their constant derivatives
-                buf[2][hix] = stacked.hessian
-                if stacked.gradient is not None:
-                    buf[1][gix] = stacked.gradient
-            self._bufs[n] = buf
-        return buf
 
     def filter(self, s: np.ndarray, a_des: np.ndarray, model: ControlAffine) -> FilterResult:
         """Filter one action for a :class:`~ssp_gym.safety.protocols.ControlAffine` model."""

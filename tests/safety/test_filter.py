@@ -407,7 +407,8 @@ def test_stacked_barrier_rows_equal_batched_rows(layout):
         bars = [spheres[0], cyl, odd[0], spheres[1], sub, odd[1], spheres[2]]
     kw = dict(gamma=8.0, e_sdot=0.01 * np.ones(n), e_s=1e-3 * np.ones(n), dt=0.01)
     single = SafetyFilter(bars, -np.ones(m), np.ones(m), **kw)
-    assert len(single._groups) == 2  # the plain spheres on (0, 1, 2) and on (0, 2, 4)
+    # the plain spheres on (0, 1, 2) and on (0, 2, 4)
+    assert single.point_evaluator.plan()["groups"] == 2
     k = 30
     s = rng.uniform(-0.3, 0.3, (k, n))
     f = rng.normal(size=(k, n)) * 0.1

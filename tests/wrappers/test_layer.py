@@ -227,7 +227,8 @@ def test_stacked_halfspaces_and_spheres_equal_batched_rows() -> None:
     bars = spheres + walls + [extra]
     filt = SafetyFilter(bars, -np.ones(3), np.ones(3), gamma=10.0, e_sdot=1e-3 * np.ones(3),
                         e_s=1e-4 * np.ones(3))
-    assert len(filt._groups) == 2 and not filt._slots
+    plan = filt.point_evaluator.plan()
+    assert plan["groups"] == 2 and not plan["single"] and not plan["float_groups"]
     model = SingleIntegrator(3)
     for _ in range(50):
         s = rng.uniform(-0.09, 0.09, 3)

@@ -141,3 +141,27 @@ def test_clf_follower_under_the_filter_reaches_the_goal() -> None:
         assert not info["collision"]
     assert info["is_success"]
     env.close()
+
+
+def test_float_group_evaluation_equals_point_all() -> None:
+    """Cylinders and shaft points evaluated together in Python floats (PointEvaluator's float
+    group) write exactly the numbers their point_all gives one by one."""
+    from ssp_gym.safety import Cylinder
+    from ssp_gym.safety.point_eval import PointEvaluator
+    from ssp_gym.wrappers.tool_points import ShaftPointBarrier
+
+    rng = np.random.default_rng(0)
+    cyl = [Cylinder(rng.uniform(-0.02, 0.02, 3), rng.normal(size=3), 0.01 + 0.002 * k, 0.03)
+           for k in range(3)]
+    shafts = [ShaftPointBarrier(cyl[k], [0.0, 0.0, 0.004 * k], 0.01, [0.0, 0.0, 0.2])
+              for k in range(2)]
+    bars = cyl + shafts
+    points = PointEvaluator(bars)
+    assert points.plan() == {"groups": 0, "float_groups": 1, "single": 0}
+    for _ in range(20):
+        s = rng.uniform(-0.05, 0.05, 3)
+        points.evaluate(s, s.tobytes())
+        b, grad, hess, _ = points.buffers(3)
+        for i, bar in enumerate(bars):
+            v, g, h = bar.point_all(s)
+            assert b[i] == v and np.array_equal(grad[i], g) and np.array_equal(hess[i], h)

@@ -1,0 +1,141 @@
+"""Every barrier's value, gradient and Hessian at one state, into buffers the row builder reads.
+
+The single-step filter (:class:`~ssp_gym.safety.SafetyFilter`) evaluates its barriers once per
+state: after a step at the measured state (the "violated" check), and the next QP reuses that
+evaluation. :class:`PointEvaluator` plans the evaluation once per barrier list, in three kinds:
+
+* **groups**: barriers of one class on one state slice that ``Barrier.stack()`` evaluates
+  together (spheres, half-spaces), their constant derivatives written once;
+* **float groups**: three or more barriers on one 3-entry slice whose ``point_floats3`` gives
+  exactly ``point_all``'s numbers (``Barrier.point_floats3_exact``: the cylinder, the tool's
+  shaft points) are evaluated in Python floats and written with one assignment per buffer (at
+  this size numpy's small-array calls cost more than the arithmetic);
+* **slots**: one ``point_all()`` call for each of the others.
+
+Every kind writes the same numbers its barriers' ``point_all`` would (the plan changes only
+how many numpy calls it takes).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from ssp_gym.safety.barriers import Barrier
+
+__all__ = ["PointEvaluator", "FLOAT_GROUP_MIN"]
+
+#: Float-exact barriers on one state slice are evaluated together from this many on; fewer go
+#: one by one through ``point_all`` (the list-to-buffer writes do not pay for one or two).
+FLOAT_GROUP_MIN = 3
+
+Buffers = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def state_slice(state_indices: Sequence[int]) -> tuple[slice | np.ndarray, tuple]:
+    """A barrier's state entries as a slice when contiguous (faster indexing), and the index of
+    its Hessian block."""
+    idx = np.asarray(state_indices)
+    if np.all(np.diff(idx) == 1):
+        sl = slice(int(idx[0]), int(idx[-1]) + 1)
+        return sl, (sl, sl)
+    return idx, np.ix_(idx, idx)
+
+
+class PointEvaluator:
+    """The evaluation plan of ``barriers`` (module docstring) and its buffers per state size.
+
+    ``buffers(n)`` gives ``b (r,)``, ``grad (r, n)``, ``hess (r, n, n)`` and ``hg (r, n + 1,
+    n)``, of which ``grad`` and ``hess`` are views (``[hess | grad]``, as
+    :class:`~ssp_gym.safety.cbf.SingleRowBuilder` takes them); entries outside each barrier's
+    slice stay zero. ``evaluate(s, key)`` fills them at ``s`` and records ``key`` (the state's
+    bytes) in :attr:`key`, so a caller evaluates a state once.
+    """
+
+    def __init__(self, barriers: Sequence[Barrier]) -> None:
+        self.barriers = list(barriers)
+        #: The state (its bytes) the buffers were last evaluated at.
+        self.key: bytes | None = None
+        self._bufs: dict[int, Buffers] = {}
+        self._groups: list[tuple] = []
+        self._slots: list[tuple] = []
+        self._float_groups: list[tuple[np.ndarray, int, list[Callable]]] = []
+        by_kind: dict[tuple, list[int]] = {}
+        for i, bar in enumerate(self.barriers):
+            by_kind.setdefault((type(bar), bar.state_indices), []).append(i)
+        grouped: set[int] = set()
+        for (kind, state_idx), rows in by_kind.items():
+            stacked = kind.stack([self.barriers[i] for i in rows]) if len(rows) > 1 else None
+            if stacked is None:
+                continue
+            grouped.update(rows)
+            sl, _ = state_slice(state_idx)
+            r = np.asarray(rows)
+            rsl = slice(rows[0], rows[-1] + 1) if np.all(np.diff(r) == 1) else r
+            sidx = np.asarray(state_idx)
+            if isinstance(rsl, slice) and isinstance(sl, slice):
+                gix, hix = (rsl, sl), (rsl, sl, sl)
+            else:
+                gix, hix = np.ix_(r, sidx), np.ix_(r, sidx, sidx)
+            self._groups.append((stacked, sl, rsl, gix, hix))
+        floats: dict[int, list[int]] = {}  # first state index -> rows
+        for i, bar in enumerate(self.barriers):
+            if i in grouped:
+                continue
+            sl, _ = state_slice(bar.state_indices)
+            if (type(bar).__dict__.get("point_floats3_exact", False) and isinstance(sl, slice)
+                    and sl.stop - sl.start == 3):
+                floats.setdefault(sl.start, []).append(i)
+            else:
+                self._slots.append(i)
+        for j, rows in floats.items():
+            if len(rows) >= FLOAT_GROUP_MIN:
+                fns = [self.barriers[i].point_floats3 for i in rows]
+                self._float_groups.append((np.array(rows), j, fns))
+            else:
+                self._slots.extend(rows)
+        self._slots = [(i, self.barriers[i]) + state_slice(self.barriers[i].state_indices)
+                       for i in sorted(self._slots)]
+
+    def plan(self) -> dict[str, int]:
+        """How many stacked groups, float groups and one-by-one barriers the plan has."""
+        return {"groups": len(self._groups), "float_groups": len(self._float_groups),
+                "single": len(self._slots)}
+
+    def buffers(self, n: int) -> Buffers:
+        """The buffers for state size ``n`` (made on first use)."""
+        buf = self._bufs.get(n)
+        if buf is None:
+            r = len(self.barriers)
+            hg = np.zeros((r, n + 1, n))
+            buf = (np.zeros(r), hg[:, n], hg[:, :n], hg)
+            for stacked, _, _, gix, hix in self._groups:  # their constant derivatives
+                buf[2][hix] = stacked.hessian
+                if stacked.gradient is not None:
+                    buf[1][gix] = stacked.gradient
+            self._bufs[n] = buf
+        return buf
+
+    def evaluate(self, s: np.ndarray, key: bytes) -> None:
+        """Every barrier's value, gradient and Hessian at ``s (n,)`` into the buffers."""
+        b, grad, hess, _ = self.buffers(s.shape[0])
+        for stacked, sl, rows, gix, _ in self._groups:
+            v, gl = stacked.values_gradients(s[sl])
+            b[rows] = v
+            if gl is not None:  # else constant, written once into the buffer
+                grad[gix] = gl
+        for i, bar, sl, ix in self._slots:
+            v, gl, hl = bar.point_all(s[sl])
+            b[i] = v
+            grad[i, sl] = gl
+            hess[i][ix] = hl
+        if self._float_groups:
+            x = s.tolist()
+            for rows, j, fns in self._float_groups:
+                x0, x1, x2 = x[j : j + 3]
+                out = [fn(x0, x1, x2) for fn in fns]
+                b[rows] = [o[0] for o in out]
+                grad[rows, j : j + 3] = [o[1] for o in out]
+                hess[rows, j : j + 3, j : j + 3] = [o[2] for o in out]
+        self.key = key
