@@ -146,9 +146,7 @@ def test_clf_follower_under_the_filter_reaches_the_goal() -> None:
 def test_float_group_evaluation_equals_point_all() -> None:
     """Cylinders and shaft points evaluated together in Python floats (PointEvaluator's float
     group) write exactly the numbers their point_all gives one by one."""
-    from ssp_gym.safety import Cylinder
     from ssp_gym.safety.point_eval import PointEvaluator
-    from ssp_gym.wrappers.tool_points import ShaftPointBarrier
 
     rng = np.random.default_rng(0)
     cyl = [Cylinder(rng.uniform(-0.02, 0.02, 3), rng.normal(size=3), 0.01 + 0.002 * k, 0.03)
