@@ -606,7 +606,8 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
         record_timing: add the filter's own wall time (rows and QPs) to
             ``info["safety"]["solve_time"]`` (off by default: the info then depends only on the
             seed; the episode statistics always have its mean).
-        adapt_bounds: grow the error bounds where the observed residuals exceed them
+        adapt_bounds: grow the error bounds where the observed residuals exceed them, and
+            assume a stronger actuator on every axis where they show one
             (:mod:`ssp_gym.wrappers.adapt`).
         allow_model_mismatch: accept a model fitted on another task or plant (the env's
             ``plant_config()``): warn once and force ``adapt_bounds`` on. Default: refuse it with

@@ -56,6 +56,16 @@ def test_adapter_reads_a_stronger_actuator_as_a_gain_and_not_an_attenuation() ->
     assert adapter.gain == 1.0 and not adapter.inflated
 
 
+def test_adapter_reads_the_worst_gain_of_a_batch() -> None:
+    """The vector filter's adapter sees every sub-env's transition: the strongest gain counts."""
+    cal = np.full(2, 0.01)
+    adapter = BoundAdapter(cal, cal, dt=0.1, n_state=2)
+    c = np.array([[1.0, 0.0], [0.0, -1.0]])
+    s1 = np.array([[0.12, 0.0], [0.0, -0.15]])  # gains 1.2 and 1.5
+    adapter.observe(np.zeros((2, 2)), c, s1, c)
+    assert adapter.gain == pytest.approx(1.51)
+
+
 @pytest.mark.slow
 def test_gain_hidden_by_saturation_does_not_collide() -> None:
     """NeedleReach with the default cylinder, reset seed 2, the scripted expert, actions x 1.5:
