@@ -166,6 +166,15 @@ def row_root(
     return None
 
 
+def _strict_infeasibility(qp: PersistentQP, tol: float) -> None:
+    """Let ``qp`` declare its rows infeasible only at the feasibility tolerance ``tol`` the
+    cascade accepts answers at. proxsuite's default (1e-4 on its certificate) is loose for these
+    normalised rows: it called problems infeasible whose feasible set is thin but real, and the
+    cascade then braked on a feasible QP; a truly infeasible one is still declared within a
+    few more iterations."""
+    qp.qp.settings.eps_primal_inf = tol
+
+
 class QPCascade:
     """The hard / relaxed / fallback QPs of one filter, each a persistent proxsuite object.
 
@@ -204,12 +213,14 @@ class QPCascade:
         self._q = np.zeros(m)
         self._lrow = np.full(r, -INF)
         self.hard = PersistentQP(m, r, np.eye(m), low, high, eps_abs, max_iter)
+        _strict_infeasibility(self.hard, tol)
         self.relax = None
         if self.rb > 0:
             hm = np.eye(m + self.rb)
             lo = np.concatenate([low, np.zeros(self.rb)])
             hi = np.concatenate([high, np.full(self.rb, SLACK_CAP)])
             self.relax = PersistentQP(m + self.rb, r, hm, lo, hi, eps_abs, max_iter)
+            _strict_infeasibility(self.relax, tol)
             self._c_relax = np.zeros((r, m + self.rb))
             self._c_relax[self.rs :, m:] = -np.eye(self.rb)
             self._q_relax = np.zeros(m + self.rb)

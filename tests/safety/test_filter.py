@@ -287,6 +287,7 @@ def test_batch_accepts_single_state_jacobian_models():
 @settings(max_examples=50, deadline=None)
 @given(seeds)
 @example(165944)  # proxsuite called this feasible problem infeasible: the cascade must not brake
+@example(457)  # a thin feasible set proxsuite's default infeasibility tolerance called empty
 def test_auto_solver_equals_proxsuite(seed):
     rng = np.random.default_rng(seed)
     s, f, g, df, dg, bars = random_problem(rng)
