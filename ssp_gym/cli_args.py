@@ -19,6 +19,7 @@ from typing import Any
 
 __all__ = [
     "int_list",
+    "layer_widths",
     "json_dumps",
     "json_safe",
     "nogo_arg",
@@ -58,6 +59,17 @@ def int_list(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(
             f"expected comma-separated integers, got {text!r}"
         ) from None
+
+
+def layer_widths(text: str) -> tuple[int, ...]:
+    """Positive layer widths separated by commas (``128,128``); ``0`` or ``none``: no layers."""
+    if text.strip().lower() in ("0", "none"):
+        return ()
+    widths = tuple(int_list(text))
+    if not widths or min(widths) < 1:
+        raise argparse.ArgumentTypeError(
+            f"must be positive integers separated by commas (or 0 for none), got {text!r}")
+    return widths
 
 
 def nogo_arg(text: str | None) -> Any:

@@ -8,7 +8,7 @@ import shlex
 from collections.abc import Mapping
 from typing import Any
 
-from ssp_gym.cli_args import json_dumps, nogo_arg, non_negative_int, positive_int
+from ssp_gym.cli_args import json_dumps, layer_widths, nogo_arg, non_negative_int, positive_int
 
 __all__ = ["register", "train_command"]
 
@@ -52,9 +52,9 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     help="denoiser network: 1-D conv U-Net with FiLM (default) or MLP")
     dp.add_argument("--down-dims", type=_dims, default=None,
                     help="U-Net channels per level (default 16,32)")
-    dp.add_argument("--cond-hidden", type=_dims, default=None,
-                    help="U-Net: widths of an MLP encoding the observations before FiLM, e.g. "
-                    "128,128 (default: none)")
+    dp.add_argument("--cond-hidden", type=layer_widths, default=None,
+                    help="U-Net: widths of an MLP encoding the observations before FiLM "
+                    "(default 128,128; 0 for none)")
     dp.add_argument("--inference-steps", type=_positive, default=None,
                     help="denoising steps per sample (default 10; 100 with --eta 1 is DDPM)")
     dp.add_argument("--eta", type=float, default=None,

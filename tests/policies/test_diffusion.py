@@ -341,3 +341,17 @@ def test_cli_options(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert (pol.denoiser, pol.n_obs, pol.horizon, pol.n_action, pol.inference_steps) == (
         "mlp", 1, 6, 3, 4)
     assert pol.cond_hidden == (8, 8)
+
+
+def test_cli_cond_hidden_none_and_training_defaults() -> None:
+    import argparse
+
+    from ssp_gym.cli_args import layer_widths
+
+    assert layer_widths("0") == () and layer_widths("none") == ()
+    assert layer_widths("64,32") == (64, 32)
+    for bad in ("a,b", "8,-1", ""):
+        with pytest.raises(argparse.ArgumentTypeError):
+            layer_widths(bad)
+    cfg = DiffusionConfig()
+    assert cfg.goal_relative and cfg.cond_hidden == (128, 128)
