@@ -73,6 +73,26 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     help="U-Net activation (default mish, Chi et al.'s; silu is cheaper on CPU)")
 
 
+#: ``ssp-gym train`` options of DEX -> DEXPolicy constructor argument.
+_DEX_OPTIONS = {"updates_per_episode": "updates_per_episode"}
+
+
+def _add_dex_args(p: argparse.ArgumentParser) -> None:
+    dex = p.add_argument_group("DEX (--algo dex only)")
+    dex.add_argument("--updates-per-episode", type=float, default=None,
+                     help="gradient updates per collected 100-step episode (default 40, the "
+                     "original DEX's; 100: one per env step)")
+
+
+def _dex_kwargs(args: argparse.Namespace) -> dict[str, object]:
+    """The DEX overrides given on the command line (refused for other algos)."""
+    given = {field: getattr(args, opt) for opt, field in _DEX_OPTIONS.items()
+             if getattr(args, opt, None) is not None}
+    if given and args.algo != "dex":
+        raise ValueError("--updates-per-episode only applies to --algo dex")
+    return given
+
+
 def _dp_kwargs(args: argparse.Namespace) -> dict[str, object]:
     """The DiffusionConfig overrides given on the command line (refused for other algos)."""
     given = {field: getattr(args, opt) for opt, field in _DP_OPTIONS.items()
@@ -108,11 +128,13 @@ def train_command(summary: Mapping[str, Any]) -> str:
     for key in ("steps", "demos", "seed"):
         if summary.get(key) is not None:
             parts += [f"--{key}", str(summary[key])]
-    option_of = {field: opt for opt, field in _DP_OPTIONS.items()}
+    options = {"dp": _DP_OPTIONS, "dex": _DEX_OPTIONS}.get(str(summary["algo"]), {})
+    option_of = {field: opt for opt, field in options.items()}
     extra = summary.get("algo_kwargs") or {}
-    if str(summary["algo"]) != "dp" and extra or set(extra) - set(option_of):
+    if set(extra) - set(option_of):
         raise ValueError(f"the run's algo_kwargs {sorted(extra)} have no ssp-gym train option "
-                         f"(only the dp options {sorted(_DP_OPTIONS)} do)")
+                         f"(only the dp options {sorted(_DP_OPTIONS)} and the dex options "
+                         f"{sorted(_DEX_OPTIONS)} do)")
     for field_name, value in sorted(extra.items()):
         flag = "--" + option_of[field_name].replace("_", "-")
         if isinstance(value, bool):
@@ -175,6 +197,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="SB3 algorithms: also write OUT/model.zip, which SB3's own SAC.load / "
                    "TD3.load / DDPG.load / PPO.load read (dex: TD3.load)")
     _add_dp_args(p)
+    _add_dex_args(p)
     p.set_defaults(func=_train)
 
     x = subparsers.add_parser(
@@ -223,7 +246,7 @@ def _train(args: argparse.Namespace) -> int:
         final_episodes=args.final_episodes, demo_root=args.demo_root,
         progress=not args.no_progress, threads=args.threads or None,
         resume_every=args.resume_every, resume=not args.no_resume, n_envs=args.n_envs,
-        vec_env=args.vec_env, algo_kwargs=_dp_kwargs(args) or None,
+        vec_env=args.vec_env, algo_kwargs={**_dp_kwargs(args), **_dex_kwargs(args)} or None,
     )
     print(f"wrote {res.out / 'policy.pt'} ({res.wall_seconds:.1f} s, "
           f"{res.seconds_per_10k_steps:.1f} s per 10k steps)")

@@ -372,3 +372,17 @@ def test_readme_example_runs(tiny_root: Path, monkeypatch: pytest.MonkeyPatch) -
     namespace: dict[str, object] = {}
     exec(code.replace("NeedlePick", "NeedleReach").replace("range(100)", "range(5)"), namespace)
     assert "safety" in namespace["info"]
+
+
+def test_train_command_of_dex_updates_per_episode() -> None:
+    from ssp_gym.policies._cli import train_command
+
+    cmd = train_command({"algo": "dex", "env_id": "SSP/PegTransfer-v0", "steps": 100000,
+                         "seed": 0, "algo_kwargs": {"updates_per_episode": 100.0}})
+    assert cmd == ("ssp-gym train --algo dex --env SSP/PegTransfer-v0 --steps 100000 --seed 0 "
+                   "--updates-per-episode 100.0")
+    with pytest.raises(ValueError, match="no ssp-gym train option"):
+        train_command({"algo": "dex", "env_id": "SSP/PegTransfer-v0",
+                       "algo_kwargs": {"tau": 0.1}})
+    assert main(["train", "--algo", "bc", "--env", "SSP/NeedleReach-v0",
+                 "--updates-per-episode", "10"]) == 2
