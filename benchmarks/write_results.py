@@ -25,7 +25,12 @@ import torch
 
 from ssp_gym.benchmark.config import BenchmarkConfig
 from ssp_gym.benchmark.paper import PAPER_MAIN, best_ssp_success, impossible_cells
-from ssp_gym.benchmark.report import write_report
+from ssp_gym.benchmark.report import (
+    constraints_table,
+    random_zones_table,
+    rollout_rows,
+    write_report,
+)
 from ssp_gym.benchmark.runner import cached_cells
 
 HERE = Path(__file__).resolve().parent
@@ -163,6 +168,104 @@ def _heldout(run: Path) -> str:
     )
 
 
+def _layer(cfg: BenchmarkConfig) -> str:
+    """The joint SSP layer of a run, as code."""
+    ts = cfg.task_space_settings
+    shape = ", ".join(f"{k}={v}" for k, v in ts.items() if k != "demos")
+    return (f"`SafetyFilterWrapper(TaskSpaceWrapper(env, {shape}), "
+            f"{', '.join(f'{k}={v}' for k, v in cfg.filter.items())})` over {ts['demos']} "
+            "scripted demonstrations per task")
+
+
+def _mean(rows: list[dict], key: str) -> float:
+    return statistics.fmean(r[key] for r in rows) if rows else float("nan")
+
+
+def _constraints_section(cfg: BenchmarkConfig, summary: list[dict], command: str) -> list[str]:
+    """RESULTS.md's "Spatial and behavioural constraints": the ablation table, its command and
+    what it shows, every number read from the run's summary."""
+    kinds = {r["constraints"]: [x for x in summary if x["constraints"] == r["constraints"]]
+             for r in summary if r["safety"]}
+    if len(kinds) < 2:
+        return []
+    ts = cfg.task_space_settings
+    text = [
+        "", "## Spatial and behavioural constraints", "",
+        f"Produced by `{command}` (the same run and episodes as above): each policy bare and "
+        "under three safety layers, *spatial only* (`SafetyFilterWrapper`: the zones and the "
+        "workspace walls), *behavioural only* (`TaskSpaceWrapper`: stay within radius "
+        f"{ts['radius']:g} in scaled units, 1 unit = 10 mm or 0.1 rad, of the nearest state of "
+        f"{ts['demos']} zone-free scripted demonstrations) and *joint* (both in one QP, the "
+        "behavioural rows relaxed before any spatial row when it is infeasible: the paper's "
+        "SSP and the SSP rows of the main table). Each cell: success / success without "
+        "violation / collision rate.", "",
+        constraints_table(summary).rstrip("\n"), "",
+    ]
+    parts = []
+    for kind, label in (("spatial", "spatial only"), ("behavioural", "behavioural only"),
+                        ("joint", "joint")):
+        rows = kinds.get(kind)
+        if rows:
+            hit = sum(r["collision"] > 0 for r in rows)
+            snv = _mean(rows, "success_no_violation")
+            parts.append(f"{label}: success without violation {snv:.2f} on average over its "
+                         f"{len(rows)} rows, {hit} rows with a collision (behavioural rows "
+                         f"relaxed on {_mean(rows, 'relaxed'):.2f} of the steps)")
+    para = "What it shows: " + "; ".join(parts) + "."
+    spatial = {(r["zone"], r["task"], r["algo"]): r for r in kinds.get("spatial", [])}
+    worse = [r for r in kinds.get("joint", []) if (r["zone"], r["task"], r["algo"]) in spatial
+             and r["success_no_violation"] < spatial[(r["zone"], r["task"], r["algo"])][
+                 "success_no_violation"] - 0.05]
+    if worse:
+        para += (" The behavioural barrier costs success where the policy must leave the "
+                 "demonstrations' tube to reach this episode's goal (the goals are randomised; "
+                 "the demonstrations cover them only as densely as their number allows): "
+                 + ", ".join(
+                     f"{r['method']} {r['task']} {r['zone']} "
+                     f"{spatial[(r['zone'], r['task'], r['algo'])]['success_no_violation']:.2f} "
+                     f"-> {r['success_no_violation']:.2f}" for r in worse) + ".")
+    elif "joint" in kinds and spatial:
+        para += (" Joint and spatial rows differ by at most 0.05 in success without violation "
+                 "in every cell: with this radius the behavioural rows keep the tool near the "
+                 "demonstrations without stopping a policy short of its goal.")
+    behavioural = kinds.get("behavioural", [])
+    if behavioural:
+        para += (" Alone, the behavioural barrier does not keep the tool out of the zones "
+                 f"(collision rate {_mean(behavioural, 'collision'):.2f} on average): the "
+                 "demonstrations were recorded without zones and pass through them.")
+    return text + [para, ""]
+
+
+def _drop_section(markdown: str, title: str) -> str:
+    """``markdown`` without the section headed ``title`` (up to the next heading or figure)."""
+    start = markdown.find(title)
+    if start < 0:
+        return markdown
+    ends = [i for i in (markdown.find("\n## ", start + 1), markdown.find("\n![", start + 1))
+            if i >= 0]
+    return markdown[:start] + (markdown[min(ends) + 1:] if ends else "")
+
+
+def _random_zones_section(run: Path) -> list[str]:
+    """RESULTS.md's "Random zones" from a run of ``benchmarks/random_zones.toml``."""
+    cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
+    rows = rollout_rows(_cells(run, cfg))
+    ssp = [r for r in rows if r["safety"]]
+    hits = sum(r["collision"] > 0 for r in ssp)
+    spec = cfg.random_zone_config()
+    return [
+        "", "## Random zones", "",
+        f"Produced by `ssp-gym benchmark --config benchmarks/{cfg.name}.toml --out {run}`: "
+        f"every episode draws {spec.count[0]} to {spec.count[1]} zones "
+        f"({', '.join(spec.shapes)}, radius {spec.radius[0] * 1e3:g} to "
+        f"{spec.radius[1] * 1e3:g} mm) on and near the expert's route, validated as the env "
+        "validates `nogo=`, from the episode's reset seed (the same zones for every method). "
+        f"SSP episodes with a collision: **{hits} of {len(ssp)}** (counted at every physics "
+        "substep).", "",
+        random_zones_table(rows).rstrip("\n"), "",
+    ]
+
+
 def main() -> None:
     """Rebuild the report of RUN and write RESULTS.md."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -173,6 +276,8 @@ def main() -> None:
     parser.add_argument("--wall", default=None, help="wall time of the run, for the header")
     parser.add_argument("--heldout", type=Path, default=None,
                         help="output directory of benchmarks/clf_heldout.toml, reported too")
+    parser.add_argument("--random-zones", type=Path, default=None,
+                        help="output directory of benchmarks/random_zones.toml, reported too")
     parser.add_argument("--ablation", type=Path, default=None,
                         help="output directory of benchmarks/clf_qp.toml, reported too")
     args = parser.parse_args()
@@ -189,7 +294,8 @@ def main() -> None:
         if png.is_file():
             shutil.copy(png, figures / png.name)
 
-    ssp = [r for r in summary if r["safety"]]
+    # the SSP rows are the joint QP's (the paper's method); the ablation has the others
+    ssp = [r for r in summary if r["safety"] and r.get("constraints", "joint") == "joint"]
     collided = [r for r in ssp if r["collision"] > 0]
     bare_collision = [r["collision"] for r in summary if not r["safety"]] or [float("nan")]
     lines = [
@@ -199,6 +305,7 @@ def main() -> None:
         f"`python benchmarks/write_results.py {run}"
         + (f" --ablation {args.ablation}" if args.ablation is not None else "")
         + (f" --heldout {args.heldout}" if args.heldout is not None else "")
+        + (f" --random-zones {args.random_zones}" if args.random_zones is not None else "")
         + f"`. Machine: {platform.machine()}, "
         f"{os.cpu_count()} CPU cores" + ("" if torch.cuda.is_available() else ", no GPU")
         + (f"; wall time {args.wall}" if args.wall else "") + ".",
@@ -207,13 +314,12 @@ def main() -> None:
         f"{', '.join(cfg.policies)} x bare/SSP, seeds {cfg.seeds} x {cfg.rollouts} rollouts, "
         f"{cfg.demos} demonstrations per task; training budgets "
         + ", ".join(f"{k} {v}" for k, v in cfg.budgets.items() if k in cfg.trained_policies)
-        + " (env steps for DEX, gradient steps for DP); safety layer "
-        f"`SafetyFilterWrapper({', '.join(f'{k}={v}' for k, v in cfg.filter.items())})` with "
-        "the shipped models.",
+        + " (env steps for DEX, gradient steps for DP); the SSP rows are the joint QP "
+        + _layer(cfg) + ", with the shipped models.",
         "",
         "## The bar",
         "",
-        f"* SSP rows with a collision: **{len(collided)} of {len(ssp)}**"
+        f"* SSP (joint QP) rows with a collision: **{len(collided)} of {len(ssp)}**"
         + ("" if not collided else " (" + ", ".join(
             f"{r['method']} {r['task']} {r['zone']}: {r['collision']:.2f}" for r in collided)
             + ")") + ". Collisions are counted at every physics substep over the 5 checked "
@@ -243,7 +349,7 @@ def main() -> None:
         "",
         "## Reading these numbers",
         "",
-        "* **Safety.** The SSP rows are the policies' own actions through `SafetyFilterWrapper` "
+        "* **Safety.** The SSP rows are the policies' own actions through the joint layer "
         "with its defaults; the collision rates above are ground truth from the simulator, not "
         "the filter's own estimate. The bare rows collide in "
         f"{min(bare_collision):.2f} to {max(bare_collision):.2f} of their episodes (median "
@@ -269,7 +375,11 @@ def main() -> None:
     body = body.replace("](trajectory.png)", "](figures/trajectory.png)")
     body = body.replace("](paths/", "](figures/")
     body = body.replace("![collision and success](figures/collision_success.png)\n", "")
-    args.out.write_text("\n".join(lines) + body)
+    body = _drop_section(body, "## Spatial and behavioural constraints")  # written below
+    extra = _constraints_section(cfg, summary, args.command)
+    if args.random_zones is not None:
+        extra += _random_zones_section(args.random_zones)
+    args.out.write_text("\n".join(lines) + body + "\n".join(extra))
     print(f"wrote {args.out} and {figures}/")
 
 

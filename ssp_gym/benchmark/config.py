@@ -5,9 +5,14 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
 
     name = "quick"                      # label written into the results
     tasks = ["NeedleReach", "NeedlePick", "GauzeRetrieve", "PegTransfer"]
-    zones = ["cylinder", "sphere"]      # no-go zone shapes (the env's default zone of each)
+    zones = ["cylinder", "sphere"]      # no-go zone shapes (the env's default zone of each),
+                                        # or "random": zones sampled per episode ([random_zones])
     policies = ["clf", "dp", "dex"]     # clf, dp, dex, bc, expert, adversary
     safety = [false, true]              # without / with the SSP safety layer
+    constraints = ["joint"]             # what the SSP rows enforce: "spatial" (the zones and
+                                        # walls, SafetyFilterWrapper), "behavioural" (the
+                                        # demonstrations, TaskSpaceWrapper), "joint" (both in
+                                        # one QP, behavioural rows relaxed first: the paper's)
     seeds = [0, 1, 2]                   # training seed of a policy; also picks its rollouts
     rollouts = 20                       # evaluation episodes per cell and seed
     demos = 100                         # expert demonstrations per task (DP, DEX, BC)
@@ -17,8 +22,16 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     dp = 20000
     dex = 100000
 
-    [filter]                            # keyword arguments of SafetyFilterWrapper
-    gamma = 10.0
+    [filter]                            # keyword arguments of SafetyFilterWrapper (those
+    gamma = 10.0                        # TaskSpaceWrapper shares reach it too)
+
+    [task_space]                        # the behavioural barrier (TaskSpaceWrapper) of the
+    radius = 2.0                        # behavioural and joint rows: radius, scale and the
+    demos = 100                         # scripted demonstrations it keeps near (zone-free,
+                                        # reset seeds 0..demos-1, collected once per task)
+
+    [random_zones]                      # the zones of zones = ["random"] (every key:
+    count = [1, 3]                      #  ssp_gym.benchmark.random_zones.RandomZones)
 
     [clf]                               # keyword arguments of the CLF follower (CLFPolicy):
     saturation = "clip"                 # beta, delta, c, via_radius, via_patience, saturation,
@@ -30,7 +43,8 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
 
 Policies are trained once per (task, algorithm, seed) on the env **without** zones (the
 paper's base policies are the zone-unaware ones) and evaluated on every zone shape, bare and
-under the safety layer. ``clf``, ``expert`` and ``adversary`` need no training.
+under the safety layer (once per entry of ``constraints``). ``clf``, ``expert`` and
+``adversary`` need no training.
 """
 
 from __future__ import annotations
@@ -55,8 +69,11 @@ __all__ = [
     "BenchmarkConfig",
     "CLF_KEYS",
     "CONFIG_SCHEMA",
+    "CONSTRAINTS",
     "FILTER_KEYS",
     "FILTER_SCHEMA",
+    "TASK_SPACE_DEFAULTS",
+    "TASK_SPACE_SCHEMA",
     "TRAINED_POLICIES",
     "check_config_table",
     "digest",
@@ -77,7 +94,10 @@ ALL_TASKS: dict[str, str] = {
 BENCH_POLICIES: tuple[str, ...] = ("clf", "dp", "dex", "bc", "expert", "adversary")
 #: The ones that are trained (and need demonstrations).
 TRAINED_POLICIES: tuple[str, ...] = ("dp", "dex", "bc")
-_ZONES = ("cylinder", "sphere")
+#: Zone axis values: the env's default zone of each shape, or zones sampled per episode.
+_ZONES = ("cylinder", "sphere", "random")
+#: What an SSP row enforces (see the module docstring); ``"joint"`` is the paper's method.
+CONSTRAINTS: tuple[str, ...] = ("spatial", "behavioural", "joint")
 
 
 # ---------------------------------------------------------------- the typed schema of a profile
@@ -137,6 +157,7 @@ CONFIG_SCHEMA: dict[str, Any] = {
     "zones": _list_of(_string, "zone shapes"),
     "policies": _list_of(_string, "policy names"),
     "safety": _list_of(_bool, "booleans"),
+    "constraints": _list_of(_string, "constraint sets"),
     "seeds": _list_of(_int_at_least(0), "integers >= 0"),
     "rollouts": _int_at_least(1),
     "demos": _int_at_least(1),
@@ -144,6 +165,8 @@ CONFIG_SCHEMA: dict[str, Any] = {
     "budgets": _table,
     "filter": _table,
     "clf": _table,
+    "task_space": _table,
+    "random_zones": _table,
     "paths": _table,
 }
 #: Type and range of every ``[filter]`` key: the ``SafetyFilterWrapper`` keywords a TOML table
@@ -167,6 +190,28 @@ FILTER_SCHEMA: dict[str, Any] = {
     "allow_model_mismatch": _bool,
 }
 FILTER_KEYS = frozenset(FILTER_SCHEMA)
+
+
+def _scale(v: Any) -> str | None:
+    ok = isinstance(v, list) and v and all(_positive_number(x) is None for x in v)
+    return None if ok else "a list of positive numbers (one per model state entry)"
+
+
+#: Type and range of every ``[task_space]`` key: the behavioural barrier's ``radius`` and
+#: ``scale`` (:class:`~ssp_gym.wrappers.TaskSpaceWrapper`) and how many scripted
+#: demonstrations it is built from (``demos``).
+TASK_SPACE_SCHEMA: dict[str, Any] = {
+    "radius": _positive_number,
+    "scale": _scale,
+    "demos": _int_at_least(1),
+}
+#: ``[task_space]`` values a profile does not set: the paper's 100 demonstrations per task and a
+#: radius of 2 scaled units (20 mm or 0.2 rad), four times the wrapper's (the paper's) 0.5. The
+#: goals of every task are randomised per episode, and the tube around 100 zone-free
+#: demonstrations of *other* episodes does not reach every goal: with 0.5 the joint QP holds
+#: the CLF follower short of the needle in many NeedlePick episodes (the tube is a hard
+#: constraint whenever the QP is feasible; it is relaxed only when it is not).
+TASK_SPACE_DEFAULTS: dict[str, Any] = {"radius": 2.0, "demos": 100}
 
 
 def check_config_table(data: Any, source: str = "benchmark config") -> None:
@@ -196,6 +241,15 @@ def check_config_table(data: Any, source: str = "benchmark config") -> None:
         need = FILTER_SCHEMA[key](value)
         if need is not None:
             raise ValueError(f"{source}: [filter] {key} must be {need}, got {value!r}")
+    table = data.get("task_space", {})
+    unknown = set(table) - set(TASK_SPACE_SCHEMA)
+    if unknown:
+        raise ValueError(f"{source}: unknown [task_space] keys {sorted(unknown)}; allowed: "
+                         f"{sorted(TASK_SPACE_SCHEMA)}")
+    for key, value in table.items():
+        need = TASK_SPACE_SCHEMA[key](value)
+        if need is not None:
+            raise ValueError(f"{source}: [task_space] {key} must be {need}, got {value!r}")
 
 
 #: The :class:`~ssp_gym.policies.CLFPolicy` keywords a TOML ``[clf]`` table may set. Checked
@@ -221,6 +275,7 @@ class BenchmarkConfig:
     zones: list[str] = field(default_factory=lambda: list(_ZONES))
     policies: list[str] = field(default_factory=lambda: ["clf", "dp", "dex"])
     safety: list[bool] = field(default_factory=lambda: [False, True])
+    constraints: list[str] = field(default_factory=lambda: ["joint"])
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     rollouts: int = 20
     demos: int = 100
@@ -229,6 +284,8 @@ class BenchmarkConfig:
                                                              "bc": 4_000})
     filter: dict[str, Any] = field(default_factory=dict)
     clf: dict[str, Any] = field(default_factory=dict)
+    task_space: dict[str, Any] = field(default_factory=dict)
+    random_zones: dict[str, Any] = field(default_factory=dict)
     paths: dict[str, Any] = field(default_factory=lambda: {"enabled": True})
 
     def __post_init__(self) -> None:
@@ -238,7 +295,7 @@ class BenchmarkConfig:
         check_config_table({key: getattr(self, key) for key in CONFIG_SCHEMA},
                            f"benchmark config {self.name!r}")
 
-        for key in ("tasks", "zones", "policies", "safety", "seeds"):
+        for key in ("tasks", "zones", "policies", "safety", "constraints", "seeds"):
             value = getattr(self, key)
             if not isinstance(value, list) or not value:
                 raise bad(f"{key} must be a non-empty list, got {value!r}")
@@ -253,6 +310,11 @@ class BenchmarkConfig:
         for algo in self.policies:
             if algo not in BENCH_POLICIES:
                 raise bad(f"unknown policy {algo!r}; choose from {list(BENCH_POLICIES)}")
+        for kind in self.constraints:
+            if kind not in CONSTRAINTS:
+                raise bad(f"unknown constraints {kind!r}; choose from {list(CONSTRAINTS)}")
+        if "random" in self.zones or self.random_zones:
+            self.random_zone_config()  # bad settings fail now, not in a worker
         if not all(isinstance(s, bool) for s in self.safety):
             raise bad(f"safety must be a list of booleans, got {self.safety!r}")
         if not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
@@ -294,6 +356,22 @@ class BenchmarkConfig:
             raise bad("[paths] must be a table")
         if self.paths.get("enabled", True):
             self.path_config()  # bad path settings fail now, not after the grid
+
+    @property
+    def task_space_settings(self) -> dict[str, Any]:
+        """``[task_space]`` over :data:`TASK_SPACE_DEFAULTS`: the behavioural barrier's radius,
+        optional scale and number of demonstrations."""
+        return {**TASK_SPACE_DEFAULTS, **self.task_space}
+
+    def random_zone_config(self) -> Any:
+        """The :class:`~ssp_gym.benchmark.random_zones.RandomZones` of ``[random_zones]``."""
+        from ssp_gym.benchmark.random_zones import RandomZones
+
+        try:
+            return RandomZones.from_dict(self.random_zones)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(
+                f"benchmark config {self.name!r}: bad [random_zones] table: {exc}") from exc
 
     @property
     def trained_policies(self) -> list[str]:
@@ -347,7 +425,8 @@ def find_profile(name: str) -> Path:
 
 
 def load_config(profile_or_path: str | os.PathLike[str]) -> BenchmarkConfig:
-    """Load a profile by name (``"quick"``, ``"full"``) or a TOML file by path."""
+    """Load a profile by name (``"quick"``, ``"full"``, ``"random_zones"``) or a TOML file by
+    path."""
     text = str(profile_or_path)
     path = Path(text)
     if not (text.endswith(".toml") or path.is_file()):

@@ -2,10 +2,13 @@
 
 * :func:`rollout_rows` flattens the evaluated cells into one row per rollout (``rollouts.csv``);
 * :func:`summarise` aggregates them per (zone, task, method): the mean over the rollouts of each
-  seed, then mean and std (population, ``ddof=0``) over the seeds, as the paper reports;
+  seed, then mean and std (population, ``ddof=0``) over the seeds, as the paper reports (a
+  method is a policy, bare or under one set of constraints: :func:`method_name`);
 * :func:`main_table` renders the paper's main table in Markdown and :func:`parse_main_table`
   reads such a table back into numbers (so the Markdown can be checked against the CSV);
 * :func:`paper_comparison` puts ours next to the paper's numbers row by row;
+* :func:`constraints_table` (the ablation: spatial only, behavioural only, joint) and
+  :func:`random_zones_table` (per task over the episodes with random zones);
 * :func:`plot_bars` (collision rate and success without violation per method) and
   :func:`plot_trajectory` (a filtered trajectory with its zone and reference path, and the safe
   margin along it, as the paper's trajectory figure) write PNGs;
@@ -29,13 +32,16 @@ from ssp_gym.benchmark.paper import PAPER_MAIN, best_ssp_success
 from ssp_gym.benchmark.rollout import ROLLOUT_FIELDS
 
 __all__ = [
+    "CONSTRAINT_ORDER",
     "METRICS",
+    "constraints_table",
     "main_table",
     "method_name",
     "paper_comparison",
     "parse_main_table",
     "plot_bars",
     "plot_trajectory",
+    "random_zones_table",
     "rollout_rows",
     "summarise",
     "write_report",
@@ -58,13 +64,26 @@ METRICS: tuple[tuple[str, str, float, int], ...] = (
 )
 #: The error columns are the paper's: maxima over an episode's steps (means: ``*_mean`` in
 #: ``summary.csv`` / ``rollouts.csv``).
-_KEY_COLUMNS = ("task", "zone", "algo", "method", "safety", "seed")
+_KEY_COLUMNS = ("task", "zone", "algo", "method", "safety", "constraints", "seed")
+#: Order of the rows of one policy: bare, then each set of constraints.
+CONSTRAINT_ORDER = ("none", "spatial", "behavioural", "joint")
+#: The zone axis values in the order of the tables.
+_ZONE_ORDER = ("cylinder", "sphere", "random")
 
 
-def method_name(algo: str, safety: bool) -> str:
-    """``("dp", True)`` -> ``"SSP-DP"`` (the paper's naming)."""
+def method_name(algo: str, safety: bool, constraints: str = "joint") -> str:
+    """``("dp", True)`` -> ``"SSP-DP"`` (the paper's naming: the joint QP);
+    ``("dp", True, "spatial")`` -> ``"SSP-DP (spatial)"``, ``"SSP-DP (behavioural)"``."""
     name = _ALGO_NAMES.get(algo, algo.upper())
-    return f"SSP-{name}" if safety else name
+    if not safety:
+        return name
+    return f"SSP-{name}" if constraints == "joint" else f"SSP-{name} ({constraints})"
+
+
+def _constraints(cell: dict[str, Any]) -> str:
+    """What a cell's safety layer enforced (``"none"`` bare; a cell written before the
+    constraints axis existed was spatial)."""
+    return cell.get("constraints", "spatial") if cell["safety"] else "none"
 
 
 def _task_name(task: str) -> str:
@@ -76,39 +95,47 @@ def rollout_rows(results: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     rows = []
     for res in results:
         c = res["cell"]
+        kind = _constraints(c)
         for r in res["rows"]:
             rows.append({
                 "task": _task_name(c["task"]), "zone": c["zone"], "algo": c["algo"],
-                "method": method_name(c["algo"], c["safety"]), "safety": bool(c["safety"]),
+                "method": method_name(c["algo"], c["safety"], kind),
+                "safety": bool(c["safety"]), "constraints": kind,
                 "seed": int(c["seed"]), "rollout": r["rollout"], "reset_seed": r["reset_seed"],
-                **{k: r[k] for k in ROLLOUT_FIELDS},
+                **{k: r[k] if k in r or k != "relaxed" else 0.0  # (older cells: no relaxed)
+                   for k in ROLLOUT_FIELDS},
             })
     return sorted(rows, key=_row_order)
 
 
+def _index(order: Sequence[str], value: str) -> int:
+    return order.index(value) if value in order else len(order)
+
+
 def _row_order(row: dict[str, Any]) -> tuple[Any, ...]:
-    zone = 0 if row["zone"] == "cylinder" else 1
-    task = TASK_ORDER.index(row["task"]) if row["task"] in TASK_ORDER else len(TASK_ORDER)
-    algo = _ALGO_ORDER.index(row["algo"]) if row["algo"] in _ALGO_ORDER else len(_ALGO_ORDER)
-    return (zone, task, bool(row["safety"]), algo, row.get("seed", 0), row.get("rollout", 0))
+    kind = row.get("constraints", "joint" if row["safety"] else "none")
+    return (_index(_ZONE_ORDER, row["zone"]), _index(TASK_ORDER, row["task"]),
+            bool(row["safety"]), _index(CONSTRAINT_ORDER, kind), _index(_ALGO_ORDER, row["algo"]),
+            row.get("seed", 0), row.get("rollout", 0))
 
 
 def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """Mean and std over seeds of the per-seed means, per (zone, task, method).
 
-    Each summary row has ``zone, task, algo, method, safety, seeds, rollouts`` and, for every
-    rollout field ``k``, ``k`` (mean) and ``k_std``. A min/max-type field (the safe margin) is
-    averaged like the others: the mean over rollouts of each rollout's minimum.
+    Each summary row has ``zone, task, algo, method, safety, constraints, seeds, rollouts`` and,
+    for every rollout field ``k``, ``k`` (mean) and ``k_std``. A min/max-type field (the safe
+    margin) is averaged like the others: the mean over rollouts of each rollout's minimum.
     """
     groups: dict[tuple[Any, ...], dict[int, list[dict[str, Any]]]] = defaultdict(
         lambda: defaultdict(list))
     for r in rows:
-        groups[(r["zone"], r["task"], r["algo"], r["safety"])][r["seed"]].append(r)
+        kind = r.get("constraints", "spatial" if r["safety"] else "none")
+        groups[(r["zone"], r["task"], r["algo"], r["safety"], kind)][r["seed"]].append(r)
     out = []
-    for (zone, task, algo, safety), by_seed in groups.items():
+    for (zone, task, algo, safety, kind), by_seed in groups.items():
         row: dict[str, Any] = {"zone": zone, "task": task, "algo": algo,
-                               "method": method_name(algo, safety), "safety": safety,
-                               "seeds": len(by_seed),
+                               "method": method_name(algo, safety, kind), "safety": safety,
+                               "constraints": kind, "seeds": len(by_seed),
                                "rollouts": sum(len(v) for v in by_seed.values())}
         for k in ROLLOUT_FIELDS:
             per_seed = np.array([np.mean([r[k] for r in v]) for v in by_seed.values()])
@@ -201,6 +228,56 @@ def paper_comparison(summary: Sequence[dict[str, Any]]) -> str:
             f"{row['success_no_violation']:.2f} | {paper['success_no_violation']:.2f} | "
             f"{row['collision']:.2f} | {paper['collision']:.2f} | {best:.2f} | {verdict} |"
         )
+    return "\n".join(lines) + "\n"
+
+
+def _outcome(row: dict[str, Any]) -> str:
+    return (f"{row['success']:.2f} / {row['success_no_violation']:.2f} / "
+            f"{row['collision']:.2f}")
+
+
+def constraints_table(summary: Sequence[dict[str, Any]]) -> str:
+    """The ablation of the safety layer's constraints in Markdown: one row per (zone, task,
+    policy), one column per set of constraints in ``summary`` (bare, spatial only, behavioural
+    only, joint), each cell "success / success without violation / collision rate" (means over
+    seeds; "-" where the run has no such row)."""
+    kinds = [k for k in CONSTRAINT_ORDER if any(r.get("constraints") == k for r in summary)]
+    names = {"none": "Bare", "spatial": "Spatial only", "behavioural": "Behavioural only",
+             "joint": "Joint (SSP)"}
+    head = ["Constraint", "Task", "Policy", *(names[k] for k in kinds)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 3 + ["--:"] * len(kinds))
+             + "|"]
+    by_key = {(r["zone"], r["task"], r["algo"], r.get("constraints")): r for r in summary}
+    seen = []
+    for r in summary:
+        key = (r["zone"], r["task"], r["algo"])
+        if key not in seen:
+            seen.append(key)
+    for zone, task, algo in seen:
+        cells = [zone.capitalize(), task, _ALGO_NAMES.get(algo, algo.upper())]
+        cells += [_outcome(by_key[(zone, task, algo, k)]) if (zone, task, algo, k) in by_key
+                  else "-" for k in kinds]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def random_zones_table(rows: Sequence[dict[str, Any]]) -> str:
+    """Markdown, per task and method over the episodes with random zones (``zone ==
+    "random"``; every seed and rollout pooled): episodes, episodes with a collision, success
+    rate, success without violation."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        if r["zone"] == "random":
+            groups[(r["task"], r["method"])].append(r)
+    lines = ["| Task | Method | Episodes | Collisions | Success | Success w/o violation |",
+             "|---|---|--:|--:|--:|--:|"]
+    for (task, method), group in sorted(groups.items(), key=lambda kv: _row_order(
+            kv[1][0] | {"seed": 0, "rollout": 0})):
+        n = len(group)
+        hits = sum(float(r["collision"]) > 0 for r in group)
+        succ = sum(float(r["success"]) for r in group) / n
+        snv = sum(float(r["success_no_violation"]) for r in group) / n
+        lines.append(f"| {task} | {method} | {n} | {hits} | {succ:.2f} | {snv:.2f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -332,7 +409,8 @@ def _pick_trajectory(results: Sequence[dict[str, Any]]) -> tuple[Any, Any]:
     filtered = preferred or [r for r in recorded if r["cell"]["safety"]]
     if not filtered:
         return None, None
-    best = min(filtered, key=lambda r: r["cell"]["seed"])
+    # the joint QP (the paper's SSP) before the ablation's rows
+    best = min(filtered, key=lambda r: (_constraints(r["cell"]) != "joint", r["cell"]["seed"]))
     c = best["cell"]
     twin = [r for r in recorded if not r["cell"]["safety"] and all(
         r["cell"][k] == c[k] for k in ("task", "zone", "algo", "seed"))]
@@ -379,6 +457,15 @@ def write_report(
         comparison = paper_comparison(summary)
         if comparison.count("\n") > 2:
             md += ["\n## Next to the paper\n", comparison]
+        if len({r["constraints"] for r in summary if r["safety"]}) > 1:
+            md += ["\n## Spatial and behavioural constraints\n",
+                   "Success / success without violation / collision rate per set of constraints "
+                   "of the safety layer (the same episodes in every column).\n",
+                   constraints_table(summary)]
+        if any(r["zone"] == "random" for r in rows):
+            md += ["\n## Random zones\n", "1 to 3 zones per episode on and near the route, "
+                   "drawn from the episode's reset seed (the same for every method).\n",
+                   random_zones_table(rows)]
         files["bars"] = plot_bars(summary, out / "collision_success.png")
         md.append("\n![collision and success](collision_success.png)\n")
     best, twin = _pick_trajectory(results)

@@ -6,13 +6,15 @@ package version, so changing a setting reruns exactly what it affects; after cha
 itself without a new version, use a fresh ``out``):
 
 1. **collect**: ``demos`` expert demonstrations per task that a trained policy needs (Minari
-   datasets under ``out/demos``);
+   datasets under ``out/demos``), and the behavioural barrier's ``[task_space] demos`` per task
+   that a behavioural or joint SSP cell needs (under ``out/barrier-demos``: collected once per
+   task, before any cell starts, and read by every cell of the task);
 2. **train**: one policy per (task, algorithm, seed) on the env without zones
    (``out/policies/ALGO-TASK-sSEED/policy.pt``, via :func:`ssp_gym.policies.train_policy`);
    an RL training that is cut off keeps its state in ``resume.pt`` there (every
    :data:`RESUME_EVERY` env steps) and continues from it on the next run;
-3. **evaluate**: one cell per (task, zone, policy, safety, seed) with ``rollouts`` episodes
-   (``out/cells/*.json``, see :mod:`ssp_gym.benchmark.rollout`);
+3. **evaluate**: one cell per (task, zone, policy, safety and constraints, seed) with
+   ``rollouts`` episodes (``out/cells/*.json``, see :mod:`ssp_gym.benchmark.rollout`);
 4. **paths**: the path-following experiment and the gain ablations
    (:mod:`ssp_gym.benchmark.paths`; ``out/paths/``);
 5. **report**: ``rollouts.csv`` (every rollout), ``summary.csv`` / ``summary.json`` (mean +- std
@@ -48,13 +50,15 @@ from typing import Any
 from ssp_gym import __version__
 from ssp_gym.benchmark.config import BenchmarkConfig, digest, env_id
 
-__all__ = ["BACKENDS", "RESUME_EVERY", "BenchmarkRun", "benchmark_status", "cached_cells",
-           "cell_specs", "run_benchmark"]
+__all__ = ["BACKENDS", "BARRIER_DEMOS", "RESUME_EVERY", "BenchmarkRun", "benchmark_status",
+           "cached_cells", "cell_specs", "run_benchmark"]
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
 #: Env steps between saved training states of an RL unit (a cut-off DEX training loses at most
 #: this many steps plus an episode).
 RESUME_EVERY = 5_000
+#: Folder of a run (under ``out``) holding the behavioural barrier's demonstrations.
+BARRIER_DEMOS = "barrier-demos"
 
 
 @dataclass
@@ -71,11 +75,17 @@ class BenchmarkRun:
 
 # ----------------------------------------------------------------------------------- work units
 def collect_unit(unit: dict[str, Any]) -> dict[str, Any]:
-    """Collect (or find) the demonstrations of one task."""
-    from ssp_gym.policies import demonstrations
-
+    """Collect (or find) the demonstrations of one task: the trained policies' (``unit["for"]
+    == "train"``) or the behavioural barrier's (``"barrier"``)."""
     t0 = time.perf_counter()
-    demonstrations(unit["env_id"], unit["demos"], root=unit["root"])
+    if unit.get("for") == "barrier":
+        from ssp_gym.benchmark.rollout import barrier_demonstrations
+
+        barrier_demonstrations(unit["env_id"], unit["demos"], unit["root"])
+    else:
+        from ssp_gym.policies import demonstrations
+
+        demonstrations(unit["env_id"], unit["demos"], root=unit["root"])
     return {"seconds": time.perf_counter() - t0}
 
 
@@ -198,7 +208,7 @@ def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
     for task in cfg.tasks:
         for zone in cfg.zones:
             for algo in cfg.policies:
-                for safety in cfg.safety:
+                for safety, constraints in _layers(cfg):
                     for seed in cfg.seeds:
                         cell = {
                             "task": env_id(task), "zone": zone, "algo": algo, "safety": safety,
@@ -206,10 +216,33 @@ def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
                             "filter": dict(cfg.filter) if safety else {},
                             "record": True,  # rollout 0's trajectory, for the figures
                         }
+                        if safety:
+                            cell["constraints"] = constraints
+                        if constraints in ("behavioural", "joint"):
+                            cell["task_space"] = cfg.task_space_settings
+                        if zone == "random":
+                            cell["random_zones"] = cfg.random_zone_config().as_dict()
                         if algo == "clf" and cfg.clf:  # (absent otherwise: same cache keys)
                             cell["clf"] = dict(cfg.clf)
                         cells.append(cell)
     return cells
+
+
+def _layers(cfg: BenchmarkConfig) -> list[tuple[bool, str | None]]:
+    """The (safety, constraints) rows of a grid: bare once, SSP once per constraint set."""
+    rows: list[tuple[bool, str | None]] = []
+    for safety in cfg.safety:
+        rows += [(True, c) for c in cfg.constraints] if safety else [(False, None)]
+    return rows
+
+
+def _barrier_units(cfg: BenchmarkConfig, out: Path, tasks: set[str]) -> list[dict[str, Any]]:
+    """The behavioural barrier's demonstrations of the env ids ``tasks``, one unit per task
+    (the collect stage finishes before any cell starts, and every cell of the task reads the
+    same dataset)."""
+    root = str((out / BARRIER_DEMOS).resolve())
+    return [{"for": "barrier", "env_id": env_id(t), "demos": cfg.task_space_settings["demos"],
+             "root": root} for t in cfg.tasks if env_id(t) in tasks]
 
 
 def _read_json(path: Path) -> Any:
@@ -268,8 +301,8 @@ def run_benchmark(
     # 1: demonstrations for the policies still to train
     units = _train_units(cfg, out)
     todo_train = [u for u in units.values() if not _train_done(u)]
-    collect = [{"env_id": env_id(t), "demos": cfg.demos, "root": root} for t in cfg.tasks
-               if any(u["env_id"] == env_id(t) for u in todo_train)]
+    collect = [{"for": "train", "env_id": env_id(t), "demos": cfg.demos, "root": root}
+               for t in cfg.tasks if any(u["env_id"] == env_id(t) for u in todo_train)]
     run.cached["train"] = len(units) - len(todo_train)
     run.computed.update(collect=0, train=0, evaluate=0)
 
@@ -288,6 +321,9 @@ def run_benchmark(
         else:
             ready.append(cell)
     run.cached["evaluate"] = len(results)
+    # the barrier's demonstrations of the tasks whose behavioural / joint cells are still to run
+    collect += _barrier_units(cfg, out, {c["task"] for c in [*ready, *sum(waiting.values(), [])]
+                                         if "task_space" in c})
     paths_result, paths_todo = None, None
     if cfg.paths_enabled:
         pcfg = _paths_config(cfg)
@@ -375,12 +411,19 @@ def _cell_key(cell: dict[str, Any], out: Path,
     unit = units.get((cell["task"], cell["algo"], cell["seed"]))
     if unit is not None:
         cell["policy_path"] = str(Path(unit["dir"]) / "policy.pt")
+    if "task_space" in cell:
+        cell["barrier_root"] = str((out / BARRIER_DEMOS).resolve())
+    layer = f"ssp-{cell['constraints']}" if cell["safety"] else "bare"
     name = (f"{cell['algo']}-{cell['task'].split('/')[-1].removesuffix('-v0')}-"
-            f"{cell['zone']}-{'ssp' if cell['safety'] else 'bare'}-s{cell['seed']}")
-    key = digest({k: v for k, v in cell.items() if k != "policy_path"}
+            f"{cell['zone']}-{layer}-s{cell['seed']}")
+    key = digest({k: v for k, v in cell.items() if k not in _MOVABLE}  # out may be moved
                  | {"p": unit["key"] if unit else None, "version": __version__})
     cell["file"] = str(out / "cells" / f"{name}-{key}.json")
     return key
+
+
+#: Cell entries that name places in ``out`` (left out of the cache key).
+_MOVABLE = ("policy_path", "barrier_root")
 
 
 def _paths_config(cfg: BenchmarkConfig) -> dict[str, Any]:

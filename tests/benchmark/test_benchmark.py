@@ -22,7 +22,8 @@ def tiny(**changes) -> BenchmarkConfig:
     cfg = load_config("quick")
     base = dict(tasks=["NeedleReach"], zones=["sphere"], policies=["clf", "dp", "adversary"],
                 seeds=[0], rollouts=2, demos=4, budgets={"dp": 20, "dex": 10},
-                paths={"enabled": False}, workers=1)
+                paths={"enabled": False}, workers=1, constraints=["joint"],
+                task_space={"radius": 2.0, "demos": 20})
     base.update(changes)
     return dataclasses.replace(cfg, **base)
 
@@ -120,7 +121,7 @@ def test_write_results_reports_the_bar_from_the_run(tiny_run, tmp_path) -> None:
     text = out.read_text()
     ssp = [r for r in summary if r["safety"]]
     collided = sum(r["collision"] > 0 for r in ssp)
-    assert f"SSP rows with a collision: **{collided} of {len(ssp)}**" in text
+    assert f"SSP (joint QP) rows with a collision: **{collided} of {len(ssp)}**" in text
     with (tiny_run.out / "rollouts.csv").open(newline="") as fh:
         clf = [r for r in csv.DictReader(fh) if r["method"] == "SSP-CLF"]
     failed = sum(float(r["success_no_violation"]) < 1 for r in clf)
@@ -312,13 +313,14 @@ def test_command_line_runs_a_profile(tmp_path, capsys) -> None:
 
     profile = tmp_path / "mini.toml"
     profile.write_text('tasks = ["NeedlePick"]\nzones = ["cylinder"]\npolicies = ["adversary"]\n'
-                       'safety = [true]\nseeds = [3]\nrollouts = 1\nworkers = 1\n'
-                       '[paths]\nenabled = false\n')
+                       'safety = [true]\nconstraints = ["spatial"]\nseeds = [3]\nrollouts = 1\n'
+                       'workers = 1\n[paths]\nenabled = false\n')
     assert main(["benchmark", "--config", str(profile), "--out", str(tmp_path / "out"),
                  "--no-progress"]) == 0
     printed = capsys.readouterr().out
     table = parse_main_table(printed)
-    assert [(r["task"], r["method"]) for r in table] == [("NeedlePick", "SSP-Adversary")]
+    assert [(r["task"], r["method"]) for r in table] == [("NeedlePick",
+                                                          "SSP-Adversary (spatial)")]
     assert table[0]["collision"] == 0.0
     assert "computed: evaluate 1" in printed
     assert main(["benchmark", "--config", str(profile), "--out", str(tmp_path / "out"),
