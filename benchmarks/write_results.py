@@ -189,16 +189,22 @@ def _constraints_section(cfg: BenchmarkConfig, summary: list[dict], command: str
     if len(kinds) < 2:
         return []
     ts = cfg.task_space_settings
+    described = {
+        "spatial": "*spatial only* (`SafetyFilterWrapper`: the zones and the workspace walls)",
+        "behavioural": "*behavioural only* (`TaskSpaceWrapper`: stay within radius "
+        f"{ts['radius']:g} in scaled units, 1 unit = 10 mm or 0.1 rad, of the nearest state of "
+        f"{ts['demos']} zone-free scripted demonstrations of the task)",
+        "joint": "*joint* (both in one QP, the behavioural rows relaxed before any spatial row "
+        "when it is infeasible: the paper's SSP and the SSP rows of the main table)",
+    }
+    layers = [described[k] for k in ("spatial", "behavioural", "joint") if k in kinds]
     text = [
         "", "## Spatial and behavioural constraints", "",
         f"Produced by `{command}` (the same run and episodes as above): each policy bare and "
-        "under three safety layers, *spatial only* (`SafetyFilterWrapper`: the zones and the "
-        "workspace walls), *behavioural only* (`TaskSpaceWrapper`: stay within radius "
-        f"{ts['radius']:g} in scaled units, 1 unit = 10 mm or 0.1 rad, of the nearest state of "
-        f"{ts['demos']} zone-free scripted demonstrations) and *joint* (both in one QP, the "
-        "behavioural rows relaxed before any spatial row when it is infeasible: the paper's "
-        "SSP and the SSP rows of the main table). Each cell: success / success without "
-        "violation / collision rate.", "",
+        f"under {len(layers)} safety layers, " + ", ".join(layers)
+        + (f"; the behavioural barrier's radius is {ts['radius']:g} scaled units over "
+           f"{ts['demos']} demonstrations" if "behavioural" not in kinds else "")
+        + ". Each cell: success / success without violation / collision rate.", "",
         constraints_table(summary).rstrip("\n"), "",
     ]
     parts = []
@@ -209,8 +215,10 @@ def _constraints_section(cfg: BenchmarkConfig, summary: list[dict], command: str
             hit = sum(r["collision"] > 0 for r in rows)
             snv = _mean(rows, "success_no_violation")
             parts.append(f"{label}: success without violation {snv:.2f} on average over its "
-                         f"{len(rows)} rows, {hit} rows with a collision (behavioural rows "
-                         f"relaxed on {_mean(rows, 'relaxed'):.2f} of the steps)")
+                         f"{len(rows)} rows, {hit} rows with a collision" + (
+                             "" if kind == "spatial" else
+                             f" (behavioural rows relaxed on {_mean(rows, 'relaxed'):.2f} of "
+                             "the steps)"))
     para = "What it shows: " + "; ".join(parts) + "."
     spatial = {(r["zone"], r["task"], r["algo"]): r for r in kinds.get("spatial", [])}
     worse = [r for r in kinds.get("joint", []) if (r["zone"], r["task"], r["algo"]) in spatial

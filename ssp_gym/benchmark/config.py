@@ -414,12 +414,14 @@ def digest(obj: Any) -> str:
 
 
 def find_profile(name: str) -> Path:
-    """The TOML file of profile ``name``: ``./benchmarks/NAME.toml`` or the repository's."""
+    """The TOML file of profile ``name``: ``./benchmarks/NAME.toml`` or the repository's
+    (``random-zones`` finds ``random_zones.toml``)."""
     here = Path(__file__).resolve().parents[2] / "benchmarks"
     for folder in (Path.cwd() / "benchmarks", here):
-        path = folder / f"{name}.toml"
-        if path.is_file():
-            return path
+        for stem in dict.fromkeys((name, name.replace("-", "_"))):
+            path = folder / f"{stem}.toml"
+            if path.is_file():
+                return path
     raise ValueError(f"no benchmark profile {name!r}: looked for {name}.toml in "
                      f"{Path.cwd() / 'benchmarks'} and {here}; pass --config PATH instead")
 

@@ -83,7 +83,8 @@ def test_spec_is_checked_and_draws_follow_it() -> None:
 
 
 def test_profile_has_the_budget_and_the_cells_carry_the_spec() -> None:
-    cfg = load_config("random_zones")
+    cfg = load_config("random-zones")  # the profile's name as the issue spells it
+    assert cfg.name == "random_zones" and load_config("random_zones") == cfg
     assert cfg.zones == ["random"] and cfg.constraints == ["joint"]
     assert set(cfg.safety) == {False, True}
     ssp_episodes = len(cfg.tasks) * len(cfg.policies) * len(cfg.seeds) * cfg.rollouts
