@@ -113,7 +113,7 @@ def _index(order: Sequence[str], value: str) -> int:
 
 
 def _row_order(row: dict[str, Any]) -> tuple[Any, ...]:
-    kind = row.get("constraints", "joint" if row["safety"] else "none")
+    kind = row.get("constraints", "spatial" if row["safety"] else "none")  # as summarise
     return (_index(_ZONE_ORDER, row["zone"]), _index(TASK_ORDER, row["task"]),
             bool(row["safety"]), _index(CONSTRAINT_ORDER, kind), _index(_ALGO_ORDER, row["algo"]),
             row.get("seed", 0), row.get("rollout", 0))
