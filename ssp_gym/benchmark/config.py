@@ -211,6 +211,7 @@ TASK_SPACE_SCHEMA: dict[str, Any] = {
 #: demonstrations of *other* episodes does not reach every goal: with 0.5 the joint QP holds
 #: the CLF follower short of the needle in many NeedlePick episodes (the tube is a hard
 #: constraint whenever the QP is feasible; it is relaxed only when it is not).
+#: ``benchmarks/joint_radius.toml`` measures the joint QP at 0.5 against the spatial-only layer.
 TASK_SPACE_DEFAULTS: dict[str, Any] = {"radius": 2.0, "demos": 100}
 
 
