@@ -33,6 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=non_negative_int, default=None,
                    help="local processes (default the profile's; 0: one per core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--train", action="store_true",
+                   help="train every policy at the profile's budgets, also those it takes from "
+                   "the shipped pretrained files (the quick profile's DP and DEX)")
     p.add_argument("--status", action="store_true",
                    help="run nothing: print what OUT holds of the profile (trainings done or "
                    "at which step, cells done and to do)")
@@ -44,6 +47,8 @@ def _benchmark(args: argparse.Namespace) -> int:
     from ssp_gym.benchmark.report import main_table, rollout_rows, summarise
 
     cfg = load_config(args.config or args.profile or "quick")
+    if args.train:
+        cfg.pretrained = []
     out = args.out or f"runs/benchmark-{cfg.name}"
     if args.status:
         return _status(cfg, out)

@@ -13,6 +13,10 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
                                         # walls, SafetyFilterWrapper), "behavioural" (the
                                         # demonstrations, TaskSpaceWrapper), "joint" (both in
                                         # one QP, behavioural rows relaxed first: the paper's)
+    pretrained = []                     # trained policies taken from the shipped files
+                                        # (ssp_gym.policies.load_pretrained) instead of
+                                        # trained here, e.g. ["dp", "dex"]; `ssp-gym benchmark
+                                        # --train` trains them anyway
     seeds = [0, 1, 2]                   # training seed of a policy; also picks its rollouts
     rollouts = 20                       # evaluation episodes per cell and seed
     demos = 100                         # expert demonstrations per task (DP, DEX, BC)
@@ -158,6 +162,7 @@ CONFIG_SCHEMA: dict[str, Any] = {
     "policies": _list_of(_string, "policy names"),
     "safety": _list_of(_bool, "booleans"),
     "constraints": _list_of(_string, "constraint sets"),
+    "pretrained": _list_of(_string, "policy names"),
     "seeds": _list_of(_int_at_least(0), "integers >= 0"),
     "rollouts": _int_at_least(1),
     "demos": _int_at_least(1),
@@ -277,6 +282,7 @@ class BenchmarkConfig:
     policies: list[str] = field(default_factory=lambda: ["clf", "dp", "dex"])
     safety: list[bool] = field(default_factory=lambda: [False, True])
     constraints: list[str] = field(default_factory=lambda: ["joint"])
+    pretrained: list[str] = field(default_factory=list)
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     rollouts: int = 20
     demos: int = 100
@@ -330,6 +336,11 @@ class BenchmarkConfig:
         for key in ("budgets", "filter"):
             if not isinstance(getattr(self, key), dict):
                 raise bad(f"[{key}] must be a table, got {getattr(self, key)!r}")
+        bad_pre = [a for a in self.pretrained if a not in TRAINED_POLICIES or a not in
+                   self.policies]
+        if bad_pre:
+            raise bad(f"pretrained must name trained policies of this profile "
+                      f"({[a for a in self.policies if a in TRAINED_POLICIES]}), got {bad_pre}")
         for algo in self.trained_policies:
             steps = self.budgets.get(algo)
             if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
@@ -376,8 +387,8 @@ class BenchmarkConfig:
 
     @property
     def trained_policies(self) -> list[str]:
-        """The configured policies that need training."""
-        return [a for a in self.policies if a in TRAINED_POLICIES]
+        """The configured policies that need training here (not taken from shipped files)."""
+        return [a for a in self.policies if a in TRAINED_POLICIES and a not in self.pretrained]
 
     @property
     def paths_enabled(self) -> bool:

@@ -37,6 +37,7 @@ evaluation tasks.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -439,12 +440,34 @@ def _grid(cfg: BenchmarkConfig, out: Path, units: dict[tuple[str, str, int], dic
     """Every cell of ``cfg`` (its ``key`` and ``file`` set) with its cached result, or ``None``
     where ``out`` holds none under that key (a file another profile left there is not read)."""
     grid = []
+    shipped = {algo_task: _shipped_policy(*algo_task) for algo_task in
+               {(c["algo"], c["task"]) for c in cell_specs(cfg) if c["algo"] in cfg.pretrained}}
     for cell in cell_specs(cfg):
+        if cell["algo"] in cfg.pretrained:
+            cell["policy_path"], cell["pretrained"] = shipped[(cell["algo"], cell["task"])]
         cell["key"] = _cell_key(cell, out, units)
         cached = _read_json(Path(cell["file"]))
         grid.append((cell, cached if cached is not None and cached.get("key") == cell["key"]
                      else None))
     return grid
+
+
+def _shipped_policy(algo: str, task: str) -> tuple[str, str]:
+    """Path and content digest of the shipped policy ``algo`` for ``task`` (a profile's
+    ``pretrained`` entry); the digest enters the cell's cache key, so regenerated files are
+    evaluated again. ``ValueError`` naming the shipped pairs when there is none."""
+    from ssp_gym.policies.pretrained import available_pretrained, pretrained_file
+
+    path = pretrained_file(algo, task)
+    if not path.is_file():
+        have = ", ".join(f"{a} {t}" for a, t in available_pretrained()) or "none"
+        raise ValueError(
+            f"the profile takes {algo!r} from the shipped policies, but none is shipped for "
+            f"{task} (shipped: {have}); make it with `ssp-gym make-pretrained --policies --algos "
+            f"{algo} --tasks {task.split('/')[-1].removesuffix('-v0')}` or run the benchmark "
+            "with --train"
+        )
+    return str(path), hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
 def cached_cells(cfg: BenchmarkConfig,
