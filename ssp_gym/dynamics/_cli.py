@@ -179,7 +179,7 @@ _DYNAMICS_ONLY: dict[str, Any] = dict.fromkeys(
 #: ``make-pretrained`` options of ``--policies`` only (default ``None`` / ``False``).
 _POLICY_ONLY: tuple[str, ...] = ("algos", "steps_dex", "steps_dp", "steps_bc", "demos",
                                  "runs_dir", "eval_episodes", "force", "import_run", "algo",
-                                 "task")
+                                 "task", "table")
 
 
 def _add_policy_args(p: argparse.ArgumentParser) -> None:
@@ -207,6 +207,8 @@ def _add_policy_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--eval-episodes", type=positive_int, default=None,
                    help="held-out evaluation episodes per setting (default 20)")
     g.add_argument("--force", action="store_true", help="remake pairs that exist already")
+    g.add_argument("--table", action="store_true",
+                   help="make nothing: print the Markdown table of --out-dir's summary.json")
     g.add_argument("--import-run", default=None, metavar="DIR",
                    help="instead of training: compact, evaluate and record the policy.pt of "
                    "this `ssp-gym train` output dir (needs --algo and --task)")
@@ -357,6 +359,11 @@ def _cmd_make_pretrained_policies(args: argparse.Namespace) -> int:
     if given:
         raise ValueError(f"{_flags(given)} only apply to the dynamics models, not --policies")
     episodes = args.eval_episodes or EVAL_EPISODES
+    if args.table:
+        from ssp_gym.policies.make_pretrained import summary_table
+
+        print(summary_table(args.out_dir))
+        return 0
     if args.import_run is not None:
         if args.algo is None or args.task is None:
             raise ValueError("--import-run needs --algo and --task (the run's algorithm and "

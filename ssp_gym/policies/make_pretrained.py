@@ -28,6 +28,7 @@ command was cut off while evaluating) is not trained again. :func:`import_run` p
 from __future__ import annotations
 
 import json
+import os
 import shlex
 import time
 from collections.abc import Callable, Sequence
@@ -53,6 +54,7 @@ __all__ = [
     "evaluate_pretrained",
     "import_run",
     "make_pretrained_policies",
+    "summary_table",
 ]
 
 #: The paper's budgets: env steps (DEX) or gradient steps (DP, BC).
@@ -97,6 +99,35 @@ def _read_summary(out_dir: Path) -> dict[str, Any]:
     if not isinstance(summary, dict) or not isinstance(summary.get("policies"), dict):
         raise ValueError(f"{path} is not a pretrained-policies summary (no 'policies' table)")
     return summary
+
+
+def summary_table(out_dir: str | os.PathLike[str] | None = None) -> str:
+    """The shipped policies of ``out_dir`` (default the package's) as a Markdown table, from its
+    ``summary.json``: budget, file size and the recorded held-out evaluations (bare success; for
+    DEX and DP, success without violation and collision rate under the filter per zone)."""
+    folder = pretrained_root(out_dir)
+    entries = _read_summary(folder)["policies"]
+    if not entries:
+        raise ValueError(f"{folder / SUMMARY_FILE} records no policies; make them with "
+                         "`ssp-gym make-pretrained --policies`")
+    zones = [f"ssp-{z}" for z in SAFETY_ZONES]
+    head = ["policy", "task", "budget", "file", "bare success"] + [
+        f"{z.removeprefix('ssp-')}: SSP success w/o violation / collisions" for z in zones]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * 2 + "--:|" * (len(head) - 2)]
+    order = {a: i for i, a in enumerate(PRETRAINED_ALGOS)}
+    for name in sorted(entries, key=lambda n: (order.get(entries[n]["algo"], 99), n)):
+        e = entries[name]
+        ev = e.get("evaluation", {})
+        cells = [e["algo"], task_name(e["env_id"]), f"{e.get('steps', '?'):,}",
+                 f"{e.get('bytes', 0) / 1e6:.2f} MB",
+                 f"{ev['bare']['success']:.2f}" if "bare" in ev else "-"]
+        for z in zones:
+            r = ev.get(z)
+            cells.append(f"{r['success_no_violation']:.2f} / {r['collision_rate']:.2f}" if r
+                         else "-")
+        rows.append("| " + " | ".join(cells) + " |")
+    total = sum(e.get("bytes", 0) for e in entries.values())
+    return "\n".join(rows) + f"\n\n{len(entries)} files, {total / 1e6:.1f} MB in all."
 
 
 def _write_summary(out_dir: Path, summary: dict[str, Any]) -> None:

@@ -386,3 +386,24 @@ def test_train_command_of_dex_updates_per_episode() -> None:
                        "algo_kwargs": {"tau": 0.1}})
     assert main(["train", "--algo", "bc", "--env", "SSP/NeedleReach-v0",
                  "--updates-per-episode", "10"]) == 2
+
+
+def test_summary_table(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from ssp_gym.policies.make_pretrained import summary_table
+
+    with pytest.raises(ValueError, match="records no policies"):
+        summary_table(tmp_path)
+    ev = {"success": 0.9, "success_no_violation": 0.85, "collision_rate": 0.0}
+    entries = {"dex-NeedlePick": {"algo": "dex", "env_id": "SSP/NeedlePick-v0", "steps": 100000,
+                                  "bytes": 1_100_000, "evaluation": {
+                                      "bare": ev, "ssp-cylinder": ev, "ssp-sphere": ev}},
+               "bc-NeedlePick": {"algo": "bc", "env_id": "SSP/NeedlePick-v0", "steps": 4000,
+                                 "bytes": 150_000, "evaluation": {"bare": ev}}}
+    (tmp_path / "summary.json").write_text(json.dumps({"policies": entries}))
+    lines = summary_table(tmp_path).splitlines()
+    assert lines[2] == ("| dex | NeedlePick | 100,000 | 1.10 MB | 0.90 | 0.85 / 0.00 | "
+                        "0.85 / 0.00 |")
+    assert lines[3] == "| bc | NeedlePick | 4,000 | 0.15 MB | 0.90 | - | - |"
+    assert lines[-1] == "2 files, 1.2 MB in all."
+    assert main(["make-pretrained", "--policies", "--table", "--out-dir", str(tmp_path)]) == 0
+    assert "| dex | NeedlePick |" in capsys.readouterr().out
