@@ -54,7 +54,7 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     help="U-Net channels per level (default 16,32)")
     dp.add_argument("--cond-hidden", type=layer_widths, default=None,
                     help="U-Net: widths of an MLP encoding the observations before FiLM "
-                    "(default 128,128; 0 for none)")
+                    "(default 256,256; 0 for none)")
     dp.add_argument("--inference-steps", type=_positive, default=None,
                     help="denoising steps per sample (default 10; 100 with --eta 1 is DDPM)")
     dp.add_argument("--eta", type=float, default=None,

@@ -50,7 +50,7 @@ and repeat it while the state does not change (a grasp that never lifts).
 
 **Denoiser.** :class:`~ssp_gym.policies.unet1d.ConditionalUnet1D` (default) or
 :class:`~ssp_gym.policies.unet1d.MLPDenoiser`, conditioned on the flattened normalised history.
-Training defaults to a 128x128 MLP encoding that history before FiLM (``cond_hidden``; Chi et
+Training defaults to a 256x256 MLP encoding that history before FiLM (``cond_hidden``; Chi et
 al. feed the low-dimensional observation straight in): FiLM only scales and shifts channels, so
 without the encoder every nonlinear reading of the state (which phase of the task, how far from
 the goal) must happen in the small U-Net's convolutions; with it the same U-Net fits the
@@ -464,7 +464,7 @@ class DiffusionConfig:
     down_dims: tuple[int, ...] = (16, 32)
     kernel_size: int = 5
     n_groups: int = 8
-    cond_hidden: tuple[int, ...] = (128, 128)
+    cond_hidden: tuple[int, ...] = (256, 256)
     hidden: tuple[int, ...] = (256, 256)
     step_embed_dim: int = 32
     num_train_steps: int = 100

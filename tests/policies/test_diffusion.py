@@ -354,4 +354,4 @@ def test_cli_cond_hidden_none_and_training_defaults() -> None:
         with pytest.raises(argparse.ArgumentTypeError):
             layer_widths(bad)
     cfg = DiffusionConfig()
-    assert cfg.goal_relative and cfg.cond_hidden == (128, 128)
+    assert cfg.goal_relative and cfg.cond_hidden == (256, 256)
