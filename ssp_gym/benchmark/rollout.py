@@ -197,6 +197,10 @@ def evaluate_cell(cell: dict[str, Any]) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     policy = load_bench_policy(cell["algo"], cell.get("policy_path"), cell.get("clf"))
+    if cell["safety"]:
+        from ssp_gym.policies.evaluation import for_safety_layer
+
+        for_safety_layer(policy)
     random_zones = cell["zone"] == "random"
     base = gym.make(cell["task"], nogo=None if random_zones else cell["zone"])
     inner = _StepClock(base)

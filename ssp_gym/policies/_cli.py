@@ -264,7 +264,12 @@ def _train(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     import torch
 
-    from ssp_gym.policies.evaluation import evaluate_policy, load_policy, make_env
+    from ssp_gym.policies.evaluation import (
+        evaluate_policy,
+        for_safety_layer,
+        load_policy,
+        make_env,
+    )
 
     torch.set_num_threads(1)  # one rollout of small nets: extra threads only add overhead
     if args.pretrained is not None:
@@ -277,6 +282,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     else:
         policy = load_policy(args.policy, args.algo)
     env = make_env(args.env, args.nogo, args.safety)
+    if args.safety:
+        for_safety_layer(policy)
     try:
         res = evaluate_policy(policy, env, args.episodes, seed=args.seed)
     finally:

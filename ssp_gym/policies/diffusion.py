@@ -95,8 +95,16 @@ from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
 from ssp_gym.policies.unet1d import ACTIVATIONS, ConditionalUnet1D, MLPDenoiser
 
-__all__ = ["DENOISERS", "DP_FORMAT", "DiffusionConfig", "DiffusionPolicy", "cosine_schedule",
-           "train_diffusion", "training_windows"]
+__all__ = ["DENOISERS", "DP_FORMAT", "FILTERED_ACTION_HORIZON", "DiffusionConfig",
+           "DiffusionPolicy", "cosine_schedule", "train_diffusion", "training_windows"]
+
+#: Actions a policy executes per sample when it runs under a safety layer (the benchmark's
+#: SSP cells, the shipped policies' filtered evaluations, ``ssp-gym evaluate --safety``). A
+#: chunk is planned for the trajectory the policy expects; once the layer changes an action,
+#: the rest of the chunk continues a plan from a state the tool never reached (a policy that
+#: executes 8 open-loop actions keeps steering into the zone the layer is holding it off, and
+#: stalls there). Re-planning every 2 steps keeps the receding horizon reactive to the layer.
+FILTERED_ACTION_HORIZON = 2
 
 #: Denoiser networks :class:`DiffusionPolicy` can use.
 DENOISERS = ("unet", "mlp")
@@ -252,6 +260,16 @@ class DiffusionPolicy(Policy):
                 f"got {n}"
             )
         return int(n)
+
+    def set_action_horizon(self, n: int) -> None:
+        """Execute ``n`` actions per sample from now on (``1 <= n <= horizon - n_obs + 1``);
+        every queue is emptied, so the next call samples afresh. Under a safety layer use
+        :data:`FILTERED_ACTION_HORIZON`."""
+        if not 1 <= int(n) <= self.horizon - self.n_obs + 1:
+            raise ValueError(f"the action horizon must be in 1..{self.horizon - self.n_obs + 1} "
+                             f"(horizon {self.horizon}, n_obs {self.n_obs}), got {n}")
+        self.n_action = int(n)
+        self.reset()
 
     def set_inference_steps(self, n: int) -> None:
         """Change the number of denoising steps per sample."""

@@ -23,7 +23,19 @@ import numpy as np
 
 from ssp_gym.policies.base import Policy, read_policy_file
 
-__all__ = ["ALGOS", "EvalResult", "evaluate_policy", "load_policy", "make_env"]
+__all__ = ["ALGOS", "EvalResult", "evaluate_policy", "for_safety_layer", "load_policy",
+           "make_env"]
+
+def for_safety_layer(policy: Any) -> Any:
+    """Set ``policy`` up to act under a safety layer and return it: a diffusion policy then
+    executes :data:`~ssp_gym.policies.diffusion.FILTERED_ACTION_HORIZON` actions per sample
+    (see there why); every other policy is returned unchanged."""
+    from ssp_gym.policies.diffusion import FILTERED_ACTION_HORIZON, DiffusionPolicy
+
+    if isinstance(policy, DiffusionPolicy):
+        policy.set_action_horizon(min(FILTERED_ACTION_HORIZON, policy.n_action))
+    return policy
+
 
 #: Every algorithm of :mod:`ssp_gym.policies`.
 ALGOS = ("dex", "dp", "bc", "clf", "sac", "ddpg", "td3", "ppo")

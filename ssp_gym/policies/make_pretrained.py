@@ -73,7 +73,7 @@ def evaluate_pretrained(
     """``{"bare": ..., "ssp-cylinder": ..., "ssp-sphere": ...}``: the
     :class:`~ssp_gym.policies.EvalResult` dicts of ``policy`` without zones and, for
     :data:`SAFETY_ALGOS`, under the safety filter with each of :data:`SAFETY_ZONES`."""
-    from ssp_gym.policies.evaluation import evaluate_policy, make_env
+    from ssp_gym.policies.evaluation import evaluate_policy, for_safety_layer, make_env
 
     settings: list[tuple[str, Any, bool]] = [("bare", None, False)]
     if algo in SAFETY_ALGOS:
@@ -81,10 +81,14 @@ def evaluate_pretrained(
     out: dict[str, dict[str, Any]] = {}
     for name, nogo, safety in settings:
         env = make_env(env_id, nogo, safety)
+        n_action = getattr(policy, "n_action", None)
         try:
-            out[name] = evaluate_policy(policy, env, episodes, seed=seed).as_dict()
+            acting = for_safety_layer(policy) if safety else policy
+            out[name] = evaluate_policy(acting, env, episodes, seed=seed).as_dict()
         finally:
             env.close()
+            if n_action is not None and hasattr(policy, "set_action_horizon"):
+                policy.set_action_horizon(n_action)
     return out
 
 

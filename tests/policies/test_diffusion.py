@@ -355,3 +355,23 @@ def test_cli_cond_hidden_none_and_training_defaults() -> None:
             layer_widths(bad)
     cfg = DiffusionConfig()
     assert cfg.goal_relative and cfg.cond_hidden == (256, 256)
+
+
+def test_action_horizon_under_a_safety_layer() -> None:
+    from ssp_gym.policies import for_safety_layer
+    from ssp_gym.policies.diffusion import FILTERED_ACTION_HORIZON
+
+    pol = _policy(horizon=8, n_action=6)
+    obs = _obs(np.zeros(2), np.ones(2) * 0.1)
+    pol.predict(obs, episode_start=np.array([True]))
+    assert for_safety_layer(pol) is pol and pol.n_action == FILTERED_ACTION_HORIZON
+    # a fresh chunk is sampled every FILTERED_ACTION_HORIZON calls
+    calls = []
+    real = pol.sample
+    pol.sample = lambda h, generator=None: calls.append(1) or real(h, generator)  # type: ignore
+    for t in range(6):
+        pol.predict(obs, episode_start=np.array([t == 0]))
+    assert len(calls) == 6 // FILTERED_ACTION_HORIZON
+    with pytest.raises(ValueError, match="action horizon"):
+        pol.set_action_horizon(8)  # horizon 8, n_obs 2: at most 7
+    assert for_safety_layer("not a dp") == "not a dp"
