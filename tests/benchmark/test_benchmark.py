@@ -21,6 +21,7 @@ def tiny(**changes) -> BenchmarkConfig:
     adversary (the grid's sanity check: it must collide bare and never under the filter)."""
     cfg = load_config("quick")
     base = dict(tasks=["NeedleReach"], zones=["sphere"], policies=["clf", "dp", "adversary"],
+                pretrained=[],
                 seeds=[0], rollouts=2, demos=4, budgets={"dp": 20, "dex": 10},
                 paths={"enabled": False}, workers=1, constraints=["joint"],
                 task_space={"radius": 2.0, "demos": 20})
@@ -250,6 +251,7 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
     assert full.seeds == [0, 1, 2] and full.rollouts == 20 and full.demos == 100
     assert set(full.tasks) == set(ALL_TASKS) and set(quick.tasks) == set(ALL_TASKS)
     assert full.budgets["dex"] == 100_000
+    assert quick.pretrained == ["dp", "dex"] and full.pretrained == []  # quick trains nothing
     # every shipped profile loads, and the held-out CLF check uses no seed of the others
     shipped = sorted(Path(__file__).resolve().parents[2].glob("benchmarks/*.toml"))
     profiles = {p.stem: load_config(p.stem) for p in shipped}

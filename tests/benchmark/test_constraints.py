@@ -136,7 +136,8 @@ def test_runner_collects_the_barrier_demos_once_before_the_cells(tmp_path, monke
 
     cfg = dataclasses.replace(
         load_config("quick"), tasks=["NeedleReach"], zones=["sphere", "cylinder"],
-        policies=["clf"], constraints=["spatial", "behavioural", "joint"], rollouts=1,
+        policies=["clf"], pretrained=[], constraints=["spatial", "behavioural", "joint"],
+        rollouts=1,
         task_space={"radius": 2.0, "demos": 3}, paths={"enabled": False}, workers=1)
     calls = []
     original = data.collect_demonstrations
