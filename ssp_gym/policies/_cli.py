@@ -74,7 +74,8 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
 
 
 #: ``ssp-gym train`` options of DEX -> DEXPolicy constructor argument.
-_DEX_OPTIONS = {"updates_per_episode": "updates_per_episode"}
+_DEX_OPTIONS = {"updates_per_episode": "updates_per_episode",
+                "expert_neighbours": "expert_neighbours"}
 
 
 def _add_dex_args(p: argparse.ArgumentParser) -> None:
@@ -82,6 +83,9 @@ def _add_dex_args(p: argparse.ArgumentParser) -> None:
     dex.add_argument("--updates-per-episode", type=float, default=None,
                      help="gradient updates per collected 100-step episode (default 40, the "
                      "original DEX's; 100: one per env step)")
+    dex.add_argument("--expert-neighbours", choices=("minibatch", "all"), default=None,
+                     help="where the kNN expert's neighbours come from: a demonstration "
+                     "minibatch (default, the original's) or every demonstration (KD-tree)")
 
 
 def _dex_kwargs(args: argparse.Namespace) -> dict[str, object]:
@@ -89,7 +93,7 @@ def _dex_kwargs(args: argparse.Namespace) -> dict[str, object]:
     given = {field: getattr(args, opt) for opt, field in _DEX_OPTIONS.items()
              if getattr(args, opt, None) is not None}
     if given and args.algo != "dex":
-        raise ValueError("--updates-per-episode only applies to --algo dex")
+        raise ValueError("--updates-per-episode and --expert-neighbours only apply to --algo dex")
     return given
 
 

@@ -378,9 +378,10 @@ def test_train_command_of_dex_updates_per_episode() -> None:
     from ssp_gym.policies._cli import train_command
 
     cmd = train_command({"algo": "dex", "env_id": "SSP/PegTransfer-v0", "steps": 100000,
-                         "seed": 0, "algo_kwargs": {"updates_per_episode": 100.0}})
+                         "seed": 0, "algo_kwargs": {"updates_per_episode": 100.0,
+                                                    "expert_neighbours": "all"}})
     assert cmd == ("ssp-gym train --algo dex --env SSP/PegTransfer-v0 --steps 100000 --seed 0 "
-                   "--updates-per-episode 100.0")
+                   "--expert-neighbours all --updates-per-episode 100.0")
     with pytest.raises(ValueError, match="no ssp-gym train option"):
         train_command({"algo": "dex", "env_id": "SSP/PegTransfer-v0",
                        "algo_kwargs": {"tau": 0.1}})
