@@ -106,12 +106,17 @@ class BCPolicy(Policy):
     def _tensors(self) -> dict[str, Any]:
         out = {f"net.{k}": v for k, v in self.net.state_dict().items()}
         out.update({f"norm.{k}": v for k, v in self.norm.state_dict().items()})
-        out["held"] = self.held.clone()
+        # mask and values rather than NaN for "not held": files compare and hash exactly
+        out["held_mask"] = self._held_mask.clone()
+        out["held_value"] = torch.nan_to_num(self.held, nan=0.0)
         return out
 
     @classmethod
     def _from_file(cls, meta: dict[str, Any], tensors: dict[str, Any]) -> BCPolicy:
-        held = tensors["held"].double().numpy() if "held" in tensors else None
+        held = tensors["held"].double().numpy() if "held" in tensors else None  # NaN: free
+        if "held_mask" in tensors:
+            held = np.where(tensors["held_mask"].numpy(), tensors["held_value"].double().numpy(),
+                            np.nan)
         pol = cls(meta["obs_dim"], meta["goal_dim"], tensors["norm.mean"].numpy(),
                   tensors["norm.std"].numpy(), meta["action_dim"], meta["hidden"], meta["seed"],
                   held)

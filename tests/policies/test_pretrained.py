@@ -94,7 +94,10 @@ def test_compact_round_trip(algo: str, tiny_runs: dict[str, Path], tmp_path: Pat
     for obs in _observations():
         a = policy.predict(obs, episode_start=np.array([True]))[0]
         b = loaded.predict(obs, episode_start=np.array([True]))[0]
-        assert np.abs(a - b).max() < 5e-3  # float16 rounding: about 1e-4 here
+        # float16 rounding: about 1e-4 for BC and DEX; the DP's 10 denoising steps amplify it
+        # to ~1e-2 on this barely trained network (the shipped DPs score the same in float16
+        # and float32: their summary.json)
+        assert np.abs(a - b).max() < (3e-2 if algo == "dp" else 5e-3)
     # compacting again is lossless: the float16 values are stored unchanged
     again = compact_policy_file(compact, tmp_path / "again.pt")
     _, twice = read_policy_file(again)
@@ -377,7 +380,7 @@ def test_readme_example_runs(tiny_root: Path, monkeypatch: pytest.MonkeyPatch) -
     section = readme[readme.index("### Pretrained policies"):]
     code = section[section.index("```python") + len("```python"):]
     code = code[: code.index("```")]
-    assert "load_pretrained(\"dex\", \"SSP/NeedlePick-v0\")" in code
+    assert "for_safety_layer(load_pretrained(\"dp\", \"SSP/NeedlePick-v0\"))" in code
     monkeypatch.setenv(ENV_VAR, str(tiny_root))  # the tiny DEX, on the task it was trained on
     namespace: dict[str, object] = {}
     exec(code.replace("NeedlePick", "NeedleReach").replace("range(100)", "range(5)"), namespace)
