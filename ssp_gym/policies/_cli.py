@@ -84,8 +84,8 @@ def _add_dex_args(p: argparse.ArgumentParser) -> None:
                      help="gradient updates per collected 100-step episode (default 40, the "
                      "original DEX's; 100: one per env step)")
     dex.add_argument("--expert-neighbours", choices=("minibatch", "all"), default=None,
-                     help="where the kNN expert's neighbours come from: a demonstration "
-                     "minibatch (default, the original's) or every demonstration (KD-tree)")
+                     help="where the kNN expert's neighbours come from: every demonstration "
+                     "(KD-tree, default) or a demonstration minibatch (the original's)")
 
 
 def _dex_kwargs(args: argparse.Namespace) -> dict[str, object]:

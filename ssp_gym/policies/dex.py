@@ -15,13 +15,16 @@ space (a ``scipy`` ``cKDTree``):
 The expert is evaluated on the (HER-relabelled) states of each minibatch. Where its neighbours
 come from is ``expert_neighbours``:
 
-- ``"minibatch"`` (default, as the original med-air/DEX does): from a minibatch of demonstration
+- ``"all"`` (default): from every demonstration state (a KD-tree, :class:`DemoExpert`): exact
+  neighbours; each query searches the whole demonstration set, which costs about as much as
+  the update itself.
+- ``"minibatch"`` (as the original med-air/DEX does): from a minibatch of demonstration
   transitions sampled (and HER-relabelled, strategy "future") for every update, the same size as
   the replay minibatch; ``pi_e(s')`` uses the demonstrations' next states and next actions.
-  Exact brute-force distances over ``batch x batch`` pairs, cheap next to the networks.
-- ``"all"``: from every demonstration state (a KD-tree, :class:`DemoExpert`): a smoother
-  expert, but each query searches the whole demonstration set, which costs more than the
-  update itself.
+  Exact brute-force distances over ``batch x batch`` pairs, cheap next to the networks. It is
+  not the default because 128 demonstration states are too coarse a neighbourhood for
+  PegTransfer's grasp: at 100k env steps DEX never grasps the block with it (at 40 and at 100
+  updates per episode), and grasps and places it with ``"all"`` (README "Measured").
 
 The schedule is the original's: after each collected episode (``episode_steps``, 100 steps per
 env), ``updates_per_episode`` gradient updates (40) per collected episode, i.e. 0.4 updates per
@@ -292,8 +295,9 @@ class DEX(AppliedActionMixin, TD3):
         demos: the demonstrations (expert regression and buffer prefill).
         aux_weight: ``lambda``, weight of the distance to the expert (DEX: 5).
         k: neighbours of the expert (5).
-        expert_neighbours: ``"minibatch"`` (the original's: among a demonstration minibatch
-            sampled per update) or ``"all"`` (among every demonstration state).
+        expert_neighbours: ``"all"`` (among every demonstration state, default) or
+            ``"minibatch"`` (the original's: among a demonstration minibatch sampled per
+            update).
         prefill_demos: put the demonstrations into the replay buffer before learning.
         learning_rate: actor and critic learning rate (1e-3).
         buffer_size: replay capacity (1e5).
@@ -320,7 +324,7 @@ class DEX(AppliedActionMixin, TD3):
         *,
         aux_weight: float = 5.0,
         k: int = 5,
-        expert_neighbours: str = "minibatch",
+        expert_neighbours: str = "all",
         prefill_demos: bool = True,
         learning_rate: float = 1e-3,
         buffer_size: int = 100_000,
