@@ -20,6 +20,7 @@ from typing import Any
 __all__ = [
     "int_list",
     "layer_widths",
+    "positive_widths",
     "json_dumps",
     "json_safe",
     "nogo_arg",
@@ -61,15 +62,18 @@ def int_list(text: str) -> list[int]:
         ) from None
 
 
-def layer_widths(text: str) -> tuple[int, ...]:
-    """Positive layer widths separated by commas (``128,128``); ``0`` or ``none``: no layers."""
-    if text.strip().lower() in ("0", "none"):
-        return ()
+def positive_widths(text: str) -> tuple[int, ...]:
+    """At least one positive integer, separated by commas (``16,32``: channels, widths)."""
     widths = tuple(int_list(text))
     if not widths or min(widths) < 1:
         raise argparse.ArgumentTypeError(
-            f"must be positive integers separated by commas (or 0 for none), got {text!r}")
+            f"must be positive integers separated by commas, got {text!r}")
     return widths
+
+
+def layer_widths(text: str) -> tuple[int, ...]:
+    """:func:`positive_widths`, or ``()`` for ``0`` / ``none`` (no layers)."""
+    return () if text.strip().lower() in ("0", "none") else positive_widths(text)
 
 
 def nogo_arg(text: str | None) -> Any:

@@ -440,9 +440,10 @@ def _grid(cfg: BenchmarkConfig, out: Path, units: dict[tuple[str, str, int], dic
     """Every cell of ``cfg`` (its ``key`` and ``file`` set) with its cached result, or ``None``
     where ``out`` holds none under that key (a file another profile left there is not read)."""
     grid = []
-    shipped = {algo_task: _shipped_policy(*algo_task) for algo_task in
-               {(c["algo"], c["task"]) for c in cell_specs(cfg) if c["algo"] in cfg.pretrained}}
-    for cell in cell_specs(cfg):
+    specs = cell_specs(cfg)
+    shipped = {pair: _shipped_policy(*pair) for pair in
+               {(c["algo"], c["task"]) for c in specs if c["algo"] in cfg.pretrained}}
+    for cell in specs:
         if cell["algo"] in cfg.pretrained:
             cell["policy_path"], cell["pretrained"] = shipped[(cell["algo"], cell["task"])]
         cell["key"] = _cell_key(cell, out, units)

@@ -8,7 +8,14 @@ import shlex
 from collections.abc import Mapping
 from typing import Any
 
-from ssp_gym.cli_args import json_dumps, layer_widths, nogo_arg, non_negative_int, positive_int
+from ssp_gym.cli_args import (
+    json_dumps,
+    layer_widths,
+    nogo_arg,
+    non_negative_int,
+    positive_int,
+    positive_widths,
+)
 
 __all__ = ["register", "train_command"]
 
@@ -21,15 +28,6 @@ _positive = positive_int
 _non_negative = non_negative_int
 
 
-def _dims(text: str) -> tuple[int, ...]:
-    try:
-        dims = tuple(int(v) for v in text.split(","))
-    except ValueError:
-        dims = ()
-    if not dims or min(dims) < 1:
-        raise argparse.ArgumentTypeError(f"must be positive integers separated by commas, got "
-                                         f"{text!r}")
-    return dims
 
 
 #: ``ssp-gym train`` options of the diffusion policy -> DiffusionConfig field.
@@ -50,7 +48,7 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     help="action horizon: actions executed before sampling again (default 8)")
     dp.add_argument("--denoiser", choices=("unet", "mlp"), default=None,
                     help="denoiser network: 1-D conv U-Net with FiLM (default) or MLP")
-    dp.add_argument("--down-dims", type=_dims, default=None,
+    dp.add_argument("--down-dims", type=positive_widths, default=None,
                     help="U-Net channels per level (default 16,32)")
     dp.add_argument("--cond-hidden", type=layer_widths, default=None,
                     help="U-Net: widths of an MLP encoding the observations before FiLM "

@@ -113,7 +113,7 @@ class BCPolicy(Policy):
 
     @classmethod
     def _from_file(cls, meta: dict[str, Any], tensors: dict[str, Any]) -> BCPolicy:
-        held = tensors["held"].double().numpy() if "held" in tensors else None  # NaN: free
+        held = None
         if "held_mask" in tensors:
             held = np.where(tensors["held_mask"].numpy(), tensors["held_value"].double().numpy(),
                             np.nan)
