@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ssp_gym.cli_args import int_list, nogo_arg, positive_int
+from ssp_gym.cli_args import int_list, nogo_arg, non_negative_int, positive_int
 from ssp_gym.data.behaviours import BEHAVIOURS
 
 ALL_TASKS: tuple[str, ...] = (
@@ -178,8 +178,8 @@ _DYNAMICS_ONLY: dict[str, Any] = dict.fromkeys(
      "coverage_confidence", "coverage_only", "recalibrate"))
 #: ``make-pretrained`` options of ``--policies`` only (default ``None`` / ``False``).
 _POLICY_ONLY: tuple[str, ...] = ("algos", "steps_dex", "steps_dp", "steps_bc", "demos",
-                                 "runs_dir", "eval_episodes", "force", "import_run", "algo",
-                                 "task", "table")
+                                 "recovery_demos", "runs_dir", "eval_episodes", "force",
+                                 "import_run", "algo", "task", "table")
 
 
 def _add_policy_args(p: argparse.ArgumentParser) -> None:
@@ -202,6 +202,9 @@ def _add_policy_args(p: argparse.ArgumentParser) -> None:
                    help="BC gradient steps (default 4000)")
     g.add_argument("--demos", type=positive_int, default=None,
                    help="expert demonstrations per task (default 100)")
+    g.add_argument("--recovery-demos", type=non_negative_int, default=None,
+                   help="the diffusion policy's recovery demonstrations per task: expert "
+                   "labels at perturbed states under the safety layer (default 100; 0: none)")
     g.add_argument("--runs-dir", default=None,
                    help="where the training output dirs go (default runs/pretrained)")
     g.add_argument("--eval-episodes", type=positive_int, default=None,
@@ -327,7 +330,8 @@ def _cmd_make_pretrained(args: argparse.Namespace) -> int:
 
     if args.policies:
         return _cmd_make_pretrained_policies(args)
-    given = [dest for dest in _POLICY_ONLY if getattr(args, dest) not in (None, False)]
+    given = [dest for dest in _POLICY_ONLY
+             if getattr(args, dest) is not None and getattr(args, dest) is not False]
     if given:
         raise ValueError(f"{_flags(given)} only apply with --policies")
     make_pretrained(
@@ -369,7 +373,8 @@ def _cmd_make_pretrained_policies(args: argparse.Namespace) -> int:
             raise ValueError("--import-run needs --algo and --task (the run's algorithm and "
                              "task)")
         extra = [d for d in ("algos", "tasks", "steps_dex", "steps_dp", "steps_bc", "demos",
-                             "runs_dir", "force", "root") if getattr(args, d) not in (None, False)]
+                             "recovery_demos", "runs_dir", "force", "root")
+                 if getattr(args, d) is not None and getattr(args, d) is not False]
         extra += ["seed"] if args.seed != 0 else []  # the training seed: recorded from the run
         if extra:
             raise ValueError(f"{_flags(extra)} do not apply to --import-run (the run is "
@@ -385,6 +390,7 @@ def _cmd_make_pretrained_policies(args: argparse.Namespace) -> int:
     make_pretrained_policies(
         args.algos or list(PRETRAINED_ALGOS), args.tasks or list(PRETRAINED_TASKS),
         args.out_dir, steps=steps, seed=args.seed, demos=args.demos or 100,
+        recovery_demos=None if args.recovery_demos is None else {"dp": args.recovery_demos},
         runs_dir=args.runs_dir or "runs/pretrained", episodes=episodes, force=args.force,
         demo_root=args.root, threads=args.threads, progress=not args.no_progress,
     )

@@ -127,9 +127,9 @@ def train_command(summary: Mapping[str, Any]) -> str:
         parts += ["--nogo", nogo if isinstance(nogo, str) else json.dumps(nogo)]
     if summary.get("safety"):
         parts.append("--safety")
-    for key in ("steps", "demos", "seed"):
+    for key in ("steps", "demos", "recovery_demos", "seed"):
         if summary.get(key) is not None:
-            parts += [f"--{key}", str(summary[key])]
+            parts += ["--" + key.replace("_", "-"), str(summary[key])]
     options = {"dp": _DP_OPTIONS, "dex": _DEX_OPTIONS}.get(str(summary["algo"]), {})
     option_of = {field: opt for opt, field in options.items()}
     extra = summary.get("algo_kwargs") or {}
@@ -171,6 +171,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="env steps (RL, default 100000) or gradient steps (bc: 4000, dp: 20000)")
     p.add_argument("--demos", type=_positive, default=100,
                    help="expert demonstrations to use (collected when missing); default 100")
+    p.add_argument("--recovery-demos", type=_non_negative, default=0,
+                   help="bc, dp: this many more expert-labelled episodes from perturbed states "
+                   "under the safety layer (ssp_gym.policies.demos.recovery_demonstrations); "
+                   "default 0")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output directory (default runs/<algo>-<task>)")
     p.add_argument("--eval-every", type=_non_negative, default=10_000,
@@ -243,7 +247,8 @@ def _train(args: argparse.Namespace) -> int:
     out = args.out or f"runs/{args.algo}-{args.env.split('/')[-1]}"
     res = train_policy(
         args.algo, args.env, nogo=args.nogo, safety=args.safety, steps=args.steps,
-        demos=args.demos, seed=args.seed, out=out, eval_every=args.eval_every,
+        demos=args.demos, recovery_demos=args.recovery_demos, seed=args.seed, out=out,
+        eval_every=args.eval_every,
         eval_episodes=args.eval_episodes, checkpoint_every=args.checkpoint_every,
         final_episodes=args.final_episodes, demo_root=args.demo_root,
         progress=not args.no_progress, threads=args.threads or None,

@@ -16,7 +16,10 @@ import numpy as np
 
 from ssp_gym.policies.base import OBS_KEYS, flat_state
 
-__all__ = ["DemoEpisode", "Demonstrations", "demonstrations", "motion_end"]
+__all__ = [
+    "RECOVERY_SEED", "DemoEpisode", "Demonstrations", "demonstrations", "motion_end",
+    "recovery_demonstrations",
+]
 
 _DICT_KEYS = ("observation", "achieved_goal", "desired_goal")
 #: A map from a batched goal dict to flat policy states ``(N, d)``.
@@ -191,4 +194,112 @@ def demonstrations(
         )
         for i in range(num_episodes)
     ]
+    return Demonstrations(episodes)
+
+
+#: Reset seeds of the recovery demonstrations start here (away from the plain demonstrations'
+#: ``0..``, the training evaluations' ``50_000..`` and the held-out evaluations' ``10_000..``).
+RECOVERY_SEED = 200_000
+#: The zone shapes of the recovery demonstrations, one per episode in turn.
+RECOVERY_ZONES: tuple[str, ...] = ("cylinder", "sphere")
+#: Default std (action units) of the perturbation added to the expert's position entries.
+RECOVERY_NOISE = 0.3
+#: Step-to-step correlation of that perturbation (an AR(1) process: about 5 steps of memory).
+RECOVERY_CORRELATION = 0.8
+#: The perturbation of an episode lasts a number of steps drawn uniformly from ``0..`` this.
+RECOVERY_PERTURB_STEPS = 25
+
+
+def recovery_demonstrations(
+    env_id: str,
+    num_episodes: int,
+    *,
+    seed: int = 0,
+    zones: tuple[str, ...] = RECOVERY_ZONES,
+    noise: float = RECOVERY_NOISE,
+    correlation: float = RECOVERY_CORRELATION,
+    perturb_steps: int = RECOVERY_PERTURB_STEPS,
+    progress: bool = False,
+) -> Demonstrations:
+    """Expert-labelled demonstrations from the states a policy reaches under the safety layer.
+
+    A policy cloned from the scripted expert only ever saw the expert's route. Under
+    :class:`~ssp_gym.wrappers.SafetyFilterWrapper` it is steered around a zone and reaches
+    states the expert never visits (beside a post, low over the tray, off the object's
+    vertical), where a cloned policy acts at random (it closes the jaws beside the needle, or
+    stalls). These episodes cover such states in the manner of DART (Laskey et al., 2017) and
+    DAgger: every action passes through the safety filter with the env's default zone of shape
+    ``zones[i % len(zones)]``; for the first ``k`` steps of the episode (``k`` drawn uniformly
+    from ``0..perturb_steps``) the *executed* action is the expert's action plus a temporally
+    correlated perturbation on its position entries (an AR(1) process of std ``noise`` and
+    correlation ``correlation``), after them the expert's own. The *recorded* action (the
+    label) is always the expert's own action at the state reached,
+    ``env.unwrapped.oracle_action(obs)``, a correction towards the task's next waypoint. So
+    the data show the expert recovering, undisturbed, from wherever the perturbation and the
+    filter left the tool, and its fine work (a grasp) is not blurred by noise it could not
+    foresee. Labels never depend on the zone, so a policy that does not observe zones learns no
+    zone-specific behaviour from them, only how to recover.
+
+    Episode ``i`` is reset with seed ``RECOVERY_SEED + i`` and its perturbation is seeded by
+    ``(seed, i)``: the data are deterministic given ``seed``. They are generated in memory
+    (about 10 ms per step with the filter) and not stored.
+
+    Raises:
+        ValueError: ``num_episodes < 1``, a negative ``noise`` or ``perturb_steps``,
+            ``correlation`` outside ``[0, 1)``, no ``zones`` or an unknown shape.
+    """
+    from tqdm.auto import tqdm
+
+    from ssp_gym.policies.evaluation import make_env
+
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    if not (np.isfinite(noise) and noise >= 0):
+        raise ValueError(f"noise must be a finite number >= 0, got {noise!r}")
+    if isinstance(perturb_steps, bool) or not isinstance(perturb_steps, int) \
+            or perturb_steps < 0:
+        raise ValueError(f"perturb_steps must be an integer >= 0, got {perturb_steps!r}")
+    if not 0.0 <= correlation < 1.0:
+        raise ValueError(f"correlation must lie in [0, 1), got {correlation!r}")
+    if not zones:
+        raise ValueError("zones must name at least one zone shape ('cylinder', 'sphere')")
+    from ssp_gym.envs.zones import ZONE_TYPES
+
+    unknown = [z for z in zones if z not in ZONE_TYPES]
+    if unknown:
+        raise ValueError(f"unknown zone shapes {unknown}; use {list(ZONE_TYPES)}")
+    envs = {z: make_env(env_id, z, True) for z in dict.fromkeys(zones)}
+    keep = np.sqrt(1.0 - correlation**2)
+    episodes: list[DemoEpisode] = []
+    try:
+        for i in tqdm(range(num_episodes), desc=f"recovery demos {env_id}",
+                      disable=not progress, unit="episode"):
+            env = envs[zones[i % len(zones)]]
+            oracle = env.unwrapped.oracle_action
+            low, high = env.action_space.low, env.action_space.high
+            rng = np.random.default_rng([int(seed), i])
+            obs, _ = env.reset(seed=RECOVERY_SEED + i)
+            rows: dict[str, list[np.ndarray]] = {k: [obs[k]] for k in _DICT_KEYS}
+            labels: list[np.ndarray] = []
+            push = np.zeros(3)
+            perturbed = int(rng.integers(0, perturb_steps + 1))
+            done = False
+            while not done:
+                label = np.clip(np.asarray(oracle(obs), dtype=np.float64), low, high)
+                act = label.copy()
+                if len(labels) < perturbed:
+                    push = correlation * push + keep * rng.normal(0.0, noise, 3)
+                    act[:3] += push
+                obs, _, terminated, truncated, _ = env.step(np.clip(act, low, high))
+                labels.append(label)
+                for k in _DICT_KEYS:
+                    rows[k].append(obs[k])
+                done = bool(terminated or truncated)
+            episodes.append(DemoEpisode(
+                obs={k: np.asarray(v, dtype=np.float64) for k, v in rows.items()},
+                actions=np.asarray(labels, dtype=np.float64),
+            ))
+    finally:
+        for env in envs.values():
+            env.close()
     return Demonstrations(episodes)

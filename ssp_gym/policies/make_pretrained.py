@@ -49,6 +49,7 @@ __all__ = [
     "EVAL_EPISODES",
     "EVAL_SEED",
     "PAPER_STEPS",
+    "RECOVERY_DEMOS",
     "SAFETY_ALGOS",
     "SAFETY_ZONES",
     "evaluate_pretrained",
@@ -59,6 +60,12 @@ __all__ = [
 
 #: The paper's budgets: env steps (DEX) or gradient steps (DP, BC).
 PAPER_STEPS: dict[str, int] = {"dex": 100_000, "dp": 20_000, "bc": 4_000}
+#: Recovery demonstrations per algorithm (:func:`~ssp_gym.policies.demos.
+#: recovery_demonstrations`), on top of the plain ones. The diffusion policy gets them: cloned
+#: from the expert's route alone, it closes its jaws beside the object or stalls once the filter
+#: has steered it around a cylinder (success without violation 0.15 on NeedlePick and
+#: GauzeRetrieve with the cylinder). DEX explores by itself and BC runs unfiltered here.
+RECOVERY_DEMOS: dict[str, int] = {"dex": 0, "dp": 100, "bc": 0}
 #: Held-out evaluation episodes per setting and the reset seed of the first one.
 EVAL_EPISODES = 20
 EVAL_SEED = 10_000
@@ -207,7 +214,8 @@ def import_run(
         train_cmd: str | None = train_command(run_summary)
     except ValueError:
         train_cmd = None  # made from Python with options the command line lacks: see settings
-    settings_keys = ("algo", "env_id", "nogo", "safety", "steps", "demos", "seed", "algo_kwargs",
+    settings_keys = ("algo", "env_id", "nogo", "safety", "steps", "demos", "recovery_demos",
+                     "seed", "algo_kwargs",
                      "wall_seconds", "seconds_per_10k_steps", "resumed_at_step")
     entry = {
         "algo": algo,
@@ -236,7 +244,8 @@ def import_run(
     return entry
 
 
-def _finished_run(run: Path, algo: str, task: str, steps: int, seed: int, demos: int) -> bool:
+def _finished_run(run: Path, algo: str, task: str, steps: int, seed: int, demos: int,
+                  recovery_demos: int = 0) -> bool:
     """Whether ``run`` holds a completed training of exactly these settings (a command cut off
     after the training, while evaluating, does not train again)."""
     from ssp_gym.policies.resume import RESUME_FILE
@@ -250,7 +259,8 @@ def _finished_run(run: Path, algo: str, task: str, steps: int, seed: int, demos:
         return False
     want = {"algo": algo, "env_id": env_id_of(task), "steps": steps, "seed": seed,
             "demos": demos, "nogo": None, "safety": False, "algo_kwargs": {}}
-    return isinstance(done, dict) and all(done.get(k) == v for k, v in want.items())
+    return (isinstance(done, dict) and all(done.get(k) == v for k, v in want.items())
+            and done.get("recovery_demos", 0) == recovery_demos)
 
 
 def make_pretrained_policies(
@@ -261,6 +271,7 @@ def make_pretrained_policies(
     steps: dict[str, int] | None = None,
     seed: int = 0,
     demos: int = 100,
+    recovery_demos: dict[str, int] | None = None,
     runs_dir: str | Path = "runs/pretrained",
     episodes: int = EVAL_EPISODES,
     force: bool = False,
@@ -279,6 +290,8 @@ def make_pretrained_policies(
         steps: budget per algorithm, overriding :data:`PAPER_STEPS`.
         seed: the training seed of every pair.
         demos: expert demonstrations per task (DEX's expert data, BC / DP training data).
+        recovery_demos: recovery demonstrations per algorithm (BC, DP), overriding
+            :data:`RECOVERY_DEMOS`.
         runs_dir: where the ``ssp-gym train`` output directories go.
         episodes: held-out evaluation episodes per setting.
         force: retrain the pairs that already have a file and a summary entry.
@@ -302,6 +315,10 @@ def make_pretrained_policies(
                          f"got {steps!r}")
     if episodes < 1 or demos < 1:
         raise ValueError(f"episodes and demos must be >= 1, got {episodes} and {demos}")
+    recovery = {**RECOVERY_DEMOS, **(recovery_demos or {})}
+    if set(recovery) != set(PAPER_STEPS) or min(recovery.values()) < 0 or recovery["dex"]:
+        raise ValueError("recovery_demos must map bc and dp to counts >= 0 (DEX learns from "
+                         f"its own exploration), got {recovery_demos!r}")
     names = [task_name(t) for t in tasks]
     if not names:
         raise ValueError("tasks must name at least one task")
@@ -315,9 +332,11 @@ def make_pretrained_policies(
                 log(f"{key}: kept (file and summary entry exist; --force remakes it)")
                 continue
             run = Path(runs_dir) / key
-            if force or not _finished_run(run, algo, task, budgets[algo], seed, demos):
-                train_policy(algo, env_id_of(task), steps=budgets[algo], demos=demos, seed=seed,
-                             out=run, eval_every=0, checkpoint_every=0, final_episodes=0,
+            if force or not _finished_run(run, algo, task, budgets[algo], seed, demos,
+                                          recovery[algo]):
+                train_policy(algo, env_id_of(task), steps=budgets[algo], demos=demos,
+                             recovery_demos=recovery[algo], seed=seed, out=run, eval_every=0,
+                             checkpoint_every=0, final_episodes=0,
                              demo_root=demo_root, progress=progress, threads=threads,
                              resume=False if force else "auto")
             else:
@@ -325,6 +344,8 @@ def make_pretrained_policies(
             command = ["ssp-gym", "make-pretrained", "--policies", "--algos", algo, "--tasks",
                        task, f"--steps-{algo}", str(budgets[algo]), "--seed", str(seed),
                        "--demos", str(demos), "--eval-episodes", str(episodes)]
+            if algo == "dp":
+                command += ["--recovery-demos", str(recovery["dp"])]
             if out_dir is not None:
                 command += ["--out-dir", str(out)]
             import_run(run, algo, task, out_dir=out, episodes=episodes,

@@ -77,6 +77,7 @@ def train_policy(
     safety: bool = False,
     steps: int | None = None,
     demos: int = 100,
+    recovery_demos: int = 0,
     seed: int = 0,
     out: str | os.PathLike[str] = "runs/policy",
     eval_every: int = 10_000,
@@ -101,6 +102,10 @@ def train_policy(
         safety: train (and evaluate) under :class:`ssp_gym.wrappers.SafetyFilterWrapper`.
         steps: env steps (RL) or gradient steps (BC, DP); default :data:`DEFAULT_STEPS`.
         demos: demonstrations to use (DEX expert, BC/DP data, normalisation statistics).
+        recovery_demos: BC and DP only: this many more expert-labelled episodes from perturbed
+            states under the safety layer (:func:`~ssp_gym.policies.demos.
+            recovery_demonstrations`, seeded by ``seed``), added to the training data, so the
+            cloned policy has seen how to recover where the filter steers it (0: none).
         seed: seed of everything.
         out: output directory.
         eval_every, eval_episodes: periodic evaluation (0 disables it).
@@ -132,6 +137,11 @@ def train_policy(
         steps = DEFAULT_STEPS[algo]
     if steps < 1 or demos < 1:
         raise ValueError(f"steps and demos must be >= 1, got {steps} and {demos}")
+    if isinstance(recovery_demos, bool) or not isinstance(recovery_demos, int) \
+            or recovery_demos < 0:
+        raise ValueError(f"recovery_demos must be an integer >= 0, got {recovery_demos!r}")
+    if recovery_demos and algo not in ("bc", "dp"):
+        raise ValueError(f"recovery_demos is for the imitation learners (bc, dp), not {algo!r}")
     if min(eval_every, eval_episodes, checkpoint_every, final_episodes, resume_every) < 0:
         raise ValueError(
             "eval_every, eval_episodes, checkpoint_every, final_episodes and resume_every must "
@@ -171,7 +181,7 @@ def train_policy(
     if algo in ("bc", "dp", "clf"):
         policy = _train_offline(algo, env_id, nogo, steps, demos, seed, out, eval_every,
                                 eval_episodes, checkpoint_every, demo_root, progress,
-                                algo_kwargs or {}, evaluate, eval_env)
+                                algo_kwargs or {}, evaluate, eval_env, recovery_demos)
     elif algo == "ppo":
         from ssp_gym.policies.demos import demonstrations
         from ssp_gym.policies.ppo import train_ppo
@@ -208,6 +218,8 @@ def train_policy(
         "final_evaluation": final, "algo_kwargs": algo_kwargs or {},
         "resumed_at_step": resumed.get("num_timesteps"),
     }
+    if recovery_demos:  # absent when 0, as in the summaries written before the option
+        summary["recovery_demos"] = recovery_demos
     (out / "evaluations.json").write_text(json.dumps(evaluations, indent=1))
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     (out / RESUME_FILE).unlink(missing_ok=True)  # the run is complete and written
@@ -218,18 +230,22 @@ def _train_offline(
     algo: str, env_id: str, nogo: Any, steps: int, n_demos: int, seed: int, out: Path,
     eval_every: int, eval_episodes: int, checkpoint_every: int, demo_root: Any,
     progress: bool, kwargs: dict[str, Any], evaluate: Any, eval_env: Any,
+    recovery_demos: int = 0,
 ) -> Any:
     from torch.utils.tensorboard import SummaryWriter
     from tqdm.auto import tqdm
 
     from ssp_gym.policies.bc import BCConfig, train_bc
     from ssp_gym.policies.clf_policy import CLFPolicy
-    from ssp_gym.policies.demos import demonstrations
+    from ssp_gym.policies.demos import Demonstrations, demonstrations, recovery_demonstrations
     from ssp_gym.policies.diffusion import DiffusionConfig, train_diffusion, training_windows
 
     if algo == "clf":
         return CLFPolicy(eval_env, **kwargs)
     data = demonstrations(env_id, n_demos, nogo=nogo, root=demo_root, progress=progress)
+    if recovery_demos:
+        extra = recovery_demonstrations(env_id, recovery_demos, seed=seed, progress=progress)
+        data = Demonstrations(data.episodes + extra.episodes)
     n_pairs = sum(e.actions.shape[0] for e in data.episodes)
     cfg: Any = (BCConfig if algo == "bc" else DiffusionConfig)(seed=seed, **kwargs)
     if algo == "dp":  # one sample per kept step (the idle tails are trimmed)

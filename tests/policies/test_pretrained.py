@@ -316,6 +316,30 @@ def test_make_pretrained_policies_cli(demo_root: Path, tiny_runs: dict[str, Path
     assert available_pretrained(out) == [("bc", ENV_ID), ("dex", ENV_ID)]
 
 
+def test_make_pretrained_dp_gets_recovery_demonstrations(
+        demo_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The DP trains with RECOVERY_DEMOS["dp"] recovery episodes, its command says so, and a
+    finished run with another count is not reused."""
+    import ssp_gym.policies.make_pretrained as mp
+    from ssp_gym.policies.make_pretrained import RECOVERY_DEMOS, _finished_run
+
+    assert RECOVERY_DEMOS["dp"] > 0 and RECOVERY_DEMOS["dex"] == 0
+    with pytest.raises(ValueError, match="recovery_demos"):
+        mp.make_pretrained_policies(["dp"], ["NeedleReach"], tmp_path, recovery_demos={"dex": 3})
+    monkeypatch.setitem(RECOVERY_DEMOS, "dp", 1)  # one recovery episode keeps it fast
+    out, runs = tmp_path / "out", tmp_path / "runs"
+    mp.make_pretrained_policies(["dp"], ["NeedleReach"], out, steps={"dp": 5}, demos=2,
+                                runs_dir=runs, episodes=1, demo_root=demo_root,
+                                progress=False, log=lambda _: None)
+    entry = json.loads((out / "summary.json").read_text())["policies"]["dp-NeedleReach"]
+    assert "--eval-episodes 1 --recovery-demos 1" in entry["command"]
+    assert entry["train_settings"]["recovery_demos"] == 1
+    assert "--recovery-demos 1" in entry["train_command"]
+    run = runs / "dp-NeedleReach"
+    assert _finished_run(run, "dp", "NeedleReach", 5, 0, 2, 1)
+    assert not _finished_run(run, "dp", "NeedleReach", 5, 0, 2, 0)
+
+
 def test_make_pretrained_without_policies_still_makes_dynamics_models(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import ssp_gym.dynamics.make_pretrained as dynamics
@@ -340,6 +364,9 @@ def test_make_pretrained_without_policies_still_makes_dynamics_models(
      "--seed do not apply to --import-run"),
     (["--policies", "--algo", "bc"], "--algo and --task go with --import-run"),
     (["--policies", "--tasks", "Nope"], "not an SSP task"),
+    (["--recovery-demos", "0"], "--recovery-demos only apply with --policies"),
+    (["--policies", "--import-run", "x", "--algo", "bc", "--task", "NeedleReach",
+      "--recovery-demos", "5"], "--recovery-demos do not apply to --import-run"),
 ])
 def test_make_pretrained_policies_bad_arguments(argv: list[str], message: str, tmp_path: Path,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
