@@ -26,6 +26,10 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     dp = 20000
     dex = 100000
 
+    [recovery_demos]                    # recovery demonstrations of the imitation learners
+    dp = 100                            # (ssp_gym.policies.demos.recovery_demonstrations) on
+                                        # top of `demos`; bc = 0 by default
+
     [filter]                            # keyword arguments of SafetyFilterWrapper (those
     gamma = 10.0                        # TaskSpaceWrapper shares reach it too)
 
@@ -168,12 +172,18 @@ CONFIG_SCHEMA: dict[str, Any] = {
     "demos": _int_at_least(1),
     "workers": _int_at_least(0),
     "budgets": _table,
+    "recovery_demos": _table,
     "filter": _table,
     "clf": _table,
     "task_space": _table,
     "random_zones": _table,
     "paths": _table,
 }
+#: The algorithms ``[recovery_demos]`` may name, and its values where a profile is silent: the
+#: diffusion policy is trained with 100 (under the safety layer, cloned from the expert's route
+#: alone, it stalls or grasps beside the object once steered around a cylinder).
+RECOVERY_ALGOS: tuple[str, ...] = ("bc", "dp")
+RECOVERY_DEFAULTS: dict[str, int] = {"dp": 100}
 #: Type and range of every ``[filter]`` key: the ``SafetyFilterWrapper`` keywords a TOML table
 #: may set (the rest take objects: a model, barriers, functions). The names are checked against
 #: the wrapper's signature in the tests; the string options' values are checked by the wrapper.
@@ -238,6 +248,13 @@ def check_config_table(data: Any, source: str = "benchmark config") -> None:
         if not _is_int(steps) or steps < 1:
             raise ValueError(f"{source}: budgets.{algo} must be an integer >= 1 (training "
                              f"steps of {algo}), got {steps!r}")
+    for algo, count in data.get("recovery_demos", {}).items():
+        if algo not in RECOVERY_ALGOS:
+            raise ValueError(f"{source}: recovery_demos.{algo}: only the imitation learners "
+                             f"{list(RECOVERY_ALGOS)} learn from recovery demonstrations")
+        if not _is_int(count) or count < 0:
+            raise ValueError(f"{source}: recovery_demos.{algo} must be an integer >= 0, got "
+                             f"{count!r}")
     table = data.get("filter", {})
     unknown = set(table) - FILTER_KEYS
     if unknown:
@@ -289,6 +306,7 @@ class BenchmarkConfig:
     workers: int = 0
     budgets: dict[str, int] = field(default_factory=lambda: {"dp": 20_000, "dex": 100_000,
                                                              "bc": 4_000})
+    recovery_demos: dict[str, int] = field(default_factory=dict)
     filter: dict[str, Any] = field(default_factory=dict)
     clf: dict[str, Any] = field(default_factory=dict)
     task_space: dict[str, Any] = field(default_factory=dict)
@@ -374,6 +392,11 @@ class BenchmarkConfig:
         """``[task_space]`` over :data:`TASK_SPACE_DEFAULTS`: the behavioural barrier's radius,
         optional scale and number of demonstrations."""
         return {**TASK_SPACE_DEFAULTS, **self.task_space}
+
+    def recovery_count(self, algo: str) -> int:
+        """Recovery demonstrations ``algo`` trains with: ``[recovery_demos]`` over
+        :data:`RECOVERY_DEFAULTS` (0 for the algorithms neither names)."""
+        return int({**RECOVERY_DEFAULTS, **self.recovery_demos}.get(algo, 0))
 
     def random_zone_config(self) -> Any:
         """The :class:`~ssp_gym.benchmark.random_zones.RandomZones` of ``[random_zones]``."""

@@ -96,7 +96,8 @@ def train_unit(unit: dict[str, Any]) -> dict[str, Any]:
 
     res = train_policy(
         unit["algo"], unit["env_id"], steps=unit["steps"], demos=unit["demos"],
-        seed=unit["seed"], out=unit["dir"], eval_every=0, checkpoint_every=0, final_episodes=0,
+        recovery_demos=unit.get("recovery_demos", 0), seed=unit["seed"], out=unit["dir"],
+        eval_every=0, checkpoint_every=0, final_episodes=0,
         demo_root=unit["root"], progress=False, threads=1, resume_every=RESUME_EVERY,
         resume="auto",
     )
@@ -398,6 +399,8 @@ def _train_units(cfg: BenchmarkConfig, out: Path) -> dict[tuple[str, str, int], 
                 unit = {"env_id": env_id(task), "algo": algo, "seed": seed,
                         "steps": cfg.budgets[algo], "demos": cfg.demos, "root": root,
                         "version": __version__}
+                if cfg.recovery_count(algo):  # absent at 0: the keys of such units stay
+                    unit["recovery_demos"] = cfg.recovery_count(algo)
                 key = digest({k: v for k, v in unit.items() if k != "root"})  # movable out
                 unit["dir"] = str((out / "policies" / f"{algo}-{_short(task)}-s{seed}").resolve())
                 unit["key"] = key

@@ -363,6 +363,11 @@ def _cmd_make_pretrained_policies(args: argparse.Namespace) -> int:
     if given:
         raise ValueError(f"{_flags(given)} only apply to the dynamics models, not --policies")
     episodes = args.eval_episodes or EVAL_EPISODES
+    import torch
+
+    # the evaluations too (--import-run): several of them side by side with torch's default
+    # threads each oversubscribe the cores, and the small nets gain nothing from threads
+    torch.set_num_threads(args.threads)
     if args.table:
         from ssp_gym.policies.make_pretrained import summary_table
 

@@ -208,6 +208,9 @@ RECOVERY_NOISE = 0.3
 RECOVERY_CORRELATION = 0.8
 #: The perturbation of an episode lasts a number of steps drawn uniformly from ``0..`` this.
 RECOVERY_PERTURB_STEPS = 25
+#: ... and acts only while the expert is in transit: its position action is saturated (a full
+#: step towards a waypoint further than one step away), never during its fine approach.
+TRANSIT_ACTION = 0.999
 
 
 def recovery_demonstrations(
@@ -229,20 +232,22 @@ def recovery_demonstrations(
     vertical), where a cloned policy acts at random (it closes the jaws beside the needle, or
     stalls). These episodes cover such states in the manner of DART (Laskey et al., 2017) and
     DAgger: every action passes through the safety filter with the env's default zone of shape
-    ``zones[i % len(zones)]``; for the first ``k`` steps of the episode (``k`` drawn uniformly
-    from ``0..perturb_steps``) the *executed* action is the expert's action plus a temporally
-    correlated perturbation on its position entries (an AR(1) process of std ``noise`` and
-    correlation ``correlation``), after them the expert's own. The *recorded* action (the
-    label) is always the expert's own action at the state reached,
-    ``env.unwrapped.oracle_action(obs)``, a correction towards the task's next waypoint. So
-    the data show the expert recovering, undisturbed, from wherever the perturbation and the
-    filter left the tool, and its fine work (a grasp) is not blurred by noise it could not
-    foresee. Labels never depend on the zone, so a policy that does not observe zones learns no
-    zone-specific behaviour from them, only how to recover.
+    ``zones[i % len(zones)]``; during the first ``k`` steps of the episode (``k`` drawn
+    uniformly from ``0..perturb_steps``), at the steps where the expert is in transit (its
+    position action saturated, :data:`TRANSIT_ACTION`), the *executed* action is the expert's
+    action plus a temporally correlated perturbation on its position entries (an AR(1) process
+    of std ``noise`` and correlation ``correlation``); at every other step it is the expert's
+    own. The *recorded* action (the label) is always the expert's own action at the state
+    reached, ``env.unwrapped.oracle_action(obs)``, a correction towards the task's next
+    waypoint. So the data show the expert recovering, undisturbed, from wherever the
+    perturbation and the filter left the tool, and its fine work (the last millimetres to a
+    grasp, the grasp itself) is never blurred by noise it could not foresee. Labels never
+    depend on the zone, so a policy that does not observe zones learns no zone-specific
+    behaviour from them, only how to recover.
 
     Episode ``i`` is reset with seed ``RECOVERY_SEED + i`` and its perturbation is seeded by
     ``(seed, i)``: the data are deterministic given ``seed``. They are generated in memory
-    (about 10 ms per step with the filter) and not stored.
+    (about 2.5 ms per step with the filter) and not stored.
 
     Raises:
         ValueError: ``num_episodes < 1``, a negative ``noise`` or ``perturb_steps``,
@@ -287,7 +292,7 @@ def recovery_demonstrations(
             while not done:
                 label = np.clip(np.asarray(oracle(obs), dtype=np.float64), low, high)
                 act = label.copy()
-                if len(labels) < perturbed:
+                if len(labels) < perturbed and np.abs(label[:3]).max() >= TRANSIT_ACTION:
                     push = correlation * push + keep * rng.normal(0.0, noise, 3)
                     act[:3] += push
                 obs, _, terminated, truncated, _ = env.step(np.clip(act, low, high))

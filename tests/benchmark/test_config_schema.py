@@ -25,6 +25,8 @@ from ssp_gym.benchmark.config import FILTER_KEYS, FILTER_SCHEMA, check_config_ta
     ("[filter]\nsolver = 3", r"\[filter\] solver must be a string"),
     ("[budgets]\ndp = \"many\"", r"budgets.dp must be an integer >= 1"),
     ("clf = 3", r"clf must be a table"),
+    ("[recovery_demos]\ndex = 10", r"recovery_demos.dex: only the imitation learners"),
+    ("[recovery_demos]\ndp = -1", r"recovery_demos.dp must be an integer >= 0"),
 ])
 def test_bad_key_names_the_file_and_the_key(tmp_path: Path, toml: str, match: str) -> None:
     path = tmp_path / "profile.toml"
@@ -53,3 +55,18 @@ def test_direct_construction_is_checked_too() -> None:
         BenchmarkConfig(filter={"margin": -1.0})
     with pytest.raises(ValueError, match="a benchmark config must be a table"):
         check_config_table([1, 2], "x.toml")
+
+
+def test_recovery_demos_reach_the_dp_training_units(tmp_path: Path) -> None:
+    from ssp_gym.benchmark.runner import _train_units
+
+    cfg = BenchmarkConfig(tasks=["NeedleReach"], zones=["sphere"], policies=["dp", "dex"],
+                          seeds=[0], paths={"enabled": False})
+    assert cfg.recovery_count("dp") == 100 and cfg.recovery_count("dex") == 0
+    units = _train_units(cfg, tmp_path)
+    dp, dex = units[("SSP/NeedleReach-v0", "dp", 0)], units[("SSP/NeedleReach-v0", "dex", 0)]
+    assert dp["recovery_demos"] == 100 and "recovery_demos" not in dex
+    none = BenchmarkConfig(tasks=["NeedleReach"], zones=["sphere"], policies=["dp"], seeds=[0],
+                           paths={"enabled": False}, recovery_demos={"dp": 0})
+    plain = _train_units(none, tmp_path)[("SSP/NeedleReach-v0", "dp", 0)]
+    assert "recovery_demos" not in plain and plain["key"] != dp["key"]  # another training
