@@ -28,7 +28,8 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
 
     [recovery_demos]                    # recovery demonstrations of the imitation learners
     dp = 100                            # (ssp_gym.policies.demos.recovery_demonstrations) on
-                                        # top of `demos`; bc = 0 by default
+                                        # top of `demos`, on every task; unset: the per-task
+                                        # default (ssp_gym.policies.demos.DP_RECOVERY_DEMOS)
 
     [filter]                            # keyword arguments of SafetyFilterWrapper (those
     gamma = 10.0                        # TaskSpaceWrapper shares reach it too)
@@ -179,11 +180,9 @@ CONFIG_SCHEMA: dict[str, Any] = {
     "random_zones": _table,
     "paths": _table,
 }
-#: The algorithms ``[recovery_demos]`` may name, and its values where a profile is silent: the
-#: diffusion policy is trained with 100 (under the safety layer, cloned from the expert's route
-#: alone, it stalls or grasps beside the object once steered around a cylinder).
+#: The algorithms ``[recovery_demos]`` may name (a count for every task); where a profile is
+#: silent, :func:`ssp_gym.policies.demos.default_recovery` decides per task.
 RECOVERY_ALGOS: tuple[str, ...] = ("bc", "dp")
-RECOVERY_DEFAULTS: dict[str, int] = {"dp": 100}
 #: Type and range of every ``[filter]`` key: the ``SafetyFilterWrapper`` keywords a TOML table
 #: may set (the rest take objects: a model, barriers, functions). The names are checked against
 #: the wrapper's signature in the tests; the string options' values are checked by the wrapper.
@@ -393,10 +392,14 @@ class BenchmarkConfig:
         optional scale and number of demonstrations."""
         return {**TASK_SPACE_DEFAULTS, **self.task_space}
 
-    def recovery_count(self, algo: str) -> int:
-        """Recovery demonstrations ``algo`` trains with: ``[recovery_demos]`` over
-        :data:`RECOVERY_DEFAULTS` (0 for the algorithms neither names)."""
-        return int({**RECOVERY_DEFAULTS, **self.recovery_demos}.get(algo, 0))
+    def recovery_count(self, algo: str, task: str) -> int:
+        """Recovery demonstrations ``algo`` trains with on ``task``: ``[recovery_demos]``, or
+        where it does not name ``algo`` :func:`ssp_gym.policies.demos.default_recovery`."""
+        from ssp_gym.policies.demos import default_recovery
+
+        if algo in self.recovery_demos:
+            return int(self.recovery_demos[algo])
+        return default_recovery(algo, env_id(task))
 
     def random_zone_config(self) -> Any:
         """The :class:`~ssp_gym.benchmark.random_zones.RandomZones` of ``[random_zones]``."""

@@ -399,8 +399,9 @@ def _train_units(cfg: BenchmarkConfig, out: Path) -> dict[tuple[str, str, int], 
                 unit = {"env_id": env_id(task), "algo": algo, "seed": seed,
                         "steps": cfg.budgets[algo], "demos": cfg.demos, "root": root,
                         "version": __version__}
-                if cfg.recovery_count(algo):  # absent at 0: the keys of such units stay
-                    unit["recovery_demos"] = cfg.recovery_count(algo)
+                recovery = cfg.recovery_count(algo, task)
+                if recovery:  # absent at 0: the keys of such units stay as they were
+                    unit["recovery_demos"] = recovery
                 key = digest({k: v for k, v in unit.items() if k != "root"})  # movable out
                 unit["dir"] = str((out / "policies" / f"{algo}-{_short(task)}-s{seed}").resolve())
                 unit["key"] = key

@@ -17,8 +17,8 @@ import numpy as np
 from ssp_gym.policies.base import OBS_KEYS, flat_state
 
 __all__ = [
-    "RECOVERY_SEED", "DemoEpisode", "Demonstrations", "demonstrations", "motion_end",
-    "recovery_demonstrations",
+    "DP_RECOVERY_DEMOS", "RECOVERY_SEED", "DemoEpisode", "Demonstrations", "default_recovery",
+    "demonstrations", "motion_end", "recovery_demonstrations",
 ]
 
 _DICT_KEYS = ("observation", "achieved_goal", "desired_goal")
@@ -195,6 +195,28 @@ def demonstrations(
         for i in range(num_episodes)
     ]
     return Demonstrations(episodes)
+
+
+#: Recovery demonstrations the diffusion policy trains with by default (``ssp-gym
+#: make-pretrained --policies``, the benchmark's DP units), per task. Cloned from the expert's
+#: route alone, under the safety layer it stalls or closes its jaws beside the object once the
+#: filter has steered it around a cylinder (success without violation 0.15 on NeedlePick and
+#: GauzeRetrieve); with 100 of them it succeeds there in about 0.9. PegTransfer gets none:
+#: without them it already succeeds in 0.90 under the cylinder filter, and every variant of the
+#: data tried (perturbed or not, 50 or 100 episodes) cost it its grasp precision, 0.93 -> 0.72 to
+#: 0.77 bare success over 60 episodes.
+DP_RECOVERY_DEMOS: dict[str, int] = {
+    "NeedleReach": 100, "NeedlePick": 100, "GauzeRetrieve": 100, "PegTransfer": 0,
+}
+
+
+def default_recovery(algo: str, env_id: str) -> int:
+    """The recovery demonstrations ``algo`` trains with on ``env_id`` by default
+    (:data:`DP_RECOVERY_DEMOS` for ``"dp"``, 0 for the others and for tasks it does not name)."""
+    if algo != "dp":
+        return 0
+    task = env_id.split("/")[-1].removesuffix("-v0")
+    return DP_RECOVERY_DEMOS.get(task, 0)
 
 
 #: Reset seeds of the recovery demonstrations start here (away from the plain demonstrations'

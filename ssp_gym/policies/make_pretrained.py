@@ -49,7 +49,6 @@ __all__ = [
     "EVAL_EPISODES",
     "EVAL_SEED",
     "PAPER_STEPS",
-    "RECOVERY_DEMOS",
     "SAFETY_ALGOS",
     "SAFETY_ZONES",
     "evaluate_pretrained",
@@ -60,12 +59,6 @@ __all__ = [
 
 #: The paper's budgets: env steps (DEX) or gradient steps (DP, BC).
 PAPER_STEPS: dict[str, int] = {"dex": 100_000, "dp": 20_000, "bc": 4_000}
-#: Recovery demonstrations per algorithm (:func:`~ssp_gym.policies.demos.
-#: recovery_demonstrations`), on top of the plain ones. The diffusion policy gets them: cloned
-#: from the expert's route alone, it closes its jaws beside the object or stalls once the filter
-#: has steered it around a cylinder (success without violation 0.15 on NeedlePick and
-#: GauzeRetrieve with the cylinder). DEX explores by itself and BC runs unfiltered here.
-RECOVERY_DEMOS: dict[str, int] = {"dex": 0, "dp": 100, "bc": 0}
 #: Held-out evaluation episodes per setting and the reset seed of the first one.
 EVAL_EPISODES = 20
 EVAL_SEED = 10_000
@@ -290,8 +283,9 @@ def make_pretrained_policies(
         steps: budget per algorithm, overriding :data:`PAPER_STEPS`.
         seed: the training seed of every pair.
         demos: expert demonstrations per task (DEX's expert data, BC / DP training data).
-        recovery_demos: recovery demonstrations per algorithm (BC, DP), overriding
-            :data:`RECOVERY_DEMOS`.
+        recovery_demos: recovery demonstrations per algorithm (BC, DP) on every task, overriding
+            the defaults (:func:`~ssp_gym.policies.demos.default_recovery`: the DP's
+            :data:`~ssp_gym.policies.demos.DP_RECOVERY_DEMOS`, none for BC).
         runs_dir: where the ``ssp-gym train`` output directories go.
         episodes: held-out evaluation episodes per setting.
         force: retrain the pairs that already have a file and a summary entry.
@@ -315,8 +309,11 @@ def make_pretrained_policies(
                          f"got {steps!r}")
     if episodes < 1 or demos < 1:
         raise ValueError(f"episodes and demos must be >= 1, got {episodes} and {demos}")
-    recovery = {**RECOVERY_DEMOS, **(recovery_demos or {})}
-    if set(recovery) != set(PAPER_STEPS) or min(recovery.values()) < 0 or recovery["dex"]:
+    from ssp_gym.policies.demos import default_recovery
+
+    given = dict(recovery_demos or {})
+    if set(given) - {"bc", "dp"} or any(not isinstance(n, int) or n < 0
+                                         for n in given.values()):
         raise ValueError("recovery_demos must map bc and dp to counts >= 0 (DEX learns from "
                          f"its own exploration), got {recovery_demos!r}")
     names = [task_name(t) for t in tasks]
@@ -332,10 +329,11 @@ def make_pretrained_policies(
                 log(f"{key}: kept (file and summary entry exist; --force remakes it)")
                 continue
             run = Path(runs_dir) / key
+            recovery = given.get(algo, default_recovery(algo, env_id_of(task)))
             if force or not _finished_run(run, algo, task, budgets[algo], seed, demos,
-                                          recovery[algo]):
+                                          recovery):
                 train_policy(algo, env_id_of(task), steps=budgets[algo], demos=demos,
-                             recovery_demos=recovery[algo], seed=seed, out=run, eval_every=0,
+                             recovery_demos=recovery, seed=seed, out=run, eval_every=0,
                              checkpoint_every=0, final_episodes=0,
                              demo_root=demo_root, progress=progress, threads=threads,
                              resume=False if force else "auto")
@@ -345,7 +343,7 @@ def make_pretrained_policies(
                        task, f"--steps-{algo}", str(budgets[algo]), "--seed", str(seed),
                        "--demos", str(demos), "--eval-episodes", str(episodes)]
             if algo == "dp":
-                command += ["--recovery-demos", str(recovery["dp"])]
+                command += ["--recovery-demos", str(recovery)]
             if out_dir is not None:
                 command += ["--out-dir", str(out)]
             import_run(run, algo, task, out_dir=out, episodes=episodes,

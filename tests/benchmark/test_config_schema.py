@@ -62,10 +62,14 @@ def test_recovery_demos_reach_the_dp_training_units(tmp_path: Path) -> None:
 
     cfg = BenchmarkConfig(tasks=["NeedleReach"], zones=["sphere"], policies=["dp", "dex"],
                           seeds=[0], paths={"enabled": False})
-    assert cfg.recovery_count("dp") == 100 and cfg.recovery_count("dex") == 0
+    assert cfg.recovery_count("dp", "NeedleReach") == 100
+    assert cfg.recovery_count("dp", "PegTransfer") == 0  # the per-task default
+    assert cfg.recovery_count("dex", "NeedleReach") == 0
     units = _train_units(cfg, tmp_path)
     dp, dex = units[("SSP/NeedleReach-v0", "dp", 0)], units[("SSP/NeedleReach-v0", "dex", 0)]
     assert dp["recovery_demos"] == 100 and "recovery_demos" not in dex
+    assert BenchmarkConfig(recovery_demos={"dp": 7}, paths={"enabled": False}).recovery_count(
+        "dp", "PegTransfer") == 7
     none = BenchmarkConfig(tasks=["NeedleReach"], zones=["sphere"], policies=["dp"], seeds=[0],
                            paths={"enabled": False}, recovery_demos={"dp": 0})
     plain = _train_units(none, tmp_path)[("SSP/NeedleReach-v0", "dp", 0)]

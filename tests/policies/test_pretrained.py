@@ -317,16 +317,21 @@ def test_make_pretrained_policies_cli(demo_root: Path, tiny_runs: dict[str, Path
 
 
 def test_make_pretrained_dp_gets_recovery_demonstrations(
-        demo_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The DP trains with RECOVERY_DEMOS["dp"] recovery episodes, its command says so, and a
+        demo_root: Path, reach_demos: Demonstrations, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The DP trains with its task's default recovery episodes, its command says so, and a
     finished run with another count is not reused."""
+    del reach_demos  # the 10-episode dataset must exist before a 2-demo training reads it
     import ssp_gym.policies.make_pretrained as mp
-    from ssp_gym.policies.make_pretrained import RECOVERY_DEMOS, _finished_run
+    from ssp_gym.policies.demos import DP_RECOVERY_DEMOS, default_recovery
+    from ssp_gym.policies.make_pretrained import _finished_run
 
-    assert RECOVERY_DEMOS["dp"] > 0 and RECOVERY_DEMOS["dex"] == 0
+    assert default_recovery("dp", "SSP/NeedlePick-v0") == 100
+    assert default_recovery("dp", "SSP/PegTransfer-v0") == 0
+    assert default_recovery("dex", "SSP/NeedlePick-v0") == 0
     with pytest.raises(ValueError, match="recovery_demos"):
         mp.make_pretrained_policies(["dp"], ["NeedleReach"], tmp_path, recovery_demos={"dex": 3})
-    monkeypatch.setitem(RECOVERY_DEMOS, "dp", 1)  # one recovery episode keeps it fast
+    monkeypatch.setitem(DP_RECOVERY_DEMOS, "NeedleReach", 1)  # one episode keeps it fast
     out, runs = tmp_path / "out", tmp_path / "runs"
     mp.make_pretrained_policies(["dp"], ["NeedleReach"], out, steps={"dp": 5}, demos=2,
                                 runs_dir=runs, episodes=1, demo_root=demo_root,
