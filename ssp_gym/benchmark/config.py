@@ -180,9 +180,6 @@ CONFIG_SCHEMA: dict[str, Any] = {
     "random_zones": _table,
     "paths": _table,
 }
-#: The algorithms ``[recovery_demos]`` may name (a count for every task); where a profile is
-#: silent, :func:`ssp_gym.policies.demos.default_recovery` decides per task.
-RECOVERY_ALGOS: tuple[str, ...] = ("bc", "dp")
 #: Type and range of every ``[filter]`` key: the ``SafetyFilterWrapper`` keywords a TOML table
 #: may set (the rest take objects: a model, barriers, functions). The names are checked against
 #: the wrapper's signature in the tests; the string options' values are checked by the wrapper.
@@ -247,7 +244,9 @@ def check_config_table(data: Any, source: str = "benchmark config") -> None:
         if not _is_int(steps) or steps < 1:
             raise ValueError(f"{source}: budgets.{algo} must be an integer >= 1 (training "
                              f"steps of {algo}), got {steps!r}")
-    for algo, count in data.get("recovery_demos", {}).items():
+    from ssp_gym.policies.demos import RECOVERY_ALGOS
+
+    for algo, count in data.get("recovery_demos", {}).items():  # a count for every task
         if algo not in RECOVERY_ALGOS:
             raise ValueError(f"{source}: recovery_demos.{algo}: only the imitation learners "
                              f"{list(RECOVERY_ALGOS)} learn from recovery demonstrations")

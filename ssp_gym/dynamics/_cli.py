@@ -203,8 +203,9 @@ def _add_policy_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--demos", type=positive_int, default=None,
                    help="expert demonstrations per task (default 100)")
     g.add_argument("--recovery-demos", type=non_negative_int, default=None,
-                   help="the diffusion policy's recovery demonstrations per task: expert "
-                   "labels at perturbed states under the safety layer (default 100; 0: none)")
+                   help="the diffusion policy's recovery demonstrations, on every task: expert "
+                   "labels at perturbed states under the safety layer (default: per task, "
+                   "ssp_gym.policies.demos.DP_RECOVERY_DEMOS, 100 but PegTransfer 0)")
     g.add_argument("--runs-dir", default=None,
                    help="where the training output dirs go (default runs/pretrained)")
     g.add_argument("--eval-episodes", type=positive_int, default=None,

@@ -17,8 +17,8 @@ import numpy as np
 from ssp_gym.policies.base import OBS_KEYS, flat_state
 
 __all__ = [
-    "DP_RECOVERY_DEMOS", "RECOVERY_SEED", "DemoEpisode", "Demonstrations", "default_recovery",
-    "demonstrations", "motion_end", "recovery_demonstrations",
+    "DP_RECOVERY_DEMOS", "RECOVERY_ALGOS", "RECOVERY_SEED", "DemoEpisode", "Demonstrations",
+    "default_recovery", "demonstrations", "motion_end", "recovery_demonstrations",
 ]
 
 _DICT_KEYS = ("observation", "achieved_goal", "desired_goal")
@@ -208,15 +208,19 @@ def demonstrations(
 DP_RECOVERY_DEMOS: dict[str, int] = {
     "NeedleReach": 100, "NeedlePick": 100, "GauzeRetrieve": 100, "PegTransfer": 0,
 }
+#: The algorithms that learn from recovery demonstrations: the imitation learners (DEX and the
+#: RL baselines explore by themselves).
+RECOVERY_ALGOS: tuple[str, ...] = ("bc", "dp")
 
 
 def default_recovery(algo: str, env_id: str) -> int:
     """The recovery demonstrations ``algo`` trains with on ``env_id`` by default
     (:data:`DP_RECOVERY_DEMOS` for ``"dp"``, 0 for the others and for tasks it does not name)."""
+    from ssp_gym.policies.pretrained import task_name
+
     if algo != "dp":
         return 0
-    task = env_id.split("/")[-1].removesuffix("-v0")
-    return DP_RECOVERY_DEMOS.get(task, 0)
+    return DP_RECOVERY_DEMOS.get(task_name(env_id), 0)
 
 
 #: Reset seeds of the recovery demonstrations start here (away from the plain demonstrations'

@@ -309,10 +309,10 @@ def make_pretrained_policies(
                          f"got {steps!r}")
     if episodes < 1 or demos < 1:
         raise ValueError(f"episodes and demos must be >= 1, got {episodes} and {demos}")
-    from ssp_gym.policies.demos import default_recovery
+    from ssp_gym.policies.demos import RECOVERY_ALGOS, default_recovery
 
     given = dict(recovery_demos or {})
-    if set(given) - {"bc", "dp"} or any(not isinstance(n, int) or n < 0
+    if set(given) - set(RECOVERY_ALGOS) or any(not isinstance(n, int) or n < 0
                                          for n in given.values()):
         raise ValueError("recovery_demos must map bc and dp to counts >= 0 (DEX learns from "
                          f"its own exploration), got {recovery_demos!r}")

@@ -140,8 +140,11 @@ def train_policy(
     if isinstance(recovery_demos, bool) or not isinstance(recovery_demos, int) \
             or recovery_demos < 0:
         raise ValueError(f"recovery_demos must be an integer >= 0, got {recovery_demos!r}")
-    if recovery_demos and algo not in ("bc", "dp"):
-        raise ValueError(f"recovery_demos is for the imitation learners (bc, dp), not {algo!r}")
+    from ssp_gym.policies.demos import RECOVERY_ALGOS
+
+    if recovery_demos and algo not in RECOVERY_ALGOS:
+        raise ValueError(f"recovery_demos is for the imitation learners {RECOVERY_ALGOS}, not "
+                         f"{algo!r}")
     if min(eval_every, eval_episodes, checkpoint_every, final_episodes, resume_every) < 0:
         raise ValueError(
             "eval_every, eval_episodes, checkpoint_every, final_episodes and resume_every must "
