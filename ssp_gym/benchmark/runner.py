@@ -402,6 +402,10 @@ def _train_units(cfg: BenchmarkConfig, out: Path) -> dict[tuple[str, str, int], 
                 recovery = cfg.recovery_count(algo, task)
                 if recovery:  # absent at 0: the keys of such units stay as they were
                     unit["recovery_demos"] = recovery
+                if algo == "dp":  # the file records how the DP acts on gripper events
+                    from ssp_gym.policies.diffusion import DiffusionConfig
+
+                    unit["gripper_entry"] = DiffusionConfig.gripper_entry
                 key = digest({k: v for k, v in unit.items() if k != "root"})  # movable out
                 unit["dir"] = str((out / "policies" / f"{algo}-{_short(task)}-s{seed}").resolve())
                 unit["key"] = key

@@ -35,7 +35,22 @@ _DP_OPTIONS = {"n_obs": "n_obs", "horizon": "horizon", "n_action": "n_action",
                "denoiser": "denoiser", "down_dims": "down_dims", "cond_hidden": "cond_hidden",
                "inference_steps": "inference_steps", "eta": "eta", "idle_tail": "idle_tail",
                "dp_batch_size": "batch_size", "dp_lr": "lr", "goal_relative": "goal_relative",
-               "activation": "activation"}
+               "activation": "activation", "gripper_entry": "gripper_entry"}
+
+
+def _entry_or_none(text: str) -> int | str:
+    """``--gripper-entry``: an action index >= 0, or the string ``"none"`` (``None`` would read
+    as "not given"; :func:`_dp_kwargs` turns it into ``None``)."""
+    if text.strip().lower() == "none":
+        return "none"
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an action index >= 0 or 'none', got "
+                                         f"{text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an action index >= 0 or 'none', got {value}")
+    return value
 
 
 def _add_dp_args(p: argparse.ArgumentParser) -> None:
@@ -69,6 +84,10 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     "and goal (default: on)")
     dp.add_argument("--activation", choices=("mish", "silu"), default=None,
                     help="U-Net activation (default mish, Chi et al.'s; silu is cheaper on CPU)")
+    dp.add_argument("--gripper-entry", type=_entry_or_none, default=None,
+                    help="action entry whose sign changes (open/close) are executed only from a "
+                    "chunk sampled at the current state (default 4, the SSP jaw; none: every "
+                    "chunk runs unchanged)")
 
 
 #: ``ssp-gym train`` options of DEX -> DEXPolicy constructor argument.
@@ -97,8 +116,8 @@ def _dex_kwargs(args: argparse.Namespace) -> dict[str, object]:
 
 def _dp_kwargs(args: argparse.Namespace) -> dict[str, object]:
     """The DiffusionConfig overrides given on the command line (refused for other algos)."""
-    given = {field: getattr(args, opt) for opt, field in _DP_OPTIONS.items()
-             if getattr(args, opt, None) is not None}
+    given = {field: None if getattr(args, opt) == "none" else getattr(args, opt)
+             for opt, field in _DP_OPTIONS.items() if getattr(args, opt, None) is not None}
     if given and args.algo != "dp":
         flags = ", ".join("--" + opt.replace("_", "-") for opt in _DP_OPTIONS
                           if getattr(args, opt, None) is not None)
@@ -141,6 +160,8 @@ def train_command(summary: Mapping[str, Any]) -> str:
         flag = "--" + option_of[field_name].replace("_", "-")
         if isinstance(value, bool):
             parts.append(flag if value else "--no-" + flag[2:])
+        elif value is None:
+            parts += [flag, "none"]
         elif isinstance(value, (list, tuple)):
             parts += [flag, ",".join(str(v) for v in value)]
         else:

@@ -48,6 +48,19 @@ calls on a freshly loaded policy gives the same actions. ``deterministic`` does 
 noise: a sampler fed the same noise at every call can lock onto one mode of a multimodal action
 and repeat it while the state does not change (a grasp that never lifts).
 
+**Gripper events.** With ``gripper_entry`` set (the training default,
+:data:`JAW_ACTION_ENTRY`, the SSP envs' jaw action: ``> 0`` opens, ``< 0`` closes), a change of
+that entry's sign is executed only as the first action of a chunk sampled at the current state.
+When the next queued action would open or close the jaws and it was planned steps ago, the
+policy samples afresh first and executes the fresh chunk instead. Within an 8-action chunk the
+moment of a grasp is planned up to 7 steps ahead, for a descent that may not go as planned; in
+the failures of a NeedlePick DP executing whole chunks the jaws closed about 6 mm beside the
+needle (outside the 4 mm grasp radius) and the rest of the chunk carried on as if holding it.
+Re-sampling at the gripper events keeps the grasp closed-loop at the cost of one extra sample
+per jaw change (a few per episode), where executing every chunk for 2 steps instead would cost
+4 samples per 8 steps throughout (README, "Grasps decided at the state reached", has the
+numbers).
+
 **Denoiser.** :class:`~ssp_gym.policies.unet1d.ConditionalUnet1D` (default) or
 :class:`~ssp_gym.policies.unet1d.MLPDenoiser`, conditioned on the flattened normalised history.
 Training defaults to a 256x256 MLP encoding that history before FiLM (``cond_hidden``; Chi et
@@ -95,7 +108,8 @@ from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
 from ssp_gym.policies.unet1d import ACTIVATIONS, ConditionalUnet1D, MLPDenoiser
 
-__all__ = ["DENOISERS", "DP_FORMAT", "FILTERED_ACTION_HORIZON", "DiffusionConfig",
+__all__ = ["DENOISERS", "DP_FORMAT", "FILTERED_ACTION_HORIZON", "JAW_ACTION_ENTRY",
+           "DiffusionConfig",
            "DiffusionPolicy", "cosine_schedule", "train_diffusion", "training_windows"]
 
 #: Actions a policy executes per sample when it runs under a safety layer (the benchmark's
@@ -105,6 +119,10 @@ __all__ = ["DENOISERS", "DP_FORMAT", "FILTERED_ACTION_HORIZON", "DiffusionConfig
 #: executes 8 open-loop actions keeps steering into the zone the layer is holding it off, and
 #: stalls there). Re-planning every 2 steps keeps the receding horizon reactive to the layer.
 FILTERED_ACTION_HORIZON = 2
+
+#: The SSP envs' jaw action entry (``> 0`` opens, ``< 0`` closes the jaws): the default
+#: ``gripper_entry`` of a trained policy (see "Gripper events" in the module docstring).
+JAW_ACTION_ENTRY = 4
 
 #: Denoiser networks :class:`DiffusionPolicy` can use.
 DENOISERS = ("unet", "mlp")
@@ -158,6 +176,11 @@ class DiffusionPolicy(Policy):
             ``[observation, desired_goal]``.
         activation: U-Net activation, ``"mish"`` or ``"silu"``
             (:data:`~ssp_gym.policies.unet1d.ACTIVATIONS`).
+        gripper_entry: the action entry whose sign opens (``> 0``) or closes (``< 0``) a
+            gripper; a change of its sign is executed only as the first action of a chunk
+            sampled at the current state (module docstring, "Gripper events"). ``None`` (and
+            files written before the option): every chunk runs its ``n_action`` steps
+            unchanged.
     """
 
     algo = "dp"
@@ -187,6 +210,7 @@ class DiffusionPolicy(Policy):
         seed: int = 0,
         goal_relative: bool = False,
         activation: str = "mish",
+        gripper_entry: int | None = None,
     ) -> None:
         if obs_dim < 1 or goal_dim < 0:
             raise ValueError(f"obs_dim must be >= 1 and goal_dim >= 0, got {obs_dim}, {goal_dim}")
@@ -219,6 +243,7 @@ class DiffusionPolicy(Policy):
             raise ValueError(f"obs_low/obs_high must have {self.state_dim} entries (the "
                              f"policy's state), got {self.obs_norm.low.shape[0]}")
         self.action_dim = int(self.act_norm.low.shape[0])
+        self.gripper_entry = self._check_gripper_entry(gripper_entry)
         self.n_obs, self.horizon, self.n_action = int(n_obs), int(horizon), int(n_action)
         self.denoiser = denoiser
         self.down_dims = tuple(int(d) for d in down_dims)
@@ -271,6 +296,21 @@ class DiffusionPolicy(Policy):
         self.n_action = int(n)
         self.reset()
 
+    def _check_gripper_entry(self, entry: int | None) -> int | None:
+        if entry is None:
+            return None
+        if isinstance(entry, bool) or not isinstance(entry, (int, np.integer)) \
+                or not 0 <= int(entry) < self.action_dim:
+            raise ValueError(f"gripper_entry must be None or an action index in "
+                             f"0..{self.action_dim - 1}, got {entry!r}")
+        return int(entry)
+
+    def set_gripper_entry(self, entry: int | None) -> None:
+        """Confirm the sign changes of action entry ``entry`` by a fresh sample (``None``:
+        never; module docstring, "Gripper events"). Every queue is emptied."""
+        self.gripper_entry = self._check_gripper_entry(entry)
+        self.reset()
+
     def set_inference_steps(self, n: int) -> None:
         """Change the number of denoising steps per sample."""
         self.inference_steps = self._check_inference_steps(n)
@@ -291,6 +331,7 @@ class DiffusionPolicy(Policy):
             self._queue: np.ndarray | None = None  # (N, n_action, m) actions to execute
             self._left = np.zeros(0, dtype=int)  # actions left in each queue
             self._fresh = np.zeros(0, dtype=bool)  # the history must be refilled
+            self._closing = np.zeros(0, dtype=bool)  # the last executed action closed the jaws
             self._pending_starts: np.ndarray | None = None
             return
         idx = np.asarray(indices, dtype=int)
@@ -365,6 +406,7 @@ class DiffusionPolicy(Policy):
             self._queue = np.zeros((n, self.n_action, self.action_dim))
             self._left = np.zeros(n, dtype=int)
             self._fresh = np.zeros(n, dtype=bool)
+            self._closing = np.zeros(n, dtype=bool)
         else:
             self._history = np.roll(self._history, -1, axis=1)
             self._history[:, -1] = x
@@ -376,13 +418,27 @@ class DiffusionPolicy(Policy):
             self._fresh[:] = False
         need = self._left == 0
         if need.any():
-            hist = torch.as_tensor(self._history[need], dtype=torch.float32)
-            chunk = self.sample(hist).numpy()
-            self._queue[need] = chunk[:, self.n_obs - 1 : self.n_obs - 1 + self.n_action]
-            self._left[need] = self.n_action
+            self._refill(need)
         out = self._queue[np.arange(n), self.n_action - self._left]
+        if self.gripper_entry is not None:
+            closing = out[:, self.gripper_entry] < 0
+            # a jaw change planned by an older chunk: confirm it at the state reached
+            stale = ~need & (closing != self._closing)
+            if stale.any():
+                self._refill(stale)
+                out = self._queue[np.arange(n), self.n_action - self._left]
+                closing = out[:, self.gripper_entry] < 0
+            self._closing = closing
         self._left -= 1
         return out
+
+    def _refill(self, which: np.ndarray) -> None:
+        """Sample new chunks for the sub-envs ``which`` from their current histories."""
+        assert self._history is not None and self._queue is not None
+        hist = torch.as_tensor(self._history[which], dtype=torch.float32)
+        chunk = self.sample(hist).numpy()
+        self._queue[which] = chunk[:, self.n_obs - 1 : self.n_obs - 1 + self.n_action]
+        self._left[which] = self.n_action
 
     # ------------------------------------------------------------------------------ the file
     def _metadata(self) -> dict[str, Any]:
@@ -396,6 +452,7 @@ class DiffusionPolicy(Policy):
             "num_train_steps": self.num_train_steps, "inference_steps": self.inference_steps,
             "eta": self.eta, "seed": self.seed, "min_range": self.obs_norm.min_range,
             "goal_relative": self.goal_relative, "activation": self.activation,
+            "gripper_entry": self.gripper_entry,
         }
 
     def _tensors(self) -> dict[str, Any]:
@@ -417,6 +474,7 @@ class DiffusionPolicy(Policy):
             inference_steps=meta["inference_steps"], eta=meta["eta"], seed=meta["seed"],
             goal_relative=bool(meta.get("goal_relative", False)),
             activation=str(meta.get("activation", "mish")),
+            gripper_entry=meta.get("gripper_entry"),
         )
         pol.net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
         return pol
@@ -466,6 +524,9 @@ class DiffusionConfig:
         seed: seed of initialisation, batches, training noise and the sampling generator.
         goal_relative: condition on the goal error too (:class:`DiffusionPolicy`).
         activation: U-Net activation (:class:`DiffusionPolicy`).
+        gripper_entry: the action entry whose sign changes are confirmed by a fresh sample
+            (:class:`DiffusionPolicy`; default the SSP jaw, :data:`JAW_ACTION_ENTRY`); it
+            changes acting only, not training.
     """
 
     epochs: int = 128
@@ -492,6 +553,7 @@ class DiffusionConfig:
     seed: int = 0
     goal_relative: bool = True
     activation: str = "mish"
+    gripper_entry: int | None = JAW_ACTION_ENTRY
 
 
 def training_windows(
@@ -543,6 +605,7 @@ def train_diffusion(
         step_embed_dim=cfg.step_embed_dim,
         num_train_steps=cfg.num_train_steps, inference_steps=cfg.inference_steps, eta=cfg.eta,
         seed=cfg.seed, goal_relative=cfg.goal_relative, activation=cfg.activation,
+        gripper_entry=cfg.gripper_entry,
     )
     obs_np, act_np = training_windows(demos, cfg)
     obs_seq = torch.as_tensor(obs_np, dtype=torch.float32)

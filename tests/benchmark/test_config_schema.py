@@ -68,6 +68,8 @@ def test_recovery_demos_reach_the_dp_training_units(tmp_path: Path) -> None:
     units = _train_units(cfg, tmp_path)
     dp, dex = units[("SSP/NeedleReach-v0", "dp", 0)], units[("SSP/NeedleReach-v0", "dex", 0)]
     assert dp["recovery_demos"] == 100 and "recovery_demos" not in dex
+    # a DP unit's key covers how its file acts on gripper events; other algorithms have none
+    assert dp["gripper_entry"] == 4 and "gripper_entry" not in dex
     assert BenchmarkConfig(recovery_demos={"dp": 7}, paths={"enabled": False}).recovery_count(
         "dp", "PegTransfer") == 7
     none = BenchmarkConfig(tasks=["NeedleReach"], zones=["sphere"], policies=["dp"], seeds=[0],

@@ -210,6 +210,81 @@ def test_one_queue_per_sub_env() -> None:
         pol.predict(batch, episode_start=np.array([True, False]))
 
 
+class _JawSampler:
+    """Stands in for ``DiffusionPolicy.sample``: chunk ``c`` (counted over sub-envs) holds
+    ``0.1 c`` in entry 0, and in entry 4 the jaw plan ``plans[c]`` (one sign per step)."""
+
+    def __init__(self, pol: DiffusionPolicy, plans: list[list[float]]) -> None:
+        self.pol, self.plans, self.calls, self.sizes = pol, plans, 0, []
+
+    def __call__(self, obs_seq: torch.Tensor, generator: object = None) -> torch.Tensor:
+        self.sizes.append(obs_seq.shape[0])
+        out = torch.zeros(obs_seq.shape[0], self.pol.horizon, self.pol.action_dim)
+        for i in range(obs_seq.shape[0]):
+            plan = self.plans[min(self.calls, len(self.plans) - 1)]
+            out[i, :, 0] = 0.1 * (self.calls + 1)
+            out[i, 1:1 + len(plan), 4] = torch.tensor(plan)
+            self.calls += 1
+        return out
+
+
+def test_a_planned_jaw_change_is_confirmed_by_a_fresh_sample() -> None:
+    obs = _obs(np.zeros(2), np.zeros(2))
+    open3_close = [1, 1, 1, -1, -1, -1, -1, -1]
+    # without gripper_entry the chunk closes the jaws at its 4th step, as planned
+    pol = _policy()
+    fake = _JawSampler(pol, [open3_close, [1] * 8])
+    pol.sample = fake  # type: ignore[method-assign]
+    jaw = [pol.predict(obs, episode_start=np.array([t == 0]))[0][4] for t in range(8)]
+    assert jaw == [1, 1, 1, -1, -1, -1, -1, -1] and fake.calls == 1
+    # with it, the planned close triggers a sample at the state reached; that chunk keeps the
+    # jaws open and is executed from its first step
+    pol = _policy(gripper_entry=4)
+    fake = _JawSampler(pol, [open3_close, [1] * 8])
+    pol.sample = fake  # type: ignore[method-assign]
+    acts = [pol.predict(obs, episode_start=np.array([t == 0]))[0] for t in range(8)]
+    assert [a[4] for a in acts] == [1] * 8 and fake.calls == 2
+    np.testing.assert_allclose([a[0] for a in acts], [0.1] * 3 + [0.2] * 5, atol=1e-6)
+    # a fresh chunk that agrees closes at once, and its own later steps follow
+    pol = _policy(gripper_entry=4)
+    fake = _JawSampler(pol, [open3_close, [-1, -1, 1, 1, 1, 1, 1, 1], [1] * 8])
+    pol.sample = fake  # type: ignore[method-assign]
+    acts = [pol.predict(obs, episode_start=np.array([t == 0]))[0] for t in range(6)]
+    assert [a[4] for a in acts[:4]] == [1, 1, 1, -1]
+    np.testing.assert_allclose(acts[3][0], 0.2, atol=1e-6)
+    # its re-opening at step 3 was planned by that chunk: confirmed by a third sample
+    assert [a[4] for a in acts[4:]] == [-1, 1] and fake.calls == 3
+    np.testing.assert_allclose(acts[5][0], 0.3, atol=1e-6)
+
+
+def test_jaw_confirmation_samples_only_the_sub_envs_that_change() -> None:
+    pol = _policy(gripper_entry=4)
+    fake = _JawSampler(pol, [[1] * 8, [1, -1, -1, -1, -1, -1, -1, -1], [1] * 8, [1] * 8])
+    pol.sample = fake  # type: ignore[method-assign]
+    batch = _obs(np.zeros((3, 2)), np.zeros((3, 2)))
+    pol.predict(batch, episode_start=np.ones(3, bool))
+    assert fake.sizes == [3]
+    a, _ = pol.predict(batch, episode_start=np.zeros(3, bool))  # sub-env 1 plans a close
+    assert fake.sizes == [3, 1] and a[1, 4] == 1
+    a, _ = pol.predict(batch, episode_start=np.zeros(3, bool))
+    assert fake.sizes == [3, 1] and list(a[:, 4]) == [1, 1, 1]
+
+
+def test_gripper_entry_file_roundtrip_and_errors(tmp_path: Path) -> None:
+    pol = _policy(gripper_entry=4)
+    loaded = load_policy(pol.save(tmp_path / "g.pt"), "dp")
+    assert isinstance(loaded, DiffusionPolicy) and loaded.gripper_entry == 4
+    assert load_policy(_policy().save(tmp_path / "n.pt"), "dp").gripper_entry is None
+    assert DiffusionConfig().gripper_entry == 4
+    loaded.set_gripper_entry(None)
+    assert loaded.gripper_entry is None
+    for bad in (5, -1, True, 1.5):
+        with pytest.raises(ValueError, match="gripper_entry"):
+            _policy(gripper_entry=bad)
+    with pytest.raises(ValueError, match="gripper_entry"):
+        loaded.set_gripper_entry(7)
+
+
 def test_fresh_noise_and_determinism_given_the_seed() -> None:
     obs = _obs(np.array([0.1, -0.2]), np.array([0.3, 0.0]))
 
@@ -334,13 +409,13 @@ def test_cli_options(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
                "--checkpoint-every", "0", "--demo-root", str(tmp_path / "minari"), "--no-progress",
                "--denoiser", "mlp", "--n-obs", "1", "--horizon", "6", "--n-action", "3",
                "--inference-steps", "4", "--dp-batch-size", "128", "--cond-hidden", "8,8",
-               "--idle-tail", "5"])
+               "--idle-tail", "5", "--gripper-entry", "none"])
     assert rc == 0
     pol = load_policy(out / "policy.pt", "dp")
     assert isinstance(pol, DiffusionPolicy)
     assert (pol.denoiser, pol.n_obs, pol.horizon, pol.n_action, pol.inference_steps) == (
         "mlp", 1, 6, 3, 4)
-    assert pol.cond_hidden == (8, 8)
+    assert pol.cond_hidden == (8, 8) and pol.gripper_entry is None
 
 
 def test_cli_cond_hidden_none_and_training_defaults() -> None:
