@@ -26,12 +26,16 @@ import torch
 
 import ssp_gym  # noqa: F401  (registers the ids)
 from ssp_gym.policies import DiffusionConfig, demonstrations, load_policy, train_diffusion
+from ssp_gym.policies.diffusion import training_windows
 
 
-def sampling_ms(policy_path: str, env_id: str, episodes: int
+def sampling_ms(policy_path: str, env_id: str, episodes: int, gripper: str = "file"
                 ) -> tuple[list[float], list[float]]:
-    """Mean ``predict`` milliseconds per env step of each episode: wall and CPU time."""
+    """Mean ``predict`` milliseconds per env step of each episode: wall and CPU time.
+    ``gripper``: ``"file"`` keeps the file's ``gripper_entry``, ``"none"`` or an index sets it."""
     policy = load_policy(policy_path, "dp")
+    if gripper != "file":
+        policy.set_gripper_entry(None if gripper == "none" else int(gripper))
     env = gym.make(env_id)
     wall, cpu = [], []
     for ep in range(episodes):
@@ -55,8 +59,8 @@ def training_ms(env_id: str, demo_root: str | None, steps: int, repeats: int
                 ) -> tuple[list[float], list[float]]:
     """Milliseconds per gradient step of ``repeats`` short default trainings: wall and CPU."""
     demos = demonstrations(env_id, 100, root=demo_root)
-    n = sum(e.actions.shape[0] for e in demos.episodes)
     cfg = DiffusionConfig()
+    n = training_windows(demos, cfg)[1].shape[0]  # the samples it trains on (idle tails cut)
     per_epoch = math.ceil(n / cfg.batch_size)
     cfg.epochs = max(1, math.ceil(steps / per_epoch))
     wall, cpu = [], []
@@ -77,12 +81,17 @@ def main() -> None:
     parser.add_argument("--train-steps", type=int, default=500, help="0: skip the training")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--demo-root", default=None)
+    parser.add_argument("--gripper", nargs="+", default=["file"],
+                        help="gripper_entry settings to time side by side, in turn: file (the "
+                        "policy file's), none, or an action index (e.g. --gripper none 4)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    wall, cpu = sampling_ms(args.policy, args.env, args.episodes)
-    print(f"sampling, ms per env step over {args.episodes} episodes: wall min {min(wall):.3f} "
-          f"median {np.median(wall):.3f}; CPU min {min(cpu):.3f} median {np.median(cpu):.3f} "
-          "(target 2)", flush=True)
+    for _ in range(args.repeats if len(args.gripper) > 1 else 1):
+        for gripper in args.gripper:
+            wall, cpu = sampling_ms(args.policy, args.env, args.episodes, gripper)
+            print(f"sampling (gripper_entry {gripper}), ms per env step over {args.episodes} "
+                  f"episodes: wall min {min(wall):.3f} median {np.median(wall):.3f}; CPU min "
+                  f"{min(cpu):.3f} median {np.median(cpu):.3f} (target 2)", flush=True)
     if args.train_steps < 1:
         return
     wall, cpu = training_ms(args.env, args.demo_root, args.train_steps, args.repeats)
