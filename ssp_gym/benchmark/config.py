@@ -216,14 +216,18 @@ TASK_SPACE_SCHEMA: dict[str, Any] = {
     "scale": _scale,
     "demos": _int_at_least(1),
 }
-#: ``[task_space]`` values a profile does not set: the paper's 100 demonstrations per task and a
-#: radius of 2 scaled units (20 mm or 0.2 rad), four times the wrapper's (the paper's) 0.5. The
-#: goals of every task are randomised per episode, and the tube around 100 zone-free
-#: demonstrations of *other* episodes does not reach every goal: with 0.5 the joint QP holds
-#: the CLF follower short of the needle in many NeedlePick episodes (the tube is a hard
-#: constraint whenever the QP is feasible; it is relaxed only when it is not).
+#: ``[task_space]`` values a profile does not set: a radius of 2 scaled units (20 mm or
+#: 0.2 rad), four times the wrapper's (the paper's) 0.5, around 1000 zone-free scripted
+#: demonstrations per task. The goals of every task are randomised per episode, and the tube
+#: around demonstrations of *other* episodes must reach the goal of this one; the tube is a
+#: hard constraint whenever the QP is feasible (it is relaxed only when it is not), so where it
+#: does not, the joint QP holds the tool short of it. NeedlePick is where this bites: its grasp
+#: states spread over the needle's position *and* yaw: with the paper's 100 demonstrations the
+#: joint QP held the CLF follower short of the needle in 14 of 60 cylinder and 12 of 60 sphere
+#: episodes, with 1000 in none (``benchmarks/joint_demos_100.toml``, ``joint_demos_1000.toml``).
+#: With the radius 0.5 the tool is held away from the needle far more often;
 #: ``benchmarks/joint_radius.toml`` measures the joint QP at 0.5 against the spatial-only layer.
-TASK_SPACE_DEFAULTS: dict[str, Any] = {"radius": 2.0, "demos": 100}
+TASK_SPACE_DEFAULTS: dict[str, Any] = {"radius": 2.0, "demos": 1000}
 
 
 def check_config_table(data: Any, source: str = "benchmark config") -> None:
