@@ -3,6 +3,7 @@ seeded fresh noise, files (new and old design) and bad input."""
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -416,6 +417,17 @@ def test_cli_options(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert (pol.denoiser, pol.n_obs, pol.horizon, pol.n_action, pol.inference_steps) == (
         "mlp", 1, 6, 3, 4)
     assert pol.cond_hidden == (8, 8) and pol.gripper_entry is None
+    import json
+
+    from ssp_gym.policies._cli import _entry_or_none, train_command
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["algo_kwargs"]["gripper_entry"] is None
+    assert "--gripper-entry none" in train_command(summary)  # rebuilds the same policy
+    assert _entry_or_none("3") == 3 and _entry_or_none("None") == "none"
+    for bad in ("-1", "jaw"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            _entry_or_none(bad)
 
 
 def test_cli_cond_hidden_none_and_training_defaults() -> None:
