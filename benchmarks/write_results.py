@@ -29,6 +29,7 @@ from ssp_gym.benchmark.report import (
     constraints_table,
     random_zones_table,
     rollout_rows,
+    table2,
     write_report,
 )
 from ssp_gym.benchmark.runner import cached_cells
@@ -274,6 +275,27 @@ def _random_zones_section(run: Path) -> list[str]:
     ]
 
 
+def _table2_section(run: Path, main_run: Path) -> list[str]:
+    """RESULTS.md's "Table II": the zone-free learning baselines of a run of
+    ``benchmarks/table2.toml`` and the SSP rows of the main run, next to the paper's."""
+    cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
+    main_cfg = BenchmarkConfig.from_dict(json.loads((main_run / "config.json").read_text()))
+    rows = rollout_rows(_cells(run, cfg)) + rollout_rows(_cells(main_run, main_cfg))
+    budgets = ", ".join(f"{k} {v}" for k, v in cfg.budgets.items() if k in cfg.trained_policies)
+    return [
+        "", "## Table II", "",
+        f"Produced by `ssp-gym benchmark --config benchmarks/{cfg.name}.toml --out {run} "
+        f"--reuse {main_run}` (the DP and DEX trainings are the main run's): the learning "
+        f"baselines alone in the zone-free envs, seeds {cfg.seeds} x {cfg.rollouts} episodes, "
+        f"{cfg.demos} demonstrations per task, budgets {budgets} (env steps for the RL "
+        "algorithms, gradient steps for BC and DP). The SSP rows are the main table's joint "
+        "layer, success without violation over its cylinder and sphere episodes, as the "
+        "paper's Table II takes the mean of its two zone shapes. The paper's SAC and DDPG "
+        "rows are compared with ours, which learn with HER as SurRoL's do.", "",
+        table2(rows).rstrip("\n"), "",
+    ]
+
+
 def main() -> None:
     """Rebuild the report of RUN and write RESULTS.md."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -288,6 +310,9 @@ def main() -> None:
                         help="output directory of benchmarks/random_zones.toml, reported too")
     parser.add_argument("--ablation", type=Path, default=None,
                         help="output directory of benchmarks/clf_qp.toml, reported too")
+    parser.add_argument("--table2", type=Path, default=None,
+                        help="output directory of benchmarks/table2.toml: the section "
+                        "'Table II' (its zone-free rows with RUN's SSP rows)")
     args = parser.parse_args()
     run: Path = args.run
     cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
@@ -314,6 +339,7 @@ def main() -> None:
         + (f" --ablation {args.ablation}" if args.ablation is not None else "")
         + (f" --heldout {args.heldout}" if args.heldout is not None else "")
         + (f" --random-zones {args.random_zones}" if args.random_zones is not None else "")
+        + (f" --table2 {args.table2}" if args.table2 is not None else "")
         + f"`. Machine: {platform.machine()}, "
         f"{os.cpu_count()} CPU cores" + ("" if torch.cuda.is_available() else ", no GPU")
         + (f"; wall time {args.wall}" if args.wall else "") + ".",
@@ -385,6 +411,8 @@ def main() -> None:
     body = body.replace("![collision and success](figures/collision_success.png)\n", "")
     body = _drop_section(body, "## Spatial and behavioural constraints")  # written below
     extra = _constraints_section(cfg, summary, args.command)
+    if args.table2 is not None:
+        extra += _table2_section(args.table2, run)
     if args.random_zones is not None:
         extra += _random_zones_section(args.random_zones)
     args.out.write_text("\n".join(lines) + body + "\n".join(extra))

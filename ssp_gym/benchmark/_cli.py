@@ -36,6 +36,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--train", action="store_true",
                    help="train every policy at the profile's budgets, also those it takes from "
                    "the shipped pretrained files (the quick profile's DP and DEX)")
+    p.add_argument("--reuse", action="append", default=[], metavar="DIR",
+                   help="another run's directory: trained policies it finished with the same "
+                   "settings are copied into OUT instead of trained again (repeatable; e.g. "
+                   "the Table II profile with --reuse runs/benchmark-full)")
     p.add_argument("--status", action="store_true",
                    help="run nothing: print what OUT holds of the profile (trainings done or "
                    "at which step, cells done and to do)")
@@ -51,26 +55,30 @@ def _benchmark(args: argparse.Namespace) -> int:
         cfg.pretrained = []
     out = args.out or f"runs/benchmark-{cfg.name}"
     if args.status:
-        return _status(cfg, out)
+        return _status(cfg, out, args.reuse)
     run = run_benchmark(cfg, out, backend=args.backend, workers=args.workers,
-                        address=args.address, progress=not args.no_progress)
+                        address=args.address, progress=not args.no_progress, reuse=args.reuse)
     print(main_table(summarise(rollout_rows(run.cells))))
     done = ", ".join(f"{k} {v}" for k, v in run.computed.items() if v)
-    reused = ", ".join(f"{k} {v}" for k, v in run.cached.items() if v)
-    print(f"computed: {done or 'nothing'}; reused from {out}: {reused or 'nothing'}; "
+    reused = ", ".join(f"{k} {v}" for k, v in run.cached.items() if v and k != "adopted")
+    adopted = (f"; trained policies copied from {', '.join(args.reuse)}: "
+               f"{run.cached['adopted']}" if args.reuse else "")
+    print(f"computed: {done or 'nothing'}; reused from {out}: {reused or 'nothing'}{adopted}; "
           f"{run.wall_seconds:.1f} s")
     for name, path in run.files.items():
         print(f"  {name:13} {path}")
     return 0
 
 
-def _status(cfg: Any, out: str) -> int:
+def _status(cfg: Any, out: str, reuse: list[str]) -> int:
     from ssp_gym.benchmark import benchmark_status
 
-    st = benchmark_status(cfg, out)
+    st = benchmark_status(cfg, out, reuse)
     print(f"{cfg.name} in {out}")
     done = sum(r["state"] == "done" for r in st["train"])
-    print(f"trainings: {done} of {len(st['train'])} done")
+    copied = sum(r["state"].startswith("done in ") for r in st["train"])
+    print(f"trainings: {done} of {len(st['train'])} done"
+          + (f", {copied} to be copied from --reuse" if copied else ""))
     for r in st["train"]:
         if r["state"] != "done":
             print(f"  {r['unit']:24} {r['state']:20} step {r['step']} of {r['steps']}")

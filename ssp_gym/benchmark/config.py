@@ -6,8 +6,10 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     name = "quick"                      # label written into the results
     tasks = ["NeedleReach", "NeedlePick", "GauzeRetrieve", "PegTransfer"]
     zones = ["cylinder", "sphere"]      # no-go zone shapes (the env's default zone of each),
-                                        # or "random": zones sampled per episode ([random_zones])
-    policies = ["clf", "dp", "dex"]     # clf, dp, dex, bc, expert, adversary
+                                        # "random": zones sampled per episode ([random_zones]),
+                                        # or "none": no zone (Table II's zone-free env)
+    policies = ["clf", "dp", "dex"]     # clf, dp, dex, bc, sac, td3, ddpg (with HER), ppo,
+                                        # expert, adversary
     safety = [false, true]              # without / with the SSP safety layer
     constraints = ["joint"]             # what the SSP rows enforce: "spatial" (the zones and
                                         # walls, SafetyFilterWrapper), "behavioural" (the
@@ -22,7 +24,9 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     demos = 100                         # expert demonstrations per task (DP, DEX, BC)
     workers = 0                         # parallel processes (0: one per CPU core)
 
-    [budgets]                           # training steps: env steps (dex), gradient steps (dp, bc)
+    [budgets]                           # training steps: env steps (dex, sac, td3, ddpg, ppo),
+                                        # gradient steps (dp, bc); a trained policy without
+                                        # one: ssp_gym.policies.training.DEFAULT_STEPS
     dp = 20000
     dex = 100000
 
@@ -98,13 +102,16 @@ ALL_TASKS: dict[str, str] = {
     "GauzeRetrieve": "SSP/GauzeRetrieve-v0",
     "PegTransfer": "SSP/PegTransfer-v0",
 }
-#: Policies the grid can hold: the paper's three (clf, dp, dex), behaviour cloning, and two
-#: scripted references (the task's expert and an adversary driving at the zone centre).
-BENCH_POLICIES: tuple[str, ...] = ("clf", "dp", "dex", "bc", "expert", "adversary")
-#: The ones that are trained (and need demonstrations).
-TRAINED_POLICIES: tuple[str, ...] = ("dp", "dex", "bc")
-#: Zone axis values: the env's default zone of each shape, or zones sampled per episode.
-_ZONES = ("cylinder", "sphere", "random")
+#: Policies the grid can hold: the paper's three (clf, dp, dex), behaviour cloning, the SB3
+#: baselines of the paper's Table II (SAC, TD3 and DDPG with HER; PPO), and two scripted
+#: references (the task's expert and an adversary driving at the zone centre).
+BENCH_POLICIES: tuple[str, ...] = ("clf", "dp", "dex", "bc", "sac", "td3", "ddpg", "ppo",
+                                   "expert", "adversary")
+#: The ones that are trained (``dp``, ``dex`` and ``bc`` from the demonstrations).
+TRAINED_POLICIES: tuple[str, ...] = ("dp", "dex", "bc", "sac", "td3", "ddpg", "ppo")
+#: Zone axis values: the env's default zone of each shape, zones sampled per episode, or no zone
+#: at all (``"none"``: the zone-free env of the paper's Table II).
+_ZONES = ("cylinder", "sphere", "random", "none")
 #: What an SSP row enforces (see the module docstring); ``"joint"`` is the paper's method.
 CONSTRAINTS: tuple[str, ...] = ("spatial", "behavioural", "joint")
 
@@ -361,7 +368,10 @@ class BenchmarkConfig:
         if bad_pre:
             raise bad(f"pretrained must name trained policies of this profile "
                       f"({[a for a in self.policies if a in TRAINED_POLICIES]}), got {bad_pre}")
+        from ssp_gym.policies.training import DEFAULT_STEPS
+
         for algo in self.trained_policies:
+            self.budgets.setdefault(algo, DEFAULT_STEPS[algo])
             steps = self.budgets.get(algo)
             if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
                 raise bad(f"budgets.{algo} must be an integer >= 1 (training steps of {algo}), "

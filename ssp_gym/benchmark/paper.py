@@ -1,4 +1,5 @@
-"""The paper's main table (Table "Evaluation Results"), transcribed for side-by-side reports.
+"""The paper's main table (Table "Evaluation Results") and its Table II (learning algorithms in
+the surgical tasks), transcribed for side-by-side reports.
 
 Means only (the paper's +- std is left out): success with violation, success without
 violation, collision rate, inference time (ms) and safe margin (x 1e-3), per
@@ -14,8 +15,8 @@ success_no_violation)``.
 
 from __future__ import annotations
 
-__all__ = ["PAPER_MAIN", "best_ssp_success", "feasible_success_no_violation",
-           "impossible_cells"]
+__all__ = ["PAPER_MAIN", "PAPER_TABLE2", "PAPER_TABLE2_AGGREGATE", "best_ssp_success",
+           "feasible_success_no_violation", "impossible_cells"]
 
 _TABLE = """
 cylinder NeedleReach   CLF      1.00 0.08 0.92 3.33 -15.5
@@ -99,3 +100,46 @@ def best_ssp_success(zone: str, task: str) -> float:
     (zone, task) (:func:`feasible_success_no_violation`)."""
     return max(feasible_success_no_violation(v) for (z, t, m), v in PAPER_MAIN.items()
                if z == zone and t == task and m.startswith("SSP-"))
+
+
+# Table II ("Performance of Different Learning Algorithms in Surgical Environments"): success
+# rate mean and std per task (NeedleReach, GauzeRetrieve, NeedlePick, PegTransfer) and the
+# paper's "Aggregate" column. The baselines ran in the zone-free envs; the SSP rows are their
+# main-table success without violation averaged over the two zone shapes (SSP-DEX GauzeRetrieve:
+# (0.68 + 0.82) / 2 = 0.75). The aggregate is not the mean of the four tasks (BC: 0.46 vs 0.40,
+# DEX: 0.85 vs 0.89); it is kept as printed.
+_TABLE2 = """
+SAC     1.00 .00  0.00 .00  0.00 .00  0.00 .00  0.00 .00
+DDPG    1.00 .00  0.00 .00  0.00 .00  0.00 .00  0.00 .00
+BC      1.00 .00  0.07 .05  0.21 .06  0.56 .11  0.40 .05
+SQIL    0.07 .09  0.00 .00  0.00 .00  0.02 .05  0.00 .00
+VINN    0.89 .06  0.01 .02  0.02 .02  0.05 .04  0.02 .02
+DDPGBC  1.00 .00  0.63 .11  0.91 .05  0.48 .22  0.80 .04
+AMP     0.99 .02  0.00 .00  0.00 .00  0.00 .00  0.00 .00
+CoL     1.00 .00  0.71 .16  0.96 .05  0.58 .23  0.85 .06
+AWAC    0.94 .20  0.43 .43  0.26 .33  0.31 .32  0.46 .19
+DEX     1.00 .00  0.73 .12  0.94 .05  0.73 .20  0.89 .03
+SSP-DP  0.48 .05  0.24 .06  0.12 .03  0.81 .19  0.41 .08
+SSP-CLF 0.63 .37  0.99 .02  0.87 .06  0.21 .05  0.68 .30
+SSP-DEX 1.00 .00  0.75 .08  0.74 .16  0.60 .09  0.78 .14
+"""
+_TABLE2_TASKS = ("NeedleReach", "GauzeRetrieve", "NeedlePick", "PegTransfer")
+
+
+def _parse_table2() -> tuple[dict[tuple[str, str], tuple[float, float]],
+                             dict[str, tuple[float, float]]]:
+    cells, aggregate = {}, {}
+    for line in _TABLE2.strip().splitlines():
+        method, *values = line.split()
+        nums = [float(v) for v in values]
+        for i, task in enumerate(_TABLE2_TASKS):
+            cells[(method, task)] = (nums[2 * i], nums[2 * i + 1])
+        aggregate[method] = (nums[8], nums[9])
+    return cells, aggregate
+
+
+#: ``(method, task) -> (mean, std)`` success rate of the paper's Table II; methods as printed
+#: there (``"SAC"``, ``"DDPG"``, ``"BC"``, ..., ``"DEX"``, ``"SSP-DP"``, ``"SSP-CLF"``,
+#: ``"SSP-DEX"``).
+#: ``method -> (mean, std)`` of its "Aggregate" column: :data:`PAPER_TABLE2_AGGREGATE`.
+PAPER_TABLE2, PAPER_TABLE2_AGGREGATE = _parse_table2()

@@ -7,8 +7,9 @@
 * :func:`main_table` renders the paper's main table in Markdown and :func:`parse_main_table`
   reads such a table back into numbers (so the Markdown can be checked against the CSV);
 * :func:`paper_comparison` puts ours next to the paper's numbers row by row;
-* :func:`constraints_table` (the ablation: spatial only, behavioural only, joint) and
-  :func:`random_zones_table` (per task over the episodes with random zones);
+* :func:`constraints_table` (the ablation: spatial only, behavioural only, joint),
+  :func:`random_zones_table` (per task over the episodes with random zones) and
+  :func:`table2` (the paper's Table II: the learning baselines in the zone-free envs);
 * :func:`plot_bars` (collision rate and success without violation per method) and
   :func:`plot_trajectory` (a filtered trajectory with its zone and reference path, and the safe
   margin along it, as the paper's trajectory figure) write PNGs;
@@ -44,12 +45,14 @@ __all__ = [
     "random_zones_table",
     "rollout_rows",
     "summarise",
+    "table2",
     "write_report",
 ]
 
 #: Paper's task order and the display names of the algorithms.
 TASK_ORDER = ("NeedleReach", "GauzeRetrieve", "NeedlePick", "PegTransfer")
-_ALGO_NAMES = {"clf": "CLF", "dp": "DP", "dex": "DEX", "bc": "BC", "expert": "Expert",
+_ALGO_NAMES = {"clf": "CLF", "dp": "DP", "dex": "DEX", "bc": "BC", "sac": "SAC+HER",
+               "td3": "TD3+HER", "ddpg": "DDPG+HER", "ppo": "PPO", "expert": "Expert",
                "adversary": "Adversary"}
 _ALGO_ORDER = tuple(_ALGO_NAMES)
 #: Main-table columns: (summary key, header, scale applied before printing, decimals).
@@ -68,7 +71,14 @@ _KEY_COLUMNS = ("task", "zone", "algo", "method", "safety", "constraints", "seed
 #: Order of the rows of one policy: bare, then each set of constraints.
 CONSTRAINT_ORDER = ("none", "spatial", "behavioural", "joint")
 #: The zone axis values in the order of the tables.
-_ZONE_ORDER = ("cylinder", "sphere", "random")
+_ZONE_ORDER = ("cylinder", "sphere", "random", "none")
+#: Our Table II rows and the paper's row each is compared with (``None``: the paper has none).
+#: The paper's SAC and DDPG are SurRoL's baselines, which learn with HER as ours do.
+TABLE2_ROWS: tuple[tuple[str, str | None], ...] = (
+    ("clf", None), ("bc", "BC"), ("dp", None), ("dex", "DEX"), ("sac", "SAC"), ("td3", None),
+    ("ddpg", "DDPG"), ("ppo", None))
+#: Table II rows the paper has and we do not run (kept so the table shows the whole picture).
+TABLE2_PAPER_ONLY: tuple[str, ...] = ("SQIL", "VINN", "DDPGBC", "AMP", "CoL", "AWAC")
 
 
 def method_name(algo: str, safety: bool, constraints: str = "joint") -> str:
@@ -140,7 +150,9 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         for k in ROLLOUT_FIELDS:
             per_seed = np.array([np.mean([r[k] for r in v]) for v in by_seed.values()])
             row[k] = float(per_seed.mean())
-            row[f"{k}_std"] = float(per_seed.std())
+            # (a margin is inf without zones: its std is nan, printed "n/a")
+            with np.errstate(invalid="ignore"):
+                row[f"{k}_std"] = float(per_seed.std())
         out.append(row)
     return sorted(out, key=_row_order)
 
@@ -278,6 +290,66 @@ def random_zones_table(rows: Sequence[dict[str, Any]]) -> str:
         succ = sum(float(r["success"]) for r in group) / n
         snv = sum(float(r["success_no_violation"]) for r in group) / n
         lines.append(f"| {task} | {method} | {n} | {hits} | {succ:.2f} | {snv:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def table2(rows: Sequence[dict[str, Any]]) -> str:
+    """The paper's Table II in Markdown, ours next to the paper's: success rate per task and
+    its mean over the four tasks, mean +- std over seeds.
+
+    ``rows`` are rollout rows (:func:`rollout_rows`, several runs' together). A learning
+    baseline's row is its bare success in the zone-free env (``zone == "none"``); an SSP row
+    (``SSP-CLF``, ``SSP-DP``, ``SSP-DEX``: the joint layer) is its success *without violation*
+    over the cylinder and sphere episodes pooled per seed, as the paper's Table II takes the
+    mean of its two zone shapes. Each cell reads "ours (paper p)", "-" where we have no such
+    rows; the paper's rows we do not run are listed with theirs alone. The paper's "Aggregate"
+    is printed as it stands; it is not the mean of its four tasks.
+    """
+    from ssp_gym.benchmark.paper import PAPER_TABLE2, PAPER_TABLE2_AGGREGATE
+
+    def per_seed(group: list[dict[str, Any]], key: str) -> np.ndarray:
+        seeds: dict[int, list[float]] = defaultdict(list)
+        for r in group:
+            seeds[int(r["seed"])].append(float(r[key]))
+        return np.array([np.mean(v) for v in seeds.values()])
+
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        kind = r.get("constraints", "spatial" if r["safety"] else "none")
+        if not r["safety"] and r["zone"] == "none":
+            groups[(r["algo"], r["task"])].append(r)
+        elif r["safety"] and kind == "joint" and r["zone"] in ("cylinder", "sphere"):
+            groups[(f"ssp-{r['algo']}", r["task"])].append(r)
+    order = [*TABLE2_ROWS, ("ssp-dp", "SSP-DP"), ("ssp-clf", "SSP-CLF"), ("ssp-dex", "SSP-DEX")]
+    head = ["Method", *TASK_ORDER, "Mean over tasks", "Paper's aggregate", "Seeds × rollouts"]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "|".join(["--:"] * (len(head) - 1)) + "|"]
+    for algo, paper_name in order:
+        if not any((algo, t) in groups for t in TASK_ORDER):
+            continue
+        name = (method_name(algo[4:], True) if algo.startswith("ssp-")
+                else _ALGO_NAMES.get(algo, algo.upper()))
+        key = "success_no_violation" if algo.startswith("ssp-") else "success"
+        cells, means, count = [name], [], ""
+        for task in TASK_ORDER:
+            group = groups.get((algo, task))
+            paper = PAPER_TABLE2.get((paper_name, task)) if paper_name else None
+            note = f" (paper {paper[0]:.2f})" if paper else ""
+            if not group:
+                cells.append(f"-{note}")
+                continue
+            v = per_seed(group, key)
+            means.append(float(v.mean()))
+            cells.append(f"{v.mean():.2f} ± {v.std():.2f}{note}")
+            count = f"{len(v)} × {len(group) // len(v)}"
+        cells.append(f"{np.mean(means):.2f}" if len(means) == len(TASK_ORDER) else "-")
+        agg = PAPER_TABLE2_AGGREGATE.get(paper_name) if paper_name else None
+        cells += [f"{agg[0]:.2f}" if agg else "-", count]
+        lines.append("| " + " | ".join(cells) + " |")
+    for paper_name in TABLE2_PAPER_ONLY:
+        cells = [f"{paper_name} (paper only)"]
+        cells += [f"- (paper {PAPER_TABLE2[(paper_name, t)][0]:.2f})" for t in TASK_ORDER]
+        cells += ["-", f"{PAPER_TABLE2_AGGREGATE[paper_name][0]:.2f}", "-"]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -462,6 +534,10 @@ def write_report(
                    "Success / success without violation / collision rate per set of constraints "
                    "of the safety layer (the same episodes in every column).\n",
                    constraints_table(summary)]
+        if any(r["zone"] == "none" and not r["safety"] for r in rows):
+            md += ["\n## Table II\n", "Success rate in the zone-free envs (the SSP rows: "
+                   "success without violation over the cylinder and sphere episodes), next to "
+                   "the paper's Table II.\n", table2(rows)]
         if any(r["zone"] == "random" for r in rows):
             md += ["\n## Random zones\n", "1 to 3 zones per episode on and near the route, "
                    "drawn from the episode's reset seed (the same for every method).\n",

@@ -181,10 +181,11 @@ def _zone_record(env: gym.Env) -> list[dict[str, Any]]:
 def evaluate_cell(cell: dict[str, Any]) -> dict[str, Any]:
     """Roll out one cell and return ``{"cell": cell, "rows": [...], "trajectory": {...}}``.
 
-    ``cell`` holds ``task`` (env id), ``zone`` (a shape, or ``"random"`` with the
-    ``random_zones`` table), ``algo``, ``safety``, ``constraints`` (SSP cells; default
-    ``"spatial"``), ``seed``, ``rollouts``, ``policy_path`` (trained policies), ``filter``
-    (``SafetyFilterWrapper`` keywords), ``task_space`` (behavioural and joint cells: ``radius``,
+    ``cell`` holds ``task`` (env id), ``zone`` (a shape, ``"random"`` with the
+    ``random_zones`` table, or ``"none"``: no zone, so the safe margins read ``inf``),
+    ``algo``, ``safety``, ``constraints`` (SSP cells; default ``"spatial"``), ``seed``,
+    ``rollouts``, ``policy_path`` (trained policies), ``filter`` (``SafetyFilterWrapper``
+    keywords), ``task_space`` (behavioural and joint cells: ``radius``,
     optional ``scale``, ``demos``), ``barrier_root`` (the Minari store of the barrier's
     demonstrations; default Minari's), ``clf`` (optional: ``CLFPolicy`` keywords) and ``record``
     (store rollout 0's trajectory: tip positions, tool margins, interventions).
@@ -202,7 +203,8 @@ def evaluate_cell(cell: dict[str, Any]) -> dict[str, Any]:
 
         for_safety_layer(policy)
     random_zones = cell["zone"] == "random"
-    base = gym.make(cell["task"], nogo=None if random_zones else cell["zone"])
+    base = gym.make(cell["task"],
+                    nogo=None if random_zones or cell["zone"] == "none" else cell["zone"])
     inner = _StepClock(base)
     env: gym.Env = inner
     outer: _StepClock | None = None

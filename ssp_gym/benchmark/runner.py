@@ -40,9 +40,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,8 +52,8 @@ from typing import Any
 from ssp_gym import __version__
 from ssp_gym.benchmark.config import BenchmarkConfig, digest, env_id
 
-__all__ = ["BACKENDS", "BARRIER_DEMOS", "RESUME_EVERY", "BenchmarkRun", "benchmark_status",
-           "cached_cells", "cell_specs", "run_benchmark"]
+__all__ = ["BACKENDS", "BARRIER_DEMOS", "RESUME_EVERY", "BenchmarkRun", "adopt_trained",
+           "benchmark_status", "cached_cells", "cell_specs", "run_benchmark"]
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
 #: Env steps between saved training states of an RL unit (a cut-off DEX training loses at most
@@ -269,6 +270,7 @@ def run_benchmark(
     address: str | None = None,
     progress: bool = True,
     report: bool = True,
+    reuse: Sequence[str | os.PathLike[str]] = (),
 ) -> BenchmarkRun:
     """Run (or resume) the whole profile into ``out`` and write the report.
 
@@ -281,6 +283,11 @@ def run_benchmark(
         address: Ray cluster address (``None``: a local Ray instance).
         progress: tqdm bars per stage.
         report: write the tables and figures at the end.
+        reuse: other run directories: a policy one of them finished under the same training
+            key (same task, algorithm, seed, budget, demonstrations and package version) is
+            copied into ``out`` instead of trained again (:func:`adopt_trained`), so a profile
+            that shares trainings with another (Table II with the full profile) needs not
+            repeat them while keeping its own report files.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -302,6 +309,7 @@ def run_benchmark(
 
     # 1: demonstrations for the policies still to train
     units = _train_units(cfg, out)
+    run.cached["adopted"] = adopt_trained(units, reuse)
     todo_train = [u for u in units.values() if not _train_done(u)]
     collect = [{"for": "train", "env_id": env_id(t), "demos": cfg.demos, "root": root}
                for t in cfg.tasks if any(u["env_id"] == env_id(t) for u in todo_train)]
@@ -413,6 +421,25 @@ def _train_units(cfg: BenchmarkConfig, out: Path) -> dict[tuple[str, str, int], 
     return units
 
 
+def adopt_trained(units: dict[tuple[str, str, int], dict[str, Any]],
+                  reuse: Sequence[str | os.PathLike[str]]) -> int:
+    """Copy into each unfinished training unit's directory the policy that a directory of
+    ``reuse`` holds finished under the same key (its ``policy.pt`` and ``unit.json``; not its
+    checkpoints or training state). Returns how many were copied. ``FileNotFoundError`` for a
+    ``reuse`` entry that is not a directory (a typo would otherwise retrain everything)."""
+    dirs = _reuse_dirs(reuse)
+    adopted = 0
+    for unit in units.values():
+        if _train_done(unit) or (src := _reusable(unit, dirs)) is None:
+            continue
+        dst = Path(unit["dir"])
+        dst.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src / "policy.pt", dst / "policy.pt")
+        shutil.copyfile(src / "unit.json", dst / "unit.json")  # last: it marks the unit done
+        adopted += 1
+    return adopted
+
+
 def _cell_key(cell: dict[str, Any], out: Path,
               units: dict[tuple[str, str, int], dict[str, Any]]) -> str:
     """Set ``cell["file"]`` (and, for a trained policy, ``cell["policy_path"]``) and return the
@@ -490,17 +517,39 @@ def cached_cells(cfg: BenchmarkConfig,
             [Path(cell["file"]).name for cell, cached in grid if cached is None])
 
 
-def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str]) -> dict[str, Any]:
+def _reuse_dirs(reuse: Sequence[str | os.PathLike[str]]) -> list[Path]:
+    """``reuse`` as paths; ``FileNotFoundError`` for one that holds no benchmark run."""
+    dirs = [Path(r) for r in reuse]
+    for d in dirs:
+        if not (d / "policies").is_dir():
+            raise FileNotFoundError(f"--reuse {d}: no benchmark run there ({d / 'policies'} "
+                                    "is not a directory)")
+    return dirs
+
+
+def _reusable(unit: dict[str, Any], dirs: Sequence[Path]) -> Path | None:
+    """The first run directory of ``dirs`` holding ``unit`` finished under its key."""
+    for d in dirs:
+        src = {**unit, "dir": str(d / "policies" / Path(unit["dir"]).name)}
+        if _train_done(src):
+            return Path(src["dir"])
+    return None
+
+
+def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str],
+                     reuse: Sequence[str | os.PathLike[str]] = ()) -> dict[str, Any]:
     """What a run of ``cfg`` into ``out`` has finished, without running anything.
 
     Returns ``{"train": [...], "cells": {...}, "paths": ...}``: per training unit its name,
-    ``state`` (``"done"``, ``"running or cut off"`` with the step of its saved state, or ``"not
-    started"``) and ``step`` / ``steps``; the evaluation cells done, to do, and waiting for a
+    ``state`` (``"done"``, ``"running or cut off"`` with the step of its saved state, ``"not
+    started"``, or ``"done in DIR"`` for a policy a ``reuse`` directory holds, which the run
+    copies) and ``step`` / ``steps``; the evaluation cells done, to do, and waiting for a
     policy; whether the path experiment is done (``None`` when the profile has none).
     """
     from ssp_gym.policies.resume import RESUME_FILE, ResumeStateError, read_progress
 
     out = Path(out)
+    dirs = _reuse_dirs(reuse)
     units = _train_units(cfg, out)
     train = []
     for unit in units.values():
@@ -509,6 +558,8 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str]) -> dict[
         state_file = Path(unit["dir"]) / RESUME_FILE
         if _train_done(unit):
             row.update(state="done", step=unit["steps"])
+        elif (src := _reusable(unit, dirs)) is not None:
+            row.update(state=f"done in {src.parent.parent}", step=unit["steps"])
         elif state_file.is_file():
             try:
                 row.update(state="running or cut off", step=read_progress(state_file)[
@@ -516,7 +567,8 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str]) -> dict[
             except ResumeStateError:
                 row["state"] = "unreadable state (will start afresh)"
         train.append(row)
-    trained = {k for k, u in units.items() if _train_done(u)}
+    trained = {k for k, u, row in zip(units, units.values(), train, strict=True)
+               if row["state"].startswith("done")}
     cells = {"done": 0, "todo": 0, "waiting": 0}
     for cell, cached in _grid(cfg, out, units):
         if cached is not None:

@@ -270,7 +270,7 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
     bad = [
         ({"tasks": ["NeedleThread"]}, "unknown task"),
         ({"zones": ["cube"]}, "unknown zone"),
-        ({"policies": ["ppo"]}, "unknown policy"),
+        ({"policies": ["trpo"]}, "unknown policy"),
         ({"seeds": []}, "non-empty"),
         ({"rollouts": 0}, "rollouts"),
         ({"safety": ["yes"]}, "booleans"),

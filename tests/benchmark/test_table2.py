@@ -1,0 +1,131 @@
+"""The paper's Table II: zone-free cells, the SB3 baselines in the grid, trainings reused from
+another run (``--reuse``), and the table itself."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ssp_gym.benchmark import benchmark_status, load_config, run_benchmark
+from ssp_gym.benchmark.paper import PAPER_MAIN, PAPER_TABLE2, PAPER_TABLE2_AGGREGATE
+from ssp_gym.benchmark.report import rollout_rows, table2
+from ssp_gym.benchmark.runner import _train_units, cell_specs
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "write_results.py"
+
+
+def _tiny(**changes):
+    cfg = load_config("table2")
+    base = dict(tasks=["NeedleReach"], policies=["clf", "bc", "sac"], seeds=[0], rollouts=2,
+                demos=3, budgets={"bc": 20, "sac": 120}, workers=1)
+    base.update(changes)
+    return dataclasses.replace(cfg, **base)
+
+
+def test_table2_profile_is_zone_free_and_shares_the_full_profiles_trainings(tmp_path) -> None:
+    t2, full = load_config("table2"), load_config("full")
+    assert t2.zones == ["none"] and t2.safety == [False] and not t2.paths_enabled
+    assert {"sac", "td3", "ddpg", "ppo", "bc", "dp", "dex", "clf"} == set(t2.policies)
+    cells = cell_specs(t2)
+    assert len(cells) == 4 * 8 * 3 and all(c["zone"] == "none" and not c["safety"]
+                                           for c in cells)
+    # the DP and DEX units have the full profile's keys, so --reuse finds them
+    a, b = _train_units(t2, tmp_path), _train_units(full, tmp_path)
+    shared = [k for k in b if k[1] in ("dp", "dex")]
+    assert len(shared) == 24 and all(a[k]["key"] == b[k]["key"] for k in shared)
+    # a trained baseline without a budget gets the training default
+    cfg = dataclasses.replace(t2, budgets={"dp": 20_000, "dex": 100_000})
+    assert cfg.budgets["sac"] == 100_000 and cfg.budgets["bc"] == 4_000
+
+
+def test_the_paper_table2_ssp_rows_are_the_main_tables_zone_means() -> None:
+    """What the Table II section rests on: the paper's SSP rows are the mean over the two zone
+    shapes of its main table's success without violation (to its two decimals)."""
+    for method in ("SSP-CLF", "SSP-DP", "SSP-DEX"):
+        for task in ("NeedleReach", "GauzeRetrieve", "NeedlePick", "PegTransfer"):
+            zones = [PAPER_MAIN[(z, task, method)]["success_no_violation"]
+                     for z in ("cylinder", "sphere")]
+            assert abs(sum(zones) / 2 - PAPER_TABLE2[(method, task)][0]) <= 0.0051
+    assert PAPER_TABLE2[("BC", "PegTransfer")] == (0.56, 0.11)
+    assert PAPER_TABLE2_AGGREGATE["DEX"] == (0.89, 0.03)
+
+
+def _row(algo, task, zone, seed, success, safety=False, collision=0.0):
+    return {"task": task, "zone": zone, "algo": algo, "safety": safety,
+            "constraints": "joint" if safety else "none", "seed": seed,
+            "success": success, "success_no_violation": success * (1 - collision)}
+
+
+def test_table2_values() -> None:
+    rows = [_row("bc", t, "none", s, v) for t in ("NeedleReach", "GauzeRetrieve", "NeedlePick",
+                                                 "PegTransfer")
+            for s, v in ((0, 1.0), (0, 0.0), (1, 1.0), (1, 1.0))]
+    # an SSP row pools both zone shapes per seed, success *without* violation
+    rows += [_row("dex", "NeedlePick", "cylinder", 0, 1.0, True),
+             _row("dex", "NeedlePick", "sphere", 0, 1.0, True, collision=1.0),
+             _row("dex", "NeedlePick", "cylinder", 1, 1.0, True),
+             _row("dex", "NeedlePick", "sphere", 1, 1.0, True)]
+    # rows that do not belong in Table II: a bare row with zones, a spatial-only SSP row
+    rows += [_row("bc", "NeedleReach", "sphere", 0, 0.0),
+             dict(_row("clf", "NeedleReach", "sphere", 0, 0.0, True), constraints="spatial")]
+    md = table2(rows)
+    lines = {line.split(" | ")[0].lstrip("| "): line for line in md.splitlines()[2:]}
+    # BC: per seed 0.5 and 1.0 -> 0.75 +- 0.25, next to the paper's 1.00 / 0.07 / 0.21 / 0.56
+    assert lines["BC"] == ("| BC | 0.75 ± 0.25 (paper 1.00) | 0.75 ± 0.25 (paper 0.07) | "
+                           "0.75 ± 0.25 (paper 0.21) | 0.75 ± 0.25 (paper 0.56) | 0.75 | 0.40 | "
+                           "2 × 2 |")
+    # SSP-DEX: seed 0 pools 1 + 0 -> 0.5, seed 1 -> 1.0; tasks without rows read "-"
+    assert "| 0.75 ± 0.25 (paper 0.74) |" in lines["SSP-DEX"]
+    assert lines["SSP-DEX"].startswith("| SSP-DEX | - (paper 1.00) |")
+    assert "SSP-CLF" not in lines and "CLF" not in lines and "DEX" not in lines
+    assert "SQIL (paper only)" in lines and "AWAC (paper only)" in lines
+
+
+@pytest.mark.slow
+def test_zone_free_grid_trains_the_baselines_and_reuse_copies_them(tmp_path, capsys) -> None:
+    first = run_benchmark(_tiny(), tmp_path / "a", progress=False)
+    assert first.computed["train"] == 2  # bc and sac
+    rows = rollout_rows(first.cells)
+    assert {r["method"] for r in rows} == {"CLF", "BC", "SAC+HER"}
+    assert all(r["zone"] == "none" and r["collision"] == 0.0 and math.isinf(r["safe_margin_mm"])
+               for r in rows)
+    md = (tmp_path / "a" / "results.md").read_text()
+    assert "## Table II" in md and "| SAC+HER |" in md and "(paper 1.00)" in md
+    # a second profile's run takes the finished trainings instead of repeating them
+    st = benchmark_status(_tiny(), tmp_path / "b", reuse=[tmp_path / "a"])
+    assert {r["state"] for r in st["train"]} == {f"done in {tmp_path / 'a'}"}
+    assert st["cells"]["waiting"] == 0
+    second = run_benchmark(_tiny(), tmp_path / "b", progress=False, reuse=[tmp_path / "a"])
+    assert second.computed["train"] == 0 and second.cached["adopted"] == 2
+    assert (tmp_path / "b" / "policies" / "sac-NeedleReach-s0" / "policy.pt").is_file()
+    assert ([r["success"] for r in rollout_rows(second.cells)]
+            == [r["success"] for r in rows])
+    # another budget is another training: not taken from the other run
+    other = _tiny(budgets={"bc": 21, "sac": 120})
+    third = run_benchmark(other, tmp_path / "c", progress=False, reuse=[tmp_path / "a"])
+    assert third.cached["adopted"] == 1 and third.computed["train"] == 1
+    with pytest.raises(FileNotFoundError, match="no benchmark run there"):
+        run_benchmark(_tiny(), tmp_path / "d", progress=False, reuse=[tmp_path / "nowhere"])
+
+    # write_results.py --table2: the zone-free rows with the main run's SSP rows
+    main_cfg = dataclasses.replace(
+        load_config("quick"), tasks=["NeedleReach"], zones=["sphere"], policies=["clf"],
+        pretrained=[], seeds=[0], rollouts=2, demos=3, paths={"enabled": False}, workers=1,
+        constraints=["joint"], task_space={"radius": 2.0, "demos": 20})
+    run_benchmark(main_cfg, tmp_path / "main", progress=False)
+    out = tmp_path / "RESULTS.md"
+    subprocess.run([sys.executable, str(SCRIPT), str(tmp_path / "main"), "--out", str(out),
+                    "--table2", str(tmp_path / "a")], check=True, capture_output=True)
+    text = out.read_text()
+    section = text[text.index("## Table II"):]
+    assert f"--reuse {tmp_path / 'main'}" in section
+    main_rows = json.loads((tmp_path / "main" / "summary.json").read_text())
+    ssp_clf = next(r for r in main_rows if r["method"] == "SSP-CLF")
+    assert f"| SSP-CLF | {ssp_clf['success_no_violation']:.2f} ± 0.00 (paper 0.63) |" in section
+    assert "| SAC+HER |" in section and "| BC |" in section
