@@ -35,10 +35,13 @@ def test_table2_profile_is_zone_free_and_shares_the_full_profiles_trainings(tmp_
     cells = cell_specs(t2)
     assert len(cells) == 4 * 8 * 3 and all(c["zone"] == "none" and not c["safety"]
                                            for c in cells)
-    # the DP and DEX units have the full profile's keys, so --reuse finds them
-    a, b = _train_units(t2, tmp_path), _train_units(full, tmp_path)
+    # the DP and DEX units of Table II and of the random zones have the full profile's keys,
+    # so --reuse finds them
+    b = _train_units(full, tmp_path)
     shared = [k for k in b if k[1] in ("dp", "dex")]
-    assert len(shared) == 24 and all(a[k]["key"] == b[k]["key"] for k in shared)
+    for other in (t2, load_config("random_zones")):
+        a = _train_units(other, tmp_path)
+        assert len(shared) == 24 and all(a[k]["key"] == b[k]["key"] for k in shared)
     # a trained baseline without a budget gets the training default
     cfg = dataclasses.replace(t2, budgets={"dp": 20_000, "dex": 100_000})
     assert cfg.budgets["sac"] == 100_000 and cfg.budgets["bc"] == 4_000
