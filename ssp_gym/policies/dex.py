@@ -124,7 +124,10 @@ class DemoExpert:
             raise ValueError(f"mean and std must be ({s.shape[1]},) with std > 0")
         self.k = min(int(k), s.shape[0])
         self.actions = a
-        self.tree = cKDTree((s - self.mean) / self.std)
+        # sliding-midpoint splits without shrinking the boxes to the data: the same exact
+        # neighbours, found 1.2 to 2.3x faster for these 18-D demonstration states than with
+        # the default median splits (README "Measured")
+        self.tree = cKDTree((s - self.mean) / self.std, balanced_tree=False, compact_nodes=False)
 
     @classmethod
     def from_demonstrations(cls, demos: Demonstrations, k: int = 5) -> DemoExpert:
