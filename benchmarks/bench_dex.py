@@ -5,6 +5,7 @@ Usage::
     python benchmarks/bench_dex.py [--env SSP/NeedleReach-v0] [--steps 5000] [--demos 100]
                                    [--repeats 3] [--n-envs 1 [2 ...]] [--vec-env subproc]
                                    [--compare REV]
+    python benchmarks/bench_dex.py --knn [--env ...] [--demos 100] [--repeats 3]
 
 Each repeat measures, in fresh processes on one torch thread, one after the other:
 
@@ -23,7 +24,7 @@ Several ``--n-envs`` values are measured one after the other in each repeat (``-
 SB3's ``SubprocVecEnv`` or ``DummyVecEnv``).
 ``--compare REV`` runs the ``dex`` measurement (one env) also with the code of git revision
 ``REV`` (exported with ``git archive``), alternating old and new repeat by repeat, and prints
-the speed-up old/new.
+the speed-up old/new. ``--knn`` times the expert's neighbour search alone (``knn_speed``).
 """
 
 from __future__ import annotations
@@ -93,6 +94,43 @@ def dex_seconds(env_id: str, steps: int, demos: int, n_envs: int, vec_env: str
         return time.perf_counter() - t0, _cpu() - c0
 
 
+def knn_speed(env_id: str, demos: int, repeats: int) -> None:
+    """Time DEX's expert neighbour search (``DemoExpert``: k = 5 over every demonstration
+    state, two queries of 128 states per update) with the project's KD-tree against scipy's
+    default build, alternating, on demonstration states plus Gaussian noise of 0, 0.1 and 0.5
+    (normalised units; a replay minibatch lies near the demonstrations early and farther away
+    as the policy explores), and check that both find the same neighbours."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from ssp_gym.policies.demos import demonstrations
+    from ssp_gym.policies.dex import DemoExpert
+
+    with tempfile.TemporaryDirectory(prefix="bench-dex-knn-") as tmp:
+        expert = DemoExpert.from_demonstrations(demonstrations(env_id, demos, root=tmp))
+    data = expert.tree.data
+    trees = {"scipy default": cKDTree(data), "project": expert.tree}
+    rng = np.random.default_rng(0)
+    print(f"{env_id}: {data.shape[0]} demonstration states of {data.shape[1]} dims; ms per "
+          "update (2 x 128 queries), best / median over repeats")
+    for noise in (0.0, 0.1, 0.5):
+        q = data[rng.integers(0, len(data), 256)] + rng.normal(0, noise, (256, data.shape[1]))
+        times: dict[str, list[float]] = {k: [] for k in trees}
+        for _ in range(repeats):
+            for name, tree in trees.items():
+                t0 = time.perf_counter()
+                tree.query(q[:128], k=5)
+                tree.query(q[128:], k=5)
+                times[name].append(1e3 * (time.perf_counter() - t0))
+        ref, new = (t.query(q, k=5) for t in trees.values())
+        same = bool(np.array_equal(ref[1], new[1]) and np.array_equal(ref[0], new[0]))
+        a, b = times["scipy default"], times["project"]
+        print(f"noise {noise:3.1f}: scipy default {min(a):6.2f} / {statistics.median(a):6.2f}, "
+              f"project {min(b):6.2f} / {statistics.median(b):6.2f}, speed-up "
+              f"{min(a) / min(b):4.2f} / {statistics.median(a) / statistics.median(b):4.2f}; "
+              f"identical neighbours and distances: {same}")
+
+
 def _run(code_root: Path, what: str, args: argparse.Namespace, n_envs: int = 1
          ) -> tuple[float, float]:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", what, "--env", args.env,
@@ -123,10 +161,15 @@ def main() -> None:
     parser.add_argument("--n-envs", type=int, nargs="+", default=[1])
     parser.add_argument("--vec-env", choices=["subproc", "dummy"], default="subproc")
     parser.add_argument("--compare", metavar="REV", default=None)
+    parser.add_argument("--knn", action="store_true",
+                        help="time the expert's neighbour search alone (see knn_speed)")
     parser.add_argument("--worker", choices=["scripted", "dex"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     if min(args.steps, args.demos, args.repeats, *args.n_envs) < 1:
         raise SystemExit("--steps, --demos, --repeats and --n-envs must be >= 1")
+    if args.knn:
+        knn_speed(args.env, args.demos, args.repeats)
+        return
     if args.worker == "scripted":
         print(json.dumps(scripted_seconds(args.env, args.steps)))
         return

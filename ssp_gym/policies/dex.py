@@ -125,8 +125,8 @@ class DemoExpert:
         self.k = min(int(k), s.shape[0])
         self.actions = a
         # sliding-midpoint splits without shrinking the boxes to the data: the same exact
-        # neighbours, found 1.2 to 2.3x faster for these 18-D demonstration states than with
-        # the default median splits (README "Measured")
+        # neighbours, found 1.2 to 2.8x faster for these 16- to 18-D demonstration states than
+        # with the default median splits (benchmarks/bench_dex.py --knn)
         self.tree = cKDTree((s - self.mean) / self.std, balanced_tree=False, compact_nodes=False)
 
     @classmethod
