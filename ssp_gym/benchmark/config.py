@@ -30,6 +30,11 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     dp = 20000
     dex = 100000
 
+    [algo_kwargs.sac]                   # constructor keywords of a trained algorithm
+    train_freq = 100                    # (train_policy's algo_kwargs), e.g. the original DEX
+    gradient_steps = 40                 # code base's schedule for every agent; part of the
+                                        # training's cache key
+
     [recovery_demos]                    # recovery demonstrations of the imitation learners
     dp = 100                            # (ssp_gym.policies.demos.recovery_demonstrations) on
                                         # top of `demos`, on every task; unset: the per-task
@@ -181,6 +186,7 @@ CONFIG_SCHEMA: dict[str, Any] = {
     "workers": _int_at_least(0),
     "budgets": _table,
     "recovery_demos": _table,
+    "algo_kwargs": _table,
     "filter": _table,
     "clf": _table,
     "task_space": _table,
@@ -257,6 +263,11 @@ def check_config_table(data: Any, source: str = "benchmark config") -> None:
                              f"steps of {algo}), got {steps!r}")
     from ssp_gym.policies.demos import RECOVERY_ALGOS
 
+    for algo, kwargs in data.get("algo_kwargs", {}).items():
+        if algo not in TRAINED_POLICIES or not isinstance(kwargs, dict):
+            raise ValueError(f"{source}: algo_kwargs.{algo} must be a table of keyword "
+                             f"arguments of a trained policy {list(TRAINED_POLICIES)}, got "
+                             f"{kwargs!r}")
     for algo, count in data.get("recovery_demos", {}).items():  # a count for every task
         if algo not in RECOVERY_ALGOS:
             raise ValueError(f"{source}: recovery_demos.{algo}: only the imitation learners "
@@ -316,6 +327,7 @@ class BenchmarkConfig:
     budgets: dict[str, int] = field(default_factory=lambda: {"dp": 20_000, "dex": 100_000,
                                                              "bc": 4_000})
     recovery_demos: dict[str, int] = field(default_factory=dict)
+    algo_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
     filter: dict[str, Any] = field(default_factory=dict)
     clf: dict[str, Any] = field(default_factory=dict)
     task_space: dict[str, Any] = field(default_factory=dict)

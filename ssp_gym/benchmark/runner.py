@@ -100,7 +100,7 @@ def train_unit(unit: dict[str, Any]) -> dict[str, Any]:
         recovery_demos=unit.get("recovery_demos", 0), seed=unit["seed"], out=unit["dir"],
         eval_every=0, checkpoint_every=0, final_episodes=0,
         demo_root=unit["root"], progress=False, threads=1, resume_every=RESUME_EVERY,
-        resume="auto",
+        resume="auto", algo_kwargs=unit.get("algo_kwargs"),
     )
     return {"policy_path": str(Path(unit["dir"]) / "policy.pt"), "seconds": res.wall_seconds,
             "seconds_per_10k_steps": res.seconds_per_10k_steps}
@@ -310,10 +310,14 @@ def run_benchmark(
     # 1: demonstrations for the policies still to train
     units = _train_units(cfg, out)
     run.cached["adopted"] = adopt_trained(units, reuse)
-    todo_train = [u for u in units.values() if not _train_done(u)]
+    grid = _grid(cfg, out, units)
+    # a policy is trained only for cells still to evaluate: a run resumed from its cell files
+    # alone (e.g. committed without the policies) trains nothing it does not need
+    needed = {(c["task"], c["algo"], c["seed"]) for c, cached in grid if cached is None}
+    todo_train = [u for k, u in units.items() if not _train_done(u) and k in needed]
     collect = [{"for": "train", "env_id": env_id(t), "demos": cfg.demos, "root": root}
                for t in cfg.tasks if any(u["env_id"] == env_id(t) for u in todo_train)]
-    run.cached["train"] = len(units) - len(todo_train)
+    run.cached["train"] = sum(map(_train_done, units.values()))
     run.computed.update(collect=0, train=0, evaluate=0)
 
     # 2 + 3 + 4: trainings, evaluation cells and the path experiment in one pool; a cell whose
@@ -322,7 +326,6 @@ def run_benchmark(
     ready: list[dict[str, Any]] = []
     waiting: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
     training = {(u["env_id"], u["algo"], u["seed"]) for u in todo_train}
-    grid = _grid(cfg, out, units)
     for cell, cached in grid:
         if cached is not None:
             results.append(cached)
@@ -410,6 +413,8 @@ def _train_units(cfg: BenchmarkConfig, out: Path) -> dict[tuple[str, str, int], 
                 recovery = cfg.recovery_count(algo, task)
                 if recovery:  # absent at 0: the keys of such units stay as they were
                     unit["recovery_demos"] = recovery
+                if cfg.algo_kwargs.get(algo):  # (absent when none: the same keys)
+                    unit["algo_kwargs"] = dict(cfg.algo_kwargs[algo])
                 if algo == "dp":  # the file records how the DP acts on gripper events
                     from ssp_gym.policies.diffusion import DiffusionConfig
 
@@ -542,8 +547,9 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str],
 
     Returns ``{"train": [...], "cells": {...}, "paths": ...}``: per training unit its name,
     ``state`` (``"done"``, ``"running or cut off"`` with the step of its saved state, ``"not
-    started"``, or ``"done in DIR"`` for a policy a ``reuse`` directory holds, which the run
-    copies) and ``step`` / ``steps``; the evaluation cells done, to do, and waiting for a
+    started"``, ``"done in DIR"`` for a policy a ``reuse`` directory holds, which the run
+    copies, or ``"not needed ..."`` when every cell of the policy is done) and ``step`` /
+    ``steps``; the evaluation cells done, to do, and waiting for a
     policy; whether the path experiment is done (``None`` when the profile has none).
     """
     from ssp_gym.policies.resume import RESUME_FILE, ResumeStateError, read_progress
@@ -551,13 +557,17 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str],
     out = Path(out)
     dirs = _reuse_dirs(reuse)
     units = _train_units(cfg, out)
+    grid = _grid(cfg, out, units)
+    needed = {(c["task"], c["algo"], c["seed"]) for c, cached in grid if cached is None}
     train = []
-    for unit in units.values():
+    for key, unit in units.items():
         row = {"unit": Path(unit["dir"]).name, "steps": unit["steps"], "step": 0,
                "state": "not started"}
         state_file = Path(unit["dir"]) / RESUME_FILE
         if _train_done(unit):
             row.update(state="done", step=unit["steps"])
+        elif key not in needed:
+            row["state"] = "not needed (its cells are done)"
         elif (src := _reusable(unit, dirs)) is not None:
             row.update(state=f"done in {src.parent.parent}", step=unit["steps"])
         elif state_file.is_file():
@@ -570,7 +580,7 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str],
     trained = {k for k, u, row in zip(units, units.values(), train, strict=True)
                if row["state"].startswith("done")}
     cells = {"done": 0, "todo": 0, "waiting": 0}
-    for cell, cached in _grid(cfg, out, units):
+    for cell, cached in grid:
         if cached is not None:
             cells["done"] += 1
         elif cell["algo"] in cfg.trained_policies and (

@@ -23,7 +23,9 @@ SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "write_results.py"
 def _tiny(**changes):
     cfg = load_config("table2")
     base = dict(tasks=["NeedleReach"], policies=["clf", "bc", "sac"], seeds=[0], rollouts=2,
-                demos=3, budgets={"bc": 20, "sac": 120}, workers=1)
+                demos=3, budgets={"bc": 20, "sac": 120}, workers=1,
+                algo_kwargs={"sac": {"train_freq": 50, "gradient_steps": 20,
+                                     "learning_starts": 50}})
     base.update(changes)
     return dataclasses.replace(cfg, **base)
 
@@ -42,6 +44,12 @@ def test_table2_profile_is_zone_free_and_shares_the_full_profiles_trainings(tmp_
     for other in (t2, load_config("random_zones")):
         a = _train_units(other, tmp_path)
         assert len(shared) == 24 and all(a[k]["key"] == b[k]["key"] for k in shared)
+    assert t2.algo_kwargs["sac"] == {"train_freq": 100, "gradient_steps": 40}
+    from ssp_gym.benchmark import BenchmarkConfig
+
+    for bad in ({"clf": {"x": 1}}, {"sac": 3}):
+        with pytest.raises(ValueError, match="algo_kwargs"):
+            BenchmarkConfig.from_dict({"policies": ["sac"], "algo_kwargs": bad})
     # a trained baseline without a budget gets the training default
     cfg = dataclasses.replace(t2, budgets={"dp": 20_000, "dex": 100_000})
     assert cfg.budgets["sac"] == 100_000 and cfg.budgets["bc"] == 4_000
@@ -94,6 +102,13 @@ def test_table2_values() -> None:
 def test_zone_free_grid_trains_the_baselines_and_reuse_copies_them(tmp_path, capsys) -> None:
     first = run_benchmark(_tiny(), tmp_path / "a", progress=False)
     assert first.computed["train"] == 2  # bc and sac
+    # [algo_kwargs] reach the algorithm (and its training's key)
+    sac_dir = tmp_path / "a" / "policies" / "sac-NeedleReach-s0"
+    assert json.loads((sac_dir / "summary.json").read_text())["algo_kwargs"] == {
+        "train_freq": 50, "gradient_steps": 20, "learning_starts": 50}
+    assert json.loads((sac_dir / "unit.json").read_text())["key"] != _train_units(
+        dataclasses.replace(_tiny(), algo_kwargs={}), tmp_path)[
+        ("SSP/NeedleReach-v0", "sac", 0)]["key"]
     rows = rollout_rows(first.cells)
     assert {r["method"] for r in rows} == {"CLF", "BC", "SAC+HER"}
     assert all(r["zone"] == "none" and r["collision"] == 0.0 and math.isinf(r["safe_margin_mm"])
@@ -115,6 +130,15 @@ def test_zone_free_grid_trains_the_baselines_and_reuse_copies_them(tmp_path, cap
     assert third.cached["adopted"] == 1 and third.computed["train"] == 1
     with pytest.raises(FileNotFoundError, match="no benchmark run there"):
         run_benchmark(_tiny(), tmp_path / "d", progress=False, reuse=[tmp_path / "nowhere"])
+    # a run kept as its cell files alone (the policies deleted) resumes without training
+    import shutil
+
+    shutil.rmtree(tmp_path / "b" / "policies")
+    st = benchmark_status(_tiny(), tmp_path / "b")
+    assert {r["state"] for r in st["train"]} == {"not needed (its cells are done)"}
+    again = run_benchmark(_tiny(), tmp_path / "b", progress=False)
+    assert again.computed["train"] == 0 and again.computed["evaluate"] == 0
+    assert [r["success"] for r in rollout_rows(again.cells)] == [r["success"] for r in rows]
 
     # write_results.py --table2: the zone-free rows with the main run's SSP rows
     main_cfg = dataclasses.replace(
