@@ -35,6 +35,9 @@ from ssp_gym.benchmark.report import (
 from ssp_gym.benchmark.runner import cached_cells
 
 HERE = Path(__file__).resolve().parent
+#: The zone shapes of the paper's main table (the bar); "none" and "random" cells have no
+#: paper row to clear.
+_PAPER_ZONES = ("cylinder", "sphere")
 
 
 def _cells(run: Path, cfg: BenchmarkConfig) -> list[dict]:
@@ -111,7 +114,7 @@ def _budgets(run: Path, cfg: BenchmarkConfig, summary: list[dict]) -> str:
         took = (f"; a training took {secs[0] / 60:.0f} to {secs[-1] / 60:.0f} min here"
                 if secs else "")
         bare = {(r["task"], r["zone"]): r["success"] for r in summary
-                if r["algo"] == algo and not r["safety"]}
+                if r["algo"] == algo and not r["safety"] and r["zone"] in _PAPER_ZONES}
         rates = ", ".join(
             f"{task} {min(v for (t, _), v in bare.items() if t == task):.2f}"
             + (f"-{max(v for (t, _), v in bare.items() if t == task):.2f}"
@@ -122,7 +125,7 @@ def _budgets(run: Path, cfg: BenchmarkConfig, summary: list[dict]) -> str:
                      f"without violation, over the zone shapes) in {rates}")
     short: dict[str, dict[str, list[str]]] = {}
     for r in summary:
-        if (r["algo"] in cfg.trained_policies and not r["safety"]
+        if (r["algo"] in cfg.trained_policies and not r["safety"] and r["zone"] in _PAPER_ZONES
                 and r["success"] < best_ssp_success(r["zone"], r["task"]) - 1e-9):
             short.setdefault(r["algo"], {}).setdefault(r["task"], []).append(r["zone"])
     text = "* **Budgets.** " + "; ".join(x[0].upper() + x[1:] for x in parts) + "."
@@ -185,6 +188,7 @@ def _mean(rows: list[dict], key: str) -> float:
 def _constraints_section(cfg: BenchmarkConfig, summary: list[dict], command: str) -> list[str]:
     """RESULTS.md's "Spatial and behavioural constraints": the ablation table, its command and
     what it shows, every number read from the run's summary."""
+    summary = [r for r in summary if r["zone"] != "none"]  # (bare only: no ablation there)
     kinds = {r["constraints"]: [x for x in summary if x["constraints"] == r["constraints"]]
              for r in summary if r["safety"]}
     if len(kinds) < 2:
@@ -282,16 +286,19 @@ def _table2_section(run: Path, main_run: Path) -> list[str]:
     main_cfg = BenchmarkConfig.from_dict(json.loads((main_run / "config.json").read_text()))
     rows = rollout_rows(_cells(run, cfg)) + rollout_rows(_cells(main_run, main_cfg))
     budgets = ", ".join(f"{k} {v}" for k, v in cfg.budgets.items() if k in cfg.trained_policies)
+    kwargs = "; ".join(f"{a}: " + ", ".join(f"{k} = {v}" for k, v in kw.items())
+                       for a, kw in cfg.algo_kwargs.items() if kw)
     return [
         "", "## Table II", "",
-        f"Produced by `ssp-gym benchmark --config benchmarks/{cfg.name}.toml --out {run} "
-        f"--reuse {main_run}` (the DP and DEX trainings are the main run's): the learning "
-        f"baselines alone in the zone-free envs, seeds {cfg.seeds} x {cfg.rollouts} episodes, "
-        f"{cfg.demos} demonstrations per task, budgets {budgets} (env steps for the RL "
-        "algorithms, gradient steps for BC and DP). The SSP rows are the main table's joint "
-        "layer, success without violation over its cylinder and sphere episodes, as the "
-        "paper's Table II takes the mean of its two zone shapes. The paper's SAC and DDPG "
-        "rows are compared with ours, which learn with HER as SurRoL's do.", "",
+        f"Produced by `ssp-gym benchmark --config benchmarks/{cfg.name}.toml --out {run}`: "
+        f"the learning baselines alone in the zone-free envs, seeds {cfg.seeds} x "
+        f"{cfg.rollouts} episodes, {cfg.demos} demonstrations per task, budgets {budgets} (env "
+        "steps for the RL algorithms, gradient steps for BC)"
+        + (f", {kwargs}" if kwargs else "") + ". The CLF, DP and DEX rows are the zone-free "
+        f"cells of {main_run}, the SSP rows its joint layer, success without violation over "
+        "its cylinder and sphere episodes, as the paper's Table II takes the mean of its two "
+        "zone shapes. The paper's SAC and DDPG rows are compared with ours, which learn with "
+        "HER as SurRoL's do.", "",
         table2(rows).rstrip("\n"), "",
     ]
 
@@ -330,7 +337,8 @@ def main() -> None:
     # the SSP rows are the joint QP's (the paper's method); the ablation has the others
     ssp = [r for r in summary if r["safety"] and r.get("constraints", "joint") == "joint"]
     collided = [r for r in ssp if r["collision"] > 0]
-    bare_collision = [r["collision"] for r in summary if not r["safety"]] or [float("nan")]
+    bare_collision = [r["collision"] for r in summary
+                      if not r["safety"] and r["zone"] != "none"] or [float("nan")]
     lines = [
         "# Benchmark results next to the paper's",
         "",
@@ -344,7 +352,8 @@ def main() -> None:
         f"{os.cpu_count()} CPU cores" + ("" if torch.cuda.is_available() else ", no GPU")
         + (f"; wall time {args.wall}" if args.wall else "") + ".",
         "",
-        f"Grid: {len(cfg.tasks)} tasks x {len(cfg.zones)} zone shapes x "
+        f"Grid: {len(cfg.tasks)} tasks x zones {', '.join(cfg.zones)}"
+        + (" (no zone: bare cells only)" if "none" in cfg.zones else "") + " x "
         f"{', '.join(cfg.policies)} x bare/SSP, seeds {cfg.seeds} x {cfg.rollouts} rollouts, "
         f"{cfg.demos} demonstrations per task; training budgets "
         + ", ".join(f"{k} {v}" for k, v in cfg.budgets.items() if k in cfg.trained_policies)
@@ -359,7 +368,7 @@ def main() -> None:
             + ")") + ". Collisions are counted at every physics substep over the 5 checked "
         "tool points.",
     ]
-    for zone in cfg.zones:
+    for zone in [z for z in cfg.zones if z in _PAPER_ZONES]:
         for task in cfg.tasks:
             rows = [r for r in ssp if r["zone"] == zone and r["task"] == task]
             if not rows:
@@ -410,6 +419,8 @@ def main() -> None:
     body = body.replace("](paths/", "](figures/")
     body = body.replace("![collision and success](figures/collision_success.png)\n", "")
     body = _drop_section(body, "## Spatial and behavioural constraints")  # written below
+    if args.table2 is not None:  # the run's own Table II lacks the baselines: written below
+        body = _drop_section(body, "## Table II")
     extra = _constraints_section(cfg, summary, args.command)
     if args.table2 is not None:
         extra += _table2_section(args.table2, run)

@@ -7,7 +7,8 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     tasks = ["NeedleReach", "NeedlePick", "GauzeRetrieve", "PegTransfer"]
     zones = ["cylinder", "sphere"]      # no-go zone shapes (the env's default zone of each),
                                         # "random": zones sampled per episode ([random_zones]),
-                                        # or "none": no zone (Table II's zone-free env)
+                                        # or "none": no zone (Table II's zone-free env;
+                                        # bare cells only)
     policies = ["clf", "dp", "dex"]     # clf, dp, dex, bc, sac, td3, ddpg (with HER), ppo,
                                         # expert, adversary
     safety = [false, true]              # without / with the SSP safety layer

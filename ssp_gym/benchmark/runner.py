@@ -206,12 +206,15 @@ def _short(task: str) -> str:
 
 
 def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
-    """Every evaluation cell of ``cfg`` (without the trained policies' paths)."""
+    """Every evaluation cell of ``cfg`` (without the trained policies' paths); the zone-free
+    setting (``"none"``) has bare cells only."""
     cells = []
     for task in cfg.tasks:
         for zone in cfg.zones:
             for algo in cfg.policies:
                 for safety, constraints in _layers(cfg):
+                    if safety and zone == "none":  # nothing to keep out: Table II's rows
+                        continue
                     for seed in cfg.seeds:
                         cell = {
                             "task": env_id(task), "zone": zone, "algo": algo, "safety": safety,

@@ -30,20 +30,21 @@ def _tiny(**changes):
     return dataclasses.replace(cfg, **base)
 
 
-def test_table2_profile_is_zone_free_and_shares_the_full_profiles_trainings(tmp_path) -> None:
+def test_table2_profile_is_zone_free_and_the_full_profile_has_its_other_rows(tmp_path) -> None:
     t2, full = load_config("table2"), load_config("full")
     assert t2.zones == ["none"] and t2.safety == [False] and not t2.paths_enabled
-    assert {"sac", "td3", "ddpg", "ppo", "bc", "dp", "dex", "clf"} == set(t2.policies)
-    cells = cell_specs(t2)
-    assert len(cells) == 4 * 8 * 3 and all(c["zone"] == "none" and not c["safety"]
-                                           for c in cells)
-    # the DP and DEX units of Table II and of the random zones have the full profile's keys,
-    # so --reuse finds them
+    assert {"sac", "td3", "ddpg", "ppo", "bc"} == set(t2.policies)
+    assert all(c["zone"] == "none" and not c["safety"] for c in cell_specs(t2))
+    # the full profile's zone-free cells are bare only: Table II's CLF / DP / DEX rows
+    cells = cell_specs(full)
+    free = [c for c in cells if c["zone"] == "none"]
+    assert len(free) == 4 * 3 * 3 and not any(c["safety"] for c in free)
+    assert len(cells) - len(free) == 4 * 2 * 3 * 4 * 3  # zones x policies x layers x seeds
+    # the random zones' DP and DEX units have the full profile's keys, so --reuse finds them
     b = _train_units(full, tmp_path)
     shared = [k for k in b if k[1] in ("dp", "dex")]
-    for other in (t2, load_config("random_zones")):
-        a = _train_units(other, tmp_path)
-        assert len(shared) == 24 and all(a[k]["key"] == b[k]["key"] for k in shared)
+    a = _train_units(load_config("random_zones"), tmp_path)
+    assert len(shared) == 24 and all(a[k]["key"] == b[k]["key"] for k in shared)
     assert t2.algo_kwargs["sac"] == {"train_freq": 100, "gradient_steps": 40}
     from ssp_gym.benchmark import BenchmarkConfig
 
@@ -51,7 +52,7 @@ def test_table2_profile_is_zone_free_and_shares_the_full_profiles_trainings(tmp_
         with pytest.raises(ValueError, match="algo_kwargs"):
             BenchmarkConfig.from_dict({"policies": ["sac"], "algo_kwargs": bad})
     # a trained baseline without a budget gets the training default
-    cfg = dataclasses.replace(t2, budgets={"dp": 20_000, "dex": 100_000})
+    cfg = dataclasses.replace(t2, budgets={})
     assert cfg.budgets["sac"] == 100_000 and cfg.budgets["bc"] == 4_000
 
 
@@ -140,19 +141,26 @@ def test_zone_free_grid_trains_the_baselines_and_reuse_copies_them(tmp_path, cap
     assert again.computed["train"] == 0 and again.computed["evaluate"] == 0
     assert [r["success"] for r in rollout_rows(again.cells)] == [r["success"] for r in rows]
 
-    # write_results.py --table2: the zone-free rows with the main run's SSP rows
+    # write_results.py --table2: the baselines with the main run's zone-free and SSP rows
     main_cfg = dataclasses.replace(
-        load_config("quick"), tasks=["NeedleReach"], zones=["sphere"], policies=["clf"],
-        pretrained=[], seeds=[0], rollouts=2, demos=3, paths={"enabled": False}, workers=1,
-        constraints=["joint"], task_space={"radius": 2.0, "demos": 20})
-    run_benchmark(main_cfg, tmp_path / "main", progress=False)
+        load_config("quick"), tasks=["NeedleReach"], zones=["sphere", "none"],
+        policies=["clf"], pretrained=[], seeds=[0], rollouts=2, demos=3,
+        paths={"enabled": False}, workers=1, constraints=["joint"],
+        task_space={"radius": 2.0, "demos": 20})
+    main_run = run_benchmark(main_cfg, tmp_path / "main", progress=False)
+    assert len(main_run.cells) == 3  # sphere bare and SSP, zone-free bare
+    assert "## Table II" in (tmp_path / "main" / "results.md").read_text()
     out = tmp_path / "RESULTS.md"
     subprocess.run([sys.executable, str(SCRIPT), str(tmp_path / "main"), "--out", str(out),
                     "--table2", str(tmp_path / "a")], check=True, capture_output=True)
     text = out.read_text()
+    assert text.count("## Table II") == 1
+    assert "NeedleReach, sphere: our best SSP row" in text and ", none:" not in text
     section = text[text.index("## Table II"):]
-    assert f"--reuse {tmp_path / 'main'}" in section
     main_rows = json.loads((tmp_path / "main" / "summary.json").read_text())
     ssp_clf = next(r for r in main_rows if r["method"] == "SSP-CLF")
+    clf = next(r for r in main_rows if r["method"] == "CLF" and r["zone"] == "none")
     assert f"| SSP-CLF | {ssp_clf['success_no_violation']:.2f} ± 0.00 (paper 0.63) |" in section
+    assert f"| CLF | {clf['success']:.2f} ± 0.00 |" in section
     assert "| SAC+HER |" in section and "| BC |" in section
+    assert "train_freq = 50, gradient_steps = 20" in section
