@@ -506,6 +506,10 @@ class DEX(AppliedActionMixin, TD3):
         aux, gamma = self.aux_weight, self.gamma
         dim = float(self.action_space.shape[0])
         critic_losses, actor_losses, distances = [], [], []
+        sources = [*critic.parameters(), *actor_params]
+        targets = [*self.critic_target.parameters(), *self.actor_target.parameters()]
+        if len(sources) != len(targets):
+            raise RuntimeError("actor/critic and their targets have different parameters")
         for _ in range(gradient_steps):
             self._n_updates += 1
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
@@ -538,8 +542,11 @@ class DEX(AppliedActionMixin, TD3):
             actor_losses.append(actor_loss.detach())
             distances.append(distance.detach().mean())
 
-            polyak_update(critic.parameters(), self.critic_target.parameters(), self.tau)
-            polyak_update(actor_params, self.actor_target.parameters(), self.tau)
+            # SB3's polyak_update as two foreach calls over all the tensors (the same
+            # elementwise operations, so the same numbers, without a Python loop per tensor)
+            with torch.no_grad():
+                torch._foreach_mul_(targets, 1.0 - self.tau)
+                torch._foreach_add_(targets, sources, alpha=self.tau)
             polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
             polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
 
