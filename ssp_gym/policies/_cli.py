@@ -105,6 +105,29 @@ def _add_dex_args(p: argparse.ArgumentParser) -> None:
                      "(KD-tree, default) or a demonstration minibatch (the original's)")
 
 
+#: PPO-Lagrangian options of ``ssp-gym train --algo ppo`` (option -> train_ppo keyword).
+_LAG_OPTIONS = {"cost_limit": "cost_limit", "lagrangian_lr": "lagrangian_lr"}
+
+
+def _add_lagrangian_args(p: argparse.ArgumentParser) -> None:
+    lag = p.add_argument_group("PPO-Lagrangian (--algo ppo only)")
+    lag.add_argument("--cost-limit", type=float, default=None,
+                     help="train PPO-Lagrangian: the reward less lambda x info['cost'], lambda "
+                     "raised by dual ascent while the mean episode cost exceeds this limit "
+                     "(colliding steps per episode; 0: none allowed)")
+    lag.add_argument("--lagrangian-lr", type=float, default=None,
+                     help="step size of the multiplier's update per rollout (default 0.05)")
+
+
+def _lagrangian_kwargs(args: argparse.Namespace) -> dict[str, object]:
+    """The PPO-Lagrangian options given on the command line (refused for other algos)."""
+    given = {field: getattr(args, opt) for opt, field in _LAG_OPTIONS.items()
+             if getattr(args, opt, None) is not None}
+    if given and args.algo != "ppo":
+        raise ValueError("--cost-limit and --lagrangian-lr only apply to --algo ppo")
+    return given
+
+
 def _dex_kwargs(args: argparse.Namespace) -> dict[str, object]:
     """The DEX overrides given on the command line (refused for other algos)."""
     given = {field: getattr(args, opt) for opt, field in _DEX_OPTIONS.items()
@@ -149,7 +172,8 @@ def train_command(summary: Mapping[str, Any]) -> str:
     for key in ("steps", "demos", "recovery_demos", "seed"):
         if summary.get(key) is not None:
             parts += ["--" + key.replace("_", "-"), str(summary[key])]
-    options = {"dp": _DP_OPTIONS, "dex": _DEX_OPTIONS}.get(str(summary["algo"]), {})
+    options = {"dp": _DP_OPTIONS, "dex": _DEX_OPTIONS, "ppo": _LAG_OPTIONS}.get(
+        str(summary["algo"]), {})
     option_of = {field: opt for opt, field in options.items()}
     extra = summary.get("algo_kwargs") or {}
     if set(extra) - set(option_of):
@@ -225,6 +249,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "TD3.load / DDPG.load / PPO.load read (dex: TD3.load)")
     _add_dp_args(p)
     _add_dex_args(p)
+    _add_lagrangian_args(p)
     p.set_defaults(func=_train)
 
     x = subparsers.add_parser(
@@ -274,7 +299,8 @@ def _train(args: argparse.Namespace) -> int:
         final_episodes=args.final_episodes, demo_root=args.demo_root,
         progress=not args.no_progress, threads=args.threads or None,
         resume_every=args.resume_every, resume=not args.no_resume, n_envs=args.n_envs,
-        vec_env=args.vec_env, algo_kwargs={**_dp_kwargs(args), **_dex_kwargs(args)} or None,
+        vec_env=args.vec_env, algo_kwargs={**_dp_kwargs(args), **_dex_kwargs(args),
+                                       **_lagrangian_kwargs(args)} or None,
     )
     print(f"wrote {res.out / 'policy.pt'} ({res.wall_seconds:.1f} s, "
           f"{res.seconds_per_10k_steps:.1f} s per 10k steps)")

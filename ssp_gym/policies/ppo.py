@@ -20,9 +20,45 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+from stable_baselines3.common.vec_env import VecEnvWrapper
+
 from ssp_gym.policies.demos import Demonstrations
 
-__all__ = ["make_ppo_vec_env", "train_ppo"]
+__all__ = ["LAGRANGIAN_KEYS", "LagrangianCostPenalty", "make_ppo_vec_env", "train_ppo"]
+
+#: ``algo_kwargs`` of :func:`train_ppo` that make it PPO-Lagrangian (not PPO's own): the cost
+#: limit per episode ``d``, the multiplier's step size and its starting value.
+LAGRANGIAN_KEYS: tuple[str, ...] = ("cost_limit", "lagrangian_lr", "lagrangian_init")
+
+
+class LagrangianCostPenalty(VecEnvWrapper):
+    """SB3 ``VecEnvWrapper`` of PPO-Lagrangian: every sub-env's reward becomes ``r - lambda c``
+    with ``c = info["cost"]`` (1 on a colliding step in the SSP envs), and the cost of each
+    finished episode is kept in ``episode_costs`` for the multiplier's update. ``lambda``
+    (``multiplier``) is set from outside: :func:`train_ppo` raises it by dual ascent after each
+    rollout, ``lambda <- max(0, lambda + lr (mean episode cost - cost_limit))``, so the policy
+    gradient of the shaped reward is that of the Lagrangian ``J_r - lambda (J_c - d)``."""
+
+    def __init__(self, venv: Any, multiplier: float = 0.0) -> None:
+        super().__init__(venv)
+        self.multiplier = float(multiplier)
+        self.episode_costs: list[float] = []
+        self._running = np.zeros(self.num_envs)
+
+    def reset(self) -> Any:
+        self._running[:] = 0.0
+        return self.venv.reset()
+
+    def step_wait(self) -> Any:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        cost = np.fromiter((float(i.get("cost", float(bool(i.get("collision", False)))))
+                            for i in infos), dtype=np.float64, count=len(infos))
+        self._running += cost
+        for i in np.flatnonzero(dones):
+            self.episode_costs.append(float(self._running[i]))
+            self._running[i] = 0.0
+        return obs, rewards - self.multiplier * cost, dones, infos
 
 
 def make_ppo_vec_env(env_id: str, nogo: Any, safety: bool, n_envs: int, seed: int) -> Any:
@@ -66,9 +102,16 @@ def train_ppo(
     evaluate: Callable[[Any, int, Callable[[int, Any], None]], None],
     progress: bool = True,
     algo_kwargs: dict[str, Any] | None = None,
+    counters: dict[str, Any] | None = None,
 ) -> Any:
     """Train PPO for ``steps`` env steps (over all sub-envs) and return its
     :class:`~ssp_gym.policies.sb3.SB3Policy`.
+
+    With ``cost_limit`` in ``algo_kwargs`` it trains PPO-Lagrangian instead: the constrained
+    RL baseline that learns from ``info["cost"]`` (:class:`LagrangianCostPenalty`; step size
+    ``lagrangian_lr``, default 0.05, starting multiplier ``lagrangian_init``, default 0). The
+    multiplier and the mean episode cost are logged (``lagrangian/*``) and the final
+    multiplier lands in ``counters["lagrange_multiplier"]``.
 
     Args:
         env_id, nogo, safety, n_envs, seed: the training env (:func:`make_ppo_vec_env`).
@@ -80,21 +123,37 @@ def train_ppo(
             log)`` (0 disables it).
         checkpoint_every: checkpoint period in env steps (0 disables it).
         progress: show a tqdm bar.
-        algo_kwargs: more PPO constructor arguments.
+        algo_kwargs: more PPO constructor arguments (and the PPO-Lagrangian keys,
+            :data:`LAGRANGIAN_KEYS`).
+        counters: filled with the training-time collisions
+            (:class:`~ssp_gym.policies.training.CollisionTally`).
     """
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm.auto import tqdm
 
     from ssp_gym.policies.sb3 import PPO_DEFAULTS, SB3Policy, make_sb3
+    from ssp_gym.policies.training import CollisionTally
 
     kwargs = dict(algo_kwargs or {})
+    lag = {k: kwargs.pop(k) for k in LAGRANGIAN_KEYS if k in kwargs}
+    if lag and "cost_limit" not in lag:
+        raise ValueError(f"{sorted(lag)} need cost_limit (PPO-Lagrangian's cost per episode)")
+    lag_lr = float(lag.get("lagrangian_lr", 0.05))
+    if lag and not (math.isfinite(float(lag["cost_limit"])) and float(lag["cost_limit"]) >= 0
+                    and lag_lr > 0 and float(lag.get("lagrangian_init", 0.0)) >= 0):
+        raise ValueError(f"PPO-Lagrangian needs cost_limit >= 0, lagrangian_lr > 0 and "
+                         f"lagrangian_init >= 0, got {lag}")
     if "n_steps" not in kwargs:
         # a short run gets one shorter rollout rather than being rounded up to a long one
         kwargs["n_steps"] = max(8, min(PPO_DEFAULTS["n_steps"], math.ceil(steps / n_envs)))
         kwargs.setdefault("batch_size", min(PPO_DEFAULTS["batch_size"],
                                             kwargs["n_steps"] * n_envs))
     env = make_ppo_vec_env(env_id, nogo, safety, n_envs, seed)
+    penalty = None
+    if lag:
+        penalty = env = LagrangianCostPenalty(env, float(lag.get("lagrangian_init", 0.0)))
     model = make_sb3("ppo", env, demos, seed=seed, tensorboard_log=str(out / "tb"), **kwargs)
+    tally = CollisionTally(n_envs)
 
     class _Callback(BaseCallback):
         def __init__(self) -> None:
@@ -103,9 +162,21 @@ def train_ppo(
             self.next_eval = eval_every
             self.next_ckpt = checkpoint_every
 
+        def _on_rollout_end(self) -> None:
+            if penalty is None or not penalty.episode_costs:
+                return
+            cost = float(np.mean(penalty.episode_costs))
+            penalty.episode_costs.clear()
+            penalty.multiplier = max(0.0, penalty.multiplier
+                                     + lag_lr * (cost - float(lag["cost_limit"])))
+            self.logger.record("lagrangian/episode_cost", cost)
+            self.logger.record("lagrangian/lambda", penalty.multiplier)
+
         def _on_step(self) -> bool:
             n = self.num_timesteps  # grows by n_envs per vector step
             self.bar.update(n - self.bar.n)
+            tally.update(self.locals["infos"], self.locals["dones"])
+            self.logger.record("train/collision_steps", tally.steps)
             if eval_every and eval_episodes and n >= self.next_eval:
                 while self.next_eval <= n:
                     self.next_eval += eval_every
@@ -130,4 +201,8 @@ def train_ppo(
         model.learn(total_timesteps=steps, callback=_Callback(), tb_log_name="ppo")
     finally:
         env.close()
+    if counters is not None:
+        counters.update(tally.as_dict(final=True))
+        if penalty is not None:
+            counters["lagrange_multiplier"] = penalty.multiplier
     return SB3Policy.from_model(model, "ppo")

@@ -104,12 +104,13 @@ def _restore_buffer(buffer: Any, state: dict[str, Any], path: Path) -> None:
 
 
 def save_training_state(model: Any, path: str | os.PathLike[str], *, settings: dict[str, Any],
-                        train_seconds: float) -> Path:
+                        train_seconds: float, counters: dict[str, int] | None = None) -> Path:
     """Write ``model``'s whole training state to ``path`` (atomically; see the module docs).
 
     Call it between rollouts, when the last episode has ended and been stored (the
     training callback does). ``settings`` identify the run; :func:`load_training_state`
-    refuses a state whose settings differ.
+    refuses a state whose settings differ. ``counters`` (integers, e.g. the training-time
+    collisions so far) are stored with it and returned by :func:`load_training_state`.
     """
     from stable_baselines3.common.save_util import recursive_getattr
 
@@ -124,6 +125,7 @@ def save_training_state(model: Any, path: str | os.PathLike[str], *, settings: d
         "n_updates": int(model._n_updates),
         "episode_num": int(model._episode_num),
         "train_seconds": float(train_seconds),
+        "counters": json.dumps({k: int(v) for k, v in (counters or {}).items()}),
         "params": model.get_parameters(),
         "variables": {name: recursive_getattr(model, name).detach().clone()
                       for name in variables},
@@ -174,7 +176,8 @@ def read_progress(path: str | os.PathLike[str]) -> dict[str, Any]:
 def load_training_state(model: Any, path: str | os.PathLike[str], *,
                         settings: dict[str, Any]) -> dict[str, Any]:
     """Restore a state written by :func:`save_training_state` into a freshly built ``model``
-    (same algorithm, env and settings); returns ``{"num_timesteps", "train_seconds"}``.
+    (same algorithm, env and settings); returns ``{"num_timesteps", "train_seconds",
+    "counters"}``.
 
     Raises :class:`ResumeStateError` if the file is unreadable or its settings differ from
     ``settings``. Reseed the env with :func:`resume_seed` afterwards; the global generators
@@ -212,4 +215,5 @@ def load_training_state(model: Any, path: str | os.PathLike[str], *,
                          rng["numpy_pos"], rng["numpy_has_gauss"],
                          rng["numpy_cached_gaussian"]))
     random.setstate((rng["python_version"], tuple(int(x) for x in rng["python_state"]), None))
-    return {"num_timesteps": model.num_timesteps, "train_seconds": float(state["train_seconds"])}
+    return {"num_timesteps": model.num_timesteps, "train_seconds": float(state["train_seconds"]),
+            "counters": json.loads(state.get("counters", "{}"))}  # (absent in older states)

@@ -39,10 +39,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 from ssp_gym.policies.evaluation import ALGOS, evaluate_policy, make_env
 from ssp_gym.policies.resume import RESUME_FILE
 
-__all__ = ["DEFAULT_STEPS", "TrainResult", "train_policy"]
+__all__ = ["DEFAULT_STEPS", "CollisionTally", "TrainResult", "train_policy"]
 
 #: Default budget per algorithm: env steps (RL) or gradient steps (BC, DP).
 DEFAULT_STEPS: dict[str, int] = {
@@ -61,6 +63,37 @@ class TrainResult:
     seconds_per_10k_steps: float  # training only (periodic evaluations excluded)
     evaluations: list[dict[str, Any]] = field(default_factory=list)
     final: dict[str, Any] = field(default_factory=dict)
+    #: RL only: collisions while training (:class:`CollisionTally`), ``None`` for the
+    #: algorithms that learn offline.
+    train_collisions: dict[str, int] | None = None
+
+
+class CollisionTally:
+    """Collisions during training, counted from the training env's ``info["collision"]``:
+    colliding env steps and episodes with at least one (an episode still running when training
+    stops counts if it collided). What "safe exploration" is measured by: under the safety
+    filter both stay 0; a bare learner collides while it explores."""
+
+    def __init__(self, n_envs: int, counts: dict[str, int] | None = None) -> None:
+        self.steps = int((counts or {}).get("collision_steps", 0))
+        self.episodes = int((counts or {}).get("collision_episodes", 0))
+        self._hit = np.zeros(int(n_envs), dtype=bool)
+
+    def update(self, infos: Any, dones: Any) -> None:
+        """Count one vector step (SB3's ``locals["infos"]`` and ``locals["dones"]``)."""
+        for i, info in enumerate(infos):
+            if info.get("collision", False):
+                self.steps += 1
+                self._hit[i] = True
+        ended = np.asarray(dones, dtype=bool)
+        self.episodes += int(np.count_nonzero(self._hit & ended))
+        self._hit[ended] = False
+
+    def as_dict(self, final: bool = False) -> dict[str, int]:
+        """``{"collision_steps", "collision_episodes"}``; ``final`` adds the running episodes
+        that collided."""
+        extra = int(np.count_nonzero(self._hit)) if final else 0
+        return {"collision_steps": self.steps, "collision_episodes": self.episodes + extra}
 
 
 def _wrap(policy_or_model: Any, algo: str) -> Any:
@@ -169,6 +202,7 @@ def train_policy(
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     evaluations: list[dict[str, Any]] = []
     resumed: dict[str, Any] = {}  # filled by _train_rl when it continues a saved state
+    counters: dict[str, Any] = {}  # RL: the training-time collisions (CollisionTally)
     t0 = time.perf_counter()
     eval_seconds = [0.0]
 
@@ -193,7 +227,7 @@ def train_policy(
         policy = train_ppo(env_id, nogo, safety, steps, n_envs, seed, out, data,
                            eval_every=eval_every, eval_episodes=eval_episodes,
                            checkpoint_every=checkpoint_every, evaluate=evaluate,
-                           progress=progress, algo_kwargs=algo_kwargs)
+                           progress=progress, algo_kwargs=algo_kwargs, counters=counters)
     else:
         settings = {"algo": algo, "env_id": env_id, "nogo": nogo, "safety": safety,
                     "steps": steps, "demos": demos, "seed": seed,
@@ -205,7 +239,7 @@ def train_policy(
                            eval_episodes, checkpoint_every, demo_root, progress,
                            algo_kwargs or {}, evaluate, resume_every, resume, settings,
                            evaluations, resumed, lambda: time.perf_counter() - t0
-                           - eval_seconds[0])
+                           - eval_seconds[0], counters)
     wall = time.perf_counter() - t0 + resumed.get("train_seconds", 0.0)
     train_wall = wall - eval_seconds[0]  # periodic evaluations are not training time
     policy.save(out / "policy.pt")
@@ -221,12 +255,18 @@ def train_policy(
         "final_evaluation": final, "algo_kwargs": algo_kwargs or {},
         "resumed_at_step": resumed.get("num_timesteps"),
     }
+    train_collisions = ({k: v for k, v in counters.items() if k.startswith("collision")}
+                        if counters else None)
+    if train_collisions is not None:  # RL only: the training env's collisions
+        summary["train_collisions"] = train_collisions
+    if "lagrange_multiplier" in counters:
+        summary["lagrange_multiplier"] = counters["lagrange_multiplier"]
     if recovery_demos:  # absent when 0, as in the summaries written before the option
         summary["recovery_demos"] = recovery_demos
     (out / "evaluations.json").write_text(json.dumps(evaluations, indent=1))
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     (out / RESUME_FILE).unlink(missing_ok=True)  # the run is complete and written
-    return TrainResult(policy, out, wall, per_10k, evaluations, final)
+    return TrainResult(policy, out, wall, per_10k, evaluations, final, train_collisions)
 
 
 def _train_offline(
@@ -296,7 +336,7 @@ def _train_rl(
     out: Path, eval_every: int, eval_episodes: int, checkpoint_every: int, demo_root: Any,
     progress: bool, kwargs: dict[str, Any], evaluate: Any, resume_every: int,
     resume: bool | Literal["auto"], settings: dict[str, Any], evaluations: list[dict[str, Any]],
-    resumed: dict[str, Any], train_seconds: Any,
+    resumed: dict[str, Any], train_seconds: Any, counters: dict[str, Any],
 ) -> Any:
     import warnings
 
@@ -345,6 +385,8 @@ def _train_rl(
             out / "evaluations.json").is_file() else []
         evaluations.extend(row for row in old if row.get("step", 0) <= done)
 
+    tally = CollisionTally(n_envs, resumed.get("counters"))
+
     class _Callback(BaseCallback):
         def __init__(self) -> None:
             super().__init__()
@@ -361,7 +403,8 @@ def _train_rl(
             if (resume_every and self.episode_ended and n > done and n >= self.next_save
                     and n < steps):
                 save_training_state(self.model, state_file, settings=settings,
-                                    train_seconds=base_seconds + train_seconds())
+                                    train_seconds=base_seconds + train_seconds(),
+                                    counters=tally.as_dict())
                 self.next_save = (n // resume_every + 1) * resume_every
 
         def _on_step(self) -> bool:
@@ -369,6 +412,8 @@ def _train_rl(
             # several envs: a save point needs every env at an episode end
             self.episode_ended = bool(self.locals["dones"].all())
             self.bar.update(self.n_envs)
+            tally.update(self.locals["infos"], self.locals["dones"])
+            self.logger.record("train/collision_steps", tally.steps)
 
             def crossed(period: int) -> bool:  # n passed a multiple of period on this step
                 return n // period > (n - self.n_envs) // period
@@ -390,5 +435,6 @@ def _train_rl(
 
     model.learn(total_timesteps=steps - done, callback=_Callback(), tb_log_name=algo,
                 reset_num_timesteps=not done)
+    counters.update(tally.as_dict(final=True))
     env.close()
     return SB3Policy.from_model(model, algo)

@@ -44,13 +44,14 @@ def test_state_round_trip_is_exact(reach_demos: Demonstrations, tmp_path: Path,
     a = _model(reach_demos, algo)
     a.learn(250)  # stops at the budget, not at the end of the training round
     path = save_training_state(a, tmp_path / RESUME_FILE, settings=SETTINGS,
-                               train_seconds=12.5)
+                               train_seconds=12.5, counters={"collision_steps": 3})
     draws_a = (np.random.rand(4), torch.rand(4), random.random())
 
     b = _model(reach_demos, algo, seed=7)  # other seed: every value must come from the file
     info = load_training_state(b, path, settings=SETTINGS)
     draws_b = (np.random.rand(4), torch.rand(4), random.random())
-    assert info == {"num_timesteps": 250, "train_seconds": 12.5}
+    assert info == {"num_timesteps": 250, "train_seconds": 12.5,
+                    "counters": {"collision_steps": 3}}
     assert (b.num_timesteps, b._n_updates, b._episode_num) == (
         a.num_timesteps, a._n_updates, a._episode_num)
     assert a._n_updates > 0
