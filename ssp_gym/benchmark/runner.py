@@ -209,6 +209,9 @@ def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
     """Every evaluation cell of ``cfg`` (without the trained policies' paths); the zone-free
     setting (``"none"``) has bare cells only."""
     cells = []
+    # rollout 0's trajectory is kept for the policy the trajectory figure shows (the CLF
+    # follower when the grid has it), not for every cell: it is half of a cell file
+    shown = "clf" if "clf" in cfg.policies else cfg.policies[0]
     for task in cfg.tasks:
         for zone in cfg.zones:
             for algo in cfg.policies:
@@ -220,7 +223,7 @@ def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
                             "task": env_id(task), "zone": zone, "algo": algo, "safety": safety,
                             "seed": seed, "rollouts": cfg.rollouts,
                             "filter": dict(cfg.filter) if safety else {},
-                            "record": True,  # rollout 0's trajectory, for the figures
+                            "record": algo == shown and zone != "none",
                         }
                         if safety:
                             cell["constraints"] = constraints
@@ -258,9 +261,10 @@ def _read_json(path: Path) -> Any:
         return None  # missing or half-written: recompute
 
 
-def _write_json(path: Path, data: Any) -> None:
+def _write_json(path: Path, data: Any, compact: bool = False) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=float))
+    tmp.write_text(json.dumps(data, default=float, **(
+        {"separators": (",", ":")} if compact else {"indent": 1})))
     os.replace(tmp, path)  # atomic: an interrupted write leaves no half file behind
 
 
@@ -380,7 +384,7 @@ def run_benchmark(
                     sched.submit("evaluate", eval_unit, cell)
             elif stage == "evaluate":
                 result["key"] = unit["key"]
-                _write_json(Path(unit["file"]), result)
+                _write_json(Path(unit["file"]), result, compact=True)  # (kept in the repo)
                 results.append(result)
             else:
                 paths_result = result["result"]
