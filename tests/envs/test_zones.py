@@ -115,7 +115,11 @@ def test_parse_forms() -> None:
     assert [type(z).__name__ for z in zones] == ["SphereZone", "CylinderZone", "CylinderZone"]
     rebuilt = parse_nogo([z.to_dict() for z in zones], START, TARGET)
     for a, b in zip(zones, rebuilt):
-        assert a.to_dict() == b.to_dict()
+        da, db = a.to_dict(), b.to_dict()
+        assert da.keys() == db.keys()
+        for key, value in da.items():  # (normalising a unit axis again may move its last bit)
+            want = pytest.approx(value, rel=0, abs=1e-15) if isinstance(value, list) else value
+            assert db[key] == want, key
     p = np.array([[0.0, 0.0, 0.105]])
     assert min_signed_distance(zones, p) == pytest.approx(-0.005)
     assert min_signed_distance([], p) == math.inf
