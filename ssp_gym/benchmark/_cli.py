@@ -40,6 +40,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="another run's directory: trained policies it finished with the same "
                    "settings are copied into OUT instead of trained again (repeatable; e.g. "
                    "the Table II profile with --reuse runs/benchmark-full)")
+    p.add_argument("--no-train", action="store_true",
+                   help="train nothing: evaluate only the cells whose policies are trained "
+                   "(e.g. at the end of a sitting, before committing the cells)")
     p.add_argument("--status", action="store_true",
                    help="run nothing: print what OUT holds of the profile (trainings done or "
                    "at which step, cells done and to do)")
@@ -57,7 +60,8 @@ def _benchmark(args: argparse.Namespace) -> int:
     if args.status:
         return _status(cfg, out, args.reuse)
     run = run_benchmark(cfg, out, backend=args.backend, workers=args.workers,
-                        address=args.address, progress=not args.no_progress, reuse=args.reuse)
+                        address=args.address, progress=not args.no_progress, reuse=args.reuse,
+                        train=not args.no_train)
     print(main_table(summarise(rollout_rows(run.cells))))
     done = ", ".join(f"{k} {v}" for k, v in run.computed.items() if v)
     reused = ", ".join(f"{k} {v}" for k, v in run.cached.items() if v and k != "adopted")

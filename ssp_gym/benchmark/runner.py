@@ -278,6 +278,7 @@ def run_benchmark(
     progress: bool = True,
     report: bool = True,
     reuse: Sequence[str | os.PathLike[str]] = (),
+    train: bool = True,
 ) -> BenchmarkRun:
     """Run (or resume) the whole profile into ``out`` and write the report.
 
@@ -295,6 +296,9 @@ def run_benchmark(
             copied into ``out`` instead of trained again (:func:`adopt_trained`), so a profile
             that shares trainings with another (Table II with the full profile) needs not
             repeat them while keeping its own report files.
+        train: ``False``: train nothing; evaluate the cells whose policies are trained and
+            leave the others (``run.computed["skipped"]``), e.g. at the end of a sitting,
+            so that what was trained is evaluated and kept.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -322,6 +326,9 @@ def run_benchmark(
     # alone (e.g. committed without the policies) trains nothing it does not need
     needed = {(c["task"], c["algo"], c["seed"]) for c, cached in grid if cached is None}
     todo_train = [u for k, u in units.items() if not _train_done(u) and k in needed]
+    untrained = {k for k in needed if k in units and not _train_done(units[k])}
+    if not train:
+        todo_train = []
     collect = [{"for": "train", "env_id": env_id(t), "demos": cfg.demos, "root": root}
                for t in cfg.tasks if any(u["env_id"] == env_id(t) for u in todo_train)]
     run.cached["train"] = sum(map(_train_done, units.values()))
@@ -333,14 +340,19 @@ def run_benchmark(
     ready: list[dict[str, Any]] = []
     waiting: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
     training = {(u["env_id"], u["algo"], u["seed"]) for u in todo_train}
+    skipped = 0
     for cell, cached in grid:
         if cached is not None:
             results.append(cached)
+        elif not train and (cell["task"], cell["algo"], cell["seed"]) in untrained:
+            skipped += 1  # its policy is not trained, and this run trains nothing
         elif (cell["task"], cell["algo"], cell["seed"]) in training:
             waiting.setdefault((cell["task"], cell["algo"], cell["seed"]), []).append(cell)
         else:
             ready.append(cell)
     run.cached["evaluate"] = len(results)
+    if skipped:
+        run.computed["skipped"] = skipped
     # the barrier's demonstrations of the tasks whose behavioural / joint cells are still to run
     collect += _barrier_units(cfg, out, {c["task"] for c in [*ready, *sum(waiting.values(), [])]
                                          if "task_space" in c})

@@ -129,6 +129,11 @@ def test_zone_free_grid_trains_the_baselines_and_reuse_copies_them(tmp_path, cap
     other = _tiny(budgets={"bc": 21, "sac": 120})
     third = run_benchmark(other, tmp_path / "c", progress=False, reuse=[tmp_path / "a"])
     assert third.cached["adopted"] == 1 and third.computed["train"] == 1
+    # --no-train: evaluate what is trained, skip the rest
+    lean = run_benchmark(other, tmp_path / "f", progress=False, train=False)
+    assert lean.computed["train"] == 0 and lean.computed["skipped"] == 2  # bc and sac
+    assert [r["method"] for r in rollout_rows(lean.cells)] == ["CLF", "CLF"]
+    assert not (tmp_path / "f" / "policies" / "sac-NeedleReach-s0" / "policy.pt").exists()
     with pytest.raises(FileNotFoundError, match="no benchmark run there"):
         run_benchmark(_tiny(), tmp_path / "d", progress=False, reuse=[tmp_path / "nowhere"])
     # a run kept as its cell files alone (the policies deleted) resumes without training
