@@ -329,7 +329,7 @@ def table2(rows: Sequence[dict[str, Any]]) -> str:
         name = (method_name(algo[4:], True) if algo.startswith("ssp-")
                 else _ALGO_NAMES.get(algo, algo.upper()))
         key = "success_no_violation" if algo.startswith("ssp-") else "success"
-        cells, means, count = [name], [], ""
+        cells, means, counts = [name], [], []
         for task in TASK_ORDER:
             group = groups.get((algo, task))
             paper = PAPER_TABLE2.get((paper_name, task)) if paper_name else None
@@ -341,9 +341,11 @@ def table2(rows: Sequence[dict[str, Any]]) -> str:
             means.append(float(v.mean()))
             cells.append(f"{v.mean():.2f} ± {v.std():.2f}{note}")
             count = f"{len(v)} × {len(group) // len(v)}"
+            if count not in counts:  # (several when the tasks have different seed counts)
+                counts.append(count)
         cells.append(f"{np.mean(means):.2f}" if len(means) == len(TASK_ORDER) else "-")
         agg = PAPER_TABLE2_AGGREGATE.get(paper_name) if paper_name else None
-        cells += [f"{agg[0]:.2f}" if agg else "-", count]
+        cells += [f"{agg[0]:.2f}" if agg else "-", " / ".join(counts)]
         lines.append("| " + " | ".join(cells) + " |")
     for paper_name in TABLE2_PAPER_ONLY:
         cells = [f"{paper_name} (paper only)"]
