@@ -4,8 +4,9 @@ the hot path cannot silently change trajectories.
 
 "Reproduce" is to 1e-12 (absolute; metres, radians), not bit for bit: numpy picks its SIMD
 kernels by CPU, and the same code gives observations up to 1.6e-15 apart on an AVX2 machine
-(numpy 2.4.6, X86_V3) and on the machine that recorded the arrays. A changed trajectory differs by many orders of
-magnitude more, and the collision and carrying flags (0 or 1) can only match exactly."""
+(numpy 2.4.6, X86_V3) and on the machine that recorded the arrays. A changed trajectory
+differs by many orders of magnitude more, and the collision and carrying flags (0 or 1) can
+only match exactly."""
 
 from __future__ import annotations
 
