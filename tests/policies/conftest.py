@@ -15,8 +15,12 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="session")
 def demo_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A Minari root private to the test session."""
-    return tmp_path_factory.mktemp("minari")
+    """A Minari root private to the test session, holding :func:`reach_demos`' ten NeedleReach
+    demonstrations from the start: a test that asks for fewer then reads those instead of
+    collecting a smaller dataset that a later ``reach_demos`` could not use."""
+    root = tmp_path_factory.mktemp("minari")
+    demonstrations("SSP/NeedleReach-v0", 10, root=root)
+    return root
 
 
 @pytest.fixture(scope="session")
