@@ -39,7 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--reuse", action="append", default=[], metavar="DIR",
                    help="another run's directory: trained policies it finished with the same "
                    "settings are copied into OUT instead of trained again (repeatable; e.g. "
-                   "the Table II profile with --reuse runs/benchmark-full)")
+                   "the random_zones profile with --reuse benchmarks/full_run)")
     p.add_argument("--no-train", action="store_true",
                    help="train nothing: evaluate only the cells whose policies are trained "
                    "(e.g. at the end of a sitting, before committing the cells)")

@@ -294,8 +294,8 @@ def run_benchmark(
         reuse: other run directories: a policy one of them finished under the same training
             key (same task, algorithm, seed, budget, demonstrations and package version) is
             copied into ``out`` instead of trained again (:func:`adopt_trained`), so a profile
-            that shares trainings with another (Table II with the full profile) needs not
-            repeat them while keeping its own report files.
+            that shares trainings with another (the random zones with the full profile) need
+            not repeat them while keeping its own report files.
         train: ``False``: train nothing; evaluate the cells whose policies are trained and
             leave the others (``run.computed["skipped"]``), e.g. at the end of a sitting,
             so that what was trained is evaluated and kept.
@@ -596,8 +596,7 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str],
             except ResumeStateError:
                 row["state"] = "unreadable state (will start afresh)"
         train.append(row)
-    trained = {k for k, u, row in zip(units, units.values(), train, strict=True)
-               if row["state"].startswith("done")}
+    trained = {k for k, row in zip(units, train, strict=True) if row["state"].startswith("done")}
     cells = {"done": 0, "todo": 0, "waiting": 0}
     for cell, cached in grid:
         if cached is not None:

@@ -119,22 +119,26 @@ def _add_lagrangian_args(p: argparse.ArgumentParser) -> None:
                      help="step size of the multiplier's update per rollout (default 0.05)")
 
 
+def _given_options(args: argparse.Namespace, options: Mapping[str, str], algo: str
+                   ) -> dict[str, object]:
+    """The ``options`` (option -> keyword) given on the command line; ``ValueError`` naming
+    them when ``--algo`` is not ``algo``."""
+    given = {field: getattr(args, opt) for opt, field in options.items()
+             if getattr(args, opt, None) is not None}
+    if given and args.algo != algo:
+        flags = " and ".join("--" + opt.replace("_", "-") for opt in options)
+        raise ValueError(f"{flags} only apply to --algo {algo}")
+    return given
+
+
 def _lagrangian_kwargs(args: argparse.Namespace) -> dict[str, object]:
     """The PPO-Lagrangian options given on the command line (refused for other algos)."""
-    given = {field: getattr(args, opt) for opt, field in _LAG_OPTIONS.items()
-             if getattr(args, opt, None) is not None}
-    if given and args.algo != "ppo":
-        raise ValueError("--cost-limit and --lagrangian-lr only apply to --algo ppo")
-    return given
+    return _given_options(args, _LAG_OPTIONS, "ppo")
 
 
 def _dex_kwargs(args: argparse.Namespace) -> dict[str, object]:
     """The DEX overrides given on the command line (refused for other algos)."""
-    given = {field: getattr(args, opt) for opt, field in _DEX_OPTIONS.items()
-             if getattr(args, opt, None) is not None}
-    if given and args.algo != "dex":
-        raise ValueError("--updates-per-episode and --expert-neighbours only apply to --algo dex")
-    return given
+    return _given_options(args, _DEX_OPTIONS, "dex")
 
 
 def _dp_kwargs(args: argparse.Namespace) -> dict[str, object]:

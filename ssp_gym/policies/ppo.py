@@ -125,8 +125,9 @@ def train_ppo(
         progress: show a tqdm bar.
         algo_kwargs: more PPO constructor arguments (and the PPO-Lagrangian keys,
             :data:`LAGRANGIAN_KEYS`).
-        counters: filled with the training-time collisions
-            (:class:`~ssp_gym.policies.training.CollisionTally`).
+        counters: gets ``"train_collisions"``, the training-time collisions
+            (:class:`~ssp_gym.policies.training.CollisionTally`), and for PPO-Lagrangian
+            ``"lagrange_multiplier"``.
     """
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm.auto import tqdm
@@ -138,9 +139,10 @@ def train_ppo(
     lag = {k: kwargs.pop(k) for k in LAGRANGIAN_KEYS if k in kwargs}
     if lag and "cost_limit" not in lag:
         raise ValueError(f"{sorted(lag)} need cost_limit (PPO-Lagrangian's cost per episode)")
+    limit = float(lag.get("cost_limit", 0.0))
     lag_lr = float(lag.get("lagrangian_lr", 0.05))
-    if lag and not (math.isfinite(float(lag["cost_limit"])) and float(lag["cost_limit"]) >= 0
-                    and lag_lr > 0 and float(lag.get("lagrangian_init", 0.0)) >= 0):
+    lag_init = float(lag.get("lagrangian_init", 0.0))
+    if not (math.isfinite(limit) and limit >= 0 and lag_lr > 0 and lag_init >= 0):
         raise ValueError(f"PPO-Lagrangian needs cost_limit >= 0, lagrangian_lr > 0 and "
                          f"lagrangian_init >= 0, got {lag}")
     if "n_steps" not in kwargs:
@@ -151,7 +153,7 @@ def train_ppo(
     env = make_ppo_vec_env(env_id, nogo, safety, n_envs, seed)
     penalty = None
     if lag:
-        penalty = env = LagrangianCostPenalty(env, float(lag.get("lagrangian_init", 0.0)))
+        penalty = env = LagrangianCostPenalty(env, lag_init)
     model = make_sb3("ppo", env, demos, seed=seed, tensorboard_log=str(out / "tb"), **kwargs)
     tally = CollisionTally(n_envs)
 
@@ -167,8 +169,7 @@ def train_ppo(
                 return
             cost = float(np.mean(penalty.episode_costs))
             penalty.episode_costs.clear()
-            penalty.multiplier = max(0.0, penalty.multiplier
-                                     + lag_lr * (cost - float(lag["cost_limit"])))
+            penalty.multiplier = max(0.0, penalty.multiplier + lag_lr * (cost - limit))
             self.logger.record("lagrangian/episode_cost", cost)
             self.logger.record("lagrangian/lambda", penalty.multiplier)
 
@@ -202,7 +203,7 @@ def train_ppo(
     finally:
         env.close()
     if counters is not None:
-        counters.update(tally.as_dict(final=True))
+        counters["train_collisions"] = tally.as_dict(final=True)
         if penalty is not None:
             counters["lagrange_multiplier"] = penalty.multiplier
     return SB3Policy.from_model(model, "ppo")

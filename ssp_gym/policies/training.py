@@ -202,7 +202,8 @@ def train_policy(
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     evaluations: list[dict[str, Any]] = []
     resumed: dict[str, Any] = {}  # filled by _train_rl when it continues a saved state
-    counters: dict[str, Any] = {}  # RL: the training-time collisions (CollisionTally)
+    counters: dict[str, Any] = {}  # RL: "train_collisions" (CollisionTally), PPO-Lagrangian:
+    # "lagrange_multiplier"
     t0 = time.perf_counter()
     eval_seconds = [0.0]
 
@@ -255,8 +256,7 @@ def train_policy(
         "final_evaluation": final, "algo_kwargs": algo_kwargs or {},
         "resumed_at_step": resumed.get("num_timesteps"),
     }
-    train_collisions = ({k: v for k, v in counters.items() if k.startswith("collision")}
-                        if counters else None)
+    train_collisions = counters.get("train_collisions")
     if train_collisions is not None:  # RL only: the training env's collisions
         summary["train_collisions"] = train_collisions
     if "lagrange_multiplier" in counters:
@@ -435,6 +435,6 @@ def _train_rl(
 
     model.learn(total_timesteps=steps - done, callback=_Callback(), tb_log_name=algo,
                 reset_num_timesteps=not done)
-    counters.update(tally.as_dict(final=True))
+    counters["train_collisions"] = tally.as_dict(final=True)
     env.close()
     return SB3Policy.from_model(model, algo)
