@@ -152,6 +152,11 @@ def _dp_kwargs(args: argparse.Namespace) -> dict[str, object]:
     return given
 
 
+#: The constructor keywords ``ssp-gym train`` can set, per algorithm (option -> keyword).
+_ALGO_OPTIONS: dict[str, Mapping[str, str]] = {
+    "dp": _DP_OPTIONS, "dex": _DEX_OPTIONS, "ppo": _LAG_OPTIONS}
+
+
 def train_command(summary: Mapping[str, Any]) -> str:
     """The ``ssp-gym train`` command line of the run whose ``summary.json`` is ``summary``.
 
@@ -176,14 +181,16 @@ def train_command(summary: Mapping[str, Any]) -> str:
     for key in ("steps", "demos", "recovery_demos", "seed"):
         if summary.get(key) is not None:
             parts += ["--" + key.replace("_", "-"), str(summary[key])]
-    options = {"dp": _DP_OPTIONS, "dex": _DEX_OPTIONS, "ppo": _LAG_OPTIONS}.get(
-        str(summary["algo"]), {})
+    algo = str(summary["algo"])
+    options = _ALGO_OPTIONS.get(algo, {})
     option_of = {field: opt for opt, field in options.items()}
     extra = summary.get("algo_kwargs") or {}
-    if set(extra) - set(option_of):
-        raise ValueError(f"the run's algo_kwargs {sorted(extra)} have no ssp-gym train option "
-                         f"(only the dp options {sorted(_DP_OPTIONS)} and the dex options "
-                         f"{sorted(_DEX_OPTIONS)} do)")
+    unknown = sorted(set(extra) - set(option_of))
+    if unknown:
+        settable = (f"--algo {algo} sets only {sorted(option_of)}" if option_of
+                    else f"--algo {algo} sets none")
+        raise ValueError(f"the run's algo_kwargs {unknown} have no ssp-gym train option "
+                         f"({settable}): a run made from Python is rerun from Python")
     for field_name, value in sorted(extra.items()):
         flag = "--" + option_of[field_name].replace("_", "-")
         if isinstance(value, bool):

@@ -430,6 +430,16 @@ def test_train_command_of_dex_updates_per_episode() -> None:
     with pytest.raises(ValueError, match="no ssp-gym train option"):
         train_command({"algo": "dex", "env_id": "SSP/PegTransfer-v0",
                        "algo_kwargs": {"tau": 0.1}})
+    # the message names the options of the run's own algorithm
+    with pytest.raises(ValueError, match=r"\['n_steps'\].*--algo ppo sets only "
+                       r"\['cost_limit', 'lagrangian_lr'\]"):
+        train_command({"algo": "ppo", "env_id": "SSP/NeedleReach-v0",
+                       "algo_kwargs": {"cost_limit": 0.0, "n_steps": 512}})
+    with pytest.raises(ValueError, match="--algo sac sets none"):
+        train_command({"algo": "sac", "env_id": "SSP/NeedleReach-v0",
+                       "algo_kwargs": {"train_freq": 100}})
+    assert train_command({"algo": "ppo", "env_id": "SSP/NeedleReach-v0",
+                          "algo_kwargs": {"cost_limit": 0.0}}).endswith("--cost-limit 0.0")
     assert main(["train", "--algo", "bc", "--env", "SSP/NeedleReach-v0",
                  "--updates-per-episode", "10"]) == 2
 
