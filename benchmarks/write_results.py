@@ -27,6 +27,7 @@ from ssp_gym.benchmark.config import BenchmarkConfig
 from ssp_gym.benchmark.paper import PAPER_MAIN, best_ssp_success, impossible_cells
 from ssp_gym.benchmark.report import (
     constraints_table,
+    method_name,
     random_zones_table,
     rollout_rows,
     table2,
@@ -282,9 +283,10 @@ def _random_zones_section(run: Path) -> list[str]:
 def _table2_section(run: Path, main_run: Path) -> list[str]:
     """RESULTS.md's "Table II": the zone-free learning baselines of a run of
     ``benchmarks/table2.toml`` and the SSP rows of the main run, next to the paper's."""
-    cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
+    cfg = _table2_config(run)
     main_cfg = BenchmarkConfig.from_dict(json.loads((main_run / "config.json").read_text()))
-    rows = rollout_rows(_cells(run, cfg)) + rollout_rows(_cells(main_run, main_cfg))
+    done, missing = cached_cells(cfg, run)
+    rows = rollout_rows(done) + rollout_rows(_cells(main_run, main_cfg))
     budgets = ", ".join(f"{k} {v}" for k, v in cfg.budgets.items() if k in cfg.trained_policies)
     kwargs = "; ".join(f"{a}: " + ", ".join(f"{k} = {v}" for k, v in kw.items())
                        for a, kw in cfg.algo_kwargs.items() if kw)
@@ -298,9 +300,38 @@ def _table2_section(run: Path, main_run: Path) -> list[str]:
         f"cells of {main_run}, the SSP rows its joint layer, success without violation over "
         "its cylinder and sphere episodes, as the paper's Table II takes the mean of its two "
         "zone shapes. The paper's SAC and DDPG rows are compared with ours, which learn with "
-        "HER as SurRoL's do.", "",
+        "HER as SurRoL's do." + _unfinished(missing, len(done), cfg.name, run), "",
         table2(rows).rstrip("\n"), "",
     ]
+
+
+def _table2_config(run: Path) -> BenchmarkConfig:
+    """The config of a Table II run: its ``config.json``, else ``benchmarks/table2.toml`` (a
+    run kept in the repository keeps its cells only)."""
+    saved = run / "config.json"
+    if saved.is_file():
+        return BenchmarkConfig.from_dict(json.loads(saved.read_text()))
+    from ssp_gym.benchmark import load_config
+
+    return load_config(str(HERE / "table2.toml"))
+
+
+def _unfinished(missing: list[str], n_done: int, name: str, run: Path) -> str:
+    """The sentence on the cells a run still lacks, per method and task ("" when complete)."""
+    if not missing:
+        return ""
+    lacking: dict[str, dict[str, int]] = {}
+    for cell in missing:  # "<algo>-<Task>-<zone>-<bare|ssp>-s<seed>-<key>.json"
+        algo, task = cell.split("-")[:2]
+        lacking.setdefault(algo, {}).setdefault(task, 0)
+        lacking[algo][task] += 1
+    listed = "; ".join(f"{method_name(a, False)}: " + ", ".join(
+        f"{t} {n}" for t, n in tasks.items()) for a, tasks in lacking.items())
+    return (f" **Unfinished: {n_done} of {n_done + len(missing)} cells** (missing seeds, by "
+            f"method and task: {listed}; a \"-\" or fewer seeds in a row below); "
+            f"`ssp-gym benchmark --config benchmarks/{name}.toml --out {run}` trains and "
+            "evaluates the rest.")
+
 
 
 def main() -> None:

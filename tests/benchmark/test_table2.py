@@ -169,3 +169,12 @@ def test_zone_free_grid_trains_the_baselines_and_reuse_copies_them(tmp_path, cap
     assert f"| CLF | {clf['success']:.2f} ± 0.00 |" in section
     assert "| SAC+HER |" in section and "| BC |" in section
     assert "train_freq = 50, gradient_steps = 20" in section
+    assert "Unfinished" not in section
+    # an unfinished Table II run is reported with what it lacks, not refused
+    next((tmp_path / "a" / "cells").glob("sac-*.json")).unlink()
+    subprocess.run([sys.executable, str(SCRIPT), str(tmp_path / "main"), "--out", str(out),
+                    "--table2", str(tmp_path / "a")], check=True, capture_output=True)
+    section = out.read_text()[out.read_text().index("## Table II"):]
+    assert "**Unfinished: 2 of 3 cells** (missing seeds, by method and task: SAC+HER: " \
+        "NeedleReach 1;" in section
+    assert "| SAC+HER |" not in section and "| BC |" in section
