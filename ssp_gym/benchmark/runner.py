@@ -21,11 +21,11 @@ itself without a new version, use a fresh ``out``):
    over seeds per row), ``results.md`` (the paper-style tables) and the PNG figures
    (:mod:`ssp_gym.benchmark.report`).
 
-Stages 2 to 4 share one pool of workers. The trainings start first; the evaluation cells that need
-no trained policy (and the path experiment) fill the workers the trainings leave free; a cell
-whose policy is still training is queued the moment that training finishes. So a sweep's last
-long training does not leave the other workers idle, and a cell's numbers are on disk as soon as
-its policy is.
+Stages 2 to 4 share one pool of workers. A free worker takes a waiting evaluation cell (or the
+path experiment) before a waiting training: first the cells that need no trained policy, then
+each trained policy's cells the moment its training finishes, ahead of the trainings still
+queued. So a cell's numbers are on disk as soon as its policy is, and a run stopped at any point
+(the end of a sitting) keeps the cells of every policy it trained.
 
 Backends: ``"local"`` (default) runs units in a pool of ``workers`` processes (spawned, one torch
 thread each; ``workers=1`` runs in this process); ``"ray"`` submits every unit as a Ray task
@@ -38,11 +38,12 @@ evaluation tasks.
 from __future__ import annotations
 
 import hashlib
+import heapq
+import itertools
 import json
 import os
 import shutil
 import time
-from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -59,6 +60,10 @@ BACKENDS: tuple[str, ...] = ("local", "ray")
 #: Env steps between saved training states of an RL unit (a cut-off DEX training loses at most
 #: this many steps plus an episode).
 RESUME_EVERY = 5_000
+#: Which waiting unit a free worker takes first (lower first): the cells and the path experiment
+#: (seconds to minutes each) before the trainings (minutes to an hour), so that every trained
+#: policy's cells are written before the next training starts.
+STAGE_PRIORITY: dict[str, int] = {"collect": 0, "evaluate": 1, "paths": 1, "train": 2}
 #: Folder of a run (under ``out``) holding the behavioural barrier's demonstrations.
 BARRIER_DEMOS = "barrier-demos"
 
@@ -140,13 +145,19 @@ class _Scheduler:
     """Runs work units on a backend and yields each as it finishes; more units can be submitted
     while it runs (an evaluation cell as soon as its policy is trained).
 
-    Units start in the order they were submitted: the trainings first, so the long units start
-    early and the short evaluation cells fill the workers they leave idle.
+    Locally, at most ``workers`` units are in flight, and a free worker takes the waiting unit
+    of the highest priority (:data:`STAGE_PRIORITY`: an evaluation cell or the path experiment
+    before a training; submission order within a stage). So a policy's cells are evaluated, and
+    their files written, as soon as it is trained, not behind every training still queued: a
+    run stopped at any point keeps the cells of every policy it finished (what a profile
+    finished over several sittings needs). Ray schedules the units it is given itself.
     """
 
     def __init__(self, backend: str, workers: int, address: str | None) -> None:
-        self.backend, self.workers = backend, workers
-        self._queue: deque[tuple[str, Callable[..., dict[str, Any]], dict[str, Any]]] = deque()
+        self.backend, self.workers = backend, max(1, int(workers))
+        self._queue: list[tuple[int, int, str, Callable[..., dict[str, Any]],
+                                dict[str, Any]]] = []  # a heap: (priority, order, ...)
+        self._order = itertools.count()
         self._pending: dict[Any, tuple[str, dict[str, Any]]] = {}
         self._pool: ProcessPoolExecutor | None = None
         self._remote: dict[Callable[..., dict[str, Any]], Any] = {}
@@ -164,9 +175,14 @@ class _Scheduler:
             if fn not in self._remote:
                 self._remote[fn] = ray.remote(num_cpus=1)(fn)
             self._pending[self._remote[fn].remote(unit)] = (stage, unit)
-        elif self.workers <= 1:
-            self._queue.append((stage, fn, unit))
-        else:
+            return
+        heapq.heappush(self._queue, (STAGE_PRIORITY.get(stage, len(STAGE_PRIORITY)),
+                                     next(self._order), stage, fn, unit))
+
+    def _start_waiting(self) -> None:
+        """Hand waiting units to free pool workers, highest priority first."""
+        while self._queue and len(self._pending) < self.workers:
+            _, _, stage, fn, unit = heapq.heappop(self._queue)
             if self._pool is None:
                 import multiprocessing as mp
 
@@ -179,16 +195,17 @@ class _Scheduler:
         """Yield ``(stage, unit, result)`` until every unit submitted so far (also those
         submitted while iterating) has finished."""
         while self._queue or self._pending:
-            if self._queue:  # serial: run the next unit here
-                stage, fn, unit = self._queue.popleft()
-                yield stage, unit, fn(unit)
-            elif self.backend == "ray":
+            if self.backend == "ray":
                 import ray
 
                 (ref,), _ = ray.wait(list(self._pending), num_returns=1)
                 stage, unit = self._pending.pop(ref)
                 yield stage, unit, ray.get(ref)
+            elif self.workers == 1:  # serial: run the next unit here
+                _, _, stage, fn, unit = heapq.heappop(self._queue)
+                yield stage, unit, fn(unit)
             else:
+                self._start_waiting()
                 done, _ = wait(self._pending, return_when=FIRST_COMPLETED)
                 for fut in done:
                     stage, unit = self._pending.pop(fut)

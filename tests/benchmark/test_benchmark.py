@@ -366,3 +366,29 @@ def test_scheduler_fills_idle_workers_and_takes_units_while_running(workers) -> 
     if workers == 1:  # in this process, in submission order
         expected = [("train", "long"), ("train", "short"), ("evaluate", "its cell")]
     assert order == expected
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [1, 2])
+def test_scheduler_evaluates_a_trained_policys_cells_before_the_next_training(workers) -> None:
+    """A free worker takes a waiting cell before a waiting training (a run stopped at any point
+    keeps the cells of every policy it trained); within a stage, submission order."""
+    from ssp_gym.benchmark.runner import _Scheduler
+
+    sched = _Scheduler("local", workers, None)
+    try:
+        sched.submit("train", _nap, {"name": "t1", "s": 3.0 if workers > 1 else 0.0})
+        sched.submit("train", _nap, {"name": "t2", "s": 0.2})
+        sched.submit("train", _nap, {"name": "t3", "s": 0.2})
+        sched.submit("evaluate", _nap, {"name": "ready cell", "s": 0.0})
+        order = []
+        for _, unit, _ in sched.finished():
+            order.append(unit["name"])
+            if unit["name"] in ("t1", "t2"):
+                sched.submit("evaluate", _nap, {"name": f"cell of {unit['name']}", "s": 0.0})
+    finally:
+        sched.close()
+    if workers == 1:
+        assert order == ["ready cell", "t1", "cell of t1", "t2", "cell of t2", "t3"]
+    else:  # the cell first, t1 and t2 side by side; t2's cell passes t3; t1 ends last
+        assert order == ["ready cell", "t2", "cell of t2", "t3", "t1", "cell of t1"]
