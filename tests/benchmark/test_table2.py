@@ -40,10 +40,13 @@ def test_table2_profile_is_zone_free_and_the_full_profile_has_its_other_rows(tmp
     free = [c for c in cells if c["zone"] == "none"]
     assert len(free) == 4 * 3 * 3 and not any(c["safety"] for c in free)
     assert len(cells) - len(free) == 4 * 2 * 3 * 4 * 3  # zones x policies x layers x seeds
-    # the random zones' DP and DEX units have the full profile's keys, so --reuse finds them
+    # the random zones take the shipped DP and DEX; with --train (no pretrained) their units
+    # have the full profile's keys, so --reuse finds them
+    rz = load_config("random_zones")
+    assert rz.pretrained == ["dp", "dex"] and not _train_units(rz, tmp_path)
     b = _train_units(full, tmp_path)
     shared = [k for k in b if k[1] in ("dp", "dex")]
-    a = _train_units(load_config("random_zones"), tmp_path)
+    a = _train_units(dataclasses.replace(rz, pretrained=[]), tmp_path)
     assert len(shared) == 24 and all(a[k]["key"] == b[k]["key"] for k in shared)
     assert t2.algo_kwargs["sac"] == {"train_freq": 100, "gradient_steps": 40}
     from ssp_gym.benchmark import BenchmarkConfig
