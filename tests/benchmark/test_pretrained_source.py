@@ -51,6 +51,11 @@ def test_shipped_policy_is_evaluated_and_nothing_trained(
     save_compact(pol, shipped_dir / "bc-NeedleReach.pt")
     third = run_benchmark(cfg, tmp_path / "out", progress=False, report=False)
     assert third.computed["evaluate"] == 1
+    # the report says where the policies came from and what the error columns are
+    run_benchmark(cfg, tmp_path / "out", progress=False)
+    head = (tmp_path / "out" / "results.md").read_text().split("## ")[0]
+    assert "training budgets: none (BC: the shipped pretrained policies)" in head
+    assert "the largest per-step L1 derivative" in head
 
 
 def test_missing_shipped_policy_and_bad_entries(
