@@ -273,8 +273,12 @@ def _random_zones_section(run: Path) -> list[str]:
         f"every episode draws {spec.count[0]} to {spec.count[1]} zones "
         f"({', '.join(spec.shapes)}, radius {spec.radius[0] * 1e3:g} to "
         f"{spec.radius[1] * 1e3:g} mm) on and near the expert's route, validated as the env "
-        "validates `nogo=`, from the episode's reset seed (the same zones for every method). "
-        f"SSP episodes with a collision: **{hits} of {len(ssp)}** (counted at every physics "
+        "validates `nogo=`, from the episode's reset seed (the same zones for every method); "
+        "each policy bare and under the joint SSP layer"
+        + (f"; {' and '.join(a.upper() for a in cfg.pretrained)} are the shipped pretrained "
+           "policies (`ssp_gym.policies.load_pretrained`, trained at the paper's budgets by "
+           "`ssp-gym make-pretrained --policies`)" if cfg.pretrained else "")
+        + f". SSP episodes with a collision: **{hits} of {len(ssp)}** (counted at every physics "
         "substep).", "",
         random_zones_table(rows).rstrip("\n"), "",
     ]

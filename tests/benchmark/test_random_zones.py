@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -102,7 +103,7 @@ def test_ssp_clf_never_collides_with_random_zones(tmp_path) -> None:
     SSP collision (counted at physics substeps)."""
     cfg = dataclasses.replace(
         load_config("random_zones"), tasks=["NeedleReach", "GauzeRetrieve"], policies=["clf"],
-        seeds=[0], rollouts=3, workers=1, task_space={"radius": 2.0, "demos": 5})
+        pretrained=[], seeds=[0], rollouts=3, workers=1, task_space={"radius": 2.0, "demos": 5})
     run = run_benchmark(cfg, tmp_path, progress=False)
     rows = rollout_rows(run.cells)
     assert len(rows) == 2 * 2 * 3
@@ -114,3 +115,14 @@ def test_ssp_clf_never_collides_with_random_zones(tmp_path) -> None:
     table = random_zones_table(rows)
     assert "| NeedleReach | SSP-CLF | 3 | 0 |" in table
     assert "## Random zones" in (tmp_path / "results.md").read_text()
+    # RESULTS.md's section (benchmarks/write_results.py --random-zones) from the same cells
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "write_results", Path(__file__).parents[2] / "benchmarks" / "write_results.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    section = "\n".join(module._random_zones_section(tmp_path))
+    assert "SSP episodes with a collision: **0 of 6**" in section
+    assert "| NeedleReach | SSP-CLF | 3 | 0 |" in section
+    assert "shipped pretrained" not in section  # this run has no DP or DEX
