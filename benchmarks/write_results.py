@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from ssp_gym.benchmark.config import BenchmarkConfig
+from ssp_gym.benchmark.config import BenchmarkConfig, load_config
 from ssp_gym.benchmark.paper import PAPER_MAIN, best_ssp_success, impossible_cells
 from ssp_gym.benchmark.report import (
     constraints_table,
@@ -315,8 +315,6 @@ def _table2_config(run: Path) -> BenchmarkConfig:
     saved = run / "config.json"
     if saved.is_file():
         return BenchmarkConfig.from_dict(json.loads(saved.read_text()))
-    from ssp_gym.benchmark import load_config
-
     return load_config(str(HERE / "table2.toml"))
 
 
@@ -335,7 +333,6 @@ def _unfinished(missing: list[str], n_done: int, name: str, run: Path) -> str:
             f"method and task: {listed}; a \"-\" or fewer seeds in a row below); "
             f"`ssp-gym benchmark --config benchmarks/{name}.toml --out {run}` trains and "
             "evaluates the rest.")
-
 
 
 def main() -> None:
