@@ -154,7 +154,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=positive_int, default=1)
     p.add_argument("--policies-dir", default=None,
                    help="folder of trained policies (<dir>/dex-<Task>-v0/policy.pt, "
-                        "<dir>/dp-<Task>-v0/policy.pt, as `ssp-gym train` writes): their "
+                        "<dir>/dp-<Task>-v0/policy.pt, as `ssp-gym train` writes, or "
+                        "<dir>/dex-<Task>.pt as shipped: ssp_gym/policies/pretrained): their "
                         "rollouts are two more coverage sources")
     p.add_argument("--coverage-confidence", type=float, default=0.95,
                    help="probability that each behaviour's coverage is >= the level (the "

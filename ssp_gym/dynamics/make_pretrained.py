@@ -19,9 +19,13 @@ For every task, with disjoint reset seeds for every data set:
    each is written to the checkpoint's ``info`` and to ``summary.json``.
 
 Learned policies (DEX, diffusion policy) are rolled out as two more fresh sources when
-``policies_dir`` holds them in the layout ``ssp-gym train`` writes
-(``<dir>/dex-<Task>-v0/policy.pt``, ``<dir>/dp-<Task>-v0/policy.pt``); the ones missing are
-listed under ``coverage_missing`` in ``summary.json``. ``coverage_only=True`` re-measures the
+``policies_dir`` holds them, in the layout ``ssp-gym train`` writes
+(``<dir>/dex-<Task>-v0/policy.pt``, ``<dir>/dp-<Task>-v0/policy.pt``) or in the shipped
+policies' (``<dir>/dex-<Task>.pt``, ``<dir>/dp-<Task>.pt``: pass ``ssp_gym/policies/pretrained``
+to measure the paper-budget policies); the ones missing are listed under ``coverage_missing`` in
+``summary.json``. Each rollout episode starts the policy afresh (``episode_start``), so a policy
+with a history (the diffusion policy's observation history and action queue) carries nothing
+over from the episode before. ``coverage_only=True`` re-measures the
 coverage of the models already in ``out_dir`` (same fresh seeds) without retraining them.
 """
 
@@ -33,6 +37,8 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 __all__ = ["FRESH_SOURCES", "make_pretrained"]
 
@@ -55,9 +61,32 @@ def policy_paths(policies_dir: str | Path | None, env_id: str) -> dict[str, Path
     if policies_dir is None:
         return {}
     name = env_id.split("/")[-1]
-    found = {src: Path(policies_dir) / f"{algo}-{name}" / "policy.pt"
-             for src, algo in POLICY_SOURCES.items()}
-    return {src: path for src, path in found.items() if path.is_file()}
+    folder = Path(policies_dir)
+    found: dict[str, Path] = {}
+    for src, algo in POLICY_SOURCES.items():
+        for path in (folder / f"{algo}-{name}" / "policy.pt",
+                     folder / f"{algo}-{name.removesuffix('-v0')}.pt"):
+            if path.is_file():
+                found[src] = path
+                break
+    return found
+
+
+class _EpisodicActor:
+    """``obs -> action`` of a policy with SB3's ``predict``, flagging the first step of each
+    episode (the collectors call :meth:`begin_episode`), so that a policy with a history starts
+    every episode afresh."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+        self._start = True
+
+    def begin_episode(self, index: int) -> None:
+        self._start = True
+
+    def __call__(self, obs: Any) -> Any:
+        start, self._start = self._start, False
+        return self.policy.predict(obs, episode_start=np.array([start]), deterministic=True)[0]
 
 
 def _collect(env_id: str, behaviour: str, n: int, seed: int, ds_id: str, common: dict[str, Any],
@@ -70,11 +99,11 @@ def _collect(env_id: str, behaviour: str, n: int, seed: int, ds_id: str, common:
     if policy_file is not None:
         from ssp_gym.policies.evaluation import load_policy
 
-        learned = load_policy(policy_file)
+        actor = _EpisodicActor(load_policy(policy_file))
         env = gym.make(env_id)
         try:
-            return collect_demonstrations(env, n, seed=seed, dataset_id=ds_id,
-                                          policy=lambda obs: learned.predict(obs)[0], **common)
+            return collect_demonstrations(env, n, seed=seed, dataset_id=ds_id, policy=actor,
+                                          **common)
         finally:
             env.close()
     if behaviour == "adversary":
