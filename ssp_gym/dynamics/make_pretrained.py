@@ -60,12 +60,14 @@ def policy_paths(policies_dir: str | Path | None, env_id: str) -> dict[str, Path
     """The trained policies of ``env_id`` found in ``policies_dir`` (see the module doc)."""
     if policies_dir is None:
         return {}
+    from ssp_gym.policies.pretrained import pretrained_file
+
     name = env_id.split("/")[-1]
     folder = Path(policies_dir)
     found: dict[str, Path] = {}
     for src, algo in POLICY_SOURCES.items():
         for path in (folder / f"{algo}-{name}" / "policy.pt",
-                     folder / f"{algo}-{name.removesuffix('-v0')}.pt"):
+                     pretrained_file(algo, env_id, folder)):
             if path.is_file():
                 found[src] = path
                 break
