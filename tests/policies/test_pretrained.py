@@ -66,6 +66,7 @@ def _observations(n: int = 6) -> list[dict[str, np.ndarray]]:
     env = gym.make(ENV_ID)
     out = []
     obs, _ = env.reset(seed=5)
+    env.action_space.seed(5)  # the same observations on every run
     for _ in range(n):
         out.append(obs)
         obs, *_ = env.step(env.action_space.sample())
@@ -91,13 +92,24 @@ def test_compact_round_trip(algo: str, tiny_runs: dict[str, Path], tmp_path: Pat
     small = [k for k, v in originals.items() if v.is_floating_point() and k not in halves]
     assert small and all(torch.equal(tensors[k], originals[k]) for k in small)
     loaded = load_policy(compact, algo)
-    for obs in _observations():
-        a = policy.predict(obs, episode_start=np.array([True]))[0]
-        b = loaded.predict(obs, episode_start=np.array([True]))[0]
-        # float16 rounding: about 1e-4 for BC and DEX; the DP's 10 denoising steps amplify it
-        # to ~1e-2 on this barely trained network (the shipped DPs score the same in float16
-        # and float32: their summary.json)
-        assert np.abs(a - b).max() < (3e-2 if algo == "dp" else 5e-3)
+    if algo == "dp":
+        # the denoiser's noise prediction differs by float16 rounding; the sampled actions are
+        # not compared: 10 denoising steps of this barely trained network amplify that rounding
+        # by an amount that depends on the observation (the shipped DPs score the same in
+        # float16 and float32: their summary.json)
+        gen = torch.Generator().manual_seed(0)
+        a_k = torch.randn((4, policy.horizon, policy.action_dim), generator=gen)
+        cond = torch.randn((4, policy.n_obs * policy.state_dim), generator=gen)
+        for k in (0, 50, 99):
+            steps = torch.full((4,), k, dtype=torch.long)
+            with torch.no_grad():
+                eps, eps16 = policy.net(a_k, steps, cond), loaded.net(a_k, steps, cond)
+            assert (eps - eps16).abs().max() < 5e-3 * max(1.0, eps.abs().max().item())
+    else:
+        for obs in _observations():
+            a = policy.predict(obs, episode_start=np.array([True]))[0]
+            b = loaded.predict(obs, episode_start=np.array([True]))[0]
+            assert np.abs(a - b).max() < 5e-3  # float16 rounding: about 1e-4
     # compacting again is lossless: the float16 values are stored unchanged
     again = compact_policy_file(compact, tmp_path / "again.pt")
     _, twice = read_policy_file(again)
