@@ -4,12 +4,16 @@ Usage::
 
     python benchmarks/safe_exploration.py [--tasks NeedleReach NeedlePick] [--zone cylinder]
         [--algos sac dex ppo_lag] [--steps 100000] [--seeds 0] [--episodes 20]
-        [--cost-limit 0] [--workers 2] [--out runs/safe-exploration]
+        [--cost-limit 0] [--store-action nominal] [--updates-per-episode 40] [--workers 2]
+        [--out runs/safe-exploration]
 
 For every task, seed and algorithm it trains on the env *with* the zone:
 
 - ``sac`` (SAC + HER) and ``dex``: once bare and once under ``SafetyFilterWrapper`` (the
-  filter is part of the environment they learn in; their buffers keep the applied action);
+  filter is part of the environment they learn in; their buffers keep the agent's nominal
+  action, ``--store-action applied`` the filter's applied one: see
+  :class:`ssp_gym.policies.dex.AppliedActionMixin` for why the nominal one is the default here);
+  SAC updates as DEX does (``--updates-per-episode`` after each 100-step episode);
 - ``ppo_lag``: PPO-Lagrangian, the constrained-RL baseline that learns from ``info["cost"]``
   without a filter (``train_policy("ppo", algo_kwargs={"cost_limit": d})``).
 
@@ -59,7 +63,8 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
         summary = json.loads(summary_file.read_text())
     final = summary["final_evaluation"]
     return {"task": job["task"], "method": job["label"],
-            "training": "under the filter" if job["safety"] else "bare", "seed": job["seed"],
+            "training": (f"under the filter ({job['algo_kwargs']['store_action']} action "
+                         "stored)" if job["safety"] else "bare"), "seed": job["seed"],
             "steps": job["steps"], **summary["train_collisions"],
             "train_episodes": job["steps"] // 100, "success": final["success"],
             "collision_rate": final["collision_rate"],
@@ -92,18 +97,32 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--cost-limit", type=float, default=0.0,
                         help="PPO-Lagrangian's cost limit (colliding steps per episode)")
+    parser.add_argument("--store-action", choices=["nominal", "applied"], default="nominal",
+                        help="under the filter, the action SAC's and DEX's replay buffers keep "
+                        "(default nominal: with the applied one SAC settles on pushing into a "
+                        "wall, README 'Measured')")
+    parser.add_argument("--updates-per-episode", type=int, default=40,
+                        help="SAC's gradient updates after each 100-step episode (40, as DEX "
+                        "and the Table II profile; 100: SB3's one per env step)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("runs/safe-exploration"))
     args = parser.parse_args()
-    if min(args.steps, args.episodes, args.workers) < 1:
-        raise SystemExit("--steps, --episodes and --workers must be >= 1")
+    if min(args.steps, args.episodes, args.workers, args.updates_per_episode) < 1:
+        raise SystemExit("--steps, --episodes, --updates-per-episode and --workers must be >= 1")
     jobs = []
     for task in args.tasks:
         for seed in args.seeds:
             for name in args.algos:
                 for label, algo, safety in SETTINGS[name]:
-                    kwargs = {"cost_limit": args.cost_limit} if name == "ppo_lag" else {}
-                    tag = f"{name}-{task}-{'filtered' if safety else 'bare'}-s{seed}"
+                    kwargs: dict[str, Any] = (
+                        {"cost_limit": args.cost_limit} if name == "ppo_lag" else {})
+                    if name == "sac":
+                        kwargs.update(train_freq=100, gradient_steps=args.updates_per_episode)
+                    mode = "bare"
+                    if safety:
+                        kwargs["store_action"] = args.store_action
+                        mode = f"filtered-{args.store_action}"
+                    tag = f"{name}-{task}-{mode}-s{seed}"
                     jobs.append({"task": task, "env_id": f"SSP/{task}-v0", "label": label,
                                  "algo": algo, "safety": safety, "nogo": args.zone,
                                  "steps": args.steps, "seed": seed, "episodes": args.episodes,
@@ -123,7 +142,8 @@ def main() -> None:
             f"`python benchmarks/safe_exploration.py --tasks {' '.join(args.tasks)} --zone "
             f"{args.zone} --algos {' '.join(args.algos)} --steps {args.steps} --seeds "
             f"{' '.join(map(str, args.seeds))} --episodes {args.episodes} --cost-limit "
-            f"{args.cost_limit:g} --out {args.out}`\n\n" + table(rows))
+            f"{args.cost_limit:g} --store-action {args.store_action} --updates-per-episode "
+            f"{args.updates_per_episode} --out {args.out}`\n\n" + table(rows))
     (args.out / "results.md").write_text(text)
     print(text)
 

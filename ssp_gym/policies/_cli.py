@@ -105,6 +105,30 @@ def _add_dex_args(p: argparse.ArgumentParser) -> None:
                      "(KD-tree, default) or a demonstration minibatch (the original's)")
 
 
+#: The off-policy algorithms' buffer option (option -> make_sb3 keyword).
+_STORE_OPTIONS = {"store_action": "store_action"}
+#: The algorithms with a replay buffer, which ``--store-action`` applies to.
+_OFF_POLICY = ("dex", "sac", "ddpg", "td3")
+
+
+def _add_store_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--store-action", choices=("applied", "nominal"), default=None,
+                   help="dex, sac, ddpg, td3 with --safety: the action the replay buffer keeps, "
+                   "the agent's nominal one (default: the filter is part of the environment it "
+                   "learns) or the filter's applied one "
+                   "(ssp_gym.policies.dex.AppliedActionMixin)")
+
+
+def _store_kwargs(args: argparse.Namespace) -> dict[str, object]:
+    """``--store-action`` when given (refused for algorithms without a replay buffer)."""
+    if getattr(args, "store_action", None) is None:
+        return {}
+    if args.algo not in _OFF_POLICY:
+        raise ValueError(f"--store-action only applies to --algo {', '.join(_OFF_POLICY)} "
+                         "(a replay buffer)")
+    return {"store_action": args.store_action}
+
+
 #: PPO-Lagrangian options of ``ssp-gym train --algo ppo`` (option -> train_ppo keyword).
 _LAG_OPTIONS = {"cost_limit": "cost_limit", "lagrangian_lr": "lagrangian_lr"}
 
@@ -154,7 +178,8 @@ def _dp_kwargs(args: argparse.Namespace) -> dict[str, object]:
 
 #: The constructor keywords ``ssp-gym train`` can set, per algorithm (option -> keyword).
 _ALGO_OPTIONS: dict[str, Mapping[str, str]] = {
-    "dp": _DP_OPTIONS, "dex": _DEX_OPTIONS, "ppo": _LAG_OPTIONS}
+    "dp": _DP_OPTIONS, "dex": {**_DEX_OPTIONS, **_STORE_OPTIONS}, "ppo": _LAG_OPTIONS,
+    **{algo: _STORE_OPTIONS for algo in ("sac", "ddpg", "td3")}}
 
 
 def train_command(summary: Mapping[str, Any]) -> str:
@@ -260,6 +285,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "TD3.load / DDPG.load / PPO.load read (dex: TD3.load)")
     _add_dp_args(p)
     _add_dex_args(p)
+    _add_store_args(p)
     _add_lagrangian_args(p)
     p.set_defaults(func=_train)
 
@@ -311,7 +337,7 @@ def _train(args: argparse.Namespace) -> int:
         progress=not args.no_progress, threads=args.threads or None,
         resume_every=args.resume_every, resume=not args.no_resume, n_envs=args.n_envs,
         vec_env=args.vec_env, algo_kwargs={**_dp_kwargs(args), **_dex_kwargs(args),
-                                       **_lagrangian_kwargs(args)} or None,
+                                       **_lagrangian_kwargs(args), **_store_kwargs(args)} or None,
     )
     print(f"wrote {res.out / 'policy.pt'} ({res.wall_seconds:.1f} s, "
           f"{res.seconds_per_10k_steps:.1f} s per 10k steps)")

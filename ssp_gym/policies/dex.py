@@ -30,7 +30,7 @@ The schedule is the original's: after each collected episode (``episode_steps``,
 env), ``updates_per_episode`` gradient updates (40) per collected episode, i.e. 0.4 updates per
 env step; ``train_freq`` and ``gradient_steps`` override it (SB3's meaning). The replay buffer is
 prefilled with the demonstrations themselves (``prefill_demos``). Under a safety filter the
-buffer keeps the applied (filtered) action (:class:`AppliedActionMixin`).
+buffer keeps the agent's nominal action, or the applied one (:class:`AppliedActionMixin`).
 """
 
 from __future__ import annotations
@@ -59,14 +59,37 @@ __all__ = ["DEX", "AppliedActionMixin", "DemoBatchSampler", "DemoExpert", "knn_r
 
 
 class AppliedActionMixin:
-    """Store the action the env really applied (``info["safety"]["action"]`` of a
-    :class:`~ssp_gym.wrappers.SafetyFilterWrapper`) instead of the agent's nominal one, so that
-    each replayed transition ``(s, a, s')`` is one the dynamics produced. Without a filter
-    nothing changes. Mix in before the SB3 off-policy class. The algorithm-level counterpart
+    """Choose which action an off-policy algorithm's buffer keeps when it learns under a
+    :class:`~ssp_gym.wrappers.SafetyFilterWrapper`: the agent's nominal one or the one the
+    filter applied (``info["safety"]["action"]``). Without a filter nothing changes. Mix in
+    before the SB3 off-policy class. With ``"applied"`` it is the algorithm-level counterpart
     of :class:`ssp_gym.wrappers.SafeHerReplayBuffer` (same conversion,
     :func:`ssp_gym.wrappers.sb3.to_policy_scale`), for algorithms such as :class:`DEX` that
     manage their own buffer.
+
+    :attr:`store_action` (set with :meth:`set_store_action`):
+
+    - ``"nominal"`` (default): the filter is part of the environment the agent learns. The
+      transition ``(s, a_nominal, s')`` is Markov (the filter is a function of the state and the
+      nominal), and the critic is fitted on exactly the actions the actor proposes.
+    - ``"applied"``: each replayed transition is one the plant's dynamics produced from the
+      stored action, so the critic learns ``Q(s, a_applied)``. Near a wall or a zone the filter
+      maps a whole region of nominal actions onto a few applied ones, so the critic never sees
+      the nominal actions the actor proposes there and extrapolates to them. An actor that
+      maximises that extrapolation can settle on pushing into a wall: SAC+HER trained 20k steps
+      under the filter on NeedleReach with its cylinder reached the goal in 0.00 of 20 held-out
+      episodes with ``"applied"`` (it pressed into a workspace corner) and 0.95 with
+      ``"nominal"`` (bare: 1.00, colliding); DEX reached 1.00 with either (README "Measured").
     """
+
+    #: ``"nominal"`` or ``"applied"`` (class docstring); set it with :meth:`set_store_action`.
+    store_action: str = "nominal"
+
+    def set_store_action(self, store: str) -> None:
+        """Choose which action the buffer keeps under a filter (class docstring)."""
+        if store not in ("applied", "nominal"):
+            raise ValueError(f"store_action must be 'applied' or 'nominal', got {store!r}")
+        self.store_action = store
 
     def _store_transition(self, replay_buffer: Any, buffer_action: np.ndarray, new_obs: Any,
                           reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]
@@ -74,7 +97,7 @@ class AppliedActionMixin:
         from ssp_gym.wrappers.sb3 import to_policy_scale
 
         space = self.action_space  # type: ignore[attr-defined]
-        for i, info in enumerate(infos):
+        for i, info in enumerate(infos if self.store_action == "applied" else ()):
             safety = info.get("safety")
             if isinstance(safety, dict) and "action" in safety:
                 buffer_action = buffer_action.copy()

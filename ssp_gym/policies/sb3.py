@@ -68,7 +68,9 @@ def make_sb3(
     ``demos`` give DEX its expert and prefilled buffer; the baselines only take their
     observation statistics from them. ``env`` may be a ``VecEnv`` of several envs (the
     baselines then do one update per collected transition, as with one env). ``overrides``
-    go to the algorithm's constructor.
+    go to the algorithm's constructor, except ``store_action`` (``"nominal"``, default, or
+    ``"applied"``; off-policy algorithms only): which action their buffer keeps under a safety
+    filter (:class:`~ssp_gym.policies.dex.AppliedActionMixin`).
     """
     from stable_baselines3 import DDPG, SAC, TD3
     from stable_baselines3.common.noise import NormalActionNoise
@@ -82,14 +84,21 @@ def make_sb3(
     if algo == "ppo":
         from stable_baselines3 import PPO
 
+        if "store_action" in overrides:
+            raise ValueError("store_action is for the off-policy algorithms (a replay buffer); "
+                             "PPO learns from its own rollouts")
+
         settings: dict[str, Any] = {**PPO_DEFAULTS, "seed": seed, "device": "cpu",
                                     "tensorboard_log": tensorboard_log,
                                     "policy_kwargs": _policy_kwargs(demos, list(net_arch))}
         settings.update(overrides)
         return PPO("MultiInputPolicy", env, **settings)
+    store_action = overrides.pop("store_action", "nominal")
     if algo == "dex":
-        return DEX(env, demos, seed=seed, tensorboard_log=tensorboard_log, net_arch=net_arch,
-                   **overrides)
+        model = DEX(env, demos, seed=seed, tensorboard_log=tensorboard_log, net_arch=net_arch,
+                    **overrides)
+        model.set_store_action(store_action)
+        return model
     m = int(np.prod(env.action_space.shape))
     common: dict[str, Any] = {
         "learning_rate": 1e-3,
@@ -112,9 +121,12 @@ def make_sb3(
         common["gradient_steps"] = n_envs  # one update per transition, as with one env
     common.update(overrides)
     base = {"sac": SAC, "ddpg": DDPG, "td3": TD3}[algo]
-    # Under a safety filter the buffer keeps the applied action (see AppliedActionMixin).
+    # Under a safety filter the buffer keeps the nominal or the applied action
+    # (AppliedActionMixin).
     cls = type(base.__name__, (AppliedActionMixin, base), {"__module__": __name__})
-    return cls("MultiInputPolicy", env, **common)
+    model = cls("MultiInputPolicy", env, **common)
+    model.set_store_action(store_action)
+    return model
 
 
 def _space_to_json(space: spaces.Space) -> dict[str, Any]:

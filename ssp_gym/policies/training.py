@@ -24,7 +24,9 @@ since the last saved state (see :mod:`ssp_gym.policies.resume` for what is and i
 identical to an uninterrupted run). BC and DP train in minutes and always start afresh.
 
 ``safety=True`` wraps the env in :class:`~ssp_gym.wrappers.SafetyFilterWrapper`: the RL agents
-then collect their experience through the filter (their buffers keep the applied action), and
+then collect their experience through the filter (their buffers keep the agent's nominal
+action, ``algo_kwargs={"store_action": "applied"}`` the filter's applied one:
+:class:`~ssp_gym.policies.dex.AppliedActionMixin`), and
 every evaluation runs filtered. BC and DP learn offline from the expert's demonstrations, so for
 them the filter only acts in the evaluations.
 """

@@ -447,9 +447,14 @@ def test_train_command_of_dex_updates_per_episode() -> None:
                        r"\['cost_limit', 'lagrangian_lr'\]"):
         train_command({"algo": "ppo", "env_id": "SSP/NeedleReach-v0",
                        "algo_kwargs": {"cost_limit": 0.0, "n_steps": 512}})
-    with pytest.raises(ValueError, match="--algo sac sets none"):
+    with pytest.raises(ValueError, match=r"--algo sac sets only \['store_action'\]"):
         train_command({"algo": "sac", "env_id": "SSP/NeedleReach-v0",
                        "algo_kwargs": {"train_freq": 100}})
+    assert train_command({"algo": "sac", "env_id": "SSP/NeedleReach-v0", "nogo": "cylinder",
+                          "safety": True, "algo_kwargs": {"store_action": "nominal"}}).endswith(
+        "--safety --store-action nominal")
+    assert main(["train", "--algo", "ppo", "--env", "SSP/NeedleReach-v0",
+                 "--store-action", "nominal"]) == 2
     assert train_command({"algo": "ppo", "env_id": "SSP/NeedleReach-v0",
                           "algo_kwargs": {"cost_limit": 0.0}}).endswith("--cost-limit 0.0")
     assert main(["train", "--algo", "bc", "--env", "SSP/NeedleReach-v0",
