@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["BEHAVIOURS", "BehaviourPolicy", "make_behaviour"]
+__all__ = ["BEHAVIOURS", "BehaviourPolicy", "WorkspaceClamp", "make_behaviour"]
 
 #: The behaviour names :func:`make_behaviour` accepts.
 BEHAVIOURS: tuple[str, ...] = ("expert", "noisy-expert", "random", "mixed")
@@ -136,10 +136,45 @@ class BehaviourPolicy:
     def _shorten(self, obs: Any, a: np.ndarray) -> np.ndarray:
         """Shorten position/yaw entries so their target stays inside the workspace."""
         now, step, lo, hi = self._limits(obs)
-        a = a.copy()
-        target = np.clip(now + step * a[:4], lo, hi)
-        a[:4] = np.where(np.isclose(target, now + step * a[:4]), a[:4], (target - now) / step)
-        return a
+        return _shorten_entries(a, now, step, lo, hi)
+
+
+def _shorten_entries(a: np.ndarray, now: np.ndarray, step: np.ndarray, lo: np.ndarray,
+                     hi: np.ndarray) -> np.ndarray:
+    """``a`` with its position/yaw entries (0..3) shortened so that ``now + step * a`` stays
+    inside ``[lo, hi]``."""
+    a = np.array(a, dtype=np.float64)
+    target = np.clip(now + step * a[:4], lo, hi)
+    a[:4] = np.where(np.isclose(target, now + step * a[:4]), a[:4], (target - now) / step)
+    return a
+
+
+class WorkspaceClamp:
+    """``clamp(obs, action)``: the action with its position and yaw entries shortened so that
+    their targets stay inside the box the env clips targets to, as the noisy expert's are (module
+    doc) and as a safety filter's wall rows keep a filtered policy's. Used to roll out a learned
+    policy as a calibration or coverage source inside the bounds' domain.
+
+    Raises:
+        ValueError: the env does not expose its workspace (``workspace_low``, ...).
+    """
+
+    def __init__(self, env: Any) -> None:
+        ws = _workspace(env.unwrapped)
+        if ws is None:
+            raise ValueError(f"{type(env.unwrapped).__name__} exposes no workspace "
+                             "(workspace_low, workspace_high, max_position_step, max_yaw_step)")
+        low, high, step, yaw_limit, yaw_step = ws
+        self.step = np.array([step, step, step, yaw_step])
+        self.lo = np.append(low, -yaw_limit)
+        self.hi = np.append(high, yaw_limit)
+
+    def __call__(self, obs: Any, action: Any) -> np.ndarray:
+        flat = np.asarray(obs["observation"] if isinstance(obs, dict) else obs,
+                          dtype=np.float64)
+        now = np.array([flat[0], flat[1], flat[2], flat[5]])
+        return _shorten_entries(np.asarray(action, dtype=np.float64).reshape(-1), now,
+                                self.step, self.lo, self.hi)
 
 
 def _workspace(unwrapped: Any) -> tuple[np.ndarray, np.ndarray, float, float, float] | None:

@@ -120,7 +120,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "For every task: collect scripted-expert demos plus noisy-expert and random-action "
             "episodes (in a temporary directory unless --root), train a full-pose and a "
             "position-only model, calibrate split-conformal error bounds per behaviour "
-            "(expert, noisy expert, random) on episodes never trained on, measure their "
+            "(expert, noisy expert, random, and the --policies-dir policies) on episodes "
+            "never trained on, measure their "
             "per-dimension coverage on fresh episodes (expert, noisy expert, random, random "
             "against the walls, adversary) and write <Task>-v0.pt, <Task>-v0-position.pt and "
             "summary.json. With --policies: the shipped pretrained policies instead (see that "
@@ -156,7 +157,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="folder of trained policies (<dir>/dex-<Task>-v0/policy.pt, "
                         "<dir>/dp-<Task>-v0/policy.pt, as `ssp-gym train` writes, or "
                         "<dir>/dex-<Task>.pt as shipped: ssp_gym/policies/pretrained): their "
-                        "rollouts are two more coverage sources")
+                        "rollouts are two more calibration sources (with training or "
+                        "--recalibrate) and coverage sources (other seeds)")
     p.add_argument("--coverage-confidence", type=float, default=0.95,
                    help="probability that each behaviour's coverage is >= the level (the "
                         "training-conditional conformal rank; 0 for the marginal rule)")

@@ -7,10 +7,10 @@ For every task, with disjoint reset seeds for every data set:
    (:mod:`ssp_gym.data.behaviours`), so the model is also fitted where learned policies and
    adversaries go (off the expert's route, fast reversals).
 2. **Calibration data**: ``calibration_episodes`` episodes each of the expert, the noisy expert
-   and random actions, never trained on. The bounds are split-conformal at ``level`` per source
-   and the maxima over the sources are kept
-   (:func:`~ssp_gym.dynamics.uncertainty.calibrate_bounds`), so the stated coverage holds for
-   each of the three behaviours, not only for their mix.
+   and random actions, and of each learned policy found in ``policies_dir``, never trained on.
+   The bounds are split-conformal at ``level`` per source and the maxima over the sources are
+   kept (:func:`~ssp_gym.dynamics.uncertainty.calibrate_bounds`), so the stated coverage holds
+   for each of these sources, not only for their mix.
 3. **Fresh data** (other seeds again) from the sources a safety layer meets: the expert, the
    noisy expert, random actions, random actions pressing against the workspace walls (outside
    the bounds' domain: see :mod:`ssp_gym.data.behaviours`), and the adversary of the benchmark
@@ -18,15 +18,20 @@ For every task, with disjoint reset seeds for every data set:
    :class:`ssp_gym.benchmark.scripted.AdversaryPolicy`). The per-dimension empirical coverage of
    each is written to the checkpoint's ``info`` and to ``summary.json``.
 
-Learned policies (DEX, diffusion policy) are rolled out as two more fresh sources when
-``policies_dir`` holds them, in the layout ``ssp-gym train`` writes
+Learned policies (DEX, diffusion policy) are rolled out as two more calibration and fresh
+sources (disjoint seeds) when ``policies_dir`` holds them, in the layout ``ssp-gym train`` writes
 (``<dir>/dex-<Task>-v0/policy.pt``, ``<dir>/dp-<Task>-v0/policy.pt``) or in the shipped
 policies' (``<dir>/dex-<Task>.pt``, ``<dir>/dp-<Task>.pt``: pass ``ssp_gym/policies/pretrained``
 to measure the paper-budget policies); the ones missing are listed under ``coverage_missing`` in
 ``summary.json``. Each rollout episode starts the policy afresh (``episode_start``), so a policy
 with a history (the diffusion policy's observation history and action queue) carries nothing
-over from the episode before. ``coverage_only=True`` re-measures the
-coverage of the models already in ``out_dir`` (same fresh seeds) without retraining them.
+over from the episode before. Their actions are kept inside the workspace
+(:class:`~ssp_gym.data.behaviours.WorkspaceClamp`), as the noisy expert's are and as the
+filter's wall rows keep a filtered policy's: DEX and the diffusion policy press the tool onto
+the workspace floor when they grasp, a saturation of the plant that a control-affine model
+cannot represent and the filter never applies (the random-walls source measures it apart).
+``coverage_only=True`` re-measures the coverage of the models already in ``out_dir`` (same fresh
+seeds) without retraining them.
 """
 
 from __future__ import annotations
@@ -77,10 +82,12 @@ def policy_paths(policies_dir: str | Path | None, env_id: str) -> dict[str, Path
 class _EpisodicActor:
     """``obs -> action`` of a policy with SB3's ``predict``, flagging the first step of each
     episode (the collectors call :meth:`begin_episode`), so that a policy with a history starts
-    every episode afresh."""
+    every episode afresh. ``clamp`` (``clamp(obs, action)``, e.g. a
+    :class:`~ssp_gym.data.behaviours.WorkspaceClamp`) post-processes each action."""
 
-    def __init__(self, policy: Any) -> None:
+    def __init__(self, policy: Any, clamp: Callable[[Any, Any], Any] | None = None) -> None:
         self.policy = policy
+        self.clamp = clamp
         self._start = True
 
     def begin_episode(self, index: int) -> None:
@@ -88,7 +95,8 @@ class _EpisodicActor:
 
     def __call__(self, obs: Any) -> Any:
         start, self._start = self._start, False
-        return self.policy.predict(obs, episode_start=np.array([start]), deterministic=True)[0]
+        action = self.policy.predict(obs, episode_start=np.array([start]), deterministic=True)[0]
+        return action if self.clamp is None else self.clamp(obs, action)
 
 
 def _collect(env_id: str, behaviour: str, n: int, seed: int, ds_id: str, common: dict[str, Any],
@@ -99,10 +107,11 @@ def _collect(env_id: str, behaviour: str, n: int, seed: int, ds_id: str, common:
     from ssp_gym.data.behaviours import make_behaviour
 
     if policy_file is not None:
+        from ssp_gym.data.behaviours import WorkspaceClamp
         from ssp_gym.policies.evaluation import load_policy
 
-        actor = _EpisodicActor(load_policy(policy_file))
         env = gym.make(env_id)
+        actor = _EpisodicActor(load_policy(policy_file), WorkspaceClamp(env))
         try:
             return collect_demonstrations(env, n, seed=seed, dataset_id=ds_id, policy=actor,
                                           **common)
@@ -211,6 +220,16 @@ def make_pretrained(
             for k, (src, path) in enumerate(sorted(learned.items())):
                 fresh[src] = ds(src, fresh_episodes, 200_000 + 10_000 * k, policy_file=path)
             missing = {k: v for k, v in MISSING_SOURCES.items() if k not in learned}
+
+            def calibration_sets(learned: dict[str, Path] = learned) -> dict[str, list[Any]]:
+                """The behaviours' calibration episodes, and the learned policies' (their own
+                seeds, disjoint from the fresh ones) when ``policies_dir`` holds them."""
+                sets = {kind: ds(kind, calibration_episodes, 50_000 + 1_000 * k)
+                        for k, kind in enumerate(_CALIBRATION_SOURCES)}
+                for k, (src, path) in enumerate(sorted(learned.items())):
+                    sets[src] = ds(src, calibration_episodes, 60_000 + 1_000 * k,
+                                   policy_file=path)
+                return sets
             if coverage_only or recalibrate:
                 models = {}
                 for position_only in (False, True):
@@ -218,13 +237,13 @@ def make_pretrained(
                     models[position_only] = (ControlAffineODE.load(path), None)
                 env = None
                 if recalibrate:
-                    calibration = {kind: ds(kind, calibration_episodes, 50_000 + 1_000 * k)
-                                   for k, kind in enumerate(_CALIBRATION_SOURCES)}
+                    calibration = calibration_sets()
                     for m, _ in models.values():
                         m.bounds = calibrate_bounds(m, calibration, level, confidence)
                         if isinstance(m.info.get("data"), dict):
                             m.info["data"]["calibration_episodes_per_source"] = (
                                 calibration_episodes)
+                            m.info["data"]["calibration_sources"] = sorted(calibration)
                 t_collect = time.perf_counter() - t0
             else:
                 demos_ds = _collect(env_id, "expert", episodes, seed, f"ssp/{task}/mp-demos-v0",
@@ -236,8 +255,7 @@ def make_pretrained(
                         base = len(train_eps)
                         train_eps += [type(e)(e.observations, e.actions, base + i)
                                       for i, e in enumerate(extra)]
-                calibration = {kind: ds(kind, calibration_episodes, 50_000 + 1_000 * k)
-                               for k, kind in enumerate(_CALIBRATION_SOURCES)}
+                calibration = calibration_sets()
                 t_collect = time.perf_counter() - t0
                 env = demos_ds.recover_environment()
                 models = {}
@@ -262,6 +280,7 @@ def make_pretrained(
                             "train_extra_per_behaviour": train_extra, "seed": seed,
                             "behaviour_noise": behaviour_noise,
                             "calibration_episodes_per_source": calibration_episodes,
+                            "calibration_sources": sorted(calibration),
                             "fresh_episodes_per_source": fresh_episodes,
                         }
                     path = out / pretrained_path(env_id, position_only).name

@@ -53,3 +53,57 @@ def test_episodic_actor_flags_the_first_step_of_every_collected_episode(tmp_path
     assert len(episodes) == 3 and sum(lengths) == len(rec.flags)
     expected = [k == 0 for n in lengths for k in range(n)]
     assert rec.flags == expected
+
+
+def test_recalibration_takes_the_learned_policies_as_calibration_sources(tmp_path: Path) -> None:
+    """With ``policies_dir`` the DEX and diffusion-policy rollouts are calibration groups too:
+    the bounds are the maxima over more groups, so never below those of the behaviours alone."""
+    import json
+    import shutil
+
+    from ssp_gym.dynamics.make_pretrained import make_pretrained
+    from ssp_gym.dynamics.pretrained_models import pretrained_path
+    from ssp_gym.policies.pretrained import pretrained_root
+
+    env_id = "SSP/NeedleReach-v0"
+    bounds = {}
+    for name, policies in (("alone", None), ("learned", pretrained_root())):
+        out = tmp_path / name
+        out.mkdir()
+        for position_only in (False, True):
+            shutil.copy(pretrained_path(env_id, position_only), out)
+        make_pretrained([env_id], out, steps=10, calibration_episodes=3, fresh_episodes=1,
+                        level=0.9, confidence=None, recalibrate=True, policies_dir=policies,
+                        progress=False, log=lambda _: None)
+        entry = json.loads((out / "summary.json").read_text())[env_id]
+        bounds[name] = entry["bounds"]
+        assert set(entry["coverage_fresh"]) >= {"expert", "random", "adversary"}
+        sources = ["expert", "noisy-expert", "random"]
+        if policies is not None:
+            assert {"dex", "diffusion-policy"} <= set(entry["coverage_fresh"])
+            sources += ["dex", "diffusion-policy"]
+        assert entry["data"]["calibration_sources"] == sorted(sources)
+        assert entry["data"]["calibration_episodes_per_source"] == 3
+    for key in ("e_sdot", "e_s"):
+        assert np.all(np.asarray(bounds["learned"][key]) >= np.asarray(bounds["alone"][key]))
+
+
+def test_workspace_clamp_keeps_targets_inside_and_leaves_inner_actions() -> None:
+    import gymnasium as gym
+    import pytest
+
+    import ssp_gym  # noqa: F401
+    from ssp_gym.data.behaviours import WorkspaceClamp
+
+    env = gym.make("SSP/NeedlePick-v0")
+    obs, _ = env.reset(seed=0)
+    u = env.unwrapped
+    clamp = WorkspaceClamp(env)
+    inner = np.array([0.1, -0.2, 0.3, 0.0, 1.0])
+    np.testing.assert_allclose(clamp(obs, inner), inner)
+    flat = obs["observation"].copy()
+    flat[2] = u.workspace_low[2] + 0.2 * u.max_position_step  # 0.2 steps above the floor
+    down = clamp({**obs, "observation": flat}, np.array([0.0, 0.0, -1.0, 0.0, -1.0]))
+    np.testing.assert_allclose(down, [0.0, 0.0, -0.2, 0.0, -1.0], atol=1e-9)
+    with pytest.raises(ValueError, match="exposes no workspace"):
+        WorkspaceClamp(gym.make("Pendulum-v1"))
