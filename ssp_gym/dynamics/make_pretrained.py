@@ -16,7 +16,9 @@ For every task, with disjoint reset seeds for every data set:
    the bounds' domain: see :mod:`ssp_gym.data.behaviours`), and the adversary of the benchmark
    (full speed at the centre of a spherical zone,
    :class:`ssp_gym.benchmark.scripted.AdversaryPolicy`). The per-dimension empirical coverage of
-   each is written to the checkpoint's ``info`` and to ``summary.json``.
+   each is written to the checkpoint's ``info`` and to ``summary.json``, and under
+   ``coverage_below_level`` the dimensions of each source in the domain whose coverage is
+   significantly below ``level`` (:meth:`~ssp_gym.dynamics.uncertainty.Coverage.below_level`).
 
 Learned policies (DEX, diffusion policy) are rolled out as two more calibration and fresh
 sources (disjoint seeds) when ``policies_dir`` holds them, in the layout ``ssp-gym train`` writes
@@ -59,6 +61,8 @@ MISSING_SOURCES: dict[str, str] = {
 #: Learned-policy sources and the ``ssp-gym train --algo`` name of their run folder.
 POLICY_SOURCES: dict[str, str] = {"dex": "dex", "diffusion-policy": "dp"}
 _CALIBRATION_SOURCES: tuple[str, ...] = ("expert", "noisy-expert", "random")
+#: Fresh sources outside the bounds' domain (measured, but not tested against the level).
+OUTSIDE_DOMAIN: tuple[str, ...] = ("random-walls",)
 
 
 def policy_paths(policies_dir: str | Path | None, env_id: str) -> dict[str, Path]:
@@ -271,7 +275,10 @@ def make_pretrained(
                         result = train_dynamics(train_eps, model, cfg, progress=progress,
                                                 calibration=calibration, env=env)
                         m = result.model
-                    cov = {k: coverage(m, v).to_dict() for k, v in fresh.items()}
+                    measured = {k: coverage(m, v) for k, v in fresh.items()}
+                    cov = {k: c.to_dict() for k, c in measured.items()}
+                    below = {k: c.below_level(level) for k, c in measured.items()
+                             if k not in OUTSIDE_DOMAIN}
                     m.info["coverage_fresh"] = cov
                     m.info["coverage_missing"] = missing
                     if not (coverage_only or recalibrate):
@@ -294,6 +301,7 @@ def make_pretrained(
                         "data": m.info.get("data"),
                         "bounds": m.bounds.to_dict() if m.bounds else None,
                         "coverage_fresh": cov,
+                        "coverage_below_level": below,
                         "coverage_missing": missing,
                     })
                     if result is not None:
@@ -305,8 +313,9 @@ def make_pretrained(
                     summary[key] = entry
                     worst = ", ".join(f"{k} {min(c['min_sdot_dim'], c['min_s_dim']):.4f}"
                                       for k, c in cov.items())
+                    flagged = "; ".join(f"{k} {', '.join(v)}" for k, v in below.items() if v)
                     log(f"{key}: {path.name} ({path.stat().st_size} B); worst per-dim "
-                        f"coverage: {worst}")
+                        f"coverage: {worst}; significantly below {level}: {flagged or 'none'}")
                     summary_path.write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
             finally:
                 if env is not None:

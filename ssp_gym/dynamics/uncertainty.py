@@ -79,6 +79,7 @@ __all__ = [
     "prediction_errors",
     "quantify_uncertainty",
     "coverage",
+    "coverage_p_value",
 ]
 
 #: How :class:`ErrorBounds` were obtained.
@@ -296,6 +297,19 @@ class Coverage:
         """The worst per-dimension coverage of ``e_s``."""
         return min(self.s_dims) if self.s_dims else float("nan")
 
+    def below_level(self, level: float, alpha: float = 0.05) -> list[str]:
+        """The dimensions (``"sdot[i]"``, ``"s[i]"``) whose coverage is *significantly* below
+        ``level``: a one-sided exact binomial test of "coverage >= level" on their misses
+        rejects at ``alpha`` (:func:`coverage_p_value`). An empirical coverage a little under
+        ``level`` on a finite fresh set is what a coverage of exactly ``level`` gives about half
+        of the time; this names the dimensions where the data contradict the stated level."""
+        out = []
+        for name, dims in (("sdot", self.sdot_dims), ("s", self.s_dims)):
+            for i, c in enumerate(dims):
+                if coverage_p_value(c, self.num_transitions, level) < alpha:
+                    out.append(f"{name}[{i}]")
+        return out
+
     def to_dict(self) -> dict[str, Any]:
         """A JSON-able dict."""
         out: dict[str, Any] = {}
@@ -304,6 +318,21 @@ class Coverage:
         out["min_sdot_dim"] = float(self.min_sdot_dim)
         out["min_s_dim"] = float(self.min_s_dim)
         return out
+
+
+def coverage_p_value(covered: float, n: int, level: float) -> float:
+    """p-value of "the coverage is >= ``level``" given the fraction ``covered`` of ``n`` fresh
+    transitions: the probability of at least the observed number of misses if each transition
+    were missed with probability ``1 - level`` (one-sided exact binomial test; transitions of
+    one episode are correlated, so this treats the fresh set as more informative than it is and
+    flags a shortfall more readily than an exact account would)."""
+    from scipy.stats import binom
+
+    level = _check_level(level)
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    misses = int(round((1.0 - float(covered)) * n))
+    return float(binom.sf(misses - 1, n, 1.0 - level)) if misses > 0 else 1.0
 
 
 def _as_transitions(model: ControlAffineODE, data: Sequence[Episode] | Transitions) -> Transitions:

@@ -84,6 +84,9 @@ def test_recalibration_takes_the_learned_policies_as_calibration_sources(tmp_pat
             sources += ["dex", "diffusion-policy"]
         assert entry["data"]["calibration_sources"] == sorted(sources)
         assert entry["data"]["calibration_episodes_per_source"] == 3
+        below = entry["coverage_below_level"]
+        assert "random-walls" not in below and set(below) == set(entry["coverage_fresh"]) - {
+            "random-walls"}
     for key in ("e_sdot", "e_s"):
         assert np.all(np.asarray(bounds["learned"][key]) >= np.asarray(bounds["alone"][key]))
 
@@ -107,3 +110,20 @@ def test_workspace_clamp_keeps_targets_inside_and_leaves_inner_actions() -> None
     np.testing.assert_allclose(down, [0.0, 0.0, -0.2, 0.0, -1.0], atol=1e-9)
     with pytest.raises(ValueError, match="exposes no workspace"):
         WorkspaceClamp(gym.make("Pendulum-v1"))
+
+
+def test_coverage_p_value_and_below_level() -> None:
+    import pytest
+
+    from ssp_gym.dynamics.uncertainty import Coverage, coverage_p_value
+
+    # 10 misses of 2000 is what 99.5 % coverage gives on average: no evidence against it
+    assert coverage_p_value(0.995, 2000, 0.995) > 0.4
+    assert coverage_p_value(1.0, 2000, 0.995) == 1.0
+    # 28 misses of 2000 (98.6 %) contradict 99.5 %
+    assert coverage_p_value(0.986, 2000, 0.995) < 1e-4
+    cov = Coverage(1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 2000, sdot_dims=(0.9945, 0.986, 1.0),
+                   s_dims=(1.0, 0.99, 0.996))
+    assert cov.below_level(0.995) == ["sdot[1]", "s[1]"]
+    with pytest.raises(ValueError):
+        coverage_p_value(0.99, 0, 0.995)
