@@ -1,0 +1,79 @@
+"""The README's coverage table from a ``make-pretrained`` ``summary.json``.
+
+Usage::
+
+    python benchmarks/coverage_table.py [ssp_gym/dynamics/pretrained/summary.json] [--level 0.995]
+
+One row per fresh source: transitions per model, the worst ``e_sdot`` and ``e_s`` dimension over
+the models (with the model and the dimension), how many (model, dimension) pairs are below the
+level, and how many of those are *significantly* below it (a one-sided exact binomial test of
+"coverage >= level" rejecting at 5 %, :func:`ssp_gym.dynamics.uncertainty.coverage_p_value`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+#: Row order and labels (sources missing from the summary are left out).
+SOURCES: dict[str, str] = {
+    "expert": "scripted expert",
+    "noisy-expert": "noisy expert (std 0.3)",
+    "random": "random actions",
+    "adversary": "adversary (full speed at the sphere's centre)",
+    "random-walls": "random actions pressing on the workspace walls (outside the domain)",
+    "dex": "shipped DEX",
+    "diffusion-policy": "shipped diffusion policy",
+}
+_FULL = ("x", "y", "z", "roll", "pitch", "yaw")
+_POSITION = ("x", "y", "z")
+
+
+def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05) -> str:
+    """The Markdown table (module doc)."""
+    from ssp_gym.dynamics.uncertainty import coverage_p_value
+
+    rows = ["| fresh source | transitions per model | worst `e_sdot` dimension (model, dim) | "
+            "worst `e_s` dimension | (model, dim) pairs below the level | of them significantly "
+            "below (p < 0.05) |", "|---|--:|---|---|--:|--:|"]
+    for src, label in SOURCES.items():
+        n_tr: set[int] = set()
+        worst = {"sdot_dims": (2.0, ""), "s_dims": (2.0, "")}
+        pairs = below = significant = 0
+        for model, entry in sorted(summary.items()):
+            cov = (entry.get("coverage_fresh") or {}).get(src) if isinstance(entry, dict) else None
+            if cov is None:
+                continue
+            n = int(cov["num_transitions"])
+            n_tr.add(n)
+            for key in ("sdot_dims", "s_dims"):
+                dims = cov[key]
+                names = _FULL if len(dims) == len(_FULL) else _POSITION
+                for i, c in enumerate(dims):
+                    pairs += 1
+                    if c < worst[key][0]:
+                        worst[key] = (c, f"{model.removeprefix('SSP/')}, {names[i]}")
+                    if c < level:
+                        below += 1
+                        significant += coverage_p_value(c, n, level) < alpha
+        if not pairs:
+            continue
+        cells = [f"{100 * worst[k][0]:.2f} % ({worst[k][1]})" for k in ("sdot_dims", "s_dims")]
+        rows.append(f"| {label} | {'/'.join(str(n) for n in sorted(n_tr))} | {cells[0]} | "
+                    f"{cells[1]} | {below} of {pairs} | {significant} |")
+    return "\n".join(rows) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("summary", nargs="?", type=Path,
+                        default=Path("ssp_gym/dynamics/pretrained/summary.json"))
+    parser.add_argument("--level", type=float, default=0.995)
+    args = parser.parse_args()
+    print(table(json.loads(args.summary.read_text()), args.level), end="")
+
+
+if __name__ == "__main__":
+    main()
