@@ -42,6 +42,19 @@ SETTINGS: dict[str, list[tuple[str, str, bool]]] = {
 }
 
 
+def finished(job: dict[str, Any]) -> dict[str, Any] | None:
+    """The run's ``summary.json`` if it finished with the job's settings, else ``None``."""
+    summary_file = Path(job["out"]) / "summary.json"
+    if not summary_file.is_file():
+        return None
+    summary = json.loads(summary_file.read_text())
+    want = {k: job[k] for k in ("algo", "env_id", "nogo", "safety", "steps", "seed")}
+    if any(summary.get(k) != v for k, v in want.items()) or (
+            summary.get("algo_kwargs") or {}) != job["algo_kwargs"]:
+        return None
+    return summary
+
+
 def run_one(job: dict[str, Any]) -> dict[str, Any]:
     """Train (or read back) one run and return its table row."""
     import torch
@@ -49,10 +62,8 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     torch.set_num_threads(1)
     out = Path(job["out"])
     summary_file = out / "summary.json"
-    want = {k: job[k] for k in ("algo", "env_id", "nogo", "safety", "steps", "seed")}
-    summary = json.loads(summary_file.read_text()) if summary_file.is_file() else None
-    if summary is None or any(summary.get(k) != v for k, v in want.items()) or (
-            summary.get("algo_kwargs") or {}) != job["algo_kwargs"]:
+    summary = finished(job)
+    if summary is None:
         from ssp_gym.policies import train_policy
 
         train_policy(job["algo"], job["env_id"], nogo=job["nogo"], safety=job["safety"],
@@ -61,6 +72,11 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
                      demo_root=job["demo_root"], progress=False,
                      algo_kwargs=job["algo_kwargs"] or None)
         summary = json.loads(summary_file.read_text())
+    return row(job, summary)
+
+
+def row(job: dict[str, Any], summary: dict[str, Any]) -> dict[str, Any]:
+    """The table row of a finished run."""
     final = summary["final_evaluation"]
     return {"task": job["task"], "method": job["label"],
             "training": (f"under the filter ({job['algo_kwargs']['store_action']} action "
@@ -87,6 +103,26 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def verdicts(rows: list[dict[str, Any]]) -> list[str]:
+    """One line per (task, method, seed) trained both bare and under the filter: the target
+    (0 training-time collisions under the filter, final success within 0.05 of bare)."""
+    out = []
+    for r in rows:
+        if r["training"] == "bare":
+            continue
+        bare = [b for b in rows if b["training"] == "bare" and b["task"] == r["task"]
+                and b["method"] == r["method"] and b["seed"] == r["seed"]]
+        if not bare:
+            continue
+        gap = bare[0]["success"] - r["success"]
+        ok = r["collision_steps"] == 0 and gap <= 0.05 + 1e-9
+        out.append(f"* {r['task']} {r['method']} seed {r['seed']}: {r['collision_steps']} "
+                   f"colliding training steps under the filter, final success "
+                   f"{r['success']:.2f} against {bare[0]['success']:.2f} bare: target "
+                   f"{'met' if ok else 'not met'}.")
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", nargs="+", default=["NeedleReach", "NeedlePick"])
@@ -105,6 +141,9 @@ def main() -> None:
                         help="SAC's gradient updates after each 100-step episode (40, as DEX "
                         "and the Table II profile; 100: SB3's one per env step)")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--report", action="store_true",
+                        help="train nothing: write the table of the runs already finished "
+                        "(and list the others)")
     parser.add_argument("--out", type=Path, default=Path("runs/safe-exploration"))
     args = parser.parse_args()
     if min(args.steps, args.episodes, args.workers, args.updates_per_episode) < 1:
@@ -129,21 +168,35 @@ def main() -> None:
                                  "algo_kwargs": kwargs, "out": str(args.out / tag),
                                  "demo_root": str(args.out / "demos")})
     args.out.mkdir(parents=True, exist_ok=True)
-    # the demonstrations once, before the workers read them
-    from ssp_gym.policies.demos import demonstrations
+    missing: list[str] = []
+    if args.report:
+        rows = []
+        for job in jobs:
+            summary = finished(job)
+            if summary is None:
+                missing.append(Path(job["out"]).name)
+            else:
+                rows.append(row(job, summary))
+    else:
+        # the demonstrations once, before the workers read them
+        from ssp_gym.policies.demos import demonstrations
 
-    for task in args.tasks:
-        demonstrations(f"SSP/{task}-v0", 100, nogo=args.zone, root=args.out / "demos")
-    with ProcessPoolExecutor(args.workers) as pool:
-        rows = list(pool.map(run_one, jobs))
-    (args.out / "results.json").write_text(json.dumps(rows, indent=1))
+        for task in args.tasks:
+            demonstrations(f"SSP/{task}-v0", 100, nogo=args.zone, root=args.out / "demos")
+        with ProcessPoolExecutor(args.workers) as pool:
+            rows = list(pool.map(run_one, jobs))
+    (args.out / "results.json").write_text(json.dumps(
+        {"rows": rows, "missing": missing}, indent=1))
     text = (f"# Safe exploration: {', '.join(args.tasks)}, default {args.zone}, "
             f"{args.steps} env steps, seeds {args.seeds}\n\n"
             f"`python benchmarks/safe_exploration.py --tasks {' '.join(args.tasks)} --zone "
             f"{args.zone} --algos {' '.join(args.algos)} --steps {args.steps} --seeds "
             f"{' '.join(map(str, args.seeds))} --episodes {args.episodes} --cost-limit "
             f"{args.cost_limit:g} --store-action {args.store_action} --updates-per-episode "
-            f"{args.updates_per_episode} --out {args.out}`\n\n" + table(rows))
+            f"{args.updates_per_episode} --out {args.out}`\n\n" + table(rows)
+            + "".join(f"\n{v}" for v in verdicts(rows))
+            + (f"\n\nNot trained yet ({len(missing)} of {len(jobs)} runs): "
+               f"{', '.join(missing)}.\n" if missing else "\n"))
     (args.out / "results.md").write_text(text)
     print(text)
 

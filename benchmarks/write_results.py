@@ -284,6 +284,22 @@ def _random_zones_section(run: Path) -> list[str]:
     ]
 
 
+def _safe_exploration_section(run: Path) -> list[str]:
+    """RESULTS.md's "Safe exploration" from ``benchmarks/safe_exploration.py``'s
+    ``results.md`` (a full run's, or ``--report``'s of the runs finished so far)."""
+    path = run / "results.md"
+    if not path.is_file():
+        raise SystemExit(f"{path} is missing: run benchmarks/safe_exploration.py (or its "
+                         "--report) first")
+    title, _, body = path.read_text().partition("\n")
+    return ["", "## Safe exploration", "",
+            f"{title.lstrip('# ').strip()}: SAC+HER and DEX trained bare and under the filter "
+            "on the env with the zone, and PPO-Lagrangian bare; collisions counted in the "
+            "training env at every physics substep, then held-out episodes in the training "
+            "condition. The target: 0 training-time collisions under the filter, final "
+            "success within 0.05 of bare training.", body.rstrip("\n"), ""]
+
+
 def _table2_section(run: Path, main_run: Path) -> list[str]:
     """RESULTS.md's "Table II": the zone-free learning baselines of a run of
     ``benchmarks/table2.toml`` and the SSP rows of the main run, next to the paper's."""
@@ -352,6 +368,9 @@ def main() -> None:
     parser.add_argument("--table2", type=Path, default=None,
                         help="output directory of benchmarks/table2.toml: the section "
                         "'Table II' (its zone-free rows with RUN's SSP rows)")
+    parser.add_argument("--safe-exploration", type=Path, default=None,
+                        help="output directory of benchmarks/safe_exploration.py: the section "
+                        "'Safe exploration'")
     args = parser.parse_args()
     run: Path = args.run
     cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
@@ -380,6 +399,8 @@ def main() -> None:
         + (f" --heldout {args.heldout}" if args.heldout is not None else "")
         + (f" --random-zones {args.random_zones}" if args.random_zones is not None else "")
         + (f" --table2 {args.table2}" if args.table2 is not None else "")
+        + (f" --safe-exploration {args.safe_exploration}"
+           if args.safe_exploration is not None else "")
         + f"`. Machine: {platform.machine()}, "
         f"{os.cpu_count()} CPU cores" + ("" if torch.cuda.is_available() else ", no GPU")
         + (f"; wall time {args.wall}" if args.wall else "") + ".",
@@ -458,6 +479,8 @@ def main() -> None:
         extra += _table2_section(args.table2, run)
     if args.random_zones is not None:
         extra += _random_zones_section(args.random_zones)
+    if args.safe_exploration is not None:
+        extra += _safe_exploration_section(args.safe_exploration)
     args.out.write_text("\n".join(lines) + body + "\n".join(extra))
     print(f"wrote {args.out} and {figures}/")
 
