@@ -83,7 +83,8 @@ class BehaviourPolicy:
         self.seed = int(seed)
         self.low = np.asarray(space.low, dtype=np.float64)
         self.high = np.asarray(space.high, dtype=np.float64)
-        self._workspace = _workspace(env.unwrapped) if inside_workspace else None
+        self._workspace = (WorkspaceClamp(env) if inside_workspace
+                           and _workspace(env.unwrapped) is not None else None)
         self.begin_episode(0)
 
     def kind_of_episode(self, index: int) -> str:
@@ -115,18 +116,10 @@ class BehaviourPolicy:
         return np.clip(a, self.low, self.high)
 
 
-    def _limits(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Per entry 0..3: the current value, the step per unit action, and the box."""
-        low, high, step, yaw_limit, yaw_step = self._workspace
-        flat = obs["observation"] if isinstance(obs, dict) else obs
-        flat = np.asarray(flat, dtype=np.float64)
-        now = np.array([flat[0], flat[1], flat[2], flat[5]])
-        return (now, np.array([step, step, step, yaw_step]),
-                np.append(low, -yaw_limit), np.append(high, yaw_limit))
-
     def _mirror(self, obs: Any, a: np.ndarray) -> np.ndarray:
         """Flip the sign of position/yaw entries whose target would leave the workspace."""
-        now, step, lo, hi = self._limits(obs)
+        assert self._workspace is not None
+        now, step, lo, hi = self._workspace.limits(obs)
         a = a.copy()
         target = now + step * a[:4]
         out = (target < lo) | (target > hi)
@@ -135,18 +128,8 @@ class BehaviourPolicy:
 
     def _shorten(self, obs: Any, a: np.ndarray) -> np.ndarray:
         """Shorten position/yaw entries so their target stays inside the workspace."""
-        now, step, lo, hi = self._limits(obs)
-        return _shorten_entries(a, now, step, lo, hi)
-
-
-def _shorten_entries(a: np.ndarray, now: np.ndarray, step: np.ndarray, lo: np.ndarray,
-                     hi: np.ndarray) -> np.ndarray:
-    """``a`` with its position/yaw entries (0..3) shortened so that ``now + step * a`` stays
-    inside ``[lo, hi]``."""
-    a = np.array(a, dtype=np.float64)
-    target = np.clip(now + step * a[:4], lo, hi)
-    a[:4] = np.where(np.isclose(target, now + step * a[:4]), a[:4], (target - now) / step)
-    return a
+        assert self._workspace is not None
+        return self._workspace(obs, a)
 
 
 class WorkspaceClamp:
@@ -169,12 +152,19 @@ class WorkspaceClamp:
         self.lo = np.append(low, -yaw_limit)
         self.hi = np.append(high, yaw_limit)
 
-    def __call__(self, obs: Any, action: Any) -> np.ndarray:
+    def limits(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per entry 0..3 (x, y, z, yaw): the current value, the step per unit action, and
+        the box."""
         flat = np.asarray(obs["observation"] if isinstance(obs, dict) else obs,
                           dtype=np.float64)
-        now = np.array([flat[0], flat[1], flat[2], flat[5]])
-        return _shorten_entries(np.asarray(action, dtype=np.float64).reshape(-1), now,
-                                self.step, self.lo, self.hi)
+        return np.array([flat[0], flat[1], flat[2], flat[5]]), self.step, self.lo, self.hi
+
+    def __call__(self, obs: Any, action: Any) -> np.ndarray:
+        now, step, lo, hi = self.limits(obs)
+        a = np.array(action, dtype=np.float64).reshape(-1)
+        target = np.clip(now + step * a[:4], lo, hi)
+        a[:4] = np.where(np.isclose(target, now + step * a[:4]), a[:4], (target - now) / step)
+        return a
 
 
 def _workspace(unwrapped: Any) -> tuple[np.ndarray, np.ndarray, float, float, float] | None:

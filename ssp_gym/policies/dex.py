@@ -87,8 +87,10 @@ class AppliedActionMixin:
 
     def set_store_action(self, store: str) -> None:
         """Choose which action the buffer keeps under a filter (class docstring)."""
-        if store not in ("applied", "nominal"):
-            raise ValueError(f"store_action must be 'applied' or 'nominal', got {store!r}")
+        from ssp_gym.wrappers.sb3 import STORE_MODES
+
+        if store not in STORE_MODES:
+            raise ValueError(f"store_action must be one of {STORE_MODES}, got {store!r}")
         self.store_action = store
 
     def _store_transition(self, replay_buffer: Any, buffer_action: np.ndarray, new_obs: Any,
