@@ -48,6 +48,22 @@ What it does **not** guarantee:
   Transitions of one episode are correlated, not independent, so the statement is about a
   transition drawn from the calibration mix, and the empirical coverage is the check.
 
+**Episodes, not transitions, are the independent draws.** The misses of a bound cluster in a
+few episodes (a random walk that ends up pressing the tool onto the table contributes a dozen
+large errors), so ``n_cal`` transitions from ``J`` episodes carry far less information about
+the tail than ``n_cal`` independent ones, and the training-conditional rank above, which
+assumes independence, is too low: its coverage falls short of ``level`` more often than
+``1 - confidence``. The remedy is many calibration *episodes* (``ssp-gym make-pretrained``
+uses 1000 per behaviour) and a rank that counts them. With
+``confidence`` and episode ids (:func:`clustered_quantile`, the default of
+:func:`calibrate_bounds`), the bound is the smallest score ``q`` that the i.i.d. rule allows
+*and* whose miss rate on the calibration set stays below ``1 - level`` by the one-sided
+``confidence`` quantile of its cluster-robust standard error (the ratio estimator's, with the
+episodes as clusters, Student t with ``J - 1`` degrees of freedom). This is a large-sample
+(central-limit) statement over episodes, not a finite-sample one; it needs a few dozen episodes
+to mean much, and with one transition per episode it is the normal approximation of the
+binomial rule.
+
 ``method="max"`` (:func:`quantify_uncertainty`) is the plain maximum over held-out transitions
 (times ``margin``): no stated coverage; kept for small data sets and old checkpoints, whose
 bounds load as ``"max"``.
@@ -73,6 +89,7 @@ __all__ = [
     "BOUND_METHODS",
     "DEFAULT_COVERAGE_LEVEL",
     "calibrate_bounds",
+    "clustered_quantile",
     "conformal_quantile",
     "conformal_rank",
     "min_calibration_size",
@@ -80,6 +97,7 @@ __all__ = [
     "quantify_uncertainty",
     "coverage",
     "coverage_p_value",
+    "clustered_p_value",
 ]
 
 #: How :class:`ErrorBounds` were obtained.
@@ -171,6 +189,60 @@ def conformal_quantile(scores: np.ndarray, level: float,
     return np.partition(a, k - 1, axis=0)[k - 1]
 
 
+def clustered_quantile(scores: np.ndarray, groups: np.ndarray, level: float,
+                       confidence: float) -> np.ndarray:
+    """The training-conditional conformal bound of ``scores`` ``(n_cal,)`` or ``(n_cal, d)``
+    (per column) when the scores come in correlated groups (``groups (n_cal,)``: the episode of
+    each transition): see the module doc.
+
+    Per column: the bound is the ``(i + 1)``-th largest score for the largest ``i`` such that,
+    for every ``i' <= i`` excluded scores, the calibration miss rate ``p = i' / n_cal`` plus
+    ``t_{confidence, J-1}`` times its cluster-robust standard error
+    ``sqrt(sum_j (M_j - p T_j)^2 / (J (J - 1))) / mean(T)`` (``M_j`` misses and ``T_j``
+    transitions of group ``j``) is at most ``1 - level``; and never below the i.i.d. bound
+    (:func:`conformal_quantile` with ``confidence``). With a single group it is that bound.
+    """
+    from scipy.stats import t as student_t
+
+    level = _check_level(level)
+    confidence = _check_confidence(confidence)
+    if confidence is None:
+        raise ValueError("clustered_quantile needs a confidence (the marginal rule has none)")
+    a = np.asarray(scores, dtype=np.float64)
+    one_d = a.ndim == 1
+    base = conformal_quantile(a, level, confidence)  # checks shapes and finiteness
+    if one_d:
+        a = a[:, None]
+    n = a.shape[0]
+    grp = np.asarray(groups)
+    if grp.shape != (n,):
+        raise ValueError(f"groups must have shape ({n},), got {grp.shape}")
+    _, g = np.unique(grp, return_inverse=True)
+    n_groups = int(g.max()) + 1
+    if n_groups < 2:
+        return base
+    sizes = np.bincount(g, minlength=n_groups).astype(np.float64)
+    crit = float(student_t.ppf(confidence, n_groups - 1))
+    alpha = 1.0 - level
+    k_iid = conformal_rank(n, level, confidence)
+    n_top = n - k_iid + 1  # the scores above the i.i.d. bound, and that bound
+    top = np.argpartition(-a, n_top - 1, axis=0)[:n_top]
+    out = np.array(base, dtype=np.float64, ndmin=1, copy=True)
+    excluded = np.arange(n_top, dtype=np.float64)
+    for c in range(a.shape[1]):
+        order = top[np.argsort(-a[top[:, c], c], kind="stable"), c]  # largest first
+        misses = np.zeros((n_top, n_groups))
+        np.add.at(misses, (np.arange(1, n_top), g[order[:-1]]), 1.0)
+        misses = np.cumsum(misses, axis=0)  # row i: misses per group with i scores excluded
+        rate = excluded / n
+        resid = misses - rate[:, None] * sizes[None, :]
+        se = np.sqrt((resid * resid).sum(axis=1) / (n_groups * (n_groups - 1))) / sizes.mean()
+        bad = np.nonzero(rate + crit * se > alpha + 1e-12)[0]
+        i = int(bad[0]) - 1 if bad.size else n_top - 1
+        out[c] = max(out[c], a[order[max(i, 0)], c])
+    return out[0] if one_d else out
+
+
 @dataclass(frozen=True)
 class ErrorBounds:
     """Bounds on the model errors, measured on transitions the model was not fitted on.
@@ -190,6 +262,9 @@ class ErrorBounds:
         confidence: for a training-conditional conformal bound, the probability (over the
             calibration draw) that its coverage is at least ``level``; ``None``: the marginal
             rule (coverage ``>= level`` on average over calibration draws).
+        n_episodes: the calibration episodes when the training-conditional rank treated them
+            as the independent draws (:func:`clustered_quantile`); ``None``: the transitions
+            were treated as independent.
     """
 
     e_sdot: np.ndarray
@@ -203,6 +278,7 @@ class ErrorBounds:
     level: float | None = None
     n_cal: int | None = None
     confidence: float | None = None
+    n_episodes: int | None = None
 
     def __post_init__(self) -> None:
         if self.method not in BOUND_METHODS:
@@ -229,6 +305,7 @@ class ErrorBounds:
             level=self.level,
             n_cal=self.n_cal,
             confidence=self.confidence,
+            n_episodes=self.n_episodes,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -245,6 +322,7 @@ class ErrorBounds:
             "level": None if self.level is None else float(self.level),
             "n_cal": None if self.n_cal is None else int(self.n_cal),
             "confidence": None if self.confidence is None else float(self.confidence),
+            "n_episodes": None if self.n_episodes is None else int(self.n_episodes),
         }
 
     @classmethod
@@ -252,6 +330,7 @@ class ErrorBounds:
         """Inverse of :meth:`to_dict` (dicts written before ``method``/``level``/``n_cal``
         existed load as ``method="max"``)."""
         level, n_cal, conf = d.get("level"), d.get("n_cal"), d.get("confidence")
+        n_eps = d.get("n_episodes")
         return cls(
             e_sdot=np.asarray(d["e_sdot"], dtype=np.float64),
             e_s=np.asarray(d["e_s"], dtype=np.float64),
@@ -264,6 +343,7 @@ class ErrorBounds:
             level=None if level is None else float(level),
             n_cal=None if n_cal is None else int(n_cal),
             confidence=None if conf is None else float(conf),
+            n_episodes=None if n_eps is None else int(n_eps),
         )
 
 
@@ -275,6 +355,9 @@ class Coverage:
     the scalar ``E``; ``*_dims``: per dimension, the fraction with ``|err_i| <= e_i`` (what a
     conformal ``level`` is a statement about; ``min_*_dim`` is the worst of them).
     ``max_ratio_*``: the largest ``|err_i| / e_i`` seen (> 1 means a violation).
+    ``num_episodes`` and ``*_se``: the episodes the transitions came from and, per dimension,
+    the cluster-robust standard error of the miss rate (episodes as clusters; empty when the
+    episodes are not known), which :meth:`below_level` tests with.
     """
 
     sdot_per_dim: float
@@ -286,6 +369,9 @@ class Coverage:
     num_transitions: int
     sdot_dims: tuple[float, ...] = ()
     s_dims: tuple[float, ...] = ()
+    num_episodes: int = 0
+    sdot_se: tuple[float, ...] = ()
+    s_se: tuple[float, ...] = ()
 
     @property
     def min_sdot_dim(self) -> float:
@@ -297,18 +383,28 @@ class Coverage:
         """The worst per-dimension coverage of ``e_s``."""
         return min(self.s_dims) if self.s_dims else float("nan")
 
+    def p_values(self, level: float) -> dict[str, float]:
+        """Per dimension (``"sdot[i]"``, ``"s[i]"``), the p-value of "coverage >= ``level``":
+        the cluster-robust one (:func:`clustered_p_value`) when the episodes are known (several
+        of them), else the exact binomial one (:func:`coverage_p_value`), which treats the
+        transitions as independent and so overstates the evidence when misses cluster."""
+        out = {}
+        clustered = self.num_episodes >= 2 and len(self.sdot_se) == len(self.sdot_dims)
+        for name, dims, ses in (("sdot", self.sdot_dims, self.sdot_se),
+                                ("s", self.s_dims, self.s_se)):
+            for i, c in enumerate(dims):
+                out[f"{name}[{i}]"] = (
+                    clustered_p_value(c, ses[i], self.num_episodes, level) if clustered
+                    else coverage_p_value(c, self.num_transitions, level))
+        return out
+
     def below_level(self, level: float, alpha: float = 0.05) -> list[str]:
         """The dimensions (``"sdot[i]"``, ``"s[i]"``) whose coverage is *significantly* below
-        ``level``: a one-sided exact binomial test of "coverage >= level" on their misses
-        rejects at ``alpha`` (:func:`coverage_p_value`). An empirical coverage a little under
-        ``level`` on a finite fresh set is what a coverage of exactly ``level`` gives about half
-        of the time; this names the dimensions where the data contradict the stated level."""
-        out = []
-        for name, dims in (("sdot", self.sdot_dims), ("s", self.s_dims)):
-            for i, c in enumerate(dims):
-                if coverage_p_value(c, self.num_transitions, level) < alpha:
-                    out.append(f"{name}[{i}]")
-        return out
+        ``level``: the one-sided test of "coverage >= level" of :meth:`p_values` rejects at
+        ``alpha``. An empirical coverage a little under ``level`` on a finite fresh set is
+        what a coverage of exactly ``level`` gives about half of the time; this names the
+        dimensions where the data contradict the stated level."""
+        return [k for k, p in self.p_values(level).items() if p < alpha]
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-able dict."""
@@ -318,6 +414,25 @@ class Coverage:
         out["min_sdot_dim"] = float(self.min_sdot_dim)
         out["min_s_dim"] = float(self.min_s_dim)
         return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Coverage:
+        """Inverse of :meth:`to_dict` (dicts written before the episode fields load without
+        them, so their :meth:`p_values` are the binomial ones)."""
+        import dataclasses
+
+        kw: dict[str, Any] = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in d:
+                continue
+            v = d[f.name]
+            if isinstance(v, list):
+                kw[f.name] = tuple(float(x) for x in v)
+            elif f.name in ("num_transitions", "num_episodes"):
+                kw[f.name] = int(v)
+            else:
+                kw[f.name] = float(v)
+        return cls(**kw)
 
 
 def coverage_p_value(covered: float, n: int, level: float) -> float:
@@ -333,6 +448,41 @@ def coverage_p_value(covered: float, n: int, level: float) -> float:
         raise ValueError(f"n must be >= 1, got {n}")
     misses = int(round((1.0 - float(covered)) * n))
     return float(binom.sf(misses - 1, n, 1.0 - level)) if misses > 0 else 1.0
+
+
+def clustered_p_value(covered: float, se: float, n_episodes: int, level: float) -> float:
+    """p-value of "the coverage is >= ``level``" given the covered fraction of fresh
+    transitions from ``n_episodes`` episodes and the cluster-robust standard error ``se`` of
+    its miss rate (:func:`coverage` computes both): one-sided, Student t with
+    ``n_episodes - 1`` degrees of freedom on ``(miss rate - (1 - level)) / se``. The episodes
+    are the independent draws (their transitions are correlated: module doc); a large-sample
+    test. ``se == 0`` (no misses, or the same miss rate in every episode) gives 1 when the miss
+    rate is within ``1 - level`` and 0 otherwise."""
+    from scipy.stats import t as student_t
+
+    level = _check_level(level)
+    if n_episodes < 2:
+        raise ValueError(f"n_episodes must be >= 2, got {n_episodes}")
+    excess = (1.0 - float(covered)) - (1.0 - level)
+    if not se > 0.0:
+        return 1.0 if excess <= 1e-12 else 0.0
+    return float(student_t.sf(excess / float(se), n_episodes - 1))
+
+
+def _miss_se(missed: np.ndarray, ids: np.ndarray) -> tuple[int, np.ndarray]:
+    """The number of episodes and, per column of ``missed (N, d)`` (bool), the cluster-robust
+    standard error of the miss rate with the episodes ``ids (N,)`` as clusters."""
+    _, g = np.unique(ids, return_inverse=True)
+    n_groups = int(g.max()) + 1 if g.size else 0
+    if n_groups < 2:
+        return n_groups, np.zeros(missed.shape[1])
+    sizes = np.bincount(g, minlength=n_groups).astype(np.float64)
+    per = np.zeros((n_groups, missed.shape[1]))
+    np.add.at(per, g, missed.astype(np.float64))
+    rate = per.sum(axis=0) / sizes.sum()
+    resid = per - sizes[:, None] * rate[None, :]
+    se = np.sqrt((resid * resid).sum(axis=0) / (n_groups * (n_groups - 1))) / sizes.mean()
+    return n_groups, se
 
 
 def _as_transitions(model: ControlAffineODE, data: Sequence[Episode] | Transitions) -> Transitions:
@@ -368,6 +518,7 @@ def calibrate_bounds(
     data: CalibrationData,
     level: float = DEFAULT_COVERAGE_LEVEL,
     confidence: float | None = None,
+    by_episode: bool = True,
 ) -> ErrorBounds:
     """Split-conformal :class:`ErrorBounds` at ``level`` on calibration ``data``.
 
@@ -383,24 +534,32 @@ def calibrate_bounds(
 
     ``confidence``: use the training-conditional rank (:func:`conformal_rank`), so that each
     source's coverage is ``>= level`` with probability ``>= confidence`` over the calibration
-    draw rather than only on average.
+    draw rather than only on average. ``by_episode`` (with a ``confidence``): treat the
+    episodes, not the transitions, as the independent draws (:func:`clustered_quantile`, the
+    module doc); ``False``: the i.i.d. rank.
     """
     level = _check_level(level)
     confidence = _check_confidence(confidence)
     groups = dict(data) if isinstance(data, Mapping) else {"all": data}
     if not groups:
         raise ValueError("calibration data is empty")
+    clustered = by_episode and confidence is not None
     parts = []
     for name, group in groups.items():
-        err_sdot, err_s = prediction_errors(model, group)
+        tr = _as_transitions(model, group)
+        err_sdot, err_s = model.transition_errors(tr.states, tr.actions, tr.next_states)
         a_sd, a_s = np.abs(err_sdot), np.abs(err_s)
+        ids = tr.episode_ids
+
+        def bound(x: np.ndarray, ids: np.ndarray = ids) -> np.ndarray:
+            if clustered:
+                return clustered_quantile(x, ids, level, confidence)
+            return conformal_quantile(x, level, confidence)
         try:
             parts.append((
-                conformal_quantile(a_sd, level, confidence),
-                conformal_quantile(a_s, level, confidence),
-                float(conformal_quantile(a_sd.sum(axis=1), level, confidence)),
-                float(conformal_quantile(a_s.sum(axis=1), level, confidence)),
-                int(a_s.shape[0]),
+                bound(a_sd), bound(a_s),
+                float(bound(a_sd.sum(axis=1))), float(bound(a_s.sum(axis=1))),
+                int(a_s.shape[0]), int(np.unique(ids).size),
             ))
         except ValueError as exc:
             raise ValueError(f"calibration source {name!r}: {exc}") from exc
@@ -415,6 +574,7 @@ def calibrate_bounds(
         level=level,
         n_cal=n_cal,
         confidence=confidence,
+        n_episodes=sum(p[5] for p in parts) if clustered else None,
     )
 
 
@@ -448,9 +608,12 @@ def coverage(
     b = bounds if bounds is not None else model.bounds
     if b is None:
         raise ValueError("the model carries no error bounds: pass bounds= or train/quantify first")
-    err_sdot, err_s = prediction_errors(model, data)
+    tr = _as_transitions(model, data)
+    err_sdot, err_s = model.transition_errors(tr.states, tr.actions, tr.next_states)
     a_sd, a_s = np.abs(err_sdot), np.abs(err_s)
     tiny = np.finfo(np.float64).tiny
+    n_eps, se_sd = _miss_se(a_sd > b.e_sdot, tr.episode_ids)
+    _, se_s = _miss_se(a_s > b.e_s, tr.episode_ids)
     return Coverage(
         sdot_per_dim=float(np.mean(np.all(a_sd <= b.e_sdot, axis=1))),
         s_per_dim=float(np.mean(np.all(a_s <= b.e_s, axis=1))),
@@ -461,4 +624,7 @@ def coverage(
         num_transitions=int(a_s.shape[0]),
         sdot_dims=tuple(float(x) for x in np.mean(a_sd <= b.e_sdot, axis=0)),
         s_dims=tuple(float(x) for x in np.mean(a_s <= b.e_s, axis=0)),
+        num_episodes=n_eps,
+        sdot_se=tuple(float(x) for x in se_sd) if n_eps >= 2 else (),
+        s_se=tuple(float(x) for x in se_s) if n_eps >= 2 else (),
     )

@@ -166,3 +166,76 @@ def test_conformal_bounds_survive_a_checkpoint(tmp_path):
     loaded = ControlAffineODE.load(tmp_path / "m.pt")
     assert loaded.bounds.method == "conformal" and loaded.bounds.n_cal == 300
     assert loaded.bounds.level == 0.99 and loaded.plant == model.plant
+
+
+def _clustered_scores(n_eps: int, per: int, heavy: list[int], n_heavy: int, seed: int = 0):
+    """Uniform(0, 1) scores of ``n_eps`` episodes of ``per`` transitions, and ``n_heavy``
+    scores of 10 to 11 in each episode of ``heavy``."""
+    rng = np.random.default_rng(seed)
+    scores = rng.uniform(size=(n_eps, per))
+    for j in heavy:
+        scores[j, :n_heavy] = 10.0 + rng.uniform(size=n_heavy)
+    return scores.ravel(), np.repeat(np.arange(n_eps), per)
+
+
+def test_clustered_quantile_excludes_fewer_scores_when_the_misses_cluster():
+    from ssp_gym.dynamics.uncertainty import clustered_quantile
+
+    # 24 large scores in 3 episodes of 50: the i.i.d. rank (5000 transitions, 0.995, 0.95)
+    # excludes the 15 largest, but they come from 3 episodes, so the tail is poorly known
+    scores, ids = _clustered_scores(50, 100, [3, 17, 40], 8)
+    iid = conformal_quantile(scores, 0.995, confidence=0.95)
+    clu = clustered_quantile(scores, ids, 0.995, confidence=0.95)
+    assert iid > 10.0 and clu > iid
+    excluded_iid, excluded_clu = int((scores > iid).sum()), int((scores > clu).sum())
+    assert excluded_clu < excluded_iid
+    # the same 24 large scores in 24 different episodes: (almost) the i.i.d. bound
+    spread, ids2 = _clustered_scores(50, 100, list(range(24)), 1)
+    iid2 = conformal_quantile(spread, 0.995, confidence=0.95)
+    clu2 = clustered_quantile(spread, ids2, 0.995, confidence=0.95)
+    assert clu2 >= iid2 and int((spread > iid2).sum()) - int((spread > clu2).sum()) <= 3
+    # never below the i.i.d. bound, per column; one group gives that bound
+    two = np.stack([scores, spread], axis=1)
+    np.testing.assert_array_equal(clustered_quantile(two, ids, 0.995, 0.95),
+                                  [clu, clustered_quantile(spread, ids, 0.995, 0.95)])
+    assert clustered_quantile(scores, np.zeros_like(ids), 0.995, 0.95) == iid
+    with pytest.raises(ValueError, match="confidence"):
+        clustered_quantile(scores, ids, 0.995, None)
+    with pytest.raises(ValueError, match="groups must have shape"):
+        clustered_quantile(scores, ids[:-1], 0.995, 0.95)
+
+
+def test_clustered_p_value_and_coverage_use_the_episodes():
+    from ssp_gym.dynamics.uncertainty import Coverage, clustered_p_value, coverage_p_value
+
+    # a miss rate above 1 - level with a small standard error: significant; exactly at: 0.5
+    assert clustered_p_value(0.99, 0.001, 100, 0.995) < 1e-4
+    assert abs(clustered_p_value(0.995, 0.001, 100, 0.995) - 0.5) < 1e-9
+    assert clustered_p_value(1.0, 0.0, 100, 0.995) == 1.0
+    assert clustered_p_value(0.99, 0.0, 100, 0.995) == 0.0
+    with pytest.raises(ValueError, match="n_episodes"):
+        clustered_p_value(0.99, 0.001, 1, 0.995)
+    # 28 misses of 2000 in a few episodes: the binomial test rejects, the clustered one need not
+    clustered = Coverage(1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 2000, sdot_dims=(0.986,),
+                         s_dims=(1.0,), num_episodes=20, sdot_se=(0.007,), s_se=(0.0,))
+    assert coverage_p_value(0.986, 2000, 0.995) < 1e-4
+    assert clustered.below_level(0.995) == []
+    spread = Coverage(1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 2000, sdot_dims=(0.986,),
+                      s_dims=(1.0,), num_episodes=20, sdot_se=(0.002,), s_se=(0.0,))
+    assert spread.below_level(0.995) == ["sdot[0]"]
+
+
+def test_coverage_reports_episodes_and_clustered_bounds_record_them():
+    rng = np.random.default_rng(5)
+    model = ControlAffineODE(state_indices=(0, 1), action_indices=(0,), angle_dims=())
+    eps = [Episode(rng.normal(size=(31, 2)), rng.normal(size=(30, 1)), i) for i in range(30)]
+    b = calibrate_bounds(model, eps, 0.99, confidence=0.9)
+    assert b.n_episodes == 30 and b.n_cal == 900
+    assert calibrate_bounds(model, eps, 0.99, confidence=0.9, by_episode=False).n_episodes is None
+    assert calibrate_bounds(model, eps, 0.99).n_episodes is None  # the marginal rule
+    assert ErrorBounds.from_dict(json.loads(json.dumps(b.to_dict()))).n_episodes == 30
+    fresh = [Episode(rng.normal(size=(31, 2)), rng.normal(size=(30, 1)), i) for i in range(12)]
+    cov = coverage(model, fresh, b)
+    assert cov.num_episodes == 12 and len(cov.sdot_se) == 2 and len(cov.s_se) == 2
+    assert all(se >= 0.0 for se in cov.sdot_se + cov.s_se)
+    assert set(cov.p_values(0.99)) == {"sdot[0]", "sdot[1]", "s[0]", "s[1]"}
