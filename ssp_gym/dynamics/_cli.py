@@ -135,10 +135,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="expert demos to train on (100)")
     p.add_argument("--train-extra", type=int, default=25,
                    help="noisy-expert and random episodes (each) added to the training data")
-    p.add_argument("--calibration-episodes", type=positive_int, default=20,
-                   help="calibration episodes per behaviour (expert, noisy expert, random)")
-    p.add_argument("--fresh-episodes", type=positive_int, default=20,
-                   help="episodes per source (other seeds) for the coverage check")
+    p.add_argument("--calibration-episodes", type=positive_int, default=1000,
+                   help="calibration episodes per behaviour (expert, noisy expert, random; "
+                        "1000: the episodes are the independent draws)")
+    p.add_argument("--fresh-episodes", type=positive_int, default=100,
+                   help="episodes per source (other seeds) for the coverage check (100)")
+    p.add_argument("--policy-calibration-episodes", type=positive_int, default=40,
+                   help="calibration episodes per --policies-dir policy (40)")
+    p.add_argument("--policy-fresh-episodes", type=positive_int, default=20,
+                   help="coverage-check episodes per --policies-dir policy (20)")
     p.add_argument("--coverage-level", type=float, default=0.995,
                    help="stated per-dimension coverage of the bounds (0.995)")
     p.add_argument("--behaviour-noise", type=float, default=0.3,
@@ -176,7 +181,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 #: ``make-pretrained`` options of the dynamics models only -> their defaults (filled by
 #: :func:`register`); giving one with ``--policies`` is an error.
 _DYNAMICS_ONLY: dict[str, Any] = dict.fromkeys(
-    ("episodes", "train_extra", "calibration_episodes", "fresh_episodes", "coverage_level",
+    ("episodes", "train_extra", "calibration_episodes", "fresh_episodes",
+     "policy_calibration_episodes", "policy_fresh_episodes", "coverage_level",
      "behaviour_noise", "steps", "epochs", "action_noise", "policies_dir",
      "coverage_confidence", "coverage_only", "recalibrate"))
 #: ``make-pretrained`` options of ``--policies`` only (default ``None`` / ``False``).
@@ -343,6 +349,8 @@ def _cmd_make_pretrained(args: argparse.Namespace) -> int:
         episodes=args.episodes, steps=args.steps, epochs=args.epochs,
         action_noise=args.action_noise, train_extra=args.train_extra,
         calibration_episodes=args.calibration_episodes, fresh_episodes=args.fresh_episodes,
+        policy_calibration_episodes=args.policy_calibration_episodes,
+        policy_fresh_episodes=args.policy_fresh_episodes,
         behaviour_noise=args.behaviour_noise, level=args.coverage_level, seed=args.seed,
         root=args.root, threads=args.threads, policies_dir=args.policies_dir,
         confidence=args.coverage_confidence or None, coverage_only=args.coverage_only,

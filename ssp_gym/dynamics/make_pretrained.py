@@ -152,8 +152,10 @@ def make_pretrained(
     epochs: int = 200,
     action_noise: float = 0.1,
     train_extra: int = 25,
-    calibration_episodes: int = 20,
-    fresh_episodes: int = 20,
+    calibration_episodes: int = 1000,
+    fresh_episodes: int = 100,
+    policy_calibration_episodes: int = 40,
+    policy_fresh_episodes: int = 20,
     behaviour_noise: float = 0.3,
     level: float = 0.995,
     seed: int = 0,
@@ -174,17 +176,29 @@ def make_pretrained(
     the models in ``out_dir`` and only recomputes their bounds (new calibration data) and
     coverage. ``confidence``: the training-conditional conformal rule
     (:func:`~ssp_gym.dynamics.uncertainty.conformal_rank`; ``None``: the marginal one).
+    ``calibration_episodes`` / ``fresh_episodes`` are per behaviour (expert, noisy expert,
+    random actions; and per fresh source), ``policy_calibration_episodes`` /
+    ``policy_fresh_episodes`` per learned policy. The behaviours are cheap to roll out, and the
+    episodes, not the transitions, are the independent draws of a calibration set
+    (:func:`~ssp_gym.dynamics.uncertainty.clustered_quantile`): a 99.5 % bound needs on the
+    order of a thousand of them to settle; a diffusion policy's rollouts cost far more.
+    ``threads``: torch threads for training and for the policies' rollouts.
     Datasets go to ``root`` (default: a temporary directory, removed afterwards).
     """
+    import torch
+
     from ssp_gym.data import load_episodes
     from ssp_gym.dynamics.model import ControlAffineODE
     from ssp_gym.dynamics.pretrained_models import pretrained_path
     from ssp_gym.dynamics.training import TrainConfig, train_dynamics
     from ssp_gym.dynamics.uncertainty import calibrate_bounds, coverage, min_calibration_size
 
+    policy_cal, policy_fresh = policy_calibration_episodes, policy_fresh_episodes
     for name, value in (("episodes", episodes), ("steps", steps), ("epochs", epochs),
                         ("calibration_episodes", calibration_episodes),
-                        ("fresh_episodes", fresh_episodes)):
+                        ("fresh_episodes", fresh_episodes),
+                        ("policy_calibration_episodes", policy_cal),
+                        ("policy_fresh_episodes", policy_fresh)):
         if value < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
     if train_extra < 0:
@@ -192,11 +206,20 @@ def make_pretrained(
     if coverage_only and recalibrate:
         raise ValueError("coverage_only and recalibrate exclude each other")
     need = min_calibration_size(level, confidence)
-    if calibration_episodes * steps < need:
-        raise ValueError(
-            f"calibration_episodes * steps = {calibration_episodes * steps} transitions per "
-            f"source are too few for level {level} (confidence {confidence}): need {need}"
-        )
+    for name, value in (("calibration_episodes", calibration_episodes),
+                        ("policy_calibration_episodes", policy_cal)):
+        if value * steps < need:
+            raise ValueError(
+                f"{name} * steps = {value * steps} transitions per source are too few for "
+                f"level {level} (confidence {confidence}): need {need}"
+            )
+    for name, value, room in (("calibration_episodes", calibration_episodes, 1_000),
+                              ("policy_calibration_episodes", policy_cal, 1_000),
+                              ("fresh_episodes", fresh_episodes, 10_000),
+                              ("policy_fresh_episodes", policy_fresh, 10_000)):
+        if value > room:  # the reset seeds of the sources are `room` apart
+            raise ValueError(f"{name} must be <= {room} (the sources' reset seeds would "
+                             f"overlap), got {value}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tmp = None
@@ -207,6 +230,9 @@ def make_pretrained(
     summary: dict[str, Any] = (json.loads(summary_path.read_text()) if summary_path.is_file()
                                else {})
     common = dict(max_steps=steps, root=root, overwrite=True, progress=progress)
+    threads_before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
     try:
         for env_id in tasks:
             t0 = time.perf_counter()
@@ -222,7 +248,7 @@ def make_pretrained(
             fresh = {kind: ds(kind, fresh_episodes, 100_000 + 10_000 * k)
                      for k, kind in enumerate(FRESH_SOURCES)}
             for k, (src, path) in enumerate(sorted(learned.items())):
-                fresh[src] = ds(src, fresh_episodes, 200_000 + 10_000 * k, policy_file=path)
+                fresh[src] = ds(src, policy_fresh, 200_000 + 10_000 * k, policy_file=path)
             missing = {k: v for k, v in MISSING_SOURCES.items() if k not in learned}
 
             def calibration_sets(learned: dict[str, Path] = learned) -> dict[str, list[Any]]:
@@ -231,8 +257,7 @@ def make_pretrained(
                 sets = {kind: ds(kind, calibration_episodes, 50_000 + 1_000 * k)
                         for k, kind in enumerate(_CALIBRATION_SOURCES)}
                 for k, (src, path) in enumerate(sorted(learned.items())):
-                    sets[src] = ds(src, calibration_episodes, 60_000 + 1_000 * k,
-                                   policy_file=path)
+                    sets[src] = ds(src, policy_cal, 60_000 + 1_000 * k, policy_file=path)
                 return sets
             if coverage_only or recalibrate:
                 models = {}
@@ -245,9 +270,10 @@ def make_pretrained(
                     for m, _ in models.values():
                         m.bounds = calibrate_bounds(m, calibration, level, confidence)
                         if isinstance(m.info.get("data"), dict):
-                            m.info["data"]["calibration_episodes_per_source"] = (
-                                calibration_episodes)
-                            m.info["data"]["calibration_sources"] = sorted(calibration)
+                            m.info["data"].update(
+                                calibration_episodes_per_source=calibration_episodes,
+                                policy_calibration_episodes_per_source=policy_cal,
+                                calibration_sources=sorted(calibration))
                 t_collect = time.perf_counter() - t0
             else:
                 demos_ds = _collect(env_id, "expert", episodes, seed, f"ssp/{task}/mp-demos-v0",
@@ -287,9 +313,12 @@ def make_pretrained(
                             "train_extra_per_behaviour": train_extra, "seed": seed,
                             "behaviour_noise": behaviour_noise,
                             "calibration_episodes_per_source": calibration_episodes,
+                            "policy_calibration_episodes_per_source": policy_cal,
                             "calibration_sources": sorted(calibration),
-                            "fresh_episodes_per_source": fresh_episodes,
                         }
+                    if isinstance(m.info.get("data"), dict):  # the fresh sets of this run
+                        m.info["data"].update(fresh_episodes_per_source=fresh_episodes,
+                                              policy_fresh_episodes_per_source=policy_fresh)
                     path = out / pretrained_path(env_id, position_only).name
                     m.save(path)
                     key = f"{env_id}{' (position)' if position_only else ''}"
@@ -321,6 +350,7 @@ def make_pretrained(
                 if env is not None:
                     env.close()
     finally:
+        torch.set_num_threads(threads_before)
         if tmp is not None:
             tmp.cleanup()
     return summary

@@ -73,6 +73,7 @@ def test_recalibration_takes_the_learned_policies_as_calibration_sources(tmp_pat
         for position_only in (False, True):
             shutil.copy(pretrained_path(env_id, position_only), out)
         make_pretrained([env_id], out, steps=10, calibration_episodes=3, fresh_episodes=1,
+                        policy_calibration_episodes=3, policy_fresh_episodes=1,
                         level=0.9, confidence=None, recalibrate=True, policies_dir=policies,
                         progress=False, log=lambda _: None)
         entry = json.loads((out / "summary.json").read_text())[env_id]
@@ -89,6 +90,42 @@ def test_recalibration_takes_the_learned_policies_as_calibration_sources(tmp_pat
             "random-walls"}
     for key in ("e_sdot", "e_s"):
         assert np.all(np.asarray(bounds["learned"][key]) >= np.asarray(bounds["alone"][key]))
+
+
+def test_policy_sources_take_their_own_episode_counts(tmp_path: Path) -> None:
+    """``policy_calibration_episodes`` / ``policy_fresh_episodes`` set the learned policies'
+    episode counts apart from the behaviours' (which are cheap and need many episodes), and the
+    summary records both; counts whose reset seeds would overlap are refused."""
+    import json
+    import shutil
+
+    import pytest
+
+    from ssp_gym.dynamics.make_pretrained import make_pretrained
+    from ssp_gym.dynamics.pretrained_models import pretrained_path
+    from ssp_gym.policies.pretrained import pretrained_root
+
+    env_id = "SSP/NeedleReach-v0"
+    for position_only in (False, True):
+        shutil.copy(pretrained_path(env_id, position_only), tmp_path)
+    make_pretrained([env_id], tmp_path, steps=10, calibration_episodes=3, fresh_episodes=2,
+                    policy_calibration_episodes=2, policy_fresh_episodes=1, level=0.9,
+                    confidence=None, recalibrate=True, policies_dir=pretrained_root(),
+                    progress=False, log=lambda _: None)
+    entry = json.loads((tmp_path / "summary.json").read_text())[env_id]
+    fresh = entry["coverage_fresh"]
+    assert fresh["random"]["num_transitions"] == 20  # 2 episodes of 10 steps
+    assert 1 <= fresh["dex"]["num_transitions"] <= 10  # 1 episode (it may end early)
+    assert 1 <= fresh["diffusion-policy"]["num_transitions"] <= 10
+    assert entry["data"]["calibration_episodes_per_source"] == 3
+    assert entry["data"]["policy_calibration_episodes_per_source"] == 2
+    assert entry["data"]["fresh_episodes_per_source"] == 2
+    assert entry["data"]["policy_fresh_episodes_per_source"] == 1
+    with pytest.raises(ValueError, match="calibration_episodes must be <= 1000"):
+        make_pretrained([env_id], tmp_path, calibration_episodes=1001, recalibrate=True)
+    with pytest.raises(ValueError, match="policy_calibration_episodes"):
+        make_pretrained([env_id], tmp_path, steps=100, policy_calibration_episodes=1,
+                        level=0.995, recalibrate=True)
 
 
 def test_workspace_clamp_keeps_targets_inside_and_leaves_inner_actions() -> None:

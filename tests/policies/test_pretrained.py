@@ -369,6 +369,7 @@ def test_make_pretrained_without_policies_still_makes_dynamics_models(
     assert tasks == ["SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0",
                      "SSP/PegTransfer-v0", "SSP/PathFollow-v0"]
     assert out_dir == tmp_path and kw["epochs"] == 3
+    assert kw["calibration_episodes"] == 1000 and kw["policy_calibration_episodes"] == 40
 
 
 @pytest.mark.parametrize("argv, message", [
