@@ -6,8 +6,13 @@ Usage::
 
 One row per fresh source: transitions per model, the worst ``e_sdot`` and ``e_s`` dimension over
 the models (with the model and the dimension), how many (model, dimension) pairs are below the
-level, and how many of those are *significantly* below it (a one-sided exact binomial test of
-"coverage >= level" rejecting at 5 %, :func:`ssp_gym.dynamics.uncertainty.coverage_p_value`).
+level, and how many of those are *significantly* below it: a one-sided test of "coverage >=
+level" rejecting at 5 % with the episodes as the independent draws
+(:meth:`ssp_gym.dynamics.uncertainty.Coverage.p_values`, cluster-robust), and, for comparison,
+the exact binomial test that treats every transition as independent
+(:func:`ssp_gym.dynamics.uncertainty.coverage_p_value`; it overstates the evidence when the
+misses cluster in a few episodes). A summary written before the episode counts were recorded
+gives the binomial test in both columns.
 """
 
 from __future__ import annotations
@@ -33,22 +38,25 @@ _POSITION = ("x", "y", "z")
 
 def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05) -> str:
     """The Markdown table (module doc)."""
-    from ssp_gym.dynamics.uncertainty import coverage_p_value
+    from ssp_gym.dynamics.uncertainty import Coverage, coverage_p_value
 
-    rows = ["| fresh source | transitions per model | worst `e_sdot` dimension (model, dim) | "
-            "worst `e_s` dimension | (model, dim) pairs below the level | of them significantly "
-            "below (p < 0.05) |", "|---|--:|---|---|--:|--:|"]
+    rows = ["| fresh source | transitions (episodes) per model | worst `e_sdot` dimension "
+            "(model, dim) | worst `e_s` dimension | (model, dim) pairs below the level | of them "
+            "significantly below (p < 0.05), episodes as draws | the same, binomial test of "
+            "independent transitions |", "|---|--:|---|---|--:|--:|--:|"]
     for src, label in SOURCES.items():
-        n_tr: set[int] = set()
+        n_tr: set[str] = set()
         worst = {"sdot_dims": (2.0, ""), "s_dims": (2.0, "")}
-        pairs = below = significant = 0
+        pairs = below = significant = binomial = 0
         for model, entry in sorted(summary.items()):
             cov = (entry.get("coverage_fresh") or {}).get(src) if isinstance(entry, dict) else None
             if cov is None:
                 continue
             n = int(cov["num_transitions"])
-            n_tr.add(n)
-            for key in ("sdot_dims", "s_dims"):
+            n_eps = int(cov.get("num_episodes", 0))
+            n_tr.add(f"{n} ({n_eps})" if n_eps else str(n))
+            p_values = Coverage.from_dict(cov).p_values(level)
+            for key, short in (("sdot_dims", "sdot"), ("s_dims", "s")):
                 dims = cov[key]
                 names = _FULL if len(dims) == len(_FULL) else _POSITION
                 for i, c in enumerate(dims):
@@ -57,12 +65,13 @@ def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05) ->
                         worst[key] = (c, f"{model.removeprefix('SSP/')}, {names[i]}")
                     if c < level:
                         below += 1
-                        significant += coverage_p_value(c, n, level) < alpha
+                        significant += p_values[f"{short}[{i}]"] < alpha
+                        binomial += coverage_p_value(c, n, level) < alpha
         if not pairs:
             continue
         cells = [f"{100 * worst[k][0]:.2f} % ({worst[k][1]})" for k in ("sdot_dims", "s_dims")]
-        rows.append(f"| {label} | {'/'.join(str(n) for n in sorted(n_tr))} | {cells[0]} | "
-                    f"{cells[1]} | {below} of {pairs} | {significant} |")
+        rows.append(f"| {label} | {'/'.join(sorted(n_tr))} | {cells[0]} | "
+                    f"{cells[1]} | {below} of {pairs} | {significant} | {binomial} |")
     return "\n".join(rows) + "\n"
 
 
