@@ -1,5 +1,8 @@
-"""Seeded filtered rollouts pinned to the actions the filter applied at commit 1a8b28c (before
-the per-step hot path was trimmed): a faster step must not change what the filter does.
+"""Seeded filtered rollouts pinned to the actions the filter applied: a faster step must not
+change what the filter does. The pins were taken at commit 1a8b28c (before the per-step hot path
+was trimmed) and retaken when the shipped models' bounds were recalibrated (they set the robust
+terms): ``python tests/wrappers/test_pinned_rollout.py`` rewrites them with the code and models
+of the checkout, so run it only after a change that is meant to alter the filtered actions.
 
 ``data/pinned_rollouts.json`` holds, per rollout, the applied actions, statuses and QP statuses
 of 40 steps (the scripted expert on NeedleReach with the default cylinder; full speed at the
@@ -38,9 +41,25 @@ def _action(env: gym.Env, obs: dict, agent: str) -> np.ndarray:
     return _centre_action(centre, obs)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("rollout", PINNED["rollouts"], ids=lambda r: f"{r['task']}-{r['agent']}")
-def test_filtered_rollout_matches_the_pinned_actions(rollout: dict) -> None:
+def _model_digests() -> dict[str, str]:
+    """sha256 (first 16 hex digits) of the shipped position-only model of each pinned task."""
+    import hashlib
+
+    from ssp_gym.dynamics.pretrained_models import pretrained_path
+
+    tasks = sorted({r["task"] for r in PINNED["rollouts"]})
+    return {t: hashlib.sha256(pretrained_path(t, True).read_bytes()).hexdigest()[:16]
+            for t in tasks}
+
+
+def test_pins_were_taken_with_the_shipped_models() -> None:
+    assert PINNED.get("models") == _model_digests(), (
+        "the shipped dynamics models changed since the pins were taken: if the change is meant "
+        "to alter the filtered actions, retake them (python tests/wrappers/test_pinned_rollout.py)")
+
+
+def _record(rollout: dict) -> tuple[list, list, list]:
+    """The applied actions, statuses and QP statuses of one pinned rollout's setting."""
     env = SafetyFilterWrapper(gym.make(rollout["task"], nogo=rollout["shape"]))
     obs, _ = env.reset(seed=rollout["seed"])
     if rollout["agent"] == "overlap":  # a second sphere 0.8 radii to the side
@@ -56,6 +75,23 @@ def test_filtered_rollout_matches_the_pinned_actions(rollout: dict) -> None:
             status.append(info["safety"]["status"])
             qp_status.append(info["safety"]["qp_status"])
     env.close()
+    return actions, status, qp_status
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rollout", PINNED["rollouts"], ids=lambda r: f"{r['task']}-{r['agent']}")
+def test_filtered_rollout_matches_the_pinned_actions(rollout: dict) -> None:
+    actions, status, qp_status = _record(rollout)
     np.testing.assert_allclose(np.array(actions), np.array(rollout["actions"]), rtol=0, atol=1e-12)
     assert status == rollout["status"]
     assert qp_status == rollout["qp_status"]
+
+
+if __name__ == "__main__":  # retake the pins (see the module doc)
+    path = Path(__file__).parent / "data" / "pinned_rollouts.json"
+    for r in PINNED["rollouts"]:
+        acts, r["status"], r["qp_status"] = _record(r)
+        r["actions"] = [np.asarray(a, dtype=float).tolist() for a in acts]
+    PINNED["models"] = _model_digests()
+    path.write_text(json.dumps(PINNED) + "\n")
+    print(f"wrote {path}")
