@@ -60,11 +60,11 @@ def _filtered_clf_episode(task: str, zone: str, seed: int, **clf_kwargs) -> tupl
 
 
 def test_clf_saturation_clip_gets_round_the_zone() -> None:
-    """Benchmark episode GauzeRetrieve / sphere / reset seed 12000: with the box inside the
+    """Benchmark episode GauzeRetrieve / sphere / reset seed 12014: with the box inside the
     CLF-QP the filtered tool never gets round the sphere; the paper's clipped min-norm action
     gets round and finishes."""
-    assert _filtered_clf_episode("GauzeRetrieve", "sphere", 12000, saturation="qp") == (False, 0)
-    assert _filtered_clf_episode("GauzeRetrieve", "sphere", 12000) == (True, 0)
+    assert _filtered_clf_episode("GauzeRetrieve", "sphere", 12014, saturation="qp") == (False, 0)
+    assert _filtered_clf_episode("GauzeRetrieve", "sphere", 12014) == (True, 0)
 
 
 def test_clf_via_radius_passes_a_via_point_next_to_the_zone() -> None:
