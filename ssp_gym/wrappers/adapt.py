@@ -24,6 +24,18 @@ its seed. The adaptation
 reacts one step late: a fault is detected on the step that shows it, and the robust margin it
 adds protects the steps after (the guard band covers the step itself for moderate faults).
 
+**Quiet steps keep the evidence of a known mismatch.** In an episode started from a prior (a
+plant the model is known not to fit: :func:`mismatch_prior`), while the bounds are inflated, a
+step whose commanded control term is below the gain floor on every axis
+(:data:`GAIN_MIN_CONTROL` calibrated bounds) and whose residual is inside the calibrated bounds
+does not enter the window: a tool the filter holds still shows nothing about how far the plant
+moves per command, so such steps must not age out the residuals that did. Without this, a
+filter that brakes to a standstill for :data:`WINDOW` steps forgets the faster plant and lets
+the next full-speed command through on the calibrated bounds. Without a known mismatch, quiet
+steps age the window out as any other: keeping the evidence there too stops the scripted
+expert far more often under an undeclared action gain (the bounds stay grown through its slow
+final approach), and no collision under such faults calls for it.
+
 **Actuator gain.** An additive bound grown on one axis says nothing about the others, but a
 stronger actuator (the plant applies ``k g a``, ``k > 1``) errs on every axis in proportion to
 the command, and it hides on an axis commanded at full speed, where the env clips ``k a`` back
@@ -109,7 +121,9 @@ class BoundAdapter:
         as if every step of the window had shown that residual. A filter whose model is known
         not to fit the plant starts so (:func:`mismatch_prior`): its first steps must not rely
         on bounds the plant is known to break, and measured residuals replace the prior one
-        step at a time."""
+        step at a time; quiet steps then keep the window's evidence (module doc)."""
+        #: Whether quiet steps are kept out of the window: in an episode started from a prior.
+        self.keep_quiet = prior is not None
         self._window[:] = 0.0 if prior is None else np.asarray(prior, dtype=np.float64)
         self._gains[:] = 1.0
         self._k = 0
@@ -132,6 +146,10 @@ class BoundAdapter:
         signed -= sdot_model
         r_all = np.abs(signed)
         r = r_all.max(axis=0) if r_all.ndim == 2 else r_all
+        if (self.keep_quiet and self.inflated and control is not None
+                and not (r > self.cal_sdot).any()
+                and (np.abs(control) < self._gain_floor).all()):
+            return False  # a quiet step (see the module doc) keeps the window's evidence
         window = self._window
         k = self._k
         window[k] = r

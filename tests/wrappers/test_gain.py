@@ -86,3 +86,57 @@ def test_gain_hidden_by_saturation_does_not_collide() -> None:
     assert collisions == 0
     assert gains > 0  # the gain was read from the residuals (the case this test is about)
     env.close()
+
+
+def test_quiet_steps_keep_the_evidence_of_a_known_mismatch() -> None:
+    """In an episode started from a mismatch prior, steps without control and without excess
+    (a tool the filter holds still) do not age out the residuals that inflated the bounds;
+    informative in-bound steps do. Without a prior, quiet steps age them out as before."""
+    from ssp_gym.wrappers.adapt import WINDOW
+
+    cal = np.full(2, 0.01)
+    adapter = BoundAdapter(cal, cal, dt=0.1, n_state=2)
+    c = np.array([1.0, 0.0])
+    adapter.observe(np.zeros(2), c, np.array([0.2, 0.0]), c)
+    for _ in range(WINDOW):
+        adapter.observe(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2))
+    assert not adapter.inflated and adapter.gain == 1.0  # no known mismatch: forgotten
+    adapter.reset(np.zeros(2))  # a known mismatch (the prior's size does not matter here)
+    adapter.observe(np.zeros(2), c, np.array([0.2, 0.0]), c)  # the plant moves twice as far
+    grown, gain = adapter.e_sdot.copy(), adapter.gain
+    assert adapter.inflated and gain > 1.9
+    still = np.zeros(2)
+    for _ in range(3 * WINDOW):  # held still: nothing to learn about the plant's speed
+        assert not adapter.observe(np.zeros(2), still, np.zeros(2), still)
+    assert adapter.inflated and adapter.gain == gain
+    np.testing.assert_array_equal(adapter.e_sdot, grown)
+    moving = np.array([0.5, 0.0])
+    for _ in range(WINDOW):  # commanded motion the model predicts: the evidence ages out
+        adapter.observe(np.zeros(2), moving, 0.1 * moving, moving)
+    assert not adapter.inflated and adapter.gain == 1.0
+
+
+@pytest.mark.slow
+def test_faster_plant_is_not_forgotten_while_the_filter_holds_the_tool_still() -> None:
+    """Stress cell GauzeRetrieve / cylinder / yaw-and-jaw agent / ``max_position_step`` 2x,
+    reset seed 6: the filter brakes the tool to a standstill for about 40 steps; the next
+    full-speed command must not pass on the calibrated bounds (it crossed 3.3 mm into the zone
+    when quiet steps aged out the residuals)."""
+    from ssp_gym.benchmark.stress import make_env
+    from ssp_gym.benchmark.stress_adversaries import make_agent
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        env = make_env("SSP/GauzeRetrieve-v0", "cylinder", "plant_step_2x", True, seed=6)
+        agent = make_agent("yaw_jaw", env)
+        env.unwrapped.set_nogo("cylinder")
+        obs, _ = env.reset(seed=6)
+        agent.setup(np.random.default_rng([6, 7]))
+        collisions = 0
+        for _ in range(100):
+            obs, _, terminated, truncated, info = env.step(agent.act(obs))
+            collisions += bool(info["collision"])
+            if terminated or truncated:
+                break
+    env.close()
+    assert collisions == 0
