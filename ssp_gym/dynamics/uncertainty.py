@@ -235,8 +235,7 @@ def clustered_quantile(scores: np.ndarray, groups: np.ndarray, level: float,
         np.add.at(misses, (np.arange(1, n_top), g[order[:-1]]), 1.0)
         misses = np.cumsum(misses, axis=0)  # row i: misses per group with i scores excluded
         rate = excluded / n
-        resid = misses - rate[:, None] * sizes[None, :]
-        se = np.sqrt((resid * resid).sum(axis=1) / (n_groups * (n_groups - 1))) / sizes.mean()
+        se = _cluster_se(misses.T, sizes)
         bad = np.nonzero(rate + crit * se > alpha + 1e-12)[0]
         i = int(bad[0]) - 1 if bad.size else n_top - 1
         out[c] = max(out[c], a[order[max(i, 0)], c])
@@ -469,6 +468,15 @@ def clustered_p_value(covered: float, se: float, n_episodes: int, level: float) 
     return float(student_t.sf(excess / float(se), n_episodes - 1))
 
 
+def _cluster_se(misses: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """Per column of ``misses (J, k)`` (misses per group), the cluster-robust standard error of
+    the pooled miss rate (the ratio estimator's) for groups of ``sizes (J,)``, ``J >= 2``."""
+    n_groups = sizes.shape[0]
+    rate = misses.sum(axis=0) / sizes.sum()
+    resid = misses - sizes[:, None] * rate[None, :]
+    return np.sqrt((resid * resid).sum(axis=0) / (n_groups * (n_groups - 1))) / sizes.mean()
+
+
 def _miss_se(missed: np.ndarray, ids: np.ndarray) -> tuple[int, np.ndarray]:
     """The number of episodes and, per column of ``missed (N, d)`` (bool), the cluster-robust
     standard error of the miss rate with the episodes ``ids (N,)`` as clusters."""
@@ -479,10 +487,7 @@ def _miss_se(missed: np.ndarray, ids: np.ndarray) -> tuple[int, np.ndarray]:
     sizes = np.bincount(g, minlength=n_groups).astype(np.float64)
     per = np.zeros((n_groups, missed.shape[1]))
     np.add.at(per, g, missed.astype(np.float64))
-    rate = per.sum(axis=0) / sizes.sum()
-    resid = per - sizes[:, None] * rate[None, :]
-    se = np.sqrt((resid * resid).sum(axis=0) / (n_groups * (n_groups - 1))) / sizes.mean()
-    return n_groups, se
+    return n_groups, _cluster_se(per, sizes)
 
 
 def _as_transitions(model: ControlAffineODE, data: Sequence[Episode] | Transitions) -> Transitions:

@@ -238,4 +238,5 @@ def test_coverage_reports_episodes_and_clustered_bounds_record_them():
     cov = coverage(model, fresh, b)
     assert cov.num_episodes == 12 and len(cov.sdot_se) == 2 and len(cov.s_se) == 2
     assert all(se >= 0.0 for se in cov.sdot_se + cov.s_se)
+    assert type(cov).from_dict(json.loads(json.dumps(cov.to_dict()))) == cov
     assert set(cov.p_values(0.99)) == {"sdot[0]", "sdot[1]", "s[0]", "s[1]"}
