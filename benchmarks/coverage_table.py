@@ -11,8 +11,12 @@ level" rejecting at 5 % with the episodes as the independent draws
 (:meth:`ssp_gym.dynamics.uncertainty.Coverage.p_values`, cluster-robust), and, for comparison,
 the exact binomial test that treats every transition as independent
 (:func:`ssp_gym.dynamics.uncertainty.coverage_p_value`; it overstates the evidence when the
-misses cluster in a few episodes). A summary written before the episode counts were recorded
-gives the binomial test in both columns.
+misses cluster in a few episodes). Each of those tests one pair at 5 %, so over many pairs
+about 5 % of those at exactly the level are flagged; the next column tests all the source's
+pairs together (Holm's step-down procedure at a family-wise 5 %,
+:func:`ssp_gym.dynamics.uncertainty.holm_below_level`'s rule): a pair flagged there is evidence
+against the level that the number of pairs does not explain. A summary written before the
+episode counts were recorded gives the binomial test in both per-pair columns.
 """
 
 from __future__ import annotations
@@ -43,11 +47,13 @@ def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05) ->
     rows = ["| fresh source | transitions (episodes) per model | worst `e_sdot` dimension "
             "(model, dim) | worst `e_s` dimension | (model, dim) pairs below the level | of them "
             "significantly below (p < 0.05), episodes as draws | the same, binomial test of "
-            "independent transitions |", "|---|--:|---|---|--:|--:|--:|"]
+            "independent transitions | significantly below with all the source's pairs tested "
+            "together (Holm, family-wise 5 %) |", "|---|--:|---|---|--:|--:|--:|--:|"]
     for src, label in SOURCES.items():
         n_tr: set[str] = set()
         worst = {"sdot_dims": (2.0, ""), "s_dims": (2.0, "")}
         pairs = below = significant = binomial = 0
+        family: list[float] = []
         for model, entry in sorted(summary.items()):
             cov = (entry.get("coverage_fresh") or {}).get(src) if isinstance(entry, dict) else None
             if cov is None:
@@ -61,6 +67,7 @@ def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05) ->
                 names = _FULL if len(dims) == len(_FULL) else _POSITION
                 for i, c in enumerate(dims):
                     pairs += 1
+                    family.append(p_values[f"{short}[{i}]"])
                     if c < worst[key][0]:
                         worst[key] = (c, f"{model.removeprefix('SSP/')}, {names[i]}")
                     if c < level:
@@ -71,8 +78,18 @@ def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05) ->
             continue
         cells = [f"{100 * worst[k][0]:.2f} % ({worst[k][1]})" for k in ("sdot_dims", "s_dims")]
         rows.append(f"| {label} | {'/'.join(sorted(n_tr))} | {cells[0]} | "
-                    f"{cells[1]} | {below} of {pairs} | {significant} | {binomial} |")
+                    f"{cells[1]} | {below} of {pairs} | {significant} | {binomial} | "
+                    f"{_holm(family, alpha)} |")
     return "\n".join(rows) + "\n"
+
+
+def _holm(p_values: list[float], alpha: float) -> int:
+    """How many of ``p_values`` Holm's step-down procedure rejects at family-wise ``alpha``."""
+    m = len(p_values)
+    for j, p in enumerate(sorted(p_values)):
+        if not p < alpha / (m - j):
+            return j
+    return m
 
 
 def main() -> None:

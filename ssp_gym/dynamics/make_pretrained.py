@@ -10,7 +10,8 @@ For every task, with disjoint reset seeds for every data set:
    and random actions, and of each learned policy found in ``policies_dir``, never trained on.
    The bounds are split-conformal at ``level`` per source and the maxima over the sources are
    kept (:func:`~ssp_gym.dynamics.uncertainty.calibrate_bounds`), so the stated coverage holds
-   for each of these sources, not only for their mix.
+   for each of these sources, not only for their mix; with ``simultaneous`` the confidence is
+   split over all of a model's sources and dimensions (Bonferroni), so they hold together.
 3. **Fresh data** (other seeds again) from the sources a safety layer meets: the expert, the
    noisy expert, random actions, random actions pressing against the workspace walls (outside
    the bounds' domain: see :mod:`ssp_gym.data.behaviours`), and the adversary of the benchmark
@@ -18,7 +19,10 @@ For every task, with disjoint reset seeds for every data set:
    :class:`ssp_gym.benchmark.scripted.AdversaryPolicy`). The per-dimension empirical coverage of
    each is written to the checkpoint's ``info`` and to ``summary.json``, and under
    ``coverage_below_level`` the dimensions of each source in the domain whose coverage is
-   significantly below ``level`` (:meth:`~ssp_gym.dynamics.uncertainty.Coverage.below_level`).
+   significantly below ``level`` (:meth:`~ssp_gym.dynamics.uncertainty.Coverage.below_level`,
+   each statement tested alone at 5 %), and under ``coverage_below_level_familywise`` the same
+   with all of a model's statements tested together
+   (:func:`~ssp_gym.dynamics.uncertainty.holm_below_level`).
 
 Learned policies (DEX, diffusion policy) are rolled out as two more calibration and fresh
 sources (disjoint seeds) when ``policies_dir`` holds them, in the layout ``ssp-gym train`` writes
@@ -162,6 +166,7 @@ def make_pretrained(
     root: str | None = None,
     threads: int | None = 1,
     confidence: float | None = 0.95,
+    simultaneous: bool = False,
     policies_dir: str | Path | None = None,
     coverage_only: bool = False,
     recalibrate: bool = False,
@@ -175,7 +180,10 @@ def make_pretrained(
     ``policies_dir`` and ``coverage_only``; ``recalibrate=True`` keeps the trained weights of
     the models in ``out_dir`` and only recomputes their bounds (new calibration data) and
     coverage. ``confidence``: the training-conditional conformal rule
-    (:func:`~ssp_gym.dynamics.uncertainty.conformal_rank`; ``None``: the marginal one).
+    (:func:`~ssp_gym.dynamics.uncertainty.conformal_rank`; ``None``: the marginal one);
+    ``simultaneous`` (with a ``confidence``): for every source and dimension of a model at
+    once (Bonferroni; the
+    summary's ``coverage_below_level_familywise`` tests them together likewise, with Holm).
     ``calibration_episodes`` / ``fresh_episodes`` are per behaviour (expert, noisy expert,
     random actions; and per fresh source), ``policy_calibration_episodes`` /
     ``policy_fresh_episodes`` per learned policy. The behaviours are cheap to roll out, and the
@@ -191,7 +199,13 @@ def make_pretrained(
     from ssp_gym.dynamics.model import ControlAffineODE
     from ssp_gym.dynamics.pretrained_models import pretrained_path
     from ssp_gym.dynamics.training import TrainConfig, train_dynamics
-    from ssp_gym.dynamics.uncertainty import calibrate_bounds, coverage, min_calibration_size
+    from ssp_gym.dynamics.uncertainty import (
+        calibrate_bounds,
+        coverage,
+        holm_below_level,
+        min_calibration_size,
+        statement_confidence,
+    )
 
     policy_cal, policy_fresh = policy_calibration_episodes, policy_fresh_episodes
     for name, value in (("episodes", episodes), ("steps", steps), ("epochs", epochs),
@@ -205,7 +219,12 @@ def make_pretrained(
         raise ValueError(f"train_extra must be >= 0, got {train_extra}")
     if coverage_only and recalibrate:
         raise ValueError("coverage_only and recalibrate exclude each other")
-    need = min_calibration_size(level, confidence)
+    simultaneous = simultaneous and confidence is not None  # the marginal rule has none
+    # the largest family a model can have: a full-pose model, every source (two learned ones)
+    family = (len(_CALIBRATION_SOURCES) + 2) * (2 * 6 + 2)
+    need = min_calibration_size(
+        level, statement_confidence(confidence, family) if simultaneous and confidence is not None
+        else confidence)
     for name, value in (("calibration_episodes", calibration_episodes),
                         ("policy_calibration_episodes", policy_cal)):
         if value * steps < need:
@@ -268,7 +287,8 @@ def make_pretrained(
                 if recalibrate:
                     calibration = calibration_sets()
                     for m, _ in models.values():
-                        m.bounds = calibrate_bounds(m, calibration, level, confidence)
+                        m.bounds = calibrate_bounds(m, calibration, level, confidence,
+                                                    simultaneous=simultaneous)
                         if isinstance(m.info.get("data"), dict):
                             m.info["data"].update(
                                 calibration_episodes_per_source=calibration_episodes,
@@ -297,14 +317,16 @@ def make_pretrained(
                         model = (ControlAffineODE.position_only(env_id=env_id) if position_only
                                  else ControlAffineODE(env_id=env_id))
                         cfg = TrainConfig(epochs=epochs, seed=seed, num_threads=threads,
-                                          coverage_level=level, coverage_confidence=confidence)
+                                          coverage_level=level, coverage_confidence=confidence,
+                                          coverage_simultaneous=simultaneous)
                         result = train_dynamics(train_eps, model, cfg, progress=progress,
                                                 calibration=calibration, env=env)
                         m = result.model
                     measured = {k: coverage(m, v) for k, v in fresh.items()}
                     cov = {k: c.to_dict() for k, c in measured.items()}
-                    below = {k: c.below_level(level) for k, c in measured.items()
-                             if k not in OUTSIDE_DOMAIN}
+                    in_domain = {k: c for k, c in measured.items() if k not in OUTSIDE_DOMAIN}
+                    below = {k: c.below_level(level) for k, c in in_domain.items()}
+                    below_fw = holm_below_level(in_domain, level)
                     m.info["coverage_fresh"] = cov
                     m.info["coverage_missing"] = missing
                     if not (coverage_only or recalibrate):
@@ -331,6 +353,7 @@ def make_pretrained(
                         "bounds": m.bounds.to_dict() if m.bounds else None,
                         "coverage_fresh": cov,
                         "coverage_below_level": below,
+                        "coverage_below_level_familywise": below_fw,
                         "coverage_missing": missing,
                     })
                     if result is not None:
@@ -343,8 +366,11 @@ def make_pretrained(
                     worst = ", ".join(f"{k} {min(c['min_sdot_dim'], c['min_s_dim']):.4f}"
                                       for k, c in cov.items())
                     flagged = "; ".join(f"{k} {', '.join(v)}" for k, v in below.items() if v)
+                    flagged_fw = "; ".join(f"{k} {', '.join(v)}" for k, v in below_fw.items()
+                                           if v)
                     log(f"{key}: {path.name} ({path.stat().st_size} B); worst per-dim "
-                        f"coverage: {worst}; significantly below {level}: {flagged or 'none'}")
+                        f"coverage: {worst}; significantly below {level}: {flagged or 'none'} "
+                        f"(each statement at 5 %), {flagged_fw or 'none'} (all together, Holm)")
                     summary_path.write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
             finally:
                 if env is not None:

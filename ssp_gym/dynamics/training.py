@@ -54,6 +54,7 @@ from ssp_gym.dynamics.uncertainty import (
     calibrate_bounds,
     min_calibration_size,
     quantify_uncertainty,
+    statement_confidence,
 )
 
 __all__ = ["TrainConfig", "TrainingHistory", "TrainingResult", "record_plant", "train_dynamics"]
@@ -80,6 +81,9 @@ class TrainConfig:
         coverage_confidence: ``None`` (the marginal conformal rule) or the probability that
             the coverage of the computed bounds is at least ``coverage_level`` (the
             training-conditional rule, :func:`~ssp_gym.dynamics.uncertainty.conformal_rank`).
+        coverage_simultaneous: with a ``coverage_confidence``, every source's bounds hold
+            together with that probability (Bonferroni over the statements:
+            :func:`~ssp_gym.dynamics.uncertainty.calibrate_bounds`), not each on its own.
     """
 
     epochs: int = 200
@@ -95,6 +99,7 @@ class TrainConfig:
     bound_method: str = "conformal"
     coverage_level: float = DEFAULT_COVERAGE_LEVEL
     coverage_confidence: float | None = None
+    coverage_simultaneous: bool = False
 
     def validate(self) -> None:
         """Raise ``ValueError`` on a nonsensical setting."""
@@ -122,6 +127,9 @@ class TrainConfig:
             raise ValueError(
                 f"coverage_confidence must be None or in (0, 1), got {self.coverage_confidence}"
             )
+        if self.coverage_simultaneous and self.coverage_confidence is None:
+            raise ValueError("coverage_simultaneous needs a coverage_confidence (the marginal "
+                             "conformal rule states no confidence to share)")
         if not self.bound_margin >= 1.0:
             raise ValueError(f"bound_margin must be >= 1, got {self.bound_margin}")
 
@@ -253,8 +261,12 @@ def train_dynamics(
         record_plant(model, env)
     if cfg.bound_method == "conformal":
         _, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
-        need = min_calibration_size(cfg.coverage_level, cfg.coverage_confidence)
-        for name, cal in (groups or {"held-out": val_eps}).items():
+        sets = groups or {"held-out": val_eps}
+        each = cfg.coverage_confidence
+        if cfg.coverage_simultaneous and each is not None:
+            each = statement_confidence(each, len(sets) * (2 * model.n_state + 2))
+        need = min_calibration_size(cfg.coverage_level, each)
+        for name, cal in sets.items():
             n_cal = sum(ep.actions.shape[0] for ep in cal)
             if cal and n_cal < need:
                 raise ValueError(
@@ -278,7 +290,8 @@ def _bounds(model: ControlAffineODE, groups: dict[str, list[Episode]], cfg: Trai
     if cfg.bound_method == "max":
         pooled = [ep for group in groups.values() for ep in group]
         return quantify_uncertainty(model, pooled, cfg.bound_margin)
-    bounds = calibrate_bounds(model, groups, cfg.coverage_level, cfg.coverage_confidence)
+    bounds = calibrate_bounds(model, groups, cfg.coverage_level, cfg.coverage_confidence,
+                              simultaneous=cfg.coverage_simultaneous)
     return bounds.scaled(cfg.bound_margin) if cfg.bound_margin != 1.0 else bounds
 
 

@@ -64,6 +64,21 @@ episodes as clusters, Student t with ``J - 1`` degrees of freedom). This is a la
 to mean much, and with one transition per episode it is the normal approximation of the
 binomial rule.
 
+**All dimensions and sources at once.** A ``confidence`` holds for *each* (source, dimension)
+statement on its own, so over many of them some are expected to fall short: with 95 % per
+statement and 60 statements (5 sources x 6 dimensions x ``e_sdot`` and ``e_s``), up to about
+three bounds are expected to cover less than ``level``. ``simultaneous=True``
+(:func:`calibrate_bounds`; ``ssp-gym make-pretrained --simultaneous``) splits
+``1 - confidence`` over the model's ``family`` of statements (Bonferroni: every source's
+``e_sdot`` and ``e_s`` per dimension and the two scalars), so that *every* bound of every
+source covers at least ``level`` at once with probability ``>= confidence``. It raises the
+per-statement confidence (0.95 over 70 statements: 0.99929) and so the bounds a little
+(GauzeRetrieve's full-pose model on its 1000 random-action calibration episodes: 1.007x to
+1.035x). The fresh-data check is multiple too: :func:`holm_below_level` tests all of a model's
+statements together at a family-wise ``alpha`` (Holm's step-down procedure), where
+:meth:`Coverage.below_level` tests each one at ``alpha`` and so flags about ``alpha`` of the
+statements of a model that meets its level exactly.
+
 ``method="max"`` (:func:`quantify_uncertainty`) is the plain maximum over held-out transitions
 (times ``margin``): no stated coverage; kept for small data sets and old checkpoints, whose
 bounds load as ``"max"``.
@@ -98,6 +113,8 @@ __all__ = [
     "coverage",
     "coverage_p_value",
     "clustered_p_value",
+    "holm_below_level",
+    "statement_confidence",
 ]
 
 #: How :class:`ErrorBounds` were obtained.
@@ -264,6 +281,10 @@ class ErrorBounds:
         n_episodes: the calibration episodes when the training-conditional rank treated them
             as the independent draws (:func:`clustered_quantile`); ``None``: the transitions
             were treated as independent.
+        family: for a simultaneous bound, the number of statements (sources x (2 per-dimension
+            bounds + 2 scalars)) ``1 - confidence`` was split over, so that all of them hold
+            at once with probability ``>= confidence`` (module doc); ``None``: each statement
+            holds with probability ``>= confidence`` on its own.
     """
 
     e_sdot: np.ndarray
@@ -278,6 +299,7 @@ class ErrorBounds:
     n_cal: int | None = None
     confidence: float | None = None
     n_episodes: int | None = None
+    family: int | None = None
 
     def __post_init__(self) -> None:
         if self.method not in BOUND_METHODS:
@@ -287,6 +309,17 @@ class ErrorBounds:
         if self.level is not None:
             _check_level(self.level)
         _check_confidence(self.confidence)
+        if self.family is not None and (self.confidence is None or self.family < 1):
+            raise ValueError("a simultaneous bound (family) needs a confidence and family >= 1,"
+                             f" got family={self.family}, confidence={self.confidence}")
+
+    @property
+    def statement_confidence(self) -> float | None:
+        """The confidence each (source, dimension) bound was computed at (``confidence``
+        itself unless the bound is simultaneous)."""
+        if self.confidence is None or self.family is None:
+            return self.confidence
+        return statement_confidence(self.confidence, self.family)
 
     def scaled(self, factor: float) -> ErrorBounds:
         """The bounds inflated by ``factor >= 1`` (e.g. to cover the tail that fresh data shows)."""
@@ -305,6 +338,7 @@ class ErrorBounds:
             n_cal=self.n_cal,
             confidence=self.confidence,
             n_episodes=self.n_episodes,
+            family=self.family,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -322,6 +356,7 @@ class ErrorBounds:
             "n_cal": None if self.n_cal is None else int(self.n_cal),
             "confidence": None if self.confidence is None else float(self.confidence),
             "n_episodes": None if self.n_episodes is None else int(self.n_episodes),
+            "family": None if self.family is None else int(self.family),
         }
 
     @classmethod
@@ -329,7 +364,7 @@ class ErrorBounds:
         """Inverse of :meth:`to_dict` (dicts written before ``method``/``level``/``n_cal``
         existed load as ``method="max"``)."""
         level, n_cal, conf = d.get("level"), d.get("n_cal"), d.get("confidence")
-        n_eps = d.get("n_episodes")
+        n_eps, family = d.get("n_episodes"), d.get("family")
         return cls(
             e_sdot=np.asarray(d["e_sdot"], dtype=np.float64),
             e_s=np.asarray(d["e_s"], dtype=np.float64),
@@ -343,6 +378,7 @@ class ErrorBounds:
             n_cal=None if n_cal is None else int(n_cal),
             confidence=None if conf is None else float(conf),
             n_episodes=None if n_eps is None else int(n_eps),
+            family=None if family is None else int(family),
         )
 
 
@@ -468,6 +504,40 @@ def clustered_p_value(covered: float, se: float, n_episodes: int, level: float) 
     return float(student_t.sf(excess / float(se), n_episodes - 1))
 
 
+def statement_confidence(confidence: float, family: int) -> float:
+    """The confidence per statement that makes ``family`` statements hold at once with
+    probability ``>= confidence`` (Bonferroni: ``1 - (1 - confidence) / family``)."""
+    c = _check_confidence(confidence)
+    if c is None:
+        raise ValueError("statement_confidence needs a confidence")
+    if isinstance(family, bool) or not isinstance(family, int) or family < 1:
+        raise ValueError(f"family must be an int >= 1, got {family!r}")
+    return 1.0 - (1.0 - c) / family
+
+
+def holm_below_level(coverages: Mapping[str, Coverage], level: float,
+                     alpha: float = 0.05) -> dict[str, list[str]]:
+    """Per source, the dimensions (``"sdot[i]"``, ``"s[i]"``) whose coverage is significantly
+    below ``level`` when *all* the statements of ``coverages`` (``{source: Coverage}``, e.g. one
+    model's fresh sets) are tested together at the family-wise error rate ``alpha``: Holm's
+    step-down procedure on the p-values of :meth:`Coverage.p_values` (the ``m`` p-values
+    sorted, the ``j``-th smallest compared with ``alpha / (m - j + 1)``, stopping at the first
+    that is not below). A model meeting ``level`` in every statement is flagged anywhere with
+    probability ``<= alpha``; :meth:`Coverage.below_level` tests each statement alone."""
+    level = _check_level(level)
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha must be in (0, 1), got {alpha!r}")
+    tests = sorted((p, src, key) for src, cov in coverages.items()
+                   for key, p in cov.p_values(level).items())
+    out: dict[str, list[str]] = {src: [] for src in coverages}
+    m = len(tests)
+    for j, (p, src, key) in enumerate(tests):
+        if not p < alpha / (m - j):
+            break
+        out[src].append(key)
+    return out
+
+
 def _cluster_se(misses: np.ndarray, sizes: np.ndarray) -> np.ndarray:
     """Per column of ``misses (J, k)`` (misses per group), the cluster-robust standard error of
     the pooled miss rate (the ratio estimator's) for groups of ``sizes (J,)``, ``J >= 2``."""
@@ -524,6 +594,7 @@ def calibrate_bounds(
     level: float = DEFAULT_COVERAGE_LEVEL,
     confidence: float | None = None,
     by_episode: bool = True,
+    simultaneous: bool = False,
 ) -> ErrorBounds:
     """Split-conformal :class:`ErrorBounds` at ``level`` on calibration ``data``.
 
@@ -541,13 +612,21 @@ def calibrate_bounds(
     source's coverage is ``>= level`` with probability ``>= confidence`` over the calibration
     draw rather than only on average. ``by_episode`` (with a ``confidence``): treat the
     episodes, not the transitions, as the independent draws (:func:`clustered_quantile`, the
-    module doc); ``False``: the i.i.d. rank.
+    module doc); ``False``: the i.i.d. rank. ``simultaneous`` (with a ``confidence``): every
+    source's per-dimension bounds and scalars hold *together* with probability ``>=
+    confidence`` (Bonferroni over the ``family`` of statements, recorded in the bounds; module
+    doc), rather than each on its own.
     """
     level = _check_level(level)
     confidence = _check_confidence(confidence)
     groups = dict(data) if isinstance(data, Mapping) else {"all": data}
     if not groups:
         raise ValueError("calibration data is empty")
+    if simultaneous and confidence is None:
+        raise ValueError("simultaneous bounds need a confidence (the marginal rule has none)")
+    family = len(groups) * (2 * model.n_state + 2) if simultaneous else None
+    each = None if confidence is None else (
+        statement_confidence(confidence, family) if family else confidence)
     clustered = by_episode and confidence is not None
     parts = []
     for name, group in groups.items():
@@ -558,8 +637,8 @@ def calibrate_bounds(
 
         def bound(x: np.ndarray, ids: np.ndarray = ids) -> np.ndarray:
             if clustered:
-                return clustered_quantile(x, ids, level, confidence)
-            return conformal_quantile(x, level, confidence)
+                return clustered_quantile(x, ids, level, each)
+            return conformal_quantile(x, level, each)
         try:
             parts.append((
                 bound(a_sd), bound(a_s),
@@ -580,6 +659,7 @@ def calibrate_bounds(
         n_cal=n_cal,
         confidence=confidence,
         n_episodes=sum(p[5] for p in parts) if clustered else None,
+        family=family,
     )
 
 

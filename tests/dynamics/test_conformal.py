@@ -240,3 +240,67 @@ def test_coverage_reports_episodes_and_clustered_bounds_record_them():
     assert all(se >= 0.0 for se in cov.sdot_se + cov.s_se)
     assert type(cov).from_dict(json.loads(json.dumps(cov.to_dict()))) == cov
     assert set(cov.p_values(0.99)) == {"sdot[0]", "sdot[1]", "s[0]", "s[1]"}
+
+
+def test_simultaneous_confidence_holds_for_every_statement_at_once():
+    # 20 statements (score columns) with exponential scores: a bound q covers 1 - exp(-q)
+    # exactly, so each draw's coverage is known. At 90 % per statement, all 20 cover the level
+    # together in about 0.9 ** 20 = 12 % of the draws; split over the family (Bonferroni),
+    # in at least 90 % of them.
+    from ssp_gym.dynamics.uncertainty import statement_confidence
+
+    rng = np.random.default_rng(11)
+    level, conf, family, reps = 0.99, 0.9, 20, 150
+    each = statement_confidence(conf, family)
+    assert each == pytest.approx(1 - 0.1 / 20)
+    alone = together = 0
+    for _ in range(reps):
+        scores = rng.exponential(size=(3000, family))
+        alone += np.all(1 - np.exp(-conformal_quantile(scores, level, conf)) >= level)
+        together += np.all(1 - np.exp(-conformal_quantile(scores, level, each)) >= level)
+    assert alone / reps < 0.35
+    assert together / reps >= 0.85
+    with pytest.raises(ValueError, match="family"):
+        statement_confidence(0.9, 0)
+
+
+def test_calibrate_bounds_simultaneous_records_its_family():
+    rng = np.random.default_rng(6)
+    model = ControlAffineODE(state_indices=(0, 1), action_indices=(0,), angle_dims=())
+    a = [Episode(rng.normal(size=(101, 2)), rng.normal(size=(100, 1)), i) for i in range(40)]
+    b = [Episode(rng.normal(size=(101, 2)), rng.normal(size=(100, 1)), i) for i in range(40)]
+    each = calibrate_bounds(model, {"a": a, "b": b}, 0.99, confidence=0.9)
+    both = calibrate_bounds(model, {"a": a, "b": b}, 0.99, confidence=0.9, simultaneous=True)
+    assert each.family is None and each.statement_confidence == 0.9
+    assert both.family == 2 * (2 * 2 + 2)  # sources x (e_sdot, e_s per dim + two scalars)
+    assert both.statement_confidence == pytest.approx(1 - 0.1 / 12)
+    assert np.all(both.e_sdot >= each.e_sdot) and np.all(both.e_s >= each.e_s)
+    assert np.any(both.e_s > each.e_s) and both.E_s >= each.E_s
+    back = ErrorBounds.from_dict(json.loads(json.dumps(both.to_dict())))
+    assert back.family == 12 and back.statement_confidence == both.statement_confidence
+    assert back.scaled(2.0).family == 12
+    with pytest.raises(ValueError, match="confidence"):
+        calibrate_bounds(model, a, 0.99, simultaneous=True)
+    with pytest.raises(ValueError, match="family"):
+        ErrorBounds(np.ones(2), np.ones(2), 1.0, 1.0, 10, family=3)
+    with pytest.raises(ValueError, match="coverage_simultaneous"):
+        TrainConfig(coverage_simultaneous=True).validate()
+
+
+def test_holm_flags_only_what_survives_the_family():
+    from ssp_gym.dynamics.uncertainty import Coverage, holm_below_level
+
+    def cov(c: float, se: float) -> Coverage:
+        return Coverage(1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 10_000, sdot_dims=(c, 0.999),
+                        s_dims=(0.999, 0.999), num_episodes=100, sdot_se=(se, 0.0005),
+                        s_se=(0.0005, 0.0005))
+
+    # p about 0.03: flagged alone, not among 12 statements; p ~ 1e-9: flagged either way
+    mild, clear = cov(0.9935, 0.00075), cov(0.98, 0.0015)
+    assert mild.below_level(0.995) == ["sdot[0]"]
+    fine = {"x": cov(0.999, 0.0005), "y": cov(0.999, 0.0005)}
+    assert holm_below_level({"m": mild, **fine}, 0.995) == {"m": [], "x": [], "y": []}
+    assert holm_below_level({"c": clear, **fine}, 0.995) == {"c": ["sdot[0]"], "x": [], "y": []}
+    assert holm_below_level({"m": mild}, 0.995, alpha=0.5) == {"m": ["sdot[0]"]}
+    with pytest.raises(ValueError, match="alpha"):
+        holm_below_level(fine, 0.995, alpha=1.5)

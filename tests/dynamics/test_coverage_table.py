@@ -34,9 +34,11 @@ def test_clustered_and_binomial_significance_are_counted_apart() -> None:
     cells = [c.strip() for c in random_row.strip("|").split("|")]
     assert cells[1] == "2000 (20)"
     assert cells[4] == "2 of 6" and cells[5] == "1" and cells[6] == "2"
+    # together (Holm over the 6 pairs): only y's p (about 1e-4) clears 0.05 / 6
+    assert cells[7] == "1"
     assert "98.60 % (NeedleReach-v0 (position), x)" == cells[2]
     # a summary without episode counts: the binomial test in both columns
     old = {"m": {"coverage_fresh": {"random": {**_TOTALS, "num_transitions": 2000,
                                                "sdot_dims": [0.986], "s_dims": [1.0]}}}}
     old_row = next(r for r in _table()(old).splitlines() if r.startswith("| random actions |"))
-    assert [c.strip() for c in old_row.strip("|").split("|")][4:] == ["1 of 2", "1", "1"]
+    assert [c.strip() for c in old_row.strip("|").split("|")][4:] == ["1 of 2", "1", "1", "1"]

@@ -88,6 +88,8 @@ def test_recalibration_takes_the_learned_policies_as_calibration_sources(tmp_pat
         below = entry["coverage_below_level"]
         assert "random-walls" not in below and set(below) == set(entry["coverage_fresh"]) - {
             "random-walls"}
+        assert set(entry["coverage_below_level_familywise"]) == set(below)
+        assert entry["bounds"]["family"] is None  # no confidence: nothing to share
     for key in ("e_sdot", "e_s"):
         assert np.all(np.asarray(bounds["learned"][key]) >= np.asarray(bounds["alone"][key]))
 
