@@ -5,7 +5,8 @@ a dozen misses moves a dimension's coverage by 0.1 %. This collects ``--episodes
 behaviour (reset seeds from ``--seed``, which ``make-pretrained`` uses nowhere) and prints, for
 the full-pose and the position-only model of each task, the per-dimension coverage of ``e_sdot``
 and ``e_s``, the cluster-robust standard error of the miss rate (the episodes as draws) and the
-p-value of "coverage >= level" (:meth:`ssp_gym.dynamics.uncertainty.Coverage.p_values`).
+p-value of "coverage >= level" (:meth:`ssp_gym.dynamics.uncertainty.Coverage.p_values`), then
+the dimensions that Holm's procedure flags with all of the model's pairs tested together.
 
 Usage::
 
@@ -34,7 +35,7 @@ def main() -> None:
 
     from ssp_gym.data import collect_demonstrations, load_episodes
     from ssp_gym.dynamics.pretrained_models import pretrained
-    from ssp_gym.dynamics.uncertainty import coverage
+    from ssp_gym.dynamics.uncertainty import coverage, holm_below_level
 
     with tempfile.TemporaryDirectory(prefix="ssp-gym-coverage-") as root:
         for task in args.tasks:
@@ -56,6 +57,9 @@ def main() -> None:
                     cells = [f"{n} {100 * c:.2f} % (se {100 * se:.2f}, p {p[f'{key}[{i}]']:.2f})"
                              for i, (n, c, se) in enumerate(zip(names, dims, ses))]
                     print(f"  e_{key}: " + "; ".join(cells))
+                flagged = holm_below_level({"fresh": cov}, args.level)["fresh"]
+                print(f"  significantly below {args.level}, all {2 * len(names)} pairs tested "
+                      f"together (Holm, family-wise 5 %): {', '.join(flagged) or 'none'}")
 
 
 if __name__ == "__main__":

@@ -42,3 +42,19 @@ def test_clustered_and_binomial_significance_are_counted_apart() -> None:
                                                "sdot_dims": [0.986], "s_dims": [1.0]}}}}
     old_row = next(r for r in _table()(old).splitlines() if r.startswith("| random actions |"))
     assert [c.strip() for c in old_row.strip("|").split("|")][4:] == ["1 of 2", "1", "1", "1"]
+
+
+def test_coverage_check_prints_every_dimension_and_the_familywise_test() -> None:
+    import subprocess
+    import sys
+
+    script = SCRIPT.parent / "coverage_check.py"
+    out = subprocess.run(
+        [sys.executable, str(script), "--tasks", "NeedleReach", "--behaviour", "random",
+         "--episodes", "2", "--steps", "10", "--seed", "300000"],
+        capture_output=True, text=True, check=True, timeout=300).stdout
+    assert "SSP/NeedleReach-v0: random, 2 episodes, 20 transitions" in out
+    assert "SSP/NeedleReach-v0 (position): random, 2 episodes, 20 transitions" in out
+    assert out.count("e_sdot: x ") == 2 and "yaw" in out  # full pose, then position only
+    assert out.count("all 12 pairs tested together (Holm") == 1
+    assert out.count("all 6 pairs tested together (Holm") == 1
