@@ -40,6 +40,17 @@ def test_shipped_models_load_and_fit_their_env(env_id, position_only):
     b = model.bounds
     assert b.method == "conformal" and b.level == 0.995 and b.n_cal >= 3 * 199
     assert set(model.info["coverage_fresh"]) >= {"expert", "noisy-expert", "random", "adversary"}
+    # simultaneous: 0.95 for every source's bounds of this model at once (Bonferroni)
+    n_src = len(model.info["data"]["calibration_sources"])
+    assert b.confidence == 0.95 and b.family == n_src * (2 * model.n_state + 2)
+    assert b.n_episodes is not None and b.n_episodes >= 3 * 1000
+    # and no fresh source inside the bounds' domain is significantly below the level with all
+    # of the model's statements tested together
+    from ssp_gym.dynamics.uncertainty import Coverage, holm_below_level
+
+    fresh = {k: Coverage.from_dict(v) for k, v in model.info["coverage_fresh"].items()
+             if k != "random-walls"}
+    assert holm_below_level(fresh, 0.995) == {k: [] for k in fresh}
     env = _make(env_id)
     model.check_compatible(env)
     assert model.plant == env.unwrapped.plant_config()
