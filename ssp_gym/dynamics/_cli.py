@@ -167,10 +167,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--coverage-confidence", type=float, default=0.95,
                    help="probability that each behaviour's coverage is >= the level (the "
                         "training-conditional conformal rank; 0 for the marginal rule)")
-    p.add_argument("--simultaneous", action="store_true",
-                   help="the confidence holds for all of a model's (source, dimension) bounds "
-                        "at once (Bonferroni; bounds a few per cent larger) instead of for "
-                        "each on its own (the shipped models)")
+    p.add_argument("--per-bound-confidence", action="store_true",
+                   help="the confidence holds for each (source, dimension) bound on its own "
+                        "(default: for all of a model's bounds at once, Bonferroni, as the "
+                        "shipped models; those bounds are a few per cent larger)")
     p.add_argument("--coverage-only", action="store_true",
                    help="re-measure the coverage of the models in --out-dir, no training")
     p.add_argument("--recalibrate", action="store_true",
@@ -188,7 +188,7 @@ _DYNAMICS_ONLY: dict[str, Any] = dict.fromkeys(
     ("episodes", "train_extra", "calibration_episodes", "fresh_episodes",
      "policy_calibration_episodes", "policy_fresh_episodes", "coverage_level",
      "behaviour_noise", "steps", "epochs", "action_noise", "policies_dir",
-     "coverage_confidence", "simultaneous", "coverage_only", "recalibrate"))
+     "coverage_confidence", "per_bound_confidence", "coverage_only", "recalibrate"))
 #: ``make-pretrained`` options of ``--policies`` only (default ``None`` / ``False``).
 _POLICY_ONLY: tuple[str, ...] = ("algos", "steps_dex", "steps_dp", "steps_bc", "demos",
                                  "recovery_demos", "runs_dir", "eval_episodes", "force",
@@ -358,7 +358,7 @@ def _cmd_make_pretrained(args: argparse.Namespace) -> int:
         behaviour_noise=args.behaviour_noise, level=args.coverage_level, seed=args.seed,
         root=args.root, threads=args.threads, policies_dir=args.policies_dir,
         confidence=args.coverage_confidence or None, coverage_only=args.coverage_only,
-        simultaneous=args.simultaneous,
+        simultaneous=not args.per_bound_confidence,
         recalibrate=args.recalibrate, progress=not args.no_progress,
     )
     return 0

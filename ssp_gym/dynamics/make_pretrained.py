@@ -10,8 +10,9 @@ For every task, with disjoint reset seeds for every data set:
    and random actions, and of each learned policy found in ``policies_dir``, never trained on.
    The bounds are split-conformal at ``level`` per source and the maxima over the sources are
    kept (:func:`~ssp_gym.dynamics.uncertainty.calibrate_bounds`), so the stated coverage holds
-   for each of these sources, not only for their mix; with ``simultaneous`` the confidence is
-   split over all of a model's sources and dimensions (Bonferroni), so they hold together.
+   for each of these sources, not only for their mix; with ``simultaneous`` (the default) the
+   confidence is split over all of a model's sources and dimensions (Bonferroni), so they hold
+   together.
 3. **Fresh data** (other seeds again) from the sources a safety layer meets: the expert, the
    noisy expert, random actions, random actions pressing against the workspace walls (outside
    the bounds' domain: see :mod:`ssp_gym.data.behaviours`), and the adversary of the benchmark
@@ -166,7 +167,7 @@ def make_pretrained(
     root: str | None = None,
     threads: int | None = 1,
     confidence: float | None = 0.95,
-    simultaneous: bool = False,
+    simultaneous: bool = True,
     policies_dir: str | Path | None = None,
     coverage_only: bool = False,
     recalibrate: bool = False,

@@ -68,7 +68,7 @@ binomial rule.
 statement on its own, so over many of them some are expected to fall short: with 95 % per
 statement and 60 statements (5 sources x 6 dimensions x ``e_sdot`` and ``e_s``), up to about
 three bounds are expected to cover less than ``level``. ``simultaneous=True``
-(:func:`calibrate_bounds`; ``ssp-gym make-pretrained --simultaneous``) splits
+(:func:`calibrate_bounds`; the default of ``ssp-gym make-pretrained``) splits
 ``1 - confidence`` over the model's ``family`` of statements (Bonferroni: every source's
 ``e_sdot`` and ``e_s`` per dimension and the two scalars), so that *every* bound of every
 source covers at least ``level`` at once with probability ``>= confidence``. It raises the

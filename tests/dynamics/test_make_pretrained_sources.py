@@ -166,3 +166,33 @@ def test_coverage_p_value_and_below_level() -> None:
     assert cov.below_level(0.995) == ["sdot[1]", "s[1]"]
     with pytest.raises(ValueError):
         coverage_p_value(0.99, 0, 0.995)
+
+
+def test_recalibration_is_simultaneous_by_default(tmp_path: Path) -> None:
+    """With a confidence, ``make_pretrained`` splits it over each model's sources and dimensions
+    (the shipped models' rule) unless told otherwise; the bounds record the family."""
+    import json
+    import shutil
+
+    from ssp_gym.dynamics.make_pretrained import make_pretrained
+    from ssp_gym.dynamics.pretrained_models import pretrained_path
+
+    env_id = "SSP/NeedleReach-v0"
+    bounds = {}
+    for simultaneous in (True, False):
+        out = tmp_path / str(simultaneous)
+        out.mkdir()
+        for position_only in (False, True):
+            shutil.copy(pretrained_path(env_id, position_only), out)
+        kwargs = {} if simultaneous else {"simultaneous": False}
+        make_pretrained([env_id], out, steps=20, calibration_episodes=3, fresh_episodes=1,
+                        level=0.9, confidence=0.5, recalibrate=True, progress=False,
+                        log=lambda _: None, **kwargs)
+        summary = json.loads((out / "summary.json").read_text())
+        bounds[simultaneous] = summary[env_id]["bounds"]
+        assert summary[f"{env_id} (position)"]["bounds"]["family"] == (
+            3 * (2 * 3 + 2) if simultaneous else None)
+    assert bounds[True]["family"] == 3 * (2 * 6 + 2) and bounds[False]["family"] is None
+    assert bounds[True]["confidence"] == bounds[False]["confidence"] == 0.5
+    for key in ("e_sdot", "e_s"):
+        assert np.all(np.asarray(bounds[True][key]) >= np.asarray(bounds[False][key]))
