@@ -14,7 +14,7 @@ the exact binomial test that treats every transition as independent
 misses cluster in a few episodes). Each of those tests one pair at 5 %, so over many pairs
 about 5 % of those at exactly the level are flagged; the next column tests all the source's
 pairs together (Holm's step-down procedure at a family-wise 5 %,
-:func:`ssp_gym.dynamics.uncertainty.holm_below_level`'s rule): a pair flagged there is evidence
+:func:`ssp_gym.dynamics.uncertainty.holm_below_level`): a pair flagged there is evidence
 against the level that the number of pairs does not explain. A summary written before the
 episode counts were recorded gives the binomial test in both per-pair columns.
 """
@@ -42,7 +42,7 @@ _POSITION = ("x", "y", "z")
 
 def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05) -> str:
     """The Markdown table (module doc)."""
-    from ssp_gym.dynamics.uncertainty import Coverage, coverage_p_value
+    from ssp_gym.dynamics.uncertainty import Coverage, coverage_p_value, holm_below_level
 
     rows = ["| fresh source | transitions (episodes) per model | worst `e_sdot` dimension "
             "(model, dim) | worst `e_s` dimension | (model, dim) pairs below the level | of them "
@@ -53,7 +53,7 @@ def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05) ->
         n_tr: set[str] = set()
         worst = {"sdot_dims": (2.0, ""), "s_dims": (2.0, "")}
         pairs = below = significant = binomial = 0
-        family: list[float] = []
+        family: dict[str, Coverage] = {}  # this source's fresh set of every model
         for model, entry in sorted(summary.items()):
             cov = (entry.get("coverage_fresh") or {}).get(src) if isinstance(entry, dict) else None
             if cov is None:
@@ -61,13 +61,13 @@ def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05) ->
             n = int(cov["num_transitions"])
             n_eps = int(cov.get("num_episodes", 0))
             n_tr.add(f"{n} ({n_eps})" if n_eps else str(n))
-            p_values = Coverage.from_dict(cov).p_values(level)
+            family[model] = Coverage.from_dict(cov)
+            p_values = family[model].p_values(level)
             for key, short in (("sdot_dims", "sdot"), ("s_dims", "s")):
                 dims = cov[key]
                 names = _FULL if len(dims) == len(_FULL) else _POSITION
                 for i, c in enumerate(dims):
                     pairs += 1
-                    family.append(p_values[f"{short}[{i}]"])
                     if c < worst[key][0]:
                         worst[key] = (c, f"{model.removeprefix('SSP/')}, {names[i]}")
                     if c < level:
@@ -79,17 +79,8 @@ def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05) ->
         cells = [f"{100 * worst[k][0]:.2f} % ({worst[k][1]})" for k in ("sdot_dims", "s_dims")]
         rows.append(f"| {label} | {'/'.join(sorted(n_tr))} | {cells[0]} | "
                     f"{cells[1]} | {below} of {pairs} | {significant} | {binomial} | "
-                    f"{_holm(family, alpha)} |")
+                    f"{sum(map(len, holm_below_level(family, level, alpha).values()))} |")
     return "\n".join(rows) + "\n"
-
-
-def _holm(p_values: list[float], alpha: float) -> int:
-    """How many of ``p_values`` Holm's step-down procedure rejects at family-wise ``alpha``."""
-    m = len(p_values)
-    for j, p in enumerate(sorted(p_values)):
-        if not p < alpha / (m - j):
-            return j
-    return m
 
 
 def main() -> None:
