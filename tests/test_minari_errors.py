@@ -3,12 +3,14 @@ behind, so Minari's own listing keeps working."""
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
 import pytest
 
 from ssp_gym.data import collect_demonstrations, dataset_root, load_episodes
+from ssp_gym.data.minari_io import dataset_exists, datasets_dir
 
 DS = "tests/reach-v0"
 
@@ -38,8 +40,15 @@ def test_truncated_hdf5_names_the_file(root: Path) -> None:
     data = _copy(root, "truncated-v0")
     h5 = data / "main_data.hdf5"
     h5.write_bytes(h5.read_bytes()[: h5.stat().st_size // 3])
-    with pytest.raises(ValueError, match=r"truncated-v0/data/main_data\.hdf5: .*cannot be read"):
+    with pytest.raises(ValueError, match=r"truncated-v0/data/main_data\.hdf5: .*cannot be read"
+                       ) as err:
         load_episodes("tests/truncated-v0", root=root)
+    # the message says how to get the data back, and doing so works
+    msg = str(err.value)
+    assert "--dataset-id tests/truncated-v0 --overwrite" in msg and f"--root {root}" in msg
+    collect_demonstrations("SSP/NeedleReach-v0", 2, max_steps=3, dataset_id="tests/truncated-v0",
+                           root=root, overwrite=True, progress=False)
+    assert len(load_episodes("tests/truncated-v0", root=root)) == 2
 
 
 def test_good_dataset_still_loads(root: Path) -> None:
@@ -61,7 +70,7 @@ def test_failure_while_writing_removes_the_half_written_dataset(
 
     def broken_writer(dataset_id: str, **_: object) -> None:
         # what minari does before it fails half-way: the folders exist, the data does not
-        (tmp_path / dataset_id / "data").mkdir(parents=True)
+        (Path(datasets_dir()) / dataset_id / "data").mkdir(parents=True)
         raise OSError("disk full")
 
     monkeypatch.setattr(minari, "create_dataset_from_buffers", broken_writer)
@@ -69,6 +78,7 @@ def test_failure_while_writing_removes_the_half_written_dataset(
         collect_demonstrations("SSP/NeedleReach-v0", 1, max_steps=2, dataset_id="new/ns/x-v0",
                                root=tmp_path, progress=False)
     assert not (tmp_path / "new").exists()
+    assert list(tmp_path.parent.glob(f".{tmp_path.name}-staging-*")) == []  # cleaned up
     monkeypatch.undo()
     with dataset_root(tmp_path):
         assert minari.list_local_datasets() == {}
@@ -104,3 +114,59 @@ def test_train_dynamics_names_a_broken_metadata_file(
     err = capsys.readouterr().err.strip()
     assert err.startswith("ssp-gym train-dynamics: error: ") and "metadata.json" in err
     assert not (tmp_path / "m.pt").exists()
+
+
+def test_a_dataset_being_written_is_invisible_until_complete(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import minari
+
+    real = minari.create_dataset_from_buffers
+    seen: list[bool] = []
+
+    def watched(dataset_id: str, **kwargs: object) -> object:
+        out = real(dataset_id=dataset_id, **kwargs)
+        # written in full, not yet moved in: a reader of the store does not see it
+        seen.append(dataset_exists(dataset_id, tmp_path))
+        return out
+
+    monkeypatch.setattr(minari, "create_dataset_from_buffers", watched)
+    ds = collect_demonstrations("SSP/NeedleReach-v0", 2, max_steps=3, dataset_id="a/b/c-v0",
+                                root=tmp_path, progress=False)
+    assert seen == [False] and dataset_exists("a/b/c-v0", tmp_path)
+    assert ds.total_episodes == 2 and str(tmp_path) in str(ds.spec.data_path)
+    assert len(load_episodes("a/b/c-v0", root=tmp_path)) == 2
+    monkeypatch.undo()
+    with dataset_root(tmp_path):  # the namespaces' metadata came along
+        assert "a/b/c-v0" in minari.list_local_datasets()
+        assert (tmp_path / "a" / "b" / "namespace_metadata.json").is_file()
+    assert list(tmp_path.parent.glob(f".{tmp_path.name}-staging-*")) == []
+
+
+def test_a_second_collection_of_the_same_id_at_once_keeps_the_first(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two processes collecting one id (two benchmark workers): the one that finishes first
+    publishes its dataset, the other's identical copy is dropped, neither fails."""
+    import minari
+
+    real = minari.create_dataset_from_buffers
+    calls = 0
+
+    def racing(dataset_id: str, **kwargs: object) -> object:
+        nonlocal calls
+        calls += 1
+        if calls == 1:  # "the other process" finishes while this one writes
+            store = os.environ["MINARI_DATASETS_PATH"]
+            os.environ["MINARI_DATASETS_PATH"] = str(tmp_path)
+            try:
+                collect_demonstrations("SSP/NeedleReach-v0", 1, max_steps=2,
+                                       dataset_id=dataset_id, root=tmp_path, progress=False)
+            finally:
+                os.environ["MINARI_DATASETS_PATH"] = store
+        return real(dataset_id=dataset_id, **kwargs)
+
+    monkeypatch.setattr(minari, "create_dataset_from_buffers", racing)
+    ds = collect_demonstrations("SSP/NeedleReach-v0", 3, max_steps=2, dataset_id="race/reach-v0",
+                                root=tmp_path, progress=False)
+    assert ds.total_episodes == 1  # the dataset in the store: the first one published
+    assert len(load_episodes("race/reach-v0", root=tmp_path)) == 1
+    assert list(tmp_path.parent.glob(f".{tmp_path.name}-staging-*")) == []

@@ -18,6 +18,7 @@ import json
 import os
 import re
 import shutil
+import tempfile
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -216,26 +217,31 @@ def _collect(
                 begin_episode(i)
             buffers.append(_record_episode(env, act, i, seed + i, max_steps, record_infos))
         bar.close()
-        if target.exists():  # overwrite: replaced only once the new episodes are recorded
-            shutil.rmtree(target)
-        with _removed_on_failure(target), warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # minari nags about optional metadata
-            dataset = minari.create_dataset_from_buffers(
-                dataset_id=ds_id,
-                buffer=buffers,
-                env=env,
-                algorithm_name=(f"behaviour {behaviour!r} (ssp_gym.data.behaviours, noise "
-                                f"{behaviour_noise})" if behaviour is not None else
-                                "scripted-expert (env.unwrapped.oracle_action)"),
-                author=author,
-                code_permalink="https://github.com/ssp-gym/ssp-gym",
-                description=(
-                    f"{num_episodes} {behaviour or 'scripted-expert'} episodes of {env_id} "
-                    f"(nogo={nogo!r}, action noise std {action_noise}), up to {max_steps} "
-                    "steps each, reset seeds "
-                    f"{seed}..{seed + num_episodes - 1}."
-                ),
-            )
+        # Written into a staging store next to the target one, then moved in with one rename:
+        # a reader (or a second process collecting the same id, e.g. two benchmark workers)
+        # never sees a half-written dataset, and a process killed while writing leaves only
+        # its staging folder behind, outside the store.
+        with _staging_store(Path(datasets_dir())) as staging:
+            with dataset_root(staging), warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # minari nags about metadata
+                minari.create_dataset_from_buffers(
+                    dataset_id=ds_id,
+                    buffer=buffers,
+                    env=env,
+                    algorithm_name=(f"behaviour {behaviour!r} (ssp_gym.data.behaviours, noise "
+                                    f"{behaviour_noise})" if behaviour is not None else
+                                    "scripted-expert (env.unwrapped.oracle_action)"),
+                    author=author,
+                    code_permalink="https://github.com/ssp-gym/ssp-gym",
+                    description=(
+                        f"{num_episodes} {behaviour or 'scripted-expert'} episodes of {env_id} "
+                        f"(nogo={nogo!r}, action noise std {action_noise}), up to {max_steps} "
+                        "steps each, reset seeds "
+                        f"{seed}..{seed + num_episodes - 1}."
+                    ),
+                )
+            _publish(staging, Path(datasets_dir()), ds_id, overwrite)
+        dataset = open_dataset(ds_id)
     return dataset
 
 
@@ -325,19 +331,43 @@ def check_dataset_id(dataset_id: str) -> None:
 
 
 @contextlib.contextmanager
-def _removed_on_failure(path: Path) -> Iterator[None]:
-    """Delete what the block created of ``path`` (its first missing ancestor and everything
-    below) if the block raises, so a failed collection leaves no half-written dataset."""
-    created = None
-    for candidate in (*reversed(path.parents), path):
-        if not candidate.exists():
-            created = candidate
-            break
+def _staging_store(store: Path) -> Iterator[Path]:
+    """A fresh, empty Minari store beside ``store`` (same file system, so a rename moves a
+    dataset in at once), deleted with whatever is left in it when the block ends."""
+    store.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{store.name}-staging-", dir=store.parent))
     try:
-        yield
-    except BaseException:
-        if created is not None and created.exists():
-            shutil.rmtree(created, ignore_errors=True)
+        yield staging
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _publish(staging: Path, store: Path, dataset_id: str, overwrite: bool) -> None:
+    """Move the dataset ``dataset_id`` written in ``staging`` into ``store`` with one rename
+    (after the namespace metadata files the store lacks). An existing dataset of that id is
+    replaced when ``overwrite``; else one that appeared meanwhile (another process collecting
+    the same id) is kept and the staged copy dropped."""
+    from minari.namespace import NAMESPACE_METADATA_FILENAME as NAMESPACE_METADATA
+
+    src, dst = staging / dataset_id, store / dataset_id
+    parts = Path(dataset_id).parts
+    for depth in range(1, len(parts)):  # the namespaces' metadata files (minari writes them)
+        meta = staging.joinpath(*parts[:depth], NAMESPACE_METADATA)
+        target_meta = store.joinpath(*parts[:depth], NAMESPACE_METADATA)
+        target_meta.parent.mkdir(parents=True, exist_ok=True)
+        if meta.is_file() and not target_meta.exists():
+            shutil.copyfile(meta, target_meta)
+    old = None
+    if dst.exists() and overwrite:
+        old = staging / ".replaced"
+        os.rename(dst, old)
+    try:
+        os.rename(src, dst)
+    except OSError:
+        if dst.is_dir() and not overwrite:
+            return  # made by another process in the meantime: that one stays
+        if old is not None and not dst.exists():
+            os.rename(old, dst)  # put the previous dataset back
         raise
 
 
@@ -422,7 +452,11 @@ def load_episodes(
             name = getattr(exc, "filename", None) or data_dir / "main_data.hdf5"
             raise ValueError(
                 f"{name}: the episode data of Minari dataset {ds_name!r} cannot be "
-                f"read (truncated or corrupt file? {type(exc).__name__}: {exc})"
+                f"read (truncated or corrupt file? {type(exc).__name__}: {exc}); recollect "
+                f"it with `ssp-gym collect --env ENV --dataset-id {ds_name} --overwrite"
+                + (f" --root {os.fspath(root)}" if root is not None else "")
+                + f"` or delete {data_dir.parent} (a demonstration dataset that is missing is "
+                "collected again on first use)"
             ) from exc
     validate_episodes(episodes)
     return episodes
