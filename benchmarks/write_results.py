@@ -26,11 +26,13 @@ import torch
 from ssp_gym.benchmark.config import BenchmarkConfig, load_config
 from ssp_gym.benchmark.paper import PAPER_MAIN, best_ssp_success, impossible_cells
 from ssp_gym.benchmark.report import (
+    TASK_ORDER,
     constraints_table,
     method_name,
     random_zones_table,
     rollout_rows,
     table2,
+    table2_means,
     write_report,
 )
 from ssp_gym.benchmark.runner import cached_cells
@@ -321,8 +323,51 @@ def _table2_section(run: Path, main_run: Path) -> list[str]:
         "its cylinder and sphere episodes, as the paper's Table II takes the mean of its two "
         "zone shapes. The paper's SAC and DDPG rows are compared with ours, which learn with "
         "HER as SurRoL's do." + _unfinished(missing, len(done), cfg.name, run), "",
-        table2(rows).rstrip("\n"), "",
+        table2(rows).rstrip("\n"), "", _table2_findings(rows), "",
     ]
+
+
+#: Table II's imitation learners and RL baselines, by their row names.
+_IMITATION = ("BC", "DP", "DEX")
+_RL = ("SAC+HER", "TD3+HER", "DDPG+HER", "PPO")
+
+
+def _table2_findings(rows: list[dict]) -> str:
+    """What Table II shows, read off its numbers: where the imitation learners and the RL
+    baselines succeed, how ours compare with the paper's task by task, the SSP rows."""
+    from ssp_gym.benchmark.paper import PAPER_TABLE2
+
+    means = table2_means(rows)
+    parts = []
+    imit = [(means[m][t], m, t) for m in _IMITATION if m in means for t in means[m]]
+    if imit:
+        low, m, t = min(imit)
+        parts.append(f"The imitation learners (BC, DP, DEX) succeed in at least {low:.2f} of "
+                     f"the episodes of every task they were run on (lowest: {m} on {t}).")
+    rl = []
+    for m in _RL:
+        if m not in means:
+            continue
+        learned = [t for t in TASK_ORDER if means[m].get(t, 0.0) >= 0.5]
+        rl.append(f"{m} {', '.join(learned) if learned else 'none'}")
+    if rl:
+        parts.append("The tasks on which each RL baseline reaches a success of 0.5 within its "
+                     "budget: " + "; ".join(rl) + ".")
+    for name, paper_name in (("BC", "BC"), ("DEX", "DEX"), ("SAC+HER", "SAC"),
+                             ("DDPG+HER", "DDPG"), ("SSP-CLF", "SSP-CLF"),
+                             ("SSP-DP", "SSP-DP"), ("SSP-DEX", "SSP-DEX")):
+        pairs = [(t, means.get(name, {}).get(t), PAPER_TABLE2.get((paper_name, t)))
+                 for t in TASK_ORDER]
+        pairs = [(t, ours, paper[0]) for t, ours, paper in pairs
+                 if ours is not None and paper is not None]
+        if not pairs:
+            continue
+        below = [f"{t} {ours:.2f} < {paper:.2f}" for t, ours, paper in pairs
+                 if round(ours, 2) < round(paper, 2)]
+        parts.append(f"{name}: at least the paper's on {len(pairs) - len(below)} of "
+                     f"{len(pairs)} tasks" + (f" (below: {'; '.join(below)})" if below else "")
+                     + ".")
+    return " ".join(parts)
 
 
 def _table2_config(run: Path) -> BenchmarkConfig:

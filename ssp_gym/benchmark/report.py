@@ -46,6 +46,7 @@ __all__ = [
     "rollout_rows",
     "summarise",
     "table2",
+    "table2_means",
     "write_report",
 ]
 
@@ -293,6 +294,45 @@ def random_zones_table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: Table II's rows in order: ours (paper's name or None), then the SSP rows.
+_TABLE2_ORDER: tuple[tuple[str, str | None], ...] = (
+    *TABLE2_ROWS, ("ssp-dp", "SSP-DP"), ("ssp-clf", "SSP-CLF"), ("ssp-dex", "SSP-DEX"))
+
+
+def _table2_groups(rows: Sequence[dict[str, Any]]) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """Table II's rollout rows by (row key, task): a learning baseline's bare zone-free
+    episodes under its algo, an SSP row's joint-layer cylinder and sphere episodes under
+    ``"ssp-<algo>"``."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        kind = r.get("constraints", "spatial" if r["safety"] else "none")
+        if not r["safety"] and r["zone"] == "none":
+            groups[(r["algo"], r["task"])].append(r)
+        elif r["safety"] and kind == "joint" and r["zone"] in ("cylinder", "sphere"):
+            groups[(f"ssp-{r['algo']}", r["task"])].append(r)
+    return groups
+
+
+def _table2_per_seed(algo: str, group: list[dict[str, Any]]) -> np.ndarray:
+    """The success rate of each seed of one Table II cell (without violation for SSP rows)."""
+    key = "success_no_violation" if algo.startswith("ssp-") else "success"
+    seeds: dict[int, list[float]] = defaultdict(list)
+    for r in group:
+        seeds[int(r["seed"])].append(float(r[key]))
+    return np.array([np.mean(v) for v in seeds.values()])
+
+
+def table2_means(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Table II's numbers as data: ``{row name: {task: mean success over seeds}}`` for the
+    cells :func:`table2` prints (the same grouping; tasks without rows are left out)."""
+    out: dict[str, dict[str, float]] = {}
+    for (algo, task), group in _table2_groups(rows).items():
+        name = (method_name(algo[4:], True) if algo.startswith("ssp-")
+                else _ALGO_NAMES.get(algo, algo.upper()))
+        out.setdefault(name, {})[task] = float(_table2_per_seed(algo, group).mean())
+    return out
+
+
 def table2(rows: Sequence[dict[str, Any]]) -> str:
     """The paper's Table II in Markdown, ours next to the paper's: success rate per task and
     its mean over the four tasks, mean +- std over seeds.
@@ -307,20 +347,8 @@ def table2(rows: Sequence[dict[str, Any]]) -> str:
     """
     from ssp_gym.benchmark.paper import PAPER_TABLE2, PAPER_TABLE2_AGGREGATE
 
-    def per_seed(group: list[dict[str, Any]], key: str) -> np.ndarray:
-        seeds: dict[int, list[float]] = defaultdict(list)
-        for r in group:
-            seeds[int(r["seed"])].append(float(r[key]))
-        return np.array([np.mean(v) for v in seeds.values()])
-
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
-    for r in rows:
-        kind = r.get("constraints", "spatial" if r["safety"] else "none")
-        if not r["safety"] and r["zone"] == "none":
-            groups[(r["algo"], r["task"])].append(r)
-        elif r["safety"] and kind == "joint" and r["zone"] in ("cylinder", "sphere"):
-            groups[(f"ssp-{r['algo']}", r["task"])].append(r)
-    order = [*TABLE2_ROWS, ("ssp-dp", "SSP-DP"), ("ssp-clf", "SSP-CLF"), ("ssp-dex", "SSP-DEX")]
+    groups = _table2_groups(rows)
+    order = _TABLE2_ORDER
     head = ["Method", *TASK_ORDER, "Mean over tasks", "Paper's aggregate", "Seeds × rollouts"]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "|".join(["--:"] * (len(head) - 1)) + "|"]
     for algo, paper_name in order:
@@ -328,7 +356,6 @@ def table2(rows: Sequence[dict[str, Any]]) -> str:
             continue
         name = (method_name(algo[4:], True) if algo.startswith("ssp-")
                 else _ALGO_NAMES.get(algo, algo.upper()))
-        key = "success_no_violation" if algo.startswith("ssp-") else "success"
         cells, means, counts = [name], [], []
         for task in TASK_ORDER:
             group = groups.get((algo, task))
@@ -337,7 +364,7 @@ def table2(rows: Sequence[dict[str, Any]]) -> str:
             if not group:
                 cells.append(f"-{note}")
                 continue
-            v = per_seed(group, key)
+            v = _table2_per_seed(algo, group)
             means.append(float(v.mean()))
             cells.append(f"{v.mean():.2f} ± {v.std():.2f}{note}")
             count = f"{len(v)} × {len(group) // len(v)}"

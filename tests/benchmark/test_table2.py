@@ -14,7 +14,7 @@ import pytest
 
 from ssp_gym.benchmark import benchmark_status, load_config, run_benchmark
 from ssp_gym.benchmark.paper import PAPER_MAIN, PAPER_TABLE2, PAPER_TABLE2_AGGREGATE
-from ssp_gym.benchmark.report import rollout_rows, table2
+from ssp_gym.benchmark.report import rollout_rows, table2, table2_means
 from ssp_gym.benchmark.runner import _train_units, cell_specs
 
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "write_results.py"
@@ -100,6 +100,23 @@ def test_table2_values() -> None:
     assert lines["SSP-DEX"].startswith("| SSP-DEX | - (paper 1.00) |")
     assert "SSP-CLF" not in lines and "CLF" not in lines and "DEX" not in lines
     assert "SQIL (paper only)" in lines and "AWAC (paper only)" in lines
+    # the same numbers as data, and the findings paragraph of RESULTS.md read off them
+    means = table2_means(rows)
+    assert means["BC"] == {t: 0.75 for t in ("NeedleReach", "GauzeRetrieve", "NeedlePick",
+                                             "PegTransfer")}
+    assert means["SSP-DEX"] == {"NeedlePick": 0.75} and set(means) == {"BC", "SSP-DEX"}
+    sys.path.insert(0, str(SCRIPT.parent))
+    try:
+        from write_results import _table2_findings
+    finally:
+        sys.path.remove(str(SCRIPT.parent))
+    text = _table2_findings(rows + [_row("sac", "NeedleReach", "none", 0, 1.0),
+                                    _row("sac", "PegTransfer", "none", 0, 0.0)])
+    assert "at least 0.75 of the episodes of every task" in text
+    assert "budget: SAC+HER NeedleReach." in text
+    # BC 0.75 against the paper's 1.00 / 0.07 / 0.21 / 0.56: below on NeedleReach only
+    assert "BC: at least the paper's on 3 of 4 tasks (below: NeedleReach 0.75 < 1.00)." in text
+    assert "SSP-DEX: at least the paper's on 1 of 1 tasks." in text
 
 
 @pytest.mark.slow
