@@ -166,7 +166,21 @@ def test_a_second_collection_of_the_same_id_at_once_keeps_the_first(
 
     monkeypatch.setattr(minari, "create_dataset_from_buffers", racing)
     ds = collect_demonstrations("SSP/NeedleReach-v0", 3, max_steps=2, dataset_id="race/reach-v0",
-                                root=tmp_path, progress=False)
+                                root=tmp_path, progress=False, exist_ok=True)
     assert ds.total_episodes == 1  # the dataset in the store: the first one published
     assert len(load_episodes("race/reach-v0", root=tmp_path)) == 1
     assert list(tmp_path.parent.glob(f".{tmp_path.name}-staging-*")) == []
+    # without exist_ok the caller is told, and the other process's dataset stays
+    calls = 0
+    with pytest.raises(ValueError, match="appeared in .* while this collection ran"):
+        collect_demonstrations("SSP/NeedleReach-v0", 3, max_steps=2,
+                               dataset_id="race/other-v0", root=tmp_path, progress=False)
+    assert len(load_episodes("race/other-v0", root=tmp_path)) == 1
+    # exist_ok on a dataset already there returns it without recording anything
+    monkeypatch.undo()
+    again = collect_demonstrations("SSP/NeedleReach-v0", 5, dataset_id="race/other-v0",
+                                   root=tmp_path, progress=False, exist_ok=True)
+    assert again.total_episodes == 1
+    with pytest.raises(ValueError, match="not both"):
+        collect_demonstrations("SSP/NeedleReach-v0", 1, dataset_id="race/other-v0",
+                               root=tmp_path, overwrite=True, exist_ok=True)

@@ -135,7 +135,7 @@ def barrier_demonstrations(env_id: str, episodes: int, root: str | None = None) 
     ds_id = barrier_dataset_id(env_id, episodes)
     if not dataset_exists(ds_id, root):
         collect_demonstrations(env_id, episodes, seed=0, dataset_id=ds_id, root=root,
-                               progress=False)
+                               progress=False, exist_ok=True)
     demos = load_episodes(ds_id, root=root)
     if len(demos) != episodes:
         raise ValueError(f"dataset {ds_id!r} in {root or 'the Minari store'} has {len(demos)} "

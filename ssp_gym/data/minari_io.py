@@ -110,6 +110,7 @@ def collect_demonstrations(
     behaviour_noise: float = 0.3,
     progress: bool = True,
     author: str = "ssp-gym",
+    exist_ok: bool = False,
 ) -> MinariDataset:
     """Roll out the scripted expert and write a Minari dataset.
 
@@ -124,6 +125,9 @@ def collect_demonstrations(
         policy: ``obs -> action``; default ``env.unwrapped.oracle_action``.
         root: dataset directory instead of ``MINARI_DATASETS_PATH`` / ``~/.minari/datasets``.
         overwrite: replace an existing dataset of the same id (else ``ValueError``).
+        exist_ok: a dataset of that id already there (or published by another process while
+            this one collects) is returned as it is instead (a cache: callers check that it
+            holds what they need); not with ``overwrite``.
         record_infos: also store the numeric step-info entries present at every step
             (``is_success``, ``collision``, ``cost``, ``safe_margin``...): ``T`` rows,
             ``infos[k][t]`` from step ``t`` (no reset row).
@@ -148,6 +152,9 @@ def collect_demonstrations(
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     if not action_noise >= 0.0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    if overwrite and exist_ok:
+        raise ValueError("pass overwrite=True (replace the dataset) or exist_ok=True (keep it), "
+                         "not both")
     if dataset_id is not None:
         check_dataset_id(dataset_id)  # before an env is made or anything is written
     if isinstance(env, str):
@@ -171,7 +178,7 @@ def collect_demonstrations(
             policy = make_behaviour(env, behaviour, noise=behaviour_noise, seed=seed)
         return _collect(env, env_id, num_episodes, max_steps, seed, dataset_id, nogo, policy,
                         root, overwrite, record_infos, action_noise, progress, author,
-                        behaviour, behaviour_noise)
+                        behaviour, behaviour_noise, exist_ok)
     finally:
         if owned:
             env.close()
@@ -182,7 +189,7 @@ def _collect(
     dataset_id: str | None, nogo: Any, policy: Callable[[Any], np.ndarray] | None,
     root: str | os.PathLike[str] | None, overwrite: bool, record_infos: bool,
     action_noise: float, progress: bool, author: str, behaviour: str | None,
-    behaviour_noise: float,
+    behaviour_noise: float, exist_ok: bool = False,
 ) -> MinariDataset:
     import minari
     from tqdm.auto import tqdm
@@ -204,6 +211,8 @@ def _collect(
     with dataset_root(root):
         target = Path(datasets_dir()) / ds_id
         if target.exists():
+            if exist_ok:
+                return open_dataset(ds_id)
             if not overwrite:
                 raise ValueError(
                     f"dataset {ds_id!r} already exists in {datasets_dir()}; pass overwrite=True "
@@ -240,7 +249,7 @@ def _collect(
                         f"{seed}..{seed + num_episodes - 1}."
                     ),
                 )
-            _publish(staging, Path(datasets_dir()), ds_id, overwrite)
+            _publish(staging, Path(datasets_dir()), ds_id, overwrite, exist_ok)
         dataset = open_dataset(ds_id)
     return dataset
 
@@ -342,11 +351,12 @@ def _staging_store(store: Path) -> Iterator[Path]:
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def _publish(staging: Path, store: Path, dataset_id: str, overwrite: bool) -> None:
+def _publish(staging: Path, store: Path, dataset_id: str, overwrite: bool,
+             exist_ok: bool) -> None:
     """Move the dataset ``dataset_id`` written in ``staging`` into ``store`` with one rename
     (after the namespace metadata files the store lacks). An existing dataset of that id is
-    replaced when ``overwrite``; else one that appeared meanwhile (another process collecting
-    the same id) is kept and the staged copy dropped."""
+    replaced when ``overwrite``; one that appeared meanwhile (another process collecting the
+    same id) is kept and the staged copy dropped when ``exist_ok``, else ``ValueError``."""
     from minari.namespace import NAMESPACE_METADATA_FILENAME as NAMESPACE_METADATA
 
     src, dst = staging / dataset_id, store / dataset_id
@@ -365,7 +375,12 @@ def _publish(staging: Path, store: Path, dataset_id: str, overwrite: bool) -> No
         os.rename(src, dst)
     except OSError:
         if dst.is_dir() and not overwrite:
-            return  # made by another process in the meantime: that one stays
+            if exist_ok:
+                return  # made by another process in the meantime: that one stays
+            raise ValueError(
+                f"dataset {dataset_id!r} appeared in {store} while this collection ran (another "
+                "process made it); pass overwrite=True (--overwrite) to replace it, or "
+                "exist_ok=True to keep it") from None
         if old is not None and not dst.exists():
             os.rename(old, dst)  # put the previous dataset back
         raise

@@ -178,7 +178,7 @@ def demonstrations(
     if not dataset_exists(ds_id, root):
         collect_demonstrations(
             env_id, num_episodes, seed=seed, dataset_id=ds_id, nogo=nogo, root=root,
-            progress=progress,
+            progress=progress, exist_ok=True,  # another process may be collecting it too
         )
     per_key = {k: load_episodes(ds_id, root=root, observation_key=k) for k in _DICT_KEYS}
     n_have = len(per_key["observation"])

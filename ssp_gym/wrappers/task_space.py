@@ -35,7 +35,7 @@ def default_demonstrations(env_id: str | None) -> str:
 
     dataset_id = default_dataset_id(env_id)
     if not dataset_exists(dataset_id):
-        collect_demonstrations(env_id, DEFAULT_DEMOS, dataset_id=dataset_id)
+        collect_demonstrations(env_id, DEFAULT_DEMOS, dataset_id=dataset_id, exist_ok=True)
     return dataset_id
 
 
