@@ -26,7 +26,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.special import erf
+from scipy.special import erf, ndtr
 
 from ssp_gym.dynamics.angles import state_difference
 from ssp_gym.dynamics.compat import check_spaces
@@ -39,6 +39,7 @@ __all__ = ["FastControlAffine"]
 
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+_LOG_INV_SQRT_2PI = math.log(_INV_SQRT_2PI)
 
 
 class FastControlAffine:
@@ -118,6 +119,13 @@ class FastControlAffine:
         self._dz = [np.empty(w.shape[0]) for w in self._W[:-1]]
         self._o = np.empty(n + n * m)
         self._s = np.empty(n)
+        # one hidden layer (the shipped models): f, g and their Jacobians from one product
+        # W_1 [z | diag(GELU'(h)) W_0] into these buffers (_fg_jacobian_one)
+        self._one_hidden = len(self._W) == 2
+        if self._one_hidden:
+            width = self._W[0].shape[0]
+            self._zj = np.empty((width, 1 + n))
+            self._oj = np.empty((n * (m + 1), 1 + n))
 
     @classmethod
     def from_model(cls, model: ControlAffineODE) -> FastControlAffine:
@@ -184,6 +192,32 @@ class FastControlAffine:
         np.dot(self._W[-1], x, out=self._o)
         self._o += self._b[-1]
 
+    def _fg_jacobian_one(
+        self, s: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`fg_jacobian` of one state for a one-hidden-layer network, in fewer numpy
+        calls (the filter's hot path): ``h = W_0 s + b_0``, ``Phi(h)`` as ``ndtr``, and the
+        output and its Jacobian together as ``W_1 [GELU(h) | diag(GELU'(h)) W_0]``."""
+        n, m = self.n_state, self.n_action
+        h, phi, t, zj, oj = self._h[0], self._phi[0], self._dz[0], self._zj, self._oj
+        np.dot(self._W[0], s, out=h)
+        np.add(h, self._b[0], out=h)
+        ndtr(h, out=phi)  # Phi(h)
+        np.multiply(h, phi, out=zj[:, 0])  # GELU(h) = h Phi(h)
+        np.multiply(h, h, out=t)
+        np.multiply(t, -0.5, out=t)
+        np.add(t, _LOG_INV_SQRT_2PI, out=t)
+        np.exp(t, out=t)  # the normal density at h
+        np.multiply(t, h, out=t)
+        np.add(t, phi, out=t)  # GELU'(h) = Phi(h) + h phi(h)
+        np.multiply(self._W[0], t[:, None], out=zj[:, 1:])
+        np.dot(self._W[1], zj, out=oj)
+        o = oj[:, 0]
+        o += self._b[1]
+        o = o.reshape(n, m + 1)
+        J = oj[:, 1:].reshape(n, m + 1, n)
+        return o[:, 0].copy(), o[:, 1:].copy(), J[:, 0].copy(), J[:, 1:].copy()
+
     def _forward_batch(self, S: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         x = S
         dzs = []
@@ -218,6 +252,8 @@ class FastControlAffine:
         """
         s = np.asarray(s, dtype=np.float64)
         n, m = self.n_state, self.n_action
+        if s.ndim == 1 and self._one_hidden:
+            return self._fg_jacobian_one(self._state(s))
         if s.ndim == 1:
             self._forward1(self._state(s), with_grad=True)
             # Forward-mode chain: J = W_L diag(dz_{L-1}) W_{L-1} ... diag(dz_0) W_0.

@@ -92,7 +92,10 @@ class PointEvaluator:
         for j, rows in floats.items():
             if len(rows) >= FLOAT_GROUP_MIN:
                 fns = [self.barriers[i].point_floats3 for i in rows]
-                self._float_groups.append((np.array(rows), j, fns))
+                r = np.array(rows)
+                # consecutive rows as a slice: its writes are basic indexing, cheaper
+                rsel = slice(rows[0], rows[-1] + 1) if np.all(np.diff(r) == 1) else r
+                self._float_groups.append((rsel, j, fns))
             else:
                 self._slots.extend(rows)
         self._slots = [(i, self.barriers[i]) + state_slice(self.barriers[i].state_indices)
@@ -134,8 +137,18 @@ class PointEvaluator:
             x = s.tolist()
             for rows, j, fns in self._float_groups:
                 x0, x1, x2 = x[j : j + 3]
-                out = [fn(x0, x1, x2) for fn in fns]
-                b[rows] = [o[0] for o in out]
-                grad[rows, j : j + 3] = [o[1] for o in out]
-                hess[rows, j : j + 3, j : j + 3] = [o[2] for o in out]
+                # each barrier's 13 numbers (value, gradient, Hessian rows) into one flat list,
+                # made into one array: fewer conversions than a nested list per buffer
+                flat: list[float] = []
+                for fn in fns:
+                    v, g, (h0, h1, h2) = fn(x0, x1, x2)
+                    flat.append(v)
+                    flat.extend(g)
+                    flat.extend(h0)
+                    flat.extend(h1)
+                    flat.extend(h2)
+                vals = np.array(flat).reshape(len(fns), 13)
+                b[rows] = vals[:, 0]
+                grad[rows, j : j + 3] = vals[:, 1:4]
+                hess[rows, j : j + 3, j : j + 3] = vals[:, 4:].reshape(-1, 3, 3)
         self.key = key

@@ -65,6 +65,7 @@ def test_fast_fg_matches_torch(hidden):
 def test_fast_jacobians_match_torch_autograd(hidden):
     model = _random_model(hidden, seed=3)
     fast = model.numpy()
+    assert fast._one_hidden == (len(hidden) == 1)  # its fused single-state path is checked too
     rng = np.random.default_rng(2)
     S = rng.normal(0.3, 0.4, (4, 6))
     batch = fast.fg_jacobian(S)
