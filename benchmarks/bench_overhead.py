@@ -1,0 +1,81 @@
+"""What the safety layer adds to one env step, for side-by-side comparisons of two checkouts.
+
+The scripted expert runs ``--episodes`` seeded episodes under ``SafetyFilterWrapper`` (default
+options) on each case; per step it records the wall time of the wrapper's ``step`` minus that of
+the env's ``step`` inside it (a timing wrapper just inside the filter): state read-out, the
+dynamics model and its Jacobians, the barrier evaluation at the measured state, the rows, the
+QP, the deadlock escape, the bound adaptation and the info. It prints the median per case, in
+microseconds, one line per run. The workload is the same in every run (seeded episodes, the same
+code path on both sides as long as the filtered actions agree), so alternating runs of two
+checkouts and taking the minimum per case over the runs compares the code, not the machine's
+load::
+
+    for r in 1 2 3 4 5; do
+      PYTHONPATH=/path/to/old taskset -c 1 python benchmarks/bench_overhead.py --label old
+      PYTHONPATH=$PWD taskset -c 1 python benchmarks/bench_overhead.py --label new
+    done
+
+(``git worktree add --detach /path/to/old REV`` gives the old checkout.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import ssp_gym  # noqa: F401  (registers the ids)
+from ssp_gym.wrappers import SafetyFilterWrapper
+
+CASES = (("SSP/NeedleReach-v0", "cylinder"), ("SSP/NeedlePick-v0", "sphere"),
+         ("SSP/GauzeRetrieve-v0", "cylinder"))
+
+
+class _StepTimer(gym.Wrapper):
+    """Records the wall time of the wrapped env's ``step`` (placed just inside the filter)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.last = 0.0
+
+    def step(self, action: Any):
+        t0 = time.perf_counter()
+        out = self.env.step(action)
+        self.last = time.perf_counter() - t0
+        return out
+
+
+def overhead_us(env_id: str, nogo: str, episodes: int) -> float:
+    """Median per-step overhead of the filter (microseconds) over ``episodes`` expert episodes."""
+    inner = _StepTimer(gym.make(env_id, nogo=nogo))
+    env = SafetyFilterWrapper(inner)
+    samples = []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=ep)
+        done = False
+        while not done:
+            action = env.unwrapped.oracle_action(obs)
+            t0 = time.perf_counter()
+            obs, _, terminated, truncated, _ = env.step(action)
+            samples.append(time.perf_counter() - t0 - inner.last)
+            done = terminated or truncated
+    env.close()
+    return float(np.median(samples) * 1e6)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--label", default="")
+    args = p.parse_args()
+    values = [overhead_us(env_id, nogo, args.episodes) for env_id, nogo in CASES]
+    cases = ", ".join(f"{e.split('/')[1].removesuffix('-v0')} {z}" for e, z in CASES)
+    print(f"{args.label} median filter overhead per step, us ({cases}): "
+          + " ".join(f"{v:.1f}" for v in values))
+
+
+if __name__ == "__main__":
+    main()
