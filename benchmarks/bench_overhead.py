@@ -22,30 +22,16 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from bench_wrappers import _StepTimer  # this folder: the same timer as the step-time table
 
 import ssp_gym  # noqa: F401  (registers the ids)
 from ssp_gym.wrappers import SafetyFilterWrapper
 
 CASES = (("SSP/NeedleReach-v0", "cylinder"), ("SSP/NeedlePick-v0", "sphere"),
          ("SSP/GauzeRetrieve-v0", "cylinder"))
-
-
-class _StepTimer(gym.Wrapper):
-    """Records the wall time of the wrapped env's ``step`` (placed just inside the filter)."""
-
-    def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
-        self.last = 0.0
-
-    def step(self, action: Any):
-        t0 = time.perf_counter()
-        out = self.env.step(action)
-        self.last = time.perf_counter() - t0
-        return out
 
 
 def overhead_us(env_id: str, nogo: str, episodes: int) -> float:

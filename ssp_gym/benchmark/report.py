@@ -322,14 +322,21 @@ def _table2_per_seed(algo: str, group: list[dict[str, Any]]) -> np.ndarray:
     return np.array([np.mean(v) for v in seeds.values()])
 
 
+def _table2_row_name(algo: str) -> str:
+    """The printed name of a Table II row key (``"ssp-dp"`` -> ``"SSP-DP"``, ``"sac"`` ->
+    ``"SAC+HER"``)."""
+    if algo.startswith("ssp-"):
+        return method_name(algo[4:], True)
+    return _ALGO_NAMES.get(algo, algo.upper())
+
+
 def table2_means(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
     """Table II's numbers as data: ``{row name: {task: mean success over seeds}}`` for the
     cells :func:`table2` prints (the same grouping; tasks without rows are left out)."""
     out: dict[str, dict[str, float]] = {}
     for (algo, task), group in _table2_groups(rows).items():
-        name = (method_name(algo[4:], True) if algo.startswith("ssp-")
-                else _ALGO_NAMES.get(algo, algo.upper()))
-        out.setdefault(name, {})[task] = float(_table2_per_seed(algo, group).mean())
+        seeds = _table2_per_seed(algo, group)
+        out.setdefault(_table2_row_name(algo), {})[task] = float(seeds.mean())
     return out
 
 
@@ -348,15 +355,12 @@ def table2(rows: Sequence[dict[str, Any]]) -> str:
     from ssp_gym.benchmark.paper import PAPER_TABLE2, PAPER_TABLE2_AGGREGATE
 
     groups = _table2_groups(rows)
-    order = _TABLE2_ORDER
     head = ["Method", *TASK_ORDER, "Mean over tasks", "Paper's aggregate", "Seeds × rollouts"]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "|".join(["--:"] * (len(head) - 1)) + "|"]
-    for algo, paper_name in order:
+    for algo, paper_name in _TABLE2_ORDER:
         if not any((algo, t) in groups for t in TASK_ORDER):
             continue
-        name = (method_name(algo[4:], True) if algo.startswith("ssp-")
-                else _ALGO_NAMES.get(algo, algo.upper()))
-        cells, means, counts = [name], [], []
+        cells, means, counts = [_table2_row_name(algo)], [], []
         for task in TASK_ORDER:
             group = groups.get((algo, task))
             paper = PAPER_TABLE2.get((paper_name, task)) if paper_name else None

@@ -43,6 +43,13 @@ def state_slice(state_indices: Sequence[int]) -> tuple[slice | np.ndarray, tuple
     return idx, np.ix_(idx, idx)
 
 
+def row_index(rows: Sequence[int]) -> slice | np.ndarray:
+    """Buffer rows as a slice when consecutive (its writes are basic indexing, cheaper), else
+    as an index array."""
+    r = np.asarray(rows)
+    return slice(int(r[0]), int(r[-1]) + 1) if np.all(np.diff(r) == 1) else r
+
+
 class PointEvaluator:
     """The evaluation plan of ``barriers`` (module docstring) and its buffers per state size.
 
@@ -60,7 +67,7 @@ class PointEvaluator:
         self._bufs: dict[int, Buffers] = {}
         self._groups: list[tuple] = []
         self._slots: list[tuple] = []
-        self._float_groups: list[tuple[np.ndarray, int, list[Callable]]] = []
+        self._float_groups: list[tuple[slice | np.ndarray, int, list[Callable]]] = []
         by_kind: dict[tuple, list[int]] = {}
         for i, bar in enumerate(self.barriers):
             by_kind.setdefault((type(bar), bar.state_indices), []).append(i)
@@ -72,7 +79,7 @@ class PointEvaluator:
             grouped.update(rows)
             sl, _ = state_slice(state_idx)
             r = np.asarray(rows)
-            rsl = slice(rows[0], rows[-1] + 1) if np.all(np.diff(r) == 1) else r
+            rsl = row_index(rows)
             sidx = np.asarray(state_idx)
             if isinstance(rsl, slice) and isinstance(sl, slice):
                 gix, hix = (rsl, sl), (rsl, sl, sl)
@@ -92,10 +99,7 @@ class PointEvaluator:
         for j, rows in floats.items():
             if len(rows) >= FLOAT_GROUP_MIN:
                 fns = [self.barriers[i].point_floats3 for i in rows]
-                r = np.array(rows)
-                # consecutive rows as a slice: its writes are basic indexing, cheaper
-                rsel = slice(rows[0], rows[-1] + 1) if np.all(np.diff(r) == 1) else r
-                self._float_groups.append((rsel, j, fns))
+                self._float_groups.append((row_index(rows), j, fns))
             else:
                 self._slots.extend(rows)
         self._slots = [(i, self.barriers[i]) + state_slice(self.barriers[i].state_indices)
