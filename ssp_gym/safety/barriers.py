@@ -155,6 +155,14 @@ class Barrier(ABC):
         v, g, h = self.local_all(x[None])
         return float(v[0]), g[0], h[0]
 
+    def jit_point_params(self) -> tuple[int, np.ndarray] | None:
+        """``(kind, parameter row)`` for the compiled point kernel of the single-step filter
+        (:mod:`ssp_gym._jit`), or ``None`` (the default): the barrier is not one the
+        kernel computes, and the filter evaluates it through :meth:`point_all`. Built-in
+        spheres, cylinders and shaft points on three state entries return one; the kernel's
+        numbers are :meth:`point_all`'s."""
+        return None
+
     @classmethod
     def stack(cls, barriers: Sequence[Barrier]) -> StackedBarriers | None:
         """``barriers`` (instances of this class on the same ``state_indices``) as one

@@ -2,8 +2,12 @@
 
 The single-step filter (:class:`~ssp_gym.safety.SafetyFilter`) evaluates its barriers once per
 state: after a step at the measured state (the "violated" check), and the next QP reuses that
-evaluation. :class:`PointEvaluator` plans the evaluation once per barrier list, in three kinds:
+evaluation. :class:`PointEvaluator` plans the evaluation once per barrier list, in four kinds:
 
+* **compiled groups** (when numba is available, :data:`ssp_gym._jit.JIT_ENABLED`): every
+  barrier on one contiguous 3-entry slice whose ``jit_point_params()`` describes it (plain
+  spheres and cylinders, the tool's shaft points over them) in one call of
+  :func:`ssp_gym._jit.point_group`, which writes the buffers directly;
 * **groups**: barriers of one class on one state slice that ``Barrier.stack()`` evaluates
   together (spheres, half-spaces), their constant derivatives written once;
 * **float groups**: three or more barriers on one 3-entry slice whose ``point_floats3`` gives
@@ -13,7 +17,7 @@ evaluation. :class:`PointEvaluator` plans the evaluation once per barrier list, 
 * **slots**: one ``point_all()`` call for each of the others.
 
 Every kind writes the same numbers its barriers' ``point_all`` would (the plan changes only
-how many numpy calls it takes).
+how many numpy calls it takes; the stacked spheres' einsum may round a sum differently).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from ssp_gym import _jit
 from ssp_gym.safety.barriers import Barrier
 
 __all__ = ["PointEvaluator", "FLOAT_GROUP_MIN"]
@@ -68,10 +73,25 @@ class PointEvaluator:
         self._groups: list[tuple] = []
         self._slots: list[tuple] = []
         self._float_groups: list[tuple[slice | np.ndarray, int, list[Callable]]] = []
+        self._jit_groups: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+        grouped: set[int] = set()
+        if _jit.JIT_ENABLED:
+            by_start: dict[int, list[tuple[int, tuple[int, np.ndarray]]]] = {}
+            for i, bar in enumerate(self.barriers):
+                sl, _ = state_slice(bar.state_indices)
+                spec = bar.jit_point_params()
+                if spec is not None and isinstance(sl, slice) and sl.stop - sl.start == 3:
+                    by_start.setdefault(sl.start, []).append((i, spec))
+            for j, items in by_start.items():
+                rows = np.array([i for i, _ in items], dtype=np.int64)
+                kinds = np.array([spec[0] for _, spec in items], dtype=np.int64)
+                params = np.array([spec[1] for _, spec in items], dtype=np.float64)
+                self._jit_groups.append((j, kinds, params, rows))
+                grouped.update(rows.tolist())
         by_kind: dict[tuple, list[int]] = {}
         for i, bar in enumerate(self.barriers):
-            by_kind.setdefault((type(bar), bar.state_indices), []).append(i)
-        grouped: set[int] = set()
+            if i not in grouped:
+                by_kind.setdefault((type(bar), bar.state_indices), []).append(i)
         for (kind, state_idx), rows in by_kind.items():
             stacked = kind.stack([self.barriers[i] for i in rows]) if len(rows) > 1 else None
             if stacked is None:
@@ -108,7 +128,7 @@ class PointEvaluator:
     def plan(self) -> dict[str, int]:
         """How many stacked groups, float groups and one-by-one barriers the plan has."""
         return {"groups": len(self._groups), "float_groups": len(self._float_groups),
-                "single": len(self._slots)}
+                "jit_groups": len(self._jit_groups), "single": len(self._slots)}
 
     def buffers(self, n: int) -> Buffers:
         """The buffers for state size ``n`` (made on first use)."""
@@ -126,7 +146,11 @@ class PointEvaluator:
 
     def evaluate(self, s: np.ndarray, key: bytes) -> None:
         """Every barrier's value, gradient and Hessian at ``s (n,)`` into the buffers."""
-        b, grad, hess, _ = self.buffers(s.shape[0])
+        b, grad, hess, hg = self.buffers(s.shape[0])
+        for j, kinds, params, rows in self._jit_groups:
+            if _jit.point_group(s, j, kinds, params, rows, b, hg):
+                raise ValueError(
+                    "tip position at the shaft's pivot: the tool geometry is undefined")
         for stacked, sl, rows, gix, _ in self._groups:
             v, gl = stacked.values_gradients(s[sl])
             b[rows] = v

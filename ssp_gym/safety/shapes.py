@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ssp_gym import _jit
 from ssp_gym.safety.barriers import (
     ArrayLike,
     Barrier,
@@ -162,6 +163,13 @@ class Sphere(Barrier):
         w0, w1, w2 = x0 - c0, x1 - c1, x2 - c2
         val = (w0 * w0 + w1 * w1 + w2 * w2) - self.radius**2
         return val, (2.0 * w0, 2.0 * w1, 2.0 * w2), _HESS_2I
+
+    def jit_point_params(self) -> tuple[int, np.ndarray] | None:
+        """Kind and parameter row of the compiled point kernel (:mod:`ssp_gym._jit`),
+        for a plain 3-D sphere; ``None`` for a subclass (it may have changed the mathematics)."""
+        if type(self) is not Sphere or len(self.state_indices) != 3:
+            return None
+        return _jit.sphere_params(self.center, self.radius)
 
     @classmethod
     def stack(cls, barriers: Sequence[Barrier]) -> StackedBarriers | None:
@@ -357,6 +365,14 @@ class Cylinder(Barrier):
         grad = (ma * gr0 + mb * gz0, ma * gr1 + mb * gz1, ma * gr2 + mb * gz2)
         hess = ((h00, h01, h02), (h01, h11, h12), (h02, h12, h22))
         return val, grad, hess
+
+    def jit_point_params(self) -> tuple[int, np.ndarray] | None:
+        """Kind and parameter row of the compiled point kernel (:mod:`ssp_gym._jit`),
+        for a plain cylinder; ``None`` for a subclass."""
+        if type(self) is not Cylinder:
+            return None
+        return _jit.cylinder_params(self.center, self.axis, self.radius, self.length, self.eps,
+                                    self.smoothing, self.method)
 
     def exact_outside(self, s: np.ndarray) -> np.ndarray:
         """The exact (non-smooth) test: ``True`` where the point is outside or on the surface."""

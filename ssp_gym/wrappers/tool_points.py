@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym import _jit
 from ssp_gym.envs.zones import CylinderZone, SphereZone, Zone
 from ssp_gym.safety import Barrier, Cylinder, Sphere
 from ssp_gym.wrappers.zones import zone_barriers
@@ -111,6 +112,16 @@ class ShaftPointBarrier(Barrier):
         val, g, h = self.point_floats3(*x.tolist())
         return val, np.array(g), np.array(h)
 
+    def jit_point_params(self) -> tuple[int, np.ndarray] | None:
+        """The compiled kernel's kind and row (:mod:`ssp_gym._jit`): the inner zone's
+        with the shaft map, when the inner barrier is a plain sphere or cylinder."""
+        if type(self) is not ShaftPointBarrier or self._inner_floats is None:
+            return None
+        inner = self.inner.jit_point_params()
+        if inner is None:
+            return None
+        return _jit.shaft_params(inner, self.pivot, self.base, self._k)
+
     def point_floats3(self, x0: float, x1: float, x2: float) -> tuple[float, tuple, tuple]:
         """Value, gradient and Hessian (nested tuples) at the tip position ``(x0, x1, x2)``."""
         # the single-step filter's hot path: the formulas of local_all on one point, in Python
@@ -140,7 +151,7 @@ class ShaftPointBarrier(Barrier):
         w1 = h10 * u0 + h11 * u1 + h12 * u2
         w2 = h20 * u0 + h21 * u1 + h22 * u2
         s = u0 * w0 + u1 * w1 + u2 * w2
-        a, bb, cs = (1.0 - c) ** 2, c * (1.0 - c), c * c * s
+        a, bb, cs = (1.0 - c) * (1.0 - c), c * (1.0 - c), c * c * s
         # (c / |v|) (3 gv u u^T - g u^T - u g^T - gv I): the second derivative of phi; with
         # t = (c^2 s + 3 gv c / |v|) the u u^T coefficient, entry (i, j) of the Hessian is
         # a h_ij + bb (u_i w_j + w_i u_j) + t u_i u_j - q (g_i u_j + u_i g_j) - q gv delta_ij

@@ -7,6 +7,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
+from ssp_gym import _jit
 from ssp_gym.safety import (
     Barrier,
     BatchSafetyFilter,
@@ -391,11 +392,16 @@ class SubSphere(Sphere):
         return 2.0 * v, 2.0 * g, 2.0 * h
 
 
+@pytest.mark.parametrize("jit", [False, True])
 @pytest.mark.parametrize("layout", ["contiguous", "interleaved"])
-def test_stacked_barrier_rows_equal_batched_rows(layout):
+def test_stacked_barrier_rows_equal_batched_rows(layout, jit, monkeypatch):
     """Spheres on one state slice are evaluated together (Barrier.stack); the single-step rows
     must equal the batched path's (one barrier at a time), in every row layout, also with
-    non-contiguous state indices and a subclass that must not be stacked."""
+    non-contiguous state indices and a subclass that must not be stacked; with the compiled
+    kernels (``jit``) the plain spheres and the cylinder on (0, 1, 2) are one compiled group."""
+    if jit and not _jit.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    monkeypatch.setattr(_jit, "JIT_ENABLED", jit)
     rng = np.random.default_rng(8)
     n, m = 6, 3
     spheres = [Sphere(rng.uniform(-0.3, 0.3, 3), rng.uniform(0.02, 0.1)) for _ in range(3)]
@@ -409,7 +415,8 @@ def test_stacked_barrier_rows_equal_batched_rows(layout):
     kw = dict(gamma=8.0, e_sdot=0.01 * np.ones(n), e_s=1e-3 * np.ones(n), dt=0.01)
     single = SafetyFilter(bars, -np.ones(m), np.ones(m), **kw)
     # the plain spheres on (0, 1, 2) and on (0, 2, 4)
-    assert single.point_evaluator.plan()["groups"] == 2
+    plan = single.point_evaluator.plan()
+    assert (plan["groups"], plan["jit_groups"]) == ((1, 1) if jit else (2, 0))
     k = 30
     s = rng.uniform(-0.3, 0.3, (k, n))
     f = rng.normal(size=(k, n)) * 0.1

@@ -214,10 +214,17 @@ def test_halfspace_fast_path_matches_generic() -> None:
         np.testing.assert_allclose(h, h2[0])
 
 
-def test_stacked_halfspaces_and_spheres_equal_batched_rows() -> None:
+@pytest.mark.parametrize("jit", [False, True])
+def test_stacked_halfspaces_and_spheres_equal_batched_rows(jit, monkeypatch) -> None:
     """The filter evaluates the workspace walls and the shifted zone spheres of an SSP env in
-    two stacked passes (Barrier.stack); its rows must equal the one-barrier-at-a-time path."""
+    two stacked passes (Barrier.stack), or the spheres in one compiled call (``jit``); its rows
+    must equal the one-barrier-at-a-time path."""
+    from ssp_gym import _jit
     from ssp_gym.safety import HalfSpace
+
+    if jit and not _jit.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    monkeypatch.setattr(_jit, "JIT_ENABLED", jit)
     from ssp_gym.wrappers.zones import workspace_barriers
 
     rng = np.random.default_rng(2)
@@ -228,7 +235,8 @@ def test_stacked_halfspaces_and_spheres_equal_batched_rows() -> None:
     filt = SafetyFilter(bars, -np.ones(3), np.ones(3), gamma=10.0, e_sdot=1e-3 * np.ones(3),
                         e_s=1e-4 * np.ones(3))
     plan = filt.point_evaluator.plan()
-    assert plan["groups"] == 2 and not plan["single"] and not plan["float_groups"]
+    assert (plan["groups"], plan["jit_groups"]) == ((1, 1) if jit else (2, 0))
+    assert not plan["single"] and not plan["float_groups"]
     model = SingleIntegrator(3)
     for _ in range(50):
         s = rng.uniform(-0.09, 0.09, 3)

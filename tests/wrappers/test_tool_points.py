@@ -143,10 +143,17 @@ def test_clf_follower_under_the_filter_reaches_the_goal() -> None:
     env.close()
 
 
-def test_float_group_evaluation_equals_point_all() -> None:
+@pytest.mark.parametrize("jit", [False, True])
+def test_float_group_evaluation_equals_point_all(jit, monkeypatch) -> None:
     """Cylinders and shaft points evaluated together in Python floats (PointEvaluator's float
-    group) write exactly the numbers their point_all gives one by one."""
+    group), or in one compiled call (``jit``), write exactly the numbers their point_all gives
+    one by one."""
+    from ssp_gym import _jit
     from ssp_gym.safety.point_eval import PointEvaluator
+
+    if jit and not _jit.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    monkeypatch.setattr(_jit, "JIT_ENABLED", jit)
 
     rng = np.random.default_rng(0)
     cyl = [Cylinder(rng.uniform(-0.02, 0.02, 3), rng.normal(size=3), 0.01 + 0.002 * k, 0.03)
@@ -155,7 +162,8 @@ def test_float_group_evaluation_equals_point_all() -> None:
               for k in range(2)]
     bars = cyl + shafts
     points = PointEvaluator(bars)
-    assert points.plan() == {"groups": 0, "float_groups": 1, "single": 0}
+    assert points.plan() == {"groups": 0, "float_groups": int(not jit), "jit_groups": int(jit),
+                             "single": 0}
     for _ in range(20):
         s = rng.uniform(-0.05, 0.05, 3)
         points.evaluate(s, s.tobytes())

@@ -1,0 +1,162 @@
+"""The compiled kernels of the filter's hot path (ssp_gym._jit) give the Python path's numbers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ssp_gym import _jit
+from ssp_gym.dynamics import ControlAffineODE
+from ssp_gym.safety import Cylinder, SafetyFilter, Sphere
+from ssp_gym.safety.cbf import SingleRowBuilder
+from ssp_gym.safety.point_eval import PointEvaluator
+from ssp_gym.wrappers import ShaftPointBarrier
+
+pytestmark = pytest.mark.skipif(not _jit.HAVE_NUMBA, reason="numba is not installed")
+
+
+def _barriers(rng: np.random.Generator) -> list:
+    """Plain spheres and cylinders (both smoothings, thin bands) and shaft points over them."""
+    zones = [
+        Sphere(rng.uniform(-0.01, 0.01, 3), 0.01),
+        Cylinder(rng.uniform(-0.01, 0.01, 3), rng.normal(size=3), 0.008, 0.02),
+        Cylinder(rng.uniform(-0.01, 0.01, 3), [0.0, 0.0, 1.0], 0.01, 0.015, method="logsumexp"),
+        Cylinder([0.0, 0.0, 0.0], [1.0, 0.2, 0.0], 0.006, 0.03, smoothing=0.002, eps=0.004),
+    ]
+    shafts = [ShaftPointBarrier(z, [0.0, 0.001 * k, 0.003 * k], 0.01 + 0.004 * k,
+                                [0.002, -0.001, 0.2]) for k, z in enumerate(zones)]
+    return zones + shafts
+
+
+def test_point_kernel_writes_point_all_numbers_bit_for_bit(monkeypatch) -> None:
+    """Every barrier the kernel computes (spheres, cylinders of both smoothings, shaft points)
+    gets exactly the value, gradient and Hessian of its point_all, also inside the smoothing
+    bands (near the rim, the axis and the mid-plane) where other formulas apply."""
+    monkeypatch.setattr(_jit, "JIT_ENABLED", True)
+    rng = np.random.default_rng(0)
+    bars = _barriers(rng)
+    points = PointEvaluator(bars)
+    assert points.plan() == {"groups": 0, "float_groups": 0, "jit_groups": 1, "single": 0}
+    scales = (0.03, 0.01, 3e-3, 1e-4)  # the last ones land in the eps tube and bands
+    for t in range(400):
+        s = rng.normal(scale=scales[t % 4], size=3)
+        points.evaluate(s, s.tobytes())
+        b, grad, hess, _ = points.buffers(3)
+        for i, bar in enumerate(bars):
+            v, g, h = bar.point_all(s)
+            assert b[i] == v and np.array_equal(grad[i], g) and np.array_equal(hess[i], h), (
+                t, i, bar)
+
+
+def test_point_kernel_only_for_the_exact_classes_and_slices(monkeypatch) -> None:
+    """Subclasses (other mathematics possible) and barriers off a contiguous 3-slice keep the
+    Python path; the kernel's rows land at the barrier's state entries."""
+    monkeypatch.setattr(_jit, "JIT_ENABLED", True)
+
+    class Scaled(Sphere):
+        def point_all(self, x):
+            v, g, h = super().point_all(x)
+            return 3.0 * v, 3.0 * g, 3.0 * h
+
+    odd = Cylinder([0.0, 0.0, 0.0], [0, 0, 1], 0.01, 0.02, state_indices=(0, 2, 4))
+    shifted = Cylinder([0.0, 0.0, 0.0], [0, 1, 0], 0.01, 0.02, state_indices=(2, 3, 4))
+    bars = [Scaled([0.0, 0.0, 0.0], 0.01), odd, shifted]
+    assert bars[0].jit_point_params() is None
+    points = PointEvaluator(bars)
+    assert points.plan()["jit_groups"] == 1 and points.plan()["single"] == 2
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        s = rng.normal(scale=0.02, size=6)
+        points.evaluate(s, s.tobytes())
+        b, grad, hess, _ = points.buffers(6)
+        for i, bar in enumerate(bars):
+            idx = list(bar.state_indices)
+            v, g, h = bar.point_all(s[idx])
+            assert b[i] == v
+            assert np.array_equal(grad[i, idx], g) and np.array_equal(hess[i][np.ix_(idx, idx)], h)
+            others = np.setdiff1d(np.arange(6), idx)
+            assert not grad[i, others].any() and not hess[i][others].any()
+
+
+def test_point_kernel_refuses_the_pivot(monkeypatch) -> None:
+    monkeypatch.setattr(_jit, "JIT_ENABLED", True)
+    pivot = [0.0, 0.0, 0.2]
+    bar = ShaftPointBarrier(Sphere([0.0, 0.0, 0.0], 0.01), [0.0, 0.0, 0.0], 0.01, pivot)
+    points = PointEvaluator([bar])
+    s = np.array(pivot)
+    with pytest.raises(ValueError, match="pivot"):
+        points.evaluate(s, s.tobytes())
+
+
+@pytest.mark.parametrize("dt, curvature", [(0.0, 0.0), (0.01, 0.0), (0.01, 50.0)])
+def test_compiled_rows_equal_the_numpy_rows(dt, curvature, monkeypatch) -> None:
+    """SingleRowBuilder's compiled fused rows agree with its numpy products (sums taken in
+    another order: equal to rounding)."""
+    rng = np.random.default_rng(3)
+    n, m, r = 6, 3, 9
+    builder = SingleRowBuilder(n, m, gamma=7.0, e_sdot=rng.uniform(0, 0.02, n),
+                               e_s=rng.uniform(0, 1e-3, n), action_bound=rng.uniform(0.5, 2, m),
+                               dt=dt, curvature=curvature)
+    assert builder.fused
+    for _ in range(20):
+        b = rng.normal(size=r)
+        hg = rng.normal(size=(r, n + 1, n))
+        grad, hess = hg[:, n], hg[:, :n]
+        f, g = rng.normal(size=n), rng.normal(size=(n, m))
+        df, dg = rng.normal(size=(n, n)), rng.normal(size=(n, m, n))
+        monkeypatch.setattr(_jit, "JIT_ENABLED", True)
+        g1, h1 = builder(b, grad, hess, f, g, df, dg, hg)
+        monkeypatch.setattr(_jit, "JIT_ENABLED", False)
+        g2, h2 = builder(b, grad, hess, f, g, df, dg, hg)
+        np.testing.assert_allclose(g1, g2, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(h1, h2, rtol=1e-12, atol=1e-12)
+
+
+def test_compiled_model_jacobian_equals_the_numpy_one(monkeypatch) -> None:
+    """FastControlAffine.fg_jacobian of one state through the compiled kernel agrees with the
+    numpy route (and so with torch autograd, tested in tests/dynamics); results are fresh
+    arrays each call."""
+    import torch
+
+    torch.manual_seed(0)
+    net = ControlAffineODE(state_indices=range(6), action_indices=range(4), hidden=(64,))
+    with torch.no_grad():  # clearly nonlinear, hidden units in both tails of Phi
+        for p in net.net.parameters():
+            p.mul_(3.0)
+    model = net.numpy()
+    assert model._one_hidden
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        s = rng.normal(0.3, 2.0, 6)  # also the erfc tails of Phi
+        monkeypatch.setattr(_jit, "JIT_ENABLED", True)
+        fast = model.fg_jacobian(s)
+        again = model.fg_jacobian(s + 1.0)
+        assert not any(np.shares_memory(a, b) for a, b in zip(fast, again))
+        monkeypatch.setattr(_jit, "JIT_ENABLED", False)
+        ref = model.fg_jacobian(s)
+        for a, b in zip(fast, ref):
+            assert a.shape == b.shape
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-13)
+
+
+def test_filter_actions_equal_with_and_without_the_kernels(monkeypatch) -> None:
+    """The single-step filter's actions and statuses with the compiled kernels equal the
+    Python path's to rounding."""
+    rng = np.random.default_rng(5)
+    bars = _barriers(rng)[:4]
+    results = {}
+    for jit in (True, False):
+        monkeypatch.setattr(_jit, "JIT_ENABLED", jit)
+        filt = SafetyFilter(bars, -np.ones(3), np.ones(3), gamma=10.0,
+                            e_sdot=1e-3 * np.ones(3), e_s=1e-4 * np.ones(3))
+        rr = np.random.default_rng(6)
+        out = []
+        for _ in range(100):
+            s = rr.normal(scale=0.02, size=3)
+            res = filt.filter_arrays(s, rr.uniform(-1, 1, 3), np.zeros(3), np.eye(3),
+                                     np.zeros((3, 3)), np.zeros((3, 3, 3)))
+            out.append((res.action, res.status))
+        results[jit] = out
+    for (a1, s1), (a2, s2) in zip(results[True], results[False]):
+        assert s1 == s2
+        np.testing.assert_allclose(a1, a2, atol=1e-10)
