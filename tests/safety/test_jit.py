@@ -160,3 +160,29 @@ def test_filter_actions_equal_with_and_without_the_kernels(monkeypatch) -> None:
     for (a1, s1), (a2, s2) in zip(results[True], results[False]):
         assert s1 == s2
         np.testing.assert_allclose(a1, a2, atol=1e-10)
+
+
+def test_the_environment_switch_keeps_the_python_path() -> None:
+    """``SSP_GYM_JIT=0`` turns the kernels off for the process: the filter plans no compiled
+    group and still filters."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np\n"
+        "from ssp_gym import _jit\n"
+        "from ssp_gym.safety import SafetyFilter, Sphere\n"
+        "assert not _jit.JIT_ENABLED\n"
+        "f = SafetyFilter([Sphere([0.0, 0.0, 0.0], 0.1)], -np.ones(3), np.ones(3), gamma=5.0)\n"
+        "assert f.point_evaluator.plan()['jit_groups'] == 0\n"
+        "r = f.filter_arrays(np.array([0.2, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0]),\n"
+        "                    np.zeros(3), np.eye(3))\n"
+        "assert r.action[0] > -1.0\n"
+        "print('ok')\n"
+    )
+    env = {**os.environ, "SSP_GYM_JIT": "0"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"
