@@ -36,6 +36,15 @@ JIT_ENABLED = HAVE_NUMBA and os.environ.get("SSP_GYM_JIT", "1") != "0"
 
 KIND_SPHERE, KIND_CYLINDER_QUARTIC, KIND_CYLINDER_LSE = 0, 1, 2
 
+
+def _compiled(fn):  # noqa: ANN001, ANN202 - a numba dispatcher
+    """``fn`` compiled on first call, cached on disk (numba's cache: beside this file, else in
+    the user's cache folder); without any writable cache location, compiled in every process."""
+    try:
+        return njit(cache=True)(fn)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return njit(cache=False)(fn)
+
 #: Entries of a barrier's parameter row (``PARAMS`` floats): the shaft map (``shaft`` 1.0 when
 #: the barrier is a shaft point, then ``pivot``, ``base`` and ``k = lever / 2``), and the zone
 #: barrier it evaluates (``center``; the cylinder's ``axis``, ``radius``, half length, ``eps``,
@@ -196,8 +205,8 @@ def _point_group(x, j, kinds, params, rows, b, hg):  # noqa: ANN001, ANN202 - co
 
 
 if HAVE_NUMBA:
-    _inner = njit(cache=True)(_inner)
-    point_group = njit(cache=True)(_point_group)
+    _inner = _compiled(_inner)
+    point_group = _compiled(_point_group)
 else:  # pragma: no cover - the filter does not call it without numba
     point_group = _point_group
 
@@ -272,7 +281,7 @@ def _fused_rows(b, hg, f, g, df, dg, gamma, weights, e_sdot, dt, dt_weights,  # 
 
 
 if HAVE_NUMBA:
-    fused_rows = njit(cache=True)(_fused_rows)
+    fused_rows = _compiled(_fused_rows)
 else:  # pragma: no cover
     fused_rows = _fused_rows
 
@@ -335,7 +344,7 @@ def _gelu_mlp1(W0, b0, W1, b1, s, n, m):  # noqa: ANN001, ANN202 - compiled belo
 
 
 if HAVE_NUMBA:
-    _ndtr = njit(cache=True)(_ndtr)
-    gelu_mlp1 = njit(cache=True)(_gelu_mlp1)
+    _ndtr = _compiled(_ndtr)
+    gelu_mlp1 = _compiled(_gelu_mlp1)
 else:  # pragma: no cover
     gelu_mlp1 = _gelu_mlp1

@@ -186,3 +186,19 @@ def test_the_environment_switch_keeps_the_python_path() -> None:
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+def test_kernels_compile_without_a_writable_cache(monkeypatch) -> None:
+    """Where numba finds no writable cache location (it raises at decoration), the kernels are
+    compiled per process instead of failing the import."""
+    calls = []
+
+    def fake_njit(cache: bool):
+        calls.append(cache)
+        if cache:
+            raise RuntimeError("cannot cache function 'f': no locator available for file 'x'")
+        return lambda fn: fn
+
+    monkeypatch.setattr(_jit, "njit", fake_njit)
+    fn = _jit._compiled(lambda x: x + 1)
+    assert calls == [True, False] and fn(1) == 2
