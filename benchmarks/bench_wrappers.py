@@ -17,8 +17,10 @@ env's own step inside the filter, which differs from the bare run's where the fi
 trajectory differs, e.g. sliding along a zone). ``ratio`` is the mean
 filtered step time over the mean unfiltered step time, ``med`` the same with medians (less
 sensitive to preemption on a loaded machine; issue 5 targets: median filter latency under 0.5 ms,
-ratio under 1.5). Resets are not timed. The filtered and the bare run follow
-different trajectories where the filter intervenes; ``interv`` is the share of filtered steps
+ratio under 1.5). Resets are not timed, nor a few filtered steps before the first case
+(:func:`warm_up`: the filter's compiled kernels are compiled or loaded on a process's first
+filtered step). The filtered and the bare run follow different trajectories where the filter
+intervenes; ``interv`` is the share of filtered steps
 where it did, ``qp`` where proxsuite ran (not the closed form), ``esc`` where the wrapper's
 deadlock escape steered the nominal (if it has one), ``succ`` the success rate (filtered /
 bare) and ``coll`` the collision steps (filtered / bare).
@@ -119,6 +121,19 @@ def run(env_id: str, nogo: str, episodes: int, filtered: bool) -> Run:
     return out
 
 
+def warm_up(nogo: str) -> None:
+    """A few untimed filtered steps: the filter's compiled kernels (``ssp_gym._jit``) are
+    compiled, or loaded from numba's cache, on a process's first filtered step, which would
+    otherwise land in the first case's times (and dominate its mean)."""
+    env = SafetyFilterWrapper(gym.make(TASKS[0], nogo=nogo))
+    try:
+        obs, _ = env.reset(seed=0)
+        for _ in range(3):
+            obs, *_ = env.step(env.unwrapped.oracle_action(obs))
+    finally:
+        env.close()
+
+
 def run_pair(env_id: str, nogo: str, episodes: int) -> tuple[Run, Run]:
     """:func:`run` bare and filtered, alternating episode by episode (bare first), so that a
     change of machine load during the measurement affects both runs alike."""
@@ -190,6 +205,8 @@ def main() -> None:
     print(head)
     print("-" * len(head))
     worst_ratio, worst_median = 0.0, 0.0
+    for nogo in args.nogo:
+        warm_up(nogo)
     for env_id in args.tasks:
         for nogo in args.nogo:
             bare, filt = run_pair(env_id, nogo, args.episodes)
