@@ -122,7 +122,7 @@ def run(env_id: str, nogo: str, episodes: int, filtered: bool) -> Run:
 
 
 def warm_up(nogo: str) -> None:
-    """A few untimed filtered steps: the filter's compiled kernels (``ssp_gym._jit``) are
+    """A few untimed filtered steps: the filter's compiled kernels (``ssp_gym.kernels``) are
     compiled, or loaded from numba's cache, on a process's first filtered step, which would
     otherwise land in the first case's times (and dominate its mean)."""
     env = SafetyFilterWrapper(gym.make(TASKS[0], nogo=nogo))

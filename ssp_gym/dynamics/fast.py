@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.special import erf, ndtr
 
-from ssp_gym import _jit
+from ssp_gym import kernels
 from ssp_gym.dynamics.angles import state_difference
 from ssp_gym.dynamics.compat import check_spaces
 
@@ -254,8 +254,8 @@ class FastControlAffine:
         s = np.asarray(s, dtype=np.float64)
         n, m = self.n_state, self.n_action
         if s.ndim == 1 and self._one_hidden:
-            if _jit.JIT_ENABLED:  # one compiled call (the filter's hot path)
-                return _jit.gelu_mlp1(self._W[0], self._b[0], self._W[1], self._b[1],
+            if kernels.JIT_ENABLED:  # one compiled call (the filter's hot path)
+                return kernels.gelu_mlp1(self._W[0], self._b[0], self._W[1], self._b[1],
                                       self._state(s), n, m)
             return self._fg_jacobian_one(self._state(s))
         if s.ndim == 1:

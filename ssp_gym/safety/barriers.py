@@ -157,7 +157,7 @@ class Barrier(ABC):
 
     def jit_point_params(self) -> tuple[int, np.ndarray] | None:
         """``(kind, parameter row)`` for the compiled point kernel of the single-step filter
-        (:mod:`ssp_gym._jit`), or ``None`` (the default): the barrier is not one the
+        (:mod:`ssp_gym.kernels`), or ``None`` (the default): the barrier is not one the
         kernel computes, and the filter evaluates it through :meth:`point_all`. Built-in
         spheres, cylinders and shaft points on three state entries return one; the kernel's
         numbers are :meth:`point_all`'s."""

@@ -53,7 +53,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ssp_gym import _jit
+from ssp_gym import kernels
 
 __all__ = ["robust_cbf_rows", "robust_cbf_rows_single", "SingleRowBuilder", "gain_robust_h",
            "lie_derivative_rows"]
@@ -345,9 +345,9 @@ class SingleRowBuilder:
         dg: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """The rows with ``hg = [hess | grad]`` (see ``__init__``): fewer numpy calls, or one
-        compiled call (:func:`ssp_gym._jit.fused_rows`, the same sums in loops)."""
-        if _jit.JIT_ENABLED:
-            return _jit.fused_rows(b, hg, f, g, df, dg, self.gamma, self._weights, self.e_sdot,
+        compiled call (:func:`ssp_gym.kernels.fused_rows`, the same sums in loops)."""
+        if kernels.JIT_ENABLED:
+            return kernels.fused_rows(b, hg, f, g, df, dg, self.gamma, self._weights, self.e_sdot,
                                    self.dt, self._dt_weights, self._radius0, self.curvature)
         n = self.n
         fg = self._fg

@@ -4,10 +4,10 @@ The single-step filter (:class:`~ssp_gym.safety.SafetyFilter`) evaluates its bar
 state: after a step at the measured state (the "violated" check), and the next QP reuses that
 evaluation. :class:`PointEvaluator` plans the evaluation once per barrier list, in four kinds:
 
-* **compiled groups** (when numba is available, :data:`ssp_gym._jit.JIT_ENABLED`): every
+* **compiled groups** (when numba is available, :data:`ssp_gym.kernels.JIT_ENABLED`): every
   barrier on one contiguous 3-entry slice whose ``jit_point_params()`` describes it (plain
   spheres and cylinders, the tool's shaft points over them) in one call of
-  :func:`ssp_gym._jit.point_group`, which writes the buffers directly;
+  :func:`ssp_gym.kernels.point_group`, which writes the buffers directly;
 * **groups**: barriers of one class on one state slice that ``Barrier.stack()`` evaluates
   together (spheres, half-spaces), their constant derivatives written once;
 * **float groups**: three or more barriers on one 3-entry slice whose ``point_floats3`` gives
@@ -26,7 +26,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from ssp_gym import _jit
+from ssp_gym import kernels
 from ssp_gym.safety.barriers import Barrier
 
 __all__ = ["PointEvaluator", "FLOAT_GROUP_MIN"]
@@ -75,7 +75,7 @@ class PointEvaluator:
         self._float_groups: list[tuple[slice | np.ndarray, int, list[Callable]]] = []
         self._jit_groups: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
         grouped: set[int] = set()
-        if _jit.JIT_ENABLED:
+        if kernels.JIT_ENABLED:
             by_start: dict[int, list[tuple[int, tuple[int, np.ndarray]]]] = {}
             for i, bar in enumerate(self.barriers):
                 sl, _ = state_slice(bar.state_indices)
@@ -148,7 +148,7 @@ class PointEvaluator:
         """Every barrier's value, gradient and Hessian at ``s (n,)`` into the buffers."""
         b, grad, hess, hg = self.buffers(s.shape[0])
         for j, kinds, params, rows in self._jit_groups:
-            if _jit.point_group(s, j, kinds, params, rows, b, hg):
+            if kernels.point_group(s, j, kinds, params, rows, b, hg):
                 raise ValueError(
                     "tip position at the shaft's pivot: the tool geometry is undefined")
         for stacked, sl, rows, gix, _ in self._groups:

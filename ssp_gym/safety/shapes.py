@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ssp_gym import _jit
+from ssp_gym import kernels
 from ssp_gym.safety.barriers import (
     ArrayLike,
     Barrier,
@@ -165,11 +165,11 @@ class Sphere(Barrier):
         return val, (2.0 * w0, 2.0 * w1, 2.0 * w2), _HESS_2I
 
     def jit_point_params(self) -> tuple[int, np.ndarray] | None:
-        """Kind and parameter row of the compiled point kernel (:mod:`ssp_gym._jit`),
+        """Kind and parameter row of the compiled point kernel (:mod:`ssp_gym.kernels`),
         for a plain 3-D sphere; ``None`` for a subclass (it may have changed the mathematics)."""
         if type(self) is not Sphere or len(self.state_indices) != 3:
             return None
-        return _jit.sphere_params(self.center, self.radius)
+        return kernels.sphere_params(self.center, self.radius)
 
     @classmethod
     def stack(cls, barriers: Sequence[Barrier]) -> StackedBarriers | None:
@@ -367,11 +367,11 @@ class Cylinder(Barrier):
         return val, grad, hess
 
     def jit_point_params(self) -> tuple[int, np.ndarray] | None:
-        """Kind and parameter row of the compiled point kernel (:mod:`ssp_gym._jit`),
+        """Kind and parameter row of the compiled point kernel (:mod:`ssp_gym.kernels`),
         for a plain cylinder; ``None`` for a subclass."""
         if type(self) is not Cylinder:
             return None
-        return _jit.cylinder_params(self.center, self.axis, self.radius, self.length, self.eps,
+        return kernels.cylinder_params(self.center, self.axis, self.radius, self.length, self.eps,
                                     self.smoothing, self.method)
 
     def exact_outside(self, s: np.ndarray) -> np.ndarray:

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ssp_gym import _jit
+from ssp_gym import kernels
 from ssp_gym.envs.zones import CylinderZone, SphereZone, Zone
 from ssp_gym.safety import Barrier, Cylinder, Sphere
 from ssp_gym.wrappers.zones import zone_barriers
@@ -113,14 +113,14 @@ class ShaftPointBarrier(Barrier):
         return val, np.array(g), np.array(h)
 
     def jit_point_params(self) -> tuple[int, np.ndarray] | None:
-        """The compiled kernel's kind and row (:mod:`ssp_gym._jit`): the inner zone's
+        """The compiled kernel's kind and row (:mod:`ssp_gym.kernels`): the inner zone's
         with the shaft map, when the inner barrier is a plain sphere or cylinder."""
         if type(self) is not ShaftPointBarrier or self._inner_floats is None:
             return None
         inner = self.inner.jit_point_params()
         if inner is None:
             return None
-        return _jit.shaft_params(inner, self.pivot, self.base, self._k)
+        return kernels.shaft_params(inner, self.pivot, self.base, self._k)
 
     def point_floats3(self, x0: float, x1: float, x2: float) -> tuple[float, tuple, tuple]:
         """Value, gradient and Hessian (nested tuples) at the tip position ``(x0, x1, x2)``."""

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from ssp_gym import _jit
+from ssp_gym import kernels
 from ssp_gym.safety import (
     Barrier,
     BatchSafetyFilter,
@@ -399,9 +399,9 @@ def test_stacked_barrier_rows_equal_batched_rows(layout, jit, monkeypatch):
     must equal the batched path's (one barrier at a time), in every row layout, also with
     non-contiguous state indices and a subclass that must not be stacked; with the compiled
     kernels (``jit``) the plain spheres and the cylinder on (0, 1, 2) are one compiled group."""
-    if jit and not _jit.HAVE_NUMBA:
+    if jit and not kernels.HAVE_NUMBA:
         pytest.skip("numba is not installed")
-    monkeypatch.setattr(_jit, "JIT_ENABLED", jit)
+    monkeypatch.setattr(kernels, "JIT_ENABLED", jit)
     rng = np.random.default_rng(8)
     n, m = 6, 3
     spheres = [Sphere(rng.uniform(-0.3, 0.3, 3), rng.uniform(0.02, 0.1)) for _ in range(3)]

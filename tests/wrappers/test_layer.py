@@ -219,12 +219,12 @@ def test_stacked_halfspaces_and_spheres_equal_batched_rows(jit, monkeypatch) -> 
     """The filter evaluates the workspace walls and the shifted zone spheres of an SSP env in
     two stacked passes (Barrier.stack), or the spheres in one compiled call (``jit``); its rows
     must equal the one-barrier-at-a-time path."""
-    from ssp_gym import _jit
+    from ssp_gym import kernels
     from ssp_gym.safety import HalfSpace
 
-    if jit and not _jit.HAVE_NUMBA:
+    if jit and not kernels.HAVE_NUMBA:
         pytest.skip("numba is not installed")
-    monkeypatch.setattr(_jit, "JIT_ENABLED", jit)
+    monkeypatch.setattr(kernels, "JIT_ENABLED", jit)
     from ssp_gym.wrappers.zones import workspace_barriers
 
     rng = np.random.default_rng(2)

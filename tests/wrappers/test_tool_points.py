@@ -148,12 +148,12 @@ def test_float_group_evaluation_equals_point_all(jit, monkeypatch) -> None:
     """Cylinders and shaft points evaluated together in Python floats (PointEvaluator's float
     group), or in one compiled call (``jit``), write exactly the numbers their point_all gives
     one by one."""
-    from ssp_gym import _jit
+    from ssp_gym import kernels
     from ssp_gym.safety.point_eval import PointEvaluator
 
-    if jit and not _jit.HAVE_NUMBA:
+    if jit and not kernels.HAVE_NUMBA:
         pytest.skip("numba is not installed")
-    monkeypatch.setattr(_jit, "JIT_ENABLED", jit)
+    monkeypatch.setattr(kernels, "JIT_ENABLED", jit)
 
     rng = np.random.default_rng(0)
     cyl = [Cylinder(rng.uniform(-0.02, 0.02, 3), rng.normal(size=3), 0.01 + 0.002 * k, 0.03)

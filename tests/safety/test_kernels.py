@@ -1,18 +1,18 @@
-"""The compiled kernels of the filter's hot path (ssp_gym._jit) give the Python path's numbers."""
+"""The compiled kernels of the filter's hot path (ssp_gym.kernels) match the Python path."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from ssp_gym import _jit
+from ssp_gym import kernels
 from ssp_gym.dynamics import ControlAffineODE
 from ssp_gym.safety import Cylinder, SafetyFilter, Sphere
 from ssp_gym.safety.cbf import SingleRowBuilder
 from ssp_gym.safety.point_eval import PointEvaluator
 from ssp_gym.wrappers import ShaftPointBarrier
 
-pytestmark = pytest.mark.skipif(not _jit.HAVE_NUMBA, reason="numba is not installed")
+pytestmark = pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba is not installed")
 
 
 def _barriers(rng: np.random.Generator) -> list:
@@ -32,7 +32,7 @@ def test_point_kernel_writes_point_all_numbers_bit_for_bit(monkeypatch) -> None:
     """Every barrier the kernel computes (spheres, cylinders of both smoothings, shaft points)
     gets exactly the value, gradient and Hessian of its point_all, also inside the smoothing
     bands (near the rim, the axis and the mid-plane) where other formulas apply."""
-    monkeypatch.setattr(_jit, "JIT_ENABLED", True)
+    monkeypatch.setattr(kernels, "JIT_ENABLED", True)
     rng = np.random.default_rng(0)
     bars = _barriers(rng)
     points = PointEvaluator(bars)
@@ -51,7 +51,7 @@ def test_point_kernel_writes_point_all_numbers_bit_for_bit(monkeypatch) -> None:
 def test_point_kernel_only_for_the_exact_classes_and_slices(monkeypatch) -> None:
     """Subclasses (other mathematics possible) and barriers off a contiguous 3-slice keep the
     Python path; the kernel's rows land at the barrier's state entries."""
-    monkeypatch.setattr(_jit, "JIT_ENABLED", True)
+    monkeypatch.setattr(kernels, "JIT_ENABLED", True)
 
     class Scaled(Sphere):
         def point_all(self, x):
@@ -79,7 +79,7 @@ def test_point_kernel_only_for_the_exact_classes_and_slices(monkeypatch) -> None
 
 
 def test_point_kernel_refuses_the_pivot(monkeypatch) -> None:
-    monkeypatch.setattr(_jit, "JIT_ENABLED", True)
+    monkeypatch.setattr(kernels, "JIT_ENABLED", True)
     pivot = [0.0, 0.0, 0.2]
     bar = ShaftPointBarrier(Sphere([0.0, 0.0, 0.0], 0.01), [0.0, 0.0, 0.0], 0.01, pivot)
     points = PointEvaluator([bar])
@@ -104,9 +104,9 @@ def test_compiled_rows_equal_the_numpy_rows(dt, curvature, monkeypatch) -> None:
         grad, hess = hg[:, n], hg[:, :n]
         f, g = rng.normal(size=n), rng.normal(size=(n, m))
         df, dg = rng.normal(size=(n, n)), rng.normal(size=(n, m, n))
-        monkeypatch.setattr(_jit, "JIT_ENABLED", True)
+        monkeypatch.setattr(kernels, "JIT_ENABLED", True)
         g1, h1 = builder(b, grad, hess, f, g, df, dg, hg)
-        monkeypatch.setattr(_jit, "JIT_ENABLED", False)
+        monkeypatch.setattr(kernels, "JIT_ENABLED", False)
         g2, h2 = builder(b, grad, hess, f, g, df, dg, hg)
         np.testing.assert_allclose(g1, g2, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(h1, h2, rtol=1e-12, atol=1e-12)
@@ -128,11 +128,11 @@ def test_compiled_model_jacobian_equals_the_numpy_one(monkeypatch) -> None:
     rng = np.random.default_rng(4)
     for _ in range(20):
         s = rng.normal(0.3, 2.0, 6)  # also the erfc tails of Phi
-        monkeypatch.setattr(_jit, "JIT_ENABLED", True)
+        monkeypatch.setattr(kernels, "JIT_ENABLED", True)
         fast = model.fg_jacobian(s)
         again = model.fg_jacobian(s + 1.0)
         assert not any(np.shares_memory(a, b) for a, b in zip(fast, again))
-        monkeypatch.setattr(_jit, "JIT_ENABLED", False)
+        monkeypatch.setattr(kernels, "JIT_ENABLED", False)
         ref = model.fg_jacobian(s)
         for a, b in zip(fast, ref):
             assert a.shape == b.shape
@@ -146,7 +146,7 @@ def test_filter_actions_equal_with_and_without_the_kernels(monkeypatch) -> None:
     bars = _barriers(rng)[:4]
     results = {}
     for jit in (True, False):
-        monkeypatch.setattr(_jit, "JIT_ENABLED", jit)
+        monkeypatch.setattr(kernels, "JIT_ENABLED", jit)
         filt = SafetyFilter(bars, -np.ones(3), np.ones(3), gamma=10.0,
                             e_sdot=1e-3 * np.ones(3), e_s=1e-4 * np.ones(3))
         rr = np.random.default_rng(6)
@@ -171,9 +171,9 @@ def test_the_environment_switch_keeps_the_python_path() -> None:
 
     code = (
         "import numpy as np\n"
-        "from ssp_gym import _jit\n"
+        "from ssp_gym import kernels\n"
         "from ssp_gym.safety import SafetyFilter, Sphere\n"
-        "assert not _jit.JIT_ENABLED\n"
+        "assert not kernels.JIT_ENABLED\n"
         "f = SafetyFilter([Sphere([0.0, 0.0, 0.0], 0.1)], -np.ones(3), np.ones(3), gamma=5.0)\n"
         "assert f.point_evaluator.plan()['jit_groups'] == 0\n"
         "r = f.filter_arrays(np.array([0.2, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0]),\n"
@@ -199,6 +199,6 @@ def test_kernels_compile_without_a_writable_cache(monkeypatch) -> None:
             raise RuntimeError("cannot cache function 'f': no locator available for file 'x'")
         return lambda fn: fn
 
-    monkeypatch.setattr(_jit, "njit", fake_njit)
-    fn = _jit._compiled(lambda x: x + 1)
+    monkeypatch.setattr(kernels, "njit", fake_njit)
+    fn = kernels._compiled(lambda x: x + 1)
     assert calls == [True, False] and fn(1) == 2
