@@ -96,10 +96,13 @@ def dex_seconds(env_id: str, steps: int, demos: int, n_envs: int, vec_env: str
 
 def knn_speed(env_id: str, demos: int, repeats: int) -> None:
     """Time DEX's expert neighbour search (``DemoExpert``: k = 5 over every demonstration
-    state, two queries of 128 states per update) with the project's KD-tree against scipy's
-    default build, alternating, on demonstration states plus Gaussian noise of 0, 0.1 and 0.5
-    (normalised units; a replay minibatch lies near the demonstrations early and farther away
-    as the policy explores), and check that both find the same neighbours."""
+    state, 2 x 128 queries per update) with the project's KD-tree (sliding-midpoint splits,
+    64-point leaves, one query of 256 states) against scipy's default build and against the
+    same splits with scipy's 16-point leaves (two queries of 128), alternating, on
+    demonstration states plus Gaussian noise of 0, 0.1, 0.5 and 1 (normalised units; a replay
+    minibatch lies near the demonstrations early and farther away as the policy explores:
+    half of the queries a NeedlePick run made between 24k and 30k env steps lie more than 1.2
+    from their nearest demonstration state), and check that all find the same neighbours."""
     import numpy as np
     from scipy.spatial import cKDTree
 
@@ -109,26 +112,35 @@ def knn_speed(env_id: str, demos: int, repeats: int) -> None:
     with tempfile.TemporaryDirectory(prefix="bench-dex-knn-") as tmp:
         expert = DemoExpert.from_demonstrations(demonstrations(env_id, demos, root=tmp))
     data = expert.tree.data
-    trees = {"scipy default": cKDTree(data), "project": expert.tree}
+    trees = {"scipy default": cKDTree(data),
+             "16-point leaves": cKDTree(data, balanced_tree=False, compact_nodes=False),
+             "project": expert.tree}
     rng = np.random.default_rng(0)
     print(f"{env_id}: {data.shape[0]} demonstration states of {data.shape[1]} dims; ms per "
           "update (2 x 128 queries), best / median over repeats")
-    for noise in (0.0, 0.1, 0.5):
+    for noise in (0.0, 0.1, 0.5, 1.0):
         q = data[rng.integers(0, len(data), 256)] + rng.normal(0, noise, (256, data.shape[1]))
         times: dict[str, list[float]] = {k: [] for k in trees}
         for _ in range(repeats):
             for name, tree in trees.items():
                 t0 = time.perf_counter()
-                tree.query(q[:128], k=5)
-                tree.query(q[128:], k=5)
+                if name == "project":
+                    tree.query(q, k=5)
+                else:
+                    tree.query(q[:128], k=5)
+                    tree.query(q[128:], k=5)
                 times[name].append(1e3 * (time.perf_counter() - t0))
-        ref, new = (t.query(q, k=5) for t in trees.values())
-        same = bool(np.array_equal(ref[1], new[1]) and np.array_equal(ref[0], new[0]))
-        a, b = times["scipy default"], times["project"]
+        ref, *others = (t.query(q, k=5) for t in trees.values())
+        same = all(np.array_equal(ref[1], o[1]) and np.array_equal(ref[0], o[0])
+                   for o in others)
+        a, b, c = times["scipy default"], times["16-point leaves"], times["project"]
         print(f"noise {noise:3.1f}: scipy default {min(a):6.2f} / {statistics.median(a):6.2f}, "
-              f"project {min(b):6.2f} / {statistics.median(b):6.2f}, speed-up "
-              f"{min(a) / min(b):4.2f} / {statistics.median(a) / statistics.median(b):4.2f}; "
-              f"identical neighbours and distances: {same}")
+              f"16-point leaves {min(b):6.2f} / {statistics.median(b):6.2f}, "
+              f"project {min(c):6.2f} / {statistics.median(c):6.2f}; speed-up over the "
+              f"default {min(a) / min(c):4.2f} / {statistics.median(a) / statistics.median(c):4.2f}"
+              f", over 16-point leaves {min(b) / min(c):4.2f} / "
+              f"{statistics.median(b) / statistics.median(c):4.2f}; identical neighbours and "
+              f"distances: {same}")
 
 
 def _run(code_root: Path, what: str, args: argparse.Namespace, n_envs: int = 1

@@ -16,8 +16,11 @@ The expert is evaluated on the (HER-relabelled) states of each minibatch. Where 
 come from is ``expert_neighbours``:
 
 - ``"all"`` (default): from every demonstration state (a KD-tree, :class:`DemoExpert`): exact
-  neighbours; each query searches the whole demonstration set, which costs about as much as
-  the update itself.
+  neighbours; each query searches the whole demonstration set, about a third of an update's
+  time once the policy explores away from the demonstrations. The minibatch's rows that HER
+  did not relabel keep their expert actions in the replay buffer (:class:`DEXReplayBuffer`),
+  so only the relabelled rows and the new real ones are searched: the same numbers, fewer
+  searches.
 - ``"minibatch"`` (as the original med-air/DEX does): from a minibatch of demonstration
   transitions sampled (and HER-relabelled, strategy "future") for every update, the same size as
   the replay minibatch; ``pi_e(s')`` uses the demonstrations' next states and next actions.
@@ -46,7 +49,11 @@ from gymnasium import spaces
 from scipy.spatial import cKDTree
 from stable_baselines3 import TD3
 from stable_baselines3.common.noise import NormalActionNoise
-from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.type_aliases import (
+    DictReplayBufferSamples,
+    TrainFreq,
+    TrainFrequencyUnit,
+)
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.her import HerReplayBuffer
 
@@ -54,8 +61,8 @@ from ssp_gym.policies.base import OBS_KEYS, flat_state
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import NormalizedGoalExtractor
 
-__all__ = ["DEX", "AppliedActionMixin", "DemoBatchSampler", "DemoExpert", "knn_regression",
-           "prefill_her_buffer"]
+__all__ = ["DEX", "AppliedActionMixin", "DEXReplayBuffer", "DemoBatchSampler", "DemoExpert",
+           "knn_regression", "prefill_her_buffer"]
 
 
 class AppliedActionMixin:
@@ -149,10 +156,13 @@ class DemoExpert:
             raise ValueError(f"mean and std must be ({s.shape[1]},) with std > 0")
         self.k = min(int(k), s.shape[0])
         self.actions = a
-        # sliding-midpoint splits without shrinking the boxes to the data: the same exact
-        # neighbours, found 1.2 to 2.8x faster for these 16- to 18-D demonstration states than
-        # with the default median splits (benchmarks/bench_dex.py --knn)
-        self.tree = cKDTree((s - self.mean) / self.std, balanced_tree=False, compact_nodes=False)
+        # sliding-midpoint splits without shrinking the boxes to the data, and leaves of 64
+        # points: the same exact neighbours, found 1.2 to 2.8x faster for these 16- to 18-D
+        # demonstration states than with the default median splits, and a further 1.1 to 2x
+        # faster than with 16-point leaves for queries away from the demonstrations, where a
+        # training run's queries spend most of their time (benchmarks/bench_dex.py --knn)
+        self.tree = cKDTree((s - self.mean) / self.std, leafsize=64, balanced_tree=False,
+                            compact_nodes=False)
 
     @classmethod
     def from_demonstrations(cls, demos: Demonstrations, k: int = 5) -> DemoExpert:
@@ -262,6 +272,91 @@ class DemoBatchSampler:
         states = torch.cat([self._z_obs[rows], z_goal], dim=1)
         next_states = torch.cat([self._z_obs[rows + 1], z_goal], dim=1)
         return states, self._actions[i], next_states, self._next_actions[i]
+
+
+class DEXReplayBuffer(HerReplayBuffer):
+    """SB3's ``HerReplayBuffer`` with a cache of the expert's actions at its real transitions.
+
+    A minibatch row that HER did not relabel is a stored transition with its own goal, so the
+    expert's actions at its state and next state (``pi_e(s)``, ``pi_e(s')``) never change
+    while the transition stays in the buffer. :meth:`sample` records which rows those are
+    (:attr:`last_real`), :class:`DEX` looks their expert actions up in :attr:`expert_cache` and
+    computes only the missing ones, and :meth:`add` forgets a row's entry when the ring buffer
+    overwrites it (a restored training state clears the cache: :meth:`reset_expert_cache`).
+    The draws (indices, relabelled goals, random numbers) are SB3's and the cached numbers are
+    the ones the expert returns, so a training run is the same, bit for bit, as with SB3's
+    buffer, only faster (about a fifth of the rows of a minibatch are real at SB3's
+    ``n_sampled_goal=4``).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        #: ``(buffer_size, n_envs, 2, m)`` expert actions at the state and next state of each
+        #: stored transition, allocated on first use; valid where :attr:`expert_cached` is set.
+        self.expert_cache: np.ndarray | None = None
+        self.expert_cached = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        #: ``(batch_indices, env_indices)`` of the real rows of the last minibatch (they come
+        #: first in it), or ``None``; :class:`DEX` takes and clears it.
+        self.last_real: tuple[np.ndarray, np.ndarray] | None = None
+
+    def reset_expert_cache(self) -> None:
+        """Forget every cached expert action (after the buffer's arrays were replaced)."""
+        self.expert_cached[:] = False
+        self.last_real = None
+
+    def add(self, obs: dict[str, np.ndarray], next_obs: dict[str, np.ndarray],
+            action: np.ndarray, reward: np.ndarray, done: np.ndarray,
+            infos: list[dict[str, Any]]) -> None:
+        self.expert_cached[self.pos] = False  # the row about to be written
+        super().add(obs, next_obs, action, reward, done, infos)
+
+    def _get_real_samples(self, batch_indices: np.ndarray, env_indices: np.ndarray,
+                          env: Any = None) -> Any:
+        self.last_real = (batch_indices, env_indices)
+        return super()._get_real_samples(batch_indices, env_indices, env)
+
+    def sample(self, batch_size: int, env: Any = None) -> DictReplayBufferSamples:
+        """SB3's ``HerReplayBuffer.sample``, the same draws and the same numbers, gathered in
+        one pass: each array is indexed once for the real and the relabelled rows together and
+        turned into a tensor without another copy, instead of two gathers, two tensor copies
+        and a concatenation per array (about half of SB3's time at a 128-row minibatch).
+        With a ``VecNormalize`` env or ``copy_info_dict`` it is SB3's own."""
+        is_valid = self.ep_length > 0
+        if env is not None or self.copy_info_dict or not np.any(is_valid):
+            return super().sample(batch_size, env)
+        sampled = np.random.choice(np.flatnonzero(is_valid), size=batch_size, replace=True)
+        batch_idx, env_idx = np.unravel_index(sampled, is_valid.shape)
+        n_virtual = int(self.her_ratio * batch_size)
+        real_b, real_e = batch_idx[n_virtual:], env_idx[n_virtual:]
+        self.last_real = (real_b, real_e)
+        new_goals = self._sample_goals(batch_idx[:n_virtual], env_idx[:n_virtual])
+        # the real rows first, then the relabelled ones (SB3's order)
+        rows = np.concatenate([real_b, batch_idx[:n_virtual]])
+        cols = np.concatenate([real_e, env_idx[:n_virtual]])
+        n_real = real_b.shape[0]
+        obs = {k: v[rows, cols] for k, v in self.observations.items()}
+        next_obs = {k: v[rows, cols] for k, v in self.next_observations.items()}
+        obs["desired_goal"][n_real:] = new_goals
+        next_obs["desired_goal"][n_real:] = new_goals
+        assert self.env is not None, "HerReplayBuffer needs its VecEnv to compute rewards"
+        virtual_rewards = self.env.env_method(
+            "compute_reward", next_obs["achieved_goal"][n_real:], obs["desired_goal"][n_real:],
+            [{} for _ in range(n_virtual)], indices=[0])[0].astype(np.float32)
+        rewards = np.concatenate([self.rewards[real_b, real_e].reshape(-1, 1),
+                                  virtual_rewards.reshape(-1, 1)])
+        dones = (self.dones[rows, cols] * (1 - self.timeouts[rows, cols])).reshape(-1, 1)
+        device = self.device
+
+        def tensor(a: np.ndarray) -> torch.Tensor:  # a is a fresh array: no copy needed
+            return torch.from_numpy(a).to(device)
+
+        return DictReplayBufferSamples(
+            observations={k: tensor(v) for k, v in obs.items()},
+            actions=tensor(self.actions[rows, cols]),
+            next_observations={k: tensor(v) for k, v in next_obs.items()},
+            dones=tensor(dones),
+            rewards=tensor(rewards),
+        )
 
 
 def prefill_her_buffer(buffer: HerReplayBuffer, demos: Demonstrations, env: Any) -> int:
@@ -428,7 +523,7 @@ class DEX(AppliedActionMixin, TD3):
             train_freq=train_freq,
             gradient_steps=gradient_steps,
             action_noise=None,
-            replay_buffer_class=HerReplayBuffer,
+            replay_buffer_class=DEXReplayBuffer,
             replay_buffer_kwargs={"n_sampled_goal": n_sampled_goal,
                                   "goal_selection_strategy": "future"},
             # DDPG: no delayed updates, no target smoothing (noise clipped to zero).
@@ -476,18 +571,52 @@ class DEX(AppliedActionMixin, TD3):
             scaled = np.clip(scaled + action_noise(), -1, 1)
         return self.policy.unscale_action(scaled), scaled
 
-    def _expert_actions(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        state = np.concatenate([obs[k].cpu().numpy().reshape(obs[k].shape[0], -1)
-                                for k in OBS_KEYS], axis=1)
+    @staticmethod
+    def _states(obs: dict[str, torch.Tensor]) -> np.ndarray:
+        return np.concatenate([obs[k].cpu().numpy().reshape(obs[k].shape[0], -1)
+                               for k in OBS_KEYS], axis=1)
+
+    def _expert_all(self, data: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        """``pi_e`` over every demonstration state at the minibatch's states and next states:
+        one neighbour search for both, skipping the real rows whose actions the buffer has
+        cached (:class:`DEXReplayBuffer`)."""
         assert self.expert is not None
-        return torch.as_tensor(self.expert(state), dtype=torch.float32, device=self.device)
+        s, s_next = self._states(data.observations), self._states(data.next_observations)
+        b = s.shape[0]
+        buf = self.replay_buffer
+        real = buf.last_real if isinstance(buf, DEXReplayBuffer) else None
+        if real is None or self._vec_normalize_env is not None:
+            out = self.expert(np.concatenate([s, s_next]))
+        else:
+            buf.last_real = None
+            bi, ei = real
+            n_real = bi.shape[0]
+            if buf.expert_cache is None:
+                buf.expert_cache = np.empty(
+                    (buf.buffer_size, buf.n_envs, 2, self.action_space.shape[0]))
+            hit = np.zeros(b, dtype=bool)
+            hit[:n_real] = buf.expert_cached[bi, ei]
+            need = np.flatnonzero(~hit)
+            out = np.empty((2 * b, buf.expert_cache.shape[-1]))
+            if need.size:
+                fresh = self.expert(np.concatenate([s[need], s_next[need]]))
+                out[need], out[b + need] = fresh[: need.size], fresh[need.size:]
+                miss = need[need < n_real]  # real rows computed now: cache them
+                buf.expert_cache[bi[miss], ei[miss], 0] = fresh[: miss.size]
+                buf.expert_cache[bi[miss], ei[miss], 1] = fresh[need.size: need.size + miss.size]
+                buf.expert_cached[bi[miss], ei[miss]] = True
+            got = np.flatnonzero(hit)
+            if got.size:
+                cached = buf.expert_cache[bi[got], ei[got]]
+                out[got], out[b + got] = cached[:, 0], cached[:, 1]
+        actions = torch.as_tensor(out, dtype=torch.float32, device=self.device)
+        return actions[:b], actions[b:]
 
     def _expert_pair(self, data: Any, f: torch.Tensor, f_next: torch.Tensor
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """``pi_e`` at the minibatch's states and next states."""
         if self.expert_neighbours == "all":
-            return (self._expert_actions(data.observations),
-                    self._expert_actions(data.next_observations))
+            return self._expert_all(data)
         z, a, z_next, a_next = self.demo_sampler.sample(f.shape[0])
         out = knn_regression(torch.stack((f, f_next)), torch.stack((z, z_next)),
                              torch.stack((a, a_next)), self.k)

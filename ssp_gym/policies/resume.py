@@ -101,6 +101,9 @@ def _restore_buffer(buffer: Any, state: dict[str, Any], path: Path) -> None:
     buffer.pos = int(state["pos"])
     buffer.full = bool(state["full"])
     buffer._current_ep_start[:] = state["current_ep_start"].numpy()
+    reset = getattr(buffer, "reset_expert_cache", None)  # DEX's cache follows the old arrays
+    if callable(reset):
+        reset()
 
 
 def save_training_state(model: Any, path: str | os.PathLike[str], *, settings: dict[str, Any],

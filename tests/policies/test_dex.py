@@ -192,3 +192,80 @@ def test_dex_with_the_expert_over_every_demonstration(reach_demos: Demonstration
     assert isinstance(model.expert, DemoExpert)
     model.learn(200)
     assert model._n_updates == 80 and math.isfinite(model.last_actor_loss)
+
+
+def _short_dex(demos: Demonstrations, buffer_size: int = 100_000) -> DEX:
+    return DEX(gym.make("SSP/NeedleReach-v0"), demos.subset(2), seed=3, learning_starts=50,
+               batch_size=32, net_arch=(16, 16), buffer_size=buffer_size)
+
+
+def test_expert_cache_leaves_training_unchanged(reach_demos: Demonstrations,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """The cached expert actions of the real rows are the expert's own numbers, and the lean
+    sampler draws what SB3's does: a run with both ends with the same weights, bit for bit, as
+    one with SB3's sampler that searches every row."""
+    from stable_baselines3.her import HerReplayBuffer
+
+    from ssp_gym.policies.dex import DEXReplayBuffer
+
+    cached = _short_dex(reach_demos)
+    assert isinstance(cached.replay_buffer, DEXReplayBuffer)
+    cached.learn(400)
+    assert cached.replay_buffer.expert_cached.sum() > 0  # rows were cached and reused
+    with monkeypatch.context() as m:  # SB3's sampler, no real rows reported: no cache
+        m.setattr(DEXReplayBuffer, "sample", HerReplayBuffer.sample)
+        m.setattr(DEXReplayBuffer, "_get_real_samples", HerReplayBuffer._get_real_samples)
+        plain = _short_dex(reach_demos)
+        plain.learn(400)
+        assert not plain.replay_buffer.expert_cached.any()
+    for a, b in zip(cached.policy.state_dict().values(), plain.policy.state_dict().values()):
+        assert torch.equal(a, b)
+
+
+def test_expert_cache_entries_match_the_expert_and_die_with_their_row(
+        reach_demos: Demonstrations) -> None:
+    model = _short_dex(reach_demos, buffer_size=300)
+    model.learn(200)
+    buf = model.replay_buffer
+    rows, envs = np.nonzero(buf.expert_cached)
+    assert rows.size > 0 and buf.expert_cache is not None
+    state = np.concatenate([buf.observations[k][rows, envs] for k in ("observation",
+                                                                      "desired_goal")], axis=1)
+    nxt = np.concatenate([buf.next_observations[k][rows, envs] for k in ("observation",
+                                                                         "desired_goal")], axis=1)
+    assert model.expert is not None
+    np.testing.assert_array_equal(buf.expert_cache[rows, envs, 0], model.expert(state))
+    np.testing.assert_array_equal(buf.expert_cache[rows, envs, 1], model.expert(nxt))
+    # the ring buffer overwrites its oldest rows: their entries are forgotten
+    pos = buf.pos
+    buf.expert_cached[pos] = True
+    obs = {k: v[pos].copy() for k, v in buf.observations.items()}
+    buf.add(obs, obs, buf.actions[pos].copy(), np.zeros(1), np.zeros(1), [{}])
+    assert not buf.expert_cached[pos].any()
+    buf.reset_expert_cache()
+    assert not buf.expert_cached.any() and buf.last_real is None
+
+
+def test_replay_sample_equals_sb3s(reach_demos: Demonstrations) -> None:
+    """DEXReplayBuffer.sample draws the same rows, goals and rewards as SB3's own sampler from
+    the same random state, and marks the real rows."""
+    from stable_baselines3.her import HerReplayBuffer
+
+    model = _short_dex(reach_demos)
+    model.learn(150)
+    buf = model.replay_buffer
+    for _ in range(3):
+        state = np.random.get_state()
+        ours = buf.sample(64)
+        real = buf.last_real
+        np.random.set_state(state)
+        theirs = HerReplayBuffer.sample(buf, 64)
+        assert real is not None and real[0].shape == (64 - int(buf.her_ratio * 64),)
+        for group in ("observations", "next_observations"):
+            a, b = getattr(ours, group), getattr(theirs, group)
+            assert list(a) == list(b)
+            for k in a:
+                assert a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]), (group, k)
+        for name in ("actions", "dones", "rewards"):
+            a, b = getattr(ours, name), getattr(theirs, name)
+            assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b), name

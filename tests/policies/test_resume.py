@@ -48,7 +48,11 @@ def test_state_round_trip_is_exact(reach_demos: Demonstrations, tmp_path: Path,
     draws_a = (np.random.rand(4), torch.rand(4), random.random())
 
     b = _model(reach_demos, algo, seed=7)  # other seed: every value must come from the file
+    if algo == "dex":  # entries cached for b's own (other) rows must not survive the restore
+        b.replay_buffer.expert_cached[:] = True
     info = load_training_state(b, path, settings=SETTINGS)
+    if algo == "dex":
+        assert not b.replay_buffer.expert_cached.any()
     draws_b = (np.random.rand(4), torch.rand(4), random.random())
     assert info == {"num_timesteps": 250, "train_seconds": 12.5,
                     "counters": {"collision_steps": 3}}
