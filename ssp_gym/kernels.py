@@ -7,6 +7,8 @@ interpreter work per barrier; :func:`point_group` does the same arithmetic, oper
 operation in the same order (no fast-math, no fused multiply-add), for a whole group of barriers
 in one compiled call and writes the numbers straight into the filter's buffers. The barrier
 classes describe themselves to it through ``jit_point_params()`` (:data:`PARAMS` entries).
+:func:`point_rows` applies the same arithmetic to one barrier per point, for the batched
+filter's per-sub-env zones (:class:`~ssp_gym.safety.PerSystemBarrier`).
 
 Without numba (``HAVE_NUMBA`` false, or ``SSP_GYM_JIT=0`` in the environment) nothing here is
 used and the filter keeps the Python-float path; both give the same numbers.
@@ -20,8 +22,8 @@ import os
 import numpy as np
 
 __all__ = ["HAVE_NUMBA", "JIT_ENABLED", "KIND_CYLINDER_LSE", "KIND_CYLINDER_QUARTIC",
-           "KIND_SPHERE", "PARAMS", "cylinder_params", "point_group", "shaft_params",
-           "sphere_params"]
+           "KIND_SPHERE", "PARAMS", "cylinder_params", "point_group", "point_rows",
+           "shaft_params", "sphere_params"]
 
 try:  # pragma: no cover - the import itself is environment-dependent
     from numba import njit
@@ -209,6 +211,23 @@ if HAVE_NUMBA:
     point_group = _compiled(_point_group)
 else:  # pragma: no cover - the filter does not call it without numba
     point_group = _point_group
+
+
+def _point_rows(x, kinds, params, b, hg):  # noqa: ANN001, ANN202 - compiled below
+    """Barrier ``i`` (``kinds[i]``, ``params[i]``) at its own point ``x[i] (3,)``, for every
+    ``i``: value into ``b[i]``, gradient into ``hg[i, 3]``, Hessian into ``hg[i, :3]`` (``hg
+    (N, 4, 3)``), by :func:`point_group`'s arithmetic. The batched filter's per-system
+    barriers (:class:`~ssp_gym.safety.PerSystemBarrier`: one zone per sub-env) use it. Returns
+    0, or ``i + 1`` for the first shaft point whose tip is at its pivot (the caller raises)."""
+    row = np.zeros(1, dtype=np.int64)
+    for i in range(x.shape[0]):
+        if point_group(x[i], 0, kinds[i:i + 1], params[i:i + 1], row, b[i:i + 1],
+                       hg[i:i + 1]):
+            return i + 1
+    return 0
+
+
+point_rows = _compiled(_point_rows) if HAVE_NUMBA else _point_rows
 
 
 def _fused_rows(b, hg, f, g, df, dg, gamma, weights, e_sdot, dt, dt_weights,  # noqa: ANN001, ANN202

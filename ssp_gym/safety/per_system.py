@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym import kernels
 from ssp_gym.safety.barriers import Barrier
 from ssp_gym.safety.shapes import Sphere
 
@@ -28,8 +29,10 @@ class PerSystemBarrier(Barrier):
 
     Evaluation is grouped, all exact: members equal to each other (e.g. the same workspace wall
     in every sub-env) in one vectorised call of the first; :class:`~ssp_gym.safety.Sphere` s
-    (any centres and radii) by their closed form on stacked parameters; the rest member by
-    member through their single-point ``point_all``.
+    (any centres and radii) by their closed form on stacked parameters; members the compiled
+    point kernel computes (``jit_point_params()``: cylinders, shaft points on three state
+    entries) in one :func:`ssp_gym.kernels.point_rows` call, with :meth:`point_all`'s numbers;
+    the rest member by member through their single-point ``point_all``.
 
     >>> import numpy as np
     >>> from ssp_gym.safety import Sphere
@@ -65,13 +68,16 @@ class PerSystemBarrier(Barrier):
 
     def _group(self) -> list[tuple[str, np.ndarray, Any]]:
         """``(kind, rows, data)`` groups: ``"same"`` (data: the barrier), ``"sphere"`` (data:
-        centres and radii) and ``"point"`` (data: the members)."""
+        centres and radii), ``"kernel"`` (data: the kernel's kinds and parameter rows) and
+        ``"point"`` (data: the members)."""
         if self._groups is not None:
             return self._groups
         groups: list[tuple[str, np.ndarray, Any]] = []
         left = list(range(len(self.members)))
         spheres: list[int] = []
         points: list[int] = []
+        compiled: list[tuple[int, tuple[int, np.ndarray]]] = []
+        use_kernel = kernels.JIT_ENABLED and len(self.state_indices) == 3
         while left:
             i = left.pop(0)
             first = self.members[i]
@@ -81,12 +87,18 @@ class PerSystemBarrier(Barrier):
                 groups.append(("same", np.array(same), first))
             elif type(first) is Sphere:
                 spheres.append(i)
+            elif use_kernel and (spec := first.jit_point_params()) is not None:
+                compiled.append((i, spec))
             else:
                 points.append(i)
         if spheres:
             members = [self.members[i] for i in spheres]
             groups.append(("sphere", np.array(spheres), (
                 np.stack([m.center for m in members]), np.array([m.radius for m in members]))))
+        if compiled:
+            groups.append(("kernel", np.array([i for i, _ in compiled]), (
+                np.array([spec[0] for _, spec in compiled], dtype=np.int64),
+                np.array([spec[1] for _, spec in compiled], dtype=np.float64))))
         if points:
             groups.append(("point", np.array(points), [self.members[i] for i in points]))
         self._groups = groups
@@ -113,6 +125,15 @@ class PerSystemBarrier(Barrier):
                 v[rows] = np.einsum("ij,ij->i", w, w) - radii**2
                 g[rows] = 2.0 * w
                 h[rows] = 2.0 * np.eye(k)
+            elif kind == "kernel":
+                kinds, params = data
+                bk = np.empty(rows.shape[0])
+                hg = np.empty((rows.shape[0], 4, 3))
+                if kernels.point_rows(np.ascontiguousarray(x[rows], dtype=np.float64), kinds,
+                                      params, bk, hg):
+                    raise ValueError(
+                        "tip position at the shaft's pivot: the tool geometry is undefined")
+                v[rows], g[rows], h[rows] = bk, hg[:, 3], hg[:, :3]
             else:
                 for r, member in zip(rows.tolist(), data):
                     v[r], g[r], h[r] = member.point_all(x[r])

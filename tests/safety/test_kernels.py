@@ -202,3 +202,48 @@ def test_kernels_compile_without_a_writable_cache(monkeypatch) -> None:
     monkeypatch.setattr(kernels, "njit", fake_njit)
     fn = kernels._compiled(lambda x: x + 1)
     assert calls == [True, False] and fn(1) == 2
+
+
+def test_per_system_barrier_kernel_rows_are_point_all_bit_for_bit(monkeypatch) -> None:
+    """A batch with one zone per system (PerSystemBarrier, as the vector filter builds it):
+    the members the kernel computes get point_all's numbers exactly, next to the closed-form
+    spheres (numpy's sums: equal to rounding), the equal members and a member the kernel does
+    not know."""
+    from ssp_gym.safety import PerSystemBarrier
+
+    monkeypatch.setattr(kernels, "JIT_ENABLED", True)
+    rng = np.random.default_rng(1)
+
+    class Scaled(Cylinder):  # a subclass: other mathematics possible, Python path
+        def point_all(self, x):
+            v, g, h = super().point_all(x)
+            return 2.0 * v, 2.0 * g, 2.0 * h
+
+    bars = _barriers(rng)
+    same = Cylinder([0.0, 0.0, 0.0], [0.0, 1.0, 0.0], 0.01, 0.02)
+    members = bars + [same, same, Scaled([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 0.01, 0.02)]
+    per = PerSystemBarrier(members)
+    assert [k for k, _, _ in per._group()] == ["same", "sphere", "kernel", "point"]
+    in_kernel = set(per._group()[2][1].tolist())
+    assert in_kernel == set(range(1, len(bars)))  # every zone and shaft but the sphere
+    for t in range(200):
+        x = rng.normal(scale=(0.03, 0.01, 3e-3, 1e-4)[t % 4], size=(len(members), 3))
+        v, g, h = per.local_all(x)
+        for i, m in enumerate(members):
+            vi, gi, hi = m.point_all(x[i])
+            if i in in_kernel:
+                assert v[i] == vi and np.array_equal(g[i], gi) and np.array_equal(h[i], hi), (
+                    t, i)
+            else:
+                np.testing.assert_allclose([v[i], *g[i], *h[i].ravel()],
+                                           [vi, *gi, *hi.ravel()], rtol=1e-9, atol=1e-12)
+    with monkeypatch.context() as m:  # the Python path gives the same numbers
+        m.setattr(kernels, "JIT_ENABLED", False)
+        plain = PerSystemBarrier(members)
+        assert "kernel" not in [k for k, _, _ in plain._group()]
+        for a, b in zip(plain.local_all(x), per.local_all(x)):
+            assert np.array_equal(a, b)
+    shaft = bars[len(bars) // 2 + 1]
+    at_pivot = np.tile(shaft.pivot, (len(members), 1))
+    with pytest.raises(ValueError, match="pivot"):
+        per.local_all(at_pivot)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import ssp_gym  # noqa: F401  (registers the envs)
+from ssp_gym import kernels
 from ssp_gym.safety import InactiveBarrier, PerSystemBarrier, Sphere
 from ssp_gym.wrappers import SafetyFilterWrapper, UncertaintyMonitorWrapper
 from ssp_gym.wrappers.vector import VectorSafetyFilter
@@ -355,7 +356,9 @@ def test_per_system_barrier_groups_are_exact():
     ]
     bar = PerSystemBarrier(members)
     kinds = sorted(kind for kind, _, _ in bar._group())
-    assert kinds == ["point", "same", "sphere"]
+    # the lone cylinder goes to the compiled kernel where numba is on, the box member by member
+    assert kinds == (["kernel", "point", "same", "sphere"] if kernels.JIT_ENABLED
+                     else ["point", "same", "sphere"])
     s = np.random.default_rng(0).uniform(-0.03, 0.03, (len(members), 3))
     v, g, h = bar.evaluate(s)
     for i, m in enumerate(members):
