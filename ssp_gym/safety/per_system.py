@@ -51,6 +51,7 @@ class PerSystemBarrier(Barrier):
             self._check(m)
             self.members.append(m)
         self._groups: list[tuple[str, np.ndarray, Any]] | None = None
+        self._last: tuple[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
 
     def _check(self, member: Barrier) -> None:
         if member.state_indices != self.state_indices or member.behavioural != self.behavioural:
@@ -65,6 +66,7 @@ class PerSystemBarrier(Barrier):
         self._check(member)
         self.members[i] = member
         self._groups = None
+        self._last = None
 
     def _group(self) -> list[tuple[str, np.ndarray, Any]]:
         """``(kind, rows, data)`` groups: ``"same"`` (data: the barrier), ``"sphere"`` (data:
@@ -111,7 +113,22 @@ class PerSystemBarrier(Barrier):
             )
 
     def local_all(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Value, gradient and Hessian of every system's member at its row of ``x (N, k)``.
+
+        The last batch's result is kept (read-only arrays): the vector filter evaluates each
+        state twice, for the status after a step and for the rows of the next step's QP, and
+        the second call returns the first's numbers without computing them again."""
         self._rows(x)
+        key = np.ascontiguousarray(x, dtype=np.float64).tobytes()
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        out = self._compute_all(x)
+        for a in out:
+            a.setflags(write=False)
+        self._last = (key, out)
+        return out
+
+    def _compute_all(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n, k = x.shape
         v = np.empty(n)
         g = np.empty((n, k))

@@ -368,3 +368,34 @@ def test_per_system_barrier_groups_are_exact():
         np.testing.assert_allclose(h[i], hi[0], atol=1e-9)
     bar.set(1, Sphere([0.0, 0.0, 0.01], 0.01))  # regrouped on change
     np.testing.assert_allclose(bar.value(s)[1], members[0].value(s[1] - [0, 0, 0.01]))
+
+
+def test_per_system_barrier_reuses_the_last_batch(monkeypatch):
+    """The vector filter evaluates each state twice (the status after a step, the next step's
+    rows): the second call returns the first's numbers, read-only, without computing again;
+    another state or a replaced member computes afresh."""
+    bar = PerSystemBarrier([Sphere([0, 0, 0], 0.1), Sphere([1, 0, 0], 0.2)])
+    computed = []
+    real = PerSystemBarrier._compute_all
+
+    def counting(self, x):
+        computed.append(x.copy())
+        return real(self, x)
+
+    monkeypatch.setattr(PerSystemBarrier, "_compute_all", counting)
+    s = np.array([[0.2, 0.0, 0.0], [1.0, 0.3, 0.0]])
+    v1 = bar.value(s)
+    v2, g2, h2 = bar.evaluate(s)
+    assert len(computed) == 1
+    np.testing.assert_allclose(v1, [0.03, 0.05])
+    np.testing.assert_array_equal(v1, v2)
+    np.testing.assert_allclose(g2, [[0.4, 0, 0], [0, 0.6, 0]])
+    cached = bar.local_all(s)
+    assert all(not a.flags.writeable for a in cached)
+    with pytest.raises(ValueError):
+        cached[0][0] = 1.0  # a caller cannot change the kept numbers
+    bar.value(s + 1e-9)
+    assert len(computed) == 2
+    bar.set(0, Sphere([0, 0, 0], 0.15))
+    np.testing.assert_allclose(bar.value(s + 1e-9)[0], (0.2 + 1e-9) ** 2 + 2e-18 - 0.15**2)
+    assert len(computed) == 3
