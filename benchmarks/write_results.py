@@ -310,8 +310,7 @@ def _table2_section(run: Path, main_run: Path) -> list[str]:
     done, missing = cached_cells(cfg, run)
     rows = rollout_rows(done) + rollout_rows(_cells(main_run, main_cfg))
     budgets = ", ".join(f"{k} {v}" for k, v in cfg.budgets.items() if k in cfg.trained_policies)
-    kwargs = "; ".join(f"{a}: " + ", ".join(f"{k} = {v}" for k, v in kw.items())
-                       for a, kw in cfg.algo_kwargs.items() if kw)
+    kwargs = cfg.training_kwargs_note()
     return [
         "", "## Table II", "",
         f"Produced by `ssp-gym benchmark --config benchmarks/{cfg.name}.toml --out {run}`: "
@@ -455,7 +454,9 @@ def main() -> None:
         f"{', '.join(cfg.policies)} x bare/SSP, seeds {cfg.seeds} x {cfg.rollouts} rollouts, "
         f"{cfg.demos} demonstrations per task; training budgets "
         + ", ".join(f"{k} {v}" for k, v in cfg.budgets.items() if k in cfg.trained_policies)
-        + " (env steps for DEX, gradient steps for DP); the SSP rows are the joint QP "
+        + " (env steps for DEX, gradient steps for DP)"
+        + (f"; training keywords: {cfg.training_kwargs_note()}"
+           if cfg.training_kwargs_note() else "") + "; the SSP rows are the joint QP "
         + _layer(cfg) + ", with the shipped models.",
         "",
         "## The bar",

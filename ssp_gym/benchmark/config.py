@@ -36,6 +36,10 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     gradient_steps = 40                 # code base's schedule for every agent; part of the
                                         # training's cache key
 
+    [task_algo_kwargs.NeedlePick.dex]   # per task: keywords over [algo_kwargs.<algo>] for the
+    updates_per_episode = 100           # trainings of that task only (part of their cache
+                                        # keys; the other tasks' keys stay as they were)
+
     [recovery_demos]                    # recovery demonstrations of the imitation learners
     dp = 100                            # (ssp_gym.policies.demos.recovery_demonstrations) on
                                         # top of `demos`, on every task; unset: the per-task
@@ -188,6 +192,7 @@ CONFIG_SCHEMA: dict[str, Any] = {
     "budgets": _table,
     "recovery_demos": _table,
     "algo_kwargs": _table,
+    "task_algo_kwargs": _table,
     "filter": _table,
     "clf": _table,
     "task_space": _table,
@@ -269,6 +274,16 @@ def check_config_table(data: Any, source: str = "benchmark config") -> None:
             raise ValueError(f"{source}: algo_kwargs.{algo} must be a table of keyword "
                              f"arguments of a trained policy {list(TRAINED_POLICIES)}, got "
                              f"{kwargs!r}")
+    for task, table in data.get("task_algo_kwargs", {}).items():
+        if task not in ALL_TASKS or not isinstance(table, dict):
+            raise ValueError(f"{source}: task_algo_kwargs.{task} must be a table of tables per "
+                             f"trained policy for one of the tasks {list(ALL_TASKS)}, got "
+                             f"{table!r}")
+        for algo, kwargs in table.items():
+            if algo not in TRAINED_POLICIES or not isinstance(kwargs, dict):
+                raise ValueError(f"{source}: task_algo_kwargs.{task}.{algo} must be a table of "
+                                 f"keyword arguments of a trained policy "
+                                 f"{list(TRAINED_POLICIES)}, got {kwargs!r}")
     for algo, count in data.get("recovery_demos", {}).items():  # a count for every task
         if algo not in RECOVERY_ALGOS:
             raise ValueError(f"{source}: recovery_demos.{algo}: only the imitation learners "
@@ -329,6 +344,7 @@ class BenchmarkConfig:
                                                              "bc": 4_000})
     recovery_demos: dict[str, int] = field(default_factory=dict)
     algo_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    task_algo_kwargs: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
     filter: dict[str, Any] = field(default_factory=dict)
     clf: dict[str, Any] = field(default_factory=dict)
     task_space: dict[str, Any] = field(default_factory=dict)
@@ -426,6 +442,24 @@ class BenchmarkConfig:
         if algo in self.recovery_demos:
             return int(self.recovery_demos[algo])
         return default_recovery(algo, env_id(task))
+
+    def algo_kwargs_for(self, algo: str, task: str) -> dict[str, Any]:
+        """Constructor keywords ``algo`` trains with on ``task``: ``[algo_kwargs.<algo>]``
+        updated with ``[task_algo_kwargs.<task>.<algo>]`` (empty when neither sets any)."""
+        return {**self.algo_kwargs.get(algo, {}),
+                **self.task_algo_kwargs.get(task, {}).get(algo, {})}
+
+    def training_kwargs_note(self) -> str:
+        """The keywords the trainings get, for the reports: ``"dex: k = v; dex on NeedlePick:
+        k = v"`` (empty when there are none)."""
+        def fmt(kwargs: dict[str, Any]) -> str:
+            return ", ".join(f"{k} = {v}" for k, v in kwargs.items())
+
+        trained = self.trained_policies
+        parts = [f"{a}: {fmt(kw)}" for a, kw in self.algo_kwargs.items() if kw and a in trained]
+        parts += [f"{a} on {task}: {fmt(kw)}" for task, table in self.task_algo_kwargs.items()
+                  if task in self.tasks for a, kw in table.items() if kw and a in trained]
+        return "; ".join(parts)
 
     def random_zone_config(self) -> Any:
         """The :class:`~ssp_gym.benchmark.random_zones.RandomZones` of ``[random_zones]``."""

@@ -553,6 +553,8 @@ def write_report(
                             if k in cfg.trained_policies) or "none"
         shipped = (f" ({', '.join(a.upper() for a in cfg.pretrained)}: the shipped pretrained "
                    "policies)" if cfg.pretrained else "")
+        note = cfg.training_kwargs_note()
+        shipped += f" (training keywords: {note})" if note else ""
         md.append(f"Seeds {cfg.seeds}, {cfg.rollouts} rollouts per seed and cell, {cfg.demos} "
                   f"demonstrations per task, training budgets: {budgets}{shipped}. Mean ± std "
                   "over seeds of the per-seed means. Time: policy + safety layer per step. Safe "

@@ -449,8 +449,9 @@ def _train_units(cfg: BenchmarkConfig, out: Path) -> dict[tuple[str, str, int], 
                 recovery = cfg.recovery_count(algo, task)
                 if recovery:  # absent at 0: the keys of such units stay as they were
                     unit["recovery_demos"] = recovery
-                if cfg.algo_kwargs.get(algo):  # (absent when none: the same keys)
-                    unit["algo_kwargs"] = dict(cfg.algo_kwargs[algo])
+                kwargs = cfg.algo_kwargs_for(algo, task)
+                if kwargs:  # (absent when none: the same keys)
+                    unit["algo_kwargs"] = kwargs
                 if algo == "dp":  # the file records how the DP acts on gripper events
                     from ssp_gym.policies.diffusion import DiffusionConfig
 

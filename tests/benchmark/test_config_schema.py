@@ -27,6 +27,12 @@ from ssp_gym.benchmark.config import FILTER_KEYS, FILTER_SCHEMA, check_config_ta
     ("clf = 3", r"clf must be a table"),
     ("[recovery_demos]\ndex = 10", r"recovery_demos.dex: only the imitation learners"),
     ("[recovery_demos]\ndp = -1", r"recovery_demos.dp must be an integer >= 0"),
+    ("[task_algo_kwargs.Suturing.dex]\nk = 5", r"task_algo_kwargs.Suturing must be a table"),
+    ("[task_algo_kwargs]\nNeedlePick = 3", r"task_algo_kwargs.NeedlePick must be a table"),
+    ("[task_algo_kwargs.NeedlePick.clf]\nk = 5",
+     r"task_algo_kwargs.NeedlePick.clf must be a table of keyword arguments"),
+    ("[task_algo_kwargs.NeedlePick]\ndex = 100",
+     r"task_algo_kwargs.NeedlePick.dex must be a table of keyword arguments"),
 ])
 def test_bad_key_names_the_file_and_the_key(tmp_path: Path, toml: str, match: str) -> None:
     path = tmp_path / "profile.toml"
@@ -76,3 +82,48 @@ def test_recovery_demos_reach_the_dp_training_units(tmp_path: Path) -> None:
                            paths={"enabled": False}, recovery_demos={"dp": 0})
     plain = _train_units(none, tmp_path)[("SSP/NeedleReach-v0", "dp", 0)]
     assert "recovery_demos" not in plain and plain["key"] != dp["key"]  # another training
+
+
+def test_per_task_algo_kwargs_reach_only_that_tasks_trainings(tmp_path: Path) -> None:
+    """``[task_algo_kwargs.<task>.<algo>]`` overrides ``[algo_kwargs.<algo>]`` for one task's
+    trainings; the other tasks' units keep the keys they had without it (their cached
+    trainings and cells stay valid)."""
+    from ssp_gym.benchmark.runner import _train_units
+
+    base = dict(tasks=["NeedleReach", "NeedlePick"], zones=["sphere"], policies=["dex"],
+                seeds=[0], paths={"enabled": False})
+    plain = BenchmarkConfig(**base)
+    cfg = BenchmarkConfig(**base, algo_kwargs={"dex": {"k": 5, "updates_per_episode": 40}},
+                          task_algo_kwargs={"NeedlePick": {"dex": {"updates_per_episode": 100}}})
+    assert cfg.algo_kwargs_for("dex", "NeedlePick") == {"k": 5, "updates_per_episode": 100}
+    assert cfg.algo_kwargs_for("dex", "NeedleReach") == {"k": 5, "updates_per_episode": 40}
+    assert plain.algo_kwargs_for("dex", "NeedlePick") == {}
+    assert cfg.training_kwargs_note() == ("dex: k = 5, updates_per_episode = 40; dex on "
+                                          "NeedlePick: updates_per_episode = 100")
+    only = BenchmarkConfig(**base,
+                           task_algo_kwargs={"NeedlePick": {"dex": {"updates_per_episode": 100}}})
+    a, b = _train_units(plain, tmp_path), _train_units(only, tmp_path)
+    reach, pick = ("SSP/NeedleReach-v0", "dex", 0), ("SSP/NeedlePick-v0", "dex", 0)
+    assert a[reach] == b[reach] and "algo_kwargs" not in b[reach]
+    assert b[pick]["algo_kwargs"] == {"updates_per_episode": 100}
+    assert a[pick]["key"] != b[pick]["key"]
+    # a task outside the grid is not reported
+    assert BenchmarkConfig(**{**base, "tasks": ["NeedleReach"]}, task_algo_kwargs={
+        "NeedlePick": {"dex": {"updates_per_episode": 100}}}).training_kwargs_note() == ""
+
+
+def test_the_full_profile_trains_needlepick_dex_at_100_updates_per_episode() -> None:
+    """What RESULTS.md's NeedlePick DEX rows were trained with (README "Measured"), and the
+    random-zones profile's ``--train`` units keep the full profile's keys."""
+    from ssp_gym.benchmark.runner import _train_units
+
+    full, rz = load_config("full"), load_config("random_zones")
+    assert full.algo_kwargs_for("dex", "NeedlePick") == {"updates_per_episode": 100}
+    for task in ("NeedleReach", "GauzeRetrieve", "PegTransfer"):
+        assert full.algo_kwargs_for("dex", task) == {}
+    assert rz.task_algo_kwargs == full.task_algo_kwargs
+    import dataclasses
+
+    a = _train_units(full, Path("/tmp/x"))
+    b = _train_units(dataclasses.replace(rz, pretrained=[]), Path("/tmp/x"))
+    assert all(a[k]["key"] == b[k]["key"] for k in b)
