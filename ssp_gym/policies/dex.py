@@ -31,8 +31,13 @@ come from is ``expert_neighbours``:
 
 The schedule is the original's: after each collected episode (``episode_steps``, 100 steps per
 env), ``updates_per_episode`` gradient updates (40) per collected episode, i.e. 0.4 updates per
-env step; ``train_freq`` and ``gradient_steps`` override it (SB3's meaning). The replay buffer is
-prefilled with the demonstrations themselves (``prefill_demos``). Under a safety filter the
+env step; ``train_freq`` and ``gradient_steps`` override it (SB3's meaning). On NeedlePick that
+schedule often leaves the carried needle 3 to 6 mm from the goal (success: within 5 mm): near the
+goal the expert term returns the zero action of a demonstration holding still at its own goal a
+few millimetres away, and the actor stops there too. With 100 updates per episode the same seeds
+end within 5 mm more often, so the full profile trains NeedlePick at 100
+(``benchmarks/full.toml``, README "Measured"). The replay buffer is prefilled with the
+demonstrations themselves (``prefill_demos``). Under a safety filter the
 buffer keeps the agent's nominal action, or the applied one (:class:`AppliedActionMixin`).
 """
 
