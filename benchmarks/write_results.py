@@ -434,6 +434,7 @@ def main() -> None:
     collided = [r for r in ssp if r["collision"] > 0]
     bare_collision = [r["collision"] for r in summary
                       if not r["safety"] and r["zone"] != "none"] or [float("nan")]
+    kwargs_note = cfg.training_kwargs_note()
     lines = [
         "# Benchmark results next to the paper's",
         "",
@@ -455,8 +456,8 @@ def main() -> None:
         f"{cfg.demos} demonstrations per task; training budgets "
         + ", ".join(f"{k} {v}" for k, v in cfg.budgets.items() if k in cfg.trained_policies)
         + " (env steps for DEX, gradient steps for DP)"
-        + (f"; training keywords: {cfg.training_kwargs_note()}"
-           if cfg.training_kwargs_note() else "") + "; the SSP rows are the joint QP "
+        + (f"; training keywords: {kwargs_note}" if kwargs_note else "")
+        + "; the SSP rows are the joint QP "
         + _layer(cfg) + ", with the shipped models.",
         "",
         "## The bar",

@@ -554,15 +554,15 @@ def write_report(
         shipped = (f" ({', '.join(a.upper() for a in cfg.pretrained)}: the shipped pretrained "
                    "policies)" if cfg.pretrained else "")
         note = cfg.training_kwargs_note()
-        shipped += f" (training keywords: {note})" if note else ""
+        keywords = f" (training keywords: {note})" if note else ""
         md.append(f"Seeds {cfg.seeds}, {cfg.rollouts} rollouts per seed and cell, {cfg.demos} "
-                  f"demonstrations per task, training budgets: {budgets}{shipped}. Mean ± std "
-                  "over seeds of the per-seed means. Time: policy + safety layer per step. Safe "
-                  "margin: smallest signed distance of the tool to a zone along the trajectory. "
-                  "Errors: the largest per-step L1 derivative / one-step state prediction error "
-                  "of the shipped full-pose model over an episode, as the paper defines them "
-                  "(the means over the steps: `sdot_error_mean`, `s_error_mean` in "
-                  "summary.csv).\n")
+                  f"demonstrations per task, training budgets: {budgets}{shipped}{keywords}. "
+                  "Mean ± std over seeds of the per-seed means. Time: policy + safety layer per "
+                  "step. Safe margin: smallest signed distance of the tool to a zone along the "
+                  "trajectory. Errors: the largest per-step L1 derivative / one-step state "
+                  "prediction error of the shipped full-pose model over an episode, as the "
+                  "paper defines them (the means over the steps: `sdot_error_mean`, "
+                  "`s_error_mean` in summary.csv).\n")
     if summary:
         md += ["## Main table\n", main_table(summary)]
         comparison = paper_comparison(summary)

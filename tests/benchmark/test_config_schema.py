@@ -107,12 +107,22 @@ def test_per_task_algo_kwargs_reach_only_that_tasks_trainings(tmp_path: Path) ->
     assert a[reach] == b[reach] and "algo_kwargs" not in b[reach]
     assert b[pick]["algo_kwargs"] == {"updates_per_episode": 100}
     assert a[pick]["key"] != b[pick]["key"]
+    # the run's results.md says what the trainings got
+    from ssp_gym.benchmark.report import write_report
+
+    (tmp_path / "run").mkdir()
+    (tmp_path / "plain").mkdir()
+    md = write_report([], tmp_path / "run", cfg)["markdown"].read_text()
+    assert "(training keywords: dex: k = 5, updates_per_episode = 40; dex on NeedlePick: " \
+           "updates_per_episode = 100)" in md
+    assert "training keywords" not in write_report([], tmp_path / "plain", plain)[
+        "markdown"].read_text()
     # a task outside the grid is not reported
     assert BenchmarkConfig(**{**base, "tasks": ["NeedleReach"]}, task_algo_kwargs={
         "NeedlePick": {"dex": {"updates_per_episode": 100}}}).training_kwargs_note() == ""
 
 
-def test_the_full_profile_trains_needlepick_dex_at_100_updates_per_episode() -> None:
+def test_the_full_profile_trains_needlepick_dex_at_100_updates_per_episode(tmp_path: Path) -> None:
     """What RESULTS.md's NeedlePick DEX rows were trained with (README "Measured"), and the
     random-zones profile's ``--train`` units keep the full profile's keys."""
     from ssp_gym.benchmark.runner import _train_units
@@ -124,6 +134,6 @@ def test_the_full_profile_trains_needlepick_dex_at_100_updates_per_episode() -> 
     assert rz.task_algo_kwargs == full.task_algo_kwargs
     import dataclasses
 
-    a = _train_units(full, Path("/tmp/x"))
-    b = _train_units(dataclasses.replace(rz, pretrained=[]), Path("/tmp/x"))
+    a = _train_units(full, tmp_path)
+    b = _train_units(dataclasses.replace(rz, pretrained=[]), tmp_path)
     assert all(a[k]["key"] == b[k]["key"] for k in b)
