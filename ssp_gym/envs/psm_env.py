@@ -64,10 +64,11 @@ with contextlib.redirect_stderr(io.StringIO()):
 
 from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs import scene
+from ssp_gym.envs.arm import YAW_LIMIT, PSMArm
 from ssp_gym.envs.plan import ReferencePlan
 from ssp_gym.envs.render import CAMERA_TARGET, Camera, display_available
 from ssp_gym.envs.tool import (
-    TOOL_COLUMN,
+    tool_column,
     tool_point_geometry,
     tool_points_from_frames,
     zone_margins,
@@ -85,12 +86,6 @@ RCM = np.array([0.0, 0.0, 0.2])
 #: Task workspace box (world frame), metres.
 WORKSPACE_LOW = np.array([-0.05, -0.05, 0.0])
 WORKSPACE_HIGH = np.array([0.05, 0.05, 0.07])
-#: Yaw targets are clipped to +-YAW_LIMIT, rad.
-YAW_LIMIT = math.radians(90.0)
-#: Number of arm joints (the two jaws follow).
-N_ARM_JOINTS = 6
-#: PyBullet link index of DH frame 6 (the wrist-yaw link, which holds grasped objects).
-WRIST_LINK_INDEX = 5
 #: Minimum clearance (metres) the zones must keep from the start, object and goals.
 ZONE_CLEARANCE = 0.002
 #: How many episode samples are tried before a zone that blocks every sample is reported.
@@ -102,6 +97,13 @@ OBS_BOUND = 10.0
 #: allocates the frame buffers without checks and aborts the process on absurd sizes.
 MAX_RENDER_SIZE = 4096
 
+
+def _arm_alias(name: str) -> property:
+    """``self.arm.<name>`` under the single-arm env's own name (what ``step`` and the tasks
+    read: ``_tip``, ``_rpy``, ``_q`` ...)."""
+    return property(lambda self: getattr(self.arm, name),
+                    lambda self, value: setattr(self.arm, name, value),
+                    doc=f"The arm's ``{name}`` (:class:`~ssp_gym.envs.arm.PSMArm`).")
 
 
 def _info_flags(info: Any, key: str, batch: tuple[int, ...]) -> np.ndarray:
@@ -142,6 +144,16 @@ class PSMEnv(GoalEnv):
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
+
+    # The arm's state under the names step() and the tasks use (the arm is ``self.arm``).
+    _tip = _arm_alias("tip")
+    _rpy = _arm_alias("rpy")
+    _jaw = _arm_alias("jaw")
+    _q = _arm_alias("q")
+    _robot = _arm_alias("robot")
+    _jaw_target = _arm_alias("jaw_target")
+    _held_body = _arm_alias("held_body")
+    kinematics = _arm_alias("kinematics")
 
     #: Number of task features appended to the robot part of the observation.
     task_obs_dim: ClassVar[int] = 0
@@ -204,7 +216,8 @@ class PSMEnv(GoalEnv):
         # are placed on each episode's route in reset().
         self._nogo_spec, self._nogo_is_default, self._fixed_zones = self._parse_nogo(nogo)
         self.zones = list(self._fixed_zones)
-        self.kinematics = kin.PSMKinematics(rcm=RCM)
+        #: The PSM (:class:`~ssp_gym.envs.arm.PSMArm`): its servo, state and grasp.
+        self.arm = PSMArm(RCM)
 
         # Loose finite bounds (every entry is metres, radians or a fraction, far inside +-10).
         obs_dim = 7 + self.task_obs_dim
@@ -225,14 +238,6 @@ class PSMEnv(GoalEnv):
         self.start_position = np.zeros(3)
         self.start_yaw = 0.0
         self.first_target = np.zeros(3)
-        self._tip = np.zeros(3)
-        self._rpy = np.zeros(3)
-        self._jaw = 0.0
-        self._q = np.zeros(N_ARM_JOINTS + 2)
-        # Held object: body id and its pose in the wrist-yaw link frame.
-        self._held_body: int | None = None
-        self._held_pose: tuple[Any, Any] = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
-        self._jaw_target = 0.0
         self._plan: ReferencePlan | None = None
         self._needs_reset = True
         self._elapsed_steps = 0
@@ -245,7 +250,6 @@ class PSMEnv(GoalEnv):
                 stacklevel=2,
             )
         self._client = p.connect(p.GUI if use_gui else p.DIRECT)
-        self._robot = -1
         self._zone_bodies = []
         self._camera = Camera(self.render_width, self.render_height)
 
@@ -511,45 +515,36 @@ class PSMEnv(GoalEnv):
         the whole checked tool at every pose the task needs (see ``TOOL_COLUMN``)."""
         validate_zones(zones, self._protected_points(), margin=ZONE_CLEARANCE)
         for name, point in self._tool_poses().items():
-            shaft = point - RCM
-            sin_tilt = float(np.hypot(shaft[0], shaft[1]) / np.linalg.norm(shaft))
-            lean = kin.WRIST_LINK * sin_tilt + 0.001  # 1 mm slack: the shaft passes o5, not the tip
-            for height, share in TOOL_COLUMN:
-                validate_zones(
-                    zones,
-                    {f"tool {height * 1e3:.0f} mm above the {name}": point + [0.0, 0.0, height]},
-                    margin=ZONE_CLEARANCE + share * lean,
-                )
+            for height, above, slack in tool_column(point, RCM):
+                validate_zones(zones, {f"tool {height * 1e3:.0f} mm above the {name}": above},
+                               margin=ZONE_CLEARANCE + slack)
 
     def _build_simulation(self) -> None:
         cid = self._client
-        self._held_body = None
         self._zone_bodies: list[int] = []
         gui = self.render_mode == "human"
-        self._robot, self._tray = scene.reset_world(cid, self.physics_dt, RCM, gui)
+        robot, self._tray = scene.reset_world(cid, self.physics_dt, RCM, gui)
         self._build_task_scene()
         q0 = self.kinematics.ik(self.start_position, self.start_yaw)
-        self._jaw_target = 0.0 if not self.has_grasp else kin.JAW_UPPER
-        scene.place_arm(cid, self._robot, q0, self._jaw_target)
-        # Position gain of PyBullet's motor = fraction of the error removed per physics step.
-        self._position_gain = min(1.0, self.physics_dt / self.servo_time_constant)
-        self._command(q0, self._jaw_target)
+        jaw = 0.0 if not self.has_grasp else kin.JAW_UPPER
+        self.arm.place(cid, robot, q0, jaw, self._position_gain)
         if self.render_mode is not None:
             self._draw_markers()
             self._zone_bodies = draw_zones(self.zones, cid)
         if gui:
             scene.show(cid, CAMERA_TARGET)
 
+    @property
+    def _position_gain(self) -> float:
+        """Position gain of PyBullet's motors: the share of the error removed per physics step,
+        so that each joint responds like a first-order lag of ``servo_time_constant``."""
+        return min(1.0, self.physics_dt / self.servo_time_constant)
+
     def _command(self, q_target: np.ndarray, jaw: float) -> None:
-        scene.command_arm(self._client, self._robot, q_target, jaw, self._position_gain)
+        self.arm.command(q_target, jaw)
 
     def _read_state(self) -> None:
-        states = p.getJointStates(
-            self._robot, range(N_ARM_JOINTS + 2), physicsClientId=self._client
-        )
-        self._q = np.array([s[0] for s in states])
-        self._tip, self._rpy = self.kinematics.fk(self._q[:N_ARM_JOINTS])
-        self._jaw = float(self._q[6] - self._q[7])
+        self.arm.read_state()
 
     def tool_points(self) -> np.ndarray:
         """World positions ``(5, 3)`` of the checked tool points now, in this order: wrist-pitch
@@ -638,51 +633,26 @@ class PSMEnv(GoalEnv):
 
     def _tool_points_now(self) -> np.ndarray:
         """The 5 checked tool points ``(5, 3)`` from the simulator's current link frames."""
-        s5, s6 = p.getLinkStates(
-            self._robot, (4, 5), computeForwardKinematics=True, physicsClientId=self._client
-        )
-        return tool_points_from_frames(np.array([(*s5[4], *s6[4], *s6[5])]))[0]
+        return self.arm.tool_points()
 
     def _update_grasp(self, jaw_action: float) -> None:
         """Grasp (closing jaws, tip within ``grasp_radius`` of the grasp point) or release."""
-        cid = self._client
-        if jaw_action > 0.0 and self._held_body is not None:
-            p.resetBaseVelocity(
-                self._held_body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=cid
-            )
-            self._held_body = None
-        elif jaw_action < 0.0 and self._held_body is None:
+        if jaw_action > 0.0 and self.arm.held_body is not None:
+            self.arm.release()
+        elif jaw_action < 0.0 and self.arm.held_body is None:
             body = self._graspable_body()
             point = self._grasp_point()
             if body is None or point is None:
                 return
             if float(np.linalg.norm(point - self._tip)) > self.grasp_radius:
                 return
-            link = p.getLinkState(
-                self._robot, WRIST_LINK_INDEX, computeForwardKinematics=True, physicsClientId=cid
-            )
-            obj_pos, obj_orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
-            inv_pos, inv_orn = p.invertTransform(link[4], link[5])
-            self._held_pose = p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)
-            self._held_body = body
+            self.arm.grasp(body)
 
     def _carry_held(self, link: Any = None) -> None:
-        """Put the held object at its grasp pose in the wrist frame (after each substep);
-        ``link``: the wrist link's state of this substep when already read.
-
-        Grasping is a rigid kinematic attachment rather than a PyBullet constraint: a fixed
-        constraint between the light wrist link and a small object is soft (it let a block on a
-        lever arm of 6 mm swing by 0.2 rad), which made the carried object's pose depend on
-        solver details.
-        """
-        cid = self._client
-        if link is None:
-            link = p.getLinkState(
-                self._robot, WRIST_LINK_INDEX, computeForwardKinematics=True, physicsClientId=cid
-            )
-        pos, orn = p.multiplyTransforms(link[4], link[5], *self._held_pose)
-        p.resetBasePositionAndOrientation(self._held_body, pos, orn, physicsClientId=cid)
-        p.resetBaseVelocity(self._held_body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=cid)
+        """Put the held object at its grasp pose in the wrist frame (:meth:`PSMArm.carry
+        <ssp_gym.envs.arm.PSMArm.carry>`); ``link``: the wrist link's state of this substep
+        when already read."""
+        self.arm.carry(link)
 
     #: Largest tip-to-grasp-point distance at which closing jaws take hold, metres.
     grasp_radius: ClassVar[float] = 0.004

@@ -11,8 +11,8 @@ import pybullet as p
 
 from ssp_gym.envs.psm_urdf import URDF_PATH
 
-__all__ = ["MOTOR_FORCE", "MOTOR_MAX_VELOCITY", "N_JOINTS", "command_arm", "place_arm",
-           "reset_world", "SOLVER_ITERATIONS"]
+__all__ = ["MOTOR_FORCE", "MOTOR_MAX_VELOCITY", "N_JOINTS", "command_arm", "load_arm",
+           "place_arm", "reset_world", "SOLVER_ITERATIONS"]
 
 #: Arm joints plus the two jaws.
 N_JOINTS = 8
@@ -40,8 +40,7 @@ def reset_world(client: int, physics_dt: float, rcm: np.ndarray, gui: bool) -> t
         deterministicOverlappingPairs=1,
         physicsClientId=client,
     )
-    robot = p.loadURDF(str(URDF_PATH), basePosition=rcm.tolist(), useFixedBase=True,
-                       physicsClientId=client)
+    robot = load_arm(client, rcm)
     half = list(TRAY_HALF_EXTENTS)
     col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=client)
     vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.45, 0.6, 0.5, 1.0],
@@ -49,6 +48,12 @@ def reset_world(client: int, physics_dt: float, rcm: np.ndarray, gui: bool) -> t
     tray = p.createMultiBody(0.0, col, vis, [0.0, 0.0, -half[2]], physicsClientId=client)
     p.changeDynamics(tray, -1, lateralFriction=1.0, physicsClientId=client)
     return robot, tray
+
+
+def load_arm(client: int, rcm: np.ndarray) -> int:
+    """Add a PSM with its base (the remote centre of motion) at ``rcm``; returns its body id."""
+    return p.loadURDF(str(URDF_PATH), basePosition=rcm.tolist(), useFixedBase=True,
+                      physicsClientId=client)
 
 
 def show(client: int, camera_target: tuple[float, float, float]) -> None:

@@ -17,13 +17,29 @@ import numpy as np
 
 from ssp_gym.envs import kinematics as kin
 
-__all__ = ["TOOL_COLUMN", "tool_point_geometry", "tool_points_from_frames", "zone_margins"]
+__all__ = ["TOOL_COLUMN", "tool_column", "tool_point_geometry", "tool_points_from_frames",
+           "zone_margins"]
 
 #: Heights (metres) above the tip of the checked tool points with the tool pointing down, and
 #: the share of the wrist link's horizontal lean each has: the wrist-yaw point (and the midpoint
 #: below it) is straight above the tip; the wrist-pitch point leans towards the shaft by up to
 #: ``WRIST_LINK * sin(shaft tilt)``, the midpoint between the two wrist points by half that.
 TOOL_COLUMN = ((0.0, 0.0), (0.0051, 0.0), (0.0102, 0.0), (0.0146, 0.5), (0.0190, 1.0))
+#: Slack (metres) added to the wrist's lean in :func:`tool_column`: the shaft passes the
+#: wrist-pitch point, not the tip, so the tilt read at the tip is slightly off.
+LEAN_SLACK = 0.001
+
+
+def tool_column(point: np.ndarray, rcm: np.ndarray) -> list[tuple[float, np.ndarray, float]]:
+    """Where the checked tool stands with its tip at ``point`` (arm pivoting at ``rcm``), for
+    checking that zones leave room for it: ``(height, point above the tip, slack)`` per entry of
+    ``TOOL_COLUMN``; a zone must keep ``slack`` metres more than its clearance from that point,
+    the share of the wrist's horizontal lean (``WRIST_LINK * sin(shaft tilt)`` plus
+    ``LEAN_SLACK``) the point can have."""
+    shaft = point - rcm
+    sin_tilt = float(np.hypot(shaft[0], shaft[1]) / np.linalg.norm(shaft))
+    lean = kin.WRIST_LINK * sin_tilt + LEAN_SLACK
+    return [(height, point + [0.0, 0.0, height], share * lean) for height, share in TOOL_COLUMN]
 
 
 def tool_points_from_frames(frames: np.ndarray) -> np.ndarray:
