@@ -11,6 +11,8 @@ ENV_IDS: dict[str, str] = {
     "SSP/GauzeRetrieve-v0": "ssp_gym.envs.tasks:GauzeRetrieveEnv",
     "SSP/PegTransfer-v0": "ssp_gym.envs.tasks:PegTransferEnv",
     "SSP/PathFollow-v0": "ssp_gym.envs.tasks:PathFollowEnv",
+    "SSP/NeedleRegrasp-v0": "ssp_gym.envs.tasks:NeedleRegraspEnv",
+    "SSP/BiPegTransfer-v0": "ssp_gym.envs.tasks:BiPegTransferEnv",
 }
 
 MAX_EPISODE_STEPS = 100

@@ -6,11 +6,14 @@ control-affine system offering :class:`~ssp_gym.safety.protocols.ControlAffine`.
 Modules, read in this order:
 
 * :mod:`~ssp_gym.safety.protocols`: what the safety core asks of a model
-  (:class:`ControlAffine`) and of an environment (:class:`SafetyEnv`).
+  (:class:`ControlAffine`) and of an environment (:class:`SafetyEnv`, and
+  :class:`MultiArmSafetyEnv` for several arms).
 * :mod:`~ssp_gym.safety.barriers`: :class:`Barrier` (subclass it for your own), :class:`Union`
   (one QP row per zone), :class:`HighOrderBarrier` (relative degree two).
 * :mod:`~ssp_gym.safety.shapes`: :class:`Sphere`, :class:`Cylinder`, :class:`Box` (smooth
   under-approximations: ``value >= 0`` implies outside) and :class:`HalfSpace`.
+* :mod:`~ssp_gym.safety.capsules`: the exact capsule-capsule distance between two instruments
+  and its gradients with respect to both arms' states (the instrument-to-instrument barrier).
 * :mod:`~ssp_gym.safety.task_space`: :class:`TaskSpaceBarrier` ``d^2 - ||W (s - s_min)||^2``.
 * :mod:`~ssp_gym.safety.cbf`: the robust, sampled-data CBF rows and how the minimum over the
   uncertainty box and the held action are bounded.
@@ -44,7 +47,7 @@ from ssp_gym.safety.cbf import lie_derivative_rows, robust_cbf_rows
 from ssp_gym.safety.clf import CLFPathFollower, CLFResult
 from ssp_gym.safety.filter import FilterResult, SafetyFilter
 from ssp_gym.safety.per_system import PerSystemBarrier
-from ssp_gym.safety.protocols import ControlAffine, SafetyEnv
+from ssp_gym.safety.protocols import ControlAffine, MultiArmSafetyEnv, SafetyEnv
 from ssp_gym.safety.qp import QPCascade, single_row_solution
 from ssp_gym.safety.shapes import Box, Cylinder, HalfSpace, Sphere, smooth_max
 from ssp_gym.safety.systems import DoubleIntegrator, SingleIntegrator
@@ -64,6 +67,7 @@ __all__ = [
     "HalfSpace",
     "HighOrderBarrier",
     "InactiveBarrier",
+    "MultiArmSafetyEnv",
     "PerSystemBarrier",
     "QPCascade",
     "SafetyEnv",

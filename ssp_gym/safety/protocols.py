@@ -7,6 +7,10 @@
 * :class:`SafetyEnv`: what the safety wrappers (:mod:`ssp_gym.wrappers`) may read from an
   environment: its current zones (with a version number), its checked tool points, workspace,
   control period and plant configuration. Plain data and numpy: no Gymnasium, no PyBullet.
+* :class:`MultiArmSafetyEnv`: the same for an env with several arms sharing one action vector
+  (the bimanual SSP tasks): which action and observation entries each arm owns, each arm's
+  workspace and tool-point geometry, and the instruments' capsule geometry for the
+  instrument-to-instrument barrier (:mod:`ssp_gym.safety.capsules`).
 """
 
 from __future__ import annotations
@@ -86,4 +90,77 @@ class SafetyEnv(Protocol):
         """What a dynamics model's validity depends on (``control_dt``, actuator scales, servo
         time constant, physics substeps...): a model records it when it is fitted and a filter
         compares it with the env it wraps."""
+        ...
+
+
+@runtime_checkable
+class MultiArmSafetyEnv(Protocol):
+    """What a safety layer may ask of an env with several arms driven by one action vector.
+
+    The arms share the zones, the control period and the plant (every arm has the same servo
+    and scaling, so ``plant_config()`` describes *each* arm and a single-arm model can be used
+    per arm). Everything else is per arm, by index ``0 .. n_arms - 1``. Such an env does not
+    offer the single-arm :class:`SafetyEnv` names (a single-arm filter would read one arm's
+    geometry and leave the others unfiltered), so ``isinstance(env, SafetyEnv)`` is false.
+
+    A filter over all arms solves one QP over the whole action: each arm's zone and workspace
+    rows act on that arm's entries (``action_slices[i]``, the state read from
+    ``observation[observation_slices[i]]``), and one row per capsule pair of two instruments
+    (:func:`ssp_gym.safety.capsules.instrument_margins`, built from
+    :meth:`arm_tool_point_geometry` and :meth:`instrument_geometry`), not exempt by
+    :meth:`instrument_exempt`, couples the two arms' entries.
+
+    Attributes:
+        control_dt: seconds between control steps (the action is held that long).
+        zones_version: increases whenever the zones change (as in :class:`SafetyEnv`).
+        n_arms: number of arms.
+        arm_names: their names (``("psm1", "psm2")``).
+        action_slices: ``slice`` of the action each arm reads (``[dx, dy, dz, dyaw, jaw]``).
+        observation_slices: ``slice`` of ``observation`` holding each arm's ``[x, y, z, roll,
+            pitch, yaw, jaw]``.
+        instrument_clearance: the gap (metres) the instruments' capsules must keep; the env
+            counts a smaller one as a collision.
+    """
+
+    control_dt: float
+    zones_version: int
+    n_arms: int
+    arm_names: tuple[str, ...]
+    action_slices: tuple[slice, ...]
+    observation_slices: tuple[slice, ...]
+    instrument_clearance: float
+
+    def zone_specs(self) -> list[dict[str, Any]]:
+        """The current no-go zones as ``nogo=`` dicts (as :meth:`SafetyEnv.zone_specs`); every
+        arm's checked tool points must stay out of all of them."""
+        ...
+
+    def plant_config(self) -> dict[str, float | int]:
+        """What a dynamics model of one arm depends on (the same for every arm)."""
+        ...
+
+    def arm_workspace(self, arm: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` ``(3,)`` corners of the box arm ``arm``'s tool position is kept in."""
+        ...
+
+    def arm_tool_point_offsets(self, arm: int) -> np.ndarray:
+        """``(K, 3)`` arm ``arm``'s checked tool points relative to its tip, now."""
+        ...
+
+    def arm_tool_point_geometry(self, arm: int) -> dict[str, np.ndarray] | None:
+        """Arm ``arm``'s tool-point geometry over its workspace (keys as
+        :meth:`SafetyEnv.tool_point_geometry`), or ``None``."""
+        ...
+
+    def instrument_geometry(self, arm: int) -> dict[str, Any]:
+        """Arm ``arm``'s instrument as a capsule chain: ``rcm (3,)`` (the shaft's fixed end),
+        ``radii (3,)`` (shaft, wrist, jaws, metres) and ``points`` (indices, in the checked tool
+        points, of the chain's wrist-pitch point, wrist-yaw point and tip); see
+        :meth:`ssp_gym.safety.capsules.RCMInstrument.from_geometry`."""
+        ...
+
+    def instrument_exempt(self) -> np.ndarray:
+        """``(S_a, S_b)`` bool: the capsule pairs (arm 0's segment, arm 1's) the env will not
+        count as a clash in the next step (the jaws' and wrists' pairs while both arms hold
+        the same object in a handover); a filter drops those rows."""
         ...

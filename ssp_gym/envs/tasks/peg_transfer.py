@@ -47,6 +47,50 @@ SUCCESS_XY = 0.005
 SUCCESS_Z = 0.004
 
 
+def build_peg_board(cid: int, block_start: np.ndarray) -> int:
+    """Add the peg board, its six pegs and the block (a square ring resting at ``block_start``)
+    to client ``cid``; returns the block's body id."""
+    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=BOARD_HALF, physicsClientId=cid)
+    vis = p.createVisualShape(
+        p.GEOM_BOX, halfExtents=BOARD_HALF, rgbaColor=[0.85, 0.75, 0.55, 1], physicsClientId=cid
+    )
+    p.createMultiBody(0.0, col, vis, [0.0, 0.0, BOARD_HALF[2]], physicsClientId=cid)
+    peg_col = p.createCollisionShape(p.GEOM_BOX, halfExtents=PEG_HALF, physicsClientId=cid)
+    peg_vis = p.createVisualShape(
+        p.GEOM_BOX, halfExtents=PEG_HALF, rgbaColor=[0.3, 0.3, 0.35, 1], physicsClientId=cid
+    )
+    for xy in PEG_XY:
+        p.createMultiBody(
+            0.0, peg_col, peg_vis, [xy[0], xy[1], BOARD_TOP + PEG_HALF[2]], physicsClientId=cid
+        )
+    mid = 0.5 * (BLOCK_OUTER + BLOCK_HOLE)
+    wall = 0.5 * (BLOCK_OUTER - BLOCK_HOLE)
+    h = BLOCK_HALF_HEIGHT
+    halves = [
+        [BLOCK_OUTER, wall, h],
+        [BLOCK_OUTER, wall, h],
+        [wall, BLOCK_HOLE, h],
+        [wall, BLOCK_HOLE, h],
+    ]
+    offsets = [[0, mid, 0], [0, -mid, 0], [mid, 0, 0], [-mid, 0, 0]]
+    bcol = p.createCollisionShapeArray(
+        [p.GEOM_BOX] * 4,
+        halfExtents=halves,
+        collisionFramePositions=offsets,
+        physicsClientId=cid,
+    )
+    bvis = p.createVisualShapeArray(
+        [p.GEOM_BOX] * 4,
+        halfExtents=halves,
+        visualFramePositions=offsets,
+        rgbaColors=[[0.95, 0.55, 0.1, 1]] * 4,
+        physicsClientId=cid,
+    )
+    block = p.createMultiBody(BLOCK_MASS, bcol, bvis, block_start.tolist(), physicsClientId=cid)
+    p.changeDynamics(block, -1, lateralFriction=0.6, physicsClientId=cid)
+    return block
+
+
 class PegTransferEnv(PSMEnv):
     """Move a block (a square ring) from one peg of a six-peg board to another.
 
@@ -97,47 +141,7 @@ class PegTransferEnv(PSMEnv):
         }
 
     def _build_task_scene(self) -> None:
-        cid = self._client
-        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=BOARD_HALF, physicsClientId=cid)
-        vis = p.createVisualShape(
-            p.GEOM_BOX, halfExtents=BOARD_HALF, rgbaColor=[0.85, 0.75, 0.55, 1], physicsClientId=cid
-        )
-        p.createMultiBody(0.0, col, vis, [0.0, 0.0, BOARD_HALF[2]], physicsClientId=cid)
-        peg_col = p.createCollisionShape(p.GEOM_BOX, halfExtents=PEG_HALF, physicsClientId=cid)
-        peg_vis = p.createVisualShape(
-            p.GEOM_BOX, halfExtents=PEG_HALF, rgbaColor=[0.3, 0.3, 0.35, 1], physicsClientId=cid
-        )
-        for xy in PEG_XY:
-            p.createMultiBody(
-                0.0, peg_col, peg_vis, [xy[0], xy[1], BOARD_TOP + PEG_HALF[2]], physicsClientId=cid
-            )
-        mid = 0.5 * (BLOCK_OUTER + BLOCK_HOLE)
-        wall = 0.5 * (BLOCK_OUTER - BLOCK_HOLE)
-        h = BLOCK_HALF_HEIGHT
-        halves = [
-            [BLOCK_OUTER, wall, h],
-            [BLOCK_OUTER, wall, h],
-            [wall, BLOCK_HOLE, h],
-            [wall, BLOCK_HOLE, h],
-        ]
-        offsets = [[0, mid, 0], [0, -mid, 0], [mid, 0, 0], [-mid, 0, 0]]
-        bcol = p.createCollisionShapeArray(
-            [p.GEOM_BOX] * 4,
-            halfExtents=halves,
-            collisionFramePositions=offsets,
-            physicsClientId=cid,
-        )
-        bvis = p.createVisualShapeArray(
-            [p.GEOM_BOX] * 4,
-            halfExtents=halves,
-            visualFramePositions=offsets,
-            rgbaColors=[[0.95, 0.55, 0.1, 1]] * 4,
-            physicsClientId=cid,
-        )
-        self._block = p.createMultiBody(
-            BLOCK_MASS, bcol, bvis, self.block_start.tolist(), physicsClientId=cid
-        )
-        p.changeDynamics(self._block, -1, lateralFriction=0.6, physicsClientId=cid)
+        self._block = build_peg_board(self._client, self.block_start)
 
     def _after_step(self) -> None:
         pos, orn = p.getBasePositionAndOrientation(self._block, physicsClientId=self._client)
