@@ -173,6 +173,9 @@ def main() -> None:
           "the medians")
     print(f"{'task':34s} {'without resets':>34s}   {'with resets':>34s}")
     for _, label, _ in cases(args.tasks):
+        if label not in sides["old"]:  # an env the old revision does not have
+            print(f"{label:34s} (not in {rev})")
+            continue
         o = _rates(args.steps, sides["old"][label])
         n = _rates(args.steps, sides["new"][label])
         cols = []

@@ -6,9 +6,13 @@ Modules, read in this order:
 * :mod:`ssp_gym.envs.psm_urdf` -- the URDF generated from those parameters (``assets/psm.urdf``);
 * :mod:`ssp_gym.envs.zones` -- no-go zone geometry, ``nogo=`` parsing, validation, drawing;
 * :mod:`ssp_gym.envs.plan` -- a task's reference plan (waypoints, yaw targets, gripper events);
+* :mod:`ssp_gym.envs.arm` -- :class:`~ssp_gym.envs.arm.PSMArm`, one arm in the simulator
+  (servo targets, measured state, tool points, grasp);
 * :mod:`ssp_gym.envs.psm_env` -- :class:`~ssp_gym.envs.psm_env.PSMEnv`, the base environment
   (Cartesian servo control, zone checks at every physics substep, goal-dict API, rendering);
-* :mod:`ssp_gym.envs.tasks` -- the five registered tasks;
+* :mod:`ssp_gym.envs.bimanual` -- :class:`~ssp_gym.envs.bimanual.BimanualPSMEnv`, the two-arm
+  base environment (two arms facing each other, handover grasps, instrument clash checks);
+* :mod:`ssp_gym.envs.tasks` -- the seven registered tasks;
 * :mod:`ssp_gym.envs.registration` -- the Gymnasium ids (run by ``import ssp_gym``).
 
 This package ``__init__`` imports nothing, so ``import ssp_gym`` stays light: PyBullet loads when

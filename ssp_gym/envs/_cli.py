@@ -16,7 +16,11 @@ DOC_IMAGES: dict[str, str] = {
     "SSP/GauzeRetrieve-v0": "gauze_retrieve.png",
     "SSP/PegTransfer-v0": "peg_transfer.png",
     "SSP/PathFollow-v0": "path_follow.png",
+    "SSP/NeedleRegrasp-v0": "needle_regrasp.png",
+    "SSP/BiPegTransfer-v0": "bi_peg_transfer.png",
 }
+#: Expert step whose frame is saved (the two-arm tasks: the first step both arms hold).
+SNAPSHOT_STEP = 20
 
 
 def register(subparsers: Any) -> None:
@@ -40,8 +44,15 @@ def _save_png(frame: np.ndarray, path: Path) -> None:
     Image.fromarray(frame).save(path, optimize=True)
 
 
-def _expert_episode(env: Any, seed: int, snapshot_step: int | None = None) -> dict[str, Any]:
-    """Run one expert episode; returns success, collision count, steps and a frame."""
+def _both_hold(info: dict[str, Any]) -> bool:
+    return bool(np.all(info.get("grasped", False)))
+
+
+def _expert_episode(env: Any, seed: int, snapshot_step: int | None = None,
+                    snapshot_when: Any = None) -> dict[str, Any]:
+    """Run one expert episode; returns success, collision count, steps and a frame: the one
+    after step ``snapshot_step``, or after the first step whose info passes ``snapshot_when``,
+    else the last."""
     obs, _ = env.reset(seed=seed)
     frame = None
     collisions = 0
@@ -51,7 +62,8 @@ def _expert_episode(env: Any, seed: int, snapshot_step: int | None = None) -> di
         obs, _, terminated, truncated, info = env.step(env.unwrapped.oracle_action(obs))
         steps += 1
         collisions += int(info["collision"])
-        if snapshot_step is not None and steps == snapshot_step:
+        if frame is None and (steps == snapshot_step
+                              or (snapshot_when is not None and snapshot_when(info))):
             frame = env.render()
         if terminated or truncated:
             break
@@ -77,8 +89,10 @@ def render_docs_command(args: argparse.Namespace) -> int:
         if env_id == "SSP/PathFollow-v0":
             kwargs["path"] = "circular"
         env = gym.make(env_id, **kwargs)
+        two_arms = getattr(env.unwrapped, "n_arms", 1) > 1
         try:
-            result = _expert_episode(env, args.seed, snapshot_step=20)
+            result = _expert_episode(env, args.seed, None if two_arms else SNAPSHOT_STEP,
+                                     _both_hold if two_arms else None)
         finally:
             env.close()
         path = args.out_dir / name

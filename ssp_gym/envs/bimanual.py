@@ -43,8 +43,8 @@ its remote centre of motion to the wrist-pitch point (radius ``SHAFT_RADIUS``), 
 the wrist-yaw point (``WRIST_RADIUS``) and the jaws to the tip (``JAW_RADIUS``); the radii
 contain the drawn instrument. At every physics substep the env takes the exact chains from the
 simulator's link frames and the exact distance of every segment pair
-(:func:`ssp_gym.safety.capsules.capsule_margins`; pure geometry, shared with the safety layer's
-instrument barrier so both use one tested implementation). The *instrument margin* is the
+(:func:`ssp_gym.safety.capsules.capsule_margin_values`; pure geometry, shared with the safety
+layer's instrument barrier so both use one tested implementation). The *instrument margin* is the
 smallest ``distance - r_a - r_b - instrument_clearance`` over the pairs and substeps of the
 step; a negative one is a clash. **Exemption**: during a control step that starts with both
 arms holding the same object, the four pairs among the two arms' wrist and jaw capsules are not
@@ -82,7 +82,7 @@ from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs import scene
 from ssp_gym.envs.arm import PSMArm
 from ssp_gym.envs.psm_env import OBS_BOUND, ZONE_CLEARANCE, PSMEnv
-from ssp_gym.envs.render import CAMERA_TARGET
+from ssp_gym.envs.render import CAMERA_TARGET, Camera
 from ssp_gym.envs.tool import (
     tool_column,
     tool_point_geometry,
@@ -90,7 +90,7 @@ from ssp_gym.envs.tool import (
     zone_margins,
 )
 from ssp_gym.envs.zones import draw_zones, validate_zones
-from ssp_gym.safety.capsules import capsule_margins
+from ssp_gym.safety.capsules import capsule_margin_values
 from ssp_gym.validation import check_real
 
 __all__ = [
@@ -122,8 +122,8 @@ INSTRUMENT_CLEARANCE = 0.002
 MAX_INSTRUMENT_CLEARANCE = 0.005
 #: Capsule pairs exempt while both arms hold the same object: wrist and jaws of each arm.
 HANDOVER_EXEMPT = np.array([[False, False, False], [False, True, True], [False, True, True]])
-#: Index of the first held flag in the task features (after position, yaw, two grasp vectors).
-HELD_FEATURE = 10
+#: The rendered view: both arms side by side, the handover region in the middle.
+CAMERA_VIEW = {"target": (0.0, 0.0, 0.035), "distance": 0.17, "yaw": 60.0, "pitch": -30.0}
 
 
 def _no_single_arm(name: str, instead: str) -> property:
@@ -168,6 +168,7 @@ class BimanualPSMEnv(PSMEnv):
         self.arms = (PSMArm(RCM1, "psm1"), PSMArm(RCM2, "psm2"))
         self.arm = self.arms[0]  # what single-arm code reads as ``arm``: psm1
         self._workspaces = (WORKSPACE1, WORKSPACE2)
+        self._camera = Camera(self.render_width, self.render_height, **CAMERA_VIEW)
         obs_dim = 7 * self.n_arms + self.task_obs_dim
         goal_space = spaces.Box(-OBS_BOUND, OBS_BOUND, shape=(5,), dtype=np.float64)
         self.observation_space = spaces.Dict({
@@ -365,9 +366,9 @@ class BimanualPSMEnv(PSMEnv):
         arm_margins = [zone_margins(self.zones, points[:, i].reshape(-1, 3))
                        for i in range(self.n_arms)]
         chains = self._chains(points)
-        values = capsule_margins(chains[:, 0], INSTRUMENT_RADII, chains[:, 1], INSTRUMENT_RADII,
-                                 self.instrument_clearance,
-                                 HANDOVER_EXEMPT if exempt else None).values
+        values = capsule_margin_values(chains[:, 0], INSTRUMENT_RADII, chains[:, 1],
+                                       INSTRUMENT_RADII, self.instrument_clearance,
+                                       HANDOVER_EXEMPT if exempt else None)
         instrument = float(values.min())
         tool = min(m[1] for m in arm_margins)
         return {
@@ -489,5 +490,5 @@ class BimanualPSMEnv(PSMEnv):
         """``(3, 3)`` capsule pair margins now (metres, clearance subtracted, ``+inf`` for
         the pairs :meth:`instrument_exempt` names)."""
         chains = self.instrument_chains()
-        return capsule_margins(chains[0], INSTRUMENT_RADII, chains[1], INSTRUMENT_RADII,
-                               self.instrument_clearance, self.instrument_exempt()).values
+        return capsule_margin_values(chains[0], INSTRUMENT_RADII, chains[1], INSTRUMENT_RADII,
+                                     self.instrument_clearance, self.instrument_exempt())

@@ -25,13 +25,16 @@ def display_available() -> bool:
 
 
 class Camera:
-    """The fixed view of the README pictures, ``width`` x ``height`` pixels."""
+    """A fixed view, ``width`` x ``height`` pixels: by default the one of the README pictures;
+    ``target`` (world, metres), ``distance`` (metres), ``yaw`` and ``pitch`` (degrees) place
+    another (PyBullet's yaw-pitch camera)."""
 
-    def __init__(self, width: int, height: int) -> None:
+    def __init__(self, width: int, height: int, target: tuple[float, float, float] = CAMERA_TARGET,
+                 distance: float = 0.16, yaw: float = 50.0, pitch: float = -35.0) -> None:
         self.width = int(width)
         self.height = int(height)
         self.view = p.computeViewMatrixFromYawPitchRoll(
-            cameraTargetPosition=CAMERA_TARGET, distance=0.16, yaw=50.0, pitch=-35.0, roll=0.0,
+            cameraTargetPosition=target, distance=distance, yaw=yaw, pitch=pitch, roll=0.0,
             upAxisIndex=2,
         )
         self.projection = p.computeProjectionMatrixFOV(

@@ -76,6 +76,7 @@ __all__ = [
     "InstrumentMargins",
     "RCMInstrument",
     "SegmentDistance",
+    "capsule_margin_values",
     "capsule_margins",
     "instrument_margins",
     "segment_distance",
@@ -208,6 +209,27 @@ def _chain(points: Any, radii: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
     return pts, rad
 
 
+def _exempt_mask(exempt: Any, na: int, nb: int) -> np.ndarray:
+    mask = np.asarray(exempt, dtype=bool)
+    if mask.shape != (na, nb):
+        raise ValueError(f"exempt must be a ({na}, {nb}) bool mask, got shape {mask.shape}")
+    return mask
+
+
+def capsule_margin_values(chain_a: Any, radii_a: Any, chain_b: Any, radii_b: Any,
+                          clearance: float = 0.0, exempt: Any = None) -> np.ndarray:
+    """The values ``(..., Na, Nb)`` of :func:`capsule_margins` alone (no gradients: what a
+    collision check needs)."""
+    pa, ra = _chain(chain_a, radii_a, "chain_a")
+    pb, rb = _chain(chain_b, radii_b, "chain_b")
+    dist = segment_distance(pa[..., :-1, None, :], pa[..., 1:, None, :],
+                            pb[..., None, :-1, :], pb[..., None, 1:, :]).distance
+    values = dist - ra[:, None] - rb[None, :] - float(clearance)
+    if exempt is not None:
+        values = np.where(_exempt_mask(exempt, ra.size, rb.size), np.inf, values)
+    return values
+
+
 def capsule_margins(chain_a: Any, radii_a: Any, chain_b: Any, radii_b: Any,
                     clearance: float = 0.0, exempt: Any = None) -> CapsuleMargins:
     """Margins ``h_ij = dist(seg_i^a, seg_j^b) - r_i^a - r_j^b - clearance`` of every segment
@@ -239,9 +261,7 @@ def capsule_margins(chain_a: Any, radii_a: Any, chain_b: Any, radii_b: Any,
         grad_b[..., :, j, j, :] = grad[..., :, j, 2, :]
         grad_b[..., :, j, j + 1, :] = grad[..., :, j, 3, :]
     if exempt is not None:
-        mask = np.asarray(exempt, dtype=bool)
-        if mask.shape != (na, nb):
-            raise ValueError(f"exempt must be a ({na}, {nb}) bool mask, got shape {mask.shape}")
+        mask = _exempt_mask(exempt, na, nb)
         values = np.where(mask, np.inf, values)
         grad_a = np.where(mask[..., None, None], 0.0, grad_a)
         grad_b = np.where(mask[..., None, None], 0.0, grad_b)

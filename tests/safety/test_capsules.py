@@ -9,6 +9,7 @@ import pytest
 
 from ssp_gym.safety.capsules import (
     RCMInstrument,
+    capsule_margin_values,
     capsule_margins,
     instrument_margins,
     segment_distance,
@@ -194,6 +195,8 @@ def test_capsule_margins_values_gradients_and_exemption() -> None:
     ex = capsule_margins(chain_a, ra, chain_b, rb, 0.03, exempt=mask)
     assert ex.values[2, 1] == np.inf and not np.any(ex.grad_a[2, 1]) and not np.any(ex.grad_b[2, 1])
     np.testing.assert_array_equal(ex.values[~mask], caps.values[~mask])
+    np.testing.assert_array_equal(capsule_margin_values(chain_a, ra, chain_b, rb, 0.03, mask),
+                                  ex.values)
     with pytest.raises(ValueError, match="radii"):
         capsule_margins(chain_a, ra[:2], chain_b, rb)
     with pytest.raises(ValueError, match="exempt"):
