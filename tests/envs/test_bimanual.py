@@ -304,3 +304,53 @@ def test_set_nogo_mid_episode_places_the_default_zone_on_the_route() -> None:
         np.testing.assert_allclose(u.zone_specs()[0]["center"], 0.5 * (start + end))
     finally:
         env.close()
+
+
+def test_every_nogo_form_and_vector_envs() -> None:
+    corner = {"type": "sphere", "center": [0.045, -0.045, 0.004], "radius": 0.003}
+    env = gym.make("SSP/NeedleRegrasp-v0", nogo=["cylinder", corner])
+    try:
+        env.reset(seed=0)
+        specs = env.unwrapped.zone_specs()
+        assert [z["type"] for z in specs] == ["cylinder", "sphere"] and specs[1] == corner
+    finally:
+        env.close()
+    envs = gym.make_vec("SSP/BiPegTransfer-v0", num_envs=2, vectorization_mode="sync",
+                        nogo=corner)
+    try:
+        envs.reset(seed=[1, 2])
+        obs, reward, _, _, info = envs.step(envs.action_space.sample())
+        assert obs["observation"].shape == (2, 26) and reward.shape == (2,)
+        assert info["grasped"].shape == (2, 2) and info["instrument_margin"].shape == (2,)
+    finally:
+        envs.close()
+
+
+@pytest.mark.parametrize("env_id", TASKS)
+def test_published_geometry_gives_a_sound_instrument_barrier(env_id: str) -> None:
+    """The safety layer's tip-only instrument model, built from what the env publishes, never
+    states a larger margin than the env's exact one (so its barrier >= 0 implies no clash), up
+    to the servo's roll and pitch error (the model holds them at zero; the servo keeps them
+    within about 1 mrad, 10 um at the wrist)."""
+    from ssp_gym.safety.capsules import RCMInstrument, instrument_margins
+
+    env = gym.make(env_id)
+    try:
+        u = env.unwrapped
+        models = []
+        for arm in range(u.n_arms):
+            geo = u.instrument_geometry(arm)
+            pitch, yaw, _ = geo["points"]
+            models.append(RCMInstrument.from_geometry(
+                geo["rcm"], u.arm_tool_point_geometry(arm), geo["radii"], pitch, yaw))
+        obs, _ = env.reset(seed=6)
+        for _ in range(60):
+            tips = [obs["observation"][sl][:3] for sl in u.observation_slices]
+            model = instrument_margins(models[0], tips[0], models[1], tips[1],
+                                       u.instrument_clearance, u.instrument_exempt()).values
+            exact = u.instrument_margins()
+            assert np.all(model <= exact + 1e-5)
+            assert np.all(np.isinf(model) == np.isinf(exact))
+            obs, *_ = env.step(u.oracle_action(obs))
+    finally:
+        env.close()
