@@ -280,7 +280,10 @@ class RCMInstrument:
     pitch_pivot - tip`` and lies within ``pitch_radius`` of that model for every yaw (the
     tool-point geometry an SSP env publishes, see ``tool_point_geometry()``; the PSM's pitch
     point turns with the yaw, which a position state does not know). The shaft and wrist
-    capsules are therefore grown by ``pitch_radius`` (:attr:`capsule_radii`).
+    capsules are therefore grown by ``pitch_radius`` (:attr:`capsule_radii`). Roll and pitch
+    are taken as exactly zero: a servo that holds them within ``eps`` rad moves the wrist
+    points by up to ``eps`` times their distance from the tip (about 10 um per mrad for the
+    PSM's wrist-yaw point), which a filter's margin must cover.
 
     Args:
         rcm: ``(3,)`` the remote centre of motion, metres.
