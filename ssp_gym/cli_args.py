@@ -18,6 +18,8 @@ from collections.abc import Mapping
 from typing import Any
 
 __all__ = [
+    "DEVICE_HELP",
+    "device_arg",
     "int_list",
     "layer_widths",
     "positive_widths",
@@ -74,6 +76,22 @@ def positive_widths(text: str) -> tuple[int, ...]:
 def layer_widths(text: str) -> tuple[int, ...]:
     """:func:`positive_widths`, or ``()`` for ``0`` / ``none`` (no layers)."""
     return () if text.strip().lower() in ("0", "none") else positive_widths(text)
+
+
+#: The ``--device`` help shared by the training commands.
+DEVICE_HELP = ("where the networks train: auto (default: CUDA if available, else MPS, else the "
+               "CPU), cpu, cuda, cuda:N or mps; the safety filter always runs on the CPU")
+
+
+def device_arg(text: str) -> str:
+    """``--device``: ``auto``, ``cpu``, ``cuda``, ``cuda:N`` or ``mps`` (checked for its form;
+    whether the device is present is checked when the training starts)."""
+    from ssp_gym.devices import check_device_spec
+
+    try:
+        return check_device_spec("device", text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("device must be ")) from None
 
 
 def nogo_arg(text: str | None) -> Any:

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from typing import Any
 
-from ssp_gym.cli_args import non_negative_int
+from ssp_gym.cli_args import device_arg, non_negative_int
 
 __all__ = ["register"]
 
@@ -32,6 +33,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="Ray cluster address (auto, ray://host:10001); default a local instance")
     p.add_argument("--workers", type=non_negative_int, default=None,
                    help="local processes (default the profile's; 0: one per core)")
+    p.add_argument("--device", type=device_arg, default=None,
+                   help="where the trainings run (default the profile's `device`, auto: CUDA, "
+                   "else MPS, else the CPU of the machine a unit runs on); cpu, cuda, cuda:N, "
+                   "mps. The evaluation cells always run on the CPU")
+    p.add_argument("--gpus-per-unit", type=_gpus, default=None, metavar="N",
+                   help="--backend ray: GPUs each training unit requests, e.g. 0.25 (four "
+                   "trainings per GPU) or 1 (default the profile's; unset: 1 for a CUDA "
+                   "device or auto on a cluster with GPUs, else 0); evaluation units request "
+                   "none")
+    p.add_argument("--tf32", action="store_true", default=None,
+                   help="the trainings may compute float32 in TF32 on CUDA (faster, less "
+                   "precise; part of their cache keys)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--train", action="store_true",
                    help="train every policy at the profile's budgets, also those it takes from "
@@ -56,6 +69,10 @@ def _benchmark(args: argparse.Namespace) -> int:
     cfg = load_config(args.config or args.profile or "quick")
     if args.train:
         cfg.pretrained = []
+    overrides = {key: getattr(args, key) for key in ("device", "gpus_per_unit", "tf32")
+                 if getattr(args, key) is not None}
+    if overrides:  # checked as the profile's own keys are
+        cfg = dataclasses.replace(cfg, **overrides)
     out = args.out or f"runs/benchmark-{cfg.name}"
     if args.status:
         return _status(cfg, out, args.reuse)
@@ -74,6 +91,24 @@ def _benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def _gpus(text: str) -> float:
+    """``--gpus-per-unit``: a number >= 0, a fraction only below 1 (Ray's rule)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value >= 0 and (value <= 1 or value.is_integer())):
+        raise argparse.ArgumentTypeError(
+            f"must be >= 0, a fraction only below 1 (0.5, 1, 2; not 1.5), got {text}")
+    return value
+
+
+def _print_places(places: dict[str, int]) -> None:
+    """One line per place units ran (ssp_gym.benchmark.placement)."""
+    for label, n in places.items():
+        print(f"  ran on {label}: {n}")
+
+
 def _status(cfg: Any, out: str, reuse: list[str]) -> int:
     from ssp_gym.benchmark import benchmark_status
 
@@ -83,12 +118,14 @@ def _status(cfg: Any, out: str, reuse: list[str]) -> int:
     copied = sum(r["state"].startswith("done in ") for r in st["train"])
     print(f"trainings: {done} of {len(st['train'])} done"
           + (f", {copied} to be copied from --reuse" if copied else ""))
+    _print_places(st["places"]["train"])
     for r in st["train"]:
         if r["state"] != "done":
             print(f"  {r['unit']:24} {r['state']:20} step {r['step']} of {r['steps']}")
     c = st["cells"]
     print(f"cells: {c['done']} done, {c['todo']} to evaluate, {c['waiting']} waiting for a "
           "policy")
+    _print_places(st["places"]["cells"])
     if st["paths"] is not None:
         print(f"path experiment: {'done' if st['paths'] else 'to do'}")
     return 0

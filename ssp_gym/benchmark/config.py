@@ -24,6 +24,18 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     rollouts = 20                       # evaluation episodes per cell and seed
     demos = 100                         # expert demonstrations per task (DP, DEX, BC)
     workers = 0                         # parallel processes (0: one per CPU core)
+    device = "auto"                     # where the trainings run: "auto" (CUDA, else MPS,
+                                        # else the CPU of the machine a unit runs on), "cpu",
+                                        # "cuda", "cuda:N", "mps" (ssp_gym.devices); the
+                                        # evaluation cells always run on the CPU. Not part of
+                                        # a cache key: it says where, not what
+    gpus_per_unit = 1                   # --backend ray: GPUs each training unit requests
+                                        # (a fraction below 1, e.g. 0.25 puts four on a GPU);
+                                        # unset: 1 where device names CUDA, or is "auto" on
+                                        # a Ray cluster with GPUs, else 0. Evaluation units
+                                        # request none
+    tf32 = false                        # CUDA may compute float32 in TF32 (ssp_gym.devices);
+                                        # when true, part of the trainings' cache keys
 
     [budgets]                           # training steps: env steps (dex, sac, td3, ddpg, ppo),
                                         # gradient steps (dp, bc); a trained policy without
@@ -170,6 +182,22 @@ def _list_of(check: Any, what: str) -> Any:
                       else f"a list of {what}")
 
 
+def _device(v: Any) -> str | None:
+    from ssp_gym.devices import check_device_spec
+
+    try:
+        check_device_spec("device", v)
+    except (TypeError, ValueError):
+        return "'auto', 'cpu', 'cuda', 'cuda:N' or 'mps'"
+    return None
+
+
+def _gpus(v: Any) -> str | None:
+    # Ray's rule: a fraction of one GPU, or whole GPUs (unset in TOML; None in a config.json)
+    ok = v is None or (_is_number(v) and v >= 0 and (v <= 1 or float(v).is_integer()))
+    return None if ok else "a number >= 0, a fraction only below 1 (0.5, 1, 2; not 1.5)"
+
+
 def _bounds(v: Any) -> str | None:
     ok = _non_negative_number(v) is None or (
         isinstance(v, list) and v and all(_non_negative_number(x) is None for x in v))
@@ -189,6 +217,9 @@ CONFIG_SCHEMA: dict[str, Any] = {
     "rollouts": _int_at_least(1),
     "demos": _int_at_least(1),
     "workers": _int_at_least(0),
+    "device": _device,
+    "gpus_per_unit": _gpus,
+    "tf32": _bool,
     "budgets": _table,
     "recovery_demos": _table,
     "algo_kwargs": _table,
@@ -340,6 +371,9 @@ class BenchmarkConfig:
     rollouts: int = 20
     demos: int = 100
     workers: int = 0
+    device: str = "auto"
+    gpus_per_unit: float | None = None
+    tf32: bool = False
     budgets: dict[str, int] = field(default_factory=lambda: {"dp": 20_000, "dex": 100_000,
                                                              "bc": 4_000})
     recovery_demos: dict[str, int] = field(default_factory=dict)
@@ -389,6 +423,13 @@ class BenchmarkConfig:
                 raise bad(f"{key} must be an integer >= 1, got {value!r}")
         if not _is_int(self.workers) or self.workers < 0:
             raise bad(f"workers must be an integer >= 0 (0: one per core), got {self.workers!r}")
+        from ssp_gym.devices import check_device_spec
+
+        self.device = check_device_spec("device", self.device)
+        if self.gpus_per_unit and self.device.split(":")[0] in ("cpu", "mps"):
+            raise bad(f"gpus_per_unit = {self.gpus_per_unit} with device = {self.device!r}: "
+                      "the trainings would hold GPUs they do not use (Ray manages CUDA GPUs "
+                      "only); set device = 'cuda' or 'auto', or drop gpus_per_unit")
         for key in ("budgets", "filter"):
             if not isinstance(getattr(self, key), dict):
                 raise bad(f"[{key}] must be a table, got {getattr(self, key)!r}")
@@ -470,6 +511,15 @@ class BenchmarkConfig:
         except (TypeError, ValueError) as exc:
             raise ValueError(
                 f"benchmark config {self.name!r}: bad [random_zones] table: {exc}") from exc
+
+    def train_gpus(self, cluster_gpus: float) -> float:
+        """GPUs a training unit requests from Ray: ``gpus_per_unit``, or where unset 1 if
+        ``device`` names CUDA or is ``"auto"`` while the cluster has ``cluster_gpus > 0``,
+        else 0 (the module docstring)."""
+        if self.gpus_per_unit is not None:
+            return float(self.gpus_per_unit)
+        kind = self.device.split(":")[0]
+        return 1.0 if kind == "cuda" or (kind == "auto" and cluster_gpus > 0) else 0.0
 
     @property
     def trained_policies(self) -> list[str]:

@@ -33,6 +33,15 @@ thread each; ``workers=1`` runs in this process); ``"ray"`` submits every unit a
 ``"ray://host:10001"`` joins a cluster). With Ray on several machines, ``out`` must be a path every
 node sees (a shared filesystem): the trained policies are written there and read back by the
 evaluation tasks.
+
+Devices: the trainings run on the profile's ``device`` (``"auto"``: the best device of the
+machine a unit runs on; :mod:`ssp_gym.devices`), the evaluation cells, the demonstrations and
+the path experiment on the CPU. Under Ray every unit asks for one CPU and a training unit for
+:meth:`~ssp_gym.benchmark.config.BenchmarkConfig.train_gpus` GPUs (``gpus_per_unit``, a
+fraction allowed), an evaluation unit for none, so Ray places the trainings on GPU nodes and
+the rollouts anywhere. Each training's ``unit.json`` and each cell file records where it ran
+(:mod:`ssp_gym.benchmark.placement`); :func:`benchmark_status` (``ssp-gym benchmark
+--status``) counts them per place.
 """
 
 from __future__ import annotations
@@ -52,6 +61,7 @@ from typing import Any
 
 from ssp_gym import __version__
 from ssp_gym.benchmark.config import BenchmarkConfig, digest, env_id
+from ssp_gym.benchmark.placement import count_places, ran_on
 
 __all__ = ["BACKENDS", "BARRIER_DEMOS", "RESUME_EVERY", "BenchmarkRun", "adopt_trained",
            "benchmark_status", "cached_cells", "cell_specs", "run_benchmark"]
@@ -97,7 +107,8 @@ def collect_unit(unit: dict[str, Any]) -> dict[str, Any]:
 
 
 def train_unit(unit: dict[str, Any]) -> dict[str, Any]:
-    """Train one policy (no zones) and return its file."""
+    """Train one policy (no zones) on the unit's device and return its file and where it
+    ran."""
     from ssp_gym.policies import train_policy
 
     res = train_policy(
@@ -106,18 +117,20 @@ def train_unit(unit: dict[str, Any]) -> dict[str, Any]:
         eval_every=0, checkpoint_every=0, final_episodes=0,
         demo_root=unit["root"], progress=False, threads=1, resume_every=RESUME_EVERY,
         resume="auto", algo_kwargs=unit.get("algo_kwargs"),
+        device=unit.get("device", "auto"), tf32=unit.get("tf32", False),
     )
     return {"policy_path": str(Path(unit["dir"]) / "policy.pt"), "seconds": res.wall_seconds,
-            "seconds_per_10k_steps": res.seconds_per_10k_steps}
+            "seconds_per_10k_steps": res.seconds_per_10k_steps, "ran_on": ran_on(res.device)}
 
 
 def eval_unit(unit: dict[str, Any]) -> dict[str, Any]:
-    """Evaluate one cell (see :func:`ssp_gym.benchmark.rollout.evaluate_cell`)."""
+    """Evaluate one cell on the CPU (see :func:`ssp_gym.benchmark.rollout.evaluate_cell`)."""
     from ssp_gym.benchmark.rollout import evaluate_cell
 
     t0 = time.perf_counter()
     result = evaluate_cell(unit)
     result["seconds"] = time.perf_counter() - t0
+    result["ran_on"] = ran_on("cpu")  # policies load onto the CPU (map_location)
     return result
 
 
@@ -150,31 +163,38 @@ class _Scheduler:
     before a training; submission order within a stage). So a policy's cells are evaluated, and
     their files written, as soon as it is trained, not behind every training still queued: a
     run stopped at any point keeps the cells of every policy it finished (what a profile
-    finished over several sittings needs). Ray schedules the units it is given itself.
+    finished over several sittings needs). Ray schedules the units it is given itself, with
+    the resources each stage asks for: one CPU, and ``train_gpus(cluster GPUs)`` GPUs for a
+    training (none for the other stages).
     """
 
-    def __init__(self, backend: str, workers: int, address: str | None) -> None:
+    def __init__(self, backend: str, workers: int, address: str | None,
+                 train_gpus: Callable[[float], float] = lambda cluster: 0.0) -> None:
         self.backend, self.workers = backend, max(1, int(workers))
         self._queue: list[tuple[int, int, str, Callable[..., dict[str, Any]],
                                 dict[str, Any]]] = []  # a heap: (priority, order, ...)
         self._order = itertools.count()
         self._pending: dict[Any, tuple[str, dict[str, Any]]] = {}
         self._pool: ProcessPoolExecutor | None = None
-        self._remote: dict[Callable[..., dict[str, Any]], Any] = {}
+        self._remote: dict[tuple[Callable[..., dict[str, Any]], float], Any] = {}
+        #: GPUs a training unit requests (Ray only; 0 for the local backend)
+        self.train_gpus = 0.0
         if backend == "ray":
             import ray
 
             if not ray.is_initialized():
                 ray.init(address=address, include_dashboard=False, log_to_driver=False)
+            self.train_gpus = float(train_gpus(float(ray.cluster_resources().get("GPU", 0))))
 
     def submit(self, stage: str, fn: Callable[[dict[str, Any]], dict[str, Any]],
                unit: dict[str, Any]) -> None:
         if self.backend == "ray":
             import ray
 
-            if fn not in self._remote:
-                self._remote[fn] = ray.remote(num_cpus=1)(fn)
-            self._pending[self._remote[fn].remote(unit)] = (stage, unit)
+            gpus = self.train_gpus if stage == "train" else 0.0
+            if (fn, gpus) not in self._remote:
+                self._remote[(fn, gpus)] = ray.remote(num_cpus=1, num_gpus=gpus)(fn)
+            self._pending[self._remote[(fn, gpus)].remote(unit)] = (stage, unit)
             return
         heapq.heappush(self._queue, (STAGE_PRIORITY.get(stage, len(STAGE_PRIORITY)),
                                      next(self._order), stage, fn, unit))
@@ -346,6 +366,10 @@ def run_benchmark(
     untrained = {k for k in needed if k in units and not _train_done(units[k])}
     if not train:
         todo_train = []
+    if todo_train and backend == "local":  # an absent device fails now, not in a worker
+        from ssp_gym.devices import resolve_device
+
+        resolve_device(cfg.device)
     collect = [{"for": "train", "env_id": env_id(t), "demos": cfg.demos, "root": root}
                for t in cfg.tasks if any(u["env_id"] == env_id(t) for u in todo_train)]
     run.cached["train"] = sum(map(_train_done, units.values()))
@@ -392,7 +416,7 @@ def run_benchmark(
               "paths": int(paths_todo is not None)}
     bars = {stage: tqdm(total=n, desc=stage, unit="unit", disable=not progress, position=i)
             for i, (stage, n) in enumerate((k, v) for k, v in totals.items() if v)}
-    sched = _Scheduler(backend, n_workers, address)
+    sched = _Scheduler(backend, n_workers, address, cfg.train_gpus)
     try:
         for unit in collect:
             sched.submit("collect", collect_unit, unit)
@@ -456,9 +480,12 @@ def _train_units(cfg: BenchmarkConfig, out: Path) -> dict[tuple[str, str, int], 
                     from ssp_gym.policies.diffusion import DiffusionConfig
 
                     unit["gripper_entry"] = DiffusionConfig.gripper_entry
+                if cfg.tf32:  # (absent when off: the same keys)
+                    unit["tf32"] = True
                 key = digest({k: v for k, v in unit.items() if k != "root"})  # movable out
                 unit["dir"] = str((out / "policies" / f"{algo}-{_short(task)}-s{seed}").resolve())
                 unit["key"] = key
+                unit["device"] = cfg.device  # where, not what: outside the key
                 units[(env_id(task), algo, seed)] = unit
     return units
 
@@ -586,8 +613,11 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str],
     ``state`` (``"done"``, ``"running or cut off"`` with the step of its saved state, ``"not
     started"``, ``"done in DIR"`` for a policy a ``reuse`` directory holds, which the run
     copies, or ``"not needed ..."`` when every cell of the policy is done) and ``step`` /
-    ``steps``; the evaluation cells done, to do, and waiting for a
-    policy; whether the path experiment is done (``None`` when the profile has none).
+    ``steps``, and for a finished one ``ran_on`` (:mod:`~ssp_gym.benchmark.placement`); the
+    evaluation cells done, to do, and waiting for a policy; whether the path experiment is done
+    (``None`` when the profile has none); ``places``: how many finished trainings and cells
+    ran where (``{"train": {label: n}, "cells": {label: n}}``,
+    :func:`~ssp_gym.benchmark.placement.count_places`).
     """
     from ssp_gym.policies.resume import RESUME_FILE, ResumeStateError, read_progress
 
@@ -602,7 +632,8 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str],
                "state": "not started"}
         state_file = Path(unit["dir"]) / RESUME_FILE
         if _train_done(unit):
-            row.update(state="done", step=unit["steps"])
+            record = _read_json(Path(unit["dir"]) / "unit.json") or {}
+            row.update(state="done", step=unit["steps"], ran_on=record.get("ran_on"))
         elif key not in needed:
             row["state"] = "not needed (its cells are done)"
         elif (src := _reusable(unit, dirs)) is not None:
@@ -616,9 +647,11 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str],
         train.append(row)
     trained = {k for k, row in zip(units, train, strict=True) if row["state"].startswith("done")}
     cells = {"done": 0, "todo": 0, "waiting": 0}
+    cell_places = []
     for cell, cached in grid:
         if cached is not None:
             cells["done"] += 1
+            cell_places.append(cached.get("ran_on"))
         elif cell["algo"] in cfg.trained_policies and (
                 cell["task"], cell["algo"], cell["seed"]) not in trained:
             cells["waiting"] += 1
@@ -628,7 +661,9 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str],
     if cfg.paths_enabled:
         cached = _read_json(out / "paths" / "unit.json")
         paths = cached is not None and cached.get("key") == _paths_key(cfg)
-    return {"train": train, "cells": cells, "paths": paths}
+    places = {"train": count_places(r["ran_on"] for r in train if r["state"] == "done"),
+              "cells": count_places(cell_places)}
+    return {"train": train, "cells": cells, "paths": paths, "places": places}
 
 
 def _train_done(unit: dict[str, Any]) -> bool:

@@ -23,7 +23,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ssp_gym.cli_args import int_list, nogo_arg, non_negative_int, positive_int
+from ssp_gym.cli_args import (
+    DEVICE_HELP,
+    device_arg,
+    int_list,
+    nogo_arg,
+    non_negative_int,
+    positive_int,
+)
 from ssp_gym.data.behaviours import BEHAVIOURS
 
 ALL_TASKS: tuple[str, ...] = (
@@ -100,6 +107,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--loss-weighting", choices=("normalized", "paper"), default="normalized",
                    help="per-dimension error scaling (default normalized; paper = raw L1)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument("--device", type=device_arg, default="auto",
+                   help="where the model trains: auto (default: CUDA if available, else the "
+                   "CPU; the model is float64, which MPS lacks), cpu, cuda or cuda:N; the "
+                   "checkpoint loads anywhere and the safety filter evaluates it on the CPU")
     p.add_argument("--calibration-dataset", nargs="+", default=None,
                    help="dataset(s) of other episodes (e.g. `collect --behaviour mixed`) to "
                         "calibrate the error bounds on (default: the held-out episodes)")
@@ -158,6 +169,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="output folder (default: the package's ssp_gym/dynamics/pretrained; "
                    "with --policies ssp_gym/policies/pretrained, or $SSP_GYM_PRETRAINED_DIR)")
     p.add_argument("--threads", type=positive_int, default=1)
+    p.add_argument("--device", type=device_arg, default="auto",
+                   help=DEVICE_HELP + " (the float64 dynamics models: CUDA or the CPU)")
     p.add_argument("--policies-dir", default=None,
                    help="folder of trained policies (<dir>/dex-<Task>-v0/policy.pt, "
                         "<dir>/dp-<Task>-v0/policy.pt, as `ssp-gym train` writes, or "
@@ -192,7 +205,7 @@ _DYNAMICS_ONLY: dict[str, Any] = dict.fromkeys(
 #: ``make-pretrained`` options of ``--policies`` only (default ``None`` / ``False``).
 _POLICY_ONLY: tuple[str, ...] = ("algos", "steps_dex", "steps_dp", "steps_bc", "demos",
                                  "recovery_demos", "runs_dir", "eval_episodes", "force",
-                                 "import_run", "algo", "task", "table")
+                                 "import_run", "algo", "task", "table", "tf32")
 
 
 def _add_policy_args(p: argparse.ArgumentParser) -> None:
@@ -224,6 +237,8 @@ def _add_policy_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--eval-episodes", type=positive_int, default=None,
                    help="held-out evaluation episodes per setting (default 20)")
     g.add_argument("--force", action="store_true", help="remake pairs that exist already")
+    g.add_argument("--tf32", action="store_true", default=None,
+                   help="the trainings may compute float32 in TF32 on CUDA (default off)")
     g.add_argument("--table", action="store_true",
                    help="make nothing: print the Markdown table of --out-dir's summary.json")
     g.add_argument("--import-run", default=None, metavar="DIR",
@@ -316,7 +331,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     )
     try:
         result = train_dynamics(episodes, model, cfg, progress=not args.no_progress,
-                                calibration=calibration, env=env)
+                                calibration=calibration, env=env, device=args.device)
     finally:
         if env is not None:
             env.close()
@@ -359,7 +374,7 @@ def _cmd_make_pretrained(args: argparse.Namespace) -> int:
         root=args.root, threads=args.threads, policies_dir=args.policies_dir,
         confidence=args.coverage_confidence or None, coverage_only=args.coverage_only,
         simultaneous=not args.per_bound_confidence,
-        recalibrate=args.recalibrate, progress=not args.no_progress,
+        recalibrate=args.recalibrate, progress=not args.no_progress, device=args.device,
     )
     return 0
 
@@ -395,9 +410,10 @@ def _cmd_make_pretrained_policies(args: argparse.Namespace) -> int:
             raise ValueError("--import-run needs --algo and --task (the run's algorithm and "
                              "task)")
         extra = [d for d in ("algos", "tasks", "steps_dex", "steps_dp", "steps_bc", "demos",
-                             "recovery_demos", "runs_dir", "force", "root")
+                             "recovery_demos", "runs_dir", "force", "root", "tf32")
                  if getattr(args, d) is not None and getattr(args, d) is not False]
         extra += ["seed"] if args.seed != 0 else []  # the training seed: recorded from the run
+        extra += ["device"] if args.device != "auto" else []  # nothing trains
         if extra:
             raise ValueError(f"{_flags(extra)} do not apply to --import-run (the run is "
                              "already trained)")
@@ -415,5 +431,6 @@ def _cmd_make_pretrained_policies(args: argparse.Namespace) -> int:
         recovery_demos=None if args.recovery_demos is None else {"dp": args.recovery_demos},
         runs_dir=args.runs_dir or "runs/pretrained", episodes=episodes, force=args.force,
         demo_root=args.root, threads=args.threads, progress=not args.no_progress,
+        device=args.device, tf32=bool(args.tf32),
     )
     return 0

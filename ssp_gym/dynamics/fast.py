@@ -130,16 +130,20 @@ class FastControlAffine:
 
     @classmethod
     def from_model(cls, model: ControlAffineODE) -> FastControlAffine:
-        """Copy the weights of a torch :class:`~ssp_gym.dynamics.ControlAffineODE`."""
+        """Copy the weights of a torch :class:`~ssp_gym.dynamics.ControlAffineODE` into numpy on
+        the CPU (from any device: a model trained on a GPU is evaluated here)."""
         import torch
+
+        def host(t: torch.Tensor) -> np.ndarray:
+            return t.detach().cpu().double().numpy()
 
         linears = [mod for mod in model.net if isinstance(mod, torch.nn.Linear)]
         return cls(
-            weights=[lin.weight.detach().double().numpy() for lin in linears],
-            biases=[lin.bias.detach().double().numpy() for lin in linears],
-            state_mean=model.state_mean.detach().double().numpy(),
-            state_std=model.state_std.detach().double().numpy(),
-            deriv_scale=model.deriv_scale.detach().double().numpy(),
+            weights=[host(lin.weight) for lin in linears],
+            biases=[host(lin.bias) for lin in linears],
+            state_mean=host(model.state_mean),
+            state_std=host(model.state_std),
+            deriv_scale=host(model.deriv_scale),
             n_action=model.n_action,
             control_dt=model.control_dt,
             substeps=model.substeps,

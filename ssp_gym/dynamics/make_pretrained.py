@@ -173,6 +173,7 @@ def make_pretrained(
     recalibrate: bool = False,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    device: Any = "auto",
 ) -> dict[str, Any]:
     """Train, calibrate and check the full-pose and position-only model of every task.
 
@@ -191,7 +192,9 @@ def make_pretrained(
     episodes, not the transitions, are the independent draws of a calibration set
     (:func:`~ssp_gym.dynamics.uncertainty.clustered_quantile`): a 99.5 % bound needs on the
     order of a thousand of them to settle; a diffusion policy's rollouts cost far more.
-    ``threads``: torch threads for training and for the policies' rollouts.
+    ``threads``: torch threads for training and for the policies' rollouts. ``device``: where the
+    models train (:func:`~ssp_gym.dynamics.training.train_dynamics`); they are calibrated,
+    checked and saved on the CPU.
     Datasets go to ``root`` (default: a temporary directory, removed afterwards).
     """
     import torch
@@ -321,7 +324,7 @@ def make_pretrained(
                                           coverage_level=level, coverage_confidence=confidence,
                                           coverage_simultaneous=simultaneous)
                         result = train_dynamics(train_eps, model, cfg, progress=progress,
-                                                calibration=calibration, env=env)
+                                                calibration=calibration, env=env, device=device)
                         m = result.model
                     measured = {k: coverage(m, v) for k, v in fresh.items()}
                     cov = {k: c.to_dict() for k, c in measured.items()}

@@ -268,14 +268,16 @@ class ControlAffineODE(nn.Module):
         if not (s.shape[0] == a.shape[0] == s1.shape[0]):
             raise ValueError("states, actions and next_states need the same number of rows")
         fd = state_difference(s1, s, self.angle_dims) / self.control_dt
-        with torch.no_grad():
-            ts, ta = torch.from_numpy(s), torch.from_numpy(a)
-            sdot = self.derivative(ts, ta).numpy()
-            s_hat = self.step(ts, ta).numpy()
+        with torch.no_grad():  # on the model's device (the CPU unless moved), numpy out
+            dev = self.state_mean.device
+            ts, ta = torch.from_numpy(s).to(dev), torch.from_numpy(a).to(dev)
+            sdot = self.derivative(ts, ta).cpu().numpy()
+            s_hat = self.step(ts, ta).cpu().numpy()
         return fd - sdot, state_difference(s1, s_hat, self.angle_dims)
 
     def numpy(self) -> FastControlAffine:
-        """The fast numpy route (:class:`~ssp_gym.dynamics.fast.FastControlAffine`)."""
+        """The fast numpy route (:class:`~ssp_gym.dynamics.fast.FastControlAffine`): a CPU copy
+        of the weights, whatever device the model is on (what the safety filter evaluates)."""
         return FastControlAffine.from_model(self)
 
     # ------------------------------------------------------------------ env glue

@@ -28,6 +28,14 @@ is split conformal prediction at ``coverage_level``
 (:func:`~ssp_gym.dynamics.uncertainty.calibrate_bounds`, stated coverage; needs enough
 transitions, checked before training starts); ``"max"`` the plain maxima.
 
+**Device.** ``device=`` (``"auto"``: CUDA if available, else the CPU; MPS has no float64,
+:func:`~ssp_gym.devices.resolve_device`) is where the optimiser runs. The initial weights, the
+split, the offsets and the shuffles come from CPU generators either way, and the model comes
+back on the CPU, in eval mode: the error bounds are calibrated there, and the safety filter
+evaluates it in numpy on the CPU (:meth:`~ssp_gym.dynamics.ControlAffineODE.numpy`) whatever
+trained it. A fixed seed reproduces the weights bit for bit on the CPU, statistically on a GPU
+(:mod:`ssp_gym.devices`). The model computes in float64, so TF32 never applies.
+
 **Plant record.** With ``env=`` (the env the data came from) the model records its task id and
 ``env.unwrapped.plant_config()``, which the safety filter compares with the env it guards.
 """
@@ -45,6 +53,7 @@ import numpy as np
 import torch
 
 from ssp_gym.data.episodes import Episode, make_segments, validate_episodes
+from ssp_gym.devices import DeviceSpec, resolve_device
 from ssp_gym.dynamics.angles import state_difference
 from ssp_gym.dynamics.model import ControlAffineODE
 from ssp_gym.dynamics.uncertainty import (
@@ -206,6 +215,7 @@ def train_dynamics(
     *,
     calibration: Sequence[Episode] | Mapping[str, Sequence[Episode]] | None = None,
     env: Any = None,
+    device: DeviceSpec = "auto",
 ) -> TrainingResult:
     """Fit ``model`` (default: a new full-pose :class:`ControlAffineODE`) to ``episodes``.
 
@@ -222,6 +232,7 @@ def train_dynamics(
             split of ``episodes``.
         env: the ``gym.Env`` the data came from: its id and ``plant_config()`` are recorded in
             the model (:func:`record_plant`) and its spaces checked against the model's.
+        device: where to train (module docstring, "Device"); the model is returned on the CPU.
 
     Returns:
         A :class:`TrainingResult`; the model is in eval mode, carries ``bounds`` (see the module
@@ -234,6 +245,7 @@ def train_dynamics(
     """
     cfg = config or TrainConfig()
     cfg.validate()
+    dev = resolve_device(device, float64=True)
     d_obs, d_act = validate_episodes(episodes)
     groups: dict[str, list[Episode]] | None = None
     if calibration is not None:
@@ -278,8 +290,9 @@ def train_dynamics(
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     try:
-        return _train(list(episodes), model, cfg, progress, groups)
+        return _train(list(episodes), model, cfg, progress, groups, dev)
     finally:
+        model.to("cpu")  # also after an error: the caller's model is never left on a GPU
         torch.set_num_threads(prev_threads)
 
 
@@ -297,7 +310,7 @@ def _bounds(model: ControlAffineODE, groups: dict[str, list[Episode]], cfg: Trai
 
 def _train(
     episodes: list[Episode], model: ControlAffineODE, cfg: TrainConfig, progress: bool,
-    groups: dict[str, list[Episode]] | None,
+    groups: dict[str, list[Episode]] | None, device: torch.device,
 ) -> TrainingResult:
     from tqdm.auto import tqdm
 
@@ -307,10 +320,11 @@ def _train(
     si, ai = model.state_indices, model.action_indices
     states = np.concatenate([ep.observations[:, list(si)] for ep in train_eps])
     model.set_normalization(states, _finite_differences(model, train_eps))
+    model.to(device)
     if cfg.loss_weighting == "normalized":
         weights = 1.0 / (model.deriv_scale.detach().clone() * model.control_dt)
     else:
-        weights = torch.ones(model.n_state, dtype=torch.float64)
+        weights = torch.ones(model.n_state, dtype=torch.float64, device=device)
 
     def loss_fn(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         err = model.difference(pred, target).abs() * weights
@@ -319,7 +333,7 @@ def _train(
     val_s = val_a = None
     if val_eps:
         vs, va = make_segments(val_eps, cfg.horizon, si, ai, offsets=0)
-        val_s, val_a = torch.from_numpy(vs), torch.from_numpy(va)
+        val_s, val_a = torch.from_numpy(vs).to(device), torch.from_numpy(va).to(device)
 
     opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
     history = TrainingHistory()
@@ -331,7 +345,8 @@ def _train(
         offsets = rng.integers(0, cfg.horizon, size=len(train_eps))
         seg_s, seg_a = make_segments(train_eps, cfg.horizon, si, ai, offsets=offsets)
         order = rng.permutation(seg_s.shape[0])
-        S, A = torch.from_numpy(seg_s[order]), torch.from_numpy(seg_a[order])
+        S = torch.from_numpy(seg_s[order]).to(device)
+        A = torch.from_numpy(seg_a[order]).to(device)
         total, count = 0.0, 0
         for start in range(0, S.shape[0], cfg.batch_size):
             sb, ab = S[start : start + cfg.batch_size], A[start : start + cfg.batch_size]
@@ -365,7 +380,7 @@ def _train(
     if best_state is not None:
         model.load_state_dict(best_state)
     history.seconds = time.perf_counter() - t_start
-    model.eval()
+    model.to("cpu").eval()  # bounds, checkpoint and the filter's numpy copy: on the CPU
     bounds = _bounds(model, groups if groups is not None else {"held-out": val_eps}, cfg)
     model.bounds = bounds
     model.info = {
@@ -378,6 +393,7 @@ def _train(
         "final_val_loss": history.val_loss[-1],
         "best_epoch": history.best_epoch,
         "train_seconds": history.seconds,
+        "device": str(device),
     }
     return TrainingResult(
         model=model,

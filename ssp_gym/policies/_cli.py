@@ -9,6 +9,8 @@ from collections.abc import Mapping
 from typing import Any
 
 from ssp_gym.cli_args import (
+    DEVICE_HELP,
+    device_arg,
     json_dumps,
     layer_widths,
     nogo_arg,
@@ -187,7 +189,8 @@ def train_command(summary: Mapping[str, Any]) -> str:
 
     Rebuilt from the settings the summary records (algorithm, env, zones, safety, budget,
     demonstrations, seed and the diffusion-policy options), i.e. everything that decides the
-    trained policy; output, logging and resume options are left out.
+    trained policy; output, logging, resume and device options are left out (a seed
+    reproduces a CPU's file bit for bit and a GPU's statistically, :mod:`ssp_gym.devices`).
 
     Raises:
         ValueError: the summary lacks the algorithm or env, or records constructor arguments
@@ -206,6 +209,8 @@ def train_command(summary: Mapping[str, Any]) -> str:
     for key in ("steps", "demos", "recovery_demos", "seed"):
         if summary.get(key) is not None:
             parts += ["--" + key.replace("_", "-"), str(summary[key])]
+    if summary.get("tf32"):  # it changes the numbers on a GPU; the device itself does not
+        parts.append("--tf32")
     algo = str(summary["algo"])
     options = _ALGO_OPTIONS.get(algo, {})
     option_of = {field: opt for opt, field in options.items()}
@@ -280,6 +285,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=_non_negative, default=1,
                    help="torch CPU threads (default 1, fastest for these small nets; 0: torch's "
                    "default)")
+    p.add_argument("--device", type=device_arg, default="auto", help=DEVICE_HELP)
+    p.add_argument("--tf32", action="store_true",
+                   help="let CUDA compute float32 products and convolutions in TF32 (faster, "
+                   "less precise; default off, ssp_gym.devices)")
     p.add_argument("--sb3-zip", action="store_true",
                    help="SB3 algorithms: also write OUT/model.zip, which SB3's own SAC.load / "
                    "TD3.load / DDPG.load / PPO.load read (dex: TD3.load)")
@@ -338,8 +347,9 @@ def _train(args: argparse.Namespace) -> int:
         resume_every=args.resume_every, resume=not args.no_resume, n_envs=args.n_envs,
         vec_env=args.vec_env, algo_kwargs={**_dp_kwargs(args), **_dex_kwargs(args),
                                        **_lagrangian_kwargs(args), **_store_kwargs(args)} or None,
+        device=args.device, tf32=args.tf32,
     )
-    print(f"wrote {res.out / 'policy.pt'} ({res.wall_seconds:.1f} s, "
+    print(f"wrote {res.out / 'policy.pt'} ({res.wall_seconds:.1f} s on {res.device}, "
           f"{res.seconds_per_10k_steps:.1f} s per 10k steps)")
     if args.sb3_zip:
         from ssp_gym.policies.sb3 import export_sb3_zip

@@ -1,5 +1,10 @@
 """Behaviour cloning: an MLP regressing the expert's action on the normalised state.
 
+:func:`train_bc` trains on ``device`` (``"auto"``: CUDA, else MPS, else the CPU;
+:func:`ssp_gym.devices.resolve_device`) and returns the policy there; :meth:`BCPolicy.to` moves
+it, and a saved file always loads on the CPU. A fixed seed reproduces the file bit for bit on
+the CPU and statistically on a GPU (:mod:`ssp_gym.devices`).
+
 >>> import numpy as np
 >>> from ssp_gym.policies import BCPolicy
 >>> pol = BCPolicy(obs_dim=13, goal_dim=3, mean=np.zeros(16), std=np.ones(16), seed=0)
@@ -18,6 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ssp_gym.devices import DeviceSpec, resolve_device
 from ssp_gym.policies.base import Policy, flat_state
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import MIN_RANGE, Normalizer, mlp
@@ -75,8 +81,24 @@ class BCPolicy(Policy):
         self.held = torch.as_tensor(hold, dtype=torch.float32)
         self._held_mask = ~torch.isnan(self.held)
 
+    @property
+    def device(self) -> torch.device:
+        """The device the network is on (the CPU after :meth:`load`)."""
+        return self.held.device
+
+    def to(self, device: DeviceSpec) -> BCPolicy:
+        """Move the network to ``device`` (any :func:`~ssp_gym.devices.resolve_device` spec);
+        returns the policy. Actions come back as numpy arrays from any device."""
+        dev = resolve_device(device)
+        self.net.to(dev)
+        self.norm.to(dev)
+        self.held = self.held.to(dev)
+        self._held_mask = self._held_mask.to(dev)
+        return self
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Flat states ``(N, d)`` -> actions ``(N, m)`` in ``[-1, 1]`` (held entries fixed)."""
+        """Flat states ``(N, d)`` on the policy's device -> actions ``(N, m)`` in ``[-1, 1]``
+        (held entries fixed)."""
         out = torch.tanh(self.net(self.norm(x)))
         if bool(self._held_mask.any()):
             out = torch.where(self._held_mask, self.held, out)
@@ -97,7 +119,8 @@ class BCPolicy(Policy):
         x = flat_state(obs)
         self._check_dims(x)
         with torch.no_grad():
-            return self.forward(torch.as_tensor(x, dtype=torch.float32)).numpy()
+            x_t = torch.as_tensor(x, dtype=torch.float32, device=self.device)
+            return self.forward(x_t).cpu().numpy()
 
     def _metadata(self) -> dict[str, Any]:
         return {"obs_dim": self.obs_dim, "goal_dim": self.goal_dim,
@@ -148,22 +171,27 @@ def train_bc(
     config: BCConfig | None = None,
     *,
     callback: Callable[[int, float, Any], None] | None = None,
+    device: DeviceSpec = "auto",
 ) -> tuple[BCPolicy, list[float]]:
     """Fit a :class:`BCPolicy` by MSE regression; returns it and the mean loss of each epoch.
 
     ``callback(epoch, loss, policy)`` is called after every epoch (progress, evaluation).
+    ``device``: where to train (:func:`~ssp_gym.devices.resolve_device`); the network is
+    initialised and the minibatches are drawn on the CPU either way, and the policy is returned
+    on ``device``.
     """
     cfg = config or BCConfig()
     if cfg.epochs < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
         raise ValueError("epochs and batch_size must be >= 1 and lr > 0")
+    dev = resolve_device(device)
     obs, actions = demos.pairs()
     mean, std = demos.obs_stats()
     low, high = demos.action_range()
     held = np.where(high - low < MIN_RANGE, (low + high) / 2, np.nan)
     pol = BCPolicy(obs["observation"].shape[1], obs["desired_goal"].shape[1], mean, std,
-                   actions.shape[1], cfg.hidden, cfg.seed, np.clip(held, -1.0, 1.0))
-    x = torch.as_tensor(flat_state(obs), dtype=torch.float32)
-    y = torch.as_tensor(actions, dtype=torch.float32)
+                   actions.shape[1], cfg.hidden, cfg.seed, np.clip(held, -1.0, 1.0)).to(dev)
+    x = torch.as_tensor(flat_state(obs), dtype=torch.float32, device=dev)
+    y = torch.as_tensor(actions, dtype=torch.float32, device=dev)
     opt = torch.optim.Adam(pol.parameters(), lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     losses = []
@@ -171,7 +199,7 @@ def train_bc(
         perm = torch.randperm(x.shape[0], generator=gen)
         total, count = 0.0, 0
         for i in range(0, x.shape[0], cfg.batch_size):
-            idx = perm[i : i + cfg.batch_size]
+            idx = perm[i : i + cfg.batch_size].to(dev)
             loss = nn.functional.mse_loss(pol.forward(x[idx]), y[idx])
             opt.zero_grad()
             loss.backward()

@@ -62,6 +62,7 @@ from stable_baselines3.common.type_aliases import (
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.her import HerReplayBuffer
 
+from ssp_gym.devices import DeviceSpec, resolve_device
 from ssp_gym.policies.base import OBS_KEYS, flat_state
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import NormalizedGoalExtractor
@@ -205,7 +206,7 @@ def knn_regression(queries: torch.Tensor, states: torch.Tensor, actions: torch.T
     w = torch.softmax(-near, dim=-1)
     if queries.ndim == 2:
         return torch.bmm(w.unsqueeze(1), actions[idx]).squeeze(1)
-    rows = torch.arange(actions.shape[0]).view(-1, 1, 1)
+    rows = torch.arange(actions.shape[0], device=actions.device).view(-1, 1, 1)
     return torch.einsum("bqk,bqkm->bqm", w, actions[rows, idx])
 
 
@@ -225,10 +226,13 @@ class DemoBatchSampler:
         mean, std: the state normalisation ``(d,)``.
         n_sampled_goal: HER goals per transition (4).
         clip: clip of the standardised entries.
+        device: where the minibatches are returned (the learner's device).
     """
 
     def __init__(self, demos: Demonstrations, mean: np.ndarray, std: np.ndarray,
-                 n_sampled_goal: int = 4, clip: float = 5.0) -> None:
+                 n_sampled_goal: int = 4, clip: float = 5.0, device: DeviceSpec = "cpu"
+                 ) -> None:
+        dev = resolve_device(device)
         if n_sampled_goal < 0:
             raise ValueError(f"n_sampled_goal must be >= 0, got {n_sampled_goal}")
         obs, ag, actions, next_actions, ep_end, step = [], [], [], [], [], []
@@ -246,7 +250,7 @@ class DemoBatchSampler:
         mean = np.asarray(mean, dtype=np.float64)
         std = np.asarray(std, dtype=np.float64)
         z_obs = np.clip((np.concatenate(obs) - mean[:d_obs]) / std[:d_obs], -clip, clip)
-        self._z_obs = torch.as_tensor(z_obs, dtype=torch.float32)
+        self._z_obs = torch.as_tensor(z_obs, dtype=torch.float32, device=dev)
         self._goal_rows = np.concatenate(ag).astype(np.float64)
         self._goal_mean, self._goal_std = mean[d_obs:], std[d_obs:]
         self._clip = float(clip)
@@ -254,9 +258,10 @@ class DemoBatchSampler:
         self._row = np.concatenate(step)  # row of each transition's state
         self._end = np.concatenate(ep_end)
         self._actions = torch.as_tensor(np.clip(np.concatenate(actions), -1, 1),
-                                        dtype=torch.float32)
+                                        dtype=torch.float32, device=dev)
         self._next_actions = torch.as_tensor(np.clip(np.concatenate(next_actions), -1, 1),
-                                             dtype=torch.float32)
+                                             dtype=torch.float32, device=dev)
+        self.device = dev
         self.her_ratio = 1.0 - 1.0 / (1.0 + n_sampled_goal)
         self.size = int(self._row.shape[0])
 
@@ -272,11 +277,12 @@ class DemoBatchSampler:
             goal[her] = self._goal_rows[np.random.randint(lo, hi)]
         z_goal = torch.as_tensor(
             np.clip((goal - self._goal_mean) / self._goal_std, -self._clip, self._clip),
-            dtype=torch.float32)
-        rows = torch.as_tensor(row)
+            dtype=torch.float32, device=self.device)
+        rows = torch.as_tensor(row, device=self.device)
+        picked = torch.as_tensor(i, device=self.device)
         states = torch.cat([self._z_obs[rows], z_goal], dim=1)
         next_states = torch.cat([self._z_obs[rows + 1], z_goal], dim=1)
-        return states, self._actions[i], next_states, self._next_actions[i]
+        return states, self._actions[picked], next_states, self._next_actions[picked]
 
 
 class DEXReplayBuffer(HerReplayBuffer):
@@ -397,10 +403,11 @@ def prefill_her_buffer(buffer: HerReplayBuffer, demos: Demonstrations, env: Any)
     return added
 
 
-def _fused_adam_kwargs() -> dict[str, Any]:
-    """``{"fused": True}`` where this torch has a fused CPU Adam, else ``{"foreach": True}``."""
+def _fused_adam_kwargs(device: torch.device) -> dict[str, Any]:
+    """``{"fused": True}`` where this torch has a fused Adam on ``device``, else
+    ``{"foreach": True}``."""
     try:
-        torch.optim.Adam([torch.zeros(1, requires_grad=True)], fused=True)
+        torch.optim.Adam([torch.zeros(1, device=device, requires_grad=True)], fused=True)
     except (RuntimeError, TypeError, ValueError):
         return {"foreach": True}
     return {"fused": True}
@@ -441,8 +448,11 @@ class DEX(AppliedActionMixin, TD3):
         train_freq, gradient_steps: as in SB3; default (``None`` for both): the episode
             schedule above.
         policy_kwargs: more policy arguments (merged over the defaults; the optimiser is a
-            fused Adam where torch has one on the CPU).
-        tensorboard_log, verbose, seed, device: as in SB3.
+            fused Adam where torch has one on the device).
+        tensorboard_log, verbose, seed: as in SB3.
+        device: where the networks train: ``"auto"`` (CUDA, else MPS, else the CPU) or a
+            device (:func:`~ssp_gym.devices.resolve_device`; SB3's own ``"auto"`` never picks
+            MPS). The expert's neighbour search and the replay buffer stay in numpy on the CPU.
     """
 
     def __init__(
@@ -471,8 +481,9 @@ class DEX(AppliedActionMixin, TD3):
         tensorboard_log: str | None = None,
         verbose: int = 0,
         seed: int | None = None,
-        device: str = "cpu",
+        device: DeviceSpec = "auto",
     ) -> None:
+        device = resolve_device(device)
         if not aux_weight >= 0:
             raise ValueError(f"aux_weight must be >= 0, got {aux_weight}")
         if not action_noise_std >= 0:
@@ -507,13 +518,13 @@ class DEX(AppliedActionMixin, TD3):
                        if expert_neighbours == "all" else None)
         self.demos = demos
         mean, std = demos.obs_stats()
-        self.demo_sampler = DemoBatchSampler(demos, mean, std, n_sampled_goal)
+        self.demo_sampler = DemoBatchSampler(demos, mean, std, n_sampled_goal, device=device)
         kwargs: dict[str, Any] = {
             "net_arch": list(net_arch),
             "n_critics": 1,
             "features_extractor_class": NormalizedGoalExtractor,
             "features_extractor_kwargs": {"mean": mean.tolist(), "std": std.tolist()},
-            "optimizer_kwargs": _fused_adam_kwargs(),
+            "optimizer_kwargs": _fused_adam_kwargs(device),
         }
         kwargs.update(policy_kwargs or {})
         super().__init__(

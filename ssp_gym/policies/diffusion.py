@@ -44,9 +44,12 @@ sampler (Chi et al.'s low-dimensional setting, 100 network calls per sample).
 **Noise.** Every draw (the initial ``a^K`` and the ``z``) comes from one ``torch.Generator``
 owned by the policy and seeded with ``seed`` when the policy is built or loaded (and by
 :meth:`DiffusionPolicy.reseed`): consecutive calls get fresh noise, and the same sequence of
-calls on a freshly loaded policy gives the same actions. ``deterministic`` does not freeze the
-noise: a sampler fed the same noise at every call can lock onto one mode of a multimodal action
-and repeat it while the state does not change (a grasp that never lifts).
+calls on a freshly loaded policy gives the same actions. The generator stays on the CPU
+whatever device the denoiser is on (:meth:`DiffusionPolicy.to`; the draws are moved there), so
+a seed draws the same noise on every device, in training too (:mod:`ssp_gym.devices`).
+``deterministic`` does not freeze the noise: a sampler fed the same noise at every call can
+lock onto one mode of a multimodal action and repeat it while the state does not change (a
+grasp that never lifts).
 
 **Gripper events.** With ``gripper_entry`` set (the training default,
 :data:`JAW_ACTION_ENTRY`, the SSP envs' jaw action: ``> 0`` opens, ``< 0`` closes), a change of
@@ -103,6 +106,7 @@ import torch
 from torch import nn
 
 from ssp_gym.checkpoint_shapes import check_shapes_first
+from ssp_gym.devices import DeviceSpec, resolve_device
 from ssp_gym.policies.base import Policy, flat_state, goal_relative_state, read_policy_file
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
@@ -319,6 +323,24 @@ class DiffusionPolicy(Policy):
         """Parameters of the (EMA) denoiser the policy samples with."""
         return self.net.parameters()
 
+    @property
+    def device(self) -> torch.device:
+        """The device the denoiser is on (the CPU after :meth:`load`)."""
+        return self.alpha_bar.device
+
+    def to(self, device: DeviceSpec) -> DiffusionPolicy:
+        """Move the denoiser, the normalisers and the schedule to ``device`` (any
+        :func:`~ssp_gym.devices.resolve_device` spec) and return the policy. The sampling
+        generator stays on the CPU (module docstring, "Noise"); actions come back as numpy
+        arrays from any device."""
+        dev = resolve_device(device)
+        self.net.to(dev)
+        self.obs_norm.to(dev)
+        self.act_norm.to(dev)
+        self.betas = self.betas.to(dev)
+        self.alpha_bar = self.alpha_bar.to(dev)
+        return self
+
     def reseed(self, seed: int | None = None) -> None:
         """Restart the sampling generator from ``seed`` (default: the policy's) and every queue."""
         self.generator.manual_seed(self.seed if seed is None else int(seed))
@@ -345,13 +367,16 @@ class DiffusionPolicy(Policy):
         net: nn.Module | None = None,
     ) -> torch.Tensor:
         """Denoising loss on raw state histories ``(B, n_obs, d)`` and action sequences
-        ``(B, horizon, m)``; ``net`` (default the policy's) is the denoiser being trained."""
+        ``(B, horizon, m)`` on the policy's device; ``net`` (default the policy's) is the
+        denoiser being trained. ``generator`` is a CPU generator (its draws are moved to the
+        device)."""
         net = self.net if net is None else net
         cond = self.obs_norm(obs_seq).flatten(1)
         a0 = self.act_norm(act_seq)
         n = a0.shape[0]
-        k = torch.randint(0, self.num_train_steps, (n,), generator=generator)
-        eps = torch.randn(a0.shape, generator=generator)
+        dev = a0.device
+        k = torch.randint(0, self.num_train_steps, (n,), generator=generator).to(dev)
+        eps = torch.randn(a0.shape, generator=generator).to(dev)
         ab = self.alpha_bar[k][:, None, None]
         a_k = ab.sqrt() * a0 + (1 - ab).sqrt() * eps
         return nn.functional.mse_loss(net(a_k, k, cond), eps)
@@ -363,23 +388,25 @@ class DiffusionPolicy(Policy):
     @torch.no_grad()
     def sample(self, obs_seq: torch.Tensor, generator: torch.Generator | None = None
                ) -> torch.Tensor:
-        """Action sequences ``(B, horizon, m)`` (raw units) for state histories
-        ``(B, n_obs, d)``, drawing noise from ``generator`` (default the policy's)."""
+        """Action sequences ``(B, horizon, m)`` (raw units, on the policy's device) for state
+        histories ``(B, n_obs, d)``, drawing noise from ``generator`` (a CPU generator,
+        default the policy's)."""
         gen = self.generator if generator is None else generator
         n = obs_seq.shape[0]
-        cond = self.obs_norm(obs_seq).flatten(1)
+        dev = self.device
+        cond = self.obs_norm(obs_seq.to(dev)).flatten(1)
         steps = self._step_list()
         ab_all = self.alpha_bar.tolist()
-        a = torch.randn((n, self.horizon, self.action_dim), generator=gen)
+        a = torch.randn((n, self.horizon, self.action_dim), generator=gen).to(dev)
         for i, k in enumerate(steps):
             ab = ab_all[k]
             ab_prev = ab_all[steps[i + 1]] if i + 1 < len(steps) else 1.0
-            eps = self.net(a, torch.full((n,), k, dtype=torch.long), cond)
+            eps = self.net(a, torch.full((n,), k, dtype=torch.long, device=dev), cond)
             a0 = ((a - math.sqrt(1 - ab) * eps) / math.sqrt(ab)).clamp(-1.0, 1.0)
             sigma = self.eta * math.sqrt(max((1 - ab_prev) / (1 - ab) * (1 - ab / ab_prev), 0.0))
             a = math.sqrt(ab_prev) * a0 + math.sqrt(max(1 - ab_prev - sigma**2, 0.0)) * eps
             if sigma > 0 and i + 1 < len(steps):
-                a = a + sigma * torch.randn(a.shape, generator=gen)
+                a = a + sigma * torch.randn(a.shape, generator=gen).to(dev)
         actions = self.act_norm.inverse(a.clamp(-1.0, 1.0))
         held = self.act_norm.constant
         actions[..., held] = self.act_norm.centre[held]
@@ -436,7 +463,7 @@ class DiffusionPolicy(Policy):
         """Sample new chunks for the sub-envs ``which`` from their current histories."""
         assert self._history is not None and self._queue is not None
         hist = torch.as_tensor(self._history[which], dtype=torch.float32)
-        chunk = self.sample(hist).numpy()
+        chunk = self.sample(hist).cpu().numpy()
         self._queue[which] = chunk[:, self.n_obs - 1 : self.n_obs - 1 + self.n_action]
         self._left[which] = self.n_action
 
@@ -578,12 +605,15 @@ def train_diffusion(
     config: DiffusionConfig | None = None,
     *,
     callback: Callable[[int, float, Any], None] | None = None,
+    device: DeviceSpec = "auto",
 ) -> tuple[DiffusionPolicy, list[float]]:
     """Fit a :class:`DiffusionPolicy` on the demonstrations (see the module docstring).
 
-    Returns the policy (EMA weights, sampling generator at its seed) and the mean loss of each
-    epoch; ``callback(epoch, loss, policy)`` runs after each epoch (the policy then holds the
-    EMA weights so far).
+    Returns the policy (EMA weights, sampling generator at its seed) on ``device`` and the mean
+    loss of each epoch; ``callback(epoch, loss, policy)`` runs after each epoch (the policy then
+    holds the EMA weights so far). ``device`` (:func:`~ssp_gym.devices.resolve_device`): where
+    the denoiser trains; the weights are initialised, the batches shuffled and the noise drawn
+    on the CPU either way.
     """
     cfg = config or DiffusionConfig()
     if cfg.epochs < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
@@ -593,6 +623,7 @@ def train_diffusion(
         raise ValueError("warmup_steps and weight_decay must be >= 0, ema_max_decay in [0, 1)")
     if not cfg.ema_power > 0:
         raise ValueError(f"ema_power must be > 0, got {cfg.ema_power}")
+    dev = resolve_device(device)
     first = demos.episodes[0].obs
     obs_low, obs_high = demos.obs_range(
         state_fn=goal_relative_state if cfg.goal_relative else flat_state)
@@ -606,16 +637,18 @@ def train_diffusion(
         num_train_steps=cfg.num_train_steps, inference_steps=cfg.inference_steps, eta=cfg.eta,
         seed=cfg.seed, goal_relative=cfg.goal_relative, activation=cfg.activation,
         gripper_entry=cfg.gripper_entry,
-    )
+    ).to(dev)
     obs_np, act_np = training_windows(demos, cfg)
-    obs_seq = torch.as_tensor(obs_np, dtype=torch.float32)
-    act_seq = torch.as_tensor(np.clip(act_np, -1.0, 1.0), dtype=torch.float32)
+    obs_seq = torch.as_tensor(obs_np, dtype=torch.float32, device=dev)
+    act_seq = torch.as_tensor(np.clip(act_np, -1.0, 1.0), dtype=torch.float32, device=dev)
     model = copy.deepcopy(pol.net).train()
     ema_params = list(pol.net.parameters())
     model_params = list(model.parameters())
-    # fused: one kernel for the whole update instead of a dozen small ops per parameter
+    # fused (CPU and CUDA): one kernel for the whole update instead of a dozen small ops per
+    # parameter; elsewhere torch's default implementation
     opt = torch.optim.AdamW(model_params, lr=cfg.lr, betas=(0.95, 0.999),
-                            weight_decay=cfg.weight_decay, fused=True)
+                            weight_decay=cfg.weight_decay,
+                            fused=True if dev.type in ("cpu", "cuda") else None)
     n = obs_seq.shape[0]
     total_steps = cfg.epochs * math.ceil(n / cfg.batch_size)
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -627,7 +660,7 @@ def train_diffusion(
         perm = torch.randperm(n, generator=gen)
         total, count = 0.0, 0
         for i in range(0, n, cfg.batch_size):
-            idx = perm[i : i + cfg.batch_size]
+            idx = perm[i : i + cfg.batch_size].to(dev)
             loss = pol.loss(obs_seq[idx], act_seq[idx], gen, net=model)
             opt.zero_grad()
             loss.backward()

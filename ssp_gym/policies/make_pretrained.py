@@ -238,7 +238,7 @@ def import_run(
 
 
 def _finished_run(run: Path, algo: str, task: str, steps: int, seed: int, demos: int,
-                  recovery_demos: int = 0) -> bool:
+                  recovery_demos: int = 0, tf32: bool = False) -> bool:
     """Whether ``run`` holds a completed training of exactly these settings (a command cut off
     after the training, while evaluating, does not train again)."""
     from ssp_gym.policies.resume import RESUME_FILE
@@ -253,7 +253,8 @@ def _finished_run(run: Path, algo: str, task: str, steps: int, seed: int, demos:
     want = {"algo": algo, "env_id": env_id_of(task), "steps": steps, "seed": seed,
             "demos": demos, "nogo": None, "safety": False, "algo_kwargs": {}}
     return (isinstance(done, dict) and all(done.get(k) == v for k, v in want.items())
-            and done.get("recovery_demos", 0) == recovery_demos)
+            and done.get("recovery_demos", 0) == recovery_demos
+            and done.get("tf32", False) == tf32)
 
 
 def make_pretrained_policies(
@@ -272,6 +273,8 @@ def make_pretrained_policies(
     threads: int = 1,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    device: Any = "auto",
+    tf32: bool = False,
 ) -> dict[str, Any]:
     """Train, compact, evaluate and record every (algorithm, task) pair (module docstring).
 
@@ -293,6 +296,9 @@ def make_pretrained_policies(
         threads: torch CPU threads of the trainings.
         progress: show the trainings' progress bars.
         log: receives one line per pair.
+        device, tf32: where the trainings run and whether CUDA may use TF32
+            (:func:`~ssp_gym.policies.train_policy`); the evaluations run on the CPU. A run
+            finished on another device is reused; one with another ``tf32`` is not.
 
     Returns:
         The summary (as written to ``<out_dir>/summary.json``).
@@ -331,12 +337,12 @@ def make_pretrained_policies(
             run = Path(runs_dir) / key
             recovery = given.get(algo, default_recovery(algo, env_id_of(task)))
             if force or not _finished_run(run, algo, task, budgets[algo], seed, demos,
-                                          recovery):
+                                          recovery, tf32):
                 train_policy(algo, env_id_of(task), steps=budgets[algo], demos=demos,
                              recovery_demos=recovery, seed=seed, out=run, eval_every=0,
                              checkpoint_every=0, final_episodes=0,
                              demo_root=demo_root, progress=progress, threads=threads,
-                             resume=False if force else "auto")
+                             resume=False if force else "auto", device=device, tf32=tf32)
             else:
                 log(f"{key}: reusing the finished training in {run}")
             command = ["ssp-gym", "make-pretrained", "--policies", "--algos", algo, "--tasks",
@@ -344,6 +350,8 @@ def make_pretrained_policies(
                        "--demos", str(demos), "--eval-episodes", str(episodes)]
             if algo == "dp":
                 command += ["--recovery-demos", str(recovery)]
+            if tf32:
+                command.append("--tf32")
             if out_dir is not None:
                 command += ["--out-dir", str(out)]
             import_run(run, algo, task, out_dir=out, episodes=episodes,

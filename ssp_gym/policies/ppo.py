@@ -103,6 +103,7 @@ def train_ppo(
     progress: bool = True,
     algo_kwargs: dict[str, Any] | None = None,
     counters: dict[str, Any] | None = None,
+    device: Any = "auto",
 ) -> Any:
     """Train PPO for ``steps`` env steps (over all sub-envs) and return its
     :class:`~ssp_gym.policies.sb3.SB3Policy`.
@@ -128,6 +129,8 @@ def train_ppo(
         counters: gets ``"train_collisions"``, the training-time collisions
             (:class:`~ssp_gym.policies.training.CollisionTally`), and for PPO-Lagrangian
             ``"lagrange_multiplier"``.
+        device: where the networks train (:func:`~ssp_gym.devices.resolve_device`; SB3 warns
+            that an MLP policy's PPO is usually faster on the CPU).
     """
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm.auto import tqdm
@@ -154,7 +157,8 @@ def train_ppo(
     penalty = None
     if lag:
         penalty = env = LagrangianCostPenalty(env, lag_init)
-    model = make_sb3("ppo", env, demos, seed=seed, tensorboard_log=str(out / "tb"), **kwargs)
+    model = make_sb3("ppo", env, demos, seed=seed, tensorboard_log=str(out / "tb"),
+                     device=device, **kwargs)
     tally = CollisionTally(n_envs)
 
     class _Callback(BaseCallback):

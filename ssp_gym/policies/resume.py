@@ -14,7 +14,10 @@ ends, a cluster job is pre-empted) should continue where it stopped instead of s
 
 Everything is stored as tensors, numbers, strings, lists and dicts, written with ``torch.save``
 to a temporary file that replaces the old one atomically, and read with
-``torch.load(..., weights_only=True)``: no pickled code.
+``torch.load(..., weights_only=True)``: no pickled code. The tensors are written from the CPU
+and read onto it, so a training cut off on a GPU can continue on a machine without one (or on
+another GPU); the CUDA generator's state is not kept, so such a run is not bit-identical
+either.
 
 A resumed run is the same algorithm with the same budget, but not bit-identical to one that
 ran through: the env starts a fresh episode at the resume point, reseeded from
@@ -129,8 +132,8 @@ def save_training_state(model: Any, path: str | os.PathLike[str], *, settings: d
         "episode_num": int(model._episode_num),
         "train_seconds": float(train_seconds),
         "counters": json.dumps({k: int(v) for k, v in (counters or {}).items()}),
-        "params": model.get_parameters(),
-        "variables": {name: recursive_getattr(model, name).detach().clone()
+        "params": _on_cpu(model.get_parameters()),
+        "variables": {name: recursive_getattr(model, name).detach().cpu().clone()
                       for name in variables},
         "buffer": _buffer_state(model.replay_buffer),
         "rng": {
@@ -146,6 +149,16 @@ def save_training_state(model: Any, path: str | os.PathLike[str], *, settings: d
     torch.save(state, tmp)
     os.replace(tmp, path)  # a cut-off write never leaves a half file behind
     return path
+
+
+def _on_cpu(tree: Any) -> Any:
+    """``tree`` (dicts of tensors, e.g. SB3's ``get_parameters()``) with every tensor on the CPU
+    (a tensor already there is kept as it is)."""
+    if isinstance(tree, torch.Tensor):
+        return tree.detach().cpu()
+    if isinstance(tree, dict):
+        return {k: _on_cpu(v) for k, v in tree.items()}
+    return tree
 
 
 def _read(path: Path) -> dict[str, Any]:

@@ -29,6 +29,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ssp_gym.devices import DeviceSpec, resolve_device
 from ssp_gym.policies.base import Policy, read_policy_file, write_policy_file
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import NormalizedGoalExtractor
@@ -60,6 +61,7 @@ def make_sb3(
     seed: int | None = 0,
     tensorboard_log: str | None = None,
     net_arch: tuple[int, ...] = (256, 256, 256),
+    device: DeviceSpec = "auto",
     **overrides: Any,
 ) -> Any:
     """A ready-to-``learn`` SB3 algorithm: ``"dex"``, ``"sac"``, ``"ddpg"``, ``"td3"`` or
@@ -70,7 +72,9 @@ def make_sb3(
     baselines then do one update per collected transition, as with one env). ``overrides``
     go to the algorithm's constructor, except ``store_action`` (``"nominal"``, default, or
     ``"applied"``; off-policy algorithms only): which action their buffer keeps under a safety
-    filter (:class:`~ssp_gym.policies.dex.AppliedActionMixin`).
+    filter (:class:`~ssp_gym.policies.dex.AppliedActionMixin`). ``device``: where the networks
+    train (SB3's ``device``, resolved by :func:`~ssp_gym.devices.resolve_device`: ``"auto"`` is
+    CUDA, else MPS, else the CPU).
     """
     from stable_baselines3 import DDPG, SAC, TD3
     from stable_baselines3.common.noise import NormalActionNoise
@@ -81,6 +85,7 @@ def make_sb3(
     algo = algo.lower()
     if algo not in SB3_ALGOS:
         raise ValueError(f"unknown SB3 algorithm {algo!r}; choose one of {SB3_ALGOS}")
+    dev = resolve_device(device)
     if algo == "ppo":
         from stable_baselines3 import PPO
 
@@ -88,7 +93,7 @@ def make_sb3(
             raise ValueError("store_action is for the off-policy algorithms (a replay buffer); "
                              "PPO learns from its own rollouts")
 
-        settings: dict[str, Any] = {**PPO_DEFAULTS, "seed": seed, "device": "cpu",
+        settings: dict[str, Any] = {**PPO_DEFAULTS, "seed": seed, "device": dev,
                                     "tensorboard_log": tensorboard_log,
                                     "policy_kwargs": _policy_kwargs(demos, list(net_arch))}
         settings.update(overrides)
@@ -96,7 +101,7 @@ def make_sb3(
     store_action = overrides.pop("store_action", "nominal")
     if algo == "dex":
         model = DEX(env, demos, seed=seed, tensorboard_log=tensorboard_log, net_arch=net_arch,
-                    **overrides)
+                    device=dev, **overrides)
         model.set_store_action(store_action)
         return model
     m = int(np.prod(env.action_space.shape))
@@ -112,7 +117,7 @@ def make_sb3(
         "policy_kwargs": _policy_kwargs(demos, list(net_arch)),
         "tensorboard_log": tensorboard_log,
         "seed": seed,
-        "device": "cpu",
+        "device": dev,
     }
     if algo != "sac":
         common["action_noise"] = NormalActionNoise(np.zeros(m), 0.1 * np.ones(m))

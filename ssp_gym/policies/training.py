@@ -10,7 +10,8 @@ Output directory layout (``out``)::
                            when the training completes (:mod:`ssp_gym.policies.resume`)
     tb/                    TensorBoard logs (train losses, eval/success, ...)
     evaluations.json       the periodic evaluations
-    summary.json           settings, wall time, wall time per 10k steps, final evaluation; a
+    summary.json           settings, device, wall time, wall time per 10k steps, final
+                           evaluation; a
                            resumed run counts the training time of its earlier segments (up to
                            the saved state) and names the step it resumed at
 
@@ -22,6 +23,12 @@ An RL training that was cut off resumes from ``resume.pt`` when it is started ag
 same settings and output directory (``resume=True``, the default): it loses at most the steps
 since the last saved state (see :mod:`ssp_gym.policies.resume` for what is and is not
 identical to an uninterrupted run). BC and DP train in minutes and always start afresh.
+
+``device`` picks where the networks train (``"auto"``: CUDA, else MPS, else the CPU;
+:mod:`ssp_gym.devices`, which also says what a seed reproduces on each) and ``tf32`` whether
+CUDA may compute float32 products in TF32 (:func:`~ssp_gym.devices.configure_backends`). The
+environments, the safety filter and the demonstrations stay on the CPU; ``summary.json`` records
+the device.
 
 ``safety=True`` wraps the env in :class:`~ssp_gym.wrappers.SafetyFilterWrapper`: the RL agents
 then collect their experience through the filter (their buffers keep the agent's nominal
@@ -43,6 +50,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ssp_gym.devices import DeviceSpec, configure_backends, resolve_device
 from ssp_gym.policies.evaluation import ALGOS, evaluate_policy, make_env
 from ssp_gym.policies.resume import RESUME_FILE
 
@@ -68,6 +76,8 @@ class TrainResult:
     #: RL only: collisions while training (:class:`CollisionTally`), ``None`` for the
     #: algorithms that learn offline.
     train_collisions: dict[str, int] | None = None
+    #: The device the networks trained on (``str(torch.device)``).
+    device: str = "cpu"
 
 
 class CollisionTally:
@@ -127,6 +137,8 @@ def train_policy(
     resume: bool | Literal["auto"] = True,
     n_envs: int = 1,
     vec_env: Literal["subproc", "dummy"] = "subproc",
+    device: DeviceSpec = "auto",
+    tf32: bool = False,
 ) -> TrainResult:
     """Train ``algo`` on ``env_id`` and write the output directory (see the module docstring).
 
@@ -164,6 +176,11 @@ def train_policy(
             together (:mod:`ssp_gym.policies.ppo`); PPO runs always start afresh.
         vec_env: off-policy RL with ``n_envs > 1``: ``"subproc"`` (one process per env, the
             envs step in parallel) or ``"dummy"`` (all in this process, one after the other).
+        device: where the networks train (:func:`~ssp_gym.devices.resolve_device`); not a
+            setting of the run (a resumed run may continue on another device).
+        tf32: let CUDA compute float32 matrix products and convolutions in TF32 (faster,
+            10-bit mantissas; :func:`~ssp_gym.devices.configure_backends`); no effect on the
+            CPU. Recorded in ``summary.json`` when on.
     """
     algo = algo.lower()
     if algo not in ALGOS:
@@ -191,6 +208,11 @@ def train_policy(
         raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
     if vec_env not in ("subproc", "dummy"):
         raise ValueError(f"vec_env must be 'subproc' or 'dummy', got {vec_env!r}")
+    if "device" in (algo_kwargs or {}):
+        raise ValueError("pass the device as device= (ssp-gym train --device), not in "
+                         "algo_kwargs")
+    dev = resolve_device(device)  # an unknown or absent device fails before any output
+    configure_backends(tf32)
     if n_envs > 1 and algo not in ("dex", "sac", "ddpg", "td3", "ppo"):
         raise ValueError(f"n_envs > 1 is for the off-policy RL algorithms and ppo, not {algo!r}")
     if threads is not None:
@@ -221,7 +243,7 @@ def train_policy(
     if algo in ("bc", "dp", "clf"):
         policy = _train_offline(algo, env_id, nogo, steps, demos, seed, out, eval_every,
                                 eval_episodes, checkpoint_every, demo_root, progress,
-                                algo_kwargs or {}, evaluate, eval_env, recovery_demos)
+                                algo_kwargs or {}, evaluate, eval_env, recovery_demos, dev)
     elif algo == "ppo":
         from ssp_gym.policies.demos import demonstrations
         from ssp_gym.policies.ppo import train_ppo
@@ -230,7 +252,8 @@ def train_policy(
         policy = train_ppo(env_id, nogo, safety, steps, n_envs, seed, out, data,
                            eval_every=eval_every, eval_episodes=eval_episodes,
                            checkpoint_every=checkpoint_every, evaluate=evaluate,
-                           progress=progress, algo_kwargs=algo_kwargs, counters=counters)
+                           progress=progress, algo_kwargs=algo_kwargs, counters=counters,
+                           device=dev)
     else:
         settings = {"algo": algo, "env_id": env_id, "nogo": nogo, "safety": safety,
                     "steps": steps, "demos": demos, "seed": seed,
@@ -242,7 +265,7 @@ def train_policy(
                            eval_episodes, checkpoint_every, demo_root, progress,
                            algo_kwargs or {}, evaluate, resume_every, resume, settings,
                            evaluations, resumed, lambda: time.perf_counter() - t0
-                           - eval_seconds[0], counters)
+                           - eval_seconds[0], counters, dev)
     wall = time.perf_counter() - t0 + resumed.get("train_seconds", 0.0)
     train_wall = wall - eval_seconds[0]  # periodic evaluations are not training time
     policy.save(out / "policy.pt")
@@ -256,8 +279,10 @@ def train_policy(
         "demos": demos, "seed": seed, "wall_seconds": wall, "eval_seconds": eval_seconds[0],
         "seconds_per_10k_steps": per_10k,
         "final_evaluation": final, "algo_kwargs": algo_kwargs or {},
-        "resumed_at_step": resumed.get("num_timesteps"),
+        "resumed_at_step": resumed.get("num_timesteps"), "device": str(dev),
     }
+    if tf32:  # absent when off, as in the summaries written before the option
+        summary["tf32"] = True
     train_collisions = counters.get("train_collisions")
     if train_collisions is not None:  # RL only: the training env's collisions
         summary["train_collisions"] = train_collisions
@@ -268,14 +293,15 @@ def train_policy(
     (out / "evaluations.json").write_text(json.dumps(evaluations, indent=1))
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     (out / RESUME_FILE).unlink(missing_ok=True)  # the run is complete and written
-    return TrainResult(policy, out, wall, per_10k, evaluations, final, train_collisions)
+    return TrainResult(policy, out, wall, per_10k, evaluations, final, train_collisions,
+                       str(dev))
 
 
 def _train_offline(
     algo: str, env_id: str, nogo: Any, steps: int, n_demos: int, seed: int, out: Path,
     eval_every: int, eval_episodes: int, checkpoint_every: int, demo_root: Any,
     progress: bool, kwargs: dict[str, Any], evaluate: Any, eval_env: Any,
-    recovery_demos: int = 0,
+    recovery_demos: int = 0, device: Any = "cpu",
 ) -> Any:
     from torch.utils.tensorboard import SummaryWriter
     from tqdm.auto import tqdm
@@ -319,7 +345,7 @@ def _train_offline(
             policy.save(out / "checkpoints" / f"step_{step}.pt")
 
     trainer = train_bc if algo == "bc" else train_diffusion
-    policy, _ = trainer(data, cfg, callback=callback)
+    policy, _ = trainer(data, cfg, callback=callback, device=device)
     bar.close()
     tb.close()
     return policy
@@ -338,7 +364,7 @@ def _train_rl(
     out: Path, eval_every: int, eval_episodes: int, checkpoint_every: int, demo_root: Any,
     progress: bool, kwargs: dict[str, Any], evaluate: Any, resume_every: int,
     resume: bool | Literal["auto"], settings: dict[str, Any], evaluations: list[dict[str, Any]],
-    resumed: dict[str, Any], train_seconds: Any, counters: dict[str, Any],
+    resumed: dict[str, Any], train_seconds: Any, counters: dict[str, Any], device: Any = "cpu",
 ) -> Any:
     import warnings
 
@@ -364,7 +390,8 @@ def _train_rl(
 
         factory = partial(_monitored_env, env_id, nogo, safety)
         env = (SubprocVecEnv if vec_env == "subproc" else DummyVecEnv)([factory] * n_envs)
-    model = make_sb3(algo, env, data, seed=seed, tensorboard_log=str(out / "tb"), **kwargs)
+    model = make_sb3(algo, env, data, seed=seed, tensorboard_log=str(out / "tb"), device=device,
+                     **kwargs)
     state_file = out / RESUME_FILE
     if state_file.is_file() and resume:
         try:
@@ -375,7 +402,7 @@ def _train_rl(
             warnings.warn(f"starting afresh: {exc}", RuntimeWarning, stacklevel=3)
             # the half-restored model is discarded with the file
             model = make_sb3(algo, env, data, seed=seed, tensorboard_log=str(out / "tb"),
-                             **kwargs)
+                             device=device, **kwargs)
             state_file.unlink()
     elif state_file.is_file():
         state_file.unlink()  # resume=False: an old state must not be picked up later
