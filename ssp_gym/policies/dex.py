@@ -452,7 +452,9 @@ class DEX(AppliedActionMixin, TD3):
         tensorboard_log, verbose, seed: as in SB3.
         device: where the networks train: ``"auto"`` (CUDA, else MPS, else the CPU) or a
             device (:func:`~ssp_gym.devices.resolve_device`; SB3's own ``"auto"`` never picks
-            MPS). The expert's neighbour search and the replay buffer stay in numpy on the CPU.
+            MPS). The expert's neighbour search and the replay buffer stay in numpy on the CPU;
+            a seed reproduces a CPU run bit for bit, a GPU run statistically
+            (:mod:`ssp_gym.devices`).
     """
 
     def __init__(

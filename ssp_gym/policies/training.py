@@ -11,9 +11,8 @@ Output directory layout (``out``)::
     tb/                    TensorBoard logs (train losses, eval/success, ...)
     evaluations.json       the periodic evaluations
     summary.json           settings, device, wall time, wall time per 10k steps, final
-                           evaluation; a
-                           resumed run counts the training time of its earlier segments (up to
-                           the saved state) and names the step it resumed at
+                           evaluation; a resumed run counts the training time of its earlier
+                           segments (up to the saved state) and names the step it resumed at
 
 ``steps`` counts environment steps for the RL algorithms (DEX and the SB3 baselines) and gradient
 steps for the imitation learners (BC, DP; rounded up to whole epochs). The CLF follower has
@@ -212,7 +211,6 @@ def train_policy(
         raise ValueError("pass the device as device= (ssp-gym train --device), not in "
                          "algo_kwargs")
     dev = resolve_device(device)  # an unknown or absent device fails before any output
-    configure_backends(tf32)
     if n_envs > 1 and algo not in ("dex", "sac", "ddpg", "td3", "ppo"):
         raise ValueError(f"n_envs > 1 is for the off-policy RL algorithms and ppo, not {algo!r}")
     if threads is not None:
@@ -221,6 +219,7 @@ def train_policy(
         import torch
 
         torch.set_num_threads(int(threads))
+    configure_backends(tf32)  # (raises on a tf32 that is not a bool)
     eval_env = make_env(env_id, nogo, safety)  # bad ids and options fail before any output
     out = Path(out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)

@@ -231,3 +231,25 @@ def test_dynamics_on_cpu_and_auto_and_a_cuda_checkpoint_in_the_filter(
     np.testing.assert_allclose(f, f_t[0].numpy(), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(g, g_t[0].numpy(), rtol=1e-12, atol=1e-12)
     env.close()
+
+
+def test_cli_device_options(tmp_path: Path, capsys) -> None:
+    from ssp_gym.cli import main
+    from ssp_gym.policies._cli import train_command
+
+    for cmd in (["train", "--algo", "bc", "--env", ENV_ID], ["train-dynamics", "--dataset", "x",
+                                                             "--out", str(tmp_path / "m.pt")]):
+        with pytest.raises(SystemExit) as exc:
+            main([*cmd, "--device", "gpu"])
+        assert exc.value.code == 2 and "argument --device" in capsys.readouterr().err
+    if not torch.cuda.is_available():
+        out = tmp_path / "run"
+        assert main(["train", "--algo", "bc", "--env", ENV_ID, "--out", str(out), "--device",
+                     "cuda", "--no-progress"]) == 2
+        assert "'cuda' is not available" in capsys.readouterr().err and not out.exists()
+    assert main(["make-pretrained", "--tf32"]) == 2  # TF32 never touches the float64 models
+    assert "--tf32 only apply with --policies" in capsys.readouterr().err
+    summary = {"algo": "bc", "env_id": ENV_ID, "steps": 5, "seed": 0, "device": "cuda",
+               "tf32": True}
+    assert train_command(summary) == ("ssp-gym train --algo bc --env SSP/NeedleReach-v0 "
+                                       "--steps 5 --seed 0 --tf32")
