@@ -46,6 +46,8 @@ from __future__ import annotations
 import re
 from typing import TYPE_CHECKING, Any
 
+from ssp_gym.validation import check_bool
+
 if TYPE_CHECKING:
     import torch
 
@@ -154,8 +156,7 @@ def configure_backends(tf32: bool = False) -> None:
     """
     import torch
 
-    if not isinstance(tf32, bool):
-        raise TypeError(f"tf32 must be a bool (True or False), got {tf32!r}")
+    tf32 = check_bool("tf32", tf32)
     torch.backends.cuda.matmul.allow_tf32 = tf32
     torch.backends.cudnn.allow_tf32 = tf32
     torch.backends.cudnn.benchmark = False
