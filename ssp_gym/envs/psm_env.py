@@ -37,6 +37,12 @@ just taken:
 * ``tool_margin`` -- the same over all checked tool points;
 * ``is_success`` -- the task's success test on the state after the step.
 
+Zones may move (a ``"velocity"`` or a periodic ``"motion"`` in their spec, see
+:mod:`ssp_gym.envs.motion`): the env places them at every physics substep where they are at that
+substep's episode time (:attr:`PSMEnv.episode_time`, reset to 0 by ``reset``), checks the tool
+against them there and, when rendering, draws them there. The clearance rules of a reset hold at
+the episode's start only; a moving zone may later reach the tool.
+
 The episode is never terminated by success (gymnasium-robotics convention; the time limit of 100
 steps truncates it). With ``terminate_on_collision=True`` a collision terminates it.
 
@@ -65,6 +71,7 @@ with contextlib.redirect_stderr(io.StringIO()):
 from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs import scene
 from ssp_gym.envs.arm import YAW_LIMIT, PSMArm
+from ssp_gym.envs.episode_zones import EpisodeZones, episode_time, substep_times
 from ssp_gym.envs.plan import ReferencePlan
 from ssp_gym.envs.render import CAMERA_TARGET, Camera, display_available
 from ssp_gym.envs.tool import (
@@ -77,6 +84,7 @@ from ssp_gym.envs.zones import (
     NogoSpec,
     Zone,
     draw_zones,
+    move_drawn_zones,
     parse_nogo,
     validate_zones,
 )
@@ -376,6 +384,7 @@ class PSMEnv(GoalEnv):
         self._needs_reset = True
         self._plan = None
         zones = self._sample_with_zones()
+        self._substeps_done = 0  # the episode's clock (zone motion is a function of it)
         self.zones = zones
         self._build_simulation()
         self._needs_reset = False
@@ -404,12 +413,18 @@ class PSMEnv(GoalEnv):
         # The zone check needs the tool points of every substep; they are gathered as raw link
         # frames (one getLinkStates call per substep, shared with carrying a held object) and
         # turned into points and distances once per control step.
-        check = bool(self.zones)
+        zone_set = self._zone_set
+        check = bool(zone_set)
         held = self._held_body is not None
         robot = self._robot
         frames: list[tuple[float, ...]] = []
-        for _ in range(self.physics_substeps):
+        times = substep_times(self._substeps_done, self.physics_substeps, self.physics_dt)
+        # moving zones are drawn where they are at every substep (only drawn when rendering)
+        drawn = zone_set.centers(times) if zone_set.moving and self._zone_bodies else None
+        for j in range(self.physics_substeps):
             p.stepSimulation(physicsClientId=cid)
+            if drawn is not None:
+                move_drawn_zones(self._zone_bodies, zone_set.anchored, drawn[:, j], cid)
             if check:
                 s5, s6 = p.getLinkStates(robot, (4, 5), computeForwardKinematics=True,
                                          physicsClientId=cid)
@@ -418,8 +433,9 @@ class PSMEnv(GoalEnv):
                     self._carry_held(s6)
             elif held:
                 self._carry_held()
+        self._substeps_done += self.physics_substeps
         tip_margin, tool_margin = (
-            zone_margins(self.zones, tool_points_from_frames(np.array(frames)).reshape(-1, 3))
+            zone_set.margins(tool_points_from_frames(np.array(frames)).reshape(-1, 3), times)
             if check else (math.inf, math.inf))
         self._read_state()
         if self.has_grasp:
@@ -452,6 +468,7 @@ class PSMEnv(GoalEnv):
 
     # ------------------------------------------------------------------ internals
     _zones_version: int = 0
+    _substeps_done: int = 0
 
     @classmethod
     def _parse_nogo(cls, nogo: NogoSpec) -> tuple[NogoSpec, bool, list[Zone]]:
@@ -570,22 +587,41 @@ class PSMEnv(GoalEnv):
     # (ssp_gym.safety.protocols.SafetyEnv: what a safety layer may read from this env)
     @property
     def zones(self) -> list[Zone]:
-        """The no-go zones of the current episode (change them with :meth:`set_nogo`)."""
-        return self._zones
+        """The no-go zones now: moving ones where they are at :attr:`episode_time`, as if their
+        spec took effect now (change them with :meth:`set_nogo`)."""
+        return self._zone_set.at(self.episode_time)
 
     @zones.setter
     def zones(self, zones: list[Zone]) -> None:
-        self._zones = zones
+        self._zone_set = EpisodeZones(zones, self.episode_time)
         self._zones_version += 1
 
     @property
+    def episode_time(self) -> float:
+        """Simulated seconds since the reset (physics substeps times their period): the clock
+        moving zones follow, so a seeded episode moves them the same way every time."""
+        return episode_time(self._substeps_done, self.physics_dt)
+
+    @property
     def zones_version(self) -> int:
-        """Increases whenever :attr:`zones` changes (every reset, every :meth:`set_nogo`)."""
+        """Increases whenever the zones are replaced (every reset, every :meth:`set_nogo`).
+        A zone moving by its own ``velocity`` / ``motion`` does not change it: its current
+        centre and velocity are read with :meth:`zone_motion` (or :meth:`zone_specs`)."""
         return self._zones_version
 
     def zone_specs(self) -> list[dict[str, Any]]:
-        """The current zones as ``nogo=`` dicts (JSON-able, SI units)."""
-        return [zone.to_dict() for zone in self._zones]
+        """The current zones as ``nogo=`` dicts (JSON-able, SI units): each zone's current
+        position and ``"velocity"`` (zero for a still zone), and a periodic zone's ``"motion"``
+        with the phase it has reached, so ``set_nogo(zone_specs())`` keeps every zone on its
+        course (:mod:`ssp_gym.envs.motion`)."""
+        return [zone.to_dict() for zone in self.zones]
+
+    def zone_motion(self) -> dict[str, Any]:
+        """The current zones as arrays, cheap enough for every control step: ``time`` (episode
+        seconds), ``center`` ``(Z, 3)``, ``velocity`` ``(Z, 3)`` (m/s) and ``acceleration``
+        ``(Z, 3)``, a bound on each zone's ``|d velocity / dt|`` per axis (m/s^2; zero for still
+        and constant-velocity zones). Zones in the order of :meth:`zone_specs`."""
+        return self._zone_set.motion(self.episode_time)
 
     def set_nogo(self, spec: NogoSpec) -> None:
         """Change the no-go zones, between or during episodes.
@@ -596,6 +632,8 @@ class PSMEnv(GoalEnv):
         once: explicit zones as given, the default shapes placed on this episode's route. The
         clearance rules of a reset (start, objects and goals kept clear) are *not* applied
         then: a zone may move onto the tool, which is what a safety layer must then handle.
+        A zone with a ``"velocity"`` or ``"motion"`` starts moving from its given ``"center"``
+        at the time of the call (at the episode's start for later resets).
         """
         parsed = self._parse_nogo(spec)
         self._nogo_spec, self._nogo_is_default, self._fixed_zones = parsed

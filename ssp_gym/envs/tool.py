@@ -57,13 +57,17 @@ def tool_points_from_frames(frames: np.ndarray) -> np.ndarray:
     return np.stack((o5, o6, tip, 0.5 * (o5 + o6), 0.5 * (o6 + tip)), axis=1)
 
 
-def zone_margins(zones: Sequence[Any], points: np.ndarray) -> tuple[float, float]:
+def zone_margins(zones: Sequence[Any], points: np.ndarray,
+                 centers: Sequence[np.ndarray | None] | None = None) -> tuple[float, float]:
     """Smallest signed distance to any zone of the tips (every 5th point, from index 2) and of
-    all ``points`` ``(5 k, 3)`` (``k`` sets of the 5 tool points); ``inf`` without zones."""
+    all ``points`` ``(5 k, 3)`` (``k`` sets of the 5 tool points); ``inf`` without zones.
+    ``centers[i]`` (optional, ``(5 k, 3)`` or ``None``): zone ``i``'s centre for each point (a
+    moving zone at each point's time)."""
     tip_m = math.inf
     tool_m = math.inf
-    for zone in zones:
-        d = zone.signed_distance(points)
+    for i, zone in enumerate(zones):
+        c = None if centers is None else centers[i]
+        d = zone.signed_distance(points) if c is None else zone.signed_distance(points, c)
         tip_m = min(tip_m, float(d[2::5].min()))
         tool_m = min(tool_m, float(d.min()))
     return tip_m, tool_m

@@ -16,6 +16,12 @@ The ``nogo=`` argument of every SSP environment accepts
   ``{"type": "cylinder", "center": [...], "axis": [...], "radius": r, "length": l}``;
 * a list mixing any of the above (the safe set is outside all zones).
 
+Any zone dict may also carry ``"velocity": [vx, vy, vz]`` (m/s) or ``"motion": {"amplitude":
+[ax, ay, az], "period": s, "phase": rad}``: a zone that moves (:mod:`ssp_gym.envs.motion`; the
+envs move it at every physics substep). A zone object's ``center`` is then its position when
+its spec took effect; :meth:`SphereZone.moved` gives the zone some time later. ``to_dict()``
+always holds ``"velocity"`` (zero for a still zone).
+
 Example:
     >>> import numpy as np
     >>> zones = parse_nogo({"type": "sphere", "center": [0, 0, 0], "radius": 0.01},
@@ -32,6 +38,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from ssp_gym.envs.motion import ZoneMotion, parse_motion
 
 #: RGBA colour of drawn zones.
 ZONE_RGBA: tuple[float, float, float, float] = (0.9, 0.05, 0.05, 0.35)
@@ -75,48 +83,111 @@ def _points(points: np.ndarray) -> np.ndarray:
     return pts
 
 
+def _offsets(points: np.ndarray, center: np.ndarray, centers: np.ndarray | None) -> np.ndarray:
+    """``points - center``, or ``points - centers`` with one centre per point ``(N, 3)``."""
+    pts = _points(points)
+    if centers is None:
+        return pts - center
+    c = np.asarray(centers, dtype=np.float64)
+    if c.shape != pts.shape:
+        raise ValueError(f"centers must have the points' shape {pts.shape}, got {c.shape}")
+    return pts - c
+
+
+class _Moving:
+    """What both zone kinds share about motion (``center`` and ``motion`` are their fields)."""
+
+    center: np.ndarray
+    motion: ZoneMotion | None
+
+    @property
+    def moves(self) -> bool:
+        """Whether the zone has a (non-zero) motion."""
+        return self.motion is not None
+
+    def center_at(self, tau: float | np.ndarray) -> np.ndarray:
+        """The centre ``tau`` seconds after the spec took effect: ``(3,)``, or ``(T, 3)`` for
+        ``tau`` of shape ``(T,)``."""
+        if self.motion is None:
+            t = np.asarray(tau)
+            return self.center.copy() if t.ndim == 0 else np.tile(self.center, (t.size, 1))
+        return self.center + self.motion.displacement_at(tau)
+
+    def velocity_at(self, tau: float | np.ndarray) -> np.ndarray:
+        """The centre's velocity (m/s) ``tau`` seconds after the spec took effect."""
+        if self.motion is None:
+            t = np.asarray(tau)
+            return np.zeros(3) if t.ndim == 0 else np.zeros((t.size, 3))
+        return self.motion.velocity_at(tau)
+
+    @property
+    def acceleration_bound(self) -> np.ndarray:
+        """``(3,)`` a bound on the centre's acceleration per axis (m/s^2; zero unless
+        periodic)."""
+        return np.zeros(3) if self.motion is None else self.motion.acceleration_bound.copy()
+
+    def _motion_items(self) -> dict[str, Any]:
+        if self.motion is None:
+            return {"velocity": [0.0, 0.0, 0.0]}
+        return self.motion.spec_items()
+
+
 @dataclass(frozen=True, eq=False)
-class SphereZone:
-    """A solid ball ``||p - center|| <= radius``."""
+class SphereZone(_Moving):
+    """A solid ball ``||p - center|| <= radius``; ``motion`` (optional) translates it."""
 
     center: np.ndarray
     radius: float
+    motion: ZoneMotion | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "center", _vec3(self.center, "sphere center"))
         object.__setattr__(self, "radius", _positive(self.radius, "sphere radius"))
         self.center.setflags(write=False)
 
-    def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """Exact signed distance (metres) of ``points`` ``(N, 3)`` to the surface; < 0 inside."""
-        d = _points(points) - self.center
+    def signed_distance(self, points: np.ndarray, centers: np.ndarray | None = None
+                        ) -> np.ndarray:
+        """Exact signed distance (metres) of ``points`` ``(N, 3)`` to the surface; < 0 inside.
+        ``centers`` ``(N, 3)``: the zone's centre for each point (a moving zone at each point's
+        time); default :attr:`center`."""
+        d = _offsets(points, self.center, centers)
         return np.sqrt(np.einsum("ij,ij->i", d, d)) - self.radius
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """Boolean mask of the points strictly inside the zone."""
         return self.signed_distance(points) < 0.0
 
+    def moved(self, tau: float) -> SphereZone:
+        """The zone ``tau`` seconds after its spec took effect (itself when it is still)."""
+        if self.motion is None:
+            return self
+        return SphereZone(self.center_at(tau), self.radius, self.motion.advanced(tau))
+
     def to_dict(self) -> dict[str, Any]:
-        """The zone as a ``nogo=`` dict (JSON-able)."""
-        return {"type": "sphere", "center": self.center.tolist(), "radius": self.radius}
+        """The zone as a ``nogo=`` dict (JSON-able), with its velocity (and motion)."""
+        return {"type": "sphere", "center": self.center.tolist(), "radius": self.radius,
+                **self._motion_items()}
 
     def __repr__(self) -> str:
         c = ", ".join(f"{v:.4f}" for v in self.center)
-        return f"SphereZone(center=[{c}], radius={self.radius:.4f})"
+        m = "" if self.motion is None else f", motion={self.motion!r}"
+        return f"SphereZone(center=[{c}], radius={self.radius:.4f}{m})"
 
 
 @dataclass(frozen=True, eq=False)
-class CylinderZone:
+class CylinderZone(_Moving):
     """A solid finite cylinder around ``center`` with unit ``axis``, ``radius`` and ``length``.
 
     ``center`` is the middle of the axis segment; the caps lie at ``+-length / 2`` along ``axis``.
-    ``axis`` is normalised on construction.
+    ``axis`` is normalised on construction. ``motion`` (optional) translates it (the axis keeps
+    its direction).
     """
 
     center: np.ndarray
     axis: np.ndarray
     radius: float
     length: float
+    motion: ZoneMotion | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "center", _vec3(self.center, "cylinder center"))
@@ -130,9 +201,12 @@ class CylinderZone:
         self.center.setflags(write=False)
         self.axis.setflags(write=False)
 
-    def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """Exact signed distance (metres) of ``points`` ``(N, 3)`` to the surface; < 0 inside."""
-        d = _points(points) - self.center
+    def signed_distance(self, points: np.ndarray, centers: np.ndarray | None = None
+                        ) -> np.ndarray:
+        """Exact signed distance (metres) of ``points`` ``(N, 3)`` to the surface; < 0 inside.
+        ``centers`` ``(N, 3)``: the zone's centre for each point (see
+        :meth:`SphereZone.signed_distance`)."""
+        d = _offsets(points, self.center, centers)
         z = d @ self.axis
         radial_vec = d - z[:, None] * self.axis
         rho = np.sqrt(np.einsum("ij,ij->i", radial_vec, radial_vec))
@@ -146,22 +220,31 @@ class CylinderZone:
         """Boolean mask of the points strictly inside the zone."""
         return self.signed_distance(points) < 0.0
 
+    def moved(self, tau: float) -> CylinderZone:
+        """The zone ``tau`` seconds after its spec took effect (itself when it is still)."""
+        if self.motion is None:
+            return self
+        return CylinderZone(self.center_at(tau), self.axis, self.radius, self.length,
+                            self.motion.advanced(tau))
+
     def to_dict(self) -> dict[str, Any]:
-        """The zone as a ``nogo=`` dict (JSON-able)."""
+        """The zone as a ``nogo=`` dict (JSON-able), with its velocity (and motion)."""
         return {
             "type": "cylinder",
             "center": self.center.tolist(),
             "axis": self.axis.tolist(),
             "radius": self.radius,
             "length": self.length,
+            **self._motion_items(),
         }
 
     def __repr__(self) -> str:
         c = ", ".join(f"{v:.4f}" for v in self.center)
         a = ", ".join(f"{v:.3f}" for v in self.axis)
+        m = "" if self.motion is None else f", motion={self.motion!r}"
         return (
             f"CylinderZone(center=[{c}], axis=[{a}], radius={self.radius:.4f}, "
-            f"length={self.length:.4f})"
+            f"length={self.length:.4f}{m})"
         )
 
 
@@ -173,6 +256,8 @@ _KEYS = {
     "sphere": {"type", "center", "radius"},
     "cylinder": {"type", "center", "axis", "radius", "length"},
 }
+#: Keys any zone dict may add: how it moves (:mod:`ssp_gym.envs.motion`).
+MOTION_SPEC_KEYS = {"velocity", "motion"}
 
 
 def zone_from_dict(spec: Mapping[str, Any]) -> Zone:
@@ -187,16 +272,44 @@ def zone_from_dict(spec: Mapping[str, Any]) -> Zone:
     missing = _KEYS[kind] - keys
     if missing:
         raise ValueError(f"{kind} zone spec is missing {sorted(missing)}: got {dict(spec)!r}")
-    extra = keys - _KEYS[kind]
+    extra = keys - _KEYS[kind] - MOTION_SPEC_KEYS
     if extra:
         raise ValueError(
-            f"{kind} zone spec has unknown keys {sorted(extra)}; allowed: {sorted(_KEYS[kind])}"
+            f"{kind} zone spec has unknown keys {sorted(extra)}; allowed: "
+            f"{sorted(_KEYS[kind] | MOTION_SPEC_KEYS)}"
         )
+    motion = parse_motion(spec, f"{kind} zone")
     if kind == "sphere":
-        return SphereZone(center=spec["center"], radius=spec["radius"])
+        return SphereZone(center=spec["center"], radius=spec["radius"], motion=motion)
     return CylinderZone(
-        center=spec["center"], axis=spec["axis"], radius=spec["radius"], length=spec["length"]
+        center=spec["center"], axis=spec["axis"], radius=spec["radius"], length=spec["length"],
+        motion=motion,
     )
+
+
+def approach_spec(spec: Mapping[str, Any] | Zone, target: Sequence[float] | np.ndarray,
+                  speed: float) -> dict[str, Any]:
+    """``spec`` (a zone dict or zone) moving at ``speed`` m/s from its centre straight at
+    ``target`` (e.g. the tool tip's start position): a constant ``"velocity"``, any earlier
+    velocity or motion replaced. For tests and stress runs of zones that close in on the tool.
+
+    >>> approach_spec({"type": "sphere", "center": [0, 0, 0], "radius": 0.01},
+    ...               [0.0, 0.0, 0.05], 0.02)["velocity"]
+    [0.0, 0.0, 0.02]
+    """
+    out = dict(spec.to_dict() if isinstance(spec, (SphereZone, CylinderZone)) else spec)
+    out.pop("motion", None)
+    center = _vec3(out.get("center"), "zone center")
+    to = _vec3(target, "target") - center
+    dist = float(np.linalg.norm(to))
+    if dist < 1e-9:
+        raise ValueError("the target is at the zone's centre: no direction to approach it in")
+    if not (isinstance(speed, (int, float, np.floating, np.integer)) and math.isfinite(speed)
+            and speed >= 0):
+        raise ValueError(f"speed must be a non-negative number of m/s, got {speed!r}")
+    out["velocity"] = (float(speed) / dist * to).tolist()
+    zone_from_dict(out)  # validated as any spec is
+    return out
 
 
 def default_zone(shape: str, start: np.ndarray, target: np.ndarray) -> Zone:
@@ -287,6 +400,12 @@ def validate_zones(
                 )
 
 
+def zone_orientation(zone: Zone) -> list[float]:
+    """The drawn body's orientation quaternion ``[x, y, z, w]`` (a cylinder's z axis on its
+    axis)."""
+    return [0.0, 0.0, 0.0, 1.0] if isinstance(zone, SphereZone) else _quat_z_to(zone.axis)
+
+
 def _quat_z_to(axis: np.ndarray) -> list[float]:
     """Quaternion ``[x, y, z, w]`` rotating the z axis onto ``axis`` (unit)."""
     z = np.array([0.0, 0.0, 1.0])
@@ -312,7 +431,6 @@ def draw_zones(zones: Sequence[Zone], client_id: int) -> list[int]:
             shape = p.createVisualShape(
                 p.GEOM_SPHERE, radius=zone.radius, rgbaColor=ZONE_RGBA, physicsClientId=client_id
             )
-            orn = [0.0, 0.0, 0.0, 1.0]
         else:
             shape = p.createVisualShape(
                 p.GEOM_CYLINDER,
@@ -321,14 +439,23 @@ def draw_zones(zones: Sequence[Zone], client_id: int) -> list[int]:
                 rgbaColor=ZONE_RGBA,
                 physicsClientId=client_id,
             )
-            orn = _quat_z_to(zone.axis)
         body = p.createMultiBody(
             baseMass=0.0,
             baseCollisionShapeIndex=-1,
             baseVisualShapeIndex=shape,
             basePosition=zone.center.tolist(),
-            baseOrientation=orn,
+            baseOrientation=zone_orientation(zone),
             physicsClientId=client_id,
         )
         bodies.append(body)
     return bodies
+
+
+def move_drawn_zones(bodies: Sequence[int], zones: Sequence[Zone], centers: np.ndarray,
+                     client_id: int) -> None:
+    """Put the drawn bodies of ``zones`` (from :func:`draw_zones`) at ``centers`` ``(Z, 3)``."""
+    import pybullet as p
+
+    for body, zone, center in zip(bodies, zones, centers):
+        p.resetBasePositionAndOrientation(body, center.tolist(), zone_orientation(zone),
+                                          physicsClientId=client_id)

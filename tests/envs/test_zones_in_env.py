@@ -199,7 +199,8 @@ def test_zone_list_margin_is_the_minimum() -> None:
         obs, info = env.reset(seed=1)
         zones = env.unwrapped.zones
         assert len(zones) == 3
-        assert zones[0].to_dict() == far and zones[1].to_dict() == near
+        still = {"velocity": [0.0, 0.0, 0.0]}  # every reported spec has its velocity
+        assert zones[0].to_dict() == {**far, **still} and zones[1].to_dict() == {**near, **still}
         # (An episode whose start or goals a zone blocks is resampled, so use the actual tip.)
         tip = obs["observation"][:3]
         expected = min(
