@@ -23,7 +23,7 @@ import numpy as np
 
 __all__ = ["HAVE_NUMBA", "JIT_ENABLED", "KIND_CYLINDER_LSE", "KIND_CYLINDER_QUARTIC",
            "KIND_SPHERE", "PARAMS", "cylinder_params", "point_group", "point_rows",
-           "shaft_params", "sphere_params"]
+           "set_centers", "shaft_params", "sphere_params"]
 
 try:  # pragma: no cover - the import itself is environment-dependent
     from numba import njit
@@ -79,6 +79,12 @@ def cylinder_params(center: np.ndarray, axis: np.ndarray, radius: float, length:
     p[_WD], p[_WD3], p[_FOUR_WD3], p[_WD_LOG2] = wd, wd**3, 4 * wd**3, wd * math.log(2.0)
     kind = KIND_CYLINDER_QUARTIC if method == "quartic" else KIND_CYLINDER_LSE
     return kind, p
+
+
+def set_centers(params: np.ndarray, rows: np.ndarray, centers: np.ndarray) -> None:
+    """Write the zone centres ``centers`` ``(P, 3)`` into the parameter rows ``params[rows]``
+    (in place): a translated sphere, cylinder or shaft point over one, the rest unchanged."""
+    params[rows, _CENTER:_CENTER + 3] = centers
 
 
 def shaft_params(inner: tuple[int, np.ndarray], pivot: np.ndarray, base: np.ndarray,

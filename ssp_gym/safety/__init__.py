@@ -17,6 +17,7 @@ Modules, read in this order:
 * :mod:`~ssp_gym.safety.task_space`: :class:`TaskSpaceBarrier` ``d^2 - ||W (s - s_min)||^2``.
 * :mod:`~ssp_gym.safety.cbf`: the robust, sampled-data CBF rows and how the minimum over the
   uncertainty box and the held action are bounded.
+* :mod:`~ssp_gym.safety.motion`: time-varying rows for zones that translate (:class:`RowMotion`).
 * :mod:`~ssp_gym.safety.qp`: the proxsuite plumbing (persistent warm-started QPs, the
   relaxation and braking cascade, the exact single-row solution).
 * :mod:`~ssp_gym.safety.filter`: :class:`SafetyFilter` and its :class:`FilterResult`.
@@ -46,8 +47,15 @@ from ssp_gym.safety.batch import BatchFilterResult, BatchSafetyFilter
 from ssp_gym.safety.cbf import lie_derivative_rows, robust_cbf_rows
 from ssp_gym.safety.clf import CLFPathFollower, CLFResult
 from ssp_gym.safety.filter import FilterResult, SafetyFilter
+from ssp_gym.safety.motion import RowMotion
 from ssp_gym.safety.per_system import PerSystemBarrier
-from ssp_gym.safety.protocols import ControlAffine, MultiArmSafetyEnv, SafetyEnv
+from ssp_gym.safety.protocols import (
+    ControlAffine,
+    MovingZonesEnv,
+    MultiArmSafetyEnv,
+    SafetyEnv,
+    zone_motion_of,
+)
 from ssp_gym.safety.qp import QPCascade, single_row_solution
 from ssp_gym.safety.shapes import Box, Cylinder, HalfSpace, Sphere, smooth_max
 from ssp_gym.safety.systems import DoubleIntegrator, SingleIntegrator
@@ -67,9 +75,11 @@ __all__ = [
     "HalfSpace",
     "HighOrderBarrier",
     "InactiveBarrier",
+    "MovingZonesEnv",
     "MultiArmSafetyEnv",
     "PerSystemBarrier",
     "QPCascade",
+    "RowMotion",
     "SafetyEnv",
     "SafetyFilter",
     "SingleIntegrator",
@@ -81,4 +91,5 @@ __all__ = [
     "robust_cbf_rows",
     "single_row_solution",
     "smooth_max",
+    "zone_motion_of",
 ]

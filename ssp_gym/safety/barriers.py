@@ -169,6 +169,31 @@ class Barrier(ABC):
         :class:`StackedBarriers`, or ``None``: the default, they are evaluated one by one."""
         return None
 
+    # --- zones that translate (see ssp_gym.safety.motion) ----------------------------------
+    #: Set (on the class) by a barrier of the form ``b(x) = B(x - c)`` on its state slice, whose
+    #: derivative with respect to the zone centre ``c`` is therefore ``-grad b``: the moving
+    #: rows of :mod:`ssp_gym.safety.motion` then take it from the gradient buffer directly.
+    center_gradient_is_minus_gradient: bool = False
+
+    def zone_center(self) -> np.ndarray | None:
+        """The centre ``(3,)`` of the zone this barrier keeps out of, when the barrier moves
+        with it (``b(x, c)`` depends on the zone only through a translation ``c``), else
+        ``None`` (the default: a barrier that cannot be translated)."""
+        return None
+
+    def set_zone_center(self, center: np.ndarray) -> None:
+        """Translate the barrier's zone to ``center`` ``(3,)`` (finite; checked by the caller,
+        :meth:`ssp_gym.safety.SafetyFilter.set_zone_motion`)."""
+        raise TypeError(f"{type(self).__name__} cannot be translated (zone_center() is None)")
+
+    def center_gradient(self, x: np.ndarray, grad: np.ndarray) -> np.ndarray:
+        """``d b / d c`` ``(3,)`` at the sliced point ``x`` ``(k,)``, where the barrier's own
+        gradient is ``grad`` ``(k,)``: how the value changes when the zone centre moves (the
+        time-varying CBF term is ``d b / d c . v``)."""
+        if self.center_gradient_is_minus_gradient:
+            return -grad
+        raise TypeError(f"{type(self).__name__} cannot be translated (zone_center() is None)")
+
     # --- public API on full states -------------------------------------------------------------
     def _slice(self, s: np.ndarray) -> tuple[np.ndarray, bool]:
         s = np.asarray(s, dtype=float)

@@ -56,16 +56,13 @@ import numpy as np
 from ssp_gym.safety.barriers import Barrier, Union, flatten_barriers
 from ssp_gym.safety.cbf import SingleRowBuilder, gain_robust_h, robust_cbf_rows
 from ssp_gym.safety.filter_result import FilterResult
+from ssp_gym.safety.motion import RowMotion, update_row_motion
 from ssp_gym.safety.point_eval import PointEvaluator
 from ssp_gym.safety.protocols import ControlAffine
-from ssp_gym.safety.qp import (
-    DEFAULT_SLACK_WEIGHT,
-    FEASIBILITY_TOL,
-    QPCascade,
-    check_box,
-)
+from ssp_gym.safety.qp import DEFAULT_SLACK_WEIGHT, FEASIBILITY_TOL, QPCascade, check_box
 
 __all__ = ["SafetyFilter", "FilterResult"]
+
 
 class _RowSetting:
     """A :class:`SafetyFilter` setting the CBF rows depend on.
@@ -150,11 +147,10 @@ class SafetyFilter:
     :class:`~ssp_gym.safety.cbf.SingleRowBuilder` and evaluates the barriers once per state
     with a :class:`~ssp_gym.safety.point_eval.PointEvaluator` (grouped where
     :meth:`~ssp_gym.safety.barriers.Barrier.stack` can, in Python floats where a barrier's
-    ``point_floats3`` is exact). The settings ``gamma``, ``e_sdot``, ``e_s``, ``dt``, ``curvature``,
-    ``dual``, ``e_sdot_l1``, ``action_bound``, ``gain_max`` and ``needs_jacobian`` may be
-    reassigned between
-    steps (the cached constants are then rebuilt); assign new arrays rather than changing them
-    in place.
+    ``point_floats3`` is exact). The settings ``gamma``, ``e_sdot``, ``e_s``, ``dt``,
+    ``curvature``, ``dual``, ``e_sdot_l1``, ``action_bound``, ``gain_max`` and ``needs_jacobian``
+    may be reassigned between steps (the cached constants are then rebuilt); assign new arrays
+    rather than changing them in place. Zones that move: :meth:`set_zone_motion`.
     """
 
     gamma = _RowSetting()
@@ -229,6 +225,7 @@ class SafetyFilter:
         self.point_evaluator = PointEvaluator(self.barriers)
         self._row_builders: dict[int, SingleRowBuilder] = {}
         self._shapes: dict[int, tuple[tuple[int, ...], ...]] = {}
+        self.motion: RowMotion | None = None  # rows of moving zones (set_zone_motion)
         max_idx = max(max(b.state_indices) for b in self.barriers)
         if n_state is not None and n_state <= max_idx:
             raise ValueError(f"n_state={n_state} but a barrier reads state index {max_idx}")
@@ -298,6 +295,8 @@ class SafetyFilter:
             dual=self.dual,
             e_sdot_l1=self.e_sdot_l1,
         )
+        if self.motion is not None:  # zones that move: the rows' time derivative
+            h[:, self.motion.rows] += self.motion.rates_batch(s, grad)
         if self.gain_max != 1.0:
             h = gain_robust_h(h, self.gain_max)
         return gm, h, b
@@ -422,6 +421,8 @@ class SafetyFilter:
         if builder is None:
             builder = self._row_builder(n)
         gm, h = builder(b, grad, hess, f, g, df, dg, hg)
+        if self.motion is not None:  # zones that move: the rows' time derivative
+            h[self.motion.rows] += self.motion.rates(s, grad)
         if self.gain_max != 1.0:
             h = gain_robust_h(h, self.gain_max)
         # rows are normalised, G_i / ||G_i||; the violation of the clipped nominal is computed
@@ -533,6 +534,15 @@ class SafetyFilter:
         if not self.n_spatial:
             return math.inf
         return float(points.buffers(s.shape[0])[0][: self.n_spatial].min())
+
+    def set_zone_motion(self, rows: Sequence[int] | None, velocity: np.ndarray | None = None,
+                        velocity_error: np.ndarray | None = None,
+                        centers: np.ndarray | None = None) -> None:
+        """Rows ``rows`` ``(P,)`` move with zones now at ``centers`` ``(P, 3)`` (``None``: as
+        they are), at ``velocity`` ``(P, 3)`` within ``velocity_error``, or are still again
+        (``rows=None``): :func:`ssp_gym.safety.motion.update_row_motion`."""
+        self.motion = update_row_motion(self, rows, velocity, velocity_error, centers)
+        self._last_rows = None  # refilter()'s rows were built for the zones before
 
     def _row_builder(self, n: int) -> SingleRowBuilder:
         """The row builder for state size ``n`` with the current settings (cached)."""

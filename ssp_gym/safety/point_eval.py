@@ -16,6 +16,10 @@ evaluation. :class:`PointEvaluator` plans the evaluation once per barrier list, 
   this size numpy's small-array calls cost more than the arithmetic);
 * **slots**: one ``point_all()`` call for each of the others.
 
+Zones that translate (:mod:`ssp_gym.safety.motion`): :meth:`PointEvaluator.move_centers`
+moves their barriers and the copies of their centres the plan holds (the compiled groups'
+parameter rows, the stacked groups), without planning again.
+
 Every kind writes the same numbers its barriers' ``point_all`` would (the plan changes only
 how many numpy calls it takes; the stacked spheres' einsum may round a sum differently).
 """
@@ -124,6 +128,39 @@ class PointEvaluator:
                 self._slots.extend(rows)
         self._slots = [(i, self.barriers[i]) + state_slice(self.barriers[i].state_indices)
                        for i in sorted(self._slots)]
+        # where each planned copy of a barrier's parameters lives: row -> (jit group, position)
+        # and row -> stacked group index (for move_centers)
+        self._jit_rows = {int(r): (g, p) for g, (_, _, _, rows) in enumerate(self._jit_groups)
+                          for p, r in enumerate(rows.tolist())}
+        self._stacked_rows = {int(r): g for g, grp in enumerate(self._groups)
+                              for r in np.atleast_1d(np.arange(len(self.barriers))[grp[2]])}
+
+    def move_centers(self, rows: Sequence[int], centers: np.ndarray) -> None:
+        """Translate barriers ``rows`` to the zone centres ``centers`` ``(P, 3)``
+        (:meth:`Barrier.set_zone_center`) and update the plan's copies of their parameters;
+        the next :meth:`evaluate` is computed afresh (:attr:`key` is cleared)."""
+        jit: dict[int, tuple[list[int], list[int]]] = {}
+        restack: set[int] = set()
+        for p, row in enumerate(rows):
+            self.barriers[row].set_zone_center(centers[p])
+            where = self._jit_rows.get(row)
+            if where is not None:
+                pos, idx = jit.setdefault(where[0], ([], []))
+                pos.append(where[1])
+                idx.append(p)
+            elif row in self._stacked_rows:
+                restack.add(self._stacked_rows[row])
+        for g, (pos, idx) in jit.items():
+            kernels.set_centers(self._jit_groups[g][2], np.asarray(pos), centers[idx])
+        for g in restack:  # stacked copies are made again from the moved barriers
+            stacked, sl, rsl, gix, hix = self._groups[g]
+            members = [self.barriers[int(r)] for r in np.arange(len(self.barriers))[rsl]]
+            self._groups[g] = (type(members[0]).stack(members), sl, rsl, gix, hix)
+            for buf in self._bufs.values():
+                buf[2][hix] = self._groups[g][0].hessian
+                if self._groups[g][0].gradient is not None:
+                    buf[1][gix] = self._groups[g][0].gradient
+        self.key = None
 
     def plan(self) -> dict[str, int]:
         """How many stacked groups, float groups and one-by-one barriers the plan has."""

@@ -11,6 +11,9 @@
   (the bimanual SSP tasks): which action and observation entries each arm owns, each arm's
   workspace and tool-point geometry, and the instruments' capsule geometry for the
   instrument-to-instrument barrier (:mod:`ssp_gym.safety.capsules`).
+* Zones may move: :class:`MovingZonesEnv` (an optional addition to either) reports where they
+  are and how fast they go every step; :func:`zone_motion_of` reads it, with a default for envs
+  without it.
 """
 
 from __future__ import annotations
@@ -57,9 +60,12 @@ class SafetyEnv(Protocol):
 
     Attributes:
         control_dt: seconds between control steps (the action is held that long).
-        zones_version: a counter the env increases whenever its no-go zones change (a reset that
-            places new zones, ``set_nogo``); a filter rebuilds its zone barriers when it differs
-            from the one it built them for, so it never enforces a stale copy.
+        zones_version: a counter the env increases whenever its no-go zones are replaced (a
+            reset that places new zones, ``set_nogo``); a filter rebuilds its zone barriers when
+            it differs from the one it built them for, so it never enforces a stale copy. A
+            zone moving by its own declared velocity or motion does *not* change it (a rebuild
+            every step would cost more than the filter): its current centre and velocity are
+            read every step through :func:`zone_motion_of`.
         workspace_low, workspace_high: ``(3,)`` corners of the box the env keeps the tool
             position in (metres); ``None`` when it has none.
     """
@@ -72,7 +78,9 @@ class SafetyEnv(Protocol):
     def zone_specs(self) -> list[dict[str, Any]]:
         """The current no-go zones as ``nogo=`` dicts: ``{"type": "sphere", "center": [x, y,
         z], "radius": r}`` or ``{"type": "cylinder", "center", "axis", "radius", "length"}``,
-        SI units."""
+        SI units, each zone at its current position; a moving zone's dict also holds its
+        current ``"velocity"`` (m/s) and, when periodic, its ``"motion"`` (``{"amplitude",
+        "period", "phase"}``, :mod:`ssp_gym.envs.motion`)."""
         ...
 
     def tool_point_offsets(self) -> np.ndarray:
@@ -164,3 +172,47 @@ class MultiArmSafetyEnv(Protocol):
         count as a clash in the next step (the jaws' and wrists' pairs while both arms hold
         the same object in a handover); a filter drops those rows."""
         ...
+
+
+@runtime_checkable
+class MovingZonesEnv(Protocol):
+    """An env whose zones may move by themselves: an optional addition to :class:`SafetyEnv`
+    (an env without it is read through :func:`zone_motion_of`'s default)."""
+
+    def zone_motion(self) -> dict[str, Any]:
+        """The current zones, in the order of ``zone_specs()``, as arrays: ``"center"`` ``(Z,
+        3)`` (metres), ``"velocity"`` ``(Z, 3)`` (m/s), ``"acceleration"`` ``(Z, 3)`` (a bound
+        on each zone's ``|d velocity / dt|`` per axis, m/s^2: zero for still and
+        constant-velocity zones) and ``"time"`` (the env's clock, seconds). Called every
+        control step by a filter with moving zones: keep it cheap (no dict per zone)."""
+        ...
+
+
+def zone_motion_of(env: Any) -> dict[str, Any]:
+    """``env.zone_motion()`` for a :class:`MovingZonesEnv`; otherwise the same arrays from
+    ``env.zone_specs()``: each spec's ``"velocity"`` (zero when absent) and, for a ``"motion"``
+    (``amplitude * sin(2 pi t / period + phase)``), the acceleration bound ``|amplitude| (2 pi /
+    period)^2``; ``time`` is ``nan`` (such an env has no clock to report).
+
+    >>> class Still:
+    ...     def zone_specs(self):
+    ...         return [{"type": "sphere", "center": [0.0, 0.0, 0.1], "radius": 0.01}]
+    >>> zone_motion_of(Still())["velocity"].tolist()
+    [[0.0, 0.0, 0.0]]
+    """
+    if isinstance(env, MovingZonesEnv):
+        return env.zone_motion()
+    specs = env.zone_specs()
+    z = len(specs)
+    center = np.array([np.asarray(sp["center"], dtype=np.float64) for sp in specs]).reshape(z, 3)
+    velocity = np.zeros((z, 3))
+    acceleration = np.zeros((z, 3))
+    for i, sp in enumerate(specs):
+        if "velocity" in sp:
+            velocity[i] = np.asarray(sp["velocity"], dtype=np.float64)
+        motion = sp.get("motion")
+        if motion is not None:
+            omega = 2.0 * np.pi / float(motion["period"])
+            acceleration[i] = np.abs(np.asarray(motion["amplitude"], dtype=np.float64)) * omega**2
+    return {"time": float("nan"), "center": center, "velocity": velocity,
+            "acceleration": acceleration}

@@ -164,6 +164,17 @@ class Sphere(Barrier):
         val = (w0 * w0 + w1 * w1 + w2 * w2) - self.radius**2
         return val, (2.0 * w0, 2.0 * w1, 2.0 * w2), _HESS_2I
 
+    center_gradient_is_minus_gradient = True  # b = ||x - c||^2 - r^2
+
+    def zone_center(self) -> np.ndarray | None:
+        """The sphere's centre (it translates with its zone, :mod:`ssp_gym.safety.motion`)."""
+        return self.center
+
+    def set_zone_center(self, center: np.ndarray) -> None:
+        """Move the sphere to ``center`` (the caller checked it: finite, the slice's size)."""
+        self.center = np.array(center, dtype=np.float64)
+        self._center_t = tuple(self.center.tolist())
+
     def jit_point_params(self) -> tuple[int, np.ndarray] | None:
         """Kind and parameter row of the compiled point kernel (:mod:`ssp_gym.kernels`),
         for a plain 3-D sphere; ``None`` for a subclass (it may have changed the mathematics)."""
@@ -365,6 +376,17 @@ class Cylinder(Barrier):
         grad = (ma * gr0 + mb * gz0, ma * gr1 + mb * gz1, ma * gr2 + mb * gz2)
         hess = ((h00, h01, h02), (h01, h11, h12), (h02, h12, h22))
         return val, grad, hess
+
+    center_gradient_is_minus_gradient = True  # both parts are functions of x - c
+
+    def zone_center(self) -> np.ndarray | None:
+        """The cylinder's centre (it translates with its zone; the axis keeps its direction)."""
+        return self.center
+
+    def set_zone_center(self, center: np.ndarray) -> None:
+        """Move the cylinder to ``center`` (the caller checked it: finite, 3 entries)."""
+        self.center = np.array(center, dtype=np.float64)
+        self._center_t = tuple(float(v) for v in self.center)
 
     def jit_point_params(self) -> tuple[int, np.ndarray] | None:
         """Kind and parameter row of the compiled point kernel (:mod:`ssp_gym.kernels`),
