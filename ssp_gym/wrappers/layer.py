@@ -14,7 +14,9 @@ What a layer reads from the env is the contract :class:`ssp_gym.safety.SafetyEnv
 their version, checked tool points, workspace, control period), nothing else; the model, its
 bounds, the state reader and the action map come from :func:`~ssp_gym.wrappers.plant.
 resolve_plant`. When the env's ``zones_version`` changes (a reset, ``set_nogo`` during an
-episode) the filter is rebuilt before the next QP.
+episode) the filter is rebuilt before the next QP. Zones that move by a declared velocity or
+motion, and zones moved by ``set_nogo`` without one, are followed every step without a rebuild
+(:mod:`ssp_gym.wrappers.moving_zones`: the rows' time derivative, :mod:`ssp_gym.safety.motion`).
 
 Sampled data (``sampled_data=``). The env holds each action for one control period ``dt`` while
 the CBF condition is continuous-time. ``"convex"`` (default): the rows are the robust condition
@@ -57,6 +59,7 @@ from gymnasium.utils import RecordConstructorArgs
 from ssp_gym.safety import Barrier, SafetyEnv, SafetyFilter
 from ssp_gym.wrappers.adapt import BoundAdapter, mismatch_prior
 from ssp_gym.wrappers.escape import DeadlockEscape
+from ssp_gym.wrappers.moving_zones import ZoneFollower
 from ssp_gym.wrappers.plant import Plant, StateFn, resolve_plant
 from ssp_gym.wrappers.stats import EpisodeSafetyStats, SafetyInfo
 from ssp_gym.wrappers.zones import spatial_barriers
@@ -221,6 +224,8 @@ class SafetyLayer(gym.Wrapper):
         self._bounds_dirty = False
         self._act_sel: slice | np.ndarray = np.zeros(0, dtype=int)  # the plant's action entries
         self.escape = DeadlockEscape()
+        #: Keeps the zone rows on moving zones (the leader's; see ssp_gym.wrappers.moving_zones).
+        self.zone_follower = ZoneFollower()
         self.stats = EpisodeSafetyStats()
         self._act_low = env.action_space.low.astype(np.float64)
         self._act_high = env.action_space.high.astype(np.float64)
@@ -313,6 +318,8 @@ class SafetyLayer(gym.Wrapper):
         self._spatial = ~filt.behavioural
         self._all_spatial = bool(self._spatial.all())
         self.escape.bind(filt, any(m.escape_deadlock for m in self.members))
+        if self.contract is not None:  # moving zones: velocities and estimates for the rows
+            self.zone_follower.bind(filt, self.contract, plant.dt)
         # a new filter starts from the calibrated bounds: re-apply any inflation before its QP
         self._bounds_dirty = self._inflated or (self.adapter is not None and self.adapter.inflated)
 
@@ -330,6 +337,7 @@ class SafetyLayer(gym.Wrapper):
         if self.adapter is not None:
             self.adapter.reset()
             self._inflated = False
+        self.zone_follower.reset()
         self._build_filter()
         self.stats.reset()
         self.escape.reset()
@@ -520,8 +528,11 @@ class SafetyLayer(gym.Wrapper):
         keeps them): zones that changed during the step (a wrapper inside calling ``set_nogo``)
         are rebuilt first, so the check and the next QP both see the current ones."""
         contract = self.contract
+        self.zone_follower.tick()
         if contract is not None and contract.zones_version != self._zones_version:
             self._build_filter()
+        elif self.zone_follower.live:  # moving zones: their rows to where they are now
+            self.zone_follower.update(self._filter, contract)
         try:
             s = self._last_state = self.plant.state(obs)
             after = self._filter.min_spatial_value(s)

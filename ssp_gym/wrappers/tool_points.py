@@ -122,6 +122,33 @@ class ShaftPointBarrier(Barrier):
             return None
         return kernels.shaft_params(inner, self.pivot, self.base, self._k)
 
+    def zone_center(self) -> np.ndarray | None:
+        """The inner zone's centre when it can be translated (a moving zone,
+        :mod:`ssp_gym.safety.motion`), else ``None``."""
+        return self.inner.zone_center()
+
+    def set_zone_center(self, center: np.ndarray) -> None:
+        """Translate the inner zone to ``center``."""
+        self.inner.set_zone_center(center)
+
+    def center_gradient(self, x: np.ndarray, grad: np.ndarray) -> np.ndarray:
+        """``d b / d c = -J^-1 grad`` at the tip ``x`` with ``grad = J^T g`` the barrier's
+        gradient (``g`` the inner zone's, whose ``d / d c`` is ``-g``): ``J = (1 - c) I + c u
+        u^T`` (``u = v / |v|``, ``c = k / |v|``) is symmetric with ``J^-1 = (I - c u u^T) / (1 -
+        c)``."""
+        if not self.inner.center_gradient_is_minus_gradient:
+            raise TypeError(f"{self.inner!r} is not a translated zone barrier")
+        x0, x1, x2 = x.tolist()
+        p0, p1, p2 = self._pivot_t
+        v0, v1, v2 = p0 - x0, p1 - x1, p2 - x2
+        nv = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        u0, u1, u2 = v0 / nv, v1 / nv, v2 / nv
+        c = self._k / nv
+        g0, g1, g2 = grad.tolist()
+        cu = c * (u0 * g0 + u1 * g1 + u2 * g2)
+        scale = -1.0 / (1.0 - c)
+        return np.array(((g0 - cu * u0) * scale, (g1 - cu * u1) * scale, (g2 - cu * u2) * scale))
+
     def point_floats3(self, x0: float, x1: float, x2: float) -> tuple[float, tuple, tuple]:
         """Value, gradient and Hessian (nested tuples) at the tip position ``(x0, x1, x2)``."""
         # the single-step filter's hot path: the formulas of local_all on one point, in Python
@@ -193,7 +220,9 @@ def tool_point_barriers(zones: Sequence[Zone], geometry: Mapping[str, Any] | Non
     :class:`ssp_gym.safety.SafetyEnv`): shifted zones for the points at fixed offsets and
     :class:`ShaftPointBarrier` for the others, valid over the whole workspace and every yaw.
     Without it: the ``offsets`` ``(K, 3)`` of the current pose (default: the tip only), shifted
-    vertically and grown by their horizontal part (points that only the yaw turns).
+    vertically and grown by their horizontal part (points that only the yaw turns). Every
+    barrier carries ``zone_index``, the position of its zone in ``zones``
+    (:mod:`ssp_gym.wrappers.moving_zones` finds a moving zone's rows by it).
     """
     if margin < 0 or not np.isfinite(margin):
         raise ValueError(f"margin must be a non-negative number of metres, got {margin}")
@@ -214,13 +243,16 @@ def tool_point_barriers(zones: Sequence[Zone], geometry: Mapping[str, Any] | Non
     if not (np.all(lever >= 0) and np.all(radius >= 0)):
         raise ValueError("tool_point_geometry(): lever and radius must be non-negative")
     out: list[Barrier] = []
-    for zone in zones:
+    for i, zone in enumerate(zones):
         for b, lv, r in zip(base, lever, radius):
             grow = float(r) + margin
             if lv == 0.0:
-                out.extend(zone_barriers([zone], b[None], margin + float(r), state_indices,
-                                         radii=np.zeros(1)))
+                made = zone_barriers([zone], b[None], margin + float(r), state_indices,
+                                     radii=np.zeros(1))
             else:
-                out.append(ShaftPointBarrier(_grown(zone, grow), b, float(lv), pivot,
-                                             state_indices))
+                made = [ShaftPointBarrier(_grown(zone, grow), b, float(lv), pivot,
+                                          state_indices)]
+            for bar in made:
+                bar.zone_index = i
+            out.extend(made)
     return out

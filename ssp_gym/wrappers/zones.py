@@ -41,6 +41,10 @@ def zone_barriers(
         state_indices: where the tip position sits in the filter's state.
         radii: ``(K,)`` radii of those balls. Default: the offsets' horizontal parts, each
             offset's vertical part being the centre (offsets that only the yaw turns).
+
+    Each barrier carries ``zone_index``, the position of its zone in ``zones``. A zone's
+    ``velocity`` or ``motion`` does not enter the barriers (they are built where the zone is
+    now): :mod:`ssp_gym.wrappers.moving_zones` gives the filter their time derivative.
     """
     if margin < 0 or not np.isfinite(margin):
         raise ValueError(f"margin must be a non-negative number of metres, got {margin}")
@@ -54,24 +58,20 @@ def zone_barriers(
         if rho.shape != (off.shape[0],) or not np.all(rho >= 0):
             raise ValueError(f"radii must be {off.shape[0]} non-negative numbers, got {rho}")
     out: list[Barrier] = []
-    for zone in zones:
+    for i, zone in enumerate(zones):
         for c, r in zip(shift, rho):
             grow = float(r) + margin
             center = zone.center - c
+            bar: Barrier
             if isinstance(zone, SphereZone):
-                out.append(Sphere(center, zone.radius + grow, state_indices=state_indices))
+                bar = Sphere(center, zone.radius + grow, state_indices=state_indices)
             elif isinstance(zone, CylinderZone):
-                out.append(
-                    Cylinder(
-                        center,
-                        zone.axis,
-                        zone.radius + grow,
-                        zone.length + 2.0 * grow,
-                        state_indices=state_indices,
-                    )
-                )
+                bar = Cylinder(center, zone.axis, zone.radius + grow, zone.length + 2.0 * grow,
+                               state_indices=state_indices)
             else:  # pragma: no cover - zones.py only makes the two kinds
                 raise ValueError(f"unsupported zone {zone!r}")
+            bar.zone_index = i  # which zone it keeps out of (moving_zones finds rows by it)
+            out.append(bar)
     return out
 
 
