@@ -63,6 +63,7 @@ from typing import Any
 import numpy as np
 
 from ssp_gym.safety.barriers import Barrier
+from ssp_gym.safety.per_system import PerSystemBarrier
 
 __all__ = ["RowMotion", "sampled_velocity_error", "update_row_motion"]
 
@@ -91,8 +92,12 @@ class RowMotion:
         rows: ``(P,)`` indices of the rows whose zone moves; each must be a barrier that can be
             translated (:meth:`~ssp_gym.safety.Barrier.zone_center` not ``None``) on three
             consecutive state entries.
-        velocity: ``(P, 3)`` the zones' velocities ``v`` (m/s, state units per second).
-        velocity_error: ``(P, 3)`` the bounds ``e_v >= 0`` on ``|vbar - v|`` (default 0).
+        velocity: ``(P, 3)`` the zones' velocities ``v`` (m/s, state units per second), or
+            ``(N, P, 3)``: one per system of a batch (:attr:`per_system`), for rows that are
+            :class:`~ssp_gym.safety.PerSystemBarrier` s (each system's member its own zone;
+            members that cannot be translated must get zero velocity and error).
+        velocity_error: the bounds ``e_v >= 0`` on ``|vbar - v|``, shaped as ``velocity``
+            (default 0).
 
     :meth:`rates` gives the term ``(d b / d c) . v - |d b / d c|^T e_v`` of every moving row
     (module docstring) from the gradients the filter evaluated; :meth:`set` replaces the
@@ -109,13 +114,20 @@ class RowMotion:
                 f"moving rows must be distinct indices into the {len(barriers)} barriers, got "
                 f"{idx.tolist()}")
         self.rows = idx
+        v = np.asarray(velocity, dtype=np.float64)
+        #: Whether the velocities are per system of a batch, ``(N, P, 3)``.
+        self.per_system = v.ndim == 3
         starts: list[int] = []
         #: rows whose ``d b / d c`` is not ``-grad b`` (asked of the barrier): (position,
-        #: barrier, state slice)
+        #: barrier, state slice); per-system rows (asked of each member)
         self._custom: list[tuple[int, Barrier, slice]] = []
+        self._systems: list[tuple[int, PerSystemBarrier, slice]] = []
         for p, r in enumerate(idx.tolist()):
             bar = barriers[r]
-            if bar.zone_center() is None:
+            if isinstance(bar, PerSystemBarrier) and not self.per_system:
+                raise ValueError(f"row {r} holds one barrier per system: give per-system "
+                                 "velocities (N, P, 3)")
+            if not isinstance(bar, PerSystemBarrier) and bar.zone_center() is None:
                 raise ValueError(f"row {r} ({bar!r}) cannot be translated: its barrier has no "
                                  "zone centre (Barrier.zone_center)")
             si = bar.state_indices
@@ -123,20 +135,22 @@ class RowMotion:
                 raise ValueError(f"row {r} ({bar!r}) must read 3 consecutive state entries to "
                                  f"move with a 3-D zone, got state_indices {si}")
             starts.append(si[0])
-            if not type(bar).__dict__.get("center_gradient_is_minus_gradient", False):
+            if isinstance(bar, PerSystemBarrier):
+                self._systems.append((p, bar, slice(si[0], si[0] + 3)))
+            elif not type(bar).__dict__.get("center_gradient_is_minus_gradient", False):
                 self._custom.append((p, bar, slice(si[0], si[0] + 3)))
         self._start = np.asarray(starts)
         #: one state slice shared by every moving row (the common case), else ``None``
         self._common = slice(starts[0], starts[0] + 3) if len(set(starts)) == 1 else None
         self._cols = self._start[:, None] + np.arange(3)[None, :]
-        p = idx.size
-        self.velocity = np.zeros((p, 3))
-        self.velocity_error = np.zeros((p, 3))
-        self.set(velocity, velocity_error)
+        shape = (v.shape[0], idx.size, 3) if self.per_system else (idx.size, 3)
+        self.velocity = np.zeros(shape)
+        self.velocity_error = np.zeros(shape)
+        self.set(v, velocity_error)
 
     def set(self, velocity: np.ndarray, velocity_error: np.ndarray | None = None) -> None:
-        """New velocities ``(P, 3)`` and errors ``(P, 3)`` (``None``: zero), checked and copied
-        into the arrays the rows read."""
+        """New velocities and errors (``None``: zero), shaped as at construction, checked and
+        copied into the arrays the rows read."""
         v = np.asarray(velocity, dtype=np.float64)
         shape = self.velocity.shape
         if v.shape != shape or not np.all(np.isfinite(v)):
@@ -164,14 +178,30 @@ class RowMotion:
     def rates(self, s: np.ndarray, grad: np.ndarray) -> np.ndarray:
         """``(P,)`` the term ``(d b / d c) . v - |d b / d c|^T e_v`` of every moving row at the
         state ``s`` ``(n,)``, gradients ``grad`` ``(r, n)`` (module docstring)."""
+        if self.per_system:
+            raise ValueError("per-system velocities: use rates_batch on the whole batch")
         dc = self.center_gradients(s, grad)
         return np.einsum("pi,pi->p", dc, self.velocity) - np.einsum(
             "pi,pi->p", np.abs(dc), self.velocity_error)
 
     def rates_batch(self, s: np.ndarray, grad: np.ndarray) -> np.ndarray:
         """:meth:`rates` for a batch of states ``s`` ``(N, n)``, gradients ``(N, r, n)``:
-        ``(N, P)`` (the same velocities for every system)."""
-        return np.stack([self.rates(s[i], grad[i]) for i in range(s.shape[0])])
+        ``(N, P)`` (per system's velocities when :attr:`per_system`, else the same ones)."""
+        if not self.per_system:
+            return np.stack([self.rates(s[i], grad[i]) for i in range(s.shape[0])])
+        if s.shape[0] != self.velocity.shape[0]:
+            raise ValueError(f"per-system velocities of {self.velocity.shape[0]} systems, got "
+                             f"a batch of {s.shape[0]}")
+        sub = grad[:, self.rows]  # (N, P, n)
+        dc = -(sub[:, :, self._common] if self._common is not None
+               else np.take_along_axis(sub, self._cols[None], axis=2))
+        for p, bar, sl in self._custom:
+            for i in range(s.shape[0]):
+                dc[i, p] = bar.center_gradient(s[i, sl], grad[i, self.rows[p], sl])
+        for p, bar, sl in self._systems:
+            dc[:, p] = bar.center_gradients(s[:, sl], grad[:, self.rows[p], sl])
+        return np.einsum("npi,npi->np", dc, self.velocity) - np.einsum(
+            "npi,npi->np", np.abs(dc), self.velocity_error)
 
 
 def update_row_motion(filt: Any, rows: Sequence[int] | None, velocity: np.ndarray | None,
@@ -198,6 +228,8 @@ def update_row_motion(filt: Any, rows: Sequence[int] | None, velocity: np.ndarra
     elif velocity is not None:
         motion.set(velocity, velocity_error)
     if centers is not None:
+        if motion.per_system:
+            raise ValueError("per-system rows are moved with PerSystemBarrier.move_members")
         c = np.asarray(centers, dtype=np.float64)
         if c.shape != motion.velocity.shape or not np.all(np.isfinite(c)):
             raise ValueError(f"centers must be finite with shape {motion.velocity.shape}, got "

@@ -52,6 +52,8 @@ class PerSystemBarrier(Barrier):
             self.members.append(m)
         self._groups: list[tuple[str, np.ndarray, Any]] | None = None
         self._last: tuple[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+        #: Systems whose member has been translated (never grouped as "same" as another).
+        self._moved: set[int] = set()
 
     def _check(self, member: Barrier) -> None:
         if member.state_indices != self.state_indices or member.behavioural != self.behavioural:
@@ -65,8 +67,45 @@ class PerSystemBarrier(Barrier):
         """Use ``member`` for system ``i`` from now on."""
         self._check(member)
         self.members[i] = member
+        self._moved.discard(i)
         self._groups = None
         self._last = None
+
+    def move_members(self, systems: Sequence[int], centers: np.ndarray) -> None:
+        """Translate the zones of the members of ``systems`` to ``centers`` ``(P, 3)`` (moving
+        zones, :mod:`ssp_gym.safety.motion`; each member must have a ``zone_center()``),
+        updating the grouped copies of their parameters."""
+        regroup = False
+        for i in systems:
+            if i not in self._moved:
+                self._moved.add(i)
+                regroup = True  # it may sit in a "same" group: plan the groups again
+        for p, i in enumerate(systems):
+            self.members[i].set_zone_center(centers[p])
+        if regroup or self._groups is None:
+            self._groups = None
+        else:
+            moved = {i: p for p, i in enumerate(systems)}
+            for kind, rows, data in self._groups:
+                hit = [(k, moved[r]) for k, r in enumerate(rows.tolist()) if r in moved]
+                if not hit:
+                    continue
+                pos, idx = [k for k, _ in hit], [q for _, q in hit]
+                if kind == "sphere":
+                    data[0][pos] = centers[idx]
+                elif kind == "kernel":
+                    kernels.set_centers(data[1], np.asarray(pos), centers[idx])
+                # "point" members are read directly; moved members are never in "same"
+        self._last = None
+
+    def center_gradients(self, x: np.ndarray, grad: np.ndarray) -> np.ndarray:
+        """``d b / d c`` ``(N, 3)`` of every system's member at its row of ``x`` ``(N, 3)``,
+        ``grad`` ``(N, 3)`` its gradient there (zero for members that cannot be translated)."""
+        out = np.zeros((len(self.members), 3))
+        for i, member in enumerate(self.members):
+            if member.zone_center() is not None:
+                out[i] = member.center_gradient(x[i], grad[i])
+        return out
 
     def _group(self) -> list[tuple[str, np.ndarray, Any]]:
         """``(kind, rows, data)`` groups: ``"same"`` (data: the barrier), ``"sphere"`` (data:
@@ -83,7 +122,8 @@ class PerSystemBarrier(Barrier):
         while left:
             i = left.pop(0)
             first = self.members[i]
-            same = [i] + [j for j in left if same_barrier(first, self.members[j])]
+            same = [i] if i in self._moved else [i] + [
+                j for j in left if j not in self._moved and same_barrier(first, self.members[j])]
             left = [j for j in left if j not in same]
             if len(same) > 1:
                 groups.append(("same", np.array(same), first))

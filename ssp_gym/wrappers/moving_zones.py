@@ -66,6 +66,7 @@ from ssp_gym.safety import SafetyFilter, zone_motion_of
 from ssp_gym.safety.motion import sampled_velocity_error
 
 __all__ = [
+    "BatchZoneFollower",
     "ESTIMATE_WINDOW",
     "EXPIRY_FACTOR",
     "MAX_ESTIMATED_SPEED",
@@ -213,12 +214,14 @@ class ZoneVelocityEstimator:
 
 
 class ZoneFollower:
-    """Keeps one safety filter's zone rows on the env's zones as they move (module docstring).
+    """Keeps one system's zone rows on the env's zones as they move (module docstring).
 
-    The layer calls :meth:`reset` at every episode start, :meth:`bind` after every filter
+    A safety layer calls :meth:`reset` at every episode start, :meth:`bind` after every filter
     (re)build for the env's current zones, :meth:`tick` once per control step and, when
     :attr:`live`, :meth:`update` before evaluating the barriers at a new measured state. The
-    clock is the number of control steps since the reset times ``dt``.
+    clock is the number of control steps since the reset times ``dt``. (The batched filter
+    uses :meth:`bind_rows` and :meth:`advance`, the same without a
+    :class:`~ssp_gym.safety.SafetyFilter`.)
 
     A filter's rows belong to zone ``i`` when their barrier's ``zone_index`` is ``i`` (set by
     :func:`~ssp_gym.wrappers.zones.spatial_barriers`); a row keeps its offset from the zone's
@@ -232,12 +235,14 @@ class ZoneFollower:
         self.dt = 0.0
         #: Whether :meth:`update` has work every step (declared moving zones or estimates).
         self.live = False
-        self._rows = np.zeros(0, dtype=np.int64)
+        #: The moving rows (indices into the barriers bound) and their velocities and errors.
+        self.rows = np.zeros(0, dtype=np.int64)
+        self.velocity = np.zeros((0, 3))
+        self.error = np.zeros((0, 3))
+        self._barriers: Sequence[Any] = ()
         self._zone = np.zeros(0, dtype=np.int64)  # zone of each moving row
         self._offset = np.zeros((0, 3))
         self._declared = np.zeros(0, dtype=bool)  # per moving row: the zone declares its motion
-        self._velocity = np.zeros((0, 3))
-        self._error = np.zeros((0, 3))
         self._n_zones = 0
         self._any_declared = False
 
@@ -245,6 +250,12 @@ class ZoneFollower:
     def time(self) -> float:
         """Seconds since the reset on the follower's clock."""
         return self.steps * self.dt
+
+    @property
+    def declares(self) -> bool:
+        """Whether some zone declares its own motion (then :meth:`advance` needs the env's
+        ``zone_motion_of`` every step)."""
+        return self._any_declared
 
     def reset(self) -> None:
         """A new episode: the clock restarts and the estimator forgets every zone."""
@@ -256,20 +267,20 @@ class ZoneFollower:
         """One control step has passed."""
         self.steps += 1
 
-    def bind(self, filt: SafetyFilter, contract: Any, dt: float) -> None:
-        """After ``filt`` was built for ``contract``'s current zones (``dt``: the control
-        period): find each zone's rows, estimate the velocities of zones that changed without
-        a declared one, and give the filter the moving rows' velocities."""
+    def bind_rows(self, barriers: Sequence[Any], specs: Sequence[Mapping[str, Any]],
+                  motion: Any, dt: float) -> None:
+        """Rows of ``barriers`` (one system's, in row order) built for the zones ``specs``
+        (``zone_specs()``): which move, at which velocity and error. ``motion``: a callable
+        giving the env's ``zone_motion_of`` arrays, asked only when a zone declares a motion."""
         self.dt = float(dt)
-        specs = contract.zone_specs()
         declared = [bool(np.any(np.asarray(sp.get("velocity", (0.0, 0.0, 0.0)), dtype=float)))
                     or "motion" in sp for sp in specs]
         estimates: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(specs)
         if self.estimate:
             estimates = self.estimator.observe(specs, self.time, skip=declared)
-        motion = zone_motion_of(contract) if any(declared) else None
+        arrays = motion() if any(declared) else None
         rows, zones, offsets, flags, vel, err = [], [], [], [], [], []
-        for r, bar in enumerate(filt.barriers):
+        for r, bar in enumerate(barriers):
             z = getattr(bar, "zone_index", None)
             if z is None or z >= len(specs) or not (declared[z] or estimates[z] is not None):
                 continue
@@ -281,30 +292,36 @@ class ZoneFollower:
             offsets.append(np.asarray(center) - np.asarray(specs[z]["center"], dtype=float))
             flags.append(declared[z])
             if declared[z]:
-                vel.append(motion["velocity"][z])
-                err.append(sampled_velocity_error(motion["acceleration"][z], self.dt))
+                vel.append(arrays["velocity"][z])
+                err.append(sampled_velocity_error(arrays["acceleration"][z], self.dt))
             else:
                 vel.append(estimates[z][0])
                 err.append(estimates[z][1])
+        self._barriers = barriers
         self._n_zones = len(specs)
-        self._rows = np.asarray(rows, dtype=np.int64)
+        self.rows = np.asarray(rows, dtype=np.int64)
         self._zone = np.asarray(zones, dtype=np.int64)
         self._offset = np.asarray(offsets, dtype=np.float64).reshape(-1, 3)
         self._declared = np.asarray(flags, dtype=bool)
         self._any_declared = bool(self._declared.any())
-        self._velocity = np.asarray(vel, dtype=np.float64).reshape(-1, 3)
-        self._error = np.asarray(err, dtype=np.float64).reshape(-1, 3)
+        self.velocity = np.asarray(vel, dtype=np.float64).reshape(-1, 3)
+        self.error = np.asarray(err, dtype=np.float64).reshape(-1, 3)
         self.live = self._any_declared or self.estimator.active
-        filt.set_zone_motion(self._rows if rows else None, self._velocity, self._error)
 
-    def update(self, filt: SafetyFilter, contract: Any) -> None:
-        """Every control step while :attr:`live`: declared zones' rows to the zones' current
-        centres and velocities; estimates of zones that stopped dropped."""
+    def advance(self, motion: Mapping[str, np.ndarray] | None) -> np.ndarray | None:
+        """The per-step update of :attr:`velocity` and :attr:`error`: declared zones' from
+        ``motion`` (the env's ``zone_motion_of`` now; ``None`` when none declares), estimates
+        of zones that stopped dropped. Returns the moving rows' zone centres ``(P, 3)`` now
+        (``None`` when no row moved), for the caller to translate the barriers to."""
         if self.estimator.active and self.estimator.expire(self.time):
-            self._drop_stopped(filt)
-        if not self._any_declared:
-            return
-        motion = zone_motion_of(contract)
+            estimates = self.estimator.estimates()
+            for p, z in enumerate(self._zone.tolist()):
+                if not self._declared[p] and estimates[z] is None:
+                    self.velocity[p] = 0.0
+                    self.error[p] = 0.0
+            self.live = self._any_declared or self.estimator.active
+        if not self._any_declared or motion is None:
+            return None
         center = motion["center"]
         if center.shape[0] != self._n_zones:
             raise ValueError(
@@ -313,22 +330,97 @@ class ZoneFollower:
                 "zones_version whenever it replaces its zones (ssp_gym.safety.SafetyEnv)")
         sel = self._declared
         zone = self._zone[sel]
-        self._velocity[sel] = motion["velocity"][zone]
-        self._error[sel] = sampled_velocity_error(motion["acceleration"][zone], self.dt)
-        centers = np.array([filt.barriers[r].zone_center() for r in self._rows.tolist()])
+        self.velocity[sel] = motion["velocity"][zone]
+        self.error[sel] = sampled_velocity_error(motion["acceleration"][zone], self.dt)
+        centers = np.array([self._barriers[r].zone_center() for r in self.rows.tolist()])
         centers[sel] = center[zone] + self._offset[sel]
-        filt.set_zone_motion(self._rows, self._velocity, self._error, centers)
+        return centers
 
-    def _drop_stopped(self, filt: SafetyFilter) -> None:
-        """Estimated zones that stopped get zero velocity and error; with no moving zone left
-        the filter's rows are those of still zones again (no motion term at all)."""
-        estimates = self.estimator.estimates()
-        for p, z in enumerate(self._zone.tolist()):
-            if not self._declared[p] and estimates[z] is None:
-                self._velocity[p] = 0.0
-                self._error[p] = 0.0
-        self.live = self._any_declared or self.estimator.active
-        if self.live:
-            filt.set_zone_motion(self._rows, self._velocity, self._error)
+    def bind(self, filt: SafetyFilter, contract: Any, dt: float) -> None:
+        """After ``filt`` was built for ``contract``'s current zones (``dt``: the control
+        period): find each zone's rows, estimate the velocities of zones that changed without
+        a declared one, and give the filter the moving rows' velocities."""
+        self.bind_rows(filt.barriers, contract.zone_specs(), lambda: zone_motion_of(contract),
+                       dt)
+        self._apply(filt, None)
+
+    def update(self, filt: SafetyFilter, contract: Any) -> None:
+        """Every control step while :attr:`live`: declared zones' rows to the zones' current
+        centres and velocities; estimates of zones that stopped dropped."""
+        centers = self.advance(zone_motion_of(contract) if self._any_declared else None)
+        self._apply(filt, centers)
+
+    def _apply(self, filt: SafetyFilter, centers: np.ndarray | None) -> None:
+        """The moving rows into ``filt`` (none left: its rows are those of still zones)."""
+        if self.rows.size and (self.live or centers is not None):
+            filt.set_zone_motion(self.rows, self.velocity, self.error, centers)
         else:
             filt.set_zone_motion(None)
+
+
+class BatchZoneFollower:
+    """A :class:`ZoneFollower` per system of a batched filter (the vector shell): rows are
+    :class:`~ssp_gym.safety.PerSystemBarrier` s whose member ``i`` is system ``i``'s barrier,
+    so each system's moving zones translate their own members and give the rows per-system
+    velocities (:class:`~ssp_gym.safety.motion.RowMotion` with ``(N, P, 3)`` arrays)."""
+
+    def __init__(self, n_systems: int, estimate: bool = True) -> None:
+        self.followers = [ZoneFollower(estimate) for _ in range(n_systems)]
+
+    @property
+    def live(self) -> bool:
+        """Whether some system's follower has work every step."""
+        return any(f.live for f in self.followers)
+
+    @property
+    def declares(self) -> bool:
+        """Whether some system has a zone that declares its motion."""
+        return any(f.declares for f in self.followers)
+
+    def reset(self, which: np.ndarray) -> None:
+        """New episodes in the systems of the mask ``which``."""
+        for i in np.flatnonzero(which):
+            self.followers[i].reset()
+
+    def tick(self, which: np.ndarray) -> None:
+        """A control step passed in the systems of the mask ``which``."""
+        for i in np.flatnonzero(which):
+            self.followers[i].tick()
+
+    def bind(self, which: np.ndarray, barriers: Sequence[Sequence[Any]],
+             specs: Sequence[Sequence[Mapping[str, Any]]], motion: Any, dt: float) -> None:
+        """Systems in ``which`` were rebuilt: ``barriers[i]`` (system ``i``'s rows in order) for
+        the zones ``specs[i]``; ``motion(i)`` gives system ``i``'s ``zone_motion_of``
+        arrays."""
+        for i in np.flatnonzero(which):
+            self.followers[i].bind_rows(barriers[i], specs[i], lambda i=i: motion(i), dt)
+
+    def update(self, single: SafetyFilter, motions: Sequence[Mapping[str, Any]] | None,
+               which: np.ndarray) -> None:
+        """Every step while :attr:`live`: the declared zones of the systems in the mask
+        ``which`` to their current centres and velocities (``motions[i]``: system ``i``'s
+        arrays, ``None`` when no zone declares a motion), then :meth:`apply`."""
+        for i, f in enumerate(self.followers):
+            if not (f.live and which[i]):
+                continue
+            centers = f.advance(None if motions is None else motions[i])
+            if centers is None:
+                continue
+            for p, row in enumerate(f.rows.tolist()):
+                single.barriers[row].move_members([i], centers[p:p + 1])
+        self.apply(single)
+
+    def apply(self, single: SafetyFilter) -> None:
+        """Every system's moving rows into the batched problem's ``single`` filter."""
+        rows = sorted({int(r) for f in self.followers for r in f.rows.tolist()})
+        if not rows:
+            single.set_zone_motion(None)
+            return
+        where = {r: p for p, r in enumerate(rows)}
+        shape = (len(self.followers), len(rows), 3)
+        velocity, error = np.zeros(shape), np.zeros(shape)
+        for i, f in enumerate(self.followers):
+            for p, row in enumerate(f.rows.tolist()):
+                velocity[i, where[row]] = f.velocity[p]
+                error[i, where[row]] = f.error[p]
+        single.set_zone_motion(rows, velocity, error)

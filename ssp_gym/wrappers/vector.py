@@ -24,7 +24,9 @@ system by :class:`~ssp_gym.safety.PerSystemBarrier` (row ``i`` of a batch evalua
 sub-env ``i``'s barrier), so one :class:`~ssp_gym.safety.SafetyFilter` configuration serves the
 whole batch; sub-envs with fewer rows than the others get always-satisfied padding rows. Before
 every step the sub-envs' ``zones_version`` are read, and the barriers of a sub-env whose zones
-changed (a reset, ``set_nogo``) are rebuilt. (In a ``SyncVectorEnv`` the filter keeps, per
+changed (a reset, ``set_nogo``) are rebuilt; zones that move by themselves, or through
+``set_nogo`` without a velocity, are followed every step (:mod:`ssp_gym.wrappers.moving_zones`,
+per sub-env). (In a ``SyncVectorEnv`` the filter keeps, per
 sub-env, the object ``get_attr`` finds the attribute on and reads it there: the same value,
 without walking the wrapper chain of every sub-env every step; in other vector envs, e.g. the
 worker processes of ``AsyncVectorEnv``, it asks ``get_attr``.)
@@ -69,7 +71,13 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import iterate
 
-from ssp_gym.safety import Barrier, BatchSafetyFilter, InactiveBarrier, PerSystemBarrier
+from ssp_gym.safety import (
+    Barrier,
+    BatchSafetyFilter,
+    InactiveBarrier,
+    PerSystemBarrier,
+    zone_motion_of,
+)
 from ssp_gym.wrappers.adapt import BoundAdapter
 from ssp_gym.wrappers.layer import (
     CHANGE_TOL,
@@ -77,6 +85,7 @@ from ssp_gym.wrappers.layer import (
     SAMPLED_DATA_MODES,
     build_safety_filter,
 )
+from ssp_gym.wrappers.moving_zones import BatchZoneFollower
 from ssp_gym.wrappers.plant import StateFn, resolve_plant
 from ssp_gym.wrappers.stats import EpisodeSafetyStats
 from ssp_gym.wrappers.zones import spatial_barriers
@@ -86,6 +95,16 @@ __all__ = ["VectorSafetyFilter"]
 #: The names of :class:`ssp_gym.safety.SafetyEnv` a sub-env must have for its zones to be used.
 _CONTRACT = ("zones_version", "zone_specs", "tool_point_offsets", "tool_point_geometry",
              "workspace_low", "workspace_high", "control_dt")
+
+
+class _Specs:
+    """A sub-env's zone specs where :func:`~ssp_gym.safety.zone_motion_of` wants an env."""
+
+    def __init__(self, specs: list[dict[str, Any]]) -> None:
+        self.specs = specs
+
+    def zone_specs(self) -> list[dict[str, Any]]:
+        return self.specs
 
 
 def _attr_owner(env: gym.Env, name: str) -> Any:
@@ -254,6 +273,10 @@ class VectorSafetyFilter(VectorWrapper):
         self._braking = np.zeros(n, dtype=bool)
         self._warned = np.zeros(n, dtype=bool)
         self._stats = [EpisodeSafetyStats() for _ in range(n)]
+        #: Keeps every sub-env's zone rows on its moving zones (ssp_gym.wrappers.moving_zones).
+        self.zone_follower = BatchZoneFollower(n)
+        self._zone_specs: list[list[dict[str, Any]]] = [[] for _ in range(n)]
+        self._has_zone_motion = self.has_contract and self._has("zone_motion")
 
     # ------------------------------------------------------------------ sub-env attributes
     def _has(self, name: str) -> bool:
@@ -284,6 +307,7 @@ class VectorSafetyFilter(VectorWrapper):
             offsets = self.env.call("tool_point_offsets")
         out: dict[int, list[Barrier]] = {}
         for i in idx:
+            self._zone_specs[i] = list(specs[i])
             geometry = self._geometry[i]
             out[int(i)] = spatial_barriers(
                 specs[i], geometry=geometry,
@@ -331,6 +355,19 @@ class VectorSafetyFilter(VectorWrapper):
                 gamma=self.gamma, robust=self.robust, sampled_data=self.sampled_data,
                 curvature=self.curvature, solver=self.solver)
         self._counts = counts
+        if self.has_contract:  # moving zones: velocities and estimates of the rebuilt rows
+            self.zone_follower.bind(which, self._per_env, self._zone_specs, self._zone_motion,
+                                    self.plant.dt)
+            self.zone_follower.apply(self._batch.single)
+
+    def _zone_motion(self, i: int | None = None) -> Any:
+        """Sub-env ``i``'s ``zone_motion_of`` arrays (every sub-env's, as a list, for
+        ``i=None``); from its zone specs when the sub-envs have no ``zone_motion``."""
+        if self._has_zone_motion:
+            every = self.env.call("zone_motion")
+        else:
+            every = [zone_motion_of(_Specs(sp)) for sp in self.env.call("zone_specs")]
+        return list(every) if i is None else every[i]
 
     def _start_episodes(self, which: np.ndarray) -> None:
         """New episodes in ``which``: fresh statistics, barriers, and the unsafe-start check."""
@@ -339,6 +376,7 @@ class VectorSafetyFilter(VectorWrapper):
         for i in np.flatnonzero(which):
             self._stats[i].reset()
         self._warned[which] = False
+        self.zone_follower.reset(which)
         self._refresh(which)
         values = self._spatial_values(self._states(self._obs))
         inside = which & (values.min(axis=1) < 0)
@@ -462,6 +500,14 @@ class VectorSafetyFilter(VectorWrapper):
         obs, reward, terminated, truncated, info = self.env.step(
             applied.astype(self.single_action_space.dtype))
         self._obs = obs
+        follower = self.zone_follower
+        kept = ~skipped  # (sub-envs reset in this step get their zones in _start_episodes)
+        if self.autoreset_mode == AutoresetMode.SAME_STEP:
+            kept &= ~np.logical_or(terminated, truncated)
+        follower.tick(kept)
+        if follower.live:  # moving zones: their rows to where they are now
+            follower.update(self._batch.single, self._zone_motion() if follower.declares else None,
+                            kept)
 
         real = np.arange(len(self._batch.single.barriers))[None, :] < self._counts[:, None]
         spatial = real & ~self._batch.single.behavioural[None, :]

@@ -199,3 +199,83 @@ def test_estimator_bound_and_expiry() -> None:
     assert not est.expire(0.5 + EXPIRY_FACTOR * 0.1 - 1e-6)
     assert est.expire(0.5 + EXPIRY_FACTOR * 0.1 + 1e-6) and not est.active
     assert est.estimates() == [None]
+
+
+_MOVING = [
+    {"type": "sphere", "center": [0.0, 0.02, 0.03], "radius": 0.006,
+     "motion": {"amplitude": [0.012, 0.0, 0.004], "period": 2.0}},
+    {"type": "cylinder", "center": [0.02, -0.02, 0.02], "axis": [0, 0, 1], "radius": 0.004,
+     "length": 0.03, "velocity": [-0.01, 0.005, 0.0]},
+]
+
+
+@pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
+def test_batched_filter_follows_moving_zones_as_the_per_env_wrapper(mode: str) -> None:
+    from functools import partial
+
+    from ssp_gym.wrappers.vector import VectorSafetyFilter
+
+    kw = {"num_envs": 2, "vectorization_mode": "sync", "vector_kwargs": {"autoreset_mode": mode},
+          "nogo": _MOVING, "max_episode_steps": 10}
+    plain = {"escape_deadlock": False, "adapt_bounds": False}
+    ref = gym.make_vec("SSP/NeedleReach-v0", wrappers=[partial(SafetyFilterWrapper, **plain)],
+                       **kw)
+    envs = VectorSafetyFilter(gym.make_vec("SSP/NeedleReach-v0", **kw), adapt_bounds=False)
+    try:
+        ref.reset(seed=4)
+        obs, _ = envs.reset(seed=4)
+        worst, hits, moving = 0.0, 0, 0
+        for _ in range(25):
+            act = np.zeros((2, 5))
+            for i, zones in enumerate(envs.get_attr("zones")):
+                d = zones[0].center - obs["observation"][i, :3]  # at the breathing sphere
+                act[i, :3] = d / (np.abs(d).max() + 1e-12)
+            _, _, _, _, info_r = ref.step(act)
+            obs, _, _, _, info = envs.step(act)
+            live = info["safety"]["status"] != "autoreset"
+            hits += int(np.sum(info["collision"][live]))
+            if "safety" in info_r and live.any():
+                m = info_r["_safety"] & live
+                worst = max(worst, float(np.abs(info_r["safety"]["action"][m]
+                                                - info["safety"]["action"][m]).max()))
+            moving += envs.safety_filter.single.motion is not None
+        assert hits == 0
+        assert worst < 1e-6, worst
+        assert moving >= 20  # the rows carried the zones' motion
+    finally:
+        ref.close()
+        envs.close()
+
+
+def test_batched_filter_estimates_zones_moved_by_set_nogo() -> None:
+    from ssp_gym.wrappers.vector import VectorSafetyFilter
+
+    envs = VectorSafetyFilter(gym.make_vec("SSP/NeedleReach-v0", num_envs=2,
+                                           vectorization_mode="sync", nogo="sphere"))
+    try:
+        obs, _ = envs.reset(seed=0)
+        subs = [e.unwrapped for e in envs.unwrapped.envs]
+        specs, dirs = [], []
+        for i, base in enumerate(subs):
+            tip = obs["observation"][i, :3].copy()
+            spec, d = _zone_beside(tip, "sphere", gap=0.010)
+            spec = {k: v for k, v in spec.items() if k != "velocity"}
+            base.set_nogo(spec)
+            specs.append(spec)
+            dirs.append(d)
+        hits = 0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            for _ in range(14):
+                _, _, _, _, info = envs.step(np.zeros((2, 5)))
+                hits += int(np.sum(info["collision"]))
+                for base, spec, d in zip(subs, specs, dirs):
+                    spec["center"] = (np.asarray(spec["center"]) + 0.002 * d).tolist()
+                    base.set_nogo([spec])
+        assert hits == 0
+        motion = envs.safety_filter.single.motion
+        assert motion is not None and motion.per_system
+        np.testing.assert_allclose(np.abs(motion.velocity).max(axis=(1, 2)), 0.02 * np.abs(
+            np.asarray(dirs)).max(axis=1), rtol=1e-6)
+    finally:
+        envs.close()
