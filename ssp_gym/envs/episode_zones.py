@@ -11,11 +11,13 @@ path it took before zones could move.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
+from ssp_gym.envs.motion import LinearMotion, PeriodicMotion
 from ssp_gym.envs.tool import zone_margins
 from ssp_gym.envs.zones import Zone
 
@@ -39,6 +41,23 @@ class EpisodeZones:
         self.moving = [i for i, z in enumerate(self.anchored) if z.moves]
         self._snapshot: tuple[float, list[Zone]] | None = None
         self._still_motion: dict[str, Any] | None = None
+        if self.moving:  # every zone's motion as arrays, for motion() (one numpy pass)
+            z = len(self.anchored)
+            self._c0 = np.array([zone.center for zone in self.anchored]).reshape(z, 3)
+            self._lin = np.zeros((z, 3))
+            self._amp = np.zeros((z, 3))
+            self._omega = np.zeros((z, 1))
+            self._phase = np.zeros((z, 1))
+            self._sinphi = np.zeros((z, 1))
+            for i, zone in enumerate(self.anchored):
+                m = zone.motion
+                if isinstance(m, LinearMotion):
+                    self._lin[i] = m.velocity
+                elif isinstance(m, PeriodicMotion):
+                    self._amp[i], self._omega[i], self._phase[i] = m.amplitude, m.omega, m.phase
+                    self._sinphi[i] = math.sin(m.phase)  # as PeriodicMotion computes it
+            self._acc = np.array([zone.acceleration_bound for zone in self.anchored])
+            self._acc.setflags(write=False)
 
     def __len__(self) -> int:
         return len(self.anchored)
@@ -91,11 +110,12 @@ class EpisodeZones:
                 cached = self._still_motion = arrays
             return {"time": float(t), **cached}
         tau = t - self.t0
+        arg = self._omega * tau + self._phase
         return {
             "time": float(t),
-            "center": np.array([z.center_at(tau) for z in self.anchored]),
-            "velocity": np.array([z.velocity_at(tau) for z in self.anchored]),
-            "acceleration": np.array([z.acceleration_bound for z in self.anchored]),
+            "center": self._c0 + self._lin * tau + self._amp * (np.sin(arg) - self._sinphi),
+            "velocity": self._lin + (self._amp * self._omega) * np.cos(arg),
+            "acceleration": self._acc,
         }
 
 

@@ -296,7 +296,7 @@ class SafetyFilter:
             e_sdot_l1=self.e_sdot_l1,
         )
         if self.motion is not None:  # zones that move: the rows' time derivative
-            h[:, self.motion.rows] += self.motion.rates_batch(s, grad)
+            h[:, self.motion.rows] += self.motion.rates_batch(s, grad, hess, self.e_s)
         if self.gain_max != 1.0:
             h = gain_robust_h(h, self.gain_max)
         return gm, h, b
@@ -422,7 +422,7 @@ class SafetyFilter:
             builder = self._row_builder(n)
         gm, h = builder(b, grad, hess, f, g, df, dg, hg)
         if self.motion is not None:  # zones that move: the rows' time derivative
-            h[self.motion.rows] += self.motion.rates(s, grad)
+            h[self.motion.rows] += self.motion.rates(s, grad, hess, self.e_s)
         if self.gain_max != 1.0:
             h = gain_robust_h(h, self.gain_max)
         # rows are normalised, G_i / ||G_i||; the violation of the clipped nominal is computed

@@ -15,9 +15,16 @@ of the row ``G a <= h``:
 
     ``h += (d b / d c) . v - |d b / d c|^T e_v``.
 
-``G`` does not change. For a sphere ``b = ||x - c||^2 - r^2`` the term is ``-2 (x - c) . v``: a
-zone approaching the state lowers ``h``, and the action must then move the state away at least
-as fast along the normal; a zone moving away relaxes the row. With an uncertain velocity the
+``G`` does not change. With a state error ``e_s`` (the true state within ``[s - e_s, s +
+e_s]``) the term is bounded over that box to first order, as the other terms of the row
+(:mod:`ssp_gym.safety.cbf`, point 2): its gradient in the state is ``-H v`` for ``d b / d c =
+-grad b`` (``H`` the barrier's Hessian), so ``(|H v| + |H| e_v)^T e_s`` is subtracted too (the
+barrier's own Hessian stands in for the shaft points' ``H J``, which differs from it by the
+shaft map's small curvature).
+
+For a sphere ``b = ||x - c||^2 - r^2`` the term is ``-2 (x - c) . v``: a zone approaching the
+state lowers ``h``, and the action must then move the state away at least as fast along the
+normal; a zone moving away relaxes the row. With an uncertain velocity the
 error term only ever tightens it.
 
 **Sampled data.** The action is held for one control period ``dt``. In the safety layer's
@@ -57,6 +64,7 @@ without this module (no added term, no added work).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -153,13 +161,14 @@ class RowMotion:
         copied into the arrays the rows read."""
         v = np.asarray(velocity, dtype=np.float64)
         shape = self.velocity.shape
-        if v.shape != shape or not np.all(np.isfinite(v)):
+        # (a finite sum: every entry finite; cheaper than isfinite on every step)
+        if v.shape != shape or not math.isfinite(float(v.sum())):
             raise ValueError(f"velocity must be finite with shape {shape}, got {v.shape}")
         if velocity_error is None:
             self.velocity_error[...] = 0.0
         else:
             e = np.asarray(velocity_error, dtype=np.float64)
-            if e.shape != shape or not np.all(np.isfinite(e)) or np.any(e < 0):
+            if e.shape != shape or not math.isfinite(float(e.sum())) or (e.size and e.min() < 0):
                 raise ValueError(
                     f"velocity_error must be finite, >= 0, with shape {shape}, got {e.shape}")
             self.velocity_error[...] = e
@@ -175,20 +184,46 @@ class RowMotion:
             dc[p] = bar.center_gradient(s[sl], grad[self.rows[p], sl])
         return dc
 
-    def rates(self, s: np.ndarray, grad: np.ndarray) -> np.ndarray:
+    def _slice_cols(self, m: np.ndarray) -> np.ndarray:
+        """The moving rows' columns of their own state slice: ``m (..., P, n, n)`` to
+        ``(..., P, n, 3)``."""
+        if self._common is not None:
+            return m[..., self._common]
+        idx = np.broadcast_to(self._cols[:, None, :], m.shape[:-1] + (3,))
+        return np.take_along_axis(m, idx, axis=-1)
+
+    def _box_term(self, hess: np.ndarray, e_s: np.ndarray, v: np.ndarray,
+                  e: np.ndarray) -> np.ndarray:
+        """``(|H v| + |H| e_v)^T e_s`` per moving row (module docstring): ``hess (..., P, n,
+        n)`` the rows' Hessians, ``v``, ``e`` ``(..., P, 3)``."""
+        hs = self._slice_cols(hess)
+        sens = np.abs(np.einsum("...jk,...k->...j", hs, v))
+        sens += np.einsum("...jk,...k->...j", np.abs(hs), e)
+        return sens @ e_s
+
+    def rates(self, s: np.ndarray, grad: np.ndarray, hess: np.ndarray | None = None,
+              e_s: np.ndarray | None = None) -> np.ndarray:
         """``(P,)`` the term ``(d b / d c) . v - |d b / d c|^T e_v`` of every moving row at the
-        state ``s`` ``(n,)``, gradients ``grad`` ``(r, n)`` (module docstring)."""
+        state ``s`` ``(n,)``, gradients ``grad`` ``(r, n)``; with the Hessians ``hess`` ``(r, n,
+        n)`` and a state error ``e_s`` ``(n,)``, less its change over the state box (module
+        docstring)."""
         if self.per_system:
             raise ValueError("per-system velocities: use rates_batch on the whole batch")
         dc = self.center_gradients(s, grad)
-        return np.einsum("pi,pi->p", dc, self.velocity) - np.einsum(
+        out = np.einsum("pi,pi->p", dc, self.velocity) - np.einsum(
             "pi,pi->p", np.abs(dc), self.velocity_error)
+        if hess is not None and e_s is not None:
+            out -= self._box_term(hess[self.rows], e_s, self.velocity, self.velocity_error)
+        return out
 
-    def rates_batch(self, s: np.ndarray, grad: np.ndarray) -> np.ndarray:
-        """:meth:`rates` for a batch of states ``s`` ``(N, n)``, gradients ``(N, r, n)``:
-        ``(N, P)`` (per system's velocities when :attr:`per_system`, else the same ones)."""
+    def rates_batch(self, s: np.ndarray, grad: np.ndarray, hess: np.ndarray | None = None,
+                    e_s: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`rates` for a batch of states ``s`` ``(N, n)``, gradients ``(N, r, n)``,
+        Hessians ``(N, r, n, n)``: ``(N, P)`` (per system's velocities when
+        :attr:`per_system`, else the same ones)."""
         if not self.per_system:
-            return np.stack([self.rates(s[i], grad[i]) for i in range(s.shape[0])])
+            return np.stack([self.rates(s[i], grad[i], None if hess is None else hess[i], e_s)
+                             for i in range(s.shape[0])])
         if s.shape[0] != self.velocity.shape[0]:
             raise ValueError(f"per-system velocities of {self.velocity.shape[0]} systems, got "
                              f"a batch of {s.shape[0]}")
@@ -200,8 +235,11 @@ class RowMotion:
                 dc[i, p] = bar.center_gradient(s[i, sl], grad[i, self.rows[p], sl])
         for p, bar, sl in self._systems:
             dc[:, p] = bar.center_gradients(s[:, sl], grad[:, self.rows[p], sl])
-        return np.einsum("npi,npi->np", dc, self.velocity) - np.einsum(
+        out = np.einsum("npi,npi->np", dc, self.velocity) - np.einsum(
             "npi,npi->np", np.abs(dc), self.velocity_error)
+        if hess is not None and e_s is not None:
+            out -= self._box_term(hess[:, self.rows], e_s, self.velocity, self.velocity_error)
+        return out
 
 
 def update_row_motion(filt: Any, rows: Sequence[int] | None, velocity: np.ndarray | None,
@@ -216,7 +254,7 @@ def update_row_motion(filt: Any, rows: Sequence[int] | None, velocity: np.ndarra
     if rows is None:
         return None
     motion = filt.motion
-    if motion is None or not np.array_equal(motion.rows, rows):
+    if motion is None or not (rows is motion.rows or np.array_equal(motion.rows, rows)):
         if filt.dt > 0:
             raise ValueError(
                 "moving zones need the continuous-time rows (dt = 0: the safety layer's "
@@ -231,7 +269,7 @@ def update_row_motion(filt: Any, rows: Sequence[int] | None, velocity: np.ndarra
         if motion.per_system:
             raise ValueError("per-system rows are moved with PerSystemBarrier.move_members")
         c = np.asarray(centers, dtype=np.float64)
-        if c.shape != motion.velocity.shape or not np.all(np.isfinite(c)):
+        if c.shape != motion.velocity.shape or not math.isfinite(float(c.sum())):
             raise ValueError(f"centers must be finite with shape {motion.velocity.shape}, got "
                              f"{c.shape}")
         filt.point_evaluator.move_centers(motion.rows.tolist(), c)

@@ -134,32 +134,41 @@ class PointEvaluator:
                           for p, r in enumerate(rows.tolist())}
         self._stacked_rows = {int(r): g for g, grp in enumerate(self._groups)
                               for r in np.atleast_1d(np.arange(len(self.barriers))[grp[2]])}
+        self._move_plans: dict[tuple[int, ...], tuple[list, list[int]]] = {}
 
     def move_centers(self, rows: Sequence[int], centers: np.ndarray) -> None:
         """Translate barriers ``rows`` to the zone centres ``centers`` ``(P, 3)``
         (:meth:`Barrier.set_zone_center`) and update the plan's copies of their parameters;
         the next :meth:`evaluate` is computed afresh (:attr:`key` is cleared)."""
-        jit: dict[int, tuple[list[int], list[int]]] = {}
-        restack: set[int] = set()
+        key = tuple(rows)
+        plan = self._move_plans.get(key)
+        if plan is None:  # where the copies of these rows live (once per set of rows)
+            jit: dict[int, tuple[list[int], list[int]]] = {}
+            restack: set[int] = set()
+            for p, row in enumerate(rows):
+                where = self._jit_rows.get(row)
+                if where is not None:
+                    pos, idx = jit.setdefault(where[0], ([], []))
+                    pos.append(where[1])
+                    idx.append(p)
+                elif row in self._stacked_rows:
+                    restack.add(self._stacked_rows[row])
+            plan = self._move_plans[key] = (
+                [(g, np.asarray(pos), np.asarray(idx)) for g, (pos, idx) in jit.items()],
+                sorted(restack))
         for p, row in enumerate(rows):
             self.barriers[row].set_zone_center(centers[p])
-            where = self._jit_rows.get(row)
-            if where is not None:
-                pos, idx = jit.setdefault(where[0], ([], []))
-                pos.append(where[1])
-                idx.append(p)
-            elif row in self._stacked_rows:
-                restack.add(self._stacked_rows[row])
-        for g, (pos, idx) in jit.items():
-            kernels.set_centers(self._jit_groups[g][2], np.asarray(pos), centers[idx])
-        for g in restack:  # stacked copies are made again from the moved barriers
-            stacked, sl, rsl, gix, hix = self._groups[g]
+        for g, pos, idx in plan[0]:
+            kernels.set_centers(self._jit_groups[g][2], pos, centers[idx])
+        for g in plan[1]:  # stacked copies are made again from the moved barriers
+            _, sl, rsl, gix, hix = self._groups[g]
             members = [self.barriers[int(r)] for r in np.arange(len(self.barriers))[rsl]]
-            self._groups[g] = (type(members[0]).stack(members), sl, rsl, gix, hix)
+            stacked = type(members[0]).stack(members)
+            self._groups[g] = (stacked, sl, rsl, gix, hix)
             for buf in self._bufs.values():
-                buf[2][hix] = self._groups[g][0].hessian
-                if self._groups[g][0].gradient is not None:
-                    buf[1][gix] = self._groups[g][0].gradient
+                buf[2][hix] = stacked.hessian
+                if stacked.gradient is not None:
+                    buf[1][gix] = stacked.gradient
         self.key = None
 
     def plan(self) -> dict[str, int]:

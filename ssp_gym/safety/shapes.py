@@ -386,7 +386,7 @@ class Cylinder(Barrier):
     def set_zone_center(self, center: np.ndarray) -> None:
         """Move the cylinder to ``center`` (the caller checked it: finite, 3 entries)."""
         self.center = np.array(center, dtype=np.float64)
-        self._center_t = tuple(float(v) for v in self.center)
+        self._center_t = tuple(self.center.tolist())
 
     def jit_point_params(self) -> tuple[int, np.ndarray] | None:
         """Kind and parameter row of the compiled point kernel (:mod:`ssp_gym.kernels`),

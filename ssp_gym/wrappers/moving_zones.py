@@ -62,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from ssp_gym.safety import SafetyFilter, zone_motion_of
+from ssp_gym.safety import MovingZonesEnv, SafetyFilter, zone_motion_of
 from ssp_gym.safety.motion import sampled_velocity_error
 
 __all__ = [
@@ -245,6 +245,8 @@ class ZoneFollower:
         self._declared = np.zeros(0, dtype=bool)  # per moving row: the zone declares its motion
         self._n_zones = 0
         self._any_declared = False
+        self._centers = np.zeros((0, 3))  # the moving rows' zone centres now
+        self._motion_of: Any = None  # the bound contract's zone_motion (or its default)
 
     @property
     def time(self) -> float:
@@ -304,8 +306,13 @@ class ZoneFollower:
         self._offset = np.asarray(offsets, dtype=np.float64).reshape(-1, 3)
         self._declared = np.asarray(flags, dtype=bool)
         self._any_declared = bool(self._declared.any())
+        # the declared rows as a slice when they are all of them (cheaper indexing every step)
+        self._declared_sel = slice(None) if self._declared.all() else self._declared
+        self._declared_zone = self._zone[self._declared]
         self.velocity = np.asarray(vel, dtype=np.float64).reshape(-1, 3)
         self.error = np.asarray(err, dtype=np.float64).reshape(-1, 3)
+        self._centers = np.array([barriers[r].zone_center() for r in rows],
+                                 dtype=np.float64).reshape(-1, 3)
         self.live = self._any_declared or self.estimator.active
 
     def advance(self, motion: Mapping[str, np.ndarray] | None) -> np.ndarray | None:
@@ -328,26 +335,28 @@ class ZoneFollower:
                 f"the env reports {center.shape[0]} zones but the filter was built for "
                 f"{self._n_zones} without zones_version changing: an env must increase "
                 "zones_version whenever it replaces its zones (ssp_gym.safety.SafetyEnv)")
-        sel = self._declared
-        zone = self._zone[sel]
+        sel = self._declared_sel
+        zone = self._declared_zone
         self.velocity[sel] = motion["velocity"][zone]
-        self.error[sel] = sampled_velocity_error(motion["acceleration"][zone], self.dt)
-        centers = np.array([self._barriers[r].zone_center() for r in self.rows.tolist()])
-        centers[sel] = center[zone] + self._offset[sel]
-        return centers
+        # the env's acceleration bounds are >= 0 by construction: a_max dt / 2 directly
+        self.error[sel] = (0.5 * self.dt) * motion["acceleration"][zone]
+        self._centers[sel] = center[zone] + self._offset[sel]
+        return self._centers
 
     def bind(self, filt: SafetyFilter, contract: Any, dt: float) -> None:
         """After ``filt`` was built for ``contract``'s current zones (``dt``: the control
         period): find each zone's rows, estimate the velocities of zones that changed without
         a declared one, and give the filter the moving rows' velocities."""
-        self.bind_rows(filt.barriers, contract.zone_specs(), lambda: zone_motion_of(contract),
-                       dt)
+        self._motion_of = (contract.zone_motion if isinstance(contract, MovingZonesEnv)
+                           else lambda: zone_motion_of(contract))  # (one protocol check)
+        self.bind_rows(filt.barriers, contract.zone_specs(), self._motion_of, dt)
         self._apply(filt, None)
 
     def update(self, filt: SafetyFilter, contract: Any) -> None:
         """Every control step while :attr:`live`: declared zones' rows to the zones' current
-        centres and velocities; estimates of zones that stopped dropped."""
-        centers = self.advance(zone_motion_of(contract) if self._any_declared else None)
+        centres and velocities; estimates of zones that stopped dropped (``contract``: the env
+        :meth:`bind` read)."""
+        centers = self.advance(self._motion_of() if self._any_declared else None)
         self._apply(filt, centers)
 
     def _apply(self, filt: SafetyFilter, centers: np.ndarray | None) -> None:

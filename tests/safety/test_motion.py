@@ -179,3 +179,20 @@ def test_zone_motion_of_an_env_without_zone_motion() -> None:
     np.testing.assert_allclose(m["velocity"], [[0, 0.01, 0], [0, 0, 0]])
     np.testing.assert_allclose(m["acceleration"][1], [0, 0, 0.004 * np.pi**2])
     assert np.isnan(m["time"])
+
+
+def test_state_error_box_lowers_the_moving_rows_by_their_change_over_it() -> None:
+    c, v, e_v = np.array([0.2, 0.0, 0.0]), np.array([-0.3, 0.1, 0.0]), np.array([0.0, 0.02, 0.0])
+    x = np.array([0.05, 0.01, 0.0])
+    e_s = np.array([0.002, 0.001, 0.003])
+    bar = Sphere(c, 0.1)
+    motion = RowMotion([bar], [0], v[None], e_v[None])
+    grad, hess = bar.gradient(x)[None], bar.hessian(x)[None]
+    plain = float(motion.rates(x, grad)[0])
+    boxed = float(motion.rates(x, grad, hess, e_s)[0])
+    # sphere: H = 2 I, so the change over the box is (2 |v| + 2 e_v)^T e_s (exact: affine in x)
+    assert boxed == pytest.approx(plain - (2 * np.abs(v) + 2 * e_v) @ e_s)
+    worst = min(float(RowMotion([Sphere(c, 0.1)], [0], v[None], e_v[None]).rates(
+        y, Sphere(c, 0.1).gradient(y)[None])[0])
+        for y in x + e_s * np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T)
+    assert boxed <= worst + 1e-15
