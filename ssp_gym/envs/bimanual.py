@@ -81,6 +81,7 @@ from gymnasium import spaces
 from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs import scene
 from ssp_gym.envs.arm import PSMArm
+from ssp_gym.envs.episode_zones import substep_times
 from ssp_gym.envs.psm_env import OBS_BOUND, ZONE_CLEARANCE, PSMEnv
 from ssp_gym.envs.render import CAMERA_TARGET, Camera
 from ssp_gym.envs.tool import (
@@ -89,7 +90,7 @@ from ssp_gym.envs.tool import (
     tool_points_from_frames,
     zone_margins,
 )
-from ssp_gym.envs.zones import draw_zones, validate_zones
+from ssp_gym.envs.zones import draw_zones, move_drawn_zones, validate_zones
 from ssp_gym.safety.capsules import capsule_margin_values
 from ssp_gym.validation import check_real
 
@@ -341,15 +342,21 @@ class BimanualPSMEnv(PSMEnv):
         carrier = self._carrier
         n = self.physics_substeps
         frames = np.empty((n, self.n_arms, 10))
+        times = substep_times(self._substeps_done, n, self.physics_dt)
+        zone_set = self._zone_set  # moving zones: placed (and drawn) at every substep's time
+        drawn = zone_set.centers(times) if zone_set.moving and self._zone_bodies else None
         for k in range(n):
             p.stepSimulation(physicsClientId=self._client)
+            if drawn is not None:
+                move_drawn_zones(self._zone_bodies, zone_set.anchored, drawn[:, k], self._client)
             for i, arm in enumerate(self.arms):
                 row, wrist = arm.link_frames()
                 frames[k, i] = row
                 if i == carrier:
                     arm.carry(wrist)
+        self._substeps_done += n
         points = tool_points_from_frames(frames.reshape(-1, 10)).reshape(n, self.n_arms, 5, 3)
-        report = self._margins(points, exempt)
+        report = self._margins(points, exempt, times)
         self._read_state()
         self._update_grasps(a)
         self._after_step()
@@ -361,10 +368,16 @@ class BimanualPSMEnv(PSMEnv):
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
         return obs, reward, bool(collision and self.terminate_on_collision), False, info
 
-    def _margins(self, points: np.ndarray, exempt: bool) -> dict[str, Any]:
-        """Zone and instrument margins of tool points ``(n, 2, 5, 3)`` (``n`` substeps)."""
-        arm_margins = [zone_margins(self.zones, points[:, i].reshape(-1, 3))
-                       for i in range(self.n_arms)]
+    def _margins(self, points: np.ndarray, exempt: bool,
+                 times: np.ndarray | None = None) -> dict[str, Any]:
+        """Zone and instrument margins of tool points ``(n, 2, 5, 3)`` (``n`` substeps, at the
+        episode ``times`` ``(n,)``: where moving zones are then; default: the zones now)."""
+        if times is None:
+            arm_margins = [zone_margins(self.zones, points[:, i].reshape(-1, 3))
+                           for i in range(self.n_arms)]
+        else:
+            arm_margins = [self._zone_set.margins(points[:, i].reshape(-1, 3), times)
+                           for i in range(self.n_arms)]
         chains = self._chains(points)
         values = capsule_margin_values(chains[:, 0], INSTRUMENT_RADII, chains[:, 1],
                                        INSTRUMENT_RADII, self.instrument_clearance,

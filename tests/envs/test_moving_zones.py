@@ -230,3 +230,21 @@ def test_speed_limit_is_the_documented_one() -> None:
     ok = {"type": "sphere", "center": [0, 0, 0], "radius": 0.01,
           "velocity": [MAX_ZONE_SPEED * 0.999, 0.0, 0.0]}
     assert zone_from_dict(ok).moves
+
+
+def test_two_arm_env_moves_zones_and_checks_both_arms_at_substeps() -> None:
+    env = gym.make("SSP/NeedleRegrasp-v0")
+    try:
+        env.reset(seed=2)
+        u = env.unwrapped
+        tip2 = u.tool_points()[1, 2]
+        start, end = tip2 + [0.006, 0.0, 0.0], tip2 - [0.006, 0.0, 0.0]
+        v = (end - start) / u.control_dt
+        u.set_nogo({"type": "sphere", "center": start.tolist(), "radius": 0.003,
+                    "velocity": v.tolist()})
+        _, _, _, _, info = env.step(np.zeros(10))
+        assert info["zone_collision"] and info["collision"]
+        np.testing.assert_allclose(u.zone_specs()[0]["center"], end, atol=1e-12)
+        assert u.zone_motion()["time"] == pytest.approx(u.control_dt)
+    finally:
+        env.close()
