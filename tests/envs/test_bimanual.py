@@ -312,7 +312,9 @@ def test_every_nogo_form_and_vector_envs() -> None:
     try:
         env.reset(seed=0)
         specs = env.unwrapped.zone_specs()
-        assert [z["type"] for z in specs] == ["cylinder", "sphere"] and specs[1] == corner
+        still = {"velocity": [0.0, 0.0, 0.0]}  # every reported spec has its velocity
+        assert [z["type"] for z in specs] == ["cylinder", "sphere"]
+        assert specs[1] == {**corner, **still}
     finally:
         env.close()
     envs = gym.make_vec("SSP/BiPegTransfer-v0", num_envs=2, vectorization_mode="sync",

@@ -279,3 +279,12 @@ def test_batched_filter_estimates_zones_moved_by_set_nogo() -> None:
             np.asarray(dirs)).max(axis=1), rtol=1e-6)
     finally:
         envs.close()
+
+
+def test_drift_box_with_a_moving_zone_is_refused_clearly() -> None:
+    env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo={
+        "type": "sphere", "center": [0.0, 0.0, 0.02], "radius": 0.005,
+        "velocity": [0.0, 0.01, 0.0]}), sampled_data="drift_box", gamma=5.0)
+    with pytest.raises(ValueError, match="drift box"):
+        env.reset(seed=0)
+    env.close()
