@@ -19,7 +19,8 @@ filter that treats zones as still between steps does), to show what the term pre
 ``--overhead`` adds the filter's median per-step overhead (wrapper step minus env step) with the
 default zone still and breathing.
 
-Run: ``python benchmarks/bench_moving_zones.py [--seeds 8] [--baseline] [--overhead]``
+Run: ``python benchmarks/bench_moving_zones.py [--seeds 8] [--baseline] [--overhead]
+[--scenarios approach] [--speeds 3 4]``
 """
 
 from __future__ import annotations
@@ -141,11 +142,14 @@ def main() -> None:
     p.add_argument("--episode-steps", type=int, default=100)
     p.add_argument("--speeds", type=float, nargs="+", default=[1.0, 2.0, 2.5],
                    help="mm per control step of the approach scenarios")
+    p.add_argument("--scenarios", nargs="*", default=["approach", "set_nogo", "breathing"],
+                   choices=["approach", "set_nogo", "breathing"])
     p.add_argument("--baseline", action="store_true")
     p.add_argument("--overhead", action="store_true")
     args = p.parse_args()
     rows = [("approach", s, args.approach_steps) for s in args.speeds]
     rows += [("set_nogo", 2.0, args.approach_steps + 2), ("breathing", 0.0, args.episode_steps)]
+    rows = [r for r in rows if r[0] in args.scenarios]
     print(f"{'scenario':<16}{'shape':<10}{'filter':<10}{'episodes':>9}{'coll. steps':>12}"
           f"{'coll. eps':>10}{'violated':>9}{'fallback':>9}{'success':>8}")
     for scenario, speed, steps in rows:
