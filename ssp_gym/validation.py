@@ -35,14 +35,17 @@ ValueError: control_dt must be in (0, 0.2], got 0.3: the physics step...
 
 from __future__ import annotations
 
+import ast
 import math
 import numbers
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, TypeVar
 
 import numpy as np
 
 __all__ = [
+    "MissingDependencyError",
+    "check_annotated",
     "check_bool",
     "check_choice",
     "check_index_list",
@@ -54,6 +57,12 @@ __all__ = [
 ]
 
 T = TypeVar("T")
+
+
+class MissingDependencyError(ImportError):
+    """A parameter asks for a feature whose optional package is not installed (``backend=
+    "ray"`` without Ray); the message names the package and how to install it. The command
+    line reports it as a user error (one line, exit status 2)."""
 
 
 def describe(value: Any) -> str:
@@ -197,3 +206,116 @@ def check_index_list(name: str, value: Any, *, size: int | None = None,
     if unique and np.unique(out).size != out.size:
         raise ValueError(f"{name} entries must be distinct, got {out.tolist()}")
     return out
+
+
+# ------------------------------------------------------------------ checks from type hints
+#: Checkers of the scalar hints :func:`check_annotated` understands.
+_SCALARS: dict[str, Callable[[str, Any], Any]] = {
+    "int": check_int,
+    "float": check_real,
+    "bool": check_bool,
+}
+_SEQUENCES = ("tuple[", "Sequence[", "list[")
+_CHECKERS: dict[str, Callable[[str, Any], Any] | None] = {}
+
+
+def _check_str(name: str, value: Any) -> str:
+    if not isinstance(value, str):
+        raise TypeError(f"{name} must be a string, got {describe(value)}")
+    return value
+
+
+def _split_union(text: str) -> list[str]:
+    """``"int | None"`` -> ``["int", "None"]`` (``|`` inside brackets kept)."""
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        depth += ch == "["
+        depth -= ch == "]"
+        if ch == "|" and depth == 0:
+            parts.append(text[start:i].strip())
+            start = i + 1
+    parts.append(text[start:].strip())
+    return parts
+
+
+def _part_checker(part: str) -> Callable[[str, Any], Any] | None:
+    part = part.removeprefix("typing.")
+    if part in _SCALARS:
+        return _SCALARS[part]
+    if part == "str":
+        return _check_str
+    if part.startswith("Literal[") and part.endswith("]"):
+        try:
+            options = ast.literal_eval(f"({part[len('Literal['):-1]},)")
+        except (ValueError, SyntaxError):
+            return None
+        return lambda name, value: check_choice(name, value, options)
+    for prefix in _SEQUENCES:
+        if part.startswith(prefix) and part.endswith("]"):
+            inner = part[len(prefix):-1].removesuffix(", ...").strip()
+            item = _SCALARS.get(inner)
+            if item is None:
+                return None
+
+            def check_items(name: str, value: Any, item: Any = item) -> Any:
+                if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence,
+                                                                             np.ndarray)):
+                    raise TypeError(f"{name} must be a sequence, got {describe(value)}")
+                for entry in value:
+                    item(f"{name} entries", entry)
+                return value
+            return check_items
+    return None
+
+
+def _checker(annotation: Any) -> Callable[[str, Any], Any] | None:
+    """The check of one annotation (a string under ``from __future__ import annotations``),
+    or ``None`` where it is not one this module understands (objects, callables...)."""
+    text = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", None)
+    if text is None:
+        return None
+    if text in _CHECKERS:
+        return _CHECKERS[text]
+    parts = _split_union(text)
+    optional = "None" in parts
+    checks = [_part_checker(p) for p in parts if p != "None"]
+    result: Callable[[str, Any], Any] | None = None
+    if checks and all(c is not None for c in checks):
+        def result(name: str, value: Any) -> Any:
+            if value is None and optional:
+                return None
+            errors: list[Exception] = []
+            for check in checks:
+                try:
+                    return check(name, value)  # type: ignore[misc]
+                except (TypeError, ValueError) as exc:
+                    errors.append(exc)
+            raise errors[0] if len(errors) == 1 else TypeError(
+                f"{name} must be {' or '.join(parts)}, got {describe(value)}")
+    _CHECKERS[text] = result
+    return result
+
+
+def check_annotated(owner: Any, values: Mapping[str, Any], *,
+                    skip: Iterable[str] = ()) -> None:
+    """Check ``values`` (a constructor's ``locals()``, a dataclass's ``vars(self)``) against
+    the type hints of ``owner`` (the function or the class): ``bool``, ``int``, ``float`` and
+    ``str`` (strictly: see :func:`check_bool`, :func:`check_int`, :func:`check_real`),
+    ``X | None``, ``Literal[...]`` and ``tuple`` / ``Sequence`` / ``list`` of ints or floats.
+    Hints of other types are not checked; ranges stay the owner's to check.
+
+    Raises:
+        TypeError, ValueError: as the checks do, naming the parameter.
+    """
+    hints = getattr(owner, "__annotations__", {})
+    if isinstance(owner, type):  # a dataclass: its fields, base classes' too
+        hints = {}
+        for klass in reversed(owner.__mro__):
+            hints.update(getattr(klass, "__annotations__", {}))
+    skipped = set(skip)
+    for name, annotation in hints.items():
+        if name == "return" or name in skipped or name not in values:
+            continue
+        check = _checker(annotation)
+        if check is not None:
+            check(name, values[name])
