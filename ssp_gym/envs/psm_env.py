@@ -88,6 +88,7 @@ from ssp_gym.envs.zones import (
     parse_nogo,
     validate_zones,
 )
+from ssp_gym.validation import check_bool, check_choice, check_int, check_real
 
 #: World position of the remote centre of motion, metres.
 RCM = np.array([0.0, 0.0, 0.2])
@@ -104,6 +105,21 @@ OBS_BOUND = 10.0
 #: Largest accepted ``render_width`` / ``render_height``, pixels: PyBullet's TinyRenderer
 #: allocates the frame buffers without checks and aborts the process on absurd sizes.
 MAX_RENDER_SIZE = 4096
+#: Largest physics step ``control_dt / physics_substeps``, seconds. PyBullet's contact solver
+#: lets the objects resting on the tray (the needle, 1.6 mm thick; the gauze, 1 mm) sink into it
+#: the deeper the coarser the step, and past a few milliseconds more than this step they fall
+#: through it (and every task with an object fails); this limit keeps a margin of about a sixth
+#: below that step (``python benchmarks/physics_step.py``, table in
+#: ``benchmarks/PHYSICS_STEP.md``).
+MAX_PHYSICS_DT = 0.02
+#: Most physics substeps per control step: one ``step`` runs them all (a stepSimulation and a
+#: zone check each), so this bounds the work of a step (see ``benchmarks/PHYSICS_STEP.md``).
+MAX_PHYSICS_SUBSTEPS = 1000
+#: Largest ``max_position_step``, metres: the position target is clipped to the workspace box,
+#: whose widest side is 0.1 m, so a larger step cannot move the target further.
+MAX_POSITION_STEP = float(np.max(WORKSPACE_HIGH - WORKSPACE_LOW))
+#: Largest ``max_yaw_step``, rad: yaw targets are clipped to ``+-YAW_LIMIT``.
+MAX_YAW_STEP = 2 * YAW_LIMIT
 
 
 def _arm_alias(name: str) -> property:
@@ -184,32 +200,32 @@ class PSMEnv(GoalEnv):
         render_height: int = 240,
     ) -> None:
         # Every argument is checked before a simulator exists.
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be None or one of {self.metadata['render_modes']}, "
-                f"got {render_mode!r}"
-            )
-        for name, value in (
-            ("control_dt", control_dt),
-            ("max_position_step", max_position_step),
-            ("max_yaw_step", max_yaw_step),
-            ("servo_time_constant", servo_time_constant),
-        ):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-        if not isinstance(physics_substeps, (int, np.integer)) or physics_substeps < 1:
-            raise ValueError(
-                f"physics_substeps must be a positive integer, got {physics_substeps!r}"
-            )
-        if not isinstance(terminate_on_collision, (bool, np.bool_)):
-            raise TypeError(
-                f"terminate_on_collision must be a bool, got {terminate_on_collision!r}"
-            )
+        if render_mode is not None:
+            check_choice("render_mode", render_mode, self.metadata["render_modes"])
+        terminate_on_collision = check_bool("terminate_on_collision", terminate_on_collision)
+        physics_substeps = check_int(
+            "physics_substeps", physics_substeps, low=1, high=MAX_PHYSICS_SUBSTEPS,
+            why="every substep is simulated and checked against the zones within one step()")
+        control_dt = check_real(
+            "control_dt", control_dt, low=0.0, low_open=True,
+            high=MAX_PHYSICS_DT * physics_substeps,
+            why=f"the physics step control_dt / physics_substeps must stay <= {MAX_PHYSICS_DT} s "
+            "(a coarser step lets the needle and the gauze sink into and fall through the "
+            "tray); raise physics_substeps for a longer control period")
+        max_position_step = check_real(
+            "max_position_step", max_position_step, low=0.0, low_open=True,
+            high=MAX_POSITION_STEP, why="metres per unit action; the target is clipped to the "
+            "workspace box, so a larger step moves it no further")
+        max_yaw_step = check_real(
+            "max_yaw_step", max_yaw_step, low=0.0, low_open=True, high=MAX_YAW_STEP,
+            why="rad per unit action; yaw targets are clipped to +-90 degrees")
+        servo_time_constant = check_real(
+            "servo_time_constant", servo_time_constant,
+            low=control_dt / physics_substeps,
+            why="seconds; the servos remove at most the whole error in one physics step "
+            "(control_dt / physics_substeps), so a shorter time constant cannot be realised")
         for name, size in (("render_width", render_width), ("render_height", render_height)):
-            if isinstance(size, (bool, np.bool_)) or not isinstance(size, (int, np.integer)):
-                raise TypeError(f"{name} must be an integer number of pixels, got {size!r}")
-            if not 1 <= size <= MAX_RENDER_SIZE:
-                raise ValueError(f"{name} must be in [1, {MAX_RENDER_SIZE}] pixels, got {size}")
+            check_int(name, size, low=1, high=MAX_RENDER_SIZE, why="pixels")
         self.render_mode = render_mode
         self.terminate_on_collision = bool(terminate_on_collision)
         self.control_dt = float(control_dt)
