@@ -14,6 +14,7 @@ import torch
 
 from ssp_gym.checkpoint_shapes import check_shapes_first
 from ssp_gym.dynamics import ControlAffineODE
+from ssp_gym.file_identity import with_checksum
 from ssp_gym.policies.bc import BCPolicy
 from ssp_gym.policies.diffusion import DiffusionPolicy
 from ssp_gym.policies.evaluation import load_policy
@@ -30,7 +31,8 @@ def _rewrite_meta(src: Path, dst: Path, key: str, change: dict[str, Any]) -> Pat
     payload = torch.load(src, weights_only=True)
     meta = json.loads(payload[key])
     meta.update(change)
-    payload[key] = json.dumps(meta)
+    # sealed again, as a crafted file would be: the shape check behind the checksum must hold
+    payload[key] = json.dumps(with_checksum(meta, payload["tensors"]))
     torch.save(payload, dst)
     return dst
 

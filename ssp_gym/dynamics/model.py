@@ -16,13 +16,18 @@ state = ``observation[0:6]`` = tool pose ``[x, y, z, roll, pitch, yaw]`` and act
 
 Checkpoints (:meth:`ControlAffineODE.save` / :meth:`ControlAffineODE.load`) are a
 ``torch.save`` of a plain dict of tensors plus one JSON string, read back with
-``torch.load(weights_only=True)``: no code is ever unpickled.
+``torch.load(weights_only=True)``: no code is ever unpickled. The JSON records, besides the
+architecture, bounds and plant, the model's ``identity`` (task, env id, the ssp-gym version
+that wrote it, the env's observation and action spaces when known) and a ``checksum`` over
+header and tensors (:mod:`ssp_gym.file_identity`), verified on load before anything is built;
+indices, bounds and periods are checked as a user's arguments are. Version-1 checkpoints (no
+identity, no checksum) are refused with the command that upgrades them
+(:func:`upgrade_checkpoint`, ``ssp-gym upgrade-files``), which keeps their tensors.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -36,6 +41,9 @@ from ssp_gym.dynamics.angles import state_difference, state_difference_torch
 from ssp_gym.dynamics.compat import check_spaces
 from ssp_gym.dynamics.fast import FastControlAffine
 from ssp_gym.dynamics.uncertainty import ErrorBounds
+from ssp_gym.file_identity import check_checksum, identity, with_checksum
+from ssp_gym.outputs import atomic_write, check_output_file
+from ssp_gym.validation import check_index_list, check_int, check_real
 
 __all__ = [
     "ControlAffineODE",
@@ -46,12 +54,13 @@ __all__ = [
     "POSITION_STATE_INDICES",
     "POSITION_ACTION_INDICES",
     "ANGLE_OBSERVATION_INDICES",
+    "upgrade_checkpoint",
 ]
 
 #: Written into every checkpoint; :meth:`ControlAffineODE.load` refuses anything else.
 CHECKPOINT_FORMAT = "ssp-gym/control-affine-ode"
-#: Bumped whenever the checkpoint layout changes.
-CHECKPOINT_VERSION = 1
+#: Bumped whenever the checkpoint layout changes (2: with ``identity`` and ``checksum``).
+CHECKPOINT_VERSION = 2
 
 DEFAULT_STATE_INDICES: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
 DEFAULT_ACTION_INDICES: tuple[int, ...] = (0, 1, 2, 3)
@@ -100,33 +109,42 @@ class ControlAffineODE(nn.Module):
         action_dim: int | None = None,
     ) -> None:
         super().__init__()
-        self.state_indices: tuple[int, ...] = _index_tuple(state_indices, "state_indices")
-        self.action_indices: tuple[int, ...] = _index_tuple(action_indices, "action_indices")
+        # strict types: an index 2.9 is refused, not truncated; True is not a width
+        obs_dim = None if obs_dim is None else check_int("obs_dim", obs_dim, low=1)
+        action_dim = None if action_dim is None else check_int("action_dim", action_dim, low=1)
+        self.state_indices: tuple[int, ...] = _index_tuple(state_indices, "state_indices",
+                                                           obs_dim, "observation")
+        self.action_indices: tuple[int, ...] = _index_tuple(action_indices, "action_indices",
+                                                            action_dim, "action")
         n, m = len(self.state_indices), len(self.action_indices)
         if angle_dims is None:
             angle_dims = [
                 i for i, o in enumerate(self.state_indices) if o in ANGLE_OBSERVATION_INDICES
             ]
-        self.angle_dims: tuple[int, ...] = tuple(int(i) for i in angle_dims)
-        if any(i < 0 or i >= n for i in self.angle_dims):
-            raise ValueError(f"angle_dims {self.angle_dims} must index the {n}-D state")
-        self.hidden: tuple[int, ...] = tuple(int(h) for h in hidden)
-        if not self.hidden or any(h < 1 for h in self.hidden):
+        self.angle_dims: tuple[int, ...] = tuple(
+            check_index_list("angle_dims", angle_dims, bound=n).tolist())
+        if isinstance(hidden, (str, bytes)) or not isinstance(hidden, Sequence):
+            raise TypeError(f"hidden must be a sequence of layer widths, got {hidden!r}")
+        self.hidden: tuple[int, ...] = tuple(check_int("hidden widths", h, low=1)
+                                             for h in hidden)
+        if not self.hidden:
             raise ValueError(f"hidden must list positive layer widths, got {hidden!r}")
-        if not (control_dt > 0 and math.isfinite(control_dt)):
-            raise ValueError(f"control_dt must be a positive number of seconds, got {control_dt}")
-        if int(substeps) < 1:
-            raise ValueError(f"substeps must be >= 1, got {substeps}")
-        self.control_dt = float(control_dt)
-        self.substeps = int(substeps)
+        self.control_dt = check_real("control_dt", control_dt, low=0.0, low_open=True,
+                                     why="seconds")
+        self.substeps = check_int("substeps", substeps, low=1)
+        if env_id is not None and not isinstance(env_id, str):
+            raise TypeError(f"env_id must be a Gymnasium id (a string) or None, got {env_id!r}")
         self.env_id = env_id
-        self.obs_dim = None if obs_dim is None else int(obs_dim)
-        self.action_dim = None if action_dim is None else int(action_dim)
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
         self.bounds: ErrorBounds | None = None
         #: The env's ``plant_config()`` the model was fitted on (``None``: not recorded).
         self.plant: dict[str, Any] | None = None
         #: Free-form JSON-able notes saved with the checkpoint (training config, coverage...).
         self.info: dict[str, Any] = {}
+        #: The env's spaces as :func:`ssp_gym.file_identity.space_to_dict` dicts, keys
+        #: ``"observation_space"`` and ``"action_space"`` (``None``: not recorded).
+        self.spaces: dict[str, Any] | None = None
 
         layers: list[nn.Module] = []
         width = n
@@ -316,6 +334,7 @@ class ControlAffineODE(nn.Module):
     # ------------------------------------------------------------------ checkpoints
     def metadata(self) -> dict[str, Any]:
         """Everything but the weights, JSON-able."""
+        spaces = self.spaces or {}
         return {
             "format": CHECKPOINT_FORMAT,
             "format_version": CHECKPOINT_VERSION,
@@ -332,13 +351,16 @@ class ControlAffineODE(nn.Module):
             "bounds": None if self.bounds is None else self.bounds.to_dict(),
             "plant": self.plant,
             "info": self.info,
+            "identity": None if self.env_id is None else identity(
+                self.env_id, spaces.get("observation_space"), spaces.get("action_space")),
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Write weights, normalisation and metadata (a safe, code-free checkpoint)."""
+        """Write weights, normalisation and metadata (a safe, code-free checkpoint) with its
+        checksum; written next to ``path`` and renamed into place, so a failed write leaves an
+        existing file as it was."""
         tensors = {k: v.detach().cpu().clone() for k, v in self.state_dict().items()}
-        payload = {"metadata_json": json.dumps(self.metadata()), "tensors": tensors}
-        torch.save(payload, os.fspath(path))
+        _write_checkpoint(path, self.metadata(), tensors)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ControlAffineODE:
@@ -370,6 +392,11 @@ class ControlAffineODE(nn.Module):
                 f"(format {meta.get('format') if isinstance(meta, dict) else None!r})"
             )
         version = meta.get("format_version")
+        if version == 1:
+            raise ValueError(
+                f"{source!r} is a version-1 dynamics checkpoint (no identity or checksum); "
+                f"this ssp-gym reads version {CHECKPOINT_VERSION}: upgrade it, tensors "
+                f"unchanged, with `ssp-gym upgrade-files {source} --in-place`")
         if version != CHECKPOINT_VERSION:
             raise ValueError(
                 f"{source!r} has checkpoint format version {version!r}; this ssp-gym reads "
@@ -386,19 +413,28 @@ class ControlAffineODE(nn.Module):
         tensors = payload.get("tensors")
         if not isinstance(tensors, dict):
             raise ValueError(f"{source!r}: checkpoint has no tensors")
+        check_checksum(meta, tensors, repr(source))  # before anything is built from it
+        ident = meta.get("identity")
+        if ident is not None and (not isinstance(ident, dict)
+                                  or ident.get("env_id") != meta.get("env_id")):
+            raise ValueError(f"{source!r}: the checkpoint's identity {ident!r:.80} does not "
+                             f"name its env_id {meta.get('env_id')!r}")
 
         def build() -> ControlAffineODE:
-            model = cls(
-                state_indices=meta["state_indices"],
-                action_indices=meta["action_indices"],
-                angle_dims=meta["angle_dims"],
-                hidden=meta["hidden"],
-                control_dt=meta["control_dt"],
-                substeps=meta["substeps"],
-                env_id=meta.get("env_id"),
-                obs_dim=meta.get("obs_dim"),
-                action_dim=meta.get("action_dim"),
-            )
+            try:  # the metadata's indices, widths and periods are checked as a user's are
+                model = cls(
+                    state_indices=meta["state_indices"],
+                    action_indices=meta["action_indices"],
+                    angle_dims=meta["angle_dims"],
+                    hidden=meta["hidden"],
+                    control_dt=meta["control_dt"],
+                    substeps=meta["substeps"],
+                    env_id=meta.get("env_id"),
+                    obs_dim=meta.get("obs_dim"),
+                    action_dim=meta.get("action_dim"),
+                )
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"{source!r}: bad checkpoint metadata: {exc}") from exc
             _check_tensor_shapes(model, tensors, source)
             return model
 
@@ -409,14 +445,79 @@ class ControlAffineODE(nn.Module):
             raise ValueError(f"{source!r}: tensor {bad!r} contains NaN or inf")
         model.load_state_dict({k: t.to(torch.float64) for k, t in tensors.items()})
         if meta.get("bounds") is not None:
-            model.bounds = ErrorBounds.from_dict(meta["bounds"])
+            model.bounds = _read_bounds(meta["bounds"], model.n_state, source)
         plant = meta.get("plant")
         if plant is not None and not isinstance(plant, dict):
             raise ValueError(f"{source!r}: checkpoint 'plant' must be a dict, got {plant!r}")
         model.plant = plant
         model.info = dict(meta.get("info") or {})
+        if ident is not None and ident.get("observation_space") is not None:
+            model.spaces = {"observation_space": ident["observation_space"],
+                            "action_space": ident.get("action_space")}
         model.eval()
         return model
+
+
+def _write_checkpoint(path: str | os.PathLike[str], meta: dict[str, Any],
+                      tensors: dict[str, Any]) -> None:
+    """``torch.save`` of the checkpoint payload with a fresh checksum, atomically."""
+    header = with_checksum(meta, tensors)
+    with atomic_write(path) as tmp:
+        torch.save({"metadata_json": json.dumps(header), "tensors": tensors}, tmp)
+
+
+def upgrade_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
+                       spaces: Any = None, overwrite: bool = False) -> None:
+    """Rewrite the checkpoint ``src`` in the current format at ``dst`` (may be ``src`` with
+    ``overwrite=True``): the tensors and every metadata entry as they are, plus the identity of
+    the env id it records and a fresh checksum. ``spaces(env_id)`` returns that env's
+    ``(observation_space, action_space)`` (``None``: the spaces are not recorded; this layer
+    makes no env). A version-1 file has no checksum, so nothing shows whether it was damaged
+    before; a current one is verified first.
+
+    Raises:
+        ValueError: not a dynamics checkpoint, or a current one whose checksum fails.
+        FileExistsError: ``dst`` exists and not ``overwrite``.
+    """
+    src = os.fspath(src)
+    try:
+        payload = torch.load(src, map_location="cpu", weights_only=True)
+        meta = json.loads(payload["metadata_json"])
+        tensors = payload["tensors"]
+    except Exception as exc:  # torch and json raise many types on a foreign file
+        raise ValueError(f"{src!r} is not a readable ssp-gym dynamics checkpoint "
+                         f"({type(exc).__name__}: {exc})") from exc
+    if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT or not isinstance(
+            tensors, dict):
+        raise ValueError(f"{src!r} is not an ssp-gym dynamics checkpoint")
+    if meta.get("format_version") == CHECKPOINT_VERSION:
+        check_checksum(meta, tensors, repr(src))
+    elif meta.get("format_version") != 1:
+        raise ValueError(f"{src!r} has checkpoint version {meta.get('format_version')!r}; "
+                         f"this ssp-gym upgrades version 1 to {CHECKPOINT_VERSION}")
+    check_output_file(dst, overwrite=overwrite, flag="output")
+    env_id = meta.get("env_id")
+    obs_space, act_space = spaces(env_id) if spaces is not None and env_id else (None, None)
+    meta = {**meta, "format_version": CHECKPOINT_VERSION,
+            "identity": None if env_id is None else identity(env_id, obs_space, act_space)}
+    _write_checkpoint(dst, meta, tensors)
+
+
+def _read_bounds(table: Any, n_state: int, source: Any) -> ErrorBounds:
+    """The checkpoint's error bounds, refused (``ValueError`` naming the file) unless they are
+    finite, non-negative and one per state dimension: a filter would otherwise act on them."""
+    try:
+        if not isinstance(table, dict):
+            raise ValueError(f"must be a table, got {table!r:.60}")
+        bounds = ErrorBounds.from_dict(table)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{source!r}: the checkpoint's error bounds are not valid: {exc}") from exc
+    for name in ("e_sdot", "e_s"):
+        values = getattr(bounds, name)
+        if values.ndim != 1 or values.size != n_state:
+            raise ValueError(f"{source!r}: the checkpoint's bounds {name} have {values.size} "
+                             f"entries, the model's state {n_state}")
+    return bounds
 
 
 def _check_tensor_shapes(model: nn.Module, tensors: dict[str, Any], source: Any) -> None:
@@ -439,9 +540,14 @@ def _check_tensor_shapes(model: nn.Module, tensors: dict[str, Any], source: Any)
             )
 
 
-def _index_tuple(indices: Sequence[int], name: str) -> tuple[int, ...]:
-    out = tuple(int(i) for i in indices)
-    if not out or any(i < 0 for i in out) or len(set(out)) != len(out):
+def _index_tuple(indices: Sequence[int], name: str, width: int | None,
+                 what: str) -> tuple[int, ...]:
+    """Distinct integer indices (not empty) into an axis of ``width`` entries (unchecked when
+    ``None``)."""
+    out = tuple(check_index_list(name, indices, bound=width).tolist())
+    if not out:
+        raise ValueError(f"{name} must pick at least one entry of the env's {what}")
+    if width is None and min(out) < 0:
         raise ValueError(f"{name} must be distinct non-negative integers, got {indices!r}")
     return out
 

@@ -14,6 +14,7 @@ from importlib import resources
 from pathlib import Path
 
 from ssp_gym.dynamics.model import ControlAffineODE
+from ssp_gym.validation import check_bool
 
 __all__ = ["pretrained", "pretrained_path", "PRETRAINED_DIR"]
 
@@ -38,7 +39,10 @@ def pretrained(env_id: str, position_only: bool = False) -> ControlAffineODE:
     Raises:
         ValueError: no shipped model for that id (lists the ones there are).
     """
-    path = pretrained_path(env_id, position_only)
+    if not isinstance(env_id, str):
+        raise TypeError(f"env_id must be an SSP env id such as 'SSP/NeedleReach-v0', got "
+                        f"{env_id!r}")
+    path = pretrained_path(env_id, check_bool("position_only", position_only))
     if not path.is_file():
         have = sorted(p.name for p in PRETRAINED_DIR.glob("*.pt"))
         raise ValueError(

@@ -65,6 +65,8 @@ from ssp_gym.dynamics.uncertainty import (
     quantify_uncertainty,
     statement_confidence,
 )
+from ssp_gym.file_identity import space_to_dict
+from ssp_gym.validation import check_annotated
 
 __all__ = ["TrainConfig", "TrainingHistory", "TrainingResult", "record_plant", "train_dynamics"]
 
@@ -111,7 +113,8 @@ class TrainConfig:
     coverage_simultaneous: bool = False
 
     def validate(self) -> None:
-        """Raise ``ValueError`` on a nonsensical setting."""
+        """Raise ``ValueError`` on a nonsensical setting (``TypeError`` on a wrong type)."""
+        check_annotated(TrainConfig, vars(self))
         if self.epochs < 1:
             raise ValueError(f"epochs must be >= 1, got {self.epochs}")
         if self.horizon < 1:
@@ -190,7 +193,7 @@ def _finite_differences(model: ControlAffineODE, episodes: Sequence[Episode]) ->
 
 
 def record_plant(model: ControlAffineODE, env: Any) -> None:
-    """Write ``env``'s task id and ``env.unwrapped.plant_config()`` into ``model``.
+    """Write ``env``'s task id, spaces and ``env.unwrapped.plant_config()`` into ``model``.
 
     ``env`` is a ``gym.Env`` (the one the training data came from). An env without a
     ``plant_config`` (not an SSP env) leaves ``model.plant`` as it is; its id is recorded when
@@ -199,6 +202,8 @@ def record_plant(model: ControlAffineODE, env: Any) -> None:
     env_id = getattr(getattr(env, "spec", None), "id", None)
     if env_id is not None:
         model.env_id = env_id
+        model.spaces = {"observation_space": space_to_dict(env.observation_space),
+                        "action_space": space_to_dict(env.action_space)}
     plant_config = getattr(getattr(env, "unwrapped", env), "plant_config", None)
     if callable(plant_config):
         plant = plant_config()

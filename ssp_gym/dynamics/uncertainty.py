@@ -304,6 +304,18 @@ class ErrorBounds:
     def __post_init__(self) -> None:
         if self.method not in BOUND_METHODS:
             raise ValueError(f"method must be one of {BOUND_METHODS}, got {self.method!r}")
+        for name in ("e_sdot", "e_s"):  # a filter adds these to its margins: NaN or < 0 is unsafe
+            values = np.asarray(getattr(self, name), dtype=np.float64)
+            if values.ndim != 1 or not np.all(np.isfinite(values)) or np.any(values < 0):
+                raise ValueError(f"{name} must be a 1-D list of finite non-negative bounds, got "
+                                 f"{values.tolist()}")
+        if np.shape(self.e_sdot) != np.shape(self.e_s):
+            raise ValueError(f"e_sdot and e_s must have one entry per state dimension each, got "
+                             f"{np.size(self.e_sdot)} and {np.size(self.e_s)}")
+        for name in ("E_sdot", "E_s", "margin"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.method == "conformal" and (self.level is None or self.n_cal is None):
             raise ValueError("conformal bounds need their level and n_cal")
         if self.level is not None:

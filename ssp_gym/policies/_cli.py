@@ -11,10 +11,13 @@ from typing import Any
 from ssp_gym.cli_args import (
     DEVICE_HELP,
     device_arg,
+    fraction,
     json_dumps,
     layer_widths,
     nogo_arg,
+    non_negative_float,
     non_negative_int,
+    positive_float,
     positive_int,
     positive_widths,
 )
@@ -72,14 +75,14 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     "(default 256,256; 0 for none)")
     dp.add_argument("--inference-steps", type=_positive, default=None,
                     help="denoising steps per sample (default 10; 100 with --eta 1 is DDPM)")
-    dp.add_argument("--eta", type=float, default=None,
+    dp.add_argument("--eta", type=fraction, default=None,
                     help="DDIM stochasticity in [0, 1] (default 0)")
     dp.add_argument("--idle-tail", type=_non_negative, default=None,
                     help="train on the steps up to N after the expert's last move in each "
                     "demonstration (default 16; a large N keeps every step)")
     dp.add_argument("--dp-batch-size", type=_positive, default=None,
                     help="samples per gradient step (default 64)")
-    dp.add_argument("--dp-lr", type=float, default=None,
+    dp.add_argument("--dp-lr", type=positive_float, default=None,
                     help="peak AdamW learning rate (default 1e-3)")
     dp.add_argument("--goal-relative", action=argparse.BooleanOptionalAction, default=None,
                     help="condition on desired_goal - achieved_goal as well as the observation "
@@ -99,7 +102,7 @@ _DEX_OPTIONS = {"updates_per_episode": "updates_per_episode",
 
 def _add_dex_args(p: argparse.ArgumentParser) -> None:
     dex = p.add_argument_group("DEX (--algo dex only)")
-    dex.add_argument("--updates-per-episode", type=float, default=None,
+    dex.add_argument("--updates-per-episode", type=positive_float, default=None,
                      help="gradient updates per collected 100-step episode (default 40, the "
                      "original DEX's; 100: one per env step)")
     dex.add_argument("--expert-neighbours", choices=("minibatch", "all"), default=None,
@@ -137,11 +140,11 @@ _LAG_OPTIONS = {"cost_limit": "cost_limit", "lagrangian_lr": "lagrangian_lr"}
 
 def _add_lagrangian_args(p: argparse.ArgumentParser) -> None:
     lag = p.add_argument_group("PPO-Lagrangian (--algo ppo only)")
-    lag.add_argument("--cost-limit", type=float, default=None,
+    lag.add_argument("--cost-limit", type=non_negative_float, default=None,
                      help="train PPO-Lagrangian: the reward less lambda x info['cost'], lambda "
                      "raised by dual ascent while the mean episode cost exceeds this limit "
                      "(colliding steps per episode; 0: none allowed)")
-    lag.add_argument("--lagrangian-lr", type=float, default=None,
+    lag.add_argument("--lagrangian-lr", type=positive_float, default=None,
                      help="step size of the multiplier's update per rollout (default 0.05)")
 
 
@@ -273,7 +276,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="RL: save the training state (OUT/resume.pt) every N env steps, so a "
                    "run that is cut off continues when started again (0: never)")
     p.add_argument("--no-resume", action="store_true",
-                   help="RL: ignore (and delete) OUT/resume.pt and start afresh")
+                   help="RL: ignore OUT/resume.pt and start afresh (with --overwrite: OUT "
+                   "holds files of the interrupted run)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace what OUT holds (a finished run, files of another one); the "
+                   "new run is swapped in only once complete, so a failed one keeps the old")
     p.add_argument("--demo-root", default=None, help="Minari dataset root")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--n-envs", type=_positive, default=1,
@@ -306,6 +313,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     x.add_argument("--policy", required=True, help="policy file (OUT/policy.pt)")
     x.add_argument("--out", required=True, help="zip to write (e.g. OUT/model.zip)")
+    x.add_argument("--overwrite", action="store_true", help="replace an existing zip")
     x.set_defaults(func=_export)
 
     e = subparsers.add_parser(
@@ -327,7 +335,31 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--json", action="store_true",
                    help="print JSON instead of a table (strict JSON: an infinite margin, i.e. "
                    "no zone, is null)")
+    e.add_argument("--allow-other-task", action="store_true",
+                   help="evaluate a policy file on another task than the one it records "
+                   "(refused by default; the spaces must fit either way)")
     e.set_defaults(func=_evaluate)
+
+    u = subparsers.add_parser(
+        "upgrade-files", help="rewrite policy files and dynamics checkpoints in the current "
+        "format (tensors unchanged)",
+        description="Rewrite version-1 policy files and dynamics checkpoints (or current ones) "
+        "in the current format: the tensors byte for byte as stored, the metadata unchanged, "
+        "plus the identity (task, env id, spaces, ssp-gym version) and the checksum. Policy "
+        "files need --env unless they are named <algo>-<Task>.pt (as the shipped ones); "
+        "checkpoints record their env. Writes to --out-dir, or over the files with "
+        "--in-place.",
+    )
+    u.add_argument("files", nargs="+", help="policy files (.pt) and dynamics checkpoints")
+    u.add_argument("--env", default=None,
+                   help="env id the policy files were trained on (default: from the file or "
+                   "its <algo>-<Task>.pt name)")
+    where = u.add_mutually_exclusive_group(required=True)
+    where.add_argument("--out-dir", default=None, help="folder for the upgraded files")
+    where.add_argument("--in-place", action="store_true", help="rewrite the files themselves")
+    u.add_argument("--overwrite", action="store_true",
+                   help="with --out-dir: replace files of the same names there")
+    u.set_defaults(func=_upgrade)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -345,6 +377,7 @@ def _train(args: argparse.Namespace) -> int:
         final_episodes=args.final_episodes, demo_root=args.demo_root,
         progress=not args.no_progress, threads=args.threads or None,
         resume_every=args.resume_every, resume=not args.no_resume, n_envs=args.n_envs,
+        overwrite=args.overwrite,
         vec_env=args.vec_env, algo_kwargs={**_dp_kwargs(args), **_dex_kwargs(args),
                                        **_lagrangian_kwargs(args), **_store_kwargs(args)} or None,
         device=args.device, tf32=args.tf32,
@@ -354,7 +387,9 @@ def _train(args: argparse.Namespace) -> int:
     if args.sb3_zip:
         from ssp_gym.policies.sb3 import export_sb3_zip
 
-        print(f"wrote {export_sb3_zip(res.out / 'policy.pt', res.out / 'model.zip')}")
+        # (OUT was checked before the training: this run's own, new zip)
+        zipped = export_sb3_zip(res.out / "policy.pt", res.out / "model.zip", overwrite=True)
+        print(f"wrote {zipped}")
     if res.final:
         print(f"final success {res.final['success']:.3f}, success w/o violation "
               f"{res.final['success_no_violation']:.3f}, collision rate "
@@ -381,12 +416,15 @@ def _evaluate(args: argparse.Namespace) -> int:
                              "--pretrained names the algorithm already")
         policy = load_pretrained(args.pretrained, args.env)
     else:
-        policy = load_policy(args.policy, args.algo)
+        # the file is read (and its checksum verified) before any env is made
+        policy = load_policy(args.policy, args.algo, env=args.env,
+                             allow_other_task=args.allow_other_task)
     env = make_env(args.env, args.nogo, args.safety)
     if args.safety:
         for_safety_layer(policy)
     try:
-        res = evaluate_policy(policy, env, args.episodes, seed=args.seed)
+        res = evaluate_policy(policy, env, args.episodes, seed=args.seed,
+                              allow_other_task=args.allow_other_task)
     finally:
         env.close()
     print(json_dumps(res.as_dict()) if args.json else res.summary())
@@ -396,5 +434,103 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from ssp_gym.policies.sb3 import export_sb3_zip
 
-    print(f"wrote {export_sb3_zip(args.policy, args.out)}")
+    print(f"wrote {export_sb3_zip(args.policy, args.out, overwrite=args.overwrite)}")
     return 0
+
+
+def _upgrade(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from ssp_gym.dynamics.model import upgrade_checkpoint
+    from ssp_gym.outputs import check_output_dir
+    from ssp_gym.policies.base import upgrade_policy_file
+
+    files = [Path(f) for f in args.files]
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        raise ValueError(f"no such file: {', '.join(missing)}")
+    if args.in_place and args.overwrite:
+        raise ValueError("--overwrite goes with --out-dir (--in-place rewrites the files)")
+    out_dir = None if args.in_place else check_output_dir(args.out_dir, flag="--out-dir")
+    for src in files:
+        dst = src if out_dir is None else out_dir / src.name
+        overwrite = args.in_place or args.overwrite
+        if _is_policy_file(src):
+            env_id = args.env or _env_from_name(src)
+            upgrade_policy_file(src, dst, env_id, overwrite=overwrite)
+        else:
+            upgrade_checkpoint(src, dst, spaces=_env_spaces, overwrite=overwrite)
+        print(f"wrote {dst}")
+        if _update_summary_bytes(dst):
+            print(f"  updated its size in {dst.parent / 'summary.json'}")
+    return 0
+
+
+def _update_summary_bytes(path: Any) -> bool:
+    """Set ``"bytes"`` of the entries for ``path`` in the ``summary.json`` beside it (the
+    shipped folders record each file's size); ``True`` when one was updated."""
+    import json
+
+    from ssp_gym.outputs import write_text_atomic
+
+    summary = path.parent / "summary.json"
+    if not summary.is_file():
+        return False
+    data = json.loads(summary.read_text())
+    changed = False
+
+    def visit(node: Any) -> None:
+        nonlocal changed
+        if isinstance(node, dict):
+            if node.get("file") == path.name and "bytes" in node:
+                node["bytes"] = path.stat().st_size
+                changed = True
+            for value in node.values():
+                visit(value)
+
+    visit(data)
+    if changed:  # the layout make-pretrained writes
+        write_text_atomic(summary, json.dumps(data, indent=1, sort_keys=True) + "\n")
+    return changed
+
+
+def _env_spaces(env_id: str) -> tuple[Any, Any]:
+    """``(observation_space, action_space)`` of the registered env ``env_id``."""
+    import gymnasium as gym
+
+    import ssp_gym  # noqa: F401  (registers the ids)
+
+    env = gym.make(env_id)
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
+def _is_policy_file(path: Any) -> bool:
+    """Whether ``path`` is a policy file (else it is read as a dynamics checkpoint, which
+    says what is wrong if it is neither)."""
+    import torch
+
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types on a file that is not its own
+        raise ValueError(f"{path} is not a readable policy file or dynamics checkpoint "
+                         f"({type(exc).__name__}: {exc})") from exc
+    return isinstance(payload, dict) and "meta" in payload
+
+
+def _env_from_name(path: Any) -> str | None:
+    """``SSP/<Task>-v0`` of a file named ``<algo>-<Task>.pt`` (the shipped policies), else
+    ``None`` (the file must then record its env, or --env name it)."""
+    import ssp_gym  # noqa: F401  (registers the ids)
+    from ssp_gym.policies.evaluation import ALGOS
+    from ssp_gym.policies.pretrained import env_id_of
+
+    algo, _, task = path.stem.partition("-")
+    if algo in ALGOS and task and "-" not in task:
+        import gymnasium as gym
+
+        if env_id_of(task) in gym.registry:
+            return env_id_of(task)
+    return None

@@ -8,7 +8,14 @@ exactly as stable-baselines3 does: ``obs`` is one goal dict (arrays of shape ``(
 File format (:func:`write_policy_file` / :func:`read_policy_file`): one ``torch.save`` file holding
 only a JSON string and a flat ``str -> Tensor`` dict, read back with
 ``torch.load(weights_only=True)``, so loading never unpickles code. The JSON carries the format
-name, its version, the algorithm and everything needed to rebuild the networks.
+name, its version, the algorithm and everything needed to rebuild the networks, the file's
+``identity`` (task, env id, the ssp-gym version that wrote it, observation and action spaces;
+``None`` when the policy was saved without knowing its env) and a ``checksum`` over the header
+and the tensors (:mod:`ssp_gym.file_identity`). Reading verifies the checksum and refuses
+non-finite weights; :func:`ssp_gym.policies.load_policy` with an env also refuses a policy of
+another task unless ``allow_other_task=True``. Files of version 1 (no identity, no checksum)
+are refused with the command that upgrades them (:func:`upgrade_policy_file`, ``ssp-gym
+upgrade-files``), which keeps their tensors byte for byte.
 
 Compact files (``write_policy_file(..., half_precision=True)``, :func:`compact_policy_file`): the
 large float tensors (the weight matrices, :data:`COMPACT_MIN_ELEMENTS` entries or more) are
@@ -30,6 +37,8 @@ from typing import Any
 import numpy as np
 
 from ssp_gym.checkpoint_shapes import check_shapes_first
+from ssp_gym.file_identity import check_checksum, identity, with_checksum
+from ssp_gym.outputs import atomic_write, check_output_file
 
 __all__ = [
     "COMPACT_MIN_ELEMENTS",
@@ -42,13 +51,16 @@ __all__ = [
     "flat_state",
     "goal_relative_state",
     "read_policy_file",
+    "upgrade_policy_file",
     "write_policy_file",
 ]
 
 #: Name written into every policy file (checked on load).
 FILE_FORMAT = "ssp-gym-policy"
-#: Version of the file layout.
-FILE_VERSION = 1
+#: Version of the file layout (2: with ``identity`` and ``checksum``).
+FILE_VERSION = 2
+#: Header entries of the file itself (not a policy's metadata).
+_FILE_KEYS = ("format", "version", "algo", "compact", "identity", "checksum")
 #: The goal-dict entries a policy's state is made of, in this order (``achieved_goal`` is part of
 #: ``observation`` in every SSP task, and HER relabels ``desired_goal``).
 OBS_KEYS: tuple[str, ...] = ("observation", "desired_goal")
@@ -116,6 +128,9 @@ class Policy(ABC):
 
     #: Name of the algorithm in the file (``"bc"``, ``"dp"``, ``"clf"``...).
     algo: str = ""
+    #: What the policy was trained for (:func:`ssp_gym.file_identity.identity`): written into
+    #: its file by :meth:`save`, read back by :meth:`load`; ``None``: not known.
+    identity: dict[str, Any] | None = None
 
     def predict(
         self,
@@ -154,8 +169,10 @@ class Policy(ABC):
         """Rebuild from :meth:`_metadata` and :meth:`_tensors`."""
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the policy to ``path`` (safe format, see the module docstring)."""
-        return write_policy_file(path, self.algo, self._metadata(), self._tensors())
+        """Write the policy to ``path`` (safe format, see the module docstring), with its
+        :attr:`identity`."""
+        return write_policy_file(path, self.algo, self._metadata(), self._tensors(),
+                                 identity=self.identity)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Policy:
@@ -163,26 +180,31 @@ class Policy(ABC):
         meta, tensors = read_policy_file(path, expected_algo=cls.algo or None)
         try:
             # declared layer sizes are checked against the tensors before they are allocated
-            return check_shapes_first(lambda: cls._from_file(meta, tensors), path)
+            policy = check_shapes_first(lambda: cls._from_file(meta, tensors), path)
         except (KeyError, TypeError, RuntimeError) as exc:
             raise ValueError(f"{path}: the {cls.algo} policy file is inconsistent: {exc}") from exc
+        policy.identity = meta.get("identity")
+        return policy
 
 
 def write_policy_file(
     path: str | os.PathLike[str], algo: str, meta: dict[str, Any], tensors: dict[str, Any],
-    *, half_precision: bool = False,
+    *, half_precision: bool = False, identity: dict[str, Any] | None = None,
 ) -> Path:
     """``torch.save`` of ``{"meta": json, "tensors": {...}}`` (parents are created).
 
     ``half_precision=True`` writes a compact file (see the module docstring): float32/float64
     tensors of :data:`COMPACT_MIN_ELEMENTS` entries or more whose values fit float16 are stored
-    as float16 and read back in their original dtype. The file is written next to ``path`` and
-    renamed into place, so an interrupted write never leaves a truncated policy file.
+    as float16 and read back in their original dtype. ``identity`` (default: the one ``meta``
+    carries, if any) says what the policy is for; the checksum is computed here. The file is
+    written next to ``path`` and renamed into place, so an interrupted write never leaves a
+    truncated policy file and a failed one leaves the previous file as it was.
     """
     import torch
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if identity is None:
+        identity = meta.get("identity")
     stored: dict[str, Any] = {}
     compact: dict[str, str] = {}
     for key, value in tensors.items():
@@ -193,13 +215,21 @@ def write_policy_file(
             compact[key] = str(value.dtype).removeprefix("torch.")
             value = value.to(torch.float16)
         stored[key] = value
-    header = {"format": FILE_FORMAT, "version": FILE_VERSION, "algo": algo, **meta}
-    header.pop("compact", None)  # the tensors of this file are listed afresh
-    if compact:
+    header = {"format": FILE_FORMAT, "version": FILE_VERSION, "algo": algo,
+              **{k: v for k, v in meta.items() if k not in _FILE_KEYS}}
+    if compact:  # the tensors of this file are listed afresh
         header["compact"] = {"dtype": "float16", "tensors": compact}
-    partial = path.with_name(path.name + ".partial")
-    torch.save({"meta": json.dumps(header), "tensors": stored}, partial)
-    os.replace(partial, path)
+    return _save_payload(path, header, stored, identity)
+
+
+def _save_payload(path: Path, header: dict[str, Any], stored: dict[str, Any],
+                  identity: dict[str, Any] | None) -> Path:
+    """Add ``identity`` and the checksum to ``header`` and write the file atomically."""
+    import torch
+
+    header = with_checksum({**header, "identity": identity}, stored)
+    with atomic_write(path) as tmp:
+        torch.save({"meta": json.dumps(header), "tensors": stored}, tmp)
     return path
 
 
@@ -213,17 +243,16 @@ def compact_policy_file(
     """
     meta, tensors = read_policy_file(src)
     algo = meta["algo"]
-    rest = {k: v for k, v in meta.items() if k not in ("format", "version", "algo", "compact")}
-    return write_policy_file(dst, algo, rest, tensors, half_precision=True)
+    rest = {k: v for k, v in meta.items() if k not in _FILE_KEYS}
+    return write_policy_file(dst, algo, rest, tensors, half_precision=True,
+                             identity=meta.get("identity"))
 
 
-def read_policy_file(
-    path: str | os.PathLike[str], expected_algo: str | None = None
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Metadata and tensors of a policy file, checked; ``ValueError`` says what is wrong."""
+def _read_payload(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The header and the stored tensors of a policy file of any version (nothing verified
+    but the layout)."""
     import torch
 
-    path = Path(path)
     if not path.is_file():
         raise ValueError(f"no policy file at {path}")
     try:
@@ -240,22 +269,92 @@ def read_policy_file(
         raise ValueError(f"{path}: corrupted metadata ({exc})") from exc
     if not isinstance(meta, dict) or meta.get("format") != FILE_FORMAT:
         raise ValueError(f"{path} is not an ssp-gym policy file (format {meta!r:.60})")
+    tensors = payload["tensors"]
+    if not isinstance(tensors, dict):
+        raise ValueError(f"{path}: corrupted tensor table")
+    return meta, tensors
+
+
+def read_policy_file(
+    path: str | os.PathLike[str], expected_algo: str | None = None
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Metadata and tensors of a policy file, checked; ``ValueError`` says what is wrong (and
+    names the file): not a policy file, damaged (checksum), of another version or algorithm,
+    or holding non-finite weights."""
+    import torch
+
+    path = Path(path)
+    meta, tensors = _read_payload(path)
+    if meta.get("version") == 1:
+        raise ValueError(
+            f"{path} is a version-1 policy file (no task, spaces or checksum), this ssp-gym "
+            f"reads version {FILE_VERSION}: upgrade it, tensors unchanged, with `ssp-gym "
+            f"upgrade-files {path} --env ENV_ID --in-place` (ENV_ID: the env it was trained on)")
     if meta.get("version") != FILE_VERSION:
         raise ValueError(
             f"{path} has policy file version {meta.get('version')}, this ssp-gym reads "
             f"{FILE_VERSION}"
         )
+    check_checksum(meta, tensors, str(path))  # before anything is built from the file
     if expected_algo is not None and meta.get("algo") != expected_algo:
         raise ValueError(
             f"{path} holds a {meta.get('algo')!r} policy, not {expected_algo!r}: pass the "
             "matching --algo"
         )
-    tensors = payload["tensors"]
-    if not isinstance(tensors, dict):
-        raise ValueError(f"{path}: corrupted tensor table")
     if "compact" in meta:
         tensors = _restore_compact(path, meta["compact"], tensors)
+    for key, value in tensors.items():
+        if (isinstance(value, torch.Tensor) and value.is_floating_point()
+                and not bool(torch.isfinite(value).all())):
+            raise ValueError(f"{path}: tensor {key!r} holds NaN or inf: the policy would act "
+                             "on non-finite weights; retrain it or restore the file")
     return meta, tensors
+
+
+def upgrade_policy_file(
+    src: str | os.PathLike[str], dst: str | os.PathLike[str], env_id: str | None = None, *,
+    overwrite: bool = False,
+) -> Path:
+    """Rewrite the policy file ``src`` in the current format at ``dst`` (may be ``src`` with
+    ``overwrite=True``): its tensors byte for byte as stored (float16 copies stay float16), its
+    metadata unchanged, and the identity of ``env_id`` (default: the one the file records) with
+    the spaces of that env, and a fresh checksum.
+
+    A version-1 file has no checksum, so nothing shows whether it was damaged before; the
+    upgrade only records what it holds. A current file is verified first.
+
+    Raises:
+        ValueError: not a policy file; a current file whose checksum fails; no ``env_id``
+            given for a file that records none; an env id that is not registered.
+        FileExistsError: ``dst`` exists and not ``overwrite``.
+    """
+    import gymnasium as gym
+
+    import ssp_gym  # noqa: F401  (registers the ids)
+
+    src, dst = Path(src), Path(dst)
+    meta, stored = _read_payload(src)
+    if meta.get("version") == FILE_VERSION:
+        check_checksum(meta, stored, str(src))
+    elif meta.get("version") != 1:
+        raise ValueError(f"{src} has policy file version {meta.get('version')}; this ssp-gym "
+                         f"upgrades version 1 to {FILE_VERSION}")
+    own = (meta.get("identity") or {}).get("env_id")
+    env_id = env_id or own
+    if env_id is None:
+        raise ValueError(f"{src} records no env: pass the env id it was trained on (--env)")
+    if env_id not in gym.registry:
+        ssp_ids = sorted(k for k in gym.registry if k.startswith("SSP/"))
+        raise ValueError(f"unknown env id {env_id!r}; SSP ids: {ssp_ids}")
+    check_output_file(dst, overwrite=overwrite, flag="output")
+    env = gym.make(env_id)
+    try:
+        ident = identity(env_id, env.observation_space, env.action_space)
+    finally:
+        env.close()
+    header = {k: v for k, v in meta.items() if k not in ("identity", "checksum")}
+    header["version"] = FILE_VERSION
+    return _save_payload(dst, header, stored, ident)
 
 
 def _restore_compact(path: Path, compact: Any, tensors: dict[str, Any]) -> dict[str, Any]:

@@ -111,6 +111,7 @@ from ssp_gym.policies.base import Policy, flat_state, goal_relative_state, read_
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
 from ssp_gym.policies.unet1d import ACTIVATIONS, ConditionalUnet1D, MLPDenoiser
+from ssp_gym.validation import check_annotated
 
 __all__ = ["DENOISERS", "DP_FORMAT", "FILTERED_ACTION_HORIZON", "JAW_ACTION_ENTRY",
            "DiffusionConfig",
@@ -520,9 +521,11 @@ class DiffusionPolicy(Policy):
             )
         try:
             # declared layer sizes are checked against the tensors before they are allocated
-            return check_shapes_first(lambda: cls._from_file(meta, tensors), path)
+            policy = check_shapes_first(lambda: cls._from_file(meta, tensors), path)
         except (KeyError, TypeError, RuntimeError) as exc:
             raise ValueError(f"{path}: the dp policy file is inconsistent: {exc}") from exc
+        policy.identity = meta.get("identity")
+        return policy
 
 
 @dataclass
@@ -581,6 +584,9 @@ class DiffusionConfig:
     goal_relative: bool = True
     activation: str = "mish"
     gripper_entry: int | None = JAW_ACTION_ENTRY
+
+    def __post_init__(self) -> None:
+        check_annotated(DiffusionConfig, vars(self))  # strict types ("no" is no bool)
 
 
 def training_windows(

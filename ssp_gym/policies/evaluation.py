@@ -21,10 +21,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from ssp_gym.file_identity import check_task
 from ssp_gym.policies.base import Policy, read_policy_file
+from ssp_gym.validation import check_bool, check_int
 
-__all__ = ["ALGOS", "EvalResult", "evaluate_policy", "for_safety_layer", "load_policy",
-           "make_env"]
+__all__ = ["ALGOS", "EvalResult", "check_policy_task", "evaluate_policy", "for_safety_layer",
+           "load_policy", "make_env"]
 
 def for_safety_layer(policy: Any) -> Any:
     """Set ``policy`` up to act under a safety layer and return it: a diffusion policy then
@@ -89,17 +91,36 @@ def make_env(env_id: str, nogo: Any = None, safety: bool = False, **kwargs: Any)
     return env
 
 
+def check_policy_task(policy: Any, env: gym.Env | str | None, *,
+                      allow_other_task: bool = False, source: str | None = None) -> None:
+    """Raise ``ValueError`` unless ``policy`` (its ``identity``, as read from its file) may act
+    on ``env`` (a ``gym.Env``, or an env id: then only the task is compared): the same task,
+    or any with ``allow_other_task``, and in either case the observation and action spaces its
+    file records (:func:`ssp_gym.file_identity.check_task`). A policy whose file records no
+    identity is not checked."""
+    allow_other_task = check_bool("allow_other_task", allow_other_task)
+    if env is None:
+        return
+    env_id, obs_space, act_space = _env_facts(env)
+    name = source or f"the {getattr(policy, 'algo', '') or type(policy).__name__} policy"
+    check_task(getattr(policy, "identity", None), env_id, obs_space, act_space, source=name,
+               what="policy", allow_other_task=allow_other_task)
+
+
 def evaluate_policy(
     policy: Any, env: gym.Env, episodes: int = 20, *, seed: int = 10_000,
-    deterministic: bool = True,
+    deterministic: bool = True, allow_other_task: bool = False,
 ) -> EvalResult:
     """Run ``episodes`` rollouts (reset seeds ``seed, seed + 1, ...``) and aggregate.
 
     ``policy`` is anything with SB3's ``predict``; one with ``bind(env)`` (the CLF follower) is
-    bound to ``env`` first.
+    bound to ``env`` first. A policy read from a file of another task is refused unless
+    ``allow_other_task`` (:func:`check_policy_task`).
     """
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    episodes = check_int("episodes", episodes, low=1)
+    seed = check_int("seed", seed)
+    deterministic = check_bool("deterministic", deterministic)
+    check_policy_task(policy, env, allow_other_task=allow_other_task)
     if hasattr(policy, "bind") and getattr(policy, "env", None) is not env:
         policy.bind(env)
     succ = succ_safe = collided = 0
@@ -141,11 +162,15 @@ def evaluate_policy(
     )
 
 
-def load_policy(path: str | os.PathLike[str], algo: str | None = None) -> Policy:
-    """Load any policy file; ``algo`` (when given) must be the stored algorithm.
+def load_policy(path: str | os.PathLike[str], algo: str | None = None, *,
+                env: gym.Env | str | None = None, allow_other_task: bool = False) -> Policy:
+    """Load any policy file; ``algo`` (when given) must be the stored algorithm, and ``env``
+    (when given: the env, or its id) one the file's policy was made for, unless
+    ``allow_other_task`` (:func:`check_policy_task`).
 
     Raises:
-        ValueError: not a policy file, corrupted, or holding another algorithm.
+        ValueError: not a policy file, corrupted (checksum, non-finite weights), holding
+            another algorithm, or made for another task or spaces.
     """
     from ssp_gym.policies.bc import BCPolicy
     from ssp_gym.policies.clf_policy import CLFPolicy
@@ -156,9 +181,20 @@ def load_policy(path: str | os.PathLike[str], algo: str | None = None) -> Policy
         raise ValueError(f"unknown algorithm {algo!r}; choose one of {ALGOS}")
     meta, _ = read_policy_file(path, expected_algo=algo)
     stored = meta.get("algo")
-    if stored in SB3_ALGOS:
-        return SB3Policy.load(path, stored)
     classes: dict[str, type[Policy]] = {"bc": BCPolicy, "dp": DiffusionPolicy, "clf": CLFPolicy}
-    if stored not in classes:
+    if stored not in classes and stored not in SB3_ALGOS:
         raise ValueError(f"{path} holds an unknown algorithm {stored!r}")
-    return classes[stored].load(path)
+    check_task(meta.get("identity"), *_env_facts(env), source=str(path), what="policy",
+               allow_other_task=check_bool("allow_other_task", allow_other_task))
+    policy = SB3Policy.load(path, stored) if stored in SB3_ALGOS else classes[stored].load(path)
+    policy.identity = meta.get("identity")
+    return policy
+
+
+def _env_facts(env: gym.Env | str | None) -> tuple[str | None, Any, Any]:
+    """``(env id, observation space, action space)`` of an env or an env id (no spaces)."""
+    if env is None or isinstance(env, str):
+        return env, None, None
+    env_id = getattr(getattr(env.unwrapped, "spec", None), "id", None) or getattr(
+        getattr(env, "spec", None), "id", None)
+    return env_id, env.observation_space, env.action_space

@@ -28,6 +28,7 @@ Example (a learned policy under the safety filter)::
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from importlib import resources
 from pathlib import Path
@@ -74,7 +75,8 @@ def pretrained_root(root: str | os.PathLike[str] | None = None) -> Path:
 
 def task_name(env_id: str) -> str:
     """The bare task of an env id: ``"SSP/NeedlePick-v0"``, ``"NeedlePick-v0"`` and
-    ``"NeedlePick"`` all give ``"NeedlePick"``. A registered safe variant
+    ``"NeedlePick"`` all give ``"NeedlePick"``; an id with a version must be registered exactly
+    (``"SSP/NeedlePick-v1"`` is refused). A registered safe variant
     (``"SSP/SafeNeedlePick-v0"``, the task under the safety filter) gives its task too: the
     policies act on the same observations.
 
@@ -89,7 +91,13 @@ def task_name(env_id: str) -> str:
         raise ValueError(f"env_id must be an SSP env id such as 'SSP/NeedlePick-v0', got "
                          f"{env_id!r}")
     name = env_id.removeprefix("SSP/")
-    name = name.rsplit("-v", 1)[0] if "-v" in name else name
+    versioned = re.fullmatch(r"(.+)-v\d+", name)
+    if versioned is not None:  # a version names one env exactly: it must be registered
+        if f"SSP/{name}" not in gym.registry:
+            ids = sorted(k for k in gym.registry if k.startswith("SSP/"))
+            raise ValueError(f"env_id {env_id!r} is not an SSP task (not a registered id); "
+                             f"registered SSP ids: {ids}")
+        name = versioned.group(1)
     if name.startswith("Safe") and env_id_of(name) in gym.registry and \
             env_id_of(name[4:]) in gym.registry:
         name = name[4:]
@@ -190,8 +198,10 @@ def load_pretrained(
             f"with `{regenerate_command(algo, task, folder)}`"
         )
     redo = regenerate_command(algo, task, folder)
+    wanted = env_id if "-v" in env_id else env_id_of(task)
+    wanted = wanted if wanted.startswith("SSP/") else f"SSP/{wanted}"
     try:
-        policy = load_policy(path, algo)
+        policy = load_policy(path, algo, env=wanted)  # the file must record this env's task
         declared = _declared_obs_dims(read_policy_file(path, expected_algo=algo)[0])
     except ValueError as exc:
         raise ValueError(f"{path} does not load with this ssp-gym ({exc}); regenerate it with "

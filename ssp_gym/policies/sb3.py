@@ -30,9 +30,11 @@ import numpy as np
 from gymnasium import spaces
 
 from ssp_gym.devices import DeviceSpec, resolve_device
-from ssp_gym.policies.base import Policy, read_policy_file, write_policy_file
+from ssp_gym.outputs import atomic_write, check_output_file
+from ssp_gym.policies.base import Policy, read_policy_file
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import NormalizedGoalExtractor
+from ssp_gym.validation import check_annotated, check_bool
 
 __all__ = ["SB3_ALGOS", "SB3Policy", "export_sb3_zip", "make_sb3"]
 
@@ -82,6 +84,7 @@ def make_sb3(
 
     from ssp_gym.policies.dex import DEX, AppliedActionMixin
 
+    check_annotated(make_sb3, locals())
     algo = algo.lower()
     if algo not in SB3_ALGOS:
         raise ValueError(f"unknown SB3 algorithm {algo!r}; choose one of {SB3_ALGOS}")
@@ -224,10 +227,6 @@ class SB3Policy(Policy):
     def _tensors(self) -> dict[str, Any]:
         return dict(self.sb3_policy.state_dict())
 
-    def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the policy file (see the module docstring)."""
-        return write_policy_file(path, self.algo, self._metadata(), self._tensors())
-
     @classmethod
     def _from_file(cls, meta: dict[str, Any], tensors: dict[str, Any]) -> SB3Policy:
         algo = meta["algo"]
@@ -295,9 +294,11 @@ class SB3Policy(Policy):
                 cls._check_declared_layers(meta, tensors)
             except ValueError as exc:
                 raise ValueError(f"{path}: {exc}") from exc
-            return cls._from_file(meta, tensors)
+            policy = cls._from_file(meta, tensors)
         except (KeyError, TypeError, RuntimeError, StopIteration) as exc:
             raise ValueError(f"{path}: the SB3 policy file is inconsistent: {exc}") from exc
+        policy.identity = meta.get("identity")
+        return policy
 
 
 class _SpacesOnlyEnv(gym.Env):
@@ -315,7 +316,8 @@ class _SpacesOnlyEnv(gym.Env):
         raise RuntimeError("this env only carries spaces; make the real env to run the model")
 
 
-def export_sb3_zip(policy_file: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:
+def export_sb3_zip(policy_file: str | os.PathLike[str], out: str | os.PathLike[str], *,
+                   overwrite: bool = False) -> Path:
     """Write the SB3 policy in ``policy_file`` as an SB3 model zip that SB3 itself loads.
 
     ``sac`` / ``td3`` / ``ddpg`` / ``ppo`` files load with ``SAC.load`` / ``TD3.load`` /
@@ -327,11 +329,18 @@ def export_sb3_zip(policy_file: str | os.PathLike[str], out: str | os.PathLike[s
     from ssp-gym, which SB3 needs to rebuild it). The zip's ``data`` entry is cloudpickled, as
     every SB3 zip: load only files you trust; the policy file stays the safe format.
 
+    ``out`` is checked before anything is loaded: an existing file is refused unless
+    ``overwrite``, and a folder or an unwritable place raises at once; the zip is written
+    next to it and renamed into place.
+
     Returns:
-        the path written (``out``, ``.zip`` added by SB3 if missing).
+        the path written (``out``, ``.zip`` added if missing, as SB3 does).
     """
     from stable_baselines3 import DDPG, PPO, SAC, TD3
 
+    out = Path(out)
+    out = out if out.suffix == ".zip" else out.with_name(out.name + ".zip")
+    check_output_file(out, overwrite=check_bool("overwrite", overwrite), flag="--out")
     policy = SB3Policy.load(policy_file)
     sb3 = policy.sb3_policy
     ext = (sb3 if policy.algo == "ppo" else sb3.actor).features_extractor
@@ -350,7 +359,6 @@ def export_sb3_zip(policy_file: str | os.PathLike[str], out: str | os.PathLike[s
             kwargs["n_critics"] = policy.n_critics
     model = cls("MultiInputPolicy", env, **settings)
     model.policy.load_state_dict(sb3.state_dict())
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    model.save(out)
-    return out if out.suffix == ".zip" else out.with_name(out.name + ".zip")
+    with atomic_write(out) as tmp:  # (a .zip name: SB3 keeps it)
+        model.save(tmp)
+    return out

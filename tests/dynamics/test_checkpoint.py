@@ -11,6 +11,7 @@ import torch
 from _toy_env import ToyReachEnv, register_toy
 
 from ssp_gym.dynamics import CHECKPOINT_VERSION, ControlAffineODE, ErrorBounds
+from ssp_gym.file_identity import with_checksum
 
 
 @pytest.fixture
@@ -72,8 +73,12 @@ def test_corrupted_file_is_refused(model, tmp_path):
 
 
 def _rewrite(path, edit):
+    """Edit the payload and seal it again (a fresh checksum, as a crafted file would carry):
+    the checks behind the checksum must refuse it."""
     payload = torch.load(path, weights_only=True)
     edit(payload)
+    meta = json.loads(payload["metadata_json"])
+    payload["metadata_json"] = json.dumps(with_checksum(meta, payload["tensors"]))
     torch.save(payload, path)
 
 

@@ -14,6 +14,7 @@ import torch
 
 import ssp_gym  # noqa: F401
 from ssp_gym.cli import main
+from ssp_gym.file_identity import with_checksum
 from ssp_gym.policies import (
     Demonstrations,
     available_pretrained,
@@ -132,6 +133,7 @@ def test_corrupted_compact_header(tiny_runs: dict[str, Path], tmp_path: Path) ->
     raw = torch.load(compact, weights_only=True)
     meta = json.loads(raw["meta"])
     meta["compact"]["tensors"]["net.missing"] = "float32"
+    meta = with_checksum(meta, raw["tensors"])  # sealed again: the header check must hold
     torch.save({"meta": json.dumps(meta), "tensors": raw["tensors"]}, compact)
     with pytest.raises(ValueError, match="compact-storage header lists 'net.missing'"):
         read_policy_file(compact)
@@ -245,7 +247,9 @@ def test_broken_files_say_how_to_regenerate(tiny_root: Path, tmp_path: Path) -> 
 def test_a_file_for_other_observations_is_refused(tiny_root: Path, tmp_path: Path) -> None:
     root = _copy_root(tiny_root, tmp_path)
     shutil.copy(root / "bc-NeedleReach.pt", root / "bc-PegTransfer.pt")
-    with pytest.raises(ValueError, match="the task changed since the file was made") as exc:
+    # the file records its task (its identity), which is checked before its spaces
+    with pytest.raises(ValueError, match="made for 'SSP/NeedleReach-v0', not "
+                       "'SSP/PegTransfer-v0'") as exc:
         load_pretrained("bc", "PegTransfer", root=root)
     assert "--algos bc --tasks PegTransfer" in str(exc.value)
     shutil.copy(root / "dp-NeedleReach.pt", root / "bc-NeedleReach.pt")

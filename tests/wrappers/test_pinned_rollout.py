@@ -41,15 +41,29 @@ def _action(env: gym.Env, obs: dict, agent: str) -> np.ndarray:
     return _centre_action(centre, obs)
 
 
+#: Checkpoint entries that do not change what the filter does (file bookkeeping and notes).
+_NOT_MODEL = ("format_version", "identity", "checksum", "info")
+
+
 def _model_digests() -> dict[str, str]:
-    """sha256 (first 16 hex digits) of the shipped position-only model of each pinned task."""
-    import hashlib
+    """sha256 (first 16 hex digits) of what the filter uses of the shipped position-only model
+    of each pinned task: its tensors and every metadata entry but the file's bookkeeping
+    (``_NOT_MODEL``), as :func:`ssp_gym.file_identity.content_digest` hashes them. (The digest
+    of the file's bytes, used before, also changed when a file was rewritten in a new format
+    with the same model.)"""
+    import torch
 
     from ssp_gym.dynamics.pretrained_models import pretrained_path
+    from ssp_gym.file_identity import content_digest
 
     tasks = sorted({r["task"] for r in PINNED["rollouts"]})
-    return {t: hashlib.sha256(pretrained_path(t, True).read_bytes()).hexdigest()[:16]
-            for t in tasks}
+    digests = {}
+    for task in tasks:
+        payload = torch.load(pretrained_path(task, True), map_location="cpu", weights_only=True)
+        meta = json.loads(payload["metadata_json"])
+        model = {k: v for k, v in meta.items() if k not in _NOT_MODEL}
+        digests[task] = content_digest(model, payload["tensors"])[:16]
+    return digests
 
 
 def test_pins_were_taken_with_the_shipped_models() -> None:
