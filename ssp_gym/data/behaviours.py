@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym.validation import check_annotated
+
 __all__ = ["BEHAVIOURS", "BehaviourPolicy", "WorkspaceClamp", "make_behaviour"]
 
 #: The behaviour names :func:`make_behaviour` accepts.
@@ -183,5 +185,6 @@ def _workspace(unwrapped: Any) -> tuple[np.ndarray, np.ndarray, float, float, fl
 def make_behaviour(env: Any, behaviour: str = "expert", *, noise: float = 0.3,
                    seed: int = 0, inside_workspace: bool = True) -> BehaviourPolicy:
     """A :class:`BehaviourPolicy` for ``env`` (same arguments)."""
+    check_annotated(make_behaviour, locals())
     return BehaviourPolicy(env, behaviour, noise=noise, seed=seed,
                            inside_workspace=inside_workspace)

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ssp_gym.validation import check_index_list
+
 __all__ = [
     "Episode",
     "Transitions",
@@ -104,7 +106,8 @@ def validate_episodes(episodes: Sequence[Episode]) -> tuple[int, int]:
 def _check_indices(indices: Sequence[int] | None, width: int, what: str) -> np.ndarray:
     if indices is None:
         return np.arange(width)
-    idx = np.asarray(indices, dtype=np.int64)
+    # integers only: an index 2.9 is refused, not truncated to 2
+    idx = check_index_list(f"{what} indices", indices, unique=False)
     if idx.ndim != 1 or idx.size == 0:
         raise ValueError(f"{what} indices must be a non-empty 1-D sequence, got {indices!r}")
     if idx.min() < 0 or idx.max() >= width:

@@ -27,6 +27,7 @@ from ssp_gym.devices import DeviceSpec, resolve_device
 from ssp_gym.policies.base import Policy, flat_state
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import MIN_RANGE, Normalizer, mlp
+from ssp_gym.validation import check_annotated
 
 __all__ = ["BCConfig", "BCPolicy", "train_bc"]
 
@@ -164,6 +165,9 @@ class BCConfig:
     lr: float = 1e-3
     hidden: tuple[int, ...] = (256, 256)
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_annotated(BCConfig, vars(self))  # strict types (True is no epoch count)
 
 
 def train_bc(

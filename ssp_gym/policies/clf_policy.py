@@ -37,6 +37,7 @@ from ssp_gym.envs.plan import GripperEvent, ReferencePlan
 from ssp_gym.policies.base import Policy
 from ssp_gym.safety import CLFPathFollower
 from ssp_gym.safety.clf import SATURATION_MODES
+from ssp_gym.validation import check_annotated
 
 __all__ = ["CLFPolicy"]
 
@@ -87,6 +88,7 @@ class CLFPolicy(Policy):
         via_patience: int = 10,
         saturation: str = "clip",
     ) -> None:
+        check_annotated(CLFPolicy.__init__, locals())  # strict types: "no" is not a bool
         if not (beta > 0 and delta > 0 and c > 0):
             raise ValueError("beta, delta and c must be positive")
         self.env_id = env_id

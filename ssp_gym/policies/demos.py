@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from ssp_gym.policies.base import OBS_KEYS, flat_state
+from ssp_gym.validation import check_annotated
 
 __all__ = [
     "DP_RECOVERY_DEMOS", "RECOVERY_ALGOS", "RECOVERY_SEED", "DemoEpisode", "Demonstrations",
@@ -171,6 +172,7 @@ def demonstrations(
     from ssp_gym.data import collect_demonstrations, default_dataset_id
     from ssp_gym.data.minari_io import dataset_exists, load_episodes
 
+    check_annotated(demonstrations, locals())
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     ds_id = dataset_id or default_dataset_id(env_id, nogo)
@@ -283,6 +285,7 @@ def recovery_demonstrations(
 
     from ssp_gym.policies.evaluation import make_env
 
+    check_annotated(recovery_demonstrations, locals())
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     if not (np.isfinite(noise) and noise >= 0):

@@ -66,6 +66,7 @@ from ssp_gym.devices import DeviceSpec, resolve_device
 from ssp_gym.policies.base import OBS_KEYS, flat_state
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.policies.networks import NormalizedGoalExtractor
+from ssp_gym.validation import check_annotated
 
 __all__ = ["DEX", "AppliedActionMixin", "DEXReplayBuffer", "DemoBatchSampler", "DemoExpert",
            "knn_regression", "prefill_her_buffer"]
@@ -485,6 +486,7 @@ class DEX(AppliedActionMixin, TD3):
         seed: int | None = None,
         device: DeviceSpec = "auto",
     ) -> None:
+        check_annotated(DEX.__init__, locals())  # strict types: True is no buffer size
         device = resolve_device(device)
         if not aux_weight >= 0:
             raise ValueError(f"aux_weight must be >= 0, got {aux_weight}")

@@ -8,6 +8,14 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
+from ssp_gym.validation import (
+    check_bool,
+    check_index_list,
+    check_real,
+    check_vector,
+    describe,
+)
+
 __all__ = ["UncertaintyMonitorWrapper"]
 
 
@@ -38,7 +46,8 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         env: the env (an SSP env or any env the model fits).
         dynamics: a :class:`~ssp_gym.dynamics.ControlAffineODE` (default: the env's shipped
             model) or a checkpoint path.
-        inflation: factor on the observed running maxima before they are fed to the filter.
+        inflation: factor (``>= 1``) on the observed running maxima before they are fed to
+            the filter.
         feed_filter: whether a safety layer in the same stack uses the monitored bounds.
         state_fn: observation -> model state (default: the model's selection).
         action_indices: env action entries of the model action (default: the model's).
@@ -65,10 +74,22 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
             self, dynamics=dynamics if dynamics is None or isinstance(dynamics, str) else None,
             inflation=inflation, feed_filter=feed_filter, across_episodes=across_episodes,
         )
-        self.across_episodes = bool(across_episodes)
+        # every argument is checked before a model is loaded
+        inflation = check_real("inflation", inflation, low=1.0,
+                               why="the filter must get at least the errors measured")
+        feed_filter = check_bool("feed_filter", feed_filter)
+        self.across_episodes = check_bool("across_episodes", across_episodes)
+        if state_fn is not None and not callable(state_fn):
+            raise TypeError(f"state_fn must be a function observation -> model state, got "
+                            f"{describe(state_fn)}")
+        if action_indices is not None:
+            width = env.action_space.shape[0] if len(env.action_space.shape) == 1 else None
+            action_indices = check_index_list("action_indices", action_indices, bound=width)
+        if e_sdot is not None:
+            e_sdot = check_vector("e_sdot", e_sdot, low=0.0)
+        if e_s is not None:
+            e_s = check_vector("e_s", e_s, low=0.0)
         super().__init__(env)
-        if not (np.isfinite(inflation) and inflation > 0):
-            raise ValueError(f"inflation must be a positive factor, got {inflation}")
         from ssp_gym.wrappers.layer import env_control_dt, env_id_of
         from ssp_gym.wrappers.plant import resolve_plant
 
@@ -89,6 +110,10 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
             e_sdot = bounds.e_sdot
         if e_s is None and bounds is not None:
             e_s = bounds.e_s
+        for name, value in (("e_sdot", e_sdot), ("e_s", e_s)):
+            if value is not None and np.size(value) != n:
+                raise ValueError(f"{name} must have {n} entries (one per model state "
+                                 f"dimension), got {np.size(value)}")
         #: The calibrated bounds (``None``: the model has none; then nothing is "exceeded").
         self.calibrated_e_sdot = None if e_sdot is None else np.asarray(e_sdot, dtype=np.float64)
         self.calibrated_e_s = None if e_s is None else np.asarray(e_s, dtype=np.float64)

@@ -90,8 +90,8 @@ def test_clf_bad_arguments() -> None:
         CLFPolicy(via_radius=-1.0)
     with pytest.raises(ValueError, match="saturation"):
         CLFPolicy(saturation="box")
-    for bad in (-1, 2.5, True):
-        with pytest.raises(ValueError, match="via_patience"):
+    for bad in (-1, 2.5, True):  # (a wrong type is a TypeError since the strict checks)
+        with pytest.raises((TypeError, ValueError), match="via_patience"):
             CLFPolicy(via_patience=bad)
 
 

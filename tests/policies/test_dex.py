@@ -160,8 +160,8 @@ def test_train_policy_with_two_envs(demo_root: Path, tmp_path: Path) -> None:
     assert (tmp_path / "o" / "policy.pt").is_file()
     assert (tmp_path / "o" / "checkpoints" / "step_100.pt").is_file()  # crossed, not hit
     assert res.seconds_per_10k_steps > 0
-    for bad in (0, -1, 1.5, True):
-        with pytest.raises(ValueError, match="n_envs"):
+    for bad in (0, -1, 1.5, True):  # (a wrong type is a TypeError since the strict checks)
+        with pytest.raises((TypeError, ValueError), match="n_envs"):
             train_policy("dex", "SSP/NeedleReach-v0", steps=10, out=tmp_path / "x",
                          n_envs=bad)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="off-policy"):
