@@ -5,9 +5,10 @@ function adding its subcommands; every subcommand stores its handler as ``func``
 imported only when the command line is built, so ``ssp-gym --help`` stays fast. Argument types
 shared by the subcommands live in :mod:`ssp_gym.cli_args`.
 
-User errors. A bad argument, or a :class:`ValueError`, :class:`TypeError`, :class:`OSError` or
-Gymnasium error raised while a command runs (an unknown env id, a missing file, a malformed
-config, ...), prints one line ``ssp-gym <cmd>: error: <message>`` on stderr and exits with
+User errors. A bad argument, or a :class:`ValueError`, :class:`TypeError`, :class:`OSError`,
+:class:`~ssp_gym.validation.MissingDependencyError` or Gymnasium error raised while a command
+runs (an unknown env id, a missing file, a malformed config, an existing output, a missing
+optional package ...), prints one line ``ssp-gym <cmd>: error: <message>`` on stderr and exits with
 status 2, without a traceback: those messages already say what to fix. ``--debug`` (anywhere
 on the command line) shows the traceback instead. Any other exception is a bug and keeps its
 traceback. Ctrl-C exits with status 130.
@@ -74,7 +75,9 @@ def build_parser() -> SSPArgumentParser:
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    errors: list[type[BaseException]] = [ValueError, TypeError, OSError]
+    from ssp_gym.validation import MissingDependencyError  # (numpy only, imported by now)
+
+    errors: list[type[BaseException]] = [ValueError, TypeError, OSError, MissingDependencyError]
     gym_error = sys.modules.get("gymnasium.error")
     if gym_error is not None:
         errors.append(gym_error.Error)

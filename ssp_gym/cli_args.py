@@ -20,7 +20,11 @@ from typing import Any
 __all__ = [
     "DEVICE_HELP",
     "device_arg",
+    "finite_float",
+    "fraction",
     "int_list",
+    "non_negative_float",
+    "positive_float",
     "layer_widths",
     "positive_widths",
     "json_dumps",
@@ -51,6 +55,41 @@ def non_negative_int(text: str) -> int:
     value = _int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def finite_float(text: str) -> float:
+    """A finite number (``inf`` and ``nan`` are refused here, not deep inside a command)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """A finite number ``> 0`` (learning rates, periods, gains)."""
+    value = finite_float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    """A finite number ``>= 0`` (noise levels, limits where 0 means none)."""
+    value = finite_float(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def fraction(text: str) -> float:
+    """A number in ``[0, 1]`` (fractions, probabilities)."""
+    value = finite_float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text!r}")
     return value
 
 

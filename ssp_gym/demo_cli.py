@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from ssp_gym.cli_args import positive_int
+from ssp_gym.outputs import atomic_write, check_output_file
 
 #: Camera size (pixels) of the video panels.
 VIDEO_WIDTH, VIDEO_HEIGHT = 256, 192
@@ -37,6 +38,8 @@ def register(subparsers: Any) -> None:
                       "and a top-down map")
     demo.add_argument("--frame-every", type=positive_int, default=1,
                       help="video: one frame every N control steps (default 1; 2 halves a GIF)")
+    demo.add_argument("--overwrite", action="store_true",
+                      help="replace an existing --out picture or --video")
     demo.set_defaults(func=demo_command)
 
 
@@ -121,8 +124,8 @@ def _picture(bare: dict[str, Any], safe: dict[str, Any], path: Path, title: str)
     ax.legend(loc="upper left", fontsize=7)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    with atomic_write(path) as tmp:  # (its suffix: matplotlib picks the format by it)
+        fig.savefig(tmp, dpi=90)
     plt.close(fig)
 
 
@@ -130,11 +133,14 @@ def demo_command(args: argparse.Namespace) -> int:
     """Handler of ``ssp-gym demo``."""
     import gymnasium as gym
 
+    # the outputs are checked before any episode runs
+    check_output_file(args.out, overwrite=args.overwrite, flag="--out")
     if args.video is not None:
         from ssp_gym.video import VIDEO_SUFFIXES
 
-        if args.video.suffix.lower() not in VIDEO_SUFFIXES:  # refused before any episode
+        if args.video.suffix.lower() not in VIDEO_SUFFIXES:
             raise ValueError(f"--video must end in .gif or .mp4, got {args.video}")
+        check_output_file(args.video, overwrite=args.overwrite, flag="--video")
     import ssp_gym  # noqa: F401  (registers the ids)
     from ssp_gym.wrappers import SafetyFilterWrapper
 
@@ -183,4 +189,6 @@ def _video(args: argparse.Namespace, wrapper: Any) -> Path:
     title = (f"{args.env}, {args.nogo} zone, seed {args.seed}: scripted expert (ignores the "
              "zone), bare vs SafetyFilterWrapper")
     frames = compose_frames(runs["bare"], runs["safe"], title)
-    return write_video(frames, args.video, fps=10.0 / args.frame_every)
+    with atomic_write(args.video) as tmp:
+        write_video(frames, tmp, fps=10.0 / args.frame_every)
+    return args.video

@@ -56,6 +56,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-train", action="store_true",
                    help="train nothing: evaluate only the cells whose policies are trained "
                    "(e.g. at the end of a sitting, before committing the cells)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into an --out that holds another profile's run or other files "
+                   "(their report files are replaced); a run of the same profile always "
+                   "resumes")
     p.add_argument("--status", action="store_true",
                    help="run nothing: print what OUT holds of the profile (trainings done or "
                    "at which step, cells done and to do)")
@@ -78,7 +82,7 @@ def _benchmark(args: argparse.Namespace) -> int:
         return _status(cfg, out, args.reuse)
     run = run_benchmark(cfg, out, backend=args.backend, workers=args.workers,
                         address=args.address, progress=not args.no_progress, reuse=args.reuse,
-                        train=not args.no_train)
+                        train=not args.no_train, overwrite=args.overwrite)
     print(main_table(summarise(rollout_rows(run.cells))))
     done = ", ".join(f"{k} {v}" for k, v in run.computed.items() if v)
     reused = ", ".join(f"{k} {v}" for k, v in run.cached.items() if v and k != "adopted")

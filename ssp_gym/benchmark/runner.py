@@ -62,6 +62,8 @@ from typing import Any
 from ssp_gym import __version__
 from ssp_gym.benchmark.config import BenchmarkConfig, digest, env_id
 from ssp_gym.benchmark.placement import count_places, ran_on
+from ssp_gym.outputs import check_output_dir
+from ssp_gym.validation import MissingDependencyError, check_bool, check_int
 
 __all__ = ["BACKENDS", "BARRIER_DEMOS", "RESUME_EVERY", "BenchmarkRun", "adopt_trained",
            "benchmark_status", "cached_cells", "cell_specs", "run_benchmark"]
@@ -118,6 +120,7 @@ def train_unit(unit: dict[str, Any]) -> dict[str, Any]:
         demo_root=unit["root"], progress=False, threads=1, resume_every=RESUME_EVERY,
         resume="auto", algo_kwargs=unit.get("algo_kwargs"),
         device=unit.get("device", "auto"), tf32=unit.get("tf32", False),
+        overwrite=True,  # the unit's own folder: a policy of an older key there is stale
     )
     return {"policy_path": str(Path(unit["dir"]) / "policy.pt"), "seconds": res.wall_seconds,
             "seconds_per_10k_steps": res.seconds_per_10k_steps, "ran_on": ran_on(res.device)}
@@ -316,6 +319,7 @@ def run_benchmark(
     report: bool = True,
     reuse: Sequence[str | os.PathLike[str]] = (),
     train: bool = True,
+    overwrite: bool = False,
 ) -> BenchmarkRun:
     """Run (or resume) the whole profile into ``out`` and write the report.
 
@@ -336,6 +340,15 @@ def run_benchmark(
         train: ``False``: train nothing; evaluate the cells whose policies are trained and
             leave the others (``run.computed["skipped"]``), e.g. at the end of a sitting,
             so that what was trained is evaluated and kept.
+        overwrite: write into an ``out`` that holds another profile's run (its
+            ``config.json`` names another profile) or files that are no benchmark run: their
+            report files are replaced. A run of the same profile is always resumed (its
+            cached units are kept by their keys), also after the profile's settings changed.
+
+    Raises:
+        FileExistsError: ``out`` holds another profile's run or other files, without
+            ``overwrite``.
+        MissingDependencyError: ``backend="ray"`` without Ray installed.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -343,12 +356,16 @@ def run_benchmark(
         try:
             import ray  # noqa: F401
         except ImportError as exc:
-            raise RuntimeError("--backend ray needs Ray: pip install 'ssp-gym[ray]'") from exc
+            raise MissingDependencyError(
+                "--backend ray needs Ray, which is not installed: pip install 'ssp-gym[ray]' "
+                "(or use --backend local)") from exc
+    if workers is not None:
+        workers = check_int("workers", workers, low=0)
     n_workers = workers if workers is not None else cfg.workers
     if n_workers is None or n_workers <= 0:
         n_workers = os.cpu_count() or 1
     t0 = time.perf_counter()
-    out = Path(out)
+    out = _check_benchmark_out(Path(out), cfg, check_bool("overwrite", overwrite))
     for sub in ("cells", "policies", "demos"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     _write_json(out / "config.json", cfg.as_dict())
@@ -458,6 +475,26 @@ def run_benchmark(
         run.files = write_report(results, out, cfg, paths_result=paths_result)
     run.wall_seconds = time.perf_counter() - t0
     return run
+
+
+def _check_benchmark_out(out: Path, cfg: BenchmarkConfig, overwrite: bool) -> Path:
+    """``out`` when a run of ``cfg`` may write there (see :func:`run_benchmark`): checked to be
+    a writable folder before any unit runs."""
+    check_output_dir(out, flag="--out")
+    if overwrite or not out.is_dir() or not any(out.iterdir()):
+        return out
+    recorded = _read_json(out / "config.json")
+    if isinstance(recorded, dict):
+        if recorded.get("name") == cfg.name:
+            return out
+        raise FileExistsError(
+            f"--out {out} holds the run of benchmark profile {recorded.get('name')!r}, not "
+            f"{cfg.name!r}: its report would be replaced; pass --overwrite (overwrite=True) to "
+            "write there anyway (units cached under the same keys are reused), or choose "
+            "another --out")
+    raise FileExistsError(f"--out {out} holds files that are no benchmark run (no config.json); "
+                          "pass --overwrite (overwrite=True) to write there anyway, or choose "
+                          "another --out")
 
 
 def _train_units(cfg: BenchmarkConfig, out: Path) -> dict[tuple[str, str, int], dict[str, Any]]:

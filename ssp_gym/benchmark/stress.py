@@ -29,8 +29,8 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +38,8 @@ import numpy as np
 
 from ssp_gym.benchmark.stress_adversaries import ADVERSARIES, make_agent
 from ssp_gym.benchmark.stress_faults import FAULTS
+from ssp_gym.outputs import check_output_dir, write_text_atomic
+from ssp_gym.validation import check_bool, check_int, closest
 
 __all__ = [
     "EpisodeCounter",
@@ -91,11 +93,28 @@ class StressConfig:
             if bad:
                 raise ValueError(f"{key}: unknown {bad}; use some of {list(allowed)}")
         for key in ("episodes", "unfiltered_episodes", "expert_episodes",
-                    "expert_unfiltered_episodes", "chunk"):
-            value = getattr(self, key)
-            if not isinstance(value, int) or value < (1 if key == "chunk" else 0):
-                kind = "positive" if key == "chunk" else "non-negative"
-                raise ValueError(f"{key} must be a {kind} integer, got {value!r}")
+                    "expert_unfiltered_episodes", "chunk", "seed"):
+            check_int(key, getattr(self, key), low=1 if key == "chunk" else 0)
+
+    @classmethod
+    def from_dict(cls, table: Mapping[str, Any]) -> StressConfig:
+        """A profile from a parsed table (TOML or JSON; lists for the tuples): an empty table or
+        an unknown key (with the closest known one) raises ``ValueError``."""
+        if not isinstance(table, Mapping):
+            raise ValueError(f"a stress profile must be a table, got {table!r:.60}")
+        if not table:
+            raise ValueError("a stress profile is empty: give at least its name")
+        known = [f.name for f in fields(cls)]
+        for key in table:
+            if key not in known:
+                near = closest(str(key), known)
+                hint = f"; did you mean {near!r}?" if near else ""
+                raise ValueError(f"unknown stress profile key {key!r}{hint} (known: "
+                                 f"{', '.join(known)})")
+        data = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+        if "name" not in data:
+            raise ValueError("a stress profile needs a name")
+        return cls(**data)
 
     @property
     def filtered_episodes(self) -> int:
@@ -339,25 +358,58 @@ def _pool_results(units: Sequence[Unit], workers: int) -> Iterator[list[dict[str
             raise
 
 
+def _check_stress_out(out: Path, cfg: StressConfig, overwrite: bool) -> Path:
+    """``out`` when a stress run of ``cfg`` may write there (see :func:`run_stress`)."""
+    check_output_dir(out, flag="--out")
+    if overwrite or not out.is_dir() or not any(out.iterdir()):
+        return out
+    profile = out / "profile.json"
+    if profile.is_file():
+        try:
+            recorded = json.loads(profile.read_text())
+        except (OSError, ValueError):
+            recorded = None
+        if recorded == json.loads(json.dumps(asdict(cfg))):
+            return out
+        name = recorded.get("name") if isinstance(recorded, dict) else None
+        raise FileExistsError(
+            f"--out {out} holds a stress run of another profile ({name!r}, {profile}); its "
+            "report would be replaced: pass --overwrite (overwrite=True) or choose another "
+            "--out")
+    if (out / RECORDS).is_file():
+        return out  # an interrupted run of an earlier ssp-gym (no profile.json yet): resumed
+    raise FileExistsError(f"--out {out} holds files that are no stress run; pass --overwrite "
+                          "(overwrite=True) to write the report there anyway, or choose another "
+                          "--out")
+
+
 def run_stress(
     cfg: StressConfig, out: str | Path, *, workers: int | None = None, progress: bool = True,
-    max_units: int | None = None,
+    max_units: int | None = None, overwrite: bool = False,
 ) -> StressRun:
     """Run the profile ``cfg`` into ``out`` (resuming from its ``episodes.jsonl``) and write the
     report (:func:`ssp_gym.benchmark.stress_report.write_report`).
 
     ``workers``: processes (``None`` or 0: one per core; 1: in this process). ``max_units``: stop
-    after computing this many units (the report then covers what ran).
+    after computing this many units (the report then covers what ran). An ``out`` that holds
+    the run of another profile (its ``profile.json``), or files that are no stress run, is
+    refused unless ``overwrite`` (its report would be replaced); a run of the same profile is
+    resumed.
     """
     from tqdm.auto import tqdm
 
     from ssp_gym.benchmark.stress_report import write_report
 
-    if workers is not None and (not isinstance(workers, int) or workers < 0):
-        raise ValueError(f"workers must be a non-negative integer, got {workers!r}")
+    if workers is not None:
+        workers = check_int("workers", workers, low=0)
+    if max_units is not None:
+        max_units = check_int("max_units", max_units, low=0)
+    progress = check_bool("progress", progress)
     t0 = time.perf_counter()
-    out = Path(out)
+    out = _check_stress_out(Path(out), cfg, check_bool("overwrite", overwrite))
     out.mkdir(parents=True, exist_ok=True)
+    # written first, so an interrupted run is known as this profile's when it resumes
+    write_text_atomic(out / "profile.json", json.dumps(asdict(cfg), indent=1))
     units = stress_units(cfg)
     keys = {u.key for u in units}
     old = [r for r in load_records(out) if r.get("unit") in keys]
@@ -378,7 +430,6 @@ def run_stress(
             bar.update(len(rows))
     bar.close()
     complete = len({r["unit"] for r in records}) == len(units)
-    (out / "profile.json").write_text(json.dumps(asdict(cfg), indent=1))
     files = write_report(records, cfg, out, complete=complete)
     return StressRun(cfg, records, len(todo), len(done), complete, files,
                      time.perf_counter() - t0)

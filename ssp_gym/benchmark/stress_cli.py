@@ -4,21 +4,13 @@ from __future__ import annotations
 
 import argparse
 
+from ssp_gym.cli_args import non_negative_int
+
 __all__ = ["PROFILE_NAMES", "register"]
 
 #: The shipped profiles (``ssp_gym.benchmark.stress.PROFILES``), named here so that building the
 #: parser imports nothing heavy.
 PROFILE_NAMES = ("quick", "full")
-
-
-def _workers(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"--workers must be an integer, got {text!r}") from exc
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"--workers must be >= 0, got {value}")
-    return value
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -35,10 +27,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--profile", choices=PROFILE_NAMES, default="quick",
                    help="quick (a few minutes on 2 cores) or full (>= 10,000 filtered episodes)")
     p.add_argument("--out", default=None, help="output directory (default runs/stress-PROFILE)")
-    p.add_argument("--workers", type=_workers, default=0,
+    p.add_argument("--workers", type=non_negative_int, default=0,
                    help="worker processes (default 0: one per core; 1: no subprocesses)")
-    p.add_argument("--max-units", type=_workers, default=None,
+    p.add_argument("--max-units", type=non_negative_int, default=None,
                    help="compute at most this many work units, then report what ran")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into an --out that holds another profile's run (its report is "
+                   "replaced); a run of the same profile is always resumed")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_stress)
 
@@ -50,7 +45,7 @@ def _stress(args: argparse.Namespace) -> int:
     cfg = PROFILES[args.profile]
     out = args.out or f"runs/stress-{cfg.name}"
     run = run_stress(cfg, out, workers=args.workers, progress=not args.no_progress,
-                     max_units=args.max_units)
+                     max_units=args.max_units, overwrite=args.overwrite)
     results = bars(cells(run.records))
     for b in results:
         print(f"{verdict(b['passed'])}  {b['bar']}: {b['measured']}")

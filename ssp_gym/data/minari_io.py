@@ -32,6 +32,8 @@ from ssp_gym.data.episodes import (
     episodes_to_transitions,
     validate_episodes,
 )
+from ssp_gym.outputs import check_output_dir
+from ssp_gym.validation import check_bool, check_int, check_real
 
 if TYPE_CHECKING:
     import gymnasium as gym
@@ -146,12 +148,16 @@ def collect_demonstrations(
     """
     import gymnasium as gym
 
-    if num_episodes < 1:
-        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
-    if max_steps < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-    if not action_noise >= 0.0:
-        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    num_episodes = check_int("num_episodes", num_episodes, low=1)
+    max_steps = check_int("max_steps", max_steps, low=1)
+    seed = check_int("seed", seed)
+    action_noise = check_real("action_noise", action_noise, low=0.0,
+                              why="the std of the noise added to the expert's actions")
+    behaviour_noise = check_real("behaviour_noise", behaviour_noise, low=0.0)
+    overwrite = check_bool("overwrite", overwrite)
+    exist_ok = check_bool("exist_ok", exist_ok)
+    record_infos = check_bool("record_infos", record_infos)
+    progress = check_bool("progress", progress)
     if overwrite and exist_ok:
         raise ValueError("pass overwrite=True (replace the dataset) or exist_ok=True (keep it), "
                          "not both")
@@ -218,6 +224,7 @@ def _collect(
                     f"dataset {ds_id!r} already exists in {datasets_dir()}; pass overwrite=True "
                     "(--overwrite) or another dataset id"
                 )
+        check_output_dir(datasets_dir(), flag="dataset root (--root)")  # before any episode
         buffers = []
         bar = tqdm(range(num_episodes), desc=f"collect {env_id}", disable=not progress,
                    unit="episode")

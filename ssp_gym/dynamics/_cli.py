@@ -26,9 +26,12 @@ from typing import Any
 from ssp_gym.cli_args import (
     DEVICE_HELP,
     device_arg,
+    fraction,
     int_list,
     nogo_arg,
+    non_negative_float,
     non_negative_int,
+    positive_float,
     positive_int,
 )
 from ssp_gym.data.behaviours import BEHAVIOURS
@@ -61,13 +64,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset-id", default=None,
                    help="Minari id (default ssp/<Task>[-<zone>]/expert-v0)")
     p.add_argument("--root", default=None, help="dataset directory (default: Minari's)")
-    p.add_argument("--action-noise", type=float, default=0.0,
+    p.add_argument("--action-noise", type=non_negative_float, default=0.0,
                    help="std of Gaussian noise on the expert action (default 0)")
     p.add_argument("--behaviour", choices=BEHAVIOURS, default=None,
                    help="collect with a seeded behaviour policy (ssp_gym.data.behaviours): "
                         "expert, noisy-expert, random, or mixed (episodes cycle through the "
                         "three); default: the plain expert")
-    p.add_argument("--behaviour-noise", type=float, default=0.3,
+    p.add_argument("--behaviour-noise", type=non_negative_float, default=0.3,
                    help="noise std of the noisy-expert behaviour (default 0.3)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -86,6 +89,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", required=True, help="Minari dataset id")
     p.add_argument("--root", default=None, help="dataset directory (default: Minari's)")
     p.add_argument("--out", required=True, help="checkpoint path (.pt)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out checkpoint (kept as it was if training fails)")
     p.add_argument("--position-only", action="store_true",
                    help="model xdot = f(x) + g(x) u on obs[0:3], action[0:3]")
     p.add_argument("--state-indices", type=int_list, default=None,
@@ -95,15 +100,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--angle-dims", type=int_list, default=None,
                    help="state positions that are angles (default: those from obs[3:6])")
     p.add_argument("--hidden", type=int_list, default=[64], help="hidden widths (default 64)")
-    p.add_argument("--control-dt", type=float, default=0.1, help="seconds per step (0.1)")
+    p.add_argument("--control-dt", type=positive_float, default=0.1,
+                   help="seconds per step (0.1)")
     p.add_argument("--substeps", type=positive_int, default=1,
                    help="RK4 steps per control step (1)")
     p.add_argument("--epochs", type=positive_int, default=200)
     p.add_argument("--horizon", type=positive_int, default=10)
     p.add_argument("--batch", type=positive_int, default=20)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr", type=positive_float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--val-fraction", type=float, default=0.1)
+    p.add_argument("--val-fraction", type=fraction, default=0.1)
     p.add_argument("--loss-weighting", choices=("normalized", "paper"), default="normalized",
                    help="per-dimension error scaling (default normalized; paper = raw L1)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
@@ -114,7 +120,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--calibration-dataset", nargs="+", default=None,
                    help="dataset(s) of other episodes (e.g. `collect --behaviour mixed`) to "
                         "calibrate the error bounds on (default: the held-out episodes)")
-    p.add_argument("--coverage-level", type=float, default=0.995,
+    p.add_argument("--coverage-level", type=fraction, default=0.995,
                    help="stated per-dimension coverage of the conformal bounds (0.995)")
     p.add_argument("--bound-method", choices=("conformal", "max"), default="conformal",
                    help="split conformal at --coverage-level (default) or the plain maxima")
@@ -144,7 +150,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "(default NeedleReach NeedlePick GauzeRetrieve PegTransfer)")
     p.add_argument("--episodes", type=positive_int, default=100,
                    help="expert demos to train on (100)")
-    p.add_argument("--train-extra", type=int, default=25,
+    p.add_argument("--train-extra", type=non_negative_int, default=25,
                    help="noisy-expert and random episodes (each) added to the training data")
     p.add_argument("--calibration-episodes", type=positive_int, default=1000,
                    help="calibration episodes per behaviour (expert, noisy expert, random; "
@@ -155,13 +161,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="calibration episodes per --policies-dir policy (40)")
     p.add_argument("--policy-fresh-episodes", type=positive_int, default=20,
                    help="coverage-check episodes per --policies-dir policy (20)")
-    p.add_argument("--coverage-level", type=float, default=0.995,
+    p.add_argument("--coverage-level", type=fraction, default=0.995,
                    help="stated per-dimension coverage of the bounds (0.995)")
-    p.add_argument("--behaviour-noise", type=float, default=0.3,
+    p.add_argument("--behaviour-noise", type=non_negative_float, default=0.3,
                    help="noise std of the noisy-expert behaviour (0.3)")
     p.add_argument("--steps", type=positive_int, default=100)
     p.add_argument("--epochs", type=positive_int, default=200)
-    p.add_argument("--action-noise", type=float, default=0.1,
+    p.add_argument("--action-noise", type=non_negative_float, default=0.1,
                    help="expert action noise of the demos, for identifiable g (default 0.1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--root", default=None, help="keep the datasets here (default: temporary)")
@@ -177,7 +183,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "<dir>/dex-<Task>.pt as shipped: ssp_gym/policies/pretrained): their "
                         "rollouts are two more calibration sources (with training or "
                         "--recalibrate) and coverage sources (other seeds)")
-    p.add_argument("--coverage-confidence", type=float, default=0.95,
+    p.add_argument("--coverage-confidence", type=fraction, default=0.95,
                    help="probability that each behaviour's coverage is >= the level (the "
                         "training-conditional conformal rank; 0 for the marginal rule)")
     p.add_argument("--per-bound-confidence", action="store_true",
@@ -190,6 +196,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="keep the weights of the models in --out-dir; recompute their bounds "
                         "and coverage")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--overwrite", action="store_true",
+                   help="retrain and replace the models --out-dir holds (with --policies: "
+                   "as --force); --coverage-only and --recalibrate rewrite them by design")
     _add_policy_args(p)
     _DYNAMICS_ONLY.update({dest: p.get_default(dest) for dest in _DYNAMICS_ONLY})
     p.set_defaults(func=_cmd_make_pretrained)
@@ -299,7 +308,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from ssp_gym.data import dataset_root, load_episodes
     from ssp_gym.data.minari_io import open_dataset
     from ssp_gym.dynamics import ControlAffineODE, TrainConfig, coverage, train_dynamics
+    from ssp_gym.outputs import check_output_file
 
+    # the checkpoint's place is checked before any data is read or anything trained
+    out = check_output_file(args.out, overwrite=args.overwrite, flag="--out")
     with dataset_root(args.root):
         ds = open_dataset(args.dataset)  # a missing or broken dataset: a ValueError saying so
         env_id = ds.env_spec.id if ds.env_spec is not None else None
@@ -347,9 +359,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         print(f"coverage on {cov.num_transitions} fresh transitions: per-dim sdot "
               f"{_format_vec(cov.sdot_dims)}, s {_format_vec(cov.s_dims)}; L1 sdot "
               f"{cov.sdot_l1:.3f}, s {cov.s_l1:.3f}")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    result.model.save(args.out)
-    print(f"saved {args.out}")
+    result.model.save(out)  # written beside it and renamed into place
+    print(f"saved {out}")
     return 0
 
 
@@ -375,6 +386,7 @@ def _cmd_make_pretrained(args: argparse.Namespace) -> int:
         confidence=args.coverage_confidence or None, coverage_only=args.coverage_only,
         simultaneous=not args.per_bound_confidence,
         recalibrate=args.recalibrate, progress=not args.no_progress, device=args.device,
+        overwrite=args.overwrite,
     )
     return 0
 
@@ -418,7 +430,7 @@ def _cmd_make_pretrained_policies(args: argparse.Namespace) -> int:
             raise ValueError(f"{_flags(extra)} do not apply to --import-run (the run is "
                              "already trained)")
         import_run(args.import_run, args.algo, args.task, out_dir=args.out_dir,
-                   episodes=episodes)
+                   episodes=episodes, overwrite=args.overwrite)
         return 0
     if args.algo is not None or args.task is not None:
         raise ValueError("--algo and --task go with --import-run; to train, use --algos and "
@@ -429,7 +441,8 @@ def _cmd_make_pretrained_policies(args: argparse.Namespace) -> int:
         args.algos or list(PRETRAINED_ALGOS), args.tasks or list(PRETRAINED_TASKS),
         args.out_dir, steps=steps, seed=args.seed, demos=args.demos or 100,
         recovery_demos=None if args.recovery_demos is None else {"dp": args.recovery_demos},
-        runs_dir=args.runs_dir or "runs/pretrained", episodes=episodes, force=args.force,
+        runs_dir=args.runs_dir or "runs/pretrained", episodes=episodes,
+        force=args.force or args.overwrite,
         demo_root=args.root, threads=args.threads, progress=not args.no_progress,
         device=args.device, tf32=bool(args.tf32),
     )

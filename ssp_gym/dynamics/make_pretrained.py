@@ -52,6 +52,8 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym.outputs import check_output_dir, write_text_atomic
+
 __all__ = ["FRESH_SOURCES", "make_pretrained"]
 
 #: The fresh-data sources whose coverage is reported.
@@ -174,6 +176,7 @@ def make_pretrained(
     progress: bool = True,
     log: Callable[[str], None] = print,
     device: Any = "auto",
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Train, calibrate and check the full-pose and position-only model of every task.
 
@@ -196,6 +199,10 @@ def make_pretrained(
     models train (:func:`~ssp_gym.dynamics.training.train_dynamics`); they are calibrated,
     checked and saved on the CPU.
     Datasets go to ``root`` (default: a temporary directory, removed afterwards).
+    Training refuses to replace model files ``out_dir`` already holds unless ``overwrite``
+    (``coverage_only`` and ``recalibrate`` rewrite them by design); every file is written
+    beside its place and renamed into it, so a failed run leaves the files it did not finish
+    as they were.
     """
     import torch
 
@@ -243,7 +250,16 @@ def make_pretrained(
         if value > room:  # the reset seeds of the sources are `room` apart
             raise ValueError(f"{name} must be <= {room} (the sources' reset seeds would "
                              f"overlap), got {value}")
-    out = Path(out_dir)
+    out = check_output_dir(Path(out_dir), flag="--out-dir")  # before any data is collected
+    if not (coverage_only or recalibrate or overwrite):
+        there = [name for env_id in tasks for name in (
+            pretrained_path(env_id, False).name, pretrained_path(env_id, True).name)
+            if (out / name).exists()]
+        if there:
+            raise FileExistsError(
+                f"--out-dir {out} already holds {', '.join(there[:4])}"
+                f"{', ...' if len(there) > 4 else ''}; pass --overwrite (overwrite=True) to "
+                "retrain and replace them, or choose another --out-dir")
     out.mkdir(parents=True, exist_ok=True)
     tmp = None
     if root is None:
@@ -375,7 +391,8 @@ def make_pretrained(
                     log(f"{key}: {path.name} ({path.stat().st_size} B); worst per-dim "
                         f"coverage: {worst}; significantly below {level}: {flagged or 'none'} "
                         f"(each statement at 5 %), {flagged_fw or 'none'} (all together, Holm)")
-                    summary_path.write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+                    write_text_atomic(summary_path,
+                                      json.dumps(summary, indent=1, sort_keys=True) + "\n")
             finally:
                 if env is not None:
                     env.close()

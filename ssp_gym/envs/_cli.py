@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym.outputs import atomic_write, check_output_dir, check_output_file
+
 #: Task ids and the file names of their README images.
 DOC_IMAGES: dict[str, str] = {
     "SSP/NeedleReach-v0": "needle_reach.png",
@@ -34,14 +36,16 @@ def register(subparsers: Any) -> None:
         "--out-dir", type=Path, default=Path("docs/images"), help="folder for the PNGs"
     )
     docs.add_argument("--seed", type=int, default=1, help="episode seed")
+    docs.add_argument("--overwrite", action="store_true",
+                      help="replace the PNGs --out-dir holds (to regenerate the README's)")
     docs.set_defaults(func=render_docs_command)
 
 
 def _save_png(frame: np.ndarray, path: Path) -> None:
     from PIL import Image
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(frame).save(path, optimize=True)
+    with atomic_write(path) as tmp:
+        Image.fromarray(frame).save(tmp, format="PNG", optimize=True)
 
 
 def _both_hold(info: dict[str, Any]) -> bool:
@@ -84,6 +88,9 @@ def render_docs_command(args: argparse.Namespace) -> int:
 
     import ssp_gym  # noqa: F401  (registers the ids)
 
+    check_output_dir(args.out_dir, flag="--out-dir")  # every file before any episode
+    for name in DOC_IMAGES.values():
+        check_output_file(args.out_dir / name, overwrite=args.overwrite, flag="--out-dir file")
     for env_id, name in DOC_IMAGES.items():
         kwargs: dict[str, Any] = {"nogo": "sphere", "render_mode": "rgb_array"}
         if env_id == "SSP/PathFollow-v0":

@@ -35,6 +35,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from ssp_gym.outputs import check_output_dir, check_output_file
 from ssp_gym.policies.pretrained import (
     PRETRAINED_ALGOS,
     PRETRAINED_TASKS,
@@ -153,6 +154,7 @@ def import_run(
     seed: int = EVAL_SEED,
     command: str | None = None,
     log: Callable[[str], None] = print,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Compact, evaluate and record the ``policy.pt`` of an ``ssp-gym train`` output dir.
 
@@ -165,6 +167,8 @@ def import_run(
         episodes, seed: the held-out evaluation (see the module docstring).
         command: the command recorded as making this entry (default: the
             ``ssp-gym make-pretrained --import-run`` one).
+        overwrite: replace an ``<algo>-<Task>.pt`` the folder holds already (else
+            ``FileExistsError``, before anything is read).
 
     Returns:
         The summary entry written under ``"<algo>-<Task>"``.
@@ -191,7 +195,8 @@ def import_run(
         raise ValueError(f"{run} is a {run_summary.get('algo')!r} run on "
                          f"{run_summary.get('env_id')!r}, not {algo!r} on {env_id!r}")
     out = pretrained_root(out_dir)
-    dst = out / f"{algo}-{task}.pt"
+    dst = check_output_file(out / f"{algo}-{task}.pt", overwrite=overwrite,
+                            flag="--out-dir file")
     t0 = time.perf_counter()
     full_policy = load_policy(source, algo)
     compact_policy_file(source, dst)
@@ -325,7 +330,7 @@ def make_pretrained_policies(
     names = [task_name(t) for t in tasks]
     if not names:
         raise ValueError("tasks must name at least one task")
-    out = pretrained_root(out_dir)
+    out = check_output_dir(pretrained_root(out_dir), flag="--out-dir")  # before any training
     out.mkdir(parents=True, exist_ok=True)
     for task in names:
         for algo in algos:
@@ -342,7 +347,8 @@ def make_pretrained_policies(
                              recovery_demos=recovery, seed=seed, out=run, eval_every=0,
                              checkpoint_every=0, final_episodes=0,
                              demo_root=demo_root, progress=progress, threads=threads,
-                             resume=False if force else "auto", device=device, tf32=tf32)
+                             resume=False if force else "auto", device=device, tf32=tf32,
+                             overwrite=True)  # (make-pretrained's own runs)
             else:
                 log(f"{key}: reusing the finished training in {run}")
             command = ["ssp-gym", "make-pretrained", "--policies", "--algos", algo, "--tasks",
@@ -354,6 +360,6 @@ def make_pretrained_policies(
                 command.append("--tf32")
             if out_dir is not None:
                 command += ["--out-dir", str(out)]
-            import_run(run, algo, task, out_dir=out, episodes=episodes,
-                       command=shlex.join(command), log=log)
+            import_run(run, algo, task, out_dir=out, episodes=episodes,  # (kept ones skipped)
+                       command=shlex.join(command), log=log, overwrite=True)
     return _read_summary(out)

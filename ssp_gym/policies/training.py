@@ -29,6 +29,15 @@ CUDA may compute float32 products in TF32 (:func:`~ssp_gym.devices.configure_bac
 environments, the safety filter and the demonstrations stay on the CPU; ``summary.json`` records
 the device.
 
+Nothing is replaced without asking: an ``out`` that holds anything (a finished run's
+``policy.pt``, another training's files) is refused unless ``overwrite=True`` (``--overwrite``)
+or it holds a ``resume.pt`` this training continues (an RL run with ``resume`` on continues it,
+also with ``overwrite``; ``resume=False`` with ``overwrite`` starts afresh). With ``overwrite``
+the new run is written into a hidden folder beside ``out`` (``.<name>.overwrite``, where an
+interrupted overwrite resumes) and swapped in only once it is complete, so a failed or
+interrupted run leaves the old one as it was. The policy file (and every checkpoint) records
+the task, env id and spaces it was trained on.
+
 ``safety=True`` wraps the env in :class:`~ssp_gym.wrappers.SafetyFilterWrapper`: the RL agents
 then collect their experience through the filter (their buffers keep the agent's nominal
 action, ``algo_kwargs={"store_action": "applied"}`` the filter's applied one:
@@ -42,6 +51,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,8 +60,11 @@ from typing import Any, Literal
 import numpy as np
 
 from ssp_gym.devices import DeviceSpec, configure_backends, resolve_device
+from ssp_gym.file_identity import identity
+from ssp_gym.outputs import check_output_dir, write_text_atomic
 from ssp_gym.policies.evaluation import ALGOS, evaluate_policy, make_env
 from ssp_gym.policies.resume import RESUME_FILE
+from ssp_gym.validation import check_bool, check_int
 
 __all__ = ["DEFAULT_STEPS", "CollisionTally", "TrainResult", "train_policy"]
 
@@ -138,6 +151,7 @@ def train_policy(
     vec_env: Literal["subproc", "dummy"] = "subproc",
     device: DeviceSpec = "auto",
     tf32: bool = False,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Train ``algo`` on ``env_id`` and write the output directory (see the module docstring).
 
@@ -180,17 +194,33 @@ def train_policy(
         tf32: let CUDA compute float32 matrix products and convolutions in TF32 (faster,
             10-bit mantissas; :func:`~ssp_gym.devices.configure_backends`); no effect on the
             CPU. Recorded in ``summary.json`` when on.
+        overwrite: replace what ``out`` holds (see the module docstring); without it an
+            ``out`` that holds anything but a ``resume.pt`` to continue is refused.
+
+    Raises:
+        ValueError, TypeError: a bad argument (before anything is written or trained).
+        FileExistsError: ``out`` holds another run and ``overwrite`` is false.
     """
+    if not isinstance(algo, str):
+        raise TypeError(f"algo must be an algorithm name, got {algo!r}")
     algo = algo.lower()
     if algo not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; choose one of {ALGOS}")
     if steps is None:
         steps = DEFAULT_STEPS[algo]
-    if steps < 1 or demos < 1:
-        raise ValueError(f"steps and demos must be >= 1, got {steps} and {demos}")
-    if isinstance(recovery_demos, bool) or not isinstance(recovery_demos, int) \
-            or recovery_demos < 0:
-        raise ValueError(f"recovery_demos must be an integer >= 0, got {recovery_demos!r}")
+    steps = check_int("steps", steps, low=1)
+    demos = check_int("demos", demos, low=1)
+    recovery_demos = check_int("recovery_demos", recovery_demos, low=0)
+    seed = check_int("seed", seed)
+    for name, value in (("eval_every", eval_every), ("eval_episodes", eval_episodes),
+                        ("checkpoint_every", checkpoint_every),
+                        ("final_episodes", final_episodes), ("resume_every", resume_every)):
+        check_int(name, value, low=0)
+    safety = check_bool("safety", safety)
+    progress = check_bool("progress", progress)
+    overwrite = check_bool("overwrite", overwrite)
+    if algo_kwargs is not None and not isinstance(algo_kwargs, dict):
+        raise TypeError(f"algo_kwargs must be a dict of keyword arguments, got {algo_kwargs!r}")
     from ssp_gym.policies.demos import RECOVERY_ALGOS
 
     if recovery_demos and algo not in RECOVERY_ALGOS:
@@ -201,10 +231,9 @@ def train_policy(
             "eval_every, eval_episodes, checkpoint_every, final_episodes and resume_every must "
             "be >= 0"
         )
-    if resume not in (True, False, "auto"):
+    if not (isinstance(resume, bool) or resume == "auto"):
         raise ValueError(f"resume must be True, False or 'auto', got {resume!r}")
-    if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
-        raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+    n_envs = check_int("n_envs", n_envs, low=1)
     if vec_env not in ("subproc", "dummy"):
         raise ValueError(f"vec_env must be 'subproc' or 'dummy', got {vec_env!r}")
     if "device" in (algo_kwargs or {}):
@@ -214,15 +243,20 @@ def train_policy(
     if n_envs > 1 and algo not in ("dex", "sac", "ddpg", "td3", "ppo"):
         raise ValueError(f"n_envs > 1 is for the off-policy RL algorithms and ppo, not {algo!r}")
     if threads is not None:
-        if threads < 1:
-            raise ValueError(f"threads must be >= 1 or None, got {threads}")
+        threads = check_int("threads", threads, low=1)
         import torch
 
-        torch.set_num_threads(int(threads))
+        torch.set_num_threads(threads)
     configure_backends(tf32)  # (raises on a tf32 that is not a bool)
     eval_env = make_env(env_id, nogo, safety)  # bad ids and options fail before any output
-    out = Path(out)
+    final_out = Path(out)
+    try:
+        out = _work_dir(final_out, overwrite, algo, resume)  # refused before any training
+    except BaseException:
+        eval_env.close()
+        raise
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    trained_for = identity(env_id, eval_env.observation_space, eval_env.action_space)
     evaluations: list[dict[str, Any]] = []
     resumed: dict[str, Any] = {}  # filled by _train_rl when it continues a saved state
     counters: dict[str, Any] = {}  # RL: "train_collisions" (CollisionTally), PPO-Lagrangian:
@@ -267,6 +301,7 @@ def train_policy(
                            - eval_seconds[0], counters, dev)
     wall = time.perf_counter() - t0 + resumed.get("train_seconds", 0.0)
     train_wall = wall - eval_seconds[0]  # periodic evaluations are not training time
+    policy.identity = trained_for
     policy.save(out / "policy.pt")
     final: dict[str, Any] = {}
     if final_episodes > 0:
@@ -289,11 +324,53 @@ def train_policy(
         summary["lagrange_multiplier"] = counters["lagrange_multiplier"]
     if recovery_demos:  # absent when 0, as in the summaries written before the option
         summary["recovery_demos"] = recovery_demos
-    (out / "evaluations.json").write_text(json.dumps(evaluations, indent=1))
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    write_text_atomic(out / "evaluations.json", json.dumps(evaluations, indent=1))
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=1, default=str))
     (out / RESUME_FILE).unlink(missing_ok=True)  # the run is complete and written
-    return TrainResult(policy, out, wall, per_10k, evaluations, final, train_collisions,
+    if out != final_out:  # an overwrite: the finished run replaces the old one at once
+        _swap_in(out, final_out)
+    return TrainResult(policy, final_out, wall, per_10k, evaluations, final, train_collisions,
                        str(dev))
+
+
+def _work_dir(out: Path, overwrite: bool, algo: str, resume: bool | str) -> Path:
+    """Where the training writes: ``out`` itself when it is new or empty, or holds a
+    ``resume.pt`` an RL training continues; with ``overwrite`` a staging folder beside it
+    (:func:`_swap_in` moves it over ``out`` at the end). ``FileExistsError`` otherwise."""
+    check_output_dir(out, flag="out")
+    held = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    resumable = bool(resume) and algo not in ("bc", "dp", "clf", "ppo") and RESUME_FILE in held
+    if not held or resumable:  # (resume=False starts afresh: then only with overwrite)
+        return out
+    if not overwrite:
+        what = "a finished training" if "policy.pt" in held else "files of another run"
+        summary = out / "summary.json"
+        if summary.is_file():
+            try:
+                done = json.loads(summary.read_text())
+                what += f" ({done.get('algo')} on {done.get('env_id')})"
+            except (OSError, ValueError, AttributeError):
+                pass
+        raise FileExistsError(
+            f"out {out} already holds {what}: {', '.join(held[:6])}"
+            f"{', ...' if len(held) > 6 else ''}; pass overwrite=True (--overwrite) to replace "
+            "it, or choose another out")
+    staging = out.with_name(f".{out.name}.overwrite")
+    if staging.is_dir() and not (resume and (staging / RESUME_FILE).is_file()):
+        shutil.rmtree(staging)  # an earlier overwrite that left nothing to continue
+    staging.mkdir(parents=True, exist_ok=True)
+    return staging
+
+
+def _swap_in(staging: Path, out: Path) -> None:
+    """Replace the folder ``out`` by ``staging`` (two renames; the old run is deleted last)."""
+    old = out.with_name(f".{out.name}.replaced")
+    if old.exists():
+        shutil.rmtree(old)
+    if out.exists():
+        os.rename(out, old)
+    os.rename(staging, out)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def _train_offline(
@@ -341,6 +418,7 @@ def _train_offline(
             evaluate(policy, step, log_eval)
         if checkpoint_every and step >= state["next_ckpt"]:
             state["next_ckpt"] += checkpoint_every
+            policy.identity = identity(env_id, eval_env.observation_space, eval_env.action_space)
             policy.save(out / "checkpoints" / f"step_{step}.pt")
 
     trainer = train_bc if algo == "bc" else train_diffusion
@@ -455,7 +533,9 @@ def _train_rl(
 
                 evaluate(SB3Policy.from_model(self.model, algo), n, log)
             if checkpoint_every and crossed(checkpoint_every):
-                SB3Policy.from_model(self.model, algo).save(out / "checkpoints" / f"step_{n}.pt")
+                snapshot = SB3Policy.from_model(self.model, algo)
+                snapshot.identity = identity(env_id, env.observation_space, env.action_space)
+                snapshot.save(out / "checkpoints" / f"step_{n}.pt")
             return True
 
         def _on_training_end(self) -> None:

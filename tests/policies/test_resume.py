@@ -182,7 +182,7 @@ def test_auto_and_no_resume_start_afresh(reach_demos: Demonstrations, demo_root:
     rc = main(["train", "--algo", "dex", "--env", ENV, "--steps", "120", "--demos", "3",
                "--out", str(out), "--eval-every", "0", "--final-episodes", "0",
                "--checkpoint-every", "0", "--demo-root", str(demo_root), "--no-progress",
-               "--no-resume"])
+               "--no-resume", "--overwrite"])  # (out holds the finished run made above)
     assert rc == 0 and not (out / RESUME_FILE).exists()
     with pytest.raises(ValueError, match="resume must be"):
         _train(out, demo_root, resume="yes")
