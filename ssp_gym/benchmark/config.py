@@ -93,6 +93,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ssp_gym.validation import closest
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Python 3.10
@@ -280,20 +282,30 @@ TASK_SPACE_SCHEMA: dict[str, Any] = {
 TASK_SPACE_DEFAULTS: dict[str, Any] = {"radius": 2.0, "demos": 1000}
 
 
+def _refuse_unknown(keys: Any, known: Any, where: str, source: str) -> None:
+    """``ValueError`` naming the first key of ``keys`` not in ``known``, with the closest known
+    one (a misspelt key must not be ignored: its setting would silently not apply)."""
+    known = sorted(known)
+    for key in sorted(map(str, keys)):
+        if key not in known:
+            near = closest(key, known)
+            hint = f"; did you mean {near!r}?" if near else ""
+            raise ValueError(f"{source}: unknown {where} key {key!r}{hint} (known: "
+                             f"{', '.join(known)})")
+
+
 def check_config_table(data: Any, source: str = "benchmark config") -> None:
     """Raise :class:`ValueError` naming ``source`` (the file) and the key for the first entry of
     a parsed profile whose type or range is wrong (see :data:`CONFIG_SCHEMA`,
-    :data:`FILTER_SCHEMA`); unknown keys are reported too."""
+    :data:`FILTER_SCHEMA`); unknown keys are reported too, with the closest known key."""
     if not isinstance(data, dict):
         raise ValueError(f"{source}: a benchmark config must be a table, got {data!r}")
-    unknown = set(data) - set(CONFIG_SCHEMA)
-    if unknown:
-        raise ValueError(f"{source}: unknown benchmark config keys {sorted(unknown)}; known: "
-                         f"{sorted(CONFIG_SCHEMA)}")
+    _refuse_unknown(data, CONFIG_SCHEMA, "benchmark config", source)
     for key, value in data.items():
         need = CONFIG_SCHEMA[key](value)
         if need is not None:
             raise ValueError(f"{source}: {key} must be {need}, got {value!r}")
+    _refuse_unknown(data.get("budgets", {}), TRAINED_POLICIES, "[budgets]", source)
     for algo, steps in data.get("budgets", {}).items():
         if not _is_int(steps) or steps < 1:
             raise ValueError(f"{source}: budgets.{algo} must be an integer >= 1 (training "
@@ -323,23 +335,33 @@ def check_config_table(data: Any, source: str = "benchmark config") -> None:
             raise ValueError(f"{source}: recovery_demos.{algo} must be an integer >= 0, got "
                              f"{count!r}")
     table = data.get("filter", {})
-    unknown = set(table) - FILTER_KEYS
-    if unknown:
-        raise ValueError(f"{source}: unknown [filter] keys {sorted(unknown)}; allowed: "
-                         f"{sorted(FILTER_KEYS)}")
+    _refuse_unknown(table, FILTER_KEYS, "[filter]", source)
     for key, value in table.items():
         need = FILTER_SCHEMA[key](value)
         if need is not None:
             raise ValueError(f"{source}: [filter] {key} must be {need}, got {value!r}")
     table = data.get("task_space", {})
-    unknown = set(table) - set(TASK_SPACE_SCHEMA)
-    if unknown:
-        raise ValueError(f"{source}: unknown [task_space] keys {sorted(unknown)}; allowed: "
-                         f"{sorted(TASK_SPACE_SCHEMA)}")
+    _refuse_unknown(table, TASK_SPACE_SCHEMA, "[task_space]", source)
     for key, value in table.items():
         need = TASK_SPACE_SCHEMA[key](value)
         if need is not None:
             raise ValueError(f"{source}: [task_space] {key} must be {need}, got {value!r}")
+    _refuse_unknown(data.get("clf", {}), CLF_KEYS, "[clf]", source)
+    _check_paths_table(data.get("paths", {}), source)
+
+
+def _check_paths_table(table: dict[str, Any], source: str) -> None:
+    """``[paths]``: ``enabled`` strictly true or false, every other key a setting of
+    :class:`~ssp_gym.benchmark.paths_config.PathExperimentConfig`, also when the experiment is
+    disabled (a misspelt key must not wait for the day it is enabled)."""
+    # imported here: the path experiment's settings import its env module (PyBullet)
+    from ssp_gym.benchmark.paths_config import PathExperimentConfig
+
+    if "enabled" in table and not isinstance(table["enabled"], bool):
+        raise ValueError(f"{source}: [paths] enabled must be true or false, got "
+                         f"{table['enabled']!r}")
+    known = {"enabled", *(f.name for f in dataclasses.fields(PathExperimentConfig))}
+    _refuse_unknown(table, known, "[paths]", source)
 
 
 #: The :class:`~ssp_gym.policies.CLFPolicy` keywords a TOML ``[clf]`` table may set. Checked
@@ -449,14 +471,8 @@ class BenchmarkConfig:
         unknown = set(self.budgets) - set(TRAINED_POLICIES)
         if unknown:
             raise bad(f"budgets for untrained or unknown policies: {sorted(unknown)}")
-        unknown = set(self.filter) - FILTER_KEYS
-        if unknown:
-            raise bad(f"unknown [filter] keys {sorted(unknown)}; allowed: {sorted(FILTER_KEYS)}")
         if not isinstance(self.clf, dict):
             raise bad("[clf] must be a table")
-        unknown = set(self.clf) - CLF_KEYS
-        if unknown:
-            raise bad(f"unknown [clf] keys {sorted(unknown)}; allowed: {sorted(CLF_KEYS)}")
         if self.clf:
             from ssp_gym.policies import CLFPolicy
 
@@ -466,7 +482,7 @@ class BenchmarkConfig:
                 raise bad(f"bad [clf] table: {exc}") from exc
         if not isinstance(self.paths, dict):
             raise bad("[paths] must be a table")
-        if self.paths.get("enabled", True):
+        if self.paths_enabled:
             self.path_config()  # bad path settings fail now, not after the grid
 
     @property
@@ -528,8 +544,13 @@ class BenchmarkConfig:
 
     @property
     def paths_enabled(self) -> bool:
-        """Whether the path-following experiment runs."""
-        return bool(self.paths.get("enabled", True))
+        """Whether the path-following experiment runs (``[paths] enabled``, checked to be a
+        bool: ``"no"`` is refused, not read as true)."""
+        enabled = self.paths.get("enabled", True)
+        if not isinstance(enabled, bool):
+            raise ValueError(f"benchmark config {self.name!r}: [paths] enabled must be true or "
+                             f"false, got {enabled!r}")
+        return enabled
 
     def path_config(self) -> Any:
         """The :class:`~ssp_gym.benchmark.paths.PathExperimentConfig` of ``[paths]``."""
@@ -547,8 +568,15 @@ class BenchmarkConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], name: str | None = None) -> BenchmarkConfig:
-        """Build from a parsed TOML/JSON table; unknown keys raise ``ValueError``."""
-        check_config_table(data, f"benchmark config {name!r}" if name else "benchmark config")
+        """Build from a parsed TOML/JSON table; unknown keys and an empty table raise
+        ``ValueError`` (an empty profile would run the whole default grid: hours of
+        training)."""
+        source = f"benchmark config {name!r}" if name else "benchmark config"
+        check_config_table(data, source)
+        if not data:
+            raise ValueError(f"{source} is empty: it would run the whole default grid (hours "
+                             "of training); name at least the tasks, zones and policies (see "
+                             "benchmarks/quick.toml)")
         data = dict(data)
         if name is not None and "name" not in data:
             data["name"] = name
@@ -584,9 +612,17 @@ def load_config(profile_or_path: str | os.PathLike[str]) -> BenchmarkConfig:
     if not path.is_file():
         raise ValueError(f"benchmark config {path} does not exist")
     try:
-        data = tomllib.loads(path.read_text())
+        text = path.read_bytes().decode("utf-8")
+        data = tomllib.loads(text)
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path} is not a TOML file (not UTF-8 text: byte {exc.start} is "
+                         f"{exc.object[exc.start:exc.start + 1]!r})") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path} is not valid TOML: {exc}") from exc
+    if not data:
+        raise ValueError(f"{path}: the benchmark config is empty: it would run the whole "
+                         "default grid (hours of training); name at least the tasks, zones and "
+                         "policies (see benchmarks/quick.toml)")
     check_config_table(data, str(path))  # names the file and the key
     try:
         return BenchmarkConfig.from_dict(data, name=path.stem)

@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from ssp_gym.envs.tasks.path_follow import PATH_NAMES
+from ssp_gym.validation import closest
 
 __all__ = [
     "ABLATION_SAMPLED_DATA_MODES",
@@ -142,8 +143,10 @@ class PathExperimentConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(kwargs) - known)
         if unknown:
+            near = closest(unknown[0], known)
+            hint = f" (did you mean {near!r}?)" if near else ""
             raise ValueError(
-                f"unknown path-experiment setting(s) {unknown}; known: {sorted(known)}"
+                f"unknown path-experiment setting(s) {unknown}{hint}; known: {sorted(known)}"
             )
         if len(args) > len(known):
             raise ValueError(f"at most {len(known)} settings, got {len(args)} positional values")

@@ -32,6 +32,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from ssp_gym.validation import closest
+
 __all__ = ["MAX_DRAWS", "SEGMENT_SPAN", "ZONE_SEED", "RandomZones", "draw_route_zones",
            "draw_zone", "episode_zones", "route_of"]
 
@@ -93,9 +95,11 @@ class RandomZones:
     @classmethod
     def from_dict(cls, table: Mapping[str, Any]) -> RandomZones:
         """From a ``[random_zones]`` table; unknown keys raise ``ValueError``."""
-        unknown = set(table) - set(cls.__dataclass_fields__)
+        unknown = sorted(set(table) - set(cls.__dataclass_fields__))
         if unknown:
-            raise ValueError(f"unknown keys {sorted(unknown)}; allowed: "
+            near = closest(unknown[0], cls.__dataclass_fields__)
+            hint = f" (did you mean {near!r}?)" if near else ""
+            raise ValueError(f"unknown keys {unknown}{hint}; allowed: "
                              f"{sorted(cls.__dataclass_fields__)}")
         return cls(**table)
 

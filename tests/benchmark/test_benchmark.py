@@ -279,7 +279,7 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
         ({"clf": {"gain": 5}}, "unknown \\[clf\\]"),
         ({"clf": {"saturation": "box"}}, "bad \\[clf\\] table: saturation"),
         ({"clf": {"via_radius": -1.0}}, "bad \\[clf\\] table: via_radius"),
-        ({"frobnicate": 1}, "unknown benchmark config keys"),
+        ({"frobnicate": 1}, "unknown benchmark config key .frobnicate."),
     ]
     for change, match in bad:
         with pytest.raises(ValueError, match=match):
