@@ -24,6 +24,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from ssp_gym.policies.demos import Demonstrations
+from ssp_gym.validation import check_real
 
 __all__ = ["LAGRANGIAN_KEYS", "LagrangianCostPenalty", "make_ppo_vec_env", "train_ppo"]
 
@@ -142,12 +143,10 @@ def train_ppo(
     lag = {k: kwargs.pop(k) for k in LAGRANGIAN_KEYS if k in kwargs}
     if lag and "cost_limit" not in lag:
         raise ValueError(f"{sorted(lag)} need cost_limit (PPO-Lagrangian's cost per episode)")
-    limit = float(lag.get("cost_limit", 0.0))
-    lag_lr = float(lag.get("lagrangian_lr", 0.05))
-    lag_init = float(lag.get("lagrangian_init", 0.0))
-    if not (math.isfinite(limit) and limit >= 0 and lag_lr > 0 and lag_init >= 0):
-        raise ValueError(f"PPO-Lagrangian needs cost_limit >= 0, lagrangian_lr > 0 and "
-                         f"lagrangian_init >= 0, got {lag}")
+    # strict: True or "0.5" is no cost limit
+    limit = check_real("cost_limit", lag.get("cost_limit", 0.0), low=0.0)
+    lag_lr = check_real("lagrangian_lr", lag.get("lagrangian_lr", 0.05), low=0.0, low_open=True)
+    lag_init = check_real("lagrangian_init", lag.get("lagrangian_init", 0.0), low=0.0)
     if "n_steps" not in kwargs:
         # a short run gets one shorter rollout rather than being rounded up to a long one
         kwargs["n_steps"] = max(8, min(PPO_DEFAULTS["n_steps"], math.ceil(steps / n_envs)))
