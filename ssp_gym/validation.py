@@ -271,9 +271,15 @@ def _part_checker(part: str) -> Callable[[str, Any], Any] | None:
 def _checker(annotation: Any) -> Callable[[str, Any], Any] | None:
     """The check of one annotation (a string under ``from __future__ import annotations``),
     or ``None`` where it is not one this module understands (objects, callables...)."""
-    text = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", None)
-    if text is None:
-        return None
+    if isinstance(annotation, str):
+        text = annotation
+    elif isinstance(annotation, type):
+        text = annotation.__name__
+    else:  # a typing construct evaluated at definition time: its repr is the hint's text
+        text = repr(annotation)
+    text = text.replace("typing.", "").replace("collections.abc.", "")
+    if text.startswith("Optional[") and text.endswith("]"):
+        text = f"{text[len('Optional['):-1]} | None"
     if text in _CHECKERS:
         return _CHECKERS[text]
     parts = _split_union(text)

@@ -82,3 +82,37 @@ def test_vector_checks_size_type_and_range():
     src = [1, 2]
     out = check_vector("v", src)
     assert out.dtype == np.float64 and out.tolist() == [1.0, 2.0]
+
+
+def test_check_annotated_reads_the_type_hints():
+    from dataclasses import dataclass
+    from typing import Literal
+
+    from ssp_gym.validation import check_annotated
+
+    @dataclass
+    class Settings:
+        epochs: int = 1
+        lr: float = 1e-3
+        shuffle: bool = True
+        widths: tuple[int, ...] = (8,)
+        tail: int | None = None
+        mode: Literal["a", "b"] = "a"
+        label: str = "x"
+        other: object = None  # not a hint the checks know: left alone
+
+    check_annotated(Settings, vars(Settings(widths=[4, 4], tail=3, other="anything")))
+    for bad, error in (({"epochs": True}, TypeError), ({"epochs": 2.0}, TypeError),
+                       ({"lr": "1e-3"}, TypeError), ({"lr": float("nan")}, ValueError),
+                       ({"shuffle": "no"}, TypeError), ({"widths": (8.5,)}, TypeError),
+                       ({"widths": "8"}, TypeError), ({"tail": 1.5}, TypeError),
+                       ({"mode": "c"}, ValueError), ({"label": 3}, TypeError)):
+        with pytest.raises(error, match=next(iter(bad))):
+            check_annotated(Settings, vars(Settings(**bad)))
+
+    def train(steps: int, *, safety: bool = False, seed: int | None = 0) -> None:
+        check_annotated(train, locals())
+
+    train(5, seed=None)
+    with pytest.raises(TypeError, match="safety must be a bool"):
+        train(5, safety="no")
