@@ -23,7 +23,10 @@ import ssp_gym  # noqa: F401  (registers the ids)
 from ssp_gym.cli import build_parser, main
 
 TASKS = ("SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0",
-         "SSP/PegTransfer-v0", "SSP/PathFollow-v0")
+         "SSP/PegTransfer-v0", "SSP/PathFollow-v0", "SSP/NeedleRegrasp-v0",
+         "SSP/BiPegTransfer-v0")
+#: The two-arm tasks' own keyword (and its kind).
+BIMANUAL_KWARGS = {"instrument_clearance": "real"}
 
 
 def _one_line(capsys: pytest.CaptureFixture[str], command: str) -> str:
@@ -234,7 +237,8 @@ ENV_KWARGS = {"terminate_on_collision": "bool", "control_dt": "real",
 
 @pytest.mark.parametrize("env_id", TASKS)
 def test_walk_env_keywords_with_wrong_types(env_id: str) -> None:
-    for name, kind in ENV_KWARGS.items():
+    two_arms = env_id in ("SSP/NeedleRegrasp-v0", "SSP/BiPegTransfer-v0")
+    for name, kind in {**ENV_KWARGS, **(BIMANUAL_KWARGS if two_arms else {})}.items():
         for value in WRONG[kind]:
             with pytest.raises((TypeError, ValueError), match=name):
                 gym.make(env_id, **{name: value})
