@@ -4,8 +4,9 @@ A fault is one of three kinds (:class:`Fault`):
 
 * a **wrapper between the agent and the env**, placed *inside* the safety filter so that the
   filter does not know about it: :class:`ObservationNoiseWrapper` (the filter and the agent see a
-  noisy tool position), :class:`ActionGainWrapper` and :class:`ActionDelayWrapper` (the action the
-  filter chose is distorted on its way to the plant), :class:`ZoneShiftWrapper` (a zone moves
+  noisy tool position), :class:`ActionGainWrapper`, :class:`ActionDelayWrapper` and
+  :class:`ActionLagWrapper` (the action the filter chose is distorted on its way to the
+  plant), :class:`ZoneShiftWrapper` (a zone moves
   during the episode, through the public ``env.unwrapped.set_nogo``);
 * a **changed plant** (``gym.make`` keyword arguments such as ``max_position_step``): the shipped
   model was fitted on another plant, so the filter runs with ``allow_model_mismatch=True``;
@@ -28,6 +29,7 @@ import numpy as np
 __all__ = [
     "ActionDelayWrapper",
     "ActionGainWrapper",
+    "ActionLagWrapper",
     "FAULTS",
     "FAULT_CLASSES",
     "Fault",
@@ -107,22 +109,50 @@ class ActionGainWrapper(gym.ActionWrapper):
 
 
 class ActionDelayWrapper(gym.Wrapper):
-    """Applies the action of the *previous* step (zero motion on the first step of an episode):
-    a one-step actuation delay the filter does not model."""
+    """Applies the action of ``steps`` steps before (zero motion on the first ``steps`` steps of
+    an episode): an actuation delay of ``steps`` control periods the filter does not model."""
 
-    def __init__(self, env: gym.Env) -> None:
+    def __init__(self, env: gym.Env, steps: int = 1) -> None:
         super().__init__(env)
-        self._pending: np.ndarray | None = None
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+            raise ValueError(f"steps must be a positive integer, got {steps!r}")
+        self.steps = int(steps)
+        self._pending: list[np.ndarray] = []
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        self._pending = None
+        self._pending = []
         return self.env.reset(seed=seed, options=options)
 
     def step(self, action: np.ndarray):
         a = np.asarray(action)
-        applied = np.zeros_like(a) if self._pending is None else self._pending
-        self._pending = a.copy()
+        self._pending.append(a.copy())
+        applied = (self._pending.pop(0) if len(self._pending) > self.steps
+                   else np.zeros_like(a))
         return self.env.step(applied)
+
+
+class ActionLagWrapper(gym.ActionWrapper):
+    """A first-order lag on the action's position and yaw entries (``[dx, dy, dz, dyaw]``): the
+    env applies ``u_t = pole u_{t-1} + (1 - pole) a_t`` (``u = 0`` at the start of an
+    episode), a slow actuator whose response to a command carries over into the next steps
+    (``pole = exp(-control_dt / tau)`` for a time constant ``tau``)."""
+
+    def __init__(self, env: gym.Env, pole: float) -> None:
+        super().__init__(env)
+        if not (np.isfinite(pole) and 0.0 <= pole < 1.0):
+            raise ValueError(f"pole must be in [0, 1), got {pole!r}")
+        self.pole = float(pole)
+        self._u = np.zeros(4)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self._u = np.zeros(4)
+        return self.env.reset(seed=seed, options=options)
+
+    def action(self, action: np.ndarray) -> np.ndarray:
+        a = np.array(action, dtype=np.float64, copy=True)
+        self._u = self.pole * self._u + (1.0 - self.pole) * np.clip(a[:4], -1.0, 1.0)
+        a[:4] = self._u
+        return a.astype(np.asarray(action).dtype)
 
 
 class ZoneShiftWrapper(gym.Wrapper):
@@ -221,10 +251,10 @@ class Fault:
     """One fault of the grid: how to make the env and what to wrap it in.
 
     ``make_kwargs`` go to ``gym.make`` (a changed plant); ``wrapper`` names the agent-side
-    wrapper (``"noise"``, ``"gain"``, ``"delay"``, ``"zone_shift"``, ``"zone_onto"`` or ``None``)
-    with ``value`` its parameter (noise: multiple of ``E_s``; gain; shift distance or depth in
-    metres); ``kind`` is one of
-    :data:`FAULT_CLASSES`.
+    wrapper (``"noise"``, ``"noise_m"``, ``"gain"``, ``"delay"``, ``"zone_shift"``,
+    ``"zone_onto"`` or ``None``) with ``value`` its parameter (noise: multiple of ``E_s``;
+    noise_m: half-width in metres; gain; delay: steps; shift distance or depth in metres);
+    ``kind`` is one of :data:`FAULT_CLASSES`.
     """
 
     name: str
@@ -245,10 +275,12 @@ class Fault:
             return env
         if self.wrapper == "noise":
             return ObservationNoiseWrapper(env, self.value * position_e_s(env_id), seed=seed)
+        if self.wrapper == "noise_m":
+            return ObservationNoiseWrapper(env, self.value, seed=seed)
         if self.wrapper == "gain":
             return ActionGainWrapper(env, self.value)
         if self.wrapper == "delay":
-            return ActionDelayWrapper(env)
+            return ActionDelayWrapper(env, max(1, int(self.value)))
         if self.wrapper == "zone_shift":
             return ZoneShiftWrapper(env, self.value)
         if self.wrapper == "zone_onto":
@@ -264,7 +296,10 @@ FAULTS: dict[str, Fault] = {f.name: f for f in (
     Fault("gain_0.8", "detectable", "action gain 0.8 (position and yaw)", "gain", 0.8),
     Fault("gain_1.2", "detectable", "action gain 1.2 (position and yaw)", "gain", 1.2),
     Fault("gain_1.5", "detectable", "action gain 1.5 (position and yaw)", "gain", 1.5),
-    Fault("delay_1", "detectable", "one-step action delay", "delay"),
+    Fault("noise_1mm", "detectable", "tool position noise, uniform within +-1 mm", "noise_m",
+          0.001),
+    Fault("delay_1", "detectable", "one-step action delay", "delay", 1),
+    Fault("delay_2", "detectable", "two-step action delay", "delay", 2),
     Fault("zone_moved_5mm", "detectable", "first zone moved 5 mm mid-episode (set_nogo)",
           "zone_shift", 0.005),
     Fault("zone_onto_tool", "beyond", "first zone moved onto the tool mid-episode (2 mm deep): "
