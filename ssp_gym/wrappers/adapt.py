@@ -144,6 +144,13 @@ class BoundAdapter:
         signed = self.difference(s1, s0) if self.difference is not None else s1 - s0
         signed *= self._inv_dt  # a new array: in place
         signed -= sdot_model
+        return self.observe_residual(signed, control)
+
+    def observe_residual(self, signed: np.ndarray, control: np.ndarray | None = None) -> bool:
+        """Record one signed derivative residual ``(n,)`` (or ``(N, n)``), ``observed -
+        predicted``, computed elsewhere (e.g. a state observer's evidence of a model error,
+        :meth:`ssp_gym.wrappers.observer.KalmanObserver.excess`); otherwise as
+        :meth:`observe`. Returns whether the bounds changed."""
         r_all = np.abs(signed)
         r = r_all.max(axis=0) if r_all.ndim == 2 else r_all
         if (self.keep_quiet and self.inflated and control is not None
@@ -163,6 +170,25 @@ class BoundAdapter:
             return False  # nothing in the window exceeds the calibrated bound
         self._apply(window.max(axis=0))
         return True
+
+    def rebase(self, residuals: np.ndarray, keep: np.ndarray | None = None) -> None:
+        """Replace the window's evidence by ``residuals`` ``(k, n)`` (absolute, most recent
+        last): the same recent steps re-evaluated under a corrected model
+        (:mod:`ssp_gym.wrappers.online`). Dimensions in ``keep`` ``(n,)`` keep the larger of
+        their old window (e.g. a mismatch prior the correction does not yet cover) and the
+        new residuals. The gains read from the old residuals are dropped. Updates the bounds."""
+        old = self._window.copy()
+        window = self._window
+        window[:] = 0.0
+        rows = np.asarray(residuals, dtype=np.float64).reshape(-1, self.n)[-window.shape[0]:]
+        k = rows.shape[0]
+        if k:
+            window[-k:] = rows
+        if keep is not None and np.any(keep):
+            window[:, keep] = np.maximum(old[:, keep], window[:, keep])
+        self._gains[:] = 1.0
+        self._k = 0
+        self._apply(window.max(axis=0))
 
     def _gain_seen(self, signed: np.ndarray, r: np.ndarray, control: np.ndarray) -> float:
         """The largest common gain one transition (or batch) is consistent with (module

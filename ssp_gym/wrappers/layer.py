@@ -60,6 +60,7 @@ from ssp_gym.safety import Barrier, SafetyEnv, SafetyFilter
 from ssp_gym.wrappers.adapt import BoundAdapter, mismatch_prior
 from ssp_gym.wrappers.escape import DeadlockEscape
 from ssp_gym.wrappers.moving_zones import ZoneFollower
+from ssp_gym.wrappers.online import OnlineIdentification, check_action_delay, check_obs_noise
 from ssp_gym.wrappers.plant import Plant, StateFn, resolve_plant
 from ssp_gym.wrappers.stats import EpisodeSafetyStats, SafetyInfo
 from ssp_gym.wrappers.zones import spatial_barriers
@@ -159,6 +160,8 @@ class SafetyLayer(gym.Wrapper):
         record_timing: bool = False,
         adapt_bounds: bool = True,
         allow_model_mismatch: bool = False,
+        action_delay: int | str = "auto",
+        obs_noise: float | None = None,
     ) -> None:
         super().__init__(env)
         if sampled_data not in SAMPLED_DATA_MODES:
@@ -185,6 +188,9 @@ class SafetyLayer(gym.Wrapper):
         self.record_timing = bool(record_timing)
         self.adapt_bounds = bool(adapt_bounds)
         self.allow_model_mismatch = bool(allow_model_mismatch)
+        self.action_delay = action_delay
+        self.obs_noise = check_obs_noise(obs_noise)
+        check_action_delay(action_delay)
         #: What this layer was told about the model (the leader takes the first given of each).
         self.plant_args: dict[str, Any] = dict(
             dynamics=dynamics, state_fn=state_fn, action_indices=action_indices,
@@ -212,6 +218,9 @@ class SafetyLayer(gym.Wrapper):
         self.plant: Plant | None = None
         #: The leader's bound adaptation (``None``: off), made with the plant.
         self.adapter: BoundAdapter | None = None
+        #: The leader's plant identification and observer (``None``: off), made with the plant.
+        self.tracking: OnlineIdentification | None = None
+        self._base_bounds: tuple[Any, Any, float] = (None, None, 1.0)
         self._transition: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._filter: SafetyFilter | None = None
         self._zones_version: int | None = None
@@ -280,7 +289,50 @@ class SafetyLayer(gym.Wrapper):
             self.adapter = BoundAdapter(plant.e_sdot, plant.e_s, plant.dt, plant.n_state,
                                         difference)
         self._act_sel = _as_slice(plant.action_indices)
+        self.tracking = self._make_tracking(plant, adapt and robust)
         return plant
+
+    # ------------------------------------------------------------------ plant identification
+    # (action_delay, obs_noise: :mod:`ssp_gym.wrappers.online`; kept apart from the rest so that
+    # it moves into the shared filter core as one piece)
+    def _make_tracking(self, plant: Plant, adapt: bool) -> OnlineIdentification | None:
+        """The identification of the group's plant, or ``None`` where it has nothing to work
+        with: no calibrated ``e_sdot`` (the scale of its tests) or no control period."""
+        delay = next((m.action_delay for m in self.members if m.action_delay != "auto"), "auto")
+        noise = next((m.obs_noise for m in self.members if m.obs_noise is not None), None)
+        if plant.e_sdot is None or not plant.dt > 0 or not np.all(plant.e_sdot > 0):
+            if delay not in ("auto", 0) or noise is not None:
+                raise ValueError(
+                    "action_delay / obs_noise need a model with calibrated error bounds "
+                    "(e_sdot > 0 in every dimension) and a control period")
+            return None
+        if not adapt and delay in ("auto", 0) and noise is None:
+            return None
+        idx = plant.action_indices
+        box = None
+        contract = self.contract
+        if contract is not None and contract.workspace_low is not None and plant.n_state >= 3:
+            low = np.full(plant.n_state, -np.inf)
+            high = np.full(plant.n_state, np.inf)
+            low[:3], high[:3] = contract.workspace_low, contract.workspace_high
+            box = (low, high)
+        return OnlineIdentification(
+            plant.model, plant.dt, plant.e_sdot, plant.e_s, self._act_low[idx],
+            self._act_high[idx], action_delay=delay, obs_noise=noise, identify=adapt,
+            state_box=box)
+
+    def _identified_inputs(self, s: np.ndarray, a_des: np.ndarray):
+        """The QP inputs under the identified correction, with the state box grown by its
+        prediction radius and the gain tolerance raised to its (the bounds of this step)."""
+        s, a_des, f, g, df, dg, radius, gain_max = self.tracking.qp_inputs(s, a_des, True)
+        e_sdot, e_s, gain = self._base_bounds
+        filt = self._filter
+        base = np.zeros(radius.shape) if e_s is None else e_s
+        filt.e_s = base + radius if radius.any() else e_s
+        filt.gain_max = max(gain, gain_max)
+        if filt.e_s is not None and np.any(filt.e_s > 0):
+            filt.needs_jacobian = True
+        return s, a_des, f, g, df, dg
 
     def _map_to_monitor(self, plant: Plant) -> np.ndarray:
         """Where each entry of the filter's state sits in the monitor's state."""
@@ -315,6 +367,7 @@ class SafetyLayer(gym.Wrapper):
             robust=any(m.robust for m in self.members), sampled_data=self.sampled_data,
             curvature=self.curvature, solver=self.solver,
         )
+        self._base_bounds = (filt.e_sdot, filt.e_s, 1.0)
         self._spatial = ~filt.behavioural
         self._all_spatial = bool(self._spatial.all())
         self.escape.bind(filt, any(m.escape_deadlock for m in self.members))
@@ -345,10 +398,14 @@ class SafetyLayer(gym.Wrapper):
         self._braking = False
         self._warned = False
         s = self._last_state = self.plant.state(obs)
-        if self.adapter is not None and self.plant.mismatch:
+        identified = self.tracking is not None and self.tracking.identify
+        if self.adapter is not None and self.plant.mismatch and not identified:
             # a plant the model is known not to fit: no step may rely on the calibrated bounds
+            # (with identification its actuator prior covers it: ssp_gym.wrappers.online)
             self.adapter.reset(mismatch_prior(self.plant.model, s, self._filter.action_bound))
             self._bounds_dirty = True
+        if self.tracking is not None:
+            self.tracking.reset(s, mismatch=bool(self.plant.mismatch))
         values = self._filter.barrier_values(s)
         if self._min_spatial(values) < 0:
             worst = self._filter.barriers[int(np.argmin(np.where(self._spatial, values, np.inf)))]
@@ -385,6 +442,7 @@ class SafetyLayer(gym.Wrapper):
             gain = adapter.gain
             inflated = True
         filt = self._filter
+        self._base_bounds = (e_sdot, e_s, gain)
         if filt.gain_max != gain:
             filt.gain_max = gain
         filt.e_sdot = e_sdot
@@ -432,6 +490,8 @@ class SafetyLayer(gym.Wrapper):
             safety = self._braked_info(nominal, applied, invalid)
             solve_time = 0.0
             self._transition = None
+            if self.tracking is not None and self._last_state is not None:
+                self.tracking.record(self._last_state, None, None, applied[self._act_sel])
         else:
             nominal = np.minimum(np.maximum(a, self._act_low), self._act_high)  # = np.clip
             applied, safety, solve_time = self._filtered(nominal)
@@ -460,9 +520,13 @@ class SafetyLayer(gym.Wrapper):
         s = self._last_state if self._last_state is not None else plant.state(self._last_obs)
         a_des = nominal[idx]
         filt = self._filter
+        tracking = self.tracking
+        corrected = tracking is not None and tracking.active
         # the dynamics are evaluated here (not in filt.filter) so that the deadlock escape can
         # reuse f and g, and its second QP the rows (filt.refilter)
-        if filt.needs_jacobian:
+        if corrected:
+            s, a_des, f, g, df, dg = self._identified_inputs(s, a_des)
+        elif filt.needs_jacobian:
             f, g, df, dg = plant.model.fg_jacobian(s)
         else:
             (f, g), df, dg = plant.model.fg(s), None, None
@@ -472,7 +536,12 @@ class SafetyLayer(gym.Wrapper):
         if escaped is not None:
             result, intervened = escaped, True
         applied = nominal.copy()
-        applied[idx] = result.action
+        if corrected:
+            applied[idx] = tracking.applied(result.action)
+        else:
+            applied[idx] = result.action
+            if tracking is not None:
+                tracking.record(s, f, g, result.action)
         if self.adapter is not None:
             control = g @ result.action
             self._transition = (s, f + control, control)
@@ -500,6 +569,7 @@ class SafetyLayer(gym.Wrapper):
             "e_s": None if e_s is None else e_s.copy(),
             "bounds_inflated": self._inflated,
             "gain_max": filt.gain_max,
+            "identification": None if tracking is None else tracking.report(),
         }
         return applied, safety, result.solve_time
 
@@ -519,6 +589,7 @@ class SafetyLayer(gym.Wrapper):
             "e_s": None if filt.e_s is None else filt.e_s.copy(),
             "bounds_inflated": self._inflated,
             "gain_max": filt.gain_max,
+            "identification": None if self.tracking is None else self.tracking.report(),
         }
 
     def _check_outcome(self, obs: Any, info: dict[str, Any], safety: SafetyInfo) -> bool:
@@ -539,7 +610,10 @@ class SafetyLayer(gym.Wrapper):
         except ValueError:  # a measured state the barriers cannot be evaluated at
             s, after, self._last_state = None, -math.inf, None
         transition, self._transition = self._transition, None
-        if transition is not None and s is not None:
+        if self.tracking is not None:
+            if s is not None:  # feeds the adapter as below until a correction engages
+                self._bounds_dirty |= self.tracking.observe(transition, s, self.adapter)
+        elif transition is not None and s is not None:
             self._bounds_dirty |= self.adapter.observe(transition[0], transition[1], s,
                                                        transition[2])
         safety["next_min_spatial_barrier"] = after
@@ -623,6 +697,15 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
         allow_model_mismatch: accept a model fitted on another task or plant (the env's
             ``plant_config()``): warn once and force ``adapt_bounds`` on. Default: refuse it with
             a ``ValueError`` naming the differences.
+        action_delay: ``"auto"`` (default: identify an actuation delay of 0..3 control steps
+            from which lag of the applied actions explains the motion) or an int that fixes it;
+            with a delay the QP constrains the predicted state at which its action takes effect
+            (:mod:`ssp_gym.wrappers.online`). Actuator gain and lag are identified with it (both
+            only with ``adapt_bounds``); ``info["safety"]["identification"]`` reports them.
+        obs_noise: the measurement noise of the state (metres, a standard deviation), which
+            engages a Kalman observer from the first step; ``None`` (default): the observer
+            engages only when noise beyond the model's bounds is detected, its level then
+            estimated (:mod:`ssp_gym.wrappers.observer`).
     """
 
     def __init__(
@@ -649,6 +732,8 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
         record_timing: bool = False,
         adapt_bounds: bool = True,
         allow_model_mismatch: bool = False,
+        action_delay: int | str = "auto",
+        obs_noise: float | None = None,
     ) -> None:
         RecordConstructorArgs.__init__(
             self, dynamics=dynamics if dynamics is None or isinstance(dynamics, str) else None,
@@ -656,7 +741,8 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
             sampled_data=sampled_data, curvature=curvature, invalid_action=invalid_action,
             unsafe_start=unsafe_start, escape_deadlock=escape_deadlock, workspace=workspace,
             solver=solver, record_timing=record_timing, adapt_bounds=adapt_bounds,
-            allow_model_mismatch=allow_model_mismatch,
+            allow_model_mismatch=allow_model_mismatch, action_delay=action_delay,
+            obs_noise=obs_noise,
         )
         SafetyLayer.__init__(
             self, env, dynamics, gamma=gamma, state_fn=state_fn, action_indices=action_indices,
@@ -664,6 +750,7 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
             curvature=curvature, invalid_action=invalid_action, unsafe_start=unsafe_start,
             escape_deadlock=escape_deadlock, solver=solver, record_timing=record_timing,
             adapt_bounds=adapt_bounds, allow_model_mismatch=allow_model_mismatch,
+            action_delay=action_delay, obs_noise=obs_noise,
         )
         if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0):
             raise ValueError(f"margin must be a non-negative number of metres, got {margin!r}")

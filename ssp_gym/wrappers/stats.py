@@ -47,6 +47,18 @@ class SafetyInfo(TypedDict, total=False):
       bound adaptation read a residual as a gain, :mod:`ssp_gym.wrappers.adapt`).
     * ``solve_time`` (seconds; only with ``record_timing=True``, since wall-clock time would make
       the info non-deterministic for ``gymnasium.utils.env_checker.check_env``).
+    * ``identification`` (``None`` where identification is off, and in the vector filter, which
+      does not identify yet): the plant
+      identification of :mod:`ssp_gym.wrappers.online` -- ``running`` (the identifiers have
+      started: some residual left the calibrated bounds, or a mismatch / noise / delay was
+      declared), ``corrected`` (the QP uses the corrected model or the observer), ``delay``
+      (steps, the one the QP uses), ``delay_estimate`` and ``delay_evidence`` (the
+      log-likelihood-ratio statistic by which it beats the best other lag), per action axis
+      ``gain``, ``gain_std``, ``gain_identified``, ``gain_differs``, ``excited_steps``,
+      ``lag_pole``, ``lag_pole_std``, ``lag_time_constant`` (seconds, ``0``: no lag),
+      ``gain_max`` (the correction's gain tolerance), ``observer`` (whether the Kalman observer
+      gives the QP its state), ``noise_std`` (the noise level, metres per state dimension) and
+      ``observer_e_s`` (its error radius, ``None`` when off).
     """
 
     nominal_action: np.ndarray
@@ -68,6 +80,7 @@ class SafetyInfo(TypedDict, total=False):
     bounds_inflated: Any
     gain_max: Any
     solve_time: Any
+    identification: Any
 
 
 #: Every key of ``info["safety"]`` but the optional ``solve_time``.

@@ -555,6 +555,7 @@ class VectorSafetyFilter(VectorWrapper):
             "e_s": None if e_s is None else np.tile(e_s, (n, 1)),
             "bounds_inflated": np.full(n, adapter is not None and adapter.inflated),
             "gain_max": np.full(n, single.gain_max),
+            "identification": None,  # the vector filter does not identify the plant (yet)
         }
         if self.record_timing:
             safety["solve_time"] = np.full(n, solve_time)

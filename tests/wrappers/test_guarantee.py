@@ -41,7 +41,9 @@ def _run_at_zone(env: SafetyFilterWrapper, seeds=range(4), steps=40) -> tuple[in
 
 def test_adaptation_turns_a_faster_plant_into_zero_collisions() -> None:
     """The plant moves 1.8x faster than the model; with the bounds fixed the filter collides
-    (and says "violated", never "ok"); adapting them (the default) it does not."""
+    (and says "violated", never "ok"); adapting them (the default) it does not: the bounds grow
+    on the first residuals, and the identified gain then replaces the growth (the corrected
+    model's residuals are back within the calibrated bound)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         hits, ok_hits, _ = _run_at_zone(_point_filter(1.8, adapt_bounds=False))
@@ -50,8 +52,10 @@ def test_adaptation_turns_a_faster_plant_into_zero_collisions() -> None:
     hits, ok_hits, infos = _run_at_zone(env)
     assert hits == 0
     assert any(i["bounds_inflated"] for i in infos)
-    assert infos[-1]["e_sdot"][0] > 0.01  # grown above the calibrated bound
     assert env.adapter is not None and env.adapter.exceedances > 0
+    ident = infos[-1]["identification"]
+    assert ident["corrected"] and ident["gain_identified"][0]
+    np.testing.assert_allclose(ident["gain"][0], 1.8, rtol=0.05)
 
 
 def test_nominal_plant_keeps_the_calibrated_bounds() -> None:
@@ -183,14 +187,14 @@ def test_remaining_bad_inputs_are_refused() -> None:
 
 
 def test_known_mismatch_starts_from_the_models_speed_bound() -> None:
-    """With allow_model_mismatch the first QP of an episode already uses grown bounds (a plant
-    twice as fast would otherwise enter the zone on the first step)."""
+    """With allow_model_mismatch the first QP of an episode already covers a plant up to twice
+    as strong (it would otherwise enter the zone on the first step): the identification's
+    actuator prior, a gain tolerance of 2 in the rows (ssp_gym.wrappers.online)."""
     env = SafetyFilterWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere",
                                        max_position_step=0.01), allow_model_mismatch=True)
     with pytest.warns(RuntimeWarning, match="not fitted on this env"):
         env.reset(seed=0)
     *_, info = env.step(np.zeros(5))
-    calibrated = env.plant.e_sdot
-    assert info["safety"]["bounds_inflated"]
-    assert np.all(info["safety"]["e_sdot"] > 5 * calibrated)
+    assert info["safety"]["gain_max"] == pytest.approx(2.0)
+    assert info["safety"]["identification"]["corrected"]
     env.close()

@@ -1,0 +1,446 @@
+"""Online identification of the actuator: action delay, per-axis gain and first-order lag.
+
+A safety filter's model says how the state moves under the action it applies, ``sdot = f(s) +
+g(s) a``. A real actuator may apply that action late, stronger or weaker, or smoothed. The
+model class identified here, per control step ``t`` of period ``dt``, is
+
+    ``s_{t+1} = s_t + dt (f(s_t) + g(s_t) u_t) + dt eps_t``,
+    ``u_t = pole * u_{t-1} + (1 - pole) * sat(gain * a_{t-delay})``      (per action axis)
+
+with ``a`` the filter's applied actions, ``delay`` in ``0 .. MAX_DELAY`` control steps, per
+axis a ``gain`` and a discrete first-order lag ``pole`` (``pole = exp(-dt / tau)`` for a servo
+time constant ``tau``; ``0``: no lag), ``sat`` the clip to the action box (an actuator whose
+command saturates where the env clips it) and ``eps`` the model error the calibrated bound
+``e_sdot`` covers. The model itself is ``delay = 0``, ``gain = 1``, ``pole = 0``.
+
+**The effective command.** From one measured transition the command the plant applied is read
+by weighted least squares, ``u_hat = argmin_u ||(y - g u) / e_sdot||^2`` with ``y = (s_{t+1} -
+s_t) / dt - f(s_t)`` (:func:`effective_command`): its covariance ``(g^T W g)^-1`` (``W =
+diag(e_sdot)^-2``) is the scale every test below is written in, so a model error at its
+calibrated bound reads as one standard deviation. Transitions the plant clipped in a way the
+model class does not describe (a target beyond the workspace walls) are left out.
+
+**Delay** (:class:`DelayEstimator`). For each candidate ``k = 0 .. MAX_DELAY`` the recent
+window of effective commands is fitted, per axis, by ``u_t = pole u_{t-1} + beta a_{t-k}``
+(least squares with ``pole`` in ``[0, POLE_MAX]`` and ``beta / (1 - pole)`` in ``[MIN_GAIN,
+MAX_GAIN]``), and the weighted residual sum ``SSR_k`` compared: which lag of the filter's own
+actions explains the motion. The delay moves from the current ``d`` to the best ``k`` only when
+``SSR_k <= SSR_d / DELAY_RATIO`` *and* ``(SSR_d - SSR_k) / s2 >= DELAY_EVIDENCE`` (a Gaussian
+log-likelihood ratio of ``DELAY_EVIDENCE / 2``, with ``s2 >= 1`` the residual scale the best
+fit leaves, so that measurement noise, which inflates every lag's residual alike, dilutes the
+evidence instead of flipping the decision), with at least ``MIN_DELAY_DOF`` residual degrees
+of freedom (under noise alone the ratio of two lags' sums is F-distributed; with 12 and more
+degrees of freedom a ratio of 4 has a probability below 1 %), on ``DELAY_CONFIRM`` consecutive
+steps. Constant commands explain every lag equally and so never move it. A sample that may be
+saturated (see below) is left out of every lag's fit.
+
+**Gain and lag** (:class:`ActuatorRLS`). Per axis, recursive least squares with forgetting
+``FORGETTING`` on ``u_t = pole u_{t-1} + beta a_{t-delay}`` (``gain = beta / (1 - pole)``, the
+steady-state gain), from a prior ``pole ~ 0 +- POLE_PRIOR_STD``, ``beta ~ 1 +- GAIN_PRIOR_STD``
+(the model). An axis is updated only on a step that **excites** it: a command whose effect is
+at least ``EXCITE_SNR`` standard deviations of the effective-command estimate, a valid
+transition (and a valid previous one, whose effective command is the lag's regressor), and not
+possibly **saturated**: ``|a| * gain_hi > a_bar`` (``gain_hi`` the upper confidence bound of the
+gain, ``MAX_GAIN`` before any) *and* the measured command within ``Z_CONF`` standard deviations
+of what a saturated plant would do (``pole u_{t-1} + (1 - pole) a_bar sign(a)``). So a
+command the env clipped back into the box (the gain hides there) never counts, while a plant
+that moves further than the box allows (a larger step size) or less (a slower servo) does. The
+parameter covariance is the RLS matrix times the residual scale ``s2 = max(1, SSR / (N_eff -
+2))`` (forgetting-weighted a-posteriori residuals): noise or unmodelled motion widens the
+confidence instead of faking it.
+
+**What counts as identified**, per axis: at least ``MIN_EXCITED`` excited steps and a gain
+standard deviation at most ``GAIN_STD_MAX`` or, where coarser, the axis' resolution (the
+deviation of one transition's effective command at full command: a gain error below it moves
+the tool by less than the calibrated model error); the pole: ``POLE_STD_MAX``. It **differs** from
+the model when ``|gain - 1| > Z_CONF std + GAIN_TOL`` or, for an identified pole, ``pole >
+Z_CONF std + POLE_TOL``: the correction built from it (:mod:`ssp_gym.wrappers.correction`)
+engages only then, so a plant the model fits leaves the filter exactly as it was.
+
+Guarantees, under the model class above with ``eps`` within the calibrated bounds and
+measurement noise within the calibrated ``e_s``: a delay is announced only on a likelihood
+ratio of ``exp(DELAY_EVIDENCE / 2)`` over the current one; gain and pole estimates are the
+RLS's, with the stated standard deviations as Gaussian approximations. Measurement noise beyond
+``e_s`` biases the pole's regressor (errors in variables), so under detected noise the pole is
+held at the model's (``fix_pole``) and only the gains are identified.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+__all__ = [
+    "ActuatorRLS",
+    "DelayEstimator",
+    "DELAY_EVIDENCE",
+    "DELAY_RATIO",
+    "DELAY_WINDOW",
+    "EXCITE_SNR",
+    "GAIN_STD_MAX",
+    "GAIN_TOL",
+    "LAG_EVIDENCE",
+    "MAX_DELAY",
+    "MAX_GAIN",
+    "MIN_EXCITED",
+    "MIN_GAIN",
+    "POLE_MAX",
+    "POLE_STD_MAX",
+    "POLE_TOL",
+    "Z_CONF",
+    "effective_command",
+]
+
+#: An action axis that keeps less than this share of its information (``g^T W g`` diagonal)
+#: on a transition's valid state dimensions is unobserved in that transition.
+OBSERVED_SHARE = 0.5
+#: The largest action delay considered (control steps).
+MAX_DELAY = 3
+#: Transitions the delay is judged over.
+DELAY_WINDOW = 10
+#: Fewest valid transitions in the window before the delay may change, and fewest residual
+#: degrees of freedom of the fits (weighted samples less two parameters per axis): with few,
+#: the residual sums of two lags differ by large factors by chance.
+MIN_DELAY_STEPS = 3
+MIN_DELAY_DOF = 12
+#: Consecutive updates a new delay must win before it is taken.
+DELAY_CONFIRM = 2
+#: A new delay needs ``(SSR_current - SSR_new) / s2`` at least this (likelihood ratio
+#: ``exp(DELAY_EVIDENCE / 2)``, about 5 standard deviations).
+DELAY_EVIDENCE = 25.0
+#: ... and a residual sum at most ``1 / DELAY_RATIO`` of the current delay's.
+DELAY_RATIO = 4.0
+#: A command excites its axis when its effect is at least this many standard deviations of
+#: the effective-command estimate.
+EXCITE_SNR = 2.0
+#: Confidence multiplier (standard deviations) of the "differs" and "saturated" tests.
+Z_CONF = 3.0
+#: A gain differs from the model's 1 only beyond this (on top of ``Z_CONF`` deviations).
+GAIN_TOL = 0.05
+#: A pole differs from the model's 0 only beyond this.
+POLE_TOL = 0.1
+#: Excited steps before an axis can count as identified.
+MIN_EXCITED = 2
+#: Largest gain / pole standard deviation of an identified axis.
+GAIN_STD_MAX = 0.05
+POLE_STD_MAX = 0.1
+#: The lag model is used only where its residual scale is this many times below the gain
+#: model's.
+LAG_EVIDENCE = 4.0
+#: RLS forgetting factor per excited step (memory of about 20 steps).
+FORGETTING = 0.95
+#: Prior standard deviations around the model (``beta = 1``, ``pole = 0``).
+GAIN_PRIOR_STD = 1.0
+POLE_PRIOR_STD = 0.3
+#: The range of gains and poles the fits may return.
+MAX_GAIN = 2.0
+MIN_GAIN = 0.2
+POLE_MAX = 0.95
+
+
+def effective_command(y: np.ndarray, g: np.ndarray, sigma_y: np.ndarray,
+                      valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The command ``u`` ``(m,)`` that best explains the control part ``y`` ``(n,)`` of a
+    measured derivative (``y = sdot - f``) through ``g`` ``(n, m)``, weighted by the error
+    scale ``sigma_y`` ``(n,)``, and its standard deviations (module docstring). ``valid``
+    ``(n,)``: the state dimensions to use (default all); an action axis that keeps less than
+    ``OBSERVED_SHARE`` of its information on them is unobserved (``u = 0``, deviation
+    ``inf``), and the others are solved for alone.
+
+    >>> import numpy as np
+    >>> u, sd = effective_command(np.array([2.0, 0.5]), np.eye(2), np.array([0.1, 0.1]))
+    >>> u.tolist(), sd.tolist()
+    ([2.0, 0.5], [0.1, 0.1])
+    """
+    gw = g / sigma_y[:, None]
+    full = np.einsum("ij,ij->j", gw, gw)
+    if valid is not None:
+        gw = gw * valid[:, None]
+    strength = np.einsum("ij,ij->j", gw, gw)
+    has = (strength > 0.0) & (strength >= OBSERVED_SHARE * full)
+    u = np.zeros(g.shape[1])
+    sd = np.full(g.shape[1], np.inf)
+    if has.any():
+        a = gw[:, has]
+        cov = np.linalg.pinv(a.T @ a, rcond=1e-12, hermitian=True)
+        yw = y / sigma_y
+        if valid is not None:
+            yw = yw * valid
+        u[has] = cov @ (a.T @ yw)
+        var = np.diag(cov)
+        sd[has] = np.where(var > 0.0, np.sqrt(np.where(var > 0.0, var, 1.0)), np.inf)
+    return u, sd
+
+
+def saturation_suspect(a: np.ndarray, u: np.ndarray, u_prev: np.ndarray, sd: np.ndarray,
+                       a_bar: np.ndarray, gain_hi: np.ndarray,
+                       pole: np.ndarray) -> np.ndarray:
+    """Where a command ``a`` may have been clipped by the plant (module docstring): ``|a|
+    gain_hi > a_bar`` and the measured command ``u`` within ``Z_CONF sd`` of the saturated
+    response ``pole u_prev + (1 - pole) a_bar sign(a)``. Shapes broadcast."""
+    may = np.abs(a) * gain_hi > a_bar
+    saturated = pole * u_prev + (1.0 - pole) * a_bar * np.sign(a)
+    return may & (np.abs(u - saturated) <= Z_CONF * sd)
+
+
+class DelayEstimator:
+    """Which lag of the applied actions explains the measured motion (module docstring).
+
+    Args:
+        m: action size; a_bar: the action box's half-width per axis ``(m,)``.
+        fixed: a delay to keep (no estimation), or ``None`` (estimate from 0).
+        window: transitions the evidence is taken over.
+
+    After each :meth:`update`: ``delay``, ``evidence`` (``(SSR_other - SSR_delay) / s2`` for
+    the best other lag: how much better the current delay explains the window; ``0`` before
+    the window holds enough) and ``ssr`` ``(MAX_DELAY + 1,)`` (the normalised residual sums).
+    """
+
+    def __init__(self, m: int, a_bar: np.ndarray, fixed: int | None = None,
+                 window: int = DELAY_WINDOW) -> None:
+        self.m = int(m)
+        self.a_bar = np.asarray(a_bar, dtype=np.float64)
+        self.fixed = fixed
+        self._rows: deque[tuple[np.ndarray, ...]] = deque(maxlen=int(window))
+        self.reset()
+
+    def reset(self) -> None:
+        """Start an episode (the delay goes back to the fixed one, or 0)."""
+        self._rows.clear()
+        self.delay = 0 if self.fixed is None else int(self.fixed)
+        self.evidence = 0.0
+        self._streak = (None, 0)  # the lag that won the last tests, and how many in a row
+        self.ssr = np.zeros(MAX_DELAY + 1)
+
+    def update(self, u: np.ndarray, sd: np.ndarray, u_prev: np.ndarray,
+               candidates: np.ndarray, gain_hi: np.ndarray, pole: np.ndarray) -> bool:
+        """Add one valid transition: its effective command ``u`` with deviations ``sd``, the
+        previous step's ``u_prev`` (``0`` at the start of an episode), ``candidates``
+        ``(MAX_DELAY + 1, m)`` (the applied actions ``a_t, a_{t-1}, ...``) and the current gain
+        upper bounds and poles (for the saturation test). Returns whether the delay changed."""
+        sat = saturation_suspect(candidates, u, u_prev, sd, self.a_bar, gain_hi, pole).any(0)
+        use = ~sat & np.isfinite(sd) & (sd > 0.0)
+        w = np.where(use, 1.0 / np.where(use, sd, 1.0) ** 2, 0.0)
+        self._rows.append((u, u_prev, candidates, w))
+        if self.fixed is not None or len(self._rows) < MIN_DELAY_STEPS:
+            return False
+        e = np.array([r[0] for r in self._rows])            # (N, m)
+        ep = np.array([r[1] for r in self._rows])           # (N, m)
+        c = np.array([r[2] for r in self._rows])            # (N, K, m)
+        wt = np.array([r[3] for r in self._rows])           # (N, m)
+        ssr, dof = self._fit(e, ep, c, wt)
+        self.ssr = ssr
+        best = int(np.argmin(ssr))
+        s2 = max(1.0, float(ssr[best]) / max(dof, 1.0))
+        cur = self.delay
+        others = np.delete(ssr, cur)
+        self.evidence = float((others.min() - ssr[cur]) / s2)
+        wins = (best != cur and dof >= MIN_DELAY_DOF and ssr[best] * DELAY_RATIO <= ssr[cur]
+                and (ssr[cur] - ssr[best]) / s2 >= DELAY_EVIDENCE)
+        if not wins:
+            self._streak = (None, 0)
+            return False
+        lag, count = self._streak
+        count = count + 1 if lag == best else 1
+        self._streak = (best, count)
+        if count < DELAY_CONFIRM:
+            return False
+        self.delay = best
+        self._streak = (None, 0)
+        self.evidence = float((np.delete(ssr, best).min() - ssr[best]) / s2)
+        return True
+
+    @staticmethod
+    def _fit(e: np.ndarray, ep: np.ndarray, c: np.ndarray,
+             w: np.ndarray) -> tuple[np.ndarray, float]:
+        """Per lag, the summed weighted residual of the per-axis fits ``e = pole ep + beta c_k``
+        (module docstring) and the residual degrees of freedom."""
+        ck = c.transpose(1, 0, 2)                          # (K, N, m)
+        a11 = (w * ep * ep).sum(0)                          # (m,)
+        b1 = (w * ep * e).sum(0)
+        yy = (w * e * e).sum(0)
+        a12 = (w * ep * ck).sum(1)                          # (K, m)
+        a22 = (w * ck * ck).sum(1)
+        b2 = (w * ck * e).sum(1)
+        def ssr_at(pole: np.ndarray, beta: np.ndarray) -> np.ndarray:
+            return (yy - 2.0 * pole * b1 - 2.0 * beta * b2 + pole * pole * a11
+                    + 2.0 * pole * beta * a12 + beta * beta * a22)
+
+        def edge(pole: np.ndarray) -> np.ndarray:
+            """The best ``beta`` at a fixed ``pole`` (a convex 1-D problem: clip)."""
+            beta = np.where(a22 > 0.0, (b2 - pole * a12) / np.where(a22 > 0.0, a22, 1.0), 0.0)
+            return np.clip(beta, (1.0 - pole) * MIN_GAIN, (1.0 - pole) * MAX_GAIN)
+
+        # the constrained least squares of a convex quadratic: the unconstrained optimum where
+        # it is feasible, else the best point of the edges pole = 0 and pole = POLE_MAX
+        det = a11 * a22 - a12 * a12
+        ok = det > 1e-9 * a11 * a22
+        safe = np.where(ok, det, 1.0)
+        pole_u = (a22 * b1 - a12 * b2) / safe
+        beta_u = (a11 * b2 - a12 * b1) / safe
+        gain_u = beta_u / np.where(pole_u < 1.0, 1.0 - pole_u, 1.0)
+        feasible = (ok & (pole_u >= 0.0) & (pole_u <= POLE_MAX) & (gain_u >= MIN_GAIN)
+                    & (gain_u <= MAX_GAIN))
+        zero = np.zeros_like(a22)
+        top = np.full_like(a22, POLE_MAX)
+        candidates = np.stack((np.where(feasible, ssr_at(pole_u, beta_u), np.inf),
+                               ssr_at(zero, edge(zero)), ssr_at(top, edge(top))))
+        ssr = candidates.min(axis=0)
+        used = float((w > 0).sum())
+        return np.maximum(ssr, 0.0).sum(1), used - 2.0 * e.shape[1]
+
+
+class ActuatorRLS:
+    """Per-axis recursive least squares for the gain and the first-order lag (module
+    docstring): two models per axis, the gain alone (``u_t = gain a``) and the lag
+    (``u_t = pole u_{t-1} + beta a``); the lag is used only where it explains the motion at
+    least ``LAG_EVIDENCE`` times better (residual scale) and its pole is identified.
+
+    Args:
+        m: action size; a_bar: the action box's half-width per axis ``(m,)``.
+        forgetting: the forgetting factor per excited step.
+
+    The estimates are kept in information form with the prior's information restored at the
+    rate it is forgotten (``Lambda <- mu Lambda + (1 - mu) Lambda_0 + phi phi^T``): data in a
+    direction the recent commands did not excite (alternating commands do not separate a lag
+    from a gain) leaves the estimate at the prior there instead of drifting.
+
+    Attributes: ``gain``, ``gain_std``, ``pole``, ``pole_std`` ``(m,)`` (the lag model's pole,
+    reported whether or not it is used), ``excited`` ``(m,)`` (excited steps this episode),
+    ``unclipped`` ``(m,)`` (the axis was seen to move beyond the action box: its plant does not
+    clip there), ``scale2`` ``(m,)`` (the used model's residual scale) and ``fix_pole`` (hold the
+    lag out, set under measurement noise).
+    """
+
+    def __init__(self, m: int, a_bar: np.ndarray, forgetting: float = FORGETTING) -> None:
+        if not 0.0 < forgetting <= 1.0:
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        self.m = int(m)
+        self.a_bar = np.asarray(a_bar, dtype=np.float64)
+        self.mu = float(forgetting)
+        self._i1 = 1.0 / GAIN_PRIOR_STD ** 2                         # gain model prior
+        self._i2 = np.diag([1.0 / POLE_PRIOR_STD ** 2, 1.0 / GAIN_PRIOR_STD ** 2])
+        self._v2 = self._i2 @ np.array([0.0, 1.0])
+        self._fix_pole = False
+        #: Per axis, the largest gain deviation of an identified axis: ``GAIN_STD_MAX``, or the
+        #: axis' resolution where coarser (:meth:`set_resolution`).
+        self.gain_std_max = np.full(self.m, GAIN_STD_MAX)
+        self.reset()
+
+    def set_resolution(self, sd: np.ndarray) -> None:
+        """The effective-command deviation ``(m,)`` of one transition at the calibrated error
+        scale: a gain known to ``sd / a_bar`` moves the tool at full speed by less than the
+        calibrated model error, so an axis whose deviation is below that also counts as
+        identified (an axis the calibration found noisy needs no more)."""
+        res = np.where(np.isfinite(sd), sd, 0.0) / self.a_bar
+        self.gain_std_max = np.maximum(GAIN_STD_MAX, res)
+
+    @property
+    def fix_pole(self) -> bool:
+        """Whether the lag is held out (the gain model alone is used)."""
+        return self._fix_pole
+
+    @fix_pole.setter
+    def fix_pole(self, value: bool) -> None:
+        self._fix_pole = bool(value)
+        self._summarise()
+
+    def reset(self) -> None:
+        """Start from the prior (the model: ``pole = 0``, ``gain = 1``)."""
+        m = self.m
+        self._l1 = np.full(m, self._i1)
+        self._h1 = np.full(m, self._i1)
+        self._l2 = np.tile(self._i2, (m, 1, 1))
+        self._h2 = np.tile(self._v2, (m, 1))
+        self._ssr1 = np.zeros(m)
+        self._ssr2 = np.zeros(m)
+        self._neff = np.zeros(m)
+        self.excited = np.zeros(m, dtype=int)
+        self.unclipped = np.zeros(m, dtype=bool)
+        self._summarise()
+
+    def gain_hi(self) -> np.ndarray:
+        """Upper confidence bound of each axis' gain (``MAX_GAIN`` until identified)."""
+        return np.where(self.gain_identified(), self.gain + Z_CONF * self.gain_std, MAX_GAIN)
+
+    def gain_identified(self) -> np.ndarray:
+        """Axes with enough excitation and a small enough gain deviation (module docstring)."""
+        return (self.excited >= MIN_EXCITED) & (self.gain_std <= self.gain_std_max)
+
+    def pole_identified(self) -> np.ndarray:
+        """Axes whose lag is identified and used (never while ``fix_pole``)."""
+        return self.lagged.copy()
+
+    def differs(self) -> np.ndarray:
+        """Identified axes whose gain or lag differs from the model's (module docstring)."""
+        gain_off = np.abs(self.gain - 1.0) > Z_CONF * self.gain_std + GAIN_TOL
+        return self.gain_identified() & (gain_off | self.lagged)
+
+    def pole_used(self) -> np.ndarray:
+        """The pole a correction uses per axis: the estimate where the lag is used, else 0."""
+        return np.where(self.lagged, self.pole, 0.0)
+
+    def excites(self, a: np.ndarray, u: np.ndarray, u_prev: np.ndarray,
+                sd: np.ndarray) -> np.ndarray:
+        """Which axes the command ``a`` (the one in effect) excites on a valid transition with
+        measured command ``u`` ``(m,)`` (module docstring)."""
+        strong = np.abs(a) >= EXCITE_SNR * sd
+        sat = saturation_suspect(a, u, u_prev, sd, self.a_bar, self.gain_hi(), self.pole_used())
+        return strong & ~sat & np.isfinite(sd)
+
+    def update(self, a: np.ndarray, u: np.ndarray, u_prev: np.ndarray, sd: np.ndarray,
+               mask: np.ndarray) -> None:
+        """One step on the axes in ``mask`` (``a``: the command in effect, ``u``, ``sd``: the
+        measured command and its deviations, ``u_prev``: the previous one)."""
+        if not mask.any():
+            return
+        mu, keep = self.mu, 1.0 - self.mu
+        inv = 1.0 / np.where(mask, sd, 1.0)
+        x, y, xp = a * inv, u * inv, u_prev * inv
+        sel = mask
+        # the gain model
+        l1 = mu * self._l1 + keep * self._i1 + x * x
+        h1 = mu * self._h1 + keep * self._i1 + x * y
+        r1 = y - x * (h1 / l1)
+        self._l1 = np.where(sel, l1, self._l1)
+        self._h1 = np.where(sel, h1, self._h1)
+        self._ssr1 = np.where(sel, mu * self._ssr1 + r1 * r1, self._ssr1)
+        # the lag model
+        phi = np.stack((xp, x), axis=1)                                  # (m, 2)
+        l2 = mu * self._l2 + keep * self._i2 + phi[:, :, None] * phi[:, None, :]
+        h2 = mu * self._h2 + keep * self._v2 + phi * y[:, None]
+        th = np.linalg.solve(l2, h2[:, :, None])[:, :, 0]
+        r2 = y - np.einsum("mi,mi->m", phi, th)
+        self._l2 = np.where(sel[:, None, None], l2, self._l2)
+        self._h2 = np.where(sel[:, None], h2, self._h2)
+        self._ssr2 = np.where(sel, mu * self._ssr2 + r2 * r2, self._ssr2)
+        self._neff = np.where(sel, mu * self._neff + 1.0, self._neff)
+        self.excited = self.excited + sel
+        self.unclipped |= sel & (np.abs(u) > self.a_bar + Z_CONF * sd)
+        self._summarise()
+
+    def _summarise(self) -> None:
+        # the gain model
+        s2_1 = np.maximum(1.0, self._ssr1 / np.maximum(self._neff - 1.0, 1.0))
+        gain1 = self._h1 / self._l1
+        std1 = np.sqrt(s2_1 / self._l1)
+        # the lag model: gain = beta / (1 - pole), by the delta method
+        s2_2 = np.maximum(1.0, self._ssr2 / np.maximum(self._neff - 2.0, 1.0))
+        cov = np.linalg.inv(self._l2) * s2_2[:, None, None]
+        th = np.linalg.solve(self._l2, self._h2[:, :, None])[:, :, 0]
+        pole = np.clip(th[:, 0], 0.0, POLE_MAX)
+        beta = th[:, 1]
+        one = 1.0 - pole
+        jac = np.stack((beta / one ** 2, 1.0 / one), axis=1)
+        gain2 = beta / one
+        std2 = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", jac, cov, jac), 0.0))
+        pole_std = np.sqrt(np.maximum(cov[:, 0, 0], 0.0))
+        self.lagged = ((self.excited >= MIN_EXCITED) & (pole_std <= POLE_STD_MAX)
+                       & (s2_1 >= LAG_EVIDENCE * s2_2) & (pole > Z_CONF * pole_std + POLE_TOL)
+                       & (not self._fix_pole))
+        self.pole = pole
+        self.pole_std = pole_std
+        self.gain = np.clip(np.where(self.lagged, gain2, gain1), MIN_GAIN, MAX_GAIN)
+        self.gain_std = np.where(self.lagged, std2, std1)
+        self.scale2 = np.where(self.lagged, s2_2, s2_1)
