@@ -31,8 +31,11 @@ fit leaves, so that measurement noise, which inflates every lag's residual alike
 evidence instead of flipping the decision), with at least ``MIN_DELAY_DOF`` residual degrees
 of freedom (under noise alone the ratio of two lags' sums is F-distributed; with 12 and more
 degrees of freedom a ratio of 4 has a probability below 1 %), on ``DELAY_CONFIRM`` consecutive
-steps. Constant commands explain every lag equally and so never move it. A sample that may be
-saturated (see below) is left out of every lag's fit.
+steps. Constant commands explain every lag equally and so never move it. A clipped command
+can look like a delay (a stronger actuator that saturates while the command slows down
+follows the earlier, larger command), so the new lag must also fit no worse than the current
+one on the samples that cannot be saturated (see below); the saturated ones, the onset of a
+full command among them, still carry the evidence that separates a delay from a gain.
 
 **Gain and lag** (:class:`ActuatorRLS`). Per axis, recursive least squares with forgetting
 ``FORGETTING`` on ``u_t = pole u_{t-1} + beta a_{t-delay}`` (``gain = beta / (1 - pole)``, the
@@ -45,14 +48,17 @@ gain, ``MAX_GAIN`` before any) *and* the measured command within ``Z_CONF`` stan
 of what a saturated plant would do (``pole u_{t-1} + (1 - pole) a_bar sign(a)``). So a
 command the env clipped back into the box (the gain hides there) never counts, while a plant
 that moves further than the box allows (a larger step size) or less (a slower servo) does. The
-parameter covariance is the RLS matrix times the residual scale ``s2 = max(1, SSR / (N_eff -
-2))`` (forgetting-weighted a-posteriori residuals): noise or unmodelled motion widens the
-confidence instead of faking it.
+parameter covariance is the RLS matrix times the residual scale ``s2 = max(1, mean(nu^2 /
+S))`` (the forgetting-weighted mean of the predictive errors ``nu``, each new sample against
+the estimate before it, over their predictive variance ``S``): noise or unmodelled motion
+widens the confidence from the second sample on instead of faking it.
 
 **What counts as identified**, per axis: at least ``MIN_EXCITED`` excited steps and a gain
 standard deviation at most ``GAIN_STD_MAX`` or, where coarser, the axis' resolution (the
 deviation of one transition's effective command at full command: a gain error below it moves
-the tool by less than the calibrated model error); the pole: ``POLE_STD_MAX``. It **differs** from
+the tool by less than the calibrated model error); the lag: ``LAG_MIN_EXCITED`` excited steps,
+a pole deviation at most ``POLE_STD_MAX`` and a residual scale ``LAG_EVIDENCE`` times below the
+gain model's. It **differs** from
 the model when ``|gain - 1| > Z_CONF std + GAIN_TOL`` or, for an identified pole, ``pole >
 Z_CONF std + POLE_TOL``: the correction built from it (:mod:`ssp_gym.wrappers.correction`)
 engages only then, so a plant the model fits leaves the filter exactly as it was.
@@ -120,8 +126,10 @@ Z_CONF = 3.0
 GAIN_TOL = 0.05
 #: A pole differs from the model's 0 only beyond this.
 POLE_TOL = 0.1
-#: Excited steps before an axis can count as identified.
-MIN_EXCITED = 2
+#: Excited steps before an axis' gain can count as identified, and before its lag can (the lag
+#: model has two parameters: a few noisy samples fit it by chance).
+MIN_EXCITED = 3
+LAG_MIN_EXCITED = 6
 #: Largest gain / pole standard deviation of an identified axis.
 GAIN_STD_MAX = 0.05
 POLE_STD_MAX = 0.1
@@ -220,9 +228,9 @@ class DelayEstimator:
         ``(MAX_DELAY + 1, m)`` (the applied actions ``a_t, a_{t-1}, ...``) and the current gain
         upper bounds and poles (for the saturation test). Returns whether the delay changed."""
         sat = saturation_suspect(candidates, u, u_prev, sd, self.a_bar, gain_hi, pole).any(0)
-        use = ~sat & np.isfinite(sd) & (sd > 0.0)
+        use = np.isfinite(sd) & (sd > 0.0)
         w = np.where(use, 1.0 / np.where(use, sd, 1.0) ** 2, 0.0)
-        self._rows.append((u, u_prev, candidates, w))
+        self._rows.append((u, u_prev, candidates, w, np.where(sat, 0.0, w)))
         if self.fixed is not None or len(self._rows) < MIN_DELAY_STEPS:
             return False
         e = np.array([r[0] for r in self._rows])            # (N, m)
@@ -238,6 +246,9 @@ class DelayEstimator:
         self.evidence = float((others.min() - ssr[cur]) / s2)
         wins = (best != cur and dof >= MIN_DELAY_DOF and ssr[best] * DELAY_RATIO <= ssr[cur]
                 and (ssr[cur] - ssr[best]) / s2 >= DELAY_EVIDENCE)
+        if wins:  # and not worse on the samples that cannot be saturated (module docstring)
+            unsat, _ = self._fit(e, ep, c, np.array([r[4] for r in self._rows]))
+            wins = bool(unsat[best] <= unsat[cur])
         if not wins:
             self._streak = (None, 0)
             return False
@@ -399,22 +410,31 @@ class ActuatorRLS:
         inv = 1.0 / np.where(mask, sd, 1.0)
         x, y, xp = a * inv, u * inv, u_prev * inv
         sel = mask
+        # each model's residual scale is read from its *predictive* errors (the new sample
+        # against the estimate before it, over its predictive variance): a-posteriori errors of
+        # a few samples are near zero whatever the noise, predictive ones are not
         # the gain model
-        l1 = mu * self._l1 + keep * self._i1 + x * x
-        h1 = mu * self._h1 + keep * self._i1 + x * y
-        r1 = y - x * (h1 / l1)
+        l1p = mu * self._l1 + keep * self._i1
+        h1p = mu * self._h1 + keep * self._i1
+        r1 = (y - x * (h1p / l1p)) ** 2 / (1.0 + x * x / l1p)
+        l1 = l1p + x * x
+        h1 = h1p + x * y
         self._l1 = np.where(sel, l1, self._l1)
         self._h1 = np.where(sel, h1, self._h1)
-        self._ssr1 = np.where(sel, mu * self._ssr1 + r1 * r1, self._ssr1)
+        self._ssr1 = np.where(sel, mu * self._ssr1 + r1, self._ssr1)
         # the lag model
         phi = np.stack((xp, x), axis=1)                                  # (m, 2)
-        l2 = mu * self._l2 + keep * self._i2 + phi[:, :, None] * phi[:, None, :]
-        h2 = mu * self._h2 + keep * self._v2 + phi * y[:, None]
-        th = np.linalg.solve(l2, h2[:, :, None])[:, :, 0]
-        r2 = y - np.einsum("mi,mi->m", phi, th)
+        l2p = mu * self._l2 + keep * self._i2
+        h2p = mu * self._h2 + keep * self._v2
+        cov = np.linalg.inv(l2p)
+        th = np.einsum("mij,mj->mi", cov, h2p)
+        r2 = ((y - np.einsum("mi,mi->m", phi, th)) ** 2
+              / (1.0 + np.einsum("mi,mij,mj->m", phi, cov, phi)))
+        l2 = l2p + phi[:, :, None] * phi[:, None, :]
+        h2 = h2p + phi * y[:, None]
         self._l2 = np.where(sel[:, None, None], l2, self._l2)
         self._h2 = np.where(sel[:, None], h2, self._h2)
-        self._ssr2 = np.where(sel, mu * self._ssr2 + r2 * r2, self._ssr2)
+        self._ssr2 = np.where(sel, mu * self._ssr2 + r2, self._ssr2)
         self._neff = np.where(sel, mu * self._neff + 1.0, self._neff)
         self.excited = self.excited + sel
         self.unclipped |= sel & (np.abs(u) > self.a_bar + Z_CONF * sd)
@@ -422,11 +442,12 @@ class ActuatorRLS:
 
     def _summarise(self) -> None:
         # the gain model
-        s2_1 = np.maximum(1.0, self._ssr1 / np.maximum(self._neff - 1.0, 1.0))
+        neff = np.maximum(self._neff, 1.0)
+        s2_1 = np.maximum(1.0, self._ssr1 / neff)
         gain1 = self._h1 / self._l1
         std1 = np.sqrt(s2_1 / self._l1)
         # the lag model: gain = beta / (1 - pole), by the delta method
-        s2_2 = np.maximum(1.0, self._ssr2 / np.maximum(self._neff - 2.0, 1.0))
+        s2_2 = np.maximum(1.0, self._ssr2 / neff)
         cov = np.linalg.inv(self._l2) * s2_2[:, None, None]
         th = np.linalg.solve(self._l2, self._h2[:, :, None])[:, :, 0]
         pole = np.clip(th[:, 0], 0.0, POLE_MAX)
@@ -436,7 +457,7 @@ class ActuatorRLS:
         gain2 = beta / one
         std2 = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", jac, cov, jac), 0.0))
         pole_std = np.sqrt(np.maximum(cov[:, 0, 0], 0.0))
-        self.lagged = ((self.excited >= MIN_EXCITED) & (pole_std <= POLE_STD_MAX)
+        self.lagged = ((self.excited >= LAG_MIN_EXCITED) & (pole_std <= POLE_STD_MAX)
                        & (s2_1 >= LAG_EVIDENCE * s2_2) & (pole > Z_CONF * pole_std + POLE_TOL)
                        & (not self._fix_pole))
         self.pole = pole

@@ -569,7 +569,7 @@ class SafetyLayer(gym.Wrapper):
             "e_s": None if e_s is None else e_s.copy(),
             "bounds_inflated": self._inflated,
             "gain_max": filt.gain_max,
-            "identification": None if tracking is None else tracking.report(),
+            "identification": None,  # after the step (_check_outcome)
         }
         return applied, safety, result.solve_time
 
@@ -589,7 +589,7 @@ class SafetyLayer(gym.Wrapper):
             "e_s": None if filt.e_s is None else filt.e_s.copy(),
             "bounds_inflated": self._inflated,
             "gain_max": filt.gain_max,
-            "identification": None if self.tracking is None else self.tracking.report(),
+            "identification": None,  # after the step (_check_outcome)
         }
 
     def _check_outcome(self, obs: Any, info: dict[str, Any], safety: SafetyInfo) -> bool:
@@ -613,6 +613,7 @@ class SafetyLayer(gym.Wrapper):
         if self.tracking is not None:
             if s is not None:  # feeds the adapter as below until a correction engages
                 self._bounds_dirty |= self.tracking.observe(transition, s, self.adapter)
+            safety["identification"] = self.tracking.report()  # what this step showed
         elif transition is not None and s is not None:
             self._bounds_dirty |= self.adapter.observe(transition[0], transition[1], s,
                                                        transition[2])

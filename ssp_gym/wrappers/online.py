@@ -469,5 +469,6 @@ class OnlineIdentification:
             "gain_max": float(self.correction.gain_max),
             "observer": obs.engaged,
             "noise_std": obs.noise_std.copy() if obs.engaged else self.noise.noise_std.copy(),
+            "observer_estimate": obs.estimate.copy() if obs.engaged else None,
             "observer_e_s": obs.e_s.copy() if obs.engaged else None,
         }

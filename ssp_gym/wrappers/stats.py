@@ -57,8 +57,9 @@ class SafetyInfo(TypedDict, total=False):
       ``gain``, ``gain_std``, ``gain_identified``, ``gain_differs``, ``excited_steps``,
       ``lag_pole``, ``lag_pole_std``, ``lag_time_constant`` (seconds, ``0``: no lag),
       ``gain_max`` (the correction's gain tolerance), ``observer`` (whether the Kalman observer
-      gives the QP its state), ``noise_std`` (the noise level, metres per state dimension) and
-      ``observer_e_s`` (its error radius, ``None`` when off).
+      gives the QP its state), ``noise_std`` (the noise level, metres per state dimension),
+      ``observer_estimate`` and ``observer_e_s`` (its state estimate after the step and the
+      radius its error lies in at level 0.995 per dimension; ``None`` when off).
     """
 
     nominal_action: np.ndarray
