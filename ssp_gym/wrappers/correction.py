@@ -81,6 +81,8 @@ class PlantCorrection:
     #: ... and the plant's command per unit of ``v``, ``(1 - pole) min(gain, 1)`` (``gain``
     #: where unclipped)
     authority: np.ndarray = field(init=False, repr=False)
+    #: whether this is the uncorrected model (delay 0, gain 1, no lag, no gain tolerance)
+    is_model: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         free = (np.zeros(self.gain.shape, dtype=bool) if self.unclipped is None
@@ -89,18 +91,15 @@ class PlantCorrection:
         object.__setattr__(self, "scale", np.where(free, 1.0, np.maximum(self.gain, 1.0)))
         object.__setattr__(self, "authority", (1.0 - self.pole) * np.where(
             free, self.gain, np.minimum(self.gain, 1.0)))
+        object.__setattr__(self, "is_model", bool(
+            self.delay == 0 and not self.pole.any() and np.all(self.gain == 1.0)
+            and self.gain_max == 1.0))
 
     @classmethod
     def model(cls, m: int, delay: int = 0) -> PlantCorrection:
         """The model itself (``gain = 1``, ``pole = 0``) with ``delay``."""
         one = np.ones(m)
         return cls(int(delay), one, np.zeros(m), one)
-
-    @property
-    def is_model(self) -> bool:
-        """Whether this is the uncorrected model (delay 0, gain 1, no lag)."""
-        return (self.delay == 0 and not self.pole.any() and bool(np.all(self.gain == 1.0))
-                and self.gain_max == 1.0)
 
 
 def effective(corr: PlantCorrection, a: np.ndarray, u_prev: np.ndarray, low: np.ndarray,

@@ -52,7 +52,7 @@ clips its targets (transitions that may touch it teach nothing).
 from __future__ import annotations
 
 from collections import deque
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -119,6 +119,20 @@ def check_obs_noise(value: Any) -> float | None:
     return v
 
 
+class _Step(NamedTuple):
+    """One recorded transition: measured state before and after, the model's ``f``, ``g`` at
+    the first (``None`` until needed), the plant's command under the correction in force, the
+    step's index in the episode and the applied actions ``a_t, a_{t-1}, ...`` (candidates)."""
+
+    z: np.ndarray
+    z1: np.ndarray
+    f: np.ndarray | None
+    g: np.ndarray | None
+    u: np.ndarray
+    t: int
+    candidates: tuple[np.ndarray, ...]
+
+
 class OnlineIdentification:
     """Identification, correction and observer of one filtered system (module docstring).
 
@@ -174,8 +188,10 @@ class OnlineIdentification:
         self._u = np.zeros(m)          # the plant's command in the last step (lag state)
         self._e_prev = np.zeros(m)     # the last valid measured effective command
         self._prev_ok = np.ones(m, dtype=bool)
-        self._pending: dict[str, Any] | None = None
+        self._pending: Any = None
+        self._report: dict[str, Any] | None = None  # the cached report (nominal episodes)
         self._t = 0                    # transitions observed this episode
+        self._report = None
         self._identified = np.zeros(m, dtype=bool)   # axes whose gain is identified
         self._used = np.zeros(m, dtype=bool)         # axes whose estimate the correction uses
         self.mismatch = bool(mismatch) and self.identify
@@ -222,14 +238,14 @@ class OnlineIdentification:
         v_des = to_virtual(corr, a_des, self.low, self.high)
         if self.observer.engaged:
             radius = radius + self.observer.e_s
-        self._pending = {"base": base, "f": f0, "g": g0, "v_des": v_des, "a_des": a_des}
+        self._pending = (base, f0, g0)
         return s, v_des, f2, g2, df2, dg2, radius, corr.gain_max
 
     def applied(self, v: np.ndarray) -> np.ndarray:
         """The model-space action to send for the QP's ``v`` (after :meth:`qp_inputs`)."""
-        p = self._pending
+        base, f0, g0 = self._pending
         a = from_virtual(self.correction, v)
-        self._record(p["base"], p["f"], p["g"], a)
+        self._record(base, f0, g0, a)
         return a
 
     def record(self, z: np.ndarray, f: np.ndarray | None, g: np.ndarray | None,
@@ -242,12 +258,16 @@ class OnlineIdentification:
                 a: np.ndarray) -> None:
         corr = self.correction
         queue = self._actions
-        in_effect = a if corr.delay == 0 else queue[MAX_DELAY - corr.delay]
-        u = effective(corr, in_effect, self._u, self.low, self.high)
-        candidates = np.array([a, *reversed(queue)])           # a_t, a_{t-1}, ..., a_{t-3}
-        queue.append(a.copy())
+        a = a.copy()
+        if corr.is_model:  # the plant's command is the action (the nominal path, kept cheap)
+            u = a
+        else:
+            in_effect = a if corr.delay == 0 else queue[MAX_DELAY - corr.delay]
+            u = effective(corr, in_effect, self._u, self.low, self.high)
+        candidates = (a, queue[2], queue[1], queue[0])            # a_t, a_{t-1}, ..., a_{t-3}
+        queue.append(a)
         self._u = u
-        self._pending = {"z": z, "f": f, "g": g, "u": u, "candidates": candidates}
+        self._pending = (z, f, g, u, candidates)
 
     # ------------------------------------------------------------------ after the step
     def observe(self, transition: tuple[np.ndarray, ...] | None, z1: np.ndarray,
@@ -257,26 +277,26 @@ class OnlineIdentification:
         state. Feeds the adapter (module docstring) and the identifiers; returns whether the
         adapter's bounds changed."""
         p, self._pending = self._pending, None
-        if p is None or "z" not in p:
+        if p is None or len(p) != 5:
             return False
-        z0 = p["z"]
-        if p["f"] is None:
-            p["f"], p["g"] = self.model.fg(z0)
-        f0, g0, u = p["f"], p["g"], p["u"]
-        control = g0 @ u
+        z0, f0, g0, u, candidates = p
         changed = False
         before = adapter.exceedances if adapter is not None else 0
-        if self.observer.engaged:
-            self.observer.step(f0 + control, z1)
-            if adapter is not None:
-                changed = adapter.observe_residual(self.observer.excess(), control)
-        elif adapter is not None and transition is not None:
-            if not self.active:
+        if not (self.active or self.observer.engaged):
+            # the model's own residual, exactly as without identification
+            if adapter is not None and transition is not None:
                 changed = adapter.observe(transition[0], transition[1], z1, transition[2])
-            else:
+        else:
+            if f0 is None:
+                f0, g0 = self.model.fg(z0)
+            control = g0 @ u
+            if self.observer.engaged:
+                self.observer.step(f0 + control, z1)
+                if adapter is not None:
+                    changed = adapter.observe_residual(self.observer.excess(), control)
+            elif adapter is not None and transition is not None:
                 changed = adapter.observe(z0, f0 + control, z1, control)
-        step = {"z": z0, "z1": z1.copy(), "f": f0, "g": g0, "u": u, "t": self._t,
-                "candidates": p["candidates"]}
+        step = _Step(z0, z1, f0, g0, u, self._t, candidates)
         self._t += 1
         self._history.append(step)
         if not self.identify:
@@ -284,7 +304,7 @@ class OnlineIdentification:
         if not self.running and adapter is not None and adapter.exceedances > before:
             self.running = True
             # the motion before the first recorded step is known only at the episode's start
-            self._prev_ok = np.full(self.m, self._history[0]["t"] == 0)
+            self._prev_ok = np.full(self.m, self._history[0].t == 0)
             for past in self._history:
                 self._ingest(past)
         elif self.running:
@@ -301,7 +321,7 @@ class OnlineIdentification:
             return np.sqrt(self.e_sdot ** 2 + 2.0 * (noise / self.dt) ** 2)
         return self.e_sdot
 
-    def _valid(self, step: dict[str, Any]) -> np.ndarray:
+    def _valid(self, step: _Step) -> np.ndarray:
         """Per state dimension, whether the step cannot have been clipped at the box (the box
         clips each dimension on its own): the measured motion, extended by ``TARGET_REACH``
         (where the plant aimed), stays ``WALL_MARGIN`` inside the box in the direction it
@@ -310,23 +330,32 @@ class OnlineIdentification:
         if self.box is None:
             return np.ones(self.n, dtype=bool)
         low, high = self.box
-        z = step["z"]
-        aim = z + TARGET_REACH * (step["z1"] - z)
+        z = step.z
+        aim = z + TARGET_REACH * (step.z1 - z)
         return (aim - WALL_MARGIN >= low) & (aim + WALL_MARGIN <= high)
 
-    def _command(self, step: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-        """The step's effective command and its deviations, from its valid dimensions only."""
-        y = (step["z1"] - step["z"]) / self.dt - step["f"]
-        return effective_command(y, step["g"], self._sigma_y(), self._valid(step))
+    def _filled(self, step: _Step) -> _Step:
+        """``step`` with the model's ``f``, ``g`` at its state (evaluated once, when needed)."""
+        if step.f is not None:
+            return step
+        f, g = self.model.fg(step.z)
+        return step._replace(f=f, g=g)
 
-    def _ingest(self, step: dict[str, Any]) -> None:
+    def _command(self, step: _Step) -> tuple[np.ndarray, np.ndarray]:
+        """The step's effective command and its deviations, from its valid dimensions only."""
+        y = (step.z1 - step.z) / self.dt - step.f
+        return effective_command(y, step.g, self._sigma_y(), self._valid(step))
+
+    def _ingest(self, step: _Step) -> None:
         """One recorded transition into the delay estimator, the RLS and the noise test."""
+        self._report = None
+        step = self._filled(step)
         e, sd = self._command(step)
         ok = np.isfinite(sd)
         # where the last step's command is unknown the lag's regressor is: leave those out
         sd_fit = np.where(self._prev_ok, sd, np.inf)
         e_prev = np.where(self._prev_ok, self._e_prev, 0.0)
-        cands = step["candidates"]
+        cands = np.array(step.candidates)
         rls = self.rls
         if self.delay_estimator.update(e, sd_fit, e_prev, cands, rls.gain_hi(),
                                        rls.pole_used()):
@@ -337,10 +366,10 @@ class OnlineIdentification:
         # the noise test reads the residual of the model the filter used in that step
         valid = self._valid(step)
         if not self.observer.engaged and valid.all():
-            residual = (step["z1"] - step["z"]) / self.dt - step["f"] - step["g"] @ step["u"]
+            residual = (step.z1 - step.z) / self.dt - step.f - step.g @ step.u
             if self.noise.update(residual):
                 if not (self._a_lag_explains_it() or self._actuator_explains_it()):
-                    self.observer.start(step["z1"], self.noise.noise_std)
+                    self.observer.start(step.z1, self.noise.noise_std)
                     self.rls.fix_pole = True
                 else:
                     self.noise.reset()
@@ -367,12 +396,13 @@ class OnlineIdentification:
         self.rls.fix_pole = fix
         d = self.delay_estimator.delay
         e_prev = np.zeros(self.m)
-        prev_ok = np.full(self.m, bool(self._history) and self._history[0]["t"] == 0)
+        prev_ok = np.full(self.m, bool(self._history) and self._history[0].t == 0)
         for step in self._history:
+            step = self._filled(step)
             e, sd = self._command(step)
             sd_fit = np.where(prev_ok, sd, np.inf)
             ep = np.where(prev_ok, e_prev, 0.0)
-            a = step["candidates"][d]
+            a = step.candidates[d]
             self.rls.update(a, e, ep, sd_fit, self.rls.excites(a, e, ep, sd_fit))
             prev_ok = np.isfinite(sd)
             e_prev = np.where(prev_ok, e, 0.0)
@@ -427,11 +457,12 @@ class OnlineIdentification:
         if not self.observer.engaged:
             u = np.zeros(self.m)
             for step in self._history:
-                u = effective(corr, step["candidates"][corr.delay], u, self.low, self.high)
-                sdot = (step["z1"] - step["z"]) / self.dt
-                rows.append(np.abs(sdot - step["f"] - step["g"] @ u))
+                step = self._filled(step)
+                u = effective(corr, step.candidates[corr.delay], u, self.low, self.high)
+                sdot = (step.z1 - step.z) / self.dt
+                rows.append(np.abs(sdot - step.f - step.g @ u))
         # a mismatch prior stays where an acting axis is not identified yet
-        keep = (~self._covered(self._history[-1]["g"] if self._history else None)
+        keep = (~self._covered(self._filled(self._history[-1]).g if self._history else None)
                 if adapter.keep_quiet else None)
         adapter.rebase(np.array(rows).reshape(-1, self.n), keep)
         return True
@@ -447,28 +478,37 @@ class OnlineIdentification:
     def report(self) -> dict[str, Any]:
         """What ``info["safety"]["identification"]`` holds (see
         :class:`~ssp_gym.wrappers.stats.SafetyInfo`)."""
+        if self._report is not None and not (self.running or self.active):
+            return _fresh(self._report)  # nothing has changed since the episode started
         rls = self.rls
         pole = rls.pole
         with np.errstate(divide="ignore"):
             tau = np.where(pole > 0, -self.dt / np.log(np.maximum(pole, 1e-300)), 0.0)
         obs = self.observer
-        return {
+        report = {
             "running": self.running,
             "corrected": self.active,
             "delay": int(self.correction.delay),
             "delay_estimate": int(self.delay_estimator.delay),
             "delay_evidence": float(self.delay_estimator.evidence),
-            "gain": rls.gain.copy(),
-            "gain_std": rls.gain_std.copy(),
+            "gain": rls.gain,
+            "gain_std": rls.gain_std,
             "gain_identified": rls.gain_identified(),
             "gain_differs": rls.differs(),
-            "excited_steps": rls.excited.copy(),
-            "lag_pole": pole.copy(),
-            "lag_pole_std": rls.pole_std.copy(),
+            "excited_steps": rls.excited,
+            "lag_pole": pole,
+            "lag_pole_std": rls.pole_std,
             "lag_time_constant": tau,
             "gain_max": float(self.correction.gain_max),
             "observer": obs.engaged,
-            "noise_std": obs.noise_std.copy() if obs.engaged else self.noise.noise_std.copy(),
-            "observer_estimate": obs.estimate.copy() if obs.engaged else None,
-            "observer_e_s": obs.e_s.copy() if obs.engaged else None,
+            "noise_std": obs.noise_std if obs.engaged else self.noise.noise_std,
+            "observer_estimate": obs.estimate if obs.engaged else None,
+            "observer_e_s": obs.e_s if obs.engaged else None,
         }
+        self._report = report
+        return _fresh(report)
+
+
+def _fresh(report: dict[str, Any]) -> dict[str, Any]:
+    """A copy of ``report`` that shares no array with it (each step's info is its own)."""
+    return {k: v.copy() if isinstance(v, np.ndarray) else v for k, v in report.items()}
