@@ -51,17 +51,21 @@ that moves further than the box allows (a larger step size) or less (a slower se
 parameter covariance is the RLS matrix times the residual scale ``s2 = max(1, mean(nu^2 /
 S))`` (the forgetting-weighted mean of the predictive errors ``nu``, each new sample against
 the estimate before it, over their predictive variance ``S``): noise or unmodelled motion
-widens the confidence from the second sample on instead of faking it.
+widens the confidence from the second sample on instead of faking it. Where that scale exceeds
+the calibrated one it is an estimate from few samples, so the tests below then use the Student-t
+quantile of its degrees of freedom (:data:`T_QUANTILES`) instead of ``Z_CONF``.
 
 **What counts as identified**, per axis: at least ``MIN_EXCITED`` excited steps and a gain
 standard deviation at most ``GAIN_STD_MAX`` or, where coarser, the axis' resolution (the
 deviation of one transition's effective command at full command: a gain error below it moves
-the tool by less than the calibrated model error); the lag: ``LAG_MIN_EXCITED`` excited steps,
+the tool by less than the calibrated model error; with a lag, the deviation of the one-step
+response ``(1 - pole) gain``); the lag: ``LAG_MIN_EXCITED`` excited steps,
 a pole deviation at most ``POLE_STD_MAX`` and a residual scale ``LAG_EVIDENCE`` times below the
 gain model's. It **differs** from
-the model when ``|gain - 1| > Z_CONF std + GAIN_TOL`` or, for an identified pole, ``pole >
-Z_CONF std + POLE_TOL``: the correction built from it (:mod:`ssp_gym.wrappers.correction`)
-engages only then, so a plant the model fits leaves the filter exactly as it was.
+the model when ``|gain - 1| > z std + GAIN_TOL`` or, for an identified pole, ``pole > z std +
+POLE_TOL`` (``z``: ``Z_CONF`` or the Student-t quantile above): the correction built from it
+(:mod:`ssp_gym.wrappers.correction`) engages only then, so a plant the model fits leaves the
+filter exactly as it was.
 
 Guarantees, under the model class above with ``eps`` within the calibrated bounds and
 measurement noise within the calibrated ``e_s``: a delay is announced only on a likelihood
@@ -119,16 +123,21 @@ DELAY_EVIDENCE = 25.0
 DELAY_RATIO = 4.0
 #: A command excites its axis when its effect is at least this many standard deviations of
 #: the effective-command estimate.
-EXCITE_SNR = 2.0
+EXCITE_SNR = 1.0
 #: Confidence multiplier (standard deviations) of the "differs" and "saturated" tests.
 Z_CONF = 3.0
+#: Student-t quantiles at the one-sided level of ``Z_CONF`` (``Phi(3) = 0.99865``) for 1, 2,
+#: ... 10, 15, 20, 30 degrees of freedom: the multiplier where the residual scale had to be
+#: estimated (it exceeds the calibrated one) from few samples.
+T_QUANTILES = ((1, 235.8), (2, 19.21), (3, 9.22), (4, 6.62), (5, 5.51), (6, 4.90), (7, 4.53),
+               (8, 4.28), (9, 4.09), (10, 3.96), (15, 3.59), (20, 3.42), (30, 3.27))
 #: A gain differs from the model's 1 only beyond this (on top of ``Z_CONF`` deviations).
 GAIN_TOL = 0.05
 #: A pole differs from the model's 0 only beyond this.
 POLE_TOL = 0.1
 #: Excited steps before an axis' gain can count as identified, and before its lag can (the lag
 #: model has two parameters: a few noisy samples fit it by chance).
-MIN_EXCITED = 3
+MIN_EXCITED = 4
 LAG_MIN_EXCITED = 6
 #: Largest gain / pole standard deviation of an identified axis.
 GAIN_STD_MAX = 0.05
@@ -302,6 +311,18 @@ class DelayEstimator:
         return np.maximum(ssr, 0.0).sum(1), used - 2.0 * e.shape[1]
 
 
+def t_quantile(dof: np.ndarray) -> np.ndarray:
+    """The Student-t quantile of :data:`T_QUANTILES` for ``dof`` degrees of freedom (linear in
+    ``1 / dof`` between the tabulated ones, ``Z_CONF`` in the limit).
+
+    >>> float(t_quantile(np.array(4.0))), float(round(t_quantile(np.array(1e9)), 3))
+    (6.62, 3.0)
+    """
+    table = np.array(T_QUANTILES + ((np.inf, Z_CONF),))
+    inv = 1.0 / table[:, 0]
+    return np.interp(1.0 / np.maximum(dof, 1.0), inv[::-1], table[::-1, 1])
+
+
 class ActuatorRLS:
     """Per-axis recursive least squares for the gain and the first-order lag (module
     docstring): two models per axis, the gain alone (``u_t = gain a``) and the lag
@@ -320,8 +341,8 @@ class ActuatorRLS:
     Attributes: ``gain``, ``gain_std``, ``pole``, ``pole_std`` ``(m,)`` (the lag model's pole,
     reported whether or not it is used), ``excited`` ``(m,)`` (excited steps this episode),
     ``unclipped`` ``(m,)`` (the axis was seen to move beyond the action box: its plant does not
-    clip there), ``scale2`` ``(m,)`` (the used model's residual scale) and ``fix_pole`` (hold the
-    lag out, set under measurement noise).
+    clip there), ``scale2`` ``(m,)`` (the used model's residual scale), ``best_scale2`` (the better
+    model's) and ``fix_pole`` (hold the lag out, set under measurement noise).
     """
 
     def __init__(self, m: int, a_bar: np.ndarray, forgetting: float = FORGETTING) -> None:
@@ -366,18 +387,25 @@ class ActuatorRLS:
         self._h2 = np.tile(self._v2, (m, 1))
         self._ssr1 = np.zeros(m)
         self._ssr2 = np.zeros(m)
-        self._neff = np.zeros(m)
+        self._n1 = np.zeros(m)      # forgetting-weighted counts of the residuals in _ssr1, _ssr2
+        self._n2 = np.zeros(m)
         self.excited = np.zeros(m, dtype=int)
         self.unclipped = np.zeros(m, dtype=bool)
         self._summarise()
 
     def gain_hi(self) -> np.ndarray:
         """Upper confidence bound of each axis' gain (``MAX_GAIN`` until identified)."""
-        return np.where(self.gain_identified(), self.gain + Z_CONF * self.gain_std, MAX_GAIN)
+        return np.where(self.gain_identified(), self.gain + self.z * self.gain_std, MAX_GAIN)
 
     def gain_identified(self) -> np.ndarray:
         """Axes with enough excitation and a small enough gain deviation (module docstring)."""
-        return (self.excited >= MIN_EXCITED) & (self.gain_std <= self.gain_std_max)
+        # the deviation counted at the multiplier's confidence (a Student-t quantile where the
+        # scale was estimated): an estimate from few noisy samples is not identified
+        # with a lag the command acts on the step through (1 - pole) gain: an error of the
+        # gain moves the tool within the step by (1 - pole) of it
+        one_step = np.where(self.lagged, 1.0 - self.pole, 1.0)
+        return ((self.excited >= MIN_EXCITED)
+                & (self.gain_std * one_step * (self.z / Z_CONF) <= self.gain_std_max))
 
     def pole_identified(self) -> np.ndarray:
         """Axes whose lag is identified and used (never while ``fix_pole``)."""
@@ -385,7 +413,7 @@ class ActuatorRLS:
 
     def differs(self) -> np.ndarray:
         """Identified axes whose gain or lag differs from the model's (module docstring)."""
-        gain_off = np.abs(self.gain - 1.0) > Z_CONF * self.gain_std + GAIN_TOL
+        gain_off = np.abs(self.gain - 1.0) > self.z * self.gain_std + GAIN_TOL
         return self.gain_identified() & (gain_off | self.lagged)
 
     def pole_used(self) -> np.ndarray:
@@ -421,7 +449,12 @@ class ActuatorRLS:
         h1 = h1p + x * y
         self._l1 = np.where(sel, l1, self._l1)
         self._h1 = np.where(sel, h1, self._h1)
-        self._ssr1 = np.where(sel, mu * self._ssr1 + r1, self._ssr1)
+        # a model's predictive errors count once it has seen as many samples as it has
+        # parameters (before, they measure the prior, not the noise)
+        seen = self.excited
+        c1 = sel & (seen >= 1)
+        self._ssr1 = np.where(c1, mu * self._ssr1 + r1, self._ssr1)
+        self._n1 = np.where(c1, mu * self._n1 + 1.0, self._n1)
         # the lag model
         phi = np.stack((xp, x), axis=1)                                  # (m, 2)
         l2p = mu * self._l2 + keep * self._i2
@@ -434,20 +467,20 @@ class ActuatorRLS:
         h2 = h2p + phi * y[:, None]
         self._l2 = np.where(sel[:, None, None], l2, self._l2)
         self._h2 = np.where(sel[:, None], h2, self._h2)
-        self._ssr2 = np.where(sel, mu * self._ssr2 + r2, self._ssr2)
-        self._neff = np.where(sel, mu * self._neff + 1.0, self._neff)
+        c2 = sel & (seen >= 2)
+        self._ssr2 = np.where(c2, mu * self._ssr2 + r2, self._ssr2)
+        self._n2 = np.where(c2, mu * self._n2 + 1.0, self._n2)
         self.excited = self.excited + sel
         self.unclipped |= sel & (np.abs(u) > self.a_bar + Z_CONF * sd)
         self._summarise()
 
     def _summarise(self) -> None:
         # the gain model
-        neff = np.maximum(self._neff, 1.0)
-        s2_1 = np.maximum(1.0, self._ssr1 / neff)
+        s2_1 = np.maximum(1.0, self._ssr1 / np.maximum(self._n1, 1.0))
         gain1 = self._h1 / self._l1
         std1 = np.sqrt(s2_1 / self._l1)
         # the lag model: gain = beta / (1 - pole), by the delta method
-        s2_2 = np.maximum(1.0, self._ssr2 / neff)
+        s2_2 = np.maximum(1.0, self._ssr2 / np.maximum(self._n2, 1.0))
         cov = np.linalg.inv(self._l2) * s2_2[:, None, None]
         th = np.linalg.solve(self._l2, self._h2[:, :, None])[:, :, 0]
         pole = np.clip(th[:, 0], 0.0, POLE_MAX)
@@ -457,11 +490,18 @@ class ActuatorRLS:
         gain2 = beta / one
         std2 = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", jac, cov, jac), 0.0))
         pole_std = np.sqrt(np.maximum(cov[:, 0, 0], 0.0))
+        # the confidence multiplier: Z_CONF at the calibrated scale, a Student-t quantile
+        # where the scale had to be estimated from the samples (module docstring)
+        z1 = np.where(s2_1 > 1.0, t_quantile(np.maximum(self._n1, 1.0)), Z_CONF)
+        z2 = np.where(s2_2 > 1.0, t_quantile(np.maximum(self._n2, 1.0)), Z_CONF)
         self.lagged = ((self.excited >= LAG_MIN_EXCITED) & (pole_std <= POLE_STD_MAX)
-                       & (s2_1 >= LAG_EVIDENCE * s2_2) & (pole > Z_CONF * pole_std + POLE_TOL)
+                       & (s2_1 >= LAG_EVIDENCE * s2_2) & (pole > z2 * pole_std + POLE_TOL)
                        & (not self._fix_pole))
+        self.z = np.where(self.lagged, z2, z1)
         self.pole = pole
         self.pole_std = pole_std
         self.gain = np.clip(np.where(self.lagged, gain2, gain1), MIN_GAIN, MAX_GAIN)
         self.gain_std = np.where(self.lagged, std2, std1)
         self.scale2 = np.where(self.lagged, s2_2, s2_1)
+        #: the residual scale of the better of the two models (whether or not it is used)
+        self.best_scale2 = np.minimum(s2_1, s2_2)

@@ -384,10 +384,10 @@ class OnlineIdentification:
         return bool(np.delete(ssr, cur).min() * 2.0 < ssr[cur])
 
     def _actuator_explains_it(self) -> bool:
-        """Whether the identified gains and lags fit the excited axes' motion (then large
-        residuals are an actuator the model lacks, not noise)."""
+        """Whether a gain or a lag fits the excited axes' motion (then large residuals are an
+        actuator the model lacks, not noise)."""
         seen = self.rls.excited > 0
-        return bool(seen.any() and np.all(self.rls.scale2[seen] < NOISE_FIT_SCALE))
+        return bool(seen.any() and np.all(self.rls.best_scale2[seen] < NOISE_FIT_SCALE))
 
     def _replay(self) -> None:
         """Re-run the RLS over the recorded transitions at the new delay."""
