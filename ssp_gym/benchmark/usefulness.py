@@ -58,11 +58,11 @@ def run_expert_episode(env: Any, seed: int) -> dict[str, Any]:
     """One seeded episode of the scripted expert: success at the last step, colliding steps
     (``info["collision"]``, checked by the env at every physics substep), steps, and the last
     step's ``info["safety"]`` identification report (``None`` unfiltered)."""
-    obs, _ = env.reset(seed=seed)
     collisions, steps, done = 0, 0, False
     info: dict[str, Any] = {}
-    with warnings.catch_warnings():
+    with warnings.catch_warnings():  # the filter's declared-mismatch and violation warnings
         warnings.simplefilter("ignore", RuntimeWarning)
+        obs, _ = env.reset(seed=seed)
         while not done:
             obs, _, terminated, truncated, info = env.step(env.unwrapped.oracle_action(obs))
             collisions += int(bool(info.get("collision", False)))

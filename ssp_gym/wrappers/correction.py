@@ -46,12 +46,13 @@ error stays within ``e_sdot`` over the ``d`` steps (to first order in ``r``). Th
 steps ``t .. t + d - 1`` was decided by the QPs that sent the queued actions.
 
 **Remaining uncertainty.** The gain's confidence interval enters the rows as the actuator-gain
-tolerance ``gain_max`` (:func:`ssp_gym.safety.cbf.gain_robust_h`): ``max(gain_hi / gain)`` over
-identified axes, and over axes the identification has not reached while another axis differs
-from the model, the largest identified upper bound (an actuator whose gain was seen on one
-axis is assumed to have it on an axis never seen unsaturated). Whatever the corrected model
-still misses shows in its residuals, which feed the bound adaptation
-(:class:`~ssp_gym.wrappers.adapt.BoundAdapter`) as before: inflation stays the second response.
+tolerance ``gain_max`` (:func:`ssp_gym.safety.cbf.gain_robust_h`): ``max(gain_hi / gain)``
+over the axes. An axis the identification has not reached while another differs from the
+model takes the median gain of those and their largest upper bound (an actuator fault seen on
+one axis is assumed on an axis never seen unsaturated; :mod:`ssp_gym.wrappers.online`).
+Whatever the corrected model still misses shows in its residuals, which feed the bound
+adaptation (:class:`~ssp_gym.wrappers.adapt.BoundAdapter`) as before: inflation stays the
+second response.
 """
 
 from __future__ import annotations

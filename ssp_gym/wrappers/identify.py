@@ -56,16 +56,15 @@ the calibrated one it is an estimate from few samples, so the tests below then u
 quantile of its degrees of freedom (:data:`T_QUANTILES`) instead of ``Z_CONF``.
 
 **What counts as identified**, per axis: at least ``MIN_EXCITED`` excited steps and a gain
-standard deviation at most ``GAIN_STD_MAX`` or, where coarser, the axis' resolution (the
-deviation of one transition's effective command at full command: a gain error below it moves
-the tool by less than the calibrated model error; with a lag, the deviation of the one-step
-response ``(1 - pole) gain``); the lag: ``LAG_MIN_EXCITED`` excited steps,
-a pole deviation at most ``POLE_STD_MAX`` and a residual scale ``LAG_EVIDENCE`` times below the
-gain model's. It **differs** from
-the model when ``|gain - 1| > z std + GAIN_TOL`` or, for an identified pole, ``pole > z std +
-POLE_TOL`` (``z``: ``Z_CONF`` or the Student-t quantile above): the correction built from it
-(:mod:`ssp_gym.wrappers.correction`) engages only then, so a plant the model fits leaves the
-filter exactly as it was.
+standard deviation (at the multiplier's confidence) at most ``GAIN_STD_MAX`` or, where coarser,
+the axis' resolution (the deviation of one transition's effective command at full command: a
+gain error below it moves the tool by less than the calibrated model error; with a lag, the
+deviation of the one-step response ``(1 - pole) gain``); the lag: ``LAG_MIN_EXCITED`` excited
+steps, a pole deviation at most ``POLE_STD_MAX`` and a residual scale ``LAG_EVIDENCE`` times
+below the gain model's. It **differs** from the model when ``|gain - 1| > z std + GAIN_TOL``
+or, for an identified pole, ``pole > z std + POLE_TOL`` (``z``: ``Z_CONF`` or the Student-t
+quantile above): the correction built from it (:mod:`ssp_gym.wrappers.correction`) engages
+only then, so a plant the model fits leaves the filter exactly as it was.
 
 Guarantees, under the model class above with ``eps`` within the calibrated bounds and
 measurement noise within the calibrated ``e_s``: a delay is announced only on a likelihood
@@ -145,7 +144,7 @@ POLE_STD_MAX = 0.1
 #: The lag model is used only where its residual scale is this many times below the gain
 #: model's.
 LAG_EVIDENCE = 4.0
-#: RLS forgetting factor per excited step (memory of about 20 steps).
+#: RLS forgetting factor per excited step (a memory of about 20 excited steps).
 FORGETTING = 0.95
 #: Prior standard deviations around the model (``beta = 1``, ``pole = 0``).
 GAIN_PRIOR_STD = 1.0
