@@ -60,7 +60,13 @@ from ssp_gym.safety import Barrier, SafetyEnv, SafetyFilter
 from ssp_gym.wrappers.adapt import BoundAdapter, mismatch_prior
 from ssp_gym.wrappers.escape import DeadlockEscape
 from ssp_gym.wrappers.moving_zones import ZoneFollower
-from ssp_gym.wrappers.online import OnlineIdentification, check_action_delay, check_obs_noise
+from ssp_gym.wrappers.online import (
+    OnlineIdentification,
+    check_action_delay,
+    check_obs_noise,
+    identified_bounds,
+    make_identification,
+)
 from ssp_gym.wrappers.plant import Plant, StateFn, resolve_plant
 from ssp_gym.wrappers.stats import EpisodeSafetyStats, SafetyInfo
 from ssp_gym.wrappers.zones import spatial_barriers
@@ -293,45 +299,27 @@ class SafetyLayer(gym.Wrapper):
         return plant
 
     # ------------------------------------------------------------------ plant identification
-    # (action_delay, obs_noise: :mod:`ssp_gym.wrappers.online`; kept apart from the rest so that
-    # it moves into the shared filter core as one piece)
+    # (action_delay, obs_noise: ssp_gym.wrappers.online; apart from the rest so that it moves
+    # into the shared filter core as one piece)
     def _make_tracking(self, plant: Plant, adapt: bool) -> OnlineIdentification | None:
-        """The identification of the group's plant, or ``None`` where it has nothing to work
-        with: no calibrated ``e_sdot`` (the scale of its tests) or no control period."""
+        """The identification of the group's plant (the first member's declared delay and
+        noise), or ``None`` (:func:`~ssp_gym.wrappers.online.make_identification`)."""
         delay = next((m.action_delay for m in self.members if m.action_delay != "auto"), "auto")
         noise = next((m.obs_noise for m in self.members if m.obs_noise is not None), None)
-        if plant.e_sdot is None or not plant.dt > 0 or not np.all(plant.e_sdot > 0):
-            if delay not in ("auto", 0) or noise is not None:
-                raise ValueError(
-                    "action_delay / obs_noise need a model with calibrated error bounds "
-                    "(e_sdot > 0 in every dimension) and a control period")
-            return None
-        if not adapt and delay in ("auto", 0) and noise is None:
-            return None
-        idx = plant.action_indices
-        box = None
         contract = self.contract
-        if contract is not None and contract.workspace_low is not None and plant.n_state >= 3:
-            low = np.full(plant.n_state, -np.inf)
-            high = np.full(plant.n_state, np.inf)
-            low[:3], high[:3] = contract.workspace_low, contract.workspace_high
-            box = (low, high)
-        return OnlineIdentification(
-            plant.model, plant.dt, plant.e_sdot, plant.e_s, self._act_low[idx],
-            self._act_high[idx], action_delay=delay, obs_noise=noise, identify=adapt,
-            state_box=box)
+        workspace = None
+        if contract is not None and contract.workspace_low is not None:
+            workspace = (contract.workspace_low, contract.workspace_high)
+        idx = plant.action_indices
+        return make_identification(plant, self._act_low[idx], self._act_high[idx], delay, noise,
+                                   adapt, workspace)
 
     def _identified_inputs(self, s: np.ndarray, a_des: np.ndarray):
-        """The QP inputs under the identified correction, with the state box grown by its
-        prediction radius and the gain tolerance raised to its (the bounds of this step)."""
+        """The QP inputs under the identified correction; the filter's state box and gain
+        tolerance for this step (:func:`~ssp_gym.wrappers.online.identified_bounds`)."""
         s, a_des, f, g, df, dg, radius, gain_max = self.tracking.qp_inputs(s, a_des, True)
-        e_sdot, e_s, gain = self._base_bounds
-        filt = self._filter
-        base = np.zeros(radius.shape) if e_s is None else e_s
-        filt.e_s = base + radius if radius.any() else e_s
-        filt.gain_max = max(gain, gain_max)
-        if filt.e_s is not None and np.any(filt.e_s > 0):
-            filt.needs_jacobian = True
+        identified_bounds(self._filter, self._base_bounds[1], self._base_bounds[2], radius,
+                          gain_max)
         return s, a_des, f, g, df, dg
 
     def _map_to_monitor(self, plant: Plant) -> np.ndarray:

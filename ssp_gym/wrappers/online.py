@@ -76,7 +76,7 @@ from ssp_gym.wrappers.identify import (
 from ssp_gym.wrappers.observer import KalmanObserver, NoiseDetector
 
 __all__ = ["HISTORY", "OnlineIdentification", "WALL_MARGIN", "check_action_delay",
-           "check_obs_noise"]
+           "check_obs_noise", "identified_bounds", "make_identification"]
 
 #: Transitions kept for replay when the identification starts or its correction changes.
 HISTORY = 20
@@ -117,6 +117,45 @@ def check_obs_noise(value: Any) -> float | None:
     if not (np.isfinite(v) and v >= 0):
         raise ValueError(f"obs_noise must be a finite, non-negative number of metres, got {v}")
     return v
+
+
+def make_identification(plant: Any, low: np.ndarray, high: np.ndarray, action_delay: Any,
+                        obs_noise: Any, identify: bool,
+                        workspace: tuple[np.ndarray, np.ndarray] | None
+                        ) -> OnlineIdentification | None:
+    """The identification of a filter's :class:`~ssp_gym.wrappers.plant.Plant` (its model's
+    action box ``low``, ``high``; ``workspace``: where the env clips the tool tip, the first
+    three state entries), or ``None`` where it has nothing to do (``identify`` off and nothing
+    declared) or nothing to work with: without calibrated ``e_sdot`` (the scale of its tests)
+    or a control period a declared delay or noise is refused (``ValueError``)."""
+    if plant.e_sdot is None or not plant.dt > 0 or not np.all(plant.e_sdot > 0):
+        if action_delay not in ("auto", 0) or obs_noise is not None:
+            raise ValueError(
+                "action_delay / obs_noise need a model with calibrated error bounds "
+                "(e_sdot > 0 in every dimension) and a control period")
+        return None
+    if not identify and action_delay in ("auto", 0) and obs_noise is None:
+        return None
+    box = None
+    n = plant.n_state
+    if workspace is not None and n >= 3:
+        box = (np.full(n, -np.inf), np.full(n, np.inf))
+        box[0][:3], box[1][:3] = workspace
+    return OnlineIdentification(plant.model, plant.dt, plant.e_sdot, plant.e_s, low, high,
+                                action_delay=action_delay, obs_noise=obs_noise,
+                                identify=identify, state_box=box)
+
+
+def identified_bounds(filt: Any, e_s: np.ndarray | None, gain: float, radius: np.ndarray,
+                      gain_max: float) -> None:
+    """Set a :class:`~ssp_gym.safety.SafetyFilter`'s state box and gain tolerance for a step
+    under the identified correction: the step's base ``e_s`` (calibrated or adapted) grown by
+    ``radius`` (prediction error, observer radius) and the larger of the base gain tolerance
+    and the correction's (assigning equal values keeps the filter's cached rows)."""
+    filt.e_s = (np.zeros(radius.shape) if e_s is None else e_s) + radius if radius.any() else e_s
+    filt.gain_max = max(gain, gain_max)
+    if filt.e_s is not None and np.any(filt.e_s > 0):
+        filt.needs_jacobian = True
 
 
 class _Step(NamedTuple):
@@ -164,6 +203,9 @@ class OnlineIdentification:
         self.obs_noise = check_obs_noise(obs_noise)
         self.identify = bool(identify)
         self.box = state_box
+        # the model's angle-aware difference where it has angles (as the bound adapter uses)
+        diff = getattr(model, "difference", None)
+        self._difference = diff if len(getattr(model, "angle_dims", ()) or ()) else None
         self.delay_estimator = DelayEstimator(self.m, self.a_bar, fixed=self.fixed_delay)
         self.rls = ActuatorRLS(self.m, self.a_bar)
         self.noise = NoiseDetector(self.e_sdot, self.dt)
@@ -331,8 +373,12 @@ class OnlineIdentification:
             return np.ones(self.n, dtype=bool)
         low, high = self.box
         z = step.z
-        aim = z + TARGET_REACH * (step.z1 - z)
+        aim = z + TARGET_REACH * self._delta(step)
         return (aim - WALL_MARGIN >= low) & (aim + WALL_MARGIN <= high)
+
+    def _delta(self, step: _Step) -> np.ndarray:
+        """``z1 - z`` of a step, angles wrapped where the model has any."""
+        return step.z1 - step.z if self._difference is None else self._difference(step.z1, step.z)
 
     def _filled(self, step: _Step) -> _Step:
         """``step`` with the model's ``f``, ``g`` at its state (evaluated once, when needed)."""
@@ -343,7 +389,7 @@ class OnlineIdentification:
 
     def _command(self, step: _Step) -> tuple[np.ndarray, np.ndarray]:
         """The step's effective command and its deviations, from its valid dimensions only."""
-        y = (step.z1 - step.z) / self.dt - step.f
+        y = self._delta(step) / self.dt - step.f
         return effective_command(y, step.g, self._sigma_y(), self._valid(step))
 
     def _ingest(self, step: _Step) -> None:
@@ -366,7 +412,7 @@ class OnlineIdentification:
         # the noise test reads the residual of the model the filter used in that step
         valid = self._valid(step)
         if not self.observer.engaged and valid.all():
-            residual = (step.z1 - step.z) / self.dt - step.f - step.g @ step.u
+            residual = self._delta(step) / self.dt - step.f - step.g @ step.u
             if self.noise.update(residual):
                 if not (self._a_lag_explains_it() or self._actuator_explains_it()):
                     self.observer.start(step.z1, self.noise.noise_std)
@@ -459,7 +505,7 @@ class OnlineIdentification:
             for step in self._history:
                 step = self._filled(step)
                 u = effective(corr, step.candidates[corr.delay], u, self.low, self.high)
-                sdot = (step.z1 - step.z) / self.dt
+                sdot = self._delta(step) / self.dt
                 rows.append(np.abs(sdot - step.f - step.g @ u))
         # a mismatch prior stays where an acting axis is not identified yet
         keep = (~self._covered(self._filled(self._history[-1]).g if self._history else None)
