@@ -20,12 +20,13 @@ second response. Per step the layer calls
 the first step whose residual exceeds the calibrated bounds (the bound adapter's own test), or
 from the start when the plant is declared different (``allow_model_mismatch``), the noise is
 declared (``obs_noise``) or a delay is fixed. They then replay the last :data:`HISTORY`
-transitions, so nothing before the trigger is lost. A correction replaces the model only once
-the identification is confident the plant differs from it (:mod:`~ssp_gym.wrappers.identify`:
-a delay on a likelihood ratio, a gain or pole beyond its confidence interval and tolerance);
-the observer only once noise is detected or declared. Until then the QP gets the model's own
-``f, g`` at the measured state and the same bounds as without identification, so a plant the
-model fits is filtered bit for bit as before.
+transitions, so nothing before the trigger is lost; started by a lone excursion, they stop again
+after :data:`HISTORY` steps within the bounds that found nothing to correct. A correction
+replaces the model only once the identification is confident the plant differs from it
+(:mod:`~ssp_gym.wrappers.identify`: a delay on a likelihood ratio, a gain or pole beyond its
+confidence interval and tolerance); the observer only once noise is detected or declared. Until
+then the QP gets the model's own ``f, g`` at the measured state and the same bounds as without
+identification, so a plant the model fits is filtered bit for bit as before.
 
 **When a correction engages,** the bound adapter's window is re-evaluated: the recorded
 transitions' residuals under the new correction replace those of the model, so the bounds
@@ -242,7 +243,10 @@ class OnlineIdentification:
         if self.mismatch:  # the actuator prior (module docstring)
             top = np.full(m, MAX_GAIN)
             self.correction = PlantCorrection(fixed, np.ones(m), np.zeros(m), top, MAX_GAIN)
-        self.running = self.identify and (mismatch or self.obs_noise is not None or fixed > 0)
+        #: whether something was declared (identification then runs for the whole episode)
+        self._declared = mismatch or self.obs_noise is not None or fixed > 0
+        self.running = self.identify and self._declared
+        self._quiet = 0  # steps within the bounds since the last excursion
         if z0 is not None:
             _, g0 = self.model.fg(z0)
             self.rls.set_resolution(effective_command(np.zeros(self.n), g0, self.e_sdot)[1])
@@ -343,17 +347,33 @@ class OnlineIdentification:
         self._history.append(step)
         if not self.identify:
             return changed
-        if not self.running and adapter is not None and adapter.exceedances > before:
+        exceeded = adapter is not None and adapter.exceedances > before
+        if not self.running and exceeded:
             self.running = True
+            self._quiet = 0
             # the motion before the first recorded step is known only at the episode's start
             self._prev_ok = np.full(self.m, self._history[0].t == 0)
             for past in self._history:
                 self._ingest(past)
         elif self.running:
             self._ingest(step)
+            self._quiet = 0 if exceeded else self._quiet + 1
+            if self._quiet >= HISTORY and not self._declared and self.correction.is_model \
+                    and not self.observer.engaged:
+                self._pause()  # a lone excursion: nothing was found, back to the model's path
+                return changed
         else:
             return changed
         return self._decide(adapter) or changed
+
+    def _pause(self) -> None:
+        """Stop identifying after :data:`HISTORY` steps within the bounds that found nothing
+        (the nominal path again; the next excursion replays the recorded steps)."""
+        self.running = False
+        self.delay_estimator.reset()
+        self.rls.reset()
+        self.noise.reset()
+        self._report = None
 
     # ------------------------------------------------------------------ identification
     def _sigma_y(self) -> np.ndarray:
