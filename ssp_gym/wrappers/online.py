@@ -57,6 +57,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from ssp_gym.validation import check_choice, check_int, check_real, describe
 from ssp_gym.wrappers.adapt import BoundAdapter
 from ssp_gym.wrappers.correction import (
     PlantCorrection,
@@ -93,31 +94,25 @@ NOISE_FIT_SCALE = 4.0
 
 
 def check_action_delay(value: Any) -> int | None:
-    """``"auto"`` -> ``None`` (estimate), an int in ``0 .. MAX_DELAY`` -> itself."""
+    """``"auto"`` -> ``None`` (estimate), an int in ``0 .. MAX_DELAY`` -> itself (strict types:
+    :mod:`ssp_gym.validation`)."""
     if isinstance(value, str):
-        if value != "auto":
-            raise ValueError(f"action_delay must be 'auto' or an integer 0..{MAX_DELAY}, got "
-                             f"{value!r}")
+        check_choice("action_delay", value, ("auto",))
         return None
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"action_delay must be 'auto' or an integer 0..{MAX_DELAY}, got "
-                        f"{value!r} ({type(value).__name__})")
-    if not 0 <= int(value) <= MAX_DELAY:
-        raise ValueError(f"action_delay must be in 0..{MAX_DELAY} control steps, got {value}")
-    return int(value)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"action_delay must be 'auto' or an integer number of control steps "
+                        f"0..{MAX_DELAY}, got {describe(value)}")
+    return check_int("action_delay", value, low=0, high=MAX_DELAY,
+                     why="the identification considers delays of 0..3 control steps")
 
 
 def check_obs_noise(value: Any) -> float | None:
-    """``None`` (estimate) or a non-negative finite number of metres."""
+    """``None`` (estimate) or a finite, non-negative standard deviation in metres."""
     if value is None:
         return None
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TypeError(f"obs_noise must be None or a number of metres, got {value!r} "
-                        f"({type(value).__name__})")
-    v = float(value)
-    if not (np.isfinite(v) and v >= 0):
-        raise ValueError(f"obs_noise must be a finite, non-negative number of metres, got {v}")
-    return v
+    if isinstance(value, (bool, np.bool_, str)):
+        raise TypeError(f"obs_noise must be None or a number of metres, got {describe(value)}")
+    return check_real("obs_noise", value, low=0.0, why="a noise level (metres) is non-negative")
 
 
 def make_identification(plant: Any, low: np.ndarray, high: np.ndarray, action_delay: Any,

@@ -184,7 +184,9 @@ def test_bad_identification_arguments_are_refused() -> None:
     for kw, err, match in [({"action_delay": "fast"}, ValueError, "auto"),
                            ({"action_delay": 4}, ValueError, "0..3"),
                            ({"action_delay": True}, TypeError, "integer"),
+                           ({"action_delay": 1.0}, TypeError, "integer"),
                            ({"obs_noise": -0.001}, ValueError, "non-negative"),
+                           ({"obs_noise": float("nan")}, ValueError, "finite"),
                            ({"obs_noise": "1mm"}, TypeError, "metres")]:
         with pytest.raises(err, match=match):
             SafetyFilterWrapper(gym.make(TASK), **kw)
