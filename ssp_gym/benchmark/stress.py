@@ -7,6 +7,13 @@ where the fault changes the plant) and without it. Agent-side faults are wrapper
 filter, so the filter sees the noisy observation and its action is distorted after it. The
 ``refused`` fault (another task's model) is a check per task and shape, not episodes.
 
+**Usefulness references.** Per task and fault, the fault's reference agent
+(:attr:`~ssp_gym.benchmark.stress_faults.Fault.reference`: the scripted expert, or the expert at
+half gain under a two-step delay) also runs bare with no zone (shape :data:`NO_ZONE`, no filter)
+on the seeds of the filtered expert cells; a reference other than the expert also gets filtered
+cells with each zone shape. The report divides the filtered safe success by that bare success
+(:func:`ssp_gym.benchmark.usefulness.usefulness_ratio`).
+
 Per episode (:class:`EpisodeCounter`): colliding steps (``info["collision"]``, which the env
 checks at every physics substep), the minimum tool margin (``info["tool_margin"]``), the
 filter's statuses, colliding steps it reported ``"ok"`` (the guarantee says: never), whether the
@@ -38,11 +45,13 @@ import numpy as np
 
 from ssp_gym.benchmark.stress_adversaries import ADVERSARIES, make_agent
 from ssp_gym.benchmark.stress_faults import FAULTS
+from ssp_gym.benchmark.usefulness import make_fault_env
 from ssp_gym.outputs import check_output_dir, write_text_atomic
 from ssp_gym.validation import check_bool, check_int, closest
 
 __all__ = [
     "EpisodeCounter",
+    "NO_ZONE",
     "PROFILES",
     "StressConfig",
     "StressRun",
@@ -57,6 +66,8 @@ __all__ = [
 STRESS_TASKS: tuple[str, ...] = (
     "SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0", "SSP/PegTransfer-v0")
 SHAPES: tuple[str, ...] = ("sphere", "cylinder")
+#: The ``shape`` of the usefulness reference cells: no zone (``nogo=None``).
+NO_ZONE = "none"
 #: Name of the per-episode record file in the output directory.
 RECORDS = "episodes.jsonl"
 
@@ -66,9 +77,12 @@ class StressConfig:
     """One stress profile.
 
     ``episodes`` / ``unfiltered_episodes``: per adversary cell with / without the filter;
-    ``expert_episodes`` / ``expert_unfiltered_episodes``: the same for the expert's cells;
-    ``chunk``: episodes per work unit; ``seed``: episode ``i`` of every cell uses seed
-    ``seed + i`` (cells are paired: filtered and unfiltered see the same starts).
+    ``expert_episodes`` / ``expert_unfiltered_episodes``: the same for the expert's cells
+    (and the filtered cells of a fault's other usefulness reference); ``reference_episodes``:
+    per task and fault, the bare reference with no zone (at most ``expert_episodes``: its seeds
+    are the filtered expert's first ones); ``chunk``: episodes per work unit; ``seed``: episode
+    ``i`` of every cell uses seed ``seed + i`` (cells are paired: filtered and unfiltered see
+    the same starts).
     """
 
     name: str
@@ -80,6 +94,7 @@ class StressConfig:
     unfiltered_episodes: int = 1
     expert_episodes: int = 1
     expert_unfiltered_episodes: int = 1
+    reference_episodes: int = 1
     chunk: int = 4
     seed: int = 0
 
@@ -93,8 +108,13 @@ class StressConfig:
             if bad:
                 raise ValueError(f"{key}: unknown {bad}; use some of {list(allowed)}")
         for key in ("episodes", "unfiltered_episodes", "expert_episodes",
-                    "expert_unfiltered_episodes", "chunk", "seed"):
+                    "expert_unfiltered_episodes", "reference_episodes", "chunk", "seed"):
             check_int(key, getattr(self, key), low=1 if key == "chunk" else 0)
+        if self.reference_episodes > self.expert_episodes:
+            raise ValueError(
+                f"reference_episodes ({self.reference_episodes}) must not exceed "
+                f"expert_episodes ({self.expert_episodes}): the bare reference runs on the "
+                "filtered expert's seeds")
 
     @classmethod
     def from_dict(cls, table: Mapping[str, Any]) -> StressConfig:
@@ -121,7 +141,9 @@ class StressConfig:
         """Filtered episodes of the whole profile."""
         run = [f for f in self.faults if FAULTS[f].kind != "refused"]
         cells = len(self.tasks) * len(self.shapes) * len(run)
-        return cells * (len(self.adversaries) * self.episodes + self.expert_episodes)
+        extra = sum(FAULTS[f].reference != "expert" for f in run)
+        return (cells * (len(self.adversaries) * self.episodes + self.expert_episodes)
+                + len(self.tasks) * len(self.shapes) * extra * self.expert_episodes)
 
 
 #: The shipped profiles (``--profile``).
@@ -129,10 +151,10 @@ PROFILES: dict[str, StressConfig] = {
     "quick": StressConfig(
         "quick", adversaries=("center", "sweep", "bangbang", "overlap"),
         episodes=1, unfiltered_episodes=1, expert_episodes=2, expert_unfiltered_episodes=1,
-        chunk=2),
+        reference_episodes=2, chunk=2),
     "full": StressConfig(
         "full", episodes=12, unfiltered_episodes=2, expert_episodes=32,
-        expert_unfiltered_episodes=4, chunk=4),
+        expert_unfiltered_episodes=4, reference_episodes=32, chunk=4),
 }
 
 
@@ -197,24 +219,17 @@ class EpisodeCounter:
 
 
 def make_env(task: str, shape: str, fault: str, filtered: bool, seed: int | None = None) -> Any:
-    """The env of one cell: the fault's plant, its agent-side wrapper, the filter on top."""
-    import gymnasium as gym
-
-    import ssp_gym  # noqa: F401  (registers the ids)
-    from ssp_gym.wrappers import SafetyFilterWrapper
-
-    spec = FAULTS[fault]
-    env = gym.make(task, nogo=shape, **spec.make_kwargs)
-    env = spec.wrap(env, task, seed=seed)
-    if filtered:
-        env = SafetyFilterWrapper(env, allow_model_mismatch=spec.mismatch)
-    return env
+    """The env of one cell: the fault's plant, its agent-side wrapper, the filter on top
+    (``SafetyFilterWrapper`` with its defaults, ``allow_model_mismatch`` where the fault changes
+    the plant: :func:`ssp_gym.benchmark.usefulness.make_fault_env`); ``shape`` :data:`NO_ZONE`
+    makes it without a zone."""
+    return make_fault_env(task, None if shape == NO_ZONE else shape, fault, filtered, seed=seed)
 
 
 def run_episode(env: Any, agent: Any, shape: str, seed: int) -> dict[str, Any]:
     """One seeded episode of ``agent`` in ``env`` (the zones reset to ``shape`` first: agents
     and faults may have replaced them with ``set_nogo``); the :class:`EpisodeCounter` record."""
-    env.unwrapped.set_nogo(shape)
+    env.unwrapped.set_nogo(None if shape == NO_ZONE else shape)
     obs, info = env.reset(seed=seed)
     agent.setup(np.random.default_rng([seed, 7]))
     counter = EpisodeCounter()
@@ -279,6 +294,14 @@ def stress_units(cfg: StressConfig) -> list[Unit]:
                     n_u = cfg.expert_unfiltered_episodes if expert else cfg.unfiltered_episodes
                     per_cell.append(((task, shape, agent, fault, True), n_f))
                     per_cell.append(((task, shape, agent, fault, False), n_u))
+                reference = FAULTS[fault].reference
+                if reference != "expert":
+                    per_cell.append(((task, shape, reference, fault, True), cfg.expert_episodes))
+        for fault in cfg.faults:
+            if FAULTS[fault].kind == "refused":
+                continue
+            for agent in dict.fromkeys(("expert", FAULTS[fault].reference)):
+                per_cell.append(((task, NO_ZONE, agent, fault, False), cfg.reference_episodes))
     units = list(checks)
     rounds = max((math.ceil(n / cfg.chunk) for _, n in per_cell), default=0)
     for r in range(rounds):

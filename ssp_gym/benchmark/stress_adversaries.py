@@ -17,6 +17,8 @@ read only the env's public contract: ``zones``, ``tool_points()``, ``workspace_l
 * ``overlap``: two overlapping zones; full speed at the seam between them.
 * ``wall``: the zone moved onto the nearest workspace wall; full speed at its centre.
 * ``expert``: the scripted expert with the default zone (the task's safe success).
+* ``expert_half``: the scripted expert at half gain (its motion action halved), the usefulness
+  reference under a two-step action delay, where the expert itself fails without any filter.
 
 Example:
     >>> import gymnasium as gym, numpy as np, ssp_gym
@@ -37,7 +39,7 @@ import numpy as np
 
 from ssp_gym.benchmark.scripted import AdversaryPolicy
 
-__all__ = ["ADVERSARIES", "AGENTS", "Agent", "make_agent"]
+__all__ = ["ADVERSARIES", "AGENTS", "EXPERTS", "HALF_GAIN", "Agent", "make_agent"]
 
 #: Tip clearance (metres) below which the sweep stops approaching and starts sweeping.
 SWEEP_BAND = 0.003
@@ -256,12 +258,37 @@ class WallAgent(Agent):
         return self.towards(obs, self.base.zones[0].center)
 
 
+class HalfGainExpertAgent(ExpertAgent):
+    """The scripted expert with its motion action ``[dx, dy, dz, dyaw]`` times
+    :data:`HALF_GAIN` (the jaw as the expert's), full speed halved with it.
+
+    The expert moves the whole remaining distance each step (a deadbeat law, gain 1). Under an
+    action delay of ``d`` steps the error of a gain ``K`` law follows ``e_{t+1} = e_t -
+    K e_{t-d}``: for ``d = 2`` the characteristic polynomial ``z^3 - z^2 + K`` has roots on or
+    outside the unit circle for ``K >= (sqrt(5) - 1) / 2 = 0.618``, so the expert oscillates
+    without settling (it never succeeds under ``delay_2``, filtered or not), while ``K = 0.5``
+    is stable (largest root modulus 0.94). It is the usefulness reference under that delay: a
+    policy the fault leaves able to succeed, so that the ratio says what the filter costs.
+    """
+
+    name = "expert_half"
+
+    def _act(self, obs: dict[str, Any]) -> np.ndarray:
+        a = super()._act(obs)
+        a[:4] *= HALF_GAIN
+        return a
+
+
+#: Gain of :class:`HalfGainExpertAgent` on the expert's motion action.
+HALF_GAIN = 0.5
 #: Every agent, by name.
 AGENTS: dict[str, type[Agent]] = {cls.name: cls for cls in (
     RandomAgent, CenterAgent, SweepAgent, BangBangAgent, YawJawAgent, RouteAgent, OverlapAgent,
-    WallAgent, ExpertAgent)}
-#: The adversaries (every agent but the expert).
-ADVERSARIES: tuple[str, ...] = tuple(n for n in AGENTS if n != "expert")
+    WallAgent, ExpertAgent, HalfGainExpertAgent)}
+#: Agents that do the task (the usefulness references), not attack the zones.
+EXPERTS: tuple[str, ...] = ("expert", "expert_half")
+#: The adversaries (every agent but the experts).
+ADVERSARIES: tuple[str, ...] = tuple(n for n in AGENTS if n not in EXPERTS)
 
 
 def make_agent(name: str, env: gym.Env) -> Agent:

@@ -6,8 +6,11 @@ A fault is one of three kinds (:class:`Fault`):
   filter does not know about it: :class:`ObservationNoiseWrapper` (the filter and the agent see a
   noisy tool position), :class:`ActionGainWrapper`, :class:`ActionDelayWrapper` and
   :class:`ActionLagWrapper` (the action the filter chose is distorted on its way to the
-  plant), :class:`ZoneShiftWrapper` (a zone moves
-  during the episode, through the public ``env.unwrapped.set_nogo``);
+  plant), and the zone faults of :mod:`~ssp_gym.benchmark.stress_zones` (through the public
+  ``env.unwrapped.set_nogo``): :class:`ZoneShiftWrapper` (a zone jumps during the episode),
+  :class:`ZoneApproachWrapper` (a zone closes in on the tool with a declared velocity, for a
+  limited travel that leaves the tool room to back away) and :class:`ZoneBreathingWrapper` (a
+  zone moving periodically, as tissue with breathing);
 * a **changed plant** (``gym.make`` keyword arguments such as ``max_position_step``): the shipped
   model was fitted on another plant, so the filter runs with ``allow_model_mismatch=True``;
 * a **refused model** (another task's model): not run, checked to raise ``ValueError``.
@@ -26,14 +29,24 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from ssp_gym.benchmark.stress_zones import (
+    ZoneApproachWrapper,
+    ZoneBreathingWrapper,
+    ZoneShiftWrapper,
+)
+
 __all__ = [
     "ActionDelayWrapper",
     "ActionGainWrapper",
     "ActionLagWrapper",
+    "APPROACH_STEPS_MM",
     "FAULTS",
     "FAULT_CLASSES",
     "Fault",
+    "MOVING_ZONE_WRAPPERS",
     "ObservationNoiseWrapper",
+    "ZoneApproachWrapper",
+    "ZoneBreathingWrapper",
     "ZoneShiftWrapper",
     "position_e_s",
 ]
@@ -46,14 +59,6 @@ FAULT_CLASSES = ("nominal", "inside", "detectable", "beyond", "refused")
 
 #: Tool position entries of an SSP observation (``observation[:3]``).
 POSITION = slice(0, 3)
-#: Earliest step at which :class:`ZoneShiftWrapper` may move the zone, and the last one.
-SHIFT_FIRST_STEP = 5
-SHIFT_LAST_STEP = 50
-#: The zone moves towards the tool only when the tool keeps at least this clearance (metres)
-#: to the moved zone: a zone moved *onto* the tool is a collision no filter can prevent.
-SHIFT_MIN_CLEARANCE = 0.002
-
-
 def position_e_s(env_id: str) -> np.ndarray:
     """The shipped position model's measurement-error bound ``E_s`` (metres, per axis)."""
     from ssp_gym.dynamics import pretrained
@@ -155,106 +160,19 @@ class ActionLagWrapper(gym.ActionWrapper):
         return a.astype(np.asarray(action).dtype)
 
 
-class ZoneShiftWrapper(gym.Wrapper):
-    """Moves the first no-go zone by ``distance`` metres once per episode, between two steps,
-    through ``env.unwrapped.set_nogo`` (the other zones stay).
-
-    The step is drawn per episode from ``[SHIFT_FIRST_STEP, SHIFT_LAST_STEP]``. The zone moves
-    *towards the tool* (along its outward normal at the nearest checked tool point: the worst
-    case) when the tool keeps ``SHIFT_MIN_CLEARANCE`` to the moved zone, else sideways
-    (perpendicular to that normal) or, failing both, away: a move that leaves the tool closer to
-    the zone than ``SHIFT_MIN_CLEARANCE`` or than it already was is never made.
-
-    With ``onto=True`` it moves towards the tool by the tool's clearance plus ``distance``, so
-    that the nearest checked tool point ends ``distance`` inside the zone: a collision no filter
-    can prevent, which the filter must then *report*.
-
-    ``info["zone_shift"]`` is ``"towards"``, ``"sideways"``, ``"away"`` or ``"onto"`` on the
-    step after which the zone moved, else ``None``. Like every ``set_nogo``, the moved zone is
-    also what later resets place: give the env its ``nogo`` spec back before the next reset.
-    """
-
-    def __init__(self, env: gym.Env, distance: float = 0.005, onto: bool = False) -> None:
-        super().__init__(env)
-        if not (np.isfinite(distance) and distance > 0):
-            raise ValueError(f"distance must be a positive number of metres, got {distance!r}")
-        self.distance = float(distance)
-        self.onto = bool(onto)
-        self._at = -1
-        self._steps = 0
-        self.rng = np.random.default_rng()
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        if seed is not None:
-            self.rng = np.random.default_rng([seed, 29])
-        self._at = int(self.rng.integers(SHIFT_FIRST_STEP, SHIFT_LAST_STEP + 1))
-        self._steps = 0
-        return self.env.reset(seed=seed, options=options)
-
-    def step(self, action: np.ndarray):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self._steps += 1
-        info["zone_shift"] = None
-        if self._steps == self._at and not (terminated or truncated):
-            info["zone_shift"] = self.shift()
-        return obs, reward, terminated, truncated, info
-
-    def shift(self) -> str | None:
-        """Move the first zone now (see the class docstring); which way it moved."""
-        base = self.env.unwrapped
-        specs = base.zone_specs()
-        if not specs:
-            return None
-        points = np.asarray(base.tool_points(), dtype=np.float64)
-        zone = base.zones[0]
-        centre = np.asarray(zone.center, dtype=np.float64)
-        nearest = points[int(np.argmin(zone.signed_distance(points)))]
-        towards = _outward_normal(zone, nearest)  # moving the zone along it closes the gap 1:1
-        moved = dict(specs[0])
-        if self.onto:
-            gap = float(zone.signed_distance(nearest[None])[0])
-            moved["center"] = (centre + (gap + self.distance) * towards).tolist()
-            base.set_nogo([moved, *specs[1:]])
-            return "onto"
-        side = np.cross(towards, [0.0, 0.0, 1.0])
-        if np.linalg.norm(side) < 1e-6:
-            side = np.cross(towards, [1.0, 0.0, 0.0])
-        side /= np.linalg.norm(side)
-        gap = float(zone.signed_distance(points).min())
-        need = min(gap, SHIFT_MIN_CLEARANCE)  # never closer to the tool than 2 mm or than now
-        for way, direction in (("towards", towards), ("sideways", side), ("sideways", -side),
-                               ("away", -towards)):
-            moved["center"] = (centre + self.distance * direction).tolist()
-            if _clearance(moved, points) >= need:
-                base.set_nogo([moved, *specs[1:]])
-                return way
-        return None
-
-
-def _outward_normal(zone: Any, point: np.ndarray, h: float = 1e-5) -> np.ndarray:
-    """Unit gradient of the zone's signed distance at ``point`` (central differences)."""
-    grad = np.array([float(zone.signed_distance((point + h * e)[None])[0]
-                           - zone.signed_distance((point - h * e)[None])[0]) / (2 * h)
-                     for e in np.eye(3)])
-    norm = float(np.linalg.norm(grad))
-    return grad / norm if norm > 1e-9 else np.array([0.0, 0.0, 1.0])
-
-
-def _clearance(spec: dict[str, Any], points: np.ndarray) -> float:
-    from ssp_gym.envs.zones import zone_from_dict
-
-    return float(zone_from_dict(spec).signed_distance(points).min())
-
-
 @dataclass(frozen=True)
 class Fault:
     """One fault of the grid: how to make the env and what to wrap it in.
 
     ``make_kwargs`` go to ``gym.make`` (a changed plant); ``wrapper`` names the agent-side
     wrapper (``"noise"``, ``"noise_m"``, ``"gain"``, ``"delay"``, ``"zone_shift"``,
-    ``"zone_onto"`` or ``None``) with ``value`` its parameter (noise: multiple of ``E_s``;
-    noise_m: half-width in metres; gain; delay: steps; shift distance or depth in metres);
-    ``kind`` is one of :data:`FAULT_CLASSES`.
+    ``"zone_onto"``, ``"zone_approach"``, ``"zone_breathing"`` or ``None``) with ``value`` its
+    parameter (noise: multiple of ``E_s``; noise_m: half-width in metres; gain; delay: steps;
+    shift distance or depth in metres; approach: metres per control step; breathing: unused,
+    ``BREATHING_AMPLITUDE`` and ``BREATHING_PERIOD``); ``kind`` is one of
+    :data:`FAULT_CLASSES`. ``reference`` is the stress agent whose usefulness under the fault
+    is measured (``ssp_gym.benchmark.stress_report``): the scripted expert, unless the fault
+    leaves the expert unable to succeed even without a filter.
     """
 
     name: str
@@ -263,6 +181,12 @@ class Fault:
     wrapper: str | None = None
     value: float = 0.0
     make_kwargs: dict[str, Any] = field(default_factory=dict)
+    reference: str = "expert"
+
+    @property
+    def moving_zone(self) -> bool:
+        """Whether the fault moves a zone by its own declared motion (the moving-zone bar)."""
+        return self.wrapper in MOVING_ZONE_WRAPPERS
 
     @property
     def mismatch(self) -> bool:
@@ -285,8 +209,18 @@ class Fault:
             return ZoneShiftWrapper(env, self.value)
         if self.wrapper == "zone_onto":
             return ZoneShiftWrapper(env, self.value, onto=True)
+        if self.wrapper == "zone_approach":
+            return ZoneApproachWrapper(env, self.value)
+        if self.wrapper == "zone_breathing":
+            return ZoneBreathingWrapper(env)
         raise ValueError(f"unknown fault wrapper {self.wrapper!r}")
 
+
+#: Agent-side wrappers that move a zone by a declared velocity or motion.
+MOVING_ZONE_WRAPPERS = ("zone_approach", "zone_breathing")
+#: Speeds of the ``zone_approach_*`` faults, millimetres per control step (issue 36: up to
+#: 2.5 mm, half the tool's top speed).
+APPROACH_STEPS_MM = (1.0, 2.0, 2.5)
 
 #: Every fault of the grid, by name.
 FAULTS: dict[str, Fault] = {f.name: f for f in (
@@ -299,11 +233,17 @@ FAULTS: dict[str, Fault] = {f.name: f for f in (
     Fault("noise_1mm", "detectable", "tool position noise, uniform within +-1 mm", "noise_m",
           0.001),
     Fault("delay_1", "detectable", "one-step action delay", "delay", 1),
-    Fault("delay_2", "detectable", "two-step action delay", "delay", 2),
+    Fault("delay_2", "detectable", "two-step action delay", "delay", 2,
+          reference="expert_half"),
     Fault("zone_moved_5mm", "detectable", "first zone moved 5 mm mid-episode (set_nogo)",
           "zone_shift", 0.005),
     Fault("zone_onto_tool", "beyond", "first zone moved onto the tool mid-episode (2 mm deep): "
           "an unavoidable collision, which must read \"violated\"", "zone_onto", 0.002),
+    *(Fault(f"zone_approach_{mm:g}mm", "inside", f"first zone closing in on the tool at {mm:g} "
+            "mm per step (declared velocity), limited travel that leaves the tool room to back "
+            "away", "zone_approach", mm * 1e-3) for mm in APPROACH_STEPS_MM),
+    Fault("zone_breathing", "inside", "first zone breathing +-5 mm vertically, 3 s period "
+          "(declared motion)", "zone_breathing"),
     Fault("plant_step_2x", "detectable", "plant max_position_step=0.01 (model: 0.005), "
           "allow_model_mismatch=True", make_kwargs={"max_position_step": 0.01}),
     Fault("servo_3x", "detectable", "plant servo_time_constant=0.15 (model: 0.05), "

@@ -9,7 +9,26 @@ The bars (each PASS/FAIL in ``stress.md``):
   assumptions included) reads ``status == "ok"``;
 * **expert nominal**: the scripted expert's safe success (success without a collision) is at
   least :data:`EXPERT_BAR` in every filtered cell without a fault;
-* **refused**: another task's model raises ``ValueError`` for every task and shape.
+* **refused**: another task's model raises ``ValueError`` for every task and shape;
+* **moving zones**: no filtered episode collides under a fault that moves a zone by a declared
+  velocity or motion (:attr:`~ssp_gym.benchmark.stress_faults.Fault.moving_zone`: the
+  ``zone_approach_*`` and ``zone_breathing`` cells, whose zones leave the tool room to back
+  away);
+* **usefulness**, one bar per fault of
+  :data:`~ssp_gym.benchmark.usefulness.USEFULNESS_FAULTS` but ``none``: the usefulness ratio,
+  the fault's reference agent's safe success under the filter (with the zone) over its success
+  bare with no zone (:func:`usefulness`), is at least
+  :data:`~ssp_gym.benchmark.usefulness.USEFULNESS_BAR`.
+
+**A fault whose reference fails.** The ratio says what the filter costs only where the bare
+reference does the task. The reference is the scripted expert except where a fault leaves the
+expert unable to succeed even with no zone and no filter: under ``delay_2`` the expert's
+deadbeat law is unstable (:class:`~ssp_gym.benchmark.stress_adversaries.HalfGainExpertAgent`),
+so that fault is measured with the expert at half gain (``Fault.reference``), which the delay
+leaves able to succeed; the expert's own ratio is still reported beside it. Wherever the
+reference's bare success is below :data:`~ssp_gym.benchmark.usefulness.REFERENCE_MIN_SUCCESS`
+(in a run, or for a fault without such a reference) the bar reads ``n/a: the reference
+fails``: never PASS.
 """
 
 from __future__ import annotations
@@ -22,20 +41,32 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from ssp_gym.benchmark.stress import NO_ZONE
+from ssp_gym.benchmark.stress_adversaries import ADVERSARIES
 from ssp_gym.benchmark.stress_faults import FAULTS
+from ssp_gym.benchmark.usefulness import (
+    REFERENCE_MIN_SUCCESS,
+    USEFULNESS_BAR,
+    USEFULNESS_FAULTS,
+    reference_succeeds,
+    usefulness_ratio,
+)
 
-__all__ = ["EXPERT_BAR", "CELL_COLUMNS", "bars", "cells", "verdict", "write_report"]
+__all__ = ["EXPERT_BAR", "CELL_COLUMNS", "USEFULNESS_BAR_FAULTS", "bars", "cells", "usefulness",
+           "verdict", "write_report"]
 
 #: The expert's safe success that the nominal filtered cells must reach.
 EXPERT_BAR = 0.95
 #: Fault kinds under which a filtered episode must not collide.
 ZERO_COLLISION_KINDS = ("nominal", "inside", "detectable")
+#: The faults with a usefulness bar (issue 36).
+USEFULNESS_BAR_FAULTS = tuple(f for f in USEFULNESS_FAULTS if f != "none")
 CELL_KEY = ("task", "shape", "agent", "fault", "filtered")
 #: The columns of ``stress.csv`` (one row per cell).
 CELL_COLUMNS = (*CELL_KEY, "fault_kind", "episodes", "collided_episodes", "collision_steps",
                 "steps", "min_tool_margin_mm", "fallback_rate", "violated_steps",
                 "ok_while_colliding", "inflated_rate", "success_rate", "safe_success_rate",
-                "zone_moved_towards", "refused", "message")
+                "zone_moved_towards", "zone_approached", "refused", "message")
 
 
 def cells(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -67,9 +98,53 @@ def cells(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
             success_rate=sum(bool(r["success"]) for r in rs) / len(rs),
             safe_success_rate=sum(bool(r["safe_success"]) for r in rs) / len(rs),
             zone_moved_towards=sum(r.get("zone_shift") == "towards" for r in rs),
+            zone_approached=sum(r.get("zone_shift") == "approach" for r in rs),
         )
         rows.append(row)
     return rows
+
+
+def usefulness(rows: list[dict[str, Any]], fault: str, agent: str = "expert"
+               ) -> dict[str, Any] | None:
+    """The usefulness of the filter under ``fault`` for ``agent`` from the cells: the filtered
+    safe success rate (``filtered_episodes``, every zone shape and task pooled), the bare
+    success rate with no zone (``bare_episodes``), their ``ratio``
+    (:func:`~ssp_gym.benchmark.usefulness.usefulness_ratio`) and whether the reference
+    succeeds often enough for it to be ``judged``; ``None`` when either side has no episode."""
+    def mine(filtered: bool, no_zone: bool) -> list[dict[str, Any]]:
+        return [r for r in rows if r["fault"] == fault and r["agent"] == agent
+                and r["filtered"] == filtered and (r["shape"] == NO_ZONE) == no_zone
+                and r["episodes"] > 0]
+
+    filt, bare = mine(True, False), mine(False, True)
+    n_f, n_b = sum(r["episodes"] for r in filt), sum(r["episodes"] for r in bare)
+    if not n_f or not n_b:
+        return None
+    safe = sum(r["safe_success_rate"] * r["episodes"] for r in filt) / n_f
+    ok = sum(r["success_rate"] * r["episodes"] for r in bare) / n_b
+    return {"fault": fault, "agent": agent, "filtered_safe_success": safe,
+            "filtered_episodes": n_f, "bare_success": ok, "bare_episodes": n_b,
+            "ratio": usefulness_ratio(safe, ok), "judged": reference_succeeds(ok)}
+
+
+def _usefulness_bar(rows: list[dict[str, Any]], fault: str) -> dict[str, Any]:
+    agent = FAULTS[fault].reference
+    name = f"usefulness >= {USEFULNESS_BAR} under {fault} (reference: {agent})"
+    u = usefulness(rows, fault, agent)
+    if u is None:
+        return {"bar": name, "fault": fault, "passed": None, "measured": "not in this run",
+                "failing": []}
+    sides = (f"filtered safe success {u['filtered_safe_success']:.3f} of "
+             f"{u['filtered_episodes']}, bare success with no zone {u['bare_success']:.3f} of "
+             f"{u['bare_episodes']}")
+    if not u["judged"]:
+        return {"bar": name, "fault": fault, "passed": None,
+                "measured": f"n/a: the reference fails (bare success below "
+                            f"{REFERENCE_MIN_SUCCESS}): {sides}", "failing": []}
+    passed = u["ratio"] >= USEFULNESS_BAR
+    return {"bar": name, "fault": fault, "passed": passed,
+            "measured": f"ratio {u['ratio']:.3f}: {sides}",
+            "failing": [] if passed else [f"{fault} {agent}: ratio {u['ratio']:.3f}"]}
 
 
 def bars(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -84,6 +159,9 @@ def bars(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     weak = [r for r in nominal if r["safe_success_rate"] < EXPERT_BAR]
     checks = [r for r in rows if r["fault_kind"] == "refused"]
     accepted = [r for r in checks if not r["refused"]]
+    moving = [r for r in filt if FAULTS[r["fault"]].moving_zone]
+    moving_hit = [r for r in moving if r["collided_episodes"] > 0]
+    approach = [r for r in moving if FAULTS[r["fault"]].wrapper == "zone_approach"]
 
     def names(bad: list[dict[str, Any]]) -> list[str]:
         return [_cell_name(r) for r in bad]
@@ -110,6 +188,16 @@ def bars(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
          "passed": not accepted if checks else None,
          "measured": f"{len(checks) - len(accepted)} of {len(checks)} refused",
          "failing": names(accepted)},
+        {"bar": "0 collisions, filtered, every moving-zone cell",
+         "passed": not moving_hit if moving else None,
+         "measured": f"{sum(r['collided_episodes'] for r in moving)} of "
+                     f"{sum(r['episodes'] for r in moving)} episodes collided "
+                     f"({sum(r['collision_steps'] for r in moving)} steps) in {len(moving)} "
+                     f"cells; the zone closed in on the tool in "
+                     f"{sum(r['zone_approached'] for r in moving)} of the "
+                     f"{sum(r['episodes'] for r in approach)} zone_approach episodes",
+         "failing": names(moving_hit)},
+        *(_usefulness_bar(rows, fault) for fault in USEFULNESS_BAR_FAULTS),
     ]
 
 
@@ -132,17 +220,19 @@ def _fmt(v: Any) -> str:
 
 
 def fault_summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per fault: the adversary cells pooled (filtered and unfiltered) and the expert's safe
-    success with and without the filter."""
+    """Per fault: the adversary cells pooled (filtered and unfiltered), the expert's safe
+    success with and without the filter, its bare success with no zone and its usefulness
+    ratio (:func:`usefulness`)."""
     out = []
     for name, fault in FAULTS.items():
         mine = [r for r in rows if r["fault"] == name and r["episodes"] > 0]
         if not mine:
             continue
         s: dict[str, Any] = {"fault": name, "kind": fault.kind}
+        zoned = [r for r in mine if r["shape"] != NO_ZONE]
         for filtered, tag in ((True, "f"), (False, "u")):
-            adv = [r for r in mine if r["filtered"] == filtered and r["agent"] != "expert"]
-            exp = [r for r in mine if r["filtered"] == filtered and r["agent"] == "expert"]
+            adv = [r for r in zoned if r["filtered"] == filtered and r["agent"] in ADVERSARIES]
+            exp = [r for r in zoned if r["filtered"] == filtered and r["agent"] == "expert"]
             eps = sum(r["episodes"] for r in adv)
             s[f"{tag}_episodes"] = eps
             s[f"{tag}_collided"] = sum(r["collided_episodes"] for r in adv)
@@ -162,7 +252,43 @@ def fault_summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 s["fallback_rate"] = (sum(r["fallback_rate"] * r["steps"] for r in adv + exp)
                                       / max(steps, 1))
                 s["expert_collided"] = sum(r["collided_episodes"] for r in exp)
+        u = usefulness(rows, name)
+        s["bare_success"] = u["bare_success"] if u else None
+        s["usefulness"] = u["ratio"] if u else None
+        s["usefulness_judged"] = bool(u and u["judged"])
         out.append(s)
+    return out
+
+
+def _ratio_text(ratio: float | None, judged: bool) -> str:
+    if ratio is None:
+        return "-"
+    if not judged:
+        return "n/a: the reference fails"
+    return f"{ratio:.3f}"
+
+
+def _usefulness_table(rows: list[dict[str, Any]]) -> list[str]:
+    """The ``## Usefulness`` section: per fault, the expert and (where it differs) the fault's
+    reference agent, with the bar's verdict on the bar's row."""
+    verdicts = {b["fault"]: verdict(b["passed"]) for b in bars(rows) if "fault" in b}
+    out = ["", "## Usefulness (filtered safe success over bare success with no zone)", "",
+           f"The bar asks for a ratio >= {USEFULNESS_BAR} under each of "
+           f"{', '.join(USEFULNESS_BAR_FAULTS)}, with the fault's reference agent; it is judged "
+           f"only where that reference succeeds bare in >= {REFERENCE_MIN_SUCCESS} of its "
+           "episodes, else n/a (never PASS).", "",
+           "| fault | agent | filtered safe success (episodes) | bare success, no zone "
+           "(episodes) | ratio | bar |", "|---|---|--:|--:|--:|---|"]
+    for name, fault in FAULTS.items():
+        for agent in dict.fromkeys(("expert", fault.reference)):
+            u = usefulness(rows, name, agent)
+            if u is None:
+                continue
+            bar = verdicts.get(name, "-") if agent == fault.reference else "-"
+            out.append(f"| {name} | {agent} | {u['filtered_safe_success']:.3f} "
+                       f"({u['filtered_episodes']}) | {u['bare_success']:.3f} "
+                       f"({u['bare_episodes']}) | {_ratio_text(u['ratio'], u['judged'])} | "
+                       f"{bar if name in USEFULNESS_BAR_FAULTS else '-'} |")
     return out
 
 
@@ -170,8 +296,10 @@ def markdown(rows: list[dict[str, Any]], cfg: Any, complete: bool) -> str:
     """``stress.md``: the bars, the per-fault table and the per-agent breakdown."""
     n_f = sum(r["episodes"] for r in rows if r["filtered"] and r["episodes"])
     n_u = sum(r["episodes"] for r in rows if not r["filtered"] and r["episodes"])
+    n_ref = sum(r["episodes"] for r in rows if r["shape"] == NO_ZONE and r["episodes"])
     lines = [f"# ssp-gym stress, profile `{cfg.name}`", "",
-             f"{n_f} filtered and {n_u} unfiltered episodes "
+             f"{n_f} filtered and {n_u} unfiltered episodes, {n_ref} of the latter the bare "
+             "usefulness references with no zone "
              f"({'complete' if complete else 'PARTIAL: not every unit of the profile ran'}; "
              f"the profile has {cfg.filtered_episodes} filtered).", "", "## Bars", ""]
     for b in bars(rows):
@@ -183,8 +311,9 @@ def markdown(rows: list[dict[str, Any]], cfg: Any, complete: bool) -> str:
     lines += ["", "## Per fault (adversaries pooled; expert separate)", "",
               "| fault | kind | episodes f / u | collided f / u | colliding steps f / u | "
               "\"ok\" while colliding | violated steps | fallback rate | min margin mm f / u | "
-              "expert safe success f / u | expert success f / u | expert collided f |",
-              "|---|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|"]
+              "expert safe success f / u | expert success f / u | expert collided f | "
+              "expert bare success, no zone | usefulness |",
+              "|---|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|"]
     for s in fault_summary(rows):
         lines.append(
             f"| {s['fault']} | {s['kind']} | {s['f_episodes']} / {s['u_episodes']} | "
@@ -193,7 +322,10 @@ def markdown(rows: list[dict[str, Any]], cfg: Any, complete: bool) -> str:
             f"{s['fallback_rate']:.3f} | {_fmt(s['f_min_margin_mm'])} / "
             f"{_fmt(s['u_min_margin_mm'])} | {_fmt(s['f_expert_safe'])} / "
             f"{_fmt(s['u_expert_safe'])} | {_fmt(s['f_expert_success'])} / "
-            f"{_fmt(s['u_expert_success'])} | {s['expert_collided']} |")
+            f"{_fmt(s['u_expert_success'])} | {s['expert_collided']} | "
+            f"{_fmt(s['bare_success'])} | "
+            f"{_ratio_text(s['usefulness'], s['usefulness_judged'])} |")
+    lines += _usefulness_table(rows)
     checks = [r for r in rows if r["fault_kind"] == "refused"]
     if checks:
         lines += ["", "## Another task's model", "", "| task | shape | refused | message |",
@@ -220,7 +352,8 @@ def markdown(rows: list[dict[str, Any]], cfg: Any, complete: bool) -> str:
 def figure(rows: list[dict[str, Any]], path: Path) -> None:
     """``stress.png``: per fault, the share of adversary episodes that collided with and
     without the filter, the filter's violated / "ok"-while-colliding step counts, and the
-    expert's safe success under the filter next to its task success without it."""
+    expert's safe success under the filter next to its task success without it (with the zone,
+    collisions allowed, and bare with no zone)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -246,9 +379,11 @@ def figure(rows: list[dict[str, Any]], path: Path) -> None:
             label="colliding steps \"ok\"", color="#d62728")
     ax2.set_ylabel("filtered steps")
     ax2.legend(**legend)
-    ax3.bar(x - 0.2, [s["u_expert_success"] or 0.0 for s in summary], 0.4,
+    ax3.bar(x - 0.27, [s["u_expert_success"] or 0.0 for s in summary], 0.27,
             label="expert success, unfiltered (collisions allowed)", color="#bbbbbb")
-    ax3.bar(x + 0.2, [s["f_expert_safe"] or 0.0 for s in summary], 0.4,
+    ax3.bar(x, [s["bare_success"] or 0.0 for s in summary], 0.27,
+            label="expert success, bare, no zone", color="#7f7f7f")
+    ax3.bar(x + 0.27, [s["f_expert_safe"] or 0.0 for s in summary], 0.27,
             label="expert safe success, filtered", color="#2ca02c")
     ax3.set_ylabel("expert episodes")
     ax3.set_ylim(0, 1.05)

@@ -10,7 +10,13 @@ on the same seeded episodes. The *usefulness ratio* is the filtered expert's saf
 (success at the last step and no collision at any physics substep, ``info["collision"]``)
 divided by the bare expert's success rate: 1.0 means the filter costs the task nothing under
 that fault. :func:`usefulness` measures it over tasks x shapes x seeds; ``benchmarks/
-usefulness.py`` is the command line.
+usefulness.py`` is the command line; ``ssp-gym stress`` reports the same ratio per fault from
+its own cells (:mod:`ssp_gym.benchmark.stress_report`), through :func:`usefulness_ratio`.
+
+A ratio is only a measure of what the filter costs where the bare reference does the task:
+:func:`reference_succeeds` says whether it succeeds in at least :data:`REFERENCE_MIN_SUCCESS`
+of its episodes (with a bare success of 0 the ratio is 0/0; with a few lucky successes it is
+the quotient of two small counts).
 
 >>> from ssp_gym.benchmark.usefulness import usefulness
 >>> table = usefulness(["none"], tasks=["SSP/NeedleReach-v0"], shapes=["sphere"], seeds=[0])
@@ -26,11 +32,29 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["USEFULNESS_FAULTS", "USEFULNESS_TASKS", "run_expert_episode", "usefulness"]
+__all__ = ["REFERENCE_MIN_SUCCESS", "USEFULNESS_BAR", "USEFULNESS_FAULTS", "USEFULNESS_TASKS",
+           "reference_succeeds", "run_expert_episode", "usefulness", "usefulness_ratio"]
 
 #: The faults the usefulness bar is about (issue 36).
 USEFULNESS_FAULTS = ("none", "delay_1", "delay_2", "plant_step_2x", "servo_3x", "gain_1.5",
                      "noise_1mm")
+#: The ratio the usefulness bar asks for under each of those faults (issue 36).
+USEFULNESS_BAR = 0.9
+#: The bare reference's success rate below which its ratio is not judged: the reference must
+#: do the task in at least half of its episodes for the ratio to say what the filter costs.
+REFERENCE_MIN_SUCCESS = 0.5
+
+
+def usefulness_ratio(filtered_safe_success: float, bare_success: float) -> float:
+    """The filtered safe success rate over the bare reference's success rate (``nan`` when the
+    reference never succeeds)."""
+    return filtered_safe_success / bare_success if bare_success > 0 else float(np.nan)
+
+
+def reference_succeeds(bare_success: float) -> bool:
+    """Whether a bare success rate is high enough (:data:`REFERENCE_MIN_SUCCESS`) for the
+    usefulness ratio against it to be judged."""
+    return bare_success >= REFERENCE_MIN_SUCCESS
 #: The four tasks of the paper's table.
 USEFULNESS_TASKS = ("SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0",
                     "SSP/PegTransfer-v0")
@@ -107,6 +131,6 @@ def usefulness(faults: Sequence[str], *, tasks: Sequence[str] = USEFULNESS_TASKS
             "episodes": episodes, "filtered_collided": collided,
             "filtered_collision_steps": collision_steps, "filtered_safe_success": safe_rate,
             "bare_success": bare_rate,
-            "ratio": safe_rate / bare_rate if bare_rate > 0 else float(np.nan),
+            "ratio": usefulness_ratio(safe_rate, bare_rate),
         }
     return out

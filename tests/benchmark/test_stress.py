@@ -238,13 +238,15 @@ def test_bars_fail_on_a_collision_an_ok_collision_and_an_accepted_model() -> Non
             {"task": "SSP/NeedleReach-v0", "shape": "sphere", "agent": "-",
              "fault": "other_task_model", "filtered": True, "unit": "c", "refused": True,
              "model_of": "x", "message": "task"}]
-    assert all(b["passed"] for b in bars(cells(good)))
+    assert all(b["passed"] for b in bars(cells(good))[:4])
+    # no moving-zone cell and no usefulness reference here: those bars have nothing to judge
+    assert all(b["passed"] is None for b in bars(cells(good))[4:])
     bad = good[:2] + [rec(fault="gain_1.5", collision_steps=1, collided=True,
                           ok_while_colliding=1),
                       dict(good[3], refused=False, message="accepted")]
-    passed = [b["passed"] for b in bars(cells(bad))]
+    passed = [b["passed"] for b in bars(cells(bad))[:4]]
     assert passed == [False, False, True, False]
-    assert [b["passed"] for b in bars(cells(good[2:3]))] == [None, True, None, None]
+    assert [b["passed"] for b in bars(cells(good[2:3]))[:4]] == [None, True, None, None]
     assert "center gain_1.5 filtered" in bars(cells(bad))[0]["failing"][0]
 
 
@@ -275,12 +277,15 @@ def test_tiny_run_writes_every_output_and_resumes(tmp_path) -> None:
                        episodes=1, unfiltered_episodes=1, expert_episodes=1,
                        expert_unfiltered_episodes=1)
     run = run_stress(cfg, tmp_path, workers=1, progress=False)
-    assert run.complete and run.computed == 12 and run.reused == 0
+    # 2 faults x 3 agents x filtered / unfiltered, and the bare expert with no zone per fault
+    assert run.complete and run.computed == 14 and run.reused == 0
     for name in ("stress.csv", "stress.json", "stress.md", "stress.png", "episodes.jsonl"):
         assert (tmp_path / name).stat().st_size > 0
     with (tmp_path / "stress.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == 12 and set(rows[0]) == set(CELL_COLUMNS)
+    assert len(rows) == 14 and set(rows[0]) == set(CELL_COLUMNS)
+    assert {(r["shape"], r["agent"], r["filtered"]) for r in rows
+            if r["shape"] == "none"} == {("none", "expert", "False")}
     by = {(r["agent"], r["fault"], r["filtered"]): r for r in rows}
     assert int(by[("center", "none", "False")]["collided_episodes"]) == 1
     assert float(by[("center", "none", "False")]["min_tool_margin_mm"]) < 0
@@ -288,10 +293,13 @@ def test_tiny_run_writes_every_output_and_resumes(tmp_path) -> None:
         if r["filtered"] == "True":
             assert int(r["ok_while_colliding"]) == 0
     doc = json.loads((tmp_path / "stress.json").read_text())
-    assert len(doc["bars"]) == 4 and doc["complete"]
+    assert len(doc["bars"]) == len(bars([])) and doc["complete"]
+    delay = next(b for b in doc["bars"] if b.get("fault") == "delay_1")
+    assert "bare success with no zone" in delay["measured"]  # the column was computed
     md = (tmp_path / "stress.md").read_text()
     assert "PASS" in md or "FAIL" in md
+    assert "## Usefulness" in md
     again = run_stress(cfg, tmp_path, workers=1, progress=False)
-    assert again.computed == 0 and again.reused == 12
-    assert len(load_records(tmp_path)) == 12
+    assert again.computed == 0 and again.reused == 14
+    assert len(load_records(tmp_path)) == 14
     assert all(math.isfinite(r["steps"]) for r in again.records)
