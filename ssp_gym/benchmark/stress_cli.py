@@ -19,10 +19,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "stress",
         help="fault-injection benchmark of the safety filter (adversaries x faults)",
         description="Run tasks x zone shapes x adversaries x faults (observation noise, action "
-        "gain, delay, a zone moved mid-episode, a changed plant, another task's model), each "
-        "with and without SafetyFilterWrapper. Writes OUT/stress.csv (one row per cell), "
-        "stress.json, stress.md (table and PASS/FAIL bars) and stress.png; OUT/episodes.jsonl "
-        "keeps every finished episode, so rerunning an interrupted command resumes it.",
+        "gain, one- and two-step delay, a zone moved mid-episode, zones closing in on the tool "
+        "and breathing, a changed plant, another task's model), each with and without "
+        "SafetyFilterWrapper, and the scripted expert bare with no zone under each fault (the "
+        "usefulness reference). Writes OUT/stress.csv (one row per cell), stress.json, "
+        "stress.md (tables and PASS/FAIL bars, the usefulness ratio per fault) and stress.png; "
+        "OUT/episodes.jsonl keeps every finished episode, so rerunning an interrupted command "
+        "resumes it.",
     )
     p.add_argument("--profile", choices=PROFILE_NAMES, default="quick",
                    help="quick (a few minutes on 2 cores) or full (>= 10,000 filtered episodes)")

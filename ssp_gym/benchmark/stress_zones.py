@@ -26,6 +26,7 @@ import gymnasium as gym
 import numpy as np
 
 from ssp_gym.envs.zones import approach_spec, zone_from_dict
+from ssp_gym.validation import check_real, check_vector
 
 __all__ = [
     "APPROACH_DEPTH",
@@ -208,12 +209,10 @@ class ZoneApproachWrapper(gym.Wrapper):
 
     def __init__(self, env: gym.Env, step_length: float, depth: float = APPROACH_DEPTH) -> None:
         super().__init__(env)
-        for name, value in (("step_length", step_length), ("depth", depth)):
-            if not (isinstance(value, (int, float, np.floating)) and np.isfinite(value)
-                    and value > 0):
-                raise ValueError(f"{name} must be a positive number of metres, got {value!r}")
-        self.step_length = float(step_length)
-        self.depth = float(depth)
+        self.step_length = check_real("step_length", step_length, low=0.0, low_open=True,
+                                      why="the zone's travel per control step, metres")
+        self.depth = check_real("depth", depth, low=0.0, low_open=True,
+                                why="how far past the tool the zone travels, metres")
         self.speed = self.step_length / float(env.unwrapped.control_dt)
         self._steps = 0
         self._left: int | None = None
@@ -287,14 +286,13 @@ class ZoneBreathingWrapper(gym.Wrapper):
     def __init__(self, env: gym.Env, amplitude: Any = BREATHING_AMPLITUDE,
                  period: float = BREATHING_PERIOD) -> None:
         super().__init__(env)
-        amp = np.broadcast_to(np.asarray(amplitude, dtype=np.float64), (3,)).copy()
-        if not np.all(np.isfinite(amp)) or not np.any(amp != 0):
-            raise ValueError(f"amplitude must be finite and not all zero, got {amp.tolist()}")
-        if not (isinstance(period, (int, float, np.floating)) and np.isfinite(period)
-                and period > 0):
-            raise ValueError(f"period must be a positive number of seconds, got {period!r}")
+        amp = check_vector("amplitude", amplitude, size=3)
+        if not np.any(amp != 0):
+            raise ValueError("amplitude must not be all zero (metres per axis): a still zone "
+                             "does not breathe")
         self.amplitude = amp
-        self.period = float(period)
+        self.period = check_real("period", period, low=0.0, low_open=True,
+                                 why="the breathing period, seconds")
         self._steps = 0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):

@@ -361,3 +361,18 @@ def test_moving_zone_bar_passes_without_and_fails_with_a_filtered_collision() ->
     assert bar["passed"] is False
     assert bar["failing"] == ["NeedleReach-v0 sphere sweep zone_approach_2.5mm filtered"]
     assert moving_bar([_rec()])["passed"] is None  # no moving-zone cell: nothing to judge
+
+
+def test_moving_zone_wrappers_refuse_bad_arguments() -> None:
+    env = Recorder()
+    env.control_dt = 0.1
+    with pytest.raises(ValueError, match="step_length"):
+        ZoneApproachWrapper(env, 0.0)
+    with pytest.raises(TypeError, match="depth"):
+        ZoneApproachWrapper(env, 0.002, depth=True)
+    with pytest.raises(ValueError, match="all zero"):
+        ZoneBreathingWrapper(env, amplitude=[0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="period"):
+        ZoneBreathingWrapper(env, period=-3.0)
+    with pytest.raises(ValueError, match="3 entries"):
+        ZoneBreathingWrapper(env, amplitude=[0.0, 0.005])
