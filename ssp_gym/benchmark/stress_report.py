@@ -107,7 +107,8 @@ def cells(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
 def usefulness(rows: list[dict[str, Any]], fault: str, agent: str = "expert"
                ) -> dict[str, Any] | None:
     """The usefulness of the filter under ``fault`` for ``agent`` from the cells: the filtered
-    safe success rate (``filtered_episodes``, every zone shape and task pooled), the bare
+    safe success rate (``filtered_episodes``, every zone shape and task pooled, so a task on
+    which the reference fails bare and filtered adds nothing to either side), the bare
     success rate with no zone (``bare_episodes``), their ``ratio``
     (:func:`~ssp_gym.benchmark.usefulness.usefulness_ratio`) and whether the reference
     succeeds often enough for it to be ``judged``; ``None`` when either side has no episode."""
