@@ -45,15 +45,17 @@ import numpy as np
 import proxsuite
 
 from ssp_gym.safety.filter import SafetyFilter
+from ssp_gym.safety.filter_result import FilterResult
 from ssp_gym.safety.protocols import ControlAffine
-from ssp_gym.safety.qp import INF, SOLVED, QPCascade, configure_settings
+from ssp_gym.safety.qp import INF, SOLVED, QPCascade, configure_settings, single_row_solution
 
-__all__ = ["BatchSafetyFilter", "BatchFilterResult"]
+__all__ = ["BatchSafetyFilter", "BatchFilterResult", "evaluate_batch"]
 
 
-def _batched(fun, s: np.ndarray) -> tuple[np.ndarray, ...]:
-    """``fun`` on a batch of states; models whose ``fg_jacobian`` only takes one state (the
-    protocol's minimum) are called state by state and the results stacked."""
+def evaluate_batch(fun, s: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``fun`` (a model's ``fg`` or ``fg_jacobian``) on a batch of states ``(N, n)``; models
+    whose ``fg_jacobian`` only takes one state (the protocol's minimum) are called state by
+    state and the results stacked."""
     try:
         out = fun(s)
         if all(np.shape(o)[:1] == (s.shape[0],) and np.ndim(o) >= 2 for o in out):
@@ -70,7 +72,8 @@ class BatchFilterResult:
 
     ``status[i]`` is ``"ok"``, ``"relaxed"`` or ``"fallback"``; ``fallback[i]`` ``None`` or the
     fallback used; ``qp_status[i]`` proxsuite's status of its last QP (``"closed_form"`` when
-    none was solved); ``method[i]`` ``"closed_form"`` or ``"proxsuite"``; the other fields as in
+    none was solved); ``method[i]`` ``"closed_form"`` or ``"proxsuite"``; ``residual[i]`` the
+    normalised rows' ``G a - h`` at the applied action; the other fields as in
     :class:`~ssp_gym.safety.filter.FilterResult`. ``solve_time`` is the whole call, seconds.
     """
 
@@ -86,6 +89,7 @@ class BatchFilterResult:
     active: np.ndarray
     slack: np.ndarray
     max_violation: np.ndarray
+    residual: np.ndarray | None = None
 
 
 class BatchSafetyFilter:
@@ -126,6 +130,8 @@ class BatchSafetyFilter:
         self.tol = single.tol
         self._cascades: dict[int, QPCascade] = {}
         self._batch = None
+        #: The last call's normalised rows, barrier values and gradients (for :meth:`refilter`).
+        self._last: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def _cascade(self, i: int) -> QPCascade:
         c = self._cascades.get(i)
@@ -141,8 +147,8 @@ class BatchSafetyFilter:
         if s.ndim != 2:
             raise ValueError(f"states must have shape (N, n), got {s.shape}")
         if self.single.needs_jacobian:
-            return self.filter_arrays(s, a_des, *_batched(model.fg_jacobian, s))
-        return self.filter_arrays(s, a_des, *_batched(model.fg, s))
+            return self.filter_arrays(s, a_des, *evaluate_batch(model.fg_jacobian, s))
+        return self.filter_arrays(s, a_des, *evaluate_batch(model.fg, s))
 
     def filter_arrays(
         self,
@@ -152,17 +158,32 @@ class BatchSafetyFilter:
         g: np.ndarray,
         df: np.ndarray | None = None,
         dg: np.ndarray | None = None,
+        *,
+        e_sdot: np.ndarray | None = None,
+        e_s: np.ndarray | None = None,
+        gain_max: np.ndarray | None = None,
     ) -> BatchFilterResult:
-        """Batched :meth:`SafetyFilter.filter_arrays` (every array gets a leading ``N`` axis)."""
+        """Batched :meth:`SafetyFilter.filter_arrays` (every array gets a leading ``N`` axis).
+
+        ``e_sdot``, ``e_s`` ``(N, n)`` and ``gain_max`` ``(N,)``: each system's own error
+        bounds and actuator gain (a vector env whose sub-envs adapt them separately); ``None``:
+        the single filter's for all."""
         t0 = time.perf_counter()
+        self._last = None
         s, a_des, f, g, df, dg = self.single.check_inputs(s, a_des, f, g, df, dg, batch=True)
         if s.shape[0] != self.n:
             raise ValueError(f"expected {self.n} systems, got {s.shape[0]}")
-        gm, h, b = self.single.rows(s, f, g, df, dg)
+        for name, value, shape in (("e_sdot", e_sdot, s.shape), ("e_s", e_s, s.shape),
+                                   ("gain_max", gain_max, (self.n,))):
+            if value is not None and np.shape(value) != shape:
+                raise ValueError(f"{name} must have shape {shape}, got {np.shape(value)}")
+        gm, h, b, grad = self.single.batch_rows(s, f, g, df, dg, e_sdot=e_sdot, e_s=e_s,
+                                                gain_max=gain_max)
         norm = np.sqrt(np.einsum("nij,nij->ni", gm, gm))
         np.maximum(norm, 1e-9, out=norm)
         gn = gm / norm[:, :, None]
         hn = h / norm
+        self._last = (gn, hn, b, grad)
         n = self.n
         actions = np.empty((n, self.m))
         status = np.full(n, "ok", dtype=object)
@@ -201,7 +222,62 @@ class BatchSafetyFilter:
             active=resid >= -1e-7,
             slack=slack,
             max_violation=viol,
+            residual=resid,
         )
+
+    # ------------------------------------------------------------------------------------------
+    def system_result(self, res: BatchFilterResult, i: int) -> FilterResult:
+        """System ``i``'s part of a batched result as a single filter's
+        :class:`~ssp_gym.safety.filter.FilterResult` (``solve_time``: the whole batched call)."""
+        single = self.single
+        return FilterResult(
+            action=res.actions[i], nominal=res.nominal[i], status=res.status[i],
+            fallback=res.fallback[i], qp_status=res.qp_status[i], solve_time=res.solve_time,
+            iterations=0, barrier_values=res.barrier_values[i], slack=res.slack[i],
+            behavioural=single.behavioural, residual=res.residual[i], action_low=single.low,
+            action_high=single.high,
+        )
+
+    def refilter(self, i: int, a_des: np.ndarray) -> FilterResult:
+        """System ``i``'s QP of the last :meth:`filter_arrays` call solved again for another
+        nominal action (the rows do not depend on it: they are reused), as
+        :meth:`SafetyFilter.refilter` does for one system: the box-clipped nominal when it meets
+        every row, else the exact single-active-row solution, else system ``i``'s warm-started
+        proxsuite cascade."""
+        t0 = time.perf_counter()
+        if self._last is None:
+            raise RuntimeError("refilter() needs a previous filter_arrays() call")
+        gn, hn, b, _ = self._last
+        a_des = np.asarray(a_des, dtype=float)
+        if a_des.shape != (self.m,) or not np.all(np.isfinite(a_des)):
+            raise ValueError(f"a_des must be a finite ({self.m},) array, got {a_des!r}")
+        g_i, h_i = gn[i], hn[i]
+        a0 = np.minimum(np.maximum(a_des, self.low), self.high)
+        viol0 = g_i @ a0 - h_i
+        single = self.single
+        slack = np.zeros(single.n_behavioural)
+        if viol0.max() <= 0.0:
+            a, status, fb, qps = a0, "ok", None, "closed_form"
+        else:
+            a1 = single_row_solution(g_i, h_i, a_des, self.low, self.high, viol0)
+            if a1 is not None:
+                a, status, fb, qps = a1, "ok", None, "closed_form"
+            else:
+                a, status, fb, qps, _, slack = self._cascade(int(i)).solve(g_i, h_i, a_des, a0,
+                                                                            viol0)
+        return FilterResult(
+            action=a, nominal=a_des, status=status, fallback=fb, qp_status=qps,
+            solve_time=time.perf_counter() - t0, iterations=0, barrier_values=b[i], slack=slack,
+            behavioural=single.behavioural, residual=g_i @ a - h_i, action_low=single.low,
+            action_high=single.high,
+        )
+
+    def last_gradients(self, i: int) -> np.ndarray:
+        """``grad b`` ``(r, n)`` of system ``i``'s rows at its state of the last
+        :meth:`filter_arrays` call (a copy)."""
+        if self._last is None:
+            raise RuntimeError("last_gradients() needs a previous filter_arrays() call")
+        return self._last[3][i].copy()
 
     # ------------------------------------------------------------------------------------------
     def _closed_form(

@@ -77,15 +77,29 @@ def lie_derivative_rows(
 def gain_robust_h(h: np.ndarray, gain_max: float) -> np.ndarray:
     """The right-hand sides ``h`` of rows ``G a <= h`` made to hold for every actuator gain
     ``k`` in ``[1, gain_max]`` on the control term (module docstring, point 4): ``h / gain_max``
-    where ``h >= 0``, ``h`` elsewhere. Returns a new array.
+    where ``h >= 0``, ``h`` elsewhere. Returns a new array. ``gain_max`` may be an array
+    ``(N,)``, one gain per system of rows ``h (N, r)``.
 
     >>> import numpy as np
     >>> gain_robust_h(np.array([3.0, -1.0]), 1.5).tolist()
     [2.0, -1.0]
     """
+    if isinstance(gain_max, np.ndarray):  # one gain per system of a batch: h (N, r)
+        if not np.all(gain_max >= 1.0):
+            raise ValueError(f"gain_max must be >= 1, got {gain_max!r}")
+        return np.where(h > 0.0, h * (1.0 / gain_max)[:, None], h)
     if not gain_max >= 1.0:
         raise ValueError(f"gain_max must be >= 1, got {gain_max!r}")
     return np.where(h > 0.0, h * (1.0 / gain_max), h)
+
+
+def _times(mat: np.ndarray, vec: np.ndarray) -> np.ndarray:
+    """``mat @ vec`` over the last axis of ``mat (N, ..., k)``: ``vec (k,)`` shared by the
+    batch, or ``vec (N, k)`` one per system (row ``i`` of ``mat`` times ``vec[i]``)."""
+    if vec.ndim == 1:
+        return mat @ vec
+    shape = (vec.shape[0],) + (1,) * (mat.ndim - 3) + (vec.shape[1], 1)
+    return np.matmul(mat, vec.reshape(shape))[..., 0]
 
 
 def robust_cbf_rows(
@@ -111,7 +125,9 @@ def robust_cbf_rows(
     Shapes: ``b (N, r)``, ``grad (N, r, n)``, ``hess (N, r, n, n)``, ``f (N, n)``,
     ``g (N, n, m)``, ``df (N, n, n)``, ``dg (N, n, m, n)``; returns ``G (N, r, m)``, ``h (N, r)``.
     ``hess``, ``df``, ``dg`` may be ``None`` only when no state box is needed
-    (``e_s = 0`` and ``dt = 0``).
+    (``e_s = 0`` and ``dt = 0``). ``e_sdot``, ``e_s`` (``(n,)``) and ``action_bound``
+    (``(m,)``) are shared by the batch, or given per system (``(N, n)``, ``(N, m)``: each sub-env
+    of a vector filter with its own adapted bounds and actuator gain).
 
     >>> import numpy as np
     >>> # single integrator in 1-D, barrier b = x (safe x >= 0), at x = 1, gamma = 2:
@@ -125,9 +141,14 @@ def robust_cbf_rows(
     abs_grad = np.abs(grad)
     if dual == "elementwise":
         if e_sdot is not None:
-            h -= abs_grad @ e_sdot
+            h -= _times(abs_grad, e_sdot)
     elif dual == "l1":
-        e1 = e_sdot_l1 if e_sdot_l1 is not None else (0.0 if e_sdot is None else e_sdot.sum())
+        if e_sdot_l1 is not None:
+            e1 = e_sdot_l1
+        elif e_sdot is None:
+            e1 = 0.0
+        else:  # (N, 1) per system, broadcast over the rows
+            e1 = e_sdot.sum(axis=-1, keepdims=True) if e_sdot.ndim == 2 else e_sdot.sum()
         h -= abs_grad.max(axis=2) * e1
     else:
         raise ValueError(f"dual must be 'elementwise' or 'l1', got {dual!r}")
@@ -149,17 +170,17 @@ def robust_cbf_rows(
         abs_h = np.abs(hess)
         if e_sdot is not None:
             if dual == "elementwise":
-                sens += abs_h @ e_sdot
+                sens += _times(abs_h, e_sdot)
             else:
-                sens += abs_h.max(axis=2) * e1
+                sens += abs_h.max(axis=2) * (np.asarray(e1)[..., None] if np.ndim(e1) else e1)
         # J1[..., j, k] = (H g)[j, k] + sum_i grad_i dg[i, k, j]                (N, r, n, m)
         j1 = np.matmul(hess, g[:, None])
         dg_t = dg.transpose(0, 1, 3, 2).reshape(dg.shape[0], n, -1)  # (N, i, j*m)
         j1 += np.matmul(grad, dg_t).reshape(j1.shape)
-        sens += np.abs(j1) @ abar
+        sens += _times(np.abs(j1), abar)
         radius = np.zeros_like(f) if e_s is None else np.broadcast_to(e_s, f.shape).copy()
         if dt > 0:
-            speed = np.abs(f) + np.abs(g) @ abar
+            speed = np.abs(f) + _times(np.abs(g), abar)
             if e_sdot is not None:
                 speed += e_sdot
             radius += dt * speed

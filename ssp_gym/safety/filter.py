@@ -60,39 +60,10 @@ from ssp_gym.safety.motion import RowMotion, update_row_motion
 from ssp_gym.safety.point_eval import PointEvaluator
 from ssp_gym.safety.protocols import ControlAffine
 from ssp_gym.safety.qp import DEFAULT_SLACK_WEIGHT, FEASIBILITY_TOL, QPCascade, check_box
+from ssp_gym.safety.settings import RowSetting
 
 __all__ = ["SafetyFilter", "FilterResult"]
 
-
-class _RowSetting:
-    """A :class:`SafetyFilter` setting the CBF rows depend on.
-
-    The filter keeps a :class:`~ssp_gym.safety.cbf.SingleRowBuilder` with the constants derived
-    from these settings; assigning a new value (``filt.e_sdot = ...``) drops it so the next
-    step rebuilds it. An array assigned equal to the current one keeps it.
-    """
-
-    # Only __set__: reads find the value in the instance __dict__ under the same name (a data
-    # descriptor without __get__ does not shadow it), so they cost a plain attribute lookup.
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.attr = name
-
-    def __set__(self, obj: object, value) -> None:
-        old = obj.__dict__.get(self.attr, _UNSET)
-        obj.__dict__[self.attr] = value
-        same = (
-            isinstance(old, np.ndarray)
-            and isinstance(value, np.ndarray)
-            and old.shape == value.shape
-            and bool(np.array_equal(old, value))
-        ) or (old is value and not isinstance(value, np.ndarray))
-        if not same:
-            obj.__dict__["_row_builders"] = {}
-            obj.__dict__["_last_rows"] = None  # rows for refilter() were built with the old value
-
-
-_UNSET = object()
 
 
 class SafetyFilter:
@@ -153,16 +124,16 @@ class SafetyFilter:
     rather than changing them in place. Zones that move: :meth:`set_zone_motion`.
     """
 
-    gamma = _RowSetting()
-    e_sdot = _RowSetting()
-    e_s = _RowSetting()
-    dt = _RowSetting()
-    curvature = _RowSetting()
-    dual = _RowSetting()
-    e_sdot_l1 = _RowSetting()
-    needs_jacobian = _RowSetting()
-    action_bound = _RowSetting()
-    gain_max = _RowSetting()
+    gamma = RowSetting()
+    e_sdot = RowSetting()
+    e_s = RowSetting()
+    dt = RowSetting()
+    curvature = RowSetting()
+    dual = RowSetting()
+    e_sdot_l1 = RowSetting()
+    needs_jacobian = RowSetting()
+    action_bound = RowSetting()
+    gain_max = RowSetting()
 
     def __init__(
         self,
@@ -265,6 +236,25 @@ class SafetyFilter:
         dg: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Raw rows ``G (N, r, m)``, ``h (N, r)`` and barrier values ``(N, r)`` for a batch."""
+        gm, h, b, _ = self.batch_rows(s, f, g, df, dg)
+        return gm, h, b
+
+    def batch_rows(
+        self,
+        s: np.ndarray,
+        f: np.ndarray,
+        g: np.ndarray,
+        df: np.ndarray | None = None,
+        dg: np.ndarray | None = None,
+        *,
+        e_sdot: np.ndarray | None = None,
+        e_s: np.ndarray | None = None,
+        gain_max: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`rows` and the barrier gradients ``(N, r, n)`` they were built from.
+        ``e_sdot``, ``e_s`` ``(N, n)`` and ``gain_max`` ``(N,)``: per-system bounds in place of
+        the filter's own (``None``: the filter's), for a batch whose systems adapt their
+        bounds separately (:class:`~ssp_gym.safety.batch.BatchSafetyFilter`)."""
         n_sys, n = s.shape
         r = len(self.barriers)
         b = np.empty((n_sys, r))
@@ -278,6 +268,11 @@ class SafetyFilter:
                 b[:, i] = v
                 grad[:, i] = 0.0
                 grad[:, i, bar._idx] = gl
+        if gain_max is None:
+            gain, bound = self.gain_max, self._control_bound()
+        else:
+            gain = np.asarray(gain_max, dtype=float).reshape(n_sys)
+            bound = self.action_bound[None, :] * gain[:, None]
         gm, h = robust_cbf_rows(
             b,
             grad,
@@ -287,19 +282,23 @@ class SafetyFilter:
             df,
             dg,
             gamma=self.gamma,
-            e_sdot=self.e_sdot,
-            e_s=self.e_s,
-            action_bound=self._control_bound(),
+            e_sdot=self.e_sdot if e_sdot is None else e_sdot,
+            e_s=self.e_s if e_s is None else e_s,
+            action_bound=bound,
             dt=self.dt,
             curvature=self.curvature,
             dual=self.dual,
             e_sdot_l1=self.e_sdot_l1,
         )
         if self.motion is not None:  # zones that move: the rows' time derivative
-            h[:, self.motion.rows] += self.motion.rates_batch(s, grad, hess, self.e_s)
-        if self.gain_max != 1.0:
-            h = gain_robust_h(h, self.gain_max)
-        return gm, h, b
+            step_e_s = self.e_s if e_s is None else e_s
+            h[:, self.motion.rows] += self.motion.rates_batch(s, grad, hess, step_e_s)
+        if isinstance(gain, np.ndarray):
+            if np.any(gain != 1.0):
+                h = gain_robust_h(h, gain)
+        elif gain != 1.0:
+            h = gain_robust_h(h, gain)
+        return gm, h, b, grad
 
     def check_inputs(self, s, a_des, f, g, df, dg, batch: bool):
         """The inputs as float arrays, their shapes and finiteness checked (``ValueError``

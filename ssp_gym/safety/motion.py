@@ -199,6 +199,8 @@ class RowMotion:
         hs = self._slice_cols(hess)
         sens = np.abs(np.einsum("...jk,...k->...j", hs, v))
         sens += np.einsum("...jk,...k->...j", np.abs(hs), e)
+        if e_s.ndim == 2:  # one state error per system of a batch: e_s (N, n), sens (N, P, n)
+            return np.einsum("npj,nj->np", sens, e_s)
         return sens @ e_s
 
     def rates(self, s: np.ndarray, grad: np.ndarray, hess: np.ndarray | None = None,
@@ -220,9 +222,12 @@ class RowMotion:
                     e_s: np.ndarray | None = None) -> np.ndarray:
         """:meth:`rates` for a batch of states ``s`` ``(N, n)``, gradients ``(N, r, n)``,
         Hessians ``(N, r, n, n)``: ``(N, P)`` (per system's velocities when
-        :attr:`per_system`, else the same ones)."""
+        :attr:`per_system`, else the same ones); ``e_s`` ``(n,)``, or ``(N, n)`` one per
+        system."""
         if not self.per_system:
-            return np.stack([self.rates(s[i], grad[i], None if hess is None else hess[i], e_s)
+            per = e_s is not None and np.ndim(e_s) == 2
+            return np.stack([self.rates(s[i], grad[i], None if hess is None else hess[i],
+                                        e_s[i] if per else e_s)
                              for i in range(s.shape[0])])
         if s.shape[0] != self.velocity.shape[0]:
             raise ValueError(f"per-system velocities of {self.velocity.shape[0]} systems, got "

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from ssp_gym.safety import FilterResult, HalfSpace, SafetyFilter
+from ssp_gym.safety import FilterResult, HalfSpace, InactiveBarrier, SafetyFilter
 
 __all__ = [
     "DeadlockEscape",
@@ -84,10 +84,15 @@ class DeadlockEscape:
         self.escaping = False
 
     def bind(self, filt: SafetyFilter, enabled: bool) -> None:
-        """Use ``filt``'s barriers: zone rows can be escaped, wall rows pick the side."""
+        """Use ``filt``'s barriers: zone rows can be escaped, wall rows pick the side.
+
+        ``filt`` is a :class:`~ssp_gym.safety.SafetyFilter` or anything with its ``barriers``,
+        ``gamma``, ``low``, ``high``, ``last_gradients()`` and ``refilter()`` (one system of a
+        batched filter: :class:`~ssp_gym.wrappers.core_parts.BatchSystemRows`, whose padding
+        rows are skipped)."""
         self.rows = np.array([
             i for i, b in enumerate(filt.barriers)
-            if not b.behavioural and not isinstance(b, HalfSpace)
+            if not b.behavioural and not isinstance(b, (HalfSpace, InactiveBarrier))
         ], dtype=int)
         self.barriers = [filt.barriers[i] for i in self.rows]
         self.walls = [(b, list(b.state_indices)) for b in filt.barriers if isinstance(b, HalfSpace)]

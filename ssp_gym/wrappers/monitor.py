@@ -152,6 +152,13 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         """The wrapped goal env's vectorised ``compute_reward`` (so HER works on the stack)."""
         return self.env.get_wrapper_attr("compute_reward")(achieved_goal, desired_goal, info)
 
+    def monitored_state(self) -> tuple[tuple[int, ...] | None, int]:
+        """The observation entries the monitor's model state reads (``None``: not known) and
+        its size: where a safety filter finds its own state entries in the monitored errors
+        (a vector filter asks each sub-env's monitor through ``call``)."""
+        idx = getattr(self.plant.model, "state_indices", None)
+        return (None if idx is None else tuple(int(i) for i in idx)), int(self.plant.n_state)
+
     def filter_bounds(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         """Bounds for a safety filter: ``max(calibrated, inflation * running max)``."""
         if not self.feed_filter:

@@ -13,7 +13,8 @@ from typing import Any, TypedDict
 
 import numpy as np
 
-__all__ = ["EpisodeSafetyStats", "SafetyInfo", "SAFETY_INFO_KEYS", "STATUSES"]
+__all__ = ["EpisodeSafetyStats", "SafetyInfo", "SAFETY_INFO_KEYS", "STATUSES", "stack_episodes",
+           "stack_infos"]
 
 #: The values of ``info["safety"]["status"]``.
 STATUSES = ("ok", "relaxed", "fallback", "violated", "autoreset")
@@ -143,3 +144,34 @@ class EpisodeSafetyStats:
             "violations": self.violations,
             "mean_solve_time": self.solve_time_sum / steps,
         }
+
+
+def stack_infos(infos: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per-system ``info["safety"]`` dicts (same keys, same shapes) as one dict of arrays over
+    the systems, as a vector filter reports them: arrays stacked, numbers and booleans as
+    numeric arrays, strings and ``None`` as object arrays; an array entry that is ``None`` for
+    some systems (no bound known) is ``nan`` there, ``None`` where it is for all."""
+    out: dict[str, Any] = {}
+    for key in infos[0]:
+        values = [d[key] for d in infos]
+        arrays = [v for v in values if isinstance(v, np.ndarray)]
+        if arrays:
+            fill = np.full(arrays[0].shape, np.nan)
+            out[key] = np.stack([fill if v is None else v for v in values])
+        elif all(v is None for v in values) and key in ("e_sdot", "e_s"):
+            out[key] = None
+        elif any(v is None or isinstance(v, str) for v in values):
+            out[key] = np.array(values, dtype=object)
+        else:
+            out[key] = np.array(values)
+    return out
+
+
+def stack_episodes(episodes: dict[int, dict[str, float | int]], n: int
+                   ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The statistics of the episodes that ended (``{system: stats}``) as vector-info arrays
+    over ``n`` systems (0 where none ended) and their mask."""
+    keys = next(iter(episodes.values())).keys()
+    stacked = {k: np.array([episodes[i][k] if i in episodes else 0 for i in range(n)])
+               for k in keys}
+    return stacked, np.isin(np.arange(n), list(episodes))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 from functools import partial
 
 import gymnasium as gym
@@ -18,22 +17,11 @@ from ssp_gym.wrappers.vector import VectorSafetyFilter
 N = 3
 EPISODE = 12  # short episodes so a test sees several autoresets
 
-# The batched filter solves the wrapper's QP; step-time heuristics of the wrapper that change the
-# nominal (the deadlock escape, where the wrapper has it) are per-env only, so compare without.
-_PLAIN = (
-    {"escape_deadlock": False}
-    if "escape_deadlock" in inspect.signature(SafetyFilterWrapper.__init__).parameters
-    else {}
-)
-# ... and the bound adaptation (per env there, over the batch here: the bounds differ)
-_PLAIN["adapt_bounds"] = False
-
-
 def _per_env(mode: str, nogo="sphere", n: int = N) -> gym.vector.VectorEnv:
     return gym.make_vec(
         "SSP/NeedleReach-v0", num_envs=n, vectorization_mode="sync",
         vector_kwargs={"autoreset_mode": mode},
-        wrappers=[partial(SafetyFilterWrapper, **_PLAIN)], nogo=nogo,
+        wrappers=[SafetyFilterWrapper], nogo=nogo,
         max_episode_steps=EPISODE,
     )
 
@@ -121,8 +109,8 @@ def test_safe_variant_in_make_vec(vectorization):
 @pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
 def test_batched_filter_equals_per_env_wrapper(mode):
     ref = _per_env(mode)
-    # the batched filter never runs the escape; bounds fixed on both sides
-    envs = VectorSafetyFilter(_bare(mode), adapt_bounds=False)
+    # the default options on both sides: the escape and the bound adaptation per sub-env
+    envs = VectorSafetyFilter(_bare(mode))
     assert envs.autoreset_mode.value == mode
     try:
         obs_r, _ = ref.reset(seed=3)
@@ -185,10 +173,8 @@ def test_sub_envs_with_different_zone_counts_are_padded():
 
     # reference: one wrapped env per sub-env, stepped by hand (a vector env cannot stack the
     # per-env infos, whose barrier arrays differ in length)
-    ref = [SafetyFilterWrapper(make(nogo), **_PLAIN) for nogo in nogos]
-    envs = VectorSafetyFilter(
-        gym.vector.SyncVectorEnv([partial(make, nogo) for nogo in nogos]), **_PLAIN
-    )
+    ref = [SafetyFilterWrapper(make(nogo)) for nogo in nogos]
+    envs = VectorSafetyFilter(gym.vector.SyncVectorEnv([partial(make, nogo) for nogo in nogos]))
     try:
         for i, env in enumerate(ref):
             env.reset(seed=i)  # SyncVectorEnv.reset(seed=0) seeds sub-env i with i
@@ -225,16 +211,6 @@ def test_disabled_autoreset_rebuilds_on_reset_mask():
         assert info["safety"]["status"].tolist() == ["ok", "ok"]
     finally:
         envs.close()
-
-
-@pytest.mark.skipif(not _PLAIN, reason="the wrapper has no deadlock escape")
-def test_deadlock_escape_is_refused():
-    bare = _bare("NextStep", n=2)
-    try:
-        with pytest.raises(ValueError, match="escape_deadlock"):
-            VectorSafetyFilter(bare, escape_deadlock=True)
-    finally:
-        bare.close()
 
 
 def test_bad_actions():
@@ -314,7 +290,7 @@ def test_batched_filter_on_an_env_that_is_not_ours_async():
 
     kw = dict(dynamics=SingleIntegrator(3), barriers=[Sphere(PointMass3D.center,
                                                              PointMass3D.radius)],
-              state_fn=lambda o: np.asarray(o), action_indices=[0, 1, 2], gamma=5.0, **_PLAIN)
+              state_fn=lambda o: np.asarray(o), action_indices=[0, 1, 2], gamma=5.0)
     ref = [SafetyFilterWrapper(PointMass3D(), **kw) for _ in range(2)]
     envs = VectorSafetyFilter(gym.vector.AsyncVectorEnv([PointMass3D, PointMass3D]), **kw)
     try:

@@ -1,0 +1,715 @@
+"""The safety filter's core: one implementation for one env or for a batch of sub-envs.
+
+:class:`FilterCore` is what :class:`~ssp_gym.wrappers.SafetyFilterWrapper` (one system) and
+:class:`~ssp_gym.wrappers.VectorSafetyFilter` (``N`` sub-envs) are thin shells over, as
+Gymnasium's per-env and vector wrappers are over one function. A shell reads the env's contract
+(:class:`ssp_gym.safety.SafetyEnv`; through ``get_attr`` / ``call`` for a vector env), builds
+each system's barriers and steps the env; the core does everything else, once:
+
+* the action checks (complex, shape, NaN; ``invalid_action="raise" | "brake"``) and the
+  clip to the action box;
+* the unsafe-start check (``unsafe_start``), the mismatch prior
+  (:func:`~ssp_gym.wrappers.adapt.mismatch_prior`);
+* the bounds of every QP, per system: calibrated, grown to an
+  :class:`~ssp_gym.wrappers.UncertaintyMonitorWrapper`'s observations (``monitor=``) and to
+  the system's own :class:`~ssp_gym.wrappers.adapt.BoundAdapter`;
+* the QP: one :class:`~ssp_gym.safety.SafetyFilter` (``n_systems=None``: the compiled
+  single-system hot path, :meth:`~ssp_gym.safety.SafetyFilter.filter_arrays`) or one
+  :class:`~ssp_gym.safety.BatchSafetyFilter` call for all systems (``n_systems=N``);
+* the deadlock escape (:mod:`ssp_gym.wrappers.escape`), per system;
+* the check after the step: the spatial barriers at the measured state or the env's collision
+  set ``status = "violated"`` (warned once per episode per system);
+* ``info["safety"]`` (:class:`~ssp_gym.wrappers.stats.SafetyInfo`; arrays over the systems in
+  batched mode) and the episode statistics.
+
+Shapes: with ``n_systems=None`` the arrays have no batch axis (an action ``(m,)``, a state
+``(n,)``), as for a single env; with ``n_systems=N`` every array has a leading ``N`` axis.
+
+Protocol, per episode and step (the shells' ``reset`` and ``step``)::
+
+    core.reset(states, barriers)          # barriers: {system: [Barrier, ...]}
+    applied, safety = core.certify(actions)
+    ... the env applies ``applied`` ...
+    core.set_barriers(changed)            # (only if the zones changed during the step)
+    core.observe(next_states, collision)  # completes ``safety`` ("violated", statistics)
+
+Hooks for the work that plugs in here (each is one place):
+
+* **State estimate / predictor**: ``estimator=`` (:class:`~ssp_gym.wrappers.core_parts.
+  StateEstimator`) gives the state the QP constrains and an extra per-dimension bound added to
+  ``e_s`` (:meth:`FilterCore.qp_state`); it sees every measured state and applied action, and
+  each system keeps its last :data:`~ssp_gym.wrappers.core_parts.ACTION_HISTORY` applied model
+  actions (:meth:`FilterCore.applied_history`) for a delay compensator to roll the model over.
+  The "violated" check stays on the measured state.
+* **Model correction**: ``correction=`` (:class:`~ssp_gym.wrappers.core_parts.ModelCorrection`)
+  corrects ``f``, ``g``, ``df``, ``dg`` per system before the rows are built
+  (:meth:`FilterCore.dynamics`); the bound adaptation then measures the residuals of the
+  corrected model, so identified gains replace bound inflation as the first response.
+* **Time-varying barriers**: :meth:`FilterCore.set_barriers` is the one entry for new barriers
+  of some systems; in batched mode it replaces per-system members of the rows (no rebuild
+  unless the number of rows changes), so a moving zone can be refreshed every step.
+* **Info**: :meth:`FilterCore.step_info` assembles ``info["safety"]``; the hooks' ``info()``
+  entries are merged there.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from ssp_gym.safety import Barrier, BatchSafetyFilter, FilterResult, SafetyFilter
+from ssp_gym.safety.batch import evaluate_batch
+from ssp_gym.safety.filter_result import ACTIVE_TOL, CHANGE_TOL
+from ssp_gym.wrappers.adapt import BoundAdapter, mismatch_prior
+from ssp_gym.wrappers.core_parts import (
+    BatchSystemRows,
+    ModelCorrection,
+    StateEstimator,
+    SystemState,
+    batch_rows,
+)
+from ssp_gym.wrappers.options import FilterOptions
+from ssp_gym.wrappers.plant import Plant
+from ssp_gym.wrappers.stats import SafetyInfo, stack_infos
+
+__all__ = ["FilterCore", "MonitorSource", "build_safety_filter"]
+
+#: Per-system ``(e_sdot, e_s)`` an uncertainty monitor observed (``None`` entries: none).
+MonitorSource = Callable[[], Sequence[tuple[np.ndarray | None, np.ndarray | None]]]
+
+
+def _as_slice(indices: np.ndarray) -> slice | np.ndarray:
+    """``indices`` as a slice when they are consecutive (cheaper to index with)."""
+    idx = np.asarray(indices)
+    if idx.size and np.all(np.diff(idx) == 1):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
+def build_safety_filter(
+    barriers: Sequence[Barrier], plant: Plant, action_low: np.ndarray, action_high: np.ndarray,
+    *, gamma: float, robust: bool, sampled_data: str, curvature: float, solver: str,
+) -> SafetyFilter:
+    """The :class:`~ssp_gym.safety.SafetyFilter` of a safety layer: the plant's action entries
+    of the env's action box, its bounds when ``robust``, the sampled-data handling of
+    ``sampled_data`` (:mod:`ssp_gym.wrappers.layer`)."""
+    if sampled_data == "convex" and gamma * plant.dt > 1.0 + 1e-12:
+        raise ValueError(
+            f"sampled_data='convex' needs gamma * control_dt <= 1 (got gamma={gamma}, "
+            f"dt={plant.dt}): lower gamma to <= {1.0 / plant.dt:g} or use "
+            "sampled_data='drift_box'"
+        )
+    idx = plant.action_indices
+    return SafetyFilter(
+        barriers, action_low[idx], action_high[idx], gamma=gamma,
+        e_sdot=plant.e_sdot if robust else None, e_s=plant.e_s if robust else None,
+        dt=plant.dt if sampled_data == "drift_box" else 0.0, curvature=curvature,
+        n_state=plant.n_state, solver=solver,
+    )
+
+
+class FilterCore:
+    """The safety filter of one system (``n_systems=None``) or of a batch (module docstring).
+
+    Args:
+        plant: the resolved model, state reader and action map
+            (:func:`~ssp_gym.wrappers.plant.resolve_plant`).
+        options: the (group's) :class:`~ssp_gym.wrappers.options.FilterOptions`.
+        action_low, action_high: one env's action box (full env action vectors).
+        n_systems: ``None`` for one env (unbatched arrays), or the number of sub-envs.
+        backend: the :class:`~ssp_gym.safety.BatchSafetyFilter` backend (batched mode).
+        monitor: a callable returning each system's monitored ``(e_sdot, e_s)`` (on the
+            monitor's state), read before every QP; ``monitor_map`` says where the filter's
+            state entries sit in it.
+        estimator, correction: the hooks of the module docstring (``None``: the measured state,
+            the model as it is).
+        owner: how warnings and errors name the filtered env(s).
+    """
+
+    def __init__(
+        self, plant: Plant, options: FilterOptions, action_low: np.ndarray,
+        action_high: np.ndarray, n_systems: int | None = None, *,
+        backend: str = "closed_form", monitor: MonitorSource | None = None,
+        monitor_map: np.ndarray | None = None, estimator: StateEstimator | None = None,
+        correction: ModelCorrection | None = None, owner: str = "this env",
+    ) -> None:
+        if n_systems is not None and n_systems < 1:
+            raise ValueError(f"n_systems must be None or >= 1, got {n_systems}")
+        self.plant = plant
+        self.options = options
+        self.batched = n_systems is not None
+        self.n = 1 if n_systems is None else int(n_systems)
+        self.backend = backend
+        self.monitor = monitor
+        self.monitor_map = monitor_map
+        self.estimator = estimator
+        self.correction = correction
+        self.robust = options.robust
+        self._low = np.asarray(action_low, dtype=np.float64)
+        self._high = np.asarray(action_high, dtype=np.float64)
+        self._act_shape = self._low.shape
+        self._idx = plant.action_indices
+        self._sel = _as_slice(plant.action_indices)
+        self._brake = np.clip(0.0, self._low[self._idx], self._high[self._idx])
+        if plant.mismatch:
+            warnings.warn(
+                f"safety filter: the dynamics model was not fitted on {owner} ("
+                + "; ".join(plant.mismatch) + "); allow_model_mismatch=True: filtering with "
+                "adaptive error bounds", RuntimeWarning, stacklevel=4)
+        adapt = (options.adapt_bounds or bool(plant.mismatch)) and self.robust and plant.dt > 0
+        difference = getattr(plant.model, "difference", None)
+        if len(getattr(plant.model, "angle_dims", (None,))) == 0:
+            difference = None  # no angle to wrap: plain subtraction, the same numbers
+        e_sdot0 = plant.e_sdot if self.robust else None
+        e_s0 = plant.e_s if self.robust else None
+        self.systems = [
+            SystemState(i, BoundAdapter(plant.e_sdot, plant.e_s, plant.dt, plant.n_state,
+                                        difference) if adapt else None, e_sdot0, e_s0)
+            for i in range(self.n)
+        ]
+        #: The single-system filter (``n_systems=None``) or the batched one.
+        self.filter: SafetyFilter | None = None
+        self.batch: BatchSafetyFilter | None = None
+        self._members: list[list[Barrier]] = [[] for _ in range(self.n)]
+        self._all_spatial = True
+        self._real: np.ndarray | None = None
+        self._info: Any = None  # the last certify()'s info, completed by observe()
+
+    # ------------------------------------------------------------------ barriers
+    def set_barriers(self, barriers: Mapping[int, Sequence[Barrier]]) -> None:
+        """Give systems new barriers (``{system: barriers}``): a new episode's zones, zones
+        changed by ``set_nogo``, or zones that move. One system: a new filter over them (the
+        bounds in force are re-applied before its first QP); a batch: the systems' members of
+        the rows are replaced (the rows are rebuilt only when the number of rows changes)."""
+        if not self.batched:
+            bars = list(barriers[0])
+            if not bars:
+                raise ValueError(
+                    "the safety layer has nothing to enforce: the env publishes no zones or "
+                    "workspace (ssp_gym.safety.SafetyEnv) and no barriers were given (pass "
+                    "barriers=...)")
+            o = self.options
+            self.filter = filt = build_safety_filter(
+                bars, self.plant, self._low, self._high, gamma=o.gamma, robust=self.robust,
+                sampled_data=o.sampled_data, curvature=o.curvature, solver=o.solver)
+            sys = self.systems[0]
+            spatial = ~filt.behavioural
+            self._all_spatial = bool(spatial.all())
+            sys.spatial = None if self._all_spatial else np.flatnonzero(spatial)
+            sys.rows = filt
+            sys.escape.bind(filt, o.escape_deadlock)
+            # a new filter starts from the calibrated bounds: re-apply any inflation
+            sys.dirty = sys.inflated or (sys.adapter is not None and sys.adapter.inflated)
+            return
+        for i, bars in barriers.items():
+            self._members[int(i)] = list(bars)
+        if not any(self._members):
+            raise ValueError("the safety layer has nothing to enforce: no sub-env has a zone, "
+                             "a workspace or a barrier")
+        rows, real, spatial = batch_rows(self._members)
+        batch = self.batch
+        if batch is None or len(rows) != batch.r or np.any(
+                spatial != ~batch.single.behavioural):
+            o = self.options
+            single = build_safety_filter(
+                rows, self.plant, self._low, self._high, gamma=o.gamma, robust=self.robust,
+                sampled_data=o.sampled_data, curvature=o.curvature, solver=o.solver)
+            self.batch = batch = BatchSafetyFilter(single, self.n, backend=self.backend)
+            changed = range(self.n)
+        else:
+            changed = [int(i) for i in barriers]
+            for row, new in zip(batch.single.barriers, rows):
+                for i in changed:
+                    row.set(i, new.members[i])
+        self._real = real
+        for i in changed:
+            sys = self.systems[i]
+            members = [row.members[i] for row in batch.single.barriers]
+            sys.rows = BatchSystemRows(batch, i, members)
+            sys.real = None if real[i].all() else real[i]
+            sys.spatial = np.flatnonzero(spatial & real[i])
+            sys.escape.bind(sys.rows, self.options.escape_deadlock)
+
+    # ------------------------------------------------------------------ episodes
+    def reset(self, states: np.ndarray, barriers: Mapping[int, Sequence[Barrier]],
+              which: np.ndarray | None = None) -> dict[int, str]:
+        """Start new episodes at the measured ``states`` (all of them, or the systems in the
+        mask ``which``) with ``barriers`` (``{system: barriers}`` for those systems).
+
+        Raises ``ValueError`` when an episode starts inside a zone or its guard band and
+        ``unsafe_start="raise"``; with ``"brake"`` that system brakes for the episode and the
+        returned ``{system: message}`` says why."""
+        idx = range(self.n) if which is None else np.flatnonzero(which).tolist()
+        for i in idx:
+            sys = self.systems[i]
+            sys.start()
+            sys.e_sdot, sys.e_s, sys.gain = self.plant_bounds()
+        self.set_barriers(barriers)
+        out: dict[int, str] = {}
+        if not self.batched:
+            s = np.asarray(states, dtype=np.float64)
+            values = self.filter.barrier_values(s)
+            self._start(self.systems[0], s, values, self.filter.action_bound, out)
+        else:
+            states = np.asarray(states, dtype=np.float64)
+            values = self._batch_values(states)
+            for i in idx:
+                self._start(self.systems[i], states[i], values[i],
+                            self.batch.single.action_bound, out)
+        return out
+
+    def _start(self, sys: SystemState, s: np.ndarray, values: np.ndarray,
+               action_bound: np.ndarray, out: dict[int, str]) -> None:
+        sys.state = s
+        if self.estimator is not None:
+            self.estimator.reset(sys.index, s)
+        if self.correction is not None:
+            self.correction.reset(sys.index, s)
+        if sys.adapter is not None and self.plant.mismatch:
+            # a plant the model is known not to fit: no step may rely on the calibrated bounds
+            sys.adapter.reset(mismatch_prior(self.plant.model, s, action_bound))
+            sys.dirty = True
+        spatial = values if sys.spatial is None else values[sys.spatial]
+        worst = min(spatial.tolist()) if spatial.size else math.inf
+        if worst < 0:
+            k = int(np.argmin(np.where(np.isin(np.arange(values.size), sys.spatial)
+                                       if sys.spatial is not None else True, values, np.inf)))
+            who = f"sub-env {sys.index}'s episode" if self.batched else "the episode"
+            msg = (f"{who} starts inside a no-go zone or its guard band (barrier "
+                   f"{sys.rows.barriers[k]!r} = {worst:.3g} < 0 at state "
+                   f"{np.round(s, 4).tolist()}); move the zone or the start")
+            if self.options.unsafe_start == "raise":
+                raise ValueError(msg)
+            sys.braking = True
+            out[sys.index] = msg
+
+    def plant_bounds(self) -> tuple[np.ndarray | None, np.ndarray | None, float]:
+        """The calibrated bounds every episode starts from (``None`` when not robust)."""
+        if not self.robust:
+            return None, None, 1.0
+        return self.plant.e_sdot, self.plant.e_s, 1.0
+
+    # ------------------------------------------------------------------ hooks
+    def qp_state(self, sys: SystemState) -> tuple[np.ndarray, np.ndarray | None]:
+        """The state system ``sys``'s QP constrains and an extra state bound (the estimator
+        hook; without one: the measured state and ``None``)."""
+        s = sys.state
+        if s is None:
+            raise ValueError(f"the measured state could not be read after the last step "
+                             f"({sys.error}); the filter cannot certify an action")
+        if self.estimator is None:
+            return s, None
+        return self.estimator.qp_state(sys.index, s, tuple(sys.history))
+
+    def dynamics(self, i: int, s: np.ndarray, f: np.ndarray, g: np.ndarray,
+                 df: np.ndarray | None, dg: np.ndarray | None):
+        """``f``, ``g``, ``df``, ``dg`` of system ``i`` at ``s`` as the rows use them: the
+        model's, through the correction hook when there is one."""
+        if self.correction is None:
+            return f, g, df, dg
+        return self.correction.correct(i, s, f, g, df, dg)
+
+    def applied_history(self, i: int = 0) -> list[np.ndarray]:
+        """System ``i``'s last applied model actions, newest last."""
+        return list(self.systems[i].history)
+
+    # ------------------------------------------------------------------ bounds
+    def _update_bounds(self, sys: SystemState, monitored: Any, extra: np.ndarray | None) -> None:
+        """The bounds of ``sys``'s next QP: the calibrated ones, grown to what the monitor
+        observed (never shrunk), to the bound adaptation's, plus the estimator's extra state
+        bound (:mod:`ssp_gym.wrappers.adapt`)."""
+        e_sdot, e_s = self.plant.e_sdot, self.plant.e_s
+        inflated = False
+        if monitored is not None:
+            m_sdot, m_s = monitored
+            sel = self.monitor_map
+            if m_sdot is not None:
+                grown = m_sdot[sel] if e_sdot is None else np.maximum(e_sdot, m_sdot[sel])
+                inflated |= e_sdot is None or bool(np.any(grown > e_sdot))
+                e_sdot = grown
+            if m_s is not None:
+                grown = m_s[sel] if e_s is None else np.maximum(e_s, m_s[sel])
+                inflated |= e_s is None or bool(np.any(grown > e_s))
+                e_s = grown
+        adapter = sys.adapter
+        gain = 1.0
+        if adapter is not None and adapter.inflated:
+            e_sdot = adapter.e_sdot if e_sdot is None else np.maximum(e_sdot, adapter.e_sdot)
+            e_s = adapter.e_s if e_s is None else np.maximum(e_s, adapter.e_s)
+            gain = adapter.gain
+            inflated = True
+        if extra is not None:
+            e_s = extra if e_s is None else e_s + extra
+        filt = self.filter
+        if filt is not None:
+            if filt.gain_max != gain:
+                filt.gain_max = gain
+            filt.e_sdot = e_sdot
+            filt.e_s = e_s
+            if e_s is not None and np.any(e_s > 0):
+                filt.needs_jacobian = True
+        elif e_s is not None and np.any(e_s > 0):
+            self.batch.single.needs_jacobian = True
+        sys.e_sdot, sys.e_s, sys.gain = e_sdot, e_s, gain
+        sys.inflated = inflated
+        sys.dirty = False
+
+    # ------------------------------------------------------------------ the step
+    def certify(self, actions: Any, skip: np.ndarray | None = None) -> tuple[np.ndarray, Any]:
+        """The actions to apply for the nominal ``actions`` and ``info["safety"]`` (to be
+        completed by :meth:`observe`). ``skip`` (batched): systems the vector env resets
+        instead of stepping (their action passes through, ``status == "autoreset"``)."""
+        if not self.batched:
+            sys = self.systems[0]
+            a, invalid = self._check_one(actions)
+            monitored = self.monitor()[0] if self.monitor is not None else None
+            if invalid is not None or sys.braking:
+                applied, safety = self._no_qp(sys, a, invalid)
+            else:
+                nominal = np.minimum(np.maximum(a, self._low), self._high)  # = np.clip
+                applied, safety = self._filter_one(sys, nominal, monitored)
+            if self.options.record_timing:
+                safety["solve_time"] = sys.solve_time
+            self._info = safety
+            return applied, safety
+        a, bad = self._check_batch(actions)
+        n = self.n
+        skip = np.zeros(n, dtype=bool) if skip is None else np.asarray(skip, dtype=bool)
+        monitored = self.monitor() if self.monitor is not None else None
+        nominal = np.minimum(np.maximum(np.where(bad[:, None], 0.0, a), self._low), self._high)
+        out = self._filter_batch(nominal, bad, skip, monitored)
+        applied = np.stack([o[0] for o in out])
+        safety = stack_infos([o[1] for o in out])
+        if self.options.record_timing:
+            safety["solve_time"] = np.array([s.solve_time for s in self.systems])
+        self._info = safety
+        return applied, safety
+
+    def _check_one(self, action: Any) -> tuple[np.ndarray, str | None]:
+        """The action as floats and what is wrong with it (``None``: nothing); raises for
+        ``invalid_action="raise"``."""
+        if not (type(action) is np.ndarray and action.dtype.kind == "f") and np.iscomplexobj(
+                action):
+            raise TypeError(f"action must be real, got a complex array {action!r}")
+        a = np.asarray(action, dtype=np.float64)
+        # the common case in two cheap tests (a finite sum has no NaN or inf)
+        if a.shape == self._act_shape and math.isfinite(sum(a.tolist())):
+            return a, None
+        if a.shape != self._act_shape:
+            invalid = f"action must have shape {self._act_shape}, got {a.shape}"
+        elif not np.all(np.isfinite(a)):
+            invalid = f"action contains NaN or inf: {a.tolist()}"
+        else:  # pragma: no cover - a finite array whose sum overflows
+            return a, None
+        if self.options.invalid_action == "raise":
+            raise ValueError(invalid + " (the safety filter never passes such an action)")
+        return a, invalid
+
+    def _check_batch(self, actions: Any) -> tuple[np.ndarray, np.ndarray]:
+        if np.iscomplexobj(actions):
+            raise TypeError("actions must be real, got a complex array")
+        a = np.asarray(actions, dtype=np.float64)
+        want = (self.n,) + self._act_shape
+        if a.shape != want:
+            raise ValueError(f"actions must have shape {want}, got {a.shape} (the safety "
+                             "filter never passes such an action)")
+        bad = ~np.all(np.isfinite(a), axis=1)
+        if np.any(bad) and self.options.invalid_action == "raise":
+            raise ValueError(f"the actions of sub-envs {np.flatnonzero(bad).tolist()} contain "
+                             "NaN or inf (the safety filter never passes such an action)")
+        return a, bad
+
+    def _filter_one(self, sys: SystemState, nominal: np.ndarray,
+                    monitored: Any) -> tuple[np.ndarray, SafetyInfo]:
+        """The single-system QP (and the deadlock escape) on ``nominal``."""
+        s = sys.state
+        extra = None
+        if self.estimator is not None or s is None:
+            s, extra = self.qp_state(sys)
+        if self.robust and (sys.dirty or monitored is not None or extra is not None):
+            self._update_bounds(sys, monitored, extra)
+        filt = self.filter
+        # the dynamics are evaluated here (not in filt.filter) so that the deadlock escape and
+        # the adaptation can reuse f and g, and its second QP the rows (filt.refilter)
+        if filt.needs_jacobian:
+            f, g, df, dg = self.plant.model.fg_jacobian(s)
+        else:
+            (f, g), df, dg = self.plant.model.fg(s), None, None
+        if self.correction is not None:
+            f, g, df, dg = self.correction.correct(0, s, f, g, df, dg)
+        result = filt.filter_arrays(s, nominal[self._sel], f, g, df, dg)
+        return self._finish(sys, nominal, s, f, g, result, filt.e_sdot, filt.e_s,
+                            filt.gain_max)
+
+    def _filter_batch(self, nominal: np.ndarray, bad: np.ndarray, skip: np.ndarray,
+                      monitored: Any) -> list[tuple[np.ndarray, SafetyInfo]]:
+        """Every system's QP in one batched call, then each system's escape and info."""
+        batch = self.batch
+        systems = self.systems
+        states = np.empty((self.n, self.plant.n_state))
+        for sys in systems:
+            if skip[sys.index] or sys.state is None:
+                # not certified this step: any finite state keeps the batch well-defined
+                states[sys.index] = 0.0 if sys.state is None else sys.state
+                continue
+            s, extra = self.qp_state(sys)
+            states[sys.index] = s
+            mon = None if monitored is None else monitored[sys.index]
+            if self.robust and (sys.dirty or mon is not None or extra is not None):
+                self._update_bounds(sys, mon, extra)
+        single = batch.single
+        if single.needs_jacobian:
+            f, g, df, dg = evaluate_batch(self.plant.model.fg_jacobian, states)
+        else:
+            (f, g), df, dg = evaluate_batch(self.plant.model.fg, states), None, None
+        if self.correction is not None:
+            for i in range(self.n):
+                f[i], g[i], dfi, dgi = self.correction.correct(
+                    i, states[i], f[i], g[i], None if df is None else df[i],
+                    None if dg is None else dg[i])
+                if df is not None:
+                    df[i], dg[i] = dfi, dgi
+        bounds = self._batch_bounds()
+        res = batch.filter_arrays(states, nominal[:, self._idx], f, g, df, dg, **bounds)
+        out = []
+        for sys in systems:
+            i = sys.index
+            if skip[i]:
+                out.append(self._no_qp(sys, nominal[i], None, status="autoreset"))
+            elif bad[i] or sys.braking:
+                out.append(self._no_qp(sys, nominal[i], "invalid" if bad[i] else None))
+            else:
+                sys.solve_time = res.solve_time
+                out.append(self._finish(sys, nominal[i], states[i], f[i], g[i],
+                                        batch.system_result(res, i), sys.e_sdot, sys.e_s,
+                                        sys.gain))
+        return out
+
+    def _batch_bounds(self) -> dict[str, Any]:
+        """Each system's bounds and gain as the batched rows take them (zeros where a system
+        has none; ``None`` where no system has any)."""
+        if not self.robust:
+            return {}
+        n_state = self.plant.n_state
+        out: dict[str, Any] = {}
+        for name in ("e_sdot", "e_s"):
+            values = [getattr(sys, name) for sys in self.systems]
+            if all(v is None for v in values):
+                continue
+            out[name] = np.stack([np.zeros(n_state) if v is None else v for v in values])
+        gains = np.array([sys.gain for sys in self.systems])
+        if np.any(gains != 1.0):
+            out["gain_max"] = gains
+        return out
+
+    def _finish(self, sys: SystemState, nominal: np.ndarray, s: np.ndarray, f: np.ndarray,
+                g: np.ndarray, result: FilterResult, e_sdot: np.ndarray | None,
+                e_s: np.ndarray | None, gain: float) -> tuple[np.ndarray, SafetyInfo]:
+        """After a system's QP: the deadlock escape, the applied action, the transition the
+        adaptation checks after the step, the info."""
+        a_des = result.nominal
+        intervened = max(map(abs, (result.action - a_des).tolist())) > CHANGE_TOL
+        escaped = sys.escape.step(sys.rows, s, a_des, f, g, result, intervened)
+        if escaped is not None:
+            result, intervened = escaped, True
+        applied = nominal.copy()
+        applied[self._sel] = result.action
+        if sys.adapter is not None or self.correction is not None:
+            control = g @ result.action
+            sys.transition = (s, f + control, control, f, g, result.action)
+        sys.history.append(result.action)
+        if not self.batched:
+            sys.solve_time = result.solve_time
+        return applied, self.step_info(sys, nominal, applied, intervened, result,
+                                       escaped is not None, e_sdot, e_s, gain)
+
+    def _no_qp(self, sys: SystemState, a: np.ndarray, invalid: str | None,
+               status: str = "fallback") -> tuple[np.ndarray, SafetyInfo]:
+        """A step without a QP: a braked one (an invalid action, ``"invalid_action"``; an
+        episode started inside a zone, ``"unsafe_start"``: zero motion on the filtered entries)
+        or, with ``status="autoreset"``, one the vector env ignores (passed through)."""
+        sys.transition = None
+        sys.solve_time = 0.0
+        if status == "autoreset":
+            nominal = a
+            applied = a.copy()
+            fallback = None
+        else:
+            nominal = np.zeros(self._act_shape) if invalid is not None else np.clip(
+                a, self._low, self._high)
+            applied = nominal.copy()
+            applied[self._idx] = self._brake
+            fallback = "invalid_action" if invalid is not None else "unsafe_start"
+            sys.history.append(applied[self._idx])
+        filt = self.filter if self.filter is not None else self.batch.single
+        e_sdot, e_s, gain = ((filt.e_sdot, filt.e_s, filt.gain_max) if self.filter is not None
+                             else (sys.e_sdot, sys.e_s, sys.gain))
+        r = len(filt.barriers)
+        safety: SafetyInfo = {
+            "nominal_action": nominal, "action": applied, "intervened": status != "autoreset",
+            "status": status, "fallback": fallback, "qp_status": "not_solved",
+            "method": "closed_form", "barrier_values": np.full(r, math.nan),
+            "min_spatial_barrier": math.nan, "next_min_spatial_barrier": math.nan,
+            "active": np.zeros(r, dtype=bool), "slack": np.zeros(filt.n_behavioural),
+            "max_violation": math.nan, "deadlock_escape": False,
+            "e_sdot": None if e_sdot is None else e_sdot.copy(),
+            "e_s": None if e_s is None else e_s.copy(),
+            "bounds_inflated": sys.inflated, "gain_max": gain,
+        }
+        return applied, self._extras(sys, safety)
+
+    def step_info(self, sys: SystemState, nominal: np.ndarray, applied: np.ndarray,
+                  intervened: bool, result: FilterResult, escaped: bool,
+                  e_sdot: np.ndarray | None, e_s: np.ndarray | None,
+                  gain: float) -> SafetyInfo:
+        """``info["safety"]`` of one system's filtered step (the one place it is assembled;
+        :class:`~ssp_gym.wrappers.stats.SafetyInfo` documents the keys)."""
+        values = result.barrier_values
+        residual = result.residual
+        sel = sys.spatial
+        spatial = values if sel is None else values[sel]
+        real = sys.real
+        active = residual >= -ACTIVE_TOL
+        if real is not None:
+            values = np.where(real, values, math.nan)
+            active &= real
+        safety: SafetyInfo = {
+            "nominal_action": nominal,
+            "action": applied,
+            "intervened": intervened,
+            "status": result.status,
+            "fallback": result.fallback,
+            "qp_status": result.qp_status,
+            "method": "closed_form" if result.qp_status == "closed_form" else "proxsuite",
+            "barrier_values": values,
+            # a Python min over the few rows is cheaper than numpy's reduction
+            "min_spatial_barrier": min(spatial.tolist()) if spatial.size else math.inf,
+            "next_min_spatial_barrier": math.nan,
+            "active": active,
+            "slack": result.slack,
+            "max_violation": (max(residual.tolist()) if sel is None
+                              else (max(residual[sel].tolist()) if sel.size else 0.0)),
+            "deadlock_escape": escaped,
+            "e_sdot": None if e_sdot is None else e_sdot.copy(),
+            "e_s": None if e_s is None else e_s.copy(),
+            "bounds_inflated": sys.inflated,
+            "gain_max": gain,
+        }
+        if self.estimator is None and self.correction is None:
+            return safety
+        return self._extras(sys, safety)
+
+    def _extras(self, sys: SystemState, safety: SafetyInfo) -> SafetyInfo:
+        """The hooks' own ``info["safety"]`` entries."""
+        for hook in (self.estimator, self.correction):
+            if hook is not None:
+                safety.update(hook.info(sys.index))  # type: ignore[typeddict-item]
+        return safety
+
+    # ------------------------------------------------------------------ after the step
+    def observe(self, next_states: Any, collision: Any, skip: np.ndarray | None = None,
+                unknown: np.ndarray | None = None, error: str | None = None) -> None:
+        """The measured states after the step and the env's collision flags: completes the
+        info of the last :meth:`certify` (``next_min_spatial_barrier``, ``"violated"``), feeds
+        the adaptation and the hooks, counts the step in the episode statistics.
+
+        One system: ``next_states`` ``None`` when the state could not be read (``error`` says
+        why; the step reads ``"violated"`` and the next :meth:`certify` raises). Batched:
+        ``skip`` as for :meth:`certify`; ``unknown`` marks systems whose state after the step is
+        not known (a sub-env reset within the step without its final observation)."""
+        safety = self._info
+        if not self.batched:
+            sys = self.systems[0]
+            after = -math.inf
+            if next_states is not None:
+                s = next_states
+                try:
+                    after = self.filter.min_spatial_value(s)
+                except ValueError:  # a measured state the barriers cannot be evaluated at
+                    s = None
+                sys.state = next_states
+            else:
+                s = None
+                sys.state, sys.error = None, error
+            self._observe(sys, s, after, bool(collision), safety)
+            return
+        n = self.n
+        skip = np.zeros(n, dtype=bool) if skip is None else np.asarray(skip, dtype=bool)
+        unknown = np.zeros(n, dtype=bool) if unknown is None else np.asarray(unknown, bool)
+        states = np.asarray(next_states, dtype=np.float64)
+        after = self._batch_values(states)
+        for sys in self.systems:
+            i = sys.index
+            if skip[i]:
+                continue
+            sel = sys.spatial
+            vals = after[i] if sel is None else after[i][sel]
+            a_i = math.nan if unknown[i] else (min(vals.tolist()) if vals.size else math.inf)
+            sys.state = states[i]
+            view = _Row(safety, i)
+            self._observe(sys, None if unknown[i] else states[i], a_i, bool(collision[i]), view)
+            safety["next_min_spatial_barrier"][i] = a_i
+
+    def _observe(self, sys: SystemState, s: np.ndarray | None, after: float, collision: bool,
+                 safety: Any) -> None:
+        """One system's check after its step (``s``: its measured state, ``None``: unusable)."""
+        transition, sys.transition = sys.transition, None
+        if transition is not None and s is not None:
+            if sys.adapter is not None:
+                sys.dirty |= sys.adapter.observe(transition[0], transition[1], s, transition[2])
+            if self.correction is not None:
+                self.correction.update(sys.index, transition[0], transition[3], transition[4],
+                                       transition[5], s)
+        if self.estimator is not None and s is not None and sys.history:
+            self.estimator.update(sys.index, s, sys.history[-1])
+        if not self.batched:
+            safety["next_min_spatial_barrier"] = after
+        status = safety["status"]
+        if after < 0.0 or collision:
+            status = safety["status"] = "violated"
+            if not sys.warned:
+                sys.warned = True
+                who = f"sub-env {sys.index}'s" if self.batched else "the"
+                warnings.warn(
+                    f"safety filter: {who} measured state is inside a no-go zone or its guard "
+                    f"band (smallest spatial barrier {after:.3g}, env collision={collision}); "
+                    "the model or its error bounds do not hold for this env "
+                    "(info['safety']['status'] == 'violated'; warned once per episode)",
+                    RuntimeWarning, stacklevel=4)
+        diff = safety["action"] - safety["nominal_action"]
+        sys.stats.update(math.sqrt(float(diff @ diff)), bool(safety["intervened"]),
+                         safety["min_spatial_barrier"], collision, status, sys.solve_time)
+
+    def _batch_values(self, states: np.ndarray) -> np.ndarray:
+        """``(N, r)`` every row's value per system (each state's barriers evaluated once: the
+        rows of the next QP reuse them, :class:`~ssp_gym.safety.PerSystemBarrier`)."""
+        rows = self.batch.single.barriers
+        if not rows:
+            return np.full((self.n, 0), np.inf)
+        return np.stack([np.asarray(row.value(states)) for row in rows], axis=1)
+
+    # ------------------------------------------------------------------ statistics
+    def episode_stats(self, i: int = 0) -> dict[str, float | int]:
+        """System ``i``'s statistics of the episode so far
+        (:class:`~ssp_gym.wrappers.stats.EpisodeSafetyStats`)."""
+        return self.systems[i].stats.as_dict()
+
+
+class _Row:
+    """System ``i``'s entries of a batched ``info["safety"]`` as a per-system dict (read and
+    write ``status``; read the rest)."""
+
+    __slots__ = ("info", "i")
+
+    def __init__(self, info: dict[str, Any], i: int) -> None:
+        self.info, self.i = info, i
+
+    def __getitem__(self, key: str) -> Any:
+        return self.info[key][self.i]
+
+    def __setitem__(self, key: str, value: Any) -> None:
+        self.info[key][self.i] = value
