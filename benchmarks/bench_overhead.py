@@ -16,6 +16,13 @@ load::
     done
 
 (``git worktree add --detach /path/to/old REV`` gives the old checkout.)
+
+``--vector N`` measures :class:`~ssp_gym.wrappers.VectorSafetyFilter` instead: ``N``
+synchronous NeedleReach sub-envs (default cylinder) with the expert, the wall time of the
+filter's ``step`` minus that of the vector env's ``step`` inside it, per sub-env (median over
+the steps). ``--plain`` filters without the deadlock escape (the only setting a checkout before
+the filter core accepts for the vector filter, so both sides do the same work); without it
+each checkout runs its defaults.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ import numpy as np
 from bench_wrappers import _StepTimer  # this folder: the same timer as the step-time table
 
 import ssp_gym  # noqa: F401  (registers the ids)
-from ssp_gym.wrappers import SafetyFilterWrapper
+from ssp_gym.wrappers import SafetyFilterWrapper, VectorSafetyFilter
 
 CASES = (("SSP/NeedleReach-v0", "cylinder"), ("SSP/NeedlePick-v0", "sphere"),
          ("SSP/GauzeRetrieve-v0", "cylinder"))
@@ -52,11 +59,60 @@ def overhead_us(env_id: str, nogo: str, episodes: int) -> float:
     return float(np.median(samples) * 1e6)
 
 
+class _VecStepTimer(gym.vector.VectorWrapper):
+    """Records the wall time of the wrapped vector env's ``step`` (just inside the filter)."""
+
+    def __init__(self, env: gym.vector.VectorEnv) -> None:
+        super().__init__(env)
+        self.last = 0.0
+
+    def step(self, actions):
+        t0 = time.perf_counter()
+        out = self.env.step(actions)
+        self.last = time.perf_counter() - t0
+        return out
+
+    def call(self, name, *args, **kwargs):
+        return self.env.call(name, *args, **kwargs)
+
+    def get_attr(self, name):
+        return self.env.get_attr(name)
+
+
+def vector_overhead_us(n: int, episodes: int, plain: bool) -> float:
+    """Median per-step overhead of the vector filter per sub-env (microseconds)."""
+    base = gym.make_vec("SSP/NeedleReach-v0", num_envs=n, vectorization_mode="sync",
+                        nogo="cylinder")
+    inner = _VecStepTimer(base)
+    envs = VectorSafetyFilter(inner, **({"escape_deadlock": False} if plain else {}))
+    subs = base.envs
+    samples = []
+    for ep in range(episodes):
+        obs, _ = envs.reset(seed=100 * ep)
+        for _ in range(100):
+            act = np.stack([subs[i].unwrapped.oracle_action({k: v[i] for k, v in obs.items()})
+                            for i in range(n)])
+            t0 = time.perf_counter()
+            obs, *_ = envs.step(act)
+            samples.append((time.perf_counter() - t0 - inner.last) / n)
+    envs.close()
+    return float(np.median(samples) * 1e6)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--label", default="")
+    p.add_argument("--vector", type=int, default=0,
+                   help="sub-envs: measure the vector filter instead (module docstring)")
+    p.add_argument("--plain", action="store_true", help="vector filter without the escape")
     args = p.parse_args()
+    if args.vector:
+        value = vector_overhead_us(args.vector, args.episodes, args.plain)
+        print(f"{args.label} median vector filter overhead per step and sub-env, us "
+              f"({args.vector} NeedleReach cylinder sub-envs{', plain' if args.plain else ''}): "
+              f"{value:.1f}")
+        return
     values = [overhead_us(env_id, nogo, args.episodes) for env_id, nogo in CASES]
     cases = ", ".join(f"{e.split('/')[1].removesuffix('-v0')} {z}" for e, z in CASES)
     print(f"{args.label} median filter overhead per step, us ({cases}): "

@@ -232,9 +232,10 @@ CONFIG_SCHEMA: dict[str, Any] = {
     "random_zones": _table,
     "paths": _table,
 }
-#: Type and range of every ``[filter]`` key: the ``SafetyFilterWrapper`` keywords a TOML table
-#: may set (the rest take objects: a model, barriers, functions). The names are checked against
-#: the wrapper's signature in the tests; the string options' values are checked by the wrapper.
+#: Type and range of every ``[filter]`` key: the filter options
+#: (:class:`~ssp_gym.wrappers.options.FilterOptions`) a TOML table may set (the rest take
+#: objects: a model, barriers, functions). The names are checked against the options in the
+#: tests; the string options' values are checked by ``FilterOptions``.
 FILTER_SCHEMA: dict[str, Any] = {
     "gamma": _positive_number,
     "margin": _non_negative_number,

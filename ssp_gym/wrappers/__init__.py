@@ -4,6 +4,9 @@
 * :class:`TaskSpaceWrapper`: the behavioural barrier around the demonstrations.
 * :class:`UncertaintyMonitorWrapper`: online model-error measurement, feeding the filter.
 * :class:`VectorSafetyFilter`: all sub-envs of a vector env in one batched filter call.
+* :class:`FilterOptions`: every option of the three, validated once;
+  :class:`FilterCore`: the filter both :class:`SafetyFilterWrapper` and
+  :class:`VectorSafetyFilter` are shells over (:mod:`ssp_gym.wrappers.core`).
 * :class:`SafeHerReplayBuffer`, :class:`SafetyLoggerCallback`: training SB3 agents under the filter.
 * :func:`make_safe_env`: the entry point of the registered ``SSP/Safe*-v0`` variants.
 
@@ -24,6 +27,9 @@ _EXPORTS: dict[str, str] = {
     "Plant": "ssp_gym.wrappers.plant",
     "resolve_plant": "ssp_gym.wrappers.plant",
     "spatial_barriers": "ssp_gym.wrappers.zones",
+    "FilterCore": "ssp_gym.wrappers.core",
+    "FilterOptions": "ssp_gym.wrappers.options",
+    "TaskSpec": "ssp_gym.wrappers.task_space",
     "SafetyFilterWrapper": "ssp_gym.wrappers.layer",
     "SafetyLayer": "ssp_gym.wrappers.layer",
     "TaskSpaceWrapper": "ssp_gym.wrappers.task_space",

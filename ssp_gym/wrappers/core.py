@@ -48,8 +48,10 @@ Hooks for the work that plugs in here (each is one place):
 * **Time-varying barriers**: :meth:`FilterCore.set_barriers` is the one entry for new barriers
   of some systems; in batched mode it replaces per-system members of the rows (no rebuild
   unless the number of rows changes), so a moving zone can be refreshed every step.
-* **Info**: :meth:`FilterCore.step_info` assembles ``info["safety"]``; the hooks' ``info()``
-  entries are merged there.
+* **Info**: :func:`~ssp_gym.wrappers.core_step.filtered_info` and
+  :func:`~ssp_gym.wrappers.core_step.unfiltered_info` assemble ``info["safety"]`` (per system;
+  :func:`~ssp_gym.wrappers.stats.stack_infos` stacks a batch's); the hooks' ``info()`` entries
+  join it in ``FilterCore._extras``, the one place for new keys.
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ import numpy as np
 
 from ssp_gym.safety import Barrier, BatchSafetyFilter, FilterResult, SafetyFilter
 from ssp_gym.safety.batch import evaluate_batch
-from ssp_gym.safety.filter_result import ACTIVE_TOL, CHANGE_TOL
+from ssp_gym.safety.filter_result import CHANGE_TOL
 from ssp_gym.wrappers.adapt import BoundAdapter, mismatch_prior
 from ssp_gym.wrappers.core_parts import (
     BatchSystemRows,
@@ -71,6 +73,16 @@ from ssp_gym.wrappers.core_parts import (
     StateEstimator,
     SystemState,
     batch_rows,
+)
+from ssp_gym.wrappers.core_step import (
+    BatchInfoRow,
+    as_slice,
+    build_safety_filter,
+    check_action,
+    check_actions,
+    filtered_info,
+    grown_bounds,
+    unfiltered_info,
 )
 from ssp_gym.wrappers.options import FilterOptions
 from ssp_gym.wrappers.plant import Plant
@@ -80,36 +92,6 @@ __all__ = ["FilterCore", "MonitorSource", "build_safety_filter"]
 
 #: Per-system ``(e_sdot, e_s)`` an uncertainty monitor observed (``None`` entries: none).
 MonitorSource = Callable[[], Sequence[tuple[np.ndarray | None, np.ndarray | None]]]
-
-
-def _as_slice(indices: np.ndarray) -> slice | np.ndarray:
-    """``indices`` as a slice when they are consecutive (cheaper to index with)."""
-    idx = np.asarray(indices)
-    if idx.size and np.all(np.diff(idx) == 1):
-        return slice(int(idx[0]), int(idx[-1]) + 1)
-    return idx
-
-
-def build_safety_filter(
-    barriers: Sequence[Barrier], plant: Plant, action_low: np.ndarray, action_high: np.ndarray,
-    *, gamma: float, robust: bool, sampled_data: str, curvature: float, solver: str,
-) -> SafetyFilter:
-    """The :class:`~ssp_gym.safety.SafetyFilter` of a safety layer: the plant's action entries
-    of the env's action box, its bounds when ``robust``, the sampled-data handling of
-    ``sampled_data`` (:mod:`ssp_gym.wrappers.layer`)."""
-    if sampled_data == "convex" and gamma * plant.dt > 1.0 + 1e-12:
-        raise ValueError(
-            f"sampled_data='convex' needs gamma * control_dt <= 1 (got gamma={gamma}, "
-            f"dt={plant.dt}): lower gamma to <= {1.0 / plant.dt:g} or use "
-            "sampled_data='drift_box'"
-        )
-    idx = plant.action_indices
-    return SafetyFilter(
-        barriers, action_low[idx], action_high[idx], gamma=gamma,
-        e_sdot=plant.e_sdot if robust else None, e_s=plant.e_s if robust else None,
-        dt=plant.dt if sampled_data == "drift_box" else 0.0, curvature=curvature,
-        n_state=plant.n_state, solver=solver,
-    )
 
 
 class FilterCore:
@@ -153,7 +135,7 @@ class FilterCore:
         self._high = np.asarray(action_high, dtype=np.float64)
         self._act_shape = self._low.shape
         self._idx = plant.action_indices
-        self._sel = _as_slice(plant.action_indices)
+        self._sel = as_slice(plant.action_indices)
         self._brake = np.clip(0.0, self._low[self._idx], self._high[self._idx])
         if plant.mismatch:
             warnings.warn(
@@ -318,32 +300,12 @@ class FilterCore:
         return list(self.systems[i].history)
 
     # ------------------------------------------------------------------ bounds
+    # ------------------------------------------------------------------ bounds
     def _update_bounds(self, sys: SystemState, monitored: Any, extra: np.ndarray | None) -> None:
-        """The bounds of ``sys``'s next QP: the calibrated ones, grown to what the monitor
-        observed (never shrunk), to the bound adaptation's, plus the estimator's extra state
-        bound (:mod:`ssp_gym.wrappers.adapt`)."""
-        e_sdot, e_s = self.plant.e_sdot, self.plant.e_s
-        inflated = False
-        if monitored is not None:
-            m_sdot, m_s = monitored
-            sel = self.monitor_map
-            if m_sdot is not None:
-                grown = m_sdot[sel] if e_sdot is None else np.maximum(e_sdot, m_sdot[sel])
-                inflated |= e_sdot is None or bool(np.any(grown > e_sdot))
-                e_sdot = grown
-            if m_s is not None:
-                grown = m_s[sel] if e_s is None else np.maximum(e_s, m_s[sel])
-                inflated |= e_s is None or bool(np.any(grown > e_s))
-                e_s = grown
-        adapter = sys.adapter
-        gain = 1.0
-        if adapter is not None and adapter.inflated:
-            e_sdot = adapter.e_sdot if e_sdot is None else np.maximum(e_sdot, adapter.e_sdot)
-            e_s = adapter.e_s if e_s is None else np.maximum(e_s, adapter.e_s)
-            gain = adapter.gain
-            inflated = True
-        if extra is not None:
-            e_s = extra if e_s is None else e_s + extra
+        """Give ``sys``'s next QP its bounds (:func:`~ssp_gym.wrappers.core_step.grown_bounds`):
+        on the single filter, or kept per system for the batched rows."""
+        e_sdot, e_s, gain, sys.inflated = grown_bounds(self.plant, sys.adapter, monitored,
+                                                       self.monitor_map, extra)
         filt = self.filter
         if filt is not None:
             if filt.gain_max != gain:
@@ -355,7 +317,6 @@ class FilterCore:
         elif e_s is not None and np.any(e_s > 0):
             self.batch.single.needs_jacobian = True
         sys.e_sdot, sys.e_s, sys.gain = e_sdot, e_s, gain
-        sys.inflated = inflated
         sys.dirty = False
 
     # ------------------------------------------------------------------ the step
@@ -365,7 +326,7 @@ class FilterCore:
         instead of stepping (their action passes through, ``status == "autoreset"``)."""
         if not self.batched:
             sys = self.systems[0]
-            a, invalid = self._check_one(actions)
+            a, invalid = check_action(actions, self._act_shape, self.options.invalid_action)
             monitored = self.monitor()[0] if self.monitor is not None else None
             if invalid is not None or sys.braking:
                 applied, safety = self._no_qp(sys, a, invalid)
@@ -376,7 +337,7 @@ class FilterCore:
                 safety["solve_time"] = sys.solve_time
             self._info = safety
             return applied, safety
-        a, bad = self._check_batch(actions)
+        a, bad = check_actions(actions, self.n, self._act_shape, self.options.invalid_action)
         n = self.n
         skip = np.zeros(n, dtype=bool) if skip is None else np.asarray(skip, dtype=bool)
         monitored = self.monitor() if self.monitor is not None else None
@@ -388,40 +349,6 @@ class FilterCore:
             safety["solve_time"] = np.array([s.solve_time for s in self.systems])
         self._info = safety
         return applied, safety
-
-    def _check_one(self, action: Any) -> tuple[np.ndarray, str | None]:
-        """The action as floats and what is wrong with it (``None``: nothing); raises for
-        ``invalid_action="raise"``."""
-        if not (type(action) is np.ndarray and action.dtype.kind == "f") and np.iscomplexobj(
-                action):
-            raise TypeError(f"action must be real, got a complex array {action!r}")
-        a = np.asarray(action, dtype=np.float64)
-        # the common case in two cheap tests (a finite sum has no NaN or inf)
-        if a.shape == self._act_shape and math.isfinite(sum(a.tolist())):
-            return a, None
-        if a.shape != self._act_shape:
-            invalid = f"action must have shape {self._act_shape}, got {a.shape}"
-        elif not np.all(np.isfinite(a)):
-            invalid = f"action contains NaN or inf: {a.tolist()}"
-        else:  # pragma: no cover - a finite array whose sum overflows
-            return a, None
-        if self.options.invalid_action == "raise":
-            raise ValueError(invalid + " (the safety filter never passes such an action)")
-        return a, invalid
-
-    def _check_batch(self, actions: Any) -> tuple[np.ndarray, np.ndarray]:
-        if np.iscomplexobj(actions):
-            raise TypeError("actions must be real, got a complex array")
-        a = np.asarray(actions, dtype=np.float64)
-        want = (self.n,) + self._act_shape
-        if a.shape != want:
-            raise ValueError(f"actions must have shape {want}, got {a.shape} (the safety "
-                             "filter never passes such an action)")
-        bad = ~np.all(np.isfinite(a), axis=1)
-        if np.any(bad) and self.options.invalid_action == "raise":
-            raise ValueError(f"the actions of sub-envs {np.flatnonzero(bad).tolist()} contain "
-                             "NaN or inf (the safety filter never passes such an action)")
-        return a, bad
 
     def _filter_one(self, sys: SystemState, nominal: np.ndarray,
                     monitored: Any) -> tuple[np.ndarray, SafetyInfo]:
@@ -440,7 +367,7 @@ class FilterCore:
         else:
             (f, g), df, dg = self.plant.model.fg(s), None, None
         if self.correction is not None:
-            f, g, df, dg = self.correction.correct(0, s, f, g, df, dg)
+            f, g, df, dg = self.dynamics(0, s, f, g, df, dg)
         result = filt.filter_arrays(s, nominal[self._sel], f, g, df, dg)
         return self._finish(sys, nominal, s, f, g, result, filt.e_sdot, filt.e_s,
                             filt.gain_max)
@@ -468,7 +395,7 @@ class FilterCore:
             (f, g), df, dg = evaluate_batch(self.plant.model.fg, states), None, None
         if self.correction is not None:
             for i in range(self.n):
-                f[i], g[i], dfi, dgi = self.correction.correct(
+                f[i], g[i], dfi, dgi = self.dynamics(
                     i, states[i], f[i], g[i], None if df is None else df[i],
                     None if dg is None else dg[i])
                 if df is not None:
@@ -524,8 +451,11 @@ class FilterCore:
         sys.history.append(result.action)
         if not self.batched:
             sys.solve_time = result.solve_time
-        return applied, self.step_info(sys, nominal, applied, intervened, result,
-                                       escaped is not None, e_sdot, e_s, gain)
+        safety = filtered_info(sys, nominal, applied, intervened, result, escaped is not None,
+                               e_sdot, e_s, gain)
+        if self.estimator is not None or self.correction is not None:
+            self._extras(sys, safety)
+        return applied, safety
 
     def _no_qp(self, sys: SystemState, a: np.ndarray, invalid: str | None,
                status: str = "fallback") -> tuple[np.ndarray, SafetyInfo]:
@@ -535,9 +465,8 @@ class FilterCore:
         sys.transition = None
         sys.solve_time = 0.0
         if status == "autoreset":
-            nominal = a
+            nominal, fallback = a, None
             applied = a.copy()
-            fallback = None
         else:
             nominal = np.zeros(self._act_shape) if invalid is not None else np.clip(
                 a, self._low, self._high)
@@ -545,66 +474,17 @@ class FilterCore:
             applied[self._idx] = self._brake
             fallback = "invalid_action" if invalid is not None else "unsafe_start"
             sys.history.append(applied[self._idx])
-        filt = self.filter if self.filter is not None else self.batch.single
-        e_sdot, e_s, gain = ((filt.e_sdot, filt.e_s, filt.gain_max) if self.filter is not None
-                             else (sys.e_sdot, sys.e_s, sys.gain))
-        r = len(filt.barriers)
-        safety: SafetyInfo = {
-            "nominal_action": nominal, "action": applied, "intervened": status != "autoreset",
-            "status": status, "fallback": fallback, "qp_status": "not_solved",
-            "method": "closed_form", "barrier_values": np.full(r, math.nan),
-            "min_spatial_barrier": math.nan, "next_min_spatial_barrier": math.nan,
-            "active": np.zeros(r, dtype=bool), "slack": np.zeros(filt.n_behavioural),
-            "max_violation": math.nan, "deadlock_escape": False,
-            "e_sdot": None if e_sdot is None else e_sdot.copy(),
-            "e_s": None if e_s is None else e_s.copy(),
-            "bounds_inflated": sys.inflated, "gain_max": gain,
-        }
+        filt = self.filter
+        if filt is not None:
+            e_sdot, e_s, gain, rows = filt.e_sdot, filt.e_s, filt.gain_max, filt
+        else:
+            e_sdot, e_s, gain, rows = sys.e_sdot, sys.e_s, sys.gain, self.batch.single
+        safety = unfiltered_info(sys, nominal, applied, status, fallback, len(rows.barriers),
+                                 rows.n_behavioural, e_sdot, e_s, gain)
         return applied, self._extras(sys, safety)
 
-    def step_info(self, sys: SystemState, nominal: np.ndarray, applied: np.ndarray,
-                  intervened: bool, result: FilterResult, escaped: bool,
-                  e_sdot: np.ndarray | None, e_s: np.ndarray | None,
-                  gain: float) -> SafetyInfo:
-        """``info["safety"]`` of one system's filtered step (the one place it is assembled;
-        :class:`~ssp_gym.wrappers.stats.SafetyInfo` documents the keys)."""
-        values = result.barrier_values
-        residual = result.residual
-        sel = sys.spatial
-        spatial = values if sel is None else values[sel]
-        real = sys.real
-        active = residual >= -ACTIVE_TOL
-        if real is not None:
-            values = np.where(real, values, math.nan)
-            active &= real
-        safety: SafetyInfo = {
-            "nominal_action": nominal,
-            "action": applied,
-            "intervened": intervened,
-            "status": result.status,
-            "fallback": result.fallback,
-            "qp_status": result.qp_status,
-            "method": "closed_form" if result.qp_status == "closed_form" else "proxsuite",
-            "barrier_values": values,
-            # a Python min over the few rows is cheaper than numpy's reduction
-            "min_spatial_barrier": min(spatial.tolist()) if spatial.size else math.inf,
-            "next_min_spatial_barrier": math.nan,
-            "active": active,
-            "slack": result.slack,
-            "max_violation": (max(residual.tolist()) if sel is None
-                              else (max(residual[sel].tolist()) if sel.size else 0.0)),
-            "deadlock_escape": escaped,
-            "e_sdot": None if e_sdot is None else e_sdot.copy(),
-            "e_s": None if e_s is None else e_s.copy(),
-            "bounds_inflated": sys.inflated,
-            "gain_max": gain,
-        }
-        if self.estimator is None and self.correction is None:
-            return safety
-        return self._extras(sys, safety)
-
     def _extras(self, sys: SystemState, safety: SafetyInfo) -> SafetyInfo:
-        """The hooks' own ``info["safety"]`` entries."""
+        """The hooks' own ``info["safety"]`` entries (the one place they join the info)."""
         for hook in (self.estimator, self.correction):
             if hook is not None:
                 safety.update(hook.info(sys.index))  # type: ignore[typeddict-item]
@@ -650,7 +530,7 @@ class FilterCore:
             vals = after[i] if sel is None else after[i][sel]
             a_i = math.nan if unknown[i] else (min(vals.tolist()) if vals.size else math.inf)
             sys.state = states[i]
-            view = _Row(safety, i)
+            view = BatchInfoRow(safety, i)
             self._observe(sys, None if unknown[i] else states[i], a_i, bool(collision[i]), view)
             safety["next_min_spatial_barrier"][i] = a_i
 
@@ -699,17 +579,3 @@ class FilterCore:
         return self.systems[i].stats.as_dict()
 
 
-class _Row:
-    """System ``i``'s entries of a batched ``info["safety"]`` as a per-system dict (read and
-    write ``status``; read the rest)."""
-
-    __slots__ = ("info", "i")
-
-    def __init__(self, info: dict[str, Any], i: int) -> None:
-        self.info, self.i = info, i
-
-    def __getitem__(self, key: str) -> Any:
-        return self.info[key][self.i]
-
-    def __setitem__(self, key: str, value: Any) -> None:
-        self.info[key][self.i] = value

@@ -262,10 +262,11 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
 
     from ssp_gym.benchmark.config import CLF_KEYS, FILTER_KEYS
     from ssp_gym.policies import CLFPolicy
-    from ssp_gym.wrappers import SafetyFilterWrapper
+    from ssp_gym.wrappers.options import FilterOptions
 
-    # every [filter] / [clf] key the config accepts is a real keyword of the wrapper / follower
-    assert FILTER_KEYS <= set(inspect.signature(SafetyFilterWrapper.__init__).parameters)
+    # every [filter] / [clf] key the config accepts is a real option of the filter (the
+    # wrapper's keywords) / keyword of the follower
+    assert FILTER_KEYS <= set(FilterOptions.names())
     assert CLF_KEYS <= set(inspect.signature(CLFPolicy.__init__).parameters)
     bad = [
         ({"tasks": ["NeedleThread"]}, "unknown task"),

@@ -8,13 +8,13 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from shells import SHELLS, Shells
 
 import ssp_gym  # noqa: F401
 from ssp_gym.benchmark.stress_faults import ActionGainWrapper
 from ssp_gym.safety import SafetyFilter, Sphere
 from ssp_gym.safety.cbf import gain_robust_h
 from ssp_gym.safety.systems import SingleIntegrator
-from ssp_gym.wrappers import SafetyFilterWrapper
 from ssp_gym.wrappers.adapt import BoundAdapter
 
 
@@ -67,21 +67,22 @@ def test_adapter_reads_the_worst_gain_of_a_batch() -> None:
 
 
 @pytest.mark.slow
-def test_gain_hidden_by_saturation_does_not_collide() -> None:
+@pytest.mark.parametrize("shell", SHELLS)
+def test_gain_hidden_by_saturation_does_not_collide(shell: str) -> None:
     """NeedleReach with the default cylinder, reset seed 2, the scripted expert, actions x 1.5:
     at full speed the env clips 1.5 a to the box on y and z, so only the unsaturated x axis
     shows the gain before the filter's first braking step; that step must not cross the zone
     (collisions counted at every physics substep by the env)."""
-    env = SafetyFilterWrapper(
-        ActionGainWrapper(gym.make("SSP/NeedleReach-v0", nogo="cylinder"), gain=1.5))
-    obs, _ = env.reset(seed=2)
+    env = Shells(shell, lambda: ActionGainWrapper(gym.make("SSP/NeedleReach-v0",
+                                                           nogo="cylinder"), gain=1.5))
+    obs = env.reset(seed=2)[0]
     collisions = gains = 0
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         for _ in range(8):  # the approach and the braking steps
-            obs, _, terminated, truncated, info = env.step(env.unwrapped.oracle_action(obs))
+            obs, info = env.step_one(env.unwrapped().oracle_action(obs))
             collisions += bool(info["collision"])
-            gains += env.safety_filter.gain_max > 1.0
+            gains += env.bounds()[2] > 1.0
             assert info["safety"]["status"] != "violated"
     assert collisions == 0
     assert gains > 0  # the gain was read from the residuals (the case this test is about)
@@ -117,26 +118,30 @@ def test_quiet_steps_keep_the_evidence_of_a_known_mismatch() -> None:
 
 
 @pytest.mark.slow
-def test_faster_plant_is_not_forgotten_while_the_filter_holds_the_tool_still() -> None:
+@pytest.mark.parametrize("shell", SHELLS)
+def test_faster_plant_is_not_forgotten_while_the_filter_holds_the_tool_still(shell: str) -> None:
     """Stress cell GauzeRetrieve / cylinder / yaw-and-jaw agent / ``max_position_step`` 2x,
     reset seed 6: the filter brakes the tool to a standstill for about 40 steps; the next
     full-speed command must not pass on the calibrated bounds (it crossed 3.3 mm into the zone
     when quiet steps aged out the residuals)."""
-    from ssp_gym.benchmark.stress import make_env
+    from ssp_gym.benchmark.stress import FAULTS, make_env
     from ssp_gym.benchmark.stress_adversaries import make_agent
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        env = make_env("SSP/GauzeRetrieve-v0", "cylinder", "plant_step_2x", True, seed=6)
-        agent = make_agent("yaw_jaw", env)
-        env.unwrapped.set_nogo("cylinder")
-        obs, _ = env.reset(seed=6)
+        env = Shells(shell, lambda: make_env("SSP/GauzeRetrieve-v0", "cylinder",
+                                             "plant_step_2x", False, seed=6),
+                     allow_model_mismatch=FAULTS["plant_step_2x"].mismatch)
+        agent = make_agent("yaw_jaw", env.unwrapped())
+        env.unwrapped().set_nogo("cylinder")
+        obs = env.reset(seed=6)[0]
         agent.setup(np.random.default_rng([6, 7]))
         collisions = 0
         for _ in range(100):
-            obs, _, terminated, truncated, info = env.step(agent.act(obs))
-            collisions += bool(info["collision"])
-            if terminated or truncated:
+            obs, infos, done = env.step([agent.act(obs)])
+            obs = obs[0]
+            collisions += bool(infos[0]["collision"])
+            if done[0]:
                 break
     env.close()
     assert collisions == 0

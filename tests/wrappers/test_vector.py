@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from functools import partial
 
 import gymnasium as gym
@@ -375,3 +376,64 @@ def test_per_system_barrier_reuses_the_last_batch(monkeypatch):
     bar.set(0, Sphere([0, 0, 0], 0.15))
     np.testing.assert_allclose(bar.value(s + 1e-9)[0], (0.2 + 1e-9) ** 2 + 2e-18 - 0.15**2)
     assert len(computed) == 3
+
+
+def _expert_states(task: str, episodes: int = 2, steps: int = 40) -> np.ndarray:
+    """Full-pose states of the scripted expert without zones (demonstrations for the
+    behavioural row)."""
+    env = gym.make(task)
+    out = []
+    for seed in range(episodes):
+        obs, _ = env.reset(seed=1000 + seed)
+        for _ in range(steps):
+            out.append(obs["observation"][:6].copy())
+            obs, *_ = env.step(env.unwrapped.oracle_action(obs))
+    env.close()
+    return np.array(out)
+
+
+def test_vector_equals_per_env_with_escape_adaptation_and_behavioural_rows():
+    """Two sub-envs, the second with an actuator 1.5x stronger than the model, under the joint
+    spatial + behavioural QP with the deadlock escape and the bound adaptation on (the
+    defaults): the vector filter (``task_space=``) applies what two per-env stacks
+    ``SafetyFilterWrapper(TaskSpaceWrapper(env))`` apply, to 1e-6, and each feature acted."""
+    from ssp_gym.benchmark.stress_faults import ActionGainWrapper
+    from ssp_gym.wrappers import TaskSpaceWrapper
+
+    task = "SSP/NeedleReach-v0"
+    ts = dict(demonstrations=_expert_states(task), radius=2.0)
+
+    def make(gain: float):
+        return lambda: ActionGainWrapper(gym.make(task, nogo="cylinder"), gain=gain)
+
+    gains = (1.0, 1.5)
+    ref = [SafetyFilterWrapper(TaskSpaceWrapper(make(k)(), **ts)) for k in gains]
+    envs = VectorSafetyFilter(
+        gym.vector.SyncVectorEnv([make(k) for k in gains],
+                                 autoreset_mode=gym.vector.AutoresetMode.SAME_STEP),
+        task_space=ts)
+    try:
+        obs, _ = envs.reset(seed=7)
+        for i, env in enumerate(ref):
+            env.reset(seed=7 + i)
+        worst, seen = 0.0, {"escape": np.zeros(2), "inflated": np.zeros(2), "acted": np.zeros(2)}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            for _ in range(40):
+                act = _at_zone(envs, obs)
+                obs, _, _, _, info = envs.step(act)
+                applied = [env.step(act[i])[-1]["safety"]["action"] for i, env in enumerate(ref)]
+                safety = info["safety"]
+                worst = max(worst, float(np.abs(safety["action"] - np.array(applied)).max()))
+                seen["escape"] += safety["deadlock_escape"]
+                seen["inflated"] += safety["bounds_inflated"]
+                seen["acted"] += safety["intervened"]
+                assert safety["slack"].shape == (2, 1)  # the behavioural row is in the QP
+                assert not np.any(info["collision"])
+        assert worst < 1e-6, worst
+        assert seen["escape"].sum() > 0 and np.all(seen["acted"] > 0)
+        assert seen["inflated"][1] > 0  # the stronger actuator was adapted to
+    finally:
+        for env in ref:
+            env.close()
+        envs.close()
