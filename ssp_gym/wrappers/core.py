@@ -108,7 +108,7 @@ class FilterCore:
             monitor's state), read before every QP; ``monitor_map`` says where the filter's
             state entries sit in it.
         estimator, correction: the hooks of the module docstring (``None``: the measured state,
-            the model as it is).
+            the model as it is); public attributes, which may also be set between episodes.
         owner: how warnings and errors name the filtered env(s).
     """
 
@@ -131,6 +131,8 @@ class FilterCore:
         self.estimator = estimator
         self.correction = correction
         self.robust = options.robust
+        self._record_timing = options.record_timing
+        self._invalid_action = options.invalid_action
         self._low = np.asarray(action_low, dtype=np.float64)
         self._high = np.asarray(action_high, dtype=np.float64)
         self._act_shape = self._low.shape
@@ -258,8 +260,10 @@ class FilterCore:
         spatial = values if sys.spatial is None else values[sys.spatial]
         worst = min(spatial.tolist()) if spatial.size else math.inf
         if worst < 0:
-            k = int(np.argmin(np.where(np.isin(np.arange(values.size), sys.spatial)
-                                       if sys.spatial is not None else True, values, np.inf)))
+            masked = values.copy()
+            if sys.spatial is not None:  # the worst spatial row (padding, behavioural: not)
+                masked[np.setdiff1d(np.arange(values.size), sys.spatial)] = np.inf
+            k = int(np.argmin(masked))
             who = f"sub-env {sys.index}'s episode" if self.batched else "the episode"
             msg = (f"{who} starts inside a no-go zone or its guard band (barrier "
                    f"{sys.rows.barriers[k]!r} = {worst:.3g} < 0 at state "
@@ -326,18 +330,18 @@ class FilterCore:
         instead of stepping (their action passes through, ``status == "autoreset"``)."""
         if not self.batched:
             sys = self.systems[0]
-            a, invalid = check_action(actions, self._act_shape, self.options.invalid_action)
+            a, invalid = check_action(actions, self._act_shape, self._invalid_action)
             monitored = self.monitor()[0] if self.monitor is not None else None
             if invalid is not None or sys.braking:
                 applied, safety = self._no_qp(sys, a, invalid)
             else:
                 nominal = np.minimum(np.maximum(a, self._low), self._high)  # = np.clip
                 applied, safety = self._filter_one(sys, nominal, monitored)
-            if self.options.record_timing:
+            if self._record_timing:
                 safety["solve_time"] = sys.solve_time
             self._info = safety
             return applied, safety
-        a, bad = check_actions(actions, self.n, self._act_shape, self.options.invalid_action)
+        a, bad = check_actions(actions, self.n, self._act_shape, self._invalid_action)
         n = self.n
         skip = np.zeros(n, dtype=bool) if skip is None else np.asarray(skip, dtype=bool)
         monitored = self.monitor() if self.monitor is not None else None
@@ -345,7 +349,7 @@ class FilterCore:
         out = self._filter_batch(nominal, bad, skip, monitored)
         applied = np.stack([o[0] for o in out])
         safety = stack_infos([o[1] for o in out])
-        if self.options.record_timing:
+        if self._record_timing:
             safety["solve_time"] = np.array([s.solve_time for s in self.systems])
         self._info = safety
         return applied, safety
