@@ -304,7 +304,6 @@ class FilterCore:
         return list(self.systems[i].history)
 
     # ------------------------------------------------------------------ bounds
-    # ------------------------------------------------------------------ bounds
     def _update_bounds(self, sys: SystemState, monitored: Any, extra: np.ndarray | None) -> None:
         """Give ``sys``'s next QP its bounds (:func:`~ssp_gym.wrappers.core_step.grown_bounds`):
         on the single filter, or kept per system for the batched rows."""
@@ -318,8 +317,6 @@ class FilterCore:
             filt.e_s = e_s
             if e_s is not None and np.any(e_s > 0):
                 filt.needs_jacobian = True
-        elif e_s is not None and np.any(e_s > 0):
-            self.batch.single.needs_jacobian = True
         sys.e_sdot, sys.e_s, sys.gain = e_sdot, e_s, gain
         sys.dirty = False
 
@@ -393,6 +390,9 @@ class FilterCore:
             if self.robust and (sys.dirty or mon is not None or extra is not None):
                 self._update_bounds(sys, mon, extra)
         single = batch.single
+        bounds = self._batch_bounds()
+        if "e_s" in bounds and not single.needs_jacobian and np.any(bounds["e_s"] > 0):
+            single.needs_jacobian = True  # a state box: the rows need the Jacobians
         if single.needs_jacobian:
             f, g, df, dg = evaluate_batch(self.plant.model.fg_jacobian, states)
         else:
@@ -404,7 +404,6 @@ class FilterCore:
                     None if dg is None else dg[i])
                 if df is not None:
                     df[i], dg[i] = dfi, dgi
-        bounds = self._batch_bounds()
         res = batch.filter_arrays(states, nominal[:, self._idx], f, g, df, dg, **bounds)
         out = []
         for sys in systems:

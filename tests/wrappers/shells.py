@@ -117,6 +117,11 @@ class Shells:
             return self.envs[i].unwrapped
         return self.vec.env.unwrapped.envs[i].unwrapped
 
+    def sub_env(self, i: int = 0) -> gym.Env:
+        """Env ``i`` as a policy built on an env sees it (the filtered env, or the vector
+        env's sub-env)."""
+        return self.envs[i] if self.vec is None else self.vec.env.unwrapped.envs[i]
+
     def barriers(self, i: int = 0) -> list[Any]:
         """The barriers env ``i``'s QP enforces now (padding rows left out)."""
         if self.vec is None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from shells import SHELLS, Shells
 
 import ssp_gym  # noqa: F401
 from ssp_gym.envs import kinematics as kin
@@ -95,20 +96,24 @@ def test_tool_point_barriers_cover_the_true_points(geometry) -> None:
 
 
 @pytest.mark.slow
-def test_clf_under_the_filter_never_collides() -> None:
+@pytest.mark.parametrize("shell", SHELLS)
+def test_clf_under_the_filter_never_collides(shell: str) -> None:
     """The case that found the bug (PegTransfer, cylinder, reset seed 10002: the wrist-pitch point
     entered the zone while offsets read at the start pose said it was 1 mm out), and more."""
     for task, shape, seeds in [("SSP/PegTransfer-v0", "cylinder", range(10000, 10006)),
                                ("SSP/NeedlePick-v0", "cylinder", range(10000, 10003)),
                                ("SSP/GauzeRetrieve-v0", "sphere", range(10000, 10003))]:
-        env = SafetyFilterWrapper(gym.make(task, nogo=shape))
-        policy = CLFPolicy(env)
+        env = Shells(shell, lambda task=task, shape=shape: gym.make(task, nogo=shape))
+        policy = CLFPolicy(env.sub_env())
         for seed in seeds:
-            obs, _ = env.reset(seed=seed)
+            obs = env.reset(seed=seed)[0]
             for t in range(100):
                 action, _ = policy.predict(obs, episode_start=np.array([t == 0]))
-                obs, _, _, _, info = env.step(action)
+                obs, infos, done = env.step([action])
+                obs, info = obs[0], infos[0]
                 assert not info["collision"], (task, shape, seed, t, info["tool_margin"])
+                if done[0]:
+                    break
         env.close()
 
 
