@@ -152,19 +152,29 @@ def stack_infos(infos: list[dict[str, Any]]) -> dict[str, Any]:
     numeric arrays, strings and ``None`` as object arrays; an array entry that is ``None`` for
     some systems (no bound known) is ``nan`` there, ``None`` where it is for all."""
     out: dict[str, Any] = {}
-    for key in infos[0]:
+    for key, first in infos[0].items():
         values = [d[key] for d in infos]
-        arrays = [v for v in values if isinstance(v, np.ndarray)]
-        if arrays:
-            fill = np.full(arrays[0].shape, np.nan)
-            out[key] = np.stack([fill if v is None else v for v in values])
-        elif all(v is None for v in values) and key in ("e_sdot", "e_s"):
-            out[key] = None
-        elif any(v is None or isinstance(v, str) for v in values):
-            out[key] = np.array(values, dtype=object)
-        else:
+        kind = type(first)
+        if kind is np.ndarray and all(type(v) is np.ndarray for v in values):
+            out[key] = np.stack(values)
+        elif kind is bool or kind is float or kind is int or kind is np.float64:
             out[key] = np.array(values)
+        else:
+            out[key] = _stack_mixed(key, values)
     return out
+
+
+def _stack_mixed(key: str, values: list[Any]) -> Any:
+    """:func:`stack_infos` for entries that are not all arrays or all numbers."""
+    arrays = [v for v in values if isinstance(v, np.ndarray)]
+    if arrays:
+        fill = np.full(arrays[0].shape, np.nan)
+        return np.stack([fill if v is None else v for v in values])
+    if all(v is None for v in values) and key in ("e_sdot", "e_s"):
+        return None
+    if any(v is None or isinstance(v, str) for v in values):
+        return np.array(values, dtype=object)
+    return np.array(values)
 
 
 def stack_episodes(episodes: dict[int, dict[str, float | int]], n: int
