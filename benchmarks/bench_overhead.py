@@ -17,6 +17,10 @@ load::
 
 (``git worktree add --detach /path/to/old REV`` gives the old checkout.)
 
+``--clock cpu`` times with the process's CPU clock (``time.process_time``) instead of the wall
+clock: on a machine shared with other jobs, time spent descheduled then counts on neither side
+(use it when the load is high; it still includes the cache effects of the other jobs).
+
 ``--vector N`` measures :class:`~ssp_gym.wrappers.VectorSafetyFilter` instead: ``N``
 synchronous NeedleReach sub-envs (default cylinder) with the expert, the wall time of the
 filter's ``step`` minus that of the vector env's ``step`` inside it, per sub-env (median over
@@ -32,13 +36,29 @@ import time
 
 import gymnasium as gym
 import numpy as np
-from bench_wrappers import _StepTimer  # this folder: the same timer as the step-time table
 
 import ssp_gym  # noqa: F401  (registers the ids)
 from ssp_gym.wrappers import SafetyFilterWrapper, VectorSafetyFilter
 
 CASES = (("SSP/NeedleReach-v0", "cylinder"), ("SSP/NeedlePick-v0", "sphere"),
          ("SSP/GauzeRetrieve-v0", "cylinder"))
+#: The clock the steps are timed with (``--clock``).
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+clock = time.perf_counter
+
+
+class _StepTimer(gym.Wrapper):
+    """Records the time of the wrapped env's ``step`` (placed just inside the filter)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.last = 0.0
+
+    def step(self, action):
+        t0 = clock()
+        out = self.env.step(action)
+        self.last = clock() - t0
+        return out
 
 
 def overhead_us(env_id: str, nogo: str, episodes: int) -> float:
@@ -51,9 +71,9 @@ def overhead_us(env_id: str, nogo: str, episodes: int) -> float:
         done = False
         while not done:
             action = env.unwrapped.oracle_action(obs)
-            t0 = time.perf_counter()
+            t0 = clock()
             obs, _, terminated, truncated, _ = env.step(action)
-            samples.append(time.perf_counter() - t0 - inner.last)
+            samples.append(clock() - t0 - inner.last)
             done = terminated or truncated
     env.close()
     return float(np.median(samples) * 1e6)
@@ -67,9 +87,9 @@ class _VecStepTimer(gym.vector.VectorWrapper):
         self.last = 0.0
 
     def step(self, actions):
-        t0 = time.perf_counter()
+        t0 = clock()
         out = self.env.step(actions)
-        self.last = time.perf_counter() - t0
+        self.last = clock() - t0
         return out
 
     def call(self, name, *args, **kwargs):
@@ -92,9 +112,9 @@ def vector_overhead_us(n: int, episodes: int, plain: bool) -> float:
         for _ in range(100):
             act = np.stack([subs[i].unwrapped.oracle_action({k: v[i] for k, v in obs.items()})
                             for i in range(n)])
-            t0 = time.perf_counter()
+            t0 = clock()
             obs, *_ = envs.step(act)
-            samples.append((time.perf_counter() - t0 - inner.last) / n)
+            samples.append((clock() - t0 - inner.last) / n)
     envs.close()
     return float(np.median(samples) * 1e6)
 
@@ -106,7 +126,11 @@ def main() -> None:
     p.add_argument("--vector", type=int, default=0,
                    help="sub-envs: measure the vector filter instead (module docstring)")
     p.add_argument("--plain", action="store_true", help="vector filter without the escape")
+    p.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
+                   help="wall (default) or the process's CPU clock (module docstring)")
     args = p.parse_args()
+    global clock
+    clock = CLOCKS[args.clock]
     if args.vector:
         value = vector_overhead_us(args.vector, args.episodes, args.plain)
         print(f"{args.label} median vector filter overhead per step and sub-env, us "
