@@ -424,7 +424,11 @@ class FilterCore:
         has none; ``None`` where no system has any)."""
         if not self.robust:
             return {}
-        n_state = self.plant.n_state
+        plant = self.plant
+        if all(sys.e_sdot is plant.e_sdot and sys.e_s is plant.e_s and sys.gain == 1.0
+               for sys in self.systems):
+            return {}  # every system at the calibrated bounds: the single filter's own
+        n_state = plant.n_state
         out: dict[str, Any] = {}
         for name in ("e_sdot", "e_s"):
             values = [getattr(sys, name) for sys in self.systems]
