@@ -21,6 +21,12 @@ load::
 clock: on a machine shared with other jobs, time spent descheduled then counts on neither side
 (use it when the load is high; it still includes the cache effects of the other jobs).
 
+``--replay`` times the filter alone: the expert's episodes are recorded once through the filter,
+then replayed through it ``--repeats`` times with the env's ``step`` replaced by the recorded
+outputs (a wrapper just inside the filter returns them), so every repeat does the filter's work
+on the same states and nothing else; it prints the fastest repeat's mean per step. Of the three
+modes it is the least sensitive to other jobs on the machine (a repeat is a few milliseconds).
+
 ``--vector N`` measures :class:`~ssp_gym.wrappers.VectorSafetyFilter` instead: ``N``
 synchronous NeedleReach sub-envs (default cylinder) with the expert, the wall time of the
 filter's ``step`` minus that of the vector env's ``step`` inside it, per sub-env (median over
@@ -119,6 +125,57 @@ def vector_overhead_us(n: int, episodes: int, plain: bool) -> float:
     return float(np.median(samples) * 1e6)
 
 
+class _Replay(gym.Wrapper):
+    """Records the wrapped env's steps, then returns them again instead of stepping."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.recorded: list = []
+        self.replaying = False
+        self.k = 0
+
+    def reset(self, **kwargs):
+        self.k = 0
+        if self.replaying:
+            return self.first
+        self.first = self.env.reset(**kwargs)
+        return self.first
+
+    def step(self, action):
+        if self.replaying:
+            out = self.recorded[self.k]
+            self.k += 1
+            return out
+        out = self.env.step(action)
+        self.recorded.append((out[0], out[1], out[2], out[3], dict(out[4])))
+        return out
+
+
+def replay_us(env_id: str, nogo: str, episodes: int, repeats: int) -> float:
+    """The filter's mean time per step on recorded expert steps, fastest of ``repeats``."""
+    best = float("inf")
+    for ep in range(episodes):
+        inner = _Replay(gym.make(env_id, nogo=nogo))
+        env = SafetyFilterWrapper(inner)
+        obs, _ = env.reset(seed=ep)
+        actions, done = [], False
+        while not done:
+            actions.append(env.unwrapped.oracle_action(obs))
+            obs, _, terminated, truncated, _ = env.step(actions[-1])
+            done = terminated or truncated
+        inner.replaying = True
+        times = []
+        for _ in range(repeats):
+            env.reset(seed=ep)
+            t0 = clock()
+            for a in actions:
+                env.step(a)
+            times.append((clock() - t0) / len(actions))
+        best = min(best, float(np.mean(sorted(times)[: max(1, repeats // 10)])))
+        env.close()
+    return best * 1e6
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=8)
@@ -126,6 +183,8 @@ def main() -> None:
     p.add_argument("--vector", type=int, default=0,
                    help="sub-envs: measure the vector filter instead (module docstring)")
     p.add_argument("--plain", action="store_true", help="vector filter without the escape")
+    p.add_argument("--replay", action="store_true", help="the filter alone on recorded steps")
+    p.add_argument("--repeats", type=int, default=200, help="replays per episode (--replay)")
     p.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
                    help="wall (default) or the process's CPU clock (module docstring)")
     args = p.parse_args()
@@ -137,8 +196,13 @@ def main() -> None:
               f"({args.vector} NeedleReach cylinder sub-envs{', plain' if args.plain else ''}): "
               f"{value:.1f}")
         return
-    values = [overhead_us(env_id, nogo, args.episodes) for env_id, nogo in CASES]
     cases = ", ".join(f"{e.split('/')[1].removesuffix('-v0')} {z}" for e, z in CASES)
+    if args.replay:
+        values = [replay_us(env_id, nogo, args.episodes, args.repeats) for env_id, nogo in CASES]
+        print(f"{args.label} filter per step on replayed expert steps, fastest repeats, us "
+              f"({cases}): " + " ".join(f"{v:.1f}" for v in values))
+        return
+    values = [overhead_us(env_id, nogo, args.episodes) for env_id, nogo in CASES]
     print(f"{args.label} median filter overhead per step, us ({cases}): "
           + " ".join(f"{v:.1f}" for v in values))
 
