@@ -325,19 +325,46 @@ class FilterCore:
         """The actions to apply for the nominal ``actions`` and ``info["safety"]`` (to be
         completed by :meth:`observe`). ``skip`` (batched): systems the vector env resets
         instead of stepping (their action passes through, ``status == "autoreset"``)."""
-        if not self.batched:
-            sys = self.systems[0]
+        if self.batched:
+            return self._certify_batch(actions, skip)
+        # one system: the hot path (a float array of the right shape and finite is the common
+        # case, tested cheaply; anything else goes through check_action)
+        sys = self.systems[0]
+        if (type(actions) is np.ndarray and actions.dtype.kind == "f"
+                and actions.shape == self._act_shape and math.isfinite(sum(actions.tolist()))):
+            a, invalid = np.asarray(actions, dtype=np.float64), None
+        else:
             a, invalid = check_action(actions, self._act_shape, self._invalid_action)
+        if invalid is not None or sys.braking:
+            applied, safety = self._no_qp(sys, a, invalid)
+        else:
             monitored = self.monitor()[0] if self.monitor is not None else None
-            if invalid is not None or sys.braking:
-                applied, safety = self._no_qp(sys, a, invalid)
+            nominal = np.minimum(np.maximum(a, self._low), self._high)  # = np.clip
+            s = sys.state
+            extra = None
+            if self.estimator is not None or s is None:
+                s, extra = self.qp_state(sys)
+            if self.robust and (sys.dirty or monitored is not None or extra is not None):
+                self._update_bounds(sys, monitored, extra)
+            filt = self.filter
+            # the dynamics are evaluated here (not in filt.filter) so that the deadlock escape
+            # and the adaptation can reuse f and g, and its second QP the rows (filt.refilter)
+            if filt.needs_jacobian:
+                f, g, df, dg = self.plant.model.fg_jacobian(s)
             else:
-                nominal = np.minimum(np.maximum(a, self._low), self._high)  # = np.clip
-                applied, safety = self._filter_one(sys, nominal, monitored)
-            if self._record_timing:
-                safety["solve_time"] = sys.solve_time
-            self._info = safety
-            return applied, safety
+                (f, g), df, dg = self.plant.model.fg(s), None, None
+            if self.correction is not None:
+                f, g, df, dg = self.dynamics(0, s, f, g, df, dg)
+            result = filt.filter_arrays(s, nominal[self._sel], f, g, df, dg)
+            applied, safety = self._finish(sys, nominal, s, f, g, result, filt.e_sdot, filt.e_s,
+                                           filt.gain_max)
+        if self._record_timing:
+            safety["solve_time"] = sys.solve_time
+        self._info = safety
+        return applied, safety
+
+    def _certify_batch(self, actions: Any, skip: np.ndarray | None) -> tuple[np.ndarray, Any]:
+        """:meth:`certify` for a batch."""
         a, bad = check_actions(actions, self.n, self._act_shape, self._invalid_action)
         n = self.n
         skip = np.zeros(n, dtype=bool) if skip is None else np.asarray(skip, dtype=bool)
@@ -350,28 +377,6 @@ class FilterCore:
             safety["solve_time"] = np.array([s.solve_time for s in self.systems])
         self._info = safety
         return applied, safety
-
-    def _filter_one(self, sys: SystemState, nominal: np.ndarray,
-                    monitored: Any) -> tuple[np.ndarray, SafetyInfo]:
-        """The single-system QP (and the deadlock escape) on ``nominal``."""
-        s = sys.state
-        extra = None
-        if self.estimator is not None or s is None:
-            s, extra = self.qp_state(sys)
-        if self.robust and (sys.dirty or monitored is not None or extra is not None):
-            self._update_bounds(sys, monitored, extra)
-        filt = self.filter
-        # the dynamics are evaluated here (not in filt.filter) so that the deadlock escape and
-        # the adaptation can reuse f and g, and its second QP the rows (filt.refilter)
-        if filt.needs_jacobian:
-            f, g, df, dg = self.plant.model.fg_jacobian(s)
-        else:
-            (f, g), df, dg = self.plant.model.fg(s), None, None
-        if self.correction is not None:
-            f, g, df, dg = self.dynamics(0, s, f, g, df, dg)
-        result = filt.filter_arrays(s, nominal[self._sel], f, g, df, dg)
-        return self._finish(sys, nominal, s, f, g, result, filt.e_sdot, filt.e_s,
-                            filt.gain_max)
 
     def _filter_batch(self, nominal: np.ndarray, bad: np.ndarray, skip: np.ndarray,
                       monitored: Any) -> list[tuple[np.ndarray, SafetyInfo]]:
