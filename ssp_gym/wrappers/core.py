@@ -33,25 +33,27 @@ Protocol, per episode and step (the shells' ``reset`` and ``step``)::
     core.set_barriers(changed)            # (only if the zones changed during the step)
     core.observe(next_states, collision)  # completes ``safety`` ("violated", statistics)
 
-Hooks for the work that plugs in here (each is one place):
+Where the rest of the filter plugs in (each in one place):
 
-* **State estimate / predictor**: ``estimator=`` (:class:`~ssp_gym.wrappers.core_parts.
-  StateEstimator`) gives the state the QP constrains and an extra per-dimension bound added to
-  ``e_s`` (:meth:`FilterCore.qp_state`); it sees every measured state and applied action, and
-  each system keeps its last :data:`~ssp_gym.wrappers.core_parts.ACTION_HISTORY` applied model
-  actions (:meth:`FilterCore.applied_history`) for a delay compensator to roll the model over.
-  The "violated" check stays on the measured state.
-* **Model correction**: ``correction=`` (:class:`~ssp_gym.wrappers.core_parts.ModelCorrection`)
-  corrects ``f``, ``g``, ``df``, ``dg`` per system before the rows are built
-  (:meth:`FilterCore.dynamics`); the bound adaptation then measures the residuals of the
-  corrected model, so identified gains replace bound inflation as the first response.
-* **Time-varying barriers**: :meth:`FilterCore.set_barriers` is the one entry for new barriers
-  of some systems; in batched mode it replaces per-system members of the rows (no rebuild
-  unless the number of rows changes), so a moving zone can be refreshed every step.
+* **Plant identification** (:mod:`ssp_gym.wrappers.online`): each system may carry an
+  :class:`~ssp_gym.wrappers.online.OnlineIdentification` (``tracking=``, one per system, made by
+  the shell with :func:`~ssp_gym.wrappers.online.make_identification`). While it is
+  ``active`` it gives the QP its state (the observer's estimate, rolled forward over the queued
+  actions under a delay), the corrected ``f``, ``g``, Jacobians, the nominal in the QP's action
+  variable, the growth of the state box and the gain tolerance
+  (:func:`~ssp_gym.wrappers.online.identified_bounds` on the system's base bounds); it maps
+  the QP's action back (``applied``), records every step and, after it, feeds the bound
+  adaptation in place of the plain residual (``observe``); ``info["safety"]["identification"]``
+  is its report. Otherwise the system is filtered exactly as without it.
+* **Moving zones** (:mod:`ssp_gym.wrappers.moving_zones`): the shells' zone followers read the
+  env and move the rows of the core's filters in place (:attr:`FilterCore.filter`, the batch's
+  ``single``, :meth:`FilterCore.system_barriers`); :meth:`FilterCore.set_barriers` is the one
+  entry for new barriers of some systems (in batched mode it replaces per-system members of
+  the rows, rebuilding only when the number of rows changes).
 * **Info**: :func:`~ssp_gym.wrappers.core_step.filtered_info` and
-  :func:`~ssp_gym.wrappers.core_step.unfiltered_info` assemble ``info["safety"]`` (per system;
-  :func:`~ssp_gym.wrappers.stats.stack_infos` stacks a batch's); the hooks' ``info()`` entries
-  join it in ``FilterCore._extras``, the one place for new keys.
+  :func:`~ssp_gym.wrappers.core_step.unfiltered_info` assemble ``info["safety"]`` per system
+  (:func:`~ssp_gym.wrappers.stats.stack_infos` stacks a batch's); :meth:`FilterCore.observe`
+  completes it after the step.
 """
 
 from __future__ import annotations
@@ -67,13 +69,7 @@ from ssp_gym.safety import Barrier, BatchSafetyFilter, FilterResult, SafetyFilte
 from ssp_gym.safety.batch import evaluate_batch
 from ssp_gym.safety.filter_result import CHANGE_TOL
 from ssp_gym.wrappers.adapt import BoundAdapter, mismatch_prior
-from ssp_gym.wrappers.core_parts import (
-    BatchSystemRows,
-    ModelCorrection,
-    StateEstimator,
-    SystemState,
-    batch_rows,
-)
+from ssp_gym.wrappers.core_parts import BatchSystemRows, SystemState, batch_rows
 from ssp_gym.wrappers.core_step import (
     BatchInfoRow,
     as_slice,
@@ -84,6 +80,7 @@ from ssp_gym.wrappers.core_step import (
     grown_bounds,
     unfiltered_info,
 )
+from ssp_gym.wrappers.online import OnlineIdentification, identified_bounds
 from ssp_gym.wrappers.options import FilterOptions
 from ssp_gym.wrappers.plant import Plant
 from ssp_gym.wrappers.stats import SafetyInfo, stack_infos
@@ -107,8 +104,8 @@ class FilterCore:
         monitor: a callable returning each system's monitored ``(e_sdot, e_s)`` (on the
             monitor's state), read before every QP; ``monitor_map`` says where the filter's
             state entries sit in it.
-        estimator, correction: the hooks of the module docstring (``None``: the measured state,
-            the model as it is); public attributes, which may also be set between episodes.
+        tracking: each system's plant identification (module docstring; ``None`` entries or
+            ``None``: none).
         owner: how warnings and errors name the filtered env(s).
     """
 
@@ -116,8 +113,9 @@ class FilterCore:
         self, plant: Plant, options: FilterOptions, action_low: np.ndarray,
         action_high: np.ndarray, n_systems: int | None = None, *,
         backend: str = "closed_form", monitor: MonitorSource | None = None,
-        monitor_map: np.ndarray | None = None, estimator: StateEstimator | None = None,
-        correction: ModelCorrection | None = None, owner: str = "this env",
+        monitor_map: np.ndarray | None = None,
+        tracking: Sequence[OnlineIdentification | None] | None = None,
+        owner: str = "this env",
     ) -> None:
         if n_systems is not None and n_systems < 1:
             raise ValueError(f"n_systems must be None or >= 1, got {n_systems}")
@@ -128,8 +126,6 @@ class FilterCore:
         self.backend = backend
         self.monitor = monitor
         self.monitor_map = monitor_map
-        self.estimator = estimator
-        self.correction = correction
         self.robust = options.robust
         self._record_timing = options.record_timing
         self._invalid_action = options.invalid_action
@@ -155,6 +151,12 @@ class FilterCore:
                                         difference) if adapt else None, e_sdot0, e_s0)
             for i in range(self.n)
         ]
+        if tracking is not None:
+            if len(tracking) != self.n:
+                raise ValueError(f"tracking needs one entry per system ({self.n}), got "
+                                 f"{len(tracking)}")
+            for sys, t in zip(self.systems, tracking):
+                sys.tracking = t
         #: The single-system filter (``n_systems=None``) or the batched one.
         self.filter: SafetyFilter | None = None
         self.batch: BatchSafetyFilter | None = None
@@ -187,6 +189,7 @@ class FilterCore:
             sys.rows = filt
             sys.escape.bind(filt, o.escape_deadlock)
             # a new filter starts from the calibrated bounds: re-apply any inflation
+            sys.e_sdot, sys.e_s, sys.gain = filt.e_sdot, filt.e_s, 1.0
             sys.dirty = sys.inflated or (sys.adapter is not None and sys.adapter.inflated)
             return
         for i, bars in barriers.items():
@@ -249,14 +252,15 @@ class FilterCore:
     def _start(self, sys: SystemState, s: np.ndarray, values: np.ndarray,
                action_bound: np.ndarray, out: dict[int, str]) -> None:
         sys.state = s
-        if self.estimator is not None:
-            self.estimator.reset(sys.index, s)
-        if self.correction is not None:
-            self.correction.reset(sys.index, s)
-        if sys.adapter is not None and self.plant.mismatch:
+        tracking = sys.tracking
+        identified = tracking is not None and tracking.identify
+        if sys.adapter is not None and self.plant.mismatch and not identified:
             # a plant the model is known not to fit: no step may rely on the calibrated bounds
+            # (with identification its actuator prior covers it: ssp_gym.wrappers.online)
             sys.adapter.reset(mismatch_prior(self.plant.model, s, action_bound))
             sys.dirty = True
+        if tracking is not None:
+            tracking.reset(s, mismatch=bool(self.plant.mismatch))
         spatial = values if sys.spatial is None else values[sys.spatial]
         worst = min(spatial.tolist()) if spatial.size else math.inf
         if worst < 0:
@@ -280,35 +284,25 @@ class FilterCore:
         return self.plant.e_sdot, self.plant.e_s, 1.0
 
     # ------------------------------------------------------------------ hooks
-    def qp_state(self, sys: SystemState) -> tuple[np.ndarray, np.ndarray | None]:
-        """The state system ``sys``'s QP constrains and an extra state bound (the estimator
-        hook; without one: the measured state and ``None``)."""
+    def system_barriers(self, i: int = 0) -> list[Barrier]:
+        """System ``i``'s barriers in the order of its filter's rows (in batched mode the
+        members of the rows, padding rows as :class:`~ssp_gym.safety.InactiveBarrier`)."""
+        return list(self.systems[i].rows.barriers)
+
+    def _measured(self, sys: SystemState) -> np.ndarray:
         s = sys.state
         if s is None:
             raise ValueError(f"the measured state could not be read after the last step "
                              f"({sys.error}); the filter cannot certify an action")
-        if self.estimator is None:
-            return s, None
-        return self.estimator.qp_state(sys.index, s, tuple(sys.history))
-
-    def dynamics(self, i: int, s: np.ndarray, f: np.ndarray, g: np.ndarray,
-                 df: np.ndarray | None, dg: np.ndarray | None):
-        """``f``, ``g``, ``df``, ``dg`` of system ``i`` at ``s`` as the rows use them: the
-        model's, through the correction hook when there is one."""
-        if self.correction is None:
-            return f, g, df, dg
-        return self.correction.correct(i, s, f, g, df, dg)
-
-    def applied_history(self, i: int = 0) -> list[np.ndarray]:
-        """System ``i``'s last applied model actions, newest last."""
-        return list(self.systems[i].history)
+        return s
 
     # ------------------------------------------------------------------ bounds
-    def _update_bounds(self, sys: SystemState, monitored: Any, extra: np.ndarray | None) -> None:
+    def _update_bounds(self, sys: SystemState, monitored: Any) -> None:
         """Give ``sys``'s next QP its bounds (:func:`~ssp_gym.wrappers.core_step.grown_bounds`):
-        on the single filter, or kept per system for the batched rows."""
+        on the single filter, and kept per system (the base an identification's step bounds
+        grow from, the batched rows' bounds)."""
         e_sdot, e_s, gain, sys.inflated = grown_bounds(self.plant, sys.adapter, monitored,
-                                                       self.monitor_map, extra)
+                                                       self.monitor_map)
         filt = self.filter
         if filt is not None:
             if filt.gain_max != gain:
@@ -340,22 +334,22 @@ class FilterCore:
         else:
             monitored = self.monitor()[0] if self.monitor is not None else None
             nominal = np.minimum(np.maximum(a, self._low), self._high)  # = np.clip
-            s = sys.state
-            extra = None
-            if self.estimator is not None or s is None:
-                s, extra = self.qp_state(sys)
-            if self.robust and (sys.dirty or monitored is not None or extra is not None):
-                self._update_bounds(sys, monitored, extra)
+            s = sys.state if sys.state is not None else self._measured(sys)
+            if self.robust and (sys.dirty or monitored is not None):
+                self._update_bounds(sys, monitored)
             filt = self.filter
+            a_des = nominal[self._sel]
+            tracking = sys.tracking
             # the dynamics are evaluated here (not in filt.filter) so that the deadlock escape
             # and the adaptation can reuse f and g, and its second QP the rows (filt.refilter)
-            if filt.needs_jacobian:
+            if tracking is not None and tracking.active:  # the identified correction
+                s, a_des, f, g, df, dg, radius, gain_max = tracking.qp_inputs(s, a_des, True)
+                identified_bounds(filt, sys.e_s, sys.gain, radius, gain_max)
+            elif filt.needs_jacobian:
                 f, g, df, dg = self.plant.model.fg_jacobian(s)
             else:
                 (f, g), df, dg = self.plant.model.fg(s), None, None
-            if self.correction is not None:
-                f, g, df, dg = self.dynamics(0, s, f, g, df, dg)
-            result = filt.filter_arrays(s, nominal[self._sel], f, g, df, dg)
+            result = filt.filter_arrays(s, a_des, f, g, df, dg)
             applied, safety = self._finish(sys, nominal, s, f, g, result, filt.e_sdot, filt.e_s,
                                            filt.gain_max)
         if self._record_timing:
@@ -384,89 +378,107 @@ class FilterCore:
         batch = self.batch
         systems = self.systems
         states = np.empty((self.n, self.plant.n_state))
+        a_des = nominal[:, self._idx]
+        corrected: dict[int, tuple] = {}  # systems under an identified correction
         for sys in systems:
-            if skip[sys.index] or sys.state is None:
+            i = sys.index
+            if skip[i] or bad[i] or sys.braking or sys.state is None:
                 # not certified this step: any finite state keeps the batch well-defined
-                states[sys.index] = 0.0 if sys.state is None else sys.state
+                states[i] = 0.0 if sys.state is None else sys.state
                 continue
-            s, extra = self.qp_state(sys)
-            states[sys.index] = s
-            mon = None if monitored is None else monitored[sys.index]
-            if self.robust and (sys.dirty or mon is not None or extra is not None):
-                self._update_bounds(sys, mon, extra)
+            states[i] = self._measured(sys)
+            mon = None if monitored is None else monitored[i]
+            if self.robust and (sys.dirty or mon is not None):
+                self._update_bounds(sys, mon)
+            tracking = sys.tracking
+            if tracking is not None and tracking.active:
+                out = tracking.qp_inputs(states[i], a_des[i], True)
+                states[i], a_des[i] = out[0], out[1]
+                corrected[i] = out
         single = batch.single
-        bounds = self._batch_bounds()
-        if "e_s" in bounds and not single.needs_jacobian and np.any(bounds["e_s"] > 0):
+        step_bounds = self._step_bounds(corrected)
+        if corrected or ("e_s" in step_bounds and np.any(step_bounds["e_s"] > 0)):
             single.needs_jacobian = True  # a state box: the rows need the Jacobians
         if single.needs_jacobian:
             f, g, df, dg = evaluate_batch(self.plant.model.fg_jacobian, states)
         else:
             (f, g), df, dg = evaluate_batch(self.plant.model.fg, states), None, None
-        if self.correction is not None:
-            for i in range(self.n):
-                f[i], g[i], dfi, dgi = self.dynamics(
-                    i, states[i], f[i], g[i], None if df is None else df[i],
-                    None if dg is None else dg[i])
-                if df is not None:
-                    df[i], dg[i] = dfi, dgi
-        res = batch.filter_arrays(states, nominal[:, self._idx], f, g, df, dg, **bounds)
-        out = []
+        for i, out in corrected.items():
+            f[i], g[i], df[i], dg[i] = out[2:6]
+        res = batch.filter_arrays(states, a_des, f, g, df, dg, **step_bounds)
+        results = []
         for sys in systems:
             i = sys.index
             if skip[i]:
-                out.append(self._no_qp(sys, nominal[i], None, status="autoreset"))
+                results.append(self._no_qp(sys, nominal[i], None, status="autoreset"))
             elif bad[i] or sys.braking:
-                out.append(self._no_qp(sys, nominal[i], "invalid" if bad[i] else None))
+                results.append(self._no_qp(sys, nominal[i], "invalid" if bad[i] else None))
             else:
                 sys.solve_time = res.solve_time
-                out.append(self._finish(sys, nominal[i], states[i], f[i], g[i],
-                                        batch.system_result(res, i), sys.e_sdot, sys.e_s,
-                                        sys.gain))
-        return out
+                # the bounds this system's rows used (for its info)
+                e_sdot = step_bounds["e_sdot"][i] if "e_sdot" in step_bounds else sys.e_sdot
+                e_s = step_bounds["e_s"][i] if "e_s" in step_bounds else sys.e_s
+                gain = float(step_bounds["gain_max"][i]) if "gain_max" in step_bounds else 1.0
+                results.append(self._finish(sys, nominal[i], states[i], f[i], g[i],
+                                            batch.system_result(res, i), e_sdot, e_s, gain))
+        return results
 
-    def _batch_bounds(self) -> dict[str, Any]:
-        """Each system's bounds and gain as the batched rows take them (zeros where a system
-        has none; ``None`` where no system has any)."""
+    def _step_bounds(self, corrected: Mapping[int, tuple]) -> dict[str, Any]:
+        """Each system's bounds and gain for this step as the batched rows take them: the base
+        bounds, grown where an identified correction is in force
+        (:func:`~ssp_gym.wrappers.online.identified_bounds`); zeros where a system has none,
+        nothing where every system is at the calibrated bounds (the single filter's own)."""
         if not self.robust:
             return {}
         plant = self.plant
-        if all(sys.e_sdot is plant.e_sdot and sys.e_s is plant.e_s and sys.gain == 1.0
-               for sys in self.systems):
+        systems = self.systems
+        if not corrected and all(sys.e_sdot is plant.e_sdot and sys.e_s is plant.e_s
+                                 and sys.gain == 1.0 for sys in systems):
             return {}  # every system at the calibrated bounds: the single filter's own
         n_state = plant.n_state
-        out: dict[str, Any] = {}
-        for name in ("e_sdot", "e_s"):
-            values = [getattr(sys, name) for sys in self.systems]
-            if all(v is None for v in values):
-                continue
-            out[name] = np.stack([np.zeros(n_state) if v is None else v for v in values])
-        gains = np.array([sys.gain for sys in self.systems])
-        if np.any(gains != 1.0):
-            out["gain_max"] = gains
-        return out
+        e_sdot = [sys.e_sdot for sys in systems]
+        e_s = [sys.e_s for sys in systems]
+        gains = [sys.gain for sys in systems]
+        for i, out in corrected.items():
+            radius, gain_max = out[6], out[7]
+            if radius.any():
+                e_s[i] = (np.zeros(radius.shape) if e_s[i] is None else e_s[i]) + radius
+            gains[i] = max(gains[i], gain_max)
+        bounds: dict[str, Any] = {}
+        for name, values in (("e_sdot", e_sdot), ("e_s", e_s)):
+            if any(v is not None for v in values):
+                bounds[name] = np.stack([np.zeros(n_state) if v is None else v for v in values])
+        g = np.array(gains, dtype=np.float64)
+        if np.any(g != 1.0):
+            bounds["gain_max"] = g
+        return bounds
 
     def _finish(self, sys: SystemState, nominal: np.ndarray, s: np.ndarray, f: np.ndarray,
                 g: np.ndarray, result: FilterResult, e_sdot: np.ndarray | None,
                 e_s: np.ndarray | None, gain: float) -> tuple[np.ndarray, SafetyInfo]:
-        """After a system's QP: the deadlock escape, the applied action, the transition the
-        adaptation checks after the step, the info."""
+        """After a system's QP: the deadlock escape, the applied action (through the
+        identified correction when it is in force), the step the adaptation and the
+        identification check after it, the info."""
         a_des = result.nominal
         intervened = max(map(abs, (result.action - a_des).tolist())) > CHANGE_TOL
         escaped = sys.escape.step(sys.rows, s, a_des, f, g, result, intervened)
         if escaped is not None:
             result, intervened = escaped, True
         applied = nominal.copy()
-        applied[self._sel] = result.action
-        if sys.adapter is not None or self.correction is not None:
+        tracking = sys.tracking
+        if tracking is not None and tracking.active:
+            applied[self._sel] = tracking.applied(result.action)
+        else:
+            applied[self._sel] = result.action
+            if tracking is not None:
+                tracking.record(s, f, g, result.action)
+        if sys.adapter is not None:
             control = g @ result.action
-            sys.transition = (s, f + control, control, f, g, result.action)
-        sys.history.append(result.action)
+            sys.transition = (s, f + control, control)
         if not self.batched:
             sys.solve_time = result.solve_time
         safety = filtered_info(sys, nominal, applied, intervened, result, escaped is not None,
                                e_sdot, e_s, gain)
-        if self.estimator is not None or self.correction is not None:
-            self._extras(sys, safety)
         return applied, safety
 
     def _no_qp(self, sys: SystemState, a: np.ndarray, invalid: str | None,
@@ -485,7 +497,8 @@ class FilterCore:
             applied = nominal.copy()
             applied[self._idx] = self._brake
             fallback = "invalid_action" if invalid is not None else "unsafe_start"
-            sys.history.append(applied[self._idx])
+            if sys.tracking is not None and sys.state is not None:
+                sys.tracking.record(sys.state, None, None, applied[self._sel])
         filt = self.filter
         if filt is not None:
             e_sdot, e_s, gain, rows = filt.e_sdot, filt.e_s, filt.gain_max, filt
@@ -493,21 +506,15 @@ class FilterCore:
             e_sdot, e_s, gain, rows = sys.e_sdot, sys.e_s, sys.gain, self.batch.single
         safety = unfiltered_info(sys, nominal, applied, status, fallback, len(rows.barriers),
                                  rows.n_behavioural, e_sdot, e_s, gain)
-        return applied, self._extras(sys, safety)
-
-    def _extras(self, sys: SystemState, safety: SafetyInfo) -> SafetyInfo:
-        """The hooks' own ``info["safety"]`` entries (the one place they join the info)."""
-        for hook in (self.estimator, self.correction):
-            if hook is not None:
-                safety.update(hook.info(sys.index))  # type: ignore[typeddict-item]
-        return safety
+        return applied, safety
 
     # ------------------------------------------------------------------ after the step
     def observe(self, next_states: Any, collision: Any, skip: np.ndarray | None = None,
                 unknown: np.ndarray | None = None, error: str | None = None) -> None:
         """The measured states after the step and the env's collision flags: completes the
-        info of the last :meth:`certify` (``next_min_spatial_barrier``, ``"violated"``), feeds
-        the adaptation and the hooks, counts the step in the episode statistics.
+        info of the last :meth:`certify` (``next_min_spatial_barrier``, ``"violated"``,
+        ``identification``), feeds the adaptation and the identification, counts the step in
+        the episode statistics.
 
         One system: ``next_states`` ``None`` when the state could not be read (``error`` says
         why; the step reads ``"violated"`` and the next :meth:`certify` raises). Batched:
@@ -550,14 +557,13 @@ class FilterCore:
                  safety: Any) -> None:
         """One system's check after its step (``s``: its measured state, ``None``: unusable)."""
         transition, sys.transition = sys.transition, None
-        if transition is not None and s is not None:
-            if sys.adapter is not None:
-                sys.dirty |= sys.adapter.observe(transition[0], transition[1], s, transition[2])
-            if self.correction is not None:
-                self.correction.update(sys.index, transition[0], transition[3], transition[4],
-                                       transition[5], s)
-        if self.estimator is not None and s is not None and sys.history:
-            self.estimator.update(sys.index, s, sys.history[-1])
+        tracking = sys.tracking
+        if tracking is not None:
+            if s is not None:  # feeds the adapter as below until a correction engages
+                sys.dirty |= tracking.observe(transition, s, sys.adapter)
+            safety["identification"] = tracking.report()  # what this step showed
+        elif transition is not None and s is not None:
+            sys.dirty |= sys.adapter.observe(transition[0], transition[1], s, transition[2])
         if not self.batched:
             safety["next_min_spatial_barrier"] = after
         status = safety["status"]

@@ -2,10 +2,8 @@
 work plugs in through, and how a batch lays out per-system rows.
 
 * :class:`SystemState`: what the core keeps per system (a per-env wrapper has one, a vector
-  filter one per sub-env): the measured state, the bound adaptation, the deadlock escape, the
-  episode statistics, the applied-action history, the bounds its rows use.
-* :class:`StateEstimator` and :class:`ModelCorrection`: the hook protocols (see the core's
-  module docstring).
+  filter one per sub-env): the measured state, the bound adaptation, the plant identification,
+  the deadlock escape, the episode statistics, the bounds its rows use.
 * :func:`batch_rows`: a batch's rows from per-system barrier lists (spatial rows padded, then
   behavioural rows padded), and :class:`BatchSystemRows`: one system of a batched filter as the
   deadlock escape sees a single filter.
@@ -14,9 +12,8 @@ work plugs in through, and how a batch lays out per-system rows.
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Sequence
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 
@@ -32,74 +29,14 @@ from ssp_gym.wrappers.adapt import BoundAdapter
 from ssp_gym.wrappers.escape import DeadlockEscape
 from ssp_gym.wrappers.stats import EpisodeSafetyStats
 
-__all__ = ["ACTION_HISTORY", "BatchSystemRows", "ModelCorrection", "StateEstimator",
-           "SystemState", "batch_rows", "monitor_state_map"]
-
-#: How many applied model actions each system keeps (newest last): enough for a delay
-#: compensator to roll the model over up to three queued actions.
-ACTION_HISTORY = 4
-
-
-@runtime_checkable
-class StateEstimator(Protocol):
-    """Where the QP's state comes from (default, no estimator: the measured state).
-
-    An observer or a delay compensator implements this and is passed to
-    :class:`~ssp_gym.wrappers.core.FilterCore` as ``estimator=``; ``system`` is the index of a
-    sub-env (``0`` per env). Arrays are one system's (no batch axis).
-    """
-
-    def reset(self, system: int, measured: np.ndarray) -> None:
-        """A new episode starts at ``measured``."""
-        ...
-
-    def update(self, system: int, measured: np.ndarray, applied: np.ndarray) -> None:
-        """``measured`` is the state after ``applied`` (the model action the env applied)."""
-        ...
-
-    def qp_state(self, system: int, measured: np.ndarray,
-                 history: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
-        """The state the QP constrains (an estimate, or the state predicted where the action
-        takes effect) and an extra per-dimension state bound added to ``e_s`` (``None``:
-        none). ``history``: the system's last applied model actions, newest last."""
-        ...
-
-    def info(self, system: int) -> dict[str, Any]:
-        """Extra ``info["safety"]`` entries of this step (e.g. the identified delay)."""
-        ...
-
-
-@runtime_checkable
-class ModelCorrection(Protocol):
-    """A correction of the model's ``f``, ``g`` (and Jacobians) before the rows are built, e.g.
-    per-axis actuator gains from an online identifier (default, none: the model as it is)."""
-
-    def reset(self, system: int, measured: np.ndarray) -> None:
-        """A new episode starts at ``measured``."""
-        ...
-
-    def correct(self, system: int, s: np.ndarray, f: np.ndarray, g: np.ndarray,
-                df: np.ndarray | None, dg: np.ndarray | None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
-        """The corrected ``f (n,)``, ``g (n, m)``, ``df``, ``dg`` at ``s``."""
-        ...
-
-    def update(self, system: int, s0: np.ndarray, f: np.ndarray, g: np.ndarray,
-               applied: np.ndarray, s1: np.ndarray) -> None:
-        """One transition: from ``s0`` (corrected model ``f``, ``g`` there) under the model
-        action ``applied`` to the measured ``s1``."""
-        ...
-
-    def info(self, system: int) -> dict[str, Any]:
-        """Extra ``info["safety"]`` entries of this step (e.g. the gains and their confidence)."""
-        ...
+__all__ = ["BatchSystemRows", "SystemState", "batch_rows", "monitor_state_map"]
 
 
 class SystemState:
     """What the core keeps for one system between steps."""
 
-    __slots__ = ("index", "state", "error", "adapter", "escape", "stats", "braking", "warned",
-                 "dirty", "inflated", "transition", "history", "e_sdot", "e_s", "gain", "rows",
+    __slots__ = ("index", "state", "error", "adapter", "tracking", "escape", "stats", "braking",
+                 "warned", "dirty", "inflated", "transition", "e_sdot", "e_s", "gain", "rows",
                  "spatial", "real", "solve_time")
 
     def __init__(self, index: int, adapter: BoundAdapter | None,
@@ -109,17 +46,18 @@ class SystemState:
         self.state: np.ndarray | None = None
         self.error: str | None = None
         self.adapter = adapter
+        #: The plant identification (:mod:`ssp_gym.wrappers.online`; ``None``: none).
+        self.tracking: Any = None
         self.escape = DeadlockEscape()
         self.stats = EpisodeSafetyStats()
         self.braking = False  # the episode started inside a zone (unsafe_start="brake")
         self.warned = False  # "violated" was warned about in this episode
         self.dirty = False  # the bounds must be recomputed before the next QP
         self.inflated = False  # the bounds of the last QP were above the calibrated ones
-        #: The last step's ``(s0, f(s0) + g(s0) a, g(s0) a, f, g, a)`` for the adaptation.
+        #: The last step's ``(s0, f(s0) + g(s0) a, g(s0) a)`` for the adaptation.
         self.transition: tuple[np.ndarray, ...] | None = None
-        self.history: deque[np.ndarray] = deque(maxlen=ACTION_HISTORY)
-        #: The bounds and gain this system's rows use (batched filters; a single filter keeps
-        #: them on the filter).
+        #: The bounds and gain of this system's rows before a step's identified growth (a
+        #: single filter holds them too).
         self.e_sdot, self.e_s, self.gain = e_sdot, e_s, 1.0
         #: What the deadlock escape filters with (the single filter, or a BatchSystemRows).
         self.rows: Any = None
@@ -130,13 +68,12 @@ class SystemState:
         self.solve_time = 0.0
 
     def start(self) -> None:
-        """Forget the last episode (statistics, escape, adaptation, history)."""
+        """Forget the last episode (statistics, escape, adaptation)."""
         self.stats.reset()
         self.escape.reset()
         self.braking = False
         self.warned = False
         self.transition = None
-        self.history.clear()
         self.error = None
         if self.adapter is not None:
             self.adapter.reset()

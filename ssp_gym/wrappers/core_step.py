@@ -5,8 +5,7 @@ of a batch, so each is written once.
 * :func:`build_safety_filter`: the :class:`~ssp_gym.safety.SafetyFilter` over a layer's rows.
 * :func:`check_action`, :func:`check_actions`: one action or a batch, checked
   (``invalid_action``).
-* :func:`grown_bounds`: the bounds of a system's next QP (calibrated, monitor, adaptation,
-  estimator).
+* :func:`grown_bounds`: the bounds of a system's next QP (calibrated, monitor, adaptation).
 * :func:`filtered_info`, :func:`unfiltered_info`: ``info["safety"]`` of a step with and without
   a QP (:class:`~ssp_gym.wrappers.stats.SafetyInfo`); :class:`BatchInfoRow`: one system's
   entries of a batched info.
@@ -105,13 +104,13 @@ def check_actions(actions: Any, n: int, shape: tuple[int, ...], invalid_action: 
 
 
 def grown_bounds(plant: Plant, adapter: BoundAdapter | None, monitored: Any,
-                 monitor_map: np.ndarray | None, extra: np.ndarray | None
+                 monitor_map: np.ndarray | None
                  ) -> tuple[np.ndarray | None, np.ndarray | None, float, bool]:
     """The bounds of a system's next QP: the calibrated ones, grown to what an uncertainty
     monitor observed (``monitored``: its ``(e_sdot, e_s)``, read at ``monitor_map``; never
-    shrunk) and to the bound adaptation's (:mod:`ssp_gym.wrappers.adapt`), plus the state
-    estimator's ``extra`` state bound. Returns ``e_sdot``, ``e_s``, the actuator gain and
-    whether the bounds are above the calibrated ones."""
+    shrunk) and to the bound adaptation's (:mod:`ssp_gym.wrappers.adapt`). Returns
+    ``e_sdot``, ``e_s``, the actuator gain and whether the bounds are above the calibrated
+    ones."""
     e_sdot, e_s = plant.e_sdot, plant.e_s
     inflated = False
     if monitored is not None:
@@ -131,8 +130,6 @@ def grown_bounds(plant: Plant, adapter: BoundAdapter | None, monitored: Any,
         e_s = adapter.e_s if e_s is None else np.maximum(e_s, adapter.e_s)
         gain = adapter.gain
         inflated = True
-    if extra is not None:
-        e_s = extra if e_s is None else e_s + extra
     return e_sdot, e_s, gain, inflated
 
 
@@ -172,6 +169,7 @@ def filtered_info(sys: SystemState, nominal: np.ndarray, applied: np.ndarray,
         "e_s": None if e_s is None else e_s.copy(),
         "bounds_inflated": sys.inflated,
         "gain_max": gain,
+        "identification": None,  # after the step (FilterCore.observe)
     }
 
 
@@ -191,6 +189,7 @@ def unfiltered_info(sys: SystemState, nominal: np.ndarray, applied: np.ndarray, 
         "e_sdot": None if e_sdot is None else e_sdot.copy(),
         "e_s": None if e_s is None else e_s.copy(),
         "bounds_inflated": sys.inflated, "gain_max": gain,
+        "identification": None,  # after the step (FilterCore.observe)
     }
 
 

@@ -14,7 +14,9 @@ What a layer reads from the env is the contract :class:`ssp_gym.safety.SafetyEnv
 their version, checked tool points, workspace, control period), nothing else; the model, its
 bounds, the state reader and the action map come from :func:`~ssp_gym.wrappers.plant.
 resolve_plant`. When the env's ``zones_version`` changes (a reset, ``set_nogo`` during an
-episode) the filter is rebuilt before the next QP.
+episode) the filter is rebuilt before the next QP. Zones that move by a declared velocity or
+motion, and zones moved by ``set_nogo`` without one, are followed every step without a rebuild
+(:mod:`ssp_gym.wrappers.moving_zones`: the rows' time derivative, :mod:`ssp_gym.safety.motion`).
 
 Sampled data (``sampled_data=``). The env holds each action for one control period ``dt`` while
 the CBF condition is continuous-time. ``"convex"`` (default): the rows are the robust condition
@@ -38,9 +40,10 @@ Deadlocks (``escape_deadlock=True``): :mod:`ssp_gym.wrappers.escape`.
 Every option is documented once, in :class:`~ssp_gym.wrappers.options.FilterOptions`; the
 wrappers take ``options=`` and keyword overrides of it. In a group the leader filters with its
 own options except: the model options (``dynamics``, ``state_fn``, ``action_indices``,
-``e_sdot``, ``e_s``) come from the first member that sets each; ``robust``, ``adapt_bounds`` and
-``allow_model_mismatch`` hold when any member asks for them, ``escape_deadlock`` when any
-spatial member does; each member's spatial options shape its own rows. The step itself (checks,
+``e_sdot``, ``e_s``) come from the first member that sets each, and so do a declared
+``action_delay`` and ``obs_noise``; ``robust``, ``adapt_bounds`` and ``allow_model_mismatch``
+hold when any member asks for them, ``escape_deadlock`` when any spatial member does; each
+member's spatial options shape its own rows. The step itself (checks,
 bounds, QP, escape, the check after the step, the info) is the filter core's
 (:class:`~ssp_gym.wrappers.core.FilterCore`), shared with the vector filter.
 
@@ -65,6 +68,8 @@ from ssp_gym.safety import Barrier, SafetyEnv, SafetyFilter
 from ssp_gym.wrappers.adapt import BoundAdapter
 from ssp_gym.wrappers.core import FilterCore, build_safety_filter
 from ssp_gym.wrappers.core_parts import monitor_state_map
+from ssp_gym.wrappers.moving_zones import ZoneFollower
+from ssp_gym.wrappers.online import OnlineIdentification, make_identification
 from ssp_gym.wrappers.options import SAMPLED_DATA_MODES, FilterOptions
 from ssp_gym.wrappers.plant import Plant, resolve_plant
 from ssp_gym.wrappers.stats import EpisodeSafetyStats
@@ -135,6 +140,9 @@ class SafetyLayer(gym.Wrapper):
         self.plant: Plant | None = None
         #: The group's filter core (made at the first reset, when the group is known).
         self.core: FilterCore | None = None
+        #: Keeps the zone rows on moving zones (the leader's; :mod:`ssp_gym.wrappers.
+        #: moving_zones`).
+        self.zone_follower = ZoneFollower()
         self._zones_version: int | None = None
         self._act_low = env.action_space.low.astype(np.float64)
         self._act_high = env.action_space.high.astype(np.float64)
@@ -164,6 +172,13 @@ class SafetyLayer(gym.Wrapper):
         core = (self.leader or self).core
         return None if core is None else core.systems[0].adapter
 
+    @property
+    def tracking(self) -> OnlineIdentification | None:
+        """The group's plant identification and observer (``None``: off, or before the first
+        reset; :mod:`ssp_gym.wrappers.online`)."""
+        core = (self.leader or self).core
+        return None if core is None else core.systems[0].tracking
+
     def group_options(self) -> FilterOptions:
         """The options the group filters with (module docstring)."""
         members = self.members
@@ -175,6 +190,10 @@ class SafetyLayer(gym.Wrapper):
             changes[key] = any(getattr(m.options, key) for m in members)
         changes["escape_deadlock"] = any(m.options.escape_deadlock for m in members
                                          if m.spatial)
+        changes["action_delay"] = next((m.options.action_delay for m in members
+                                        if m.options.action_delay != "auto"), "auto")
+        changes["obs_noise"] = next((m.options.obs_noise for m in members
+                                     if m.options.obs_noise is not None), None)
         return dataclasses.replace(self.options, **changes)
 
     def _make_core(self) -> FilterCore:
@@ -197,14 +216,28 @@ class SafetyLayer(gym.Wrapper):
         if monitor is not None:
             state_map = monitor_state_map(plant.model, *monitor.monitored_state())
             source = lambda: (monitor.filter_bounds(),)  # noqa: E731
+        contract = self.contract
+        workspace = None
+        if contract is not None and contract.workspace_low is not None:
+            workspace = (contract.workspace_low, contract.workspace_high)
+        adapt = (options.adapt_bounds or bool(plant.mismatch)) and options.robust
+        idx = plant.action_indices
+        tracking = make_identification(plant, self._act_low[idx], self._act_high[idx],
+                                       options.action_delay, options.obs_noise, adapt, workspace)
         return FilterCore(plant, options, self._act_low, self._act_high, monitor=source,
-                          monitor_map=state_map, owner="this env")
+                          monitor_map=state_map, tracking=[tracking], owner="this env")
 
     def _refresh(self) -> None:
         """Every member's barriers for the env's current zones, to the core."""
         if self.contract is not None:
             self._zones_version = self.contract.zones_version
         self.core.set_barriers({0: self._barriers()})
+        self._follow_zones()
+
+    def _follow_zones(self) -> None:
+        """The new filter's moving zones: velocities and estimates for its rows."""
+        if self.contract is not None:
+            self.zone_follower.bind(self.core.filter, self.contract, self.plant.dt)
 
     def _barriers(self) -> list[Barrier]:
         out: list[Barrier] = []
@@ -221,7 +254,9 @@ class SafetyLayer(gym.Wrapper):
             self.core = self._make_core()
         if self.contract is not None:
             self._zones_version = self.contract.zones_version
+        self.zone_follower.reset()
         warned = self.core.reset(self.plant.state(obs), {0: self._barriers()})
+        self._follow_zones()
         if warned:
             info["safety_warning"] = warned[0]
         return obs, info
@@ -237,10 +272,14 @@ class SafetyLayer(gym.Wrapper):
             self._refresh()  # the zones changed since the filter was built
         applied, safety = core.certify(action)
         obs, reward, terminated, truncated, info = self.env.step(applied.astype(self._act_dtype))
+        follower = self.zone_follower
+        follower.tick()
         if contract is not None and contract.zones_version != self._zones_version:
             # zones that changed during the step (a wrapper inside calling set_nogo): the check
             # below and the next QP both see the current ones
             self._refresh()
+        elif follower.live:  # moving zones: their rows to where they are now
+            follower.update(core.filter, contract)
         try:
             s, error = self.plant.state(obs), None
         except ValueError as exc:  # a measured state the filter cannot read

@@ -38,6 +38,7 @@ from ssp_gym.validation import (
     closest,
     describe,
 )
+from ssp_gym.wrappers.online import check_action_delay, check_obs_noise
 
 __all__ = ["FilterOptions", "ON_BAD_INPUT", "SAMPLED_DATA_MODES", "SOLVERS",
            "RECORDED_OPTIONS", "SPATIAL_OPTIONS"]
@@ -92,6 +93,19 @@ class FilterOptions:
             all rows or one row is active, proxsuite otherwise) or ``"proxsuite"`` (always the
             QP solver); see :class:`~ssp_gym.safety.SafetyFilter`.
 
+    Plant identification (:mod:`ssp_gym.wrappers.online`; per system in a vector filter):
+
+    Attributes:
+        action_delay: ``"auto"`` (default: identify an actuation delay of 0..3 control steps
+            from which lag of the applied actions explains the motion) or an int that fixes it;
+            with a delay the QP constrains the predicted state at which its action takes
+            effect. Actuator gain and lag are identified with it (both only with
+            ``adapt_bounds``); ``info["safety"]["identification"]`` reports them.
+        obs_noise: the measurement noise of the state (metres, a standard deviation), which
+            engages a Kalman observer from the first step; ``None`` (default): the observer
+            engages only when noise beyond the model's bounds is detected, its level then
+            estimated (:mod:`ssp_gym.wrappers.observer`).
+
     Step (what happens around the QP):
 
     Attributes:
@@ -130,6 +144,8 @@ class FilterOptions:
     escape_deadlock: bool = True
     adapt_bounds: bool = True
     record_timing: bool = False
+    action_delay: int | str = "auto"
+    obs_noise: float | None = None
 
     def __post_init__(self) -> None:
         put = object.__setattr__  # frozen: the checks store the converted values
@@ -147,6 +163,8 @@ class FilterOptions:
         put(self, "invalid_action", check_choice("invalid_action", self.invalid_action,
                                                  ON_BAD_INPUT))
         put(self, "unsafe_start", check_choice("unsafe_start", self.unsafe_start, ON_BAD_INPUT))
+        check_action_delay(self.action_delay)
+        put(self, "obs_noise", check_obs_noise(self.obs_noise))
         if self.state_fn is not None and not callable(self.state_fn):
             raise TypeError(f"state_fn must be a callable observation -> state, got "
                             f"{describe(self.state_fn)}")
@@ -231,6 +249,7 @@ RECORDED_OPTIONS: tuple[str, ...] = (
     "dynamics", "gamma", "env_zones", "margin", "robust", "sampled_data", "curvature",
     "invalid_action", "unsafe_start", "escape_deadlock", "workspace", "solver",
     "record_timing", "adapt_bounds", "allow_model_mismatch", "action_indices", "e_sdot", "e_s",
+    "action_delay", "obs_noise",
 )
 #: The options about spatial rows (zones, walls, extra barriers, the deadlock escape around
 #: zones): a layer without spatial rows (:class:`~ssp_gym.wrappers.TaskSpaceWrapper`) refuses

@@ -48,8 +48,8 @@ class SafetyInfo(TypedDict, total=False):
       bound adaptation read a residual as a gain, :mod:`ssp_gym.wrappers.adapt`).
     * ``solve_time`` (seconds; only with ``record_timing=True``, since wall-clock time would make
       the info non-deterministic for ``gymnasium.utils.env_checker.check_env``).
-    * ``identification`` (``None`` where identification is off, and in the vector filter, which
-      does not identify yet): the plant
+    * ``identification`` (``None`` where identification is off; per sub-env in the vector
+      filter): the plant
       identification of :mod:`ssp_gym.wrappers.online` -- ``running`` (the identifiers have
       started: some residual left the calibrated bounds, or a mismatch / noise / delay was
       declared), ``corrected`` (the QP uses the corrected model or the observer), ``delay``

@@ -28,7 +28,11 @@ rest to the core. Barriers are held per system by :class:`~ssp_gym.safety.PerSys
 (row ``i`` of a batch evaluated with sub-env ``i``'s barrier); sub-envs with fewer rows than
 the others get always-satisfied padding rows. Before every step (and after it, for zones
 changed during it) the sub-envs' ``zones_version`` are read, and the barriers of a sub-env
-whose zones changed (a reset, ``set_nogo``) are replaced.
+whose zones changed (a reset, ``set_nogo``) are replaced; zones that move by themselves, or
+through ``set_nogo`` without a velocity, are followed every step
+(:mod:`ssp_gym.wrappers.moving_zones`, per sub-env). Each sub-env has its own plant
+identification (``action_delay``, ``obs_noise``: :mod:`ssp_gym.wrappers.online`), as its
+per-env wrapper would.
 
 What the per-env stack gets from other wrappers, the vector filter gets so:
 
@@ -54,9 +58,9 @@ Autoreset modes (``gymnasium.vector.AutoresetMode``):
   the filter reports that step as ``status == "autoreset"`` for that sub-env (nothing was
   applied) and rebuilds its barriers from the new episode.
 * ``SAME_STEP``: the sub-env is reset inside the step that ended its episode; the filter checks
-  the episode's last state (``info["final_obs"]``) and collision (``info["final_info"]``)
-  and rebuilds its barriers right after that step (the returned observation is the new
-  episode's).
+  the episode's last state (``info["final_obs"]``; not where its zones moved: their last
+  positions went with the reset) and collision (``info["final_info"]``) and rebuilds its
+  barriers right after that step (the returned observation is the new episode's).
 * ``DISABLED``: reset sub-envs yourself with ``reset(options={"reset_mask": mask})``; the
   filter rebuilds the barriers of the masked sub-envs.
 
@@ -81,11 +85,13 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import iterate
 
-from ssp_gym.safety import Barrier, BatchSafetyFilter
+from ssp_gym.safety import Barrier, BatchSafetyFilter, zone_motion_of
 from ssp_gym.validation import check_choice
 from ssp_gym.wrappers.adapt import BoundAdapter
 from ssp_gym.wrappers.core import FilterCore
 from ssp_gym.wrappers.core_parts import monitor_state_map
+from ssp_gym.wrappers.moving_zones import BatchZoneFollower
+from ssp_gym.wrappers.online import make_identification
 from ssp_gym.wrappers.options import FilterOptions
 from ssp_gym.wrappers.plant import resolve_plant
 from ssp_gym.wrappers.stats import stack_episodes
@@ -101,6 +107,16 @@ _CONTRACT = ("zones_version", "zone_specs", "tool_point_offsets", "tool_point_ge
              "workspace_low", "workspace_high", "control_dt")
 _OPTION_NAMES = frozenset(FilterOptions.names())
 _MODEL_OPTIONS = ("dynamics", "state_fn", "action_indices", "e_sdot", "e_s")
+
+
+class _Specs:
+    """A sub-env's zone specs where :func:`~ssp_gym.safety.zone_motion_of` wants an env."""
+
+    def __init__(self, specs: list[dict[str, Any]]) -> None:
+        self.specs = specs
+
+    def zone_specs(self) -> list[dict[str, Any]]:
+        return self.specs
 
 
 def _attr_owner(env: gym.Env, name: str) -> Any:
@@ -192,17 +208,28 @@ class VectorSafetyFilter(VectorWrapper):
                 raise ValueError(f"the sub-envs' monitors read different states ({monitored})")
             state_map = monitor_state_map(self.model, *monitored[0])
             source = self._monitored_bounds
-        self.core = FilterCore(self.plant, opts, self._low, self._high, n, backend=backend,
-                               monitor=source, monitor_map=state_map, owner="these envs")
         self._geometry: list[Any] | None = None
-        self._workspace: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n
+        #: each sub-env's workspace box (``None``: none), and the walls the rows keep
+        boxes: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n
         if self.has_contract:
             # constant per sub-env (the arm's geometry and the workspace): read once
             self._geometry = list(env.call("tool_point_geometry"))
-            if opts.workspace:
-                lows, highs = env.get_attr("workspace_low"), env.get_attr("workspace_high")
-                self._workspace = [None if lo is None else (np.asarray(lo), np.asarray(hi))
-                                   for lo, hi in zip(lows, highs)]
+            lows, highs = env.get_attr("workspace_low"), env.get_attr("workspace_high")
+            boxes = [None if lo is None else (np.asarray(lo), np.asarray(hi))
+                     for lo, hi in zip(lows, highs)]
+        self._workspace = boxes if opts.workspace else [None] * n
+        idx = self.plant.action_indices
+        adapt = (opts.adapt_bounds or bool(self.plant.mismatch)) and opts.robust
+        tracking = [make_identification(self.plant, self._low[idx], self._high[idx],
+                                        opts.action_delay, opts.obs_noise, adapt, boxes[i])
+                    for i in range(n)]
+        self.core = FilterCore(self.plant, opts, self._low, self._high, n, backend=backend,
+                               monitor=source, monitor_map=state_map, tracking=tracking,
+                               owner="these envs")
+        #: Keeps every sub-env's zone rows on its moving zones (ssp_gym.wrappers.moving_zones).
+        self.zone_follower = BatchZoneFollower(n)
+        self._zone_specs: list[list[dict[str, Any]]] = [[] for _ in range(n)]
+        self._has_zone_motion = self.has_contract and self._has("zone_motion")
         self._versions = np.full(n, -1)
         #: Per in-process sub-env, the object its ``zones_version`` lives on (``None``: ask
         #: ``get_attr`` every step).
@@ -260,6 +287,7 @@ class VectorSafetyFilter(VectorWrapper):
             offsets = self.env.call("tool_point_offsets")
         out: dict[int, list[Barrier]] = {}
         for i in idx:
+            self._zone_specs[i] = list(specs[i])
             geometry = self._geometry[i]
             out[int(i)] = spatial_barriers(
                 specs[i], geometry=geometry,
@@ -277,6 +305,25 @@ class VectorSafetyFilter(VectorWrapper):
         if versions is not None:
             self._versions[which] = versions[which]
         self.core.set_barriers(self._sub_env_barriers(which))
+        self._follow_zones(which)
+
+    def _follow_zones(self, which: np.ndarray) -> None:
+        """The rebuilt rows of the sub-envs in ``which``: their moving zones' velocities and
+        estimates (every sub-env's moving rows then into the batched problem)."""
+        if not self.has_contract:
+            return
+        rows = [self.core.system_barriers(i) for i in range(self.num_envs)]
+        self.zone_follower.bind(which, rows, self._zone_specs, self._zone_motion, self.plant.dt)
+        self.zone_follower.apply(self.core.batch.single)
+
+    def _zone_motion(self, i: int | None = None) -> Any:
+        """Sub-env ``i``'s ``zone_motion_of`` arrays (every sub-env's, as a list, for
+        ``i=None``); from its zone specs when the sub-envs have no ``zone_motion``."""
+        if self._has_zone_motion:
+            every = self.env.call("zone_motion")
+        else:
+            every = [zone_motion_of(_Specs(sp)) for sp in self.env.call("zone_specs")]
+        return list(every) if i is None else every[i]
 
     def _start_episodes(self, which: np.ndarray, states: np.ndarray) -> None:
         """New episodes in ``which`` at ``states``: barriers, statistics, the unsafe start."""
@@ -284,7 +331,9 @@ class VectorSafetyFilter(VectorWrapper):
             return
         if self.has_contract:
             self._versions[which] = self._zone_versions()[which]
+        self.zone_follower.reset(which)
         self.core.reset(states, self._sub_env_barriers(which), which)
+        self._follow_zones(which)
 
     def _states(self, obs: Any) -> np.ndarray:
         plant = self.plant
@@ -353,11 +402,18 @@ class VectorSafetyFilter(VectorWrapper):
         # a sub-env reset inside this step (SAME_STEP) shows the new episode: this step's last
         # state and collision are in final_obs / final_info
         fresh = done if self.autoreset_mode == AutoresetMode.SAME_STEP else np.zeros(n, bool)
+        kept = ~skipped & ~fresh  # (the sub-envs reset in this step: _start_episodes below)
+        follower = self.zone_follower
+        follower.tick(kept)
         if self.has_contract:  # zones changed during the step (a wrapper inside: set_nogo)
             versions = self._zone_versions()
-            changed = (versions != self._versions) & ~skipped & ~fresh
+            changed = (versions != self._versions) & kept
             if np.any(changed):
                 self._refresh(changed, versions)
+                kept = kept & ~changed
+            if follower.live:  # moving zones: their rows to where they are now
+                follower.update(self.core.batch.single,
+                                self._zone_motion() if follower.declares else None, kept)
         states = self._states(obs)
         collision = np.array(info.get("collision", np.zeros(n, dtype=bool)), dtype=bool)
         last, unknown = states, np.zeros(n, dtype=bool)
@@ -383,17 +439,20 @@ class VectorSafetyFilter(VectorWrapper):
                       info: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """The states (and, in ``collision``, the collisions) of the last step of the episodes
         that ended and were reset within this step, from ``final_obs`` / ``final_info``;
-        ``unknown`` where the vector env did not give them."""
+        ``unknown`` where the vector env did not give them or the zones moved."""
         last = states.copy()
         unknown = np.zeros(self.num_envs, dtype=bool)
         final_obs = info.get("final_obs")
         final_info = info.get("final_info", {})
         has_obs = info.get("_final_obs", np.zeros(self.num_envs, bool))
         for i in np.flatnonzero(fresh):
-            if final_obs is None or not has_obs[i]:
+            hit = final_info.get("collision")
+            collision[i] = bool(hit[i]) if hit is not None else False
+            # where the episode's zones moved, where they were at its last step is gone with
+            # the reset: its last state cannot be checked against them (the env's collision
+            # still counts)
+            if final_obs is None or not has_obs[i] or self.zone_follower.followers[i].live:
                 unknown[i] = True
                 continue
             last[i] = self.plant.state(final_obs[i])
-            hit = final_info.get("collision")
-            collision[i] = bool(hit[i]) if hit is not None else False
         return last, unknown

@@ -220,7 +220,7 @@ def test_batched_filter_follows_moving_zones_as_the_per_env_wrapper(mode: str) -
     plain = {"escape_deadlock": False, "adapt_bounds": False}
     ref = gym.make_vec("SSP/NeedleReach-v0", wrappers=[partial(SafetyFilterWrapper, **plain)],
                        **kw)
-    envs = VectorSafetyFilter(gym.make_vec("SSP/NeedleReach-v0", **kw), adapt_bounds=False)
+    envs = VectorSafetyFilter(gym.make_vec("SSP/NeedleReach-v0", **kw), **plain)
     try:
         ref.reset(seed=4)
         obs, _ = envs.reset(seed=4)

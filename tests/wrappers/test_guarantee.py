@@ -57,7 +57,9 @@ def _psm(shell: str, n: int = 1, task: str = "SSP/NeedleReach-v0", inner=None,
 @pytest.mark.parametrize("shell", SHELLS)
 def test_adaptation_turns_a_faster_plant_into_zero_collisions(shell: str) -> None:
     """The plant moves 1.8x faster than the model; with the bounds fixed the filter collides
-    (and says "violated", never "ok"); adapting them (the default) it does not."""
+    (and says "violated", never "ok"); adapting them (the default) it does not: the bounds grow
+    on the first residuals, and the identified gain then replaces the growth (the corrected
+    model's residuals are back within the calibrated bound)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         hits, ok_hits, _ = _run_at_zone(_point(shell, 1.8, adapt_bounds=False))
@@ -66,8 +68,10 @@ def test_adaptation_turns_a_faster_plant_into_zero_collisions(shell: str) -> Non
     hits, ok_hits, infos = _run_at_zone(env)
     assert hits == 0
     assert any(i["bounds_inflated"] for i in infos)
-    assert infos[-1]["e_sdot"][0] > 0.01  # grown above the calibrated bound
     assert all(env.adapter(i).exceedances > 0 for i in range(env.n))  # each its own
+    for ident in [i["identification"] for i in infos[-env.n:]]:  # each sub-env identified
+        assert ident["corrected"] and ident["gain_identified"][0]
+        np.testing.assert_allclose(ident["gain"][0], 1.8, rtol=0.05)
 
 
 @pytest.mark.parametrize("shell", SHELLS)
@@ -78,15 +82,29 @@ def test_nominal_plant_keeps_the_calibrated_bounds(shell: str) -> None:
     np.testing.assert_allclose(infos[-1]["e_sdot"], 0.01)
 
 
-def test_adaptation_is_per_sub_env() -> None:
-    """Two sub-envs, one with a plant 1.8x faster than the model: only its bounds grow (the
-    vector filter adapts each sub-env as its own per-env wrapper would)."""
+def test_adaptation_and_identification_are_per_sub_env() -> None:
+    """Two sub-envs, the second with a plant 1.8x faster than the model: only its bounds grow
+    and only its gain is identified (the vector filter adapts and identifies each sub-env as its
+    own per-env wrapper would), and the actions equal two per-env wrappers' to 1e-6."""
     env = Shells("vector", lambda: GainPointMass(1.0), 2, **POINT)
     env.unwrapped(1).gain = 1.8
-    _, _, infos = _run_at_zone(env, seeds=[0], steps=30)
-    inflated = np.array([i["bounds_inflated"] for i in infos]).reshape(-1, 2)
+    ref = [Shells("env", lambda g=g: GainPointMass(g), 1, **POINT) for g in (1.0, 1.8)]
+    env.reset(seed=0)
+    for k, r in enumerate(ref):
+        r.reset(seed=k)
+    worst, infos = 0.0, []
+    for _ in range(30):
+        _, step_infos, _ = env.step(np.tile([1.0, 0.0, 0.0], (2, 1)))
+        applied = [r.step_one(np.array([1.0, 0.0, 0.0]))[1]["safety"]["action"] for r in ref]
+        worst = max(worst, float(np.abs(np.array(applied)
+                                        - [i["safety"]["action"] for i in step_infos]).max()))
+        infos.append([i["safety"] for i in step_infos])
+    assert worst < 1e-6, worst
+    inflated = np.array([[i["bounds_inflated"] for i in step] for step in infos])
     assert not inflated[:, 0].any() and inflated[:, 1].any()
     assert env.adapter(0).exceedances == 0 < env.adapter(1).exceedances
+    assert not infos[-1][0]["identification"]["corrected"]
+    assert infos[-1][1]["identification"]["corrected"]
 
 
 @pytest.mark.parametrize("shell", SHELLS)
@@ -214,14 +232,14 @@ def test_remaining_bad_inputs_are_refused(shell: str) -> None:
 
 @pytest.mark.parametrize("shell", SHELLS)
 def test_known_mismatch_starts_from_the_models_speed_bound(shell: str) -> None:
-    """With allow_model_mismatch the first QP of an episode already uses grown bounds (a plant
-    twice as fast would otherwise enter the zone on the first step)."""
+    """With allow_model_mismatch the first QP of an episode already covers a plant up to twice
+    as strong (it would otherwise enter the zone on the first step): the identification's
+    actuator prior, a gain tolerance of 2 in the rows (ssp_gym.wrappers.online)."""
     with pytest.warns(RuntimeWarning, match="not fitted on"):
         env = _psm(shell, env_kwargs={"nogo": "sphere", "max_position_step": 0.01},
                    allow_model_mismatch=True)
         env.reset(seed=0)
     _, info = env.step_one(np.zeros(5))
-    calibrated = env.plant.e_sdot
-    assert info["safety"]["bounds_inflated"]
-    assert np.all(info["safety"]["e_sdot"] > 5 * calibrated)
+    assert info["safety"]["gain_max"] == pytest.approx(2.0)
+    assert info["safety"]["identification"]["corrected"]
     env.close()
