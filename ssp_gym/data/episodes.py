@@ -33,11 +33,16 @@ class Episode:
             environments the ``"observation"`` entry) from the reset to the last step.
         actions: ``(T, d_act)`` float64, ``actions[t]`` was applied in ``observations[t]``.
         episode_id: the episode's index in its dataset.
+        desired_goals: ``(T + 1, g)`` float64, the ``"desired_goal"`` entry of every
+            observation of a goal-dict environment (``None``: not recorded). What a task's
+            behaviour frame reads besides the observation
+            (:meth:`ssp_gym.envs.psm_env.PSMEnv.behaviour_frame`).
     """
 
     observations: np.ndarray
     actions: np.ndarray
     episode_id: int = 0
+    desired_goals: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         obs = np.asarray(self.observations, dtype=np.float64)
@@ -59,6 +64,33 @@ class Episode:
             )
         object.__setattr__(self, "observations", obs)
         object.__setattr__(self, "actions", act)
+        if self.desired_goals is not None:
+            goals = np.asarray(self.desired_goals, dtype=np.float64)
+            if goals.ndim == 1:
+                goals = goals[:, None]
+            if goals.ndim != 2 or goals.shape[0] != obs.shape[0]:
+                raise ValueError(
+                    f"episode {self.episode_id}: desired_goals must be (T+1, g) with one row "
+                    f"per observation ({obs.shape[0]}), got shape {goals.shape}"
+                )
+            if not np.all(np.isfinite(goals)):
+                raise ValueError(f"episode {self.episode_id}: desired_goals contain NaN or inf")
+            object.__setattr__(self, "desired_goals", goals)
+
+    def goal_observations(self) -> dict[str, np.ndarray]:
+        """The episode's observations as a batched goal dict (``observation`` ``(T + 1, d)``,
+        ``desired_goal`` ``(T + 1, g)``), as a goal env's ``behaviour_frame`` reads them.
+
+        Raises:
+            ValueError: the episode has no ``desired_goals``.
+        """
+        if self.desired_goals is None:
+            raise ValueError(
+                f"episode {self.episode_id} has no desired_goals: load it with "
+                "ssp_gym.data.load_episodes from a Minari dataset of a goal env (which keeps "
+                "them) or build it with Episode(..., desired_goals=...)"
+            )
+        return {"observation": self.observations, "desired_goal": self.desired_goals}
 
     @property
     def num_steps(self) -> int:

@@ -410,6 +410,13 @@ def _flat_observations(obs: Any, episode_id: int, key: str) -> np.ndarray:
     return arr
 
 
+def _desired_goals(obs: Any) -> np.ndarray | None:
+    """The ``desired_goal`` rows of a goal-dict episode's observations (``None`` otherwise)."""
+    if isinstance(obs, dict) and "desired_goal" in obs:
+        return np.asarray(obs["desired_goal"], dtype=np.float64)
+    return None
+
+
 def dataset_exists(dataset_id: str, root: str | os.PathLike[str] | None = None) -> bool:
     """Whether ``dataset_id`` has a folder in the store (``root`` or Minari's). Unlike
     ``dataset_id in minari.list_local_datasets()`` this reads no metadata, so a broken dataset
@@ -450,7 +457,9 @@ def load_episodes(
     root: str | os.PathLike[str] | None = None,
     observation_key: str = "observation",
 ) -> list[Episode]:
-    """Read a Minari dataset (an id or a loaded ``MinariDataset``) as :class:`Episode` s."""
+    """Read a Minari dataset (an id or a loaded ``MinariDataset``) as :class:`Episode` s (the
+    ``observation_key`` entry of goal-dict observations, and their ``desired_goal`` as
+    :attr:`Episode.desired_goals`)."""
 
     with dataset_root(root):
         if isinstance(dataset, str):
@@ -467,6 +476,7 @@ def load_episodes(
                                                     observation_key),
                     actions=np.asarray(ep.actions, dtype=np.float64).reshape(len(ep), -1),
                     episode_id=int(ep.id),
+                    desired_goals=_desired_goals(ep.observations),
                 )
                 for ep in ds.iterate_episodes()
             ]

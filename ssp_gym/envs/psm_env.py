@@ -71,6 +71,7 @@ with contextlib.redirect_stderr(io.StringIO()):
 from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs import scene
 from ssp_gym.envs.arm import YAW_LIMIT, PSMArm
+from ssp_gym.envs.behaviour import frame_arrays, pose_anchor
 from ssp_gym.envs.episode_zones import EpisodeZones, episode_time, substep_times
 from ssp_gym.envs.plan import ReferencePlan
 from ssp_gym.envs.render import CAMERA_TARGET, Camera, display_available
@@ -185,6 +186,8 @@ class PSMEnv(GoalEnv):
     has_grasp: ClassVar[bool] = False
     #: Success distance threshold, metres.
     distance_threshold: ClassVar[float] = 0.005
+    #: Names of the phases :meth:`behaviour_frame` reports (a phase is an index into these).
+    behaviour_phases: ClassVar[tuple[str, ...]] = ("reach",)
 
     def __init__(
         self,
@@ -334,6 +337,14 @@ class PSMEnv(GoalEnv):
     def reference_path(self) -> np.ndarray:
         """Waypoints ``(K, 3)`` (world, metres) a path follower tracks this episode."""
         raise NotImplementedError
+
+    def behaviour_frame(self, obs: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """Anchor ``(..., 6)`` and phase ``(...)`` of the behavioural barrier for a goal-dict
+        observation or a batch (:mod:`ssp_gym.envs.behaviour`). Here: one phase,
+        :attr:`behaviour_phases` ``("reach",)``, anchored at the desired goal, orientation
+        measured absolutely. Reads only ``obs``, so it works on recorded demonstrations."""
+        _, goal = frame_arrays(obs)
+        return pose_anchor(goal), np.zeros(goal.shape[:-1], dtype=np.int64)
 
     def reference_plan(self) -> ReferencePlan:
         """The :class:`~ssp_gym.envs.plan.ReferencePlan` of this episode (built once per

@@ -14,7 +14,8 @@ Modules, read in this order:
   under-approximations: ``value >= 0`` implies outside) and :class:`HalfSpace`.
 * :mod:`~ssp_gym.safety.capsules`: the exact capsule-capsule distance between two instruments
   and its gradients with respect to both arms' states (the instrument-to-instrument barrier).
-* :mod:`~ssp_gym.safety.task_space`: :class:`TaskSpaceBarrier` ``d^2 - ||W (s - s_min)||^2``.
+* :mod:`~ssp_gym.safety.task_space`: :class:`TaskSpaceBarrier` ``d^2 - ||W (s - s_min)||^2``,
+  and :class:`TaskFrameBarrier`, the same tube measured from a per-phase anchor.
 * :mod:`~ssp_gym.safety.cbf`: the robust, sampled-data CBF rows and how the minimum over the
   uncertainty box and the held action are bounded.
 * :mod:`~ssp_gym.safety.motion`: time-varying rows for zones that translate (:class:`RowMotion`).
@@ -50,6 +51,7 @@ from ssp_gym.safety.filter import FilterResult, SafetyFilter
 from ssp_gym.safety.motion import RowMotion
 from ssp_gym.safety.per_system import PerSystemBarrier
 from ssp_gym.safety.protocols import (
+    BehaviourFrameEnv,
     ControlAffine,
     MovingZonesEnv,
     MultiArmSafetyEnv,
@@ -59,9 +61,10 @@ from ssp_gym.safety.protocols import (
 from ssp_gym.safety.qp import QPCascade, single_row_solution
 from ssp_gym.safety.shapes import Box, Cylinder, HalfSpace, Sphere, smooth_max
 from ssp_gym.safety.systems import DoubleIntegrator, SingleIntegrator
-from ssp_gym.safety.task_space import TaskSpaceBarrier
+from ssp_gym.safety.task_space import TaskFrameBarrier, TaskSpaceBarrier
 
 __all__ = [
+    "BehaviourFrameEnv",
     "Barrier",
     "BatchFilterResult",
     "BatchSafetyFilter",
@@ -84,6 +87,7 @@ __all__ = [
     "SafetyFilter",
     "SingleIntegrator",
     "Sphere",
+    "TaskFrameBarrier",
     "TaskSpaceBarrier",
     "Union",
     "flatten_barriers",

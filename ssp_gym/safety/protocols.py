@@ -14,6 +14,8 @@
 * Zones may move: :class:`MovingZonesEnv` (an optional addition to either) reports where they
   are and how fast they go every step; :func:`zone_motion_of` reads it, with a default for envs
   without it.
+* :class:`BehaviourFrameEnv`: what the behavioural barrier in a task frame reads: each
+  observation's anchor and phase.
 """
 
 from __future__ import annotations
@@ -216,3 +218,23 @@ def zone_motion_of(env: Any) -> dict[str, Any]:
             acceleration[i] = np.abs(np.asarray(motion["amplitude"], dtype=np.float64)) * omega**2
     return {"time": float("nan"), "center": center, "velocity": velocity,
             "acceleration": acceleration}
+
+
+@runtime_checkable
+class BehaviourFrameEnv(Protocol):
+    """An environment that says, per observation, what its task is about (the env side of the
+    behavioural barrier in a task frame, :class:`~ssp_gym.safety.TaskFrameBarrier`).
+
+    Attributes:
+        behaviour_phases: the names of the task's phases (a phase is an index into them).
+    """
+
+    behaviour_phases: tuple[str, ...]
+
+    def behaviour_frame(self, obs: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(anchor, phase)`` of an observation or a batch of them: ``anchor (..., P)`` the
+        pose the tool is measured from (in the layout of the first ``P`` observation entries,
+        the tool pose; ``0`` in an entry measures it absolutely), ``phase (...)`` integer
+        indices into :attr:`behaviour_phases`. A function of ``obs`` alone, so recorded
+        demonstrations are read the same way."""
+        ...

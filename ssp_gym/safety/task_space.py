@@ -11,6 +11,15 @@ Hessian returned treat ``s_min`` as fixed (``-2 W^T W (s - s_min)`` and ``-2 W^T
 the exact derivative inside a cell. Where the nearest neighbour switches, the value is continuous
 and can only *increase* relative to the old cell's quadratic (the new neighbour is nearer), so the
 per-cell CBF condition stays conservative across switches.
+
+:class:`TaskFrameBarrier` is the same tube in a *frame* that moves between episodes and phases:
+``b_T(s) = d^2 - min_j ||W ((s - A) - r_j)||^2`` over the demonstration states ``r_j`` of the
+current phase ``p``, each recorded relative to its own episode's anchor, with ``A`` the current
+anchor. The caller sets ``(A, p)`` from each observation (:meth:`TaskFrameBarrier.set_frame`);
+between two settings ``A`` is a constant, so the value, gradient ``-2 W^T W ((s - A) - r_min)``
+and Hessian are those of the plain tube over the translated points ``A + r_j``: the CBF rows on
+the model state are exact within a step. (A changing anchor is an obstacle moving between
+samples: the rows do not see its velocity.)
 """
 
 from __future__ import annotations
@@ -23,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from ssp_gym.safety.barriers import Barrier
 
-__all__ = ["TaskSpaceBarrier"]
+__all__ = ["TaskFrameBarrier", "TaskSpaceBarrier"]
 
 
 class TaskSpaceBarrier(Barrier):
@@ -142,3 +151,123 @@ class TaskSpaceBarrier(Barrier):
     def local_all(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         v, g = self.local_value_gradient(x)
         return v, g, self.local_hessian(x)
+
+
+class TaskFrameBarrier(Barrier):
+    """The tube around demonstration states measured in a per-phase frame (module docstring).
+
+    ``b_T(s) = d^2 - min_{j in D_p} ||W ((s - A) - r_j)||^2`` with ``(A, p)`` the frame set by
+    :meth:`set_frame`: one :class:`TaskSpaceBarrier` (KD-tree) per phase over that phase's
+    relative states, queried at ``s - A``.
+
+    Parameters
+    ----------
+    relative_states:
+        ``(M, k)`` demonstration states minus their anchors, in the coordinates selected by
+        ``state_indices``.
+    phases:
+        ``(M,)`` the phase of each state (non-negative integers).
+    radius, scale, state_indices:
+        As for :class:`TaskSpaceBarrier` (the same ``W`` in every phase).
+    phase_names:
+        A name per phase index (for messages); default ``"0", "1", ...``.
+
+    The frame starts at the first phase with demonstrations and anchor ``0``.
+
+    >>> import numpy as np
+    >>> rel = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    >>> bt = TaskFrameBarrier(rel, [0, 1], radius=0.5)
+    >>> bt.set_frame(np.array([5.0, 0.0, 0.0]), 1)
+    True
+    >>> float(bt.value(np.array([5.9, 0.1, 0.0])))  # the phase-1 state, moved to x = 5
+    0.23
+    """
+
+    def __init__(
+        self,
+        relative_states: np.ndarray,
+        phases: np.ndarray | Sequence[int],
+        radius: float,
+        scale: np.ndarray | Sequence[float] | None = None,
+        state_indices: Sequence[int] | None = None,
+        phase_names: Sequence[str] | None = None,
+    ):
+        rel = np.asarray(relative_states, dtype=float)
+        if rel.ndim != 2 or rel.shape[0] == 0:
+            raise ValueError(
+                f"relative_states must have shape (M, k) with M >= 1, got {rel.shape}")
+        ph = np.asarray(phases)
+        if ph.shape != (rel.shape[0],) or not np.issubdtype(ph.dtype, np.integer) or (
+                ph.min() < 0):
+            raise ValueError(
+                f"phases must be {rel.shape[0]} non-negative integers (one per state), got "
+                f"shape {ph.shape} dtype {ph.dtype}")
+        k = rel.shape[1]
+        idx = tuple(range(k)) if state_indices is None else tuple(state_indices)
+        super().__init__(idx, behavioural=True)
+        n_phases = int(ph.max()) + 1
+        names = tuple(str(i) for i in range(n_phases)) if phase_names is None else tuple(
+            str(n) for n in phase_names)
+        if len(names) < n_phases:
+            raise ValueError(f"phase_names has {len(names)} names but phases go up to "
+                             f"{n_phases - 1}")
+        self.phase_names = names
+        #: The tube of each phase that has demonstration states.
+        self.tubes: dict[int, TaskSpaceBarrier] = {
+            int(p): TaskSpaceBarrier(rel[ph == p], radius, scale=scale, state_indices=idx)
+            for p in np.unique(ph)
+        }
+        first = min(self.tubes)
+        self.radius = self.tubes[first].radius
+        self.scale = self.tubes[first].scale
+        self.anchor = np.zeros(k)
+        self.phase = first
+        self._tube = self.tubes[first]
+
+    def set_frame(self, anchor: np.ndarray, phase: int) -> bool:
+        """Measure from ``anchor (k,)`` (model-state coordinates) against the demonstrations
+        of ``phase``; returns whether the frame changed.
+
+        Raises:
+            ValueError: a wrong-sized or non-finite anchor, or a phase no demonstration
+                reached (there is no tube to keep the state in).
+        """
+        a = np.asarray(anchor, dtype=float)
+        if a.shape != self.anchor.shape or not math.isfinite(float(a.sum())):
+            raise ValueError(f"anchor must be finite with shape {self.anchor.shape}, got {a!r}")
+        p = int(phase)
+        tube = self.tubes.get(p)
+        if tube is None:
+            name = self.phase_names[p] if 0 <= p < len(self.phase_names) else str(p)
+            raise ValueError(
+                f"no demonstration state is in phase {p} ({name!r}); phases with states: "
+                f"{[self.phase_names[q] for q in sorted(self.tubes)]}")
+        if p == self.phase and np.array_equal(a, self.anchor):
+            return False
+        self.anchor = a.copy()
+        self.phase = p
+        self._tube = tube
+        return True
+
+    @property
+    def states(self) -> np.ndarray:
+        """The current phase's demonstration states in model coordinates (``A + r_j``)."""
+        return self._tube.states + self.anchor
+
+    def nearest(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Scaled distance ``(N,)`` and nearest demonstration state ``(N, k)`` (model
+        coordinates, the current frame) for ``x (N, k)``."""
+        dist, near = self._tube.nearest(x - self.anchor)
+        return dist, near + self.anchor
+
+    def local_value_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self._tube.local_value_gradient(x - self.anchor)
+
+    def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        return self._tube.point_all(x - self.anchor)
+
+    def local_hessian(self, x: np.ndarray) -> np.ndarray:
+        return self._tube.local_hessian(x)
+
+    def local_all(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._tube.local_all(x - self.anchor)

@@ -118,8 +118,10 @@ def test_joint_qp_equals_single_qp_in_both_orders() -> None:
         base = PointMass3D()
         if order == "spatial_inside":
             inner = SafetyFilterWrapper(base, barriers=spatial, **kw, **no_escape)
-            return TaskSpaceWrapper(inner, demonstrations=demos, radius=0.5, scale=[1, 1, 1], **kw)
-        inner = TaskSpaceWrapper(base, demonstrations=demos, radius=0.5, scale=[1, 1, 1], **kw)
+            return TaskSpaceWrapper(inner, demonstrations=demos, radius=0.5, scale=[1, 1, 1],
+                                    frame="absolute", **kw)
+        inner = TaskSpaceWrapper(base, demonstrations=demos, radius=0.5, scale=[1, 1, 1],
+                                 frame="absolute", **kw)
         return SafetyFilterWrapper(inner, barriers=spatial, **kw, **no_escape)
 
     a_env, b_env = stack("spatial_inside"), stack("task_inside")

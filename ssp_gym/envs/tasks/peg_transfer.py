@@ -7,6 +7,7 @@ from typing import Any, ClassVar
 import numpy as np
 import pybullet as p
 
+from ssp_gym.envs.behaviour import frame_arrays, pose_anchor
 from ssp_gym.envs.plan import GripperEvent, ReferencePlan
 from ssp_gym.envs.psm_env import PSMEnv
 from ssp_gym.envs.tasks._common import MIN_ROUTE_LENGTH, sample_start
@@ -106,6 +107,7 @@ class PegTransferEnv(PSMEnv):
 
     task_obs_dim: ClassVar[int] = 7
     has_grasp: ClassVar[bool] = True
+    behaviour_phases: ClassVar[tuple[str, ...]] = ("grasp", "carry")
 
     def _sample_episode(self, rng: np.random.Generator) -> None:
         while True:
@@ -209,6 +211,18 @@ class PegTransferEnv(PSMEnv):
         if np.linalg.norm(to_grasp) > 0.0015:
             return self._move_action(to_grasp, yaw_error, 1.0)
         return self._move_action(np.zeros(3), yaw_error, -1.0)
+
+    def behaviour_frame(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Phase ``"grasp"`` (the block not held: approach, descend, close; and after the
+        release) anchored at the block's grasp point (``observation[0:3] +
+        observation[10:13]``); phase ``"carry"`` (held, ``observation[13]``: lift, carry, lower)
+        anchored at the block's place on the target peg (``desired_goal``). Orientation is
+        measured absolutely in both (the expert holds the yaw at 0). Batches work."""
+        o, goal = frame_arrays(obs)
+        held = o[..., GRASPED_ENTRY] > 0.5
+        anchor = np.where(held[..., None], pose_anchor(goal),
+                          pose_anchor(o[..., 0:3] + o[..., 10:13]))
+        return anchor, held.astype(np.int64)
 
     def reference_path(self) -> np.ndarray:
         """The expert's tip route: start, approach, grasp, lift, over the target, release."""

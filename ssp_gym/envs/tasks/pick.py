@@ -9,6 +9,7 @@ from typing import ClassVar
 import numpy as np
 import pybullet as p
 
+from ssp_gym.envs.behaviour import frame_arrays, pose_anchor
 from ssp_gym.envs.plan import GripperEvent, ReferencePlan
 from ssp_gym.envs.psm_env import PSMEnv
 from ssp_gym.envs.tasks._common import (
@@ -48,6 +49,7 @@ class PickAndPlaceEnv(PSMEnv):
 
     task_obs_dim: ClassVar[int] = 8
     has_grasp: ClassVar[bool] = True
+    behaviour_phases: ClassVar[tuple[str, ...]] = ("grasp", "carry")
     #: Half extents of the object box, metres; its mass, kg; its colour.
     object_half_extents: ClassVar[tuple[float, float, float]] = (0.01, 0.0008, 0.0008)
     object_mass: ClassVar[float] = 0.001
@@ -147,6 +149,20 @@ class PickAndPlaceEnv(PSMEnv):
         if np.linalg.norm(to_obj) > CLOSE_DISTANCE:
             return self._move_action(to_obj, yaw_error, 1.0)
         return self._move_action(np.zeros(3), yaw_error, -1.0)
+
+    def behaviour_frame(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Phase ``"grasp"`` (the object not held: approach, descend, close) anchored at the
+        object (``observation[7:10]``) with its folded yaw (``observation[13]``, the yaw the
+        expert turns the jaws to); phase ``"carry"`` (held, ``observation[14]``) anchored at the
+        goal (``desired_goal``) with the tool's own yaw (``observation[5]``): the yaw is not
+        measured while carrying (a goal point has no orientation, and the held object turns
+        with the tool, so it is no anchor). Batches work."""
+        o, goal = frame_arrays(obs)
+        held = o[..., GRASPED_ENTRY] > 0.5
+        obj_yaw = np.mod(o[..., 13] + 0.5 * math.pi, math.pi) - 0.5 * math.pi
+        anchor = np.where(held[..., None], pose_anchor(goal, o[..., 5]),
+                          pose_anchor(o[..., 7:10], obj_yaw))
+        return anchor, held.astype(np.int64)
 
     def reference_path(self) -> np.ndarray:
         """The expert's route: ``[start, approach, grasp point, goal]``."""
