@@ -61,9 +61,10 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     gamma = 10.0                        # TaskSpaceWrapper shares reach it too)
 
     [task_space]                        # the behavioural barrier (TaskSpaceWrapper) of the
-    radius = 2.0                        # behavioural and joint rows: radius, scale and the
-    demos = 100                         # scripted demonstrations it keeps near (zone-free,
-                                        # reset seeds 0..demos-1, collected once per task)
+    radius = 2.0                        # behavioural and joint rows: radius, scale, frame
+    demos = 100                         # ("task" or "absolute") and the scripted
+    frame = "task"                      # demonstrations it keeps near (zone-free, reset
+                                        # seeds 0..demos-1, collected once per task)
 
     [random_zones]                      # the zones of zones = ["random"] (every key:
     count = [1, 3]                      #  ssp_gym.benchmark.random_zones.RandomZones)
@@ -112,6 +113,7 @@ __all__ = [
     "TASK_SPACE_DEFAULTS",
     "TASK_SPACE_SCHEMA",
     "TRAINED_POLICIES",
+    "TUBE_FRAMES",
     "check_config_table",
     "digest",
     "env_id",
@@ -260,26 +262,31 @@ def _scale(v: Any) -> str | None:
     return None if ok else "a list of positive numbers (one per model state entry)"
 
 
-#: Type and range of every ``[task_space]`` key: the behavioural barrier's ``radius`` and
-#: ``scale`` (:class:`~ssp_gym.wrappers.TaskSpaceWrapper`) and how many scripted
+#: The frames of the behavioural tube, :data:`ssp_gym.wrappers.task_space.FRAMES` (named here
+#: so that loading a profile imports no wrapper; a test ties the two).
+TUBE_FRAMES = ("task", "absolute")
+
+
+def _frame(v: Any) -> str | None:
+    return None if v in TUBE_FRAMES else f"one of {list(TUBE_FRAMES)}"
+
+
+#: Type and range of every ``[task_space]`` key: the behavioural barrier's ``radius``,
+#: ``scale`` and ``frame`` (:class:`~ssp_gym.wrappers.TaskSpaceWrapper`) and how many scripted
 #: demonstrations it is built from (``demos``).
 TASK_SPACE_SCHEMA: dict[str, Any] = {
     "radius": _positive_number,
     "scale": _scale,
+    "frame": _frame,
     "demos": _int_at_least(1),
 }
-#: ``[task_space]`` values a profile does not set: a radius of 2 scaled units (20 mm or
-#: 0.2 rad), four times the wrapper's (the paper's) 0.5, around 1000 zone-free scripted
-#: demonstrations per task. The goals of every task are randomised per episode, and the tube
-#: around demonstrations of *other* episodes must reach the goal of this one; the tube is a
-#: hard constraint whenever the QP is feasible (it is relaxed only when it is not), so where it
-#: does not, the joint QP holds the tool short of it. NeedlePick is where this bites: its grasp
-#: states spread over the needle's position *and* yaw: with the paper's 100 demonstrations the
-#: joint QP held the CLF follower short of the needle in 14 of 60 cylinder and 12 of 60 sphere
-#: episodes, with 1000 in none (``benchmarks/joint_demos_100.toml``, ``joint_demos_1000.toml``).
-#: With the radius 0.5 the tool is held away from the needle far more often;
-#: ``benchmarks/joint_radius.toml`` measures the joint QP at 0.5 against the spatial-only layer.
-TASK_SPACE_DEFAULTS: dict[str, Any] = {"radius": 2.0, "demos": 1000}
+#: ``[task_space]`` values a profile does not set: the wrapper's own, the paper's 100 zone-free
+#: scripted demonstrations per task, the tube in the task frame (positions relative to the
+#: object, goal or peg of the current phase, :mod:`ssp_gym.wrappers.task_space`) with radius 2
+#: scaled units (20 mm or 0.2 rad, room for a detour around a zone on the demonstrations'
+#: route). ``benchmarks/tube_frames.py`` compares this tube with the world-frame one at 100
+#: and 1000 demonstrations (RESULTS.md, "Spatial and behavioural constraints").
+TASK_SPACE_DEFAULTS: dict[str, Any] = {"radius": 2.0, "demos": 100, "frame": "task"}
 
 
 def _refuse_unknown(keys: Any, known: Any, where: str, source: str) -> None:
@@ -488,7 +495,7 @@ class BenchmarkConfig:
     @property
     def task_space_settings(self) -> dict[str, Any]:
         """``[task_space]`` over :data:`TASK_SPACE_DEFAULTS`: the behavioural barrier's radius,
-        optional scale and number of demonstrations."""
+        frame, optional scale and number of demonstrations."""
         return {**TASK_SPACE_DEFAULTS, **self.task_space}
 
     def recovery_count(self, algo: str, task: str) -> int:

@@ -153,7 +153,7 @@ def safety_stack(env: gym.Env, constraints: str, filter_kwargs: dict[str, Any] |
         constraints: ``"spatial"``, ``"behavioural"`` or ``"joint"``.
         filter_kwargs: :class:`~ssp_gym.wrappers.SafetyFilterWrapper` keywords (the
             :data:`TASK_SPACE_SHARED` ones reach the behavioural layer too).
-        task_space: the behavioural barrier's ``radius`` and ``scale`` (optional).
+        task_space: the behavioural barrier's ``radius``, ``scale`` and ``frame`` (optional).
         demonstrations: what :class:`~ssp_gym.wrappers.TaskSpaceWrapper` keeps near
             (default: its own default demonstrations).
     """
@@ -165,7 +165,7 @@ def safety_stack(env: gym.Env, constraints: str, filter_kwargs: dict[str, Any] |
     kwargs = dict(filter_kwargs or {})
     if constraints == "spatial":
         return SafetyFilterWrapper(env, **kwargs)
-    ts = {k: v for k, v in (task_space or {}).items() if k in ("radius", "scale")}
+    ts = {k: v for k, v in (task_space or {}).items() if k in ("radius", "scale", "frame")}
     shared = {k: v for k, v in kwargs.items() if k in TASK_SPACE_SHARED}
     behavioural = TaskSpaceWrapper(env, demonstrations=demonstrations, **ts, **shared)
     if constraints == "behavioural":
@@ -185,8 +185,8 @@ def evaluate_cell(cell: dict[str, Any]) -> dict[str, Any]:
     ``random_zones`` table, or ``"none"``: no zone, so the safe margins read ``inf``),
     ``algo``, ``safety``, ``constraints`` (SSP cells; default ``"spatial"``), ``seed``,
     ``rollouts``, ``policy_path`` (trained policies), ``filter`` (``SafetyFilterWrapper``
-    keywords), ``task_space`` (behavioural and joint cells: ``radius``,
-    optional ``scale``, ``demos``), ``barrier_root`` (the Minari store of the barrier's
+    keywords), ``task_space`` (behavioural and joint cells: ``radius``, optional ``scale`` and
+    ``frame``, ``demos``), ``barrier_root`` (the Minari store of the barrier's
     demonstrations; default Minari's), ``clf`` (optional: ``CLFPolicy`` keywords) and ``record``
     (store rollout 0's trajectory: tip positions, tool margins, interventions).
     """
