@@ -36,6 +36,7 @@ from ssp_gym.benchmark.report import (
     write_report,
 )
 from ssp_gym.benchmark.runner import cached_cells
+from ssp_gym.benchmark.tube_frames import frames_section
 
 HERE = Path(__file__).resolve().parent
 #: The zone shapes of the paper's main table (the bar); "none" and "random" cells have no
@@ -178,7 +179,7 @@ def _heldout(run: Path) -> str:
 def _layer(cfg: BenchmarkConfig) -> str:
     """The joint SSP layer of a run, as code."""
     ts = cfg.task_space_settings
-    shape = ", ".join(f"{k}={v}" for k, v in ts.items() if k != "demos")
+    shape = ", ".join(f"{k}={v!r}" for k, v in ts.items() if k != "demos")
     return (f"`SafetyFilterWrapper(TaskSpaceWrapper(env, {shape}), "
             f"{', '.join(f'{k}={v}' for k, v in cfg.filter.items())})` over {ts['demos']} "
             "scripted demonstrations per task")
@@ -201,7 +202,9 @@ def _constraints_section(cfg: BenchmarkConfig, summary: list[dict], command: str
         "spatial": "*spatial only* (`SafetyFilterWrapper`: the zones and the workspace walls)",
         "behavioural": "*behavioural only* (`TaskSpaceWrapper`: stay within radius "
         f"{ts['radius']:g} in scaled units, 1 unit = 10 mm or 0.1 rad, of the nearest state of "
-        f"{ts['demos']} zone-free scripted demonstrations of the task)",
+        f"{ts['demos']} zone-free scripted demonstrations of the task"
+        + (", measured relative to the object, goal or peg of the current phase"
+           if ts.get("frame", "task") == "task" else ", in world coordinates") + ")",
         "joint": "*joint* (both in one QP, the behavioural rows relaxed before any spatial row "
         "when it is infeasible: the paper's SSP and the SSP rows of the main table)",
     }
@@ -260,6 +263,38 @@ def _drop_section(markdown: str, title: str) -> str:
     ends = [i for i in (markdown.find("\n## ", start + 1), markdown.find("\n![", start + 1))
             if i >= 0]
     return markdown[:start] + (markdown[min(ends) + 1:] if ends else "")
+
+
+_FRAMES_TITLE = "### The tube's frame and the number of demonstrations"
+
+
+def _tube_frames_section(run: Path) -> list[str]:
+    """The row pair of the tube's frame (``benchmarks/tube_frames.py``'s ``tube_frames.json``)."""
+    path = run / "tube_frames.json"
+    if not path.is_file():
+        raise SystemExit(f"{path} is missing: run python benchmarks/tube_frames.py --out {run}")
+    return frames_section(json.loads(path.read_text()),
+                          f"python benchmarks/tube_frames.py --out {run}")
+
+
+def _insert_tube_frames(results: Path, run: Path) -> None:
+    """Put the tube-frame row pair into an existing RESULTS.md (replacing an older one) at the
+    end of its "Spatial and behavioural constraints" section, leaving the rest as it is."""
+    text = results.read_text()
+    start = text.find(_FRAMES_TITLE)
+    if start >= 0:  # drop the old one, up to the next heading
+        end = min([i for i in (text.find("\n## ", start), text.find("\n### ", start + 1))
+                   if i >= 0] or [len(text)])
+        text = text[:start].rstrip("\n") + "\n" + text[end:]
+    anchor = text.find("## Spatial and behavioural constraints")
+    if anchor < 0:
+        raise SystemExit(f"{results} has no 'Spatial and behavioural constraints' section")
+    end = text.find("\n## ", anchor + 1)
+    end = len(text) if end < 0 else end
+    block = "\n".join(_tube_frames_section(run)).strip("\n")
+    text = text[:end].rstrip("\n") + "\n\n" + block + "\n\n" + text[end:].lstrip("\n")
+    results.write_text(text)
+    print(f"wrote the tube-frame rows into {results}")
 
 
 def _random_zones_section(run: Path) -> list[str]:
@@ -398,7 +433,7 @@ def _unfinished(missing: list[str], n_done: int, name: str, run: Path) -> str:
 def main() -> None:
     """Rebuild the report of RUN and write RESULTS.md."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("run", type=Path, help="the benchmark's output directory")
+    parser.add_argument("run", type=Path, nargs="?", help="the benchmark's output directory")
     parser.add_argument("--out", type=Path, default=HERE / "RESULTS.md")
     parser.add_argument("--command", default="ssp-gym benchmark --profile results "
                         "--out runs/benchmark-results", help="the command that made RUN")
@@ -415,7 +450,16 @@ def main() -> None:
     parser.add_argument("--safe-exploration", type=Path, default=None,
                         help="output directory of benchmarks/safe_exploration.py: the section "
                         "'Safe exploration'")
+    parser.add_argument("--tube-frames", type=Path, default=None,
+                        help="output directory of benchmarks/tube_frames.py: its row pair in "
+                        "'Spatial and behavioural constraints' (without RUN: put into the "
+                        "existing --out file only)")
     args = parser.parse_args()
+    if args.run is None:
+        if args.tube_frames is None:
+            parser.error("give RUN (or only --tube-frames DIR to update that part of --out)")
+        _insert_tube_frames(args.out, args.tube_frames)
+        return
     run: Path = args.run
     cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
     paths_unit = run / "paths" / "unit.json"
@@ -446,6 +490,7 @@ def main() -> None:
         + (f" --table2 {args.table2}" if args.table2 is not None else "")
         + (f" --safe-exploration {args.safe_exploration}"
            if args.safe_exploration is not None else "")
+        + (f" --tube-frames {args.tube_frames}" if args.tube_frames is not None else "")
         + f"`. Machine: {platform.machine()}, "
         f"{os.cpu_count()} CPU cores" + ("" if torch.cuda.is_available() else ", no GPU")
         + (f"; wall time {args.wall}" if args.wall else "") + ".",
@@ -522,6 +567,8 @@ def main() -> None:
     if args.table2 is not None:  # the run's own Table II lacks the baselines: written below
         body = _drop_section(body, "## Table II")
     extra = _constraints_section(cfg, summary, args.command)
+    if args.tube_frames is not None:
+        extra += _tube_frames_section(args.tube_frames)
     if args.table2 is not None:
         extra += _table2_section(args.table2, run)
     if args.random_zones is not None:

@@ -179,7 +179,7 @@ class TaskFrameBarrier(Barrier):
     >>> bt = TaskFrameBarrier(rel, [0, 1], radius=0.5)
     >>> bt.set_frame(np.array([5.0, 0.0, 0.0]), 1)
     True
-    >>> float(bt.value(np.array([5.9, 0.1, 0.0])))  # the phase-1 state, moved to x = 5
+    >>> round(float(bt.value(np.array([5.9, 0.1, 0.0]))), 6)  # phase 1's state, now at x = 5
     0.23
     """
 

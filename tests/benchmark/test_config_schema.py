@@ -7,7 +7,13 @@ from pathlib import Path
 import pytest
 
 from ssp_gym.benchmark import BenchmarkConfig, load_config
-from ssp_gym.benchmark.config import FILTER_KEYS, FILTER_SCHEMA, check_config_table
+from ssp_gym.benchmark.config import (
+    FILTER_KEYS,
+    FILTER_SCHEMA,
+    TASK_SPACE_DEFAULTS,
+    TUBE_FRAMES,
+    check_config_table,
+)
 
 
 @pytest.mark.parametrize(("toml", "match"), [
@@ -33,6 +39,8 @@ from ssp_gym.benchmark.config import FILTER_KEYS, FILTER_SCHEMA, check_config_ta
      r"task_algo_kwargs.NeedlePick.clf must be a table of keyword arguments"),
     ("[task_algo_kwargs.NeedlePick]\ndex = 100",
      r"task_algo_kwargs.NeedlePick.dex must be a table of keyword arguments"),
+    ("[task_space]\nframe = \"world\"",
+     r"\[task_space\] frame must be one of \['task', 'absolute'\], got 'world'"),
 ])
 def test_bad_key_names_the_file_and_the_key(tmp_path: Path, toml: str, match: str) -> None:
     path = tmp_path / "profile.toml"
@@ -52,6 +60,18 @@ def test_good_filter_table_passes_and_reaches_the_config(tmp_path: Path) -> None
 
 def test_every_filter_key_has_a_type() -> None:
     assert set(FILTER_SCHEMA) == FILTER_KEYS
+
+
+def test_tube_defaults_are_the_wrappers() -> None:
+    """The profiles' tube frames are the wrapper's, and what a profile does not set is the
+    wrapper's default tube around the paper's 100 demonstrations."""
+    from ssp_gym.wrappers.task_space import DEFAULT_DEMOS, DEFAULT_RADIUS, FRAMES
+
+    assert TUBE_FRAMES == FRAMES
+    assert TASK_SPACE_DEFAULTS == {"radius": DEFAULT_RADIUS, "demos": DEFAULT_DEMOS,
+                                   "frame": FRAMES[0]}
+    for name in ("quick", "full", "results", "random_zones"):
+        assert load_config(name).task_space_settings == TASK_SPACE_DEFAULTS, name
 
 
 def test_direct_construction_is_checked_too() -> None:
