@@ -13,8 +13,10 @@ phase)`` for a goal-dict observation (or a batch of them):
 
 * ``anchor``: ``(..., 6)`` a pose ``[x, y, z, roll, pitch, yaw]`` in the layout of the tool pose
   (``observation[0:6]``); the tube reads ``tool pose - anchor``. An entry of ``0`` measures that
-  coordinate absolutely (the tool's roll and pitch, which the env holds at zero, and the yaw
-  where the phase has no orientation of its own);
+  coordinate absolutely (the tool's roll and pitch, which the env holds at zero; the yaw where
+  the expert holds it at zero); the tool's own value leaves it unmeasured (the relative
+  coordinate is then zero for the tool and for every demonstration: the yaw while an object is
+  carried to a goal point, which has no orientation);
 * ``phase``: ``(...)`` integers indexing the task's ``behaviour_phases`` (their names).
 
 Both are functions of the observation alone (``observation`` and ``desired_goal``, nothing the

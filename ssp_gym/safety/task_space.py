@@ -221,6 +221,7 @@ class TaskFrameBarrier(Barrier):
         self.radius = self.tubes[first].radius
         self.scale = self.tubes[first].scale
         self.anchor = np.zeros(k)
+        self._anchor_values = self.anchor.tolist()
         self.phase = first
         self._tube = self.tubes[first]
 
@@ -233,18 +234,21 @@ class TaskFrameBarrier(Barrier):
                 reached (there is no tube to keep the state in).
         """
         a = np.asarray(anchor, dtype=float)
-        if a.shape != self.anchor.shape or not math.isfinite(float(a.sum())):
+        values = a.tolist() if a.shape == self.anchor.shape else None
+        # (a finite sum has no NaN or inf; lists compare faster than small arrays: every step)
+        if values is None or not math.isfinite(sum(values)):
             raise ValueError(f"anchor must be finite with shape {self.anchor.shape}, got {a!r}")
         p = int(phase)
+        if p == self.phase and values == self._anchor_values:
+            return False
         tube = self.tubes.get(p)
         if tube is None:
             name = self.phase_names[p] if 0 <= p < len(self.phase_names) else str(p)
             raise ValueError(
                 f"no demonstration state is in phase {p} ({name!r}); phases with states: "
                 f"{[self.phase_names[q] for q in sorted(self.tubes)]}")
-        if p == self.phase and np.array_equal(a, self.anchor):
-            return False
         self.anchor = a.copy()
+        self._anchor_values = values
         self.phase = p
         self._tube = tube
         return True

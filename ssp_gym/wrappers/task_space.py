@@ -208,7 +208,10 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
     # ------------------------------------------------------------------ the frame per step
     def observe(self, obs: Any) -> None:
         """Read the task's anchor and phase from ``obs`` (``frame="task"``; the internal reader
-        calls this for every observation before any layer above sees it)."""
+        calls this for every observation before any layer above sees it). With
+        ``frame="absolute"`` there is no frame to read: nothing happens."""
+        if self._frame_source is None:
+            return
         anchor, phase = self._frame_source.behaviour_frame(obs)
         barrier = self._barrier
         if not isinstance(barrier, TaskFrameBarrier):
