@@ -40,31 +40,34 @@ def tube_of(env: gym.Env):
     return next(b for b in env.get_wrapper_attr("safety_filter").barriers if b.behavioural)
 
 
-def expert_episode(env: gym.Env, seed: int) -> tuple[bool, bool, list[float]]:
-    """Success, any collision, and the tube's value after every step."""
+def expert_episode(env: gym.Env, seed: int) -> tuple[bool, bool, list[float], np.ndarray]:
+    """Success, any collision, the tube's value after every step and the tool poses."""
     obs, _ = env.reset(seed=seed)
     hit = False
-    values = []
+    values, poses = [], []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for _ in range(100):
             obs, _, _, _, info = env.step(env.unwrapped.oracle_action(obs))
             hit |= info["collision"]
             values.append(float(info["safety"]["barrier_values"][-1]))
-    return bool(info["is_success"]), hit, values
+            poses.append(obs["observation"][:6].astype(np.float64))
+    return bool(info["is_success"]), hit, values, np.array(poses)
 
 
 def test_task_frame_covers_a_new_goal_where_the_absolute_tube_does_not(few_demos):
     """Three demonstrations, new needle poses and goals: in the task frame the scripted expert
     under the joint QP grasps and delivers, inside the tube at the goal; the same three
-    demonstrations in world coordinates hold it short (the goal is outside their tube)."""
+    demonstrations in world coordinates leave poses of that route outside their tube, and the
+    joint QP holds the expert short of the goal."""
     for seed in NEW:
-        ok, hit, values = expert_episode(joint(few_demos, "task"), seed)
+        ok, hit, values, route = expert_episode(joint(few_demos, "task"), seed)
         assert ok and not hit, seed
         assert min(values[-10:]) >= 0.0  # holding the needle at the goal: inside the tube
-        ok_abs, hit_abs, values_abs = expert_episode(joint(few_demos, "absolute"), seed)
+        absolute = joint(few_demos, "absolute")
+        ok_abs, hit_abs, _, _ = expert_episode(absolute, seed)
         assert not ok_abs and not hit_abs, seed
-        assert values_abs[-1] < 0.0  # where it was held: outside the tube
+        assert tube_of(absolute).value(route).min() < 0.0  # the route leaves the world tube
 
 
 def test_both_stacking_orders_apply_the_same_actions(few_demos):
