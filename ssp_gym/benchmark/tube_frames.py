@@ -101,18 +101,19 @@ def frames_section(data: dict[str, Any], command: str) -> list[str]:
             lines.append(f"| {names[frame]} | {method} | " + " | ".join(
                 _outcome(rows[(frame, d, algo)]) for d in DEMOS) + " |")
     cells = {(c["frame"], c["demos"], c["algo"], c["task"], c["zone"]): c for c in data["cells"]}
-    short = [c for c in data["cells"] if c["frame"] == "absolute" and (
-        cells[("task", c["demos"], c["algo"], c["task"], c["zone"])]["success_no_violation"]
-        - c["success_no_violation"] > SHORTFALL)]
-    worse = [c for c in data["cells"] if c["frame"] == "task" and (
-        cells[("absolute", c["demos"], c["algo"], c["task"], c["zone"])]["success_no_violation"]
-        - c["success_no_violation"] > SHORTFALL)]
+    def behind(c: dict[str, Any], other: str) -> bool:
+        mate = cells[(other, c["demos"], c["algo"], c["task"], c["zone"])]
+        # (a tolerance of rounding: one episode of 20 is exactly SHORTFALL)
+        return mate["success_no_violation"] - c["success_no_violation"] > SHORTFALL + 1e-9
+
+    short = [c for c in data["cells"] if c["frame"] == "absolute" and behind(c, "task")]
+    worse = [c for c in data["cells"] if c["frame"] == "task" and behind(c, "absolute")]
     hits = sum(c["collision"] > 0 for c in data["cells"])
     text = (f"What it shows: cells with a collision: {hits} of {len(data['cells'])}. ")
     if short:
-        text += ("Where the world-frame tube holds a policy short of this episode's goal (more "
-                 f"than {SHORTFALL:g} below the task frame's success without violation at the "
-                 "same number of demonstrations): " + ", ".join(
+        text += ("Cells where the world-frame tube does worse than the task frame at the same "
+                 f"number of demonstrations (by more than {SHORTFALL:g} in success without "
+                 "violation): " + ", ".join(
                      f"{c['method']} {c['task']} {c['zone']} {c['demos']} demonstrations "
                      f"{c['success_no_violation']:.2f} (task frame "
                      f"{cells[('task', c['demos'], c['algo'], c['task'], c['zone'])]['success_no_violation']:.2f})"  # noqa: E501
@@ -127,4 +128,6 @@ def frames_section(data: dict[str, Any], command: str) -> list[str]:
                      f"{c['success_no_violation']:.2f}" for c in worse) + ".")
     else:
         text += f"The task frame is never worse than the world frame by more than {SHORTFALL:g}."
+    text += (" (The tables above this one come from the run named at the top of this file, with "
+             "the tube it names.)")
     return lines + ["", text, ""]
