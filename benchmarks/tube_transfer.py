@@ -14,6 +14,13 @@ step and no collision at any physics substep) and collisions.
 ``--frame`` and ``--demos`` change only those two arguments of ``TaskSpaceWrapper`` (``--demos``
 N uses the first N scripted demonstrations, reset seeds ``0 .. N - 1``, collected into
 Minari's store once).
+
+    python benchmarks/tube_transfer.py --timing      # the task frame's cost per step
+
+``--timing`` instead steps the joint stack with the tube in the task frame and in the world
+frame alternately (NeedlePick, sphere, the expert, ``--seeds`` episodes of 100 steps each) and
+prints min / median milliseconds per step of each, and the microseconds per call of reading the
+frame from an observation (``TaskSpaceWrapper.observe``).
 """
 
 from __future__ import annotations
@@ -69,6 +76,28 @@ def run_cell(env: gym.Env, seeds: range) -> dict[str, Any]:
             "relaxed_steps": relaxed / max(steps, 1), "failed_seeds": failed}
 
 
+def timing(episodes: int, first_seed: int) -> None:
+    """The task frame's cost per step, side by side with the world frame (module docstring)."""
+    import timeit
+
+    stacks = {frame: make_stack("NeedlePick", "sphere", ORDERS[0], {"frame": frame})
+              for frame in ("task", "absolute")}
+    per_step: dict[str, list[float]] = {frame: [] for frame in stacks}
+    for k in range(episodes):
+        for frame, env in stacks.items():
+            obs, _ = env.reset(seed=first_seed + k)
+            t0 = time.perf_counter()
+            for _ in range(100):
+                obs, *_ = env.step(env.unwrapped.oracle_action(obs))
+            per_step[frame].append((time.perf_counter() - t0) * 10.0)  # ms per step
+    for frame, ms in per_step.items():
+        print(f"{frame:8s} ms per step: min {min(ms):.3f}  median {np.median(ms):.3f}")
+    layer = stacks["task"].env
+    n = 20_000
+    best = min(timeit.repeat(lambda: layer.observe(obs), number=n, repeat=5)) / n
+    print(f"observe: {best * 1e6:.1f} us per call")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, default=20, help="episodes per cell")
@@ -80,7 +109,12 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=list(TASKS))
     parser.add_argument("--shapes", nargs="+", default=list(SHAPES))
     parser.add_argument("--json", default=None, help="also write the cells here")
+    parser.add_argument("--timing", action="store_true",
+                        help="time the task frame against the world frame instead")
     args = parser.parse_args()
+    if args.timing:
+        timing(args.seeds, args.first_seed)
+        return
     tube: dict[str, Any] = {}
     if args.frame is not None:
         tube["frame"] = args.frame
