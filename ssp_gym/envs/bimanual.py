@@ -158,6 +158,9 @@ class BimanualPSMEnv(PSMEnv):
     has_grasp: ClassVar[bool] = True
     #: The held flags ``(psm1, psm2)`` the desired goal asks for.
     desired_holders: ClassVar[tuple[float, float]] = (0.0, 0.0)
+    #: No behaviour frame (yet) for two arms: the behavioural tube in a task frame measures one
+    #: tool pose (:meth:`behaviour_frame`).
+    behaviour_phases: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, instrument_clearance: float = INSTRUMENT_CLEARANCE, **kwargs: Any) -> None:
         self.instrument_clearance = check_real(
@@ -182,6 +185,17 @@ class BimanualPSMEnv(PSMEnv):
         self.start_yaws = (0.0, 0.0)
         self._carrier: int | None = None
         self._report: dict[str, Any] | None = None
+
+    def behaviour_frame(self, obs: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """Not defined for two arms (:attr:`behaviour_phases` is empty): the behavioural
+        tube's task frame measures one tool pose from one anchor.
+
+        Raises:
+            NotImplementedError: always.
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} has no behaviour frame (two arms): the behavioural tube in "
+            "a task frame measures one tool pose")
 
     # ------------------------------------------------------------------ task hooks
     def _arm_tool_poses(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:

@@ -37,6 +37,7 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from ssp_gym.safety import Barrier, BehaviourFrameEnv, TaskFrameBarrier, TaskSpaceBarrier
+from ssp_gym.validation import check_choice
 from ssp_gym.wrappers.layer import SafetyLayer, env_id_of
 from ssp_gym.wrappers.plant import Plant, StateFn
 
@@ -170,8 +171,7 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
         allow_model_mismatch: bool = False,
         frame: str = "task",
     ) -> None:
-        if frame not in FRAMES:
-            raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+        frame = check_choice("frame", frame, FRAMES)
         RecordConstructorArgs.__init__(
             self, demonstrations=demonstrations if isinstance(demonstrations, str) else None,
             radius=radius, gamma=gamma, robust=robust, sampled_data=sampled_data,
@@ -181,11 +181,11 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
         source = None
         if frame == "task":
             source = env.unwrapped
-            if not isinstance(source, BehaviourFrameEnv):
+            if not isinstance(source, BehaviourFrameEnv) or not source.behaviour_phases:
                 raise ValueError(
                     f"frame='task' needs an env that says what its task is about per "
                     f"observation: {type(source).__name__} has no behaviour_frame(obs) / "
-                    "behaviour_phases (ssp_gym.safety.BehaviourFrameEnv); use "
+                    "behaviour_phases, or no phases (ssp_gym.safety.BehaviourFrameEnv); use "
                     "frame='absolute'")
             env = _FrameReader(env, self)
         SafetyLayer.__init__(

@@ -119,6 +119,8 @@ def test_absolute_frame_is_the_plain_tube(few_demos):
 def test_bad_frames_and_demonstrations_raise(few_demos):
     with pytest.raises(ValueError, match="frame must be one of"):
         TaskSpaceWrapper(gym.make(PICK), frame="world")
+    with pytest.raises(ValueError, match="no phases"):  # two arms: no behaviour frame
+        TaskSpaceWrapper(gym.make("SSP/NeedleRegrasp-v0"))
     point = gym.make("CartPole-v1")
     with pytest.raises(ValueError, match="behaviour_frame"):
         TaskSpaceWrapper(point, demonstrations=np.zeros((3, 4)), dynamics=SingleIntegrator(4),
