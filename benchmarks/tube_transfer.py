@@ -1,8 +1,8 @@
 """Does the behavioural tube let the scripted expert finish on goals no demonstration had?
 
 ``TaskSpaceWrapper`` stacked with ``SafetyFilterWrapper`` in both orders, every argument at its
-default (the task frame, the paper's 100 scripted demonstrations and radius 0.5, the shipped
-models), the scripted expert ``env.unwrapped.oracle_action(obs)`` as the nominal policy, on
+default (the task frame, the paper's 100 scripted demonstrations, radius 2 scaled units, the
+shipped models), the scripted expert ``env.unwrapped.oracle_action(obs)`` as the nominal policy, on
 fresh reset seeds (``--first-seed`` on; the default demonstrations use seeds 0 to 99), for every
 task and default zone shape. Per task, shape and order: safe successes (success at the last
 step and no collision at any physics substep) and collisions.
