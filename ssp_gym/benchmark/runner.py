@@ -46,7 +46,6 @@ the rollouts anywhere. Each training's ``unit.json`` and each cell file records 
 
 from __future__ import annotations
 
-import hashlib
 import heapq
 import itertools
 import json
@@ -595,9 +594,12 @@ def _grid(cfg: BenchmarkConfig, out: Path, units: dict[tuple[str, str, int], dic
 
 
 def _shipped_policy(algo: str, task: str) -> tuple[str, str]:
-    """Path and content digest of the shipped policy ``algo`` for ``task`` (a profile's
-    ``pretrained`` entry); the digest enters the cell's cache key, so regenerated files are
-    evaluated again. ``ValueError`` naming the shipped pairs when there is none."""
+    """Path and model digest of the shipped policy ``algo`` for ``task`` (a profile's
+    ``pretrained`` entry; :func:`~ssp_gym.policies.base.policy_model_digest`); the digest
+    enters the cell's cache key, so a retrained policy is evaluated again and a file only
+    rewritten in a newer format is not. ``ValueError`` naming the shipped pairs when there is
+    none."""
+    from ssp_gym.policies.base import policy_model_digest
     from ssp_gym.policies.pretrained import available_pretrained, pretrained_file
 
     path = pretrained_file(algo, task)
@@ -609,7 +611,7 @@ def _shipped_policy(algo: str, task: str) -> tuple[str, str]:
             f"{algo} --tasks {task.split('/')[-1].removesuffix('-v0')}` or run the benchmark "
             "with --train"
         )
-    return str(path), hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    return str(path), policy_model_digest(path)
 
 
 def cached_cells(cfg: BenchmarkConfig,

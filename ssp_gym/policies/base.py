@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from ssp_gym.checkpoint_shapes import check_shapes_first
-from ssp_gym.file_identity import check_checksum, identity, with_checksum
+from ssp_gym.file_identity import check_checksum, content_digest, identity, with_checksum
 from ssp_gym.outputs import atomic_write, check_output_file
 
 __all__ = [
@@ -48,6 +48,7 @@ __all__ = [
     "Policy",
     "batch_obs",
     "compact_policy_file",
+    "policy_model_digest",
     "flat_state",
     "goal_relative_state",
     "read_policy_file",
@@ -273,6 +274,21 @@ def _read_payload(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     if not isinstance(tensors, dict):
         raise ValueError(f"{path}: corrupted tensor table")
     return meta, tensors
+
+
+#: Header entries that are the file's bookkeeping, not what the policy does.
+_BOOKKEEPING = ("format", "version", "identity", "checksum")
+
+
+def policy_model_digest(path: str | os.PathLike[str]) -> str:
+    """sha256 (first 16 hex digits) of what a policy file makes the policy do: its tensors and
+    every header entry but the file's bookkeeping (format, version, identity, checksum), hashed
+    as :func:`~ssp_gym.file_identity.content_digest` does. A file rewritten in a newer format
+    with the same weights (``ssp-gym upgrade-files``) keeps its digest; the benchmark keys its
+    cached cells by it."""
+    meta, tensors = _read_payload(Path(path))
+    model = {k: v for k, v in meta.items() if k not in _BOOKKEEPING}
+    return content_digest(model, tensors)[:16]
 
 
 def read_policy_file(
