@@ -29,7 +29,7 @@ _EXPORTS: dict[str, str] = {
     "spatial_barriers": "ssp_gym.wrappers.zones",
     "FilterCore": "ssp_gym.wrappers.core",
     "FilterOptions": "ssp_gym.wrappers.options",
-    "TaskSpec": "ssp_gym.wrappers.task_space",
+    "TaskSpec": "ssp_gym.wrappers.task_spec",
     "SafetyFilterWrapper": "ssp_gym.wrappers.layer",
     "SafetyLayer": "ssp_gym.wrappers.layer",
     "TaskSpaceWrapper": "ssp_gym.wrappers.task_space",

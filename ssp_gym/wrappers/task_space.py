@@ -1,149 +1,118 @@
 """The behavioural barrier as a safety layer: keep the agent near the demonstrations.
 
 :class:`TaskSpaceWrapper` is a :class:`~ssp_gym.wrappers.layer.SafetyLayer` (see
-:mod:`ssp_gym.wrappers.layer` for how layers stack into one joint QP) whose barrier is
-:class:`~ssp_gym.safety.TaskSpaceBarrier` over the demonstration states. What the barrier is
-made of (demonstrations, radius, scale) is a :class:`TaskSpec`, so the vector filter
-(:class:`~ssp_gym.wrappers.VectorSafetyFilter`, ``task_space=``) builds the same row.
+:mod:`ssp_gym.wrappers.layer` for how layers stack into one joint QP) whose barrier is the
+paper's tube ``b_T = d^2 - ||W (s - s_min)||^2`` around the demonstration states, in one of two
+frames (``frame=``; what the tube is made of is a :class:`~ssp_gym.wrappers.task_spec.TaskSpec`,
+so the vector filter, :class:`~ssp_gym.wrappers.VectorSafetyFilter` with ``task_space=``, builds
+the same row):
+
+* ``"task"`` (default): :class:`~ssp_gym.safety.TaskFrameBarrier`. Each demonstration state is
+  stored relative to its own episode's *anchor*, per *phase*, both read from its observation
+  with the env's ``behaviour_frame(obs)`` (:class:`ssp_gym.safety.BehaviourFrameEnv`; for the
+  SSP tasks see :mod:`ssp_gym.envs.behaviour`): NeedleReach measures the tool from the goal;
+  NeedlePick and GauzeRetrieve from the object (position and folded yaw) until it is held, then
+  from the goal; PegTransfer from the block's grasp point until it is held, then from the
+  block's place on the target peg. At every step the wrapper reads this episode's anchor and
+  phase from the observation and the tube compares ``s - anchor`` with that phase's stored
+  states, so demonstrations of other episodes cover this episode's object and goal. ``s`` is
+  the model state (the tool pose) and the anchor a constant between observations, so the CBF
+  rows (value and gradient wrt the tool pose) are exact within a step. A phase change switches
+  the tube to the new phase's states at the step its observation shows it; a jump of ``b_T``
+  below zero is then what any start outside the tube is: the behavioural row asks for a return
+  at rate ``gamma`` and is relaxed (before any spatial row) when the QP cannot meet it.
+* ``"absolute"``: :class:`~ssp_gym.safety.TaskSpaceBarrier` over the demonstration states in
+  world coordinates (a demonstration then only covers goals near its own).
+
+The wrapper reads each observation before any layer above it (an internal pass-through wrapper
+just inside it), so in a stack the leader's QP and its post-step check always see the frame of
+the observation they filter from.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
-from ssp_gym.safety import Barrier, TaskSpaceBarrier
-from ssp_gym.validation import check_real, describe
+from ssp_gym.safety import Barrier, BehaviourFrameEnv, TaskFrameBarrier
 from ssp_gym.wrappers.layer import SafetyLayer, env_id_of
 from ssp_gym.wrappers.options import SPATIAL_OPTIONS, FilterOptions
-from ssp_gym.wrappers.plant import Plant, StateFn
+from ssp_gym.wrappers.plant import Plant
+from ssp_gym.wrappers.task_spec import (
+    ANGLE_SCALE,
+    DEFAULT_DEMOS,
+    DEFAULT_RADIUS,
+    FRAMES,
+    POSITION_SCALE,
+    TaskSpec,
+    check_frame_source,
+    default_demonstrations,
+)
 
-__all__ = ["DEFAULT_DEMOS", "TaskSpaceWrapper", "TaskSpec", "default_demonstrations"]
-
-#: Scripted demonstrations collected for the default behavioural barrier.
-DEFAULT_DEMOS = 20
-#: The default ``W`` on the 6-D pose: 1/(0.01 m) on positions, 1/(0.1 rad) on angles.
-POSITION_SCALE, ANGLE_SCALE = 100.0, 10.0
-
-
-def default_demonstrations(env_id: str | None) -> str:
-    """The Minari dataset id of ``env_id``'s scripted demonstrations (zone-free, as the paper's
-    base policies are), collected with :data:`DEFAULT_DEMOS` episodes if it does not exist."""
-    if env_id is None:
-        raise ValueError("TaskSpaceWrapper needs demonstrations=... for an env without a "
-                         "registered id (no scripted demonstrations to collect)")
-    from ssp_gym.data import collect_demonstrations, default_dataset_id  # data loads minari
-    from ssp_gym.data.minari_io import dataset_exists
-
-    dataset_id = default_dataset_id(env_id)
-    if not dataset_exists(dataset_id):
-        collect_demonstrations(env_id, DEFAULT_DEMOS, dataset_id=dataset_id, exist_ok=True)
-    return dataset_id
+__all__ = ["ANGLE_SCALE", "DEFAULT_DEMOS", "DEFAULT_RADIUS", "FRAMES", "POSITION_SCALE",
+           "TaskSpaceWrapper", "TaskSpec", "default_demonstrations"]
 
 
-@dataclass(frozen=True, eq=False)
-class TaskSpec:
-    """What the behavioural barrier ``b_T(s) = d^2 - ||W (s - s_min)||^2`` is built from.
+class _FrameReader(gym.Wrapper):
+    """Passes everything through and hands each observation to its :class:`TaskSpaceWrapper`
+    first (so the tube's frame is current before any layer above evaluates it). Invisible in
+    the env's spec: the :class:`TaskSpaceWrapper` that made it records the arguments."""
 
-    Attributes:
-        demonstrations: demonstration states ``(M, n)`` in the model's state coordinates, or
-            anything with an ``observations`` array per episode (a list of
-            :class:`ssp_gym.data.Episode` s), or a Minari dataset id; states are read with
-            the model's ``state_fn``. Default (``None``): the task's scripted demonstrations,
-            the dataset :func:`ssp_gym.data.default_dataset_id` of the env's id (collected once
-            with :data:`DEFAULT_DEMOS` episodes when it is not in Minari's store, then reused).
-        radius: ``d`` in scaled units (the paper: 0.5).
-        scale: ``W`` per state dimension (or a matrix). Default: 1/(0.01 m) for positions and
-            1/(0.1 rad) for angles on the 6-D pose, so ``d = 0.5`` means about 5 mm or
-            0.05 rad.
-    """
+    def __init__(self, env: gym.Env, owner: TaskSpaceWrapper) -> None:
+        super().__init__(env)
+        self._owner = owner
 
-    demonstrations: Any = None
-    radius: float = 0.5
-    scale: np.ndarray | None = field(default=None)
+    @property
+    def spec(self) -> Any:
+        return self.env.spec
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "radius", check_real("radius", self.radius, low=0.0,
-                                                      low_open=True))
-        if self.scale is not None:
-            w = np.asarray(self.scale, dtype=np.float64)
-            if w.ndim not in (1, 2) or not np.all(np.isfinite(w)):
-                raise ValueError(f"scale must be a finite vector or matrix, got {self.scale!r}")
-            object.__setattr__(self, "scale", w)
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._owner.observe(obs)
+        return obs, info
 
-    @classmethod
-    def of(cls, value: TaskSpec | Mapping[str, Any] | bool) -> TaskSpec:
-        """A spec from a spec, a dict of its fields, or ``True`` (the defaults)."""
-        if isinstance(value, TaskSpec):
-            return value
-        if value is True:
-            return cls()
-        if isinstance(value, Mapping):
-            unknown = set(value) - {"demonstrations", "radius", "scale"}
-            if unknown:
-                raise TypeError(f"task_space has no fields {sorted(unknown)}; it takes "
-                                "demonstrations, radius and scale")
-            return cls(**value)
-        raise TypeError("task_space must be a TaskSpec, a dict of its fields or True, got "
-                        f"{describe(value)}")
-
-    def barrier(self, plant: Plant, env_id: str | None) -> TaskSpaceBarrier:
-        """The barrier over the demonstrations, on ``plant``'s state."""
-        states = self._demo_states(plant.state_fn, env_id)
-        n = plant.n_state
-        if states.shape[1] != n:
-            raise ValueError(
-                f"demonstration states have {states.shape[1]} entries but the model state has {n}"
-            )
-        scale = self.scale
-        if scale is None:
-            scale = np.where(np.arange(n) < 3, POSITION_SCALE, ANGLE_SCALE)
-        return TaskSpaceBarrier(states, self.radius, scale=scale, state_indices=tuple(range(n)))
-
-    def _demo_states(self, state_fn: StateFn, env_id: str | None) -> np.ndarray:
-        demos = self.demonstrations
-        if demos is None:
-            demos = default_demonstrations(env_id)
-        if isinstance(demos, str):
-            from ssp_gym.data import load_episodes  # data loads minari
-
-            demos = load_episodes(demos)
-        if isinstance(demos, np.ndarray):
-            states = np.asarray(demos, dtype=np.float64)
-        else:
-            chunks = []
-            for ep in demos:
-                obs = getattr(ep, "observations", ep)
-                chunks.append(np.asarray(state_fn(obs), dtype=np.float64))
-            if not chunks:
-                raise ValueError("demonstrations is empty: give at least one episode or state")
-            states = np.concatenate(chunks, axis=0)
-        if states.ndim != 2 or states.shape[0] == 0:
-            raise ValueError(f"demonstration states must be (M, n) with M >= 1, got {states.shape}")
-        return states
+    def step(self, action: Any):
+        out = self.env.step(action)
+        self._owner.observe(out[0])
+        return out
 
 
 class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
     """Keep the agent near the demonstration states (the behavioural barrier).
 
-    ``b_T(s) = d^2 - ||W (s - s_min)||^2`` with ``s_min`` the nearest demonstration state (see
-    :class:`~ssp_gym.safety.TaskSpaceBarrier`). Alone it filters with this barrier only; stacked
-    with :class:`SafetyFilterWrapper` (either order) both are solved in one QP, the behavioural
-    rows relaxed before any spatial row when the QP is infeasible.
+    ``b_T(s) = d^2 - ||W (s - s_min)||^2`` with ``s_min`` the nearest demonstration state, by
+    default in the task's frame (module docstring: positions relative to the object, goal or peg
+    of the current phase, phase by phase), else in world coordinates. Alone it filters with this
+    barrier only; stacked with :class:`SafetyFilterWrapper` (either order) both are solved in
+    one QP, the behavioural rows relaxed before any spatial row when the QP is infeasible.
+
+    >>> import gymnasium as gym, ssp_gym
+    >>> from ssp_gym.wrappers import SafetyFilterWrapper, TaskSpaceWrapper
+    >>> env = SafetyFilterWrapper(TaskSpaceWrapper(gym.make("SSP/NeedlePick-v0",
+    ...                                                     nogo="cylinder")))
+    >>> obs, info = env.reset(seed=0)  # the first call collects 100 demonstrations
+    >>> obs, *_, info = env.step(env.unwrapped.oracle_action(obs))
+    >>> info["safety"]["status"] in ("ok", "relaxed")
+    True
 
     Args:
         env: the env to filter.
-        demonstrations, radius, scale: the barrier (:class:`TaskSpec`).
+        demonstrations, radius, scale, frame: the tube (:class:`~ssp_gym.wrappers.task_spec.
+            TaskSpec`; default radius :data:`DEFAULT_RADIUS`, frame ``"task"``).
         options: a :class:`~ssp_gym.wrappers.options.FilterOptions`.
         **overrides: :class:`~ssp_gym.wrappers.options.FilterOptions` fields (``gamma``,
             ``dynamics``, ``adapt_bounds``, ...), except the spatial ones
             (:data:`~ssp_gym.wrappers.options.SPATIAL_OPTIONS`: this layer has no spatial rows;
             give them to :class:`SafetyFilterWrapper`).
+
+    Raises:
+        ValueError: an unknown ``frame``; ``frame="task"`` on an env without behaviour frames;
+            (at the first ``reset``) demonstrations without what the frame reads, or a phase of
+            the task no demonstration reached.
     """
 
     model_kind = "full"
@@ -153,9 +122,10 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
         self,
         env: gym.Env,
         demonstrations: Any = None,
-        radius: float = 0.5,
+        radius: float = DEFAULT_RADIUS,
         scale: Sequence[float] | np.ndarray | None = None,
         *,
+        frame: str = "task",
         options: FilterOptions | None = None,
         **overrides: Any,
     ) -> None:
@@ -164,21 +134,54 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
             raise TypeError(f"TaskSpaceWrapper has no spatial rows: {spatial} are options of "
                             "SafetyFilterWrapper (stack one for them)")
         opts = FilterOptions.build(options, overrides, owner="TaskSpaceWrapper",
-                                   extra=("demonstrations", "radius", "scale"))
-        self.task = TaskSpec(demonstrations, radius, scale)
+                                   extra=("demonstrations", "radius", "scale", "frame"))
+        self.task = TaskSpec(demonstrations, radius, scale, frame)
         RecordConstructorArgs.__init__(
             self, demonstrations=demonstrations if isinstance(demonstrations, str) else None,
             radius=self.task.radius,
             scale=None if self.task.scale is None else self.task.scale.tolist(),
-            **opts.recorded(exclude=SPATIAL_OPTIONS),
+            frame=self.task.frame, **opts.recorded(exclude=SPATIAL_OPTIONS),
         )
+        source = None
+        if self.task.frame == "task":
+            source = check_frame_source(env.unwrapped)
+            env = _FrameReader(env, self)
         SafetyLayer.__init__(self, env, opts)
         self.radius = self.task.radius
+        self.frame = self.task.frame
         self.demonstrations = demonstrations
         self.scale = self.task.scale
-        self._barrier: TaskSpaceBarrier | None = None
+        self._frame_source: BehaviourFrameEnv | None = source
+        self._anchor_entries: np.ndarray | None = None  # model state entry -> anchor entry
+        self._pending: tuple[np.ndarray, int] | None = None  # last frame, before the barrier
+        self._barrier: Barrier | None = None
+
+    def observe(self, obs: Any) -> None:
+        """Read the task's anchor and phase from ``obs`` (``frame="task"``; the internal reader
+        calls this for every observation before any layer above sees it). With
+        ``frame="absolute"`` there is no frame to read: nothing happens."""
+        if self._frame_source is None:
+            return
+        anchor, phase = self._frame_source.behaviour_frame(obs)
+        barrier = self._barrier
+        if not isinstance(barrier, TaskFrameBarrier):
+            self._pending = (np.asarray(anchor, dtype=np.float64), int(phase))
+            return
+        if barrier.set_frame(np.asarray(anchor, dtype=np.float64)[self._anchor_entries],
+                             int(phase)):
+            try:
+                filt = self.safety_filter
+            except RuntimeError:  # no QP yet: nothing was evaluated in the old frame
+                return
+            # the group's filter keeps the barriers it evaluated at a state for the next QP at
+            # that state: a new frame at the same state must be evaluated again
+            filt.point_evaluator.key = None
 
     def layer_barriers(self, plant: Plant) -> list[Barrier]:
         if self._barrier is None:
-            self._barrier = self.task.barrier(plant, env_id_of(self.env))
+            self._barrier, self._anchor_entries = self.task.build(
+                plant, env_id_of(self.env), self._frame_source)
+            if self._pending is not None and isinstance(self._barrier, TaskFrameBarrier):
+                anchor, phase = self._pending
+                self._barrier.set_frame(anchor[self._anchor_entries], phase)
         return [self._barrier]

@@ -37,10 +37,12 @@ per-env wrapper would.
 What the per-env stack gets from other wrappers, the vector filter gets so:
 
 * **the behavioural (task-space) rows**: ``task_space=`` (a
-  :class:`~ssp_gym.wrappers.task_space.TaskSpec`, a dict of its fields, or ``True`` for the
-  defaults) adds the row :class:`~ssp_gym.wrappers.TaskSpaceWrapper` would, one barrier shared
-  by the sub-envs, and filters with the joint model (as ``SafetyFilterWrapper(TaskSpaceWrapper(
-  env))``: one joint QP, the behavioural rows relaxed first);
+  :class:`~ssp_gym.wrappers.task_spec.TaskSpec`, a dict of its fields, or ``True`` for the
+  defaults) adds the row :class:`~ssp_gym.wrappers.TaskSpaceWrapper` would (in the task frame
+  by default: each sub-env's tube follows the anchor and phase of its own observation, read
+  with an in-process sub-env's ``behaviour_frame``; the demonstrations are shared), and filters
+  with the joint model (as ``SafetyFilterWrapper(TaskSpaceWrapper(env))``: one joint QP, the
+  behavioural rows relaxed first);
 * **the monitor's grown bounds**: put an :class:`~ssp_gym.wrappers.UncertaintyMonitorWrapper`
   inside each sub-env (``gym.make_vec(..., wrappers=[UncertaintyMonitorWrapper])``); the filter
   reads every sub-env's ``filter_bounds()`` through ``call`` before each QP (each sub-env's own,
@@ -78,6 +80,7 @@ Autoreset modes (``gymnasium.vector.AutoresetMode``):
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import gymnasium as gym
@@ -85,7 +88,13 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import iterate
 
-from ssp_gym.safety import Barrier, BatchSafetyFilter, zone_motion_of
+from ssp_gym.safety import (
+    Barrier,
+    BatchSafetyFilter,
+    BehaviourFrameEnv,
+    TaskFrameBarrier,
+    zone_motion_of,
+)
 from ssp_gym.validation import check_choice
 from ssp_gym.wrappers.adapt import BoundAdapter
 from ssp_gym.wrappers.core import FilterCore
@@ -95,7 +104,7 @@ from ssp_gym.wrappers.online import make_identification
 from ssp_gym.wrappers.options import FilterOptions
 from ssp_gym.wrappers.plant import resolve_plant
 from ssp_gym.wrappers.stats import stack_episodes
-from ssp_gym.wrappers.task_space import TaskSpec
+from ssp_gym.wrappers.task_spec import TaskSpec, check_frame_source
 from ssp_gym.wrappers.zones import spatial_barriers
 
 __all__ = ["VectorSafetyFilter", "BACKENDS"]
@@ -199,8 +208,18 @@ class VectorSafetyFilter(VectorWrapper):
         )
         self.model = self.plant.model
         self.action_indices = self.plant.action_indices
-        self._task_barrier = None if self.task is None else self.task.barrier(self.plant,
-                                                                             self._env_id)
+        #: Each sub-env's behavioural barrier (``frame="task"``: its own frame per sub-env,
+        #: the demonstrations shared), and where its anchor entries come from.
+        self._task_barriers: list[Barrier] = []
+        self._frame_source: BehaviourFrameEnv | None = None
+        self._anchor_entries: np.ndarray | None = None
+        if self.task is not None:
+            self._frame_source = self._behaviour_frames() if self.task.frame == "task" else None
+            barrier, self._anchor_entries = self.task.build(self.plant, self._env_id,
+                                                            self._frame_source)
+            framed = isinstance(barrier, TaskFrameBarrier)
+            self._task_barriers = [copy.copy(barrier) if framed and i else barrier
+                                   for i in range(n)]
         source = state_map = None
         if self._has("filter_bounds"):  # an UncertaintyMonitorWrapper in every sub-env
             monitored = env.call("monitored_state")
@@ -278,9 +297,9 @@ class VectorSafetyFilter(VectorWrapper):
         """The barriers of the sub-envs in ``which`` for their current zones."""
         idx = np.flatnonzero(which)
         opts = self.options
-        task = [] if self._task_barrier is None else [self._task_barrier]
+        task = self._task_barriers
         if not self.has_contract:
-            return {int(i): list(opts.barriers) + task for i in idx}
+            return {int(i): list(opts.barriers) + task[i:i + 1] for i in idx}
         specs = self.env.call("zone_specs") if opts.env_zones else [[]] * self.num_envs
         offsets = None
         if self._geometry is None or any(g is None for g in self._geometry):
@@ -293,7 +312,7 @@ class VectorSafetyFilter(VectorWrapper):
                 specs[i], geometry=geometry,
                 offsets=None if geometry is not None else np.asarray(offsets[i]),
                 workspace=self._workspace[i], margin=opts.margin, extra=opts.barriers,
-            ) + task
+            ) + task[i:i + 1]
         return out
 
     def _refresh(self, which: np.ndarray, versions: np.ndarray | None = None) -> None:
@@ -334,6 +353,30 @@ class VectorSafetyFilter(VectorWrapper):
         self.zone_follower.reset(which)
         self.core.reset(states, self._sub_env_barriers(which), which)
         self._follow_zones(which)
+
+    def _behaviour_frames(self) -> BehaviourFrameEnv:
+        """A sub-env whose ``behaviour_frame(obs)`` reads the task frames of the batch (a
+        function of the observation alone, so one in-process sub-env reads every sub-env's)."""
+        envs = getattr(self.env.unwrapped, "envs", None)
+        if not envs:
+            raise ValueError(
+                "task_space with frame='task' reads each sub-env's anchor and phase with "
+                "behaviour_frame(obs) of an in-process sub-env (gymnasium.vector.SyncVectorEnv, "
+                "vectorization_mode='sync'); these sub-envs run in other processes: use "
+                "task_space={'frame': 'absolute', ...} or a synchronous vector env")
+        return check_frame_source(envs[0].unwrapped)
+
+    def _read_frames(self, obs: Any) -> None:
+        """Every sub-env's tube to the anchor and phase its observation shows (``frame="task"``:
+        :meth:`TaskSpaceWrapper.observe <ssp_gym.wrappers.TaskSpaceWrapper.observe>` per
+        sub-env)."""
+        source = self._frame_source
+        if source is None:
+            return
+        anchors, phases = source.behaviour_frame(obs)
+        anchors = np.asarray(anchors, dtype=np.float64)[:, self._anchor_entries]
+        for barrier, anchor, phase in zip(self._task_barriers, anchors, np.asarray(phases)):
+            barrier.set_frame(anchor, int(phase))
 
     def _states(self, obs: Any) -> np.ndarray:
         plant = self.plant
@@ -379,6 +422,7 @@ class VectorSafetyFilter(VectorWrapper):
         if not self._started and not which.all():
             raise RuntimeError("the first reset must reset every sub-env (no reset_mask)")
         self._pending[which] = False
+        self._read_frames(obs)
         self._start_episodes(which, self._states(obs))
         self._started = True
         return obs, info
@@ -403,6 +447,7 @@ class VectorSafetyFilter(VectorWrapper):
         # state and collision are in final_obs / final_info
         fresh = done if self.autoreset_mode == AutoresetMode.SAME_STEP else np.zeros(n, bool)
         kept = ~skipped & ~fresh  # (the sub-envs reset in this step: _start_episodes below)
+        self._read_frames(obs)
         follower = self.zone_follower
         follower.tick(kept)
         if self.has_contract:  # zones changed during the step (a wrapper inside: set_nogo)

@@ -123,7 +123,7 @@ def test_joint_qp_equals_single_qp(shell: str) -> None:
     demos = np.stack([np.linspace(0, 1, 50), np.zeros(50), np.zeros(50)], axis=1)
     kw = dict(dynamics=SingleIntegrator(3), state_fn=lambda o: o, action_indices=[0, 1, 2])
     spatial = [Sphere(CENTER, RADIUS)]
-    ts = dict(demonstrations=demos, radius=0.5, scale=[1, 1, 1])
+    ts = dict(demonstrations=demos, radius=0.5, scale=[1, 1, 1], frame="absolute")
     no_escape = dict(escape_deadlock=False)
     if shell == "spatial_inside":
         inner = SafetyFilterWrapper(PointMass3D(), barriers=spatial, **kw, **no_escape)
