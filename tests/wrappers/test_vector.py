@@ -401,7 +401,7 @@ def test_vector_equals_per_env_with_escape_adaptation_and_behavioural_rows():
     from ssp_gym.wrappers import TaskSpaceWrapper
 
     task = "SSP/NeedleReach-v0"
-    ts = dict(demonstrations=_expert_states(task), radius=2.0)
+    ts = dict(demonstrations=_expert_states(task), radius=2.0, frame="absolute")
 
     def make(gain: float):
         return lambda: ActionGainWrapper(gym.make(task, nogo="cylinder"), gain=gain)
