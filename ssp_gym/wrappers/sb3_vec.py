@@ -13,19 +13,29 @@ SB3 steps::
     from ssp_gym.wrappers import SB3VecEnv, VectorSafetyFilter
 
     venv = VectorSafetyFilter(gym.make_vec(
-        "SSP/NeedleReach-v0", num_envs=4, vectorization_mode="sync", nogo="sphere",
-        vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP}))
+        "SSP/NeedleReach-v0", num_envs=4, vectorization_mode="sync", nogo="sphere"))
     model = PPO("MultiInputPolicy", SB3VecEnv(venv)).learn(10_000)
 
-Autoreset. SB3 expects a finished sub-env to be reset within the same ``step``. Gymnasium's
-``SAME_STEP`` mode does exactly that (the last observation and info come in
-``info["final_obs"]`` / ``info["final_info"]``); in ``DISABLED`` mode this adapter resets the
-finished sub-envs itself (``reset(options={"reset_mask": done})``, which the vector filter
-follows). ``NEXT_STEP`` (the default of ``gym.make_vec``) spends one extra step per episode on
-the reset and ignores the action of that step, which SB3 cannot express: it is refused with
-the fix in the message.
+Autoreset. SB3 expects a finished sub-env to be reset within the same ``step``: the step that
+ends an episode returns the *new* episode's first observation, with the last one in
+``info["terminal_observation"]``. Every autoreset mode of Gymnasium 1.x vector envs
+(``gymnasium.vector.AutoresetMode``) is turned into that:
 
-Infos. Gymnasium's dict of arrays (``info[key][i]`` valid where ``info["_" + key][i]``) becomes
+* ``SAME_STEP``: the vector env resets within the step itself; the last observation and info
+  come in ``info["final_obs"]`` / ``info["final_info"]``.
+* ``NEXT_STEP`` (the default of ``gym.make_vec``): the vector env would spend the *next* step on
+  the reset, ignoring that step's action, which SB3 cannot express. This adapter resets the
+  finished sub-envs at once instead, within the step that ended their episodes, with
+  ``reset(options={"reset_mask": done})`` (Gymnasium 1.x's partial reset, which clears the
+  vector env's pending autoreset of those sub-envs; the vector safety filter follows it), so
+  the vector env never autoresets itself.
+* ``DISABLED``: the same partial reset, which the vector env expects of its user.
+
+In every mode SB3 sees the same stream: the same observations, rewards, dones and
+terminal observations for the same actions and seeds.
+
+Infos. As SB3's own vector envs, ``reset_infos[i]`` holds the info of sub-env ``i``'s last
+reset. Gymnasium's dict of arrays (``info[key][i]`` valid where ``info["_" + key][i]``) becomes
 one dict per sub-env, nested dicts included: ``infos[i]["safety"]["action"]`` is sub-env
 ``i``'s applied action, which :class:`~ssp_gym.wrappers.SafeReplayBuffer` stores. A finished
 sub-env's dict is the info of its last step (not of the reset) plus ``terminal_observation``
@@ -42,7 +52,7 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
-from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorEnv
 from stable_baselines3.common.vec_env.base_vec_env import (
     VecEnv,
     VecEnvIndices,
@@ -89,11 +99,16 @@ class SB3VecEnv(VecEnv):
     See the module docstring for autoreset, infos and HER.
 
     Args:
-        venv: the vector env, in ``SAME_STEP`` or ``DISABLED`` autoreset mode.
+        venv: the vector env, in any autoreset mode (``NEXT_STEP``, ``SAME_STEP``,
+            ``DISABLED``; read from ``venv.metadata["autoreset_mode"]``, ``NEXT_STEP`` when
+            absent, as Gymnasium defaults).
 
     Raises:
         TypeError: ``venv`` is not a Gymnasium ``VectorEnv``.
-        ValueError: ``venv`` autoresets in ``NEXT_STEP`` mode.
+        ValueError: an autoreset mode this adapter does not know, or Gymnasium's
+            ``AsyncVectorEnv`` with ``shared_memory=False`` in ``NEXT_STEP`` mode (its workers
+            keep their pending autoreset through a partial reset, so the next step would reset
+            the new episode again).
     """
 
     def __init__(self, venv: VectorEnv) -> None:
@@ -101,13 +116,19 @@ class SB3VecEnv(VecEnv):
             raise TypeError(f"venv must be a gymnasium.vector.VectorEnv, got {type(venv)!r}; "
                             "for a single env SB3 takes it directly")
         mode = venv.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
-        mode = AutoresetMode(mode) if isinstance(mode, str) else mode
-        if mode not in (AutoresetMode.SAME_STEP, AutoresetMode.DISABLED):
+        try:
+            mode = AutoresetMode(mode)
+        except ValueError:
+            raise ValueError(f"venv.metadata['autoreset_mode'] is {mode!r}, not one of "
+                             f"{[m.value for m in AutoresetMode]}") from None
+        if mode == AutoresetMode.NEXT_STEP and isinstance(venv.unwrapped, AsyncVectorEnv) \
+                and not venv.unwrapped.shared_memory:
             raise ValueError(
-                f"venv autoresets in {mode} mode; SB3 needs the reset within the step: make it "
-                "with gym.make_vec(..., vector_kwargs={'autoreset_mode': "
-                "gymnasium.vector.AutoresetMode.SAME_STEP}) (or DISABLED)"
-            )
+                "an AsyncVectorEnv with shared_memory=False in NEXT_STEP autoreset mode keeps "
+                "each worker's pending autoreset through reset(options={'reset_mask': ...}), "
+                "so the step after an in-step reset would reset the new episode again: make it "
+                "with shared_memory=True (the default) or vector_kwargs={'autoreset_mode': "
+                "gymnasium.vector.AutoresetMode.SAME_STEP}")
         self.venv = venv
         self.autoreset_mode = mode
         self._actions: np.ndarray | None = None
@@ -147,12 +168,15 @@ class SB3VecEnv(VecEnv):
                 for i in np.flatnonzero(dones):
                     infos[i].pop("final_info", None)
                     infos[i].pop("final_obs", None)
-                    infos[i].update(finals[i])  # the last step's info, not the reset's
+                    # the reset's info (with what vector wrappers added for the step)
+                    self.reset_infos[i] = dict(infos[i])
+                    infos[i].update(finals[i])  # the last step's info over the reset's
                     infos[i]["terminal_observation"] = final_obs[i]
-            else:  # DISABLED: reset the finished sub-envs here
+            else:  # NEXT_STEP, DISABLED: reset the finished sub-envs here, now
                 for i in np.flatnonzero(dones):
                     infos[i]["terminal_observation"] = _obs_row(obs, i)
-                obs, reset_info = self.venv.reset(options={"reset_mask": dones})
+                # (a fresh dict each time: the vector env pops the mask from it)
+                obs, reset_info = self.venv.reset(options={"reset_mask": dones.copy()})
                 reset_infos = split_vector_info(reset_info, self.num_envs)
                 for i in np.flatnonzero(dones):
                     self.reset_infos[i] = reset_infos[i]

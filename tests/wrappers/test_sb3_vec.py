@@ -59,10 +59,7 @@ def test_split_vector_info_follows_masks_and_nesting() -> None:
 def test_refuses_what_it_cannot_adapt() -> None:
     with pytest.raises(TypeError, match="gymnasium.vector.VectorEnv"):
         SB3VecEnv(gym.make(ENV))  # type: ignore[arg-type]
-    venv = gym.make_vec(ENV, num_envs=2, vectorization_mode="sync")  # NEXT_STEP by default
-    with pytest.raises(ValueError, match="SAME_STEP"):
-        SB3VecEnv(venv)
-    venv.close()
+    # (every autoreset mode is adapted: tests/wrappers/test_sb3_vec_autoreset.py)
 
 
 def _episode_rollout(mode: AutoresetMode, steps: int) -> list[tuple[Any, ...]]:
