@@ -26,7 +26,7 @@ import torch
 
 import ssp_gym  # noqa: F401  (registers the ids)
 from ssp_gym.policies import DiffusionConfig, demonstrations, load_policy, train_diffusion
-from ssp_gym.policies.diffusion import training_windows
+from ssp_gym.policies.diffusion_training import training_windows
 
 
 def sampling_ms(policy_path: str, env_id: str, episodes: int, gripper: str = "file"

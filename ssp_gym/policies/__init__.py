@@ -28,8 +28,8 @@ _EXPORTS: dict[str, str] = {
     "DemoEpisode": "demos", "Demonstrations": "demos", "demonstrations": "demos",
     "DEX": "dex", "AppliedActionMixin": "dex", "DemoExpert": "dex",
     "prefill_her_buffer": "dex",
-    "DiffusionConfig": "diffusion", "DiffusionPolicy": "diffusion",
-    "cosine_schedule": "diffusion", "train_diffusion": "diffusion",
+    "DiffusionConfig": "diffusion_training", "DiffusionPolicy": "diffusion",
+    "cosine_schedule": "diffusion", "train_diffusion": "diffusion_training",
     "ALGOS": "evaluation", "EvalResult": "evaluation", "evaluate_policy": "evaluation",
     "for_safety_layer": "evaluation",
     "load_policy": "evaluation", "make_env": "evaluation",
@@ -79,12 +79,8 @@ if TYPE_CHECKING:
     from ssp_gym.policies.clf_policy import CLFPolicy
     from ssp_gym.policies.demos import DemoEpisode, Demonstrations, demonstrations
     from ssp_gym.policies.dex import DEX, AppliedActionMixin, DemoExpert, prefill_her_buffer
-    from ssp_gym.policies.diffusion import (
-        DiffusionConfig,
-        DiffusionPolicy,
-        cosine_schedule,
-        train_diffusion,
-    )
+    from ssp_gym.policies.diffusion import DiffusionPolicy, cosine_schedule
+    from ssp_gym.policies.diffusion_training import DiffusionConfig, train_diffusion
     from ssp_gym.policies.evaluation import (
         ALGOS,
         EvalResult,

@@ -21,6 +21,7 @@ from ssp_gym.cli_args import (
     positive_int,
     positive_widths,
 )
+from ssp_gym.policies.chunks import DEPARTURE_THRESHOLD  # numpy only: cheap at start-up
 
 __all__ = ["register", "train_command"]
 
@@ -40,7 +41,8 @@ _DP_OPTIONS = {"n_obs": "n_obs", "horizon": "horizon", "n_action": "n_action",
                "denoiser": "denoiser", "down_dims": "down_dims", "cond_hidden": "cond_hidden",
                "inference_steps": "inference_steps", "eta": "eta", "idle_tail": "idle_tail",
                "dp_batch_size": "batch_size", "dp_lr": "lr", "goal_relative": "goal_relative",
-               "activation": "activation", "gripper_entry": "gripper_entry"}
+               "activation": "activation", "gripper_entry": "gripper_entry",
+               "departure_threshold": "departure_threshold"}
 
 
 def _entry_or_none(text: str) -> int | str:
@@ -55,6 +57,21 @@ def _entry_or_none(text: str) -> int | str:
                                          f"{text!r}") from None
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected an action index >= 0 or 'none', got {value}")
+    return value
+
+
+def _positive_or_none(text: str) -> float | str:
+    """``--departure-threshold``: a positive number, or ``"none"`` (turned into ``None`` by
+    :func:`_dp_kwargs`)."""
+    if text.strip().lower() == "none":
+        return "none"
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got "
+                                         f"{text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {value}")
     return value
 
 
@@ -93,6 +110,11 @@ def _add_dp_args(p: argparse.ArgumentParser) -> None:
                     help="action entry whose sign changes (open/close) are executed only from a "
                     "chunk sampled at the current state (default 4, the SSP jaw; none: every "
                     "chunk runs unchanged)")
+    dp.add_argument("--departure-threshold", type=_positive_or_none, default=None,
+                    help="drop the queued chunk and sample at the state reached when the tool "
+                    "departs from what the last action should have reached by more than this "
+                    f"fraction of a full action step (default {DEPARTURE_THRESHOLD}; none: "
+                    "never), e.g. where a safety layer changed the action")
 
 
 #: ``ssp-gym train`` options of DEX -> DEXPolicy constructor argument.

@@ -51,18 +51,13 @@ a seed draws the same noise on every device, in training too (:mod:`ssp_gym.devi
 lock onto one mode of a multimodal action and repeat it while the state does not change (a
 grasp that never lifts).
 
-**Gripper events.** With ``gripper_entry`` set (the training default,
-:data:`JAW_ACTION_ENTRY`, the SSP envs' jaw action: ``> 0`` opens, ``< 0`` closes), a change of
-that entry's sign is executed only as the first action of a chunk sampled at the current state.
-When the next queued action would open or close the jaws and it was planned steps ago, the
-policy samples afresh first and executes the fresh chunk instead. Within an 8-action chunk the
-moment of a grasp is planned up to 7 steps ahead, for a descent that may not go as planned; in
-the failures of a NeedlePick DP executing whole chunks the jaws closed about 6 mm beside the
-needle (outside the 4 mm grasp radius) and the rest of the chunk carried on as if holding it.
-Re-sampling at the gripper events keeps the grasp closed-loop at the cost of one extra sample
-per jaw change (a few per episode), where executing every chunk for 2 steps instead would cost
-4 samples per 8 steps throughout (README, "Grasps decided at the state reached", has the
-numbers).
+**Acting** (:class:`~ssp_gym.policies.chunks.ChunkQueue`): a queued chunk is dropped, and a
+new one sampled at the state reached, when the observed state departs from what the chunk's
+last executed action should have reached (``departure_threshold``, default
+:data:`~ssp_gym.policies.chunks.DEPARTURE_THRESHOLD`: a safety layer or a wall changed the
+action) and before a planned change of the jaw action's sign (``gripper_entry``). So the same
+policy works bare and under a safety layer, unchanged; see :mod:`ssp_gym.policies.chunks` for
+both rules and why.
 
 **Denoiser.** :class:`~ssp_gym.policies.unet1d.ConditionalUnet1D` (default) or
 :class:`~ssp_gym.policies.unet1d.MLPDenoiser`, conditioned on the flattened normalised history.
@@ -72,18 +67,7 @@ without the encoder every nonlinear reading of the state (which phase of the tas
 the goal) must happen in the small U-Net's convolutions; with it the same U-Net fits the
 demonstrations markedly better at the 20k-step budget (README "Measured").
 
-**Training** (:func:`train_diffusion`): one sample per demonstrated step up to ``idle_tail``
-steps after the expert's last move (the scripted experts reach the goal in about a third of an
-episode and then hold still; left in, those identical "stay" windows dominate the data and the
-rare last millimetres of the approach are underfitted), AdamW (betas 0.95/0.999, weight decay
-1e-6, Chi et al.'s), a linear warm-up then cosine decay of the learning rate, and an
-exponential moving average of the weights with Chi et al.'s warm-up
-``decay = min(1 - (1 + step) ** -0.75, 0.9999)``. The EMA weights are the policy's: they are
-evaluated, checkpointed and saved. The
-peak learning rate defaults to 1e-3, not Chi et al.'s 1e-4: their 1e-4 is set for networks
-~700 times larger trained for thousands of epochs, while this policy gets the paper's 20k
-gradient steps; with 1e-4 the small U-Net is still far from converged at that budget (README
-"Measured" has the comparison).
+**Training**: :mod:`ssp_gym.policies.diffusion_training` (:func:`train_diffusion`).
 
 The schedule and the DDIM/DDPM steps are written here (a dozen lines) rather than taken from the
 ``diffusers`` library: that package would add a heavy dependency for two formulas, its
@@ -93,11 +77,9 @@ this way the noise stays under the policy's own generator.
 
 from __future__ import annotations
 
-import copy
 import math
 import os
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -108,25 +90,26 @@ from torch import nn
 from ssp_gym.checkpoint_shapes import check_shapes_first
 from ssp_gym.devices import DeviceSpec, resolve_device
 from ssp_gym.policies.base import Policy, flat_state, goal_relative_state, read_policy_file
-from ssp_gym.policies.demos import Demonstrations
+from ssp_gym.policies.chunks import (
+    DEPARTURE_THRESHOLD,
+    ChunkQueue,
+    check_departure_threshold,
+    resolve_tracking,
+)
 from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
 from ssp_gym.policies.unet1d import ACTIVATIONS, ConditionalUnet1D, MLPDenoiser
-from ssp_gym.validation import check_annotated
 
 __all__ = ["DENOISERS", "DP_FORMAT", "FILTERED_ACTION_HORIZON", "JAW_ACTION_ENTRY",
-           "DiffusionConfig",
-           "DiffusionPolicy", "cosine_schedule", "train_diffusion", "training_windows"]
+           "DiffusionPolicy", "cosine_schedule"]
 
-#: Actions a policy executes per sample when it runs under a safety layer (the benchmark's
-#: SSP cells, the shipped policies' filtered evaluations, ``ssp-gym evaluate --safety``). A
-#: chunk is planned for the trajectory the policy expects; once the layer changes an action,
-#: the rest of the chunk continues a plan from a state the tool never reached (a policy that
-#: executes 8 open-loop actions keeps steering into the zone the layer is holding it off, and
-#: stalls there). Re-planning every 2 steps keeps the receding horizon reactive to the layer.
+#: Actions a policy executes per sample with :func:`~ssp_gym.policies.for_safety_layer` (the
+#: benchmark's SSP cells, ``ssp-gym evaluate --safety``): fixed short chunks, an explicit
+#: option next to the departure rule every policy applies anyway
+#: (:mod:`ssp_gym.policies.chunks`), which re-plans only where the layer changed an action.
 FILTERED_ACTION_HORIZON = 2
 
 #: The SSP envs' jaw action entry (``> 0`` opens, ``< 0`` closes the jaws): the default
-#: ``gripper_entry`` of a trained policy (see "Gripper events" in the module docstring).
+#: ``gripper_entry`` of a trained policy (see "Gripper events" in :mod:`ssp_gym.policies.chunks`).
 JAW_ACTION_ENTRY = 4
 
 #: Denoiser networks :class:`DiffusionPolicy` can use.
@@ -183,9 +166,16 @@ class DiffusionPolicy(Policy):
             (:data:`~ssp_gym.policies.unet1d.ACTIVATIONS`).
         gripper_entry: the action entry whose sign opens (``> 0``) or closes (``< 0``) a
             gripper; a change of its sign is executed only as the first action of a chunk
-            sampled at the current state (module docstring, "Gripper events"). ``None`` (and
-            files written before the option): every chunk runs its ``n_action`` steps
-            unchanged.
+            sampled at the current state (:mod:`ssp_gym.policies.chunks`, "Gripper events").
+            ``None`` (and files written before the option): no such confirmation.
+        departure_threshold: drop the queued chunk and sample at the state reached when the
+            observation departs from what the last action should have reached by more than
+            this fraction of a full action step (:mod:`ssp_gym.policies.chunks`,
+            "Departures"); ``None``: never. Files written before the option get the default.
+        tracking: the observation entries the departure is measured on: ``"ssp"`` (the SSP
+            tool position and yaw, :data:`~ssp_gym.policies.chunks.SSP_TRACKING`, where the
+            policy's sizes fit them), ``None``, or a sequence of
+            :class:`~ssp_gym.policies.chunks.TrackedEntry`.
     """
 
     algo = "dp"
@@ -216,6 +206,8 @@ class DiffusionPolicy(Policy):
         goal_relative: bool = False,
         activation: str = "mish",
         gripper_entry: int | None = None,
+        departure_threshold: float | None = DEPARTURE_THRESHOLD,
+        tracking: str | Sequence[Any] | None = "ssp",
     ) -> None:
         if obs_dim < 1 or goal_dim < 0:
             raise ValueError(f"obs_dim must be >= 1 and goal_dim >= 0, got {obs_dim}, {goal_dim}")
@@ -249,6 +241,8 @@ class DiffusionPolicy(Policy):
                              f"policy's state), got {self.obs_norm.low.shape[0]}")
         self.action_dim = int(self.act_norm.low.shape[0])
         self.gripper_entry = self._check_gripper_entry(gripper_entry)
+        self.departure_threshold = check_departure_threshold(departure_threshold)
+        self.tracking = resolve_tracking(tracking, self.obs_dim, self.action_dim)
         self.n_obs, self.horizon, self.n_action = int(n_obs), int(horizon), int(n_action)
         self.denoiser = denoiser
         self.down_dims = tuple(int(d) for d in down_dims)
@@ -312,9 +306,23 @@ class DiffusionPolicy(Policy):
 
     def set_gripper_entry(self, entry: int | None) -> None:
         """Confirm the sign changes of action entry ``entry`` by a fresh sample (``None``:
-        never; module docstring, "Gripper events"). Every queue is emptied."""
+        never; :mod:`ssp_gym.policies.chunks`, "Gripper events"). Every queue is emptied."""
         self.gripper_entry = self._check_gripper_entry(entry)
         self.reset()
+
+    def set_departure_threshold(self, threshold: float | None) -> None:
+        """Drop a queued chunk when the state departs from the plan by more than
+        ``threshold`` of a full action step (``None``: never; :mod:`ssp_gym.policies.chunks`,
+        "Departures"). Every queue is emptied."""
+        self.departure_threshold = check_departure_threshold(threshold)
+        self.reset()
+
+    @property
+    def sampling_counts(self) -> dict[str, int]:
+        """Since the policy was built or loaded: ``actions`` executed, ``chunks`` sampled (one
+        per sub-env), and how many of those samples a departure (``departures``) and a
+        planned jaw change (``gripper_events``) caused."""
+        return dict(self._counts)
 
     def set_inference_steps(self, n: int) -> None:
         """Change the number of denoising steps per sample."""
@@ -351,16 +359,23 @@ class DiffusionPolicy(Policy):
         """Empty the action queue and history of the sub-envs ``indices`` (all when ``None``)."""
         if indices is None:
             self._history: np.ndarray | None = None  # (N, n_obs, d) flat states
-            self._queue: np.ndarray | None = None  # (N, n_action, m) actions to execute
-            self._left = np.zeros(0, dtype=int)  # actions left in each queue
             self._fresh = np.zeros(0, dtype=bool)  # the history must be refilled
-            self._closing = np.zeros(0, dtype=bool)  # the last executed action closed the jaws
             self._pending_starts: np.ndarray | None = None
+            counts = getattr(self, "_chunks", None)
+            self._chunks = ChunkQueue(self.n_action, self.action_dim,
+                                      gripper_entry=self.gripper_entry, tracking=self.tracking,
+                                      departure_threshold=self.departure_threshold)
+            if counts is not None:  # the counts run on over resets
+                self._chunks.counts = counts.counts
             return
         idx = np.asarray(indices, dtype=int)
         if self._history is not None:
-            self._left[idx] = 0
+            self._chunks.reset(idx)
             self._fresh[idx] = True
+
+    @property
+    def _counts(self) -> dict[str, int]:
+        return self._chunks.counts
 
     # ------------------------------------------------------------------------- the diffusion
     def loss(
@@ -431,42 +446,24 @@ class DiffusionPolicy(Policy):
                              f"shape {starts.shape}")
         if self._history is None or self._history.shape[0] != n:
             self._history = np.repeat(x[:, None], self.n_obs, axis=1)
-            self._queue = np.zeros((n, self.n_action, self.action_dim))
-            self._left = np.zeros(n, dtype=int)
             self._fresh = np.zeros(n, dtype=bool)
-            self._closing = np.zeros(n, dtype=bool)
+            restart = np.ones(n, dtype=bool)
         else:
             self._history = np.roll(self._history, -1, axis=1)
             self._history[:, -1] = x
-        assert self._queue is not None
-        restart = self._fresh if starts is None else (self._fresh | starts)
-        if restart.any():
-            self._history[restart] = x[restart, None]
-            self._left[restart] = 0
-            self._fresh[:] = False
-        need = self._left == 0
-        if need.any():
-            self._refill(need)
-        out = self._queue[np.arange(n), self.n_action - self._left]
-        if self.gripper_entry is not None:
-            closing = out[:, self.gripper_entry] < 0
-            # a jaw change planned by an older chunk: confirm it at the state reached
-            stale = ~need & (closing != self._closing)
-            if stale.any():
-                self._refill(stale)
-                out = self._queue[np.arange(n), self.n_action - self._left]
-                closing = out[:, self.gripper_entry] < 0
-            self._closing = closing
-        self._left -= 1
-        return out
+            restart = self._fresh if starts is None else (self._fresh | starts)
+            if restart.any():
+                self._history[restart] = x[restart, None]
+            self._fresh = np.zeros(n, dtype=bool)
+        return self._chunks.act(obs["observation"], restart, self._sample_chunks)
 
-    def _refill(self, which: np.ndarray) -> None:
-        """Sample new chunks for the sub-envs ``which`` from their current histories."""
-        assert self._history is not None and self._queue is not None
+    def _sample_chunks(self, which: np.ndarray) -> np.ndarray:
+        """The executed part ``(k, n_action, m)`` of new chunks for the sub-envs ``which``,
+        sampled from their current histories."""
+        assert self._history is not None
         hist = torch.as_tensor(self._history[which], dtype=torch.float32)
         chunk = self.sample(hist).cpu().numpy()
-        self._queue[which] = chunk[:, self.n_obs - 1 : self.n_obs - 1 + self.n_action]
-        self._left[which] = self.n_action
+        return chunk[:, self.n_obs - 1 : self.n_obs - 1 + self.n_action]
 
     # ------------------------------------------------------------------------------ the file
     def _metadata(self) -> dict[str, Any]:
@@ -481,6 +478,8 @@ class DiffusionPolicy(Policy):
             "eta": self.eta, "seed": self.seed, "min_range": self.obs_norm.min_range,
             "goal_relative": self.goal_relative, "activation": self.activation,
             "gripper_entry": self.gripper_entry,
+            "departure_threshold": self.departure_threshold,
+            "tracking": [list(e) for e in self.tracking],
         }
 
     def _tensors(self) -> dict[str, Any]:
@@ -503,6 +502,8 @@ class DiffusionPolicy(Policy):
             goal_relative=bool(meta.get("goal_relative", False)),
             activation=str(meta.get("activation", "mish")),
             gripper_entry=meta.get("gripper_entry"),
+            departure_threshold=meta.get("departure_threshold", DEPARTURE_THRESHOLD),
+            tracking=meta.get("tracking", "ssp"),
         )
         pol.net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
         return pol
@@ -528,158 +529,13 @@ class DiffusionPolicy(Policy):
         return policy
 
 
-@dataclass
-class DiffusionConfig:
-    """Diffusion-policy training settings (the architecture ones as in :class:`DiffusionPolicy`).
+#: Training names, defined in :mod:`ssp_gym.policies.diffusion_training` (which imports this
+#: module) and still importable from here.
+_TRAINING_NAMES = ("DiffusionConfig", "train_diffusion", "training_windows")
 
-    Attributes:
-        epochs: passes over the training samples (:func:`training_windows`; ``ssp-gym train``
-            sets it from ``--steps``).
-        batch_size: samples per gradient step.
-        lr: peak AdamW learning rate.
-        weight_decay: AdamW weight decay.
-        warmup_steps: gradient steps of the linear learning-rate warm-up (then cosine decay to 0).
-        ema_power, ema_max_decay: EMA warm-up ``decay = min(1 - (1 + step) ** -power, max)``.
-        n_obs, horizon, n_action: observation, prediction and action horizons.
-        denoiser: ``"unet"`` or ``"mlp"``.
-        down_dims, kernel_size, n_groups, cond_hidden: U-Net settings.
-        hidden: MLP-denoiser widths.
-        step_embed_dim: diffusion-step embedding size.
-        num_train_steps: ``K`` of the noise schedule.
-        inference_steps: denoising steps per sample.
-        eta: DDIM stochasticity at inference.
-        idle_tail: train on the steps up to this many after the expert's last move in each
-            demonstration (:meth:`~ssp_gym.policies.demos.Demonstrations.sequences`); ``None``:
-            every step, the idle tail included.
-        seed: seed of initialisation, batches, training noise and the sampling generator.
-        goal_relative: condition on the goal error too (:class:`DiffusionPolicy`).
-        activation: U-Net activation (:class:`DiffusionPolicy`).
-        gripper_entry: the action entry whose sign changes are confirmed by a fresh sample
-            (:class:`DiffusionPolicy`; default the SSP jaw, :data:`JAW_ACTION_ENTRY`); it
-            changes acting only, not training.
-    """
+def __getattr__(name: str) -> Any:
+    if name in _TRAINING_NAMES:
+        from ssp_gym.policies import diffusion_training  # imports this module: not at the top
 
-    epochs: int = 128
-    batch_size: int = 64
-    lr: float = 1e-3
-    weight_decay: float = 1e-6
-    warmup_steps: int = 500
-    ema_power: float = 0.75
-    ema_max_decay: float = 0.9999
-    n_obs: int = 2
-    horizon: int = 16
-    n_action: int = 8
-    denoiser: str = "unet"
-    down_dims: tuple[int, ...] = (16, 32)
-    kernel_size: int = 5
-    n_groups: int = 8
-    cond_hidden: tuple[int, ...] = (256, 256)
-    hidden: tuple[int, ...] = (256, 256)
-    step_embed_dim: int = 32
-    num_train_steps: int = 100
-    inference_steps: int = 10
-    eta: float = 0.0
-    idle_tail: int | None = 16
-    seed: int = 0
-    goal_relative: bool = True
-    activation: str = "mish"
-    gripper_entry: int | None = JAW_ACTION_ENTRY
-
-    def __post_init__(self) -> None:
-        check_annotated(DiffusionConfig, vars(self))  # strict types ("no" is no bool)
-
-
-def training_windows(
-    demos: Demonstrations, config: DiffusionConfig
-) -> tuple[np.ndarray, np.ndarray]:
-    """The training samples of ``config``: state histories ``(N, n_obs, d)`` and action
-    sequences ``(N, horizon, m)`` (one per kept demonstrated step)."""
-    state_fn = goal_relative_state if config.goal_relative else flat_state
-    return demos.sequences(config.n_obs, config.horizon, config.idle_tail, state_fn)
-
-
-def _lr_factor(step: int, warmup: int, total: int) -> float:
-    """Linear warm-up over ``warmup`` steps, then cosine decay to 0 at ``total``."""
-    if step < warmup:
-        return (step + 1) / warmup
-    progress = (step - warmup) / max(1, total - warmup)
-    return 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
-
-
-def train_diffusion(
-    demos: Demonstrations,
-    config: DiffusionConfig | None = None,
-    *,
-    callback: Callable[[int, float, Any], None] | None = None,
-    device: DeviceSpec = "auto",
-) -> tuple[DiffusionPolicy, list[float]]:
-    """Fit a :class:`DiffusionPolicy` on the demonstrations (see the module docstring).
-
-    Returns the policy (EMA weights, sampling generator at its seed) on ``device`` and the mean
-    loss of each epoch; ``callback(epoch, loss, policy)`` runs after each epoch (the policy then
-    holds the EMA weights so far). ``device`` (:func:`~ssp_gym.devices.resolve_device`): where
-    the denoiser trains; the weights are initialised, the batches shuffled and the noise drawn
-    on the CPU either way.
-    """
-    cfg = config or DiffusionConfig()
-    if cfg.epochs < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
-        raise ValueError(f"epochs and batch_size must be >= 1 and lr > 0, got {cfg.epochs}, "
-                         f"{cfg.batch_size}, {cfg.lr}")
-    if cfg.warmup_steps < 0 or cfg.weight_decay < 0 or not 0 <= cfg.ema_max_decay < 1:
-        raise ValueError("warmup_steps and weight_decay must be >= 0, ema_max_decay in [0, 1)")
-    if not cfg.ema_power > 0:
-        raise ValueError(f"ema_power must be > 0, got {cfg.ema_power}")
-    dev = resolve_device(device)
-    first = demos.episodes[0].obs
-    obs_low, obs_high = demos.obs_range(
-        state_fn=goal_relative_state if cfg.goal_relative else flat_state)
-    act_low, act_high = demos.action_range()
-    pol = DiffusionPolicy(
-        first["observation"].shape[1], first["desired_goal"].shape[1], obs_low, obs_high,
-        act_low, act_high, n_obs=cfg.n_obs, horizon=cfg.horizon, n_action=cfg.n_action,
-        denoiser=cfg.denoiser, down_dims=cfg.down_dims, kernel_size=cfg.kernel_size,
-        n_groups=cfg.n_groups, cond_hidden=cfg.cond_hidden, hidden=cfg.hidden,
-        step_embed_dim=cfg.step_embed_dim,
-        num_train_steps=cfg.num_train_steps, inference_steps=cfg.inference_steps, eta=cfg.eta,
-        seed=cfg.seed, goal_relative=cfg.goal_relative, activation=cfg.activation,
-        gripper_entry=cfg.gripper_entry,
-    ).to(dev)
-    obs_np, act_np = training_windows(demos, cfg)
-    obs_seq = torch.as_tensor(obs_np, dtype=torch.float32, device=dev)
-    act_seq = torch.as_tensor(np.clip(act_np, -1.0, 1.0), dtype=torch.float32, device=dev)
-    model = copy.deepcopy(pol.net).train()
-    ema_params = list(pol.net.parameters())
-    model_params = list(model.parameters())
-    # fused (CPU and CUDA): one kernel for the whole update instead of a dozen small ops per
-    # parameter; elsewhere torch's default implementation
-    opt = torch.optim.AdamW(model_params, lr=cfg.lr, betas=(0.95, 0.999),
-                            weight_decay=cfg.weight_decay,
-                            fused=True if dev.type in ("cpu", "cuda") else None)
-    n = obs_seq.shape[0]
-    total_steps = cfg.epochs * math.ceil(n / cfg.batch_size)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: _lr_factor(s, cfg.warmup_steps, total_steps))
-    gen = torch.Generator().manual_seed(cfg.seed)
-    step = 0
-    losses = []
-    for epoch in range(cfg.epochs):
-        perm = torch.randperm(n, generator=gen)
-        total, count = 0.0, 0
-        for i in range(0, n, cfg.batch_size):
-            idx = perm[i : i + cfg.batch_size].to(dev)
-            loss = pol.loss(obs_seq[idx], act_seq[idx], gen, net=model)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            step += 1
-            decay = min(1.0 - (1.0 + step) ** -cfg.ema_power, cfg.ema_max_decay)
-            with torch.no_grad():  # one foreach call, not a Python loop over the parameters
-                torch._foreach_lerp_(ema_params, model_params, 1.0 - decay)
-            total += loss.item() * idx.numel()
-            count += idx.numel()
-        losses.append(total / count)
-        if callback is not None:
-            callback(epoch, losses[-1], pol)
-    pol.reseed()
-    return pol, losses
+        return getattr(diffusion_training, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -385,7 +385,11 @@ def _train_offline(
     from ssp_gym.policies.bc import BCConfig, train_bc
     from ssp_gym.policies.clf_policy import CLFPolicy
     from ssp_gym.policies.demos import Demonstrations, demonstrations, recovery_demonstrations
-    from ssp_gym.policies.diffusion import DiffusionConfig, train_diffusion, training_windows
+    from ssp_gym.policies.diffusion_training import (
+        DiffusionConfig,
+        train_diffusion,
+        training_windows,
+    )
 
     if algo == "clf":
         return CLFPolicy(eval_env, **kwargs)
