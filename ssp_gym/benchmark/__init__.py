@@ -8,11 +8,14 @@ path-following experiment and the gain ablations, tables and figures.
 [False, True]
 
 :func:`run_benchmark` runs a profile (resumable, local processes or Ray);
+:func:`evaluate_agents` evaluates agents you hold in Python as the same rows (your own agent in
+a profile: ``[custom_policies]``, :mod:`ssp_gym.benchmark.agents`);
 :mod:`ssp_gym.benchmark.report` holds the tables and figures.
 """
 
 from __future__ import annotations
 
+from ssp_gym.benchmark.agents import evaluate_agents
 from ssp_gym.benchmark.config import ALL_TASKS, BENCH_POLICIES, BenchmarkConfig, load_config
 from ssp_gym.benchmark.runner import BenchmarkRun, benchmark_status, cell_specs, run_benchmark
 
@@ -23,6 +26,7 @@ __all__ = [
     "BenchmarkRun",
     "benchmark_status",
     "cell_specs",
+    "evaluate_agents",
     "load_config",
     "run_benchmark",
 ]

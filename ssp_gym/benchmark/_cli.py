@@ -60,10 +60,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="write into an --out that holds another profile's run or other files "
                    "(their report files are replaced); a run of the same profile always "
                    "resumes")
+    p.add_argument("--policy", action="append", default=[], type=_name_spec,
+                   metavar="NAME=SPEC",
+                   help="add your own agent to the profile's [custom_policies] and policies "
+                   "(repeatable): SPEC is an SB3 model zip, an ssp-gym .pt policy file or a "
+                   "factory 'package.module:function' called with the env id; rows NAME and "
+                   "SSP-NAME")
     p.add_argument("--status", action="store_true",
                    help="run nothing: print what OUT holds of the profile (trainings done or "
                    "at which step, cells done and to do)")
     p.set_defaults(func=_benchmark)
+
+
+def _name_spec(text: str) -> tuple[str, str]:
+    """``--policy NAME=SPEC`` -> ``(NAME, SPEC)`` (checked with the profile)."""
+    name, sep, spec = text.partition("=")
+    if not sep or not name.strip() or not spec.strip():
+        raise argparse.ArgumentTypeError(f"expected NAME=SPEC (e.g. mine=runs/mine/model.zip), "
+                                         f"got {text!r}")
+    return name.strip(), spec.strip()
 
 
 def _benchmark(args: argparse.Namespace) -> int:
@@ -77,6 +92,11 @@ def _benchmark(args: argparse.Namespace) -> int:
                  if getattr(args, key) is not None}
     if overrides:  # checked as the profile's own keys are
         cfg = dataclasses.replace(cfg, **overrides)
+    if args.policy:
+        given = dict(args.policy)
+        if len(given) != len(args.policy):
+            raise ValueError("--policy names a policy twice")
+        cfg = cfg.with_custom_policies(given)
     out = args.out or f"runs/benchmark-{cfg.name}"
     if args.status:
         return _status(cfg, out, args.reuse)

@@ -10,7 +10,8 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
                                         # or "none": no zone (Table II's zone-free env;
                                         # bare cells only)
     policies = ["clf", "dp", "dex"]     # clf, dp, dex, bc, sac, td3, ddpg (with HER), ppo,
-                                        # expert, adversary
+                                        # expert, adversary, and the names of
+                                        # [custom_policies]
     safety = [false, true]              # without / with the SSP safety layer
     constraints = ["joint"]             # what the SSP rows enforce: "spatial" (the zones and
                                         # walls, SafetyFilterWrapper), "behavioural" (the
@@ -65,6 +66,12 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     demos = 100                         # ("task" or "absolute") and the scripted
     frame = "task"                      # demonstrations it keeps near (zone-free, reset
                                         # seeds 0..demos-1, collected once per task)
+
+    [custom_policies]                   # your own agents, NAME = SPEC, each NAME also
+    mine = "runs/mine/model.zip"        # listed in policies (rows NAME and SSP-NAME): an
+    bc2 = "runs/bc2/policy.pt"          # SB3 model zip, an ssp-gym policy file or a
+    scripted = "my_pkg.agents:make"     # factory called with the env id (see
+                                        # ssp_gym.benchmark.agents); never trained here
 
     [random_zones]                      # the zones of zones = ["random"] (every key:
     count = [1, 3]                      #  ssp_gym.benchmark.random_zones.RandomZones)
@@ -233,6 +240,7 @@ CONFIG_SCHEMA: dict[str, Any] = {
     "task_space": _table,
     "random_zones": _table,
     "paths": _table,
+    "custom_policies": _table,
 }
 #: Type and range of every ``[filter]`` key: the ``SafetyFilterWrapper`` keywords a TOML table
 #: may set (the rest take objects: a model, barriers, functions). The names are checked against
@@ -413,6 +421,7 @@ class BenchmarkConfig:
     task_space: dict[str, Any] = field(default_factory=dict)
     random_zones: dict[str, Any] = field(default_factory=dict)
     paths: dict[str, Any] = field(default_factory=lambda: {"enabled": True})
+    custom_policies: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         def bad(msg: str) -> ValueError:
@@ -433,9 +442,15 @@ class BenchmarkConfig:
         for zone in self.zones:
             if zone not in _ZONES:
                 raise bad(f"unknown zone shape {zone!r}; choose from {list(_ZONES)}")
+        self.custom_specs()  # names and specs: one-line errors naming the key
         for algo in self.policies:
-            if algo not in BENCH_POLICIES:
-                raise bad(f"unknown policy {algo!r}; choose from {list(BENCH_POLICIES)}")
+            if algo not in BENCH_POLICIES and algo not in self.custom_policies:
+                raise bad(f"unknown policy {algo!r}; choose from {list(BENCH_POLICIES)} or "
+                          "name it in [custom_policies]")
+        unlisted = [n for n in self.custom_policies if n not in self.policies]
+        if unlisted:
+            raise bad(f"custom_policies {unlisted} are not in policies {self.policies}: add "
+                      "them there to evaluate them")
         for kind in self.constraints:
             if kind not in CONSTRAINTS:
                 raise bad(f"unknown constraints {kind!r}; choose from {list(CONSTRAINTS)}")
@@ -491,6 +506,22 @@ class BenchmarkConfig:
             raise bad("[paths] must be a table")
         if self.paths_enabled:
             self.path_config()  # bad path settings fail now, not after the grid
+
+    def custom_specs(self) -> dict[str, Any]:
+        """The checked ``[custom_policies]`` entries by name
+        (:class:`~ssp_gym.benchmark.agents.AgentSpec`: kind, resolved path or factory, content
+        digest); ``ValueError`` naming ``custom_policies.NAME`` for a bad one."""
+        from ssp_gym.benchmark.agents import agent_spec
+
+        return {name: agent_spec(name, spec, f"benchmark config {self.name!r}")
+                for name, spec in self.custom_policies.items()}
+
+    def with_custom_policies(self, pairs: dict[str, str]) -> BenchmarkConfig:
+        """A copy with ``pairs`` (NAME -> SPEC) added to ``[custom_policies]`` and each NAME to
+        ``policies`` (``ssp-gym benchmark --policy NAME=SPEC``); checked as a profile is."""
+        policies = self.policies + [n for n in pairs if n not in self.policies]
+        return dataclasses.replace(self, policies=policies,
+                                   custom_policies={**self.custom_policies, **pairs})
 
     @property
     def task_space_settings(self) -> dict[str, Any]:

@@ -84,8 +84,9 @@ TABLE2_PAPER_ONLY: tuple[str, ...] = ("SQIL", "VINN", "DDPGBC", "AMP", "CoL", "A
 
 def method_name(algo: str, safety: bool, constraints: str = "joint") -> str:
     """``("dp", True)`` -> ``"SSP-DP"`` (the paper's naming: the joint QP);
-    ``("dp", True, "spatial")`` -> ``"SSP-DP (spatial)"``, ``"SSP-DP (behavioural)"``."""
-    name = _ALGO_NAMES.get(algo, algo.upper())
+    ``("dp", True, "spatial")`` -> ``"SSP-DP (spatial)"``, ``"SSP-DP (behavioural)"``; a
+    custom policy keeps its name (``("mine", True)`` -> ``"SSP-mine"``)."""
+    name = _ALGO_NAMES.get(algo, algo)  # a custom policy keeps its own name
     if not safety:
         return name
     return f"SSP-{name}" if constraints == "joint" else f"SSP-{name} ({constraints})"
@@ -267,7 +268,7 @@ def constraints_table(summary: Sequence[dict[str, Any]]) -> str:
         if key not in seen:
             seen.append(key)
     for zone, task, algo in seen:
-        cells = [zone.capitalize(), task, _ALGO_NAMES.get(algo, algo.upper())]
+        cells = [zone.capitalize(), task, _ALGO_NAMES.get(algo, algo)]
         cells += [_outcome(by_key[(zone, task, algo, k)]) if (zone, task, algo, k) in by_key
                   else "-" for k in kinds]
         lines.append("| " + " | ".join(cells) + " |")

@@ -178,7 +178,7 @@ def _zone_record(env: gym.Env) -> list[dict[str, Any]]:
     return [z.to_dict() for z in zones]
 
 
-def evaluate_cell(cell: dict[str, Any]) -> dict[str, Any]:
+def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
     """Roll out one cell and return ``{"cell": cell, "rows": [...], "trajectory": {...}}``.
 
     ``cell`` holds ``task`` (env id), ``zone`` (a shape, ``"random"`` with the
@@ -188,7 +188,12 @@ def evaluate_cell(cell: dict[str, Any]) -> dict[str, Any]:
     keywords), ``task_space`` (behavioural and joint cells: ``radius``, optional ``scale`` and
     ``frame``, ``demos``), ``barrier_root`` (the Minari store of the barrier's
     demonstrations; default Minari's), ``clf`` (optional: ``CLFPolicy`` keywords) and ``record``
-    (store rollout 0's trajectory: tip positions, tool margins, interventions).
+    (store rollout 0's trajectory: tip positions, tool margins, interventions); a custom
+    policy's cell holds ``custom`` (:meth:`ssp_gym.benchmark.agents.AgentSpec.cell_entries`).
+
+    ``policy`` (optional) is the agent to roll out, evaluated as it is given; without it the
+    cell's policy is loaded (built-in or custom) and, in an SSP cell, set up with
+    :func:`~ssp_gym.policies.for_safety_layer`.
     """
     import torch
 
@@ -197,14 +202,25 @@ def evaluate_cell(cell: dict[str, Any]) -> dict[str, Any]:
     from ssp_gym.wrappers import UncertaintyMonitorWrapper
 
     torch.set_num_threads(1)
-    policy = load_bench_policy(cell["algo"], cell.get("policy_path"), cell.get("clf"))
-    if cell["safety"]:
-        from ssp_gym.policies.evaluation import for_safety_layer
-
-        for_safety_layer(policy)
     random_zones = cell["zone"] == "random"
     base = gym.make(cell["task"],
                     nogo=None if random_zones or cell["zone"] == "none" else cell["zone"])
+    if policy is None:
+        try:
+            if "custom" in cell:
+                from ssp_gym.benchmark.agents import load_agent
+
+                policy = load_agent(cell, base)
+            else:
+                policy = load_bench_policy(cell["algo"], cell.get("policy_path"),
+                                           cell.get("clf"))
+        except BaseException:
+            base.close()
+            raise
+        if cell["safety"]:
+            from ssp_gym.policies.evaluation import for_safety_layer
+
+            for_safety_layer(policy)
     inner = _StepClock(base)
     env: gym.Env = inner
     outer: _StepClock | None = None

@@ -583,9 +583,13 @@ def _grid(cfg: BenchmarkConfig, out: Path, units: dict[tuple[str, str, int], dic
     specs = cell_specs(cfg)
     shipped = {pair: _shipped_policy(*pair) for pair in
                {(c["algo"], c["task"]) for c in specs if c["algo"] in cfg.pretrained}}
+    # a custom policy's cells carry its file's content digest: an edited file is evaluated again
+    custom = cfg.custom_specs() if cfg.custom_policies else {}
     for cell in specs:
         if cell["algo"] in cfg.pretrained:
             cell["policy_path"], cell["pretrained"] = shipped[(cell["algo"], cell["task"])]
+        if cell["algo"] in custom:
+            cell.update(custom[cell["algo"]].cell_entries())
         cell["key"] = _cell_key(cell, out, units)
         cached = _read_json(Path(cell["file"]))
         grid.append((cell, cached if cached is not None and cached.get("key") == cell["key"]
