@@ -214,7 +214,7 @@ _DYNAMICS_ONLY: dict[str, Any] = dict.fromkeys(
 #: ``make-pretrained`` options of ``--policies`` only (default ``None`` / ``False``).
 _POLICY_ONLY: tuple[str, ...] = ("algos", "steps_dex", "steps_dp", "steps_bc", "demos",
                                  "recovery_demos", "runs_dir", "eval_episodes", "force",
-                                 "import_run", "algo", "task", "table", "tf32")
+                                 "import_run", "algo", "task", "table", "tf32", "reevaluate")
 
 
 def _add_policy_args(p: argparse.ArgumentParser) -> None:
@@ -248,6 +248,10 @@ def _add_policy_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--force", action="store_true", help="remake pairs that exist already")
     g.add_argument("--tf32", action="store_true", default=None,
                    help="the trainings may compute float32 in TF32 on CUDA (default off)")
+    g.add_argument("--reevaluate", action="store_true",
+                   help="train nothing: evaluate the --out-dir files of --algos x --tasks "
+                   "again as they are (bare, and for DEX / DP under the filter, as loaded and "
+                   "with for_safety_layer) and update summary.json")
     g.add_argument("--table", action="store_true",
                    help="make nothing: print the Markdown table of --out-dir's summary.json")
     g.add_argument("--import-run", default=None, metavar="DIR",
@@ -416,6 +420,22 @@ def _cmd_make_pretrained_policies(args: argparse.Namespace) -> int:
         from ssp_gym.policies.make_pretrained import summary_table
 
         print(summary_table(args.out_dir))
+        return 0
+    if args.reevaluate:
+        extra = [d for d in ("steps_dex", "steps_dp", "steps_bc", "demos", "recovery_demos",
+                             "runs_dir", "force", "import_run", "algo", "task", "root",
+                             "tf32")
+                 if getattr(args, d) is not None and getattr(args, d) is not False]
+        extra += ["seed"] if args.seed != 0 else []
+        extra += ["device"] if args.device != "auto" else []  # nothing trains
+        if extra:
+            raise ValueError(f"{_flags(extra)} do not apply to --reevaluate (it trains "
+                             "nothing)")
+        from ssp_gym.policies.make_pretrained import reevaluate_pretrained
+
+        reevaluate_pretrained(args.algos or list(PRETRAINED_ALGOS),
+                              args.tasks or list(PRETRAINED_TASKS), args.out_dir,
+                              episodes=episodes)
         return 0
     if args.import_run is not None:
         if args.algo is None or args.task is None:

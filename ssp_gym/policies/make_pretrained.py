@@ -13,7 +13,10 @@ For every task and algorithm (:data:`~ssp_gym.policies.pretrained.PRETRAINED_TAS
    :data:`EVAL_SEED`, those of ``ssp-gym evaluate``; the demonstrations use seeds from 0): bare
    (no zone), and for DEX and the diffusion policy under
    :class:`~ssp_gym.wrappers.SafetyFilterWrapper` with each default zone
-   (:data:`SAFETY_ZONES`). The full-precision policy is evaluated bare as well
+   (:data:`SAFETY_ZONES`): used as loaded (``"ssp-<zone>"``, what ``load_pretrained`` gives a
+   user) and set up with :func:`~ssp_gym.policies.for_safety_layer`
+   (``"ssp-<zone>-for-safety-layer"``; for a policy it leaves unchanged, DEX, the same
+   episodes are recorded once and copied). The full-precision policy is evaluated bare as well
    (``"bare-float32"``), so what float16 storage costs in success is on record.
 4. **Record** the pair in ``<out_dir>/summary.json`` (written after every pair): the command
    that remakes it, the ``ssp-gym train`` command and settings of the run, the budget, the
@@ -22,7 +25,9 @@ For every task and algorithm (:data:`~ssp_gym.policies.pretrained.PRETRAINED_TAS
 The command is resumable: a pair whose file and summary entry exist is skipped unless
 ``force``, and a pair whose training finished in ``runs_dir`` with the same settings (the
 command was cut off while evaluating) is not trained again. :func:`import_run` performs steps
-2-4 for a run that ``ssp-gym train`` already made.
+2-4 for a run that ``ssp-gym train`` already made; :func:`reevaluate_pretrained` (``ssp-gym
+make-pretrained --policies --reevaluate``) performs step 3 again on the files as they are,
+training nothing.
 """
 
 from __future__ import annotations
@@ -55,6 +60,7 @@ __all__ = [
     "evaluate_pretrained",
     "import_run",
     "make_pretrained_policies",
+    "reevaluate_pretrained",
     "summary_table",
 ]
 
@@ -66,30 +72,45 @@ EVAL_SEED = 10_000
 #: The default zone shapes the filtered evaluations use, and the algorithms evaluated so.
 SAFETY_ZONES: tuple[str, ...] = ("cylinder", "sphere")
 SAFETY_ALGOS: tuple[str, ...] = ("dex", "dp")
+#: Suffix of the filtered evaluations with :func:`~ssp_gym.policies.for_safety_layer`.
+FOR_SAFETY_LAYER = "-for-safety-layer"
 
 
 def evaluate_pretrained(
     policy: Any, algo: str, env_id: str, *, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED,
 ) -> dict[str, dict[str, Any]]:
-    """``{"bare": ..., "ssp-cylinder": ..., "ssp-sphere": ...}``: the
+    """``{"bare": ..., "ssp-cylinder": ..., "ssp-cylinder-for-safety-layer": ..., ...}``: the
     :class:`~ssp_gym.policies.EvalResult` dicts of ``policy`` without zones and, for
-    :data:`SAFETY_ALGOS`, under the safety filter with each of :data:`SAFETY_ZONES`."""
+    :data:`SAFETY_ALGOS`, under the safety filter with each of :data:`SAFETY_ZONES`, used as
+    given and set up with :func:`~ssp_gym.policies.for_safety_layer` (module docstring, step
+    3). ``policy`` is left as it was given."""
     from ssp_gym.policies.evaluation import evaluate_policy, for_safety_layer, make_env
 
-    settings: list[tuple[str, Any, bool]] = [("bare", None, False)]
-    if algo in SAFETY_ALGOS:
-        settings += [(f"ssp-{zone}", zone, True) for zone in SAFETY_ZONES]
-    out: dict[str, dict[str, Any]] = {}
-    for name, nogo, safety in settings:
-        env = make_env(env_id, nogo, safety)
-        n_action = getattr(policy, "n_action", None)
+    def run(nogo: Any) -> dict[str, Any]:
+        env = make_env(env_id, nogo, nogo is not None)
         try:
-            acting = for_safety_layer(policy) if safety else policy
-            out[name] = evaluate_policy(acting, env, episodes, seed=seed).as_dict()
+            return evaluate_policy(policy, env, episodes, seed=seed).as_dict()
         finally:
             env.close()
-            if n_action is not None and hasattr(policy, "set_action_horizon"):
-                policy.set_action_horizon(n_action)
+
+    out: dict[str, dict[str, Any]] = {"bare": run(None)}
+    if algo not in SAFETY_ALGOS:
+        return out
+    for zone in SAFETY_ZONES:
+        out[f"ssp-{zone}"] = run(zone)
+    from ssp_gym.policies.diffusion import DiffusionPolicy
+
+    if not isinstance(policy, DiffusionPolicy):  # for_safety_layer leaves it as it is
+        for zone in SAFETY_ZONES:  # (the same episodes: recorded once)
+            out[f"ssp-{zone}{FOR_SAFETY_LAYER}"] = dict(out[f"ssp-{zone}"])
+        return out
+    n_action = policy.n_action
+    for_safety_layer(policy)
+    try:
+        for zone in SAFETY_ZONES:
+            out[f"ssp-{zone}{FOR_SAFETY_LAYER}"] = run(zone)
+    finally:
+        policy.set_action_horizon(n_action)
     return out
 
 
@@ -109,7 +130,9 @@ def _read_summary(out_dir: Path) -> dict[str, Any]:
 def summary_table(out_dir: str | os.PathLike[str] | None = None) -> str:
     """The shipped policies of ``out_dir`` (default the package's) as a Markdown table, from its
     ``summary.json``: budget, file size and the recorded held-out evaluations (bare success; for
-    DEX and DP, success without violation and collision rate under the filter per zone)."""
+    DEX and DP, success without violation and collision rate under the filter per zone, used as
+    loaded, and in brackets the success without violation with ``for_safety_layer`` where it is
+    recorded)."""
     folder = pretrained_root(out_dir)
     entries = _read_summary(folder)["policies"]
     if not entries:
@@ -117,7 +140,8 @@ def summary_table(out_dir: str | os.PathLike[str] | None = None) -> str:
                          "`ssp-gym make-pretrained --policies`")
     zones = [f"ssp-{z}" for z in SAFETY_ZONES]
     head = ["policy", "task", "budget", "file", "bare success"] + [
-        f"{z.removeprefix('ssp-')}: SSP success w/o violation / collisions" for z in zones]
+        f"{z.removeprefix('ssp-')}: SSP success w/o violation / collisions "
+        f"(for_safety_layer)" for z in zones]
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * 2 + "--:|" * (len(head) - 2)]
     order = {a: i for i, a in enumerate(PRETRAINED_ALGOS)}
     for name in sorted(entries, key=lambda n: (order.get(entries[n]["algo"], 99), n)):
@@ -127,9 +151,9 @@ def summary_table(out_dir: str | os.PathLike[str] | None = None) -> str:
                  f"{e.get('bytes', 0) / 1e6:.2f} MB",
                  f"{ev['bare']['success']:.2f}" if "bare" in ev else "-"]
         for z in zones:
-            r = ev.get(z)
-            cells.append(f"{r['success_no_violation']:.2f} / {r['collision_rate']:.2f}" if r
-                         else "-")
+            r, f = ev.get(z), ev.get(z + FOR_SAFETY_LAYER)
+            cell = f"{r['success_no_violation']:.2f} / {r['collision_rate']:.2f}" if r else "-"
+            cells.append(cell + (f" ({f['success_no_violation']:.2f})" if r and f else ""))
         rows.append("| " + " | ".join(cells) + " |")
     total = sum(e.get("bytes", 0) for e in entries.values())
     return "\n".join(rows) + f"\n\n{len(entries)} files, {total / 1e6:.1f} MB in all."
@@ -240,6 +264,70 @@ def import_run(
         + "; ".join(f"{k} success {v['success']:.2f}, collisions {v['collision_rate']:.2f}"
                     for k, v in evaluation.items()))
     return entry
+
+
+def reevaluate_pretrained(
+    algos: Sequence[str] = PRETRAINED_ALGOS,
+    tasks: Sequence[str] = PRETRAINED_TASKS,
+    out_dir: str | Path | None = None,
+    *,
+    episodes: int = EVAL_EPISODES,
+    seed: int = EVAL_SEED,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Evaluate the folder's files again as they are (step 3 of the module docstring, with this
+    ssp-gym's acting rules), training nothing, and record it in ``summary.json``.
+
+    Each pair's ``evaluation`` is replaced, except ``"bare-float32"``: the full-precision file
+    is not part of the folder, so that entry is kept as it was measured when the pair was made.
+    The entry's ``"reevaluation"`` records the command, what was kept and how long it took.
+
+    Raises:
+        ValueError: a pair without its file or its summary entry (the message gives the command
+            that makes it).
+    """
+    from ssp_gym.policies.pretrained import regenerate_command
+
+    algos = [a.lower() for a in algos]
+    bad = [a for a in algos if a not in PAPER_STEPS]
+    if bad or not algos:
+        raise ValueError(f"algos must be among {sorted(PAPER_STEPS)}, got {list(algos)}")
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    names = [task_name(t) for t in tasks]
+    out = pretrained_root(out_dir)
+    summary = _read_summary(out)
+    for task in names:
+        for algo in algos:
+            key = f"{algo}-{task}"
+            entry = summary["policies"].get(key)
+            if not (out / f"{key}.pt").is_file() or entry is None:
+                raise ValueError(f"{out / key}.pt and its {SUMMARY_FILE} entry must both exist "
+                                 f"to re-evaluate it; make it with "
+                                 f"`{regenerate_command(algo, task, out)}`")
+    for task in names:
+        for algo in algos:
+            key = f"{algo}-{task}"
+            t0 = time.perf_counter()
+            policy = load_pretrained(algo, env_id_of(task), root=out)
+            evaluation = evaluate_pretrained(policy, algo, env_id_of(task), episodes=episodes,
+                                             seed=seed)
+            entry = summary["policies"][key]
+            kept = [k for k in ("bare-float32",) if k in entry.get("evaluation", {})]
+            evaluation.update({k: entry["evaluation"][k] for k in kept})
+            command = ["ssp-gym", "make-pretrained", "--policies", "--reevaluate", "--algos",
+                       algo, "--tasks", task, "--eval-episodes", str(episodes)]
+            if out_dir is not None:
+                command += ["--out-dir", str(out)]
+            entry.update(evaluation=evaluation, eval_episodes=episodes, eval_seed=seed,
+                         reevaluation={"command": shlex.join(command), "kept": kept,
+                                       "seconds": round(time.perf_counter() - t0, 1)})
+            _write_summary(out, summary)
+            log(f"{key}: re-evaluated; " + "; ".join(
+                f"{k} success {v['success']:.2f}, w/o violation "
+                f"{v['success_no_violation']:.2f}, collisions {v['collision_rate']:.2f}"
+                for k, v in evaluation.items() if k not in kept))
+    return summary
 
 
 def _finished_run(run: Path, algo: str, task: str, steps: int, seed: int, demos: int,

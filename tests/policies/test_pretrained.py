@@ -30,7 +30,7 @@ from ssp_gym.policies.base import (
     read_policy_file,
     write_policy_file,
 )
-from ssp_gym.policies.make_pretrained import EVAL_SEED, import_run
+from ssp_gym.policies.make_pretrained import EVAL_SEED, FOR_SAFETY_LAYER, import_run
 from ssp_gym.policies.pretrained import ENV_VAR, PRETRAINED_DIR, task_name
 
 ENV_ID = "SSP/NeedleReach-v0"
@@ -157,8 +157,12 @@ def test_import_run_writes_files_and_summary(tiny_root: Path, tiny_runs: dict[st
         assert entry["bytes_float32"] == (tiny_runs[algo] / "policy.pt").stat().st_size
         assert entry["steps"] == TINY[algo][0] and entry["seed"] == 0
         assert entry["eval_episodes"] == 1 and entry["eval_seed"] == EVAL_SEED
-        zones = {"ssp-cylinder", "ssp-sphere"} if algo in ("dex", "dp") else set()
+        zones = {f"ssp-{z}{s}" for z in ("cylinder", "sphere") for s in ("", FOR_SAFETY_LAYER)
+                 } if algo in ("dex", "dp") else set()
         assert set(entry["evaluation"]) == {"bare", "bare-float32"} | zones
+        if algo == "dex":  # for_safety_layer leaves DEX as it is: the same episodes, once
+            ev = entry["evaluation"]
+            assert ev["ssp-cylinder"] == ev["ssp-cylinder" + FOR_SAFETY_LAYER]
         for setting, res in entry["evaluation"].items():
             assert res["episodes"] == 1
             if setting.startswith("ssp-"):
@@ -285,6 +289,44 @@ def test_evaluate_pretrained_cli(tiny_root: Path, monkeypatch: pytest.MonkeyPatc
         assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "not allowed with argument" in err and "one of the arguments" in err
+
+
+def test_reevaluate_trains_nothing_and_records_both_filtered_settings(
+        tiny_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    root = tmp_path / "pretrained"
+    shutil.copytree(tiny_root, root)
+    before = json.loads((root / "summary.json").read_text())["policies"]
+    files = {p.name: p.read_bytes() for p in root.glob("*.pt")}
+    argv = ["make-pretrained", "--policies", "--reevaluate", "--algos", "dp", "bc", "--tasks",
+            "NeedleReach", "--eval-episodes", "2", "--out-dir", str(root)]
+    assert main(argv) == 0
+    assert "dp-NeedleReach: re-evaluated" in capsys.readouterr().out
+    assert {p.name: p.read_bytes() for p in root.glob("*.pt")} == files  # nothing retrained
+    after = json.loads((root / "summary.json").read_text())["policies"]
+    dp = after["dp-NeedleReach"]
+    assert dp["eval_episodes"] == 2 and dp["evaluation"]["bare"]["episodes"] == 2
+    for zone in ("cylinder", "sphere"):
+        assert dp["evaluation"][f"ssp-{zone}"]["episodes"] == 2
+        assert dp["evaluation"][f"ssp-{zone}{FOR_SAFETY_LAYER}"]["episodes"] == 2
+    # the full-precision evaluation cannot be redone from the folder: kept, and said so
+    assert dp["evaluation"]["bare-float32"] == before["dp-NeedleReach"]["evaluation"][
+        "bare-float32"]
+    assert dp["reevaluation"]["kept"] == ["bare-float32"]
+    assert dp["reevaluation"]["command"].startswith(
+        "ssp-gym make-pretrained --policies --reevaluate --algos dp --tasks NeedleReach")
+    assert dp["command"] == before["dp-NeedleReach"]["command"]  # how it was made
+    assert after["dex-NeedleReach"] == before["dex-NeedleReach"]  # not asked for
+    assert "(" in summary_table_line(root, "dp")  # both figures in the table
+    assert main([*argv[:4], "dex", "--tasks", "PegTransfer", "--out-dir", str(root)]) == 2
+    assert "--algos dex --tasks PegTransfer" in capsys.readouterr().err
+    assert main([*argv, "--force"]) == 2
+    assert "do not apply to --reevaluate" in capsys.readouterr().err
+
+
+def summary_table_line(root: Path, algo: str) -> str:
+    from ssp_gym.policies.make_pretrained import summary_table
+
+    return next(ln for ln in summary_table(root).splitlines() if ln.startswith(f"| {algo} |"))
 
 
 def test_make_pretrained_policies_cli(demo_root: Path, tiny_runs: dict[str, Path],
