@@ -9,11 +9,13 @@ success without violation, collisions, chunks sampled per step and the policy's 
 and writes them as JSON (``--out``).
 
     python benchmarks/bench_dp_replan.py                       # every variant below, 4 tasks
-    python benchmarks/bench_dp_replan.py --variants 8:none 8:0.25 --tasks PegTransfer
+    python benchmarks/bench_dp_replan.py --variants 8:none 8:0.25:16 --tasks PegTransfer
 
-Variants are ``N_ACTION:THRESHOLD``; the defaults are the shipped behaviour before the
-departure rule (``8:none``), ``for_safety_layer`` before it (``2:none``), the departure rule at
-three thresholds, and both together (``2:0.25``).
+Variants are ``N_ACTION:THRESHOLD[:HOLD]`` (``HOLD``: steps after a departure with chunks of
+2 actions, default 0); the defaults are the shipped behaviour before the departure rule
+(``8:none``), ``for_safety_layer`` before it (``2:none``), the departure rule alone at three
+thresholds, with short chunks for 8 or 16 steps after a departure, and with
+``for_safety_layer`` (``2:0.25:16``).
 """
 
 from __future__ import annotations
@@ -31,21 +33,23 @@ from ssp_gym.policies import evaluate_policy, load_pretrained, make_env
 from ssp_gym.policies.make_pretrained import EVAL_EPISODES, EVAL_SEED, SAFETY_ZONES
 from ssp_gym.policies.pretrained import PRETRAINED_TASKS, env_id_of
 
-DEFAULT_VARIANTS = ("8:none", "2:none", "8:0.15", "8:0.25", "8:0.5", "2:0.25")
+DEFAULT_VARIANTS = ("8:none", "2:none", "8:0.15", "8:0.25", "8:0.5", "8:0.25:8",
+                    "8:0.25:16", "2:0.25:16")
 
 
-def parse_variant(text: str) -> tuple[int, float | None]:
-    """``"8:0.25"`` -> ``(8, 0.25)``; ``"2:none"`` -> ``(2, None)``."""
-    n, _, thr = text.partition(":")
-    return int(n), (None if thr.strip().lower() in ("", "none") else float(thr))
+def parse_variant(text: str) -> tuple[int, float | None, int]:
+    """``"8:0.25:16"`` -> ``(8, 0.25, 16)``; ``"2:none"`` -> ``(2, None, 0)``."""
+    n, thr, hold, *_ = (text.split(":") + ["", ""])[:3] + [""]
+    return (int(n), None if thr.strip().lower() in ("", "none") else float(thr),
+            int(hold) if hold.strip() else 0)
 
 
 def run(task: str, variant: str, episodes: int, zones: list[str]) -> dict[str, Any]:
     """Every setting of one variant on one task."""
-    n_action, threshold = parse_variant(variant)
+    n_action, threshold, hold = parse_variant(variant)
     policy: Any = load_pretrained("dp", env_id_of(task))
     policy.set_action_horizon(n_action)
-    policy.set_departure_threshold(threshold)
+    policy.set_departure_threshold(threshold, hold)
     out: dict[str, Any] = {}
     for zone in [None, *zones]:
         env = make_env(env_id_of(task), zone, zone is not None)
@@ -83,7 +87,7 @@ def main() -> None:
             res = run(task, variant, args.episodes, args.zones)
             results.setdefault(variant, {})[task] = res
             for setting, r in res.items():
-                print(f"{variant:8} {task:14} {setting:14} {r['success']:7.2f}  "
+                print(f"{variant:9} {task:14} {setting:14} {r['success']:7.2f}  "
                       f"{r['success_no_violation']:9.2f}  {r['collision_rate']:10.2f}  "
                       f"{r['chunks_per_step']:11.3f}  {r['departures_per_step']:15.3f}  "
                       f"{r['ms_per_step']:14.2f}", flush=True)
@@ -99,7 +103,7 @@ def main() -> None:
         succ = " / ".join(f"{mean('success' if s == 'bare' else 'success_no_violation', s):.3f}"
                           for s in settings)
         chunks = " / ".join(f"{mean('chunks_per_step', s):.3f}" for s in settings)
-        print(f"{variant:8} {succ}    {chunks}")
+        print(f"{variant:9} {succ}    {chunks}")
 
 
 if __name__ == "__main__":

@@ -44,9 +44,9 @@ import numpy as np
 
 from ssp_gym.validation import check_bool, check_int, check_real
 
-__all__ = ["DEPARTURE_THRESHOLD", "SSP_POSITION_STEP", "SSP_TRACKING", "SSP_YAW_STEP",
-           "ChunkQueue", "TrackedEntry", "check_departure_threshold",
-           "resolve_tracking"]
+__all__ = ["DEPARTURE_HOLD", "DEPARTURE_THRESHOLD", "SHORT_ACTION_HORIZON", "SSP_POSITION_STEP",
+           "SSP_TRACKING", "SSP_YAW_STEP", "ChunkQueue", "TrackedEntry",
+           "check_departure_threshold", "resolve_tracking"]
 
 #: Departure (fraction of a full action step, module docstring) above which a queued chunk is
 #: dropped and a new one sampled at the state reached: about twice the largest shortfall of the
@@ -54,6 +54,14 @@ __all__ = ["DEPARTURE_THRESHOLD", "SSP_POSITION_STEP", "SSP_TRACKING", "SSP_YAW_
 #: actions never triggers it. Chosen by measurement against other values and against fixed
 #: short chunks (README "Measured", ``benchmarks/bench_dp_replan.py``).
 DEPARTURE_THRESHOLD = 0.25
+#: Steps after a departure during which every chunk is executed for at most
+#: :data:`SHORT_ACTION_HORIZON` actions: a layer that changed one action usually keeps changing
+#: the next ones (the zone is still in the way), and while it does the receding horizon must
+#: stay short. Chosen by measurement with the threshold (README "Measured").
+DEPARTURE_HOLD = 16
+#: Actions executed per chunk while a departure is recent (and, for every chunk, under
+#: :func:`~ssp_gym.policies.for_safety_layer`).
+SHORT_ACTION_HORIZON = 2
 #: The SSP envs' default ``max_position_step`` (metres of tool target per unit action) and
 #: ``max_yaw_step`` (radians); the tests tie them to :class:`~ssp_gym.envs.psm_env.PSMEnv`'s
 #: defaults (imported there, not here: the env module loads PyBullet and gymnasium-robotics).
@@ -141,8 +149,10 @@ class ChunkQueue:
 
     :meth:`act` returns the next action of every sub-env, asking ``sample`` for new chunks
     where a queue is empty, where a sub-env restarts, where the state departed from the plan and
-    where a queued jaw change is due. It counts what it did (:attr:`counts`): actions executed,
-    chunks sampled, and how many of those samples a departure and a jaw change caused.
+    where a queued jaw change is due. A chunk sampled within ``departure_hold`` steps of a
+    departure is executed for at most ``departure_horizon`` actions ("Departures" in the module
+    docstring). It counts what it did (:attr:`counts`): actions executed, chunks sampled, and
+    how many of those samples a departure and a jaw change caused.
 
     Args:
         n_action: actions executed per chunk.
@@ -150,15 +160,21 @@ class ChunkQueue:
         gripper_entry: the jaw action entry (``None``: no gripper events).
         tracking: the tracked observation entries (``()``: no departure check).
         departure_threshold: departure above which a chunk is dropped (``None``: never).
+        departure_hold: steps after a departure during which chunks are short (0: none).
+        departure_horizon: actions executed per chunk during those steps.
     """
 
     def __init__(self, n_action: int, action_dim: int, *, gripper_entry: int | None = None,
                  tracking: Sequence[TrackedEntry] = (),
-                 departure_threshold: float | None = DEPARTURE_THRESHOLD) -> None:
+                 departure_threshold: float | None = DEPARTURE_THRESHOLD,
+                 departure_hold: int = DEPARTURE_HOLD,
+                 departure_horizon: int = SHORT_ACTION_HORIZON) -> None:
         self.n_action, self.action_dim = int(n_action), int(action_dim)
         self.gripper_entry = gripper_entry
         self.tracking = tuple(tracking)
         self.departure_threshold = check_departure_threshold(departure_threshold)
+        self.departure_hold = check_int("departure_hold", departure_hold, low=0)
+        self.departure_horizon = check_int("departure_horizon", departure_horizon, low=1)
         self._obs_idx = np.array([e.obs for e in self.tracking], dtype=int)
         self._act_idx = np.array([e.action for e in self.tracking], dtype=int)
         self._steps = np.array([e.step for e in self.tracking], dtype=float)
@@ -175,16 +191,25 @@ class ChunkQueue:
         """Empty the queues of the sub-envs ``indices`` (all when ``None``; the counts stay)."""
         if indices is None:
             self._queue: np.ndarray | None = None  # (N, n_action, m) actions to execute
-            self._left = np.zeros(0, dtype=int)  # actions left in each queue
-            self._closing = np.zeros(0, dtype=bool)  # the last executed action closed the jaws
-            self._prev_obs = np.zeros((0, len(self.tracking)))  # tracked entries, last call
-            self._prev_act = np.zeros((0, len(self.tracking)))  # their actions, last call
-            self._has_prev = np.zeros(0, dtype=bool)
+            self._alloc(0)
             return
         if self._queue is not None:
-            idx = np.asarray(indices, dtype=int)
-            self._left[idx] = 0
-            self._has_prev[idx] = False
+            self._restart(np.asarray(indices, dtype=int))
+
+    def _alloc(self, n: int) -> None:
+        k = len(self.tracking)
+        self._pos = np.zeros(n, dtype=int)  # index of the next action in each queue
+        self._left = np.zeros(n, dtype=int)  # actions left in each queue
+        self._closing = np.zeros(n, dtype=bool)  # the last executed action closed the jaws
+        self._prev_obs = np.zeros((n, k))  # the tracked entries at the last call
+        self._prev_act = np.zeros((n, k))  # their actions at the last call
+        self._has_prev = np.zeros(n, dtype=bool)
+        self._since = np.full(n, self.departure_hold)  # steps since the last departure
+
+    def _restart(self, which: np.ndarray) -> None:
+        self._left[which] = 0
+        self._has_prev[which] = False
+        self._since[which] = self.departure_hold
 
     def departure(self, observation: np.ndarray) -> np.ndarray:
         """``(N,)`` departure of each sub-env's observation ``(N, d)`` from what its last
@@ -214,24 +239,21 @@ class ChunkQueue:
         n = observation.shape[0]
         if self._queue is None or self._queue.shape[0] != n:
             self._queue = np.zeros((n, self.n_action, self.action_dim))
-            self._left = np.zeros(n, dtype=int)
-            self._closing = np.zeros(n, dtype=bool)
-            self._prev_obs = np.zeros((n, len(self.tracking)))
-            self._prev_act = np.zeros((n, len(self.tracking)))
-            self._has_prev = np.zeros(n, dtype=bool)
-        self._left[restart] = 0
-        self._has_prev[restart] = False
+            self._alloc(n)
+        self._restart(restart)
         need = self._left == 0
         if self.checks_departures:
             assert self.departure_threshold is not None
-            departed = ~need & (self.departure(observation) > self.departure_threshold)
-            if departed.any():
-                self.counts["departures"] += int(departed.sum())
-                need |= departed
+            departed = self.departure(observation) > self.departure_threshold
+            self._since[departed] = 0
+            dropped = departed & ~need
+            if dropped.any():
+                self.counts["departures"] += int(dropped.sum())
+                need |= dropped
         if need.any():
             self._refill(need, sample)
         rows = np.arange(n)
-        out = self._queue[rows, self.n_action - self._left]
+        out = self._queue[rows, self._pos]
         if self.gripper_entry is not None:
             closing = out[:, self.gripper_entry] < 0
             # a jaw change planned by an older chunk: confirm it at the state reached
@@ -239,10 +261,12 @@ class ChunkQueue:
             if stale.any():
                 self.counts["gripper_events"] += int(stale.sum())
                 self._refill(stale, sample)
-                out = self._queue[rows, self.n_action - self._left]
+                out = self._queue[rows, self._pos]
                 closing = out[:, self.gripper_entry] < 0
             self._closing = closing
+        self._pos += 1
         self._left -= 1
+        self._since = np.minimum(self._since + 1, self.departure_hold)
         self.counts["actions"] += n
         if self.tracking:
             self._prev_obs = observation[:, self._obs_idx].astype(float)
@@ -257,5 +281,8 @@ class ChunkQueue:
         if chunks.shape != want:
             raise ValueError(f"sample returned chunks of shape {chunks.shape}, expected {want}")
         self._queue[which] = chunks
-        self._left[which] = self.n_action
+        self._pos[which] = 0
+        recent = self._since[which] < self.departure_hold
+        self._left[which] = np.where(recent, min(self.n_action, self.departure_horizon),
+                                     self.n_action)
         self.counts["chunks"] += want[0]

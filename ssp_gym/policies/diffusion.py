@@ -91,13 +91,16 @@ from ssp_gym.checkpoint_shapes import check_shapes_first
 from ssp_gym.devices import DeviceSpec, resolve_device
 from ssp_gym.policies.base import Policy, flat_state, goal_relative_state, read_policy_file
 from ssp_gym.policies.chunks import (
+    DEPARTURE_HOLD,
     DEPARTURE_THRESHOLD,
+    SHORT_ACTION_HORIZON,
     ChunkQueue,
     check_departure_threshold,
     resolve_tracking,
 )
 from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
 from ssp_gym.policies.unet1d import ACTIVATIONS, ConditionalUnet1D, MLPDenoiser
+from ssp_gym.validation import check_int
 
 __all__ = ["DENOISERS", "DP_FORMAT", "FILTERED_ACTION_HORIZON", "JAW_ACTION_ENTRY",
            "DiffusionPolicy", "cosine_schedule"]
@@ -106,7 +109,7 @@ __all__ = ["DENOISERS", "DP_FORMAT", "FILTERED_ACTION_HORIZON", "JAW_ACTION_ENTR
 #: benchmark's SSP cells, ``ssp-gym evaluate --safety``): fixed short chunks, an explicit
 #: option next to the departure rule every policy applies anyway
 #: (:mod:`ssp_gym.policies.chunks`), which re-plans only where the layer changed an action.
-FILTERED_ACTION_HORIZON = 2
+FILTERED_ACTION_HORIZON = SHORT_ACTION_HORIZON
 
 #: The SSP envs' jaw action entry (``> 0`` opens, ``< 0`` closes the jaws): the default
 #: ``gripper_entry`` of a trained policy (see "Gripper events" in :mod:`ssp_gym.policies.chunks`).
@@ -172,6 +175,9 @@ class DiffusionPolicy(Policy):
             observation departs from what the last action should have reached by more than
             this fraction of a full action step (:mod:`ssp_gym.policies.chunks`,
             "Departures"); ``None``: never. Files written before the option get the default.
+        departure_hold: for this many steps after a departure, execute at most
+            :data:`~ssp_gym.policies.chunks.SHORT_ACTION_HORIZON` actions per chunk (0:
+            never); files written before the option get the default.
         tracking: the observation entries the departure is measured on: ``"ssp"`` (the SSP
             tool position and yaw, :data:`~ssp_gym.policies.chunks.SSP_TRACKING`, where the
             policy's sizes fit them), ``None``, or a sequence of
@@ -207,6 +213,7 @@ class DiffusionPolicy(Policy):
         activation: str = "mish",
         gripper_entry: int | None = None,
         departure_threshold: float | None = DEPARTURE_THRESHOLD,
+        departure_hold: int = DEPARTURE_HOLD,
         tracking: str | Sequence[Any] | None = "ssp",
     ) -> None:
         if obs_dim < 1 or goal_dim < 0:
@@ -242,6 +249,7 @@ class DiffusionPolicy(Policy):
         self.action_dim = int(self.act_norm.low.shape[0])
         self.gripper_entry = self._check_gripper_entry(gripper_entry)
         self.departure_threshold = check_departure_threshold(departure_threshold)
+        self.departure_hold = check_int("departure_hold", departure_hold, low=0)
         self.tracking = resolve_tracking(tracking, self.obs_dim, self.action_dim)
         self.n_obs, self.horizon, self.n_action = int(n_obs), int(horizon), int(n_action)
         self.denoiser = denoiser
@@ -310,11 +318,14 @@ class DiffusionPolicy(Policy):
         self.gripper_entry = self._check_gripper_entry(entry)
         self.reset()
 
-    def set_departure_threshold(self, threshold: float | None) -> None:
+    def set_departure_threshold(self, threshold: float | None, hold: int | None = None) -> None:
         """Drop a queued chunk when the state departs from the plan by more than
         ``threshold`` of a full action step (``None``: never; :mod:`ssp_gym.policies.chunks`,
-        "Departures"). Every queue is emptied."""
+        "Departures"), and keep chunks short for ``hold`` steps after (``None``: unchanged).
+        Every queue is emptied."""
         self.departure_threshold = check_departure_threshold(threshold)
+        if hold is not None:
+            self.departure_hold = check_int("departure_hold", hold, low=0)
         self.reset()
 
     @property
@@ -364,7 +375,8 @@ class DiffusionPolicy(Policy):
             counts = getattr(self, "_chunks", None)
             self._chunks = ChunkQueue(self.n_action, self.action_dim,
                                       gripper_entry=self.gripper_entry, tracking=self.tracking,
-                                      departure_threshold=self.departure_threshold)
+                                      departure_threshold=self.departure_threshold,
+                                      departure_hold=self.departure_hold)
             if counts is not None:  # the counts run on over resets
                 self._chunks.counts = counts.counts
             return
@@ -479,6 +491,7 @@ class DiffusionPolicy(Policy):
             "goal_relative": self.goal_relative, "activation": self.activation,
             "gripper_entry": self.gripper_entry,
             "departure_threshold": self.departure_threshold,
+            "departure_hold": self.departure_hold,
             "tracking": [list(e) for e in self.tracking],
         }
 
@@ -503,6 +516,7 @@ class DiffusionPolicy(Policy):
             activation=str(meta.get("activation", "mish")),
             gripper_entry=meta.get("gripper_entry"),
             departure_threshold=meta.get("departure_threshold", DEPARTURE_THRESHOLD),
+            departure_hold=meta.get("departure_hold", DEPARTURE_HOLD),
             tracking=meta.get("tracking", "ssp"),
         )
         pol.net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})

@@ -16,6 +16,7 @@ import ssp_gym  # noqa: F401  (registers the envs)
 from ssp_gym.policies import load_policy
 from ssp_gym.policies.base import write_policy_file
 from ssp_gym.policies.chunks import (
+    DEPARTURE_HOLD,
     DEPARTURE_THRESHOLD,
     SSP_POSITION_STEP,
     SSP_TRACKING,
@@ -81,7 +82,7 @@ class _CountingSampler:
 
 def _toy(**kwargs: object) -> DiffusionPolicy:
     args: dict[str, object] = dict(down_dims=(8, 16), n_groups=4, step_embed_dim=8,
-                                   inference_steps=2, tracking=TOY_TRACKING)
+                                   inference_steps=2, tracking=TOY_TRACKING, departure_hold=0)
     args.update(kwargs)
     return DiffusionPolicy(2, 2, -np.ones(4), np.ones(4), -np.ones(5), np.ones(5), **args)
 
@@ -118,6 +119,25 @@ def test_a_departure_drops_the_queue_and_samples_at_the_state_reached() -> None:
     for t in range(8):
         pol.predict(_obs(np.zeros(2)), episode_start=np.array([t == 0]))
     assert fake.calls == 1 and pol.sampling_counts["departures"] == 0
+
+
+def test_after_a_departure_chunks_stay_short_for_the_hold() -> None:
+    hold = 6
+    pol = _toy(departure_hold=hold)
+    fake = _CountingSampler(pol)
+    pol.sample = fake  # type: ignore[method-assign]
+    x = np.zeros(2)
+    sampled_at = []
+    for t in range(30):
+        before = fake.calls
+        a, _ = pol.predict(_obs(x), episode_start=np.array([t == 0]))
+        if fake.calls > before:
+            sampled_at.append(t)
+        x = x + STEP * a[:2] * (0.0 if t == 3 else 1.0)  # held still once, at step 3
+    # a full chunk at 0; the departure seen at step 4 drops it; then chunks of
+    # SHORT_ACTION_HORIZON (2) while the departure is recent (steps 4..9), then full ones
+    assert sampled_at == [0, 4, 6, 8, 10, 18, 26]
+    assert pol.sampling_counts["departures"] == 1
 
 
 def test_departures_per_sub_env_and_wrapped_angles() -> None:
@@ -163,10 +183,11 @@ def test_settings_are_checked() -> None:
 
 
 def test_settings_in_the_file_and_the_default_for_older_files(tmp_path: Path) -> None:
-    pol = _toy(departure_threshold=0.4)
+    pol = _toy(departure_threshold=0.4, departure_hold=3)
     loaded = load_policy(pol.save(tmp_path / "a.pt"), "dp")
     assert isinstance(loaded, DiffusionPolicy)
     assert loaded.departure_threshold == 0.4 and loaded.tracking == TOY_TRACKING
+    assert loaded.departure_hold == 3
     off = load_policy(_toy(departure_threshold=None).save(tmp_path / "b.pt"), "dp")
     assert off.departure_threshold is None  # type: ignore[attr-defined]
     # a file written before the option holds neither key: the default rule, SSP layout
@@ -178,3 +199,4 @@ def test_settings_in_the_file_and_the_default_for_older_files(tmp_path: Path) ->
     before = load_policy(tmp_path / "old.pt", "dp")
     assert before.departure_threshold == DEPARTURE_THRESHOLD  # type: ignore[attr-defined]
     assert before.tracking == SSP_TRACKING  # type: ignore[attr-defined]
+    assert before.departure_hold == DEPARTURE_HOLD  # type: ignore[attr-defined]

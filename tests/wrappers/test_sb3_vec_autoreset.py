@@ -190,3 +190,95 @@ def _one_torch_thread():  # noqa: ANN202
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("_one_torch_thread")
+def test_ppo_learns_on_the_batched_filter_in_the_default_mode() -> None:
+    """PPO's value function fits the returns (its loss falls), and every episode SB3 records
+    is the env's 100 steps (no autoreset step counted as a transition)."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    class ValueLoss(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.losses: list[float] = []
+
+        def _on_rollout_start(self) -> None:  # after the previous iteration's update
+            loss = self.model.logger.name_to_value.get("train/value_loss")
+            if loss is not None:
+                self.losses.append(float(loss))
+
+        def _on_step(self) -> bool:
+            return True
+
+    monitored = VecMonitor(_filtered(2))
+    # (returns of -1 per step run to -60; SB3's usual reward scaling brings them to a few
+    # units, which a small value net fits within a few updates)
+    env = VecNormalize(monitored, norm_obs=False, norm_reward=True)
+    try:
+        assert monitored.venv.autoreset_mode == AutoresetMode.NEXT_STEP  # make_vec's default
+        ppo = PPO("MultiInputPolicy", env, n_steps=100, batch_size=100, n_epochs=10, seed=0,
+                  learning_rate=3e-3, policy_kwargs={"net_arch": [32, 32]})
+        callback = ValueLoss()
+        ppo.learn(1200, callback=callback)
+        assert ppo.num_timesteps == 1200
+        losses = callback.losses
+        assert len(losses) == 5 and losses[-1] < 0.5 * losses[0], losses
+        lengths = [int(e["l"]) for e in ppo.ep_info_buffer]
+        assert len(lengths) == 12 and set(lengths) == {100}  # 1200 steps of 2 sub-envs
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("_one_torch_thread")
+def test_sac_her_learns_on_the_batched_filter_in_the_default_mode() -> None:
+    """SAC with hindsight relabelling: the replay buffer holds the episodes with their true
+    boundaries (100 steps each, the terminal observation as the last next observation, the new
+    episode after it), and the critic learns the rewards of those transitions: Q of the
+    stored (state, action) pairs falls from about 0 towards the returns of -1 per step."""
+    from stable_baselines3 import SAC
+
+    from ssp_gym.wrappers import SafeHerReplayBuffer
+
+    env = _filtered(2)
+
+    def mean_q(model: SAC, n: int) -> float:
+        """Mean critic value of the first ``n`` stored transitions of both sub-envs."""
+        rb = model.replay_buffer
+        obs = {k: v[:n].reshape(-1, v.shape[-1]) for k, v in rb.observations.items()}
+        actions = torch.as_tensor(rb.actions[:n].reshape(-1, rb.actions.shape[-1]))
+        with torch.no_grad():
+            obs_t = model.policy.obs_to_tensor(obs)[0]
+            return float(torch.min(*model.critic(obs_t, actions.float())).mean())
+
+    try:
+        # (a small fixed entropy weight: with SB3's automatic one, starting at 1, the entropy
+        # bonus in the targets outweighs the rewards at first)
+        sac = SAC("MultiInputPolicy", env, learning_starts=202, buffer_size=1000,
+                  batch_size=64, seed=0, learning_rate=1e-3, policy_kwargs={"net_arch": [32]},
+                  ent_coef=0.01, replay_buffer_class=SafeHerReplayBuffer,
+                  replay_buffer_kwargs={"n_sampled_goal": 4,
+                                        "goal_selection_strategy": "future"})
+        sac.learn(202)  # the random-action phase only: no update yet
+        before = mean_q(sac, 100)
+        sac.learn(258, reset_num_timesteps=False)  # 230 steps per sub-env in all
+        rb = sac.replay_buffer
+        assert rb.pos == 230
+        for start in (0, 100):  # whole episodes of 100 steps, one after the other
+            np.testing.assert_array_equal(rb.ep_start[start:start + 100], start)
+            np.testing.assert_array_equal(rb.ep_length[start:start + 100], 100)
+        np.testing.assert_array_equal(rb.ep_start[200:230], 200)
+        assert rb.dones[:230].sum() == 4 and rb.dones[[99, 199]].all()
+        assert rb.timeouts[[99, 199]].all()
+        goal = rb.observations["desired_goal"]
+        for end in (99, 199):  # the terminal observation, then the new episode's first
+            np.testing.assert_array_equal(rb.next_observations["desired_goal"][end], goal[end])
+            assert not np.allclose(goal[end + 1], goal[end])
+        after = mean_q(sac, 100)
+        assert abs(before) < 0.5 and after < before - 0.5, (before, after)
+    finally:
+        env.close()
