@@ -4,7 +4,8 @@
 * :class:`DiffusionPolicy` (DDPM over actions) and :class:`BCPolicy` (behaviour cloning),
   trained on Minari demonstrations (:func:`demonstrations`);
 * :class:`CLFPolicy`, the CLF-QP path follower on the learned dynamics;
-* :func:`make_sb3`: SAC/DDPG/TD3 + HER baselines, :class:`SB3Policy` around any SB3 actor;
+* :func:`make_sb3`: SAC/DDPG/TD3 + HER baselines, :class:`SB3Policy` around any SB3 actor,
+  :class:`SB3ZipPolicy` for an SB3 model zip made elsewhere (read without unpickling);
 * :func:`load_pretrained`: the shipped DEX / diffusion / BC policies of each task
   (:func:`available_pretrained` lists them; :mod:`ssp_gym.policies.make_pretrained` makes them).
 
@@ -33,7 +34,7 @@ _EXPORTS: dict[str, str] = {
     "ALGOS": "evaluation", "EvalResult": "evaluation", "evaluate_policy": "evaluation",
     "for_safety_layer": "evaluation",
     "load_policy": "evaluation", "make_env": "evaluation",
-    "SB3_ALGOS": "sb3", "SB3Policy": "sb3", "make_sb3": "sb3",
+    "SB3_ALGOS": "sb3", "SB3Policy": "sb3", "make_sb3": "sb3", "SB3ZipPolicy": "sb3_zip",
     "available_pretrained": "pretrained", "load_pretrained": "pretrained",
     "save_compact": "pretrained",
     "DEFAULT_STEPS": "training", "TrainResult": "training", "train_policy": "training",
@@ -55,6 +56,7 @@ __all__ = [
     "EvalResult",
     "Policy",
     "SB3Policy",
+    "SB3ZipPolicy",
     "SB3_ALGOS",
     "TrainResult",
     "available_pretrained",
@@ -90,6 +92,7 @@ if TYPE_CHECKING:
     )
     from ssp_gym.policies.pretrained import available_pretrained, load_pretrained, save_compact
     from ssp_gym.policies.sb3 import SB3_ALGOS, SB3Policy, make_sb3
+    from ssp_gym.policies.sb3_zip import SB3ZipPolicy
     from ssp_gym.policies.training import DEFAULT_STEPS, TrainResult, train_policy
 
 

@@ -22,9 +22,13 @@ the plant changes the action (a safety layer holding the tool off a zone, the wo
 clipping the target), the tool departs from the plan by what was removed: a chunk that keeps
 executing then continues a trajectory from a state the tool never reached (into the zone the
 layer is holding it off, where it stalls). Above :data:`DEPARTURE_THRESHOLD` the queue is
-dropped and a chunk is sampled at the state reached. Under a safety layer that rarely
-intervenes this costs a sample per intervention episode, not the fixed short chunks of
-:func:`~ssp_gym.policies.for_safety_layer`; README "Measured" compares both.
+dropped and a chunk is sampled at the state reached; and for :data:`DEPARTURE_HOLD` steps
+after a departure every chunk is executed for at most :data:`SHORT_ACTION_HORIZON` actions,
+since whatever changed one action (a zone in the way) usually changes the next ones too, by
+less than the threshold each time. Away from interventions the policy keeps its long chunks
+and their low sampling cost; while a layer acts, it re-plans as
+:func:`~ssp_gym.policies.for_safety_layer`'s fixed short chunks do. README "Measured" compares
+the rules.
 
 **Gripper events.** With ``gripper_entry`` set, a change of that action entry's sign (the SSP
 jaw: ``> 0`` opens, ``< 0`` closes) is executed only as the first action of a chunk sampled at

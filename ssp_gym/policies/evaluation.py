@@ -31,7 +31,9 @@ __all__ = ["ALGOS", "EvalResult", "check_policy_task", "evaluate_policy", "for_s
 def for_safety_layer(policy: Any) -> Any:
     """Set ``policy`` up to act under a safety layer and return it: a diffusion policy then
     executes :data:`~ssp_gym.policies.diffusion.FILTERED_ACTION_HORIZON` actions per sample
-    (see there why); every other policy is returned unchanged."""
+    throughout; every other policy is returned unchanged. An explicit option: a diffusion
+    policy used as loaded already re-plans where a layer changes its actions
+    (:mod:`ssp_gym.policies.chunks`), at a lower sampling cost away from the zones."""
     from ssp_gym.policies.diffusion import FILTERED_ACTION_HORIZON, DiffusionPolicy
 
     if isinstance(policy, DiffusionPolicy):

@@ -14,10 +14,15 @@ The algorithm is read from the zip: the policy class's module gives SAC
 critic, ``policy_delay`` 1 and no target smoothing, ``target_noise_clip`` 0) or an
 actor-critic (``common.policies``: PPO when the settings hold ``n_epochs``, else A2C).
 
+``policy_kwargs`` that name classes (an activation, an optimiser, one of SB3's feature
+extractors, as A2C's default RMSprop) are pickled by SB3 too; SB3 also writes them readably,
+``"<class 'torch.nn.modules.activation.Tanh'>"``, and those of torch's activations and
+optimisers and SB3's extractors are taken by that name.
+
 Not covered (use a factory that loads the model with SB3 yourself, ``"package.module:function"``
-in a benchmark profile): ``policy_kwargs`` holding classes or functions (a custom activation or
-features extractor: SB3 pickles those), observation normalisation kept outside the zip
-(``VecNormalize`` statistics), and recurrent or discrete-action policies.
+in a benchmark profile): ``policy_kwargs`` with functions or classes of other modules (a
+custom features extractor), observation normalisation kept outside the zip (``VecNormalize``
+statistics), and recurrent or discrete-action policies.
 """
 
 from __future__ import annotations
@@ -45,6 +50,14 @@ _MODULES = {"stable_baselines3.sac.policies": "sac", "stable_baselines3.td3.poli
 #: The class name in the repr SB3 writes for ``__init__`` ("<function MultiInputPolicy.__init__
 #: at 0x...>").
 _INIT_REPR = re.compile(r"<function ([A-Za-z_][A-Za-z0-9_]*)\.__init__ at ")
+#: How SB3 writes a class it had to pickle, beside the pickle.
+_CLASS_REPR = re.compile(r"^<class '([A-Za-z_][\w.]*)\.([A-Za-z_]\w*)'>$")
+#: How Python writes an object that is not plain data (a class, a function, a method).
+_OBJECT_REPR = re.compile(r"^<(class|function|bound method|built-in function|lambda) ")
+#: Modules whose classes a ``policy_kwargs`` entry may name: activations, optimisers (used only
+#: for training, but the policy's constructor builds one) and SB3's own feature extractors.
+_CLASS_MODULES = ("torch.nn.modules.activation", "torch.optim",
+                  "stable_baselines3.common.torch_layers")
 
 
 def _read_data(path: Path) -> tuple[dict[str, Any], bytes]:
@@ -99,14 +112,50 @@ def _header(data: dict[str, Any], path: Path) -> dict[str, Any]:
         algo = "ppo" if "n_epochs" in data else "a2c"
     else:
         algo = "sac"
-    kwargs = data.get("policy_kwargs", {})
-    if not isinstance(kwargs, dict) or ":serialized:" in kwargs:
-        raise ValueError(
-            f"{path}: its policy_kwargs hold classes or functions, which SB3 pickles and this "
-            "safe reader does not run; load the model with SB3 yourself in a factory "
-            "('package.module:function' returning the model) instead")
     return {"algo": algo, "policy_module": module, "policy_class": match.group(1),
-            "policy_kwargs": dict(kwargs), "use_sde": bool(data.get("use_sde", False))}
+            "policy_kwargs": _policy_kwargs(data.get("policy_kwargs", {}), path),
+            "use_sde": bool(data.get("use_sde", False))}
+
+
+def _policy_kwargs(kwargs: Any, path: Path) -> dict[str, Any]:
+    """The policy keywords of SB3's JSON. When one of them is not plain JSON (a class), SB3
+    pickles the whole table and writes beside the pickle every entry readably, a class as
+    ``"<class 'module.Name'>"``: such a class is taken by name from the modules of
+    :data:`_CLASS_MODULES` (activations, optimisers, SB3's feature extractors), never from the
+    pickle; anything else is refused."""
+    if not isinstance(kwargs, dict):
+        raise ValueError(f"{path}: policy_kwargs is not a table")
+    if ":serialized:" not in kwargs:
+        return dict(kwargs)
+    out: dict[str, Any] = {}
+    for key, value in kwargs.items():
+        if key in (":type:", ":serialized:"):
+            continue
+        match = _CLASS_REPR.match(value) if isinstance(value, str) else None
+        cls = _known_class(match.group(1), match.group(2)) if match else None
+        if cls is not None:
+            out[key] = cls
+        elif (isinstance(value, dict) and ":serialized:" in value) or (
+                isinstance(value, str) and _OBJECT_REPR.match(value)):
+            raise ValueError(
+                f"{path}: policy_kwargs {key!r} is {value!r}: not a class this safe reader "
+                f"takes by name (those of {list(_CLASS_MODULES)}); load the model with SB3 "
+                "yourself in a factory ('package.module:function' returning it) instead")
+        else:
+            out[key] = value
+    return out
+
+
+def _known_class(module: str, name: str) -> type | None:
+    """``module.name`` when ``module`` is one of :data:`_CLASS_MODULES` (or below it) and the
+    attribute is a class, else ``None``."""
+    if not any(module == m or module.startswith(m + ".") for m in _CLASS_MODULES):
+        return None
+    try:
+        value = getattr(importlib.import_module(module), name, None)
+    except ImportError:
+        return None
+    return value if isinstance(value, type) else None
 
 
 class SB3ZipPolicy:
