@@ -53,6 +53,7 @@ def run(task: str, variant: str, episodes: int, zones: list[str]) -> dict[str, A
     out: dict[str, Any] = {}
     for zone in [None, *zones]:
         env = make_env(env_id_of(task), zone, zone is not None)
+        policy.reseed()  # every setting from the same noise, as make-pretrained evaluates
         before = policy.sampling_counts
         t0 = time.perf_counter()
         try:

@@ -83,11 +83,15 @@ def evaluate_pretrained(
     :class:`~ssp_gym.policies.EvalResult` dicts of ``policy`` without zones and, for
     :data:`SAFETY_ALGOS`, under the safety filter with each of :data:`SAFETY_ZONES`, used as
     given and set up with :func:`~ssp_gym.policies.for_safety_layer` (module docstring, step
-    3). ``policy`` is left as it was given."""
+    3). A policy with ``reseed`` (the diffusion policy) restarts its noise for each setting,
+    so each figure is reproducible on its own and the settings are compared on the same noise.
+    ``policy`` is left as it was given (its generator restarted)."""
     from ssp_gym.policies.evaluation import evaluate_policy, for_safety_layer, make_env
 
     def run(nogo: Any) -> dict[str, Any]:
         env = make_env(env_id, nogo, nogo is not None)
+        if hasattr(policy, "reseed"):  # every setting from the same noise (a sampling policy)
+            policy.reseed()
         try:
             return evaluate_policy(policy, env, episodes, seed=seed).as_dict()
         finally:
