@@ -96,7 +96,9 @@ def _benchmark(args: argparse.Namespace) -> int:
         given = dict(args.policy)
         if len(given) != len(args.policy):
             raise ValueError("--policy names a policy twice")
-        cfg = cfg.with_custom_policies(given)
+        from ssp_gym.benchmark.agents import with_custom_policies
+
+        cfg = with_custom_policies(cfg, given)
     out = args.out or f"runs/benchmark-{cfg.name}"
     if args.status:
         return _status(cfg, out, args.reuse)

@@ -50,7 +50,8 @@ import numpy as np
 from ssp_gym.benchmark.config import ALL_TASKS, BENCH_POLICIES, CONSTRAINTS, env_id
 
 __all__ = ["AGENT_KINDS", "RESERVED_NAMES", "AgentAdapter", "AgentSpec", "agent_spec",
-           "check_agent_name", "evaluate_agents", "load_agent"]
+           "check_agent_name", "check_policy_names", "custom_specs", "evaluate_agents",
+           "load_agent", "with_custom_policies"]
 
 #: What a SPEC can be: an SB3 zip, an ssp-gym policy file, a factory.
 AGENT_KINDS: tuple[str, ...] = ("sb3-zip", "policy-file", "factory")
@@ -157,6 +158,39 @@ def agent_spec(name: str, spec: Any, source: str = "benchmark config") -> AgentS
                          f"{Path.cwd()})")
     kind = "sb3-zip" if path.suffix == ".zip" else "policy-file"
     return AgentSpec(name, kind, str(path.resolve()), _file_digest(path))
+
+
+def custom_specs(cfg: Any) -> dict[str, AgentSpec]:
+    """The checked ``[custom_policies]`` of a :class:`~ssp_gym.benchmark.config.BenchmarkConfig`
+    by name (:func:`agent_spec`: kind, resolved path or factory, content digest)."""
+    return {name: agent_spec(name, spec, f"benchmark config {cfg.name!r}")
+            for name, spec in cfg.custom_policies.items()}
+
+
+def check_policy_names(cfg: Any) -> None:
+    """``ValueError`` (one line) for a name in ``cfg.policies`` that is neither built in nor in
+    ``[custom_policies]``, a bad ``[custom_policies]`` entry (naming ``custom_policies.NAME``)
+    or one that ``cfg.policies`` does not list."""
+    source = f"benchmark config {cfg.name!r}"
+    custom_specs(cfg)
+    for algo in cfg.policies:
+        if algo not in BENCH_POLICIES and algo not in cfg.custom_policies:
+            raise ValueError(f"{source}: unknown policy {algo!r}; choose from "
+                             f"{list(BENCH_POLICIES)} or name it in [custom_policies]")
+    unlisted = [n for n in cfg.custom_policies if n not in cfg.policies]
+    if unlisted:
+        raise ValueError(f"{source}: custom_policies {unlisted} are not in policies "
+                         f"{cfg.policies}: add them there to evaluate them")
+
+
+def with_custom_policies(cfg: Any, pairs: Mapping[str, str]) -> Any:
+    """A copy of ``cfg`` with ``pairs`` (NAME -> SPEC) added to ``[custom_policies]`` and each
+    NAME to ``policies`` (``ssp-gym benchmark --policy NAME=SPEC``), checked as a profile is."""
+    import dataclasses
+
+    policies = cfg.policies + [n for n in pairs if n not in cfg.policies]
+    return dataclasses.replace(cfg, policies=policies,
+                               custom_policies={**cfg.custom_policies, **pairs})
 
 
 class AgentAdapter:

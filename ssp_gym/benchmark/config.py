@@ -10,8 +10,7 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
                                         # or "none": no zone (Table II's zone-free env;
                                         # bare cells only)
     policies = ["clf", "dp", "dex"]     # clf, dp, dex, bc, sac, td3, ddpg (with HER), ppo,
-                                        # expert, adversary, and the names of
-                                        # [custom_policies]
+                                        # expert, adversary
     safety = [false, true]              # without / with the SSP safety layer
     constraints = ["joint"]             # what the SSP rows enforce: "spatial" (the zones and
                                         # walls, SafetyFilterWrapper), "behavioural" (the
@@ -67,11 +66,9 @@ repository (:func:`load_config` finds them by name). Keys (all optional, default
     frame = "task"                      # demonstrations it keeps near (zone-free, reset
                                         # seeds 0..demos-1, collected once per task)
 
-    [custom_policies]                   # your own agents, NAME = SPEC, each NAME also
-    mine = "runs/mine/model.zip"        # listed in policies (rows NAME and SSP-NAME): an
-    bc2 = "runs/bc2/policy.pt"          # SB3 model zip, an ssp-gym policy file or a
-    scripted = "my_pkg.agents:make"     # factory called with the env id (see
-                                        # ssp_gym.benchmark.agents); never trained here
+    [custom_policies]                   # your own agents (NAME also in policies; rows NAME,
+    mine = "runs/mine/model.zip"        # SSP-NAME): an SB3 zip, a .pt policy file or a
+    other = "my_pkg.agents:make"        # factory (ssp_gym.benchmark.agents); not trained
 
     [random_zones]                      # the zones of zones = ["random"] (every key:
     count = [1, 3]                      #  ssp_gym.benchmark.random_zones.RandomZones)
@@ -442,15 +439,9 @@ class BenchmarkConfig:
         for zone in self.zones:
             if zone not in _ZONES:
                 raise bad(f"unknown zone shape {zone!r}; choose from {list(_ZONES)}")
-        self.custom_specs()  # names and specs: one-line errors naming the key
-        for algo in self.policies:
-            if algo not in BENCH_POLICIES and algo not in self.custom_policies:
-                raise bad(f"unknown policy {algo!r}; choose from {list(BENCH_POLICIES)} or "
-                          "name it in [custom_policies]")
-        unlisted = [n for n in self.custom_policies if n not in self.policies]
-        if unlisted:
-            raise bad(f"custom_policies {unlisted} are not in policies {self.policies}: add "
-                      "them there to evaluate them")
+        from ssp_gym.benchmark.agents import check_policy_names  # (it imports this module)
+
+        check_policy_names(self)  # built-in or [custom_policies]; one-line errors
         for kind in self.constraints:
             if kind not in CONSTRAINTS:
                 raise bad(f"unknown constraints {kind!r}; choose from {list(CONSTRAINTS)}")
@@ -506,22 +497,6 @@ class BenchmarkConfig:
             raise bad("[paths] must be a table")
         if self.paths_enabled:
             self.path_config()  # bad path settings fail now, not after the grid
-
-    def custom_specs(self) -> dict[str, Any]:
-        """The checked ``[custom_policies]`` entries by name
-        (:class:`~ssp_gym.benchmark.agents.AgentSpec`: kind, resolved path or factory, content
-        digest); ``ValueError`` naming ``custom_policies.NAME`` for a bad one."""
-        from ssp_gym.benchmark.agents import agent_spec
-
-        return {name: agent_spec(name, spec, f"benchmark config {self.name!r}")
-                for name, spec in self.custom_policies.items()}
-
-    def with_custom_policies(self, pairs: dict[str, str]) -> BenchmarkConfig:
-        """A copy with ``pairs`` (NAME -> SPEC) added to ``[custom_policies]`` and each NAME to
-        ``policies`` (``ssp-gym benchmark --policy NAME=SPEC``); checked as a profile is."""
-        policies = self.policies + [n for n in pairs if n not in self.policies]
-        return dataclasses.replace(self, policies=policies,
-                                   custom_policies={**self.custom_policies, **pairs})
 
     @property
     def task_space_settings(self) -> dict[str, Any]:

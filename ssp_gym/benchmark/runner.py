@@ -584,7 +584,9 @@ def _grid(cfg: BenchmarkConfig, out: Path, units: dict[tuple[str, str, int], dic
     shipped = {pair: _shipped_policy(*pair) for pair in
                {(c["algo"], c["task"]) for c in specs if c["algo"] in cfg.pretrained}}
     # a custom policy's cells carry its file's content digest: an edited file is evaluated again
-    custom = cfg.custom_specs() if cfg.custom_policies else {}
+    from ssp_gym.benchmark.agents import custom_specs  # (it imports the config module)
+
+    custom = custom_specs(cfg) if cfg.custom_policies else {}
     for cell in specs:
         if cell["algo"] in cfg.pretrained:
             cell["policy_path"], cell["pretrained"] = shipped[(cell["algo"], cell["task"])]

@@ -12,7 +12,12 @@ import pytest
 import torch
 
 from ssp_gym.benchmark import BenchmarkConfig, evaluate_agents, load_config, run_benchmark
-from ssp_gym.benchmark.agents import AgentAdapter, agent_spec
+from ssp_gym.benchmark.agents import (
+    AgentAdapter,
+    agent_spec,
+    custom_specs,
+    with_custom_policies,
+)
 from ssp_gym.benchmark.report import method_name, parse_main_table
 from ssp_gym.cli import main
 
@@ -71,11 +76,11 @@ def test_profile_table_names_and_digests(tmp_path: Path) -> None:
                     f'policies = ["clf", "mine", "straight"]\n[paths]\nenabled = false\n'
                     f'[custom_policies]\nmine = "{policy}"\nstraight = "{STRAIGHT}"\n')
     cfg = load_config(toml)
-    specs = cfg.custom_specs()
+    specs = custom_specs(cfg)
     assert specs["mine"].kind == "policy-file" and specs["straight"].kind == "factory"
     before = specs["mine"].digest
     policy.write_bytes(b"two")
-    assert cfg.custom_specs()["mine"].digest != before  # the content, not the name
+    assert custom_specs(cfg)["mine"].digest != before  # the content, not the name
     assert cfg.trained_policies == []  # never trained here
     with pytest.raises(ValueError, match=r"custom_policies \['mine'\] are not in policies"):
         BenchmarkConfig(policies=["clf"], custom_policies={"mine": str(policy)})
@@ -83,7 +88,7 @@ def test_profile_table_names_and_digests(tmp_path: Path) -> None:
         BenchmarkConfig(policies=["mine"])
     with pytest.raises(ValueError, match="custom_policies must be a table"):
         BenchmarkConfig.from_dict({"custom_policies": "x.zip"})
-    added = cfg.with_custom_policies({"again": STRAIGHT})
+    added = with_custom_policies(cfg, {"again": STRAIGHT})
     assert added.policies[-1] == "again" and "again" not in cfg.policies
     assert method_name("mine", False) == "mine" and method_name("mine", True) == "SSP-mine"
     assert method_name("dp", True) == "SSP-DP"
