@@ -471,7 +471,8 @@ def test_readme_example_runs(tiny_root: Path, monkeypatch: pytest.MonkeyPatch) -
     section = readme[readme.index("### Pretrained policies"):]
     code = section[section.index("```python") + len("```python"):]
     code = code[: code.index("```")]
-    assert "for_safety_layer(load_pretrained(\"dp\", \"SSP/NeedlePick-v0\"))" in code
+    # the shipped policy used as loaded: no wrapper around it
+    assert "policy = load_pretrained(\"dp\", \"SSP/NeedlePick-v0\")" in code
     monkeypatch.setenv(ENV_VAR, str(tiny_root))  # the tiny DEX, on the task it was trained on
     namespace: dict[str, object] = {}
     exec(code.replace("NeedlePick", "NeedleReach").replace("range(100)", "range(5)"), namespace)
