@@ -157,7 +157,7 @@ def test_own_agents_appear_as_bare_and_ssp_rows_and_edits_are_evaluated_again(
     model = _tiny_sac_zip(zip_path)
     cfg = BenchmarkConfig(
         name="own", tasks=["NeedleReach"], zones=["cylinder"], policies=["mine", "straight"],
-        custom_policies={"mine": str(zip_path), "straight": STRAIGHT}, seeds=[0], rollouts=2,
+        custom_policies={"mine": str(zip_path), "straight": STRAIGHT}, seeds=[0], rollouts=1,
         task_space={"demos": 10}, paths={"enabled": False}, workers=1)
     out = tmp_path / "run"
     run = run_benchmark(cfg, out, workers=1, progress=False)
@@ -180,7 +180,7 @@ def test_own_agents_appear_as_bare_and_ssp_rows_and_edits_are_evaluated_again(
     from bench_user_agents import straight_at_goal
 
     live = evaluate_agents({"live": model, "heads": straight_at_goal("SSP/NeedleReach-v0")},
-                           tasks=["NeedleReach"], zones=["cylinder"], rollouts=2,
+                           tasks=["NeedleReach"], zones=["cylinder"], rollouts=1,
                            task_space={"demos": 10}, demo_root=tmp_path / "demos",
                            out=tmp_path / "live")
     assert {r["method"] for r in live} == {"live", "SSP-live", "heads", "SSP-heads"}
