@@ -276,7 +276,7 @@ def load_agent(cell: Mapping[str, Any], env: Any) -> Any:
     if kind == "policy-file":
         from ssp_gym.policies import load_policy
 
-        return load_policy(cell["policy_path"])
+        return load_policy(cell["policy_path"], env=env)  # refuses another task's policy
     if kind == "factory":
         func, _ = _factory(custom["factory"], f"custom_policies.{name}")
         return _as_agent(func(cell["task"]), name, env.action_space.shape)
