@@ -3,7 +3,7 @@ filter, with fixed chunk lengths and with the departure rule (``ssp_gym.policies
 
 Each variant sets the executed actions per chunk (``n_action``) and the departure threshold
 (``none``: no departure rule) on the loaded shipped policy, then runs the held-out episodes of
-``ssp-gym make-pretrained --policies`` (reset seeds from 10000): bare without zones, and under
+``ssp-gym make-pretrained policies`` (reset seeds from 10000): bare without zones, and under
 ``SafetyFilterWrapper`` with each default zone. It prints, per task and setting, success,
 success without violation, collisions, chunks sampled per step and the policy's ms per step,
 and writes them as JSON (``--out``).

@@ -314,7 +314,7 @@ def _random_zones_section(run: Path) -> list[str]:
         "each policy bare and under the joint SSP layer"
         + (f"; {' and '.join(a.upper() for a in cfg.pretrained)} are the shipped pretrained "
            "policies (`ssp_gym.policies.load_pretrained`, trained at the paper's budgets by "
-           "`ssp-gym make-pretrained --policies`)" if cfg.pretrained else "")
+           "`ssp-gym make-pretrained policies`)" if cfg.pretrained else "")
         + f". SSP episodes with a collision: **{hits} of {len(ssp)}** (counted at every physics "
         "substep).", "",
         random_zones_table(rows).rstrip("\n"), "",

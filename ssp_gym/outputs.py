@@ -2,7 +2,7 @@
 work starts, and a failed write leaves the old file as it was.
 
 Every writer of ssp-gym (``ssp-gym train``, ``train-dynamics``, ``export``, ``make-pretrained``,
-``render-docs``, ``demo``, the benchmarks, ``collect``) follows the same three rules:
+``dev render-docs``, ``demo``, the benchmarks, ``collect``) follows the same three rules:
 
 1. **Refuse an existing output** unless the caller asked to replace it (``overwrite=True``,
    ``--overwrite`` on the command line) or the command resumes it (a training's
@@ -14,6 +14,11 @@ Every writer of ssp-gym (``ssp-gym train``, ``train-dynamics``, ``export``, ``ma
 3. **Write then rename**: :func:`atomic_write` writes next to the target and renames into place
    (``os.replace``, atomic on one file system), so an interrupted or failed write never leaves a
    truncated file and never destroys the file it was to replace.
+
+JSON written for others to read (``--json``, ``summary.json``) is strict JSON: the non-finite
+floats Python's :mod:`json` would write as ``Infinity`` / ``NaN`` become ``null``
+(:func:`json_safe`, :func:`json_dumps`; e.g. ``min_safe_margin`` is infinite when an episode has
+no zone).
 
 Standard library only: every layer may use it.
 
@@ -31,14 +36,17 @@ FileExistsError: --out ... already exists; pass --overwrite to replace it, or ch
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
+from typing import Any
 
 __all__ = ["atomic_write", "check_output_dir", "check_output_file", "check_writable_folder",
-           "write_text_atomic"]
+           "json_dumps", "json_safe", "write_text_atomic"]
 
 
 def _nearest_existing(path: Path) -> Path:
@@ -157,3 +165,22 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     with atomic_write(path) as tmp:
         tmp.write_text(text)
     return path
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float (``inf``, ``-inf``, ``nan``) replaced by ``None``,
+    through dicts, lists and tuples; numpy scalars and arrays become Python numbers / lists."""
+    if isinstance(value, Mapping):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):  # numpy
+        return json_safe(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def json_dumps(value: Any, **kwargs: Any) -> str:
+    """Strict JSON of ``value`` (non-finite floats as ``null``, see :func:`json_safe`)."""
+    return json.dumps(json_safe(value), allow_nan=False, **kwargs)

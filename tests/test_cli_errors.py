@@ -13,7 +13,7 @@ import pytest
 
 import ssp_gym
 from ssp_gym.cli import main
-from ssp_gym.cli_args import json_dumps, json_safe
+from ssp_gym.outputs import json_dumps, json_safe
 
 
 def _error_line(capsys: pytest.CaptureFixture[str], command: str) -> str:

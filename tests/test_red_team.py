@@ -348,7 +348,8 @@ def _typed_options() -> list[tuple[str, str, Any]]:
 def test_the_flag_walk_covers_the_commands() -> None:
     commands = {c for c, _, _ in _typed_options()}
     assert {"collect", "train", "train-dynamics", "evaluate", "benchmark", "stress",
-            "make-pretrained", "demo", "render-docs"} <= commands
+            "make-pretrained dynamics", "make-pretrained policies", "demo",
+            "dev render-docs"} <= commands
 
 
 @pytest.mark.parametrize(("command", "flag", "kind"), _typed_options(),

@@ -9,6 +9,7 @@ existing outputs byte-identical when it refuses or fails.
 
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 from pathlib import Path
@@ -43,7 +44,8 @@ def _fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     assert rc == 2
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith(f"ssp-gym {argv[0]}: error: "), err
+    command = " ".join(itertools.takewhile(lambda a: not a.startswith("-"), argv))
+    assert len(lines) == 1 and lines[0].startswith(f"ssp-gym {command}: error: "), err
     return lines[0]
 
 
@@ -253,8 +255,8 @@ def test_make_pretrained_refuses_existing_models_before_collecting(
     out.mkdir()
     shutil.copy(SHIPPED_MODELS / "NeedleReach-v0.pt", out)
     before = _tree(out)
-    line = _fails(["make-pretrained", "--tasks", "SSP/NeedleReach-v0", "--out-dir", str(out),
-                   "--root", str(tmp_path / "demos"), "--no-progress"], capsys)
+    line = _fails(["make-pretrained", "dynamics", "--tasks", "SSP/NeedleReach-v0", "--out-dir",
+                   str(out), "--root", str(tmp_path / "demos"), "--no-progress"], capsys)
     assert f"--out-dir {out} already holds NeedleReach-v0.pt" in line and "--overwrite" in line
     assert _tree(out) == before and not (tmp_path / "demos").exists()
 
@@ -265,7 +267,7 @@ def test_render_docs_and_demo_refuse_existing_pictures(
     docs.mkdir()
     (docs / "needle_pick.png").write_bytes(b"the README's picture")
     before = _tree(docs)
-    line = _fails(["render-docs", "--out-dir", str(docs)], capsys)
+    line = _fails(["dev", "render-docs", "--out-dir", str(docs)], capsys)
     assert str(docs / "needle_pick.png") in line and "--overwrite" in line
     assert _tree(docs) == before  # no picture rendered before the refusal
     picture = tmp_path / "demo.png"

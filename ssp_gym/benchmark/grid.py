@@ -189,7 +189,7 @@ def _shipped_policy(algo: str, task: str) -> tuple[str, str]:
         have = ", ".join(f"{a} {t}" for a, t in available_pretrained()) or "none"
         raise ValueError(
             f"the profile takes {algo!r} from the shipped policies, but none is shipped for "
-            f"{task} (shipped: {have}); make it with `ssp-gym make-pretrained --policies --algos "
+            f"{task} (shipped: {have}); make it with `ssp-gym make-pretrained policies --algos "
             f"{algo} --tasks {task.split('/')[-1].removesuffix('-v0')}` or run the benchmark "
             "with --train"
         )

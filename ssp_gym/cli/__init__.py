@@ -1,9 +1,30 @@
-"""The ``ssp-gym`` command line.
+"""The ``ssp-gym`` command line: every command of the package, in one place.
 
-Each subpackage that offers commands has a ``_cli`` module with a ``register(subparsers)``
-function adding its subcommands; every subcommand stores its handler as ``func``. Modules are
-imported only when the command line is built, so ``ssp-gym --help`` stays fast. Argument types
-shared by the subcommands live in :mod:`ssp_gym.cli_args`.
+Layout. :func:`main` (the console script) builds one parser from the command modules of this
+package, each with a ``register(subparsers)`` function adding its subcommands; every leaf
+subcommand stores its handler as ``func``:
+
+* :mod:`~ssp_gym.cli.demo` -- ``demo``;
+* :mod:`~ssp_gym.cli.dynamics` -- ``collect``, ``train-dynamics``;
+* :mod:`~ssp_gym.cli.policies` -- ``train``, ``export``, ``evaluate``;
+* :mod:`~ssp_gym.cli.files` -- ``upgrade-files``;
+* :mod:`~ssp_gym.cli.pretrained` -- ``make-pretrained dynamics``, ``make-pretrained policies``;
+* :mod:`~ssp_gym.cli.benchmark` -- ``benchmark``; :mod:`~ssp_gym.cli.stress` -- ``stress``;
+* :mod:`~ssp_gym.cli.dev` -- ``dev render-docs``.
+
+Every argument type and shared flag (``--overwrite``, ``--device``, ``--seed``,
+``--no-progress``) is :mod:`ssp_gym.cli.args`, one copy each.
+
+Developer commands. Commands that maintain the repository rather than use the package (today
+``render-docs``, the README's pictures) are subcommands of ``ssp-gym dev``
+(:mod:`ssp_gym.cli.dev`): ``ssp-gym --help`` shows them as the one line ``dev``, marked as
+developer tools, and ``ssp-gym dev --help`` lists them. They are not hidden, so they stay
+findable, and not mixed into the user's list of commands.
+
+Start-up time. Building the parser imports only these modules, the standard library, numpy
+and a few constants (no torch, SB3, Minari or PyBullet): each handler imports what it runs when
+it runs, with a comment at each such import. ``ssp-gym --help`` therefore costs about what
+``import ssp_gym`` (Gymnasium and the env registration) costs.
 
 User errors. A bad argument, or a :class:`ValueError`, :class:`TypeError`, :class:`OSError`,
 :class:`~ssp_gym.validation.MissingDependencyError` or Gymnasium error raised while a command
@@ -17,25 +38,17 @@ traceback. Ctrl-C exits with status 130.
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
 from ssp_gym import __version__
-from ssp_gym.cli_args import nogo_arg
+from ssp_gym.cli import benchmark, demo, dev, dynamics, files, policies, pretrained, stress
 
-__all__ = ["EXIT_USAGE", "SSPArgumentParser", "build_parser", "main", "nogo_arg"]
+__all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "SSPArgumentParser", "build_parser", "main"]
 
-#: Subpackages whose ``_cli.register`` adds subcommands, in the order they appear in ``--help``.
-_COMMAND_MODULES: tuple[str, ...] = (
-    "ssp_gym.demo_cli",
-    "ssp_gym.envs._cli",
-    "ssp_gym.dynamics._cli",
-    "ssp_gym.policies._cli",
-    "ssp_gym.benchmark._cli",
-    "ssp_gym.benchmark.stress_cli",
-)
+#: The command modules, in the order their commands appear in ``--help`` (``dev`` last).
+_COMMAND_MODULES = (demo, dynamics, policies, files, pretrained, benchmark, stress, dev)
 
 #: Exit status of every user error (argparse's own convention).
 EXIT_USAGE = 2
@@ -50,12 +63,26 @@ class SSPArgumentParser(argparse.ArgumentParser):
     buries the message, so the usage is left to ``--help`` (named in the line).
     """
 
-    #: subcommand name -> its parser (filled by :func:`build_parser`)
+    #: command name (``"train"``, ``"make-pretrained policies"``) -> its parser, groups
+    #: included (filled by :func:`build_parser`)
     commands: dict[str, argparse.ArgumentParser]
 
     def error(self, message: str) -> NoReturn:
         """Print the one-line error and exit with :data:`EXIT_USAGE`."""
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _subcommands(parser: argparse.ArgumentParser, prefix: str = ""
+                 ) -> dict[str, argparse.ArgumentParser]:
+    """Every (nested) subcommand of ``parser``: full name -> parser."""
+    found: dict[str, argparse.ArgumentParser] = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                full = f"{prefix}{name}"
+                found[full] = sub
+                found.update(_subcommands(sub, full + " "))
+    return found
 
 
 def build_parser() -> SSPArgumentParser:
@@ -68,9 +95,12 @@ def build_parser() -> SSPArgumentParser:
     parser.add_argument("--debug", action="store_true",
                         help="show the traceback of an error (also accepted after the command)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in _COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
-    parser.commands = dict(sub.choices)
+    for module in _COMMAND_MODULES:
+        module.register(sub)
+    parser.commands = _subcommands(parser)
+    for name, command in parser.commands.items():
+        # the full name, for the error lines: a nested parser's defaults override its group's
+        command.set_defaults(command=name)
     return parser
 
 
@@ -88,16 +118,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ssp-gym`` console script; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
-    argv = [a for a in argv if a != "--debug"]
+    argv = pretrained.legacy_argv([a for a in argv if a != "--debug"])
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
+    command = getattr(args, "command", None) or ""
     if extra:  # reported by the subcommand's parser, so the line names the command
-        command = parser.commands.get(getattr(args, "command", None) or "", parser)
-        command.error(f"unrecognized arguments: {' '.join(extra)}")
+        parser.commands.get(command, parser).error(f"unrecognized arguments: {' '.join(extra)}")
     if getattr(args, "func", None) is None:
-        parser.print_help()
+        parser.commands.get(command, parser).print_help()
         return EXIT_USAGE
-    prog = f"ssp-gym {args.command}"
+    prog = f"ssp-gym {command}"
     try:
         result = args.func(args)
     except KeyboardInterrupt:
@@ -112,7 +142,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{prog}: error: {message}", file=sys.stderr)
         return EXIT_USAGE
     return int(result or 0)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

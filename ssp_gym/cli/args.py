@@ -1,12 +1,14 @@
-"""Argument types and output helpers shared by every ``ssp-gym`` subcommand.
+"""Argument types and shared flags of every ``ssp-gym`` subcommand (one copy each).
 
-The ``*/_cli.py`` modules and :mod:`ssp_gym.demo_cli` build their parsers from these, so a bad
-value is reported the same way everywhere: argparse turns an :class:`argparse.ArgumentTypeError`
-into the one-line ``ssp-gym <cmd>: error: argument --x: ...`` (see :mod:`ssp_gym.cli`).
+The command modules of :mod:`ssp_gym.cli` build their parsers from these, so a bad value is
+reported the same way everywhere: argparse turns an :class:`argparse.ArgumentTypeError` into the
+one-line ``ssp-gym <cmd>: error: argument --x: ...`` (see :mod:`ssp_gym.cli`). The flags that
+several commands share (``--overwrite``, ``--device``, ``--seed``, ``--no-progress``) are added
+by the ``add_*`` functions here, each command giving only the help that says what the flag
+does there.
 
-JSON output (``--json``) is strict JSON: the non-finite floats Python's :mod:`json` would write
-as ``Infinity`` / ``NaN`` are written as ``null`` (for example ``min_safe_margin`` is infinite
-when an episode has no zone).
+Standard library only at import (``--device`` checks its value with :mod:`ssp_gym.devices`
+when it is parsed), so that building the parser stays cheap.
 """
 
 from __future__ import annotations
@@ -14,27 +16,33 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from collections.abc import Mapping
 from typing import Any
 
 __all__ = [
     "DEVICE_HELP",
+    "action_index_or_none",
+    "add_device",
+    "add_no_progress",
+    "add_overwrite",
+    "add_seed",
     "device_arg",
     "finite_float",
     "fraction",
+    "gpu_share",
     "int_list",
-    "non_negative_float",
-    "positive_float",
     "layer_widths",
-    "positive_widths",
-    "json_dumps",
-    "json_safe",
+    "name_spec",
     "nogo_arg",
+    "non_negative_float",
     "non_negative_int",
+    "positive_float",
+    "positive_float_or_none",
     "positive_int",
+    "positive_widths",
 ]
 
 
+# ------------------------------------------------------------------------------ integers
 def _int(text: str) -> int:
     try:
         return int(text)
@@ -58,6 +66,22 @@ def non_negative_int(text: str) -> int:
     return value
 
 
+def action_index_or_none(text: str) -> int | str:
+    """An action index ``>= 0``, or the string ``"none"`` (``--gripper-entry``; ``None`` would
+    read as "not given", so the command turns ``"none"`` into ``None`` itself)."""
+    if text.strip().lower() == "none":
+        return "none"
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an action index >= 0 or 'none', got "
+                                         f"{text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an action index >= 0 or 'none', got {value}")
+    return value
+
+
+# -------------------------------------------------------------------------------- numbers
 def finite_float(text: str) -> float:
     """A finite number (``inf`` and ``nan`` are refused here, not deep inside a command)."""
     try:
@@ -93,6 +117,35 @@ def fraction(text: str) -> float:
     return value
 
 
+def positive_float_or_none(text: str) -> float | str:
+    """A finite number ``> 0``, or the string ``"none"`` (``--departure-threshold``; turned
+    into ``None`` by the command, as :func:`action_index_or_none`)."""
+    if text.strip().lower() == "none":
+        return "none"
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got "
+                                         f"{text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {value}")
+    return value
+
+
+def gpu_share(text: str) -> float:
+    """GPUs per unit (``--gpus-per-unit``): a number ``>= 0``, a fraction only below 1 (Ray's
+    rule: 0.25 and 2 are resources, 1.5 is not)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value >= 0 and (value <= 1 or value.is_integer())):
+        raise argparse.ArgumentTypeError(
+            f"must be >= 0, a fraction only below 1 (0.5, 1, 2; not 1.5), got {text}")
+    return value
+
+
+# ---------------------------------------------------------------------------------- lists
 def int_list(text: str) -> list[int]:
     """Comma-separated integers, e.g. ``0,1,2``."""
     try:
@@ -117,22 +170,7 @@ def layer_widths(text: str) -> tuple[int, ...]:
     return () if text.strip().lower() in ("0", "none") else positive_widths(text)
 
 
-#: The ``--device`` help shared by the training commands.
-DEVICE_HELP = ("where the networks train: auto (default: CUDA if available, else MPS, else the "
-               "CPU), cpu, cuda, cuda:N or mps; the safety filter always runs on the CPU")
-
-
-def device_arg(text: str) -> str:
-    """``--device``: ``auto``, ``cpu``, ``cuda``, ``cuda:N`` or ``mps`` (checked for its form;
-    whether the device is present is checked when the training starts)."""
-    from ssp_gym.devices import check_device_spec
-
-    try:
-        return check_device_spec("device", text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc).removeprefix("device must be ")) from None
-
-
+# -------------------------------------------------------------------------- named values
 def nogo_arg(text: str | None) -> Any:
     """``--nogo`` values: ``none``, ``sphere``, ``cylinder`` or a JSON zone dict / list (the
     ``nogo=`` argument of the environments, see :mod:`ssp_gym.envs.zones`)."""
@@ -150,20 +188,51 @@ def nogo_arg(text: str | None) -> Any:
     return text
 
 
-def json_safe(value: Any) -> Any:
-    """``value`` with every non-finite float (``inf``, ``-inf``, ``nan``) replaced by ``None``,
-    through dicts, lists and tuples; numpy scalars and arrays become Python numbers / lists."""
-    if isinstance(value, Mapping):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):  # numpy
-        return json_safe(value.tolist())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+def name_spec(text: str) -> tuple[str, str]:
+    """``NAME=SPEC`` -> ``(NAME, SPEC)``, both stripped and non-empty (``benchmark --policy``;
+    the spec itself is checked by the command)."""
+    name, sep, spec = text.partition("=")
+    if not sep or not name.strip() or not spec.strip():
+        raise argparse.ArgumentTypeError(f"expected NAME=SPEC (e.g. mine=runs/mine/model.zip), "
+                                         f"got {text!r}")
+    return name.strip(), spec.strip()
 
 
-def json_dumps(value: Any, **kwargs: Any) -> str:
-    """Strict JSON of ``value`` (non-finite floats as ``null``, see :func:`json_safe`)."""
-    return json.dumps(json_safe(value), allow_nan=False, **kwargs)
+#: The ``--device`` help shared by the training commands.
+DEVICE_HELP = ("where the networks train: auto (default: CUDA if available, else MPS, else the "
+               "CPU), cpu, cuda, cuda:N or mps; the safety filter always runs on the CPU")
+
+
+def device_arg(text: str) -> str:
+    """``--device``: ``auto``, ``cpu``, ``cuda``, ``cuda:N`` or ``mps`` (checked for its form;
+    whether the device is present is checked when the training starts)."""
+    # (imported when a --device is parsed: ssp_gym.devices brings ssp_gym.validation and numpy,
+    # which building the parser for --help does not need)
+    from ssp_gym.devices import check_device_spec
+
+    try:
+        return check_device_spec("device", text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("device must be ")) from None
+
+
+# --------------------------------------------------------------------------- shared flags
+def add_overwrite(parser: Any, help: str) -> None:
+    """``--overwrite`` (store true): replace an output the command would otherwise refuse
+    (:mod:`ssp_gym.outputs`); ``help`` says which."""
+    parser.add_argument("--overwrite", action="store_true", help=help)
+
+
+def add_no_progress(parser: Any, help: str = "no progress bar") -> None:
+    """``--no-progress`` (store true): no progress bar."""
+    parser.add_argument("--no-progress", action="store_true", help=help)
+
+
+def add_device(parser: Any, *, default: str | None = "auto", help: str = DEVICE_HELP) -> None:
+    """``--device`` (:func:`device_arg`); ``default=None`` leaves it to a profile."""
+    parser.add_argument("--device", type=device_arg, default=default, help=help)
+
+
+def add_seed(parser: Any, default: int = 0, help: str | None = None) -> None:
+    """``--seed`` (any integer)."""
+    parser.add_argument("--seed", type=int, default=default, help=help)

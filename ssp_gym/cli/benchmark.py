@@ -1,4 +1,8 @@
-"""``ssp-gym benchmark``: the paper's experiments as one command."""
+"""``ssp-gym benchmark``: the paper's experiments as one command.
+
+The handler imports the benchmark (torch, the policies, the safety layer) when it runs
+(start-up time of every ``ssp-gym`` command).
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,14 @@ import argparse
 import dataclasses
 from typing import Any
 
-from ssp_gym.cli_args import device_arg, non_negative_int
+from ssp_gym.cli.args import (
+    add_device,
+    add_no_progress,
+    add_overwrite,
+    gpu_share,
+    name_spec,
+    non_negative_int,
+)
 
 __all__ = ["register"]
 
@@ -33,11 +44,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="Ray cluster address (auto, ray://host:10001); default a local instance")
     p.add_argument("--workers", type=non_negative_int, default=None,
                    help="local processes (default the profile's; 0: one per core)")
-    p.add_argument("--device", type=device_arg, default=None,
-                   help="where the trainings run (default the profile's `device`, auto: CUDA, "
-                   "else MPS, else the CPU of the machine a unit runs on); cpu, cuda, cuda:N, "
-                   "mps. The evaluation cells always run on the CPU")
-    p.add_argument("--gpus-per-unit", type=_gpus, default=None, metavar="N",
+    add_device(p, default=None,
+               help="where the trainings run (default the profile's `device`, auto: CUDA, "
+               "else MPS, else the CPU of the machine a unit runs on); cpu, cuda, cuda:N, "
+               "mps. The evaluation cells always run on the CPU")
+    p.add_argument("--gpus-per-unit", type=gpu_share, default=None, metavar="N",
                    help="--backend ray: GPUs each training unit requests, e.g. 0.25 (four "
                    "trainings per GPU) or 1 (default the profile's; unset: 1 for a CUDA "
                    "device or auto on a cluster with GPUs, else 0); evaluation units request "
@@ -45,7 +56,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--tf32", action="store_true", default=None,
                    help="the trainings may compute float32 in TF32 on CUDA (faster, less "
                    "precise; part of their cache keys)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_no_progress(p, "no progress bars")
     p.add_argument("--train", action="store_true",
                    help="train every policy at the profile's budgets, also those it takes from "
                    "the shipped pretrained files (the quick profile's DP and DEX)")
@@ -56,11 +67,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-train", action="store_true",
                    help="train nothing: evaluate only the cells whose policies are trained "
                    "(e.g. at the end of a sitting, before committing the cells)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="write into an --out that holds another profile's run or other files "
-                   "(their report files are replaced); a run of the same profile always "
-                   "resumes")
-    p.add_argument("--policy", action="append", default=[], type=_name_spec,
+    add_overwrite(p, "write into an --out that holds another profile's run or other files "
+                  "(their report files are replaced); a run of the same profile always resumes")
+    p.add_argument("--policy", action="append", default=[], type=name_spec,
                    metavar="NAME=SPEC",
                    help="add your own agent to the profile's [custom_policies] and policies "
                    "(repeatable): SPEC is an SB3 model zip, an ssp-gym .pt policy file or a "
@@ -72,16 +81,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_benchmark)
 
 
-def _name_spec(text: str) -> tuple[str, str]:
-    """``--policy NAME=SPEC`` -> ``(NAME, SPEC)`` (checked with the profile)."""
-    name, sep, spec = text.partition("=")
-    if not sep or not name.strip() or not spec.strip():
-        raise argparse.ArgumentTypeError(f"expected NAME=SPEC (e.g. mine=runs/mine/model.zip), "
-                                         f"got {text!r}")
-    return name.strip(), spec.strip()
-
-
 def _benchmark(args: argparse.Namespace) -> int:
+    # (here, not at the top: start-up time, the benchmark brings torch and the policies)
     from ssp_gym.benchmark import load_config, run_benchmark
     from ssp_gym.benchmark.report import main_table, rollout_rows, summarise
 
@@ -96,7 +97,7 @@ def _benchmark(args: argparse.Namespace) -> int:
         given = dict(args.policy)
         if len(given) != len(args.policy):
             raise ValueError("--policy names a policy twice")
-        from ssp_gym.benchmark.agents import with_custom_policies
+        from ssp_gym.benchmark.agents import with_custom_policies  # (start-up time)
 
         cfg = with_custom_policies(cfg, given)
     out = args.out or f"runs/benchmark-{cfg.name}"
@@ -117,18 +118,6 @@ def _benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
-def _gpus(text: str) -> float:
-    """``--gpus-per-unit``: a number >= 0, a fraction only below 1 (Ray's rule)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (value >= 0 and (value <= 1 or value.is_integer())):
-        raise argparse.ArgumentTypeError(
-            f"must be >= 0, a fraction only below 1 (0.5, 1, 2; not 1.5), got {text}")
-    return value
-
-
 def _print_places(places: dict[str, int]) -> None:
     """One line per place units ran (ssp_gym.benchmark.placement)."""
     for label, n in places.items():
@@ -136,7 +125,7 @@ def _print_places(places: dict[str, int]) -> None:
 
 
 def _status(cfg: Any, out: str, reuse: list[str]) -> int:
-    from ssp_gym.benchmark import benchmark_status
+    from ssp_gym.benchmark import benchmark_status  # (start-up time)
 
     st = benchmark_status(cfg, out, reuse)
     print(f"{cfg.name} in {out}")

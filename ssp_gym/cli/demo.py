@@ -1,5 +1,9 @@
 """``ssp-gym demo``: the scripted expert on NeedlePick with a cylinder zone, without and with the
-safety layer, a picture of both runs and (``--video``) a side-by-side video."""
+safety layer, a picture of both runs and (``--video``) a side-by-side video.
+
+The handler imports the zones, the safety layer, matplotlib and the video writer when it runs
+(start-up time of every ``ssp-gym`` command).
+"""
 
 from __future__ import annotations
 
@@ -7,9 +11,10 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym  # (imported by ``import ssp_gym`` already, which registers the ids)
 import numpy as np
 
-from ssp_gym.cli_args import positive_int
+from ssp_gym.cli.args import add_overwrite, add_seed, positive_int
 from ssp_gym.outputs import atomic_write, check_output_file
 
 #: Camera size (pixels) of the video panels.
@@ -29,7 +34,7 @@ def register(subparsers: Any) -> None:
         ),
     )
     demo.add_argument("--out", type=Path, default=Path("ssp_demo.png"), help="PNG path to write")
-    demo.add_argument("--seed", type=int, default=0, help="episode seed")
+    add_seed(demo, help="episode seed")
     demo.add_argument("--env", default="SSP/NeedlePick-v0", help="task id")
     demo.add_argument("--nogo", default="cylinder", help="'sphere' or 'cylinder'")
     demo.add_argument("--video", type=Path, default=None,
@@ -38,8 +43,7 @@ def register(subparsers: Any) -> None:
                       "and a top-down map")
     demo.add_argument("--frame-every", type=positive_int, default=1,
                       help="video: one frame every N control steps (default 1; 2 halves a GIF)")
-    demo.add_argument("--overwrite", action="store_true",
-                      help="replace an existing --out picture or --video")
+    add_overwrite(demo, "replace an existing --out picture or --video")
     demo.set_defaults(func=demo_command)
 
 
@@ -75,7 +79,7 @@ def _run(env: Any, seed: int, snapshot_step: int) -> dict[str, Any]:
 
 
 def _zone_surface(ax: Any, zone: Any) -> None:
-    from ssp_gym.envs.zones import CylinderZone
+    from ssp_gym.envs.zones import CylinderZone  # (start-up time)
 
     u = np.linspace(0, 2 * np.pi, 30)
     if isinstance(zone, CylinderZone):
@@ -96,7 +100,7 @@ def _zone_surface(ax: Any, zone: Any) -> None:
 
 
 def _picture(bare: dict[str, Any], safe: dict[str, Any], path: Path, title: str) -> None:
-    import matplotlib
+    import matplotlib  # (start-up time)
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -131,18 +135,15 @@ def _picture(bare: dict[str, Any], safe: dict[str, Any], path: Path, title: str)
 
 def demo_command(args: argparse.Namespace) -> int:
     """Handler of ``ssp-gym demo``."""
-    import gymnasium as gym
-
     # the outputs are checked before any episode runs
     check_output_file(args.out, overwrite=args.overwrite, flag="--out")
     if args.video is not None:
-        from ssp_gym.video import VIDEO_SUFFIXES
+        from ssp_gym.video import VIDEO_SUFFIXES  # (start-up time)
 
         if args.video.suffix.lower() not in VIDEO_SUFFIXES:
             raise ValueError(f"--video must end in .gif or .mp4, got {args.video}")
         check_output_file(args.video, overwrite=args.overwrite, flag="--video")
-    import ssp_gym  # noqa: F401  (registers the ids)
-    from ssp_gym.wrappers import SafetyFilterWrapper
+    from ssp_gym.wrappers import SafetyFilterWrapper  # (start-up time: the safety layer)
 
     results = {}
     for name in ("bare", "safe"):
@@ -172,9 +173,7 @@ def demo_command(args: argparse.Namespace) -> int:
 
 def _video(args: argparse.Namespace, wrapper: Any) -> Path:
     """Record both episodes with frames and write the side-by-side video."""
-    import gymnasium as gym
-
-    from ssp_gym.video import compose_frames, record_episode, write_video
+    from ssp_gym.video import compose_frames, record_episode, write_video  # (start-up time)
 
     runs = {}
     for name in ("bare", "safe"):

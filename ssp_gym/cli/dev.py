@@ -1,5 +1,10 @@
-"""``ssp-gym render-docs``: the environment package's command (``demo`` is in
-:mod:`ssp_gym.demo_cli`, since it also runs the safety layer)."""
+"""``ssp-gym dev ...``: the developer commands, which a user of ssp-gym never needs.
+
+They maintain the repository itself (today ``ssp-gym dev render-docs``, the README's task
+pictures), so they sit under one ``dev`` command: ``ssp-gym --help`` shows them as a single
+line, ``ssp-gym dev --help`` lists them. The handlers import PIL and the envs when they run
+(start-up time of every ``ssp-gym`` command).
+"""
 
 from __future__ import annotations
 
@@ -7,8 +12,10 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym  # (imported by ``import ssp_gym`` already, which registers the ids)
 import numpy as np
 
+from ssp_gym.cli.args import add_overwrite, add_seed
 from ssp_gym.outputs import atomic_write, check_output_dir, check_output_file
 
 #: Task ids and the file names of their README images.
@@ -26,8 +33,14 @@ SNAPSHOT_STEP = 20
 
 
 def register(subparsers: Any) -> None:
-    """Add the ``render-docs`` subcommand to the ``ssp-gym`` parser."""
-    docs = subparsers.add_parser(
+    """Add ``dev`` and its subcommands to the ``ssp-gym`` parser."""
+    dev = subparsers.add_parser(
+        "dev",
+        help="developer tools (the README's pictures); not needed to use ssp-gym",
+        description="Commands that maintain the ssp-gym repository itself.",
+    )
+    commands = dev.add_subparsers(dest="dev_command", metavar="COMMAND")
+    docs = commands.add_parser(
         "render-docs",
         help="write one small PNG per task for the README",
         description="Render every task (320x240, default zones drawn) into a folder of PNGs.",
@@ -35,14 +48,13 @@ def register(subparsers: Any) -> None:
     docs.add_argument(
         "--out-dir", type=Path, default=Path("docs/images"), help="folder for the PNGs"
     )
-    docs.add_argument("--seed", type=int, default=1, help="episode seed")
-    docs.add_argument("--overwrite", action="store_true",
-                      help="replace the PNGs --out-dir holds (to regenerate the README's)")
+    add_seed(docs, 1, "episode seed")
+    add_overwrite(docs, "replace the PNGs --out-dir holds (to regenerate the README's)")
     docs.set_defaults(func=render_docs_command)
 
 
 def _save_png(frame: np.ndarray, path: Path) -> None:
-    from PIL import Image
+    from PIL import Image  # (start-up time)
 
     with atomic_write(path) as tmp:
         Image.fromarray(frame).save(tmp, format="PNG", optimize=True)
@@ -83,11 +95,7 @@ def _expert_episode(env: Any, seed: int, snapshot_step: int | None = None,
 
 
 def render_docs_command(args: argparse.Namespace) -> int:
-    """Handler of ``ssp-gym render-docs``."""
-    import gymnasium as gym
-
-    import ssp_gym  # noqa: F401  (registers the ids)
-
+    """Handler of ``ssp-gym dev render-docs``."""
     check_output_dir(args.out_dir, flag="--out-dir")  # every file before any episode
     for name in DOC_IMAGES.values():
         check_output_file(args.out_dir / name, overwrite=args.overwrite, flag="--out-dir file")

@@ -1,16 +1,17 @@
-"""``ssp-gym stress``: the fault-injection benchmark of the safety filter as one command."""
+"""``ssp-gym stress``: the fault-injection benchmark of the safety filter as one command.
+
+``--profile`` names one of :data:`ssp_gym.benchmark.stress.PROFILES`; the name is checked when
+the command runs (that module is imported then, not when the parser is built: start-up time),
+so the profiles are named in one place.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from ssp_gym.cli_args import non_negative_int
+from ssp_gym.cli.args import add_no_progress, add_overwrite, non_negative_int
 
-__all__ = ["PROFILE_NAMES", "register"]
-
-#: The shipped profiles (``ssp_gym.benchmark.stress.PROFILES``), named here so that building the
-#: parser imports nothing heavy.
-PROFILE_NAMES = ("quick", "full")
+__all__ = ["register"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -27,25 +28,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "OUT/episodes.jsonl keeps every finished episode, so rerunning an interrupted command "
         "resumes it.",
     )
-    p.add_argument("--profile", choices=PROFILE_NAMES, default="quick",
-                   help="quick (a few minutes on 2 cores) or full (>= 10,000 filtered episodes)")
+    p.add_argument("--profile", default="quick", metavar="NAME",
+                   help="a stress profile (ssp_gym.benchmark.stress.PROFILES); shipped: quick "
+                   "(a few minutes on 2 cores, the default) and full (>= 10,000 filtered "
+                   "episodes)")
     p.add_argument("--out", default=None, help="output directory (default runs/stress-PROFILE)")
     p.add_argument("--workers", type=non_negative_int, default=0,
                    help="worker processes (default 0: one per core; 1: no subprocesses)")
     p.add_argument("--max-units", type=non_negative_int, default=None,
                    help="compute at most this many work units, then report what ran")
-    p.add_argument("--overwrite", action="store_true",
-                   help="write into an --out that holds another profile's run (its report is "
-                   "replaced); a run of the same profile is always resumed")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_overwrite(p, "write into an --out that holds another profile's run (its report is "
+                  "replaced); a run of the same profile is always resumed")
+    add_no_progress(p)
     p.set_defaults(func=_stress)
 
 
 def _stress(args: argparse.Namespace) -> int:
+    # (here, not at the top: start-up time, the stress benchmark brings torch and the filter)
     from ssp_gym.benchmark.stress import PROFILES, run_stress
     from ssp_gym.benchmark.stress_report import bars, cells, verdict
+    from ssp_gym.validation import check_choice
 
-    cfg = PROFILES[args.profile]
+    cfg = PROFILES[check_choice("--profile", args.profile, tuple(PROFILES))]
     out = args.out or f"runs/stress-{cfg.name}"
     run = run_stress(cfg, out, workers=args.workers, progress=not args.no_progress,
                      max_units=args.max_units, overwrite=args.overwrite)

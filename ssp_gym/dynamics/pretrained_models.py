@@ -1,7 +1,7 @@
 """Shipped pretrained dynamics models (``ssp_gym/dynamics/pretrained/*.pt``).
 
-Made by ``ssp-gym make-pretrained`` (see :mod:`ssp_gym.dynamics.make_pretrained`): for every
-task it collects scripted-expert demonstrations plus noisy-expert and random-action episodes,
+Made by ``ssp-gym make-pretrained dynamics`` (see :mod:`ssp_gym.dynamics.make_pretrained`): for
+every task it collects scripted-expert demonstrations plus noisy-expert and random-action episodes,
 trains a full-pose and a position-only model with the paper's settings, calibrates
 split-conformal error bounds per behaviour on episodes never trained on, records the plant
 (``plant_config()``) and writes ``<Task>-v0.pt``, ``<Task>-v0-position.pt`` and
@@ -48,7 +48,7 @@ def pretrained(env_id: str, position_only: bool = False) -> ControlAffineODE:
         raise ValueError(
             f"no pretrained {'position-only ' if position_only else ''}dynamics model for "
             f"{env_id!r} (looked for {path.name}; shipped: {have or 'none'}). Train one with "
-            "`ssp-gym make-pretrained --tasks ...` or `ssp-gym train-dynamics`."
+            "`ssp-gym make-pretrained dynamics --tasks ...` or `ssp-gym train-dynamics`."
         )
     model = ControlAffineODE.load(path)
     if model.env_id is not None and model.env_id != env_id:

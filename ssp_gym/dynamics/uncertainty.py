@@ -53,8 +53,8 @@ few episodes (a random walk that ends up pressing the tool onto the table contri
 large errors), so ``n_cal`` transitions from ``J`` episodes carry far less information about
 the tail than ``n_cal`` independent ones, and the training-conditional rank above, which
 assumes independence, is too low: its coverage falls short of ``level`` more often than
-``1 - confidence``. The remedy is many calibration *episodes* (``ssp-gym make-pretrained``
-uses 1000 per behaviour) and a rank that counts them. With
+``1 - confidence``. The remedy is many calibration *episodes* (``ssp-gym make-pretrained
+dynamics`` uses 1000 per behaviour) and a rank that counts them. With
 ``confidence`` and episode ids (:func:`clustered_quantile`, the default of
 :func:`calibrate_bounds`), the bound is the smallest score ``q`` that the i.i.d. rule allows
 *and* whose miss rate on the calibration set stays below ``1 - level`` by the one-sided
@@ -68,7 +68,7 @@ binomial rule.
 statement on its own, so over many of them some are expected to fall short: with 95 % per
 statement and 60 statements (5 sources x 6 dimensions x ``e_sdot`` and ``e_s``), up to about
 three bounds are expected to cover less than ``level``. ``simultaneous=True``
-(:func:`calibrate_bounds`; the default of ``ssp-gym make-pretrained``) splits
+(:func:`calibrate_bounds`; the default of ``ssp-gym make-pretrained dynamics``) splits
 ``1 - confidence`` over the model's ``family`` of statements (Bonferroni: every source's
 ``e_sdot`` and ``e_s`` per dimension and the two scalars), so that *every* bound of every
 source covers at least ``level`` at once with probability ``>= confidence``. It raises the

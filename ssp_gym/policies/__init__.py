@@ -21,7 +21,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 #: Public name -> defining submodule. Imported on first use (PEP 562), so that the command
-#: line (``ssp_gym.policies._cli``) loads stable-baselines3 only when a command needs it.
+#: line (:mod:`ssp_gym.cli.policies`) loads stable-baselines3 only when a command needs it.
 _EXPORTS: dict[str, str] = {
     "Policy": "base",
     "BCConfig": "bc", "BCPolicy": "bc", "train_bc": "bc",

@@ -200,7 +200,7 @@ def demonstrations(
 
 
 #: Recovery demonstrations the diffusion policy trains with by default (``ssp-gym
-#: make-pretrained --policies``, the benchmark's DP units), per task. Cloned from the expert's
+#: make-pretrained policies``, the benchmark's DP units), per task. Cloned from the expert's
 #: route alone, under the safety layer it stalls or closes its jaws beside the object once the
 #: filter has steered it around a cylinder (success without violation 0.15 on NeedlePick and
 #: GauzeRetrieve); with 100 of them it succeeds there in about 0.9. PegTransfer gets none:

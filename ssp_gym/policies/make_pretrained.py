@@ -164,7 +164,7 @@ def summary_table(out_dir: str | os.PathLike[str] | None = None) -> str:
 
 
 def _write_summary(out_dir: Path, summary: dict[str, Any]) -> None:
-    from ssp_gym.cli_args import json_safe
+    from ssp_gym.outputs import json_safe
 
     path = out_dir / SUMMARY_FILE
     partial = path.with_name(path.name + ".partial")
@@ -205,9 +205,9 @@ def import_run(
         ValueError: no ``policy.pt`` or ``summary.json`` in ``run_dir``, or a run of another
             algorithm or task.
     """
-    from ssp_gym.policies._cli import train_command
     from ssp_gym.policies.base import compact_policy_file
     from ssp_gym.policies.evaluation import evaluate_policy, load_policy, make_env
+    from ssp_gym.policies.train_options import train_command
 
     algo = algo.lower()
     task = task_name(task)

@@ -2,7 +2,7 @@
 
 The files live in :data:`PRETRAINED_DIR` (package data), one per (algorithm, task), named
 ``<algo>-<Task>.pt`` (``dex-NeedlePick.pt``), next to a ``summary.json`` that records how each
-was made (the ``ssp-gym make-pretrained --policies`` and ``ssp-gym train`` command lines, the
+was made (the ``ssp-gym make-pretrained policies`` and ``ssp-gym train`` command lines, the
 budget, the seed, the file size) and its evaluation (see
 :mod:`ssp_gym.policies.make_pretrained`). They are compact policy files
 (:func:`~ssp_gym.policies.base.compact_policy_file`): float16 weights, read back as float32, in
@@ -57,9 +57,9 @@ __all__ = [
 PRETRAINED_DIR = Path(str(resources.files("ssp_gym.policies"))) / "pretrained"
 #: Environment variable naming another folder of pretrained policies (tests, own trainings).
 ENV_VAR = "SSP_GYM_PRETRAINED_DIR"
-#: The algorithms ``ssp-gym make-pretrained --policies`` trains.
+#: The algorithms ``ssp-gym make-pretrained policies`` trains.
 PRETRAINED_ALGOS: tuple[str, ...] = ("dex", "dp", "bc")
-#: The tasks ``ssp-gym make-pretrained --policies`` trains them on (bare task names).
+#: The tasks ``ssp-gym make-pretrained policies`` trains them on (bare task names).
 PRETRAINED_TASKS: tuple[str, ...] = ("NeedleReach", "NeedlePick", "GauzeRetrieve", "PegTransfer")
 #: The record of how the policies of a folder were made and how they did.
 SUMMARY_FILE = "summary.json"
@@ -139,7 +139,7 @@ def regenerate_command(algo: str, task: str, root: str | os.PathLike[str] | None
     (a bare task name) in the folder ``root`` resolves to."""
     folder = pretrained_root(root)
     out = "" if folder.resolve() == PRETRAINED_DIR.resolve() else f" --out-dir {folder}"
-    return (f"ssp-gym make-pretrained --policies --algos {algo} --tasks {task}{out} --force")
+    return (f"ssp-gym make-pretrained policies --algos {algo} --tasks {task}{out} --force")
 
 
 def _declared_obs_dims(meta: dict[str, Any]) -> tuple[int, int] | None:

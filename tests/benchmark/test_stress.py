@@ -250,13 +250,15 @@ def test_bars_fail_on_a_collision_an_ok_collision_and_an_accepted_model() -> Non
     assert "center gain_1.5 filtered" in bars(cells(bad))[0]["failing"][0]
 
 
-def test_profiles_cover_the_grid() -> None:
-    from ssp_gym.benchmark.stress_cli import PROFILE_NAMES
-    from ssp_gym.cli import build_parser
+def test_profiles_cover_the_grid(capsys: pytest.CaptureFixture[str]) -> None:
+    from ssp_gym.cli import build_parser, main
 
-    assert set(PROFILE_NAMES) == set(PROFILES)
     args = build_parser().parse_args(["stress", "--profile", "full", "--workers", "2"])
     assert args.profile == "full" and args.workers == 2
+    # the profile names live in PROFILES only: an unknown one is refused, naming them
+    assert main(["stress", "--profile", "fll", "--max-units", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "--profile must be one of ['quick', 'full']" in err and "did you mean 'full'" in err
     full = PROFILES["full"]
     assert full.filtered_episodes >= 10_000
     assert set(full.adversaries) == set(ADVERSARIES) and len(ADVERSARIES) >= 8

@@ -1,4 +1,4 @@
-"""``ssp-gym demo`` (bare vs filtered expert) and ``ssp-gym render-docs``."""
+"""``ssp-gym demo`` (bare vs filtered expert) and ``ssp-gym dev render-docs``."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from PIL import Image
 
 from ssp_gym.cli import main
-from ssp_gym.envs._cli import DOC_IMAGES
+from ssp_gym.cli.dev import DOC_IMAGES
 
 
 def test_demo_prints_counts_and_writes_png(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -28,7 +28,7 @@ def test_demo_prints_counts_and_writes_png(tmp_path: Path, capsys: pytest.Captur
 
 
 def test_render_docs_writes_one_small_png_per_task(tmp_path: Path) -> None:
-    assert main(["render-docs", "--out-dir", str(tmp_path)]) == 0
+    assert main(["dev", "render-docs", "--out-dir", str(tmp_path)]) == 0
     for name in DOC_IMAGES.values():
         path = tmp_path / name
         assert path.stat().st_size < 50_000
@@ -39,7 +39,7 @@ def test_render_docs_writes_one_small_png_per_task(tmp_path: Path) -> None:
 def test_nogo_argument_forms() -> None:
     import argparse
 
-    from ssp_gym.cli import nogo_arg
+    from ssp_gym.cli.args import nogo_arg
 
     assert nogo_arg("none") is None and nogo_arg("sphere") == "sphere"
     assert nogo_arg('{"type": "sphere", "center": [0, 0, 0], "radius": 0.01}')["radius"] == 0.01

@@ -419,21 +419,22 @@ def test_cli_options(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert pol.cond_hidden == (8, 8) and pol.gripper_entry is None
     import json
 
-    from ssp_gym.policies._cli import _entry_or_none, train_command
+    from ssp_gym.cli.args import action_index_or_none
+    from ssp_gym.policies.train_options import train_command
 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["algo_kwargs"]["gripper_entry"] is None
     assert "--gripper-entry none" in train_command(summary)  # rebuilds the same policy
-    assert _entry_or_none("3") == 3 and _entry_or_none("None") == "none"
+    assert action_index_or_none("3") == 3 and action_index_or_none("None") == "none"
     for bad in ("-1", "jaw"):
         with pytest.raises(argparse.ArgumentTypeError):
-            _entry_or_none(bad)
+            action_index_or_none(bad)
 
 
 def test_cli_cond_hidden_none_and_training_defaults() -> None:
     import argparse
 
-    from ssp_gym.cli_args import layer_widths
+    from ssp_gym.cli.args import layer_widths
 
     assert layer_widths("0") == () and layer_widths("none") == ()
     assert layer_widths("64,32") == (64, 32)

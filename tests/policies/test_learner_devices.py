@@ -235,7 +235,7 @@ def test_dynamics_on_cpu_and_auto_and_a_cuda_checkpoint_in_the_filter(
 
 def test_cli_device_options(tmp_path: Path, capsys) -> None:
     from ssp_gym.cli import main
-    from ssp_gym.policies._cli import train_command
+    from ssp_gym.policies.train_options import train_command
 
     for cmd in (["train", "--algo", "bc", "--env", ENV_ID], ["train-dynamics", "--dataset", "x",
                                                              "--out", str(tmp_path / "m.pt")]):
@@ -247,8 +247,9 @@ def test_cli_device_options(tmp_path: Path, capsys) -> None:
         assert main(["train", "--algo", "bc", "--env", ENV_ID, "--out", str(out), "--device",
                      "cuda", "--no-progress"]) == 2
         assert "'cuda' is not available" in capsys.readouterr().err and not out.exists()
-    assert main(["make-pretrained", "--tf32"]) == 2  # TF32 never touches the float64 models
-    assert "--tf32 only apply with --policies" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # TF32 never touches the float64 models
+        main(["make-pretrained", "dynamics", "--tf32"])
+    assert exc.value.code == 2 and "unrecognized arguments: --tf32" in capsys.readouterr().err
     summary = {"algo": "bc", "env_id": ENV_ID, "steps": 5, "seed": 0, "device": "cuda",
                "tf32": True}
     assert train_command(summary) == ("ssp-gym train --algo bc --env SSP/NeedleReach-v0 "

@@ -1,4 +1,4 @@
-"""Pretrained policies: compact files, ``load_pretrained``, ``make-pretrained --policies`` and
+"""Pretrained policies: compact files, ``load_pretrained``, ``make-pretrained policies`` and
 ``evaluate --pretrained``, on tiny policies trained here (and the shipped ones when present)."""
 
 from __future__ import annotations
@@ -205,7 +205,7 @@ def test_unknown_pair_lists_the_available_ones(tiny_root: Path) -> None:
     text = str(exc.value)
     assert "no pretrained 'bc' policy for 'PegTransfer'" in text
     assert "bc NeedleReach, dex NeedleReach, dp NeedleReach" in text
-    assert "ssp-gym make-pretrained --policies --algos bc --tasks PegTransfer" in text
+    assert "ssp-gym make-pretrained policies --algos bc --tasks PegTransfer" in text
     with pytest.raises(ValueError, match="available .* pairs: none"):
         load_pretrained("dex", ENV_ID, root=tiny_root / "empty")
     with pytest.raises(ValueError, match="not an SSP task"):
@@ -224,7 +224,7 @@ def _copy_root(tiny_root: Path, tmp_path: Path) -> Path:
 
 def test_broken_files_say_how_to_regenerate(tiny_root: Path, tmp_path: Path) -> None:
     root = _copy_root(tiny_root, tmp_path)
-    redo = f"ssp-gym make-pretrained --policies --algos {{}} --tasks NeedleReach --out-dir {root}"
+    redo = f"ssp-gym make-pretrained policies --algos {{}} --tasks NeedleReach --out-dir {root}"
     (root / "bc-NeedleReach.pt").write_bytes(b"\x00 not a policy file" * 20)
     with pytest.raises(ValueError, match="not a readable") as exc:
         load_pretrained("bc", ENV_ID, root=root)
@@ -297,7 +297,7 @@ def test_reevaluate_trains_nothing_and_records_both_filtered_settings(
     shutil.copytree(tiny_root, root)
     before = json.loads((root / "summary.json").read_text())["policies"]
     files = {p.name: p.read_bytes() for p in root.glob("*.pt")}
-    argv = ["make-pretrained", "--policies", "--reevaluate", "--algos", "dp", "bc", "--tasks",
+    argv = ["make-pretrained", "policies", "--reevaluate", "--algos", "dp", "bc", "--tasks",
             "NeedleReach", "--eval-episodes", "2", "--out-dir", str(root)]
     assert main(argv) == 0
     assert "dp-NeedleReach: re-evaluated" in capsys.readouterr().out
@@ -332,7 +332,7 @@ def summary_table_line(root: Path, algo: str) -> str:
 def test_make_pretrained_policies_cli(demo_root: Path, tiny_runs: dict[str, Path],
                                       tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out, runs = tmp_path / "out", tmp_path / "runs"
-    argv = ["make-pretrained", "--policies", "--algos", "bc", "--tasks", "NeedleReach",
+    argv = ["make-pretrained", "policies", "--algos", "bc", "--tasks", "NeedleReach",
             "--steps-bc", "10", "--demos", "2", "--eval-episodes", "1", "--out-dir", str(out),
             "--runs-dir", str(runs), "--root", str(demo_root), "--no-progress"]
     assert main(argv) == 0
@@ -365,7 +365,7 @@ def test_make_pretrained_policies_cli(demo_root: Path, tiny_runs: dict[str, Path
     _, after = read_policy_file(out / "bc-NeedleReach.pt")
     assert all(torch.equal(before[k], after[k]) for k in before)
     # --import-run records a run trained elsewhere next to it
-    assert main(["make-pretrained", "--policies", "--import-run", str(tiny_runs["dex"]),
+    assert main(["make-pretrained", "policies", "--import-run", str(tiny_runs["dex"]),
                  "--algo", "dex", "--task", ENV_ID, "--eval-episodes", "1", "--out-dir",
                  str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())["policies"]
@@ -403,14 +403,14 @@ def test_make_pretrained_dp_gets_recovery_demonstrations(
     assert not _finished_run(run, "dp", "NeedleReach", 5, 0, 2, 0)
 
 
-def test_make_pretrained_without_policies_still_makes_dynamics_models(
+def test_make_pretrained_dynamics_makes_every_tasks_models(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import ssp_gym.dynamics.make_pretrained as dynamics
 
     calls = []
     monkeypatch.setattr(dynamics, "make_pretrained",
                         lambda tasks, out_dir, **kw: calls.append((tasks, out_dir, kw)))
-    assert main(["make-pretrained", "--out-dir", str(tmp_path), "--epochs", "3"]) == 0
+    assert main(["make-pretrained", "dynamics", "--out-dir", str(tmp_path), "--epochs", "3"]) == 0
     tasks, out_dir, kw = calls[0]
     assert tasks == ["SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0",
                      "SSP/PegTransfer-v0", "SSP/PathFollow-v0"]
@@ -418,24 +418,56 @@ def test_make_pretrained_without_policies_still_makes_dynamics_models(
     assert kw["calibration_episodes"] == 1000 and kw["policy_calibration_episodes"] == 40
 
 
+def test_make_pretrained_old_spellings_still_run_with_a_warning(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """``make-pretrained --policies ...`` and ``make-pretrained --flag ...`` (the dynamics
+    models) are deprecated for one release: they run the new subcommands and say so."""
+    import ssp_gym.dynamics.make_pretrained as dynamics
+
+    calls = []
+    monkeypatch.setattr(dynamics, "make_pretrained",
+                        lambda tasks, out_dir, **kw: calls.append((tasks, out_dir, kw)))
+    assert main(["make-pretrained", "--out-dir", str(tmp_path), "--epochs", "3"]) == 0
+    assert calls[0][1] == tmp_path and calls[0][2]["epochs"] == 3
+    assert "use `ssp-gym make-pretrained dynamics ...`" in capsys.readouterr().err
+    entry = {"algo": "bc", "env_id": "SSP/NeedlePick-v0", "steps": 4000, "bytes": 150_000,
+             "evaluation": {"bare": {"success": 0.9}}}
+    (tmp_path / "summary.json").write_text(json.dumps({"policies": {"bc-NeedlePick": entry}}))
+    assert main(["make-pretrained", "--policies", "--table", "--out-dir", str(tmp_path)]) == 0
+    out, err = capsys.readouterr()
+    assert "| bc | NeedlePick |" in out
+    assert "use `ssp-gym make-pretrained policies ...`" in err
+
+
+def _status(argv: list[str]) -> int | str | None:
+    """``main(argv)``'s exit status, argparse's own errors (a ``SystemExit``) included."""
+    try:
+        return main(argv)
+    except SystemExit as exc:
+        return exc.code
+
+
 @pytest.mark.parametrize("argv, message", [
-    (["--policies", "--epochs", "3"], "--epochs only apply to the dynamics models"),
-    (["--algos", "bc"], "--algos only apply with --policies"),
-    (["--policies", "--import-run", "x"], "--import-run needs --algo and --task"),
-    (["--policies", "--import-run", "x", "--algo", "bc", "--task", "NeedleReach", "--force"],
+    (["policies", "--epochs", "3"], "unrecognized arguments: --epochs 3"),
+    (["dynamics", "--algos", "bc"], "unrecognized arguments: --algos bc"),
+    (["dynamics", "--recovery-demos", "0"], "unrecognized arguments: --recovery-demos 0"),
+    (["dynamics", "--tf32"], "unrecognized arguments: --tf32"),
+    (["policies", "--import-run", "x"], "--import-run needs --algo and --task"),
+    (["policies", "--import-run", "x", "--algo", "bc", "--task", "NeedleReach", "--force"],
      "--force do not apply to --import-run"),
-    (["--policies", "--import-run", "x", "--algo", "bc", "--task", "NeedleReach", "--seed", "3"],
+    (["policies", "--import-run", "x", "--algo", "bc", "--task", "NeedleReach", "--seed", "3"],
      "--seed do not apply to --import-run"),
-    (["--policies", "--algo", "bc"], "--algo and --task go with --import-run"),
-    (["--policies", "--tasks", "Nope"], "not an SSP task"),
-    (["--recovery-demos", "0"], "--recovery-demos only apply with --policies"),
-    (["--policies", "--import-run", "x", "--algo", "bc", "--task", "NeedleReach",
+    (["policies", "--algo", "bc"], "--algo and --task go with --import-run"),
+    (["policies", "--tasks", "Nope"], "not an SSP task"),
+    (["policies", "--import-run", "x", "--algo", "bc", "--task", "NeedleReach",
       "--recovery-demos", "5"], "--recovery-demos do not apply to --import-run"),
 ])
-def test_make_pretrained_policies_bad_arguments(argv: list[str], message: str, tmp_path: Path,
-                                                capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["make-pretrained", *argv, "--out-dir", str(tmp_path)]) == 2
-    assert message in capsys.readouterr().err
+def test_make_pretrained_bad_arguments(argv: list[str], message: str, tmp_path: Path,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    assert _status(["make-pretrained", *argv, "--out-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.startswith(f"ssp-gym make-pretrained {argv[0]}: error: ")
 
 
 # ------------------------------------------------------------------- the shipped policies
@@ -444,7 +476,7 @@ _SHIPPED = available_pretrained(PRETRAINED_DIR)
 
 @pytest.mark.slow
 @pytest.mark.skipif(not _SHIPPED, reason="no policies shipped in ssp_gym/policies/pretrained "
-                    "(ssp-gym make-pretrained --policies makes them)")
+                    "(ssp-gym make-pretrained policies makes them)")
 @pytest.mark.parametrize("algo, env_id", _SHIPPED or [("none", "none")])
 def test_shipped_policy_succeeds(algo: str, env_id: str) -> None:
     """The first 3 of the 20 recorded held-out episodes: a policy recorded at >= 0.9 succeeds
@@ -480,7 +512,7 @@ def test_readme_example_runs(tiny_root: Path, monkeypatch: pytest.MonkeyPatch) -
 
 
 def test_train_command_of_dex_updates_per_episode() -> None:
-    from ssp_gym.policies._cli import train_command
+    from ssp_gym.policies.train_options import train_command
 
     cmd = train_command({"algo": "dex", "env_id": "SSP/PegTransfer-v0", "steps": 100000,
                          "seed": 0, "algo_kwargs": {"updates_per_episode": 100.0,
@@ -526,5 +558,5 @@ def test_summary_table(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
                         "0.85 / 0.00 |")
     assert lines[3] == "| bc | NeedlePick | 4,000 | 0.15 MB | 0.90 | - | - |"
     assert lines[-1] == "2 files, 1.2 MB in all."
-    assert main(["make-pretrained", "--policies", "--table", "--out-dir", str(tmp_path)]) == 0
+    assert main(["make-pretrained", "policies", "--table", "--out-dir", str(tmp_path)]) == 0
     assert "| dex | NeedlePick |" in capsys.readouterr().out

@@ -70,7 +70,7 @@ def test_bad_arguments(kwargs, match) -> None:
 
 def test_train_policy_adds_them_and_records_it(tmp_path: Path, demo_root: Path,
                                               reach_demos) -> None:
-    from ssp_gym.policies._cli import train_command
+    from ssp_gym.policies.train_options import train_command
 
     del reach_demos  # the 10-episode dataset must exist before a 3-demo training reads it
     from ssp_gym.policies.training import train_policy
