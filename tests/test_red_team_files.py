@@ -9,7 +9,6 @@ existing outputs byte-identical when it refuses or fails.
 
 from __future__ import annotations
 
-import itertools
 import json
 import shutil
 from pathlib import Path
@@ -20,7 +19,7 @@ import pytest
 import torch
 
 import ssp_gym
-from ssp_gym.cli import main
+from ssp_gym.cli import build_parser, main
 from ssp_gym.dynamics import ControlAffineODE, ErrorBounds
 from ssp_gym.file_identity import content_digest, with_checksum
 from ssp_gym.policies import available_pretrained, load_policy, load_pretrained
@@ -44,7 +43,8 @@ def _fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     assert rc == 2
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if line.strip()]
-    command = " ".join(itertools.takewhile(lambda a: not a.startswith("-"), argv))
+    group = " ".join(argv[:2])  # a subcommand of a group (make-pretrained dynamics, dev ...)
+    command = group if group in build_parser().commands else argv[0]
     assert len(lines) == 1 and lines[0].startswith(f"ssp-gym {command}: error: "), err
     return lines[0]
 
