@@ -696,6 +696,12 @@ class PSMEnv(GoalEnv):
         """Upper corner of the box the position target is clipped to, metres."""
         return WORKSPACE_HIGH.copy()
 
+    @property
+    def yaw_limit(self) -> float:
+        """The yaw target is clipped to ``+-yaw_limit``, rad (``YAW_LIMIT``; with
+        :attr:`max_yaw_step` the :class:`ssp_gym.safety.YawLimitedEnv` contract)."""
+        return float(YAW_LIMIT)
+
     def _tool_points_now(self) -> np.ndarray:
         """The 5 checked tool points ``(5, 3)`` from the simulator's current link frames."""
         return self.arm.tool_points()

@@ -6,8 +6,8 @@ control-affine system offering :class:`~ssp_gym.safety.protocols.ControlAffine`.
 Modules, read in this order:
 
 * :mod:`~ssp_gym.safety.protocols`: what the safety core asks of a model
-  (:class:`ControlAffine`) and of an environment (:class:`SafetyEnv`, and
-  :class:`MultiArmSafetyEnv` for several arms).
+  (:class:`ControlAffine`) and of an environment (:class:`SafetyEnv`,
+  :class:`MultiArmSafetyEnv` for several arms, :class:`YawLimitedEnv` for a yaw clip).
 * :mod:`~ssp_gym.safety.barriers`: :class:`Barrier` (subclass it for your own), :class:`Union`
   (one QP row per zone), :class:`HighOrderBarrier` (relative degree two).
 * :mod:`~ssp_gym.safety.shapes`: :class:`Sphere`, :class:`Cylinder`, :class:`Box` (smooth
@@ -56,6 +56,7 @@ from ssp_gym.safety.protocols import (
     MovingZonesEnv,
     MultiArmSafetyEnv,
     SafetyEnv,
+    YawLimitedEnv,
     zone_motion_of,
 )
 from ssp_gym.safety.qp import QPCascade, single_row_solution
@@ -90,6 +91,7 @@ __all__ = [
     "TaskFrameBarrier",
     "TaskSpaceBarrier",
     "Union",
+    "YawLimitedEnv",
     "flatten_barriers",
     "lie_derivative_rows",
     "robust_cbf_rows",

@@ -16,6 +16,8 @@
   without it.
 * :class:`BehaviourFrameEnv`: what the behavioural barrier in a task frame reads: each
   observation's anchor and phase.
+* :class:`YawLimitedEnv`: an env that clips the commanded tool yaw (the PSM tasks), so that a
+  filter whose model predicts the yaw can keep it off the clip.
 """
 
 from __future__ import annotations
@@ -101,6 +103,25 @@ class SafetyEnv(Protocol):
         time constant, physics substeps...): a model records it when it is fitted and a filter
         compares it with the env it wraps."""
         ...
+
+
+@runtime_checkable
+class YawLimitedEnv(Protocol):
+    """An env that clips the commanded tool yaw (optional, beside :class:`SafetyEnv`).
+
+    The yaw is the pose's (observation entry 5, after ``[x, y, z, roll, pitch]``). A step sets
+    the yaw target to the measured yaw plus ``max_yaw_step * dyaw`` (``|dyaw| <= 1``) and clips
+    it to ``[-yaw_limit, yaw_limit]``; a filter whose model predicts the yaw keeps it where no
+    target is clipped (:func:`ssp_gym.wrappers.zones.domain_barriers`), because a clipped step
+    turns the tool less than a control-affine model predicts.
+
+    Attributes:
+        yaw_limit: the clip, rad (> 0).
+        max_yaw_step: the yaw target's offset per unit action, rad per control step (> 0).
+    """
+
+    yaw_limit: float
+    max_yaw_step: float
 
 
 @runtime_checkable
