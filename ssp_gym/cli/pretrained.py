@@ -94,6 +94,10 @@ def _register_dynamics(subparsers: argparse._SubParsersAction) -> None:
                    help="calibration episodes per --policies-dir policy (40)")
     p.add_argument("--policy-fresh-episodes", type=positive_int, default=20,
                    help="coverage-check episodes per --policies-dir policy (20)")
+    p.add_argument("--filtered-calibration-episodes", type=non_negative_int, default=10,
+                   help="calibration episodes per --policies-dir policy (DEX, DP, BC) under the "
+                        "safety filter, per stack (joint, spatial) and default zone (sphere, "
+                        "cylinder): 10, i.e. 40 per policy; 0: no filtered sources")
     p.add_argument("--coverage-level", type=fraction, default=0.995,
                    help="stated per-dimension coverage of the bounds (0.995)")
     p.add_argument("--behaviour-noise", type=non_negative_float, default=0.3,
@@ -235,6 +239,7 @@ def _make_dynamics(args: argparse.Namespace) -> int:
         calibration_episodes=args.calibration_episodes, fresh_episodes=args.fresh_episodes,
         policy_calibration_episodes=args.policy_calibration_episodes,
         policy_fresh_episodes=args.policy_fresh_episodes,
+        filtered_calibration_episodes=args.filtered_calibration_episodes,
         behaviour_noise=args.behaviour_noise, level=args.coverage_level, seed=args.seed,
         root=args.root, threads=args.threads, policies_dir=args.policies_dir,
         confidence=args.coverage_confidence or None, coverage_only=args.coverage_only,

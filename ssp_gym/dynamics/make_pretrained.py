@@ -37,6 +37,19 @@ over from the episode before. Their actions are kept inside the workspace
 filter's wall rows keep a filtered policy's: DEX and the diffusion policy press the tool onto
 the workspace floor when they grasp, a saturation of the plant that a control-affine model
 cannot represent and the filter never applies (the random-walls source measures it apart).
+The same policies (DEX, diffusion policy and BC) are also rolled out *under the safety filter*
+(:func:`~ssp_gym.benchmark.filtered_coverage.filtered_episodes`: the benchmark's joint and
+spatial-only stacks, each with the default sphere and the default cylinder,
+``filtered_calibration_episodes`` per stack and zone, recording the actions the filter applied),
+one more calibration source per policy (``<source>-filtered``), filtering with the very models
+being calibrated (trained ones with the bounds of the sources above, then calibrated again with
+these). These are the transitions the filter lets happen: a zone changes the episodes drawn
+and the routes, and the policies reach states off their bare routes (lifting a grasped object
+diagonally near the tray's edge, where the models' errors are largest), so the bounds must
+cover them. The filter keeps those rollouts off the yaw clip (the full-pose model's domain,
+:func:`~ssp_gym.wrappers.zones.domain_barriers`); its wall rows let a policy reach the
+workspace walls, where a target may be clipped by a fraction of a millimetre, and such
+transitions are part of this source as the filter produces them.
 ``coverage_only=True`` re-measures the coverage of the models already in ``out_dir`` (same fresh
 seeds) without retraining them.
 """
@@ -68,12 +81,21 @@ MISSING_SOURCES: dict[str, str] = {
 #: Learned-policy sources and the ``ssp-gym train --algo`` name of their run folder.
 POLICY_SOURCES: dict[str, str] = {"dex": "dex", "diffusion-policy": "dp"}
 _CALIBRATION_SOURCES: tuple[str, ...] = ("expert", "noisy-expert", "random")
+#: Learned policies rolled out under the safety filter (calibration sources ``<name>``) and the
+#: ``ssp-gym train --algo`` name of their run folder.
+FILTERED_SOURCES: dict[str, str] = {"dex-filtered": "dex", "diffusion-policy-filtered": "dp",
+                                    "bc-filtered": "bc"}
+#: Reset seeds of the filtered sources: this plus 1000 per source plus this step per
+#: (stack, zone) cell; disjoint from every other source's.
+_FILTERED_SEED, _FILTERED_CELL_SEEDS = 70_000, 250
 #: Fresh sources outside the bounds' domain (measured, but not tested against the level).
 OUTSIDE_DOMAIN: tuple[str, ...] = ("random-walls",)
 
 
-def policy_paths(policies_dir: str | Path | None, env_id: str) -> dict[str, Path]:
-    """The trained policies of ``env_id`` found in ``policies_dir`` (see the module doc)."""
+def policy_paths(policies_dir: str | Path | None, env_id: str,
+                 sources: dict[str, str] = POLICY_SOURCES) -> dict[str, Path]:
+    """The trained policies of ``env_id`` found in ``policies_dir`` (see the module doc), per
+    source of ``sources`` (source name -> ``ssp-gym train --algo`` name)."""
     if policies_dir is None:
         return {}
     from ssp_gym.policies.pretrained import pretrained_file
@@ -81,7 +103,7 @@ def policy_paths(policies_dir: str | Path | None, env_id: str) -> dict[str, Path
     name = env_id.split("/")[-1]
     folder = Path(policies_dir)
     found: dict[str, Path] = {}
-    for src, algo in POLICY_SOURCES.items():
+    for src, algo in sources.items():
         for path in (folder / f"{algo}-{name}" / "policy.pt",
                      pretrained_file(algo, env_id, folder)):
             if path.is_file():
@@ -150,6 +172,39 @@ def _collect(env_id: str, behaviour: str, n: int, seed: int, ds_id: str, common:
                                   behaviour_noise=noise, **common)
 
 
+def _filtered_sets(env_id: str, paths: dict[str, Path], models: tuple[Any, Any],
+                   per_cell: int, seed: int, root: str | None) -> dict[str, list[Any]]:
+    """Per filtered source of ``paths``: ``per_cell`` episodes under each (stack, zone) of
+    :data:`~ssp_gym.benchmark.filtered_coverage.FILTER_STACKS` x
+    :data:`~ssp_gym.benchmark.filtered_coverage.DEFAULT_ZONE_SHAPES`, filtering with
+    ``models`` (full pose, position only), numbered as one set."""
+    # benchmark and policies sit above the dynamics: imported where the artefact is made
+    from ssp_gym.benchmark.config import TASK_SPACE_DEFAULTS
+    from ssp_gym.benchmark.filtered_coverage import (
+        DEFAULT_ZONE_SHAPES,
+        FILTER_STACKS,
+        filtered_episodes,
+    )
+    from ssp_gym.benchmark.rollout import barrier_demonstrations
+    from ssp_gym.data.episodes import Episode
+    from ssp_gym.policies.evaluation import load_policy
+
+    if not paths:
+        return {}
+    demos = barrier_demonstrations(env_id, int(TASK_SPACE_DEFAULTS["demos"]), root)
+    cells = [(stack, zone) for stack in FILTER_STACKS for zone in DEFAULT_ZONE_SHAPES]
+    out: dict[str, list[Any]] = {}
+    for k, (src, path) in enumerate(sorted(paths.items())):
+        episodes: list[Episode] = []
+        for c, (stack, zone) in enumerate(cells):
+            first = seed + _FILTERED_SEED + 1_000 * k + _FILTERED_CELL_SEEDS * c
+            for e in filtered_episodes(env_id, load_policy(path), stack, zone, per_cell, first,
+                                       demonstrations=demos, models=models):
+                episodes.append(Episode(e.observations, e.actions, len(episodes)))
+        out[src] = episodes
+    return out
+
+
 def make_pretrained(
     tasks: Sequence[str],
     out_dir: str | Path,
@@ -163,6 +218,7 @@ def make_pretrained(
     fresh_episodes: int = 100,
     policy_calibration_episodes: int = 40,
     policy_fresh_episodes: int = 20,
+    filtered_calibration_episodes: int = 10,
     behaviour_noise: float = 0.3,
     level: float = 0.995,
     seed: int = 0,
@@ -191,7 +247,9 @@ def make_pretrained(
     summary's ``coverage_below_level_familywise`` tests them together likewise, with Holm).
     ``calibration_episodes`` / ``fresh_episodes`` are per behaviour (expert, noisy expert,
     random actions; and per fresh source), ``policy_calibration_episodes`` /
-    ``policy_fresh_episodes`` per learned policy. The behaviours are cheap to roll out, and the
+    ``policy_fresh_episodes`` per learned policy, ``filtered_calibration_episodes`` per learned
+    policy and (stack, zone) of its filtered source (0: no filtered sources). The behaviours
+    are cheap to roll out, and the
     episodes, not the transitions, are the independent draws of a calibration set
     (:func:`~ssp_gym.dynamics.uncertainty.clustered_quantile`): a 99.5 % bound needs on the
     order of a thousand of them to settle; a diffusion policy's rollouts cost far more.
@@ -228,16 +286,28 @@ def make_pretrained(
             raise ValueError(f"{name} must be >= 1, got {value}")
     if train_extra < 0:
         raise ValueError(f"train_extra must be >= 0, got {train_extra}")
+    per_cell = int(filtered_calibration_episodes)
+    if per_cell < 0 or per_cell > _FILTERED_CELL_SEEDS:
+        raise ValueError(f"filtered_calibration_episodes must be in [0, {_FILTERED_CELL_SEEDS}]"
+                         f" (the cells' reset seeds would overlap), got {per_cell}")
     if coverage_only and recalibrate:
         raise ValueError("coverage_only and recalibrate exclude each other")
     simultaneous = simultaneous and confidence is not None  # the marginal rule has none
-    # the largest family a model can have: a full-pose model, every source (two learned ones)
-    family = (len(_CALIBRATION_SOURCES) + 2) * (2 * 6 + 2)
+    # the benchmark's stacks and zones (imported here: that layer sits above the dynamics)
+    from ssp_gym.benchmark.filtered_coverage import DEFAULT_ZONE_SHAPES, FILTER_STACKS
+
+    n_cells = len(FILTER_STACKS) * len(DEFAULT_ZONE_SHAPES)
+    # the largest family a model can have: a full-pose model, every source (the learned ones
+    # bare and filtered)
+    family = (len(_CALIBRATION_SOURCES) + len(POLICY_SOURCES) + len(FILTERED_SOURCES)) * (
+        2 * 6 + 2)
     need = min_calibration_size(
         level, statement_confidence(confidence, family) if simultaneous and confidence is not None
         else confidence)
     for name, value in (("calibration_episodes", calibration_episodes),
-                        ("policy_calibration_episodes", policy_cal)):
+                        ("policy_calibration_episodes", policy_cal),
+                        ("filtered_calibration_episodes x the (stack, zone) cells",
+                         per_cell * n_cells if per_cell else need)):
         if value * steps < need:
             raise ValueError(
                 f"{name} * steps = {value * steps} transitions per source are too few for "
@@ -284,6 +354,8 @@ def make_pretrained(
                 return load_episodes(d)
 
             learned = policy_paths(policies_dir, env_id)
+            learned_filtered = (policy_paths(policies_dir, env_id, FILTERED_SOURCES)
+                                if per_cell else {})
             fresh = {kind: ds(kind, fresh_episodes, 100_000 + 10_000 * k)
                      for k, kind in enumerate(FRESH_SOURCES)}
             for k, (src, path) in enumerate(sorted(learned.items())):
@@ -298,6 +370,23 @@ def make_pretrained(
                 for k, (src, path) in enumerate(sorted(learned.items())):
                     sets[src] = ds(src, policy_cal, 60_000 + 1_000 * k, policy_file=path)
                 return sets
+            def calibrate_filtered(models: dict[bool, Any], calibration: dict[str, Any],
+                                   env_id: str = env_id,
+                                   learned_filtered: dict[str, Path] = learned_filtered) -> None:
+                """Add the filtered sources (rolled out with ``models`` as they are) to
+                ``calibration`` and calibrate both models on all of it."""
+                pair = (models[False][0], models[True][0])
+                calibration.update(_filtered_sets(env_id, learned_filtered, pair, per_cell,
+                                                  seed, root))
+                for m, _ in models.values():
+                    m.bounds = calibrate_bounds(m, calibration, level, confidence,
+                                                simultaneous=simultaneous)
+                    if isinstance(m.info.get("data"), dict):
+                        m.info["data"].update(
+                            calibration_episodes_per_source=calibration_episodes,
+                            policy_calibration_episodes_per_source=policy_cal,
+                            filtered_calibration_episodes_per_cell=per_cell,
+                            calibration_sources=sorted(calibration))
             if coverage_only or recalibrate:
                 models = {}
                 for position_only in (False, True):
@@ -305,15 +394,7 @@ def make_pretrained(
                     models[position_only] = (ControlAffineODE.load(path), None)
                 env = None
                 if recalibrate:
-                    calibration = calibration_sets()
-                    for m, _ in models.values():
-                        m.bounds = calibrate_bounds(m, calibration, level, confidence,
-                                                    simultaneous=simultaneous)
-                        if isinstance(m.info.get("data"), dict):
-                            m.info["data"].update(
-                                calibration_episodes_per_source=calibration_episodes,
-                                policy_calibration_episodes_per_source=policy_cal,
-                                calibration_sources=sorted(calibration))
+                    calibrate_filtered(models, calibration_sets())
                 t_collect = time.perf_counter() - t0
             else:
                 demos_ds = _collect(env_id, "expert", episodes, seed, f"ssp/{task}/mp-demos-v0",
@@ -330,10 +411,8 @@ def make_pretrained(
                 env = demos_ds.recover_environment()
                 models = {}
             try:
-                for position_only in (False, True):
-                    if coverage_only or recalibrate:
-                        m, result = models[position_only]
-                    else:
+                if not (coverage_only or recalibrate):
+                    for position_only in (False, True):
                         model = (ControlAffineODE.position_only(env_id=env_id) if position_only
                                  else ControlAffineODE(env_id=env_id))
                         cfg = TrainConfig(epochs=epochs, seed=seed, num_threads=threads,
@@ -341,16 +420,8 @@ def make_pretrained(
                                           coverage_simultaneous=simultaneous)
                         result = train_dynamics(train_eps, model, cfg, progress=progress,
                                                 calibration=calibration, env=env, device=device)
-                        m = result.model
-                    measured = {k: coverage(m, v) for k, v in fresh.items()}
-                    cov = {k: c.to_dict() for k, c in measured.items()}
-                    in_domain = {k: c for k, c in measured.items() if k not in OUTSIDE_DOMAIN}
-                    below = {k: c.below_level(level) for k, c in in_domain.items()}
-                    below_fw = holm_below_level(in_domain, level)
-                    m.info["coverage_fresh"] = cov
-                    m.info["coverage_missing"] = missing
-                    if not (coverage_only or recalibrate):
-                        m.info["data"] = {
+                        models[position_only] = (result.model, result)
+                        result.model.info["data"] = {
                             "demos": episodes, "steps": steps, "action_noise": action_noise,
                             "train_extra_per_behaviour": train_extra, "seed": seed,
                             "behaviour_noise": behaviour_noise,
@@ -358,6 +429,17 @@ def make_pretrained(
                             "policy_calibration_episodes_per_source": policy_cal,
                             "calibration_sources": sorted(calibration),
                         }
+                    if learned_filtered:  # calibrated again, with the filter's own rollouts
+                        calibrate_filtered(models, calibration)
+                for position_only in (False, True):
+                    m, result = models[position_only]
+                    measured = {k: coverage(m, v) for k, v in fresh.items()}
+                    cov = {k: c.to_dict() for k, c in measured.items()}
+                    in_domain = {k: c for k, c in measured.items() if k not in OUTSIDE_DOMAIN}
+                    below = {k: c.below_level(level) for k, c in in_domain.items()}
+                    below_fw = holm_below_level(in_domain, level)
+                    m.info["coverage_fresh"] = cov
+                    m.info["coverage_missing"] = missing
                     if isinstance(m.info.get("data"), dict):  # the fresh sets of this run
                         m.info["data"].update(fresh_episodes_per_source=fresh_episodes,
                                               policy_fresh_episodes_per_source=policy_fresh)

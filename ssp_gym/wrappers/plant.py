@@ -8,7 +8,9 @@ with :func:`resolve_plant`, so the rules below are written once:
 * ``dynamics=None``: the env's shipped model (:func:`ssp_gym.dynamics.pretrained`), the
   position-only one for spatial barriers, the full-pose one for the behavioural barrier, and
   for a group with both a :class:`~ssp_gym.wrappers.composite.CompositeControlAffine` of the
-  two (as in the paper); a path: a checkpoint; anything else: a model object.
+  two (as in the paper); a path: a checkpoint; anything else: a model object. A group with
+  both may also be given its pair, ``dynamics=(full_pose, position_only)`` (models or paths),
+  combined the same way.
 * A :class:`~ssp_gym.dynamics.ControlAffineODE` is checked against the env's spaces and id and
   evaluated through its numpy fast path; it carries its state selection, action selection,
   error bounds and control period. Any other :class:`~ssp_gym.safety.ControlAffine` needs
@@ -51,6 +53,10 @@ class Plant:
         dt: the control period the model integrates over (seconds).
         mismatch: how the task/plant the model was fitted on differs from the env's (empty:
             they match, or the model records none and is a hand-written one).
+        state_layout: the observation entry of each model state entry when the state is the
+            model's own selection (its ``state_indices``); ``None`` when a ``state_fn`` was
+            given or the model does not say (then no row can be tied to an observation entry,
+            e.g. :func:`~ssp_gym.wrappers.zones.domain_barriers` gives none).
     """
 
     model: ControlAffine
@@ -62,6 +68,7 @@ class Plant:
     e_s: np.ndarray | None
     dt: float
     mismatch: tuple[str, ...] = ()
+    state_layout: tuple[int, ...] | None = None
 
     @property
     def n_state(self) -> int:
@@ -169,7 +176,18 @@ def resolve_plant(
         raise ValueError(f"kind must be one of {MODEL_KINDS}, got {kind!r}")
     if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
         raise ValueError(f"the env's action space must be a 1-D Box, got {action_space}")
-    if dynamics is not None or kind != "joint":
+    if isinstance(dynamics, (tuple, list)):
+        if kind != "joint" or len(dynamics) != 2:
+            raise ValueError(
+                "dynamics=(full_pose, position_only) is for a group with both spatial and "
+                f"behavioural barriers (SafetyFilterWrapper over TaskSpaceWrapper); got "
+                f"{len(dynamics)} models for a {kind!r} group: give it one model")
+        source = load_model(dynamics[0], env_id, position_only=False)
+        models = [source, load_model(dynamics[1], env_id, position_only=True)]
+        if not all(hasattr(m, "numpy") and hasattr(m, "state_indices") for m in models):
+            raise ValueError("dynamics=(full_pose, position_only) takes two ControlAffineODE "
+                             "models or checkpoint paths (they carry their state selections)")
+    elif dynamics is not None or kind != "joint":
         source = load_model(dynamics, env_id, position_only=kind == "position")
         models = [source]
     else:
@@ -242,7 +260,21 @@ def resolve_plant(
         e_s=None if e_s is None else _bound("e_s", e_s, fast.n_state),
         dt=float(dt),
         mismatch=tuple(mismatch),
+        state_layout=_state_layout(fast, source, state_fn),
     )
+
+
+def _state_layout(fast: Any, source: Any, state_fn: StateFn | None) -> tuple[int, ...] | None:
+    """:attr:`Plant.state_layout`: the model's ``state_indices`` when it reads the state itself."""
+    if state_fn is not None:
+        return None
+    idx = getattr(fast, "state_indices", None)
+    if idx is None:
+        idx = getattr(source, "state_indices", None)
+    if idx is None:
+        return None
+    layout = tuple(int(i) for i in idx)
+    return layout if len(layout) == int(fast.n_state) else None
 
 
 class _SliceReader:

@@ -27,6 +27,12 @@ the same row):
 The wrapper reads each observation before any layer above it (an internal pass-through wrapper
 just inside it), so in a stack the leader's QP and its post-step check always see the frame of
 the observation they filter from.
+
+It is the layer that brings a full-pose model into a group (its ``model_kind``), so it also
+brings that model's domain: the env's yaw clip as two spatial rows
+(:func:`~ssp_gym.wrappers.zones.domain_barriers`), which keep the yaw one full step inside the
+limit, where no commanded yaw target is clipped and the model's error bounds hold. A model
+without the yaw in its state (the position-only one) gets none.
 """
 
 from __future__ import annotations
@@ -39,6 +45,7 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from ssp_gym.safety import Barrier, BehaviourFrameEnv, TaskFrameBarrier
+from ssp_gym.validation import check_bool
 from ssp_gym.wrappers.layer import SafetyLayer, env_id_of
 from ssp_gym.wrappers.options import SPATIAL_OPTIONS, FilterOptions
 from ssp_gym.wrappers.plant import Plant
@@ -52,6 +59,7 @@ from ssp_gym.wrappers.task_spec import (
     check_frame_source,
     default_demonstrations,
 )
+from ssp_gym.wrappers.zones import domain_barriers
 
 __all__ = ["ANGLE_SCALE", "DEFAULT_DEMOS", "DEFAULT_RADIUS", "FRAMES", "POSITION_SCALE",
            "TaskSpaceWrapper", "TaskSpec", "default_demonstrations"]
@@ -87,8 +95,10 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
     ``b_T(s) = d^2 - ||W (s - s_min)||^2`` with ``s_min`` the nearest demonstration state, by
     default in the task's frame (module docstring: positions relative to the object, goal or peg
     of the current phase, phase by phase), else in world coordinates. Alone it filters with this
-    barrier only; stacked with :class:`SafetyFilterWrapper` (either order) both are solved in
-    one QP, the behavioural rows relaxed before any spatial row when the QP is infeasible.
+    barrier and, on an env that clips the yaw (:class:`~ssp_gym.safety.YawLimitedEnv`), two
+    spatial rows that keep the yaw one step inside the clip (module docstring); stacked with
+    :class:`SafetyFilterWrapper` (either order) all are solved in one QP, the behavioural rows
+    relaxed before any spatial row when the QP is infeasible.
 
     >>> import gymnasium as gym, ssp_gym
     >>> from ssp_gym.wrappers import SafetyFilterWrapper, TaskSpaceWrapper
@@ -103,6 +113,9 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
         env: the env to filter.
         demonstrations, radius, scale, frame: the tube (:class:`~ssp_gym.wrappers.task_spec.
             TaskSpec`; default radius :data:`DEFAULT_RADIUS`, frame ``"task"``).
+        domain_rows: keep a model that predicts the yaw off the env's yaw clip (module
+            docstring); ``False`` only for ablations: the filter may then lead the tool onto the
+            clip, where the model's error bounds do not hold.
         options: a :class:`~ssp_gym.wrappers.options.FilterOptions`.
         **overrides: :class:`~ssp_gym.wrappers.options.FilterOptions` fields (``gamma``,
             ``dynamics``, ``adapt_bounds``, ...), except the spatial ones
@@ -126,6 +139,7 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
         scale: Sequence[float] | np.ndarray | None = None,
         *,
         frame: str = "task",
+        domain_rows: bool = True,
         options: FilterOptions | None = None,
         **overrides: Any,
     ) -> None:
@@ -134,14 +148,17 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
             raise TypeError(f"TaskSpaceWrapper has no spatial rows: {spatial} are options of "
                             "SafetyFilterWrapper (stack one for them)")
         opts = FilterOptions.build(options, overrides, owner="TaskSpaceWrapper",
-                                   extra=("demonstrations", "radius", "scale", "frame"))
+                                   extra=("demonstrations", "radius", "scale", "frame",
+                                          "domain_rows"))
         self.task = TaskSpec(demonstrations, radius, scale, frame)
         RecordConstructorArgs.__init__(
             self, demonstrations=demonstrations if isinstance(demonstrations, str) else None,
             radius=self.task.radius,
             scale=None if self.task.scale is None else self.task.scale.tolist(),
-            frame=self.task.frame, **opts.recorded(exclude=SPATIAL_OPTIONS),
+            frame=self.task.frame, domain_rows=domain_rows,
+            **opts.recorded(exclude=SPATIAL_OPTIONS),
         )
+        self.domain_rows = check_bool("domain_rows", domain_rows)
         source = None
         if self.task.frame == "task":
             source = check_frame_source(env.unwrapped)
@@ -184,4 +201,7 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
             if self._pending is not None and isinstance(self._barrier, TaskFrameBarrier):
                 anchor, phase = self._pending
                 self._barrier.set_frame(anchor[self._anchor_entries], phase)
-        return [self._barrier]
+        if not self.domain_rows:
+            return [self._barrier]
+        # the full-pose model's domain: off the env's yaw clip (module docstring)
+        return [self._barrier, *domain_barriers(self.contract, plant.state_layout)]
