@@ -32,24 +32,24 @@ policies' (``<dir>/dex-<Task>.pt``, ``<dir>/dp-<Task>.pt``: pass ``ssp_gym/polic
 to measure the paper-budget policies); the ones missing are listed under ``coverage_missing`` in
 ``summary.json``. Each rollout episode starts the policy afresh (``episode_start``), so a policy
 with a history (the diffusion policy's observation history and action queue) carries nothing
-over from the episode before. Their actions are kept inside the workspace
-(:class:`~ssp_gym.data.behaviours.WorkspaceClamp`), as the noisy expert's are and as the
-filter's wall rows keep a filtered policy's: DEX and the diffusion policy press the tool onto
-the workspace floor when they grasp, a saturation of the plant that a control-affine model
-cannot represent and the filter never applies (the random-walls source measures it apart).
-The same policies (DEX, diffusion policy and BC) are also rolled out *under the safety filter*
+over from the episode before. Rolled out bare, their actions are kept inside the workspace
+(:class:`~ssp_gym.data.behaviours.WorkspaceClamp`), as the noisy expert's are: DEX and the
+diffusion policy press the tool onto the workspace floor when they grasp, a saturation of the
+plant that a control-affine model cannot represent (the random-walls source measures it apart).
+
+The same policies and BC are also rolled out *under the safety filter*
 (:func:`~ssp_gym.benchmark.filtered_coverage.filtered_episodes`: the benchmark's joint and
-spatial-only stacks, each with the default sphere and the default cylinder,
-``filtered_calibration_episodes`` per stack and zone, recording the actions the filter applied),
-one more calibration source per policy (``<source>-filtered``), filtering with the very models
-being calibrated (trained ones with the bounds of the sources above, then calibrated again with
-these). These are the transitions the filter lets happen: a zone changes the episodes drawn
-and the routes, and the policies reach states off their bare routes (lifting a grasped object
-diagonally near the tray's edge, where the models' errors are largest), so the bounds must
-cover them. The filter keeps those rollouts off the yaw clip (the full-pose model's domain,
-:func:`~ssp_gym.wrappers.zones.domain_barriers`); its wall rows let a policy reach the
-workspace walls, where a target may be clipped by a fraction of a millimetre, and such
-transitions are part of this source as the filter produces them.
+spatial-only stacks, recording the actions the filter applied), ``filtered_calibration_episodes``
+per policy and stack, as one calibration source per default zone shape (``filtered-sphere``,
+``filtered-cylinder``), filtering with the very models being calibrated (freshly trained ones
+with the bounds of the sources above, then calibrated again with these). These are the
+transitions the filter lets happen: a zone changes which episodes are drawn and the routes,
+and the filtered policies reach states the bare ones rarely do (lifting a grasped needle
+diagonally at full speed near the tray's edge, where the models' errors are largest), so the
+bounds must cover them. The filter keeps these rollouts off the yaw clip (the full-pose
+model's domain, :func:`~ssp_gym.wrappers.zones.domain_barriers`); its wall rows let a policy
+reach a workspace wall, where a target may be clipped by a fraction of a millimetre, and
+those transitions are part of the sources as the filter produces them.
 ``coverage_only=True`` re-measures the coverage of the models already in ``out_dir`` (same fresh
 seeds) without retraining them.
 """
@@ -81,12 +81,14 @@ MISSING_SOURCES: dict[str, str] = {
 #: Learned-policy sources and the ``ssp-gym train --algo`` name of their run folder.
 POLICY_SOURCES: dict[str, str] = {"dex": "dex", "diffusion-policy": "dp"}
 _CALIBRATION_SOURCES: tuple[str, ...] = ("expert", "noisy-expert", "random")
-#: Learned policies rolled out under the safety filter (calibration sources ``<name>``) and the
-#: ``ssp-gym train --algo`` name of their run folder.
-FILTERED_SOURCES: dict[str, str] = {"dex-filtered": "dex", "diffusion-policy-filtered": "dp",
-                                    "bc-filtered": "bc"}
-#: Reset seeds of the filtered sources: this plus 1000 per source plus this step per
-#: (stack, zone) cell; disjoint from every other source's.
+#: Learned policies rolled out under the safety filter, by the ``ssp-gym train --algo`` name of
+#: their run folder.
+FILTERED_POLICIES: dict[str, str] = {"dex": "dex", "diffusion-policy": "dp", "bc": "bc"}
+#: The filtered calibration sources: one per default zone shape (the zone, not the policy or the
+#: stack, sets how hard the episodes are: it changes which episodes are drawn and the routes).
+FILTERED_SOURCES: dict[str, str] = {"filtered-sphere": "sphere", "filtered-cylinder": "cylinder"}
+#: Reset seeds of the filtered sources: this plus 2000 per source plus this step per
+#: (policy, stack) cell; disjoint from every other source's.
 _FILTERED_SEED, _FILTERED_CELL_SEEDS = 70_000, 250
 #: Fresh sources outside the bounds' domain (measured, but not tested against the level).
 OUTSIDE_DOMAIN: tuple[str, ...] = ("random-walls",)
@@ -174,30 +176,25 @@ def _collect(env_id: str, behaviour: str, n: int, seed: int, ds_id: str, common:
 
 def _filtered_sets(env_id: str, paths: dict[str, Path], models: tuple[Any, Any],
                    per_cell: int, seed: int, root: str | None) -> dict[str, list[Any]]:
-    """Per filtered source of ``paths``: ``per_cell`` episodes under each (stack, zone) of
-    :data:`~ssp_gym.benchmark.filtered_coverage.FILTER_STACKS` x
-    :data:`~ssp_gym.benchmark.filtered_coverage.DEFAULT_ZONE_SHAPES`, filtering with
-    ``models`` (full pose, position only), numbered as one set."""
+    """Per :data:`FILTERED_SOURCES` zone: ``per_cell`` episodes of each policy of ``paths``
+    under each stack of :data:`~ssp_gym.benchmark.filtered_coverage.FILTER_STACKS`, filtering
+    with ``models`` (full pose, position only), numbered as one set."""
+    if not paths:
+        return {}
     # benchmark and policies sit above the dynamics: imported where the artefact is made
     from ssp_gym.benchmark.config import TASK_SPACE_DEFAULTS
-    from ssp_gym.benchmark.filtered_coverage import (
-        DEFAULT_ZONE_SHAPES,
-        FILTER_STACKS,
-        filtered_episodes,
-    )
+    from ssp_gym.benchmark.filtered_coverage import FILTER_STACKS, filtered_episodes
     from ssp_gym.benchmark.rollout import barrier_demonstrations
     from ssp_gym.data.episodes import Episode
     from ssp_gym.policies.evaluation import load_policy
 
-    if not paths:
-        return {}
     demos = barrier_demonstrations(env_id, int(TASK_SPACE_DEFAULTS["demos"]), root)
-    cells = [(stack, zone) for stack in FILTER_STACKS for zone in DEFAULT_ZONE_SHAPES]
+    cells = [(path, stack) for _, path in sorted(paths.items()) for stack in FILTER_STACKS]
     out: dict[str, list[Any]] = {}
-    for k, (src, path) in enumerate(sorted(paths.items())):
+    for k, (src, zone) in enumerate(FILTERED_SOURCES.items()):
         episodes: list[Episode] = []
-        for c, (stack, zone) in enumerate(cells):
-            first = seed + _FILTERED_SEED + 1_000 * k + _FILTERED_CELL_SEEDS * c
+        for c, (path, stack) in enumerate(cells):
+            first = seed + _FILTERED_SEED + 2_000 * k + _FILTERED_CELL_SEEDS * c
             for e in filtered_episodes(env_id, load_policy(path), stack, zone, per_cell, first,
                                        demonstrations=demos, models=models):
                 episodes.append(Episode(e.observations, e.actions, len(episodes)))
@@ -296,7 +293,8 @@ def make_pretrained(
     # the benchmark's stacks and zones (imported here: that layer sits above the dynamics)
     from ssp_gym.benchmark.filtered_coverage import DEFAULT_ZONE_SHAPES, FILTER_STACKS
 
-    n_cells = len(FILTER_STACKS) * len(DEFAULT_ZONE_SHAPES)
+    n_cells = len(FILTER_STACKS)  # per policy found, at least one (each source's minimum)
+    assert set(FILTERED_SOURCES.values()) <= set(DEFAULT_ZONE_SHAPES)
     # the largest family a model can have: a full-pose model, every source (the learned ones
     # bare and filtered)
     family = (len(_CALIBRATION_SOURCES) + len(POLICY_SOURCES) + len(FILTERED_SOURCES)) * (
@@ -354,7 +352,7 @@ def make_pretrained(
                 return load_episodes(d)
 
             learned = policy_paths(policies_dir, env_id)
-            learned_filtered = (policy_paths(policies_dir, env_id, FILTERED_SOURCES)
+            learned_filtered = (policy_paths(policies_dir, env_id, FILTERED_POLICIES)
                                 if per_cell else {})
             fresh = {kind: ds(kind, fresh_episodes, 100_000 + 10_000 * k)
                      for k, kind in enumerate(FRESH_SOURCES)}
