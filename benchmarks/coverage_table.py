@@ -40,8 +40,10 @@ _FULL = ("x", "y", "z", "roll", "pitch", "yaw")
 _POSITION = ("x", "y", "z")
 
 
-def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05) -> str:
-    """The Markdown table (module doc)."""
+def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05,
+          sources: dict[str, str] | None = None) -> str:
+    """The Markdown table (module doc); ``sources``: the rows (source key -> label, default
+    :data:`SOURCES`; ``benchmarks/coverage_filtered.py`` passes its filtered ones)."""
     from ssp_gym.dynamics.uncertainty import Coverage, coverage_p_value, holm_below_level
 
     rows = ["| fresh source | transitions (episodes) per model | worst `e_sdot` dimension "
@@ -49,7 +51,7 @@ def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05) ->
             "significantly below (p < 0.05), episodes as draws | the same, binomial test of "
             "independent transitions | significantly below with all the source's pairs tested "
             "together (Holm, family-wise 5 %) |", "|---|--:|---|---|--:|--:|--:|--:|"]
-    for src, label in SOURCES.items():
+    for src, label in (SOURCES if sources is None else sources).items():
         n_tr: set[str] = set()
         worst = {"sdot_dims": (2.0, ""), "s_dims": (2.0, "")}
         pairs = below = significant = binomial = 0

@@ -54,6 +54,7 @@ def filtered_episodes(
     filter_kwargs: dict[str, Any] | None = None,
     task_space: dict[str, Any] | None = None,
     models: tuple[Any, Any] | None = None,
+    max_steps: int | None = None,
 ) -> list[Episode]:
     """``episodes`` rollouts of ``policy`` under the ``constraints`` stack in
     ``gym.make(env_id, nogo=zone)``, reset seeds ``seed, seed + 1, ...``, each as an
@@ -67,7 +68,7 @@ def filtered_episodes(
             (:func:`~ssp_gym.policies.evaluation.for_safety_layer`) as the benchmark does.
         constraints: one of :data:`FILTER_STACKS`.
         zone: one of :data:`DEFAULT_ZONE_SHAPES`.
-        episodes: how many (>= 1); each runs to the env's time limit.
+        episodes: how many (>= 1); each runs to the env's time limit or ``max_steps``.
         seed: the first reset seed.
         demonstrations: the behavioural barrier's demonstrations (``"joint"``; default: the
             benchmark's, :func:`~ssp_gym.benchmark.rollout.barrier_demonstrations`).
@@ -77,6 +78,7 @@ def filtered_episodes(
         models: ``(full-pose, position-only)`` models (or checkpoint paths) to filter with
             instead of the shipped ones (the spatial stack uses the second, the joint stack
             both, as :func:`~ssp_gym.wrappers.plant.resolve_plant` combines them).
+        max_steps: at most this many steps per episode (``None``: the env's time limit).
     """
     import gymnasium as gym
 
@@ -89,6 +91,7 @@ def filtered_episodes(
     check_choice("zone", zone, DEFAULT_ZONE_SHAPES)
     episodes = check_int("episodes", episodes, low=1)
     seed = check_int("seed", seed, low=0)
+    limit = None if max_steps is None else check_int("max_steps", max_steps, low=1)
     ts = {**TASK_SPACE_DEFAULTS, **(task_space or {})}
     demos = None
     if constraints != "spatial":
@@ -112,7 +115,7 @@ def filtered_episodes(
                 obs, _, terminated, truncated, info = env.step(action)
                 observations.append(obs["observation"])
                 actions.append(np.asarray(info["safety"]["action"], dtype=np.float64))
-                done = bool(terminated or truncated)
+                done = bool(terminated or truncated) or len(actions) == limit
             out.append(Episode(np.array(observations), np.array(actions), i))
     finally:
         env.close()

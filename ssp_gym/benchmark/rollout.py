@@ -153,7 +153,8 @@ def safety_stack(env: gym.Env, constraints: str, filter_kwargs: dict[str, Any] |
         constraints: ``"spatial"``, ``"behavioural"`` or ``"joint"``.
         filter_kwargs: :class:`~ssp_gym.wrappers.SafetyFilterWrapper` keywords (the
             :data:`TASK_SPACE_SHARED` ones reach the behavioural layer too).
-        task_space: the behavioural barrier's ``radius``, ``scale`` and ``frame`` (optional).
+        task_space: the behavioural barrier's ``radius``, ``scale`` and ``frame`` (optional),
+            and ``domain_rows`` (:class:`~ssp_gym.wrappers.TaskSpaceWrapper`; default on).
         demonstrations: what :class:`~ssp_gym.wrappers.TaskSpaceWrapper` keeps near
             (default: its own default demonstrations).
     """
@@ -165,7 +166,8 @@ def safety_stack(env: gym.Env, constraints: str, filter_kwargs: dict[str, Any] |
     kwargs = dict(filter_kwargs or {})
     if constraints == "spatial":
         return SafetyFilterWrapper(env, **kwargs)
-    ts = {k: v for k, v in (task_space or {}).items() if k in ("radius", "scale", "frame")}
+    ts = {k: v for k, v in (task_space or {}).items()
+          if k in ("radius", "scale", "frame", "domain_rows")}
     shared = {k: v for k, v in kwargs.items() if k in TASK_SPACE_SHARED}
     behavioural = TaskSpaceWrapper(env, demonstrations=demonstrations, **ts, **shared)
     if constraints == "behavioural":

@@ -175,10 +175,14 @@ def _collect(env_id: str, behaviour: str, n: int, seed: int, ds_id: str, common:
 
 
 def _filtered_sets(env_id: str, paths: dict[str, Path], models: tuple[Any, Any],
-                   per_cell: int, seed: int, root: str | None) -> dict[str, list[Any]]:
+                   per_cell: int, seed: int, root: str | None,
+                   steps: int) -> dict[str, list[Any]]:
     """Per :data:`FILTERED_SOURCES` zone: ``per_cell`` episodes of each policy of ``paths``
     under each stack of :data:`~ssp_gym.benchmark.filtered_coverage.FILTER_STACKS`, filtering
-    with ``models`` (full pose, position only), numbered as one set."""
+    with ``models`` (full pose, position only), at most ``steps`` steps each, numbered as one
+    set. The joint stack's behavioural barrier is the benchmark's
+    (:data:`~ssp_gym.benchmark.config.TASK_SPACE_DEFAULTS`), its demonstrations kept in
+    ``root``."""
     if not paths:
         return {}
     # benchmark and policies sit above the dynamics: imported where the artefact is made
@@ -196,7 +200,8 @@ def _filtered_sets(env_id: str, paths: dict[str, Path], models: tuple[Any, Any],
         for c, (path, stack) in enumerate(cells):
             first = seed + _FILTERED_SEED + 2_000 * k + _FILTERED_CELL_SEEDS * c
             for e in filtered_episodes(env_id, load_policy(path), stack, zone, per_cell, first,
-                                       demonstrations=demos, models=models):
+                                       demonstrations=demos, models=models,
+                                       max_steps=steps):
                 episodes.append(Episode(e.observations, e.actions, len(episodes)))
         out[src] = episodes
     return out
@@ -375,7 +380,7 @@ def make_pretrained(
                 ``calibration`` and calibrate both models on all of it."""
                 pair = (models[False][0], models[True][0])
                 calibration.update(_filtered_sets(env_id, learned_filtered, pair, per_cell,
-                                                  seed, root))
+                                                  seed, root, steps))
                 for m, _ in models.values():
                     m.bounds = calibrate_bounds(m, calibration, level, confidence,
                                                 simultaneous=simultaneous)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from ssp_gym.data import collect_demonstrations, load_episodes
 from ssp_gym.dynamics.make_pretrained import _EpisodicActor, policy_paths
@@ -74,6 +75,7 @@ def test_recalibration_takes_the_learned_policies_as_calibration_sources(tmp_pat
             shutil.copy(pretrained_path(env_id, position_only), out)
         make_pretrained([env_id], out, steps=10, calibration_episodes=3, fresh_episodes=1,
                         policy_calibration_episodes=3, policy_fresh_episodes=1,
+                        filtered_calibration_episodes=0,
                         level=0.9, confidence=None, recalibrate=True, policies_dir=policies,
                         progress=False, log=lambda _: None)
         entry = json.loads((out / "summary.json").read_text())[env_id]
@@ -111,7 +113,8 @@ def test_policy_sources_take_their_own_episode_counts(tmp_path: Path) -> None:
     for position_only in (False, True):
         shutil.copy(pretrained_path(env_id, position_only), tmp_path)
     make_pretrained([env_id], tmp_path, steps=10, calibration_episodes=3, fresh_episodes=2,
-                    policy_calibration_episodes=2, policy_fresh_episodes=1, level=0.9,
+                    policy_calibration_episodes=2, policy_fresh_episodes=1,
+                    filtered_calibration_episodes=0, level=0.9,
                     confidence=None, recalibrate=True, policies_dir=pretrained_root(),
                     progress=False, log=lambda _: None)
     entry = json.loads((tmp_path / "summary.json").read_text())[env_id]
@@ -196,3 +199,52 @@ def test_recalibration_is_simultaneous_by_default(tmp_path: Path) -> None:
     assert bounds[True]["confidence"] == bounds[False]["confidence"] == 0.5
     for key in ("e_sdot", "e_s"):
         assert np.all(np.asarray(bounds[True][key]) >= np.asarray(bounds[False][key]))
+
+
+@pytest.mark.slow
+def test_recalibration_takes_filtered_rollouts_per_zone_shape(tmp_path: Path, monkeypatch) -> None:
+    """With ``filtered_calibration_episodes`` the shipped DEX, DP and BC are rolled out under
+    both stacks with each default zone, filtering with the models being calibrated: one source
+    per zone shape, the episodes numbered as one set; the bounds never below those without."""
+    import json
+    import shutil
+
+    import pytest
+
+    from ssp_gym.benchmark import config
+    from ssp_gym.dynamics import make_pretrained as mp
+    from ssp_gym.dynamics.pretrained_models import pretrained_path
+    from ssp_gym.policies.pretrained import pretrained_root
+
+    monkeypatch.setitem(config.TASK_SPACE_DEFAULTS, "demos", 2)  # a small tube for the test
+    env_id = "SSP/NeedleReach-v0"
+    seen: dict[str, list[int]] = {}
+    real = mp._filtered_sets
+
+    def spy(*args, **kwargs):
+        sets = real(*args, **kwargs)
+        seen.update({k: [e.episode_id for e in v] for k, v in sets.items()})
+        return sets
+    monkeypatch.setattr(mp, "_filtered_sets", spy)
+    bounds = {}
+    for per_cell in (0, 1):
+        out = tmp_path / str(per_cell)
+        out.mkdir()
+        for position_only in (False, True):
+            shutil.copy(pretrained_path(env_id, position_only), out)
+        mp.make_pretrained([env_id], out, steps=10, calibration_episodes=3, fresh_episodes=1,
+                           policy_calibration_episodes=3, policy_fresh_episodes=1,
+                           filtered_calibration_episodes=per_cell, level=0.9,
+                           confidence=None, recalibrate=True, policies_dir=pretrained_root(),
+                           root=str(tmp_path / "demos"), progress=False, log=lambda _: None)
+        entry = json.loads((out / "summary.json").read_text())[env_id]
+        bounds[per_cell] = entry["bounds"]
+        filtered = {"filtered-sphere", "filtered-cylinder"}
+        assert (filtered <= set(entry["data"]["calibration_sources"])) == bool(per_cell)
+    # DEX, DP and BC under the joint and the spatial stack: 6 episodes per zone shape
+    assert seen == {"filtered-sphere": list(range(6)), "filtered-cylinder": list(range(6))}
+    for key in ("e_sdot", "e_s"):
+        assert np.all(np.asarray(bounds[1][key]) >= np.asarray(bounds[0][key]))
+    with pytest.raises(ValueError, match="filtered_calibration_episodes"):
+        mp.make_pretrained([env_id], tmp_path / "0", filtered_calibration_episodes=251,
+                           recalibrate=True)
