@@ -102,6 +102,7 @@ def filtered_episodes(
         kwargs["dynamics"] = models[1] if constraints == "spatial" else tuple(models)
     for_safety_layer(policy)
     env = safety_stack(gym.make(env_id, nogo=zone), constraints, kwargs, ts, demos)
+    dtype = env.action_space.dtype
     out: list[Episode] = []
     try:
         for i in range(episodes):
@@ -114,7 +115,9 @@ def filtered_episodes(
                 start = False
                 obs, _, terminated, truncated, info = env.step(action)
                 observations.append(obs["observation"])
-                actions.append(np.asarray(info["safety"]["action"], dtype=np.float64))
+                # what the env executed: the applied action in the env's action dtype
+                actions.append(np.asarray(info["safety"]["action"]).astype(dtype)
+                               .astype(np.float64))
                 done = bool(terminated or truncated) or len(actions) == limit
             out.append(Episode(np.array(observations), np.array(actions), i))
     finally:
