@@ -39,6 +39,8 @@ _EXPORTS: dict[str, str] = {
     "ShaftPointBarrier": "ssp_gym.wrappers.tool_points",
     "tool_point_barriers": "ssp_gym.wrappers.tool_points",
     "workspace_barriers": "ssp_gym.wrappers.zones",
+    "domain_barriers": "ssp_gym.wrappers.zones",
+    "yaw_barriers": "ssp_gym.wrappers.zones",
     "zone_barriers": "ssp_gym.wrappers.zones",
     "VectorSafetyFilter": "ssp_gym.wrappers.vector",
     "SafeHerReplayBuffer": "ssp_gym.wrappers.sb3",

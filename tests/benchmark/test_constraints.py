@@ -67,7 +67,10 @@ def test_safety_stack_solves_one_qp_with_the_right_rows(constraints, demo_root) 
     filt = env.safety_filter
     assert filt.gamma == 8.0
     assert filt.n_behavioural == (0 if constraints == "spatial" else 1)
-    assert (filt.n_spatial > 0) == (constraints != "behavioural")
+    # alone, the behavioural layer's spatial rows are its model's domain: the yaw clip's two
+    yaw_rows = [b for b in filt.barriers if b.state_indices == (5,)]
+    assert len(yaw_rows) == (0 if constraints == "spatial" else 2)
+    assert (filt.n_spatial > 2) == (constraints != "behavioural")
     _, _, _, _, info = env.step(np.zeros(5, dtype=np.float32))
     safety = info["safety"]
     assert len(safety["barrier_values"]) == filt.n_spatial + filt.n_behavioural
