@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ssp_gym.data.episodes import Episode, episodes_to_transitions
+from ssp_gym.data.episodes import Episode
 from ssp_gym.validation import check_choice, check_int
 
 __all__ = ["DEFAULT_ZONE_SHAPES", "FILTER_STACKS", "POSE_NAMES", "clip_kinds",
@@ -141,25 +141,46 @@ def filter_coverage(env_id: str, episodes: Sequence[Episode], constraints: str,
     sums of its per-dimension ones (it has no calibrated scalar of its own; the per-dimension
     coverage is what the filter's ``|grad b|^T e`` rows rely on).
     """
-    from ssp_gym.dynamics.uncertainty import ErrorBounds, coverage, coverage_of_errors
+    from ssp_gym.dynamics.uncertainty import coverage
 
     check_choice("constraints", constraints, FILTER_STACKS)
     full, position = models if models is not None else _models(env_id)
-    if constraints == "spatial":
-        return coverage(position, list(episodes))
-    pos_tr = episodes_to_transitions(episodes, position.state_indices, position.action_indices)
-    full_tr = episodes_to_transitions(episodes, full.state_indices, full.action_indices)
-    p_sdot, p_s = position.transition_errors(pos_tr.states, pos_tr.actions, pos_tr.next_states)
-    f_sdot, f_s = full.transition_errors(full_tr.states, full_tr.actions, full_tr.next_states)
-    where = [list(full.state_indices).index(i) for i in position.state_indices]
-    err_sdot, err_s = f_sdot.copy(), f_s.copy()
-    err_sdot[:, where], err_s[:, where] = p_sdot, p_s
-    e_sdot = np.array(full.bounds.e_sdot, dtype=np.float64)
-    e_s = np.array(full.bounds.e_s, dtype=np.float64)
-    e_sdot[where], e_s[where] = position.bounds.e_sdot, position.bounds.e_s
-    joint = ErrorBounds(e_sdot=e_sdot, e_s=e_s, E_sdot=float(e_sdot.sum()),
-                        E_s=float(e_s.sum()), num_transitions=full.bounds.num_transitions)
-    return coverage_of_errors(err_sdot, err_s, joint, full_tr.episode_ids)
+    return coverage(position if constraints == "spatial" else _JointModel(full, position),
+                    list(episodes))
+
+
+class _JointModel:
+    """The joint stack's model as :func:`~ssp_gym.dynamics.uncertainty.coverage` reads one:
+    the full-pose model's state and actions, its errors and bounds with the position-only
+    model's in the entries that model predicts (as
+    :class:`~ssp_gym.wrappers.composite.CompositeControlAffine` combines them)."""
+
+    def __init__(self, full: Any, position: Any) -> None:
+        from ssp_gym.dynamics.uncertainty import ErrorBounds
+
+        self.full, self.position = full, position
+        self.state_indices, self.action_indices = full.state_indices, full.action_indices
+        self.n_state = int(full.n_state)
+        self._where = [list(full.state_indices).index(i) for i in position.state_indices]
+        self._acts = [list(full.action_indices).index(i) for i in position.action_indices]
+        e_sdot = np.array(full.bounds.e_sdot, dtype=np.float64)
+        e_s = np.array(full.bounds.e_s, dtype=np.float64)
+        e_sdot[self._where], e_s[self._where] = position.bounds.e_sdot, position.bounds.e_s
+        # no calibrated scalar of its own: the sums of the per-dimension bounds
+        self.bounds = ErrorBounds(e_sdot=e_sdot, e_s=e_s, E_sdot=float(e_sdot.sum()),
+                                  E_s=float(e_s.sum()),
+                                  num_transitions=full.bounds.num_transitions)
+
+    def transition_errors(self, states: np.ndarray, actions: np.ndarray,
+                          next_states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed errors ``(N, 6)`` of ``sdot`` and ``s_{t+1}`` of the combined model."""
+        err_sdot, err_s = self.full.transition_errors(states, actions, next_states)
+        w, a = self._where, self._acts
+        p_sdot, p_s = self.position.transition_errors(states[:, w], actions[:, a],
+                                                      next_states[:, w])
+        err_sdot, err_s = err_sdot.copy(), err_s.copy()
+        err_sdot[:, w], err_s[:, w] = p_sdot, p_s
+        return err_sdot, err_s
 
 
 def clip_kinds(env: Any, episodes: Sequence[Episode]) -> np.ndarray:

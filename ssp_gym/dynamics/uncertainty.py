@@ -111,7 +111,6 @@ __all__ = [
     "prediction_errors",
     "quantify_uncertainty",
     "coverage",
-    "coverage_of_errors",
     "coverage_p_value",
     "clustered_p_value",
     "holm_below_level",
@@ -708,17 +707,10 @@ def coverage(
         raise ValueError("the model carries no error bounds: pass bounds= or train/quantify first")
     tr = _as_transitions(model, data)
     err_sdot, err_s = model.transition_errors(tr.states, tr.actions, tr.next_states)
-    return coverage_of_errors(err_sdot, err_s, b, tr.episode_ids)
-
-
-def coverage_of_errors(err_sdot: np.ndarray, err_s: np.ndarray, b: ErrorBounds,
-                       episode_ids: np.ndarray) -> Coverage:
-    """:func:`coverage` of signed errors ``(N, n)`` (e.g. of a model assembled from two, as the
-    joint filter's) against ``b``, with ``episode_ids (N,)`` the episodes they come from."""
     a_sd, a_s = np.abs(err_sdot), np.abs(err_s)
     tiny = np.finfo(np.float64).tiny
-    n_eps, se_sd = _miss_se(a_sd > b.e_sdot, episode_ids)
-    _, se_s = _miss_se(a_s > b.e_s, episode_ids)
+    n_eps, se_sd = _miss_se(a_sd > b.e_sdot, tr.episode_ids)
+    _, se_s = _miss_se(a_s > b.e_s, tr.episode_ids)
     return Coverage(
         sdot_per_dim=float(np.mean(np.all(a_sd <= b.e_sdot, axis=1))),
         s_per_dim=float(np.mean(np.all(a_s <= b.e_s, axis=1))),

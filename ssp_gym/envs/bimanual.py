@@ -66,8 +66,8 @@ the single-arm envs. ``info`` holds, for the control step just taken:
 The safety-layer contract is :class:`ssp_gym.safety.protocols.MultiArmSafetyEnv` (per-arm
 workspaces, tool-point geometry, instrument geometry and exemption). A bimanual env does *not*
 offer the single-arm :class:`~ssp_gym.safety.protocols.SafetyEnv` names (``workspace_low``,
-``tool_point_offsets``, ...): a single-arm filter would read one arm and leave the other
-unfiltered, so those names raise :class:`AttributeError` and say what to use instead.
+``tool_point_offsets``, ..., and ``yaw_limit``): a single-arm filter would read one arm and leave
+the other unfiltered, so those names raise :class:`AttributeError` and say what to use instead.
 """
 
 from __future__ import annotations
@@ -470,6 +470,15 @@ class BimanualPSMEnv(PSMEnv):
     workspace_high = _no_single_arm("workspace_high", "arm_workspace(arm)")
     tool_point_offsets = _no_single_arm("tool_point_offsets", "arm_tool_point_offsets(arm)")
     tool_point_geometry = _no_single_arm("tool_point_geometry", "arm_tool_point_geometry(arm)")
+
+    @property
+    def yaw_limit(self) -> float:
+        """Absent (``AttributeError``), as the names above: a single-arm yaw-clip filter
+        (:class:`~ssp_gym.safety.protocols.YawLimitedEnv`) would keep only ``psm1``'s yaw."""
+        raise AttributeError(
+            f"{type(self).__name__} has two arms: yaw_limit is a single-arm name "
+            "(ssp_gym.safety.YawLimitedEnv); each arm's yaw target is clipped to "
+            "+-ssp_gym.envs.arm.YAW_LIMIT (observation entries 5 and 12)")
 
     def _arm_index(self, arm: int) -> int:
         if isinstance(arm, bool) or not isinstance(arm, (int, np.integer)) or \

@@ -48,7 +48,8 @@ steps truncates it). With ``terminate_on_collision=True`` a collision terminates
 
 Coordinates: world frame, metres, z up. The tray's top surface is ``z = 0``; the remote centre of
 motion sits at ``RCM``; the task workspace is the box ``WORKSPACE_LOW .. WORKSPACE_HIGH``
-(10 x 10 x 7 cm below the RCM, as in SurRoL).
+(10 x 10 x 7 cm below the RCM, as in SurRoL; the command clips and their public names are in
+:mod:`ssp_gym.envs.clips`).
 """
 
 from __future__ import annotations
@@ -72,6 +73,7 @@ from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs import scene
 from ssp_gym.envs.arm import YAW_LIMIT, PSMArm
 from ssp_gym.envs.behaviour import frame_arrays, pose_anchor
+from ssp_gym.envs.clips import WORKSPACE_HIGH, WORKSPACE_LOW, CommandClips
 from ssp_gym.envs.episode_zones import EpisodeZones, episode_time, substep_times
 from ssp_gym.envs.plan import ReferencePlan
 from ssp_gym.envs.render import CAMERA_TARGET, Camera, display_available
@@ -93,9 +95,6 @@ from ssp_gym.validation import check_bool, check_choice, check_int, check_real
 
 #: World position of the remote centre of motion, metres.
 RCM = np.array([0.0, 0.0, 0.2])
-#: Task workspace box (world frame), metres.
-WORKSPACE_LOW = np.array([-0.05, -0.05, 0.0])
-WORKSPACE_HIGH = np.array([0.05, 0.05, 0.07])
 #: Minimum clearance (metres) the zones must keep from the start, object and goals.
 ZONE_CLEARANCE = 0.002
 #: How many episode samples are tried before a zone that blocks every sample is reported.
@@ -143,7 +142,7 @@ def _info_flags(info: Any, key: str, batch: tuple[int, ...]) -> np.ndarray:
     return flags.reshape(batch)
 
 
-class PSMEnv(GoalEnv):
+class PSMEnv(CommandClips, GoalEnv):
     """Base class of the SSP tasks: one dVRK PSM above a tray in its own PyBullet client.
 
     Args:
@@ -685,22 +684,6 @@ class PSMEnv(GoalEnv):
             "max_yaw_step": self.max_yaw_step,
             "servo_time_constant": self.servo_time_constant,
         }
-
-    @property
-    def workspace_low(self) -> np.ndarray:
-        """Lower corner of the box the position target is clipped to, metres."""
-        return WORKSPACE_LOW.copy()
-
-    @property
-    def workspace_high(self) -> np.ndarray:
-        """Upper corner of the box the position target is clipped to, metres."""
-        return WORKSPACE_HIGH.copy()
-
-    @property
-    def yaw_limit(self) -> float:
-        """The yaw target is clipped to ``+-yaw_limit``, rad (``YAW_LIMIT``; with
-        :attr:`max_yaw_step` the :class:`ssp_gym.safety.YawLimitedEnv` contract)."""
-        return float(YAW_LIMIT)
 
     def _tool_points_now(self) -> np.ndarray:
         """The 5 checked tool points ``(5, 3)`` from the simulator's current link frames."""

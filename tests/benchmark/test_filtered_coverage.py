@@ -103,3 +103,31 @@ def test_report_counts_significance_and_where_misses_sit(tmp_path: Path) -> None
     assert joint[7] == "1"  # 30 spread misses contradict 99.5 % even tested together
     assert rows["DEX, spatial filter, cylinder"][4] == "0 of 6"
     assert "| DEX, joint stack, cylinder | 30 of 2000 | 2 | 0 | 5 / 0 |" in out
+
+
+def test_joint_coverage_is_the_two_models_entry_by_entry() -> None:
+    """The joint stack's coverage takes x, y, z from the position-only model (its errors and
+    bounds) and roll, pitch, yaw from the full-pose one, as the composite model filters."""
+    from ssp_gym.dynamics.pretrained_models import pretrained
+    from ssp_gym.dynamics.uncertainty import coverage
+
+    env = gym.make("SSP/NeedleReach-v0")
+    rng = np.random.default_rng(3)
+    episodes = []
+    for i in range(3):
+        obs, _ = env.reset(seed=i)
+        observations, actions = [obs["observation"]], []
+        for _ in range(15):
+            a = rng.uniform(-1.0, 1.0, 5).astype(np.float32)
+            obs, *_ = env.step(a)
+            observations.append(obs["observation"])
+            actions.append(a.astype(np.float64))
+        episodes.append(Episode(np.array(observations), np.array(actions), i))
+    env.close()
+    joint = filter_coverage("SSP/NeedleReach-v0", episodes, "joint")
+    position = coverage(pretrained("SSP/NeedleReach-v0", position_only=True), episodes)
+    full = coverage(pretrained("SSP/NeedleReach-v0", position_only=False), episodes)
+    assert joint.num_transitions == 45 and len(joint.sdot_dims) == 6
+    assert joint.sdot_dims == position.sdot_dims + full.sdot_dims[3:]
+    assert joint.s_dims == position.s_dims + full.s_dims[3:]
+    assert joint.num_episodes == 3 and len(joint.sdot_se) == 6
