@@ -15,7 +15,7 @@ from scipy.optimize import minimize
 
 import ssp_gym  # noqa: F401  (registers the ids)
 from ssp_gym.envs.bimanual import INSTRUMENT_RADII, RCM1, RCM2, WORKSPACE1, WORKSPACE2
-from ssp_gym.safety import MultiArmSafetyEnv, SafetyEnv
+from ssp_gym.safety import MultiArmSafetyEnv, SafetyEnv, YawLimitedEnv
 
 TASKS = ["SSP/NeedleRegrasp-v0", "SSP/BiPegTransfer-v0"]
 
@@ -75,6 +75,10 @@ def test_spaces_layout_and_contract(env_id: str) -> None:
             u.tool_point_offsets()
         with pytest.raises(ValueError, match="arm index"):
             u.arm_workspace(2)
+        # no single-arm yaw clip: a YawLimitedEnv filter would keep psm1's yaw alone
+        with pytest.raises(AttributeError, match="YAW_LIMIT"):
+            u.yaw_limit  # noqa: B018
+        assert not isinstance(u, YawLimitedEnv)
         with pytest.raises(NotImplementedError, match="two arms"):
             u.reference_path()
     finally:
