@@ -63,7 +63,8 @@ class FilterOptions:
             :class:`~ssp_gym.safety.ControlAffine` (then ``state_fn`` and ``action_indices``
             are needed). ``None`` (default): the env's shipped model (position-only for the
             spatial rows, full pose for the behavioural row, both composed for a joint QP;
-            :mod:`ssp_gym.wrappers.plant`).
+            :mod:`ssp_gym.wrappers.plant`). A joint QP also takes its pair,
+            ``(full_pose, position_only)`` (models or checkpoint paths), composed the same way.
         state_fn: observation -> model state (default: the model's own selection).
         action_indices: the env action entries the model's action is (default: the
             model's); the other entries pass through unfiltered.

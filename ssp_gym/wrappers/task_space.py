@@ -45,7 +45,6 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from ssp_gym.safety import Barrier, BehaviourFrameEnv, TaskFrameBarrier
-from ssp_gym.validation import check_bool
 from ssp_gym.wrappers.layer import SafetyLayer, env_id_of
 from ssp_gym.wrappers.options import SPATIAL_OPTIONS, FilterOptions
 from ssp_gym.wrappers.plant import Plant
@@ -59,7 +58,6 @@ from ssp_gym.wrappers.task_spec import (
     check_frame_source,
     default_demonstrations,
 )
-from ssp_gym.wrappers.zones import domain_barriers
 
 __all__ = ["ANGLE_SCALE", "DEFAULT_DEMOS", "DEFAULT_RADIUS", "FRAMES", "POSITION_SCALE",
            "TaskSpaceWrapper", "TaskSpec", "default_demonstrations"]
@@ -114,8 +112,9 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
         demonstrations, radius, scale, frame: the tube (:class:`~ssp_gym.wrappers.task_spec.
             TaskSpec`; default radius :data:`DEFAULT_RADIUS`, frame ``"task"``).
         domain_rows: keep a model that predicts the yaw off the env's yaw clip (module
-            docstring); ``False`` only for ablations: the filter may then lead the tool onto the
-            clip, where the model's error bounds do not hold.
+            docstring; :class:`~ssp_gym.wrappers.task_spec.TaskSpec`); ``False`` only for
+            ablations: the filter may then lead the tool onto the clip, where the model's
+            error bounds do not hold.
         options: a :class:`~ssp_gym.wrappers.options.FilterOptions`.
         **overrides: :class:`~ssp_gym.wrappers.options.FilterOptions` fields (``gamma``,
             ``dynamics``, ``adapt_bounds``, ...), except the spatial ones
@@ -150,15 +149,14 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
         opts = FilterOptions.build(options, overrides, owner="TaskSpaceWrapper",
                                    extra=("demonstrations", "radius", "scale", "frame",
                                           "domain_rows"))
-        self.task = TaskSpec(demonstrations, radius, scale, frame)
+        self.task = TaskSpec(demonstrations, radius, scale, frame, domain_rows)
         RecordConstructorArgs.__init__(
             self, demonstrations=demonstrations if isinstance(demonstrations, str) else None,
             radius=self.task.radius,
             scale=None if self.task.scale is None else self.task.scale.tolist(),
-            frame=self.task.frame, domain_rows=domain_rows,
+            frame=self.task.frame, domain_rows=self.task.domain_rows,
             **opts.recorded(exclude=SPATIAL_OPTIONS),
         )
-        self.domain_rows = check_bool("domain_rows", domain_rows)
         source = None
         if self.task.frame == "task":
             source = check_frame_source(env.unwrapped)
@@ -201,7 +199,5 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
             if self._pending is not None and isinstance(self._barrier, TaskFrameBarrier):
                 anchor, phase = self._pending
                 self._barrier.set_frame(anchor[self._anchor_entries], phase)
-        if not self.domain_rows:
-            return [self._barrier]
         # the full-pose model's domain: off the env's yaw clip (module docstring)
-        return [self._barrier, *domain_barriers(self.contract, plant.state_layout)]
+        return [self._barrier, *self.task.domain(self.contract, plant)]

@@ -7,20 +7,23 @@ measured from the task's anchor per phase (``frame="task"``, the default; see
 :mod:`ssp_gym.wrappers.task_space` and :mod:`ssp_gym.envs.behaviour`).
 :class:`~ssp_gym.wrappers.TaskSpaceWrapper` and :class:`~ssp_gym.wrappers.VectorSafetyFilter`
 (``task_space=``) both build their row with :meth:`TaskSpec.build`, so both filter with the
-same tube.
+same tube, and both add :meth:`TaskSpec.domain`: the rows that keep the full-pose model the
+tube brings off the env's yaw clip (:func:`~ssp_gym.wrappers.zones.domain_barriers`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from ssp_gym.safety import Barrier, BehaviourFrameEnv, TaskFrameBarrier, TaskSpaceBarrier
-from ssp_gym.validation import check_choice, check_real, describe
+from ssp_gym.validation import check_bool, check_choice, check_real, describe
 from ssp_gym.wrappers.plant import Plant, StateFn
+from ssp_gym.wrappers.zones import domain_barriers
 
 __all__ = ["ANGLE_SCALE", "DEFAULT_DEMOS", "DEFAULT_RADIUS", "FRAMES", "POSITION_SCALE",
            "TaskSpec", "check_frame_source", "default_demonstrations"]
@@ -91,17 +94,23 @@ class TaskSpec:
             (:class:`ssp_gym.safety.BehaviourFrameEnv`, every single-arm SSP env) and a model
             whose state is a selection of the tool pose (its ``state_indices``; the shipped
             models' are).
+        domain_rows: with the tube, the two spatial rows that keep a model predicting the yaw
+            one full yaw step inside the env's yaw clip (:meth:`domain`); ``False`` only for
+            ablations (the filter may then lead the tool onto the clip, where the model's
+            error bounds do not hold).
     """
 
     demonstrations: Any = None
     radius: float = DEFAULT_RADIUS
     scale: np.ndarray | None = field(default=None)
     frame: str = "task"
+    domain_rows: bool = True
 
     def __post_init__(self) -> None:
         put = object.__setattr__  # frozen: the checks store the converted values
         put(self, "radius", check_real("radius", self.radius, low=0.0, low_open=True))
         put(self, "frame", check_choice("frame", self.frame, FRAMES))
+        put(self, "domain_rows", check_bool("domain_rows", self.domain_rows))
         if self.scale is not None:
             w = np.asarray(self.scale, dtype=np.float64)
             if w.ndim not in (1, 2) or not np.all(np.isfinite(w)):
@@ -116,10 +125,11 @@ class TaskSpec:
         if value is True:
             return cls()
         if isinstance(value, Mapping):
-            unknown = set(value) - {"demonstrations", "radius", "scale", "frame"}
+            unknown = set(value) - {"demonstrations", "radius", "scale", "frame",
+                                    "domain_rows"}
             if unknown:
                 raise TypeError(f"task_space has no fields {sorted(unknown)}; it takes "
-                                "demonstrations, radius, scale and frame")
+                                "demonstrations, radius, scale, frame and domain_rows")
             return cls(**value)
         raise TypeError("task_space must be a TaskSpec, a dict of its fields or True, got "
                         f"{describe(value)}")
@@ -160,6 +170,30 @@ class TaskSpec:
         barrier = TaskFrameBarrier(rel, phases, self.radius, scale=scale,
                                    state_indices=tuple(range(n)), phase_names=names)
         return barrier, entries
+
+    def domain(self, contract: Any, plant: Plant) -> list[Barrier]:
+        """The rows that keep ``plant``'s model inside its domain with respect to the env's yaw
+        clip (:func:`~ssp_gym.wrappers.zones.domain_barriers`; none with ``domain_rows=False``,
+        a contract that clips no yaw, or a model without the yaw in its state). ``contract``:
+        the env's ``unwrapped``, or anything with its ``yaw_limit`` and ``max_yaw_step``."""
+        if not self.domain_rows:
+            return []
+        return domain_barriers(contract, plant.state_layout)
+
+    @staticmethod
+    def yaw_clip_of(values: Sequence[tuple[Any, Any]]) -> Any:
+        """A contract for :meth:`domain` from each sub-env's ``(yaw_limit, max_yaw_step)``
+        (``None``: the sub-envs clip no yaw).
+
+        Raises:
+            ValueError: sub-envs with different yaw clips (one set of rows serves them all).
+        """
+        if not values:
+            return None
+        if any(v != values[0] for v in values):
+            raise ValueError(f"the sub-envs clip the yaw differently ({list(values)}): one "
+                             "model's domain rows cannot serve them all")
+        return SimpleNamespace(yaw_limit=values[0][0], max_yaw_step=values[0][1])
 
     def _episodes(self, env_id: str | None) -> Any:
         demos = self.demonstrations

@@ -42,7 +42,9 @@ What the per-env stack gets from other wrappers, the vector filter gets so:
   by default: each sub-env's tube follows the anchor and phase of its own observation, read
   with an in-process sub-env's ``behaviour_frame``; the demonstrations are shared), and filters
   with the joint model (as ``SafetyFilterWrapper(TaskSpaceWrapper(env))``: one joint QP, the
-  behavioural rows relaxed first);
+  behavioural rows relaxed first), with the same two rows that keep that model off the
+  sub-envs' yaw clip (:meth:`TaskSpec.domain <ssp_gym.wrappers.task_spec.TaskSpec.domain>`;
+  ``domain_rows=False`` in ``task_space`` turns them off);
 * **the monitor's grown bounds**: put an :class:`~ssp_gym.wrappers.UncertaintyMonitorWrapper`
   inside each sub-env (``gym.make_vec(..., wrappers=[UncertaintyMonitorWrapper])``); the filter
   reads every sub-env's ``filter_bounds()`` through ``call`` before each QP (each sub-env's own,
@@ -211,6 +213,8 @@ class VectorSafetyFilter(VectorWrapper):
         #: Each sub-env's behavioural barrier (``frame="task"``: its own frame per sub-env,
         #: the demonstrations shared), and where its anchor entries come from.
         self._task_barriers: list[Barrier] = []
+        #: The rows that keep the behavioural row's full-pose model off the yaw clip (shared).
+        self._domain_rows: list[Barrier] = []
         self._frame_source: BehaviourFrameEnv | None = None
         self._anchor_entries: np.ndarray | None = None
         if self.task is not None:
@@ -220,6 +224,12 @@ class VectorSafetyFilter(VectorWrapper):
             framed = isinstance(barrier, TaskFrameBarrier)
             self._task_barriers = [copy.copy(barrier) if framed and i else barrier
                                    for i in range(n)]
+            # the full-pose model's domain, as TaskSpaceWrapper's (off the sub-envs' yaw clip)
+            clip = None
+            if self._has("yaw_limit") and self._has("max_yaw_step"):
+                clip = TaskSpec.yaw_clip_of(list(zip(env.get_attr("yaw_limit"),
+                                                     env.get_attr("max_yaw_step"))))
+            self._domain_rows = self.task.domain(clip, self.plant)
         source = state_map = None
         if self._has("filter_bounds"):  # an UncertaintyMonitorWrapper in every sub-env
             monitored = env.call("monitored_state")
@@ -298,8 +308,9 @@ class VectorSafetyFilter(VectorWrapper):
         idx = np.flatnonzero(which)
         opts = self.options
         task = self._task_barriers
+        domain = self._domain_rows
         if not self.has_contract:
-            return {int(i): list(opts.barriers) + task[i:i + 1] for i in idx}
+            return {int(i): list(opts.barriers) + task[i:i + 1] + domain for i in idx}
         specs = self.env.call("zone_specs") if opts.env_zones else [[]] * self.num_envs
         offsets = None
         if self._geometry is None or any(g is None for g in self._geometry):
@@ -312,7 +323,7 @@ class VectorSafetyFilter(VectorWrapper):
                 specs[i], geometry=geometry,
                 offsets=None if geometry is not None else np.asarray(offsets[i]),
                 workspace=self._workspace[i], margin=opts.margin, extra=opts.barriers,
-            ) + task[i:i + 1]
+            ) + task[i:i + 1] + domain
         return out
 
     def _refresh(self, which: np.ndarray, versions: np.ndarray | None = None) -> None:

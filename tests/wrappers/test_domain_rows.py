@@ -155,3 +155,49 @@ def test_spatial_filter_rows_unchanged(shape: str | None) -> None:
     joint = SafetyFilterWrapper(TaskSpaceWrapper(gym.make(TASK, nogo=shape)))
     joint.reset(seed=0)
     assert len(joint.safety_filter.barriers) == len(got) + 1 + 2  # the tube and the yaw rows
+
+
+@pytest.mark.parametrize("domain_rows", [True, False])
+def test_vector_filter_keeps_the_same_yaw_rows(domain_rows: bool) -> None:
+    """``VectorSafetyFilter(task_space=...)`` adds the yaw rows ``TaskSpaceWrapper`` adds (or,
+    with ``domain_rows=False``, neither does): a full-yaw agent gets the per-env stacks'
+    actions to 1e-6, and the yaw stays off the clip only with the rows."""
+    from ssp_gym.wrappers import VectorSafetyFilter
+
+    ref = [_joint(domain_rows=domain_rows) for _ in range(2)]
+    envs = VectorSafetyFilter(
+        gym.vector.SyncVectorEnv([lambda: gym.make(TASK)] * 2,
+                                 autoreset_mode=gym.vector.AutoresetMode.SAME_STEP),
+        task_space={"radius": WIDE_TUBE, "domain_rows": domain_rows})
+    try:
+        obs, _ = envs.reset(seed=3)
+        for i, env in enumerate(ref):
+            env.reset(seed=3 + i)
+        worst, yaw = 0.0, []
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            for t in range(30):
+                act = np.stack([_yaw_pusher(obs, t)] * 2)
+                obs, *_, info = envs.step(act)
+                applied = [env.step(act[i])[-1]["safety"]["action"] for i, env in enumerate(ref)]
+                worst = max(worst, float(np.abs(info["safety"]["action"] - applied).max()))
+                yaw.append(obs["observation"][:, 5])
+        u = ref[0].unwrapped
+        assert worst < 1e-6, worst
+        band = u.yaw_limit - u.max_yaw_step + 1e-3
+        assert (np.max(yaw) <= band) == domain_rows
+    finally:
+        for env in ref:
+            env.close()
+        envs.close()
+
+
+def test_task_spec_domain_rows_option() -> None:
+    from ssp_gym.wrappers.task_spec import TaskSpec
+
+    assert TaskSpec.of({"domain_rows": False}).domain_rows is False
+    with pytest.raises((TypeError, ValueError), match="domain_rows"):
+        TaskSpec(domain_rows="yes")
+    with pytest.raises(ValueError, match="differently"):
+        TaskSpec.yaw_clip_of([(1.5, 0.1), (1.5, 0.2)])
+    assert TaskSpec.yaw_clip_of([]) is None
