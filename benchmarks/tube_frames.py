@@ -1,6 +1,6 @@
 """The behavioural tube in the world frame and in the task frame, at 100 and 1000 demonstrations.
 
-Runs the grid of ``benchmarks/tube_frames.toml`` (SSP-CLF and the shipped SSP-DP and SSP-DEX
+Runs the grid of the ``tube_frames`` profile (SSP-CLF and the shipped SSP-DP and SSP-DEX
 under the joint QP, every task and default zone shape) once per ``[task_space]`` variant, frame
 ``"absolute"`` or ``"task"`` times 100 or 1000 scripted demonstrations, all into one output
 directory (:mod:`ssp_gym.benchmark.tube_frames`), then writes ``tube_frames.json`` there: per
@@ -30,7 +30,8 @@ HERE = Path(__file__).resolve().parent
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=HERE / "tube_frames_run")
-    parser.add_argument("--config", default=str(HERE / "tube_frames.toml"))
+    parser.add_argument("--config", default="tube_frames",
+                        help="a profile name or TOML path (default the shipped tube_frames)")
     parser.add_argument("--workers", type=int, default=None)
     args = parser.parse_args()
     base = load_config(args.config)

@@ -144,14 +144,14 @@ def _budgets(run: Path, cfg: BenchmarkConfig, summary: list[dict]) -> str:
 
 
 def _ablation(run: Path) -> str:
-    """The bullet on the CLF ablation run (``benchmarks/clf_qp.toml``)."""
+    """The bullet on the CLF ablation run (the ``clf_qp`` profile)."""
     cfg, rows = _ssp_clf_rows(run)
     ok = sum(float(r["success_no_violation"]) >= 1.0 for r in rows)
     collided = sum(float(r["collision"]) > 0 for r in rows)
     settings = ", ".join(f"{k}={v!r}" for k, v in cfg.clf.items())
     return (
-        f"* **Ablation.** The CLF follower with `{settings}` (`ssp-gym benchmark --config "
-        f"benchmarks/{cfg.name}.toml --out {run}`, the same episodes; for `saturation='qp'` the "
+        f"* **Ablation.** The CLF follower with `{settings}` (`ssp-gym benchmark --profile "
+        f"{cfg.name} --out {run}`, the same episodes; for `saturation='qp'` the "
         "box sits inside the CLF-QP and its exact penalty saturates the action to box corners): "
         f"SSP-CLF succeeds without violation in {ok} of {len(rows)} episodes with {collided} "
         f"collisions; the other {len(rows) - ok - collided} ran out of time."
@@ -159,7 +159,7 @@ def _ablation(run: Path) -> str:
 
 
 def _heldout(run: Path) -> str:
-    """The bullet on the held-out SSP-CLF run (``benchmarks/clf_heldout.toml``)."""
+    """The bullet on the held-out SSP-CLF run (the ``clf_heldout`` profile)."""
     cfg, rows = _ssp_clf_rows(run)
     ok = sum(float(r["success_no_violation"]) >= 1.0 for r in rows)
     collided = sum(float(r["collision"]) > 0 for r in rows)
@@ -170,7 +170,7 @@ def _heldout(run: Path) -> str:
         "* **Held out.** The CLF follower's settings were chosen on the failures of these "
         "episodes (and `via_patience` on one of seeds 5-7); on episodes no tuning looked at "
         f"(seeds {cfg.seeds}, reset seeds {seeds[0]} to "
-        f"{seeds[-1]}; `ssp-gym benchmark --config benchmarks/{cfg.name}.toml --out {run}`) "
+        f"{seeds[-1]}; `ssp-gym benchmark --profile {cfg.name} --out {run}`) "
         f"SSP-CLF succeeds without violation in {ok} of {len(rows)} episodes with "
         f"{collided} collisions{listed}."
     )
@@ -298,7 +298,7 @@ def _insert_tube_frames(results: Path, run: Path) -> None:
 
 
 def _random_zones_section(run: Path) -> list[str]:
-    """RESULTS.md's "Random zones" from a run of ``benchmarks/random_zones.toml``."""
+    """RESULTS.md's "Random zones" from a run of the ``random_zones`` profile."""
     cfg = BenchmarkConfig.from_dict(json.loads((run / "config.json").read_text()))
     rows = rollout_rows(_cells(run, cfg))
     ssp = [r for r in rows if r["safety"]]
@@ -306,7 +306,7 @@ def _random_zones_section(run: Path) -> list[str]:
     spec = cfg.random_zone_config()
     return [
         "", "## Random zones", "",
-        f"Produced by `ssp-gym benchmark --config benchmarks/{cfg.name}.toml --out {run}`: "
+        f"Produced by `ssp-gym benchmark --profile {cfg.name} --out {run}`: "
         f"every episode draws {spec.count[0]} to {spec.count[1]} zones "
         f"({', '.join(spec.shapes)}, radius {spec.radius[0] * 1e3:g} to "
         f"{spec.radius[1] * 1e3:g} mm) on and near the expert's route, validated as the env "
@@ -339,7 +339,7 @@ def _safe_exploration_section(run: Path) -> list[str]:
 
 def _table2_section(run: Path, main_run: Path) -> list[str]:
     """RESULTS.md's "Table II": the zone-free learning baselines of a run of
-    ``benchmarks/table2.toml`` and the SSP rows of the main run, next to the paper's."""
+    the ``table2`` profile and the SSP rows of the main run, next to the paper's."""
     cfg = _table2_config(run)
     main_cfg = BenchmarkConfig.from_dict(json.loads((main_run / "config.json").read_text()))
     done, missing = cached_cells(cfg, run)
@@ -348,7 +348,7 @@ def _table2_section(run: Path, main_run: Path) -> list[str]:
     kwargs = cfg.training_kwargs_note()
     return [
         "", "## Table II", "",
-        f"Produced by `ssp-gym benchmark --config benchmarks/{cfg.name}.toml --out {run}`: "
+        f"Produced by `ssp-gym benchmark --profile {cfg.name} --out {run}`: "
         f"the learning baselines alone in the zone-free envs, seeds {cfg.seeds} x "
         f"{cfg.rollouts} episodes, {cfg.demos} demonstrations per task, budgets {budgets} (env "
         "steps for the RL algorithms, gradient steps for BC)"
@@ -405,12 +405,12 @@ def _table2_findings(rows: list[dict]) -> str:
 
 
 def _table2_config(run: Path) -> BenchmarkConfig:
-    """The config of a Table II run: its ``config.json``, else ``benchmarks/table2.toml`` (a
+    """The config of a Table II run: its ``config.json``, else the ``table2`` profile (a
     run kept in the repository keeps its cells only)."""
     saved = run / "config.json"
     if saved.is_file():
         return BenchmarkConfig.from_dict(json.loads(saved.read_text()))
-    return load_config(str(HERE / "table2.toml"))
+    return load_config("table2")
 
 
 def _unfinished(missing: list[str], n_done: int, name: str, run: Path) -> str:
@@ -426,7 +426,7 @@ def _unfinished(missing: list[str], n_done: int, name: str, run: Path) -> str:
         f"{t} {n}" for t, n in tasks.items()) for a, tasks in lacking.items())
     return (f" **Unfinished: {n_done} of {n_done + len(missing)} cells** (missing seeds, by "
             f"method and task: {listed}; a \"-\" or fewer seeds in a row below); "
-            f"`ssp-gym benchmark --config benchmarks/{name}.toml --out {run}` trains and "
+            f"`ssp-gym benchmark --profile {name} --out {run}` trains and "
             "evaluates the rest.")
 
 
@@ -439,13 +439,13 @@ def main() -> None:
                         "--out runs/benchmark-results", help="the command that made RUN")
     parser.add_argument("--wall", default=None, help="wall time of the run, for the header")
     parser.add_argument("--heldout", type=Path, default=None,
-                        help="output directory of benchmarks/clf_heldout.toml, reported too")
+                        help="output directory of the clf_heldout profile, reported too")
     parser.add_argument("--random-zones", type=Path, default=None,
-                        help="output directory of benchmarks/random_zones.toml, reported too")
+                        help="output directory of the random_zones profile, reported too")
     parser.add_argument("--ablation", type=Path, default=None,
-                        help="output directory of benchmarks/clf_qp.toml, reported too")
+                        help="output directory of the clf_qp profile, reported too")
     parser.add_argument("--table2", type=Path, default=None,
-                        help="output directory of benchmarks/table2.toml: the section "
+                        help="output directory of the table2 profile: the section "
                         "'Table II' (its zone-free rows with RUN's SSP rows)")
     parser.add_argument("--safe-exploration", type=Path, default=None,
                         help="output directory of benchmarks/safe_exploration.py: the section "
@@ -482,7 +482,7 @@ def main() -> None:
     lines = [
         "# Benchmark results next to the paper's",
         "",
-        f"Produced by `{args.command}` (profile `benchmarks/{cfg.name}.toml`), then "
+        f"Produced by `{args.command}` (profile `{cfg.name}`), then "
         f"`python benchmarks/write_results.py {run}"
         + (f" --ablation {args.ablation}" if args.ablation is not None else "")
         + (f" --heldout {args.heldout}" if args.heldout is not None else "")

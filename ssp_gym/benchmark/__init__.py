@@ -3,7 +3,7 @@ shapes x policies x (bare / SSP safety layer) x seeds x rollouts with the paper'
 path-following experiment and the gain ablations, tables and figures.
 
 >>> from ssp_gym.benchmark import load_config
->>> cfg = load_config("quick")  # benchmarks/quick.toml
+>>> cfg = load_config("quick")  # ssp_gym/benchmark/profiles/quick.toml
 >>> cfg.safety
 [False, True]
 

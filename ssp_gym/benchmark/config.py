@@ -1,7 +1,9 @@
 """Benchmark configuration: which grid to run, with which budgets (a TOML file per profile).
 
-A profile is a TOML file; ``benchmarks/quick.toml`` and ``benchmarks/full.toml`` ship with the
-repository (:func:`load_config` finds them by name). Keys (all optional, defaults below)::
+A profile is a TOML file. The shipped ones (``quick``, ``full``, ``results``, ``table2``, ...) are
+package data in ``ssp_gym/benchmark/profiles/`` (:func:`load_config` finds them by name, through
+:mod:`importlib.resources`, so an installed wheel has them too); a user's own is given by path
+(``ssp-gym benchmark --config my.toml``). Keys (all optional, defaults below)::
 
     name = "quick"                      # label written into the results
     tasks = ["NeedleReach", "NeedlePick", "GauzeRetrieve", "PegTransfer"]
@@ -93,9 +95,8 @@ import dataclasses
 import hashlib
 import json
 import os
-import sys
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import PurePath
 from typing import Any
 
 from ssp_gym.benchmark.config_schema import (  # the names and checks of a profile's keys
@@ -114,11 +115,14 @@ from ssp_gym.benchmark.config_schema import (  # the names and checks of a profi
     _is_int,
     check_config_table,
 )
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
+from ssp_gym.benchmark.profile_files import (
+    GRID,
+    Traversable,
+    find_packaged,
+    packaged_names,
+    profile_file,
+    read_toml,
+)
 
 __all__ = [
     "ALL_TASKS",
@@ -138,6 +142,7 @@ __all__ = [
     "env_id",
     "find_profile",
     "load_config",
+    "profile_names",
 ]
 
 
@@ -348,7 +353,7 @@ class BenchmarkConfig:
         if not data:
             raise ValueError(f"{source} is empty: it would run the whole default grid (hours "
                              "of training); name at least the tasks, zones and policies (see "
-                             "benchmarks/quick.toml)")
+                             "the quick profile, ssp_gym/benchmark/profiles/quick.toml)")
         data = dict(data)
         if name is not None and "name" not in data:
             data["name"] = name
@@ -361,42 +366,38 @@ def digest(obj: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:10]
 
 
-def find_profile(name: str) -> Path:
-    """The TOML file of profile ``name``: ``./benchmarks/NAME.toml`` or the repository's
-    (``random-zones`` finds ``random_zones.toml``)."""
-    here = Path(__file__).resolve().parents[2] / "benchmarks"
-    for folder in (Path.cwd() / "benchmarks", here):
-        for stem in dict.fromkeys((name, name.replace("-", "_"))):
-            path = folder / f"{stem}.toml"
-            if path.is_file():
-                return path
-    raise ValueError(f"no benchmark profile {name!r}: looked for {name}.toml in "
-                     f"{Path.cwd() / 'benchmarks'} and {here}; pass --config PATH instead")
+def profile_names() -> list[str]:
+    """The names of the shipped grid profiles (``["clf_heldout", ..., "quick", ...]``), sorted."""
+    return packaged_names(GRID)
+
+
+def find_profile(name: str) -> Traversable:
+    """The shipped grid profile ``name`` (package data, ``ssp_gym/benchmark/profiles/NAME.toml``
+    read with :mod:`importlib.resources`; ``random-zones`` finds ``random_zones.toml``).
+
+    Only the package is searched, not the current directory: a name means the same profile
+    wherever the command runs (a user's own file is given by path, ``--config PATH``).
+
+    Raises:
+        ValueError: no such profile (the message lists the shipped ones).
+    """
+    return find_packaged(name, GRID)
 
 
 def load_config(profile_or_path: str | os.PathLike[str]) -> BenchmarkConfig:
-    """Load a profile by name (``"quick"``, ``"full"``, ``"random_zones"``) or a TOML file by
-    path."""
-    text = str(profile_or_path)
-    path = Path(text)
-    if not (text.endswith(".toml") or path.is_file()):
-        path = find_profile(text)
-    if not path.is_file():
-        raise ValueError(f"benchmark config {path} does not exist")
-    try:
-        text = path.read_bytes().decode("utf-8")
-        data = tomllib.loads(text)
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{path} is not a TOML file (not UTF-8 text: byte {exc.start} is "
-                         f"{exc.object[exc.start:exc.start + 1]!r})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path} is not valid TOML: {exc}") from exc
+    """Load a shipped profile by name (``"quick"``, ``"full"``, ``"random_zones"``:
+    :func:`find_profile`) or a TOML file by path (text ending in ``.toml``, or an existing
+    file); a missing file, a file that is not TOML and a bad key or value raise ``ValueError``
+    naming the file."""
+    path = profile_file(profile_or_path, GRID)
+    data = read_toml(path)
     if not data:
         raise ValueError(f"{path}: the benchmark config is empty: it would run the whole "
                          "default grid (hours of training); name at least the tasks, zones and "
-                         "policies (see benchmarks/quick.toml)")
+                         "policies (see the quick profile, "
+                         "ssp_gym/benchmark/profiles/quick.toml)")
     check_config_table(data, str(path))  # names the file and the key
     try:
-        return BenchmarkConfig.from_dict(data, name=path.stem)
+        return BenchmarkConfig.from_dict(data, name=PurePath(path.name).stem)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from exc

@@ -38,11 +38,12 @@ import time
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
-from pathlib import Path
+from pathlib import Path, PurePath
 from typing import Any
 
 import numpy as np
 
+from ssp_gym.benchmark.profile_files import STRESS, packaged_names, profile_file, read_toml
 from ssp_gym.benchmark.stress_adversaries import ADVERSARIES, make_agent
 from ssp_gym.benchmark.stress_faults import FAULTS
 from ssp_gym.benchmark.usefulness import make_fault_env
@@ -56,9 +57,11 @@ __all__ = [
     "StressConfig",
     "StressRun",
     "load_records",
+    "load_stress_config",
     "run_episode",
     "run_stress",
     "run_unit",
+    "stress_profile_names",
     "stress_units",
 ]
 
@@ -70,6 +73,10 @@ SHAPES: tuple[str, ...] = ("sphere", "cylinder")
 NO_ZONE = "none"
 #: Name of the per-episode record file in the output directory.
 RECORDS = "episodes.jsonl"
+
+
+#: The profile keys that list names (tasks, zone shapes, agents, faults).
+_NAMES_KEYS = frozenset({"tasks", "shapes", "adversaries", "faults"})
 
 
 @dataclass(frozen=True)
@@ -131,9 +138,15 @@ class StressConfig:
                 hint = f"; did you mean {near!r}?" if near else ""
                 raise ValueError(f"unknown stress profile key {key!r}{hint} (known: "
                                  f"{', '.join(known)})")
-        data = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
-        if "name" not in data:
+        if "name" not in table:
             raise ValueError("a stress profile needs a name")
+        if not isinstance(table["name"], str) or not table["name"]:
+            raise ValueError(f"name must be a non-empty string, got {table['name']!r:.60}")
+        for key in _NAMES_KEYS & set(table):
+            value = table[key]
+            if not (isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value)):
+                raise ValueError(f"{key} must be a list of names, got {value!r:.60}")
+        data = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
         return cls(**data)
 
     @property
@@ -146,16 +159,32 @@ class StressConfig:
                 + len(self.tasks) * len(self.shapes) * extra * self.expert_episodes)
 
 
-#: The shipped profiles (``--profile``).
-PROFILES: dict[str, StressConfig] = {
-    "quick": StressConfig(
-        "quick", adversaries=("center", "sweep", "bangbang", "overlap"),
-        episodes=1, unfiltered_episodes=1, expert_episodes=2, expert_unfiltered_episodes=1,
-        reference_episodes=2, chunk=2),
-    "full": StressConfig(
-        "full", episodes=12, unfiltered_episodes=2, expert_episodes=32,
-        expert_unfiltered_episodes=4, reference_episodes=32, chunk=4),
-}
+def stress_profile_names() -> list[str]:
+    """The names of the shipped stress profiles (``["full", "quick"]``): the TOML files of
+    ``ssp_gym/benchmark/profiles/stress/`` (package data)."""
+    return packaged_names(STRESS)
+
+
+def load_stress_config(profile_or_path: str | os.PathLike[str]) -> StressConfig:
+    """A shipped stress profile by name (``"quick"``, ``"full"``:
+    ``ssp_gym/benchmark/profiles/stress/NAME.toml``, read with :mod:`importlib.resources`) or a
+    TOML file by path (text ending in ``.toml``, or an existing file; its ``name`` defaults to
+    the file's stem). Its keys are :class:`StressConfig`'s fields (lists for the tuples); unset
+    ones keep their defaults. A missing file, a file that is not TOML, an unknown key and a bad
+    value raise ``ValueError`` naming the file."""
+    path = profile_file(profile_or_path, STRESS, "stress profile")
+    table = read_toml(path)
+    if table and "name" not in table:
+        table = {"name": PurePath(path.name).stem, **table}
+    try:
+        return StressConfig.from_dict(table)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: {exc}") from exc
+
+
+#: The shipped profiles (``--profile``), loaded from their TOML files.
+PROFILES: dict[str, StressConfig] = {name: load_stress_config(name)
+                                     for name in stress_profile_names()}
 
 
 @dataclass

@@ -1,9 +1,9 @@
 """The behavioural tube's frame against the number of demonstrations (RESULTS.md's row pair).
 
-One grid (``benchmarks/tube_frames.toml``: SSP-CLF and the shipped SSP-DP and SSP-DEX under the
-joint QP, every task and default zone shape) is run once per ``[task_space]`` variant: the tube
-in the world frame (``"absolute"``) or the task frame (``"task"``,
-:mod:`ssp_gym.wrappers.task_space`), around 100 or 1000 scripted demonstrations. Every
+One grid (the ``tube_frames`` profile, ``ssp_gym/benchmark/profiles/tube_frames.toml``: SSP-CLF
+and the shipped SSP-DP and SSP-DEX under the joint QP, every task and default zone shape) is run
+once per ``[task_space]`` variant: the tube in the world frame (``"absolute"``) or the task frame
+(``"task"``, :mod:`ssp_gym.wrappers.task_space`), around 100 or 1000 scripted demonstrations. Every
 variant's cells share one output directory (a cell's file is keyed by its settings; both frames
 read the same demonstration datasets). :func:`frames_summary` reads them back,
 :func:`frames_section` writes the Markdown of ``benchmarks/RESULTS.md``.

@@ -35,8 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     src = p.add_mutually_exclusive_group()
     src.add_argument("--profile", default=None,
-                     help="profile name: benchmarks/NAME.toml (quick, full); default quick")
-    src.add_argument("--config", default=None, help="path of a TOML profile")
+                     help="a shipped profile (ssp_gym/benchmark/profiles/NAME.toml): quick, "
+                     "full, results, table2, random_zones, ...; default quick")
+    src.add_argument("--config", default=None, help="path of your own TOML profile")
     p.add_argument("--out", default=None, help="output directory (default runs/benchmark-NAME)")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local process pool (default) or Ray")

@@ -28,10 +28,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "OUT/episodes.jsonl keeps every finished episode, so rerunning an interrupted command "
         "resumes it.",
     )
-    p.add_argument("--profile", default="quick", metavar="NAME",
-                   help="a stress profile (ssp_gym.benchmark.stress.PROFILES); shipped: quick "
-                   "(a few minutes on 2 cores, the default) and full (>= 10,000 filtered "
-                   "episodes)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--profile", default=None, metavar="NAME",
+                     help="a shipped stress profile (ssp_gym/benchmark/profiles/stress/NAME.toml,"
+                     " ssp_gym.benchmark.stress.PROFILES): quick (a few minutes on 2 cores, the "
+                     "default) and full (>= 10,000 filtered episodes)")
+    src.add_argument("--config", default=None,
+                     help="path of your own TOML stress profile (its keys: StressConfig's)")
     p.add_argument("--out", default=None, help="output directory (default runs/stress-PROFILE)")
     p.add_argument("--workers", type=non_negative_int, default=0,
                    help="worker processes (default 0: one per core; 1: no subprocesses)")
@@ -45,11 +48,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _stress(args: argparse.Namespace) -> int:
     # (here, not at the top: start-up time, the stress benchmark brings torch and the filter)
-    from ssp_gym.benchmark.stress import PROFILES, run_stress
+    from ssp_gym.benchmark.stress import PROFILES, load_stress_config, run_stress
     from ssp_gym.benchmark.stress_report import bars, cells, verdict
     from ssp_gym.validation import check_choice
 
-    cfg = PROFILES[check_choice("--profile", args.profile, tuple(PROFILES))]
+    if args.config:
+        cfg = load_stress_config(args.config)
+    else:
+        cfg = PROFILES[check_choice("--profile", args.profile or "quick", tuple(PROFILES))]
     out = args.out or f"runs/stress-{cfg.name}"
     run = run_stress(cfg, out, workers=args.workers, progress=not args.no_progress,
                      max_units=args.max_units, overwrite=args.overwrite)

@@ -36,8 +36,8 @@ schedule often leaves the carried needle 3 to 6 mm from the goal (success: withi
 goal the expert term returns the zero action of a demonstration holding still at its own goal a
 few millimetres away, and the actor stops there too. With 100 updates per episode the same seeds
 end within 5 mm more often, so the full profile trains NeedlePick at 100
-(``benchmarks/full.toml``, README "Measured"). The replay buffer is prefilled with the
-demonstrations themselves (``prefill_demos``). Under a safety filter the
+(``ssp_gym/benchmark/profiles/full.toml``, README "Measured"). The replay buffer is prefilled
+with the demonstrations themselves (``prefill_demos``). Under a safety filter the
 buffer keeps the agent's nominal action, or the applied one (:class:`AppliedActionMixin`).
 """
 

@@ -24,7 +24,7 @@ one linear row and no action box. How the box ``a_low <= a <= a_high`` enters is
   paper's min-norm one. When the box cannot deliver the rate the exact penalty maximises the
   decrease instead: every entry saturates to a box corner, and near a waypoint the action flips
   between corners (bang-bang). Under a safety filter those flips can hold the tool at a zone
-  (the ablation ``benchmarks/clf_qp.toml`` in ``benchmarks/RESULTS.md`` compares the two).
+  (the ablation profile ``clf_qp`` in ``benchmarks/RESULTS.md`` compares the two).
 
 Waypoint rule (paper): start at the reference point closest to the state; track ``s*_i`` and move
 on to ``s*_{i+1}`` once ``||s - s*_i||^2 < Delta`` (the last point is held).

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from ssp_gym.benchmark import BenchmarkConfig, benchmark_status, load_config, run_benchmark
-from ssp_gym.benchmark.config import ALL_TASKS
+from ssp_gym.benchmark.config import ALL_TASKS, profile_names
 from ssp_gym.benchmark.report import METRICS, main_table, parse_main_table
 from ssp_gym.benchmark.rollout import ROLLOUT_FIELDS
 
@@ -253,8 +253,7 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
     assert full.budgets["dex"] == 100_000
     assert quick.pretrained == ["dp", "dex"] and full.pretrained == []  # quick trains nothing
     # every shipped profile loads, and the held-out CLF check uses no seed of the others
-    shipped = sorted(Path(__file__).resolve().parents[2].glob("benchmarks/*.toml"))
-    profiles = {p.stem: load_config(p.stem) for p in shipped}
+    profiles = {name: load_config(name) for name in profile_names()}
     assert {"quick", "full", "results", "clf_heldout", "clf_qp"} <= set(profiles)
     used = {s for name, c in profiles.items() if name != "clf_heldout" for s in c.seeds}
     assert not used & set(profiles["clf_heldout"].seeds)
