@@ -29,8 +29,8 @@ from typing import Any
 import torch
 
 import ssp_gym  # noqa: F401  (registers the envs)
+from ssp_gym.artifacts.policies import EVAL_EPISODES, EVAL_SEED, SAFETY_ZONES
 from ssp_gym.policies import evaluate_policy, load_pretrained, make_env
-from ssp_gym.policies.make_pretrained import EVAL_EPISODES, EVAL_SEED, SAFETY_ZONES
 from ssp_gym.policies.pretrained import PRETRAINED_TASKS, env_id_of
 
 DEFAULT_VARIANTS = ("8:none", "2:none", "8:0.15", "8:0.25", "8:0.5", "8:0.25:8",

@@ -7,8 +7,7 @@ Importing the package registers the Gymnasium environments ``SSP/NeedleReach-v0`
 """
 
 from ssp_gym.envs.registration import register_envs
-
-__version__ = "0.1.0"
+from ssp_gym.version import __version__
 
 register_envs()
 

@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym.version import __version__
+
 __all__ = [
     "CHECKSUM_ALGORITHM",
     "base_env_id",
@@ -79,8 +81,6 @@ def identity(env_id: str, observation_space: Any = None, action_space: Any = Non
              ) -> dict[str, Any]:
     """The identity block of a file made for ``env_id`` (spaces given as spaces or as
     :func:`space_to_dict` dicts; ``None``: not recorded)."""
-    from ssp_gym import __version__
-
     if not isinstance(env_id, str) or not env_id:
         raise ValueError(f"env_id must be a Gymnasium id such as 'SSP/NeedlePick-v0', got "
                          f"{env_id!r}")

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from ssp_gym.cli import main
-from ssp_gym.envs.zones import SphereZone
-from ssp_gym.video import (
+from ssp_gym.cli.video import (
     SAFE_RGB,
     TITLE_HEIGHT,
     ZONE_RGB,
@@ -17,6 +16,7 @@ from ssp_gym.video import (
     compose_frames,
     write_video,
 )
+from ssp_gym.envs.zones import SphereZone
 
 H, W = 48, 64
 

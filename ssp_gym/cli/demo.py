@@ -138,7 +138,7 @@ def demo_command(args: argparse.Namespace) -> int:
     # the outputs are checked before any episode runs
     check_output_file(args.out, overwrite=args.overwrite, flag="--out")
     if args.video is not None:
-        from ssp_gym.video import VIDEO_SUFFIXES  # (start-up time)
+        from ssp_gym.cli.video import VIDEO_SUFFIXES  # (start-up time)
 
         if args.video.suffix.lower() not in VIDEO_SUFFIXES:
             raise ValueError(f"--video must end in .gif or .mp4, got {args.video}")
@@ -173,7 +173,7 @@ def demo_command(args: argparse.Namespace) -> int:
 
 def _video(args: argparse.Namespace, wrapper: Any) -> Path:
     """Record both episodes with frames and write the side-by-side video."""
-    from ssp_gym.video import compose_frames, record_episode, write_video  # (start-up time)
+    from ssp_gym.cli.video import compose_frames, record_episode, write_video  # (start-up time)
 
     runs = {}
     for name in ("bare", "safe"):

@@ -8,10 +8,10 @@ Typical use::
     ssp-gym make-pretrained policies                  # the shipped DEX / DP / BC policies
     ssp-gym make-pretrained policies --table          # their summary.json as a Markdown table
 
-``dynamics`` runs :func:`ssp_gym.dynamics.make_pretrained.make_pretrained`; ``policies`` runs
-:func:`ssp_gym.policies.make_pretrained.make_pretrained_policies` (``--reevaluate``,
-``--import-run``: :func:`~ssp_gym.policies.make_pretrained.reevaluate_pretrained`,
-:func:`~ssp_gym.policies.make_pretrained.import_run`). Each subcommand has only its own flags.
+``dynamics`` runs :func:`ssp_gym.artifacts.dynamics.make_pretrained`; ``policies`` runs
+:func:`ssp_gym.artifacts.policies.make_pretrained_policies` (``--reevaluate``,
+``--import-run``: :func:`~ssp_gym.artifacts.policies.reevaluate_pretrained`,
+:func:`~ssp_gym.artifacts.policies.import_run`). Each subcommand has only its own flags.
 
 The old spellings ``ssp-gym make-pretrained --policies ...`` and ``ssp-gym make-pretrained
 --flag ...`` (the dynamics models) still run ``policies`` and ``dynamics`` for one release,
@@ -228,7 +228,7 @@ def _flags(dests: list[str]) -> str:
 
 def _make_dynamics(args: argparse.Namespace) -> int:
     # (here, not at the top: start-up time, the maker brings torch, the envs and the policies)
-    from ssp_gym.dynamics.make_pretrained import make_pretrained
+    from ssp_gym.artifacts.dynamics import make_pretrained
     from ssp_gym.dynamics.pretrained_models import PRETRAINED_DIR
 
     make_pretrained(
@@ -263,7 +263,7 @@ def _make_policies(args: argparse.Namespace) -> int:
     # (here, not at the top: start-up time, the maker brings torch, SB3 and the envs)
     import torch
 
-    from ssp_gym.policies.make_pretrained import (
+    from ssp_gym.artifacts.policies import (
         EVAL_EPISODES,
         import_run,
         make_pretrained_policies,

@@ -164,8 +164,6 @@ def collect_demonstrations(
     if dataset_id is not None:
         check_dataset_id(dataset_id)  # before an env is made or anything is written
     if isinstance(env, str):
-        import ssp_gym  # noqa: F401  (registers the SSP ids)
-
         kwargs = dict(env_kwargs or {})
         if nogo is not None:
             kwargs["nogo"] = nogo

@@ -1,6 +1,6 @@
 """Shipped pretrained dynamics models (``ssp_gym/dynamics/pretrained/*.pt``).
 
-Made by ``ssp-gym make-pretrained dynamics`` (see :mod:`ssp_gym.dynamics.make_pretrained`): for
+Made by ``ssp-gym make-pretrained dynamics`` (see :mod:`ssp_gym.artifacts.dynamics`): for
 every task it collects scripted-expert demonstrations plus noisy-expert and random-action episodes,
 trains a full-pose and a position-only model with the paper's settings, calibrates
 split-conformal error bounds per behaviour on episodes never trained on, records the plant

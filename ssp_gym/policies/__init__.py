@@ -7,7 +7,7 @@
 * :func:`make_sb3`: SAC/DDPG/TD3 + HER baselines, :class:`SB3Policy` around any SB3 actor,
   :class:`SB3ZipPolicy` for an SB3 model zip made elsewhere (read without unpickling);
 * :func:`load_pretrained`: the shipped DEX / diffusion / BC policies of each task
-  (:func:`available_pretrained` lists them; :mod:`ssp_gym.policies.make_pretrained` makes them).
+  (:func:`available_pretrained` lists them; :mod:`ssp_gym.artifacts.policies` makes them).
 
 Every policy has ``predict(obs, state=None, episode_start=None, deterministic=True) ->
 (action, state)`` and ``save(path)``; :func:`load_policy` reads any of them back (safe format,

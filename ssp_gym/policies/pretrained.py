@@ -4,7 +4,7 @@ The files live in :data:`PRETRAINED_DIR` (package data), one per (algorithm, tas
 ``<algo>-<Task>.pt`` (``dex-NeedlePick.pt``), next to a ``summary.json`` that records how each
 was made (the ``ssp-gym make-pretrained policies`` and ``ssp-gym train`` command lines, the
 budget, the seed, the file size) and its evaluation (see
-:mod:`ssp_gym.policies.make_pretrained`). They are compact policy files
+:mod:`ssp_gym.artifacts.policies`). They are compact policy files
 (:func:`~ssp_gym.policies.base.compact_policy_file`): float16 weights, read back as float32, in
 the safe format every policy file uses (``torch.load(weights_only=True)``).
 

@@ -5,7 +5,7 @@ One table per algorithm maps a command-line option (its argparse ``dest``) to th
 sets: the command line (:mod:`ssp_gym.cli.policies`) reads the options through it, and
 :func:`train_command` writes a run's recorded keywords back as options through it, so the two
 cannot drift apart. It lives here, below the command line, because the pretrained policies
-(:mod:`ssp_gym.policies.make_pretrained`) record the ``ssp-gym train`` line of each run too.
+(:mod:`ssp_gym.artifacts.policies`) record the ``ssp-gym train`` line of each run too.
 
 Standard library only.
 """

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ssp_gym.artifacts.dynamics import _EpisodicActor, policy_paths
 from ssp_gym.data import collect_demonstrations, load_episodes
-from ssp_gym.dynamics.make_pretrained import _EpisodicActor, policy_paths
 
 
 def test_policy_paths_finds_train_and_shipped_layouts(tmp_path: Path) -> None:
@@ -62,7 +62,7 @@ def test_recalibration_takes_the_learned_policies_as_calibration_sources(tmp_pat
     import json
     import shutil
 
-    from ssp_gym.dynamics.make_pretrained import make_pretrained
+    from ssp_gym.artifacts.dynamics import make_pretrained
     from ssp_gym.dynamics.pretrained_models import pretrained_path
     from ssp_gym.policies.pretrained import pretrained_root
 
@@ -105,7 +105,7 @@ def test_policy_sources_take_their_own_episode_counts(tmp_path: Path) -> None:
 
     import pytest
 
-    from ssp_gym.dynamics.make_pretrained import make_pretrained
+    from ssp_gym.artifacts.dynamics import make_pretrained
     from ssp_gym.dynamics.pretrained_models import pretrained_path
     from ssp_gym.policies.pretrained import pretrained_root
 
@@ -177,7 +177,7 @@ def test_recalibration_is_simultaneous_by_default(tmp_path: Path) -> None:
     import json
     import shutil
 
-    from ssp_gym.dynamics.make_pretrained import make_pretrained
+    from ssp_gym.artifacts.dynamics import make_pretrained
     from ssp_gym.dynamics.pretrained_models import pretrained_path
 
     env_id = "SSP/NeedleReach-v0"
@@ -211,8 +211,8 @@ def test_recalibration_takes_filtered_rollouts_per_zone_shape(tmp_path: Path, mo
 
     import pytest
 
+    import ssp_gym.artifacts.dynamics as mp
     from ssp_gym.benchmark import config
-    from ssp_gym.dynamics import make_pretrained as mp
     from ssp_gym.dynamics.pretrained_models import pretrained_path
     from ssp_gym.policies.pretrained import pretrained_root
 

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import ssp_gym  # noqa: F401
+from ssp_gym.artifacts.policies import EVAL_SEED, FOR_SAFETY_LAYER, import_run
 from ssp_gym.cli import main
 from ssp_gym.file_identity import with_checksum
 from ssp_gym.policies import (
@@ -30,7 +31,6 @@ from ssp_gym.policies.base import (
     read_policy_file,
     write_policy_file,
 )
-from ssp_gym.policies.make_pretrained import EVAL_SEED, FOR_SAFETY_LAYER, import_run
 from ssp_gym.policies.pretrained import ENV_VAR, PRETRAINED_DIR, task_name
 
 ENV_ID = "SSP/NeedleReach-v0"
@@ -324,7 +324,7 @@ def test_reevaluate_trains_nothing_and_records_both_filtered_settings(
 
 
 def summary_table_line(root: Path, algo: str) -> str:
-    from ssp_gym.policies.make_pretrained import summary_table
+    from ssp_gym.artifacts.policies import summary_table
 
     return next(ln for ln in summary_table(root).splitlines() if ln.startswith(f"| {algo} |"))
 
@@ -380,9 +380,9 @@ def test_make_pretrained_dp_gets_recovery_demonstrations(
     """The DP trains with its task's default recovery episodes, its command says so, and a
     finished run with another count is not reused."""
     del reach_demos  # the 10-episode dataset must exist before a 2-demo training reads it
-    import ssp_gym.policies.make_pretrained as mp
+    import ssp_gym.artifacts.policies as mp
+    from ssp_gym.artifacts.policies import _finished_run
     from ssp_gym.policies.demos import DP_RECOVERY_DEMOS, default_recovery
-    from ssp_gym.policies.make_pretrained import _finished_run
 
     assert default_recovery("dp", "SSP/NeedlePick-v0") == 100
     assert default_recovery("dp", "SSP/PegTransfer-v0") == 0
@@ -405,7 +405,7 @@ def test_make_pretrained_dp_gets_recovery_demonstrations(
 
 def test_make_pretrained_dynamics_makes_every_tasks_models(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import ssp_gym.dynamics.make_pretrained as dynamics
+    import ssp_gym.artifacts.dynamics as dynamics
 
     calls = []
     monkeypatch.setattr(dynamics, "make_pretrained",
@@ -423,7 +423,7 @@ def test_make_pretrained_old_spellings_still_run_with_a_warning(
         capsys: pytest.CaptureFixture[str]) -> None:
     """``make-pretrained --policies ...`` and ``make-pretrained --flag ...`` (the dynamics
     models) are deprecated for one release: they run the new subcommands and say so."""
-    import ssp_gym.dynamics.make_pretrained as dynamics
+    import ssp_gym.artifacts.dynamics as dynamics
 
     calls = []
     monkeypatch.setattr(dynamics, "make_pretrained",
@@ -542,7 +542,7 @@ def test_train_command_of_dex_updates_per_episode() -> None:
 
 
 def test_summary_table(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    from ssp_gym.policies.make_pretrained import summary_table
+    from ssp_gym.artifacts.policies import summary_table
 
     with pytest.raises(ValueError, match="records no policies"):
         summary_table(tmp_path)
