@@ -64,42 +64,25 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
-from ssp_gym.safety import Barrier, SafetyEnv, SafetyFilter
+from ssp_gym.safety import Barrier, SafetyFilter
 from ssp_gym.wrappers.adapt import BoundAdapter
 from ssp_gym.wrappers.core import FilterCore, build_safety_filter
 from ssp_gym.wrappers.core_parts import monitor_state_map
+from ssp_gym.wrappers.env_info import env_contract, env_control_dt, registered_env_id
+from ssp_gym.wrappers.monitor import UncertaintyMonitorWrapper
 from ssp_gym.wrappers.moving_zones import ZoneFollower
 from ssp_gym.wrappers.online import OnlineIdentification, make_identification
 from ssp_gym.wrappers.options import SAMPLED_DATA_MODES, FilterOptions
 from ssp_gym.wrappers.plant import Plant, resolve_plant
+from ssp_gym.wrappers.spatial_rows import spatial_barriers
 from ssp_gym.wrappers.stats import EpisodeSafetyStats
-from ssp_gym.wrappers.zones import spatial_barriers
 
 __all__ = ["SafetyFilterWrapper", "SafetyLayer", "EpisodeSafetyStats",
-           "SAMPLED_DATA_MODES", "build_safety_filter", "env_contract", "env_control_dt",
-           "env_id_of"]
+           "SAMPLED_DATA_MODES", "build_safety_filter"]
 
 #: The options that describe the model (in a group: the first member that sets each).
 _MODEL_OPTIONS = ("dynamics", "state_fn", "action_indices", "e_sdot", "e_s")
 _OPTION_NAMES = frozenset(FilterOptions.names())
-
-
-def env_contract(env: gym.Env) -> SafetyEnv | None:
-    """``env.unwrapped`` when it implements :class:`ssp_gym.safety.SafetyEnv`, else ``None``."""
-    base = env.unwrapped
-    return base if isinstance(base, SafetyEnv) else None
-
-
-def env_control_dt(env: gym.Env) -> float | None:
-    """The env's control period: the contract's, or a public ``control_dt`` of any env."""
-    dt = getattr(env.unwrapped, "control_dt", None)
-    return None if dt is None else float(dt)
-
-
-def env_id_of(env: gym.Env) -> str | None:
-    """The registered id the env was made with (the task's id for the ``SSP/Safe*`` ids)."""
-    spec = getattr(env, "spec", None) or getattr(env.unwrapped, "spec", None)
-    return getattr(spec, "id", None)
 
 
 class SafetyLayer(gym.Wrapper):
@@ -123,8 +106,6 @@ class SafetyLayer(gym.Wrapper):
         self.members: list[SafetyLayer] = [self]
         self.monitor: Any = None
         # Claim the safety layers inside: the outermost layer solves for the whole group.
-        from ssp_gym.wrappers.monitor import UncertaintyMonitorWrapper  # it imports this module
-
         inner = env
         while isinstance(inner, gym.Wrapper):
             if isinstance(inner, SafetyLayer) and inner.leader is None:
@@ -202,7 +183,7 @@ class SafetyLayer(gym.Wrapper):
         options = self.group_options()
         kinds = {m.model_kind for m in self.members}
         self.plant = plant = resolve_plant(
-            env_id=env_id_of(self.env),
+            env_id=registered_env_id(self.env),
             observation_space=self.env.observation_space,
             action_space=self.env.action_space,
             control_dt=env_control_dt(self.env),

@@ -15,6 +15,7 @@ from ssp_gym.validation import (
     check_vector,
     describe,
 )
+from ssp_gym.wrappers.env_info import env_control_dt, registered_env_id
 
 __all__ = ["UncertaintyMonitorWrapper"]
 
@@ -90,11 +91,10 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         if e_s is not None:
             e_s = check_vector("e_s", e_s, low=0.0)
         super().__init__(env)
-        from ssp_gym.wrappers.layer import env_control_dt, env_id_of
         from ssp_gym.wrappers.plant import resolve_plant
 
         self.plant = resolve_plant(
-            env_id=env_id_of(env), observation_space=env.observation_space,
+            env_id=registered_env_id(env), observation_space=env.observation_space,
             action_space=env.action_space, control_dt=env_control_dt(env), kind="full",
             dynamics=dynamics, state_fn=state_fn, action_indices=action_indices,
         )

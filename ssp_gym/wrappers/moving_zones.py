@@ -224,7 +224,7 @@ class ZoneFollower:
     :class:`~ssp_gym.safety.SafetyFilter`.)
 
     A filter's rows belong to zone ``i`` when their barrier's ``zone_index`` is ``i`` (set by
-    :func:`~ssp_gym.wrappers.zones.spatial_barriers`); a row keeps its offset from the zone's
+    :func:`~ssp_gym.wrappers.spatial_rows.spatial_barriers`); a row keeps its offset from the zone's
     centre (a tool point's shifted copy of the zone) as the zone moves.
     """
 

@@ -45,7 +45,8 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from ssp_gym.safety import Barrier, BehaviourFrameEnv, TaskFrameBarrier
-from ssp_gym.wrappers.layer import SafetyLayer, env_id_of
+from ssp_gym.wrappers.env_info import registered_env_id
+from ssp_gym.wrappers.layer import SafetyLayer
 from ssp_gym.wrappers.options import SPATIAL_OPTIONS, FilterOptions
 from ssp_gym.wrappers.plant import Plant
 from ssp_gym.wrappers.task_spec import (
@@ -195,7 +196,7 @@ class TaskSpaceWrapper(SafetyLayer, RecordConstructorArgs):
     def layer_barriers(self, plant: Plant) -> list[Barrier]:
         if self._barrier is None:
             self._barrier, self._anchor_entries = self.task.build(
-                plant, env_id_of(self.env), self._frame_source)
+                plant, registered_env_id(self.env), self._frame_source)
             if self._pending is not None and isinstance(self._barrier, TaskFrameBarrier):
                 anchor, phase = self._pending
                 self._barrier.set_frame(anchor[self._anchor_entries], phase)

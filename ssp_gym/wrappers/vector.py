@@ -23,7 +23,7 @@ Two ways to filter a vector env:
 This class is the shell: it reads each sub-env's contract (:class:`ssp_gym.safety.SafetyEnv`,
 with ``vec_env.get_attr`` / ``vec_env.call``), builds each sub-env's barriers with the
 functions the per-env wrapper uses (:func:`~ssp_gym.wrappers.plant.resolve_plant`,
-:func:`~ssp_gym.wrappers.zones.spatial_barriers`), follows the autoreset mode, and hands the
+:func:`~ssp_gym.wrappers.spatial_rows.spatial_barriers`), follows the autoreset mode, and hands the
 rest to the core. Barriers are held per system by :class:`~ssp_gym.safety.PerSystemBarrier`
 (row ``i`` of a batch evaluated with sub-env ``i``'s barrier); sub-envs with fewer rows than
 the others get always-satisfied padding rows. Before every step (and after it, for zones
@@ -105,9 +105,9 @@ from ssp_gym.wrappers.moving_zones import BatchZoneFollower
 from ssp_gym.wrappers.online import make_identification
 from ssp_gym.wrappers.options import FilterOptions
 from ssp_gym.wrappers.plant import resolve_plant
+from ssp_gym.wrappers.spatial_rows import spatial_barriers
 from ssp_gym.wrappers.stats import stack_episodes
 from ssp_gym.wrappers.task_spec import TaskSpec, check_frame_source
-from ssp_gym.wrappers.zones import spatial_barriers
 
 __all__ = ["VectorSafetyFilter", "BACKENDS"]
 

@@ -30,7 +30,7 @@ import numpy as np
 from ssp_gym.envs.zones import CylinderZone, SphereZone, Zone, zone_from_dict
 from ssp_gym.safety import Barrier, Cylinder, HalfSpace, Sphere, YawLimitedEnv
 
-__all__ = ["YAW_OBSERVATION_INDEX", "as_zones", "domain_barriers", "spatial_barriers",
+__all__ = ["YAW_OBSERVATION_INDEX", "as_zones", "domain_barriers",
            "workspace_barriers", "yaw_barriers", "zone_barriers", "HalfSpace"]
 
 #: Where the tool's yaw sits in an SSP observation (the pose ``[x, y, z, roll, pitch, yaw]``
@@ -112,30 +112,6 @@ def workspace_barriers(
         e[axis] = 1.0
         out.append(HalfSpace(e, lo, state_indices))
         out.append(HalfSpace(-e, hi, state_indices))
-    return out
-
-
-def spatial_barriers(
-    zones: Sequence[Zone | Mapping[str, Any]],
-    *,
-    geometry: Mapping[str, Any] | None = None,
-    offsets: np.ndarray | None = None,
-    workspace: tuple[np.ndarray, np.ndarray] | None = None,
-    margin: float = 0.0,
-    extra: Sequence[Barrier] = (),
-    state_indices: Sequence[int] = (0, 1, 2),
-) -> list[Barrier]:
-    """Every spatial row of a filter: ``extra``, the zones for every checked tool point
-    (:func:`~ssp_gym.wrappers.tool_points.tool_point_barriers` with the env's ``geometry``, or
-    its ``offsets`` at the current pose, or the tip alone), then the workspace walls."""
-    from ssp_gym.wrappers.tool_points import tool_point_barriers
-
-    out = list(extra)
-    if zones:
-        out.extend(tool_point_barriers(as_zones(zones), geometry=geometry, offsets=offsets,
-                                       margin=margin, state_indices=state_indices))
-    if workspace is not None:
-        out.extend(workspace_barriers(workspace[0], workspace[1], state_indices))
     return out
 
 

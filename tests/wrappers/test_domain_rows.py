@@ -19,7 +19,8 @@ from ssp_gym.envs.psm_env import YAW_LIMIT
 from ssp_gym.safety import HalfSpace, SafetyEnv, YawLimitedEnv
 from ssp_gym.wrappers import SafetyFilterWrapper, TaskSpaceWrapper
 from ssp_gym.wrappers.plant import resolve_plant
-from ssp_gym.wrappers.zones import domain_barriers, spatial_barriers, yaw_barriers
+from ssp_gym.wrappers.spatial_rows import spatial_barriers
+from ssp_gym.wrappers.zones import domain_barriers, yaw_barriers
 
 TASK = "SSP/NeedleReach-v0"
 #: A tube so wide that only the yaw rows can hold the yaw (the tube alone keeps it near the

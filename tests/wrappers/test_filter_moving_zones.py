@@ -15,8 +15,8 @@ from ssp_gym.envs.zones import approach_spec
 from ssp_gym.safety import Cylinder, Sphere
 from ssp_gym.wrappers import SafetyFilterWrapper
 from ssp_gym.wrappers.moving_zones import EXPIRY_FACTOR, ZoneVelocityEstimator
+from ssp_gym.wrappers.spatial_rows import spatial_barriers
 from ssp_gym.wrappers.tool_points import ShaftPointBarrier
-from ssp_gym.wrappers.zones import spatial_barriers
 
 ZERO = np.zeros(5)
 DT = 0.1
