@@ -63,6 +63,14 @@ the single-arm envs. ``info`` holds, for the control step just taken:
 * ``grasped`` (2,) -- held by ``psm1``, by ``psm2``; ``handover_exempt`` -- whether the
   exemption applied to this step; ``is_success``.
 
+Reference plan. ``reference_plan()`` is a :class:`~ssp_gym.envs.plan.MultiArmPlan`: the scripted
+expert's route, yaw and jaw events per arm (a :class:`~ssp_gym.envs.plan.ReferencePlan` each,
+``grasp_flag`` that arm's held flag, :attr:`BimanualPSMEnv.held_entries`) and the waits that order
+the handover (the holding arm opens only once the other is done closing on the object, the other
+carries it away only once the first is done letting go); ``reference_path(arm)`` is one arm's
+waypoints, ``reference_path()`` both, padded to one length. The CLF follower
+(:class:`~ssp_gym.policies.CLFPolicy`) executes it.
+
 The safety-layer contract is :class:`ssp_gym.safety.protocols.MultiArmSafetyEnv` (per-arm
 workspaces, tool-point geometry, instrument geometry and exemption). A bimanual env does *not*
 offer the single-arm :class:`~ssp_gym.safety.protocols.SafetyEnv` names (``workspace_low``,
@@ -82,6 +90,7 @@ from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs import scene
 from ssp_gym.envs.arm import PSMArm
 from ssp_gym.envs.episode_zones import substep_times
+from ssp_gym.envs.plan import MultiArmPlan
 from ssp_gym.envs.psm_env import OBS_BOUND, ZONE_CLEARANCE, PSMEnv
 from ssp_gym.envs.render import CAMERA_TARGET, Camera
 from ssp_gym.envs.tool import (
@@ -156,6 +165,9 @@ class BimanualPSMEnv(PSMEnv):
     observation_slices: ClassVar[tuple[slice, ...]] = (slice(0, 7), slice(7, 14))
     task_obs_dim: ClassVar[int] = 12
     has_grasp: ClassVar[bool] = True
+    #: The observation entries of the held flags of ``psm1`` and ``psm2`` (each arm's plan's
+    #: ``grasp_flag``).
+    held_entries: ClassVar[tuple[int, ...]] = (24, 25)
     #: The held flags ``(psm1, psm2)`` the desired goal asks for.
     desired_holders: ClassVar[tuple[float, float]] = (0.0, 0.0)
     #: No behaviour frame (yet) for two arms: the behavioural tube in a task frame measures one
@@ -226,12 +238,29 @@ class BimanualPSMEnv(PSMEnv):
         ``distance_threshold``)."""
         return np.linalg.norm(achieved - desired, axis=-1) <= self.distance_threshold
 
-    def reference_path(self) -> np.ndarray:
-        """Not available: a bimanual task has one route per arm and a handover between them,
-        which a single ``(K, 3)`` path cannot say."""
-        raise NotImplementedError(
-            f"{type(self).__name__} has two arms: there is no single reference path (a per-arm "
-            "plan with the handover is not provided yet)")
+    def _make_reference_plan(self) -> MultiArmPlan:
+        """The task's :class:`~ssp_gym.envs.plan.MultiArmPlan`: each arm's route, yaw and jaw
+        events, and the waits of the handover (the tasks say what they read)."""
+        raise NotImplementedError
+
+    def reference_plan(self) -> MultiArmPlan:
+        """This episode's :class:`~ssp_gym.envs.plan.MultiArmPlan` (one
+        :class:`~ssp_gym.envs.plan.ReferencePlan` per arm, ``grasp_flag`` the arm's entry of
+        :attr:`held_entries`, and the handover's :class:`~ssp_gym.envs.plan.ArmWait` s); the
+        same object until the next reset."""
+        plan = super().reference_plan()
+        assert isinstance(plan, MultiArmPlan)
+        return plan
+
+    def reference_path(self, arm: int | None = None) -> np.ndarray:
+        """The expert's tip route of arm ``arm`` ``(K_arm, 3)`` (world, metres); without
+        ``arm`` every arm's as one ``(n_arms, K, 3)`` array, a shorter route padded with its
+        last waypoint (:meth:`~ssp_gym.envs.plan.MultiArmPlan.padded_waypoints`). The order in
+        which the arms pass their waypoints (the handover) is in :meth:`reference_plan`."""
+        plan = self.reference_plan()
+        if arm is None:
+            return plan.padded_waypoints()
+        return np.array(plan.arms[self._arm_index(arm)].waypoints)
 
     # ------------------------------------------------------------------ goal-dict API
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray,

@@ -15,6 +15,16 @@ the jaw command is then ``+1`` (``"open"``) or ``-1`` (``"close"``) until the ne
 taken effect when the observation's grasp flag (``ReferencePlan.grasp_flag``) reads held after a
 close or not held after an open. An event at waypoint 0 is the jaw setting from the start.
 
+Several arms (:class:`MultiArmPlan`, the bimanual tasks' ``reference_plan()``): one
+:class:`ReferencePlan` per arm, executed side by side, and :class:`ArmWait` s that make one arm
+hold a waypoint until another arm has got somewhere in its own plan (the handover: the arm
+holding the object opens only once the other has closed on it; the other carries it away only
+once the first has let go). A wait cuts its arm's route into legs too. A leg ending at a
+waypoint with waits is complete only once they are met; an event there fires only once they
+are met (then, as above, the leg is complete once the event has taken effect); a leg ending at a
+waypoint with waits and no event is complete once they are met and the arm's tip is within the
+waits' ``within`` of the waypoint.
+
 >>> import numpy as np
 >>> plan = ReferencePlan(np.zeros((3, 3)), np.zeros(3),
 ...                      (GripperEvent(0, "open"), GripperEvent(1, "close")), grasp_flag=-1)
@@ -30,10 +40,26 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["EVENT_KINDS", "GripperEvent", "ReferencePlan"]
+__all__ = ["EVENT_KINDS", "WAIT_KINDS", "ArmWait", "GripperEvent", "MultiArmPlan",
+           "ReferencePlan"]
 
 #: What a gripper event does, and the jaw action entry it sets.
 EVENT_KINDS: dict[str, float] = {"open": 1.0, "close": -1.0}
+#: What an :class:`ArmWait` waits for: the other arm has *reached* its waypoint, or is *done*
+#: with it (completed the leg ending there and moved on).
+WAIT_KINDS: tuple[str, ...] = ("reached", "done")
+#: Default arrival tolerance of a wait (metres): a gripper event's default ``within``.
+WAIT_WITHIN = 0.0015
+
+
+def _legs(n_waypoints: int, cuts: set[int] | list[int]) -> list[tuple[int, int]]:
+    """``(first, last)`` of each leg of a route of ``n_waypoints`` cut at ``cuts`` (the start
+    and the end are never cuts)."""
+    if n_waypoints == 1:
+        return [(0, 0)]
+    inner = sorted(c for c in set(cuts) if 0 < c < n_waypoints - 1)
+    bounds = [0, *inner, n_waypoints - 1]
+    return list(zip(bounds[:-1], bounds[1:], strict=True))
 
 
 @dataclass(frozen=True)
@@ -118,11 +144,7 @@ class ReferencePlan:
     def legs(self) -> list[tuple[int, int]]:
         """``(first, last)`` waypoint indices of each leg: the route cut at every event's
         waypoint after the start (consecutive legs share that waypoint)."""
-        cuts = [e.waypoint for e in self.events if 0 < e.waypoint < len(self.waypoints) - 1]
-        bounds = [0, *cuts, len(self.waypoints) - 1]
-        if len(self.waypoints) == 1:
-            return [(0, 0)]
-        return list(zip(bounds[:-1], bounds[1:], strict=True))
+        return _legs(len(self.waypoints), [e.waypoint for e in self.events])
 
     def event_at(self, waypoint: int) -> GripperEvent | None:
         """The event at ``waypoint``, or ``None``."""
@@ -134,6 +156,119 @@ class ReferencePlan:
     def same_route(self, other: ReferencePlan | None) -> bool:
         """Whether ``other`` has the same waypoints and events (a follower's cue that a new
         episode started when they differ)."""
-        return (other is not None and other.waypoints.shape == self.waypoints.shape
+        return (isinstance(other, ReferencePlan) and other.waypoints.shape == self.waypoints.shape
                 and bool(np.allclose(other.waypoints, self.waypoints))
                 and other.events == self.events and bool(np.allclose(other.yaw, self.yaw)))
+
+
+@dataclass(frozen=True)
+class ArmWait:
+    """Arm ``arm`` holds ``waypoint`` of its plan until arm ``other`` has got to
+    ``other_waypoint`` of its own (see the module docstring).
+
+    Args:
+        arm: the waiting arm (an index into :attr:`MultiArmPlan.arms`).
+        waypoint: the waypoint of its plan it holds (its route is cut there).
+        other: the arm waited for (not ``arm``).
+        other_waypoint: a leg end of ``other``'s plan (an event's or a wait's waypoint, or its
+            last waypoint).
+        until: ``"reached"``: ``other`` is on the leg ending at ``other_waypoint`` with its tip
+            within ``within`` of it, or has gone past it; ``"done"``: ``other`` has completed
+            that leg (its event fired and took effect, its own waits were met) and moved on,
+            so ``other_waypoint`` must not be its last waypoint (the last leg never ends).
+        within: metres; how close ``other``'s tip must be for ``"reached"``, and the waiting
+            arm's own tip to ``waypoint`` when no event is there.
+    """
+
+    arm: int
+    waypoint: int
+    other: int
+    other_waypoint: int
+    until: str = "done"
+    within: float = WAIT_WITHIN
+
+    def __post_init__(self) -> None:
+        for name in ("arm", "waypoint", "other", "other_waypoint"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise ValueError(f"{name} must be an integer index >= 0, got {value!r}")
+        if self.other == self.arm:
+            raise ValueError(f"an arm cannot wait for itself (arm {self.arm})")
+        if self.until not in WAIT_KINDS:
+            raise ValueError(f"until must be one of {WAIT_KINDS}, got {self.until!r}")
+        if not (isinstance(self.within, (int, float)) and np.isfinite(self.within)
+                and self.within > 0):
+            raise ValueError(f"within must be a positive finite number, got {self.within!r}")
+
+
+@dataclass(frozen=True)
+class MultiArmPlan:
+    """The plans of several arms executed side by side, and the waits that order them (see the
+    module docstring).
+
+    Args:
+        arms: one :class:`ReferencePlan` per arm, in the env's arm order; each has its own
+            ``grasp_flag`` (the observation entry of *that* arm's held flag).
+        waits: the :class:`ArmWait` s; a wait's ``other_waypoint`` must be a leg end of the
+            other arm's plan.
+    """
+
+    arms: tuple[ReferencePlan, ...]
+    waits: tuple[ArmWait, ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        arms = tuple(self.arms)
+        if len(arms) < 2 or not all(isinstance(a, ReferencePlan) for a in arms):
+            raise ValueError(f"a multi-arm plan needs a ReferencePlan per arm (two or more), "
+                             f"got {self.arms!r:.80}")
+        waits = tuple(self.waits)
+        object.__setattr__(self, "arms", arms)
+        object.__setattr__(self, "waits", waits)
+        for w in waits:
+            if not isinstance(w, ArmWait):
+                raise TypeError(f"waits must be ArmWait objects, got {w!r}")
+            if max(w.arm, w.other) >= len(arms):
+                raise ValueError(f"{w} names an arm beyond the plan's {len(arms)}")
+            if w.waypoint >= len(arms[w.arm].waypoints):
+                raise ValueError(f"{w} waits at waypoint {w.waypoint}, arm {w.arm}'s plan has "
+                                 f"{len(arms[w.arm].waypoints)}")
+        for w in waits:  # (every wait's own cut is known now)
+            other = arms[w.other]
+            ends = {last for _, last in self.legs(w.other)}
+            if w.other_waypoint not in ends:
+                raise ValueError(f"{w} waits for waypoint {w.other_waypoint} of arm {w.other}, "
+                                 f"which is not a leg end of its plan ({sorted(ends)})")
+            if w.until == "done" and w.other_waypoint == len(other.waypoints) - 1:
+                raise ValueError(f"{w} waits until arm {w.other} is done with its last "
+                                 "waypoint, which never happens: use until='reached'")
+
+    @property
+    def n_arms(self) -> int:
+        """The number of arms."""
+        return len(self.arms)
+
+    def legs(self, arm: int) -> list[tuple[int, int]]:
+        """``(first, last)`` waypoint indices of each leg of arm ``arm``'s route: cut at its
+        events and its waits."""
+        plan = self.arms[arm]
+        cuts = [e.waypoint for e in plan.events] + [w.waypoint for w in self.waits
+                                                     if w.arm == arm]
+        return _legs(len(plan.waypoints), cuts)
+
+    def waits_at(self, arm: int, waypoint: int) -> tuple[ArmWait, ...]:
+        """The waits of arm ``arm`` at its waypoint ``waypoint``."""
+        return tuple(w for w in self.waits if w.arm == arm and w.waypoint == waypoint)
+
+    def padded_waypoints(self) -> np.ndarray:
+        """Every arm's waypoints as one array ``(n_arms, K, 3)``, ``K`` the longest plan's
+        length; a shorter plan is padded with its last waypoint (which a follower holds)."""
+        k = max(len(a.waypoints) for a in self.arms)
+        return np.stack([np.vstack([a.waypoints, np.repeat(a.waypoints[-1:],
+                                                           k - len(a.waypoints), axis=0)])
+                         for a in self.arms])
+
+    def same_route(self, other: MultiArmPlan | None) -> bool:
+        """Whether ``other`` has the same per-arm plans and waits."""
+        return (isinstance(other, MultiArmPlan) and other.n_arms == self.n_arms
+                and other.waits == self.waits
+                and all(a.same_route(b) for a, b in zip(self.arms, other.arms, strict=True)))

@@ -16,6 +16,11 @@ close, not held after an open); then the next leg starts. The jaw entry is the l
 event's (``0`` in a task without events); the yaw entry turns the tool towards the yaw target of
 the waypoint being tracked at up to one full yaw step (``env.unwrapped.max_yaw_step``) per step.
 
+On an env with several arms (``env.unwrapped.n_arms > 1``: ``SSP/NeedleRegrasp-v0``,
+``SSP/BiPegTransfer-v0``) the plan is a :class:`~ssp_gym.envs.plan.MultiArmPlan` and the policy
+runs :class:`~ssp_gym.policies.multi_arm_clf.MultiArmCLF`: one CLF-QP per arm on a single-arm
+model placed at that arm, the arms ordered by the plan's waits (the handover); see there.
+
 >>> import gymnasium as gym, ssp_gym
 >>> from ssp_gym.policies import CLFPolicy
 >>> env = gym.make("SSP/NeedleReach-v0")
@@ -33,7 +38,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ssp_gym.envs.plan import GripperEvent, ReferencePlan
+from ssp_gym.envs.plan import GripperEvent, MultiArmPlan, ReferencePlan
 from ssp_gym.policies.base import Policy
 from ssp_gym.safety import CLFPathFollower
 from ssp_gym.safety.clf import SATURATION_MODES
@@ -105,7 +110,9 @@ class CLFPolicy(Policy):
         self.saturation = saturation
         self.env: gym.Env | None = None
         self._model: Any = None
-        self._plan: ReferencePlan | None = None
+        self._arm_models: list[Any] | None = None  # one model per arm (several arms)
+        self._multi: Any = None  # the MultiArmCLF of the episode (several arms)
+        self._plan: ReferencePlan | MultiArmPlan | None = None
         self._legs: list[tuple[int, int]] = []
         self._followers: list[CLFPathFollower] = []
         self._phase = 0
@@ -126,7 +133,14 @@ class CLFPolicy(Policy):
         if env_id is None:
             raise ValueError("the env has no spec id: pass env_id= to choose the dynamics model")
         self.env_id = env_id
-        model = pretrained(env_id, position_only=self.position_only).numpy()
+        self._arm_models: list[Any] | None = None
+        if int(getattr(unwrapped, "n_arms", 1)) > 1:
+            from ssp_gym.policies.multi_arm_clf import arm_models
+
+            self._arm_models = arm_models(unwrapped, self.position_only)
+            model = self._arm_models[0].system
+        else:
+            model = pretrained(env_id, position_only=self.position_only).numpy()
         idx = model.state_indices or tuple(range(model.n_state))
         try:
             self._pos = [idx.index(i) for i in (0, 1, 2)]
@@ -142,12 +156,24 @@ class CLFPolicy(Policy):
         return self
 
     @property
-    def plan(self) -> ReferencePlan | None:
+    def plan(self) -> ReferencePlan | MultiArmPlan | None:
         """The plan of the current episode (``None`` before its first step)."""
         return self._plan
 
-    def _new_episode(self, plan: ReferencePlan) -> None:
+    def _new_episode(self, plan: ReferencePlan | MultiArmPlan) -> None:
         self._plan = plan
+        if self._arm_models is not None:
+            from ssp_gym.policies.multi_arm_clf import MultiArmCLF
+
+            assert self.env is not None and isinstance(plan, MultiArmPlan)
+            unwrapped = self.env.unwrapped
+            self._multi = MultiArmCLF(
+                plan, self._arm_models, unwrapped.observation_slices, unwrapped.action_slices,
+                self._state_idx, self._action_idx, self._max_yaw_step, beta=self.beta, c=self.c,
+                delta=self.delta, via_radius=self.via_radius, via_patience=self.via_patience,
+                saturation=self.saturation)
+            return
+        assert isinstance(plan, ReferencePlan)
         self._legs = plan.legs()
         m = self._model.n_action
         delta = max(self.delta, self.via_radius**2)
@@ -163,7 +189,7 @@ class CLFPolicy(Policy):
         self._fired = False
         self._via_best = (None, math.inf, 0)
 
-    def _sync_plan(self) -> ReferencePlan:
+    def _sync_plan(self) -> ReferencePlan | MultiArmPlan:
         """The env's current plan; a changed one starts a new episode of the follower."""
         if self.env is None:
             raise ValueError("this CLF policy is not bound to an env: call policy.bind(env)")
@@ -196,6 +222,8 @@ class CLFPolicy(Policy):
             raise ValueError("the CLF follower acts on one observation at a time, not a batch")
         plan = self._sync_plan()
         o = np.asarray(obs["observation"][0], dtype=np.float64)
+        if self._arm_models is not None:
+            return self._multi.act(o)[None]
         event = self._leg_event()
         if (self._fired and event is not None and self._phase < len(self._legs) - 1
                 and self._took_effect(event, o)):

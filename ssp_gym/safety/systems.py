@@ -1,7 +1,8 @@
 """Exactly known control-affine systems: public examples of the
-:class:`~ssp_gym.safety.protocols.ControlAffine` protocol (and the test beds of the filters).
+:class:`~ssp_gym.safety.protocols.ControlAffine` protocol (and the test beds of the filters),
+and :class:`TranslatedSystem`, any such system moved by a constant offset in its state.
 
-Both accept one state ``(n,)`` or a batch ``(N, n)`` in :meth:`fg` and :meth:`fg_jacobian`.
+All accept one state ``(n,)`` or a batch ``(N, n)`` in :meth:`fg` and :meth:`fg_jacobian`.
 
 >>> import numpy as np
 >>> from ssp_gym.safety.protocols import ControlAffine
@@ -16,7 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SingleIntegrator", "DoubleIntegrator"]
+from ssp_gym.safety.protocols import ControlAffine
+
+__all__ = ["SingleIntegrator", "DoubleIntegrator", "TranslatedSystem"]
 
 
 class _Linear:
@@ -84,3 +87,38 @@ class DoubleIntegrator(_Linear):
         b_mat = np.zeros((2 * dim, dim))
         b_mat[dim:] = np.eye(dim)
         super().__init__(a_mat, b_mat)
+
+
+class TranslatedSystem:
+    """``system`` moved by ``offset`` in its state: ``sdot = f(s - offset) + g(s - offset) a``.
+
+    A model of one robot arm fitted where that arm stood, used for an identical arm standing
+    elsewhere (the two PSMs of the bimanual tasks are the single-arm PSM moved to their own
+    remote centres of motion): ``offset`` is where the other stands minus where the fitted one
+    stood, zero in the entries that do not move with it (angles, the jaw).
+
+    >>> sys = TranslatedSystem(DoubleIntegrator(1), [1.0, 0.0])
+    >>> sys.fg(np.array([3.0, 2.0]))[0].tolist()
+    [2.0, 0.0]
+
+    Args:
+        system: any :class:`~ssp_gym.safety.protocols.ControlAffine`.
+        offset: ``(n,)``, in the units of the state.
+    """
+
+    def __init__(self, system: ControlAffine, offset: np.ndarray | list[float]) -> None:
+        self.system = system
+        self.n_state, self.n_action = int(system.n_state), int(system.n_action)
+        off = np.asarray(offset, dtype=float)
+        if off.shape != (self.n_state,) or not np.all(np.isfinite(off)):
+            raise ValueError(f"offset must be a finite ({self.n_state},) array, got {offset!r}")
+        self.offset = off
+
+    def fg(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``f(s - offset)`` and ``g(s - offset)`` of the system."""
+        return self.system.fg(np.asarray(s, dtype=float) - self.offset)
+
+    def fg_jacobian(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``f, g, df/ds, dg/ds`` of the system at ``s - offset`` (a translation leaves the
+        Jacobians as they are)."""
+        return self.system.fg_jacobian(np.asarray(s, dtype=float) - self.offset)

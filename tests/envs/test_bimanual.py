@@ -79,8 +79,11 @@ def test_spaces_layout_and_contract(env_id: str) -> None:
         with pytest.raises(AttributeError, match="YAW_LIMIT"):
             u.yaw_limit  # noqa: B018
         assert not isinstance(u, YawLimitedEnv)
-        with pytest.raises(NotImplementedError, match="two arms"):
-            u.reference_path()
+        # one route per arm (the handover's order is in reference_plan())
+        assert u.reference_path().shape[0] == 2
+        np.testing.assert_allclose(u.reference_path(0)[0], o[0:3], atol=1e-6)
+        with pytest.raises(ValueError, match="arm index"):
+            u.reference_path(2)
     finally:
         env.close()
 

@@ -121,3 +121,93 @@ def test_plan_is_built_once_per_episode_and_read_only() -> None:
     other = env.unwrapped.reference_plan()
     assert other is not plan and not other.same_route(plan)
     env.close()
+
+
+# ---------------------------------------------------------------- two arms: a plan per arm
+from ssp_gym.envs.plan import ArmWait, MultiArmPlan  # noqa: E402
+from ssp_gym.envs.tasks.bi_peg_transfer import GRASP_OFFSETS, GRASP_YAWS  # noqa: E402
+
+
+def test_needle_regrasp_plan_hands_over_what_the_first_observation_shows() -> None:
+    env = gym.make("SSP/NeedleRegrasp-v0")
+    for seed in SEEDS:
+        obs, _ = env.reset(seed=seed)
+        o = obs["observation"]
+        plan = env.unwrapped.reference_plan()
+        assert isinstance(plan, MultiArmPlan) and plan.n_arms == 2
+        psm1, psm2 = plan.arms
+        assert (psm1.grasp_flag, psm2.grasp_flag) == (24, 25)
+        assert o[24] == 1.0 and o[25] == 0.0  # psm1 holds at reset
+        np.testing.assert_allclose(psm1.waypoints[0], o[0:3], atol=1e-6)  # it holds there
+        np.testing.assert_allclose(psm2.waypoints[0], o[7:10], atol=1e-6)  # psm2's start
+        grasp2 = o[7:10] + o[21:24]
+        np.testing.assert_allclose(psm2.waypoints[2], grasp2, atol=1e-6)
+        assert psm2.events[1].kind == "close" and psm2.events[1].waypoint == 2
+        assert psm2.events[1].within <= env.unwrapped.grasp_radius
+        # carried: the needle centre (grasp point + centre - grasp point) ends at the goal
+        np.testing.assert_allclose(psm2.waypoints[-1] + (o[14:17] - grasp2),
+                                   obs["desired_goal"][:3], atol=1e-6)
+        assert [(e.kind, e.waypoint) for e in psm1.events] == [("close", 0), ("open", 1)]
+        # the handover: psm1 opens once psm2 holds, psm2 leaves once psm1 let go
+        assert plan.waits == (ArmWait(0, 1, 1, 2, "done"), ArmWait(1, 3, 0, 1, "done"))
+        np.testing.assert_allclose(psm1.yaw, fold_half_turn(float(o[17])))
+        np.testing.assert_array_equal(env.unwrapped.reference_path(1), psm2.waypoints)
+        padded = env.unwrapped.reference_path()
+        assert padded.shape == (2, 5, 3)
+        np.testing.assert_array_equal(padded[0, 3:], np.repeat(psm1.waypoints[-1:], 2, axis=0))
+    env.close()
+
+
+def test_bi_peg_plan_picks_hands_over_over_the_midline_and_places() -> None:
+    env = gym.make("SSP/BiPegTransfer-v0")
+    for seed in SEEDS:
+        obs, _ = env.reset(seed=seed)
+        o = obs["observation"]
+        plan = env.unwrapped.reference_plan()
+        psm1, psm2 = plan.arms
+        np.testing.assert_allclose(psm1.waypoints[2], o[0:3] + o[18:21], atol=1e-9)
+        hand1, hand2 = psm1.waypoints[4], psm2.waypoints[2]
+        # both grasp the block at the same handover point over the midline (y = 0)
+        np.testing.assert_allclose(hand1 - GRASP_OFFSETS[0], hand2 - GRASP_OFFSETS[1])
+        assert abs((hand1 - GRASP_OFFSETS[0])[1]) < 1e-12
+        release = psm2.waypoints[-1] - GRASP_OFFSETS[1]
+        np.testing.assert_allclose(release[:2], obs["desired_goal"][:2])
+        assert [(e.kind, e.waypoint) for e in psm1.events] == [
+            ("open", 0), ("close", 2), ("open", 4)]
+        assert [(e.kind, e.waypoint) for e in psm2.events] == [
+            ("open", 0), ("close", 2), ("open", 5)]
+        assert [(w.arm, w.waypoint, w.other, w.other_waypoint, w.until) for w in plan.waits] == [
+            (0, 4, 1, 2, "done"), (1, 1, 0, 4, "reached"), (1, 3, 0, 4, "done")]
+        np.testing.assert_array_equal(psm1.yaw, GRASP_YAWS[0])
+        np.testing.assert_array_equal(psm2.yaw, GRASP_YAWS[1])
+        assert plan.legs(1) == [(0, 1), (1, 2), (2, 3), (3, 5)]
+    env.close()
+
+
+def test_multi_arm_plan_checks_its_waits() -> None:
+    a = ReferencePlan(np.zeros((3, 3)), np.zeros(3), (GripperEvent(1, "close"),), grasp_flag=0)
+    b = ReferencePlan(np.ones((4, 3)), np.zeros(4))
+    plan = MultiArmPlan((a, b), (ArmWait(1, 2, 0, 1),))
+    assert plan.legs(0) == [(0, 1), (1, 2)] and plan.legs(1) == [(0, 2), (2, 3)]
+    assert plan.waits_at(1, 2) == (ArmWait(1, 2, 0, 1),) and plan.waits_at(0, 1) == ()
+    assert plan.same_route(MultiArmPlan((a, b), (ArmWait(1, 2, 0, 1),)))
+    assert not plan.same_route(MultiArmPlan((a, b), ()))
+    assert not a.same_route(plan) and not plan.same_route(a)
+    with pytest.raises(ValueError, match="not a leg end"):
+        MultiArmPlan((a, b), (ArmWait(1, 2, 0, 0),))
+    with pytest.raises(ValueError, match="never happens"):
+        MultiArmPlan((a, b), (ArmWait(0, 1, 1, 3),))
+    with pytest.raises(ValueError, match="beyond"):
+        MultiArmPlan((a, b), (ArmWait(2, 1, 0, 1),))
+    with pytest.raises(ValueError, match="waypoint 7"):
+        MultiArmPlan((a, b), (ArmWait(1, 7, 0, 1),))
+    with pytest.raises(ValueError, match="two or more"):
+        MultiArmPlan((a,))
+    with pytest.raises(ValueError, match="itself"):
+        ArmWait(0, 1, 0, 1)
+    with pytest.raises(ValueError, match="until"):
+        ArmWait(0, 1, 1, 1, until="soon")
+    with pytest.raises(ValueError, match="within"):
+        ArmWait(0, 1, 1, 1, within=0.0)
+    with pytest.raises(ValueError, match="index"):
+        ArmWait(0, -1, 1, 1)

@@ -11,6 +11,7 @@ import numpy as np
 import pybullet as p
 
 from ssp_gym.envs.bimanual import BimanualPSMEnv
+from ssp_gym.envs.plan import ArmWait, GripperEvent, MultiArmPlan, ReferencePlan
 from ssp_gym.envs.tasks.peg_transfer import (
     BLOCK_HALF_HEIGHT,
     BLOCK_HOLE,
@@ -19,6 +20,7 @@ from ssp_gym.envs.tasks.peg_transfer import (
     CARRY_Z,
     PEG_XY,
     RELEASE_DZ,
+    RELEASE_WITHIN,
     SUCCESS_XY,
     SUCCESS_Z,
     build_peg_board,
@@ -128,6 +130,49 @@ class BiPegTransferEnv(BimanualPSMEnv):
             {"start": self.start_positions[1], "wait point": h2 + [0.0, 0.0, WAIT_HEIGHT],
              "handover grasp": h2, "release point": self._release_point()},
         )
+
+    def _make_reference_plan(self) -> MultiArmPlan:
+        """The expert's pick, handover and place as a plan. ``psm1``: ``[start, approach,
+        grasp point, lift point, handover grasp, retreat]``, open from the start, close at
+        the grasp point (within ``CLOSE_DISTANCE``), carry the block to the handover and open
+        there once ``psm2`` is done with its grasp, then retreat. ``psm2``: ``[start, wait
+        point, handover grasp, handover grasp, over the target peg, release point]``, open
+        from the start; at the wait point (``WAIT_HEIGHT`` above its handover grasp) until
+        ``psm1`` has reached the handover (within ``HANDOVER_WITHIN``); close at its grasp
+        (within ``CLOSE_DISTANCE``), hold it (waypoint 3) until ``psm1`` is done with its
+        release, carry the block over the target peg at the carry height, lower it and open at
+        the release point (within ``RELEASE_WITHIN``). Each arm holds its grasp yaw
+        (``GRASP_YAWS``) throughout.
+
+        Reads only what the first observation shows: the two tips (``observation[0:3]``,
+        ``observation[7:10]``), the block on its peg (``observation[14:17]``), the goal
+        (``desired_goal[:3]``, the block on the target peg; the handover point is over the
+        midline at its ``x``), plus the board's fixed geometry (``GRASP_OFFSETS``,
+        ``CARRY_Z``, ``HANDOVER_Z``, ``RELEASE_DZ``) and ``RETREAT_Y``, ``RETREAT_Z``.
+        """
+        start1, start2 = self.start_positions
+        grasp1 = self.block_start + GRASP_OFFSETS[0]
+        approach1 = np.array([grasp1[0], grasp1[1], APPROACH_Z])
+        hand1 = self.handover_point + GRASP_OFFSETS[0]
+        hand2 = self.handover_point + GRASP_OFFSETS[1]
+        over2 = np.array([self.goal[0] + GRASP_OFFSETS[1][0], self.goal[1] + GRASP_OFFSETS[1][1],
+                          CARRY_Z + BLOCK_HALF_HEIGHT])
+        held1, held2 = self.held_entries
+        psm1 = ReferencePlan(
+            np.stack((start1, approach1, grasp1, self._lift_point, hand1,
+                      np.array([hand1[0], RETREAT_Y, RETREAT_Z]))),
+            np.full(6, GRASP_YAWS[0]),
+            (GripperEvent(0, "open"), GripperEvent(2, "close", CLOSE_DISTANCE),
+             GripperEvent(4, "open")), grasp_flag=held1)
+        psm2 = ReferencePlan(
+            np.stack((start2, hand2 + [0.0, 0.0, WAIT_HEIGHT], hand2, hand2, over2,
+                      self._release_point())),
+            np.full(6, GRASP_YAWS[1]),
+            (GripperEvent(0, "open"), GripperEvent(2, "close", CLOSE_DISTANCE),
+             GripperEvent(5, "open", RELEASE_WITHIN)), grasp_flag=held2)
+        return MultiArmPlan((psm1, psm2), (ArmWait(0, 4, 1, 2, "done"),
+                                           ArmWait(1, 1, 0, 4, "reached", HANDOVER_WITHIN),
+                                           ArmWait(1, 3, 0, 4, "done")))
 
     def _build_task_scene(self) -> None:
         self._block = build_peg_board(self._client, self.block_start)

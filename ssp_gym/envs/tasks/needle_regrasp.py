@@ -11,6 +11,7 @@ import pybullet as p
 
 from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs.bimanual import BimanualPSMEnv
+from ssp_gym.envs.plan import ArmWait, GripperEvent, MultiArmPlan, ReferencePlan
 from ssp_gym.envs.tasks._common import (
     MIN_ROUTE_LENGTH,
     create_box,
@@ -126,6 +127,36 @@ class NeedleRegraspEnv(BimanualPSMEnv):
 
     def _start_jaws(self) -> tuple[float, float]:
         return kin.JAW_LOWER, kin.JAW_UPPER
+
+    def _make_reference_plan(self) -> MultiArmPlan:
+        """The expert's handover as a plan. ``psm1``: ``[hold, hold, retreat]``, jaws closed
+        from the start, open at waypoint 1 once ``psm2`` is done with its grasp (holds the
+        needle), then the retreat. ``psm2``: ``[start, approach, grasp point, grasp point,
+        carried]``, open from the start, close at the grasp point (within
+        ``CLOSE_DISTANCE``), hold it (waypoint 3) until ``psm1`` is done with its release, then
+        carry the needle so that its centre reaches the goal (the grasp point moved by
+        ``goal - needle centre``). Both arms hold the needle's folded yaw throughout.
+
+        Reads only what the first observation shows: ``psm1``'s tip (``observation[0:3]``, its
+        grasp point), ``psm2``'s tip (``observation[7:10]``), the needle's centre and yaw
+        (``observation[14:18]``; ``psm2``'s grasp point is the centre mirrored from
+        ``psm1``'s), the goal (``desired_goal[:3]``), plus ``APPROACH_HEIGHT``, ``RETREAT_Y``
+        and ``RETREAT_Z``.
+        """
+        hold, start2 = self.start_positions
+        grasp2 = 2.0 * self.needle_start - hold
+        carried = grasp2 + (self.goal - self.needle_start)
+        yaw = fold_half_turn(self.needle_yaw)
+        held1, held2 = self.held_entries
+        psm1 = ReferencePlan(np.stack((hold, hold, self._retreat_point())), np.full(3, yaw),
+                             (GripperEvent(0, "close"), GripperEvent(1, "open")),
+                             grasp_flag=held1)
+        psm2 = ReferencePlan(np.stack((start2, self.first_target, grasp2, grasp2, carried)),
+                             np.full(5, yaw),
+                             (GripperEvent(0, "open"), GripperEvent(2, "close", CLOSE_DISTANCE)),
+                             grasp_flag=held2)
+        return MultiArmPlan((psm1, psm2), (ArmWait(0, 1, 1, 2, "done"),
+                                           ArmWait(1, 3, 0, 1, "done")))
 
     def _build_task_scene(self) -> None:
         self._needle = create_box(self._client, NEEDLE_HALF_EXTENTS, self.needle_start,
