@@ -6,7 +6,8 @@ package data in ``ssp_gym/benchmark/profiles/`` (:func:`load_config` finds them 
 (``ssp-gym benchmark --config my.toml``). Keys (all optional, defaults below)::
 
     name = "quick"                      # label written into the results
-    tasks = ["NeedleReach", "NeedlePick", "GauzeRetrieve", "PegTransfer"]
+    tasks = ["NeedleReach", "NeedlePick", "GauzeRetrieve", "PegTransfer"]  # the default; or
+                                        # "NeedleRegrasp", "BiPegTransfer" (benchmark.tasks)
     zones = ["cylinder", "sphere"]      # no-go zone shapes (the env's default zone of each),
                                         # "random": zones sampled per episode ([random_zones]),
                                         # or "none": no zone (Table II's zone-free env;
@@ -123,6 +124,7 @@ from ssp_gym.benchmark.profile_files import (
     profile_file,
     read_toml,
 )
+from ssp_gym.benchmark.tasks import PAPER_TASKS, grid_problem
 
 __all__ = [
     "ALL_TASKS",
@@ -159,7 +161,7 @@ class BenchmarkConfig:
     """One benchmark profile (see the module docstring for every key)."""
 
     name: str = "custom"
-    tasks: list[str] = field(default_factory=lambda: list(ALL_TASKS))
+    tasks: list[str] = field(default_factory=lambda: list(PAPER_TASKS))
     zones: list[str] = field(default_factory=lambda: list(_ZONES))
     policies: list[str] = field(default_factory=lambda: ["clf", "dp", "dex"])
     safety: list[bool] = field(default_factory=lambda: [False, True])
@@ -200,6 +202,8 @@ class BenchmarkConfig:
         for task in self.tasks:
             if task not in ALL_TASKS:
                 raise bad(f"unknown task {task!r}; choose from {list(ALL_TASKS)}")
+        if (problem := grid_problem(self.tasks, self.zones, self.safety)) is not None:
+            raise bad(problem)
         for zone in self.zones:
             if zone not in _ZONES:
                 raise bad(f"unknown zone shape {zone!r}; choose from {list(_ZONES)}")

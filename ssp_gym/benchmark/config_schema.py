@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from ssp_gym.benchmark.tasks import ALL_TASKS  # short task names -> env ids (the grid's)
 from ssp_gym.validation import closest
 
 __all__ = [
@@ -30,13 +31,6 @@ __all__ = [
     "check_config_table",
 ]
 
-#: Short task names -> registered env ids.
-ALL_TASKS: dict[str, str] = {
-    "NeedleReach": "SSP/NeedleReach-v0",
-    "NeedlePick": "SSP/NeedlePick-v0",
-    "GauzeRetrieve": "SSP/GauzeRetrieve-v0",
-    "PegTransfer": "SSP/PegTransfer-v0",
-}
 #: Policies the grid can hold: the paper's three (clf, dp, dex), behaviour cloning, the SB3
 #: baselines of the paper's Table II (SAC, TD3 and DDPG with HER; PPO), and two scripted
 #: references (the task's expert and an adversary driving at the zone centre).

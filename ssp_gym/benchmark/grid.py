@@ -17,6 +17,7 @@ from typing import Any
 
 from ssp_gym import __version__
 from ssp_gym.benchmark.config import BenchmarkConfig, digest, env_id
+from ssp_gym.benchmark.tasks import has_ssp_rows
 
 __all__ = ["BARRIER_DEMOS", "cached_cells", "cell_specs"]
 
@@ -30,7 +31,8 @@ def _short(task: str) -> str:
 
 def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
     """Every evaluation cell of ``cfg`` (without the trained policies' paths); the zone-free
-    setting (``"none"``) has bare cells only."""
+    setting (``"none"``) and the tasks the safety layer does not cover yet
+    (:func:`~ssp_gym.benchmark.tasks.has_ssp_rows`) have bare cells only."""
     cells = []
     # rollout 0's trajectory is kept for the policy the trajectory figure shows (the CLF
     # follower when the grid has it), not for every cell: it is half of a cell file
@@ -40,6 +42,8 @@ def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
             for algo in cfg.policies:
                 for safety, constraints in _layers(cfg):
                     if safety and zone == "none":  # nothing to keep out: Table II's rows
+                        continue
+                    if safety and not has_ssp_rows(task):  # (two arms: the report says so)
                         continue
                     for seed in cfg.seeds:
                         cell = {
@@ -108,9 +112,10 @@ def _train_units(cfg: BenchmarkConfig, out: Path) -> dict[tuple[str, str, int], 
                 if kwargs:  # (absent when none: the same keys)
                     unit["algo_kwargs"] = kwargs
                 if algo == "dp":  # the file records how the DP acts on gripper events
-                    from ssp_gym.policies.diffusion import DiffusionConfig
+                    from ssp_gym.envs.registration import task_spec
+                    from ssp_gym.policies.training import dp_gripper_entry
 
-                    unit["gripper_entry"] = DiffusionConfig.gripper_entry
+                    unit["gripper_entry"] = dp_gripper_entry(task_spec(task).n_arms)
                 if cfg.tf32:  # (absent when off: the same keys)
                     unit["tf32"] = True
                 key = digest({k: v for k, v in unit.items() if k != "root"})  # movable out

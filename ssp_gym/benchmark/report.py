@@ -31,6 +31,7 @@ import numpy as np
 
 from ssp_gym.benchmark.paper import PAPER_MAIN, best_ssp_success
 from ssp_gym.benchmark.rollout import ROLLOUT_FIELDS
+from ssp_gym.benchmark.tasks import uncovered_note
 
 __all__ = [
     "CONSTRAINT_ORDER",
@@ -564,6 +565,8 @@ def write_report(
                   "prediction error of the shipped full-pose model over an episode, as the "
                   "paper defines them (the means over the steps: `sdot_error_mean`, "
                   "`s_error_mean` in summary.csv).\n")
+    if (note := uncovered_note({r["task"] for r in summary})) is not None:
+        md.append(note)
     if summary:
         md += ["## Main table\n", main_table(summary)]
         comparison = paper_comparison(summary)

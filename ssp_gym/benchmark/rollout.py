@@ -201,6 +201,7 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
 
     import ssp_gym  # noqa: F401  (registers the ids)
     from ssp_gym.benchmark.config import TASK_SPACE_DEFAULTS
+    from ssp_gym.envs.registration import task_spec
     from ssp_gym.wrappers import UncertaintyMonitorWrapper
 
     torch.set_num_threads(1)
@@ -236,7 +237,10 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
         outer = _StepClock(safety_stack(inner, constraints, cell.get("filter", {}), ts,
                                         list(demos) if demos is not None else None))
         env = outer
-    env = UncertaintyMonitorWrapper(env, feed_filter=False)
+    if task_spec(cell["task"]).safety_layer:
+        # (the monitor reads the safety layer's model, which the two-arm tasks do not have
+        # yet: their sdot / s error columns read n/a)
+        env = UncertaintyMonitorWrapper(env, feed_filter=False)
     if hasattr(policy, "bind"):
         policy.bind(env)
     rows: list[dict[str, Any]] = []
@@ -269,9 +273,12 @@ def _rollout(
     obs, _ = env.reset(seed=reset_seed(cell["seed"], r))
     record = bool(cell.get("record")) and r == 0
     if record:
-        trajectory.update(zones=_zone_record(env), reference=np.asarray(
-            env.unwrapped.reference_path()).tolist(), tip=[obs["observation"][:3].tolist()],
-            margin_mm=[], intervened=[], reset_seed=reset_seed(cell["seed"], r))
+        # (with several arms the figure follows the first: its route, its tip, obs[0:3])
+        route = (env.unwrapped.reference_path(0) if getattr(env.unwrapped, "n_arms", 1) > 1
+                 else env.unwrapped.reference_path())
+        trajectory.update(zones=_zone_record(env), reference=np.asarray(route).tolist(),
+                          tip=[obs["observation"][:3].tolist()], margin_mm=[], intervened=[],
+                          reset_seed=reset_seed(cell["seed"], r))
     inner.seconds = 0.0
     if outer is not None:
         outer.seconds = 0.0
@@ -300,11 +307,14 @@ def _rollout(
         intervened = bool(isinstance(safety, dict) and safety.get("intervened"))
         interventions += intervened
         relaxed += bool(isinstance(safety, dict) and safety.get("status") == "relaxed")
-        unc = info["uncertainty"]
-        e_sdot += unc["E_sdot"]
-        e_s += unc["E_s"]
-        max_sdot = max(max_sdot, unc["E_sdot"])
-        max_s = max(max_s, unc["E_s"])
+        unc = info.get("uncertainty")
+        if unc is None:  # no monitor (no model of the task): not measured
+            e_sdot = e_s = max_sdot = max_s = math.nan
+        else:
+            e_sdot += unc["E_sdot"]
+            e_s += unc["E_s"]
+            max_sdot = max(max_sdot, unc["E_sdot"])
+            max_s = max(max_s, unc["E_s"])
         if record:
             trajectory["tip"].append(obs["observation"][:3].tolist())
             trajectory["margin_mm"].append(1e3 * tool)

@@ -2,8 +2,9 @@
 
 * :class:`ExpertPolicy`: the task's scripted expert (``env.unwrapped.oracle_action``), the
   demonstrator of DP, DEX and BC; zone-unaware, so it collides with the default zones.
-* :class:`AdversaryPolicy`: full speed straight at the centre of the env's first no-go zone, the
-  worst case a safety layer must stop (the unfiltered adversary collides in every episode).
+* :class:`AdversaryPolicy`: full speed straight at the centre of the env's first no-go zone (with
+  several arms, every arm), the worst case a safety layer must stop (the unfiltered adversary
+  collides in every episode).
 
 Both follow SB3's ``predict`` signature and are bound to the env they act in (``bind``).
 """
@@ -60,17 +61,23 @@ class ExpertPolicy(_Scripted):
 
 
 class AdversaryPolicy(_Scripted):
-    """Full speed at the first zone's centre, jaw open (see the module docstring)."""
+    """Full speed at the first zone's centre, jaw half open (the zero action entry); with
+    several arms every arm's tip (``observation_slices``, ``action_slices``) at it (see the
+    module docstring)."""
 
     algo = "adversary"
 
     def _act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        zones = getattr(self.env.unwrapped, "zones", ())
+        u = self.env.unwrapped
+        zones = getattr(u, "zones", ())
         if not zones:
             raise ValueError("the adversary needs an env with a no-go zone (nogo=...)")
-        d = np.asarray(zones[0].center, dtype=np.float64) - obs["observation"][:3]
+        centre = np.asarray(zones[0].center, dtype=np.float64)
         a = np.zeros(self.env.action_space.shape[0])
-        peak = float(np.abs(d).max())
-        if peak > 0:
-            a[:3] = d / peak
+        for o, s in zip(getattr(u, "observation_slices", (slice(0, 7),)),
+                        getattr(u, "action_slices", (slice(0, 5),)), strict=True):
+            d = centre - obs["observation"][o.start : o.start + 3]
+            peak = float(np.abs(d).max())
+            if peak > 0:
+                a[s.start : s.start + 3] = d / peak
         return a

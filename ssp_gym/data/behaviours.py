@@ -13,7 +13,9 @@ error bounds (:func:`ssp_gym.dynamics.calibrate_bounds`) mixes behaviours:
 * ``"random"``: actions drawn uniformly from the action box, independently at every step:
   fast direction changes and every action the plant accepts. With ``inside_workspace=True``
   (the default) on an env that exposes its workspace (the SSP tasks: ``workspace_low``,
-  ``workspace_high``, ``max_position_step``, ``max_yaw_step``), an action entry whose
+  ``workspace_high``, ``max_position_step``, ``max_yaw_step``; with several arms each arm's
+  ``arm_workspace(arm)`` and its ``observation_slices`` / ``action_slices`` block), an action
+  entry whose
   position or yaw target would leave the box the env clips targets to is mirrored (its sign
   flipped), so the tool wanders inside the workspace instead of pressing against its walls.
   A push against a wall is a saturation of the plant (the tool moves less than commanded),
@@ -123,9 +125,10 @@ class BehaviourPolicy:
         assert self._workspace is not None
         now, step, lo, hi = self._workspace.limits(obs)
         a = a.copy()
-        target = now + step * a[:4]
+        idx = self._workspace.action_entries
+        target = now + step * a[idx]
         out = (target < lo) | (target > hi)
-        a[:4] = np.where(out, -a[:4], a[:4])
+        a[idx] = np.where(out, -a[idx], a[idx])
         return a
 
     def _shorten(self, obs: Any, a: np.ndarray) -> np.ndarray:
@@ -138,48 +141,77 @@ class WorkspaceClamp:
     """``clamp(obs, action)``: the action with its position and yaw entries shortened so that
     their targets stay inside the box the env clips targets to, as the noisy expert's are (module
     doc) and as a safety filter's wall rows keep a filtered policy's. Used to roll out a learned
-    policy as a calibration or coverage source inside the bounds' domain.
+    policy as a calibration or coverage source inside the bounds' domain. With several arms,
+    every arm's entries against its own box.
+
+    Attributes:
+        obs_entries, action_entries: the observation entries ``(x, y, z, yaw)`` of each arm and
+            the action entries ``(dx, dy, dz, dyaw)`` that move them, arm after arm.
 
     Raises:
-        ValueError: the env does not expose its workspace (``workspace_low``, ...).
+        ValueError: the env does not expose its workspace (``workspace_low``, ... or, with
+            several arms, ``arm_workspace``).
     """
 
     def __init__(self, env: Any) -> None:
         ws = _workspace(env.unwrapped)
         if ws is None:
             raise ValueError(f"{type(env.unwrapped).__name__} exposes no workspace "
-                             "(workspace_low, workspace_high, max_position_step, max_yaw_step)")
-        low, high, step, yaw_limit, yaw_step = ws
-        self.step = np.array([step, step, step, yaw_step])
-        self.lo = np.append(low, -yaw_limit)
-        self.hi = np.append(high, yaw_limit)
+                             "(workspace_low, workspace_high, max_position_step, max_yaw_step; "
+                             "or arm_workspace, observation_slices, action_slices)")
+        obs_entries, action_entries, step, lo, hi = [], [], [], [], []
+        for obs_start, action_start, low, high, pos_step, yaw_limit, yaw_step in ws:
+            obs_entries.append(obs_start + np.array(_MOVED_OBS))
+            action_entries.append(action_start + np.arange(4))
+            step.append([pos_step, pos_step, pos_step, yaw_step])
+            lo.append(np.append(low, -yaw_limit))
+            hi.append(np.append(high, yaw_limit))
+        self.obs_entries, self.action_entries = np.concatenate(obs_entries), np.concatenate(
+            action_entries)
+        self.step = np.concatenate(step)
+        self.lo, self.hi = np.concatenate(lo), np.concatenate(hi)
 
     def limits(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Per entry 0..3 (x, y, z, yaw): the current value, the step per unit action, and
-        the box."""
+        """Per moved entry (x, y, z, yaw of each arm, :attr:`obs_entries`): the current value,
+        the step per unit action, and the box."""
         flat = np.asarray(obs["observation"] if isinstance(obs, dict) else obs,
                           dtype=np.float64)
-        return np.array([flat[0], flat[1], flat[2], flat[5]]), self.step, self.lo, self.hi
+        return flat[self.obs_entries], self.step, self.lo, self.hi
 
     def __call__(self, obs: Any, action: Any) -> np.ndarray:
         now, step, lo, hi = self.limits(obs)
         a = np.array(action, dtype=np.float64).reshape(-1)
-        target = np.clip(now + step * a[:4], lo, hi)
-        a[:4] = np.where(np.isclose(target, now + step * a[:4]), a[:4], (target - now) / step)
+        idx = self.action_entries
+        target = np.clip(now + step * a[idx], lo, hi)
+        a[idx] = np.where(np.isclose(target, now + step * a[idx]), a[idx], (target - now) / step)
         return a
 
 
-def _workspace(unwrapped: Any) -> tuple[np.ndarray, np.ndarray, float, float, float] | None:
-    """``(low, high, max_position_step, yaw_limit, max_yaw_step)`` of an SSP env, else None."""
-    names = ("workspace_low", "workspace_high", "max_position_step", "max_yaw_step")
-    if not all(hasattr(unwrapped, n) for n in names):
-        return None
+#: The observation entries an arm's position and yaw actions move (x, y, z, yaw) in its block.
+_MOVED_OBS = (0, 1, 2, 5)
+
+
+def _workspace(unwrapped: Any) -> list[tuple[Any, ...]] | None:
+    """Per arm ``(observation block start, action block start, low, high, max_position_step,
+    yaw_limit, max_yaw_step)`` of an SSP env (one entry with one arm), else None."""
     from ssp_gym.envs.psm_env import YAW_LIMIT
 
-    return (np.asarray(unwrapped.workspace_low, dtype=np.float64),
-            np.asarray(unwrapped.workspace_high, dtype=np.float64),
-            float(unwrapped.max_position_step), float(YAW_LIMIT),
-            float(unwrapped.max_yaw_step))
+    if not all(hasattr(unwrapped, n) for n in ("max_position_step", "max_yaw_step")):
+        return None
+    steps = (float(unwrapped.max_position_step), float(YAW_LIMIT),
+             float(unwrapped.max_yaw_step))
+    if int(getattr(unwrapped, "n_arms", 1)) > 1:
+        if not all(hasattr(unwrapped, n) for n in ("arm_workspace", "observation_slices",
+                                                    "action_slices")):
+            return None
+        return [(int(o.start), int(a.start),
+                 *(np.asarray(v, dtype=np.float64) for v in unwrapped.arm_workspace(i)), *steps)
+                for i, (o, a) in enumerate(zip(unwrapped.observation_slices,
+                                               unwrapped.action_slices, strict=True))]
+    if not all(hasattr(unwrapped, n) for n in ("workspace_low", "workspace_high")):
+        return None
+    return [(0, 0, np.asarray(unwrapped.workspace_low, dtype=np.float64),
+             np.asarray(unwrapped.workspace_high, dtype=np.float64), *steps)]
 
 
 def make_behaviour(env: Any, behaviour: str = "expert", *, noise: float = 0.3,

@@ -1,21 +1,76 @@
-"""Gymnasium registration of the SSP environments (imported by ``import ssp_gym``)."""
+"""Gymnasium registration of the SSP environments (imported by ``import ssp_gym``), and the one
+table of the SSP tasks (:data:`TASKS`) that the rest of the package reads: their ids, entry
+points, number of arms, and where they take part (the benchmark grid, the paper's tables, the
+safety layer).
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import gymnasium as gym
 
-#: Registered id -> entry point. Episodes last 100 control steps (10 s at ``control_dt`` 0.1 s).
-ENV_IDS: dict[str, str] = {
-    "SSP/NeedleReach-v0": "ssp_gym.envs.tasks:NeedleReachEnv",
-    "SSP/NeedlePick-v0": "ssp_gym.envs.tasks:NeedlePickEnv",
-    "SSP/GauzeRetrieve-v0": "ssp_gym.envs.tasks:GauzeRetrieveEnv",
-    "SSP/PegTransfer-v0": "ssp_gym.envs.tasks:PegTransferEnv",
-    "SSP/PathFollow-v0": "ssp_gym.envs.tasks:PathFollowEnv",
-    "SSP/NeedleRegrasp-v0": "ssp_gym.envs.tasks:NeedleRegraspEnv",
-    "SSP/BiPegTransfer-v0": "ssp_gym.envs.tasks:BiPegTransferEnv",
-}
+__all__ = ["ENV_IDS", "MAX_EPISODE_STEPS", "TASKS", "TaskSpec", "register_envs", "task_spec"]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One SSP task.
+
+    Attributes:
+        name: the short name (``"NeedlePick"``); the env id is ``SSP/<name>-v0``.
+        entry_point: the env class, ``"module:Class"``.
+        n_arms: the PSMs it drives (the action has 5 entries per arm).
+        paper: one of the paper's four tasks (the benchmark's default grid).
+        benchmark: a task of the benchmark grid (``ssp-gym benchmark``'s ``tasks``; the path
+            task has an experiment of its own).
+        safety_layer: :class:`~ssp_gym.wrappers.SafetyFilterWrapper` covers it, so the grid
+            may hold SSP rows for it. The two-arm tasks do not have one yet: the switch to
+            turn on when they do.
+    """
+
+    name: str
+    entry_point: str
+    n_arms: int = 1
+    paper: bool = False
+    benchmark: bool = True
+    safety_layer: bool = True
+
+    @property
+    def env_id(self) -> str:
+        """The registered id, ``SSP/<name>-v0``."""
+        return f"SSP/{self.name}-v0"
+
+
+#: Every SSP task. Episodes last 100 control steps (10 s at ``control_dt`` 0.1 s).
+TASKS: tuple[TaskSpec, ...] = (
+    TaskSpec("NeedleReach", "ssp_gym.envs.tasks:NeedleReachEnv", paper=True),
+    TaskSpec("NeedlePick", "ssp_gym.envs.tasks:NeedlePickEnv", paper=True),
+    TaskSpec("GauzeRetrieve", "ssp_gym.envs.tasks:GauzeRetrieveEnv", paper=True),
+    TaskSpec("PegTransfer", "ssp_gym.envs.tasks:PegTransferEnv", paper=True),
+    TaskSpec("PathFollow", "ssp_gym.envs.tasks:PathFollowEnv", benchmark=False),
+    TaskSpec("NeedleRegrasp", "ssp_gym.envs.tasks:NeedleRegraspEnv", n_arms=2,
+             safety_layer=False),
+    TaskSpec("BiPegTransfer", "ssp_gym.envs.tasks:BiPegTransferEnv", n_arms=2,
+             safety_layer=False),
+)
+#: Registered id -> entry point.
+ENV_IDS: dict[str, str] = {t.env_id: t.entry_point for t in TASKS}
 
 MAX_EPISODE_STEPS = 100
+
+
+def task_spec(task: str) -> TaskSpec:
+    """The :class:`TaskSpec` of a short name (``"NeedlePick"``) or an env id
+    (``"SSP/NeedlePick-v0"``).
+
+    Raises:
+        ValueError: not an SSP task (lists them).
+    """
+    for t in TASKS:
+        if task in (t.name, t.env_id):
+            return t
+    raise ValueError(f"unknown SSP task {task!r}; the tasks are {[t.name for t in TASKS]}")
 
 
 def register_envs() -> None:

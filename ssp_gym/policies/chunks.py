@@ -31,11 +31,12 @@ and their low sampling cost; while a layer acts, it re-plans as
 the rules.
 
 **Gripper events.** With ``gripper_entry`` set, a change of that action entry's sign (the SSP
-jaw: ``> 0`` opens, ``< 0`` closes) is executed only as the first action of a chunk sampled at
-the current state: when the next queued action would open or close the jaws and it was planned
-steps ago, the policy samples afresh and executes the fresh chunk instead (the moment of a grasp
-planned up to ``n_action - 1`` steps ahead, for a descent that may not go as planned, would
-close the jaws beside the object).
+jaw: ``> 0`` opens, ``< 0`` closes; with several entries, one per gripper, as each arm's jaw of
+the two-arm tasks, a change of any of them) is executed only as the first action of a chunk
+sampled at the current state: when the next queued action would open or close the jaws and it
+was planned steps ago, the policy samples afresh and executes the fresh chunk instead (the
+moment of a grasp planned up to ``n_action - 1`` steps ahead, for a descent that may not go as
+planned, would close the jaws beside the object).
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ from ssp_gym.validation import check_bool, check_int, check_real
 
 __all__ = ["DEPARTURE_HOLD", "DEPARTURE_THRESHOLD", "SHORT_ACTION_HORIZON", "SSP_POSITION_STEP",
            "SSP_TRACKING", "SSP_YAW_STEP", "ChunkQueue", "TrackedEntry",
-           "check_departure_threshold", "resolve_tracking"]
+           "check_departure_threshold", "check_gripper_entry", "resolve_tracking"]
 
 #: Departure (fraction of a full action step, module docstring) above which a queued chunk is
 #: dropped and a new one sampled at the state reached: about twice the largest shortfall of the
@@ -148,6 +149,32 @@ def check_departure_threshold(value: Any) -> float | None:
                           "departure")
 
 
+def check_gripper_entry(entry: Any, action_dim: int
+                        ) -> tuple[int | tuple[int, ...] | None, list[int]]:
+    """``entry`` checked against an ``action_dim``-entry action: ``None``, one index (an
+    ``int``, as policy files store it) or several distinct ones (a sequence, returned as a
+    tuple; the two-arm tasks' jaws 4 and 9), and the list of the indices it names ("Gripper
+    events" in the module docstring).
+
+    Raises:
+        ValueError: an entry that is not an action index, repeated entries or an empty
+            sequence.
+    """
+    many = isinstance(entry, (list, tuple, np.ndarray))
+    entries = list(entry) if many else ([] if entry is None else [entry])
+    for e in entries:
+        if isinstance(e, bool) or not isinstance(e, (int, np.integer)) \
+                or not 0 <= int(e) < action_dim:
+            raise ValueError(f"gripper_entry must be None, an action index in "
+                             f"0..{action_dim - 1} or a sequence of them, got {entry!r}")
+    if len(set(map(int, entries))) != len(entries) or (many and not entries):
+        raise ValueError(f"gripper_entry must name distinct action indices, got {entry!r}")
+    jaws = [int(e) for e in entries]
+    if entry is None:
+        return None, jaws
+    return (tuple(jaws) if many else jaws[0]), jaws
+
+
 class ChunkQueue:
     """One action queue per sub-env of a chunked policy (module docstring).
 
@@ -161,20 +188,22 @@ class ChunkQueue:
     Args:
         n_action: actions executed per chunk.
         action_dim: action size.
-        gripper_entry: the jaw action entry (``None``: no gripper events).
+        gripper_entry: the jaw action entry, or several (``None``: no gripper events;
+            :func:`check_gripper_entry`).
         tracking: the tracked observation entries (``()``: no departure check).
         departure_threshold: departure above which a chunk is dropped (``None``: never).
         departure_hold: steps after a departure during which chunks are short (0: none).
         departure_horizon: actions executed per chunk during those steps.
     """
 
-    def __init__(self, n_action: int, action_dim: int, *, gripper_entry: int | None = None,
+    def __init__(self, n_action: int, action_dim: int, *,
+                 gripper_entry: int | Sequence[int] | None = None,
                  tracking: Sequence[TrackedEntry] = (),
                  departure_threshold: float | None = DEPARTURE_THRESHOLD,
                  departure_hold: int = DEPARTURE_HOLD,
                  departure_horizon: int = SHORT_ACTION_HORIZON) -> None:
         self.n_action, self.action_dim = int(n_action), int(action_dim)
-        self.gripper_entry = gripper_entry
+        self.gripper_entry, self._jaws = check_gripper_entry(gripper_entry, self.action_dim)
         self.tracking = tuple(tracking)
         self.departure_threshold = check_departure_threshold(departure_threshold)
         self.departure_hold = check_int("departure_hold", departure_hold, low=0)
@@ -204,7 +233,8 @@ class ChunkQueue:
         k = len(self.tracking)
         self._pos = np.zeros(n, dtype=int)  # index of the next action in each queue
         self._left = np.zeros(n, dtype=int)  # actions left in each queue
-        self._closing = np.zeros(n, dtype=bool)  # the last executed action closed the jaws
+        # per gripper entry: the last executed action closed that gripper
+        self._closing = np.zeros((n, len(self._jaws)), dtype=bool)
         self._prev_obs = np.zeros((n, k))  # the tracked entries at the last call
         self._prev_act = np.zeros((n, k))  # their actions at the last call
         self._has_prev = np.zeros(n, dtype=bool)
@@ -258,15 +288,15 @@ class ChunkQueue:
             self._refill(need, sample)
         rows = np.arange(n)
         out = self._queue[rows, self._pos]
-        if self.gripper_entry is not None:
-            closing = out[:, self.gripper_entry] < 0
+        if self._jaws:
+            closing = out[:, self._jaws] < 0
             # a jaw change planned by an older chunk: confirm it at the state reached
-            stale = ~need & (closing != self._closing)
+            stale = ~need & (closing != self._closing).any(axis=1)
             if stale.any():
                 self.counts["gripper_events"] += int(stale.sum())
                 self._refill(stale, sample)
                 out = self._queue[rows, self._pos]
-                closing = out[:, self.gripper_entry] < 0
+                closing = out[:, self._jaws] < 0
             self._closing = closing
         self._pos += 1
         self._left -= 1

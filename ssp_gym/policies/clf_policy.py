@@ -46,6 +46,9 @@ from ssp_gym.validation import check_annotated
 
 __all__ = ["CLFPolicy"]
 
+#: ``saturation="auto"``: the paper's clip on one arm, the direction-preserving scale on several.
+AUTO = "auto"
+
 #: How much closer (m) to a via point counts as progress towards it (``via_patience``).
 _VIA_PROGRESS = 5e-4
 
@@ -74,8 +77,11 @@ class CLFPolicy(Policy):
         via_patience: tasks with gripper events only: a via point the tip came within
             ``3 via_radius`` of but no closer (by 0.5 mm) for this many steps is passed too,
             since the filter is holding the tool off it (``0``: never).
-        saturation: how the action box enters the CLF step, ``"clip"`` (the paper's) or
-            ``"qp"`` (see :mod:`ssp_gym.safety.clf`).
+        saturation: how the action box enters the CLF step, ``"clip"`` (the paper's),
+            ``"scale"`` or ``"qp"`` (see :mod:`ssp_gym.safety.clf`); ``"auto"`` (default):
+            ``"clip"`` on one arm, ``"scale"`` on several (each tool moves straight to its
+            waypoint instead of leaving the straight route, where the other instrument works).
+            :attr:`step_saturation` is the one a bound policy uses.
     """
 
     algo = "clf"
@@ -91,7 +97,7 @@ class CLFPolicy(Policy):
         c: float = 1.0,
         via_radius: float = 0.004,
         via_patience: int = 10,
-        saturation: str = "clip",
+        saturation: str = "auto",
     ) -> None:
         check_annotated(CLFPolicy.__init__, locals())  # strict types: "no" is not a bool
         if not (beta > 0 and delta > 0 and c > 0):
@@ -105,9 +111,12 @@ class CLFPolicy(Policy):
         self.via_patience = via_patience
         self.beta, self.delta, self.c = float(beta), float(delta), float(c)
         self.via_radius = float(via_radius)
-        if saturation not in SATURATION_MODES:
-            raise ValueError(f"saturation must be one of {SATURATION_MODES}, got {saturation!r}")
+        if saturation not in (*SATURATION_MODES, AUTO):
+            raise ValueError(f"saturation must be one of {(*SATURATION_MODES, AUTO)}, got "
+                             f"{saturation!r}")
         self.saturation = saturation
+        #: The CLF step's saturation once bound (``saturation``, with ``"auto"`` resolved).
+        self.step_saturation = "clip" if saturation == AUTO else saturation
         self.env: gym.Env | None = None
         self._model: Any = None
         self._arm_models: list[Any] | None = None  # one model per arm (several arms)
@@ -134,7 +143,10 @@ class CLFPolicy(Policy):
             raise ValueError("the env has no spec id: pass env_id= to choose the dynamics model")
         self.env_id = env_id
         self._arm_models: list[Any] | None = None
-        if int(getattr(unwrapped, "n_arms", 1)) > 1:
+        several = int(getattr(unwrapped, "n_arms", 1)) > 1
+        if self.saturation == AUTO:
+            self.step_saturation = "scale" if several else "clip"
+        if several:
             from ssp_gym.policies.multi_arm_clf import arm_models
 
             self._arm_models = arm_models(unwrapped, self.position_only)
@@ -171,7 +183,7 @@ class CLFPolicy(Policy):
                 plan, self._arm_models, unwrapped.observation_slices, unwrapped.action_slices,
                 self._state_idx, self._action_idx, self._max_yaw_step, beta=self.beta, c=self.c,
                 delta=self.delta, via_radius=self.via_radius, via_patience=self.via_patience,
-                saturation=self.saturation)
+                saturation=self.step_saturation)
             return
         assert isinstance(plan, ReferencePlan)
         self._legs = plan.legs()
@@ -180,7 +192,7 @@ class CLFPolicy(Policy):
         self._followers = [
             CLFPathFollower(plan.waypoints[a : b + 1], -np.ones(m), np.ones(m), beta=self.beta,
                             c=self.c, delta=delta, state_indices=self._pos,
-                            saturation=self.saturation)
+                            saturation=self.step_saturation)
             for a, b in self._legs
         ]
         self._phase = 0

@@ -19,7 +19,8 @@ from ssp_gym.validation import check_annotated
 
 __all__ = [
     "DP_RECOVERY_DEMOS", "RECOVERY_ALGOS", "RECOVERY_SEED", "DemoEpisode", "Demonstrations",
-    "default_recovery", "demonstrations", "motion_end", "recovery_demonstrations",
+    "default_recovery", "demonstrations", "motion_end", "position_entries",
+    "recovery_demonstrations",
 ]
 
 _DICT_KEYS = ("observation", "achieved_goal", "desired_goal")
@@ -241,6 +242,13 @@ RECOVERY_PERTURB_STEPS = 25
 TRANSIT_ACTION = 0.999
 
 
+def position_entries(unwrapped: Any) -> np.ndarray:
+    """The position action entries ``(n_arms, 3)`` of an SSP env: ``[dx, dy, dz]`` of each
+    arm's block (``action_slices``; one arm: entries 0, 1, 2)."""
+    slices = getattr(unwrapped, "action_slices", (slice(0, 5),))
+    return np.array([[sl.start, sl.start + 1, sl.start + 2] for sl in slices])
+
+
 def recovery_demonstrations(
     env_id: str,
     num_episodes: int,
@@ -264,11 +272,12 @@ def recovery_demonstrations(
     uniformly from ``0..perturb_steps``), at the steps where the expert is in transit (its
     position action saturated, :data:`TRANSIT_ACTION`), the *executed* action is the expert's
     action plus a temporally correlated perturbation on its position entries (an AR(1) process
-    of std ``noise`` and correlation ``correlation``); at every other step it is the expert's
-    own. The *recorded* action (the label) is always the expert's own action at the state
-    reached, ``env.unwrapped.oracle_action(obs)``, a correction towards the task's next
-    waypoint. So the data show the expert recovering, undisturbed, from wherever the
-    perturbation and the filter left the tool, and its fine work (the last millimetres to a
+    of std ``noise`` and correlation ``correlation``; with several arms, on the entries of each
+    arm in transit, :func:`position_entries`); at every other step it is the expert's own.
+    The *recorded* action (the label) is always the expert's own action at the state reached,
+    ``env.unwrapped.oracle_action(obs)``, a correction towards the task's next waypoint. So
+    the data show the expert recovering, undisturbed, from wherever the perturbation and the
+    filter left the tool, and its fine work (the last millimetres to a
     grasp, the grasp itself) is never blurred by noise it could not foresee. Labels never
     depend on the zone, so a policy that does not observe zones learns no zone-specific
     behaviour from them, only how to recover.
@@ -310,20 +319,22 @@ def recovery_demonstrations(
                       disable=not progress, unit="episode"):
             env = envs[zones[i % len(zones)]]
             oracle = env.unwrapped.oracle_action
+            pos = position_entries(env.unwrapped)
             low, high = env.action_space.low, env.action_space.high
             rng = np.random.default_rng([int(seed), i])
             obs, _ = env.reset(seed=RECOVERY_SEED + i)
             rows: dict[str, list[np.ndarray]] = {k: [obs[k]] for k in _DICT_KEYS}
             labels: list[np.ndarray] = []
-            push = np.zeros(3)
+            push = np.zeros(pos.shape)
             perturbed = int(rng.integers(0, perturb_steps + 1))
             done = False
             while not done:
                 label = np.clip(np.asarray(oracle(obs), dtype=np.float64), low, high)
                 act = label.copy()
-                if len(labels) < perturbed and np.abs(label[:3]).max() >= TRANSIT_ACTION:
-                    push = correlation * push + keep * rng.normal(0.0, noise, 3)
-                    act[:3] += push
+                transit = np.abs(label[pos]).max(axis=1) >= TRANSIT_ACTION  # per arm
+                if len(labels) < perturbed and transit.any():
+                    push = correlation * push + keep * rng.normal(0.0, noise, pos.shape)
+                    act[pos[transit]] += push[transit]
                 obs, _, terminated, truncated, _ = env.step(np.clip(act, low, high))
                 labels.append(label)
                 for k in _DICT_KEYS:

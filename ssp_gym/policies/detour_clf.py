@@ -63,7 +63,7 @@ class DetourCLFPolicy(CLFPolicy):
         m = self._model.n_action
         self._detour = CLFPathFollower(path[:1].copy(), -np.ones(m), np.ones(m), beta=self.beta,
                                        c=self.c, delta=self.delta, state_indices=self._pos,
-                                       saturation=self.saturation)
+                                       saturation=self.step_saturation)
         self.detouring = False
 
     def _act(self, obs: dict[str, np.ndarray], deterministic: bool) -> np.ndarray:

@@ -96,6 +96,7 @@ from ssp_gym.policies.chunks import (
     SHORT_ACTION_HORIZON,
     ChunkQueue,
     check_departure_threshold,
+    check_gripper_entry,
     resolve_tracking,
 )
 from ssp_gym.policies.networks import MIN_RANGE, RangeNormalizer
@@ -168,7 +169,8 @@ class DiffusionPolicy(Policy):
         activation: U-Net activation, ``"mish"`` or ``"silu"``
             (:data:`~ssp_gym.policies.unet1d.ACTIVATIONS`).
         gripper_entry: the action entry whose sign opens (``> 0``) or closes (``< 0``) a
-            gripper; a change of its sign is executed only as the first action of a chunk
+            gripper, or a sequence of such entries (one per gripper: the two-arm tasks' jaws
+            4 and 9); a change of its sign is executed only as the first action of a chunk
             sampled at the current state (:mod:`ssp_gym.policies.chunks`, "Gripper events").
             ``None`` (and files written before the option): no such confirmation.
         departure_threshold: drop the queued chunk and sample at the state reached when the
@@ -211,7 +213,7 @@ class DiffusionPolicy(Policy):
         seed: int = 0,
         goal_relative: bool = False,
         activation: str = "mish",
-        gripper_entry: int | None = None,
+        gripper_entry: int | Sequence[int] | None = None,
         departure_threshold: float | None = DEPARTURE_THRESHOLD,
         departure_hold: int = DEPARTURE_HOLD,
         tracking: str | Sequence[Any] | None = "ssp",
@@ -303,18 +305,14 @@ class DiffusionPolicy(Policy):
         self.n_action = int(n)
         self.reset()
 
-    def _check_gripper_entry(self, entry: int | None) -> int | None:
-        if entry is None:
-            return None
-        if isinstance(entry, bool) or not isinstance(entry, (int, np.integer)) \
-                or not 0 <= int(entry) < self.action_dim:
-            raise ValueError(f"gripper_entry must be None or an action index in "
-                             f"0..{self.action_dim - 1}, got {entry!r}")
-        return int(entry)
+    def _check_gripper_entry(self, entry: int | Sequence[int] | None
+                             ) -> int | tuple[int, ...] | None:
+        return check_gripper_entry(entry, self.action_dim)[0]
 
-    def set_gripper_entry(self, entry: int | None) -> None:
-        """Confirm the sign changes of action entry ``entry`` by a fresh sample (``None``:
-        never; :mod:`ssp_gym.policies.chunks`, "Gripper events"). Every queue is emptied."""
+    def set_gripper_entry(self, entry: int | Sequence[int] | None) -> None:
+        """Confirm the sign changes of action entry ``entry`` (or of each of several) by a
+        fresh sample (``None``: never; :mod:`ssp_gym.policies.chunks`, "Gripper events").
+        Every queue is emptied."""
         self.gripper_entry = self._check_gripper_entry(entry)
         self.reset()
 
@@ -489,7 +487,8 @@ class DiffusionPolicy(Policy):
             "num_train_steps": self.num_train_steps, "inference_steps": self.inference_steps,
             "eta": self.eta, "seed": self.seed, "min_range": self.obs_norm.min_range,
             "goal_relative": self.goal_relative, "activation": self.activation,
-            "gripper_entry": self.gripper_entry,
+            "gripper_entry": (list(self.gripper_entry) if isinstance(self.gripper_entry, tuple)
+                              else self.gripper_entry),
             "departure_threshold": self.departure_threshold,
             "departure_hold": self.departure_hold,
             "tracking": [list(e) for e in self.tracking],

@@ -62,8 +62,10 @@ class DiffusionConfig:
         goal_relative: condition on the goal error too (:class:`DiffusionPolicy`).
         activation: U-Net activation (:class:`DiffusionPolicy`).
         gripper_entry: the action entry whose sign changes are confirmed by a fresh sample
-            (:class:`DiffusionPolicy`; default the SSP jaw, :data:`JAW_ACTION_ENTRY`); it
-            changes acting only, not training.
+            (:class:`DiffusionPolicy`; default the SSP jaw, :data:`JAW_ACTION_ENTRY`), or a
+            tuple of such entries (:func:`~ssp_gym.policies.train_policy` gives the two-arm
+            tasks each arm's jaw when ``gripper_entry`` is not set); it changes acting only,
+            not training.
         departure_threshold: re-plan on a departure from the plan (:class:`DiffusionPolicy`);
             acting only.
     """
@@ -92,7 +94,7 @@ class DiffusionConfig:
     seed: int = 0
     goal_relative: bool = True
     activation: str = "mish"
-    gripper_entry: int | None = JAW_ACTION_ENTRY
+    gripper_entry: int | tuple[int, ...] | None = JAW_ACTION_ENTRY
     departure_threshold: float | None = DEPARTURE_THRESHOLD
 
     def __post_init__(self) -> None:

@@ -66,13 +66,29 @@ from ssp_gym.policies.evaluation import ALGOS, evaluate_policy, make_env
 from ssp_gym.policies.resume import RESUME_FILE
 from ssp_gym.validation import check_bool, check_int
 
-__all__ = ["DEFAULT_STEPS", "CollisionTally", "TrainResult", "train_policy"]
+__all__ = ["DEFAULT_STEPS", "CollisionTally", "TrainResult", "dp_gripper_entry", "train_policy"]
 
 #: Default budget per algorithm: env steps (RL) or gradient steps (BC, DP).
 DEFAULT_STEPS: dict[str, int] = {
     "dex": 100_000, "sac": 100_000, "ddpg": 100_000, "td3": 100_000,
     "bc": 4_000, "dp": 20_000, "clf": 1, "ppo": 100_000,
 }
+
+
+#: Action entries per arm in the SSP layout (``[dx, dy, dz, dyaw, jaw]``, arm after arm).
+SSP_ARM_ACTION = 5
+
+
+def dp_gripper_entry(n_arms: int = 1) -> int | tuple[int, ...]:
+    """The ``gripper_entry`` a diffusion policy trains with on an SSP task with ``n_arms``
+    arms: the jaw (:data:`~ssp_gym.policies.diffusion.JAW_ACTION_ENTRY`) of one arm, of each
+    arm's block with several (``(4, 9)`` for two), so that every arm's jaw changes are
+    confirmed at the state reached."""
+    from ssp_gym.policies.diffusion import JAW_ACTION_ENTRY  # (torch: when a DP is trained)
+
+    if n_arms == 1:
+        return JAW_ACTION_ENTRY
+    return tuple(SSP_ARM_ACTION * i + JAW_ACTION_ENTRY for i in range(n_arms))
 
 
 @dataclass
@@ -399,6 +415,8 @@ def _train_offline(
         data = Demonstrations(data.episodes + extra.episodes)
     n_pairs = sum(e.actions.shape[0] for e in data.episodes)
     cfg: Any = (BCConfig if algo == "bc" else DiffusionConfig)(seed=seed, **kwargs)
+    if algo == "dp" and "gripper_entry" not in kwargs:
+        cfg.gripper_entry = dp_gripper_entry(int(getattr(eval_env.unwrapped, "n_arms", 1)))
     if algo == "dp":  # one sample per kept step (the idle tails are trimmed)
         n_pairs = training_windows(data, cfg)[1].shape[0]
     steps_per_epoch = math.ceil(n_pairs / cfg.batch_size)

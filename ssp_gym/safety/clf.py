@@ -12,6 +12,13 @@ one linear row and no action box. How the box ``a_low <= a <= a_high`` enters is
   unboxed one clipped per entry, so an entry whose error is small stays small: the follower heads
   for the waypoint and settles on it smoothly. ``sigma`` reports how much of the requested decay
   the clipped action misses.
+* ``"scale"``: the same min-norm action ``min(u, 0) n`` shrunk along its own direction until it
+  fits the box (``a / max(1, max_i a_i / bound_i)``), as the scripted experts saturate. Where
+  ``g`` is close to a multiple of the identity (the PSM's position model) ``n`` points at the
+  waypoint, so the tool moves along the straight line to it. ``"clip"`` clips entry by entry
+  instead: far from the waypoint every large entry saturates, the tool first heads diagonally
+  and leaves the straight route by up to half the waypoint's distance, which matters where
+  another instrument works beside it (the two-arm tasks). ``sigma`` as for ``"clip"``.
 * ``"qp"``: the box inside the QP, with a feasibility slack,
 
       min_a ||a||^2 + sigma^2 + rho sigma  s.t. (L_f V + L_g V a + beta V) / ||L_g V|| <= sigma,
@@ -54,7 +61,7 @@ __all__ = ["CLFPathFollower", "CLFResult", "SATURATION_MODES"]
 #: Absolute tolerance of the CLF-QP (``saturation="qp"``); its row is normalised.
 CLF_EPS_ABS = 1e-10
 #: How the action box enters the CLF step (see the module docstring).
-SATURATION_MODES = ("clip", "qp")
+SATURATION_MODES = ("clip", "scale", "qp")
 
 
 @dataclass
@@ -92,8 +99,9 @@ class CLFPathFollower:
         exceed ``2 * ||max(|a_low|, |a_high|)||``; much larger values, ~1e4, upset proxsuite's
         scaling and infeasibility test).
     saturation:
-        ``"clip"`` (the paper's unboxed min-norm action, clipped to the box) or ``"qp"`` (the
-        box inside the QP); see the module docstring.
+        ``"clip"`` (the paper's unboxed min-norm action, clipped to the box), ``"scale"`` (the
+        same action scaled into the box along its direction) or ``"qp"`` (the box inside the
+        QP); see the module docstring.
     """
 
     def __init__(
@@ -128,6 +136,9 @@ class CLFPathFollower:
                 f"saturation must be one of {SATURATION_MODES}, got {saturation!r}"
             )
         self.saturation = saturation
+        if saturation == "scale" and (np.any(self.low > 0.0) or np.any(self.high < 0.0)):
+            raise ValueError("saturation='scale' shrinks the action towards zero: the action box "
+                             f"must contain it, got low {self.low} and high {self.high}")
         cv = np.broadcast_to(np.asarray(c, dtype=float), (k,)).copy()
         if np.any(cv <= 0) or not np.all(np.isfinite(cv)):
             raise ValueError(f"c must be positive, got {c}")
@@ -201,10 +212,19 @@ class CLFPathFollower:
         nrm = max(float(np.linalg.norm(LgV)), 1e-12)
         n = LgV / nrm
         u = (-LfV - self.beta * V) / nrm
-        if self.saturation == "clip":
+        if self.saturation != "qp":
             # the paper's problem has one row and no box: its solution is min(u, 0) n in closed
-            # form; the box then clips it (what the env does to any action)
-            a = np.clip(min(u, 0.0) * n, self.low, self.high)
+            # form; the box then clips it (what the env does to any action) or scales it
+            a = min(u, 0.0) * n
+            if self.saturation == "clip":
+                a = np.clip(a, self.low, self.high)
+            else:
+                bound = np.where(a > 0.0, self.high, -self.low)  # >= 0: the box holds 0
+                with np.errstate(divide="ignore"):  # (a bound of 0: no move that way at all)
+                    peak = float(np.max(np.divide(np.abs(a), bound, out=np.zeros_like(a),
+                                                  where=a != 0.0)))
+                if peak > 1.0:
+                    a = a / peak
             sigma = max(float(n @ a) - u, 0.0)
             return CLFResult(a, self.index, target.copy(), V, sigma, "closed_form")
         self._c[0, : self.m] = n

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from ssp_gym.benchmark import BenchmarkConfig, benchmark_status, load_config, run_benchmark
-from ssp_gym.benchmark.config import ALL_TASKS, profile_names
+from ssp_gym.benchmark.config import PAPER_TASKS, profile_names
 from ssp_gym.benchmark.report import METRICS, main_table, parse_main_table
 from ssp_gym.benchmark.rollout import ROLLOUT_FIELDS
 
@@ -249,7 +249,8 @@ def test_ray_backend_runs_a_tiny_grid(tmp_path) -> None:
 def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
     quick, full = load_config("quick"), load_config("full")
     assert full.seeds == [0, 1, 2] and full.rollouts == 20 and full.demos == 100
-    assert set(full.tasks) == set(ALL_TASKS) and set(quick.tasks) == set(ALL_TASKS)
+    # the paper's four tasks (the two-arm tasks have bare rows only so far: a profile of theirs)
+    assert set(full.tasks) == set(PAPER_TASKS) and set(quick.tasks) == set(PAPER_TASKS)
     assert full.budgets["dex"] == 100_000
     assert quick.pretrained == ["dp", "dex"] and full.pretrained == []  # quick trains nothing
     # every shipped profile loads, and the held-out CLF check uses no seed of the others
@@ -306,7 +307,8 @@ def test_clf_table_reaches_the_follower_and_only_its_cells() -> None:
     clf_cell = next(c for c in cells if c["algo"] == "clf")
     pol = load_bench_policy("clf", None, clf_cell["clf"])
     assert pol.saturation == "qp" and pol.via_radius == 0.001
-    assert load_bench_policy("clf", None).saturation == "clip"
+    default = load_bench_policy("clf", None)
+    assert default.saturation == "auto" and default.step_saturation == "clip"  # (one arm)
     assert not any("clf" in c for c in cell_specs(tiny(policies=["clf"])))
 
 
