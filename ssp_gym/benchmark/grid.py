@@ -112,10 +112,10 @@ def _train_units(cfg: BenchmarkConfig, out: Path) -> dict[tuple[str, str, int], 
                 if kwargs:  # (absent when none: the same keys)
                     unit["algo_kwargs"] = kwargs
                 if algo == "dp":  # the file records how the DP acts on gripper events
-                    from ssp_gym.envs.registration import task_spec
+                    from ssp_gym.envs.registration import task_entry
                     from ssp_gym.policies.training import dp_gripper_entry
 
-                    unit["gripper_entry"] = dp_gripper_entry(task_spec(task).n_arms)
+                    unit["gripper_entry"] = dp_gripper_entry(task_entry(task).n_arms)
                 if cfg.tf32:  # (absent when off: the same keys)
                     unit["tf32"] = True
                 key = digest({k: v for k, v in unit.items() if k != "root"})  # movable out

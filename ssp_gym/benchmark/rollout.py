@@ -201,7 +201,7 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
 
     import ssp_gym  # noqa: F401  (registers the ids)
     from ssp_gym.benchmark.config import TASK_SPACE_DEFAULTS
-    from ssp_gym.envs.registration import task_spec
+    from ssp_gym.envs.registration import task_entry
     from ssp_gym.wrappers import UncertaintyMonitorWrapper
 
     torch.set_num_threads(1)
@@ -237,7 +237,7 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
         outer = _StepClock(safety_stack(inner, constraints, cell.get("filter", {}), ts,
                                         list(demos) if demos is not None else None))
         env = outer
-    if task_spec(cell["task"]).safety_layer:
+    if task_entry(cell["task"]).safety_layer:
         # (the monitor reads the safety layer's model, which the two-arm tasks do not have
         # yet: their sdot / s error columns read n/a)
         env = UncertaintyMonitorWrapper(env, feed_filter=False)

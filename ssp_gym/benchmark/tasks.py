@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 
-from ssp_gym.envs.registration import TASKS, task_spec
+from ssp_gym.envs.registration import TASKS, task_entry
 
 __all__ = ["ALL_TASKS", "PAPER_TASKS", "grid_problem", "has_ssp_rows", "uncovered_note"]
 
@@ -27,16 +27,16 @@ def grid_problem(tasks: Sequence[str], zones: Sequence[str], safety: Sequence[bo
                  ) -> str | None:
     """What a grid of these (known) ``tasks``, ``zones`` and ``safety`` values asks that the
     package cannot do yet, or ``None``. The SSP rows of a task the safety layer does not cover
-    (:attr:`~ssp_gym.envs.registration.TaskSpec.safety_layer`: the two-arm tasks) are left out
+    (:attr:`~ssp_gym.envs.registration.TaskEntry.safety_layer`: the two-arm tasks) are left out
     of the grid (:func:`has_ssp_rows`; the report says so), so such a task needs bare rows
     (``false`` in ``safety``); random zones on a task with several arms are refused (they are
     drawn along one tool's route)."""
-    uncovered = [t for t in tasks if not task_spec(t).safety_layer]
+    uncovered = [t for t in tasks if not task_entry(t).safety_layer]
     if uncovered and False not in safety:
         return (f"safety = [true] on {uncovered}: the safety layer does not cover two arms yet, "
                 "so these tasks would have no rows at all; add false to safety (their SSP rows "
                 "are left out until it does) or drop them")
-    two_arm = [t for t in tasks if task_spec(t).n_arms > 1]
+    two_arm = [t for t in tasks if task_entry(t).n_arms > 1]
     if two_arm and "random" in zones:
         return (f"zones = 'random' on the two-arm tasks {two_arm}: random zones are drawn along "
                 "one tool's route; use 'cylinder', 'sphere' or 'none'")
@@ -45,14 +45,14 @@ def grid_problem(tasks: Sequence[str], zones: Sequence[str], safety: Sequence[bo
 
 def has_ssp_rows(task: str) -> bool:
     """Whether the grid holds SSP rows for ``task`` (a name or an env id): the safety layer
-    covers it (the one switch, :attr:`~ssp_gym.envs.registration.TaskSpec.safety_layer`)."""
-    return task_spec(task).safety_layer
+    covers it (the one switch, :attr:`~ssp_gym.envs.registration.TaskEntry.safety_layer`)."""
+    return task_entry(task).safety_layer
 
 
 def uncovered_note(env_ids: Iterable[str]) -> str | None:
     """The report's note on the tasks among ``env_ids`` that the safety layer does not cover
     (bare rows only, no model for the error columns), or ``None`` when there are none."""
-    names = sorted({task_spec(e).name for e in env_ids if not task_spec(e).safety_layer})
+    names = sorted({task_entry(e).name for e in env_ids if not task_entry(e).safety_layer})
     if not names:
         return None
     return (f"{', '.join(names)}: bare rows only. The safety layer does not cover two arms yet: "

@@ -10,11 +10,11 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 
-__all__ = ["ENV_IDS", "MAX_EPISODE_STEPS", "TASKS", "TaskSpec", "register_envs", "task_spec"]
+__all__ = ["ENV_IDS", "MAX_EPISODE_STEPS", "TASKS", "TaskEntry", "register_envs", "task_entry"]
 
 
 @dataclass(frozen=True)
-class TaskSpec:
+class TaskEntry:
     """One SSP task.
 
     Attributes:
@@ -43,15 +43,15 @@ class TaskSpec:
 
 
 #: Every SSP task. Episodes last 100 control steps (10 s at ``control_dt`` 0.1 s).
-TASKS: tuple[TaskSpec, ...] = (
-    TaskSpec("NeedleReach", "ssp_gym.envs.tasks:NeedleReachEnv", paper=True),
-    TaskSpec("NeedlePick", "ssp_gym.envs.tasks:NeedlePickEnv", paper=True),
-    TaskSpec("GauzeRetrieve", "ssp_gym.envs.tasks:GauzeRetrieveEnv", paper=True),
-    TaskSpec("PegTransfer", "ssp_gym.envs.tasks:PegTransferEnv", paper=True),
-    TaskSpec("PathFollow", "ssp_gym.envs.tasks:PathFollowEnv", benchmark=False),
-    TaskSpec("NeedleRegrasp", "ssp_gym.envs.tasks:NeedleRegraspEnv", n_arms=2,
+TASKS: tuple[TaskEntry, ...] = (
+    TaskEntry("NeedleReach", "ssp_gym.envs.tasks:NeedleReachEnv", paper=True),
+    TaskEntry("NeedlePick", "ssp_gym.envs.tasks:NeedlePickEnv", paper=True),
+    TaskEntry("GauzeRetrieve", "ssp_gym.envs.tasks:GauzeRetrieveEnv", paper=True),
+    TaskEntry("PegTransfer", "ssp_gym.envs.tasks:PegTransferEnv", paper=True),
+    TaskEntry("PathFollow", "ssp_gym.envs.tasks:PathFollowEnv", benchmark=False),
+    TaskEntry("NeedleRegrasp", "ssp_gym.envs.tasks:NeedleRegraspEnv", n_arms=2,
              safety_layer=False),
-    TaskSpec("BiPegTransfer", "ssp_gym.envs.tasks:BiPegTransferEnv", n_arms=2,
+    TaskEntry("BiPegTransfer", "ssp_gym.envs.tasks:BiPegTransferEnv", n_arms=2,
              safety_layer=False),
 )
 #: Registered id -> entry point.
@@ -60,8 +60,8 @@ ENV_IDS: dict[str, str] = {t.env_id: t.entry_point for t in TASKS}
 MAX_EPISODE_STEPS = 100
 
 
-def task_spec(task: str) -> TaskSpec:
-    """The :class:`TaskSpec` of a short name (``"NeedlePick"``) or an env id
+def task_entry(task: str) -> TaskEntry:
+    """The :class:`TaskEntry` of a short name (``"NeedlePick"``) or an env id
     (``"SSP/NeedlePick-v0"``).
 
     Raises:

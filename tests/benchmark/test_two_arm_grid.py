@@ -11,7 +11,7 @@ import pytest
 
 from ssp_gym.benchmark import BenchmarkConfig, cell_specs, load_config, run_benchmark
 from ssp_gym.benchmark.config import ALL_TASKS, PAPER_TASKS
-from ssp_gym.envs.registration import TASKS, task_spec
+from ssp_gym.envs.registration import TASKS, task_entry
 
 METHODS = ["clf", "dp", "dex", "bc", "expert", "adversary"]
 
@@ -48,9 +48,9 @@ def test_the_task_table_is_the_one_source() -> None:
     assert ALL_TASKS == {t.name: t.env_id for t in TASKS if t.benchmark}
     assert set(ALL_TASKS) == set(PAPER_TASKS) | {"NeedleRegrasp", "BiPegTransfer"}
     assert BenchmarkConfig().tasks == list(PAPER_TASKS)
-    assert task_spec("SSP/BiPegTransfer-v0").n_arms == 2 and task_spec("NeedlePick").n_arms == 1
+    assert task_entry("SSP/BiPegTransfer-v0").n_arms == 2 and task_entry("NeedlePick").n_arms == 1
     with pytest.raises(ValueError, match="unknown SSP task"):
-        task_spec("Suturing")
+        task_entry("Suturing")
 
 
 def test_two_arm_ssp_rows_are_left_out_and_random_zones_refused() -> None:
@@ -72,9 +72,9 @@ def test_two_arm_ssp_rows_are_left_out_and_random_zones_refused() -> None:
 def test_turning_the_switch_on_gives_the_ssp_rows(monkeypatch: pytest.MonkeyPatch) -> None:
     import ssp_gym.benchmark.tasks as tasks
 
-    covered = dataclasses.replace(task_spec("NeedleRegrasp"), safety_layer=True)
-    monkeypatch.setattr(tasks, "task_spec",
+    covered = dataclasses.replace(task_entry("NeedleRegrasp"), safety_layer=True)
+    monkeypatch.setattr(tasks, "task_entry",
                         lambda t: covered if t in ("NeedleRegrasp", covered.env_id)
-                        else task_spec(t))
+                        else task_entry(t))
     cells = cell_specs(_tiny(safety=[False, True]))
     assert sum(c["safety"] for c in cells) == sum(not c["safety"] for c in cells) == len(METHODS)
