@@ -3,16 +3,16 @@
 The PSM is described with the modified (Craig) Denavit-Hartenberg convention used by the dVRK:
 the transform from frame ``i-1`` to frame ``i`` is ``Rx(alpha) Tx(a) Rz(theta) Tz(d)`` with
 
-=====  =======  =======  ========  ===========  ======================
-joint  a (m)    alpha    d (m)     theta        type, limits
-=====  =======  =======  ========  ===========  ======================
-1      0        pi/2     0         q1 + pi/2    R, +-91 deg (outer yaw)
-2      0        -pi/2    0         q2 - pi/2    R, +-53 deg (outer pitch)
-3      0        pi/2     q3-0.4318 0            P, 0 .. 0.24 m (insertion)
-4      0        0        0.4162    q4           R, +-260 deg (shaft roll)
-5      0        -pi/2    0         q5 - pi/2    R, +-80 deg (wrist pitch)
-6      0.0091   -pi/2    0         q6 - pi/2    R, +-80 deg (wrist yaw)
-=====  =======  =======  ========  ===========  ======================
+=====  ======  =====  =========  =========  ==========================
+joint  a (m)   alpha  d (m)      theta      type, limits
+=====  ======  =====  =========  =========  ==========================
+1      0       pi/2   0          q1 + pi/2  R, +-91 deg (outer yaw)
+2      0       -pi/2  0          q2 - pi/2  R, +-53 deg (outer pitch)
+3      0       pi/2   q3-0.4318  0          P, 0 .. 0.24 m (insertion)
+4      0       0      0.4162     q4         R, +-260 deg (shaft roll)
+5      0       -pi/2  0          q5 - pi/2  R, +-80 deg (wrist pitch)
+6      0.0091  -pi/2  0          q6 - pi/2  R, +-80 deg (wrist yaw)
+=====  ======  =====  =========  =========  ==========================
 
 The tool tip is ``0.0102`` m past the wrist-yaw axis, along the jaws (the dVRK tool-tip transform:
 a fixed rotation and a translation of ``0.0102`` m). Frames 1 and 2 share their origin: the

@@ -1,6 +1,6 @@
 """Robust CBF rows ``G a <= h`` for control-affine dynamics ``sdot = f(s) + g(s) a + eps``.
 
-The paper's robust condition for a barrier ``b`` is
+The paper's robust condition for a barrier ``b`` is::
 
     min_{y in Y(s)} [ L_f b(y) + L_g b(y) a - |db/dy| E_sdot + gamma b(y) ] >= 0,
     Y(s) = [s - e_s, s + e_s]  (the true state lies within e_s of the observed/predicted one).
@@ -14,7 +14,7 @@ How this module turns it into linear rows (all derivatives at the observed state
    spread over dimensions).
 2. **Minimum over the box.** Write the robust expression as ``c(y, a) = c0(y) + c1(y) . a``.
    Its first-order Taylor expansion around ``s`` is bounded below over the box of half-width
-   ``r`` by ``c(s, a) - sigma(s)^T r`` with the sensitivity
+   ``r`` by ``c(s, a) - sigma(s)^T r`` with the sensitivity::
 
        sigma = |J0| + |H_b| e_sdot + |J1| a_bar,
        J0 = H_b f + (df/ds)^T grad b + gamma grad b,   J1[:, k] = H_b g_k + (dg_k/ds)^T grad b,

@@ -111,6 +111,8 @@ class SafetyFilter:
         proxsuite only when two or more rows are active or the problem is infeasible; faster
         (see ``benchmarks/bench_filter.py``) and exact.
 
+    Notes
+    -----
     The state, action and barrier slices are all configurable, so the same filter runs on the
     6-D PSM pose with a 4-D motion action or on a point mass.
 
