@@ -26,7 +26,7 @@ _EXPORTS: dict[str, str] = {
     "SAFETY_INFO_KEYS": "ssp_gym.wrappers.stats",
     "Plant": "ssp_gym.wrappers.plant",
     "resolve_plant": "ssp_gym.wrappers.plant",
-    "spatial_barriers": "ssp_gym.wrappers.zones",
+    "spatial_barriers": "ssp_gym.wrappers.spatial_rows",
     "FilterCore": "ssp_gym.wrappers.core",
     "FilterOptions": "ssp_gym.wrappers.options",
     "TaskSpec": "ssp_gym.wrappers.task_spec",
