@@ -1,5 +1,5 @@
 """How coarse a physics step the PSM scene takes: where the limits of
-``ssp_gym.envs.psm_env.MAX_PHYSICS_DT`` and ``MAX_PHYSICS_SUBSTEPS`` come from.
+``ssp_gym.envs.settings.MAX_PHYSICS_DT`` and ``MAX_PHYSICS_SUBSTEPS`` come from.
 
 For each physics step ``dt`` (``control_dt = 10 * dt``, 10 substeps) the script resets
 NeedlePick, GauzeRetrieve and PegTransfer on a few seeds, holds the tool still (zero action) for
@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 import ssp_gym  # noqa: F401
-from ssp_gym.envs import psm_env
+from ssp_gym.envs import settings
 
 TASKS = ("SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0", "SSP/PegTransfer-v0")
 STEPS = (0.005, 0.01, 0.015, 0.02, 0.0225, 0.0235, 0.024, 0.025, 0.03)
@@ -34,7 +34,7 @@ def lowest_object_height(task: str, dt: float, seeds: int, steps: int) -> float:
     """The object's lowest centre height (m) over ``seeds`` still episodes at physics step
     ``dt``; the object rests on the tray (or on the peg board) at the start."""
     env = gym.make(task, control_dt=10 * dt, physics_substeps=10) if dt <= \
-        psm_env.MAX_PHYSICS_DT else _unchecked(task, dt)
+        settings.MAX_PHYSICS_DT else _unchecked(task, dt)
     low = np.inf
     for seed in range(seeds):
         obs, _ = env.reset(seed=seed)
@@ -48,7 +48,7 @@ def lowest_object_height(task: str, dt: float, seeds: int, steps: int) -> float:
 def expert_successes(task: str, dt: float, seeds: int) -> int:
     """Successful scripted-expert episodes out of ``seeds`` at physics step ``dt``."""
     env = gym.make(task, control_dt=10 * dt, physics_substeps=10) if dt <= \
-        psm_env.MAX_PHYSICS_DT else _unchecked(task, dt)
+        settings.MAX_PHYSICS_DT else _unchecked(task, dt)
     wins = 0
     for seed in range(seeds):
         obs, _ = env.reset(seed=seed)
@@ -62,12 +62,12 @@ def expert_successes(task: str, dt: float, seeds: int) -> int:
 
 def _unchecked(task: str, dt: float) -> gym.Env:
     """The env with a physics step beyond the limit (the check lifted for this measurement)."""
-    saved = psm_env.MAX_PHYSICS_DT
-    psm_env.MAX_PHYSICS_DT = dt
+    saved = settings.MAX_PHYSICS_DT
+    settings.MAX_PHYSICS_DT = dt
     try:
         return gym.make(task, control_dt=10 * dt, physics_substeps=10)
     finally:
-        psm_env.MAX_PHYSICS_DT = saved
+        settings.MAX_PHYSICS_DT = saved
 
 
 def step_seconds(substeps: int, repeats: int = 20) -> float:
@@ -100,7 +100,7 @@ def main() -> None:
             cells.append((f"{1e3 * z:+.2f} mm" if abs(z) < 1.0 else f"{z:+.3g} m (fell)")
                          + f", expert {wins}/{args.seeds}")
         print(f"| {dt:g} | " + " | ".join(cells) + " |")
-    n = psm_env.MAX_PHYSICS_SUBSTEPS
+    n = settings.MAX_PHYSICS_SUBSTEPS
     print(f"\none control step at {n} substeps (NeedlePick, cylinder): "
           f"{1e3 * step_seconds(n):.1f} ms median")
 

@@ -2,14 +2,8 @@
 
 Task environments (:mod:`ssp_gym.envs.tasks`) subclass :class:`PSMEnv` and only say what differs:
 how an episode is sampled, which objects the scene holds, the task features of the observation,
-the achieved goal, success and the scripted expert.
-
-Goal-dict API. :class:`PSMEnv` is a :class:`gymnasium_robotics.core.GoalEnv` (observation dict
-with ``observation``, ``achieved_goal`` and ``desired_goal``; vectorised ``compute_reward``,
-``compute_terminated`` and ``compute_truncated`` over ``(achieved_goal, desired_goal, info)``
-that agree with :meth:`PSMEnv.step`), so SB3's ``HerReplayBuffer`` and any code that checks for
-a ``GoalEnv`` work unchanged. Importing gymnasium-robotics registers its own (MuJoCo) envs and
-imports MuJoCo's Python bindings, but no MuJoCo simulation is ever built here.
+the achieved goal, success and the scripted expert (their hooks, and the goal-dict API of
+``gymnasium_robotics.core.GoalEnv`` computed from them, are in :mod:`ssp_gym.envs.task_api`).
 
 Control. The action ``[dx, dy, dz, dyaw, jaw]`` in ``[-1, 1]`` (values outside are clipped) sets a
 target tool pose relative to the *measured* one: position ``+ max_position_step * [dx, dy, dz]``
@@ -37,11 +31,9 @@ just taken:
 * ``tool_margin`` -- the same over all checked tool points;
 * ``is_success`` -- the task's success test on the state after the step.
 
-Zones may move (a ``"velocity"`` or a periodic ``"motion"`` in their spec, see
-:mod:`ssp_gym.envs.motion`): the env places them at every physics substep where they are at that
-substep's episode time (:attr:`PSMEnv.episode_time`, reset to 0 by ``reset``), checks the tool
-against them there and, when rendering, draws them there. The clearance rules of a reset hold at
-the episode's start only; a moving zone may later reach the tool.
+Zones may move; the env's side of the zones (the ``nogo=`` spec, each episode's placement,
+``set_nogo``, what a safety layer reads, moving zones on the episode's clock) is
+:class:`~ssp_gym.envs.zone_management.ZoneManagement`, a mixin of :class:`PSMEnv`.
 
 The episode is never terminated by success (gymnasium-robotics convention; the time limit of 100
 steps truncates it). With ``terminate_on_collision=True`` a collision terminates it.
@@ -54,8 +46,6 @@ motion sits at ``RCM``; the task workspace is the box ``WORKSPACE_LOW .. WORKSPA
 
 from __future__ import annotations
 
-import contextlib
-import io
 import math
 import warnings
 from typing import Any, ClassVar
@@ -64,62 +54,50 @@ import numpy as np
 import pybullet as p
 from gymnasium import spaces
 
-# gymnasium-robotics prints a version notice about its Adroit envs to stderr when imported;
-# it concerns none of the SSP envs, so it is kept off the user's terminal.
-with contextlib.redirect_stderr(io.StringIO()):
-    from gymnasium_robotics.core import GoalEnv
-
 from ssp_gym.envs import kinematics as kin
 from ssp_gym.envs import scene
 from ssp_gym.envs.arm import YAW_LIMIT, PSMArm
 from ssp_gym.envs.behaviour import frame_arrays, pose_anchor
 from ssp_gym.envs.clips import WORKSPACE_HIGH, WORKSPACE_LOW, CommandClips
-from ssp_gym.envs.episode_zones import EpisodeZones, episode_time, substep_times
+from ssp_gym.envs.episode_zones import substep_times
 from ssp_gym.envs.plan import ReferencePlan
 from ssp_gym.envs.render import CAMERA_TARGET, Camera, display_available
-from ssp_gym.envs.tool import (
-    tool_column,
-    tool_point_geometry,
-    tool_points_from_frames,
-    zone_margins,
+from ssp_gym.envs.settings import (
+    MAX_PHYSICS_DT,
+    MAX_PHYSICS_SUBSTEPS,
+    MAX_POSITION_STEP,
+    MAX_RENDER_SIZE,
+    MAX_YAW_STEP,
+    check_settings,
 )
-from ssp_gym.envs.zones import (
-    NogoSpec,
-    Zone,
-    draw_zones,
-    move_drawn_zones,
-    parse_nogo,
-    validate_zones,
-)
-from ssp_gym.validation import check_bool, check_choice, check_int, check_real
+from ssp_gym.envs.task_api import TaskAPI
+from ssp_gym.envs.tool import tool_point_geometry, tool_points_from_frames, zone_margins
+from ssp_gym.envs.zone_management import MAX_SAMPLE_TRIES, ZONE_CLEARANCE, ZoneManagement
+from ssp_gym.envs.zones import NogoSpec, draw_zones, move_drawn_zones
+
+# The clips', the settings' and the zones' constants are re-exported: code written before they
+# moved to ssp_gym.envs.clips, .arm, .settings and .zone_management imports them from here.
+__all__ = [
+    "MAX_PHYSICS_DT",
+    "MAX_PHYSICS_SUBSTEPS",
+    "MAX_POSITION_STEP",
+    "MAX_RENDER_SIZE",
+    "MAX_SAMPLE_TRIES",
+    "MAX_YAW_STEP",
+    "OBS_BOUND",
+    "PSMEnv",
+    "RCM",
+    "WORKSPACE_HIGH",
+    "WORKSPACE_LOW",
+    "YAW_LIMIT",
+    "ZONE_CLEARANCE",
+]
 
 #: World position of the remote centre of motion, metres.
 RCM = np.array([0.0, 0.0, 0.2])
-#: Minimum clearance (metres) the zones must keep from the start, object and goals.
-ZONE_CLEARANCE = 0.002
-#: How many episode samples are tried before a zone that blocks every sample is reported.
-MAX_SAMPLE_TRIES = 100
 
 #: Bound of every observation entry (metres, radians, fractions are all far inside).
 OBS_BOUND = 10.0
-#: Largest accepted ``render_width`` / ``render_height``, pixels: PyBullet's TinyRenderer
-#: allocates the frame buffers without checks and aborts the process on absurd sizes.
-MAX_RENDER_SIZE = 4096
-#: Largest physics step ``control_dt / physics_substeps``, seconds. PyBullet's contact solver
-#: lets the objects resting on the tray (the needle, 1.6 mm thick; the gauze, 1 mm) sink into it
-#: the deeper the coarser the step, and past a few milliseconds more than this step they fall
-#: through it (and every task with an object fails); this limit keeps a margin of about a sixth
-#: below that step (``python benchmarks/physics_step.py``, table in
-#: ``benchmarks/PHYSICS_STEP.md``).
-MAX_PHYSICS_DT = 0.02
-#: Most physics substeps per control step: one ``step`` runs them all (a stepSimulation and a
-#: zone check each), so this bounds the work of a step (see ``benchmarks/PHYSICS_STEP.md``).
-MAX_PHYSICS_SUBSTEPS = 1000
-#: Largest ``max_position_step``, metres: the position target is clipped to the workspace box,
-#: whose widest side is 0.1 m, so a larger step cannot move the target further.
-MAX_POSITION_STEP = float(np.max(WORKSPACE_HIGH - WORKSPACE_LOW))
-#: Largest ``max_yaw_step``, rad: yaw targets are clipped to ``+-YAW_LIMIT``.
-MAX_YAW_STEP = 2 * YAW_LIMIT
 
 
 def _arm_alias(name: str) -> property:
@@ -130,19 +108,7 @@ def _arm_alias(name: str) -> property:
                     doc=f"The arm's ``{name}`` (:class:`~ssp_gym.envs.arm.PSMArm`).")
 
 
-def _info_flags(info: Any, key: str, batch: tuple[int, ...]) -> np.ndarray:
-    """``info[key]`` as a bool array of shape ``batch``: ``info`` is one info dict (a scalar or
-    an array under ``key``) or a sequence / array of info dicts, one per batch entry."""
-    if isinstance(info, dict):
-        return np.broadcast_to(np.asarray(info.get(key, False), dtype=bool), batch).copy()
-    flags = np.array([bool(i.get(key, False)) for i in np.ravel(np.asarray(info, dtype=object))],
-                     dtype=bool)
-    if flags.size != int(np.prod(batch)):
-        raise ValueError(f"info holds {flags.size} info dicts for a batch of shape {batch}")
-    return flags.reshape(batch)
-
-
-class PSMEnv(CommandClips, GoalEnv):
+class PSMEnv(ZoneManagement, CommandClips, TaskAPI):
     """Base class of the SSP tasks: one dVRK PSM above a tray in its own PyBullet client.
 
     Args:
@@ -179,12 +145,6 @@ class PSMEnv(CommandClips, GoalEnv):
     _held_body = _arm_alias("held_body")
     kinematics = _arm_alias("kinematics")
 
-    #: Number of task features appended to the robot part of the observation.
-    task_obs_dim: ClassVar[int] = 0
-    #: Whether the jaw action grasps objects.
-    has_grasp: ClassVar[bool] = False
-    #: Success distance threshold, metres.
-    distance_threshold: ClassVar[float] = 0.005
     #: Names of the phases :meth:`behaviour_frame` reports (a phase is an index into these).
     behaviour_phases: ClassVar[tuple[str, ...]] = ("reach",)
 
@@ -202,32 +162,11 @@ class PSMEnv(CommandClips, GoalEnv):
         render_height: int = 240,
     ) -> None:
         # Every argument is checked before a simulator exists.
-        if render_mode is not None:
-            check_choice("render_mode", render_mode, self.metadata["render_modes"])
-        terminate_on_collision = check_bool("terminate_on_collision", terminate_on_collision)
-        physics_substeps = check_int(
-            "physics_substeps", physics_substeps, low=1, high=MAX_PHYSICS_SUBSTEPS,
-            why="every substep is simulated and checked against the zones within one step()")
-        control_dt = check_real(
-            "control_dt", control_dt, low=0.0, low_open=True,
-            high=MAX_PHYSICS_DT * physics_substeps,
-            why=f"the physics step control_dt / physics_substeps must stay <= {MAX_PHYSICS_DT} s "
-            "(a coarser step lets the needle and the gauze sink into and fall through the "
-            "tray); raise physics_substeps for a longer control period")
-        max_position_step = check_real(
-            "max_position_step", max_position_step, low=0.0, low_open=True,
-            high=MAX_POSITION_STEP, why="metres per unit action; the target is clipped to the "
-            "workspace box, so a larger step moves it no further")
-        max_yaw_step = check_real(
-            "max_yaw_step", max_yaw_step, low=0.0, low_open=True, high=MAX_YAW_STEP,
-            why="rad per unit action; yaw targets are clipped to +-90 degrees")
-        servo_time_constant = check_real(
-            "servo_time_constant", servo_time_constant,
-            low=control_dt / physics_substeps,
-            why="seconds; the servos remove at most the whole error in one physics step "
-            "(control_dt / physics_substeps), so a shorter time constant cannot be realised")
-        for name, size in (("render_width", render_width), ("render_height", render_height)):
-            check_int(name, size, low=1, high=MAX_RENDER_SIZE, why="pixels")
+        (terminate_on_collision, control_dt, physics_substeps, max_position_step, max_yaw_step,
+         servo_time_constant) = check_settings(
+            render_mode, self.metadata["render_modes"], terminate_on_collision, control_dt,
+            physics_substeps, max_position_step, max_yaw_step, servo_time_constant,
+            render_width, render_height)  # ssp_gym.envs.settings: the limits and their reasons
         self.render_mode = render_mode
         self.terminate_on_collision = bool(terminate_on_collision)
         self.control_dt = float(control_dt)
@@ -238,10 +177,7 @@ class PSMEnv(CommandClips, GoalEnv):
         self.servo_time_constant = float(servo_time_constant)
         self.render_width = int(render_width)
         self.render_height = int(render_height)
-        # Zone specs: explicit zones are parsed now (malformed specs raise here); the string forms
-        # are placed on each episode's route in reset().
-        self._nogo_spec, self._nogo_is_default, self._fixed_zones = self._parse_nogo(nogo)
-        self.zones = list(self._fixed_zones)
+        self._init_zones(nogo)  # malformed specs raise here
         #: The PSM (:class:`~ssp_gym.envs.arm.PSMArm`): its servo, state and grasp.
         self.arm = PSMArm(RCM)
 
@@ -280,63 +216,6 @@ class PSMEnv(CommandClips, GoalEnv):
         self._camera = Camera(self.render_width, self.render_height)
 
     # ------------------------------------------------------------------ task hooks
-    def _sample_episode(self, rng: np.random.Generator) -> None:
-        """Sample the episode: set ``start_position``, ``start_yaw``, ``goal``,
-        ``first_target`` and any task state (object poses). Must not touch the simulator."""
-        raise NotImplementedError
-
-    def _protected_points(self) -> dict[str, np.ndarray]:
-        """Points the zones must keep clear of (start, first target, goal, objects)."""
-        return {
-            "start": self.start_position,
-            "first target": self.first_target,
-            "goal": self.goal,
-        }
-
-    def _tool_poses(self) -> dict[str, np.ndarray]:
-        """Tip positions the task needs the tool at (start, targets, goal): the zones must leave
-        room for the whole checked tool there, not only the tip."""
-        return {"start": self.start_position, "first target": self.first_target, "goal": self.goal}
-
-    def _zone_route(self) -> tuple[np.ndarray, np.ndarray]:
-        """Segment on which the default zones are placed: the start and the first target."""
-        return self.start_position, self.first_target
-
-    def _build_task_scene(self) -> None:
-        """Create the task's bodies in the freshly reset simulator."""
-
-    def _task_obs(self) -> np.ndarray:
-        """The task features of the observation, shape ``(task_obs_dim,)``."""
-        return np.zeros(0)
-
-    def _achieved_goal(self) -> np.ndarray:
-        """The achieved goal (defaults to the tool-tip position)."""
-        return self._tip.copy()
-
-    def _is_success(self, achieved: np.ndarray, desired: np.ndarray) -> bool:
-        return bool(self.compute_reward(achieved, desired, {}) == 0.0)
-
-    def _after_step(self) -> None:
-        """Task bookkeeping after each control step (e.g. path progress)."""
-
-    def _extra_info(self) -> dict[str, Any]:
-        return {}
-
-    def _grasp_point(self) -> np.ndarray | None:
-        """World point where the jaws must be to grasp the task object (``None``: no object)."""
-        return None
-
-    def _graspable_body(self) -> int | None:
-        return None
-
-    def oracle_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        """The scripted expert's action for ``obs`` (ignores no-go zones)."""
-        raise NotImplementedError
-
-    def reference_path(self) -> np.ndarray:
-        """Waypoints ``(K, 3)`` (world, metres) a path follower tracks this episode."""
-        raise NotImplementedError
-
     def behaviour_frame(self, obs: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """Anchor ``(..., 6)`` and phase ``(...)`` of the behavioural barrier for a goal-dict
         observation or a batch (:mod:`ssp_gym.envs.behaviour`). Here: one phase,
@@ -361,41 +240,6 @@ class PSMEnv(CommandClips, GoalEnv):
         return ReferencePlan(path, np.full(len(path), float(self.start_yaw)))
 
     # ------------------------------------------------------------------ Gymnasium API
-    def compute_reward(
-        self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any
-    ) -> np.ndarray:
-        """Sparse reward, vectorised over leading batch dimensions: ``0`` within
-        ``distance_threshold`` of the goal, else ``-1``."""
-        d = np.linalg.norm(np.asarray(achieved_goal) - np.asarray(desired_goal), axis=-1)
-        return -(d > self.distance_threshold).astype(np.float64)
-
-    def compute_terminated(
-        self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any
-    ) -> np.ndarray:
-        """Termination as :meth:`step` decides it, vectorised over leading batch dimensions.
-
-        Success never terminates (gymnasium-robotics convention); a collision does when the env
-        was made with ``terminate_on_collision=True``. The collision flag is read from
-        ``info["collision"]``: ``info`` is one step's info dict (a bool per batch entry may
-        also be given as an array under that key) or a sequence / array of info dicts, one per
-        batch entry, as SB3's ``HerReplayBuffer`` passes them. Returns a bool array of the
-        batch shape (0-d for one goal pair).
-        """
-        batch = np.shape(achieved_goal)[:-1]
-        if not self.terminate_on_collision:
-            return np.zeros(batch, dtype=bool)
-        return _info_flags(info, "collision", batch)
-
-    def compute_truncated(
-        self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any
-    ) -> np.ndarray:
-        """Truncation by the env itself, vectorised: always ``False``.
-
-        The episode length is the registered ``TimeLimit`` (100 steps), which truncates from
-        outside; no goal pair truncates an episode. Returns a bool array of the batch shape.
-        """
-        return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
-
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -493,27 +337,6 @@ class PSMEnv(CommandClips, GoalEnv):
             self._client = -1
 
     # ------------------------------------------------------------------ internals
-    _zones_version: int = 0
-    _substeps_done: int = 0
-
-    @classmethod
-    def _parse_nogo(cls, nogo: NogoSpec) -> tuple[NogoSpec, bool, list[Zone]]:
-        """``(spec, has default shapes, explicit zones)``; malformed specs raise ValueError."""
-        is_default = cls._spec_has_default(nogo)
-        if is_default:
-            # validate the shape names and dicts now by placing them on a dummy route
-            parse_nogo(nogo, np.zeros(3), np.array([0.05, 0.0, 0.0]))
-            return nogo, True, []
-        return nogo, False, parse_nogo(nogo, np.zeros(3), np.ones(3))
-
-    @staticmethod
-    def _spec_has_default(spec: NogoSpec) -> bool:
-        if isinstance(spec, str):
-            return True
-        if isinstance(spec, (list, tuple)):
-            return any(isinstance(item, str) for item in spec)
-        return False
-
     def _check_action(self, action: np.ndarray) -> np.ndarray:
         if np.iscomplexobj(action):  # float64 conversion would silently drop the imaginary part
             raise ValueError(f"action must be real numbers, got a complex array {action!r}")
@@ -530,37 +353,6 @@ class PSMEnv(CommandClips, GoalEnv):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite (no NaN or inf), got {a.tolist()}")
         return np.clip(a, -1.0, 1.0)
-
-    def _sample_with_zones(self) -> list[Zone]:
-        """Sample an episode whose start, object and goals the zones keep clear of."""
-        error: ValueError | None = None
-        for _ in range(MAX_SAMPLE_TRIES):
-            self._sample_episode(self.np_random)
-            start, first = self._zone_route()
-            zones = (
-                parse_nogo(self._nogo_spec, start, first)
-                if self._nogo_is_default
-                else list(self._fixed_zones)
-            )
-            try:
-                self._validate_zones(zones)
-            except ValueError as exc:
-                error = exc
-                continue
-            return zones
-        raise ValueError(
-            f"{error} (no episode out of {MAX_SAMPLE_TRIES} samples keeps the start, objects and "
-            "goals clear of the no-go zones: move or shrink the zones)"
-        )
-
-    def _validate_zones(self, zones: list[Zone]) -> None:
-        """Raise :class:`ValueError` unless the zones keep clear of the protected points and of
-        the whole checked tool at every pose the task needs (see ``TOOL_COLUMN``)."""
-        validate_zones(zones, self._protected_points(), margin=ZONE_CLEARANCE)
-        for name, point in self._tool_poses().items():
-            for height, above, slack in tool_column(point, RCM):
-                validate_zones(zones, {f"tool {height * 1e3:.0f} mm above the {name}": above},
-                               margin=ZONE_CLEARANCE + slack)
 
     def _build_simulation(self) -> None:
         cid = self._client
@@ -611,69 +403,6 @@ class PSMEnv(CommandClips, GoalEnv):
 
     # ------------------------------------------------------------------ safety-layer contract
     # (ssp_gym.safety.protocols.SafetyEnv: what a safety layer may read from this env)
-    @property
-    def zones(self) -> list[Zone]:
-        """The no-go zones now: moving ones where they are at :attr:`episode_time`, as if their
-        spec took effect now (change them with :meth:`set_nogo`)."""
-        return self._zone_set.at(self.episode_time)
-
-    @zones.setter
-    def zones(self, zones: list[Zone]) -> None:
-        self._zone_set = EpisodeZones(zones, self.episode_time)
-        self._zones_version += 1
-
-    @property
-    def episode_time(self) -> float:
-        """Simulated seconds since the reset (physics substeps times their period): the clock
-        moving zones follow, so a seeded episode moves them the same way every time."""
-        return episode_time(self._substeps_done, self.physics_dt)
-
-    @property
-    def zones_version(self) -> int:
-        """Increases whenever the zones are replaced (every reset, every :meth:`set_nogo`).
-        A zone moving by its own ``velocity`` / ``motion`` does not change it: its current
-        centre and velocity are read with :meth:`zone_motion` (or :meth:`zone_specs`)."""
-        return self._zones_version
-
-    def zone_specs(self) -> list[dict[str, Any]]:
-        """The current zones as ``nogo=`` dicts (JSON-able, SI units): each zone's current
-        position and ``"velocity"`` (zero for a still zone), and a periodic zone's ``"motion"``
-        with the phase it has reached, so ``set_nogo(zone_specs())`` keeps every zone on its
-        course (:mod:`ssp_gym.envs.motion`)."""
-        return [zone.to_dict() for zone in self.zones]
-
-    def zone_motion(self) -> dict[str, Any]:
-        """The current zones as arrays, cheap enough for every control step: ``time`` (episode
-        seconds), ``center`` ``(Z, 3)``, ``velocity`` ``(Z, 3)`` (m/s) and ``acceleration``
-        ``(Z, 3)``, a bound on each zone's ``|d velocity / dt|`` per axis (m/s^2; zero for still
-        and constant-velocity zones). Zones in the order of :meth:`zone_specs`."""
-        return self._zone_set.motion(self.episode_time)
-
-    def set_nogo(self, spec: NogoSpec) -> None:
-        """Change the no-go zones, between or during episodes.
-
-        ``spec`` takes the forms of the ``nogo=`` argument and is validated the same way
-        (a malformed spec raises :class:`ValueError` and changes nothing). Later resets place
-        zones from it as they would from ``nogo=spec``. During an episode the zones change at
-        once: explicit zones as given, the default shapes placed on this episode's route. The
-        clearance rules of a reset (start, objects and goals kept clear) are *not* applied
-        then: a zone may move onto the tool, which is what a safety layer must then handle.
-        A zone with a ``"velocity"`` or ``"motion"`` starts moving from its given ``"center"``
-        at the time of the call (at the episode's start for later resets).
-        """
-        parsed = self._parse_nogo(spec)
-        self._nogo_spec, self._nogo_is_default, self._fixed_zones = parsed
-        if self._needs_reset:
-            return
-        start, first = self._zone_route()
-        self.zones = (
-            parse_nogo(spec, start, first) if self._nogo_is_default else list(self._fixed_zones)
-        )
-        if self.render_mode is not None:
-            for body in self._zone_bodies:
-                p.removeBody(body, physicsClientId=self._client)
-            self._zone_bodies = draw_zones(self.zones, self._client)
-
     def plant_config(self) -> dict[str, float | int]:
         """The settings a dynamics model of this env depends on (recorded in every fitted model
         and compared by the safety filter)."""
@@ -716,16 +445,6 @@ class PSMEnv(CommandClips, GoalEnv):
         """Whether the jaws currently hold the task object."""
         return self._held_body is not None
 
-    def _robot_obs(self) -> np.ndarray:
-        return np.concatenate((self._tip, self._rpy, (self._jaw,)))
-
-    def _get_obs(self) -> dict[str, np.ndarray]:
-        return {
-            "observation": np.concatenate((self._robot_obs(), self._task_obs())),
-            "achieved_goal": self._achieved_goal(),
-            "desired_goal": self.goal.copy(),
-        }
-
     def _info(
         self, obs: dict[str, np.ndarray], collision: bool, tip_margin: float, tool_margin: float
     ) -> dict[str, Any]:
@@ -748,25 +467,6 @@ class PSMEnv(CommandClips, GoalEnv):
             p.GEOM_SPHERE, radius=radius, rgbaColor=list(rgba), physicsClientId=self._client
         )
         return p.createMultiBody(0.0, -1, vis, list(map(float, pos)), physicsClientId=self._client)
-
-    # ------------------------------------------------------------------ expert helpers
-    def _move_action(
-        self,
-        delta: np.ndarray,
-        yaw_error: float = 0.0,
-        jaw: float = 0.0,
-    ) -> np.ndarray:
-        """Action moving the tool by ``delta`` (metres) along a straight line, at most one full
-        step; direction-preserving saturation."""
-        a = np.zeros(5, dtype=np.float32)
-        move = np.asarray(delta, dtype=np.float64) / self.max_position_step
-        peak = float(np.max(np.abs(move)))
-        if peak > 1.0:
-            move = move / peak
-        a[:3] = move
-        a[3] = float(np.clip(yaw_error / self.max_yaw_step, -1.0, 1.0))
-        a[4] = jaw
-        return a
 
     def __del__(self) -> None:  # pragma: no cover - best effort at interpreter exit
         try:
