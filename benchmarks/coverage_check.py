@@ -5,7 +5,7 @@ a dozen misses moves a dimension's coverage by 0.1 %. This collects ``--episodes
 behaviour (reset seeds from ``--seed``, which ``make-pretrained`` uses nowhere) and prints, for
 the full-pose and the position-only model of each task, the per-dimension coverage of ``e_sdot``
 and ``e_s``, the cluster-robust standard error of the miss rate (the episodes as draws) and the
-p-value of "coverage >= level" (:meth:`ssp_gym.dynamics.uncertainty.Coverage.p_values`), then
+p-value of "coverage >= level" (:meth:`ssp_gym.dynamics.coverage_stats.Coverage.p_values`), then
 the dimensions that Holm's procedure flags with all of the model's pairs tested together.
 
 Usage::
@@ -34,8 +34,9 @@ def main() -> None:
     args = parser.parse_args()
 
     from ssp_gym.data import collect_demonstrations, load_episodes
+    from ssp_gym.dynamics.coverage_stats import holm_below_level
     from ssp_gym.dynamics.pretrained_models import pretrained
-    from ssp_gym.dynamics.uncertainty import coverage, holm_below_level
+    from ssp_gym.dynamics.uncertainty import coverage
 
     with tempfile.TemporaryDirectory(prefix="ssp-gym-coverage-") as root:
         for task in args.tasks:

@@ -8,13 +8,13 @@ One row per fresh source: transitions per model, the worst ``e_sdot`` and ``e_s`
 the models (with the model and the dimension), how many (model, dimension) pairs are below the
 level, and how many of those are *significantly* below it: a one-sided test of "coverage >=
 level" rejecting at 5 % with the episodes as the independent draws
-(:meth:`ssp_gym.dynamics.uncertainty.Coverage.p_values`, cluster-robust), and, for comparison,
+(:meth:`ssp_gym.dynamics.coverage_stats.Coverage.p_values`, cluster-robust), and, for comparison,
 the exact binomial test that treats every transition as independent
-(:func:`ssp_gym.dynamics.uncertainty.coverage_p_value`; it overstates the evidence when the
+(:func:`ssp_gym.dynamics.coverage_stats.coverage_p_value`; it overstates the evidence when the
 misses cluster in a few episodes). Each of those tests one pair at 5 %, so over many pairs
 about 5 % of those at exactly the level are flagged; the next column tests all the source's
 pairs together (Holm's step-down procedure at a family-wise 5 %,
-:func:`ssp_gym.dynamics.uncertainty.holm_below_level`): a pair flagged there is evidence
+:func:`ssp_gym.dynamics.coverage_stats.holm_below_level`): a pair flagged there is evidence
 against the level that the number of pairs does not explain. A summary written before the
 episode counts were recorded gives the binomial test in both per-pair columns.
 """
@@ -44,7 +44,7 @@ def table(summary: dict[str, Any], level: float = 0.995, alpha: float = 0.05,
           sources: dict[str, str] | None = None) -> str:
     """The Markdown table (module doc); ``sources``: the rows (source key -> label, default
     :data:`SOURCES`; ``benchmarks/coverage_filtered.py`` passes its filtered ones)."""
-    from ssp_gym.dynamics.uncertainty import Coverage, coverage_p_value, holm_below_level
+    from ssp_gym.dynamics.coverage_stats import Coverage, coverage_p_value, holm_below_level
 
     rows = ["| fresh source | transitions (episodes) per model | worst `e_sdot` dimension "
             "(model, dim) | worst `e_s` dimension | (model, dim) pairs below the level | of them "

@@ -20,10 +20,10 @@ For every task, with disjoint reset seeds for every data set:
    :class:`ssp_gym.benchmark.scripted.AdversaryPolicy`). The per-dimension empirical coverage of
    each is written to the checkpoint's ``info`` and to ``summary.json``, and under
    ``coverage_below_level`` the dimensions of each source in the domain whose coverage is
-   significantly below ``level`` (:meth:`~ssp_gym.dynamics.uncertainty.Coverage.below_level`,
+   significantly below ``level`` (:meth:`~ssp_gym.dynamics.coverage_stats.Coverage.below_level`,
    each statement tested alone at 5 %), and under ``coverage_below_level_familywise`` the same
    with all of a model's statements tested together
-   (:func:`~ssp_gym.dynamics.uncertainty.holm_below_level`).
+   (:func:`~ssp_gym.dynamics.coverage_stats.holm_below_level`).
 
 Learned policies (DEX, diffusion policy) are rolled out as two more calibration and fresh
 sources (disjoint seeds) when ``policies_dir`` holds them, in the layout ``ssp-gym train`` writes
@@ -243,7 +243,7 @@ def make_pretrained(
     ``policies_dir`` and ``coverage_only``; ``recalibrate=True`` keeps the trained weights of
     the models in ``out_dir`` and only recomputes their bounds (new calibration data) and
     coverage. ``confidence``: the training-conditional conformal rule
-    (:func:`~ssp_gym.dynamics.uncertainty.conformal_rank`; ``None``: the marginal one);
+    (:func:`~ssp_gym.dynamics.conformal.conformal_rank`; ``None``: the marginal one);
     ``simultaneous`` (with a ``confidence``): for every source and dimension of a model at
     once (Bonferroni; the
     summary's ``coverage_below_level_familywise`` tests them together likewise, with Holm).
@@ -253,7 +253,7 @@ def make_pretrained(
     policy and (stack, zone) of its filtered source (0: no filtered sources). The behaviours
     are cheap to roll out, and the
     episodes, not the transitions, are the independent draws of a calibration set
-    (:func:`~ssp_gym.dynamics.uncertainty.clustered_quantile`): a 99.5 % bound needs on the
+    (:func:`~ssp_gym.dynamics.conformal.clustered_quantile`): a 99.5 % bound needs on the
     order of a thousand of them to settle; a diffusion policy's rollouts cost far more.
     ``threads``: torch threads for training and for the policies' rollouts. ``device``: where the
     models train (:func:`~ssp_gym.dynamics.training.train_dynamics`); they are calibrated,
@@ -267,16 +267,12 @@ def make_pretrained(
     import torch
 
     from ssp_gym.data import load_episodes
+    from ssp_gym.dynamics.conformal import min_calibration_size, statement_confidence
+    from ssp_gym.dynamics.coverage_stats import holm_below_level
     from ssp_gym.dynamics.model import ControlAffineODE
     from ssp_gym.dynamics.pretrained_models import pretrained_path
     from ssp_gym.dynamics.training import TrainConfig, train_dynamics
-    from ssp_gym.dynamics.uncertainty import (
-        calibrate_bounds,
-        coverage,
-        holm_below_level,
-        min_calibration_size,
-        statement_confidence,
-    )
+    from ssp_gym.dynamics.uncertainty import calibrate_bounds, coverage
 
     policy_cal, policy_fresh = policy_calibration_episodes, policy_fresh_episodes
     for name, value in (("episodes", episodes), ("steps", steps), ("epochs", epochs),

@@ -133,7 +133,7 @@ def _models(env_id: str) -> tuple[Any, Any]:
 
 def filter_coverage(env_id: str, episodes: Sequence[Episode], constraints: str,
                     models: tuple[Any, Any] | None = None) -> Any:
-    """The :class:`~ssp_gym.dynamics.uncertainty.Coverage` of the bounds of the model the
+    """The :class:`~ssp_gym.dynamics.coverage_stats.Coverage` of the bounds of the model the
     ``constraints`` stack filters with (module docstring) on ``episodes``.
 
     ``models``: ``(full-pose, position-only)`` :class:`~ssp_gym.dynamics.ControlAffineODE`

@@ -22,6 +22,8 @@ Example:
 """
 
 from ssp_gym.dynamics.angles import state_difference, wrap_angle
+from ssp_gym.dynamics.conformal import conformal_quantile
+from ssp_gym.dynamics.coverage_stats import Coverage
 from ssp_gym.dynamics.fast import FastControlAffine
 from ssp_gym.dynamics.model import (
     CHECKPOINT_FORMAT,
@@ -37,10 +39,8 @@ from ssp_gym.dynamics.training import (
     train_dynamics,
 )
 from ssp_gym.dynamics.uncertainty import (
-    Coverage,
     ErrorBounds,
     calibrate_bounds,
-    conformal_quantile,
     coverage,
     prediction_errors,
     quantify_uncertainty,

@@ -55,15 +55,14 @@ import torch
 from ssp_gym.data.episodes import Episode, make_segments, validate_episodes
 from ssp_gym.devices import DeviceSpec, resolve_device
 from ssp_gym.dynamics.angles import state_difference
+from ssp_gym.dynamics.conformal import min_calibration_size, statement_confidence
 from ssp_gym.dynamics.model import ControlAffineODE
 from ssp_gym.dynamics.uncertainty import (
     BOUND_METHODS,
     DEFAULT_COVERAGE_LEVEL,
     ErrorBounds,
     calibrate_bounds,
-    min_calibration_size,
     quantify_uncertainty,
-    statement_confidence,
 )
 from ssp_gym.file_identity import space_to_dict
 from ssp_gym.validation import check_annotated
@@ -91,7 +90,7 @@ class TrainConfig:
         coverage_level: the stated per-dimension coverage of conformal bounds, in ``(0, 1)``.
         coverage_confidence: ``None`` (the marginal conformal rule) or the probability that
             the coverage of the computed bounds is at least ``coverage_level`` (the
-            training-conditional rule, :func:`~ssp_gym.dynamics.uncertainty.conformal_rank`).
+            training-conditional rule, :func:`~ssp_gym.dynamics.conformal.conformal_rank`).
         coverage_simultaneous: with a ``coverage_confidence``, every source's bounds hold
             together with that probability (Bonferroni over the statements:
             :func:`~ssp_gym.dynamics.uncertainty.calibrate_bounds`), not each on its own.

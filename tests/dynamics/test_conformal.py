@@ -19,8 +19,8 @@ from ssp_gym.dynamics import (
     coverage,
     train_dynamics,
 )
+from ssp_gym.dynamics.conformal import conformal_rank, min_calibration_size
 from ssp_gym.dynamics.synthetic import generate_synthetic_episodes
-from ssp_gym.dynamics.uncertainty import conformal_rank, min_calibration_size
 
 
 def test_quantile_is_the_ceil_n_plus_1_level_th_smallest():
@@ -179,7 +179,7 @@ def _clustered_scores(n_eps: int, per: int, heavy: list[int], n_heavy: int, seed
 
 
 def test_clustered_quantile_excludes_fewer_scores_when_the_misses_cluster():
-    from ssp_gym.dynamics.uncertainty import clustered_quantile
+    from ssp_gym.dynamics.conformal import clustered_quantile
 
     # 24 large scores in 3 episodes of 50: the i.i.d. rank (5000 transitions, 0.995, 0.95)
     # excludes the 15 largest, but they come from 3 episodes, so the tail is poorly known
@@ -206,7 +206,7 @@ def test_clustered_quantile_excludes_fewer_scores_when_the_misses_cluster():
 
 
 def test_clustered_p_value_and_coverage_use_the_episodes():
-    from ssp_gym.dynamics.uncertainty import Coverage, clustered_p_value, coverage_p_value
+    from ssp_gym.dynamics.coverage_stats import Coverage, clustered_p_value, coverage_p_value
 
     # a miss rate above 1 - level with a small standard error: significant; exactly at: 0.5
     assert clustered_p_value(0.99, 0.001, 100, 0.995) < 1e-4
@@ -247,7 +247,7 @@ def test_simultaneous_confidence_holds_for_every_statement_at_once():
     # exactly, so each draw's coverage is known. At 90 % per statement, all 20 cover the level
     # together in about 0.9 ** 20 = 12 % of the draws; split over the family (Bonferroni),
     # in at least 90 % of them.
-    from ssp_gym.dynamics.uncertainty import statement_confidence
+    from ssp_gym.dynamics.conformal import statement_confidence
 
     rng = np.random.default_rng(11)
     level, conf, family, reps = 0.99, 0.9, 20, 150
@@ -288,7 +288,7 @@ def test_calibrate_bounds_simultaneous_records_its_family():
 
 
 def test_holm_flags_only_what_survives_the_family():
-    from ssp_gym.dynamics.uncertainty import Coverage, holm_below_level
+    from ssp_gym.dynamics.coverage_stats import Coverage, holm_below_level
 
     def cov(c: float, se: float) -> Coverage:
         return Coverage(1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 10_000, sdot_dims=(c, 0.999),

@@ -157,7 +157,7 @@ def test_workspace_clamp_keeps_targets_inside_and_leaves_inner_actions() -> None
 def test_coverage_p_value_and_below_level() -> None:
     import pytest
 
-    from ssp_gym.dynamics.uncertainty import Coverage, coverage_p_value
+    from ssp_gym.dynamics.coverage_stats import Coverage, coverage_p_value
 
     # 10 misses of 2000 is what 99.5 % coverage gives on average: no evidence against it
     assert coverage_p_value(0.995, 2000, 0.995) > 0.4

@@ -46,7 +46,7 @@ def test_shipped_models_load_and_fit_their_env(env_id, position_only):
     assert b.n_episodes is not None and b.n_episodes >= 3 * 1000
     # and no fresh source inside the bounds' domain is significantly below the level with all
     # of the model's statements tested together
-    from ssp_gym.dynamics.uncertainty import Coverage, holm_below_level
+    from ssp_gym.dynamics.coverage_stats import Coverage, holm_below_level
 
     fresh = {k: Coverage.from_dict(v) for k, v in model.info["coverage_fresh"].items()
              if k != "random-walls"}
