@@ -216,6 +216,7 @@ class PSMEnv(ZoneManagement, CommandClips, TaskAPI):
         self._camera = Camera(self.render_width, self.render_height)
 
     # ------------------------------------------------------------------ task hooks
+    # (the others, with the goal-dict API, are in ssp_gym.envs.task_api.TaskAPI)
     def behaviour_frame(self, obs: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """Anchor ``(..., 6)`` and phase ``(...)`` of the behavioural barrier for a goal-dict
         observation or a batch (:mod:`ssp_gym.envs.behaviour`). Here: one phase,
@@ -402,7 +403,8 @@ class PSMEnv(ZoneManagement, CommandClips, TaskAPI):
         return tool_point_geometry(RCM, WORKSPACE_LOW, WORKSPACE_HIGH, pad)
 
     # ------------------------------------------------------------------ safety-layer contract
-    # (ssp_gym.safety.protocols.SafetyEnv: what a safety layer may read from this env)
+    # (ssp_gym.safety.protocols.SafetyEnv: what a safety layer may read from this env; the zones'
+    # part is in ssp_gym.envs.zone_management.ZoneManagement)
     def plant_config(self) -> dict[str, float | int]:
         """The settings a dynamics model of this env depends on (recorded in every fitted model
         and compared by the safety filter)."""
