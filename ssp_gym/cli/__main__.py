@@ -4,4 +4,5 @@ import sys
 
 from ssp_gym.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # not when imported (the docs build imports every module)
+    sys.exit(main())
