@@ -17,7 +17,7 @@ from ssp_gym.dynamics import ControlAffineODE
 from ssp_gym.file_identity import with_checksum
 from ssp_gym.policies.bc import BCPolicy
 from ssp_gym.policies.diffusion import DiffusionPolicy
-from ssp_gym.policies.evaluation import load_policy
+from ssp_gym.policies.registry import load_policy
 
 HUGE = [12000, 12000]  # 144 M parameters: about 0.6 GB in float32, 1.2 GB in float64
 OBS = {"observation": np.zeros(13), "achieved_goal": np.zeros(3), "desired_goal": np.zeros(3)}

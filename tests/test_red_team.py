@@ -265,7 +265,7 @@ def _learner_cases() -> list[tuple[Any, str, str]]:
     from ssp_gym.policies import CLFPolicy
     from ssp_gym.policies.bc import BCConfig
     from ssp_gym.policies.dex import DEX
-    from ssp_gym.policies.diffusion import DiffusionConfig
+    from ssp_gym.policies.diffusion_training import DiffusionConfig
 
     def train_config(**kw: Any) -> Any:
         return TrainConfig(**kw).validate()

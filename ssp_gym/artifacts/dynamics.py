@@ -143,7 +143,7 @@ def _collect(env_id: str, behaviour: str, n: int, seed: int, ds_id: str, common:
 
     if policy_file is not None:
         from ssp_gym.data.behaviours import WorkspaceClamp
-        from ssp_gym.policies.evaluation import load_policy
+        from ssp_gym.policies.registry import load_policy
 
         env = gym.make(env_id)
         actor = _EpisodicActor(load_policy(policy_file), WorkspaceClamp(env))
@@ -190,7 +190,7 @@ def _filtered_sets(env_id: str, paths: dict[str, Path], models: tuple[Any, Any],
     from ssp_gym.benchmark.filtered_coverage import FILTER_STACKS, filtered_episodes
     from ssp_gym.benchmark.rollout import barrier_demonstrations
     from ssp_gym.data.episodes import Episode
-    from ssp_gym.policies.evaluation import load_policy
+    from ssp_gym.policies.registry import load_policy
 
     demos = barrier_demonstrations(env_id, int(TASK_SPACE_DEFAULTS["demos"]), root)
     cells = [(path, stack) for _, path in sorted(paths.items()) for stack in FILTER_STACKS]

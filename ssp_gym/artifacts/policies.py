@@ -206,7 +206,8 @@ def import_run(
             algorithm or task.
     """
     from ssp_gym.policies.base import compact_policy_file
-    from ssp_gym.policies.evaluation import evaluate_policy, load_policy, make_env
+    from ssp_gym.policies.evaluation import evaluate_policy, make_env
+    from ssp_gym.policies.registry import load_policy
     from ssp_gym.policies.train_options import train_command
 
     algo = algo.lower()

@@ -119,7 +119,7 @@ def _is_policy_file(path: Any) -> bool:
 def _env_from_name(path: Any) -> str | None:
     """``SSP/<Task>-v0`` of a file named ``<algo>-<Task>.pt`` (the shipped policies), else
     ``None`` (the file must then record its env, or --env name it)."""
-    from ssp_gym.policies.evaluation import ALGOS  # (start-up time: the policies)
+    from ssp_gym.policies.registry import ALGOS  # (start-up time: the policies)
 
     algo, _, task = path.stem.partition("-")
     if algo in ALGOS and task and "-" not in task and env_id_of(task) in gym.registry:

@@ -298,12 +298,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     # (here, not at the top: start-up time, torch and the policies)
     import torch
 
-    from ssp_gym.policies.evaluation import (
-        evaluate_policy,
-        for_safety_layer,
-        load_policy,
-        make_env,
-    )
+    from ssp_gym.policies.evaluation import evaluate_policy, for_safety_layer, make_env
+    from ssp_gym.policies.registry import load_policy
 
     torch.set_num_threads(1)  # one rollout of small nets: extra threads only add overhead
     if args.pretrained is not None:

@@ -31,9 +31,9 @@ _EXPORTS: dict[str, str] = {
     "prefill_her_buffer": "dex",
     "DiffusionConfig": "diffusion_training", "DiffusionPolicy": "diffusion",
     "cosine_schedule": "diffusion", "train_diffusion": "diffusion_training",
-    "ALGOS": "evaluation", "EvalResult": "evaluation", "evaluate_policy": "evaluation",
+    "ALGOS": "registry", "EvalResult": "evaluation", "evaluate_policy": "evaluation",
     "for_safety_layer": "evaluation",
-    "load_policy": "evaluation", "make_env": "evaluation",
+    "load_policy": "registry", "make_env": "evaluation",
     "SB3_ALGOS": "sb3", "SB3Policy": "sb3", "make_sb3": "sb3", "SB3ZipPolicy": "sb3_zip",
     "available_pretrained": "pretrained", "load_pretrained": "pretrained",
     "save_compact": "pretrained",
@@ -84,13 +84,13 @@ if TYPE_CHECKING:
     from ssp_gym.policies.diffusion import DiffusionPolicy, cosine_schedule
     from ssp_gym.policies.diffusion_training import DiffusionConfig, train_diffusion
     from ssp_gym.policies.evaluation import (
-        ALGOS,
         EvalResult,
         evaluate_policy,
-        load_policy,
+        for_safety_layer,
         make_env,
     )
     from ssp_gym.policies.pretrained import available_pretrained, load_pretrained, save_compact
+    from ssp_gym.policies.registry import ALGOS, load_policy
     from ssp_gym.policies.sb3 import SB3_ALGOS, SB3Policy, make_sb3
     from ssp_gym.policies.sb3_zip import SB3ZipPolicy
     from ssp_gym.policies.training import DEFAULT_STEPS, TrainResult, train_policy

@@ -14,7 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym.policies import evaluation
 from ssp_gym.policies.base import OBS_KEYS, flat_state
+from ssp_gym.policies.task_ids import task_name
 from ssp_gym.validation import check_annotated
 
 __all__ = [
@@ -219,8 +221,6 @@ RECOVERY_ALGOS: tuple[str, ...] = ("bc", "dp")
 def default_recovery(algo: str, env_id: str) -> int:
     """The recovery demonstrations ``algo`` trains with on ``env_id`` by default
     (:data:`DP_RECOVERY_DEMOS` for ``"dp"``, 0 for the others and for tasks it does not name)."""
-    from ssp_gym.policies.pretrained import task_name
-
     if algo != "dp":
         return 0
     return DP_RECOVERY_DEMOS.get(task_name(env_id), 0)
@@ -292,8 +292,6 @@ def recovery_demonstrations(
     """
     from tqdm.auto import tqdm
 
-    from ssp_gym.policies.evaluation import make_env
-
     check_annotated(recovery_demonstrations, locals())
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -311,7 +309,7 @@ def recovery_demonstrations(
     unknown = [z for z in zones if z not in ZONE_TYPES]
     if unknown:
         raise ValueError(f"unknown zone shapes {unknown}; use {list(ZONE_TYPES)}")
-    envs = {z: make_env(env_id, z, True) for z in dict.fromkeys(zones)}
+    envs = {z: evaluation.make_env(env_id, z, True) for z in dict.fromkeys(zones)}
     keep = np.sqrt(1.0 - correlation**2)
     episodes: list[DemoEpisode] = []
     try:

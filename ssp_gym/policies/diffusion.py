@@ -67,7 +67,8 @@ without the encoder every nonlinear reading of the state (which phase of the tas
 the goal) must happen in the small U-Net's convolutions; with it the same U-Net fits the
 demonstrations markedly better at the 20k-step budget (README "Measured").
 
-**Training**: :mod:`ssp_gym.policies.diffusion_training` (:func:`train_diffusion`).
+**Training**: :mod:`ssp_gym.policies.diffusion_training`
+(:func:`~ssp_gym.policies.diffusion_training.train_diffusion`).
 
 The schedule and the DDIM/DDPM steps are written here (a dozen lines) rather than taken from the
 ``diffusers`` library: that package would add a heavy dependency for two formulas, its
@@ -540,15 +541,3 @@ class DiffusionPolicy(Policy):
             raise ValueError(f"{path}: the dp policy file is inconsistent: {exc}") from exc
         policy.identity = meta.get("identity")
         return policy
-
-
-#: Training names, defined in :mod:`ssp_gym.policies.diffusion_training` (which imports this
-#: module) and still importable from here.
-_TRAINING_NAMES = ("DiffusionConfig", "train_diffusion", "training_windows")
-
-def __getattr__(name: str) -> Any:
-    if name in _TRAINING_NAMES:
-        from ssp_gym.policies import diffusion_training  # imports this module: not at the top
-
-        return getattr(diffusion_training, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,4 +1,5 @@
-"""Roll a policy out and report the paper's metrics; load any policy file by its algorithm.
+"""Roll a policy out and report the paper's metrics (the algorithms by name and
+:func:`~ssp_gym.policies.registry.load_policy` are in :mod:`ssp_gym.policies.registry`).
 
 Metrics (:class:`EvalResult`), over ``episodes`` rollouts of the full time limit:
 
@@ -13,7 +14,6 @@ Metrics (:class:`EvalResult`), over ``episodes`` rollouts of the full time limit
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -22,11 +22,11 @@ import gymnasium as gym
 import numpy as np
 
 from ssp_gym.file_identity import check_task
-from ssp_gym.policies.base import Policy, read_policy_file
 from ssp_gym.validation import check_bool, check_int
 
-__all__ = ["ALGOS", "EvalResult", "check_policy_task", "evaluate_policy", "for_safety_layer",
-           "load_policy", "make_env"]
+__all__ = ["EvalResult", "check_policy_task", "env_facts", "evaluate_policy", "for_safety_layer",
+           "make_env"]
+
 
 def for_safety_layer(policy: Any) -> Any:
     """Set ``policy`` up to act under a safety layer and return it: a diffusion policy then
@@ -34,15 +34,12 @@ def for_safety_layer(policy: Any) -> Any:
     throughout; every other policy is returned unchanged. An explicit option: a diffusion
     policy used as loaded already re-plans where a layer changes its actions
     (:mod:`ssp_gym.policies.chunks`), at a lower sampling cost away from the zones."""
+    # (here, not at the top: start-up time, the diffusion policy loads torch)
     from ssp_gym.policies.diffusion import FILTERED_ACTION_HORIZON, DiffusionPolicy
 
     if isinstance(policy, DiffusionPolicy):
         policy.set_action_horizon(min(FILTERED_ACTION_HORIZON, policy.n_action))
     return policy
-
-
-#: Every algorithm of :mod:`ssp_gym.policies`.
-ALGOS = ("dex", "dp", "bc", "clf", "sac", "ddpg", "td3", "ppo")
 
 
 @dataclass
@@ -103,7 +100,7 @@ def check_policy_task(policy: Any, env: gym.Env | str | None, *,
     allow_other_task = check_bool("allow_other_task", allow_other_task)
     if env is None:
         return
-    env_id, obs_space, act_space = _env_facts(env)
+    env_id, obs_space, act_space = env_facts(env)
     name = source or f"the {getattr(policy, 'algo', '') or type(policy).__name__} policy"
     check_task(getattr(policy, "identity", None), env_id, obs_space, act_space, source=name,
                what="policy", allow_other_task=allow_other_task)
@@ -164,36 +161,7 @@ def evaluate_policy(
     )
 
 
-def load_policy(path: str | os.PathLike[str], algo: str | None = None, *,
-                env: gym.Env | str | None = None, allow_other_task: bool = False) -> Policy:
-    """Load any policy file; ``algo`` (when given) must be the stored algorithm, and ``env``
-    (when given: the env, or its id) one the file's policy was made for, unless
-    ``allow_other_task`` (:func:`check_policy_task`).
-
-    Raises:
-        ValueError: not a policy file, corrupted (checksum, non-finite weights), holding
-            another algorithm, or made for another task or spaces.
-    """
-    from ssp_gym.policies.bc import BCPolicy
-    from ssp_gym.policies.clf_policy import CLFPolicy
-    from ssp_gym.policies.diffusion import DiffusionPolicy
-    from ssp_gym.policies.sb3 import SB3_ALGOS, SB3Policy
-
-    if algo is not None and algo not in ALGOS:
-        raise ValueError(f"unknown algorithm {algo!r}; choose one of {ALGOS}")
-    meta, _ = read_policy_file(path, expected_algo=algo)
-    stored = meta.get("algo")
-    classes: dict[str, type[Policy]] = {"bc": BCPolicy, "dp": DiffusionPolicy, "clf": CLFPolicy}
-    if stored not in classes and stored not in SB3_ALGOS:
-        raise ValueError(f"{path} holds an unknown algorithm {stored!r}")
-    check_task(meta.get("identity"), *_env_facts(env), source=str(path), what="policy",
-               allow_other_task=check_bool("allow_other_task", allow_other_task))
-    policy = SB3Policy.load(path, stored) if stored in SB3_ALGOS else classes[stored].load(path)
-    policy.identity = meta.get("identity")
-    return policy
-
-
-def _env_facts(env: gym.Env | str | None) -> tuple[str | None, Any, Any]:
+def env_facts(env: gym.Env | str | None) -> tuple[str | None, Any, Any]:
     """``(env id, observation space, action space)`` of an env or an env id (no spaces)."""
     if env is None or isinstance(env, str):
         return env, None, None

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
+from ssp_gym.policies.collisions import CollisionTally
 from ssp_gym.policies.demos import Demonstrations
 from ssp_gym.validation import check_real
 
@@ -128,7 +129,7 @@ def train_ppo(
         algo_kwargs: more PPO constructor arguments (and the PPO-Lagrangian keys,
             :data:`LAGRANGIAN_KEYS`).
         counters: gets ``"train_collisions"``, the training-time collisions
-            (:class:`~ssp_gym.policies.training.CollisionTally`), and for PPO-Lagrangian
+            (:class:`~ssp_gym.policies.collisions.CollisionTally`), and for PPO-Lagrangian
             ``"lagrange_multiplier"``.
         device: where the networks train (:func:`~ssp_gym.devices.resolve_device`; SB3 warns
             that an MLP policy's PPO is usually faster on the CPU).
@@ -137,7 +138,6 @@ def train_ppo(
     from tqdm.auto import tqdm
 
     from ssp_gym.policies.sb3 import PPO_DEFAULTS, SB3Policy, make_sb3
-    from ssp_gym.policies.training import CollisionTally
 
     kwargs = dict(algo_kwargs or {})
     lag = {k: kwargs.pop(k) for k in LAGRANGIAN_KEYS if k in kwargs}

@@ -28,11 +28,12 @@ Example (a learned policy under the safety filter)::
 from __future__ import annotations
 
 import os
-import re
 import tempfile
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from ssp_gym.policies.task_ids import env_id_of, task_name
 
 if TYPE_CHECKING:
     from ssp_gym.policies.base import Policy
@@ -73,46 +74,6 @@ def pretrained_root(root: str | os.PathLike[str] | None = None) -> Path:
     return Path(env) if env else PRETRAINED_DIR
 
 
-def task_name(env_id: str) -> str:
-    """The bare task of an env id: ``"SSP/NeedlePick-v0"``, ``"NeedlePick-v0"`` and
-    ``"NeedlePick"`` all give ``"NeedlePick"``; an id with a version must be registered exactly
-    (``"SSP/NeedlePick-v1"`` is refused). A registered safe variant
-    (``"SSP/SafeNeedlePick-v0"``, the task under the safety filter) gives its task too: the
-    policies act on the same observations.
-
-    Raises:
-        ValueError: not a registered SSP task.
-    """
-    import gymnasium as gym
-
-    import ssp_gym  # noqa: F401  (registers the ids)
-
-    if not isinstance(env_id, str) or not env_id:
-        raise ValueError(f"env_id must be an SSP env id such as 'SSP/NeedlePick-v0', got "
-                         f"{env_id!r}")
-    name = env_id.removeprefix("SSP/")
-    versioned = re.fullmatch(r"(.+)-v\d+", name)
-    if versioned is not None:  # a version names one env exactly: it must be registered
-        if f"SSP/{name}" not in gym.registry:
-            ids = sorted(k for k in gym.registry if k.startswith("SSP/"))
-            raise ValueError(f"env_id {env_id!r} is not an SSP task (not a registered id); "
-                             f"registered SSP ids: {ids}")
-        name = versioned.group(1)
-    if name.startswith("Safe") and env_id_of(name) in gym.registry and \
-            env_id_of(name[4:]) in gym.registry:
-        name = name[4:]
-    if env_id_of(name) not in gym.registry:
-        tasks = sorted(k.removeprefix("SSP/").rsplit("-v", 1)[0] for k in gym.registry
-                       if k.startswith("SSP/"))
-        raise ValueError(f"env_id {env_id!r} is not an SSP task; SSP tasks: {tasks}")
-    return name
-
-
-def env_id_of(task: str) -> str:
-    """``"NeedlePick"`` -> ``"SSP/NeedlePick-v0"``."""
-    return f"SSP/{task}-v0"
-
-
 def pretrained_file(algo: str, env_id: str, root: str | os.PathLike[str] | None = None) -> Path:
     """The file of ``algo`` on ``env_id`` in the folder (it may not exist)."""
     return pretrained_root(root) / f"{algo.lower()}-{task_name(env_id)}.pt"
@@ -121,7 +82,7 @@ def pretrained_file(algo: str, env_id: str, root: str | os.PathLike[str] | None 
 def available_pretrained(root: str | os.PathLike[str] | None = None) -> list[tuple[str, str]]:
     """The ``(algo, env_id)`` pairs the folder holds, sorted (``[("dex", "SSP/NeedlePick-v0"),
     ...]``); files whose names are not ``<algo>-<Task>.pt`` are ignored."""
-    from ssp_gym.policies.evaluation import ALGOS
+    from ssp_gym.policies.registry import ALGOS  # (start-up time: gymnasium)
 
     folder = pretrained_root(root)
     if not folder.is_dir():
@@ -180,8 +141,9 @@ def load_pretrained(
             file that this ssp-gym cannot read or that does not fit the task's observations
             (the message gives the command that regenerates it).
     """
+    # (here, not at the top: start-up time, torch and gymnasium)
     from ssp_gym.policies.base import read_policy_file
-    from ssp_gym.policies.evaluation import load_policy
+    from ssp_gym.policies.registry import load_policy
 
     if not isinstance(algo, str) or not algo:
         raise ValueError(f"algo must be an algorithm name such as 'dex', got {algo!r}")

@@ -57,16 +57,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
-
 from ssp_gym.devices import DeviceSpec, configure_backends, resolve_device
 from ssp_gym.file_identity import identity
 from ssp_gym.outputs import check_output_dir, write_text_atomic
-from ssp_gym.policies.evaluation import ALGOS, evaluate_policy, make_env
+from ssp_gym.policies.collisions import CollisionTally
+from ssp_gym.policies.evaluation import evaluate_policy, make_env
+from ssp_gym.policies.registry import ALGOS
 from ssp_gym.policies.resume import RESUME_FILE
 from ssp_gym.validation import check_bool, check_int
 
-__all__ = ["DEFAULT_STEPS", "CollisionTally", "TrainResult", "dp_gripper_entry", "train_policy"]
+__all__ = ["DEFAULT_STEPS", "TrainResult", "dp_gripper_entry", "train_policy"]
 
 #: Default budget per algorithm: env steps (RL) or gradient steps (BC, DP).
 DEFAULT_STEPS: dict[str, int] = {
@@ -101,39 +101,12 @@ class TrainResult:
     seconds_per_10k_steps: float  # training only (periodic evaluations excluded)
     evaluations: list[dict[str, Any]] = field(default_factory=list)
     final: dict[str, Any] = field(default_factory=dict)
-    #: RL only: collisions while training (:class:`CollisionTally`), ``None`` for the
-    #: algorithms that learn offline.
+    #: RL only: collisions while training
+    #: (:class:`~ssp_gym.policies.collisions.CollisionTally`), ``None`` for the algorithms
+    #: that learn offline.
     train_collisions: dict[str, int] | None = None
     #: The device the networks trained on (``str(torch.device)``).
     device: str = "cpu"
-
-
-class CollisionTally:
-    """Collisions during training, counted from the training env's ``info["collision"]``:
-    colliding env steps and episodes with at least one (an episode still running when training
-    stops counts if it collided). What "safe exploration" is measured by: under the safety
-    filter both stay 0; a bare learner collides while it explores."""
-
-    def __init__(self, n_envs: int, counts: dict[str, int] | None = None) -> None:
-        self.steps = int((counts or {}).get("collision_steps", 0))
-        self.episodes = int((counts or {}).get("collision_episodes", 0))
-        self._hit = np.zeros(int(n_envs), dtype=bool)
-
-    def update(self, infos: Any, dones: Any) -> None:
-        """Count one vector step (SB3's ``locals["infos"]`` and ``locals["dones"]``)."""
-        for i, info in enumerate(infos):
-            if info.get("collision", False):
-                self.steps += 1
-                self._hit[i] = True
-        ended = np.asarray(dones, dtype=bool)
-        self.episodes += int(np.count_nonzero(self._hit & ended))
-        self._hit[ended] = False
-
-    def as_dict(self, final: bool = False) -> dict[str, int]:
-        """``{"collision_steps", "collision_episodes"}``; ``final`` adds the running episodes
-        that collided."""
-        extra = int(np.count_nonzero(self._hit)) if final else 0
-        return {"collision_steps": self.steps, "collision_episodes": self.episodes + extra}
 
 
 def _wrap(policy_or_model: Any, algo: str) -> Any:
@@ -172,7 +145,7 @@ def train_policy(
     """Train ``algo`` on ``env_id`` and write the output directory (see the module docstring).
 
     Args:
-        algo: one of :data:`ssp_gym.policies.evaluation.ALGOS`.
+        algo: one of :data:`ssp_gym.policies.registry.ALGOS`.
         env_id: an SSP env id.
         nogo: the env's no-go zone option.
         safety: train (and evaluate) under :class:`ssp_gym.wrappers.SafetyFilterWrapper`.

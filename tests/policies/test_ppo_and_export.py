@@ -11,7 +11,7 @@ import torch
 
 import ssp_gym  # noqa: F401  (registers the envs)
 from ssp_gym.cli import main
-from ssp_gym.policies.evaluation import load_policy
+from ssp_gym.policies.registry import load_policy
 from ssp_gym.policies.sb3 import SB3Policy, export_sb3_zip
 
 

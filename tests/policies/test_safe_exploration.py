@@ -11,8 +11,8 @@ import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from ssp_gym.policies import train_policy
+from ssp_gym.policies.collisions import CollisionTally
 from ssp_gym.policies.ppo import LagrangianCostPenalty
-from ssp_gym.policies.training import CollisionTally
 
 
 def test_collision_tally_counts_steps_and_episodes() -> None:
