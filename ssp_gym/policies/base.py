@@ -34,6 +34,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from ssp_gym.checkpoint_shapes import check_shapes_first
@@ -201,6 +202,7 @@ def write_policy_file(
     written next to ``path`` and renamed into place, so an interrupted write never leaves a
     truncated policy file and a failed one leaves the previous file as it was.
     """
+    # (here, not at the top: start-up time, torch loads on first use)
     import torch
 
     path = Path(path)
@@ -226,6 +228,7 @@ def write_policy_file(
 def _save_payload(path: Path, header: dict[str, Any], stored: dict[str, Any],
                   identity: dict[str, Any] | None) -> Path:
     """Add ``identity`` and the checksum to ``header`` and write the file atomically."""
+    # (here, not at the top: start-up time, torch loads on first use)
     import torch
 
     header = with_checksum({**header, "identity": identity}, stored)
@@ -252,6 +255,7 @@ def compact_policy_file(
 def _read_payload(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """The header and the stored tensors of a policy file of any version (nothing verified
     but the layout)."""
+    # (here, not at the top: start-up time, torch loads on first use)
     import torch
 
     if not path.is_file():
@@ -297,6 +301,7 @@ def read_policy_file(
     """Metadata and tensors of a policy file, checked; ``ValueError`` says what is wrong (and
     names the file): not a policy file, damaged (checksum), of another version or algorithm,
     or holding non-finite weights."""
+    # (here, not at the top: start-up time, torch loads on first use)
     import torch
 
     path = Path(path)
@@ -344,8 +349,6 @@ def upgrade_policy_file(
             given for a file that records none; an env id that is not registered.
         FileExistsError: ``dst`` exists and not ``overwrite``.
     """
-    import gymnasium as gym
-
     import ssp_gym  # noqa: F401  (registers the ids)
 
     src, dst = Path(src), Path(dst)
@@ -376,6 +379,7 @@ def upgrade_policy_file(
 def _restore_compact(path: Path, compact: Any, tensors: dict[str, Any]) -> dict[str, Any]:
     """The tensors of a compact file in their original dtypes (``ValueError`` if the header's
     list does not fit the tensors)."""
+    # (here, not at the top: start-up time, torch loads on first use)
     import torch
 
     names = compact.get("tensors") if isinstance(compact, dict) else None

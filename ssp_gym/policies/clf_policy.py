@@ -133,6 +133,7 @@ class CLFPolicy(Policy):
 
     def bind(self, env: gym.Env) -> CLFPolicy:
         """Execute ``env``'s reference plan from now on (loads the dynamics model)."""
+        # (here, not at the top: start-up time, the learned dynamics load torch)
         from ssp_gym.dynamics import pretrained
 
         unwrapped = env.unwrapped
@@ -147,6 +148,7 @@ class CLFPolicy(Policy):
         if self.saturation == AUTO:
             self.step_saturation = "scale" if several else "clip"
         if several:
+            # (here, not at the top: start-up time, the two-arm follower loads the env and torch)
             from ssp_gym.policies.multi_arm_clf import arm_models
 
             self._arm_models = arm_models(unwrapped, self.position_only)
@@ -175,6 +177,7 @@ class CLFPolicy(Policy):
     def _new_episode(self, plan: ReferencePlan | MultiArmPlan) -> None:
         self._plan = plan
         if self._arm_models is not None:
+            # (here, not at the top: start-up time, the two-arm follower loads the env and torch)
             from ssp_gym.policies.multi_arm_clf import MultiArmCLF
 
             assert self.env is not None and isinstance(plan, MultiArmPlan)

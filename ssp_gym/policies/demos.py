@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym.envs.zones import ZONE_TYPES
 from ssp_gym.policies import evaluation
 from ssp_gym.policies.base import OBS_KEYS, flat_state
 from ssp_gym.policies.task_ids import task_name
@@ -172,6 +173,7 @@ def demonstrations(
     Raises:
         ValueError: the stored dataset has fewer than ``num_episodes`` episodes.
     """
+    # (here, not at the top: start-up time, Minari loads on first use)
     from ssp_gym.data import collect_demonstrations, default_dataset_id
     from ssp_gym.data.minari_io import dataset_exists, load_episodes
 
@@ -290,6 +292,7 @@ def recovery_demonstrations(
         ValueError: ``num_episodes < 1``, a negative ``noise`` or ``perturb_steps``,
             ``correlation`` outside ``[0, 1)``, no ``zones`` or an unknown shape.
     """
+    # (here, not at the top: start-up time)
     from tqdm.auto import tqdm
 
     check_annotated(recovery_demonstrations, locals())
@@ -304,8 +307,6 @@ def recovery_demonstrations(
         raise ValueError(f"correlation must lie in [0, 1), got {correlation!r}")
     if not zones:
         raise ValueError("zones must name at least one zone shape ('cylinder', 'sphere')")
-    from ssp_gym.envs.zones import ZONE_TYPES
-
     unknown = [z for z in zones if z not in ZONE_TYPES]
     if unknown:
         raise ValueError(f"unknown zone shapes {unknown}; use {list(ZONE_TYPES)}")

@@ -13,6 +13,7 @@ from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 from stable_baselines3.her import HerReplayBuffer
 
 from ssp_gym.policies.demos import Demonstrations
+from ssp_gym.wrappers.sb3 import STORE_MODES, to_policy_scale
 
 __all__ = ["AppliedActionMixin", "DEXReplayBuffer", "prefill_her_buffer"]
 
@@ -46,8 +47,6 @@ class AppliedActionMixin:
 
     def set_store_action(self, store: str) -> None:
         """Choose which action the buffer keeps under a filter (class docstring)."""
-        from ssp_gym.wrappers.sb3 import STORE_MODES
-
         if store not in STORE_MODES:
             raise ValueError(f"store_action must be one of {STORE_MODES}, got {store!r}")
         self.store_action = store
@@ -55,8 +54,6 @@ class AppliedActionMixin:
     def _store_transition(self, replay_buffer: Any, buffer_action: np.ndarray, new_obs: Any,
                           reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]
                           ) -> None:
-        from ssp_gym.wrappers.sb3 import to_policy_scale
-
         space = self.action_space  # type: ignore[attr-defined]
         for i, info in enumerate(infos if self.store_action == "applied" else ()):
             safety = info.get("safety")

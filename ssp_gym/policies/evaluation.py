@@ -82,6 +82,7 @@ def make_env(env_id: str, nogo: Any = None, safety: bool = False, **kwargs: Any)
         raise ValueError(f"unknown env id {env_id!r}; SSP ids: {ssp_ids}")
     env = gym.make(env_id, nogo=nogo, **kwargs)
     if safety:
+        # (here, not at the top: start-up time, the safety layer loads its QP solver)
         from ssp_gym.wrappers import SafetyFilterWrapper
 
         if nogo is None:

@@ -78,7 +78,8 @@ def arm_models(unwrapped: Any, position_only: bool = True,
         ValueError: no shipped model of ``source``, or it was fitted on another plant than the
             env's ``plant_config()`` (control period, actuator scales, servo, substeps).
     """
-    from ssp_gym.dynamics import pretrained  # (torch: loaded only when a model is needed)
+    # (here, not at the top: start-up time, torch and the env load only when a model is needed)
+    from ssp_gym.dynamics import pretrained
     from ssp_gym.dynamics.compat import plant_mismatch
     from ssp_gym.envs.psm_env import RCM
 

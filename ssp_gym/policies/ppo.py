@@ -20,7 +20,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+from gymnasium.vector import AutoresetMode
+from gymnasium.wrappers.vector import RecordEpisodeStatistics
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from ssp_gym.policies.collisions import CollisionTally
@@ -67,10 +70,7 @@ def make_ppo_vec_env(env_id: str, nogo: Any, safety: bool, n_envs: int, seed: in
     """The SB3 ``VecEnv`` PPO trains on: ``n_envs`` sub-envs (filtered together when
     ``safety``) with episode statistics for SB3's ``rollout/ep_*`` logs, seeded
     ``seed, seed + 1, ...`` at the first reset."""
-    import gymnasium as gym
-    from gymnasium.vector import AutoresetMode
-    from gymnasium.wrappers.vector import RecordEpisodeStatistics
-
+    # (here, not at the top: start-up time, the wrappers load on first use)
     from ssp_gym.wrappers import SB3VecEnv
 
     if n_envs < 1:
@@ -80,6 +80,7 @@ def make_ppo_vec_env(env_id: str, nogo: Any, safety: bool, n_envs: int, seed: in
     venv = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="sync", nogo=nogo,
                         vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP})
     if safety:
+        # (here, not at the top: start-up time, the safety layer loads its QP solver)
         from ssp_gym.wrappers import VectorSafetyFilter
 
         venv = VectorSafetyFilter(venv)
@@ -134,6 +135,7 @@ def train_ppo(
         device: where the networks train (:func:`~ssp_gym.devices.resolve_device`; SB3 warns
             that an MLP policy's PPO is usually faster on the CPU).
     """
+    # (here, not at the top: start-up time, SB3 algorithms, tqdm)
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm.auto import tqdm
 

@@ -116,6 +116,7 @@ def _declared_obs_dims(meta: dict[str, Any]) -> tuple[int, int] | None:
 
 
 def _env_obs_dims(env_id: str) -> tuple[int, int]:
+    # (here, not at the top: the command line imports this module, stdlib only at its top)
     import gymnasium as gym
 
     env = gym.make(env_id)
@@ -184,6 +185,7 @@ def save_compact(policy: Any, path: str | os.PathLike[str]) -> Path:
     Float16 weights, read back as float32 by every loader (see
     :func:`~ssp_gym.policies.base.compact_policy_file`); about half the size of ``save``.
     """
+    # (here, not at the top: the command line imports this module, stdlib only at its top)
     from ssp_gym.policies.base import compact_policy_file
 
     path = Path(path)

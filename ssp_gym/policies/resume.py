@@ -118,6 +118,7 @@ def save_training_state(model: Any, path: str | os.PathLike[str], *, settings: d
     refuses a state whose settings differ. ``counters`` (integers, e.g. the training-time
     collisions so far) are stored with it and returned by :func:`load_training_state`.
     """
+    # (here, not at the top: start-up time, stable-baselines3 loads on first use)
     from stable_baselines3.common.save_util import recursive_getattr
 
     path = Path(path)
@@ -199,6 +200,7 @@ def load_training_state(model: Any, path: str | os.PathLike[str], *,
     ``settings``. Reseed the env with :func:`resume_seed` afterwards; the global generators
     are restored here, last.
     """
+    # (here, not at the top: start-up time, stable-baselines3 loads on first use)
     from stable_baselines3.common.save_util import recursive_getattr
 
     path = Path(path)

@@ -28,6 +28,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from stable_baselines3 import DDPG, PPO, SAC, TD3
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.policies import MultiInputActorCriticPolicy
+from stable_baselines3.her import HerReplayBuffer
+from stable_baselines3.sac.policies import MultiInputPolicy as SACMulti
+from stable_baselines3.td3.policies import MultiInputPolicy as TD3Multi
 
 from ssp_gym.devices import DeviceSpec, resolve_device
 from ssp_gym.outputs import atomic_write, check_output_file
@@ -78,10 +84,7 @@ def make_sb3(
     train (SB3's ``device``, resolved by :func:`~ssp_gym.devices.resolve_device`: ``"auto"`` is
     CUDA, else MPS, else the CPU).
     """
-    from stable_baselines3 import DDPG, SAC, TD3
-    from stable_baselines3.common.noise import NormalActionNoise
-    from stable_baselines3.her import HerReplayBuffer
-
+    # (here, not at the top: start-up time, DEX loads scipy, needed only to make an algorithm)
     from ssp_gym.policies.dex import DEX, AppliedActionMixin
 
     check_annotated(make_sb3, locals())
@@ -90,8 +93,6 @@ def make_sb3(
         raise ValueError(f"unknown SB3 algorithm {algo!r}; choose one of {SB3_ALGOS}")
     dev = resolve_device(device)
     if algo == "ppo":
-        from stable_baselines3 import PPO
-
         if "store_action" in overrides:
             raise ValueError("store_action is for the off-policy algorithms (a replay buffer); "
                              "PPO learns from its own rollouts")
@@ -158,15 +159,9 @@ def _space_from_json(d: Mapping[str, Any]) -> spaces.Space:
 
 def _policy_class(algo: str) -> type:
     if algo == "ppo":
-        from stable_baselines3.common.policies import MultiInputActorCriticPolicy
-
         return MultiInputActorCriticPolicy
     if algo == "sac":
-        from stable_baselines3.sac.policies import MultiInputPolicy as SACMulti
-
         return SACMulti
-    from stable_baselines3.td3.policies import MultiInputPolicy as TD3Multi
-
     return TD3Multi
 
 
@@ -336,8 +331,6 @@ def export_sb3_zip(policy_file: str | os.PathLike[str], out: str | os.PathLike[s
     Returns:
         the path written (``out``, ``.zip`` added if missing, as SB3 does).
     """
-    from stable_baselines3 import DDPG, PPO, SAC, TD3
-
     out = Path(out)
     out = out if out.suffix == ".zip" else out.with_name(out.name + ".zip")
     check_output_file(out, overwrite=check_bool("overwrite", overwrite), flag="--out")

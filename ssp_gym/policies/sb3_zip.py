@@ -177,6 +177,7 @@ class SB3ZipPolicy:
 
     def __init__(self, path: str | os.PathLike[str], observation_space: spaces.Space,
                  action_space: spaces.Space) -> None:
+        # (here, not at the top: start-up time, torch loads on first use)
         import torch
 
         self.path = Path(path)
@@ -188,6 +189,7 @@ class SB3ZipPolicy:
                              f"env has {action_space}")
         policy_cls = getattr(importlib.import_module(header["policy_module"]),
                              header["policy_class"], None)
+        # (here, not at the top: start-up time, SB3 loads on first use; the file is read without it)
         from stable_baselines3.common.policies import BasePolicy
 
         if not (isinstance(policy_cls, type) and issubclass(policy_cls, BasePolicy)):

@@ -53,17 +53,28 @@ import math
 import os
 import shutil
 import time
+import warnings
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal
+
+import torch
 
 from ssp_gym.devices import DeviceSpec, configure_backends, resolve_device
 from ssp_gym.file_identity import identity
 from ssp_gym.outputs import check_output_dir, write_text_atomic
+from ssp_gym.policies import resume as resume_state
 from ssp_gym.policies.collisions import CollisionTally
+from ssp_gym.policies.demos import (
+    RECOVERY_ALGOS,
+    Demonstrations,
+    demonstrations,
+    recovery_demonstrations,
+)
 from ssp_gym.policies.evaluation import evaluate_policy, make_env
 from ssp_gym.policies.registry import ALGOS
-from ssp_gym.policies.resume import RESUME_FILE
+from ssp_gym.policies.resume import RESUME_FILE, ResumeStateError
 from ssp_gym.validation import check_bool, check_int
 
 __all__ = ["DEFAULT_STEPS", "TrainResult", "dp_gripper_entry", "train_policy"]
@@ -110,6 +121,7 @@ class TrainResult:
 
 
 def _wrap(policy_or_model: Any, algo: str) -> Any:
+    # (here, not at the top: start-up time, the SB3 algorithms)
     from ssp_gym.policies.sb3 import SB3_ALGOS, SB3Policy
 
     return SB3Policy.from_model(policy_or_model, algo) if algo in SB3_ALGOS else policy_or_model
@@ -210,8 +222,6 @@ def train_policy(
     overwrite = check_bool("overwrite", overwrite)
     if algo_kwargs is not None and not isinstance(algo_kwargs, dict):
         raise TypeError(f"algo_kwargs must be a dict of keyword arguments, got {algo_kwargs!r}")
-    from ssp_gym.policies.demos import RECOVERY_ALGOS
-
     if recovery_demos and algo not in RECOVERY_ALGOS:
         raise ValueError(f"recovery_demos is for the imitation learners {RECOVERY_ALGOS}, not "
                          f"{algo!r}")
@@ -233,8 +243,6 @@ def train_policy(
         raise ValueError(f"n_envs > 1 is for the off-policy RL algorithms and ppo, not {algo!r}")
     if threads is not None:
         threads = check_int("threads", threads, low=1)
-        import torch
-
         torch.set_num_threads(threads)
     configure_backends(tf32)  # (raises on a tf32 that is not a bool)
     eval_env = make_env(env_id, nogo, safety)  # bad ids and options fail before any output
@@ -267,7 +275,7 @@ def train_policy(
                                 eval_episodes, checkpoint_every, demo_root, progress,
                                 algo_kwargs or {}, evaluate, eval_env, recovery_demos, dev)
     elif algo == "ppo":
-        from ssp_gym.policies.demos import demonstrations
+        # (here, not at the top: start-up time, the SB3 algorithms)
         from ssp_gym.policies.ppo import train_ppo
 
         data = demonstrations(env_id, demos, nogo=nogo, root=demo_root, progress=progress)
@@ -368,12 +376,12 @@ def _train_offline(
     progress: bool, kwargs: dict[str, Any], evaluate: Any, eval_env: Any,
     recovery_demos: int = 0, device: Any = "cpu",
 ) -> Any:
+    # (here, not at the top: start-up time, TensorBoard and the learners load on first use)
     from torch.utils.tensorboard import SummaryWriter
     from tqdm.auto import tqdm
 
     from ssp_gym.policies.bc import BCConfig, train_bc
     from ssp_gym.policies.clf_policy import CLFPolicy
-    from ssp_gym.policies.demos import Demonstrations, demonstrations, recovery_demonstrations
     from ssp_gym.policies.diffusion_training import (
         DiffusionConfig,
         train_diffusion,
@@ -425,6 +433,7 @@ def _train_offline(
 
 def _monitored_env(env_id: str, nogo: Any, safety: bool) -> Any:
     """One training env under SB3's ``Monitor`` (picklable for ``SubprocVecEnv``)."""
+    # (here, not at the top: start-up time, stable-baselines3 loads on first use)
     from stable_baselines3.common.monitor import Monitor
 
     return Monitor(make_env(env_id, nogo, safety))
@@ -438,26 +447,17 @@ def _train_rl(
     resume: bool | Literal["auto"], settings: dict[str, Any], evaluations: list[dict[str, Any]],
     resumed: dict[str, Any], train_seconds: Any, counters: dict[str, Any], device: Any = "cpu",
 ) -> Any:
-    import warnings
-
+    # (here, not at the top: start-up time, the SB3 algorithms, tqdm)
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm.auto import tqdm
 
-    from ssp_gym.policies.demos import demonstrations
-    from ssp_gym.policies.resume import (
-        ResumeStateError,
-        load_training_state,
-        resume_seed,
-        save_training_state,
-    )
     from ssp_gym.policies.sb3 import SB3Policy, make_sb3
 
     data = demonstrations(env_id, n_demos, nogo=nogo, root=demo_root, progress=progress)
     if n_envs == 1:
         env = make_env(env_id, nogo, safety)
     else:
-        from functools import partial
-
+        # (here, not at the top: start-up time, stable-baselines3 loads on first use)
         from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
         factory = partial(_monitored_env, env_id, nogo, safety)
@@ -467,7 +467,7 @@ def _train_rl(
     state_file = out / RESUME_FILE
     if state_file.is_file() and resume:
         try:
-            resumed.update(load_training_state(model, state_file, settings=settings))
+            resumed.update(resume_state.load_training_state(model, state_file, settings=settings))
         except ResumeStateError as exc:
             if resume is True:
                 raise
@@ -481,7 +481,7 @@ def _train_rl(
     done = int(resumed.get("num_timesteps", 0))
     base_seconds = float(resumed.get("train_seconds", 0.0))
     if done:
-        model.env.seed(resume_seed(seed, done))
+        model.env.seed(resume_state.resume_seed(seed, done))
         old = json.loads((out / "evaluations.json").read_text()) if (
             out / "evaluations.json").is_file() else []
         evaluations.extend(row for row in old if row.get("step", 0) <= done)
@@ -503,7 +503,7 @@ def _train_rl(
             n = self.num_timesteps
             if (resume_every and self.episode_ended and n > done and n >= self.next_save
                     and n < steps):
-                save_training_state(self.model, state_file, settings=settings,
+                resume_state.save_training_state(self.model, state_file, settings=settings,
                                     train_seconds=base_seconds + train_seconds(),
                                     counters=tally.as_dict())
                 self.next_save = (n // resume_every + 1) * resume_every
