@@ -62,7 +62,7 @@ step "one task and zone of the quick profile"
 import dataclasses
 
 from ssp_gym.benchmark import load_config, run_benchmark
-from ssp_gym.benchmark.report import main_table, rollout_rows, summarise
+from ssp_gym.benchmark.grid.report import main_table, rollout_rows, summarise
 
 cfg = dataclasses.replace(load_config("quick"), tasks=["NeedleReach"], zones=["cylinder"],
                           policies=["clf", "dp"], pretrained=["dp"], rollouts=1, workers=1,

@@ -1,5 +1,5 @@
 """Bare CLF and SSP-CLF success on every task and zone shape, through the benchmark's own cell
-code (:func:`ssp_gym.benchmark.rollout.evaluate_cell`, the rows of ``results.md``).
+code (:func:`ssp_gym.benchmark.grid.rollout.evaluate_cell`, the rows of ``results.md``).
 
     PYTHONPATH=$PWD nice -n 10 python benchmarks/clf_rows.py --rollouts 10
 
@@ -24,7 +24,7 @@ def first_success_step(task: str, zone: str, safety: bool, seed: int, rollouts: 
     import gymnasium as gym
     import numpy as np
 
-    from ssp_gym.benchmark.rollout import reset_seed
+    from ssp_gym.benchmark.grid.rollout import reset_seed
     from ssp_gym.policies import CLFPolicy
     from ssp_gym.wrappers import SafetyFilterWrapper
 
@@ -57,7 +57,7 @@ def main() -> None:
     parser.add_argument("--json", help="also write the rates to this file")
     args = parser.parse_args()
 
-    from ssp_gym.benchmark.rollout import evaluate_cell
+    from ssp_gym.benchmark.grid.rollout import evaluate_cell
 
     table = []
     print(f"{'task':14s} {'zone':9s} | bare: success, no-violation, collision, first success "

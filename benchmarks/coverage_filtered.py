@@ -3,15 +3,15 @@ coverage of the shipped models", the filtered table).
 
 For every task, policy, safety stack and default zone this rolls out ``--episodes`` episodes
 (reset seeds from ``--seed``, used by no calibration source) with
-:func:`ssp_gym.benchmark.filtered_coverage.filtered_episodes`, the actions the filter applied
+:func:`ssp_gym.benchmark.grid.filtered_coverage.filtered_episodes`, the actions the filter applied
 recorded, and measures the per-dimension coverage of the bounds of the model that stack filters
-with (:func:`~ssp_gym.benchmark.filtered_coverage.filter_coverage`: the position-only model's
+with (:func:`~ssp_gym.benchmark.grid.filtered_coverage.filter_coverage`: the position-only model's
 x, y, z for the spatial stack, with the full-pose model's roll, pitch, yaw for the joint one).
 Each (policy, stack, zone) is one source, tested as the make-pretrained table is
 (``benchmarks/coverage_table.py``: the episodes as the draws, one-sided at 5 %, and all of a
 source's (model, dimension) pairs together with Holm's procedure), and for each source the
 transitions outside some bound are split by where they sit: at a workspace clip, at the yaw
-clip, or at neither (:func:`~ssp_gym.benchmark.filtered_coverage.clip_kinds`).
+clip, or at neither (:func:`~ssp_gym.benchmark.grid.filtered_coverage.clip_kinds`).
 
 Policies: the shipped DEX, diffusion policy and BC (:func:`ssp_gym.policies.load_pretrained`)
 and SAC+HER from ``--sac-dir`` (``<dir>/sac-<Task>/policy.pt``, as ``ssp-gym train --algo sac
@@ -57,9 +57,13 @@ def collect(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
     import torch
 
-    from ssp_gym.benchmark.config import TASK_SPACE_DEFAULTS
-    from ssp_gym.benchmark.filtered_coverage import clip_kinds, filter_coverage, filtered_episodes
-    from ssp_gym.benchmark.rollout import barrier_demonstrations
+    from ssp_gym.benchmark.grid.config import TASK_SPACE_DEFAULTS
+    from ssp_gym.benchmark.grid.filtered_coverage import (
+        clip_kinds,
+        filter_coverage,
+        filtered_episodes,
+    )
+    from ssp_gym.benchmark.grid.rollout import barrier_demonstrations
     from ssp_gym.data.episodes import episodes_to_transitions
     from ssp_gym.dynamics.pretrained_models import pretrained
     from ssp_gym.policies import load_policy, load_pretrained

@@ -17,8 +17,8 @@ import gymnasium as gym
 import numpy as np
 
 import ssp_gym  # noqa: F401  (registers the ids)
-from ssp_gym.benchmark.stress_faults import ObservationNoiseWrapper
-from ssp_gym.benchmark.usefulness import USEFULNESS_TASKS
+from ssp_gym.benchmark.stress.faults import ObservationNoiseWrapper
+from ssp_gym.benchmark.stress.usefulness import USEFULNESS_TASKS
 from ssp_gym.wrappers import SafetyFilterWrapper
 from ssp_gym.wrappers.observer import OBSERVER_LEVEL
 

@@ -3,7 +3,7 @@
 Runs the grid of the ``tube_frames`` profile (SSP-CLF and the shipped SSP-DP and SSP-DEX
 under the joint QP, every task and default zone shape) once per ``[task_space]`` variant, frame
 ``"absolute"`` or ``"task"`` times 100 or 1000 scripted demonstrations, all into one output
-directory (:mod:`ssp_gym.benchmark.tube_frames`), then writes ``tube_frames.json`` there: per
+directory (:mod:`ssp_gym.benchmark.grid.tube_frames`), then writes ``tube_frames.json`` there: per
 variant and policy the success, success without violation, collision rate and fraction of
 relaxed steps over all cells, and every cell's numbers.
 
@@ -20,9 +20,9 @@ import json
 import time
 from pathlib import Path
 
-from ssp_gym.benchmark.config import load_config
-from ssp_gym.benchmark.runner import run_benchmark
-from ssp_gym.benchmark.tube_frames import DEMOS, FRAMES, frame_variant, frames_summary
+from ssp_gym.benchmark.grid.config import load_config
+from ssp_gym.benchmark.grid.runner import run_benchmark
+from ssp_gym.benchmark.grid.tube_frames import DEMOS, FRAMES, frame_variant, frames_summary
 
 HERE = Path(__file__).resolve().parent
 

@@ -127,7 +127,7 @@ def main() -> None:
     print("|---|---|---|--:|--:|--:|---|")
     for task in args.tasks:
         if args.demos is not None:
-            from ssp_gym.benchmark.rollout import barrier_demonstrations
+            from ssp_gym.benchmark.grid.rollout import barrier_demonstrations
 
             tube["demonstrations"] = list(barrier_demonstrations(f"SSP/{task}-v0", args.demos))
         for shape in args.shapes:

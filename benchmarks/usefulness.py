@@ -1,7 +1,7 @@
 """Usefulness of the safety filter under the faults of issue 36: the scripted expert under
 ``SafetyFilterWrapper`` (defaults: ``action_delay="auto"``, ``obs_noise=None``) on 4 tasks x 2
 zone shapes x ``--seeds`` seeds per fault, against the bare expert with no zone under the same
-fault (:mod:`ssp_gym.benchmark.usefulness`).
+fault (:mod:`ssp_gym.benchmark.stress.usefulness`).
 
 Per fault it prints filtered episodes, colliding filtered episodes (any physics substep,
 ``info["collision"]``), colliding steps, the filtered expert's safe success, the bare expert's
@@ -21,7 +21,7 @@ import os
 import time
 from pathlib import Path
 
-from ssp_gym.benchmark.usefulness import USEFULNESS_FAULTS, USEFULNESS_TASKS, usefulness
+from ssp_gym.benchmark.stress.usefulness import USEFULNESS_FAULTS, USEFULNESS_TASKS, usefulness
 
 #: The bar of issue 36: filtered safe success over bare success, per fault.
 RATIO_BAR = 0.9

@@ -23,9 +23,9 @@ from pathlib import Path
 
 import torch
 
-from ssp_gym.benchmark.config import BenchmarkConfig, load_config
-from ssp_gym.benchmark.paper import PAPER_MAIN, best_ssp_success, impossible_cells
-from ssp_gym.benchmark.report import (
+from ssp_gym.benchmark.grid.config import BenchmarkConfig, load_config
+from ssp_gym.benchmark.grid.paper import PAPER_MAIN, best_ssp_success, impossible_cells
+from ssp_gym.benchmark.grid.report import (
     TASK_ORDER,
     constraints_table,
     method_name,
@@ -35,8 +35,8 @@ from ssp_gym.benchmark.report import (
     table2_means,
     write_report,
 )
-from ssp_gym.benchmark.runner import cached_cells
-from ssp_gym.benchmark.tube_frames import frames_section
+from ssp_gym.benchmark.grid.runner import cached_cells
+from ssp_gym.benchmark.grid.tube_frames import frames_section
 
 HERE = Path(__file__).resolve().parent
 #: The zone shapes of the paper's main table (the bar); "none" and "random" cells have no
@@ -369,7 +369,7 @@ _RL = ("SAC+HER", "TD3+HER", "DDPG+HER", "PPO")
 def _table2_findings(rows: list[dict]) -> str:
     """What Table II shows, read off its numbers: where the imitation learners and the RL
     baselines succeed, how ours compare with the paper's task by task, the SSP rows."""
-    from ssp_gym.benchmark.paper import PAPER_TABLE2
+    from ssp_gym.benchmark.grid.paper import PAPER_TABLE2
 
     means = table2_means(rows)
     parts = []

@@ -147,7 +147,7 @@ def test_a_binary_config_names_its_file(tmp_path: Path,
 
 def test_the_path_experiment_table_is_checked_even_disabled() -> None:
     from ssp_gym.benchmark import BenchmarkConfig
-    from ssp_gym.benchmark.paths_config import PathExperimentConfig
+    from ssp_gym.benchmark.paths.config import PathExperimentConfig
 
     with pytest.raises(ValueError, match=r"did you mean 'episodes'\?"):
         BenchmarkConfig(paths={"enabled": False, "episodez": 3})

@@ -285,7 +285,7 @@ def test_render_docs_and_demo_refuse_existing_pictures(
 def test_benchmark_and_stress_refuse_another_profiles_run(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from ssp_gym.benchmark import load_config
-    from ssp_gym.benchmark.runner import _check_benchmark_out
+    from ssp_gym.benchmark.grid.runner import _check_benchmark_out
 
     run = tmp_path / "bench"
     run.mkdir()

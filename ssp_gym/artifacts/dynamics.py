@@ -38,7 +38,7 @@ diffusion policy press the tool onto the workspace floor when they grasp, a satu
 plant that a control-affine model cannot represent (the random-walls source measures it apart).
 
 The same policies and BC are also rolled out *under the safety filter*
-(:func:`~ssp_gym.benchmark.filtered_coverage.filtered_episodes`: the benchmark's joint and
+(:func:`~ssp_gym.benchmark.grid.filtered_coverage.filtered_episodes`: the benchmark's joint and
 spatial-only stacks, recording the actions the filter applied), ``filtered_calibration_episodes``
 per policy and stack, as one calibration source per default zone shape (``filtered-sphere``,
 ``filtered-cylinder``), filtering with the very models being calibrated (freshly trained ones
@@ -178,17 +178,17 @@ def _filtered_sets(env_id: str, paths: dict[str, Path], models: tuple[Any, Any],
                    per_cell: int, seed: int, root: str | None,
                    steps: int) -> dict[str, list[Any]]:
     """Per :data:`FILTERED_SOURCES` zone: ``per_cell`` episodes of each policy of ``paths``
-    under each stack of :data:`~ssp_gym.benchmark.filtered_coverage.FILTER_STACKS`, filtering
+    under each stack of :data:`~ssp_gym.benchmark.grid.filtered_coverage.FILTER_STACKS`, filtering
     with ``models`` (full pose, position only), at most ``steps`` steps each, numbered as one
     set. The joint stack's behavioural barrier is the benchmark's
-    (:data:`~ssp_gym.benchmark.config.TASK_SPACE_DEFAULTS`), its demonstrations kept in
+    (:data:`~ssp_gym.benchmark.grid.config.TASK_SPACE_DEFAULTS`), its demonstrations kept in
     ``root``."""
     if not paths:
         return {}
     # benchmark and policies sit above the dynamics: imported where the artefact is made
-    from ssp_gym.benchmark.config import TASK_SPACE_DEFAULTS
-    from ssp_gym.benchmark.filtered_coverage import FILTER_STACKS, filtered_episodes
-    from ssp_gym.benchmark.rollout import barrier_demonstrations
+    from ssp_gym.benchmark.grid.config import TASK_SPACE_DEFAULTS
+    from ssp_gym.benchmark.grid.filtered_coverage import FILTER_STACKS, filtered_episodes
+    from ssp_gym.benchmark.grid.rollout import barrier_demonstrations
     from ssp_gym.data.episodes import Episode
     from ssp_gym.policies.registry import load_policy
 
@@ -292,7 +292,7 @@ def make_pretrained(
         raise ValueError("coverage_only and recalibrate exclude each other")
     simultaneous = simultaneous and confidence is not None  # the marginal rule has none
     # the benchmark's stacks and zones (imported here: that layer sits above the dynamics)
-    from ssp_gym.benchmark.filtered_coverage import DEFAULT_ZONE_SHAPES, FILTER_STACKS
+    from ssp_gym.benchmark.grid.filtered_coverage import DEFAULT_ZONE_SHAPES, FILTER_STACKS
 
     n_cells = len(FILTER_STACKS)  # per policy found, at least one (each source's minimum)
     assert set(FILTERED_SOURCES.values()) <= set(DEFAULT_ZONE_SHAPES)

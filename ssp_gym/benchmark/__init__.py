@@ -9,15 +9,15 @@ path-following experiment and the gain ablations, tables and figures.
 
 :func:`run_benchmark` runs a profile (resumable, local processes or Ray);
 :func:`evaluate_agents` evaluates agents you hold in Python as the same rows (your own agent in
-a profile: ``[custom_policies]``, :mod:`ssp_gym.benchmark.agents`);
-:mod:`ssp_gym.benchmark.report` holds the tables and figures.
+a profile: ``[custom_policies]``, :mod:`ssp_gym.benchmark.grid.agents`);
+:mod:`ssp_gym.benchmark.grid.report` holds the tables and figures.
 """
 
 from __future__ import annotations
 
-from ssp_gym.benchmark.agents import evaluate_agents
-from ssp_gym.benchmark.config import ALL_TASKS, BENCH_POLICIES, BenchmarkConfig, load_config
-from ssp_gym.benchmark.runner import BenchmarkRun, benchmark_status, cell_specs, run_benchmark
+from ssp_gym.benchmark.grid.config import ALL_TASKS, BENCH_POLICIES, BenchmarkConfig, load_config
+from ssp_gym.benchmark.grid.evaluate import evaluate_agents
+from ssp_gym.benchmark.grid.runner import BenchmarkRun, benchmark_status, cell_specs, run_benchmark
 
 __all__ = [
     "ALL_TASKS",

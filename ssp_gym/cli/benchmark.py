@@ -85,7 +85,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _benchmark(args: argparse.Namespace) -> int:
     # (here, not at the top: start-up time, the benchmark brings torch and the policies)
     from ssp_gym.benchmark import load_config, run_benchmark
-    from ssp_gym.benchmark.report import main_table, rollout_rows, summarise
+    from ssp_gym.benchmark.grid.report import main_table, rollout_rows, summarise
 
     cfg = load_config(args.config or args.profile or "quick")
     if args.train:
@@ -98,7 +98,7 @@ def _benchmark(args: argparse.Namespace) -> int:
         given = dict(args.policy)
         if len(given) != len(args.policy):
             raise ValueError("--policy names a policy twice")
-        from ssp_gym.benchmark.agents import with_custom_policies  # (start-up time)
+        from ssp_gym.benchmark.grid.agents import with_custom_policies  # (start-up time)
 
         cfg = with_custom_policies(cfg, given)
     out = args.out or f"runs/benchmark-{cfg.name}"
@@ -120,7 +120,7 @@ def _benchmark(args: argparse.Namespace) -> int:
 
 
 def _print_places(places: dict[str, int]) -> None:
-    """One line per place units ran (ssp_gym.benchmark.placement)."""
+    """One line per place units ran (ssp_gym.benchmark.grid.placement)."""
     for label, n in places.items():
         print(f"  ran on {label}: {n}")
 

@@ -49,7 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _stress(args: argparse.Namespace) -> int:
     # (here, not at the top: start-up time, the stress benchmark brings torch and the filter)
     from ssp_gym.benchmark.stress import PROFILES, load_stress_config, run_stress
-    from ssp_gym.benchmark.stress_report import bars, cells, verdict
+    from ssp_gym.benchmark.stress.report import bars, cells, verdict
     from ssp_gym.validation import check_choice
 
     if args.config:

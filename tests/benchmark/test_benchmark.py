@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 
 from ssp_gym.benchmark import BenchmarkConfig, benchmark_status, load_config, run_benchmark
-from ssp_gym.benchmark.config import PAPER_TASKS, profile_names
-from ssp_gym.benchmark.report import METRICS, main_table, parse_main_table
-from ssp_gym.benchmark.rollout import ROLLOUT_FIELDS
+from ssp_gym.benchmark.grid.config import PAPER_TASKS, profile_names
+from ssp_gym.benchmark.grid.report import METRICS, main_table, parse_main_table
+from ssp_gym.benchmark.grid.rollout import ROLLOUT_FIELDS
 
 
 def tiny(**changes) -> BenchmarkConfig:
@@ -177,7 +177,7 @@ class _Cut(Exception):
 
 @pytest.mark.slow
 def test_cut_off_dex_unit_continues_from_its_state(tmp_path, monkeypatch) -> None:
-    from ssp_gym.benchmark import runner
+    from ssp_gym.benchmark.grid import runner
     from ssp_gym.policies import resume
 
     cfg = tiny(policies=["dex"], safety=[True], rollouts=1, budgets={"dp": 20, "dex": 250})
@@ -260,7 +260,7 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
     assert not used & set(profiles["clf_heldout"].seeds)
     import inspect
 
-    from ssp_gym.benchmark.config import CLF_KEYS, FILTER_KEYS
+    from ssp_gym.benchmark.grid.config import CLF_KEYS, FILTER_KEYS
     from ssp_gym.policies import CLFPolicy
     from ssp_gym.wrappers.options import FilterOptions
 
@@ -298,8 +298,8 @@ def test_profiles_load_and_bad_configs_raise(tmp_path) -> None:
 def test_clf_table_reaches_the_follower_and_only_its_cells() -> None:
     """``[clf]`` keywords build the cells' CLF follower; without the table the cells (and so
     their cache keys) are what they were before the table existed."""
-    from ssp_gym.benchmark.rollout import load_bench_policy
-    from ssp_gym.benchmark.runner import cell_specs
+    from ssp_gym.benchmark.grid.rollout import load_bench_policy
+    from ssp_gym.benchmark.grid.runner import cell_specs
 
     cfg = tiny(policies=["clf", "expert"], clf={"saturation": "qp", "via_radius": 0.001})
     cells = cell_specs(cfg)
@@ -350,7 +350,7 @@ def _nap(unit: dict) -> dict:
 def test_scheduler_fills_idle_workers_and_takes_units_while_running(workers) -> None:
     """A unit submitted while others run (a cell whose policy just finished training) is run;
     with two workers, short units pass a long one instead of waiting for it."""
-    from ssp_gym.benchmark.runner import _Scheduler
+    from ssp_gym.benchmark.grid.runner import _Scheduler
 
     sched = _Scheduler("local", workers, None)
     try:
@@ -375,7 +375,7 @@ def test_scheduler_fills_idle_workers_and_takes_units_while_running(workers) -> 
 def test_scheduler_evaluates_a_trained_policys_cells_before_the_next_training(workers) -> None:
     """A free worker takes a waiting cell before a waiting training (a run stopped at any point
     keeps the cells of every policy it trained); within a stage, submission order."""
-    from ssp_gym.benchmark.runner import _Scheduler
+    from ssp_gym.benchmark.grid.runner import _Scheduler
 
     sched = _Scheduler("local", workers, None)
     try:

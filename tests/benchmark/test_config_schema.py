@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from ssp_gym.benchmark import BenchmarkConfig, load_config
-from ssp_gym.benchmark.config import (
+from ssp_gym.benchmark.grid.config import (
     FILTER_KEYS,
     FILTER_SCHEMA,
     TASK_SPACE_DEFAULTS,
@@ -84,7 +84,7 @@ def test_direct_construction_is_checked_too() -> None:
 
 
 def test_recovery_demos_reach_the_dp_training_units(tmp_path: Path) -> None:
-    from ssp_gym.benchmark.runner import _train_units
+    from ssp_gym.benchmark.grid.runner import _train_units
 
     cfg = BenchmarkConfig(tasks=["NeedleReach"], zones=["sphere"], policies=["dp", "dex"],
                           seeds=[0], paths={"enabled": False})
@@ -108,7 +108,7 @@ def test_per_task_algo_kwargs_reach_only_that_tasks_trainings(tmp_path: Path) ->
     """``[task_algo_kwargs.<task>.<algo>]`` overrides ``[algo_kwargs.<algo>]`` for one task's
     trainings; the other tasks' units keep the keys they had without it (their cached
     trainings and cells stay valid)."""
-    from ssp_gym.benchmark.runner import _train_units
+    from ssp_gym.benchmark.grid.runner import _train_units
 
     base = dict(tasks=["NeedleReach", "NeedlePick"], zones=["sphere"], policies=["dex"],
                 seeds=[0], paths={"enabled": False})
@@ -128,7 +128,7 @@ def test_per_task_algo_kwargs_reach_only_that_tasks_trainings(tmp_path: Path) ->
     assert b[pick]["algo_kwargs"] == {"updates_per_episode": 100}
     assert a[pick]["key"] != b[pick]["key"]
     # the run's results.md says what the trainings got
-    from ssp_gym.benchmark.report import write_report
+    from ssp_gym.benchmark.grid.report import write_report
 
     (tmp_path / "run").mkdir()
     (tmp_path / "plain").mkdir()
@@ -145,7 +145,7 @@ def test_per_task_algo_kwargs_reach_only_that_tasks_trainings(tmp_path: Path) ->
 def test_the_full_profile_trains_needlepick_dex_at_100_updates_per_episode(tmp_path: Path) -> None:
     """What RESULTS.md's NeedlePick DEX rows were trained with (README "Measured"), and the
     random-zones profile's ``--train`` units keep the full profile's keys."""
-    from ssp_gym.benchmark.runner import _train_units
+    from ssp_gym.benchmark.grid.runner import _train_units
 
     full, rz = load_config("full"), load_config("random_zones")
     assert full.algo_kwargs_for("dex", "NeedlePick") == {"updates_per_episode": 100}

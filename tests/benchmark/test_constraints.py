@@ -11,14 +11,14 @@ import pytest
 
 import ssp_gym  # noqa: F401  (registers the ids)
 from ssp_gym.benchmark import BenchmarkConfig, load_config, run_benchmark
-from ssp_gym.benchmark.config import CONSTRAINTS, TASK_SPACE_DEFAULTS
-from ssp_gym.benchmark.report import constraints_table, method_name, summarise
-from ssp_gym.benchmark.rollout import (
+from ssp_gym.benchmark.grid.config import CONSTRAINTS, TASK_SPACE_DEFAULTS
+from ssp_gym.benchmark.grid.report import constraints_table, method_name, summarise
+from ssp_gym.benchmark.grid.rollout import (
     barrier_dataset_id,
     barrier_demonstrations,
     safety_stack,
 )
-from ssp_gym.benchmark.runner import BARRIER_DEMOS, cell_specs
+from ssp_gym.benchmark.grid.runner import BARRIER_DEMOS, cell_specs
 from ssp_gym.wrappers import SafetyFilterWrapper, TaskSpaceWrapper
 
 TASK = "SSP/NeedleReach-v0"
@@ -119,7 +119,7 @@ def test_method_names_and_ablation_table() -> None:
         rows.append(base | {"safety": safety, "constraints": kind, "success": succ,
                             "collision": coll, "success_no_violation": succ * (1 - coll),
                             "method": method_name("clf", safety, kind)})
-    from ssp_gym.benchmark.rollout import ROLLOUT_FIELDS
+    from ssp_gym.benchmark.grid.rollout import ROLLOUT_FIELDS
 
     rows = [{k: r.get(k, 0.0) for k in (*r, *ROLLOUT_FIELDS)} for r in rows]
     summary = summarise(rows)

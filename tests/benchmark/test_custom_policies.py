@@ -12,13 +12,13 @@ import pytest
 import torch
 
 from ssp_gym.benchmark import BenchmarkConfig, evaluate_agents, load_config, run_benchmark
-from ssp_gym.benchmark.agents import (
+from ssp_gym.benchmark.grid.agents import (
     AgentAdapter,
     agent_spec,
     custom_specs,
     with_custom_policies,
 )
-from ssp_gym.benchmark.report import method_name, parse_main_table
+from ssp_gym.benchmark.grid.report import method_name, parse_main_table
 from ssp_gym.cli import main
 
 STRAIGHT = "bench_user_agents:straight_at_goal"  # tests/benchmark/bench_user_agents.py

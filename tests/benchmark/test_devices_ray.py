@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from ssp_gym.benchmark import BenchmarkConfig, benchmark_status, load_config, run_benchmark
-from ssp_gym.benchmark.placement import NOT_RECORDED, count_places, place_label
+from ssp_gym.benchmark.grid.placement import NOT_RECORDED, count_places, place_label
 from ssp_gym.cli import main
 
 BASE = dict(tasks=["NeedleReach"], zones=["none"], policies=["bc"], safety=[False], seeds=[0],
@@ -44,7 +44,7 @@ def test_gpus_a_training_unit_requests() -> None:
 
 
 def test_device_stays_out_of_the_training_keys_and_tf32_enters_them(tmp_path: Path) -> None:
-    from ssp_gym.benchmark.runner import _train_units
+    from ssp_gym.benchmark.grid.runner import _train_units
 
     key = ("SSP/NeedleReach-v0", "bc", 0)
     plain = _train_units(BenchmarkConfig(**BASE), tmp_path)[key]

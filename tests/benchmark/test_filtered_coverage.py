@@ -1,5 +1,5 @@
-"""Filtered rollouts as coverage data (``ssp_gym.benchmark.filtered_coverage``) and the README's
-filtered coverage table (``benchmarks/coverage_filtered.py``)."""
+"""Filtered rollouts as coverage data (``ssp_gym.benchmark.grid.filtered_coverage``) and the
+README's filtered coverage table (``benchmarks/coverage_filtered.py``)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import ssp_gym  # noqa: F401
-from ssp_gym.benchmark.filtered_coverage import clip_kinds, filter_coverage, filtered_episodes
+from ssp_gym.benchmark.grid.filtered_coverage import clip_kinds, filter_coverage, filtered_episodes
 from ssp_gym.data.episodes import Episode
 
 SCRIPT = Path(__file__).parents[2] / "benchmarks" / "coverage_filtered.py"
@@ -37,7 +37,7 @@ class _AtTheZone:
 def test_filtered_episodes_record_the_applied_actions(monkeypatch) -> None:
     """The recorded actions are the ones the env executed (a bare env replaying them retraces
     the observations exactly), not the policy's: the filter changed some of them."""
-    from ssp_gym.benchmark import rollout
+    from ssp_gym.benchmark.grid import rollout
 
     policy = _AtTheZone()
     real = rollout.safety_stack

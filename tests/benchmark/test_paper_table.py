@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ssp_gym.benchmark.paper import (
+from ssp_gym.benchmark.grid.paper import (
     PAPER_MAIN,
     best_ssp_success,
     feasible_success_no_violation,

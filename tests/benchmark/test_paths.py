@@ -198,7 +198,10 @@ def test_shade_runs_spans_each_run_once() -> None:
 
 
 def test_paths_is_the_entry_point_of_its_submodules() -> None:
-    from ssp_gym.benchmark import paths, paths_config, paths_report, paths_runs
+    from ssp_gym.benchmark import paths
+    from ssp_gym.benchmark.paths import config as paths_config
+    from ssp_gym.benchmark.paths import report as paths_report
+    from ssp_gym.benchmark.paths import runs as paths_runs
     from ssp_gym.policies import detour_clf
 
     for name in paths.__all__:

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 import ssp_gym
-from ssp_gym.benchmark.config import find_profile, load_config, profile_names
+from ssp_gym.benchmark.grid.config import find_profile, load_config, profile_names
 from ssp_gym.benchmark.stress import (
     PROFILES,
     StressConfig,
@@ -139,7 +139,7 @@ def test_profiles_are_read_from_a_zipped_package(tmp_path) -> None:
                 zf.write(p, p.relative_to(PACKAGE.parent).as_posix())
     code = (f"import sys; sys.path.insert(0, {str(archive)!r}); import ssp_gym; "
             f"assert ssp_gym.__file__.startswith({str(archive)!r}), ssp_gym.__file__; "
-            "from ssp_gym.benchmark.config import load_config, profile_names; "
+            "from ssp_gym.benchmark.grid.config import load_config, profile_names; "
             "from ssp_gym.benchmark.stress import PROFILES; "
             "print(load_config('quick').rollouts, len(profile_names()), sorted(PROFILES))")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}

@@ -12,9 +12,9 @@ import pytest
 
 import ssp_gym  # noqa: F401  (registers the ids)
 from ssp_gym.benchmark import BenchmarkConfig, load_config, run_benchmark
-from ssp_gym.benchmark.random_zones import RandomZones, draw_route_zones, episode_zones
-from ssp_gym.benchmark.report import random_zones_table, rollout_rows
-from ssp_gym.benchmark.runner import cell_specs
+from ssp_gym.benchmark.grid.random_zones import RandomZones, draw_route_zones, episode_zones
+from ssp_gym.benchmark.grid.report import random_zones_table, rollout_rows
+from ssp_gym.benchmark.grid.runner import cell_specs
 from ssp_gym.envs.zones import zone_from_dict
 
 SEEDS = (10_000, 10_001, 10_002, 10_003)

@@ -23,8 +23,8 @@ from ssp_gym.benchmark.stress import (
     run_stress,
     stress_units,
 )
-from ssp_gym.benchmark.stress_adversaries import ADVERSARIES, make_agent
-from ssp_gym.benchmark.stress_faults import (
+from ssp_gym.benchmark.stress.adversaries import ADVERSARIES, make_agent
+from ssp_gym.benchmark.stress.faults import (
     FAULTS,
     ActionDelayWrapper,
     ActionGainWrapper,
@@ -32,7 +32,7 @@ from ssp_gym.benchmark.stress_faults import (
     ZoneShiftWrapper,
     position_e_s,
 )
-from ssp_gym.benchmark.stress_report import CELL_COLUMNS, bars, cells
+from ssp_gym.benchmark.stress.report import CELL_COLUMNS, bars, cells
 
 
 class Recorder(gym.Env):

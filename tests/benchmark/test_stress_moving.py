@@ -16,9 +16,9 @@ from ssp_gym.benchmark.stress import (
     run_episode,
     stress_units,
 )
-from ssp_gym.benchmark.stress_adversaries import HALF_GAIN, make_agent
-from ssp_gym.benchmark.stress_faults import FAULTS, ActionDelayWrapper, ObservationNoiseWrapper
-from ssp_gym.benchmark.stress_report import (
+from ssp_gym.benchmark.stress.adversaries import HALF_GAIN, make_agent
+from ssp_gym.benchmark.stress.faults import FAULTS, ActionDelayWrapper, ObservationNoiseWrapper
+from ssp_gym.benchmark.stress.report import (
     USEFULNESS_BAR_FAULTS,
     bars,
     cells,
@@ -26,7 +26,7 @@ from ssp_gym.benchmark.stress_report import (
     markdown,
     usefulness,
 )
-from ssp_gym.benchmark.stress_zones import (
+from ssp_gym.benchmark.stress.zones import (
     APPROACH_DEPTH,
     APPROACH_ROOM_CLEARANCE,
     APPROACH_ROOM_SLACK,

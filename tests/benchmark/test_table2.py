@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 from ssp_gym.benchmark import benchmark_status, load_config, run_benchmark
-from ssp_gym.benchmark.paper import PAPER_MAIN, PAPER_TABLE2, PAPER_TABLE2_AGGREGATE
-from ssp_gym.benchmark.report import rollout_rows, table2, table2_means
-from ssp_gym.benchmark.runner import _train_units, cell_specs
+from ssp_gym.benchmark.grid.paper import PAPER_MAIN, PAPER_TABLE2, PAPER_TABLE2_AGGREGATE
+from ssp_gym.benchmark.grid.report import rollout_rows, table2, table2_means
+from ssp_gym.benchmark.grid.runner import _train_units, cell_specs
 
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "write_results.py"
 

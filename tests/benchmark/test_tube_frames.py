@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from ssp_gym.benchmark import BenchmarkConfig
-from ssp_gym.benchmark.tube_frames import (
+from ssp_gym.benchmark.grid.tube_frames import (
     DEMOS,
     FRAMES,
     frame_variant,

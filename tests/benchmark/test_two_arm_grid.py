@@ -10,7 +10,7 @@ import math
 import pytest
 
 from ssp_gym.benchmark import BenchmarkConfig, cell_specs, load_config, run_benchmark
-from ssp_gym.benchmark.config import ALL_TASKS, PAPER_TASKS
+from ssp_gym.benchmark.grid.config import ALL_TASKS, PAPER_TASKS
 from ssp_gym.envs.registration import TASKS, task_entry
 
 METHODS = ["clf", "dp", "dex", "bc", "expert", "adversary"]
@@ -70,7 +70,7 @@ def test_two_arm_ssp_rows_are_left_out_and_random_zones_refused() -> None:
 
 
 def test_turning_the_switch_on_gives_the_ssp_rows(monkeypatch: pytest.MonkeyPatch) -> None:
-    import ssp_gym.benchmark.tasks as tasks
+    import ssp_gym.benchmark.grid.tasks as tasks
 
     covered = dataclasses.replace(task_entry("NeedleRegrasp"), safety_layer=True)
     monkeypatch.setattr(tasks, "task_entry",

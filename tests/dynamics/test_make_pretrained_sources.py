@@ -212,7 +212,7 @@ def test_recalibration_takes_filtered_rollouts_per_zone_shape(tmp_path: Path, mo
     import pytest
 
     import ssp_gym.artifacts.dynamics as mp
-    from ssp_gym.benchmark import config
+    from ssp_gym.benchmark.grid import config
     from ssp_gym.dynamics.pretrained_models import pretrained_path
     from ssp_gym.policies.pretrained import pretrained_root
 

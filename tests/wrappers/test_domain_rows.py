@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import ssp_gym  # noqa: F401
-from ssp_gym.benchmark.filtered_coverage import clip_kinds, filter_coverage
+from ssp_gym.benchmark.grid.filtered_coverage import clip_kinds, filter_coverage
 from ssp_gym.data.episodes import Episode
 from ssp_gym.envs.psm_env import YAW_LIMIT
 from ssp_gym.safety import HalfSpace, SafetyEnv, YawLimitedEnv

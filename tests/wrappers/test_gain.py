@@ -11,7 +11,7 @@ import pytest
 from shells import SHELLS, Shells
 
 import ssp_gym  # noqa: F401
-from ssp_gym.benchmark.stress_faults import ActionGainWrapper
+from ssp_gym.benchmark.stress.faults import ActionGainWrapper
 from ssp_gym.safety import SafetyFilter, Sphere
 from ssp_gym.safety.cbf import gain_robust_h
 from ssp_gym.safety.systems import SingleIntegrator
@@ -125,7 +125,7 @@ def test_faster_plant_is_not_forgotten_while_the_filter_holds_the_tool_still(she
     full-speed command must not pass on the calibrated bounds (it crossed 3.3 mm into the zone
     when quiet steps aged out the residuals)."""
     from ssp_gym.benchmark.stress import FAULTS, make_env
-    from ssp_gym.benchmark.stress_adversaries import make_agent
+    from ssp_gym.benchmark.stress.adversaries import make_agent
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)

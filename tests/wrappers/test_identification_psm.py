@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import ssp_gym  # noqa: F401
-from ssp_gym.benchmark.stress_faults import (
+from ssp_gym.benchmark.stress.faults import (
     ActionDelayWrapper,
     ActionGainWrapper,
     ActionLagWrapper,

@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from ssp_gym.benchmark.usefulness import usefulness
+from ssp_gym.benchmark.stress.usefulness import usefulness
 
 #: Two tasks (one without, one with a grasp), both zone shapes, two seeds per fault.
 TASKS = ("SSP/NeedleReach-v0", "SSP/GauzeRetrieve-v0")

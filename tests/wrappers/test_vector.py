@@ -397,7 +397,7 @@ def test_vector_equals_per_env_with_escape_adaptation_and_behavioural_rows():
     spatial + behavioural QP with the deadlock escape and the bound adaptation on (the
     defaults): the vector filter (``task_space=``) applies what two per-env stacks
     ``SafetyFilterWrapper(TaskSpaceWrapper(env))`` apply, to 1e-6, and each feature acted."""
-    from ssp_gym.benchmark.stress_faults import ActionGainWrapper
+    from ssp_gym.benchmark.stress.faults import ActionGainWrapper
     from ssp_gym.wrappers import TaskSpaceWrapper
 
     task = "SSP/NeedleReach-v0"

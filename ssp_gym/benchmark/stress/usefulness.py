@@ -1,6 +1,6 @@
 """Usefulness of the safety filter under a fault: does it keep the robot working, not only safe?
 
-For one fault of :data:`~ssp_gym.benchmark.stress_faults.FAULTS`, the scripted expert runs
+For one fault of :data:`~ssp_gym.benchmark.stress.faults.FAULTS`, the scripted expert runs
 
 * **filtered**: ``SafetyFilterWrapper(fault(gym.make(task, nogo=shape)), **filter_kwargs)``
   (``allow_model_mismatch=True`` where the fault changes the plant), and
@@ -11,14 +11,14 @@ on the same seeded episodes. The *usefulness ratio* is the filtered expert's saf
 divided by the bare expert's success rate: 1.0 means the filter costs the task nothing under
 that fault. :func:`usefulness` measures it over tasks x shapes x seeds; ``benchmarks/
 usefulness.py`` is the command line; ``ssp-gym stress`` reports the same ratio per fault from
-its own cells (:mod:`ssp_gym.benchmark.stress_report`), through :func:`usefulness_ratio`.
+its own cells (:mod:`ssp_gym.benchmark.stress.report`), through :func:`usefulness_ratio`.
 
 A ratio is only a measure of what the filter costs where the bare reference does the task:
 :func:`reference_succeeds` says whether it succeeds in at least :data:`REFERENCE_MIN_SUCCESS`
 of its episodes (with a bare success of 0 the ratio is 0/0; with a few lucky successes it is
 the quotient of two small counts).
 
->>> from ssp_gym.benchmark.usefulness import usefulness
+>>> from ssp_gym.benchmark.stress.usefulness import usefulness
 >>> table = usefulness(["none"], tasks=["SSP/NeedleReach-v0"], shapes=["sphere"], seeds=[0])
 >>> sorted(table["none"])[:3]
 ['bare_success', 'episodes', 'filtered_collided']
@@ -32,9 +32,12 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["REFERENCE_MIN_SUCCESS", "USEFULNESS_BAR", "USEFULNESS_FAULTS", "USEFULNESS_TASKS",
-           "reference_succeeds", "run_expert_episode", "usefulness", "usefulness_ratio"]
+__all__ = ["NO_ZONE", "REFERENCE_MIN_SUCCESS", "USEFULNESS_BAR", "USEFULNESS_FAULTS",
+           "USEFULNESS_TASKS", "reference_succeeds", "run_expert_episode", "usefulness",
+           "usefulness_ratio"]
 
+#: The ``shape`` of the usefulness reference cells (``ssp-gym stress``): no zone (``nogo=None``).
+NO_ZONE = "none"
 #: The faults the usefulness bar is about (issue 36).
 USEFULNESS_FAULTS = ("none", "delay_1", "delay_2", "plant_step_2x", "servo_3x", "gain_1.5",
                      "noise_1mm")
@@ -67,7 +70,7 @@ def make_fault_env(task: str, shape: str | None, fault: str, filtered: bool,
     import gymnasium as gym
 
     import ssp_gym  # noqa: F401  (registers the ids)
-    from ssp_gym.benchmark.stress_faults import FAULTS
+    from ssp_gym.benchmark.stress.faults import FAULTS
     from ssp_gym.wrappers import SafetyFilterWrapper
 
     spec = FAULTS[fault]

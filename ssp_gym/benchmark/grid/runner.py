@@ -14,12 +14,12 @@ itself without a new version, use a fresh ``out``):
    an RL training that is cut off keeps its state in ``resume.pt`` there (every
    :data:`RESUME_EVERY` env steps) and continues from it on the next run;
 3. **evaluate**: one cell per (task, zone, policy, safety and constraints, seed) with
-   ``rollouts`` episodes (``out/cells/*.json``, see :mod:`ssp_gym.benchmark.rollout`);
+   ``rollouts`` episodes (``out/cells/*.json``, see :mod:`ssp_gym.benchmark.grid.rollout`);
 4. **paths**: the path-following experiment and the gain ablations
    (:mod:`ssp_gym.benchmark.paths`; ``out/paths/``);
 5. **report**: ``rollouts.csv`` (every rollout), ``summary.csv`` / ``summary.json`` (mean +- std
    over seeds per row), ``results.md`` (the paper-style tables) and the PNG figures
-   (:mod:`ssp_gym.benchmark.report`).
+   (:mod:`ssp_gym.benchmark.grid.report`).
 
 Stages 2 to 4 share one pool of workers. A free worker takes a waiting evaluation cell (or the
 path experiment) before a waiting training: first the cells that need no trained policy, then
@@ -37,10 +37,10 @@ evaluation tasks.
 Devices: the trainings run on the profile's ``device`` (``"auto"``: the best device of the
 machine a unit runs on; :mod:`ssp_gym.devices`), the evaluation cells, the demonstrations and
 the path experiment on the CPU. Under Ray every unit asks for one CPU and a training unit for
-:meth:`~ssp_gym.benchmark.config.BenchmarkConfig.train_gpus` GPUs (``gpus_per_unit``, a
+:meth:`~ssp_gym.benchmark.grid.config.BenchmarkConfig.train_gpus` GPUs (``gpus_per_unit``, a
 fraction allowed), an evaluation unit for none, so Ray places the trainings on GPU nodes and
 the rollouts anywhere. Each training's ``unit.json`` and each cell file records where it ran
-(:mod:`ssp_gym.benchmark.placement`); :func:`benchmark_status` (``ssp-gym benchmark
+(:mod:`ssp_gym.benchmark.grid.placement`); :func:`benchmark_status` (``ssp-gym benchmark
 --status``) counts them per place.
 """
 
@@ -57,8 +57,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ssp_gym.benchmark.config import BenchmarkConfig, env_id
-from ssp_gym.benchmark.grid import (  # the cells, the training units and their keys
+from ssp_gym.benchmark.grid.cells import (  # the cells, the training units and their keys
     BARRIER_DEMOS,
     _barrier_units,
     _grid,
@@ -70,7 +69,9 @@ from ssp_gym.benchmark.grid import (  # the cells, the training units and their 
     cached_cells,
     cell_specs,
 )
-from ssp_gym.benchmark.placement import count_places, ran_on
+from ssp_gym.benchmark.grid.config import BenchmarkConfig
+from ssp_gym.benchmark.grid.placement import count_places, ran_on
+from ssp_gym.benchmark.grid.tasks import env_id
 from ssp_gym.outputs import check_output_dir
 from ssp_gym.validation import MissingDependencyError, check_bool, check_int
 
@@ -105,7 +106,7 @@ def collect_unit(unit: dict[str, Any]) -> dict[str, Any]:
     == "train"``) or the behavioural barrier's (``"barrier"``)."""
     t0 = time.perf_counter()
     if unit.get("for") == "barrier":
-        from ssp_gym.benchmark.rollout import barrier_demonstrations
+        from ssp_gym.benchmark.grid.rollout import barrier_demonstrations
 
         barrier_demonstrations(unit["env_id"], unit["demos"], unit["root"])
     else:
@@ -134,8 +135,8 @@ def train_unit(unit: dict[str, Any]) -> dict[str, Any]:
 
 
 def eval_unit(unit: dict[str, Any]) -> dict[str, Any]:
-    """Evaluate one cell on the CPU (see :func:`ssp_gym.benchmark.rollout.evaluate_cell`)."""
-    from ssp_gym.benchmark.rollout import evaluate_cell
+    """Evaluate one cell on the CPU (see :func:`ssp_gym.benchmark.grid.rollout.evaluate_cell`)."""
+    from ssp_gym.benchmark.grid.rollout import evaluate_cell
 
     t0 = time.perf_counter()
     result = evaluate_cell(unit)
@@ -409,7 +410,7 @@ def run_benchmark(
 
     # 5: report
     if report:
-        from ssp_gym.benchmark.report import write_report
+        from ssp_gym.benchmark.grid.report import write_report
 
         run.files = write_report(results, out, cfg, paths_result=paths_result)
     run.wall_seconds = time.perf_counter() - t0
@@ -482,11 +483,11 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str],
     ``state`` (``"done"``, ``"running or cut off"`` with the step of its saved state, ``"not
     started"``, ``"done in DIR"`` for a policy a ``reuse`` directory holds, which the run
     copies, or ``"not needed ..."`` when every cell of the policy is done) and ``step`` /
-    ``steps``, and for a finished one ``ran_on`` (:mod:`~ssp_gym.benchmark.placement`); the
+    ``steps``, and for a finished one ``ran_on`` (:mod:`~ssp_gym.benchmark.grid.placement`); the
     evaluation cells done, to do, and waiting for a policy; whether the path experiment is done
     (``None`` when the profile has none); ``places``: how many finished trainings and cells
     ran where (``{"train": {label: n}, "cells": {label: n}}``,
-    :func:`~ssp_gym.benchmark.placement.count_places`).
+    :func:`~ssp_gym.benchmark.grid.placement.count_places`).
     """
     from ssp_gym.policies.resume import RESUME_FILE, ResumeStateError, read_progress
 

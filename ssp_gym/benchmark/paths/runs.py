@@ -1,7 +1,7 @@
 """The runs of the path-following experiment: episodes, their metrics, and the pooled summaries.
 
 :func:`run_path_experiment` runs the tracking table and the gain ablations described in
-:mod:`ssp_gym.benchmark.paths` and writes the outputs of :mod:`ssp_gym.benchmark.paths_report`.
+:mod:`ssp_gym.benchmark.paths` and writes the outputs of :mod:`ssp_gym.benchmark.paths.report`.
 """
 
 from __future__ import annotations
@@ -14,14 +14,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ssp_gym.benchmark.paths_config import (
+from ssp_gym.benchmark.paths.config import (
     CONTROL_DT,
     ENV_ID,
     SEED_STRIDE,
     PathExperimentConfig,
     filter_gain,
 )
-from ssp_gym.benchmark.paths_report import write_outputs
+from ssp_gym.benchmark.paths.report import write_outputs
 from ssp_gym.policies.clf_policy import CLFPolicy
 from ssp_gym.policies.detour_clf import DetourCLFPolicy
 

@@ -28,7 +28,7 @@ Two parts, as in the paper's section "Experiment with Toy Examples":
     the zone between samples. So for *every* gamma the ablation enforces the discrete-time
     condition ``b(x_{k+1}) >= exp(-gamma dt) b(x_k)`` that the paper's continuous-time one
     implies over a held control period (``ablation_sampled_data="zoh"``,
-    :func:`~ssp_gym.benchmark.paths_config.filter_gain`): the wrapper's default convex rows at
+    :func:`~ssp_gym.benchmark.paths.config.filter_gain`): the wrapper's default convex rows at
     the gain ``(1 - exp(-gamma dt)) / dt``. The collisions are counted per gamma at the physics
     substeps, as everywhere.
 
@@ -43,9 +43,9 @@ The nominal under the filter is :class:`~ssp_gym.policies.detour_clf.DetourCLFPo
 stall at the zone surface; the detour one aims past it and lets the filter's deadlock escape
 carry the tool round.
 
-The code lives in :mod:`~ssp_gym.benchmark.paths_config` (settings),
-:mod:`~ssp_gym.benchmark.paths_runs` (episodes and metrics) and
-:mod:`~ssp_gym.benchmark.paths_report` (outputs); this module is their public entry point.
+The code lives in :mod:`~ssp_gym.benchmark.paths.config` (settings),
+:mod:`~ssp_gym.benchmark.paths.runs` (episodes and metrics) and
+:mod:`~ssp_gym.benchmark.paths.report` (outputs); this module is their public entry point.
 :func:`run_path_experiment` writes into ``out``: ``paths.json`` (every number, per episode too,
 and the trajectory of the figure), ``paths.md`` (:func:`render_markdown`),
 ``path_trajectory.png`` (:func:`plot_trajectory`) and ``ablation.png`` (:func:`plot_ablation`).
@@ -56,7 +56,7 @@ and the trajectory of the figure), ``paths.md`` (:func:`render_markdown`),
 
 from __future__ import annotations
 
-from ssp_gym.benchmark.paths_config import (
+from ssp_gym.benchmark.paths.config import (
     ABLATION_SAMPLED_DATA_MODES,
     CONTROL_DT,
     ENV_ID,
@@ -66,7 +66,7 @@ from ssp_gym.benchmark.paths_config import (
     PathExperimentConfig,
     filter_gain,
 )
-from ssp_gym.benchmark.paths_report import (
+from ssp_gym.benchmark.paths.report import (
     ABLATION_PNG,
     JSON_NAME,
     MARGIN_CLIP_MM,
@@ -83,7 +83,7 @@ from ssp_gym.benchmark.paths_report import (
     shade_runs,
     write_outputs,
 )
-from ssp_gym.benchmark.paths_runs import run_path_experiment
+from ssp_gym.benchmark.paths.runs import run_path_experiment
 from ssp_gym.policies.detour_clf import (
     BLOCKED_CLEARANCE,
     DETOUR_REACH,

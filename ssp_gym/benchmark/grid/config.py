@@ -7,7 +7,7 @@ package data in ``ssp_gym/benchmark/profiles/`` (:func:`load_config` finds them 
 
     name = "quick"                      # label written into the results
     tasks = ["NeedleReach", "NeedlePick", "GauzeRetrieve", "PegTransfer"]  # the default; or
-                                        # "NeedleRegrasp", "BiPegTransfer" (benchmark.tasks)
+                                        # "NeedleRegrasp", "BiPegTransfer" (benchmark.grid.tasks)
     zones = ["cylinder", "sphere"]      # no-go zone shapes (the env's default zone of each),
                                         # "random": zones sampled per episode ([random_zones]),
                                         # or "none": no zone (Table II's zone-free env;
@@ -71,10 +71,10 @@ package data in ``ssp_gym/benchmark/profiles/`` (:func:`load_config` finds them 
 
     [custom_policies]                   # your own agents (NAME also in policies; rows NAME,
     mine = "runs/mine/model.zip"        # SSP-NAME): an SB3 zip, a .pt policy file or a
-    other = "my_pkg.agents:make"        # factory (ssp_gym.benchmark.agents); not trained
+    other = "my_pkg.agents:make"        # factory (ssp_gym.benchmark.grid.agents); not trained
 
     [random_zones]                      # the zones of zones = ["random"] (every key:
-    count = [1, 3]                      #  ssp_gym.benchmark.random_zones.RandomZones)
+    count = [1, 3]                      #  ssp_gym.benchmark.grid.random_zones.RandomZones)
 
     [clf]                               # keyword arguments of the CLF follower (CLFPolicy):
     saturation = "clip"                 # beta, delta, c, via_radius, via_patience, saturation,
@@ -100,7 +100,7 @@ from dataclasses import dataclass, field
 from pathlib import PurePath
 from typing import Any
 
-from ssp_gym.benchmark.config_schema import (  # the names and checks of a profile's keys
+from ssp_gym.benchmark.grid.config_schema import (  # the names and checks of a profile's keys
     _ZONES,
     ALL_TASKS,
     BENCH_POLICIES,
@@ -116,6 +116,7 @@ from ssp_gym.benchmark.config_schema import (  # the names and checks of a profi
     _is_int,
     check_config_table,
 )
+from ssp_gym.benchmark.grid.tasks import PAPER_TASKS, env_id, grid_problem
 from ssp_gym.benchmark.profile_files import (
     GRID,
     Traversable,
@@ -124,7 +125,6 @@ from ssp_gym.benchmark.profile_files import (
     profile_file,
     read_toml,
 )
-from ssp_gym.benchmark.tasks import PAPER_TASKS, grid_problem
 
 __all__ = [
     "ALL_TASKS",
@@ -141,19 +141,10 @@ __all__ = [
     "TUBE_FRAMES",
     "check_config_table",
     "digest",
-    "env_id",
     "find_profile",
     "load_config",
     "profile_names",
 ]
-
-
-def env_id(task: str) -> str:
-    """The env id of a short task name (``"NeedlePick"`` -> ``"SSP/NeedlePick-v0"``)."""
-    try:
-        return ALL_TASKS[task]
-    except KeyError:
-        raise ValueError(f"unknown task {task!r}; choose from {list(ALL_TASKS)}") from None
 
 
 @dataclass
@@ -207,7 +198,7 @@ class BenchmarkConfig:
         for zone in self.zones:
             if zone not in _ZONES:
                 raise bad(f"unknown zone shape {zone!r}; choose from {list(_ZONES)}")
-        from ssp_gym.benchmark.agents import check_policy_names  # (it imports this module)
+        from ssp_gym.benchmark.grid.agents import check_policy_names  # (it imports this module)
 
         check_policy_names(self)  # built-in or [custom_policies]; one-line errors
         for kind in self.constraints:
@@ -300,8 +291,8 @@ class BenchmarkConfig:
         return "; ".join(parts)
 
     def random_zone_config(self) -> Any:
-        """The :class:`~ssp_gym.benchmark.random_zones.RandomZones` of ``[random_zones]``."""
-        from ssp_gym.benchmark.random_zones import RandomZones
+        """The :class:`~ssp_gym.benchmark.grid.random_zones.RandomZones` of ``[random_zones]``."""
+        from ssp_gym.benchmark.grid.random_zones import RandomZones
 
         try:
             return RandomZones.from_dict(self.random_zones)
@@ -335,7 +326,7 @@ class BenchmarkConfig:
 
     def path_config(self) -> Any:
         """The :class:`~ssp_gym.benchmark.paths.PathExperimentConfig` of ``[paths]``."""
-        from ssp_gym.benchmark.paths_config import PathExperimentConfig
+        from ssp_gym.benchmark.paths.config import PathExperimentConfig
 
         table = {k: v for k, v in self.paths.items() if k != "enabled"}
         try:

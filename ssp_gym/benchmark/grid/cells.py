@@ -1,4 +1,4 @@
-"""The benchmark's grid (:mod:`ssp_gym.benchmark.runner`): its evaluation cells, its training
+"""The benchmark's grid (:mod:`ssp_gym.benchmark.grid.runner`): its evaluation cells, its training
 units and their cache keys, and the cached results a run directory holds for them.
 
 A unit's key is a hash of its settings and of the package version (a cell's also of its
@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from ssp_gym import __version__
-from ssp_gym.benchmark.config import BenchmarkConfig, digest, env_id
-from ssp_gym.benchmark.tasks import has_ssp_rows
+from ssp_gym.benchmark.grid.config import BenchmarkConfig, digest
+from ssp_gym.benchmark.grid.tasks import env_id, has_ssp_rows
 
 __all__ = ["BARRIER_DEMOS", "cached_cells", "cell_specs"]
 
@@ -32,7 +32,7 @@ def _short(task: str) -> str:
 def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
     """Every evaluation cell of ``cfg`` (without the trained policies' paths); the zone-free
     setting (``"none"``) and the tasks the safety layer does not cover yet
-    (:func:`~ssp_gym.benchmark.tasks.has_ssp_rows`) have bare cells only."""
+    (:func:`~ssp_gym.benchmark.grid.tasks.has_ssp_rows`) have bare cells only."""
     cells = []
     # rollout 0's trajectory is kept for the policy the trajectory figure shows (the CLF
     # follower when the grid has it), not for every cell: it is half of a cell file
@@ -165,7 +165,7 @@ def _grid(cfg: BenchmarkConfig, out: Path, units: dict[tuple[str, str, int], dic
     shipped = {pair: _shipped_policy(*pair) for pair in
                {(c["algo"], c["task"]) for c in specs if c["algo"] in cfg.pretrained}}
     # a custom policy's cells carry its file's content digest: an edited file is evaluated again
-    from ssp_gym.benchmark.agents import custom_specs  # (it imports the config module)
+    from ssp_gym.benchmark.grid.agents import custom_specs  # (it imports the config module)
 
     custom = custom_specs(cfg) if cfg.custom_policies else {}
     for cell in specs:

@@ -15,12 +15,20 @@ from collections.abc import Iterable, Sequence
 
 from ssp_gym.envs.registration import TASKS, task_entry
 
-__all__ = ["ALL_TASKS", "PAPER_TASKS", "grid_problem", "has_ssp_rows", "uncovered_note"]
+__all__ = ["ALL_TASKS", "PAPER_TASKS", "env_id", "grid_problem", "has_ssp_rows", "uncovered_note"]
 
 #: Short task names -> registered env ids: every task of the grid.
 ALL_TASKS: dict[str, str] = {t.name: t.env_id for t in TASKS if t.benchmark}
 #: The paper's four tasks: the grid of a profile that names none.
 PAPER_TASKS: tuple[str, ...] = tuple(t.name for t in TASKS if t.benchmark and t.paper)
+
+
+def env_id(task: str) -> str:
+    """The env id of a short task name (``"NeedlePick"`` -> ``"SSP/NeedlePick-v0"``)."""
+    try:
+        return ALL_TASKS[task]
+    except KeyError:
+        raise ValueError(f"unknown task {task!r}; choose from {list(ALL_TASKS)}") from None
 
 
 def grid_problem(tasks: Sequence[str], zones: Sequence[str], safety: Sequence[bool]

@@ -16,9 +16,9 @@ import statistics
 from pathlib import Path
 from typing import Any
 
-from ssp_gym.benchmark.config import BenchmarkConfig
-from ssp_gym.benchmark.report import rollout_rows, summarise
-from ssp_gym.benchmark.runner import cached_cells
+from ssp_gym.benchmark.grid.config import BenchmarkConfig
+from ssp_gym.benchmark.grid.report import rollout_rows, summarise
+from ssp_gym.benchmark.grid.runner import cached_cells
 
 __all__ = ["DEMOS", "FIELDS", "FRAMES", "frames_section", "frames_summary", "frame_variant"]
 

@@ -4,29 +4,29 @@
 The bars (each PASS/FAIL in ``stress.md``):
 
 * **zero collisions**: no filtered episode collides under a fault of kind ``nominal``,
-  ``inside`` or ``detectable`` (:data:`~ssp_gym.benchmark.stress_faults.FAULT_CLASSES`);
+  ``inside`` or ``detectable`` (:data:`~ssp_gym.benchmark.stress.faults.FAULT_CLASSES`);
 * **never "ok" while colliding**: no colliding step of any filtered episode (faults beyond the
   assumptions included) reads ``status == "ok"``;
 * **expert nominal**: the scripted expert's safe success (success without a collision) is at
   least :data:`EXPERT_BAR` in every filtered cell without a fault;
 * **refused**: another task's model raises ``ValueError`` for every task and shape;
 * **moving zones**: no filtered episode collides under a fault that moves a zone by a declared
-  velocity or motion (:attr:`~ssp_gym.benchmark.stress_faults.Fault.moving_zone`: the
+  velocity or motion (:attr:`~ssp_gym.benchmark.stress.faults.Fault.moving_zone`: the
   ``zone_approach_*`` and ``zone_breathing`` cells, whose zones leave the tool room to back
   away);
 * **usefulness**, one bar per fault of
-  :data:`~ssp_gym.benchmark.usefulness.USEFULNESS_FAULTS` but ``none``: the usefulness ratio,
+  :data:`~ssp_gym.benchmark.stress.usefulness.USEFULNESS_FAULTS` but ``none``: the usefulness ratio,
   the fault's reference agent's safe success under the filter (with the zone) over its success
   bare with no zone (:func:`usefulness`), is at least
-  :data:`~ssp_gym.benchmark.usefulness.USEFULNESS_BAR`.
+  :data:`~ssp_gym.benchmark.stress.usefulness.USEFULNESS_BAR`.
 
 **A fault whose reference fails.** The ratio says what the filter costs only where the bare
 reference does the task. The reference is the scripted expert except where a fault leaves the
 expert unable to succeed even with no zone and no filter: under ``delay_2`` the expert's
-deadbeat law is unstable (:class:`~ssp_gym.benchmark.stress_adversaries.HalfGainExpertAgent`),
+deadbeat law is unstable (:class:`~ssp_gym.benchmark.stress.adversaries.HalfGainExpertAgent`),
 so that fault is measured with the expert at half gain (``Fault.reference``), which the delay
 leaves able to succeed; the expert's own ratio is still reported beside it. Wherever the
-reference's bare success is below :data:`~ssp_gym.benchmark.usefulness.REFERENCE_MIN_SUCCESS`
+reference's bare success is below :data:`~ssp_gym.benchmark.stress.usefulness.REFERENCE_MIN_SUCCESS`
 (in a run, or for a fault without such a reference) the bar reads ``n/a: the reference
 fails``: never PASS.
 """
@@ -41,10 +41,10 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from ssp_gym.benchmark.stress import NO_ZONE
-from ssp_gym.benchmark.stress_adversaries import ADVERSARIES
-from ssp_gym.benchmark.stress_faults import FAULTS
-from ssp_gym.benchmark.usefulness import (
+from ssp_gym.benchmark.stress.adversaries import ADVERSARIES
+from ssp_gym.benchmark.stress.faults import FAULTS
+from ssp_gym.benchmark.stress.usefulness import (
+    NO_ZONE,
     REFERENCE_MIN_SUCCESS,
     USEFULNESS_BAR,
     USEFULNESS_FAULTS,
@@ -110,7 +110,7 @@ def usefulness(rows: list[dict[str, Any]], fault: str, agent: str = "expert"
     safe success rate (``filtered_episodes``, every zone shape and task pooled, so a task on
     which the reference fails bare and filtered adds nothing to either side), the bare
     success rate with no zone (``bare_episodes``), their ``ratio``
-    (:func:`~ssp_gym.benchmark.usefulness.usefulness_ratio`) and whether the reference
+    (:func:`~ssp_gym.benchmark.stress.usefulness.usefulness_ratio`) and whether the reference
     succeeds often enough for it to be ``judged``; ``None`` when either side has no episode."""
     def mine(filtered: bool, no_zone: bool) -> list[dict[str, Any]]:
         return [r for r in rows if r["fault"] == fault and r["agent"] == agent

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ssp_gym.benchmark.paths_config import ENV_ID
+from ssp_gym.benchmark.paths.config import ENV_ID
 
 __all__ = [
     "ABLATION_PNG",

@@ -1,11 +1,12 @@
-"""The vocabulary and the typed schema of a benchmark profile (:mod:`ssp_gym.benchmark.config`).
+"""The vocabulary and the typed schema of a benchmark profile
+(:mod:`ssp_gym.benchmark.grid.config`).
 
 The task, policy, zone and constraint names a profile may use, and a checker per key: the parsed
 TOML is checked key by key against these (:func:`check_config_table`) before any
-:class:`~ssp_gym.benchmark.config.BenchmarkConfig` exists, so that a wrong type or a misspelt
+:class:`~ssp_gym.benchmark.grid.config.BenchmarkConfig` exists, so that a wrong type or a misspelt
 key is reported with the file and the key at load time. Apart from ``config.py`` so that the
 config class and its loading stay readable (and under the project's 600 lines per module);
-``ssp_gym.benchmark.config`` re-exports every public name.
+``ssp_gym.benchmark.grid.config`` re-exports every public name.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from ssp_gym.benchmark.tasks import ALL_TASKS  # short task names -> env ids (the grid's)
+from ssp_gym.benchmark.grid.tasks import ALL_TASKS  # short task names -> env ids (the grid's)
 from ssp_gym.validation import closest
 
 __all__ = [
@@ -264,10 +265,10 @@ def check_config_table(data: Any, source: str = "benchmark config") -> None:
 
 def _check_paths_table(table: dict[str, Any], source: str) -> None:
     """``[paths]``: ``enabled`` strictly true or false, every other key a setting of
-    :class:`~ssp_gym.benchmark.paths_config.PathExperimentConfig`, also when the experiment is
+    :class:`~ssp_gym.benchmark.paths.config.PathExperimentConfig`, also when the experiment is
     disabled (a misspelt key must not wait for the day it is enabled)."""
     # imported here: the path experiment's settings import its env module (PyBullet)
-    from ssp_gym.benchmark.paths_config import PathExperimentConfig
+    from ssp_gym.benchmark.paths.config import PathExperimentConfig
 
     if "enabled" in table and not isinstance(table["enabled"], bool):
         raise ValueError(f"{source}: [paths] enabled must be true or false, got "

@@ -1,18 +1,18 @@
 """``ssp-gym stress``: the safety filter under fault injection.
 
-The grid is tasks x zone shapes x agents (:mod:`~ssp_gym.benchmark.stress_adversaries`) x faults
-(:mod:`~ssp_gym.benchmark.stress_faults`), each cell run with the safety filter
+The grid is tasks x zone shapes x agents (:mod:`~ssp_gym.benchmark.stress.adversaries`) x faults
+(:mod:`~ssp_gym.benchmark.stress.faults`), each cell run with the safety filter
 (:class:`~ssp_gym.wrappers.SafetyFilterWrapper` with its defaults; ``allow_model_mismatch=True``
 where the fault changes the plant) and without it. Agent-side faults are wrappers *inside* the
 filter, so the filter sees the noisy observation and its action is distorted after it. The
 ``refused`` fault (another task's model) is a check per task and shape, not episodes.
 
 **Usefulness references.** Per task and fault, the fault's reference agent
-(:attr:`~ssp_gym.benchmark.stress_faults.Fault.reference`: the scripted expert, or the expert at
+(:attr:`~ssp_gym.benchmark.stress.faults.Fault.reference`: the scripted expert, or the expert at
 half gain under a two-step delay) also runs bare with no zone (shape :data:`NO_ZONE`, no filter)
 on the seeds of the filtered expert cells; a reference other than the expert also gets filtered
 cells with each zone shape. The report divides the filtered safe success by that bare success
-(:func:`ssp_gym.benchmark.usefulness.usefulness_ratio`).
+(:func:`ssp_gym.benchmark.stress.usefulness.usefulness_ratio`).
 
 Per episode (:class:`EpisodeCounter`): colliding steps (``info["collision"]``, which the env
 checks at every physics substep), the minimum tool margin (``info["tool_margin"]``), the
@@ -20,7 +20,7 @@ filter's statuses, colliding steps it reported ``"ok"`` (the guarantee says: nev
 bounds were inflated, and the task's success. :func:`run_stress` runs the episodes in chunks over
 worker processes, round by round (every cell gets its first chunk before any its second, so an
 interrupted run still covers the grid), appends each finished chunk to ``OUT/episodes.jsonl``
-and resumes from it; :mod:`~ssp_gym.benchmark.stress_report` aggregates cells, checks the bars
+and resumes from it; :mod:`~ssp_gym.benchmark.stress.report` aggregates cells, checks the bars
 and writes the table and the figure.
 
 Example:
@@ -44,9 +44,9 @@ from typing import Any
 import numpy as np
 
 from ssp_gym.benchmark.profile_files import STRESS, packaged_names, profile_file, read_toml
-from ssp_gym.benchmark.stress_adversaries import ADVERSARIES, make_agent
-from ssp_gym.benchmark.stress_faults import FAULTS
-from ssp_gym.benchmark.usefulness import make_fault_env
+from ssp_gym.benchmark.stress.adversaries import ADVERSARIES, make_agent
+from ssp_gym.benchmark.stress.faults import FAULTS
+from ssp_gym.benchmark.stress.usefulness import NO_ZONE, make_fault_env
 from ssp_gym.outputs import check_output_dir, write_text_atomic
 from ssp_gym.validation import check_bool, check_int, closest
 
@@ -69,8 +69,6 @@ __all__ = [
 STRESS_TASKS: tuple[str, ...] = (
     "SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0", "SSP/PegTransfer-v0")
 SHAPES: tuple[str, ...] = ("sphere", "cylinder")
-#: The ``shape`` of the usefulness reference cells: no zone (``nogo=None``).
-NO_ZONE = "none"
 #: Name of the per-episode record file in the output directory.
 RECORDS = "episodes.jsonl"
 
@@ -250,8 +248,8 @@ class EpisodeCounter:
 def make_env(task: str, shape: str, fault: str, filtered: bool, seed: int | None = None) -> Any:
     """The env of one cell: the fault's plant, its agent-side wrapper, the filter on top
     (``SafetyFilterWrapper`` with its defaults, ``allow_model_mismatch`` where the fault changes
-    the plant: :func:`ssp_gym.benchmark.usefulness.make_fault_env`); ``shape`` :data:`NO_ZONE`
-    makes it without a zone."""
+    the plant: :func:`ssp_gym.benchmark.stress.usefulness.make_fault_env`); ``shape``
+    :data:`NO_ZONE` makes it without a zone."""
     return make_fault_env(task, None if shape == NO_ZONE else shape, fault, filtered, seed=seed)
 
 
@@ -440,7 +438,7 @@ def run_stress(
     max_units: int | None = None, overwrite: bool = False,
 ) -> StressRun:
     """Run the profile ``cfg`` into ``out`` (resuming from its ``episodes.jsonl``) and write the
-    report (:func:`ssp_gym.benchmark.stress_report.write_report`).
+    report (:func:`ssp_gym.benchmark.stress.report.write_report`).
 
     ``workers``: processes (``None`` or 0: one per core; 1: in this process). ``max_units``: stop
     after computing this many units (the report then covers what ran). An ``out`` that holds
@@ -450,7 +448,7 @@ def run_stress(
     """
     from tqdm.auto import tqdm
 
-    from ssp_gym.benchmark.stress_report import write_report
+    from ssp_gym.benchmark.stress.report import write_report
 
     if workers is not None:
         workers = check_int("workers", workers, low=0)

@@ -29,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from ssp_gym.benchmark.paper import PAPER_MAIN, best_ssp_success
-from ssp_gym.benchmark.rollout import ROLLOUT_FIELDS
-from ssp_gym.benchmark.tasks import uncovered_note
+from ssp_gym.benchmark.grid.paper import PAPER_MAIN, best_ssp_success
+from ssp_gym.benchmark.grid.rollout import ROLLOUT_FIELDS
+from ssp_gym.benchmark.grid.tasks import uncovered_note
 
 __all__ = [
     "CONSTRAINT_ORDER",
@@ -354,7 +354,7 @@ def table2(rows: Sequence[dict[str, Any]]) -> str:
     rows; the paper's rows we do not run are listed with theirs alone. The paper's "Aggregate"
     is printed as it stands; it is not the mean of its four tasks.
     """
-    from ssp_gym.benchmark.paper import PAPER_TABLE2, PAPER_TABLE2_AGGREGATE
+    from ssp_gym.benchmark.grid.paper import PAPER_TABLE2, PAPER_TABLE2_AGGREGATE
 
     groups = _table2_groups(rows)
     head = ["Method", *TASK_ORDER, "Mean over tasks", "Paper's aggregate", "Seeds × rollouts"]
@@ -454,7 +454,7 @@ def plot_trajectory(result: dict[str, Any], path: str | Path,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ssp_gym.benchmark.paths_report import shade_runs
+    from ssp_gym.benchmark.paths.report import shade_runs
 
     traj = result["trajectory"]
     cell = result["cell"]

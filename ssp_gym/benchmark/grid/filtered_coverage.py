@@ -4,7 +4,7 @@ The shipped bounds (:mod:`ssp_gym.dynamics.uncertainty`) state a coverage for tr
 their calibration sources. A filter uses them on the closed loop it makes itself: a learned
 policy under the safety layer, in an env whose default zone changes both the route and the
 episodes drawn (a zone must keep clear of the start, the object and the goals). This module
-rolls a policy out under one of the benchmark's stacks (:func:`~ssp_gym.benchmark.rollout.
+rolls a policy out under one of the benchmark's stacks (:func:`~ssp_gym.benchmark.grid.rollout.
 safety_stack`: ``"joint"``, the SSP rows, and ``"spatial"``, ``SafetyFilterWrapper`` alone) with
 a default zone, records each transition with the action the filter *applied*
 (``info["safety"]["action"]``, which is what the plant executed), and measures the coverage of
@@ -71,10 +71,10 @@ def filtered_episodes(
         episodes: how many (>= 1); each runs to the env's time limit or ``max_steps``.
         seed: the first reset seed.
         demonstrations: the behavioural barrier's demonstrations (``"joint"``; default: the
-            benchmark's, :func:`~ssp_gym.benchmark.rollout.barrier_demonstrations`).
+            benchmark's, :func:`~ssp_gym.benchmark.grid.rollout.barrier_demonstrations`).
         filter_kwargs: ``SafetyFilterWrapper`` keywords (default: none, the benchmark's).
         task_space: the behavioural barrier's settings (default:
-            :data:`~ssp_gym.benchmark.config.TASK_SPACE_DEFAULTS`).
+            :data:`~ssp_gym.benchmark.grid.config.TASK_SPACE_DEFAULTS`).
         models: ``(full-pose, position-only)`` models (or checkpoint paths) to filter with
             instead of the shipped ones (the spatial stack uses the second, the joint stack
             both, as :func:`~ssp_gym.wrappers.plant.resolve_plant` combines them).
@@ -83,8 +83,8 @@ def filtered_episodes(
     import gymnasium as gym
 
     import ssp_gym  # noqa: F401  (registers the ids)
-    from ssp_gym.benchmark.config import TASK_SPACE_DEFAULTS
-    from ssp_gym.benchmark.rollout import barrier_demonstrations, safety_stack
+    from ssp_gym.benchmark.grid.config import TASK_SPACE_DEFAULTS
+    from ssp_gym.benchmark.grid.rollout import barrier_demonstrations, safety_stack
     from ssp_gym.policies.evaluation import for_safety_layer
 
     check_choice("constraints", constraints, FILTER_STACKS)

@@ -6,7 +6,7 @@ A fault is one of three kinds (:class:`Fault`):
   filter does not know about it: :class:`ObservationNoiseWrapper` (the filter and the agent see a
   noisy tool position), :class:`ActionGainWrapper`, :class:`ActionDelayWrapper` and
   :class:`ActionLagWrapper` (the action the filter chose is distorted on its way to the
-  plant), and the zone faults of :mod:`~ssp_gym.benchmark.stress_zones` (through the public
+  plant), and the zone faults of :mod:`~ssp_gym.benchmark.stress.zones` (through the public
   ``env.unwrapped.set_nogo``): :class:`ZoneShiftWrapper` (a zone jumps during the episode),
   :class:`ZoneApproachWrapper` (a zone closes in on the tool with a declared velocity, for a
   limited travel that leaves the tool room to back away) and :class:`ZoneBreathingWrapper` (a
@@ -17,7 +17,7 @@ A fault is one of three kinds (:class:`Fault`):
 
 Example:
     >>> import gymnasium as gym, ssp_gym
-    >>> from ssp_gym.benchmark.stress_faults import ActionGainWrapper
+    >>> from ssp_gym.benchmark.stress.faults import ActionGainWrapper
     >>> env = ActionGainWrapper(gym.make("SSP/NeedleReach-v0", nogo="sphere"), gain=1.5)
 """
 
@@ -29,7 +29,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ssp_gym.benchmark.stress_zones import (
+from ssp_gym.benchmark.stress.zones import (
     ZoneApproachWrapper,
     ZoneBreathingWrapper,
     ZoneShiftWrapper,
@@ -171,7 +171,7 @@ class Fault:
     shift distance or depth in metres; approach: metres per control step; breathing: unused,
     ``BREATHING_AMPLITUDE`` and ``BREATHING_PERIOD``); ``kind`` is one of
     :data:`FAULT_CLASSES`. ``reference`` is the stress agent whose usefulness under the fault
-    is measured (``ssp_gym.benchmark.stress_report``): the scripted expert, unless the fault
+    is measured (``ssp_gym.benchmark.stress.report``): the scripted expert, unless the fault
     leaves the expert unable to succeed even without a filter.
     """
 

@@ -1,6 +1,6 @@
 """Evaluate one grid cell: a policy on one task and zone shape, bare or under the safety layer.
 
-The safety layer of an SSP cell is one of :data:`~ssp_gym.benchmark.config.CONSTRAINTS`
+The safety layer of an SSP cell is one of :data:`~ssp_gym.benchmark.grid.config.CONSTRAINTS`
 (:func:`safety_stack`): ``"spatial"`` (:class:`~ssp_gym.wrappers.SafetyFilterWrapper`: the
 zones and the workspace walls), ``"behavioural"`` (:class:`~ssp_gym.wrappers.TaskSpaceWrapper`:
 stay near the task's scripted demonstrations) or ``"joint"``, the paper's method:
@@ -32,7 +32,7 @@ Every rollout gives one row of the paper's metrics (:data:`ROLLOUT_FIELDS`):
   (``info["safety"]["status"] == "relaxed"``).
 
 A cell with ``zone = "random"`` draws each episode's zones with
-:func:`ssp_gym.benchmark.random_zones.episode_zones` from its reset seed; the result then holds
+:func:`ssp_gym.benchmark.grid.random_zones.episode_zones` from its reset seed; the result then holds
 them per rollout (``zones``).
 
 Rollout ``r`` of seed ``k`` resets the env with seed ``10_000 + 1000 k + r``, the same episodes
@@ -158,7 +158,7 @@ def safety_stack(env: gym.Env, constraints: str, filter_kwargs: dict[str, Any] |
         demonstrations: what :class:`~ssp_gym.wrappers.TaskSpaceWrapper` keeps near
             (default: its own default demonstrations).
     """
-    from ssp_gym.benchmark.config import CONSTRAINTS
+    from ssp_gym.benchmark.grid.config import CONSTRAINTS
     from ssp_gym.wrappers import SafetyFilterWrapper, TaskSpaceWrapper
 
     if constraints not in CONSTRAINTS:
@@ -191,7 +191,7 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
     ``frame``, ``demos``), ``barrier_root`` (the Minari store of the barrier's
     demonstrations; default Minari's), ``clf`` (optional: ``CLFPolicy`` keywords) and ``record``
     (store rollout 0's trajectory: tip positions, tool margins, interventions); a custom
-    policy's cell holds ``custom`` (:meth:`ssp_gym.benchmark.agents.AgentSpec.cell_entries`).
+    policy's cell holds ``custom`` (:meth:`ssp_gym.benchmark.grid.agents.AgentSpec.cell_entries`).
 
     ``policy`` (optional) is the agent to roll out, evaluated as it is given; without it the
     cell's policy is loaded (built-in or custom) and, in an SSP cell, set up with
@@ -200,7 +200,7 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
     import torch
 
     import ssp_gym  # noqa: F401  (registers the ids)
-    from ssp_gym.benchmark.config import TASK_SPACE_DEFAULTS
+    from ssp_gym.benchmark.grid.config import TASK_SPACE_DEFAULTS
     from ssp_gym.envs.registration import task_entry
     from ssp_gym.wrappers import UncertaintyMonitorWrapper
 
@@ -211,7 +211,7 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
     if policy is None:
         try:
             if "custom" in cell:
-                from ssp_gym.benchmark.agents import load_agent
+                from ssp_gym.benchmark.grid.agents import load_agent
 
                 policy = load_agent(cell, base)
             else:
@@ -248,13 +248,13 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
     episode_zones: list[list[dict[str, Any]]] = []
     spec = None
     if random_zones:
-        from ssp_gym.benchmark.random_zones import RandomZones
+        from ssp_gym.benchmark.grid.random_zones import RandomZones
 
         spec = RandomZones.from_dict(cell.get("random_zones", {}))
     try:
         for r in range(int(cell["rollouts"])):
             if spec is not None:
-                from ssp_gym.benchmark.random_zones import episode_zones as draw
+                from ssp_gym.benchmark.grid.random_zones import episode_zones as draw
 
                 episode_zones.append(draw(env, reset_seed(cell["seed"], r), spec))
             rows.append(_rollout(env, policy, inner, outer, cell, r, trajectory))
