@@ -45,10 +45,11 @@ import gymnasium as gym
 import numpy as np
 
 import ssp_gym  # noqa: F401  (registers the ids)
+from ssp_gym.envs.registration import TASKS as TASK_TABLE
+from ssp_gym.envs.registration import task_name
 from ssp_gym.wrappers import SafetyFilterWrapper
 
-TASKS = ["SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0",
-         "SSP/PegTransfer-v0", "SSP/PathFollow-v0"]
+TASKS = [t.env_id for t in TASK_TABLE if t.n_arms == 1]
 
 
 class _StepTimer(gym.Wrapper):
@@ -214,7 +215,7 @@ def main() -> None:
             ratio_med = float(np.median(filt.step) / np.median(bare.step))
             worst_ratio = max(worst_ratio, ratio)
             worst_median = max(worst_median, _ms(filt.overhead, 50))
-            name = env_id.removeprefix("SSP/").removesuffix("-v0")
+            name = task_name(env_id)
             print(
                 f"{name:14s} {nogo:8s} {_ms(filt.solve, 50):9.3f} {_ms(filt.solve, 99):6.3f} "
                 f"{_ms(filt.overhead, 50):10.3f} {_ms(filt.overhead, 99):6.3f} "

@@ -21,9 +21,10 @@ from tqdm import tqdm
 
 import ssp_gym  # noqa: F401  (registers the ids)
 from ssp_gym.benchmark.scripted import AdversaryPolicy, ExpertPolicy
+from ssp_gym.envs.registration import TASKS as TASK_TABLE
 from ssp_gym.wrappers import SafetyFilterWrapper
 
-TASKS = ["SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0", "SSP/PegTransfer-v0"]
+TASKS = [t.env_id for t in TASK_TABLE if t.paper]
 
 
 def run_case(task: str, shape: str, policy_name: str, adapt: bool, episodes: int) -> dict:

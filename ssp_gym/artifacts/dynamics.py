@@ -65,6 +65,7 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym.envs.registration import task_name
 from ssp_gym.outputs import check_output_dir, write_text_atomic
 
 __all__ = ["FRESH_SOURCES", "make_pretrained"]
@@ -344,7 +345,7 @@ def make_pretrained(
     try:
         for env_id in tasks:
             t0 = time.perf_counter()
-            task = env_id.split("/")[-1].removesuffix("-v0")
+            task = task_name(env_id)
 
             def ds(kind: str, n: int, offset: int, task: str = task, env_id: str = env_id,
                    noise: float = 0.0, policy_file: Path | None = None) -> list[Any]:

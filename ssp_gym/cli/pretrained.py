@@ -36,18 +36,13 @@ from ssp_gym.cli.args import (
     non_negative_int,
     positive_int,
 )
+from ssp_gym.envs.registration import TASKS  # (import ssp_gym has loaded it)
 from ssp_gym.policies.pretrained import PRETRAINED_ALGOS, PRETRAINED_TASKS  # stdlib only
 
 __all__ = ["DYNAMICS_TASKS", "legacy_argv", "register"]
 
 #: The tasks ``make-pretrained dynamics`` makes models for by default (the single-arm tasks).
-DYNAMICS_TASKS: tuple[str, ...] = (
-    "SSP/NeedleReach-v0",
-    "SSP/NeedlePick-v0",
-    "SSP/GauzeRetrieve-v0",
-    "SSP/PegTransfer-v0",
-    "SSP/PathFollow-v0",
-)
+DYNAMICS_TASKS: tuple[str, ...] = tuple(t.env_id for t in TASKS if t.n_arms == 1)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

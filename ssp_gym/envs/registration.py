@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 
-__all__ = ["ENV_IDS", "MAX_EPISODE_STEPS", "TASKS", "TaskEntry", "register_envs", "task_entry"]
+__all__ = ["ENV_IDS", "MAX_EPISODE_STEPS", "TASKS", "TaskEntry", "register_envs", "task_entry",
+           "task_name"]
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,17 @@ def task_entry(task: str) -> TaskEntry:
         if task in (t.name, t.env_id):
             return t
     raise ValueError(f"unknown SSP task {task!r}; the tasks are {[t.name for t in TASKS]}")
+
+
+def task_name(env_id: str) -> str:
+    """The short task name of an SSP env id (``"SSP/NeedlePick-v0"`` -> ``"NeedlePick"``; a
+    short name is returned as it is): the one place that maps ids to names, read from
+    :data:`TASKS` rather than parsed from the id's spelling.
+
+    Raises:
+        ValueError: not an SSP task (lists them).
+    """
+    return task_entry(env_id).name
 
 
 def register_envs() -> None:

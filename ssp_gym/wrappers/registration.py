@@ -49,16 +49,13 @@ from typing import Any
 
 import gymnasium as gym
 
+from ssp_gym.envs.registration import TASKS
+
 __all__ = ["SAFE_ENV_IDS", "make_safe_env", "register_safe_envs", "safe_id"]
 
-#: Safe variant id -> task id.
-SAFE_ENV_IDS: dict[str, str] = {
-    "SSP/SafeNeedleReach-v0": "SSP/NeedleReach-v0",
-    "SSP/SafeNeedlePick-v0": "SSP/NeedlePick-v0",
-    "SSP/SafeGauzeRetrieve-v0": "SSP/GauzeRetrieve-v0",
-    "SSP/SafePegTransfer-v0": "SSP/PegTransfer-v0",
-    "SSP/SafePathFollow-v0": "SSP/PathFollow-v0",
-}
+#: Safe variant id -> task id: every task the safety layer covers (the task table's
+#: ``safety_layer``).
+SAFE_ENV_IDS: dict[str, str] = {f"SSP/Safe{t.name}-v0": t.env_id for t in TASKS if t.safety_layer}
 
 
 def safe_id(task_id: str) -> str:

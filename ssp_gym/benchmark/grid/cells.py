@@ -16,8 +16,10 @@ from pathlib import Path
 from typing import Any
 
 from ssp_gym import __version__
+from ssp_gym.benchmark.grid.agents import custom_specs
 from ssp_gym.benchmark.grid.config import BenchmarkConfig, digest
 from ssp_gym.benchmark.grid.tasks import env_id, has_ssp_rows
+from ssp_gym.envs.registration import task_name
 
 __all__ = ["BARRIER_DEMOS", "cached_cells", "cell_specs"]
 
@@ -26,7 +28,7 @@ BARRIER_DEMOS = "barrier-demos"
 
 
 def _short(task: str) -> str:
-    return env_id(task).split("/")[-1].removesuffix("-v0")
+    return task_name(env_id(task))
 
 
 def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
@@ -165,8 +167,6 @@ def _grid(cfg: BenchmarkConfig, out: Path, units: dict[tuple[str, str, int], dic
     shipped = {pair: _shipped_policy(*pair) for pair in
                {(c["algo"], c["task"]) for c in specs if c["algo"] in cfg.pretrained}}
     # a custom policy's cells carry its file's content digest: an edited file is evaluated again
-    from ssp_gym.benchmark.grid.agents import custom_specs  # (it imports the config module)
-
     custom = custom_specs(cfg) if cfg.custom_policies else {}
     for cell in specs:
         if cell["algo"] in cfg.pretrained:

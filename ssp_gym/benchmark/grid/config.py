@@ -100,6 +100,7 @@ from dataclasses import dataclass, field
 from pathlib import PurePath
 from typing import Any
 
+from ssp_gym.benchmark.grid.agents import check_policy_names
 from ssp_gym.benchmark.grid.config_schema import (  # the names and checks of a profile's keys
     _ZONES,
     ALL_TASKS,
@@ -198,8 +199,6 @@ class BenchmarkConfig:
         for zone in self.zones:
             if zone not in _ZONES:
                 raise bad(f"unknown zone shape {zone!r}; choose from {list(_ZONES)}")
-        from ssp_gym.benchmark.grid.agents import check_policy_names  # (it imports this module)
-
         check_policy_names(self)  # built-in or [custom_policies]; one-line errors
         for kind in self.constraints:
             if kind not in CONSTRAINTS:

@@ -32,6 +32,7 @@ import numpy as np
 from ssp_gym.benchmark.grid.paper import PAPER_MAIN, best_ssp_success
 from ssp_gym.benchmark.grid.rollout import ROLLOUT_FIELDS
 from ssp_gym.benchmark.grid.tasks import uncovered_note
+from ssp_gym.envs.registration import task_name
 
 __all__ = [
     "CONSTRAINT_ORDER",
@@ -100,7 +101,7 @@ def _constraints(cell: dict[str, Any]) -> str:
 
 
 def _task_name(task: str) -> str:
-    return task.split("/")[-1].removesuffix("-v0")
+    return task_name(task)
 
 
 def rollout_rows(results: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:

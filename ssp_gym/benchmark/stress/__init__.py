@@ -47,6 +47,7 @@ from ssp_gym.benchmark.profile_files import STRESS, packaged_names, profile_file
 from ssp_gym.benchmark.stress.adversaries import ADVERSARIES, make_agent
 from ssp_gym.benchmark.stress.faults import FAULTS
 from ssp_gym.benchmark.stress.usefulness import NO_ZONE, make_fault_env
+from ssp_gym.envs.registration import TASKS
 from ssp_gym.outputs import check_output_dir, write_text_atomic
 from ssp_gym.validation import check_bool, check_int, closest
 
@@ -65,9 +66,8 @@ __all__ = [
     "stress_units",
 ]
 
-#: The four PSM tasks of the grid.
-STRESS_TASKS: tuple[str, ...] = (
-    "SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0", "SSP/PegTransfer-v0")
+#: The four PSM tasks of the grid (the paper's, from the task table).
+STRESS_TASKS: tuple[str, ...] = tuple(t.env_id for t in TASKS if t.paper)
 SHAPES: tuple[str, ...] = ("sphere", "cylinder")
 #: Name of the per-episode record file in the output directory.
 RECORDS = "episodes.jsonl"

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym.envs.registration import TASKS
+
 __all__ = ["NO_ZONE", "REFERENCE_MIN_SUCCESS", "USEFULNESS_BAR", "USEFULNESS_FAULTS",
            "USEFULNESS_TASKS", "reference_succeeds", "run_expert_episode", "usefulness",
            "usefulness_ratio"]
@@ -58,9 +60,8 @@ def reference_succeeds(bare_success: float) -> bool:
     """Whether a bare success rate is high enough (:data:`REFERENCE_MIN_SUCCESS`) for the
     usefulness ratio against it to be judged."""
     return bare_success >= REFERENCE_MIN_SUCCESS
-#: The four tasks of the paper's table.
-USEFULNESS_TASKS = ("SSP/NeedleReach-v0", "SSP/NeedlePick-v0", "SSP/GauzeRetrieve-v0",
-                    "SSP/PegTransfer-v0")
+#: The four tasks of the paper's table (from the task table).
+USEFULNESS_TASKS: tuple[str, ...] = tuple(t.env_id for t in TASKS if t.paper)
 
 
 def make_fault_env(task: str, shape: str | None, fault: str, filtered: bool,
