@@ -1,6 +1,6 @@
 """Agents you hold in Python (or ``[custom_policies]`` specs) evaluated as benchmark rows, in
 this process: :func:`evaluate_agents`, the same cells and episodes a profile would give them
-(:mod:`ssp_gym.benchmark.grid.agents` says what an agent or a spec may be).
+(:mod:`ssp_gym.benchmark.grid.agents` says what an agent or a spec may be)::
 
     from ssp_gym.benchmark import evaluate_agents
     rows = evaluate_agents({"mine": model}, tasks=["NeedleReach"], zones=["cylinder"],
