@@ -76,9 +76,9 @@ held at the model's (``fix_pole``) and only the gains are identified.
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
+
+from ssp_gym.wrappers.small_arrays import RowWindow, all_true, any_true, pinv_symmetric
 
 __all__ = [
     "ActuatorRLS",
@@ -94,6 +94,7 @@ __all__ = [
     "MAX_GAIN",
     "MIN_EXCITED",
     "MIN_GAIN",
+    "OTHER_LAGS",
     "POLE_MAX",
     "POLE_STD_MAX",
     "POLE_TOL",
@@ -171,21 +172,27 @@ def effective_command(y: np.ndarray, g: np.ndarray, sigma_y: np.ndarray,
     """
     gw = g / sigma_y[:, None]
     full = np.einsum("ij,ij->j", gw, gw)
-    if valid is not None:
+    # an all-valid mask multiplies by one: the same numbers without it (the common case)
+    masked = valid is not None and not all_true(valid)
+    if masked:
         gw = gw * valid[:, None]
-    strength = np.einsum("ij,ij->j", gw, gw)
+        strength = np.einsum("ij,ij->j", gw, gw)
+    else:
+        strength = full
     has = (strength > 0.0) & (strength >= OBSERVED_SHARE * full)
     u = np.zeros(g.shape[1])
-    sd = np.full(g.shape[1], np.inf)
-    if has.any():
+    sd = np.empty(g.shape[1])
+    sd.fill(np.inf)
+    if any_true(has):
         a = gw[:, has]
-        cov = np.linalg.pinv(a.T @ a, rcond=1e-12, hermitian=True)
+        cov = pinv_symmetric(a.T @ a)
         yw = y / sigma_y
-        if valid is not None:
+        if masked:
             yw = yw * valid
         u[has] = cov @ (a.T @ yw)
-        var = np.diag(cov)
-        sd[has] = np.where(var > 0.0, np.sqrt(np.where(var > 0.0, var, 1.0)), np.inf)
+        var = cov.diagonal()
+        positive = var > 0.0
+        sd[has] = np.where(positive, np.sqrt(np.where(positive, var, 1.0)), np.inf)
     return u, sd
 
 
@@ -198,6 +205,11 @@ def saturation_suspect(a: np.ndarray, u: np.ndarray, u_prev: np.ndarray, sd: np.
     may = np.abs(a) * gain_hi > a_bar
     saturated = pole * u_prev + (1.0 - pole) * a_bar * np.sign(a)
     return may & (np.abs(u - saturated) <= Z_CONF * sd)
+
+
+#: Per lag, the indices of the other lags (the evidence compares it with the best of them).
+OTHER_LAGS = tuple(np.array([k for k in range(MAX_DELAY + 1) if k != d])
+                    for d in range(MAX_DELAY + 1))
 
 
 class DelayEstimator:
@@ -218,7 +230,10 @@ class DelayEstimator:
         self.m = int(m)
         self.a_bar = np.asarray(a_bar, dtype=np.float64)
         self.fixed = fixed
-        self._rows: deque[tuple[np.ndarray, ...]] = deque(maxlen=int(window))
+        k = MAX_DELAY + 1
+        # per row: u, u_prev, the candidates a_t, a_{t-1}, ..., the weights 1 / sd^2 (0:
+        # unusable) and the weights with 0 where possibly saturated
+        self._rows = RowWindow(window, (self.m,), (self.m,), (k, self.m), (self.m,), (self.m,))
         self.reset()
 
     def reset(self) -> None:
@@ -235,27 +250,25 @@ class DelayEstimator:
         previous step's ``u_prev`` (``0`` at the start of an episode), ``candidates``
         ``(MAX_DELAY + 1, m)`` (the applied actions ``a_t, a_{t-1}, ...``) and the current gain
         upper bounds and poles (for the saturation test). Returns whether the delay changed."""
+        candidates = np.asarray(candidates, dtype=np.float64)
         sat = saturation_suspect(candidates, u, u_prev, sd, self.a_bar, gain_hi, pole).any(0)
         use = np.isfinite(sd) & (sd > 0.0)
         w = np.where(use, 1.0 / np.where(use, sd, 1.0) ** 2, 0.0)
-        self._rows.append((u, u_prev, candidates, w, np.where(sat, 0.0, w)))
-        if self.fixed is not None or len(self._rows) < MIN_DELAY_STEPS:
+        rows = self._rows
+        rows.push(u, u_prev, candidates, w, np.where(sat, 0.0, w))
+        if self.fixed is not None or len(rows) < MIN_DELAY_STEPS:
             return False
-        e = np.array([r[0] for r in self._rows])            # (N, m)
-        ep = np.array([r[1] for r in self._rows])           # (N, m)
-        c = np.array([r[2] for r in self._rows])            # (N, K, m)
-        wt = np.array([r[3] for r in self._rows])           # (N, m)
+        e, ep, c, wt, _ = rows.arrays()                    # (N, m), (N, m), (N, K, m), (N, m)
         ssr, dof = self._fit(e, ep, c, wt)
         self.ssr = ssr
         best = int(np.argmin(ssr))
         s2 = max(1.0, float(ssr[best]) / max(dof, 1.0))
         cur = self.delay
-        others = np.delete(ssr, cur)
-        self.evidence = float((others.min() - ssr[cur]) / s2)
+        self.evidence = float((ssr[OTHER_LAGS[cur]].min() - ssr[cur]) / s2)
         wins = (best != cur and dof >= MIN_DELAY_DOF and ssr[best] * DELAY_RATIO <= ssr[cur]
                 and (ssr[cur] - ssr[best]) / s2 >= DELAY_EVIDENCE)
         if wins:  # and not worse on the samples that cannot be saturated (module docstring)
-            unsat, _ = self._fit(e, ep, c, np.array([r[4] for r in self._rows]))
+            unsat, _ = self._fit(e, ep, c, rows.arrays()[4])
             wins = bool(unsat[best] <= unsat[cur])
         if not wins:
             self._streak = (None, 0)
@@ -267,7 +280,7 @@ class DelayEstimator:
             return False
         self.delay = best
         self._streak = (None, 0)
-        self.evidence = float((np.delete(ssr, best).min() - ssr[best]) / s2)
+        self.evidence = float((ssr[OTHER_LAGS[best]].min() - ssr[best]) / s2)
         return True
 
     @staticmethod
@@ -276,21 +289,14 @@ class DelayEstimator:
         """Per lag, the summed weighted residual of the per-axis fits ``e = pole ep + beta c_k``
         (module docstring) and the residual degrees of freedom."""
         ck = c.transpose(1, 0, 2)                          # (K, N, m)
-        a11 = (w * ep * ep).sum(0)                          # (m,)
-        b1 = (w * ep * e).sum(0)
+        wep = w * ep                                        # products shared by the sums
+        wck = w * ck
+        a11 = (wep * ep).sum(0)                             # (m,)
+        b1 = (wep * e).sum(0)
         yy = (w * e * e).sum(0)
-        a12 = (w * ep * ck).sum(1)                          # (K, m)
-        a22 = (w * ck * ck).sum(1)
-        b2 = (w * ck * e).sum(1)
-        def ssr_at(pole: np.ndarray, beta: np.ndarray) -> np.ndarray:
-            return (yy - 2.0 * pole * b1 - 2.0 * beta * b2 + pole * pole * a11
-                    + 2.0 * pole * beta * a12 + beta * beta * a22)
-
-        def edge(pole: np.ndarray) -> np.ndarray:
-            """The best ``beta`` at a fixed ``pole`` (a convex 1-D problem: clip)."""
-            beta = np.where(a22 > 0.0, (b2 - pole * a12) / np.where(a22 > 0.0, a22, 1.0), 0.0)
-            return np.clip(beta, (1.0 - pole) * MIN_GAIN, (1.0 - pole) * MAX_GAIN)
-
+        a12 = (wep * ck).sum(1)                             # (K, m)
+        a22 = (wck * ck).sum(1)
+        b2 = (wck * e).sum(1)
         # the constrained least squares of a convex quadratic: the unconstrained optimum where
         # it is feasible, else the best point of the edges pole = 0 and pole = POLE_MAX
         det = a11 * a22 - a12 * a12
@@ -301,12 +307,24 @@ class DelayEstimator:
         gain_u = beta_u / np.where(pole_u < 1.0, 1.0 - pole_u, 1.0)
         feasible = (ok & (pole_u >= 0.0) & (pole_u <= POLE_MAX) & (gain_u >= MIN_GAIN)
                     & (gain_u <= MAX_GAIN))
-        zero = np.zeros_like(a22)
-        top = np.full_like(a22, POLE_MAX)
-        candidates = np.stack((np.where(feasible, ssr_at(pole_u, beta_u), np.inf),
-                               ssr_at(zero, edge(zero)), ssr_at(top, edge(top))))
+        # the three candidates (the optimum, the edges pole = 0 and pole = POLE_MAX) stacked
+        # on a leading axis, each evaluated elementwise as on its own: one pass for all three
+        pole = np.empty((3,) + a22.shape)
+        pole[0] = pole_u
+        pole[1] = 0.0
+        pole[2] = POLE_MAX
+        beta = np.empty_like(pole)
+        beta[0] = beta_u
+        edges = pole[1:]
+        # on the edges the best beta at the fixed pole (a convex 1-D problem: clip)
+        curved = a22 > 0.0
+        best = np.where(curved, (b2 - edges * a12) / np.where(curved, a22, 1.0), 0.0)
+        beta[1:] = np.clip(best, (1.0 - edges) * MIN_GAIN, (1.0 - edges) * MAX_GAIN)
+        candidates = (yy - 2.0 * pole * b1 - 2.0 * beta * b2 + pole * pole * a11
+                      + 2.0 * pole * beta * a12 + beta * beta * a22)
+        candidates[0] = np.where(feasible, candidates[0], np.inf)
         ssr = candidates.min(axis=0)
-        used = float((w > 0).sum())
+        used = float(np.count_nonzero(w > 0))
         return np.maximum(ssr, 0.0).sum(1), used - 2.0 * e.shape[1]
 
 
@@ -317,9 +335,27 @@ def t_quantile(dof: np.ndarray) -> np.ndarray:
     >>> float(t_quantile(np.array(4.0))), float(round(t_quantile(np.array(1e9)), 3))
     (6.62, 3.0)
     """
-    table = np.array(T_QUANTILES + ((np.inf, Z_CONF),))
-    inv = 1.0 / table[:, 0]
-    return np.interp(1.0 / np.maximum(dof, 1.0), inv[::-1], table[::-1, 1])
+    key = (T_QUANTILES, Z_CONF)
+    if _T_TABLE[0] != key:  # built once (the table is constant; rebuilt if it is replaced)
+        table = np.array(T_QUANTILES + ((np.inf, Z_CONF),))
+        inv = 1.0 / table[:, 0]
+        _T_TABLE[:] = [key, inv[::-1], table[::-1, 1]]
+    return np.interp(1.0 / np.maximum(dof, 1.0), _T_TABLE[1], _T_TABLE[2])
+
+
+#: :func:`t_quantile`'s table as it interpolates it: ``[(T_QUANTILES, Z_CONF), 1 / dof
+#: ascending, the quantiles]``.
+_T_TABLE: list = [None, None, None]
+
+
+def _multiplier(s2: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """Per axis ``Z_CONF`` where the residual scale ``s2`` is the calibrated one, else the
+    Student-t quantile of ``count`` (at least 1) samples (:func:`t_quantile`, evaluated only
+    when some axis needs it)."""
+    above = s2 > 1.0
+    if not any_true(above):
+        return np.full(s2.shape, Z_CONF)
+    return np.where(above, t_quantile(count), Z_CONF)
 
 
 class ActuatorRLS:
@@ -354,10 +390,19 @@ class ActuatorRLS:
         self._i2 = np.diag([1.0 / POLE_PRIOR_STD ** 2, 1.0 / GAIN_PRIOR_STD ** 2])
         self._v2 = self._i2 @ np.array([0.0, 1.0])
         self._fix_pole = False
-        #: Per axis, the largest gain deviation of an identified axis: ``GAIN_STD_MAX``, or the
-        #: axis' resolution where coarser (:meth:`set_resolution`).
-        self.gain_std_max = np.full(self.m, GAIN_STD_MAX)
+        self._gain_std_max = np.full(self.m, GAIN_STD_MAX)
         self.reset()
+
+    @property
+    def gain_std_max(self) -> np.ndarray:
+        """Per axis, the largest gain deviation of an identified axis: ``GAIN_STD_MAX``, or the
+        axis' resolution where coarser (:meth:`set_resolution`)."""
+        return self._gain_std_max
+
+    @gain_std_max.setter
+    def gain_std_max(self, value: np.ndarray) -> None:
+        self._gain_std_max = np.asarray(value, dtype=np.float64)
+        self._derive()
 
     def set_resolution(self, sd: np.ndarray) -> None:
         """The effective-command deviation ``(m,)`` of one transition at the calibrated error
@@ -394,17 +439,11 @@ class ActuatorRLS:
 
     def gain_hi(self) -> np.ndarray:
         """Upper confidence bound of each axis' gain (``MAX_GAIN`` until identified)."""
-        return np.where(self.gain_identified(), self.gain + self.z * self.gain_std, MAX_GAIN)
+        return self._gain_hi.copy()
 
     def gain_identified(self) -> np.ndarray:
         """Axes with enough excitation and a small enough gain deviation (module docstring)."""
-        # the deviation counted at the multiplier's confidence (a Student-t quantile where the
-        # scale was estimated): an estimate from few noisy samples is not identified
-        # with a lag the command acts on the step through (1 - pole) gain: an error of the
-        # gain moves the tool within the step by (1 - pole) of it
-        one_step = np.where(self.lagged, 1.0 - self.pole, 1.0)
-        return ((self.excited >= MIN_EXCITED)
-                & (self.gain_std * one_step * (self.z / Z_CONF) <= self.gain_std_max))
+        return self._identified.copy()
 
     def pole_identified(self) -> np.ndarray:
         """Axes whose lag is identified and used (never while ``fix_pole``)."""
@@ -412,27 +451,28 @@ class ActuatorRLS:
 
     def differs(self) -> np.ndarray:
         """Identified axes whose gain or lag differs from the model's (module docstring)."""
-        gain_off = np.abs(self.gain - 1.0) > self.z * self.gain_std + GAIN_TOL
-        return self.gain_identified() & (gain_off | self.lagged)
+        return self._differs.copy()
 
     def pole_used(self) -> np.ndarray:
         """The pole a correction uses per axis: the estimate where the lag is used, else 0."""
-        return np.where(self.lagged, self.pole, 0.0)
+        return self._pole_used.copy()
 
     def excites(self, a: np.ndarray, u: np.ndarray, u_prev: np.ndarray,
                 sd: np.ndarray) -> np.ndarray:
         """Which axes the command ``a`` (the one in effect) excites on a valid transition with
         measured command ``u`` ``(m,)`` (module docstring)."""
         strong = np.abs(a) >= EXCITE_SNR * sd
-        sat = saturation_suspect(a, u, u_prev, sd, self.a_bar, self.gain_hi(), self.pole_used())
+        sat = saturation_suspect(a, u, u_prev, sd, self.a_bar, self._gain_hi, self._pole_used)
         return strong & ~sat & np.isfinite(sd)
 
     def update(self, a: np.ndarray, u: np.ndarray, u_prev: np.ndarray, sd: np.ndarray,
                mask: np.ndarray) -> None:
         """One step on the axes in ``mask`` (``a``: the command in effect, ``u``, ``sd``: the
         measured command and its deviations, ``u_prev``: the previous one)."""
-        if not mask.any():
+        selected = mask.tolist()
+        if not any(selected):
             return
+        every = all(selected)  # then np.where(mask, new, old) is new: skipped
         mu, keep = self.mu, 1.0 - self.mu
         inv = 1.0 / np.where(mask, sd, 1.0)
         x, y, xp = a * inv, u * inv, u_prev * inv
@@ -446,8 +486,8 @@ class ActuatorRLS:
         r1 = (y - x * (h1p / l1p)) ** 2 / (1.0 + x * x / l1p)
         l1 = l1p + x * x
         h1 = h1p + x * y
-        self._l1 = np.where(sel, l1, self._l1)
-        self._h1 = np.where(sel, h1, self._h1)
+        self._l1 = l1 if every else np.where(sel, l1, self._l1)
+        self._h1 = h1 if every else np.where(sel, h1, self._h1)
         # a model's predictive errors count once it has seen as many samples as it has
         # parameters (before, they measure the prior, not the noise)
         seen = self.excited
@@ -455,7 +495,9 @@ class ActuatorRLS:
         self._ssr1 = np.where(c1, mu * self._ssr1 + r1, self._ssr1)
         self._n1 = np.where(c1, mu * self._n1 + 1.0, self._n1)
         # the lag model
-        phi = np.stack((xp, x), axis=1)                                  # (m, 2)
+        phi = np.empty((self.m, 2))                                      # (m, 2)
+        phi[:, 0] = xp
+        phi[:, 1] = x
         l2p = mu * self._l2 + keep * self._i2
         h2p = mu * self._h2 + keep * self._v2
         cov = np.linalg.inv(l2p)
@@ -464,8 +506,8 @@ class ActuatorRLS:
               / (1.0 + np.einsum("mi,mij,mj->m", phi, cov, phi)))
         l2 = l2p + phi[:, :, None] * phi[:, None, :]
         h2 = h2p + phi * y[:, None]
-        self._l2 = np.where(sel[:, None, None], l2, self._l2)
-        self._h2 = np.where(sel[:, None], h2, self._h2)
+        self._l2 = l2 if every else np.where(sel[:, None, None], l2, self._l2)
+        self._h2 = h2 if every else np.where(sel[:, None], h2, self._h2)
         c2 = sel & (seen >= 2)
         self._ssr2 = np.where(c2, mu * self._ssr2 + r2, self._ssr2)
         self._n2 = np.where(c2, mu * self._n2 + 1.0, self._n2)
@@ -474,33 +516,75 @@ class ActuatorRLS:
         self._summarise()
 
     def _summarise(self) -> None:
+        """The estimates, deviations and the used model per axis from the information form
+        (class docstring). The lag model's gain, deviation and multiplier are computed only
+        where some axis can use it (they are read only there)."""
+        m = self.m
         # the gain model
-        s2_1 = np.maximum(1.0, self._ssr1 / np.maximum(self._n1, 1.0))
+        n1 = np.maximum(self._n1, 1.0)
+        s2_1 = np.maximum(1.0, self._ssr1 / n1)
         gain1 = self._h1 / self._l1
         std1 = np.sqrt(s2_1 / self._l1)
         # the lag model: gain = beta / (1 - pole), by the delta method
-        s2_2 = np.maximum(1.0, self._ssr2 / np.maximum(self._n2, 1.0))
+        n2 = np.maximum(self._n2, 1.0)
+        s2_2 = np.maximum(1.0, self._ssr2 / n2)
         cov = np.linalg.inv(self._l2) * s2_2[:, None, None]
         th = np.linalg.solve(self._l2, self._h2[:, :, None])[:, :, 0]
         pole = np.clip(th[:, 0], 0.0, POLE_MAX)
-        beta = th[:, 1]
-        one = 1.0 - pole
-        jac = np.stack((beta / one ** 2, 1.0 / one), axis=1)
-        gain2 = beta / one
-        std2 = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", jac, cov, jac), 0.0))
         pole_std = np.sqrt(np.maximum(cov[:, 0, 0], 0.0))
         # the confidence multiplier: Z_CONF at the calibrated scale, a Student-t quantile
         # where the scale had to be estimated from the samples (module docstring)
-        z1 = np.where(s2_1 > 1.0, t_quantile(np.maximum(self._n1, 1.0)), Z_CONF)
-        z2 = np.where(s2_2 > 1.0, t_quantile(np.maximum(self._n2, 1.0)), Z_CONF)
-        self.lagged = ((self.excited >= LAG_MIN_EXCITED) & (pole_std <= POLE_STD_MAX)
-                       & (s2_1 >= LAG_EVIDENCE * s2_2) & (pole > z2 * pole_std + POLE_TOL)
-                       & (not self._fix_pole))
-        self.z = np.where(self.lagged, z2, z1)
+        z1 = _multiplier(s2_1, n1)
+        may_lag = ((self.excited >= LAG_MIN_EXCITED) & (pole_std <= POLE_STD_MAX)
+                   & (s2_1 >= LAG_EVIDENCE * s2_2))
         self.pole = pole
         self.pole_std = pole_std
-        self.gain = np.clip(np.where(self.lagged, gain2, gain1), MIN_GAIN, MAX_GAIN)
-        self.gain_std = np.where(self.lagged, std2, std1)
-        self.scale2 = np.where(self.lagged, s2_2, s2_1)
+        if self._fix_pole or not any_true(may_lag):  # the gain model on every axis
+            self.lagged = np.zeros(m, dtype=bool)
+            self.z = z1
+            self.gain = np.clip(gain1, MIN_GAIN, MAX_GAIN)
+            self.gain_std = std1
+            self.scale2 = s2_1
+        else:
+            z2 = _multiplier(s2_2, n2)
+            beta = th[:, 1]
+            one = 1.0 - pole
+            jac = np.empty((m, 2))
+            jac[:, 0] = beta / one ** 2
+            jac[:, 1] = 1.0 / one
+            gain2 = beta / one
+            std2 = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", jac, cov, jac), 0.0))
+            self.lagged = may_lag & (pole > z2 * pole_std + POLE_TOL)
+            self.z = np.where(self.lagged, z2, z1)
+            self.gain = np.clip(np.where(self.lagged, gain2, gain1), MIN_GAIN, MAX_GAIN)
+            self.gain_std = np.where(self.lagged, std2, std1)
+            self.scale2 = np.where(self.lagged, s2_2, s2_1)
         #: the residual scale of the better of the two models (whether or not it is used)
         self.best_scale2 = np.minimum(s2_1, s2_2)
+        self._derive()
+
+    def _derive(self) -> None:
+        """What :meth:`gain_identified`, :meth:`gain_hi`, :meth:`differs` and
+        :meth:`pole_used` return, computed once per change of the estimates (they are read
+        several times per step) instead of on every call."""
+        # the deviation counted at the multiplier's confidence (a Student-t quantile where the
+        # scale was estimated): an estimate from few noisy samples is not identified
+        # with a lag the command acts on the step through (1 - pole) gain: an error of the
+        # gain moves the tool within the step by (1 - pole) of it
+        lagged = self.lagged
+        lag = any_true(lagged)
+        if lag:
+            one_step = np.where(lagged, 1.0 - self.pole, 1.0)
+            deviation = self.gain_std * one_step * (self.z / Z_CONF)
+        else:  # a factor of one everywhere: the same numbers without it
+            deviation = self.gain_std * (self.z / Z_CONF)
+        identified = (self.excited >= MIN_EXCITED) & (deviation <= self._gain_std_max)
+        self._identified = identified
+        if any_true(identified):
+            self._gain_hi = np.where(identified, self.gain + self.z * self.gain_std, MAX_GAIN)
+            gain_off = np.abs(self.gain - 1.0) > self.z * self.gain_std + GAIN_TOL
+            self._differs = identified & (gain_off | lagged)
+        else:
+            self._gain_hi = np.full(self.m, MAX_GAIN)
+            self._differs = np.zeros(self.m, dtype=bool)
+        self._pole_used = np.where(lagged, self.pole, 0.0) if lag else np.zeros(self.m)

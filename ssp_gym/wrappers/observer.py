@@ -51,11 +51,10 @@ observer runs.
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 
 from ssp_gym.wrappers.identify import Z_CONF
+from ssp_gym.wrappers.small_arrays import RowWindow
 
 __all__ = ["BIAS_TIME", "KalmanObserver", "NOISE_CORRELATION", "NOISE_EXCESS", "NOISE_WINDOW",
            "NoiseDetector", "OBSERVER_LEVEL", "WHITE_SHARE", "Z_OBSERVER"]
@@ -86,7 +85,7 @@ class NoiseDetector:
     def __init__(self, e_sdot: np.ndarray, dt: float, window: int = NOISE_WINDOW) -> None:
         self.e_sdot = np.asarray(e_sdot, dtype=np.float64)
         self.dt = float(dt)
-        self._q: deque[np.ndarray] = deque(maxlen=int(window))
+        self._q = RowWindow(window, self.e_sdot.shape)   # the normalised residuals
         self.reset()
 
     def reset(self) -> None:
@@ -99,12 +98,13 @@ class NoiseDetector:
     def update(self, residual: np.ndarray) -> bool:
         """Add one derivative residual ``(n,)`` (m/s, signed); returns whether noise is detected
         now (it stays detected for the episode)."""
-        self._q.append(residual / self.e_sdot)
+        self._q.push(residual / self.e_sdot)
         if self.detected or len(self._q) < NOISE_MIN_STEPS:
             return self.detected
-        q = np.array(self._q)
-        ms = (q * q).mean(axis=0)
-        den = float((q * q).sum())
+        q = self._q.arrays()[0]
+        qq = q * q
+        ms = qq.mean(axis=0)
+        den = float(qq.sum())
         self.correlation = float((q[1:] * q[:-1]).sum()) / den if den > 0 else 0.0
         if ms.max() > NOISE_EXCESS and self.correlation <= NOISE_CORRELATION:
             self.detected = True

@@ -70,6 +70,7 @@ from ssp_gym.wrappers.correction import (
 from ssp_gym.wrappers.identify import (
     MAX_DELAY,
     MAX_GAIN,
+    OTHER_LAGS,
     Z_CONF,
     ActuatorRLS,
     DelayEstimator,
@@ -228,8 +229,8 @@ class OnlineIdentification:
         self._prev_ok = np.ones(m, dtype=bool)
         self._pending: Any = None
         self._report: dict[str, Any] | None = None  # the cached report (nominal episodes)
+        self._report_arrays: tuple[str, ...] = ()   # ... and its keys that hold arrays
         self._t = 0                    # transitions observed this episode
-        self._report = None
         self._identified = np.zeros(m, dtype=bool)   # axes whose gain is identified
         self._used = np.zeros(m, dtype=bool)         # axes whose estimate the correction uses
         self.mismatch = bool(mismatch) and self.identify
@@ -378,17 +379,18 @@ class OnlineIdentification:
             return np.sqrt(self.e_sdot ** 2 + 2.0 * (noise / self.dt) ** 2)
         return self.e_sdot
 
-    def _valid(self, step: _Step) -> np.ndarray:
+    def _valid(self, step: _Step, delta: np.ndarray | None = None) -> np.ndarray:
         """Per state dimension, whether the step cannot have been clipped at the box (the box
         clips each dimension on its own): the measured motion, extended by ``TARGET_REACH``
         (where the plant aimed), stays ``WALL_MARGIN`` inside the box in the direction it
         went. A clipped target shows as a tool that stops short of it, near the wall, so the
-        test needs no model of the plant."""
+        test needs no model of the plant. ``delta``: the step's :meth:`_delta` where the
+        caller has it."""
         if self.box is None:
             return np.ones(self.n, dtype=bool)
         low, high = self.box
         z = step.z
-        aim = z + TARGET_REACH * self._delta(step)
+        aim = z + TARGET_REACH * (self._delta(step) if delta is None else delta)
         return (aim - WALL_MARGIN >= low) & (aim + WALL_MARGIN <= high)
 
     def _delta(self, step: _Step) -> np.ndarray:
@@ -402,32 +404,39 @@ class OnlineIdentification:
         f, g = self.model.fg(step.z)
         return step._replace(f=f, g=g)
 
-    def _command(self, step: _Step) -> tuple[np.ndarray, np.ndarray]:
-        """The step's effective command and its deviations, from its valid dimensions only."""
-        y = self._delta(step) / self.dt - step.f
-        return effective_command(y, step.g, self._sigma_y(), self._valid(step))
+    def _command(self, step: _Step, delta: np.ndarray | None = None,
+                 valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The step's effective command and its deviations, from its valid dimensions only
+        (``delta``, ``valid``: its :meth:`_delta` and :meth:`_valid` where the caller has
+        them)."""
+        if delta is None:
+            delta = self._delta(step)
+        if valid is None:
+            valid = self._valid(step, delta)
+        y = delta / self.dt - step.f
+        return effective_command(y, step.g, self._sigma_y(), valid)
 
     def _ingest(self, step: _Step) -> None:
         """One recorded transition into the delay estimator, the RLS and the noise test."""
         self._report = None
         step = self._filled(step)
-        e, sd = self._command(step)
+        delta = self._delta(step)          # each evaluated once per transition
+        valid = self._valid(step, delta)
+        e, sd = self._command(step, delta, valid)
         ok = np.isfinite(sd)
         # where the last step's command is unknown the lag's regressor is: leave those out
         sd_fit = np.where(self._prev_ok, sd, np.inf)
         e_prev = np.where(self._prev_ok, self._e_prev, 0.0)
-        cands = np.array(step.candidates)
         rls = self.rls
-        if self.delay_estimator.update(e, sd_fit, e_prev, cands, rls.gain_hi(),
+        if self.delay_estimator.update(e, sd_fit, e_prev, step.candidates, rls.gain_hi(),
                                        rls.pole_used()):
             self._replay()
         else:
-            a = cands[self.delay_estimator.delay]
+            a = step.candidates[self.delay_estimator.delay]
             rls.update(a, e, e_prev, sd_fit, rls.excites(a, e, e_prev, sd_fit))
         # the noise test reads the residual of the model the filter used in that step
-        valid = self._valid(step)
-        if not self.observer.engaged and valid.all():
-            residual = self._delta(step) / self.dt - step.f - step.g @ step.u
+        if not self.observer.engaged and False not in valid.tolist():
+            residual = delta / self.dt - step.f - step.g @ step.u
             if self.noise.update(residual):
                 if not (self._a_lag_explains_it() or self._actuator_explains_it()):
                     self.observer.start(step.z1, self.noise.noise_std)
@@ -442,7 +451,7 @@ class OnlineIdentification:
         large alternating residuals are an unidentified delay, not noise)."""
         ssr = self.delay_estimator.ssr
         cur = self.delay_estimator.delay
-        return bool(np.delete(ssr, cur).min() * 2.0 < ssr[cur])
+        return bool(ssr[OTHER_LAGS[cur]].min() * 2.0 < ssr[cur])
 
     def _actuator_explains_it(self) -> bool:
         """Whether a gain or a lag fits the excited axes' motion (then large residuals are an
@@ -540,7 +549,8 @@ class OnlineIdentification:
         """What ``info["safety"]["identification"]`` holds (see
         :class:`~ssp_gym.wrappers.stats.SafetyInfo`)."""
         if self._report is not None and not (self.running or self.active):
-            return _fresh(self._report)  # nothing has changed since the episode started
+            # nothing has changed since the episode started
+            return _fresh(self._report, self._report_arrays)
         rls = self.rls
         pole = rls.pole
         with np.errstate(divide="ignore"):
@@ -567,9 +577,17 @@ class OnlineIdentification:
             "observer_e_s": obs.e_s if obs.engaged else None,
         }
         self._report = report
-        return _fresh(report)
+        self._report_arrays = tuple(k for k, v in report.items() if isinstance(v, np.ndarray))
+        return _fresh(report, self._report_arrays)
 
 
-def _fresh(report: dict[str, Any]) -> dict[str, Any]:
-    """A copy of ``report`` that shares no array with it (each step's info is its own)."""
-    return {k: v.copy() if isinstance(v, np.ndarray) else v for k, v in report.items()}
+def _fresh(report: dict[str, Any], arrays: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """A copy of ``report`` that shares no array with it (each step's info is its own);
+    ``arrays``: the keys whose values are arrays, where known (the others are copied as
+    they are)."""
+    if arrays is None:
+        arrays = tuple(k for k, v in report.items() if isinstance(v, np.ndarray))
+    out = dict(report)
+    for key in arrays:
+        out[key] = out[key].copy()
+    return out

@@ -23,6 +23,7 @@ from ssp_gym.wrappers.identify import (
     effective_command,
     saturation_suspect,
 )
+from ssp_gym.wrappers.small_arrays import RowWindow, pinv_symmetric
 
 M = 3
 A_BAR = np.ones(M)
@@ -206,3 +207,39 @@ def test_corrected_model_matches_the_plant_it_describes() -> None:
     np.testing.assert_allclose(s, [0.1, 0.05, 0.0], atol=1e-12)
     np.testing.assert_allclose(u_last, queue[-1])
     np.testing.assert_allclose(radius, 2 * 0.1 * 0.01)  # grows with the delay
+
+
+def test_pinv_symmetric_gives_numpys_pseudo_inverse_bit_for_bit() -> None:
+    """The identification's pseudo-inverse is numpy's (the pinned rollouts depend on it): the
+    same bytes on full-rank, rank-deficient, tied and zero matrices of sizes 1 to 4."""
+    rng = np.random.default_rng(3)
+    cases = [np.eye(3), np.diag([1.0, 1.0, 2.0]), np.zeros((3, 3)), np.ones((2, 2)),
+             np.array([[0.0]]), np.diag([-1e-18, 1.0, 3.0])]
+    for k in (1, 2, 3, 4):
+        for _ in range(50):
+            g = rng.normal(size=(int(rng.integers(1, 6)), k)) * 10.0 ** rng.uniform(-4, 4, k)
+            cases.append(g.T @ g)
+    for x in cases:
+        expected = np.linalg.pinv(x, rcond=1e-12, hermitian=True)
+        assert pinv_symmetric(x).tobytes() == expected.tobytes()
+
+
+def test_row_window_holds_the_last_rows_oldest_first() -> None:
+    """RowWindow reads as the stack of a deque(maxlen=size), contiguous, after a clear too."""
+    from collections import deque
+
+    window = RowWindow(4, (2,), (3, 2))
+    rows: deque = deque(maxlen=4)
+    for t in range(11):
+        a, b = np.full(2, float(t)), np.full((3, 2), -float(t))
+        window.push(a, b)
+        rows.append((a, b))
+        got_a, got_b = window.arrays()
+        assert len(window) == len(rows) and got_a.flags.c_contiguous
+        np.testing.assert_array_equal(got_a, np.array([r[0] for r in rows]))
+        np.testing.assert_array_equal(got_b, np.array([r[1] for r in rows]))
+        if t == 6:
+            window.clear()
+            rows.clear()
+    assert len(window) == 4
+
