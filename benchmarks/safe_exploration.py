@@ -136,7 +136,7 @@ def main() -> None:
     parser.add_argument("--store-action", choices=["nominal", "applied"], default="nominal",
                         help="under the filter, the action SAC's and DEX's replay buffers keep "
                         "(default nominal: with the applied one SAC settles on pushing into a "
-                        "wall, README 'Measured')")
+                        "wall, docs/performance.md)")
     parser.add_argument("--updates-per-episode", type=int, default=40,
                         help="SAC's gradient updates after each 100-step episode (40, as DEX "
                         "and the Table II profile; 100: SB3's one per env step)")

@@ -27,7 +27,7 @@ after a departure every chunk is executed for at most :data:`SHORT_ACTION_HORIZO
 since whatever changed one action (a zone in the way) usually changes the next ones too, by
 less than the threshold each time. Away from interventions the policy keeps its long chunks
 and their low sampling cost; while a layer acts, it re-plans as
-:func:`~ssp_gym.policies.for_safety_layer`'s fixed short chunks do. README "Measured" compares
+:func:`~ssp_gym.policies.for_safety_layer`'s fixed short chunks do. docs/performance.md compares
 the rules.
 
 **Gripper events.** With ``gripper_entry`` set, a change of that action entry's sign (the SSP
@@ -57,12 +57,12 @@ __all__ = ["DEPARTURE_HOLD", "DEPARTURE_THRESHOLD", "SHORT_ACTION_HORIZON", "SSP
 #: dropped and a new one sampled at the state reached: about twice the largest shortfall of the
 #: SSP envs' servo lag from rest (``exp(-2)``, 0.135 of a step), so a plant that follows the
 #: actions never triggers it. Chosen by measurement against other values and against fixed
-#: short chunks (README "Measured", ``benchmarks/bench_dp_replan.py``).
+#: short chunks (docs/performance.md, ``benchmarks/bench_dp_replan.py``).
 DEPARTURE_THRESHOLD = 0.25
 #: Steps after a departure during which every chunk is executed for at most
 #: :data:`SHORT_ACTION_HORIZON` actions: a layer that changed one action usually keeps changing
 #: the next ones (the zone is still in the way), and while it does the receding horizon must
-#: stay short. Chosen by measurement with the threshold (README "Measured").
+#: stay short. Chosen by measurement with the threshold (docs/performance.md).
 DEPARTURE_HOLD = 16
 #: Actions executed per chunk while a departure is recent (and, for every chunk, under
 #: :func:`~ssp_gym.policies.for_safety_layer`).

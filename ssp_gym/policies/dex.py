@@ -27,7 +27,7 @@ come from is ``expert_neighbours``:
   Exact brute-force distances over ``batch x batch`` pairs, cheap next to the networks. It is
   not the default because 128 demonstration states are too coarse a neighbourhood for
   PegTransfer's grasp: at 100k env steps DEX never grasps the block with it (at 40 and at 100
-  updates per episode), and grasps and places it with ``"all"`` (README "Measured").
+  updates per episode), and grasps and places it with ``"all"`` (docs/performance.md).
 
 The schedule is the original's: after each collected episode (``episode_steps``, 100 steps per
 env), ``updates_per_episode`` gradient updates (40) per collected episode, i.e. 0.4 updates per
@@ -36,7 +36,7 @@ schedule often leaves the carried needle 3 to 6 mm from the goal (success: withi
 goal the expert term returns the zero action of a demonstration holding still at its own goal a
 few millimetres away, and the actor stops there too. With 100 updates per episode the same seeds
 end within 5 mm more often, so the full profile trains NeedlePick at 100
-(``ssp_gym/benchmark/profiles/full.toml``, README "Measured"). The replay buffer is prefilled
+(``ssp_gym/benchmark/profiles/full.toml``, docs/performance.md). The replay buffer is prefilled
 with the demonstrations themselves (``prefill_demos``). Under a safety filter the
 buffer keeps the agent's nominal action, or the applied one (:class:`AppliedActionMixin`).
 """

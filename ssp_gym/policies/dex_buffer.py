@@ -39,7 +39,7 @@ class AppliedActionMixin:
       maximises that extrapolation can settle on pushing into a wall: SAC+HER trained 20k steps
       under the filter on NeedleReach with its cylinder reached the goal in 0.00 of 20 held-out
       episodes with ``"applied"`` (it pressed into a workspace corner) and 0.95 with
-      ``"nominal"`` (bare: 1.00, colliding); DEX reached 1.00 with either (README "Measured").
+      ``"nominal"`` (bare: 1.00, colliding); DEX reached 1.00 with either (docs/performance.md).
     """
 
     #: ``"nominal"`` or ``"applied"`` (class docstring); set it with :meth:`set_store_action`.

@@ -17,7 +17,7 @@ call with another batch size than the last one starts every sub-env afresh.
 tasks have fixed goals, here every episode samples one, and the last millimetres of a placement
 depend on the difference of two absolute positions that each span the workspace. Given that
 difference the small denoiser reads the remaining error directly instead of having to form it to
-a millimetre from two inputs of ``[-1, 1]`` (README "Measured" compares both).
+a millimetre from two inputs of ``[-1, 1]`` (docs/performance.md compares both).
 
 **Normalisation.** States and actions are min-max mapped to ``[-1, 1]`` with the
 demonstrations' ranges; entries that are constant in the data (below
@@ -65,7 +65,7 @@ Training defaults to a 256x256 MLP encoding that history before FiLM (``cond_hid
 al. feed the low-dimensional observation straight in): FiLM only scales and shifts channels, so
 without the encoder every nonlinear reading of the state (which phase of the task, how far from
 the goal) must happen in the small U-Net's convolutions; with it the same U-Net fits the
-demonstrations markedly better at the 20k-step budget (README "Measured").
+demonstrations markedly better at the 20k-step budget (docs/performance.md).
 
 **Training**: :mod:`ssp_gym.policies.diffusion_training`
 (:func:`~ssp_gym.policies.diffusion_training.train_diffusion`).

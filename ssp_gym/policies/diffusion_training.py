@@ -9,7 +9,7 @@ Chi et al.'s warm-up ``decay = min(1 - (1 + step) ** -0.75, 0.9999)``. The EMA w
 policy's: they are evaluated, checkpointed and saved. The peak learning rate defaults to 1e-3,
 not Chi et al.'s 1e-4: their 1e-4 is set for networks ~700 times larger trained for thousands
 of epochs, while this policy gets the paper's 20k gradient steps; with 1e-4 the small U-Net is
-still far from converged at that budget (README "Measured" has the comparison).
+still far from converged at that budget (docs/performance.md has the comparison).
 
 The policy, its sampler and its acting are :mod:`ssp_gym.policies.diffusion`.
 """

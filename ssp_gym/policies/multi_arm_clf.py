@@ -27,8 +27,8 @@ so the model reads them as the single-arm observation and action.
 scaled into the action box along its own direction (``"scale"``, :mod:`ssp_gym.safety.clf`),
 not clipped entry by entry (the paper's single-arm ``"clip"``): clipped, a far waypoint saturates
 every large entry and the tool heads diagonally, off the straight route the expert takes, and
-on NeedleRegrasp ``psm2``'s jaws then brush ``psm1``'s shaft on their way to the handover (README
-"Measured").
+on NeedleRegrasp ``psm2``'s jaws then brush ``psm1``'s shaft on their way to the handover
+(docs/performance.md).
 
 **Execution.** Each arm runs its plan as the single-arm follower does (legs, gripper events,
 via points passed within ``via_radius`` or after ``via_patience`` stalled steps, yaw steps, the

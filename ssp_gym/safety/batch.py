@@ -22,7 +22,7 @@ Two backends solve the same QPs (``min ||a - a_des||^2, G a <= h, box``) for all
 
 The closed form is the default because the per-system Python ``update`` loop and thread start-up
 of ``proxsuite_parallel`` cost more than it saves (``benchmarks/bench_filter.py`` measures both;
-README, "Measured").
+docs/performance.md).
 
 >>> import numpy as np
 >>> from ssp_gym.safety import BatchSafetyFilter, SafetyFilter, Sphere

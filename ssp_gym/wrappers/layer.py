@@ -27,7 +27,7 @@ forward differences, i.e. on the *average* velocity over a held step, so the rea
 0`` and, for motion along the segment, ``b >= 0`` at every instant in between. At ``gamma * dt =
 1`` the sample may touch the boundary. The cylinder's barrier is the max of two convex parts;
 its smooth under-approximation is not convex inside the rim band, where the linearisation over
-one step over-estimates ``b`` by a fraction of the step (README, "Measured"); the guard band
+one step over-estimates ``b`` by a fraction of the step (docs/performance.md); the guard band
 ``margin`` (default 1 mm) around env zones covers this and the curvature of the path within a
 step, so the tool stays strictly outside the true zone; keep ``margin >= 1 mm`` with cylinders.
 For barriers of your own, use ``gamma < 1 / dt`` or inflate them. ``"drift_box"``: the safety

@@ -143,7 +143,7 @@ def test_per_task_algo_kwargs_reach_only_that_tasks_trainings(tmp_path: Path) ->
 
 
 def test_the_full_profile_trains_needlepick_dex_at_100_updates_per_episode(tmp_path: Path) -> None:
-    """What RESULTS.md's NeedlePick DEX rows were trained with (README "Measured"), and the
+    """What RESULTS.md's NeedlePick DEX rows were trained with (docs/performance.md), and the
     random-zones profile's ``--train`` units keep the full profile's keys."""
     from ssp_gym.benchmark.grid.runner import _train_units
 
