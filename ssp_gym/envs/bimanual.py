@@ -128,6 +128,12 @@ JAW_RADIUS = 0.0019
 INSTRUMENT_RADII = np.array([SHAFT_RADIUS, WRIST_RADIUS, JAW_RADIUS])
 #: Default gap the instruments must keep (``instrument_clearance=``), metres.
 INSTRUMENT_CLEARANCE = 0.002
+#: The tool's yaw axis (DH frame 6's z axis) at yaw 0, horizontal (the tool points down).
+_YAW_AXIS = (kin.R_DOWN @ kin.R_6_TIP.T)[:, 2]
+#: Extra clearance (metres) the zones keep from each arm's modelled tool points at the task's
+#: poses: the safety layer's default guard band (1 mm) and the cylinder barrier's smoothing
+#: near its rim (under 1 mm), so that a filtered episode starts outside the guard band.
+FILTER_START_SLACK = 0.002
 #: Largest accepted ``instrument_clearance``: more would make the handover impossible.
 MAX_INSTRUMENT_CLEARANCE = 0.005
 #: Capsule pairs exempt while both arms hold the same object: wrist and jaws of each arm.
@@ -324,14 +330,27 @@ class BimanualPSMEnv(PSMEnv):
 
     def _validate_zones(self, zones: list[Any]) -> None:
         """Raise :class:`ValueError` unless the zones keep clear of the protected points and of
-        each arm's whole checked tool at every pose the task needs it at."""
+        each arm's whole checked tool at every pose the task needs it at, as the safety layer
+        models it too: every checked tool point's ball of :meth:`arm_tool_point_geometry`
+        (the tip-position model a filter over both arms uses, valid for every yaw) kept
+        ``ZONE_CLEARANCE + FILTER_START_SLACK`` clear, so that a filtered episode never starts
+        inside the filter's guard band."""
         validate_zones(zones, self._protected_points(), margin=ZONE_CLEARANCE)
-        for arm, poses in zip(self.arms, self._arm_tool_poses(), strict=True):
+        for i, (arm, poses) in enumerate(zip(self.arms, self._arm_tool_poses(), strict=True)):
+            geo = self.arm_tool_point_geometry(i)
             for name, point in poses.items():
                 for height, above, slack in tool_column(point, arm.rcm):
                     validate_zones(
                         zones, {f"{arm.name} tool {height * 1e3:.0f} mm above the {name}": above},
                         margin=ZONE_CLEARANCE + slack)
+                v = geo["pivot"] - point
+                lean = 0.5 * (np.array([0.0, 0.0, 1.0]) + v / np.linalg.norm(v))
+                for k in range(geo["base"].shape[0]):
+                    modelled = point + geo["base"][k] + geo["lever"][k] * lean
+                    validate_zones(zones, {f"{arm.name}'s modelled tool point {k} at the {name}":
+                                           modelled},
+                                   margin=ZONE_CLEARANCE + FILTER_START_SLACK
+                                   + float(geo["radius"][k]))
 
     def _build_simulation(self) -> None:
         cid = self._client
@@ -537,10 +556,16 @@ class BimanualPSMEnv(PSMEnv):
         """Arm ``arm``'s capsule chain: ``rcm (3,)`` (the shaft's fixed end), ``radii (3,)``
         (shaft, wrist, jaws, metres) and ``points`` (the indices in the checked tool points of
         the wrist-pitch point, the wrist-yaw point and the tip, the chain's other three
-        points)."""
+        points); and the kinematics that place the chain from the tip and the yaw (the
+        pointing-down tool of :func:`~ssp_gym.envs.kinematics.inverse_kinematics`):
+        ``tip_offset`` (wrist-yaw point above the tip), ``wrist_link`` (pitch to yaw point),
+        ``yaw_axis (3,)`` (the horizontal yaw axis at yaw 0), ``yaw_entry`` (the yaw's entry in
+        the arm's observation block) and ``max_yaw_step`` (rad of yaw per unit action)."""
         i = self._arm_index(arm)
         return {"rcm": self.arms[i].rcm.copy(), "radii": INSTRUMENT_RADII.copy(),
-                "points": (0, 1, 2)}
+                "points": (0, 1, 2), "tip_offset": kin.TOOL_TIP_OFFSET,
+                "wrist_link": kin.WRIST_LINK, "yaw_axis": _YAW_AXIS.copy(), "yaw_entry": 5,
+                "max_yaw_step": self.max_yaw_step}
 
     def instrument_chains(self) -> np.ndarray:
         """The two capsule chains now ``(2, 4, 3)``: ``[rcm, wrist-pitch, wrist-yaw, tip]``."""

@@ -50,10 +50,8 @@ TASKS: tuple[TaskEntry, ...] = (
     TaskEntry("GauzeRetrieve", "ssp_gym.envs.tasks:GauzeRetrieveEnv", paper=True),
     TaskEntry("PegTransfer", "ssp_gym.envs.tasks:PegTransferEnv", paper=True),
     TaskEntry("PathFollow", "ssp_gym.envs.tasks:PathFollowEnv", benchmark=False),
-    TaskEntry("NeedleRegrasp", "ssp_gym.envs.tasks:NeedleRegraspEnv", n_arms=2,
-             safety_layer=False),
-    TaskEntry("BiPegTransfer", "ssp_gym.envs.tasks:BiPegTransferEnv", n_arms=2,
-             safety_layer=False),
+    TaskEntry("NeedleRegrasp", "ssp_gym.envs.tasks:NeedleRegraspEnv", n_arms=2),
+    TaskEntry("BiPegTransfer", "ssp_gym.envs.tasks:BiPegTransferEnv", n_arms=2),
 )
 #: Registered id -> entry point.
 ENV_IDS: dict[str, str] = {t.env_id: t.entry_point for t in TASKS}

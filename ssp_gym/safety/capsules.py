@@ -388,11 +388,13 @@ class InstrumentMargins(NamedTuple):
     grad_b: np.ndarray
 
 
-def instrument_margins(a: RCMInstrument, tip_a: Any, b: RCMInstrument, tip_b: Any,
+def instrument_margins(a: Any, tip_a: Any, b: Any, tip_b: Any,
                        clearance: float = 0.0, exempt: Any = None) -> InstrumentMargins:
     """Margins of every capsule pair of instruments ``a`` and ``b`` with tips ``tip_a`` and
     ``tip_b`` (``(..., 3)``), and their gradients with respect to both tips (the chain rule
-    through :meth:`RCMInstrument.chain_jacobian`). ``clearance`` and ``exempt`` as in
+    through :meth:`RCMInstrument.chain_jacobian`; any instrument with ``chain``,
+    ``chain_jacobian`` and ``capsule_radii`` will do, e.g.
+    :class:`ssp_gym.safety.instruments.PSMInstrument`). ``clearance`` and ``exempt`` as in
     :func:`capsule_margins`."""
     tip_a = np.asarray(tip_a, dtype=np.float64)
     tip_b = np.asarray(tip_b, dtype=np.float64)

@@ -187,7 +187,11 @@ class MultiArmSafetyEnv(Protocol):
         """Arm ``arm``'s instrument as a capsule chain: ``rcm (3,)`` (the shaft's fixed end),
         ``radii (3,)`` (shaft, wrist, jaws, metres) and ``points`` (indices, in the checked tool
         points, of the chain's wrist-pitch point, wrist-yaw point and tip); see
-        :meth:`ssp_gym.safety.capsules.RCMInstrument.from_geometry`."""
+        :meth:`ssp_gym.safety.capsules.RCMInstrument.from_geometry`. Optionally the
+        kinematics that place the chain exactly from the tip and the yaw
+        (:class:`ssp_gym.safety.instruments.PSMInstrument`): ``tip_offset``, ``wrist_link``,
+        ``yaw_axis (3,)``, ``yaw_entry`` (in the arm's observation block) and
+        ``max_yaw_step``."""
         ...
 
     def instrument_exempt(self) -> np.ndarray:

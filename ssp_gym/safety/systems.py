@@ -1,6 +1,8 @@
 """Exactly known control-affine systems: public examples of the
 :class:`~ssp_gym.safety.protocols.ControlAffine` protocol (and the test beds of the filters),
-and :class:`TranslatedSystem`, any such system moved by a constant offset in its state.
+:class:`TranslatedSystem`, any such system moved by a constant offset in its state, and
+:class:`BlockDiagonalSystem`, several such systems side by side (each arm of a multi-arm robot
+moving only its own state with its own action).
 
 All accept one state ``(n,)`` or a batch ``(N, n)`` in :meth:`fg` and :meth:`fg_jacobian`.
 
@@ -19,7 +21,7 @@ import numpy as np
 
 from ssp_gym.safety.protocols import ControlAffine
 
-__all__ = ["SingleIntegrator", "DoubleIntegrator", "TranslatedSystem"]
+__all__ = ["SingleIntegrator", "DoubleIntegrator", "TranslatedSystem", "BlockDiagonalSystem"]
 
 
 class _Linear:
@@ -122,3 +124,70 @@ class TranslatedSystem:
         """``f, g, df/ds, dg/ds`` of the system at ``s - offset`` (a translation leaves the
         Jacobians as they are)."""
         return self.system.fg_jacobian(np.asarray(s, dtype=float) - self.offset)
+
+
+class BlockDiagonalSystem:
+    """Several control-affine systems side by side: the state is their states concatenated, the
+    action their actions, and system ``k``'s state moves with its own action only, so ``f`` is
+    the stacked ``f_k`` and ``g`` (and every Jacobian) is block-diagonal.
+
+    What a multi-arm robot is to a filter over all its arms: each arm's own model, placed where
+    that arm stands (:class:`TranslatedSystem`), one QP over the whole action.
+
+    >>> sys = BlockDiagonalSystem([SingleIntegrator(2), SingleIntegrator(1)])
+    >>> f, g = sys.fg(np.array([1.0, 2.0, 3.0]))
+    >>> sys.n_state, sys.n_action, g.tolist()
+    (3, 3, [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+
+    Args:
+        systems: the blocks (any :class:`~ssp_gym.safety.protocols.ControlAffine`, at least one).
+    """
+
+    def __init__(self, systems: list[ControlAffine]) -> None:
+        if not systems:
+            raise ValueError("BlockDiagonalSystem needs at least one system")
+        self.systems = list(systems)
+        ns = [int(m.n_state) for m in self.systems]
+        na = [int(m.n_action) for m in self.systems]
+        self.n_state, self.n_action = sum(ns), sum(na)
+        self._s = np.cumsum([0, *ns])
+        self._a = np.cumsum([0, *na])
+
+    def _state(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=np.float64)
+        if s.ndim not in (1, 2) or s.shape[-1] != self.n_state:
+            raise ValueError(
+                f"state must be ({self.n_state},) or (N, {self.n_state}), got {s.shape}")
+        return s
+
+    def fg(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``f`` ``(..., n)`` stacked and ``g`` ``(..., n, m)`` block-diagonal."""
+        s = self._state(s)
+        lead = s.shape[:-1]
+        f = np.empty(lead + (self.n_state,))
+        g = np.zeros(lead + (self.n_state, self.n_action))
+        for k, m in enumerate(self.systems):
+            s0, s1, a0, a1 = self._s[k], self._s[k + 1], self._a[k], self._a[k + 1]
+            fk, gk = m.fg(s[..., s0:s1])
+            f[..., s0:s1] = fk
+            g[..., s0:s1, a0:a1] = gk
+        return f, g
+
+    def fg_jacobian(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``f, g`` and their Jacobians ``df/ds`` ``(..., n, n)``, ``dg/ds`` ``(..., n, m, n)``,
+        zero outside the blocks."""
+        s = self._state(s)
+        lead = s.shape[:-1]
+        n, m_ = self.n_state, self.n_action
+        f = np.empty(lead + (n,))
+        g = np.zeros(lead + (n, m_))
+        df = np.zeros(lead + (n, n))
+        dg = np.zeros(lead + (n, m_, n))
+        for k, m in enumerate(self.systems):
+            s0, s1, a0, a1 = self._s[k], self._s[k + 1], self._a[k], self._a[k + 1]
+            fk, gk, dfk, dgk = m.fg_jacobian(s[..., s0:s1])
+            f[..., s0:s1] = fk
+            g[..., s0:s1, a0:a1] = gk
+            df[..., s0:s1, s0:s1] = dfk
+            dg[..., s0:s1, a0:a1, s0:s1] = dgk
+        return f, g, df, dg

@@ -11,7 +11,9 @@ pass actions through. An :class:`~ssp_gym.wrappers.monitor.UncertaintyMonitorWra
 inside the group feeds its (possibly inflated) error bounds to the leader's filter.
 
 What a layer reads from the env is the contract :class:`ssp_gym.safety.SafetyEnv` (zones with
-their version, checked tool points, workspace, control period), nothing else; the model, its
+their version, checked tool points, workspace, control period), or for an env with several arms
+:class:`ssp_gym.safety.MultiArmSafetyEnv` (one QP over all arms with instrument-to-instrument
+rows: :mod:`ssp_gym.wrappers.multi_arm`), nothing else; the model, its
 bounds, the state reader and the action map come from :func:`~ssp_gym.wrappers.plant.
 resolve_plant`. When the env's ``zones_version`` changes (a reset, ``set_nogo`` during an
 episode) the filter is rebuilt before the next QP. Zones that move by a declared velocity or
@@ -71,6 +73,7 @@ from ssp_gym.wrappers.core_parts import monitor_state_map
 from ssp_gym.wrappers.env_info import env_contract, env_control_dt, registered_env_id
 from ssp_gym.wrappers.monitor import UncertaintyMonitorWrapper
 from ssp_gym.wrappers.moving_zones import ZoneFollower
+from ssp_gym.wrappers.multi_arm import MultiArmRows, multi_arm_contract, multi_arm_plant
 from ssp_gym.wrappers.online import OnlineIdentification, make_identification
 from ssp_gym.wrappers.options import SAMPLED_DATA_MODES, FilterOptions
 from ssp_gym.wrappers.plant import Plant, resolve_plant
@@ -102,6 +105,10 @@ class SafetyLayer(gym.Wrapper):
             raise ValueError(f"the env's action space must be a 1-D Box, got {env.action_space}")
         self.options = options
         self.contract = env_contract(env)
+        #: The env's multi-arm contract (``None``: one arm, or no SSP env).
+        self.arms = multi_arm_contract(env)
+        #: Where the zones and their version are read (either contract).
+        self.zone_env: Any = self.contract if self.contract is not None else self.arms
         self.leader: SafetyLayer | None = None
         self.members: list[SafetyLayer] = [self]
         self.monitor: Any = None
@@ -140,6 +147,19 @@ class SafetyLayer(gym.Wrapper):
     def layer_barriers(self, plant: Plant) -> list[Barrier]:
         """This layer's own barriers for the current zones (the leader collects them)."""
         raise NotImplementedError
+
+    def rows_changed(self) -> bool:
+        """Whether this layer's rows need rebuilding for a reason other than the zones (the
+        default: never)."""
+        return False
+
+    def observe_rows(self, obs: Any) -> None:
+        """Read what this layer's rows follow from an observation (several arms: the yaws)."""
+
+    def prepare_rows(self, action: Any) -> bool:
+        """Set this layer's rows for the step ``action`` is about to take; whether they
+        changed (the default: they do not depend on it)."""
+        return False
 
     # ------------------------------------------------------------------ group plumbing
     @property
@@ -182,6 +202,17 @@ class SafetyLayer(gym.Wrapper):
         given, the shipped model the members' barriers need) and its filter core."""
         options = self.group_options()
         kinds = {m.model_kind for m in self.members}
+        if self.arms is not None and kinds != {"position"}:
+            raise ValueError(
+                f"{type(self.arms).__name__} has {self.arms.n_arms} arms: the behavioural tube "
+                "(TaskSpaceWrapper) measures one tool pose, so a safety group on it takes "
+                "spatial layers only (SafetyFilterWrapper)")
+        if self.arms is not None and options.dynamics is None:
+            if options.state_fn is not None or options.action_indices is not None:
+                raise ValueError("state_fn / action_indices go with dynamics=<your model>; the "
+                                 "shipped arm models read every arm's tip themselves")
+            self.plant = multi_arm_plant(self.arms, e_sdot=options.e_sdot, e_s=options.e_s)
+            return self._core_for(self.plant, options, None)
         self.plant = plant = resolve_plant(
             env_id=registered_env_id(self.env),
             observation_space=self.env.observation_space,
@@ -192,15 +223,21 @@ class SafetyLayer(gym.Wrapper):
             allow_model_mismatch=options.allow_model_mismatch,
             **{key: getattr(options, key) for key in _MODEL_OPTIONS},
         )
+        contract = self.contract
+        workspace = None
+        if contract is not None and contract.workspace_low is not None:
+            workspace = (contract.workspace_low, contract.workspace_high)
+        return self._core_for(plant, options, workspace)
+
+    def _core_for(self, plant: Plant, options: FilterOptions,
+                  workspace: tuple[np.ndarray, np.ndarray] | None) -> FilterCore:
+        """The filter core over ``plant`` (``workspace``: where the env clips the tip, for the
+        identification's state box)."""
         source = state_map = None
         monitor = self.monitor
         if monitor is not None:
             state_map = monitor_state_map(plant.model, *monitor.monitored_state())
             source = lambda: (monitor.filter_bounds(),)  # noqa: E731
-        contract = self.contract
-        workspace = None
-        if contract is not None and contract.workspace_low is not None:
-            workspace = (contract.workspace_low, contract.workspace_high)
         adapt = (options.adapt_bounds or bool(plant.mismatch)) and options.robust
         idx = plant.action_indices
         tracking = make_identification(plant, self._act_low[idx], self._act_high[idx],
@@ -210,15 +247,15 @@ class SafetyLayer(gym.Wrapper):
 
     def _refresh(self) -> None:
         """Every member's barriers for the env's current zones, to the core."""
-        if self.contract is not None:
-            self._zones_version = self.contract.zones_version
+        if self.zone_env is not None:
+            self._zones_version = self.zone_env.zones_version
         self.core.set_barriers({0: self._barriers()})
         self._follow_zones()
 
     def _follow_zones(self) -> None:
         """The new filter's moving zones: velocities and estimates for its rows."""
-        if self.contract is not None:
-            self.zone_follower.bind(self.core.filter, self.contract, self.plant.dt)
+        if self.zone_env is not None:
+            self.zone_follower.bind(self.core.filter, self.zone_env, self.plant.dt)
 
     def _barriers(self) -> list[Barrier]:
         out: list[Barrier] = []
@@ -233,9 +270,12 @@ class SafetyLayer(gym.Wrapper):
             return obs, info
         if self.core is None:
             self.core = self._make_core()
-        if self.contract is not None:
-            self._zones_version = self.contract.zones_version
+        if self.zone_env is not None:
+            self._zones_version = self.zone_env.zones_version
         self.zone_follower.reset()
+        if self.arms is not None:
+            for m in self.members:
+                m.observe_rows(obs)
         warned = self.core.reset(self.plant.state(obs), {0: self._barriers()})
         self._follow_zones()
         if warned:
@@ -248,16 +288,22 @@ class SafetyLayer(gym.Wrapper):
         core = self.core
         if core is None or core.filter is None:
             raise RuntimeError("call reset() before step()")
-        contract = self.contract
+        contract = self.zone_env
         if contract is not None and contract.zones_version != self._zones_version:
             self._refresh()  # the zones changed since the filter was built
+        if self.arms is not None and any([m.prepare_rows(action) for m in self.members]):
+            core.filter.point_evaluator.key = None  # the rows changed with the action's yaw
         applied, safety = core.certify(action)
         obs, reward, terminated, truncated, info = self.env.step(applied.astype(self._act_dtype))
+        if self.arms is not None:
+            for m in self.members:
+                m.observe_rows(obs)
         follower = self.zone_follower
         follower.tick()
-        if contract is not None and contract.zones_version != self._zones_version:
-            # zones that changed during the step (a wrapper inside calling set_nogo): the check
-            # below and the next QP both see the current ones
+        if (contract is not None and contract.zones_version != self._zones_version) or (
+                self.arms is not None and any(m.rows_changed() for m in self.members)):
+            # zones that changed during the step (a wrapper inside calling set_nogo), or a
+            # handover's exemption: the check below and the next QP both see the current ones
             self._refresh()
         elif follower.live:  # moving zones: their rows to where they are now
             follower.update(core.filter, contract)
@@ -317,7 +363,7 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
         opts = FilterOptions.build(options, overrides, owner="SafetyFilterWrapper")
         RecordConstructorArgs.__init__(self, **opts.recorded())
         SafetyLayer.__init__(self, env, opts)
-        if not opts.barriers and self.contract is None:
+        if not opts.barriers and self.contract is None and self.arms is None:
             raise ValueError(
                 "SafetyFilterWrapper needs something to enforce: this env publishes no zones or "
                 "workspace (ssp_gym.safety.SafetyEnv); pass barriers=[...] (e.g. "
@@ -325,10 +371,33 @@ class SafetyFilterWrapper(SafetyLayer, RecordConstructorArgs):
             )
         self._geometry: Any = None
         self._geometry_read = False
+        #: The rows over every arm (a multi-arm env; :mod:`ssp_gym.wrappers.multi_arm`).
+        self.arm_rows = None if self.arms is None else MultiArmRows(
+            self.arms, opts.margin, zones=opts.env_zones, workspace=opts.workspace)
+
+    def rows_changed(self) -> bool:
+        """Whether a handover's exemption of instrument pairs changed (several arms)."""
+        return self.arm_rows is not None and self.arm_rows.changed()
+
+    def observe_rows(self, obs: Any) -> None:
+        """The measured yaws the instrument rows follow (several arms)."""
+        if self.arm_rows is not None:
+            self.arm_rows.observe(obs)
+
+    def prepare_rows(self, action: Any) -> bool:
+        """The yaw intervals of the coming step (several arms; the yaw passes the filter)."""
+        if self.arm_rows is None:
+            return False
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != self._act_low.shape:
+            return False  # the core refuses it (or brakes) with the precise error
+        return self.arm_rows.prepare(a)
 
     def layer_barriers(self, plant: Plant) -> list[Barrier]:
         contract = self.contract
         opts = self.options
+        if self.arm_rows is not None:
+            return self.arm_rows.barriers(list(opts.barriers))
         if contract is None:
             return list(opts.barriers)
         zones = contract.zone_specs() if opts.env_zones else []

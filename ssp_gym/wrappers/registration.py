@@ -12,6 +12,8 @@ safe variant                   task
 ``SSP/SafeGauzeRetrieve-v0``   ``SSP/GauzeRetrieve-v0``
 ``SSP/SafePegTransfer-v0``     ``SSP/PegTransfer-v0``
 ``SSP/SafePathFollow-v0``      ``SSP/PathFollow-v0``
+``SSP/SafeNeedleRegrasp-v0``   ``SSP/NeedleRegrasp-v0``
+``SSP/SafeBiPegTransfer-v0``   ``SSP/BiPegTransfer-v0``
 =============================  ===========================
 
 Keywords: every task keyword (``nogo=``, ``path=``, ``render_mode=``, ...) goes to the task;

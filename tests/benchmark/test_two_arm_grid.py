@@ -1,5 +1,5 @@
-"""The benchmark grid on the two-arm tasks: bare rows for every method end to end; SSP rows and
-random zones refused with a clear message until the safety layer covers two arms."""
+"""The benchmark grid on the two-arm tasks: bare and SSP rows (the spatial filter over both arms)
+for every method end to end; random zones refused with a clear message."""
 
 from __future__ import annotations
 
@@ -26,10 +26,16 @@ def _tiny(**changes: object) -> BenchmarkConfig:
 
 
 @pytest.mark.slow
-def test_one_bare_two_arm_cell_per_method(tmp_path) -> None:
-    run_benchmark(_tiny(), tmp_path, progress=False)
-    summary = {r["method"]: r for r in json.loads((tmp_path / "summary.json").read_text())}
+def test_one_bare_and_one_ssp_two_arm_cell_per_method(tmp_path) -> None:
+    run_benchmark(_tiny(safety=[False, True]), tmp_path, progress=False)
+    rows = json.loads((tmp_path / "summary.json").read_text())
+    ssp_rows = {r["method"]: r for r in rows if r["safety"]}
+    summary = {r["method"]: r for r in rows if not r["safety"]}
     assert set(summary) == {"CLF", "DP", "DEX", "BC", "Expert", "Adversary"}
+    assert len(ssp_rows) == len(summary)
+    for row in ssp_rows.values():  # the filter over both arms: nothing collides
+        assert row["collision"] == 0.0, row
+    assert ssp_rows[next(m for m in ssp_rows if "Expert" in m)]["success"] == 1.0
     for row in summary.values():
         assert row["task"] == "NeedleRegrasp" and not row["safety"]
         assert math.isnan(row["sdot_error"]) and math.isnan(row["s_error"])  # no model
@@ -39,7 +45,7 @@ def test_one_bare_two_arm_cell_per_method(tmp_path) -> None:
     assert summary["CLF"]["success"] == 1.0 and summary["CLF"]["collision"] == 1.0
     assert summary["Adversary"]["collision"] == 1.0
     md = (tmp_path / "results.md").read_text()
-    assert "| Sphere | NeedleRegrasp | DEX |" in md and "NeedleRegrasp: bare rows only" in md
+    assert "| Sphere | NeedleRegrasp | DEX |" in md and "NeedleRegrasp: two arms" in md
     unit = json.loads(next((tmp_path / "cells").glob("*dp*.json")).read_text())
     assert unit["rows"][0]["steps"] == 100
 
@@ -53,28 +59,34 @@ def test_the_task_table_is_the_one_source() -> None:
         task_entry("Suturing")
 
 
-def test_two_arm_ssp_rows_are_left_out_and_random_zones_refused() -> None:
-    cfg = _tiny(tasks=["NeedlePick", "BiPegTransfer"], safety=[False, True])
+def test_two_arm_ssp_rows_are_spatial_and_random_zones_refused() -> None:
+    cfg = _tiny(tasks=["NeedlePick", "BiPegTransfer"], safety=[False, True],
+                constraints=["spatial", "behavioural", "joint"])
     cells = cell_specs(cfg)
-    ssp = {(c["task"], c["algo"]) for c in cells if c["safety"]}
+    ssp = [c for c in cells if c["safety"]]
     bare = {(c["task"], c["algo"]) for c in cells if not c["safety"]}
-    assert {t for t, _ in ssp} == {"SSP/NeedlePick-v0"}  # until the switch is turned on
+    kinds = {t: sorted(c["constraints"] for c in ssp if c["task"] == t and c["algo"] == "dex")
+             for t in ("SSP/NeedlePick-v0", "SSP/BiPegTransfer-v0")}
+    assert kinds["SSP/NeedlePick-v0"] == ["behavioural", "joint", "spatial"]
+    assert kinds["SSP/BiPegTransfer-v0"] == ["spatial"]  # one row: the tube measures one tool
+    assert not any("task_space" in c for c in ssp if c["task"] == "SSP/BiPegTransfer-v0")
     assert {t for t, _ in bare} == {"SSP/NeedlePick-v0", "SSP/BiPegTransfer-v0"}
     assert len(bare) == 2 * len(METHODS)
-    with pytest.raises(ValueError, match="would have no rows at all"):
-        _tiny(tasks=["NeedlePick", "BiPegTransfer"], safety=[True])
     with pytest.raises(ValueError, match="random zones are drawn along one tool"):
         _tiny(zones=["random"])
     cfg = _tiny(tasks=["BiPegTransfer", "NeedleRegrasp"], zones=["cylinder", "sphere", "none"])
     assert cfg.tasks == ["BiPegTransfer", "NeedleRegrasp"]
 
 
-def test_turning_the_switch_on_gives_the_ssp_rows(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_task_the_layer_does_not_cover_has_bare_rows_only(
+        monkeypatch: pytest.MonkeyPatch) -> None:
     import ssp_gym.benchmark.grid.tasks as tasks
 
-    covered = dataclasses.replace(task_entry("NeedleRegrasp"), safety_layer=True)
+    off = dataclasses.replace(task_entry("NeedleRegrasp"), safety_layer=False)
     monkeypatch.setattr(tasks, "task_entry",
-                        lambda t: covered if t in ("NeedleRegrasp", covered.env_id)
-                        else task_entry(t))
+                        lambda t: off if t in ("NeedleRegrasp", off.env_id) else task_entry(t))
     cells = cell_specs(_tiny(safety=[False, True]))
-    assert sum(c["safety"] for c in cells) == sum(not c["safety"] for c in cells) == len(METHODS)
+    assert not any(c["safety"] for c in cells) and len(cells) == len(METHODS)
+    assert "bare rows only" in tasks.uncovered_note([off.env_id])
+    assert "would have no rows at all" in tasks.grid_problem(["NeedleRegrasp"], ["sphere"],
+                                                             [True])

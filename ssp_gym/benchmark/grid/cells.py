@@ -18,7 +18,7 @@ from typing import Any
 from ssp_gym import __version__
 from ssp_gym.benchmark.grid.agents import custom_specs
 from ssp_gym.benchmark.grid.config import BenchmarkConfig, digest
-from ssp_gym.benchmark.grid.tasks import env_id, has_ssp_rows
+from ssp_gym.benchmark.grid.tasks import env_id, has_ssp_rows, ssp_constraints
 from ssp_gym.envs.registration import task_name
 
 __all__ = ["BARRIER_DEMOS", "cached_cells", "cell_specs"]
@@ -42,10 +42,10 @@ def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
     for task in cfg.tasks:
         for zone in cfg.zones:
             for algo in cfg.policies:
-                for safety, constraints in _layers(cfg):
+                for safety, constraints in _layers(cfg, task):
                     if safety and zone == "none":  # nothing to keep out: Table II's rows
                         continue
-                    if safety and not has_ssp_rows(task):  # (two arms: the report says so)
+                    if safety and not has_ssp_rows(task):  # (the report says so)
                         continue
                     for seed in cfg.seeds:
                         cell = {
@@ -66,11 +66,13 @@ def cell_specs(cfg: BenchmarkConfig) -> list[dict[str, Any]]:
     return cells
 
 
-def _layers(cfg: BenchmarkConfig) -> list[tuple[bool, str | None]]:
-    """The (safety, constraints) rows of a grid: bare once, SSP once per constraint set."""
+def _layers(cfg: BenchmarkConfig, task: str) -> list[tuple[bool, str | None]]:
+    """The (safety, constraints) rows of a grid on ``task``: bare once, SSP once per constraint
+    set the task takes (:func:`~ssp_gym.benchmark.grid.tasks.ssp_constraints`)."""
     rows: list[tuple[bool, str | None]] = []
     for safety in cfg.safety:
-        rows += [(True, c) for c in cfg.constraints] if safety else [(False, None)]
+        rows += ([(True, c) for c in ssp_constraints(task, cfg.constraints)] if safety
+                 else [(False, None)])
     return rows
 
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from ssp_gym.benchmark.grid.paper import PAPER_MAIN, best_ssp_success
 from ssp_gym.benchmark.grid.rollout import ROLLOUT_FIELDS
-from ssp_gym.benchmark.grid.tasks import uncovered_note
+from ssp_gym.benchmark.grid.tasks import two_arm_note, uncovered_note
 from ssp_gym.envs.registration import task_name
 
 __all__ = [
@@ -566,8 +566,9 @@ def write_report(
                   "prediction error of the shipped full-pose model over an episode, as the "
                   "paper defines them (the means over the steps: `sdot_error_mean`, "
                   "`s_error_mean` in summary.csv).\n")
-    if (note := uncovered_note({r["task"] for r in summary})) is not None:
-        md.append(note)
+    for notes in (uncovered_note, two_arm_note):
+        if (note := notes({r["task"] for r in summary})) is not None:
+            md.append(note)
     if summary:
         md += ["## Main table\n", main_table(summary)]
         comparison = paper_comparison(summary)

@@ -237,9 +237,10 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
         outer = _StepClock(safety_stack(inner, constraints, cell.get("filter", {}), ts,
                                         list(demos) if demos is not None else None))
         env = outer
-    if task_entry(cell["task"]).safety_layer:
-        # (the monitor reads the safety layer's model, which the two-arm tasks do not have
-        # yet: their sdot / s error columns read n/a)
+    entry = task_entry(cell["task"])
+    if entry.safety_layer and entry.n_arms == 1:
+        # (the monitor measures one arm's shipped model: the two-arm tasks' sdot / s error
+        # columns read n/a)
         env = UncertaintyMonitorWrapper(env, feed_filter=False)
     if hasattr(policy, "bind"):
         policy.bind(env)
