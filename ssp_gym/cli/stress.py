@@ -32,7 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     src.add_argument("--profile", default=None, metavar="NAME",
                      help="a shipped stress profile (ssp_gym/benchmark/profiles/stress/NAME.toml,"
                      " ssp_gym.benchmark.stress.PROFILES): quick (a few minutes on 2 cores, the "
-                     "default) and full (>= 10,000 filtered episodes)")
+                     "default), full (>= 10,000 filtered episodes) and two_arm (the two-arm "
+                     "tasks: 1,024 filtered adversary episodes)")
     src.add_argument("--config", default=None,
                      help="path of your own TOML stress profile (its keys: StressConfig's)")
     p.add_argument("--out", default=None, help="output directory (default runs/stress-PROFILE)")

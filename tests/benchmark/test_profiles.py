@@ -35,7 +35,8 @@ def test_grid_profiles_are_package_data_found_by_name() -> None:
     assert not (PACKAGE.parent / "benchmarks" / "quick.toml").exists()  # no copy left outside
     assert load_config("random-zones") == load_config("random_zones")  # the CLI's spelling
     # the stress profiles sit in their own folder: not grid profiles
-    assert "stress" not in profile_names() and stress_profile_names() == ["full", "quick"]
+    assert "stress" not in profile_names()
+    assert stress_profile_names() == ["full", "quick", "two_arm"]
 
 
 def test_unknown_profile_lists_the_shipped_ones() -> None:
@@ -83,7 +84,8 @@ def test_stress_profiles_load_as_the_old_dict_built_ones() -> None:
             "full", episodes=12, unfiltered_episodes=2, expert_episodes=32,
             expert_unfiltered_episodes=4, reference_episodes=32, chunk=4),
     }
-    assert PROFILES == old
+    assert {k: v for k, v in PROFILES.items() if k in old} == old
+    assert PROFILES["two_arm"].tasks == ("SSP/NeedleRegrasp-v0", "SSP/BiPegTransfer-v0")
     for name, cfg in old.items():
         assert load_stress_config(name) == cfg
         assert all(isinstance(getattr(cfg, k), tuple) for k in ("tasks", "faults"))
@@ -146,4 +148,4 @@ def test_profiles_are_read_from_a_zipped_package(tmp_path) -> None:
     done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert done.stdout.strip().splitlines()[-1] == f"5 {len(profile_names())} ['full', 'quick']"
+    assert done.stdout.strip().splitlines()[-1] == f"5 {len(profile_names())} ['full', 'quick', 'two_arm']"

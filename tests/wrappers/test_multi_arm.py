@@ -165,3 +165,23 @@ def test_multi_arm_refusals() -> None:
     env = SafetyFilterWrapper(gym.make(TASKS[0]), state_fn=lambda o: o["observation"][:6])
     with pytest.raises(ValueError, match="state_fn / action_indices"):
         env.reset(seed=0)
+
+
+def test_two_arm_stress_cells_run_and_keep_both_arms_safe(tmp_path) -> None:
+    """``ssp-gym stress`` on the two-arm tasks: the two-arm agents, filtered, never collide or
+    clash; a single-arm agent or fault on two arms is refused by the profile."""
+    from ssp_gym.benchmark.stress import StressConfig, run_stress
+
+    cfg = StressConfig(name="two-arm-tiny", tasks=("SSP/NeedleRegrasp-v0",), shapes=("sphere",),
+                       adversaries=("arms_clash", "arms_center"), faults=("none",), episodes=1,
+                       unfiltered_episodes=1, expert_episodes=1, expert_unfiltered_episodes=1,
+                       reference_episodes=1, chunk=1, seed=31000)
+    run = run_stress(cfg, tmp_path, workers=1, progress=False)
+    filtered = [r for r in run.records if r.get("filtered") and r["agent"] != "expert"]
+    assert len(filtered) == 2 and all(r["collision_steps"] == 0 for r in filtered)
+    with pytest.raises(ValueError, match="act on one arm"):
+        StressConfig(name="x", tasks=("SSP/NeedleRegrasp-v0",), adversaries=("sweep",),
+                     faults=("none",))
+    with pytest.raises(ValueError, match="single-arm faults"):
+        StressConfig(name="x", tasks=("SSP/NeedleRegrasp-v0",), adversaries=("random",),
+                     faults=("delay_1",))

@@ -45,6 +45,7 @@ import numpy as np
 
 from ssp_gym.benchmark.profile_files import STRESS, packaged_names, profile_file, read_toml
 from ssp_gym.benchmark.stress.adversaries import ADVERSARIES, make_agent
+from ssp_gym.benchmark.stress.arms import ARM_AGENTS, make_arm_agent
 from ssp_gym.benchmark.stress.faults import FAULTS
 from ssp_gym.benchmark.stress.usefulness import NO_ZONE, make_fault_env
 from ssp_gym.envs.registration import TASKS
@@ -66,8 +67,14 @@ __all__ = [
     "stress_units",
 ]
 
-#: The four PSM tasks of the grid (the paper's, from the task table).
+#: The four PSM tasks of the grid (the paper's, from the task table): a profile's default.
 STRESS_TASKS: tuple[str, ...] = tuple(t.env_id for t in TASKS if t.paper)
+#: The two-arm tasks a profile may name too (``profiles/stress/two_arm.toml``), with the
+#: two-arm agents (:mod:`~ssp_gym.benchmark.stress.arms`) and the faults they take.
+TWO_ARM_TASKS: tuple[str, ...] = tuple(t.env_id for t in TASKS if t.n_arms > 1 and t.safety_layer)
+#: The faults of two-arm cells: the nominal case (the agent-side faults act on one arm's
+#: entries, and the plant faults change the plant of the single-arm model the arms share).
+TWO_ARM_FAULTS: tuple[str, ...] = ("none",)
 SHAPES: tuple[str, ...] = ("sphere", "cylinder")
 #: Name of the per-episode record file in the output directory.
 RECORDS = "episodes.jsonl"
@@ -104,14 +111,34 @@ class StressConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for key, allowed in (("tasks", STRESS_TASKS), ("shapes", SHAPES),
-                             ("adversaries", ADVERSARIES), ("faults", tuple(FAULTS))):
+        arm_agents = tuple(a for a in ARM_AGENTS if a not in ADVERSARIES)
+        for key, allowed in (("tasks", STRESS_TASKS + TWO_ARM_TASKS), ("shapes", SHAPES),
+                             ("adversaries", ADVERSARIES + arm_agents),
+                             ("faults", tuple(FAULTS))):
             values = getattr(self, key)
             if not values:
                 raise ValueError(f"{key} must not be empty")
             bad = [v for v in values if v not in allowed]
             if bad:
                 raise ValueError(f"{key}: unknown {bad}; use some of {list(allowed)}")
+        two = [t for t in self.tasks if t in TWO_ARM_TASKS]
+        if two:
+            if len(two) != len(self.tasks):
+                raise ValueError(f"tasks: the two-arm tasks {two} take other agents and faults "
+                                 "than the single-arm ones; give them a profile of their own")
+            bad = [a for a in self.adversaries if a not in ARM_AGENTS]
+            if bad:
+                raise ValueError(f"adversaries: {bad} act on one arm; on two arms use some of "
+                                 f"{sorted(ARM_AGENTS)}")
+            bad = [f for f in self.faults if f not in TWO_ARM_FAULTS]
+            if bad:
+                raise ValueError(f"faults: {bad} are single-arm faults; on two arms use "
+                                 f"{list(TWO_ARM_FAULTS)}")
+        else:
+            bad = [a for a in self.adversaries if a in arm_agents]
+            if bad:
+                raise ValueError(f"adversaries: {bad} are two-arm agents (tasks "
+                                 f"{list(TWO_ARM_TASKS)})")
         for key in ("episodes", "unfiltered_episodes", "expert_episodes",
                     "expert_unfiltered_episodes", "reference_episodes", "chunk", "seed"):
             check_int(key, getattr(self, key), low=1 if key == "chunk" else 0)
@@ -158,8 +185,8 @@ class StressConfig:
 
 
 def stress_profile_names() -> list[str]:
-    """The names of the shipped stress profiles (``["full", "quick"]``): the TOML files of
-    ``ssp_gym/benchmark/profiles/stress/`` (package data)."""
+    """The names of the shipped stress profiles (``["full", "quick", "two_arm"]``): the TOML
+    files of ``ssp_gym/benchmark/profiles/stress/`` (package data)."""
     return packaged_names(STRESS)
 
 
@@ -352,7 +379,8 @@ def run_unit(unit: Unit) -> list[dict[str, Any]]:
         warnings.simplefilter("ignore", RuntimeWarning)
         env = make_env(unit.task, unit.shape, unit.fault, unit.filtered, seed=unit.seeds[0])
         try:
-            agent = make_agent(unit.agent, env)
+            two_arm = unit.task in TWO_ARM_TASKS and unit.agent in ARM_AGENTS
+            agent = (make_arm_agent if two_arm else make_agent)(unit.agent, env)
             for seed in unit.seeds:
                 out.append({**cell, **run_episode(env, agent, unit.shape, seed)})
         finally:
