@@ -185,6 +185,12 @@ class VectorSafetyFilter(VectorWrapper):
         n = self.num_envs
         self._low = space.low.astype(np.float64)
         self._high = space.high.astype(np.float64)
+        if self._has("arm_workspace") and self._has("instrument_exempt"):
+            raise ValueError(
+                "VectorSafetyFilter covers one-arm sub-envs; these have several arms "
+                "(ssp_gym.safety.MultiArmSafetyEnv). Filter each sub-env instead: "
+                "gym.make_vec(env_id, num_envs, wrappers=[SafetyFilterWrapper]) (the filter over "
+                "both arms, ssp_gym.wrappers.multi_arm)")
         #: Whether the sub-envs implement :class:`ssp_gym.safety.SafetyEnv`.
         self.has_contract = all(self._has(name) for name in _CONTRACT)
         spatial = bool(opts.barriers) or (self.has_contract and (opts.env_zones

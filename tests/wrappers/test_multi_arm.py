@@ -185,3 +185,18 @@ def test_two_arm_stress_cells_run_and_keep_both_arms_safe(tmp_path) -> None:
     with pytest.raises(ValueError, match="single-arm faults"):
         StressConfig(name="x", tasks=("SSP/NeedleRegrasp-v0",), adversaries=("random",),
                      faults=("delay_1",))
+
+
+def test_vector_filter_refuses_two_arms_and_points_at_the_per_env_filter() -> None:
+    from ssp_gym.wrappers import VectorSafetyFilter
+
+    vec = gym.vector.SyncVectorEnv([lambda: gym.make(TASKS[0], nogo="sphere")] * 2)
+    with pytest.raises(ValueError, match="several arms"):
+        VectorSafetyFilter(vec)
+    vec.close()
+    per_env = gym.make_vec(TASKS[0], num_envs=2, vectorization_mode="sync",
+                           wrappers=[SafetyFilterWrapper])
+    per_env.reset(seed=0)
+    _, _, _, _, info = per_env.step(np.zeros((2, 10), dtype=np.float32))
+    assert list(info["safety"]["status"]) == ["ok", "ok"]
+    per_env.close()
