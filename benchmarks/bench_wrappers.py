@@ -29,7 +29,14 @@ Then (``--vector N``, 0 to skip) the batched :class:`~ssp_gym.wrappers.vector.Ve
 on ``N`` synchronous NeedleReach sub-envs with the expert: the time of its one batched filter
 call per step against the sum of the ``N`` per-sub-env wrappers' solve times on the same run.
 
-Run: ``python benchmarks/bench_wrappers.py [--episodes 3] [--nogo sphere cylinder] [--vector 8]``
+Then (``--bimanual``, default on) the filter over both arms on the two-arm tasks against the
+single-arm filter (NeedlePick, the model both use), side by side: filtered expert episodes of
+the two alternate episode by episode; ``ratio`` is the two-arm filtered step over the
+single-arm filtered step (mean and median; target at most 2.5), ``overhead`` the same for the
+layer's own part.
+
+Run: ``python benchmarks/bench_wrappers.py [--episodes 3] [--nogo sphere cylinder] [--vector 8]
+[--no-bimanual]``
 """
 
 from __future__ import annotations
@@ -50,6 +57,9 @@ from ssp_gym.envs.registration import task_name
 from ssp_gym.wrappers import SafetyFilterWrapper
 
 TASKS = [t.env_id for t in TASK_TABLE if t.n_arms == 1]
+TWO_ARM_TASKS = [t.env_id for t in TASK_TABLE if t.n_arms > 1]
+#: The single-arm task whose shipped model drives each arm of the two-arm tasks.
+ONE_ARM_REFERENCE = "SSP/NeedlePick-v0"
 
 
 class _StepTimer(gym.Wrapper):
@@ -152,6 +162,24 @@ def run_pair(env_id: str, nogo: str, episodes: int) -> tuple[Run, Run]:
     return bare, filt
 
 
+def run_bimanual(env_id: str, nogo: str, episodes: int) -> tuple[Run, Run]:
+    """Filtered expert episodes on the two-arm ``env_id`` and on :data:`ONE_ARM_REFERENCE`,
+    alternating episode by episode (single-arm first)."""
+    one_timer = _StepTimer(gym.make(ONE_ARM_REFERENCE, nogo=nogo))
+    two_timer = _StepTimer(gym.make(env_id, nogo=nogo))
+    one_env = SafetyFilterWrapper(one_timer, record_timing=True)
+    two_env = SafetyFilterWrapper(two_timer, record_timing=True)
+    one, two = Run(), Run()
+    try:
+        for ep in range(episodes):
+            _episode(one_env, ep, one, one_timer)
+            _episode(two_env, ep, two, two_timer)
+    finally:
+        one_env.close()
+        two_env.close()
+    return one, two
+
+
 def run_vector(n: int, nogo: str, steps: int) -> tuple[list[float], list[float], float]:
     """Batched filter call time per step, and the summed per-env solve times, for ``n``
     sub-envs (expert actions, the same seeds on both sides); and the largest action gap."""
@@ -196,7 +224,13 @@ def main() -> None:
                         choices=["sphere", "cylinder"], help="default zone shapes")
     parser.add_argument("--tasks", nargs="+", default=TASKS, help="env ids")
     parser.add_argument("--vector", type=int, default=8, help="sub-envs for the batched part")
+    parser.add_argument("--bimanual", action=argparse.BooleanOptionalAction, default=True,
+                        help="the two-arm filter against the single-arm one (default: on)")
+    parser.add_argument("--only-bimanual", action="store_true",
+                        help="only the two-arm part")
     args = parser.parse_args()
+    if args.only_bimanual:
+        args.tasks, args.vector, args.bimanual = [], 0, True
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; "
           f"{args.episodes} expert episodes per case; times in ms")
     head = (f"{'task':14s} {'zone':8s} {'solve med':>9s} {'p99':>6s} {'overhd med':>10s} "
@@ -229,6 +263,25 @@ def main() -> None:
             )
     print(f"\nworst median overhead {worst_median:.3f} ms (target < 0.5), "
           f"worst step-time ratio {worst_ratio:.2f} (target < 1.5)")
+    if args.bimanual:
+        print(f"\ntwo arms against one ({ONE_ARM_REFERENCE}), filtered expert, "
+              f"{args.episodes} alternating episodes each; times in ms")
+        print(f"{'task':14s} {'zone':8s} {'step 1 arm med':>14s} {'2 arms med':>10s} "
+              f"{'ratio med':>9s} {'ratio mean':>10s} {'overhd 1 med':>12s} {'2 med':>7s} "
+              f"{'ratio':>6s} {'coll 1/2':>8s}")
+        worst = 0.0
+        for env_id in TWO_ARM_TASKS:
+            for nogo in args.nogo:
+                one, two = run_bimanual(env_id, nogo, args.episodes)
+                r_med = float(np.median(two.step) / np.median(one.step))
+                r_mean = float(np.mean(two.step) / np.mean(one.step))
+                r_over = float(np.median(two.overhead) / np.median(one.overhead))
+                worst = max(worst, r_med, r_mean)
+                print(f"{task_name(env_id):14s} {nogo:8s} {_ms(one.step, 50):14.3f} "
+                      f"{_ms(two.step, 50):10.3f} {r_med:9.2f} {r_mean:10.2f} "
+                      f"{_ms(one.overhead, 50):12.3f} {_ms(two.overhead, 50):7.3f} "
+                      f"{r_over:6.2f} {one.collisions:>3d}/{two.collisions:<3d}")
+        print(f"worst two-arm / one-arm filtered step ratio {worst:.2f} (target <= 2.5)")
     if args.vector > 0:
         print(f"\nbatched filter, {args.vector} NeedleReach sub-envs, expert, 150 steps "
               "(the per-env wrappers' trajectories may drift apart from the batched run's)")

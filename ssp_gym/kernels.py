@@ -8,7 +8,12 @@ operation in the same order (no fast-math, no fused multiply-add), for a whole g
 in one compiled call and writes the numbers straight into the filter's buffers. The barrier
 classes describe themselves to it through ``jit_point_params()`` (:data:`PARAMS` entries).
 :func:`point_rows` applies the same arithmetic to one barrier per point, for the batched
-filter's per-sub-env zones (:class:`~ssp_gym.safety.PerSystemBarrier`).
+filter's per-sub-env zones (:class:`~ssp_gym.safety.PerSystemBarrier`). :func:`instrument_all`
+gives the instrument-to-instrument rows of a filter over two arms
+(:class:`~ssp_gym.safety.instruments.InstrumentPair`): the capsule pairs' margins, gradients and
+Hessians in one call, the numpy path's rules in scalars (equal to rounding);
+:func:`capsule_values` the margins alone over many chain pairs (the two-arm envs' clash check
+at every physics substep).
 
 Without numba (``HAVE_NUMBA`` false, or ``SSP_GYM_JIT=0`` in the environment) nothing here is
 used and the filter keeps the Python-float path; both give the same numbers.
@@ -22,8 +27,8 @@ import os
 import numpy as np
 
 __all__ = ["HAVE_NUMBA", "JIT_ENABLED", "KIND_CYLINDER_LSE", "KIND_CYLINDER_QUARTIC",
-           "KIND_SPHERE", "PARAMS", "cylinder_params", "point_group", "point_rows",
-           "set_centers", "shaft_params", "sphere_params"]
+           "KIND_SPHERE", "PARAMS", "capsule_values", "cylinder_params", "instrument_all",
+           "point_group", "point_rows", "set_centers", "shaft_params", "sphere_params"]
 
 try:  # pragma: no cover - the import itself is environment-dependent
     from numba import njit
@@ -373,3 +378,188 @@ if HAVE_NUMBA:
     gelu_mlp1 = _compiled(_gelu_mlp1)
 else:  # pragma: no cover
     gelu_mlp1 = _gelu_mlp1
+
+
+# ---------------------------------------------------------------- two instruments' capsules
+#: :mod:`ssp_gym.safety.capsules`' tolerances (the same numbers; kept here so that this module
+#: imports nothing of the package).
+_LENGTH_TOL2 = 1e-24
+_PARALLEL_TOL = 1e-20
+_DISTANCE_TOL = 1e-12
+
+
+def _seg_dist(p0, p1, q0, q1, out):  # noqa: ANN001, ANN202 - compiled below
+    """:func:`ssp_gym.safety.capsules.segment_distance` of one pair of segments (``(3,)``
+    each) in scalars, its rules case by case: ``out = [distance, s, t, nx, ny, nz]``."""
+    d1x, d1y, d1z = p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]
+    d2x, d2y, d2z = q1[0] - q0[0], q1[1] - q0[1], q1[2] - q0[2]
+    rx, ry, rz = p0[0] - q0[0], p0[1] - q0[1], p0[2] - q0[2]
+    a = d1x * d1x + d1y * d1y + d1z * d1z
+    e = d2x * d2x + d2y * d2y + d2z * d2z
+    b = d1x * d2x + d1y * d2y + d1z * d2z
+    c = d1x * rx + d1y * ry + d1z * rz
+    f = d2x * rx + d2y * ry + d2z * rz
+    p_point = a <= _LENGTH_TOL2
+    q_point = e <= _LENGTH_TOL2
+    a_safe = 1.0 if p_point else a
+    e_safe = 1.0 if q_point else e
+    cx, cy, cz = d1y * d2z - d1z * d2y, d1z * d2x - d1x * d2z, d1x * d2y - d1y * d2x
+    denom = cx * cx + cy * cy + cz * cz
+    parallel = denom <= _PARALLEL_TOL * a * e
+    if parallel:
+        s_q0 = -c / a_safe
+        s_q1 = (b - c) / a_safe
+        lo = max(0.0, min(s_q0, s_q1))
+        hi = min(1.0, max(s_q0, s_q1))
+        s = min(max(0.5 * (lo + hi), 0.0), 1.0)
+    else:
+        s = min(max((b * f - c * e) / denom, 0.0), 1.0)
+    if p_point:
+        s = 0.5
+    t_free = (b * s + f) / e_safe
+    t = min(max(t_free, 0.0), 1.0)
+    if p_point:
+        s = 0.5
+    elif t_free < 0.0:
+        s = min(max(-c / a_safe, 0.0), 1.0)
+    elif t_free > 1.0:
+        s = min(max((b - c) / a_safe, 0.0), 1.0)
+    if q_point:
+        t = 0.5
+        if not p_point:
+            s = min(max(-c / a_safe, 0.0), 1.0)
+    dx = (p0[0] + s * d1x) - (q0[0] + t * d2x)
+    dy = (p0[1] + s * d1y) - (q0[1] + t * d2y)
+    dz = (p0[2] + s * d1z) - (q0[2] + t * d2z)
+    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if dist > _DISTANCE_TOL:
+        nx, ny, nz = dx / dist, dy / dist, dz / dist
+    elif not parallel:
+        cn = math.sqrt(denom)
+        cn = cn if cn > 0.0 else 1.0
+        nx, ny, nz = cx / cn, cy / cn, cz / cn
+    else:  # a fixed perpendicular of the (point's other) segment
+        ux, uy, uz = (d2x, d2y, d2z) if p_point else (d1x, d1y, d1z)
+        if abs(ux) <= abs(uy):
+            nx, ny, nz = 0.0, uz, -uy  # u x e_x
+        else:
+            nx, ny, nz = -uz, 0.0, ux  # u x e_y
+        nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if nn > 0.0:
+            nx, ny, nz = nx / nn, ny / nn, nz / nn
+        else:
+            nx, ny, nz = 0.0, 0.0, 1.0
+    out[0], out[1], out[2], out[3], out[4], out[5] = dist, s, t, nx, ny, nz
+
+
+def _instrument_eval(x, rcm, z, toff, wl, radii, clearance, v, g):  # noqa: ANN001, ANN202
+    """Margins ``v (3, 3)`` and gradients ``g (3, 3, 6)`` of the capsule pairs of two
+    :class:`~ssp_gym.safety.instruments.PSMInstrument` chains with tips ``x[0:3]``,
+    ``x[3:6]`` (``rcm``, ``z``: ``(2, 3)``; ``toff``, ``wl``: ``(2,)``; ``radii (2, 3)``
+    the capsule radii): the numpy path's arithmetic, in scalars."""
+    pts = np.empty((2, 4, 3))
+    jac = np.empty((2, 3, 3))  # d pitch point / d tip, per arm
+    for k in range(2):
+        tip = x[3 * k:3 * k + 3]
+        o0, o1, o2 = tip[0], tip[1], tip[2] + toff[k]
+        w0, w1, w2 = rcm[k, 0] - o0, rcm[k, 1] - o1, rcm[k, 2] - o2
+        zz = z[k]
+        wz = w0 * zz[0] + w1 * zz[1] + w2 * zz[2]
+        pw0, pw1, pw2 = w0 - wz * zz[0], w1 - wz * zz[1], w2 - wz * zz[2]
+        norm = math.sqrt(pw0 * pw0 + pw1 * pw1 + pw2 * pw2)
+        n = (pw0 / norm, pw1 / norm, pw2 / norm)
+        for c in range(3):
+            pts[k, 0, c] = rcm[k, c]
+        pts[k, 1, 0], pts[k, 1, 1], pts[k, 1, 2] = o0 + wl[k] * n[0], o1 + wl[k] * n[1], \
+            o2 + wl[k] * n[2]
+        pts[k, 2, 0], pts[k, 2, 1], pts[k, 2, 2] = o0, o1, o2
+        for c in range(3):
+            pts[k, 3, c] = tip[c]
+        for r in range(3):  # I - wl ((I - n n^T) (I - z z^T)) / norm
+            for col in range(3):
+                acc = 0.0
+                for m in range(3):
+                    left = (1.0 if r == m else 0.0) - n[r] * n[m]
+                    acc += left * ((1.0 if m == col else 0.0) - zz[m] * zz[col])
+                jac[k, r, col] = (1.0 if r == col else 0.0) - wl[k] * (acc / norm)
+    res = np.empty(6)
+    for i in range(3):
+        for j in range(3):
+            _seg_dist(pts[0, i], pts[0, i + 1], pts[1, j], pts[1, j + 1], res)
+            v[i, j] = res[0] - radii[0, i] - radii[1, j] - clearance
+            s, t = res[1], res[2]
+            for d in range(6):
+                g[i, j, d] = 0.0
+            # chain rule: point i + 1 of a and point j + 1 of b move with the tip (the
+            # rcm does not); the jacobians of points 2 and 3 are the identity
+            for side in range(2):
+                w_lo = (1.0 - s) if side == 0 else -(1.0 - t)
+                w_hi = s if side == 0 else -t
+                lo = i if side == 0 else j
+                for which in range(2):
+                    point = lo + which
+                    weight = w_lo if which == 0 else w_hi
+                    if point == 0:
+                        continue
+                    for d in range(3):
+                        if point == 1:
+                            acc = 0.0
+                            for c in range(3):
+                                acc += weight * res[3 + c] * jac[side, c, d]
+                        else:
+                            acc = weight * res[3 + d]
+                        g[i, j, 3 * side + d] += acc
+
+
+def _instrument_all(x, rcm, z, toff, wl, radii, clearance, v, g, h):  # noqa: ANN001, ANN202
+    """:func:`_instrument_eval` at ``x (6,)`` and the Hessians ``h (3, 3, 6, 6)`` by central
+    differences of the gradients (:meth:`ssp_gym.safety.instruments.InstrumentPair.hessians`'
+    steps), symmetrised."""
+    _instrument_eval(x, rcm, z, toff, wl, radii, clearance, v, g)
+    vp = np.empty((3, 3))
+    gp = np.empty((3, 3, 6))
+    gm = np.empty((3, 3, 6))
+    xs = x.copy()
+    raw = np.empty((3, 3, 6, 6))
+    for col in range(6):
+        step = 1e-6 * max(1.0, abs(x[col]))
+        xs[col] = x[col] + step
+        _instrument_eval(xs, rcm, z, toff, wl, radii, clearance, vp, gp)
+        xs[col] = x[col] - step
+        _instrument_eval(xs, rcm, z, toff, wl, radii, clearance, vp, gm)
+        xs[col] = x[col]
+        for i in range(3):
+            for j in range(3):
+                for r in range(6):
+                    raw[i, j, r, col] = (gp[i, j, r] - gm[i, j, r]) / (2.0 * step)
+    for i in range(3):
+        for j in range(3):
+            for r in range(6):
+                for col in range(6):
+                    h[i, j, r, col] = 0.5 * (raw[i, j, r, col] + raw[i, j, col, r])
+
+
+if HAVE_NUMBA:
+    _seg_dist = _compiled(_seg_dist)
+    _instrument_eval = _compiled(_instrument_eval)
+    instrument_all = _compiled(_instrument_all)
+else:  # pragma: no cover
+    instrument_all = _instrument_all
+
+
+def _capsule_values(pa, ra, pb, rb, clearance, exempt, out):  # noqa: ANN001, ANN202
+    """:func:`ssp_gym.safety.capsules.capsule_margin_values` of ``n`` chain pairs ``pa (n,
+    Na + 1, 3)``, ``pb (n, Nb + 1, 3)`` into ``out (n, Na, Nb)`` (``exempt (Na, Nb)``: ``inf``
+    there)."""
+    res = np.empty(6)
+    for k in range(pa.shape[0]):
+        for i in range(ra.shape[0]):
+            for j in range(rb.shape[0]):
+                if exempt[i, j]:
+                    out[k, i, j] = np.inf
+                    continue
+                _seg_dist(pa[k, i], pa[k, i + 1], pb[k, j], pb[k, j + 1], res)
+                out[k, i, j] = res[0] - ra[i] - rb[j] - clearance
+
+
+capsule_values = _compiled(_capsule_values) if HAVE_NUMBA else _capsule_values

@@ -52,7 +52,8 @@ to lie within a ball of radius ``rho`` around its model, the capsules touching i
 being the convex combination of its ends), so ``h >= 0`` for the model implies it for the real
 instrument.
 
-Pure numpy; leading batch dimensions broadcast everywhere.
+Numpy (the margins alone compiled where numba is available); leading batch dimensions
+broadcast everywhere.
 
 >>> import numpy as np
 >>> d = segment_distance(np.array([0.0, 0, 0]), np.array([1.0, 0, 0]),
@@ -67,6 +68,8 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from ssp_gym import kernels
 
 __all__ = [
     "DISTANCE_TOL",
@@ -219,9 +222,19 @@ def _exempt_mask(exempt: Any, na: int, nb: int) -> np.ndarray:
 def capsule_margin_values(chain_a: Any, radii_a: Any, chain_b: Any, radii_b: Any,
                           clearance: float = 0.0, exempt: Any = None) -> np.ndarray:
     """The values ``(..., Na, Nb)`` of :func:`capsule_margins` alone (no gradients: what a
-    collision check needs)."""
+    collision check needs); compiled (:func:`ssp_gym.kernels.capsule_values`, the same rules
+    in scalars) where numba is available and both chains have the same batch shape."""
     pa, ra = _chain(chain_a, radii_a, "chain_a")
     pb, rb = _chain(chain_b, radii_b, "chain_b")
+    if kernels.JIT_ENABLED and pa.shape[:-2] == pb.shape[:-2]:
+        mask = (np.zeros((ra.size, rb.size), bool) if exempt is None
+                else _exempt_mask(exempt, ra.size, rb.size))
+        batch = pa.shape[:-2]
+        flat_a = np.ascontiguousarray(pa.reshape(-1, *pa.shape[-2:]))
+        flat_b = np.ascontiguousarray(pb.reshape(-1, *pb.shape[-2:]))
+        out = np.empty((flat_a.shape[0], ra.size, rb.size))
+        kernels.capsule_values(flat_a, ra, flat_b, rb, float(clearance), mask, out)
+        return out.reshape(*batch, ra.size, rb.size)
     dist = segment_distance(pa[..., :-1, None, :], pa[..., 1:, None, :],
                             pb[..., None, :-1, :], pb[..., None, 1:, :]).distance
     values = dist - ra[:, None] - rb[None, :] - float(clearance)

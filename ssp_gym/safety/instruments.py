@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym import kernels
 from ssp_gym.safety.barriers import Barrier
 from ssp_gym.safety.capsules import LENGTH_TOL, RCMInstrument, instrument_margins
 
@@ -140,10 +141,25 @@ class InstrumentPair:
         self.tips = tuple(int(i) for i in tips)
         self._key: bytes | None = None
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        #: Whether :meth:`at` runs the compiled kernel (:func:`ssp_gym.kernels.instrument_all`:
+        #: two PSM instruments and numba), and its parameter arrays.
+        self.compiled = (kernels.JIT_ENABLED and isinstance(a, PSMInstrument)
+                         and isinstance(b, PSMInstrument))
+        self._params: tuple[np.ndarray, ...] | None = None
 
     def forget(self) -> None:
         """Drop the kept evaluation (the instruments' yaw intervals changed)."""
         self._key = None
+        self._params = None
+
+    def _kernel_params(self) -> tuple[np.ndarray, ...]:
+        if self._params is None:
+            a, b = self.a, self.b
+            self._params = (np.stack([a.rcm, b.rcm]), np.stack([a.z, b.z]),
+                            np.array([a.tip_offset, b.tip_offset]),
+                            np.array([a.wrist_link, b.wrist_link]),
+                            np.stack([a.capsule_radii, b.capsule_radii]))
+        return self._params
 
     def values_gradients(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Margins ``(N, 3, 3)`` and gradients ``(N, 3, 3, 6)`` at tips ``x`` ``(N, 6)``."""
@@ -169,8 +185,13 @@ class InstrumentPair:
         point ``x`` ``(6,)``, computed once per point (the last point's result is kept)."""
         key = x.tobytes()
         if key != self._key or self._last is None:
-            v, g = self.values_gradients(x[None])
-            self._last = (v[0], g[0], self.hessians(x[None])[0])
+            if self.compiled:
+                v, g, h = np.empty((3, 3)), np.empty((3, 3, 6)), np.empty((3, 3, 6, 6))
+                kernels.instrument_all(x, *self._kernel_params(), self.clearance, v, g, h)
+                self._last = (v, g, h)
+            else:
+                v, g = self.values_gradients(x[None])
+                self._last = (v[0], g[0], self.hessians(x[None])[0])
             self._key = key
         return self._last
 
@@ -193,8 +214,10 @@ class InstrumentBarrier(Barrier):
         return self.pair.hessians(x)[:, self.i, self.j]
 
     def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        # (views of the pair's kept evaluation: the filter copies them into its buffers, and
+        # the pair makes new arrays for every new point)
         v, g, h = self.pair.at(np.ascontiguousarray(x, dtype=np.float64))
-        return float(v[self.i, self.j]), g[self.i, self.j].copy(), h[self.i, self.j].copy()
+        return float(v[self.i, self.j]), g[self.i, self.j], h[self.i, self.j]
 
     def __repr__(self) -> str:
         return f"InstrumentBarrier(pair=({self.i}, {self.j}), clearance={self.pair.clearance})"

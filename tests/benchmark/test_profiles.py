@@ -148,4 +148,5 @@ def test_profiles_are_read_from_a_zipped_package(tmp_path) -> None:
     done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert done.stdout.strip().splitlines()[-1] == f"5 {len(profile_names())} ['full', 'quick', 'two_arm']"
+    want = f"5 {len(profile_names())} ['full', 'quick', 'two_arm']"
+    assert done.stdout.strip().splitlines()[-1] == want

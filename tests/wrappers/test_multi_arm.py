@@ -200,3 +200,56 @@ def test_vector_filter_refuses_two_arms_and_points_at_the_per_env_filter() -> No
     _, _, _, _, info = per_env.step(np.zeros((2, 10), dtype=np.float32))
     assert list(info["safety"]["status"]) == ["ok", "ok"]
     per_env.close()
+
+
+def test_compiled_instrument_rows_equal_the_numpy_path() -> None:
+    """The compiled kernel (ssp_gym.kernels.instrument_all) gives the numpy path's margins,
+    gradients and Hessians, including the parallel and touching cases of the segments."""
+    from ssp_gym import kernels
+
+    if not kernels.JIT_ENABLED:
+        pytest.skip("numba not available")
+    env = gym.make(TASKS[1])
+    obs, _ = env.reset(seed=2)
+    rows = MultiArmRows(env.unwrapped, 0.001)
+    rows.observe(obs)
+    rows.prepare(np.array([0, 0, 0, 0.7, 0, 0, 0, 0, -0.3, 0], dtype=float))
+    pair = rows.pairs[0][2]
+    rng = np.random.default_rng(5)
+    x0 = np.concatenate([obs["observation"][0:3], obs["observation"][7:10]])
+    cases = [x0, x0 + rng.normal(0, 0.01, 6), x0 + rng.normal(0, 0.02, 6)]
+    mid = 0.5 * (x0[:3] + x0[3:])  # both tips at one point: the jaw capsules touch
+    cases.append(np.concatenate([mid, mid]))
+    for x in cases:
+        assert pair.compiled
+        pair.forget()
+        v, g, h = (a.copy() for a in pair.at(x))
+        pair.compiled = False
+        pair.forget()
+        v2, g2, h2 = pair.at(x)
+        pair.compiled = True
+        np.testing.assert_allclose(v, v2, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(g, g2, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(h, h2, rtol=1e-6, atol=1e-3)
+    env.close()
+
+
+def test_compiled_capsule_values_equal_the_numpy_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    from ssp_gym import kernels
+    from ssp_gym.safety import capsules
+
+    if not kernels.JIT_ENABLED:
+        pytest.skip("numba not available")
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(0, 0.02, (40, 4, 3)), rng.normal(0, 0.02, (40, 4, 3))
+    b[0] = a[0]  # touching
+    b[1] = a[1] + [0.0, 0.003, 0.0]  # parallel
+    r = np.array([0.004, 0.003, 0.002])
+    exempt = np.zeros((3, 3), bool)
+    exempt[2, 2] = True
+    fast = capsules.capsule_margin_values(a, r, b, r, 0.002, exempt)
+    monkeypatch.setattr(kernels, "JIT_ENABLED", False)
+    slow = capsules.capsule_margin_values(a, r, b, r, 0.002, exempt)
+    assert np.array_equal(np.isinf(fast), np.isinf(slow))
+    np.testing.assert_allclose(np.where(np.isinf(fast), 0, fast),
+                               np.where(np.isinf(slow), 0, slow), rtol=0, atol=1e-15)
