@@ -200,6 +200,9 @@ class InstrumentBarrier(Barrier):
     """Capsule pair ``(i, j)`` of an :class:`InstrumentPair`: safe where the pair's margin is
     non-negative (module docstring). A spatial barrier: the filter never relaxes it."""
 
+    #: It couples two arms' entries (the deadlock escape does not steer around it).
+    couples_arms = True
+
     def __init__(self, pair: InstrumentPair, i: int, j: int) -> None:
         super().__init__(pair.tips)
         if not (0 <= int(i) < 3 and 0 <= int(j) < 3):

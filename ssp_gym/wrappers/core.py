@@ -187,7 +187,7 @@ class FilterCore:
             self._all_spatial = bool(spatial.all())
             sys.spatial = None if self._all_spatial else np.flatnonzero(spatial)
             sys.rows = filt
-            sys.escape.bind(filt, o.escape_deadlock)
+            sys.escape.bind(filt, o.escape_deadlock, self.plant.arm_blocks)
             # a new filter starts from the calibrated bounds: re-apply any inflation
             sys.e_sdot, sys.e_s, sys.gain = filt.e_sdot, filt.e_s, 1.0
             sys.dirty = sys.inflated or (sys.adapter is not None and sys.adapter.inflated)

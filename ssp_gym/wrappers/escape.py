@@ -12,6 +12,11 @@ off every step). The QP's safety rows are untouched: the second QP reuses the fi
 (:meth:`~ssp_gym.safety.SafetyFilter.refilter`) and the applied action is still the QP's. The
 sense of rotation is the side with more room to the workspace walls :data:`SIDE_PROBE` along
 the tangent; it flips after :data:`STALL_FLIP_STEPS` stalled steps.
+
+**Several arms** (``bind(..., blocks=...)``: each arm's tip is three state entries driven by
+the same three action entries, as in :mod:`ssp_gym.wrappers.multi_arm`): the arm that keeps the
+least of its nominal's progress is the one escaped; the most constraining barrier, the tangent
+and the side probe are taken on its entries, the other arms' nominal left as it is.
 """
 
 from __future__ import annotations
@@ -75,6 +80,9 @@ class DeadlockEscape:
         self.barriers: list = []
         self.walls: list = []
         self.enabled = False
+        #: Each arm's state entries (= its entries of the QP's action); one arm: ``[0:3]``.
+        self.blocks: tuple[slice, ...] = (slice(0, 3),)
+        self.block = self.blocks[0]
         self.reset()
 
     def reset(self) -> None:
@@ -83,8 +91,10 @@ class DeadlockEscape:
         self.stalled = 0
         self.escaping = False
 
-    def bind(self, filt: SafetyFilter, enabled: bool) -> None:
-        """Use ``filt``'s barriers: zone rows can be escaped, wall rows pick the side.
+    def bind(self, filt: SafetyFilter, enabled: bool,
+             blocks: tuple[slice, ...] | None = None) -> None:
+        """Use ``filt``'s barriers: zone rows can be escaped, wall rows pick the side
+        (``blocks``: each arm's entries, module docstring; default one arm, ``[0:3]``).
 
         ``filt`` is a :class:`~ssp_gym.safety.SafetyFilter` or anything with its ``barriers``,
         ``gamma``, ``low``, ``high``, ``last_gradients()`` and ``refilter()`` (one system of a
@@ -93,10 +103,14 @@ class DeadlockEscape:
         self.rows = np.array([
             i for i, b in enumerate(filt.barriers)
             if not b.behavioural and not isinstance(b, (HalfSpace, InactiveBarrier))
+            and not getattr(b, "couples_arms", False)
         ], dtype=int)
         self.barriers = [filt.barriers[i] for i in self.rows]
         self.walls = [(b, list(b.state_indices)) for b in filt.barriers if isinstance(b, HalfSpace)]
         self.enabled = bool(enabled) and bool(self.barriers)
+        self.blocks = (slice(0, 3),) if blocks is None else tuple(blocks)
+        if not self.escaping:
+            self.block = self.blocks[0]
 
     def step(self, filt: SafetyFilter, s: np.ndarray, a_des: np.ndarray, f: np.ndarray,
              g: np.ndarray, result: FilterResult, intervened: bool) -> FilterResult | None:
@@ -105,17 +119,25 @@ class DeadlockEscape:
         if not (self.enabled and intervened and result.status == "ok"):
             self.escaping = False
             return None
-        speed2 = float(a_des[:3] @ a_des[:3])
-        progress = float(result.action[:3] @ a_des[:3]) / speed2 if speed2 > 0 else 1.0
-        if not (progress < STALL_PROGRESS or self.escaping):
-            return None
+        if not self.escaping:  # the arm that keeps the least of its nominal's progress
+            best = None
+            for blk in self.blocks:
+                sp2 = float(a_des[blk] @ a_des[blk])
+                prog = float(result.action[blk] @ a_des[blk]) / sp2 if sp2 > 0 else 1.0
+                if best is None or prog < best[0]:
+                    best = (prog, blk)
+            progress, self.block = best
+            if not progress < STALL_PROGRESS:
+                return None
+        blk = self.block
+        speed2 = float(a_des[blk] @ a_des[blk])
         a_esc, self.escaping = self._steer(filt, s, a_des, f, g, result.barrier_values)
         if not self.escaping:
             return None
         first_time = result.solve_time
         result = filt.refilter(a_esc)  # same state: same rows, new nominal
         result.solve_time += first_time  # both QPs of this step
-        act3 = result.action[:3]
+        act3 = result.action[blk]
         slow = math.sqrt(float(act3 @ act3)) < STALL_SPEED * math.sqrt(speed2)
         self.stalled = self.stalled + 1 if slow else 0
         return result
@@ -123,7 +145,8 @@ class DeadlockEscape:
     def _steer(self, filt: SafetyFilter, s: np.ndarray, a: np.ndarray, f: np.ndarray,
                g: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, bool]:
         """The nominal with a tangential component added, and whether it was."""
-        speed = math.sqrt(float(a[:3] @ a[:3]))
+        blk = self.block
+        speed = math.sqrt(float(a[blk] @ a[blk]))
         if speed < 1e-9 or a.size < 3:
             return a, False
         sdot = f + g @ a
@@ -141,14 +164,17 @@ class DeadlockEscape:
         if nn < 1e-12:
             return a, False
         normal /= nn
-        inward = -float(a @ normal) / _norm(a)
+        if len(self.blocks) == 1:  # one arm: over the whole action (yaw included)
+            inward = -float(a @ normal) / _norm(a)
+        else:  # the escaped arm's own heading
+            inward = -float(a[blk] @ normal[blk]) / speed
         if inward < (HEAD_ON_KEEP if self.escaping else HEAD_ON_START):
             return a, False  # glancing: the QP slides along by itself
         axis = getattr(worst, "axis", _VERTICAL)
         tangent = np.zeros_like(a)
-        tangent[:3] = _cross(worst_grad[:3], axis)
-        if _norm(tangent[:3]) < 1e-9 * max(_norm(worst_grad), 1e-30):
-            tangent[:3] = _cross(worst_grad[:3], _X_AXIS)
+        tangent[blk] = _cross(worst_grad[blk], axis)
+        if _norm(tangent[blk]) < 1e-9 * max(_norm(worst_grad), 1e-30):
+            tangent[blk] = _cross(worst_grad[blk], _X_AXIS)
         tangent -= (tangent @ normal) * normal
         tn = _norm(tangent)
         if tn < 1e-12:
@@ -169,7 +195,7 @@ class DeadlockEscape:
         room = []
         for sign in (1.0, -1.0):
             probe = s.copy()
-            probe[:3] += sign * SIDE_PROBE * tangent[:3]
+            probe[self.block] += sign * SIDE_PROBE * tangent[self.block]
             walls = [w.point_all(probe[sl])[0] for w, sl in self.walls]
             room.append(min(walls) if walls else np.inf)
         if abs(room[0] - room[1]) > SIDE_DIFFERENCE and min(room) < SIDE_CLOSE:

@@ -27,8 +27,9 @@ filters with:
   :meth:`MultiArmRows.prepare`); otherwise the wrist-pitch point is bounded over every yaw
   (:class:`~ssp_gym.safety.capsules.RCMInstrument`, a few mm more conservative).
 
-The rest of the layer (bounds adaptation, plant identification, moving zones, the deadlock
-escape, ``info["safety"]``) works on this state as on one arm's.
+The rest of the layer (bounds adaptation, plant identification, moving zones,
+``info["safety"]``) works on this state as on one arm's; the deadlock escape steers the arm
+that is stalled (:mod:`ssp_gym.wrappers.escape`, ``Plant.arm_blocks``).
 """
 
 from __future__ import annotations
@@ -117,6 +118,7 @@ def multi_arm_plant(contract: MultiArmSafetyEnv, *, e_sdot: Any = None, e_s: Any
         batch_state=True, action_indices=np.asarray(act_entries, dtype=int),
         e_sdot=e_sdot, e_s=e_s, dt=float(single.control_dt or contract.control_dt),
         mismatch=(), state_layout=tuple(obs_entries),
+        arm_blocks=tuple(slice(3 * i, 3 * i + 3) for i in range(n)),
     )
 
 

@@ -57,6 +57,9 @@ class Plant:
             model's own selection (its ``state_indices``); ``None`` when a ``state_fn`` was
             given or the model does not say (then no row can be tied to an observation entry,
             e.g. :func:`~ssp_gym.wrappers.zones.domain_barriers` gives none).
+        arm_blocks: several arms (:mod:`ssp_gym.wrappers.multi_arm`): each arm's tip entries
+            of the state, which are also its entries of the model's action (the deadlock
+            escape steers one arm); ``None``: one arm.
     """
 
     model: ControlAffine
@@ -69,6 +72,7 @@ class Plant:
     dt: float
     mismatch: tuple[str, ...] = ()
     state_layout: tuple[int, ...] | None = None
+    arm_blocks: tuple[slice, ...] | None = None
 
     @property
     def n_state(self) -> int:
