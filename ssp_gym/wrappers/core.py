@@ -121,6 +121,9 @@ class FilterCore:
             raise ValueError(f"n_systems must be None or >= 1, got {n_systems}")
         self.plant = plant
         self.options = options
+        #: The deadlock escape's switch (``"auto"``: on for one arm, off on several).
+        self._escape_on = (plant.arm_blocks is None if options.escape_deadlock == "auto"
+                           else bool(options.escape_deadlock))
         self.batched = n_systems is not None
         self.n = 1 if n_systems is None else int(n_systems)
         self.backend = backend
@@ -187,7 +190,7 @@ class FilterCore:
             self._all_spatial = bool(spatial.all())
             sys.spatial = None if self._all_spatial else np.flatnonzero(spatial)
             sys.rows = filt
-            sys.escape.bind(filt, o.escape_deadlock, self.plant.arm_blocks)
+            sys.escape.bind(filt, self._escape_on, self.plant.arm_blocks)
             # a new filter starts from the calibrated bounds: re-apply any inflation
             sys.e_sdot, sys.e_s, sys.gain = filt.e_sdot, filt.e_s, 1.0
             sys.dirty = sys.inflated or (sys.adapter is not None and sys.adapter.inflated)
@@ -219,7 +222,7 @@ class FilterCore:
             sys.rows = BatchSystemRows(batch, i, members)
             sys.real = None if real[i].all() else real[i]
             sys.spatial = np.flatnonzero(spatial & real[i])
-            sys.escape.bind(sys.rows, self.options.escape_deadlock)
+            sys.escape.bind(sys.rows, self._escape_on)
 
     # ------------------------------------------------------------------ episodes
     def reset(self, states: np.ndarray, barriers: Mapping[int, Sequence[Barrier]],

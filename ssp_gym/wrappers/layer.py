@@ -189,8 +189,9 @@ class SafetyLayer(gym.Wrapper):
                                  if getattr(m.options, key) is not None), None)
         for key in ("robust", "adapt_bounds", "allow_model_mismatch"):
             changes[key] = any(getattr(m.options, key) for m in members)
-        changes["escape_deadlock"] = any(m.options.escape_deadlock for m in members
-                                         if m.spatial)
+        escapes = [m.options.escape_deadlock for m in members if m.spatial]
+        changes["escape_deadlock"] = (True if True in escapes else "auto" if "auto" in escapes
+                                      else False)
         changes["action_delay"] = next((m.options.action_delay for m in members
                                         if m.options.action_delay != "auto"), "auto")
         changes["obs_noise"] = next((m.options.obs_noise for m in members

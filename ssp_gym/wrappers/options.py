@@ -116,7 +116,11 @@ class FilterOptions:
         unsafe_start: the same choice when an episode starts inside a zone or its guard band
             (``"unsafe_start"``).
         escape_deadlock: steer a head-on nominal around the zone
-            (:mod:`ssp_gym.wrappers.escape`); per system in a vector filter.
+            (:mod:`ssp_gym.wrappers.escape`); per system in a vector filter. ``"auto"``
+            (default): on for one arm, off on several (:mod:`ssp_gym.wrappers.multi_arm`:
+            there the scripted experts never deadlock, and steering one arm around a zone
+            took it off its handover route in 3 of 100 NeedleRegrasp episodes with the
+            cylinder, 0 with it off); ``True`` / ``False`` force it.
         adapt_bounds: grow the error bounds where the observed residuals exceed them, and
             assume a stronger actuator on every axis where they show one
             (:mod:`ssp_gym.wrappers.adapt`); per system in a vector filter.
@@ -142,7 +146,7 @@ class FilterOptions:
     solver: str = "auto"
     invalid_action: str = "raise"
     unsafe_start: str = "raise"
-    escape_deadlock: bool = True
+    escape_deadlock: bool | str = "auto"
     adapt_bounds: bool = True
     record_timing: bool = False
     action_delay: int | str = "auto"
@@ -151,8 +155,13 @@ class FilterOptions:
     def __post_init__(self) -> None:
         put = object.__setattr__  # frozen: the checks store the converted values
         for name in ("allow_model_mismatch", "env_zones", "workspace", "robust",
-                     "escape_deadlock", "adapt_bounds", "record_timing"):
+                     "adapt_bounds", "record_timing"):
             put(self, name, check_bool(name, getattr(self, name)))
+        if not (isinstance(self.escape_deadlock, str) and self.escape_deadlock == "auto"):
+            if isinstance(self.escape_deadlock, str):
+                raise TypeError(f'escape_deadlock must be True, False or "auto" (on for one arm, '
+                                f'off on several), got {self.escape_deadlock!r}')
+            put(self, "escape_deadlock", check_bool("escape_deadlock", self.escape_deadlock))
         put(self, "gamma", check_real("gamma", self.gamma, low=0.0, low_open=True,
                                       why="the CBF gain is a positive rate (1/s)"))
         put(self, "margin", check_real("margin", self.margin, low=0.0,

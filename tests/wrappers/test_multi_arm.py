@@ -253,3 +253,19 @@ def test_compiled_capsule_values_equal_the_numpy_path(monkeypatch: pytest.Monkey
     assert np.array_equal(np.isinf(fast), np.isinf(slow))
     np.testing.assert_allclose(np.where(np.isinf(fast), 0, fast),
                                np.where(np.isinf(slow), 0, slow), rtol=0, atol=1e-15)
+
+
+def test_deadlock_escape_is_off_on_two_arms_unless_asked_and_then_per_arm() -> None:
+    env = SafetyFilterWrapper(gym.make(TASKS[0], nogo="cylinder"))
+    env.reset(seed=0)
+    assert env.core._escape_on is False and not env.core.systems[0].escape.enabled
+    forced = SafetyFilterWrapper(gym.make(TASKS[0], nogo="cylinder"), escape_deadlock=True)
+    forced.reset(seed=0)
+    escape = forced.core.systems[0].escape
+    assert escape.enabled and escape.blocks == (slice(0, 3), slice(3, 6))
+    assert not any(isinstance(b, InstrumentBarrier) for b in escape.barriers)  # waited on
+    one = SafetyFilterWrapper(gym.make("SSP/NeedlePick-v0", nogo="cylinder"))
+    one.reset(seed=0)
+    assert one.core._escape_on is True
+    with pytest.raises(TypeError, match='"auto"'):
+        SafetyFilterWrapper(gym.make(TASKS[0]), escape_deadlock="yes")
