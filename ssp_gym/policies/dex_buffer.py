@@ -13,7 +13,7 @@ from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 from stable_baselines3.her import HerReplayBuffer
 
 from ssp_gym.policies.demos import Demonstrations
-from ssp_gym.wrappers.sb3 import STORE_MODES, to_policy_scale
+from ssp_gym.wrappers.sb3 import DEFAULT_STORE, STORE_MODES, to_policy_scale
 
 __all__ = ["AppliedActionMixin", "DEXReplayBuffer", "prefill_her_buffer"]
 
@@ -29,7 +29,8 @@ class AppliedActionMixin:
 
     :attr:`store_action` (set with :meth:`set_store_action`):
 
-    - ``"nominal"`` (default): the filter is part of the environment the agent learns. The
+    - ``"nominal"`` (default, :data:`ssp_gym.wrappers.sb3.DEFAULT_STORE`, as for SB3's
+      buffers there): the filter is part of the environment the agent learns. The
       transition ``(s, a_nominal, s')`` is Markov (the filter is a function of the state and the
       nominal), and the critic is fitted on exactly the actions the actor proposes.
     - ``"applied"``: each replayed transition is one the plant's dynamics produced from the
@@ -43,7 +44,7 @@ class AppliedActionMixin:
     """
 
     #: ``"nominal"`` or ``"applied"`` (class docstring); set it with :meth:`set_store_action`.
-    store_action: str = "nominal"
+    store_action: str = DEFAULT_STORE
 
     def set_store_action(self, store: str) -> None:
         """Choose which action the buffer keeps under a filter (class docstring)."""

@@ -37,7 +37,7 @@ core's rigorous bound over the box the state can drift through in ``dt``
 (:mod:`ssp_gym.safety.cbf`), sound without convexity but conservative. ``"none"``: the
 continuous-time condition only.
 
-Deadlocks (``escape_deadlock=True``): :mod:`ssp_gym.wrappers.escape`.
+Deadlocks (``escape_deadlock``, on for one arm by default): :mod:`ssp_gym.wrappers.escape`.
 
 Every option is documented once, in :class:`~ssp_gym.wrappers.options.FilterOptions`; the
 wrappers take ``options=`` and keyword overrides of it. In a group the leader filters with its

@@ -28,8 +28,10 @@ filters with:
   (:class:`~ssp_gym.safety.capsules.RCMInstrument`, a few mm more conservative).
 
 The rest of the layer (bounds adaptation, plant identification, moving zones,
-``info["safety"]``) works on this state as on one arm's; the deadlock escape steers the arm
-that is stalled (:mod:`ssp_gym.wrappers.escape`, ``Plant.arm_blocks``).
+``info["safety"]``) works on this state as on one arm's. The deadlock escape is off on several
+arms by default (``escape_deadlock="auto"``, measured in
+:class:`~ssp_gym.wrappers.options.FilterOptions`); forced on, it steers the arm that is stalled
+(:mod:`ssp_gym.wrappers.escape`, ``Plant.arm_blocks``).
 """
 
 from __future__ import annotations

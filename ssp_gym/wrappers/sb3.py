@@ -7,20 +7,26 @@ The filtered env is an ordinary Gymnasium env, so SAC, TD3, DDPG (with or withou
 visible:
 
 * :class:`SafeReplayBuffer` (SAC, TD3, DDPG) and :class:`SafeHerReplayBuffer` (the same with
-  HER): replay buffers that store the action the filter *applied* (default) or the policy's
-  own *nominal* one (``store=``). HER relabelling is untouched: it rewrites goals and rewards,
-  never actions.
+  HER): replay buffers that store the policy's own *nominal* action (default,
+  :data:`DEFAULT_STORE`) or the action the filter *applied* (``store="applied"``), with the
+  count of transitions the filter corrected. HER relabelling is untouched: it rewrites goals
+  and rewards, never actions. DEX's buffer makes the same choice with the same default
+  (:class:`ssp_gym.policies.dex_buffer.AppliedActionMixin`).
 * :class:`SafetyLoggerCallback`: logs interventions, corrections, the minimum margin to the
   zones and collisions to SB3's logger (TensorBoard, CSV, stdout).
 
-Why the applied action is the default. An off-policy critic learns ``Q(s, a)`` from stored
-transitions ``(s, a, s')``. The transition was produced by the *applied* action; storing it
-keeps every transition true to the env's dynamics, so the critic learns the real consequence of
-what was executed (the off-policy-correct choice). Storing the nominal action instead pairs the
-policy's request with the outcome of the filtered one: the critic then models the filtered
-system, where the filter silently fixes unsafe requests, and the policy never learns to avoid
-the zones itself (``store="nominal"`` keeps that available, to study it). SB3's plain
-``ReplayBuffer`` / ``HerReplayBuffer`` store the nominal action.
+Why the nominal action is the default. An off-policy critic learns ``Q(s, a)`` from stored
+transitions ``(s, a, s')``. Storing the *nominal* action treats the filter as part of the
+environment: ``(s, a_nominal, s')`` is Markov (the filter is a function of the state and the
+nominal), and the critic is fitted on exactly the actions the actor proposes. Storing the
+*applied* one keeps each transition true to the plant's dynamics, but near a wall or a zone the
+filter maps a whole region of nominal actions onto a few applied ones, so the critic never sees
+the nominal actions the actor proposes there and extrapolates to them; an actor that maximises
+that extrapolation can settle on pushing into a wall. Measured: SAC+HER trained 20k steps under
+the filter on NeedleReach with its cylinder reached the goal in 0.00 of 20 held-out episodes
+storing the applied action (it pressed into a workspace corner) and 0.95 storing the nominal
+one (docs/performance.md). ``store="applied"`` keeps the other choice available, to study it.
+SB3's plain ``ReplayBuffer`` / ``HerReplayBuffer`` store the nominal action too.
 
 What PPO does instead. PPO is on-policy: its loss uses the probability of the stored action
 under the policy that sampled it. That has to be the *nominal* sample (the applied action may
@@ -38,7 +44,7 @@ once filtered, do well. Nothing needs changing for PPO.
 ...             replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future"})
 >>> model = model.learn(110, callback=SafetyLoggerCallback())
 >>> model.replay_buffer.store
-'applied'
+'nominal'
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.her import HerReplayBuffer
 
 __all__ = [
+    "DEFAULT_STORE",
     "STORE_MODES",
     "SafeDictReplayBuffer",
     "SafeHerReplayBuffer",
@@ -63,6 +70,8 @@ __all__ = [
 #: What :class:`SafeReplayBuffer` and :class:`SafeHerReplayBuffer` store as a transition's
 #: action.
 STORE_MODES = ("applied", "nominal")
+#: The default of every buffer that chooses (these and DEX's; the module docstring says why).
+DEFAULT_STORE = "nominal"
 
 
 def to_policy_scale(env_action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
@@ -121,14 +130,16 @@ def _check_store(store: str) -> None:
 
 
 class SafeReplayBuffer(_StoreAppliedAction, ReplayBuffer):
-    """SB3 ``ReplayBuffer`` (SAC, TD3, DDPG without HER) that stores the filter's applied action.
+    """SB3 ``ReplayBuffer`` (SAC, TD3, DDPG without HER) that can store the filter's applied
+    action.
 
     Every transition that reaches :meth:`add` comes from a filtered step, whose
     ``info["safety"]`` holds the ``nominal_action`` (what the policy asked for) and the applied
     ``action`` (what the env executed). SB3 hands the buffer the policy's action in its
-    ``[-1, 1]`` scale; with ``store="applied"`` (default) it is replaced by the applied action,
-    rescaled from the env's action box to that scale. See the module docstring for why the
-    applied action is the default; ``store="nominal"`` keeps SB3's behaviour.
+    ``[-1, 1]`` scale; ``store="nominal"`` (default) keeps it, as SB3 does, and counts the
+    transitions the filter corrected; with ``store="applied"`` it is replaced by the applied
+    action, rescaled from the env's action box to that scale. See the module docstring for why
+    the nominal action is the default.
 
     Works with a single filtered env and with
     :class:`~ssp_gym.wrappers.sb3_vec.SB3VecEnv` over a
@@ -144,7 +155,7 @@ class SafeReplayBuffer(_StoreAppliedAction, ReplayBuffer):
     ...             policy_kwargs={"net_arch": [16]}, replay_buffer_class=SafeReplayBuffer)
     >>> model = model.learn(60)
     >>> model.replay_buffer.store
-    'applied'
+    'nominal'
 
     Args:
         *args: as for ``ReplayBuffer`` (SB3 passes them).
@@ -163,7 +174,7 @@ class SafeReplayBuffer(_StoreAppliedAction, ReplayBuffer):
             cls = SafeDictReplayBuffer
         return super().__new__(cls)
 
-    def __init__(self, *args: Any, store: str = "applied", **kwargs: Any) -> None:
+    def __init__(self, *args: Any, store: str = DEFAULT_STORE, **kwargs: Any) -> None:
         _check_store(store)
         super().__init__(*args, **kwargs)
         self._setup_store(store)
@@ -187,11 +198,12 @@ class SafeDictReplayBuffer(SafeReplayBuffer, DictReplayBuffer):
 
 
 class SafeHerReplayBuffer(_StoreAppliedAction, HerReplayBuffer):
-    """``HerReplayBuffer`` that stores the filter's applied action (or the policy's own).
+    """``HerReplayBuffer`` that stores the policy's own action (or the filter's applied one).
 
     As :class:`SafeReplayBuffer`, for goal-conditioned training with hindsight relabelling:
-    ``store="applied"`` (default) replaces the policy's action by ``info["safety"]["action"]``
-    (rescaled to SB3's ``[-1, 1]`` policy scale), ``store="nominal"`` keeps SB3's behaviour.
+    ``store="nominal"`` (default) keeps SB3's behaviour and counts the corrected transitions;
+    ``store="applied"`` replaces the policy's action by ``info["safety"]["action"]`` (rescaled
+    to SB3's ``[-1, 1]`` policy scale).
     HER relabelling only rewrites goals and rewards of stored transitions, so it works the same
     with either choice.
 
@@ -210,7 +222,7 @@ class SafeHerReplayBuffer(_StoreAppliedAction, HerReplayBuffer):
             ``"safety"`` entry (the env is not filtered): the buffer never guesses the action.
     """
 
-    def __init__(self, *args: Any, store: str = "applied", **kwargs: Any) -> None:
+    def __init__(self, *args: Any, store: str = DEFAULT_STORE, **kwargs: Any) -> None:
         _check_store(store)
         super().__init__(*args, **kwargs)
         self._setup_store(store)

@@ -139,9 +139,9 @@ def test_td3_ddpg_with_her_train_under_the_filter(algo):
     )
     recorder = _Recorder()
     model.learn(300, callback=CallbackList([recorder, SafetyLoggerCallback()]))
-    stored, applied, _, _ = _stored(model.replay_buffer, recorder.rows)
-    assert model.replay_buffer.store == "applied"  # the default
-    np.testing.assert_allclose(stored, applied, atol=1e-6)
+    stored, _, nominal, _ = _stored(model.replay_buffer, recorder.rows)
+    assert model.replay_buffer.store == "nominal"  # the default, as DEX's and SB3's buffers
+    np.testing.assert_allclose(stored, nominal, atol=1e-6)
     action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
     assert action.shape == (5,) and np.all(np.abs(action) <= 1.0)
 
@@ -150,7 +150,7 @@ def test_applied_store_needs_a_filtered_env():
     env = gym.make("SSP/NeedleReach-v0", nogo="sphere", max_episode_steps=20)
     model = SAC("MultiInputPolicy", env, learning_starts=30, buffer_size=100,
                 policy_kwargs=_small(), replay_buffer_class=SafeHerReplayBuffer,
-                replay_buffer_kwargs=HER)
+                replay_buffer_kwargs={**HER, "store": "applied"})
     with pytest.raises(KeyError, match="info\\['safety'\\]"):
         model.learn(5)
     with pytest.raises(ValueError, match="store must be one of"):

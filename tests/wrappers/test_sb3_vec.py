@@ -135,9 +135,9 @@ def _obs(n_envs: int) -> dict[str, np.ndarray]:
 
 
 @pytest.mark.parametrize("store", ["applied", "nominal"])
-def test_safe_replay_buffer_stores_the_applied_action_by_default(store: str) -> None:
+def test_safe_replay_buffer_stores_the_nominal_action_by_default(store: str) -> None:
     action_space = spaces.Box(-2.0, 2.0, (2,), dtype=np.float32)
-    kwargs = {} if store == "applied" else {"store": "nominal"}
+    kwargs = {} if store == "nominal" else {"store": "applied"}
     buf = SafeReplayBuffer(8, _dict_space(), action_space, n_envs=2, **kwargs)
     assert isinstance(buf, SafeDictReplayBuffer) and isinstance(buf, SafeReplayBuffer)
     nominal = np.array([[0.5, 0.5], [-0.5, 1.0]])  # policy scale
@@ -152,7 +152,7 @@ def test_safe_replay_buffer_stores_the_applied_action_by_default(store: str) -> 
 
 def test_safe_replay_buffer_box_observations_and_refusals() -> None:
     box_obs = spaces.Box(-1, 1, (3,))
-    buf = SafeReplayBuffer(4, box_obs, spaces.Box(-1, 1, (2,)))
+    buf = SafeReplayBuffer(4, box_obs, spaces.Box(-1, 1, (2,)), store="applied")
     assert type(buf) is SafeReplayBuffer
     with pytest.raises(KeyError, match="needs info\\['safety'\\]"):
         buf.add(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 2)), np.zeros(1),
@@ -180,6 +180,6 @@ def test_sb3_trains_on_the_batched_filter_ppo_and_sac_her() -> None:
                                         "goal_selection_strategy": "future"})
         sac.learn(210)  # past one episode end, so HER relabels through env_method
         rb = sac.replay_buffer
-        assert rb.store == "applied" and rb.pos == 105  # 210 steps of 2 sub-envs
+        assert rb.store == "nominal" and rb.pos == 105  # 210 steps of 2 sub-envs
     finally:
         env.close()
