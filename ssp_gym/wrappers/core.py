@@ -17,6 +17,8 @@ each system's barriers and steps the env; the core does everything else, once:
   single-system hot path, :meth:`~ssp_gym.safety.SafetyFilter.filter_arrays`) or one
   :class:`~ssp_gym.safety.BatchSafetyFilter` call for all systems (``n_systems=N``);
 * the deadlock escape (:mod:`ssp_gym.wrappers.escape`), per system;
+* where even the spatial rows are infeasible, the choice between the max-margin fallback and
+  braking by the predicted next state (:meth:`FilterCore._safer_fallback`);
 * the check after the step: the spatial barriers at the measured state or the env's collision
   set ``status = "violated"`` (warned once per episode per system);
 * ``info["safety"]`` (:class:`~ssp_gym.wrappers.stats.SafetyInfo`; arrays over the systems in
@@ -58,6 +60,7 @@ Where the rest of the filter plugs in (each in one place):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -462,6 +465,8 @@ class FilterCore:
         """After a system's QP: the deadlock escape, the applied action (through the
         identified correction when it is in force), the step the adaptation and the
         identification check after it, the info."""
+        if result.fallback == "max_margin":
+            result = self._safer_fallback(sys, s, f, g, result, gain)
         a_des = result.nominal
         intervened = max(map(abs, (result.action - a_des).tolist())) > CHANGE_TOL
         escaped = sys.escape.step(sys.rows, s, a_des, f, g, result, intervened)
@@ -483,6 +488,44 @@ class FilterCore:
         safety = filtered_info(sys, nominal, applied, intervened, result, escaped is not None,
                                e_sdot, e_s, gain)
         return applied, safety
+
+    def _safer_fallback(self, sys: SystemState, s: np.ndarray, f: np.ndarray, g: np.ndarray,
+                        result: FilterResult, gain: float) -> FilterResult:
+        """Of the max-margin fallback and braking (zero in the QP's action, clipped to its box),
+        the one whose predicted next state keeps the larger smallest spatial barrier.
+
+        When even the spatial rows are infeasible (bounds inflated past what any action can
+        certify), the max-margin action minimises the worst *linearised* row violation, which
+        under large bounds can trade one barrier against another and step into a zone (a 2x
+        faster plant: 10 mm steps, the tool 2.5 mm from the guard band). Each candidate is
+        rolled one control period through the model, ``s + dt (f + k g a)`` at the gains
+        ``k = 1`` and ``gain`` (the tolerance in force), and the spatial barriers evaluated
+        there exactly; the max-margin action stays unless braking's worse case is safer."""
+        dt = self.plant.dt
+        if not dt > 0:
+            return result
+        rows = sys.rows
+        brake = np.minimum(np.maximum(np.zeros_like(result.action), rows.low), rows.high)
+        gains = (1.0,) if not gain > 1.0 else (1.0, float(gain))
+
+        def worst(a: np.ndarray) -> float:
+            control = g @ a
+            return min(self._spatial_min_at(sys, s + dt * (f + k * control)) for k in gains)
+
+        if worst(brake) > worst(result.action):
+            return dataclasses.replace(result, action=brake, fallback="zero")
+        return result
+
+    def _spatial_min_at(self, sys: SystemState, x: np.ndarray) -> float:
+        """The smallest spatial barrier of ``sys``'s rows at state ``x``."""
+        if not self.batched:
+            return self.filter.min_spatial_value(x)
+        states = np.stack([x if o is sys else (o.state if o.state is not None else x)
+                           for o in self.systems])
+        vals = self._batch_values(states)[sys.index]
+        if sys.spatial is not None:
+            vals = vals[sys.spatial]
+        return min(vals.tolist()) if vals.size else math.inf
 
     def _no_qp(self, sys: SystemState, a: np.ndarray, invalid: str | None,
                status: str = "fallback") -> tuple[np.ndarray, SafetyInfo]:
