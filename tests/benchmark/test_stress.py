@@ -258,7 +258,8 @@ def test_profiles_cover_the_grid(capsys: pytest.CaptureFixture[str]) -> None:
     # the profile names live in PROFILES only: an unknown one is refused, naming them
     assert main(["stress", "--profile", "fll", "--max-units", "0"]) == 2
     err = capsys.readouterr().err
-    assert "--profile must be one of ['full', 'quick']" in err and "did you mean 'full'" in err
+    assert "--profile must be one of ['full', 'quick', 'two_arm']" in err
+    assert "did you mean 'full'" in err
     full = PROFILES["full"]
     assert full.filtered_episodes >= 10_000
     assert set(full.adversaries) == set(ADVERSARIES) and len(ADVERSARIES) >= 8
