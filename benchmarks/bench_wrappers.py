@@ -145,39 +145,36 @@ def warm_up(nogo: str) -> None:
         env.close()
 
 
-def run_pair(env_id: str, nogo: str, episodes: int) -> tuple[Run, Run]:
-    """:func:`run` bare and filtered, alternating episode by episode (bare first), so that a
-    change of machine load during the measurement affects both runs alike."""
-    bare_env = gym.make(env_id, nogo=nogo)
-    timer = _StepTimer(gym.make(env_id, nogo=nogo))
-    filt_env = SafetyFilterWrapper(timer, record_timing=True)
-    bare, filt = Run(), Run()
+def _alternate(first: tuple[gym.Env, _StepTimer | None], second: tuple[gym.Env, _StepTimer | None],
+               episodes: int) -> tuple[Run, Run]:
+    """Seeded expert episodes of two envs (each with its timing wrapper, ``None`` for a bare
+    env), alternating episode by episode (``first`` first), so that a change of machine load
+    during the measurement affects both alike."""
+    runs = (Run(), Run())
     try:
         for ep in range(episodes):
-            _episode(bare_env, ep, bare, None)
-            _episode(filt_env, ep, filt, timer)
+            for (env, timer), out in zip((first, second), runs):
+                _episode(env, ep, out, timer)
     finally:
-        bare_env.close()
-        filt_env.close()
-    return bare, filt
+        first[0].close()
+        second[0].close()
+    return runs
+
+
+def _filtered(env_id: str, nogo: str) -> tuple[gym.Env, _StepTimer]:
+    timer = _StepTimer(gym.make(env_id, nogo=nogo))
+    return SafetyFilterWrapper(timer, record_timing=True), timer
+
+
+def run_pair(env_id: str, nogo: str, episodes: int) -> tuple[Run, Run]:
+    """:func:`run` bare and filtered, alternating episode by episode (bare first)."""
+    return _alternate((gym.make(env_id, nogo=nogo), None), _filtered(env_id, nogo), episodes)
 
 
 def run_bimanual(env_id: str, nogo: str, episodes: int) -> tuple[Run, Run]:
-    """Filtered expert episodes on the two-arm ``env_id`` and on :data:`ONE_ARM_REFERENCE`,
+    """Filtered expert episodes on :data:`ONE_ARM_REFERENCE` and on the two-arm ``env_id``,
     alternating episode by episode (single-arm first)."""
-    one_timer = _StepTimer(gym.make(ONE_ARM_REFERENCE, nogo=nogo))
-    two_timer = _StepTimer(gym.make(env_id, nogo=nogo))
-    one_env = SafetyFilterWrapper(one_timer, record_timing=True)
-    two_env = SafetyFilterWrapper(two_timer, record_timing=True)
-    one, two = Run(), Run()
-    try:
-        for ep in range(episodes):
-            _episode(one_env, ep, one, one_timer)
-            _episode(two_env, ep, two, two_timer)
-    finally:
-        one_env.close()
-        two_env.close()
-    return one, two
+    return _alternate(_filtered(ONE_ARM_REFERENCE, nogo), _filtered(env_id, nogo), episodes)
 
 
 def run_vector(n: int, nogo: str, steps: int) -> tuple[list[float], list[float], float]:

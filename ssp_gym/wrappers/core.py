@@ -18,7 +18,7 @@ each system's barriers and steps the env; the core does everything else, once:
   :class:`~ssp_gym.safety.BatchSafetyFilter` call for all systems (``n_systems=N``);
 * the deadlock escape (:mod:`ssp_gym.wrappers.escape`), per system;
 * where even the spatial rows are infeasible, the choice between the max-margin fallback and
-  braking by the predicted next state (:meth:`FilterCore._safer_fallback`);
+  braking by the predicted next state (:func:`~ssp_gym.wrappers.core_step.safer_fallback`);
 * the check after the step: the spatial barriers at the measured state or the env's collision
   set ``status = "violated"`` (warned once per episode per system);
 * ``info["safety"]`` (:class:`~ssp_gym.wrappers.stats.SafetyInfo`; arrays over the systems in
@@ -60,7 +60,6 @@ Where the rest of the filter plugs in (each in one place):
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -76,11 +75,13 @@ from ssp_gym.wrappers.core_parts import BatchSystemRows, SystemState, batch_rows
 from ssp_gym.wrappers.core_step import (
     BatchInfoRow,
     as_slice,
+    batch_step_bounds,
     build_safety_filter,
     check_action,
     check_actions,
     filtered_info,
     grown_bounds,
+    safer_fallback,
     unfiltered_info,
 )
 from ssp_gym.wrappers.online import OnlineIdentification, identified_bounds
@@ -402,7 +403,7 @@ class FilterCore:
                 states[i], a_des[i] = out[0], out[1]
                 corrected[i] = out
         single = batch.single
-        step_bounds = self._step_bounds(corrected)
+        step_bounds = batch_step_bounds(systems, self.plant, self.robust, corrected)
         if corrected or ("e_s" in step_bounds and np.any(step_bounds["e_s"] > 0)):
             single.needs_jacobian = True  # a state box: the rows need the Jacobians
         if single.needs_jacobian:
@@ -429,36 +430,6 @@ class FilterCore:
                                             batch.system_result(res, i), e_sdot, e_s, gain))
         return results
 
-    def _step_bounds(self, corrected: Mapping[int, tuple]) -> dict[str, Any]:
-        """Each system's bounds and gain for this step as the batched rows take them: the base
-        bounds, grown where an identified correction is in force
-        (:func:`~ssp_gym.wrappers.online.identified_bounds`); zeros where a system has none,
-        nothing where every system is at the calibrated bounds (the single filter's own)."""
-        if not self.robust:
-            return {}
-        plant = self.plant
-        systems = self.systems
-        if not corrected and all(sys.e_sdot is plant.e_sdot and sys.e_s is plant.e_s
-                                 and sys.gain == 1.0 for sys in systems):
-            return {}  # every system at the calibrated bounds: the single filter's own
-        n_state = plant.n_state
-        e_sdot = [sys.e_sdot for sys in systems]
-        e_s = [sys.e_s for sys in systems]
-        gains = [sys.gain for sys in systems]
-        for i, out in corrected.items():
-            radius, gain_max = out[6], out[7]
-            if radius.any():
-                e_s[i] = (np.zeros(radius.shape) if e_s[i] is None else e_s[i]) + radius
-            gains[i] = max(gains[i], gain_max)
-        bounds: dict[str, Any] = {}
-        for name, values in (("e_sdot", e_sdot), ("e_s", e_s)):
-            if any(v is not None for v in values):
-                bounds[name] = np.stack([np.zeros(n_state) if v is None else v for v in values])
-        g = np.array(gains, dtype=np.float64)
-        if np.any(g != 1.0):
-            bounds["gain_max"] = g
-        return bounds
-
     def _finish(self, sys: SystemState, nominal: np.ndarray, s: np.ndarray, f: np.ndarray,
                 g: np.ndarray, result: FilterResult, e_sdot: np.ndarray | None,
                 e_s: np.ndarray | None, gain: float) -> tuple[np.ndarray, SafetyInfo]:
@@ -466,7 +437,8 @@ class FilterCore:
         identified correction when it is in force), the step the adaptation and the
         identification check after it, the info."""
         if result.fallback == "max_margin":
-            result = self._safer_fallback(sys, s, f, g, result, gain)
+            result = safer_fallback(result, s, f, g, gain, self.plant.dt, sys.rows,
+                                    lambda x: self._spatial_min_at(sys, x))
         a_des = result.nominal
         intervened = max(map(abs, (result.action - a_des).tolist())) > CHANGE_TOL
         escaped = sys.escape.step(sys.rows, s, a_des, f, g, result, intervened)
@@ -488,33 +460,6 @@ class FilterCore:
         safety = filtered_info(sys, nominal, applied, intervened, result, escaped is not None,
                                e_sdot, e_s, gain)
         return applied, safety
-
-    def _safer_fallback(self, sys: SystemState, s: np.ndarray, f: np.ndarray, g: np.ndarray,
-                        result: FilterResult, gain: float) -> FilterResult:
-        """Of the max-margin fallback and braking (zero in the QP's action, clipped to its box),
-        the one whose predicted next state keeps the larger smallest spatial barrier.
-
-        When even the spatial rows are infeasible (bounds inflated past what any action can
-        certify), the max-margin action minimises the worst *linearised* row violation, which
-        under large bounds can trade one barrier against another and step into a zone (a 2x
-        faster plant: 10 mm steps, the tool 2.5 mm from the guard band). Each candidate is
-        rolled one control period through the model, ``s + dt (f + k g a)`` at the gains
-        ``k = 1`` and ``gain`` (the tolerance in force), and the spatial barriers evaluated
-        there exactly; the max-margin action stays unless braking's worse case is safer."""
-        dt = self.plant.dt
-        if not dt > 0:
-            return result
-        rows = sys.rows
-        brake = np.minimum(np.maximum(np.zeros_like(result.action), rows.low), rows.high)
-        gains = (1.0,) if not gain > 1.0 else (1.0, float(gain))
-
-        def worst(a: np.ndarray) -> float:
-            control = g @ a
-            return min(self._spatial_min_at(sys, s + dt * (f + k * control)) for k in gains)
-
-        if worst(brake) > worst(result.action):
-            return dataclasses.replace(result, action=brake, fallback="zero")
-        return result
 
     def _spatial_min_at(self, sys: SystemState, x: np.ndarray) -> float:
         """The smallest spatial barrier of ``sys``'s rows at state ``x``."""

@@ -5,7 +5,10 @@ of a batch, so each is written once.
 * :func:`build_safety_filter`: the :class:`~ssp_gym.safety.SafetyFilter` over a layer's rows.
 * :func:`check_action`, :func:`check_actions`: one action or a batch, checked
   (``invalid_action``).
-* :func:`grown_bounds`: the bounds of a system's next QP (calibrated, monitor, adaptation).
+* :func:`grown_bounds`: the bounds of a system's next QP (calibrated, monitor, adaptation);
+  :func:`batch_step_bounds`: every system's bounds of one batched step.
+* :func:`safer_fallback`: where even the spatial rows are infeasible, the max-margin action or
+  braking, whichever's predicted next state is safer.
 * :func:`filtered_info`, :func:`unfiltered_info`: ``info["safety"]`` of a step with and without
   a QP (:class:`~ssp_gym.wrappers.stats.SafetyInfo`); :class:`BatchInfoRow`: one system's
   entries of a batched info.
@@ -13,8 +16,9 @@ of a batch, so each is written once.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -26,8 +30,8 @@ from ssp_gym.wrappers.core_parts import SystemState
 from ssp_gym.wrappers.plant import Plant
 from ssp_gym.wrappers.stats import SafetyInfo
 
-__all__ = ["BatchInfoRow", "as_slice", "build_safety_filter", "check_action", "check_actions",
-           "filtered_info", "grown_bounds", "unfiltered_info"]
+__all__ = ["BatchInfoRow", "as_slice", "batch_step_bounds", "build_safety_filter", "check_action",
+           "check_actions", "filtered_info", "grown_bounds", "safer_fallback", "unfiltered_info"]
 
 
 def as_slice(indices: np.ndarray) -> slice | np.ndarray:
@@ -207,3 +211,62 @@ class BatchInfoRow:
 
     def __setitem__(self, key: str, value: Any) -> None:
         self.info[key][self.i] = value
+
+
+def batch_step_bounds(systems: Sequence[SystemState], plant: Plant, robust: bool,
+                      corrected: Mapping[int, tuple]) -> dict[str, Any]:
+    """Each system's bounds and gain for one batched step as the batched rows take them: the
+    base bounds, grown where an identified correction is in force (``corrected``: system index
+    -> its :meth:`~ssp_gym.wrappers.online.OnlineIdentification.qp_inputs`;
+    :func:`~ssp_gym.wrappers.online.identified_bounds`); zeros where a system has none, nothing
+    where every system is at the calibrated bounds (the single filter's own)."""
+    if not robust:
+        return {}
+    if not corrected and all(sys.e_sdot is plant.e_sdot and sys.e_s is plant.e_s
+                             and sys.gain == 1.0 for sys in systems):
+        return {}  # every system at the calibrated bounds: the single filter's own
+    n_state = plant.n_state
+    e_sdot = [sys.e_sdot for sys in systems]
+    e_s = [sys.e_s for sys in systems]
+    gains = [sys.gain for sys in systems]
+    for i, out in corrected.items():
+        radius, gain_max = out[6], out[7]
+        if radius.any():
+            e_s[i] = (np.zeros(radius.shape) if e_s[i] is None else e_s[i]) + radius
+        gains[i] = max(gains[i], gain_max)
+    bounds: dict[str, Any] = {}
+    for name, values in (("e_sdot", e_sdot), ("e_s", e_s)):
+        if any(v is not None for v in values):
+            bounds[name] = np.stack([np.zeros(n_state) if v is None else v for v in values])
+    g = np.array(gains, dtype=np.float64)
+    if np.any(g != 1.0):
+        bounds["gain_max"] = g
+    return bounds
+
+
+def safer_fallback(result: FilterResult, s: np.ndarray, f: np.ndarray, g: np.ndarray,
+                   gain: float, dt: float, rows: Any,
+                   spatial_min: Callable[[np.ndarray], float]) -> FilterResult:
+    """Of the max-margin fallback ``result`` and braking (zero in the QP's action, clipped to
+    the box of ``rows``), the one whose predicted next state keeps the larger smallest spatial
+    barrier (``spatial_min``: that value at a state).
+
+    When even the spatial rows are infeasible (bounds inflated past what any action can
+    certify), the max-margin action minimises the worst *linearised* row violation, which
+    under large bounds can trade one barrier against another and step into a zone (a 2x
+    faster plant: 10 mm steps, the tool 2.5 mm from the guard band). Each candidate is rolled
+    one control period ``dt`` through the model, ``s + dt (f + k g a)`` at the gains ``k = 1``
+    and ``gain`` (the tolerance in force), and the spatial barriers evaluated there exactly;
+    the max-margin action stays unless braking's worse case is safer."""
+    if not dt > 0:
+        return result
+    brake = np.minimum(np.maximum(np.zeros_like(result.action), rows.low), rows.high)
+    gains = (1.0,) if not gain > 1.0 else (1.0, float(gain))
+
+    def worst(a: np.ndarray) -> float:
+        control = g @ a
+        return min(spatial_min(s + dt * (f + k * control)) for k in gains)
+
+    if worst(brake) > worst(result.action):
+        return dataclasses.replace(result, action=brake, fallback="zero")
+    return result

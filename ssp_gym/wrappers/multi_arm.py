@@ -46,7 +46,7 @@ from ssp_gym.safety import Barrier, MultiArmSafetyEnv
 from ssp_gym.safety.capsules import RCMInstrument
 from ssp_gym.safety.instruments import InstrumentPair, PSMInstrument, instrument_barriers
 from ssp_gym.safety.systems import BlockDiagonalSystem
-from ssp_gym.wrappers.plant import Plant
+from ssp_gym.wrappers.plant import Plant, bound_array
 from ssp_gym.wrappers.spatial_rows import spatial_barriers
 
 __all__ = ["multi_arm_contract", "multi_arm_plant", "MultiArmRows"]
@@ -113,8 +113,8 @@ def multi_arm_plant(contract: MultiArmSafetyEnv, *, e_sdot: Any = None, e_s: Any
     n = int(contract.n_arms)
     b_sdot = None if bounds is None else np.tile(np.asarray(bounds.e_sdot, dtype=np.float64), n)
     b_s = None if bounds is None else np.tile(np.asarray(bounds.e_s, dtype=np.float64), n)
-    e_sdot = b_sdot if e_sdot is None else _bound("e_sdot", e_sdot, model.n_state)
-    e_s = b_s if e_s is None else _bound("e_s", e_s, model.n_state)
+    e_sdot = b_sdot if e_sdot is None else bound_array("e_sdot", e_sdot, model.n_state)
+    e_s = b_s if e_s is None else bound_array("e_s", e_s, model.n_state)
     return Plant(
         model=model, source=source, state_fn=_TipReader(np.asarray(obs_entries)),
         batch_state=True, action_indices=np.asarray(act_entries, dtype=int),
@@ -122,14 +122,6 @@ def multi_arm_plant(contract: MultiArmSafetyEnv, *, e_sdot: Any = None, e_s: Any
         mismatch=(), state_layout=tuple(obs_entries),
         arm_blocks=tuple(slice(3 * i, 3 * i + 3) for i in range(n)),
     )
-
-
-def _bound(name: str, value: Any, n: int) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64).reshape(-1)
-    if arr.size != n or not np.all(np.isfinite(arr)) or np.any(arr < 0):
-        raise ValueError(f"{name} must be {n} finite non-negative numbers (every arm's tip), "
-                         f"got {np.asarray(value).tolist()}")
-    return arr
 
 
 class MultiArmRows:

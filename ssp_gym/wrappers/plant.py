@@ -29,7 +29,7 @@ import numpy as np
 
 from ssp_gym.safety import ControlAffine
 
-__all__ = ["Plant", "StateFn", "load_model", "resolve_plant", "MODEL_KINDS"]
+__all__ = ["Plant", "StateFn", "bound_array", "load_model", "resolve_plant", "MODEL_KINDS"]
 
 StateFn = Callable[[Any], np.ndarray]
 
@@ -260,8 +260,8 @@ def resolve_plant(
         state_fn=reader,
         batch_state=state_fn is None and own_select is not None,
         action_indices=idx,
-        e_sdot=None if e_sdot is None else _bound("e_sdot", e_sdot, fast.n_state),
-        e_s=None if e_s is None else _bound("e_s", e_s, fast.n_state),
+        e_sdot=None if e_sdot is None else bound_array("e_sdot", e_sdot, fast.n_state),
+        e_s=None if e_s is None else bound_array("e_s", e_s, fast.n_state),
         dt=float(dt),
         mismatch=tuple(mismatch),
         state_layout=_state_layout(fast, source, state_fn),
@@ -308,7 +308,9 @@ def _consecutive_reader(select: StateFn, indices: Any) -> StateFn:
     return _SliceReader(select, int(idx[0]), int(idx[-1]) + 1)
 
 
-def _bound(name: str, value: Any, n: int) -> np.ndarray:
+def bound_array(name: str, value: Any, n: int) -> np.ndarray:
+    """An error bound ``value`` as ``n`` finite non-negative floats (``ValueError`` naming
+    ``name`` otherwise)."""
     arr = np.asarray(value, dtype=np.float64).reshape(-1)
     if arr.size != n:
         raise ValueError(f"{name} must have {n} entries (the model's state), got {arr.size}")

@@ -10,9 +10,8 @@
 * :func:`constraints_table` (the ablation: spatial only, behavioural only, joint),
   :func:`random_zones_table` (per task over the episodes with random zones) and
   :func:`table2` (the paper's Table II: the learning baselines in the zone-free envs);
-* :func:`plot_bars` (collision rate and success without violation per method) and
-  :func:`plot_trajectory` (a filtered trajectory with its zone and reference path, and the safe
-  margin along it, as the paper's trajectory figure) write PNGs;
+* :func:`plot_bars` and :func:`plot_trajectory` (:mod:`~ssp_gym.benchmark.grid.figures`)
+  write the PNGs; the names and row order are :mod:`~ssp_gym.benchmark.grid.naming`'s;
 * :func:`write_report` writes all of it into a run directory.
 """
 
@@ -29,6 +28,15 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym.benchmark.grid.figures import pick_trajectory, plot_bars, plot_trajectory
+from ssp_gym.benchmark.grid.naming import (
+    ALGO_NAMES,
+    CONSTRAINT_ORDER,
+    TASK_ORDER,
+    cell_constraints,
+    method_name,
+    row_order,
+)
 from ssp_gym.benchmark.grid.paper import PAPER_MAIN, best_ssp_success
 from ssp_gym.benchmark.grid.rollout import ROLLOUT_FIELDS
 from ssp_gym.benchmark.grid.tasks import two_arm_note, uncovered_note
@@ -52,12 +60,6 @@ __all__ = [
     "write_report",
 ]
 
-#: Paper's task order and the display names of the algorithms.
-TASK_ORDER = ("NeedleReach", "GauzeRetrieve", "NeedlePick", "PegTransfer")
-_ALGO_NAMES = {"clf": "CLF", "dp": "DP", "dex": "DEX", "bc": "BC", "sac": "SAC+HER",
-               "td3": "TD3+HER", "ddpg": "DDPG+HER", "ppo": "PPO", "expert": "Expert",
-               "adversary": "Adversary"}
-_ALGO_ORDER = tuple(_ALGO_NAMES)
 #: Main-table columns: (summary key, header, scale applied before printing, decimals).
 METRICS: tuple[tuple[str, str, float, int], ...] = (
     ("success", "Success w/ violation ↑", 1.0, 2),
@@ -71,10 +73,6 @@ METRICS: tuple[tuple[str, str, float, int], ...] = (
 #: The error columns are the paper's: maxima over an episode's steps (means: ``*_mean`` in
 #: ``summary.csv`` / ``rollouts.csv``).
 _KEY_COLUMNS = ("task", "zone", "algo", "method", "safety", "constraints", "seed")
-#: Order of the rows of one policy: bare, then each set of constraints.
-CONSTRAINT_ORDER = ("none", "spatial", "behavioural", "joint")
-#: The zone axis values in the order of the tables.
-_ZONE_ORDER = ("cylinder", "sphere", "random", "none")
 #: Our Table II rows and the paper's row each is compared with (``None``: the paper has none).
 #: The paper's SAC and DDPG are SurRoL's baselines, which learn with HER as ours do.
 TABLE2_ROWS: tuple[tuple[str, str | None], ...] = (
@@ -84,53 +82,22 @@ TABLE2_ROWS: tuple[tuple[str, str | None], ...] = (
 TABLE2_PAPER_ONLY: tuple[str, ...] = ("SQIL", "VINN", "DDPGBC", "AMP", "CoL", "AWAC")
 
 
-def method_name(algo: str, safety: bool, constraints: str = "joint") -> str:
-    """``("dp", True)`` -> ``"SSP-DP"`` (the paper's naming: the joint QP);
-    ``("dp", True, "spatial")`` -> ``"SSP-DP (spatial)"``, ``"SSP-DP (behavioural)"``; a
-    custom policy keeps its name (``("mine", True)`` -> ``"SSP-mine"``)."""
-    name = _ALGO_NAMES.get(algo, algo)  # a custom policy keeps its own name
-    if not safety:
-        return name
-    return f"SSP-{name}" if constraints == "joint" else f"SSP-{name} ({constraints})"
-
-
-def _constraints(cell: dict[str, Any]) -> str:
-    """What a cell's safety layer enforced (``"none"`` bare; a cell written before the
-    constraints axis existed was spatial)."""
-    return cell.get("constraints", "spatial") if cell["safety"] else "none"
-
-
-def _task_name(task: str) -> str:
-    return task_name(task)
-
-
 def rollout_rows(results: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     """One flat dict per rollout (cell keys, then :data:`ROLLOUT_FIELDS`), in grid order."""
     rows = []
     for res in results:
         c = res["cell"]
-        kind = _constraints(c)
+        kind = cell_constraints(c)
         for r in res["rows"]:
             rows.append({
-                "task": _task_name(c["task"]), "zone": c["zone"], "algo": c["algo"],
+                "task": task_name(c["task"]), "zone": c["zone"], "algo": c["algo"],
                 "method": method_name(c["algo"], c["safety"], kind),
                 "safety": bool(c["safety"]), "constraints": kind,
                 "seed": int(c["seed"]), "rollout": r["rollout"], "reset_seed": r["reset_seed"],
                 **{k: r[k] if k in r or k != "relaxed" else 0.0  # (older cells: no relaxed)
                    for k in ROLLOUT_FIELDS},
             })
-    return sorted(rows, key=_row_order)
-
-
-def _index(order: Sequence[str], value: str) -> int:
-    return order.index(value) if value in order else len(order)
-
-
-def _row_order(row: dict[str, Any]) -> tuple[Any, ...]:
-    kind = row.get("constraints", "spatial" if row["safety"] else "none")  # as summarise
-    return (_index(_ZONE_ORDER, row["zone"]), _index(TASK_ORDER, row["task"]),
-            bool(row["safety"]), _index(CONSTRAINT_ORDER, kind), _index(_ALGO_ORDER, row["algo"]),
-            row.get("seed", 0), row.get("rollout", 0))
+    return sorted(rows, key=row_order)
 
 
 def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -158,7 +125,7 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             with np.errstate(invalid="ignore"):
                 row[f"{k}_std"] = float(per_seed.std())
         out.append(row)
-    return sorted(out, key=_row_order)
+    return sorted(out, key=row_order)
 
 
 def _fmt(mean: float, std: float, scale: float, decimals: int) -> str:
@@ -270,7 +237,7 @@ def constraints_table(summary: Sequence[dict[str, Any]]) -> str:
         if key not in seen:
             seen.append(key)
     for zone, task, algo in seen:
-        cells = [zone.capitalize(), task, _ALGO_NAMES.get(algo, algo)]
+        cells = [zone.capitalize(), task, ALGO_NAMES.get(algo, algo)]
         cells += [_outcome(by_key[(zone, task, algo, k)]) if (zone, task, algo, k) in by_key
                   else "-" for k in kinds]
         lines.append("| " + " | ".join(cells) + " |")
@@ -287,7 +254,7 @@ def random_zones_table(rows: Sequence[dict[str, Any]]) -> str:
             groups[(r["task"], r["method"])].append(r)
     lines = ["| Task | Method | Episodes | Collisions | Success | Success w/o violation |",
              "|---|---|--:|--:|--:|--:|"]
-    for (task, method), group in sorted(groups.items(), key=lambda kv: _row_order(
+    for (task, method), group in sorted(groups.items(), key=lambda kv: row_order(
             kv[1][0] | {"seed": 0, "rollout": 0})):
         n = len(group)
         hits = sum(float(r["collision"]) > 0 for r in group)
@@ -330,7 +297,7 @@ def _table2_row_name(algo: str) -> str:
     ``"SAC+HER"``)."""
     if algo.startswith("ssp-"):
         return method_name(algo[4:], True)
-    return _ALGO_NAMES.get(algo, algo.upper())
+    return ALGO_NAMES.get(algo, algo.upper())
 
 
 def table2_means(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -387,142 +354,6 @@ def table2(rows: Sequence[dict[str, Any]]) -> str:
         cells += ["-", f"{PAPER_TABLE2_AGGREGATE[paper_name][0]:.2f}", "-"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
-
-
-# --------------------------------------------------------------------------------- figures
-def plot_bars(summary: Sequence[dict[str, Any]], path: str | Path) -> Path:
-    """Grouped bars: collision rate and success without violation per method, one panel per
-    (zone, task), with the std over seeds as error bars."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    panels = sorted({(r["zone"], r["task"]) for r in summary}, key=lambda zt: _row_order(
-        {"zone": zt[0], "task": zt[1], "algo": "", "safety": False}))
-    ncols = min(4, len(panels))
-    nrows = math.ceil(len(panels) / ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 3.4 * nrows), squeeze=False)
-    for ax, (zone, task) in zip(axes.flat, panels):
-        rows = [r for r in summary if r["zone"] == zone and r["task"] == task]
-        x = np.arange(len(rows))
-        w = 0.38
-        ax.bar(x - w / 2, [r["collision"] for r in rows], w, yerr=[r["collision_std"]
-               for r in rows], color="#d62728", label="collision rate", capsize=2)
-        ax.bar(x + w / 2, [r["success_no_violation"] for r in rows], w,
-               yerr=[r["success_no_violation_std"] for r in rows], color="#2ca02c",
-               label="success w/o violation", capsize=2)
-        ax.set_xticks(x, [r["method"] for r in rows], rotation=45, ha="right", fontsize=8)
-        ax.set_ylim(0, 1.08)
-        ax.set_title(f"{task}, {zone}", fontsize=10)
-        ax.grid(axis="y", alpha=0.3)
-    for ax in list(axes.flat)[len(panels):]:
-        ax.axis("off")
-    axes.flat[0].legend(fontsize=8, loc="upper left")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def _zone_surface(zone: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 30), np.linspace(0, np.pi, 15))
-    c = np.asarray(zone["center"], dtype=float)
-    r = float(zone["radius"])
-    if zone["type"] == "sphere":
-        return (c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v),
-                c[2] + r * np.cos(v))
-    axis = np.asarray(zone["axis"], dtype=float)
-    axis = axis / np.linalg.norm(axis)
-    e1 = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(axis, e1)
-    t = np.linspace(-0.5, 0.5, 15)[:, None] * float(zone["length"])
-    ang = np.linspace(0, 2 * np.pi, 30)[None, :]
-    pts = [c[i] + t * axis[i] + r * (np.cos(ang) * e1[i] + np.sin(ang) * e2[i])
-           for i in range(3)]
-    return pts[0], pts[1], pts[2]
-
-
-def plot_trajectory(result: dict[str, Any], path: str | Path,
-                    bare: dict[str, Any] | None = None) -> Path:
-    """The paper's trajectory figure for one recorded cell: the tip's path in 3-D with the zone
-    and the reference path (and the bare policy's path, when ``bare`` is given), and below it
-    the safe margin (mm) per step with the steps where the filter intervened shaded."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ssp_gym.benchmark.paths.report import shade_runs
-
-    traj = result["trajectory"]
-    cell = result["cell"]
-    tip = np.asarray(traj["tip"]) * 1e3
-    ref = np.asarray(traj["reference"]) * 1e3
-    fig = plt.figure(figsize=(6.4, 8.0))
-    ax = fig.add_subplot(2, 1, 1, projection="3d")
-    for zone in traj["zones"]:
-        xs, ys, zs = _zone_surface(zone)
-        ax.plot_wireframe(xs * 1e3, ys * 1e3, zs * 1e3, color="#d62728", alpha=0.35,
-                          linewidth=0.6, rstride=2, cstride=2)
-    ax.plot(*ref.T, "--", color="0.4", lw=1.2, label="reference path")
-    if bare is not None and bare.get("trajectory"):
-        b = np.asarray(bare["trajectory"]["tip"]) * 1e3
-        ax.plot(*b.T, color="#ff7f0e", lw=1.0, alpha=0.8,
-                label=method_name(bare["cell"]["algo"], False))
-    ax.plot(*tip.T, color="#1f77b4", lw=1.8, label=method_name(cell["algo"], cell["safety"]))
-    ax.scatter(*tip[0], color="k", s=12)
-    pts = np.concatenate([tip, ref] + [np.stack([a.ravel() * 1e3 for a in _zone_surface(z)], 1)
-                                       for z in traj["zones"]])
-    mid, half = 0.5 * (pts.max(0) + pts.min(0)), 0.5 * float((pts.max(0) - pts.min(0)).max())
-    ax.set_xlim(mid[0] - half, mid[0] + half)  # equal scale on the three axes: a sphere
-    ax.set_ylim(mid[1] - half, mid[1] + half)  # looks like one
-    ax.set_zlim(mid[2] - half, mid[2] + half)
-    ax.set_box_aspect((1, 1, 1))
-    ax.set_xlabel("x (mm)")
-    ax.set_ylabel("y (mm)")
-    ax.set_zlabel("z (mm)")
-    ax.legend(fontsize=8)
-    ax.set_title(f"{_task_name(cell['task'])}, {cell['zone']} zone "
-                 f"(reset seed {traj['reset_seed']})", fontsize=10)
-    ax2 = fig.add_subplot(2, 1, 2)
-    margin = np.asarray(traj["margin_mm"])
-    steps = np.arange(1, len(margin) + 1)
-    ax2.plot(steps, margin, color="#1f77b4", label="safe margin (min over tool points)")
-    if bare is not None and bare.get("trajectory"):
-        bm = np.asarray(bare["trajectory"]["margin_mm"])
-        ax2.plot(np.arange(1, len(bm) + 1), bm, color="#ff7f0e", alpha=0.8, label="bare policy")
-    shade_runs(ax2, [bool(x) for x in traj["intervened"]])
-    ax2.axhline(0.0, color="#d62728", lw=1.0)
-    ax2.set_xlabel("control step")
-    ax2.set_ylabel("margin (mm)")
-    ax2.set_title("safe margin along the trajectory (shaded: filter active)", fontsize=10)
-    ax2.legend(fontsize=8)
-    ax2.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def _pick_trajectory(results: Sequence[dict[str, Any]]) -> tuple[Any, Any]:
-    """The paper's figure case (NeedlePick, cylinder, SSP-CLF) when it was run, else the first
-    filtered cell with a trajectory; and its bare twin."""
-    recorded = [r for r in results if r.get("trajectory")]
-    preferred = [r for r in recorded if r["cell"]["safety"] and r["cell"]["algo"] == "clf"
-                 and r["cell"]["task"] == "SSP/NeedlePick-v0" and r["cell"]["zone"] == "cylinder"]
-    filtered = preferred or [r for r in recorded if r["cell"]["safety"]]
-    if not filtered:
-        return None, None
-    # the joint QP (the paper's SSP) before the ablation's rows
-    best = min(filtered, key=lambda r: (_constraints(r["cell"]) != "joint", r["cell"]["seed"]))
-    c = best["cell"]
-    twin = [r for r in recorded if not r["cell"]["safety"] and all(
-        r["cell"][k] == c[k] for k in ("task", "zone", "algo", "seed"))]
-    return best, (twin[0] if twin else None)
 
 
 # --------------------------------------------------------------------------------- the report
@@ -589,7 +420,7 @@ def write_report(
                    random_zones_table(rows)]
         files["bars"] = plot_bars(summary, out / "collision_success.png")
         md.append("\n![collision and success](collision_success.png)\n")
-    best, twin = _pick_trajectory(results)
+    best, twin = pick_trajectory(results)
     if best is not None:
         files["trajectory"] = plot_trajectory(best, out / "trajectory.png", bare=twin)
         md.append("\n![trajectory](trajectory.png)\n")
