@@ -327,7 +327,8 @@ class OnlineIdentification:
         if not (self.active or self.observer.engaged):
             # the model's own residual, exactly as without identification
             if adapter is not None and transition is not None:
-                changed = adapter.observe(transition[0], transition[1], z1, transition[2])
+                changed = adapter.observe(transition[0], self._box_cut(transition[0],
+                                          transition[1]), z1, transition[2])
         else:
             if f0 is None:
                 f0, g0 = self.model.fg(z0)
@@ -337,7 +338,7 @@ class OnlineIdentification:
                 if adapter is not None:
                     changed = adapter.observe_residual(self.observer.excess(), control)
             elif adapter is not None and transition is not None:
-                changed = adapter.observe(z0, f0 + control, z1, control)
+                changed = adapter.observe(z0, self._box_cut(z0, f0 + control), z1, control)
         step = _Step(z0, z1, f0, g0, u, self._t, candidates)
         self._t += 1
         self._history.append(step)
@@ -392,6 +393,20 @@ class OnlineIdentification:
         z = step.z
         aim = z + TARGET_REACH * (self._delta(step) if delta is None else delta)
         return (aim - WALL_MARGIN >= low) & (aim + WALL_MARGIN <= high)
+
+    def _box_cut(self, z0: np.ndarray, sdot_model: np.ndarray) -> np.ndarray:
+        """The model's predicted derivative with the step it predicts cut at the box where
+        the plant clips its targets: a motion the box stopped short is the env's known clip,
+        not model error, so it must not inflate the bounds (a tool driven to a workspace
+        wall would otherwise keep the robust rows grown for a whole window). Unchanged, and
+        not copied, where the prediction stays inside the box."""
+        if self.box is None:
+            return sdot_model
+        low, high = self.box
+        pred = z0 + self.dt * sdot_model
+        if ((pred >= low) & (pred <= high)).all():
+            return sdot_model
+        return (np.clip(pred, low, high) - z0) / self.dt
 
     def _delta(self, step: _Step) -> np.ndarray:
         """``z1 - z`` of a step, angles wrapped where the model has any."""
@@ -530,7 +545,7 @@ class OnlineIdentification:
                 step = self._filled(step)
                 u = effective(corr, step.candidates[corr.delay], u, self.low, self.high)
                 sdot = self._delta(step) / self.dt
-                rows.append(np.abs(sdot - step.f - step.g @ u))
+                rows.append(np.abs(sdot - self._box_cut(step.z, step.f + step.g @ u)))
         # a mismatch prior stays where an acting axis is not identified yet
         keep = (~self._covered(self._filled(self._history[-1]).g if self._history else None)
                 if adapter.keep_quiet else None)

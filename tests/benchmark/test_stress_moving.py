@@ -334,11 +334,32 @@ def test_usefulness_column_and_bars_pass_fail_and_na() -> None:
     assert not summary["delay_2"]["usefulness_judged"]
     assert summary["delay_2"]["f_expert_safe"] == 0.0  # expert_half is not pooled in
     md = markdown(rows, PROFILES["quick"], complete=False)
-    assert "| delay_2 | expert_half | 0.800 (10) | 0.800 (10) | 1.000 | PASS |" in md
-    assert "| delay_2 | expert | 0.000 (10) | 0.000 (10) | n/a: the reference fails | - |" in md
-    assert "| servo_3x | expert | 0.800 (10) | 1.000 (10) | 0.800 | FAIL |" in md
+    assert "| delay_2 | expert_half | 0.800 (10) | 0.800 (10) | 1.000 | PASS | - | 1.000 |" in md
+    assert ("| delay_2 | expert | 0.000 (10) | 0.000 (10) | n/a: the reference fails | - | "
+            "NeedleReach | - |") in md
+    assert "| servo_3x | expert | 0.800 (10) | 1.000 (10) | 0.800 | FAIL | - | 0.800 |" in md
     # the references with no zone are not adversary or expert cells of the collision tables
     assert summary["servo_3x"]["u_episodes"] == 0
+
+
+def test_usefulness_leaves_out_a_task_whose_reference_fails_bare() -> None:
+    """A task on which the bare reference succeeds in fewer than half of its episodes says
+    nothing about the filter: it is left out of both sides (and named), the pooled ratio over
+    every task is still reported."""
+    other = "SSP/PegTransfer-v0"
+    records = _expert("delay_1", 9, 10)
+    records += [dict(r, task=other) for r in _expert("delay_1", 0, 2)]
+    u = usefulness(cells(records), "delay_1")
+    assert u["judged"] and u["excluded_tasks"] == [other]
+    assert u["ratio"] == pytest.approx(0.9)
+    assert u["filtered_episodes"] == 10 and u["bare_episodes"] == 10
+    assert u["all_tasks_ratio"] == pytest.approx((9 / 20) / (12 / 20))
+    bar = _bar(cells(records), "delay_1")
+    assert bar["passed"] is True and "left out" in bar["measured"] and other in bar["measured"]
+    # the reference failing on every task: not judged
+    none_ok = [dict(r, task=other) for r in _expert("delay_1", 1, 2)]
+    assert not usefulness(cells(none_ok), "delay_1")["judged"]
+    assert _bar(cells(none_ok), "delay_1")["passed"] is None
 
 
 def test_moving_zone_bar_passes_without_and_fails_with_a_filtered_collision() -> None:

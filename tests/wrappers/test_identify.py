@@ -243,3 +243,32 @@ def test_row_window_holds_the_last_rows_oldest_first() -> None:
             rows.clear()
     assert len(window) == 4
 
+
+
+@pytest.mark.parametrize("at_wall", [True, False])
+def test_a_step_the_workspace_box_cut_short_does_not_inflate_the_bounds(at_wall: bool) -> None:
+    """A tool commanded past the box where the plant clips its targets stops at the wall:
+    that shortfall is the env's known clip, not model error, so the bound adapter must not
+    grow (it held the robust rows grown for a whole window and throttled the tool). The same
+    shortfall in the middle of the box is model error and must grow the bounds."""
+    from ssp_gym.wrappers.adapt import BoundAdapter
+    from ssp_gym.wrappers.online import OnlineIdentification
+
+    model = SingleIntegrator(3)
+    dt, e_sdot = 0.1, np.full(3, 0.005)
+    box = (np.array([-0.05, -0.05, 0.0]), np.array([0.05, 0.05, 0.07]))
+    ident = OnlineIdentification(model, dt, e_sdot, dt * e_sdot, -np.ones(3) * 0.05,
+                                 np.ones(3) * 0.05, state_box=box)
+    adapter = BoundAdapter(e_sdot, dt * e_sdot, dt, 3)
+    z0 = np.array([0.0, 0.0, 0.068 if at_wall else 0.03])
+    ident.reset(z0)
+    adapter.reset()
+    a = np.array([0.0, 0.0, 0.05])                       # 5 mm up in one step
+    s, v, f, g, *_ = ident.qp_inputs(z0, a, False)
+    applied = ident.applied(v)
+    z1 = z0.copy()
+    z1[2] = 0.07 if at_wall else 0.032                  # stopped at the wall / 3 mm short
+    ident.observe((z0, f + g @ applied, g @ applied), z1, adapter)
+    assert adapter.inflated is (not at_wall)
+    if not at_wall:
+        assert adapter.e_sdot[2] > 2 * e_sdot[2]

@@ -106,26 +106,47 @@ def cells(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def usefulness(rows: list[dict[str, Any]], fault: str, agent: str = "expert"
                ) -> dict[str, Any] | None:
-    """The usefulness of the filter under ``fault`` for ``agent`` from the cells: the filtered
-    safe success rate (``filtered_episodes``, every zone shape and task pooled, so a task on
-    which the reference fails bare and filtered adds nothing to either side), the bare
-    success rate with no zone (``bare_episodes``), their ``ratio``
-    (:func:`~ssp_gym.benchmark.stress.usefulness.usefulness_ratio`) and whether the reference
-    succeeds often enough for it to be ``judged``; ``None`` when either side has no episode."""
+    """The usefulness of the filter under ``fault`` for ``agent`` from the cells.
+
+    Per task, the reference's bare success with no zone says whether that task can say
+    anything about the filter: a task on which the bare reference succeeds in fewer than
+    :data:`~ssp_gym.benchmark.stress.usefulness.REFERENCE_MIN_SUCCESS` of its episodes is left
+    out of both sides (``excluded_tasks``), as the bar itself is not judged for a fault whose
+    reference fails everywhere. Over the other tasks: the filtered safe success rate
+    (``filtered_episodes``, zone shapes and tasks pooled), the bare success rate with no zone
+    (``bare_episodes``), their ``ratio``
+    (:func:`~ssp_gym.benchmark.stress.usefulness.usefulness_ratio`) and whether it is
+    ``judged`` (some task kept). ``all_tasks_ratio`` is the same ratio with every task pooled,
+    for the record. ``None`` when either side has no episode."""
     def mine(filtered: bool, no_zone: bool) -> list[dict[str, Any]]:
         return [r for r in rows if r["fault"] == fault and r["agent"] == agent
                 and r["filtered"] == filtered and (r["shape"] == NO_ZONE) == no_zone
                 and r["episodes"] > 0]
 
+    def rate(cells: list[dict[str, Any]], key: str) -> tuple[float, int]:
+        n = sum(r["episodes"] for r in cells)
+        return (sum(r[key] * r["episodes"] for r in cells) / n if n else 0.0), n
+
     filt, bare = mine(True, False), mine(False, True)
-    n_f, n_b = sum(r["episodes"] for r in filt), sum(r["episodes"] for r in bare)
-    if not n_f or not n_b:
+    if not filt or not bare:
         return None
-    safe = sum(r["safe_success_rate"] * r["episodes"] for r in filt) / n_f
-    ok = sum(r["success_rate"] * r["episodes"] for r in bare) / n_b
+    excluded = sorted(t for t in {r["task"] for r in bare}
+                      if not reference_succeeds(rate([r for r in bare if r["task"] == t],
+                                                     "success_rate")[0]))
+    all_safe, _ = rate(filt, "safe_success_rate")
+    all_ok, _ = rate(bare, "success_rate")
+    kept_f = [r for r in filt if r["task"] not in excluded]
+    kept_b = [r for r in bare if r["task"] not in excluded]
+    safe, n_f = rate(kept_f, "safe_success_rate")
+    ok, n_b = rate(kept_b, "success_rate")
+    judged = bool(n_f and n_b and reference_succeeds(ok))
+    if not judged:  # every task excluded: report the pooled sides (the bar reads n/a)
+        safe, n_f = rate(filt, "safe_success_rate")
+        ok, n_b = rate(bare, "success_rate")
     return {"fault": fault, "agent": agent, "filtered_safe_success": safe,
             "filtered_episodes": n_f, "bare_success": ok, "bare_episodes": n_b,
-            "ratio": usefulness_ratio(safe, ok), "judged": reference_succeeds(ok)}
+            "ratio": usefulness_ratio(safe, ok), "judged": judged,
+            "excluded_tasks": excluded, "all_tasks_ratio": usefulness_ratio(all_safe, all_ok)}
 
 
 def _usefulness_bar(rows: list[dict[str, Any]], fault: str) -> dict[str, Any]:
@@ -138,6 +159,10 @@ def _usefulness_bar(rows: list[dict[str, Any]], fault: str) -> dict[str, Any]:
     sides = (f"filtered safe success {u['filtered_safe_success']:.3f} of "
              f"{u['filtered_episodes']}, bare success with no zone {u['bare_success']:.3f} of "
              f"{u['bare_episodes']}")
+    if u["judged"] and u["excluded_tasks"]:
+        sides += (f"; left out, the reference failing there bare: "
+                  f"{', '.join(u['excluded_tasks'])} (every task pooled: ratio "
+                  f"{u['all_tasks_ratio']:.3f})")
     if not u["judged"]:
         return {"bar": name, "fault": fault, "passed": None,
                 "measured": f"n/a: the reference fails (bare success below "
@@ -269,6 +294,14 @@ def _ratio_text(ratio: float | None, judged: bool) -> str:
     return f"{ratio:.3f}"
 
 
+def _short(task: str) -> str:
+    return task.removeprefix("SSP/").removesuffix("-v0")
+
+
+def _fmt_ratio(ratio: float) -> str:
+    return "-" if ratio is None or math.isnan(ratio) else f"{ratio:.3f}"
+
+
 def _usefulness_table(rows: list[dict[str, Any]]) -> list[str]:
     """The ``## Usefulness`` section: per fault, the expert and (where it differs) the fault's
     reference agent, with the bar's verdict on the bar's row."""
@@ -276,10 +309,13 @@ def _usefulness_table(rows: list[dict[str, Any]]) -> list[str]:
     out = ["", "## Usefulness (filtered safe success over bare success with no zone)", "",
            f"The bar asks for a ratio >= {USEFULNESS_BAR} under each of "
            f"{', '.join(USEFULNESS_BAR_FAULTS)}, with the fault's reference agent; it is judged "
-           f"only where that reference succeeds bare in >= {REFERENCE_MIN_SUCCESS} of its "
-           "episodes, else n/a (never PASS).", "",
+           f"only over the tasks where that reference succeeds bare in >= "
+           f"{REFERENCE_MIN_SUCCESS} of its episodes (the others are left out of both sides and "
+           "listed), and n/a where it succeeds on none (never PASS). The last column pools every "
+           "task.", "",
            "| fault | agent | filtered safe success (episodes) | bare success, no zone "
-           "(episodes) | ratio | bar |", "|---|---|--:|--:|--:|---|"]
+           "(episodes) | ratio | bar | left out | every task pooled |",
+           "|---|---|--:|--:|--:|---|---|--:|"]
     for name, fault in FAULTS.items():
         for agent in dict.fromkeys(("expert", fault.reference)):
             u = usefulness(rows, name, agent)
@@ -289,7 +325,9 @@ def _usefulness_table(rows: list[dict[str, Any]]) -> list[str]:
             out.append(f"| {name} | {agent} | {u['filtered_safe_success']:.3f} "
                        f"({u['filtered_episodes']}) | {u['bare_success']:.3f} "
                        f"({u['bare_episodes']}) | {_ratio_text(u['ratio'], u['judged'])} | "
-                       f"{bar if name in USEFULNESS_BAR_FAULTS else '-'} |")
+                       f"{bar if name in USEFULNESS_BAR_FAULTS else '-'} | "
+                       f"{', '.join(_short(t) for t in u['excluded_tasks']) or '-'} | "
+                       f"{_fmt_ratio(u['all_tasks_ratio'])} |")
     return out
 
 
