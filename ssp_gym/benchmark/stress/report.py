@@ -28,7 +28,8 @@ so that fault is measured with the expert at half gain (``Fault.reference``), wh
 leaves able to succeed; the expert's own ratio is still reported beside it. Wherever the
 reference's bare success is below :data:`~ssp_gym.benchmark.stress.usefulness.REFERENCE_MIN_SUCCESS`
 (in a run, or for a fault without such a reference) the bar reads ``n/a: the reference
-fails``: never PASS.
+fails``: never PASS. The same test is made per task: a task on which the reference fails bare
+is left out of both sides of the ratio and named (:func:`usefulness`).
 """
 
 from __future__ import annotations
@@ -393,9 +394,11 @@ def figure(rows: list[dict[str, Any]], path: Path) -> None:
     without the filter, the filter's violated / "ok"-while-colliding step counts, and the
     expert's safe success under the filter next to its task success without it (with the zone,
     collisions allowed, and bare with no zone)."""
+    # (here, not at the top: start-up time, matplotlib loads on first use)
     import matplotlib
 
     matplotlib.use("Agg")
+    # (here, not at the top: start-up time, matplotlib loads on first use)
     import matplotlib.pyplot as plt
     import numpy as np
 
