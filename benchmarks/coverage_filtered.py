@@ -37,7 +37,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from coverage_table import table  # noqa: E402  (the make-pretrained table's tests and layout)
 
-TASKS = ("NeedleReach", "NeedlePick", "GauzeRetrieve", "PegTransfer")
+from ssp_gym.envs.registration import TASKS as REGISTERED  # noqa: E402
+
+TASKS = tuple(t.name for t in REGISTERED if t.paper)  # the paper's four, from the task table
 POLICIES = ("dex", "dp", "bc", "sac")
 LABELS = {"dex": "DEX", "dp": "diffusion policy", "bc": "BC", "sac": "SAC+HER"}
 STACK_LABELS = {"joint": "joint stack", "spatial": "spatial filter"}

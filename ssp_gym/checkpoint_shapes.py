@@ -38,6 +38,7 @@ def check_shapes_first(build: Callable[[], T], source: str | os.PathLike[str]) -
         ValueError: the dry run found tensors whose shapes differ from the declared
             architecture (nothing was allocated).
     """
+    # (here, not at the top: start-up time, torch, tqdm load on first use)
     import torch
 
     try:

@@ -76,6 +76,7 @@ def check_device_spec(name: str, spec: DeviceSpec) -> str:
         ValueError: an unknown device type or a malformed index.
     """
     if not isinstance(spec, str):
+        # (here, not at the top: start-up time, torch, tqdm load on first use)
         import torch
 
         if not isinstance(spec, torch.device):
@@ -109,6 +110,7 @@ def resolve_device(spec: DeviceSpec = AUTO, *, float64: bool = False) -> torch.d
             this machine or this torch build does not have (the message says which and what
             to pass instead).
     """
+    # (here, not at the top: start-up time, torch, tqdm load on first use)
     import torch
 
     text = check_device_spec("device", spec)
@@ -140,6 +142,7 @@ def resolve_device(spec: DeviceSpec = AUTO, *, float64: bool = False) -> torch.d
 
 
 def _mps_available() -> bool:
+    # (here, not at the top: start-up time, torch, tqdm load on first use)
     import torch
 
     mps = getattr(torch.backends, "mps", None)
@@ -154,6 +157,7 @@ def configure_backends(tf32: bool = False) -> None:
     are the same either way. :func:`ssp_gym.policies.train_policy` calls this; a script that
     builds the learners itself calls it once before training to get the same numerics.
     """
+    # (here, not at the top: start-up time, torch, tqdm load on first use)
     import torch
 
     tf32 = check_bool("tf32", tf32)
@@ -165,6 +169,7 @@ def configure_backends(tf32: bool = False) -> None:
 def describe_device(device: DeviceSpec) -> str:
     """``"cpu"``, or the device with its GPU's name, e.g. ``"cuda:0 (NVIDIA H100 80GB HBM3)"``
     (what a benchmark unit records as the place it ran)."""
+    # (here, not at the top: start-up time, torch, tqdm load on first use)
     import torch
 
     device = torch.device(device)

@@ -113,6 +113,7 @@ def _canonical(header: Mapping[str, Any]) -> bytes:
 def content_digest(header: Mapping[str, Any], tensors: Mapping[str, Any]) -> str:
     """sha256 (hex) over ``header`` (without its ``"checksum"``) and ``tensors`` (see the module
     docstring). ``ValueError`` for a tensor table that holds something else than tensors."""
+    # (here, not at the top: start-up time, torch, tqdm load on first use)
     import torch
 
     h = hashlib.new(CHECKSUM_ALGORITHM)

@@ -133,6 +133,7 @@ def check_real(name: str, value: Any, *, low: float | None = None, high: float |
 
 def closest(word: str, options: Iterable[str]) -> str | None:
     """The option nearest to ``word`` (for "did you mean" hints), or ``None``."""
+    # (here, not at the top: start-up time of the command line, which imports this module)
     import difflib  # only on the error path
 
     match = difflib.get_close_matches(str(word), [str(o) for o in options], n=1, cutoff=0.5)

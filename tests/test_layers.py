@@ -79,3 +79,46 @@ def test_strongly_connected_finds_a_circle() -> None:
 def test_layers_contract_holds() -> None:
     out = subprocess.run(["lint-imports"], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout[-3000:]
+
+
+def _local_import_groups(path: Path) -> list[tuple[int, list[str]]]:
+    """Each function's import statements, grouped where they stand together (at most one line
+    apart), with the group's own lines and the two lines above it."""
+    import ast
+
+    src = path.read_text().splitlines()
+    out = []
+    for node in ast.walk(ast.parse("\n".join(src))):
+        if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        stack, imports = list(node.body), []
+        while stack:
+            s = stack.pop()
+            if isinstance(s, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                continue  # a nested function is visited on its own
+            if isinstance(s, (ast.Import, ast.ImportFrom)):
+                imports.append(s)
+                continue
+            for name in ("body", "orelse", "finalbody", "handlers"):
+                stack.extend(getattr(s, name, None) or [])
+        groups: list[list[ast.stmt]] = []
+        for s in sorted(imports, key=lambda s: s.lineno):
+            if groups and s.lineno - (groups[-1][-1].end_lineno or s.lineno) <= 2:
+                groups[-1].append(s)
+            else:
+                groups.append([s])
+        for g in groups:
+            first, last = g[0].lineno, g[-1].end_lineno or g[-1].lineno
+            out.append((first, src[max(0, first - 3):last]))
+    return out
+
+
+def test_every_function_local_import_says_it_is_there_for_start_up_time() -> None:
+    """An import inside a function must say why it is not at the top: start-up time (a heavy
+    dependency loaded on first use). Import circles are not a reason (the layers contract and
+    the test above forbid them), and a light import belongs at the top."""
+    missing = [f"{path.relative_to(ROOT)}:{line}"
+               for path in sorted((ROOT / "ssp_gym").rglob("*.py"))
+               for line, text in _local_import_groups(path)
+               if not any("#" in t and "start-up" in t for t in text)]
+    assert not missing, f"function-local imports without a start-up comment: {missing}"

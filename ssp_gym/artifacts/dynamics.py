@@ -63,10 +63,31 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+import torch
 
+from ssp_gym.benchmark.grid.config import TASK_SPACE_DEFAULTS
+from ssp_gym.benchmark.grid.filtered_coverage import (
+    DEFAULT_ZONE_SHAPES,
+    FILTER_STACKS,
+    filtered_episodes,
+)
+from ssp_gym.benchmark.grid.rollout import barrier_demonstrations
+from ssp_gym.benchmark.scripted import AdversaryPolicy
+from ssp_gym.data import collect_demonstrations, load_episodes
+from ssp_gym.data.behaviours import WorkspaceClamp, make_behaviour
+from ssp_gym.data.episodes import Episode
+from ssp_gym.dynamics.conformal import min_calibration_size, statement_confidence
+from ssp_gym.dynamics.coverage_stats import holm_below_level
+from ssp_gym.dynamics.model import ControlAffineODE
+from ssp_gym.dynamics.pretrained_models import pretrained_path
+from ssp_gym.dynamics.training import TrainConfig, train_dynamics
+from ssp_gym.dynamics.uncertainty import calibrate_bounds, coverage
 from ssp_gym.envs.registration import task_name
 from ssp_gym.outputs import check_output_dir, write_text_atomic
+from ssp_gym.policies.pretrained import pretrained_file
+from ssp_gym.policies.registry import load_policy
 
 __all__ = ["FRESH_SOURCES", "make_pretrained"]
 
@@ -101,8 +122,6 @@ def policy_paths(policies_dir: str | Path | None, env_id: str,
     source of ``sources`` (source name -> ``ssp-gym train --algo`` name)."""
     if policies_dir is None:
         return {}
-    from ssp_gym.policies.pretrained import pretrained_file
-
     name = env_id.split("/")[-1]
     folder = Path(policies_dir)
     found: dict[str, Path] = {}
@@ -137,15 +156,7 @@ class _EpisodicActor:
 
 def _collect(env_id: str, behaviour: str, n: int, seed: int, ds_id: str, common: dict[str, Any],
              noise: float, policy_file: Path | None = None) -> Any:
-    import gymnasium as gym
-
-    from ssp_gym.data import collect_demonstrations
-    from ssp_gym.data.behaviours import make_behaviour
-
     if policy_file is not None:
-        from ssp_gym.data.behaviours import WorkspaceClamp
-        from ssp_gym.policies.registry import load_policy
-
         env = gym.make(env_id)
         actor = _EpisodicActor(load_policy(policy_file), WorkspaceClamp(env))
         try:
@@ -154,8 +165,6 @@ def _collect(env_id: str, behaviour: str, n: int, seed: int, ds_id: str, common:
         finally:
             env.close()
     if behaviour == "adversary":
-        from ssp_gym.benchmark.scripted import AdversaryPolicy
-
         env = gym.make(env_id, nogo="sphere")
         adversary = AdversaryPolicy(env)
         try:
@@ -186,13 +195,6 @@ def _filtered_sets(env_id: str, paths: dict[str, Path], models: tuple[Any, Any],
     ``root``."""
     if not paths:
         return {}
-    # benchmark and policies sit above the dynamics: imported where the artefact is made
-    from ssp_gym.benchmark.grid.config import TASK_SPACE_DEFAULTS
-    from ssp_gym.benchmark.grid.filtered_coverage import FILTER_STACKS, filtered_episodes
-    from ssp_gym.benchmark.grid.rollout import barrier_demonstrations
-    from ssp_gym.data.episodes import Episode
-    from ssp_gym.policies.registry import load_policy
-
     demos = barrier_demonstrations(env_id, int(TASK_SPACE_DEFAULTS["demos"]), root)
     cells = [(path, stack) for _, path in sorted(paths.items()) for stack in FILTER_STACKS]
     out: dict[str, list[Any]] = {}
@@ -265,16 +267,6 @@ def make_pretrained(
     beside its place and renamed into it, so a failed run leaves the files it did not finish
     as they were.
     """
-    import torch
-
-    from ssp_gym.data import load_episodes
-    from ssp_gym.dynamics.conformal import min_calibration_size, statement_confidence
-    from ssp_gym.dynamics.coverage_stats import holm_below_level
-    from ssp_gym.dynamics.model import ControlAffineODE
-    from ssp_gym.dynamics.pretrained_models import pretrained_path
-    from ssp_gym.dynamics.training import TrainConfig, train_dynamics
-    from ssp_gym.dynamics.uncertainty import calibrate_bounds, coverage
-
     policy_cal, policy_fresh = policy_calibration_episodes, policy_fresh_episodes
     for name, value in (("episodes", episodes), ("steps", steps), ("epochs", epochs),
                         ("calibration_episodes", calibration_episodes),
@@ -292,9 +284,6 @@ def make_pretrained(
     if coverage_only and recalibrate:
         raise ValueError("coverage_only and recalibrate exclude each other")
     simultaneous = simultaneous and confidence is not None  # the marginal rule has none
-    # the benchmark's stacks and zones (imported here: that layer sits above the dynamics)
-    from ssp_gym.benchmark.grid.filtered_coverage import DEFAULT_ZONE_SHAPES, FILTER_STACKS
-
     n_cells = len(FILTER_STACKS)  # per policy found, at least one (each source's minimum)
     assert set(FILTERED_SOURCES.values()) <= set(DEFAULT_ZONE_SHAPES)
     # the largest family a model can have: a full-pose model, every source (the learned ones

@@ -40,7 +40,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from ssp_gym.outputs import check_output_dir, check_output_file
+from ssp_gym.outputs import check_output_dir, check_output_file, json_safe
+from ssp_gym.policies.base import compact_policy_file
+from ssp_gym.policies.demos import RECOVERY_ALGOS, default_recovery
+from ssp_gym.policies.evaluation import evaluate_policy, for_safety_layer, make_env
 from ssp_gym.policies.pretrained import (
     PRETRAINED_ALGOS,
     PRETRAINED_TASKS,
@@ -48,8 +51,11 @@ from ssp_gym.policies.pretrained import (
     env_id_of,
     load_pretrained,
     pretrained_root,
+    regenerate_command,
     task_name,
 )
+from ssp_gym.policies.registry import load_policy
+from ssp_gym.policies.train_options import train_command
 
 __all__ = [
     "EVAL_EPISODES",
@@ -86,8 +92,6 @@ def evaluate_pretrained(
     3). A policy with ``reseed`` (the diffusion policy) restarts its noise for each setting,
     so each figure is reproducible on its own and the settings are compared on the same noise.
     ``policy`` is left as it was given (its generator restarted)."""
-    from ssp_gym.policies.evaluation import evaluate_policy, for_safety_layer, make_env
-
     def run(nogo: Any) -> dict[str, Any]:
         env = make_env(env_id, nogo, nogo is not None)
         if hasattr(policy, "reseed"):  # every setting from the same noise (a sampling policy)
@@ -102,6 +106,7 @@ def evaluate_pretrained(
         return out
     for zone in SAFETY_ZONES:
         out[f"ssp-{zone}"] = run(zone)
+    # (here, not at the top: start-up time, torch, tqdm, stable_baselines3 load on first use)
     from ssp_gym.policies.diffusion import DiffusionPolicy
 
     if not isinstance(policy, DiffusionPolicy):  # for_safety_layer leaves it as it is
@@ -164,8 +169,6 @@ def summary_table(out_dir: str | os.PathLike[str] | None = None) -> str:
 
 
 def _write_summary(out_dir: Path, summary: dict[str, Any]) -> None:
-    from ssp_gym.outputs import json_safe
-
     path = out_dir / SUMMARY_FILE
     partial = path.with_name(path.name + ".partial")
     partial.write_text(json.dumps(json_safe(summary), indent=1, sort_keys=True) + "\n")
@@ -205,11 +208,6 @@ def import_run(
         ValueError: no ``policy.pt`` or ``summary.json`` in ``run_dir``, or a run of another
             algorithm or task.
     """
-    from ssp_gym.policies.base import compact_policy_file
-    from ssp_gym.policies.evaluation import evaluate_policy, make_env
-    from ssp_gym.policies.registry import load_policy
-    from ssp_gym.policies.train_options import train_command
-
     algo = algo.lower()
     task = task_name(task)
     env_id = env_id_of(task)
@@ -291,8 +289,6 @@ def reevaluate_pretrained(
         ValueError: a pair without its file or its summary entry (the message gives the command
             that makes it).
     """
-    from ssp_gym.policies.pretrained import regenerate_command
-
     algos = [a.lower() for a in algos]
     bad = [a for a in algos if a not in PAPER_STEPS]
     if bad or not algos:
@@ -339,6 +335,7 @@ def _finished_run(run: Path, algo: str, task: str, steps: int, seed: int, demos:
                   recovery_demos: int = 0, tf32: bool = False) -> bool:
     """Whether ``run`` holds a completed training of exactly these settings (a command cut off
     after the training, while evaluating, does not train again)."""
+    # (here, not at the top: start-up time, torch, tqdm load on first use)
     from ssp_gym.policies.resume import RESUME_FILE
 
     path = run / "summary.json"
@@ -401,6 +398,7 @@ def make_pretrained_policies(
     Returns:
         The summary (as written to ``<out_dir>/summary.json``).
     """
+    # (here, not at the top: start-up time, torch, tqdm load on first use)
     from ssp_gym.policies.training import train_policy
 
     algos = [a.lower() for a in algos]
@@ -413,8 +411,6 @@ def make_pretrained_policies(
                          f"got {steps!r}")
     if episodes < 1 or demos < 1:
         raise ValueError(f"episodes and demos must be >= 1, got {episodes} and {demos}")
-    from ssp_gym.policies.demos import RECOVERY_ALGOS, default_recovery
-
     given = dict(recovery_demos or {})
     if set(given) - set(RECOVERY_ALGOS) or any(not isinstance(n, int) or n < 0
                                          for n in given.values()):

@@ -105,7 +105,8 @@ def build_parser() -> SSPArgumentParser:
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from ssp_gym.validation import MissingDependencyError  # (numpy only, imported by now)
+    # (here, not at the top: start-up time of `ssp-gym --help`; numpy is loaded by now)
+    from ssp_gym.validation import MissingDependencyError
 
     errors: list[type[BaseException]] = [ValueError, TypeError, OSError, MissingDependencyError]
     gym_error = sys.modules.get("gymnasium.error")

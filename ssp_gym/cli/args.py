@@ -206,8 +206,8 @@ DEVICE_HELP = ("where the networks train: auto (default: CUDA if available, else
 def device_arg(text: str) -> str:
     """``--device``: ``auto``, ``cpu``, ``cuda``, ``cuda:N`` or ``mps`` (checked for its form;
     whether the device is present is checked when the training starts)."""
-    # (imported when a --device is parsed: ssp_gym.devices brings ssp_gym.validation and numpy,
-    # which building the parser for --help does not need)
+    # (here, not at the top: start-up time; imported when a --device is parsed: ssp_gym.devices
+    # brings ssp_gym.validation and numpy, which building the parser for --help does not need)
     from ssp_gym.devices import check_device_spec
 
     try:

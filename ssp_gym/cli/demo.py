@@ -103,7 +103,7 @@ def _picture(bare: dict[str, Any], safe: dict[str, Any], path: Path, title: str)
     import matplotlib  # (start-up time)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # (start-up time, as above)
 
     fig = plt.figure(figsize=(10, 4.2))
     ax0 = fig.add_subplot(1, 2, 1)

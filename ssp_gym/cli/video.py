@@ -96,7 +96,7 @@ def record_episode(env: Any, seed: int, policy: Callable[[Any], np.ndarray] | No
 
 
 def _font(size: int) -> Any:
-    from PIL import ImageFont
+    from PIL import ImageFont  # (here, not at the top: start-up time)
 
     try:
         return ImageFont.load_default(size=size)
@@ -121,7 +121,7 @@ class _Map:
     a copy per frame."""
 
     def __init__(self, bare: EpisodeFrames, safe: EpisodeFrames, size: int) -> None:
-        from PIL import Image, ImageDraw
+        from PIL import Image, ImageDraw  # (here, not at the top: start-up time)
 
         # the map frames the motion (traces, path, goal); a zone reaching further is clipped
         pts = np.concatenate([np.array(bare.tips), np.array(safe.tips), safe.path[:, :3],
@@ -154,7 +154,7 @@ class _Map:
         return (x, y)
 
     def frame(self, bare: EpisodeFrames, safe: EpisodeFrames, k: int) -> Any:
-        from PIL import ImageDraw
+        from PIL import ImageDraw  # (here, not at the top: start-up time)
 
         image = self.background.copy()
         draw = ImageDraw.Draw(image)
@@ -169,7 +169,7 @@ class _Map:
 
 
 def _camera_panel(run: EpisodeFrames, k: int, label: str, colour: tuple[int, int, int]) -> Any:
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw  # (here, not at the top: start-up time)
 
     j = min(k, len(run.frames) - 1)
     image = Image.fromarray(run.frames[j])
@@ -190,7 +190,7 @@ def _camera_panel(run: EpisodeFrames, k: int, label: str, colour: tuple[int, int
 def compose_frames(bare: EpisodeFrames, safe: EpisodeFrames, title: str) -> list[np.ndarray]:
     """The video frames ``(H, W, 3)`` uint8 of the two episodes side by side (see the module
     docstring); the shorter episode holds its last frame."""
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw  # (here, not at the top: start-up time)
 
     if not bare.frames or not safe.frames:
         raise ValueError("both episodes need recorded frames")
@@ -228,7 +228,7 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike[str],
     if not fps > 0:
         raise ValueError(f"fps must be positive, got {fps}")
     if suffix == ".mp4":
-        try:
+        try:  # (here, not at the top: start-up time; imageio is optional, MP4 only)
             import imageio.v2 as imageio
             import imageio_ffmpeg  # noqa: F401  (the ffmpeg binary imageio writes MP4 with)
         except ImportError as exc:
@@ -242,7 +242,7 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike[str],
             for frame in frames:
                 writer.append_data(np.asarray(frame, dtype=np.uint8))
         return path
-    from PIL import Image
+    from PIL import Image  # (here, not at the top: start-up time)
 
     images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
     # one adaptive palette for the whole clip (from frames spread over it) keeps the file

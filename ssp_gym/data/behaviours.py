@@ -63,6 +63,7 @@ class BehaviourPolicy:
 
     def __init__(self, env: Any, behaviour: str = "expert", *, noise: float = 0.3,
                  seed: int = 0, inside_workspace: bool = True) -> None:
+        # (here, not at the top: start-up time, Gymnasium loads on first use)
         from gymnasium import spaces
 
         if behaviour not in BEHAVIOURS:
@@ -194,6 +195,7 @@ _MOVED_OBS = (0, 1, 2, 5)
 def _workspace(unwrapped: Any) -> list[tuple[Any, ...]] | None:
     """Per arm ``(observation block start, action block start, low, high, max_position_step,
     yaw_limit, max_yaw_step)`` of an SSP env (one entry with one arm), else None."""
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.envs.psm_env import YAW_LIMIT
 
     if not all(hasattr(unwrapped, n) for n in ("max_position_step", "max_yaw_step")):

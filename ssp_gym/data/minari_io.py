@@ -146,6 +146,7 @@ def collect_demonstrations(
     Returns:
         The new ``minari.MinariDataset``.
     """
+    # (here, not at the top: start-up time, Gymnasium loads on first use)
     import gymnasium as gym
 
     num_episodes = check_int("num_episodes", num_episodes, low=1)
@@ -175,6 +176,7 @@ def collect_demonstrations(
         owned = False
     try:
         if behaviour is not None:
+            # (here, not at the top: start-up time of the command line, which imports this module)
             from ssp_gym.data.behaviours import make_behaviour
 
             if policy is not None:
@@ -195,6 +197,7 @@ def _collect(
     action_noise: float, progress: bool, author: str, behaviour: str | None,
     behaviour_noise: float, exist_ok: bool = False,
 ) -> MinariDataset:
+    # (here, not at the top: start-up time, Minari, tqdm load on first use)
     import minari
     from tqdm.auto import tqdm
 
@@ -288,6 +291,7 @@ def _record_episode(
     record_infos: bool,
 ) -> Any:
     """One episode as a ``minari`` ``EpisodeBuffer`` (no jax: the arrays are stacked here)."""
+    # (here, not at the top: start-up time, Gymnasium, Minari load on first use)
     from gymnasium import spaces
     from minari.data_collector import EpisodeBuffer
 
@@ -334,6 +338,7 @@ def check_dataset_id(dataset_id: str) -> None:
     """Raise :class:`ValueError` unless ``dataset_id`` is a full Minari id,
     ``[namespace/]name-vN``, with the version (Minari accepts a missing one when creating,
     then fails half-way and leaves a folder that breaks ``minari.list_local_datasets``)."""
+    # (here, not at the top: start-up time, Minari loads on first use)
     from minari.dataset.minari_dataset import DATASET_ID_RE
 
     match = DATASET_ID_RE.fullmatch(dataset_id) if isinstance(dataset_id, str) else None
@@ -362,6 +367,7 @@ def _publish(staging: Path, store: Path, dataset_id: str, overwrite: bool,
     (after the namespace metadata files the store lacks). An existing dataset of that id is
     replaced when ``overwrite``; one that appeared meanwhile (another process collecting the
     same id) is kept and the staged copy dropped when ``exist_ok``, else ``ValueError``."""
+    # (here, not at the top: start-up time, Minari loads on first use)
     from minari.namespace import NAMESPACE_METADATA_FILENAME as NAMESPACE_METADATA
 
     src, dst = staging / dataset_id, store / dataset_id
@@ -430,6 +436,7 @@ def open_dataset(dataset_id: str, root: str | os.PathLike[str] | None = None) ->
     Raises:
         ValueError: there is no such dataset, or its ``metadata.json`` is not valid.
     """
+    # (here, not at the top: start-up time, Minari loads on first use)
     import minari
 
     with dataset_root(root):

@@ -13,6 +13,8 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from gymnasium import spaces
+
 __all__ = ["check_spaces", "plant_mismatch", "PLANT_RTOL"]
 
 #: Relative tolerance when plant values (floats) are compared.
@@ -24,8 +26,6 @@ def check_spaces(state_indices: Sequence[int], action_indices: Sequence[int],
                  action_space: Any) -> None:
     """Raise ``ValueError`` unless the env's (single) spaces are 1-D boxes wide enough for the
     model's selections, and exactly as wide as the model recorded (when it did)."""
-    from gymnasium import spaces
-
     obs_space = observation_space
     if isinstance(obs_space, spaces.Dict):
         if "observation" not in obs_space.spaces:

@@ -185,6 +185,7 @@ def clustered_quantile(scores: np.ndarray, groups: np.ndarray, level: float,
     transitions of group ``j``) is at most ``1 - level``; and never below the i.i.d. bound
     (:func:`conformal_quantile` with ``confidence``). With a single group it is that bound.
     """
+    # (here, not at the top: start-up time, scipy.stats loads on first use)
     from scipy.stats import t as student_t
 
     level = check_level(level)

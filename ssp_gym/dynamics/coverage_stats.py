@@ -13,6 +13,7 @@ step-down procedure).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -103,8 +104,6 @@ class Coverage:
     def from_dict(cls, d: Mapping[str, Any]) -> Coverage:
         """Inverse of :meth:`to_dict` (dicts written before the episode fields load without
         them, so their :meth:`p_values` are the binomial ones)."""
-        import dataclasses
-
         kw: dict[str, Any] = {}
         for f in dataclasses.fields(cls):
             if f.name not in d:
@@ -125,6 +124,7 @@ def coverage_p_value(covered: float, n: int, level: float) -> float:
     were missed with probability ``1 - level`` (one-sided exact binomial test; transitions of
     one episode are correlated, so this treats the fresh set as more informative than it is and
     flags a shortfall more readily than an exact account would)."""
+    # (here, not at the top: start-up time, scipy.stats loads on first use)
     from scipy.stats import binom
 
     level = check_level(level)
@@ -143,6 +143,7 @@ def clustered_p_value(covered: float, se: float, n_episodes: int, level: float) 
     :mod:`ssp_gym.dynamics.conformal`); a large-sample test. ``se == 0`` (no misses, or the
     same miss rate in every episode) gives 1 when the miss rate is within ``1 - level`` and 0
     otherwise."""
+    # (here, not at the top: start-up time, scipy.stats loads on first use)
     from scipy.stats import t as student_t
 
     level = check_level(level)

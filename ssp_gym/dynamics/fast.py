@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch
 from scipy.special import erf, ndtr
 
 from ssp_gym import kernels
@@ -132,8 +133,6 @@ class FastControlAffine:
     def from_model(cls, model: ControlAffineODE) -> FastControlAffine:
         """Copy the weights of a torch :class:`~ssp_gym.dynamics.ControlAffineODE` into numpy on
         the CPU (from any device: a model trained on a GPU is evaluated here)."""
-        import torch
-
         def host(t: torch.Tensor) -> np.ndarray:
             return t.detach().cpu().double().numpy()
 

@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from ssp_gym.data.episodes import Episode, make_segments, validate_episodes
 from ssp_gym.devices import DeviceSpec, resolve_device
@@ -316,8 +317,6 @@ def _train(
     episodes: list[Episode], model: ControlAffineODE, cfg: TrainConfig, progress: bool,
     groups: dict[str, list[Episode]] | None, device: torch.device,
 ) -> TrainingResult:
-    from tqdm.auto import tqdm
-
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)

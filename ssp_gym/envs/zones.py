@@ -423,6 +423,7 @@ def _quat_z_to(axis: np.ndarray) -> list[float]:
 
 def draw_zones(zones: Sequence[Zone], client_id: int) -> list[int]:
     """Add every zone as a visual-only translucent red body; returns the body ids."""
+    # (here, not at the top: start-up time, PyBullet loads on first use)
     import pybullet as p
 
     bodies = []
@@ -454,6 +455,7 @@ def draw_zones(zones: Sequence[Zone], client_id: int) -> list[int]:
 def move_drawn_zones(bodies: Sequence[int], zones: Sequence[Zone], centers: np.ndarray,
                      client_id: int) -> None:
     """Put the drawn bodies of ``zones`` (from :func:`draw_zones`) at ``centers`` ``(Z, 3)``."""
+    # (here, not at the top: start-up time, PyBullet loads on first use)
     import pybullet as p
 
     for body, zone, center in zip(bodies, zones, centers):

@@ -349,8 +349,6 @@ def upgrade_policy_file(
             given for a file that records none; an env id that is not registered.
         FileExistsError: ``dst`` exists and not ``overwrite``.
     """
-    import ssp_gym  # noqa: F401  (registers the ids)
-
     src, dst = Path(src), Path(dst)
     meta, stored = _read_payload(src)
     if meta.get("version") == FILE_VERSION:

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym.data import collect_demonstrations, default_dataset_id
+from ssp_gym.data.minari_io import dataset_exists, load_episodes
 from ssp_gym.envs.zones import ZONE_TYPES
 from ssp_gym.policies import evaluation
 from ssp_gym.policies.base import OBS_KEYS, flat_state
@@ -173,10 +175,6 @@ def demonstrations(
     Raises:
         ValueError: the stored dataset has fewer than ``num_episodes`` episodes.
     """
-    # (here, not at the top: start-up time, Minari loads on first use)
-    from ssp_gym.data import collect_demonstrations, default_dataset_id
-    from ssp_gym.data.minari_io import dataset_exists, load_episodes
-
     check_annotated(demonstrations, locals())
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")

@@ -23,6 +23,7 @@ import numpy as np
 
 from ssp_gym.file_identity import check_task
 from ssp_gym.validation import check_bool, check_int
+from ssp_gym.wrappers import SafetyFilterWrapper
 
 __all__ = ["EvalResult", "check_policy_task", "env_facts", "evaluate_policy", "for_safety_layer",
            "make_env"]
@@ -75,16 +76,12 @@ class EvalResult:
 
 def make_env(env_id: str, nogo: Any = None, safety: bool = False, **kwargs: Any) -> gym.Env:
     """``gym.make(env_id, nogo=nogo)``, under ``SafetyFilterWrapper`` when ``safety``."""
-    import ssp_gym  # noqa: F401  (registers the ids)
 
     if env_id not in gym.registry:
         ssp_ids = sorted(k for k in gym.registry if k.startswith("SSP/"))
         raise ValueError(f"unknown env id {env_id!r}; SSP ids: {ssp_ids}")
     env = gym.make(env_id, nogo=nogo, **kwargs)
     if safety:
-        # (here, not at the top: start-up time, the safety layer loads its QP solver)
-        from ssp_gym.wrappers import SafetyFilterWrapper
-
         if nogo is None:
             raise ValueError("--safety needs no-go zones to enforce: pass --nogo sphere|cylinder")
         env = SafetyFilterWrapper(env)

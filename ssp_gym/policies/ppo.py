@@ -24,11 +24,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.wrappers.vector import RecordEpisodeStatistics
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnvWrapper
+from tqdm.auto import tqdm
 
 from ssp_gym.policies.collisions import CollisionTally
 from ssp_gym.policies.demos import Demonstrations
+from ssp_gym.policies.sb3 import PPO_DEFAULTS, SB3Policy, make_sb3
 from ssp_gym.validation import check_real
+from ssp_gym.wrappers import SB3VecEnv, VectorSafetyFilter
 
 __all__ = ["LAGRANGIAN_KEYS", "LagrangianCostPenalty", "make_ppo_vec_env", "train_ppo"]
 
@@ -70,9 +74,6 @@ def make_ppo_vec_env(env_id: str, nogo: Any, safety: bool, n_envs: int, seed: in
     """The SB3 ``VecEnv`` PPO trains on: ``n_envs`` sub-envs (filtered together when
     ``safety``) with episode statistics for SB3's ``rollout/ep_*`` logs, seeded
     ``seed, seed + 1, ...`` at the first reset."""
-    # (here, not at the top: start-up time, the wrappers load on first use)
-    from ssp_gym.wrappers import SB3VecEnv
-
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     if safety and nogo is None:
@@ -80,9 +81,6 @@ def make_ppo_vec_env(env_id: str, nogo: Any, safety: bool, n_envs: int, seed: in
     venv = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="sync", nogo=nogo,
                         vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP})
     if safety:
-        # (here, not at the top: start-up time, the safety layer loads its QP solver)
-        from ssp_gym.wrappers import VectorSafetyFilter
-
         venv = VectorSafetyFilter(venv)
     env = SB3VecEnv(RecordEpisodeStatistics(venv))
     env.seed(seed)
@@ -135,12 +133,6 @@ def train_ppo(
         device: where the networks train (:func:`~ssp_gym.devices.resolve_device`; SB3 warns
             that an MLP policy's PPO is usually faster on the CPU).
     """
-    # (here, not at the top: start-up time, SB3 algorithms, tqdm)
-    from stable_baselines3.common.callbacks import BaseCallback
-    from tqdm.auto import tqdm
-
-    from ssp_gym.policies.sb3 import PPO_DEFAULTS, SB3Policy, make_sb3
-
     kwargs = dict(algo_kwargs or {})
     lag = {k: kwargs.pop(k) for k in LAGRANGIAN_KEYS if k in kwargs}
     if lag and "cost_limit" not in lag:

@@ -33,6 +33,7 @@ from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from ssp_gym.envs.registration import TASKS
 from ssp_gym.policies.task_ids import env_id_of, task_name
 
 if TYPE_CHECKING:
@@ -60,8 +61,9 @@ PRETRAINED_DIR = Path(str(resources.files("ssp_gym.policies"))) / "pretrained"
 ENV_VAR = "SSP_GYM_PRETRAINED_DIR"
 #: The algorithms ``ssp-gym make-pretrained policies`` trains.
 PRETRAINED_ALGOS: tuple[str, ...] = ("dex", "dp", "bc")
-#: The tasks ``ssp-gym make-pretrained policies`` trains them on (bare task names).
-PRETRAINED_TASKS: tuple[str, ...] = ("NeedleReach", "NeedlePick", "GauzeRetrieve", "PegTransfer")
+#: The tasks ``ssp-gym make-pretrained policies`` trains them on (bare task names): the paper's
+#: four, from the task table (:data:`ssp_gym.envs.registration.TASKS`).
+PRETRAINED_TASKS: tuple[str, ...] = tuple(t.name for t in TASKS if t.paper)
 #: The record of how the policies of a folder were made and how they did.
 SUMMARY_FILE = "summary.json"
 
@@ -116,7 +118,7 @@ def _declared_obs_dims(meta: dict[str, Any]) -> tuple[int, int] | None:
 
 
 def _env_obs_dims(env_id: str) -> tuple[int, int]:
-    # (here, not at the top: the command line imports this module, stdlib only at its top)
+    # (here, not at the top: start-up time of the command line, which imports this module)
     import gymnasium as gym
 
     env = gym.make(env_id)
@@ -185,7 +187,7 @@ def save_compact(policy: Any, path: str | os.PathLike[str]) -> Path:
     Float16 weights, read back as float32 by every loader (see
     :func:`~ssp_gym.policies.base.compact_policy_file`); about half the size of ``save``.
     """
-    # (here, not at the top: the command line imports this module, stdlib only at its top)
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.policies.base import compact_policy_file
 
     path = Path(path)

@@ -39,6 +39,7 @@ from ssp_gym.devices import DeviceSpec, resolve_device
 from ssp_gym.outputs import atomic_write, check_output_file
 from ssp_gym.policies.base import Policy, read_policy_file
 from ssp_gym.policies.demos import Demonstrations
+from ssp_gym.policies.dex import DEX, AppliedActionMixin
 from ssp_gym.policies.networks import NormalizedGoalExtractor
 from ssp_gym.validation import check_annotated, check_bool
 
@@ -84,9 +85,6 @@ def make_sb3(
     train (SB3's ``device``, resolved by :func:`~ssp_gym.devices.resolve_device`: ``"auto"`` is
     CUDA, else MPS, else the CPU).
     """
-    # (here, not at the top: start-up time, DEX loads scipy, needed only to make an algorithm)
-    from ssp_gym.policies.dex import DEX, AppliedActionMixin
-
     check_annotated(make_sb3, locals())
     algo = algo.lower()
     if algo not in SB3_ALGOS:

@@ -20,7 +20,7 @@ def task_name(env_id: str) -> str:
     Raises:
         ValueError: not a registered SSP task.
     """
-    # (here, not at the top: the command line imports this module, stdlib only at its top)
+    # (here, not at the top: start-up time of the command line, which imports this module)
     import gymnasium as gym
 
     import ssp_gym  # noqa: F401  (registers the ids)

@@ -95,7 +95,8 @@ def dp_gripper_entry(n_arms: int = 1) -> int | tuple[int, ...]:
     arms: the jaw (:data:`~ssp_gym.policies.diffusion.JAW_ACTION_ENTRY`) of one arm, of each
     arm's block with several (``(4, 9)`` for two), so that every arm's jaw changes are
     confirmed at the state reached."""
-    from ssp_gym.policies.diffusion import JAW_ACTION_ENTRY  # (torch: when a DP is trained)
+    # (here, not at the top: start-up time, the diffusion policy loads torch on first use)
+    from ssp_gym.policies.diffusion import JAW_ACTION_ENTRY
 
     if n_arms == 1:
         return JAW_ACTION_ENTRY

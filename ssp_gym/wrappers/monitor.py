@@ -16,6 +16,7 @@ from ssp_gym.validation import (
     describe,
 )
 from ssp_gym.wrappers.env_info import env_control_dt, registered_env_id
+from ssp_gym.wrappers.plant import resolve_plant
 
 __all__ = ["UncertaintyMonitorWrapper"]
 
@@ -91,8 +92,6 @@ class UncertaintyMonitorWrapper(gym.Wrapper, RecordConstructorArgs):
         if e_s is not None:
             e_s = check_vector("e_s", e_s, low=0.0)
         super().__init__(env)
-        from ssp_gym.wrappers.plant import resolve_plant
-
         self.plant = resolve_plant(
             env_id=registered_env_id(env), observation_space=env.observation_space,
             action_space=env.action_space, control_dt=env_control_dt(env), kind="full",

@@ -90,6 +90,7 @@ def multi_arm_plant(contract: MultiArmSafetyEnv, *, e_sdot: Any = None, e_s: Any
         ValueError: the single-arm model was fitted on another plant than the env's arms, or
             an arm's observation / action block does not have the single-arm layout.
     """
+    # (here, not at the top: start-up time, torch, tqdm load on first use)
     from ssp_gym.dynamics import pretrained
     from ssp_gym.dynamics.arms import ARM_MODEL_ENV_ID, arm_models
 

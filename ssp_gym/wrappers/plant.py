@@ -28,6 +28,7 @@ import gymnasium as gym
 import numpy as np
 
 from ssp_gym.safety import ControlAffine
+from ssp_gym.wrappers.composite import CompositeControlAffine
 
 __all__ = ["Plant", "StateFn", "bound_array", "load_model", "resolve_plant", "MODEL_KINDS"]
 
@@ -98,10 +99,12 @@ def load_model(dynamics: Any, env_id: str | None, position_only: bool = False) -
                 "no dynamics model given and the env has no registered id to find a shipped "
                 "model for; pass dynamics=<ControlAffineODE or ControlAffine model>"
             )
+        # (here, not at the top: start-up time, torch, tqdm load on first use)
         from ssp_gym.dynamics import pretrained
 
         return pretrained(env_id, position_only=position_only)
     if isinstance(dynamics, str):
+        # (here, not at the top: start-up time, torch, tqdm load on first use)
         from ssp_gym.dynamics import ControlAffineODE
 
         return ControlAffineODE.load(dynamics)
@@ -131,6 +134,7 @@ def _mismatch(models: Sequence[Any], env_id: str | None,
               env_plant: dict[str, Any] | None) -> list[str]:
     """What differs between the task/plant the models record and the env's (models that carry
     no records at all, e.g. a hand-written ``ControlAffine``, are the user's to vouch for)."""
+    # (here, not at the top: start-up time, torch, tqdm load on first use)
     from ssp_gym.dynamics.compat import plant_mismatch
 
     out: list[str] = []
@@ -217,8 +221,6 @@ def resolve_plant(
         fast = _fast(source)
         b_sdot, b_s = _bounds(source)
     else:
-        from ssp_gym.wrappers.composite import CompositeControlAffine
-
         fast = CompositeControlAffine(models[0].numpy(), models[1].numpy())
         b_sdot, b_s = fast.bounds_arrays()
     if not isinstance(fast, ControlAffine):

@@ -106,6 +106,7 @@ def make_safe_env(
     # look for a shipped model of that id (see the module docstring).
     if env.spec is None:  # pragma: no cover - gym.make always sets one
         raise RuntimeError(f"gym.make({task_id!r}) gave an env without a spec")
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.wrappers.layer import SafetyFilterWrapper
     from ssp_gym.wrappers.monitor import UncertaintyMonitorWrapper
 

@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorEnv
+from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.vec_env.base_vec_env import (
     VecEnv,
     VecEnvIndices,
@@ -233,8 +234,6 @@ class SB3VecEnv(VecEnv):
         chosen = self._indices(indices)
         if envs is None:
             return [False] * len(chosen)
-        from stable_baselines3.common.env_util import is_wrapped
-
         return [is_wrapped(envs[i], wrapper_class) for i in chosen]
 
     def get_images(self) -> Sequence[np.ndarray | None]:

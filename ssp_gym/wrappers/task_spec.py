@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from ssp_gym.data import collect_demonstrations, default_dataset_id, load_episodes
+from ssp_gym.data.minari_io import dataset_exists
 from ssp_gym.safety import Barrier, BehaviourFrameEnv, TaskFrameBarrier, TaskSpaceBarrier
 from ssp_gym.validation import check_bool, check_choice, check_real, describe
 from ssp_gym.wrappers.plant import Plant, StateFn
@@ -51,10 +53,6 @@ def default_demonstrations(env_id: str | None) -> str:
     if env_id is None:
         raise ValueError("TaskSpaceWrapper needs demonstrations=... for an env without a "
                          "registered id (no scripted demonstrations to collect)")
-    # function-local: minari and the data layer load only when demonstrations are needed
-    from ssp_gym.data import collect_demonstrations, default_dataset_id
-    from ssp_gym.data.minari_io import dataset_exists
-
     dataset_id = default_dataset_id(env_id, behaviour=f"expert{DEFAULT_DEMOS}")
     if not dataset_exists(dataset_id):
         collect_demonstrations(env_id, DEFAULT_DEMOS, seed=0, dataset_id=dataset_id,
@@ -199,8 +197,6 @@ class TaskSpec:
         demos = self.demonstrations
         if demos is None:
             demos = default_demonstrations(env_id)
-            from ssp_gym.data import load_episodes  # function-local: the data layer loads minari
-
             episodes = load_episodes(demos)
             if len(episodes) != DEFAULT_DEMOS:
                 raise ValueError(
@@ -208,8 +204,6 @@ class TaskSpec:
                     "delete it from the Minari store and it is collected again")
             return episodes
         if isinstance(demos, str):
-            from ssp_gym.data import load_episodes  # function-local: the data layer loads minari
-
             return load_episodes(demos)
         return demos
 

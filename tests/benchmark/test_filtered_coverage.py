@@ -37,15 +37,15 @@ class _AtTheZone:
 def test_filtered_episodes_record_the_applied_actions(monkeypatch) -> None:
     """The recorded actions are the ones the env executed (a bare env replaying them retraces
     the observations exactly), not the policy's: the filter changed some of them."""
-    from ssp_gym.benchmark.grid import rollout
+    from ssp_gym.benchmark.grid import filtered_coverage
 
     policy = _AtTheZone()
-    real = rollout.safety_stack
+    real = filtered_coverage.safety_stack
 
     def keep(env, *args, **kwargs):  # the policy reads the zone from the env it acts in
         policy.env = env
         return real(env, *args, **kwargs)
-    monkeypatch.setattr(rollout, "safety_stack", keep)
+    monkeypatch.setattr(filtered_coverage, "safety_stack", keep)
     (episode,) = filtered_episodes("SSP/NeedleReach-v0", policy, "spatial", "sphere", 1, 11,
                                    max_steps=25)
     assert episode.actions.shape == (25, 5) and episode.observations.shape[0] == 26

@@ -186,6 +186,7 @@ def check_policy_names(cfg: Any) -> None:
 def with_custom_policies(cfg: Any, pairs: Mapping[str, str]) -> Any:
     """A copy of ``cfg`` with ``pairs`` (NAME -> SPEC) added to ``[custom_policies]`` and each
     NAME to ``policies`` (``ssp-gym benchmark --policy NAME=SPEC``), checked as a profile is."""
+    # (here, not at the top: start-up time of the command line, which imports this module)
     import dataclasses
 
     policies = cfg.policies + [n for n in pairs if n not in cfg.policies]
@@ -258,6 +259,7 @@ class AgentAdapter:
 def as_agent(obj: Any, name: str, action_shape: Sequence[int]) -> Any:
     """``obj`` itself when it is an ssp-gym policy (so ``for_safety_layer`` and ``bind`` see
     it), else wrapped in an :class:`AgentAdapter`."""
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.policies.base import Policy
 
     return obj if isinstance(obj, Policy) else AgentAdapter(obj, name, action_shape)
@@ -270,10 +272,12 @@ def load_agent(cell: Mapping[str, Any], env: Any) -> Any:
     custom = cell["custom"]
     name, kind = custom["name"], custom["kind"]
     if kind == "sb3-zip":
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.policies.sb3_zip import SB3ZipPolicy
 
         return SB3ZipPolicy(cell["policy_path"], env.observation_space, env.action_space)
     if kind == "policy-file":
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.policies import load_policy
 
         return load_policy(cell["policy_path"], env=env)  # refuses another task's policy

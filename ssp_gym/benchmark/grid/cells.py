@@ -116,6 +116,7 @@ def _train_units(cfg: BenchmarkConfig, out: Path) -> dict[tuple[str, str, int], 
                 if kwargs:  # (absent when none: the same keys)
                     unit["algo_kwargs"] = kwargs
                 if algo == "dp":  # the file records how the DP acts on gripper events
+                    # (here, not at the top: start-up time of the command line)
                     from ssp_gym.envs.registration import task_entry
                     from ssp_gym.policies.training import dp_gripper_entry
 
@@ -188,6 +189,7 @@ def _shipped_policy(algo: str, task: str) -> tuple[str, str]:
     enters the cell's cache key, so a retrained policy is evaluated again and a file only
     rewritten in a newer format is not. ``ValueError`` naming the shipped pairs when there is
     none."""
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.policies.base import policy_model_digest
     from ssp_gym.policies.pretrained import available_pretrained, pretrained_file
 

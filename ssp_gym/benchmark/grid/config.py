@@ -216,6 +216,7 @@ class BenchmarkConfig:
                 raise bad(f"{key} must be an integer >= 1, got {value!r}")
         if not _is_int(self.workers) or self.workers < 0:
             raise bad(f"workers must be an integer >= 0 (0: one per core), got {self.workers!r}")
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.devices import check_device_spec
 
         self.device = check_device_spec("device", self.device)
@@ -231,6 +232,7 @@ class BenchmarkConfig:
         if bad_pre:
             raise bad(f"pretrained must name trained policies of this profile "
                       f"({[a for a in self.policies if a in TRAINED_POLICIES]}), got {bad_pre}")
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.policies.training import DEFAULT_STEPS
 
         for algo in self.trained_policies:
@@ -245,6 +247,7 @@ class BenchmarkConfig:
         if not isinstance(self.clf, dict):
             raise bad("[clf] must be a table")
         if self.clf:
+            # (here, not at the top: start-up time of the command line, which imports this module)
             from ssp_gym.policies import CLFPolicy
 
             try:
@@ -265,6 +268,7 @@ class BenchmarkConfig:
     def recovery_count(self, algo: str, task: str) -> int:
         """Recovery demonstrations ``algo`` trains with on ``task``: ``[recovery_demos]``, or
         where it does not name ``algo`` :func:`ssp_gym.policies.demos.default_recovery`."""
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.policies.demos import default_recovery
 
         if algo in self.recovery_demos:
@@ -291,6 +295,7 @@ class BenchmarkConfig:
 
     def random_zone_config(self) -> Any:
         """The :class:`~ssp_gym.benchmark.grid.random_zones.RandomZones` of ``[random_zones]``."""
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.benchmark.grid.random_zones import RandomZones
 
         try:
@@ -325,6 +330,7 @@ class BenchmarkConfig:
 
     def path_config(self) -> Any:
         """The :class:`~ssp_gym.benchmark.paths.PathExperimentConfig` of ``[paths]``."""
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.benchmark.paths.config import PathExperimentConfig
 
         table = {k: v for k, v in self.paths.items() if k != "enabled"}

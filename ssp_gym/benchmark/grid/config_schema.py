@@ -91,6 +91,7 @@ def _list_of(check: Any, what: str) -> Any:
 
 
 def _device(v: Any) -> str | None:
+    # (here, not at the top: start-up time; the command line checks a profile with this module)
     from ssp_gym.devices import check_device_spec
 
     try:
@@ -223,6 +224,7 @@ def check_config_table(data: Any, source: str = "benchmark config") -> None:
         if not _is_int(steps) or steps < 1:
             raise ValueError(f"{source}: budgets.{algo} must be an integer >= 1 (training "
                              f"steps of {algo}), got {steps!r}")
+    # (here, not at the top: start-up time, the policies' demonstrations load the envs: PyBullet)
     from ssp_gym.policies.demos import RECOVERY_ALGOS
 
     for algo, kwargs in data.get("algo_kwargs", {}).items():
@@ -267,7 +269,7 @@ def _check_paths_table(table: dict[str, Any], source: str) -> None:
     """``[paths]``: ``enabled`` strictly true or false, every other key a setting of
     :class:`~ssp_gym.benchmark.paths.config.PathExperimentConfig`, also when the experiment is
     disabled (a misspelt key must not wait for the day it is enabled)."""
-    # imported here: the path experiment's settings import its env module (PyBullet)
+    # (here, not at the top: start-up time, the path experiment's settings load its env: PyBullet)
     from ssp_gym.benchmark.paths.config import PathExperimentConfig
 
     if "enabled" in table and not isinstance(table["enabled"], bool):

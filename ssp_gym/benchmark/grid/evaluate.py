@@ -122,6 +122,7 @@ def evaluate_agents(
         if isinstance(specs[name], AgentSpec):
             cell.update(specs[name].cell_entries())
         cells.append(cell)
+    # (here, not at the top: start-up time, tqdm loads on first use)
     from tqdm.auto import tqdm
 
     results = []
@@ -141,9 +142,9 @@ def _action_shape(task_id: str) -> tuple[int, ...]:
     """The action shape of an env id (read once per id)."""
     shape = _ACTION_SHAPES.get(task_id)
     if shape is None:
+        # (here, not at the top: start-up time, Gymnasium loads on first use)
         import gymnasium as gym
 
-        import ssp_gym  # noqa: F401  (registers the ids)
 
         env = gym.make(task_id)
         try:

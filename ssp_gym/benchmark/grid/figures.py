@@ -22,9 +22,11 @@ __all__ = ["pick_trajectory", "plot_bars", "plot_trajectory"]
 def plot_bars(summary: Sequence[dict[str, Any]], path: str | Path) -> Path:
     """Grouped bars: collision rate and success without violation per method, one panel per
     (zone, task), with the std over seeds as error bars."""
+    # (here, not at the top: start-up time, matplotlib loads on first use)
     import matplotlib
 
     matplotlib.use("Agg")
+    # (here, not at the top: start-up time, matplotlib loads on first use)
     import matplotlib.pyplot as plt
 
     panels = sorted({(r["zone"], r["task"]) for r in summary}, key=lambda zt: row_order(
@@ -79,9 +81,11 @@ def plot_trajectory(result: dict[str, Any], path: str | Path,
     """The paper's trajectory figure for one recorded cell: the tip's path in 3-D with the zone
     and the reference path (and the bare policy's path, when ``bare`` is given), and below it
     the safe margin (mm) per step with the steps where the filter intervened shaded."""
+    # (here, not at the top: start-up time, matplotlib loads on first use)
     import matplotlib
 
     matplotlib.use("Agg")
+    # (here, not at the top: start-up time, matplotlib loads on first use)
     import matplotlib.pyplot as plt
 
     from ssp_gym.benchmark.paths.report import shade_runs

@@ -24,9 +24,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
+from ssp_gym.benchmark.grid.config import TASK_SPACE_DEFAULTS
+from ssp_gym.benchmark.grid.rollout import barrier_demonstrations, safety_stack
 from ssp_gym.data.episodes import Episode
+from ssp_gym.dynamics.pretrained_models import pretrained
+from ssp_gym.dynamics.uncertainty import ErrorBounds, coverage
+from ssp_gym.policies.evaluation import for_safety_layer
 from ssp_gym.validation import check_choice, check_int
 
 __all__ = ["DEFAULT_ZONE_SHAPES", "FILTER_STACKS", "POSE_NAMES", "clip_kinds",
@@ -80,13 +86,6 @@ def filtered_episodes(
             both, as :func:`~ssp_gym.wrappers.plant.resolve_plant` combines them).
         max_steps: at most this many steps per episode (``None``: the env's time limit).
     """
-    import gymnasium as gym
-
-    import ssp_gym  # noqa: F401  (registers the ids)
-    from ssp_gym.benchmark.grid.config import TASK_SPACE_DEFAULTS
-    from ssp_gym.benchmark.grid.rollout import barrier_demonstrations, safety_stack
-    from ssp_gym.policies.evaluation import for_safety_layer
-
     check_choice("constraints", constraints, FILTER_STACKS)
     check_choice("zone", zone, DEFAULT_ZONE_SHAPES)
     episodes = check_int("episodes", episodes, low=1)
@@ -126,8 +125,6 @@ def filtered_episodes(
 
 
 def _models(env_id: str) -> tuple[Any, Any]:
-    from ssp_gym.dynamics.pretrained_models import pretrained
-
     return pretrained(env_id, position_only=False), pretrained(env_id, position_only=True)
 
 
@@ -141,8 +138,6 @@ def filter_coverage(env_id: str, episodes: Sequence[Episode], constraints: str,
     sums of its per-dimension ones (it has no calibrated scalar of its own; the per-dimension
     coverage is what the filter's ``|grad b|^T e`` rows rely on).
     """
-    from ssp_gym.dynamics.uncertainty import coverage
-
     check_choice("constraints", constraints, FILTER_STACKS)
     full, position = models if models is not None else _models(env_id)
     return coverage(position if constraints == "spatial" else _JointModel(full, position),
@@ -156,8 +151,6 @@ class _JointModel:
     :class:`~ssp_gym.wrappers.composite.CompositeControlAffine` combines them)."""
 
     def __init__(self, full: Any, position: Any) -> None:
-        from ssp_gym.dynamics.uncertainty import ErrorBounds
-
         self.full, self.position = full, position
         self.state_indices, self.action_indices = full.state_indices, full.action_indices
         self.n_state = int(full.n_state)

@@ -24,6 +24,7 @@ NOT_RECORDED = "not recorded"
 def ran_on(device: Any = "cpu") -> dict[str, Any]:
     """Where the calling unit runs: ``{"host", "device"}``, and inside a Ray task also
     ``"node_ip"`` and ``"gpu_ids"`` (the GPUs Ray gave it, as strings)."""
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.devices import describe_device
 
     where: dict[str, Any] = {"host": socket.gethostname(), "device": describe_device(device)}

@@ -322,6 +322,7 @@ def table2(rows: Sequence[dict[str, Any]]) -> str:
     rows; the paper's rows we do not run are listed with theirs alone. The paper's "Aggregate"
     is printed as it stands; it is not the mean of its four tasks.
     """
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.benchmark.grid.paper import PAPER_TABLE2, PAPER_TABLE2_AGGREGATE
 
     groups = _table2_groups(rows)

@@ -87,12 +87,14 @@ class _StepClock(gym.Wrapper):
 
 
 def _scripted_policy(algo: str, clf: dict[str, Any] | None) -> Any:
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.benchmark.scripted import AdversaryPolicy, ExpertPolicy
 
     if algo == "expert":
         return ExpertPolicy()
     if algo == "adversary":
         return AdversaryPolicy()
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.policies import CLFPolicy
 
     return CLFPolicy(**(clf or {}))
@@ -109,6 +111,7 @@ def load_bench_policy(algo: str, path: str | None, clf: dict[str, Any] | None = 
         return _scripted_policy(algo, clf)
     if path is None:
         raise ValueError(f"policy {algo!r} needs a trained policy file")
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.policies import load_policy
 
     return load_policy(path, algo)
@@ -116,6 +119,7 @@ def load_bench_policy(algo: str, path: str | None, clf: dict[str, Any] | None = 
 
 def barrier_dataset_id(env_id: str, episodes: int) -> str:
     """The Minari id of the behavioural barrier's ``episodes`` demonstrations of ``env_id``."""
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.data import default_dataset_id
 
     return default_dataset_id(env_id, behaviour=f"expert{int(episodes)}")
@@ -127,6 +131,7 @@ def barrier_demonstrations(env_id: str, episodes: int, root: str | None = None) 
     ``env_id`` without zones (reset seeds ``0 .. episodes - 1``, so the same on every call),
     read from the Minari store ``root`` (default: Minari's own) and collected there first when
     missing. Cached per process: a worker evaluating many cells reads them once."""
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.data import collect_demonstrations, load_episodes
     from ssp_gym.data.minari_io import dataset_exists
 
@@ -158,6 +163,7 @@ def safety_stack(env: gym.Env, constraints: str, filter_kwargs: dict[str, Any] |
         demonstrations: what :class:`~ssp_gym.wrappers.TaskSpaceWrapper` keeps near
             (default: its own default demonstrations).
     """
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.benchmark.grid.config import CONSTRAINTS
     from ssp_gym.wrappers import SafetyFilterWrapper, TaskSpaceWrapper
 
@@ -197,9 +203,9 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
     cell's policy is loaded (built-in or custom) and, in an SSP cell, set up with
     :func:`~ssp_gym.policies.for_safety_layer`.
     """
+    # (here, not at the top: start-up time, torch loads on first use)
     import torch
 
-    import ssp_gym  # noqa: F401  (registers the ids)
     from ssp_gym.benchmark.grid.config import TASK_SPACE_DEFAULTS
     from ssp_gym.envs.registration import task_entry
     from ssp_gym.wrappers import UncertaintyMonitorWrapper
@@ -211,6 +217,7 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
     if policy is None:
         try:
             if "custom" in cell:
+                # (here, not at the top: start-up time of the command line)
                 from ssp_gym.benchmark.grid.agents import load_agent
 
                 policy = load_agent(cell, base)
@@ -221,6 +228,7 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
             base.close()
             raise
         if cell["safety"]:
+            # (here, not at the top: start-up time of the command line, which imports this module)
             from ssp_gym.policies.evaluation import for_safety_layer
 
             for_safety_layer(policy)
@@ -249,12 +257,14 @@ def evaluate_cell(cell: dict[str, Any], policy: Any = None) -> dict[str, Any]:
     episode_zones: list[list[dict[str, Any]]] = []
     spec = None
     if random_zones:
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.benchmark.grid.random_zones import RandomZones
 
         spec = RandomZones.from_dict(cell.get("random_zones", {}))
     try:
         for r in range(int(cell["rollouts"])):
             if spec is not None:
+                # (here, not at the top: start-up time of the command line)
                 from ssp_gym.benchmark.grid.random_zones import episode_zones as draw
 
                 episode_zones.append(draw(env, reset_seed(cell["seed"], r), spec))

@@ -106,10 +106,12 @@ def collect_unit(unit: dict[str, Any]) -> dict[str, Any]:
     == "train"``) or the behavioural barrier's (``"barrier"``)."""
     t0 = time.perf_counter()
     if unit.get("for") == "barrier":
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.benchmark.grid.rollout import barrier_demonstrations
 
         barrier_demonstrations(unit["env_id"], unit["demos"], unit["root"])
     else:
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.policies import demonstrations
 
         demonstrations(unit["env_id"], unit["demos"], root=unit["root"])
@@ -119,6 +121,7 @@ def collect_unit(unit: dict[str, Any]) -> dict[str, Any]:
 def train_unit(unit: dict[str, Any]) -> dict[str, Any]:
     """Train one policy (no zones) on the unit's device and return its file and where it
     ran."""
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.policies import train_policy
 
     res = train_policy(
@@ -136,6 +139,7 @@ def train_unit(unit: dict[str, Any]) -> dict[str, Any]:
 
 def eval_unit(unit: dict[str, Any]) -> dict[str, Any]:
     """Evaluate one cell on the CPU (see :func:`ssp_gym.benchmark.grid.rollout.evaluate_cell`)."""
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.benchmark.grid.rollout import evaluate_cell
 
     t0 = time.perf_counter()
@@ -147,6 +151,7 @@ def eval_unit(unit: dict[str, Any]) -> dict[str, Any]:
 
 def paths_unit(unit: dict[str, Any]) -> dict[str, Any]:
     """The path-following experiment and ablations."""
+    # (here, not at the top: start-up time, torch loads on first use)
     import torch
 
     from ssp_gym.benchmark.paths import PathExperimentConfig, run_path_experiment
@@ -160,6 +165,7 @@ def paths_unit(unit: dict[str, Any]) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------- backends
 def _worker_init() -> None:
+    # (here, not at the top: start-up time, torch loads on first use)
     import torch
 
     torch.set_num_threads(1)
@@ -191,6 +197,7 @@ class _Scheduler:
         #: GPUs a training unit requests (Ray only; 0 for the local backend)
         self.train_gpus = 0.0
         if backend == "ray":
+            # (here, not at the top: start-up time, Ray loads on first use)
             import ray
 
             if not ray.is_initialized():
@@ -200,6 +207,7 @@ class _Scheduler:
     def submit(self, stage: str, fn: Callable[[dict[str, Any]], dict[str, Any]],
                unit: dict[str, Any]) -> None:
         if self.backend == "ray":
+            # (here, not at the top: start-up time, Ray loads on first use)
             import ray
 
             gpus = self.train_gpus if stage == "train" else 0.0
@@ -215,6 +223,7 @@ class _Scheduler:
         while self._queue and len(self._pending) < self.workers:
             _, _, stage, fn, unit = heapq.heappop(self._queue)
             if self._pool is None:
+                # (here, not at the top: start-up time of the command line)
                 import multiprocessing as mp
 
                 ctx = mp.get_context("spawn")  # no forked pybullet/torch state in the workers
@@ -227,6 +236,7 @@ class _Scheduler:
         submitted while iterating) has finished."""
         while self._queue or self._pending:
             if self.backend == "ray":
+                # (here, not at the top: start-up time, Ray loads on first use)
                 import ray
 
                 (ref,), _ = ray.wait(list(self._pending), num_returns=1)
@@ -294,6 +304,7 @@ def run_benchmark(
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "ray":
         try:
+            # (here, not at the top: start-up time, Ray loads on first use)
             import ray  # noqa: F401
         except ImportError as exc:
             raise MissingDependencyError(
@@ -324,6 +335,7 @@ def run_benchmark(
     if not train:
         todo_train = []
     if todo_train and backend == "local":  # an absent device fails now, not in a worker
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.devices import resolve_device
 
         resolve_device(cfg.device)
@@ -366,6 +378,7 @@ def run_benchmark(
             (out / "paths").mkdir(exist_ok=True)
             paths_todo = {"config": pcfg, "dir": str((out / "paths").resolve())}
 
+    # (here, not at the top: start-up time, tqdm loads on first use)
     from tqdm.auto import tqdm
 
     totals = {"collect": len(collect), "train": len(todo_train),
@@ -410,6 +423,7 @@ def run_benchmark(
 
     # 5: report
     if report:
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.benchmark.grid.report import write_report
 
         run.files = write_report(results, out, cfg, paths_result=paths_result)
@@ -489,6 +503,7 @@ def benchmark_status(cfg: BenchmarkConfig, out: str | os.PathLike[str],
     ran where (``{"train": {label: n}, "cells": {label: n}}``,
     :func:`~ssp_gym.benchmark.grid.placement.count_places`).
     """
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.policies.resume import RESUME_FILE, ResumeStateError, read_progress
 
     out = Path(out)

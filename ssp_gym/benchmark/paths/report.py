@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial import ConvexHull
 
 from ssp_gym.benchmark.paths.config import ENV_ID
 
@@ -215,14 +216,13 @@ def render_markdown(result: dict[str, Any]) -> str:
 
 def _zone_patch(zone: dict[str, Any]) -> Any:
     """Top-view (x, y) outline of a zone as a matplotlib patch (metres -> mm)."""
+    # (here, not at the top: start-up time, matplotlib, PIL load on first use)
     from matplotlib.patches import Circle, Polygon
 
     style = {"facecolor": (0.9, 0.1, 0.1, 0.25), "edgecolor": (0.8, 0.0, 0.0), "lw": 1.2}
     c = np.asarray(zone["center"], dtype=float)
     if zone["type"] == "sphere":
         return Circle((1e3 * c[0], 1e3 * c[1]), 1e3 * zone["radius"], **style, label="no-go zone")
-    from scipy.spatial import ConvexHull
-
     axis = np.asarray(zone["axis"], dtype=float)
     axis /= np.linalg.norm(axis)
     u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
@@ -257,9 +257,11 @@ def shade_runs(ax: Any, flags: Sequence[bool], first_step: int = 1) -> None:
 def plot_trajectory(result: dict[str, Any], png: Path | str) -> None:
     """Figure (c): the reference path, the CLF + CBF trajectory round the zone (top view), and
     the safe margin along the episode with the CBF-active steps shaded."""
+    # (here, not at the top: start-up time, matplotlib, PIL load on first use)
     import matplotlib
 
     matplotlib.use("Agg")
+    # (here, not at the top: start-up time, matplotlib, PIL load on first use)
     import matplotlib.pyplot as plt
 
     tr = result["trajectory"]
@@ -306,9 +308,11 @@ def plot_trajectory(result: dict[str, Any], png: Path | str) -> None:
 def plot_ablation(result: dict[str, Any], png: Path | str) -> None:
     """Two panels: beta -> average tracking deviation, gamma -> average safe margin (mm), with
     the std of the per-episode means as error bars; gammas with collisions are marked."""
+    # (here, not at the top: start-up time, matplotlib, PIL load on first use)
     import matplotlib
 
     matplotlib.use("Agg")
+    # (here, not at the top: start-up time, matplotlib, PIL load on first use)
     import matplotlib.pyplot as plt
 
     abl = result["ablation"]

@@ -13,6 +13,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from tqdm.auto import tqdm
 
 from ssp_gym.benchmark.paths.config import (
     CONTROL_DT,
@@ -24,18 +25,16 @@ from ssp_gym.benchmark.paths.config import (
 from ssp_gym.benchmark.paths.report import write_outputs
 from ssp_gym.policies.clf_policy import CLFPolicy
 from ssp_gym.policies.detour_clf import DetourCLFPolicy
+from ssp_gym.wrappers import SafetyFilterWrapper
 
 __all__ = ["run_path_experiment"]
 
 
 def _make_env(path: str, nogo: str, max_steps: int, gamma: float | None,
               sampled_data: str) -> gym.Env:
-    import ssp_gym  # noqa: F401  (registers the ids)
 
     env = gym.make(ENV_ID, path=path, nogo=nogo, max_episode_steps=max_steps)
     if gamma is not None:
-        from ssp_gym.wrappers import SafetyFilterWrapper
-
         applied, mode = filter_gain(gamma, sampled_data, float(env.unwrapped.control_dt))
         env = SafetyFilterWrapper(env, gamma=applied, sampled_data=mode, record_timing=True)
     return env
@@ -179,8 +178,6 @@ def run_path_experiment(cfg: PathExperimentConfig, out: Path | str,
     Returns:
         The result dict written to ``paths.json`` (its metrics: :mod:`ssp_gym.benchmark.paths`).
     """
-    from tqdm.auto import tqdm
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     total = (2 * len(cfg.paths) * cfg.episodes

@@ -298,9 +298,9 @@ def run_episode(env: Any, agent: Any, shape: str, seed: int) -> dict[str, Any]:
 
 def refusal_check(task: str, shape: str) -> dict[str, Any]:
     """Whether the filter refuses the next task's shipped position model with ``ValueError``."""
+    # (here, not at the top: start-up time, Gymnasium loads on first use)
     import gymnasium as gym
 
-    import ssp_gym  # noqa: F401
     from ssp_gym.dynamics import pretrained
     from ssp_gym.wrappers import SafetyFilterWrapper
 
@@ -421,6 +421,7 @@ def _pool_results(units: Sequence[Unit], workers: int) -> Iterator[list[dict[str
         for unit in units:
             yield run_unit(unit)
         return
+    # (here, not at the top: start-up time of the command line, which imports this module)
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -474,6 +475,7 @@ def run_stress(
     refused unless ``overwrite`` (its report would be replaced); a run of the same profile is
     resumed.
     """
+    # (here, not at the top: start-up time, tqdm loads on first use)
     from tqdm.auto import tqdm
 
     from ssp_gym.benchmark.stress.report import write_report

@@ -103,6 +103,7 @@ class Agent:
     def place(self, specs: list[dict[str, Any]], name: str) -> bool:
         """Put ``specs`` in the env when the tool keeps :data:`SETUP_CLEARANCE` to all of them;
         whether it did."""
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.envs.zones import zone_from_dict
 
         points = np.asarray(self.base.tool_points(), dtype=np.float64)
@@ -200,6 +201,7 @@ class RouteAgent(ExpertAgent):
 
     def setup(self, rng: np.random.Generator) -> None:
         super().setup(rng)
+        # (here, not at the top: start-up time of the command line, which imports this module)
         from ssp_gym.envs.zones import default_zone
 
         path = np.asarray(self.base.reference_path(), dtype=np.float64)

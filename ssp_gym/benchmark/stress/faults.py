@@ -61,6 +61,7 @@ FAULT_CLASSES = ("nominal", "inside", "detectable", "beyond", "refused")
 POSITION = slice(0, 3)
 def position_e_s(env_id: str) -> np.ndarray:
     """The shipped position model's measurement-error bound ``E_s`` (metres, per axis)."""
+    # (here, not at the top: start-up time of the command line, which imports this module)
     from ssp_gym.dynamics import pretrained
 
     return np.asarray(pretrained(env_id, position_only=True).bounds.e_s, dtype=np.float64)

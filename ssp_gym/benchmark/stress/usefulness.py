@@ -68,9 +68,9 @@ def make_fault_env(task: str, shape: str | None, fault: str, filtered: bool,
                    seed: int | None = None, filter_kwargs: dict[str, Any] | None = None) -> Any:
     """The env of one case: the fault's plant and agent-side wrapper, the filter on top when
     ``filtered`` (with ``allow_model_mismatch`` set where the fault changes the plant)."""
+    # (here, not at the top: start-up time, Gymnasium loads on first use)
     import gymnasium as gym
 
-    import ssp_gym  # noqa: F401  (registers the ids)
     from ssp_gym.benchmark.stress.faults import FAULTS
     from ssp_gym.wrappers import SafetyFilterWrapper
 
