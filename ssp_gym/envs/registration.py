@@ -6,6 +6,7 @@ safety layer).
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -73,14 +74,32 @@ def task_entry(task: str) -> TaskEntry:
 
 
 def task_name(env_id: str) -> str:
-    """The short task name of an SSP env id (``"SSP/NeedlePick-v0"`` -> ``"NeedlePick"``; a
-    short name is returned as it is): the one place that maps ids to names, read from
-    :data:`TASKS` rather than parsed from the id's spelling.
+    """The short task name of an SSP env id, the one place that maps ids to names, read from
+    :data:`TASKS`: ``"SSP/NeedlePick-v0"``, ``"NeedlePick-v0"`` and ``"NeedlePick"`` all give
+    ``"NeedlePick"``. A version names one registered id exactly (``"SSP/NeedlePick-v1"`` is
+    refused). The filtered variant of a task the safety layer covers
+    (``"SSP/SafeNeedlePick-v0"``, registered by :mod:`ssp_gym.wrappers.registration`) gives its
+    task too: policies act on the same observations.
 
     Raises:
-        ValueError: not an SSP task (lists them).
+        ValueError: not an SSP task (lists the registered ids and the tasks).
     """
-    return task_entry(env_id).name
+    if not isinstance(env_id, str) or not env_id:
+        raise ValueError(f"env_id must be an SSP env id such as 'SSP/NeedlePick-v0', got "
+                         f"{env_id!r}")
+    names = {t.name: t for t in TASKS}
+    name = env_id.removeprefix("SSP/")
+    versioned = re.fullmatch(r"(.+)-v(\d+)", name)
+    if versioned is not None:
+        name = versioned.group(1) if versioned.group(2) == "0" else ""
+    if name.startswith("Safe") and name[4:] in names and names[name[4:]].safety_layer:
+        name = name[4:]
+    if name not in names:
+        ids = sorted([t.env_id for t in TASKS]
+                     + [f"SSP/Safe{t.name}-v0" for t in TASKS if t.safety_layer])
+        raise ValueError(f"unknown SSP task: {env_id!r} is not an SSP task; the tasks are "
+                         f"{list(names)} (registered ids: {ids})")
+    return name
 
 
 def register_envs() -> None:
