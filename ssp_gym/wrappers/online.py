@@ -57,7 +57,6 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ssp_gym.validation import check_choice, check_int, check_real, describe
 from ssp_gym.wrappers.adapt import BoundAdapter
 from ssp_gym.wrappers.correction import (
     PlantCorrection,
@@ -77,9 +76,10 @@ from ssp_gym.wrappers.identify import (
     effective_command,
 )
 from ssp_gym.wrappers.observer import KalmanObserver, NoiseDetector
+from ssp_gym.wrappers.options import check_action_delay, check_obs_noise
 
-__all__ = ["HISTORY", "OnlineIdentification", "WALL_MARGIN", "check_action_delay",
-           "check_obs_noise", "identified_bounds", "make_identification"]
+__all__ = ["HISTORY", "OnlineIdentification", "WALL_MARGIN", "identified_bounds",
+           "make_identification"]
 
 #: Transitions kept for replay when the identification starts or its correction changes.
 HISTORY = 20
@@ -92,28 +92,6 @@ TARGET_REACH = 1.5
 #: Large residuals read as measurement noise only where the identified actuator does not
 #: explain them: some excited axis fits with a residual scale of at least this (``s2``).
 NOISE_FIT_SCALE = 4.0
-
-
-def check_action_delay(value: Any) -> int | None:
-    """``"auto"`` -> ``None`` (estimate), an int in ``0 .. MAX_DELAY`` -> itself (strict types:
-    :mod:`ssp_gym.validation`)."""
-    if isinstance(value, str):
-        check_choice("action_delay", value, ("auto",))
-        return None
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"action_delay must be 'auto' or an integer number of control steps "
-                        f"0..{MAX_DELAY}, got {describe(value)}")
-    return check_int("action_delay", value, low=0, high=MAX_DELAY,
-                     why="the identification considers delays of 0..3 control steps")
-
-
-def check_obs_noise(value: Any) -> float | None:
-    """``None`` (estimate) or a finite, non-negative standard deviation in metres."""
-    if value is None:
-        return None
-    if isinstance(value, (bool, np.bool_, str)):
-        raise TypeError(f"obs_noise must be None or a number of metres, got {describe(value)}")
-    return check_real("obs_noise", value, low=0.0, why="a noise level (metres) is non-negative")
 
 
 def make_identification(plant: Any, low: np.ndarray, high: np.ndarray, action_delay: Any,

@@ -28,20 +28,23 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from ssp_gym.safety import Barrier, Union
 from ssp_gym.validation import (
     check_bool,
     check_choice,
     check_index_list,
+    check_int,
     check_real,
     check_vector,
     closest,
     describe,
 )
-from ssp_gym.wrappers.online import check_action_delay, check_obs_noise
+from ssp_gym.wrappers.identify import MAX_DELAY
 
 __all__ = ["FilterOptions", "ON_BAD_INPUT", "SAMPLED_DATA_MODES", "SOLVERS",
-           "RECORDED_OPTIONS", "SPATIAL_OPTIONS"]
+           "RECORDED_OPTIONS", "SPATIAL_OPTIONS", "check_action_delay", "check_obs_noise"]
 
 #: How the zero-order hold over one control period is accounted for (see
 #: :mod:`ssp_gym.wrappers.layer`).
@@ -266,3 +269,25 @@ RECORDED_OPTIONS: tuple[str, ...] = (
 #: them as keywords.
 SPATIAL_OPTIONS: tuple[str, ...] = ("barriers", "env_zones", "margin", "workspace",
                                     "escape_deadlock")
+
+
+def check_action_delay(value: Any) -> int | None:
+    """``"auto"`` -> ``None`` (estimate), an int in ``0 .. MAX_DELAY`` -> itself (strict types:
+    :mod:`ssp_gym.validation`)."""
+    if isinstance(value, str):
+        check_choice("action_delay", value, ("auto",))
+        return None
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"action_delay must be 'auto' or an integer number of control steps "
+                        f"0..{MAX_DELAY}, got {describe(value)}")
+    return check_int("action_delay", value, low=0, high=MAX_DELAY,
+                     why="the identification considers delays of 0..3 control steps")
+
+
+def check_obs_noise(value: Any) -> float | None:
+    """``None`` (estimate) or a finite, non-negative standard deviation in metres."""
+    if value is None:
+        return None
+    if isinstance(value, (bool, np.bool_, str)):
+        raise TypeError(f"obs_noise must be None or a number of metres, got {describe(value)}")
+    return check_real("obs_noise", value, low=0.0, why="a noise level (metres) is non-negative")
