@@ -216,6 +216,12 @@ class InstrumentBarrier(Barrier):
     def local_hessian(self, x: np.ndarray) -> np.ndarray:
         return self.pair.hessians(x)[:, self.i, self.j]
 
+    def shared_evaluation(self) -> tuple[InstrumentPair, tuple[int, int]]:
+        """The joint evaluation this barrier is an entry of: ``pair.at(x)`` at ``[i, j]`` (the
+        filter's point evaluator calls it once for every capsule pair of the two instruments,
+        :mod:`ssp_gym.safety.point_eval`)."""
+        return self.pair, (self.i, self.j)
+
     def point_all(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         # (views of the pair's kept evaluation: the filter copies them into its buffers, and
         # the pair makes new arrays for every new point)

@@ -14,6 +14,10 @@ evaluation. :class:`PointEvaluator` plans the evaluation once per barrier list, 
   exactly ``point_all``'s numbers (``Barrier.point_floats3_exact``: the cylinder, the tool's
   shaft points) are evaluated in Python floats and written with one assignment per buffer (at
   this size numpy's small-array calls cost more than the arithmetic);
+* **shared groups**: barriers that are entries of one joint evaluation
+  (``shared_evaluation()`` gives its owner and their index in it: the capsule pairs of two
+  instruments, :mod:`ssp_gym.safety.instruments`) with one ``owner.at(x)`` call per owner and
+  one write per buffer;
 * **slots**: one ``point_all()`` call for each of the others.
 
 Zones that translate (:mod:`ssp_gym.safety.motion`): :meth:`PointEvaluator.move_centers`
@@ -78,7 +82,24 @@ class PointEvaluator:
         self._slots: list[tuple] = []
         self._float_groups: list[tuple[slice | np.ndarray, int, list[Callable]]] = []
         self._jit_groups: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._shared: list[tuple] = []
         grouped: set[int] = set()
+        owners: dict[tuple[int, tuple[int, ...]], tuple[object, list[int], list[tuple]]] = {}
+        for i, bar in enumerate(self.barriers):
+            shared = getattr(bar, "shared_evaluation", None)
+            if shared is not None:
+                owner, index = shared()
+                key = (id(owner), tuple(bar.state_indices))
+                owners.setdefault(key, (owner, [], []))[1].append(i)
+                owners[key][2].append(tuple(index))
+        for (_, state_idx), (owner, rows, index) in owners.items():
+            sl, hsl = state_slice(state_idx)
+            r = np.asarray(rows)
+            at = tuple(np.asarray(k) for k in zip(*index))  # per axis of the owner's arrays
+            gix = (r, sl) if isinstance(sl, slice) else np.ix_(r, sl)
+            hix = (r, sl, sl) if isinstance(sl, slice) else np.ix_(r, sl, sl)
+            self._shared.append((owner, sl, r, at, gix, hix))
+            grouped.update(rows)
         if kernels.JIT_ENABLED:
             by_start: dict[int, list[tuple[int, tuple[int, np.ndarray]]]] = {}
             for i, bar in enumerate(self.barriers):
@@ -172,9 +193,11 @@ class PointEvaluator:
         self.key = None
 
     def plan(self) -> dict[str, int]:
-        """How many stacked groups, float groups and one-by-one barriers the plan has."""
+        """How many stacked groups, float groups, shared groups and one-by-one barriers the plan
+        has."""
         return {"groups": len(self._groups), "float_groups": len(self._float_groups),
-                "jit_groups": len(self._jit_groups), "single": len(self._slots)}
+                "jit_groups": len(self._jit_groups), "shared": len(self._shared),
+                "single": len(self._slots)}
 
     def buffers(self, n: int) -> Buffers:
         """The buffers for state size ``n`` (made on first use)."""
@@ -202,6 +225,11 @@ class PointEvaluator:
             b[rows] = v
             if gl is not None:  # else constant, written once into the buffer
                 grad[gix] = gl
+        for owner, sl, r, at, gix, hix in self._shared:
+            v, gl, hl = owner.at(np.ascontiguousarray(s[sl], dtype=np.float64))
+            b[r] = v[at]
+            grad[gix] = gl[at]
+            hess[hix] = hl[at]
         for i, bar, sl, ix in self._slots:
             v, gl, hl = bar.point_all(s[sl])
             b[i] = v

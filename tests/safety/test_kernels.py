@@ -36,7 +36,8 @@ def test_point_kernel_writes_point_all_numbers_bit_for_bit(monkeypatch) -> None:
     rng = np.random.default_rng(0)
     bars = _barriers(rng)
     points = PointEvaluator(bars)
-    assert points.plan() == {"groups": 0, "float_groups": 0, "jit_groups": 1, "single": 0}
+    assert points.plan() == {"groups": 0, "float_groups": 0, "jit_groups": 1, "shared": 0,
+                             "single": 0}
     scales = (0.03, 0.01, 3e-3, 1e-4)  # the last ones land in the eps tube and bands
     for t in range(400):
         s = rng.normal(scale=scales[t % 4], size=3)

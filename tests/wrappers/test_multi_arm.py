@@ -269,3 +269,41 @@ def test_deadlock_escape_is_off_on_two_arms_unless_asked_and_then_per_arm() -> N
     assert one.core._escape_on is True
     with pytest.raises(TypeError, match='"auto"'):
         SafetyFilterWrapper(gym.make(TASKS[0]), escape_deadlock="yes")
+
+
+def test_point_evaluator_evaluates_each_instrument_pair_once_with_point_alls_numbers() -> None:
+    """The capsule-pair rows of one instrument pair are one shared group of the filter's point
+    evaluator: one joint evaluation per state (not one call per pair), and the buffers hold
+    exactly what each barrier's point_all gives, beside the rows of other kinds."""
+    from ssp_gym.safety import Sphere
+    from ssp_gym.safety.instruments import instrument_barriers
+    from ssp_gym.safety.point_eval import PointEvaluator
+
+    env = gym.make(TASKS[1])
+    obs, _ = env.reset(seed=3)
+    rows = MultiArmRows(env.unwrapped, 0.001)
+    rows.observe(obs)
+    pair = rows.pairs[0][2]
+    exempt = np.zeros((3, 3), bool)
+    exempt[2, 2] = True  # a handover-style exemption: 8 of the 9 pairs
+    bars = [Sphere(np.array([0.01, 0.0, 0.03]), 0.01, (0, 1, 2)),
+            *instrument_barriers(pair, exempt),
+            Sphere(np.array([0.0, 0.02, 0.03]), 0.01, (3, 4, 5))]
+    ev = PointEvaluator(bars)
+    assert ev.plan()["shared"] == 1 and ev.plan()["single"] <= 2
+    calls = []
+    real_at = pair.at
+    pair.at = lambda x: calls.append(1) or real_at(x)  # type: ignore[method-assign]
+    x = np.concatenate([obs["observation"][0:3], obs["observation"][7:10], [0.1]])
+    pair.forget()
+    ev.evaluate(x, x.tobytes())
+    assert len(calls) == 1
+    b, grad, hess, _ = ev.buffers(7)
+    for k, bar in enumerate(bars):
+        v, g, h = bar.point_all(x[list(bar.state_indices)])
+        assert b[k] == v
+        np.testing.assert_array_equal(grad[k, list(bar.state_indices)], g)
+        np.testing.assert_array_equal(hess[k][np.ix_(bar.state_indices, bar.state_indices)], h)
+        outside = np.setdiff1d(np.arange(7), bar.state_indices)
+        assert not grad[k, outside].any()
+    env.close()
