@@ -168,7 +168,7 @@ def test_float_group_evaluation_equals_point_all(jit, monkeypatch) -> None:
     bars = cyl + shafts
     points = PointEvaluator(bars)
     assert points.plan() == {"groups": 0, "float_groups": int(not jit), "jit_groups": int(jit),
-                             "single": 0}
+                             "shared": 0, "single": 0}
     for _ in range(20):
         s = rng.uniform(-0.05, 0.05, 3)
         points.evaluate(s, s.tobytes())
