@@ -34,6 +34,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 
 from ssp_gym.validation import check_annotated
 
@@ -63,9 +64,6 @@ class BehaviourPolicy:
 
     def __init__(self, env: Any, behaviour: str = "expert", *, noise: float = 0.3,
                  seed: int = 0, inside_workspace: bool = True) -> None:
-        # (here, not at the top: start-up time, Gymnasium loads on first use)
-        from gymnasium import spaces
-
         if behaviour not in BEHAVIOURS:
             raise ValueError(f"behaviour must be one of {BEHAVIOURS}, got {behaviour!r}")
         if not (isinstance(noise, (int, float)) and np.isfinite(noise) and noise >= 0):

@@ -24,7 +24,9 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 
 from ssp_gym.data.episodes import (
     Episode,
@@ -36,7 +38,6 @@ from ssp_gym.outputs import check_output_dir
 from ssp_gym.validation import check_bool, check_int, check_real
 
 if TYPE_CHECKING:
-    import gymnasium as gym
     from minari import MinariDataset
 
 __all__ = [
@@ -146,9 +147,6 @@ def collect_demonstrations(
     Returns:
         The new ``minari.MinariDataset``.
     """
-    # (here, not at the top: start-up time, Gymnasium loads on first use)
-    import gymnasium as gym
-
     num_episodes = check_int("num_episodes", num_episodes, low=1)
     max_steps = check_int("max_steps", max_steps, low=1)
     seed = check_int("seed", seed)
@@ -291,8 +289,7 @@ def _record_episode(
     record_infos: bool,
 ) -> Any:
     """One episode as a ``minari`` ``EpisodeBuffer`` (no jax: the arrays are stacked here)."""
-    # (here, not at the top: start-up time, Gymnasium, Minari load on first use)
-    from gymnasium import spaces
+    # (here, not at the top: start-up time, Minari loads on first use)
     from minari.data_collector import EpisodeBuffer
 
     space = env.action_space

@@ -56,6 +56,7 @@ TASKS: tuple[TaskEntry, ...] = (
 )
 #: Registered id -> entry point.
 ENV_IDS: dict[str, str] = {t.env_id: t.entry_point for t in TASKS}
+_BY_NAME: dict[str, TaskEntry] = {t.name: t for t in TASKS}
 
 MAX_EPISODE_STEPS = 100
 
@@ -87,7 +88,7 @@ def task_name(env_id: str) -> str:
     if not isinstance(env_id, str) or not env_id:
         raise ValueError(f"env_id must be an SSP env id such as 'SSP/NeedlePick-v0', got "
                          f"{env_id!r}")
-    names = {t.name: t for t in TASKS}
+    names = _BY_NAME
     name = env_id.removeprefix("SSP/")
     versioned = re.fullmatch(r"(.+)-v(\d+)", name)
     if versioned is not None:

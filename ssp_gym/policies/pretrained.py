@@ -33,6 +33,8 @@ from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import gymnasium as gym
+
 from ssp_gym.envs.registration import TASKS
 from ssp_gym.policies.task_ids import env_id_of, task_name
 
@@ -84,7 +86,7 @@ def pretrained_file(algo: str, env_id: str, root: str | os.PathLike[str] | None 
 def available_pretrained(root: str | os.PathLike[str] | None = None) -> list[tuple[str, str]]:
     """The ``(algo, env_id)`` pairs the folder holds, sorted (``[("dex", "SSP/NeedlePick-v0"),
     ...]``); files whose names are not ``<algo>-<Task>.pt`` are ignored."""
-    from ssp_gym.policies.registry import ALGOS  # (start-up time: gymnasium)
+    from ssp_gym.policies.registry import ALGOS  # (start-up time: the algorithms' modules)
 
     folder = pretrained_root(root)
     if not folder.is_dir():
@@ -118,9 +120,6 @@ def _declared_obs_dims(meta: dict[str, Any]) -> tuple[int, int] | None:
 
 
 def _env_obs_dims(env_id: str) -> tuple[int, int]:
-    # (here, not at the top: start-up time of the command line, which imports this module)
-    import gymnasium as gym
-
     env = gym.make(env_id)
     try:
         space = env.observation_space
@@ -144,7 +143,7 @@ def load_pretrained(
             file that this ssp-gym cannot read or that does not fit the task's observations
             (the message gives the command that regenerates it).
     """
-    # (here, not at the top: start-up time, torch and gymnasium)
+    # (here, not at the top: start-up time, torch and the algorithms' modules)
     from ssp_gym.policies.base import read_policy_file
     from ssp_gym.policies.registry import load_policy
 

@@ -93,7 +93,7 @@ class PointEvaluator:
                 owners.setdefault(key, (owner, [], []))[1].append(i)
                 owners[key][2].append(tuple(index))
         for (_, state_idx), (owner, rows, index) in owners.items():
-            sl, hsl = state_slice(state_idx)
+            sl, _ = state_slice(state_idx)
             r = np.asarray(rows)
             at = tuple(np.asarray(k) for k in zip(*index))  # per axis of the owner's arrays
             gix = (r, sl) if isinstance(sl, slice) else np.ix_(r, sl)

@@ -104,7 +104,7 @@ def load_model(dynamics: Any, env_id: str | None, position_only: bool = False) -
 
         return pretrained(env_id, position_only=position_only)
     if isinstance(dynamics, str):
-        # (here, not at the top: start-up time, torch, tqdm load on first use)
+        # (start-up time, as above)
         from ssp_gym.dynamics import ControlAffineODE
 
         return ControlAffineODE.load(dynamics)

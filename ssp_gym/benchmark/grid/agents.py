@@ -277,7 +277,7 @@ def load_agent(cell: Mapping[str, Any], env: Any) -> Any:
 
         return SB3ZipPolicy(cell["policy_path"], env.observation_space, env.action_space)
     if kind == "policy-file":
-        # (here, not at the top: start-up time of the command line, which imports this module)
+        # (start-up time, as above)
         from ssp_gym.policies import load_policy
 
         return load_policy(cell["policy_path"], env=env)  # refuses another task's policy

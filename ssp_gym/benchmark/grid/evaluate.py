@@ -15,6 +15,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
+
 from ssp_gym.benchmark.grid.agents import AgentSpec, agent_spec, as_agent, check_agent_name
 from ssp_gym.benchmark.grid.config_schema import (
     CONSTRAINTS,
@@ -142,9 +144,6 @@ def _action_shape(task_id: str) -> tuple[int, ...]:
     """The action shape of an env id (read once per id)."""
     shape = _ACTION_SHAPES.get(task_id)
     if shape is None:
-        # (here, not at the top: start-up time, Gymnasium loads on first use)
-        import gymnasium as gym
-
 
         env = gym.make(task_id)
         try:

@@ -26,7 +26,7 @@ def plot_bars(summary: Sequence[dict[str, Any]], path: str | Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
-    # (here, not at the top: start-up time, matplotlib loads on first use)
+    # (start-up time, as above)
     import matplotlib.pyplot as plt
 
     panels = sorted({(r["zone"], r["task"]) for r in summary}, key=lambda zt: row_order(
@@ -85,7 +85,7 @@ def plot_trajectory(result: dict[str, Any], path: str | Path,
     import matplotlib
 
     matplotlib.use("Agg")
-    # (here, not at the top: start-up time, matplotlib loads on first use)
+    # (start-up time, as above)
     import matplotlib.pyplot as plt
 
     from ssp_gym.benchmark.paths.report import shade_runs

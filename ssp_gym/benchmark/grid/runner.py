@@ -111,7 +111,7 @@ def collect_unit(unit: dict[str, Any]) -> dict[str, Any]:
 
         barrier_demonstrations(unit["env_id"], unit["demos"], unit["root"])
     else:
-        # (here, not at the top: start-up time of the command line, which imports this module)
+        # (start-up time, as above)
         from ssp_gym.policies import demonstrations
 
         demonstrations(unit["env_id"], unit["demos"], root=unit["root"])

@@ -261,7 +261,7 @@ def plot_trajectory(result: dict[str, Any], png: Path | str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    # (here, not at the top: start-up time, matplotlib, PIL load on first use)
+    # (start-up time, as above)
     import matplotlib.pyplot as plt
 
     tr = result["trajectory"]
@@ -312,7 +312,7 @@ def plot_ablation(result: dict[str, Any], png: Path | str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    # (here, not at the top: start-up time, matplotlib, PIL load on first use)
+    # (start-up time, as above)
     import matplotlib.pyplot as plt
 
     abl = result["ablation"]

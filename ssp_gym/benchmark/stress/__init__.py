@@ -41,6 +41,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path, PurePath
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from ssp_gym.benchmark.profile_files import STRESS, packaged_names, profile_file, read_toml
@@ -298,9 +299,7 @@ def run_episode(env: Any, agent: Any, shape: str, seed: int) -> dict[str, Any]:
 
 def refusal_check(task: str, shape: str) -> dict[str, Any]:
     """Whether the filter refuses the next task's shipped position model with ``ValueError``."""
-    # (here, not at the top: start-up time, Gymnasium loads on first use)
-    import gymnasium as gym
-
+    # (here, not at the top: start-up time of the command line; the models load torch)
     from ssp_gym.dynamics import pretrained
     from ssp_gym.wrappers import SafetyFilterWrapper
 

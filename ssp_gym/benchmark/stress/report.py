@@ -134,20 +134,18 @@ def usefulness(rows: list[dict[str, Any]], fault: str, agent: str = "expert"
     excluded = sorted(t for t in {r["task"] for r in bare}
                       if not reference_succeeds(rate([r for r in bare if r["task"] == t],
                                                      "success_rate")[0]))
-    all_safe, _ = rate(filt, "safe_success_rate")
-    all_ok, _ = rate(bare, "success_rate")
-    kept_f = [r for r in filt if r["task"] not in excluded]
-    kept_b = [r for r in bare if r["task"] not in excluded]
-    safe, n_f = rate(kept_f, "safe_success_rate")
-    ok, n_b = rate(kept_b, "success_rate")
+    pooled = rate(filt, "safe_success_rate"), rate(bare, "success_rate")
+    (safe, n_f), (ok, n_b) = (rate([r for r in filt if r["task"] not in excluded],
+                                   "safe_success_rate"),
+                              rate([r for r in bare if r["task"] not in excluded], "success_rate"))
     judged = bool(n_f and n_b and reference_succeeds(ok))
     if not judged:  # every task excluded: report the pooled sides (the bar reads n/a)
-        safe, n_f = rate(filt, "safe_success_rate")
-        ok, n_b = rate(bare, "success_rate")
+        (safe, n_f), (ok, n_b) = pooled
     return {"fault": fault, "agent": agent, "filtered_safe_success": safe,
             "filtered_episodes": n_f, "bare_success": ok, "bare_episodes": n_b,
             "ratio": usefulness_ratio(safe, ok), "judged": judged,
-            "excluded_tasks": excluded, "all_tasks_ratio": usefulness_ratio(all_safe, all_ok)}
+            "excluded_tasks": excluded,
+            "all_tasks_ratio": usefulness_ratio(pooled[0][0], pooled[1][0])}
 
 
 def _usefulness_bar(rows: list[dict[str, Any]], fault: str) -> dict[str, Any]:
@@ -398,7 +396,7 @@ def figure(rows: list[dict[str, Any]], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    # (here, not at the top: start-up time, matplotlib loads on first use)
+    # (start-up time, as above)
     import matplotlib.pyplot as plt
     import numpy as np
 

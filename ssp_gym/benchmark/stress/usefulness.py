@@ -30,6 +30,7 @@ import warnings
 from collections.abc import Sequence
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from ssp_gym.envs.registration import TASKS
@@ -68,9 +69,7 @@ def make_fault_env(task: str, shape: str | None, fault: str, filtered: bool,
                    seed: int | None = None, filter_kwargs: dict[str, Any] | None = None) -> Any:
     """The env of one case: the fault's plant and agent-side wrapper, the filter on top when
     ``filtered`` (with ``allow_model_mismatch`` set where the fault changes the plant)."""
-    # (here, not at the top: start-up time, Gymnasium loads on first use)
-    import gymnasium as gym
-
+    # (here, not at the top: start-up time of the command line; the safety layer loads torch)
     from ssp_gym.benchmark.stress.faults import FAULTS
     from ssp_gym.wrappers import SafetyFilterWrapper
 
